@@ -1,0 +1,1 @@
+//! Per-vertex shape descriptors: SHOT (the network's input).

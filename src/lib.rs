@@ -1,0 +1,19 @@
+//! heatcorr: dense shape correspondence with FM-Net trained by heat kernels
+//! (Aygün, Lähner, Cremers, "Unsupervised Dense Shape Correspondence using Heat Kernels", 3DV 2020).
+//!
+//! The data path reads top to bottom:
+//!
+//! ```text
+//! bytes -> mesh::io::read_mesh (format by content) -> mesh::repair (weld, clean; upload -> processing indices)
+//!       -> mesh::repair::normalise (unit area) -> mesh::simplify (QEM; lift map)
+//!       -> spectral::{laplacian, eigen} -> descriptors::shot
+//!       -> shape::Shape (everything above in one value; versioned file format)
+//! ```
+//!
+//! Numerical modules are pure functions over plain data; the command line and the service own I/O.
+
+pub mod descriptors;
+pub mod mesh;
+pub mod pipeline;
+pub mod shape;
+pub mod spectral;

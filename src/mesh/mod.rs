@@ -1,0 +1,71 @@
+//! Triangle meshes: the plain type, reading and writing (`io`), repair and normalisation (`repair`),
+//! and quadric simplification with a lift map (`simplify`).
+
+pub mod generate;
+pub mod io;
+pub mod repair;
+pub mod simplify;
+
+/// A triangle mesh as plain arrays. Positions are f64 (the Laplacian and SHOT need the precision);
+/// faces index `positions`. `colors` is an optional per-vertex RGB in [0, 1], used for visual output.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TriMesh {
+    pub positions: Vec<[f64; 3]>,
+    pub faces: Vec<[u32; 3]>,
+    pub colors: Option<Vec<[f32; 3]>>,
+}
+
+impl TriMesh {
+    pub fn new(positions: Vec<[f64; 3]>, faces: Vec<[u32; 3]>) -> Self {
+        TriMesh { positions, faces, colors: None }
+    }
+    pub fn n_vertices(&self) -> usize {
+        self.positions.len()
+    }
+    pub fn n_faces(&self) -> usize {
+        self.faces.len()
+    }
+}
+
+/// Everything that can be wrong with an uploaded mesh. Each kind carries a message a user understands.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum MeshError {
+    #[error("unknown mesh format: expected OBJ, glTF/GLB, PLY or OFF")]
+    UnknownFormat,
+    #[error("the mesh has no triangles")]
+    NoTriangles,
+    #[error("vertex {vertex} has a coordinate that is NaN or infinite")]
+    NonFinite { vertex: usize },
+    #[error("face {face} refers to vertex {index}, but the mesh has {vertices} vertices")]
+    IndexOutOfRange { face: usize, index: i64, vertices: usize },
+    #[error("the mesh has {count} vertices, more than the limit of {limit}")]
+    TooManyVertices { count: usize, limit: usize },
+    #[error("the mesh has zero total surface area")]
+    ZeroArea,
+    #[error("the {format} file is truncated: {detail}")]
+    Truncated { format: &'static str, detail: String },
+    #[error("malformed {format} file: {detail}")]
+    Malformed { format: &'static str, detail: String },
+    #[error("the glTF file refers to an external resource '{uri}'; only embedded buffers (GLB binary chunk or data: URIs) are accepted")]
+    ExternalUri { uri: String },
+    #[error("the glTF primitive mode {mode} is not supported; only TRIANGLES primitives are accepted")]
+    UnsupportedPrimitive { mode: String },
+}
+
+impl MeshError {
+    /// A stable machine-readable name for the error kind (used in problem+json `type` URIs and CLI output).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            MeshError::UnknownFormat => "unknown-format",
+            MeshError::NoTriangles => "no-triangles",
+            MeshError::NonFinite { .. } => "non-finite-coordinate",
+            MeshError::IndexOutOfRange { .. } => "index-out-of-range",
+            MeshError::TooManyVertices { .. } => "too-many-vertices",
+            MeshError::ZeroArea => "zero-area",
+            MeshError::Truncated { .. } => "truncated",
+            MeshError::Malformed { .. } => "malformed",
+            MeshError::ExternalUri { .. } => "external-uri",
+            MeshError::UnsupportedPrimitive { .. } => "unsupported-primitive",
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! The preprocessed shape and its versioned file format.

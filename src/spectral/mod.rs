@@ -1,0 +1,1 @@
+//! Spectral geometry: the Laplace-Beltrami operator (cotangent and robust), its eigenbasis, heat kernels.
