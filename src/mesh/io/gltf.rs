@@ -48,13 +48,43 @@ pub(crate) fn read_gltf(bytes: &[u8], opts: &ReadOptions) -> Result<TriMesh, Mes
             )));
         }
     }
-    let doc = gltf::Gltf::from_slice(bytes).map_err(|e| malformed(e.to_string()))?;
-    // The gltf crate's accessors unwrap fields its validation has checked; a panic here would be a
-    // bug in that crate, and is turned into an error rather than taking the process down.
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| read_document(&doc, opts))) {
+    // The gltf crate's accessors unwrap fields its validation has checked, and its validation of
+    // primitives (gltf-json 1.4.1) indexes the POSITION accessor before checking that it exists; we
+    // check attribute indices first, and a panic that still happens in that crate is turned into an
+    // error rather than taking the process down.
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let raw = gltf::Gltf::from_slice_without_validation(bytes)
+            .map_err(|e| malformed(e.to_string()))?;
+        check_attribute_indices(raw.document.as_json())?;
+        let doc = gltf::Gltf::from_slice(bytes).map_err(|e| malformed(e.to_string()))?;
+        read_document(&doc, opts)
+    })) {
         Ok(r) => r,
         Err(_) => Err(malformed("the document could not be decoded")),
     }
+}
+
+fn check_attribute_indices(root: &gltf::json::Root) -> Result<(), MeshError> {
+    let n = root.accessors.len();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for prim in &mesh.primitives {
+            let targets = prim
+                .targets
+                .iter()
+                .flatten()
+                .flat_map(|t| t.positions.iter().chain(&t.normals).chain(&t.tangents));
+            if prim
+                .attributes
+                .values()
+                .chain(targets)
+                .chain(prim.indices.iter())
+                .any(|a| a.value() >= n)
+            {
+                return Err(malformed(format!("mesh {m} refers to a missing accessor")));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The data of every buffer: the GLB binary chunk or a decoded `data:` URI.
