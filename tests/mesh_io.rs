@@ -261,7 +261,7 @@ fn fuzzed_inputs_never_panic() {
     let mut outcomes = [0usize; 2];
     for file in &files {
         let format = detect_format(file);
-        for _ in 0..300 {
+        for _ in 0..1000 {
             let mut f = file.clone();
             match next() % 3 {
                 0 => f.truncate((next() as usize) % f.len()),

@@ -137,6 +137,7 @@ pub(crate) fn read_obj(bytes: &[u8], opts: &ReadOptions) -> Result<TriMesh, Mesh
     // Indices are resolved against the vertices seen so far (negative ones must be); positive ones
     // may refer forward and are checked at the end, in `validate`.
     for (line_no, line) in logical_lines(bytes) {
+        let line = line.split('#').next().unwrap_or("");
         let mut tokens = line.split_ascii_whitespace();
         match tokens.next() {
             Some("v") => {
@@ -258,7 +259,7 @@ mod tests {
 
     #[test]
     fn slash_forms_negative_indices_and_polygons() {
-        let text = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2//1 3/1 4\nf -4 -3 -2\n";
+        let text = "v 0 0 0\nv 1 0 0\nv 1 1 0 # c\nv 0 1 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2//1 3/1 4\nf -4 -3 \\\n -2 # comment\n";
         let m = read_obj(text.as_bytes(), &opts()).unwrap();
         assert_eq!(m.faces, vec![[0, 1, 2], [0, 2, 3], [0, 1, 2]]);
     }
