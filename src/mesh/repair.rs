@@ -4,7 +4,8 @@
 //! Welding is exact: two vertices merge when their positions are bit-identical (with -0.0 = 0.0).
 //! That is what glTF and OBJ exporters produce when they split vertices at UV or normal seams, and
 //! it never merges two distinct surface points, so the upload -> repaired map stays unambiguous.
-//! Near-coincident but different positions are left apart (no tolerance welding).
+//! Near-coincident but different positions are left apart unless [`repair_with`] is given a
+//! tolerance.
 //!
 //! Output order is deterministic: repaired vertices keep the order of their first appearance in the
 //! input vertex list, faces keep the input order (the first of duplicate faces is kept).
@@ -120,18 +121,31 @@ fn is_degenerate(positions: &[[f64; 3]], f: &[u32; 3]) -> bool {
     twice_area <= f64::EPSILON * longest * longest
 }
 
+/// Options of [`repair_with`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RepairOptions {
+    /// 0 (the default): weld only bit-identical positions. Greater than 0: also weld a vertex into an
+    /// earlier kept vertex closer than `weld_tolerance` times the bounding-box diagonal (greedy, in
+    /// input order, so deterministic; the earlier vertex's position is kept).
+    pub weld_tolerance: f64,
+}
+
 /// Validate and clean a mesh: weld bit-identical positions, drop degenerate faces, duplicate faces
 /// (same vertex set) and unreferenced vertices, and report topological warnings. Every input vertex
 /// gets a repaired vertex: its own (welded) one, or for an unreferenced vertex the nearest repaired
 /// vertex by position (lowest index on ties).
 pub fn repair(mesh: &TriMesh) -> Result<Repaired, MeshError> {
-    validate(mesh)?;
-    let n_in = mesh.positions.len();
-    // 1. weld: welded id in order of first appearance
-    let mut key_to_weld: HashMap<[u64; 3], u32> = HashMap::with_capacity(n_in);
-    let mut input_to_weld = Vec::with_capacity(n_in);
+    repair_with(mesh, &RepairOptions::default())
+}
+
+/// Exact welding: input vertex -> welded id (ids in order of first appearance), and for each
+/// welded id its first input vertex.
+fn weld_exact(positions: &[[f64; 3]]) -> (Vec<u32>, Vec<usize>) {
+    let mut key_to_weld: HashMap<[u64; 3], u32> = HashMap::with_capacity(positions.len());
+    let mut input_to_weld = Vec::with_capacity(positions.len());
     let mut weld_first_input: Vec<usize> = Vec::new();
-    for (i, p) in mesh.positions.iter().enumerate() {
+    for (i, p) in positions.iter().enumerate() {
+        // -0.0 and 0.0 are the same position
         let key = p.map(|c| if c == 0.0 { 0u64 } else { c.to_bits() });
         let id = *key_to_weld.entry(key).or_insert_with(|| {
             weld_first_input.push(i);
@@ -139,6 +153,70 @@ pub fn repair(mesh: &TriMesh) -> Result<Repaired, MeshError> {
         });
         input_to_weld.push(id);
     }
+    (input_to_weld, weld_first_input)
+}
+
+/// Tolerance welding on a uniform grid with cells of the tolerance radius: each vertex, in input
+/// order, joins the first kept vertex within `radius` found in the 27 neighbouring cells (the
+/// earliest kept one, for determinism), or becomes a kept vertex itself.
+fn weld_within(positions: &[[f64; 3]], radius: f64) -> (Vec<u32>, Vec<usize>) {
+    let cell = |p: &[f64; 3]| p.map(|c| (c / radius).floor() as i64);
+    let mut grid: HashMap<[i64; 3], Vec<u32>> = HashMap::new();
+    let mut input_to_weld = Vec::with_capacity(positions.len());
+    let mut weld_first_input: Vec<usize> = Vec::new();
+    let r2 = radius * radius;
+    for (i, p) in positions.iter().enumerate() {
+        let c = cell(p);
+        let mut found: Option<u32> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(ids) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        for &id in ids {
+                            let d = sub(positions[weld_first_input[id as usize]], *p);
+                            if d[0] * d[0] + d[1] * d[1] + d[2] * d[2] <= r2
+                                && found.is_none_or(|f| id < f)
+                            {
+                                found = Some(id);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        let id = found.unwrap_or_else(|| {
+            weld_first_input.push(i);
+            let id = (weld_first_input.len() - 1) as u32;
+            grid.entry(c).or_default().push(id);
+            id
+        });
+        input_to_weld.push(id);
+    }
+    (input_to_weld, weld_first_input)
+}
+
+/// [`repair`] with options (tolerance welding).
+pub fn repair_with(mesh: &TriMesh, opts: &RepairOptions) -> Result<Repaired, MeshError> {
+    validate(mesh)?;
+    let n_in = mesh.positions.len();
+    // 1. weld: welded id in order of first appearance
+    let diagonal = {
+        let mut lo = [f64::INFINITY; 3];
+        let mut hi = [f64::NEG_INFINITY; 3];
+        for p in &mesh.positions {
+            for k in 0..3 {
+                lo[k] = lo[k].min(p[k]);
+                hi[k] = hi[k].max(p[k]);
+            }
+        }
+        norm(sub(hi, lo))
+    };
+    let radius = opts.weld_tolerance * diagonal;
+    let (input_to_weld, weld_first_input) = if radius > 0.0 && radius.is_finite() {
+        weld_within(&mesh.positions, radius)
+    } else {
+        weld_exact(&mesh.positions)
+    };
     let n_weld = weld_first_input.len();
     let weld_pos: Vec<[f64; 3]> = weld_first_input
         .iter()
@@ -499,6 +577,42 @@ mod tests {
             .abs()
                 < 1e-12
         );
+    }
+
+    #[test]
+    fn tolerance_welding_joins_near_copies_only_when_asked() {
+        let whole = generate::icosphere(3);
+        let mut split = seam_split(3);
+        let n = whole.n_vertices();
+        for p in split.positions[n..].iter_mut() {
+            p[0] += 1e-10;
+        }
+        let exact = repair(&split).unwrap();
+        assert_eq!(exact.welded_vertices, 0);
+        assert!(exact
+            .warnings
+            .iter()
+            .any(|w| matches!(w, Warning::BoundaryEdges { .. })));
+        let r = repair_with(
+            &split,
+            &RepairOptions {
+                weld_tolerance: 1e-8,
+            },
+        )
+        .unwrap();
+        assert_eq!(r.mesh.n_vertices(), n);
+        assert_eq!(r.mesh.positions, whole.positions);
+        assert_eq!(r.mesh.faces, whole.faces);
+        assert!(r.warnings.is_empty(), "{:?}", r.warnings);
+        // a tolerance below the shift keeps them apart
+        let apart = repair_with(
+            &split,
+            &RepairOptions {
+                weld_tolerance: 1e-12,
+            },
+        )
+        .unwrap();
+        assert_eq!(apart.welded_vertices, 0);
     }
 
     #[test]
