@@ -117,6 +117,20 @@ pub fn detect_format(bytes: &[u8]) -> Option<Format> {
     None
 }
 
+/// A format hint from a file name's extension (`.obj`, `.gltf`, `.glb`, `.ply`, `.off`), used only
+/// when the content is not recognised.
+pub fn format_from_extension(path: &std::path::Path) -> Option<Format> {
+    let ext = path.extension()?.to_str()?.to_ascii_lowercase();
+    Some(match ext.as_str() {
+        "obj" => Format::Obj,
+        "gltf" => Format::Gltf,
+        "glb" => Format::Glb,
+        "ply" => Format::Ply,
+        "off" => Format::Off,
+        _ => return None,
+    })
+}
+
 /// Read a triangle mesh from bytes. The format detected from the content wins over `hint`; the hint
 /// is used only when the content is not recognised. Polygons are fan-triangulated.
 pub fn read_mesh(
