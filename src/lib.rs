@@ -14,6 +14,7 @@
 
 pub mod descriptors;
 pub mod mesh;
+pub mod npy;
 pub mod pipeline;
 pub mod shape;
 pub mod spectral;
