@@ -1,0 +1,675 @@
+//! SHOT, the Signature of Histograms of OrienTations (Tombari, Salti, Di Stefano, "Unique Signatures of
+//! Histograms for Local Surface Description", ECCV 2010), on the vertices of a triangle mesh: the
+//! network's per-vertex input (METHOD.md section 4).
+//!
+//! For each vertex p with the neighbours p_i within the support radius R:
+//! 1. a local reference frame from the weighted covariance of the offsets p_i - p ([`local_reference_frame`]);
+//! 2. a spherical grid of 32 volumes around p in that frame (8 azimuth sectors x 2 elevation halves x
+//!    2 radial shells split at R/2), each holding a histogram of 11 entries over cos(theta) = n_i . z
+//!    ([`vote_neighbour`], with the interpolation of the reference implementations);
+//! 3. the 352 values normalised to unit L2 norm ([`normalise_descriptor`]).
+//!
+//! Two switches select between the paper and the quirks of the original C++ code of Tombari and Salti,
+//! whose output is the reference this module is tested against (`data/README.md`):
+//! [`FrameWeighting`] (frame weights R - d or R - d^2) and [`HistogramBinning`] (two index wrap-arounds
+//! and a scale-dependent "zero distance" test of that code). Everything else is shared by both modes.
+
+use super::normals::{vertex_normals, NormalWeighting};
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Length of a SHOT descriptor: 32 volumes x (10 cosine intervals + 1) histogram entries.
+pub const SHOT_DIM: usize = VOLUMES * HIST_LEN;
+/// Number of cosine intervals; the histogram of each volume has `COSINE_BINS + 1` entries whose centres
+/// are cos(theta) = -1, -0.8, ..., 1 (the original code's `m_bins = 10`).
+pub const COSINE_BINS: usize = 10;
+const HIST_LEN: usize = COSINE_BINS + 1;
+const VOLUMES: usize = 32;
+/// Minimum neighbour count of the default parameters (the original code refuses a frame from fewer).
+pub const DEFAULT_MIN_NEIGHBOURS: usize = 5;
+
+/// Weights of the neighbours in the covariance of the local reference frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum FrameWeighting {
+    /// w_i = R - |p_i - p|: the paper (eq. 5) and PCL.
+    #[default]
+    Paper,
+    /// w_i = R - |p_i - p|^2: the original C++ code, whose neighbour search returns squared distances
+    /// (not scale invariant; every weight stays positive only while R < 1).
+    ReferenceCode,
+}
+
+/// Details of the histogram indexing.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum HistogramBinning {
+    /// Interpolation stays within the histogram: the cosine entry next to entry 9 is entry 10, and the
+    /// azimuth sector next to sector 7 is sector 0. Neighbours closer than 1e-15 are skipped.
+    #[default]
+    Corrected,
+    /// The original C++ code (and PCL before 1.8.1): the neighbouring cosine entry is taken modulo 10
+    /// (so entry 9 spills into entry 0 instead of entry 10), azimuth sectors wrap modulo 28 volumes
+    /// instead of 32 (sectors 6, 7 and 0 interpolate into the wrong neighbour), and neighbours with a
+    /// squared distance below 1e-6 are skipped as "the key point itself".
+    ReferenceCode,
+}
+
+/// Parameters of [`shot`]. Changing any of them changes the descriptors.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShotParams {
+    /// Support radius R, absolute, in the units of the positions as given (the pipeline passes
+    /// fraction x sqrt(area)).
+    pub radius: f64,
+    pub frame_weighting: FrameWeighting,
+    /// A vertex with fewer neighbours than this within R (itself excluded) is flagged invalid.
+    pub min_neighbours: usize,
+    pub normals: NormalWeighting,
+    pub binning: HistogramBinning,
+}
+
+impl ShotParams {
+    /// The paper's descriptor: frame weights R - d, corrected binning, area-weighted normals.
+    pub fn paper(radius: f64) -> Self {
+        ShotParams {
+            radius,
+            frame_weighting: FrameWeighting::Paper,
+            min_neighbours: DEFAULT_MIN_NEIGHBOURS,
+            normals: NormalWeighting::Area,
+            binning: HistogramBinning::Corrected,
+        }
+    }
+
+    /// What the original Tombari-Salti C++ code computes (the reference descriptors): frame weights
+    /// R - d^2, its binning, and normals as the normalised sum of unit face normals.
+    pub fn reference_code(radius: f64) -> Self {
+        ShotParams {
+            radius,
+            frame_weighting: FrameWeighting::ReferenceCode,
+            min_neighbours: DEFAULT_MIN_NEIGHBOURS,
+            normals: NormalWeighting::UnitFaceSum,
+            binning: HistogramBinning::ReferenceCode,
+        }
+    }
+}
+
+/// SHOT descriptors of every vertex.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct ShotDescriptors {
+    /// n x [`SHOT_DIM`], row-major; each valid row has unit L2 norm, each invalid row is zero.
+    pub values: Vec<f32>,
+    /// Vertices whose descriptor could not be computed (too few neighbours, a degenerate frame, or a
+    /// non-finite position).
+    pub invalid: Vec<bool>,
+}
+
+impl ShotDescriptors {
+    /// The descriptor of vertex `i`.
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.values[i * SHOT_DIM..(i + 1) * SHOT_DIM]
+    }
+    pub fn n_vertices(&self) -> usize {
+        self.invalid.len()
+    }
+}
+
+/// SHOT of every vertex of a triangle mesh, vertex normals computed with `params.normals`.
+pub fn shot(positions: &[[f64; 3]], faces: &[[u32; 3]], params: &ShotParams) -> ShotDescriptors {
+    let normals = vertex_normals(positions, faces, params.normals);
+    shot_with_normals(positions, &normals, params)
+}
+
+/// SHOT of every point of a point set with the given unit normals (`normals.len() == positions.len()`;
+/// missing normals count as zero vectors). Never panics and never produces NaN: a vertex whose
+/// descriptor is undefined gets a zero row and its `invalid` flag.
+pub fn shot_with_normals(
+    positions: &[[f64; 3]],
+    normals: &[[f64; 3]],
+    params: &ShotParams,
+) -> ShotDescriptors {
+    let n = positions.len();
+    let mut values = vec![0f32; n * SHOT_DIM];
+    let mut invalid = vec![true; n];
+    let radius = params.radius;
+    if n == 0 || !(radius.is_finite() && radius > 0.0) {
+        return ShotDescriptors { values, invalid };
+    }
+    // The tree holds the finite points only; `ids[k]` is the vertex of tree item k.
+    let ids: Vec<u32> = (0..n as u32)
+        .filter(|&i| is_finite3(positions[i as usize]))
+        .collect();
+    if ids.is_empty() {
+        return ShotDescriptors { values, invalid };
+    }
+    let points: Vec<[f64; 3]> = ids.iter().map(|&i| positions[i as usize]).collect();
+    let Ok(tree) = ImmutableKdTree::<f64, 3>::new_from_slice(&points) else {
+        return ShotDescriptors { values, invalid };
+    };
+    let identity = ids.len() == n;
+    let radius_sq = radius * radius;
+    let zero = [0.0; 3];
+
+    values
+        .par_chunks_mut(SHOT_DIM)
+        .zip(invalid.par_iter_mut())
+        .enumerate()
+        .for_each_init(Scratch::default, |scratch, (i, (row, bad))| {
+            let centre = positions[i];
+            if !is_finite3(centre) {
+                return;
+            }
+            scratch.neighbours.clear();
+            let neighbours = &mut scratch.neighbours;
+            tree.query(&centre)
+                .within::<SquaredEuclidean<f64>>(radius_sq)
+                .unsorted()
+                .visit(|r| {
+                    let v = if identity {
+                        r.item
+                    } else {
+                        ids[r.item as usize]
+                    };
+                    if v as usize != i {
+                        let p = positions[v as usize];
+                        let q = [p[0] - centre[0], p[1] - centre[1], p[2] - centre[2]];
+                        neighbours.push(Neighbour {
+                            q,
+                            d2: r.distance,
+                            vertex: v,
+                        });
+                    }
+                });
+            if neighbours.len() < params.min_neighbours.max(1) {
+                return;
+            }
+            let Some(frame) = local_reference_frame(
+                neighbours,
+                radius,
+                params.frame_weighting,
+                &mut scratch.order,
+            ) else {
+                return;
+            };
+            let mut hist = [0f64; SHOT_DIM];
+            let skip_d2 = match params.binning {
+                HistogramBinning::Corrected => 1e-30,
+                HistogramBinning::ReferenceCode => 1e-6,
+            };
+            for nb in neighbours.iter() {
+                if nb.d2 < skip_d2 {
+                    continue;
+                }
+                let normal = normals.get(nb.vertex as usize).unwrap_or(&zero);
+                vote_neighbour(
+                    &mut hist,
+                    nb.q,
+                    nb.d2.sqrt(),
+                    *normal,
+                    &frame,
+                    radius,
+                    params.binning,
+                );
+            }
+            if normalise_descriptor(&mut hist) {
+                for (o, h) in row.iter_mut().zip(hist.iter()) {
+                    *o = *h as f32;
+                }
+                *bad = false;
+            }
+        });
+    ShotDescriptors { values, invalid }
+}
+
+/// A neighbour of the key point: offset q = p_i - p, squared distance, vertex index.
+#[derive(Clone, Copy, Debug)]
+struct Neighbour {
+    q: [f64; 3],
+    d2: f64,
+    vertex: u32,
+}
+
+/// Per-thread buffers, reused from vertex to vertex.
+#[derive(Default)]
+struct Scratch {
+    neighbours: Vec<Neighbour>,
+    order: Vec<u32>,
+}
+
+/// Orthonormal right-handed local reference frame (rows x, y, z).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Frame {
+    x: [f64; 3],
+    y: [f64; 3],
+    z: [f64; 3],
+}
+
+/// The SHOT local reference frame (Tombari et al. 2010, section 4, eq. 5): the eigenvectors of the
+/// weighted covariance M = sum_i w_i (p_i - p)(p_i - p)^T / sum_i w_i of the neighbours about the key
+/// point p itself (not their centroid, which makes the frame repeatable under noise), with
+/// w_i = R - d_i (paper) or R - d_i^2 (original code). x is the eigenvector of the largest eigenvalue,
+/// z of the smallest; the signs of x and z point to where the majority of the offsets lie (the paper's
+/// sign disambiguation, after Bro et al.), y = z cross x. An exact tie is broken as PCL does, by the
+/// five neighbours around the median distance. None when the frame is undefined: non-positive weight
+/// sum, non-finite values, or neighbours on a line (two vanishing eigenvalues).
+fn local_reference_frame(
+    neighbours: &[Neighbour],
+    radius: f64,
+    weighting: FrameWeighting,
+    order: &mut Vec<u32>,
+) -> Option<Frame> {
+    let mut m = [[0f64; 3]; 3];
+    let mut sum_w = 0.0;
+    for nb in neighbours {
+        let w = match weighting {
+            FrameWeighting::Paper => radius - nb.d2.sqrt(),
+            FrameWeighting::ReferenceCode => radius - nb.d2,
+        };
+        let q = nb.q;
+        for r in 0..3 {
+            for c in r..3 {
+                m[r][c] += w * q[r] * q[c];
+            }
+        }
+        sum_w += w;
+    }
+    if !(sum_w > 0.0 && sum_w.is_finite()) {
+        return None;
+    }
+    for r in 0..3 {
+        for c in r..3 {
+            m[r][c] /= sum_w;
+            m[c][r] = m[r][c];
+        }
+    }
+    let (vals, vecs) = symmetric_eigen3(m);
+    if !vals.iter().all(|v| v.is_finite()) || !(vals[0] > 0.0) || !(vals[1] > 1e-12 * vals[0]) {
+        return None;
+    }
+    let column = |k: usize| [vecs[0][k], vecs[1][k], vecs[2][k]];
+    let mut x = column(0);
+    let mut z = column(2);
+    if majority_sign(neighbours, x, order) < 0.0 {
+        x = neg(x);
+    }
+    if majority_sign(neighbours, z, order) < 0.0 {
+        z = neg(z);
+    }
+    let y = cross(z, x);
+    let frame = Frame { x, y, z };
+    if [x, y, z].iter().all(|v| is_finite3(*v)) {
+        Some(frame)
+    } else {
+        None
+    }
+}
+
+/// +1 when at least half of the offsets have a non-negative projection on `axis` and the others are
+/// fewer, -1 when fewer than half do; on an exact tie, +1 when at least three of the five neighbours
+/// around the median distance project strictly positively (PCL's rule), else -1.
+fn majority_sign(neighbours: &[Neighbour], axis: [f64; 3], order: &mut Vec<u32>) -> f64 {
+    let n = neighbours.len();
+    let positive = neighbours
+        .iter()
+        .filter(|nb| dot(nb.q, axis) >= 0.0)
+        .count();
+    if 2 * positive > n {
+        return 1.0;
+    }
+    if 2 * positive < n {
+        return -1.0;
+    }
+    order.clear();
+    order.extend(0..n as u32);
+    order.sort_unstable_by(|&a, &b| {
+        let (na, nb) = (&neighbours[a as usize], &neighbours[b as usize]);
+        na.d2.total_cmp(&nb.d2).then(na.vertex.cmp(&nb.vertex))
+    });
+    let window = n.min(5);
+    let median = n / 2;
+    let start = (median + 1)
+        .saturating_sub(window.div_ceil(2))
+        .min(n - window);
+    let votes = order[start..start + window]
+        .iter()
+        .filter(|&&k| dot(neighbours[k as usize].q, axis) > 0.0)
+        .count();
+    if 2 * votes > window {
+        1.0
+    } else {
+        -1.0
+    }
+}
+
+/// Add one neighbour's vote to the histograms (Tombari et al. 2010, section 4: "quadrilinear
+/// interpolation" of the vote over the cosine entries and the radial, elevation and azimuth volumes).
+/// As in both reference implementations the four interpolations are not a tensor product: the vote's
+/// own entry receives the sum over the four dimensions of (1 - normalised distance to that
+/// dimension's bin centre), and in each dimension the adjacent entry (same cosine step, adjacent volume;
+/// or adjacent cosine entry, same volume) receives the normalised distance. Bin centres: cosine entries
+/// at cos = -1 + 0.2 k, shells at R/4 and 3R/4, elevations at 45 and 135 degrees from z, azimuth
+/// sectors every 45 degrees centred at -157.5 + 45 s degrees. Beyond the outermost centres the weight
+/// decays without spilling (to 1/2 at d = 0 and d = R, at the poles).
+fn vote_neighbour(
+    hist: &mut [f64; SHOT_DIM],
+    q: [f64; 3],
+    distance: f64,
+    normal: [f64; 3],
+    frame: &Frame,
+    radius: f64,
+    binning: HistogramBinning,
+) {
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    let cosine = dot(normal, frame.z).clamp(-1.0, 1.0);
+    let tiny = |v: f64| if v.abs() < 1e-30 { 0.0 } else { v };
+    let (x, y, z) = (
+        tiny(dot(q, frame.x)),
+        tiny(dot(q, frame.y)),
+        tiny(dot(q, frame.z)),
+    );
+
+    let sector = azimuth_sector(x, y);
+    let outer = distance > radius / 2.0;
+    let upper = z > 0.0;
+    let volume = sector * 4 + 2 * outer as usize + upper as usize;
+
+    // cosine entry: round((1 + cos) * 10 / 2), residual in [-1/2, 1/2]
+    let position = (1.0 + cosine) * COSINE_BINS as f64 / 2.0;
+    let step = ((position + 0.5).floor() as usize).min(COSINE_BINS);
+    let residual = position - step as f64;
+    let base = volume * HIST_LEN;
+    let mut own = 1.0 - residual.abs();
+    let adjacent_entry = match binning {
+        HistogramBinning::Corrected => {
+            if residual > 0.0 {
+                Some(step + 1)
+            } else if residual < 0.0 {
+                step.checked_sub(1)
+            } else {
+                None
+            }
+        }
+        HistogramBinning::ReferenceCode => Some(if residual > 0.0 {
+            (step + 1) % COSINE_BINS
+        } else {
+            (step + COSINE_BINS - 1) % COSINE_BINS
+        }),
+    };
+    if let Some(e) = adjacent_entry {
+        hist[base + e] += residual.abs();
+    }
+
+    // radial shells
+    let half = radius / 2.0;
+    if outer {
+        let t = (distance - 0.75 * radius) / half;
+        if distance > 0.75 * radius {
+            own += 1.0 - t;
+        } else {
+            own += 1.0 + t;
+            hist[(volume - 2) * HIST_LEN + step] -= t;
+        }
+    } else {
+        let t = (distance - 0.25 * radius) / half;
+        if distance < 0.25 * radius {
+            own += 1.0 + t;
+        } else {
+            own += 1.0 - t;
+            hist[(volume + 2) * HIST_LEN + step] += t;
+        }
+    }
+
+    // elevation halves (inclination from +z)
+    let inclination = (z / distance).clamp(-1.0, 1.0).acos();
+    if upper {
+        let t = (inclination - FRAC_PI_4) / FRAC_PI_2;
+        if inclination < FRAC_PI_4 {
+            own += 1.0 + t;
+        } else {
+            own += 1.0 - t;
+            hist[(volume - 1) * HIST_LEN + step] += t;
+        }
+    } else {
+        let t = (inclination - 3.0 * FRAC_PI_4) / FRAC_PI_2;
+        if inclination > 3.0 * FRAC_PI_4 {
+            own += 1.0 - t;
+        } else {
+            own += 1.0 + t;
+            hist[(volume + 1) * HIST_LEN + step] -= t;
+        }
+    }
+
+    // azimuth sectors (undefined on the z axis: no vote there)
+    if x != 0.0 || y != 0.0 {
+        let wrap = match binning {
+            HistogramBinning::Corrected => VOLUMES,
+            HistogramBinning::ReferenceCode => VOLUMES - 4,
+        };
+        let azimuth = y.atan2(x);
+        let centre = -PI + FRAC_PI_4 * (sector as f64 + 0.5);
+        let t = ((azimuth - centre) / FRAC_PI_4).clamp(-0.5, 0.5);
+        if t > 0.0 {
+            own += 1.0 - t;
+            hist[((volume + 4) % wrap) * HIST_LEN + step] += t;
+        } else {
+            own += 1.0 + t;
+            hist[((volume + wrap - 4) % wrap) * HIST_LEN + step] -= t;
+        }
+    }
+
+    hist[base + step] += own;
+}
+
+/// Azimuth sector s in 0..8 covering [-180 + 45 s, -135 + 45 s) degrees of atan2(y, x); a point on the
+/// z axis (x = y = 0) belongs to sector 0, as in the original code.
+fn azimuth_sector(x: f64, y: f64) -> usize {
+    if x == 0.0 && y == 0.0 {
+        return 0;
+    }
+    let a = y.atan2(x);
+    (((a + std::f64::consts::PI) / std::f64::consts::FRAC_PI_4)
+        .floor()
+        .max(0.0) as usize)
+        .min(7)
+}
+
+/// Normalise the descriptor to unit L2 norm (the authors' revision of the paper's sum normalisation,
+/// adopted by PCL and the original code for robustness to density changes). False when the histogram
+/// is empty or not finite: the descriptor is then invalid.
+fn normalise_descriptor(hist: &mut [f64; SHOT_DIM]) -> bool {
+    let norm = hist.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if !(norm > 0.0 && norm.is_finite()) {
+        return false;
+    }
+    for v in hist.iter_mut() {
+        *v /= norm;
+    }
+    true
+}
+
+/// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations: eigenvalues in decreasing
+/// order and the matching unit eigenvectors as the columns of the returned matrix. Jacobi is used for
+/// its accuracy on small matrices (the eigenvectors are orthonormal to rounding).
+fn symmetric_eigen3(mut a: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _sweep in 0..64 {
+        let off = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
+        let diag = a[0][0] * a[0][0] + a[1][1] * a[1][1] + a[2][2] * a[2][2];
+        if off <= 1e-34 * diag || off == 0.0 || !off.is_finite() {
+            break;
+        }
+        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
+            let apq = a[p][q];
+            if apq == 0.0 {
+                continue;
+            }
+            let theta = (a[q][q] - a[p][p]) / (2.0 * apq);
+            let t = if theta.abs() > 1e150 {
+                0.5 / theta
+            } else {
+                theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt())
+            };
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            a[p][p] -= t * apq;
+            a[q][q] += t * apq;
+            a[p][q] = 0.0;
+            a[q][p] = 0.0;
+            let r = 3 - p - q;
+            let (arp, arq) = (a[r][p], a[r][q]);
+            a[r][p] = c * arp - s * arq;
+            a[p][r] = a[r][p];
+            a[r][q] = s * arp + c * arq;
+            a[q][r] = a[r][q];
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    let mut idx = [0usize, 1, 2];
+    idx.sort_by(|&i, &j| a[j][j].total_cmp(&a[i][i]));
+    let vals = [a[idx[0]][idx[0]], a[idx[1]][idx[1]], a[idx[2]][idx[2]]];
+    let mut vecs = [[0.0; 3]; 3];
+    for r in 0..3 {
+        for k in 0..3 {
+            vecs[r][k] = v[r][idx[k]];
+        }
+    }
+    (vals, vecs)
+}
+
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn neg(a: [f64; 3]) -> [f64; 3] {
+    [-a[0], -a[1], -a[2]]
+}
+
+fn is_finite3(a: [f64; 3]) -> bool {
+    a.iter().all(|v| v.is_finite())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jacobi_eigen_reconstructs() {
+        let m = [[4.0, 1.0, -2.0], [1.0, 3.0, 0.5], [-2.0, 0.5, 1.0]];
+        let (vals, vecs) = symmetric_eigen3(m);
+        assert!(vals[0] >= vals[1] && vals[1] >= vals[2]);
+        for k in 0..3 {
+            let v = [vecs[0][k], vecs[1][k], vecs[2][k]];
+            assert!((dot(v, v) - 1.0).abs() < 1e-14);
+            for r in 0..3 {
+                let mv = dot(m[r], v);
+                assert!(
+                    (mv - vals[k] * v[r]).abs() < 1e-13,
+                    "eigen pair {k} row {r}"
+                );
+            }
+        }
+        // trace and a known spectrum
+        assert!((vals.iter().sum::<f64>() - 8.0).abs() < 1e-13);
+        let (d, _) = symmetric_eigen3([[2.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, 0.0, -1.0]]);
+        assert_eq!(d, [5.0, 2.0, -1.0]);
+    }
+
+    #[test]
+    fn votes_sum_to_four_per_neighbour_in_corrected_mode() {
+        // Every neighbour off the z axis distributes a total weight of 4 minus what decays beyond the
+        // outermost bin centres; one placed between all centres distributes exactly 4.
+        let frame = Frame {
+            x: [1.0, 0.0, 0.0],
+            y: [0.0, 1.0, 0.0],
+            z: [0.0, 0.0, 1.0],
+        };
+        let r = 1.0;
+        // distance 0.5 (between shell centres), inclination 60 deg, azimuth 10 deg, cosine 0.33
+        let (inc, az) = (60f64.to_radians(), 10f64.to_radians());
+        let q = [
+            0.5 * inc.sin() * az.cos(),
+            0.5 * inc.sin() * az.sin(),
+            0.5 * inc.cos(),
+        ];
+        let c: f64 = 0.33;
+        let normal = [(1.0 - c * c).sqrt(), 0.0, c];
+        let mut h = [0.0; SHOT_DIM];
+        vote_neighbour(
+            &mut h,
+            q,
+            0.5,
+            normal,
+            &frame,
+            r,
+            HistogramBinning::Corrected,
+        );
+        assert!((h.iter().sum::<f64>() - 4.0).abs() < 1e-12);
+        // own volume: sector 4 (0..45 deg), shell boundary d = R/2 belongs to the inner shell, upper half
+        let own = (4 * 4 + 1) * HIST_LEN;
+        let step = 7; // (1 + 0.33) * 5 = 6.65 -> 7
+        let res: f64 = 6.65 - 7.0;
+        let expect_own = (1.0 - res.abs())
+            + 0.5
+            + (1.0 - (inc - std::f64::consts::FRAC_PI_4) / std::f64::consts::FRAC_PI_2)
+            + (1.0 - ((az - std::f64::consts::PI / 8.0) / std::f64::consts::FRAC_PI_4).abs());
+        assert!(
+            (h[own + step] - expect_own).abs() < 1e-12,
+            "{} vs {expect_own}",
+            h[own + step]
+        );
+        assert!((h[own + 6] - res.abs()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn reference_binning_reproduces_the_wraparounds() {
+        let frame = Frame {
+            x: [1.0, 0.0, 0.0],
+            y: [0.0, 1.0, 0.0],
+            z: [0.0, 0.0, 1.0],
+        };
+        // azimuth 170 deg (sector 7, right of its centre 157.5): corrected spills into sector 0,
+        // the original code into sector 1; cosine 0.85 -> position 9.25: corrected spills into entry 10,
+        // the original code into entry 0.
+        let az = 170f64.to_radians();
+        let q = [0.1 * az.cos(), 0.1 * az.sin(), 0.0001];
+        let c: f64 = 0.85;
+        let normal = [(1.0 - c * c).sqrt(), 0.0, c];
+        let d = dot(q, q).sqrt();
+        let mut fixed = [0.0; SHOT_DIM];
+        let mut quirk = [0.0; SHOT_DIM];
+        vote_neighbour(
+            &mut fixed,
+            q,
+            d,
+            normal,
+            &frame,
+            1.0,
+            HistogramBinning::Corrected,
+        );
+        vote_neighbour(
+            &mut quirk,
+            q,
+            d,
+            normal,
+            &frame,
+            1.0,
+            HistogramBinning::ReferenceCode,
+        );
+        let own = 7 * 4 + 1; // sector 7, inner shell, upper
+        assert!(fixed[own * HIST_LEN + 10] > 0.2 && quirk[own * HIST_LEN + 10] == 0.0);
+        assert!(quirk[own * HIST_LEN] > 0.2 && fixed[own * HIST_LEN] == 0.0);
+        assert!(fixed[1 * HIST_LEN + 9] > 0.2 && quirk[1 * HIST_LEN + 9] == 0.0); // sector 0 = volumes 0..4
+        assert!(quirk[5 * HIST_LEN + 9] > 0.2 && fixed[5 * HIST_LEN + 9] == 0.0);
+        // sector 1
+    }
+}
