@@ -32,11 +32,12 @@ pub const DEFAULT_MIN_NEIGHBOURS: usize = 5;
 /// Weights of the neighbours in the covariance of the local reference frame.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum FrameWeighting {
-    /// w_i = R - |p_i - p|: the paper (eq. 5) and PCL.
+    /// w_i = R - |p_i - p|: the paper (eq. 5) and PCL; tied sign votes are broken as PCL does.
     #[default]
     Paper,
     /// w_i = R - |p_i - p|^2: the original C++ code, whose neighbour search returns squared distances
-    /// (not scale invariant; every weight stays positive only while R < 1).
+    /// (not scale invariant; every weight stays positive only while R < 1). Like that code it also
+    /// keeps the eigen solver's sign where the majority rule for the axis signs is tied.
     ReferenceCode,
 }
 
@@ -247,8 +248,7 @@ struct Frame {
 /// point p itself (not their centroid, which makes the frame repeatable under noise), with
 /// w_i = R - d_i (paper) or R - d_i^2 (original code). x is the eigenvector of the largest eigenvalue,
 /// z of the smallest; the signs of x and z point to where the majority of the offsets lie (the paper's
-/// sign disambiguation, after Bro et al.), y = z cross x. An exact tie is broken as PCL does, by the
-/// five neighbours around the median distance. None when the frame is undefined: non-positive weight
+/// sign disambiguation, after Bro et al.), y = z cross x; exact ties as in [`majority_sign`]. None when the frame is undefined: non-positive weight
 /// sum, non-finite values, or neighbours on a line (two vanishing eigenvalues).
 fn local_reference_frame(
     neighbours: &[Neighbour],
@@ -287,10 +287,10 @@ fn local_reference_frame(
     let column = |k: usize| [vecs[0][k], vecs[1][k], vecs[2][k]];
     let mut x = column(0);
     let mut z = column(2);
-    if majority_sign(neighbours, x, order) < 0.0 {
+    if majority_sign(neighbours, x, weighting, order) < 0.0 {
         x = neg(x);
     }
-    if majority_sign(neighbours, z, order) < 0.0 {
+    if majority_sign(neighbours, z, weighting, order) < 0.0 {
         z = neg(z);
     }
     let y = cross(z, x);
@@ -302,10 +302,18 @@ fn local_reference_frame(
     }
 }
 
-/// +1 when at least half of the offsets have a non-negative projection on `axis` and the others are
-/// fewer, -1 when fewer than half do; on an exact tie, +1 when at least three of the five neighbours
-/// around the median distance project strictly positively (PCL's rule), else -1.
-fn majority_sign(neighbours: &[Neighbour], axis: [f64; 3], order: &mut Vec<u32>) -> f64 {
+/// +1 when more than half of the offsets have a non-negative projection on `axis`, -1 when fewer than
+/// half do. An exact tie (possible for an even neighbour count, about 1% of the vertices of a mesh) is
+/// resolved by `weighting`: [`FrameWeighting::Paper`] follows PCL, +1 when at least three of the five
+/// neighbours around the median distance project strictly positively (independent of the solver and
+/// of a rotation of the input); [`FrameWeighting::ReferenceCode`] keeps the eigen solver's sign, as the
+/// original code does (not rotation invariant, but it reproduces the reference).
+fn majority_sign(
+    neighbours: &[Neighbour],
+    axis: [f64; 3],
+    weighting: FrameWeighting,
+    order: &mut Vec<u32>,
+) -> f64 {
     let n = neighbours.len();
     let positive = neighbours
         .iter()
@@ -316,6 +324,9 @@ fn majority_sign(neighbours: &[Neighbour], axis: [f64; 3], order: &mut Vec<u32>)
     }
     if 2 * positive < n {
         return -1.0;
+    }
+    if weighting == FrameWeighting::ReferenceCode {
+        return 1.0;
     }
     order.clear();
     order.extend(0..n as u32);
@@ -485,57 +496,154 @@ fn normalise_descriptor(hist: &mut [f64; SHOT_DIM]) -> bool {
     true
 }
 
-/// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations: eigenvalues in decreasing
-/// order and the matching unit eigenvectors as the columns of the returned matrix. Jacobi is used for
-/// its accuracy on small matrices (the eigenvectors are orthonormal to rounding).
-fn symmetric_eigen3(mut a: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
-    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    for _sweep in 0..64 {
-        let off = a[0][1] * a[0][1] + a[0][2] * a[0][2] + a[1][2] * a[1][2];
-        let diag = a[0][0] * a[0][0] + a[1][1] * a[1][1] + a[2][2] * a[2][2];
-        if off <= 1e-34 * diag || off == 0.0 || !off.is_finite() {
+/// Eigen-decomposition of a symmetric 3x3 matrix: eigenvalues in decreasing order and the matching unit
+/// eigenvectors as the columns of the returned matrix.
+///
+/// The textbook route for a small symmetric matrix (Golub and Van Loan, sections 8.3.1 and 8.3.5):
+/// scale by the largest entry, reduce to tridiagonal form with one Householder reflection, then
+/// implicit symmetric QR steps with a Wilkinson shift and Givens rotations, accumulated into Q. The
+/// conventions (reflection acting on rows and columns 1 and 2, rotation signs, ascending selection
+/// sort) are those of the Eigen library's self-adjoint solver that the original SHOT code calls, so
+/// that the arbitrary sign of each eigenvector is the same as there: it decides the frame where the
+/// majority rule is tied and [`FrameWeighting::ReferenceCode`] keeps the solver's sign.
+fn symmetric_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    let scale = m.iter().flatten().fold(0f64, |acc, v| acc.max(v.abs()));
+    let scale = if scale > 0.0 && scale.is_finite() {
+        scale
+    } else {
+        1.0
+    };
+    let a = m.map(|row| row.map(|v| v / scale));
+    // Householder tridiagonalisation: T = Q^T A Q with Q = diag(1, H), H = [[c, s], [s, -c]]
+    let mut diag = [a[0][0], a[1][1], a[2][2]];
+    let mut sub = [a[1][0], a[2][1]];
+    let mut q = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    let a20_sq = a[2][0] * a[2][0];
+    if a20_sq > f64::MIN_POSITIVE {
+        let beta = (a[1][0] * a[1][0] + a20_sq).sqrt();
+        let (c, s) = (a[1][0] / beta, a[2][0] / beta);
+        let t = 2.0 * c * a[2][1] + s * (a[2][2] - a[1][1]);
+        diag[1] = a[1][1] + s * t;
+        diag[2] = a[2][2] - s * t;
+        sub = [beta, a[2][1] - c * t];
+        q = [[1.0, 0.0, 0.0], [0.0, c, s], [0.0, s, -c]];
+    }
+    // implicit QR iterations on the unreduced trailing block
+    let mut end = 2usize;
+    let mut iterations = 0;
+    while end > 0 && iterations < 30 * 3 {
+        for i in 0..end {
+            if sub[i].abs() < f64::MIN_POSITIVE {
+                sub[i] = 0.0;
+            } else {
+                let scaled = sub[i] / f64::EPSILON;
+                if scaled * scaled <= diag[i].abs() + diag[i + 1].abs() {
+                    sub[i] = 0.0;
+                }
+            }
+        }
+        while end > 0 && sub[end - 1] == 0.0 {
+            end -= 1;
+        }
+        if end == 0 {
             break;
         }
-        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
-            let apq = a[p][q];
-            if apq == 0.0 {
-                continue;
+        iterations += 1;
+        let mut start = end - 1;
+        while start > 0 && sub[start - 1] != 0.0 {
+            start -= 1;
+        }
+        qr_step(&mut diag, &mut sub, start, end, &mut q);
+    }
+    // ascending selection sort (first minimum wins), then reverse to decreasing order
+    for i in 0..2 {
+        let mut k = i;
+        for j in i + 1..3 {
+            if diag[j] < diag[k] {
+                k = j;
             }
-            let theta = (a[q][q] - a[p][p]) / (2.0 * apq);
-            let t = if theta.abs() > 1e150 {
-                0.5 / theta
-            } else {
-                theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt())
-            };
-            let c = 1.0 / (t * t + 1.0).sqrt();
-            let s = t * c;
-            a[p][p] -= t * apq;
-            a[q][q] += t * apq;
-            a[p][q] = 0.0;
-            a[q][p] = 0.0;
-            let r = 3 - p - q;
-            let (arp, arq) = (a[r][p], a[r][q]);
-            a[r][p] = c * arp - s * arq;
-            a[p][r] = a[r][p];
-            a[r][q] = s * arp + c * arq;
-            a[q][r] = a[r][q];
-            for row in v.iter_mut() {
-                let (vp, vq) = (row[p], row[q]);
-                row[p] = c * vp - s * vq;
-                row[q] = s * vp + c * vq;
+        }
+        if k != i {
+            diag.swap(i, k);
+            for row in q.iter_mut() {
+                row.swap(i, k);
             }
         }
     }
-    let mut idx = [0usize, 1, 2];
-    idx.sort_by(|&i, &j| a[j][j].total_cmp(&a[i][i]));
-    let vals = [a[idx[0]][idx[0]], a[idx[1]][idx[1]], a[idx[2]][idx[2]]];
-    let mut vecs = [[0.0; 3]; 3];
-    for r in 0..3 {
-        for k in 0..3 {
-            vecs[r][k] = v[r][idx[k]];
-        }
-    }
+    let vals = [diag[2] * scale, diag[1] * scale, diag[0] * scale];
+    let vecs = q.map(|row| [row[2], row[1], row[0]]);
     (vals, vecs)
+}
+
+/// One implicit symmetric QR step with Wilkinson shift on the tridiagonal block start..=end
+/// (Golub and Van Loan, algorithm 8.3.2), rotations accumulated into the columns of `q`.
+fn qr_step(
+    diag: &mut [f64; 3],
+    sub: &mut [f64; 2],
+    start: usize,
+    end: usize,
+    q: &mut [[f64; 3]; 3],
+) {
+    let td = 0.5 * (diag[end - 1] - diag[end]);
+    let e = sub[end - 1];
+    let mut mu = diag[end];
+    if td == 0.0 {
+        mu -= e.abs();
+    } else if e != 0.0 {
+        let e2 = e * e;
+        let h = td.hypot(e);
+        let denom = td + if td > 0.0 { h } else { -h };
+        mu -= if e2 == 0.0 {
+            e / (denom / e)
+        } else {
+            e2 / denom
+        };
+    }
+    let mut x = diag[start] - mu;
+    let mut z = sub[start];
+    let mut k = start;
+    while k < end && z != 0.0 {
+        let (c, s) = givens(x, z);
+        let sdk = s * diag[k] + c * sub[k];
+        let dkp1 = s * sub[k] + c * diag[k + 1];
+        diag[k] = c * (c * diag[k] - s * sub[k]) - s * (c * sub[k] - s * diag[k + 1]);
+        diag[k + 1] = s * sdk + c * dkp1;
+        sub[k] = c * sdk - s * dkp1;
+        if k > start {
+            sub[k - 1] = c * sub[k - 1] - s * z;
+        }
+        x = sub[k];
+        if k < end - 1 {
+            z = -s * sub[k + 1];
+            sub[k + 1] *= c;
+        }
+        for row in q.iter_mut() {
+            let (a, b) = (row[k], row[k + 1]);
+            row[k] = c * a - s * b;
+            row[k + 1] = s * a + c * b;
+        }
+        k += 1;
+    }
+}
+
+/// Givens rotation (c, s) with c p - s q = r and s p + c q = 0, in the sign convention that keeps
+/// c >= 0 when |p| > |q| and p > 0.
+fn givens(p: f64, q: f64) -> (f64, f64) {
+    if q == 0.0 {
+        (if p < 0.0 { -1.0 } else { 1.0 }, 0.0)
+    } else if p == 0.0 {
+        (0.0, if q < 0.0 { 1.0 } else { -1.0 })
+    } else if p.abs() > q.abs() {
+        let t = q / p;
+        let u = (1.0 + t * t).sqrt().copysign(p);
+        let c = 1.0 / u;
+        (c, -t * c)
+    } else {
+        let t = p / q;
+        let u = (1.0 + t * t).sqrt().copysign(q);
+        let s = -1.0 / u;
+        (-t * s, s)
+    }
 }
 
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
