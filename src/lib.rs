@@ -15,6 +15,7 @@
 pub mod descriptors;
 pub mod fsutil;
 pub mod mesh;
+pub mod npy;
 pub mod pipeline;
 pub mod shape;
 pub mod spectral;
