@@ -1,27 +1,48 @@
 //! The preprocessed shape and its versioned file format.
 //!
-//! CONTRACT (implemented by the pipeline work; the service and FM-Net rely on these fields):
+//! File layout (little endian), version 1:
+//! `b"HCSHAPE\0"`, `u32` version, `u64` header length, a JSON header (parameters, counts, normalisation,
+//! warnings, Laplacian kind), then the arrays in a fixed order (positions f64, faces u32, upload lift,
+//! processing-to-upload u32, mass f64, eigenvalues f64, eigenvectors f64 column-major, SHOT f32,
+//! SHOT-invalid u8), and a SHA-256 of everything before it. The checksum turns a torn or altered file
+//! into an error instead of a wrong shape.
 
 use crate::mesh::repair::{Normalisation, Warning};
 use crate::mesh::TriMesh;
 use crate::spectral::{LaplacianKind, MassKind};
 use serde::{Deserialize, Serialize};
 
-/// Parameters that change preprocessing results. Stored with every cached shape and every model so a
+/// Parameters that change preprocessing results (limits such as the largest accepted upload are not
+/// among them: see [`crate::mesh::io::ReadOptions`]). Stored with every cached shape and every model so a
 /// model is never used with preprocessing it was not trained with.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PreprocessParams {
     /// Number of Laplace-Beltrami eigenpairs.
     pub k: usize,
     /// Meshes with more (repaired) vertices are simplified to this many; the answer is lifted back.
     pub vertex_budget: usize,
-    /// Uploads with more vertices are refused.
-    pub max_vertices: usize,
     /// SHOT support radius as a fraction of sqrt(area) (on the unit-area shape: the radius itself).
     pub shot_radius: f64,
     /// `None`: cotangent, or robust when validation finds non-manifold elements.
     pub laplacian: Option<LaplacianKind>,
     pub mass: MassKind,
+}
+
+impl Default for PreprocessParams {
+    /// k = 150 eigenpairs (the paper uses 120-150); vertex budget 8000 (FAUST registrations, 6890
+    /// vertices, are processed at full resolution, as the paper infers at original resolution);
+    /// SHOT radius 0.09 sqrt(area) (inside the 5-10% range of the references; the value of the
+    /// shared reference descriptors, so the implementation can be checked at the default).
+    fn default() -> Self {
+        PreprocessParams {
+            k: 150,
+            vertex_budget: 8000,
+            shot_radius: 0.09,
+            laplacian: None,
+            mass: MassKind::Barycentric,
+        }
+    }
 }
 
 /// Where an uploaded vertex lies on the processing mesh: a triangle and barycentric weights, and the
@@ -59,4 +80,293 @@ pub struct Shape {
     /// n x 352 row-major SHOT descriptors (zeros where invalid).
     pub shot: Vec<f32>,
     pub shot_invalid: Vec<bool>,
+}
+
+const MAGIC: &[u8; 8] = b"HCSHAPE\0";
+/// Version of the on-disk shape format; bump it when the layout or the meaning of a field changes.
+pub const SHAPE_FORMAT_VERSION: u32 = 1;
+
+/// Why a shape file could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ShapeFileError {
+    #[error("not a heatcorr shape file")]
+    NotAShapeFile,
+    #[error(
+        "shape file version {0} is not supported (this build reads version {SHAPE_FORMAT_VERSION})"
+    )]
+    UnsupportedVersion(u32),
+    #[error("shape file is truncated or corrupt: {0}")]
+    Corrupt(String),
+}
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    params: PreprocessParams,
+    content_hash: String,
+    upload_vertices: usize,
+    upload_faces: usize,
+    n_vertices: usize,
+    n_faces: usize,
+    k: usize,
+    normalisation: Normalisation,
+    warnings: Vec<Warning>,
+    laplacian: LaplacianKind,
+}
+
+impl Shape {
+    /// Number of processing vertices.
+    pub fn n_vertices(&self) -> usize {
+        self.mesh.positions.len()
+    }
+
+    /// Number of eigenpairs.
+    pub fn k(&self) -> usize {
+        self.eigenvalues.len()
+    }
+
+    /// Serialise to the versioned binary format.
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let n = self.n_vertices();
+        let k = self.k();
+        let header = Header {
+            params: self.params.clone(),
+            content_hash: self.content_hash.clone(),
+            upload_vertices: self.upload_vertices,
+            upload_faces: self.upload_faces,
+            n_vertices: n,
+            n_faces: self.mesh.faces.len(),
+            k,
+            normalisation: self.normalisation,
+            warnings: self.warnings.clone(),
+            laplacian: self.laplacian,
+        };
+        let header = serde_json::to_vec(&header).expect("header serialises");
+        let mut out = Vec::with_capacity(64 + header.len() + n * (24 + 8 * k + 4 * 352 + 16));
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&SHAPE_FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+        out.extend_from_slice(&header);
+        for p in &self.mesh.positions {
+            p.iter()
+                .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+        }
+        for f in &self.mesh.faces {
+            f.iter()
+                .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+        }
+        for l in &self.upload_lift {
+            out.extend_from_slice(&l.triangle.to_le_bytes());
+            l.bary
+                .iter()
+                .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+            out.extend_from_slice(&l.nearest.to_le_bytes());
+        }
+        self.processing_to_upload
+            .iter()
+            .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+        self.mass
+            .iter()
+            .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+        self.eigenvalues
+            .iter()
+            .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+        for j in 0..k {
+            for i in 0..n {
+                out.extend_from_slice(&self.eigenvectors[(i, j)].to_le_bytes());
+            }
+        }
+        self.shot
+            .iter()
+            .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+        out.extend(self.shot_invalid.iter().map(|&b| b as u8));
+        let digest = <sha2::Sha256 as sha2::Digest>::digest(&out);
+        out.extend_from_slice(&digest);
+        out
+    }
+
+    /// Read a shape written by [`Shape::to_bytes`], verifying version, sizes and checksum.
+    pub fn from_bytes(bytes: &[u8]) -> Result<Shape, ShapeFileError> {
+        if bytes.len() < 20 || &bytes[..8] != MAGIC {
+            return Err(ShapeFileError::NotAShapeFile);
+        }
+        let version = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
+        if version != SHAPE_FORMAT_VERSION {
+            return Err(ShapeFileError::UnsupportedVersion(version));
+        }
+        if bytes.len() < 20 + 32 {
+            return Err(ShapeFileError::Corrupt("too short".into()));
+        }
+        let (body, digest) = bytes.split_at(bytes.len() - 32);
+        if <sha2::Sha256 as sha2::Digest>::digest(body).as_slice() != digest {
+            return Err(ShapeFileError::Corrupt("checksum mismatch".into()));
+        }
+        let hlen = u64::from_le_bytes(body[12..20].try_into().unwrap()) as usize;
+        let hend = 20usize
+            .checked_add(hlen)
+            .filter(|&e| e <= body.len())
+            .ok_or_else(|| ShapeFileError::Corrupt("header length".into()))?;
+        let h: Header = serde_json::from_slice(&body[20..hend])
+            .map_err(|e| ShapeFileError::Corrupt(format!("header: {e}")))?;
+        let (n, nf, k, nu) = (h.n_vertices, h.n_faces, h.k, h.upload_vertices);
+        let expected = [
+            n * 24,
+            nf * 12,
+            nu * 20,
+            n * 4,
+            n * 8,
+            k * 8,
+            n * k * 8,
+            n * 352 * 4,
+            n,
+        ]
+        .iter()
+        .try_fold(0usize, |acc, &x| acc.checked_add(x));
+        if expected != Some(body.len() - hend) {
+            return Err(ShapeFileError::Corrupt(
+                "array sizes do not match the header".into(),
+            ));
+        }
+        let mut r = Reader { b: &body[hend..] };
+        let positions = (0..n).map(|_| [r.f64(), r.f64(), r.f64()]).collect();
+        let faces: Vec<[u32; 3]> = (0..nf).map(|_| [r.u32(), r.u32(), r.u32()]).collect();
+        let upload_lift = (0..nu)
+            .map(|_| LiftPoint {
+                triangle: r.u32(),
+                bary: [r.f32(), r.f32(), r.f32()],
+                nearest: r.u32(),
+            })
+            .collect();
+        let processing_to_upload = (0..n).map(|_| r.u32()).collect();
+        let mass = (0..n).map(|_| r.f64()).collect();
+        let eigenvalues = (0..k).map(|_| r.f64()).collect();
+        let mut eigenvectors = faer::Mat::<f64>::zeros(n, k);
+        for j in 0..k {
+            for i in 0..n {
+                eigenvectors[(i, j)] = r.f64();
+            }
+        }
+        let shot = (0..n * 352).map(|_| r.f32()).collect();
+        let shot_invalid = (0..n).map(|_| r.u8() != 0).collect();
+        if faces.iter().flatten().any(|&v| v as usize >= n) {
+            return Err(ShapeFileError::Corrupt("face index out of range".into()));
+        }
+        Ok(Shape {
+            params: h.params,
+            content_hash: h.content_hash,
+            upload_vertices: nu,
+            upload_faces: h.upload_faces,
+            upload_lift,
+            processing_to_upload,
+            mesh: TriMesh::new(positions, faces),
+            normalisation: h.normalisation,
+            warnings: h.warnings,
+            laplacian: h.laplacian,
+            mass,
+            eigenvalues,
+            eigenvectors,
+            shot,
+            shot_invalid,
+        })
+    }
+}
+
+/// Sequential little-endian reads over a buffer whose length was checked up front.
+struct Reader<'a> {
+    b: &'a [u8],
+}
+
+impl Reader<'_> {
+    fn take<const N: usize>(&mut self) -> [u8; N] {
+        let (h, t) = self.b.split_at(N);
+        self.b = t;
+        h.try_into().unwrap()
+    }
+    fn f64(&mut self) -> f64 {
+        f64::from_le_bytes(self.take())
+    }
+    fn f32(&mut self) -> f32 {
+        f32::from_le_bytes(self.take())
+    }
+    fn u32(&mut self) -> u32 {
+        u32::from_le_bytes(self.take())
+    }
+    fn u8(&mut self) -> u8 {
+        self.take::<1>()[0]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::generate;
+
+    pub(crate) fn sample_shape() -> Shape {
+        let mesh = generate::icosphere(1);
+        let n = mesh.positions.len();
+        let k = 5;
+        Shape {
+            params: PreprocessParams::default(),
+            content_hash: "ab".repeat(32),
+            upload_vertices: n + 1,
+            upload_faces: mesh.faces.len(),
+            upload_lift: (0..n + 1)
+                .map(|i| LiftPoint {
+                    triangle: (i % 3) as u32,
+                    bary: [0.25, 0.5, 0.25],
+                    nearest: (i % n) as u32,
+                })
+                .collect(),
+            processing_to_upload: (0..n as u32).collect(),
+            normalisation: Normalisation {
+                centre: [1.0, 2.0, 3.0],
+                scale: 0.5,
+            },
+            warnings: vec![Warning::BoundaryEdges { count: 3 }],
+            laplacian: LaplacianKind::Cotan,
+            mass: (0..n).map(|i| i as f64 * 0.1).collect(),
+            eigenvalues: (0..k).map(|i| i as f64).collect(),
+            eigenvectors: faer::Mat::from_fn(n, k, |i, j| (i * 7 + j) as f64 / 3.0),
+            shot: (0..n * 352).map(|i| (i % 11) as f32 / 7.0).collect(),
+            shot_invalid: (0..n).map(|i| i % 5 == 0).collect(),
+            mesh,
+        }
+    }
+
+    #[test]
+    fn round_trip_is_exact() {
+        let s = sample_shape();
+        let b = s.to_bytes();
+        let r = Shape::from_bytes(&b).unwrap();
+        assert_eq!(r.mesh, s.mesh);
+        assert_eq!(r.params, s.params);
+        assert_eq!(r.upload_lift, s.upload_lift);
+        assert_eq!(r.processing_to_upload, s.processing_to_upload);
+        assert_eq!(r.mass, s.mass);
+        assert_eq!(r.eigenvalues, s.eigenvalues);
+        assert_eq!(r.eigenvectors, s.eigenvectors);
+        assert_eq!(r.shot, s.shot);
+        assert_eq!(r.shot_invalid, s.shot_invalid);
+        assert_eq!(r.warnings, s.warnings);
+        assert_eq!(r.normalisation, s.normalisation);
+    }
+
+    #[test]
+    fn torn_or_altered_files_are_refused() {
+        let b = sample_shape().to_bytes();
+        for cut in [0, 7, 19, 100, b.len() / 2, b.len() - 1] {
+            assert!(Shape::from_bytes(&b[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut flipped = b.clone();
+        flipped[b.len() / 3] ^= 1;
+        assert!(matches!(
+            Shape::from_bytes(&flipped),
+            Err(ShapeFileError::Corrupt(_))
+        ));
+        let mut v2 = b.clone();
+        v2[8] = 2;
+        assert!(matches!(
+            Shape::from_bytes(&v2),
+            Err(ShapeFileError::UnsupportedVersion(2))
+        ));
+    }
 }
