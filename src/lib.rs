@@ -14,6 +14,7 @@
 
 pub mod descriptors;
 pub mod fsutil;
+pub mod matching;
 pub mod mesh;
 pub mod npy;
 pub mod pipeline;
