@@ -17,7 +17,11 @@ pub struct TriMesh {
 
 impl TriMesh {
     pub fn new(positions: Vec<[f64; 3]>, faces: Vec<[u32; 3]>) -> Self {
-        TriMesh { positions, faces, colors: None }
+        TriMesh {
+            positions,
+            faces,
+            colors: None,
+        }
     }
     pub fn n_vertices(&self) -> usize {
         self.positions.len()
@@ -37,18 +41,30 @@ pub enum MeshError {
     #[error("vertex {vertex} has a coordinate that is NaN or infinite")]
     NonFinite { vertex: usize },
     #[error("face {face} refers to vertex {index}, but the mesh has {vertices} vertices")]
-    IndexOutOfRange { face: usize, index: i64, vertices: usize },
+    IndexOutOfRange {
+        face: usize,
+        index: i64,
+        vertices: usize,
+    },
     #[error("the mesh has {count} vertices, more than the limit of {limit}")]
     TooManyVertices { count: usize, limit: usize },
     #[error("the mesh has zero total surface area")]
     ZeroArea,
     #[error("the {format} file is truncated: {detail}")]
-    Truncated { format: &'static str, detail: String },
+    Truncated {
+        format: &'static str,
+        detail: String,
+    },
     #[error("malformed {format} file: {detail}")]
-    Malformed { format: &'static str, detail: String },
+    Malformed {
+        format: &'static str,
+        detail: String,
+    },
     #[error("the glTF file refers to an external resource '{uri}'; only embedded buffers (GLB binary chunk or data: URIs) are accepted")]
     ExternalUri { uri: String },
-    #[error("the glTF primitive mode {mode} is not supported; only TRIANGLES primitives are accepted")]
+    #[error(
+        "the glTF primitive mode {mode} is not supported; only TRIANGLES primitives are accepted"
+    )]
     UnsupportedPrimitive { mode: String },
 }
 

@@ -21,3 +21,84 @@ pub enum MassKind {
     /// Mixed Voronoi areas (Meyer et al. 2003).
     Voronoi,
 }
+
+pub mod eigen;
+pub mod heat;
+pub mod laplacian;
+pub mod robust;
+
+pub use eigen::{eigenbasis, orthonormality_max, residual_max, EigenOptions, Eigenbasis};
+pub use heat::{
+    heat_kernel_block, heat_kernel_signature, k_eff, k_eff_weyl, wave_kernel_signature,
+    LowRankHeatKernel,
+};
+pub use laplacian::{cotan_stiffness, lumped_mass};
+pub use robust::robust_laplacian;
+
+/// Everything that can go wrong while building a Laplacian or solving its eigenproblem.
+#[derive(Debug, thiserror::Error, Clone, PartialEq)]
+pub enum SpectralError {
+    #[error("the mesh has no triangles")]
+    NoTriangles,
+    #[error("face {face} refers to vertex {index}, but the mesh has {vertices} vertices")]
+    IndexOutOfRange {
+        face: usize,
+        index: u32,
+        vertices: usize,
+    },
+    #[error("face {face} repeats a vertex index")]
+    RepeatedVertex { face: usize },
+    #[error("vertex {vertex} has a coordinate that is NaN or infinite")]
+    NonFinite { vertex: usize },
+    #[error("vertex {vertex} has mass {mass}: every vertex needs a positive finite mass (unreferenced vertex or zero-area fan?)")]
+    NonPositiveMass { vertex: usize, mass: f64 },
+    #[error("stiffness matrix is {rows} x {cols} but the mass has {mass} entries")]
+    DimensionMismatch {
+        rows: usize,
+        cols: usize,
+        mass: usize,
+    },
+    #[error("asked for {k} eigenpairs of a problem of dimension {n}")]
+    TooManyEigenpairs { k: usize, n: usize },
+    #[error("invalid option: {0}")]
+    InvalidOption(String),
+    #[error("sparse factorisation failed: {0}")]
+    Factorisation(String),
+    #[error("the eigensolver did not converge: {0}")]
+    NoConvergence(String),
+    #[error("heat time t = {0} must be positive and finite")]
+    InvalidTime(f64),
+    #[error("row or column index {index} is out of range for {n} vertices")]
+    VertexOutOfRange { index: usize, n: usize },
+}
+
+/// Check that faces index `positions` and that coordinates are finite; shared by every builder.
+pub(crate) fn validate_mesh(
+    positions: &[[f64; 3]],
+    faces: &[[u32; 3]],
+) -> Result<(), SpectralError> {
+    if faces.is_empty() {
+        return Err(SpectralError::NoTriangles);
+    }
+    for (v, p) in positions.iter().enumerate() {
+        if !p.iter().all(|x| x.is_finite()) {
+            return Err(SpectralError::NonFinite { vertex: v });
+        }
+    }
+    let n = positions.len();
+    for (f, tri) in faces.iter().enumerate() {
+        for &i in tri {
+            if i as usize >= n {
+                return Err(SpectralError::IndexOutOfRange {
+                    face: f,
+                    index: i,
+                    vertices: n,
+                });
+            }
+        }
+        if tri[0] == tri[1] || tri[1] == tri[2] || tri[0] == tri[2] {
+            return Err(SpectralError::RepeatedVertex { face: f });
+        }
+    }
+    Ok(())
+}

@@ -25,7 +25,9 @@ pub struct ReadOptions {
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        ReadOptions { max_vertices: 2_000_000 }
+        ReadOptions {
+            max_vertices: 2_000_000,
+        }
     }
 }
 

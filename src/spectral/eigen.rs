@@ -1,0 +1,498 @@
+//! The k smallest generalised eigenpairs W phi = lambda M phi of a Laplacian (W sparse positive
+//! semi-definite, M diagonal positive), by shift-invert Krylov-Schur (METHOD.md section 2).
+//!
+//! With A = W - sigma M (sigma < 0, so A is positive definite) and B = M^{1/2} A^{-1} M^{1/2}, the
+//! problem becomes the standard symmetric one B y = nu y with nu = 1 / (lambda - sigma) and
+//! phi = M^{-1/2} y. The largest nu are the smallest lambda, which is what faer's Krylov-Schur
+//! (`partial_self_adjoint_eigen`, largest magnitude) finds. Each application of B is one pair of
+//! triangular solves with a simplicial sparse Cholesky factor of A.
+//!
+//! Known traps of the faer solver (ECOSYSTEM.md) and how they are handled here:
+//! - with the default subspace (2 x nev) it can return a duplicated eigenpair and drop one: the
+//!   subspace is `max_dim_factor` x nev (default 2.5), extra pairs are requested, and every result is
+//!   checked for duplicates (M-inner products), M-orthonormality and residuals; on failure it retries
+//!   with a bigger subspace, another start vector and another shift.
+//! - a shift very close to zero (scipy's -1e-8) leaves residuals ~1e-3: the default shift is -0.01,
+//!   given for a unit-area shape and scaled by 1/area, so results do not depend on the shape's scale.
+//!
+//! The exact null space (one constant vector per connected component, W 1_c = 0) is put in by hand and
+//! deflated from the Krylov iteration: a single-vector Krylov method cannot resolve an exactly
+//! repeated eigenvalue reliably, and several components give exactly repeated zeros.
+
+use super::SpectralError;
+use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
+use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::matrix_free::eigen::{
+    partial_self_adjoint_eigen, partial_self_adjoint_eigen_scratch, PartialEigenParams,
+};
+use faer::matrix_free::LinOp;
+use faer::reborrow::ReborrowMut;
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
+    SymmetricOrdering,
+};
+use faer::sparse::linalg::SupernodalThreshold;
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Col, Conj, Mat, MatMut, MatRef, Par, Side};
+use rand::{Rng, SeedableRng};
+
+/// Options of the shift-invert eigensolver.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EigenOptions {
+    /// Number of eigenpairs returned (the smallest).
+    pub k: usize,
+    /// Extra pairs computed and discarded: the last Ritz pairs of a Krylov run converge last and
+    /// sit next to the cut, so a margin makes the k kept ones reliable.
+    pub extra: usize,
+    /// Shift on a unit-area shape (scaled by 1/area for the actual shape); must be negative.
+    pub sigma: f64,
+    /// Krylov subspace size as a multiple of the number of computed pairs (>= 2.3 recommended).
+    pub max_dim_factor: f64,
+    /// Absolute residual tolerance of the Ritz pairs of B (whose largest eigenvalue is 1/|sigma|).
+    pub tol: f64,
+    /// Krylov-Schur restarts per attempt.
+    pub max_restarts: usize,
+    /// Run the solves and products with rayon (`Par::rayon(0)`, all cores) instead of sequentially.
+    pub parallel: bool,
+}
+
+impl Default for EigenOptions {
+    fn default() -> Self {
+        EigenOptions {
+            k: 150,
+            extra: 10,
+            sigma: -0.01,
+            max_dim_factor: 2.5,
+            tol: 1e-13,
+            max_restarts: 1000,
+            parallel: false,
+        }
+    }
+}
+
+/// k eigenpairs: `values` ascending, `vectors` n x k with Phi^T M Phi = I.
+#[derive(Clone, Debug)]
+pub struct Eigenbasis {
+    pub values: Vec<f64>,
+    pub vectors: Mat<f64>,
+}
+
+/// y = W x for a sparse W and dense x (n x m).
+pub(crate) fn sparse_times_dense(w: &SparseColMat<usize, f64>, x: MatRef<'_, f64>) -> Mat<f64> {
+    let n = w.nrows();
+    let mut y = Mat::<f64>::zeros(n, x.ncols());
+    let col_ptr = w.symbolic().col_ptr();
+    let row_idx = w.symbolic().row_idx();
+    let val = w.val();
+    for c in 0..x.ncols() {
+        for j in 0..w.ncols() {
+            let xj = x[(j, c)];
+            if xj == 0.0 {
+                continue;
+            }
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                y[(row_idx[p], c)] += val[p] * xj;
+            }
+        }
+    }
+    y
+}
+
+/// Largest relative residual max_i ||W phi_i - lambda_i M phi_i|| / ||M phi_i|| / max(1, lambda_i).
+pub fn residual_max(stiffness: &SparseColMat<usize, f64>, mass: &[f64], basis: &Eigenbasis) -> f64 {
+    let wx = sparse_times_dense(stiffness, basis.vectors.as_ref());
+    let mut worst = 0.0f64;
+    for (c, &lam) in basis.values.iter().enumerate() {
+        let (mut r2, mut m2) = (0.0, 0.0);
+        for i in 0..mass.len() {
+            let mx = mass[i] * basis.vectors[(i, c)];
+            let r = wx[(i, c)] - lam * mx;
+            r2 += r * r;
+            m2 += mx * mx;
+        }
+        let rel = r2.sqrt() / m2.sqrt().max(f64::MIN_POSITIVE) / lam.abs().max(1.0);
+        worst = worst.max(if rel.is_finite() { rel } else { f64::INFINITY });
+    }
+    worst
+}
+
+/// max |Phi^T M Phi - I| over all entries.
+pub fn orthonormality_max(mass: &[f64], basis: &Eigenbasis) -> f64 {
+    let g = mass_gram(mass, basis.vectors.as_ref());
+    let mut worst = 0.0f64;
+    for i in 0..g.nrows() {
+        for j in 0..g.ncols() {
+            let target = if i == j { 1.0 } else { 0.0 };
+            worst = worst.max((g[(i, j)] - target).abs());
+        }
+    }
+    worst
+}
+
+/// G = X^T M X.
+fn mass_gram(mass: &[f64], x: MatRef<'_, f64>) -> Mat<f64> {
+    let mut mx = x.to_owned();
+    for j in 0..mx.ncols() {
+        for i in 0..mx.nrows() {
+            mx[(i, j)] *= mass[i];
+        }
+    }
+    x.transpose() * &mx
+}
+
+/// Connected components of the vertex graph of a sparse matrix (vertices joined by a nonzero).
+pub(crate) fn components(w: &SparseColMat<usize, f64>) -> Vec<usize> {
+    let n = w.nrows();
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(p: &mut [usize], mut x: usize) -> usize {
+        while p[x] != x {
+            p[x] = p[p[x]];
+            x = p[x];
+        }
+        x
+    }
+    let col_ptr = w.symbolic().col_ptr();
+    let row_idx = w.symbolic().row_idx();
+    let val = w.val();
+    for j in 0..n {
+        for p in col_ptr[j]..col_ptr[j + 1] {
+            if val[p] != 0.0 {
+                let (a, b) = (find(&mut parent, row_idx[p]), find(&mut parent, j));
+                if a != b {
+                    parent[a.max(b)] = a.min(b);
+                }
+            }
+        }
+    }
+    let mut label = vec![usize::MAX; n];
+    let mut next = 0;
+    let mut out = vec![0; n];
+    for v in 0..n {
+        let r = find(&mut parent, v);
+        if label[r] == usize::MAX {
+            label[r] = next;
+            next += 1;
+        }
+        out[v] = label[r];
+    }
+    out
+}
+
+/// The shift-inverted operator B = P M^{1/2} (W - sigma M)^{-1} M^{1/2} P, with P the projector onto
+/// the complement of the (Euclidean-orthonormal) null directions `null`.
+struct ShiftInvert<'a> {
+    symbolic: &'a SymbolicCholesky<usize>,
+    l_values: &'a [f64],
+    sqrt_m: &'a [f64],
+    null: &'a Mat<f64>,
+}
+
+impl std::fmt::Debug for ShiftInvert<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "ShiftInvert(n = {})", self.sqrt_m.len())
+    }
+}
+
+impl ShiftInvert<'_> {
+    fn project(&self, mut x: MatMut<'_, f64>) {
+        for c in 0..self.null.ncols() {
+            let z = self.null.col(c);
+            for j in 0..x.ncols() {
+                let mut d = 0.0;
+                for i in 0..x.nrows() {
+                    d += z[i] * x[(i, j)];
+                }
+                for i in 0..x.nrows() {
+                    x[(i, j)] -= d * z[i];
+                }
+            }
+        }
+    }
+}
+
+impl LinOp<f64> for ShiftInvert<'_> {
+    fn apply_scratch(&self, rhs_ncols: usize, par: Par) -> StackReq {
+        self.symbolic.solve_in_place_scratch::<f64>(rhs_ncols, par)
+    }
+    fn nrows(&self) -> usize {
+        self.sqrt_m.len()
+    }
+    fn ncols(&self) -> usize {
+        self.sqrt_m.len()
+    }
+    fn apply(
+        &self,
+        mut out: MatMut<'_, f64>,
+        rhs: MatRef<'_, f64>,
+        par: Par,
+        stack: &mut MemStack,
+    ) {
+        for j in 0..rhs.ncols() {
+            for i in 0..rhs.nrows() {
+                out[(i, j)] = self.sqrt_m[i] * rhs[(i, j)];
+            }
+        }
+        LltRef::new(self.symbolic, self.l_values).solve_in_place_with_conj(
+            Conj::No,
+            out.rb_mut(),
+            par,
+            stack,
+        );
+        for j in 0..rhs.ncols() {
+            for i in 0..rhs.nrows() {
+                out[(i, j)] *= self.sqrt_m[i];
+            }
+        }
+        self.project(out);
+    }
+    fn conj_apply(
+        &self,
+        out: MatMut<'_, f64>,
+        rhs: MatRef<'_, f64>,
+        par: Par,
+        stack: &mut MemStack,
+    ) {
+        self.apply(out, rhs, par, stack)
+    }
+}
+
+/// Below this many degrees of freedom (or when the Krylov subspace would not be smaller than the
+/// problem) the eigenproblem is solved densely.
+const DENSE_LIMIT: usize = 400;
+
+/// The k smallest eigenpairs of W phi = lambda M phi (see the module documentation for the method).
+/// Deterministic: the Krylov start vector comes from a fixed seed.
+pub fn eigenbasis(
+    stiffness: &SparseColMat<usize, f64>,
+    mass: &[f64],
+    opts: &EigenOptions,
+) -> Result<Eigenbasis, SpectralError> {
+    let n = stiffness.nrows();
+    if stiffness.ncols() != n || mass.len() != n {
+        return Err(SpectralError::DimensionMismatch {
+            rows: n,
+            cols: stiffness.ncols(),
+            mass: mass.len(),
+        });
+    }
+    for (v, &m) in mass.iter().enumerate() {
+        if !(m > 0.0 && m.is_finite()) {
+            return Err(SpectralError::NonPositiveMass { vertex: v, mass: m });
+        }
+    }
+    if stiffness.val().iter().any(|x| !x.is_finite()) {
+        return Err(SpectralError::InvalidOption(
+            "the stiffness matrix has non-finite entries".into(),
+        ));
+    }
+    if opts.k == 0 || opts.k > n {
+        return Err(SpectralError::TooManyEigenpairs { k: opts.k, n });
+    }
+    if !(opts.sigma < 0.0 && opts.sigma.is_finite()) {
+        return Err(SpectralError::InvalidOption(format!(
+            "sigma must be negative, got {}",
+            opts.sigma
+        )));
+    }
+    if !(opts.max_dim_factor >= 1.5) || !(opts.tol > 0.0) {
+        return Err(SpectralError::InvalidOption(
+            "max_dim_factor must be >= 1.5 and tol > 0".into(),
+        ));
+    }
+    let comp = components(stiffness);
+    let n_comp = comp.iter().copied().max().map_or(0, |c| c + 1);
+    let nev = (opts.k + opts.extra).min(n) - n_comp.min(opts.k);
+    let max_dim = (opts.max_dim_factor * nev as f64).ceil() as usize;
+    if n <= DENSE_LIMIT || max_dim + n_comp + 2 >= n {
+        return dense_eigenbasis(stiffness, mass, opts.k);
+    }
+    let area: f64 = mass.iter().sum();
+    let mut last_err = String::new();
+    // attempts: (subspace factor multiplier, shift multiplier, seed)
+    let attempts = [(1.0, 1.0, 0u64), (1.4, 2.0, 1), (2.0, 0.5, 2)];
+    for &(dim_mul, sigma_mul, seed) in &attempts {
+        let sigma = opts.sigma * sigma_mul / area;
+        let max_dim =
+            ((opts.max_dim_factor * dim_mul * nev as f64).ceil() as usize).min(n - n_comp - 1);
+        match shift_invert_attempt(
+            stiffness, mass, &comp, n_comp, opts, nev, max_dim, sigma, seed,
+        ) {
+            Ok(b) => return Ok(b),
+            Err(e) => last_err = e,
+        }
+    }
+    Err(SpectralError::NoConvergence(last_err))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn shift_invert_attempt(
+    stiffness: &SparseColMat<usize, f64>,
+    mass: &[f64],
+    comp: &[usize],
+    n_comp: usize,
+    opts: &EigenOptions,
+    nev: usize,
+    max_dim: usize,
+    sigma: f64,
+    seed: u64,
+) -> Result<Eigenbasis, String> {
+    let n = mass.len();
+    let par = if opts.parallel {
+        Par::rayon(0)
+    } else {
+        Par::Seq
+    };
+    // A = W - sigma M, lower triangle
+    let mut trip = Vec::with_capacity(stiffness.compute_nnz() / 2 + n);
+    {
+        let col_ptr = stiffness.symbolic().col_ptr();
+        let row_idx = stiffness.symbolic().row_idx();
+        let val = stiffness.val();
+        for j in 0..n {
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                if row_idx[p] >= j {
+                    trip.push(Triplet::new(row_idx[p], j, val[p]));
+                }
+            }
+            trip.push(Triplet::new(j, j, -sigma * mass[j]));
+        }
+    }
+    let a = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trip)
+        .map_err(|e| format!("{e:?}"))?;
+    let symbolic = factorize_symbolic_cholesky(
+        a.symbolic(),
+        Side::Lower,
+        SymmetricOrdering::Amd,
+        CholeskySymbolicParams {
+            supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SIMPLICIAL,
+            ..Default::default()
+        },
+    )
+    .map_err(|e| format!("symbolic Cholesky: {e:?}"))?;
+    let mut l_values = vec![0.0f64; symbolic.len_val()];
+    {
+        let req = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
+        let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory".to_string())?;
+        symbolic
+            .factorize_numeric_llt(
+                &mut l_values,
+                a.as_ref(),
+                Side::Lower,
+                LltRegularization::default(),
+                par,
+                MemStack::new(&mut mem),
+                Default::default(),
+            )
+            .map_err(|e| {
+                format!(
+                    "W - sigma M is not positive definite (is W positive semi-definite?): {e:?}"
+                )
+            })?;
+    }
+    let sqrt_m: Vec<f64> = mass.iter().map(|m| m.sqrt()).collect();
+    // null directions y_c = M^{1/2} 1_c / |.|
+    let mut null = Mat::<f64>::zeros(n, n_comp);
+    for i in 0..n {
+        null[(i, comp[i])] = sqrt_m[i];
+    }
+    for c in 0..n_comp {
+        let nrm = null.col(c).norm_l2();
+        for i in 0..n {
+            null[(i, c)] /= nrm;
+        }
+    }
+    let op = ShiftInvert {
+        symbolic: &symbolic,
+        l_values: &l_values,
+        sqrt_m: &sqrt_m,
+        null: &null,
+    };
+    // deterministic start vector, projected off the null space
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed_0000 + seed);
+    let mut v0 = Mat::<f64>::from_fn(n, 1, |_, _| rng.random::<f64>() - 0.5);
+    op.project(v0.as_mut());
+    let v0: Col<f64> = v0.col(0).to_owned();
+    let params = PartialEigenParams {
+        min_dim: nev,
+        max_dim,
+        max_restarts: opts.max_restarts,
+        ..Default::default()
+    };
+    let mut ys = Mat::<f64>::zeros(n, nev);
+    let mut nus = vec![0.0f64; nev];
+    let req = partial_self_adjoint_eigen_scratch::<f64>(&op, nev, par, params);
+    let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory".to_string())?;
+    let info = partial_self_adjoint_eigen(
+        ys.as_mut(),
+        &mut nus,
+        &op,
+        v0.as_ref(),
+        opts.tol,
+        par,
+        MemStack::new(&mut mem),
+        params,
+    );
+    let got = info.n_converged_eigen;
+    if got < opts.k.saturating_sub(n_comp) {
+        return Err(format!(
+            "{got} of {nev} Ritz pairs converged (subspace {max_dim}, shift {sigma:e})"
+        ));
+    }
+    // assemble: exact null pairs, then lambda = sigma + 1/nu, phi = M^{-1/2} y
+    let mut pairs: Vec<(f64, Vec<f64>)> = Vec::with_capacity(n_comp + got);
+    for c in 0..n_comp {
+        pairs.push((0.0, (0..n).map(|i| null[(i, c)] / sqrt_m[i]).collect()));
+    }
+    for j in 0..got {
+        let nu = nus[j];
+        if !(nu > 0.0) {
+            return Err(format!(
+                "non-positive Ritz value {nu:e}: W is not positive semi-definite"
+            ));
+        }
+        pairs.push((
+            sigma + 1.0 / nu,
+            (0..n).map(|i| ys[(i, j)] / sqrt_m[i]).collect(),
+        ));
+    }
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    pairs.truncate(opts.k);
+    let k = pairs.len();
+    let values: Vec<f64> = pairs.iter().map(|p| p.0).collect();
+    let vectors = Mat::<f64>::from_fn(n, k, |i, j| pairs[j].1[i]);
+    let basis = Eigenbasis { values, vectors };
+    // checks: duplicates / orthonormality, then residuals
+    let ortho = orthonormality_max(mass, &basis);
+    if ortho > 1e-8 {
+        return Err(format!(
+            "eigenvectors are not M-orthonormal (max |Phi^T M Phi - I| = {ortho:e}): duplicated eigenpair"
+        ));
+    }
+    let res = residual_max(stiffness, mass, &basis);
+    if res > 1e-8 {
+        return Err(format!("relative residual {res:e} above 1e-8"));
+    }
+    Ok(basis)
+}
+
+/// Dense fallback for small problems: the symmetric matrix M^{-1/2} W M^{-1/2}, fully diagonalised.
+fn dense_eigenbasis(
+    stiffness: &SparseColMat<usize, f64>,
+    mass: &[f64],
+    k: usize,
+) -> Result<Eigenbasis, SpectralError> {
+    let n = mass.len();
+    let w = stiffness.to_dense();
+    let isq: Vec<f64> = mass.iter().map(|m| 1.0 / m.sqrt()).collect();
+    let c = Mat::<f64>::from_fn(n, n, |i, j| 0.5 * (w[(i, j)] + w[(j, i)]) * isq[i] * isq[j]);
+    let evd = c
+        .self_adjoint_eigen(Side::Lower)
+        .map_err(|e| SpectralError::NoConvergence(format!("dense eigensolver: {e:?}")))?;
+    let s = evd.S();
+    let u = evd.U();
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| s[a].total_cmp(&s[b]));
+    let values: Vec<f64> = order[..k].iter().map(|&j| s[j]).collect();
+    let vectors = Mat::<f64>::from_fn(n, k, |i, j| u[(i, order[j])] * isq[i]);
+    Ok(Eigenbasis { values, vectors })
+}
