@@ -416,9 +416,18 @@ fn too_few_neighbours_and_bad_input_are_flagged_not_nan() {
     assert!(empty.values.is_empty());
 }
 
+/// CPU seconds (user + system) this process has used so far, from /proc/self/stat (Linux; None elsewhere).
+/// The machine is shared, so CPU time is the steadier figure next to wall time.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    let after = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = after.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
 #[test]
 fn speed_on_a_faust_sized_mesh() {
-    let threads = rayon::current_num_threads();
     let (mesh, label) = match data_dir() {
         Some(dir) => (
             read_off_private(
@@ -430,18 +439,33 @@ fn speed_on_a_faust_sized_mesh() {
     };
     let s = 1.0 / surface_area(&mesh).sqrt();
     let unit = scaled(&mesh, s);
+    let one = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .unwrap();
+    let two = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
     for params in [ShotParams::paper(0.09), ShotParams::reference_code(0.09)] {
-        let _warm = shot(&unit.positions, &unit.faces, &params);
-        let t = Instant::now();
-        let reps = 3;
-        for _ in 0..reps {
-            std::hint::black_box(shot(&unit.positions, &unit.faces, &params));
+        for (threads, pool) in [(1, &one), (2, &two)] {
+            pool.install(|| {
+                let _warm = shot(&unit.positions, &unit.faces, &params);
+                let reps = 3;
+                let cpu0 = process_cpu_seconds();
+                let t = Instant::now();
+                for _ in 0..reps {
+                    std::hint::black_box(shot(&unit.positions, &unit.faces, &params));
+                }
+                let wall = t.elapsed().as_secs_f64() / reps as f64;
+                let cpu = cpu0.zip(process_cpu_seconds()).map(|(a, b)| (b - a) / reps as f64);
+                println!(
+                    "SHOT on {label} ({} vertices, unit area, R = 0.09, {:?}): wall {wall:.3} s, cpu {:.3} s, {threads} thread(s) (test profile: opt-level 1 for this crate)",
+                    unit.positions.len(),
+                    params.frame_weighting,
+                    cpu.unwrap_or(f64::NAN)
+                );
+            });
         }
-        let secs = t.elapsed().as_secs_f64() / reps as f64;
-        println!(
-            "SHOT on {label} ({} vertices, unit area, R = 0.09, {:?}): {secs:.3} s with {threads} rayon threads (test profile: opt-level 1 for this crate)",
-            unit.positions.len(),
-            params.frame_weighting
-        );
     }
 }

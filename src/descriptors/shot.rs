@@ -274,6 +274,7 @@ fn local_reference_frame(
     if !(sum_w > 0.0 && sum_w.is_finite()) {
         return None;
     }
+    #[allow(clippy::needless_range_loop)]
     for r in 0..3 {
         for c in r..3 {
             m[r][c] /= sum_w;
@@ -281,7 +282,7 @@ fn local_reference_frame(
         }
     }
     let (vals, vecs) = symmetric_eigen3(m);
-    if !vals.iter().all(|v| v.is_finite()) || !(vals[0] > 0.0) || !(vals[1] > 1e-12 * vals[0]) {
+    if vals.iter().any(|v| !v.is_finite()) || vals[0] <= 0.0 || vals[1] <= 1e-12 * vals[0] {
         return None;
     }
     let column = |k: usize| [vecs[0][k], vecs[1][k], vecs[2][k]];
@@ -359,6 +360,7 @@ fn majority_sign(
 /// at cos = -1 + 0.2 k, shells at R/4 and 3R/4, elevations at 45 and 135 degrees from z, azimuth
 /// sectors every 45 degrees centred at -157.5 + 45 s degrees. Beyond the outermost centres the weight
 /// decays without spilling (to 1/2 at d = 0 and d = R, at the poles).
+#[inline(always)]
 fn vote_neighbour(
     hist: &mut [f64; SHOT_DIM],
     q: [f64; 3],
@@ -377,7 +379,8 @@ fn vote_neighbour(
         tiny(dot(q, frame.z)),
     );
 
-    let sector = azimuth_sector(x, y);
+    let azimuth = (x != 0.0 || y != 0.0).then(|| y.atan2(x));
+    let sector = azimuth_sector(azimuth);
     let outer = distance > radius / 2.0;
     let upper = z > 0.0;
     let volume = sector * 4 + 2 * outer as usize + upper as usize;
@@ -449,12 +452,11 @@ fn vote_neighbour(
     }
 
     // azimuth sectors (undefined on the z axis: no vote there)
-    if x != 0.0 || y != 0.0 {
+    if let Some(azimuth) = azimuth {
         let wrap = match binning {
             HistogramBinning::Corrected => VOLUMES,
             HistogramBinning::ReferenceCode => VOLUMES - 4,
         };
-        let azimuth = y.atan2(x);
         let centre = -PI + FRAC_PI_4 * (sector as f64 + 0.5);
         let t = ((azimuth - centre) / FRAC_PI_4).clamp(-0.5, 0.5);
         if t > 0.0 {
@@ -469,13 +471,11 @@ fn vote_neighbour(
     hist[base + step] += own;
 }
 
-/// Azimuth sector s in 0..8 covering [-180 + 45 s, -135 + 45 s) degrees of atan2(y, x); a point on the
-/// z axis (x = y = 0) belongs to sector 0, as in the original code.
-fn azimuth_sector(x: f64, y: f64) -> usize {
-    if x == 0.0 && y == 0.0 {
-        return 0;
-    }
-    let a = y.atan2(x);
+/// Azimuth sector s in 0..8 covering [-180 + 45 s, -135 + 45 s) degrees of the azimuth atan2(y, x); a
+/// point on the z axis (no azimuth) belongs to sector 0, as in the original code.
+#[inline(always)]
+fn azimuth_sector(azimuth: Option<f64>) -> usize {
+    let Some(a) = azimuth else { return 0 };
     (((a + std::f64::consts::PI) / std::f64::consts::FRAC_PI_4)
         .floor()
         .max(0.0) as usize)
@@ -646,10 +646,12 @@ fn givens(p: f64, q: f64) -> (f64, f64) {
     }
 }
 
+#[inline(always)]
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
+#[inline(always)]
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [
         a[1] * b[2] - a[2] * b[1],
@@ -658,10 +660,12 @@ fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     ]
 }
 
+#[inline(always)]
 fn neg(a: [f64; 3]) -> [f64; 3] {
     [-a[0], -a[1], -a[2]]
 }
 
+#[inline(always)]
 fn is_finite3(a: [f64; 3]) -> bool {
     a.iter().all(|v| v.is_finite())
 }
@@ -776,7 +780,7 @@ mod tests {
         let own = 7 * 4 + 1; // sector 7, inner shell, upper
         assert!(fixed[own * HIST_LEN + 10] > 0.2 && quirk[own * HIST_LEN + 10] == 0.0);
         assert!(quirk[own * HIST_LEN] > 0.2 && fixed[own * HIST_LEN] == 0.0);
-        assert!(fixed[1 * HIST_LEN + 9] > 0.2 && quirk[1 * HIST_LEN + 9] == 0.0); // sector 0 = volumes 0..4
+        assert!(fixed[HIST_LEN + 9] > 0.2 && quirk[HIST_LEN + 9] == 0.0); // sector 0 = volumes 0..4
         assert!(quirk[5 * HIST_LEN + 9] > 0.2 && fixed[5 * HIST_LEN + 9] == 0.0);
         // sector 1
     }
