@@ -48,10 +48,11 @@ pub enum HistogramBinning {
     /// azimuth sector next to sector 7 is sector 0. Neighbours closer than 1e-15 are skipped.
     #[default]
     Corrected,
-    /// The original C++ code (and PCL before 1.8.1): the neighbouring cosine entry is taken modulo 10
-    /// (so entry 9 spills into entry 0 instead of entry 10), azimuth sectors wrap modulo 28 volumes
-    /// instead of 32 (sectors 6, 7 and 0 interpolate into the wrong neighbour), and neighbours with a
-    /// squared distance below 1e-6 are skipped as "the key point itself".
+    /// The original C++ code: the neighbouring cosine entry is taken modulo 10 (so entry 9 spills
+    /// into entry 0 instead of entry 10; PCL's shot.hpp does the same), azimuth sectors wrap modulo 28
+    /// volumes instead of 32 (sectors 6, 7 and 0 interpolate into the wrong neighbour; PCL had the same
+    /// constant up to 1.8.0), and neighbours with a squared distance below 1e-6 (in the units of the
+    /// positions) are skipped as "the key point itself".
     ReferenceCode,
 }
 
@@ -304,11 +305,12 @@ fn local_reference_frame(
 }
 
 /// +1 when more than half of the offsets have a non-negative projection on `axis`, -1 when fewer than
-/// half do. An exact tie (possible for an even neighbour count, about 1% of the vertices of a mesh) is
-/// resolved by `weighting`: [`FrameWeighting::Paper`] follows PCL, +1 when at least three of the five
-/// neighbours around the median distance project strictly positively (independent of the solver and
-/// of a rotation of the input); [`FrameWeighting::ReferenceCode`] keeps the eigen solver's sign, as the
-/// original code does (not rotation invariant, but it reproduces the reference).
+/// half do. An exact tie (an even neighbour count split in half: about 1% of the vertex-axis pairs on
+/// FAUST) is resolved by `weighting`: [`FrameWeighting::Paper`] follows PCL, +1 when at least three of
+/// the five neighbours around the median distance (equal distances ordered by vertex index) project
+/// strictly positively, which is independent of the solver's sign and so of a rotation of the input;
+/// [`FrameWeighting::ReferenceCode`] keeps the eigen solver's sign, as the original code does (not
+/// rotation invariant, but it reproduces the reference).
 fn majority_sign(
     neighbours: &[Neighbour],
     axis: [f64; 3],
@@ -694,6 +696,99 @@ mod tests {
         assert!((vals.iter().sum::<f64>() - 8.0).abs() < 1e-13);
         let (d, _) = symmetric_eigen3([[2.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, 0.0, -1.0]]);
         assert_eq!(d, [5.0, 2.0, -1.0]);
+    }
+
+    fn neighbours_of(points: &[[f64; 3]]) -> Vec<Neighbour> {
+        points
+            .iter()
+            .enumerate()
+            .map(|(k, &q)| Neighbour {
+                q,
+                d2: dot(q, q),
+                vertex: k as u32,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn frame_is_orthonormal_right_handed_and_follows_the_majority() {
+        // a patch of the tilted paraboloid around the key point: long along u, short along v, curving
+        // towards the normal n, so z = n (the majority of offsets lies on the +n side)
+        let u = [0.6, 0.8, 0.0];
+        let v = [0.0, 0.0, 1.0];
+        let n = cross(u, v);
+        let mut pts = Vec::new();
+        for i in -6i32..=6 {
+            for j in -3i32..=3 {
+                let (a, b) = (0.1 * i as f64 + 0.013, 0.05 * j as f64 - 0.007);
+                let h = 0.3 * (a * a + b * b);
+                if (i, j) != (0, 0) {
+                    pts.push([0, 1, 2].map(|k| a * u[k] + b * v[k] + h * n[k]));
+                }
+            }
+        }
+        let nb = neighbours_of(&pts);
+        for w in [FrameWeighting::Paper, FrameWeighting::ReferenceCode] {
+            let f = local_reference_frame(&nb, 1.0, w, &mut Vec::new()).unwrap();
+            for (a, b) in [(f.x, f.x), (f.y, f.y), (f.z, f.z)] {
+                assert!((dot(a, b) - 1.0).abs() < 1e-12);
+            }
+            assert!(
+                dot(f.x, f.y).abs() < 1e-12
+                    && dot(f.x, f.z).abs() < 1e-12
+                    && dot(f.y, f.z).abs() < 1e-12
+            );
+            let c = cross(f.x, f.y);
+            assert!((dot(c, f.z) - 1.0).abs() < 1e-12, "right-handed");
+            assert!(
+                dot(f.z, n) > 0.99,
+                "{w:?}: z {:?} should be the normal {n:?}",
+                f.z
+            );
+            assert!(dot(f.x, u).abs() > 0.99, "x along the long direction");
+            // sign of x: the majority of offsets (shifted by +0.013 along u) lies on +u
+            assert!(dot(f.x, u) > 0.0);
+        }
+        // collinear neighbours: no frame
+        let line = neighbours_of(
+            &(1..8)
+                .map(|k| [0.1 * k as f64, 0.0, 0.0])
+                .collect::<Vec<_>>(),
+        );
+        assert!(
+            local_reference_frame(&line, 1.0, FrameWeighting::Paper, &mut Vec::new()).is_none()
+        );
+    }
+
+    #[test]
+    fn paper_tie_break_is_antisymmetric() {
+        // six offsets, three on each side of the plane x = 0: a tie for the axis +x and for -x
+        let pts = [
+            [0.3, 0.1, 0.0],
+            [0.1, -0.2, 0.1],
+            [0.05, 0.3, 0.2],
+            [-0.2, 0.1, 0.0],
+            [-0.25, -0.1, 0.1],
+            [-0.4, 0.0, -0.1],
+        ];
+        let nb = neighbours_of(&pts);
+        let axis = [1.0, 0.0, 0.0];
+        let mut order = Vec::new();
+        let plus = majority_sign(&nb, axis, FrameWeighting::Paper, &mut order);
+        let minus = majority_sign(&nb, neg(axis), FrameWeighting::Paper, &mut order);
+        assert_eq!(
+            plus, -minus,
+            "the tie-broken frame must not depend on the solver's sign"
+        );
+        // the reference code keeps whatever sign it was given
+        assert_eq!(
+            majority_sign(&nb, axis, FrameWeighting::ReferenceCode, &mut order),
+            1.0
+        );
+        assert_eq!(
+            majority_sign(&nb, neg(axis), FrameWeighting::ReferenceCode, &mut order),
+            1.0
+        );
     }
 
     #[test]
