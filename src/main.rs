@@ -1,1 +1,57 @@
-fn main() {}
+//! The `heatcorr` command line. Each subcommand is a thin shell over the library; errors end in one
+//! plain line on stderr and a non-zero exit, never a backtrace.
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+mod cli;
+
+#[derive(Parser)]
+#[command(
+    name = "heatcorr",
+    version,
+    about = "Dense shape correspondence with FM-Net trained by heat kernels"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Repair, normalise, simplify and preprocess a mesh (eigenbasis, SHOT).
+    Preprocess(cli::preprocess::PreprocessArgs),
+    /// Benchmarks that print JSON.
+    Bench {
+        #[command(subcommand)]
+        what: cli::bench::BenchCommand,
+    },
+}
+
+fn main() -> ExitCode {
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown".into());
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}", l.file(), l.line()))
+            .unwrap_or_default();
+        eprintln!("heatcorr: internal error: {msg}{at} (please report this)");
+    }));
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Preprocess(args) => cli::preprocess::run(args),
+        Command::Bench { what } => cli::bench::run(what),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(msg) => {
+            eprintln!("heatcorr: {msg}");
+            ExitCode::FAILURE
+        }
+    }
+}

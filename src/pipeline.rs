@@ -1,7 +1,217 @@
-//! The preprocessing pipeline: bytes -> Shape.
+//! The preprocessing pipeline: uploaded bytes -> [`Shape`] (METHOD.md sections 1, 2 and 4).
 //!
-//! CONTRACT (implemented by the pipeline work):
-//! `pub fn preprocess(bytes: &[u8], hint: Option<Format>, params: &PreprocessParams) -> Result<(Shape, Report), PreprocessError>`
-//! with `PreprocessError::Mesh(MeshError)` for invalid input (HTTP 422) and `PreprocessError::Numerical(String)`,
-//! `Report { eigen_residual_max, orthonormality_max, shot_invalid, timings_ms: {load, repair, simplify, laplacian, eigen, shot, total} }`,
-//! and `Shape::to_bytes(&self) -> Vec<u8>`, `Shape::from_bytes(&[u8]) -> Result<Shape, ShapeFileError>`.
+//! read (format by content) -> repair (weld, clean) -> simplify above the vertex budget (lift map)
+//! -> normalise to unit area -> Laplacian (cotangent, or robust for non-manifold input) -> eigenbasis
+//! -> SHOT. Each phase is timed; the report carries the figures that prove the eigenbasis right.
+
+use crate::descriptors::shot::{self, ShotParams};
+use crate::mesh::io::{self, Format, ReadOptions};
+use crate::mesh::repair::{self, Warning};
+use crate::mesh::{simplify, MeshError};
+use crate::shape::{LiftPoint, PreprocessParams, Shape};
+use crate::spectral::eigen::{self, EigenOptions};
+use crate::spectral::{laplacian, robust, LaplacianKind};
+use serde::Serialize;
+use std::time::Instant;
+
+/// Why preprocessing failed.
+#[derive(Debug, thiserror::Error)]
+pub enum PreprocessError {
+    /// The upload is not a usable mesh (the user's to fix: HTTP 422).
+    #[error(transparent)]
+    Mesh(#[from] MeshError),
+    /// The numerics failed on a valid mesh (ours to fix, or a pathological shape).
+    #[error("numerical failure: {0}")]
+    Numerical(String),
+    /// The parameters are out of range.
+    #[error("invalid preprocessing parameters: {0}")]
+    Params(String),
+}
+
+/// Wall-clock milliseconds per phase.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct Timings {
+    pub load: f64,
+    pub repair: f64,
+    pub simplify: f64,
+    pub laplacian: f64,
+    pub eigen: f64,
+    pub shot: f64,
+    pub total: f64,
+}
+
+/// What preprocessing measured: counts, warnings, and the accuracy of the eigenbasis.
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    pub input_vertices: usize,
+    pub input_faces: usize,
+    pub processing_vertices: usize,
+    pub processing_faces: usize,
+    pub warnings: Vec<Warning>,
+    /// Factor applied to the (repaired, simplified) input to reach unit area.
+    pub scale: f64,
+    pub laplacian: LaplacianKind,
+    pub eigenvalues: Vec<f64>,
+    /// max over pairs of ||W phi - lambda M phi|| / ||M phi||, relative to max(1, lambda).
+    pub eigen_residual_max: f64,
+    /// max |Phi^T M Phi - I|.
+    pub orthonormality_max: f64,
+    pub shot_invalid: usize,
+    pub timings_ms: Timings,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Hex SHA-256 of some bytes (the content part of cache keys and mesh ids).
+pub fn content_hash(bytes: &[u8]) -> String {
+    let d = <sha2::Sha256 as sha2::Digest>::digest(bytes);
+    d.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Preprocess an uploaded mesh file.
+pub fn preprocess(
+    bytes: &[u8],
+    hint: Option<Format>,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+) -> Result<(Shape, Report), PreprocessError> {
+    if params.k < 1 || params.k > 500 {
+        return Err(PreprocessError::Params(format!(
+            "k = {} is outside 1..=500",
+            params.k
+        )));
+    }
+    if !(params.shot_radius > 0.0 && params.shot_radius < 1.0) {
+        return Err(PreprocessError::Params(format!(
+            "shot_radius = {} must lie in (0, 1) (a fraction of sqrt(area))",
+            params.shot_radius
+        )));
+    }
+    if params.vertex_budget < 100 {
+        return Err(PreprocessError::Params(format!(
+            "vertex_budget = {} is below 100",
+            params.vertex_budget
+        )));
+    }
+    let t_total = Instant::now();
+    let mut timings = Timings::default();
+
+    let t = Instant::now();
+    let uploaded = io::read_mesh(bytes, hint, limits)?;
+    timings.load = ms(t);
+
+    let t = Instant::now();
+    let repaired = repair::repair(&uploaded)?;
+    timings.repair = ms(t);
+
+    let t = Instant::now();
+    let simplified = simplify::simplify(&repaired.mesh, params.vertex_budget);
+    timings.simplify = ms(t);
+    let (mesh, normalisation) = repair::normalise(&simplified.mesh)?;
+    let n = mesh.positions.len();
+    if n <= params.k {
+        return Err(PreprocessError::Params(format!(
+            "the mesh has {n} vertices after repair; k = {} eigenpairs need more",
+            params.k
+        )));
+    }
+
+    let t = Instant::now();
+    let kind = params
+        .laplacian
+        .unwrap_or(if repair::is_non_manifold(&repaired.warnings) {
+            LaplacianKind::Robust
+        } else {
+            LaplacianKind::Cotan
+        });
+    let (stiffness, mass) = match kind {
+        LaplacianKind::Cotan => (
+            laplacian::cotan_stiffness(&mesh.positions, &mesh.faces)
+                .map_err(|e| PreprocessError::Numerical(e.to_string()))?,
+            laplacian::lumped_mass(&mesh.positions, &mesh.faces, params.mass)
+                .map_err(|e| PreprocessError::Numerical(e.to_string()))?,
+        ),
+        LaplacianKind::Robust => robust::robust_laplacian(&mesh.positions, &mesh.faces, 1e-5)
+            .map_err(|e| PreprocessError::Numerical(e.to_string()))?,
+    };
+    timings.laplacian = ms(t);
+
+    let t = Instant::now();
+    let opts = EigenOptions {
+        k: params.k,
+        ..EigenOptions::default()
+    };
+    let basis = eigen::eigenbasis(&stiffness, &mass, &opts)
+        .map_err(|e| PreprocessError::Numerical(e.to_string()))?;
+    timings.eigen = ms(t);
+    let eigen_residual_max = eigen::residual_max(&stiffness, &mass, &basis);
+    let orthonormality_max = eigen::orthonormality_max(&mass, &basis);
+
+    let t = Instant::now();
+    // the shape has unit area: a fraction of sqrt(area) is the radius itself
+    let shot_params = ShotParams::paper(params.shot_radius);
+    let descriptors = shot::shot(&mesh.positions, &mesh.faces, &shot_params);
+    timings.shot = ms(t);
+
+    // Compose upload -> repaired -> processing.
+    let upload_lift: Vec<LiftPoint> = repaired
+        .input_to_repaired
+        .iter()
+        .map(|&r| {
+            let l = simplified.lift[r as usize];
+            LiftPoint {
+                triangle: l.triangle,
+                bary: [l.bary[0] as f32, l.bary[1] as f32, l.bary[2] as f32],
+                nearest: l.nearest,
+            }
+        })
+        .collect();
+    let mut repaired_to_upload = vec![u32::MAX; repaired.mesh.positions.len()];
+    for (i, &r) in repaired.input_to_repaired.iter().enumerate() {
+        if repaired_to_upload[r as usize] == u32::MAX {
+            repaired_to_upload[r as usize] = i as u32;
+        }
+    }
+    let processing_to_upload: Vec<u32> = simplified
+        .kept
+        .iter()
+        .map(|&r| repaired_to_upload[r as usize])
+        .collect();
+    timings.total = ms(t_total);
+
+    let shot_invalid = descriptors.invalid.iter().filter(|&&b| b).count();
+    let report = Report {
+        input_vertices: uploaded.positions.len(),
+        input_faces: uploaded.faces.len(),
+        processing_vertices: n,
+        processing_faces: mesh.faces.len(),
+        warnings: repaired.warnings.clone(),
+        scale: normalisation.scale,
+        laplacian: kind,
+        eigenvalues: basis.values.clone(),
+        eigen_residual_max,
+        orthonormality_max,
+        shot_invalid,
+        timings_ms: timings,
+    };
+    let shape = Shape {
+        params: params.clone(),
+        content_hash: content_hash(bytes),
+        upload_vertices: uploaded.positions.len(),
+        upload_faces: uploaded.faces.len(),
+        upload_lift,
+        processing_to_upload,
+        mesh,
+        normalisation,
+        warnings: repaired.warnings,
+        laplacian: kind,
+        mass,
+        eigenvalues: basis.values,
+        eigenvectors: basis.vectors,
+        shot: descriptors.values,
+        shot_invalid: descriptors.invalid,
+    };
+    Ok((shape, report))
+}

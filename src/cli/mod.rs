@@ -1,0 +1,4 @@
+//! Subcommands of the `heatcorr` binary.
+
+pub mod bench;
+pub mod preprocess;

@@ -1,0 +1,118 @@
+//! `heatcorr preprocess MESH`: the pipeline on one file, with a JSON report and a shape file.
+
+use clap::{Args, ValueEnum};
+use heatcorr::mesh::io::ReadOptions;
+use heatcorr::pipeline;
+use heatcorr::shape::PreprocessParams;
+use heatcorr::spectral::{LaplacianKind, MassKind};
+use std::path::PathBuf;
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum LaplacianArg {
+    /// Cotangent, or robust when validation finds non-manifold elements.
+    Auto,
+    Cotan,
+    Robust,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum MassArg {
+    Barycentric,
+    Voronoi,
+}
+
+/// Preprocessing parameters shared by every subcommand that preprocesses meshes.
+#[derive(Args, Clone)]
+pub struct ParamArgs {
+    /// Number of Laplace-Beltrami eigenpairs.
+    #[arg(long, default_value_t = PreprocessParams::default().k)]
+    pub k: usize,
+    /// Refuse meshes with more vertices than this (checked before allocating).
+    #[arg(long, default_value_t = ReadOptions::default().max_vertices)]
+    pub max_vertices: usize,
+    /// Simplify meshes with more vertices than this; answers are lifted back to every vertex.
+    #[arg(long, default_value_t = PreprocessParams::default().vertex_budget)]
+    pub vertex_budget: usize,
+    /// SHOT support radius as a fraction of sqrt(surface area).
+    #[arg(long, default_value_t = PreprocessParams::default().shot_radius)]
+    pub shot_radius: f64,
+    #[arg(long, value_enum, default_value_t = LaplacianArg::Auto)]
+    pub laplacian: LaplacianArg,
+    #[arg(long, value_enum, default_value_t = MassArg::Barycentric)]
+    pub mass: MassArg,
+}
+
+impl ParamArgs {
+    pub fn params(&self) -> PreprocessParams {
+        PreprocessParams {
+            k: self.k,
+            vertex_budget: self.vertex_budget,
+            shot_radius: self.shot_radius,
+            laplacian: match self.laplacian {
+                LaplacianArg::Auto => None,
+                LaplacianArg::Cotan => Some(LaplacianKind::Cotan),
+                LaplacianArg::Robust => Some(LaplacianKind::Robust),
+            },
+            mass: match self.mass {
+                MassArg::Barycentric => MassKind::Barycentric,
+                MassArg::Voronoi => MassKind::Voronoi,
+            },
+        }
+    }
+    pub fn limits(&self) -> ReadOptions {
+        ReadOptions {
+            max_vertices: self.max_vertices,
+        }
+    }
+}
+
+#[derive(Args)]
+pub struct PreprocessArgs {
+    /// Mesh file (OBJ, glTF/GLB, PLY or OFF; the format is read from the content).
+    pub mesh: PathBuf,
+    #[command(flatten)]
+    pub params: ParamArgs,
+    /// Print one JSON object with counts, warnings, eigenvalues, accuracy figures and timings.
+    #[arg(long)]
+    pub json: bool,
+    /// Write the preprocessed shape (versioned binary format) to this file.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+pub fn run(args: PreprocessArgs) -> Result<(), String> {
+    let bytes = std::fs::read(&args.mesh)
+        .map_err(|e| format!("cannot read {}: {e}", args.mesh.display()))?;
+    let hint = heatcorr::mesh::io::format_from_extension(&args.mesh);
+    let (shape, report) =
+        pipeline::preprocess(&bytes, hint, &args.params.params(), &args.params.limits())
+            .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
+    if let Some(out) = &args.out {
+        heatcorr::fsutil::write_atomic(out, &shape.to_bytes())
+            .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::to_string(&report).map_err(|e| e.to_string())?
+        );
+    } else {
+        println!(
+            "{}: {} vertices, {} faces -> {} processing vertices; {} eigenpairs (lambda_max {:.1}), residual {:.1e}, orthonormality {:.1e}; {} invalid SHOT; {:.0} ms",
+            args.mesh.display(),
+            report.input_vertices,
+            report.input_faces,
+            report.processing_vertices,
+            report.eigenvalues.len(),
+            report.eigenvalues.last().copied().unwrap_or(0.0),
+            report.eigen_residual_max,
+            report.orthonormality_max,
+            report.shot_invalid,
+            report.timings_ms.total
+        );
+        for w in &report.warnings {
+            println!("warning: {}", serde_json::to_string(w).unwrap_or_default());
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,263 @@
+//! The preprocessing pipeline end to end: invariances through normalisation, seam welding, the shape
+//! file, and the `heatcorr preprocess` command (JSON report, errors).
+
+use heatcorr::mesh::generate;
+use heatcorr::mesh::io::{self, Format, ReadOptions};
+use heatcorr::mesh::TriMesh;
+use heatcorr::pipeline::preprocess;
+use heatcorr::shape::{PreprocessParams, Shape};
+
+fn params(k: usize) -> PreprocessParams {
+    PreprocessParams {
+        k,
+        ..PreprocessParams::default()
+    }
+}
+
+fn run(mesh: &TriMesh, k: usize) -> Shape {
+    let bytes = io::write_mesh(mesh, Format::Ply);
+    preprocess(&bytes, None, &params(k), &ReadOptions::default())
+        .unwrap()
+        .0
+}
+
+/// A shape without symmetries, so eigenvalues are simple and SHOT frames well defined: a bumpy,
+/// stretched icosphere with a small deterministic jitter (the icosphere's regular neighbourhoods give
+/// exact ties in SHOT's sign disambiguation, where a rotation may legitimately flip the frame).
+fn test_shape() -> TriMesh {
+    let mut m = generate::icosphere(4);
+    let mut state = 99u64;
+    for p in m.positions.iter_mut() {
+        let mut jitter = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((state >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.01
+        };
+        let r = 1.0 + 0.2 * (3.0 * p[0]).sin() * (2.0 * p[1]).cos() + 0.1 * p[2] + jitter();
+        *p = [p[0] * r * 1.4, p[1] * r, p[2] * r * 0.7];
+    }
+    m
+}
+
+fn max_rel_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs() / x.abs().max(1.0))
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn eigenvalues_and_shot_invariant_under_similarity_and_permutation() {
+    let base = test_shape();
+    let k = 30;
+    let s0 = run(&base, k);
+    assert!(s0.eigenvalues[0].abs() < 1e-8);
+    // unit area: Weyl's law lambda_k ~ 4 pi k
+    assert!(
+        (s0.eigenvalues[k - 1] / (4.0 * std::f64::consts::PI * (k - 1) as f64) - 1.0).abs() < 0.5
+    );
+
+    let moved = generate::scaled(
+        &generate::rigid(&base, [0.3, -1.1, 2.0], [5.0, -3.0, 0.25]),
+        7.5,
+    );
+    let s1 = run(&moved, k);
+    assert!(
+        max_rel_diff(&s0.eigenvalues, &s1.eigenvalues) < 1e-8,
+        "eigenvalues change under a similarity"
+    );
+    assert!(
+        (s1.normalisation.scale * 7.5 - s0.normalisation.scale).abs()
+            < 1e-9 * s0.normalisation.scale
+    );
+    let shot_diff = s0
+        .shot
+        .iter()
+        .zip(&s1.shot)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        shot_diff < 1e-3,
+        "SHOT changes under a similarity: {shot_diff}"
+    );
+
+    // random permutation of vertices and faces: the same values, per vertex through the permutation
+    let n = base.positions.len();
+    let mut perm: Vec<u32> = (0..n as u32).collect();
+    let mut faces: Vec<usize> = (0..base.faces.len()).collect();
+    let mut state = 12345u64;
+    let mut next = |m: usize| {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((state >> 33) as usize) % m
+    };
+    for i in (1..n).rev() {
+        perm.swap(i, next(i + 1));
+    }
+    for i in (1..faces.len()).rev() {
+        faces.swap(i, next(i + 1));
+    }
+    let permuted = generate::permuted(&base, &perm, &faces);
+    let s2 = run(&permuted, k);
+    assert!(max_rel_diff(&s0.eigenvalues, &s2.eigenvalues) < 1e-8);
+    let mut worst = 0.0f32;
+    for i in 0..n {
+        let j = perm[i] as usize;
+        for d in 0..352 {
+            worst = worst.max((s0.shot[i * 352 + d] - s2.shot[j * 352 + d]).abs());
+        }
+        assert_eq!(s0.shot_invalid[i], s2.shot_invalid[j]);
+    }
+    assert!(worst < 1e-4, "SHOT differs after permutation: {worst}");
+}
+
+#[test]
+fn seam_split_mesh_has_the_welded_spectrum_and_answers_every_vertex() {
+    let welded = test_shape();
+    // split every vertex with x > 0.3 into a copy used by faces on one side: a UV-seam style split
+    let mut split = welded.clone();
+    let n = welded.positions.len();
+    let mut copy_of = vec![u32::MAX; n];
+    for f in split.faces.iter_mut().step_by(2) {
+        for v in f.iter_mut() {
+            if welded.positions[*v as usize][0] > 0.3 {
+                if copy_of[*v as usize] == u32::MAX {
+                    copy_of[*v as usize] = split.positions.len() as u32;
+                    split.positions.push(welded.positions[*v as usize]);
+                }
+                *v = copy_of[*v as usize];
+            }
+        }
+    }
+    assert!(split.positions.len() > n + 50);
+    let a = run(&welded, 20);
+    let b = run(&split, 20);
+    assert_eq!(b.n_vertices(), n, "seam copies weld back");
+    assert!(max_rel_diff(&a.eigenvalues, &b.eigenvalues) < 1e-9);
+    assert_eq!(b.upload_lift.len(), split.positions.len());
+    for (i, &c) in copy_of.iter().enumerate() {
+        if c != u32::MAX {
+            let (li, lc) = (b.upload_lift[i], b.upload_lift[c as usize]);
+            assert_eq!(
+                li.nearest, lc.nearest,
+                "a seam copy answers as its original"
+            );
+        }
+    }
+}
+
+#[test]
+fn shape_file_round_trip_from_pipeline() {
+    let s = run(&test_shape(), 10);
+    let r = Shape::from_bytes(&s.to_bytes()).unwrap();
+    assert_eq!(r.eigenvalues, s.eigenvalues);
+    assert_eq!(r.eigenvectors, s.eigenvectors);
+    assert_eq!(r.shot, s.shot);
+    assert_eq!(r.upload_lift, s.upload_lift);
+}
+
+#[test]
+fn over_budget_meshes_are_simplified_and_lifted() {
+    let m = test_shape(); // 2562 vertices
+    let bytes = io::write_mesh(&m, Format::Obj);
+    let p = PreprocessParams {
+        k: 20,
+        vertex_budget: 1000,
+        ..PreprocessParams::default()
+    };
+    let (s, r) = preprocess(&bytes, None, &p, &ReadOptions::default()).unwrap();
+    assert!((900..=1100).contains(&s.n_vertices()), "{}", s.n_vertices());
+    assert_eq!(r.input_vertices, m.positions.len());
+    assert_eq!(s.upload_lift.len(), m.positions.len());
+    // every processing vertex is an uploaded vertex at the same (normalised) position
+    let (c, sc) = (s.normalisation.centre, s.normalisation.scale);
+    for (p, &u) in s.processing_to_upload.iter().enumerate() {
+        let q = m.positions[u as usize];
+        for d in 0..3 {
+            assert!(((q[d] - c[d]) * sc - s.mesh.positions[p][d]).abs() < 1e-9);
+        }
+    }
+}
+
+#[test]
+fn limits_and_parameters_are_checked() {
+    let bytes = io::write_mesh(&test_shape(), Format::Off);
+    let e = preprocess(
+        &bytes,
+        None,
+        &params(10),
+        &ReadOptions { max_vertices: 100 },
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("limit"), "{e}");
+    let bad = PreprocessParams {
+        shot_radius: 0.0,
+        ..params(10)
+    };
+    assert!(preprocess(&bytes, None, &bad, &ReadOptions::default()).is_err());
+}
+
+fn bin() -> std::process::Command {
+    std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
+}
+
+#[test]
+fn preprocess_command_prints_the_report_and_writes_the_shape() {
+    let dir = std::env::temp_dir().join(format!("heatcorr-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mesh = dir.join("shape.obj");
+    std::fs::write(&mesh, io::write_mesh(&test_shape(), Format::Obj)).unwrap();
+    let out = dir.join("shape.hcs");
+    let o = bin()
+        .args([
+            "preprocess",
+            mesh.to_str().unwrap(),
+            "--k",
+            "40",
+            "--json",
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["input_vertices"], 2562);
+    assert_eq!(v["eigenvalues"].as_array().unwrap().len(), 40);
+    assert!(v["eigen_residual_max"].as_f64().unwrap() < 1e-8);
+    assert!(v["orthonormality_max"].as_f64().unwrap() < 1e-8);
+    for phase in [
+        "load",
+        "repair",
+        "simplify",
+        "laplacian",
+        "eigen",
+        "shot",
+        "total",
+    ] {
+        assert!(v["timings_ms"][phase].as_f64().is_some(), "{phase}");
+    }
+    let shape = Shape::from_bytes(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(shape.k(), 40);
+
+    // errors: one plain line on stderr, non-zero exit, no backtrace
+    let bad = dir.join("bad.off");
+    std::fs::write(&bad, "OFF\n3 1 0\n0 0 0\n1 0 0\n").unwrap();
+    let o = bin()
+        .args(["preprocess", bad.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(!err.contains("panicked") && !err.contains("backtrace"));
+    let o = bin()
+        .args(["preprocess", dir.join("missing.obj").to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("cannot read"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
