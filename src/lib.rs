@@ -13,6 +13,7 @@
 //! Numerical modules are pure functions over plain data; the command line and the service own I/O.
 
 pub mod descriptors;
+pub mod fmnet;
 pub mod mesh;
 pub mod pipeline;
 pub mod shape;

@@ -1,0 +1,201 @@
+//! Plain training data made from a preprocessed [`Shape`], and its restriction to a vertex subset as
+//! tensors.
+
+use super::FmNetError;
+use crate::shape::Shape;
+use burn::tensor::{Device, Tensor, TensorData};
+use faer::{Mat, MatRef};
+
+/// What FM-Net needs of one shape: the first k eigenpairs of `W phi = lambda M phi` (M-orthonormal),
+/// the lumped mass and the n x 352 descriptors (row-major).
+#[derive(Clone, Debug)]
+pub struct TrainingShape {
+    pub name: String,
+    /// n x k, M-orthonormal.
+    pub evecs: Mat<f64>,
+    /// k ascending eigenvalues.
+    pub evals: Vec<f64>,
+    /// n lumped masses.
+    pub mass: Vec<f64>,
+    /// n x width descriptors, row-major.
+    pub desc: Vec<f32>,
+    pub width: usize,
+}
+
+impl TrainingShape {
+    /// Keeps the first `k` eigenpairs of a preprocessed shape.
+    pub fn from_shape(name: &str, shape: &Shape, k: usize) -> Result<Self, FmNetError> {
+        let n = shape.mass.len();
+        let width = if n == 0 { 0 } else { shape.shot.len() / n };
+        Self::new(
+            name,
+            shape.eigenvectors.as_ref(),
+            &shape.eigenvalues,
+            shape.mass.clone(),
+            shape.shot.clone(),
+            width,
+            k,
+        )
+    }
+
+    /// Validating constructor; keeps the first `k` columns of `evecs`.
+    pub fn new(
+        name: &str,
+        evecs: MatRef<'_, f64>,
+        evals: &[f64],
+        mass: Vec<f64>,
+        desc: Vec<f32>,
+        width: usize,
+        k: usize,
+    ) -> Result<Self, FmNetError> {
+        let n = mass.len();
+        let bad = |m: String| Err(FmNetError::InvalidShape(format!("{name}: {m}")));
+        if n == 0 {
+            return bad("no vertices".into());
+        }
+        if evecs.nrows() != n {
+            return bad(format!(
+                "{} eigenvector rows for {n} vertices",
+                evecs.nrows()
+            ));
+        }
+        if k == 0 || evecs.ncols() < k || evals.len() < k {
+            return bad(format!(
+                "k = {k} eigenpairs asked, {} / {} present",
+                evecs.ncols(),
+                evals.len()
+            ));
+        }
+        if width == 0 || desc.len() != n * width {
+            return bad(format!(
+                "descriptor length {} is not {n} x {width}",
+                desc.len()
+            ));
+        }
+        if mass.iter().any(|m| !(m.is_finite() && *m > 0.0)) {
+            return bad("mass must be positive and finite".into());
+        }
+        if evals[..k].iter().any(|l| !l.is_finite()) || desc.iter().any(|d| !d.is_finite()) {
+            return bad("non-finite eigenvalue or descriptor".into());
+        }
+        let evecs = evecs.subcols(0, k).to_owned();
+        if (0..k).any(|j| (0..n).any(|i| !evecs[(i, j)].is_finite())) {
+            return bad("non-finite eigenvector entry".into());
+        }
+        Ok(Self {
+            name: name.to_string(),
+            evecs,
+            evals: evals[..k].to_vec(),
+            mass,
+            desc,
+            width,
+        })
+    }
+
+    pub fn n(&self) -> usize {
+        self.mass.len()
+    }
+
+    pub fn k(&self) -> usize {
+        self.evals.len()
+    }
+}
+
+/// One shape restricted to the vertices used in a step, as tensors on a device.
+///
+/// SUBSET PROJECTION (a decision): the spectral coefficients of a function f on the subset S of m of
+/// the n vertices are the Monte-Carlo estimate of the integral `Phi^T M f`:
+/// `A = sum_{i in S} (n/m) M_ii Phi_i^T f_i`, i.e. the rows of Phi and the masses of the subset, the
+/// masses rescaled by n/m so that they still sum to about the total area. For a uniformly random
+/// subset this is unbiased, costs O(m k) and keeps the least-squares C on the same scale as at full
+/// resolution (where m = n and the rescale is 1). The alternative, a pseudo-inverse of the restricted
+/// Phi, is an m x k least-squares problem per step and ill-conditioned for small m, so it is not used.
+#[derive(Clone, Debug)]
+pub struct SpectralSlice {
+    /// m x k rows of Phi.
+    pub phi: Tensor<2>,
+    /// k x m: `Phi_S^T diag((n/m) M_S)`.
+    pub phi_t_mass: Tensor<2>,
+    /// m x width descriptors.
+    pub desc: Tensor<2>,
+    pub evals: Vec<f64>,
+    /// Host copy of `phi` (f64) for constants built from it.
+    pub phi_host: Mat<f64>,
+}
+
+impl SpectralSlice {
+    /// The subset `idx` (distinct vertex indices) of `shape`.
+    pub fn subset(
+        shape: &TrainingShape,
+        idx: &[usize],
+        device: &Device,
+    ) -> Result<Self, FmNetError> {
+        let n = shape.n();
+        let m = idx.len();
+        if m == 0 || idx.iter().any(|&i| i >= n) {
+            return Err(FmNetError::InvalidShape(format!(
+                "{}: bad vertex subset",
+                shape.name
+            )));
+        }
+        let k = shape.k();
+        let w = shape.width;
+        let scale = n as f64 / m as f64;
+        let phi_host = Mat::from_fn(m, k, |r, c| shape.evecs[(idx[r], c)]);
+        let mut phi = Vec::with_capacity(m * k);
+        let mut phit = vec![0f32; k * m];
+        for (r, &i) in idx.iter().enumerate() {
+            let wm = shape.mass[i] * scale;
+            for c in 0..k {
+                let v = shape.evecs[(i, c)];
+                phi.push(v as f32);
+                phit[c * m + r] = (v * wm) as f32;
+            }
+        }
+        let mut desc = Vec::with_capacity(m * w);
+        for &i in idx {
+            desc.extend_from_slice(&shape.desc[i * w..(i + 1) * w]);
+        }
+        Ok(Self {
+            phi: Tensor::from_data(TensorData::new(phi, [m, k]), device),
+            phi_t_mass: Tensor::from_data(TensorData::new(phit, [k, m]), device),
+            desc: Tensor::from_data(TensorData::new(desc, [m, w]), device),
+            evals: shape.evals.clone(),
+            phi_host,
+        })
+    }
+
+    /// All vertices (m = n, no rescale).
+    pub fn full(shape: &TrainingShape, device: &Device) -> Result<Self, FmNetError> {
+        let idx: Vec<usize> = (0..shape.n()).collect();
+        Self::subset(shape, &idx, device)
+    }
+
+    pub fn m(&self) -> usize {
+        self.phi_host.nrows()
+    }
+}
+
+/// A 2-D tensor's values as an f64 matrix (host copy, no gradient).
+pub fn tensor_to_mat(t: &Tensor<2>) -> Mat<f64> {
+    let [r, c] = t.dims();
+    let v = tensor_values(t);
+    Mat::from_fn(r, c, |i, j| v[i * c + j] as f64)
+}
+
+/// An f64 matrix as an f32 tensor (a constant: not tracked).
+pub fn mat_to_tensor(m: MatRef<'_, f64>, device: &Device) -> Tensor<2> {
+    let (r, c) = (m.nrows(), m.ncols());
+    let mut v = Vec::with_capacity(r * c);
+    for i in 0..r {
+        for j in 0..c {
+            v.push(m[(i, j)] as f32);
+        }
+    }
+    Tensor::from_data(TensorData::new(v, [r, c]), device)
+}
+
+/// A tensor's values as f32 (host copy).
+pub fn tensor_values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    t.to_data().try_into_vec_as::<f32>().unwrap_or_default()
+}

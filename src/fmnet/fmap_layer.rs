@@ -1,0 +1,176 @@
+//! The differentiable functional-map layer (Litany et al. 2017, eq. for C; GeomFmaps' Laplacian
+//! regulariser, Donati et al. 2020).
+//!
+//! BACKWARD PASS (a decision): burn 0.22.1 has no differentiable linear solve. The layer solves on the
+//! host in f64 with faer and re-enters the autodiff graph through the identity
+//! `X = X* + S^-1 (R - S X*) - stop_grad(...)`, where `S X* = R` is the solved system and `S^-1` a
+//! constant. Its value is exactly `X*`; its derivative is `S^-1 (dR - dS X*)`, which is exactly the
+//! derivative of `X = S^-1 R` (implicit differentiation). Built only from matmuls, it works on every
+//! burn backend; the gradient is checked against central finite differences in the tests.
+
+use super::FmNetError;
+use crate::fmnet::data::{mat_to_tensor, tensor_to_mat};
+use burn::tensor::{Tensor, TensorData};
+use faer::linalg::solvers::DenseSolveCore;
+use faer::{Mat, MatRef, Side};
+
+/// Systems `A A^T` whose condition number is known to exceed this are refused as singular.
+pub const MAX_CONDITION: f64 = 1e12;
+
+/// Optional Laplacian-commutativity regulariser of the least-squares solve.
+#[derive(Clone, Copy, Debug)]
+pub struct LaplacianReg<'a> {
+    /// Weight (GeomFmaps: about 1e-3 on normalised eigenvalues).
+    pub lambda: f64,
+    /// Eigenvalues of the source X (k).
+    pub evals_x: &'a [f64],
+    /// Eigenvalues of the target Y (k).
+    pub evals_y: &'a [f64],
+}
+
+/// Eigenvalues of both shapes divided by the largest of all of them (so that `lambda` does not depend
+/// on the shape's scale or on k): `mu = lambda / max(lambda_X, lambda_Y)`.
+pub fn normalised_eigenvalues(evals_x: &[f64], evals_y: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    let mx = evals_x
+        .iter()
+        .chain(evals_y)
+        .fold(0f64, |a, &b| a.max(b.abs()));
+    let s = if mx > 0.0 { 1.0 / mx } else { 1.0 };
+    (
+        evals_x.iter().map(|l| l * s).collect(),
+        evals_y.iter().map(|l| l * s).collect(),
+    )
+}
+
+/// Spectral coefficients of per-vertex features: `A = Phi^T M F` (k x d), with `phi_t_mass = Phi^T M`.
+pub fn spectral_coefficients(phi_t_mass: Tensor<2>, features: Tensor<2>) -> Tensor<2> {
+    phi_t_mass.matmul(features)
+}
+
+/// The solved system on the host: `C` (k x k) and the inverse(s) that carry the backward pass.
+pub struct HostFmap {
+    pub c: Mat<f64>,
+    /// One inverse `(A A^T)^-1` without regulariser, else one per row of C.
+    pub inverses: Vec<Mat<f64>>,
+}
+
+/// Functional map by least squares, on the host in f64 (Litany et al. 2017):
+/// `C A ~= B`, i.e. `C^T = (A A^T)^-1 A B^T`; with the regulariser, row i of C solves
+/// `(A A^T + lam diag_j((mu_Y,i - mu_X,j)^2)) c_i = A b_i` (Donati et al. 2020, eq. 2-3 in row form).
+pub fn functional_map_host(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    reg: Option<LaplacianReg<'_>>,
+) -> Result<HostFmap, FmNetError> {
+    let k = a.nrows();
+    if b.nrows() != k || a.ncols() != b.ncols() {
+        return Err(FmNetError::Dimension(format!(
+            "A is {}x{}, B is {}x{}",
+            a.nrows(),
+            a.ncols(),
+            b.nrows(),
+            b.ncols()
+        )));
+    }
+    let s = a * a.transpose();
+    let r = a * b.transpose(); // column i = A b_i
+    let inv = |m: &Mat<f64>| -> Result<Mat<f64>, FmNetError> {
+        let llt = m.llt(Side::Lower).map_err(|_| FmNetError::SingularFmap)?;
+        // (max L_ii / min L_ii)^2 is a lower bound of cond(S); beyond 1e12 the f32 gradient through
+        // S^-1 is noise, and the map is determined by rounding, so refuse.
+        let l = llt.L();
+        let (lo, hi) = (0..l.nrows()).fold((f64::INFINITY, 0f64), |(lo, hi), i| {
+            let d = l[(i, i)].abs();
+            (lo.min(d), hi.max(d))
+        });
+        if !(lo > 0.0) || (hi / lo).powi(2) > MAX_CONDITION {
+            return Err(FmNetError::SingularFmap);
+        }
+        Ok(llt.inverse())
+    };
+    match reg {
+        None => {
+            let si = inv(&s)?;
+            let x = &si * &r; // X = C^T
+            let c = x.transpose().to_owned();
+            Ok(HostFmap {
+                c,
+                inverses: vec![si],
+            })
+        }
+        Some(reg) => {
+            if reg.evals_x.len() != k || reg.evals_y.len() != k {
+                return Err(FmNetError::Dimension(format!(
+                    "regulariser needs {k} eigenvalues per shape"
+                )));
+            }
+            let (mx, my) = normalised_eigenvalues(reg.evals_x, reg.evals_y);
+            let mut c = Mat::zeros(k, k);
+            let mut inverses = Vec::with_capacity(k);
+            for i in 0..k {
+                let mut si = s.clone();
+                for j in 0..k {
+                    si[(j, j)] += reg.lambda * (my[i] - mx[j]).powi(2);
+                }
+                let si_inv = inv(&si)?;
+                let ci = &si_inv * r.col(i);
+                for j in 0..k {
+                    c[(i, j)] = ci[j];
+                }
+                inverses.push(si_inv);
+            }
+            Ok(HostFmap { c, inverses })
+        }
+    }
+}
+
+/// Differentiable functional map C (k x k) from `A` (X, k x d) and `B` (Y, k x d): see the module
+/// doc for the backward pass and [`functional_map_host`] for the equations.
+pub fn functional_map(
+    a: Tensor<2>,
+    b: Tensor<2>,
+    reg: Option<LaplacianReg<'_>>,
+) -> Result<Tensor<2>, FmNetError> {
+    let device = a.device();
+    let host = functional_map_host(tensor_to_mat(&a).as_ref(), tensor_to_mat(&b).as_ref(), reg)?;
+    let k = host.c.nrows();
+    let c_star = mat_to_tensor(host.c.as_ref(), &device);
+    if !a.is_require_grad() && !b.is_require_grad() && !a.is_tracked() && !b.is_tracked() {
+        return Ok(c_star);
+    }
+    // R - S X*, with X* = C*^T (tracked through A and B).
+    let x_star = c_star.clone().transpose();
+    let s = a.clone().matmul(a.clone().transpose());
+    let r = a.matmul(b.transpose());
+    let mut resid = r - s.matmul(x_star);
+    let corr_c = match reg {
+        None => {
+            let si = mat_to_tensor(host.inverses[0].as_ref(), &device);
+            si.matmul(resid).transpose()
+        }
+        Some(reg) => {
+            // The regulariser's diagonal term is constant: subtract lam * (mu_Y,i - mu_X,j)^2 X*_ji.
+            let (mx, my) = normalised_eigenvalues(reg.evals_x, reg.evals_y);
+            let mut d = Vec::with_capacity(k * k);
+            for j in 0..k {
+                for i in 0..k {
+                    d.push((reg.lambda * (my[i] - mx[j]).powi(2) * host.c[(i, j)]) as f32);
+                }
+            }
+            resid = resid - Tensor::<2>::from_data(TensorData::new(d, [k, k]), &device);
+            let mut inv = Vec::with_capacity(k * k * k);
+            for m in &host.inverses {
+                for p in 0..k {
+                    for q in 0..k {
+                        inv.push(m[(p, q)] as f32);
+                    }
+                }
+            }
+            let inv = Tensor::<3>::from_data(TensorData::new(inv, [k, k, k]), &device);
+            // Batch i: S_i^-1 e_i, e_i = column i of the residual; the result's row i is row i of C.
+            inv.matmul(resid.transpose().reshape([k, k, 1]))
+                .reshape([k, k])
+        }
+    };
+    Ok(c_star + corr_c.clone() - corr_c.detach())
+}

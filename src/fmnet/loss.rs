@@ -1,0 +1,129 @@
+//! Training losses: the heat-kernel loss (Aygün et al. 2020), the geodesic-matrix loss (Halimi et al.
+//! 2019), a supervised soft-error loss (Litany et al. 2017) and SURFMNet's penalties on C (Roufosse et
+//! al. 2019). Each returns a scalar tensor (shape [1]).
+
+use burn::tensor::{Tensor, TensorData};
+use faer::MatRef;
+use serde::{Deserialize, Serialize};
+
+/// Heat kernel restricted to a vertex subset: `H_t = Phi_S exp(-Lambda t) Phi_S^T` (m x m), with the
+/// rows `phi` (m x k) of an M-orthonormal basis. Heat kernel values do not depend on vertex density,
+/// so the kernel on a subset is the slice of rows and columns (METHOD sec. 3).
+pub fn heat_kernel_restricted(phi: Tensor<2>, evals: &[f64], t: f64) -> Tensor<2> {
+    let w = heat_weights(phi.clone(), evals, t);
+    w.clone().matmul(w.transpose())
+}
+
+/// `Phi diag(exp(-lambda t / 2))`: the factor U D^{1/2} of the low-rank heat kernel `U D U^T`.
+pub fn heat_weights(phi: Tensor<2>, evals: &[f64], t: f64) -> Tensor<2> {
+    let device = phi.device();
+    let k = evals.len();
+    let d: Vec<f32> = evals.iter().map(|l| (-l * t * 0.5).exp() as f32).collect();
+    phi * Tensor::<1>::from_data(TensorData::new(d, [k]), &device).unsqueeze_dim(0)
+}
+
+/// Unsupervised heat-kernel loss (Aygün, Lähner, Cremers 2020, eq. 4):
+/// `L = || H_X - Q^T H_Y Q ||_F^2 / n_X^2`, with `H_Y = U D U^T` used in the low-rank form
+/// `Q^T H_Y Q = (Q^T U D^{1/2}) (Q^T U D^{1/2})^T`, so nothing larger than n_X x max(n_X, n_Y) is formed.
+/// `h_x`: m_X x m_X heat kernel of X on the subset; `q`: m_Y x m_X; `u_y_sqrt_d`: m_Y x k
+/// (see [`heat_weights`]).
+pub fn heat_kernel_loss(q: Tensor<2>, h_x: Tensor<2>, u_y_sqrt_d: Tensor<2>) -> Tensor<1> {
+    let m_x = h_x.dims()[0] as f64;
+    let v = q.transpose().matmul(u_y_sqrt_d);
+    let pulled = v.clone().matmul(v.transpose());
+    (h_x - pulled).square().sum().div_scalar(m_x * m_x)
+}
+
+/// Geodesic-matrix loss (Halimi et al. 2019): `L = || D_X - Q^T D_Y Q ||_F^2 / n_X^2`, with the
+/// geodesic distance matrices of the subsets (m_X x m_X, m_Y x m_Y) given by the caller.
+pub fn geodesic_matrix_loss(q: Tensor<2>, d_x: Tensor<2>, d_y: Tensor<2>) -> Tensor<1> {
+    let m_x = d_x.dims()[0] as f64;
+    let pulled = q.clone().transpose().matmul(d_y.matmul(q));
+    (d_x - pulled).square().sum().div_scalar(m_x * m_x)
+}
+
+/// Supervised soft-error loss (Litany et al. 2017, eq. 5): the expected geodesic distance on Y between
+/// the soft image of x and its ground-truth image, averaged over source vertices:
+/// `L = (1/n_X) sum_x sum_y Q(y, x) d_Y(y, gt(x))`. `d_y_to_gt` is m_Y x m_X with entry (y, x) =
+/// `d_Y(y, gt(x))` (the caller takes the ground truth and distances it has). A cross-entropy on Q
+/// would need the ground-truth vertex inside Y's subset, which random subsets do not guarantee.
+pub fn supervised_soft_error_loss(q: Tensor<2>, d_y_to_gt: Tensor<2>) -> Tensor<1> {
+    let m_x = q.dims()[1] as f64;
+    (q * d_y_to_gt).sum().div_scalar(m_x)
+}
+
+fn identity(k: usize, device: &burn::tensor::Device) -> Tensor<2> {
+    let mut v = vec![0f32; k * k];
+    for i in 0..k {
+        v[i * k + i] = 1.0;
+    }
+    Tensor::from_data(TensorData::new(v, [k, k]), device)
+}
+
+/// SURFMNet bijectivity penalty (Roufosse et al. 2019): `|| C_XY C_YX - I ||_F^2`.
+pub fn bijectivity_penalty(c_xy: Tensor<2>, c_yx: Tensor<2>) -> Tensor<1> {
+    let k = c_xy.dims()[0];
+    let device = c_xy.device();
+    (c_xy.matmul(c_yx) - identity(k, &device)).square().sum()
+}
+
+/// SURFMNet orthogonality penalty (area preservation): `|| C^T C - I ||_F^2`.
+pub fn orthogonality_penalty(c: Tensor<2>) -> Tensor<1> {
+    let k = c.dims()[0];
+    let device = c.device();
+    (c.clone().transpose().matmul(c) - identity(k, &device))
+        .square()
+        .sum()
+}
+
+/// SURFMNet Laplacian-commutativity penalty (isometry): `|| C Lambda_X - Lambda_Y C ||_F^2
+/// = sum_ij C_ij^2 (mu_X,j - mu_Y,i)^2`, on eigenvalues normalised by
+/// [`crate::fmnet::fmap_layer::normalised_eigenvalues`] so that the weight does not depend on scale.
+pub fn laplacian_commutativity_penalty(
+    c: Tensor<2>,
+    evals_x: &[f64],
+    evals_y: &[f64],
+) -> Tensor<1> {
+    let k = c.dims()[0];
+    let device = c.device();
+    let (mx, my) = crate::fmnet::fmap_layer::normalised_eigenvalues(evals_x, evals_y);
+    let mut w = Vec::with_capacity(k * k);
+    for i in 0..k {
+        for j in 0..k {
+            w.push((mx[j] - my[i]).powi(2) as f32);
+        }
+    }
+    (c.square() * Tensor::<2>::from_data(TensorData::new(w, [k, k]), &device)).sum()
+}
+
+/// Weights of the terms of the training objective.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LossWeights {
+    /// Heat-kernel loss (the paper: the only term).
+    pub heat: f64,
+    /// SURFMNet bijectivity, both orders.
+    pub bijectivity: f64,
+    /// SURFMNet orthogonality of C_XY (and C_YX when bijectivity is on).
+    pub orthogonality: f64,
+    /// SURFMNet Laplacian commutativity.
+    pub laplacian: f64,
+    /// Laplacian regulariser inside the least-squares solve (0 = plain least squares, the paper).
+    pub fmap_lambda: f64,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            heat: 1.0,
+            bijectivity: 0.0,
+            orthogonality: 0.0,
+            laplacian: 0.0,
+            fmap_lambda: 0.0,
+        }
+    }
+}
+
+/// A host matrix as an f32 constant tensor (for distance matrices given as faer matrices).
+pub fn constant(m: MatRef<'_, f64>, device: &burn::tensor::Device) -> Tensor<2> {
+    crate::fmnet::data::mat_to_tensor(m, device)
+}

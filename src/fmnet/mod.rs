@@ -1,0 +1,48 @@
+//! FM-Net (Litany et al. 2017) trained without supervision by heat kernels (Aygün, Lähner, Cremers 2020).
+//!
+//! `model` (feature network) -> `fmap_layer` (differentiable least-squares functional map)
+//! -> `soft_map` (soft correspondence Q) -> `loss` (heat-kernel, geodesic, supervised, SURFMNet penalties);
+//! `schedule` (heat-decay curriculum), `train` (trainer, checkpoints), `infer` (C at full resolution).
+
+pub mod data;
+pub mod fmap_layer;
+pub mod loss;
+pub mod model;
+pub mod soft_map;
+
+pub use data::{SpectralSlice, TrainingShape};
+pub use model::{Activation, FmNet, FmNetConfig, ModelError, SHOT_DIM};
+
+/// Errors of the FM-Net module.
+#[derive(Debug, thiserror::Error)]
+pub enum FmNetError {
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error("invalid shape: {0}")]
+    InvalidShape(String),
+    #[error("dimension mismatch: {0}")]
+    Dimension(String),
+    #[error(
+        "the least-squares system A A^T of the functional map is singular (features of rank < k)"
+    )]
+    SingularFmap,
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error("invalid heat schedule: {0}")]
+    Schedule(String),
+    #[error("io: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("model or checkpoint file: {0}")]
+    Format(String),
+    #[error("training cancelled")]
+    Cancelled,
+}
+
+pub mod infer;
+pub mod model_file;
+pub mod schedule;
+pub mod train;
+
+pub use model_file::{load_model, load_model_on, save_model, FmNetModel};
+pub use schedule::{k_eff, HeatSchedule};
+pub use train::{pair_objective, train, Progress, TrainConfig, TrainOptions, TrainOutcome};

@@ -1,0 +1,150 @@
+//! Model files: a directory with the weights (`model.safetensors`, written by burn-store) and a JSON
+//! card (`card.json`: architecture, k, preprocessing and training parameters, SHA-256 of the weights).
+
+use super::model::{FmNet, FmNetConfig};
+use super::train::{write_atomically, TrainConfig};
+use super::FmNetError;
+use crate::shape::PreprocessParams;
+use burn::store::{ModuleSnapshot, SafetensorsStore};
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use std::path::Path;
+
+/// A trained network with everything needed to use it correctly.
+#[derive(Debug)]
+pub struct FmNetModel {
+    pub config: FmNetConfig,
+    /// Eigenpairs used by the functional map.
+    pub k: usize,
+    /// Preprocessing the model was trained with (shapes must match it).
+    pub preprocess: Option<PreprocessParams>,
+    pub net: FmNet,
+    /// The training run, when known.
+    pub train: Option<TrainConfig>,
+}
+
+impl FmNetModel {
+    /// Laplacian regulariser of the solve used in training (0: plain least squares).
+    pub fn fmap_lambda(&self) -> f64 {
+        self.train
+            .as_ref()
+            .map(|t| t.weights.fmap_lambda)
+            .unwrap_or(0.0)
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct ModelCard {
+    format: String,
+    config: FmNetConfig,
+    k: usize,
+    preprocess: Option<PreprocessParams>,
+    train: Option<TrainConfig>,
+    weights_file: String,
+    weights_sha256: String,
+}
+
+const CARD_FORMAT: &str = "heatcorr-fmnet-model-1";
+const WEIGHTS: &str = "model.safetensors";
+const CARD: &str = "card.json";
+
+/// The network's parameters as safetensors bytes (parameter ids are kept, so optimiser state keyed by
+/// them stays valid).
+pub fn net_to_safetensors(net: &FmNet) -> Result<Vec<u8>, FmNetError> {
+    let mut store = SafetensorsStore::from_bytes(None);
+    net.save_into(&mut store)
+        .map_err(|e| FmNetError::Format(format!("saving weights: {e}")))?;
+    store
+        .get_bytes()
+        .map_err(|e| FmNetError::Format(format!("saving weights: {e}")))
+}
+
+/// A network of architecture `config` with the parameters in `bytes`; every parameter must be present
+/// with the right shape.
+pub fn net_from_safetensors(
+    config: &FmNetConfig,
+    bytes: &[u8],
+    device: &Device,
+) -> Result<FmNet, FmNetError> {
+    let mut net = FmNet::init(config, device)?;
+    let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec()));
+    let res = net
+        .load_from(&mut store)
+        .map_err(|e| FmNetError::Format(format!("loading weights: {e}")))?;
+    if !res.errors.is_empty() || !res.missing.is_empty() || !res.unused.is_empty() {
+        return Err(FmNetError::Format(format!(
+            "weights do not fit the architecture: {} errors, missing {:?}, unused {:?}",
+            res.errors.len(),
+            res.missing,
+            res.unused
+        )));
+    }
+    Ok(net)
+}
+
+fn sha256_hex(b: &[u8]) -> String {
+    Sha256::digest(b)
+        .iter()
+        .map(|x| format!("{x:02x}"))
+        .collect()
+}
+
+/// Saves a model into `dir` (created if needed): weights first, then the card that names their hash;
+/// each file is written atomically.
+pub fn save_model(dir: &Path, model: &FmNetModel) -> Result<(), FmNetError> {
+    std::fs::create_dir_all(dir)?;
+    let weights = net_to_safetensors(&model.net)?;
+    let card = ModelCard {
+        format: CARD_FORMAT.into(),
+        config: model.config.clone(),
+        k: model.k,
+        preprocess: model.preprocess.clone(),
+        train: model.train.clone(),
+        weights_file: WEIGHTS.into(),
+        weights_sha256: sha256_hex(&weights),
+    };
+    write_atomically(&dir.join(WEIGHTS), &weights)?;
+    let json = serde_json::to_vec_pretty(&card).map_err(|e| FmNetError::Format(e.to_string()))?;
+    write_atomically(&dir.join(CARD), &json)
+}
+
+/// Loads a model saved by [`save_model`] onto the plain (inference) flex device.
+pub fn load_model(dir: &Path) -> Result<FmNetModel, FmNetError> {
+    load_model_on(dir, &Device::flex())
+}
+
+/// Loads a model onto `device` (use `Device::flex().autodiff()` to continue training).
+pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetError> {
+    let card: ModelCard = serde_json::from_slice(&std::fs::read(dir.join(CARD))?)
+        .map_err(|e| FmNetError::Format(format!("model card: {e}")))?;
+    if card.format != CARD_FORMAT {
+        return Err(FmNetError::Format(format!(
+            "unknown model format '{}'",
+            card.format
+        )));
+    }
+    card.config.validate()?;
+    if card.weights_file.contains('/')
+        || card.weights_file.contains('\\')
+        || card.weights_file.contains("..")
+    {
+        return Err(FmNetError::Format(
+            "weights file must be a plain name inside the model folder".into(),
+        ));
+    }
+    let weights = std::fs::read(dir.join(&card.weights_file))?;
+    if sha256_hex(&weights) != card.weights_sha256 {
+        return Err(FmNetError::Format(
+            "weights do not match the hash in the model card".into(),
+        ));
+    }
+    let net = net_from_safetensors(&card.config, &weights, device)?;
+    Ok(FmNetModel {
+        config: card.config,
+        k: card.k,
+        preprocess: card.preprocess,
+        net,
+        train: card.train,
+    })
+}

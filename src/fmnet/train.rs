@@ -1,0 +1,603 @@
+//! The trainer: random pairs of training shapes, an independent random vertex subset of each per step,
+//! Adam, the heat-decay schedule, a validation loss, checkpoints and resume (Aygün et al. 2020, sec. 4).
+
+use super::data::{tensor_values, SpectralSlice, TrainingShape};
+use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
+use super::loss::{
+    bijectivity_penalty, heat_kernel_loss, heat_kernel_restricted, heat_weights,
+    laplacian_commutativity_penalty, orthogonality_penalty, LossWeights,
+};
+use super::model::{FmNet, FmNetConfig};
+use super::model_file::{net_from_safetensors, net_to_safetensors, FmNetModel};
+use super::schedule::{k_eff, HeatSchedule};
+use super::soft_map::soft_correspondence;
+use super::FmNetError;
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Bytes, Device, Tensor};
+use rand::seq::index::sample;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// Everything that decides a training run's result.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub model: FmNetConfig,
+    /// Number of eigenpairs used (k of the functional map).
+    pub k: usize,
+    pub iterations: usize,
+    /// Vertices drawn per shape and step (the paper: 1500-3000).
+    pub subset_size: usize,
+    /// Adam learning rate (the paper: 1e-3).
+    pub lr: f64,
+    pub seed: u64,
+    pub schedule: HeatSchedule,
+    pub weights: LossWeights,
+    /// Validation pairs drawn (once, from the seed) among the held-out shapes.
+    pub validation_pairs: usize,
+    /// Validate every this many iterations (0: only at the end).
+    pub validate_every: usize,
+    /// Write a checkpoint every this many iterations (0: never).
+    pub checkpoint_every: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            model: FmNetConfig::default(),
+            k: 120,
+            iterations: 10_000,
+            subset_size: 1500,
+            lr: 1e-3,
+            seed: 0,
+            schedule: HeatSchedule::new(vec![(0, 0.1), (5000, 0.01)])
+                .expect("valid default schedule"),
+            weights: LossWeights::default(),
+            validation_pairs: 8,
+            validate_every: 500,
+            checkpoint_every: 500,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), FmNetError> {
+        self.model.validate()?;
+        let bad = |m: &str| Err(FmNetError::Config(m.to_string()));
+        if self.k == 0 || self.k > self.model.width {
+            return bad("k must be in 1..=width (A A^T is singular for k > feature width)");
+        }
+        if self.subset_size < self.k {
+            return bad("subset_size must be at least k");
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0) {
+            return bad("lr must be positive");
+        }
+        let w = &self.weights;
+        if [
+            w.heat,
+            w.bijectivity,
+            w.orthogonality,
+            w.laplacian,
+            w.fmap_lambda,
+        ]
+        .iter()
+        .any(|v| !(v.is_finite() && *v >= 0.0))
+        {
+            return bad("loss weights must be finite and non-negative");
+        }
+        Ok(())
+    }
+}
+
+/// Progress of a run, reported after every step.
+#[derive(Clone, Debug, Serialize)]
+pub struct Progress {
+    /// Iterations completed.
+    pub iteration: usize,
+    pub iterations: usize,
+    pub loss: f64,
+    pub t: f64,
+    pub iters_per_second: f64,
+    pub eta_seconds: f64,
+    /// Set on the steps where a validation ran.
+    pub validation_loss: Option<f64>,
+}
+
+/// Where checkpoints go and whether to resume from one.
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    /// Checkpoint file (written atomically every `checkpoint_every` iterations and on cancel).
+    pub checkpoint: Option<PathBuf>,
+    /// Resume from this checkpoint file.
+    pub resume: Option<PathBuf>,
+}
+
+/// Result of a run.
+pub struct TrainOutcome {
+    pub model: FmNetModel,
+    /// Training loss of every iteration since iteration 0 (resumed runs include the earlier part).
+    pub losses: Vec<f64>,
+    /// `(iteration, validation loss)`.
+    pub validation: Vec<(usize, f64)>,
+    /// Iterations completed.
+    pub iteration: usize,
+    pub cancelled: bool,
+}
+
+/// The terms of one pair's objective (host values).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct LossParts {
+    pub total: f64,
+    pub heat: f64,
+    pub bijectivity: f64,
+    pub orthogonality: f64,
+    pub laplacian: f64,
+}
+
+/// Learned features of both shapes with shared weights (Siamese). Without batch normalisation the two
+/// descriptor sets go through the network as one batch (same result, one pass); with it, separately,
+/// since its statistics are per shape.
+pub fn siamese_features(
+    net: &FmNet,
+    cfg: &FmNetConfig,
+    dx: Tensor<2>,
+    dy: Tensor<2>,
+) -> (Tensor<2>, Tensor<2>) {
+    if cfg.batch_norm {
+        (
+            net.forward(dx, cfg.activation),
+            net.forward(dy, cfg.activation),
+        )
+    } else {
+        let mx = dx.dims()[0];
+        let my = dy.dims()[0];
+        let f = net.forward(Tensor::cat(vec![dx, dy], 0), cfg.activation);
+        (f.clone().narrow(0, 0, mx), f.narrow(0, mx, my))
+    }
+}
+
+/// The training objective of one pair (X, Y) at diffusion time t: the heat-kernel loss
+/// `||H_X - Q^T H_Y Q||^2 / n_X^2` plus the weighted SURFMNet penalties. Differentiable in the network
+/// weights and in the descriptors of both slices.
+pub fn pair_objective(
+    net: &FmNet,
+    cfg: &FmNetConfig,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    t: f64,
+    w: &LossWeights,
+) -> Result<(Tensor<1>, LossParts), FmNetError> {
+    let (fx, fy) = siamese_features(net, cfg, x.desc.clone(), y.desc.clone());
+    let a = spectral_coefficients(x.phi_t_mass.clone(), fx);
+    let b = spectral_coefficients(y.phi_t_mass.clone(), fy);
+    let reg_xy = (w.fmap_lambda > 0.0).then_some(LaplacianReg {
+        lambda: w.fmap_lambda,
+        evals_x: &x.evals,
+        evals_y: &y.evals,
+    });
+    let c_xy = functional_map(a.clone(), b.clone(), reg_xy)?;
+    let q = soft_correspondence(y.phi.clone(), c_xy.clone(), x.phi.clone());
+    let h_x = heat_kernel_restricted(x.phi.clone(), &x.evals, t);
+    let heat = heat_kernel_loss(q, h_x, heat_weights(y.phi.clone(), &y.evals, t));
+    let mut parts = LossParts::default();
+    let scalar = |v: &Tensor<1>| tensor_values(v).first().copied().unwrap_or(f32::NAN) as f64;
+    parts.heat = scalar(&heat);
+    let mut total = heat.mul_scalar(w.heat);
+    let two_way = w.bijectivity > 0.0;
+    let c_yx = if two_way {
+        let reg_yx = (w.fmap_lambda > 0.0).then_some(LaplacianReg {
+            lambda: w.fmap_lambda,
+            evals_x: &y.evals,
+            evals_y: &x.evals,
+        });
+        Some(functional_map(b, a, reg_yx)?)
+    } else {
+        None
+    };
+    if let Some(c_yx) = &c_yx {
+        let bij = bijectivity_penalty(c_xy.clone(), c_yx.clone())
+            + bijectivity_penalty(c_yx.clone(), c_xy.clone());
+        parts.bijectivity = scalar(&bij);
+        total = total + bij.mul_scalar(w.bijectivity);
+    }
+    if w.orthogonality > 0.0 {
+        let mut o = orthogonality_penalty(c_xy.clone());
+        if let Some(c_yx) = &c_yx {
+            o = o + orthogonality_penalty(c_yx.clone());
+        }
+        parts.orthogonality = scalar(&o);
+        total = total + o.mul_scalar(w.orthogonality);
+    }
+    if w.laplacian > 0.0 {
+        let mut l = laplacian_commutativity_penalty(c_xy.clone(), &x.evals, &y.evals);
+        if let Some(c_yx) = &c_yx {
+            l = l + laplacian_commutativity_penalty(c_yx.clone(), &y.evals, &x.evals);
+        }
+        parts.laplacian = scalar(&l);
+        total = total + l.mul_scalar(w.laplacian);
+    }
+    parts.total = scalar(&total);
+    Ok((total, parts))
+}
+
+/// An independent random subset of `m` vertices (all of them, in random order, if m >= n).
+fn draw_subset(rng: &mut ChaCha8Rng, n: usize, m: usize) -> Vec<usize> {
+    sample(rng, n, m.min(n)).into_vec()
+}
+
+/// A random ordered pair of distinct shapes and an independent vertex subset of each. If both lists
+/// came out identical (same vertex count, a tiny chance unless m >= n) Y's subset is redrawn, so that
+/// shapes sharing a template never see the identity correspondence through the index lists; when
+/// m >= n for both shapes the lists are full permutations in independent random orders.
+fn draw_pair(
+    rng: &mut ChaCha8Rng,
+    shapes: &[TrainingShape],
+    m: usize,
+) -> (usize, usize, Vec<usize>, Vec<usize>) {
+    let i = rng.random_range(0..shapes.len());
+    let mut j = rng.random_range(0..shapes.len() - 1);
+    if j >= i {
+        j += 1;
+    }
+    let sx = draw_subset(rng, shapes[i].n(), m);
+    let mut sy = draw_subset(rng, shapes[j].n(), m);
+    for _ in 0..8 {
+        if sy != sx {
+            break;
+        }
+        sy = draw_subset(rng, shapes[j].n(), m);
+    }
+    (i, j, sx, sy)
+}
+
+#[derive(Serialize, Deserialize)]
+struct RngState {
+    seed: Vec<u8>,
+    stream: u64,
+    word_pos: String,
+}
+
+impl RngState {
+    fn of(rng: &ChaCha8Rng) -> Self {
+        Self {
+            seed: rng.get_seed().to_vec(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+    fn restore(&self) -> Result<ChaCha8Rng, FmNetError> {
+        let seed: [u8; 32] = self
+            .seed
+            .clone()
+            .try_into()
+            .map_err(|_| FmNetError::Format("bad RNG seed in checkpoint".into()))?;
+        let pos: u128 = self
+            .word_pos
+            .parse()
+            .map_err(|_| FmNetError::Format("bad RNG position in checkpoint".into()))?;
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(pos);
+        Ok(rng)
+    }
+}
+
+#[derive(Serialize, Deserialize)]
+struct CheckpointHeader {
+    format: String,
+    iteration: usize,
+    config: TrainConfig,
+    rng: RngState,
+    losses: Vec<f64>,
+    validation: Vec<(usize, f64)>,
+}
+
+const CKPT_MAGIC: &[u8; 8] = b"HCFMCK01";
+
+/// Writes `bytes` to `path` atomically: a temporary file in the same folder, fsync, rename, fsync of
+/// the folder. A crash leaves either the old file or the new one, never a torn one.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), FmNetError> {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let name = path
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| "file".into());
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+fn push_section(out: &mut Vec<u8>, bytes: &[u8]) {
+    out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
+    out.extend_from_slice(bytes);
+}
+
+fn read_section<'a>(data: &'a [u8], pos: &mut usize) -> Result<&'a [u8], FmNetError> {
+    let bad = || FmNetError::Format("truncated checkpoint".into());
+    let len_bytes: [u8; 8] = data
+        .get(*pos..*pos + 8)
+        .ok_or_else(bad)?
+        .try_into()
+        .map_err(|_| bad())?;
+    let len = u64::from_le_bytes(len_bytes) as usize;
+    *pos += 8;
+    let s = data
+        .get(*pos..pos.checked_add(len).ok_or_else(bad)?)
+        .ok_or_else(bad)?;
+    *pos += len;
+    Ok(s)
+}
+
+/// The fields of a run that a checkpoint must match to be resumed (everything but the length of the
+/// run and the bookkeeping intervals).
+fn resumable(a: &TrainConfig, b: &TrainConfig) -> bool {
+    let strip = |c: &TrainConfig| TrainConfig {
+        iterations: 0,
+        validate_every: 0,
+        checkpoint_every: 0,
+        ..c.clone()
+    };
+    strip(a) == strip(b)
+}
+
+struct State {
+    net: FmNet,
+    optim: burn::optim::ModuleOptimizer,
+    rng: ChaCha8Rng,
+    iteration: usize,
+    losses: Vec<f64>,
+    validation: Vec<(usize, f64)>,
+}
+
+fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<(), FmNetError> {
+    let header = CheckpointHeader {
+        format: "heatcorr-fmnet-checkpoint-1".into(),
+        iteration: st.iteration,
+        config: cfg.clone(),
+        rng: RngState::of(&st.rng),
+        losses: st.losses.clone(),
+        validation: st.validation.clone(),
+    };
+    let json = serde_json::to_vec(&header).map_err(|e| FmNetError::Format(e.to_string()))?;
+    let weights = net_to_safetensors(&st.net)?;
+    let optim = st
+        .optim
+        .into_bytes()
+        .map_err(|e| FmNetError::Format(format!("optimiser state: {e:?}")))?;
+    let mut out = Vec::with_capacity(json.len() + weights.len() + optim.len() + 32);
+    out.extend_from_slice(CKPT_MAGIC);
+    push_section(&mut out, &json);
+    push_section(&mut out, &weights);
+    push_section(&mut out, &optim);
+    write_atomically(path, &out)
+}
+
+fn load_checkpoint(path: &Path, cfg: &TrainConfig, device: &Device) -> Result<State, FmNetError> {
+    let data = std::fs::read(path)?;
+    if data.get(..8) != Some(CKPT_MAGIC.as_slice()) {
+        return Err(FmNetError::Format(format!(
+            "{} is not an FM-Net checkpoint",
+            path.display()
+        )));
+    }
+    let mut pos = 8;
+    let header: CheckpointHeader = serde_json::from_slice(read_section(&data, &mut pos)?)
+        .map_err(|e| FmNetError::Format(format!("checkpoint header: {e}")))?;
+    if !resumable(&header.config, cfg) {
+        return Err(FmNetError::Config(
+            "the checkpoint was written by a run with another configuration".into(),
+        ));
+    }
+    let net = net_from_safetensors(&cfg.model, read_section(&data, &mut pos)?, device)?;
+    let optim_bytes = read_section(&data, &mut pos)?;
+    let optim = AdamConfig::new()
+        .init()
+        .from_bytes(Bytes::from_bytes_vec(optim_bytes.to_vec()))
+        .map_err(|e| FmNetError::Format(format!("optimiser state: {e:?}")))?;
+    Ok(State {
+        net,
+        optim,
+        rng: header.rng.restore()?,
+        iteration: header.iteration,
+        losses: header.losses,
+        validation: header.validation,
+    })
+}
+
+/// Validation pairs: drawn once from the seed among the held-out shapes, with fixed subsets.
+fn validation_set(
+    val: &[TrainingShape],
+    cfg: &TrainConfig,
+    device: &Device,
+) -> Result<Vec<(SpectralSlice, SpectralSlice)>, FmNetError> {
+    if val.len() < 2 || cfg.validation_pairs == 0 {
+        return Ok(Vec::new());
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5641_4c49_4441_5445);
+    (0..cfg.validation_pairs)
+        .map(|_| {
+            let (i, j, sx, sy) = draw_pair(&mut rng, val, cfg.subset_size);
+            Ok((
+                SpectralSlice::subset(&val[i], &sx, device)?,
+                SpectralSlice::subset(&val[j], &sy, device)?,
+            ))
+        })
+        .collect()
+}
+
+fn validation_loss(
+    net: &FmNet,
+    cfg: &TrainConfig,
+    pairs: &[(SpectralSlice, SpectralSlice)],
+) -> Result<Option<f64>, FmNetError> {
+    if pairs.is_empty() {
+        return Ok(None);
+    }
+    let t = cfg.schedule.first_t();
+    // No autodiff graph for validation: the plain-device copy of the network.
+    let net = net.valid();
+    let mut sum = 0.0;
+    for (x, y) in pairs {
+        sum += pair_objective(&net, &cfg.model, x, y, t, &cfg.weights)?
+            .1
+            .total;
+    }
+    Ok(Some(sum / pairs.len() as f64))
+}
+
+/// Trains FM-Net on `shapes` (at least two), validating on pairs of `val` (may be empty).
+/// Deterministic for a seed: the initialisation, the pairs and the subsets come from ChaCha RNGs, and
+/// a run resumed from a checkpoint continues the same trajectory (weights, Adam moments and the RNG
+/// position are all restored). `on_progress` is called after every step; `cancel` is checked before
+/// every step (a cancelled run writes a checkpoint when one is configured and returns what it has).
+pub fn train(
+    shapes: &[TrainingShape],
+    val: &[TrainingShape],
+    cfg: &TrainConfig,
+    opts: &TrainOptions,
+    mut on_progress: impl FnMut(&Progress),
+    cancel: &AtomicBool,
+) -> Result<TrainOutcome, FmNetError> {
+    cfg.validate()?;
+    if shapes.len() < 2 {
+        return Err(FmNetError::Config(
+            "training needs at least two shapes".into(),
+        ));
+    }
+    let check = |s: &TrainingShape| -> Result<TrainingShape, FmNetError> {
+        if s.k() < cfg.k || s.width != cfg.model.width {
+            return Err(FmNetError::InvalidShape(format!(
+                "{}: k = {}, width {} (need k >= {}, width {})",
+                s.name,
+                s.k(),
+                s.width,
+                cfg.k,
+                cfg.model.width
+            )));
+        }
+        TrainingShape::new(
+            &s.name,
+            s.evecs.as_ref(),
+            &s.evals,
+            s.mass.clone(),
+            s.desc.clone(),
+            s.width,
+            cfg.k,
+        )
+    };
+    let shapes: Vec<TrainingShape> = shapes.iter().map(check).collect::<Result<_, _>>()?;
+    let val: Vec<TrainingShape> = val.iter().map(check).collect::<Result<_, _>>()?;
+    let device = Device::flex().autodiff();
+    let mut st = match &opts.resume {
+        Some(p) => load_checkpoint(p, cfg, &device)?,
+        None => State {
+            net: FmNet::init(&cfg.model, &device)?,
+            optim: AdamConfig::new().init(),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            iteration: 0,
+            losses: Vec::new(),
+            validation: Vec::new(),
+        },
+    };
+    let val_pairs = validation_set(&val, cfg, &Device::flex())?;
+    let start = Instant::now();
+    let start_iter = st.iteration;
+    let mut cancelled = false;
+    while st.iteration < cfg.iterations {
+        if cancel.load(Ordering::Relaxed) {
+            cancelled = true;
+            break;
+        }
+        let it = st.iteration;
+        let t = cfg.schedule.t_at(it);
+        if cfg.schedule.is_switch(it) || it == start_iter {
+            let ks: Vec<usize> = shapes.iter().map(|s| k_eff(&s.evals, t)).collect();
+            tracing::info!(
+                iteration = it,
+                t,
+                k_eff_min = ks.iter().min().copied().unwrap_or(0),
+                k_eff_max = ks.iter().max().copied().unwrap_or(0),
+                k = cfg.k,
+                "heat schedule: t in force (k_eff = #eigenvalues with lambda t < 1)"
+            );
+        }
+        let (i, j, sx, sy) = draw_pair(&mut st.rng, &shapes, cfg.subset_size);
+        let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
+        let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
+        let (loss, parts) = pair_objective(&st.net, &cfg.model, &x, &y, t, &cfg.weights)?;
+        if !parts.total.is_finite() {
+            return Err(FmNetError::Config(format!(
+                "training diverged: loss {} at iteration {it}",
+                parts.total
+            )));
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &st.net);
+        st.net = st.optim.step(cfg.lr, st.net, grads);
+        st.losses.push(parts.total);
+        st.iteration += 1;
+        let done = st.iteration;
+        let validation_loss = if (cfg.validate_every > 0 && done % cfg.validate_every == 0)
+            || done == cfg.iterations
+        {
+            let v = validation_loss(&st.net, cfg, &val_pairs)?;
+            if let Some(v) = v {
+                st.validation.push((done, v));
+            }
+            v
+        } else {
+            None
+        };
+        if let Some(p) = &opts.checkpoint {
+            if cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0 {
+                save_checkpoint(p, cfg, &st)?;
+            }
+        }
+        let secs = start.elapsed().as_secs_f64().max(1e-9);
+        let ips = (done - start_iter) as f64 / secs;
+        on_progress(&Progress {
+            iteration: done,
+            iterations: cfg.iterations,
+            loss: parts.total,
+            t,
+            iters_per_second: ips,
+            eta_seconds: (cfg.iterations - done) as f64 / ips.max(1e-12),
+            validation_loss,
+        });
+    }
+    if cancelled {
+        if let Some(p) = &opts.checkpoint {
+            save_checkpoint(p, cfg, &st)?;
+        }
+    }
+    Ok(TrainOutcome {
+        model: FmNetModel {
+            config: cfg.model.clone(),
+            k: cfg.k,
+            preprocess: None,
+            net: st.net,
+            train: Some(cfg.clone()),
+        },
+        losses: st.losses,
+        validation: st.validation,
+        iteration: st.iteration,
+        cancelled,
+    })
+}

@@ -1,0 +1,611 @@
+//! FM-Net: network, differentiable functional-map layer, soft map, losses, trainer, model files.
+//! Synthetic shapes with exact eigenbases: generated meshes, a cotangent Laplacian and a barycentric
+//! mass built here, and a dense generalised eigendecomposition.
+
+use burn::tensor::{Device, Tensor, TensorData};
+use faer::{Mat, Side};
+use heatcorr::fmnet::data::{mat_to_tensor, tensor_to_mat, tensor_values};
+use heatcorr::fmnet::fmap_layer::{
+    functional_map, functional_map_host, normalised_eigenvalues, LaplacianReg,
+};
+use heatcorr::fmnet::loss::*;
+use heatcorr::fmnet::soft_map::soft_correspondence;
+use heatcorr::fmnet::*;
+use heatcorr::mesh::generate::{bend, icosphere, torus};
+use heatcorr::mesh::TriMesh;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+// ---------- synthetic shapes ----------
+
+/// Cotangent stiffness (dense) and barycentric mass, scaled to unit total area.
+fn cotan_dense(mesh: &TriMesh) -> (Mat<f64>, Vec<f64>) {
+    let n = mesh.n_vertices();
+    let p = &mesh.positions;
+    let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let area: f64 = mesh
+        .faces
+        .iter()
+        .map(|f| {
+            let c = cross(
+                sub(p[f[1] as usize], p[f[0] as usize]),
+                sub(p[f[2] as usize], p[f[0] as usize]),
+            );
+            0.5 * dot(c, c).sqrt()
+        })
+        .sum();
+    let s = 1.0 / area.sqrt(); // scale positions to unit area
+    let mut w = Mat::<f64>::zeros(n, n);
+    let mut mass = vec![0.0; n];
+    for f in &mesh.faces {
+        let v = [f[0] as usize, f[1] as usize, f[2] as usize];
+        let q = |i: usize| {
+            let x = p[v[i]];
+            [x[0] * s, x[1] * s, x[2] * s]
+        };
+        let c = cross(sub(q(1), q(0)), sub(q(2), q(0)));
+        let a2 = dot(c, c).sqrt();
+        for k in 0..3 {
+            mass[v[k]] += a2 / 6.0;
+            let (i, j, o) = (v[(k + 1) % 3], v[(k + 2) % 3], k);
+            let e1 = sub(q((k + 1) % 3), q(o));
+            let e2 = sub(q((k + 2) % 3), q(o));
+            let cot = dot(e1, e2) / dot(cross(e1, e2), cross(e1, e2)).sqrt();
+            w[(i, j)] -= 0.5 * cot;
+            w[(j, i)] -= 0.5 * cot;
+            w[(i, i)] += 0.5 * cot;
+            w[(j, j)] += 0.5 * cot;
+        }
+    }
+    (w, mass)
+}
+
+/// First k eigenpairs of W phi = lambda M phi (M-orthonormal), densely.
+fn eigen_dense(w: &Mat<f64>, mass: &[f64], k: usize) -> (Vec<f64>, Mat<f64>) {
+    let n = mass.len();
+    let sym = Mat::from_fn(n, n, |i, j| w[(i, j)] / (mass[i] * mass[j]).sqrt());
+    let e = sym.self_adjoint_eigen(Side::Lower).unwrap();
+    let evals: Vec<f64> = (0..k).map(|i| e.S().column_vector()[i].max(0.0)).collect();
+    let u = e.U();
+    let phi = Mat::from_fn(n, k, |i, j| u[(i, j)] / mass[i].sqrt());
+    (evals, phi)
+}
+
+/// Descriptors: random Fourier features of the TEMPLATE positions (the same random frequencies for
+/// every shape), so corresponding vertices of deformed copies get identical descriptors and no
+/// symmetry of the shape makes the features degenerate.
+fn template_descriptors(template: &TriMesh, width: usize) -> Vec<f32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(99);
+    let freq: Vec<([f64; 3], f64)> = (0..width)
+        .map(|_| {
+            (
+                [
+                    rng.random_range(-3.0..3.0),
+                    rng.random_range(-3.0..3.0),
+                    rng.random_range(-3.0..3.0),
+                ],
+                rng.random_range(0.0..6.3),
+            )
+        })
+        .collect();
+    let mut out = Vec::with_capacity(template.n_vertices() * width);
+    for p in &template.positions {
+        for (w, b) in &freq {
+            out.push((0.5 * (w[0] * p[0] + w[1] * p[1] + w[2] * p[2] + b).sin()) as f32);
+        }
+    }
+    out
+}
+
+fn synthetic(
+    name: &str,
+    template: &TriMesh,
+    mesh: &TriMesh,
+    k: usize,
+    width: usize,
+) -> TrainingShape {
+    let (w, mass) = cotan_dense(mesh);
+    let (evals, phi) = eigen_dense(&w, &mass, k.max(24));
+    let desc = template_descriptors(template, width);
+    TrainingShape::new(name, phi.as_ref(), &evals, mass, desc, width, k).unwrap()
+}
+
+fn small_set(k: usize, width: usize) -> Vec<TrainingShape> {
+    let base = torus(1.0, 0.4, 20, 10);
+    [0.0, 0.25, 0.5, 0.75]
+        .iter()
+        .enumerate()
+        .map(|(i, a)| synthetic(&format!("torus{i}"), &base, &bend(&base, *a), k, width))
+        .collect()
+}
+
+fn random_idx(rng: &mut ChaCha8Rng, n: usize, m: usize) -> Vec<usize> {
+    rand::seq::index::sample(rng, n, m).into_vec()
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    tensor_values(t)[0] as f64
+}
+
+// ---------- the basis we test on is right ----------
+
+#[test]
+fn synthetic_basis_is_m_orthonormal_and_sphere_spectrum_is_close() {
+    let (w, mass) = cotan_dense(&icosphere(3));
+    let (evals, phi) = eigen_dense(&w, &mass, 16);
+    let n = mass.len();
+    let mut worst: f64 = 0.0;
+    for a in 0..16 {
+        for b in 0..16 {
+            let g: f64 = (0..n).map(|i| phi[(i, a)] * mass[i] * phi[(i, b)]).sum();
+            worst = worst.max((g - if a == b { 1.0 } else { 0.0 }).abs());
+        }
+    }
+    assert!(worst < 1e-9, "Phi^T M Phi - I = {worst}");
+    // Unit-area sphere: radius^2 = 1/(4 pi), eigenvalues l(l+1) 4 pi.
+    let exact = [0.0, 2.0, 2.0, 2.0, 6.0, 6.0, 6.0, 6.0, 6.0];
+    for (l, e) in exact.iter().enumerate() {
+        let want = e * 4.0 * std::f64::consts::PI;
+        assert!(
+            (evals[l] - want).abs() < 0.02 * want.max(1.0),
+            "lambda_{l} = {} vs {want}",
+            evals[l]
+        );
+    }
+    assert_eq!(
+        k_eff(&evals, 1.0 / (2.0 * 4.0 * std::f64::consts::PI) * 0.99),
+        4
+    );
+}
+
+// ---------- functional-map layer ----------
+
+#[test]
+fn fmap_recovers_exact_map_and_matches_dense_least_squares() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (k, d) = (6, 15);
+    let a = Mat::from_fn(k, d, |_, _| rng.random_range(-1.0..1.0));
+    let c0 = Mat::from_fn(k, k, |_, _| rng.random_range(-1.0..1.0));
+    let b = &c0 * &a;
+    let c = functional_map_host(a.as_ref(), b.as_ref(), None).unwrap().c;
+    assert!((&c - &c0).norm_max() < 1e-10);
+    // Noisy B: compare with the normal equations solved by plain Gaussian elimination.
+    let bn = Mat::from_fn(k, d, |i, j| b[(i, j)] + rng.random_range(-0.3..0.3));
+    let evx: Vec<f64> = (0..k).map(|i| (i * i) as f64).collect();
+    let evy: Vec<f64> = (0..k).map(|i| (i * i) as f64 * 1.1 + 0.5).collect();
+    for lam in [0.0, 0.7] {
+        let reg = (lam > 0.0).then_some(LaplacianReg {
+            lambda: lam,
+            evals_x: &evx,
+            evals_y: &evy,
+        });
+        let c = functional_map_host(a.as_ref(), bn.as_ref(), reg).unwrap().c;
+        let (mx, my) = normalised_eigenvalues(&evx, &evy);
+        for i in 0..k {
+            // (A A^T + lam diag_j((my_i - mx_j)^2)) c_i = A b_i
+            let mut m = vec![vec![0.0; k + 1]; k];
+            for p in 0..k {
+                for q in 0..k {
+                    m[p][q] = (0..d).map(|s| a[(p, s)] * a[(q, s)]).sum::<f64>();
+                }
+                m[p][p] += lam * (my[i] - mx[p]).powi(2);
+                m[p][k] = (0..d).map(|s| a[(p, s)] * bn[(i, s)]).sum::<f64>();
+            }
+            let x = gauss(m);
+            for j in 0..k {
+                assert!(
+                    (c[(i, j)] - x[j]).abs() < 1e-9,
+                    "lam {lam} C[{i},{j}] {} vs {}",
+                    c[(i, j)],
+                    x[j]
+                );
+            }
+        }
+    }
+    // Rank-deficient A: a typed error, not a panic.
+    let a1 = Mat::from_fn(k, d, |i, j| (i + 1) as f64 * (j as f64).sin());
+    assert!(matches!(
+        functional_map_host(a1.as_ref(), b.as_ref(), None),
+        Err(FmNetError::SingularFmap)
+    ));
+}
+
+fn gauss(mut m: Vec<Vec<f64>>) -> Vec<f64> {
+    let k = m.len();
+    for c in 0..k {
+        let p = (c..k)
+            .max_by(|&x, &y| m[x][c].abs().total_cmp(&m[y][c].abs()))
+            .unwrap();
+        m.swap(c, p);
+        for r in 0..k {
+            if r != c {
+                let f = m[r][c] / m[c][c];
+                for q in c..=k {
+                    m[r][q] -= f * m[c][q];
+                }
+            }
+        }
+    }
+    (0..k).map(|i| m[i][k] / m[i][i]).collect()
+}
+
+/// The layer's backward pass against central differences of the host solve (f64), for
+/// L = sum(C o W) with a fixed random W, with and without the Laplacian regulariser.
+#[test]
+fn fmap_layer_gradient_matches_finite_differences() {
+    let dev = Device::flex().autodiff();
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let (k, d) = (5, 9);
+    let a = Mat::from_fn(k, d, |_, _| rng.random_range(-1.0..1.0));
+    let b = Mat::from_fn(k, d, |_, _| rng.random_range(-1.0..1.0));
+    let wts = Mat::from_fn(k, k, |_, _| rng.random_range(-1.0..1.0));
+    let evx: Vec<f64> = (0..k).map(|i| (i * i) as f64).collect();
+    let evy: Vec<f64> = (0..k).map(|i| (i * i + 1) as f64).collect();
+    for lam in [0.0, 0.5] {
+        let reg = (lam > 0.0).then_some(LaplacianReg {
+            lambda: lam,
+            evals_x: &evx,
+            evals_y: &evy,
+        });
+        let at = mat_to_tensor(a.as_ref(), &dev).require_grad();
+        let bt = mat_to_tensor(b.as_ref(), &dev).require_grad();
+        let c = functional_map(at.clone(), bt.clone(), reg).unwrap();
+        let loss = (c * mat_to_tensor(wts.as_ref(), &dev)).sum();
+        let g = loss.backward();
+        let ga = tensor_to_mat(&at.grad(&g).unwrap());
+        let gb = tensor_to_mat(&bt.grad(&g).unwrap());
+        let f = |a: &Mat<f64>, b: &Mat<f64>| {
+            let c = functional_map_host(a.as_ref(), b.as_ref(), reg).unwrap().c;
+            (0..k)
+                .flat_map(|i| (0..k).map(move |j| (i, j)))
+                .map(|(i, j)| c[(i, j)] * wts[(i, j)])
+                .sum::<f64>()
+        };
+        let h = 1e-5;
+        let mut worst: f64 = 0.0;
+        for i in 0..k {
+            for j in 0..d {
+                let (mut ap, mut am) = (a.clone(), a.clone());
+                ap[(i, j)] += h;
+                am[(i, j)] -= h;
+                let fd_a = (f(&ap, &b) - f(&am, &b)) / (2.0 * h);
+                let (mut bp, mut bm) = (b.clone(), b.clone());
+                bp[(i, j)] += h;
+                bm[(i, j)] -= h;
+                let fd_b = (f(&a, &bp) - f(&a, &bm)) / (2.0 * h);
+                worst = worst.max((fd_a - ga[(i, j)]).abs() / (1.0 + fd_a.abs()));
+                worst = worst.max((fd_b - gb[(i, j)]).abs() / (1.0 + fd_b.abs()));
+            }
+        }
+        println!("fmap layer gradient, lam {lam}: worst relative error {worst:.2e}");
+        assert!(worst < 2e-3, "lam {lam}: {worst}");
+    }
+}
+
+// ---------- the whole objective: gradient w.r.t. the network input ----------
+
+/// d loss / d descriptors by backpropagation through the network, the fmap solve, the soft map and the
+/// losses, against finite differences of the f32 forward pass along unit directions: the gradient's own
+/// direction (where the derivative must equal |g|), the three most sensitive single entries and two
+/// random directions. f32: a fourth-order central stencil with h = 1e-2 (descriptors ~0.5) keeps
+/// truncation O(h^4); the remaining f32 rounding of the loss gives a noise floor of about 1e-4 absolute
+/// (~4e-4 |g|), so errors are bounded by 1.5e-3 |g|. A backward pass that missed the solve (C constant)
+/// would give zero, a wrong sign or factor an O(1) |g| error.
+#[test]
+fn whole_loss_gradient_wrt_input_matches_finite_differences() {
+    let dev = Device::flex().autodiff();
+    let (k, width) = (10, 24);
+    let shapes = small_set(k, width);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let cases = [
+        (
+            FmNetConfig {
+                width,
+                blocks: 2,
+                ..Default::default()
+            },
+            LossWeights::default(),
+        ),
+        (
+            FmNetConfig {
+                width,
+                blocks: 3,
+                batch_norm: true,
+                activation: Activation::Elu,
+                init_seed: 4,
+            },
+            LossWeights {
+                heat: 1.0,
+                bijectivity: 0.05,
+                orthogonality: 0.05,
+                laplacian: 0.05,
+                fmap_lambda: 1e-2,
+            },
+        ),
+    ];
+    for (cfg, w) in cases {
+        let net = FmNet::init(&cfg, &dev).unwrap();
+        let sx = random_idx(&mut rng, shapes[0].n(), 90);
+        let sy = random_idx(&mut rng, shapes[2].n(), 110);
+        let x = SpectralSlice::subset(&shapes[0], &sx, &dev).unwrap();
+        let y = SpectralSlice::subset(&shapes[2], &sy, &dev).unwrap();
+        let t = 0.02;
+        let x_in = x.desc.clone().require_grad();
+        let xg = SpectralSlice {
+            desc: x_in.clone(),
+            ..x.clone()
+        };
+        let (loss, parts) = pair_objective(&net, &cfg, &xg, &y, t, &w).unwrap();
+        let g = x_in.grad(&loss.backward()).unwrap();
+        let gv = tensor_values(&g);
+        let base = tensor_values(&x.desc);
+        let eval = |d: &[f32]| -> f64 {
+            let xs = SpectralSlice {
+                desc: Tensor::from_data(TensorData::new(d.to_vec(), [90, width]), &dev),
+                ..x.clone()
+            };
+            pair_objective(&net, &cfg, &xs, &y, t, &w).unwrap().1.total
+        };
+        let h = 1e-2f32;
+        let gnorm = gv.iter().map(|g| (*g as f64).powi(2)).sum::<f64>().sqrt();
+        assert!(gnorm > 1e-4, "gradient vanished: |g| = {gnorm}");
+        // Directions: the normalised gradient itself (derivative |g| if and only if the backward pass
+        // agrees with the forward one; the signal is largest there), then random directions.
+        let mut directions: Vec<Vec<f32>> =
+            vec![gv.iter().map(|g| (*g as f64 / gnorm) as f32).collect()];
+        // the three single entries of largest gradient
+        let mut order: Vec<usize> = (0..gv.len()).collect();
+        order.sort_by(|&a, &b| gv[b].abs().total_cmp(&gv[a].abs()));
+        for &e in &order[..3] {
+            let mut v = vec![0f32; base.len()];
+            v[e] = 1.0;
+            directions.push(v);
+        }
+        for _ in 0..2 {
+            let v: Vec<f32> = (0..base.len())
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+            directions.push(v.iter().map(|x| x / n).collect());
+        }
+        let mut worst: f64 = 0.0;
+        for v in &directions {
+            let at = |s: f32| -> f64 {
+                eval(
+                    &base
+                        .iter()
+                        .zip(v)
+                        .map(|(b, v)| b + s * h * v)
+                        .collect::<Vec<f32>>(),
+                )
+            };
+            // fourth-order central stencil: truncation O(h^4), so h can be large enough for f32 rounding
+            let fd = (8.0 * (at(1.0) - at(-1.0)) - (at(2.0) - at(-2.0))) / (12.0 * h as f64);
+            let an: f64 = gv
+                .iter()
+                .zip(v)
+                .map(|(g, v)| (*g as f64) * (*v as f64))
+                .sum();
+            // unit directions: the error relative to |g| (the f32 noise floor is ~4e-4 |g| here)
+            let rel = (fd - an).abs() / gnorm;
+            println!(
+                "bn={} loss {:.4e} |g| {gnorm:.3e}: directional derivative fd {fd:.6e} backprop {an:.6e} |fd-bp|/|g| {rel:.2e}",
+                cfg.batch_norm, parts.total
+            );
+            assert!(rel < 1.5e-3, "error {rel} |g|");
+            worst = worst.max(rel);
+        }
+        println!("worst relative error {worst:.2e}");
+    }
+}
+
+// ---------- soft map and losses against dense f64 loops ----------
+
+struct Dense {
+    phi_x: Mat<f64>,
+    phi_y: Mat<f64>,
+    mass_x: Vec<f64>,
+    ev_x: Vec<f64>,
+    ev_y: Vec<f64>,
+    c: Mat<f64>,
+}
+
+fn dense_case() -> Dense {
+    let shapes = small_set(8, 16);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let sx = random_idx(&mut rng, shapes[1].n(), 40);
+    let sy = random_idx(&mut rng, shapes[3].n(), 50);
+    let phi_x = Mat::from_fn(40, 8, |i, j| shapes[1].evecs[(sx[i], j)]);
+    let phi_y = Mat::from_fn(50, 8, |i, j| shapes[3].evecs[(sy[i], j)]);
+    let c = Mat::from_fn(8, 8, |i, j| if i == j { if i % 3 == 1 { -1.0 } else { 1.0 } } else { 0.0 } + rng.random_range(-0.2..0.2));
+    Dense {
+        phi_x,
+        phi_y,
+        mass_x: sx.iter().map(|&i| shapes[1].mass[i]).collect(),
+        ev_x: shapes[1].evals.clone(),
+        ev_y: shapes[3].evals.clone(),
+        c,
+    }
+}
+
+/// Q by the definition: P = |Phi_Y C Phi_X^T M_X|, columns L2-normalised, squared.
+fn dense_q(d: &Dense) -> Mat<f64> {
+    let (my, mx, k) = (d.phi_y.nrows(), d.phi_x.nrows(), d.c.nrows());
+    let mut p = Mat::zeros(my, mx);
+    for y in 0..my {
+        for x in 0..mx {
+            let mut s = 0.0;
+            for a in 0..k {
+                for b in 0..k {
+                    s += d.phi_y[(y, a)] * d.c[(a, b)] * d.phi_x[(x, b)] * d.mass_x[x];
+                }
+            }
+            p[(y, x)] = s.abs();
+        }
+    }
+    for x in 0..mx {
+        let n = (0..my).map(|y| p[(y, x)] * p[(y, x)]).sum::<f64>().sqrt();
+        for y in 0..my {
+            p[(y, x)] = (p[(y, x)] / n).powi(2);
+        }
+    }
+    p
+}
+
+fn dense_heat(phi: &Mat<f64>, ev: &[f64], t: f64) -> Mat<f64> {
+    let m = phi.nrows();
+    Mat::from_fn(m, m, |i, j| {
+        (0..ev.len())
+            .map(|l| (-ev[l] * t).exp() * phi[(i, l)] * phi[(j, l)])
+            .sum()
+    })
+}
+
+fn dense_pullback_loss(q: &Mat<f64>, kx: &Mat<f64>, ky: &Mat<f64>) -> f64 {
+    let (my, mx) = (q.nrows(), q.ncols());
+    let mut s = 0.0;
+    for i in 0..mx {
+        for j in 0..mx {
+            let mut v = 0.0;
+            for a in 0..my {
+                for b in 0..my {
+                    v += q[(a, i)] * ky[(a, b)] * q[(b, j)];
+                }
+            }
+            s += (kx[(i, j)] - v).powi(2);
+        }
+    }
+    s / (mx * mx) as f64
+}
+
+#[test]
+fn soft_map_matches_its_definition() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let q = tensor_to_mat(&soft_correspondence(
+        mat_to_tensor(d.phi_y.as_ref(), &dev),
+        mat_to_tensor(d.c.as_ref(), &dev),
+        mat_to_tensor(d.phi_x.as_ref(), &dev),
+    ));
+    let qd = dense_q(&d);
+    assert!((&q - &qd).norm_max() < 1e-5, "{}", (&q - &qd).norm_max());
+    for x in 0..q.ncols() {
+        let s: f64 = (0..q.nrows()).map(|y| q[(y, x)]).sum();
+        assert!((s - 1.0).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn losses_match_dense_computations() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let qd = dense_q(&d);
+    let q = mat_to_tensor(qd.as_ref(), &dev);
+    let t = 0.03;
+    // heat-kernel loss in low-rank form vs the dense m_Y x m_Y kernel
+    let hx = heat_kernel_restricted(mat_to_tensor(d.phi_x.as_ref(), &dev), &d.ev_x, t);
+    let hx_d = dense_heat(&d.phi_x, &d.ev_x, t);
+    assert!((&tensor_to_mat(&hx) - &hx_d).norm_max() < 1e-4 * hx_d.norm_max());
+    let heat = scalar(&heat_kernel_loss(
+        q.clone(),
+        hx,
+        heat_weights(mat_to_tensor(d.phi_y.as_ref(), &dev), &d.ev_y, t),
+    ));
+    let heat_d = dense_pullback_loss(&qd, &hx_d, &dense_heat(&d.phi_y, &d.ev_y, t));
+    assert!(
+        (heat - heat_d).abs() < 1e-4 * heat_d,
+        "heat {heat} vs {heat_d}"
+    );
+    // geodesic-matrix loss with arbitrary symmetric "distance" matrices
+    let dist =
+        |m: usize, s: f64| Mat::from_fn(m, m, |i, j| ((i as f64 - j as f64) * s).abs().sqrt());
+    let (dx, dy) = (dist(40, 0.3), dist(50, 0.2));
+    let geo = scalar(&geodesic_matrix_loss(
+        q.clone(),
+        constant(dx.as_ref(), &dev),
+        constant(dy.as_ref(), &dev),
+    ));
+    let geo_d = dense_pullback_loss(&qd, &dx, &dy);
+    assert!((geo - geo_d).abs() < 1e-4 * geo_d, "geo {geo} vs {geo_d}");
+    // supervised soft error
+    let dgt = Mat::from_fn(50, 40, |y, x| ((y * 7 + x * 3) % 11) as f64 * 0.1);
+    let sup = scalar(&supervised_soft_error_loss(
+        q.clone(),
+        constant(dgt.as_ref(), &dev),
+    ));
+    let sup_d: f64 = (0..40)
+        .map(|x| (0..50).map(|y| qd[(y, x)] * dgt[(y, x)]).sum::<f64>())
+        .sum::<f64>()
+        / 40.0;
+    assert!((sup - sup_d).abs() < 1e-5 * sup_d.max(1.0));
+    // SURFMNet penalties
+    let k = 8;
+    let c = &d.c;
+    let c2 = Mat::from_fn(k, k, |i, j| {
+        c[(j, i)] * 0.9 + if i == j { 0.05 } else { 0.0 }
+    });
+    let ct = mat_to_tensor(c.as_ref(), &dev);
+    let c2t = mat_to_tensor(c2.as_ref(), &dev);
+    let frob_minus_i = |m: &Mat<f64>| {
+        (0..k)
+            .flat_map(|i| (0..k).map(move |j| (i, j)))
+            .map(|(i, j)| (m[(i, j)] - if i == j { 1.0 } else { 0.0 }).powi(2))
+            .sum::<f64>()
+    };
+    let bij = scalar(&bijectivity_penalty(ct.clone(), c2t.clone()));
+    let bij_d = frob_minus_i(&Mat::from_fn(k, k, |i, j| {
+        (0..k).map(|s| c[(i, s)] * c2[(s, j)]).sum()
+    }));
+    assert!((bij - bij_d).abs() < 1e-4 * bij_d.max(1.0));
+    let orth = scalar(&orthogonality_penalty(ct.clone()));
+    let orth_d = frob_minus_i(&Mat::from_fn(k, k, |i, j| {
+        (0..k).map(|s| c[(s, i)] * c[(s, j)]).sum()
+    }));
+    assert!((orth - orth_d).abs() < 1e-4 * orth_d.max(1.0));
+    let lap = scalar(&laplacian_commutativity_penalty(
+        ct,
+        &d.ev_x[..k],
+        &d.ev_y[..k],
+    ));
+    let (mx, my) = normalised_eigenvalues(&d.ev_x[..k], &d.ev_y[..k]);
+    // || C Lambda_X - Lambda_Y C ||_F^2 by the matrix products
+    let lap_d: f64 = (0..k)
+        .flat_map(|i| (0..k).map(move |j| (i, j)))
+        .map(|(i, j)| (c[(i, j)] * mx[j] - my[i] * c[(i, j)]).powi(2))
+        .sum();
+    assert!(
+        (lap - lap_d).abs() < 1e-4 * lap_d.max(1e-3),
+        "lap {lap} vs {lap_d}"
+    );
+}
+
+/// Heat kernel values do not depend on density: the kernel of a subset is the slice of the full one.
+#[test]
+fn restricted_heat_kernel_is_a_slice_of_the_full_kernel() {
+    let s = &small_set(12, 8)[0];
+    let dev = Device::flex();
+    let full = tensor_to_mat(&heat_kernel_restricted(
+        SpectralSlice::full(s, &dev).unwrap().phi,
+        &s.evals,
+        0.05,
+    ));
+    let idx = vec![5usize, 17, 3, 150, 42];
+    let sub = tensor_to_mat(&heat_kernel_restricted(
+        SpectralSlice::subset(s, &idx, &dev).unwrap().phi,
+        &s.evals,
+        0.05,
+    ));
+    for (a, &i) in idx.iter().enumerate() {
+        for (b, &j) in idx.iter().enumerate() {
+            assert!((sub[(a, b)] - full[(i, j)]).abs() < 1e-5);
+        }
+    }
+}
