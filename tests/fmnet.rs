@@ -15,6 +15,7 @@ use heatcorr::mesh::generate::{bend, icosphere, torus};
 use heatcorr::mesh::TriMesh;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use std::sync::atomic::AtomicBool;
 
 // ---------- synthetic shapes ----------
 
@@ -608,4 +609,354 @@ fn restricted_heat_kernel_is_a_slice_of_the_full_kernel() {
             assert!((sub[(a, b)] - full[(i, j)]).abs() < 1e-5);
         }
     }
+}
+
+// ---------- trainer, checkpoints, model files, inference ----------
+
+fn tiny_config(iterations: usize) -> TrainConfig {
+    TrainConfig {
+        model: FmNetConfig {
+            width: 24,
+            blocks: 2,
+            ..Default::default()
+        },
+        k: 10,
+        iterations,
+        subset_size: 60,
+        lr: 1e-3,
+        seed: 11,
+        schedule: HeatSchedule::parse("0:0.05,4:0.02").unwrap(),
+        weights: LossWeights {
+            heat: 1.0,
+            bijectivity: 0.01,
+            orthogonality: 0.01,
+            laplacian: 0.0,
+            fmap_lambda: 1e-3,
+        },
+        validation_pairs: 2,
+        validate_every: 2,
+        checkpoint_every: 3,
+    }
+}
+
+fn tmpdir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("heatcorr-fmnet-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+#[test]
+fn resumed_training_reproduces_the_uninterrupted_trajectory() {
+    let shapes = small_set(10, 24);
+    let (train_set, val_set) = (&shapes[..3], &shapes[2..]);
+    let no = AtomicBool::new(false);
+    let full = train(
+        train_set,
+        val_set,
+        &tiny_config(6),
+        &TrainOptions::default(),
+        |_| {},
+        &no,
+    )
+    .unwrap();
+    assert_eq!(full.losses.len(), 6);
+    let dir = tmpdir("resume");
+    let ck = dir.join("run.ckpt");
+    let opts = TrainOptions {
+        checkpoint: Some(ck.clone()),
+        resume: None,
+    };
+    let first = train(train_set, val_set, &tiny_config(3), &opts, |_| {}, &no).unwrap();
+    assert_eq!(first.iteration, 3);
+    assert!(ck.exists());
+    let opts = TrainOptions {
+        checkpoint: None,
+        resume: Some(ck.clone()),
+    };
+    let mut seen = Vec::new();
+    let second = train(
+        train_set,
+        val_set,
+        &tiny_config(6),
+        &opts,
+        |p| seen.push((p.iteration, p.t)),
+        &no,
+    )
+    .unwrap();
+    println!(
+        "uninterrupted {:?}\nresumed       {:?}",
+        full.losses, second.losses
+    );
+    assert_eq!(second.losses.len(), 6);
+    for (a, b) in full.losses.iter().zip(&second.losses) {
+        assert!((a - b).abs() <= 1e-6 * a.abs(), "{a} vs {b}");
+    }
+    assert_eq!(seen, vec![(4, 0.05), (5, 0.02), (6, 0.02)]);
+    // the validation loss at the end (first t of the schedule) agrees too
+    let (va, vb) = (
+        full.validation.last().unwrap(),
+        second.validation.last().unwrap(),
+    );
+    assert_eq!(va.0, 6);
+    assert!((va.1 - vb.1).abs() <= 1e-6 * va.1);
+    // a checkpoint of another configuration is refused
+    let mut other = tiny_config(6);
+    other.lr = 1e-2;
+    let opts = TrainOptions {
+        checkpoint: None,
+        resume: Some(ck),
+    };
+    assert!(matches!(
+        train(train_set, val_set, &other, &opts, |_| {}, &no),
+        Err(FmNetError::Config(_))
+    ));
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn cancellation_stops_and_checkpoints() {
+    let shapes = small_set(10, 24);
+    let dir = tmpdir("cancel");
+    let ck = dir.join("c.ckpt");
+    let flag = AtomicBool::new(false);
+    let mut cfg = tiny_config(50);
+    cfg.checkpoint_every = 0;
+    let opts = TrainOptions {
+        checkpoint: Some(ck.clone()),
+        resume: None,
+    };
+    let out = train(
+        &shapes,
+        &[],
+        &cfg,
+        &opts,
+        |p| {
+            if p.iteration == 2 {
+                flag.store(true, std::sync::atomic::Ordering::Relaxed)
+            }
+            assert!(p.iters_per_second > 0.0 && p.eta_seconds.is_finite());
+        },
+        &flag,
+    )
+    .unwrap();
+    assert!(out.cancelled);
+    assert_eq!(out.iteration, 2);
+    assert!(
+        ck.exists(),
+        "a cancelled run with a checkpoint path writes one"
+    );
+    // bad input: typed errors
+    assert!(matches!(
+        train(
+            &shapes[..1],
+            &[],
+            &cfg,
+            &TrainOptions::default(),
+            |_| {},
+            &flag
+        ),
+        Err(FmNetError::Config(_))
+    ));
+    let mut bad = tiny_config(5);
+    bad.k = 20; // the training shapes carry 10 eigenpairs
+    assert!(matches!(
+        train(
+            &shapes,
+            &[],
+            &bad,
+            &TrainOptions::default(),
+            |_| {},
+            &AtomicBool::new(false)
+        ),
+        Err(FmNetError::InvalidShape(_))
+    ));
+    std::fs::remove_dir_all(dir).ok();
+}
+
+fn shape_of(s: &TrainingShape, mesh: &TriMesh) -> heatcorr::shape::Shape {
+    use heatcorr::shape::{PreprocessParams, Shape};
+    use heatcorr::spectral::{LaplacianKind, MassKind};
+    Shape {
+        params: PreprocessParams {
+            k: s.k(),
+            vertex_budget: 7000,
+            max_vertices: 100_000,
+            shot_radius: 0.08,
+            laplacian: None,
+            mass: MassKind::Barycentric,
+        },
+        content_hash: String::new(),
+        upload_vertices: s.n(),
+        upload_faces: mesh.n_faces(),
+        upload_lift: Vec::new(),
+        processing_to_upload: (0..s.n() as u32).collect(),
+        mesh: mesh.clone(),
+        normalisation: heatcorr::mesh::repair::Normalisation {
+            centre: [0.0; 3],
+            scale: 1.0,
+        },
+        warnings: Vec::new(),
+        laplacian: LaplacianKind::Cotan,
+        mass: s.mass.clone(),
+        eigenvalues: s.evals.clone(),
+        eigenvectors: s.evecs.clone(),
+        shot: s.desc.clone(),
+        shot_invalid: vec![false; s.n()],
+    }
+}
+
+/// Training lowers the validation loss, and the trained model's functional map between two deformed
+/// copies moves towards the ground-truth map (identity correspondence): C_gt = Phi_Y^T M_Y Phi_X.
+/// The model survives a save / load round trip bit for bit, and a tampered file is refused.
+#[test]
+fn training_helps_and_model_files_round_trip() {
+    let k = 10;
+    let shapes = small_set(k, 24);
+    let mut cfg = tiny_config(60);
+    cfg.subset_size = 120;
+    cfg.lr = 3e-3;
+    cfg.validate_every = 0;
+    cfg.checkpoint_every = 0;
+    cfg.schedule = HeatSchedule::constant(0.03).unwrap();
+    let gt_error = |model: &FmNetModel| {
+        let (x, y) = (&shapes[0], &shapes[3]);
+        let c = heatcorr::fmnet::infer::functional_map_of(model, x, y).unwrap();
+        let n = x.n();
+        let cgt = Mat::from_fn(k, k, |i, j| {
+            (0..n)
+                .map(|v| y.evecs[(v, i)] * y.mass[v] * x.evecs[(v, j)])
+                .sum::<f64>()
+        });
+        (&c - &cgt).norm_l2() / cgt.norm_l2()
+    };
+    let untrained = FmNetModel {
+        config: cfg.model.clone(),
+        k,
+        preprocess: None,
+        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
+        train: Some(cfg.clone()),
+    };
+    let e0 = gt_error(&untrained);
+    let out = train(
+        &shapes[..3],
+        &shapes[1..],
+        &cfg,
+        &TrainOptions::default(),
+        |_| {},
+        &AtomicBool::new(false),
+    )
+    .unwrap();
+    let (v0, v1) = (
+        out.validation.first().unwrap().1,
+        out.validation.last().unwrap().1,
+    );
+    let e1 = gt_error(&out.model);
+    println!("validation loss {v0:.4e} -> {v1:.4e}; ||C - C_gt|| / ||C_gt|| {e0:.3} -> {e1:.3}");
+    assert!(v1 < 0.9 * v0, "validation loss {v0} -> {v1}");
+    assert!(
+        e1 < e0,
+        "C did not move towards the ground truth: {e0} -> {e1}"
+    );
+
+    let dir = tmpdir("model");
+    let mut model = out.model;
+    let mesh = bend(&torus(1.0, 0.4, 20, 10), 0.0);
+    let sx = shape_of(&shapes[0], &mesh);
+    let sy = shape_of(&shapes[3], &mesh);
+    model.preprocess = Some(sx.params.clone());
+    save_model(&dir, &model).unwrap();
+    let loaded = load_model(&dir).unwrap();
+    assert_eq!(loaded.config, model.config);
+    let c1 = heatcorr::fmnet::infer::functional_map(&model, &sx, &sy).unwrap();
+    let c2 = heatcorr::fmnet::infer::functional_map(&loaded, &sx, &sy).unwrap();
+    assert_eq!((&c1 - &c2).norm_max(), 0.0);
+    assert_eq!((c1.nrows(), c1.ncols()), (k, k));
+    let f = heatcorr::fmnet::infer::features(&loaded, &sx).unwrap();
+    assert_eq!((f.nrows(), f.ncols()), (shapes[0].n(), 24));
+    // shapes preprocessed otherwise are refused
+    let mut other = sx.clone();
+    other.params.shot_radius = 0.05;
+    assert!(matches!(
+        heatcorr::fmnet::infer::functional_map(&loaded, &other, &sy),
+        Err(FmNetError::Config(_))
+    ));
+    // tampered weights are refused
+    let w = dir.join("model.safetensors");
+    let mut bytes = std::fs::read(&w).unwrap();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&w, bytes).unwrap();
+    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
+    assert!(load_model(&dir.join("missing")).is_err());
+    std::fs::remove_dir_all(dir).ok();
+}
+
+/// Speed: one training step (both networks, solve, soft map, heat loss, backward, Adam) on two
+/// 1500-vertex subsets with 7 blocks of width 352 and k = 120. The target is 0.3 s on 2 cores; the
+/// bound asserted is loose because the machine is shared.
+#[test]
+fn training_step_time_on_1500_vertex_subsets() {
+    let (n, k, width) = (2000, 120, 352);
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let mk = |rng: &mut ChaCha8Rng, name: &str| {
+        // an M-orthonormal basis: Gram-Schmidt of random columns under the mass inner product
+        let mass = vec![1.0 / n as f64; n];
+        let mut phi = Mat::from_fn(n, k, |_, _| rng.random_range(-1.0..1.0));
+        for j in 0..k {
+            for p in 0..j {
+                let d: f64 = (0..n).map(|i| phi[(i, j)] * mass[i] * phi[(i, p)]).sum();
+                for i in 0..n {
+                    phi[(i, j)] -= d * phi[(i, p)];
+                }
+            }
+            let nn: f64 = (0..n)
+                .map(|i| phi[(i, j)].powi(2) * mass[i])
+                .sum::<f64>()
+                .sqrt();
+            for i in 0..n {
+                phi[(i, j)] /= nn;
+            }
+        }
+        let evals: Vec<f64> = (0..k)
+            .map(|i| 4.0 * std::f64::consts::PI * i as f64)
+            .collect();
+        let desc: Vec<f32> = (0..n * width)
+            .map(|_| rng.random_range(-0.1..0.1))
+            .collect();
+        TrainingShape::new(name, phi.as_ref(), &evals, mass, desc, width, k).unwrap()
+    };
+    let shapes = vec![mk(&mut rng, "a"), mk(&mut rng, "b")];
+    let cfg = TrainConfig {
+        model: FmNetConfig::default(),
+        k,
+        iterations: 4,
+        subset_size: 1500,
+        schedule: HeatSchedule::constant(0.01).unwrap(),
+        validation_pairs: 0,
+        validate_every: 0,
+        checkpoint_every: 0,
+        ..Default::default()
+    };
+    let mut times = Vec::new();
+    let mut last = std::time::Instant::now();
+    train(
+        &shapes,
+        &[],
+        &cfg,
+        &TrainOptions::default(),
+        |p| {
+            times.push(last.elapsed().as_secs_f64());
+            last = std::time::Instant::now();
+            assert!(p.loss.is_finite());
+        },
+        &AtomicBool::new(false),
+    )
+    .unwrap();
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let best = times[1..].iter().cloned().fold(f64::INFINITY, f64::min);
+    println!("training step (2 x 1500 vertices, 7 blocks, k = 120), {threads} threads available: {times:.3?} s, best {best:.3} s");
+    assert!(best < 3.0, "a step took {best} s");
 }

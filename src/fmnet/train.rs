@@ -518,6 +518,12 @@ pub fn train(
         },
     };
     let val_pairs = validation_set(&val, cfg, &Device::flex())?;
+    if st.iteration == 0 && st.validation.is_empty() {
+        // the untrained network's validation loss, the reference for what training gained
+        if let Some(v) = validation_loss(&st.net, cfg, &val_pairs)? {
+            st.validation.push((0, v));
+        }
+    }
     let start = Instant::now();
     let start_iter = st.iteration;
     let mut cancelled = false;
