@@ -12,6 +12,7 @@
 //!
 //! Numerical modules are pure functions over plain data; the command line and the service own I/O.
 
+pub mod correspond;
 pub mod descriptors;
 pub mod fmnet;
 pub mod fsutil;

@@ -21,6 +21,10 @@ struct Cli {
 enum Command {
     /// Repair, normalise, simplify and preprocess a mesh (eigenbasis, SHOT).
     Preprocess(cli::preprocess::PreprocessArgs),
+    /// Train FM-Net without ground truth (heat-kernel loss, heat-decay schedule).
+    Train(cli::train::TrainArgs),
+    /// The vertex map from SRC to TGT with a trained model.
+    Match(cli::match_cmd::MatchArgs),
     /// Benchmarks that print JSON.
     Bench {
         #[command(subcommand)]
@@ -45,6 +49,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Preprocess(args) => cli::preprocess::run(args),
+        Command::Train(args) => cli::train::run(args),
+        Command::Match(args) => cli::match_cmd::run(args),
         Command::Bench { what } => cli::bench::run(what),
     };
     match result {

@@ -1,0 +1,76 @@
+//! Loading meshes or preprocessed shape files for the commands, with an on-disk shape cache.
+
+use heatcorr::mesh::io::{self, ReadOptions};
+use heatcorr::pipeline::{self, content_hash};
+use heatcorr::shape::{PreprocessParams, Shape};
+use std::path::{Path, PathBuf};
+
+/// File extension of preprocessed shape files.
+pub const SHAPE_EXT: &str = "hcs";
+
+/// Expand directories into the mesh and shape files they hold (sorted, not recursive).
+pub fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
+    let mut out = Vec::new();
+    for p in paths {
+        if p.is_dir() {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
+                .map_err(|e| format!("cannot list {}: {e}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| {
+                    f.extension()
+                        .and_then(|e| e.to_str())
+                        .is_some_and(|e| e == SHAPE_EXT || io::format_from_extension(f).is_some())
+                })
+                .collect();
+            files.sort();
+            out.extend(files);
+        } else {
+            out.push(p.clone());
+        }
+    }
+    Ok(out)
+}
+
+/// Load a shape: a `.hcs` file as is, a mesh through the pipeline (cached in `cache` by content hash
+/// and parameters when given).
+pub fn load_shape(
+    path: &Path,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+    cache: Option<&Path>,
+) -> Result<Shape, String> {
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    if path.extension().and_then(|e| e.to_str()) == Some(SHAPE_EXT) {
+        return Shape::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()));
+    }
+    let key = format!(
+        "{}-{}",
+        content_hash(&bytes),
+        &content_hash(serde_json::to_string(params).unwrap().as_bytes())[..16]
+    );
+    let cached = cache.map(|d| d.join(format!("{key}.{SHAPE_EXT}")));
+    if let Some(c) = &cached {
+        if let Ok(b) = std::fs::read(c) {
+            if let Ok(s) = Shape::from_bytes(&b) {
+                return Ok(s);
+            }
+        }
+    }
+    let (shape, _) = pipeline::preprocess(&bytes, io::format_from_extension(path), params, limits)
+        .map_err(|e| format!("{}: {e}", path.display()))?;
+    if let Some(c) = &cached {
+        if let Some(d) = c.parent() {
+            std::fs::create_dir_all(d).map_err(|e| format!("cache {}: {e}", d.display()))?;
+        }
+        heatcorr::fsutil::write_atomic(c, &shape.to_bytes())
+            .map_err(|e| format!("cache {}: {e}", c.display()))?;
+    }
+    Ok(shape)
+}
+
+/// A short display name for a path (its file stem).
+pub fn stem(path: &Path) -> String {
+    path.file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| path.display().to_string())
+}

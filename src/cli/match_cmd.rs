@@ -1,0 +1,97 @@
+//! `heatcorr match SRC TGT`: the vertex map from SRC to TGT with a trained model.
+
+use super::data;
+use clap::{Args, ValueEnum};
+use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
+use heatcorr::fmnet::model_file::load_model;
+use heatcorr::shape::PreprocessParams;
+use std::io::Write;
+use std::path::PathBuf;
+
+#[derive(Clone, Copy, ValueEnum)]
+pub enum RefineArg {
+    None,
+    Zoomout,
+}
+
+/// The default model shipped in the repository.
+pub const DEFAULT_MODEL: &str = "models/default";
+
+#[derive(Args)]
+pub struct MatchArgs {
+    /// Source mesh (or preprocessed .hcs shape).
+    pub source: PathBuf,
+    /// Target mesh (or preprocessed .hcs shape).
+    pub target: PathBuf,
+    /// Model directory.
+    #[arg(long, env = "HEATCORR_MODEL", default_value = DEFAULT_MODEL)]
+    pub model: PathBuf,
+    #[arg(long, value_enum, default_value_t = RefineArg::None)]
+    pub refine: RefineArg,
+    /// Write one 0-based TGT vertex index per SRC vertex, one per line, in SRC's vertex order.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Print timings per phase and the model used as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Largest accepted mesh.
+    #[arg(long, default_value_t = heatcorr::mesh::io::ReadOptions::default().max_vertices)]
+    pub max_vertices: usize,
+}
+
+pub fn run(args: MatchArgs) -> Result<(), String> {
+    let t0 = std::time::Instant::now();
+    let model =
+        load_model(&args.model).map_err(|e| format!("model {}: {e}", args.model.display()))?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let params = model
+        .preprocess
+        .clone()
+        .unwrap_or_else(PreprocessParams::default);
+    let limits = heatcorr::mesh::io::ReadOptions {
+        max_vertices: args.max_vertices,
+    };
+    let t1 = std::time::Instant::now();
+    let src = data::load_shape(&args.source, &params, &limits, None)?;
+    let tgt = data::load_shape(&args.target, &params, &limits, None)?;
+    let preprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let opts = CorrespondOptions {
+        refine: match args.refine {
+            RefineArg::None => Refine::None,
+            RefineArg::Zoomout => Refine::Zoomout,
+        },
+        zoomout: None,
+    };
+    let c = correspond(&model, &src, &tgt, &opts).map_err(|e| e.to_string())?;
+    if let Some(out) = &args.out {
+        let mut text = Vec::with_capacity(c.map.len() * 6);
+        for j in &c.map {
+            writeln!(text, "{j}").unwrap();
+        }
+        heatcorr::fsutil::write_atomic(out, &text)
+            .map_err(|e| format!("{}: {e}", out.display()))?;
+    }
+    if args.json {
+        println!(
+            "{}",
+            serde_json::json!({
+                "model": args.model.display().to_string(),
+                "source_vertices": c.source_vertices,
+                "target_vertices": c.target_vertices,
+                "timings_ms": {
+                    "model_load": load_ms,
+                    "preprocess": preprocess_ms,
+                    "match": c.timings_ms,
+                    "total": t0.elapsed().as_secs_f64() * 1e3,
+                },
+                "mean_confidence": c.confidence.iter().map(|&x| x as f64).sum::<f64>() / c.confidence.len().max(1) as f64,
+            })
+        );
+    } else if args.out.is_none() {
+        let mut stdout = std::io::stdout().lock();
+        for j in &c.map {
+            writeln!(stdout, "{j}").map_err(|e| e.to_string())?;
+        }
+    }
+    Ok(())
+}

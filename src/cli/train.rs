@@ -1,0 +1,178 @@
+//! `heatcorr train`: unsupervised FM-Net training with a heat-decay schedule, with a progress bar.
+
+use super::data;
+use super::preprocess::ParamArgs;
+use clap::{Args, ValueEnum};
+use heatcorr::fmnet::data::TrainingShape;
+use heatcorr::fmnet::model_file::save_model;
+use heatcorr::fmnet::schedule::{k_eff, HeatSchedule};
+use heatcorr::fmnet::train::{train, TrainConfig, TrainOptions};
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+pub enum LossArg {
+    Heat,
+    Geodesic,
+    Supervised,
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Training meshes or preprocessed shapes (.hcs), or directories of them.
+    #[arg(long, num_args = 1.., required = true)]
+    pub data: Vec<PathBuf>,
+    /// Held-out meshes or shapes for the validation loss (at the schedule's first t).
+    #[arg(long, num_args = 1..)]
+    pub validate: Vec<PathBuf>,
+    /// Heat-decay schedule "from_iteration:t,...", t on unit-area shapes.
+    #[arg(long, default_value = "0:0.01,5000:0.001")]
+    pub schedule: String,
+    #[arg(long, default_value_t = 10_000)]
+    pub iterations: usize,
+    /// Vertices drawn per shape and step.
+    #[arg(long, default_value_t = 1500)]
+    pub vertices: usize,
+    #[arg(long, value_enum, default_value_t = LossArg::Heat)]
+    pub loss: LossArg,
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Residual blocks.
+    #[arg(long, default_value_t = 7)]
+    pub blocks: usize,
+    /// Eigenpairs used by the functional map (at most the preprocessing k).
+    #[arg(long, default_value_t = 120)]
+    pub fmap_k: usize,
+    /// Output model directory.
+    #[arg(long, default_value = "heatcorr-model")]
+    pub out: PathBuf,
+    /// Resume from this checkpoint.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    #[arg(long, default_value_t = 500)]
+    pub checkpoint_every: usize,
+    /// Cache preprocessed shapes here.
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    #[command(flatten)]
+    pub params: ParamArgs,
+}
+
+pub fn run(args: TrainArgs) -> Result<(), String> {
+    if args.loss != LossArg::Heat {
+        return Err(
+            "only --loss heat is wired into the trainer in this build (the geodesic and supervised losses exist as functions, not yet as trainer objectives)"
+                .into(),
+        );
+    }
+    let params = args.params.params();
+    let limits = args.params.limits();
+    let schedule = HeatSchedule::parse(&args.schedule).map_err(|e| e.to_string())?;
+    let load = |paths: &[PathBuf]| -> Result<Vec<TrainingShape>, String> {
+        let files = data::expand(paths)?;
+        let mut out = Vec::with_capacity(files.len());
+        for (i, f) in files.iter().enumerate() {
+            eprint!(
+                "\rpreprocessing {}/{}: {}        ",
+                i + 1,
+                files.len(),
+                f.display()
+            );
+            let s = data::load_shape(f, &params, &limits, args.cache.as_deref())?;
+            out.push(
+                TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
+                    .map_err(|e| format!("{}: {e}", f.display()))?,
+            );
+        }
+        if !files.is_empty() {
+            eprintln!();
+        }
+        Ok(out)
+    };
+    let shapes = load(&args.data)?;
+    let val = load(&args.validate)?;
+    let cfg = TrainConfig {
+        model: heatcorr::fmnet::model::FmNetConfig {
+            blocks: args.blocks,
+            init_seed: args.seed,
+            ..Default::default()
+        },
+        k: args.fmap_k,
+        iterations: args.iterations,
+        subset_size: args.vertices,
+        lr: args.lr,
+        seed: args.seed,
+        schedule: schedule.clone(),
+        ..TrainConfig::default()
+    };
+    for &(from, t) in schedule.steps() {
+        let k = shapes
+            .first()
+            .map(|s| k_eff(&s.evals, t))
+            .unwrap_or_default();
+        eprintln!(
+            "schedule: from iteration {from}, t = {t} (k_eff = {k} modes with lambda t < 1 on {})",
+            shapes.first().map(|s| s.name.as_str()).unwrap_or("-")
+        );
+    }
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    let opts = TrainOptions {
+        checkpoint: Some(args.out.join("checkpoint.bin")),
+        resume: args.resume.clone(),
+    };
+    let bar = indicatif::ProgressBar::new(args.iterations as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+        )
+        .unwrap(),
+    );
+    let cancel = AtomicBool::new(false);
+    let started = std::time::Instant::now();
+    let mut log = Vec::new();
+    let outcome = train(
+        &shapes,
+        &val,
+        &cfg,
+        &opts,
+        |p| {
+            bar.set_position(p.iteration as u64);
+            bar.set_message(format!(
+                "loss {:.3e} t {} {:.2} it/s{}",
+                p.loss,
+                p.t,
+                p.iters_per_second,
+                p.validation_loss
+                    .map(|v| format!(" val {v:.3e}"))
+                    .unwrap_or_default()
+            ));
+            log.push(serde_json::to_value(p).unwrap());
+        },
+        &cancel,
+    )
+    .map_err(|e| e.to_string())?;
+    bar.finish();
+    let mut model = outcome.model;
+    model.preprocess = Some(params);
+    save_model(&args.out, &model).map_err(|e| e.to_string())?;
+    let summary = serde_json::json!({
+        "iterations": outcome.iteration,
+        "training_seconds": started.elapsed().as_secs_f64(),
+        "final_loss": outcome.losses.last(),
+        "validation": outcome.validation,
+        "training_shapes": shapes.len(),
+        "validation_shapes": val.len(),
+        "threads": rayon::current_num_threads(),
+    });
+    heatcorr::fsutil::write_atomic(
+        &args.out.join("training.json"),
+        serde_json::to_string_pretty(&serde_json::json!({"summary": summary, "progress": log}))
+            .unwrap()
+            .as_bytes(),
+    )
+    .map_err(|e| e.to_string())?;
+    println!("{summary}");
+    Ok(())
+}
