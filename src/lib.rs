@@ -13,6 +13,8 @@
 //! Numerical modules are pure functions over plain data; the command line and the service own I/O.
 
 pub mod descriptors;
+pub mod eval;
+pub mod geodesic;
 pub mod matching;
 pub mod mesh;
 pub mod pipeline;
