@@ -14,9 +14,12 @@
 
 pub mod descriptors;
 pub mod eval;
+pub mod fmnet;
+pub mod fsutil;
 pub mod geodesic;
 pub mod matching;
 pub mod mesh;
+pub mod npy;
 pub mod pipeline;
 pub mod shape;
 pub mod spectral;
