@@ -14,8 +14,10 @@
 
 pub mod correspond;
 pub mod descriptors;
+pub mod eval;
 pub mod fmnet;
 pub mod fsutil;
+pub mod geodesic;
 pub mod matching;
 pub mod mesh;
 pub mod npy;
