@@ -25,6 +25,7 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// The vertex map from SRC to TGT with a trained model.
     Match(cli::match_cmd::MatchArgs),
+    // EVAL_VARIANT
     /// Benchmarks that print JSON.
     Bench {
         #[command(subcommand)]
@@ -51,6 +52,7 @@ fn main() -> ExitCode {
         Command::Preprocess(args) => cli::preprocess::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Match(args) => cli::match_cmd::run(args),
+        // EVAL_ARM
         Command::Bench { what } => cli::bench::run(what),
     };
     match result {

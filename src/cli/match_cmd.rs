@@ -8,7 +8,7 @@ use heatcorr::shape::PreprocessParams;
 use std::io::Write;
 use std::path::PathBuf;
 
-#[derive(Clone, Copy, ValueEnum)]
+#[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum RefineArg {
     None,
     Zoomout,
