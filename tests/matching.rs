@@ -347,3 +347,422 @@ fn nearest_rows_speed_6890_by_6890_k150() {
     // loose bound for a shared 2-core machine at test opt-level; the measured figure is in the report
     assert!(dt < 3.0, "{dt} s");
 }
+
+use heatcorr::geodesic::{dijkstra_edge_distances, Boundary, GeodesicSolver, HeatMethodOptions};
+
+/// Relative errors |d - d_true| / d_true over the vertices with d_true >= min_d: (mean, max).
+fn relative_errors(d: &[f64], truth: &[f64], min_d: f64) -> (f64, f64, usize) {
+    let mut s = 0.0;
+    let mut mx: f64 = 0.0;
+    let mut c = 0;
+    for (a, b) in d.iter().zip(truth) {
+        if *b >= min_d {
+            let r = (a - b).abs() / b;
+            s += r;
+            mx = mx.max(r);
+            c += 1;
+        }
+    }
+    (s / c as f64, mx, c)
+}
+
+#[test]
+fn heat_method_geodesics_on_the_unit_sphere_match_great_circle_arcs() {
+    let m = generate::icosphere(5); // 10242 vertices
+    let t = Instant::now();
+    let solver = GeodesicSolver::new(&m.positions, &m.faces, 1.0).unwrap();
+    let t_new = t.elapsed().as_secs_f64();
+    let h = solver.mean_edge_length();
+    let sources = [0usize, 777, 5000, 10000];
+    let t = Instant::now();
+    let d = solver.distances_from(&sources).unwrap();
+    let t_solve = t.elapsed().as_secs_f64();
+    println!("icosphere(5): n = {}, h = {h:.4}, t = {:.2e}; factorise {t_new:.3} s, 4 sources {t_solve:.3} s", m.positions.len(), solver.time());
+    let (mut hm, mut hx, mut dm, mut dx) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    for (j, &s) in sources.iter().enumerate() {
+        let p = m.positions[s];
+        let truth: Vec<f64> = m
+            .positions
+            .iter()
+            .map(|q| {
+                (p[0] * q[0] + p[1] * q[1] + p[2] * q[2])
+                    .clamp(-1.0, 1.0)
+                    .acos()
+            })
+            .collect();
+        let heat: Vec<f64> = (0..m.positions.len()).map(|v| d[(v, j)]).collect();
+        let dij = dijkstra_edge_distances(&m.positions, &m.faces, s).unwrap();
+        // relative error away from the source (within a few edges it is dominated by the mesh)
+        let (a, b, c) = relative_errors(&heat, &truth, 0.1);
+        let (e, f, _) = relative_errors(&dij, &truth, 0.1);
+        let one = solver.distances_from_one(s).unwrap();
+        assert!(one.iter().zip(&heat).all(|(x, y)| (x - y).abs() < 1e-12));
+        println!("source {s}: heat mean {:.3}% max {:.3}% | Dijkstra mean {:.3}% max {:.3}% ({c} vertices with d >= 0.1)", 100.0 * a, 100.0 * b, 100.0 * e, 100.0 * f);
+        hm = hm.max(a);
+        hx = hx.max(b);
+        dm = dm.max(e);
+        dx = dx.max(f);
+        assert_eq!(heat[s], 0.0);
+        let (vmax, _) = heat
+            .iter()
+            .zip(&truth)
+            .enumerate()
+            .filter(|(_, (_, b))| **b >= 0.1)
+            .map(|(v, (a, b))| (v, (a - b).abs() / b))
+            .fold((0, 0.0), |acc, x| if x.1 > acc.1 { x } else { acc });
+        let abs_max = heat
+            .iter()
+            .zip(&truth)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        let (all_mean, _, _) = relative_errors(&heat, &truth, 1e-9);
+        let (far_mean, far_max, _) = relative_errors(&heat, &truth, 0.5);
+        println!("   worst at d = {:.3}; max abs error {:.4} (= {:.2}% of pi); mean over all d > 0: {:.3}%; d >= 0.5: mean {:.3}% max {:.3}%", truth[vmax], abs_max, 100.0 * abs_max / std::f64::consts::PI, 100.0 * all_mean, 100.0 * far_mean, 100.0 * far_max);
+        assert!(a < 0.01, "mean relative error {a}");
+        assert!(far_max < 0.025, "max relative error at d >= 0.5: {far_max}");
+        assert!(abs_max < 0.01 * std::f64::consts::PI);
+        assert!(
+            e > 5.0 * a,
+            "Dijkstra should overestimate by several percent"
+        );
+    }
+    println!(
+        "worst over sources: heat mean {:.3}% max {:.3}%, Dijkstra mean {:.3}% max {:.3}%",
+        100.0 * hm,
+        100.0 * hx,
+        100.0 * dm,
+        100.0 * dx
+    );
+}
+
+/// A flat n x n grid on [0, 1]^2 with alternating diagonals.
+fn flat_grid(n: usize) -> TriMesh {
+    let pos: Vec<[f64; 3]> = (0..n * n)
+        .map(|v| {
+            [
+                (v % n) as f64 / (n - 1) as f64,
+                (v / n) as f64 / (n - 1) as f64,
+                0.0,
+            ]
+        })
+        .collect();
+    let mut faces = Vec::new();
+    for j in 0..n - 1 {
+        for i in 0..n - 1 {
+            let v = (j * n + i) as u32;
+            let nn = n as u32;
+            if (i + j) % 2 == 0 {
+                faces.push([v, v + 1, v + nn + 1]);
+                faces.push([v, v + nn + 1, v + nn]);
+            } else {
+                faces.push([v, v + 1, v + nn]);
+                faces.push([v + 1, v + nn + 1, v + nn]);
+            }
+        }
+    }
+    TriMesh::new(pos, faces)
+}
+
+#[test]
+fn heat_method_geodesics_on_a_flat_square_match_euclidean_distance() {
+    let n = 81;
+    let m = flat_grid(n);
+    let solver = GeodesicSolver::new(&m.positions, &m.faces, 1.0).unwrap();
+    let neumann = GeodesicSolver::with_options(
+        &m.positions,
+        &m.faces,
+        &HeatMethodOptions {
+            time_factor: 1.0,
+            boundary: Boundary::Neumann,
+        },
+    )
+    .unwrap();
+    for &(name, s) in &[
+        ("centre", (n / 2) * n + n / 2),
+        ("corner", 0usize),
+        ("edge midpoint", n / 2),
+    ] {
+        let p = m.positions[s];
+        let truth: Vec<f64> = m
+            .positions
+            .iter()
+            .map(|q| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt())
+            .collect();
+        let heat = solver.distances_from_one(s).unwrap();
+        let dij = dijkstra_edge_distances(&m.positions, &m.faces, s).unwrap();
+        let (a, b, c) = relative_errors(&heat, &truth, 0.1);
+        let (e, f, _) = relative_errors(&dij, &truth, 0.1);
+        let (g, k, _) = relative_errors(&neumann.distances_from_one(s).unwrap(), &truth, 0.1);
+        println!(
+            "   Neumann only: mean {:.3}% max {:.3}%",
+            100.0 * g,
+            100.0 * k
+        );
+        println!("grid {n}x{n}, source {name}: heat mean {:.3}% max {:.3}% | Dijkstra mean {:.3}% max {:.3}% ({c} vertices)", 100.0 * a, 100.0 * b, 100.0 * e, 100.0 * f);
+        assert!(a < 0.012 && b < 0.035, "{name}: mean {a}, max {b}");
+        assert!(e > 4.0 * a);
+    }
+}
+
+use heatcorr::eval::{self, plot::CurveSeries, EvalReport};
+use heatcorr::geodesic::{GeodesicError, SourceDistances};
+
+/// Exact geodesic distances on the unit sphere (great-circle arcs) at the mesh's vertices.
+struct UnitSphereArcs<'a>(&'a [[f64; 3]]);
+impl SourceDistances for UnitSphereArcs<'_> {
+    fn n_vertices(&self) -> usize {
+        self.0.len()
+    }
+    fn distances_from(&self, sources: &[usize]) -> Result<Mat<f64>, GeodesicError> {
+        let p = self.0;
+        Ok(Mat::from_fn(p.len(), sources.len(), |v, j| {
+            let (a, b) = (p[sources[j]], p[v]);
+            (a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+                .clamp(-1.0, 1.0)
+                .acos()
+        }))
+    }
+    fn method(&self) -> String {
+        "exact great-circle arcs".into()
+    }
+}
+
+#[test]
+fn eval_of_perfect_and_rotated_maps_on_the_sphere() {
+    let m = generate::icosphere(4); // 2562 vertices
+    let n = m.positions.len();
+    let solver = GeodesicSolver::new(&m.positions, &m.faces, 1.0).unwrap();
+    let exact = UnitSphereArcs(&m.positions);
+    let area = 4.0 * std::f64::consts::PI; // the unit sphere; the mesh is within 0.3% of it
+    let id: Vec<u32> = (0..n as u32).collect();
+    let r = eval::evaluate("perfect", &solver, &id, &id, None, area).unwrap();
+    assert_eq!(r.mean_error, 0.0);
+    assert_eq!(r.curve_percent[0], 100.0);
+    assert_eq!(r.thresholds.len(), 101);
+    // map = rotation by 0.3 rad about z, snapped to the nearest vertex
+    let (s, c) = 0.3f64.sin_cos();
+    let rotated = Mat::<f64>::from_fn(n, 3, |i, j| {
+        let p = m.positions[i];
+        [c * p[0] - s * p[1], s * p[0] + c * p[1], p[2]][j]
+    });
+    let pts = Mat::<f64>::from_fn(n, 3, |i, j| m.positions[i][j]);
+    let (map, _) = nearest_rows(rotated.as_ref(), pts.as_ref()).unwrap();
+    let e_heat = eval::geodesic_errors(&solver, &map, &id, area).unwrap();
+    let e_exact = eval::geodesic_errors(&exact, &map, &id, area).unwrap();
+    let (mh, me) = (
+        e_heat.iter().sum::<f64>() / n as f64,
+        e_exact.iter().sum::<f64>() / n as f64,
+    );
+    println!(
+        "rotated map: mean error x100 heat {:.4}, exact {:.4}",
+        100.0 * mh,
+        100.0 * me
+    );
+    // exact mean for a continuous rotation: 0.3 * mean(sin polar angle) / sqrt(4 pi) = 0.3 (pi/4) / sqrt(4 pi)
+    println!(
+        "continuous value {:.4}",
+        100.0 * 0.3 * std::f64::consts::FRAC_PI_4 / area.sqrt()
+    );
+    // The errors here are 1-4 edge lengths long, where the mesh itself (not t: m = 0.05 .. 2 gave
+    // 6.28 .. 6.33) makes the heat method read about 3% short of the arc; 5% bounds it.
+    assert!((mh - me).abs() < 0.05 * me, "heat {mh} vs exact {me}");
+    assert!(mh < me);
+    // flips: mirror z -> -z; a rotation about z never maps closer to the mirror for points away from the equator
+    let mirror = Mat::<f64>::from_fn(n, 3, |i, j| {
+        if j == 2 {
+            -m.positions[i][2]
+        } else {
+            m.positions[i][j]
+        }
+    });
+    let (sym, _) = nearest_rows(mirror.as_ref(), pts.as_ref()).unwrap();
+    let f = eval::flip_stats(&exact, &map, &id, &sym, area, 0.05).unwrap();
+    let fm = eval::flip_stats(&exact, &sym, &id, &sym, area, 0.05).unwrap();
+    println!(
+        "flip rate: rotated {:.3} ({} eligible), mirrored {:.3}",
+        f.rate, f.eligible, fm.rate
+    );
+    assert!(f.rate < 0.05 && fm.rate == 1.0);
+}
+
+/// Cotangent eigenbasis from `heatcorr::spectral` (shift-invert Krylov-Schur), k pairs.
+fn cotan_basis(m: &TriMesh, k: usize) -> (Mat<f64>, Vec<f64>) {
+    use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
+    let w = cotan_stiffness(&m.positions, &m.faces).unwrap();
+    let mass = lumped_mass(&m.positions, &m.faces, MassKind::Barycentric).unwrap();
+    let b = eigenbasis(
+        &w,
+        &mass,
+        &EigenOptions {
+            k,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    (b.vectors, mass)
+}
+
+#[test]
+fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    // X: a flat 1.6 x 1 sheet, 65 x 41 vertices, irregular diagonals (no exact symmetry);
+    // Y: the same sheet rolled onto a cylinder of radius 0.5 (an isometry), vertices relabelled.
+    let (nu, nv) = (65usize, 41usize);
+    let mut faces_x = Vec::new();
+    for j in 0..nv - 1 {
+        for i in 0..nu - 1 {
+            let v = (j * nu + i) as u32;
+            let w = nu as u32;
+            if rng.random_bool(0.5) {
+                faces_x.push([v, v + 1, v + w + 1]);
+                faces_x.push([v, v + w + 1, v + w]);
+            } else {
+                faces_x.push([v, v + 1, v + w]);
+                faces_x.push([v + 1, v + w + 1, v + w]);
+            }
+        }
+    }
+    let uv: Vec<(f64, f64)> = (0..nu * nv)
+        .map(|k| {
+            (
+                1.6 * (k % nu) as f64 / (nu - 1) as f64,
+                (k / nu) as f64 / (nv - 1) as f64,
+            )
+        })
+        .collect();
+    let x = TriMesh::new(uv.iter().map(|&(u, v)| [u, v, 0.0]).collect(), faces_x);
+    let r = 0.5;
+    let rolled = TriMesh::new(
+        uv.iter()
+            .map(|&(u, v)| [r * (u / r).sin(), r * (1.0 - (u / r).cos()), v])
+            .collect(),
+        x.faces.clone(),
+    );
+    let n = x.positions.len();
+    let perm = random_perm(n, &mut rng);
+    let faces: Vec<usize> = (0..x.faces.len()).collect();
+    let y = generate::permuted(&rolled, &perm, &faces);
+    let kmax = 60;
+    let t0 = Instant::now();
+    let (phi_x, mass_x) = cotan_basis(&x, kmax);
+    let (phi_y, mass_y) = cotan_basis(&y, kmax);
+    println!(
+        "two cotan eigenbases (k = {kmax}, n = {n}): {:.2} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let area_y: f64 = mass_y.iter().sum();
+    // noisy initial map: 2-ring noise everywhere and 10% random (as in the graph-Laplacian test)
+    let mut nbr = vec![std::collections::BTreeSet::new(); n];
+    for f in &x.faces {
+        for e in 0..3 {
+            nbr[f[e] as usize].insert(f[(e + 1) % 3] as usize);
+            nbr[f[(e + 1) % 3] as usize].insert(f[e] as usize);
+        }
+    }
+    let noisy: Vec<u32> = (0..n)
+        .map(|i| {
+            if rng.random_bool(0.1) {
+                return rng.random_range(0..n as u32);
+            }
+            let mut r2: Vec<usize> = nbr[i]
+                .iter()
+                .flat_map(|&j| nbr[j].iter().copied())
+                .collect();
+            r2.sort();
+            r2.dedup();
+            perm[r2[rng.random_range(0..r2.len())]]
+        })
+        .collect();
+    let solver = GeodesicSolver::new(&y.positions, &y.faces, 1.0).unwrap();
+    let c0 =
+        fmap_from_point_map(phi_x.as_ref(), phi_y.as_ref(), &mass_x, &noisy, kmax, kmax).unwrap();
+    let direct = point_map_from_fmap(phi_x.as_ref(), phi_y.as_ref(), c0.as_ref()).unwrap();
+    let t1 = Instant::now();
+    let zo = zoomout(
+        phi_x.as_ref(),
+        phi_y.as_ref(),
+        &mass_x,
+        ZoomOutInit::PointMap(&noisy),
+        &ZoomOutParams {
+            k_start: 10,
+            k_end: kmax,
+            step: 1,
+        },
+    )
+    .unwrap();
+    println!(
+        "ZoomOut 10 -> {kmax} step 1: {:.2} s",
+        t1.elapsed().as_secs_f64()
+    );
+    let t2 = Instant::now();
+    let cgt = fmap_from_point_map(phi_x.as_ref(), phi_y.as_ref(), &mass_x, &perm, 10, 10).unwrap();
+    let cn = Mat::<f64>::from_fn(10, 10, |i, j| {
+        cgt[(i, j)] + 0.1 * rng.random_range(-1.0..1.0)
+    });
+    let nn10 = point_map_from_fmap(phi_x.as_ref(), phi_y.as_ref(), cn.as_ref()).unwrap();
+    let zo_c = zoomout(
+        phi_x.as_ref(),
+        phi_y.as_ref(),
+        &mass_x,
+        ZoomOutInit::Fmap(cn.as_ref()),
+        &ZoomOutParams {
+            k_start: 10,
+            k_end: kmax,
+            step: 1,
+        },
+    )
+    .unwrap();
+    // evaluate on 600 random source vertices (the geodesic cost is one source per distinct g(x))
+    let sample: Vec<usize> = random_perm(n, &mut rng)[..600]
+        .iter()
+        .map(|&v| v as usize)
+        .collect();
+    let gt_s: Vec<u32> = sample.iter().map(|&v| perm[v]).collect();
+    let reports: Vec<EvalReport> = [
+        ("noisy point map", &noisy),
+        ("its C at k = 60, nearest neighbour", &direct),
+        ("ZoomOut 10 -> 60 from it", &zo.map_xy),
+        ("noisy 10 x 10 C, nearest neighbour", &nn10),
+        ("ZoomOut 10 -> 60 from that C", &zo_c.map_xy),
+    ]
+    .iter()
+    .map(|(name, map)| {
+        let m: Vec<u32> = sample.iter().map(|&v| map[v]).collect();
+        eval::evaluate(name, &solver, &m, &gt_s, None, area_y).unwrap()
+    })
+    .collect();
+    println!("three evaluations: {:.2} s", t2.elapsed().as_secs_f64());
+    for r in &reports {
+        println!(
+            "{}: mean x100 {:.3}, median {:.4}, max {:.4}, at 0: {:.1}%, at 0.05: {:.1}%",
+            r.name,
+            r.mean_error_x100,
+            r.median_error,
+            r.max_error,
+            r.curve_percent[0],
+            r.curve_percent[20]
+        );
+    }
+    // the last map is the best by a wide margin and mostly exact
+    // ZoomOut recovers the exact map from both starts; the nearest neighbour of the noisy 10 x 10 C
+    // alone does not
+    assert!(reports[2].curve_percent[0] >= 99.0 && reports[4].curve_percent[0] >= 99.0);
+    assert!(reports[3].curve_percent[0] < 50.0 && reports[3].mean_error_x100 > 0.5);
+    assert!(reports[0].mean_error_x100 > 5.0);
+    let series: Vec<CurveSeries> = reports
+        .iter()
+        .map(|r| CurveSeries::from_report(&r.name, r))
+        .collect();
+    let svg = eval::plot::curves_svg(
+        &series,
+        "Sheet (2665 vertices) rolled onto a cylinder; heat-method geodesics on Y",
+    );
+    let path = std::env::temp_dir().join("heatcorr-zoomout-curves.svg");
+    std::fs::write(&path, svg).unwrap();
+    std::fs::write(
+        std::env::temp_dir().join("heatcorr-zoomout-reports.json"),
+        serde_json::to_string_pretty(&reports).unwrap(),
+    )
+    .unwrap();
+    println!("wrote {}", path.display());
+}

@@ -25,6 +25,9 @@ const PALETTE: [&str; 8] = [
     "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
 ];
 
+/// Dash patterns, cycled with a different period from the colours so that coincident curves stay visible.
+const DASHES: [&str; 3] = ["none", "8 4", "2 3"];
+
 fn xml_escape(s: &str) -> String {
     s.chars()
         .map(|c| match c {
@@ -140,14 +143,21 @@ pub fn curves_svg(series: &[CurveSeries], title: &str) -> String {
         if !pts.is_empty() {
             let _ = writeln!(
                 s,
-                r#"<polyline fill="none" stroke="{color}" stroke-width="2" points="{}"/>"#,
+                r#"<polyline fill="none" stroke="{color}" stroke-width="2" stroke-dasharray="{}" points="{}"/>"#,
+                DASHES[(i / 2) % DASHES.len()],
                 pts.join(" ")
             );
         }
     }
     // legend, lower right (the curves rise to the upper left)
     let n = series.len() as f64;
-    let (lw, lh) = (220.0, 10.0 + 20.0 * n);
+    // legend width from the longest label (about 6.7 px per character at font size 12)
+    let longest = series
+        .iter()
+        .map(|c| c.label.chars().count())
+        .max()
+        .unwrap_or(0) as f64;
+    let (lw, lh) = ((48.0 + 6.7 * longest).min(pw - 20.0), 10.0 + 20.0 * n);
     let (lx, ly) = (left + pw - lw - 10.0, top + ph - lh - 10.0);
     if !series.is_empty() {
         let _ = writeln!(
@@ -159,11 +169,12 @@ pub fn curves_svg(series: &[CurveSeries], title: &str) -> String {
             let color = PALETTE[i % PALETTE.len()];
             let _ = writeln!(
                 s,
-                r#"<line x1="{:.2}" y1="{:.2}" x2="{:.2}" y2="{:.2}" stroke="{color}" stroke-width="3"/>"#,
+                r#"<line x1="{:.2}" y1="{:.2}" x2="{:.2}" y2="{:.2}" stroke="{color}" stroke-width="3" stroke-dasharray="{}"/>"#,
                 lx + 8.0,
                 y - 4.0,
                 lx + 32.0,
-                y - 4.0
+                y - 4.0,
+                DASHES[(i / 2) % DASHES.len()]
             );
             let _ = writeln!(
                 s,

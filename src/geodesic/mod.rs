@@ -5,6 +5,8 @@
 //! and tests can plug in analytic distances.
 
 pub mod dijkstra;
+pub mod heat_method;
+pub use heat_method::{Boundary, GeodesicSolver, HeatMethodOptions};
 
 pub use dijkstra::dijkstra_edge_distances;
 

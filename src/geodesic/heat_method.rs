@@ -1,0 +1,515 @@
+//! The heat method for geodesic distance (Crane, Weischedel, Wardetzky, "Geodesics in heat: a new
+//! approach to computing distance based on heat flow", ACM TOG 2013).
+//!
+//! Per source s (Algorithm 1 of the paper, with our PSD stiffness W = -L_C):
+//!   I.   heat flow for time t:      (M + t W) u = delta_s                 (`heat_step`)
+//!   II.  normalised field:          X = -grad u / |grad u| per face        (`normalised_gradient_field`)
+//!   III. Poisson problem:           W phi = G^T A X   (= -div X)           (`poisson_step`)
+//! then phi is shifted so that phi(s) = 0. M is the barycentric lumped mass, W the cotangent
+//! stiffness (both from `spectral::laplacian`), t = m h^2 with h the mean edge length (the paper's
+//! choice m = 1 is the default `time_factor`).
+//!
+//! Discretisation: the per-face gradient is grad u = sum_i u_i (N x e_i) / (2 A) with e_i the edge
+//! opposite vertex i (counter-clockwise), i.e. a matrix G (3F x n); the cotangent stiffness is exactly
+//! W = G^T diag(A) G, so the integrated divergence of a face field X is -G^T diag(A) X and step III is
+//! the least-squares fit of grad phi to X (the paper's cotangent divergence formula, in matrix form).
+//!
+//! Regularisation: W is PSD with the constants of each connected component in its kernel. The right-
+//! hand side G^T A X sums to zero over each component (G annihilates constants), so we solve
+//! (W + eps M) phi = G^T A X with eps = 1e-9 * tr(W) / tr(M): SPD, and the added term changes phi by a
+//! relative O(eps / lambda_1) (about 1e-6 on the tests' meshes), removed anyway by the shift.
+//! Both matrices are factorised once (sparse Cholesky, one symbolic analysis for both) and reused for
+//! all sources; sources are solved as a block of right-hand sides.
+//!
+//! Boundaries (section 3.4 of the paper): the heat step with the natural (Neumann) condition of W bends
+//! the level sets to meet the boundary at right angles; `Boundary::Average` takes the mean of the
+//! Neumann solution and the Dirichlet solution (u = 0 on the boundary, one more factorisation of the
+//! interior block), which the paper recommends. The Poisson step always uses Neumann.
+//! Vertices on a different connected component from the source get distance +infinity.
+
+use super::{GeodesicError, SourceDistances};
+use crate::spectral::{cotan_stiffness, lumped_mass, MassKind};
+use faer::linalg::solvers::Solve;
+use faer::sparse::linalg::matmul::sparse_dense_matmul;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::{SparseColMat, Triplet};
+use faer::{Accum, Mat, Par, Side};
+
+/// Boundary condition of the heat step on meshes with a boundary (ignored on closed meshes).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Boundary {
+    /// Natural boundary condition of the cotangent stiffness.
+    Neumann,
+    /// Mean of the Neumann and the zero-Dirichlet heat solutions (Crane et al. 2013, section 3.4).
+    Average,
+}
+
+/// Parameters of the heat method.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct HeatMethodOptions {
+    /// m in t = m h^2 (h the mean edge length); the paper recommends 1.
+    pub time_factor: f64,
+    pub boundary: Boundary,
+}
+
+impl Default for HeatMethodOptions {
+    fn default() -> Self {
+        HeatMethodOptions {
+            time_factor: 1.0,
+            boundary: Boundary::Average,
+        }
+    }
+}
+
+/// Factor of the heat system restricted to interior vertices (Dirichlet u = 0 on the boundary).
+struct DirichletHeat {
+    /// interior index of each vertex (usize::MAX on the boundary)
+    interior_of: Vec<usize>,
+    interior: Vec<usize>,
+    llt: Llt<usize, f64>,
+}
+
+/// Pre-factorised heat-method geodesic solver for one mesh.
+pub struct GeodesicSolver {
+    n: usize,
+    /// G (3F x n): row 3f + d holds component d of the gradient of each hat function on face f,
+    /// (N x e_i) / (2A).
+    grad: SparseColMat<usize, f64>,
+    /// G^T diag(A) (n x 3F): minus the integrated divergence.
+    grad_t_area: SparseColMat<usize, f64>,
+    /// Factor of M + t W.
+    heat: Llt<usize, f64>,
+    /// Factor of W + eps M.
+    poisson: Llt<usize, f64>,
+    /// Present for `Boundary::Average` on a mesh with a boundary.
+    dirichlet: Option<DirichletHeat>,
+    boundary: Boundary,
+    /// Connected component of each vertex.
+    component: Vec<u32>,
+    t: f64,
+    time_factor: f64,
+    mean_edge: f64,
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn norm(a: [f64; 3]) -> f64 {
+    dot(a, a).sqrt()
+}
+
+fn validate(positions: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<(), GeodesicError> {
+    if faces.is_empty() {
+        return Err(GeodesicError::InvalidMesh {
+            what: "no triangles".into(),
+        });
+    }
+    if let Some(v) = positions
+        .iter()
+        .position(|p| p.iter().any(|c| !c.is_finite()))
+    {
+        return Err(GeodesicError::InvalidMesh {
+            what: format!("vertex {v} has a non-finite coordinate"),
+        });
+    }
+    for (f, t) in faces.iter().enumerate() {
+        if t.iter().any(|&i| i as usize >= positions.len()) {
+            return Err(GeodesicError::InvalidMesh {
+                what: format!("face {f} has an out-of-range vertex index"),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Mean length of the mesh's edges (each undirected edge once): the h of t = m h^2.
+pub fn mean_edge_length(positions: &[[f64; 3]], faces: &[[u32; 3]]) -> f64 {
+    let mut edges: Vec<(u32, u32)> = faces
+        .iter()
+        .flat_map(|f| (0..3).map(move |e| (f[e].min(f[(e + 1) % 3]), f[e].max(f[(e + 1) % 3]))))
+        .collect();
+    edges.sort_unstable();
+    edges.dedup();
+    let s: f64 = edges
+        .iter()
+        .map(|&(a, b)| norm(sub(positions[a as usize], positions[b as usize])))
+        .sum();
+    s / edges.len().max(1) as f64
+}
+
+fn components(n: usize, faces: &[[u32; 3]]) -> Vec<u32> {
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(p: &mut [usize], mut x: usize) -> usize {
+        while p[x] != x {
+            p[x] = p[p[x]];
+            x = p[x];
+        }
+        x
+    }
+    for f in faces {
+        let a = find(&mut parent, f[0] as usize);
+        for &v in &f[1..] {
+            let b = find(&mut parent, v as usize);
+            let a2 = find(&mut parent, a);
+            if a2 != b {
+                parent[b] = a2;
+            }
+        }
+    }
+    (0..n).map(|v| find(&mut parent, v) as u32).collect()
+}
+
+/// Vertices on boundary edges (edges with exactly one incident triangle).
+fn boundary_vertices(n: usize, faces: &[[u32; 3]]) -> Vec<bool> {
+    let mut edges: Vec<(u32, u32)> = faces
+        .iter()
+        .flat_map(|f| (0..3).map(move |e| (f[e].min(f[(e + 1) % 3]), f[e].max(f[(e + 1) % 3]))))
+        .collect();
+    edges.sort_unstable();
+    let mut on = vec![false; n];
+    let mut i = 0;
+    while i < edges.len() {
+        let mut j = i;
+        while j < edges.len() && edges[j] == edges[i] {
+            j += 1;
+        }
+        if j - i == 1 {
+            on[edges[i].0 as usize] = true;
+            on[edges[i].1 as usize] = true;
+        }
+        i = j;
+    }
+    on
+}
+
+/// The heat system's interior block (Dirichlet u = 0 on the boundary) factorised; None on closed meshes.
+fn dirichlet_heat(
+    heat_lower: &SparseColMat<usize, f64>,
+    on_boundary: &[bool],
+) -> Result<Option<DirichletHeat>, GeodesicError> {
+    if !on_boundary.iter().any(|&b| b) {
+        return Ok(None);
+    }
+    let n = on_boundary.len();
+    let interior: Vec<usize> = (0..n).filter(|&v| !on_boundary[v]).collect();
+    if interior.is_empty() {
+        return Ok(None);
+    }
+    let mut interior_of = vec![usize::MAX; n];
+    for (i, &v) in interior.iter().enumerate() {
+        interior_of[v] = i;
+    }
+    let cp = heat_lower.symbolic().col_ptr();
+    let ri = heat_lower.symbolic().row_idx();
+    let val = heat_lower.val();
+    let mut trip = Vec::new();
+    for j in 0..n {
+        if interior_of[j] == usize::MAX {
+            continue;
+        }
+        for p in cp[j]..cp[j + 1] {
+            if interior_of[ri[p]] != usize::MAX {
+                trip.push(Triplet::new(interior_of[ri[p]], interior_of[j], val[p]));
+            }
+        }
+    }
+    let m = interior.len();
+    let a = SparseColMat::try_new_from_triplets(m, m, &trip).map_err(|e| {
+        GeodesicError::Factorisation {
+            what: format!("assembly: {e:?}"),
+        }
+    })?;
+    let fact = |e: String| GeodesicError::Factorisation { what: e };
+    let sym =
+        SymbolicLlt::try_new(a.symbolic(), Side::Lower).map_err(|e| fact(format!("{e:?}")))?;
+    let llt = Llt::try_new_with_symbolic(sym, a.as_ref(), Side::Lower)
+        .map_err(|e| fact(format!("Dirichlet heat system: {e:?}")))?;
+    Ok(Some(DirichletHeat {
+        interior_of,
+        interior,
+        llt,
+    }))
+}
+
+/// Lower triangle of alpha * W + diag(beta), for the Cholesky factorisation.
+fn shifted_lower(
+    w: &SparseColMat<usize, f64>,
+    alpha: f64,
+    diag: &[f64],
+) -> Result<SparseColMat<usize, f64>, GeodesicError> {
+    let n = w.nrows();
+    let cp = w.symbolic().col_ptr();
+    let ri = w.symbolic().row_idx();
+    let val = w.val();
+    let mut trip = Vec::with_capacity(val.len() / 2 + 2 * n);
+    for j in 0..n {
+        for p in cp[j]..cp[j + 1] {
+            if ri[p] >= j {
+                trip.push(Triplet::new(ri[p], j, alpha * val[p]));
+            }
+        }
+        trip.push(Triplet::new(j, j, diag[j]));
+    }
+    SparseColMat::try_new_from_triplets(n, n, &trip).map_err(|e| GeodesicError::Factorisation {
+        what: format!("assembly: {e:?}"),
+    })
+}
+
+impl GeodesicSolver {
+    /// Build the solver: cotangent stiffness, barycentric mass, t = time_factor * h^2, and the
+    /// Cholesky factorisations. `time_factor` is the paper's m (1 is its recommended value); the heat
+    /// step on open meshes uses `Boundary::Average`.
+    pub fn new(
+        positions: &[[f64; 3]],
+        faces: &[[u32; 3]],
+        time_factor: f64,
+    ) -> Result<Self, GeodesicError> {
+        Self::with_options(
+            positions,
+            faces,
+            &HeatMethodOptions {
+                time_factor,
+                ..Default::default()
+            },
+        )
+    }
+
+    /// Build the solver with explicit options.
+    pub fn with_options(
+        positions: &[[f64; 3]],
+        faces: &[[u32; 3]],
+        opts: &HeatMethodOptions,
+    ) -> Result<Self, GeodesicError> {
+        let time_factor = opts.time_factor;
+        validate(positions, faces)?;
+        if !(time_factor.is_finite() && time_factor > 0.0) {
+            return Err(GeodesicError::InvalidParameter {
+                what: format!("time_factor must be positive, got {time_factor}"),
+            });
+        }
+        let n = positions.len();
+        let spec = |e: crate::spectral::SpectralError| GeodesicError::InvalidMesh {
+            what: e.to_string(),
+        };
+        let w = cotan_stiffness(positions, faces).map_err(spec)?;
+        let mass = lumped_mass(positions, faces, MassKind::Barycentric).map_err(spec)?;
+        if let Some(v) = mass.iter().position(|&m| !(m > 0.0)) {
+            return Err(GeodesicError::InvalidMesh {
+                what: format!("vertex {v} is in no triangle of positive area"),
+            });
+        }
+        let mut g_trip = Vec::with_capacity(9 * faces.len());
+        let mut gta_trip = Vec::with_capacity(9 * faces.len());
+        for (fi, f) in faces.iter().enumerate() {
+            let p = f.map(|i| positions[i as usize]);
+            let nrm = cross(sub(p[1], p[0]), sub(p[2], p[0]));
+            let a2 = norm(nrm);
+            if !(a2 > 0.0) {
+                return Err(GeodesicError::InvalidMesh {
+                    what: format!("face {fi} has zero area"),
+                });
+            }
+            let nu = [nrm[0] / a2, nrm[1] / a2, nrm[2] / a2];
+            let mut g = [[0.0; 3]; 3];
+            for i in 0..3 {
+                let e = sub(p[(i + 2) % 3], p[(i + 1) % 3]); // edge opposite vertex i, counter-clockwise
+                let c = cross(nu, e);
+                g[i] = [c[0] / a2, c[1] / a2, c[2] / a2];
+            }
+            for (i, gi) in g.iter().enumerate() {
+                for (d, &gid) in gi.iter().enumerate() {
+                    g_trip.push(Triplet::new(3 * fi + d, f[i] as usize, gid));
+                    gta_trip.push(Triplet::new(f[i] as usize, 3 * fi + d, 0.5 * a2 * gid));
+                }
+            }
+        }
+        let asm = |e: faer::sparse::CreationError| GeodesicError::Factorisation {
+            what: format!("assembly: {e:?}"),
+        };
+        let grad = SparseColMat::try_new_from_triplets(3 * faces.len(), n, &g_trip).map_err(asm)?;
+        let grad_t_area =
+            SparseColMat::try_new_from_triplets(n, 3 * faces.len(), &gta_trip).map_err(asm)?;
+        let mean_edge = mean_edge_length(positions, faces);
+        let t = time_factor * mean_edge * mean_edge;
+        let heat_m = shifted_lower(&w, t, &mass)?;
+        let tr_w: f64 = (0..n)
+            .map(|j| {
+                let cp = w.symbolic().col_ptr();
+                let ri = w.symbolic().row_idx();
+                (cp[j]..cp[j + 1])
+                    .filter(|&p| ri[p] == j)
+                    .map(|p| w.val()[p])
+                    .sum::<f64>()
+            })
+            .sum();
+        let tr_m: f64 = mass.iter().sum();
+        let eps = 1e-9 * tr_w / tr_m;
+        let poisson_m = shifted_lower(&w, 1.0, &mass.iter().map(|m| eps * m).collect::<Vec<_>>())?;
+        let fact = |e: String| GeodesicError::Factorisation { what: e };
+        let symbolic = SymbolicLlt::try_new(heat_m.symbolic(), Side::Lower)
+            .map_err(|e| fact(format!("{e:?}")))?;
+        let heat = Llt::try_new_with_symbolic(symbolic.clone(), heat_m.as_ref(), Side::Lower)
+            .map_err(|e| fact(format!("heat system: {e:?}")))?;
+        let poisson = Llt::try_new_with_symbolic(symbolic, poisson_m.as_ref(), Side::Lower)
+            .map_err(|e| fact(format!("Poisson system: {e:?}")))?;
+        let dirichlet = match opts.boundary {
+            Boundary::Neumann => None,
+            Boundary::Average => dirichlet_heat(&heat_m, &boundary_vertices(n, faces))?,
+        };
+        Ok(GeodesicSolver {
+            n,
+            grad,
+            grad_t_area,
+            heat,
+            poisson,
+            dirichlet,
+            boundary: opts.boundary,
+            component: components(n, faces),
+            t,
+            time_factor,
+            mean_edge,
+        })
+    }
+
+    /// The heat time t = time_factor * h^2 in use.
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+
+    /// Mean edge length h.
+    pub fn mean_edge_length(&self) -> f64 {
+        self.mean_edge
+    }
+
+    /// Step I: u = (M + t W)^-1 delta_s for each source (one column each).
+    fn heat_step(&self, sources: &[usize]) -> Mat<f64> {
+        let mut u = Mat::<f64>::zeros(self.n, sources.len());
+        for (j, &s) in sources.iter().enumerate() {
+            u[(s, j)] = 1.0;
+        }
+        self.heat.solve_in_place(u.as_mut());
+        if let Some(d) = &self.dirichlet {
+            let mut ud = Mat::<f64>::zeros(d.interior.len(), sources.len());
+            for (j, &s) in sources.iter().enumerate() {
+                if d.interior_of[s] != usize::MAX {
+                    ud[(d.interior_of[s], j)] = 1.0;
+                }
+            }
+            d.llt.solve_in_place(ud.as_mut());
+            for j in 0..sources.len() {
+                for v in 0..self.n {
+                    u[(v, j)] *= 0.5;
+                }
+                for (i, &v) in d.interior.iter().enumerate() {
+                    u[(v, j)] += 0.5 * ud[(i, j)];
+                }
+            }
+        }
+        u
+    }
+
+    /// Step II: X_f = -grad u / |grad u| on every face, for each column of u (3 rows per face).
+    /// Faces where the gradient vanishes exactly (no heat reached them) get X = 0.
+    fn normalised_gradient_field(&self, u: &Mat<f64>) -> Mat<f64> {
+        let mut x = Mat::<f64>::zeros(self.grad.nrows(), u.ncols());
+        sparse_dense_matmul(
+            x.as_mut(),
+            Accum::Replace,
+            self.grad.as_ref(),
+            u.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        for c in 0..x.ncols() {
+            for g in x.col_as_slice_mut(c).chunks_exact_mut(3) {
+                let len = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+                if len > 0.0 && len.is_finite() {
+                    let s = -1.0 / len;
+                    g[0] *= s;
+                    g[1] *= s;
+                    g[2] *= s;
+                } else {
+                    g.fill(0.0);
+                }
+            }
+        }
+        x
+    }
+
+    /// Step III: solve (W + eps M) phi = G^T A X (= minus the integrated divergence of X).
+    fn poisson_step(&self, x: &Mat<f64>) -> Mat<f64> {
+        let mut b = Mat::<f64>::zeros(self.n, x.ncols());
+        sparse_dense_matmul(
+            b.as_mut(),
+            Accum::Replace,
+            self.grad_t_area.as_ref(),
+            x.as_ref(),
+            1.0,
+            Par::Seq,
+        );
+        self.poisson.solve_in_place(b.as_mut());
+        b
+    }
+
+    /// Geodesic distances from each source to every vertex (n x sources.len()), batched.
+    pub fn distances_from(&self, sources: &[usize]) -> Result<Mat<f64>, GeodesicError> {
+        if let Some(&s) = sources.iter().find(|&&s| s >= self.n) {
+            return Err(GeodesicError::SourceOutOfRange {
+                index: s,
+                len: self.n,
+            });
+        }
+        let u = self.heat_step(sources);
+        let x = self.normalised_gradient_field(&u);
+        let mut phi = self.poisson_step(&x);
+        for (j, &s) in sources.iter().enumerate() {
+            let p0 = phi[(s, j)];
+            let cs = self.component[s];
+            for v in 0..self.n {
+                phi[(v, j)] = if self.component[v] == cs {
+                    (phi[(v, j)] - p0).max(0.0)
+                } else {
+                    f64::INFINITY
+                };
+            }
+        }
+        Ok(phi)
+    }
+
+    /// Geodesic distances from one source to every vertex.
+    pub fn distances_from_one(&self, source: usize) -> Result<Vec<f64>, GeodesicError> {
+        let d = self.distances_from(&[source])?;
+        Ok((0..self.n).map(|v| d[(v, 0)]).collect())
+    }
+}
+
+impl SourceDistances for GeodesicSolver {
+    fn n_vertices(&self) -> usize {
+        self.n
+    }
+    fn distances_from(&self, sources: &[usize]) -> Result<Mat<f64>, GeodesicError> {
+        GeodesicSolver::distances_from(self, sources)
+    }
+    fn method(&self) -> String {
+        let b = match (self.boundary, self.dirichlet.is_some()) {
+            (_, false) => "no boundary or Neumann",
+            (Boundary::Average, true) => "Neumann/Dirichlet average",
+            (Boundary::Neumann, true) => "Neumann",
+        };
+        format!(
+            "heat method (Crane et al. 2013), t = {} h^2, h = {:.4e}, boundary: {b}",
+            self.time_factor, self.mean_edge
+        )
+    }
+}
