@@ -1,5 +1,6 @@
 //! Proof tests for matching (spectral nearest neighbour, ZoomOut, confidence), geodesics and evaluation.
 
+use faer::prelude::Solve;
 use faer::{Mat, MatRef, Side};
 use heatcorr::matching::*;
 use heatcorr::mesh::generate;
@@ -765,4 +766,176 @@ fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
     )
     .unwrap();
     println!("wrote {}", path.display());
+}
+
+fn read_vts(path: &std::path::Path) -> Vec<u32> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| l.trim().parse::<u32>().unwrap() - 1)
+        .collect()
+}
+
+/// Wave kernel signatures at `q` log-energies spread over the spectrum (Aubry et al. 2011), sigma = 7
+/// energy steps; n x q.
+fn wks(b: &heatcorr::spectral::Eigenbasis, q: usize) -> Mat<f64> {
+    let lmin = b.values.iter().copied().find(|&l| l > 1e-8).unwrap().ln();
+    let lmax = b.values.last().unwrap().ln();
+    let step = (lmax - lmin) / (q + 13) as f64;
+    let cols: Vec<Vec<f64>> = (0..q)
+        .map(|i| {
+            heatcorr::spectral::wave_kernel_signature(b, lmin + (7 + i) as f64 * step, 7.0 * step)
+                .unwrap()
+        })
+        .collect();
+    Mat::from_fn(b.vectors.nrows(), q, |v, i| cols[i][v])
+}
+
+/// C_XY (k x k) from descriptors: least squares C A = B with A = Phi_X^T M_X F_X, B = Phi_Y^T M_Y F_Y
+/// and the Laplacian-commutativity penalty mu (lambda_Y,i - lambda_X,j)^2 per entry (METHOD.md 5).
+fn fmap_from_descriptors(
+    bx: &heatcorr::spectral::Eigenbasis,
+    mx: &[f64],
+    fx: &Mat<f64>,
+    by: &heatcorr::spectral::Eigenbasis,
+    my: &[f64],
+    fy: &Mat<f64>,
+    k: usize,
+    mu: f64,
+) -> Mat<f64> {
+    let proj = |phi: &Mat<f64>, m: &[f64], f: &Mat<f64>| {
+        let mf = Mat::<f64>::from_fn(f.nrows(), f.ncols(), |i, j| m[i] * f[(i, j)]);
+        phi.subcols(0, k).transpose() * &mf
+    };
+    let a = proj(&bx.vectors, mx, fx);
+    let b = proj(&by.vectors, my, fy);
+    let aat = &a * a.transpose();
+    let abt = &a * b.transpose(); // k x k; column i is A b_i
+    let scale = by.values[k - 1].max(bx.values[k - 1]);
+    let mut c = Mat::<f64>::zeros(k, k);
+    for i in 0..k {
+        let mut sys = aat.clone();
+        for j in 0..k {
+            sys[(j, j)] += mu * ((by.values[i] - bx.values[j]) / scale).powi(2);
+        }
+        let rhs = abt.col(i).to_owned();
+        let sol = sys.llt(Side::Lower).unwrap().solve(&rhs);
+        for j in 0..k {
+            c[(i, j)] = sol[j];
+        }
+    }
+    c
+}
+
+/// Real data (skipped when ../shared/data is absent): remeshed FAUST pair, WKS functional map, nearest
+/// neighbour and ZoomOut, evaluated with heat-method geodesics and the flip rate on the 5000 ground-truth
+/// points (a random 1000 of them, to bound the number of geodesic sources).
+#[test]
+fn faust_remeshed_pair_wks_then_zoomout() {
+    use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
+    let dir = std::path::Path::new("../shared/data/faust/remeshed_5k");
+    if !dir.exists() {
+        println!("skipping: {} not found", dir.display());
+        return;
+    }
+    let (sx, sy) = ("tr_reg_000", "tr_reg_001");
+    let load = |name: &str| {
+        let bytes = std::fs::read(dir.join(format!("{name}.off"))).unwrap();
+        let m = heatcorr::mesh::io::read_mesh(&bytes, None, &Default::default()).unwrap();
+        heatcorr::mesh::repair::normalise(&m).unwrap().0
+    };
+    let (x, y) = (load(sx), load(sy));
+    let kmax = 100;
+    let t0 = Instant::now();
+    let basis = |m: &TriMesh| {
+        let w = cotan_stiffness(&m.positions, &m.faces).unwrap();
+        let mass = lumped_mass(&m.positions, &m.faces, MassKind::Barycentric).unwrap();
+        (
+            eigenbasis(
+                &w,
+                &mass,
+                &EigenOptions {
+                    k: kmax,
+                    ..Default::default()
+                },
+            )
+            .unwrap(),
+            mass,
+        )
+    };
+    let ((bx, mx), (by, my)) = (basis(&x), basis(&y));
+    println!(
+        "FAUST remeshed {sx} ({} v) -> {sy} ({} v): eigenbases k = {kmax} in {:.2} s",
+        x.positions.len(),
+        y.positions.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    let k0 = 30;
+    let c = fmap_from_descriptors(&bx, &mx, &wks(&bx, 100), &by, &my, &wks(&by, 100), k0, 1e-3);
+    let nn = point_map_from_fmap(bx.vectors.as_ref(), by.vectors.as_ref(), c.as_ref()).unwrap();
+    let t1 = Instant::now();
+    let zo = zoomout(
+        bx.vectors.as_ref(),
+        by.vectors.as_ref(),
+        &mx,
+        ZoomOutInit::Fmap(c.as_ref()),
+        &ZoomOutParams {
+            k_start: k0,
+            k_end: kmax,
+            step: 5,
+        },
+    )
+    .unwrap();
+    println!(
+        "ZoomOut {k0} -> {kmax} step 5: {:.2} s",
+        t1.elapsed().as_secs_f64()
+    );
+    let (vx, vy, sym_y) = (
+        read_vts(&dir.join(format!("corres/{sx}.vts"))),
+        read_vts(&dir.join(format!("corres/{sy}.vts"))),
+        read_vts(&dir.join(format!("corres/{sy}.sym.vts"))),
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let pick: Vec<usize> = random_perm(vx.len(), &mut rng)[..1000]
+        .iter()
+        .map(|&v| v as usize)
+        .collect();
+    let gt: Vec<u32> = pick.iter().map(|&k| vy[k]).collect();
+    let gs: Vec<u32> = pick.iter().map(|&k| sym_y[k]).collect();
+    let area_y: f64 = my.iter().sum();
+    let solver = GeodesicSolver::new(&y.positions, &y.faces, 1.0).unwrap();
+    let t2 = Instant::now();
+    let mut reports = Vec::new();
+    for (name, map) in [
+        ("WKS C 30 x 30, nearest neighbour", &nn),
+        ("ZoomOut 30 -> 100", &zo.map_xy),
+    ] {
+        let m: Vec<u32> = pick.iter().map(|&k| map[vx[k] as usize]).collect();
+        let r = eval::evaluate(name, &solver, &m, &gt, Some(&gs), area_y).unwrap();
+        let f = r.flip.clone().unwrap();
+        println!(
+            "{name}: mean x100 {:.2}, median {:.4}, at 0.05: {:.1}%, flip rate {:.3} ({} of {})",
+            r.mean_error_x100, r.median_error, r.curve_percent[20], f.rate, f.flipped, f.eligible
+        );
+        reports.push(r);
+    }
+    println!("evaluations: {:.2} s", t2.elapsed().as_secs_f64());
+    assert!(reports.iter().all(|r| r.mean_error.is_finite()));
+    // ZoomOut sharpens the coarse WKS map (measured: median 0.27 -> 0.11, flips 43% -> 27%)
+    assert!(reports[1].median_error < reports[0].median_error);
+    let series: Vec<CurveSeries> = reports
+        .iter()
+        .map(|r| CurveSeries::from_report(&r.name, r))
+        .collect();
+    let svg = eval::plot::curves_svg(
+        &series,
+        &format!("FAUST remeshed {sx} -> {sy}, 1000 points, heat-method geodesics"),
+    );
+    std::fs::write(std::env::temp_dir().join("heatcorr-faust-curves.svg"), svg).unwrap();
+    std::fs::write(
+        std::env::temp_dir().join("heatcorr-faust-reports.json"),
+        serde_json::to_string_pretty(&reports).unwrap(),
+    )
+    .unwrap();
 }

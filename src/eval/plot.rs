@@ -65,10 +65,13 @@ pub fn curves_svg(series: &[CurveSeries], title: &str) -> String {
         r#"<svg xmlns="http://www.w3.org/2000/svg" width="{w}" height="{h}" viewBox="0 0 {w} {h}" font-family="Helvetica, Arial, sans-serif">"#
     );
     let _ = writeln!(s, r#"<rect width="{w}" height="{h}" fill="white"/>"#);
+    // title centred on the page, font shrunk to fit (about 0.55 em per character)
+    let title_size = (16.0f64).min((w - 20.0) / (0.55 * title.chars().count().max(1) as f64));
     let _ = writeln!(
         s,
-        r#"<text x="{}" y="24" font-size="16" text-anchor="middle">{}</text>"#,
-        left + pw / 2.0,
+        r#"<text x="{}" y="24" font-size="{:.1}" text-anchor="middle">{}</text>"#,
+        w / 2.0,
+        title_size,
         xml_escape(title)
     );
     // grid and ticks: x every x_max/5, y every 20 %
