@@ -28,8 +28,9 @@ pub struct ZoomOutParams {
 }
 
 impl Default for ZoomOutParams {
-    /// k 20 -> 150 in steps of 5: 27 nearest-neighbour searches. On a near-isometric pair this reached
-    /// the same accuracy as step 1 in the tests (see tests/matching.rs) at a fifth of the cost.
+    /// k 20 -> 150 in steps of 5: 27 nearest-neighbour searches instead of 131. In
+    /// tests/matching.rs (sphere, graph Laplacian, noisy start) step 5 reached the same exact map as
+    /// step 1; on real pairs compare both before relying on it.
     fn default() -> Self {
         ZoomOutParams {
             k_start: 20,
