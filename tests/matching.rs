@@ -9,51 +9,21 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::time::Instant;
 
-/// Barycentric lumped mass (one third of each incident triangle's area).
-fn bary_mass(m: &TriMesh) -> Vec<f64> {
-    let mut mass = vec![0.0; m.positions.len()];
-    for f in &m.faces {
-        let [a, b, c] = f.map(|i| m.positions[i as usize]);
-        let u = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let v = [c[0] - a[0], c[1] - a[1], c[2] - a[2]];
-        let cr = [
-            u[1] * v[2] - u[2] * v[1],
-            u[2] * v[0] - u[0] * v[2],
-            u[0] * v[1] - u[1] * v[0],
-        ];
-        let area = 0.5 * (cr[0] * cr[0] + cr[1] * cr[1] + cr[2] * cr[2]).sqrt();
-        for &i in f {
-            mass[i as usize] += area / 3.0;
-        }
-    }
-    mass
-}
-
-/// Dense M-orthonormal eigenbasis of the uniform graph Laplacian L = D - A with lumped mass M:
-/// L phi = lambda M phi through B = M^-1/2 L M^-1/2. Returns (phi n x k, eigenvalues, mass).
-fn graph_basis(m: &TriMesh, k: usize) -> (Mat<f64>, Vec<f64>, Vec<f64>) {
-    let n = m.positions.len();
-    let mass = bary_mass(m);
-    let mut l = Mat::<f64>::zeros(n, n);
-    let mut seen = std::collections::HashSet::new();
-    for f in &m.faces {
-        for e in 0..3 {
-            let (a, b) = (f[e] as usize, f[(e + 1) % 3] as usize);
-            if seen.insert((a.min(b), a.max(b))) {
-                l[(a, b)] -= 1.0;
-                l[(b, a)] -= 1.0;
-                l[(a, a)] += 1.0;
-                l[(b, b)] += 1.0;
-            }
-        }
-    }
-    let s: Vec<f64> = mass.iter().map(|v| 1.0 / v.sqrt()).collect();
-    let b = Mat::<f64>::from_fn(n, n, |i, j| s[i] * l[(i, j)] * s[j]);
-    let evd = b.self_adjoint_eigen(Side::Lower).unwrap();
-    let u = evd.U();
-    let phi = Mat::<f64>::from_fn(n, k, |i, j| s[i] * u[(i, j)]);
-    let lam = (0..k).map(|j| evd.S()[j]).collect();
-    (phi, lam, mass)
+/// Cotangent eigenbasis from `heatcorr::spectral` with the signature of `graph_basis`.
+fn spectral_basis(m: &TriMesh, k: usize) -> (Mat<f64>, Vec<f64>, Vec<f64>) {
+    use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
+    let w = cotan_stiffness(&m.positions, &m.faces).unwrap();
+    let mass = lumped_mass(&m.positions, &m.faces, MassKind::Barycentric).unwrap();
+    let b = eigenbasis(
+        &w,
+        &mass,
+        &EigenOptions {
+            k,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    (b.vectors, b.values, mass)
 }
 
 fn random_perm(n: usize, rng: &mut ChaCha8Rng) -> Vec<u32> {
@@ -82,7 +52,7 @@ fn max_orthonormality_error(phi: MatRef<'_, f64>, mass: &[f64]) -> f64 {
 #[test]
 fn identity_fmap_on_same_shape_gives_identity_map() {
     let m = generate::icosphere(3); // 642 vertices
-    let (phi, _, mass) = graph_basis(&m, 40);
+    let (phi, _, mass) = spectral_basis(&m, 40);
     assert!(max_orthonormality_error(phi.as_ref(), &mass) < 1e-10);
     let c = Mat::<f64>::identity(40, 40);
     let id: Vec<u32> = (0..642).collect();
@@ -117,8 +87,8 @@ fn known_permutation_is_recovered_in_both_directions() {
     }
     let y = generate::permuted(&x, &perm, &face_order);
     let k = 50;
-    let (phi_x, _, mass_x) = graph_basis(&x, k);
-    let (phi_y0, _, mass_y) = graph_basis(&y, k);
+    let (phi_x, _, mass_x) = spectral_basis(&x, k);
+    let (phi_y0, _, mass_y) = spectral_basis(&y, k);
     // Any M-orthonormal basis of the same space must work: rotate Y's basis by a random orthogonal
     // k x k matrix, so that C is a dense orthogonal matrix (not the signed identity).
     let g = Mat::<f64>::from_fn(k, k, |_, _| rng.random_range(-1.0..1.0));
@@ -186,8 +156,8 @@ fn zoomout_recovers_a_correct_map_from_a_noisy_one() {
         inv[p as usize] = i as u32;
     }
     let kmax = 80;
-    let (phi_x, _, mass_x) = graph_basis(&x, kmax);
-    let (phi_y, _, _) = graph_basis(&y, kmax);
+    let (phi_x, _, mass_x) = spectral_basis(&x, kmax);
+    let (phi_y, _, _) = spectral_basis(&y, kmax);
     // noisy initial map: every vertex sent to a random vertex of its 2-ring (local noise, which a
     // functional map of the same size cannot remove), and 10% to a random vertex anywhere
     let mut nbr = vec![std::collections::BTreeSet::new(); n];
@@ -299,7 +269,7 @@ fn confidence_is_low_where_the_target_lacks_a_counterpart() {
     let x = generate::icosphere(3);
     let n = x.positions.len();
     let k = 30;
-    let (phi, _, _) = graph_basis(&x, k);
+    let (phi, _, _) = spectral_basis(&x, k);
     let keep: Vec<usize> = (0..n).filter(|&i| x.positions[i][2] < 0.7).collect();
     // target embedding = source rows of the kept vertices plus a small perturbation, so that even good
     // matches have a non-zero residual (as on real pairs)
