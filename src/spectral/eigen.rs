@@ -22,9 +22,6 @@
 use super::SpectralError;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt::factor::LltRegularization;
-use faer::matrix_free::eigen::{
-    partial_self_adjoint_eigen, partial_self_adjoint_eigen_scratch, PartialEigenParams,
-};
 use faer::matrix_free::LinOp;
 use faer::reborrow::ReborrowMut;
 use faer::sparse::linalg::cholesky::{
@@ -48,7 +45,8 @@ pub struct EigenOptions {
     pub sigma: f64,
     /// Krylov subspace size as a multiple of the number of computed pairs (>= 2.3 recommended).
     pub max_dim_factor: f64,
-    /// Absolute residual tolerance of the Ritz pairs of B (whose largest eigenvalue is 1/|sigma|).
+    /// Residual tolerance of the Ritz pairs of B, relative to B's largest eigenvalue 1/|sigma|
+    /// (an absolute tolerance would be unreachable or meaningless depending on the shape's scale).
     pub tol: f64,
     /// Krylov-Schur restarts per attempt.
     pub max_restarts: usize,
@@ -63,7 +61,7 @@ impl Default for EigenOptions {
             extra: 10,
             sigma: -0.01,
             max_dim_factor: 2.5,
-            tol: 1e-13,
+            tol: 1e-15,
             max_restarts: 1000,
             parallel: false,
         }
@@ -412,27 +410,16 @@ fn shift_invert_attempt(
     let mut v0 = Mat::<f64>::from_fn(n, 1, |_, _| rng.random::<f64>() - 0.5);
     op.project(v0.as_mut());
     let v0: Col<f64> = v0.col(0).to_owned();
-    let params = PartialEigenParams {
-        min_dim: nev,
-        max_dim,
-        max_restarts: opts.max_restarts,
-        ..Default::default()
-    };
-    let mut ys = Mat::<f64>::zeros(n, nev);
-    let mut nus = vec![0.0f64; nev];
-    let req = partial_self_adjoint_eigen_scratch::<f64>(&op, nev, par, params);
-    let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory".to_string())?;
-    let info = partial_self_adjoint_eigen(
-        ys.as_mut(),
-        &mut nus,
+    let (ys, nus, got) = thick_restart_lanczos(
         &op,
-        v0.as_ref(),
-        opts.tol,
+        v0,
+        nev,
+        max_dim,
+        opts.tol / sigma.abs(),
+        opts.max_restarts,
         par,
-        MemStack::new(&mut mem),
-        params,
+        seed,
     );
-    let got = info.n_converged_eigen;
     if got < opts.k.saturating_sub(n_comp) {
         return Err(format!(
             "{got} of {nev} Ritz pairs converged (subspace {max_dim}, shift {sigma:e})"
@@ -495,4 +482,125 @@ fn dense_eigenbasis(
     let values: Vec<f64> = order[..k].iter().map(|&j| s[j]).collect();
     let vectors = Mat::<f64>::from_fn(n, k, |i, j| u[(i, order[j])] * isq[i]);
     Ok(Eigenbasis { values, vectors })
+}
+
+/// Thick-restart Lanczos (Wu and Simon 2000, "Thick-restart Lanczos method for large symmetric
+/// eigenvalue problems") for the `nev` largest eigenpairs of the symmetric operator `op`, with full
+/// reorthogonalisation (classical Gram-Schmidt applied twice, a fixed number of passes), a subspace of
+/// `max_dim` vectors and restarts that keep the best (nev + max_dim)/2 Ritz vectors. It replaces
+/// faer's `partial_self_adjoint_eigen`, whose reorthogonalisation loop ("repeat until every
+/// correction is below max(j, 8) eps") never ended on some meshes (a rigidly moved torus).
+/// Returns (Ritz vectors, Ritz values descending, number converged to `tol`, counted from the top).
+#[allow(clippy::too_many_arguments)]
+fn thick_restart_lanczos(
+    op: &ShiftInvert<'_>,
+    v0: Col<f64>,
+    nev: usize,
+    max_dim: usize,
+    tol: f64,
+    max_restarts: usize,
+    par: Par,
+    seed: u64,
+) -> (Mat<f64>, Vec<f64>, usize) {
+    let n = op.nrows();
+    let m = max_dim;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xb1ea_0000 + seed);
+    let mut mem = MemBuffer::new(op.apply_scratch(1, par));
+    let mut v = Mat::<f64>::zeros(n, m + 1);
+    let mut t = Mat::<f64>::zeros(m, m);
+    let nrm = v0.norm_l2();
+    for i in 0..n {
+        v[(i, 0)] = v0[i] / nrm;
+    }
+    let mut start = 0usize;
+    let mut w = Mat::<f64>::zeros(n, 1);
+    let mut best: (Mat<f64>, Vec<f64>, usize) = (Mat::zeros(n, 0), Vec::new(), 0);
+    for restart in 0..=max_restarts {
+        let mut beta_m = 0.0;
+        for j in start..m {
+            op.apply(
+                w.as_mut(),
+                v.as_ref().subcols(j, 1),
+                par,
+                MemStack::new(&mut mem),
+            );
+            let before = w.col(0).norm_l2();
+            let mut h = Col::<f64>::zeros(j + 1);
+            for _pass in 0..2 {
+                let vj = v.as_ref().subcols(0, j + 1);
+                let c: Col<f64> = vj.transpose() * w.col(0);
+                let corr: Col<f64> = vj * &c;
+                for i in 0..n {
+                    w[(i, 0)] -= corr[i];
+                }
+                h += &c;
+            }
+            for i in 0..=j {
+                t[(i, j)] = h[i];
+                t[(j, i)] = h[i];
+            }
+            let mut beta = w.col(0).norm_l2();
+            if !(beta > 1e-12 * before) {
+                // invariant subspace found: continue with a random direction orthogonal to V
+                beta = 0.0;
+                for i in 0..n {
+                    w[(i, 0)] = rng.random::<f64>() - 0.5;
+                }
+                op.project(w.as_mut());
+                for _pass in 0..2 {
+                    let vj = v.as_ref().subcols(0, j + 1);
+                    let c: Col<f64> = vj.transpose() * w.col(0);
+                    let corr: Col<f64> = vj * &c;
+                    for i in 0..n {
+                        w[(i, 0)] -= corr[i];
+                    }
+                }
+            }
+            let wn = w.col(0).norm_l2();
+            for i in 0..n {
+                v[(i, j + 1)] = w[(i, 0)] / wn;
+            }
+            if j + 1 == m {
+                beta_m = beta;
+            } else {
+                t[(j + 1, j)] = 0.0; // filled by the next step's projections
+            }
+        }
+        // Rayleigh-Ritz on the projected matrix
+        let evd = match t.self_adjoint_eigen(Side::Lower) {
+            Ok(e) => e,
+            Err(_) => return best,
+        };
+        let s = evd.S();
+        let q = evd.U();
+        let mut order: Vec<usize> = (0..m).collect();
+        order.sort_by(|&a, &b| s[b].total_cmp(&s[a]));
+        let resid: Vec<f64> = order
+            .iter()
+            .map(|&c| (beta_m * q[(m - 1, c)]).abs())
+            .collect();
+        let converged = resid.iter().take(nev).take_while(|&&r| r <= tol).count();
+        let keep = if converged >= nev || restart == max_restarts {
+            nev
+        } else {
+            ((nev + m) / 2).clamp(nev, m - 1)
+        };
+        let qk = Mat::<f64>::from_fn(m, keep, |i, c| q[(i, order[c])]);
+        let y: Mat<f64> = v.as_ref().subcols(0, m) * &qk;
+        let theta: Vec<f64> = order[..keep].iter().map(|&c| s[c]).collect();
+        if converged >= nev || restart == max_restarts {
+            best = (y, theta, converged);
+            break;
+        }
+        // thick restart: V = [Y, v_m], T = diag(theta); couplings come from the next projections
+        let vm: Col<f64> = v.col(m).to_owned();
+        v.as_mut().subcols_mut(0, keep).copy_from(&y);
+        v.col_mut(keep).copy_from(&vm);
+        t.fill(0.0);
+        for (c, &th) in theta.iter().enumerate() {
+            t[(c, c)] = th;
+        }
+        start = keep;
+    }
+    best
 }
