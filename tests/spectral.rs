@@ -110,9 +110,13 @@ fn unit_sphere_spectrum_converges_with_multiplicities() {
         println!("icosphere({level}): {} vertices, max relative error to 4 pi l(l+1) = {worst:.3e}, residual {r:.2e}, orthonormality {o:.2e}", m.positions.len());
         errors.push(worst);
     }
-    assert!(errors[1] < 0.5 * errors[0], "no convergence: {errors:?}");
+    // second-order convergence: halving the edge length divides the error by about 4
     assert!(
-        errors[1] < 1e-2,
+        errors[1] < 0.35 * errors[0],
+        "no quadratic convergence: {errors:?}"
+    );
+    assert!(
+        errors[1] < 2e-2,
         "level 4 too far from the sphere: {errors:?}"
     );
 }

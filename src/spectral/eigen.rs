@@ -525,8 +525,11 @@ fn thick_restart_lanczos(
                 MemStack::new(&mut mem),
             );
             let before = w.col(0).norm_l2();
+            // classical Gram-Schmidt, repeated once when it cancelled much (Daniel, Gragg, Kaufman
+            // and Stewart 1976: a second pass is needed only if the norm fell below 1/sqrt(2))
             let mut h = Col::<f64>::zeros(j + 1);
-            for _pass in 0..2 {
+            let mut norm_prev = before;
+            for _pass in 0..3 {
                 let vj = v.as_ref().subcols(0, j + 1);
                 let c: Col<f64> = vj.transpose() * w.col(0);
                 let corr: Col<f64> = vj * &c;
@@ -534,6 +537,11 @@ fn thick_restart_lanczos(
                     w[(i, 0)] -= corr[i];
                 }
                 h += &c;
+                let norm_now = w.col(0).norm_l2();
+                if norm_now > std::f64::consts::FRAC_1_SQRT_2 * norm_prev {
+                    break;
+                }
+                norm_prev = norm_now;
             }
             for i in 0..=j {
                 t[(i, j)] = h[i];
@@ -590,6 +598,11 @@ fn thick_restart_lanczos(
         let theta: Vec<f64> = order[..keep].iter().map(|&c| s[c]).collect();
         if converged >= nev || restart == max_restarts {
             best = (y, theta, converged);
+            if std::env::var_os("HEATCORR_EIGEN_TRACE").is_some() {
+                eprintln!(
+                    "thick-restart Lanczos: n = {n}, nev = {nev}, subspace {m}, restarts {restart}"
+                );
+            }
             break;
         }
         // thick restart: V = [Y, v_m], T = diag(theta); couplings come from the next projections
