@@ -1,13 +1,16 @@
 //! The k smallest generalised eigenpairs W phi = lambda M phi of a Laplacian (W sparse positive
-//! semi-definite, M diagonal positive), by shift-invert Krylov-Schur (METHOD.md section 2).
+//! semi-definite, M diagonal positive), by shift-invert thick-restart Lanczos (METHOD.md section 2).
 //!
 //! With A = W - sigma M (sigma < 0, so A is positive definite) and B = M^{1/2} A^{-1} M^{1/2}, the
 //! problem becomes the standard symmetric one B y = nu y with nu = 1 / (lambda - sigma) and
-//! phi = M^{-1/2} y. The largest nu are the smallest lambda, which is what faer's Krylov-Schur
-//! (`partial_self_adjoint_eigen`, largest magnitude) finds. Each application of B is one pair of
-//! triangular solves with a simplicial sparse Cholesky factor of A.
+//! phi = M^{-1/2} y. The largest nu are the smallest lambda, found here by a thick-restart Lanczos
+//! iteration (`thick_restart_lanczos`, mathematically equivalent to Krylov-Schur for symmetric
+//! problems). Each application of B is one pair of triangular solves with a simplicial sparse
+//! Cholesky factor of A. faer's own `partial_self_adjoint_eigen` was used first and replaced: its
+//! reorthogonalisation loop never terminated on a rigidly moved torus.
 //!
-//! Known traps of the faer solver (ECOSYSTEM.md) and how they are handled here:
+//! Known traps of shift-invert Krylov solvers (ECOSYSTEM.md, measured on faer's) and how they are
+//! handled here:
 //! - with the default subspace (2 x nev) it can return a duplicated eigenpair and drop one: the
 //!   subspace is `max_dim_factor` x nev (default 2.5), extra pairs are requested, and every result is
 //!   checked for duplicates (M-inner products), M-orthonormality and residuals; on failure it retries
@@ -48,7 +51,7 @@ pub struct EigenOptions {
     /// Residual tolerance of the Ritz pairs of B, relative to B's largest eigenvalue 1/|sigma|
     /// (an absolute tolerance would be unreachable or meaningless depending on the shape's scale).
     pub tol: f64,
-    /// Krylov-Schur restarts per attempt.
+    /// Thick restarts per attempt (one sweep of the subspace usually suffices at k = 150).
     pub max_restarts: usize,
     /// Run the solves and products with rayon (`Par::rayon(0)`, all cores) instead of sequentially.
     pub parallel: bool,
@@ -62,7 +65,7 @@ impl Default for EigenOptions {
             sigma: -0.01,
             max_dim_factor: 2.5,
             tol: 1e-15,
-            max_restarts: 1000,
+            max_restarts: 60,
             parallel: false,
         }
     }
