@@ -25,7 +25,8 @@ enum Command {
     Train(cli::train::TrainArgs),
     /// The vertex map from SRC to TGT with a trained model.
     Match(cli::match_cmd::MatchArgs),
-    // EVAL_VARIANT
+    /// Geodesic error of a model's maps on pairs with ground truth.
+    Eval(cli::eval::EvalArgs),
     /// Benchmarks that print JSON.
     Bench {
         #[command(subcommand)]
@@ -52,7 +53,7 @@ fn main() -> ExitCode {
         Command::Preprocess(args) => cli::preprocess::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Match(args) => cli::match_cmd::run(args),
-        // EVAL_ARM
+        Command::Eval(args) => cli::eval::run(args),
         Command::Bench { what } => cli::bench::run(what),
     };
     match result {

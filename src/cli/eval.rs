@@ -12,7 +12,7 @@ use heatcorr::shape::{PreprocessParams, Shape};
 use serde_json::json;
 use std::path::{Path, PathBuf};
 
-#[derive(Clone, Copy, ValueEnum, PartialEq)]
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq)]
 pub enum GroundTruth {
     /// Vertex i of the source corresponds to vertex i of the target (FAUST registrations).
     Identity,

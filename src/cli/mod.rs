@@ -2,7 +2,7 @@
 
 pub mod bench;
 pub mod data;
-// pub mod eval; (waits for geodesic::GeodesicSolver)
+pub mod eval;
 pub mod match_cmd;
 pub mod preprocess;
 pub mod train;
