@@ -15,5 +15,6 @@
 pub mod descriptors;
 pub mod mesh;
 pub mod pipeline;
+pub mod service;
 pub mod shape;
 pub mod spectral;

@@ -1,0 +1,484 @@
+//! Application state, the router with its layers, start-up (data directory, database, model registry,
+//! recovery) and graceful shutdown.
+
+use super::config::Settings;
+use super::problem::{kind_for_status, Problem, PROBLEM_JSON};
+use super::queue::{JobRunner, Queue};
+use super::store::{now_rfc3339, write_atomic, ModelRow, Store};
+use super::{engine, routes, ServiceError};
+use axum::body::Body;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
+use axum::http::{header, HeaderValue, Method, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::Router;
+use metrics_exporter_prometheus::PrometheusHandle;
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, OnceLock, RwLock};
+use std::time::Instant;
+use tokio::sync::Semaphore;
+use tower_http::limit::RequestBodyLimitLayer;
+use tower_http::timeout::TimeoutLayer;
+use tracing::Instrument;
+
+pub type AppState = Arc<App>;
+
+/// Whether the default model could be loaded for serving.
+#[derive(Debug, Clone)]
+pub enum ModelLoad {
+    NoDefault,
+    Loaded(String),
+    Failed { id: String, reason: String },
+}
+
+pub struct App {
+    pub settings: Settings,
+    pub data_dir: PathBuf,
+    pub store: Arc<Store>,
+    pub queue: Arc<Queue>,
+    pub preprocess_slots: Arc<Semaphore>,
+    pub match_slots: Arc<Semaphore>,
+    pub metrics: PrometheusHandle,
+    pub default_model: RwLock<ModelLoad>,
+    pub shutting_down: tokio::sync::watch::Sender<bool>,
+}
+
+/// The request id of the current request (from `x-request-id` or generated).
+#[derive(Clone, Debug)]
+pub struct RequestId(pub String);
+
+const REQUEST_ID: &str = "x-request-id";
+
+/// One process-wide Prometheus recorder (several servers in one test process share it).
+fn metrics_handle() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let buckets = [
+                0.001, 0.005, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0,
+            ];
+            let recorder = metrics_exporter_prometheus::PrometheusBuilder::new()
+                .set_buckets(&buckets)
+                .expect("non-empty buckets")
+                .build_recorder();
+            let handle = recorder.handle();
+            // If another recorder is already installed, metrics go there; /metrics then shows only ours.
+            let _ = metrics::set_global_recorder(recorder);
+            handle
+        })
+        .clone()
+}
+
+impl App {
+    pub fn path_upload(&self, mesh_id: &str) -> PathBuf {
+        self.data_dir.join("uploads").join(mesh_id)
+    }
+    pub fn path_shape(&self, mesh_id: &str) -> PathBuf {
+        self.data_dir
+            .join("shapes")
+            .join(format!("{mesh_id}.shape"))
+    }
+    pub fn path_model_dir(&self, model_dir: &str) -> PathBuf {
+        self.data_dir.join(model_dir)
+    }
+    pub fn path_correspondence(&self, id: &str) -> PathBuf {
+        self.data_dir
+            .join("correspondences")
+            .join(format!("{id}.json"))
+    }
+
+    /// Try to load the current default model for serving and record the result.
+    pub fn reload_default_model(&self) {
+        let state = match self.store.default_model() {
+            Ok(None) => ModelLoad::NoDefault,
+            Ok(Some(m)) => match engine::load_model(&self.path_model_dir(&m.dir)) {
+                Ok(()) => ModelLoad::Loaded(m.id),
+                Err(e) => ModelLoad::Failed {
+                    id: m.id,
+                    reason: e.to_string(),
+                },
+            },
+            Err(e) => ModelLoad::Failed {
+                id: String::new(),
+                reason: e.to_string(),
+            },
+        };
+        *self
+            .default_model
+            .write()
+            .unwrap_or_else(|p| p.into_inner()) = state;
+    }
+}
+
+/// Ids the service accepts in paths: 1-128 of `[A-Za-z0-9_.-]`, not starting with a dot. Every file the
+/// service opens is named by such an id under the data directory, so no request can name a file outside.
+pub fn valid_id(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= 128
+        && !id.starts_with('.')
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.')
+}
+
+/// The router: every route of [`routes::table`], the fallback, and the layers.
+pub fn router(app: AppState) -> Router {
+    let mut r: Router<AppState> = Router::new();
+    for route in routes::table() {
+        r = r.route(route.path, route.handler);
+    }
+    let timeout = app.settings.request_timeout;
+    let max_body = app.settings.max_body_bytes;
+    r.fallback(fallback)
+        .layer(middleware::from_fn_with_state(app.clone(), auth))
+        .layer(DefaultBodyLimit::disable())
+        .layer(RequestBodyLimitLayer::new(max_body))
+        .layer(TimeoutLayer::with_status_code(
+            StatusCode::SERVICE_UNAVAILABLE,
+            timeout,
+        ))
+        .layer(middleware::from_fn(edge))
+        .with_state(app)
+}
+
+async fn fallback(method: Method, uri: axum::http::Uri) -> Problem {
+    Problem::new(
+        StatusCode::NOT_FOUND,
+        "not-found",
+        format!("no route for {method} {}", uri.path()),
+    )
+}
+
+/// Bearer tokens: when configured, every POST and DELETE needs one of them.
+async fn auth(State(app): State<AppState>, req: Request, next: Next) -> Response {
+    let tokens = &app.settings.api_tokens;
+    let guarded = matches!(
+        *req.method(),
+        Method::POST | Method::DELETE | Method::PUT | Method::PATCH
+    );
+    if guarded && !tokens.is_empty() {
+        let given = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .map(str::trim);
+        let ok = given.is_some_and(|g| {
+            tokens
+                .iter()
+                .any(|t| constant_time_eq(t.as_bytes(), g.as_bytes()))
+        });
+        if !ok {
+            return Problem::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "this request needs an API token: Authorization: Bearer <token>",
+            )
+            .into_response();
+        }
+    }
+    next.run(req).await
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The outermost layer: request id (echoed), a tracing span, request metrics, and problem+json for
+/// every error answer not produced by our handlers (fallbacks, 405, extractor rejections, 413, timeouts).
+async fn edge(mut req: Request, next: Next) -> Response {
+    let start = Instant::now();
+    let id = req
+        .headers()
+        .get(REQUEST_ID)
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| !v.is_empty() && v.len() <= 200 && v.bytes().all(|b| b.is_ascii_graphic()))
+        .map(str::to_string)
+        .unwrap_or_else(|| uuid::Uuid::new_v4().to_string());
+    req.extensions_mut().insert(RequestId(id.clone()));
+    let method = req.method().clone();
+    let path = req.uri().path().to_string();
+    let span = tracing::info_span!("request", request_id = %id, method = %method, path = %path);
+    let rid = id.clone();
+    let res = async move {
+        let id = rid;
+        let route = req
+            .extensions()
+            .get::<MatchedPath>()
+            .map(|m| m.as_str().to_string());
+        let mut res = next.run(req).await;
+        let route = route
+            .or_else(|| {
+                res.extensions()
+                    .get::<MatchedPath>()
+                    .map(|m| m.as_str().to_string())
+            })
+            .unwrap_or_else(|| "unmatched".to_string());
+        if res.status().as_u16() >= 400 {
+            res = ensure_problem(res, &method, &path, &id).await;
+        }
+        let status = res.status().as_u16().to_string();
+        let elapsed = start.elapsed().as_secs_f64();
+        let labels = [
+            ("method", method.to_string()),
+            ("route", route),
+            ("status", status),
+        ];
+        metrics::counter!("heatcorr_http_requests_total", &labels).increment(1);
+        metrics::histogram!("heatcorr_http_request_duration_seconds", &labels).record(elapsed);
+        tracing::info!(
+            status = res.status().as_u16(),
+            latency_ms = elapsed * 1e3,
+            "request"
+        );
+        res
+    }
+    .instrument(span)
+    .await;
+    let mut res = res;
+    if let Ok(v) = HeaderValue::from_str(&id) {
+        res.headers_mut().insert(REQUEST_ID, v);
+    }
+    res
+}
+
+async fn ensure_problem(res: Response, method: &Method, path: &str, request_id: &str) -> Response {
+    let is_problem = res
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with(PROBLEM_JSON));
+    let (mut parts, body) = res.into_parts();
+    let bytes = axum::body::to_bytes(body, 1 << 20)
+        .await
+        .unwrap_or_default();
+    let mut value: serde_json::Value = if is_problem {
+        serde_json::from_slice(&bytes).unwrap_or_else(|_| serde_json::json!({}))
+    } else {
+        let status = parts.status;
+        let text = String::from_utf8_lossy(&bytes).trim().to_string();
+        let detail = match status {
+            StatusCode::METHOD_NOT_ALLOWED => {
+                let allow = parts
+                    .headers
+                    .get(header::ALLOW)
+                    .and_then(|v| v.to_str().ok())
+                    .unwrap_or("");
+                format!("{method} is not allowed on {path}; allowed: {allow}")
+            }
+            StatusCode::NOT_FOUND if text.is_empty() => format!("no route for {method} {path}"),
+            StatusCode::PAYLOAD_TOO_LARGE => {
+                "the request body is larger than the configured limit".to_string()
+            }
+            StatusCode::SERVICE_UNAVAILABLE if text.is_empty() => {
+                "the request timed out".to_string()
+            }
+            _ if text.is_empty() => status.canonical_reason().unwrap_or("error").to_string(),
+            _ => text,
+        };
+        Problem::new(status, kind_for_status(status), detail).body()
+    };
+    if let Some(obj) = value.as_object_mut() {
+        obj.insert(
+            "instance".into(),
+            serde_json::Value::String(path.to_string()),
+        );
+        obj.insert(
+            "request_id".into(),
+            serde_json::Value::String(request_id.to_string()),
+        );
+    }
+    let body = serde_json::to_vec(&value).unwrap_or_default();
+    parts
+        .headers
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+    parts.headers.remove(header::CONTENT_LENGTH);
+    Response::from_parts(parts, Body::from(body))
+}
+
+/// A started server: the listener is bound, workers run.
+pub struct Server {
+    app: AppState,
+    addr: SocketAddr,
+    stop: tokio::sync::watch::Sender<bool>,
+    serve: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl Server {
+    /// Create the data directory and database if needed, register shipped models, recover jobs and
+    /// unfinished preprocessing, bind and start serving.
+    pub async fn start(settings: Settings) -> Result<Server, ServiceError> {
+        let app = tokio::task::spawn_blocking(move || build_app(settings))
+            .await
+            .map_err(|e| ServiceError::Config(format!("start-up panicked: {e}")))??;
+        let listener = tokio::net::TcpListener::bind(app.settings.addr)
+            .await
+            .map_err(|source| ServiceError::Bind {
+                addr: app.settings.addr,
+                source,
+            })?;
+        let addr = listener.local_addr().map_err(ServiceError::Serve)?;
+        routes::meshes::resume_preprocessing(&app);
+        let (stop, mut stopped) = tokio::sync::watch::channel(false);
+        let router = router(app.clone());
+        let serve = tokio::spawn(async move {
+            axum::serve(listener, router)
+                .with_graceful_shutdown(async move {
+                    let _ = stopped.wait_for(|s| *s).await;
+                })
+                .await
+        });
+        Ok(Server {
+            app,
+            addr,
+            stop,
+            serve,
+        })
+    }
+
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    pub fn app(&self) -> &AppState {
+        &self.app
+    }
+
+    /// Graceful shutdown: stop accepting and finish requests in flight, stop the job workers (running
+    /// jobs checkpoint and go back to the queue), wait for preprocessing in flight.
+    pub async fn shutdown(self) -> Result<(), ServiceError> {
+        let _ = self.app.shutting_down.send(true);
+        let _ = self.stop.send(true);
+        let served = self.serve.await;
+        let queue = self.app.queue.clone();
+        let _ = tokio::task::spawn_blocking(move || queue.shutdown()).await;
+        let n = self.app.settings.preprocess_workers as u32;
+        let _ = self.app.preprocess_slots.acquire_many(n).await;
+        match served {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(e)) => Err(ServiceError::Serve(e)),
+            Err(e) => Err(ServiceError::Serve(std::io::Error::other(e.to_string()))),
+        }
+    }
+}
+
+fn build_app(settings: Settings) -> Result<AppState, ServiceError> {
+    let data_dir = settings.data_dir.clone();
+    for sub in [
+        "",
+        "uploads",
+        "shapes",
+        "models",
+        "checkpoints",
+        "correspondences",
+    ] {
+        let p = data_dir.join(sub);
+        std::fs::create_dir_all(&p).map_err(|source| ServiceError::DataDir {
+            path: p.display().to_string(),
+            source,
+        })?;
+    }
+    let store = Arc::new(Store::open(&data_dir.join("heatcorr.sqlite3"))?);
+    let recovery = store.recover_jobs()?;
+    if recovery.requeued + recovery.cancelled > 0 {
+        tracing::info!(
+            requeued = recovery.requeued,
+            cancelled = recovery.cancelled,
+            "recovered jobs"
+        );
+    }
+    register_shipped_models(&store, &settings.models_dir, &data_dir)?;
+    let runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners();
+    let queue = Queue::new(store.clone(), data_dir.clone(), runners);
+    let app = Arc::new(App {
+        preprocess_slots: Arc::new(Semaphore::new(settings.preprocess_workers)),
+        match_slots: Arc::new(Semaphore::new(settings.max_concurrent_matches)),
+        metrics: metrics_handle(),
+        default_model: RwLock::new(ModelLoad::NoDefault),
+        shutting_down: tokio::sync::watch::channel(false).0,
+        queue: queue.clone(),
+        store,
+        data_dir,
+        settings,
+    });
+    app.reload_default_model();
+    queue.start(app.settings.job_workers);
+    Ok(app)
+}
+
+/// The model card file every model directory holds.
+pub const MODEL_CARD: &str = "card.json";
+
+/// Register each `models_dir/<id>/` holding a `card.json` (copied into the data directory, so the
+/// service reads nothing outside it afterwards). The first one registered becomes the default when
+/// there is none. Already registered ids are left alone.
+fn register_shipped_models(
+    store: &Store,
+    models_dir: &Path,
+    data_dir: &Path,
+) -> Result<(), ServiceError> {
+    let Ok(entries) = std::fs::read_dir(models_dir) else {
+        tracing::warn!(dir = %models_dir.display(), "no shipped models directory");
+        return Ok(());
+    };
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    for dir in dirs {
+        let id = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let card_path = dir.join(MODEL_CARD);
+        if !valid_id(&id) || !card_path.is_file() {
+            continue;
+        }
+        if store.get_model(&id)?.is_some() {
+            continue;
+        }
+        let card: serde_json::Value =
+            match std::fs::read(&card_path).map(|b| serde_json::from_slice(&b)) {
+                Ok(Ok(v)) => v,
+                _ => {
+                    tracing::warn!(model = %id, "unreadable model card; skipped");
+                    continue;
+                }
+            };
+        let rel = format!("models/{id}");
+        let target = data_dir.join(&rel);
+        let copy = (|| -> std::io::Result<()> {
+            for e in std::fs::read_dir(&dir)? {
+                let e = e?;
+                if e.file_type()?.is_file() {
+                    write_atomic(&target.join(e.file_name()), &std::fs::read(e.path())?)?;
+                }
+            }
+            Ok(())
+        })();
+        if let Err(source) = copy {
+            return Err(ServiceError::DataDir {
+                path: target.display().to_string(),
+                source,
+            });
+        }
+        store.insert_model(&ModelRow {
+            id: id.clone(),
+            card,
+            dir: rel,
+            source: "shipped".into(),
+            job: None,
+            is_default: false,
+            created_at: now_rfc3339(),
+        })?;
+        if store.default_model()?.is_none() {
+            store.set_default_model(&id)?;
+        }
+        tracing::info!(model = %id, "registered shipped model");
+    }
+    Ok(())
+}

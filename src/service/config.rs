@@ -1,0 +1,242 @@
+//! Service configuration: command-line options, each also an environment variable `HEATCORR_*`, and an
+//! optional YAML/JSON file. Precedence: command line / environment > file > built-in defaults.
+
+use super::ServiceError;
+use crate::shape::PreprocessParams;
+use crate::spectral::MassKind;
+use serde::Deserialize;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// `heatcorr serve` options. Every option is `None` unless given on the command line or in the
+/// environment, so that a config file can supply it; [`ServeConfig::resolve`] fills in the defaults.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct ServeConfig {
+    /// Address to listen on [default: 127.0.0.1:8080].
+    #[arg(long, env = "HEATCORR_ADDR")]
+    pub addr: Option<SocketAddr>,
+    /// Data directory (database, cached shapes, uploads, checkpoints, models) [default: ./heatcorr-data].
+    #[arg(long, env = "HEATCORR_DATA_DIR")]
+    pub data_dir: Option<PathBuf>,
+    /// YAML or JSON file with any of these options (snake_case keys).
+    #[arg(long, env = "HEATCORR_CONFIG")]
+    pub config: Option<PathBuf>,
+    /// Directory of shipped models; each subdirectory holding a model card is registered on start
+    /// [default: ./models].
+    #[arg(long, env = "HEATCORR_MODELS_DIR")]
+    pub models_dir: Option<PathBuf>,
+    /// Largest request body in bytes (413 beyond) [default: 67108864].
+    #[arg(long, env = "HEATCORR_MAX_BODY_BYTES")]
+    pub max_body_bytes: Option<usize>,
+    /// Most vertices an uploaded mesh may have (422 beyond) [default: 250000].
+    #[arg(long, env = "HEATCORR_MAX_VERTICES")]
+    pub max_vertices: Option<usize>,
+    /// Concurrent preprocessing computations [default: 2].
+    #[arg(long, env = "HEATCORR_PREPROCESS_WORKERS")]
+    pub preprocess_workers: Option<usize>,
+    /// Training / asynchronous job workers [default: 1].
+    #[arg(long, env = "HEATCORR_JOB_WORKERS")]
+    pub job_workers: Option<usize>,
+    /// Concurrent correspondence computations [default: 2].
+    #[arg(long, env = "HEATCORR_MAX_CONCURRENT_MATCHES")]
+    pub max_concurrent_matches: Option<usize>,
+    /// How long a correspondence request waits for a free slot before 503 [default: 2000].
+    #[arg(long, env = "HEATCORR_MATCH_WAIT_MS")]
+    pub match_wait_ms: Option<u64>,
+    /// Most queued (not yet running) jobs; 429 beyond [default: 16].
+    #[arg(long, env = "HEATCORR_MAX_QUEUED_JOBS")]
+    pub max_queued_jobs: Option<usize>,
+    /// Synchronous budget for a correspondence: source vertices + target vertices; above it the request
+    /// answers 202 with a job to poll [default: 60000].
+    #[arg(long, env = "HEATCORR_SYNC_BUDGET_VERTICES")]
+    pub sync_budget_vertices: Option<usize>,
+    /// Request timeout in seconds (503 beyond) [default: 120].
+    #[arg(long, env = "HEATCORR_REQUEST_TIMEOUT_S")]
+    pub request_timeout_s: Option<u64>,
+    /// API tokens (comma-separated); when set, every POST and DELETE needs `Authorization: Bearer`.
+    #[arg(long, env = "HEATCORR_API_TOKENS", value_delimiter = ',')]
+    pub api_tokens: Option<Vec<String>>,
+    /// Laplace-Beltrami eigenpairs computed per uploaded mesh [default: 120].
+    #[arg(long, env = "HEATCORR_K")]
+    pub k: Option<usize>,
+    /// Meshes with more vertices are simplified to this many for processing [default: 5000].
+    #[arg(long, env = "HEATCORR_VERTEX_BUDGET")]
+    pub vertex_budget: Option<usize>,
+    /// SHOT support radius on the unit-area shape [default: 0.15].
+    #[arg(long, env = "HEATCORR_SHOT_RADIUS")]
+    pub shot_radius: Option<f64>,
+}
+
+/// The same options as read from a config file.
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FileConfig {
+    addr: Option<SocketAddr>,
+    data_dir: Option<PathBuf>,
+    models_dir: Option<PathBuf>,
+    max_body_bytes: Option<usize>,
+    max_vertices: Option<usize>,
+    preprocess_workers: Option<usize>,
+    job_workers: Option<usize>,
+    max_concurrent_matches: Option<usize>,
+    match_wait_ms: Option<u64>,
+    max_queued_jobs: Option<usize>,
+    sync_budget_vertices: Option<usize>,
+    request_timeout_s: Option<u64>,
+    api_tokens: Option<Vec<String>>,
+    k: Option<usize>,
+    vertex_budget: Option<usize>,
+    shot_radius: Option<f64>,
+}
+
+/// Resolved settings: every value present and checked.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub addr: SocketAddr,
+    pub data_dir: PathBuf,
+    pub models_dir: PathBuf,
+    pub max_body_bytes: usize,
+    pub max_vertices: usize,
+    pub preprocess_workers: usize,
+    pub job_workers: usize,
+    pub max_concurrent_matches: usize,
+    pub match_wait: Duration,
+    pub max_queued_jobs: usize,
+    pub sync_budget_vertices: usize,
+    pub request_timeout: Duration,
+    pub api_tokens: Vec<String>,
+    pub preprocess: PreprocessParams,
+}
+
+impl ServeConfig {
+    /// Merge command line / environment, the config file (if any) and the defaults.
+    pub fn resolve(&self) -> Result<Settings, ServiceError> {
+        let file = match &self.config {
+            Some(path) => read_file_config(path)?,
+            None => FileConfig::default(),
+        };
+        macro_rules! pick {
+            ($field:ident, $default:expr) => {
+                self.$field
+                    .clone()
+                    .or(file.$field.clone())
+                    .unwrap_or_else(|| $default)
+            };
+        }
+        let settings = Settings {
+            addr: pick!(addr, SocketAddr::from(([127, 0, 0, 1], 8080))),
+            data_dir: pick!(data_dir, PathBuf::from("./heatcorr-data")),
+            models_dir: pick!(models_dir, PathBuf::from("./models")),
+            max_body_bytes: pick!(max_body_bytes, 64 << 20),
+            max_vertices: pick!(max_vertices, 250_000),
+            preprocess_workers: pick!(preprocess_workers, 2),
+            job_workers: pick!(job_workers, 1),
+            max_concurrent_matches: pick!(max_concurrent_matches, 2),
+            match_wait: Duration::from_millis(pick!(match_wait_ms, 2000)),
+            max_queued_jobs: pick!(max_queued_jobs, 16),
+            sync_budget_vertices: pick!(sync_budget_vertices, 60_000),
+            request_timeout: Duration::from_secs(pick!(request_timeout_s, 120)),
+            api_tokens: pick!(api_tokens, Vec::new())
+                .into_iter()
+                .map(|t| t.trim().to_string())
+                .filter(|t| !t.is_empty())
+                .collect(),
+            preprocess: PreprocessParams {
+                k: pick!(k, 120),
+                vertex_budget: pick!(vertex_budget, 5000),
+                max_vertices: pick!(max_vertices, 250_000),
+                shot_radius: pick!(shot_radius, 0.15),
+                laplacian: None,
+                mass: MassKind::Voronoi,
+            },
+        };
+        settings.check()?;
+        Ok(settings)
+    }
+}
+
+fn read_file_config(path: &Path) -> Result<FileConfig, ServiceError> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        ServiceError::Config(format!("cannot read config file {}: {e}", path.display()))
+    })?;
+    serde_yaml_ng::from_str(&text)
+        .map_err(|e| ServiceError::Config(format!("invalid config file {}: {e}", path.display())))
+}
+
+impl Settings {
+    fn check(&self) -> Result<(), ServiceError> {
+        let positive = [
+            ("max_body_bytes", self.max_body_bytes),
+            ("max_vertices", self.max_vertices),
+            ("preprocess_workers", self.preprocess_workers),
+            ("job_workers", self.job_workers),
+            ("max_concurrent_matches", self.max_concurrent_matches),
+            ("k", self.preprocess.k),
+            ("vertex_budget", self.preprocess.vertex_budget),
+        ];
+        for (name, v) in positive {
+            if v == 0 {
+                return Err(ServiceError::Config(format!("{name} must be positive")));
+            }
+        }
+        if !(self.preprocess.shot_radius.is_finite() && self.preprocess.shot_radius > 0.0) {
+            return Err(ServiceError::Config(
+                "shot_radius must be a positive number".into(),
+            ));
+        }
+        if self.request_timeout.is_zero() {
+            return Err(ServiceError::Config(
+                "request_timeout_s must be positive".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Settings for tests: a data directory, a free loopback port, small limits.
+    pub fn for_data_dir(data_dir: impl Into<PathBuf>) -> Settings {
+        let cfg = ServeConfig {
+            addr: Some(SocketAddr::from(([127, 0, 0, 1], 0))),
+            data_dir: Some(data_dir.into()),
+            ..Default::default()
+        };
+        cfg.resolve().expect("defaults are valid")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn file_fills_gaps_and_command_line_wins() {
+        let dir = std::env::temp_dir().join(format!("heatcorr-cfg-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.yaml");
+        std::fs::write(
+            &file,
+            "max_vertices: 1000\njob_workers: 3\napi_tokens: [a, b]\n",
+        )
+        .unwrap();
+        let cfg = ServeConfig {
+            config: Some(file.clone()),
+            job_workers: Some(5),
+            ..Default::default()
+        };
+        let s = cfg.resolve().unwrap();
+        assert_eq!(s.max_vertices, 1000);
+        assert_eq!(s.preprocess.max_vertices, 1000);
+        assert_eq!(s.job_workers, 5);
+        assert_eq!(s.api_tokens, vec!["a", "b"]);
+        assert_eq!(s.addr.port(), 8080);
+        std::fs::write(&file, "max_vertice: 1000\n").unwrap();
+        assert!(matches!(cfg.resolve(), Err(ServiceError::Config(_))));
+        std::fs::write(&file, "job_workers: 0\n").unwrap();
+        let cfg = ServeConfig {
+            config: Some(file),
+            ..Default::default()
+        };
+        assert!(matches!(cfg.resolve(), Err(ServiceError::Config(_))));
+        std::fs::remove_dir_all(dir).ok();
+    }
+}

@@ -1,0 +1,129 @@
+//! RFC 9457 problem details: every error the service answers is `application/problem+json` with
+//! `type`, `title`, `status` and `detail` (plus `instance`, the request id, and extensions).
+
+use axum::http::{header, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use serde_json::{json, Map, Value};
+
+pub const PROBLEM_JSON: &str = "application/problem+json";
+
+/// A problem answer. `kind` becomes `type: "urn:heatcorr:problem:<kind>"`.
+#[derive(Debug, Clone)]
+pub struct Problem {
+    pub status: StatusCode,
+    pub kind: String,
+    pub title: String,
+    pub detail: String,
+    pub retry_after_s: Option<u64>,
+    pub extensions: Map<String, Value>,
+}
+
+impl Problem {
+    pub fn new(status: StatusCode, kind: &str, detail: impl Into<String>) -> Problem {
+        Problem {
+            status,
+            kind: kind.to_string(),
+            title: status.canonical_reason().unwrap_or("Error").to_string(),
+            detail: detail.into(),
+            retry_after_s: None,
+            extensions: Map::new(),
+        }
+    }
+    pub fn title(mut self, title: impl Into<String>) -> Problem {
+        self.title = title.into();
+        self
+    }
+    pub fn retry_after(mut self, seconds: u64) -> Problem {
+        self.retry_after_s = Some(seconds);
+        self
+    }
+    pub fn with(mut self, key: &str, value: Value) -> Problem {
+        self.extensions.insert(key.to_string(), value);
+        self
+    }
+
+    pub fn bad_request(detail: impl Into<String>) -> Problem {
+        Problem::new(StatusCode::BAD_REQUEST, "bad-request", detail)
+    }
+    pub fn not_found(what: &str, id: &str) -> Problem {
+        Problem::new(
+            StatusCode::NOT_FOUND,
+            "not-found",
+            format!("no {what} with id '{id}'"),
+        )
+    }
+    pub fn validation(detail: impl Into<String>) -> Problem {
+        Problem::new(StatusCode::UNPROCESSABLE_ENTITY, "validation", detail)
+    }
+    pub fn conflict(detail: impl Into<String>) -> Problem {
+        Problem::new(StatusCode::CONFLICT, "conflict", detail)
+    }
+    pub fn internal(detail: impl Into<String>) -> Problem {
+        Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", detail)
+    }
+    /// A capability whose module is not part of this build yet.
+    pub fn unavailable_in_build(what: &str) -> Problem {
+        Problem::new(
+            StatusCode::NOT_IMPLEMENTED,
+            "not-available-in-build",
+            format!("{what} is not available in this build"),
+        )
+        .title("Not available in this build")
+    }
+
+    pub fn body(&self) -> Value {
+        let mut body = json!({
+            "type": format!("urn:heatcorr:problem:{}", self.kind),
+            "title": self.title,
+            "status": self.status.as_u16(),
+            "detail": self.detail,
+        });
+        let obj = body.as_object_mut().expect("object");
+        for (k, v) in &self.extensions {
+            obj.insert(k.clone(), v.clone());
+        }
+        body
+    }
+}
+
+impl std::fmt::Display for Problem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {}: {}", self.status.as_u16(), self.kind, self.detail)
+    }
+}
+
+impl IntoResponse for Problem {
+    fn into_response(self) -> Response {
+        let body = serde_json::to_vec(&self.body()).unwrap_or_default();
+        let mut res = (self.status, body).into_response();
+        res.headers_mut()
+            .insert(header::CONTENT_TYPE, HeaderValue::from_static(PROBLEM_JSON));
+        if let Some(s) = self.retry_after_s {
+            res.headers_mut()
+                .insert(header::RETRY_AFTER, HeaderValue::from(s));
+        }
+        if self.status == StatusCode::UNAUTHORIZED {
+            res.headers_mut()
+                .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+        }
+        res
+    }
+}
+
+/// The problem `kind` for an error status produced outside our handlers (router fallbacks, axum
+/// extractor rejections, tower-http layers).
+pub fn kind_for_status(status: StatusCode) -> &'static str {
+    match status.as_u16() {
+        400 => "bad-request",
+        401 => "unauthorized",
+        404 => "not-found",
+        405 => "method-not-allowed",
+        408 | 503 => "unavailable",
+        409 => "conflict",
+        413 => "payload-too-large",
+        415 => "unsupported-media-type",
+        422 => "validation",
+        429 => "too-many-requests",
+        _ => "error",
+    }
+}

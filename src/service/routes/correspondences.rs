@@ -1,0 +1,414 @@
+//! `/v1/correspondences`: dense maps between uploaded meshes (JSON naming mesh ids, or a multipart
+//! one-shot with `source` and `target` files), `.npy` output, large requests as jobs, GLB visualization.
+
+use super::meshes::{self, read_parts, UploadedFile};
+use crate::service::app::{valid_id, AppState};
+use crate::service::engine::{self, Capability, MatchOptions};
+use crate::service::problem::Problem;
+use crate::service::queue::JobRunner;
+use crate::service::store::{write_atomic, MeshRow};
+use axum::extract::{FromRequest, Path, Request, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::Deserialize;
+use serde_json::{json, Value};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+pub const KIND: &str = "correspondence";
+
+/// The asynchronous correspondence runner, once matching is in this build.
+pub fn runner() -> Option<Arc<dyn JobRunner>> {
+    None
+}
+
+/// The JSON body of `POST /v1/correspondences`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CorrespondenceRequest {
+    pub source: String,
+    pub target: String,
+    #[serde(default)]
+    pub model: Option<String>,
+    #[serde(default)]
+    pub refine: Option<String>,
+    #[serde(default)]
+    pub direction: Option<String>,
+    #[serde(default)]
+    pub format: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Checked {
+    pub refine: String,
+    pub reverse: bool,
+    pub npy: bool,
+}
+
+/// Validate the options; `accept` is the Accept header.
+pub fn check_options(
+    refine: Option<&str>,
+    direction: Option<&str>,
+    format: Option<&str>,
+    accept: Option<&str>,
+) -> Result<Checked, Problem> {
+    let refine = refine.unwrap_or("zoomout");
+    if !matches!(refine, "none" | "zoomout") {
+        return Err(Problem::validation(format!(
+            "refine must be 'none' or 'zoomout' (got '{refine}')"
+        )));
+    }
+    let reverse = match direction.unwrap_or("source-to-target") {
+        "source-to-target" => false,
+        "target-to-source" => true,
+        d => {
+            return Err(Problem::validation(format!(
+                "direction must be 'source-to-target' or 'target-to-source' (got '{d}')"
+            )))
+        }
+    };
+    let npy = match format {
+        Some("npy") => true,
+        Some("json") => false,
+        Some(f) => {
+            return Err(Problem::validation(format!(
+                "format must be 'json' or 'npy' (got '{f}')"
+            )))
+        }
+        None => accept.is_some_and(|a| a.contains("application/x-npy")),
+    };
+    Ok(Checked {
+        refine: refine.to_string(),
+        reverse,
+        npy,
+    })
+}
+
+fn text(f: &UploadedFile) -> Option<String> {
+    std::str::from_utf8(&f.bytes)
+        .ok()
+        .map(|s| s.trim().to_string())
+}
+
+pub async fn create(State(app): State<AppState>, headers: HeaderMap, req: Request) -> Response {
+    match create_inner(app, headers, req).await {
+        Ok(r) => r,
+        Err(p) => p.into_response(),
+    }
+}
+
+async fn create_inner(
+    app: AppState,
+    headers: HeaderMap,
+    req: Request,
+) -> Result<Response, Problem> {
+    let accept = headers
+        .get(header::ACCEPT)
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let (source, target, model, checked) = if meshes::is_multipart(&req) {
+        let parts = read_parts(req, &app).await.map_err(|r| {
+            Problem::bad_request(format!("unreadable multipart body ({})", r.status()))
+        })?;
+        let mut files: std::collections::HashMap<String, UploadedFile> =
+            parts.into_iter().collect();
+        let field = |files: &std::collections::HashMap<String, UploadedFile>, n: &str| {
+            files.get(n).and_then(text)
+        };
+        let checked = check_options(
+            field(&files, "refine").as_deref(),
+            field(&files, "direction").as_deref(),
+            field(&files, "format").as_deref(),
+            accept.as_deref(),
+        )?;
+        let model = field(&files, "model");
+        let (Some(s), Some(t)) = (files.remove("source"), files.remove("target")) else {
+            return Err(Problem::validation(
+                "the multipart body needs the parts 'source' and 'target' (mesh files)",
+            ));
+        };
+        let (s, _) = meshes::register_upload(&app, s).await?;
+        let (t, _) = meshes::register_upload(&app, t).await?;
+        (
+            wait_ready(&app, &s.id).await?,
+            wait_ready(&app, &t.id).await?,
+            model,
+            checked,
+        )
+    } else {
+        let Json(body) = Json::<CorrespondenceRequest>::from_request(req, &app)
+            .await
+            .map_err(|r| {
+                let status = r.status();
+                Problem::new(
+                    status,
+                    crate::service::problem::kind_for_status(status),
+                    r.body_text(),
+                )
+            })?;
+        let checked = check_options(
+            body.refine.as_deref(),
+            body.direction.as_deref(),
+            body.format.as_deref(),
+            accept.as_deref(),
+        )?;
+        let s = ready_mesh(&app, &body.source)?;
+        let t = ready_mesh(&app, &body.target)?;
+        (s, t, body.model, checked)
+    };
+    let model = match model {
+        Some(m) => {
+            if !valid_id(&m) {
+                return Err(Problem::validation(format!("unknown model '{m}'")));
+            }
+            app.store
+                .get_model(&m)
+                .map_err(|e| Problem::internal(e.to_string()))?
+                .ok_or_else(|| Problem::validation(format!("unknown model '{m}'")))?
+        }
+        None => app
+            .store
+            .default_model()
+            .map_err(|e| Problem::internal(e.to_string()))?
+            .ok_or_else(|| {
+                Problem::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "no-default-model",
+                    "no default model is registered",
+                )
+            })?,
+    };
+    if !engine::available(Capability::Match) {
+        return Err(Problem::unavailable_in_build(Capability::Match.describe()));
+    }
+    let total = (source.vertices + target.vertices) as usize;
+    if total > app.settings.sync_budget_vertices {
+        // Over the synchronous budget: a job to poll at /v1/correspondences/{id}.
+        if runner().is_none() {
+            return Err(Problem::unavailable_in_build("asynchronous correspondence"));
+        }
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        let spec = json!({"source": source.id, "target": target.id, "model": model.id,
+                          "refine": checked.refine, "reverse": checked.reverse});
+        let row = app
+            .store
+            .enqueue_job(&id, KIND, &spec, 0, app.settings.max_queued_jobs)
+            .map_err(|e| Problem::internal(e.to_string()))?
+            .ok_or_else(|| {
+                Problem::new(
+                    StatusCode::TOO_MANY_REQUESTS,
+                    "too-many-requests",
+                    "the job queue is full",
+                )
+                .retry_after(30)
+            })?;
+        app.queue.notify_enqueued();
+        let loc = format!("/v1/correspondences/{id}");
+        return Ok((
+            StatusCode::ACCEPTED,
+            [(header::LOCATION, loc)],
+            Json(json!({"id": row.id, "status": row.status})),
+        )
+            .into_response());
+    }
+    let permit = tokio::time::timeout(
+        app.settings.match_wait,
+        app.match_slots.clone().acquire_owned(),
+    )
+    .await
+    .map_err(|_| {
+        Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "busy",
+            "all correspondence slots are busy; retry shortly",
+        )
+        .retry_after(app.settings.match_wait.as_secs().max(1))
+    })?
+    .map_err(|_| Problem::internal("shutting down"))?;
+    let (sp, tp) = (app.path_shape(&source.id), app.path_shape(&target.id));
+    let model_dir = app.path_model_dir(&model.dir);
+    let opts = MatchOptions {
+        refine: checked.refine.clone(),
+        reverse: checked.reverse,
+    };
+    let span = tracing::info_span!("matching", source = %source.id, target = %target.id, model = %model.id);
+    let start = Instant::now();
+    let matched = tokio::task::spawn_blocking(move || {
+        let _e = span.enter();
+        let s = std::fs::read(sp)
+            .map_err(|e| engine::EngineError::Failed(format!("source shape: {e}")))?;
+        let t = std::fs::read(tp)
+            .map_err(|e| engine::EngineError::Failed(format!("target shape: {e}")))?;
+        engine::correspond(&model_dir, &s, &t, &opts)
+    })
+    .await
+    .map_err(|_| Problem::internal("matching failed unexpectedly"))?
+    .map_err(meshes::engine_problem)?;
+    drop(permit);
+    metrics::histogram!("heatcorr_match_duration_seconds").record(start.elapsed().as_secs_f64());
+    let id = uuid::Uuid::new_v4().simple().to_string();
+    let (sv, tv) = if checked.reverse {
+        (target.vertices, source.vertices)
+    } else {
+        (source.vertices, target.vertices)
+    };
+    let body = json!({
+        "id": id,
+        "map": matched.map,
+        "confidence": matched.confidence,
+        "source": source.id,
+        "target": target.id,
+        "source_vertices": sv,
+        "target_vertices": tv,
+        "direction": if checked.reverse { "target-to-source" } else { "source-to-target" },
+        "refine": checked.refine,
+        "model": model.id,
+        "timings_ms": matched.timings_ms,
+        "status": "succeeded",
+    });
+    write_atomic(&app.path_correspondence(&id), body.to_string().as_bytes())
+        .map_err(|e| Problem::internal(format!("storing the result: {e}")))?;
+    let loc = format!("/v1/correspondences/{id}");
+    if checked.npy {
+        return Ok((
+            StatusCode::OK,
+            [
+                (header::CONTENT_TYPE, "application/x-npy".to_string()),
+                (header::LOCATION, loc),
+            ],
+            engine::npy_u32(&matched.map),
+        )
+            .into_response());
+    }
+    Ok((StatusCode::OK, [(header::LOCATION, loc)], Json(body)).into_response())
+}
+
+fn ready_mesh(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
+    let m =
+        meshes::lookup(app, id).map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
+    match m.status.as_str() {
+        "ready" => Ok(m),
+        "failed" => Err(Problem::validation(format!(
+            "mesh '{id}' failed preprocessing: {}",
+            m.error.unwrap_or_default()
+        ))),
+        s => Err(
+            Problem::conflict(format!("mesh '{id}' is {s}; retry when it is ready")).retry_after(1),
+        ),
+    }
+}
+
+/// Wait (bounded by the request timeout) for a just-uploaded mesh to finish preprocessing.
+async fn wait_ready(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
+    loop {
+        let m = meshes::lookup(app, id)?;
+        if m.status != "preprocessing" {
+            return ready_mesh(app, id);
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+fn stored(app: &AppState, id: &str) -> Result<Value, Problem> {
+    if !valid_id(id) {
+        return Err(Problem::not_found("correspondence", id));
+    }
+    if let Ok(bytes) = std::fs::read(app.path_correspondence(id)) {
+        return serde_json::from_slice(&bytes).map_err(|e| Problem::internal(e.to_string()));
+    }
+    match app
+        .store
+        .get_job(id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+    {
+        Some(j) if j.kind == KIND => Ok(json!({"id": j.id, "status": j.status, "error": j.error})),
+        _ => Err(Problem::not_found("correspondence", id)),
+    }
+}
+
+pub async fn get_one(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, Problem> {
+    Ok(Json(stored(&app, &id)?))
+}
+
+pub async fn visualization(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let c = stored(&app, &id)?;
+    let Some(map) = c["map"].as_array() else {
+        return Err(Problem::conflict(format!(
+            "correspondence '{id}' has no result yet"
+        )));
+    };
+    let map: Vec<u32> = map
+        .iter()
+        .filter_map(|v| v.as_u64())
+        .map(|v| v as u32)
+        .collect();
+    let (s, t) = (
+        c["source"].as_str().unwrap_or(""),
+        c["target"].as_str().unwrap_or(""),
+    );
+    let (s, t) = if c["direction"] == "target-to-source" {
+        (t, s)
+    } else {
+        (s, t)
+    };
+    if !valid_id(s) || !valid_id(t) {
+        return Err(Problem::internal("corrupt correspondence record"));
+    }
+    let su = std::fs::read(app.path_upload(s))
+        .map_err(|_| Problem::conflict("the source mesh was deleted"))?;
+    let tu = std::fs::read(app.path_upload(t))
+        .map_err(|_| Problem::conflict("the target mesh was deleted"))?;
+    let glb = tokio::task::spawn_blocking(move || engine::visualization_glb(&su, &tu, &map))
+        .await
+        .map_err(|_| Problem::internal("visualization failed unexpectedly"))?
+        .map_err(meshes::engine_problem)?;
+    Ok(([(header::CONTENT_TYPE, "model/gltf-binary")], glb).into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_default_and_refuse() {
+        let c = check_options(None, None, None, None).unwrap();
+        assert_eq!(
+            c,
+            Checked {
+                refine: "zoomout".into(),
+                reverse: false,
+                npy: false
+            }
+        );
+        assert!(
+            check_options(None, None, None, Some("application/x-npy"))
+                .unwrap()
+                .npy
+        );
+        assert!(
+            !check_options(None, None, Some("json"), Some("application/x-npy"))
+                .unwrap()
+                .npy
+        );
+        assert!(
+            check_options(None, Some("target-to-source"), None, None)
+                .unwrap()
+                .reverse
+        );
+        assert_eq!(
+            check_options(Some("icp"), None, None, None)
+                .unwrap_err()
+                .status,
+            StatusCode::UNPROCESSABLE_ENTITY
+        );
+        assert!(check_options(None, Some("sideways"), None, None).is_err());
+        assert!(check_options(None, None, Some("csv"), None).is_err());
+    }
+}

@@ -1,0 +1,338 @@
+//! `/v1/meshes`: uploads (raw body or multipart `file`), content-derived ids, a bounded preprocessing
+//! pool, and the cached shapes on disk.
+
+use crate::service::app::{valid_id, AppState};
+use crate::service::engine::{self, Capability, EngineError};
+use crate::service::problem::Problem;
+use crate::service::store::{now_rfc3339, write_atomic, MeshRow};
+use crate::shape::PreprocessParams;
+use axum::body::Bytes;
+use axum::extract::{FromRequest, Multipart, Path, Request, State};
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde_json::{json, Value};
+use sha2::{Digest, Sha256};
+use std::time::Instant;
+use tracing::Instrument;
+
+/// Hex SHA-256 of the uploaded bytes.
+pub fn content_hash(bytes: &[u8]) -> String {
+    hex(&Sha256::digest(bytes))
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|x| format!("{x:02x}")).collect()
+}
+
+/// The mesh id: the first 128 bits of SHA-256(content hash, the canonical JSON of the preprocessing
+/// parameters). The same file with the same parameters always gets the same id.
+pub fn mesh_id(content_hash: &str, params: &PreprocessParams) -> String {
+    let mut h = Sha256::new();
+    h.update(content_hash.as_bytes());
+    h.update([0u8]);
+    h.update(serde_json::to_vec(params).unwrap_or_default());
+    hex(&h.finalize()[..16])
+}
+
+pub fn view(m: &MeshRow) -> Value {
+    json!({
+        "id": m.id,
+        "status": m.status,
+        "vertices": m.vertices,
+        "faces": m.faces,
+        "warnings": m.warnings,
+        "format": m.format,
+        "bytes": m.bytes,
+        "content_hash": m.content_hash,
+        "error": m.error,
+        "created_at": m.created_at,
+        "updated_at": m.updated_at,
+    })
+}
+
+/// One uploaded file: bytes, the name it came with and its declared content type.
+pub struct UploadedFile {
+    pub bytes: Bytes,
+    pub file_name: Option<String>,
+    pub content_type: Option<String>,
+}
+
+pub fn is_multipart(req: &Request) -> bool {
+    req.headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.to_ascii_lowercase().starts_with("multipart/form-data"))
+}
+
+/// Read the body: multipart parts by name (files and text fields), or the raw body as the part `raw`.
+pub async fn read_parts(
+    req: Request,
+    app: &AppState,
+) -> Result<Vec<(String, UploadedFile)>, Response> {
+    if is_multipart(&req) {
+        let mut mp = Multipart::from_request(req, app)
+            .await
+            .map_err(IntoResponse::into_response)?;
+        let mut parts = Vec::new();
+        loop {
+            match mp.next_field().await {
+                Ok(Some(field)) => {
+                    let name = field.name().unwrap_or("").to_string();
+                    let file_name = field.file_name().map(str::to_string);
+                    let content_type = field.content_type().map(str::to_string);
+                    let bytes = field.bytes().await.map_err(IntoResponse::into_response)?;
+                    parts.push((
+                        name,
+                        UploadedFile {
+                            bytes,
+                            file_name,
+                            content_type,
+                        },
+                    ));
+                }
+                Ok(None) => break,
+                Err(e) => return Err(e.into_response()),
+            }
+        }
+        Ok(parts)
+    } else {
+        let content_type = req
+            .headers()
+            .get(header::CONTENT_TYPE)
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string);
+        let bytes = Bytes::from_request(req, app)
+            .await
+            .map_err(IntoResponse::into_response)?;
+        Ok(vec![(
+            "raw".to_string(),
+            UploadedFile {
+                bytes,
+                file_name: None,
+                content_type,
+            },
+        )])
+    }
+}
+
+pub fn engine_problem(e: EngineError) -> Problem {
+    match e {
+        EngineError::Unavailable(what) => Problem::unavailable_in_build(what),
+        EngineError::Invalid { kind, message } => Problem::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            &format!("mesh-{kind}"),
+            message,
+        )
+        .title("Invalid mesh"),
+        EngineError::Failed(m) => Problem::internal(m),
+    }
+}
+
+/// Register an upload: the existing record (`false`) or a new one in `preprocessing` (`true`) whose
+/// preprocessing has been scheduled.
+pub async fn register_upload(
+    app: &AppState,
+    file: UploadedFile,
+) -> Result<(MeshRow, bool), Problem> {
+    for c in [Capability::ReadMesh, Capability::Preprocess] {
+        if !engine::available(c) {
+            return Err(Problem::unavailable_in_build(c.describe()));
+        }
+    }
+    if file.bytes.is_empty() {
+        return Err(Problem::validation("the mesh file is empty"));
+    }
+    let params = app.settings.preprocess.clone();
+    let hash = content_hash(&file.bytes);
+    let id = mesh_id(&hash, &params);
+    if let Some(existing) = app
+        .store
+        .get_mesh(&id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+    {
+        return Ok((existing, false));
+    }
+    let hint = engine::format_hint(file.content_type.as_deref(), file.file_name.as_deref());
+    let max_vertices = app.settings.max_vertices;
+    let bytes = file.bytes.clone();
+    let inspected =
+        tokio::task::spawn_blocking(move || engine::inspect(&bytes, hint, max_vertices))
+            .await
+            .map_err(|_| Problem::internal("reading the mesh failed unexpectedly"))?
+            .map_err(engine_problem)?;
+    write_atomic(&app.path_upload(&id), &file.bytes)
+        .map_err(|e| Problem::internal(format!("storing the upload: {e}")))?;
+    let now = now_rfc3339();
+    let format = inspected
+        .format
+        .or(hint)
+        .and_then(|f| serde_json::to_value(f).ok())
+        .and_then(|v| v.as_str().map(str::to_string));
+    let row = MeshRow {
+        id: id.clone(),
+        content_hash: hash,
+        params: serde_json::to_value(&params).unwrap_or(Value::Null),
+        status: "preprocessing".into(),
+        format,
+        vertices: inspected.vertices as i64,
+        faces: inspected.faces as i64,
+        bytes: file.bytes.len() as i64,
+        warnings: json!([]),
+        report: None,
+        error: None,
+        created_at: now.clone(),
+        updated_at: now,
+    };
+    let (row, new) = app
+        .store
+        .insert_mesh_if_absent(&row)
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    if new {
+        spawn_preprocessing(app.clone(), id);
+    }
+    Ok((row, new))
+}
+
+/// Preprocess a stored upload on the bounded pool (a semaphore in front of `spawn_blocking`).
+pub fn spawn_preprocessing(app: AppState, id: String) {
+    let span = tracing::info_span!("preprocessing", mesh_id = %id);
+    tokio::spawn(
+        async move {
+            let Ok(_permit) = app.preprocess_slots.clone().acquire_owned().await else {
+                return;
+            };
+            let Some(row) = app.store.get_mesh(&id).ok().flatten() else {
+                return;
+            };
+            let hint = row
+                .format
+                .as_deref()
+                .and_then(|f| serde_json::from_value(Value::String(f.into())).ok());
+            let path = app.path_upload(&id);
+            let params = app.settings.preprocess.clone();
+            let start = Instant::now();
+            let span = tracing::Span::current();
+            let result = tokio::task::spawn_blocking(move || {
+                let _e = span.enter();
+                let bytes = std::fs::read(&path)
+                    .map_err(|e| EngineError::Failed(format!("upload missing: {e}")))?;
+                engine::preprocess(&bytes, hint, &params)
+            })
+            .await;
+            let elapsed = start.elapsed().as_secs_f64();
+            metrics::histogram!("heatcorr_preprocess_duration_seconds").record(elapsed);
+            let outcome = match result {
+                Ok(Ok(p)) => match write_atomic(&app.path_shape(&id), &p.shape_bytes) {
+                    Ok(()) => Ok((p.warnings, p.report)),
+                    Err(e) => Err(format!("storing the shape failed: {e}")),
+                },
+                Ok(Err(e)) => Err(e.to_string()),
+                Err(_) => Err("internal error: preprocessing panicked".to_string()),
+            };
+            let ok = outcome.is_ok();
+            if let Err(reason) = &outcome {
+                tracing::warn!(reason = %reason, "preprocessing failed");
+            } else {
+                tracing::info!(seconds = elapsed, "preprocessing done");
+            }
+            match app.store.finish_mesh(&id, outcome) {
+                Ok(true) => {}
+                Ok(false) => {
+                    // deleted meanwhile: do not leave its shape behind
+                    if ok {
+                        let _ = std::fs::remove_file(app.path_shape(&id));
+                    }
+                }
+                Err(e) => tracing::error!(error = %e, "recording preprocessing failed"),
+            }
+        }
+        .instrument(span),
+    );
+}
+
+/// After a restart: meshes still `preprocessing` are scheduled again.
+pub fn resume_preprocessing(app: &AppState) {
+    if let Ok(rows) = app.store.meshes_with_status("preprocessing") {
+        for r in rows {
+            if engine::available(Capability::Preprocess) {
+                spawn_preprocessing(app.clone(), r.id);
+            } else {
+                let _ = app.store.finish_mesh(
+                    &r.id,
+                    Err(Problem::unavailable_in_build(Capability::Preprocess.describe()).detail),
+                );
+            }
+        }
+    }
+}
+
+pub async fn create(State(app): State<AppState>, req: Request) -> Response {
+    let multipart = is_multipart(&req);
+    let parts = match read_parts(req, &app).await {
+        Ok(p) => p,
+        Err(r) => return r,
+    };
+    let wanted = if multipart { "file" } else { "raw" };
+    let Some((_, file)) = parts.into_iter().find(|(n, _)| n == wanted) else {
+        return Problem::validation(
+            "the multipart body needs a part named 'file' holding the mesh",
+        )
+        .into_response();
+    };
+    match register_upload(&app, file).await {
+        Ok((row, new)) => {
+            let status = if new {
+                StatusCode::CREATED
+            } else {
+                StatusCode::OK
+            };
+            let location = format!("/v1/meshes/{}", row.id);
+            (status, [(header::LOCATION, location)], Json(view(&row))).into_response()
+        }
+        Err(p) => p.into_response(),
+    }
+}
+
+pub async fn list(State(app): State<AppState>) -> Result<Json<Value>, Problem> {
+    let rows = app
+        .store
+        .list_meshes()
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    Ok(Json(
+        json!({"meshes": rows.iter().map(view).collect::<Vec<_>>()}),
+    ))
+}
+
+pub async fn get_one(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, Problem> {
+    let row = lookup(&app, &id)?;
+    let mut v = view(&row);
+    v["report"] = row.report.clone().unwrap_or(Value::Null);
+    Ok(Json(v))
+}
+
+pub fn lookup(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
+    if !valid_id(id) {
+        return Err(Problem::not_found("mesh", id));
+    }
+    app.store
+        .get_mesh(id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+        .ok_or_else(|| Problem::not_found("mesh", id))
+}
+
+pub async fn remove(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, Problem> {
+    lookup(&app, &id)?;
+    app.store
+        .delete_mesh(&id)
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    let _ = std::fs::remove_file(app.path_upload(&id));
+    let _ = std::fs::remove_file(app.path_shape(&id));
+    Ok(StatusCode::NO_CONTENT)
+}

@@ -1,0 +1,90 @@
+//! `/v1/models`: the registry of shipped and trained models, the default switch.
+
+use crate::service::app::{valid_id, AppState};
+use crate::service::problem::Problem;
+use crate::service::store::{DeleteModel, ModelRow};
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::Json;
+use serde_json::{json, Value};
+
+pub fn view(m: &ModelRow) -> Value {
+    json!({
+        "id": m.id,
+        "default": m.is_default,
+        "source": m.source,
+        "job": m.job,
+        "created_at": m.created_at,
+        "card": m.card,
+    })
+}
+
+fn lookup(app: &AppState, id: &str) -> Result<ModelRow, Problem> {
+    if !valid_id(id) {
+        return Err(Problem::not_found("model", id));
+    }
+    app.store
+        .get_model(id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+        .ok_or_else(|| Problem::not_found("model", id))
+}
+
+pub async fn list(State(app): State<AppState>) -> Result<Json<Value>, Problem> {
+    let rows = app
+        .store
+        .list_models()
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    let default = rows.iter().find(|m| m.is_default).map(|m| m.id.clone());
+    Ok(Json(
+        json!({"models": rows.iter().map(view).collect::<Vec<_>>(), "default": default}),
+    ))
+}
+
+pub async fn get_one(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, Problem> {
+    Ok(Json(view(&lookup(&app, &id)?)))
+}
+
+pub async fn make_default(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, Problem> {
+    lookup(&app, &id)?;
+    if !app
+        .store
+        .set_default_model(&id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+    {
+        return Err(Problem::not_found("model", &id));
+    }
+    let a = app.clone();
+    let _ = tokio::task::spawn_blocking(move || a.reload_default_model()).await;
+    Ok(Json(view(&lookup(&app, &id)?)))
+}
+
+pub async fn remove(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, Problem> {
+    if !valid_id(&id) {
+        return Err(Problem::not_found("model", &id));
+    }
+    match app
+        .store
+        .delete_model(&id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+    {
+        DeleteModel::NotFound => Err(Problem::not_found("model", &id)),
+        DeleteModel::IsDefault => Err(Problem::conflict(format!(
+            "model '{id}' is the default; make another model the default before deleting it"
+        ))),
+        DeleteModel::Deleted(row) => {
+            if row.dir.starts_with("models/") && valid_id(&row.dir["models/".len()..]) {
+                let _ = std::fs::remove_dir_all(app.path_model_dir(&row.dir));
+            }
+            Ok(StatusCode::NO_CONTENT)
+        }
+    }
+}

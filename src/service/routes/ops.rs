@@ -1,0 +1,72 @@
+//! Operational endpoints: liveness, readiness, metrics, the OpenAPI document.
+
+use crate::service::app::{AppState, ModelLoad};
+use crate::service::problem::Problem;
+use axum::extract::State;
+use axum::http::{header, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde_json::json;
+
+pub const OPENAPI_YAML: &str = include_str!("../../../openapi.yaml");
+
+pub async fn healthz() -> Json<serde_json::Value> {
+    Json(json!({"status": "ok"}))
+}
+
+/// Ready when the database answers and the default model is loaded.
+pub async fn readyz(State(app): State<AppState>) -> Response {
+    let db = app.store.ping();
+    let model = app
+        .default_model
+        .read()
+        .unwrap_or_else(|p| p.into_inner())
+        .clone();
+    match (db, model) {
+        (Ok(()), ModelLoad::Loaded(id)) => {
+            Json(json!({"status": "ready", "database": "ok", "default_model": id})).into_response()
+        }
+        (Err(e), _) => Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "not-ready",
+            format!("database: {e}"),
+        )
+        .title("Not ready")
+        .into_response(),
+        (Ok(()), ModelLoad::NoDefault) => Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "not-ready",
+            "no default model is registered (ship one in the models directory or train one)",
+        )
+        .title("Not ready")
+        .into_response(),
+        (Ok(()), ModelLoad::Failed { id, reason }) => Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "not-ready",
+            format!("the default model '{id}' is not loaded: {reason}"),
+        )
+        .title("Not ready")
+        .with("default_model", json!(id))
+        .into_response(),
+    }
+}
+
+pub async fn metrics(State(app): State<AppState>) -> Response {
+    for status in ["queued", "running"] {
+        if let Ok(n) = app.store.count_jobs(status) {
+            metrics::gauge!("heatcorr_queue_depth", "status" => status).set(n as f64);
+        }
+    }
+    (
+        [(
+            header::CONTENT_TYPE,
+            "text/plain; version=0.0.4; charset=utf-8",
+        )],
+        app.metrics.render(),
+    )
+        .into_response()
+}
+
+pub async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI_YAML).into_response()
+}

@@ -1,0 +1,410 @@
+//! `/v1/training-jobs`: FM-Net training through the job queue, with heat-decay schedules, progress
+//! (rows and server-sent events) and cancel.
+
+use crate::service::app::{valid_id, AppState};
+use crate::service::engine::{self, Capability};
+use crate::service::problem::Problem;
+use crate::service::queue::JobRunner;
+use crate::service::store::JobRow;
+use axum::extract::{Path, State};
+use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use std::sync::Arc;
+use std::time::Duration;
+
+pub const KIND: &str = "training";
+
+/// The training runner, once the FM-Net trainer is in this build.
+pub fn runner() -> Option<Arc<dyn JobRunner>> {
+    None
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Loss {
+    Heat,
+    Geodesic,
+    Supervised,
+}
+
+/// One step of the heat-decay schedule: from `from_iteration` on, the heat kernel time is `t`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScheduleStep {
+    pub from_iteration: u64,
+    pub t: f64,
+}
+
+fn default_loss() -> Loss {
+    Loss::Heat
+}
+fn default_schedule() -> Vec<ScheduleStep> {
+    vec![ScheduleStep {
+        from_iteration: 0,
+        t: 0.1,
+    }]
+}
+fn default_vps() -> usize {
+    1500
+}
+fn default_lr() -> f64 {
+    1e-3
+}
+
+/// The body of `POST /v1/training-jobs`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainingRequest {
+    pub meshes: Vec<String>,
+    #[serde(default = "default_loss")]
+    pub loss: Loss,
+    pub iterations: u64,
+    #[serde(default = "default_schedule")]
+    pub schedule: Vec<ScheduleStep>,
+    #[serde(default = "default_vps")]
+    pub vertices_per_step: usize,
+    #[serde(default = "default_lr")]
+    pub learning_rate: f64,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default)]
+    pub base_model: Option<String>,
+    /// Name for the resulting model (default: derived from the job id).
+    #[serde(default)]
+    pub name: Option<String>,
+}
+
+pub const MAX_ITERATIONS: u64 = 10_000_000;
+
+impl TrainingRequest {
+    /// Checks that need no database: the schedule, ranges.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.meshes.len() < 2 {
+            return Err("training needs at least two meshes".into());
+        }
+        if self.iterations == 0 || self.iterations > MAX_ITERATIONS {
+            return Err(format!("iterations must be between 1 and {MAX_ITERATIONS}"));
+        }
+        if self.schedule.is_empty() {
+            return Err("the schedule needs at least one step".into());
+        }
+        if self.schedule[0].from_iteration != 0 {
+            return Err("the first schedule step must start at from_iteration 0".into());
+        }
+        for w in self.schedule.windows(2) {
+            if w[1].from_iteration <= w[0].from_iteration {
+                return Err("schedule steps must have strictly increasing from_iteration".into());
+            }
+        }
+        for s in &self.schedule {
+            if !(s.t.is_finite() && s.t > 0.0) {
+                return Err(format!(
+                    "schedule t must be a positive number (got {})",
+                    s.t
+                ));
+            }
+            if s.from_iteration >= self.iterations {
+                return Err(format!(
+                    "schedule step from_iteration {} is not below iterations {}",
+                    s.from_iteration, self.iterations
+                ));
+            }
+        }
+        if self.vertices_per_step < 3 {
+            return Err("vertices_per_step must be at least 3".into());
+        }
+        if !(self.learning_rate.is_finite()
+            && self.learning_rate > 0.0
+            && self.learning_rate <= 1.0)
+        {
+            return Err("learning_rate must be in (0, 1]".into());
+        }
+        if let Some(n) = &self.name {
+            if !valid_id(n) {
+                return Err(
+                    "name must be 1-128 characters of [A-Za-z0-9_.-], not starting with '.'".into(),
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The heat time of the schedule at `iteration` (the last step at or before it).
+pub fn schedule_t(schedule: &[ScheduleStep], iteration: u64) -> Option<f64> {
+    schedule
+        .iter()
+        .take_while(|s| s.from_iteration <= iteration)
+        .last()
+        .map(|s| s.t)
+}
+
+pub fn view(j: &JobRow) -> Value {
+    json!({
+        "id": j.id,
+        "status": j.status,
+        "iteration": j.iteration,
+        "iterations": j.iterations,
+        "t": j.t,
+        "loss_history": j.loss_history,
+        "iterations_per_second": j.iterations_per_second,
+        "eta_seconds": j.eta_seconds,
+        "model": j.model,
+        "error": j.error,
+        "cancel_requested": j.cancel_requested,
+        "created_at": j.created_at,
+        "started_at": j.started_at,
+        "finished_at": j.finished_at,
+        "spec": j.spec,
+    })
+}
+
+fn lookup(app: &AppState, id: &str) -> Result<JobRow, Problem> {
+    let not_found = || Problem::not_found("training job", id);
+    if !valid_id(id) {
+        return Err(not_found());
+    }
+    match app
+        .store
+        .get_job(id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+    {
+        Some(j) if j.kind == KIND => Ok(j),
+        _ => Err(not_found()),
+    }
+}
+
+pub async fn create(
+    State(app): State<AppState>,
+    Json(req): Json<TrainingRequest>,
+) -> Result<Response, Problem> {
+    req.validate().map_err(Problem::validation)?;
+    for id in &req.meshes {
+        let m = super::meshes::lookup(&app, id)
+            .map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
+        if m.status != "ready" {
+            return Err(Problem::conflict(format!(
+                "mesh '{id}' is {}, not ready",
+                m.status
+            )));
+        }
+    }
+    if let Some(b) = &req.base_model {
+        if !valid_id(b)
+            || app
+                .store
+                .get_model(b)
+                .map_err(|e| Problem::internal(e.to_string()))?
+                .is_none()
+        {
+            return Err(Problem::validation(format!("unknown base_model '{b}'")));
+        }
+    }
+    if !engine::available(Capability::Train) || runner().is_none() {
+        return Err(Problem::unavailable_in_build(Capability::Train.describe()));
+    }
+    let id = uuid::Uuid::new_v4().simple().to_string();
+    let spec = serde_json::to_value(&req).map_err(|e| Problem::internal(e.to_string()))?;
+    let row = app
+        .store
+        .enqueue_job(
+            &id,
+            KIND,
+            &spec,
+            req.iterations as i64,
+            app.settings.max_queued_jobs,
+        )
+        .map_err(|e| Problem::internal(e.to_string()))?
+        .ok_or_else(|| {
+            Problem::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "too-many-requests",
+                format!(
+                    "{} jobs are already queued; try again later",
+                    app.settings.max_queued_jobs
+                ),
+            )
+            .retry_after(30)
+        })?;
+    app.queue.notify_enqueued();
+    let location = format!("/v1/training-jobs/{id}");
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, location)],
+        Json(view(&row)),
+    )
+        .into_response())
+}
+
+pub async fn list(State(app): State<AppState>) -> Result<Json<Value>, Problem> {
+    let rows = app
+        .store
+        .list_jobs(KIND)
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    Ok(Json(
+        json!({"jobs": rows.iter().map(view).collect::<Vec<_>>()}),
+    ))
+}
+
+pub async fn get_one(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, Problem> {
+    Ok(Json(view(&lookup(&app, &id)?)))
+}
+
+pub async fn cancel(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Value>, Problem> {
+    let job = lookup(&app, &id)?;
+    if job.status == "succeeded" || job.status == "failed" {
+        return Err(Problem::conflict(format!(
+            "job '{id}' already {}",
+            job.status
+        )));
+    }
+    let job = app
+        .store
+        .request_cancel(&id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+        .ok_or_else(|| Problem::not_found("training job", &id))?;
+    app.queue.signal_cancel(&id);
+    Ok(Json(view(&job)))
+}
+
+fn terminal(status: &str) -> bool {
+    matches!(status, "succeeded" | "failed" | "cancelled")
+}
+
+/// The SSE event id of a job state: changes whenever the progress or the status does.
+fn event_id(j: &JobRow) -> String {
+    format!("{}-{}", j.iteration, j.status)
+}
+
+/// `GET /v1/training-jobs/{id}/events`: server-sent events carrying the job view.
+///
+/// Each response waits (up to 15 s) until the job differs from the state named by `Last-Event-ID`,
+/// sends it as one `progress` event (or `end` once terminal) with `retry: 500`, and closes; an
+/// EventSource client reconnects with `Last-Event-ID` and so follows the job. A client that already
+/// saw the terminal state gets 204, which tells EventSource to stop.
+pub async fn events(
+    State(app): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+) -> Result<Response, Problem> {
+    let last = headers
+        .get("last-event-id")
+        .and_then(|v| v.to_str().ok())
+        .map(str::to_string);
+    let mut changes = app.queue.subscribe();
+    let mut shutting_down = app.shutting_down.subscribe();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(15);
+    let mut job = lookup(&app, &id)?;
+    loop {
+        let id_now = event_id(&job);
+        if last.as_deref() != Some(id_now.as_str()) {
+            break;
+        }
+        if terminal(&job.status) {
+            return Ok(StatusCode::NO_CONTENT.into_response());
+        }
+        tokio::select! {
+            _ = changes.changed() => {}
+            _ = shutting_down.changed() => break,
+            _ = tokio::time::sleep_until(deadline) => break,
+        }
+        job = lookup(&app, &id)?;
+    }
+    let kind = if terminal(&job.status) {
+        "end"
+    } else {
+        "progress"
+    };
+    let body = format!(
+        "retry: 500\nid: {}\nevent: {kind}\ndata: {}\n\n",
+        event_id(&job),
+        view(&job)
+    );
+    Ok((
+        [
+            (header::CONTENT_TYPE, "text/event-stream"),
+            (header::CACHE_CONTROL, "no-cache"),
+        ],
+        body,
+    )
+        .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn req(body: Value) -> Result<TrainingRequest, String> {
+        let r: TrainingRequest = serde_json::from_value(body).map_err(|e| e.to_string())?;
+        r.validate().map(|_| r)
+    }
+
+    #[test]
+    fn issue_example_is_valid_and_schedule_lookup() {
+        let r = req(
+            json!({"meshes": ["a", "b"], "loss": "heat", "iterations": 10000,
+            "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": 5000, "t": 0.01}],
+            "vertices_per_step": 1500, "learning_rate": 0.001, "seed": 1}),
+        )
+        .unwrap();
+        assert_eq!(schedule_t(&r.schedule, 0), Some(0.1));
+        assert_eq!(schedule_t(&r.schedule, 4999), Some(0.1));
+        assert_eq!(schedule_t(&r.schedule, 5000), Some(0.01));
+        assert_eq!(schedule_t(&r.schedule, 9999), Some(0.01));
+    }
+
+    #[test]
+    fn bad_requests_are_refused_with_a_reason() {
+        let base = json!({"meshes": ["a", "b"], "iterations": 100});
+        assert!(req(base.clone()).is_ok());
+        let cases = [
+            (json!({"meshes": ["a"], "iterations": 100}), "two meshes"),
+            (json!({"meshes": ["a", "b"], "iterations": 0}), "iterations"),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "schedule": [{"from_iteration": 5, "t": 0.1}]}),
+                "from_iteration 0",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": 0, "t": 0.01}]}),
+                "increasing",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "schedule": [{"from_iteration": 0, "t": -1.0}]}),
+                "positive",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": 100, "t": 0.01}]}),
+                "below iterations",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "learning_rate": 0.0}),
+                "learning_rate",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "loss": "l2"}),
+                "unknown variant",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "bogus": 1}),
+                "unknown field",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "name": "../x"}),
+                "name",
+            ),
+        ];
+        for (body, needle) in cases {
+            let e = req(body.clone()).unwrap_err();
+            assert!(e.contains(needle), "{body}: {e}");
+        }
+    }
+}

@@ -1,0 +1,817 @@
+//! Embedded persistence: one SQLite database (WAL) in the data directory, with versioned migrations,
+//! and atomic file writes (temporary file, fsync, rename, fsync of the directory) for everything else.
+
+use rusqlite::{params, Connection, OptionalExtension, Row};
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, MutexGuard};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("database error: {0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("file error: {0}")]
+    Io(#[from] std::io::Error),
+    #[error("corrupt row: {0}")]
+    Corrupt(String),
+}
+
+/// Schema migrations, applied in order; `PRAGMA user_version` holds how many have run.
+const MIGRATIONS: &[&str] = &[
+    // 1: meshes, jobs, models, correspondences
+    r#"
+    CREATE TABLE meshes (
+        id TEXT PRIMARY KEY,
+        content_hash TEXT NOT NULL,
+        params TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('preprocessing', 'ready', 'failed')),
+        format TEXT,
+        vertices INTEGER NOT NULL,
+        faces INTEGER NOT NULL,
+        bytes INTEGER NOT NULL,
+        warnings TEXT NOT NULL DEFAULT '[]',
+        report TEXT,
+        error TEXT,
+        created_at TEXT NOT NULL,
+        updated_at TEXT NOT NULL
+    );
+    CREATE TABLE jobs (
+        seq INTEGER PRIMARY KEY AUTOINCREMENT,
+        id TEXT NOT NULL UNIQUE,
+        kind TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
+        spec TEXT NOT NULL,
+        iteration INTEGER NOT NULL DEFAULT 0,
+        iterations INTEGER NOT NULL DEFAULT 0,
+        t REAL,
+        loss_history TEXT NOT NULL DEFAULT '[]',
+        iterations_per_second REAL,
+        eta_seconds REAL,
+        model TEXT,
+        result TEXT,
+        error TEXT,
+        checkpoint TEXT,
+        cancel_requested INTEGER NOT NULL DEFAULT 0,
+        attempts INTEGER NOT NULL DEFAULT 0,
+        created_at TEXT NOT NULL,
+        started_at TEXT,
+        finished_at TEXT
+    );
+    CREATE INDEX jobs_status ON jobs (status, seq);
+    CREATE TABLE models (
+        id TEXT PRIMARY KEY,
+        card TEXT NOT NULL,
+        dir TEXT NOT NULL,
+        source TEXT NOT NULL,
+        job TEXT,
+        is_default INTEGER NOT NULL DEFAULT 0,
+        created_at TEXT NOT NULL
+    );
+    CREATE UNIQUE INDEX models_one_default ON models (is_default) WHERE is_default = 1;
+    "#,
+];
+
+pub struct Store {
+    conn: Mutex<Connection>,
+    path: PathBuf,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct MeshRow {
+    pub id: String,
+    pub content_hash: String,
+    pub params: Value,
+    pub status: String,
+    pub format: Option<String>,
+    pub vertices: i64,
+    pub faces: i64,
+    pub bytes: i64,
+    pub warnings: Value,
+    pub report: Option<Value>,
+    pub error: Option<String>,
+    pub created_at: String,
+    pub updated_at: String,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobRow {
+    pub id: String,
+    pub kind: String,
+    pub status: String,
+    pub spec: Value,
+    pub iteration: i64,
+    pub iterations: i64,
+    pub t: Option<f64>,
+    pub loss_history: Value,
+    pub iterations_per_second: Option<f64>,
+    pub eta_seconds: Option<f64>,
+    pub model: Option<String>,
+    pub result: Option<Value>,
+    pub error: Option<String>,
+    pub checkpoint: Option<String>,
+    pub cancel_requested: bool,
+    pub attempts: i64,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelRow {
+    pub id: String,
+    pub card: Value,
+    pub dir: String,
+    pub source: String,
+    pub job: Option<String>,
+    pub is_default: bool,
+    pub created_at: String,
+}
+
+/// What a restart did to the jobs that were in flight.
+#[derive(Debug, Default, PartialEq, Eq)]
+pub struct Recovery {
+    pub requeued: usize,
+    pub cancelled: usize,
+}
+
+fn json_col(row: &Row, idx: &str) -> rusqlite::Result<Value> {
+    let s: String = row.get(idx)?;
+    serde_json::from_str(&s).map_err(|e| {
+        rusqlite::Error::FromSqlConversionFailure(0, rusqlite::types::Type::Text, Box::new(e))
+    })
+}
+fn opt_json_col(row: &Row, idx: &str) -> rusqlite::Result<Option<Value>> {
+    let s: Option<String> = row.get(idx)?;
+    s.map(|s| serde_json::from_str(&s))
+        .transpose()
+        .map_err(|e| {
+            rusqlite::Error::FromSqlConversionFailure(0, rusqlite::types::Type::Text, Box::new(e))
+        })
+}
+
+fn mesh_from_row(r: &Row) -> rusqlite::Result<MeshRow> {
+    Ok(MeshRow {
+        id: r.get("id")?,
+        content_hash: r.get("content_hash")?,
+        params: json_col(r, "params")?,
+        status: r.get("status")?,
+        format: r.get("format")?,
+        vertices: r.get("vertices")?,
+        faces: r.get("faces")?,
+        bytes: r.get("bytes")?,
+        warnings: json_col(r, "warnings")?,
+        report: opt_json_col(r, "report")?,
+        error: r.get("error")?,
+        created_at: r.get("created_at")?,
+        updated_at: r.get("updated_at")?,
+    })
+}
+
+fn job_from_row(r: &Row) -> rusqlite::Result<JobRow> {
+    Ok(JobRow {
+        id: r.get("id")?,
+        kind: r.get("kind")?,
+        status: r.get("status")?,
+        spec: json_col(r, "spec")?,
+        iteration: r.get("iteration")?,
+        iterations: r.get("iterations")?,
+        t: r.get("t")?,
+        loss_history: json_col(r, "loss_history")?,
+        iterations_per_second: r.get("iterations_per_second")?,
+        eta_seconds: r.get("eta_seconds")?,
+        model: r.get("model")?,
+        result: opt_json_col(r, "result")?,
+        error: r.get("error")?,
+        checkpoint: r.get("checkpoint")?,
+        cancel_requested: r.get::<_, i64>("cancel_requested")? != 0,
+        attempts: r.get("attempts")?,
+        created_at: r.get("created_at")?,
+        started_at: r.get("started_at")?,
+        finished_at: r.get("finished_at")?,
+    })
+}
+
+fn model_from_row(r: &Row) -> rusqlite::Result<ModelRow> {
+    Ok(ModelRow {
+        id: r.get("id")?,
+        card: json_col(r, "card")?,
+        dir: r.get("dir")?,
+        source: r.get("source")?,
+        job: r.get("job")?,
+        is_default: r.get::<_, i64>("is_default")? != 0,
+        created_at: r.get("created_at")?,
+    })
+}
+
+impl Store {
+    /// Open (creating if needed) the database at `path`, switch to WAL and run pending migrations.
+    pub fn open(path: &Path) -> Result<Store, StoreError> {
+        let mut conn = Connection::open(path)?;
+        conn.busy_timeout(std::time::Duration::from_secs(10))?;
+        let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))?;
+        if !mode.eq_ignore_ascii_case("wal") {
+            return Err(StoreError::Corrupt(format!(
+                "could not switch the database to WAL (mode {mode})"
+            )));
+        }
+        conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")?;
+        let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+        if version as usize > MIGRATIONS.len() {
+            return Err(StoreError::Corrupt(format!(
+                "database schema version {version} is newer than this build ({})",
+                MIGRATIONS.len()
+            )));
+        }
+        for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
+            let tx = conn.transaction()?;
+            tx.execute_batch(sql)?;
+            tx.execute_batch(&format!("PRAGMA user_version = {}", i + 1))?;
+            tx.commit()?;
+        }
+        Ok(Store {
+            conn: Mutex::new(conn),
+            path: path.to_path_buf(),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn conn(&self) -> MutexGuard<'_, Connection> {
+        // A panic while holding the lock cannot leave SQLite inconsistent (transactions roll back).
+        self.conn.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    pub fn schema_version(&self) -> Result<i64, StoreError> {
+        Ok(self
+            .conn()
+            .query_row("PRAGMA user_version", [], |r| r.get(0))?)
+    }
+
+    /// Cheap liveness check of the database.
+    pub fn ping(&self) -> Result<(), StoreError> {
+        self.conn()
+            .query_row("SELECT 1", [], |r| r.get::<_, i64>(0))?;
+        Ok(())
+    }
+
+    // ---- meshes ----
+
+    /// Insert a new mesh row unless one with the same id exists. Returns the row and whether it was new.
+    pub fn insert_mesh_if_absent(&self, row: &MeshRow) -> Result<(MeshRow, bool), StoreError> {
+        let conn = self.conn();
+        let n = conn.execute(
+            "INSERT OR IGNORE INTO meshes (id, content_hash, params, status, format, vertices, faces, bytes, warnings, report, error, created_at, updated_at)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?12)",
+            params![
+                row.id,
+                row.content_hash,
+                row.params.to_string(),
+                row.status,
+                row.format,
+                row.vertices,
+                row.faces,
+                row.bytes,
+                row.warnings.to_string(),
+                row.report.as_ref().map(|v| v.to_string()),
+                row.error,
+                row.created_at
+            ],
+        )?;
+        let current = conn.query_row(
+            "SELECT * FROM meshes WHERE id = ?1",
+            [&row.id],
+            mesh_from_row,
+        )?;
+        Ok((current, n == 1))
+    }
+
+    pub fn get_mesh(&self, id: &str) -> Result<Option<MeshRow>, StoreError> {
+        Ok(self
+            .conn()
+            .query_row("SELECT * FROM meshes WHERE id = ?1", [id], mesh_from_row)
+            .optional()?)
+    }
+
+    pub fn list_meshes(&self) -> Result<Vec<MeshRow>, StoreError> {
+        let conn = self.conn();
+        let mut st = conn.prepare("SELECT * FROM meshes ORDER BY created_at, id")?;
+        let rows = st
+            .query_map([], mesh_from_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(rows)
+    }
+
+    pub fn meshes_with_status(&self, status: &str) -> Result<Vec<MeshRow>, StoreError> {
+        let conn = self.conn();
+        let mut st =
+            conn.prepare("SELECT * FROM meshes WHERE status = ?1 ORDER BY created_at, id")?;
+        let rows = st
+            .query_map([status], mesh_from_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(rows)
+    }
+
+    /// Finish preprocessing: `ready` with warnings and report, or `failed` with the reason.
+    pub fn finish_mesh(
+        &self,
+        id: &str,
+        result: Result<(Value, Value), String>,
+    ) -> Result<bool, StoreError> {
+        let now = now_rfc3339();
+        let n = match result {
+            Ok((warnings, report)) => self.conn().execute(
+                "UPDATE meshes SET status = 'ready', warnings = ?2, report = ?3, error = NULL, updated_at = ?4 WHERE id = ?1 AND status = 'preprocessing'",
+                params![id, warnings.to_string(), report.to_string(), now],
+            )?,
+            Err(reason) => self.conn().execute(
+                "UPDATE meshes SET status = 'failed', error = ?2, updated_at = ?3 WHERE id = ?1 AND status = 'preprocessing'",
+                params![id, reason, now],
+            )?,
+        };
+        Ok(n == 1)
+    }
+
+    pub fn delete_mesh(&self, id: &str) -> Result<bool, StoreError> {
+        Ok(self
+            .conn()
+            .execute("DELETE FROM meshes WHERE id = ?1", [id])?
+            == 1)
+    }
+
+    // ---- jobs ----
+
+    /// Enqueue a job unless `max_queued` jobs are already waiting (then `Ok(None)`). Atomic: the count
+    /// and the insert run in one immediate transaction.
+    pub fn enqueue_job(
+        &self,
+        id: &str,
+        kind: &str,
+        spec: &Value,
+        iterations: i64,
+        max_queued: usize,
+    ) -> Result<Option<JobRow>, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        let queued: i64 = tx.query_row(
+            "SELECT COUNT(*) FROM jobs WHERE status = 'queued'",
+            [],
+            |r| r.get(0),
+        )?;
+        if queued as usize >= max_queued {
+            return Ok(None);
+        }
+        tx.execute(
+            "INSERT INTO jobs (id, kind, status, spec, iterations, created_at) VALUES (?1, ?2, 'queued', ?3, ?4, ?5)",
+            params![id, kind, spec.to_string(), iterations, now_rfc3339()],
+        )?;
+        let row = tx.query_row("SELECT * FROM jobs WHERE id = ?1", [id], job_from_row)?;
+        tx.commit()?;
+        Ok(Some(row))
+    }
+
+    /// Claim the oldest queued job of one of `kinds`: one `UPDATE ... RETURNING`, so two workers (or two
+    /// processes on the same database) never claim the same job.
+    pub fn claim_job(&self, kinds: &[&str]) -> Result<Option<JobRow>, StoreError> {
+        let list = kinds
+            .iter()
+            .map(|k| format!("'{}'", k.replace('\'', "")))
+            .collect::<Vec<_>>()
+            .join(",");
+        let sql = format!(
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, ?1)
+             WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' AND kind IN ({list}) ORDER BY seq LIMIT 1)
+               AND status = 'queued'
+             RETURNING *"
+        );
+        Ok(self
+            .conn()
+            .query_row(&sql, [now_rfc3339()], job_from_row)
+            .optional()?)
+    }
+
+    pub fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        Ok(self
+            .conn()
+            .query_row("SELECT * FROM jobs WHERE id = ?1", [id], job_from_row)
+            .optional()?)
+    }
+
+    pub fn list_jobs(&self, kind: &str) -> Result<Vec<JobRow>, StoreError> {
+        let conn = self.conn();
+        let mut st = conn.prepare("SELECT * FROM jobs WHERE kind = ?1 ORDER BY seq")?;
+        let rows = st
+            .query_map([kind], job_from_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(rows)
+    }
+
+    pub fn count_jobs(&self, status: &str) -> Result<i64, StoreError> {
+        Ok(self.conn().query_row(
+            "SELECT COUNT(*) FROM jobs WHERE status = ?1",
+            [status],
+            |r| r.get(0),
+        )?)
+    }
+
+    /// Record progress of a running job.
+    #[allow(clippy::too_many_arguments)]
+    pub fn update_progress(
+        &self,
+        id: &str,
+        iteration: i64,
+        t: Option<f64>,
+        loss_history: &Value,
+        iterations_per_second: Option<f64>,
+        eta_seconds: Option<f64>,
+        checkpoint: Option<&str>,
+    ) -> Result<(), StoreError> {
+        self.conn().execute(
+            "UPDATE jobs SET iteration = ?2, t = ?3, loss_history = ?4, iterations_per_second = ?5, eta_seconds = ?6,
+                 checkpoint = COALESCE(?7, checkpoint)
+             WHERE id = ?1 AND status = 'running'",
+            params![id, iteration, t, loss_history.to_string(), iterations_per_second, eta_seconds, checkpoint],
+        )?;
+        Ok(())
+    }
+
+    /// Move a running job to a terminal state.
+    pub fn finish_job(
+        &self,
+        id: &str,
+        status: &str,
+        model: Option<&str>,
+        result: Option<&Value>,
+        error: Option<&str>,
+    ) -> Result<bool, StoreError> {
+        let n = self.conn().execute(
+            "UPDATE jobs SET status = ?2, model = COALESCE(?3, model), result = COALESCE(?4, result), error = ?5,
+                 eta_seconds = CASE WHEN ?2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = ?6
+             WHERE id = ?1 AND status = 'running'",
+            params![id, status, model, result.map(|v| v.to_string()), error, now_rfc3339()],
+        )?;
+        Ok(n == 1)
+    }
+
+    /// A running job interrupted by shutdown goes back to the queue (it resumes from its checkpoint).
+    pub fn requeue_job(&self, id: &str) -> Result<bool, StoreError> {
+        Ok(self.conn().execute(
+            "UPDATE jobs SET status = 'queued' WHERE id = ?1 AND status = 'running'",
+            [id],
+        )? == 1)
+    }
+
+    /// Cancel: a queued job is cancelled at once; a running one gets `cancel_requested` (its worker stops
+    /// it). Returns the row after the change, or `None` for an unknown id.
+    pub fn request_cancel(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        let conn = self.conn();
+        conn.execute(
+            "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = ?2 WHERE id = ?1 AND status = 'queued'",
+            params![id, now_rfc3339()],
+        )?;
+        conn.execute(
+            "UPDATE jobs SET cancel_requested = 1 WHERE id = ?1 AND status = 'running'",
+            [id],
+        )?;
+        Ok(conn
+            .query_row("SELECT * FROM jobs WHERE id = ?1", [id], job_from_row)
+            .optional()?)
+    }
+
+    /// Start-up recovery after a crash or a kill: running jobs whose cancel was requested become
+    /// cancelled; the other running jobs go back to the queue and resume from their last checkpoint.
+    /// Queued jobs stay queued, terminal jobs stay as they are.
+    pub fn recover_jobs(&self) -> Result<Recovery, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        let cancelled = tx.execute(
+            "UPDATE jobs SET status = 'cancelled', finished_at = ?1 WHERE status = 'running' AND cancel_requested = 1",
+            [now_rfc3339()],
+        )?;
+        let requeued = tx.execute(
+            "UPDATE jobs SET status = 'queued' WHERE status = 'running'",
+            [],
+        )?;
+        tx.commit()?;
+        Ok(Recovery {
+            requeued,
+            cancelled,
+        })
+    }
+
+    // ---- models ----
+
+    pub fn insert_model(&self, row: &ModelRow) -> Result<bool, StoreError> {
+        let n = self.conn().execute(
+            "INSERT OR IGNORE INTO models (id, card, dir, source, job, is_default, created_at) VALUES (?1, ?2, ?3, ?4, ?5, 0, ?6)",
+            params![row.id, row.card.to_string(), row.dir, row.source, row.job, row.created_at],
+        )?;
+        Ok(n == 1)
+    }
+
+    pub fn get_model(&self, id: &str) -> Result<Option<ModelRow>, StoreError> {
+        Ok(self
+            .conn()
+            .query_row("SELECT * FROM models WHERE id = ?1", [id], model_from_row)
+            .optional()?)
+    }
+
+    pub fn default_model(&self) -> Result<Option<ModelRow>, StoreError> {
+        Ok(self
+            .conn()
+            .query_row(
+                "SELECT * FROM models WHERE is_default = 1",
+                [],
+                model_from_row,
+            )
+            .optional()?)
+    }
+
+    pub fn list_models(&self) -> Result<Vec<ModelRow>, StoreError> {
+        let conn = self.conn();
+        let mut st = conn.prepare("SELECT * FROM models ORDER BY created_at, id")?;
+        let rows = st
+            .query_map([], model_from_row)?
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(rows)
+    }
+
+    /// Make `id` the default model (one transaction). `false` when the id is unknown.
+    pub fn set_default_model(&self, id: &str) -> Result<bool, StoreError> {
+        let mut conn = self.conn();
+        let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        let exists: Option<i64> = tx
+            .query_row("SELECT 1 FROM models WHERE id = ?1", [id], |r| r.get(0))
+            .optional()?;
+        if exists.is_none() {
+            return Ok(false);
+        }
+        tx.execute(
+            "UPDATE models SET is_default = 0 WHERE is_default = 1 AND id <> ?1",
+            [id],
+        )?;
+        tx.execute("UPDATE models SET is_default = 1 WHERE id = ?1", [id])?;
+        tx.commit()?;
+        Ok(true)
+    }
+
+    /// Delete a model that is not the default. `Err` never; `Ok(DeleteModel::...)` says what happened.
+    pub fn delete_model(&self, id: &str) -> Result<DeleteModel, StoreError> {
+        let conn = self.conn();
+        let row = conn
+            .query_row("SELECT * FROM models WHERE id = ?1", [id], model_from_row)
+            .optional()?;
+        match row {
+            None => Ok(DeleteModel::NotFound),
+            Some(r) if r.is_default => Ok(DeleteModel::IsDefault),
+            Some(r) => {
+                conn.execute("DELETE FROM models WHERE id = ?1 AND is_default = 0", [id])?;
+                Ok(DeleteModel::Deleted(r))
+            }
+        }
+    }
+}
+
+#[derive(Debug, PartialEq)]
+pub enum DeleteModel {
+    NotFound,
+    IsDefault,
+    Deleted(ModelRow),
+}
+
+/// Write `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename, and an
+/// fsync of the directory so the rename itself is durable.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.{}.tmp", uuid::Uuid::new_v4().simple()));
+    let result = (|| {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        drop(f);
+        std::fs::rename(&tmp, path)?;
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok(())
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
+/// The current UTC time as RFC 3339 with milliseconds (`2026-12-14T18:53:34.123Z`).
+pub fn now_rfc3339() -> String {
+    let d = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    let secs = d.as_secs() as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + if month <= 2 { 1 } else { 0 };
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{:03}Z",
+        rem / 3600,
+        (rem % 3600) / 60,
+        rem % 60,
+        d.subsec_millis()
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+    use std::sync::Arc;
+
+    fn temp_db() -> (PathBuf, PathBuf) {
+        let dir = std::env::temp_dir().join(format!("heatcorr-store-{}", uuid::Uuid::new_v4()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let db = dir.join("heatcorr.sqlite3");
+        (dir, db)
+    }
+
+    #[test]
+    fn migrations_run_once_and_wal_is_on() {
+        let (dir, db) = temp_db();
+        let s = Store::open(&db).unwrap();
+        assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len() as i64);
+        drop(s);
+        let s = Store::open(&db).unwrap();
+        assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len() as i64);
+        let mode: String = s
+            .conn()
+            .query_row("PRAGMA journal_mode", [], |r| r.get(0))
+            .unwrap();
+        assert_eq!(mode, "wal");
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn claim_is_exclusive_across_connections() {
+        let (dir, db) = temp_db();
+        let s = Store::open(&db).unwrap();
+        for i in 0..40 {
+            s.enqueue_job(&format!("job-{i:02}"), "training", &json!({}), 1, 1000)
+                .unwrap()
+                .unwrap();
+        }
+        let claimed: Vec<String> = std::thread::scope(|sc| {
+            let hs: Vec<_> = (0..4)
+                .map(|_| {
+                    let db = db.clone();
+                    sc.spawn(move || {
+                        let s = Store::open(&db).unwrap();
+                        let mut mine = Vec::new();
+                        while let Some(j) = s.claim_job(&["training"]).unwrap() {
+                            mine.push(j.id);
+                        }
+                        mine
+                    })
+                })
+                .collect();
+            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
+        });
+        let mut sorted = claimed.clone();
+        sorted.sort();
+        sorted.dedup();
+        assert_eq!(sorted.len(), 40, "every job claimed exactly once");
+        assert_eq!(claimed.len(), 40);
+        assert_eq!(s.count_jobs("running").unwrap(), 40);
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn queue_limit_cancel_and_recovery() {
+        let (dir, db) = temp_db();
+        let s = Arc::new(Store::open(&db).unwrap());
+        assert!(s
+            .enqueue_job("a", "training", &json!({}), 10, 2)
+            .unwrap()
+            .is_some());
+        assert!(s
+            .enqueue_job("b", "training", &json!({}), 10, 2)
+            .unwrap()
+            .is_some());
+        assert!(
+            s.enqueue_job("c", "training", &json!({}), 10, 2)
+                .unwrap()
+                .is_none(),
+            "429 beyond the limit"
+        );
+        assert!(s
+            .enqueue_job("c", "training", &json!({}), 10, 3)
+            .unwrap()
+            .is_some());
+        let a = s.claim_job(&["training"]).unwrap().unwrap();
+        assert_eq!(a.id, "a");
+        let b = s.claim_job(&["training"]).unwrap().unwrap();
+        assert_eq!(b.id, "b");
+        s.update_progress(
+            "a",
+            5,
+            Some(0.1),
+            &json!([[5, 1.5]]),
+            Some(10.0),
+            Some(0.5),
+            Some("ckpt/a"),
+        )
+        .unwrap();
+        // b: cancel requested while running; c: cancelled while queued.
+        assert_eq!(s.request_cancel("b").unwrap().unwrap().status, "running");
+        assert_eq!(s.request_cancel("c").unwrap().unwrap().status, "cancelled");
+        assert!(s.request_cancel("zzz").unwrap().is_none());
+        // crash: reopen
+        drop(s);
+        let s = Store::open(&db).unwrap();
+        assert_eq!(
+            s.recover_jobs().unwrap(),
+            Recovery {
+                requeued: 1,
+                cancelled: 1
+            }
+        );
+        let a = s.get_job("a").unwrap().unwrap();
+        assert_eq!(
+            (a.status.as_str(), a.iteration, a.checkpoint.as_deref()),
+            ("queued", 5, Some("ckpt/a"))
+        );
+        assert_eq!(s.get_job("b").unwrap().unwrap().status, "cancelled");
+        assert_eq!(s.get_job("c").unwrap().unwrap().status, "cancelled");
+        let a = s.claim_job(&["training"]).unwrap().unwrap();
+        assert_eq!(a.attempts, 2);
+        assert!(s
+            .finish_job("a", "succeeded", Some("m1"), None, None)
+            .unwrap());
+        assert!(
+            !s.finish_job("a", "failed", None, None, Some("x")).unwrap(),
+            "terminal stays terminal"
+        );
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn models_default_switch_and_delete_guard() {
+        let (dir, db) = temp_db();
+        let s = Store::open(&db).unwrap();
+        for id in ["m1", "m2"] {
+            let row = ModelRow {
+                id: id.into(),
+                card: json!({"name": id}),
+                dir: format!("models/{id}"),
+                source: "trained".into(),
+                job: None,
+                is_default: false,
+                created_at: now_rfc3339(),
+            };
+            assert!(s.insert_model(&row).unwrap());
+            assert!(!s.insert_model(&row).unwrap());
+        }
+        assert!(s.default_model().unwrap().is_none());
+        assert!(s.set_default_model("m1").unwrap());
+        assert!(!s.set_default_model("nope").unwrap());
+        assert_eq!(s.delete_model("m1").unwrap(), DeleteModel::IsDefault);
+        assert!(s.set_default_model("m2").unwrap());
+        assert_eq!(s.default_model().unwrap().unwrap().id, "m2");
+        assert!(matches!(
+            s.delete_model("m1").unwrap(),
+            DeleteModel::Deleted(_)
+        ));
+        assert_eq!(s.delete_model("m1").unwrap(), DeleteModel::NotFound);
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn atomic_write_replaces_and_leaves_no_temporaries() {
+        let (dir, _) = temp_db();
+        let p = dir.join("sub").join("f.bin");
+        write_atomic(&p, b"one").unwrap();
+        write_atomic(&p, b"two").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"two");
+        let names: Vec<_> = std::fs::read_dir(dir.join("sub"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name())
+            .collect();
+        assert_eq!(names.len(), 1);
+        let t = now_rfc3339();
+        assert_eq!(t.len(), 24);
+        assert!(t.starts_with("20") && t.ends_with('Z'));
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
