@@ -1,1 +1,457 @@
 openapi: 3.1.0
+info:
+  title: heatcorr
+  version: 0.1.0
+  description: |
+    Dense vertex-to-vertex correspondences between triangle meshes with FM-Net trained by heat kernels
+    (Aygün, Lähner, Cremers, 3DV 2020). Every error is `application/problem+json` (RFC 9457).
+    When API tokens are configured, every POST and DELETE needs `Authorization: Bearer <token>`.
+    Every response carries `x-request-id` (the request's own, or a generated one).
+servers:
+  - url: http://127.0.0.1:8080
+components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+  parameters:
+    Id:
+      name: id
+      in: path
+      required: true
+      schema: {type: string, pattern: "^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$"}
+    RequestId:
+      name: x-request-id
+      in: header
+      required: false
+      schema: {type: string, maxLength: 200}
+  headers:
+    Location:
+      schema: {type: string}
+    RetryAfter:
+      description: Seconds to wait before retrying.
+      schema: {type: integer}
+  schemas:
+    Problem:
+      type: object
+      required: [type, title, status, detail]
+      properties:
+        type: {type: string, description: "urn:heatcorr:problem:<kind>"}
+        title: {type: string}
+        status: {type: integer}
+        detail: {type: string}
+        instance: {type: string}
+        request_id: {type: string}
+    Health:
+      type: object
+      required: [status]
+      properties:
+        status: {type: string, enum: [ok]}
+    Ready:
+      type: object
+      required: [status, database, default_model]
+      properties:
+        status: {type: string, enum: [ready]}
+        database: {type: string}
+        default_model: {type: string}
+    Warning:
+      type: object
+      required: [kind]
+      properties:
+        kind:
+          type: string
+          enum: [boundary-edges, non-manifold-edges, non-manifold-vertices, connected-components, inconsistent-orientation]
+        count: {type: integer}
+    Mesh:
+      type: object
+      required: [id, status, vertices, faces, warnings]
+      properties:
+        id: {type: string}
+        status: {type: string, enum: [preprocessing, ready, failed]}
+        vertices: {type: integer, description: vertices of the file as uploaded}
+        faces: {type: integer}
+        warnings: {type: array, items: {$ref: "#/components/schemas/Warning"}}
+        format: {type: [string, "null"], enum: [obj, gltf, glb, ply, off, null]}
+        bytes: {type: integer}
+        content_hash: {type: string, description: hex SHA-256 of the uploaded bytes}
+        error: {type: [string, "null"], description: why preprocessing failed}
+        report: {type: [object, "null"], description: preprocessing report (residuals, timings)}
+        created_at: {type: string}
+        updated_at: {type: string}
+    MeshList:
+      type: object
+      required: [meshes]
+      properties:
+        meshes: {type: array, items: {$ref: "#/components/schemas/Mesh"}}
+    CorrespondenceRequest:
+      type: object
+      required: [source, target]
+      properties:
+        source: {type: string, description: mesh id}
+        target: {type: string, description: mesh id}
+        model: {type: string, description: model id (default model when absent)}
+        refine: {type: string, enum: [none, zoomout], default: zoomout}
+        direction: {type: string, enum: [source-to-target, target-to-source], default: source-to-target}
+        format: {type: string, enum: [json, npy], description: "npy: the map as a .npy file (like Accept: application/x-npy)"}
+    CorrespondenceUpload:
+      type: object
+      required: [source, target]
+      properties:
+        source: {type: string, format: binary}
+        target: {type: string, format: binary}
+        model: {type: string}
+        refine: {type: string, enum: [none, zoomout]}
+        direction: {type: string, enum: [source-to-target, target-to-source]}
+        format: {type: string, enum: [json, npy]}
+    Correspondence:
+      type: object
+      required: [id, map, confidence, source_vertices, target_vertices, model, timings_ms]
+      properties:
+        id: {type: string}
+        status: {type: string, enum: [succeeded]}
+        map: {type: array, items: {type: integer}, description: "map[i] is the target vertex matched to source vertex i (upload order)"}
+        confidence: {type: array, items: {type: number}}
+        source: {type: string}
+        target: {type: string}
+        source_vertices: {type: integer}
+        target_vertices: {type: integer}
+        direction: {type: string, enum: [source-to-target, target-to-source]}
+        refine: {type: string, enum: [none, zoomout]}
+        model: {type: string}
+        timings_ms: {type: object}
+    CorrespondenceJob:
+      type: object
+      required: [id, status]
+      properties:
+        id: {type: string}
+        status: {type: string, enum: [queued, running, succeeded, failed, cancelled]}
+        error: {type: [string, "null"]}
+    ScheduleStep:
+      type: object
+      required: [from_iteration, t]
+      properties:
+        from_iteration: {type: integer, minimum: 0}
+        t: {type: number, exclusiveMinimum: 0}
+    TrainingRequest:
+      type: object
+      required: [meshes, iterations]
+      properties:
+        meshes: {type: array, items: {type: string}, minItems: 2}
+        loss: {type: string, enum: [heat, geodesic, supervised], default: heat}
+        iterations: {type: integer, minimum: 1}
+        schedule:
+          type: array
+          items: {$ref: "#/components/schemas/ScheduleStep"}
+          description: heat-decay schedule; first step at from_iteration 0, strictly increasing
+        vertices_per_step: {type: integer, minimum: 3, default: 1500}
+        learning_rate: {type: number, default: 0.001}
+        seed: {type: integer, default: 0}
+        base_model: {type: [string, "null"]}
+        name: {type: [string, "null"]}
+    TrainingJob:
+      type: object
+      required: [id, status, iteration, iterations, t, loss_history, iterations_per_second, eta_seconds, model, error]
+      properties:
+        id: {type: string}
+        status: {type: string, enum: [queued, running, succeeded, failed, cancelled]}
+        iteration: {type: integer}
+        iterations: {type: integer}
+        t: {type: [number, "null"]}
+        loss_history:
+          type: array
+          items: {type: array, items: {type: number}}
+          description: "[[iteration, loss], ...]"
+        iterations_per_second: {type: [number, "null"]}
+        eta_seconds: {type: [number, "null"]}
+        model: {type: [string, "null"]}
+        error: {type: [string, "null"]}
+        cancel_requested: {type: boolean}
+        created_at: {type: string}
+        started_at: {type: [string, "null"]}
+        finished_at: {type: [string, "null"]}
+        spec: {$ref: "#/components/schemas/TrainingRequest"}
+    TrainingJobList:
+      type: object
+      required: [jobs]
+      properties:
+        jobs: {type: array, items: {$ref: "#/components/schemas/TrainingJob"}}
+    Model:
+      type: object
+      required: [id, default, source, card]
+      properties:
+        id: {type: string}
+        default: {type: boolean}
+        source: {type: string, enum: [shipped, trained]}
+        job: {type: [string, "null"]}
+        created_at: {type: string}
+        card: {type: object, description: the model card}
+    ModelList:
+      type: object
+      required: [models, default]
+      properties:
+        models: {type: array, items: {$ref: "#/components/schemas/Model"}}
+        default: {type: [string, "null"]}
+  responses:
+    BadRequest:
+      description: malformed request (unreadable JSON or multipart)
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    Unauthorized:
+      description: a POST or DELETE without a valid bearer token (when tokens are configured)
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    NotFound:
+      description: unknown route or id
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    MethodNotAllowed:
+      description: the route exists, the method does not
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    Conflict:
+      description: the resource is in a state that does not allow this
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    PayloadTooLarge:
+      description: the body exceeds the configured limit
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    UnsupportedMediaType:
+      description: the body's content type is not accepted here
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    Unprocessable:
+      description: validation failed (invalid mesh, too many vertices, bad field); detail says why
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    TooManyRequests:
+      description: too many queued jobs
+      headers: {Retry-After: {$ref: "#/components/headers/RetryAfter"}}
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    Internal:
+      description: unexpected server error
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    NotImplemented:
+      description: the module behind this route is not available in this build
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    Unavailable:
+      description: busy (retry after), not ready, or the request timed out
+      headers: {Retry-After: {$ref: "#/components/headers/RetryAfter"}}
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+paths:
+  /healthz:
+    get:
+      operationId: healthz
+      summary: liveness
+      responses:
+        "200": {description: alive, content: {application/json: {schema: {$ref: "#/components/schemas/Health"}}}}
+        "405": {$ref: "#/components/responses/MethodNotAllowed"}
+  /readyz:
+    get:
+      operationId: readyz
+      summary: readiness (database open, default model loaded)
+      responses:
+        "200": {description: ready, content: {application/json: {schema: {$ref: "#/components/schemas/Ready"}}}}
+        "503": {$ref: "#/components/responses/Unavailable"}
+  /metrics:
+    get:
+      operationId: metrics
+      summary: Prometheus metrics
+      responses:
+        "200": {description: text exposition format, content: {text/plain: {schema: {type: string}}}}
+  /openapi.yaml:
+    get:
+      operationId: openapi
+      summary: this document
+      responses:
+        "200": {description: OpenAPI 3.1, content: {application/yaml: {schema: {type: string}}}}
+  /v1/meshes:
+    post:
+      operationId: uploadMesh
+      summary: upload a mesh (OBJ, glTF/GLB, PLY, OFF; format detected from content)
+      security: [{bearer: []}, {}]
+      parameters: [{$ref: "#/components/parameters/RequestId"}]
+      requestBody:
+        required: true
+        content:
+          application/octet-stream: {schema: {type: string, format: binary}}
+          model/obj: {schema: {type: string}}
+          model/gltf-binary: {schema: {type: string, format: binary}}
+          model/gltf+json: {schema: {type: string}}
+          multipart/form-data:
+            schema:
+              type: object
+              required: [file]
+              properties: {file: {type: string, format: binary}}
+      responses:
+        "201":
+          description: new mesh; preprocessing scheduled
+          headers: {Location: {$ref: "#/components/headers/Location"}}
+          content: {application/json: {schema: {$ref: "#/components/schemas/Mesh"}}}
+        "200":
+          description: the same file with the same preprocessing parameters was uploaded before
+          headers: {Location: {$ref: "#/components/headers/Location"}}
+          content: {application/json: {schema: {$ref: "#/components/schemas/Mesh"}}}
+        "400": {$ref: "#/components/responses/BadRequest"}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "413": {$ref: "#/components/responses/PayloadTooLarge"}
+        "422": {$ref: "#/components/responses/Unprocessable"}
+        "500": {$ref: "#/components/responses/Internal"}
+        "501": {$ref: "#/components/responses/NotImplemented"}
+    get:
+      operationId: listMeshes
+      responses:
+        "200": {description: all meshes, content: {application/json: {schema: {$ref: "#/components/schemas/MeshList"}}}}
+  /v1/meshes/{id}:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    get:
+      operationId: getMesh
+      responses:
+        "200": {description: the mesh, content: {application/json: {schema: {$ref: "#/components/schemas/Mesh"}}}}
+        "404": {$ref: "#/components/responses/NotFound"}
+    delete:
+      operationId: deleteMesh
+      security: [{bearer: []}, {}]
+      responses:
+        "204": {description: deleted}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "404": {$ref: "#/components/responses/NotFound"}
+  /v1/correspondences:
+    post:
+      operationId: createCorrespondence
+      summary: dense map from source to target (JSON naming meshes, or multipart one-shot)
+      security: [{bearer: []}, {}]
+      parameters:
+        - name: Accept
+          in: header
+          required: false
+          schema: {type: string, enum: [application/json, application/x-npy]}
+      requestBody:
+        required: true
+        content:
+          application/json: {schema: {$ref: "#/components/schemas/CorrespondenceRequest"}}
+          multipart/form-data: {schema: {$ref: "#/components/schemas/CorrespondenceUpload"}}
+      responses:
+        "200":
+          description: the map, in the vertex order of the files as uploaded
+          headers: {Location: {$ref: "#/components/headers/Location"}}
+          content:
+            application/json: {schema: {$ref: "#/components/schemas/Correspondence"}}
+            application/x-npy: {schema: {type: string, format: binary, description: 1-D uint32 array}}
+        "202":
+          description: over the synchronous budget; poll the job at Location
+          headers: {Location: {$ref: "#/components/headers/Location"}}
+          content: {application/json: {schema: {$ref: "#/components/schemas/CorrespondenceJob"}}}
+        "400": {$ref: "#/components/responses/BadRequest"}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "409": {$ref: "#/components/responses/Conflict"}
+        "413": {$ref: "#/components/responses/PayloadTooLarge"}
+        "415": {$ref: "#/components/responses/UnsupportedMediaType"}
+        "422": {$ref: "#/components/responses/Unprocessable"}
+        "429": {$ref: "#/components/responses/TooManyRequests"}
+        "501": {$ref: "#/components/responses/NotImplemented"}
+        "503": {$ref: "#/components/responses/Unavailable"}
+  /v1/correspondences/{id}:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    get:
+      operationId: getCorrespondence
+      responses:
+        "200":
+          description: the result, or the job's status while it runs
+          content:
+            application/json:
+              schema:
+                oneOf:
+                  - {$ref: "#/components/schemas/Correspondence"}
+                  - {$ref: "#/components/schemas/CorrespondenceJob"}
+        "404": {$ref: "#/components/responses/NotFound"}
+  /v1/correspondences/{id}/visualization.glb:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    get:
+      operationId: getCorrespondenceVisualization
+      summary: source and target in one GLB with matching vertex colours
+      responses:
+        "200": {description: GLB, content: {model/gltf-binary: {schema: {type: string, format: binary}}}}
+        "404": {$ref: "#/components/responses/NotFound"}
+        "409": {$ref: "#/components/responses/Conflict"}
+        "501": {$ref: "#/components/responses/NotImplemented"}
+  /v1/training-jobs:
+    post:
+      operationId: createTrainingJob
+      security: [{bearer: []}, {}]
+      requestBody:
+        required: true
+        content: {application/json: {schema: {$ref: "#/components/schemas/TrainingRequest"}}}
+      responses:
+        "202":
+          description: queued
+          headers: {Location: {$ref: "#/components/headers/Location"}}
+          content: {application/json: {schema: {$ref: "#/components/schemas/TrainingJob"}}}
+        "400": {$ref: "#/components/responses/BadRequest"}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "409": {$ref: "#/components/responses/Conflict"}
+        "415": {$ref: "#/components/responses/UnsupportedMediaType"}
+        "422": {$ref: "#/components/responses/Unprocessable"}
+        "429": {$ref: "#/components/responses/TooManyRequests"}
+        "501": {$ref: "#/components/responses/NotImplemented"}
+    get:
+      operationId: listTrainingJobs
+      responses:
+        "200": {description: all training jobs, content: {application/json: {schema: {$ref: "#/components/schemas/TrainingJobList"}}}}
+  /v1/training-jobs/{id}:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    get:
+      operationId: getTrainingJob
+      responses:
+        "200": {description: the job, content: {application/json: {schema: {$ref: "#/components/schemas/TrainingJob"}}}}
+        "404": {$ref: "#/components/responses/NotFound"}
+  /v1/training-jobs/{id}/events:
+    parameters:
+      - {$ref: "#/components/parameters/Id"}
+      - name: Last-Event-ID
+        in: header
+        required: false
+        schema: {type: string}
+    get:
+      operationId: trainingJobEvents
+      summary: server-sent events (progress, end) carrying the TrainingJob view
+      description: |
+        Each response waits up to 15 s for the job to differ from the state named by Last-Event-ID,
+        sends one event (`progress`, or `end` once terminal) with `retry: 500` and closes; EventSource
+        clients reconnect and follow the job. After the terminal state was seen the answer is 204.
+      responses:
+        "200": {description: one event, content: {text/event-stream: {schema: {type: string}}}}
+        "204": {description: the client has seen the terminal state}
+        "404": {$ref: "#/components/responses/NotFound"}
+  /v1/training-jobs/{id}/cancel:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    post:
+      operationId: cancelTrainingJob
+      security: [{bearer: []}, {}]
+      responses:
+        "200": {description: "cancelled (queued), or cancel requested (running)", content: {application/json: {schema: {$ref: "#/components/schemas/TrainingJob"}}}}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "404": {$ref: "#/components/responses/NotFound"}
+        "409": {$ref: "#/components/responses/Conflict"}
+  /v1/models:
+    get:
+      operationId: listModels
+      responses:
+        "200": {description: the registry, content: {application/json: {schema: {$ref: "#/components/schemas/ModelList"}}}}
+  /v1/models/{id}:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    get:
+      operationId: getModel
+      summary: the model card
+      responses:
+        "200": {description: the model, content: {application/json: {schema: {$ref: "#/components/schemas/Model"}}}}
+        "404": {$ref: "#/components/responses/NotFound"}
+    delete:
+      operationId: deleteModel
+      security: [{bearer: []}, {}]
+      responses:
+        "204": {description: deleted}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "404": {$ref: "#/components/responses/NotFound"}
+        "409": {$ref: "#/components/responses/Conflict"}
+  /v1/models/{id}/default:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    post:
+      operationId: setDefaultModel
+      security: [{bearer: []}, {}]
+      responses:
+        "200": {description: now the default, content: {application/json: {schema: {$ref: "#/components/schemas/Model"}}}}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "404": {$ref: "#/components/responses/NotFound"}

@@ -1,0 +1,705 @@
+//! The HTTP service against a real server on a loopback port with a real HTTP client: error paths and
+//! problem+json, the OpenAPI document against the router and the response bodies, uploads, the model
+//! registry, restart on the same data directory.
+
+use heatcorr::service::engine::{self, Capability};
+use heatcorr::service::{Server, Settings};
+use reqwest::blocking::{Client, Response};
+use serde_json::{json, Value};
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+struct TestServer {
+    rt: tokio::runtime::Runtime,
+    server: Option<Server>,
+    base: String,
+}
+
+impl TestServer {
+    fn start(settings: Settings) -> TestServer {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let server = rt.block_on(Server::start(settings)).expect("server starts");
+        let base = format!("http://{}", server.addr());
+        TestServer {
+            rt,
+            server: Some(server),
+            base,
+        }
+    }
+    fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+    fn stop(mut self) {
+        let s = self.server.take().unwrap();
+        self.rt.block_on(s.shutdown()).expect("graceful shutdown");
+    }
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "heatcorr-it-{tag}-{}",
+        uuid::Uuid::new_v4().simple()
+    ));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn settings(data: &Path, models: &Path) -> Settings {
+    let mut s = Settings::for_data_dir(data);
+    s.models_dir = models.to_path_buf();
+    s.max_body_bytes = 64 * 1024;
+    s.job_workers = 1;
+    s
+}
+
+fn client() -> Client {
+    Client::builder()
+        .timeout(Duration::from_secs(30))
+        .build()
+        .unwrap()
+}
+
+// ---- a minimal JSON-schema check against openapi.yaml (type, required, properties, items, enum, oneOf) ----
+
+fn spec() -> Value {
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi.yaml")).unwrap();
+    let y: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).unwrap();
+    serde_json::to_value(y).unwrap()
+}
+
+fn resolve<'a>(spec: &'a Value, v: &'a Value) -> &'a Value {
+    match v.get("$ref").and_then(Value::as_str) {
+        Some(r) => {
+            let mut cur = spec;
+            for part in r.trim_start_matches("#/").split('/') {
+                cur = &cur[part];
+            }
+            assert!(!cur.is_null(), "unresolved $ref {r}");
+            resolve(spec, cur)
+        }
+        None => v,
+    }
+}
+
+fn type_ok(t: &str, v: &Value) -> bool {
+    match t {
+        "object" => v.is_object(),
+        "array" => v.is_array(),
+        "string" => v.is_string(),
+        "integer" => v.is_i64() || v.is_u64(),
+        "number" => v.is_number(),
+        "boolean" => v.is_boolean(),
+        "null" => v.is_null(),
+        _ => panic!("unknown type {t}"),
+    }
+}
+
+fn validate(spec: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), String> {
+    let schema = resolve(spec, schema);
+    if let Some(alts) = schema.get("oneOf").and_then(Value::as_array) {
+        let ok = alts
+            .iter()
+            .filter(|s| validate(spec, s, v, at).is_ok())
+            .count();
+        return if ok >= 1 {
+            Ok(())
+        } else {
+            Err(format!("{at}: matches none of oneOf"))
+        };
+    }
+    match schema.get("type") {
+        Some(Value::String(t)) if !type_ok(t, v) => {
+            return Err(format!("{at}: expected {t}, got {v}"))
+        }
+        Some(Value::Array(ts)) if !ts.iter().any(|t| type_ok(t.as_str().unwrap(), v)) => {
+            return Err(format!("{at}: expected one of {ts:?}, got {v}"))
+        }
+        _ => {}
+    }
+    if let Some(e) = schema.get("enum").and_then(Value::as_array) {
+        if !e.contains(v) {
+            return Err(format!("{at}: {v} not in {e:?}"));
+        }
+    }
+    if let (Some(req), Some(obj)) = (
+        schema.get("required").and_then(Value::as_array),
+        v.as_object(),
+    ) {
+        for r in req {
+            if !obj.contains_key(r.as_str().unwrap()) {
+                return Err(format!("{at}: missing required '{r}'"));
+            }
+        }
+    }
+    if let (Some(props), Some(obj)) = (
+        schema.get("properties").and_then(Value::as_object),
+        v.as_object(),
+    ) {
+        for (k, s) in props {
+            if let Some(x) = obj.get(k) {
+                validate(spec, s, x, &format!("{at}.{k}"))?;
+            }
+        }
+    }
+    if let (Some(items), Some(arr)) = (schema.get("items"), v.as_array()) {
+        for (i, x) in arr.iter().enumerate() {
+            validate(spec, items, x, &format!("{at}[{i}]"))?;
+        }
+    }
+    Ok(())
+}
+
+fn check_schema(name: &str, v: &Value) {
+    let spec = spec();
+    let schema = json!({"$ref": format!("#/components/schemas/{name}")});
+    if let Err(e) = validate(&spec, &schema, v, name) {
+        panic!("response does not match schema {name}: {e}\n{v:#}");
+    }
+}
+
+/// Assert a problem+json answer with `status` and return its body.
+fn problem(r: Response, status: u16) -> Value {
+    assert_eq!(r.status().as_u16(), status, "status of {}", r.url());
+    let ct = r
+        .headers()
+        .get("content-type")
+        .map(|v| v.to_str().unwrap().to_string())
+        .unwrap_or_default();
+    assert!(
+        ct.starts_with("application/problem+json"),
+        "content type {ct} for {}",
+        r.url()
+    );
+    assert!(r.headers().contains_key("x-request-id"));
+    let v: Value = r.json().unwrap();
+    check_schema("Problem", &v);
+    assert_eq!(v["status"], status);
+    assert!(v["type"]
+        .as_str()
+        .unwrap()
+        .starts_with("urn:heatcorr:problem:"));
+    assert!(!v["detail"].as_str().unwrap().is_empty());
+    v
+}
+
+fn ok_json(r: Response, status: u16, schema: &str) -> Value {
+    assert_eq!(r.status().as_u16(), status, "status of {}", r.url());
+    let v: Value = r.json().unwrap();
+    check_schema(schema, &v);
+    v
+}
+
+/// A shipped model directory: a model card and a weights file.
+fn shipped_model(models: &Path, id: &str) {
+    let d = models.join(id);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(
+        d.join("card.json"),
+        json!({"name": id, "loss": "heat"}).to_string(),
+    )
+    .unwrap();
+    std::fs::write(d.join("weights.safetensors"), b"not real weights").unwrap();
+}
+
+/// Send raw bytes, read the answer: (status, whole response text).
+fn raw_http(srv: &TestServer, request: &[u8]) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(srv.base.trim_start_matches("http://")).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    s.write_all(request).unwrap();
+    let mut buf = Vec::new();
+    let _ = s.read_to_end(&mut buf);
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (status, text)
+}
+
+fn icosphere_off(levels: u32) -> String {
+    let m = heatcorr::mesh::generate::icosphere(levels);
+    let mut s = format!("OFF\n{} {} 0\n", m.n_vertices(), m.n_faces());
+    for p in &m.positions {
+        s.push_str(&format!("{} {} {}\n", p[0], p[1], p[2]));
+    }
+    for f in &m.faces {
+        s.push_str(&format!("3 {} {} {}\n", f[0], f[1], f[2]));
+    }
+    s
+}
+
+#[test]
+fn openapi_describes_exactly_the_router() {
+    let spec = spec();
+    assert_eq!(spec["openapi"], "3.1.0");
+    let mut in_spec = BTreeSet::new();
+    for (path, item) in spec["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            if method == "parameters" {
+                continue;
+            }
+            let responses = op["responses"]
+                .as_object()
+                .unwrap_or_else(|| panic!("{method} {path} has no responses"));
+            for r in responses.values() {
+                resolve(&spec, r);
+            }
+            in_spec.insert((method.clone(), path.clone()));
+        }
+    }
+    let in_router: BTreeSet<(String, String)> = heatcorr::service::routes::route_list()
+        .into_iter()
+        .collect();
+    let missing: Vec<_> = in_router.difference(&in_spec).collect();
+    let extra: Vec<_> = in_spec.difference(&in_router).collect();
+    assert!(missing.is_empty(), "routes the spec lacks: {missing:?}");
+    assert!(extra.is_empty(), "spec paths the router lacks: {extra:?}");
+}
+
+#[test]
+fn every_error_path_is_problem_json() {
+    let (data, models) = (temp_dir("err-data"), temp_dir("err-models"));
+    shipped_model(&models, "shipped-v1");
+    let srv = TestServer::start(settings(&data, &models));
+    let c = client();
+
+    // liveness, request ids, metrics, the spec
+    let r = c
+        .get(srv.url("/healthz"))
+        .header("x-request-id", "abc-123")
+        .send()
+        .unwrap();
+    assert_eq!(r.headers()["x-request-id"], "abc-123");
+    ok_json(r, 200, "Health");
+    let r = c.get(srv.url("/healthz")).send().unwrap();
+    assert_eq!(r.headers()["x-request-id"].len(), 36, "generated uuid");
+    let spec_text = c
+        .get(srv.url("/openapi.yaml"))
+        .send()
+        .unwrap()
+        .text()
+        .unwrap();
+    assert!(spec_text.starts_with("openapi: 3.1.0"));
+
+    // 404: unknown route, unknown ids, ids that try to leave the data directory
+    let p = problem(c.get(srv.url("/v2/nothing")).send().unwrap(), 404);
+    assert_eq!(p["instance"], "/v2/nothing");
+    problem(
+        c.get(srv.url("/v1/meshes/0123456789abcdef"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/meshes/..%2F..%2Fheatcorr.sqlite3"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(c.get(srv.url("/v1/meshes/.hidden")).send().unwrap(), 404);
+    problem(c.delete(srv.url("/v1/meshes/nope")).send().unwrap(), 404);
+    problem(
+        c.get(srv.url("/v1/training-jobs/nope")).send().unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/training-jobs/nope/events"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(
+        c.post(srv.url("/v1/training-jobs/nope/cancel"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/correspondences/nope")).send().unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/correspondences/nope/visualization.glb"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(c.get(srv.url("/v1/models/nope")).send().unwrap(), 404);
+    problem(
+        c.post(srv.url("/v1/models/nope/default")).send().unwrap(),
+        404,
+    );
+    problem(c.delete(srv.url("/v1/models/nope")).send().unwrap(), 404);
+
+    // 405 with Allow
+    let r = c.delete(srv.url("/healthz")).send().unwrap();
+    assert!(r.headers()["allow"].to_str().unwrap().contains("GET"));
+    let p = problem(r, 405);
+    assert!(p["detail"].as_str().unwrap().contains("DELETE"));
+    problem(c.put(srv.url("/v1/meshes")).send().unwrap(), 405);
+
+    // 415 / 400 / 422 on JSON bodies
+    let tj = srv.url("/v1/training-jobs");
+    problem(
+        c.post(&tj)
+            .header("content-type", "text/plain")
+            .body("{}")
+            .send()
+            .unwrap(),
+        415,
+    );
+    problem(
+        c.post(&tj)
+            .header("content-type", "application/json")
+            .body("{not json")
+            .send()
+            .unwrap(),
+        400,
+    );
+    let p = problem(
+        c.post(&tj)
+            .json(&json!({"meshes": ["a", "b"]}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("iterations"), "{p}");
+    let p = problem(c.post(&tj).json(&json!({"meshes": ["a", "b"], "iterations": 10, "schedule": [{"from_iteration": 3, "t": 0.1}]})).send().unwrap(), 422);
+    assert!(
+        p["detail"].as_str().unwrap().contains("from_iteration 0"),
+        "{p}"
+    );
+    let p = problem(
+        c.post(&tj)
+            .json(&json!({"meshes": ["aaaa", "bbbb"], "iterations": 10}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains("unknown mesh 'aaaa'"),
+        "{p}"
+    );
+    let cr = srv.url("/v1/correspondences");
+    problem(
+        c.post(&cr)
+            .header("content-type", "text/plain")
+            .body("x")
+            .send()
+            .unwrap(),
+        415,
+    );
+    let p = problem(
+        c.post(&cr)
+            .json(&json!({"source": "aaaa", "target": "bbbb"}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("unknown mesh"),
+        "{p}"
+    );
+    problem(
+        c.post(&cr)
+            .json(&json!({"source": "a", "target": "b", "refine": "icp"}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    problem(
+        c.post(&cr).json(&json!({"source": "a"})).send().unwrap(),
+        422,
+    );
+
+    // 413: over the body limit: a declared length (raw and multipart), and a chunked body that only
+    // turns out too long while it is read
+    for ct in [
+        "application/octet-stream",
+        "multipart/form-data; boundary=XyZ",
+    ] {
+        let head = format!("POST /v1/meshes HTTP/1.1\r\nHost: x\r\nContent-Type: {ct}\r\nContent-Length: 100000\r\nConnection: close\r\n\r\n");
+        let (status, body) = raw_http(&srv, head.as_bytes());
+        assert_eq!(status, 413, "{body}");
+        assert!(
+            body.contains("application/problem+json") && body.contains("\"status\":413"),
+            "{body}"
+        );
+    }
+    let mut chunked = b"POST /v1/meshes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\nConnection: close\r\n\r\n".to_vec();
+    for _ in 0..70 {
+        chunked.extend_from_slice(b"400\r\n");
+        chunked.extend_from_slice(&[b'x'; 1024]);
+        chunked.extend_from_slice(b"\r\n");
+    }
+    chunked.extend_from_slice(b"0\r\n\r\n");
+    let (status, body) = raw_http(&srv, &chunked);
+    assert_eq!(status, 413, "{body}");
+    assert!(body.contains("application/problem+json"), "{body}");
+
+    // uploads: 422 for garbage when reading is in the build, 501 until then
+    let r = c
+        .post(srv.url("/v1/meshes"))
+        .body("this is not a mesh")
+        .send()
+        .unwrap();
+    if engine::available(Capability::ReadMesh) && engine::available(Capability::Preprocess) {
+        let p = problem(r, 422);
+        assert_eq!(p["type"], "urn:heatcorr:problem:mesh-unknown-format");
+    } else {
+        let p = problem(r, 501);
+        assert!(p["detail"]
+            .as_str()
+            .unwrap()
+            .contains("not available in this build"));
+    }
+    let form = reqwest::blocking::multipart::Form::new().text("nofile", "x");
+    problem(
+        c.post(srv.url("/v1/meshes"))
+            .multipart(form)
+            .send()
+            .unwrap(),
+        422,
+    );
+
+    // the model registry: shipped model is the default, cannot be deleted
+    let list = ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(list["default"], "shipped-v1");
+    let m = ok_json(
+        c.get(srv.url("/v1/models/shipped-v1")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["card"]["name"], "shipped-v1");
+    assert_eq!(m["source"], "shipped");
+    let p = problem(
+        c.delete(srv.url("/v1/models/shipped-v1")).send().unwrap(),
+        409,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("default"));
+
+    // readiness: the default model must load, which needs the FM-Net module
+    let r = c.get(srv.url("/readyz")).send().unwrap();
+    if engine::available(Capability::LoadModel) {
+        assert_eq!(r.status(), 503, "fake weights must not load");
+    } else {
+        let p = problem(r, 503);
+        assert!(p["detail"].as_str().unwrap().contains("shipped-v1"), "{p}");
+    }
+
+    // lists are valid against the spec
+    ok_json(
+        c.get(srv.url("/v1/meshes")).send().unwrap(),
+        200,
+        "MeshList",
+    );
+    ok_json(
+        c.get(srv.url("/v1/training-jobs")).send().unwrap(),
+        200,
+        "TrainingJobList",
+    );
+
+    // metrics count requests by route and status
+    let metrics = c.get(srv.url("/metrics")).send().unwrap().text().unwrap();
+    assert!(
+        metrics.contains("heatcorr_http_requests_total"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("route=\"/v1/models/{id}\""), "{metrics}");
+    assert!(metrics.contains("status=\"405\""));
+    assert!(metrics.contains("heatcorr_http_request_duration_seconds_bucket"));
+    assert!(metrics.contains("heatcorr_queue_depth"));
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+#[test]
+fn bearer_tokens_guard_post_and_delete() {
+    let (data, models) = (temp_dir("auth-data"), temp_dir("auth-models"));
+    let mut s = settings(&data, &models);
+    s.api_tokens = vec!["s3cret".into()];
+    let srv = TestServer::start(s);
+    let c = client();
+    let r = c
+        .post(srv.url("/v1/training-jobs"))
+        .json(&json!({}))
+        .send()
+        .unwrap();
+    assert_eq!(r.headers()["www-authenticate"], "Bearer");
+    problem(r, 401);
+    problem(
+        c.delete(srv.url("/v1/meshes/x"))
+            .bearer_auth("wrong")
+            .send()
+            .unwrap(),
+        401,
+    );
+    // with the token the request reaches the handler (404: no such mesh)
+    problem(
+        c.delete(srv.url("/v1/meshes/x"))
+            .bearer_auth("s3cret")
+            .send()
+            .unwrap(),
+        404,
+    );
+    // reads need no token
+    ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+#[test]
+fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
+    let (data, models) = (temp_dir("restart-data"), temp_dir("restart-models"));
+    shipped_model(&models, "a-model");
+    shipped_model(&models, "b-model");
+    let c = client();
+    let srv = TestServer::start(settings(&data, &models));
+    assert!(
+        data.join("heatcorr.sqlite3").is_file(),
+        "first start creates the database"
+    );
+    assert!(
+        data.join("models/a-model/weights.safetensors").is_file(),
+        "shipped model copied into the data dir"
+    );
+    let list = ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(list["default"], "a-model");
+    assert_eq!(list["models"].as_array().unwrap().len(), 2);
+    let m = ok_json(
+        c.post(srv.url("/v1/models/b-model/default"))
+            .send()
+            .unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["default"], true);
+    assert_eq!(
+        c.delete(srv.url("/v1/models/a-model"))
+            .send()
+            .unwrap()
+            .status(),
+        204
+    );
+    assert!(!data.join("models/a-model").exists());
+
+    // meshes (when the preprocessing modules are in this build)
+    let off = icosphere_off(2);
+    let mesh_id =
+        if engine::available(Capability::ReadMesh) && engine::available(Capability::Preprocess) {
+            let first = ok_json(
+                c.post(srv.url("/v1/meshes"))
+                    .body(off.clone())
+                    .send()
+                    .unwrap(),
+                201,
+                "Mesh",
+            );
+            assert_eq!(first["vertices"], 162);
+            assert_eq!(first["faces"], 320);
+            let again = ok_json(
+                c.post(srv.url("/v1/meshes"))
+                    .body(off.clone())
+                    .send()
+                    .unwrap(),
+                200,
+                "Mesh",
+            );
+            assert_eq!(again["id"], first["id"]);
+            let form = reqwest::blocking::multipart::Form::new().part(
+                "file",
+                reqwest::blocking::multipart::Part::text(off.clone()).file_name("sphere.off"),
+            );
+            let multi = ok_json(
+                c.post(srv.url("/v1/meshes"))
+                    .multipart(form)
+                    .send()
+                    .unwrap(),
+                200,
+                "Mesh",
+            );
+            assert_eq!(
+                multi["id"], first["id"],
+                "same bytes, same id, whatever the transport"
+            );
+            let id = first["id"].as_str().unwrap().to_string();
+            let start = Instant::now();
+            loop {
+                let m = ok_json(
+                    c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+                    200,
+                    "Mesh",
+                );
+                if m["status"] != "preprocessing" {
+                    assert_eq!(m["status"], "ready", "{m}");
+                    break;
+                }
+                assert!(start.elapsed() < Duration::from_secs(60));
+                std::thread::sleep(Duration::from_millis(50));
+            }
+            Some(id)
+        } else {
+            problem(c.post(srv.url("/v1/meshes")).body(off).send().unwrap(), 501);
+            None
+        };
+    srv.stop();
+
+    // restart: same registry (deleted model not re-registered from models/ ... it is, as shipped)
+    let srv = TestServer::start(settings(&data, &models));
+    let list = ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(
+        list["default"], "b-model",
+        "the default switch survives a restart"
+    );
+    if let Some(id) = mesh_id {
+        let m = ok_json(
+            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+            200,
+            "Mesh",
+        );
+        assert_eq!(m["status"], "ready");
+        assert_eq!(
+            c.delete(srv.url(&format!("/v1/meshes/{id}")))
+                .send()
+                .unwrap()
+                .status(),
+            204
+        );
+        problem(
+            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+            404,
+        );
+    }
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
