@@ -13,7 +13,10 @@
 //! Numerical modules are pure functions over plain data; the command line and the service own I/O.
 
 pub mod descriptors;
+pub mod fsutil;
+pub mod matching;
 pub mod mesh;
+pub mod npy;
 pub mod pipeline;
 pub mod service;
 pub mod shape;
