@@ -3,7 +3,6 @@
 
 use super::ServiceError;
 use crate::shape::PreprocessParams;
-use crate::spectral::MassKind;
 use serde::Deserialize;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -51,19 +50,19 @@ pub struct ServeConfig {
     /// answers 202 with a job to poll [default: 60000].
     #[arg(long, env = "HEATCORR_SYNC_BUDGET_VERTICES")]
     pub sync_budget_vertices: Option<usize>,
-    /// Request timeout in seconds (503 beyond) [default: 120].
+    /// Request timeout in seconds (503 beyond) [default: 150].
     #[arg(long, env = "HEATCORR_REQUEST_TIMEOUT_S")]
     pub request_timeout_s: Option<u64>,
     /// API tokens (comma-separated); when set, every POST and DELETE needs `Authorization: Bearer`.
     #[arg(long, env = "HEATCORR_API_TOKENS", value_delimiter = ',')]
     pub api_tokens: Option<Vec<String>>,
-    /// Laplace-Beltrami eigenpairs computed per uploaded mesh [default: 120].
+    /// Laplace-Beltrami eigenpairs computed per uploaded mesh [default: 150].
     #[arg(long, env = "HEATCORR_K")]
     pub k: Option<usize>,
-    /// Meshes with more vertices are simplified to this many for processing [default: 5000].
+    /// Meshes with more vertices are simplified to this many for processing [default: 8000].
     #[arg(long, env = "HEATCORR_VERTEX_BUDGET")]
     pub vertex_budget: Option<usize>,
-    /// SHOT support radius on the unit-area shape [default: 0.15].
+    /// SHOT support radius on the unit-area shape [default: 0.09].
     #[arg(long, env = "HEATCORR_SHOT_RADIUS")]
     pub shot_radius: Option<f64>,
 }
@@ -116,6 +115,7 @@ impl ServeConfig {
             Some(path) => read_file_config(path)?,
             None => FileConfig::default(),
         };
+        let defaults = PreprocessParams::default();
         macro_rules! pick {
             ($field:ident, $default:expr) => {
                 self.$field
@@ -143,12 +143,10 @@ impl ServeConfig {
                 .filter(|t| !t.is_empty())
                 .collect(),
             preprocess: PreprocessParams {
-                k: pick!(k, 120),
-                vertex_budget: pick!(vertex_budget, 5000),
-                max_vertices: pick!(max_vertices, 250_000),
-                shot_radius: pick!(shot_radius, 0.15),
-                laplacian: None,
-                mass: MassKind::Voronoi,
+                k: pick!(k, defaults.k),
+                vertex_budget: pick!(vertex_budget, defaults.vertex_budget),
+                shot_radius: pick!(shot_radius, defaults.shot_radius),
+                ..defaults.clone()
             },
         };
         settings.check()?;
@@ -225,7 +223,6 @@ mod tests {
         };
         let s = cfg.resolve().unwrap();
         assert_eq!(s.max_vertices, 1000);
-        assert_eq!(s.preprocess.max_vertices, 1000);
         assert_eq!(s.job_workers, 5);
         assert_eq!(s.api_tokens, vec!["a", "b"]);
         assert_eq!(s.addr.port(), 8080);

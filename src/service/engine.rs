@@ -5,7 +5,8 @@
 //! A capability whose module is not in this build reports itself unavailable ([`available`]); its routes
 //! answer problem+json 501 "not available in this build" instead of a result.
 
-use crate::mesh::io::Format;
+use crate::mesh::io::{self, Format};
+use crate::mesh::{MeshError, TriMesh};
 use crate::shape::PreprocessParams;
 use serde_json::Value;
 
@@ -56,11 +57,11 @@ impl Capability {
 /// Whether the module behind `c` is in this build.
 pub fn available(c: Capability) -> bool {
     match c {
-        Capability::ReadMesh => false,
+        Capability::ReadMesh => true,
         Capability::Preprocess => false,
         Capability::Match => false,
         Capability::Train => false,
-        Capability::Visualize => false,
+        Capability::Visualize => true,
         Capability::LoadModel => false,
     }
 }
@@ -109,11 +110,32 @@ pub struct Inspected {
 
 /// Read the upload (validating it and the vertex limit) without preprocessing.
 pub fn inspect(
-    _bytes: &[u8],
-    _hint: Option<Format>,
-    _max_vertices: usize,
+    bytes: &[u8],
+    hint: Option<Format>,
+    max_vertices: usize,
 ) -> Result<Inspected, EngineError> {
-    unavailable(Capability::ReadMesh)
+    let mesh = read_upload(bytes, hint, max_vertices)?;
+    Ok(Inspected {
+        format: io::detect_format(bytes).or(hint),
+        vertices: mesh.n_vertices(),
+        faces: mesh.n_faces(),
+    })
+}
+
+fn read_upload(
+    bytes: &[u8],
+    hint: Option<Format>,
+    max_vertices: usize,
+) -> Result<TriMesh, EngineError> {
+    io::read_mesh(bytes, hint, &io::ReadOptions { max_vertices }).map_err(mesh_error)
+}
+
+/// An invalid upload: HTTP 422 with the error's stable kind.
+pub fn mesh_error(e: MeshError) -> EngineError {
+    EngineError::Invalid {
+        kind: e.kind(),
+        message: e.to_string(),
+    }
 }
 
 /// A preprocessed upload: the serialised `Shape` and what the mesh record shows of it.
@@ -159,12 +181,67 @@ pub fn correspond(
 }
 
 /// Source and target uploads as one GLB scene with matching vertex colours.
+///
+/// Each target vertex is coloured by its position in the target's bounding box (x, y, z -> r, g, b);
+/// source vertex i takes the colour of its match `map[i]`, so corresponding regions share colours. The
+/// target is placed beside the source (shifted along x by 1.25 times the source's width).
 pub fn visualization_glb(
-    _source_upload: &[u8],
-    _target_upload: &[u8],
-    _map: &[u32],
+    source_upload: &[u8],
+    target_upload: &[u8],
+    map: &[u32],
 ) -> Result<Vec<u8>, EngineError> {
-    unavailable(Capability::Visualize)
+    let no_limit = usize::MAX;
+    let mut source = read_upload(source_upload, None, no_limit)?;
+    let mut target = read_upload(target_upload, None, no_limit)?;
+    if map.len() != source.n_vertices() {
+        return Err(EngineError::Failed(format!(
+            "the map has {} entries but the source has {} vertices",
+            map.len(),
+            source.n_vertices()
+        )));
+    }
+    if let Some(&bad) = map.iter().find(|&&j| j as usize >= target.n_vertices()) {
+        return Err(EngineError::Failed(format!(
+            "the map names target vertex {bad} of {}",
+            target.n_vertices()
+        )));
+    }
+    let (tmin, tmax) = bounds(&target.positions);
+    let colours: Vec<[f32; 3]> = target
+        .positions
+        .iter()
+        .map(|p| {
+            let c = |a: usize| {
+                let w = tmax[a] - tmin[a];
+                if w > 0.0 {
+                    ((p[a] - tmin[a]) / w) as f32
+                } else {
+                    0.5
+                }
+            };
+            [c(0), c(1), c(2)]
+        })
+        .collect();
+    source.colors = Some(map.iter().map(|&j| colours[j as usize]).collect());
+    target.colors = Some(colours);
+    let (smin, smax) = bounds(&source.positions);
+    let shift = smax[0] + 0.25 * (smax[0] - smin[0]) - tmin[0];
+    for p in target.positions.iter_mut() {
+        p[0] += shift;
+    }
+    Ok(io::write_glb_scene(&[&source, &target]))
+}
+
+fn bounds(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
 }
 
 /// Load a model directory (weights and card), checking it can serve.
@@ -172,24 +249,9 @@ pub fn load_model(_model_dir: &std::path::Path) -> Result<(), EngineError> {
     unavailable(Capability::LoadModel)
 }
 
-/// Encode a vector of u32 as a NumPy `.npy` file (format 1.0, little-endian `<u4`, 1-D).
+/// The map as a NumPy `.npy` file (1-D little-endian uint32).
 pub fn npy_u32(values: &[u32]) -> Vec<u8> {
-    let mut header = format!(
-        "{{'descr': '<u4', 'fortran_order': False, 'shape': ({},), }}",
-        values.len()
-    );
-    // magic (6) + version (2) + header length (2) + header, padded with spaces to a multiple of 64, ending '\n'.
-    let unpadded = 10 + header.len() + 1;
-    header.push_str(&" ".repeat((64 - unpadded % 64) % 64));
-    header.push('\n');
-    let mut out = Vec::with_capacity(10 + header.len() + 4 * values.len());
-    out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for v in values {
-        out.extend_from_slice(&v.to_le_bytes());
-    }
-    out
+    crate::npy::write_npy_u32(&[values.len()], values)
 }
 
 #[cfg(test)]
@@ -197,22 +259,38 @@ mod tests {
     use super::*;
 
     #[test]
-    fn npy_header_is_aligned_and_data_round_trips() {
-        for n in [0usize, 1, 7, 1000] {
-            let v: Vec<u32> = (0..n as u32).map(|i| i * 3 + 1).collect();
-            let b = npy_u32(&v);
-            assert_eq!(&b[..8], b"\x93NUMPY\x01\x00");
-            let hl = u16::from_le_bytes([b[8], b[9]]) as usize;
-            assert_eq!((10 + hl) % 64, 0);
-            let header = std::str::from_utf8(&b[10..10 + hl]).unwrap();
-            assert!(header.contains(&format!("'shape': ({n},)")));
-            assert!(header.ends_with('\n'));
-            let data: Vec<u32> = b[10 + hl..]
-                .chunks_exact(4)
-                .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            assert_eq!(data, v);
-        }
+    fn visualization_colours_follow_the_map() {
+        let m = crate::mesh::generate::icosphere(1);
+        let bytes = io::write_mesh(&m, Format::Off);
+        let n = m.n_vertices() as u32;
+        let map: Vec<u32> = (0..n).map(|i| (i * 7 + 3) % n).collect();
+        let glb = visualization_glb(&bytes, &bytes, &map).unwrap();
+        assert_eq!(&glb[..4], b"glTF");
+        // bad maps are errors, not panics
+        assert!(visualization_glb(&bytes, &bytes, &map[1..]).is_err());
+        let mut bad = map.clone();
+        bad[0] = n;
+        assert!(visualization_glb(&bytes, &bytes, &bad).is_err());
+        assert!(matches!(
+            inspect(b"garbage", None, 100),
+            Err(EngineError::Invalid { .. })
+        ));
+        let too_many = inspect(&bytes, None, 10).unwrap_err();
+        assert!(
+            matches!(
+                too_many,
+                EngineError::Invalid {
+                    kind: "too-many-vertices",
+                    ..
+                }
+            ),
+            "{too_many}"
+        );
+        let ok = inspect(&bytes, None, 1000).unwrap();
+        assert_eq!(
+            (ok.vertices, ok.faces, ok.format),
+            (42, 80, Some(Format::Off))
+        );
     }
 
     #[test]

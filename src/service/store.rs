@@ -580,32 +580,13 @@ pub enum DeleteModel {
     Deleted(ModelRow),
 }
 
-/// Write `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename, and an
-/// fsync of the directory so the rename itself is durable.
+/// Write a file atomically ([`crate::fsutil::write_atomic`]: temporary file, fsync, rename, fsync of
+/// the directory), creating its directory first.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    use std::io::Write;
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.tmp", uuid::Uuid::new_v4().simple()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, path)?;
-        if let Ok(d) = std::fs::File::open(dir) {
-            let _ = d.sync_all();
-        }
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
     }
-    result
+    crate::fsutil::write_atomic(path, bytes)
 }
 
 /// The current UTC time as RFC 3339 with milliseconds (`2026-12-14T18:53:34.123Z`).
