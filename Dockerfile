@@ -1,0 +1,34 @@
+# heatcorr service image (not built in the development environment: no container engine there).
+#
+#   docker build -t heatcorr .
+#   docker run --rm -p 8080:8080 -v heatcorr-data:/var/lib/heatcorr heatcorr
+#
+# Build stage: the same commands CI runs (cargo build --release --locked, cargo test --release --locked).
+FROM rust:1.95-bookworm AS build
+WORKDIR /src
+COPY Cargo.toml Cargo.lock ./
+COPY src ./src
+COPY tests ./tests
+COPY models ./models
+COPY openapi.yaml ./openapi.yaml
+RUN cargo build --release --locked --bin heatcorr
+
+# Runtime stage: Debian slim, a non-root user, the shipped model inside, the data directory a volume.
+FROM debian:bookworm-slim
+RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/heatcorr --shell /usr/sbin/nologin heatcorr \
+    && mkdir -p /var/lib/heatcorr /opt/heatcorr \
+    && chown heatcorr:heatcorr /var/lib/heatcorr
+COPY --from=build /src/target/release/heatcorr /usr/local/bin/heatcorr
+COPY --from=build /src/models /opt/heatcorr/models
+ENV HEATCORR_ADDR=0.0.0.0:8080 \
+    HEATCORR_DATA_DIR=/var/lib/heatcorr \
+    HEATCORR_MODELS_DIR=/opt/heatcorr/models \
+    RUST_LOG=info
+USER heatcorr
+WORKDIR /var/lib/heatcorr
+VOLUME ["/var/lib/heatcorr"]
+EXPOSE 8080
+STOPSIGNAL SIGTERM
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 CMD ["heatcorr", "healthcheck"]
+ENTRYPOINT ["heatcorr"]
+CMD ["serve"]
