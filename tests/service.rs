@@ -3,11 +3,16 @@
 //! registry, restart on the same data directory.
 
 use heatcorr::service::engine::{self, Capability};
+use heatcorr::service::queue::{JobContext, JobRunner, Outcome, Progress};
+use heatcorr::service::store::MeshRow;
 use heatcorr::service::{Server, Settings};
 use reqwest::blocking::{Client, Response};
 use serde_json::{json, Value};
 use std::collections::BTreeSet;
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 struct TestServer {
@@ -699,6 +704,360 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
             404,
         );
     }
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+/// A stand-in for the FM-Net trainer (which is not in this build yet): it counts iterations with the
+/// job's heat schedule, checkpoints every 10 iterations, resumes from its checkpoint and honours
+/// cancel. It exercises the queue's HTTP surface (202, Location, SSE, cancel, 429, restart/resume); it
+/// trains nothing and produces no model.
+struct CountingRunner;
+
+impl JobRunner for CountingRunner {
+    fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
+        let n = ctx.job.spec["iterations"].as_u64().unwrap();
+        let schedule = ctx.job.spec["schedule"].as_array().unwrap().clone();
+        let ck = ctx.checkpoint_dir.join("count");
+        let mut i: u64 = std::fs::read_to_string(&ck)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0);
+        let start = Instant::now();
+        let first = i;
+        while i < n {
+            if ctx.cancel.load(Ordering::SeqCst) {
+                std::fs::write(&ck, i.to_string()).unwrap();
+                return Ok(Outcome::Stopped);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+            i += 1;
+            let t = schedule
+                .iter()
+                .filter(|s| s["from_iteration"].as_u64().unwrap() <= i)
+                .last()
+                .map(|s| s["t"].as_f64().unwrap());
+            let checkpoint = (i % 10 == 0).then(|| {
+                std::fs::write(&ck, i.to_string()).unwrap();
+                format!("checkpoints/{}/count", ctx.job.id)
+            });
+            let ips = (i - first) as f64 / start.elapsed().as_secs_f64();
+            (ctx.progress)(Progress {
+                iteration: i,
+                t,
+                loss: Some(1.0 / i as f64),
+                iterations_per_second: Some(ips),
+                eta_seconds: Some((n - i) as f64 / ips),
+                checkpoint,
+            });
+        }
+        Ok(Outcome::Succeeded {
+            model: None,
+            result: None,
+        })
+    }
+}
+
+fn start_with_counting(s: Settings) -> TestServer {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let mut runners: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
+    runners.insert("training".into(), Arc::new(CountingRunner));
+    let server = rt
+        .block_on(Server::start_with_runners(s, runners))
+        .expect("server starts");
+    let base = format!("http://{}", server.addr());
+    TestServer {
+        rt,
+        server: Some(server),
+        base,
+    }
+}
+
+/// Put a ready mesh row in the database (preprocessing is not needed by the stand-in runner).
+fn ready_mesh_row(srv: &TestServer, id: &str) {
+    let store = &srv.server.as_ref().unwrap().app().store;
+    let now = heatcorr::service::store::now_rfc3339();
+    let row = MeshRow {
+        id: id.into(),
+        content_hash: "0".repeat(64),
+        params: json!({}),
+        status: "preprocessing".into(),
+        format: Some("off".into()),
+        vertices: 42,
+        faces: 80,
+        bytes: 1,
+        warnings: json!([]),
+        report: None,
+        error: None,
+        created_at: now.clone(),
+        updated_at: now,
+    };
+    store.insert_mesh_if_absent(&row).unwrap();
+    store.finish_mesh(id, Ok((json!([]), json!({})))).unwrap();
+}
+
+fn wait_job(
+    c: &Client,
+    srv: &TestServer,
+    id: &str,
+    what: &str,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
+    let start = Instant::now();
+    loop {
+        let j = ok_json(
+            c.get(srv.url(&format!("/v1/training-jobs/{id}")))
+                .send()
+                .unwrap(),
+            200,
+            "TrainingJob",
+        );
+        if pred(&j) {
+            return j;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "timed out waiting for {what}: {j}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// One SSE response: (event id, event name, data) or None for 204.
+fn sse(
+    c: &Client,
+    srv: &TestServer,
+    id: &str,
+    last: Option<&str>,
+) -> Option<(String, String, Value)> {
+    let mut req = c.get(srv.url(&format!("/v1/training-jobs/{id}/events")));
+    if let Some(l) = last {
+        req = req.header("last-event-id", l);
+    }
+    let r = req.send().unwrap();
+    if r.status() == 204 {
+        return None;
+    }
+    assert_eq!(r.status(), 200);
+    assert!(r.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/event-stream"));
+    let text = r.text().unwrap();
+    let field = |name: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name}: ")))
+            .unwrap_or_else(|| panic!("no {name} in {text}"))
+            .to_string()
+    };
+    let data: Value = serde_json::from_str(&field("data")).unwrap();
+    check_schema("TrainingJob", &data);
+    Some((field("id"), field("event"), data))
+}
+
+#[test]
+fn training_jobs_queue_events_cancel_limits_and_restart() {
+    let (data, models) = (temp_dir("jobs-data"), temp_dir("jobs-models"));
+    let mut s = settings(&data, &models);
+    s.max_queued_jobs = 2;
+    let srv = start_with_counting(s.clone());
+    let c = client();
+    ready_mesh_row(&srv, "mesh-a");
+    ready_mesh_row(&srv, "mesh-b");
+    let body = |iterations: u64| {
+        json!({"meshes": ["mesh-a", "mesh-b"], "loss": "heat", "iterations": iterations,
+               "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": iterations / 2, "t": 0.01}],
+               "vertices_per_step": 1500, "learning_rate": 0.001, "seed": 1})
+    };
+
+    // a short job to succeeded, followed through server-sent events
+    let r = c
+        .post(srv.url("/v1/training-jobs"))
+        .json(&body(150))
+        .send()
+        .unwrap();
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let job = ok_json(r, 202, "TrainingJob");
+    assert_eq!(job["status"], "queued");
+    let id = job["id"].as_str().unwrap().to_string();
+    assert_eq!(loc, format!("/v1/training-jobs/{id}"));
+    let mut last: Option<String> = None;
+    let mut seen = Vec::new();
+    let mut ended = None;
+    while let Some((eid, event, data)) = sse(&c, &srv, &id, last.as_deref()) {
+        seen.push(data["iteration"].as_i64().unwrap());
+        if event == "end" {
+            ended = Some(data);
+        }
+        last = Some(eid);
+        assert!(seen.len() < 2000);
+    }
+    let ended = ended.expect("an end event before 204");
+    assert_eq!(ended["status"], "succeeded");
+    assert!(
+        seen.windows(2).all(|w| w[0] <= w[1]),
+        "progress is monotone: {seen:?}"
+    );
+    assert!(seen.len() >= 3, "several progress events: {seen:?}");
+    let done = wait_job(&c, &srv, &id, "succeeded", |j| j["status"] == "succeeded");
+    assert_eq!(done["iteration"], 150);
+    assert_eq!(done["t"], 0.01, "the heat schedule decayed");
+    assert!(!done["loss_history"].as_array().unwrap().is_empty());
+    problem(
+        c.post(srv.url(&format!("/v1/training-jobs/{id}/cancel")))
+            .send()
+            .unwrap(),
+        409,
+    );
+
+    // cancel a running job
+    let long = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(1_000_000))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let long_id = long["id"].as_str().unwrap().to_string();
+    wait_job(&c, &srv, &long_id, "running", |j| {
+        j["status"] == "running" && j["iteration"].as_i64().unwrap() > 0
+    });
+    let r = ok_json(
+        c.post(srv.url(&format!("/v1/training-jobs/{long_id}/cancel")))
+            .send()
+            .unwrap(),
+        200,
+        "TrainingJob",
+    );
+    assert_eq!(r["cancel_requested"], true);
+    let cancelled = wait_job(&c, &srv, &long_id, "cancelled", |j| {
+        j["status"] == "cancelled"
+    });
+    let stopped_at = cancelled["iteration"].as_i64().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let later = wait_job(&c, &srv, &long_id, "still", |_| true);
+    assert_eq!(
+        later["iteration"].as_i64().unwrap(),
+        stopped_at,
+        "a cancelled job stops"
+    );
+
+    // the queue limit: one running, two queued, the next one 429
+    let running = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(1_000_000))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let running_id = running["id"].as_str().unwrap().to_string();
+    wait_job(&c, &srv, &running_id, "running", |j| {
+        j["status"] == "running" && j["iteration"].as_i64().unwrap() >= 20
+    });
+    let q1 = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(100))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let q2 = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(100))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let r = c
+        .post(srv.url("/v1/training-jobs"))
+        .json(&body(100))
+        .send()
+        .unwrap();
+    assert!(r.headers().contains_key("retry-after"));
+    problem(r, 429);
+    // a queued job cancelled at once
+    let r = ok_json(
+        c.post(srv.url(&format!(
+            "/v1/training-jobs/{}/cancel",
+            q2["id"].as_str().unwrap()
+        )))
+        .send()
+        .unwrap(),
+        200,
+        "TrainingJob",
+    );
+    assert_eq!(r["status"], "cancelled");
+    srv.stop();
+
+    // restart: the running job resumes from its checkpoint, the queued one stays queued until run,
+    // cancelled jobs stay cancelled
+    let parked_at = {
+        let store = heatcorr::service::store::Store::open(&data.join("heatcorr.sqlite3")).unwrap();
+        let j = store.get_job(&running_id).unwrap().unwrap();
+        assert_eq!(
+            j.status, "queued",
+            "shutdown checkpoints a running job back into the queue"
+        );
+        assert!(j.checkpoint.is_some());
+        assert_eq!(
+            store
+                .get_job(q1["id"].as_str().unwrap())
+                .unwrap()
+                .unwrap()
+                .status,
+            "queued"
+        );
+        j.iteration
+    };
+    let srv = start_with_counting(s);
+    let resumed = wait_job(&c, &srv, &running_id, "resumed", |j| {
+        j["status"] == "running" && j["iteration"].as_i64().unwrap() > parked_at
+    });
+    assert!(
+        resumed["iteration"].as_i64().unwrap() >= parked_at,
+        "continues from the checkpoint"
+    );
+    c.post(srv.url(&format!("/v1/training-jobs/{running_id}/cancel")))
+        .send()
+        .unwrap();
+    wait_job(
+        &c,
+        &srv,
+        q1["id"].as_str().unwrap(),
+        "queued job runs after restart",
+        |j| j["status"] == "succeeded",
+    );
+    let list = ok_json(
+        c.get(srv.url("/v1/training-jobs")).send().unwrap(),
+        200,
+        "TrainingJobList",
+    );
+    let statuses: Vec<_> = list["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["status"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(
+        statuses,
+        [
+            "succeeded",
+            "cancelled",
+            "cancelled",
+            "succeeded",
+            "cancelled"
+        ],
+        "{list}"
+    );
     srv.stop();
     std::fs::remove_dir_all(data).ok();
     std::fs::remove_dir_all(models).ok();

@@ -310,7 +310,15 @@ impl Server {
     /// Create the data directory and database if needed, register shipped models, recover jobs and
     /// unfinished preprocessing, bind and start serving.
     pub async fn start(settings: Settings) -> Result<Server, ServiceError> {
-        let app = tokio::task::spawn_blocking(move || build_app(settings))
+        Server::start_with_runners(settings, HashMap::new()).await
+    }
+
+    /// [`Server::start`] with extra job runners by kind (they replace the built-in runner of that kind).
+    pub async fn start_with_runners(
+        settings: Settings,
+        extra_runners: HashMap<String, Arc<dyn JobRunner>>,
+    ) -> Result<Server, ServiceError> {
+        let app = tokio::task::spawn_blocking(move || build_app(settings, extra_runners))
             .await
             .map_err(|e| ServiceError::Config(format!("start-up panicked: {e}")))??;
         let listener = tokio::net::TcpListener::bind(app.settings.addr)
@@ -364,7 +372,10 @@ impl Server {
     }
 }
 
-fn build_app(settings: Settings) -> Result<AppState, ServiceError> {
+fn build_app(
+    settings: Settings,
+    extra_runners: HashMap<String, Arc<dyn JobRunner>>,
+) -> Result<AppState, ServiceError> {
     let data_dir = settings.data_dir.clone();
     for sub in [
         "",
@@ -390,7 +401,8 @@ fn build_app(settings: Settings) -> Result<AppState, ServiceError> {
         );
     }
     register_shipped_models(&store, &settings.models_dir, &data_dir)?;
-    let runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners();
+    let mut runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners();
+    runners.extend(extra_runners);
     let queue = Queue::new(store.clone(), data_dir.clone(), runners);
     let app = Arc::new(App {
         preprocess_slots: Arc::new(Semaphore::new(settings.preprocess_workers)),

@@ -81,6 +81,10 @@ impl Queue {
         })
     }
 
+    pub fn has_runner(&self, kind: &str) -> bool {
+        self.runners.contains_key(kind)
+    }
+
     pub fn kinds(&self) -> Vec<String> {
         self.runners.keys().cloned().collect()
     }

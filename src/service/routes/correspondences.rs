@@ -185,7 +185,7 @@ async fn create_inner(
     let total = (source.vertices + target.vertices) as usize;
     if total > app.settings.sync_budget_vertices {
         // Over the synchronous budget: a job to poll at /v1/correspondences/{id}.
-        if runner().is_none() {
+        if !app.queue.has_runner(KIND) {
             return Err(Problem::unavailable_in_build("asynchronous correspondence"));
         }
         let id = uuid::Uuid::new_v4().simple().to_string();

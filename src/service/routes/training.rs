@@ -2,7 +2,7 @@
 //! (rows and server-sent events) and cancel.
 
 use crate::service::app::{valid_id, AppState};
-use crate::service::engine::{self, Capability};
+use crate::service::engine::Capability;
 use crate::service::problem::Problem;
 use crate::service::queue::JobRunner;
 use crate::service::store::JobRow;
@@ -203,7 +203,7 @@ pub async fn create(
             return Err(Problem::validation(format!("unknown base_model '{b}'")));
         }
     }
-    if !engine::available(Capability::Train) || runner().is_none() {
+    if !app.queue.has_runner(KIND) {
         return Err(Problem::unavailable_in_build(Capability::Train.describe()));
     }
     let id = uuid::Uuid::new_v4().simple().to_string();
