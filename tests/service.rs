@@ -865,6 +865,7 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     let (data, models) = (temp_dir("jobs-data"), temp_dir("jobs-models"));
     let mut s = settings(&data, &models);
     s.max_queued_jobs = 2;
+    s.request_timeout = Duration::from_secs(2);
     let srv = start_with_counting(s.clone());
     let c = client();
     ready_mesh_row(&srv, "mesh-a");
@@ -984,6 +985,20 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
         .unwrap();
     assert!(r.headers().contains_key("retry-after"));
     problem(r, 429);
+    // the request timeout: an event stream on a queued job waits for a change that does not come
+    // within 2 s (the running job holds the only worker)
+    let started = Instant::now();
+    let r = c
+        .get(srv.url(&format!(
+            "/v1/training-jobs/{}/events",
+            q1["id"].as_str().unwrap()
+        )))
+        .header("last-event-id", "0-queued")
+        .send()
+        .unwrap();
+    let p = problem(r, 503);
+    assert!(p["detail"].as_str().unwrap().contains("timed out"), "{p}");
+    assert!(started.elapsed() < Duration::from_secs(10));
     // a queued job cancelled at once
     let r = ok_json(
         c.post(srv.url(&format!(
