@@ -3,14 +3,18 @@
 #   docker build -t heatcorr .
 #   docker run --rm -p 8080:8080 -v heatcorr-data:/var/lib/heatcorr heatcorr
 #
-# Build stage: the same commands CI runs (cargo build --release --locked, cargo test --release --locked).
+# Build stage: the CI script (.ci/run: cargo test) unless RUN_TESTS=false, then the release binary.
+# Tests that need ../shared/data skip cleanly inside the image.
 FROM rust:1.95-bookworm AS build
+ARG RUN_TESTS=true
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
+COPY .ci ./.ci
 COPY src ./src
 COPY tests ./tests
 COPY models ./models
 COPY openapi.yaml ./openapi.yaml
+RUN if [ "$RUN_TESTS" = "true" ]; then ./.ci/run; fi
 RUN cargo build --release --locked --bin heatcorr
 
 # Runtime stage: Debian slim, a non-root user, the shipped model inside, the data directory a volume.
