@@ -2,6 +2,7 @@
 //! problem+json, the OpenAPI document against the router and the response bodies, uploads, the model
 //! registry, restart on the same data directory.
 
+use heatcorr::mesh::io::Format;
 use heatcorr::service::engine::{self, Capability};
 use heatcorr::service::queue::{JobContext, JobRunner, Outcome, Progress};
 use heatcorr::service::store::MeshRow;
@@ -59,6 +60,7 @@ fn settings(data: &Path, models: &Path) -> Settings {
     s.models_dir = models.to_path_buf();
     s.max_body_bytes = 64 * 1024;
     s.job_workers = 1;
+    s.preprocess.k = 20;
     s
 }
 
@@ -212,6 +214,25 @@ fn shipped_model(models: &Path, id: &str) {
     std::fs::write(d.join("weights.safetensors"), b"not real weights").unwrap();
 }
 
+fn wait_mesh(c: &Client, srv: &TestServer, id: &str) -> Value {
+    let start = Instant::now();
+    loop {
+        let m = ok_json(
+            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+            200,
+            "Mesh",
+        );
+        if m["status"] != "preprocessing" {
+            return m;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "preprocessing took too long: {m}"
+        );
+        std::thread::sleep(Duration::from_millis(25));
+    }
+}
+
 /// Send raw bytes, read the answer: (status, whole response text).
 fn raw_http(srv: &TestServer, request: &[u8]) -> (u16, String) {
     use std::io::{Read, Write};
@@ -273,7 +294,9 @@ fn openapi_describes_exactly_the_router() {
 fn every_error_path_is_problem_json() {
     let (data, models) = (temp_dir("err-data"), temp_dir("err-models"));
     shipped_model(&models, "shipped-v1");
-    let srv = TestServer::start(settings(&data, &models));
+    let mut s = settings(&data, &models);
+    s.max_vertices = 100;
+    let srv = TestServer::start(s);
     let c = client();
 
     // liveness, request ids, metrics, the spec
@@ -453,22 +476,31 @@ fn every_error_path_is_problem_json() {
     assert_eq!(status, 413, "{body}");
     assert!(body.contains("application/problem+json"), "{body}");
 
-    // uploads: 422 for garbage when reading is in the build, 501 until then
-    let r = c
-        .post(srv.url("/v1/meshes"))
-        .body("this is not a mesh")
-        .send()
-        .unwrap();
-    if engine::available(Capability::ReadMesh) && engine::available(Capability::Preprocess) {
-        let p = problem(r, 422);
-        assert_eq!(p["type"], "urn:heatcorr:problem:mesh-unknown-format");
-    } else {
-        let p = problem(r, 501);
-        assert!(p["detail"]
-            .as_str()
-            .unwrap()
-            .contains("not available in this build"));
-    }
+    // uploads: 422 for what is not a mesh, and for more vertices than the limit (100 here)
+    let p = problem(
+        c.post(srv.url("/v1/meshes"))
+            .body("this is not a mesh")
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert_eq!(p["type"], "urn:heatcorr:problem:mesh-unknown-format");
+    let p = problem(
+        c.post(srv.url("/v1/meshes"))
+            .body(icosphere_off(2))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert_eq!(p["type"], "urn:heatcorr:problem:mesh-too-many-vertices");
+    assert!(p["detail"].as_str().unwrap().contains("162"), "{p}");
+    problem(
+        c.post(srv.url("/v1/meshes"))
+            .body(Vec::<u8>::new())
+            .send()
+            .unwrap(),
+        422,
+    );
     let form = reqwest::blocking::multipart::Form::new().text("nofile", "x");
     problem(
         c.post(srv.url("/v1/meshes"))
@@ -613,65 +645,84 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
     );
     assert!(!data.join("models/a-model").exists());
 
-    // meshes (when the preprocessing modules are in this build)
+    // meshes: upload, the same upload again (raw and multipart), every format, a broken file
     let off = icosphere_off(2);
-    let mesh_id =
-        if engine::available(Capability::ReadMesh) && engine::available(Capability::Preprocess) {
-            let first = ok_json(
-                c.post(srv.url("/v1/meshes"))
-                    .body(off.clone())
-                    .send()
-                    .unwrap(),
-                201,
-                "Mesh",
-            );
-            assert_eq!(first["vertices"], 162);
-            assert_eq!(first["faces"], 320);
-            let again = ok_json(
-                c.post(srv.url("/v1/meshes"))
-                    .body(off.clone())
-                    .send()
-                    .unwrap(),
-                200,
-                "Mesh",
-            );
-            assert_eq!(again["id"], first["id"]);
-            let form = reqwest::blocking::multipart::Form::new().part(
-                "file",
-                reqwest::blocking::multipart::Part::text(off.clone()).file_name("sphere.off"),
-            );
-            let multi = ok_json(
-                c.post(srv.url("/v1/meshes"))
-                    .multipart(form)
-                    .send()
-                    .unwrap(),
-                200,
-                "Mesh",
-            );
-            assert_eq!(
-                multi["id"], first["id"],
-                "same bytes, same id, whatever the transport"
-            );
-            let id = first["id"].as_str().unwrap().to_string();
-            let start = Instant::now();
-            loop {
-                let m = ok_json(
-                    c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
-                    200,
-                    "Mesh",
-                );
-                if m["status"] != "preprocessing" {
-                    assert_eq!(m["status"], "ready", "{m}");
-                    break;
-                }
-                assert!(start.elapsed() < Duration::from_secs(60));
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            Some(id)
-        } else {
-            problem(c.post(srv.url("/v1/meshes")).body(off).send().unwrap(), 501);
-            None
-        };
+    let first = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .body(off.clone())
+            .send()
+            .unwrap(),
+        201,
+        "Mesh",
+    );
+    assert_eq!(first["vertices"], 162);
+    assert_eq!(first["faces"], 320);
+    assert_eq!(first["format"], "off");
+    let again = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .body(off.clone())
+            .send()
+            .unwrap(),
+        200,
+        "Mesh",
+    );
+    assert_eq!(again["id"], first["id"]);
+    let form = reqwest::blocking::multipart::Form::new().part(
+        "file",
+        reqwest::blocking::multipart::Part::text(off.clone()).file_name("sphere.off"),
+    );
+    let multi = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .multipart(form)
+            .send()
+            .unwrap(),
+        200,
+        "Mesh",
+    );
+    assert_eq!(
+        multi["id"], first["id"],
+        "same bytes, same id, whatever the transport"
+    );
+    let id = first["id"].as_str().unwrap().to_string();
+    let m = wait_mesh(&c, &srv, &id);
+    assert_eq!(m["status"], "ready", "{m}");
+    assert!(
+        m["report"]["eigen_residual_max"].as_f64().unwrap() < 1e-6,
+        "{m}"
+    );
+    assert!(
+        data.join(format!("shapes/{id}.shape")).is_file(),
+        "the shape is cached on disk"
+    );
+    let sphere = heatcorr::mesh::generate::icosphere(1);
+    for f in [Format::Obj, Format::Ply, Format::Glb, Format::Gltf] {
+        let bytes = heatcorr::mesh::io::write_mesh(&sphere, f);
+        let m = ok_json(
+            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+            201,
+            "Mesh",
+        );
+        assert_eq!(m["format"], f.extension(), "{m}");
+        assert_eq!(m["vertices"], 42, "{m}");
+        let m = wait_mesh(&c, &srv, m["id"].as_str().unwrap());
+        assert_eq!(m["status"], "ready", "{m}");
+    }
+    let broken = "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n";
+    let p = problem(
+        c.post(srv.url("/v1/meshes")).body(broken).send().unwrap(),
+        422,
+    );
+    assert_eq!(
+        p["type"], "urn:heatcorr:problem:mesh-index-out-of-range",
+        "{p}"
+    );
+    let list = ok_json(
+        c.get(srv.url("/v1/meshes")).send().unwrap(),
+        200,
+        "MeshList",
+    );
+    assert_eq!(list["meshes"].as_array().unwrap().len(), 5);
+    let mesh_id = Some(id);
     srv.stop();
 
     // restart: same registry (deleted model not re-registered from models/ ... it is, as shipped)

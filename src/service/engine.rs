@@ -58,7 +58,7 @@ impl Capability {
 pub fn available(c: Capability) -> bool {
     match c {
         Capability::ReadMesh => true,
-        Capability::Preprocess => false,
+        Capability::Preprocess => true,
         Capability::Match => false,
         Capability::Train => false,
         Capability::Visualize => true,
@@ -146,13 +146,28 @@ pub struct Preprocessed {
     pub report: Value,
 }
 
-/// Preprocess an upload into a `Shape` (repair, normalise, simplify, eigenbasis, SHOT).
+/// Preprocess an upload into a `Shape` (repair, normalise, simplify, eigenbasis, SHOT) with
+/// [`crate::pipeline::preprocess`]; the shape serialised with its versioned file format.
 pub fn preprocess(
-    _bytes: &[u8],
-    _hint: Option<Format>,
-    _params: &PreprocessParams,
+    bytes: &[u8],
+    hint: Option<Format>,
+    params: &PreprocessParams,
+    max_vertices: usize,
 ) -> Result<Preprocessed, EngineError> {
-    unavailable(Capability::Preprocess)
+    use crate::pipeline::PreprocessError;
+    let (shape, report) =
+        crate::pipeline::preprocess(bytes, hint, params, &io::ReadOptions { max_vertices })
+            .map_err(|e| match e {
+                PreprocessError::Mesh(m) => mesh_error(m),
+                other => EngineError::Failed(other.to_string()),
+            })?;
+    let json =
+        |v: Result<Value, serde_json::Error>| v.map_err(|e| EngineError::Failed(e.to_string()));
+    Ok(Preprocessed {
+        shape_bytes: shape.to_bytes(),
+        warnings: json(serde_json::to_value(&shape.warnings))?,
+        report: json(serde_json::to_value(&report))?,
+    })
 }
 
 /// Options of one correspondence computation.

@@ -211,13 +211,14 @@ pub fn spawn_preprocessing(app: AppState, id: String) {
                 .and_then(|f| serde_json::from_value(Value::String(f.into())).ok());
             let path = app.path_upload(&id);
             let params = app.settings.preprocess.clone();
+            let max_vertices = app.settings.max_vertices;
             let start = Instant::now();
             let span = tracing::Span::current();
             let result = tokio::task::spawn_blocking(move || {
                 let _e = span.enter();
                 let bytes = std::fs::read(&path)
                     .map_err(|e| EngineError::Failed(format!("upload missing: {e}")))?;
-                engine::preprocess(&bytes, hint, &params)
+                engine::preprocess(&bytes, hint, &params, max_vertices)
             })
             .await;
             let elapsed = start.elapsed().as_secs_f64();
