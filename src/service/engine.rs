@@ -195,6 +195,68 @@ pub fn correspond(
     unavailable(Capability::Match)
 }
 
+/// The dense map in upload vertex order from a functional map C_XY between two preprocessed shapes.
+///
+/// On the processing meshes: spectral nearest neighbour (`refine = "none"`), or ZoomOut from C_XY up
+/// to the largest common basis (`"zoomout"`); per-vertex confidence from the spectral residuals. Then
+/// lifted: upload vertex i of X lies nearest processing vertex p = lift_X(i); its match is the upload
+/// vertex of Y that processing vertex map(p) came from.
+pub fn map_from_fmap(
+    x: &crate::shape::Shape,
+    y: &crate::shape::Shape,
+    c_xy: faer::MatRef<'_, f64>,
+    refine: &str,
+) -> Result<(Vec<u32>, Vec<f32>), EngineError> {
+    use crate::matching;
+    let failed = |e: matching::MatchingError| EngineError::Failed(format!("matching: {e}"));
+    let (phi_x, phi_y) = (x.eigenvectors.as_ref(), y.eigenvectors.as_ref());
+    let (map, conf) = match refine {
+        "zoomout" => {
+            let k_end = x.k().min(y.k());
+            let k_start = 20.min(c_xy.nrows()).min(c_xy.ncols()).min(k_end);
+            let params = matching::ZoomOutParams {
+                k_start,
+                k_end,
+                step: 5,
+            };
+            let z = matching::zoomout(
+                phi_x,
+                phi_y,
+                &x.mass,
+                matching::ZoomOutInit::Fmap(c_xy),
+                &params,
+            )
+            .map_err(failed)?;
+            let conf = matching::map_confidence(phi_x, phi_y, z.c_xy.as_ref(), &z.map_xy)
+                .map_err(failed)?;
+            (z.map_xy, conf)
+        }
+        _ => {
+            let (map, residuals) =
+                matching::point_map_from_fmap_with_residuals(phi_x, phi_y, c_xy).map_err(failed)?;
+            (
+                map,
+                matching::confidence_from_residuals(&residuals).map_err(failed)?,
+            )
+        }
+    };
+    let mut out = Vec::with_capacity(x.upload_lift.len());
+    let mut out_conf = Vec::with_capacity(x.upload_lift.len());
+    for lp in &x.upload_lift {
+        let p = lp.nearest as usize;
+        let q = *map
+            .get(p)
+            .ok_or_else(|| EngineError::Failed(format!("lift names processing vertex {p}")))?;
+        let j = *y
+            .processing_to_upload
+            .get(q as usize)
+            .ok_or_else(|| EngineError::Failed(format!("map names processing vertex {q}")))?;
+        out.push(j);
+        out_conf.push(conf[p] as f32);
+    }
+    Ok((out, out_conf))
+}
+
 /// Source and target uploads as one GLB scene with matching vertex colours.
 ///
 /// Each target vertex is coloured by its position in the target's bounding box (x, y, z -> r, g, b);
@@ -306,6 +368,46 @@ mod tests {
             (ok.vertices, ok.faces, ok.format),
             (42, 80, Some(Format::Off))
         );
+    }
+
+    #[test]
+    fn identity_fmap_on_one_shape_maps_every_upload_vertex_to_its_own_position() {
+        // The icosphere with vertex 0 duplicated (welded away in processing): the lift must send the
+        // duplicate, and every other upload vertex, to an upload vertex at the same position.
+        let mut m = crate::mesh::generate::icosphere(2);
+        m.positions.push(m.positions[0]);
+        let last = (m.positions.len() - 1) as u32;
+        for f in m.faces.iter_mut().take(2) {
+            for v in f.iter_mut() {
+                if *v == 0 {
+                    *v = last;
+                }
+            }
+        }
+        let bytes = io::write_mesh(&m, Format::Off);
+        let params = PreprocessParams {
+            k: 30,
+            ..PreprocessParams::default()
+        };
+        let p = preprocess(&bytes, None, &params, 10_000).unwrap();
+        let shape = crate::shape::Shape::from_bytes(&p.shape_bytes).unwrap();
+        assert_eq!(shape.upload_vertices, m.positions.len());
+        assert!(
+            shape.n_vertices() < m.positions.len(),
+            "the duplicate was welded"
+        );
+        let c = faer::Mat::<f64>::identity(30, 30);
+        for refine in ["none", "zoomout"] {
+            let (map, conf) = map_from_fmap(&shape, &shape, c.as_ref(), refine).unwrap();
+            assert_eq!(map.len(), m.positions.len());
+            for (i, &j) in map.iter().enumerate() {
+                assert_eq!(
+                    m.positions[i], m.positions[j as usize],
+                    "{refine}: vertex {i} -> {j}"
+                );
+            }
+            assert!(conf.iter().all(|c| (0.0..=1.0).contains(c)));
+        }
     }
 
     #[test]
