@@ -1128,3 +1128,242 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     std::fs::remove_dir_all(data).ok();
     std::fs::remove_dir_all(models).ok();
 }
+
+fn off_text(m: &heatcorr::mesh::TriMesh) -> Vec<u8> {
+    heatcorr::mesh::io::write_mesh(m, Format::Off)
+}
+
+/// An asymmetric test shape: an ellipsoid (axes 1, 0.8, 0.6), twisted about its y axis.
+fn lumpy(levels: u32) -> heatcorr::mesh::TriMesh {
+    let mut m = heatcorr::mesh::generate::icosphere(levels);
+    for p in m.positions.iter_mut() {
+        *p = [p[0], 0.8 * p[1], 0.6 * p[2]];
+    }
+    heatcorr::mesh::generate::bend(&m, 0.6)
+}
+
+#[test]
+fn train_through_the_queue_then_correspond_with_the_model() {
+    if !engine::available(Capability::Train) || !engine::available(Capability::Match) {
+        eprintln!("skipped: FM-Net training/inference are not in this build");
+        return;
+    }
+    let (data, models) = (temp_dir("flow-data"), temp_dir("flow-models"));
+    let mut s = settings(&data, &models);
+    s.max_body_bytes = 4 << 20;
+    s.sync_budget_vertices = 400;
+    s.max_concurrent_matches = 1;
+    s.match_wait = Duration::from_millis(100);
+    let srv = TestServer::start(s);
+    let c = client();
+
+    // source and a vertex-permuted copy: the ground truth is the permutation
+    let src = lumpy(2);
+    let n = src.n_vertices();
+    let perm: Vec<u32> = (0..n as u32).map(|i| (i * 37 + 11) % n as u32).collect();
+    assert_eq!(
+        perm.iter().collect::<BTreeSet<_>>().len(),
+        n,
+        "a permutation"
+    );
+    let faces: Vec<usize> = (0..src.n_faces()).rev().collect();
+    let tgt = heatcorr::mesh::generate::permuted(&src, &perm, &faces);
+    let upload = |bytes: Vec<u8>| -> String {
+        let m = ok_json(
+            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+            201,
+            "Mesh",
+        );
+        let id = m["id"].as_str().unwrap().to_string();
+        assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
+        id
+    };
+    let (sid, tid) = (upload(off_text(&src)), upload(off_text(&tgt)));
+
+    // no model yet: not ready, and correspondences have no default model
+    problem(c.get(srv.url("/readyz")).send().unwrap(), 503);
+    problem(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": sid, "target": tid}))
+            .send()
+            .unwrap(),
+        503,
+    );
+
+    // a short training job to succeeded, followed by SSE
+    let body = json!({"meshes": [sid, tid], "loss": "heat", "iterations": 30,
+        "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": 15, "t": 0.05}],
+        "vertices_per_step": 120, "learning_rate": 0.001, "seed": 1, "name": "flow-model"});
+    let job = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body)
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let jid = job["id"].as_str().unwrap().to_string();
+    let (mut last, mut events, mut end) = (None::<String>, 0, None);
+    while let Some((eid, event, data)) = sse(&c, &srv, &jid, last.as_deref()) {
+        events += 1;
+        if event == "end" {
+            end = Some(data);
+        }
+        last = Some(eid);
+    }
+    let end = end.expect("end event");
+    assert_eq!(end["status"], "succeeded", "{end}");
+    assert_eq!(end["model"], "flow-model");
+    assert!(events >= 2);
+    let m = ok_json(
+        c.get(srv.url("/v1/models/flow-model")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["source"], "trained");
+    assert_eq!(m["default"], true, "the first model becomes the default");
+    ok_json(c.get(srv.url("/readyz")).send().unwrap(), 200, "Ready");
+
+    // a correspondence with the trained model, against the ground truth
+    let req = json!({"source": sid, "target": tid, "refine": "none"});
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    let map: Vec<u32> = r["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    assert_eq!(map.len(), n);
+    assert_eq!(r["source_vertices"], n);
+    assert_eq!(r["model"], "flow-model");
+    let exact = map.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    assert!(exact > 0.9, "fraction of exactly matched vertices {exact}");
+    let zoom = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": sid, "target": tid, "refine": "zoomout"}))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    let zmap: Vec<u32> = zoom["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    let zexact = zmap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    assert!(zexact > 0.9, "zoomout: fraction exact {zexact}");
+
+    // .npy by Accept: the same map
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .header("accept", "application/x-npy")
+        .json(&req)
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/x-npy");
+    let npy = r.bytes().unwrap();
+    assert_eq!(&npy[..6], b"\x93NUMPY");
+    let hl = u16::from_le_bytes([npy[8], npy[9]]) as usize;
+    let values: Vec<u32> = npy[10 + hl..]
+        .chunks_exact(4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    assert_eq!(values, map);
+
+    // the visualization parses as glTF with two meshes
+    let cid = zoom["id"].as_str().unwrap();
+    let r = c
+        .get(srv.url(&format!("/v1/correspondences/{cid}/visualization.glb")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let glb = r.bytes().unwrap();
+    let g = gltf::Gltf::from_slice(&glb).expect("a valid GLB");
+    assert_eq!(g.meshes().count(), 2);
+
+    // multipart one-shot with the files themselves
+    let form = reqwest::blocking::multipart::Form::new()
+        .part(
+            "source",
+            reqwest::blocking::multipart::Part::bytes(off_text(&src)).file_name("s.off"),
+        )
+        .part(
+            "target",
+            reqwest::blocking::multipart::Part::bytes(off_text(&tgt)).file_name("t.off"),
+        )
+        .text("refine", "none");
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .multipart(form)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(r["map"], json!(map));
+
+    // all correspondence slots busy: 503 with Retry-After after the bounded wait
+    let permit = srv
+        .rt
+        .block_on(
+            srv.server
+                .as_ref()
+                .unwrap()
+                .app()
+                .match_slots
+                .clone()
+                .acquire_owned(),
+        )
+        .unwrap();
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&req)
+        .send()
+        .unwrap();
+    assert!(r.headers().contains_key("retry-after"));
+    problem(r, 503);
+    drop(permit);
+
+    // over the synchronous budget: 202 and a job to poll
+    let big = lumpy(3);
+    let (bs, bt) = (
+        upload(off_text(&big)),
+        upload(off_text(&heatcorr::mesh::generate::rigid(
+            &big,
+            [0.1, 0.2, 0.3],
+            [0.0; 3],
+        ))),
+    );
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&json!({"source": bs, "target": bt}))
+        .send()
+        .unwrap();
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let j = ok_json(r, 202, "CorrespondenceJob");
+    assert_eq!(j["status"], "queued");
+    let start = Instant::now();
+    let done = loop {
+        let v: Value = c.get(srv.url(&loc)).send().unwrap().json().unwrap();
+        if v["status"] == "succeeded" || v["status"] == "failed" {
+            break v;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120));
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    check_schema("Correspondence", &done);
+    assert_eq!(done["map"].as_array().unwrap().len(), big.n_vertices());
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}

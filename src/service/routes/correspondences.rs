@@ -190,7 +190,8 @@ async fn create_inner(
         }
         let id = uuid::Uuid::new_v4().simple().to_string();
         let spec = json!({"source": source.id, "target": target.id, "model": model.id,
-                          "refine": checked.refine, "reverse": checked.reverse});
+                          "refine": checked.refine, "reverse": checked.reverse,
+                          "source_vertices": source.vertices, "target_vertices": target.vertices});
         let row = app
             .store
             .enqueue_job(&id, KIND, &spec, 0, app.settings.max_queued_jobs)

@@ -17,6 +17,17 @@ pub async fn healthz() -> Json<serde_json::Value> {
 /// Ready when the database answers and the default model is loaded.
 pub async fn readyz(State(app): State<AppState>) -> Response {
     let db = app.store.ping();
+    // The default may have changed (switch, or a training job registering the first model).
+    let current = app.store.default_model().ok().flatten().map(|m| m.id);
+    let loaded_for = match &*app.default_model.read().unwrap_or_else(|p| p.into_inner()) {
+        ModelLoad::NoDefault => None,
+        ModelLoad::Loaded(id) => Some(id.clone()),
+        ModelLoad::Failed { id, .. } => Some(id.clone()),
+    };
+    if db.is_ok() && current != loaded_for {
+        let a = app.clone();
+        let _ = tokio::task::spawn_blocking(move || a.reload_default_model()).await;
+    }
     let model = app
         .default_model
         .read()
