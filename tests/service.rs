@@ -196,8 +196,10 @@ fn problem(r: Response, status: u16) -> Value {
 }
 
 fn ok_json(r: Response, status: u16, schema: &str) -> Value {
-    assert_eq!(r.status().as_u16(), status, "status of {}", r.url());
-    let v: Value = r.json().unwrap();
+    let (got, url) = (r.status().as_u16(), r.url().to_string());
+    let text = r.text().unwrap();
+    assert_eq!(got, status, "status of {url}: {text}");
+    let v: Value = serde_json::from_str(&text).unwrap();
     check_schema(schema, &v);
     v
 }
@@ -1133,13 +1135,9 @@ fn off_text(m: &heatcorr::mesh::TriMesh) -> Vec<u8> {
     heatcorr::mesh::io::write_mesh(m, Format::Off)
 }
 
-/// An asymmetric test shape: an ellipsoid (axes 1, 0.8, 0.6), twisted about its y axis.
-fn lumpy(levels: u32) -> heatcorr::mesh::TriMesh {
-    let mut m = heatcorr::mesh::generate::icosphere(levels);
-    for p in m.positions.iter_mut() {
-        *p = [p[0], 0.8 * p[1], 0.6 * p[2]];
-    }
-    heatcorr::mesh::generate::bend(&m, 0.6)
+/// An asymmetric test shape: a torus, bent.
+fn lumpy(n_minor: usize) -> heatcorr::mesh::TriMesh {
+    heatcorr::mesh::generate::bend(&heatcorr::mesh::generate::torus(1.0, 0.4, 2 * n_minor, n_minor), 0.5)
 }
 
 #[test]
@@ -1151,14 +1149,16 @@ fn train_through_the_queue_then_correspond_with_the_model() {
     let (data, models) = (temp_dir("flow-data"), temp_dir("flow-models"));
     let mut s = settings(&data, &models);
     s.max_body_bytes = 4 << 20;
-    s.sync_budget_vertices = 400;
+    s.sync_budget_vertices = 2000;
+    // coarse test meshes: a SHOT support that holds enough neighbours
+    s.preprocess.shot_radius = 0.15;
     s.max_concurrent_matches = 1;
     s.match_wait = Duration::from_millis(100);
     let srv = TestServer::start(s);
     let c = client();
 
     // source and a vertex-permuted copy: the ground truth is the permutation
-    let src = lumpy(2);
+    let src = lumpy(20);
     let n = src.n_vertices();
     let perm: Vec<u32> = (0..n as u32).map(|i| (i * 37 + 11) % n as u32).collect();
     assert_eq!(
@@ -1178,7 +1178,9 @@ fn train_through_the_queue_then_correspond_with_the_model() {
         assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
         id
     };
+    let t0 = Instant::now();
     let (sid, tid) = (upload(off_text(&src)), upload(off_text(&tgt)));
+    eprintln!("[{:.1}s] uploaded and preprocessed {n} + {n} vertices", t0.elapsed().as_secs_f64());
 
     // no model yet: not ready, and correspondences have no default model
     problem(c.get(srv.url("/readyz")).send().unwrap(), 503);
@@ -1212,6 +1214,7 @@ fn train_through_the_queue_then_correspond_with_the_model() {
         last = Some(eid);
     }
     let end = end.expect("end event");
+    eprintln!("[{:.1}s] training done: {end}", t0.elapsed().as_secs_f64());
     assert_eq!(end["status"], "succeeded", "{end}");
     assert_eq!(end["model"], "flow-model");
     assert!(events >= 2);
@@ -1262,6 +1265,7 @@ fn train_through_the_queue_then_correspond_with_the_model() {
     let zexact = zmap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
     assert!(zexact > 0.9, "zoomout: fraction exact {zexact}");
 
+    eprintln!("[{:.1}s] correspondences: exact {exact:.3} (none), {zexact:.3} (zoomout)", t0.elapsed().as_secs_f64());
     // .npy by Accept: the same map
     let r = c
         .post(srv.url("/v1/correspondences"))
@@ -1334,8 +1338,9 @@ fn train_through_the_queue_then_correspond_with_the_model() {
     problem(r, 503);
     drop(permit);
 
+    eprintln!("[{:.1}s] npy, glb, multipart, busy done", t0.elapsed().as_secs_f64());
     // over the synchronous budget: 202 and a job to poll
-    let big = lumpy(3);
+    let big = lumpy(40);
     let (bs, bt) = (
         upload(off_text(&big)),
         upload(off_text(&heatcorr::mesh::generate::rigid(

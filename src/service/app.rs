@@ -401,7 +401,7 @@ fn build_app(
         );
     }
     register_shipped_models(&store, &settings.models_dir, &data_dir)?;
-    let mut runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners();
+    let mut runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners(&store);
     runners.extend(extra_runners);
     let queue = Queue::new(store.clone(), data_dir.clone(), runners);
     let app = Arc::new(App {

@@ -59,15 +59,11 @@ pub fn available(c: Capability) -> bool {
     match c {
         Capability::ReadMesh => true,
         Capability::Preprocess => true,
-        Capability::Match => false,
-        Capability::Train => false,
+        Capability::Match => true,
+        Capability::Train => true,
         Capability::Visualize => true,
-        Capability::LoadModel => false,
+        Capability::LoadModel => true,
     }
-}
-
-fn unavailable<T>(c: Capability) -> Result<T, EngineError> {
-    Err(EngineError::Unavailable(c.describe()))
 }
 
 /// The format named by a content type or a file name extension (a hint only; content decides).
@@ -185,14 +181,57 @@ pub struct Matched {
     pub timings_ms: Value,
 }
 
-/// Compute the dense map from the source upload to the target upload with a model.
+/// Compute the dense map from the source shape to the target shape with a model: FM-Net's functional
+/// map (`fmnet::infer::functional_map`), then [`map_from_fmap`]. `reverse` swaps source and target.
 pub fn correspond(
-    _model_dir: &std::path::Path,
-    _source_shape: &[u8],
-    _target_shape: &[u8],
-    _opts: &MatchOptions,
+    model_dir: &std::path::Path,
+    source_shape: &[u8],
+    target_shape: &[u8],
+    opts: &MatchOptions,
 ) -> Result<Matched, EngineError> {
-    unavailable(Capability::Match)
+    use crate::shape::Shape;
+    let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
+    let t0 = std::time::Instant::now();
+    let model = crate::fmnet::load_model(model_dir)
+        .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?;
+    let t_load = ms(t0);
+    let t1 = std::time::Instant::now();
+    let read = |b: &[u8], what: &str| {
+        Shape::from_bytes(b)
+            .map_err(|e| EngineError::Failed(format!("the cached {what} shape: {e}")))
+    };
+    let (x, y) = (read(source_shape, "source")?, read(target_shape, "target")?);
+    let (x, y) = if opts.reverse { (y, x) } else { (x, y) };
+    if let Some(p) = &model.preprocess {
+        if p != &x.params || p != &y.params {
+            return Err(EngineError::Invalid {
+                kind: "preprocessing-mismatch",
+                message: "the meshes were preprocessed with other parameters than the model was trained with".into(),
+            });
+        }
+    }
+    let t_read = ms(t1);
+    let t2 = std::time::Instant::now();
+    let c = crate::fmnet::infer::functional_map(&model, &x, &y).map_err(|e| match e {
+        // a property of the input shapes (descriptors of too low rank), not a server fault
+        crate::fmnet::FmNetError::SingularFmap => EngineError::Invalid {
+            kind: "degenerate-features",
+            message: e.to_string(),
+        },
+        e => EngineError::Failed(format!("inference: {e}")),
+    })?;
+    let t_infer = ms(t2);
+    let t3 = std::time::Instant::now();
+    let (map, confidence) = map_from_fmap(&x, &y, c.as_ref(), &opts.refine)?;
+    let t_match = ms(t3);
+    Ok(Matched {
+        map,
+        confidence,
+        timings_ms: serde_json::json!({
+            "load_model": t_load, "load_shapes": t_read, "inference": t_infer,
+            "matching": t_match, "total": ms(t0),
+        }),
+    })
 }
 
 /// The dense map in upload vertex order from a functional map C_XY between two preprocessed shapes.
@@ -322,8 +361,10 @@ fn bounds(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
 }
 
 /// Load a model directory (weights and card), checking it can serve.
-pub fn load_model(_model_dir: &std::path::Path) -> Result<(), EngineError> {
-    unavailable(Capability::LoadModel)
+pub fn load_model(model_dir: &std::path::Path) -> Result<(), EngineError> {
+    crate::fmnet::load_model(model_dir)
+        .map(|_| ())
+        .map_err(|e| EngineError::Failed(e.to_string()))
 }
 
 /// The map as a NumPy `.npy` file (1-D little-endian uint32).

@@ -14,6 +14,7 @@ pub mod engine;
 pub mod problem;
 pub mod queue;
 pub mod routes;
+pub mod runners;
 pub mod store;
 
 pub use app::Server;

@@ -5,7 +5,6 @@ use super::meshes::{self, read_parts, UploadedFile};
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
-use crate::service::queue::JobRunner;
 use crate::service::store::{write_atomic, MeshRow};
 use axum::extract::{FromRequest, Path, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -13,15 +12,9 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::Deserialize;
 use serde_json::{json, Value};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 pub const KIND: &str = "correspondence";
-
-/// The asynchronous correspondence runner, once matching is in this build.
-pub fn runner() -> Option<Arc<dyn JobRunner>> {
-    None
-}
 
 /// The JSON body of `POST /v1/correspondences`.
 #[derive(Debug, Clone, Deserialize)]

@@ -81,13 +81,20 @@ pub fn route_list() -> Vec<(String, String)> {
 }
 
 /// Job runners available in this build, by job kind.
-pub fn runners() -> HashMap<String, Arc<dyn JobRunner>> {
+pub fn runners(store: &Arc<crate::service::store::Store>) -> HashMap<String, Arc<dyn JobRunner>> {
+    use crate::service::runners::{CorrespondenceRunner, FmNetTrainer};
     let mut m: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
-    if let Some(t) = training::runner() {
-        m.insert(training::KIND.to_string(), t);
-    }
-    if let Some(c) = correspondences::runner() {
-        m.insert(correspondences::KIND.to_string(), c);
-    }
+    m.insert(
+        training::KIND.to_string(),
+        Arc::new(FmNetTrainer {
+            store: store.clone(),
+        }),
+    );
+    m.insert(
+        correspondences::KIND.to_string(),
+        Arc::new(CorrespondenceRunner {
+            store: store.clone(),
+        }),
+    );
     m
 }

@@ -4,7 +4,6 @@
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::Capability;
 use crate::service::problem::Problem;
-use crate::service::queue::JobRunner;
 use crate::service::store::JobRow;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -12,15 +11,9 @@ use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
-use std::sync::Arc;
 use std::time::Duration;
 
 pub const KIND: &str = "training";
-
-/// The training runner, once the FM-Net trainer is in this build.
-pub fn runner() -> Option<Arc<dyn JobRunner>> {
-    None
-}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

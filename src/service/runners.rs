@@ -1,0 +1,215 @@
+//! The job runners backed by FM-Net: training (`fmnet::train` with checkpoints, resume and cancel; the
+//! result saved and registered as a model) and asynchronous correspondences.
+
+use super::engine::{self, MatchOptions};
+use super::queue::{JobContext, JobRunner, Outcome, Progress};
+use super::routes::training::TrainingRequest;
+use super::store::{now_rfc3339, write_atomic, ModelRow, Store};
+use crate::fmnet::{self, HeatSchedule, TrainConfig, TrainOptions, TrainingShape};
+use crate::shape::Shape;
+use serde_json::{json, Value};
+use std::path::Path;
+use std::sync::Arc;
+
+/// Iterations between checkpoints of a service training job.
+pub const CHECKPOINT_EVERY: usize = 25;
+
+pub struct FmNetTrainer {
+    pub store: Arc<Store>,
+}
+
+fn load_shape(data_dir: &Path, mesh_id: &str) -> Result<Shape, String> {
+    let bytes = std::fs::read(data_dir.join("shapes").join(format!("{mesh_id}.shape")))
+        .map_err(|e| format!("mesh '{mesh_id}' has no cached shape (deleted?): {e}"))?;
+    Shape::from_bytes(&bytes).map_err(|e| format!("mesh '{mesh_id}': {e}"))
+}
+
+/// The trainer configuration of a job: the request's values over the trainer's defaults, k the
+/// largest the shapes and the network allow.
+pub fn train_config(req: &TrainingRequest, min_k: usize) -> Result<TrainConfig, String> {
+    let mut cfg = TrainConfig::default();
+    cfg.iterations = req.iterations as usize;
+    cfg.subset_size = req.vertices_per_step;
+    cfg.lr = req.learning_rate;
+    cfg.seed = req.seed;
+    cfg.k = cfg
+        .k
+        .min(min_k)
+        .min(cfg.model.width)
+        .min(req.vertices_per_step);
+    cfg.schedule = HeatSchedule::new(
+        req.schedule
+            .iter()
+            .map(|s| (s.from_iteration as usize, s.t))
+            .collect(),
+    )
+    .map_err(|e| e.to_string())?;
+    cfg.validation_pairs = 0;
+    cfg.validate_every = 0;
+    cfg.checkpoint_every = CHECKPOINT_EVERY;
+    cfg.validate().map_err(|e| e.to_string())?;
+    Ok(cfg)
+}
+
+impl JobRunner for FmNetTrainer {
+    fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
+        let req: TrainingRequest =
+            serde_json::from_value(ctx.job.spec.clone()).map_err(|e| e.to_string())?;
+        let shapes: Vec<Shape> = req
+            .meshes
+            .iter()
+            .map(|id| load_shape(&ctx.data_dir, id))
+            .collect::<Result<_, _>>()?;
+        let params = shapes[0].params.clone();
+        if let Some((i, _)) = shapes.iter().enumerate().find(|(_, s)| s.params != params) {
+            return Err(format!(
+                "mesh '{}' was preprocessed with other parameters than '{}'",
+                req.meshes[i], req.meshes[0]
+            ));
+        }
+        let min_k = shapes.iter().map(|s| s.k()).min().unwrap_or(0);
+        let cfg = train_config(&req, min_k)?;
+        let training: Vec<TrainingShape> = shapes
+            .iter()
+            .zip(&req.meshes)
+            .map(|(s, id)| TrainingShape::from_shape(id, s, cfg.k))
+            .collect::<Result<_, _>>()
+            .map_err(|e| e.to_string())?;
+        drop(shapes);
+        let ckpt = ctx.checkpoint_dir.join("trainer.ckpt");
+        let opts = TrainOptions {
+            checkpoint: Some(ckpt.clone()),
+            resume: ckpt.is_file().then(|| ckpt.clone()),
+        };
+        let rel_ckpt = format!("checkpoints/{}/trainer.ckpt", ctx.job.id);
+        let outcome = fmnet::train(
+            &training,
+            &[],
+            &cfg,
+            &opts,
+            |p: &fmnet::Progress| {
+                (ctx.progress)(Progress {
+                    iteration: p.iteration as u64,
+                    t: Some(p.t),
+                    loss: Some(p.loss),
+                    iterations_per_second: Some(p.iters_per_second),
+                    eta_seconds: Some(p.eta_seconds),
+                    checkpoint: (p.iteration % CHECKPOINT_EVERY == 0).then(|| rel_ckpt.clone()),
+                })
+            },
+            ctx.cancel,
+        )
+        .map_err(|e| e.to_string())?;
+        if outcome.cancelled {
+            return Ok(Outcome::Stopped);
+        }
+        let mut model = outcome.model;
+        model.preprocess = Some(params);
+        let model_id = match &req.name {
+            Some(n) => n.clone(),
+            None => format!("trained-{}", ctx.job.id),
+        };
+        let rel = format!("models/{model_id}");
+        let dir = ctx.data_dir.join(&rel);
+        fmnet::save_model(&dir, &model).map_err(|e| e.to_string())?;
+        let mut card: Value = std::fs::read(dir.join("card.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok())
+            .unwrap_or_else(|| json!({}));
+        card["name"] = json!(model_id);
+        card["training"] = json!({"job": ctx.job.id, "meshes": req.meshes, "loss": req.loss,
+            "iterations": outcome.iteration, "final_loss": outcome.losses.last()});
+        let row = ModelRow {
+            id: model_id.clone(),
+            card,
+            dir: rel,
+            source: "trained".into(),
+            job: Some(ctx.job.id.clone()),
+            is_default: false,
+            created_at: now_rfc3339(),
+        };
+        if !self.store.insert_model(&row).map_err(|e| e.to_string())? {
+            return Err(format!("a model named '{model_id}' already exists"));
+        }
+        if self
+            .store
+            .default_model()
+            .map_err(|e| e.to_string())?
+            .is_none()
+        {
+            self.store
+                .set_default_model(&model_id)
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(Outcome::Succeeded {
+            model: Some(model_id),
+            result: None,
+        })
+    }
+}
+
+/// Correspondences over the synchronous budget, computed as jobs; the result is stored like a
+/// synchronous one (`correspondences/<job id>.json`).
+pub struct CorrespondenceRunner {
+    pub store: Arc<Store>,
+}
+
+impl JobRunner for CorrespondenceRunner {
+    fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
+        let spec = &ctx.job.spec;
+        let field = |k: &str| {
+            spec[k]
+                .as_str()
+                .map(str::to_string)
+                .ok_or(format!("job spec lacks {k}"))
+        };
+        let (source, target, model) = (field("source")?, field("target")?, field("model")?);
+        let model_row = self
+            .store
+            .get_model(&model)
+            .map_err(|e| e.to_string())?
+            .ok_or(format!("model '{model}' was deleted"))?;
+        let read = |id: &str| {
+            std::fs::read(ctx.data_dir.join("shapes").join(format!("{id}.shape")))
+                .map_err(|e| format!("mesh '{id}': {e}"))
+        };
+        let opts = MatchOptions {
+            refine: field("refine")?,
+            reverse: spec["reverse"].as_bool().unwrap_or(false),
+        };
+        let m = engine::correspond(
+            &ctx.data_dir.join(&model_row.dir),
+            &read(&source)?,
+            &read(&target)?,
+            &opts,
+        )
+        .map_err(|e| e.to_string())?;
+        let sv = if opts.reverse {
+            spec["target_vertices"].clone()
+        } else {
+            spec["source_vertices"].clone()
+        };
+        let tv = if opts.reverse {
+            spec["source_vertices"].clone()
+        } else {
+            spec["target_vertices"].clone()
+        };
+        let body = json!({
+            "id": ctx.job.id, "status": "succeeded", "map": m.map, "confidence": m.confidence,
+            "source": source, "target": target, "source_vertices": sv, "target_vertices": tv,
+            "direction": if opts.reverse { "target-to-source" } else { "source-to-target" },
+            "refine": opts.refine, "model": model, "timings_ms": m.timings_ms,
+        });
+        write_atomic(
+            &ctx.data_dir
+                .join("correspondences")
+                .join(format!("{}.json", ctx.job.id)),
+            body.to_string().as_bytes(),
+        )
+        .map_err(|e| e.to_string())?;
+        Ok(Outcome::Succeeded {
+            model: None,
+            result: None,
+        })
+    }
+}
