@@ -1135,11 +1135,15 @@ fn off_text(m: &heatcorr::mesh::TriMesh) -> Vec<u8> {
     heatcorr::mesh::io::write_mesh(m, Format::Off)
 }
 
-/// An asymmetric test shape: an ellipsoid (axes 1, 0.8, 0.6), twisted about its y axis.
+/// An asymmetric test shape with local detail (SHOT needs it): an ellipsoid (axes 1, 0.8, 0.6) with
+/// deterministic radial bumps, twisted about its y axis.
 fn lumpy(levels: u32) -> heatcorr::mesh::TriMesh {
     let mut m = heatcorr::mesh::generate::icosphere(levels);
-    for p in m.positions.iter_mut() {
-        *p = [p[0], 0.8 * p[1], 0.6 * p[2]];
+    for (i, p) in m.positions.iter_mut().enumerate() {
+        let h = ((i as u64).wrapping_mul(2654435761) % 1000) as f64 / 1000.0;
+        let r =
+            1.0 + 0.08 * (7.0 * p[0]).sin() * (5.0 * p[1]).sin() * (6.0 * p[2]).cos() + 0.03 * h;
+        *p = [r * p[0], 0.8 * r * p[1], 0.6 * r * p[2]];
     }
     heatcorr::mesh::generate::bend(&m, 0.6)
 }
@@ -1273,11 +1277,10 @@ fn training_job_through_the_queue_registers_a_default_model() {
     std::fs::remove_dir_all(&f.dirs.1).ok();
 }
 
-/// Ignored: on these test shapes `fmnet::infer::functional_map` at full resolution reports a singular
-/// A A^T (422 mesh-degenerate-features) although training on 120-vertex subsets of the same shapes
-/// succeeds; to be run (`cargo test --test service -- --ignored`) once that is understood.
+/// The trained model serves: the permuted copy is matched against its ground truth (smooth shapes
+/// without local detail give a singular A A^T at full resolution: 422 mesh-degenerate-features), the
+/// .npy answer, the GLB, the multipart one-shot, 503 when all slots are busy, 202 over the budget.
 #[test]
-#[ignore = "fmnet inference reports a singular A A^T on the test shapes at full resolution"]
 fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     let Flow {
         srv,

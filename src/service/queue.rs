@@ -205,7 +205,9 @@ impl Queue {
             _ => Vec::new(),
         });
         let last_write = Mutex::new(Instant::now() - Duration::from_secs(10));
+        let last_progress: Mutex<Option<Progress>> = Mutex::new(None);
         let progress = |p: Progress| {
+            *last_progress.lock().unwrap_or_else(|e| e.into_inner()) = Some(p.clone());
             let mut h = history.lock().unwrap_or_else(|e| e.into_inner());
             if let Some(l) = p.loss.filter(|l| l.is_finite()) {
                 h.push(json!([p.iteration, l]));
