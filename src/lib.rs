@@ -12,9 +12,12 @@
 //!
 //! Numerical modules are pure functions over plain data; the command line and the service own I/O.
 
+pub mod correspond;
 pub mod descriptors;
+pub mod eval;
 pub mod fmnet;
 pub mod fsutil;
+pub mod geodesic;
 pub mod matching;
 pub mod mesh;
 pub mod npy;
