@@ -181,119 +181,62 @@ pub struct Matched {
     pub timings_ms: Value,
 }
 
-/// Compute the dense map from the source shape to the target shape with a model: FM-Net's functional
-/// map (`fmnet::infer::functional_map`), then [`map_from_fmap`]. `reverse` swaps source and target.
+/// Compute the dense map from the source shape to the target shape with a model, with the crate's
+/// [`crate::correspond::correspond`] (network C, point map, optional ZoomOut, lift to upload order).
+/// `reverse` swaps source and target.
 pub fn correspond(
     model_dir: &std::path::Path,
     source_shape: &[u8],
     target_shape: &[u8],
     opts: &MatchOptions,
 ) -> Result<Matched, EngineError> {
+    use crate::correspond::{CorrespondError, CorrespondOptions, Refine};
     use crate::shape::Shape;
-    let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
     let t0 = std::time::Instant::now();
     let model = crate::fmnet::load_model(model_dir)
         .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?;
-    let t_load = ms(t0);
-    let t1 = std::time::Instant::now();
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
     let read = |b: &[u8], what: &str| {
         Shape::from_bytes(b)
             .map_err(|e| EngineError::Failed(format!("the cached {what} shape: {e}")))
     };
     let (x, y) = (read(source_shape, "source")?, read(target_shape, "target")?);
     let (x, y) = if opts.reverse { (y, x) } else { (x, y) };
-    if let Some(p) = &model.preprocess {
-        if p != &x.params || p != &y.params {
-            return Err(EngineError::Invalid {
-                kind: "preprocessing-mismatch",
-                message: "the meshes were preprocessed with other parameters than the model was trained with".into(),
-            });
-        }
-    }
-    let t_read = ms(t1);
-    let t2 = std::time::Instant::now();
-    let c = crate::fmnet::infer::functional_map(&model, &x, &y).map_err(|e| match e {
-        // a property of the input shapes (descriptors of too low rank), not a server fault
-        crate::fmnet::FmNetError::SingularFmap => EngineError::Invalid {
-            kind: "degenerate-features",
-            message: e.to_string(),
-        },
-        e => EngineError::Failed(format!("inference: {e}")),
-    })?;
-    let t_infer = ms(t2);
-    let t3 = std::time::Instant::now();
-    let (map, confidence) = map_from_fmap(&x, &y, c.as_ref(), &opts.refine)?;
-    let t_match = ms(t3);
-    Ok(Matched {
-        map,
-        confidence,
-        timings_ms: serde_json::json!({
-            "load_model": t_load, "load_shapes": t_read, "inference": t_infer,
-            "matching": t_match, "total": ms(t0),
-        }),
-    })
-}
-
-/// The dense map in upload vertex order from a functional map C_XY between two preprocessed shapes.
-///
-/// On the processing meshes: spectral nearest neighbour (`refine = "none"`), or ZoomOut from C_XY up
-/// to the largest common basis (`"zoomout"`); per-vertex confidence from the spectral residuals. Then
-/// lifted: upload vertex i of X lies nearest processing vertex p = lift_X(i); its match is the upload
-/// vertex of Y that processing vertex map(p) came from.
-pub fn map_from_fmap(
-    x: &crate::shape::Shape,
-    y: &crate::shape::Shape,
-    c_xy: faer::MatRef<'_, f64>,
-    refine: &str,
-) -> Result<(Vec<u32>, Vec<f32>), EngineError> {
-    use crate::matching;
-    let failed = |e: matching::MatchingError| EngineError::Failed(format!("matching: {e}"));
-    let (phi_x, phi_y) = (x.eigenvectors.as_ref(), y.eigenvectors.as_ref());
-    let (map, conf) = match refine {
-        "zoomout" => {
-            let k_end = x.k().min(y.k());
-            let k_start = 20.min(c_xy.nrows()).min(c_xy.ncols()).min(k_end);
-            let params = matching::ZoomOutParams {
-                k_start,
-                k_end,
-                step: 5,
-            };
-            let z = matching::zoomout(
-                phi_x,
-                phi_y,
-                &x.mass,
-                matching::ZoomOutInit::Fmap(c_xy),
-                &params,
-            )
-            .map_err(failed)?;
-            let conf = matching::map_confidence(phi_x, phi_y, z.c_xy.as_ref(), &z.map_xy)
-                .map_err(failed)?;
-            (z.map_xy, conf)
-        }
-        _ => {
-            let (map, residuals) =
-                matching::point_map_from_fmap_with_residuals(phi_x, phi_y, c_xy).map_err(failed)?;
-            (
-                map,
-                matching::confidence_from_residuals(&residuals).map_err(failed)?,
-            )
-        }
+    let refine = if opts.refine == "zoomout" {
+        Refine::Zoomout
+    } else {
+        Refine::None
     };
-    let mut out = Vec::with_capacity(x.upload_lift.len());
-    let mut out_conf = Vec::with_capacity(x.upload_lift.len());
-    for lp in &x.upload_lift {
-        let p = lp.nearest as usize;
-        let q = *map
-            .get(p)
-            .ok_or_else(|| EngineError::Failed(format!("lift names processing vertex {p}")))?;
-        let j = *y
-            .processing_to_upload
-            .get(q as usize)
-            .ok_or_else(|| EngineError::Failed(format!("map names processing vertex {q}")))?;
-        out.push(j);
-        out_conf.push(conf[p] as f32);
+    let c = crate::correspond::correspond(
+        &model,
+        &x,
+        &y,
+        &CorrespondOptions {
+            refine,
+            zoomout: None,
+        },
+    )
+    .map_err(|e| match e {
+        CorrespondError::Incompatible(m) => EngineError::Invalid {
+            kind: "preprocessing-mismatch",
+            message: format!("the shapes were preprocessed differently from the model ({m})"),
+        },
+        // a property of the input shapes (descriptors of too low rank), not a server fault
+        CorrespondError::Network(crate::fmnet::FmNetError::SingularFmap) => EngineError::Invalid {
+            kind: "degenerate-features",
+            message: crate::fmnet::FmNetError::SingularFmap.to_string(),
+        },
+        e => EngineError::Failed(e.to_string()),
+    })?;
+    let mut timings = serde_json::to_value(&c.timings_ms).unwrap_or(Value::Null);
+    if let Some(o) = timings.as_object_mut() {
+        o.insert("load_model".into(), serde_json::json!(load_ms));
     }
-    Ok((out, out_conf))
+    Ok(Matched {
+        map: c.map,
+        confidence: c.confidence,
+        timings_ms: timings,
+    })
 }
 
 /// Source and target uploads as one GLB scene with matching vertex colours.
@@ -409,46 +352,6 @@ mod tests {
             (ok.vertices, ok.faces, ok.format),
             (42, 80, Some(Format::Off))
         );
-    }
-
-    #[test]
-    fn identity_fmap_on_one_shape_maps_every_upload_vertex_to_its_own_position() {
-        // The icosphere with vertex 0 duplicated (welded away in processing): the lift must send the
-        // duplicate, and every other upload vertex, to an upload vertex at the same position.
-        let mut m = crate::mesh::generate::icosphere(2);
-        m.positions.push(m.positions[0]);
-        let last = (m.positions.len() - 1) as u32;
-        for f in m.faces.iter_mut().take(2) {
-            for v in f.iter_mut() {
-                if *v == 0 {
-                    *v = last;
-                }
-            }
-        }
-        let bytes = io::write_mesh(&m, Format::Off);
-        let params = PreprocessParams {
-            k: 30,
-            ..PreprocessParams::default()
-        };
-        let p = preprocess(&bytes, None, &params, 10_000).unwrap();
-        let shape = crate::shape::Shape::from_bytes(&p.shape_bytes).unwrap();
-        assert_eq!(shape.upload_vertices, m.positions.len());
-        assert!(
-            shape.n_vertices() < m.positions.len(),
-            "the duplicate was welded"
-        );
-        let c = faer::Mat::<f64>::identity(30, 30);
-        for refine in ["none", "zoomout"] {
-            let (map, conf) = map_from_fmap(&shape, &shape, c.as_ref(), refine).unwrap();
-            assert_eq!(map.len(), m.positions.len());
-            for (i, &j) in map.iter().enumerate() {
-                assert_eq!(
-                    m.positions[i], m.positions[j as usize],
-                    "{refine}: vertex {i} -> {j}"
-                );
-            }
-            assert!(conf.iter().all(|c| (0.0..=1.0).contains(c)));
-        }
     }
 
     #[test]
