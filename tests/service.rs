@@ -421,6 +421,17 @@ fn every_error_path_is_problem_json() {
             .contains("unknown mesh 'aaaa'"),
         "{p}"
     );
+    let p = problem(
+        c.post(&tj)
+            .json(&json!({"meshes": ["aaaa", "bbbb"], "iterations": 10, "loss": "geodesic"}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("unknown mesh"),
+        "{p}"
+    );
     let cr = srv.url("/v1/correspondences");
     problem(
         c.post(&cr)
@@ -929,6 +940,29 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
                "vertices_per_step": 1500, "learning_rate": 0.001, "seed": 1})
     };
 
+    // what the trainer does not do is refused, not ignored
+    let mut geo = body(100);
+    geo["loss"] = json!("geodesic");
+    let p = problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&geo)
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("not supported"),
+        "{p}"
+    );
+    let mut fine = body(100);
+    fine["base_model"] = json!("nope");
+    problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&fine)
+            .send()
+            .unwrap(),
+        422,
+    );
     // a short job to succeeded, followed through server-sent events
     let r = c
         .post(srv.url("/v1/training-jobs"))

@@ -196,6 +196,21 @@ pub async fn create(
             return Err(Problem::validation(format!("unknown base_model '{b}'")));
         }
     }
+    // What the FM-Net trainer in this build does not do is refused, not silently ignored.
+    if req.loss != Loss::Heat {
+        return Err(Problem::validation(format!(
+            "loss '{}' is not supported by the trainer in this build (only 'heat')",
+            serde_json::to_value(req.loss)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default()
+        )));
+    }
+    if req.base_model.is_some() {
+        return Err(Problem::validation(
+            "base_model (fine-tuning) is not supported by the trainer in this build",
+        ));
+    }
     if !app.queue.has_runner(KIND) {
         return Err(Problem::unavailable_in_build(Capability::Train.describe()));
     }
