@@ -22,5 +22,6 @@ pub mod matching;
 pub mod mesh;
 pub mod npy;
 pub mod pipeline;
+pub mod service;
 pub mod shape;
 pub mod spectral;

@@ -1,0 +1,369 @@
+//! The seam between the service and the numerical modules. Every call the service makes into mesh IO,
+//! preprocessing, FM-Net and matching goes through here, so that the routes stay thin and the wiring of a
+//! newly landed module is a few lines in one place.
+//!
+//! A capability whose module is not in this build reports itself unavailable ([`available`]); its routes
+//! answer problem+json 501 "not available in this build" instead of a result.
+
+use crate::mesh::io::{self, Format};
+use crate::mesh::{MeshError, TriMesh};
+use crate::shape::PreprocessParams;
+use serde_json::Value;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    /// The module providing this is not part of this build.
+    #[error("{0} is not available in this build")]
+    Unavailable(&'static str),
+    /// The input is invalid (HTTP 422): `kind` is a stable machine-readable name.
+    #[error("{message}")]
+    Invalid { kind: &'static str, message: String },
+    /// The computation failed on valid input.
+    #[error("{0}")]
+    Failed(String),
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Capability {
+    /// `mesh::io::read_mesh`: vertex/face counts and validation at upload time.
+    ReadMesh,
+    /// `pipeline::preprocess` and the `Shape` file format.
+    Preprocess,
+    /// `fmnet` inference + `matching` (point map, ZoomOut, confidence).
+    Match,
+    /// `fmnet` training with progress, cancel and checkpoints.
+    Train,
+    /// `mesh::io::write_glb_scene`.
+    Visualize,
+    /// `fmnet` model loading (readiness of the default model).
+    LoadModel,
+}
+
+impl Capability {
+    pub fn describe(self) -> &'static str {
+        match self {
+            Capability::ReadMesh => "mesh reading (heatcorr::mesh::io)",
+            Capability::Preprocess => "preprocessing (heatcorr::pipeline)",
+            Capability::Match => {
+                "correspondence (heatcorr::fmnet inference and heatcorr::matching)"
+            }
+            Capability::Train => "training (heatcorr::fmnet trainer)",
+            Capability::Visualize => "GLB visualization (heatcorr::mesh::io::write_glb_scene)",
+            Capability::LoadModel => "model loading (heatcorr::fmnet)",
+        }
+    }
+}
+
+/// Whether the module behind `c` is in this build.
+pub fn available(c: Capability) -> bool {
+    match c {
+        Capability::ReadMesh => true,
+        Capability::Preprocess => true,
+        Capability::Match => true,
+        Capability::Train => true,
+        Capability::Visualize => true,
+        Capability::LoadModel => true,
+    }
+}
+
+/// The format named by a content type or a file name extension (a hint only; content decides).
+pub fn format_hint(content_type: Option<&str>, file_name: Option<&str>) -> Option<Format> {
+    let ct = content_type.map(|c| {
+        c.split(';')
+            .next()
+            .unwrap_or("")
+            .trim()
+            .to_ascii_lowercase()
+    });
+    let by_type = match ct.as_deref() {
+        Some("model/obj") | Some("text/x-obj") | Some("application/x-tgif") => Some(Format::Obj),
+        Some("model/gltf-binary") => Some(Format::Glb),
+        Some("model/gltf+json") => Some(Format::Gltf),
+        Some("application/ply") | Some("model/ply") | Some("text/x-ply") => Some(Format::Ply),
+        Some("model/off") | Some("text/x-off") => Some(Format::Off),
+        _ => None,
+    };
+    by_type.or_else(|| {
+        let ext = file_name?.rsplit('.').next()?.to_ascii_lowercase();
+        match ext.as_str() {
+            "obj" => Some(Format::Obj),
+            "glb" => Some(Format::Glb),
+            "gltf" => Some(Format::Gltf),
+            "ply" => Some(Format::Ply),
+            "off" => Some(Format::Off),
+            _ => None,
+        }
+    })
+}
+
+/// What reading an upload tells before preprocessing.
+#[derive(Debug, Clone)]
+pub struct Inspected {
+    pub format: Option<Format>,
+    pub vertices: usize,
+    pub faces: usize,
+}
+
+/// Read the upload (validating it and the vertex limit) without preprocessing.
+pub fn inspect(
+    bytes: &[u8],
+    hint: Option<Format>,
+    max_vertices: usize,
+) -> Result<Inspected, EngineError> {
+    let mesh = read_upload(bytes, hint, max_vertices)?;
+    Ok(Inspected {
+        format: io::detect_format(bytes).or(hint),
+        vertices: mesh.n_vertices(),
+        faces: mesh.n_faces(),
+    })
+}
+
+fn read_upload(
+    bytes: &[u8],
+    hint: Option<Format>,
+    max_vertices: usize,
+) -> Result<TriMesh, EngineError> {
+    io::read_mesh(bytes, hint, &io::ReadOptions { max_vertices }).map_err(mesh_error)
+}
+
+/// An invalid upload: HTTP 422 with the error's stable kind.
+pub fn mesh_error(e: MeshError) -> EngineError {
+    EngineError::Invalid {
+        kind: e.kind(),
+        message: e.to_string(),
+    }
+}
+
+/// A preprocessed upload: the serialised `Shape` and what the mesh record shows of it.
+#[derive(Debug, Clone)]
+pub struct Preprocessed {
+    pub shape_bytes: Vec<u8>,
+    pub warnings: Value,
+    pub report: Value,
+}
+
+/// Preprocess an upload into a `Shape` (repair, normalise, simplify, eigenbasis, SHOT) with
+/// [`crate::pipeline::preprocess`]; the shape serialised with its versioned file format.
+pub fn preprocess(
+    bytes: &[u8],
+    hint: Option<Format>,
+    params: &PreprocessParams,
+    max_vertices: usize,
+) -> Result<Preprocessed, EngineError> {
+    use crate::pipeline::PreprocessError;
+    let (shape, report) =
+        crate::pipeline::preprocess(bytes, hint, params, &io::ReadOptions { max_vertices })
+            .map_err(|e| match e {
+                PreprocessError::Mesh(m) => mesh_error(m),
+                other => EngineError::Failed(other.to_string()),
+            })?;
+    let json =
+        |v: Result<Value, serde_json::Error>| v.map_err(|e| EngineError::Failed(e.to_string()));
+    Ok(Preprocessed {
+        shape_bytes: shape.to_bytes(),
+        warnings: json(serde_json::to_value(&shape.warnings))?,
+        report: json(serde_json::to_value(&report))?,
+    })
+}
+
+/// Options of one correspondence computation.
+#[derive(Debug, Clone)]
+pub struct MatchOptions {
+    pub refine: String,
+    pub reverse: bool,
+}
+
+/// A computed correspondence in the vertex order of the uploads.
+#[derive(Debug, Clone)]
+pub struct Matched {
+    pub map: Vec<u32>,
+    pub confidence: Vec<f32>,
+    pub timings_ms: Value,
+}
+
+/// Compute the dense map from the source shape to the target shape with a model, with the crate's
+/// [`crate::correspond::correspond`] (network C, point map, optional ZoomOut, lift to upload order).
+/// `reverse` swaps source and target.
+pub fn correspond(
+    model_dir: &std::path::Path,
+    source_shape: &[u8],
+    target_shape: &[u8],
+    opts: &MatchOptions,
+) -> Result<Matched, EngineError> {
+    use crate::correspond::{CorrespondError, CorrespondOptions, Refine};
+    use crate::shape::Shape;
+    let t0 = std::time::Instant::now();
+    let model = crate::fmnet::load_model(model_dir)
+        .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?;
+    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let read = |b: &[u8], what: &str| {
+        Shape::from_bytes(b)
+            .map_err(|e| EngineError::Failed(format!("the cached {what} shape: {e}")))
+    };
+    let (x, y) = (read(source_shape, "source")?, read(target_shape, "target")?);
+    let (x, y) = if opts.reverse { (y, x) } else { (x, y) };
+    let refine = if opts.refine == "zoomout" {
+        Refine::Zoomout
+    } else {
+        Refine::None
+    };
+    let c = crate::correspond::correspond(
+        &model,
+        &x,
+        &y,
+        &CorrespondOptions {
+            refine,
+            zoomout: None,
+        },
+    )
+    .map_err(|e| match e {
+        CorrespondError::Incompatible(m) => EngineError::Invalid {
+            kind: "preprocessing-mismatch",
+            message: format!("the shapes were preprocessed differently from the model ({m})"),
+        },
+        // a property of the input shapes (descriptors of too low rank), not a server fault
+        CorrespondError::Network(crate::fmnet::FmNetError::SingularFmap) => EngineError::Invalid {
+            kind: "degenerate-features",
+            message: crate::fmnet::FmNetError::SingularFmap.to_string(),
+        },
+        e => EngineError::Failed(e.to_string()),
+    })?;
+    let mut timings = serde_json::to_value(&c.timings_ms).unwrap_or(Value::Null);
+    if let Some(o) = timings.as_object_mut() {
+        o.insert("load_model".into(), serde_json::json!(load_ms));
+    }
+    Ok(Matched {
+        map: c.map,
+        confidence: c.confidence,
+        timings_ms: timings,
+    })
+}
+
+/// Source and target uploads as one GLB scene with matching vertex colours.
+///
+/// Each target vertex is coloured by its position in the target's bounding box (x, y, z -> r, g, b);
+/// source vertex i takes the colour of its match `map[i]`, so corresponding regions share colours. The
+/// target is placed beside the source (shifted along x by 1.25 times the source's width).
+pub fn visualization_glb(
+    source_upload: &[u8],
+    target_upload: &[u8],
+    map: &[u32],
+) -> Result<Vec<u8>, EngineError> {
+    let no_limit = usize::MAX;
+    let mut source = read_upload(source_upload, None, no_limit)?;
+    let mut target = read_upload(target_upload, None, no_limit)?;
+    if map.len() != source.n_vertices() {
+        return Err(EngineError::Failed(format!(
+            "the map has {} entries but the source has {} vertices",
+            map.len(),
+            source.n_vertices()
+        )));
+    }
+    if let Some(&bad) = map.iter().find(|&&j| j as usize >= target.n_vertices()) {
+        return Err(EngineError::Failed(format!(
+            "the map names target vertex {bad} of {}",
+            target.n_vertices()
+        )));
+    }
+    let (tmin, tmax) = bounds(&target.positions);
+    let colours: Vec<[f32; 3]> = target
+        .positions
+        .iter()
+        .map(|p| {
+            let c = |a: usize| {
+                let w = tmax[a] - tmin[a];
+                if w > 0.0 {
+                    ((p[a] - tmin[a]) / w) as f32
+                } else {
+                    0.5
+                }
+            };
+            [c(0), c(1), c(2)]
+        })
+        .collect();
+    source.colors = Some(map.iter().map(|&j| colours[j as usize]).collect());
+    target.colors = Some(colours);
+    let (smin, smax) = bounds(&source.positions);
+    let shift = smax[0] + 0.25 * (smax[0] - smin[0]) - tmin[0];
+    for p in target.positions.iter_mut() {
+        p[0] += shift;
+    }
+    Ok(io::write_glb_scene(&[&source, &target]))
+}
+
+fn bounds(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
+}
+
+/// Load a model directory (weights and card), checking it can serve.
+pub fn load_model(model_dir: &std::path::Path) -> Result<(), EngineError> {
+    crate::fmnet::load_model(model_dir)
+        .map(|_| ())
+        .map_err(|e| EngineError::Failed(e.to_string()))
+}
+
+/// The map as a NumPy `.npy` file (1-D little-endian uint32).
+pub fn npy_u32(values: &[u32]) -> Vec<u8> {
+    crate::npy::write_npy_u32(&[values.len()], values)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn visualization_colours_follow_the_map() {
+        let m = crate::mesh::generate::icosphere(1);
+        let bytes = io::write_mesh(&m, Format::Off);
+        let n = m.n_vertices() as u32;
+        let map: Vec<u32> = (0..n).map(|i| (i * 7 + 3) % n).collect();
+        let glb = visualization_glb(&bytes, &bytes, &map).unwrap();
+        assert_eq!(&glb[..4], b"glTF");
+        // bad maps are errors, not panics
+        assert!(visualization_glb(&bytes, &bytes, &map[1..]).is_err());
+        let mut bad = map.clone();
+        bad[0] = n;
+        assert!(visualization_glb(&bytes, &bytes, &bad).is_err());
+        assert!(matches!(
+            inspect(b"garbage", None, 100),
+            Err(EngineError::Invalid { .. })
+        ));
+        let too_many = inspect(&bytes, None, 10).unwrap_err();
+        assert!(
+            matches!(
+                too_many,
+                EngineError::Invalid {
+                    kind: "too-many-vertices",
+                    ..
+                }
+            ),
+            "{too_many}"
+        );
+        let ok = inspect(&bytes, None, 1000).unwrap();
+        assert_eq!(
+            (ok.vertices, ok.faces, ok.format),
+            (42, 80, Some(Format::Off))
+        );
+    }
+
+    #[test]
+    fn hints_from_type_then_extension() {
+        assert_eq!(
+            format_hint(Some("model/gltf-binary"), Some("x.obj")),
+            Some(Format::Glb)
+        );
+        assert_eq!(
+            format_hint(Some("application/octet-stream"), Some("a.PLY")),
+            Some(Format::Ply)
+        );
+        assert_eq!(format_hint(None, Some("noext")), None);
+    }
+}

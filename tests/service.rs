@@ -1,0 +1,1491 @@
+//! The HTTP service against a real server on a loopback port with a real HTTP client: error paths and
+//! problem+json, the OpenAPI document against the router and the response bodies, uploads, the model
+//! registry, restart on the same data directory.
+
+use heatcorr::mesh::io::Format;
+use heatcorr::service::engine::{self, Capability};
+use heatcorr::service::queue::{JobContext, JobRunner, Outcome, Progress};
+use heatcorr::service::store::MeshRow;
+use heatcorr::service::{Server, Settings};
+use reqwest::blocking::{Client, Response};
+use serde_json::{json, Value};
+use std::collections::BTreeSet;
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+struct TestServer {
+    rt: tokio::runtime::Runtime,
+    server: Option<Server>,
+    base: String,
+}
+
+impl TestServer {
+    fn start(settings: Settings) -> TestServer {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let server = rt.block_on(Server::start(settings)).expect("server starts");
+        let base = format!("http://{}", server.addr());
+        TestServer {
+            rt,
+            server: Some(server),
+            base,
+        }
+    }
+    fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+    fn stop(mut self) {
+        let s = self.server.take().unwrap();
+        self.rt.block_on(s.shutdown()).expect("graceful shutdown");
+    }
+}
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!(
+        "heatcorr-it-{tag}-{}",
+        uuid::Uuid::new_v4().simple()
+    ));
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn settings(data: &Path, models: &Path) -> Settings {
+    let mut s = Settings::for_data_dir(data);
+    s.models_dir = models.to_path_buf();
+    s.max_body_bytes = 64 * 1024;
+    s.job_workers = 1;
+    s.preprocess.k = 20;
+    s
+}
+
+fn client() -> Client {
+    Client::builder()
+        .timeout(Duration::from_secs(30))
+        .build()
+        .unwrap()
+}
+
+// ---- a minimal JSON-schema check against openapi.yaml (type, required, properties, items, enum, oneOf) ----
+
+fn spec() -> Value {
+    let text =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi.yaml")).unwrap();
+    let y: serde_yaml_ng::Value = serde_yaml_ng::from_str(&text).unwrap();
+    serde_json::to_value(y).unwrap()
+}
+
+fn resolve<'a>(spec: &'a Value, v: &'a Value) -> &'a Value {
+    match v.get("$ref").and_then(Value::as_str) {
+        Some(r) => {
+            let mut cur = spec;
+            for part in r.trim_start_matches("#/").split('/') {
+                cur = &cur[part];
+            }
+            assert!(!cur.is_null(), "unresolved $ref {r}");
+            resolve(spec, cur)
+        }
+        None => v,
+    }
+}
+
+fn type_ok(t: &str, v: &Value) -> bool {
+    match t {
+        "object" => v.is_object(),
+        "array" => v.is_array(),
+        "string" => v.is_string(),
+        "integer" => v.is_i64() || v.is_u64(),
+        "number" => v.is_number(),
+        "boolean" => v.is_boolean(),
+        "null" => v.is_null(),
+        _ => panic!("unknown type {t}"),
+    }
+}
+
+fn validate(spec: &Value, schema: &Value, v: &Value, at: &str) -> Result<(), String> {
+    let schema = resolve(spec, schema);
+    if let Some(alts) = schema.get("oneOf").and_then(Value::as_array) {
+        let ok = alts
+            .iter()
+            .filter(|s| validate(spec, s, v, at).is_ok())
+            .count();
+        return if ok >= 1 {
+            Ok(())
+        } else {
+            Err(format!("{at}: matches none of oneOf"))
+        };
+    }
+    match schema.get("type") {
+        Some(Value::String(t)) if !type_ok(t, v) => {
+            return Err(format!("{at}: expected {t}, got {v}"))
+        }
+        Some(Value::Array(ts)) if !ts.iter().any(|t| type_ok(t.as_str().unwrap(), v)) => {
+            return Err(format!("{at}: expected one of {ts:?}, got {v}"))
+        }
+        _ => {}
+    }
+    if let Some(e) = schema.get("enum").and_then(Value::as_array) {
+        if !e.contains(v) {
+            return Err(format!("{at}: {v} not in {e:?}"));
+        }
+    }
+    if let (Some(req), Some(obj)) = (
+        schema.get("required").and_then(Value::as_array),
+        v.as_object(),
+    ) {
+        for r in req {
+            if !obj.contains_key(r.as_str().unwrap()) {
+                return Err(format!("{at}: missing required '{r}'"));
+            }
+        }
+    }
+    if let (Some(props), Some(obj)) = (
+        schema.get("properties").and_then(Value::as_object),
+        v.as_object(),
+    ) {
+        for (k, s) in props {
+            if let Some(x) = obj.get(k) {
+                validate(spec, s, x, &format!("{at}.{k}"))?;
+            }
+        }
+    }
+    if let (Some(items), Some(arr)) = (schema.get("items"), v.as_array()) {
+        for (i, x) in arr.iter().enumerate() {
+            validate(spec, items, x, &format!("{at}[{i}]"))?;
+        }
+    }
+    Ok(())
+}
+
+fn check_schema(name: &str, v: &Value) {
+    let spec = spec();
+    let schema = json!({"$ref": format!("#/components/schemas/{name}")});
+    if let Err(e) = validate(&spec, &schema, v, name) {
+        panic!("response does not match schema {name}: {e}\n{v:#}");
+    }
+}
+
+/// Assert a problem+json answer with `status` and return its body.
+fn problem(r: Response, status: u16) -> Value {
+    assert_eq!(r.status().as_u16(), status, "status of {}", r.url());
+    let ct = r
+        .headers()
+        .get("content-type")
+        .map(|v| v.to_str().unwrap().to_string())
+        .unwrap_or_default();
+    assert!(
+        ct.starts_with("application/problem+json"),
+        "content type {ct} for {}",
+        r.url()
+    );
+    assert!(r.headers().contains_key("x-request-id"));
+    let v: Value = r.json().unwrap();
+    check_schema("Problem", &v);
+    assert_eq!(v["status"], status);
+    assert!(v["type"]
+        .as_str()
+        .unwrap()
+        .starts_with("urn:heatcorr:problem:"));
+    assert!(!v["detail"].as_str().unwrap().is_empty());
+    v
+}
+
+fn ok_json(r: Response, status: u16, schema: &str) -> Value {
+    let (got, url) = (r.status().as_u16(), r.url().to_string());
+    let text = r.text().unwrap();
+    assert_eq!(got, status, "status of {url}: {text}");
+    let v: Value = serde_json::from_str(&text).unwrap();
+    check_schema(schema, &v);
+    v
+}
+
+/// A shipped model directory: a model card and a weights file.
+fn shipped_model(models: &Path, id: &str) {
+    let d = models.join(id);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(
+        d.join("card.json"),
+        json!({"name": id, "loss": "heat"}).to_string(),
+    )
+    .unwrap();
+    std::fs::write(d.join("weights.safetensors"), b"not real weights").unwrap();
+}
+
+fn wait_mesh(c: &Client, srv: &TestServer, id: &str) -> Value {
+    let start = Instant::now();
+    loop {
+        let m = ok_json(
+            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+            200,
+            "Mesh",
+        );
+        if m["status"] != "preprocessing" {
+            return m;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "preprocessing took too long: {m}"
+        );
+        std::thread::sleep(Duration::from_millis(25));
+    }
+}
+
+/// Send raw bytes, read the answer: (status, whole response text).
+fn raw_http(srv: &TestServer, request: &[u8]) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(srv.base.trim_start_matches("http://")).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    s.write_all(request).unwrap();
+    let mut buf = Vec::new();
+    let _ = s.read_to_end(&mut buf);
+    let text = String::from_utf8_lossy(&buf).to_string();
+    let status = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    (status, text)
+}
+
+fn icosphere_off(levels: u32) -> String {
+    let m = heatcorr::mesh::generate::icosphere(levels);
+    let mut s = format!("OFF\n{} {} 0\n", m.n_vertices(), m.n_faces());
+    for p in &m.positions {
+        s.push_str(&format!("{} {} {}\n", p[0], p[1], p[2]));
+    }
+    for f in &m.faces {
+        s.push_str(&format!("3 {} {} {}\n", f[0], f[1], f[2]));
+    }
+    s
+}
+
+#[test]
+fn openapi_describes_exactly_the_router() {
+    let spec = spec();
+    assert_eq!(spec["openapi"], "3.1.0");
+    let mut in_spec = BTreeSet::new();
+    for (path, item) in spec["paths"].as_object().unwrap() {
+        for (method, op) in item.as_object().unwrap() {
+            if method == "parameters" {
+                continue;
+            }
+            let responses = op["responses"]
+                .as_object()
+                .unwrap_or_else(|| panic!("{method} {path} has no responses"));
+            for r in responses.values() {
+                resolve(&spec, r);
+            }
+            in_spec.insert((method.clone(), path.clone()));
+        }
+    }
+    let in_router: BTreeSet<(String, String)> = heatcorr::service::routes::route_list()
+        .into_iter()
+        .collect();
+    let missing: Vec<_> = in_router.difference(&in_spec).collect();
+    let extra: Vec<_> = in_spec.difference(&in_router).collect();
+    assert!(missing.is_empty(), "routes the spec lacks: {missing:?}");
+    assert!(extra.is_empty(), "spec paths the router lacks: {extra:?}");
+}
+
+#[test]
+fn every_error_path_is_problem_json() {
+    let (data, models) = (temp_dir("err-data"), temp_dir("err-models"));
+    shipped_model(&models, "shipped-v1");
+    let mut s = settings(&data, &models);
+    s.max_vertices = 100;
+    let srv = TestServer::start(s);
+    let c = client();
+
+    // liveness, request ids, metrics, the spec
+    let r = c
+        .get(srv.url("/healthz"))
+        .header("x-request-id", "abc-123")
+        .send()
+        .unwrap();
+    assert_eq!(r.headers()["x-request-id"], "abc-123");
+    ok_json(r, 200, "Health");
+    let r = c.get(srv.url("/healthz")).send().unwrap();
+    assert_eq!(r.headers()["x-request-id"].len(), 36, "generated uuid");
+    let spec_text = c
+        .get(srv.url("/openapi.yaml"))
+        .send()
+        .unwrap()
+        .text()
+        .unwrap();
+    assert!(spec_text.starts_with("openapi: 3.1.0"));
+
+    // 404: unknown route, unknown ids, ids that try to leave the data directory
+    let p = problem(c.get(srv.url("/v2/nothing")).send().unwrap(), 404);
+    assert_eq!(p["instance"], "/v2/nothing");
+    problem(
+        c.get(srv.url("/v1/meshes/0123456789abcdef"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/meshes/..%2F..%2Fheatcorr.sqlite3"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(c.get(srv.url("/v1/meshes/.hidden")).send().unwrap(), 404);
+    problem(c.delete(srv.url("/v1/meshes/nope")).send().unwrap(), 404);
+    problem(
+        c.get(srv.url("/v1/training-jobs/nope")).send().unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/training-jobs/nope/events"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(
+        c.post(srv.url("/v1/training-jobs/nope/cancel"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/correspondences/nope")).send().unwrap(),
+        404,
+    );
+    problem(
+        c.get(srv.url("/v1/correspondences/nope/visualization.glb"))
+            .send()
+            .unwrap(),
+        404,
+    );
+    problem(c.get(srv.url("/v1/models/nope")).send().unwrap(), 404);
+    problem(
+        c.post(srv.url("/v1/models/nope/default")).send().unwrap(),
+        404,
+    );
+    problem(c.delete(srv.url("/v1/models/nope")).send().unwrap(), 404);
+
+    // 405 with Allow
+    let r = c.delete(srv.url("/healthz")).send().unwrap();
+    assert!(r.headers()["allow"].to_str().unwrap().contains("GET"));
+    let p = problem(r, 405);
+    assert!(p["detail"].as_str().unwrap().contains("DELETE"));
+    problem(c.put(srv.url("/v1/meshes")).send().unwrap(), 405);
+
+    // 415 / 400 / 422 on JSON bodies
+    let tj = srv.url("/v1/training-jobs");
+    problem(
+        c.post(&tj)
+            .header("content-type", "text/plain")
+            .body("{}")
+            .send()
+            .unwrap(),
+        415,
+    );
+    problem(
+        c.post(&tj)
+            .header("content-type", "application/json")
+            .body("{not json")
+            .send()
+            .unwrap(),
+        400,
+    );
+    let p = problem(
+        c.post(&tj)
+            .json(&json!({"meshes": ["a", "b"]}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("iterations"), "{p}");
+    let p = problem(c.post(&tj).json(&json!({"meshes": ["a", "b"], "iterations": 10, "schedule": [{"from_iteration": 3, "t": 0.1}]})).send().unwrap(), 422);
+    assert!(
+        p["detail"].as_str().unwrap().contains("from_iteration 0"),
+        "{p}"
+    );
+    let p = problem(
+        c.post(&tj)
+            .json(&json!({"meshes": ["aaaa", "bbbb"], "iterations": 10}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"]
+            .as_str()
+            .unwrap()
+            .contains("unknown mesh 'aaaa'"),
+        "{p}"
+    );
+    let p = problem(
+        c.post(&tj)
+            .json(&json!({"meshes": ["aaaa", "bbbb"], "iterations": 10, "loss": "geodesic"}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("unknown mesh"),
+        "{p}"
+    );
+    let cr = srv.url("/v1/correspondences");
+    problem(
+        c.post(&cr)
+            .header("content-type", "text/plain")
+            .body("x")
+            .send()
+            .unwrap(),
+        415,
+    );
+    let p = problem(
+        c.post(&cr)
+            .json(&json!({"source": "aaaa", "target": "bbbb"}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("unknown mesh"),
+        "{p}"
+    );
+    problem(
+        c.post(&cr)
+            .json(&json!({"source": "a", "target": "b", "refine": "icp"}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    problem(
+        c.post(&cr).json(&json!({"source": "a"})).send().unwrap(),
+        422,
+    );
+
+    // 413: over the body limit: a declared length (raw and multipart), and a chunked body that only
+    // turns out too long while it is read
+    for ct in [
+        "application/octet-stream",
+        "multipart/form-data; boundary=XyZ",
+    ] {
+        let head = format!("POST /v1/meshes HTTP/1.1\r\nHost: x\r\nContent-Type: {ct}\r\nContent-Length: 100000\r\nConnection: close\r\n\r\n");
+        let (status, body) = raw_http(&srv, head.as_bytes());
+        assert_eq!(status, 413, "{body}");
+        assert!(
+            body.contains("application/problem+json") && body.contains("\"status\":413"),
+            "{body}"
+        );
+    }
+    let mut chunked = b"POST /v1/meshes HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\nConnection: close\r\n\r\n".to_vec();
+    for _ in 0..70 {
+        chunked.extend_from_slice(b"400\r\n");
+        chunked.extend_from_slice(&[b'x'; 1024]);
+        chunked.extend_from_slice(b"\r\n");
+    }
+    chunked.extend_from_slice(b"0\r\n\r\n");
+    let (status, body) = raw_http(&srv, &chunked);
+    assert_eq!(status, 413, "{body}");
+    assert!(body.contains("application/problem+json"), "{body}");
+
+    // uploads: 422 for what is not a mesh, and for more vertices than the limit (100 here)
+    let p = problem(
+        c.post(srv.url("/v1/meshes"))
+            .body("this is not a mesh")
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert_eq!(p["type"], "urn:heatcorr:problem:mesh-unknown-format");
+    let p = problem(
+        c.post(srv.url("/v1/meshes"))
+            .body(icosphere_off(2))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert_eq!(p["type"], "urn:heatcorr:problem:mesh-too-many-vertices");
+    assert!(p["detail"].as_str().unwrap().contains("162"), "{p}");
+    problem(
+        c.post(srv.url("/v1/meshes"))
+            .body(Vec::<u8>::new())
+            .send()
+            .unwrap(),
+        422,
+    );
+    let form = reqwest::blocking::multipart::Form::new().text("nofile", "x");
+    problem(
+        c.post(srv.url("/v1/meshes"))
+            .multipart(form)
+            .send()
+            .unwrap(),
+        422,
+    );
+
+    // the model registry: shipped model is the default, cannot be deleted
+    let list = ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(list["default"], "shipped-v1");
+    let m = ok_json(
+        c.get(srv.url("/v1/models/shipped-v1")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["card"]["name"], "shipped-v1");
+    assert_eq!(m["source"], "shipped");
+    let p = problem(
+        c.delete(srv.url("/v1/models/shipped-v1")).send().unwrap(),
+        409,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("default"));
+
+    // readiness: the default model must load, which needs the FM-Net module
+    let r = c.get(srv.url("/readyz")).send().unwrap();
+    if engine::available(Capability::LoadModel) {
+        assert_eq!(r.status(), 503, "fake weights must not load");
+    } else {
+        let p = problem(r, 503);
+        assert!(p["detail"].as_str().unwrap().contains("shipped-v1"), "{p}");
+    }
+
+    // lists are valid against the spec
+    ok_json(
+        c.get(srv.url("/v1/meshes")).send().unwrap(),
+        200,
+        "MeshList",
+    );
+    ok_json(
+        c.get(srv.url("/v1/training-jobs")).send().unwrap(),
+        200,
+        "TrainingJobList",
+    );
+
+    // metrics count requests by route and status
+    let metrics = c.get(srv.url("/metrics")).send().unwrap().text().unwrap();
+    assert!(
+        metrics.contains("heatcorr_http_requests_total"),
+        "{metrics}"
+    );
+    assert!(metrics.contains("route=\"/v1/models/{id}\""), "{metrics}");
+    assert!(metrics.contains("status=\"405\""));
+    assert!(metrics.contains("heatcorr_http_request_duration_seconds_bucket"));
+    assert!(metrics.contains("heatcorr_queue_depth"));
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+#[test]
+fn bearer_tokens_guard_post_and_delete() {
+    let (data, models) = (temp_dir("auth-data"), temp_dir("auth-models"));
+    let mut s = settings(&data, &models);
+    s.api_tokens = vec!["s3cret".into()];
+    let srv = TestServer::start(s);
+    let c = client();
+    let r = c
+        .post(srv.url("/v1/training-jobs"))
+        .json(&json!({}))
+        .send()
+        .unwrap();
+    assert_eq!(r.headers()["www-authenticate"], "Bearer");
+    problem(r, 401);
+    problem(
+        c.delete(srv.url("/v1/meshes/x"))
+            .bearer_auth("wrong")
+            .send()
+            .unwrap(),
+        401,
+    );
+    // with the token the request reaches the handler (404: no such mesh)
+    problem(
+        c.delete(srv.url("/v1/meshes/x"))
+            .bearer_auth("s3cret")
+            .send()
+            .unwrap(),
+        404,
+    );
+    // reads need no token
+    ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+#[test]
+fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
+    let (data, models) = (temp_dir("restart-data"), temp_dir("restart-models"));
+    shipped_model(&models, "a-model");
+    shipped_model(&models, "b-model");
+    let c = client();
+    let srv = TestServer::start(settings(&data, &models));
+    assert!(
+        data.join("heatcorr.sqlite3").is_file(),
+        "first start creates the database"
+    );
+    assert!(
+        data.join("models/a-model/weights.safetensors").is_file(),
+        "shipped model copied into the data dir"
+    );
+    let list = ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(list["default"], "a-model");
+    assert_eq!(list["models"].as_array().unwrap().len(), 2);
+    let m = ok_json(
+        c.post(srv.url("/v1/models/b-model/default"))
+            .send()
+            .unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["default"], true);
+    assert_eq!(
+        c.delete(srv.url("/v1/models/a-model"))
+            .send()
+            .unwrap()
+            .status(),
+        204
+    );
+    assert!(!data.join("models/a-model").exists());
+
+    // meshes: upload, the same upload again (raw and multipart), every format, a broken file
+    let off = icosphere_off(2);
+    let first = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .body(off.clone())
+            .send()
+            .unwrap(),
+        201,
+        "Mesh",
+    );
+    assert_eq!(first["vertices"], 162);
+    assert_eq!(first["faces"], 320);
+    assert_eq!(first["format"], "off");
+    let again = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .body(off.clone())
+            .send()
+            .unwrap(),
+        200,
+        "Mesh",
+    );
+    assert_eq!(again["id"], first["id"]);
+    let form = reqwest::blocking::multipart::Form::new().part(
+        "file",
+        reqwest::blocking::multipart::Part::text(off.clone()).file_name("sphere.off"),
+    );
+    let multi = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .multipart(form)
+            .send()
+            .unwrap(),
+        200,
+        "Mesh",
+    );
+    assert_eq!(
+        multi["id"], first["id"],
+        "same bytes, same id, whatever the transport"
+    );
+    let id = first["id"].as_str().unwrap().to_string();
+    let m = wait_mesh(&c, &srv, &id);
+    assert_eq!(m["status"], "ready", "{m}");
+    assert!(
+        m["report"]["eigen_residual_max"].as_f64().unwrap() < 1e-6,
+        "{m}"
+    );
+    assert!(
+        data.join(format!("shapes/{id}.shape")).is_file(),
+        "the shape is cached on disk"
+    );
+    let sphere = heatcorr::mesh::generate::icosphere(1);
+    for f in [Format::Obj, Format::Ply, Format::Glb, Format::Gltf] {
+        let bytes = heatcorr::mesh::io::write_mesh(&sphere, f);
+        let m = ok_json(
+            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+            201,
+            "Mesh",
+        );
+        assert_eq!(m["format"], f.extension(), "{m}");
+        assert_eq!(m["vertices"], 42, "{m}");
+        let m = wait_mesh(&c, &srv, m["id"].as_str().unwrap());
+        assert_eq!(m["status"], "ready", "{m}");
+    }
+    let broken = "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n";
+    let p = problem(
+        c.post(srv.url("/v1/meshes")).body(broken).send().unwrap(),
+        422,
+    );
+    assert_eq!(
+        p["type"], "urn:heatcorr:problem:mesh-index-out-of-range",
+        "{p}"
+    );
+    let list = ok_json(
+        c.get(srv.url("/v1/meshes")).send().unwrap(),
+        200,
+        "MeshList",
+    );
+    assert_eq!(list["meshes"].as_array().unwrap().len(), 5);
+    let mesh_id = Some(id);
+    srv.stop();
+
+    // restart: same registry (deleted model not re-registered from models/ ... it is, as shipped)
+    let srv = TestServer::start(settings(&data, &models));
+    let list = ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(
+        list["default"], "b-model",
+        "the default switch survives a restart"
+    );
+    if let Some(id) = mesh_id {
+        let m = ok_json(
+            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+            200,
+            "Mesh",
+        );
+        assert_eq!(m["status"], "ready");
+        assert_eq!(
+            c.delete(srv.url(&format!("/v1/meshes/{id}")))
+                .send()
+                .unwrap()
+                .status(),
+            204
+        );
+        problem(
+            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+            404,
+        );
+    }
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+/// A stand-in for the FM-Net trainer (which is not in this build yet): it counts iterations with the
+/// job's heat schedule, checkpoints every 10 iterations, resumes from its checkpoint and honours
+/// cancel. It exercises the queue's HTTP surface (202, Location, SSE, cancel, 429, restart/resume); it
+/// trains nothing and produces no model.
+struct CountingRunner;
+
+impl JobRunner for CountingRunner {
+    fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
+        let n = ctx.job.spec["iterations"].as_u64().unwrap();
+        let schedule = ctx.job.spec["schedule"].as_array().unwrap().clone();
+        let ck = ctx.checkpoint_dir.join("count");
+        let mut i: u64 = std::fs::read_to_string(&ck)
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0);
+        let start = Instant::now();
+        let first = i;
+        while i < n {
+            if ctx.cancel.load(Ordering::SeqCst) {
+                std::fs::write(&ck, i.to_string()).unwrap();
+                return Ok(Outcome::Stopped);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+            i += 1;
+            let t = schedule
+                .iter()
+                .filter(|s| s["from_iteration"].as_u64().unwrap() <= i)
+                .last()
+                .map(|s| s["t"].as_f64().unwrap());
+            let checkpoint = (i % 10 == 0).then(|| {
+                std::fs::write(&ck, i.to_string()).unwrap();
+                format!("checkpoints/{}/count", ctx.job.id)
+            });
+            let ips = (i - first) as f64 / start.elapsed().as_secs_f64();
+            (ctx.progress)(Progress {
+                iteration: i,
+                t,
+                loss: Some(1.0 / i as f64),
+                iterations_per_second: Some(ips),
+                eta_seconds: Some((n - i) as f64 / ips),
+                checkpoint,
+            });
+        }
+        Ok(Outcome::Succeeded {
+            model: None,
+            result: None,
+        })
+    }
+}
+
+fn start_with_counting(s: Settings) -> TestServer {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let mut runners: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
+    runners.insert("training".into(), Arc::new(CountingRunner));
+    let server = rt
+        .block_on(Server::start_with_runners(s, runners))
+        .expect("server starts");
+    let base = format!("http://{}", server.addr());
+    TestServer {
+        rt,
+        server: Some(server),
+        base,
+    }
+}
+
+/// Put a ready mesh row in the database (preprocessing is not needed by the stand-in runner).
+fn ready_mesh_row(srv: &TestServer, id: &str) {
+    let store = &srv.server.as_ref().unwrap().app().store;
+    let now = heatcorr::service::store::now_rfc3339();
+    let row = MeshRow {
+        id: id.into(),
+        content_hash: "0".repeat(64),
+        params: json!({}),
+        status: "preprocessing".into(),
+        format: Some("off".into()),
+        vertices: 42,
+        faces: 80,
+        bytes: 1,
+        warnings: json!([]),
+        report: None,
+        error: None,
+        created_at: now.clone(),
+        updated_at: now,
+    };
+    store.insert_mesh_if_absent(&row).unwrap();
+    store.finish_mesh(id, Ok((json!([]), json!({})))).unwrap();
+}
+
+fn wait_job(
+    c: &Client,
+    srv: &TestServer,
+    id: &str,
+    what: &str,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
+    let start = Instant::now();
+    loop {
+        let j = ok_json(
+            c.get(srv.url(&format!("/v1/training-jobs/{id}")))
+                .send()
+                .unwrap(),
+            200,
+            "TrainingJob",
+        );
+        if pred(&j) {
+            return j;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "timed out waiting for {what}: {j}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// One SSE response: (event id, event name, data) or None for 204.
+fn sse(
+    c: &Client,
+    srv: &TestServer,
+    id: &str,
+    last: Option<&str>,
+) -> Option<(String, String, Value)> {
+    let mut req = c.get(srv.url(&format!("/v1/training-jobs/{id}/events")));
+    if let Some(l) = last {
+        req = req.header("last-event-id", l);
+    }
+    let r = req.send().unwrap();
+    if r.status() == 204 {
+        return None;
+    }
+    assert_eq!(r.status(), 200);
+    assert!(r.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/event-stream"));
+    let text = r.text().unwrap();
+    let field = |name: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix(&format!("{name}: ")))
+            .unwrap_or_else(|| panic!("no {name} in {text}"))
+            .to_string()
+    };
+    let data: Value = serde_json::from_str(&field("data")).unwrap();
+    check_schema("TrainingJob", &data);
+    Some((field("id"), field("event"), data))
+}
+
+#[test]
+fn training_jobs_queue_events_cancel_limits_and_restart() {
+    let (data, models) = (temp_dir("jobs-data"), temp_dir("jobs-models"));
+    let mut s = settings(&data, &models);
+    s.max_queued_jobs = 2;
+    s.request_timeout = Duration::from_secs(2);
+    let srv = start_with_counting(s.clone());
+    let c = client();
+    ready_mesh_row(&srv, "mesh-a");
+    ready_mesh_row(&srv, "mesh-b");
+    let body = |iterations: u64| {
+        json!({"meshes": ["mesh-a", "mesh-b"], "loss": "heat", "iterations": iterations,
+               "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": iterations / 2, "t": 0.01}],
+               "vertices_per_step": 1500, "learning_rate": 0.001, "seed": 1})
+    };
+
+    // what the trainer does not do is refused, not ignored
+    let mut geo = body(100);
+    geo["loss"] = json!("geodesic");
+    let p = problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&geo)
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("not supported"),
+        "{p}"
+    );
+    let mut fine = body(100);
+    fine["base_model"] = json!("nope");
+    problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&fine)
+            .send()
+            .unwrap(),
+        422,
+    );
+    // a short job to succeeded, followed through server-sent events
+    let r = c
+        .post(srv.url("/v1/training-jobs"))
+        .json(&body(150))
+        .send()
+        .unwrap();
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let job = ok_json(r, 202, "TrainingJob");
+    assert_eq!(job["status"], "queued");
+    let id = job["id"].as_str().unwrap().to_string();
+    assert_eq!(loc, format!("/v1/training-jobs/{id}"));
+    let mut last: Option<String> = None;
+    let mut seen = Vec::new();
+    let mut ended = None;
+    while let Some((eid, event, data)) = sse(&c, &srv, &id, last.as_deref()) {
+        seen.push(data["iteration"].as_i64().unwrap());
+        if event == "end" {
+            ended = Some(data);
+        }
+        last = Some(eid);
+        assert!(seen.len() < 2000);
+    }
+    let ended = ended.expect("an end event before 204");
+    assert_eq!(ended["status"], "succeeded");
+    assert!(
+        seen.windows(2).all(|w| w[0] <= w[1]),
+        "progress is monotone: {seen:?}"
+    );
+    assert!(seen.len() >= 3, "several progress events: {seen:?}");
+    let done = wait_job(&c, &srv, &id, "succeeded", |j| j["status"] == "succeeded");
+    assert_eq!(done["iteration"], 150);
+    assert_eq!(done["t"], 0.01, "the heat schedule decayed");
+    assert!(!done["loss_history"].as_array().unwrap().is_empty());
+    problem(
+        c.post(srv.url(&format!("/v1/training-jobs/{id}/cancel")))
+            .send()
+            .unwrap(),
+        409,
+    );
+
+    // cancel a running job
+    let long = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(1_000_000))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let long_id = long["id"].as_str().unwrap().to_string();
+    wait_job(&c, &srv, &long_id, "running", |j| {
+        j["status"] == "running" && j["iteration"].as_i64().unwrap() > 0
+    });
+    let r = ok_json(
+        c.post(srv.url(&format!("/v1/training-jobs/{long_id}/cancel")))
+            .send()
+            .unwrap(),
+        200,
+        "TrainingJob",
+    );
+    assert_eq!(r["cancel_requested"], true);
+    let cancelled = wait_job(&c, &srv, &long_id, "cancelled", |j| {
+        j["status"] == "cancelled"
+    });
+    let stopped_at = cancelled["iteration"].as_i64().unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let later = wait_job(&c, &srv, &long_id, "still", |_| true);
+    assert_eq!(
+        later["iteration"].as_i64().unwrap(),
+        stopped_at,
+        "a cancelled job stops"
+    );
+
+    // the queue limit: one running, two queued, the next one 429
+    let running = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(1_000_000))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let running_id = running["id"].as_str().unwrap().to_string();
+    wait_job(&c, &srv, &running_id, "running", |j| {
+        j["status"] == "running" && j["iteration"].as_i64().unwrap() >= 20
+    });
+    let q1 = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(100))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let q2 = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body(100))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let r = c
+        .post(srv.url("/v1/training-jobs"))
+        .json(&body(100))
+        .send()
+        .unwrap();
+    assert!(r.headers().contains_key("retry-after"));
+    problem(r, 429);
+    // the request timeout: an event stream on a queued job waits for a change that does not come
+    // within 2 s (the running job holds the only worker)
+    let started = Instant::now();
+    let r = c
+        .get(srv.url(&format!(
+            "/v1/training-jobs/{}/events",
+            q1["id"].as_str().unwrap()
+        )))
+        .header("last-event-id", "0-queued")
+        .send()
+        .unwrap();
+    let p = problem(r, 503);
+    assert!(p["detail"].as_str().unwrap().contains("timed out"), "{p}");
+    assert!(started.elapsed() < Duration::from_secs(10));
+    // a queued job cancelled at once
+    let r = ok_json(
+        c.post(srv.url(&format!(
+            "/v1/training-jobs/{}/cancel",
+            q2["id"].as_str().unwrap()
+        )))
+        .send()
+        .unwrap(),
+        200,
+        "TrainingJob",
+    );
+    assert_eq!(r["status"], "cancelled");
+    srv.stop();
+
+    // restart: the running job resumes from its checkpoint, the queued one stays queued until run,
+    // cancelled jobs stay cancelled
+    let parked_at = {
+        let store = heatcorr::service::store::Store::open(&data.join("heatcorr.sqlite3")).unwrap();
+        let j = store.get_job(&running_id).unwrap().unwrap();
+        assert_eq!(
+            j.status, "queued",
+            "shutdown checkpoints a running job back into the queue"
+        );
+        assert!(j.checkpoint.is_some());
+        assert_eq!(
+            store
+                .get_job(q1["id"].as_str().unwrap())
+                .unwrap()
+                .unwrap()
+                .status,
+            "queued"
+        );
+        j.iteration
+    };
+    let srv = start_with_counting(s);
+    let resumed = wait_job(&c, &srv, &running_id, "resumed", |j| {
+        j["status"] == "running" && j["iteration"].as_i64().unwrap() > parked_at
+    });
+    assert!(
+        resumed["iteration"].as_i64().unwrap() >= parked_at,
+        "continues from the checkpoint"
+    );
+    c.post(srv.url(&format!("/v1/training-jobs/{running_id}/cancel")))
+        .send()
+        .unwrap();
+    wait_job(
+        &c,
+        &srv,
+        q1["id"].as_str().unwrap(),
+        "queued job runs after restart",
+        |j| j["status"] == "succeeded",
+    );
+    let list = ok_json(
+        c.get(srv.url("/v1/training-jobs")).send().unwrap(),
+        200,
+        "TrainingJobList",
+    );
+    let statuses: Vec<_> = list["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|j| j["status"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(
+        statuses,
+        [
+            "succeeded",
+            "cancelled",
+            "cancelled",
+            "succeeded",
+            "cancelled"
+        ],
+        "{list}"
+    );
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+fn off_text(m: &heatcorr::mesh::TriMesh) -> Vec<u8> {
+    heatcorr::mesh::io::write_mesh(m, Format::Off)
+}
+
+/// An asymmetric test shape with local detail (SHOT needs it): an ellipsoid (axes 1, 0.8, 0.6) with
+/// deterministic radial bumps, twisted about its y axis.
+fn lumpy(levels: u32) -> heatcorr::mesh::TriMesh {
+    let mut m = heatcorr::mesh::generate::icosphere(levels);
+    for (i, p) in m.positions.iter_mut().enumerate() {
+        let h = ((i as u64).wrapping_mul(2654435761) % 1000) as f64 / 1000.0;
+        let r =
+            1.0 + 0.08 * (7.0 * p[0]).sin() * (5.0 * p[1]).sin() * (6.0 * p[2]).cos() + 0.03 * h;
+        *p = [r * p[0], 0.8 * r * p[1], 0.6 * r * p[2]];
+    }
+    heatcorr::mesh::generate::bend(&m, 0.6)
+}
+
+struct Flow {
+    srv: TestServer,
+    c: Client,
+    sid: String,
+    tid: String,
+    perm: Vec<u32>,
+    n: usize,
+    src: heatcorr::mesh::TriMesh,
+    tgt: heatcorr::mesh::TriMesh,
+    dirs: (PathBuf, PathBuf),
+    t0: Instant,
+}
+
+/// Upload a shape and a vertex-permuted copy, train a model on them through the queue (followed by
+/// SSE), check it is registered as the default and the service becomes ready.
+fn train_flow() -> Flow {
+    let (data, models) = (temp_dir("flow-data"), temp_dir("flow-models"));
+    let mut s = settings(&data, &models);
+    s.max_body_bytes = 4 << 20;
+    s.sync_budget_vertices = 2000;
+    // coarse test meshes: a SHOT support that holds enough neighbours
+    s.preprocess.shot_radius = 0.25;
+    s.preprocess.k = 10;
+    s.max_concurrent_matches = 1;
+    s.match_wait = Duration::from_millis(100);
+    let srv = TestServer::start(s);
+    let c = client();
+
+    // source and a vertex-permuted copy: the ground truth is the permutation
+    let src = lumpy(3);
+    let n = src.n_vertices();
+    let perm: Vec<u32> = (0..n as u32).map(|i| (i * 37 + 11) % n as u32).collect();
+    assert_eq!(
+        perm.iter().collect::<BTreeSet<_>>().len(),
+        n,
+        "a permutation"
+    );
+    let faces: Vec<usize> = (0..src.n_faces()).rev().collect();
+    let tgt = heatcorr::mesh::generate::permuted(&src, &perm, &faces);
+    let upload = |bytes: Vec<u8>| -> String {
+        let m = ok_json(
+            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+            201,
+            "Mesh",
+        );
+        let id = m["id"].as_str().unwrap().to_string();
+        assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
+        id
+    };
+    let t0 = Instant::now();
+    let (sid, tid) = (upload(off_text(&src)), upload(off_text(&tgt)));
+    eprintln!(
+        "[{:.1}s] uploaded and preprocessed {n} + {n} vertices",
+        t0.elapsed().as_secs_f64()
+    );
+
+    // no model yet: not ready, and correspondences have no default model
+    problem(c.get(srv.url("/readyz")).send().unwrap(), 503);
+    problem(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": sid, "target": tid}))
+            .send()
+            .unwrap(),
+        503,
+    );
+
+    // a short training job to succeeded, followed by SSE
+    let body = json!({"meshes": [sid, tid], "loss": "heat", "iterations": 30,
+        "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": 15, "t": 0.05}],
+        "vertices_per_step": 120, "learning_rate": 0.001, "seed": 1, "name": "flow-model"});
+    let job = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body)
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let jid = job["id"].as_str().unwrap().to_string();
+    let (mut last, mut events, mut end) = (None::<String>, 0, None);
+    while let Some((eid, event, data)) = sse(&c, &srv, &jid, last.as_deref()) {
+        events += 1;
+        if event == "end" {
+            end = Some(data);
+        }
+        last = Some(eid);
+    }
+    let end = end.expect("end event");
+    eprintln!("[{:.1}s] training done: {end}", t0.elapsed().as_secs_f64());
+    assert_eq!(end["status"], "succeeded", "{end}");
+    assert_eq!(end["model"], "flow-model");
+    assert!(events >= 2);
+    let m = ok_json(
+        c.get(srv.url("/v1/models/flow-model")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["source"], "trained");
+    assert_eq!(m["default"], true, "the first model becomes the default");
+    ok_json(c.get(srv.url("/readyz")).send().unwrap(), 200, "Ready");
+
+    Flow {
+        srv,
+        c,
+        sid,
+        tid,
+        perm,
+        n,
+        src,
+        tgt,
+        dirs: (data, models),
+        t0,
+    }
+}
+
+#[test]
+fn training_job_through_the_queue_registers_a_default_model() {
+    let f = train_flow();
+    let list = ok_json(
+        f.c.get(f.srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(list["default"], "flow-model");
+    f.srv.stop();
+    std::fs::remove_dir_all(&f.dirs.0).ok();
+    std::fs::remove_dir_all(&f.dirs.1).ok();
+}
+
+/// The trained model serves: the permuted copy is matched against its ground truth (smooth shapes
+/// without local detail give a singular A A^T at full resolution: 422 mesh-degenerate-features), the
+/// .npy answer, the GLB, the multipart one-shot, 503 when all slots are busy, 202 over the budget.
+#[test]
+fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
+    let Flow {
+        srv,
+        c,
+        sid,
+        tid,
+        perm,
+        n,
+        src,
+        tgt,
+        dirs: (data, models),
+        t0,
+    } = train_flow();
+    let upload = |bytes: Vec<u8>| -> String {
+        let m = ok_json(
+            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+            201,
+            "Mesh",
+        );
+        let id = m["id"].as_str().unwrap().to_string();
+        assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
+        id
+    };
+    // a correspondence with the trained model, against the ground truth
+    let req = json!({"source": sid, "target": tid, "refine": "none"});
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    let map: Vec<u32> = r["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    assert_eq!(map.len(), n);
+    assert_eq!(r["source_vertices"], n);
+    assert_eq!(r["model"], "flow-model");
+    let exact = map.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    assert!(exact > 0.9, "fraction of exactly matched vertices {exact}");
+    let zoom = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": sid, "target": tid, "refine": "zoomout"}))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    let zmap: Vec<u32> = zoom["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    let zexact = zmap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    assert!(zexact > 0.9, "zoomout: fraction exact {zexact}");
+
+    eprintln!(
+        "[{:.1}s] correspondences: exact {exact:.3} (none), {zexact:.3} (zoomout)",
+        t0.elapsed().as_secs_f64()
+    );
+    // .npy by Accept: the same map
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .header("accept", "application/x-npy")
+        .json(&req)
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/x-npy");
+    let npy = r.bytes().unwrap();
+    assert_eq!(&npy[..6], b"\x93NUMPY");
+    let hl = u16::from_le_bytes([npy[8], npy[9]]) as usize;
+    let values: Vec<u32> = npy[10 + hl..]
+        .chunks_exact(4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    assert_eq!(values, map);
+
+    // the visualization parses as glTF with two meshes
+    let cid = zoom["id"].as_str().unwrap();
+    let r = c
+        .get(srv.url(&format!("/v1/correspondences/{cid}/visualization.glb")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let glb = r.bytes().unwrap();
+    let g = gltf::Gltf::from_slice(&glb).expect("a valid GLB");
+    assert_eq!(g.meshes().count(), 2);
+
+    // multipart one-shot with the files themselves
+    let form = reqwest::blocking::multipart::Form::new()
+        .part(
+            "source",
+            reqwest::blocking::multipart::Part::bytes(off_text(&src)).file_name("s.off"),
+        )
+        .part(
+            "target",
+            reqwest::blocking::multipart::Part::bytes(off_text(&tgt)).file_name("t.off"),
+        )
+        .text("refine", "none");
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .multipart(form)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(r["map"], json!(map));
+
+    // all correspondence slots busy: 503 with Retry-After after the bounded wait
+    let permit = srv
+        .rt
+        .block_on(
+            srv.server
+                .as_ref()
+                .unwrap()
+                .app()
+                .match_slots
+                .clone()
+                .acquire_owned(),
+        )
+        .unwrap();
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&req)
+        .send()
+        .unwrap();
+    assert!(r.headers().contains_key("retry-after"));
+    problem(r, 503);
+    drop(permit);
+
+    eprintln!(
+        "[{:.1}s] npy, glb, multipart, busy done",
+        t0.elapsed().as_secs_f64()
+    );
+    // over the synchronous budget: 202 and a job to poll
+    let big = lumpy(4);
+    let (bs, bt) = (
+        upload(off_text(&big)),
+        upload(off_text(&heatcorr::mesh::generate::rigid(
+            &big,
+            [0.1, 0.2, 0.3],
+            [0.0; 3],
+        ))),
+    );
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&json!({"source": bs, "target": bt}))
+        .send()
+        .unwrap();
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let j = ok_json(r, 202, "CorrespondenceJob");
+    assert_eq!(j["status"], "queued");
+    let start = Instant::now();
+    let done = loop {
+        let v: Value = c.get(srv.url(&loc)).send().unwrap().json().unwrap();
+        if v["status"] == "succeeded" || v["status"] == "failed" {
+            break v;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120));
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    check_schema("Correspondence", &done);
+    assert_eq!(done["map"].as_array().unwrap().len(), big.n_vertices());
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
