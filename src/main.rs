@@ -19,6 +19,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run the HTTP service (embedded SQLite, the shipped model).
+    Serve(heatcorr::service::ServeConfig),
+    /// Exit 0 when the service answers /healthz (the container's HEALTHCHECK).
+    Healthcheck {
+        #[arg(long, env = "HEATCORR_HEALTHCHECK_URL", default_value = "http://127.0.0.1:8080/healthz")]
+        url: String,
+    },
     /// Repair, normalise, simplify and preprocess a mesh (eigenbasis, SHOT).
     Preprocess(cli::preprocess::PreprocessArgs),
     /// Train FM-Net without ground truth (heat-kernel loss, heat-decay schedule).
@@ -50,6 +57,15 @@ fn main() -> ExitCode {
     }));
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Serve(cfg) => tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| e.to_string())
+            .and_then(|rt| {
+                rt.block_on(heatcorr::service::run(cfg))
+                    .map_err(|e| e.to_string())
+            }),
+        Command::Healthcheck { url } => heatcorr::service::healthcheck(&url),
         Command::Preprocess(args) => cli::preprocess::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Match(args) => cli::match_cmd::run(args),
