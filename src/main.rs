@@ -23,7 +23,11 @@ enum Command {
     Serve(heatcorr::service::ServeConfig),
     /// Exit 0 when the service answers /healthz (the container's HEALTHCHECK).
     Healthcheck {
-        #[arg(long, env = "HEATCORR_HEALTHCHECK_URL", default_value = "http://127.0.0.1:8080/healthz")]
+        #[arg(
+            long,
+            env = "HEATCORR_HEALTHCHECK_URL",
+            default_value = "http://127.0.0.1:8080/healthz"
+        )]
         url: String,
     },
     /// Repair, normalise, simplify and preprocess a mesh (eigenbasis, SHOT).

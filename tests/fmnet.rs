@@ -177,7 +177,14 @@ fn fmap_recovers_exact_map_and_matches_dense_least_squares() {
     let c0 = Mat::from_fn(k, k, |_, _| rng.random_range(-1.0..1.0));
     let b = &c0 * &a;
     let c = functional_map_host(a.as_ref(), b.as_ref(), None).unwrap().c;
-    assert!((&c - &c0).norm_max() < 1e-10);
+    // exact up to the relative ridge (eps = RIDGE x the mean eigenvalue of A A^T; here cond(A A^T)
+    // is O(10), so the shrinkage of C is O(10 RIDGE))
+    let ridge = heatcorr::fmnet::fmap_layer::RIDGE;
+    assert!(
+        (&c - &c0).norm_max() < 10.0 * ridge,
+        "{}",
+        (&c - &c0).norm_max()
+    );
     // Noisy B: compare with the normal equations solved by plain Gaussian elimination.
     let bn = Mat::from_fn(k, d, |i, j| b[(i, j)] + rng.random_range(-0.3..0.3));
     let evx: Vec<f64> = (0..k).map(|i| (i * i) as f64).collect();
@@ -193,11 +200,15 @@ fn fmap_recovers_exact_map_and_matches_dense_least_squares() {
         for i in 0..k {
             // (A A^T + lam diag_j((my_i - mx_j)^2)) c_i = A b_i
             let mut m = vec![vec![0.0; k + 1]; k];
+            let trace: f64 = (0..k)
+                .map(|p| (0..d).map(|s| a[(p, s)] * a[(p, s)]).sum::<f64>())
+                .sum();
+            let eps = heatcorr::fmnet::fmap_layer::RIDGE * trace / k as f64;
             for p in 0..k {
                 for q in 0..k {
                     m[p][q] = (0..d).map(|s| a[(p, s)] * a[(q, s)]).sum::<f64>();
                 }
-                m[p][p] += lam * (my[i] - mx[p]).powi(2);
+                m[p][p] += eps + lam * (my[i] - mx[p]).powi(2);
                 m[p][k] = (0..d).map(|s| a[(p, s)] * bn[(i, s)]).sum::<f64>();
             }
             let x = gauss(m);
@@ -211,10 +222,16 @@ fn fmap_recovers_exact_map_and_matches_dense_least_squares() {
             }
         }
     }
-    // Rank-deficient A: a typed error, not a panic.
+    // Rank-deficient A (rank 1): the ridge keeps the solve defined and finite, not a panic.
     let a1 = Mat::from_fn(k, d, |i, j| (i + 1) as f64 * (j as f64).sin());
+    let c1 = functional_map_host(a1.as_ref(), b.as_ref(), None)
+        .unwrap()
+        .c;
+    assert!(c1.norm_max().is_finite());
+    // A = 0 carries no information at all: a typed error.
+    let a0 = Mat::<f64>::zeros(k, d);
     assert!(matches!(
-        functional_map_host(a1.as_ref(), b.as_ref(), None),
+        functional_map_host(a0.as_ref(), b.as_ref(), None),
         Err(FmNetError::SingularFmap)
     ));
 }
@@ -781,7 +798,6 @@ fn shape_of(s: &TrainingShape, mesh: &TriMesh) -> heatcorr::shape::Shape {
         params: PreprocessParams {
             k: s.k(),
             vertex_budget: 7000,
-            max_vertices: 100_000,
             shot_radius: 0.08,
             laplacian: None,
             mass: MassKind::Barycentric,

@@ -23,34 +23,13 @@ fn data_dir() -> Option<PathBuf> {
     }
 }
 
-// TODO(lead): replace with heatcorr::mesh::io::read_mesh after merge
 fn read_off_private(text: &str) -> TriMesh {
-    let mut tokens = text
-        .lines()
-        .map(|l| l.split('#').next().unwrap())
-        .flat_map(|l| l.split_whitespace());
-    assert_eq!(tokens.next(), Some("OFF"));
-    let mut next_num = || tokens.next().expect("truncated OFF").to_string();
-    let nv: usize = next_num().parse().unwrap();
-    let nf: usize = next_num().parse().unwrap();
-    let _ne: usize = next_num().parse().unwrap();
-    let positions = (0..nv)
-        .map(|_| {
-            let mut p = [0.0; 3];
-            for c in p.iter_mut() {
-                *c = next_num().parse().unwrap();
-            }
-            p
-        })
-        .collect();
-    let faces = (0..nf)
-        .map(|_| {
-            let k: usize = next_num().parse().unwrap();
-            assert_eq!(k, 3, "only triangles");
-            [0, 1, 2].map(|_| next_num().parse::<u32>().unwrap())
-        })
-        .collect();
-    TriMesh::new(positions, faces)
+    heatcorr::mesh::io::read_mesh(
+        text.as_bytes(),
+        Some(heatcorr::mesh::io::Format::Off),
+        &Default::default(),
+    )
+    .expect("the OFF file parses")
 }
 
 fn surface_area(m: &TriMesh) -> f64 {

@@ -272,38 +272,13 @@ fn bad_input_is_rejected() {
     .is_err());
 }
 
-// TODO(lead): replace with heatcorr::mesh::io::read_mesh after merge
 fn read_off(text: &str) -> Option<TriMesh> {
-    let mut tokens = text
-        .lines()
-        .map(|l| l.split('#').next().unwrap_or(""))
-        .flat_map(|l| l.split_whitespace());
-    if tokens.next()? != "OFF" {
-        return None;
-    }
-    let nv: usize = tokens.next()?.parse().ok()?;
-    let nf: usize = tokens.next()?.parse().ok()?;
-    let _ne = tokens.next()?;
-    let mut positions = Vec::with_capacity(nv);
-    for _ in 0..nv {
-        let mut p = [0.0; 3];
-        for c in p.iter_mut() {
-            *c = tokens.next()?.parse().ok()?;
-        }
-        positions.push(p);
-    }
-    let mut faces = Vec::with_capacity(nf);
-    for _ in 0..nf {
-        if tokens.next()? != "3" {
-            return None;
-        }
-        let mut f = [0u32; 3];
-        for c in f.iter_mut() {
-            *c = tokens.next()?.parse().ok()?;
-        }
-        faces.push(f);
-    }
-    Some(TriMesh::new(positions, faces))
+    heatcorr::mesh::io::read_mesh(
+        text.as_bytes(),
+        Some(heatcorr::mesh::io::Format::Off),
+        &Default::default(),
+    )
+    .ok()
 }
 
 fn faust_000() -> Option<(TriMesh, serde_json::Value)> {

@@ -38,6 +38,10 @@ pub struct EvalArgs {
     /// Cache preprocessed shapes here.
     #[arg(long)]
     pub cache: Option<PathBuf>,
+    /// Evaluate at most this many source points per pair (evenly spaced through the ground-truth
+    /// list; 0 = all). Each distinct ground-truth point costs one geodesic source.
+    #[arg(long, default_value_t = 1000)]
+    pub sample: usize,
 }
 
 fn read_vts(path: &Path) -> Result<Vec<u32>, String> {
@@ -55,14 +59,21 @@ fn read_vts(path: &Path) -> Result<Vec<u32>, String> {
 
 fn vts_path(mesh: &Path, suffix: &str) -> PathBuf {
     let dir = mesh.parent().unwrap_or(Path::new("."));
-    dir.join("corres").join(format!("{}{suffix}", data::stem(mesh)))
+    dir.join("corres")
+        .join(format!("{}{suffix}", data::stem(mesh)))
 }
 
 /// Source vertices to evaluate, their ground-truth target vertices, and (when known) the mirrored
 /// ground truth, all in uploaded vertex indices.
 type Truth = (Vec<u32>, Vec<u32>, Option<Vec<u32>>);
 
-fn ground_truth(gt: GroundTruth, src: &Path, tgt: &Path, s: &Shape, t: &Shape) -> Result<Truth, String> {
+fn ground_truth(
+    gt: GroundTruth,
+    src: &Path,
+    tgt: &Path,
+    s: &Shape,
+    t: &Shape,
+) -> Result<Truth, String> {
     match gt {
         GroundTruth::Identity => {
             if s.upload_vertices != t.upload_vertices {
@@ -83,17 +94,24 @@ fn ground_truth(gt: GroundTruth, src: &Path, tgt: &Path, s: &Shape, t: &Shape) -
             if vs.len() != vt.len() {
                 return Err("the two .vts files have different lengths".into());
             }
-            let sym = read_vts(&vts_path(tgt, ".sym.vts")).ok().filter(|v| v.len() == vt.len());
+            let sym = read_vts(&vts_path(tgt, ".sym.vts"))
+                .ok()
+                .filter(|v| v.len() == vt.len());
             Ok((vs, vt, sym))
         }
     }
 }
 
 pub fn run(args: EvalArgs) -> Result<(), String> {
-    let model = load_model(&args.model).map_err(|e| format!("model {}: {e}", args.model.display()))?;
-    let params = model.preprocess.clone().unwrap_or_else(PreprocessParams::default);
+    let model =
+        load_model(&args.model).map_err(|e| format!("model {}: {e}", args.model.display()))?;
+    let params = model
+        .preprocess
+        .clone()
+        .unwrap_or_else(PreprocessParams::default);
     let limits = heatcorr::mesh::io::ReadOptions::default();
-    let text = std::fs::read_to_string(&args.pairs).map_err(|e| format!("{}: {e}", args.pairs.display()))?;
+    let text = std::fs::read_to_string(&args.pairs)
+        .map_err(|e| format!("{}: {e}", args.pairs.display()))?;
     let base = args.pairs.parent().unwrap_or(Path::new("."));
     let mut pairs = Vec::new();
     for (ln, line) in text.lines().enumerate() {
@@ -103,11 +121,19 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         }
         let parts: Vec<&str> = line.split_whitespace().collect();
         if parts.len() != 2 {
-            return Err(format!("{}:{}: expected 'SOURCE TARGET'", args.pairs.display(), ln + 1));
+            return Err(format!(
+                "{}:{}: expected 'SOURCE TARGET'",
+                args.pairs.display(),
+                ln + 1
+            ));
         }
         let resolve = |p: &str| {
             let p = PathBuf::from(p);
-            if p.is_absolute() || p.exists() { p } else { base.join(p) }
+            if p.is_absolute() || p.exists() {
+                p
+            } else {
+                base.join(p)
+            }
         };
         pairs.push((resolve(parts[0]), resolve(parts[1])));
     }
@@ -117,16 +143,39 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     let mut per_variant: Vec<(String, Vec<f64>, Vec<serde_json::Value>, (usize, usize))> = args
         .refine
         .iter()
-        .map(|r| (format!("{r:?}").to_lowercase(), Vec::new(), Vec::new(), (0, 0)))
+        .map(|r| {
+            (
+                format!("{r:?}").to_lowercase(),
+                Vec::new(),
+                Vec::new(),
+                (0, 0),
+            )
+        })
         .collect();
     let mut geodesic_method = String::new();
     for (i, (src, tgt)) in pairs.iter().enumerate() {
-        eprint!("\rpair {}/{}: {} -> {}        ", i + 1, pairs.len(), data::stem(src), data::stem(tgt));
+        eprint!(
+            "\rpair {}/{}: {} -> {}        ",
+            i + 1,
+            pairs.len(),
+            data::stem(src),
+            data::stem(tgt)
+        );
         let s = data::load_shape(src, &params, &limits, args.cache.as_deref())?;
         let t = data::load_shape(tgt, &params, &limits, args.cache.as_deref())?;
-        let (xs, gt, sym) = ground_truth(args.gt, src, tgt, &s, &t)?;
+        let (mut xs, mut gt, mut sym) = ground_truth(args.gt, src, tgt, &s, &t)?;
+        if args.sample > 0 && xs.len() > args.sample {
+            let step = xs.len() as f64 / args.sample as f64;
+            let pick: Vec<usize> = (0..args.sample)
+                .map(|i| (i as f64 * step) as usize)
+                .collect();
+            xs = pick.iter().map(|&i| xs[i]).collect();
+            gt = pick.iter().map(|&i| gt[i]).collect();
+            sym = sym.map(|v| pick.iter().map(|&i| v[i]).collect());
+        }
         // geodesics on the target's processing mesh (unit area); uploaded indices through the lift
-        let solver = GeodesicSolver::new(&t.mesh.positions, &t.mesh.faces, 1.0).map_err(|e| e.to_string())?;
+        let solver = GeodesicSolver::new(&t.mesh.positions, &t.mesh.faces, 1.0)
+            .map_err(|e| e.to_string())?;
         geodesic_method = heatcorr::geodesic::SourceDistances::method(&solver);
         let to_proc = |v: u32| t.upload_lift[v as usize].nearest;
         let gt_p: Vec<u32> = gt.iter().map(|&v| to_proc(v)).collect();
@@ -141,16 +190,22 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             };
             let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
             let mapped: Vec<u32> = xs.iter().map(|&x| to_proc(c.map[x as usize])).collect();
-            let rep = eval::evaluate(
+            let errors =
+                eval::geodesic_errors(&solver, &mapped, &gt_p, 1.0).map_err(|e| e.to_string())?;
+            let flip = match &sym_p {
+                Some(sp) => Some(
+                    eval::flip_stats(&solver, &mapped, &gt_p, sp, 1.0, 0.05)
+                        .map_err(|e| e.to_string())?,
+                ),
+                None => None,
+            };
+            let rep = EvalReport::from_errors(
                 &format!("{} -> {}", src.display(), tgt.display()),
-                &solver,
-                &mapped,
-                &gt_p,
-                sym_p.as_deref(),
-                1.0,
-            )
-            .map_err(|e| e.to_string())?;
-            let errors = eval::geodesic_errors(&solver, &mapped, &gt_p, 1.0).map_err(|e| e.to_string())?;
+                &geodesic_method,
+                &errors,
+                &eval::default_thresholds(101),
+                flip,
+            );
             variant.1.extend(errors);
             if let Some(f) = &rep.flip {
                 variant.3 .0 += f.flipped;
@@ -169,7 +224,13 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     let mut series = Vec::new();
     let mut out = Vec::new();
     for (name, errors, pairs_json, (flipped, eligible)) in &per_variant {
-        let rep = EvalReport::from_errors(name, &geodesic_method, errors, &eval::default_thresholds(101), None);
+        let rep = EvalReport::from_errors(
+            name,
+            &geodesic_method,
+            errors,
+            &eval::default_thresholds(101),
+            None,
+        );
         series.push(CurveSeries::from_report(name, &rep));
         out.push(json!({
             "refine": name,
@@ -183,8 +244,12 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         }));
     }
     if let Some(p) = &args.plot {
-        let svg = curves_svg(&series, &format!("{} ({} pairs)", args.pairs.display(), pairs.len()));
-        heatcorr::fsutil::write_atomic(p, svg.as_bytes()).map_err(|e| format!("{}: {e}", p.display()))?;
+        let svg = curves_svg(
+            &series,
+            &format!("{} ({} pairs)", args.pairs.display(), pairs.len()),
+        );
+        heatcorr::fsutil::write_atomic(p, svg.as_bytes())
+            .map_err(|e| format!("{}: {e}", p.display()))?;
     }
     println!(
         "{}",

@@ -78,6 +78,10 @@ pub struct PreprocessArgs {
     /// Write the preprocessed shape (versioned binary format) to this file.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Write the stiffness (W.mtx) and lumped mass (M.mtx) of the processing mesh in Matrix Market
+    /// format into this directory, for external tools.
+    #[arg(long)]
+    pub export_mm: Option<PathBuf>,
 }
 
 pub fn run(args: PreprocessArgs) -> Result<(), String> {
@@ -90,6 +94,9 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
     if let Some(out) = &args.out {
         heatcorr::fsutil::write_atomic(out, &shape.to_bytes())
             .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
+    }
+    if let Some(dir) = &args.export_mm {
+        export_matrices(&shape, dir)?;
     }
     if args.json {
         println!(
@@ -113,6 +120,28 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
         for w in &report.warnings {
             println!("warning: {}", serde_json::to_string(w).unwrap_or_default());
         }
+    }
+    Ok(())
+}
+
+/// W and M of the shape's processing mesh (the operator its eigenbasis solves) as Matrix Market files.
+fn export_matrices(shape: &heatcorr::shape::Shape, dir: &std::path::Path) -> Result<(), String> {
+    use heatcorr::spectral::{export, laplacian, robust, LaplacianKind};
+    let m = &shape.mesh;
+    let w = match shape.laplacian {
+        LaplacianKind::Cotan => laplacian::cotan_stiffness(&m.positions, &m.faces),
+        LaplacianKind::Robust => {
+            robust::robust_laplacian(&m.positions, &m.faces, 1e-5).map(|(w, _)| w)
+        }
+    }
+    .map_err(|e| e.to_string())?;
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    for (name, bytes) in [
+        ("W.mtx", export::matrix_market(&w)),
+        ("M.mtx", export::diagonal_matrix_market(&shape.mass)),
+    ] {
+        let p = dir.join(name);
+        heatcorr::fsutil::write_atomic(&p, &bytes).map_err(|e| format!("{}: {e}", p.display()))?;
     }
     Ok(())
 }

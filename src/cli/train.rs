@@ -42,6 +42,10 @@ pub struct TrainArgs {
     /// Residual blocks.
     #[arg(long, default_value_t = 7)]
     pub blocks: usize,
+    /// Batch normalisation after each Linear on the current shape's statistics (the reference code's
+    /// choice: per-shape feature standardisation, also at inference).
+    #[arg(long)]
+    pub batch_norm: bool,
     /// Eigenpairs used by the functional map (at most the preprocessing k).
     #[arg(long, default_value_t = 120)]
     pub fmap_k: usize,
@@ -96,6 +100,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let cfg = TrainConfig {
         model: heatcorr::fmnet::model::FmNetConfig {
             blocks: args.blocks,
+            batch_norm: args.batch_norm,
             init_seed: args.seed,
             ..Default::default()
         },
@@ -122,6 +127,8 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
     };
+    // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let bar = indicatif::ProgressBar::new(args.iterations as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
@@ -148,6 +155,9 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                     .map(|v| format!(" val {v:.3e}"))
                     .unwrap_or_default()
             ));
+            if !tty && (p.iteration % 50 == 0 || p.validation_loss.is_some()) {
+                eprintln!("{}", serde_json::to_string(p).unwrap());
+            }
             log.push(serde_json::to_value(p).unwrap());
         },
         &cancel,

@@ -47,6 +47,20 @@ pub fn spectral_coefficients(phi_t_mass: Tensor<2>, features: Tensor<2>) -> Tens
     phi_t_mass.matmul(features)
 }
 
+/// Relative Tikhonov ridge of the least-squares solve: `S = A A^T + eps I` with
+/// `eps = RIDGE * tr(A A^T) / k`. Learned features of real shapes are often of numerical rank < k
+/// (early in training, or on smooth shapes), which makes the plain normal equations singular; the
+/// ridge bounds cond(S) by about k / RIDGE and shrinks only the directions the features barely
+/// determine (1e-4 was measured to cost accuracy on small-k problems: 75% instead of 100% exact
+/// matches in the service's train-then-match test).
+pub const RIDGE: f64 = 1e-7;
+
+/// The ridge `eps` added to the diagonal of `s = A A^T` (see [`RIDGE`]).
+pub fn ridge(s: &Mat<f64>) -> f64 {
+    let k = s.nrows().max(1);
+    RIDGE * (0..s.nrows()).map(|i| s[(i, i)]).sum::<f64>() / k as f64
+}
+
 /// The solved system on the host: `C` (k x k) and the inverse(s) that carry the backward pass.
 pub struct HostFmap {
     pub c: Mat<f64>,
@@ -55,7 +69,7 @@ pub struct HostFmap {
 }
 
 /// Functional map by least squares, on the host in f64 (Litany et al. 2017):
-/// `C A ~= B`, i.e. `C^T = (A A^T)^-1 A B^T`; with the regulariser, row i of C solves
+/// `C A ~= B`, i.e. `C^T = (A A^T + eps I)^-1 A B^T` (a tiny ridge, see [`RIDGE`]); with the regulariser, row i of C solves
 /// `(A A^T + lam diag_j((mu_Y,i - mu_X,j)^2)) c_i = A b_i` (Donati et al. 2020, eq. 2-3 in row form).
 pub fn functional_map_host(
     a: MatRef<'_, f64>,
@@ -72,7 +86,18 @@ pub fn functional_map_host(
             b.ncols()
         )));
     }
-    let s = a * a.transpose();
+    let bad =
+        |m: MatRef<'_, f64>| (0..m.ncols()).any(|j| (0..m.nrows()).any(|i| !m[(i, j)].is_finite()));
+    if bad(a) || bad(b) {
+        return Err(FmNetError::Config(
+            "the network produced non-finite features (training diverged)".into(),
+        ));
+    }
+    let mut s = a * a.transpose();
+    let eps = ridge(&s);
+    for i in 0..k {
+        s[(i, i)] += eps;
+    }
     let r = a * b.transpose(); // column i = A b_i
     let inv = |m: &Mat<f64>| -> Result<Mat<f64>, FmNetError> {
         let llt = m.llt(Side::Lower).map_err(|_| FmNetError::SingularFmap)?;
@@ -134,6 +159,7 @@ pub fn functional_map(
     let device = a.device();
     let host = functional_map_host(tensor_to_mat(&a).as_ref(), tensor_to_mat(&b).as_ref(), reg)?;
     let k = host.c.nrows();
+    let eps = ridge(&(tensor_to_mat(&a) * tensor_to_mat(&a).transpose()));
     let c_star = mat_to_tensor(host.c.as_ref(), &device);
     if !a.is_require_grad() && !b.is_require_grad() && !a.is_tracked() && !b.is_tracked() {
         return Ok(c_star);
@@ -142,7 +168,7 @@ pub fn functional_map(
     let x_star = c_star.clone().transpose();
     let s = a.clone().matmul(a.clone().transpose());
     let r = a.matmul(b.transpose());
-    let mut resid = r - s.matmul(x_star);
+    let mut resid = r - s.matmul(x_star.clone()) - x_star * eps;
     let corr_c = match reg {
         None => {
             let si = mat_to_tensor(host.inverses[0].as_ref(), &device);

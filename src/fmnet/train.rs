@@ -107,6 +107,8 @@ pub struct Progress {
     pub eta_seconds: f64,
     /// Set on the steps where a validation ran.
     pub validation_loss: Option<f64>,
+    /// Steps skipped so far because their pair's least-squares system was degenerate.
+    pub skipped_steps: usize,
 }
 
 /// Where checkpoints go and whether to resume from one.
@@ -527,6 +529,7 @@ pub fn train(
     let start = Instant::now();
     let start_iter = st.iteration;
     let mut cancelled = false;
+    let mut skipped = 0usize;
     while st.iteration < cfg.iterations {
         if cancel.load(Ordering::Relaxed) {
             cancelled = true;
@@ -548,16 +551,28 @@ pub fn train(
         let (i, j, sx, sy) = draw_pair(&mut st.rng, &shapes, cfg.subset_size);
         let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
         let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
-        let (loss, parts) = pair_objective(&st.net, &cfg.model, &x, &y, t, &cfg.weights)?;
-        if !parts.total.is_finite() {
-            return Err(FmNetError::Config(format!(
-                "training diverged: loss {} at iteration {it}",
-                parts.total
-            )));
+        match pair_objective(&st.net, &cfg.model, &x, &y, t, &cfg.weights) {
+            Ok((loss, parts)) => {
+                if !parts.total.is_finite() {
+                    return Err(FmNetError::Config(format!(
+                        "training diverged: loss {} at iteration {it}",
+                        parts.total
+                    )));
+                }
+                let grads = GradientsParams::from_grads(loss.backward(), &st.net);
+                st.net = st.optim.step(cfg.lr, st.net, grads);
+                st.losses.push(parts.total);
+            }
+            // A pair whose subsets give a degenerate least-squares system carries no gradient
+            // information: skip the update (deterministically) instead of ending the run.
+            Err(FmNetError::SingularFmap) => {
+                skipped += 1;
+                tracing::warn!(iteration = it, shapes = ?(i, j), "degenerate functional-map system: step skipped");
+                st.losses.push(f64::NAN);
+            }
+            Err(e) => return Err(e),
         }
-        let grads = GradientsParams::from_grads(loss.backward(), &st.net);
-        st.net = st.optim.step(cfg.lr, st.net, grads);
-        st.losses.push(parts.total);
+        let parts_total = *st.losses.last().unwrap();
         st.iteration += 1;
         let done = st.iteration;
         let validation_loss = if (cfg.validate_every > 0 && done % cfg.validate_every == 0)
@@ -581,11 +596,12 @@ pub fn train(
         on_progress(&Progress {
             iteration: done,
             iterations: cfg.iterations,
-            loss: parts.total,
+            loss: parts_total,
             t,
             iters_per_second: ips,
             eta_seconds: (cfg.iterations - done) as f64 / ips.max(1e-12),
             validation_loss,
+            skipped_steps: skipped,
         });
     }
     if cancelled {

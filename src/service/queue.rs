@@ -209,6 +209,14 @@ impl Queue {
         let progress = |p: Progress| {
             *last_progress.lock().unwrap_or_else(|e| e.into_inner()) = Some(p.clone());
             let mut h = history.lock().unwrap_or_else(|e| e.into_inner());
+            // A job resumed from a checkpoint repeats the iterations after it: rewind the history.
+            while h
+                .last()
+                .and_then(|e| e[0].as_u64())
+                .is_some_and(|last| last >= p.iteration as u64)
+            {
+                h.pop();
+            }
             if let Some(l) = p.loss.filter(|l| l.is_finite()) {
                 h.push(json!([p.iteration, l]));
             }
@@ -263,6 +271,25 @@ impl Queue {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .remove(&job.id);
+        // Progress rows are throttled: record the last progress the job reported before its end state.
+        if let Some(p) = last_progress
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take()
+        {
+            let hv = Value::Array(history.lock().unwrap_or_else(|e| e.into_inner()).clone());
+            if let Err(e) = self.store.update_progress(
+                &job.id,
+                p.iteration as i64,
+                p.t,
+                &hv,
+                p.iterations_per_second,
+                p.eta_seconds,
+                p.checkpoint.as_deref(),
+            ) {
+                tracing::error!(error = %e, "recording the final progress failed");
+            }
+        }
         let write = match result {
             Ok(Outcome::Succeeded { model, result }) => {
                 tracing::info!(model = ?model, "job succeeded");

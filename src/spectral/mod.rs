@@ -23,6 +23,7 @@ pub enum MassKind {
 }
 
 pub mod eigen;
+pub mod export;
 pub mod heat;
 pub mod laplacian;
 pub mod robust;
