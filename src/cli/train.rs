@@ -110,6 +110,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         lr: args.lr,
         seed: args.seed,
         schedule: schedule.clone(),
+        checkpoint_every: args.checkpoint_every,
         ..TrainConfig::default()
     };
     for &(from, t) in schedule.steps() {
