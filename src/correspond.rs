@@ -101,10 +101,11 @@ pub fn correspond(
     let phi_x = source.eigenvectors.as_ref();
     let phi_y = target.eigenvectors.as_ref();
     let t = Instant::now();
-    let (mut map, mut residuals) =
+    let (mut map, residuals) =
         matching::point_map_from_fmap_with_residuals(phi_x, phi_y, c_xy.as_ref())?;
     timings.point_map = ms(t);
 
+    let mut confidence_override = None;
     if opts.refine == Refine::Zoomout {
         let t = Instant::now();
         let k_end = source.k().min(target.k());
@@ -120,14 +121,23 @@ pub fn correspond(
             ZoomOutInit::Fmap(c_xy.as_ref()),
             &params,
         )?;
-        let (m, res) = matching::point_map_from_fmap_with_residuals(phi_x, phi_y, r.c_xy.as_ref())?;
-        map = m;
-        residuals = res;
+        // ZoomOut's map is the nearest-neighbour map of its final C: its confidence comes from the
+        // residuals under that C, without a second nearest-neighbour search.
+        confidence_override = Some(matching::map_confidence(
+            phi_x,
+            phi_y,
+            r.c_xy.as_ref(),
+            &r.map_xy,
+        )?);
+        map = r.map_xy;
         timings.refine = ms(t);
     }
 
     let t = Instant::now();
-    let conf = matching::confidence_from_residuals(&residuals)?;
+    let conf = match confidence_override {
+        Some(c) => c,
+        None => matching::confidence_from_residuals(&residuals)?,
+    };
     let upload_map: Vec<u32> = source
         .upload_lift
         .iter()

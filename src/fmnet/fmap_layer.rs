@@ -64,8 +64,10 @@ pub fn ridge(s: &Mat<f64>) -> f64 {
 /// The solved system on the host: `C` (k x k) and the inverse(s) that carry the backward pass.
 pub struct HostFmap {
     pub c: Mat<f64>,
-    /// One inverse `(A A^T)^-1` without regulariser, else one per row of C.
+    /// One inverse `(A A^T + eps I)^-1` without regulariser, else one per row of C.
     pub inverses: Vec<Mat<f64>>,
+    /// The ridge `eps` that was added to the diagonal (see [`RIDGE`]).
+    pub eps: f64,
 }
 
 /// Functional map by least squares, on the host in f64 (Litany et al. 2017):
@@ -121,6 +123,7 @@ pub fn functional_map_host(
             Ok(HostFmap {
                 c,
                 inverses: vec![si],
+                eps,
             })
         }
         Some(reg) => {
@@ -144,7 +147,7 @@ pub fn functional_map_host(
                 }
                 inverses.push(si_inv);
             }
-            Ok(HostFmap { c, inverses })
+            Ok(HostFmap { c, inverses, eps })
         }
     }
 }
@@ -159,7 +162,7 @@ pub fn functional_map(
     let device = a.device();
     let host = functional_map_host(tensor_to_mat(&a).as_ref(), tensor_to_mat(&b).as_ref(), reg)?;
     let k = host.c.nrows();
-    let eps = ridge(&(tensor_to_mat(&a) * tensor_to_mat(&a).transpose()));
+    let eps = host.eps;
     let c_star = mat_to_tensor(host.c.as_ref(), &device);
     if !a.is_require_grad() && !b.is_require_grad() && !a.is_tracked() && !b.is_tracked() {
         return Ok(c_star);

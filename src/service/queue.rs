@@ -204,6 +204,19 @@ impl Queue {
             Value::Array(a) => a.clone(),
             _ => Vec::new(),
         });
+        let record_progress = |p: &Progress, h: &[Value]| {
+            if let Err(e) = self.store.update_progress(
+                &job.id,
+                p.iteration as i64,
+                p.t,
+                &Value::Array(h.to_vec()),
+                p.iterations_per_second,
+                p.eta_seconds,
+                p.checkpoint.as_deref(),
+            ) {
+                tracing::error!(error = %e, "recording progress failed");
+            }
+        };
         let last_write = Mutex::new(Instant::now() - Duration::from_secs(10));
         let last_progress: Mutex<Option<Progress>> = Mutex::new(None);
         let progress = |p: Progress| {
@@ -227,18 +240,7 @@ impl Queue {
             // Throttle row writes to 5 per second, except checkpoints (always recorded).
             if p.checkpoint.is_some() || lw.elapsed() >= Duration::from_millis(200) {
                 *lw = Instant::now();
-                let hv = Value::Array(h.clone());
-                if let Err(e) = self.store.update_progress(
-                    &job.id,
-                    p.iteration as i64,
-                    p.t,
-                    &hv,
-                    p.iterations_per_second,
-                    p.eta_seconds,
-                    p.checkpoint.as_deref(),
-                ) {
-                    tracing::error!(error = %e, "recording progress failed");
-                }
+                record_progress(&p, &h);
                 self.notify_change();
             }
         };
@@ -277,18 +279,7 @@ impl Queue {
             .unwrap_or_else(|e| e.into_inner())
             .take()
         {
-            let hv = Value::Array(history.lock().unwrap_or_else(|e| e.into_inner()).clone());
-            if let Err(e) = self.store.update_progress(
-                &job.id,
-                p.iteration as i64,
-                p.t,
-                &hv,
-                p.iterations_per_second,
-                p.eta_seconds,
-                p.checkpoint.as_deref(),
-            ) {
-                tracing::error!(error = %e, "recording the final progress failed");
-            }
+            record_progress(&p, &history.lock().unwrap_or_else(|e| e.into_inner()));
         }
         let write = match result {
             Ok(Outcome::Succeeded { model, result }) => {
