@@ -2,6 +2,7 @@
 //! Synthetic shapes with exact eigenbases: generated meshes, a cotangent Laplacian and a barycentric
 //! mass built here, and a dense generalised eigendecomposition.
 
+use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use faer::{Mat, Side};
 use heatcorr::fmnet::data::{mat_to_tensor, tensor_to_mat, tensor_values};
@@ -653,6 +654,7 @@ fn tiny_config(iterations: usize) -> TrainConfig {
         validation_pairs: 2,
         validate_every: 2,
         checkpoint_every: 3,
+        ..Default::default()
     }
 }
 
@@ -683,6 +685,7 @@ fn resumed_training_reproduces_the_uninterrupted_trajectory() {
     let opts = TrainOptions {
         checkpoint: Some(ck.clone()),
         resume: None,
+        ..Default::default()
     };
     let first = train(train_set, val_set, &tiny_config(3), &opts, |_| {}, &no).unwrap();
     assert_eq!(first.iteration, 3);
@@ -690,6 +693,7 @@ fn resumed_training_reproduces_the_uninterrupted_trajectory() {
     let opts = TrainOptions {
         checkpoint: None,
         resume: Some(ck.clone()),
+        ..Default::default()
     };
     let mut seen = Vec::new();
     let second = train(
@@ -723,6 +727,7 @@ fn resumed_training_reproduces_the_uninterrupted_trajectory() {
     let opts = TrainOptions {
         checkpoint: None,
         resume: Some(ck),
+        ..Default::default()
     };
     assert!(matches!(
         train(train_set, val_set, &other, &opts, |_| {}, &no),
@@ -742,6 +747,7 @@ fn cancellation_stops_and_checkpoints() {
     let opts = TrainOptions {
         checkpoint: Some(ck.clone()),
         resume: None,
+        ..Default::default()
     };
     let out = train(
         &shapes,
@@ -975,4 +981,151 @@ fn training_step_time_on_1500_vertex_subsets() {
     let best = times[1..].iter().cloned().fold(f64::INFINITY, f64::min);
     println!("training step (2 x 1500 vertices, 7 blocks, k = 120), {threads} threads available: {times:.3?} s, best {best:.3} s");
     assert!(best < 3.0, "a step took {best} s");
+}
+
+// ---------- geodesic-matrix loss in the trainer, fine-tuning from base weights ----------
+
+fn c_error_to_truth(model: &FmNetModel, x: &TrainingShape, y: &TrainingShape) -> f64 {
+    let k = model.k;
+    let c = heatcorr::fmnet::infer::functional_map_of(model, x, y).unwrap();
+    let cgt = Mat::from_fn(k, k, |i, j| {
+        (0..x.n())
+            .map(|v| y.evecs[(v, i)] * y.mass[v] * x.evecs[(v, j)])
+            .sum::<f64>()
+    });
+    (&c - &cgt).norm_l2() / cgt.norm_l2()
+}
+
+/// The pool's heat-method distances on a unit sphere against great-circle arcs.
+#[test]
+fn geodesic_pool_matches_great_circle_distances() {
+    let mesh = icosphere(4);
+    let r = {
+        let p = mesh.positions[0];
+        (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()
+    };
+    let pool = GeodesicPool::compute(&mesh, 40, 3).unwrap();
+    let p = pool.len();
+    assert_eq!(p, 40);
+    let mut worst: f64 = 0.0;
+    for a in 0..p {
+        assert_eq!(pool.dist[a * p + a], 0.0);
+        for b in 0..p {
+            assert_eq!(pool.dist[a * p + b], pool.dist[b * p + a]);
+            let (u, v) = (mesh.positions[pool.vertices[a]], mesh.positions[pool.vertices[b]]);
+            let cos = (u[0] * v[0] + u[1] * v[1] + u[2] * v[2]) / (r * r);
+            let exact = r * cos.clamp(-1.0, 1.0).acos();
+            if exact > 0.3 * r {
+                worst = worst.max((pool.dist[a * p + b] as f64 - exact).abs() / exact);
+            }
+        }
+    }
+    // exactly the solver's symmetrised distances between the pool members
+    let solver = heatcorr::geodesic::GeodesicSolver::new(&mesh.positions, &mesh.faces, 1.0).unwrap();
+    let d = solver.distances_from(&pool.vertices).unwrap();
+    for a in 0..p {
+        for b in 0..p {
+            let want = 0.5 * (d[(pool.vertices[b], a)] + d[(pool.vertices[a], b)]);
+            assert!((pool.dist[a * p + b] as f64 - want).abs() < 1e-6 * (1.0 + want));
+        }
+    }
+    println!("geodesic pool on a 2562-vertex sphere: worst relative error {worst:.4}");
+    assert!(worst < 0.05, "worst relative error {worst}");
+    // the submatrix is the pool's distances among the chosen members
+    let idx = [3usize, 7, 1];
+    let sub = tensor_to_mat(&pool.submatrix(&idx, &Device::flex()));
+    for (i, &a) in idx.iter().enumerate() {
+        for (j, &b) in idx.iter().enumerate() {
+            assert_eq!(sub[(i, j)], pool.dist[a * p + b] as f64);
+        }
+    }
+}
+
+/// Training with the geodesic-matrix loss (Halimi et al.) lowers that loss and moves C towards the
+/// ground-truth map; a run without pools is refused.
+#[test]
+fn geodesic_loss_training_moves_the_map_towards_the_truth() {
+    let k = 10;
+    let base = torus(1.0, 0.4, 20, 10);
+    let bends = [0.0, 0.25, 0.5, 0.75];
+    let plain = small_set(k, 24);
+    let shapes: Vec<TrainingShape> = plain
+        .iter()
+        .zip(bends)
+        .enumerate()
+        .map(|(i, (s, a))| {
+            let pool = GeodesicPool::compute(&bend(&base, a), 180, i as u64).unwrap();
+            s.clone().with_geodesics(pool).unwrap()
+        })
+        .collect();
+    let mut cfg = tiny_config(60);
+    cfg.subset_size = 120;
+    cfg.lr = 3e-3;
+    cfg.validate_every = 0;
+    cfg.checkpoint_every = 0;
+    cfg.validation_pairs = 0;
+    cfg.loss = TrainLoss::Geodesic;
+    let no = AtomicBool::new(false);
+    let err = train(&plain[..3], &[], &cfg, &TrainOptions::default(), |_| {}, &no);
+    assert!(matches!(err, Err(FmNetError::Config(_))));
+    let untrained = FmNetModel {
+        config: cfg.model.clone(),
+        k,
+        preprocess: None,
+        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
+        train: Some(cfg.clone()),
+    };
+    let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
+    let out = train(&shapes[..3], &[], &cfg, &TrainOptions::default(), |_| {}, &no).unwrap();
+    let e1 = c_error_to_truth(&out.model, &shapes[0], &shapes[3]);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (l0, l1) = (mean(&out.losses[..10]), mean(&out.losses[50..]));
+    println!("geodesic loss {l0:.4e} -> {l1:.4e}; ||C - C_gt|| / ||C_gt|| {e0:.3} -> {e1:.3}");
+    assert!(l1 < 0.8 * l0, "geodesic loss {l0} -> {l1}");
+    assert!(e1 < e0, "C did not move towards the ground truth: {e0} -> {e1}");
+}
+
+/// A run from base weights starts exactly from them (zero iterations return them unchanged), and
+/// weights of another configuration are refused.
+#[test]
+fn training_starts_from_base_weights() {
+    let k = 10;
+    let shapes = small_set(k, 24);
+    let cfg = tiny_config(0);
+    let other = FmNetConfig {
+        width: 24,
+        blocks: 2,
+        init_seed: 99,
+        ..Default::default()
+    };
+    let base = FmNet::init(&other, &Device::flex()).unwrap();
+    let weights = heatcorr::fmnet::model_file::net_to_safetensors(&base).unwrap();
+    let opts = TrainOptions {
+        base_weights: Some(weights.clone()),
+        ..Default::default()
+    };
+    let no = AtomicBool::new(false);
+    let out = train(&shapes[..2], &[], &cfg, &opts, |_| {}, &no).unwrap();
+    let desc = Tensor::<2>::from_data(
+        TensorData::new(shapes[0].desc.clone(), [shapes[0].n(), 24]),
+        &Device::flex(),
+    );
+    let act = cfg.model.activation;
+    let f_base = tensor_values(&base.forward(desc.clone(), act));
+    let f_out = tensor_values(&out.model.net.valid().forward(desc, act));
+    assert_eq!(f_base, f_out);
+    let wrong = FmNetConfig {
+        width: 24,
+        blocks: 3,
+        ..Default::default()
+    };
+    let wrong_w = heatcorr::fmnet::model_file::net_to_safetensors(
+        &FmNet::init(&wrong, &Device::flex()).unwrap(),
+    )
+    .unwrap();
+    let opts = TrainOptions {
+        base_weights: Some(wrong_w),
+        ..Default::default()
+    };
+    assert!(train(&shapes[..2], &[], &cfg, &opts, |_| {}, &no).is_err());
 }

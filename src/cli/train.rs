@@ -4,7 +4,8 @@ use super::data;
 use super::preprocess::ParamArgs;
 use clap::{Args, ValueEnum};
 use heatcorr::fmnet::data::TrainingShape;
-use heatcorr::fmnet::model_file::save_model;
+use heatcorr::fmnet::model_file::{load_model, save_model};
+use heatcorr::fmnet::{GeodesicPool, TrainLoss};
 use heatcorr::fmnet::schedule::{k_eff, HeatSchedule};
 use heatcorr::fmnet::train::{train, TrainConfig, TrainOptions};
 use std::path::PathBuf;
@@ -33,8 +34,17 @@ pub struct TrainArgs {
     /// Vertices drawn per shape and step.
     #[arg(long, default_value_t = 1500)]
     pub vertices: usize,
+    /// heat: the paper's heat-kernel loss; geodesic: Halimi et al.'s geodesic-matrix loss on a pool of
+    /// vertices per shape whose geodesics are computed once (see --geodesic-pool).
     #[arg(long, value_enum, default_value_t = LossArg::Heat)]
     pub loss: LossArg,
+    /// Vertices per shape with precomputed all-pairs geodesics (geodesic loss); each step's subset is
+    /// drawn from them. Memory: pool^2 x 4 bytes per shape.
+    #[arg(long, default_value_t = 2000)]
+    pub geodesic_pool: usize,
+    /// Start from this model's weights (same network configuration) instead of a fresh initialisation.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
     #[arg(long, default_value_t = 0)]
@@ -65,16 +75,36 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> Result<(), String> {
-    if args.loss != LossArg::Heat {
-        return Err(
-            "only --loss heat is wired into the trainer in this build (the geodesic and supervised losses exist as functions, not yet as trainer objectives)"
-                .into(),
-        );
+    let loss = match args.loss {
+        LossArg::Heat => TrainLoss::Heat,
+        LossArg::Geodesic => TrainLoss::Geodesic,
+        LossArg::Supervised => {
+            return Err(
+                "--loss supervised is not wired into the trainer in this build (the loss exists as a function; training data carries no ground-truth maps yet)"
+                    .into(),
+            )
+        }
+    };
+    if loss == TrainLoss::Geodesic && args.geodesic_pool < args.vertices {
+        return Err(format!(
+            "--geodesic-pool ({}) must be at least --vertices ({})",
+            args.geodesic_pool, args.vertices
+        ));
     }
+    // a base model fixes the network configuration; its weights replace the initialisation
+    let base = match &args.init {
+        Some(dir) => {
+            let m = load_model(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            let w = heatcorr::fmnet::model_file::net_to_safetensors(&m.net)
+                .map_err(|e| e.to_string())?;
+            Some((m.config, w))
+        }
+        None => None,
+    };
     let params = args.params.params();
     let limits = args.params.limits();
     let schedule = HeatSchedule::parse(&args.schedule).map_err(|e| e.to_string())?;
-    let load = |paths: &[PathBuf]| -> Result<Vec<TrainingShape>, String> {
+    let load = |paths: &[PathBuf], pools: bool| -> Result<Vec<TrainingShape>, String> {
         let files = data::expand(paths)?;
         let mut out = Vec::with_capacity(files.len());
         for (i, f) in files.iter().enumerate() {
@@ -85,24 +115,31 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                 f.display()
             );
             let s = data::load_shape(f, &params, &limits, args.cache.as_deref())?;
-            out.push(
-                TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
-                    .map_err(|e| format!("{}: {e}", f.display()))?,
-            );
+            let mut ts = TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
+                .map_err(|e| format!("{}: {e}", f.display()))?;
+            if pools {
+                let pool = GeodesicPool::compute(&s.mesh, args.geodesic_pool, args.seed ^ i as u64)
+                    .map_err(|e| format!("{}: {e}", f.display()))?;
+                ts = ts.with_geodesics(pool).map_err(|e| e.to_string())?;
+            }
+            out.push(ts);
         }
         if !files.is_empty() {
             eprintln!();
         }
         Ok(out)
     };
-    let shapes = load(&args.data)?;
-    let val = load(&args.validate)?;
+    let shapes = load(&args.data, loss == TrainLoss::Geodesic)?;
+    let val = load(&args.validate, false)?;
     let cfg = TrainConfig {
-        model: heatcorr::fmnet::model::FmNetConfig {
-            blocks: args.blocks,
-            batch_norm: args.batch_norm,
-            init_seed: args.seed,
-            ..Default::default()
+        model: match &base {
+            Some((c, _)) => c.clone(),
+            None => heatcorr::fmnet::model::FmNetConfig {
+                blocks: args.blocks,
+                batch_norm: args.batch_norm,
+                init_seed: args.seed,
+                ..Default::default()
+            },
         },
         k: args.fmap_k,
         iterations: args.iterations,
@@ -110,6 +147,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         lr: args.lr,
         seed: args.seed,
         schedule: schedule.clone(),
+        loss,
         checkpoint_every: args.checkpoint_every,
         ..TrainConfig::default()
     };
@@ -127,6 +165,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let opts = TrainOptions {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
+        base_weights: base.map(|(_, w)| w),
     };
     // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
@@ -176,6 +215,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         "training_shapes": shapes.len(),
         "validation_shapes": val.len(),
         "threads": rayon::current_num_threads(),
+        "loss": format!("{loss:?}").to_lowercase(),
     });
     heatcorr::fsutil::write_atomic(
         &args.out.join("training.json"),

@@ -5,6 +5,10 @@ use super::FmNetError;
 use crate::shape::Shape;
 use burn::tensor::{Device, Tensor, TensorData};
 use faer::{Mat, MatRef};
+use rand::seq::index::sample;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::sync::Arc;
 
 /// What FM-Net needs of one shape: the first k eigenpairs of `W phi = lambda M phi` (M-orthonormal),
 /// the lumped mass and the n x 352 descriptors (row-major).
@@ -20,6 +24,8 @@ pub struct TrainingShape {
     /// n x width descriptors, row-major.
     pub desc: Vec<f32>,
     pub width: usize,
+    /// Geodesic distances among a fixed vertex pool, for the geodesic-matrix loss (None: not computed).
+    pub geodesics: Option<Arc<GeodesicPool>>,
 }
 
 impl TrainingShape {
@@ -89,7 +95,20 @@ impl TrainingShape {
             mass,
             desc,
             width,
+            geodesics: None,
         })
+    }
+
+    /// The same shape with a geodesic pool (for the geodesic-matrix loss).
+    pub fn with_geodesics(mut self, pool: GeodesicPool) -> Result<Self, FmNetError> {
+        if pool.vertices.iter().any(|&v| v >= self.n()) {
+            return Err(FmNetError::InvalidShape(format!(
+                "{}: geodesic pool vertex out of range",
+                self.name
+            )));
+        }
+        self.geodesics = Some(Arc::new(pool));
+        Ok(self)
     }
 
     pub fn n(&self) -> usize {
@@ -198,4 +217,85 @@ pub fn mat_to_tensor(m: MatRef<'_, f64>, device: &Device) -> Tensor<2> {
 /// A tensor's values as f32 (host copy).
 pub fn tensor_values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
     t.to_data().try_into_vec_as::<f32>().unwrap_or_default()
+}
+
+/// Geodesic distances among a fixed random pool of vertices of one shape, for the geodesic-matrix loss
+/// (Halimi et al. 2019). The loss needs D restricted to the step's vertex subset; geodesics from 1500
+/// fresh sources every step would cost more than the step itself, so each shape gets a pool of p
+/// vertices drawn once (from a seed), their p x p distances are computed once by the heat method, and
+/// every step draws its subset from the pool. The price: the geodesic loss sees p vertices per shape,
+/// the heat-kernel loss all n (its kernel rows are free from the eigenbasis at any vertex).
+#[derive(Clone, Debug)]
+pub struct GeodesicPool {
+    /// Pool vertex indices into the shape.
+    pub vertices: Vec<usize>,
+    /// p x p row-major, symmetrised `(D + D^T) / 2` (the heat method is not exactly symmetric).
+    pub dist: Vec<f32>,
+}
+
+impl GeodesicPool {
+    /// Draws `size` vertices of `mesh` (all of them if it has fewer) from `seed` and computes their
+    /// pairwise geodesic distances by the heat method (Crane et al. 2013), in blocks of sources.
+    pub fn compute(
+        mesh: &crate::mesh::TriMesh,
+        size: usize,
+        seed: u64,
+    ) -> Result<Self, FmNetError> {
+        let n = mesh.positions.len();
+        if size == 0 || n == 0 {
+            return Err(FmNetError::Config("empty geodesic pool".into()));
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let vertices = sample(&mut rng, n, size.min(n)).into_vec();
+        let solver = crate::geodesic::GeodesicSolver::new(&mesh.positions, &mesh.faces, 1.0)
+            .map_err(|e| FmNetError::InvalidShape(format!("geodesics: {e}")))?;
+        let p = vertices.len();
+        let mut d = vec![0f32; p * p];
+        const BLOCK: usize = 128;
+        for (b, chunk) in vertices.chunks(BLOCK).enumerate() {
+            let dm = solver
+                .distances_from(chunk)
+                .map_err(|e| FmNetError::InvalidShape(format!("geodesics: {e}")))?;
+            for (jj, _) in chunk.iter().enumerate() {
+                let src = b * BLOCK + jj;
+                for (r, &v) in vertices.iter().enumerate() {
+                    d[src * p + r] = dm[(v, jj)] as f32;
+                }
+            }
+        }
+        for i in 0..p {
+            for j in i + 1..p {
+                let m = 0.5 * (d[i * p + j] + d[j * p + i]);
+                d[i * p + j] = m;
+                d[j * p + i] = m;
+            }
+        }
+        if d.iter().any(|x| !x.is_finite()) {
+            return Err(FmNetError::InvalidShape(
+                "geodesic pool spans several connected components (infinite distances)".into(),
+            ));
+        }
+        Ok(Self { vertices, dist: d })
+    }
+
+    pub fn len(&self) -> usize {
+        self.vertices.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.vertices.is_empty()
+    }
+
+    /// Distances among the pool members `idx` (pool indices) as an m x m tensor.
+    pub fn submatrix(&self, idx: &[usize], device: &Device) -> Tensor<2> {
+        let p = self.len();
+        let m = idx.len();
+        let mut v = Vec::with_capacity(m * m);
+        for &a in idx {
+            for &b in idx {
+                v.push(self.dist[a * p + b]);
+            }
+        }
+        Tensor::from_data(TensorData::new(v, [m, m]), device)
+    }
 }

@@ -10,7 +10,7 @@ pub mod loss;
 pub mod model;
 pub mod soft_map;
 
-pub use data::{SpectralSlice, TrainingShape};
+pub use data::{GeodesicPool, SpectralSlice, TrainingShape};
 pub use model::{Activation, FmNet, FmNetConfig, ModelError, SHOT_DIM};
 
 /// Errors of the FM-Net module.
@@ -45,4 +45,7 @@ pub mod train;
 
 pub use model_file::{load_model, load_model_on, save_model, FmNetModel};
 pub use schedule::{k_eff, HeatSchedule};
-pub use train::{pair_objective, train, Progress, TrainConfig, TrainOptions, TrainOutcome};
+pub use train::{
+    pair_objective, pair_objective_with, train, DataTerm, Progress, TrainConfig, TrainLoss,
+    TrainOptions, TrainOutcome,
+};

@@ -4,7 +4,7 @@
 use super::data::{tensor_values, SpectralSlice, TrainingShape};
 use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
 use super::loss::{
-    bijectivity_penalty, heat_kernel_loss, heat_kernel_restricted, heat_weights,
+    bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted, heat_weights,
     laplacian_commutativity_penalty, orthogonality_penalty, LossWeights,
 };
 use super::model::{FmNet, FmNetConfig};
@@ -23,6 +23,18 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
+/// The unsupervised objective a run minimises.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainLoss {
+    /// Heat-kernel loss at the schedule's t (Aygün et al. 2020).
+    #[default]
+    Heat,
+    /// Geodesic-matrix loss (Halimi et al. 2019) on each shape's [`GeodesicPool`]
+    /// (subsets drawn from the pool).
+    Geodesic,
+}
+
 /// Everything that decides a training run's result.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -36,6 +48,9 @@ pub struct TrainConfig {
     pub lr: f64,
     pub seed: u64,
     pub schedule: HeatSchedule,
+    /// The data term (older configs without the field are heat-kernel runs).
+    #[serde(default)]
+    pub loss: TrainLoss,
     pub weights: LossWeights,
     /// Validation pairs drawn (once, from the seed) among the held-out shapes.
     pub validation_pairs: usize,
@@ -56,6 +71,7 @@ impl Default for TrainConfig {
             seed: 0,
             schedule: HeatSchedule::new(vec![(0, 0.1), (5000, 0.01)])
                 .expect("valid default schedule"),
+            loss: TrainLoss::Heat,
             weights: LossWeights::default(),
             validation_pairs: 8,
             validate_every: 500,
@@ -117,6 +133,9 @@ pub struct TrainOptions {
     pub checkpoint: Option<PathBuf>,
     /// Resume from this checkpoint file.
     pub resume: Option<PathBuf>,
+    /// Start from these weights (safetensors of a model with the run's network configuration)
+    /// instead of the seeded initialisation: fine-tuning, e.g. `match --optimize`.
+    pub base_weights: Option<Vec<u8>>,
 }
 
 /// Result of a run.
@@ -163,6 +182,15 @@ pub fn siamese_features(
     }
 }
 
+/// What supervises one pair: heat kernels at a diffusion time, or geodesic distance matrices of the
+/// two subsets.
+pub enum DataTerm {
+    /// Heat-kernel loss `||H_X - Q^T H_Y Q||^2 / n_X^2` at diffusion time t (unit-area shapes).
+    Heat { t: f64 },
+    /// Geodesic-matrix loss `||D_X - Q^T D_Y Q||^2 / n_X^2` (m_X x m_X and m_Y x m_Y).
+    Geodesic { d_x: Tensor<2>, d_y: Tensor<2> },
+}
+
 /// The training objective of one pair (X, Y) at diffusion time t: the heat-kernel loss
 /// `||H_X - Q^T H_Y Q||^2 / n_X^2` plus the weighted SURFMNet penalties. Differentiable in the network
 /// weights and in the descriptors of both slices.
@@ -172,6 +200,18 @@ pub fn pair_objective(
     x: &SpectralSlice,
     y: &SpectralSlice,
     t: f64,
+    w: &LossWeights,
+) -> Result<(Tensor<1>, LossParts), FmNetError> {
+    pair_objective_with(net, cfg, x, y, DataTerm::Heat { t }, w)
+}
+
+/// [`pair_objective`] with any [`DataTerm`]; `LossParts::heat` holds the data term's value.
+pub fn pair_objective_with(
+    net: &FmNet,
+    cfg: &FmNetConfig,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: DataTerm,
     w: &LossWeights,
 ) -> Result<(Tensor<1>, LossParts), FmNetError> {
     let (fx, fy) = siamese_features(net, cfg, x.desc.clone(), y.desc.clone());
@@ -184,8 +224,13 @@ pub fn pair_objective(
     });
     let c_xy = functional_map(a.clone(), b.clone(), reg_xy)?;
     let q = soft_correspondence(y.phi.clone(), c_xy.clone(), x.phi.clone());
-    let h_x = heat_kernel_restricted(x.phi.clone(), &x.evals, t);
-    let heat = heat_kernel_loss(q, h_x, heat_weights(y.phi.clone(), &y.evals, t));
+    let heat = match term {
+        DataTerm::Heat { t } => {
+            let h_x = heat_kernel_restricted(x.phi.clone(), &x.evals, t);
+            heat_kernel_loss(q, h_x, heat_weights(y.phi.clone(), &y.evals, t))
+        }
+        DataTerm::Geodesic { d_x, d_y } => geodesic_matrix_loss(q, d_x, d_y),
+    };
     let mut parts = LossParts::default();
     let scalar = |v: &Tensor<1>| tensor_values(v).first().copied().unwrap_or(f32::NAN) as f64;
     parts.heat = scalar(&heat);
@@ -255,6 +300,35 @@ fn draw_pair(
         sy = draw_subset(rng, shapes[j].n(), m);
     }
     (i, j, sx, sy)
+}
+
+/// A pair for the geodesic loss: subsets drawn from each shape's geodesic pool. Returns the shapes,
+/// the vertex subsets and the pool-index subsets.
+#[allow(clippy::type_complexity)]
+fn draw_pool_pair(
+    rng: &mut ChaCha8Rng,
+    shapes: &[TrainingShape],
+    m: usize,
+) -> Result<(usize, usize, Vec<usize>, Vec<usize>, Vec<usize>, Vec<usize>), FmNetError> {
+    let i = rng.random_range(0..shapes.len());
+    let mut j = rng.random_range(0..shapes.len() - 1);
+    if j >= i {
+        j += 1;
+    }
+    let pool = |s: &TrainingShape| {
+        s.geodesics.clone().ok_or_else(|| {
+            FmNetError::Config(format!(
+                "{}: the geodesic loss needs a geodesic pool for every training shape",
+                s.name
+            ))
+        })
+    };
+    let (px, py) = (pool(&shapes[i])?, pool(&shapes[j])?);
+    let ix = draw_subset(rng, px.len(), m);
+    let iy = draw_subset(rng, py.len(), m);
+    let sx = ix.iter().map(|&a| px.vertices[a]).collect();
+    let sy = iy.iter().map(|&a| py.vertices[a]).collect();
+    Ok((i, j, sx, sy, ix, iy))
 }
 
 #[derive(Serialize, Deserialize)]
@@ -428,6 +502,9 @@ fn validation_set(
         .collect()
 }
 
+/// The validation loss is always the heat-kernel loss at the schedule's first t, also for runs trained
+/// with the geodesic loss: held-out shapes need no geodesics, and the arms of an experiment share one
+/// yardstick (the test-set geodesic error is the figure that decides between them).
 fn validation_loss(
     net: &FmNet,
     cfg: &TrainConfig,
@@ -478,7 +555,7 @@ pub fn train(
                 cfg.model.width
             )));
         }
-        TrainingShape::new(
+        let mut t = TrainingShape::new(
             &s.name,
             s.evecs.as_ref(),
             &s.evals,
@@ -486,7 +563,28 @@ pub fn train(
             s.desc.clone(),
             s.width,
             cfg.k,
-        )
+        )?;
+        t.geodesics = s.geodesics.clone();
+        if cfg.loss == TrainLoss::Geodesic {
+            match &t.geodesics {
+                Some(p) if p.len() >= cfg.subset_size.min(t.n()) => {}
+                Some(p) => {
+                    return Err(FmNetError::Config(format!(
+                        "{}: geodesic pool of {} vertices is smaller than the subset size {}",
+                        s.name,
+                        p.len(),
+                        cfg.subset_size
+                    )))
+                }
+                None => {
+                    return Err(FmNetError::Config(format!(
+                        "{}: the geodesic loss needs a geodesic pool for every training shape",
+                        s.name
+                    )))
+                }
+            }
+        }
+        Ok(t)
     };
     let shapes: Vec<TrainingShape> = shapes.iter().map(check).collect::<Result<_, _>>()?;
     let val: Vec<TrainingShape> = val.iter().map(check).collect::<Result<_, _>>()?;
@@ -494,7 +592,10 @@ pub fn train(
     let mut st = match &opts.resume {
         Some(p) => load_checkpoint(p, cfg, &device)?,
         None => State {
-            net: FmNet::init(&cfg.model, &device)?,
+            net: match &opts.base_weights {
+                Some(w) => net_from_safetensors(&cfg.model, w, &device)?,
+                None => FmNet::init(&cfg.model, &device)?,
+            },
             optim: AdamConfig::new().init(),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
             iteration: 0,
@@ -531,10 +632,24 @@ pub fn train(
                 "heat schedule: t in force (k_eff = #eigenvalues with lambda t < 1)"
             );
         }
-        let (i, j, sx, sy) = draw_pair(&mut st.rng, &shapes, cfg.subset_size);
-        let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
-        let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
-        match pair_objective(&st.net, &cfg.model, &x, &y, t, &cfg.weights) {
+        let (i, j, x, y, term) = match cfg.loss {
+            TrainLoss::Heat => {
+                let (i, j, sx, sy) = draw_pair(&mut st.rng, &shapes, cfg.subset_size);
+                let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
+                let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
+                (i, j, x, y, DataTerm::Heat { t })
+            }
+            TrainLoss::Geodesic => {
+                let (i, j, sx, sy, ix, iy) = draw_pool_pair(&mut st.rng, &shapes, cfg.subset_size)?;
+                let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
+                let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
+                let pool = |s: &TrainingShape| s.geodesics.clone().expect("checked above");
+                let d_x = pool(&shapes[i]).submatrix(&ix, &device);
+                let d_y = pool(&shapes[j]).submatrix(&iy, &device);
+                (i, j, x, y, DataTerm::Geodesic { d_x, d_y })
+            }
+        };
+        match pair_objective_with(&st.net, &cfg.model, &x, &y, term, &cfg.weights) {
             Ok((loss, parts)) => {
                 if !parts.total.is_finite() {
                     return Err(FmNetError::Config(format!(

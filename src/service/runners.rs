@@ -80,6 +80,7 @@ impl JobRunner for FmNetTrainer {
         let opts = TrainOptions {
             checkpoint: Some(ckpt.clone()),
             resume: ckpt.is_file().then(|| ckpt.clone()),
+            ..Default::default()
         };
         let rel_ckpt = format!("checkpoints/{}/trainer.ckpt", ctx.job.id);
         let outcome = fmnet::train(
