@@ -914,75 +914,6 @@ fn training_helps_and_model_files_round_trip() {
     std::fs::remove_dir_all(dir).ok();
 }
 
-/// Speed: one training step (both networks, solve, soft map, heat loss, backward, Adam) on two
-/// 1500-vertex subsets with 7 blocks of width 352 and k = 120. The target is 0.3 s on 2 cores; the
-/// bound asserted is loose because the machine is shared.
-#[test]
-fn training_step_time_on_1500_vertex_subsets() {
-    let (n, k, width) = (2000, 120, 352);
-    let mut rng = ChaCha8Rng::seed_from_u64(12);
-    let mk = |rng: &mut ChaCha8Rng, name: &str| {
-        // an M-orthonormal basis: Gram-Schmidt of random columns under the mass inner product
-        let mass = vec![1.0 / n as f64; n];
-        let mut phi = Mat::from_fn(n, k, |_, _| rng.random_range(-1.0..1.0));
-        for j in 0..k {
-            for p in 0..j {
-                let d: f64 = (0..n).map(|i| phi[(i, j)] * mass[i] * phi[(i, p)]).sum();
-                for i in 0..n {
-                    phi[(i, j)] -= d * phi[(i, p)];
-                }
-            }
-            let nn: f64 = (0..n)
-                .map(|i| phi[(i, j)].powi(2) * mass[i])
-                .sum::<f64>()
-                .sqrt();
-            for i in 0..n {
-                phi[(i, j)] /= nn;
-            }
-        }
-        let evals: Vec<f64> = (0..k)
-            .map(|i| 4.0 * std::f64::consts::PI * i as f64)
-            .collect();
-        let desc: Vec<f32> = (0..n * width)
-            .map(|_| rng.random_range(-0.1..0.1))
-            .collect();
-        TrainingShape::new(name, phi.as_ref(), &evals, mass, desc, width, k).unwrap()
-    };
-    let shapes = vec![mk(&mut rng, "a"), mk(&mut rng, "b")];
-    let cfg = TrainConfig {
-        model: FmNetConfig::default(),
-        k,
-        iterations: 4,
-        subset_size: 1500,
-        schedule: HeatSchedule::constant(0.01).unwrap(),
-        validation_pairs: 0,
-        validate_every: 0,
-        checkpoint_every: 0,
-        ..Default::default()
-    };
-    let mut times = Vec::new();
-    let mut last = std::time::Instant::now();
-    train(
-        &shapes,
-        &[],
-        &cfg,
-        &TrainOptions::default(),
-        |p| {
-            times.push(last.elapsed().as_secs_f64());
-            last = std::time::Instant::now();
-            assert!(p.loss.is_finite());
-        },
-        &AtomicBool::new(false),
-    )
-    .unwrap();
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
-    let best = times[1..].iter().cloned().fold(f64::INFINITY, f64::min);
-    println!("training step (2 x 1500 vertices, 7 blocks, k = 120), {threads} threads available: {times:.3?} s, best {best:.3} s");
-    assert!(best < 3.0, "a step took {best} s");
-}
-
 // ---------- geodesic-matrix loss in the trainer, fine-tuning from base weights ----------
 
 fn c_error_to_truth(model: &FmNetModel, x: &TrainingShape, y: &TrainingShape) -> f64 {
@@ -1012,7 +943,10 @@ fn geodesic_pool_matches_great_circle_distances() {
         assert_eq!(pool.dist[a * p + a], 0.0);
         for b in 0..p {
             assert_eq!(pool.dist[a * p + b], pool.dist[b * p + a]);
-            let (u, v) = (mesh.positions[pool.vertices[a]], mesh.positions[pool.vertices[b]]);
+            let (u, v) = (
+                mesh.positions[pool.vertices[a]],
+                mesh.positions[pool.vertices[b]],
+            );
             let cos = (u[0] * v[0] + u[1] * v[1] + u[2] * v[2]) / (r * r);
             let exact = r * cos.clamp(-1.0, 1.0).acos();
             if exact > 0.3 * r {
@@ -1021,7 +955,8 @@ fn geodesic_pool_matches_great_circle_distances() {
         }
     }
     // exactly the solver's symmetrised distances between the pool members
-    let solver = heatcorr::geodesic::GeodesicSolver::new(&mesh.positions, &mesh.faces, 1.0).unwrap();
+    let solver =
+        heatcorr::geodesic::GeodesicSolver::new(&mesh.positions, &mesh.faces, 1.0).unwrap();
     let d = solver.distances_from(&pool.vertices).unwrap();
     for a in 0..p {
         for b in 0..p {
@@ -1066,7 +1001,14 @@ fn geodesic_loss_training_moves_the_map_towards_the_truth() {
     cfg.validation_pairs = 0;
     cfg.loss = TrainLoss::Geodesic;
     let no = AtomicBool::new(false);
-    let err = train(&plain[..3], &[], &cfg, &TrainOptions::default(), |_| {}, &no);
+    let err = train(
+        &plain[..3],
+        &[],
+        &cfg,
+        &TrainOptions::default(),
+        |_| {},
+        &no,
+    );
     assert!(matches!(err, Err(FmNetError::Config(_))));
     let untrained = FmNetModel {
         config: cfg.model.clone(),
@@ -1076,13 +1018,24 @@ fn geodesic_loss_training_moves_the_map_towards_the_truth() {
         train: Some(cfg.clone()),
     };
     let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
-    let out = train(&shapes[..3], &[], &cfg, &TrainOptions::default(), |_| {}, &no).unwrap();
+    let out = train(
+        &shapes[..3],
+        &[],
+        &cfg,
+        &TrainOptions::default(),
+        |_| {},
+        &no,
+    )
+    .unwrap();
     let e1 = c_error_to_truth(&out.model, &shapes[0], &shapes[3]);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
     let (l0, l1) = (mean(&out.losses[..10]), mean(&out.losses[50..]));
     println!("geodesic loss {l0:.4e} -> {l1:.4e}; ||C - C_gt|| / ||C_gt|| {e0:.3} -> {e1:.3}");
     assert!(l1 < 0.8 * l0, "geodesic loss {l0} -> {l1}");
-    assert!(e1 < e0, "C did not move towards the ground truth: {e0} -> {e1}");
+    assert!(
+        e1 < e0,
+        "C did not move towards the ground truth: {e0} -> {e1}"
+    );
 }
 
 /// A run from base weights starts exactly from them (zero iterations return them unchanged), and

@@ -300,23 +300,30 @@ fn confidence_is_low_where_the_target_lacks_a_counterpart() {
     assert!(cap_mean < 0.1 && kept_mean > 0.4);
 }
 
+/// The blocked nearest-neighbour search at FAUST size (several query blocks) against brute force on
+/// sampled queries. Its speed is measured by `heatcorr bench`, not here.
 #[test]
-fn nearest_rows_speed_6890_by_6890_k150() {
+fn nearest_rows_at_6890_by_6890_k150_matches_brute_force() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let (n, k) = (6890, 150);
     let q = Mat::<f64>::from_fn(n, k, |_, _| rng.random_range(-1.0..1.0));
     let d = Mat::<f64>::from_fn(n, k, |_, _| rng.random_range(-1.0..1.0));
-    let _ = nearest_rows(q.subrows(0, 300), d.as_ref()).unwrap(); // warm-up
-    let t = Instant::now();
-    let (idx, _) = nearest_rows(q.as_ref(), d.as_ref()).unwrap();
-    let dt = t.elapsed().as_secs_f64();
-    println!(
-        "nearest_rows 6890 x 6890, k = 150: {dt:.3} s on {} rayon threads",
-        rayon::current_num_threads()
-    );
+    let (idx, dist) = nearest_rows(q.as_ref(), d.as_ref()).unwrap();
     assert_eq!(idx.len(), n);
-    // loose bound for a shared 2-core machine at test opt-level; the measured figure is in the report
-    assert!(dt < 3.0, "{dt} s");
+    for i in (0..n).step_by(37) {
+        let sq = |j: usize| (0..k).map(|c| (q[(i, c)] - d[(j, c)]).powi(2)).sum::<f64>();
+        let (best, best_d) = (0..n)
+            .map(|j| (j, sq(j)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .unwrap();
+        assert_eq!(idx[i] as usize, best, "query {i}");
+        // squared distance, as the f64 brute force computes it
+        assert!(
+            (dist[i] - best_d).abs() <= 1e-9 * best_d,
+            "query {i}: {} vs {best_d}",
+            dist[i]
+        );
+    }
 }
 
 use heatcorr::geodesic::{dijkstra_edge_distances, Boundary, GeodesicSolver, HeatMethodOptions};

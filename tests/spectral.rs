@@ -13,7 +13,6 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use std::f64::consts::PI;
 use std::path::Path;
-use std::time::Instant;
 
 fn area(m: &TriMesh) -> f64 {
     lumped_mass(&m.positions, &m.faces, MassKind::Barycentric)
@@ -348,28 +347,4 @@ fn faust_robust_eigenvalues_match_reference() {
     println!("robust: residual {r:.2e}, orthonormality {o:.2e}");
     assert!(r <= 1e-8 && o <= 1e-8);
     compare("robust_intrinsic_delaunay", &b.values, &reference);
-}
-
-#[test]
-fn faust_eigenbasis_timing() {
-    let Some((m, _)) = faust_000() else { return };
-    let w = cotan_stiffness(&m.positions, &m.faces).unwrap();
-    let mass = lumped_mass(&m.positions, &m.faces, MassKind::Barycentric).unwrap();
-    for parallel in [false, true] {
-        let opts = EigenOptions {
-            k: 150,
-            parallel,
-            ..Default::default()
-        };
-        let _ = eigenbasis(&w, &mass, &opts).unwrap(); // warm up
-        let t0 = Instant::now();
-        let b = eigenbasis(&w, &mass, &opts).unwrap();
-        let dt = t0.elapsed().as_secs_f64();
-        println!(
-            "eigenbasis tr_reg_000 ({} vertices), k = 150, parallel = {parallel} ({} rayon threads): {dt:.3} s, residual {:.1e}",
-            mass.len(),
-            rayon::current_num_threads(),
-            residual_max(&w, &mass, &b)
-        );
-    }
 }

@@ -12,6 +12,8 @@ use std::path::PathBuf;
 pub enum BenchCommand {
     /// Time every preprocessing phase on FAUST (when present) and on generated meshes of several sizes.
     Preprocess(PreprocessBench),
+    /// Time a training step and the network's share of it (JSON).
+    TrainStep(super::bench_train::TrainStepBench),
 }
 
 #[derive(Args)]
@@ -121,7 +123,10 @@ fn input_bytes(spec: &str) -> Result<(String, Vec<u8>, Option<Format>), String> 
 }
 
 pub fn run(cmd: BenchCommand) -> Result<(), String> {
-    let BenchCommand::Preprocess(args) = cmd;
+    let args = match cmd {
+        BenchCommand::Preprocess(args) => args,
+        BenchCommand::TrainStep(args) => return super::bench_train::run(args),
+    };
     if let Some(spec) = &args.single {
         let (name, bytes, hint) = input_bytes(spec)?;
         println!("{}", time_one(&name, &bytes, hint, &args)?);

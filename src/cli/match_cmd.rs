@@ -3,7 +3,9 @@
 use super::data;
 use clap::{Args, ValueEnum};
 use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
-use heatcorr::fmnet::model_file::load_model;
+use heatcorr::fmnet::data::TrainingShape;
+use heatcorr::fmnet::model_file::{load_model, save_model};
+use heatcorr::fmnet::{optimize_pair, PairOptimization};
 use heatcorr::shape::PreprocessParams;
 use std::io::Write;
 use std::path::PathBuf;
@@ -34,6 +36,22 @@ pub struct MatchArgs {
     /// Print timings per phase and the model used as JSON.
     #[arg(long)]
     pub json: bool,
+    /// The paper's single-pair experiment: N unsupervised heat-kernel training steps on this pair alone
+    /// (from the model's weights), then the map. 0: the model as it is.
+    #[arg(long, default_value_t = 0)]
+    pub optimize: usize,
+    /// Adam learning rate of --optimize.
+    #[arg(long, default_value_t = 1e-4)]
+    pub optimize_lr: f64,
+    /// Diffusion time of --optimize (default: the last t of the model's schedule).
+    #[arg(long)]
+    pub optimize_t: Option<f64>,
+    /// Seed of --optimize's vertex subsets.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Save the model after --optimize here (a model directory `eval` and `serve` can use).
+    #[arg(long)]
+    pub save_model: Option<PathBuf>,
     /// Largest accepted mesh.
     #[arg(long, default_value_t = heatcorr::mesh::io::ReadOptions::default().max_vertices)]
     pub max_vertices: usize,
@@ -62,6 +80,62 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         },
         zoomout: None,
     };
+    let mut optimize_json = serde_json::Value::Null;
+    let model = if args.optimize > 0 {
+        let t2 = std::time::Instant::now();
+        let ts = |name: &str, s: &heatcorr::shape::Shape| {
+            TrainingShape::from_shape(name, s, model.k).map_err(|e| format!("{name}: {e}"))
+        };
+        let (x, y) = (ts("source", &src)?, ts("target", &tgt)?);
+        let popts = PairOptimization {
+            steps: args.optimize,
+            lr: args.optimize_lr,
+            t: args.optimize_t,
+            seed: args.seed,
+            ..Default::default()
+        };
+        let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let cancel = std::sync::atomic::AtomicBool::new(false);
+        let (tuned, losses) = optimize_pair(
+            &model,
+            &x,
+            &y,
+            &popts,
+            |p| {
+                if tty {
+                    eprint!(
+                        "\roptimize {}/{}: loss {:.3e} t {} {:.2} it/s   ",
+                        p.iteration, p.iterations, p.loss, p.t, p.iters_per_second
+                    );
+                }
+            },
+            &cancel,
+        )
+        .map_err(|e| e.to_string())?;
+        if tty {
+            eprintln!();
+        }
+        let finite: Vec<f64> = losses.iter().copied().filter(|l| l.is_finite()).collect();
+        let head = finite.iter().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;
+        let tail = finite.iter().rev().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;
+        optimize_json = serde_json::json!({
+            "steps": args.optimize,
+            "lr": args.optimize_lr,
+            "t": tuned.train.as_ref().map(|c| c.schedule.first_t()),
+            "loss_first5_mean": head,
+            "loss_last5_mean": tail,
+            "ms": t2.elapsed().as_secs_f64() * 1e3,
+        });
+        if let Some(dir) = &args.save_model {
+            save_model(dir, &tuned).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+        tuned
+    } else {
+        if args.save_model.is_some() {
+            return Err("--save-model needs --optimize N".into());
+        }
+        model
+    };
     let c = correspond(&model, &src, &tgt, &opts).map_err(|e| e.to_string())?;
     if let Some(out) = &args.out {
         let mut text = Vec::with_capacity(c.map.len() * 6);
@@ -84,6 +158,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                     "match": c.timings_ms,
                     "total": t0.elapsed().as_secs_f64() * 1e3,
                 },
+                "optimize": optimize_json,
                 "mean_confidence": c.confidence.iter().map(|&x| x as f64).sum::<f64>() / c.confidence.len().max(1) as f64,
             })
         );

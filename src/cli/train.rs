@@ -5,9 +5,9 @@ use super::preprocess::ParamArgs;
 use clap::{Args, ValueEnum};
 use heatcorr::fmnet::data::TrainingShape;
 use heatcorr::fmnet::model_file::{load_model, save_model};
-use heatcorr::fmnet::{GeodesicPool, TrainLoss};
 use heatcorr::fmnet::schedule::{k_eff, HeatSchedule};
 use heatcorr::fmnet::train::{train, TrainConfig, TrainOptions};
+use heatcorr::fmnet::{GeodesicPool, TrainLoss};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 

@@ -8,6 +8,7 @@ pub mod data;
 pub mod fmap_layer;
 pub mod loss;
 pub mod model;
+pub mod optimize;
 pub mod soft_map;
 
 pub use data::{GeodesicPool, SpectralSlice, TrainingShape};
@@ -44,6 +45,7 @@ pub mod schedule;
 pub mod train;
 
 pub use model_file::{load_model, load_model_on, save_model, FmNetModel};
+pub use optimize::{optimize_pair, PairOptimization};
 pub use schedule::{k_eff, HeatSchedule};
 pub use train::{
     pair_objective, pair_objective_with, train, DataTerm, Progress, TrainConfig, TrainLoss,

@@ -96,12 +96,8 @@ impl std::fmt::Display for HeatSchedule {
     }
 }
 
-/// Effective number of heat-kernel modes at time t: `k_eff(t) = #{ l : lambda_l t < 1 }`, the modes whose
-/// weight exp(-lambda t) exceeds 1/e (on unit-area shapes about 1/(4 pi t) by Weyl's law). A schedule
-/// whose k_eff exceeds the k of the basis is truncated by the basis.
-pub fn k_eff(evals: &[f64], t: f64) -> usize {
-    evals.iter().filter(|&&l| l * t < 1.0).count()
-}
+/// The count of modes with lambda t < 1, logged at every switch of t (one definition, in spectral).
+pub use crate::spectral::heat::k_eff;
 
 #[cfg(test)]
 mod tests {

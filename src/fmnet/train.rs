@@ -4,8 +4,8 @@
 use super::data::{tensor_values, SpectralSlice, TrainingShape};
 use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
 use super::loss::{
-    bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted, heat_weights,
-    laplacian_commutativity_penalty, orthogonality_penalty, LossWeights,
+    bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted,
+    heat_weights, laplacian_commutativity_penalty, orthogonality_penalty, LossWeights,
 };
 use super::model::{FmNet, FmNetConfig};
 use super::model_file::{net_from_safetensors, net_to_safetensors, FmNetModel};

@@ -20,13 +20,17 @@ fn check_indices(idx: &[usize], n: usize) -> Result<(), SpectralError> {
     }
 }
 
-/// Effective number of modes of the heat kernel at time t: the spectral weight
-/// k_eff(t) = sum_i exp(-lambda_i t), i.e. the trace of H_t times area (the heat trace Z(t) of the
-/// truncated basis). Modes with lambda t << 1 count one each, modes with lambda t >> 1 nothing; it
-/// is smooth in t (unlike a count of lambda t < 1) and it is what the truncated kernel can resolve.
-/// Compare with `k_eff_weyl` to see whether the basis is long enough for t: if k_eff(t) is close
-/// to the number of eigenpairs, t is too small for the basis.
-pub fn k_eff(eigenvalues: &[f64], t: f64) -> f64 {
+/// Effective number of modes of the heat kernel at time t (METHOD sec. 3): the eigenpairs with
+/// lambda t < 1; those with lambda t >> 1 are damped to nothing. This count is what the schedule logs
+/// at every switch of t. If it equals the number of eigenpairs, t is too small for the basis.
+pub fn k_eff(eigenvalues: &[f64], t: f64) -> usize {
+    eigenvalues.iter().filter(|&&l| l * t < 1.0).count()
+}
+
+/// The heat trace of the truncated basis, Z(t) = sum_i exp(-lambda_i t) (the trace of H_t times
+/// area): a smooth version of [`k_eff`] (modes with lambda t << 1 count one each), to compare with
+/// Weyl's [`k_eff_weyl`].
+pub fn heat_trace(eigenvalues: &[f64], t: f64) -> f64 {
     eigenvalues.iter().map(|&l| (-l.max(0.0) * t).exp()).sum()
 }
 
@@ -154,8 +158,9 @@ mod tests {
     #[test]
     fn k_eff_counts_modes() {
         let vals = [0.0, 1.0, 1.0, 1000.0];
-        assert!((k_eff(&vals, 1e-9) - 4.0).abs() < 1e-5);
-        assert!((k_eff(&vals, 1.0) - (1.0 + 2.0 * (-1.0f64).exp())).abs() < 1e-12);
+        assert!((heat_trace(&vals, 1e-9) - 4.0).abs() < 1e-5);
+        assert!((heat_trace(&vals, 1.0) - (1.0 + 2.0 * (-1.0f64).exp())).abs() < 1e-12);
+        assert_eq!(k_eff(&vals, 1e-9), 4);
         assert!((k_eff_weyl(1.0, 0.01) - 7.957747154594767).abs() < 1e-12);
     }
 

@@ -30,7 +30,7 @@ pub mod robust;
 
 pub use eigen::{eigenbasis, orthonormality_max, residual_max, EigenOptions, Eigenbasis};
 pub use heat::{
-    heat_kernel_block, heat_kernel_signature, k_eff, k_eff_weyl, wave_kernel_signature,
+    heat_kernel_block, heat_kernel_signature, heat_trace, k_eff, k_eff_weyl, wave_kernel_signature,
     LowRankHeatKernel,
 };
 pub use laplacian::{cotan_stiffness, lumped_mass};
