@@ -1082,3 +1082,71 @@ fn training_starts_from_base_weights() {
     };
     assert!(train(&shapes[..2], &[], &cfg, &opts, |_| {}, &no).is_err());
 }
+
+/// The supervised soft-error loss on pools at corresponding vertices (the bent tori share one
+/// connectivity, so vertex v is the same point on each) lowers its loss and moves C towards the
+/// ground truth; pools of different lengths are refused.
+#[test]
+fn supervised_loss_training_moves_the_map_towards_the_truth() {
+    let k = 10;
+    let base = torus(1.0, 0.4, 20, 10);
+    let bends = [0.0, 0.25, 0.5, 0.75];
+    let plain = small_set(k, 24);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let points = random_idx(&mut rng, base.positions.len(), 180);
+    let shapes: Vec<TrainingShape> = plain
+        .iter()
+        .zip(bends)
+        .map(|(s, a)| {
+            let pool = GeodesicPool::at(&bend(&base, a), points.clone()).unwrap();
+            s.clone().with_geodesics(pool).unwrap()
+        })
+        .collect();
+    let mut cfg = tiny_config(60);
+    cfg.subset_size = 120;
+    cfg.lr = 3e-3;
+    cfg.validate_every = 0;
+    cfg.checkpoint_every = 0;
+    cfg.validation_pairs = 0;
+    cfg.loss = TrainLoss::Supervised;
+    let no = AtomicBool::new(false);
+    let mut uneven = shapes[..3].to_vec();
+    uneven[1] = plain[1]
+        .clone()
+        .with_geodesics(GeodesicPool::at(&bend(&base, 0.25), points[..150].to_vec()).unwrap())
+        .unwrap();
+    assert!(matches!(
+        train(&uneven, &[], &cfg, &TrainOptions::default(), |_| {}, &no),
+        Err(FmNetError::Config(_))
+    ));
+    let untrained = FmNetModel {
+        config: cfg.model.clone(),
+        k,
+        preprocess: None,
+        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
+        train: Some(cfg.clone()),
+    };
+    let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
+    let out = train(
+        &shapes[..3],
+        &[],
+        &cfg,
+        &TrainOptions::default(),
+        |_| {},
+        &no,
+    )
+    .unwrap();
+    let e1 = c_error_to_truth(&out.model, &shapes[0], &shapes[3]);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (l0, l1) = (mean(&out.losses[..10]), mean(&out.losses[50..]));
+    println!("supervised loss {l0:.4e} -> {l1:.4e}; ||C - C_gt|| / ||C_gt|| {e0:.3} -> {e1:.3}");
+    // the expected error under a k = 10 soft map has a floor (Q is blurred), so the loss falls less
+    // than the map improves: C must come at least halfway to the truth
+    assert!(l1 < l0, "supervised loss {l0} -> {l1}");
+    assert!(
+        e1 < 0.5 * e0,
+        "C did not move towards the ground truth: {e0} -> {e1}"
+    );
+    // a repeated pool vertex is refused
+    assert!(GeodesicPool::at(&base, vec![1, 2, 1]).is_err());
+}

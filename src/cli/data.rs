@@ -74,3 +74,23 @@ pub fn stem(path: &Path) -> String {
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| path.display().to_string())
 }
+
+/// A FAUST-style correspondence file: whitespace-separated 1-based vertex indices, returned 0-based.
+pub fn read_vts(path: &Path) -> Result<Vec<u32>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    text.split_whitespace()
+        .map(|t| {
+            t.parse::<u32>()
+                .ok()
+                .filter(|&v| v >= 1)
+                .map(|v| v - 1)
+                .ok_or_else(|| format!("{}: bad index '{t}'", path.display()))
+        })
+        .collect()
+}
+
+/// `corres/<stem><suffix>` beside a mesh (the layout of ../shared/data/faust/remeshed_5k).
+pub fn vts_path(mesh: &Path, suffix: &str) -> PathBuf {
+    let dir = mesh.parent().unwrap_or(Path::new("."));
+    dir.join("corres").join(format!("{}{suffix}", stem(mesh)))
+}

@@ -44,24 +44,7 @@ pub struct EvalArgs {
     pub sample: usize,
 }
 
-fn read_vts(path: &Path) -> Result<Vec<u32>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    text.split_whitespace()
-        .map(|t| {
-            t.parse::<u32>()
-                .ok()
-                .filter(|&v| v >= 1)
-                .map(|v| v - 1)
-                .ok_or_else(|| format!("{}: bad index '{t}'", path.display()))
-        })
-        .collect()
-}
-
-fn vts_path(mesh: &Path, suffix: &str) -> PathBuf {
-    let dir = mesh.parent().unwrap_or(Path::new("."));
-    dir.join("corres")
-        .join(format!("{}{suffix}", data::stem(mesh)))
-}
+use super::data::{read_vts, vts_path};
 
 /// Source vertices to evaluate, their ground-truth target vertices, and (when known) the mirrored
 /// ground truth, all in uploaded vertex indices.

@@ -42,6 +42,11 @@ pub struct TrainArgs {
     /// drawn from them. Memory: pool^2 x 4 bytes per shape.
     #[arg(long, default_value_t = 2000)]
     pub geodesic_pool: usize,
+    /// Ground truth for --loss supervised: identity (vertex i is the same point on every training
+    /// mesh, e.g. FAUST registrations) or vts (`corres/<name>.vts` beside each mesh, line k the same
+    /// point on every shape).
+    #[arg(long, value_enum, default_value_t = super::eval::GroundTruth::Identity)]
+    pub gt: super::eval::GroundTruth,
     /// Start from this model's weights (same network configuration) instead of a fresh initialisation.
     #[arg(long)]
     pub init: Option<PathBuf>,
@@ -78,14 +83,9 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let loss = match args.loss {
         LossArg::Heat => TrainLoss::Heat,
         LossArg::Geodesic => TrainLoss::Geodesic,
-        LossArg::Supervised => {
-            return Err(
-                "--loss supervised is not wired into the trainer in this build (the loss exists as a function; training data carries no ground-truth maps yet)"
-                    .into(),
-            )
-        }
+        LossArg::Supervised => TrainLoss::Supervised,
     };
-    if loss == TrainLoss::Geodesic && args.geodesic_pool < args.vertices {
+    if loss != TrainLoss::Heat && args.geodesic_pool < args.vertices {
         return Err(format!(
             "--geodesic-pool ({}) must be at least --vertices ({})",
             args.geodesic_pool, args.vertices
@@ -106,6 +106,17 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let schedule = HeatSchedule::parse(&args.schedule).map_err(|e| e.to_string())?;
     let load = |paths: &[PathBuf], pools: bool| -> Result<Vec<TrainingShape>, String> {
         let files = data::expand(paths)?;
+        // supervised: pools at the same body points on every shape (the ground truth)
+        let body_points = if pools && loss == TrainLoss::Supervised {
+            Some(supervised_body_points(
+                &files,
+                args.gt,
+                args.geodesic_pool,
+                args.seed,
+            )?)
+        } else {
+            None
+        };
         let mut out = Vec::with_capacity(files.len());
         for (i, f) in files.iter().enumerate() {
             eprint!(
@@ -118,8 +129,33 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             let mut ts = TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
                 .map_err(|e| format!("{}: {e}", f.display()))?;
             if pools {
-                let pool = GeodesicPool::compute(&s.mesh, args.geodesic_pool, args.seed ^ i as u64)
-                    .map_err(|e| format!("{}: {e}", f.display()))?;
+                let pool = match &body_points {
+                    Some(bp) => {
+                        if args.gt == super::eval::GroundTruth::Identity
+                            && s.upload_vertices != bp.0
+                        {
+                            return Err(format!(
+                                "--gt identity needs one vertex count on every training mesh ({} differs)",
+                                f.display()
+                            ));
+                        }
+                        // uploaded vertex -> processing vertex
+                        let verts: Vec<usize> = bp.1[i]
+                            .iter()
+                            .map(|&u| {
+                                s.upload_lift
+                                    .get(u as usize)
+                                    .map(|l| l.nearest as usize)
+                                    .ok_or_else(|| {
+                                        format!("{}: ground-truth vertex {u} out of range", f.display())
+                                    })
+                            })
+                            .collect::<Result<_, _>>()?;
+                        GeodesicPool::at(&s.mesh, verts)
+                    }
+                    None => GeodesicPool::compute(&s.mesh, args.geodesic_pool, args.seed ^ i as u64),
+                }
+                .map_err(|e| format!("{}: {e}", f.display()))?;
                 ts = ts.with_geodesics(pool).map_err(|e| e.to_string())?;
             }
             out.push(ts);
@@ -226,4 +262,58 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     .map_err(|e| e.to_string())?;
     println!("{summary}");
     Ok(())
+}
+
+/// The number of body points and, for each training file, the uploaded vertices of `size` body points drawn from `seed`: body point k
+/// is vertex k of every mesh (identity) or line k of every `corres/<name>.vts` (vts).
+fn supervised_body_points(
+    files: &[PathBuf],
+    gt: super::eval::GroundTruth,
+    size: usize,
+    seed: u64,
+) -> Result<(usize, Vec<Vec<u32>>), String> {
+    use rand::SeedableRng;
+    let per_file: Vec<Option<Vec<u32>>> = match gt {
+        super::eval::GroundTruth::Identity => vec![None; files.len()],
+        super::eval::GroundTruth::Vts => files
+            .iter()
+            .map(|f| data::read_vts(&data::vts_path(f, ".vts")).map(Some))
+            .collect::<Result<_, _>>()?,
+    };
+    let count = match gt {
+        super::eval::GroundTruth::Identity => {
+            // the first mesh's vertex count; the loader checks that every mesh has it
+            let Some(f) = files.first() else {
+                return Err("no training meshes".into());
+            };
+            let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+            heatcorr::mesh::io::read_mesh(&bytes, None, &Default::default())
+                .map_err(|e| format!("{}: {e}", f.display()))?
+                .positions
+                .len()
+        }
+        super::eval::GroundTruth::Vts => {
+            let lens: Vec<usize> = per_file
+                .iter()
+                .map(|v| v.as_ref().map_or(0, |v| v.len()))
+                .collect();
+            if lens.windows(2).any(|w| w[0] != w[1]) {
+                return Err("the .vts files of the training meshes have different lengths".into());
+            }
+            lens.first().copied().unwrap_or(0)
+        }
+    };
+    if count == 0 {
+        return Err("no ground-truth points".into());
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5045_5256);
+    let points = rand::seq::index::sample(&mut rng, count, size.min(count)).into_vec();
+    let per_shape = per_file
+        .iter()
+        .map(|v| match v {
+            None => points.iter().map(|&k| k as u32).collect(),
+            Some(v) => points.iter().map(|&k| v[k]).collect(),
+        })
+        .collect();
+    Ok((count, per_shape))
 }

@@ -247,6 +247,27 @@ impl GeodesicPool {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let vertices = sample(&mut rng, n, size.min(n)).into_vec();
+        Self::at(mesh, vertices)
+    }
+
+    /// The pool of the given vertices (distinct, in range). With pools built at corresponding
+    /// vertices of several shapes (pool member i the same body point on each), the pools carry the
+    /// ground truth the supervised loss needs.
+    pub fn at(mesh: &crate::mesh::TriMesh, vertices: Vec<usize>) -> Result<Self, FmNetError> {
+        let n = mesh.positions.len();
+        if vertices.is_empty() || vertices.iter().any(|&v| v >= n) {
+            return Err(FmNetError::Config(
+                "geodesic pool vertices empty or out of range".into(),
+            ));
+        }
+        let mut seen = vec![false; n];
+        for &v in &vertices {
+            if std::mem::replace(&mut seen[v], true) {
+                return Err(FmNetError::Config(format!(
+                    "geodesic pool vertex {v} given twice"
+                )));
+            }
+        }
         let solver = crate::geodesic::GeodesicSolver::new(&mesh.positions, &mesh.faces, 1.0)
             .map_err(|e| FmNetError::InvalidShape(format!("geodesics: {e}")))?;
         let p = vertices.len();
@@ -288,14 +309,18 @@ impl GeodesicPool {
 
     /// Distances among the pool members `idx` (pool indices) as an m x m tensor.
     pub fn submatrix(&self, idx: &[usize], device: &Device) -> Tensor<2> {
+        self.block(idx, idx, device)
+    }
+
+    /// Distances from the pool members `rows` to the pool members `cols` (|rows| x |cols|).
+    pub fn block(&self, rows: &[usize], cols: &[usize], device: &Device) -> Tensor<2> {
         let p = self.len();
-        let m = idx.len();
-        let mut v = Vec::with_capacity(m * m);
-        for &a in idx {
-            for &b in idx {
+        let mut v = Vec::with_capacity(rows.len() * cols.len());
+        for &a in rows {
+            for &b in cols {
                 v.push(self.dist[a * p + b]);
             }
         }
-        Tensor::from_data(TensorData::new(v, [m, m]), device)
+        Tensor::from_data(TensorData::new(v, [rows.len(), cols.len()]), device)
     }
 }

@@ -5,7 +5,8 @@ use super::data::{tensor_values, SpectralSlice, TrainingShape};
 use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
 use super::loss::{
     bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted,
-    heat_weights, laplacian_commutativity_penalty, orthogonality_penalty, LossWeights,
+    heat_weights, laplacian_commutativity_penalty, orthogonality_penalty,
+    supervised_soft_error_loss, LossWeights,
 };
 use super::model::{FmNet, FmNetConfig};
 use super::model_file::{net_from_safetensors, net_to_safetensors, FmNetModel};
@@ -33,6 +34,9 @@ pub enum TrainLoss {
     /// Geodesic-matrix loss (Halimi et al. 2019) on each shape's [`GeodesicPool`]
     /// (subsets drawn from the pool).
     Geodesic,
+    /// Supervised soft-error loss (Litany et al. 2017) on pools built at corresponding vertices
+    /// (pool member i is the same point on every shape: the ground truth).
+    Supervised,
 }
 
 /// Everything that decides a training run's result.
@@ -189,6 +193,8 @@ pub enum DataTerm {
     Heat { t: f64 },
     /// Geodesic-matrix loss `||D_X - Q^T D_Y Q||^2 / n_X^2` (m_X x m_X and m_Y x m_Y).
     Geodesic { d_x: Tensor<2>, d_y: Tensor<2> },
+    /// Supervised soft error: entry (y, x) of `d_y_to_gt` (m_Y x m_X) is `d_Y(y, gt(x))`.
+    Supervised { d_y_to_gt: Tensor<2> },
 }
 
 /// The training objective of one pair (X, Y) at diffusion time t: the heat-kernel loss
@@ -230,6 +236,7 @@ pub fn pair_objective_with(
             heat_kernel_loss(q, h_x, heat_weights(y.phi.clone(), &y.evals, t))
         }
         DataTerm::Geodesic { d_x, d_y } => geodesic_matrix_loss(q, d_x, d_y),
+        DataTerm::Supervised { d_y_to_gt } => supervised_soft_error_loss(q, d_y_to_gt),
     };
     let mut parts = LossParts::default();
     let scalar = |v: &Tensor<1>| tensor_values(v).first().copied().unwrap_or(f32::NAN) as f64;
@@ -565,7 +572,7 @@ pub fn train(
             cfg.k,
         )?;
         t.geodesics = s.geodesics.clone();
-        if cfg.loss == TrainLoss::Geodesic {
+        if cfg.loss != TrainLoss::Heat {
             match &t.geodesics {
                 Some(p) if p.len() >= cfg.subset_size.min(t.n()) => {}
                 Some(p) => {
@@ -587,6 +594,18 @@ pub fn train(
         Ok(t)
     };
     let shapes: Vec<TrainingShape> = shapes.iter().map(check).collect::<Result<_, _>>()?;
+    if cfg.loss == TrainLoss::Supervised {
+        let lens: Vec<usize> = shapes
+            .iter()
+            .filter_map(|s| s.geodesics.as_ref().map(|p| p.len()))
+            .collect();
+        if lens.windows(2).any(|w| w[0] != w[1]) {
+            return Err(FmNetError::Config(
+                "the supervised loss needs pools of corresponding vertices, of one length on every shape"
+                    .into(),
+            ));
+        }
+    }
     let val: Vec<TrainingShape> = val.iter().map(check).collect::<Result<_, _>>()?;
     let device = Device::flex().autodiff();
     let mut st = match &opts.resume {
@@ -647,6 +666,15 @@ pub fn train(
                 let d_x = pool(&shapes[i]).submatrix(&ix, &device);
                 let d_y = pool(&shapes[j]).submatrix(&iy, &device);
                 (i, j, x, y, DataTerm::Geodesic { d_x, d_y })
+            }
+            TrainLoss::Supervised => {
+                let (i, j, sx, sy, ix, iy) = draw_pool_pair(&mut st.rng, &shapes, cfg.subset_size)?;
+                let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
+                let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
+                // pool member a of X corresponds to pool member a of Y
+                let pool_y = shapes[j].geodesics.clone().expect("checked above");
+                let d_y_to_gt = pool_y.block(&iy, &ix, &device);
+                (i, j, x, y, DataTerm::Supervised { d_y_to_gt })
             }
         };
         match pair_objective_with(&st.net, &cfg.model, &x, &y, term, &cfg.weights) {
