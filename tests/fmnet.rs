@@ -998,7 +998,7 @@ fn geodesic_loss_training_moves_the_map_towards_the_truth() {
     cfg.lr = 3e-3;
     cfg.validate_every = 0;
     cfg.checkpoint_every = 0;
-    cfg.validation_pairs = 0;
+    cfg.validation_pairs = 2;
     cfg.loss = TrainLoss::Geodesic;
     let no = AtomicBool::new(false);
     let err = train(

@@ -551,7 +551,7 @@ pub fn train(
             "training needs at least two shapes".into(),
         ));
     }
-    let check = |s: &TrainingShape| -> Result<TrainingShape, FmNetError> {
+    let check = |s: &TrainingShape, needs_pool: bool| -> Result<TrainingShape, FmNetError> {
         if s.k() < cfg.k || s.width != cfg.model.width {
             return Err(FmNetError::InvalidShape(format!(
                 "{}: k = {}, width {} (need k >= {}, width {})",
@@ -572,7 +572,7 @@ pub fn train(
             cfg.k,
         )?;
         t.geodesics = s.geodesics.clone();
-        if cfg.loss != TrainLoss::Heat {
+        if needs_pool && cfg.loss != TrainLoss::Heat {
             match &t.geodesics {
                 Some(p) if p.len() >= cfg.subset_size.min(t.n()) => {}
                 Some(p) => {
@@ -593,7 +593,11 @@ pub fn train(
         }
         Ok(t)
     };
-    let shapes: Vec<TrainingShape> = shapes.iter().map(check).collect::<Result<_, _>>()?;
+    // validation is always the heat-kernel loss: held-out shapes need no pools
+    let shapes: Vec<TrainingShape> = shapes
+        .iter()
+        .map(|s| check(s, true))
+        .collect::<Result<_, _>>()?;
     if cfg.loss == TrainLoss::Supervised {
         let lens: Vec<usize> = shapes
             .iter()
@@ -606,7 +610,10 @@ pub fn train(
             ));
         }
     }
-    let val: Vec<TrainingShape> = val.iter().map(check).collect::<Result<_, _>>()?;
+    let val: Vec<TrainingShape> = val
+        .iter()
+        .map(|s| check(s, false))
+        .collect::<Result<_, _>>()?;
     let device = Device::flex().autodiff();
     let mut st = match &opts.resume {
         Some(p) => load_checkpoint(p, cfg, &device)?,
