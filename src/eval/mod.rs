@@ -5,7 +5,11 @@
 //! - The cumulative curve: percentage of x with e(x) <= threshold (`error_curve`, thresholds 0..0.25).
 //! - The symmetric-flip rate (`flip_stats`), see its docs for the definition.
 //! - `EvalReport`: the figures in one serialisable value; `plot`: the curves as SVG.
+//! - `baseline`: the descriptor-only ZoomOut baseline; `partial`: ground truth and statistics for
+//!   partial sources (`mesh::cut`).
 
+pub mod baseline;
+pub mod partial;
 pub mod plot;
 
 use crate::geodesic::{GeodesicError, SourceDistances};

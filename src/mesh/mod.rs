@@ -1,6 +1,7 @@
 //! Triangle meshes: the plain type, reading and writing (`io`), repair and normalisation (`repair`),
 //! and quadric simplification with a lift map (`simplify`).
 
+pub mod cut;
 pub mod generate;
 pub mod io;
 pub mod repair;

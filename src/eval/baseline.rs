@@ -1,0 +1,97 @@
+//! A descriptor-only baseline, as in pyFM's examples: no network.
+//!
+//! 1. Initial map X -> Y: for each source vertex, the target vertex with the nearest SHOT descriptor
+//!    (Euclidean, 352-d; exact, by the blocked matrix products of `matching::nearest_rows`).
+//! 2. Its functional map at a small size k_start (`fmap_from_point_map`), then ZoomOut (Melzi et al.
+//!    2019) up to k_end: `matching::zoomout` with a point-map start does exactly these two steps.
+//!
+//! It tells what the network adds over raw descriptors under the same refinement.
+
+use crate::matching::{self, MatchingError, ZoomOutInit, ZoomOutParams};
+use crate::shape::Shape;
+use faer::Mat;
+use std::time::Instant;
+
+/// SHOT length per vertex (the row length of `Shape::shot`).
+const SHOT_DIM: usize = 352;
+
+/// The baseline's answer, in the same terms as `correspond::Correspondence`.
+#[derive(Clone, Debug)]
+pub struct BaselineMap {
+    /// For every uploaded source vertex, an uploaded target vertex.
+    pub map: Vec<u32>,
+    /// Per uploaded source vertex: the confidence of the final map under ZoomOut's last C
+    /// (`matching::map_confidence`).
+    pub confidence: Vec<f32>,
+    /// The map on the processing meshes.
+    pub processing_map: Vec<u32>,
+    /// The initial descriptor nearest-neighbour map on the processing meshes.
+    pub initial_map: Vec<u32>,
+    pub nearest_neighbour_ms: f64,
+    pub zoomout_ms: f64,
+}
+
+fn shot_matrix(s: &Shape, what: &'static str) -> Result<Mat<f64>, MatchingError> {
+    let n = s.n_vertices();
+    if s.shot.len() != n * SHOT_DIM {
+        return Err(MatchingError::DimensionMismatch {
+            what: format!(
+                "{what}: {} SHOT values for {n} vertices (expected {SHOT_DIM} each)",
+                s.shot.len()
+            ),
+        });
+    }
+    Ok(Mat::from_fn(n, SHOT_DIM, |i, j| {
+        s.shot[i * SHOT_DIM + j] as f64
+    }))
+}
+
+/// The map X -> Y on the processing meshes by nearest neighbour in SHOT space:
+/// T(x) = argmin_y |SHOT_X(x) - SHOT_Y(y)|.
+pub fn descriptor_nearest_neighbour(
+    source: &Shape,
+    target: &Shape,
+) -> Result<Vec<u32>, MatchingError> {
+    let q = shot_matrix(source, "source")?;
+    let d = shot_matrix(target, "target")?;
+    Ok(matching::nearest_rows(q.as_ref(), d.as_ref())?.0)
+}
+
+/// Descriptor nearest neighbour, then ZoomOut with `params` (k_start: the size of the first functional
+/// map, built from the descriptor map), lifted to the uploaded vertex orders like `correspond`.
+pub fn descriptor_zoomout(
+    source: &Shape,
+    target: &Shape,
+    params: &ZoomOutParams,
+) -> Result<BaselineMap, MatchingError> {
+    let t = Instant::now();
+    let initial_map = descriptor_nearest_neighbour(source, target)?;
+    let nearest_neighbour_ms = t.elapsed().as_secs_f64() * 1e3;
+    let t = Instant::now();
+    let phi_x = source.eigenvectors.as_ref();
+    let phi_y = target.eigenvectors.as_ref();
+    let r = matching::zoomout(
+        phi_x,
+        phi_y,
+        &source.mass,
+        ZoomOutInit::PointMap(&initial_map),
+        params,
+    )?;
+    let conf = matching::map_confidence(phi_x, phi_y, r.c_xy.as_ref(), &r.map_xy)?;
+    let zoomout_ms = t.elapsed().as_secs_f64() * 1e3;
+    let lift = |i: usize| source.upload_lift[i].nearest as usize;
+    let map = (0..source.upload_lift.len())
+        .map(|i| target.processing_to_upload[r.map_xy[lift(i)] as usize])
+        .collect();
+    let confidence = (0..source.upload_lift.len())
+        .map(|i| conf[lift(i)] as f32)
+        .collect();
+    Ok(BaselineMap {
+        map,
+        confidence,
+        processing_map: r.map_xy,
+        initial_map,
+        nearest_neighbour_ms,
+        zoomout_ms,
+    })
+}
