@@ -12,6 +12,8 @@ use std::path::PathBuf;
 pub enum BenchCommand {
     /// Time every preprocessing phase on FAUST (when present) and on generated meshes of several sizes.
     Preprocess(PreprocessBench),
+    /// Time the heat kernel matrix against the all-pairs geodesic matrix (heat method) per mesh size.
+    HeatVsGeodesic(super::bench_heat::HeatVsGeodesicBench),
 }
 
 #[derive(Args)]
@@ -121,7 +123,10 @@ fn input_bytes(spec: &str) -> Result<(String, Vec<u8>, Option<Format>), String> 
 }
 
 pub fn run(cmd: BenchCommand) -> Result<(), String> {
-    let BenchCommand::Preprocess(args) = cmd;
+    let args = match cmd {
+        BenchCommand::Preprocess(args) => args,
+        BenchCommand::HeatVsGeodesic(args) => return super::bench_heat::run(args),
+    };
     if let Some(spec) = &args.single {
         let (name, bytes, hint) = input_bytes(spec)?;
         println!("{}", time_one(&name, &bytes, hint, &args)?);

@@ -1,13 +1,23 @@
 //! `heatcorr eval --pairs FILE`: mean geodesic error (x100, in units of sqrt(area)), the cumulative
 //! curve over thresholds 0..0.25 and the symmetric-flip rate, as JSON, with the curves as SVG.
+//!
+//! `--method` picks the maps compared on the same pairs and points: the network alone, the network
+//! with ZoomOut, and the descriptor-only ZoomOut baseline (`eval::baseline`). `--partial F` cuts F of
+//! each source's area away first (`mesh::cut`) and scores the kept vertices through the cut's index
+//! map, with the mean confidence and error near the cut and far from it.
 
 use super::data;
 use clap::{Args, ValueEnum};
 use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
 use heatcorr::eval::plot::{curves_svg, CurveSeries};
-use heatcorr::eval::{self, EvalReport};
+use heatcorr::eval::{self, baseline, partial, EvalReport};
 use heatcorr::fmnet::model_file::load_model;
 use heatcorr::geodesic::GeodesicSolver;
+use heatcorr::matching::ZoomOutParams;
+use heatcorr::mesh::cut::Cut;
+use heatcorr::mesh::io::{self, Format, ReadOptions};
+use heatcorr::mesh::repair::total_area;
+use heatcorr::pipeline::{self, content_hash};
 use heatcorr::shape::{PreprocessParams, Shape};
 use serde_json::json;
 use std::path::{Path, PathBuf};
@@ -20,6 +30,30 @@ pub enum GroundTruth {
     Vts,
 }
 
+/// How the vertex map of a pair is computed.
+#[derive(Clone, Copy, Debug, ValueEnum, PartialEq, Eq)]
+pub enum Method {
+    /// The network's functional map, spectral nearest neighbour.
+    #[value(alias = "none")]
+    Network,
+    /// The network's functional map refined by ZoomOut (k 20 -> the shapes' k, step 5).
+    #[value(alias = "zoomout")]
+    NetworkZoomout,
+    /// No network (pyFM style): SHOT nearest neighbour -> its k = 20 functional map -> ZoomOut
+    /// (k 20 -> the shapes' k, step 5).
+    DescriptorZoomout,
+}
+
+impl Method {
+    fn name(self) -> &'static str {
+        match self {
+            Method::Network => "network",
+            Method::NetworkZoomout => "network-zoomout",
+            Method::DescriptorZoomout => "descriptor-zoomout",
+        }
+    }
+}
+
 #[derive(Args)]
 pub struct EvalArgs {
     /// A text file with one "SOURCE TARGET" pair of mesh paths per line (# comments allowed).
@@ -29,9 +63,16 @@ pub struct EvalArgs {
     pub gt: GroundTruth,
     #[arg(long, env = "HEATCORR_MODEL", default_value = super::match_cmd::DEFAULT_MODEL)]
     pub model: PathBuf,
-    /// Refinements to evaluate, each as its own curve.
-    #[arg(long, value_delimiter = ',', default_value = "none,zoomout")]
-    pub refine: Vec<super::match_cmd::RefineArg>,
+    /// Methods to evaluate, each as its own curve (`--refine none,zoomout` is the old spelling of
+    /// `--method network,network-zoomout`).
+    #[arg(
+        long = "method",
+        alias = "refine",
+        value_enum,
+        value_delimiter = ',',
+        default_value = "network,network-zoomout"
+    )]
+    pub methods: Vec<Method>,
     /// Write the curves as an SVG plot.
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -42,6 +83,18 @@ pub struct EvalArgs {
     /// list; 0 = all). Each distinct ground-truth point costs one geodesic source.
     #[arg(long, default_value_t = 1000)]
     pub sample: usize,
+    /// Partial sources: remove this fraction of each source's area (a geodesic ball around a seed
+    /// vertex fixed per pair, `eval::partial::cut_to_fraction`), preprocess the rest with the model's
+    /// parameters and match it to the full target. Errors are measured on the kept vertices.
+    #[arg(long)]
+    pub partial: Option<f64>,
+    /// With --partial: vertices within this distance of the cut (along edges, in units of the
+    /// original source's sqrt(area)) count as "near the cut" in the split statistics.
+    #[arg(long, default_value_t = 0.1)]
+    pub near_cut: f64,
+    /// With --partial: mixed into each pair's seed vertex choice (another value cuts other regions).
+    #[arg(long, default_value_t = 0)]
+    pub partial_seed: u64,
 }
 
 fn read_vts(path: &Path) -> Result<Vec<u32>, String> {
@@ -71,21 +124,19 @@ fn ground_truth(
     gt: GroundTruth,
     src: &Path,
     tgt: &Path,
-    s: &Shape,
-    t: &Shape,
+    n_src: usize,
+    n_tgt: usize,
 ) -> Result<Truth, String> {
     match gt {
         GroundTruth::Identity => {
-            if s.upload_vertices != t.upload_vertices {
+            if n_src != n_tgt {
                 return Err(format!(
-                    "--gt identity needs equal vertex counts ({} has {}, {} has {})",
+                    "--gt identity needs equal vertex counts ({} has {n_src}, {} has {n_tgt})",
                     src.display(),
-                    s.upload_vertices,
                     tgt.display(),
-                    t.upload_vertices
                 ));
             }
-            let idx: Vec<u32> = (0..s.upload_vertices as u32).collect();
+            let idx: Vec<u32> = (0..n_src as u32).collect();
             Ok((idx.clone(), idx, None))
         }
         GroundTruth::Vts => {
@@ -102,6 +153,98 @@ fn ground_truth(
     }
 }
 
+/// A cut may remove this much more area than asked (see `eval::partial::cut_to_fraction`).
+const CUT_TOLERANCE: f64 = 0.02;
+
+/// A source cut for `--partial`: the preprocessed partial shape, the cut, and which partial vertices
+/// lie near the cut.
+struct PartialSource {
+    shape: Shape,
+    seed: usize,
+    cut: Cut,
+    n_original: usize,
+    near: Vec<bool>,
+}
+
+fn partial_source(
+    src: &Path,
+    tgt: &Path,
+    args: &EvalArgs,
+    fraction: f64,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+) -> Result<PartialSource, String> {
+    let bytes = std::fs::read(src).map_err(|e| format!("cannot read {}: {e}", src.display()))?;
+    let mesh = io::read_mesh(&bytes, io::format_from_extension(src), limits)
+        .map_err(|e| format!("{}: {e}", src.display()))?;
+    let name = format!(
+        "{} -> {} #{}",
+        data::stem(src),
+        data::stem(tgt),
+        args.partial_seed
+    );
+    let (cut, seed) = partial::cut_to_fraction(&mesh, &name, fraction, CUT_TOLERANCE)
+        .map_err(|e| format!("{}: cut: {e}", src.display()))?;
+    let ply = io::write_mesh(&cut.mesh, Format::Ply);
+    let shape = match &args.cache {
+        Some(dir) => {
+            // through the shape cache: the partial mesh is written beside it, named by its content
+            let d = dir.join("partial");
+            std::fs::create_dir_all(&d).map_err(|e| format!("{}: {e}", d.display()))?;
+            let p = d.join(format!(
+                "{}-{}.ply",
+                data::stem(src),
+                &content_hash(&ply)[..16]
+            ));
+            if !p.exists() {
+                heatcorr::fsutil::write_atomic(&p, &ply)
+                    .map_err(|e| format!("{}: {e}", p.display()))?;
+            }
+            data::load_shape(&p, params, limits, Some(dir))?
+        }
+        None => {
+            pipeline::preprocess(&ply, Some(Format::Ply), params, limits)
+                .map_err(|e| format!("{} (partial): {e}", src.display()))?
+                .0
+        }
+    };
+    if shape.upload_vertices != cut.mesh.n_vertices() {
+        return Err(format!(
+            "{}: the partial shape has {} uploaded vertices, the cut {}",
+            src.display(),
+            shape.upload_vertices,
+            cut.mesh.n_vertices()
+        ));
+    }
+    let radius = args.near_cut * total_area(&mesh.positions, &mesh.faces).sqrt();
+    let near = partial::near_cut(&cut, radius).map_err(|e| e.to_string())?;
+    Ok(PartialSource {
+        shape,
+        seed,
+        cut,
+        n_original: mesh.n_vertices(),
+        near,
+    })
+}
+
+/// Everything gathered for one method over all pairs.
+struct Variant {
+    method: Method,
+    errors: Vec<f64>,
+    per_pair: Vec<serde_json::Value>,
+    flipped: usize,
+    eligible: usize,
+    /// (sum, count) of confidences of partial vertices near / far from the cut
+    conf_near: (f64, usize),
+    conf_far: (f64, usize),
+    err_near: Vec<f64>,
+    err_far: Vec<f64>,
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
 pub fn run(args: EvalArgs) -> Result<(), String> {
     let model =
         load_model(&args.model).map_err(|e| format!("model {}: {e}", args.model.display()))?;
@@ -109,7 +252,15 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         .preprocess
         .clone()
         .unwrap_or_else(PreprocessParams::default);
-    let limits = heatcorr::mesh::io::ReadOptions::default();
+    if let Some(f) = args.partial {
+        if !(f > 0.0 && f < 1.0) {
+            return Err(format!("--partial {f}: the fraction must lie in (0, 1)"));
+        }
+    }
+    if !(args.near_cut > 0.0 && args.near_cut.is_finite()) {
+        return Err(format!("--near-cut {} must be positive", args.near_cut));
+    }
+    let limits = ReadOptions::default();
     let text = std::fs::read_to_string(&args.pairs)
         .map_err(|e| format!("{}: {e}", args.pairs.display()))?;
     let base = args.pairs.parent().unwrap_or(Path::new("."));
@@ -140,18 +291,22 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     if pairs.is_empty() {
         return Err("no pairs".into());
     }
-    let mut per_variant: Vec<(String, Vec<f64>, Vec<serde_json::Value>, (usize, usize))> = args
-        .refine
+    let mut variants: Vec<Variant> = args
+        .methods
         .iter()
-        .map(|r| {
-            (
-                format!("{r:?}").to_lowercase(),
-                Vec::new(),
-                Vec::new(),
-                (0, 0),
-            )
+        .map(|&method| Variant {
+            method,
+            errors: Vec::new(),
+            per_pair: Vec::new(),
+            flipped: 0,
+            eligible: 0,
+            conf_near: (0.0, 0),
+            conf_far: (0.0, 0),
+            err_near: Vec::new(),
+            err_far: Vec::new(),
         })
         .collect();
+    let mut removed_fractions = Vec::new();
     let mut geodesic_method = String::new();
     for (i, (src, tgt)) in pairs.iter().enumerate() {
         eprint!(
@@ -161,9 +316,25 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             data::stem(src),
             data::stem(tgt)
         );
-        let s = data::load_shape(src, &params, &limits, args.cache.as_deref())?;
         let t = data::load_shape(tgt, &params, &limits, args.cache.as_deref())?;
-        let (mut xs, mut gt, mut sym) = ground_truth(args.gt, src, tgt, &s, &t)?;
+        let part = match args.partial {
+            Some(f) => Some(partial_source(src, tgt, &args, f, &params, &limits)?),
+            None => None,
+        };
+        let s = match &part {
+            Some(p) => p.shape.clone(),
+            None => data::load_shape(src, &params, &limits, args.cache.as_deref())?,
+        };
+        let n_src = part.as_ref().map_or(s.upload_vertices, |p| p.n_original);
+        let (mut xs, mut gt, mut sym) = ground_truth(args.gt, src, tgt, n_src, t.upload_vertices)?;
+        if let Some(p) = &part {
+            // original source vertices -> partial vertices; cut-away ones are dropped
+            let (px, pg, kept) = partial::compose_truth(&p.cut.to_original, p.n_original, &xs, &gt);
+            sym = sym.map(|v| kept.iter().map(|&j| v[j]).collect());
+            xs = px;
+            gt = pg;
+            removed_fractions.push(p.cut.removed_area_fraction);
+        }
         if args.sample > 0 && xs.len() > args.sample {
             let step = xs.len() as f64 / args.sample as f64;
             let pick: Vec<usize> = (0..args.sample)
@@ -180,16 +351,31 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         let to_proc = |v: u32| t.upload_lift[v as usize].nearest;
         let gt_p: Vec<u32> = gt.iter().map(|&v| to_proc(v)).collect();
         let sym_p: Option<Vec<u32>> = sym.map(|s| s.iter().map(|&v| to_proc(v)).collect());
-        for (variant, r) in per_variant.iter_mut().zip(&args.refine) {
-            let opts = CorrespondOptions {
-                refine: match r {
-                    super::match_cmd::RefineArg::None => Refine::None,
-                    super::match_cmd::RefineArg::Zoomout => Refine::Zoomout,
-                },
-                zoomout: None,
+        for variant in variants.iter_mut() {
+            let (map, confidence, match_ms) = match variant.method {
+                Method::Network | Method::NetworkZoomout => {
+                    let opts = CorrespondOptions {
+                        refine: if variant.method == Method::Network {
+                            Refine::None
+                        } else {
+                            Refine::Zoomout
+                        },
+                        zoomout: None,
+                    };
+                    let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
+                    (c.map, c.confidence, c.timings_ms.total)
+                }
+                Method::DescriptorZoomout => {
+                    let zo = ZoomOutParams {
+                        k_start: 20.min(model.k),
+                        k_end: s.k().min(t.k()),
+                        step: 5,
+                    };
+                    let b = baseline::descriptor_zoomout(&s, &t, &zo).map_err(|e| e.to_string())?;
+                    (b.map, b.confidence, b.nearest_neighbour_ms + b.zoomout_ms)
+                }
             };
-            let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
-            let mapped: Vec<u32> = xs.iter().map(|&x| to_proc(c.map[x as usize])).collect();
+            let mapped: Vec<u32> = xs.iter().map(|&x| to_proc(map[x as usize])).collect();
             let errors =
                 eval::geodesic_errors(&solver, &mapped, &gt_p, 1.0).map_err(|e| e.to_string())?;
             let flip = match &sym_p {
@@ -206,57 +392,123 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                 &eval::default_thresholds(101),
                 flip,
             );
-            variant.1.extend(errors);
             if let Some(f) = &rep.flip {
-                variant.3 .0 += f.flipped;
-                variant.3 .1 += f.eligible;
+                variant.flipped += f.flipped;
+                variant.eligible += f.eligible;
             }
-            variant.2.push(json!({
+            let mut row = json!({
                 "source": src.display().to_string(),
                 "target": tgt.display().to_string(),
                 "mean_error_x100": rep.mean_error_x100,
                 "flip_rate": rep.flip.as_ref().map(|f| f.rate),
-                "match_ms": c.timings_ms.total,
-            }));
+                "match_ms": match_ms,
+            });
+            if let Some(p) = &part {
+                let conf: Vec<f64> = confidence.iter().map(|&c| c as f64).collect();
+                let (cn, cf) = partial::split_means(&conf, &p.near);
+                for (&c, &near) in conf.iter().zip(&p.near) {
+                    let acc = if near {
+                        &mut variant.conf_near
+                    } else {
+                        &mut variant.conf_far
+                    };
+                    acc.0 += c;
+                    acc.1 += 1;
+                }
+                let near_x: Vec<bool> = xs.iter().map(|&x| p.near[x as usize]).collect();
+                let (en, ef) = partial::split_means(&errors, &near_x);
+                for (&e, &near) in errors.iter().zip(&near_x) {
+                    if near {
+                        variant.err_near.push(e)
+                    } else {
+                        variant.err_far.push(e)
+                    }
+                }
+                row["partial"] = json!({
+                    "removed_area_fraction": p.cut.removed_area_fraction,
+                    "seed_vertex": p.seed,
+                    "source_vertices": p.cut.mesh.n_vertices(),
+                    "evaluated": xs.len(),
+                    "mean_confidence_near_cut": cn,
+                    "mean_confidence_far": cf,
+                    "mean_error_x100_near_cut": en.map(|e| 100.0 * e),
+                    "mean_error_x100_far": ef.map(|e| 100.0 * e),
+                });
+            }
+            variant.errors.extend(errors);
+            variant.per_pair.push(row);
         }
     }
     eprintln!();
     let mut series = Vec::new();
     let mut out = Vec::new();
-    for (name, errors, pairs_json, (flipped, eligible)) in &per_variant {
+    for v in &variants {
+        let name = v.method.name();
         let rep = EvalReport::from_errors(
             name,
             &geodesic_method,
-            errors,
+            &v.errors,
             &eval::default_thresholds(101),
             None,
         );
         series.push(CurveSeries::from_report(name, &rep));
-        out.push(json!({
-            "refine": name,
-            "pairs": pairs_json.len(),
+        let mut row = json!({
+            "method": name,
+            "pairs": v.per_pair.len(),
             "mean_error_x100": rep.mean_error_x100,
             "median_error": rep.median_error,
-            "flip_rate": if *eligible > 0 { Some(*flipped as f64 / *eligible as f64) } else { None },
+            "flip_rate": if v.eligible > 0 { Some(v.flipped as f64 / v.eligible as f64) } else { None },
             "thresholds": rep.thresholds,
             "curve_percent": rep.curve_percent,
-            "per_pair": pairs_json,
-        }));
+            "per_pair": v.per_pair,
+        });
+        if args.partial.is_some() {
+            let m = |(s, c): (f64, usize)| (c > 0).then(|| s / c as f64);
+            row["partial"] = json!({
+                "mean_confidence_near_cut": m(v.conf_near),
+                "mean_confidence_far": m(v.conf_far),
+                "vertices_near_cut": v.conf_near.1,
+                "vertices_far": v.conf_far.1,
+                "mean_error_x100_near_cut": mean(&v.err_near).map(|e| 100.0 * e),
+                "mean_error_x100_far": mean(&v.err_far).map(|e| 100.0 * e),
+                "evaluated_near_cut": v.err_near.len(),
+                "evaluated_far": v.err_far.len(),
+            });
+        }
+        out.push(row);
     }
     if let Some(p) = &args.plot {
-        let svg = curves_svg(
-            &series,
-            &format!("{} ({} pairs)", args.pairs.display(), pairs.len()),
-        );
+        let title = match args.partial {
+            Some(f) => format!(
+                "{} ({} pairs, partial sources: {:.0}% of the area removed)",
+                args.pairs.display(),
+                pairs.len(),
+                100.0 * f
+            ),
+            None => format!("{} ({} pairs)", args.pairs.display(), pairs.len()),
+        };
+        let svg = curves_svg(&series, &title);
         heatcorr::fsutil::write_atomic(p, svg.as_bytes())
             .map_err(|e| format!("{}: {e}", p.display()))?;
     }
+    let partial_json = args.partial.map(|f| {
+        json!({
+            "fraction": f,
+            "cut": "geodesic ball (edge distance) around a per-pair seed vertex, removed area within +0.02 of the fraction (eval::partial::cut_to_fraction)",
+            "partial_seed": args.partial_seed,
+            "mean_removed_area_fraction": mean(&removed_fractions),
+            "near_cut_radius_sqrt_area": args.near_cut,
+        })
+    });
     println!(
         "{}",
         serde_json::to_string_pretty(&json!({
             "model": args.model.display().to_string(),
             "ground_truth": format!("{:?}", args.gt).to_lowercase(),
             "geodesics": geodesic_method,
+            "sample": args.sample,
+            "threads": rayon::current_num_threads(),
+            "partial": partial_json,
             "results": out,
         }))
         .unwrap()

@@ -1,6 +1,7 @@
 //! Subcommands of the `heatcorr` binary.
 
 pub mod bench;
+pub mod bench_heat;
 pub mod data;
 pub mod eval;
 pub mod match_cmd;

@@ -3,6 +3,7 @@
 //! (partial vertex -> original vertex -> ground-truth target vertex).
 
 use crate::mesh::cut::{self, Cut, CutError};
+use crate::mesh::TriMesh;
 
 /// A deterministic seed vertex for a pair: the first 8 bytes of SHA-256(`name`) modulo the vertex
 /// count, so every run cuts the same region and different pairs cut different regions.
@@ -11,6 +12,39 @@ pub fn seed_vertex(name: &str, n_vertices: usize) -> usize {
     let mut b = [0u8; 8];
     b.copy_from_slice(&d[..8]);
     (u64::from_le_bytes(b) % n_vertices.max(1) as u64) as usize
+}
+
+/// A geodesic-ball cut (`cut_geodesic_ball`) removing `fraction` of the area, with a seed vertex fixed
+/// by `name`. A ball that severs a limb also loses the severed piece (only the largest piece is kept),
+/// so the removed area can overshoot; then the next seeds (`name#1`, `name#2`, ... up to 31) are tried
+/// and the first cut within `fraction + tolerance` is returned, or else the closest one. Returns the
+/// cut and the seed vertex used.
+pub fn cut_to_fraction(
+    mesh: &TriMesh,
+    name: &str,
+    fraction: f64,
+    tolerance: f64,
+) -> Result<(Cut, usize), CutError> {
+    let mut best: Option<(Cut, usize)> = None;
+    for attempt in 0..32 {
+        let seed = seed_vertex(&format!("{name}#{attempt}"), mesh.positions.len());
+        let c = match cut::cut_geodesic_ball(mesh, seed, fraction) {
+            Ok(c) => c,
+            // a seed in no triangle: try the next one
+            Err(CutError::IsolatedSeed(_)) => continue,
+            Err(e) => return Err(e),
+        };
+        if c.removed_area_fraction <= fraction + tolerance {
+            return Ok((c, seed));
+        }
+        if best
+            .as_ref()
+            .is_none_or(|(b, _)| c.removed_area_fraction < b.removed_area_fraction)
+        {
+            best = Some((c, seed));
+        }
+    }
+    best.ok_or(CutError::NothingLeft)
 }
 
 /// Ground truth on the partial source. `sources[j]` (original source vertex) corresponds to
@@ -104,6 +138,11 @@ mod tests {
         let (a, b) = split_means(&[1.0, 2.0, 3.0], &[true, false, false]);
         assert_eq!((a, b), (Some(1.0), Some(2.5)));
         assert_eq!(split_means(&[1.0], &[true]), (Some(1.0), None));
+        // on a sphere no ball severs anything: the first seed is used (the limb case is tested on
+        // FAUST in tests/eval.rs)
+        let (c, seed) = cut_to_fraction(&m, "sphere", 0.2, 0.02).unwrap();
+        assert_eq!(seed, seed_vertex("sphere#0", m.positions.len()));
+        assert!(c.removed_area_fraction >= 0.2 && c.removed_area_fraction <= 0.22);
         let s = seed_vertex("a -> b", 6890);
         assert_eq!(s, seed_vertex("a -> b", 6890));
         assert!(s < 6890);

@@ -1,0 +1,224 @@
+//! Tests of the evaluation additions: the descriptor-only ZoomOut baseline and partial sources
+//! (`mesh::cut` with `eval::partial`), on generated meshes and, when ../shared/data is present, FAUST.
+
+use heatcorr::eval::{baseline, partial};
+use heatcorr::matching::ZoomOutParams;
+use heatcorr::mesh::cut::cut_geodesic_ball;
+use heatcorr::mesh::io::{self, Format, ReadOptions};
+use heatcorr::mesh::repair::{is_non_manifold, topology_warnings, total_area};
+use heatcorr::mesh::{generate, TriMesh};
+use heatcorr::pipeline;
+use heatcorr::shape::{PreprocessParams, Shape};
+use heatcorr::spectral::LaplacianKind;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::Path;
+
+/// A smooth closed shape without symmetries (a radially modulated icosphere).
+fn bumpy(levels: u32) -> TriMesh {
+    let mut m = generate::icosphere(levels);
+    for p in m.positions.iter_mut() {
+        let r = 1.0 + 0.25 * (3.0 * p[0]).sin() * (2.0 * p[1]).cos() + 0.1 * (5.0 * p[2]).sin();
+        *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
+    }
+    m
+}
+
+fn params(k: usize) -> PreprocessParams {
+    PreprocessParams {
+        k,
+        ..PreprocessParams::default()
+    }
+}
+
+fn shape(m: &TriMesh, k: usize) -> Shape {
+    let bytes = io::write_mesh(m, Format::Ply);
+    pipeline::preprocess(
+        &bytes,
+        Some(Format::Ply),
+        &params(k),
+        &ReadOptions::default(),
+    )
+    .unwrap()
+    .0
+}
+
+fn random_perm(n: usize, seed: u64) -> Vec<u32> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut p: Vec<u32> = (0..n as u32).collect();
+    for i in (1..n).rev() {
+        p.swap(i, rng.random_range(0..=i));
+    }
+    p
+}
+
+/// Mean Euclidean distance (on the unit-area target) between mapped and true target vertices.
+fn mean_distance(t: &Shape, map: &[u32], truth: &[u32]) -> f64 {
+    let lift = |v: u32| t.mesh.positions[t.upload_lift[v as usize].nearest as usize];
+    map.iter()
+        .zip(truth)
+        .map(|(&a, &b)| {
+            let (p, q) = (lift(a), lift(b));
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        })
+        .sum::<f64>()
+        / map.len() as f64
+}
+
+#[test]
+fn descriptor_zoomout_recovers_a_moved_and_relabelled_copy() {
+    let x = bumpy(4);
+    let n = x.positions.len();
+    let perm = random_perm(n, 3);
+    let faces: Vec<usize> = random_perm(x.faces.len(), 4)
+        .into_iter()
+        .map(|f| f as usize)
+        .collect();
+    let y = generate::permuted(
+        &generate::rigid(&x, [0.3, -0.7, 1.1], [2.0, -1.0, 0.5]),
+        &perm,
+        &faces,
+    );
+    let (sx, sy) = (shape(&x, 40), shape(&y, 40));
+    let zo = ZoomOutParams {
+        k_start: 10,
+        k_end: 40,
+        step: 5,
+    };
+    let b = baseline::descriptor_zoomout(&sx, &sy, &zo).unwrap();
+    assert_eq!(b.map.len(), n);
+    assert_eq!(b.confidence.len(), n);
+    // SHOT is invariant to rigid motions and relabelling: the descriptor map is the true one, and
+    // ZoomOut, started from the true map, keeps it
+    let exact_nn = (0..n)
+        .filter(|&i| sy.processing_to_upload[b.initial_map[i] as usize] == perm[i])
+        .count();
+    let exact = (0..n).filter(|&i| b.map[i] == perm[i]).count();
+    assert!(exact_nn as f64 > 0.99 * n as f64, "{exact_nn} of {n}");
+    assert!(exact as f64 > 0.99 * n as f64, "{exact} of {n}");
+    // a swapped pair of inputs gives the inverse relabelling
+    let back = baseline::descriptor_zoomout(&sy, &sx, &zo).unwrap();
+    let inverse_ok = (0..n)
+        .filter(|&i| back.map[perm[i] as usize] == i as u32)
+        .count();
+    assert!(inverse_ok as f64 > 0.99 * n as f64);
+}
+
+#[test]
+fn descriptor_zoomout_improves_on_descriptors_for_a_bent_copy() {
+    // a near-isometric deformation: SHOT changes, the nearest neighbour makes errors, ZoomOut
+    // removes most of them (identity ground truth)
+    let x = bumpy(4);
+    let y = generate::bend(&x, 0.4);
+    let (sx, sy) = (shape(&x, 40), shape(&y, 40));
+    let zo = ZoomOutParams {
+        k_start: 10,
+        k_end: 40,
+        step: 5,
+    };
+    let b = baseline::descriptor_zoomout(&sx, &sy, &zo).unwrap();
+    let truth: Vec<u32> = (0..x.positions.len() as u32).collect();
+    let nn_upload: Vec<u32> = b
+        .initial_map
+        .iter()
+        .map(|&v| sy.processing_to_upload[v as usize])
+        .collect();
+    let d_nn = mean_distance(&sy, &nn_upload, &truth);
+    let d_zo = mean_distance(&sy, &b.map, &truth);
+    eprintln!("bent copy: mean distance descriptor NN {d_nn:.4}, + ZoomOut {d_zo:.4}");
+    assert!(d_zo < 0.5 * d_nn, "NN {d_nn}, ZoomOut {d_zo}");
+    assert!(d_zo < 0.05);
+}
+
+#[test]
+fn baseline_rejects_shapes_without_descriptors() {
+    let x = shape(&bumpy(3), 20);
+    let mut broken = x.clone();
+    broken.shot.truncate(10);
+    let zo = ZoomOutParams {
+        k_start: 10,
+        k_end: 20,
+        step: 5,
+    };
+    assert!(baseline::descriptor_zoomout(&broken, &x, &zo).is_err());
+    assert!(baseline::descriptor_zoomout(&x, &broken, &zo).is_err());
+    // k_end beyond the basis is an error, not a panic
+    let zo_bad = ZoomOutParams { k_end: 99, ..zo };
+    assert!(baseline::descriptor_zoomout(&x, &x, &zo_bad).is_err());
+}
+
+#[test]
+fn a_cut_source_preprocesses_as_a_manifold_shape_with_composed_truth() {
+    let m = bumpy(4);
+    let seed = partial::seed_vertex("bumpy -> bumpy #0", m.positions.len());
+    let c = cut_geodesic_ball(&m, seed, 0.2).unwrap();
+    assert!(c.removed_area_fraction >= 0.2 && c.removed_area_fraction < 0.22);
+    let s = shape(&c.mesh, 30);
+    // the cut is a clean open surface: cotangent Laplacian, every vertex kept in order
+    assert_eq!(s.laplacian, LaplacianKind::Cotan);
+    assert_eq!(s.upload_vertices, c.mesh.positions.len());
+    // ground truth through the index map: each partial vertex is its original vertex
+    let all: Vec<u32> = (0..m.positions.len() as u32).collect();
+    let (xs, gt, _) = partial::compose_truth(&c.to_original, m.positions.len(), &all, &all);
+    assert_eq!(xs.len(), c.mesh.positions.len());
+    for (&x, &g) in xs.iter().zip(&gt) {
+        assert_eq!(c.mesh.positions[x as usize], m.positions[g as usize]);
+    }
+    // the partial shape matched to the full one by the baseline lands near the truth for most
+    // vertices away from the cut
+    let full = shape(&m, 30);
+    let zo = ZoomOutParams {
+        k_start: 10,
+        k_end: 30,
+        step: 5,
+    };
+    let b = baseline::descriptor_zoomout(&s, &full, &zo).unwrap();
+    let near = partial::near_cut(&c, 0.3 * total_area(&m.positions, &m.faces).sqrt()).unwrap();
+    let far: Vec<usize> = (0..xs.len()).filter(|&i| !near[xs[i] as usize]).collect();
+    assert!(!far.is_empty());
+    let mapped: Vec<u32> = far.iter().map(|&i| b.map[xs[i] as usize]).collect();
+    let truth: Vec<u32> = far.iter().map(|&i| gt[i]).collect();
+    let d = mean_distance(&full, &mapped, &truth);
+    eprintln!("partial (20% cut) -> full, far from the cut: mean distance {d:.4}");
+    assert!(d < 0.1, "{d}");
+}
+
+#[test]
+fn faust_registration_cut_is_valid() {
+    let path = Path::new("../shared/data/faust/registrations/tr_reg_080.off");
+    if !path.exists() {
+        eprintln!("skipped: {} not present", path.display());
+        return;
+    }
+    let bytes = std::fs::read(path).unwrap();
+    let m = io::read_mesh(
+        &bytes,
+        io::format_from_extension(path),
+        &ReadOptions::default(),
+    )
+    .unwrap();
+    let mut overshoot = 0;
+    for (name, frac) in [("a", 0.1), ("b", 0.2), ("c", 0.3), ("d", 0.2), ("e", 0.2)] {
+        // a plain ball may sever a limb and lose it (more area removed than asked)
+        let seed = partial::seed_vertex(name, m.positions.len());
+        let plain = cut_geodesic_ball(&m, seed, frac).unwrap();
+        assert!(plain.removed_area_fraction >= frac);
+        if plain.removed_area_fraction > frac + 0.02 {
+            overshoot += 1;
+        }
+        // cut_to_fraction keeps within the tolerance
+        let (c, _) = partial::cut_to_fraction(&m, name, frac, 0.02).unwrap();
+        assert!(
+            c.removed_area_fraction >= frac && c.removed_area_fraction <= frac + 0.02,
+            "{name}: removed {}",
+            c.removed_area_fraction
+        );
+        let w = topology_warnings(&c.mesh);
+        assert!(!is_non_manifold(&w), "{w:?}");
+        assert!(!c.cut_boundary.is_empty());
+        for (i, &o) in c.to_original.iter().enumerate() {
+            assert_eq!(c.mesh.positions[i], m.positions[o as usize]);
+        }
+    }
+    eprintln!("plain geodesic balls that overshot by more than 0.02: {overshoot} of 5");
+}
