@@ -204,6 +204,7 @@ fn time_one(mesh: &TriMesh, args: &HeatVsGeodesicBench) -> Result<Value, String>
     Ok(json!({
         "n": n,
         "faces": mesh.faces.len(),
+        "topology_warnings": repair::topology_warnings(&mesh),
         "k": args.k,
         "t": args.t,
         "laplacian_s": laplacian_s,
