@@ -17,6 +17,7 @@ use clap::Args;
 use faer::linalg::matmul::matmul;
 use faer::reborrow::ReborrowMut;
 use faer::{Accum, Mat, Par};
+use heatcorr::eval::plot::{loglog_svg, XySeries};
 use heatcorr::geodesic::GeodesicSolver;
 use heatcorr::mesh::io::{self, ReadOptions};
 use heatcorr::mesh::{repair, simplify, TriMesh};
@@ -57,6 +58,9 @@ pub struct HeatVsGeodesicBench {
     /// Sources timed above --geodesic-full-max (rounded up to whole blocks).
     #[arg(long, default_value_t = 256)]
     pub geodesic_sample: usize,
+    /// Write the timings as a log-log SVG plot.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
 }
 
 /// Midpoint subdivision 1 -> 4: a new vertex at the middle of every edge, each triangle split into
@@ -249,6 +253,47 @@ pub fn run(args: HeatVsGeodesicBench) -> Result<(), String> {
         let row = time_one(&m, &args)?;
         eprintln!("{row}");
         rows.push(row);
+    }
+    if let Some(p) = &args.plot {
+        let col = |key: &str| -> Vec<f64> {
+            rows.iter()
+                .map(|r| r[key].as_f64().unwrap_or(f64::NAN))
+                .collect()
+        };
+        let n = col("n");
+        let series = |label: String, key: &str, dashed: bool| XySeries {
+            label,
+            x: n.clone(),
+            y: col(key),
+            dashed,
+        };
+        let svg = loglog_svg(
+            &[
+                series(format!("eigenbasis (k = {})", args.k), "eigen_s", false),
+                series("heat kernel n x n product".into(), "heat_matrix_s", false),
+                series(
+                    "heat kernel total (Laplacian + eigen + product)".into(),
+                    "heat_total_s",
+                    false,
+                ),
+                series(
+                    format!(
+                        "geodesic matrix, heat method (extrapolated above n = {})",
+                        args.geodesic_full_max
+                    ),
+                    "geodesic_s",
+                    true,
+                ),
+            ],
+            &format!(
+                "heat kernel vs geodesic distance matrix ({} threads)",
+                rayon::current_num_threads()
+            ),
+            "vertices",
+            "seconds",
+        );
+        heatcorr::fsutil::write_atomic(p, svg.as_bytes())
+            .map_err(|e| format!("{}: {e}", p.display()))?;
     }
     println!(
         "{}",
