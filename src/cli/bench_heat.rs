@@ -90,14 +90,23 @@ fn subdivide_midpoint(m: &TriMesh) -> TriMesh {
     TriMesh::new(positions, faces)
 }
 
-/// The mesh at about `n` vertices: subdivide until there are at least n (within 2%), then simplify.
+/// The mesh at about `n` vertices: simplified to n / 4^s, then subdivided s times (a closed mesh of V
+/// vertices has about 3V edges, so one subdivision gives about 4V vertices), with the smallest s that
+/// reaches n. Simplifying after subdividing would collapse along the straight subdivided edges and
+/// leave degenerate triangles (the cotangent Laplacian is then not positive semi-definite).
 fn at_size(base: &TriMesh, n: usize) -> TriMesh {
-    let mut m = base.clone();
-    while (m.positions.len() as f64) < 0.98 * n as f64 {
-        m = subdivide_midpoint(&m);
+    let mut s = 0u32;
+    while (base.positions.len() as f64) * 4f64.powi(s as i32) < 0.98 * n as f64 {
+        s += 1;
     }
-    if (m.positions.len() as f64) > 1.02 * n as f64 {
-        m = simplify::simplify(&m, n).mesh;
+    let before = (n as f64 / 4f64.powi(s as i32)).round() as usize;
+    let mut m = if (base.positions.len() as f64) > 1.02 * before as f64 {
+        simplify::simplify(base, before).mesh
+    } else {
+        base.clone()
+    };
+    for _ in 0..s {
+        m = subdivide_midpoint(&m);
     }
     m
 }
@@ -325,6 +334,11 @@ mod tests {
         assert!((a0 - a1).abs() < 1e-12 * a0);
         assert!(repair::topology_warnings(&s).is_empty());
         assert_eq!(at_size(&m, 42).positions.len(), 42);
-        assert!(at_size(&m, 150).positions.len() >= 147);
+        assert_eq!(at_size(&m, 168).positions.len(), 162); // one subdivision, no simplification
+        let big = generate::icosphere(3); // 642 vertices
+        let n = at_size(&big, 2000).positions.len(); // simplified to 500, then subdivided
+        assert!((n as f64 - 2000.0).abs() < 0.1 * 2000.0, "{n}");
+        let small = at_size(&big, 300);
+        assert!((small.positions.len() as f64 - 300.0).abs() < 30.0);
     }
 }
