@@ -14,6 +14,8 @@ pub enum BenchCommand {
     Preprocess(PreprocessBench),
     /// Time a training step and the network's share of it (JSON).
     TrainStep(super::bench_train::TrainStepBench),
+    /// Time the heat kernel matrix against the all-pairs geodesic matrix (heat method) per mesh size.
+    HeatVsGeodesic(super::bench_heat::HeatVsGeodesicBench),
 }
 
 #[derive(Args)]
@@ -126,6 +128,7 @@ pub fn run(cmd: BenchCommand) -> Result<(), String> {
     let args = match cmd {
         BenchCommand::Preprocess(args) => args,
         BenchCommand::TrainStep(args) => return super::bench_train::run(args),
+        BenchCommand::HeatVsGeodesic(args) => return super::bench_heat::run(args),
     };
     if let Some(spec) = &args.single {
         let (name, bytes, hint) = input_bytes(spec)?;

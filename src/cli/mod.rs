@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_train;
+pub mod bench_heat;
 pub mod data;
 pub mod eval;
 pub mod match_cmd;
