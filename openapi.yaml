@@ -118,7 +118,29 @@ components:
         direction: {type: string, enum: [source-to-target, target-to-source]}
         refine: {type: string, enum: [none, zoomout]}
         model: {type: string}
-        timings_ms: {type: object}
+        timings_ms:
+          type: object
+          description: |
+            Wall-clock milliseconds per phase on the server: load_model and load_shapes (~0 when
+            cached in memory), network (~0 on a feature-cache hit), fmap (the least-squares C),
+            point_map (spectral nearest neighbour), refine (ZoomOut), lift (to the uploaded
+            vertices), total.
+          properties:
+            load_model: {type: number}
+            load_shapes: {type: number}
+            network: {type: number}
+            fmap: {type: number}
+            point_map: {type: number}
+            refine: {type: number}
+            lift: {type: number}
+            total: {type: number}
+        feature_cache:
+          type: string
+          enum: [hit, miss]
+          description: |
+            hit: the learned network features of both shapes under this model came from the server's
+            in-memory cache (FM-Net is Siamese: a shape's features do not depend on the pair), so no
+            network ran; miss: at least one was computed (and is cached now).
     CorrespondenceJob:
       type: object
       required: [id, status]
@@ -406,13 +428,17 @@ paths:
         schema: {type: string}
     get:
       operationId: trainingJobEvents
-      summary: server-sent events (progress, end) carrying the TrainingJob view
+      summary: a continuous stream of server-sent events (progress, end) carrying the TrainingJob view
       description: |
-        Each response waits up to 15 s for the job to differ from the state named by Last-Event-ID,
-        sends one event (`progress`, or `end` once terminal) with `retry: 500` and closes; EventSource
-        clients reconnect and follow the job. After the terminal state was seen the answer is 204.
+        One connection follows the job: first its current state (with `retry: 1000`), then a
+        `progress` event whenever its iteration or status changes, a `: keep-alive` comment every 10 s
+        while nothing changes, and finally one `end` event once the job is succeeded, failed or
+        cancelled, after which the server closes the stream. Event ids are `<iteration>-<status>`: a
+        client reconnecting with Last-Event-ID gets only newer states; one that already saw the
+        terminal state gets 204 (EventSource then stops). The stream also ends when the server shuts
+        down.
       responses:
-        "200": {description: one event, content: {text/event-stream: {schema: {type: string}}}}
+        "200": {description: the event stream, content: {text/event-stream: {schema: {type: string}}}}
         "204": {description: the client has seen the terminal state}
         "404": {$ref: "#/components/responses/NotFound"}
   /v1/training-jobs/{id}/cancel:

@@ -1,11 +1,14 @@
 //! A dense correspondence between two preprocessed shapes, in the vertex order of the files as
 //! uploaded: network -> functional map C -> spectral nearest neighbour (-> ZoomOut) -> lift.
-//! The command line (`heatcorr match`) and the service both call [`correspond`].
+//! The command line (`heatcorr match`) calls [`correspond`]; the service computes each shape's network
+//! features once ([`spectral_features`]), caches them and calls [`correspond_with_features`].
 
+use crate::fmnet::fmap_layer::{functional_map_host, LaplacianReg};
 use crate::fmnet::infer;
 use crate::fmnet::model_file::FmNetModel;
 use crate::matching::{self, ZoomOutInit, ZoomOutParams};
 use crate::shape::Shape;
+use faer::Mat;
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -31,7 +34,10 @@ pub struct CorrespondOptions {
 /// Wall-clock milliseconds per phase.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct CorrespondTimings {
+    /// The network on both shapes and their spectral coefficients (0 when they were given).
     pub network: f64,
+    /// The least-squares solve of C_XY from the coefficients.
+    pub fmap: f64,
     pub point_map: f64,
     pub refine: f64,
     pub lift: f64,
@@ -64,10 +70,75 @@ pub enum CorrespondError {
     Matching(#[from] crate::matching::MatchingError),
 }
 
+/// The network's learned features of one shape, in the only form the functional map needs them:
+/// the spectral coefficients `A = Phi_k^T M F` (k x width) of the per-vertex features `F = net(SHOT)`,
+/// with the shape's first k eigenvalues (for the Laplacian regulariser of the solve).
+///
+/// FM-Net is Siamese (Litany et al. 2017): F depends only on the shape and the model, never on the pair,
+/// so these can be computed once per (shape, model) and reused for every pair the shape takes part in.
+#[derive(Clone, Debug)]
+pub struct SpectralFeatures {
+    /// `A = Phi_k^T M F`, `model.k` x `model.config.width`.
+    pub coefficients: Mat<f64>,
+    /// The first `model.k` eigenvalues of the shape.
+    pub evals: Vec<f64>,
+}
+
+impl SpectralFeatures {
+    /// Bytes held (for cache accounting).
+    pub fn bytes(&self) -> usize {
+        8 * (self.coefficients.nrows() * self.coefficients.ncols() + self.evals.len())
+    }
+}
+
+/// Whether `shape` was preprocessed compatibly with `model` (enough eigenpairs, the same SHOT radius).
+fn check_compatible(model: &FmNetModel, name: &str, s: &Shape) -> Result<(), CorrespondError> {
+    if s.k() < model.k {
+        return Err(CorrespondError::Incompatible(format!(
+            "the {name} has {} eigenpairs, the model needs {}",
+            s.k(),
+            model.k
+        )));
+    }
+    if let Some(p) = &model.preprocess {
+        if (p.shot_radius - s.params.shot_radius).abs() > 1e-12 {
+            return Err(CorrespondError::Incompatible(format!(
+                "the {name}'s SHOT radius is {}, the model was trained with {}",
+                s.params.shot_radius, p.shot_radius
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// The learned features of `shape` under `model` ([`SpectralFeatures`]): one network forward pass
+/// over all vertices, then `A = Phi_k^T M F`, exactly as [`crate::fmnet::infer::functional_map`]
+/// computes them.
+pub fn spectral_features(
+    model: &FmNetModel,
+    shape: &Shape,
+) -> Result<SpectralFeatures, CorrespondError> {
+    check_compatible(model, "shape", shape)?;
+    let f = infer::features(model, shape)?;
+    let k = model.k;
+    let n = shape.mass.len();
+    let mut phit_m = Mat::zeros(k, n);
+    for i in 0..n {
+        for c in 0..k {
+            phit_m[(c, i)] = shape.eigenvectors[(i, c)] * shape.mass[i];
+        }
+    }
+    Ok(SpectralFeatures {
+        coefficients: phit_m * f,
+        evals: shape.eigenvalues[..k].to_vec(),
+    })
+}
+
 /// Map every uploaded vertex of `source` to an uploaded vertex of `target` with `model`.
 ///
 /// Source vertices removed or merged by repair and simplification answer through their lift point's
 /// nearest processing vertex; every processing vertex of the target is one of its uploaded vertices.
+/// Runs the network on both shapes ([`spectral_features`]), then [`correspond_with_features`].
 pub fn correspond(
     model: &FmNetModel,
     source: &Shape,
@@ -75,27 +146,58 @@ pub fn correspond(
     opts: &CorrespondOptions,
 ) -> Result<Correspondence, CorrespondError> {
     let t_total = Instant::now();
+    check_compatible(model, "source", source)?;
+    check_compatible(model, "target", target)?;
+    let t = Instant::now();
+    let fx = spectral_features(model, source)?;
+    let fy = spectral_features(model, target)?;
+    let network = ms(t);
+    let mut c = correspond_with_features(model, source, &fx, target, &fy, opts)?;
+    c.timings_ms.network = network;
+    c.timings_ms.total = ms(t_total);
+    Ok(c)
+}
+
+/// [`correspond`] from already computed network features of both shapes (for instance cached ones):
+/// the functional map C_XY from the features by least squares, then as [`correspond`]. The result is
+/// the same as [`correspond`]'s; `timings_ms.network` is 0 (no network ran).
+pub fn correspond_with_features(
+    model: &FmNetModel,
+    source: &Shape,
+    source_features: &SpectralFeatures,
+    target: &Shape,
+    target_features: &SpectralFeatures,
+    opts: &CorrespondOptions,
+) -> Result<Correspondence, CorrespondError> {
+    let t_total = Instant::now();
     let mut timings = CorrespondTimings::default();
-    for (name, s) in [("source", source), ("target", target)] {
-        if s.k() < model.k {
+    check_compatible(model, "source", source)?;
+    check_compatible(model, "target", target)?;
+    let width = model.config.width;
+    for (name, f) in [("source", source_features), ("target", target_features)] {
+        let (r, c) = (f.coefficients.nrows(), f.coefficients.ncols());
+        if r != model.k || c != width || f.evals.len() != model.k {
             return Err(CorrespondError::Incompatible(format!(
-                "the {name} has {} eigenpairs, the model needs {}",
-                s.k(),
+                "the {name}'s features are {r} x {c} with {} eigenvalues, the model needs {} x {width}",
+                f.evals.len(),
                 model.k
             )));
         }
-        if let Some(p) = &model.preprocess {
-            if (p.shot_radius - s.params.shot_radius).abs() > 1e-12 {
-                return Err(CorrespondError::Incompatible(format!(
-                    "the {name}'s SHOT radius is {}, the model was trained with {}",
-                    s.params.shot_radius, p.shot_radius
-                )));
-            }
-        }
     }
     let t = Instant::now();
-    let c_xy = infer::functional_map(model, source, target)?;
-    timings.network = ms(t);
+    let lam = model.fmap_lambda();
+    let reg = (lam > 0.0).then_some(LaplacianReg {
+        lambda: lam,
+        evals_x: &source_features.evals,
+        evals_y: &target_features.evals,
+    });
+    let c_xy = functional_map_host(
+        source_features.coefficients.as_ref(),
+        target_features.coefficients.as_ref(),
+        reg,
+    )?
+    .c;
+    timings.fmap = ms(t);
 
     let k = model.k;
     let phi_x = source.eigenvectors.as_ref();

@@ -892,13 +892,74 @@ fn wait_job(
     }
 }
 
-/// One SSE response: (event id, event name, data) or None for 204.
-fn sse(
-    c: &Client,
-    srv: &TestServer,
-    id: &str,
-    last: Option<&str>,
-) -> Option<(String, String, Value)> {
+/// One server-sent event as read off the wire.
+#[derive(Debug)]
+struct SseEvent {
+    id: String,
+    event: String,
+    data: Value,
+    retry: Option<u64>,
+}
+
+/// An open event stream read incrementally, line by line, from the real client's response body.
+struct SseReader {
+    lines: std::io::Lines<std::io::BufReader<Response>>,
+    /// Comment lines (keep-alives) seen so far.
+    comments: usize,
+}
+
+impl SseReader {
+    /// The next event, or None when the server closed the stream.
+    fn next_event(&mut self) -> Option<SseEvent> {
+        let (mut id, mut event, mut data, mut retry): (
+            Option<String>,
+            Option<String>,
+            Option<String>,
+            Option<u64>,
+        ) = (None, None, None, None);
+        loop {
+            let line = match self.lines.next() {
+                None => {
+                    assert!(
+                        id.is_none() && data.is_none(),
+                        "the stream ended inside an event"
+                    );
+                    return None;
+                }
+                Some(l) => l.expect("readable event stream"),
+            };
+            if line.is_empty() {
+                if data.is_none() && event.is_none() {
+                    continue;
+                }
+                let data: Value = serde_json::from_str(&data.expect("an event with data")).unwrap();
+                check_schema("TrainingJob", &data);
+                return Some(SseEvent {
+                    id: id.expect("every event has an id"),
+                    event: event.expect("every event is named"),
+                    data,
+                    retry,
+                });
+            }
+            if line.starts_with(':') {
+                self.comments += 1;
+                continue;
+            }
+            let (field, value) = line.split_once(':').unwrap_or((line.as_str(), ""));
+            let value = value.strip_prefix(' ').unwrap_or(value).to_string();
+            match field {
+                "id" => id = Some(value),
+                "event" => event = Some(value),
+                "data" => data = Some(value),
+                "retry" => retry = value.parse().ok(),
+                other => panic!("unexpected SSE field {other}"),
+            }
+        }
+    }
+}
+
+/// Open the event stream of a training job (None for 204).
+fn sse_open(c: &Client, srv: &TestServer, id: &str, last: Option<&str>) -> Option<SseReader> {
     let mut req = c.get(srv.url(&format!("/v1/training-jobs/{id}/events")));
     if let Some(l) = last {
         req = req.header("last-event-id", l);
@@ -912,16 +973,22 @@ fn sse(
         .to_str()
         .unwrap()
         .starts_with("text/event-stream"));
-    let text = r.text().unwrap();
-    let field = |name: &str| {
-        text.lines()
-            .find_map(|l| l.strip_prefix(&format!("{name}: ")))
-            .unwrap_or_else(|| panic!("no {name} in {text}"))
-            .to_string()
-    };
-    let data: Value = serde_json::from_str(&field("data")).unwrap();
-    check_schema("TrainingJob", &data);
-    Some((field("id"), field("event"), data))
+    use std::io::BufRead as _;
+    Some(SseReader {
+        lines: std::io::BufReader::new(r).lines(),
+        comments: 0,
+    })
+}
+
+/// Follow a job's event stream on one connection to its end: every event in order.
+fn sse_follow(c: &Client, srv: &TestServer, id: &str) -> Vec<SseEvent> {
+    let mut r = sse_open(c, srv, id, None).expect("a stream");
+    let mut events = Vec::new();
+    while let Some(e) = r.next_event() {
+        events.push(e);
+        assert!(events.len() < 5000);
+    }
+    events
 }
 
 #[test]
@@ -930,6 +997,7 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     let mut s = settings(&data, &models);
     s.max_queued_jobs = 2;
     s.request_timeout = Duration::from_secs(2);
+    s.events_keep_alive = Duration::from_millis(300);
     let srv = start_with_counting(s.clone());
     let c = client();
     ready_mesh_row(&srv, "mesh-a");
@@ -966,7 +1034,7 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     // a short job to succeeded, followed through server-sent events
     let r = c
         .post(srv.url("/v1/training-jobs"))
-        .json(&body(150))
+        .json(&body(400))
         .send()
         .unwrap();
     let loc = r.headers()["location"].to_str().unwrap().to_string();
@@ -974,26 +1042,59 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     assert_eq!(job["status"], "queued");
     let id = job["id"].as_str().unwrap().to_string();
     assert_eq!(loc, format!("/v1/training-jobs/{id}"));
-    let mut last: Option<String> = None;
-    let mut seen = Vec::new();
-    let mut ended = None;
-    while let Some((eid, event, data)) = sse(&c, &srv, &id, last.as_deref()) {
-        seen.push(data["iteration"].as_i64().unwrap());
-        if event == "end" {
-            ended = Some(data);
-        }
-        last = Some(eid);
-        assert!(seen.len() < 2000);
-    }
-    let ended = ended.expect("an end event before 204");
-    assert_eq!(ended["status"], "succeeded");
-    assert!(
-        seen.windows(2).all(|w| w[0] <= w[1]),
-        "progress is monotone: {seen:?}"
+    // one connection, read as the events arrive: the job's states in order, then the end
+    let mut stream = sse_open(&c, &srv, &id, None).expect("a stream");
+    let first = stream.next_event().expect("the current state at once");
+    assert_eq!(
+        first.retry,
+        Some(1000),
+        "the first event sets the retry delay"
     );
-    assert!(seen.len() >= 3, "several progress events: {seen:?}");
+    let mut events = vec![first];
+    while let Some(e) = stream.next_event() {
+        events.push(e);
+        assert!(events.len() < 5000);
+    }
+    let (last, progress) = events.split_last().unwrap();
+    assert_eq!(
+        last.event, "end",
+        "the stream closes after the terminal event"
+    );
+    assert_eq!(last.data["status"], "succeeded");
+    assert_eq!(last.data["iteration"], 400);
+    assert!(
+        progress.iter().all(|e| e.event == "progress"
+            && ["queued", "running"].contains(&e.data["status"].as_str().unwrap())),
+        "{progress:?}"
+    );
+    let iterations: Vec<i64> = events
+        .iter()
+        .map(|e| e.data["iteration"].as_i64().unwrap())
+        .collect();
+    assert!(
+        iterations.windows(2).all(|w| w[0] <= w[1]),
+        "progress is monotone: {iterations:?}"
+    );
+    let running: BTreeSet<i64> = progress
+        .iter()
+        .filter(|e| e.data["status"] == "running")
+        .map(|e| e.data["iteration"].as_i64().unwrap())
+        .collect();
+    assert!(
+        running.len() >= 2,
+        "at least two progress events with increasing iteration while running: {iterations:?}"
+    );
+    let ids: BTreeSet<&str> = events.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids.len(), events.len(), "one event per state");
+    // a client that saw the end is told to stop
+    assert!(sse_open(&c, &srv, &id, Some(&last.id)).is_none());
+    // a client reconnecting from an earlier state gets the newer ones only: here, the end
+    let mut again = sse_open(&c, &srv, &id, Some(&progress[0].id)).expect("a stream");
+    let e = again.next_event().unwrap();
+    assert_eq!((e.event.as_str(), e.id.as_str()), ("end", last.id.as_str()));
+    assert!(again.next_event().is_none());
     let done = wait_job(&c, &srv, &id, "succeeded", |j| j["status"] == "succeeded");
-    assert_eq!(done["iteration"], 150);
+    assert_eq!(done["iteration"], 400);
     assert_eq!(done["t"], 0.01, "the heat schedule decayed");
     assert!(!done["loss_history"].as_array().unwrap().is_empty());
     problem(
@@ -1072,20 +1173,28 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
         .unwrap();
     assert!(r.headers().contains_key("retry-after"));
     problem(r, 429);
-    // the request timeout: an event stream on a queued job waits for a change that does not come
-    // within 2 s (the running job holds the only worker)
+    // an event stream on a queued job that does not change (the running job holds the only worker):
+    // its state at once, then keep-alive comments, and the stream outlives the 2 s request timeout
     let started = Instant::now();
-    let r = c
-        .get(srv.url(&format!(
-            "/v1/training-jobs/{}/events",
-            q1["id"].as_str().unwrap()
-        )))
-        .header("last-event-id", "0-queued")
-        .send()
-        .unwrap();
-    let p = problem(r, 503);
-    assert!(p["detail"].as_str().unwrap().contains("timed out"), "{p}");
-    assert!(started.elapsed() < Duration::from_secs(10));
+    let mut quiet = sse_open(&c, &srv, q1["id"].as_str().unwrap(), None).expect("a stream");
+    let e = quiet.next_event().unwrap();
+    assert_eq!(
+        (e.event.as_str(), e.data["status"].as_str()),
+        ("progress", Some("queued"))
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "no waiting for a change"
+    );
+    let reader = std::thread::spawn(move || {
+        let e = quiet.next_event();
+        (e, quiet.comments)
+    });
+    std::thread::sleep(Duration::from_millis(2600));
+    assert!(
+        !reader.is_finished(),
+        "the stream stays open past the request timeout"
+    );
     // a queued job cancelled at once
     let r = ok_json(
         c.post(srv.url(&format!(
@@ -1099,6 +1208,12 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     );
     assert_eq!(r["status"], "cancelled");
     srv.stop();
+    let (after, comments) = reader.join().unwrap();
+    assert!(after.is_none(), "shutdown ends the quiet stream: {after:?}");
+    assert!(
+        comments >= 3,
+        "keep-alive comments on a quiet stream: {comments}"
+    );
 
     // restart: the running job resumes from its checkpoint, the queued one stays queued until run,
     // cancelled jobs stay cancelled
@@ -1261,15 +1376,11 @@ fn train_flow() -> Flow {
         "TrainingJob",
     );
     let jid = job["id"].as_str().unwrap().to_string();
-    let (mut last, mut events, mut end) = (None::<String>, 0, None);
-    while let Some((eid, event, data)) = sse(&c, &srv, &jid, last.as_deref()) {
-        events += 1;
-        if event == "end" {
-            end = Some(data);
-        }
-        last = Some(eid);
-    }
-    let end = end.expect("end event");
+    let followed = sse_follow(&c, &srv, &jid);
+    let events = followed.len();
+    let last = followed.last().expect("events");
+    assert_eq!(last.event, "end");
+    let end = last.data.clone();
     eprintln!("[{:.1}s] training done: {end}", t0.elapsed().as_secs_f64());
     assert_eq!(end["status"], "succeeded", "{end}");
     assert_eq!(end["model"], "flow-model");
@@ -1359,6 +1470,64 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     assert_eq!(r["model"], "flow-model");
     let exact = map.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
     assert!(exact > 0.9, "fraction of exactly matched vertices {exact}");
+    // the learned-feature cache: the first request ran the network, the same request again does not,
+    // and gives the same answer
+    assert_eq!(r["feature_cache"], "miss", "{}", r["timings_ms"]);
+    let again = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(again["feature_cache"], "hit");
+    assert_eq!(again["map"], r["map"], "a cache hit gives the same map");
+    assert_eq!(again["confidence"], r["confidence"]);
+    let network = |v: &Value| v["timings_ms"]["network"].as_f64().unwrap();
+    assert!(
+        network(&again) < 0.25 * network(&r).max(0.4),
+        "no network on a hit: {} ms vs {} ms",
+        network(&again),
+        network(&r)
+    );
+    for field in [
+        "load_model",
+        "load_shapes",
+        "fmap",
+        "point_map",
+        "lift",
+        "total",
+    ] {
+        assert!(
+            again["timings_ms"][field].as_f64().is_some(),
+            "timings_ms.{field}"
+        );
+    }
+    // the same map as the uncached path (network on both shapes, the model and shapes from disk)
+    {
+        let shape =
+            |id: &str| std::fs::read(data.join("shapes").join(format!("{id}.shape"))).unwrap();
+        let direct = engine::correspond(
+            &data.join("models").join("flow-model"),
+            &shape(&sid),
+            &shape(&tid),
+            &engine::MatchOptions {
+                refine: "none".into(),
+                reverse: false,
+            },
+        )
+        .unwrap();
+        assert_eq!(json!(direct.map), r["map"], "cached == uncached");
+        // f32 values through JSON text: serde_json's parser may be 1 ulp off in f64, never in f32
+        let conf: Vec<f32> = r["confidence"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(direct.confidence, conf);
+    }
     let zoom = ok_json(
         c.post(srv.url("/v1/correspondences"))
             .json(&json!({"source": sid, "target": tid, "refine": "zoomout"}))
@@ -1485,6 +1654,32 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     };
     check_schema("Correspondence", &done);
     assert_eq!(done["map"].as_array().unwrap().len(), big.n_vertices());
+
+    // deleting a mesh drops its cached features; the same file uploaded again has the same id, and its
+    // features are computed afresh (a miss) into the same map
+    let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
+    assert!(cache.features(&sid, "flow-model").is_some());
+    assert!(cache.shape(&sid).is_some());
+    let r = c
+        .delete(srv.url(&format!("/v1/meshes/{sid}")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    assert!(cache.features(&sid, "flow-model").is_none(), "invalidated");
+    assert!(cache.shape(&sid).is_none(), "invalidated");
+    assert!(cache.features(&tid, "flow-model").is_some(), "others kept");
+    let sid2 = upload(off_text(&src));
+    assert_eq!(sid2, sid, "content-addressed ids");
+    let fresh = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(fresh["feature_cache"], "miss");
+    assert_eq!(fresh["map"], json!(map));
     srv.stop();
     std::fs::remove_dir_all(data).ok();
     std::fs::remove_dir_all(models).ok();

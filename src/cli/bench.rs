@@ -12,6 +12,9 @@ use std::path::PathBuf;
 pub enum BenchCommand {
     /// Time every preprocessing phase on FAUST (when present) and on generated meshes of several sizes.
     Preprocess(PreprocessBench),
+    /// Latency of POST /v1/correspondences between two cached meshes, over HTTP, for one client and
+    /// for several concurrent clients (an in-process server on a loopback port, or `--url`).
+    Correspond(CorrespondBench),
 }
 
 #[derive(Args)]
@@ -121,7 +124,10 @@ fn input_bytes(spec: &str) -> Result<(String, Vec<u8>, Option<Format>), String> 
 }
 
 pub fn run(cmd: BenchCommand) -> Result<(), String> {
-    let BenchCommand::Preprocess(args) = cmd;
+    let args = match cmd {
+        BenchCommand::Preprocess(a) => a,
+        BenchCommand::Correspond(a) => return correspond::run(&a),
+    };
     if let Some(spec) = &args.single {
         let (name, bytes, hint) = input_bytes(spec)?;
         println!("{}", time_one(&name, &bytes, hint, &args)?);
@@ -172,4 +178,454 @@ pub fn run(cmd: BenchCommand) -> Result<(), String> {
         .unwrap()
     );
     Ok(())
+}
+
+pub use correspond::CorrespondBench;
+
+/// `heatcorr bench correspond`: the service's correspondence latency over real HTTP.
+mod correspond {
+    use clap::Args;
+    use heatcorr::service::{ServeConfig, Server};
+    use serde_json::{json, Value};
+    use std::io::{Read, Write};
+    use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+    use std::path::{Path, PathBuf};
+    use std::time::{Duration, Instant};
+
+    const FAUST: &str = "../shared/data/faust/registrations";
+
+    #[derive(Args)]
+    pub struct CorrespondBench {
+        /// A running server (`http://host:port`); default: start one in this process on a loopback
+        /// port with a temporary data directory.
+        #[arg(long)]
+        pub url: Option<String>,
+        /// Source mesh [default: ../shared/data/faust/registrations/tr_reg_000.off].
+        #[arg(long)]
+        pub source: Option<PathBuf>,
+        /// Target mesh [default: ../shared/data/faust/registrations/tr_reg_001.off].
+        #[arg(long)]
+        pub target: Option<PathBuf>,
+        /// Timed requests per client.
+        #[arg(long, default_value_t = 30)]
+        pub requests: usize,
+        /// Concurrent clients of the second round (the first round is one client).
+        #[arg(long, default_value_t = 4)]
+        pub clients: usize,
+        /// `none` times refine=none; `zoomout` times refine=none and refine=zoomout.
+        #[arg(long, default_value = "none")]
+        pub refine: String,
+        /// Shipped models of the in-process server.
+        #[arg(long, default_value = "models")]
+        pub models_dir: PathBuf,
+        /// Bearer token for the uploads and requests (a server with API tokens).
+        #[arg(long, env = "HEATCORR_BENCH_TOKEN")]
+        pub token: Option<String>,
+    }
+
+    /// One HTTP/1.1 exchange over a fresh connection (`Connection: close`): status and body.
+    fn http(
+        addr: SocketAddr,
+        method: &str,
+        path: &str,
+        content_type: Option<&str>,
+        token: Option<&str>,
+        body: &[u8],
+    ) -> Result<(u16, Vec<u8>), String> {
+        let timeout = Duration::from_secs(300);
+        let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(10))
+            .map_err(|e| format!("{addr}: {e}"))?;
+        s.set_read_timeout(Some(timeout)).ok();
+        s.set_write_timeout(Some(timeout)).ok();
+        s.set_nodelay(true).ok();
+        let mut head = format!(
+            "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nAccept: application/json\r\nContent-Length: {}\r\n",
+            body.len()
+        );
+        if let Some(ct) = content_type {
+            head.push_str(&format!("Content-Type: {ct}\r\n"));
+        }
+        if let Some(t) = token {
+            head.push_str(&format!("Authorization: Bearer {t}\r\n"));
+        }
+        head.push_str("\r\n");
+        let mut req = head.into_bytes();
+        req.extend_from_slice(body);
+        s.write_all(&req).map_err(|e| e.to_string())?;
+        let mut buf = Vec::new();
+        s.read_to_end(&mut buf).map_err(|e| e.to_string())?;
+        parse_response(&buf)
+    }
+
+    fn parse_response(buf: &[u8]) -> Result<(u16, Vec<u8>), String> {
+        let end = buf
+            .windows(4)
+            .position(|w| w == b"\r\n\r\n")
+            .ok_or("no HTTP header in the answer")?;
+        let head = String::from_utf8_lossy(&buf[..end]);
+        let status = head
+            .split_whitespace()
+            .nth(1)
+            .and_then(|c| c.parse::<u16>().ok())
+            .ok_or("no HTTP status in the answer")?;
+        let chunked = head.lines().any(|l| {
+            let l = l.to_ascii_lowercase();
+            l.starts_with("transfer-encoding:") && l.contains("chunked")
+        });
+        let raw = &buf[end + 4..];
+        if !chunked {
+            return Ok((status, raw.to_vec()));
+        }
+        let (mut body, mut at) = (Vec::new(), 0);
+        loop {
+            let line_end = raw[at..]
+                .windows(2)
+                .position(|w| w == b"\r\n")
+                .ok_or("truncated chunk")?;
+            let size_text = String::from_utf8_lossy(&raw[at..at + line_end]);
+            let size = usize::from_str_radix(size_text.split(';').next().unwrap_or("").trim(), 16)
+                .map_err(|_| format!("bad chunk size '{size_text}'"))?;
+            at += line_end + 2;
+            if size == 0 {
+                return Ok((status, body));
+            }
+            let chunk = raw.get(at..at + size).ok_or("truncated chunk")?;
+            body.extend_from_slice(chunk);
+            at += size + 2;
+        }
+    }
+
+    fn json_of(
+        r: Result<(u16, Vec<u8>), String>,
+        want: &[u16],
+        what: &str,
+    ) -> Result<Value, String> {
+        let (status, body) = r.map_err(|e| format!("{what}: {e}"))?;
+        if !want.contains(&status) {
+            return Err(format!(
+                "{what}: HTTP {status}: {}",
+                String::from_utf8_lossy(&body)
+            ));
+        }
+        serde_json::from_slice(&body).map_err(|e| format!("{what}: {e}"))
+    }
+
+    fn content_type(p: &Path) -> &'static str {
+        match p
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref()
+        {
+            Some("off") => "model/off",
+            Some("ply") => "application/ply",
+            Some("obj") => "model/obj",
+            Some("glb") => "model/gltf-binary",
+            Some("gltf") => "model/gltf+json",
+            _ => "application/octet-stream",
+        }
+    }
+
+    /// Upload a mesh and wait until it is preprocessed; its id and vertex count.
+    fn upload(addr: SocketAddr, token: Option<&str>, p: &Path) -> Result<(String, u64), String> {
+        let bytes = std::fs::read(p).map_err(|e| format!("{}: {e}", p.display()))?;
+        let what = format!("uploading {}", p.display());
+        let v = json_of(
+            http(
+                addr,
+                "POST",
+                "/v1/meshes",
+                Some(content_type(p)),
+                token,
+                &bytes,
+            ),
+            &[200, 201],
+            &what,
+        )?;
+        let id = v["id"].as_str().ok_or("no mesh id")?.to_string();
+        let start = Instant::now();
+        loop {
+            let m = json_of(
+                http(addr, "GET", &format!("/v1/meshes/{id}"), None, None, b""),
+                &[200],
+                &what,
+            )?;
+            match m["status"].as_str() {
+                Some("ready") => return Ok((id, m["vertices"].as_u64().unwrap_or(0))),
+                Some("preprocessing") if start.elapsed() < Duration::from_secs(900) => {
+                    std::thread::sleep(Duration::from_millis(100))
+                }
+                _ => return Err(format!("{what}: {m}")),
+            }
+        }
+    }
+
+    /// One correspondence request: client latency (ms) and the server's answer.
+    fn request(addr: SocketAddr, token: Option<&str>, body: &[u8]) -> Result<(f64, Value), String> {
+        let t = Instant::now();
+        let r = http(
+            addr,
+            "POST",
+            "/v1/correspondences",
+            Some("application/json"),
+            token,
+            body,
+        );
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        Ok((ms, json_of(r, &[200], "correspondence")?))
+    }
+
+    fn percentile(sorted: &[f64], q: f64) -> f64 {
+        let i = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1;
+        sorted[i]
+    }
+
+    fn summary(mut v: Vec<f64>) -> Value {
+        if v.is_empty() {
+            return Value::Null;
+        }
+        v.sort_by(|a, b| a.total_cmp(b));
+        json!({
+            "median": percentile(&v, 0.5),
+            "p90": percentile(&v, 0.9),
+            "min": v[0],
+            "max": v[v.len() - 1],
+        })
+    }
+
+    /// `clients` threads, each sending `n` requests one after the other.
+    fn round(
+        addr: SocketAddr,
+        token: Option<&str>,
+        body: &[u8],
+        clients: usize,
+        n: usize,
+    ) -> Result<Value, String> {
+        let t = Instant::now();
+        let results: Vec<Result<Vec<(f64, Value)>, String>> = std::thread::scope(|sc| {
+            let handles: Vec<_> = (0..clients)
+                .map(|_| sc.spawn(move || (0..n).map(|_| request(addr, token, body)).collect()))
+                .collect();
+            handles
+                .into_iter()
+                .map(|h| h.join().unwrap_or_else(|_| Err("client panicked".into())))
+                .collect()
+        });
+        let wall = t.elapsed().as_secs_f64();
+        let mut lat = Vec::new();
+        let mut server: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+        let mut hits = 0;
+        for r in results {
+            for (ms, v) in r? {
+                lat.push(ms);
+                hits += (v["feature_cache"] == "hit") as usize;
+                if let Some(o) = v["timings_ms"].as_object() {
+                    for (k, x) in o {
+                        if let Some(x) = x.as_f64() {
+                            server.entry(k.clone()).or_default().push(x);
+                        }
+                    }
+                }
+            }
+        }
+        let requests = lat.len();
+        let server_median: serde_json::Map<String, Value> = server
+            .into_iter()
+            .map(|(k, mut v)| {
+                v.sort_by(|a, b| a.total_cmp(b));
+                (k, json!(percentile(&v, 0.5)))
+            })
+            .collect();
+        Ok(json!({
+            "clients": clients,
+            "requests": requests,
+            "latency_ms": summary(lat),
+            "throughput_per_s": requests as f64 / wall,
+            "feature_cache_hits": hits,
+            "server_timings_ms_median": server_median,
+        }))
+    }
+
+    /// What the route does after the computation, timed apart: the JSON body of a 6890-vertex answer
+    /// and its durable result file.
+    fn response_costs(answer: &Value) -> Value {
+        let t = Instant::now();
+        let reps = 20;
+        let mut len = 0;
+        for _ in 0..reps {
+            len = answer.to_string().len();
+        }
+        let ser = t.elapsed().as_secs_f64() * 1e3 / reps as f64;
+        let dir = std::env::temp_dir().join(format!("heatcorr-bench-{}", std::process::id()));
+        let bytes = answer.to_string().into_bytes();
+        let mut writes = Vec::new();
+        if std::fs::create_dir_all(&dir).is_ok() {
+            for i in 0..5 {
+                let t = Instant::now();
+                if heatcorr::service::store::write_atomic(&dir.join(format!("{i}.json")), &bytes)
+                    .is_ok()
+                {
+                    writes.push(t.elapsed().as_secs_f64() * 1e3);
+                }
+            }
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        json!({
+            "body_bytes": len,
+            "json_serialise_ms": ser,
+            "result_file_write_ms": summary(writes),
+        })
+    }
+
+    pub fn run(args: &CorrespondBench) -> Result<(), String> {
+        let source = args
+            .source
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(FAUST).join("tr_reg_000.off"));
+        let target = args
+            .target
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(FAUST).join("tr_reg_001.off"));
+        for p in [&source, &target] {
+            if !p.is_file() {
+                println!(
+                    "{}",
+                    json!({"benchmark": "correspond", "skipped": format!("{} is missing", p.display())})
+                );
+                return Ok(());
+            }
+        }
+        let refines: Vec<&str> = match args.refine.as_str() {
+            "none" => vec!["none"],
+            "zoomout" => vec!["none", "zoomout"],
+            r => return Err(format!("--refine must be 'none' or 'zoomout' (got '{r}')")),
+        };
+        if args.requests == 0 || args.clients == 0 {
+            return Err("--requests and --clients must be positive".into());
+        }
+        // The in-process server (kept alive until the end) or the given one.
+        let mut local = None;
+        let (addr, server_desc) = match &args.url {
+            Some(url) => {
+                let hostport = url
+                    .strip_prefix("http://")
+                    .ok_or_else(|| format!("only http:// URLs are supported: {url}"))?
+                    .trim_end_matches('/');
+                let addr = hostport
+                    .to_socket_addrs()
+                    .map_err(|e| format!("{hostport}: {e}"))?
+                    .next()
+                    .ok_or_else(|| format!("{hostport}: no address"))?;
+                (addr, json!({"url": url}))
+            }
+            None => {
+                let data = std::env::temp_dir().join(format!(
+                    "heatcorr-bench-data-{}",
+                    uuid::Uuid::new_v4().simple()
+                ));
+                let settings = ServeConfig {
+                    addr: Some(SocketAddr::from(([127, 0, 0, 1], 0))),
+                    data_dir: Some(data.clone()),
+                    models_dir: Some(args.models_dir.clone()),
+                    ..Default::default()
+                }
+                .resolve()
+                .map_err(|e| e.to_string())?;
+                let desc = json!({
+                    "in_process": true,
+                    "max_concurrent_matches": settings.max_concurrent_matches,
+                    "feature_cache_entries": settings.feature_cache,
+                    "shape_cache_entries": settings.shape_cache,
+                });
+                let rt = tokio::runtime::Builder::new_multi_thread()
+                    .enable_all()
+                    .build()
+                    .map_err(|e| e.to_string())?;
+                let server = rt
+                    .block_on(Server::start(settings))
+                    .map_err(|e| e.to_string())?;
+                let addr = server.addr();
+                local = Some((rt, server, data));
+                (addr, desc)
+            }
+        };
+        let token = args.token.as_deref();
+        let outcome = (|| -> Result<Value, String> {
+            let t = Instant::now();
+            let (sid, sv) = upload(addr, token, &source)?;
+            let (tid, tv) = upload(addr, token, &target)?;
+            let upload_ms = t.elapsed().as_secs_f64() * 1e3;
+            let mut rounds = Vec::new();
+            let mut costs = Value::Null;
+            for refine in &refines {
+                let body =
+                    json!({"source": sid, "target": tid, "refine": refine, "format": "json"})
+                        .to_string()
+                        .into_bytes();
+                // the first request computes the network features (a cache miss)
+                let (first_ms, first) = request(addr, token, &body)?;
+                if costs.is_null() {
+                    costs = response_costs(&first);
+                }
+                let one = round(addr, token, &body, 1, args.requests)?;
+                let many = round(addr, token, &body, args.clients, args.requests)?;
+                rounds.push(json!({
+                    "refine": refine,
+                    "first_request": {"latency_ms": first_ms, "feature_cache": first["feature_cache"],
+                                      "server_timings_ms": first["timings_ms"]},
+                    "sequential": one,
+                    "concurrent": many,
+                }));
+            }
+            Ok(json!({
+                "benchmark": "correspond",
+                "server": server_desc,
+                "threads": rayon::current_num_threads(),
+                "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+                "source": {"path": source.display().to_string(), "vertices": sv},
+                "target": {"path": target.display().to_string(), "vertices": tv},
+                "upload_and_preprocess_ms": upload_ms,
+                "requests_per_client": args.requests,
+                "results": rounds,
+                "response_costs": costs,
+            }))
+        })();
+        if let Some((rt, server, data)) = local {
+            let _ = rt.block_on(server.shutdown());
+            let _ = std::fs::remove_dir_all(data);
+        }
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&outcome?).map_err(|e| e.to_string())?
+        );
+        Ok(())
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+
+        #[test]
+        fn responses_parse_plain_and_chunked() {
+            let plain = b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}";
+            assert_eq!(parse_response(plain).unwrap(), (200, b"{}".to_vec()));
+            let chunked =
+                b"HTTP/1.1 201 Created\r\nTransfer-Encoding: chunked\r\n\r\n3\r\nabc\r\n2\r\nde\r\n0\r\n\r\n";
+            assert_eq!(parse_response(chunked).unwrap(), (201, b"abcde".to_vec()));
+            assert!(parse_response(b"garbage").is_err());
+            assert!(
+                parse_response(b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\nzz\r\n")
+                    .is_err()
+            );
+        }
+
+        #[test]
+        fn percentiles_by_nearest_rank() {
+            let v: Vec<f64> = (1..=10).map(|i| i as f64).collect();
+            assert_eq!(percentile(&v, 0.5), 5.0);
+            assert_eq!(percentile(&v, 0.9), 9.0);
+            assert_eq!(percentile(&v, 1.0), 10.0);
+            assert_eq!(percentile(&[3.0], 0.9), 3.0);
+        }
+    }
 }

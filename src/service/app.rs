@@ -40,6 +40,8 @@ pub struct App {
     pub queue: Arc<Queue>,
     pub preprocess_slots: Arc<Semaphore>,
     pub match_slots: Arc<Semaphore>,
+    /// Loaded models, loaded shapes and learned features for correspondences.
+    pub match_cache: Arc<super::cache::MatchCache>,
     pub metrics: PrometheusHandle,
     pub default_model: RwLock<ModelLoad>,
     pub shutting_down: tokio::sync::watch::Sender<bool>,
@@ -401,12 +403,17 @@ fn build_app(
         );
     }
     register_shipped_models(&store, &settings.models_dir, &data_dir)?;
-    let mut runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners(&store);
+    let match_cache = Arc::new(super::cache::MatchCache::new(
+        settings.feature_cache,
+        settings.shape_cache,
+    ));
+    let mut runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners(&store, &match_cache);
     runners.extend(extra_runners);
     let queue = Queue::new(store.clone(), data_dir.clone(), runners);
     let app = Arc::new(App {
         preprocess_slots: Arc::new(Semaphore::new(settings.preprocess_workers)),
         match_slots: Arc::new(Semaphore::new(settings.max_concurrent_matches)),
+        match_cache,
         metrics: metrics_handle(),
         default_model: RwLock::new(ModelLoad::NoDefault),
         shutting_down: tokio::sync::watch::channel(false).0,

@@ -8,6 +8,9 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+/// Default interval of the keep-alive comments of the event streams.
+pub const EVENTS_KEEP_ALIVE: Duration = Duration::from_secs(10);
+
 /// `heatcorr serve` options. Every option is `None` unless given on the command line or in the
 /// environment, so that a config file can supply it; [`ServeConfig::resolve`] fills in the defaults.
 #[derive(clap::Args, Debug, Clone, Default)]
@@ -65,6 +68,15 @@ pub struct ServeConfig {
     /// SHOT support radius on the unit-area shape [default: 0.09].
     #[arg(long, env = "HEATCORR_SHOT_RADIUS")]
     pub shot_radius: Option<f64>,
+    /// Most (mesh, model) learned-feature entries kept in memory for correspondences, least recently
+    /// used out; each holds k x 352 spectral coefficients (about 0.3 MB at k = 120); 0 disables
+    /// [default: 256].
+    #[arg(long, env = "HEATCORR_FEATURE_CACHE")]
+    pub feature_cache: Option<usize>,
+    /// Most preprocessed shapes kept loaded in memory (about 20 MB each at 6890 vertices); 0 disables
+    /// [default: 16].
+    #[arg(long, env = "HEATCORR_SHAPE_CACHE")]
+    pub shape_cache: Option<usize>,
 }
 
 /// The same options as read from a config file.
@@ -87,6 +99,8 @@ struct FileConfig {
     k: Option<usize>,
     vertex_budget: Option<usize>,
     shot_radius: Option<f64>,
+    feature_cache: Option<usize>,
+    shape_cache: Option<usize>,
 }
 
 /// Resolved settings: every value present and checked.
@@ -106,6 +120,10 @@ pub struct Settings {
     pub request_timeout: Duration,
     pub api_tokens: Vec<String>,
     pub preprocess: PreprocessParams,
+    pub feature_cache: usize,
+    pub shape_cache: usize,
+    /// Interval of the keep-alive comments of the training event streams (10 s).
+    pub events_keep_alive: Duration,
 }
 
 impl ServeConfig {
@@ -148,6 +166,9 @@ impl ServeConfig {
                 shot_radius: pick!(shot_radius, defaults.shot_radius),
                 ..defaults.clone()
             },
+            feature_cache: pick!(feature_cache, 256),
+            shape_cache: pick!(shape_cache, 16),
+            events_keep_alive: EVENTS_KEEP_ALIVE,
         };
         settings.check()?;
         Ok(settings)

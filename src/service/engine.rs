@@ -5,6 +5,7 @@
 //! A capability whose module is not in this build reports itself unavailable ([`available`]); its routes
 //! answer problem+json 501 "not available in this build" instead of a result.
 
+use super::cache::MatchCache;
 use crate::mesh::io::{self, Format};
 use crate::mesh::{MeshError, TriMesh};
 use crate::shape::PreprocessParams;
@@ -179,18 +180,48 @@ pub struct Matched {
     pub map: Vec<u32>,
     pub confidence: Vec<f32>,
     pub timings_ms: Value,
+    /// `"hit"`: the network features of both shapes came from the cache (no network pass);
+    /// `"miss"`: at least one was computed.
+    pub feature_cache: &'static str,
+}
+
+fn correspond_error(e: crate::correspond::CorrespondError) -> EngineError {
+    use crate::correspond::CorrespondError;
+    match e {
+        CorrespondError::Incompatible(m) => EngineError::Invalid {
+            kind: "preprocessing-mismatch",
+            message: format!("the shapes were preprocessed differently from the model ({m})"),
+        },
+        // a property of the input shapes (descriptors of too low rank), not a server fault
+        CorrespondError::Network(crate::fmnet::FmNetError::SingularFmap) => EngineError::Invalid {
+            kind: "degenerate-features",
+            message: crate::fmnet::FmNetError::SingularFmap.to_string(),
+        },
+        e => EngineError::Failed(e.to_string()),
+    }
+}
+
+fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptions {
+    use crate::correspond::Refine;
+    crate::correspond::CorrespondOptions {
+        refine: if opts.refine == "zoomout" {
+            Refine::Zoomout
+        } else {
+            Refine::None
+        },
+        zoomout: None,
+    }
 }
 
 /// Compute the dense map from the source shape to the target shape with a model, with the crate's
 /// [`crate::correspond::correspond`] (network C, point map, optional ZoomOut, lift to upload order).
-/// `reverse` swaps source and target.
+/// `reverse` swaps source and target. Loads and computes everything afresh (no cache).
 pub fn correspond(
     model_dir: &std::path::Path,
     source_shape: &[u8],
     target_shape: &[u8],
     opts: &MatchOptions,
 ) -> Result<Matched, EngineError> {
-    use crate::correspond::{CorrespondError, CorrespondOptions, Refine};
     use crate::shape::Shape;
     let t0 = std::time::Instant::now();
     let model = crate::fmnet::load_model(model_dir)
@@ -202,32 +233,8 @@ pub fn correspond(
     };
     let (x, y) = (read(source_shape, "source")?, read(target_shape, "target")?);
     let (x, y) = if opts.reverse { (y, x) } else { (x, y) };
-    let refine = if opts.refine == "zoomout" {
-        Refine::Zoomout
-    } else {
-        Refine::None
-    };
-    let c = crate::correspond::correspond(
-        &model,
-        &x,
-        &y,
-        &CorrespondOptions {
-            refine,
-            zoomout: None,
-        },
-    )
-    .map_err(|e| match e {
-        CorrespondError::Incompatible(m) => EngineError::Invalid {
-            kind: "preprocessing-mismatch",
-            message: format!("the shapes were preprocessed differently from the model ({m})"),
-        },
-        // a property of the input shapes (descriptors of too low rank), not a server fault
-        CorrespondError::Network(crate::fmnet::FmNetError::SingularFmap) => EngineError::Invalid {
-            kind: "degenerate-features",
-            message: crate::fmnet::FmNetError::SingularFmap.to_string(),
-        },
-        e => EngineError::Failed(e.to_string()),
-    })?;
+    let c = crate::correspond::correspond(&model, &x, &y, &correspond_options(opts))
+        .map_err(correspond_error)?;
     let mut timings = serde_json::to_value(&c.timings_ms).unwrap_or(Value::Null);
     if let Some(o) = timings.as_object_mut() {
         o.insert("load_model".into(), serde_json::json!(load_ms));
@@ -236,6 +243,113 @@ pub fn correspond(
         map: c.map,
         confidence: c.confidence,
         timings_ms: timings,
+        feature_cache: "miss",
+    })
+}
+
+/// A cached mesh's shape: its id (the cache key) and its `.shape` file.
+#[derive(Debug, Clone)]
+pub struct ShapeRef {
+    pub mesh_id: String,
+    pub path: std::path::PathBuf,
+}
+
+/// A model: its id (the cache key) and its directory.
+#[derive(Debug, Clone)]
+pub struct ModelRef {
+    pub id: String,
+    pub dir: std::path::PathBuf,
+}
+
+/// [`correspond`] through the server's [`MatchCache`]: the model, both shapes and both shapes'
+/// network features are taken from the cache when present, computed (and stored) otherwise; the
+/// functional map, point map, refinement and lift run on every call
+/// ([`crate::correspond::correspond_with_features`]). The map is the same as [`correspond`]'s.
+///
+/// `timings_ms`: `load_model` and `load_shapes` (reading from disk; ~0 when cached), `network`
+/// (~0 on a feature-cache hit), `fmap`, `point_map`, `refine`, `lift`, and `total` over all of them.
+pub fn correspond_cached(
+    cache: &MatchCache,
+    model: &ModelRef,
+    source: &ShapeRef,
+    target: &ShapeRef,
+    opts: &MatchOptions,
+) -> Result<Matched, EngineError> {
+    use crate::shape::Shape;
+    use std::sync::Arc;
+    use std::time::Instant;
+    let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+    let t_total = Instant::now();
+    let epoch = cache.epoch();
+    let t = Instant::now();
+    let m = match cache.model(&model.id) {
+        Some(m) => m,
+        None => {
+            let m = Arc::new(
+                crate::fmnet::load_model(&model.dir)
+                    .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?,
+            );
+            cache.put_model(epoch, &model.id, m.clone());
+            m
+        }
+    };
+    let load_model_ms = ms(t);
+    let t = Instant::now();
+    let shape = |r: &ShapeRef, what: &str| -> Result<Arc<Shape>, EngineError> {
+        if let Some(s) = cache.shape(&r.mesh_id) {
+            return Ok(s);
+        }
+        let bytes = std::fs::read(&r.path)
+            .map_err(|e| EngineError::Failed(format!("{what} shape: {e}")))?;
+        let s = Arc::new(
+            Shape::from_bytes(&bytes)
+                .map_err(|e| EngineError::Failed(format!("the cached {what} shape: {e}")))?,
+        );
+        cache.put_shape(epoch, &r.mesh_id, s.clone());
+        Ok(s)
+    };
+    let (sx, sy) = (shape(source, "source")?, shape(target, "target")?);
+    let load_shapes_ms = ms(t);
+    let ((x, xr), (y, yr)) = if opts.reverse {
+        ((sy, target), (sx, source))
+    } else {
+        ((sx, source), (sy, target))
+    };
+    let t = Instant::now();
+    let mut hits = 0;
+    let mut features = |s: &Shape, r: &ShapeRef| -> Result<_, EngineError> {
+        if let Some(f) = cache.features(&r.mesh_id, &model.id) {
+            hits += 1;
+            return Ok(f);
+        }
+        let f = Arc::new(crate::correspond::spectral_features(&m, s).map_err(correspond_error)?);
+        cache.put_features(epoch, &r.mesh_id, &model.id, f.clone());
+        Ok(f)
+    };
+    let fx = features(&x, xr)?;
+    let fy = features(&y, yr)?;
+    let network_ms = ms(t);
+    let mut c = crate::correspond::correspond_with_features(
+        &m,
+        &x,
+        &fx,
+        &y,
+        &fy,
+        &correspond_options(opts),
+    )
+    .map_err(correspond_error)?;
+    c.timings_ms.network = network_ms;
+    c.timings_ms.total = ms(t_total);
+    let mut timings = serde_json::to_value(&c.timings_ms).unwrap_or(Value::Null);
+    if let Some(o) = timings.as_object_mut() {
+        o.insert("load_model".into(), serde_json::json!(load_model_ms));
+        o.insert("load_shapes".into(), serde_json::json!(load_shapes_ms));
+    }
+    Ok(Matched {
+        map: c.map,
+        confidence: c.confidence,
+        timings_ms: timings,
+        feature_cache: if hits == 2 { "hit" } else { "miss" },
     })
 }
 

@@ -9,6 +9,7 @@
 //! ```
 
 pub mod app;
+pub mod cache;
 pub mod config;
 pub mod engine;
 pub mod problem;

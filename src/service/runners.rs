@@ -152,6 +152,7 @@ impl JobRunner for FmNetTrainer {
 /// synchronous one (`correspondences/<job id>.json`).
 pub struct CorrespondenceRunner {
     pub store: Arc<Store>,
+    pub cache: Arc<super::cache::MatchCache>,
 }
 
 impl JobRunner for CorrespondenceRunner {
@@ -169,18 +170,23 @@ impl JobRunner for CorrespondenceRunner {
             .get_model(&model)
             .map_err(|e| e.to_string())?
             .ok_or(format!("model '{model}' was deleted"))?;
-        let read = |id: &str| {
-            std::fs::read(ctx.data_dir.join("shapes").join(format!("{id}.shape")))
-                .map_err(|e| format!("mesh '{id}': {e}"))
+        let shape = |id: &str| engine::ShapeRef {
+            mesh_id: id.to_string(),
+            path: ctx.data_dir.join("shapes").join(format!("{id}.shape")),
         };
         let opts = MatchOptions {
             refine: field("refine")?,
             reverse: spec["reverse"].as_bool().unwrap_or(false),
         };
-        let m = engine::correspond(
-            &ctx.data_dir.join(&model_row.dir),
-            &read(&source)?,
-            &read(&target)?,
+        let model_ref = engine::ModelRef {
+            id: model.clone(),
+            dir: ctx.data_dir.join(&model_row.dir),
+        };
+        let m = engine::correspond_cached(
+            &self.cache,
+            &model_ref,
+            &shape(&source),
+            &shape(&target),
             &opts,
         )
         .map_err(|e| e.to_string())?;
@@ -199,6 +205,7 @@ impl JobRunner for CorrespondenceRunner {
             "source": source, "target": target, "source_vertices": sv, "target_vertices": tv,
             "direction": if opts.reverse { "target-to-source" } else { "source-to-target" },
             "refine": opts.refine, "model": model, "timings_ms": m.timings_ms,
+            "feature_cache": m.feature_cache,
         });
         write_atomic(
             &ctx.data_dir

@@ -220,8 +220,19 @@ async fn create_inner(
         .retry_after(app.settings.match_wait.as_secs().max(1))
     })?
     .map_err(|_| Problem::internal("shutting down"))?;
-    let (sp, tp) = (app.path_shape(&source.id), app.path_shape(&target.id));
-    let model_dir = app.path_model_dir(&model.dir);
+    let source_ref = engine::ShapeRef {
+        mesh_id: source.id.clone(),
+        path: app.path_shape(&source.id),
+    };
+    let target_ref = engine::ShapeRef {
+        mesh_id: target.id.clone(),
+        path: app.path_shape(&target.id),
+    };
+    let model_ref = engine::ModelRef {
+        id: model.id.clone(),
+        dir: app.path_model_dir(&model.dir),
+    };
+    let cache = app.match_cache.clone();
     let opts = MatchOptions {
         refine: checked.refine.clone(),
         reverse: checked.reverse,
@@ -230,11 +241,7 @@ async fn create_inner(
     let start = Instant::now();
     let matched = tokio::task::spawn_blocking(move || {
         let _e = span.enter();
-        let s = std::fs::read(sp)
-            .map_err(|e| engine::EngineError::Failed(format!("source shape: {e}")))?;
-        let t = std::fs::read(tp)
-            .map_err(|e| engine::EngineError::Failed(format!("target shape: {e}")))?;
-        engine::correspond(&model_dir, &s, &t, &opts)
+        engine::correspond_cached(&cache, &model_ref, &source_ref, &target_ref, &opts)
     })
     .await
     .map_err(|_| Problem::internal("matching failed unexpectedly"))?
@@ -259,6 +266,7 @@ async fn create_inner(
         "refine": checked.refine,
         "model": model.id,
         "timings_ms": matched.timings_ms,
+        "feature_cache": matched.feature_cache,
         "status": "succeeded",
     });
     write_atomic(&app.path_correspondence(&id), body.to_string().as_bytes())

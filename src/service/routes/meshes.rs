@@ -335,5 +335,6 @@ pub async fn remove(
         .map_err(|e| Problem::internal(e.to_string()))?;
     let _ = std::fs::remove_file(app.path_upload(&id));
     let _ = std::fs::remove_file(app.path_shape(&id));
+    app.match_cache.invalidate_mesh(&id);
     Ok(StatusCode::NO_CONTENT)
 }

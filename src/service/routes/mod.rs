@@ -81,7 +81,10 @@ pub fn route_list() -> Vec<(String, String)> {
 }
 
 /// Job runners available in this build, by job kind.
-pub fn runners(store: &Arc<crate::service::store::Store>) -> HashMap<String, Arc<dyn JobRunner>> {
+pub fn runners(
+    store: &Arc<crate::service::store::Store>,
+    cache: &Arc<crate::service::cache::MatchCache>,
+) -> HashMap<String, Arc<dyn JobRunner>> {
     use crate::service::runners::{CorrespondenceRunner, FmNetTrainer};
     let mut m: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
     m.insert(
@@ -94,6 +97,7 @@ pub fn runners(store: &Arc<crate::service::store::Store>) -> HashMap<String, Arc
         correspondences::KIND.to_string(),
         Arc::new(CorrespondenceRunner {
             store: store.clone(),
+            cache: cache.clone(),
         }),
     );
     m

@@ -81,6 +81,7 @@ pub async fn remove(
             "model '{id}' is the default; make another model the default before deleting it"
         ))),
         DeleteModel::Deleted(row) => {
+            app.match_cache.invalidate_model(&id);
             if row.dir.starts_with("models/") && valid_id(&row.dir["models/".len()..]) {
                 let _ = std::fs::remove_dir_all(app.path_model_dir(&row.dir));
             }

@@ -7,6 +7,7 @@ use crate::service::problem::Problem;
 use crate::service::store::JobRow;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 use serde::{Deserialize, Serialize};
@@ -293,12 +294,78 @@ fn event_id(j: &JobRow) -> String {
     format!("{}-{}", j.iteration, j.status)
 }
 
-/// `GET /v1/training-jobs/{id}/events`: server-sent events carrying the job view.
+/// How often an event stream re-reads its job even without a change notification from the queue.
+const EVENTS_POLL: Duration = Duration::from_millis(500);
+
+struct EventStream {
+    app: AppState,
+    id: String,
+    last: Option<String>,
+    changes: Option<tokio::sync::watch::Receiver<u64>>,
+    shutting_down: tokio::sync::watch::Receiver<bool>,
+    first: bool,
+    done: bool,
+}
+
+impl EventStream {
+    /// The next event: the job's state as soon as it differs from the last one sent (a change
+    /// notification from the queue, or at the latest the next poll). `None` ends the stream: after the
+    /// terminal event, when the job is gone, or when the server shuts down.
+    async fn next(&mut self) -> Option<Event> {
+        if self.done {
+            return None;
+        }
+        loop {
+            if *self.shutting_down.borrow() {
+                return None;
+            }
+            let job = lookup(&self.app, &self.id).ok()?;
+            let eid = event_id(&job);
+            if self.last.as_deref() != Some(eid.as_str()) {
+                self.done = terminal(&job.status);
+                self.last = Some(eid.clone());
+                let mut ev = Event::default()
+                    .id(eid)
+                    .event(if self.done { "end" } else { "progress" })
+                    .data(view(&job).to_string());
+                if std::mem::take(&mut self.first) {
+                    ev = ev.retry(Duration::from_millis(1000));
+                }
+                return Some(ev);
+            }
+            let (changes, shutting_down) = (&mut self.changes, &mut self.shutting_down);
+            let changed = async {
+                match changes.as_mut() {
+                    Some(c) => {
+                        if c.changed().await.is_err() {
+                            // the queue is gone: polling alone from now on
+                            *changes = None;
+                        }
+                    }
+                    None => std::future::pending::<()>().await,
+                }
+            };
+            tokio::select! {
+                _ = changed => {}
+                _ = tokio::time::sleep(EVENTS_POLL) => {}
+                r = shutting_down.changed() => {
+                    if r.is_err() {
+                        return None;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `GET /v1/training-jobs/{id}/events`: a continuous stream of server-sent events carrying the job view.
 ///
-/// Each response waits (up to 15 s) until the job differs from the state named by `Last-Event-ID`,
-/// sends it as one `progress` event (or `end` once terminal) with `retry: 500`, and closes; an
-/// EventSource client reconnects with `Last-Event-ID` and so follows the job. A client that already
-/// saw the terminal state gets 204, which tells EventSource to stop.
+/// The first event is the job's current state; then one `progress` event whenever its iteration or
+/// status changes (the queue notifies every recorded progress row, and the stream re-reads the job at
+/// least every 500 ms), a keep-alive comment every 10 s (`Settings::events_keep_alive`) while nothing changes, and one final `end`
+/// event once the job is succeeded, failed or cancelled, after which the stream closes. Event ids are
+/// `<iteration>-<status>`: a client reconnecting with `Last-Event-ID` gets only newer states, and one
+/// that already saw the terminal state gets 204 (which tells EventSource to stop).
 pub async fn events(
     State(app): State<AppState>,
     Path(id): Path<String>,
@@ -308,43 +375,26 @@ pub async fn events(
         .get("last-event-id")
         .and_then(|v| v.to_str().ok())
         .map(str::to_string);
-    let mut changes = app.queue.subscribe();
-    let mut shutting_down = app.shutting_down.subscribe();
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(15);
-    let mut job = lookup(&app, &id)?;
-    loop {
-        let id_now = event_id(&job);
-        if last.as_deref() != Some(id_now.as_str()) {
-            break;
-        }
-        if terminal(&job.status) {
-            return Ok(StatusCode::NO_CONTENT.into_response());
-        }
-        tokio::select! {
-            _ = changes.changed() => {}
-            _ = shutting_down.changed() => break,
-            _ = tokio::time::sleep_until(deadline) => break,
-        }
-        job = lookup(&app, &id)?;
+    let job = lookup(&app, &id)?;
+    if terminal(&job.status) && last.as_deref() == Some(event_id(&job).as_str()) {
+        return Ok(StatusCode::NO_CONTENT.into_response());
     }
-    let kind = if terminal(&job.status) {
-        "end"
-    } else {
-        "progress"
+    let keep_alive = app.settings.events_keep_alive;
+    let state = EventStream {
+        changes: Some(app.queue.subscribe()),
+        shutting_down: app.shutting_down.subscribe(),
+        app,
+        id,
+        last,
+        first: true,
+        done: false,
     };
-    let body = format!(
-        "retry: 500\nid: {}\nevent: {kind}\ndata: {}\n\n",
-        event_id(&job),
-        view(&job)
-    );
-    Ok((
-        [
-            (header::CONTENT_TYPE, "text/event-stream"),
-            (header::CACHE_CONTROL, "no-cache"),
-        ],
-        body,
-    )
-        .into_response())
+    let stream = futures_util::stream::unfold(state, |mut st| async move {
+        let ev = st.next().await?;
+        Some((Ok::<Event, std::convert::Infallible>(ev), st))
+    });
+    let sse = Sse::new(stream).keep_alive(KeepAlive::new().interval(keep_alive).text("keep-alive"));
+    Ok(([(header::CACHE_CONTROL, "no-cache")], sse).into_response())
 }
 
 #[cfg(test)]
