@@ -402,10 +402,27 @@ mod correspond {
         n: usize,
     ) -> Result<Value, String> {
         let t = Instant::now();
-        let results: Vec<Result<Vec<(f64, Value)>, String>> = std::thread::scope(|sc| {
-            let handles: Vec<_> = (0..clients)
-                .map(|_| sc.spawn(move || (0..n).map(|_| request(addr, token, body)).collect()))
-                .collect();
+        // one client's requests: an answer other than 200 (503 busy, say) is counted, not timed
+        type Answers = Result<Vec<Result<(f64, Value), String>>, String>;
+        let client = move || -> Answers {
+            let mut out = Vec::with_capacity(n);
+            for _ in 0..n {
+                let t = Instant::now();
+                let r = http(
+                    addr,
+                    "POST",
+                    "/v1/correspondences",
+                    Some("application/json"),
+                    token,
+                    body,
+                )?;
+                let ms = t.elapsed().as_secs_f64() * 1e3;
+                out.push(json_of(Ok(r), &[200], "correspondence").map(|v| (ms, v)));
+            }
+            Ok(out)
+        };
+        let results: Vec<Answers> = std::thread::scope(|sc| {
+            let handles: Vec<_> = (0..clients).map(|_| sc.spawn(client)).collect();
             handles
                 .into_iter()
                 .map(|h| h.join().unwrap_or_else(|_| Err("client panicked".into())))
@@ -415,8 +432,16 @@ mod correspond {
         let mut lat = Vec::new();
         let mut server: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
         let mut hits = 0;
+        let mut failed: Vec<String> = Vec::new();
         for r in results {
-            for (ms, v) in r? {
+            for a in r? {
+                let (ms, v) = match a {
+                    Ok(a) => a,
+                    Err(e) => {
+                        failed.push(e.chars().take(200).collect());
+                        continue;
+                    }
+                };
                 lat.push(ms);
                 hits += (v["feature_cache"] == "hit") as usize;
                 if let Some(o) = v["timings_ms"].as_object() {
@@ -442,6 +467,8 @@ mod correspond {
             "latency_ms": summary(lat),
             "throughput_per_s": requests as f64 / wall,
             "feature_cache_hits": hits,
+            "failed": failed.len(),
+            "first_failure": failed.first(),
             "server_timings_ms_median": server_median,
         }))
     }
@@ -567,8 +594,14 @@ mod correspond {
                 if costs.is_null() {
                     costs = response_costs(&first);
                 }
+                eprintln!("refine {refine}: first request {first_ms:.1} ms");
                 let one = round(addr, token, &body, 1, args.requests)?;
+                eprintln!("refine {refine}, 1 client: {}", one["latency_ms"]);
                 let many = round(addr, token, &body, args.clients, args.requests)?;
+                eprintln!(
+                    "refine {refine}, {} clients: {}",
+                    args.clients, many["latency_ms"]
+                );
                 rounds.push(json!({
                     "refine": refine,
                     "first_request": {"latency_ms": first_ms, "feature_cache": first["feature_cache"],
