@@ -1527,6 +1527,33 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
             .map(|v| v.as_f64().unwrap() as f32)
             .collect();
         assert_eq!(direct.confidence, conf);
+        // and the functional map from cached features is bit for bit the network's C as
+        // `fmnet::infer::functional_map` computes it
+        let model = heatcorr::fmnet::load_model(&data.join("models").join("flow-model")).unwrap();
+        let (x, y) = (
+            heatcorr::shape::Shape::from_bytes(&shape(&sid)).unwrap(),
+            heatcorr::shape::Shape::from_bytes(&shape(&tid)).unwrap(),
+        );
+        let c_direct = heatcorr::fmnet::infer::functional_map(&model, &x, &y).unwrap();
+        let (fx, fy) = (
+            heatcorr::correspond::spectral_features(&model, &x).unwrap(),
+            heatcorr::correspond::spectral_features(&model, &y).unwrap(),
+        );
+        assert_eq!(fx.coefficients.nrows(), model.k);
+        let lambda = model.fmap_lambda();
+        let reg = (lambda > 0.0).then_some(heatcorr::fmnet::fmap_layer::LaplacianReg {
+            lambda,
+            evals_x: &fx.evals,
+            evals_y: &fy.evals,
+        });
+        let c_cached = heatcorr::fmnet::fmap_layer::functional_map_host(
+            fx.coefficients.as_ref(),
+            fy.coefficients.as_ref(),
+            reg,
+        )
+        .unwrap()
+        .c;
+        assert_eq!((&c_direct - &c_cached).norm_max(), 0.0);
     }
     let zoom = ok_json(
         c.post(srv.url("/v1/correspondences"))

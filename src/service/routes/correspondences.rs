@@ -254,6 +254,7 @@ async fn create_inner(
     } else {
         (source.vertices, target.vertices)
     };
+    let npy = checked.npy.then(|| engine::npy_u32(&matched.map));
     let body = json!({
         "id": id,
         "map": matched.map,
@@ -269,21 +270,31 @@ async fn create_inner(
         "feature_cache": matched.feature_cache,
         "status": "succeeded",
     });
-    write_atomic(&app.path_correspondence(&id), body.to_string().as_bytes())
-        .map_err(|e| Problem::internal(format!("storing the result: {e}")))?;
+    // One serialisation for the stored result and the answer; the durable write (fsync) off the
+    // async workers.
+    let path = app.path_correspondence(&id);
+    let json_bytes = tokio::task::spawn_blocking(move || {
+        let bytes = serde_json::to_vec(&body).map_err(|e| e.to_string())?;
+        write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
+        Ok::<_, String>(bytes)
+    })
+    .await
+    .map_err(|_| Problem::internal("storing the result failed unexpectedly"))?
+    .map_err(|e| Problem::internal(format!("storing the result: {e}")))?;
     let loc = format!("/v1/correspondences/{id}");
-    if checked.npy {
-        return Ok((
-            StatusCode::OK,
-            [
-                (header::CONTENT_TYPE, "application/x-npy".to_string()),
-                (header::LOCATION, loc),
-            ],
-            engine::npy_u32(&matched.map),
-        )
-            .into_response());
-    }
-    Ok((StatusCode::OK, [(header::LOCATION, loc)], Json(body)).into_response())
+    let (content_type, bytes) = match npy {
+        Some(n) => ("application/x-npy", n),
+        None => ("application/json", json_bytes),
+    };
+    Ok((
+        StatusCode::OK,
+        [
+            (header::CONTENT_TYPE, content_type.to_string()),
+            (header::LOCATION, loc),
+        ],
+        bytes,
+    )
+        .into_response())
 }
 
 fn ready_mesh(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
