@@ -504,6 +504,110 @@ mod correspond {
         })
     }
 
+    fn median_of(mut v: Vec<f64>) -> f64 {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    }
+
+    /// Where the point map's time goes (in-process server only, from its caches): the whole
+    /// `matching::point_map_from_fmap_with_residuals` against the f32 Gram products alone that its
+    /// `nearest_rows` runs (the same shapes and blocking: 256 queries per block, blocks in parallel).
+    fn point_map_breakdown(
+        app: &heatcorr::service::app::AppState,
+        sid: &str,
+        tid: &str,
+    ) -> Result<Value, String> {
+        use faer::linalg::matmul::matmul;
+        use faer::{Accum, Mat, Par};
+        use rayon::prelude::*;
+        let model_id = app
+            .store
+            .default_model()
+            .map_err(|e| e.to_string())?
+            .ok_or("no default model")?
+            .id;
+        let cache = &app.match_cache;
+        let (Some(m), Some(x), Some(y), Some(fx), Some(fy)) = (
+            cache.model(&model_id),
+            cache.shape(sid),
+            cache.shape(tid),
+            cache.features(sid, &model_id),
+            cache.features(tid, &model_id),
+        ) else {
+            return Err("the caches lack the benchmark's entries".into());
+        };
+        let c = heatcorr::fmnet::fmap_layer::functional_map_host(
+            fx.coefficients.as_ref(),
+            fy.coefficients.as_ref(),
+            None,
+        )
+        .map_err(|e| e.to_string())?
+        .c;
+        let k = m.k;
+        let (phi_x, phi_y) = (x.eigenvectors.as_ref(), y.eigenvectors.as_ref());
+        let reps = 5;
+        let mut whole = Vec::new();
+        for _ in 0..reps {
+            let t = Instant::now();
+            heatcorr::matching::point_map_from_fmap_with_residuals(phi_x, phi_y, c.as_ref())
+                .map_err(|e| e.to_string())?;
+            whole.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let data = phi_y.subcols(0, k) * &c;
+        let (nq, nd) = (phi_x.nrows(), data.nrows());
+        let data_aug =
+            Mat::<f32>::from_fn(
+                nd,
+                k + 1,
+                |i, j| {
+                    if j < k {
+                        data[(i, j)] as f32
+                    } else {
+                        1.0
+                    }
+                },
+            );
+        let mut gemm = Vec::new();
+        for _ in 0..reps {
+            let t = Instant::now();
+            let starts: Vec<usize> = (0..nq).step_by(256).collect();
+            let sums: Vec<f32> = starts
+                .par_iter()
+                .map(|&s| {
+                    let b = 256.min(nq - s);
+                    let q = Mat::<f32>::from_fn(b, k + 1, |i, j| {
+                        if j < k {
+                            phi_x[(s + i, j)] as f32
+                        } else {
+                            1.0
+                        }
+                    });
+                    let mut g = Mat::<f32>::zeros(nd, b);
+                    matmul(
+                        g.as_mut(),
+                        Accum::Replace,
+                        data_aug.as_ref(),
+                        q.transpose(),
+                        1.0f32,
+                        Par::Seq,
+                    );
+                    g[(0, 0)]
+                })
+                .collect();
+            std::hint::black_box(sums);
+            gemm.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let (w, g) = (median_of(whole), median_of(gemm));
+        Ok(json!({
+            "point_map_ms": w,
+            "gram_products_ms": g,
+            "gram_gflop": 2.0 * nq as f64 * nd as f64 * (k + 1) as f64 / 1e9,
+            "rest_of_point_map_ms": w - g,
+            "k": k,
+            "runs": reps,
+        }))
+    }
+
     pub fn run(args: &CorrespondBench) -> Result<(), String> {
         let source = args
             .source
@@ -577,6 +681,7 @@ mod correspond {
             }
         };
         let token = args.token.as_deref();
+        let app = local.as_ref().map(|(_, s, _)| s.app().clone());
         let outcome = (|| -> Result<Value, String> {
             let t = Instant::now();
             let (sid, sv) = upload(addr, token, &source)?;
@@ -610,8 +715,13 @@ mod correspond {
                     "concurrent": many,
                 }));
             }
+            let breakdown = match &app {
+                Some(app) => point_map_breakdown(app, &sid, &tid).unwrap_or_else(|e| json!(e)),
+                None => Value::Null,
+            };
             Ok(json!({
                 "benchmark": "correspond",
+                "point_map_breakdown": breakdown,
                 "server": server_desc,
                 "threads": rayon::current_num_threads(),
                 "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
