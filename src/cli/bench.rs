@@ -15,6 +15,8 @@ pub enum BenchCommand {
     /// Latency of POST /v1/correspondences between two cached meshes, over HTTP, for one client and
     /// for several concurrent clients (an in-process server on a loopback port, or `--url`).
     Correspond(CorrespondBench),
+    /// Time a training step and the network's share of it (JSON).
+    TrainStep(super::bench_train::TrainStepBench),
 }
 
 #[derive(Args)]
@@ -125,8 +127,9 @@ fn input_bytes(spec: &str) -> Result<(String, Vec<u8>, Option<Format>), String> 
 
 pub fn run(cmd: BenchCommand) -> Result<(), String> {
     let args = match cmd {
-        BenchCommand::Preprocess(a) => a,
-        BenchCommand::Correspond(a) => return correspond::run(&a),
+        BenchCommand::Preprocess(args) => args,
+        BenchCommand::Correspond(args) => return correspond::run(&args),
+        BenchCommand::TrainStep(args) => return super::bench_train::run(args),
     };
     if let Some(spec) = &args.single {
         let (name, bytes, hint) = input_bytes(spec)?;

@@ -4,9 +4,10 @@ use super::data;
 use super::preprocess::ParamArgs;
 use clap::{Args, ValueEnum};
 use heatcorr::fmnet::data::TrainingShape;
-use heatcorr::fmnet::model_file::save_model;
+use heatcorr::fmnet::model_file::{load_model, save_model};
 use heatcorr::fmnet::schedule::{k_eff, HeatSchedule};
 use heatcorr::fmnet::train::{train, TrainConfig, TrainOptions};
+use heatcorr::fmnet::{GeodesicPool, TrainLoss};
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
@@ -33,8 +34,22 @@ pub struct TrainArgs {
     /// Vertices drawn per shape and step.
     #[arg(long, default_value_t = 1500)]
     pub vertices: usize,
+    /// heat: the paper's heat-kernel loss; geodesic: Halimi et al.'s geodesic-matrix loss on a pool of
+    /// vertices per shape whose geodesics are computed once (see --geodesic-pool).
     #[arg(long, value_enum, default_value_t = LossArg::Heat)]
     pub loss: LossArg,
+    /// Vertices per shape with precomputed all-pairs geodesics (geodesic loss); each step's subset is
+    /// drawn from them. Memory: pool^2 x 4 bytes per shape.
+    #[arg(long, default_value_t = 2000)]
+    pub geodesic_pool: usize,
+    /// Ground truth for --loss supervised: identity (vertex i is the same point on every training
+    /// mesh, e.g. FAUST registrations) or vts (`corres/<name>.vts` beside each mesh, line k the same
+    /// point on every shape).
+    #[arg(long, value_enum, default_value_t = super::eval::GroundTruth::Identity)]
+    pub gt: super::eval::GroundTruth,
+    /// Start from this model's weights (same network configuration) instead of a fresh initialisation.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
     #[arg(long, default_value_t = 0)]
@@ -65,17 +80,43 @@ pub struct TrainArgs {
 }
 
 pub fn run(args: TrainArgs) -> Result<(), String> {
-    if args.loss != LossArg::Heat {
-        return Err(
-            "only --loss heat is wired into the trainer in this build (the geodesic and supervised losses exist as functions, not yet as trainer objectives)"
-                .into(),
-        );
+    let loss = match args.loss {
+        LossArg::Heat => TrainLoss::Heat,
+        LossArg::Geodesic => TrainLoss::Geodesic,
+        LossArg::Supervised => TrainLoss::Supervised,
+    };
+    if loss != TrainLoss::Heat && args.geodesic_pool < args.vertices {
+        return Err(format!(
+            "--geodesic-pool ({}) must be at least --vertices ({})",
+            args.geodesic_pool, args.vertices
+        ));
     }
+    // a base model fixes the network configuration; its weights replace the initialisation
+    let base = match &args.init {
+        Some(dir) => {
+            let m = load_model(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+            let w = heatcorr::fmnet::model_file::net_to_safetensors(&m.net)
+                .map_err(|e| e.to_string())?;
+            Some((m.config, w))
+        }
+        None => None,
+    };
     let params = args.params.params();
     let limits = args.params.limits();
     let schedule = HeatSchedule::parse(&args.schedule).map_err(|e| e.to_string())?;
-    let load = |paths: &[PathBuf]| -> Result<Vec<TrainingShape>, String> {
+    let load = |paths: &[PathBuf], pools: bool| -> Result<Vec<TrainingShape>, String> {
         let files = data::expand(paths)?;
+        // supervised: pools at the same body points on every shape (the ground truth)
+        let body_points = if pools && loss == TrainLoss::Supervised {
+            Some(supervised_body_points(
+                &files,
+                args.gt,
+                args.geodesic_pool,
+                args.seed,
+            )?)
+        } else {
+            None
+        };
         let mut out = Vec::with_capacity(files.len());
         for (i, f) in files.iter().enumerate() {
             eprint!(
@@ -85,24 +126,56 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                 f.display()
             );
             let s = data::load_shape(f, &params, &limits, args.cache.as_deref())?;
-            out.push(
-                TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
-                    .map_err(|e| format!("{}: {e}", f.display()))?,
-            );
+            let mut ts = TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
+                .map_err(|e| format!("{}: {e}", f.display()))?;
+            if pools {
+                let pool = match &body_points {
+                    Some(bp) => {
+                        if args.gt == super::eval::GroundTruth::Identity
+                            && s.upload_vertices != bp.0
+                        {
+                            return Err(format!(
+                                "--gt identity needs one vertex count on every training mesh ({} differs)",
+                                f.display()
+                            ));
+                        }
+                        // uploaded vertex -> processing vertex
+                        let verts: Vec<usize> = bp.1[i]
+                            .iter()
+                            .map(|&u| {
+                                s.upload_lift
+                                    .get(u as usize)
+                                    .map(|l| l.nearest as usize)
+                                    .ok_or_else(|| {
+                                        format!("{}: ground-truth vertex {u} out of range", f.display())
+                                    })
+                            })
+                            .collect::<Result<_, _>>()?;
+                        GeodesicPool::at(&s.mesh, verts)
+                    }
+                    None => GeodesicPool::compute(&s.mesh, args.geodesic_pool, args.seed ^ i as u64),
+                }
+                .map_err(|e| format!("{}: {e}", f.display()))?;
+                ts = ts.with_geodesics(pool).map_err(|e| e.to_string())?;
+            }
+            out.push(ts);
         }
         if !files.is_empty() {
             eprintln!();
         }
         Ok(out)
     };
-    let shapes = load(&args.data)?;
-    let val = load(&args.validate)?;
+    let shapes = load(&args.data, loss == TrainLoss::Geodesic)?;
+    let val = load(&args.validate, false)?;
     let cfg = TrainConfig {
-        model: heatcorr::fmnet::model::FmNetConfig {
-            blocks: args.blocks,
-            batch_norm: args.batch_norm,
-            init_seed: args.seed,
-            ..Default::default()
+        model: match &base {
+            Some((c, _)) => c.clone(),
+            None => heatcorr::fmnet::model::FmNetConfig {
+                blocks: args.blocks,
+                batch_norm: args.batch_norm,
+                init_seed: args.seed,
+                ..Default::default()
+            },
         },
         k: args.fmap_k,
         iterations: args.iterations,
@@ -110,6 +183,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         lr: args.lr,
         seed: args.seed,
         schedule: schedule.clone(),
+        loss,
         checkpoint_every: args.checkpoint_every,
         ..TrainConfig::default()
     };
@@ -127,6 +201,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let opts = TrainOptions {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
+        base_weights: base.map(|(_, w)| w),
     };
     // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
@@ -176,6 +251,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         "training_shapes": shapes.len(),
         "validation_shapes": val.len(),
         "threads": rayon::current_num_threads(),
+        "loss": format!("{loss:?}").to_lowercase(),
     });
     heatcorr::fsutil::write_atomic(
         &args.out.join("training.json"),
@@ -186,4 +262,58 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     .map_err(|e| e.to_string())?;
     println!("{summary}");
     Ok(())
+}
+
+/// The number of body points and, for each training file, the uploaded vertices of `size` body points drawn from `seed`: body point k
+/// is vertex k of every mesh (identity) or line k of every `corres/<name>.vts` (vts).
+fn supervised_body_points(
+    files: &[PathBuf],
+    gt: super::eval::GroundTruth,
+    size: usize,
+    seed: u64,
+) -> Result<(usize, Vec<Vec<u32>>), String> {
+    use rand::SeedableRng;
+    let per_file: Vec<Option<Vec<u32>>> = match gt {
+        super::eval::GroundTruth::Identity => vec![None; files.len()],
+        super::eval::GroundTruth::Vts => files
+            .iter()
+            .map(|f| data::read_vts(&data::vts_path(f, ".vts")).map(Some))
+            .collect::<Result<_, _>>()?,
+    };
+    let count = match gt {
+        super::eval::GroundTruth::Identity => {
+            // the first mesh's vertex count; the loader checks that every mesh has it
+            let Some(f) = files.first() else {
+                return Err("no training meshes".into());
+            };
+            let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+            heatcorr::mesh::io::read_mesh(&bytes, None, &Default::default())
+                .map_err(|e| format!("{}: {e}", f.display()))?
+                .positions
+                .len()
+        }
+        super::eval::GroundTruth::Vts => {
+            let lens: Vec<usize> = per_file
+                .iter()
+                .map(|v| v.as_ref().map_or(0, |v| v.len()))
+                .collect();
+            if lens.windows(2).any(|w| w[0] != w[1]) {
+                return Err("the .vts files of the training meshes have different lengths".into());
+            }
+            lens.first().copied().unwrap_or(0)
+        }
+    };
+    if count == 0 {
+        return Err("no ground-truth points".into());
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5045_5256);
+    let points = rand::seq::index::sample(&mut rng, count, size.min(count)).into_vec();
+    let per_shape = per_file
+        .iter()
+        .map(|v| match v {
+            None => points.iter().map(|&k| k as u32).collect(),
+            Some(v) => points.iter().map(|&k| v[k]).collect(),
+        })
+        .collect();
+    Ok((count, per_shape))
 }
