@@ -40,8 +40,8 @@ pub struct MatchArgs {
     /// (from the model's weights), then the map. 0: the model as it is.
     #[arg(long, default_value_t = 0)]
     pub optimize: usize,
-    /// Adam learning rate of --optimize.
-    #[arg(long, default_value_t = 1e-4)]
+    /// Adam learning rate of --optimize (1e-3 beat 1e-4 on a validation pair, remeshed 070 -> 075).
+    #[arg(long, default_value_t = 1e-3)]
     pub optimize_lr: f64,
     /// Diffusion time of --optimize (default: the last t of the model's schedule).
     #[arg(long)]

@@ -1,8 +1,8 @@
 //! Subcommands of the `heatcorr` binary.
 
 pub mod bench;
-pub mod bench_train;
 pub mod bench_heat;
+pub mod bench_train;
 pub mod data;
 pub mod eval;
 pub mod match_cmd;

@@ -14,7 +14,7 @@ use std::sync::atomic::AtomicBool;
 pub struct PairOptimization {
     /// Training steps on the pair.
     pub steps: usize,
-    /// Adam learning rate (fine-tuning: below the training rate).
+    /// Adam learning rate.
     pub lr: f64,
     /// Diffusion time; `None`: the last t of the model's own schedule (its finest), else 0.001.
     pub t: Option<f64>,
@@ -27,7 +27,7 @@ impl Default for PairOptimization {
     fn default() -> Self {
         Self {
             steps: 50,
-            lr: 1e-4,
+            lr: 1e-3,
             t: None,
             subset_size: 1500,
             seed: 0,
