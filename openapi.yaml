@@ -159,7 +159,14 @@ components:
       required: [meshes, iterations]
       properties:
         meshes: {type: array, items: {type: string}, minItems: 2}
-        loss: {type: string, enum: [heat, geodesic, supervised], default: heat}
+        loss:
+          type: string
+          enum: [heat, geodesic, supervised]
+          default: heat
+          description: >-
+            heat: the heat-kernel loss at the schedule's t; geodesic: the geodesic-matrix loss on a pool of
+            max(2000, vertices_per_step) vertices per mesh whose geodesics are computed at job start;
+            supervised answers 422 (uploaded meshes carry no ground truth)
         iterations: {type: integer, minimum: 1}
         schedule:
           type: array

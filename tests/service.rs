@@ -1009,17 +1009,17 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     };
 
     // what the trainer does not do is refused, not ignored
-    let mut geo = body(100);
-    geo["loss"] = json!("geodesic");
+    let mut sup = body(100);
+    sup["loss"] = json!("supervised");
     let p = problem(
         c.post(srv.url("/v1/training-jobs"))
-            .json(&geo)
+            .json(&sup)
             .send()
             .unwrap(),
         422,
     );
     assert!(
-        p["detail"].as_str().unwrap().contains("not supported"),
+        p["detail"].as_str().unwrap().contains("ground-truth"),
         "{p}"
     );
     let mut fine = body(100);

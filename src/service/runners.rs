@@ -26,6 +26,9 @@ fn load_shape(data_dir: &Path, mesh_id: &str) -> Result<Shape, String> {
 
 /// The trainer configuration of a job: the request's values over the trainer's defaults, k the
 /// largest the shapes and the network allow.
+/// Vertices per shape with precomputed geodesics for the geodesic loss (as `heatcorr train`).
+const GEODESIC_POOL: usize = 2000;
+
 pub fn train_config(req: &TrainingRequest, min_k: usize) -> Result<TrainConfig, String> {
     let mut cfg = TrainConfig::default();
     cfg.iterations = req.iterations as usize;
@@ -44,6 +47,13 @@ pub fn train_config(req: &TrainingRequest, min_k: usize) -> Result<TrainConfig, 
             .collect(),
     )
     .map_err(|e| e.to_string())?;
+    cfg.loss = match req.loss {
+        super::routes::training::Loss::Heat => fmnet::TrainLoss::Heat,
+        super::routes::training::Loss::Geodesic => fmnet::TrainLoss::Geodesic,
+        super::routes::training::Loss::Supervised => {
+            return Err("the supervised loss needs ground truth, which uploads do not carry".into())
+        }
+    };
     cfg.validation_pairs = 0;
     cfg.validate_every = 0;
     cfg.checkpoint_every = CHECKPOINT_EVERY;
@@ -72,8 +82,19 @@ impl JobRunner for FmNetTrainer {
         let training: Vec<TrainingShape> = shapes
             .iter()
             .zip(&req.meshes)
-            .map(|(s, id)| TrainingShape::from_shape(id, s, cfg.k))
-            .collect::<Result<_, _>>()
+            .enumerate()
+            .map(|(i, (s, id))| {
+                let t = TrainingShape::from_shape(id, s, cfg.k)?;
+                if cfg.loss != fmnet::TrainLoss::Geodesic {
+                    return Ok(t);
+                }
+                // geodesics among a pool of vertices per shape, computed once (from the seed, so a
+                // resumed job rebuilds the same pools)
+                let size = GEODESIC_POOL.max(cfg.subset_size).min(s.n_vertices());
+                let pool = fmnet::GeodesicPool::compute(&s.mesh, size, cfg.seed ^ i as u64)?;
+                t.with_geodesics(pool)
+            })
+            .collect::<Result<_, fmnet::FmNetError>>()
             .map_err(|e| e.to_string())?;
         drop(shapes);
         let ckpt = ctx.checkpoint_dir.join("trainer.ckpt");
@@ -219,5 +240,31 @@ impl JobRunner for CorrespondenceRunner {
             model: None,
             result: None,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn request(loss: &str) -> TrainingRequest {
+        serde_json::from_value(json!({
+            "meshes": ["a", "b"], "loss": loss, "iterations": 10,
+            "schedule": [{"from_iteration": 0, "t": 0.01}], "vertices_per_step": 200
+        }))
+        .unwrap()
+    }
+
+    #[test]
+    fn train_config_carries_the_loss() {
+        assert_eq!(
+            train_config(&request("heat"), 150).unwrap().loss,
+            fmnet::TrainLoss::Heat
+        );
+        assert_eq!(
+            train_config(&request("geodesic"), 150).unwrap().loss,
+            fmnet::TrainLoss::Geodesic
+        );
+        assert!(train_config(&request("supervised"), 150).is_err());
     }
 }

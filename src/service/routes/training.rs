@@ -198,9 +198,9 @@ pub async fn create(
         }
     }
     // What the FM-Net trainer in this build does not do is refused, not silently ignored.
-    if req.loss != Loss::Heat {
+    if req.loss == Loss::Supervised {
         return Err(Problem::validation(format!(
-            "loss '{}' is not supported by the trainer in this build (only 'heat')",
+            "loss '{}' needs ground-truth correspondences, which uploaded meshes do not carry (use 'heat' or 'geodesic')",
             serde_json::to_value(req.loss)
                 .ok()
                 .and_then(|v| v.as_str().map(str::to_string))
@@ -209,7 +209,7 @@ pub async fn create(
     }
     if req.base_model.is_some() {
         return Err(Problem::validation(
-            "base_model (fine-tuning) is not supported by the trainer in this build",
+            "base_model (fine-tuning) is not supported by the service in this build (the command line has train --init)",
         ));
     }
     if !app.queue.has_runner(KIND) {
