@@ -19,9 +19,11 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatRef, Par};
 use rayon::prelude::*;
 
-/// Query rows per block in `nearest_rows`: a block's Gram matrix is QUERY_BLOCK x n_data floats
-/// (about 7 MB at n_data = 6890), small enough for two threads, large enough for efficient products.
+/// Query rows per block in `nearest_rows` (blocks run in parallel).
 const QUERY_BLOCK: usize = 256;
+
+/// Data rows per tile of a block's products: DATA_TILE x QUERY_BLOCK f32 = 1 MB, scanned while cached.
+const DATA_TILE: usize = 1024;
 
 /// Exact nearest neighbour of each row of `query` among the rows of `data` (Euclidean distance).
 /// Returns, for each query row, the index of the nearest data row (ties: smallest index) and the
@@ -91,32 +93,62 @@ pub fn nearest_rows(
                     k + 1,
                     |i, j| if j < k { -2.0 * qb[(i, j)] as f32 } else { 1.0 },
                 );
-            // gt[j, i] ~ |d_j|^2 - 2 d_j . q_i: each column (one query) is contiguous over the data rows.
-            let mut gt = Mat::<f32>::zeros(nd, b);
-            matmul(
-                gt.as_mut(),
-                Accum::Replace,
-                data_aug.as_ref(),
-                q_aug.transpose(),
-                1.0f32,
-                Par::Seq,
-            );
+            // Rows of `data` in tiles: gt[j, i] ~ |d_j|^2 - 2 d_j . q_i for the tile's data rows j,
+            // each column (one query) contiguous, so a tile (DATA_TILE x b floats, 1 MB) is scanned
+            // while it is still in cache. Per query: the running smallest estimate and every row
+            // within the rounding margin of it so far (a superset of the final candidates).
+            let mut q = vec![0.0; k];
+            let margin: Vec<f64> = (0..b)
+                .map(|i| {
+                    let qn: f64 = (0..k).map(|c| qb[(i, c)].powi(2)).sum::<f64>().sqrt();
+                    let e = (k as f64 + 3.0) * u * (2.0 * qn * dmax + dmax2) + u * dmax2;
+                    4.0 * e + f64::MIN_POSITIVE
+                })
+                .collect();
+            let mut best_est = vec![f32::INFINITY; b];
+            let mut cand: Vec<Vec<(u32, f32)>> = vec![Vec::new(); b];
+            let mut gt = Mat::<f32>::zeros(DATA_TILE.min(nd), b);
+            for t0 in (0..nd).step_by(DATA_TILE) {
+                let tl = DATA_TILE.min(nd - t0);
+                matmul(
+                    gt.as_mut().subrows_mut(0, tl),
+                    Accum::Replace,
+                    data_aug.as_ref().subrows(t0, tl),
+                    q_aug.transpose(),
+                    1.0f32,
+                    Par::Seq,
+                );
+                for i in 0..b {
+                    let col = &gt.col_as_slice(i)[..tl];
+                    best_est[i] = best_est[i].min(column_min(col));
+                    // an f32 threshold rounded up (a superset; the final test below is in f64),
+                    // tested 16 rows at a time without branches, rows only in chunks that pass
+                    let th = ((best_est[i] as f64 + margin[i]) as f32).next_up();
+                    for (c, chunk) in col.chunks(16).enumerate() {
+                        if chunk.iter().fold(false, |a, &v| a | (v <= th)) {
+                            for (jj, &v) in chunk.iter().enumerate() {
+                                if v <= th {
+                                    cand[i].push(((t0 + c * 16 + jj) as u32, v));
+                                }
+                            }
+                        }
+                    }
+                }
+            }
             let mut idx = Vec::with_capacity(b);
             let mut dist = Vec::with_capacity(b);
-            let mut q = vec![0.0; k];
             for i in 0..b {
                 for (c, qc) in q.iter_mut().enumerate() {
                     *qc = qb[(i, c)];
                 }
-                let qn: f64 = q.iter().map(|v| v * v).sum::<f64>().sqrt();
-                let col = gt.col_as_slice(i);
-                let best = column_min(col) as f64;
-                let e = (k as f64 + 3.0) * u * (2.0 * qn * dmax + dmax2) + u * dmax2;
-                let thresh = best + 4.0 * e + f64::MIN_POSITIVE;
+                // every row whose estimate is within the margin of the final smallest estimate
+                // (candidates are in increasing row order: ties go to the smallest index)
+                let thresh = best_est[i] as f64 + margin[i];
                 let mut best_j = 0usize;
                 let mut best_d = f64::INFINITY;
-                for (j, &v) in col.iter().enumerate() {
+                for &(j, v) in &cand[i] {
                     if (v as f64) <= thresh {
+                        let j = j as usize;
                         let row = &data_rows[j * k..(j + 1) * k];
                         let d: f64 = row.iter().zip(&q).map(|(a, b)| (a - b) * (a - b)).sum();
                         if d < best_d {
