@@ -927,6 +927,38 @@ fn c_error_to_truth(model: &FmNetModel, x: &TrainingShape, y: &TrainingShape) ->
     (&c - &cgt).norm_l2() / cgt.norm_l2()
 }
 
+/// Trains on the first three of `shapes` (validating on `val`) and returns the mean loss of the first
+/// and the last ten steps, ||C - C_gt|| / ||C_gt|| between shapes 0 and 3 before and after, and the run.
+fn pooled_run(
+    shapes: &[TrainingShape],
+    val: &[TrainingShape],
+    cfg: &TrainConfig,
+) -> (f64, f64, f64, f64, TrainOutcome) {
+    let untrained = FmNetModel {
+        config: cfg.model.clone(),
+        k: cfg.k,
+        preprocess: None,
+        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
+        train: Some(cfg.clone()),
+    };
+    let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
+    let no = AtomicBool::new(false);
+    let out = train(
+        &shapes[..3],
+        val,
+        cfg,
+        &TrainOptions::default(),
+        |_| {},
+        &no,
+    )
+    .unwrap();
+    let e1 = c_error_to_truth(&out.model, &shapes[0], &shapes[3]);
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let n = out.losses.len();
+    let (l0, l1) = (mean(&out.losses[..10]), mean(&out.losses[n - 10..]));
+    (l0, l1, e0, e1, out)
+}
+
 /// The pool's heat-method distances on a unit sphere against great-circle arcs.
 #[test]
 fn geodesic_pool_matches_great_circle_distances() {
@@ -1010,26 +1042,9 @@ fn geodesic_loss_training_moves_the_map_towards_the_truth() {
         &no,
     );
     assert!(matches!(err, Err(FmNetError::Config(_))));
-    let untrained = FmNetModel {
-        config: cfg.model.clone(),
-        k,
-        preprocess: None,
-        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
-        train: Some(cfg.clone()),
-    };
-    let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
-    let out = train(
-        &shapes[..3],
-        &[],
-        &cfg,
-        &TrainOptions::default(),
-        |_| {},
-        &no,
-    )
-    .unwrap();
-    let e1 = c_error_to_truth(&out.model, &shapes[0], &shapes[3]);
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (l0, l1) = (mean(&out.losses[..10]), mean(&out.losses[50..]));
+    let (l0, l1, e0, e1, out) = pooled_run(&shapes, &plain[2..], &cfg);
+    // held-out shapes need no pools (validation is the heat-kernel loss)
+    assert_eq!(out.validation.len(), 2);
     println!("geodesic loss {l0:.4e} -> {l1:.4e}; ||C - C_gt|| / ||C_gt|| {e0:.3} -> {e1:.3}");
     assert!(l1 < 0.8 * l0, "geodesic loss {l0} -> {l1}");
     assert!(
@@ -1119,26 +1134,7 @@ fn supervised_loss_training_moves_the_map_towards_the_truth() {
         train(&uneven, &[], &cfg, &TrainOptions::default(), |_| {}, &no),
         Err(FmNetError::Config(_))
     ));
-    let untrained = FmNetModel {
-        config: cfg.model.clone(),
-        k,
-        preprocess: None,
-        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
-        train: Some(cfg.clone()),
-    };
-    let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
-    let out = train(
-        &shapes[..3],
-        &[],
-        &cfg,
-        &TrainOptions::default(),
-        |_| {},
-        &no,
-    )
-    .unwrap();
-    let e1 = c_error_to_truth(&out.model, &shapes[0], &shapes[3]);
-    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
-    let (l0, l1) = (mean(&out.losses[..10]), mean(&out.losses[50..]));
+    let (l0, l1, e0, e1, _) = pooled_run(&shapes, &[], &cfg);
     println!("supervised loss {l0:.4e} -> {l1:.4e}; ||C - C_gt|| / ||C_gt|| {e0:.3} -> {e1:.3}");
     // the expected error under a k = 10 soft map has a floor (Q is blurred), so the loss falls less
     // than the map improves: C must come at least halfway to the truth
