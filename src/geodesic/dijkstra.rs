@@ -32,6 +32,16 @@ pub fn dijkstra_edge_distances(
     faces: &[[u32; 3]],
     source: usize,
 ) -> Result<Vec<f64>, GeodesicError> {
+    dijkstra_edge_distances_from(positions, faces, &[source])
+}
+
+/// Edge-path distance from the nearest of `sources` to every vertex (Dijkstra started from all of
+/// them at once; +infinity where unreachable).
+pub fn dijkstra_edge_distances_from(
+    positions: &[[f64; 3]],
+    faces: &[[u32; 3]],
+    sources: &[usize],
+) -> Result<Vec<f64>, GeodesicError> {
     let n = positions.len();
     if let Some(v) = positions
         .iter()
@@ -46,11 +56,8 @@ pub fn dijkstra_edge_distances(
             what: "a face has an out-of-range vertex index".into(),
         });
     }
-    if source >= n {
-        return Err(GeodesicError::SourceOutOfRange {
-            index: source,
-            len: n,
-        });
+    if let Some(&s) = sources.iter().find(|&&s| s >= n) {
+        return Err(GeodesicError::SourceOutOfRange { index: s, len: n });
     }
     let mut adj: Vec<Vec<(usize, f64)>> = vec![Vec::new(); n];
     for f in faces {
@@ -62,9 +69,11 @@ pub fn dijkstra_edge_distances(
         }
     }
     let mut d = vec![f64::INFINITY; n];
-    d[source] = 0.0;
     let mut heap = BinaryHeap::new();
-    heap.push(HeapItem(0.0, source));
+    for &s in sources {
+        d[s] = 0.0;
+        heap.push(HeapItem(0.0, s));
+    }
     while let Some(HeapItem(dv, v)) = heap.pop() {
         if dv > d[v] {
             continue;

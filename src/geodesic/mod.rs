@@ -8,7 +8,7 @@ pub mod dijkstra;
 pub mod heat_method;
 pub use heat_method::{Boundary, GeodesicSolver, HeatMethodOptions};
 
-pub use dijkstra::dijkstra_edge_distances;
+pub use dijkstra::{dijkstra_edge_distances, dijkstra_edge_distances_from};
 
 use faer::Mat;
 

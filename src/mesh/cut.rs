@@ -13,7 +13,7 @@
 //! dropped.
 
 use super::TriMesh;
-use std::collections::{BinaryHeap, HashMap};
+use std::collections::HashMap;
 
 /// Why a cut could not be made.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
@@ -89,20 +89,6 @@ fn validate(mesh: &TriMesh) -> Result<(), CutError> {
     Ok(())
 }
 
-#[derive(PartialEq)]
-struct HeapItem(f64, u32);
-impl Eq for HeapItem {}
-impl PartialOrd for HeapItem {
-    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
-        Some(self.cmp(o))
-    }
-}
-impl Ord for HeapItem {
-    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
-        o.0.total_cmp(&self.0).then(o.1.cmp(&self.1)) // min-heap on distance
-    }
-}
-
 /// Shortest distance along mesh edges from the nearest of `sources` to every vertex (Dijkstra with
 /// several sources; +infinity where unreachable). An upper bound of the geodesic distance, used here
 /// to order faces and to tell vertices near a cut from far ones, where a few percent do not matter.
@@ -115,34 +101,9 @@ pub fn edge_distances_from(mesh: &TriMesh, sources: &[u32]) -> Result<Vec<f64>, 
             len: n,
         });
     }
-    let mut adj: Vec<Vec<(u32, f64)>> = vec![Vec::new(); n];
-    for f in &mesh.faces {
-        for e in 0..3 {
-            let (a, b) = (f[e], f[(e + 1) % 3]);
-            let l = norm(sub(mesh.positions[a as usize], mesh.positions[b as usize]));
-            adj[a as usize].push((b, l));
-            adj[b as usize].push((a, l));
-        }
-    }
-    let mut d = vec![f64::INFINITY; n];
-    let mut heap = BinaryHeap::new();
-    for &s in sources {
-        d[s as usize] = 0.0;
-        heap.push(HeapItem(0.0, s));
-    }
-    while let Some(HeapItem(dv, v)) = heap.pop() {
-        if dv > d[v as usize] {
-            continue;
-        }
-        for &(w, l) in &adj[v as usize] {
-            let nd = dv + l;
-            if nd < d[w as usize] {
-                d[w as usize] = nd;
-                heap.push(HeapItem(nd, w));
-            }
-        }
-    }
-    Ok(d)
+    let sources: Vec<usize> = sources.iter().map(|&s| s as usize).collect();
+    crate::geodesic::dijkstra_edge_distances_from(&mesh.positions, &mesh.faces, &sources)
+        .map_err(|e| CutError::InvalidMesh(e.to_string()))
 }
 
 struct UnionFind(Vec<u32>);
