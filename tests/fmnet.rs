@@ -426,6 +426,88 @@ fn whole_loss_gradient_wrt_input_matches_finite_differences() {
     }
 }
 
+/// A training step with the network's passes on faer (`host_step_gradients`, what `train` runs) gives
+/// the parameter gradients of burn's autodiff through the whole objective, which the test above checks
+/// against finite differences; with and without batch norm and the SURFMNet penalties.
+#[test]
+fn host_step_gradients_match_burn_autodiff() {
+    use burn::optim::GradientsParams;
+    use heatcorr::fmnet::host_net::HostNet;
+    use heatcorr::fmnet::train::host_step_gradients;
+    let dev = Device::flex().autodiff();
+    let (k, width) = (10, 24);
+    let shapes = small_set(k, width);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let penalties = LossWeights {
+        heat: 1.0,
+        bijectivity: 0.05,
+        orthogonality: 0.05,
+        laplacian: 0.05,
+        fmap_lambda: 1e-2,
+    };
+    for (bn, w) in [(false, LossWeights::default()), (true, penalties)] {
+        let cfg = FmNetConfig {
+            width,
+            blocks: 3,
+            batch_norm: bn,
+            init_seed: 2,
+            ..Default::default()
+        };
+        let net = FmNet::init(&cfg, &dev).unwrap();
+        let sx = random_idx(&mut rng, shapes[1].n(), 100);
+        let sy = random_idx(&mut rng, shapes[3].n(), 120);
+        let x = SpectralSlice::subset(&shapes[1], &sx, &dev).unwrap();
+        let y = SpectralSlice::subset(&shapes[3], &sy, &dev).unwrap();
+        let t = 0.02;
+        let (loss, parts) = pair_objective(&net, &cfg, &x, &y, t, &w).unwrap();
+        let want = GradientsParams::from_grads(loss.backward(), &net);
+        let host = HostNet::from_net(&net, &cfg);
+        let (got, _, host_parts) =
+            host_step_gradients(&host, &net, &x, &y, DataTerm::Heat { t }, &w, &dev).unwrap();
+        let got = got.expect("a finite loss gives gradients");
+        assert!(
+            (host_parts.total - parts.total).abs() <= 1e-4 * parts.total.abs(),
+            "loss {} (host) vs {} (burn)",
+            host_parts.total,
+            parts.total
+        );
+        assert_eq!(got.len(), want.len());
+        // weights are 2-D, biases and batch-norm parameters 1-D
+        let weights: Vec<_> = net
+            .blocks
+            .iter()
+            .flat_map(|b| [b.lin1.weight.id, b.lin2.weight.id])
+            .collect();
+        let vals = |g: &GradientsParams, id| -> Vec<f32> {
+            if weights.contains(&id) {
+                tensor_values(&g.get::<2>(id).unwrap())
+            } else {
+                tensor_values(&g.get::<1>(id).unwrap())
+            }
+        };
+        let norm = |v: &[f32]| v.iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+        for b in &net.blocks {
+            let scale = norm(&vals(&want, b.lin1.weight.id));
+            let mut ids = vec![b.lin1.weight.id, b.lin2.weight.id];
+            ids.extend(b.lin1.bias.iter().chain(&b.lin2.bias).map(|p| p.id));
+            for n in [&b.bn1, &b.bn2].into_iter().flatten() {
+                ids.extend([n.gamma.id, n.beta.id]);
+            }
+            for id in ids {
+                let (a, e) = (vals(&got, id), vals(&want, id));
+                let diff: Vec<f32> = a.iter().zip(&e).map(|(a, e)| a - e).collect();
+                // relative to the gradient, or (a bias before batch norm, exactly 0 in exact
+                // arithmetic) to the scale of the block's weight gradient
+                let rel = norm(&diff) / norm(&e).max(1e-3 * scale);
+                assert!(
+                    rel < 2e-3,
+                    "bn={bn}: gradient differs by {rel:.2e} (relative)"
+                );
+            }
+        }
+    }
+}
+
 // ---------- soft map and losses against dense f64 loops ----------
 
 struct Dense {

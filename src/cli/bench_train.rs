@@ -1,5 +1,6 @@
-//! `heatcorr bench train-step`: the training step and the network's share of it, with the matrix
-//! product throughput of the CPU backend beside faer's, so a slow step can be traced to its cause.
+//! `heatcorr bench train-step`: the training step and the network's share of it (the host passes that
+//! `train` runs, and burn's autodiff for comparison), with the matrix product throughput of the CPU
+//! backend beside faer's, so a slow step can be traced to its cause.
 
 use clap::Args;
 use heatcorr::fmnet::data::TrainingShape;
@@ -149,7 +150,29 @@ pub fn run(args: TrainStepBench) -> Result<(), String> {
         let _g = loss.backward();
         net_times.push(t.elapsed().as_secs_f64());
     }
-    let net_fb = median(net_times);
+    let net_fb_burn = median(net_times);
+    // the same on the host passes (what `train` runs on the CPU)
+    use heatcorr::fmnet::host_net::{Batch, HostNet};
+    let host = HostNet::from_net(&net, &model);
+    let bx = Batch::from_rows(&shapes[0].desc[..m * w], m, w);
+    let by = Batch::from_rows(&shapes[1].desc[..m * w], m, w);
+    let mut host_times = Vec::new();
+    for _ in 0..args.steps.max(3) {
+        let t = Instant::now();
+        let mut grads = host.zero_grads();
+        for b in [&bx, &by] {
+            let (f, tape) = host.forward_taped(b).map_err(|e| e.to_string())?;
+            let g = Batch {
+                v: f.v.iter().map(|v| 2.0 * v).collect(),
+                ..f
+            };
+            host.backward(tape, &g, &mut grads)
+                .map_err(|e| e.to_string())?;
+        }
+        std::hint::black_box(&grads);
+        host_times.push(t.elapsed().as_secs_f64());
+    }
+    let net_fb = median(host_times);
     let (burn_gflops, faer_gflops) = matmul_rates(2 * m, w, 10);
     // two Linear per block, forward = 1 product, backward = 2 products (input and weight gradients)
     let net_gflop = 3.0 * 2.0 * args.blocks as f64 * 2.0 * (2 * m * w * w) as f64 / 1e9;
@@ -164,8 +187,10 @@ pub fn run(args: TrainStepBench) -> Result<(), String> {
             "step_s_median": step,
             "step_s_all": times,
             "network_forward_backward_s": net_fb,
+            "network_forward_backward_s_burn": net_fb_burn,
             "network_gflop_per_step": net_gflop,
             "network_effective_gflops": net_gflop / net_fb,
+            "network_effective_gflops_burn": net_gflop / net_fb_burn,
             "matmul_gflops_burn_flex": burn_gflops,
             "matmul_gflops_faer": faer_gflops,
             "matmul_shape": [2 * m, w, w],

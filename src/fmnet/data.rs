@@ -137,6 +137,8 @@ pub struct SpectralSlice {
     pub phi_t_mass: Tensor<2>,
     /// m x width descriptors.
     pub desc: Tensor<2>,
+    /// The same descriptors on the host, row-major (the input of the faer network passes).
+    pub desc_rows: Vec<f32>,
     pub evals: Vec<f64>,
     /// Host copy of `phi` (f64) for constants built from it.
     pub phi_host: Mat<f64>,
@@ -178,7 +180,8 @@ impl SpectralSlice {
         Ok(Self {
             phi: Tensor::from_data(TensorData::new(phi, [m, k]), device),
             phi_t_mass: Tensor::from_data(TensorData::new(phit, [k, m]), device),
-            desc: Tensor::from_data(TensorData::new(desc, [m, w]), device),
+            desc: Tensor::from_data(TensorData::new(desc.clone(), [m, w]), device),
+            desc_rows: desc,
             evals: shape.evals.clone(),
             phi_host,
         })

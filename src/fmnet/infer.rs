@@ -1,12 +1,11 @@
 //! Inference: learned features and the functional map C_XY at full resolution (no subset).
 
-use super::data::{tensor_values, TrainingShape};
+use super::data::TrainingShape;
 use super::fmap_layer::{functional_map_host, LaplacianReg};
+use super::host_net::{Batch, HostNet};
 use super::model_file::FmNetModel;
 use super::FmNetError;
 use crate::shape::Shape;
-use burn::module::Module;
-use burn::tensor::{Device, Tensor, TensorData};
 use faer::Mat;
 
 fn check(model: &FmNetModel, shape: &Shape) -> Result<(), FmNetError> {
@@ -39,12 +38,11 @@ pub fn features_of(model: &FmNetModel, s: &TrainingShape) -> Result<Mat<f64>, Fm
         }
         .into());
     }
-    let net = model.net.valid();
-    let device = Device::flex();
-    let net = net.to_device(&device);
-    let x = Tensor::<2>::from_data(TensorData::new(s.desc.clone(), [s.n(), w]), &device);
-    let f = tensor_values(&net.forward(x, model.config.activation));
-    Ok(Mat::from_fn(s.n(), w, |i, j| f[i * w + j] as f64))
+    // the network's passes on faer (host_net), a copy of the model's weights
+    let host = HostNet::from_net(&model.net, &model.config);
+    let f = host.forward(&Batch::from_rows(&s.desc, s.n(), w))?;
+    let n = s.n();
+    Ok(Mat::from_fn(n, w, |i, j| f.v[j * n + i] as f64))
 }
 
 /// Spectral coefficients at full resolution: `A = Phi^T M F` (k x width), in f64.

@@ -6,6 +6,7 @@
 
 pub mod data;
 pub mod fmap_layer;
+pub mod host_net;
 pub mod loss;
 pub mod model;
 pub mod optimize;

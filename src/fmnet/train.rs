@@ -3,6 +3,7 @@
 
 use super::data::{tensor_values, SpectralSlice, TrainingShape};
 use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
+use super::host_net::{Batch, HostNet};
 use super::loss::{
     bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted,
     heat_weights, laplacian_commutativity_penalty, orthogonality_penalty,
@@ -13,9 +14,8 @@ use super::model_file::{net_from_safetensors, net_to_safetensors, FmNetModel};
 use super::schedule::{k_eff, HeatSchedule};
 use super::soft_map::soft_correspondence;
 use super::FmNetError;
-use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams};
-use burn::tensor::{Bytes, Device, Tensor};
+use burn::tensor::{Bytes, Device, Tensor, TensorData};
 use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -221,6 +221,19 @@ pub fn pair_objective_with(
     w: &LossWeights,
 ) -> Result<(Tensor<1>, LossParts), FmNetError> {
     let (fx, fy) = siamese_features(net, cfg, x.desc.clone(), y.desc.clone());
+    objective_of_features(fx, fy, x, y, term, w)
+}
+
+/// The objective of [`pair_objective_with`] from the learned features `fx` (m_X x width) and `fy`
+/// (m_Y x width) of the two slices: everything after the network.
+pub fn objective_of_features(
+    fx: Tensor<2>,
+    fy: Tensor<2>,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: DataTerm,
+    w: &LossWeights,
+) -> Result<(Tensor<1>, LossParts), FmNetError> {
     let a = spectral_coefficients(x.phi_t_mass.clone(), fx);
     let b = spectral_coefficients(y.phi_t_mass.clone(), fy);
     let reg_xy = (w.fmap_lambda > 0.0).then_some(LaplacianReg {
@@ -277,6 +290,47 @@ pub fn pair_objective_with(
     }
     parts.total = scalar(&total);
     Ok((total, parts))
+}
+
+/// One training step's gradients with the network's passes on the host ([`HostNet`], faer products):
+/// the features of both slices by the host forward pass enter burn's autodiff graph as leaves, burn
+/// differentiates everything after the network ([`objective_of_features`]), and the host backward pass
+/// carries dL/dF_X and dL/dF_Y through the network (Siamese: the two shapes' parameter gradients add).
+/// The same gradients as `pair_objective_with(..).backward()` up to f32 rounding (test
+/// `host_step_gradients_match_burn_autodiff`).
+pub fn host_step_gradients(
+    host: &HostNet,
+    net: &FmNet,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: DataTerm,
+    w: &LossWeights,
+    device: &Device,
+) -> Result<(Option<GradientsParams>, Tensor<1>, LossParts), FmNetError> {
+    let width = x.desc.dims()[1];
+    let (mx, my) = (x.m(), y.m());
+    let (fx_h, tape_x) = host.forward_taped(&Batch::from_rows(&x.desc_rows, mx, width))?;
+    let (fy_h, tape_y) = host.forward_taped(&Batch::from_rows(&y.desc_rows, my, width))?;
+    let leaf = |b: &Batch, m: usize| {
+        Tensor::<2>::from_data(TensorData::new(b.to_rows(), [m, width]), device).require_grad()
+    };
+    let (fx, fy) = (leaf(&fx_h, mx), leaf(&fy_h, my));
+    let (loss, parts) = objective_of_features(fx.clone(), fy.clone(), x, y, term, w)?;
+    if !parts.total.is_finite() {
+        return Ok((None, loss, parts));
+    }
+    let g = loss.clone().backward();
+    let grad_of = |f: &Tensor<2>, m: usize| -> Result<Batch, FmNetError> {
+        let gf = f
+            .grad(&g)
+            .ok_or_else(|| FmNetError::Config("the loss does not depend on the features".into()))?;
+        Ok(Batch::from_rows(&tensor_values(&gf), m, width))
+    };
+    let (gx, gy) = (grad_of(&fx, mx)?, grad_of(&fy, my)?);
+    let mut grads = host.zero_grads();
+    host.backward(tape_x, &gx, &mut grads)?;
+    host.backward(tape_y, &gy, &mut grads)?;
+    Ok((Some(grads.to_params(net, &Device::flex())), loss, parts))
 }
 
 /// An independent random subset of `m` vertices (all of them, in random order, if m >= n).
@@ -521,11 +575,21 @@ fn validation_loss(
         return Ok(None);
     }
     let t = cfg.schedule.first_t();
-    // No autodiff graph for validation: the plain-device copy of the network.
-    let net = net.valid();
+    // No autodiff graph for validation: the host forward pass, the rest on the plain device.
+    let host = HostNet::from_net(net, &cfg.model);
+    let device = Device::flex();
+    let features = |s: &SpectralSlice| -> Result<Tensor<2>, FmNetError> {
+        let width = s.desc.dims()[1];
+        let f = host.forward(&Batch::from_rows(&s.desc_rows, s.m(), width))?;
+        Ok(Tensor::from_data(
+            TensorData::new(f.to_rows(), [s.m(), width]),
+            &device,
+        ))
+    };
     let mut sum = 0.0;
     for (x, y) in pairs {
-        sum += pair_objective(&net, &cfg.model, x, y, t, &cfg.weights)?
+        let term = DataTerm::Heat { t };
+        sum += objective_of_features(features(x)?, features(y)?, x, y, term, &cfg.weights)?
             .1
             .total;
     }
@@ -684,15 +748,15 @@ pub fn train(
                 (i, j, x, y, DataTerm::Supervised { d_y_to_gt })
             }
         };
-        match pair_objective_with(&st.net, &cfg.model, &x, &y, term, &cfg.weights) {
-            Ok((loss, parts)) => {
-                if !parts.total.is_finite() {
+        let host = HostNet::from_net(&st.net, &cfg.model);
+        match host_step_gradients(&host, &st.net, &x, &y, term, &cfg.weights, &device) {
+            Ok((grads, _, parts)) => {
+                let Some(grads) = grads.filter(|_| parts.total.is_finite()) else {
                     return Err(FmNetError::Config(format!(
                         "training diverged: loss {} at iteration {it}",
                         parts.total
                     )));
-                }
-                let grads = GradientsParams::from_grads(loss.backward(), &st.net);
+                };
                 st.net = st.optim.step(cfg.lr, st.net, grads);
                 st.losses.push(parts.total);
             }

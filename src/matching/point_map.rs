@@ -120,12 +120,17 @@ pub fn nearest_rows(
                 );
                 for i in 0..b {
                     let col = &gt.col_as_slice(i)[..tl];
-                    best_est[i] = best_est[i].min(column_min(col));
-                    // an f32 threshold rounded up (a superset; the final test below is in f64),
-                    // tested 16 rows at a time without branches, rows only in chunks that pass
-                    let th = ((best_est[i] as f64 + margin[i]) as f32).next_up();
+                    // One pass: 16 rows at a time without branches against an f32 threshold rounded
+                    // up (a superset; the final test below is in f64). Only a chunk with a row under
+                    // the threshold can lower the smallest estimate (its rows are then >= it), so the
+                    // minimum and the threshold are updated there, and its rows under it kept.
+                    let threshold = |best: f32| ((best as f64 + margin[i]) as f32).next_up();
+                    let mut best = best_est[i];
+                    let mut th = threshold(best);
                     for (c, chunk) in col.chunks(16).enumerate() {
                         if chunk.iter().fold(false, |a, &v| a | (v <= th)) {
+                            best = best.min(column_min(chunk));
+                            th = threshold(best);
                             for (jj, &v) in chunk.iter().enumerate() {
                                 if v <= th {
                                     cand[i].push(((t0 + c * 16 + jj) as u32, v));
@@ -133,6 +138,7 @@ pub fn nearest_rows(
                             }
                         }
                     }
+                    best_est[i] = best;
                 }
             }
             let mut idx = Vec::with_capacity(b);

@@ -1,0 +1,750 @@
+//! The feature network's forward and backward passes on faer products (CPU).
+//!
+//! WHY: burn 0.22's flex CPU backend multiplies with an AVX2 kernel, and inside the network its Linear
+//! layers reached about 45 GFLOP/s on this machine, against 130-200 GFLOP/s for faer's f32 product of
+//! the same shapes (AVX-512). The network is most of a training step and of inference, so on the CPU
+//! both run here. The burn [`FmNet`] stays the model of record (parameters and their ids, model files,
+//! checkpoints, the optimiser); [`HostNet`] is a copy of its weights, and its passes are checked
+//! against burn's forward and autodiff backward in the tests.
+//!
+//! Layout: a batch is an `n x w` matrix of f32 stored column-major with no padding ([`Batch`]), so the
+//! element-wise parts of a block run over plain slices, in parallel by column chunks.
+//! The block (module docs of `model`): `z1 = x W1 + b1`, `u1 = BN1(z1)` (or `z1`), `a1 = act(u1)`,
+//! `z2 = a1 W2 + b2`, `u2 = BN2(z2)` (or `z2`), `out = act(u2 + x)`.
+
+use super::model::{Activation, FmNet, FmNetConfig};
+use super::FmNetError;
+use burn::module::ParamId;
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// Batch-norm epsilon, as in [`super::model::BatchStatNorm`].
+const BN_EPS: f64 = 1e-5;
+
+/// Columns per parallel chunk of the element-wise passes.
+const COL_CHUNK: usize = 16;
+
+/// An `n x w` f32 matrix, column-major without padding (column j is `v[j n .. (j + 1) n]`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Batch {
+    pub n: usize,
+    pub w: usize,
+    pub v: Vec<f32>,
+}
+
+impl Batch {
+    pub fn zeros(n: usize, w: usize) -> Self {
+        Self {
+            n,
+            w,
+            v: vec![0.0; n * w],
+        }
+    }
+
+    /// From row-major values (rows = vertices), as burn tensors and `TrainingShape::desc` hold them.
+    pub fn from_rows(rows: &[f32], n: usize, w: usize) -> Self {
+        assert_eq!(rows.len(), n * w, "row-major data of the wrong length");
+        let mut v = vec![0.0; n * w];
+        v.par_chunks_mut(n.max(1)).enumerate().for_each(|(j, col)| {
+            for (i, c) in col.iter_mut().enumerate() {
+                *c = rows[i * w + j];
+            }
+        });
+        Self { n, w, v }
+    }
+
+    /// Row-major values.
+    pub fn to_rows(&self) -> Vec<f32> {
+        let (n, w) = (self.n, self.w);
+        let mut out = vec![0.0; n * w];
+        out.par_chunks_mut(w.max(1))
+            .enumerate()
+            .for_each(|(i, row)| {
+                for (j, r) in row.iter_mut().enumerate() {
+                    *r = self.v[j * n + i];
+                }
+            });
+        out
+    }
+
+    pub fn as_ref(&self) -> MatRef<'_, f32> {
+        MatRef::from_column_major_slice(&self.v, self.n, self.w)
+    }
+
+    pub fn as_mut(&mut self) -> MatMut<'_, f32> {
+        MatMut::from_column_major_slice_mut(&mut self.v, self.n, self.w)
+    }
+
+    /// Column chunks of `COL_CHUNK` columns, with the index of their first column.
+    fn par_col_chunks_mut(&mut self) -> impl IndexedParallelIterator<Item = (usize, &mut [f32])> {
+        let n = self.n.max(1);
+        self.v
+            .par_chunks_mut(n * COL_CHUNK)
+            .enumerate()
+            .map(|(c, s)| (c * COL_CHUNK, s))
+    }
+}
+
+/// Parameters of one batch normalisation (per-feature scale and shift).
+#[derive(Clone, Debug)]
+struct HostBn {
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+#[derive(Clone, Debug)]
+struct HostBlock {
+    /// `w x w` (d_in x d_out), y = x W + b as in burn's Linear.
+    w1: Vec<f32>,
+    b1: Vec<f32>,
+    w2: Vec<f32>,
+    b2: Vec<f32>,
+    bn1: Option<HostBn>,
+    bn2: Option<HostBn>,
+}
+
+/// A copy of an [`FmNet`]'s weights with passes on faer (see the module docs).
+#[derive(Clone, Debug)]
+pub struct HostNet {
+    width: usize,
+    activation: Activation,
+    blocks: Vec<HostBlock>,
+}
+
+/// Gradients of every parameter of a [`HostNet`], in its layout.
+#[derive(Clone, Debug)]
+pub struct HostGrads {
+    blocks: Vec<HostBlock>,
+}
+
+/// What the backward pass needs of one block's forward pass.
+struct BlockTape {
+    /// The block's input.
+    x: Batch,
+    /// `a1 = act(u1)`.
+    a1: Batch,
+    /// Normalised `z1` and `1 / sqrt(var + eps)` per feature (batch norm only).
+    n1: Option<(Batch, Vec<f32>)>,
+    n2: Option<(Batch, Vec<f32>)>,
+}
+
+/// A forward pass kept for [`HostNet::backward`].
+pub struct Tape {
+    blocks: Vec<BlockTape>,
+    /// The network's output (the last block's), which carries act' of the last activation.
+    out: Batch,
+}
+
+fn values<const D: usize>(t: &Tensor<D>) -> Vec<f32> {
+    super::data::tensor_values(t)
+}
+
+impl HostNet {
+    /// A copy of `net`'s current weights.
+    pub fn from_net(net: &FmNet, config: &FmNetConfig) -> Self {
+        let blocks = net
+            .blocks
+            .iter()
+            .map(|b| {
+                let bias = |l: &burn::nn::Linear| {
+                    l.bias
+                        .as_ref()
+                        .map(|p| values(&p.val()))
+                        .unwrap_or_else(|| vec![0.0; config.width])
+                };
+                let bn = |n: &Option<super::model::BatchStatNorm>| {
+                    n.as_ref().map(|n| HostBn {
+                        gamma: values(&n.gamma.val()),
+                        beta: values(&n.beta.val()),
+                    })
+                };
+                HostBlock {
+                    w1: values(&b.lin1.weight.val()),
+                    b1: bias(&b.lin1),
+                    w2: values(&b.lin2.weight.val()),
+                    b2: bias(&b.lin2),
+                    bn1: bn(&b.bn1),
+                    bn2: bn(&b.bn2),
+                }
+            })
+            .collect();
+        Self {
+            width: config.width,
+            activation: config.activation,
+            blocks,
+        }
+    }
+
+    fn check(&self, x: &Batch) -> Result<(), FmNetError> {
+        if x.w != self.width {
+            return Err(super::ModelError::InputWidth {
+                got: x.w,
+                expected: self.width,
+            }
+            .into());
+        }
+        if x.n == 0 {
+            return Err(FmNetError::InvalidShape("no vertices".into()));
+        }
+        Ok(())
+    }
+
+    /// Learned features `F = net(x)` (inference: nothing kept).
+    pub fn forward(&self, x: &Batch) -> Result<Batch, FmNetError> {
+        self.check(x)?;
+        let mut h = x.clone();
+        for b in &self.blocks {
+            h = self.block_forward(b, h, None);
+        }
+        Ok(h)
+    }
+
+    /// [`HostNet::forward`], keeping what [`HostNet::backward`] needs.
+    pub fn forward_taped(&self, x: &Batch) -> Result<(Batch, Tape), FmNetError> {
+        self.check(x)?;
+        let mut tapes = Vec::with_capacity(self.blocks.len());
+        let mut h = x.clone();
+        for b in &self.blocks {
+            let mut t = None;
+            h = self.block_forward(b, h, Some(&mut t));
+            tapes.push(t.expect("taped forward fills the tape"));
+        }
+        Ok((
+            h.clone(),
+            Tape {
+                blocks: tapes,
+                out: h,
+            },
+        ))
+    }
+
+    fn block_forward(
+        &self,
+        b: &HostBlock,
+        x: Batch,
+        tape: Option<&mut Option<BlockTape>>,
+    ) -> Batch {
+        let keep = tape.is_some();
+        let mut z1 = linear(&x, &b.w1, &b.b1);
+        let n1 = b.bn1.as_ref().map(|bn| batch_norm(&mut z1, bn, keep));
+        activate(&mut z1, self.activation);
+        let a1 = z1;
+        let mut z2 = linear(&a1, &b.w2, &b.b2);
+        let n2 = b.bn2.as_ref().map(|bn| batch_norm(&mut z2, bn, keep));
+        // out = act(u2 + x)
+        z2.v.par_chunks_mut(65536)
+            .zip(x.v.par_chunks(65536))
+            .for_each(|(s, xs)| {
+                for (s, xv) in s.iter_mut().zip(xs) {
+                    *s += *xv;
+                }
+            });
+        activate(&mut z2, self.activation);
+        if let Some(t) = tape {
+            *t = Some(BlockTape {
+                x,
+                a1,
+                n1: n1.flatten(),
+                n2: n2.flatten(),
+            });
+        }
+        z2
+    }
+
+    /// Gradients of the parameters and of the input for the output gradient `g_out` (dL/dF) of the
+    /// taped pass; parameter gradients are added to `grads`.
+    pub fn backward(
+        &self,
+        tape: Tape,
+        g_out: &Batch,
+        grads: &mut HostGrads,
+    ) -> Result<Batch, FmNetError> {
+        let out = &tape.out;
+        if g_out.n != out.n || g_out.w != out.w {
+            return Err(FmNetError::Dimension(format!(
+                "output gradient is {}x{}, the output {}x{}",
+                g_out.n, g_out.w, out.n, out.w
+            )));
+        }
+        let mut g = g_out.clone();
+        // the activation's output of the block above is the block's `out`
+        let mut outs: Vec<&Batch> = tape.blocks.iter().skip(1).map(|t| &t.x).collect();
+        outs.push(out);
+        for ((b, t), (gb, out)) in self
+            .blocks
+            .iter()
+            .zip(&tape.blocks)
+            .zip(grads.blocks.iter_mut().zip(outs))
+            .rev()
+        {
+            g = self.block_backward(b, t, out, g, gb);
+        }
+        Ok(g)
+    }
+
+    fn block_backward(
+        &self,
+        b: &HostBlock,
+        t: &BlockTape,
+        out: &Batch,
+        mut g: Batch,
+        gb: &mut HostBlock,
+    ) -> Batch {
+        let w = self.width;
+        // g_s = g_out * act'(s), from act's output
+        activation_backward(&mut g, out, self.activation);
+        let g_s = g;
+        let mut g_z2 = g_s.clone();
+        if let (Some(bn), Some((xhat, istd))) = (&b.bn2, &t.n2) {
+            let gbn = gb.bn2.as_mut().expect("gradients have the net's layout");
+            batch_norm_backward(&mut g_z2, xhat, istd, bn, gbn);
+        }
+        // W2, b2; g_a1 = g_z2 W2^T
+        weight_grad(&mut gb.w2, &t.a1, &g_z2);
+        add_col_sums(&mut gb.b2, &g_z2);
+        let mut g_a1 = Batch::zeros(g_z2.n, w);
+        matmul(
+            g_a1.as_mut(),
+            Accum::Replace,
+            g_z2.as_ref(),
+            MatRef::from_column_major_slice(&b.w2, w, w),
+            1.0f32,
+            Par::rayon(0),
+        );
+        activation_backward(&mut g_a1, &t.a1, self.activation);
+        let mut g_z1 = g_a1;
+        if let (Some(bn), Some((xhat, istd))) = (&b.bn1, &t.n1) {
+            let gbn = gb.bn1.as_mut().expect("gradients have the net's layout");
+            batch_norm_backward(&mut g_z1, xhat, istd, bn, gbn);
+        }
+        weight_grad(&mut gb.w1, &t.x, &g_z1);
+        add_col_sums(&mut gb.b1, &g_z1);
+        // g_x = g_z1 W1^T + g_s (the residual)
+        let mut g_x = g_s;
+        matmul(
+            g_x.as_mut(),
+            Accum::Add,
+            g_z1.as_ref(),
+            MatRef::from_column_major_slice(&b.w1, w, w),
+            1.0f32,
+            Par::rayon(0),
+        );
+        g_x
+    }
+
+    /// Zero gradients in this network's layout.
+    pub fn zero_grads(&self) -> HostGrads {
+        let z = |v: &Vec<f32>| vec![0.0; v.len()];
+        HostGrads {
+            blocks: self
+                .blocks
+                .iter()
+                .map(|b| HostBlock {
+                    w1: z(&b.w1),
+                    b1: z(&b.b1),
+                    w2: z(&b.w2),
+                    b2: z(&b.b2),
+                    bn1: b.bn1.as_ref().map(|n| HostBn {
+                        gamma: z(&n.gamma),
+                        beta: z(&n.beta),
+                    }),
+                    bn2: b.bn2.as_ref().map(|n| HostBn {
+                        gamma: z(&n.gamma),
+                        beta: z(&n.beta),
+                    }),
+                })
+                .collect(),
+        }
+    }
+}
+
+impl HostGrads {
+    /// The gradients as burn's [`GradientsParams`], keyed by the parameter ids of `net` (the network
+    /// these gradients were computed for), on `device` (the plain device under the autodiff one).
+    pub fn to_params(&self, net: &FmNet, device: &Device) -> GradientsParams {
+        let mut gp = GradientsParams::new();
+        let w = |v: &Vec<f32>| (v.len() as f64).sqrt() as usize;
+        let reg2 = |gp: &mut GradientsParams, id: ParamId, v: &Vec<f32>| {
+            let d = w(v);
+            gp.register(
+                id,
+                Tensor::<2>::from_data(TensorData::new(v.clone(), [d, d]), device),
+            );
+        };
+        let reg1 = |gp: &mut GradientsParams, id: ParamId, v: &Vec<f32>| {
+            gp.register(
+                id,
+                Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), device),
+            );
+        };
+        for (b, g) in net.blocks.iter().zip(&self.blocks) {
+            reg2(&mut gp, b.lin1.weight.id, &g.w1);
+            reg2(&mut gp, b.lin2.weight.id, &g.w2);
+            if let Some(p) = &b.lin1.bias {
+                reg1(&mut gp, p.id, &g.b1);
+            }
+            if let Some(p) = &b.lin2.bias {
+                reg1(&mut gp, p.id, &g.b2);
+            }
+            for (bn, gbn) in [(&b.bn1, &g.bn1), (&b.bn2, &g.bn2)] {
+                if let (Some(bn), Some(gbn)) = (bn, gbn) {
+                    reg1(&mut gp, bn.gamma.id, &gbn.gamma);
+                    reg1(&mut gp, bn.beta.id, &gbn.beta);
+                }
+            }
+        }
+        gp
+    }
+}
+
+/// `x W + b` (burn's Linear: W is d_in x d_out, row-major, i.e. W^T column-major).
+fn linear(x: &Batch, w_rows: &[f32], bias: &[f32]) -> Batch {
+    let d = x.w;
+    let mut y = Batch::zeros(x.n, d);
+    let n = x.n;
+    // the bias first, then the product accumulated onto it
+    y.par_col_chunks_mut().for_each(|(j0, cols)| {
+        for (c, col) in cols.chunks_mut(n).enumerate() {
+            col.fill(bias[j0 + c]);
+        }
+    });
+    // W row-major d_in x d_out = (W^T) column-major; its transpose is W.
+    let w = MatRef::from_column_major_slice(w_rows, d, d).transpose();
+    matmul(y.as_mut(), Accum::Add, x.as_ref(), w, 1.0f32, Par::rayon(0));
+    y
+}
+
+/// `g_W += x^T g_z` (d_in x d_out), into the row-major layout of W.
+fn weight_grad(gw_rows: &mut [f32], x: &Batch, g_z: &Batch) {
+    let d = x.w;
+    // row-major d_in x d_out = column-major (d_out x d_in) = (g_z^T x): write that product.
+    let gw = MatMut::from_column_major_slice_mut(gw_rows, d, d);
+    matmul(
+        gw,
+        Accum::Add,
+        g_z.as_ref().transpose(),
+        x.as_ref(),
+        1.0f32,
+        Par::rayon(0),
+    );
+}
+
+fn add_col_sums(gb: &mut [f32], g: &Batch) {
+    let n = g.n;
+    let sums: Vec<f32> =
+        g.v.par_chunks(n.max(1))
+            .map(|col| col.iter().map(|&v| v as f64).sum::<f64>() as f32)
+            .collect();
+    for (a, s) in gb.iter_mut().zip(sums) {
+        *a += s;
+    }
+}
+
+/// Batch normalisation on the batch's own statistics (biased variance), in place:
+/// `y = gamma (z - mean) / sqrt(var + eps) + beta`. Returns `(z_hat, 1/sqrt(var + eps))` when `keep`.
+fn batch_norm(z: &mut Batch, bn: &HostBn, keep: bool) -> Option<(Batch, Vec<f32>)> {
+    let n = z.n;
+    let mut xhat = keep.then(|| Batch::zeros(n, z.w));
+    let istd: Vec<f32> =
+        z.v.par_chunks_mut(n)
+            .map(|col| {
+                let mean = col.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+                let var = col.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
+                let is = 1.0 / (var + BN_EPS).sqrt();
+                let (m, s) = (mean as f32, is as f32);
+                for v in col.iter_mut() {
+                    *v = (*v - m) * s;
+                }
+                s
+            })
+            .collect();
+    if let Some(xh) = xhat.as_mut() {
+        xh.v.copy_from_slice(&z.v);
+    }
+    z.v.par_chunks_mut(n).enumerate().for_each(|(j, col)| {
+        let (g, b) = (bn.gamma[j], bn.beta[j]);
+        for v in col.iter_mut() {
+            *v = *v * g + b;
+        }
+    });
+    xhat.map(|x| (x, istd))
+}
+
+/// Backward of [`batch_norm`] in place (`g` holds dL/dy, becomes dL/dz), adding to dgamma, dbeta:
+/// `dz = istd / n (n g_hat - sum g_hat - z_hat sum(g_hat z_hat))` with `g_hat = gamma g`.
+fn batch_norm_backward(g: &mut Batch, xhat: &Batch, istd: &[f32], bn: &HostBn, gbn: &mut HostBn) {
+    let n = g.n;
+    let sums: Vec<(f64, f64)> =
+        g.v.par_chunks_mut(n)
+            .zip(xhat.v.par_chunks(n))
+            .enumerate()
+            .map(|(j, (gc, xc))| {
+                let (mut sg, mut sgx) = (0f64, 0f64);
+                for (gv, xv) in gc.iter().zip(xc) {
+                    sg += *gv as f64;
+                    sgx += (*gv as f64) * (*xv as f64);
+                }
+                // with g_hat = gamma g: sum g_hat = gamma sg, sum g_hat xhat = gamma sgx
+                let gam = bn.gamma[j] as f64;
+                let (a, c) = (gam * sg / n as f64, gam * sgx / n as f64);
+                let s = istd[j] as f64;
+                for (gv, xv) in gc.iter_mut().zip(xc) {
+                    *gv = (s * (gam * *gv as f64 - a - *xv as f64 * c)) as f32;
+                }
+                (sg, sgx)
+            })
+            .collect();
+    for (j, (sg, sgx)) in sums.into_iter().enumerate() {
+        gbn.beta[j] += sg as f32;
+        gbn.gamma[j] += sgx as f32;
+    }
+}
+
+/// The activation in place. ELU: `max(x, 0) + exp(min(x, 0)) - 1` (alpha = 1).
+fn activate(z: &mut Batch, a: Activation) {
+    z.v.par_chunks_mut(65536).for_each(|c| match a {
+        Activation::Elu => {
+            for v in c.iter_mut() {
+                let x = *v;
+                *v = x.max(0.0) + exp_nonpositive(x.min(0.0)) - 1.0;
+            }
+        }
+        Activation::Relu => {
+            for v in c.iter_mut() {
+                *v = v.max(0.0);
+            }
+        }
+    });
+}
+
+/// `g *= act'(s)` from the activation's output `y = act(s)`: ELU' is 1 for s > 0 and exp(s) = y + 1
+/// otherwise; ReLU' is 1 for y > 0, else 0.
+fn activation_backward(g: &mut Batch, y: &Batch, a: Activation) {
+    g.v.par_chunks_mut(65536)
+        .zip(y.v.par_chunks(65536))
+        .for_each(|(gc, yc)| match a {
+            Activation::Elu => {
+                for (g, &y) in gc.iter_mut().zip(yc) {
+                    *g *= if y > 0.0 { 1.0 } else { y + 1.0 };
+                }
+            }
+            Activation::Relu => {
+                for (g, &y) in gc.iter_mut().zip(yc) {
+                    *g = if y > 0.0 { *g } else { 0.0 };
+                }
+            }
+        });
+}
+
+/// `exp(x)` for `x <= 0`, branch-free so that loops over it vectorise: `x = n ln2 + r` with
+/// `|r| <= ln2 / 2` (n by the 1.5 * 2^23 rounding trick, ln2 split in two for an exact `n ln2`),
+/// a degree-6 polynomial for `exp(r)` (Cephes' expf coefficients), and `2^n` by the exponent bits.
+/// Below -87.3 the result would be subnormal; it is clamped there (ELU's `exp - 1` is then -1 in f32).
+/// Relative error below 2e-7 (test `exp_nonpositive_is_accurate`).
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_375;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
+    let x = x.clamp(-87.3, 0.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_2e-4_f32;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 1.666_666_5e-1;
+    let p = p * r + 5.000_000_1e-1;
+    let e = p * r * r + r + 1.0;
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    e * scale
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_nonpositive_is_accurate() {
+        let mut worst = 0f64;
+        for i in 0..=200_000 {
+            let x = -(i as f32) * 87.0 / 200_000.0;
+            let want = (x as f64).exp();
+            let got = exp_nonpositive(x) as f64;
+            worst = worst.max(((got - want) / want).abs());
+        }
+        assert!(worst < 2e-7, "worst relative error {worst}");
+        assert_eq!(exp_nonpositive(0.0), 1.0);
+        assert!(exp_nonpositive(-1000.0) < 1e-37);
+    }
+
+    use crate::fmnet::data::tensor_values;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    /// A network with random weights, biases and batch-norm parameters (none at their defaults).
+    fn random_net(cfg: &FmNetConfig, device: &Device, seed: u64) -> FmNet {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let w = cfg.width;
+        let mut r = |n: usize, c: f32, s: f32| -> Vec<f32> {
+            (0..n)
+                .map(|_| c + s * rng.random_range(-1.0f32..1.0))
+                .collect()
+        };
+        let weights: Vec<Vec<f32>> = (0..2 * cfg.blocks).map(|_| r(w * w, 0.0, 0.4)).collect();
+        let rest: Vec<[Vec<f32>; 6]> = (0..cfg.blocks)
+            .map(|_| {
+                [
+                    r(w, 0.0, 0.3),
+                    r(w, 0.0, 0.3),
+                    r(w, 1.0, 0.5),
+                    r(w, 0.0, 0.5),
+                    r(w, 1.0, 0.5),
+                    r(w, 0.0, 0.5),
+                ]
+            })
+            .collect();
+        FmNet::from_parts(cfg, &weights, Some(&rest), device)
+    }
+
+    fn configs() -> Vec<FmNetConfig> {
+        let base = FmNetConfig {
+            width: 24,
+            blocks: 3,
+            ..Default::default()
+        };
+        vec![
+            base.clone(),
+            FmNetConfig {
+                batch_norm: true,
+                ..base.clone()
+            },
+            FmNetConfig {
+                batch_norm: true,
+                activation: Activation::Relu,
+                ..base
+            },
+        ]
+    }
+
+    fn norm(a: &[f32]) -> f64 {
+        a.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt()
+    }
+
+    fn rel_err(a: &[f32], b: &[f32]) -> f64 {
+        assert_eq!(a.len(), b.len());
+        let num: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+        let den: f64 = b.iter().map(|y| (*y as f64).powi(2)).sum();
+        (num / den.max(1e-30)).sqrt()
+    }
+
+    /// The host forward pass computes burn's `FmNet::forward` (up to f32 rounding), with and without
+    /// batch norm, for ELU and ReLU.
+    #[test]
+    fn host_forward_matches_burn() {
+        let dev = Device::flex();
+        let n = 150;
+        for (c, cfg) in configs().iter().enumerate() {
+            let net = random_net(cfg, &dev, c as u64);
+            let mut rng = ChaCha8Rng::seed_from_u64(99);
+            let x: Vec<f32> = (0..n * cfg.width)
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            let want = tensor_values(&net.forward(
+                Tensor::<2>::from_data(TensorData::new(x.clone(), [n, cfg.width]), &dev),
+                cfg.activation,
+            ));
+            let host = HostNet::from_net(&net, cfg);
+            let got = host.forward(&Batch::from_rows(&x, n, cfg.width)).unwrap();
+            let e = rel_err(&got.to_rows(), &want);
+            assert!(e < 1e-5, "config {c}: relative error {e}");
+            assert!(host.forward(&Batch::zeros(n, cfg.width + 1)).is_err());
+        }
+    }
+
+    /// The host backward pass gives burn autodiff's gradients of `sum(F o R)` (so dL/dF = R) for
+    /// every parameter and for the input.
+    #[test]
+    fn host_backward_matches_burn_autodiff() {
+        let dev = Device::flex().autodiff();
+        let n = 120;
+        for (c, cfg) in configs().iter().enumerate() {
+            let net = random_net(cfg, &dev, 10 + c as u64);
+            let mut rng = ChaCha8Rng::seed_from_u64(7);
+            let w = cfg.width;
+            let x: Vec<f32> = (0..n * w).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let r: Vec<f32> = (0..n * w).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+            let xt =
+                Tensor::<2>::from_data(TensorData::new(x.clone(), [n, w]), &dev).require_grad();
+            let rt = Tensor::<2>::from_data(TensorData::new(r.clone(), [n, w]), &dev);
+            let loss = (net.forward(xt.clone(), cfg.activation) * rt).sum();
+            let mut g = loss.backward();
+            let gx_want = tensor_values(&xt.grad(&g).unwrap());
+            let want = GradientsParams::from_module(&mut g, &net);
+
+            let host = HostNet::from_net(&net, cfg);
+            let (_, tape) = host.forward_taped(&Batch::from_rows(&x, n, w)).unwrap();
+            let mut grads = host.zero_grads();
+            let gx = host
+                .backward(tape, &Batch::from_rows(&r, n, w), &mut grads)
+                .unwrap();
+            let e = rel_err(&gx.to_rows(), &gx_want);
+            assert!(e < 1e-4, "config {c}: input gradient relative error {e}");
+            let got = grads.to_params(&net, &Device::flex());
+            let mut checked = 0;
+            for b in &net.blocks {
+                let mut ids2 = vec![b.lin1.weight.id, b.lin2.weight.id];
+                let mut ids1 = vec![];
+                let biases = b.lin1.bias.iter().chain(&b.lin2.bias).map(|p| p.id);
+                if cfg.batch_norm {
+                    // a bias right before batch norm has gradient exactly 0 (the mean is removed):
+                    // both sides must be rounding noise, tiny next to the gradient of W
+                    let scale = norm(&tensor_values(&want.get::<2>(b.lin1.weight.id).unwrap()));
+                    for id in biases {
+                        let (a, w) = (got.get::<1>(id).unwrap(), want.get::<1>(id).unwrap());
+                        let (na, nw) = (norm(&tensor_values(&a)), norm(&tensor_values(&w)));
+                        assert!(
+                            na < 1e-5 * scale && nw < 1e-5 * scale,
+                            "config {c}: bias before BN: |host| {na}, |burn| {nw}, |dW| {scale}"
+                        );
+                        checked += 1;
+                    }
+                } else {
+                    ids1.extend(biases);
+                }
+                for bn in [&b.bn1, &b.bn2].into_iter().flatten() {
+                    ids1.extend([bn.gamma.id, bn.beta.id]);
+                }
+                for id in ids2.drain(..) {
+                    let (a, b) = (got.get::<2>(id).unwrap(), want.get::<2>(id).unwrap());
+                    let e = rel_err(&tensor_values(&a), &tensor_values(&b));
+                    assert!(e < 1e-4, "config {c}: weight gradient relative error {e}");
+                    checked += 1;
+                }
+                for id in ids1 {
+                    let (a, b) = (got.get::<1>(id).unwrap(), want.get::<1>(id).unwrap());
+                    let e = rel_err(&tensor_values(&a), &tensor_values(&b));
+                    assert!(e < 1e-4, "config {c}: bias/BN gradient relative error {e}");
+                    checked += 1;
+                }
+            }
+            assert_eq!(
+                checked,
+                want.len(),
+                "every parameter's gradient was compared"
+            );
+        }
+    }
+
+    #[test]
+    fn batch_round_trips_rows() {
+        let rows: Vec<f32> = (0..35).map(|i| i as f32).collect();
+        let b = Batch::from_rows(&rows, 7, 5);
+        assert_eq!(b.as_ref()[(2, 3)], rows[2 * 5 + 3]);
+        assert_eq!(b.to_rows(), rows);
+    }
+}
