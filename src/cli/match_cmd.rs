@@ -70,8 +70,13 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         max_vertices: args.max_vertices,
     };
     let t1 = std::time::Instant::now();
-    let src = data::load_shape(&args.source, &params, &limits, None)?;
-    let tgt = data::load_shape(&args.target, &params, &limits, None)?;
+    // the two shapes at once: parts of preprocessing (the sparse Cholesky, SHOT's neighbourhoods)
+    // leave a core idle
+    let (src, tgt) = rayon::join(
+        || data::load_shape(&args.source, &params, &limits, None),
+        || data::load_shape(&args.target, &params, &limits, None),
+    );
+    let (src, tgt) = (src?, tgt?);
     let preprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
     let opts = CorrespondOptions {
         refine: match args.refine {

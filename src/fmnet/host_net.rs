@@ -506,18 +506,38 @@ fn batch_norm_backward(g: &mut Batch, xhat: &Batch, istd: &[f32], bn: &HostBn, g
 /// The activation in place. ELU: `max(x, 0) + exp(min(x, 0)) - 1` (alpha = 1).
 fn activate(z: &mut Batch, a: Activation) {
     z.v.par_chunks_mut(65536).for_each(|c| match a {
-        Activation::Elu => {
-            for v in c.iter_mut() {
-                let x = *v;
-                *v = x.max(0.0) + exp_nonpositive(x.min(0.0)) - 1.0;
-            }
-        }
+        Activation::Elu => elu_in_place(c),
         Activation::Relu => {
             for v in c.iter_mut() {
                 *v = v.max(0.0);
             }
         }
     });
+}
+
+/// ELU over a slice, with AVX2 where the CPU has it (the portable build targets SSE2; the loop is the
+/// same code compiled twice, chosen at run time).
+fn elu_in_place(c: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { elu_avx2(c) };
+    }
+    elu_portable(c)
+}
+
+#[inline(always)]
+fn elu_portable(c: &mut [f32]) {
+    for v in c.iter_mut() {
+        let x = *v;
+        *v = x.max(0.0) + exp_nonpositive(x.min(0.0)) - 1.0;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn elu_avx2(c: &mut [f32]) {
+    elu_portable(c)
 }
 
 /// `g *= act'(s)` from the activation's output `y = act(s)`: ELU' is 1 for s > 0 and exp(s) = y + 1
@@ -551,7 +571,10 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     const LN2_LO: f32 = -2.121_944_4e-4;
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23
     let x = x.clamp(-87.3, 0.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    // v = 1.5 * 2^23 + round(x log2 e): its low mantissa bits hold the integer n (+ 2^22)
+    let v = x * LOG2E + ROUND;
+    let n = v - ROUND;
+    let ni = v.to_bits() as i32 - 0x4b40_0000;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.987_569_2e-4_f32;
     let p = p * r + 1.398_199_9e-3;
@@ -560,7 +583,7 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     let p = p * r + 1.666_666_5e-1;
     let p = p * r + 5.000_000_1e-1;
     let e = p * r * r + r + 1.0;
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let scale = f32::from_bits(((ni + 127) as u32) << 23);
     e * scale
 }
 
