@@ -175,7 +175,13 @@ components:
         vertices_per_step: {type: integer, minimum: 3, default: 1500}
         learning_rate: {type: number, default: 0.001}
         seed: {type: integer, default: 0}
-        base_model: {type: [string, "null"]}
+        base_model:
+          type: [string, "null"]
+          description: >-
+            a registered model id to fine-tune from: the job starts from its weights and keeps its network
+            configuration and k (a job resumed after a restart continues from its checkpoint instead).
+            422 when the model is unknown or cannot be loaded, when the meshes were preprocessed with other
+            parameters than the model's, have fewer than its k eigenpairs, or vertices_per_step is below k
         name: {type: [string, "null"]}
     TrainingJob:
       type: object
@@ -193,6 +199,7 @@ components:
         iterations_per_second: {type: [number, "null"]}
         eta_seconds: {type: [number, "null"]}
         model: {type: [string, "null"]}
+        base_model: {type: [string, "null"], description: the model this job fine-tunes from (null from scratch)}
         error: {type: [string, "null"]}
         cancel_requested: {type: boolean}
         created_at: {type: string}
@@ -213,6 +220,9 @@ components:
         source: {type: string, enum: [shipped, trained]}
         job: {type: [string, "null"]}
         created_at: {type: string}
+        base_model:
+          type: [string, "null"]
+          description: the model it was fine-tuned from (also card.base_model); null when trained from scratch or shipped
         card: {type: object, description: the model card}
     ModelList:
       type: object
@@ -473,6 +483,7 @@ paths:
         "404": {$ref: "#/components/responses/NotFound"}
     delete:
       operationId: deleteModel
+      description: refused (409) for the default model and for the base model of a queued or running training job
       security: [{bearer: []}, {}]
       responses:
         "204": {description: deleted}

@@ -1711,3 +1711,267 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     std::fs::remove_dir_all(data).ok();
     std::fs::remove_dir_all(models).ok();
 }
+
+// ---- the shipped default model: fine-tuning, single-flight feature cache, request timeout ----
+
+/// The repository's shipped models (`models/`), or `None` (with a note) when the default is absent.
+fn shipped_models_dir() -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    if dir.join("default").join("card.json").is_file() {
+        Some(dir)
+    } else {
+        eprintln!("skipped: no shipped model at {}", dir.display());
+        None
+    }
+}
+
+/// A server with the shipped models and the default preprocessing (the shipped default model's).
+fn default_model_server(
+    data: &Path,
+    models: &Path,
+    edit: impl FnOnce(&mut Settings),
+) -> TestServer {
+    let mut s = Settings::for_data_dir(data);
+    s.models_dir = models.to_path_buf();
+    s.max_body_bytes = 4 << 20;
+    s.job_workers = 1;
+    edit(&mut s);
+    let card: Value =
+        serde_json::from_slice(&std::fs::read(models.join("default").join("card.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        card["preprocess"],
+        serde_json::to_value(&s.preprocess).unwrap(),
+        "the test server preprocesses like the shipped default model"
+    );
+    TestServer::start(s)
+}
+
+fn upload_ready(c: &Client, srv: &TestServer, bytes: Vec<u8>) -> String {
+    let m = c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap();
+    let status = m.status().as_u16();
+    assert!(status == 201 || status == 200, "upload: {status}");
+    let m: Value = m.json().unwrap();
+    let id = m["id"].as_str().unwrap().to_string();
+    assert_eq!(wait_mesh(c, srv, &id)["status"], "ready");
+    id
+}
+
+/// A ready mesh row with the given preprocessing parameters (no shape file: only the submission
+/// checks read it).
+fn ready_mesh_row_with(srv: &TestServer, id: &str, params: Value) {
+    ready_mesh_row(srv, id);
+    let store = &srv.server.as_ref().unwrap().app().store;
+    let mut row = store.get_mesh(id).unwrap().unwrap();
+    row.params = params;
+    // rewrite the row through the store's own API: delete and insert it again as ready
+    assert!(store.delete_mesh(id).unwrap());
+    row.status = "preprocessing".into();
+    store.insert_mesh_if_absent(&row).unwrap();
+    store.finish_mesh(id, Ok((json!([]), json!({})))).unwrap();
+}
+
+/// || a - b ||_F / || b ||_F of two shapes' learned spectral features.
+fn feature_distance(
+    a: &heatcorr::correspond::SpectralFeatures,
+    b: &heatcorr::correspond::SpectralFeatures,
+) -> f64 {
+    (&a.coefficients - &b.coefficients).norm_l2() / b.coefficients.norm_l2()
+}
+
+/// `base_model`: a job fine-tunes from the shipped default model. With two steps at a tiny learning
+/// rate its network is nearly the base's (features within 1e-3, relative), while the same job from
+/// scratch gives features that are nothing like the base's; the card and the job name the base; a
+/// base the meshes do not fit is 422; a base model still needed by a queued job cannot be deleted.
+#[test]
+fn training_job_fine_tunes_from_a_base_model() {
+    let Some(models) = shipped_models_dir() else {
+        return;
+    };
+    let data = temp_dir("finetune-data");
+    let srv = default_model_server(&data, &models, |_| {});
+    let c = client();
+    let t0 = Instant::now();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    eprintln!("[{:.1}s] uploaded", t0.elapsed().as_secs_f64());
+    let body = |name: &str, base: Option<&str>| {
+        json!({"meshes": [ma, mb], "loss": "heat", "iterations": 2,
+               "schedule": [{"from_iteration": 0, "t": 0.01}], "vertices_per_step": 200,
+               "learning_rate": 1e-7, "seed": 3, "name": name, "base_model": base})
+    };
+    let run = |body: Value| -> Value {
+        let job = ok_json(
+            c.post(srv.url("/v1/training-jobs"))
+                .json(&body)
+                .send()
+                .unwrap(),
+            202,
+            "TrainingJob",
+        );
+        let id = job["id"].as_str().unwrap().to_string();
+        let start = Instant::now();
+        loop {
+            let j = ok_json(
+                c.get(srv.url(&format!("/v1/training-jobs/{id}")))
+                    .send()
+                    .unwrap(),
+                200,
+                "TrainingJob",
+            );
+            if j["status"] != "queued" && j["status"] != "running" {
+                return j;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(300),
+                "job too slow: {j}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    let ft = run(body("ft-model", Some("default")));
+    assert_eq!(ft["status"], "succeeded", "{ft}");
+    assert_eq!(ft["base_model"], "default");
+    let scratch = run(body("scratch-model", None));
+    assert_eq!(scratch["status"], "succeeded", "{scratch}");
+    assert_eq!(scratch["base_model"], Value::Null);
+    eprintln!("[{:.1}s] trained", t0.elapsed().as_secs_f64());
+
+    // the registry names the base model, in the entry and in the card
+    let m = ok_json(
+        c.get(srv.url("/v1/models/ft-model")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["base_model"], "default", "{m}");
+    assert_eq!(m["card"]["base_model"], "default");
+    assert_eq!(m["card"]["training"]["base_model"], "default");
+    let base_card = ok_json(
+        c.get(srv.url("/v1/models/default")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(
+        m["card"]["config"], base_card["card"]["config"],
+        "the base's architecture"
+    );
+    assert_eq!(m["card"]["k"], base_card["card"]["k"], "the base's k");
+    let s = ok_json(
+        c.get(srv.url("/v1/models/scratch-model")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(s["base_model"], Value::Null);
+
+    // the weights came from the base: nearly its features; from scratch: other features
+    let load = |id: &str| heatcorr::fmnet::load_model(&data.join("models").join(id)).unwrap();
+    let shape = heatcorr::shape::Shape::from_bytes(
+        &std::fs::read(data.join("shapes").join(format!("{ma}.shape"))).unwrap(),
+    )
+    .unwrap();
+    let feats = |id: &str| heatcorr::correspond::spectral_features(&load(id), &shape).unwrap();
+    let (f_base, f_ft, f_scratch) = (feats("default"), feats("ft-model"), feats("scratch-model"));
+    let (d_ft, d_scratch) = (
+        feature_distance(&f_ft, &f_base),
+        feature_distance(&f_scratch, &f_base),
+    );
+    eprintln!("feature distance to the base: fine-tuned {d_ft:.2e}, from scratch {d_scratch:.2e}");
+    assert!(d_ft < 1e-3, "fine-tuned features {d_ft} from the base's");
+    assert!(
+        d_scratch > 0.1,
+        "from-scratch features {d_scratch} from the base's"
+    );
+
+    // bases the meshes do not fit: 422 with the reason
+    let mut small = body("x", Some("default"));
+    small["vertices_per_step"] = json!(50);
+    let p = problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&small)
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("vertices_per_step"),
+        "{p}"
+    );
+    let mut other = serde_json::to_value(heatcorr::shape::PreprocessParams::default()).unwrap();
+    other["shot_radius"] = json!(0.2);
+    ready_mesh_row_with(&srv, "other-a", other.clone());
+    ready_mesh_row_with(&srv, "other-b", other);
+    let mut mismatch = body("x", Some("default"));
+    mismatch["meshes"] = json!(["other-a", "other-b"]);
+    let p = problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&mismatch)
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("preprocessed"),
+        "{p}"
+    );
+    let mut unknown = body("x", Some("no-such-model"));
+    unknown["name"] = Value::Null;
+    let p = problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&unknown)
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("unknown base_model"),
+        "{p}"
+    );
+
+    // a model that a queued job fine-tunes from cannot be deleted until the job is done
+    let mut long = body("long", None);
+    long["iterations"] = json!(100000);
+    let long = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&long)
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let queued = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body("ft2", Some("ft-model")))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let p = problem(
+        c.delete(srv.url("/v1/models/ft-model")).send().unwrap(),
+        409,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("base model"), "{p}");
+    for j in [&queued, &long] {
+        let id = j["id"].as_str().unwrap();
+        let r = c
+            .post(srv.url(&format!("/v1/training-jobs/{id}/cancel")))
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), 200);
+    }
+    let qid = queued["id"].as_str().unwrap();
+    wait_job(&c, &srv, qid, "cancelled", |j| j["status"] == "cancelled");
+    assert_eq!(
+        c.delete(srv.url("/v1/models/ft-model"))
+            .send()
+            .unwrap()
+            .status(),
+        204
+    );
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+}

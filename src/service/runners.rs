@@ -5,8 +5,8 @@ use super::engine::{self, MatchOptions};
 use super::queue::{JobContext, JobRunner, Outcome, Progress};
 use super::routes::training::TrainingRequest;
 use super::store::{now_rfc3339, write_atomic, ModelRow, Store};
-use crate::fmnet::{self, HeatSchedule, TrainConfig, TrainOptions, TrainingShape};
-use crate::shape::Shape;
+use crate::fmnet::{self, FmNetModel, HeatSchedule, TrainConfig, TrainOptions, TrainingShape};
+use crate::shape::{PreprocessParams, Shape};
 use serde_json::{json, Value};
 use std::path::Path;
 use std::sync::Arc;
@@ -24,22 +24,36 @@ fn load_shape(data_dir: &Path, mesh_id: &str) -> Result<Shape, String> {
     Shape::from_bytes(&bytes).map_err(|e| format!("mesh '{mesh_id}': {e}"))
 }
 
-/// The trainer configuration of a job: the request's values over the trainer's defaults, k the
-/// largest the shapes and the network allow.
 /// Vertices per shape with precomputed geodesics for the geodesic loss (as `heatcorr train`).
 const GEODESIC_POOL: usize = 2000;
 
-pub fn train_config(req: &TrainingRequest, min_k: usize) -> Result<TrainConfig, String> {
+/// The trainer configuration of a job: the request's values over the trainer's defaults. From scratch,
+/// k is the largest the shapes and the network allow; fine-tuning from `base`, the network
+/// configuration and k are the base model's (its weights only fit its architecture, and its
+/// functional map was learned on its k eigenfunctions), as `heatcorr train --init` does.
+pub fn train_config(
+    req: &TrainingRequest,
+    min_k: usize,
+    base: Option<&FmNetModel>,
+) -> Result<TrainConfig, String> {
     let mut cfg = TrainConfig::default();
     cfg.iterations = req.iterations as usize;
     cfg.subset_size = req.vertices_per_step;
     cfg.lr = req.learning_rate;
     cfg.seed = req.seed;
-    cfg.k = cfg
-        .k
-        .min(min_k)
-        .min(cfg.model.width)
-        .min(req.vertices_per_step);
+    match base {
+        Some(b) => {
+            cfg.model = b.config.clone();
+            cfg.k = b.k;
+        }
+        None => {
+            cfg.k = cfg
+                .k
+                .min(min_k)
+                .min(cfg.model.width)
+                .min(req.vertices_per_step);
+        }
+    }
     cfg.schedule = HeatSchedule::new(
         req.schedule
             .iter()
@@ -61,6 +75,53 @@ pub fn train_config(req: &TrainingRequest, min_k: usize) -> Result<TrainConfig, 
     Ok(cfg)
 }
 
+/// Load a registered model to fine-tune from (`base_model` of a training request).
+pub fn load_base_model(store: &Store, data_dir: &Path, id: &str) -> Result<FmNetModel, String> {
+    let row = store
+        .get_model(id)
+        .map_err(|e| e.to_string())?
+        .ok_or_else(|| format!("unknown base_model '{id}'"))?;
+    fmnet::load_model(&data_dir.join(&row.dir))
+        .map_err(|e| format!("base_model '{id}' cannot be loaded: {e}"))
+}
+
+/// Whether `meshes` (id and preprocessing parameters) can fine-tune the base model `id`: they must be
+/// preprocessed exactly as the base model's training shapes were (its weights map those SHOT
+/// descriptors; other parameters give other inputs), have at least its k eigenpairs, and a step must
+/// draw at least k vertices.
+pub fn check_base_model(
+    id: &str,
+    base: &FmNetModel,
+    meshes: &[(&str, &PreprocessParams)],
+    vertices_per_step: usize,
+) -> Result<(), String> {
+    for (mesh, p) in meshes {
+        if let Some(bp) = &base.preprocess {
+            if bp != *p {
+                let js = |v: &PreprocessParams| serde_json::to_string(v).unwrap_or_default();
+                return Err(format!(
+                    "base_model '{id}' was trained on shapes preprocessed with {}, but mesh '{mesh}' was preprocessed with {}: fine-tuning needs meshes preprocessed like the base model",
+                    js(bp),
+                    js(p)
+                ));
+            }
+        }
+        if base.k > p.k {
+            return Err(format!(
+                "base_model '{id}' uses k = {} eigenpairs, but mesh '{mesh}' has only {}",
+                base.k, p.k
+            ));
+        }
+    }
+    if vertices_per_step < base.k {
+        return Err(format!(
+            "vertices_per_step ({vertices_per_step}) must be at least the base model's k ({})",
+            base.k
+        ));
+    }
+    Ok(())
+}
+
 impl JobRunner for FmNetTrainer {
     fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
         let req: TrainingRequest =
@@ -78,7 +139,22 @@ impl JobRunner for FmNetTrainer {
             ));
         }
         let min_k = shapes.iter().map(|s| s.k()).min().unwrap_or(0);
-        let cfg = train_config(&req, min_k)?;
+        // fine-tuning: the base model fixes the architecture and k (checked at submission; checked
+        // again here against the shapes themselves)
+        let base = match &req.base_model {
+            Some(id) => {
+                let b = load_base_model(&self.store, &ctx.data_dir, id)?;
+                let meshes: Vec<(&str, &PreprocessParams)> = shapes
+                    .iter()
+                    .zip(&req.meshes)
+                    .map(|(s, id)| (id.as_str(), &s.params))
+                    .collect();
+                check_base_model(id, &b, &meshes, req.vertices_per_step)?;
+                Some(b)
+            }
+            None => None,
+        };
+        let cfg = train_config(&req, min_k, base.as_ref())?;
         let training: Vec<TrainingShape> = shapes
             .iter()
             .zip(&req.meshes)
@@ -98,9 +174,21 @@ impl JobRunner for FmNetTrainer {
             .map_err(|e| e.to_string())?;
         drop(shapes);
         let ckpt = ctx.checkpoint_dir.join("trainer.ckpt");
+        // a resumed job continues from its checkpoint (weights, optimiser state, RNG); the base
+        // model's weights only start a fresh one
+        let resume = ckpt.is_file().then(|| ckpt.clone());
+        let base_weights = match (&resume, &base) {
+            (None, Some(b)) => {
+                Some(fmnet::model_file::net_to_safetensors(&b.net).map_err(|e| e.to_string())?)
+            }
+            _ => None,
+        };
+        drop(base);
+        #[allow(clippy::needless_update)] // fields the trainer may add keep their defaults
         let opts = TrainOptions {
             checkpoint: Some(ckpt.clone()),
-            resume: ckpt.is_file().then(|| ckpt.clone()),
+            resume,
+            base_weights,
             ..Default::default()
         };
         let rel_ckpt = format!("checkpoints/{}/trainer.ckpt", ctx.job.id);
@@ -140,7 +228,10 @@ impl JobRunner for FmNetTrainer {
             .unwrap_or_else(|| json!({}));
         card["name"] = json!(model_id);
         card["training"] = json!({"job": ctx.job.id, "meshes": req.meshes, "loss": req.loss,
-            "iterations": outcome.iteration, "final_loss": outcome.losses.last()});
+            "iterations": outcome.iteration, "final_loss": outcome.losses.last(),
+            "base_model": req.base_model});
+        // the model it was fine-tuned from (null: trained from scratch)
+        card["base_model"] = json!(req.base_model);
         let row = ModelRow {
             id: model_id.clone(),
             card,
@@ -258,13 +349,58 @@ mod tests {
     #[test]
     fn train_config_carries_the_loss() {
         assert_eq!(
-            train_config(&request("heat"), 150).unwrap().loss,
+            train_config(&request("heat"), 150, None).unwrap().loss,
             fmnet::TrainLoss::Heat
         );
         assert_eq!(
-            train_config(&request("geodesic"), 150).unwrap().loss,
+            train_config(&request("geodesic"), 150, None).unwrap().loss,
             fmnet::TrainLoss::Geodesic
         );
-        assert!(train_config(&request("supervised"), 150).is_err());
+        assert!(train_config(&request("supervised"), 150, None).is_err());
+    }
+
+    fn base(k: usize) -> FmNetModel {
+        let config = fmnet::FmNetConfig {
+            blocks: 1,
+            ..Default::default()
+        };
+        let net = fmnet::FmNet::init(&config, &burn::tensor::Device::flex()).unwrap();
+        FmNetModel {
+            config,
+            k,
+            preprocess: Some(PreprocessParams::default()),
+            net,
+            train: None,
+        }
+    }
+
+    #[test]
+    fn a_base_model_fixes_architecture_and_k_and_needs_its_preprocessing() {
+        let b = base(30);
+        let cfg = train_config(&request("heat"), 150, Some(&b)).unwrap();
+        assert_eq!(cfg.model, b.config);
+        assert_eq!(cfg.k, 30);
+        let scratch = train_config(&request("heat"), 150, None).unwrap();
+        assert_ne!(scratch.model, b.config);
+        let same = PreprocessParams::default();
+        assert!(check_base_model("b", &b, &[("m1", &same), ("m2", &same)], 200).is_ok());
+        let other = PreprocessParams {
+            shot_radius: 0.2,
+            ..PreprocessParams::default()
+        };
+        let e = check_base_model("b", &b, &[("m1", &same), ("m2", &other)], 200).unwrap_err();
+        assert!(e.contains("mesh 'm2'") && e.contains("preprocessed"), "{e}");
+        // without recorded preprocessing only k is checked
+        let mut loose = base(30);
+        loose.preprocess = None;
+        let few = PreprocessParams {
+            k: 20,
+            ..PreprocessParams::default()
+        };
+        assert!(check_base_model("b", &loose, &[("m1", &other)], 200).is_ok());
+        let e = check_base_model("b", &loose, &[("m1", &few)], 200).unwrap_err();
+        assert!(e.contains("k = 30") && e.contains("only 20"), "{e}");
+        let e = check_base_model("b", &b, &[("m1", &same)], 10).unwrap_err();
+        assert!(e.contains("vertices_per_step"), "{e}");
     }
 }

@@ -15,6 +15,8 @@ pub fn view(m: &ModelRow) -> Value {
         "source": m.source,
         "job": m.job,
         "created_at": m.created_at,
+        // the model it was fine-tuned from (null: trained from scratch, or shipped)
+        "base_model": m.card.get("base_model").cloned().unwrap_or(Value::Null),
         "card": m.card,
     })
 }
@@ -70,6 +72,21 @@ pub async fn remove(
 ) -> Result<StatusCode, Problem> {
     if !valid_id(&id) {
         return Err(Problem::not_found("model", &id));
+    }
+    // a queued or running job fine-tuning from it still needs it (a resumed job reads its
+    // architecture and k)
+    let jobs = app
+        .store
+        .list_jobs(super::training::KIND)
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    if let Some(j) = jobs.iter().find(|j| {
+        matches!(j.status.as_str(), "queued" | "running")
+            && j.spec.get("base_model").and_then(Value::as_str) == Some(id.as_str())
+    }) {
+        return Err(Problem::conflict(format!(
+            "model '{id}' is the base model of training job '{}' ({}); cancel it or let it finish first",
+            j.id, j.status
+        )));
     }
     match app
         .store

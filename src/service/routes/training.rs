@@ -4,7 +4,9 @@
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::Capability;
 use crate::service::problem::Problem;
+use crate::service::runners;
 use crate::service::store::JobRow;
+use crate::shape::PreprocessParams;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
@@ -147,6 +149,7 @@ pub fn view(j: &JobRow) -> Value {
         "iterations_per_second": j.iterations_per_second,
         "eta_seconds": j.eta_seconds,
         "model": j.model,
+        "base_model": j.spec.get("base_model").cloned().unwrap_or(Value::Null),
         "error": j.error,
         "cancel_requested": j.cancel_requested,
         "created_at": j.created_at,
@@ -171,11 +174,55 @@ fn lookup(app: &AppState, id: &str) -> Result<JobRow, Problem> {
     }
 }
 
+/// Fine-tuning from `base_model`: the model must exist and load, and the meshes must fit it
+/// (preprocessing, k; [`runners::check_base_model`]); otherwise 422.
+async fn check_base_model(
+    app: &AppState,
+    id: &str,
+    req: &TrainingRequest,
+    mesh_params: Vec<Value>,
+) -> Result<(), Problem> {
+    let unknown = || Problem::validation(format!("unknown base_model '{id}'"));
+    if !valid_id(id) {
+        return Err(unknown());
+    }
+    let row = app
+        .store
+        .get_model(id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+        .ok_or_else(unknown)?;
+    let dir = app.path_model_dir(&row.dir);
+    let base = tokio::task::spawn_blocking(move || crate::fmnet::load_model(&dir))
+        .await
+        .map_err(|_| Problem::internal("loading the base model failed unexpectedly"))?
+        .map_err(|e| Problem::validation(format!("base_model '{id}' cannot be loaded: {e}")))?;
+    let params: Vec<PreprocessParams> = mesh_params
+        .into_iter()
+        .zip(&req.meshes)
+        .map(|(p, m)| {
+            serde_json::from_value(p).map_err(|e| {
+                Problem::internal(format!(
+                    "mesh '{m}' has unreadable preprocessing parameters: {e}"
+                ))
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let meshes: Vec<(&str, &PreprocessParams)> = req
+        .meshes
+        .iter()
+        .map(String::as_str)
+        .zip(params.iter())
+        .collect();
+    runners::check_base_model(id, &base, &meshes, req.vertices_per_step)
+        .map_err(Problem::validation)
+}
+
 pub async fn create(
     State(app): State<AppState>,
     Json(req): Json<TrainingRequest>,
 ) -> Result<Response, Problem> {
     req.validate().map_err(Problem::validation)?;
+    let mut mesh_params = Vec::with_capacity(req.meshes.len());
     for id in &req.meshes {
         let m = super::meshes::lookup(&app, id)
             .map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
@@ -185,17 +232,7 @@ pub async fn create(
                 m.status
             )));
         }
-    }
-    if let Some(b) = &req.base_model {
-        if !valid_id(b)
-            || app
-                .store
-                .get_model(b)
-                .map_err(|e| Problem::internal(e.to_string()))?
-                .is_none()
-        {
-            return Err(Problem::validation(format!("unknown base_model '{b}'")));
-        }
+        mesh_params.push(m.params);
     }
     // What the FM-Net trainer in this build does not do is refused, not silently ignored.
     if req.loss == Loss::Supervised {
@@ -207,10 +244,8 @@ pub async fn create(
                 .unwrap_or_default()
         )));
     }
-    if req.base_model.is_some() {
-        return Err(Problem::validation(
-            "base_model (fine-tuning) is not supported by the service in this build (the command line has train --init)",
-        ));
+    if let Some(b) = &req.base_model {
+        check_base_model(&app, b, &req, mesh_params).await?;
     }
     if !app.queue.has_runner(KIND) {
         return Err(Problem::unavailable_in_build(Capability::Train.describe()));
