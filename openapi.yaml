@@ -136,11 +136,14 @@ components:
             total: {type: number}
         feature_cache:
           type: string
-          enum: [hit, miss]
+          enum: [hit, miss, shared]
           description: |
             hit: the learned network features of both shapes under this model came from the server's
             in-memory cache (FM-Net is Siamese: a shape's features do not depend on the pair), so no
-            network ran; miss: at least one was computed (and is cached now).
+            network ran; miss: at least one was computed by this request (and is cached now); shared:
+            none was computed by this request, but at least one was being computed by a concurrent
+            request, which this one waited for (concurrent misses of the same shape and model run the
+            network once).
     CorrespondenceJob:
       type: object
       required: [id, status]

@@ -1975,3 +1975,82 @@ fn training_job_fine_tunes_from_a_base_model() {
     srv.stop();
     std::fs::remove_dir_all(data).ok();
 }
+
+/// Simultaneous cache misses: N concurrent correspondence requests between the same two cold meshes
+/// run the network once per mesh (the cache's computation counter), all get the same map, and each
+/// says `miss` (it computed one of the two) or `shared` (it waited for a concurrent computation).
+#[test]
+fn concurrent_cache_misses_compute_the_features_once() {
+    let Some(models) = shipped_models_dir() else {
+        return;
+    };
+    const N: usize = 4;
+    let data = temp_dir("singleflight-data");
+    let srv = default_model_server(&data, &models, |s| {
+        s.max_concurrent_matches = N;
+        s.match_wait = Duration::from_secs(60);
+    });
+    let c = client();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
+    assert_eq!(cache.feature_computations(), 0, "a cold cache");
+    let req = json!({"source": ma, "target": mb, "refine": "none"});
+    let barrier = std::sync::Barrier::new(N);
+    let answers: Vec<Value> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..N)
+            .map(|_| {
+                let (c, req, barrier, url) = (
+                    c.clone(),
+                    req.clone(),
+                    &barrier,
+                    srv.url("/v1/correspondences"),
+                );
+                scope.spawn(move || {
+                    barrier.wait();
+                    ok_json(
+                        c.post(url).json(&req).send().unwrap(),
+                        200,
+                        "Correspondence",
+                    )
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let kinds: Vec<&str> = answers
+        .iter()
+        .map(|a| a["feature_cache"].as_str().unwrap())
+        .collect();
+    eprintln!("feature_cache of {N} concurrent requests: {kinds:?}");
+    assert_eq!(
+        cache.feature_computations(),
+        2,
+        "the network ran once per mesh, not once per request: {kinds:?}"
+    );
+    let misses = kinds.iter().filter(|k| **k == "miss").count();
+    assert!((1..=2).contains(&misses), "{kinds:?}");
+    assert!(
+        kinds.iter().all(|k| *k == "miss" || *k == "shared"),
+        "{kinds:?}"
+    );
+    for a in &answers[1..] {
+        assert_eq!(a["map"], answers[0]["map"]);
+    }
+    let again = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(again["feature_cache"], "hit");
+    assert_eq!(cache.feature_computations(), 2);
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+}

@@ -5,7 +5,7 @@
 //! A capability whose module is not in this build reports itself unavailable ([`available`]); its routes
 //! answer problem+json 501 "not available in this build" instead of a result.
 
-use super::cache::MatchCache;
+use super::cache::{MatchCache, Obtained};
 use crate::mesh::io::{self, Format};
 use crate::mesh::{MeshError, TriMesh};
 use crate::shape::PreprocessParams;
@@ -181,7 +181,8 @@ pub struct Matched {
     pub confidence: Vec<f32>,
     pub timings_ms: Value,
     /// `"hit"`: the network features of both shapes came from the cache (no network pass);
-    /// `"miss"`: at least one was computed.
+    /// `"miss"`: at least one was computed by this request; `"shared"`: none was computed here, but at
+    /// least one was being computed by a concurrent request, whose result this one waited for.
     pub feature_cache: &'static str,
 }
 
@@ -282,30 +283,21 @@ pub fn correspond_cached(
     let t_total = Instant::now();
     let epoch = cache.epoch();
     let t = Instant::now();
-    let m = match cache.model(&model.id) {
-        Some(m) => m,
-        None => {
-            let m = Arc::new(
-                crate::fmnet::load_model(&model.dir)
-                    .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?,
-            );
-            cache.put_model(epoch, &model.id, m.clone());
-            m
-        }
-    };
+    // every value through the cache's single flight: concurrent requests needing the same model,
+    // shape or features wait for one computation of it instead of repeating it
+    let (m, _) = cache.get_or_load_model(epoch, &model.id, || {
+        crate::fmnet::load_model(&model.dir)
+            .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))
+    })?;
     let load_model_ms = ms(t);
     let t = Instant::now();
     let shape = |r: &ShapeRef, what: &str| -> Result<Arc<Shape>, EngineError> {
-        if let Some(s) = cache.shape(&r.mesh_id) {
-            return Ok(s);
-        }
-        let bytes = std::fs::read(&r.path)
-            .map_err(|e| EngineError::Failed(format!("{what} shape: {e}")))?;
-        let s = Arc::new(
+        let (s, _) = cache.get_or_load_shape(epoch, &r.mesh_id, || {
+            let bytes = std::fs::read(&r.path)
+                .map_err(|e| EngineError::Failed(format!("{what} shape: {e}")))?;
             Shape::from_bytes(&bytes)
-                .map_err(|e| EngineError::Failed(format!("the cached {what} shape: {e}")))?,
-        );
-        cache.put_shape(epoch, &r.mesh_id, s.clone());
+                .map_err(|e| EngineError::Failed(format!("the cached {what} shape: {e}")))
+        })?;
         Ok(s)
     };
     let (sx, sy) = (shape(source, "source")?, shape(target, "target")?);
@@ -316,14 +308,12 @@ pub fn correspond_cached(
         ((sx, source), (sy, target))
     };
     let t = Instant::now();
-    let mut hits = 0;
+    let mut obtained = Vec::with_capacity(2);
     let mut features = |s: &Shape, r: &ShapeRef| -> Result<_, EngineError> {
-        if let Some(f) = cache.features(&r.mesh_id, &model.id) {
-            hits += 1;
-            return Ok(f);
-        }
-        let f = Arc::new(crate::correspond::spectral_features(&m, s).map_err(correspond_error)?);
-        cache.put_features(epoch, &r.mesh_id, &model.id, f.clone());
+        let (f, how) = cache.get_or_compute_features(epoch, &r.mesh_id, &model.id, || {
+            crate::correspond::spectral_features(&m, s).map_err(correspond_error)
+        })?;
+        obtained.push(how);
         Ok(f)
     };
     let fx = features(&x, xr)?;
@@ -349,7 +339,13 @@ pub fn correspond_cached(
         map: c.map,
         confidence: c.confidence,
         timings_ms: timings,
-        feature_cache: if hits == 2 { "hit" } else { "miss" },
+        feature_cache: if obtained.contains(&Obtained::Computed) {
+            "miss"
+        } else if obtained.contains(&Obtained::Shared) {
+            "shared"
+        } else {
+            "hit"
+        },
     })
 }
 
