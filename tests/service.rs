@@ -2054,3 +2054,76 @@ fn concurrent_cache_misses_compute_the_features_once() {
     srv.stop();
     std::fs::remove_dir_all(data).ok();
 }
+
+/// The request timeout (`request_timeout`, `HEATCORR_REQUEST_TIMEOUT_S`): a correspondence that runs
+/// past it answers 503 problem+json "the request timed out" at the timeout, not when the computation
+/// ends; the computation still finishes in the background, keeping its correspondence slot until then
+/// (all slots free only once its features are cached), and the server serves on.
+#[test]
+fn a_request_past_the_timeout_answers_503_problem_json() {
+    let Some(models) = shipped_models_dir() else {
+        return;
+    };
+    const TIMEOUT: Duration = Duration::from_millis(200);
+    let data = temp_dir("timeout-data");
+    let srv = default_model_server(&data, &models, |s| {
+        s.request_timeout = TIMEOUT;
+        s.max_concurrent_matches = 2;
+    });
+    let c = client();
+    // meshes whose cold correspondence (model load, two network passes, ZoomOut) takes well over
+    // the timeout
+    let a = lumpy(4);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let app = srv.server.as_ref().unwrap().app().clone();
+    let done = || {
+        app.match_cache.features(&ma, "default").is_some()
+            && app.match_cache.features(&mb, "default").is_some()
+    };
+    assert!(!done(), "a cold cache");
+    let sent = Instant::now();
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .header("x-request-id", "slow-1")
+        .json(&json!({"source": ma, "target": mb, "refine": "zoomout"}))
+        .send()
+        .unwrap();
+    let answered = sent.elapsed();
+    // read the slots before the cache: all slots free must mean the computation has ended
+    let free_slots = app.match_slots.available_permits();
+    let finished = done();
+    assert_eq!(r.headers()["x-request-id"], "slow-1");
+    let p = problem(r, 503);
+    assert_eq!(p["detail"], "the request timed out", "{p}");
+    assert_eq!(p["request_id"], "slow-1");
+    assert_eq!(p["instance"], "/v1/correspondences");
+    assert!(
+        answered >= TIMEOUT && answered < TIMEOUT + Duration::from_secs(5),
+        "answered after {answered:?}"
+    );
+    assert!(
+        finished || free_slots < 2,
+        "the timed-out computation still runs but gave its slot back"
+    );
+    // it finishes in the background and caches its features; then every slot is free again
+    let start = Instant::now();
+    while !(done() && app.match_slots.available_permits() == 2) {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "the background computation did not finish"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    eprintln!(
+        "answered 503 after {answered:?}; the computation ended by {:?} after the request (still running when answered: {})",
+        sent.elapsed(),
+        !finished
+    );
+    ok_json(c.get(srv.url("/healthz")).send().unwrap(), 200, "Health");
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+}

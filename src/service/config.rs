@@ -53,7 +53,9 @@ pub struct ServeConfig {
     /// answers 202 with a job to poll [default: 60000].
     #[arg(long, env = "HEATCORR_SYNC_BUDGET_VERTICES")]
     pub sync_budget_vertices: Option<usize>,
-    /// Request timeout in seconds (503 beyond) [default: 150].
+    /// Request timeout in seconds: a request not answered by then gets 503 problem+json ("the request
+    /// timed out"); a correspondence computation already running finishes in the background, keeping
+    /// its slot, and caches its features [default: 120].
     #[arg(long, env = "HEATCORR_REQUEST_TIMEOUT_S")]
     pub request_timeout_s: Option<u64>,
     /// API tokens (comma-separated); when set, every POST and DELETE needs `Authorization: Bearer`.

@@ -239,14 +239,18 @@ async fn create_inner(
     };
     let span = tracing::info_span!("matching", source = %source.id, target = %target.id, model = %model.id);
     let start = Instant::now();
+    // The slot goes with the computation, not with this request: when the request times out (the
+    // timeout layer drops this future), the computation still runs to its end on its blocking thread
+    // (and caches what it computed), and the slot stays taken until then, so the concurrency limit
+    // holds for work actually running.
     let matched = tokio::task::spawn_blocking(move || {
+        let _slot = permit;
         let _e = span.enter();
         engine::correspond_cached(&cache, &model_ref, &source_ref, &target_ref, &opts)
     })
     .await
     .map_err(|_| Problem::internal("matching failed unexpectedly"))?
     .map_err(meshes::engine_problem)?;
-    drop(permit);
     metrics::histogram!("heatcorr_match_duration_seconds").record(start.elapsed().as_secs_f64());
     let id = uuid::Uuid::new_v4().simple().to_string();
     let (sv, tv) = if checked.reverse {
