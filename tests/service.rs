@@ -799,8 +799,7 @@ impl JobRunner for CountingRunner {
             i += 1;
             let t = schedule
                 .iter()
-                .filter(|s| s["from_iteration"].as_u64().unwrap() <= i)
-                .last()
+                .rfind(|s| s["from_iteration"].as_u64().unwrap() <= i)
                 .map(|s| s["t"].as_f64().unwrap());
             let checkpoint = (i % 10 == 0).then(|| {
                 std::fs::write(&ck, i.to_string()).unwrap();

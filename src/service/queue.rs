@@ -226,7 +226,7 @@ impl Queue {
             while h
                 .last()
                 .and_then(|e| e[0].as_u64())
-                .is_some_and(|last| last >= p.iteration as u64)
+                .is_some_and(|last| last >= p.iteration)
             {
                 h.pop();
             }

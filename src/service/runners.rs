@@ -36,11 +36,13 @@ pub fn train_config(
     min_k: usize,
     base: Option<&FmNetModel>,
 ) -> Result<TrainConfig, String> {
-    let mut cfg = TrainConfig::default();
-    cfg.iterations = req.iterations as usize;
-    cfg.subset_size = req.vertices_per_step;
-    cfg.lr = req.learning_rate;
-    cfg.seed = req.seed;
+    let mut cfg = TrainConfig {
+        iterations: req.iterations as usize,
+        subset_size: req.vertices_per_step,
+        lr: req.learning_rate,
+        seed: req.seed,
+        ..TrainConfig::default()
+    };
     match base {
         Some(b) => {
             cfg.model = b.config.clone();
