@@ -3,6 +3,7 @@
 use super::data;
 use super::preprocess::ParamArgs;
 use clap::{Args, ValueEnum};
+use heatcorr::fmnet::backend::ComputeDevice;
 use heatcorr::fmnet::data::TrainingShape;
 use heatcorr::fmnet::model_file::{load_model, save_model};
 use heatcorr::fmnet::schedule::{k_eff, HeatSchedule};
@@ -75,11 +76,18 @@ pub struct TrainArgs {
     /// Cache preprocessed shapes here.
     #[arg(long)]
     pub cache: Option<PathBuf>,
+    /// Where the network trains: cpu, wgpu (wgpu's default GPU adapter) or cuda / cuda:N. A GPU needs
+    /// a build with `--features wgpu` or `--features cuda`. Preprocessing, `match` and `eval` always
+    /// run on the CPU.
+    #[arg(long, default_value = "cpu")]
+    pub device: ComputeDevice,
     #[command(flatten)]
     pub params: ParamArgs,
 }
 
 pub fn run(args: TrainArgs) -> Result<(), String> {
+    // before any preprocessing: a build without the requested backend fails at once
+    args.device.device().map_err(|e| e.to_string())?;
     let loss = match args.loss {
         LossArg::Heat => TrainLoss::Heat,
         LossArg::Geodesic => TrainLoss::Geodesic,
@@ -202,6 +210,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
         base_weights: base.map(|(_, w)| w),
+        device: args.device,
     };
     // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
@@ -251,6 +260,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         "training_shapes": shapes.len(),
         "validation_shapes": val.len(),
         "threads": rayon::current_num_threads(),
+        "device": args.device.to_string(),
         "loss": format!("{loss:?}").to_lowercase(),
     });
     heatcorr::fsutil::write_atomic(

@@ -4,6 +4,7 @@
 //! -> `soft_map` (soft correspondence Q) -> `loss` (heat-kernel, geodesic, supervised, SURFMNet penalties);
 //! `schedule` (heat-decay curriculum), `train` (trainer, checkpoints), `infer` (C at full resolution).
 
+pub mod backend;
 pub mod data;
 pub mod fmap_layer;
 pub mod loss;
@@ -11,6 +12,7 @@ pub mod model;
 pub mod optimize;
 pub mod soft_map;
 
+pub use backend::ComputeDevice;
 pub use data::{GeodesicPool, SpectralSlice, TrainingShape};
 pub use model::{Activation, FmNet, FmNetConfig, ModelError, SHOT_DIM};
 
@@ -37,6 +39,9 @@ pub enum FmNetError {
     Format(String),
     #[error("training cancelled")]
     Cancelled,
+    /// The requested compute device is not available (e.g. a GPU backend this build lacks).
+    #[error("{0}")]
+    Device(String),
 }
 
 pub mod infer;

@@ -1,6 +1,7 @@
 //! The trainer: random pairs of training shapes, an independent random vertex subset of each per step,
 //! Adam, the heat-decay schedule, a validation loss, checkpoints and resume (Aygün et al. 2020, sec. 4).
 
+use super::backend::ComputeDevice;
 use super::data::{tensor_values, SpectralSlice, TrainingShape};
 use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
 use super::loss::{
@@ -140,6 +141,8 @@ pub struct TrainOptions {
     /// Start from these weights (safetensors of a model with the run's network configuration)
     /// instead of the seeded initialisation: fine-tuning, e.g. `match --optimize`.
     pub base_weights: Option<Vec<u8>>,
+    /// Where the network trains (CPU by default; a GPU needs the `wgpu` or `cuda` feature).
+    pub device: ComputeDevice,
 }
 
 /// Result of a run.
@@ -614,7 +617,8 @@ pub fn train(
         .iter()
         .map(|s| check(s, false))
         .collect::<Result<_, _>>()?;
-    let device = Device::flex().autodiff();
+    let plain_device = opts.device.device()?;
+    let device = plain_device.clone().autodiff();
     let mut st = match &opts.resume {
         Some(p) => load_checkpoint(p, cfg, &device)?,
         None => State {
@@ -629,7 +633,7 @@ pub fn train(
             validation: Vec::new(),
         },
     };
-    let val_pairs = validation_set(&val, cfg, &Device::flex())?;
+    let val_pairs = validation_set(&val, cfg, &plain_device)?;
     if st.iteration == 0 && st.validation.is_empty() {
         // the untrained network's validation loss, the reference for what training gained
         if let Some(v) = validation_loss(&st.net, cfg, &val_pairs)? {
