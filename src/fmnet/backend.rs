@@ -148,7 +148,7 @@ mod tests {
     fn cpu_device_computes() {
         let dev = ComputeDevice::Cpu.device().unwrap();
         let a = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0], [2, 2]), &dev);
-        let s: Vec<f32> = a.clone().matmul(a).into_data().to_vec().unwrap();
+        let s: Vec<f32> = a.clone().matmul(a).into_data().try_to_vec().unwrap();
         assert_eq!(s, vec![7.0, 10.0, 15.0, 22.0]);
     }
 

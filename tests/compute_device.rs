@@ -1,0 +1,135 @@
+//! `heatcorr train --device`: the CPU path trains and records its device; a build without a GPU
+//! backend answers `--device wgpu` / `--device cuda[:N]` with a plain error and a failure status, before
+//! any preprocessing and without a panic.
+
+use heatcorr::mesh::generate;
+use heatcorr::mesh::io::{self, Format};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_heatcorr"))
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("heatcorr-device-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Two small, different training meshes (642 vertices each): a stretched icosphere and a bent one.
+fn tiny_dataset(dir: &Path) -> Vec<PathBuf> {
+    let mut a = generate::icosphere(3);
+    for p in a.positions.iter_mut() {
+        let r = 1.0 + 0.15 * (3.0 * p[0]).sin() * (2.0 * p[1]).cos() + 0.05 * p[2];
+        *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
+    }
+    let b = generate::bend(&a, 0.4);
+    [("a.obj", a), ("b.obj", b)]
+        .into_iter()
+        .map(|(name, m)| {
+            let f = dir.join(name);
+            std::fs::write(&f, io::write_mesh(&m, Format::Obj)).unwrap();
+            f
+        })
+        .collect()
+}
+
+fn train_with_device(name: &str, device: &str) -> (Output, PathBuf) {
+    let dir = tmpdir(name);
+    let data = tiny_dataset(&dir);
+    let out = dir.join("model");
+    let o = bin()
+        .arg("train")
+        .arg("--data")
+        .args(&data)
+        .args([
+            "--device",
+            device,
+            "--iterations",
+            "2",
+            "--vertices",
+            "64",
+            "--k",
+            "24",
+            "--fmap-k",
+            "16",
+            "--blocks",
+            "1",
+            "--checkpoint-every",
+            "0",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    (o, out)
+}
+
+fn assert_no_panic(o: &Output) {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !err.contains("internal error") && !err.contains("panicked"),
+        "{err}"
+    );
+}
+
+#[test]
+fn train_on_the_cpu_device_writes_a_model_and_records_the_device() {
+    let (o, out) = train_with_device("cpu", "cpu");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_no_panic(&o);
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("training.json")).unwrap()).unwrap();
+    assert_eq!(summary["summary"]["device"], "cpu");
+    assert_eq!(summary["summary"]["iterations"], 2);
+    assert!(summary["summary"]["final_loss"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
+}
+
+/// A GPU device this build lacks: exit status 1 with the rebuild hint, nothing written.
+fn assert_missing_backend(name: &str, device: &str, message: &str) {
+    let (o, out) = train_with_device(name, device);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_no_panic(&o);
+    assert!(err.contains(&format!("heatcorr: {message}")), "{err}");
+    // refused before preprocessing and before the output directory is made
+    assert!(!err.contains("preprocessing"), "{err}");
+    assert!(!out.exists());
+}
+
+#[cfg(not(feature = "wgpu"))]
+#[test]
+fn train_device_wgpu_without_the_feature_fails_with_a_plain_message() {
+    assert_missing_backend(
+        "wgpu",
+        "wgpu",
+        "this build has no wgpu support: rebuild with --features wgpu",
+    );
+}
+
+#[cfg(not(feature = "cuda"))]
+#[test]
+fn train_device_cuda_without_the_feature_fails_with_a_plain_message() {
+    for (name, dev) in [("cuda", "cuda"), ("cuda1", "cuda:1")] {
+        assert_missing_backend(
+            name,
+            dev,
+            "this build has no cuda support: rebuild with --features cuda",
+        );
+    }
+}
+
+#[test]
+fn train_rejects_an_unknown_device_name() {
+    let (o, out) = train_with_device("unknown", "tpu");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}"); // clap's usage error
+    assert_no_panic(&o);
+    assert!(err.contains("unknown compute device"), "{err}");
+    assert!(!out.exists());
+}
