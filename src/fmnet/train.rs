@@ -573,28 +573,39 @@ fn validation_loss(
     net: &FmNet,
     cfg: &TrainConfig,
     pairs: &[(SpectralSlice, SpectralSlice)],
+    host_passes: bool,
 ) -> Result<Option<f64>, FmNetError> {
     if pairs.is_empty() {
         return Ok(None);
     }
     let t = cfg.schedule.first_t();
-    // No autodiff graph for validation: the host forward pass, the rest on the plain device.
-    let host = HostNet::from_net(net, &cfg.model);
-    let device = Device::flex();
-    let features = |s: &SpectralSlice| -> Result<Tensor<2>, FmNetError> {
-        let width = s.desc.dims()[1];
-        let f = host.forward(&Batch::from_rows(&s.desc_rows, s.m(), width))?;
-        Ok(Tensor::from_data(
-            TensorData::new(f.to_rows(), [s.m(), width]),
-            &device,
-        ))
-    };
     let mut sum = 0.0;
-    for (x, y) in pairs {
-        let term = DataTerm::Heat { t };
-        sum += objective_of_features(features(x)?, features(y)?, x, y, term, &cfg.weights)?
-            .1
-            .total;
+    if host_passes {
+        // No autodiff graph for validation: the host forward pass, the rest on the plain device.
+        let host = HostNet::from_net(net, &cfg.model);
+        let device = Device::flex();
+        let features = |s: &SpectralSlice| -> Result<Tensor<2>, FmNetError> {
+            let width = s.desc.dims()[1];
+            let f = host.forward(&Batch::from_rows(&s.desc_rows, s.m(), width))?;
+            Ok(Tensor::from_data(
+                TensorData::new(f.to_rows(), [s.m(), width]),
+                &device,
+            ))
+        };
+        for (x, y) in pairs {
+            let term = DataTerm::Heat { t };
+            sum += objective_of_features(features(x)?, features(y)?, x, y, term, &cfg.weights)?
+                .1
+                .total;
+        }
+    } else {
+        // the plain-device copy of the network (a GPU's)
+        let net = burn::module::Module::valid(net);
+        for (x, y) in pairs {
+            sum += pair_objective(&net, &cfg.model, x, y, t, &cfg.weights)?
+                .1
+                .total;
+        }
     }
     Ok(Some(sum / pairs.len() as f64))
 }
@@ -683,6 +694,9 @@ pub fn train(
         .collect::<Result<_, _>>()?;
     let plain_device = opts.device.device()?;
     let device = plain_device.clone().autodiff();
+    // On the CPU the network's passes run on faer products (`host_net`, faster than burn flex's);
+    // on a GPU, burn's own forward and autodiff.
+    let host_passes = opts.device.is_cpu();
     let mut st = match &opts.resume {
         Some(p) => load_checkpoint(p, cfg, &device)?,
         None => State {
@@ -700,7 +714,7 @@ pub fn train(
     let val_pairs = validation_set(&val, cfg, &plain_device)?;
     if st.iteration == 0 && st.validation.is_empty() {
         // the untrained network's validation loss, the reference for what training gained
-        if let Some(v) = validation_loss(&st.net, cfg, &val_pairs)? {
+        if let Some(v) = validation_loss(&st.net, cfg, &val_pairs, host_passes)? {
             st.validation.push((0, v));
         }
     }
@@ -752,8 +766,21 @@ pub fn train(
                 (i, j, x, y, DataTerm::Supervised { d_y_to_gt })
             }
         };
-        let host = HostNet::from_net(&st.net, &cfg.model);
-        match host_step_gradients(&host, &st.net, &x, &y, term, &cfg.weights, &device) {
+        let step = if host_passes {
+            let host = HostNet::from_net(&st.net, &cfg.model);
+            host_step_gradients(&host, &st.net, &x, &y, term, &cfg.weights, &device)
+        } else {
+            pair_objective_with(&st.net, &cfg.model, &x, &y, term, &cfg.weights).map(
+                |(loss, parts)| {
+                    let grads = parts
+                        .total
+                        .is_finite()
+                        .then(|| GradientsParams::from_grads(loss.clone().backward(), &st.net));
+                    (grads, loss, parts)
+                },
+            )
+        };
+        match step {
             Ok((grads, _, parts)) => {
                 let Some(grads) = grads.filter(|_| parts.total.is_finite()) else {
                     return Err(FmNetError::Config(format!(
@@ -779,7 +806,7 @@ pub fn train(
         let validation_loss = if (cfg.validate_every > 0 && done % cfg.validate_every == 0)
             || done == cfg.iterations
         {
-            let v = validation_loss(&st.net, cfg, &val_pairs)?;
+            let v = validation_loss(&st.net, cfg, &val_pairs, host_passes)?;
             if let Some(v) = v {
                 st.validation.push((done, v));
             }
