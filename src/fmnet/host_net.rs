@@ -436,7 +436,7 @@ fn add_col_sums(gb: &mut [f32], g: &Batch) {
     let n = g.n;
     let sums: Vec<f32> =
         g.v.par_chunks(n.max(1))
-            .map(|col| col.iter().map(|&v| v as f64).sum::<f64>() as f32)
+            .map(|col| lane_sum(col, |v| v as f64) as f32)
             .collect();
     for (a, s) in gb.iter_mut().zip(sums) {
         *a += s;
@@ -447,30 +447,61 @@ fn add_col_sums(gb: &mut [f32], g: &Batch) {
 /// `y = gamma (z - mean) / sqrt(var + eps) + beta`. Returns `(z_hat, 1/sqrt(var + eps))` when `keep`.
 fn batch_norm(z: &mut Batch, bn: &HostBn, keep: bool) -> Option<(Batch, Vec<f32>)> {
     let n = z.n;
-    let mut xhat = keep.then(|| Batch::zeros(n, z.w));
-    let istd: Vec<f32> =
-        z.v.par_chunks_mut(n)
+    let (w, nf) = (z.w, n as f64);
+    let mut xhat = keep.then(|| Batch::zeros(n, w));
+    let stats: Vec<(f32, f32)> =
+        z.v.par_chunks(n)
             .map(|col| {
-                let mean = col.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
-                let var = col.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n as f64;
-                let is = 1.0 / (var + BN_EPS).sqrt();
-                let (m, s) = (mean as f32, is as f32);
-                for v in col.iter_mut() {
-                    *v = (*v - m) * s;
-                }
-                s
+                let mean = lane_sum(col, |v| v as f64) / nf;
+                let var = lane_sum(col, |v| (v as f64 - mean) * (v as f64 - mean)) / nf;
+                (mean as f32, (1.0 / (var + BN_EPS).sqrt()) as f32)
             })
             .collect();
-    if let Some(xh) = xhat.as_mut() {
-        xh.v.copy_from_slice(&z.v);
-    }
-    z.v.par_chunks_mut(n).enumerate().for_each(|(j, col)| {
-        let (g, b) = (bn.gamma[j], bn.beta[j]);
-        for v in col.iter_mut() {
-            *v = *v * g + b;
+    let affine = |j: usize, col: &mut [f32], xh: Option<&mut [f32]>| {
+        let ((m, s), g, b) = (stats[j], bn.gamma[j], bn.beta[j]);
+        match xh {
+            Some(xh) => {
+                for (v, x) in col.iter_mut().zip(xh) {
+                    *x = (*v - m) * s;
+                    *v = *x * g + b;
+                }
+            }
+            None => {
+                for v in col.iter_mut() {
+                    *v = ((*v - m) * s) * g + b;
+                }
+            }
         }
-    });
-    xhat.map(|x| (x, istd))
+    };
+    match xhat.as_mut() {
+        Some(xh) => {
+            z.v.par_chunks_mut(n)
+                .zip(xh.v.par_chunks_mut(n))
+                .enumerate()
+                .for_each(|(j, (col, x))| affine(j, col, Some(x)))
+        }
+        None => {
+            z.v.par_chunks_mut(n)
+                .enumerate()
+                .for_each(|(j, col)| affine(j, col, None))
+        }
+    }
+    xhat.map(|x| (x, stats.iter().map(|s| s.1).collect()))
+}
+
+/// `sum f(v)` over a slice in f64 with eight independent accumulators: one running sum is a chain of
+/// dependent additions (4 cycles each), which made batch norm's statistics a tenth of inference.
+#[inline(always)]
+fn lane_sum(col: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+    let mut acc = [0f64; 8];
+    let chunks = col.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] += f(c[l]);
+        }
+    }
+    rest.iter().map(|&v| f(v)).sum::<f64>() + acc.iter().sum::<f64>()
 }
 
 /// Backward of [`batch_norm`] in place (`g` holds dL/dy, becomes dL/dz), adding to dgamma, dbeta:
@@ -482,11 +513,18 @@ fn batch_norm_backward(g: &mut Batch, xhat: &Batch, istd: &[f32], bn: &HostBn, g
             .zip(xhat.v.par_chunks(n))
             .enumerate()
             .map(|(j, (gc, xc))| {
-                let (mut sg, mut sgx) = (0f64, 0f64);
-                for (gv, xv) in gc.iter().zip(xc) {
-                    sg += *gv as f64;
-                    sgx += (*gv as f64) * (*xv as f64);
+                let sg = lane_sum(gc, |v| v as f64);
+                let (mut acc, mut rest) = ([0f64; 8], 0f64);
+                let (gch, xch) = (gc.chunks_exact(8), xc.chunks_exact(8));
+                for (a, b) in gch.remainder().iter().zip(xch.remainder()) {
+                    rest += *a as f64 * *b as f64;
                 }
+                for (a, b) in gch.zip(xch) {
+                    for l in 0..8 {
+                        acc[l] += a[l] as f64 * b[l] as f64;
+                    }
+                }
+                let sgx = rest + acc.iter().sum::<f64>();
                 // with g_hat = gamma g: sum g_hat = gamma sg, sum g_hat xhat = gamma sgx
                 let gam = bn.gamma[j] as f64;
                 let (a, c) = (gam * sg / n as f64, gam * sgx / n as f64);
