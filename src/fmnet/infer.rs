@@ -20,28 +20,46 @@ fn check(model: &FmNetModel, shape: &Shape) -> Result<(), FmNetError> {
     Ok(())
 }
 
-/// Learned per-vertex features `F = net(SHOT)` (n x width) of a shape, with the plain (no autodiff)
-/// flex backend.
+/// Learned per-vertex features `F = net(SHOT)` (n x width) of a shape, by the network's host passes
+/// (`host_net`). Needs only the descriptors: no eigenbasis copy.
 pub fn features(model: &FmNetModel, shape: &Shape) -> Result<Mat<f64>, FmNetError> {
     check(model, shape)?;
-    let ts = TrainingShape::from_shape("shape", shape, model.k)?;
-    features_of(model, &ts)
+    let n = shape.mass.len();
+    if n == 0 || shape.shot.len() % n != 0 {
+        return Err(FmNetError::InvalidShape(format!(
+            "descriptor length {} for {n} vertices",
+            shape.shot.len()
+        )));
+    }
+    if shape.shot.iter().any(|d| !d.is_finite()) {
+        return Err(FmNetError::InvalidShape("non-finite descriptor".into()));
+    }
+    descriptor_features(model, &shape.shot, n, shape.shot.len() / n)
 }
 
 /// [`features`] for a [`TrainingShape`].
 pub fn features_of(model: &FmNetModel, s: &TrainingShape) -> Result<Mat<f64>, FmNetError> {
+    descriptor_features(model, &s.desc, s.n(), s.width)
+}
+
+/// The network on row-major descriptors (n x width).
+fn descriptor_features(
+    model: &FmNetModel,
+    desc: &[f32],
+    n: usize,
+    width: usize,
+) -> Result<Mat<f64>, FmNetError> {
     let w = model.config.width;
-    if s.width != w {
+    if width != w {
         return Err(super::ModelError::InputWidth {
-            got: s.width,
+            got: width,
             expected: w,
         }
         .into());
     }
     // the network's passes on faer (host_net), a copy of the model's weights
     let host = HostNet::from_net(&model.net, &model.config);
-    let f = host.forward(&Batch::from_rows(&s.desc, s.n(), w))?;
-    let n = s.n();
+    let f = host.forward(&Batch::from_rows(desc, n, w))?;
     Ok(Mat::from_fn(n, w, |i, j| f.v[j * n + i] as f64))
 }
 
