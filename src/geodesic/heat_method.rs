@@ -5,9 +5,27 @@
 //!   I.   heat flow for time t:      (M + t W) u = delta_s                 (`heat_step`)
 //!   II.  normalised field:          X = -grad u / |grad u| per face        (`normalised_gradient_field`)
 //!   III. Poisson problem:           W phi = G^T A X   (= -div X)           (`poisson_step`)
-//! then phi is shifted so that phi(s) = 0. M is the barycentric lumped mass, W the cotangent
-//! stiffness (both from `spectral::laplacian`), t = m h^2 with h the mean edge length (the paper's
-//! choice m = 1 is the default `time_factor`).
+//! then phi is shifted so that phi(s) = 0. t = m h^2 with h the mean edge length (the paper's
+//! choice m = 1 is the default `time_factor`). In steps II-III, M is the barycentric lumped mass
+//! and W the cotangent stiffness of the mesh (`spectral::laplacian`).
+//!
+//! Step I uses the intrinsic-Delaunay Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020)
+//! by default. Why: the heat step has a maximum principle (u > 0 everywhere) only when W has
+//! non-negative edge weights, i.e. M + t W is an M-matrix. The cotangent weight of an edge is
+//! negative when its two opposite angles sum to more than pi, and quadric simplification leaves many
+//! such edges (FAUST tr_reg_000 simplified to 2001 vertices: 972 of 5997 edges negative, 36 below -2,
+//! the worst -18; the original mesh has fewer and milder ones and is unaffected). There u turns
+//! negative (down to -6% of its peak on a simplified square, at ~15% of the vertices on that FAUST
+//! mesh), step II normalises those wrong-signed gradients to unit length, and step III integrates a
+//! field reversed over whole regions: distances collapse (median per source 4-65% below Dijkstra,
+//! many clamped to 0) and d(a, b) - d(b, a) reached 1.15 sqrt(area), against 0.04 on the original.
+//! The intrinsic-Delaunay stiffness is a Laplacian of the same surface (same vertices, same metric)
+//! with non-negative weights, so u > 0; only the direction of grad u is used, so steps II-III stay on
+//! the extrinsic triangles, where W = G^T A G holds exactly and step III is a least-squares fit.
+//! Measured after the fix (tests/geodesic.rs): asymmetry 0.02-0.05 sqrt(area) on simplified FAUST
+//! meshes. What remains on coarse simplified meshes is the method's own bias with t = h^2: at 2001
+//! vertices distances are a median 7% below those of the original mesh (t = 4 h^2: 1.4%).
+//! `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's plain operator.
 //!
 //! Discretisation: the per-face gradient is grad u = sum_i u_i (N x e_i) / (2 A) with e_i the edge
 //! opposite vertex i (counter-clockwise), i.e. a matrix G (3F x n); the cotangent stiffness is exactly
@@ -28,7 +46,7 @@
 //! Vertices on a different connected component from the source get distance +infinity.
 
 use super::{GeodesicError, SourceDistances};
-use crate::spectral::{cotan_stiffness, lumped_mass, MassKind};
+use crate::spectral::{cotan_stiffness, lumped_mass, robust_laplacian, LaplacianKind, MassKind};
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::matmul::sparse_dense_matmul;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
@@ -87,6 +105,8 @@ pub struct GeodesicSolver {
     boundary: Boundary,
     /// Connected component of each vertex.
     component: Vec<u32>,
+    /// Laplacian of the heat step.
+    heat_laplacian: LaplacianKind,
     t: f64,
     time_factor: f64,
     mean_edge: f64,
@@ -242,6 +262,19 @@ fn dirichlet_heat(
     }))
 }
 
+/// Mollification of the intrinsic-Delaunay Laplacian, relative to the mean edge length (the
+/// reference default of Sharp & Crane 2020).
+const ROBUST_MOLLIFY_FACTOR: f64 = 1e-5;
+
+/// Step I's matrix (Crane et al. 2013, eq. 1 discretised by backward Euler): M + t W, lower triangle.
+fn heat_system(
+    w: &SparseColMat<usize, f64>,
+    mass: &[f64],
+    t: f64,
+) -> Result<SparseColMat<usize, f64>, GeodesicError> {
+    shifted_lower(w, t, mass)
+}
+
 /// Lower triangle of alpha * W + diag(beta), for the Cholesky factorisation.
 fn shifted_lower(
     w: &SparseColMat<usize, f64>,
@@ -285,11 +318,24 @@ impl GeodesicSolver {
         )
     }
 
-    /// Build the solver with explicit options.
+    /// Build the solver with explicit options; the heat step uses the intrinsic-Delaunay Laplacian
+    /// (`LaplacianKind::Robust`, see the module docs for why).
     pub fn with_options(
         positions: &[[f64; 3]],
         faces: &[[u32; 3]],
         opts: &HeatMethodOptions,
+    ) -> Result<Self, GeodesicError> {
+        Self::with_heat_laplacian(positions, faces, opts, LaplacianKind::Robust)
+    }
+
+    /// Build the solver with an explicit Laplacian for the heat step (step I). `Cotan` is the
+    /// paper's plain cotangent operator, kept for comparison: on meshes with non-Delaunay edges it
+    /// breaks the heat step's maximum principle and gives wrong distances (module docs).
+    pub fn with_heat_laplacian(
+        positions: &[[f64; 3]],
+        faces: &[[u32; 3]],
+        opts: &HeatMethodOptions,
+        heat_laplacian: LaplacianKind,
     ) -> Result<Self, GeodesicError> {
         let time_factor = opts.time_factor;
         validate(positions, faces)?;
@@ -342,7 +388,18 @@ impl GeodesicSolver {
             SparseColMat::try_new_from_triplets(n, 3 * faces.len(), &gta_trip).map_err(asm)?;
         let mean_edge = mean_edge_length(positions, faces);
         let t = time_factor * mean_edge * mean_edge;
-        let heat_m = shifted_lower(&w, t, &mass)?;
+        let (w_heat, mass_heat) = match heat_laplacian {
+            LaplacianKind::Cotan => (w.clone(), mass.clone()),
+            LaplacianKind::Robust => {
+                robust_laplacian(positions, faces, ROBUST_MOLLIFY_FACTOR).map_err(spec)?
+            }
+        };
+        if let Some(v) = mass_heat.iter().position(|&m| !(m > 0.0)) {
+            return Err(GeodesicError::InvalidMesh {
+                what: format!("vertex {v} has no area in the intrinsic triangulation"),
+            });
+        }
+        let heat_m = heat_system(&w_heat, &mass_heat, t)?;
         let tr_w: f64 = (0..n)
             .map(|j| {
                 let cp = w.symbolic().col_ptr();
@@ -357,9 +414,16 @@ impl GeodesicSolver {
         let eps = 1e-9 * tr_w / tr_m;
         let poisson_m = shifted_lower(&w, 1.0, &mass.iter().map(|m| eps * m).collect::<Vec<_>>())?;
         let fact = |e: String| GeodesicError::Factorisation { what: e };
-        let symbolic = SymbolicLlt::try_new(heat_m.symbolic(), Side::Lower)
+        let symbolic = SymbolicLlt::try_new(poisson_m.symbolic(), Side::Lower)
             .map_err(|e| fact(format!("{e:?}")))?;
-        let heat = Llt::try_new_with_symbolic(symbolic.clone(), heat_m.as_ref(), Side::Lower)
+        // the intrinsic-Delaunay stiffness has the flipped edges' pattern: its own analysis then
+        let heat_symbolic = if heat_laplacian == LaplacianKind::Cotan {
+            symbolic.clone()
+        } else {
+            SymbolicLlt::try_new(heat_m.symbolic(), Side::Lower)
+                .map_err(|e| fact(format!("{e:?}")))?
+        };
+        let heat = Llt::try_new_with_symbolic(heat_symbolic, heat_m.as_ref(), Side::Lower)
             .map_err(|e| fact(format!("heat system: {e:?}")))?;
         let poisson = Llt::try_new_with_symbolic(symbolic, poisson_m.as_ref(), Side::Lower)
             .map_err(|e| fact(format!("Poisson system: {e:?}")))?;
@@ -376,6 +440,7 @@ impl GeodesicSolver {
             dirichlet,
             boundary: opts.boundary,
             component: components(n, faces),
+            heat_laplacian,
             t,
             time_factor,
             mean_edge,
@@ -507,9 +572,85 @@ impl SourceDistances for GeodesicSolver {
             (Boundary::Average, true) => "Neumann/Dirichlet average",
             (Boundary::Neumann, true) => "Neumann",
         };
+        let l = match self.heat_laplacian {
+            LaplacianKind::Cotan => "cotangent",
+            LaplacianKind::Robust => "intrinsic Delaunay",
+        };
         format!(
-            "heat method (Crane et al. 2013), t = {} h^2, h = {:.4e}, boundary: {b}",
+            "heat method (Crane et al. 2013), t = {} h^2, h = {:.4e}, heat step: {l} Laplacian, boundary: {b}",
             self.time_factor, self.mean_edge
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::{simplify, TriMesh};
+
+    /// The unit square as an nx x nx grid, simplified by quadric collapse: flat regions are where
+    /// the collapses leave long slivers and non-Delaunay edges.
+    fn simplified_square(nx: usize, target: usize) -> TriMesh {
+        let mut p = Vec::new();
+        for j in 0..nx {
+            for i in 0..nx {
+                p.push([i as f64 / (nx - 1) as f64, j as f64 / (nx - 1) as f64, 0.0]);
+            }
+        }
+        let id = |i: usize, j: usize| (j * nx + i) as u32;
+        let mut f = Vec::new();
+        for j in 0..nx - 1 {
+            for i in 0..nx - 1 {
+                f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+                f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+            }
+        }
+        simplify::simplify(&TriMesh::new(p, f), target).mesh
+    }
+
+    /// Most negative u / max u over a set of sources (0 when u >= 0 everywhere).
+    fn worst_negative_heat(s: &GeodesicSolver, sources: &[usize]) -> f64 {
+        let u = s.heat_step(sources);
+        (0..u.ncols())
+            .map(|j| {
+                let col = u.col_as_slice(j);
+                let max = col.iter().cloned().fold(0.0, f64::max);
+                col.iter().cloned().fold(0.0, f64::min) / max
+            })
+            .fold(0.0, f64::min)
+    }
+
+    #[test]
+    fn heat_step_keeps_the_maximum_principle_on_a_simplified_square() {
+        let m = simplified_square(100, 1000);
+        let n = m.positions.len();
+        let sources: Vec<usize> = (0..32).map(|i| i * n / 32).collect();
+        let opts = HeatMethodOptions {
+            time_factor: 1.0,
+            boundary: Boundary::Neumann,
+        };
+        let robust = GeodesicSolver::with_heat_laplacian(
+            &m.positions,
+            &m.faces,
+            &opts,
+            LaplacianKind::Robust,
+        )
+        .unwrap();
+        let cotan = GeodesicSolver::with_heat_laplacian(
+            &m.positions,
+            &m.faces,
+            &opts,
+            LaplacianKind::Cotan,
+        )
+        .unwrap();
+        let (r, c) = (
+            worst_negative_heat(&robust, &sources),
+            worst_negative_heat(&cotan, &sources),
+        );
+        eprintln!("min u / max u: intrinsic Delaunay {r:.3e}, cotan {c:.3e}");
+        // (M + t W)^-1 is entrywise positive when W has non-negative edge weights (an M-matrix)
+        assert!(r >= -1e-12, "{r}");
+        // the cotangent weights of the non-Delaunay edges make heat negative: the defect fixed here
+        assert!(c < -1e-6, "{c}");
     }
 }
