@@ -17,7 +17,7 @@
 //! the worst -18; the original mesh has fewer and milder ones and is unaffected). There u turns
 //! negative (down to -6% of its peak on a simplified square, at ~15% of the vertices on that FAUST
 //! mesh), step II normalises those wrong-signed gradients to unit length, and step III integrates a
-//! field reversed over whole regions: distances collapse (median per source 4-65% below Dijkstra,
+//! field reversed over whole regions: distances collapse (median per source 0.04-0.65 sqrt(area) below Dijkstra,
 //! many clamped to 0) and d(a, b) - d(b, a) reached 1.15 sqrt(area), against 0.04 on the original.
 //! The intrinsic-Delaunay stiffness is a Laplacian of the same surface (same vertices, same metric)
 //! with non-negative weights, so u > 0; only the direction of grad u is used, so steps II-III stay on
