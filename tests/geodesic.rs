@@ -161,9 +161,10 @@ fn simplified_square_heat_distances_match_euclidean_distance() {
     );
     // the default solver is the intrinsic-Delaunay one
     assert_eq!(dflt.asymmetry, fixed.asymmetry);
-    assert!(fixed.median < 0.025, "median {}", fixed.median);
-    assert!(fixed.p99 < 0.08, "99th percentile {}", fixed.p99);
-    assert!(fixed.asymmetry < 0.05, "asymmetry {}", fixed.asymmetry);
+    // measured: median 1.2%, 99th 4.0%, asymmetry 0.018 (cotangent: 2.1%, 15%, 0.18)
+    assert!(fixed.median < 0.02, "median {}", fixed.median);
+    assert!(fixed.p99 < 0.06, "99th percentile {}", fixed.p99);
+    assert!(fixed.asymmetry < 0.03, "asymmetry {}", fixed.asymmetry);
     // what the plain cotangent heat step gives on the same mesh (the defect)
     assert!(plain.asymmetry > 2.0 * fixed.asymmetry && plain.p99 > 1.5 * fixed.p99);
 }
@@ -187,10 +188,11 @@ fn simplified_sphere_heat_distances_match_great_circle_arcs() {
     let e = errors(&s, &sources, &arc, 0.3);
     println!("sphere simplified to {n} vertices, {neg} negative cotangent weights (worst {worst:.2}), h = {:.4}: relative error (d > 0.3) median {:.2}% 99th {:.2}% max {:.2}%; asymmetry {:.4} (radius 1)", s.mean_edge_length(), 100.0 * e.median, 100.0 * e.p99, 100.0 * e.max, e.asymmetry);
     assert!(neg > 100);
-    assert!(e.median < 0.025, "median {}", e.median);
-    assert!(e.p99 < 0.05, "99th percentile {}", e.p99);
-    assert!(e.max < 0.12, "max {}", e.max);
-    assert!(e.asymmetry < 0.03, "asymmetry {}", e.asymmetry);
+    // measured: median 1.1%, 99th 2.6%, max 5.5%, asymmetry 0.0135
+    assert!(e.median < 0.02, "median {}", e.median);
+    assert!(e.p99 < 0.04, "99th percentile {}", e.p99);
+    assert!(e.max < 0.08, "max {}", e.max);
+    assert!(e.asymmetry < 0.02, "asymmetry {}", e.asymmetry);
 }
 
 #[test]
@@ -276,12 +278,13 @@ fn faust_simplified_and_subdivided_distances_agree_with_the_original() {
             let (med, p95) = (rel[rel.len() / 2], rel[95 * rel.len() / 100]);
             line += &format!(" {kind:?}: asymmetry {asym:.4}, vs original median {:.2}% 95th {:.2}%, above Dijkstra by at most {over:.4};", 100.0 * med, 100.0 * p95);
             if kind == LaplacianKind::Robust {
-                assert!(asym < 0.1, "{n}: asymmetry {asym}");
-                // measured: median 6.7% / 1.4% / 5.4%, 95th 13.7% / 4.0% / 9.9% (2001 / 5000 / 13998
-                // vertices): the heat method with t = h^2 underestimates on the coarse meshes
-                // (module docs of geodesic::heat_method), which is not the gross failure below
-                assert!(med < 0.1 && p95 < 0.2, "{n}: median {med}, 95th {p95}");
-                assert!(over < 0.03, "{n}: {over} above Dijkstra");
+                assert!(asym < 0.05, "{n}: asymmetry {asym}");
+                // measured (2001 / 5000 / 13998 vertices): asymmetry 0.030 / 0.021 / 0.016, median
+                // 1.2% / 0.6% / 0.5%, 95th 4.0% / 1.5% / 1.4%, above Dijkstra <= 0.027 / 0.017 / 0.008
+                // (about one mean edge length h at most)
+                assert!(med < 0.025 && p95 < 0.06, "{n}: median {med}, 95th {p95}");
+                let h = s.mean_edge_length();
+                assert!(over < 1.5 * h, "{n}: {over} above Dijkstra (h = {h})");
             } else {
                 // the plain cotangent heat step: the defect that was reported by the bench
                 assert!(
@@ -292,4 +295,43 @@ fn faust_simplified_and_subdivided_distances_agree_with_the_original() {
         }
         println!("{line}");
     }
+}
+
+#[test]
+fn a_non_manifold_mesh_falls_back_to_the_tufted_cover_heat_step() {
+    // a simplified sphere with a fin: one extra triangle on an existing edge (three faces there)
+    let mut m = simplify::simplify(&icosphere(5), 1000).mesh;
+    let [a, b, _] = m.faces[0];
+    let (p, q) = (m.positions[a as usize], m.positions[b as usize]);
+    let mid = [
+        0.5 * (p[0] + q[0]),
+        0.5 * (p[1] + q[1]),
+        0.5 * (p[2] + q[2]),
+    ];
+    let fin = m.positions.len() as u32;
+    m.positions.push([1.1 * mid[0], 1.1 * mid[1], 1.1 * mid[2]]);
+    m.faces.push([a, b, fin]);
+    let s = GeodesicSolver::new(&m.positions, &m.faces, 1.0).unwrap();
+    let method = heatcorr::geodesic::SourceDistances::method(&s);
+    assert!(method.contains("tufted cover"), "{method}");
+    let p = m.positions.clone();
+    let arc = move |a: usize, b: usize| {
+        if a == fin as usize || b == fin as usize {
+            return 0.0; // not on the sphere: left out
+        }
+        let (x, y) = (p[a], p[b]);
+        (x[0] * y[0] + x[1] * y[1] + x[2] * y[2])
+            .clamp(-1.0, 1.0)
+            .acos()
+    };
+    let e = errors(&s, &spread_sources(m.positions.len() - 1, 16), &arc, 0.3);
+    println!(
+        "non-manifold sphere ({method}): median {:.2}% 99th {:.2}%, asymmetry {:.4}",
+        100.0 * e.median,
+        100.0 * e.p99,
+        e.asymmetry
+    );
+    // measured: median 2.2%, 99th 6.8%, asymmetry 0.068 (h = 0.128 on the unit sphere; steps II-III
+    // on the mesh's own triangles here)
+    assert!(e.median < 0.03 && e.p99 < 0.1 && e.asymmetry < 0.1);
 }

@@ -5,38 +5,47 @@
 //!   I.   heat flow for time t:      (M + t W) u = delta_s                 (`heat_step`)
 //!   II.  normalised field:          X = -grad u / |grad u| per face        (`normalised_gradient_field`)
 //!   III. Poisson problem:           W phi = G^T A X   (= -div X)           (`poisson_step`)
-//! then phi is shifted so that phi(s) = 0. t = m h^2 with h the mean edge length (the paper's
-//! choice m = 1 is the default `time_factor`). In steps II-III, M is the barycentric lumped mass
-//! and W the cotangent stiffness of the mesh (`spectral::laplacian`).
+//! then phi is shifted so that phi(s) = 0. t = m h^2 with h the mean edge length of the mesh (the
+//! paper's choice m = 1 is the default `time_factor`). M is the barycentric lumped mass, W the
+//! cotangent stiffness, G the per-face gradient.
 //!
-//! Step I uses the intrinsic-Delaunay Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020)
-//! by default. Why: the heat step has a maximum principle (u > 0 everywhere) only when W has
-//! non-negative edge weights, i.e. M + t W is an M-matrix. The cotangent weight of an edge is
-//! negative when its two opposite angles sum to more than pi, and quadric simplification leaves many
-//! such edges (FAUST tr_reg_000 simplified to 2001 vertices: 972 of 5997 edges negative, 36 below -2,
-//! the worst -18; the original mesh has fewer and milder ones and is unaffected). There u turns
-//! negative (down to -6% of its peak on a simplified square, at ~15% of the vertices on that FAUST
-//! mesh), step II normalises those wrong-signed gradients to unit length, and step III integrates a
-//! field reversed over whole regions: distances collapse (median per source 0.04-0.65 sqrt(area) below Dijkstra,
-//! many clamped to 0) and d(a, b) - d(b, a) reached 1.15 sqrt(area), against 0.04 on the original.
-//! The intrinsic-Delaunay stiffness is a Laplacian of the same surface (same vertices, same metric)
-//! with non-negative weights, so u > 0; only the direction of grad u is used, so steps II-III stay on
-//! the extrinsic triangles, where W = G^T A G holds exactly and step III is a least-squares fit.
-//! Measured after the fix (tests/geodesic.rs): asymmetry 0.02-0.05 sqrt(area) on simplified FAUST
-//! meshes. What remains on coarse simplified meshes is the method's own bias with t = h^2: at 2001
-//! vertices distances are a median 7% below those of the original mesh (t = 4 h^2: 1.4%).
-//! `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's plain operator.
+//! Triangulation: by default all three steps run on the intrinsic Delaunay triangulation of the mesh
+//! (`intrinsic.rs`: the same vertices and the same surface metric, edges flipped on lengths until
+//! every interior edge has cot a + cot b >= 0; Sharp, Soliman & Crane 2019 show the heat method on
+//! it). Why (the defect this fixes): step I has a maximum principle (u > 0, decreasing away from the
+//! source) only when W has non-negative edge weights, i.e. M + t W is an M-matrix. The cotangent
+//! weight of an edge is negative when its opposite angles sum to more than pi, and quadric
+//! simplification leaves many such edges (FAUST tr_reg_000 simplified to 2001 vertices: 972 of
+//! 5997 edges, 36 below -2, the worst -18; the original mesh has fewer, milder ones and is not
+//! affected). With the mesh's cotangent operators u turns negative (down to -6% of its peak on a
+//! simplified square; at ~16% of the vertices on that FAUST mesh), step II normalises those
+//! wrong-signed gradients to unit length, and step III integrates a field reversed over whole
+//! regions: distances collapse (median per source 0.04-0.65 sqrt(area) below Dijkstra, many clamped
+//! to 0) and max |d(a, b) - d(b, a)| reached 1.15 sqrt(area), against 0.04 on the original mesh.
+//! Running only step I on a Delaunay Laplacian removes the collapse (asymmetry 0.03-0.08) but leaves
+//! steps II-III on the slivers, with a bias (median 7% below the original mesh's distances at 2001
+//! vertices); on the intrinsic Delaunay triangulation all three steps give median 0.5-1.2% and
+//! asymmetry 0.016-0.03 (tests/geodesic.rs, measured figures there).
+//! A boundary edge cannot be flipped; if one keeps an obtuse opposite angle (negative weight), step
+//! I uses the tufted cover's Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020), where
+//! boundary edges are interior and flipped too. A non-manifold or inconsistently oriented mesh has
+//! no intrinsic triangulation here: step I then uses the tufted cover and steps II-III the mesh's
+//! triangles. `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's
+//! plain operators, for comparison.
 //!
-//! Discretisation: the per-face gradient is grad u = sum_i u_i (N x e_i) / (2 A) with e_i the edge
-//! opposite vertex i (counter-clockwise), i.e. a matrix G (3F x n); the cotangent stiffness is exactly
-//! W = G^T diag(A) G, so the integrated divergence of a face field X is -G^T diag(A) X and step III is
-//! the least-squares fit of grad phi to X (the paper's cotangent divergence formula, in matrix form).
+//! Discretisation: the per-face gradient is grad u = sum_i u_i J e_i / (2 A) with e_i the edge
+//! opposite vertex i (counter-clockwise) and J the rotation by 90 degrees in the face (N x . on the
+//! mesh's triangles in R^3; on intrinsic triangles each face is laid out in the plane from its edge
+//! lengths), i.e. a matrix G (dim F x n); the cotangent stiffness is exactly W = G^T diag(A) G, so
+//! the integrated divergence of a face field X is -G^T diag(A) X and step III is the least-squares
+//! fit of grad phi to X (the paper's cotangent divergence formula, in matrix form).
 //!
 //! Regularisation: W is PSD with the constants of each connected component in its kernel. The right-
 //! hand side G^T A X sums to zero over each component (G annihilates constants), so we solve
 //! (W + eps M) phi = G^T A X with eps = 1e-9 * tr(W) / tr(M): SPD, and the added term changes phi by a
 //! relative O(eps / lambda_1) (about 1e-6 on the tests' meshes), removed anyway by the shift.
-//! Both matrices are factorised once (sparse Cholesky, one symbolic analysis for both) and reused for
+//! Both matrices are factorised once (sparse Cholesky, one symbolic analysis for both unless step I is
+//! on the tufted cover) and reused for
 //! all sources; sources are solved as a block of right-hand sides.
 //!
 //! Boundaries (section 3.4 of the paper): the heat step with the natural (Neumann) condition of W bends
@@ -45,6 +54,7 @@
 //! interior block), which the paper recommends. The Poisson step always uses Neumann.
 //! Vertices on a different connected component from the source get distance +infinity.
 
+use super::intrinsic::{heron, intrinsic_delaunay, IntrinsicTriangulation};
 use super::{GeodesicError, SourceDistances};
 use crate::spectral::{cotan_stiffness, lumped_mass, robust_laplacian, LaplacianKind, MassKind};
 use faer::linalg::solvers::Solve;
@@ -91,10 +101,10 @@ struct DirichletHeat {
 /// Pre-factorised heat-method geodesic solver for one mesh.
 pub struct GeodesicSolver {
     n: usize,
-    /// G (3F x n): row 3f + d holds component d of the gradient of each hat function on face f,
-    /// (N x e_i) / (2A).
+    /// G (dim F x n): row dim f + d holds component d of the gradient of each hat function on
+    /// face f (`extrinsic_operators`, `intrinsic_operators`).
     grad: SparseColMat<usize, f64>,
-    /// G^T diag(A) (n x 3F): minus the integrated divergence.
+    /// G^T diag(A) (n x dim F): minus the integrated divergence.
     grad_t_area: SparseColMat<usize, f64>,
     /// Factor of M + t W.
     heat: Llt<usize, f64>,
@@ -105,8 +115,10 @@ pub struct GeodesicSolver {
     boundary: Boundary,
     /// Connected component of each vertex.
     component: Vec<u32>,
-    /// Laplacian of the heat step.
-    heat_laplacian: LaplacianKind,
+    /// Which operators.
+    operator: HeatOperator,
+    /// Components per face of the gradient field (3 extrinsic, 2 intrinsic).
+    dim: usize,
     t: f64,
     time_factor: f64,
     mean_edge: f64,
@@ -299,10 +311,147 @@ fn shifted_lower(
     })
 }
 
+/// Which operators the solver uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum HeatOperator {
+    /// The mesh's cotangent operators throughout (the paper's plain method).
+    Cotan,
+    /// Steps II-III (and step I unless `tufted_heat_step`) on the intrinsic Delaunay triangulation
+    /// (`flips` edges flipped); `tufted_heat_step`: a boundary edge has an obtuse opposite angle,
+    /// so step I uses the tufted cover's Laplacian.
+    IntrinsicDelaunay {
+        flips: usize,
+        tufted_heat_step: bool,
+    },
+    /// Non-manifold or inconsistently oriented input: step I on the tufted cover's intrinsic
+    /// Delaunay Laplacian (Sharp & Crane 2020), steps II-III on the mesh's triangles.
+    TuftedCover,
+}
+
+/// Gradient, divergence, stiffness and mass on one triangulation.
+struct Operators {
+    /// Components of a face vector: 3 (extrinsic, in R^3) or 2 (each intrinsic face in its own
+    /// planar layout).
+    dim: usize,
+    grad: SparseColMat<usize, f64>,
+    grad_t_area: SparseColMat<usize, f64>,
+    stiffness: SparseColMat<usize, f64>,
+    mass: Vec<f64>,
+}
+
+/// Whether a stiffness matrix has an edge of negative weight (a positive off-diagonal entry; the
+/// weights are cotangents, scale-free, so the tolerance is absolute).
+fn has_negative_weight(w: &SparseColMat<usize, f64>) -> bool {
+    let (cp, ri, val) = (w.symbolic().col_ptr(), w.symbolic().row_idx(), w.val());
+    (0..w.ncols()).any(|j| (cp[j]..cp[j + 1]).any(|p| ri[p] != j && val[p] > 1e-6))
+}
+
+fn assembled(
+    rows: usize,
+    cols: usize,
+    trip: &[Triplet<usize, usize, f64>],
+) -> Result<SparseColMat<usize, f64>, GeodesicError> {
+    SparseColMat::try_new_from_triplets(rows, cols, trip).map_err(|e| {
+        GeodesicError::Factorisation {
+            what: format!("assembly: {e:?}"),
+        }
+    })
+}
+
+/// The mesh's own operators: per face, grad phi_i = (N x e_i) / (2A) with e_i the edge opposite
+/// vertex i (counter-clockwise about the unit normal N); the cotangent stiffness (= G^T A G) and the
+/// barycentric mass.
+fn extrinsic_operators(
+    positions: &[[f64; 3]],
+    faces: &[[u32; 3]],
+) -> Result<Operators, GeodesicError> {
+    let n = positions.len();
+    let spec = |e: crate::spectral::SpectralError| GeodesicError::InvalidMesh {
+        what: e.to_string(),
+    };
+    let stiffness = cotan_stiffness(positions, faces).map_err(spec)?;
+    let mass = lumped_mass(positions, faces, MassKind::Barycentric).map_err(spec)?;
+    let mut g_trip = Vec::with_capacity(9 * faces.len());
+    let mut gta_trip = Vec::with_capacity(9 * faces.len());
+    for (fi, f) in faces.iter().enumerate() {
+        let p = f.map(|i| positions[i as usize]);
+        let nrm = cross(sub(p[1], p[0]), sub(p[2], p[0]));
+        let a2 = norm(nrm);
+        if !(a2 > 0.0) {
+            return Err(GeodesicError::InvalidMesh {
+                what: format!("face {fi} has zero area"),
+            });
+        }
+        let nu = [nrm[0] / a2, nrm[1] / a2, nrm[2] / a2];
+        for i in 0..3 {
+            let e = sub(p[(i + 2) % 3], p[(i + 1) % 3]); // edge opposite vertex i, counter-clockwise
+            let c = cross(nu, e);
+            for (d, &cd) in c.iter().enumerate() {
+                let gid = cd / a2;
+                g_trip.push(Triplet::new(3 * fi + d, f[i] as usize, gid));
+                gta_trip.push(Triplet::new(f[i] as usize, 3 * fi + d, 0.5 * a2 * gid));
+            }
+        }
+    }
+    Ok(Operators {
+        dim: 3,
+        grad: assembled(3 * faces.len(), n, &g_trip)?,
+        grad_t_area: assembled(n, 3 * faces.len(), &gta_trip)?,
+        stiffness,
+        mass,
+    })
+}
+
+/// The same operators on an intrinsic triangulation, from edge lengths only: each face is laid out
+/// in the plane (corner 0 at the origin, corner 1 on the x axis, corner 2 above it), where
+/// grad phi_i = J e_i / (2A) with J the rotation by +90 degrees; the stiffness is the cotangent
+/// formula with cot = (l_j^2 + l_k^2 - l_i^2) / (4A) (again exactly G^T A G), the mass barycentric.
+fn intrinsic_operators(n: usize, it: &IntrinsicTriangulation) -> Result<Operators, GeodesicError> {
+    let nf = it.faces.len();
+    let mut g_trip = Vec::with_capacity(6 * nf);
+    let mut gta_trip = Vec::with_capacity(6 * nf);
+    let mut mass = vec![0.0; n];
+    let mut weights = Vec::with_capacity(3 * nf);
+    for (fi, (f, l)) in it.faces.iter().zip(&it.lengths).enumerate() {
+        let area = heron(l[0], l[1], l[2]);
+        if !(area > 0.0) {
+            return Err(GeodesicError::InvalidMesh {
+                what: format!("intrinsic face {fi} has zero area"),
+            });
+        }
+        let x = (l[2] * l[2] + l[1] * l[1] - l[0] * l[0]) / (2.0 * l[2]);
+        let p = [[0.0, 0.0], [l[2], 0.0], [x, 2.0 * area / l[2]]];
+        for i in 0..3 {
+            let (j, k) = ((i + 1) % 3, (i + 2) % 3);
+            let e = [p[k][0] - p[j][0], p[k][1] - p[j][1]];
+            let g = [-e[1] / (2.0 * area), e[0] / (2.0 * area)];
+            for (d, &gid) in g.iter().enumerate() {
+                g_trip.push(Triplet::new(2 * fi + d, f[i] as usize, gid));
+                gta_trip.push(Triplet::new(f[i] as usize, 2 * fi + d, area * gid));
+            }
+            mass[f[i] as usize] += area / 3.0;
+            let cot = (l[j] * l[j] + l[k] * l[k] - l[i] * l[i]) / (4.0 * area);
+            weights.push((f[j] as usize, f[k] as usize, 0.5 * cot));
+        }
+    }
+    let stiffness = crate::spectral::laplacian::assemble_from_edge_weights(n, weights.into_iter())
+        .map_err(|e| GeodesicError::Factorisation {
+            what: e.to_string(),
+        })?;
+    Ok(Operators {
+        dim: 2,
+        grad: assembled(2 * nf, n, &g_trip)?,
+        grad_t_area: assembled(n, 2 * nf, &gta_trip)?,
+        stiffness,
+        mass,
+    })
+}
+
 impl GeodesicSolver {
-    /// Build the solver: cotangent stiffness, barycentric mass, t = time_factor * h^2, and the
-    /// Cholesky factorisations. `time_factor` is the paper's m (1 is its recommended value); the heat
-    /// step on open meshes uses `Boundary::Average`.
+    /// Build the solver: the intrinsic Delaunay triangulation, its cotangent stiffness, barycentric
+    /// mass and gradient, t = time_factor * h^2, and the Cholesky factorisations. `time_factor` is
+    /// the paper's m (1 is its recommended value); the heat step on open meshes uses
+    /// `Boundary::Average`.
     pub fn new(
         positions: &[[f64; 3]],
         faces: &[[u32; 3]],
@@ -318,8 +467,8 @@ impl GeodesicSolver {
         )
     }
 
-    /// Build the solver with explicit options; the heat step uses the intrinsic-Delaunay Laplacian
-    /// (`LaplacianKind::Robust`, see the module docs for why).
+    /// Build the solver with explicit options, on the intrinsic Delaunay triangulation
+    /// (`LaplacianKind::Robust`; the module docs say why and what happens on non-manifold meshes).
     pub fn with_options(
         positions: &[[f64; 3]],
         faces: &[[u32; 3]],
@@ -328,9 +477,10 @@ impl GeodesicSolver {
         Self::with_heat_laplacian(positions, faces, opts, LaplacianKind::Robust)
     }
 
-    /// Build the solver with an explicit Laplacian for the heat step (step I). `Cotan` is the
-    /// paper's plain cotangent operator, kept for comparison: on meshes with non-Delaunay edges it
-    /// breaks the heat step's maximum principle and gives wrong distances (module docs).
+    /// Build the solver with explicit operators: `Robust` as `with_options`; `Cotan` the mesh's own
+    /// cotangent operators in all steps (the paper's plain method), kept for comparison: on meshes
+    /// with non-Delaunay edges it breaks the heat step's maximum principle and gives wrong
+    /// distances (module docs).
     pub fn with_heat_laplacian(
         positions: &[[f64; 3]],
         faces: &[[u32; 3]],
@@ -348,58 +498,72 @@ impl GeodesicSolver {
         let spec = |e: crate::spectral::SpectralError| GeodesicError::InvalidMesh {
             what: e.to_string(),
         };
-        let w = cotan_stiffness(positions, faces).map_err(spec)?;
-        let mass = lumped_mass(positions, faces, MassKind::Barycentric).map_err(spec)?;
+        let extrinsic = extrinsic_operators(positions, faces)?;
+        let intrinsic = match heat_laplacian {
+            LaplacianKind::Robust => intrinsic_delaunay(positions, faces),
+            LaplacianKind::Cotan => None,
+        };
+        // steps I-III on one triangulation where possible; the tufted cover for step I otherwise
+        let (ops, heat_ops, operator) = match (heat_laplacian, intrinsic) {
+            (LaplacianKind::Cotan, _) => (extrinsic, None, HeatOperator::Cotan),
+            (LaplacianKind::Robust, Some(it)) => {
+                let ops = intrinsic_operators(n, &it)?;
+                // interior edges are Delaunay now, but a boundary edge keeps its one opposite
+                // angle: if it is obtuse the weight is negative, and step I takes the tufted cover
+                // (where boundary edges are interior and flipped too)
+                if has_negative_weight(&ops.stiffness) {
+                    let (w, m) =
+                        robust_laplacian(positions, faces, ROBUST_MOLLIFY_FACTOR).map_err(spec)?;
+                    (
+                        ops,
+                        Some((w, m)),
+                        HeatOperator::IntrinsicDelaunay {
+                            flips: it.flips,
+                            tufted_heat_step: true,
+                        },
+                    )
+                } else {
+                    (
+                        ops,
+                        None,
+                        HeatOperator::IntrinsicDelaunay {
+                            flips: it.flips,
+                            tufted_heat_step: false,
+                        },
+                    )
+                }
+            }
+            (LaplacianKind::Robust, None) => {
+                let (w, m) =
+                    robust_laplacian(positions, faces, ROBUST_MOLLIFY_FACTOR).map_err(spec)?;
+                (extrinsic, Some((w, m)), HeatOperator::TuftedCover)
+            }
+        };
+        let Operators {
+            dim,
+            grad,
+            grad_t_area,
+            stiffness: w,
+            mass,
+        } = ops;
         if let Some(v) = mass.iter().position(|&m| !(m > 0.0)) {
             return Err(GeodesicError::InvalidMesh {
                 what: format!("vertex {v} is in no triangle of positive area"),
             });
         }
-        let mut g_trip = Vec::with_capacity(9 * faces.len());
-        let mut gta_trip = Vec::with_capacity(9 * faces.len());
-        for (fi, f) in faces.iter().enumerate() {
-            let p = f.map(|i| positions[i as usize]);
-            let nrm = cross(sub(p[1], p[0]), sub(p[2], p[0]));
-            let a2 = norm(nrm);
-            if !(a2 > 0.0) {
-                return Err(GeodesicError::InvalidMesh {
-                    what: format!("face {fi} has zero area"),
-                });
-            }
-            let nu = [nrm[0] / a2, nrm[1] / a2, nrm[2] / a2];
-            let mut g = [[0.0; 3]; 3];
-            for i in 0..3 {
-                let e = sub(p[(i + 2) % 3], p[(i + 1) % 3]); // edge opposite vertex i, counter-clockwise
-                let c = cross(nu, e);
-                g[i] = [c[0] / a2, c[1] / a2, c[2] / a2];
-            }
-            for (i, gi) in g.iter().enumerate() {
-                for (d, &gid) in gi.iter().enumerate() {
-                    g_trip.push(Triplet::new(3 * fi + d, f[i] as usize, gid));
-                    gta_trip.push(Triplet::new(f[i] as usize, 3 * fi + d, 0.5 * a2 * gid));
-                }
-            }
-        }
-        let asm = |e: faer::sparse::CreationError| GeodesicError::Factorisation {
-            what: format!("assembly: {e:?}"),
-        };
-        let grad = SparseColMat::try_new_from_triplets(3 * faces.len(), n, &g_trip).map_err(asm)?;
-        let grad_t_area =
-            SparseColMat::try_new_from_triplets(n, 3 * faces.len(), &gta_trip).map_err(asm)?;
         let mean_edge = mean_edge_length(positions, faces);
         let t = time_factor * mean_edge * mean_edge;
-        let (w_heat, mass_heat) = match heat_laplacian {
-            LaplacianKind::Cotan => (w.clone(), mass.clone()),
-            LaplacianKind::Robust => {
-                robust_laplacian(positions, faces, ROBUST_MOLLIFY_FACTOR).map_err(spec)?
+        let heat_m = match &heat_ops {
+            None => heat_system(&w, &mass, t)?,
+            Some((wh, mh)) => {
+                if let Some(v) = mh.iter().position(|&m| !(m > 0.0)) {
+                    return Err(GeodesicError::InvalidMesh {
+                        what: format!("vertex {v} has no area in the tufted cover"),
+                    });
+                }
+                heat_system(wh, mh, t)?
             }
         };
-        if let Some(v) = mass_heat.iter().position(|&m| !(m > 0.0)) {
-            return Err(GeodesicError::InvalidMesh {
-                what: format!("vertex {v} has no area in the intrinsic triangulation"),
-            });
-        }
-        let heat_m = heat_system(&w_heat, &mass_heat, t)?;
         let tr_w: f64 = (0..n)
             .map(|j| {
                 let cp = w.symbolic().col_ptr();
@@ -416,8 +580,8 @@ impl GeodesicSolver {
         let fact = |e: String| GeodesicError::Factorisation { what: e };
         let symbolic = SymbolicLlt::try_new(poisson_m.symbolic(), Side::Lower)
             .map_err(|e| fact(format!("{e:?}")))?;
-        // the intrinsic-Delaunay stiffness has the flipped edges' pattern: its own analysis then
-        let heat_symbolic = if heat_laplacian == LaplacianKind::Cotan {
+        // the tufted cover's stiffness has its own (flipped) pattern: its own analysis then
+        let heat_symbolic = if heat_ops.is_none() {
             symbolic.clone()
         } else {
             SymbolicLlt::try_new(heat_m.symbolic(), Side::Lower)
@@ -429,10 +593,12 @@ impl GeodesicSolver {
             .map_err(|e| fact(format!("Poisson system: {e:?}")))?;
         let dirichlet = match opts.boundary {
             Boundary::Neumann => None,
+            // interior flips keep the boundary edges: the boundary vertices are those of the input
             Boundary::Average => dirichlet_heat(&heat_m, &boundary_vertices(n, faces))?,
         };
         Ok(GeodesicSolver {
             n,
+            dim,
             grad,
             grad_t_area,
             heat,
@@ -440,7 +606,7 @@ impl GeodesicSolver {
             dirichlet,
             boundary: opts.boundary,
             component: components(n, faces),
-            heat_laplacian,
+            operator,
             t,
             time_factor,
             mean_edge,
@@ -484,7 +650,7 @@ impl GeodesicSolver {
         u
     }
 
-    /// Step II: X_f = -grad u / |grad u| on every face, for each column of u (3 rows per face).
+    /// Step II: X_f = -grad u / |grad u| on every face, for each column of u (`dim` rows per face).
     /// Faces where the gradient vanishes exactly (no heat reached them) get X = 0.
     fn normalised_gradient_field(&self, u: &Mat<f64>) -> Mat<f64> {
         let mut x = Mat::<f64>::zeros(self.grad.nrows(), u.ncols());
@@ -497,13 +663,11 @@ impl GeodesicSolver {
             Par::Seq,
         );
         for c in 0..x.ncols() {
-            for g in x.col_as_slice_mut(c).chunks_exact_mut(3) {
-                let len = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            for g in x.col_as_slice_mut(c).chunks_exact_mut(self.dim) {
+                let len = g.iter().map(|v| v * v).sum::<f64>().sqrt();
                 if len > 0.0 && len.is_finite() {
                     let s = -1.0 / len;
-                    g[0] *= s;
-                    g[1] *= s;
-                    g[2] *= s;
+                    g.iter_mut().for_each(|v| *v *= s);
                 } else {
                     g.fill(0.0);
                 }
@@ -572,12 +736,25 @@ impl SourceDistances for GeodesicSolver {
             (Boundary::Average, true) => "Neumann/Dirichlet average",
             (Boundary::Neumann, true) => "Neumann",
         };
-        let l = match self.heat_laplacian {
-            LaplacianKind::Cotan => "cotangent",
-            LaplacianKind::Robust => "intrinsic Delaunay",
+        let l = match self.operator {
+            HeatOperator::Cotan => "cotangent operators of the mesh".to_string(),
+            HeatOperator::IntrinsicDelaunay {
+                flips,
+                tufted_heat_step,
+            } => format!(
+                "intrinsic Delaunay triangulation ({flips} flips{})",
+                if tufted_heat_step {
+                    "; heat step on the tufted cover"
+                } else {
+                    ""
+                }
+            ),
+            HeatOperator::TuftedCover => {
+                "heat step on the tufted cover's intrinsic Delaunay Laplacian".to_string()
+            }
         };
         format!(
-            "heat method (Crane et al. 2013), t = {} h^2, h = {:.4e}, heat step: {l} Laplacian, boundary: {b}",
+            "heat method (Crane et al. 2013), t = {} h^2, h = {:.4e}, {l}, boundary: {b}",
             self.time_factor, self.mean_edge
         )
     }

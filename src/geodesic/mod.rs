@@ -6,6 +6,7 @@
 
 pub mod dijkstra;
 pub mod heat_method;
+mod intrinsic;
 pub use heat_method::{Boundary, GeodesicSolver, HeatMethodOptions};
 
 pub use dijkstra::{dijkstra_edge_distances, dijkstra_edge_distances_from};
