@@ -236,7 +236,7 @@ fn faust_simplified_and_subdivided_distances_agree_with_the_original() {
     // the original mesh's distances between the kept vertices are the reference (it has few
     // non-Delaunay edges and its asymmetry is small); Dijkstra on each mesh bounds from above
     let reference = GeodesicSolver::new(&base.positions, &base.faces, 1.0).unwrap();
-    for (target, subdivisions) in [(2000usize, 0u32), (5000, 0), (3500, 1)] {
+    for (target, subdivisions) in [(1000usize, 0u32), (2000, 0), (5000, 0), (3500, 1)] {
         let simp = simplify::simplify(&base, target);
         let mut m = simp.mesh.clone();
         for _ in 0..subdivisions {
@@ -279,10 +279,11 @@ fn faust_simplified_and_subdivided_distances_agree_with_the_original() {
             line += &format!(" {kind:?}: asymmetry {asym:.4}, vs original median {:.2}% 95th {:.2}%, above Dijkstra by at most {over:.4};", 100.0 * med, 100.0 * p95);
             if kind == LaplacianKind::Robust {
                 assert!(asym < 0.05, "{n}: asymmetry {asym}");
-                // measured (2001 / 5000 / 13998 vertices): asymmetry 0.030 / 0.021 / 0.016, median
-                // 1.2% / 0.6% / 0.5%, 95th 4.0% / 1.5% / 1.4%, above Dijkstra <= 0.027 / 0.017 / 0.008
-                // (about one mean edge length h at most)
-                assert!(med < 0.025 && p95 < 0.06, "{n}: median {med}, 95th {p95}");
+                // measured (1001 (a non-manifold edge) / 2001 / 5000 / 13998 vertices): asymmetry
+                // 0.034 / 0.030 / 0.021 / 0.016, median 1.8% / 1.2% / 0.6% / 0.5%, 95th 5.6% / 4.0% /
+                // 1.5% / 1.4%, above Dijkstra <= 0.041 / 0.027 / 0.017 / 0.008 (at most about one
+                // mean edge length h)
+                assert!(med < 0.025 && p95 < 0.07, "{n}: median {med}, 95th {p95}");
                 let h = s.mean_edge_length();
                 assert!(over < 1.5 * h, "{n}: {over} above Dijkstra (h = {h})");
             } else {
@@ -298,7 +299,7 @@ fn faust_simplified_and_subdivided_distances_agree_with_the_original() {
 }
 
 #[test]
-fn a_non_manifold_mesh_falls_back_to_the_tufted_cover_heat_step() {
+fn a_non_manifold_mesh_keeps_its_non_manifold_edge_and_flips_the_rest() {
     // a simplified sphere with a fin: one extra triangle on an existing edge (three faces there)
     let mut m = simplify::simplify(&icosphere(5), 1000).mesh;
     let [a, b, _] = m.faces[0];
@@ -313,7 +314,7 @@ fn a_non_manifold_mesh_falls_back_to_the_tufted_cover_heat_step() {
     m.faces.push([a, b, fin]);
     let s = GeodesicSolver::new(&m.positions, &m.faces, 1.0).unwrap();
     let method = heatcorr::geodesic::SourceDistances::method(&s);
-    assert!(method.contains("tufted cover"), "{method}");
+    assert!(method.contains("intrinsic Delaunay"), "{method}");
     let p = m.positions.clone();
     let arc = move |a: usize, b: usize| {
         if a == fin as usize || b == fin as usize {
@@ -331,7 +332,8 @@ fn a_non_manifold_mesh_falls_back_to_the_tufted_cover_heat_step() {
         100.0 * e.p99,
         e.asymmetry
     );
-    // measured: median 2.2%, 99th 6.8%, asymmetry 0.068 (h = 0.128 on the unit sphere; steps II-III
-    // on the mesh's own triangles here)
-    assert!(e.median < 0.03 && e.p99 < 0.1 && e.asymmetry < 0.1);
+    // measured: median 1.6%, 99th 4.9%, asymmetry 0.060 (h = 0.128 on the unit sphere); with the
+    // whole non-manifold mesh left to the tufted-cover heat step and the mesh's own triangles for
+    // steps II-III it was 2.2%, 6.8%, 0.068
+    assert!(e.median < 0.025 && e.p99 < 0.07 && e.asymmetry < 0.08);
 }

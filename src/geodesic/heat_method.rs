@@ -28,9 +28,8 @@
 //! asymmetry 0.016-0.03 (tests/geodesic.rs, measured figures there).
 //! A boundary edge cannot be flipped; if one keeps an obtuse opposite angle (negative weight), step
 //! I uses the tufted cover's Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020), where
-//! boundary edges are interior and flipped too. A non-manifold or inconsistently oriented mesh has
-//! no intrinsic triangulation here: step I then uses the tufted cover and steps II-III the mesh's
-//! triangles. `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's
+//! boundary edges are interior and flipped too; likewise where a non-manifold edge or one between
+//! faces of opposite orientation (not flippable) keeps a negative weight. `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's
 //! plain operators, for comparison.
 //!
 //! Discretisation: the per-face gradient is grad u = sum_i u_i J e_i / (2 A) with e_i the edge
@@ -317,14 +316,15 @@ enum HeatOperator {
     /// The mesh's cotangent operators throughout (the paper's plain method).
     Cotan,
     /// Steps II-III (and step I unless `tufted_heat_step`) on the intrinsic Delaunay triangulation
-    /// (`flips` edges flipped); `tufted_heat_step`: a boundary edge has an obtuse opposite angle,
-    /// so step I uses the tufted cover's Laplacian.
+    /// (`flips` edges flipped); `tufted_heat_step`: an edge that cannot be flipped (boundary,
+    /// non-manifold, between faces of opposite orientation) has a negative weight, so step I uses
+    /// the tufted cover's Laplacian.
     IntrinsicDelaunay {
         flips: usize,
         tufted_heat_step: bool,
     },
-    /// Non-manifold or inconsistently oriented input: step I on the tufted cover's intrinsic
-    /// Delaunay Laplacian (Sharp & Crane 2020), steps II-III on the mesh's triangles.
+    /// No intrinsic triangulation (a face repeats a vertex): step I on the tufted cover's
+    /// intrinsic Delaunay Laplacian (Sharp & Crane 2020), steps II-III on the mesh's triangles.
     TuftedCover,
 }
 
@@ -509,8 +509,8 @@ impl GeodesicSolver {
             (LaplacianKind::Robust, Some(it)) => {
                 let ops = intrinsic_operators(n, &it)?;
                 // interior edges are Delaunay now, but a boundary edge keeps its one opposite
-                // angle: if it is obtuse the weight is negative, and step I takes the tufted cover
-                // (where boundary edges are interior and flipped too)
+                // angle (and non-manifold or misoriented edges stay): if such a weight is negative,
+                // step I takes the tufted cover, where every edge is interior and flippable
                 if has_negative_weight(&ops.stiffness) {
                     let (w, m) =
                         robust_laplacian(positions, faces, ROBUST_MOLLIFY_FACTOR).map_err(spec)?;

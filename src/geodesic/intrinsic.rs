@@ -2,9 +2,10 @@
 //! on edge lengths (Bobenko & Springborn 2007; Sharp, Soliman, Crane, "Navigating intrinsic
 //! triangulations", 2019, section 3): the vertices and the surface's metric are those of the input,
 //! but every interior edge ends up with a non-negative cotangent weight (cot a + cot b >= 0), so the
-//! cotangent Laplacian of the result has a maximum principle. Non-manifold or inconsistently oriented
-//! meshes are not handled here (`None`): the caller falls back to the tufted-cover Laplacian of
-//! `spectral::robust_laplacian`.
+//! cotangent Laplacian of the result has a maximum principle. Edges that are not flippable stay:
+//! boundary edges, non-manifold edges (more than two faces) and edges between faces of opposite
+//! orientation; where such an edge keeps a negative weight the caller uses the tufted-cover
+//! Laplacian of `spectral::robust_laplacian` for the heat step.
 
 use std::collections::{HashMap, VecDeque};
 
@@ -89,8 +90,8 @@ impl Halfedges {
     }
 }
 
-/// The intrinsic Delaunay triangulation of a mesh whose faces are non-degenerate; `None` if an
-/// edge has more than two faces or two faces traverse an edge in the same direction.
+/// The intrinsic Delaunay triangulation of a mesh whose faces are non-degenerate (flipping the
+/// interior, manifold, consistently oriented edges); `None` if a face repeats a vertex.
 pub(crate) fn intrinsic_delaunay(
     positions: &[[f64; 3]],
     faces: &[[u32; 3]],
@@ -103,31 +104,44 @@ pub(crate) fn intrinsic_delaunay(
         edge: vec![NONE; nh],
         length: Vec::new(),
     };
-    let mut directed: HashMap<(u32, u32), usize> = HashMap::with_capacity(nh);
+    // halfedges by undirected edge; an edge is interior (twinned, flippable) only if it has
+    // exactly two faces that traverse it in opposite directions. A non-manifold edge, or one
+    // between faces of inconsistent orientation, stays as it is (each of its halfedges alone):
+    // the triangulation is then intrinsic Delaunay on the manifold, oriented part.
+    let mut by_edge: HashMap<(u32, u32), Vec<usize>> = HashMap::with_capacity(nh);
     for (f, tri) in faces.iter().enumerate() {
         for k in 0..3 {
             let (a, b) = (tri[k], tri[(k + 1) % 3]);
-            if a == b || directed.insert((a, b), 3 * f + k).is_some() {
-                return None; // repeated vertex, or an edge traversed twice in one direction
+            if a == b {
+                return None; // a repeated vertex: not a triangle
             }
+            by_edge
+                .entry((a.min(b), a.max(b)))
+                .or_default()
+                .push(3 * f + k);
             he.tail.push(a as usize);
             he.next.push(3 * f + (k + 1) % 3);
         }
     }
-    for h in 0..nh {
-        if he.edge[h] != NONE {
-            continue;
-        }
-        let (a, b) = (he.tail[h], he.tail[he.next[h]]);
-        let e = he.length.len();
-        let (p, q) = (positions[a], positions[b]);
-        he.length
-            .push(((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt());
-        he.edge[h] = e;
-        if let Some(&t) = directed.get(&(b as u32, a as u32)) {
-            he.twin[h] = t;
-            he.twin[t] = h;
-            he.edge[t] = e;
+    let mut keys: Vec<(u32, u32)> = by_edge.keys().copied().collect();
+    keys.sort_unstable(); // deterministic edge numbering
+    for key in keys {
+        let hs = &by_edge[&key];
+        let (p, q) = (positions[key.0 as usize], positions[key.1 as usize]);
+        let len = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
+        let opposite = hs.len() == 2 && he.tail[hs[0]] != he.tail[hs[1]];
+        if opposite {
+            let e = he.length.len();
+            he.length.push(len);
+            he.edge[hs[0]] = e;
+            he.edge[hs[1]] = e;
+            he.twin[hs[0]] = hs[1];
+            he.twin[hs[1]] = hs[0];
+        } else {
+            for &h in hs {
+                he.edge[h] = he.length.len();
+                he.length.push(len);
+            }
         }
     }
     // flip non-Delaunay edges until none is left (terminates: Bobenko & Springborn 2007)
@@ -146,6 +160,10 @@ pub(crate) fn intrinsic_delaunay(
         queued[e] = false;
         let h = edge_he[e];
         if he.is_delaunay(h) || flips >= limit {
+            continue;
+        }
+        // two faces (a, b, c), (b, a, c) glued along two edges: the flip would make a loop
+        if he.tail[he.next[he.next[h]]] == he.tail[he.next[he.next[he.twin[h]]]] {
             continue;
         }
         he.flip(h);
@@ -212,8 +230,13 @@ mod tests {
             assert!((ls[0] - 1.0).abs() < 1e-12, "{ls:?}");
             assert!((ls[1] - 4.25f64.sqrt()).abs() < 1e-12);
         }
-        // an edge with three faces is not handled
+        // an edge with three faces is kept (not flippable)
         let f3 = [[0u32, 1, 2], [1, 0, 3], [0, 1, 3]];
-        assert!(intrinsic_delaunay(&p, &f3).is_none());
+        let it3 = intrinsic_delaunay(&p, &f3).unwrap();
+        assert_eq!(it3.flips, 0);
+        assert_eq!(it3.faces.len(), 3);
+        // inconsistent orientation: not flippable either
+        let f2 = [[0u32, 1, 2], [0, 1, 3]];
+        assert_eq!(intrinsic_delaunay(&p, &f2).unwrap().flips, 0);
     }
 }
