@@ -233,6 +233,7 @@ fn time_one(mesh: &TriMesh, args: &HeatVsGeodesicBench) -> Result<Value, String>
         "geodesic_s": geodesic_s,
         "geodesic_extrapolated": !full,
         "geodesic_block_asymmetry_max": symmetric_check,
+        "geodesic_method": heatcorr::geodesic::SourceDistances::method(&solver),
         "geodesic_over_heat": geodesic_s / heat_total_s,
         "matrix_gb_f64": (n * n * 8) as f64 / 1e9,
     }))
