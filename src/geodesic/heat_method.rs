@@ -24,8 +24,8 @@
 //! to 0) and max |d(a, b) - d(b, a)| reached 1.15 sqrt(area), against 0.04 on the original mesh.
 //! Running only step I on a Delaunay Laplacian removes the collapse (asymmetry 0.03-0.08) but leaves
 //! steps II-III on the slivers, with a bias (median 7% below the original mesh's distances at 2001
-//! vertices); on the intrinsic Delaunay triangulation all three steps give median 0.5-1.2% and
-//! asymmetry 0.016-0.03 (tests/geodesic.rs, measured figures there).
+//! vertices); on the intrinsic Delaunay triangulation all three steps give median 0.5-1.8% and
+//! asymmetry 0.016-0.034 at 1001-13998 vertices (tests/geodesic.rs, measured figures there).
 //! A boundary edge cannot be flipped; if one keeps an obtuse opposite angle (negative weight), step
 //! I uses the tufted cover's Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020), where
 //! boundary edges are interior and flipped too; likewise where a non-manifold edge or one between
