@@ -29,8 +29,9 @@
 //! A boundary edge cannot be flipped; if one keeps an obtuse opposite angle (negative weight), step
 //! I uses the tufted cover's Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020), where
 //! boundary edges are interior and flipped too; likewise where a non-manifold edge or one between
-//! faces of opposite orientation (not flippable) keeps a negative weight. `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's
-//! plain operators, for comparison.
+//! faces of opposite orientation (not flippable) keeps a negative weight.
+//! `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's plain
+//! operators, for comparison.
 //!
 //! Discretisation: the per-face gradient is grad u = sum_i u_i J e_i / (2 A) with e_i the edge
 //! opposite vertex i (counter-clockwise) and J the rotation by 90 degrees in the face (N x . on the
