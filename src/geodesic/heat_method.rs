@@ -5,20 +5,47 @@
 //!   I.   heat flow for time t:      (M + t W) u = delta_s                 (`heat_step`)
 //!   II.  normalised field:          X = -grad u / |grad u| per face        (`normalised_gradient_field`)
 //!   III. Poisson problem:           W phi = G^T A X   (= -div X)           (`poisson_step`)
-//! then phi is shifted so that phi(s) = 0. M is the barycentric lumped mass, W the cotangent
-//! stiffness (both from `spectral::laplacian`), t = m h^2 with h the mean edge length (the paper's
-//! choice m = 1 is the default `time_factor`).
+//! then phi is shifted so that phi(s) = 0. t = m h^2 with h the mean edge length of the mesh (the
+//! paper's choice m = 1 is the default `time_factor`). M is the barycentric lumped mass, W the
+//! cotangent stiffness, G the per-face gradient.
 //!
-//! Discretisation: the per-face gradient is grad u = sum_i u_i (N x e_i) / (2 A) with e_i the edge
-//! opposite vertex i (counter-clockwise), i.e. a matrix G (3F x n); the cotangent stiffness is exactly
-//! W = G^T diag(A) G, so the integrated divergence of a face field X is -G^T diag(A) X and step III is
-//! the least-squares fit of grad phi to X (the paper's cotangent divergence formula, in matrix form).
+//! Triangulation: by default all three steps run on the intrinsic Delaunay triangulation of the mesh
+//! (`intrinsic.rs`: the same vertices and the same surface metric, edges flipped on lengths until
+//! every interior edge has cot a + cot b >= 0; Sharp, Soliman & Crane 2019 show the heat method on
+//! it). Why (the defect this fixes): step I has a maximum principle (u > 0, decreasing away from the
+//! source) only when W has non-negative edge weights, i.e. M + t W is an M-matrix. The cotangent
+//! weight of an edge is negative when its opposite angles sum to more than pi, and quadric
+//! simplification leaves many such edges (FAUST tr_reg_000 simplified to 2001 vertices: 972 of
+//! 5997 edges, 36 below -2, the worst -18; the original mesh has fewer, milder ones and is not
+//! affected). With the mesh's cotangent operators u turns negative (down to -6% of its peak on a
+//! simplified square; at ~16% of the vertices on that FAUST mesh), step II normalises those
+//! wrong-signed gradients to unit length, and step III integrates a field reversed over whole
+//! regions: distances collapse (median per source 0.04-0.65 sqrt(area) below Dijkstra, many clamped
+//! to 0) and max |d(a, b) - d(b, a)| reached 1.15 sqrt(area), against 0.04 on the original mesh.
+//! Running only step I on a Delaunay Laplacian removes the collapse (asymmetry 0.03-0.08) but leaves
+//! steps II-III on the slivers, with a bias (median 7% below the original mesh's distances at 2001
+//! vertices); on the intrinsic Delaunay triangulation all three steps give median 0.5-1.8% and
+//! asymmetry 0.016-0.034 at 1001-13998 vertices (tests/geodesic.rs, measured figures there).
+//! A boundary edge cannot be flipped; if one keeps an obtuse opposite angle (negative weight), step
+//! I uses the tufted cover's Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020), where
+//! boundary edges are interior and flipped too; likewise where a non-manifold edge or one between
+//! faces of opposite orientation (not flippable) keeps a negative weight.
+//! `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's plain
+//! operators, for comparison.
+//!
+//! Discretisation: the per-face gradient is grad u = sum_i u_i J e_i / (2 A) with e_i the edge
+//! opposite vertex i (counter-clockwise) and J the rotation by 90 degrees in the face (N x . on the
+//! mesh's triangles in R^3; on intrinsic triangles each face is laid out in the plane from its edge
+//! lengths), i.e. a matrix G (dim F x n); the cotangent stiffness is exactly W = G^T diag(A) G, so
+//! the integrated divergence of a face field X is -G^T diag(A) X and step III is the least-squares
+//! fit of grad phi to X (the paper's cotangent divergence formula, in matrix form).
 //!
 //! Regularisation: W is PSD with the constants of each connected component in its kernel. The right-
 //! hand side G^T A X sums to zero over each component (G annihilates constants), so we solve
 //! (W + eps M) phi = G^T A X with eps = 1e-9 * tr(W) / tr(M): SPD, and the added term changes phi by a
 //! relative O(eps / lambda_1) (about 1e-6 on the tests' meshes), removed anyway by the shift.
-//! Both matrices are factorised once (sparse Cholesky, one symbolic analysis for both) and reused for
+//! Both matrices are factorised once (sparse Cholesky, one symbolic analysis for both unless step I is
+//! on the tufted cover) and reused for
 //! all sources; sources are solved as a block of right-hand sides.
 //!
 //! Boundaries (section 3.4 of the paper): the heat step with the natural (Neumann) condition of W bends
@@ -27,8 +54,9 @@
 //! interior block), which the paper recommends. The Poisson step always uses Neumann.
 //! Vertices on a different connected component from the source get distance +infinity.
 
+use super::intrinsic::{heron, intrinsic_delaunay, IntrinsicTriangulation};
 use super::{GeodesicError, SourceDistances};
-use crate::spectral::{cotan_stiffness, lumped_mass, MassKind};
+use crate::spectral::{cotan_stiffness, lumped_mass, robust_laplacian, LaplacianKind, MassKind};
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::matmul::sparse_dense_matmul;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
@@ -73,10 +101,10 @@ struct DirichletHeat {
 /// Pre-factorised heat-method geodesic solver for one mesh.
 pub struct GeodesicSolver {
     n: usize,
-    /// G (3F x n): row 3f + d holds component d of the gradient of each hat function on face f,
-    /// (N x e_i) / (2A).
+    /// G (dim F x n): row dim f + d holds component d of the gradient of each hat function on
+    /// face f (`extrinsic_operators`, `intrinsic_operators`).
     grad: SparseColMat<usize, f64>,
-    /// G^T diag(A) (n x 3F): minus the integrated divergence.
+    /// G^T diag(A) (n x dim F): minus the integrated divergence.
     grad_t_area: SparseColMat<usize, f64>,
     /// Factor of M + t W.
     heat: Llt<usize, f64>,
@@ -87,6 +115,10 @@ pub struct GeodesicSolver {
     boundary: Boundary,
     /// Connected component of each vertex.
     component: Vec<u32>,
+    /// Which operators.
+    operator: HeatOperator,
+    /// Components per face of the gradient field (3 extrinsic, 2 intrinsic).
+    dim: usize,
     t: f64,
     time_factor: f64,
     mean_edge: f64,
@@ -242,6 +274,19 @@ fn dirichlet_heat(
     }))
 }
 
+/// Mollification of the intrinsic-Delaunay Laplacian, relative to the mean edge length (the
+/// reference default of Sharp & Crane 2020).
+const ROBUST_MOLLIFY_FACTOR: f64 = 1e-5;
+
+/// Step I's matrix (Crane et al. 2013, eq. 1 discretised by backward Euler): M + t W, lower triangle.
+fn heat_system(
+    w: &SparseColMat<usize, f64>,
+    mass: &[f64],
+    t: f64,
+) -> Result<SparseColMat<usize, f64>, GeodesicError> {
+    shifted_lower(w, t, mass)
+}
+
 /// Lower triangle of alpha * W + diag(beta), for the Cholesky factorisation.
 fn shifted_lower(
     w: &SparseColMat<usize, f64>,
@@ -266,10 +311,148 @@ fn shifted_lower(
     })
 }
 
+/// Which operators the solver uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum HeatOperator {
+    /// The mesh's cotangent operators throughout (the paper's plain method).
+    Cotan,
+    /// Steps II-III (and step I unless `tufted_heat_step`) on the intrinsic Delaunay triangulation
+    /// (`flips` edges flipped); `tufted_heat_step`: an edge that cannot be flipped (boundary,
+    /// non-manifold, between faces of opposite orientation) has a negative weight, so step I uses
+    /// the tufted cover's Laplacian.
+    IntrinsicDelaunay {
+        flips: usize,
+        tufted_heat_step: bool,
+    },
+    /// No intrinsic triangulation (a face repeats a vertex): step I on the tufted cover's
+    /// intrinsic Delaunay Laplacian (Sharp & Crane 2020), steps II-III on the mesh's triangles.
+    TuftedCover,
+}
+
+/// Gradient, divergence, stiffness and mass on one triangulation.
+struct Operators {
+    /// Components of a face vector: 3 (extrinsic, in R^3) or 2 (each intrinsic face in its own
+    /// planar layout).
+    dim: usize,
+    grad: SparseColMat<usize, f64>,
+    grad_t_area: SparseColMat<usize, f64>,
+    stiffness: SparseColMat<usize, f64>,
+    mass: Vec<f64>,
+}
+
+/// Whether a stiffness matrix has an edge of negative weight (a positive off-diagonal entry; the
+/// weights are cotangents, scale-free, so the tolerance is absolute).
+fn has_negative_weight(w: &SparseColMat<usize, f64>) -> bool {
+    let (cp, ri, val) = (w.symbolic().col_ptr(), w.symbolic().row_idx(), w.val());
+    (0..w.ncols()).any(|j| (cp[j]..cp[j + 1]).any(|p| ri[p] != j && val[p] > 1e-6))
+}
+
+fn assembled(
+    rows: usize,
+    cols: usize,
+    trip: &[Triplet<usize, usize, f64>],
+) -> Result<SparseColMat<usize, f64>, GeodesicError> {
+    SparseColMat::try_new_from_triplets(rows, cols, trip).map_err(|e| {
+        GeodesicError::Factorisation {
+            what: format!("assembly: {e:?}"),
+        }
+    })
+}
+
+/// The mesh's own operators: per face, grad phi_i = (N x e_i) / (2A) with e_i the edge opposite
+/// vertex i (counter-clockwise about the unit normal N); the cotangent stiffness (= G^T A G) and the
+/// barycentric mass.
+fn extrinsic_operators(
+    positions: &[[f64; 3]],
+    faces: &[[u32; 3]],
+) -> Result<Operators, GeodesicError> {
+    let n = positions.len();
+    let spec = |e: crate::spectral::SpectralError| GeodesicError::InvalidMesh {
+        what: e.to_string(),
+    };
+    let stiffness = cotan_stiffness(positions, faces).map_err(spec)?;
+    let mass = lumped_mass(positions, faces, MassKind::Barycentric).map_err(spec)?;
+    let mut g_trip = Vec::with_capacity(9 * faces.len());
+    let mut gta_trip = Vec::with_capacity(9 * faces.len());
+    for (fi, f) in faces.iter().enumerate() {
+        let p = f.map(|i| positions[i as usize]);
+        let nrm = cross(sub(p[1], p[0]), sub(p[2], p[0]));
+        let a2 = norm(nrm);
+        if !(a2 > 0.0) {
+            return Err(GeodesicError::InvalidMesh {
+                what: format!("face {fi} has zero area"),
+            });
+        }
+        let nu = [nrm[0] / a2, nrm[1] / a2, nrm[2] / a2];
+        for i in 0..3 {
+            let e = sub(p[(i + 2) % 3], p[(i + 1) % 3]); // edge opposite vertex i, counter-clockwise
+            let c = cross(nu, e);
+            for (d, &cd) in c.iter().enumerate() {
+                let gid = cd / a2;
+                g_trip.push(Triplet::new(3 * fi + d, f[i] as usize, gid));
+                gta_trip.push(Triplet::new(f[i] as usize, 3 * fi + d, 0.5 * a2 * gid));
+            }
+        }
+    }
+    Ok(Operators {
+        dim: 3,
+        grad: assembled(3 * faces.len(), n, &g_trip)?,
+        grad_t_area: assembled(n, 3 * faces.len(), &gta_trip)?,
+        stiffness,
+        mass,
+    })
+}
+
+/// The same operators on an intrinsic triangulation, from edge lengths only: each face is laid out
+/// in the plane (corner 0 at the origin, corner 1 on the x axis, corner 2 above it), where
+/// grad phi_i = J e_i / (2A) with J the rotation by +90 degrees; the stiffness is the cotangent
+/// formula with cot = (l_j^2 + l_k^2 - l_i^2) / (4A) (again exactly G^T A G), the mass barycentric.
+fn intrinsic_operators(n: usize, it: &IntrinsicTriangulation) -> Result<Operators, GeodesicError> {
+    let nf = it.faces.len();
+    let mut g_trip = Vec::with_capacity(6 * nf);
+    let mut gta_trip = Vec::with_capacity(6 * nf);
+    let mut mass = vec![0.0; n];
+    let mut weights = Vec::with_capacity(3 * nf);
+    for (fi, (f, l)) in it.faces.iter().zip(&it.lengths).enumerate() {
+        let area = heron(l[0], l[1], l[2]);
+        if !(area > 0.0) {
+            return Err(GeodesicError::InvalidMesh {
+                what: format!("intrinsic face {fi} has zero area"),
+            });
+        }
+        let x = (l[2] * l[2] + l[1] * l[1] - l[0] * l[0]) / (2.0 * l[2]);
+        let p = [[0.0, 0.0], [l[2], 0.0], [x, 2.0 * area / l[2]]];
+        for i in 0..3 {
+            let (j, k) = ((i + 1) % 3, (i + 2) % 3);
+            let e = [p[k][0] - p[j][0], p[k][1] - p[j][1]];
+            let g = [-e[1] / (2.0 * area), e[0] / (2.0 * area)];
+            for (d, &gid) in g.iter().enumerate() {
+                g_trip.push(Triplet::new(2 * fi + d, f[i] as usize, gid));
+                gta_trip.push(Triplet::new(f[i] as usize, 2 * fi + d, area * gid));
+            }
+            mass[f[i] as usize] += area / 3.0;
+            let cot = (l[j] * l[j] + l[k] * l[k] - l[i] * l[i]) / (4.0 * area);
+            weights.push((f[j] as usize, f[k] as usize, 0.5 * cot));
+        }
+    }
+    let stiffness = crate::spectral::laplacian::assemble_from_edge_weights(n, weights.into_iter())
+        .map_err(|e| GeodesicError::Factorisation {
+            what: e.to_string(),
+        })?;
+    Ok(Operators {
+        dim: 2,
+        grad: assembled(2 * nf, n, &g_trip)?,
+        grad_t_area: assembled(n, 2 * nf, &gta_trip)?,
+        stiffness,
+        mass,
+    })
+}
+
 impl GeodesicSolver {
-    /// Build the solver: cotangent stiffness, barycentric mass, t = time_factor * h^2, and the
-    /// Cholesky factorisations. `time_factor` is the paper's m (1 is its recommended value); the heat
-    /// step on open meshes uses `Boundary::Average`.
+    /// Build the solver: the intrinsic Delaunay triangulation, its cotangent stiffness, barycentric
+    /// mass and gradient, t = time_factor * h^2, and the Cholesky factorisations. `time_factor` is
+    /// the paper's m (1 is its recommended value); the heat step on open meshes uses
+    /// `Boundary::Average`.
     pub fn new(
         positions: &[[f64; 3]],
         faces: &[[u32; 3]],
@@ -285,11 +468,25 @@ impl GeodesicSolver {
         )
     }
 
-    /// Build the solver with explicit options.
+    /// Build the solver with explicit options, on the intrinsic Delaunay triangulation
+    /// (`LaplacianKind::Robust`; the module docs say why and what happens on non-manifold meshes).
     pub fn with_options(
         positions: &[[f64; 3]],
         faces: &[[u32; 3]],
         opts: &HeatMethodOptions,
+    ) -> Result<Self, GeodesicError> {
+        Self::with_heat_laplacian(positions, faces, opts, LaplacianKind::Robust)
+    }
+
+    /// Build the solver with explicit operators: `Robust` as `with_options`; `Cotan` the mesh's own
+    /// cotangent operators in all steps (the paper's plain method), kept for comparison: on meshes
+    /// with non-Delaunay edges it breaks the heat step's maximum principle and gives wrong
+    /// distances (module docs).
+    pub fn with_heat_laplacian(
+        positions: &[[f64; 3]],
+        faces: &[[u32; 3]],
+        opts: &HeatMethodOptions,
+        heat_laplacian: LaplacianKind,
     ) -> Result<Self, GeodesicError> {
         let time_factor = opts.time_factor;
         validate(positions, faces)?;
@@ -302,47 +499,72 @@ impl GeodesicSolver {
         let spec = |e: crate::spectral::SpectralError| GeodesicError::InvalidMesh {
             what: e.to_string(),
         };
-        let w = cotan_stiffness(positions, faces).map_err(spec)?;
-        let mass = lumped_mass(positions, faces, MassKind::Barycentric).map_err(spec)?;
+        let extrinsic = extrinsic_operators(positions, faces)?;
+        let intrinsic = match heat_laplacian {
+            LaplacianKind::Robust => intrinsic_delaunay(positions, faces),
+            LaplacianKind::Cotan => None,
+        };
+        // steps I-III on one triangulation where possible; the tufted cover for step I otherwise
+        let (ops, heat_ops, operator) = match (heat_laplacian, intrinsic) {
+            (LaplacianKind::Cotan, _) => (extrinsic, None, HeatOperator::Cotan),
+            (LaplacianKind::Robust, Some(it)) => {
+                let ops = intrinsic_operators(n, &it)?;
+                // interior edges are Delaunay now, but a boundary edge keeps its one opposite
+                // angle (and non-manifold or misoriented edges stay): if such a weight is negative,
+                // step I takes the tufted cover, where every edge is interior and flippable
+                if has_negative_weight(&ops.stiffness) {
+                    let (w, m) =
+                        robust_laplacian(positions, faces, ROBUST_MOLLIFY_FACTOR).map_err(spec)?;
+                    (
+                        ops,
+                        Some((w, m)),
+                        HeatOperator::IntrinsicDelaunay {
+                            flips: it.flips,
+                            tufted_heat_step: true,
+                        },
+                    )
+                } else {
+                    (
+                        ops,
+                        None,
+                        HeatOperator::IntrinsicDelaunay {
+                            flips: it.flips,
+                            tufted_heat_step: false,
+                        },
+                    )
+                }
+            }
+            (LaplacianKind::Robust, None) => {
+                let (w, m) =
+                    robust_laplacian(positions, faces, ROBUST_MOLLIFY_FACTOR).map_err(spec)?;
+                (extrinsic, Some((w, m)), HeatOperator::TuftedCover)
+            }
+        };
+        let Operators {
+            dim,
+            grad,
+            grad_t_area,
+            stiffness: w,
+            mass,
+        } = ops;
         if let Some(v) = mass.iter().position(|&m| !(m > 0.0)) {
             return Err(GeodesicError::InvalidMesh {
                 what: format!("vertex {v} is in no triangle of positive area"),
             });
         }
-        let mut g_trip = Vec::with_capacity(9 * faces.len());
-        let mut gta_trip = Vec::with_capacity(9 * faces.len());
-        for (fi, f) in faces.iter().enumerate() {
-            let p = f.map(|i| positions[i as usize]);
-            let nrm = cross(sub(p[1], p[0]), sub(p[2], p[0]));
-            let a2 = norm(nrm);
-            if !(a2 > 0.0) {
-                return Err(GeodesicError::InvalidMesh {
-                    what: format!("face {fi} has zero area"),
-                });
-            }
-            let nu = [nrm[0] / a2, nrm[1] / a2, nrm[2] / a2];
-            let mut g = [[0.0; 3]; 3];
-            for i in 0..3 {
-                let e = sub(p[(i + 2) % 3], p[(i + 1) % 3]); // edge opposite vertex i, counter-clockwise
-                let c = cross(nu, e);
-                g[i] = [c[0] / a2, c[1] / a2, c[2] / a2];
-            }
-            for (i, gi) in g.iter().enumerate() {
-                for (d, &gid) in gi.iter().enumerate() {
-                    g_trip.push(Triplet::new(3 * fi + d, f[i] as usize, gid));
-                    gta_trip.push(Triplet::new(f[i] as usize, 3 * fi + d, 0.5 * a2 * gid));
-                }
-            }
-        }
-        let asm = |e: faer::sparse::CreationError| GeodesicError::Factorisation {
-            what: format!("assembly: {e:?}"),
-        };
-        let grad = SparseColMat::try_new_from_triplets(3 * faces.len(), n, &g_trip).map_err(asm)?;
-        let grad_t_area =
-            SparseColMat::try_new_from_triplets(n, 3 * faces.len(), &gta_trip).map_err(asm)?;
         let mean_edge = mean_edge_length(positions, faces);
         let t = time_factor * mean_edge * mean_edge;
-        let heat_m = shifted_lower(&w, t, &mass)?;
+        let heat_m = match &heat_ops {
+            None => heat_system(&w, &mass, t)?,
+            Some((wh, mh)) => {
+                if let Some(v) = mh.iter().position(|&m| !(m > 0.0)) {
+                    return Err(GeodesicError::InvalidMesh {
+                        what: format!("vertex {v} has no area in the tufted cover"),
+                    });
+                }
+                heat_system(wh, mh, t)?
+            }
+        };
         let tr_w: f64 = (0..n)
             .map(|j| {
                 let cp = w.symbolic().col_ptr();
@@ -357,18 +579,27 @@ impl GeodesicSolver {
         let eps = 1e-9 * tr_w / tr_m;
         let poisson_m = shifted_lower(&w, 1.0, &mass.iter().map(|m| eps * m).collect::<Vec<_>>())?;
         let fact = |e: String| GeodesicError::Factorisation { what: e };
-        let symbolic = SymbolicLlt::try_new(heat_m.symbolic(), Side::Lower)
+        let symbolic = SymbolicLlt::try_new(poisson_m.symbolic(), Side::Lower)
             .map_err(|e| fact(format!("{e:?}")))?;
-        let heat = Llt::try_new_with_symbolic(symbolic.clone(), heat_m.as_ref(), Side::Lower)
+        // the tufted cover's stiffness has its own (flipped) pattern: its own analysis then
+        let heat_symbolic = if heat_ops.is_none() {
+            symbolic.clone()
+        } else {
+            SymbolicLlt::try_new(heat_m.symbolic(), Side::Lower)
+                .map_err(|e| fact(format!("{e:?}")))?
+        };
+        let heat = Llt::try_new_with_symbolic(heat_symbolic, heat_m.as_ref(), Side::Lower)
             .map_err(|e| fact(format!("heat system: {e:?}")))?;
         let poisson = Llt::try_new_with_symbolic(symbolic, poisson_m.as_ref(), Side::Lower)
             .map_err(|e| fact(format!("Poisson system: {e:?}")))?;
         let dirichlet = match opts.boundary {
             Boundary::Neumann => None,
+            // interior flips keep the boundary edges: the boundary vertices are those of the input
             Boundary::Average => dirichlet_heat(&heat_m, &boundary_vertices(n, faces))?,
         };
         Ok(GeodesicSolver {
             n,
+            dim,
             grad,
             grad_t_area,
             heat,
@@ -376,6 +607,7 @@ impl GeodesicSolver {
             dirichlet,
             boundary: opts.boundary,
             component: components(n, faces),
+            operator,
             t,
             time_factor,
             mean_edge,
@@ -419,7 +651,7 @@ impl GeodesicSolver {
         u
     }
 
-    /// Step II: X_f = -grad u / |grad u| on every face, for each column of u (3 rows per face).
+    /// Step II: X_f = -grad u / |grad u| on every face, for each column of u (`dim` rows per face).
     /// Faces where the gradient vanishes exactly (no heat reached them) get X = 0.
     fn normalised_gradient_field(&self, u: &Mat<f64>) -> Mat<f64> {
         let mut x = Mat::<f64>::zeros(self.grad.nrows(), u.ncols());
@@ -432,13 +664,11 @@ impl GeodesicSolver {
             Par::Seq,
         );
         for c in 0..x.ncols() {
-            for g in x.col_as_slice_mut(c).chunks_exact_mut(3) {
-                let len = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            for g in x.col_as_slice_mut(c).chunks_exact_mut(self.dim) {
+                let len = g.iter().map(|v| v * v).sum::<f64>().sqrt();
                 if len > 0.0 && len.is_finite() {
                     let s = -1.0 / len;
-                    g[0] *= s;
-                    g[1] *= s;
-                    g[2] *= s;
+                    g.iter_mut().for_each(|v| *v *= s);
                 } else {
                     g.fill(0.0);
                 }
@@ -507,9 +737,98 @@ impl SourceDistances for GeodesicSolver {
             (Boundary::Average, true) => "Neumann/Dirichlet average",
             (Boundary::Neumann, true) => "Neumann",
         };
+        let l = match self.operator {
+            HeatOperator::Cotan => "cotangent operators of the mesh".to_string(),
+            HeatOperator::IntrinsicDelaunay {
+                flips,
+                tufted_heat_step,
+            } => format!(
+                "intrinsic Delaunay triangulation ({flips} flips{})",
+                if tufted_heat_step {
+                    "; heat step on the tufted cover"
+                } else {
+                    ""
+                }
+            ),
+            HeatOperator::TuftedCover => {
+                "heat step on the tufted cover's intrinsic Delaunay Laplacian".to_string()
+            }
+        };
         format!(
-            "heat method (Crane et al. 2013), t = {} h^2, h = {:.4e}, boundary: {b}",
+            "heat method (Crane et al. 2013), t = {} h^2, h = {:.4e}, {l}, boundary: {b}",
             self.time_factor, self.mean_edge
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mesh::{simplify, TriMesh};
+
+    /// The unit square as an nx x nx grid, simplified by quadric collapse: flat regions are where
+    /// the collapses leave long slivers and non-Delaunay edges.
+    fn simplified_square(nx: usize, target: usize) -> TriMesh {
+        let mut p = Vec::new();
+        for j in 0..nx {
+            for i in 0..nx {
+                p.push([i as f64 / (nx - 1) as f64, j as f64 / (nx - 1) as f64, 0.0]);
+            }
+        }
+        let id = |i: usize, j: usize| (j * nx + i) as u32;
+        let mut f = Vec::new();
+        for j in 0..nx - 1 {
+            for i in 0..nx - 1 {
+                f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+                f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+            }
+        }
+        simplify::simplify(&TriMesh::new(p, f), target).mesh
+    }
+
+    /// Most negative u / max u over a set of sources (0 when u >= 0 everywhere).
+    fn worst_negative_heat(s: &GeodesicSolver, sources: &[usize]) -> f64 {
+        let u = s.heat_step(sources);
+        (0..u.ncols())
+            .map(|j| {
+                let col = u.col_as_slice(j);
+                let max = col.iter().cloned().fold(0.0, f64::max);
+                col.iter().cloned().fold(0.0, f64::min) / max
+            })
+            .fold(0.0, f64::min)
+    }
+
+    #[test]
+    fn heat_step_keeps_the_maximum_principle_on_a_simplified_square() {
+        let m = simplified_square(100, 1000);
+        let n = m.positions.len();
+        let sources: Vec<usize> = (0..32).map(|i| i * n / 32).collect();
+        let opts = HeatMethodOptions {
+            time_factor: 1.0,
+            boundary: Boundary::Neumann,
+        };
+        let robust = GeodesicSolver::with_heat_laplacian(
+            &m.positions,
+            &m.faces,
+            &opts,
+            LaplacianKind::Robust,
+        )
+        .unwrap();
+        let cotan = GeodesicSolver::with_heat_laplacian(
+            &m.positions,
+            &m.faces,
+            &opts,
+            LaplacianKind::Cotan,
+        )
+        .unwrap();
+        let (r, c) = (
+            worst_negative_heat(&robust, &sources),
+            worst_negative_heat(&cotan, &sources),
+        );
+        eprintln!("min u / max u: intrinsic Delaunay {r:.3e}, cotan {c:.3e}");
+        // (M + t W)^-1 is entrywise positive when W has non-negative edge weights (an M-matrix)
+        assert!(r >= -1e-12, "{r}");
+        // the cotangent weights of the non-Delaunay edges make heat negative: the defect fixed here
+        assert!(c < -1e-6, "{c}");
     }
 }
