@@ -228,6 +228,9 @@ impl HostNet {
         tape: Option<&mut Option<BlockTape>>,
     ) -> Batch {
         let keep = tape.is_some();
+        if !keep {
+            return self.block_forward_fused(b, x);
+        }
         let mut z1 = linear(&x, &b.w1, &b.b1);
         let n1 = b.bn1.as_ref().map(|bn| batch_norm(&mut z1, bn, keep));
         activate(&mut z1, self.activation);
@@ -251,6 +254,19 @@ impl HostNet {
                 n2: n2.flatten(),
             });
         }
+        z2
+    }
+
+    /// [`Self::block_forward`] without a tape: batch norm, the residual and the activation in one
+    /// pass over each product (the same operations in the same order per element, so the same values;
+    /// fewer passes over n x w buffers, which bound the element-wise part of inference).
+    fn block_forward_fused(&self, b: &HostBlock, x: Batch) -> Batch {
+        let mut z1 = linear(&x, &b.w1, &b.b1);
+        let st1 = b.bn1.as_ref().map(|bn| affine_of(&z1, bn));
+        norm_residual_act(&mut z1, st1.as_deref(), None, self.activation);
+        let mut z2 = linear(&z1, &b.w2, &b.b2);
+        let st2 = b.bn2.as_ref().map(|bn| affine_of(&z2, bn));
+        norm_residual_act(&mut z2, st2.as_deref(), Some(&x), self.activation);
         z2
     }
 
@@ -489,6 +505,103 @@ fn batch_norm(z: &mut Batch, bn: &HostBn, keep: bool) -> Option<(Batch, Vec<f32>
     xhat.map(|x| (x, stats.iter().map(|s| s.1).collect()))
 }
 
+/// Per feature `(mean, 1/sqrt(var + eps), gamma, beta)` of a batch (batch norm's statistics).
+fn affine_of(z: &Batch, bn: &HostBn) -> Vec<[f32; 4]> {
+    let (n, nf) = (z.n, z.n as f64);
+    z.v.par_chunks(n)
+        .enumerate()
+        .map(|(j, col)| {
+            let mean = lane_sum(col, |v| v as f64) / nf;
+            let var = lane_sum(col, |v| (v as f64 - mean) * (v as f64 - mean)) / nf;
+            [
+                mean as f32,
+                (1.0 / (var + BN_EPS).sqrt()) as f32,
+                bn.gamma[j],
+                bn.beta[j],
+            ]
+        })
+        .collect()
+}
+
+/// In place, per element: `act(bn(z) [+ residual])`, with `bn` skipped when `affine` is None.
+fn norm_residual_act(
+    z: &mut Batch,
+    affine: Option<&[[f32; 4]]>,
+    residual: Option<&Batch>,
+    a: Activation,
+) {
+    let n = z.n;
+    z.v.par_chunks_mut(n).enumerate().for_each(|(j, col)| {
+        let res = residual.map(|r| &r.v[j * n..(j + 1) * n]);
+        let aff = affine.map(|f| f[j]);
+        column_norm_residual_act(col, aff, res, a);
+    });
+}
+
+fn column_norm_residual_act(
+    col: &mut [f32],
+    aff: Option<[f32; 4]>,
+    res: Option<&[f32]>,
+    a: Activation,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above).
+        return unsafe { column_norm_residual_act_avx2(col, aff, res, a) };
+    }
+    column_norm_residual_act_portable(col, aff, res, a)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn column_norm_residual_act_avx2(
+    col: &mut [f32],
+    aff: Option<[f32; 4]>,
+    res: Option<&[f32]>,
+    a: Activation,
+) {
+    column_norm_residual_act_portable(col, aff, res, a)
+}
+
+#[inline(always)]
+fn column_norm_residual_act_portable(
+    col: &mut [f32],
+    aff: Option<[f32; 4]>,
+    res: Option<&[f32]>,
+    a: Activation,
+) {
+    #[inline(always)]
+    fn act(x: f32, a: Activation) -> f32 {
+        match a {
+            Activation::Elu => x.max(0.0) + exp_nonpositive(x.min(0.0)) - 1.0,
+            Activation::Relu => x.max(0.0),
+        }
+    }
+    // each case its own loop, so that none branches per element
+    match (aff, res) {
+        (Some([m, s, g, b]), Some(r)) => {
+            for (v, r) in col.iter_mut().zip(r) {
+                *v = act(((*v - m) * s) * g + b + *r, a);
+            }
+        }
+        (Some([m, s, g, b]), None) => {
+            for v in col.iter_mut() {
+                *v = act(((*v - m) * s) * g + b, a);
+            }
+        }
+        (None, Some(r)) => {
+            for (v, r) in col.iter_mut().zip(r) {
+                *v = act(*v + *r, a);
+            }
+        }
+        (None, None) => {
+            for v in col.iter_mut() {
+                *v = act(*v, a);
+            }
+        }
+    }
+}
+
 /// `sum f(v)` over a slice in f64 with eight independent accumulators: one running sum is a chain of
 /// dependent additions (4 cycles each), which made batch norm's statistics a tenth of inference.
 #[inline(always)]
@@ -723,6 +836,9 @@ mod tests {
             let got = host.forward(&Batch::from_rows(&x, n, cfg.width)).unwrap();
             let e = rel_err(&got.to_rows(), &want);
             assert!(e < 1e-5, "config {c}: relative error {e}");
+            // the fused inference pass computes the taped pass's values bit for bit
+            let (taped, _) = host.forward_taped(&Batch::from_rows(&x, n, cfg.width)).unwrap();
+            assert_eq!(got, taped, "config {c}: fused and taped forward differ");
             assert!(host.forward(&Batch::zeros(n, cfg.width + 1)).is_err());
         }
     }
