@@ -169,7 +169,9 @@ components:
           description: >-
             heat: the heat-kernel loss at the schedule's t; geodesic: the geodesic-matrix loss on a pool of
             max(2000, vertices_per_step) vertices per mesh whose geodesics are computed at job start;
-            supervised answers 422 (uploaded meshes carry no ground truth)
+            supervised: Litany et al.'s soft-error loss against the ground truth named by ground_truth
+            (required with it), on pools of max(2000, vertices_per_step) vertex indices (at most the vertex
+            count) drawn once from the seed and the same on every mesh
         iterations: {type: integer, minimum: 1}
         schedule:
           type: array
@@ -186,6 +188,16 @@ components:
             422 when the model is unknown or cannot be loaded, when the meshes were preprocessed with other
             parameters than the model's, have fewer than its k eigenpairs, or vertices_per_step is below k
         name: {type: [string, "null"]}
+        ground_truth:
+          type: string
+          enum: [identity]
+          description: >-
+            the ground truth of loss supervised (required there; 422 with the other losses). identity:
+            vertex i is the same body point on every listed mesh (meshes in vertex-to-vertex correspondence
+            by index, like registrations of one template, e.g. FAUST). 422 unless every mesh has the same
+            number of uploaded vertices and its preprocessing kept them in their order (no vertex welded,
+            removed or simplified away: the processing mesh's vertices are exactly the uploaded ones); the
+            detail names the mesh that breaks it
     TrainingJob:
       type: object
       required: [id, status, iteration, iterations, t, loss_history, iterations_per_second, eta_seconds, model, error]

@@ -1018,7 +1018,7 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
         422,
     );
     assert!(
-        p["detail"].as_str().unwrap().contains("ground-truth"),
+        p["detail"].as_str().unwrap().contains("ground_truth"),
         "{p}"
     );
     let mut fine = body(100);
@@ -2125,4 +2125,188 @@ fn a_request_past_the_timeout_answers_503_problem_json() {
     ok_json(c.get(srv.url("/healthz")).send().unwrap(), 200, "Health");
     srv.stop();
     std::fs::remove_dir_all(data).ok();
+}
+
+/// Mean distance from the matched target vertex to the true one (the identity: the meshes are bends
+/// of one mesh), over the source vertices, in units of the target's bounding-box diagonal.
+fn identity_map_error(map: &[Value], target: &heatcorr::mesh::TriMesh) -> f64 {
+    let p = &target.positions;
+    let (mut lo, mut hi) = ([f64::MAX; 3], [f64::MIN; 3]);
+    for q in p {
+        for d in 0..3 {
+            lo[d] = lo[d].min(q[d]);
+            hi[d] = hi[d].max(q[d]);
+        }
+    }
+    let diag = (0..3).map(|d| (hi[d] - lo[d]).powi(2)).sum::<f64>().sqrt();
+    assert_eq!(map.len(), p.len());
+    let dist = |a: [f64; 3], b: [f64; 3]| (0..3).map(|d| (a[d] - b[d]).powi(2)).sum::<f64>().sqrt();
+    map.iter()
+        .enumerate()
+        .map(|(i, j)| dist(p[j.as_u64().unwrap() as usize], p[i]))
+        .sum::<f64>()
+        / (p.len() as f64 * diag)
+}
+
+/// Loss `supervised` with `"ground_truth": "identity"`: bends of one mesh (vertex i the same point on
+/// each, uploaded as OFF so repair keeps the order) train through the queue to `succeeded` and
+/// register a model. The ground truth is used: on a held-out pair of bends the supervised model's map
+/// beats the same job's start (the same seed's initial network, trained with a vanishing learning
+/// rate) and the same job whose meshes carry a wrong ground truth (each vertex-permuted, so vertex i
+/// is another point on every mesh). Without ground_truth, with another vertex count, or with a mesh
+/// whose preprocessing changed the vertex order: 422 naming the reason.
+#[test]
+fn supervised_training_uses_the_identity_ground_truth() {
+    let (data, models) = (temp_dir("sup-data"), temp_dir("sup-models"));
+    let mut s = settings(&data, &models);
+    s.max_body_bytes = 4 << 20;
+    s.sync_budget_vertices = 2000;
+    s.preprocess.shot_radius = 0.25;
+    s.preprocess.k = 10;
+    let srv = TestServer::start(s);
+    let c = client();
+    let t0 = Instant::now();
+    let base = lumpy(3);
+    let n = base.n_vertices();
+    let upload = |m: &heatcorr::mesh::TriMesh| upload_ready(&c, &srv, off_text(m));
+    let angles = [-0.6, -0.2, 0.3, 0.7];
+    let train: Vec<heatcorr::mesh::TriMesh> = angles
+        .iter()
+        .map(|&a| heatcorr::mesh::generate::bend(&base, a))
+        .collect();
+    let ids: Vec<String> = train.iter().map(upload).collect();
+    // wrong ground truth: every training mesh relabelled by its own permutation
+    let wrong: Vec<String> = train
+        .iter()
+        .enumerate()
+        .map(|(k, m)| {
+            let step = [37u32, 101, 211, 307][k];
+            let perm: Vec<u32> = (0..n as u32)
+                .map(|i| (i * step + 5 * k as u32) % n as u32)
+                .collect();
+            assert_eq!(perm.iter().collect::<BTreeSet<_>>().len(), n);
+            let faces: Vec<usize> = (0..m.n_faces()).collect();
+            upload(&heatcorr::mesh::generate::permuted(m, &perm, &faces))
+        })
+        .collect();
+    // held out: two other bends
+    let (hx, hy) = (
+        heatcorr::mesh::generate::bend(&base, -0.9),
+        heatcorr::mesh::generate::bend(&base, 0.5),
+    );
+    let (hx_id, hy_id) = (upload(&hx), upload(&hy));
+    eprintln!(
+        "[{:.1}s] uploaded {n}-vertex meshes",
+        t0.elapsed().as_secs_f64()
+    );
+
+    let body = |meshes: &[String], name: &str, iterations: u64, lr: f64| {
+        json!({"meshes": meshes, "loss": "supervised", "ground_truth": "identity",
+               "iterations": iterations, "schedule": [{"from_iteration": 0, "t": 0.05}],
+               "vertices_per_step": 200, "learning_rate": lr, "seed": 5, "name": name})
+    };
+    let post = |b: &Value| c.post(srv.url("/v1/training-jobs")).json(b).send().unwrap();
+    let run = |b: Value| -> Value {
+        let job = ok_json(post(&b), 202, "TrainingJob");
+        let id = job["id"].as_str().unwrap().to_string();
+        let start = Instant::now();
+        loop {
+            let j = ok_json(
+                c.get(srv.url(&format!("/v1/training-jobs/{id}")))
+                    .send()
+                    .unwrap(),
+                200,
+                "TrainingJob",
+            );
+            if j["status"] != "queued" && j["status"] != "running" {
+                return j;
+            }
+            assert!(
+                start.elapsed() < Duration::from_secs(600),
+                "job too slow: {j}"
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    };
+
+    // the refusals first: no job runs for them
+    let mut none = body(&ids, "x", 10, 1e-3);
+    none.as_object_mut().unwrap().remove("ground_truth");
+    let p = problem(post(&none), 422);
+    assert!(
+        p["detail"].as_str().unwrap().contains("ground_truth"),
+        "{p}"
+    );
+    let coarse = upload(&lumpy(2));
+    let p = problem(
+        post(&body(&[ids[0].clone(), coarse.clone()], "x", 10, 1e-3)),
+        422,
+    );
+    let d = p["detail"].as_str().unwrap();
+    assert!(d.contains("one vertex count") && d.contains(&coarse), "{p}");
+    // an unreferenced vertex: same count on both, but repair removes it, so the order map is not
+    // the identity
+    let mut loose = base.clone();
+    loose.positions.push([3.0, 3.0, 3.0]);
+    let (la, lb) = (
+        upload(&loose),
+        upload(&heatcorr::mesh::generate::bend(&loose, 0.4)),
+    );
+    let p = problem(post(&body(&[la.clone(), lb], "x", 10, 1e-3)), 422);
+    let d = p["detail"].as_str().unwrap();
+    assert!(d.contains("in their order") && d.contains(&la), "{p}");
+
+    let iterations = 60;
+    let sup = run(body(&ids, "sup-model", iterations, 1e-3));
+    assert_eq!(sup["status"], "succeeded", "{sup}");
+    assert_eq!(sup["model"], "sup-model");
+    assert_eq!(sup["spec"]["ground_truth"], "identity");
+    eprintln!(
+        "[{:.1}s] supervised job: {}",
+        t0.elapsed().as_secs_f64(),
+        sup["loss_history"]
+    );
+    let m = ok_json(
+        c.get(srv.url("/v1/models/sup-model")).send().unwrap(),
+        200,
+        "Model",
+    );
+    assert_eq!(m["card"]["training"]["loss"], "supervised");
+    assert_eq!(m["card"]["training"]["ground_truth"], "identity");
+    let start = run(body(&ids, "start-model", 1, 1e-9));
+    assert_eq!(start["status"], "succeeded", "{start}");
+    let bad = run(body(&wrong, "wrong-model", iterations, 1e-3));
+    assert_eq!(bad["status"], "succeeded", "{bad}");
+    eprintln!("[{:.1}s] trained", t0.elapsed().as_secs_f64());
+
+    let error = |model: &str| {
+        let r = ok_json(
+            c.post(srv.url("/v1/correspondences"))
+                .json(&json!({"source": hx_id, "target": hy_id, "model": model}))
+                .send()
+                .unwrap(),
+            200,
+            "Correspondence",
+        );
+        identity_map_error(r["map"].as_array().unwrap(), &hy)
+    };
+    let (e_sup, e_start, e_wrong) = (
+        error("sup-model"),
+        error("start-model"),
+        error("wrong-model"),
+    );
+    eprintln!(
+        "held-out mean error / bbox diagonal: supervised {e_sup:.4}, untrained {e_start:.4}, wrong ground truth {e_wrong:.4}"
+    );
+    assert!(
+        e_sup <= e_start,
+        "supervised {e_sup} vs untrained {e_start}"
+    );
+    assert!(
+        e_sup < e_wrong,
+        "supervised {e_sup} vs wrong ground truth {e_wrong}"
+    );
+    srv.stop();
+    std::fs::remove_dir_all(&data).ok();
+    std::fs::remove_dir_all(&models).ok();
 }

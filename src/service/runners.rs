@@ -18,7 +18,7 @@ pub struct FmNetTrainer {
     pub store: Arc<Store>,
 }
 
-fn load_shape(data_dir: &Path, mesh_id: &str) -> Result<Shape, String> {
+pub(crate) fn load_shape(data_dir: &Path, mesh_id: &str) -> Result<Shape, String> {
     let bytes = std::fs::read(data_dir.join("shapes").join(format!("{mesh_id}.shape")))
         .map_err(|e| format!("mesh '{mesh_id}' has no cached shape (deleted?): {e}"))?;
     Shape::from_bytes(&bytes).map_err(|e| format!("mesh '{mesh_id}': {e}"))
@@ -26,6 +26,67 @@ fn load_shape(data_dir: &Path, mesh_id: &str) -> Result<Shape, String> {
 
 /// Vertices per shape with precomputed geodesics for the geodesic loss (as `heatcorr train`).
 const GEODESIC_POOL: usize = 2000;
+
+/// Whether preprocessing kept the uploaded vertices of `mesh_id` in their order: the processing mesh
+/// has exactly the uploaded vertices, processing vertex i is uploaded vertex i and uploaded vertex i
+/// lies at processing vertex i. Only then does "vertex i is the same body point on every mesh" (the
+/// identity ground truth) still hold on the processing meshes the network trains on; welding,
+/// removal or simplification changes the index map.
+pub fn check_vertex_order_kept(mesh_id: &str, s: &Shape) -> Result<(), String> {
+    let n = s.n_vertices();
+    let breaks = |why: String| {
+        Err(format!(
+            "ground_truth 'identity' needs meshes whose preprocessing kept the uploaded vertices in their order, but mesh '{mesh_id}' {why}"
+        ))
+    };
+    if n != s.upload_vertices || s.upload_lift.len() != s.upload_vertices {
+        return breaks(format!(
+            "has {n} processing vertices from {} uploaded ones (repair or simplification changed them)",
+            s.upload_vertices
+        ));
+    }
+    if let Some(i) = (0..n).find(|&i| {
+        s.processing_to_upload.get(i).copied() != Some(i as u32)
+            || s.upload_lift[i].nearest != i as u32
+    }) {
+        return breaks(format!(
+            "has processing vertex {i} that is not its uploaded vertex {i} (repair reordered the vertices)"
+        ));
+    }
+    Ok(())
+}
+
+/// The identity ground truth over the shapes of a job (mesh id, shape): one number of uploaded
+/// vertices on every mesh, each preprocessed with the vertex order kept ([`check_vertex_order_kept`]).
+/// Returns that number of vertices.
+pub fn check_identity_ground_truth(meshes: &[(&str, &Shape)]) -> Result<usize, String> {
+    let Some((first, s0)) = meshes.first() else {
+        return Err("no meshes".into());
+    };
+    let n = s0.upload_vertices;
+    for (id, s) in meshes {
+        if s.upload_vertices != n {
+            return Err(format!(
+                "ground_truth 'identity' needs one vertex count on every mesh: mesh '{id}' has {} uploaded vertices, mesh '{first}' has {n}",
+                s.upload_vertices
+            ));
+        }
+        check_vertex_order_kept(id, s)?;
+    }
+    Ok(n)
+}
+
+/// The body points of a supervised job with the identity ground truth: `size` of the `n` vertex
+/// indices (all if fewer), drawn once from the job's seed, used as the geodesic pool of every shape
+/// (pool member a the same body point on each, which is what the supervised loss reads as ground
+/// truth). Deterministic, so a resumed job rebuilds the same pools. Re-implements the identity case
+/// of `heatcorr train --loss supervised` (src/cli/train.rs, `supervised_body_points`), with the same
+/// seed derivation, so the CLI and the service pick the same points from the same seed.
+pub fn supervised_body_points(n: usize, size: usize, seed: u64) -> Vec<usize> {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5045_5256);
+    rand::seq::index::sample(&mut rng, n, size.min(n)).into_vec()
+}
 
 /// The trainer configuration of a job: the request's values over the trainer's defaults. From scratch,
 /// k is the largest the shapes and the network allow; fine-tuning from `base`, the network
@@ -66,9 +127,10 @@ pub fn train_config(
     cfg.loss = match req.loss {
         super::routes::training::Loss::Heat => fmnet::TrainLoss::Heat,
         super::routes::training::Loss::Geodesic => fmnet::TrainLoss::Geodesic,
-        super::routes::training::Loss::Supervised => {
-            return Err("the supervised loss needs ground truth, which uploads do not carry".into())
-        }
+        super::routes::training::Loss::Supervised => match req.ground_truth {
+            Some(super::routes::training::GroundTruth::Identity) => fmnet::TrainLoss::Supervised,
+            None => return Err("the supervised loss needs a ground_truth".into()),
+        },
     };
     cfg.validation_pairs = 0;
     cfg.validate_every = 0;
@@ -157,19 +219,35 @@ impl JobRunner for FmNetTrainer {
             None => None,
         };
         let cfg = train_config(&req, min_k, base.as_ref())?;
+        // geodesics among a pool of vertices per shape, computed once (from the seed, so a resumed
+        // job rebuilds the same pools); supervised: the same body points on every shape
+        let body_points = match cfg.loss {
+            fmnet::TrainLoss::Supervised => {
+                let named: Vec<(&str, &Shape)> =
+                    req.meshes.iter().map(String::as_str).zip(&shapes).collect();
+                let n = check_identity_ground_truth(&named)?;
+                let size = GEODESIC_POOL.max(cfg.subset_size).min(n);
+                Some(supervised_body_points(n, size, cfg.seed))
+            }
+            _ => None,
+        };
         let training: Vec<TrainingShape> = shapes
             .iter()
             .zip(&req.meshes)
             .enumerate()
             .map(|(i, (s, id))| {
                 let t = TrainingShape::from_shape(id, s, cfg.k)?;
-                if cfg.loss != fmnet::TrainLoss::Geodesic {
-                    return Ok(t);
-                }
-                // geodesics among a pool of vertices per shape, computed once (from the seed, so a
-                // resumed job rebuilds the same pools)
-                let size = GEODESIC_POOL.max(cfg.subset_size).min(s.n_vertices());
-                let pool = fmnet::GeodesicPool::compute(&s.mesh, size, cfg.seed ^ i as u64)?;
+                let pool = match (cfg.loss, &body_points) {
+                    (fmnet::TrainLoss::Heat, _) => return Ok(t),
+                    // the order is kept: uploaded vertex v is processing vertex v
+                    (fmnet::TrainLoss::Supervised, Some(points)) => {
+                        fmnet::GeodesicPool::at(&s.mesh, points.clone())?
+                    }
+                    _ => {
+                        let size = GEODESIC_POOL.max(cfg.subset_size).min(s.n_vertices());
+                        fmnet::GeodesicPool::compute(&s.mesh, size, cfg.seed ^ i as u64)?
+                    }
+                };
                 t.with_geodesics(pool)
             })
             .collect::<Result<_, fmnet::FmNetError>>()
@@ -231,7 +309,7 @@ impl JobRunner for FmNetTrainer {
         card["name"] = json!(model_id);
         card["training"] = json!({"job": ctx.job.id, "meshes": req.meshes, "loss": req.loss,
             "iterations": outcome.iteration, "final_loss": outcome.losses.last(),
-            "base_model": req.base_model});
+            "base_model": req.base_model, "ground_truth": req.ground_truth});
         // the model it was fine-tuned from (null: trained from scratch)
         card["base_model"] = json!(req.base_model);
         let row = ModelRow {
@@ -359,6 +437,12 @@ mod tests {
             fmnet::TrainLoss::Geodesic
         );
         assert!(train_config(&request("supervised"), 150, None).is_err());
+        let mut sup = request("supervised");
+        sup.ground_truth = Some(super::super::routes::training::GroundTruth::Identity);
+        assert_eq!(
+            train_config(&sup, 150, None).unwrap().loss,
+            fmnet::TrainLoss::Supervised
+        );
     }
 
     fn base(k: usize) -> FmNetModel {
@@ -404,5 +488,75 @@ mod tests {
         assert!(e.contains("k = 30") && e.contains("only 20"), "{e}");
         let e = check_base_model("b", &b, &[("m1", &same)], 10).unwrap_err();
         assert!(e.contains("vertices_per_step"), "{e}");
+    }
+
+    /// A real preprocessed shape of `mesh` (small k, so it is quick).
+    fn preprocessed(mesh: &crate::mesh::TriMesh) -> Shape {
+        let bytes = crate::mesh::io::write_mesh(mesh, crate::mesh::io::Format::Off);
+        let params = PreprocessParams {
+            k: 5,
+            ..PreprocessParams::default()
+        };
+        crate::pipeline::preprocess(&bytes, None, &params, &Default::default())
+            .unwrap()
+            .0
+    }
+
+    #[test]
+    fn identity_ground_truth_needs_one_vertex_count_and_the_upload_order() {
+        let a = crate::mesh::generate::icosphere(2);
+        let (sa, sb) = (
+            preprocessed(&a),
+            preprocessed(&crate::mesh::generate::bend(&a, 0.5)),
+        );
+        assert_eq!(
+            check_identity_ground_truth(&[("a", &sa), ("b", &sb)]).unwrap(),
+            a.n_vertices()
+        );
+        // another vertex count
+        let sc = preprocessed(&crate::mesh::generate::icosphere(1));
+        let e = check_identity_ground_truth(&[("a", &sa), ("c", &sc)]).unwrap_err();
+        assert!(
+            e.contains("mesh 'c'") && e.contains("one vertex count"),
+            "{e}"
+        );
+        // an unreferenced vertex is removed by repair: the processing mesh lost one
+        let mut extra = a.clone();
+        extra.positions.push([5.0, 5.0, 5.0]);
+        let se = preprocessed(&extra);
+        assert_eq!(se.upload_vertices, a.n_vertices() + 1);
+        let e = check_vertex_order_kept("e", &se).unwrap_err();
+        assert!(
+            e.contains("mesh 'e'") && e.contains("processing vertices"),
+            "{e}"
+        );
+        // same count but a reordered index map
+        let mut swapped = sa.clone();
+        swapped.processing_to_upload.swap(3, 7);
+        let e = check_vertex_order_kept("s", &swapped).unwrap_err();
+        assert!(e.contains("mesh 's'") && e.contains("vertex 3"), "{e}");
+        let mut lifted = sa.clone();
+        lifted.upload_lift[4].nearest = 5;
+        let e = check_identity_ground_truth(&[("a", &sa), ("l", &lifted)]).unwrap_err();
+        assert!(e.contains("mesh 'l'") && e.contains("vertex 4"), "{e}");
+    }
+
+    #[test]
+    fn supervised_body_points_are_distinct_in_range_and_fixed_by_the_seed() {
+        let p = supervised_body_points(500, 200, 7);
+        assert_eq!(p.len(), 200);
+        assert!(p.iter().all(|&v| v < 500));
+        assert_eq!(
+            p.iter().collect::<std::collections::BTreeSet<_>>().len(),
+            200
+        );
+        assert_eq!(
+            p,
+            supervised_body_points(500, 200, 7),
+            "a resumed job draws the same"
+        );
+        assert_ne!(p, supervised_body_points(500, 200, 8));
+        let all = supervised_body_points(50, 2000, 7);
+        assert_eq!(all.len(), 50, "the pool is capped at n");
     }
 }

@@ -26,6 +26,16 @@ pub enum Loss {
     Supervised,
 }
 
+/// Where the ground truth of a supervised job comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GroundTruth {
+    /// Vertex i is the same body point on every listed mesh (meshes in vertex-to-vertex
+    /// correspondence by index, like registrations of one template, e.g. FAUST's): as
+    /// `heatcorr train --gt identity`.
+    Identity,
+}
+
 /// One step of the heat-decay schedule: from `from_iteration` on, the heat kernel time is `t`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -71,6 +81,9 @@ pub struct TrainingRequest {
     /// Name for the resulting model (default: derived from the job id).
     #[serde(default)]
     pub name: Option<String>,
+    /// The ground truth of loss `supervised` (required there, refused with the other losses).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ground_truth: Option<GroundTruth>,
 }
 
 pub const MAX_ITERATIONS: u64 = 10_000_000;
@@ -117,6 +130,17 @@ impl TrainingRequest {
             && self.learning_rate <= 1.0)
         {
             return Err("learning_rate must be in (0, 1]".into());
+        }
+        match (self.loss, self.ground_truth) {
+            (Loss::Supervised, None) => {
+                return Err(
+                    "loss 'supervised' needs \"ground_truth\": \"identity\" (vertex i the same body point on every mesh, e.g. registrations of one template); uploaded meshes carry no other ground truth".into(),
+                )
+            }
+            (Loss::Heat | Loss::Geodesic, Some(_)) => {
+                return Err("ground_truth is only used by loss 'supervised'".into())
+            }
+            _ => {}
         }
         if let Some(n) = &self.name {
             if !valid_id(n) {
@@ -217,12 +241,49 @@ async fn check_base_model(
         .map_err(Problem::validation)
 }
 
+/// `"ground_truth": "identity"`: every listed mesh must have the first one's number of uploaded
+/// vertices (from the rows), and its preprocessing must have kept the uploaded vertices in their order
+/// (from the cached shapes, [`runners::check_identity_ground_truth`]); otherwise 422 naming the mesh.
+async fn check_identity_ground_truth(
+    app: &AppState,
+    req: &TrainingRequest,
+    upload_vertices: &[i64],
+) -> Result<(), Problem> {
+    if let Some(i) = upload_vertices
+        .iter()
+        .position(|&v| v != upload_vertices[0])
+    {
+        return Err(Problem::validation(format!(
+            "ground_truth 'identity' needs one vertex count on every mesh: mesh '{}' has {} uploaded vertices, mesh '{}' has {}",
+            req.meshes[i], upload_vertices[i], req.meshes[0], upload_vertices[0]
+        )));
+    }
+    let data_dir = app.data_dir.clone();
+    let meshes = req.meshes.clone();
+    tokio::task::spawn_blocking(move || -> Result<(), String> {
+        let shapes: Vec<_> = meshes
+            .iter()
+            .map(|id| runners::load_shape(&data_dir, id))
+            .collect::<Result<_, _>>()?;
+        let named: Vec<(&str, &crate::shape::Shape)> = meshes
+            .iter()
+            .map(String::as_str)
+            .zip(shapes.iter())
+            .collect();
+        runners::check_identity_ground_truth(&named).map(|_| ())
+    })
+    .await
+    .map_err(|_| Problem::internal("checking the ground truth failed unexpectedly"))?
+    .map_err(Problem::validation)
+}
+
 pub async fn create(
     State(app): State<AppState>,
     Json(req): Json<TrainingRequest>,
 ) -> Result<Response, Problem> {
     req.validate().map_err(Problem::validation)?;
     let mut mesh_params = Vec::with_capacity(req.meshes.len());
+    let mut upload_vertices = Vec::with_capacity(req.meshes.len());
     for id in &req.meshes {
         let m = super::meshes::lookup(&app, id)
             .map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
@@ -233,16 +294,10 @@ pub async fn create(
             )));
         }
         mesh_params.push(m.params);
+        upload_vertices.push(m.vertices);
     }
-    // What the FM-Net trainer in this build does not do is refused, not silently ignored.
-    if req.loss == Loss::Supervised {
-        return Err(Problem::validation(format!(
-            "loss '{}' needs ground-truth correspondences, which uploaded meshes do not carry (use 'heat' or 'geodesic')",
-            serde_json::to_value(req.loss)
-                .ok()
-                .and_then(|v| v.as_str().map(str::to_string))
-                .unwrap_or_default()
-        )));
+    if req.ground_truth == Some(GroundTruth::Identity) {
+        check_identity_ground_truth(&app, &req, &upload_vertices).await?;
     }
     if let Some(b) = &req.base_model {
         check_base_model(&app, b, &req, mesh_params).await?;
@@ -494,7 +549,31 @@ mod tests {
                 json!({"meshes": ["a", "b"], "iterations": 100, "name": "../x"}),
                 "name",
             ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "loss": "supervised"}),
+                "\"ground_truth\": \"identity\"",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "loss": "geodesic", "ground_truth": "identity"}),
+                "only used by loss 'supervised'",
+            ),
+            (
+                json!({"meshes": ["a", "b"], "iterations": 100, "loss": "supervised", "ground_truth": "vts"}),
+                "unknown variant",
+            ),
         ];
+        let sup = req(
+            json!({"meshes": ["a", "b"], "iterations": 100, "loss": "supervised",
+            "ground_truth": "identity"}),
+        )
+        .unwrap();
+        assert_eq!(sup.ground_truth, Some(GroundTruth::Identity));
+        // the stored spec of a job without it reads back (old rows) and writes no field
+        let heat = req(json!({"meshes": ["a", "b"], "iterations": 100})).unwrap();
+        assert!(serde_json::to_value(&heat)
+            .unwrap()
+            .get("ground_truth")
+            .is_none());
         for (body, needle) in cases {
             let e = req(body.clone()).unwrap_err();
             assert!(e.contains(needle), "{body}: {e}");
