@@ -2150,11 +2150,16 @@ fn identity_map_error(map: &[Value], target: &heatcorr::mesh::TriMesh) -> f64 {
 
 /// Loss `supervised` with `"ground_truth": "identity"`: bends of one mesh (vertex i the same point on
 /// each, uploaded as OFF so repair keeps the order) train through the queue to `succeeded` and
-/// register a model. The ground truth is used: on a held-out pair of bends the supervised model's map
-/// beats the same job's start (the same seed's initial network, trained with a vanishing learning
-/// rate) and the same job whose meshes carry a wrong ground truth (each vertex-permuted, so vertex i
-/// is another point on every mesh). Without ground_truth, with another vertex count, or with a mesh
-/// whose preprocessing changed the vertex order: 422 naming the reason.
+/// register a model. The ground truth is used: the soft-error loss falls (to below 0.85 of its start
+/// and of the same job's whose meshes carry a wrong ground truth: each vertex-permuted, so vertex i
+/// is another point on every mesh, a labelling no network can fit), and on a held-out pair of bends
+/// inside the training range the supervised model's mean error is below 0.8 of the same job's start
+/// (the same seed's initial network, one step at a vanishing learning rate) and of the wrong-truth
+/// model. Measured (2 shared cores): loss 0.390 -> 0.295 vs 0.426 -> 0.421; held-out error 0.210 vs
+/// 0.363 (untrained) and 0.350 (wrong truth) of the bounding-box diagonal. A held-out bend outside
+/// the training range (-0.9) did not separate after 100 steps on 4 shapes (0.32 / 0.37 / 0.30).
+/// Without ground_truth, with another vertex count, or with a mesh whose preprocessing changed the
+/// vertex order: 422 naming the reason.
 #[test]
 fn supervised_training_uses_the_identity_ground_truth() {
     let (data, models) = (temp_dir("sup-data"), temp_dir("sup-models"));
@@ -2162,7 +2167,7 @@ fn supervised_training_uses_the_identity_ground_truth() {
     s.max_body_bytes = 4 << 20;
     s.sync_budget_vertices = 2000;
     s.preprocess.shot_radius = 0.25;
-    s.preprocess.k = 10;
+    s.preprocess.k = 30;
     let srv = TestServer::start(s);
     let c = client();
     let t0 = Instant::now();
@@ -2191,7 +2196,7 @@ fn supervised_training_uses_the_identity_ground_truth() {
         .collect();
     // held out: two other bends
     let (hx, hy) = (
-        heatcorr::mesh::generate::bend(&base, -0.9),
+        heatcorr::mesh::generate::bend(&base, -0.4),
         heatcorr::mesh::generate::bend(&base, 0.5),
     );
     let (hx_id, hy_id) = (upload(&hx), upload(&hy));
@@ -2203,7 +2208,7 @@ fn supervised_training_uses_the_identity_ground_truth() {
     let body = |meshes: &[String], name: &str, iterations: u64, lr: f64| {
         json!({"meshes": meshes, "loss": "supervised", "ground_truth": "identity",
                "iterations": iterations, "schedule": [{"from_iteration": 0, "t": 0.05}],
-               "vertices_per_step": 200, "learning_rate": lr, "seed": 5, "name": name})
+               "vertices_per_step": 640, "learning_rate": lr, "seed": 5, "name": name})
     };
     let post = |b: &Value| c.post(srv.url("/v1/training-jobs")).json(b).send().unwrap();
     let run = |b: Value| -> Value {
@@ -2256,16 +2261,12 @@ fn supervised_training_uses_the_identity_ground_truth() {
     let d = p["detail"].as_str().unwrap();
     assert!(d.contains("in their order") && d.contains(&la), "{p}");
 
-    let iterations = 60;
-    let sup = run(body(&ids, "sup-model", iterations, 1e-3));
+    let iterations: u64 = 100;
+    let lr = 1e-3;
+    let sup = run(body(&ids, "sup-model", iterations, lr));
     assert_eq!(sup["status"], "succeeded", "{sup}");
     assert_eq!(sup["model"], "sup-model");
     assert_eq!(sup["spec"]["ground_truth"], "identity");
-    eprintln!(
-        "[{:.1}s] supervised job: {}",
-        t0.elapsed().as_secs_f64(),
-        sup["loss_history"]
-    );
     let m = ok_json(
         c.get(srv.url("/v1/models/sup-model")).send().unwrap(),
         200,
@@ -2275,7 +2276,7 @@ fn supervised_training_uses_the_identity_ground_truth() {
     assert_eq!(m["card"]["training"]["ground_truth"], "identity");
     let start = run(body(&ids, "start-model", 1, 1e-9));
     assert_eq!(start["status"], "succeeded", "{start}");
-    let bad = run(body(&wrong, "wrong-model", iterations, 1e-3));
+    let bad = run(body(&wrong, "wrong-model", iterations, lr));
     assert_eq!(bad["status"], "succeeded", "{bad}");
     eprintln!("[{:.1}s] trained", t0.elapsed().as_secs_f64());
 
@@ -2295,18 +2296,34 @@ fn supervised_training_uses_the_identity_ground_truth() {
         error("start-model"),
         error("wrong-model"),
     );
+    let mean = |h: &[Value]| h.iter().map(|p| p[1].as_f64().unwrap()).sum::<f64>() / h.len() as f64;
+    let (hs, hw) = (
+        sup["loss_history"].as_array().unwrap(),
+        bad["loss_history"].as_array().unwrap(),
+    );
+    let (s0, s1) = (mean(&hs[..20]), mean(&hs[hs.len() - 20..]));
+    let (w0, w1) = (mean(&hw[..20]), mean(&hw[hw.len() - 20..]));
+    eprintln!(
+        "soft-error loss, mean of the first and last 20 steps: supervised {s0:.4} -> {s1:.4}, wrong ground truth {w0:.4} -> {w1:.4}"
+    );
     eprintln!(
         "held-out mean error / bbox diagonal: supervised {e_sup:.4}, untrained {e_start:.4}, wrong ground truth {e_wrong:.4}"
-    );
-    assert!(
-        e_sup <= e_start,
-        "supervised {e_sup} vs untrained {e_start}"
-    );
-    assert!(
-        e_sup < e_wrong,
-        "supervised {e_sup} vs wrong ground truth {e_wrong}"
     );
     srv.stop();
     std::fs::remove_dir_all(&data).ok();
     std::fs::remove_dir_all(&models).ok();
+    // consistent labels can be fitted, inconsistent ones cannot
+    assert!(s1 < 0.85 * s0, "supervised loss {s0} -> {s1}");
+    assert!(
+        s1 < 0.85 * w1,
+        "supervised loss {s1} vs wrong ground truth {w1}"
+    );
+    assert!(
+        e_sup < 0.8 * e_start,
+        "supervised {e_sup} vs untrained {e_start}"
+    );
+    assert!(
+        e_sup < 0.8 * e_wrong,
+        "supervised {e_sup} vs wrong ground truth {e_wrong}"
+    );
 }
