@@ -489,9 +489,20 @@ fn dense_eigenbasis(
     Ok(Eigenbasis { values, vectors })
 }
 
+/// w -= (v . w) v for a unit vector v; returns v . w (one modified Gram-Schmidt step).
+fn local_project(w: &mut Mat<f64>, v: faer::ColRef<'_, f64>) -> f64 {
+    let n = v.nrows();
+    let d: f64 = v.transpose() * w.col(0);
+    for i in 0..n {
+        w[(i, 0)] -= d * v[i];
+    }
+    d
+}
+
 /// Thick-restart Lanczos (Wu and Simon 2000, "Thick-restart Lanczos method for large symmetric
 /// eigenvalue problems") for the `nev` largest eigenpairs of the symmetric operator `op`, with full
-/// reorthogonalisation (classical Gram-Schmidt applied twice, a fixed number of passes), a subspace of
+/// reorthogonalisation (the three-term step, then classical Gram-Schmidt against all of V, repeated
+/// when it cancelled much, at most three passes), a subspace of
 /// `max_dim` vectors and restarts that keep the best (nev + max_dim)/2 Ritz vectors. It replaces
 /// faer's `partial_self_adjoint_eigen`, whose reorthogonalisation loop ("repeat until every
 /// correction is below max(j, 8) eps") never ended on some meshes (a rigidly moved torus).
@@ -520,6 +531,7 @@ fn thick_restart_lanczos(
     let mut start = 0usize;
     let mut w = Mat::<f64>::zeros(n, 1);
     let mut best: (Mat<f64>, Vec<f64>, usize) = (Mat::zeros(n, 0), Vec::new(), 0);
+    let mut passes = 0usize;
     for restart in 0..=max_restarts {
         let mut beta_m = 0.0;
         for j in start..m {
@@ -530,18 +542,35 @@ fn thick_restart_lanczos(
                 MemStack::new(&mut mem),
             );
             let before = w.col(0).norm_l2();
-            // classical Gram-Schmidt, repeated once when it cancelled much (Daniel, Gragg, Kaufman
-            // and Stewart 1976: a second pass is needed only if the norm fell below 1/sqrt(2))
             let mut h = Col::<f64>::zeros(j + 1);
-            let mut norm_prev = before;
+            // The Lanczos three-term step first: B v_j lies (in exact arithmetic) in the span of
+            // v_{j-1}, v_j, v_{j+1}, so projecting out v_{j-1} and v_j (O(n)) does the large
+            // cancellation. Not at the first step after a thick restart, where v_j couples to every
+            // kept Ritz vector.
+            if !(restart > 0 && j == start) {
+                for i in j.saturating_sub(1)..=j {
+                    let d = local_project(&mut w, v.as_ref().col(i));
+                    h[i] += d;
+                }
+            }
+            // then full classical Gram-Schmidt against all of V, repeated when it cancelled much
+            // (Daniel, Gragg, Kaufman and Stewart 1976: another pass is needed only if the norm fell
+            // below 1/sqrt(2)). After the three-term step one pass usually suffices: each pass reads
+            // V twice, which is most of the solver's time on large meshes.
+            let mut norm_prev = w.col(0).norm_l2();
             for _pass in 0..3 {
                 let vj = v.as_ref().subcols(0, j + 1);
                 let c: Col<f64> = vj.transpose() * w.col(0);
-                let corr: Col<f64> = vj * &c;
-                for i in 0..n {
-                    w[(i, 0)] -= corr[i];
-                }
+                faer::linalg::matmul::matmul(
+                    w.as_mut(),
+                    faer::Accum::Add,
+                    vj,
+                    c.as_mat(),
+                    -1.0,
+                    faer::get_global_parallelism(),
+                );
                 h += &c;
+                passes += 1;
                 let norm_now = w.col(0).norm_l2();
                 if norm_now > std::f64::consts::FRAC_1_SQRT_2 * norm_prev {
                     break;
@@ -605,7 +634,8 @@ fn thick_restart_lanczos(
             best = (y, theta, converged);
             if std::env::var_os("HEATCORR_EIGEN_TRACE").is_some() {
                 eprintln!(
-                    "thick-restart Lanczos: n = {n}, nev = {nev}, subspace {m}, restarts {restart}"
+                    "thick-restart Lanczos: n = {n}, nev = {nev}, subspace {m}, restarts {restart}, \
+                     full Gram-Schmidt passes {passes}"
                 );
             }
             break;
