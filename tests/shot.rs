@@ -448,3 +448,57 @@ fn speed_on_a_faust_sized_mesh() {
         }
     }
 }
+
+/// The 50k-vertex shape of `heatcorr bench preprocess` (a radially modulated icosphere simplified to
+/// 50k vertices), at unit area.
+fn bumpy_sphere_50k() -> TriMesh {
+    let mut m = icosphere(7);
+    for p in m.positions.iter_mut() {
+        let r = 1.0 + 0.25 * (3.0 * p[0]).sin() * (2.0 * p[1]).cos() + 0.1 * (5.0 * p[2]).sin();
+        *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
+    }
+    let m = heatcorr::mesh::simplify::simplify(&m, 50_000).mesh;
+    heatcorr::mesh::repair::normalise(&m).unwrap().0
+}
+
+/// SHOT on the 50k-vertex benchmark shape (about 1300 neighbours per vertex at R = 0.09), wall and
+/// CPU time with 1 and 2 threads. Ignored by default (minutes in the test profile); run with
+/// `cargo test --release --test shot -- --ignored --nocapture speed_on_a_50k`.
+#[test]
+#[ignore]
+fn speed_on_a_50k_vertex_mesh() {
+    let unit = bumpy_sphere_50k();
+    let params = ShotParams::paper(0.09);
+    let threads: Vec<usize> = std::env::var("SHOT_BENCH_THREADS")
+        .ok()
+        .map(|s| s.split(',').filter_map(|t| t.parse().ok()).collect())
+        .unwrap_or_else(|| vec![2]);
+    for t in threads {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(t)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let reps = 3;
+            let mut walls = Vec::new();
+            let mut cpus = Vec::new();
+            let mut invalid = 0;
+            for _ in 0..reps {
+                let cpu0 = process_cpu_seconds();
+                let t0 = Instant::now();
+                let d = shot(&unit.positions, &unit.faces, &params);
+                walls.push(t0.elapsed().as_secs_f64());
+                cpus.push(cpu0.zip(process_cpu_seconds()).map_or(f64::NAN, |(a, b)| b - a));
+                invalid = d.invalid.iter().filter(|&&b| b).count();
+            }
+            walls.sort_by(f64::total_cmp);
+            cpus.sort_by(f64::total_cmp);
+            println!(
+                "SHOT on the bumpy sphere ({} vertices, R = 0.09, {t} thread(s)): median wall {:.3} s, median cpu {:.3} s (walls {walls:.3?}), {invalid} invalid",
+                unit.positions.len(),
+                walls[reps / 2],
+                cpus[reps / 2],
+            );
+        });
+    }
+}

@@ -176,6 +176,7 @@ pub fn shot_with_normals(
                         neighbours.push(Neighbour {
                             q,
                             d2: r.distance,
+                            distance: r.distance.sqrt(),
                             vertex: v,
                         });
                     }
@@ -204,7 +205,7 @@ pub fn shot_with_normals(
                 vote_neighbour(
                     &mut hist,
                     nb.q,
-                    nb.d2.sqrt(),
+                    nb.distance,
                     *normal,
                     &frame,
                     radius,
@@ -221,11 +222,13 @@ pub fn shot_with_normals(
     ShotDescriptors { values, invalid }
 }
 
-/// A neighbour of the key point: offset q = p_i - p, squared distance, vertex index.
+/// A neighbour of the key point: offset q = p_i - p, squared distance, distance, vertex index.
 #[derive(Clone, Copy, Debug)]
 struct Neighbour {
     q: [f64; 3],
     d2: f64,
+    /// sqrt(d2), taken once for the frame weight and the vote.
+    distance: f64,
     vertex: u32,
 }
 
@@ -261,7 +264,7 @@ fn local_reference_frame(
     let mut sum_w = 0.0;
     for nb in neighbours {
         let w = match weighting {
-            FrameWeighting::Paper => radius - nb.d2.sqrt(),
+            FrameWeighting::Paper => radius - nb.distance,
             FrameWeighting::ReferenceCode => radius - nb.d2,
         };
         let q = nb.q;
@@ -373,6 +376,12 @@ fn vote_neighbour(
     binning: HistogramBinning,
 ) {
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    // Written without data-dependent branches where the reference implementations have them (about
+    // half of them mispredict): in each dimension the own entry gets 1 - |t| and the adjacent one
+    // |t|, or 0 where the vote does not spill. That is the same arithmetic, bit for bit: 1 + t with
+    // t <= 0 is 1 - |t| in IEEE arithmetic, h - t is h + |t|, and adding +0 to an entry (every entry
+    // is >= +0) leaves it unchanged. The test `batched_votes_equal_the_per_branch_specification`
+    // compares this function with the branching form bit for bit.
     let cosine = dot(normal, frame.z).clamp(-1.0, 1.0);
     let tiny = |v: f64| if v.abs() < 1e-30 { 0.0 } else { v };
     let (x, y, z) = (
@@ -381,107 +390,98 @@ fn vote_neighbour(
         tiny(dot(q, frame.z)),
     );
 
-    let azimuth = (x != 0.0 || y != 0.0).then(|| y.atan2(x));
-    let sector = azimuth_sector(azimuth);
+    let has_azimuth = x != 0.0 || y != 0.0;
+    let azimuth = if has_azimuth { y.atan2(x) } else { 0.0 };
+    let sector = if has_azimuth {
+        azimuth_sector(azimuth)
+    } else {
+        0
+    };
     let outer = distance > radius / 2.0;
     let upper = z > 0.0;
     let volume = sector * 4 + 2 * outer as usize + upper as usize;
 
-    // cosine entry: round((1 + cos) * 10 / 2), residual in [-1/2, 1/2]
+    // cosine entry: round((1 + cos) * 10 / 2), residual in [-1/2, 1/2]; position >= 0, so the
+    // truncating cast is the floor
     let position = (1.0 + cosine) * COSINE_BINS as f64 / 2.0;
-    let step = ((position + 0.5).floor() as usize).min(COSINE_BINS);
+    let step = ((position + 0.5) as usize).min(COSINE_BINS);
     let residual = position - step as f64;
     let base = volume * HIST_LEN;
     let mut own = 1.0 - residual.abs();
-    let adjacent_entry = match binning {
+    let (adjacent_entry, adjacent_weight) = match binning {
         HistogramBinning::Corrected => {
             if residual > 0.0 {
-                Some(step + 1)
-            } else if residual < 0.0 {
-                step.checked_sub(1)
+                (step + 1, residual.abs())
+            } else if residual < 0.0 && step > 0 {
+                (step - 1, residual.abs())
             } else {
-                None
+                (step, 0.0) // no adjacent entry
             }
         }
-        HistogramBinning::ReferenceCode => Some(if residual > 0.0 {
-            (step + 1) % COSINE_BINS
-        } else {
-            (step + COSINE_BINS - 1) % COSINE_BINS
-        }),
+        HistogramBinning::ReferenceCode => {
+            if residual > 0.0 {
+                ((step + 1) % COSINE_BINS, residual.abs())
+            } else {
+                ((step + COSINE_BINS - 1) % COSINE_BINS, residual.abs())
+            }
+        }
     };
-    if let Some(e) = adjacent_entry {
-        hist[base + e] += residual.abs();
-    }
+    hist[base + adjacent_entry] += adjacent_weight;
 
-    // radial shells
+    // radial shells, centres at R/4 and 3R/4
     let half = radius / 2.0;
-    if outer {
-        let t = (distance - 0.75 * radius) / half;
-        if distance > 0.75 * radius {
-            own += 1.0 - t;
-        } else {
-            own += 1.0 + t;
-            hist[(volume - 2) * HIST_LEN + step] -= t;
-        }
+    let (centre, spill_volume, spills) = if outer {
+        (0.75 * radius, volume - 2, !(distance > 0.75 * radius))
     } else {
-        let t = (distance - 0.25 * radius) / half;
-        if distance < 0.25 * radius {
-            own += 1.0 + t;
-        } else {
-            own += 1.0 - t;
-            hist[(volume + 2) * HIST_LEN + step] += t;
-        }
-    }
+        (0.25 * radius, volume + 2, !(distance < 0.25 * radius))
+    };
+    let t = ((distance - centre) / half).abs();
+    own += 1.0 - t;
+    hist[spill_volume * HIST_LEN + step] += if spills { t } else { 0.0 };
 
-    // elevation halves (inclination from +z)
+    // elevation halves (inclination from +z), centres at 45 and 135 degrees
     let inclination = (z / distance).clamp(-1.0, 1.0).acos();
-    if upper {
-        let t = (inclination - FRAC_PI_4) / FRAC_PI_2;
-        if inclination < FRAC_PI_4 {
-            own += 1.0 + t;
-        } else {
-            own += 1.0 - t;
-            hist[(volume - 1) * HIST_LEN + step] += t;
-        }
+    let (centre, spill_volume, spills) = if upper {
+        (FRAC_PI_4, volume - 1, !(inclination < FRAC_PI_4))
     } else {
-        let t = (inclination - 3.0 * FRAC_PI_4) / FRAC_PI_2;
-        if inclination > 3.0 * FRAC_PI_4 {
-            own += 1.0 - t;
-        } else {
-            own += 1.0 + t;
-            hist[(volume + 1) * HIST_LEN + step] -= t;
-        }
-    }
+        (
+            3.0 * FRAC_PI_4,
+            volume + 1,
+            !(inclination > 3.0 * FRAC_PI_4),
+        )
+    };
+    let t = ((inclination - centre) / FRAC_PI_2).abs();
+    own += 1.0 - t;
+    hist[spill_volume * HIST_LEN + step] += if spills { t } else { 0.0 };
 
     // azimuth sectors (undefined on the z axis: no vote there)
-    if let Some(azimuth) = azimuth {
+    if has_azimuth {
         let wrap = match binning {
             HistogramBinning::Corrected => VOLUMES,
             HistogramBinning::ReferenceCode => VOLUMES - 4,
         };
         let centre = -PI + FRAC_PI_4 * (sector as f64 + 0.5);
         let t = ((azimuth - centre) / FRAC_PI_4).clamp(-0.5, 0.5);
-        if t > 0.0 {
-            own += 1.0 - t;
-            hist[((volume + 4) % wrap) * HIST_LEN + step] += t;
+        let spill_volume = if t > 0.0 {
+            (volume + 4) % wrap
         } else {
-            own += 1.0 + t;
-            hist[((volume + wrap - 4) % wrap) * HIST_LEN + step] -= t;
-        }
+            (volume + wrap - 4) % wrap
+        };
+        own += 1.0 - t.abs();
+        hist[spill_volume * HIST_LEN + step] += t.abs();
     }
 
     hist[base + step] += own;
 }
 
-/// Azimuth sector s in 0..8 covering [-180 + 45 s, -135 + 45 s) degrees of the azimuth atan2(y, x); a
-/// point on the z axis (no azimuth) belongs to sector 0, as in the original code.
+/// Azimuth sector s in 0..8 covering [-180 + 45 s, -135 + 45 s) degrees of the azimuth atan2(y, x)
+/// (a point on the z axis, with no azimuth, belongs to sector 0, as in the original code). The
+/// saturating cast is floor(max(0, .)) without a call to libm's floor (x86-64 has no SSE4.1
+/// rounding by default): it truncates towards zero, which is the floor for non-negative values,
+/// sends negative values to 0, and NaN to 0 as floor(NaN).max(0.0) does.
 #[inline(always)]
-fn azimuth_sector(azimuth: Option<f64>) -> usize {
-    let Some(a) = azimuth else { return 0 };
-    (((a + std::f64::consts::PI) / std::f64::consts::FRAC_PI_4)
-        .floor()
-        .max(0.0) as usize)
-        .min(7)
+fn azimuth_sector(azimuth: f64) -> usize {
+    (((azimuth + std::f64::consts::PI) / std::f64::consts::FRAC_PI_4) as usize).min(7)
 }
 
 /// Normalise the descriptor to unit L2 norm (the authors' revision of the paper's sum normalisation,
@@ -675,6 +675,313 @@ fn is_finite3(a: [f64; 3]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The vote as first written, with the branches of the reference implementations: the
+    /// specification that [`vote_neighbour`] must reproduce bit for bit.
+    fn vote_neighbour_per_branch(
+        hist: &mut [f64; SHOT_DIM],
+        q: [f64; 3],
+        distance: f64,
+        normal: [f64; 3],
+        frame: &Frame,
+        radius: f64,
+        binning: HistogramBinning,
+    ) {
+        use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+        let cosine = dot(normal, frame.z).clamp(-1.0, 1.0);
+        let tiny = |v: f64| if v.abs() < 1e-30 { 0.0 } else { v };
+        let (x, y, z) = (
+            tiny(dot(q, frame.x)),
+            tiny(dot(q, frame.y)),
+            tiny(dot(q, frame.z)),
+        );
+        let azimuth = (x != 0.0 || y != 0.0).then(|| y.atan2(x));
+        let sector = match azimuth {
+            Some(a) => (((a + PI) / FRAC_PI_4).floor().max(0.0) as usize).min(7),
+            None => 0,
+        };
+        let outer = distance > radius / 2.0;
+        let upper = z > 0.0;
+        let volume = sector * 4 + 2 * outer as usize + upper as usize;
+        let position = (1.0 + cosine) * COSINE_BINS as f64 / 2.0;
+        let step = ((position + 0.5).floor() as usize).min(COSINE_BINS);
+        let residual = position - step as f64;
+        let base = volume * HIST_LEN;
+        let mut own = 1.0 - residual.abs();
+        let adjacent_entry = match binning {
+            HistogramBinning::Corrected => {
+                if residual > 0.0 {
+                    Some(step + 1)
+                } else if residual < 0.0 {
+                    step.checked_sub(1)
+                } else {
+                    None
+                }
+            }
+            HistogramBinning::ReferenceCode => Some(if residual > 0.0 {
+                (step + 1) % COSINE_BINS
+            } else {
+                (step + COSINE_BINS - 1) % COSINE_BINS
+            }),
+        };
+        if let Some(e) = adjacent_entry {
+            hist[base + e] += residual.abs();
+        }
+        let half = radius / 2.0;
+        if outer {
+            let t = (distance - 0.75 * radius) / half;
+            if distance > 0.75 * radius {
+                own += 1.0 - t;
+            } else {
+                own += 1.0 + t;
+                hist[(volume - 2) * HIST_LEN + step] -= t;
+            }
+        } else {
+            let t = (distance - 0.25 * radius) / half;
+            if distance < 0.25 * radius {
+                own += 1.0 + t;
+            } else {
+                own += 1.0 - t;
+                hist[(volume + 2) * HIST_LEN + step] += t;
+            }
+        }
+        let inclination = (z / distance).clamp(-1.0, 1.0).acos();
+        if upper {
+            let t = (inclination - FRAC_PI_4) / FRAC_PI_2;
+            if inclination < FRAC_PI_4 {
+                own += 1.0 + t;
+            } else {
+                own += 1.0 - t;
+                hist[(volume - 1) * HIST_LEN + step] += t;
+            }
+        } else {
+            let t = (inclination - 3.0 * FRAC_PI_4) / FRAC_PI_2;
+            if inclination > 3.0 * FRAC_PI_4 {
+                own += 1.0 - t;
+            } else {
+                own += 1.0 + t;
+                hist[(volume + 1) * HIST_LEN + step] -= t;
+            }
+        }
+        if let Some(azimuth) = azimuth {
+            let wrap = match binning {
+                HistogramBinning::Corrected => VOLUMES,
+                HistogramBinning::ReferenceCode => VOLUMES - 4,
+            };
+            let centre = -PI + FRAC_PI_4 * (sector as f64 + 0.5);
+            let t = ((azimuth - centre) / FRAC_PI_4).clamp(-0.5, 0.5);
+            if t > 0.0 {
+                own += 1.0 - t;
+                hist[((volume + 4) % wrap) * HIST_LEN + step] += t;
+            } else {
+                own += 1.0 + t;
+                hist[((volume + wrap - 4) % wrap) * HIST_LEN + step] -= t;
+            }
+        }
+        hist[base + step] += own;
+    }
+
+    /// SHOT as first written: one vertex after the other, one radius query each, the frame from
+    /// the queried neighbours, then [`vote_neighbour_per_branch`] for each neighbour in query order.
+    fn shot_per_vertex_specification(
+        positions: &[[f64; 3]],
+        normals: &[[f64; 3]],
+        params: &ShotParams,
+    ) -> ShotDescriptors {
+        let n = positions.len();
+        let mut values = vec![0f32; n * SHOT_DIM];
+        let mut invalid = vec![true; n];
+        let radius = params.radius;
+        let tree = ImmutableKdTree::<f64, 3>::new_from_slice(positions).unwrap();
+        for i in 0..n {
+            let centre = positions[i];
+            let mut neighbours = Vec::new();
+            tree.query(&centre)
+                .within::<SquaredEuclidean<f64>>(radius * radius)
+                .unsorted()
+                .visit(|r| {
+                    if r.item as usize != i {
+                        let p = positions[r.item as usize];
+                        neighbours.push(Neighbour {
+                            q: [p[0] - centre[0], p[1] - centre[1], p[2] - centre[2]],
+                            d2: r.distance,
+                            distance: r.distance.sqrt(),
+                            vertex: r.item,
+                        });
+                    }
+                });
+            if neighbours.len() < params.min_neighbours.max(1) {
+                continue;
+            }
+            let Some(frame) =
+                local_reference_frame(&neighbours, radius, params.frame_weighting, &mut Vec::new())
+            else {
+                continue;
+            };
+            let skip_d2 = match params.binning {
+                HistogramBinning::Corrected => 1e-30,
+                HistogramBinning::ReferenceCode => 1e-6,
+            };
+            let mut hist = [0f64; SHOT_DIM];
+            for nb in &neighbours {
+                if nb.d2 >= skip_d2 {
+                    let normal = normals.get(nb.vertex as usize).copied().unwrap_or([0.0; 3]);
+                    vote_neighbour_per_branch(
+                        &mut hist,
+                        nb.q,
+                        nb.d2.sqrt(),
+                        normal,
+                        &frame,
+                        radius,
+                        params.binning,
+                    );
+                }
+            }
+            if normalise_descriptor(&mut hist) {
+                for (o, h) in values[i * SHOT_DIM..(i + 1) * SHOT_DIM]
+                    .iter_mut()
+                    .zip(&hist)
+                {
+                    *o = *h as f32;
+                }
+                invalid[i] = false;
+            }
+        }
+        ShotDescriptors { values, invalid }
+    }
+
+    fn all_params(radius: f64) -> Vec<ShotParams> {
+        let mut out = Vec::new();
+        for frame_weighting in [FrameWeighting::Paper, FrameWeighting::ReferenceCode] {
+            for binning in [HistogramBinning::Corrected, HistogramBinning::ReferenceCode] {
+                out.push(ShotParams {
+                    frame_weighting,
+                    binning,
+                    ..ShotParams::paper(radius)
+                });
+            }
+        }
+        out
+    }
+
+    fn assert_bitwise_equal(a: &ShotDescriptors, b: &ShotDescriptors, label: &str) {
+        assert_eq!(a.invalid, b.invalid, "{label}: invalid flags");
+        assert_eq!(a.values.len(), b.values.len());
+        let differing = a
+            .values
+            .iter()
+            .zip(&b.values)
+            .filter(|(x, y)| x.to_bits() != y.to_bits())
+            .count();
+        assert_eq!(differing, 0, "{label}: {differing} values differ");
+    }
+
+    #[test]
+    fn batched_votes_equal_the_per_branch_specification() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let (fx, fy, fz) = ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]);
+        let axes = Frame {
+            x: fx,
+            y: fy,
+            z: fz,
+        };
+        // a tilted frame too (from the eigen solver of a random symmetric matrix)
+        let m = [[2.0, 0.3, -0.4], [0.3, 1.0, 0.2], [-0.4, 0.2, 0.5]];
+        let (_, v) = symmetric_eigen3(m);
+        let x = [v[0][0], v[1][0], v[2][0]];
+        let z = [v[0][2], v[1][2], v[2][2]];
+        let tilted = Frame {
+            x,
+            y: cross(z, x),
+            z,
+        };
+        let radius = 0.37;
+        let mut votes = 0usize;
+        for frame in [axes, tilted] {
+            for binning in [HistogramBinning::Corrected, HistogramBinning::ReferenceCode] {
+                let mut a = [0f64; SHOT_DIM];
+                let mut b = [0f64; SHOT_DIM];
+                for k in 0..200_000 {
+                    // random offsets, with the boundary cases forced often: distances at 0, R/4,
+                    // R/2, 3R/4, R, points on the z axis and in the xy plane, azimuths on sector
+                    // boundaries and centres, cosines at the bin centres and boundaries
+                    let mut d = match k % 7 {
+                        0 => [0.0, 0.25, 0.5, 0.75, 1.0][rng.random_range(0..5)] * radius,
+                        _ => rng.random_range(0.0..radius),
+                    };
+                    if d == 0.0 {
+                        d = 1e-9;
+                    }
+                    let incl = match k % 5 {
+                        0 => {
+                            [0.0, 0.25, 0.5, 0.75, 1.0][rng.random_range(0..5)]
+                                * std::f64::consts::PI
+                        }
+                        _ => rng.random_range(0.0..std::f64::consts::PI),
+                    };
+                    let az = match k % 3 {
+                        0 => rng.random_range(-8i32..=8) as f64 * std::f64::consts::PI / 8.0,
+                        _ => rng.random_range(-std::f64::consts::PI..std::f64::consts::PI),
+                    };
+                    let local = [
+                        d * incl.sin() * az.cos(),
+                        d * incl.sin() * az.sin(),
+                        d * incl.cos(),
+                    ];
+                    let q = [0, 1, 2].map(|r| {
+                        local[0] * frame.x[r] + local[1] * frame.y[r] + local[2] * frame.z[r]
+                    });
+                    let c: f64 = match k % 4 {
+                        0 => rng.random_range(-10i32..=10) as f64 / 10.0,
+                        _ => rng.random_range(-1.0..1.0),
+                    };
+                    let s = (1.0 - c * c).max(0.0).sqrt();
+                    let normal = [0, 1, 2].map(|r| s * frame.x[r] + c * frame.z[r]);
+                    let dist = dot(q, q).sqrt();
+                    vote_neighbour(&mut a, q, dist, normal, &frame, radius, binning);
+                    vote_neighbour_per_branch(&mut b, q, dist, normal, &frame, radius, binning);
+                    votes += 1;
+                    if k % 1000 == 999 {
+                        for (e, (u, w)) in a.iter().zip(&b).enumerate() {
+                            assert_eq!(
+                                u.to_bits(),
+                                w.to_bits(),
+                                "{binning:?}, vote {k}, entry {e}"
+                            );
+                        }
+                    }
+                }
+            }
+        }
+        assert_eq!(votes, 800_000);
+    }
+
+    #[test]
+    fn optimised_shot_equals_the_per_vertex_specification() {
+        // a jittered icosphere and a jittered torus at a radius that gives ~100-300 neighbours
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut meshes = vec![
+            crate::mesh::generate::icosphere(4),
+            crate::mesh::generate::torus(1.0, 0.35, 60, 24),
+        ];
+        for m in meshes.iter_mut() {
+            for p in m.positions.iter_mut() {
+                for c in p.iter_mut() {
+                    *c += rng.random_range(-0.005..0.005);
+                }
+            }
+        }
+        for (mesh, radius) in meshes.iter().zip([0.3, 0.35]) {
+            for params in all_params(radius) {
+                let normals = vertex_normals(&mesh.positions, &mesh.faces, params.normals);
+                let fast = shot_with_normals(&mesh.positions, &normals, &params);
+                let spec = shot_per_vertex_specification(&mesh.positions, &normals, &params);
+                assert!(fast.invalid.iter().filter(|&&b| !b).count() > mesh.positions.len() / 2);
+                assert_bitwise_equal(&fast, &spec, &format!("{params:?}"));
+            }
+        }
+    }
 
     #[test]
     fn jacobi_eigen_reconstructs() {
@@ -705,6 +1012,7 @@ mod tests {
             .map(|(k, &q)| Neighbour {
                 q,
                 d2: dot(q, q),
+                distance: dot(q, q).sqrt(),
                 vertex: k as u32,
             })
             .collect()
