@@ -80,25 +80,31 @@ pub struct Eigenbasis {
     pub vectors: Mat<f64>,
 }
 
-/// y = W x for a sparse W and dense x (n x m).
+/// y = W x for a sparse W and dense x (n x m), the columns in parallel (each one is computed in
+/// the same order as sequentially, so the result does not depend on the thread count).
 pub(crate) fn sparse_times_dense(w: &SparseColMat<usize, f64>, x: MatRef<'_, f64>) -> Mat<f64> {
+    use rayon::prelude::*;
     let n = w.nrows();
-    let mut y = Mat::<f64>::zeros(n, x.ncols());
     let col_ptr = w.symbolic().col_ptr();
     let row_idx = w.symbolic().row_idx();
     let val = w.val();
-    for c in 0..x.ncols() {
-        for j in 0..w.ncols() {
-            let xj = x[(j, c)];
-            if xj == 0.0 {
-                continue;
+    let columns: Vec<Vec<f64>> = (0..x.ncols())
+        .into_par_iter()
+        .map(|c| {
+            let mut y = vec![0.0f64; n];
+            for j in 0..w.ncols() {
+                let xj = x[(j, c)];
+                if xj == 0.0 {
+                    continue;
+                }
+                for p in col_ptr[j]..col_ptr[j + 1] {
+                    y[row_idx[p]] += val[p] * xj;
+                }
             }
-            for p in col_ptr[j]..col_ptr[j + 1] {
-                y[(row_idx[p], c)] += val[p] * xj;
-            }
-        }
-    }
-    y
+            y
+        })
+        .collect();
+    Mat::<f64>::from_fn(n, x.ncols(), |i, c| columns[c][i])
 }
 
 /// Largest relative residual max_i ||W phi_i - lambda_i M phi_i|| / ||M phi_i|| / max(1, lambda_i).
