@@ -88,23 +88,19 @@ pub(crate) fn sparse_times_dense(w: &SparseColMat<usize, f64>, x: MatRef<'_, f64
     let col_ptr = w.symbolic().col_ptr();
     let row_idx = w.symbolic().row_idx();
     let val = w.val();
-    let columns: Vec<Vec<f64>> = (0..x.ncols())
-        .into_par_iter()
-        .map(|c| {
-            let mut y = vec![0.0f64; n];
-            for j in 0..w.ncols() {
-                let xj = x[(j, c)];
-                if xj == 0.0 {
-                    continue;
-                }
-                for p in col_ptr[j]..col_ptr[j + 1] {
-                    y[row_idx[p]] += val[p] * xj;
-                }
+    let mut y = Mat::<f64>::zeros(n, x.ncols());
+    y.par_col_iter_mut().enumerate().for_each(|(c, mut yc)| {
+        for j in 0..w.ncols() {
+            let xj = x[(j, c)];
+            if xj == 0.0 {
+                continue;
             }
-            y
-        })
-        .collect();
-    Mat::<f64>::from_fn(n, x.ncols(), |i, c| columns[c][i])
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                yc[row_idx[p]] += val[p] * xj;
+            }
+        }
+    });
+    y
 }
 
 /// Largest relative residual max_i ||W phi_i - lambda_i M phi_i|| / ||M phi_i|| / max(1, lambda_i).
