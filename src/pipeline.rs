@@ -28,7 +28,8 @@ pub enum PreprocessError {
     Params(String),
 }
 
-/// Wall-clock milliseconds per phase.
+/// Wall-clock milliseconds per phase. `eigen` and `shot` run at the same time (their sum exceeds the
+/// time they took together; `total` is the whole wall clock).
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct Timings {
     pub load: f64,
@@ -138,22 +139,31 @@ pub fn preprocess(
     };
     timings.laplacian = ms(t);
 
-    let t = Instant::now();
+    // The eigenbasis and SHOT are independent. The eigensolver's sparse solves run on one thread,
+    // so SHOT (parallel over vertices) runs beside it and takes the other core.
     let opts = EigenOptions {
         k: params.k,
         ..EigenOptions::default()
     };
-    let basis = eigen::eigenbasis(&stiffness, &mass, &opts)
-        .map_err(|e| PreprocessError::Numerical(e.to_string()))?;
-    timings.eigen = ms(t);
-    let eigen_residual_max = eigen::residual_max(&stiffness, &mass, &basis);
-    let orthonormality_max = eigen::orthonormality_max(&mass, &basis);
-
-    let t = Instant::now();
     // the shape has unit area: a fraction of sqrt(area) is the radius itself
     let shot_params = ShotParams::paper(params.shot_radius);
-    let descriptors = shot::shot(&mesh.positions, &mesh.faces, &shot_params);
-    timings.shot = ms(t);
+    let ((basis, eigen_ms), (descriptors, shot_ms)) = rayon::join(
+        || {
+            let t = Instant::now();
+            (eigen::eigenbasis(&stiffness, &mass, &opts), ms(t))
+        },
+        || {
+            let t = Instant::now();
+            (
+                shot::shot(&mesh.positions, &mesh.faces, &shot_params),
+                ms(t),
+            )
+        },
+    );
+    let basis = basis.map_err(|e| PreprocessError::Numerical(e.to_string()))?;
+    (timings.eigen, timings.shot) = (eigen_ms, shot_ms);
+    let eigen_residual_max = eigen::residual_max(&stiffness, &mass, &basis);
+    let orthonormality_max = eigen::orthonormality_max(&mass, &basis);
 
     // Compose upload -> repaired -> processing.
     let upload_lift: Vec<LiftPoint> = repaired

@@ -837,7 +837,9 @@ mod tests {
             let e = rel_err(&got.to_rows(), &want);
             assert!(e < 1e-5, "config {c}: relative error {e}");
             // the fused inference pass computes the taped pass's values bit for bit
-            let (taped, _) = host.forward_taped(&Batch::from_rows(&x, n, cfg.width)).unwrap();
+            let (taped, _) = host
+                .forward_taped(&Batch::from_rows(&x, n, cfg.width))
+                .unwrap();
             assert_eq!(got, taped, "config {c}: fused and taped forward differ");
             assert!(host.forward(&Batch::zeros(n, cfg.width + 1)).is_err());
         }
