@@ -59,25 +59,33 @@ pub struct MatchArgs {
 
 pub fn run(args: MatchArgs) -> Result<(), String> {
     let t0 = std::time::Instant::now();
-    let model =
-        load_model(&args.model).map_err(|e| format!("model {}: {e}", args.model.display()))?;
-    let load_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let params = model
-        .preprocess
-        .clone()
+    let model_error =
+        |e: heatcorr::fmnet::FmNetError| format!("model {}: {e}", args.model.display());
+    let params = heatcorr::fmnet::model_file::model_preprocess_params(&args.model)
+        .map_err(model_error)?
         .unwrap_or_else(PreprocessParams::default);
     let limits = heatcorr::mesh::io::ReadOptions {
         max_vertices: args.max_vertices,
     };
-    let t1 = std::time::Instant::now();
-    // the two shapes at once: parts of preprocessing (the sparse Cholesky, SHOT's neighbourhoods)
-    // leave a core idle
-    let (src, tgt) = rayon::join(
-        || data::load_shape(&args.source, &params, &limits, None),
-        || data::load_shape(&args.target, &params, &limits, None),
+    let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
+    // The weights load while the shapes are read or preprocessed, and the two shapes at once: parts
+    // of preprocessing (the sparse Cholesky, the eigensolver's solves) leave a core idle.
+    let ((model, load_ms), ((src, tgt), preprocess_ms)) = rayon::join(
+        || {
+            let t = std::time::Instant::now();
+            (load_model(&args.model), ms(t))
+        },
+        || {
+            let t = std::time::Instant::now();
+            let shapes = rayon::join(
+                || data::load_shape(&args.source, &params, &limits, None),
+                || data::load_shape(&args.target, &params, &limits, None),
+            );
+            (shapes, ms(t))
+        },
     );
+    let model = model.map_err(model_error)?;
     let (src, tgt) = (src?, tgt?);
-    let preprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
     let opts = CorrespondOptions {
         refine: match args.refine {
             RefineArg::None => Refine::None,

@@ -114,10 +114,27 @@ pub fn load_model(dir: &Path) -> Result<FmNetModel, FmNetError> {
     load_model_on(dir, &Device::flex())
 }
 
-/// Loads a model onto `device` (use `Device::flex().autodiff()` to continue training).
-pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetError> {
+fn read_card(dir: &Path) -> Result<ModelCard, FmNetError> {
     let card: ModelCard = serde_json::from_slice(&std::fs::read(dir.join(CARD))?)
         .map_err(|e| FmNetError::Format(format!("model card: {e}")))?;
+    if card.format != CARD_FORMAT {
+        return Err(FmNetError::Format(format!(
+            "unknown model format '{}'",
+            card.format
+        )));
+    }
+    Ok(card)
+}
+
+/// The preprocessing parameters a model was trained with, from its card alone (no weights read), so
+/// that shapes can be preprocessed while the weights load.
+pub fn model_preprocess_params(dir: &Path) -> Result<Option<PreprocessParams>, FmNetError> {
+    Ok(read_card(dir)?.preprocess)
+}
+
+/// Loads a model onto `device` (use `Device::flex().autodiff()` to continue training).
+pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetError> {
+    let card = read_card(dir)?;
     if card.format != CARD_FORMAT {
         return Err(FmNetError::Format(format!(
             "unknown model format '{}'",
