@@ -11,7 +11,6 @@ use heatcorr::mesh::generate::icosphere;
 use heatcorr::mesh::io::{self, ReadOptions};
 use heatcorr::mesh::{repair, simplify, TriMesh};
 use heatcorr::spectral::{cotan_stiffness, LaplacianKind};
-use std::collections::HashMap;
 use std::path::Path;
 
 /// The unit square as an nx x nx grid (one diagonal per cell), area 1.
@@ -31,33 +30,6 @@ fn square_grid(nx: usize) -> TriMesh {
         }
     }
     TriMesh::new(p, f)
-}
-
-/// Midpoint subdivision 1 -> 4 (as in `heatcorr bench heat-vs-geodesic`): the surface and the
-/// angles are unchanged.
-fn subdivide_midpoint(m: &TriMesh) -> TriMesh {
-    let mut positions = m.positions.clone();
-    let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-    let mut midpoint = |a: u32, b: u32, positions: &mut Vec<[f64; 3]>| -> u32 {
-        *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-            let (p, q) = (positions[a as usize], positions[b as usize]);
-            positions.push([
-                0.5 * (p[0] + q[0]),
-                0.5 * (p[1] + q[1]),
-                0.5 * (p[2] + q[2]),
-            ]);
-            (positions.len() - 1) as u32
-        })
-    };
-    let mut faces = Vec::with_capacity(4 * m.faces.len());
-    for f in &m.faces {
-        let [a, b, c] = *f;
-        let ab = midpoint(a, b, &mut positions);
-        let bc = midpoint(b, c, &mut positions);
-        let ca = midpoint(c, a, &mut positions);
-        faces.extend([[a, ab, ca], [ab, b, bc], [ca, bc, c], [ab, bc, ca]]);
-    }
-    TriMesh::new(positions, faces)
 }
 
 /// Edges of the cotangent stiffness with a negative weight, and the most negative weight.
@@ -240,7 +212,7 @@ fn faust_simplified_and_subdivided_distances_agree_with_the_original() {
         let simp = simplify::simplify(&base, target);
         let mut m = simp.mesh.clone();
         for _ in 0..subdivisions {
-            m = subdivide_midpoint(&m);
+            m = heatcorr::mesh::generate::subdivide_midpoint(&m);
         }
         let n = m.positions.len();
         let (neg, worst) = negative_cotan_weights(&m);

@@ -23,7 +23,6 @@ use heatcorr::mesh::io::{self, ReadOptions};
 use heatcorr::mesh::{repair, simplify, TriMesh};
 use heatcorr::spectral::{self, EigenOptions, MassKind};
 use serde_json::{json, Value};
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -63,33 +62,6 @@ pub struct HeatVsGeodesicBench {
     pub plot: Option<PathBuf>,
 }
 
-/// Midpoint subdivision 1 -> 4: a new vertex at the middle of every edge, each triangle split into
-/// four (the surface is unchanged; n grows to n + edges).
-fn subdivide_midpoint(m: &TriMesh) -> TriMesh {
-    let mut positions = m.positions.clone();
-    let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
-    let mut midpoint = |a: u32, b: u32, positions: &mut Vec<[f64; 3]>| -> u32 {
-        *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
-            let (p, q) = (positions[a as usize], positions[b as usize]);
-            positions.push([
-                0.5 * (p[0] + q[0]),
-                0.5 * (p[1] + q[1]),
-                0.5 * (p[2] + q[2]),
-            ]);
-            (positions.len() - 1) as u32
-        })
-    };
-    let mut faces = Vec::with_capacity(4 * m.faces.len());
-    for f in &m.faces {
-        let [a, b, c] = *f;
-        let ab = midpoint(a, b, &mut positions);
-        let bc = midpoint(b, c, &mut positions);
-        let ca = midpoint(c, a, &mut positions);
-        faces.extend([[a, ab, ca], [ab, b, bc], [ca, bc, c], [ab, bc, ca]]);
-    }
-    TriMesh::new(positions, faces)
-}
-
 /// The mesh at about `n` vertices: simplified to n / 4^s, then subdivided s times (a closed mesh of V
 /// vertices has about 3V edges, so one subdivision gives about 4V vertices), with the smallest s that
 /// reaches n. Simplifying after subdividing would collapse along the straight subdivided edges and
@@ -106,7 +78,7 @@ fn at_size(base: &TriMesh, n: usize) -> TriMesh {
         base.clone()
     };
     for _ in 0..s {
-        m = subdivide_midpoint(&m);
+        m = heatcorr::mesh::generate::subdivide_midpoint(&m);
     }
     m
 }
@@ -327,7 +299,7 @@ mod tests {
     #[test]
     fn midpoint_subdivision_keeps_the_surface() {
         let m = generate::icosphere(1); // 42 vertices, 80 faces, 120 edges
-        let s = subdivide_midpoint(&m);
+        let s = heatcorr::mesh::generate::subdivide_midpoint(&m);
         assert_eq!(s.positions.len(), 42 + 120);
         assert_eq!(s.faces.len(), 320);
         let a0 = repair::total_area(&m.positions, &m.faces);

@@ -94,6 +94,33 @@ pub fn torus(r_major: f64, r_minor: f64, n_major: usize, n_minor: usize) -> TriM
     TriMesh::new(positions, faces)
 }
 
+/// Midpoint subdivision 1 -> 4: a new vertex at the middle of every edge, each triangle split into
+/// four (the surface is unchanged; n grows to n + edges).
+pub fn subdivide_midpoint(m: &TriMesh) -> TriMesh {
+    let mut positions = m.positions.clone();
+    let mut mid: HashMap<(u32, u32), u32> = HashMap::new();
+    let mut midpoint = |a: u32, b: u32, positions: &mut Vec<[f64; 3]>| -> u32 {
+        *mid.entry((a.min(b), a.max(b))).or_insert_with(|| {
+            let (p, q) = (positions[a as usize], positions[b as usize]);
+            positions.push([
+                0.5 * (p[0] + q[0]),
+                0.5 * (p[1] + q[1]),
+                0.5 * (p[2] + q[2]),
+            ]);
+            (positions.len() - 1) as u32
+        })
+    };
+    let mut faces = Vec::with_capacity(4 * m.faces.len());
+    for f in &m.faces {
+        let [a, b, c] = *f;
+        let ab = midpoint(a, b, &mut positions);
+        let bc = midpoint(b, c, &mut positions);
+        let ca = midpoint(c, a, &mut positions);
+        faces.extend([[a, ab, ca], [ab, b, bc], [ca, bc, c], [ab, bc, ca]]);
+    }
+    TriMesh::new(positions, faces)
+}
+
 /// A smooth non-rigid deformation (bend and bulge) of a mesh: vertex i of the result corresponds to
 /// vertex i of the input, so the ground-truth correspondence is the identity. `amount` of 0 returns
 /// the mesh unchanged; about 0.3 gives a visibly different but near-isometric pose.
