@@ -15,21 +15,7 @@ use std::path::Path;
 
 /// The unit square as an nx x nx grid (one diagonal per cell), area 1.
 fn square_grid(nx: usize) -> TriMesh {
-    let mut p = Vec::new();
-    for j in 0..nx {
-        for i in 0..nx {
-            p.push([i as f64 / (nx - 1) as f64, j as f64 / (nx - 1) as f64, 0.0]);
-        }
-    }
-    let id = |i: usize, j: usize| (j * nx + i) as u32;
-    let mut f = Vec::new();
-    for j in 0..nx - 1 {
-        for i in 0..nx - 1 {
-            f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
-            f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
-        }
-    }
-    TriMesh::new(p, f)
+    heatcorr::mesh::generate::unit_square_grid(nx)
 }
 
 /// Edges of the cotangent stiffness with a negative weight, and the most negative weight.

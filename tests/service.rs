@@ -195,6 +195,25 @@ fn problem(r: Response, status: u16) -> Value {
     v
 }
 
+/// Polls a training job until it leaves queued/running; its final view.
+fn wait_for_job_end(c: &Client, srv: &TestServer, id: &str, limit: Duration) -> Value {
+    let start = Instant::now();
+    loop {
+        let j = ok_json(
+            c.get(srv.url(&format!("/v1/training-jobs/{id}")))
+                .send()
+                .unwrap(),
+            200,
+            "TrainingJob",
+        );
+        if j["status"] != "queued" && j["status"] != "running" {
+            return j;
+        }
+        assert!(start.elapsed() < limit, "job too slow: {j}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn ok_json(r: Response, status: u16, schema: &str) -> Value {
     let (got, url) = (r.status().as_u16(), r.url().to_string());
     let text = r.text().unwrap();
@@ -1813,24 +1832,7 @@ fn training_job_fine_tunes_from_a_base_model() {
             "TrainingJob",
         );
         let id = job["id"].as_str().unwrap().to_string();
-        let start = Instant::now();
-        loop {
-            let j = ok_json(
-                c.get(srv.url(&format!("/v1/training-jobs/{id}")))
-                    .send()
-                    .unwrap(),
-                200,
-                "TrainingJob",
-            );
-            if j["status"] != "queued" && j["status"] != "running" {
-                return j;
-            }
-            assert!(
-                start.elapsed() < Duration::from_secs(300),
-                "job too slow: {j}"
-            );
-            std::thread::sleep(Duration::from_millis(50));
-        }
+        wait_for_job_end(&c, &srv, &id, Duration::from_secs(300))
     };
     let ft = run(body("ft-model", Some("default")));
     assert_eq!(ft["status"], "succeeded", "{ft}");
@@ -2214,24 +2216,7 @@ fn supervised_training_uses_the_identity_ground_truth() {
     let run = |b: Value| -> Value {
         let job = ok_json(post(&b), 202, "TrainingJob");
         let id = job["id"].as_str().unwrap().to_string();
-        let start = Instant::now();
-        loop {
-            let j = ok_json(
-                c.get(srv.url(&format!("/v1/training-jobs/{id}")))
-                    .send()
-                    .unwrap(),
-                200,
-                "TrainingJob",
-            );
-            if j["status"] != "queued" && j["status"] != "running" {
-                return j;
-            }
-            assert!(
-                start.elapsed() < Duration::from_secs(600),
-                "job too slow: {j}"
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
+        wait_for_job_end(&c, &srv, &id, Duration::from_secs(600))
     };
 
     // the refusals first: no job runs for them

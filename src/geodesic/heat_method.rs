@@ -769,21 +769,7 @@ mod tests {
     /// The unit square as an nx x nx grid, simplified by quadric collapse: flat regions are where
     /// the collapses leave long slivers and non-Delaunay edges.
     fn simplified_square(nx: usize, target: usize) -> TriMesh {
-        let mut p = Vec::new();
-        for j in 0..nx {
-            for i in 0..nx {
-                p.push([i as f64 / (nx - 1) as f64, j as f64 / (nx - 1) as f64, 0.0]);
-            }
-        }
-        let id = |i: usize, j: usize| (j * nx + i) as u32;
-        let mut f = Vec::new();
-        for j in 0..nx - 1 {
-            for i in 0..nx - 1 {
-                f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
-                f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
-            }
-        }
-        simplify::simplify(&TriMesh::new(p, f), target).mesh
+        simplify::simplify(&crate::mesh::generate::unit_square_grid(nx), target).mesh
     }
 
     /// Most negative u / max u over a set of sources (0 when u >= 0 everywhere).

@@ -121,6 +121,26 @@ pub fn subdivide_midpoint(m: &TriMesh) -> TriMesh {
     TriMesh::new(positions, faces)
 }
 
+/// The unit square in the z = 0 plane as an nx x nx grid of vertices, one diagonal per cell (area 1,
+/// with a boundary): flat-surface tests have Euclidean distance as their exact geodesics.
+pub fn unit_square_grid(nx: usize) -> TriMesh {
+    let mut p = Vec::new();
+    for j in 0..nx {
+        for i in 0..nx {
+            p.push([i as f64 / (nx - 1) as f64, j as f64 / (nx - 1) as f64, 0.0]);
+        }
+    }
+    let id = |i: usize, j: usize| (j * nx + i) as u32;
+    let mut f = Vec::new();
+    for j in 0..nx - 1 {
+        for i in 0..nx - 1 {
+            f.push([id(i, j), id(i + 1, j), id(i + 1, j + 1)]);
+            f.push([id(i, j), id(i + 1, j + 1), id(i, j + 1)]);
+        }
+    }
+    TriMesh::new(p, f)
+}
+
 /// A smooth non-rigid deformation (bend and bulge) of a mesh: vertex i of the result corresponds to
 /// vertex i of the input, so the ground-truth correspondence is the identity. `amount` of 0 returns
 /// the mesh unchanged; about 0.3 gives a visibly different but near-isometric pose.
