@@ -90,9 +90,15 @@ components:
         source: {type: string, description: mesh id}
         target: {type: string, description: mesh id}
         model: {type: string, description: model id (default model when absent)}
-        refine: {type: string, enum: [none, zoomout], default: zoomout}
+        refine: {type: string, enum: [none, zoomout, zoomout-select], default: zoomout, description: "none: the network's map; zoomout: ZoomOut from it; zoomout-select: ZoomOut from the network's map and from the SHOT nearest-neighbour map, keeping the one with the higher orientation score (fewer left/right swaps; about twice the refinement time)"}
         direction: {type: string, enum: [source-to-target, target-to-source], default: source-to-target}
         format: {type: string, enum: [json, npy], description: "npy: the map as a .npy file (like Accept: application/x-npy)"}
+    OrientationScore:
+      type: object
+      properties:
+        score: {type: number, description: "(preserving - reversing) / (preserving + reversing)"}
+        preserving: {type: integer, description: source vertices whose local map keeps orientation}
+        reversing: {type: integer, description: source vertices whose local map mirrors}
     CorrespondenceUpload:
       type: object
       required: [source, target]
@@ -100,7 +106,7 @@ components:
         source: {type: string, format: binary}
         target: {type: string, format: binary}
         model: {type: string}
-        refine: {type: string, enum: [none, zoomout]}
+        refine: {type: string, enum: [none, zoomout, zoomout-select]}
         direction: {type: string, enum: [source-to-target, target-to-source]}
         format: {type: string, enum: [json, npy]}
     Correspondence:
@@ -116,7 +122,17 @@ components:
         source_vertices: {type: integer}
         target_vertices: {type: integer}
         direction: {type: string, enum: [source-to-target, target-to-source]}
-        refine: {type: string, enum: [none, zoomout]}
+        refine: {type: string, enum: [none, zoomout, zoomout-select]}
+        selection:
+          type: object
+          description: |
+            Only with refine zoomout-select: the orientation score of the ZoomOut answer
+            from each start, in [-1, 1] (+1: the map keeps orientation everywhere, -1: mirrors
+            everywhere; a map with a part swapped left for right scores lower), and the start kept.
+          properties:
+            network: {$ref: "#/components/schemas/OrientationScore"}
+            descriptors: {$ref: "#/components/schemas/OrientationScore"}
+            chosen: {type: string, enum: [network, descriptors]}
         model: {type: string}
         timings_ms:
           type: object

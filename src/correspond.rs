@@ -6,7 +6,7 @@
 use crate::fmnet::fmap_layer::{functional_map_host, LaplacianReg};
 use crate::fmnet::infer;
 use crate::fmnet::model_file::FmNetModel;
-use crate::matching::{self, ZoomOutInit, ZoomOutParams};
+use crate::matching::{self, OrientationScore, ZoomOutInit, ZoomOutParams};
 use crate::shape::Shape;
 use faer::Mat;
 use serde::{Deserialize, Serialize};
@@ -21,6 +21,39 @@ pub enum Refine {
     None,
     /// ZoomOut (Melzi et al. 2019) from the network's C.
     Zoomout,
+    /// ZoomOut from two starts, the network's C and the SHOT nearest-neighbour map (no network),
+    /// keeping the answer whose orientation score (`matching::orientation_score`) is higher. Both
+    /// starts fail, on different pairs, by converging to a map with part of the body swapped left for
+    /// right, which every intrinsic measure (ZoomOut's included) scores as good as the true map;
+    /// orientation tells them apart. Costs a second ZoomOut and a descriptor search.
+    #[serde(rename = "zoomout-select")]
+    ZoomoutSelect,
+}
+
+impl Refine {
+    /// The name used on the command line and in the API.
+    pub fn name(self) -> &'static str {
+        match self {
+            Refine::None => "none",
+            Refine::Zoomout => "zoomout",
+            Refine::ZoomoutSelect => "zoomout-select",
+        }
+    }
+}
+
+/// Ring neighbourhood of the orientation score (3 rings: about 35 vertices, a patch of about 0.07
+/// sqrt(area) on FAUST).
+pub const ORIENTATION_RINGS: usize = 3;
+
+/// What [`Refine::ZoomoutSelect`] compared: the orientation score of each start's ZoomOut answer.
+#[derive(Clone, Debug, Serialize)]
+pub struct Selection {
+    /// ZoomOut from the network's functional map.
+    pub network: OrientationScore,
+    /// ZoomOut from the SHOT nearest-neighbour map.
+    pub descriptors: OrientationScore,
+    /// `"network"` or `"descriptors"`.
+    pub chosen: &'static str,
 }
 
 /// Options of [`correspond`].
@@ -56,6 +89,9 @@ pub struct Correspondence {
     /// The same map on the processing meshes (for evaluation and visualisation).
     #[serde(skip)]
     pub processing_map: Vec<u32>,
+    /// With [`Refine::ZoomoutSelect`]: both answers' orientation scores and which was kept.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub selection: Option<Selection>,
     pub timings_ms: CorrespondTimings,
 }
 
@@ -208,7 +244,8 @@ pub fn correspond_with_features(
     timings.point_map = ms(t);
 
     let mut confidence_override = None;
-    if opts.refine == Refine::Zoomout {
+    let mut selection = None;
+    if opts.refine != Refine::None {
         let t = Instant::now();
         let k_end = source.k().min(target.k());
         let params = opts.zoomout.unwrap_or(ZoomOutParams {
@@ -216,22 +253,37 @@ pub fn correspond_with_features(
             k_end,
             step: 5,
         });
-        let r = matching::zoomout(
-            phi_x,
-            phi_y,
-            &source.mass,
-            ZoomOutInit::Fmap(c_xy.as_ref()),
-            &params,
-        )?;
-        // ZoomOut's map is the nearest-neighbour map of its final C: its confidence comes from the
-        // residuals under that C, without a second nearest-neighbour search.
-        confidence_override = Some(matching::map_confidence(
-            phi_x,
-            phi_y,
-            r.c_xy.as_ref(),
-            &r.map_xy,
-        )?);
-        map = r.map_xy;
+        let zoomout = |init: ZoomOutInit<'_>| -> Result<_, CorrespondError> {
+            let r = matching::zoomout(phi_x, phi_y, &source.mass, init, &params)?;
+            // ZoomOut's map is the nearest-neighbour map of its final C: its confidence comes from
+            // the residuals under that C, without a second nearest-neighbour search.
+            let conf = matching::map_confidence(phi_x, phi_y, r.c_xy.as_ref(), &r.map_xy)?;
+            Ok((r.map_xy, conf))
+        };
+        let mut answer = zoomout(ZoomOutInit::Fmap(c_xy.as_ref()))?;
+        if opts.refine == Refine::ZoomoutSelect {
+            let width = crate::descriptors::shot::SHOT_DIM;
+            let start = matching::descriptor_point_map(&source.shot, &target.shot, width)?;
+            let other = zoomout(ZoomOutInit::PointMap(&start))?;
+            let score = |map: &[u32]| {
+                matching::orientation_score(&source.mesh, &target.mesh, map, ORIENTATION_RINGS)
+            };
+            let (network, descriptors) = (score(&answer.0)?, score(&other.0)?);
+            // the network's answer wins ties
+            let chosen = if descriptors.score > network.score {
+                answer = other;
+                "descriptors"
+            } else {
+                "network"
+            };
+            selection = Some(Selection {
+                network,
+                descriptors,
+                chosen,
+            });
+        }
+        confidence_override = Some(answer.1);
+        map = answer.0;
         timings.refine = ms(t);
     }
 
@@ -258,6 +310,7 @@ pub fn correspond_with_features(
         source_vertices: source.upload_vertices,
         target_vertices: target.upload_vertices,
         processing_map: map,
+        selection,
         timings_ms: timings,
     })
 }

@@ -916,3 +916,26 @@ fn faust_remeshed_pair_wks_then_zoomout() {
     )
     .unwrap();
 }
+
+#[test]
+fn descriptor_point_map_recovers_a_permutation_and_refuses_bad_input() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (n, dim) = (500, 24);
+    let desc_y: Vec<f32> = (0..n * dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let perm = random_perm(n, &mut rng);
+    // source vertex x carries the descriptor of target vertex perm[x], slightly perturbed
+    let mut desc_x = vec![0f32; n * dim];
+    for x in 0..n {
+        for j in 0..dim {
+            desc_x[x * dim + j] =
+                desc_y[perm[x] as usize * dim + j] + rng.random_range(-1e-3..1e-3);
+        }
+    }
+    let map = heatcorr::matching::descriptor_point_map(&desc_x, &desc_y, dim).unwrap();
+    assert_eq!(map, perm);
+    assert!(heatcorr::matching::descriptor_point_map(&desc_x[1..], &desc_y, dim).is_err());
+    let mut bad = desc_x.clone();
+    bad[7] = f32::NAN;
+    assert!(heatcorr::matching::descriptor_point_map(&bad, &desc_y, dim).is_err());
+    assert!(heatcorr::matching::descriptor_point_map(&desc_x, &desc_y, 0).is_err());
+}

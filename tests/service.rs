@@ -1589,6 +1589,39 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
         .collect();
     let zexact = zmap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
     assert!(zexact > 0.9, "zoomout: fraction exact {zexact}");
+    // ZoomOut from the network's map and from the SHOT map, the better-oriented answer: on a
+    // permuted copy both starts find the permutation, so both answers keep orientation
+    let sel = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": sid, "target": tid, "refine": "zoomout-select"}))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    let smap: Vec<u32> = sel["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    let sexact = smap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    assert!(sexact > 0.9, "zoomout-select: fraction exact {sexact}");
+    assert_eq!(sel["refine"], "zoomout-select");
+    let selection = &sel["selection"];
+    for start in ["network", "descriptors"] {
+        let score = selection[start]["score"].as_f64().unwrap();
+        assert!(score > 0.8, "{start} start: orientation score {score}");
+    }
+    let chosen = selection["chosen"].as_str().unwrap();
+    let better =
+        if selection["descriptors"]["score"].as_f64() > selection["network"]["score"].as_f64() {
+            "descriptors"
+        } else {
+            "network"
+        };
+    assert_eq!(chosen, better, "{selection}");
+    assert!(zoom["selection"].is_null());
 
     eprintln!(
         "[{:.1}s] correspondences: exact {exact:.3} (none), {zexact:.3} (zoomout)",

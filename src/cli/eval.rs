@@ -39,6 +39,10 @@ pub enum Method {
     /// The network's functional map refined by ZoomOut (k 20 -> the shapes' k, step 5).
     #[value(alias = "zoomout")]
     NetworkZoomout,
+    /// ZoomOut from the network's map and from the SHOT map, the better-oriented answer
+    /// (`match --refine zoomout-select`).
+    #[value(alias = "zoomout-select")]
+    NetworkZoomoutSelect,
     /// No network (pyFM style): SHOT nearest neighbour -> its k = 20 functional map -> ZoomOut
     /// (k 20 -> the shapes' k, step 5).
     DescriptorZoomout,
@@ -49,6 +53,7 @@ impl Method {
         match self {
             Method::Network => "network",
             Method::NetworkZoomout => "network-zoomout",
+            Method::NetworkZoomoutSelect => "network-zoomout-select",
             Method::DescriptorZoomout => "descriptor-zoomout",
         }
     }
@@ -335,18 +340,20 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         let gt_p: Vec<u32> = gt.iter().map(|&v| to_proc(v)).collect();
         let sym_p: Option<Vec<u32>> = sym.map(|s| s.iter().map(|&v| to_proc(v)).collect());
         for variant in variants.iter_mut() {
-            let (map, confidence, match_ms) = match variant.method {
-                Method::Network | Method::NetworkZoomout => {
+            let mut selection = None;
+            let (map, confidence, match_ms, processing_map) = match variant.method {
+                Method::Network | Method::NetworkZoomout | Method::NetworkZoomoutSelect => {
                     let opts = CorrespondOptions {
-                        refine: if variant.method == Method::Network {
-                            Refine::None
-                        } else {
-                            Refine::Zoomout
+                        refine: match variant.method {
+                            Method::Network => Refine::None,
+                            Method::NetworkZoomout => Refine::Zoomout,
+                            _ => Refine::ZoomoutSelect,
                         },
                         zoomout: None,
                     };
                     let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
-                    (c.map, c.confidence, c.timings_ms.total)
+                    selection = c.selection.clone();
+                    (c.map, c.confidence, c.timings_ms.total, c.processing_map)
                 }
                 Method::DescriptorZoomout => {
                     let zo = ZoomOutParams {
@@ -355,7 +362,12 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                         step: 5,
                     };
                     let b = baseline::descriptor_zoomout(&s, &t, &zo).map_err(|e| e.to_string())?;
-                    (b.map, b.confidence, b.nearest_neighbour_ms + b.zoomout_ms)
+                    (
+                        b.map,
+                        b.confidence,
+                        b.nearest_neighbour_ms + b.zoomout_ms,
+                        b.processing_map,
+                    )
                 }
             };
             let mapped: Vec<u32> = xs.iter().map(|&x| to_proc(map[x as usize])).collect();
@@ -386,6 +398,19 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                 "flip_rate": rep.flip.as_ref().map(|f| f.rate),
                 "match_ms": match_ms,
             });
+            // the unsupervised orientation score of the answer (`matching::orientation`): a map
+            // with part of the body swapped left for right scores low
+            let score = heatcorr::matching::orientation_score(
+                &s.mesh,
+                &t.mesh,
+                &processing_map,
+                heatcorr::correspond::ORIENTATION_RINGS,
+            )
+            .map_err(|e| e.to_string())?;
+            row["orientation_score"] = json!(score.score);
+            if let Some(sel) = &selection {
+                row["selection"] = json!(sel);
+            }
             if let Some(p) = &part {
                 let conf: Vec<f64> = confidence.iter().map(|&c| c as f64).collect();
                 let (cn, cf) = partial::split_means(&conf, &p.near);

@@ -14,6 +14,8 @@ use std::path::PathBuf;
 pub enum RefineArg {
     None,
     Zoomout,
+    /// ZoomOut from the network's map and from the SHOT map; keep the better-oriented answer.
+    ZoomoutSelect,
 }
 
 /// The default model shipped in the repository.
@@ -90,6 +92,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         refine: match args.refine {
             RefineArg::None => Refine::None,
             RefineArg::Zoomout => Refine::Zoomout,
+            RefineArg::ZoomoutSelect => Refine::ZoomoutSelect,
         },
         zoomout: None,
     };
@@ -172,6 +175,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                     "total": t0.elapsed().as_secs_f64() * 1e3,
                 },
                 "optimize": optimize_json,
+                "selection": c.selection,
                 "mean_confidence": c.confidence.iter().map(|&x| x as f64).sum::<f64>() / c.confidence.len().max(1) as f64,
             })
         );

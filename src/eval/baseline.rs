@@ -9,7 +9,6 @@
 
 use crate::matching::{self, MatchingError, ZoomOutInit, ZoomOutParams};
 use crate::shape::Shape;
-use faer::Mat;
 use std::time::Instant;
 
 /// SHOT length per vertex (the row length of `Shape::shot`).
@@ -31,30 +30,13 @@ pub struct BaselineMap {
     pub zoomout_ms: f64,
 }
 
-fn shot_matrix(s: &Shape, what: &'static str) -> Result<Mat<f64>, MatchingError> {
-    let n = s.n_vertices();
-    if s.shot.len() != n * SHOT_DIM {
-        return Err(MatchingError::DimensionMismatch {
-            what: format!(
-                "{what}: {} SHOT values for {n} vertices (expected {SHOT_DIM} each)",
-                s.shot.len()
-            ),
-        });
-    }
-    Ok(Mat::from_fn(n, SHOT_DIM, |i, j| {
-        s.shot[i * SHOT_DIM + j] as f64
-    }))
-}
-
 /// The map X -> Y on the processing meshes by nearest neighbour in SHOT space:
-/// T(x) = argmin_y |SHOT_X(x) - SHOT_Y(y)|.
+/// T(x) = argmin_y |SHOT_X(x) - SHOT_Y(y)| (`matching::descriptor_point_map`).
 pub fn descriptor_nearest_neighbour(
     source: &Shape,
     target: &Shape,
 ) -> Result<Vec<u32>, MatchingError> {
-    let q = shot_matrix(source, "source")?;
-    let d = shot_matrix(target, "target")?;
-    Ok(matching::nearest_rows(q.as_ref(), d.as_ref())?.0)
+    matching::descriptor_point_map(&source.shot, &target.shot, SHOT_DIM)
 }
 
 /// Descriptor nearest neighbour, then ZoomOut with `params` (k_start: the size of the first functional

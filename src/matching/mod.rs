@@ -13,15 +13,18 @@
 //!   point map; `nearest_rows` (exact, blocked matrix products).
 //! - `zoomout`: ZoomOut refinement (Melzi et al. 2019).
 //! - `confidence`: a per-vertex confidence for a map.
+//! - `orientation`: whether a map keeps left and right (intrinsic maps cannot tell).
 
 pub mod confidence;
+pub mod orientation;
 pub mod point_map;
 pub mod zoomout;
 
 pub use confidence::{confidence_from_residuals, map_confidence};
+pub use orientation::{local_orientation, orientation_score, score_of_signs, OrientationScore};
 pub use point_map::{
-    fmap_from_point_map, fmap_from_pullback_map, nearest_rows, point_map_from_fmap,
-    point_map_from_fmap_with_residuals, pullback_map_from_fmap,
+    descriptor_point_map, fmap_from_point_map, fmap_from_pullback_map, nearest_rows,
+    point_map_from_fmap, point_map_from_fmap_with_residuals, pullback_map_from_fmap,
 };
 pub use zoomout::{zoomout, ZoomOutInit, ZoomOutParams, ZoomOutResult};
 

@@ -229,6 +229,35 @@ fn check_basis_and_fmap(
     check_finite(c_xy, "functional map")
 }
 
+/// The map X -> Y by nearest neighbour in descriptor space: T(x) = argmin_y |D_X(x) - D_Y(y)|, exact
+/// (`nearest_rows`). `desc_x` and `desc_y` are row-major with `dim` values per vertex (SHOT: 352).
+/// The initial map of ZoomOut without a network (pyFM's examples).
+pub fn descriptor_point_map(
+    desc_x: &[f32],
+    desc_y: &[f32],
+    dim: usize,
+) -> Result<Vec<u32>, MatchingError> {
+    let matrix = |d: &[f32], what: &'static str| {
+        if dim == 0 || d.is_empty() || d.len() % dim != 0 {
+            return Err(MatchingError::DimensionMismatch {
+                what: format!(
+                    "{what}: {} descriptor values are not whole rows of {dim}",
+                    d.len()
+                ),
+            });
+        }
+        if d.iter().any(|v| !v.is_finite()) {
+            return Err(MatchingError::NonFinite { what });
+        }
+        Ok(Mat::from_fn(d.len() / dim, dim, |i, j| {
+            d[i * dim + j] as f64
+        }))
+    };
+    let q = matrix(desc_x, "source descriptors")?;
+    let data = matrix(desc_y, "target descriptors")?;
+    Ok(nearest_rows(q.as_ref(), data.as_ref())?.0)
+}
+
 /// The map X -> Y (for each source vertex x the target vertex y) from C_XY by spectral nearest
 /// neighbour with the adjoint C_YX = C_XY^T: T(x) = argmin_y |Phi_X[x, :k_X] - (Phi_Y[:, :k_Y] C_XY)[y]|.
 /// Uses the first k_X = c_xy.ncols() columns of `phi_x` and the first k_Y = c_xy.nrows() of `phi_y`.

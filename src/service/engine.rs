@@ -184,6 +184,8 @@ pub struct Matched {
     /// `"miss"`: at least one was computed by this request; `"shared"`: none was computed here, but at
     /// least one was being computed by a concurrent request, whose result this one waited for.
     pub feature_cache: &'static str,
+    /// With refine `zoomout-select`: both starts' orientation scores and the one kept.
+    pub selection: Option<crate::correspond::Selection>,
 }
 
 fn correspond_error(e: crate::correspond::CorrespondError) -> EngineError {
@@ -205,10 +207,10 @@ fn correspond_error(e: crate::correspond::CorrespondError) -> EngineError {
 fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptions {
     use crate::correspond::Refine;
     crate::correspond::CorrespondOptions {
-        refine: if opts.refine == "zoomout" {
-            Refine::Zoomout
-        } else {
-            Refine::None
+        refine: match opts.refine.as_str() {
+            "zoomout" => Refine::Zoomout,
+            "zoomout-select" => Refine::ZoomoutSelect,
+            _ => Refine::None,
         },
         zoomout: None,
     }
@@ -245,6 +247,7 @@ pub fn correspond(
         confidence: c.confidence,
         timings_ms: timings,
         feature_cache: "miss",
+        selection: c.selection,
     })
 }
 
@@ -339,6 +342,7 @@ pub fn correspond_cached(
         map: c.map,
         confidence: c.confidence,
         timings_ms: timings,
+        selection: c.selection,
         feature_cache: if obtained.contains(&Obtained::Computed) {
             "miss"
         } else if obtained.contains(&Obtained::Shared) {

@@ -393,13 +393,16 @@ impl JobRunner for CorrespondenceRunner {
         } else {
             spec["target_vertices"].clone()
         };
-        let body = json!({
+        let mut body = json!({
             "id": ctx.job.id, "status": "succeeded", "map": m.map, "confidence": m.confidence,
             "source": source, "target": target, "source_vertices": sv, "target_vertices": tv,
             "direction": if opts.reverse { "target-to-source" } else { "source-to-target" },
             "refine": opts.refine, "model": model, "timings_ms": m.timings_ms,
             "feature_cache": m.feature_cache,
         });
+        if let Some(sel) = &m.selection {
+            body["selection"] = json!(sel);
+        }
         write_atomic(
             &ctx.data_dir
                 .join("correspondences")

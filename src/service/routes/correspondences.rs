@@ -47,9 +47,9 @@ pub fn check_options(
     accept: Option<&str>,
 ) -> Result<Checked, Problem> {
     let refine = refine.unwrap_or("zoomout");
-    if !matches!(refine, "none" | "zoomout") {
+    if !matches!(refine, "none" | "zoomout" | "zoomout-select") {
         return Err(Problem::validation(format!(
-            "refine must be 'none' or 'zoomout' (got '{refine}')"
+            "refine must be 'none', 'zoomout' or 'zoomout-select' (got '{refine}')"
         )));
     }
     let reverse = match direction.unwrap_or("source-to-target") {
@@ -259,7 +259,7 @@ async fn create_inner(
         (source.vertices, target.vertices)
     };
     let npy = checked.npy.then(|| engine::npy_u32(&matched.map));
-    let body = json!({
+    let mut body = json!({
         "id": id,
         "map": matched.map,
         "confidence": matched.confidence,
@@ -274,6 +274,9 @@ async fn create_inner(
         "feature_cache": matched.feature_cache,
         "status": "succeeded",
     });
+    if let Some(sel) = &matched.selection {
+        body["selection"] = json!(sel);
+    }
     // One serialisation for the stored result and the answer; the durable write (fsync) off the
     // async workers.
     let path = app.path_correspondence(&id);
