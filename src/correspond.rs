@@ -8,7 +8,7 @@ use crate::fmnet::infer;
 use crate::fmnet::model_file::FmNetModel;
 use crate::matching::{self, OrientationScore, ZoomOutInit, ZoomOutParams};
 use crate::shape::Shape;
-use faer::Mat;
+use faer::{Mat, Par};
 use serde::{Deserialize, Serialize};
 use std::time::Instant;
 
@@ -154,8 +154,18 @@ pub fn spectral_features(
     model: &FmNetModel,
     shape: &Shape,
 ) -> Result<SpectralFeatures, CorrespondError> {
+    spectral_features_par(model, shape, Par::rayon(0))
+}
+
+/// [`spectral_features`] with the products' parallelism given (`Par::Seq`: one shape per core, as
+/// [`correspond`] runs the two shapes).
+fn spectral_features_par(
+    model: &FmNetModel,
+    shape: &Shape,
+    par: Par,
+) -> Result<SpectralFeatures, CorrespondError> {
     check_compatible(model, "shape", shape)?;
-    let f = infer::features(model, shape)?;
+    let f = infer::features_par(model, shape, par)?;
     let k = model.k;
     let n = shape.mass.len();
     let mut phit_m = Mat::zeros(k, n);
@@ -164,8 +174,17 @@ pub fn spectral_features(
             phit_m[(c, i)] = shape.eigenvectors[(i, c)] * shape.mass[i];
         }
     }
+    let mut coefficients = Mat::zeros(k, f.ncols());
+    faer::linalg::matmul::matmul(
+        coefficients.as_mut(),
+        faer::Accum::Replace,
+        phit_m.as_ref(),
+        f.as_ref(),
+        1.0,
+        par,
+    );
     Ok(SpectralFeatures {
-        coefficients: phit_m * f,
+        coefficients,
         evals: shape.eigenvalues[..k].to_vec(),
     })
 }
@@ -185,8 +204,20 @@ pub fn correspond(
     check_compatible(model, "source", source)?;
     check_compatible(model, "target", target)?;
     let t = Instant::now();
-    let fx = spectral_features(model, source)?;
-    let fy = spectral_features(model, target)?;
+    // the two shapes side by side, one core each: the products then need no synchronisation
+    // between cores (the same values as one after the other)
+    let (fx, fy) = if rayon::current_num_threads() >= 2 {
+        let (fx, fy) = rayon::join(
+            || spectral_features_par(model, source, Par::Seq),
+            || spectral_features_par(model, target, Par::Seq),
+        );
+        (fx?, fy?)
+    } else {
+        (
+            spectral_features(model, source)?,
+            spectral_features(model, target)?,
+        )
+    };
     let network = ms(t);
     let mut c = correspond_with_features(model, source, &fx, target, &fy, opts)?;
     c.timings_ms.network = network;

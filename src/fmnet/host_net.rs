@@ -194,10 +194,17 @@ impl HostNet {
 
     /// Learned features `F = net(x)` (inference: nothing kept).
     pub fn forward(&self, x: &Batch) -> Result<Batch, FmNetError> {
+        self.forward_par(x, Par::rayon(0))
+    }
+
+    /// [`HostNet::forward`] with the products' parallelism given: `Par::Seq` lets two shapes run
+    /// side by side, one per core, instead of one after the other on both (the element-wise passes
+    /// still use rayon's pool). The values are the same either way.
+    pub fn forward_par(&self, x: &Batch, par: Par) -> Result<Batch, FmNetError> {
         self.check(x)?;
         let mut h = x.clone();
         for b in &self.blocks {
-            h = self.block_forward(b, h, None);
+            h = self.block_forward_fused(b, h, par);
         }
         Ok(h)
     }
@@ -229,7 +236,7 @@ impl HostNet {
     ) -> Batch {
         let keep = tape.is_some();
         if !keep {
-            return self.block_forward_fused(b, x);
+            return self.block_forward_fused(b, x, Par::rayon(0));
         }
         let mut z1 = linear(&x, &b.w1, &b.b1);
         let n1 = b.bn1.as_ref().map(|bn| batch_norm(&mut z1, bn, keep));
@@ -260,11 +267,11 @@ impl HostNet {
     /// [`Self::block_forward`] without a tape: batch norm, the residual and the activation in one
     /// pass over each product (the same operations in the same order per element, so the same values;
     /// fewer passes over n x w buffers, which bound the element-wise part of inference).
-    fn block_forward_fused(&self, b: &HostBlock, x: Batch) -> Batch {
-        let mut z1 = linear(&x, &b.w1, &b.b1);
+    fn block_forward_fused(&self, b: &HostBlock, x: Batch, par: Par) -> Batch {
+        let mut z1 = linear_par(&x, &b.w1, &b.b1, par);
         let st1 = b.bn1.as_ref().map(|bn| affine_of(&z1, bn));
         norm_residual_act(&mut z1, st1.as_deref(), None, self.activation);
-        let mut z2 = linear(&z1, &b.w2, &b.b2);
+        let mut z2 = linear_par(&z1, &b.w2, &b.b2, par);
         let st2 = b.bn2.as_ref().map(|bn| affine_of(&z2, bn));
         norm_residual_act(&mut z2, st2.as_deref(), Some(&x), self.activation);
         z2
@@ -418,6 +425,11 @@ impl HostGrads {
 
 /// `x W + b` (burn's Linear: W is d_in x d_out, row-major, i.e. W^T column-major).
 fn linear(x: &Batch, w_rows: &[f32], bias: &[f32]) -> Batch {
+    linear_par(x, w_rows, bias, Par::rayon(0))
+}
+
+/// [`linear`] with the product's parallelism given.
+fn linear_par(x: &Batch, w_rows: &[f32], bias: &[f32], par: Par) -> Batch {
     let d = x.w;
     let mut y = Batch::zeros(x.n, d);
     let n = x.n;
@@ -429,7 +441,7 @@ fn linear(x: &Batch, w_rows: &[f32], bias: &[f32]) -> Batch {
     });
     // W row-major d_in x d_out = (W^T) column-major; its transpose is W.
     let w = MatRef::from_column_major_slice(w_rows, d, d).transpose();
-    matmul(y.as_mut(), Accum::Add, x.as_ref(), w, 1.0f32, Par::rayon(0));
+    matmul(y.as_mut(), Accum::Add, x.as_ref(), w, 1.0f32, par);
     y
 }
 

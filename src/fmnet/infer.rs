@@ -6,7 +6,7 @@ use super::host_net::{Batch, HostNet};
 use super::model_file::FmNetModel;
 use super::FmNetError;
 use crate::shape::Shape;
-use faer::Mat;
+use faer::{Mat, Par};
 
 fn check(model: &FmNetModel, shape: &Shape) -> Result<(), FmNetError> {
     if let Some(p) = &model.preprocess {
@@ -23,6 +23,11 @@ fn check(model: &FmNetModel, shape: &Shape) -> Result<(), FmNetError> {
 /// Learned per-vertex features `F = net(SHOT)` (n x width) of a shape, by the network's host passes
 /// (`host_net`). Needs only the descriptors: no eigenbasis copy.
 pub fn features(model: &FmNetModel, shape: &Shape) -> Result<Mat<f64>, FmNetError> {
+    features_par(model, shape, Par::rayon(0))
+}
+
+/// [`features`] with the products' parallelism given (`Par::Seq`: one shape per core).
+pub fn features_par(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Mat<f64>, FmNetError> {
     check(model, shape)?;
     let n = shape.mass.len();
     if n == 0 || shape.shot.len() % n != 0 {
@@ -34,12 +39,12 @@ pub fn features(model: &FmNetModel, shape: &Shape) -> Result<Mat<f64>, FmNetErro
     if shape.shot.iter().any(|d| !d.is_finite()) {
         return Err(FmNetError::InvalidShape("non-finite descriptor".into()));
     }
-    descriptor_features(model, &shape.shot, n, shape.shot.len() / n)
+    descriptor_features(model, &shape.shot, n, shape.shot.len() / n, par)
 }
 
 /// [`features`] for a [`TrainingShape`].
 pub fn features_of(model: &FmNetModel, s: &TrainingShape) -> Result<Mat<f64>, FmNetError> {
-    descriptor_features(model, &s.desc, s.n(), s.width)
+    descriptor_features(model, &s.desc, s.n(), s.width, Par::rayon(0))
 }
 
 /// The network on row-major descriptors (n x width).
@@ -48,6 +53,7 @@ fn descriptor_features(
     desc: &[f32],
     n: usize,
     width: usize,
+    par: Par,
 ) -> Result<Mat<f64>, FmNetError> {
     let w = model.config.width;
     if width != w {
@@ -59,7 +65,7 @@ fn descriptor_features(
     }
     // the network's passes on faer (host_net), a copy of the model's weights
     let host = HostNet::from_net(&model.net, &model.config);
-    let f = host.forward(&Batch::from_rows(desc, n, w))?;
+    let f = host.forward_par(&Batch::from_rows(desc, n, w), par)?;
     Ok(Mat::from_fn(n, w, |i, j| f.v[j * n + i] as f64))
 }
 
