@@ -853,6 +853,11 @@ mod tests {
                 .forward_taped(&Batch::from_rows(&x, n, cfg.width))
                 .unwrap();
             assert_eq!(got, taped, "config {c}: fused and taped forward differ");
+            // and with sequential products (two shapes side by side in `correspond`)
+            let seq = host
+                .forward_par(&Batch::from_rows(&x, n, cfg.width), Par::Seq)
+                .unwrap();
+            assert_eq!(got, seq, "config {c}: sequential products differ");
             assert!(host.forward(&Batch::zeros(n, cfg.width + 1)).is_err());
         }
     }
