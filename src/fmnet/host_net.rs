@@ -202,9 +202,14 @@ impl HostNet {
     /// still use rayon's pool). The values are the same either way.
     pub fn forward_par(&self, x: &Batch, par: Par) -> Result<Batch, FmNetError> {
         self.check(x)?;
+        // three n x w buffers for the whole pass (block input, first and second product), reused
+        // from block to block: fresh ones per product cost page faults worth ~5 % of inference
         let mut h = x.clone();
+        let mut z1 = Batch::zeros(x.n, x.w);
+        let mut z2 = Batch::zeros(x.n, x.w);
         for b in &self.blocks {
-            h = self.block_forward_fused(b, h, par);
+            self.block_forward_into(b, &h, &mut z1, &mut z2, par);
+            std::mem::swap(&mut h, &mut z2);
         }
         Ok(h)
     }
@@ -268,13 +273,28 @@ impl HostNet {
     /// pass over each product (the same operations in the same order per element, so the same values;
     /// fewer passes over n x w buffers, which bound the element-wise part of inference).
     fn block_forward_fused(&self, b: &HostBlock, x: Batch, par: Par) -> Batch {
-        let mut z1 = linear_par(&x, &b.w1, &b.b1, par);
-        let st1 = b.bn1.as_ref().map(|bn| affine_of(&z1, bn));
-        norm_residual_act(&mut z1, st1.as_deref(), None, self.activation);
-        let mut z2 = linear_par(&z1, &b.w2, &b.b2, par);
-        let st2 = b.bn2.as_ref().map(|bn| affine_of(&z2, bn));
-        norm_residual_act(&mut z2, st2.as_deref(), Some(&x), self.activation);
+        let mut z1 = Batch::zeros(x.n, x.w);
+        let mut z2 = Batch::zeros(x.n, x.w);
+        self.block_forward_into(b, &x, &mut z1, &mut z2, par);
         z2
+    }
+
+    /// [`Self::block_forward_fused`] into given buffers (`z2` receives the block's output; `z1` is
+    /// scratch), every element overwritten.
+    fn block_forward_into(
+        &self,
+        b: &HostBlock,
+        x: &Batch,
+        z1: &mut Batch,
+        z2: &mut Batch,
+        par: Par,
+    ) {
+        linear_into(z1, x, &b.w1, &b.b1, par);
+        let st1 = b.bn1.as_ref().map(|bn| affine_of(z1, bn));
+        norm_residual_act(z1, st1.as_deref(), None, self.activation);
+        linear_into(z2, z1, &b.w2, &b.b2, par);
+        let st2 = b.bn2.as_ref().map(|bn| affine_of(z2, bn));
+        norm_residual_act(z2, st2.as_deref(), Some(x), self.activation);
     }
 
     /// Gradients of the parameters and of the input for the output gradient `g_out` (dL/dF) of the
@@ -430,8 +450,15 @@ fn linear(x: &Batch, w_rows: &[f32], bias: &[f32]) -> Batch {
 
 /// [`linear`] with the product's parallelism given.
 fn linear_par(x: &Batch, w_rows: &[f32], bias: &[f32], par: Par) -> Batch {
+    let mut y = Batch::zeros(x.n, x.w);
+    linear_into(&mut y, x, w_rows, bias, par);
+    y
+}
+
+/// [`linear`] into `y` (x's shape; every element overwritten).
+fn linear_into(y: &mut Batch, x: &Batch, w_rows: &[f32], bias: &[f32], par: Par) {
     let d = x.w;
-    let mut y = Batch::zeros(x.n, d);
+    debug_assert!(y.n == x.n && y.w == d);
     let n = x.n;
     // the bias first, then the product accumulated onto it
     y.par_col_chunks_mut().for_each(|(j0, cols)| {
@@ -442,7 +469,6 @@ fn linear_par(x: &Batch, w_rows: &[f32], bias: &[f32], par: Par) -> Batch {
     // W row-major d_in x d_out = (W^T) column-major; its transpose is W.
     let w = MatRef::from_column_major_slice(w_rows, d, d).transpose();
     matmul(y.as_mut(), Accum::Add, x.as_ref(), w, 1.0f32, par);
-    y
 }
 
 /// `g_W += x^T g_z` (d_in x d_out), into the row-major layout of W.
