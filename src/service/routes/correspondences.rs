@@ -46,7 +46,8 @@ pub fn check_options(
     format: Option<&str>,
     accept: Option<&str>,
 ) -> Result<Checked, Problem> {
-    let refine = refine.unwrap_or("zoomout");
+    // the most accurate refinement by default (README "Left/right swaps"); `none` is the fast path
+    let refine = refine.unwrap_or("zoomout-select");
     if !matches!(refine, "none" | "zoomout" | "zoomout-select") {
         return Err(Problem::validation(format!(
             "refine must be 'none', 'zoomout' or 'zoomout-select' (got '{refine}')"
@@ -402,7 +403,7 @@ mod tests {
         assert_eq!(
             c,
             Checked {
-                refine: "zoomout".into(),
+                refine: "zoomout-select".into(),
                 reverse: false,
                 npy: false
             }
