@@ -2301,7 +2301,9 @@ fn supervised_training_uses_the_identity_ground_truth() {
     let error = |model: &str| {
         let r = ok_json(
             c.post(srv.url("/v1/correspondences"))
-                .json(&json!({"source": hx_id, "target": hy_id, "model": model}))
+                // the network's own map refined (the default, zoomout-select, may answer from the
+                // SHOT start, which does not depend on the model)
+                .json(&json!({"source": hx_id, "target": hy_id, "model": model, "refine": "zoomout"}))
                 .send()
                 .unwrap(),
             200,
