@@ -241,11 +241,15 @@ impl Shape {
         let eigenvalues = (0..k).map(|_| r.f64()).collect();
         let mut eigenvectors = faer::Mat::<f64>::zeros(n, k);
         for j in 0..k {
-            for i in 0..n {
-                eigenvectors[(i, j)] = r.f64();
-            }
+            r.f64s_into(
+                eigenvectors
+                    .col_mut(j)
+                    .try_as_col_major_mut()
+                    .unwrap()
+                    .as_slice_mut(),
+            );
         }
-        let shot = (0..n * 352).map(|_| r.f32()).collect();
+        let shot = r.f32s(n * 352);
         let shot_invalid = (0..n).map(|_| r.u8() != 0).collect();
         if faces.iter().flatten().any(|&v| v as usize >= n) {
             return Err(ShapeFileError::Corrupt("face index out of range".into()));
@@ -292,6 +296,21 @@ impl Reader<'_> {
     }
     fn u8(&mut self) -> u8 {
         self.take::<1>()[0]
+    }
+    /// The next `out.len()` f64 values, in bulk (the eigenvectors are most of a file).
+    fn f64s_into(&mut self, out: &mut [f64]) {
+        let (h, t) = self.b.split_at(out.len() * 8);
+        self.b = t;
+        for (o, c) in out.iter_mut().zip(h.chunks_exact(8)) {
+            *o = f64::from_le_bytes(c.try_into().unwrap());
+        }
+    }
+    fn f32s(&mut self, n: usize) -> Vec<f32> {
+        let (h, t) = self.b.split_at(n * 4);
+        self.b = t;
+        h.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
     }
 }
 

@@ -2303,7 +2303,9 @@ fn supervised_training_uses_the_identity_ground_truth() {
             c.post(srv.url("/v1/correspondences"))
                 // the network's own map refined (the default, zoomout-select, may answer from the
                 // SHOT start, which does not depend on the model)
-                .json(&json!({"source": hx_id, "target": hy_id, "model": model, "refine": "zoomout"}))
+                .json(
+                    &json!({"source": hx_id, "target": hy_id, "model": model, "refine": "zoomout"}),
+                )
                 .send()
                 .unwrap(),
             200,

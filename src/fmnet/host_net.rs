@@ -202,11 +202,17 @@ impl HostNet {
     /// still use rayon's pool). The values are the same either way.
     pub fn forward_par(&self, x: &Batch, par: Par) -> Result<Batch, FmNetError> {
         self.check(x)?;
+        self.forward_owned(x.clone(), par)
+    }
+
+    /// [`HostNet::forward_par`] consuming its input (its buffer is reused for the blocks' outputs).
+    pub fn forward_owned(&self, x: Batch, par: Par) -> Result<Batch, FmNetError> {
+        self.check(&x)?;
         // three n x w buffers for the whole pass (block input, first and second product), reused
         // from block to block: fresh ones per product cost page faults worth ~5 % of inference
-        let mut h = x.clone();
-        let mut z1 = Batch::zeros(x.n, x.w);
-        let mut z2 = Batch::zeros(x.n, x.w);
+        let mut h = x;
+        let mut z1 = Batch::zeros(h.n, h.w);
+        let mut z2 = Batch::zeros(h.n, h.w);
         for b in &self.blocks {
             self.block_forward_into(b, &h, &mut z1, &mut z2, par);
             std::mem::swap(&mut h, &mut z2);

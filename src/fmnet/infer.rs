@@ -65,7 +65,7 @@ fn descriptor_features(
     }
     // the network's passes on faer (host_net), a copy of the model's weights
     let host = HostNet::from_net(&model.net, &model.config);
-    let f = host.forward_par(&Batch::from_rows(desc, n, w), par)?;
+    let f = host.forward_owned(Batch::from_rows(desc, n, w), par)?;
     Ok(Mat::from_fn(n, w, |i, j| f.v[j * n + i] as f64))
 }
 
