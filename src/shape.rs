@@ -197,8 +197,22 @@ impl Shape {
             return Err(ShapeFileError::Corrupt("too short".into()));
         }
         let (body, digest) = bytes.split_at(bytes.len() - 32);
-        if <sha2::Sha256 as sha2::Digest>::digest(body).as_slice() != digest {
+        // the checksum and the parse at once (the parse checks every size before it reads, so it
+        // is safe on a corrupt file; its result is dropped unless the checksum matches)
+        let (checksum_ok, parsed) = rayon::join(
+            || <sha2::Sha256 as sha2::Digest>::digest(body).as_slice() == digest,
+            || Self::parse_body(body),
+        );
+        if !checksum_ok {
             return Err(ShapeFileError::Corrupt("checksum mismatch".into()));
+        }
+        parsed
+    }
+
+    /// The header and arrays of a shape file without its trailing checksum.
+    fn parse_body(body: &[u8]) -> Result<Shape, ShapeFileError> {
+        if body.len() < 20 {
+            return Err(ShapeFileError::Corrupt("too short".into()));
         }
         let hlen = u64::from_le_bytes(body[12..20].try_into().unwrap()) as usize;
         let hend = 20usize
