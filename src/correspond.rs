@@ -30,17 +30,6 @@ pub enum Refine {
     ZoomoutSelect,
 }
 
-impl Refine {
-    /// The name used on the command line and in the API.
-    pub fn name(self) -> &'static str {
-        match self {
-            Refine::None => "none",
-            Refine::Zoomout => "zoomout",
-            Refine::ZoomoutSelect => "zoomout-select",
-        }
-    }
-}
-
 /// Ring neighbourhood of the orientation score (3 rings: about 35 vertices, a patch of about 0.07
 /// sqrt(area) on FAUST).
 pub const ORIENTATION_RINGS: usize = 3;

@@ -21,7 +21,7 @@ pub mod point_map;
 pub mod zoomout;
 
 pub use confidence::{confidence_from_residuals, map_confidence};
-pub use orientation::{local_orientation, orientation_score, score_of_signs, OrientationScore};
+pub use orientation::{local_orientation, orientation_score, OrientationScore};
 pub use point_map::{
     descriptor_point_map, fmap_from_point_map, fmap_from_pullback_map, nearest_rows,
     point_map_from_fmap, point_map_from_fmap_with_residuals, pullback_map_from_fmap,

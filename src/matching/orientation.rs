@@ -139,7 +139,7 @@ pub fn orientation_score(
 }
 
 /// [`OrientationScore`] of a sign field.
-pub fn score_of_signs(signs: &[i8]) -> OrientationScore {
+fn score_of_signs(signs: &[i8]) -> OrientationScore {
     let preserving = signs.iter().filter(|&&s| s > 0).count();
     let reversing = signs.iter().filter(|&&s| s < 0).count();
     let defined = preserving + reversing;
