@@ -90,7 +90,7 @@ components:
         source: {type: string, description: mesh id}
         target: {type: string, description: mesh id}
         model: {type: string, description: model id (default model when absent)}
-        refine: {type: string, enum: [none, zoomout, zoomout-select], default: zoomout-select, description: "none: the network's map; zoomout: ZoomOut from it; zoomout-select: ZoomOut from the network's map and from the SHOT nearest-neighbour map, keeping the one with the higher orientation score (fewer left/right swaps; about twice the refinement time)"}
+        refine: {type: string, enum: [none, zoomout, zoomout-select], default: zoomout-select, description: "none: the network's map; zoomout: ZoomOut from it; zoomout-select: ZoomOut from the network's map, from the SHOT nearest-neighbour map and from the nearest-neighbour map in the network's learned features, keeping the one with the highest orientation score (fewer left/right swaps; about four times zoomout's refinement time)"}
         direction: {type: string, enum: [source-to-target, target-to-source], default: source-to-target}
         format: {type: string, enum: [json, npy], description: "npy: the map as a .npy file (like Accept: application/x-npy)"}
     OrientationScore:
@@ -132,7 +132,8 @@ components:
           properties:
             network: {$ref: "#/components/schemas/OrientationScore"}
             descriptors: {$ref: "#/components/schemas/OrientationScore"}
-            chosen: {type: string, enum: [network, descriptors]}
+            features: {$ref: "#/components/schemas/OrientationScore"}
+            chosen: {type: string, enum: [network, descriptors, features]}
         model: {type: string}
         timings_ms:
           type: object

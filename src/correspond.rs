@@ -21,11 +21,13 @@ pub enum Refine {
     None,
     /// ZoomOut (Melzi et al. 2019) from the network's C.
     Zoomout,
-    /// ZoomOut from two starts, the network's C and the SHOT nearest-neighbour map (no network),
-    /// keeping the answer whose orientation score (`matching::orientation_score`) is higher. Both
-    /// starts fail, on different pairs, by converging to a map with part of the body swapped left for
-    /// right, which every intrinsic measure (ZoomOut's included) scores as good as the true map;
-    /// orientation tells them apart. Costs a second ZoomOut and a descriptor search.
+    /// ZoomOut from three starts, the network's C, the SHOT nearest-neighbour map (no network) and
+    /// the nearest-neighbour map in the network's learned per-vertex features, keeping the answer
+    /// whose orientation score (`matching::orientation_score`) is highest. The starts fail on
+    /// different pairs, by converging to a map with part of the body swapped left for right, which
+    /// every intrinsic measure (ZoomOut's included) scores as good as the true map; orientation
+    /// tells them apart. Costs two more ZoomOuts, two descriptor searches and a second network pass
+    /// on both shapes (the per-vertex features are not kept between requests).
     #[serde(rename = "zoomout-select")]
     ZoomoutSelect,
 }
@@ -41,7 +43,9 @@ pub struct Selection {
     pub network: OrientationScore,
     /// ZoomOut from the SHOT nearest-neighbour map.
     pub descriptors: OrientationScore,
-    /// `"network"` or `"descriptors"`.
+    /// ZoomOut from the nearest-neighbour map in the network's per-vertex features.
+    pub features: OrientationScore,
+    /// `"network"`, `"descriptors"` or `"features"`.
     pub chosen: &'static str,
 }
 
@@ -282,23 +286,39 @@ pub fn correspond_with_features(
         };
         let mut answer = zoomout(ZoomOutInit::Fmap(c_xy.as_ref()))?;
         if opts.refine == Refine::ZoomoutSelect {
-            let width = crate::descriptors::shot::SHOT_DIM;
-            let start = matching::descriptor_point_map(&source.shot, &target.shot, width)?;
-            let other = zoomout(ZoomOutInit::PointMap(&start))?;
+            let shot_start = matching::descriptor_point_map(
+                &source.shot,
+                &target.shot,
+                crate::descriptors::shot::SHOT_DIM,
+            )?;
+            let from_shot = zoomout(ZoomOutInit::PointMap(&shot_start))?;
+            let (fx, fy) = rayon::join(
+                || feature_rows(model, source),
+                || feature_rows(model, target),
+            );
+            let feature_start = matching::descriptor_point_map(&fx?, &fy?, model.config.width)?;
+            let from_features = zoomout(ZoomOutInit::PointMap(&feature_start))?;
             let score = |map: &[u32]| {
                 matching::orientation_score(&source.mesh, &target.mesh, map, ORIENTATION_RINGS)
             };
-            let (network, descriptors) = (score(&answer.0)?, score(&other.0)?);
-            // the network's answer wins ties
-            let chosen = if descriptors.score > network.score {
-                answer = other;
-                "descriptors"
-            } else {
-                "network"
-            };
+            let (network, descriptors, features) = (
+                score(&answer.0)?,
+                score(&from_shot.0)?,
+                score(&from_features.0)?,
+            );
+            // the highest score; ties go to the network's answer, then to SHOT's
+            let mut chosen = "network";
+            let mut best = network.score;
+            if descriptors.score > best {
+                (chosen, best, answer) = ("descriptors", descriptors.score, from_shot);
+            }
+            if features.score > best {
+                (chosen, answer) = ("features", from_features);
+            }
             selection = Some(Selection {
                 network,
                 descriptors,
+                features,
                 chosen,
             });
         }
@@ -333,6 +353,19 @@ pub fn correspond_with_features(
         selection,
         timings_ms: timings,
     })
+}
+
+/// The network's per-vertex features of a shape, row-major f32 (the values the network computes in
+/// f32, so the conversion back from `infer::features` is exact).
+fn feature_rows(model: &FmNetModel, shape: &Shape) -> Result<Vec<f32>, CorrespondError> {
+    let f = infer::features_par(model, shape, Par::Seq)?;
+    let mut rows = Vec::with_capacity(f.nrows() * f.ncols());
+    for i in 0..f.nrows() {
+        for j in 0..f.ncols() {
+            rows.push(f[(i, j)] as f32);
+        }
+    }
+    Ok(rows)
 }
 
 fn ms(t: Instant) -> f64 {

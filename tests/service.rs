@@ -1589,8 +1589,8 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
         .collect();
     let zexact = zmap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
     assert!(zexact > 0.9, "zoomout: fraction exact {zexact}");
-    // ZoomOut from the network's map and from the SHOT map, the better-oriented answer: on a
-    // permuted copy both starts find the permutation, so both answers keep orientation
+    // ZoomOut from the network's map, the SHOT map and the learned-feature map, the best-oriented
+    // answer: on a permuted copy every start finds the permutation, so every answer keeps orientation
     let sel = ok_json(
         c.post(srv.url("/v1/correspondences"))
             .json(&json!({"source": sid, "target": tid, "refine": "zoomout-select"}))
@@ -1609,18 +1609,22 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     assert!(sexact > 0.9, "zoomout-select: fraction exact {sexact}");
     assert_eq!(sel["refine"], "zoomout-select");
     let selection = &sel["selection"];
-    for start in ["network", "descriptors"] {
-        let score = selection[start]["score"].as_f64().unwrap();
-        assert!(score > 0.8, "{start} start: orientation score {score}");
+    let starts = ["network", "descriptors", "features"];
+    let scores: Vec<f64> = starts
+        .iter()
+        .map(|start| selection[start]["score"].as_f64().unwrap())
+        .collect();
+    for (start, score) in starts.iter().zip(&scores) {
+        assert!(*score > 0.8, "{start} start: orientation score {score}");
     }
-    let chosen = selection["chosen"].as_str().unwrap();
-    let better =
-        if selection["descriptors"]["score"].as_f64() > selection["network"]["score"].as_f64() {
-            "descriptors"
-        } else {
-            "network"
-        };
-    assert_eq!(chosen, better, "{selection}");
+    // the highest score, the earlier start on ties
+    let mut best = 0;
+    for i in 1..starts.len() {
+        if scores[i] > scores[best] {
+            best = i;
+        }
+    }
+    assert_eq!(selection["chosen"], starts[best], "{selection}");
     assert!(zoom["selection"].is_null());
 
     eprintln!(

@@ -39,7 +39,7 @@ pub enum Method {
     /// The network's functional map refined by ZoomOut (k 20 -> the shapes' k, step 5).
     #[value(alias = "zoomout")]
     NetworkZoomout,
-    /// ZoomOut from the network's map and from the SHOT map, the better-oriented answer
+    /// ZoomOut from the network's map, the SHOT map and the learned-feature map, the best-oriented answer
     /// (`match --refine zoomout-select`).
     #[value(alias = "zoomout-select")]
     NetworkZoomoutSelect,

@@ -14,7 +14,7 @@ use std::path::PathBuf;
 pub enum RefineArg {
     None,
     Zoomout,
-    /// ZoomOut from the network's map and from the SHOT map; keep the better-oriented answer.
+    /// ZoomOut from the network's map, the SHOT map and the learned-feature map; keep the best-oriented.
     ZoomoutSelect,
 }
 
