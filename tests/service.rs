@@ -1573,39 +1573,30 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
         .c;
         assert_eq!((&c_direct - &c_cached).norm_max(), 0.0);
     }
-    let zoom = ok_json(
-        c.post(srv.url("/v1/correspondences"))
-            .json(&json!({"source": sid, "target": tid, "refine": "zoomout"}))
-            .send()
-            .unwrap(),
-        200,
-        "Correspondence",
-    );
-    let zmap: Vec<u32> = zoom["map"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_u64().unwrap() as u32)
-        .collect();
-    let zexact = zmap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    // a refined correspondence and its fraction of exactly matched vertices
+    let refined = |refine: &str| -> (Value, f64) {
+        let r = ok_json(
+            c.post(srv.url("/v1/correspondences"))
+                .json(&json!({"source": sid, "target": tid, "refine": refine}))
+                .send()
+                .unwrap(),
+            200,
+            "Correspondence",
+        );
+        let map = r["map"].as_array().unwrap();
+        let exact = map
+            .iter()
+            .zip(&perm)
+            .filter(|(a, &b)| a.as_u64() == Some(b as u64))
+            .count() as f64
+            / n as f64;
+        (r, exact)
+    };
+    let (zoom, zexact) = refined("zoomout");
     assert!(zexact > 0.9, "zoomout: fraction exact {zexact}");
     // ZoomOut from the network's map, the SHOT map and the learned-feature map, the best-oriented
     // answer: on a permuted copy every start finds the permutation, so every answer keeps orientation
-    let sel = ok_json(
-        c.post(srv.url("/v1/correspondences"))
-            .json(&json!({"source": sid, "target": tid, "refine": "zoomout-select"}))
-            .send()
-            .unwrap(),
-        200,
-        "Correspondence",
-    );
-    let smap: Vec<u32> = sel["map"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_u64().unwrap() as u32)
-        .collect();
-    let sexact = smap.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    let (sel, sexact) = refined("zoomout-select");
     assert!(sexact > 0.9, "zoomout-select: fraction exact {sexact}");
     assert_eq!(sel["refine"], "zoomout-select");
     let selection = &sel["selection"];

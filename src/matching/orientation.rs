@@ -17,6 +17,7 @@
 use super::MatchingError;
 use crate::descriptors::normals::{vertex_normals, NormalWeighting};
 use crate::mesh::TriMesh;
+use crate::spectral::laplacian::{cross, dot, sub};
 use rayon::prelude::*;
 
 /// How a map's orientation was scored.
@@ -264,22 +265,6 @@ fn ring_neighbourhood(
         }
         start = frontier_end;
     }
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 #[cfg(test)]
