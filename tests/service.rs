@@ -197,6 +197,20 @@ fn problem(r: Response, status: u16) -> Value {
 
 /// Polls a training job until it leaves queued/running; its final view.
 fn wait_for_job_end(c: &Client, srv: &TestServer, id: &str, limit: Duration) -> Value {
+    poll_job(c, srv, id, "the job's end", limit, |j| {
+        j["status"] != "queued" && j["status"] != "running"
+    })
+}
+
+/// Polls a training job until `pred` holds of its view, for at most `limit`.
+fn poll_job(
+    c: &Client,
+    srv: &TestServer,
+    id: &str,
+    what: &str,
+    limit: Duration,
+    pred: impl Fn(&Value) -> bool,
+) -> Value {
     let start = Instant::now();
     loop {
         let j = ok_json(
@@ -206,11 +220,11 @@ fn wait_for_job_end(c: &Client, srv: &TestServer, id: &str, limit: Duration) -> 
             200,
             "TrainingJob",
         );
-        if j["status"] != "queued" && j["status"] != "running" {
+        if pred(&j) {
             return j;
         }
-        assert!(start.elapsed() < limit, "job too slow: {j}");
-        std::thread::sleep(Duration::from_millis(50));
+        assert!(start.elapsed() < limit, "timed out waiting for {what}: {j}");
+        std::thread::sleep(Duration::from_millis(20));
     }
 }
 
@@ -890,24 +904,7 @@ fn wait_job(
     what: &str,
     pred: impl Fn(&Value) -> bool,
 ) -> Value {
-    let start = Instant::now();
-    loop {
-        let j = ok_json(
-            c.get(srv.url(&format!("/v1/training-jobs/{id}")))
-                .send()
-                .unwrap(),
-            200,
-            "TrainingJob",
-        );
-        if pred(&j) {
-            return j;
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(30),
-            "timed out waiting for {what}: {j}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    poll_job(c, srv, id, what, Duration::from_secs(30), pred)
 }
 
 /// One server-sent event as read off the wire.
