@@ -24,9 +24,6 @@ use rayon::prelude::*;
 /// Batch-norm epsilon, as in [`super::model::BatchStatNorm`].
 const BN_EPS: f64 = 1e-5;
 
-/// Columns per parallel chunk of the element-wise passes.
-const COL_CHUNK: usize = 16;
-
 /// An `n x w` f32 matrix, column-major without padding (column j is `v[j n .. (j + 1) n]`).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Batch {
@@ -76,15 +73,6 @@ impl Batch {
 
     pub fn as_mut(&mut self) -> MatMut<'_, f32> {
         MatMut::from_column_major_slice_mut(&mut self.v, self.n, self.w)
-    }
-
-    /// Column chunks of `COL_CHUNK` columns, with the index of their first column.
-    fn par_col_chunks_mut(&mut self) -> impl IndexedParallelIterator<Item = (usize, &mut [f32])> {
-        let n = self.n.max(1);
-        self.v
-            .par_chunks_mut(n * COL_CHUNK)
-            .enumerate()
-            .map(|(c, s)| (c * COL_CHUNK, s))
     }
 }
 
@@ -295,12 +283,10 @@ impl HostNet {
         z2: &mut Batch,
         par: Par,
     ) {
-        linear_into(z1, x, &b.w1, &b.b1, par);
-        let st1 = b.bn1.as_ref().map(|bn| affine_of(z1, bn));
-        norm_residual_act(z1, st1.as_deref(), None, self.activation);
-        linear_into(z2, z1, &b.w2, &b.b2, par);
-        let st2 = b.bn2.as_ref().map(|bn| affine_of(z2, bn));
-        norm_residual_act(z2, st2.as_deref(), Some(x), self.activation);
+        product_into(z1, x, &b.w1, par);
+        norm_residual_act(z1, &b.b1, b.bn1.as_ref(), None, self.activation);
+        product_into(z2, z1, &b.w2, par);
+        norm_residual_act(z2, &b.b2, b.bn2.as_ref(), Some(x), self.activation);
     }
 
     /// Gradients of the parameters and of the input for the output gradient `g_out` (dL/dF) of the
@@ -449,32 +435,29 @@ impl HostGrads {
     }
 }
 
-/// `x W + b` (burn's Linear: W is d_in x d_out, row-major, i.e. W^T column-major).
+/// `x W + b` (burn's Linear: W is d_in x d_out, row-major, i.e. W^T column-major): the product,
+/// then the bias added to it, the same two roundings as the inference pass
+/// ([`norm_residual_act`] adds the bias in its pass over each column).
 fn linear(x: &Batch, w_rows: &[f32], bias: &[f32]) -> Batch {
-    linear_par(x, w_rows, bias, Par::rayon(0))
-}
-
-/// [`linear`] with the product's parallelism given.
-fn linear_par(x: &Batch, w_rows: &[f32], bias: &[f32], par: Par) -> Batch {
     let mut y = Batch::zeros(x.n, x.w);
-    linear_into(&mut y, x, w_rows, bias, par);
+    product_into(&mut y, x, w_rows, Par::rayon(0));
+    let n = y.n;
+    y.v.par_chunks_mut(n).zip(bias).for_each(|(col, &b)| {
+        for v in col.iter_mut() {
+            *v += b;
+        }
+    });
     y
 }
 
-/// [`linear`] into `y` (x's shape; every element overwritten).
-fn linear_into(y: &mut Batch, x: &Batch, w_rows: &[f32], bias: &[f32], par: Par) {
+/// `y = x W` (no bias; x's shape, every element overwritten). Overwriting rather than
+/// accumulating onto a bias-filled `y` saves two trips through memory per product.
+fn product_into(y: &mut Batch, x: &Batch, w_rows: &[f32], par: Par) {
     let d = x.w;
     debug_assert!(y.n == x.n && y.w == d);
-    let n = x.n;
-    // the bias first, then the product accumulated onto it
-    y.par_col_chunks_mut().for_each(|(j0, cols)| {
-        for (c, col) in cols.chunks_mut(n).enumerate() {
-            col.fill(bias[j0 + c]);
-        }
-    });
     // W row-major d_in x d_out = (W^T) column-major; its transpose is W.
     let w = MatRef::from_column_major_slice(w_rows, d, d).transpose();
-    matmul(y.as_mut(), Accum::Add, x.as_ref(), w, 1.0f32, par);
+    matmul(y.as_mut(), Accum::Replace, x.as_ref(), w, 1.0f32, par);
 }
 
 /// `g_W += x^T g_z` (d_in x d_out), into the row-major layout of W.
@@ -507,16 +490,9 @@ fn add_col_sums(gb: &mut [f32], g: &Batch) {
 /// `y = gamma (z - mean) / sqrt(var + eps) + beta`. Returns `(z_hat, 1/sqrt(var + eps))` when `keep`.
 fn batch_norm(z: &mut Batch, bn: &HostBn, keep: bool) -> Option<(Batch, Vec<f32>)> {
     let n = z.n;
-    let (w, nf) = (z.w, n as f64);
+    let w = z.w;
     let mut xhat = keep.then(|| Batch::zeros(n, w));
-    let stats: Vec<(f32, f32)> =
-        z.v.par_chunks(n)
-            .map(|col| {
-                let mean = lane_sum(col, |v| v as f64) / nf;
-                let var = lane_sum(col, |v| (v as f64 - mean) * (v as f64 - mean)) / nf;
-                (mean as f32, (1.0 / (var + BN_EPS).sqrt()) as f32)
-            })
-            .collect();
+    let stats: Vec<(f32, f32)> = z.v.par_chunks(n).map(column_stats).collect();
     let affine = |j: usize, col: &mut [f32], xh: Option<&mut [f32]>| {
         let ((m, s), g, b) = (stats[j], bn.gamma[j], bn.beta[j]);
         match xh {
@@ -549,35 +525,36 @@ fn batch_norm(z: &mut Batch, bn: &HostBn, keep: bool) -> Option<(Batch, Vec<f32>
     xhat.map(|x| (x, stats.iter().map(|s| s.1).collect()))
 }
 
-/// Per feature `(mean, 1/sqrt(var + eps), gamma, beta)` of a batch (batch norm's statistics).
-fn affine_of(z: &Batch, bn: &HostBn) -> Vec<[f32; 4]> {
-    let (n, nf) = (z.n, z.n as f64);
-    z.v.par_chunks(n)
-        .enumerate()
-        .map(|(j, col)| {
-            let mean = lane_sum(col, |v| v as f64) / nf;
-            let var = lane_sum(col, |v| (v as f64 - mean) * (v as f64 - mean)) / nf;
-            [
-                mean as f32,
-                (1.0 / (var + BN_EPS).sqrt()) as f32,
-                bn.gamma[j],
-                bn.beta[j],
-            ]
-        })
-        .collect()
+/// Batch norm's statistics of one feature (column): `(mean, 1/sqrt(var + eps))`, biased variance,
+/// both sums in f64 (two passes over the column: the mean first, then the squared deviations).
+fn column_stats(col: &[f32]) -> (f32, f32) {
+    let nf = col.len() as f64;
+    let mean = lane_sum(col, |v| v as f64) / nf;
+    let var = lane_sum(col, |v| (v as f64 - mean) * (v as f64 - mean)) / nf;
+    (mean as f32, (1.0 / (var + BN_EPS).sqrt()) as f32)
 }
 
-/// In place, per element: `act(bn(z) [+ residual])`, with `bn` skipped when `affine` is None.
+/// In place, per element: `act(bn(z + bias) [+ residual])`, with `bn` skipped when None. One column
+/// at a time, its bias, its statistics and then its update, so that the column is still in cache for the update
+/// (a pass for the statistics over the whole batch first cost another trip through memory).
 fn norm_residual_act(
     z: &mut Batch,
-    affine: Option<&[[f32; 4]]>,
+    bias: &[f32],
+    bn: Option<&HostBn>,
     residual: Option<&Batch>,
     a: Activation,
 ) {
     let n = z.n;
     z.v.par_chunks_mut(n).enumerate().for_each(|(j, col)| {
+        let bj = bias[j];
+        for v in col.iter_mut() {
+            *v += bj;
+        }
         let res = residual.map(|r| &r.v[j * n..(j + 1) * n]);
-        let aff = affine.map(|f| f[j]);
+        let aff = bn.map(|bn| {
+            let (m, s) = column_stats(col);
+            [m, s, bn.gamma[j], bn.beta[j]]
+        });
         column_norm_residual_act(col, aff, res, a);
     });
 }
@@ -891,6 +868,37 @@ mod tests {
                 .unwrap();
             assert_eq!(got, seq, "config {c}: sequential products differ");
             assert!(host.forward(&Batch::zeros(n, cfg.width + 1)).is_err());
+        }
+    }
+
+    /// At the shipped width (352, where the products split their inner dimension into blocks) the
+    /// fused inference pass still computes the taped pass's values bit for bit, with sequential or
+    /// parallel products.
+    #[test]
+    fn fused_forward_equals_taped_at_full_width() {
+        let dev = Device::flex();
+        let n = 700;
+        for bn in [false, true] {
+            let cfg = FmNetConfig {
+                width: 352,
+                blocks: 2,
+                batch_norm: bn,
+                ..Default::default()
+            };
+            let net = random_net(&cfg, &dev, 5);
+            let mut rng = ChaCha8Rng::seed_from_u64(3);
+            let x: Vec<f32> = (0..n * cfg.width)
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            let host = HostNet::from_net(&net, &cfg);
+            let x = Batch::from_rows(&x, n, cfg.width);
+            let (taped, _) = host.forward_taped(&x).unwrap();
+            assert_eq!(host.forward(&x).unwrap(), taped, "batch norm {bn}");
+            assert_eq!(
+                host.forward_par(&x, Par::Seq).unwrap(),
+                taped,
+                "batch norm {bn}"
+            );
         }
     }
 
