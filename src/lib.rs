@@ -18,6 +18,7 @@ pub mod eval;
 pub mod fmnet;
 pub mod fsutil;
 pub mod geodesic;
+pub mod hugepages;
 pub mod matching;
 pub mod mesh;
 pub mod npy;

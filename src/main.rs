@@ -6,6 +6,10 @@ use std::process::ExitCode;
 
 mod cli;
 
+/// Large blocks on transparent huge pages where the kernel offers them (`heatcorr::hugepages`).
+#[global_allocator]
+static ALLOC: heatcorr::hugepages::HugePageAlloc = heatcorr::hugepages::HugePageAlloc;
+
 #[derive(Parser)]
 #[command(
     name = "heatcorr",

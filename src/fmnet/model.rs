@@ -182,6 +182,16 @@ impl FmNet {
         Ok(Self::from_parts(config, &weights, None, device))
     }
 
+    /// A network of the given shape with every weight 0 (biases 0, BN gamma 1, beta 0), to be
+    /// overwritten by loaded weights: the same parameter ids as [`FmNet::init`], without drawing
+    /// 1.7 M random numbers that the load replaces (about 20 ms of each model load).
+    pub fn placeholder(config: &FmNetConfig, device: &Device) -> Result<Self, ModelError> {
+        config.validate()?;
+        let w = config.width;
+        let weights = vec![vec![0.0f32; w * w]; config.blocks * 2];
+        Ok(Self::from_parts(config, &weights, None, device))
+    }
+
     /// Builds the network from flat parameter values (used by `init` and when loading).
     /// `weights[2b + j]` is the row-major `[w_in, w_out]` matrix of Linear j of block b;
     /// `rest` optionally holds, per block, `[bias1, bias2, gamma1, beta1, gamma2, beta2]` (BN entries

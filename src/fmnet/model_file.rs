@@ -67,7 +67,7 @@ pub fn net_from_safetensors(
     bytes: &[u8],
     device: &Device,
 ) -> Result<FmNet, FmNetError> {
-    let mut net = FmNet::init(config, device)?;
+    let mut net = FmNet::placeholder(config, device)?;
     let mut store = SafetensorsStore::from_bytes(Some(bytes.to_vec()));
     let res = net
         .load_from(&mut store)
