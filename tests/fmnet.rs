@@ -117,7 +117,10 @@ fn synthetic(
     let (w, mass) = cotan_dense(mesh);
     let (evals, phi) = eigen_dense(&w, &mass, k.max(24));
     let desc = template_descriptors(template, width);
-    TrainingShape::new(name, phi.as_ref(), &evals, mass, desc, width, k).unwrap()
+    let mut t = TrainingShape::new(name, phi.as_ref(), &evals, mass, desc, width, k).unwrap();
+    t.mesh = Some(std::sync::Arc::new(mesh.clone()));
+    // the orientation term's operators (used only where its weight is > 0)
+    t.with_orientation_operators(4).unwrap()
 }
 
 fn small_set(k: usize, width: usize) -> Vec<TrainingShape> {
@@ -347,6 +350,7 @@ fn whole_loss_gradient_wrt_input_matches_finite_differences() {
                 orthogonality: 0.05,
                 laplacian: 0.05,
                 fmap_lambda: 1e-2,
+                orientation: 0.05,
             },
         ),
     ];
@@ -444,6 +448,7 @@ fn host_step_gradients_match_burn_autodiff() {
         orthogonality: 0.05,
         laplacian: 0.05,
         fmap_lambda: 1e-2,
+        orientation: 0.05,
     };
     for (bn, w) in [(false, LossWeights::default()), (true, penalties)] {
         let cfg = FmNetConfig {
@@ -671,6 +676,34 @@ fn losses_match_dense_computations() {
         (0..k).map(|s| c[(s, i)] * c[(s, j)]).sum()
     }));
     assert!((orth - orth_d).abs() < 1e-4 * orth_d.max(1.0));
+    // orientation term: sum_s ||C Dx_s - Dy_s C||_F^2 / d by the matrix products
+    let op = |s: usize, a: usize| {
+        Mat::from_fn(k, k, move |i, j| {
+            ((i * a + j * 5 + s) % 7) as f64 * 0.1 - 0.3
+        })
+    };
+    let (ox, oy): (Vec<Mat<f64>>, Vec<Mat<f64>>) = (0..3).map(|s| (op(s, 3), op(s, 2))).unzip();
+    let tensors = |v: &[Mat<f64>]| -> Vec<Tensor<2>> {
+        v.iter().map(|m| mat_to_tensor(m.as_ref(), &dev)).collect()
+    };
+    let orient = scalar(&orientation_penalty(
+        ct.clone(),
+        &tensors(&ox),
+        &tensors(&oy),
+    ));
+    let orient_d: f64 = ox
+        .iter()
+        .zip(&oy)
+        .map(|(a, b)| {
+            let r = c * a - b * c;
+            r.norm_l2().powi(2)
+        })
+        .sum::<f64>()
+        / 3.0;
+    assert!(
+        (orient - orient_d).abs() < 1e-4 * orient_d,
+        "orientation {orient} vs {orient_d}"
+    );
     let lap = scalar(&laplacian_commutativity_penalty(
         ct,
         &d.ev_x[..k],
@@ -732,6 +765,7 @@ fn tiny_config(iterations: usize) -> TrainConfig {
             orthogonality: 0.01,
             laplacian: 0.0,
             fmap_lambda: 1e-3,
+            orientation: 0.0,
         },
         validation_pairs: 2,
         validate_every: 2,

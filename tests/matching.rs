@@ -805,6 +805,87 @@ fn fmap_from_descriptors(
     c
 }
 
+/// Real data (skipped when ../shared/data is absent): the orientation-aware operators of
+/// `spectral::orientation_op` (built from wave kernel signatures, which cannot tell left from right)
+/// commute with the ground-truth functional map of a remeshed FAUST pair and anticommute with its
+/// left/right mirror: the penalty `sum_i ||C D^X_i - D^Y_i C||^2` of the true map is well below the
+/// mirror's (measured 0.65 vs 2.38), a far stronger preference than the Laplacian commutativity's
+/// (33 400 vs 46 900).
+#[test]
+fn faust_orientation_operators_tell_the_true_map_from_its_mirror() {
+    use heatcorr::descriptors::wks::wave_kernel_signature;
+    use heatcorr::spectral::orientation_op::orientation_operators;
+    use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
+    let dir = std::path::Path::new("../shared/data/faust/remeshed_5k");
+    if !dir.exists() {
+        println!("skipping: {} not found", dir.display());
+        return;
+    }
+    let k = 30;
+    let load = |name: &str| {
+        let bytes = std::fs::read(dir.join(format!("{name}.off"))).unwrap();
+        let m = heatcorr::mesh::io::read_mesh(&bytes, None, &Default::default()).unwrap();
+        let m = heatcorr::mesh::repair::normalise(&m).unwrap().0;
+        let w = cotan_stiffness(&m.positions, &m.faces).unwrap();
+        let mass = lumped_mass(&m.positions, &m.faces, MassKind::Barycentric).unwrap();
+        let opts = EigenOptions {
+            k,
+            ..Default::default()
+        };
+        let b = eigenbasis(&w, &mass, &opts).unwrap();
+        let f = wave_kernel_signature(&b.values, b.vectors.as_ref(), 8);
+        let ops = orientation_operators(&m, b.vectors.as_ref(), f.as_ref()).unwrap();
+        let ops: Vec<Mat<f64>> = ops.iter().map(|o| o / o.norm_l2()).collect();
+        (b, ops)
+    };
+    let (sx, sy) = ("tr_reg_010", "tr_reg_025");
+    let ((bx, ox), (by, oy)) = (load(sx), load(sy));
+    let vx = read_vts(&dir.join(format!("corres/{sx}.vts")));
+    let (vy, sym_y) = (
+        read_vts(&dir.join(format!("corres/{sy}.vts"))),
+        read_vts(&dir.join(format!("corres/{sy}.sym.vts"))),
+    );
+    // C (X coefficients -> Y coefficients) from point pairs: Phi_Y[y] C ~= Phi_X[x], least squares
+    let fit = |ys: &[u32]| -> Mat<f64> {
+        let a = Mat::from_fn(vx.len(), k, |r, c| by.vectors[(ys[r] as usize, c)]);
+        let rhs = Mat::from_fn(vx.len(), k, |r, c| bx.vectors[(vx[r] as usize, c)]);
+        let ata = a.transpose() * &a;
+        ata.llt(Side::Lower).unwrap().solve(a.transpose() * &rhs)
+    };
+    let penalty = |c: &Mat<f64>| -> f64 {
+        ox.iter()
+            .zip(&oy)
+            .map(|(a, b)| (c * a - b * c).norm_l2().powi(2))
+            .sum::<f64>()
+            / ox.len() as f64
+    };
+    let laplacian = |c: &Mat<f64>| -> f64 {
+        (0..k)
+            .flat_map(|i| (0..k).map(move |j| (i, j)))
+            .map(|(i, j)| (c[(i, j)] * (bx.values[j] - by.values[i])).powi(2))
+            .sum::<f64>()
+    };
+    let (c_true, c_mirror) = (fit(&vy), fit(&sym_y));
+    let (p_true, p_mirror) = (penalty(&c_true), penalty(&c_mirror));
+    let (l_true, l_mirror) = (laplacian(&c_true), laplacian(&c_mirror));
+    println!(
+        "{sx} -> {sy}, k = {k}: orientation penalty true {p_true:.4} / mirror {p_mirror:.4}; \
+         Laplacian commutativity true {l_true:.1} / mirror {l_mirror:.1}"
+    );
+    assert!(
+        p_true < 0.5 * p_mirror,
+        "true {p_true} vs mirror {p_mirror}"
+    );
+    // the intrinsic term barely prefers the true map (the fitted mirror map is a little less
+    // isometric); the orientation term's preference is far stronger
+    assert!(
+        p_mirror / p_true > 2.0 * (l_mirror / l_true),
+        "orientation ratio {} vs Laplacian ratio {}",
+        p_mirror / p_true,
+        l_mirror / l_true
+    );
+}
+
 /// Real data (skipped when ../shared/data is absent): remeshed FAUST pair, WKS functional map, nearest
 /// neighbour and ZoomOut, evaluated with heat-method geodesics and the flip rate on the 5000 ground-truth
 /// points (a random 1000 of them, to bound the number of geodesic sources).

@@ -62,6 +62,11 @@ pub struct TrainArgs {
     /// choice: per-shape feature standardisation, also at inference).
     #[arg(long)]
     pub batch_norm: bool,
+    /// Weight of the orientation-aware commutativity term (Ren et al. 2018; not in the paper):
+    /// `||C D^X_i - D^Y_i C||^2` over operators `h -> <n x grad WKS_i, grad h>` that a left/right swap
+    /// anticommutes with. 0: the paper's objective.
+    #[arg(long, default_value_t = 0.0)]
+    pub orientation: f64,
     /// Eigenpairs used by the functional map (at most the preprocessing k).
     #[arg(long, default_value_t = 120)]
     pub fmap_k: usize,
@@ -193,6 +198,10 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         schedule: schedule.clone(),
         loss,
         checkpoint_every: args.checkpoint_every,
+        weights: heatcorr::fmnet::loss::LossWeights {
+            orientation: args.orientation,
+            ..Default::default()
+        },
         ..TrainConfig::default()
     };
     for &(from, t) in schedule.steps() {

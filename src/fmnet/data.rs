@@ -26,6 +26,10 @@ pub struct TrainingShape {
     pub width: usize,
     /// Geodesic distances among a fixed vertex pool, for the geodesic-matrix loss (None: not computed).
     pub geodesics: Option<Arc<GeodesicPool>>,
+    /// The processed mesh (None when built from arrays alone), for operators that need faces.
+    pub mesh: Option<Arc<crate::mesh::TriMesh>>,
+    /// Orientation-aware operators (k x k each) for the orientation term (None: not computed).
+    pub orientation_ops: Option<Arc<Vec<Mat<f64>>>>,
 }
 
 impl TrainingShape {
@@ -33,7 +37,7 @@ impl TrainingShape {
     pub fn from_shape(name: &str, shape: &Shape, k: usize) -> Result<Self, FmNetError> {
         let n = shape.mass.len();
         let width = if n == 0 { 0 } else { shape.shot.len() / n };
-        Self::new(
+        let mut t = Self::new(
             name,
             shape.eigenvectors.as_ref(),
             &shape.eigenvalues,
@@ -41,7 +45,9 @@ impl TrainingShape {
             shape.shot.clone(),
             width,
             k,
-        )
+        )?;
+        t.mesh = Some(Arc::new(shape.mesh.clone()));
+        Ok(t)
     }
 
     /// Validating constructor; keeps the first `k` columns of `evecs`.
@@ -96,7 +102,41 @@ impl TrainingShape {
             desc,
             width,
             geodesics: None,
+            mesh: None,
+            orientation_ops: None,
         })
+    }
+
+    /// The same shape with its orientation-aware operators: one per wave kernel signature at
+    /// `descriptors` energies (intrinsic, so they correspond between shapes without any map), in the
+    /// shape's k-dimensional basis, each scaled to unit Frobenius norm (so that the term's weight
+    /// does not depend on the descriptors' scale). Needs the mesh.
+    pub fn with_orientation_operators(mut self, descriptors: usize) -> Result<Self, FmNetError> {
+        let mesh = self.mesh.clone().ok_or_else(|| {
+            FmNetError::InvalidShape(format!(
+                "{}: the orientation term needs the shape's mesh",
+                self.name
+            ))
+        })?;
+        let wks = crate::descriptors::wks::wave_kernel_signature(
+            &self.evals,
+            self.evecs.as_ref(),
+            descriptors,
+        );
+        let mut ops = crate::spectral::orientation_op::orientation_operators(
+            &mesh,
+            self.evecs.as_ref(),
+            wks.as_ref(),
+        )
+        .map_err(|e| FmNetError::InvalidShape(format!("{}: {e}", self.name)))?;
+        for o in &mut ops {
+            let norm = o.norm_l2();
+            if norm > 0.0 && norm.is_finite() {
+                *o = &*o * faer::Scale(1.0 / norm);
+            }
+        }
+        self.orientation_ops = Some(Arc::new(ops));
+        Ok(self)
     }
 
     /// The same shape with a geodesic pool (for the geodesic-matrix loss).
@@ -142,6 +182,8 @@ pub struct SpectralSlice {
     pub evals: Vec<f64>,
     /// Host copy of `phi` (f64) for constants built from it.
     pub phi_host: Mat<f64>,
+    /// The shape's orientation-aware operators as constants (empty when not computed).
+    pub orientation_ops: Vec<Tensor<2>>,
 }
 
 impl SpectralSlice {
@@ -184,6 +226,12 @@ impl SpectralSlice {
             desc_rows: desc,
             evals: shape.evals.clone(),
             phi_host,
+            orientation_ops: shape
+                .orientation_ops
+                .iter()
+                .flat_map(|ops| ops.iter())
+                .map(|o| mat_to_tensor(o.as_ref(), device))
+                .collect(),
         })
     }
 

@@ -96,6 +96,33 @@ pub fn laplacian_commutativity_penalty(
     (c.square() * Tensor::<2>::from_data(TensorData::new(w, [k, k]), &device)).sum()
 }
 
+/// Orientation-aware commutativity (Ren et al. 2018, section 4.2; a deep-functional-map loss in
+/// Donati et al. 2022): `sum_i || C D^X_i - D^Y_i C ||_F^2 / d` over the d operator pairs of
+/// [`crate::spectral::orientation_op`] (each built from the same wave-kernel energy on both shapes,
+/// so corresponding). A map that keeps orientation commutes with them; a left/right swap
+/// anticommutes, which the intrinsic terms cannot see.
+pub fn orientation_penalty(c: Tensor<2>, ops_x: &[Tensor<2>], ops_y: &[Tensor<2>]) -> Tensor<1> {
+    let d = ops_x.len().min(ops_y.len()).max(1);
+    let mut total: Option<Tensor<1>> = None;
+    for (ox, oy) in ops_x.iter().zip(ops_y) {
+        let r = (c.clone().matmul(ox.clone()) - oy.clone().matmul(c.clone()))
+            .square()
+            .sum();
+        total = Some(match total {
+            Some(t) => t + r,
+            None => r,
+        });
+    }
+    match total {
+        Some(t) => t.div_scalar(d as f64),
+        None => c.sum().mul_scalar(0.0),
+    }
+}
+
+/// Operator pairs per shape for [`orientation_penalty`]: wave kernel signatures at this many
+/// energies (Ren et al. use a handful of descriptors; each adds two k x k products per step).
+pub const ORIENTATION_DESCRIPTORS: usize = 8;
+
 /// Weights of the terms of the training objective.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LossWeights {
@@ -109,6 +136,9 @@ pub struct LossWeights {
     pub laplacian: f64,
     /// Laplacian regulariser inside the least-squares solve (0 = plain least squares, the paper).
     pub fmap_lambda: f64,
+    /// Orientation-aware commutativity ([`orientation_penalty`]; not in the paper: 0 = off).
+    #[serde(default)]
+    pub orientation: f64,
 }
 
 impl Default for LossWeights {
@@ -119,6 +149,7 @@ impl Default for LossWeights {
             orthogonality: 0.0,
             laplacian: 0.0,
             fmap_lambda: 0.0,
+            orientation: 0.0,
         }
     }
 }

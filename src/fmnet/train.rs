@@ -7,8 +7,8 @@ use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
 use super::host_net::{Batch, HostNet};
 use super::loss::{
     bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted,
-    heat_weights, laplacian_commutativity_penalty, orthogonality_penalty,
-    supervised_soft_error_loss, LossWeights,
+    heat_weights, laplacian_commutativity_penalty, orientation_penalty, orthogonality_penalty,
+    supervised_soft_error_loss, LossWeights, ORIENTATION_DESCRIPTORS,
 };
 use super::model::{FmNet, FmNetConfig};
 use super::model_file::{net_from_safetensors, net_to_safetensors, FmNetModel};
@@ -105,6 +105,7 @@ impl TrainConfig {
             w.orthogonality,
             w.laplacian,
             w.fmap_lambda,
+            w.orientation,
         ]
         .iter()
         .any(|v| !(v.is_finite() && *v >= 0.0))
@@ -165,6 +166,8 @@ pub struct LossParts {
     pub bijectivity: f64,
     pub orthogonality: f64,
     pub laplacian: f64,
+    #[serde(default)]
+    pub orientation: f64,
 }
 
 /// Learned features of both shapes with shared weights (Siamese). Without batch normalisation the two
@@ -282,6 +285,19 @@ pub fn objective_of_features(
         }
         parts.orthogonality = scalar(&o);
         total = total + o.mul_scalar(w.orthogonality);
+    }
+    if w.orientation > 0.0 {
+        if x.orientation_ops.is_empty() || x.orientation_ops.len() != y.orientation_ops.len() {
+            return Err(FmNetError::Config(
+                "the orientation term needs orientation operators on both shapes".into(),
+            ));
+        }
+        let mut o = orientation_penalty(c_xy.clone(), &x.orientation_ops, &y.orientation_ops);
+        if let Some(c_yx) = &c_yx {
+            o = o + orientation_penalty(c_yx.clone(), &y.orientation_ops, &x.orientation_ops);
+        }
+        parts.orientation = scalar(&o);
+        total = total + o.mul_scalar(w.orientation);
     }
     if w.laplacian > 0.0 {
         let mut l = laplacian_commutativity_penalty(c_xy.clone(), &x.evals, &y.evals);
@@ -650,6 +666,7 @@ pub fn train(
             cfg.k,
         )?;
         t.geodesics = s.geodesics.clone();
+        t.mesh = s.mesh.clone();
         if needs_pool && cfg.loss != TrainLoss::Heat {
             match &t.geodesics {
                 Some(p) if p.len() >= cfg.subset_size.min(t.n()) => {}
@@ -692,6 +709,18 @@ pub fn train(
         .iter()
         .map(|s| check(s, false))
         .collect::<Result<_, _>>()?;
+    // the orientation term's operators, once per shape, in the training basis (k = cfg.k)
+    let with_ops = |v: Vec<TrainingShape>| -> Result<Vec<TrainingShape>, FmNetError> {
+        use rayon::prelude::*;
+        if cfg.weights.orientation > 0.0 {
+            v.into_par_iter()
+                .map(|t| t.with_orientation_operators(ORIENTATION_DESCRIPTORS))
+                .collect()
+        } else {
+            Ok(v)
+        }
+    };
+    let (shapes, val) = (with_ops(shapes)?, with_ops(val)?);
     let plain_device = opts.device.device()?;
     let device = plain_device.clone().autodiff();
     // On the CPU the network's passes run on faer products (`host_net`, faster than burn flex's);

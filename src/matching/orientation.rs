@@ -174,23 +174,8 @@ fn check_mesh(m: &TriMesh, what: &str) -> Result<(), MatchingError> {
 /// For an open mesh the volume is the signed volume of the cone from the centroid, which has the
 /// same meaning for a scan with holes.
 fn outward_normals(m: &TriMesh) -> Vec<[f64; 3]> {
-    let n = m.n_vertices() as f64;
-    let mut centroid = [0.0; 3];
-    for p in &m.positions {
-        for c in 0..3 {
-            centroid[c] += p[c] / n;
-        }
-    }
-    let volume: f64 = m
-        .faces
-        .iter()
-        .map(|f| {
-            let [a, b, c] = f.map(|i| sub(m.positions[i as usize], centroid));
-            dot(a, cross(b, c))
-        })
-        .sum();
     let normals = vertex_normals(&m.positions, &m.faces, NormalWeighting::Area);
-    if volume < 0.0 {
+    if m.signed_volume6() < 0.0 {
         normals.into_iter().map(|v| v.map(|c| -c)).collect()
     } else {
         normals

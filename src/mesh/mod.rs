@@ -30,6 +30,30 @@ impl TriMesh {
     pub fn n_faces(&self) -> usize {
         self.faces.len()
     }
+
+    /// Six times the signed volume enclosed by the faces, as cones from the vertex centroid:
+    /// positive when the winding makes the face normals point outward. For an open mesh (a scan
+    /// with holes) the cones from the centroid still give the sign its meaning.
+    pub fn signed_volume6(&self) -> f64 {
+        let n = self.positions.len().max(1) as f64;
+        let mut c = [0.0; 3];
+        for p in &self.positions {
+            for a in 0..3 {
+                c[a] += p[a] / n;
+            }
+        }
+        self.faces
+            .iter()
+            .map(|f| {
+                let [a, b, d] = f.map(|i| {
+                    let p = self.positions[i as usize];
+                    [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
+                });
+                a[0] * (b[1] * d[2] - b[2] * d[1]) - a[1] * (b[0] * d[2] - b[2] * d[0])
+                    + a[2] * (b[0] * d[1] - b[1] * d[0])
+            })
+            .sum()
+    }
 }
 
 /// Everything that can be wrong with an uploaded mesh. Each kind carries a message a user understands.

@@ -26,6 +26,7 @@ pub mod eigen;
 pub mod export;
 pub mod heat;
 pub mod laplacian;
+pub mod orientation_op;
 pub mod robust;
 
 pub use eigen::{eigenbasis, orthonormality_max, residual_max, EigenOptions, Eigenbasis};
