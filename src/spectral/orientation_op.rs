@@ -11,6 +11,7 @@
 //! exactly for a hat function, so `D_f = sum_t (A_t / 3) (sum_{u in t} Phi_u)^T (sum_{v in t} c_tv Phi_v)`
 //! where `c_tv = <n_t x grad f_t, grad phi_v|_t>`.
 
+use super::laplacian::{cross, dot, sub};
 use super::SpectralError;
 use crate::mesh::TriMesh;
 use faer::{Mat, MatRef};
@@ -104,22 +105,6 @@ pub fn orientation_operators(
         out.push(pw.transpose() * &q);
     }
     Ok(out)
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 #[cfg(test)]
