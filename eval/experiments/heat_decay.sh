@@ -12,11 +12,7 @@ data=${DATA:-../shared/data/faust}
 iters=${ITERS:-800}
 cache=()
 [ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
-train_set=()
-for i in $(seq -f %03g 0 79); do train_set+=("$data/registrations/tr_reg_$i.off"); done
-for i in $(seq -f %03g 0 69); do train_set+=("$data/remeshed_5k/tr_reg_$i.off"); done
-val_set=()
-for i in $(seq -f %03g 70 79); do val_set+=("$data/remeshed_5k/tr_reg_$i.off"); done
+source "$(dirname "$0")/faust_sets.sh"
 common=(--data "${train_set[@]}" --validate "${val_set[@]}" --iterations "$iters" --vertices 1500
         --batch-norm --seed 1 --lr 1e-3 --fmap-k 120 --checkpoint-every 0 "${cache[@]}")
 mkdir -p "$out"

@@ -9,11 +9,7 @@ bin=${BIN:-target/release/heatcorr}
 data=${DATA:-../shared/data/faust}
 cache=()
 [ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
-train_set=()
-for i in $(seq -f %03g 0 79); do train_set+=("$data/registrations/tr_reg_$i.off"); done
-for i in $(seq -f %03g 0 69); do train_set+=("$data/remeshed_5k/tr_reg_$i.off"); done
-val_set=()
-for i in $(seq -f %03g 70 79); do val_set+=("$data/remeshed_5k/tr_reg_$i.off"); done
+source "$(dirname "$0")/faust_sets.sh"
 mkdir -p "$out"
 model="$out/w$w"
 if [ ! -f "$model/model.safetensors" ]; then
