@@ -215,6 +215,14 @@ components:
             number of uploaded vertices and its preprocessing kept them in their order (no vertex welded,
             removed or simplified away: the processing mesh's vertices are exactly the uploaded ones); the
             detail names the mesh that breaks it
+        orientation_weight:
+          type: number
+          minimum: 0
+          default: 0
+          description: >-
+            weight of the orientation-aware term added to the loss (Ren et al. 2018 operators of 8 wave
+            kernel signatures; a left/right swap anticommutes with them). 0 is the paper's objective; the
+            shipped model used 1000. 422 when negative or not finite
     TrainingJob:
       type: object
       required: [id, status, iteration, iterations, t, loss_history, iterations_per_second, eta_seconds, model, error]

@@ -781,6 +781,42 @@ fn tmpdir(name: &str) -> std::path::PathBuf {
     d
 }
 
+/// The orientation term enters training: with the same seed (same initialisation and first subsets)
+/// the first step's loss is the heat-kernel loss plus the weighted, positive orientation penalty,
+/// and training with it stays finite. Shapes without a mesh cannot have the term: a clear error.
+#[test]
+fn orientation_term_enters_training_and_needs_a_mesh() {
+    let shapes = small_set(10, 24);
+    let (train_set, val_set) = (&shapes[..3], &shapes[2..]);
+    let no = AtomicBool::new(false);
+    let run = |w: f64, set: &[TrainingShape]| {
+        let mut cfg = tiny_config(4);
+        cfg.weights.orientation = w;
+        train(set, val_set, &cfg, &TrainOptions::default(), |_| {}, &no)
+    };
+    let plain = run(0.0, train_set).unwrap();
+    let oriented = run(0.5, train_set).unwrap();
+    assert_eq!(oriented.losses.len(), 4);
+    assert!(oriented.losses.iter().all(|l| l.is_finite()));
+    assert!(
+        oriented.losses[0] > plain.losses[0] * (1.0 + 1e-4),
+        "first loss {} with the term, {} without",
+        oriented.losses[0],
+        plain.losses[0]
+    );
+    let bare: Vec<TrainingShape> = train_set
+        .iter()
+        .map(|s| {
+            let mut b = s.clone();
+            b.mesh = None;
+            b.orientation_ops = None;
+            b
+        })
+        .collect();
+    let e = run(0.5, &bare).err().expect("no mesh, no orientation term");
+    assert!(e.to_string().contains("mesh"), "{e}");
+}
+
 #[test]
 fn resumed_training_reproduces_the_uninterrupted_trajectory() {
     let shapes = small_set(10, 24);

@@ -104,6 +104,7 @@ pub fn train_config(
         seed: req.seed,
         ..TrainConfig::default()
     };
+    cfg.weights.orientation = req.orientation_weight;
     match base {
         Some(b) => {
             cfg.model = b.config.clone();
@@ -446,6 +447,26 @@ mod tests {
             train_config(&sup, 150, None).unwrap().loss,
             fmnet::TrainLoss::Supervised
         );
+    }
+
+    /// The orientation weight reaches the trainer; a negative or non-finite one is refused.
+    #[test]
+    fn train_config_carries_the_orientation_weight() {
+        let mut r = request("heat");
+        assert_eq!(
+            train_config(&r, 150, None).unwrap().weights.orientation,
+            0.0
+        );
+        r.orientation_weight = 1000.0;
+        assert!(r.validate().is_ok());
+        assert_eq!(
+            train_config(&r, 150, None).unwrap().weights.orientation,
+            1000.0
+        );
+        for bad in [-1.0, f64::NAN, f64::INFINITY] {
+            r.orientation_weight = bad;
+            assert!(r.validate().unwrap_err().contains("orientation_weight"));
+        }
     }
 
     fn base(k: usize) -> FmNetModel {

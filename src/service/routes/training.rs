@@ -84,6 +84,9 @@ pub struct TrainingRequest {
     /// The ground truth of loss `supervised` (required there, refused with the other losses).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ground_truth: Option<GroundTruth>,
+    /// Weight of the orientation-aware term (`heatcorr train --orientation`; 0: the paper's objective).
+    #[serde(default)]
+    pub orientation_weight: f64,
 }
 
 pub const MAX_ITERATIONS: u64 = 10_000_000;
@@ -141,6 +144,9 @@ impl TrainingRequest {
                 return Err("ground_truth is only used by loss 'supervised'".into())
             }
             _ => {}
+        }
+        if !(self.orientation_weight.is_finite() && self.orientation_weight >= 0.0) {
+            return Err("orientation_weight must be a finite number >= 0".into());
         }
         if let Some(n) = &self.name {
             if !valid_id(n) {
