@@ -55,6 +55,9 @@ pub struct CorrespondOptions {
     pub refine: Refine,
     /// ZoomOut's k range; `None`: from 20 to the shapes' k in steps of 5.
     pub zoomout: Option<ZoomOutParams>,
+    /// Weight of the orientation-aware term in the functional-map solve itself
+    /// ([`crate::fmnet::fmap_layer::functional_map_oriented`]); 0: the network's plain least squares.
+    pub fmap_orientation: f64,
 }
 
 /// Wall-clock milliseconds per phase.
@@ -251,12 +254,39 @@ pub fn correspond_with_features(
         evals_x: &source_features.evals,
         evals_y: &target_features.evals,
     });
-    let c_xy = functional_map_host(
-        source_features.coefficients.as_ref(),
-        target_features.coefficients.as_ref(),
-        reg,
-    )?
-    .c;
+    if opts.fmap_orientation > 0.0 && reg.is_some() {
+        return Err(CorrespondError::Incompatible(
+            "the orientation-aware solve does not combine with the model's Laplacian regulariser"
+                .into(),
+        ));
+    }
+    let c_xy = if opts.fmap_orientation > 0.0 {
+        let ops = |s: &Shape| {
+            crate::fmnet::data::wks_orientation_operators(
+                &s.mesh,
+                &s.eigenvalues[..model.k],
+                s.eigenvectors.as_ref().subcols(0, model.k),
+                crate::fmnet::loss::ORIENTATION_DESCRIPTORS,
+            )
+            .map_err(|e| CorrespondError::Incompatible(format!("orientation operators: {e}")))
+        };
+        let (ox, oy) = rayon::join(|| ops(source), || ops(target));
+        crate::fmnet::fmap_layer::functional_map_oriented(
+            source_features.coefficients.as_ref(),
+            target_features.coefficients.as_ref(),
+            &ox?,
+            &oy?,
+            opts.fmap_orientation,
+        )?
+        .0
+    } else {
+        functional_map_host(
+            source_features.coefficients.as_ref(),
+            target_features.coefficients.as_ref(),
+            reg,
+        )?
+        .c
+    };
     timings.fmap = ms(t);
 
     let k = model.k;

@@ -29,6 +29,18 @@ pub struct PreprocessParams {
     pub mass: MassKind,
 }
 
+impl PreprocessParams {
+    /// Whether a network trained on shapes preprocessed with `trained` reads shapes preprocessed with
+    /// `self`: every parameter equal but the number of eigenpairs, which may differ because the first
+    /// k pairs do not depend on how many more were computed (the model's own k is checked apart).
+    pub fn network_compatible(&self, trained: &PreprocessParams) -> bool {
+        PreprocessParams {
+            k: trained.k,
+            ..self.clone()
+        } == *trained
+    }
+}
+
 impl Default for PreprocessParams {
     /// k = 150 eigenpairs (the paper uses 120-150); vertex budget 8000 (FAUST registrations, 6890
     /// vertices, are processed at full resolution, as the paper infers at original resolution);

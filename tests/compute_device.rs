@@ -88,6 +88,7 @@ fn train_on_the_cpu_device_writes_a_model_and_records_the_device() {
         .as_f64()
         .unwrap()
         .is_finite());
+    std::fs::remove_dir_all(out.parent().unwrap()).ok();
 }
 
 /// A GPU device this build lacks: exit status 1 with the rebuild hint, nothing written.
@@ -100,6 +101,7 @@ fn assert_missing_backend(name: &str, device: &str, message: &str) {
     // refused before preprocessing and before the output directory is made
     assert!(!err.contains("preprocessing"), "{err}");
     assert!(!out.exists());
+    std::fs::remove_dir_all(out.parent().unwrap()).ok();
 }
 
 #[cfg(not(feature = "wgpu"))]
@@ -132,4 +134,5 @@ fn train_rejects_an_unknown_device_name() {
     assert_no_panic(&o);
     assert!(err.contains("unknown compute device"), "{err}");
     assert!(!out.exists());
+    std::fs::remove_dir_all(out.parent().unwrap()).ok();
 }

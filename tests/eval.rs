@@ -222,3 +222,62 @@ fn faust_registration_cut_is_valid() {
     }
     eprintln!("plain geodesic balls that overshot by more than 0.02: {overshoot} of 5");
 }
+
+/// `match --refine none` preprocesses only the eigenpairs the network reads (the model's k), not
+/// the card's larger k that ZoomOut uses. The map must not change: the first k eigenpairs do not
+/// depend on how many more were computed (a sign flip of a basis vector is absorbed by C).
+#[test]
+fn a_network_map_needs_only_the_networks_eigenpairs() {
+    use burn::tensor::Device;
+    use heatcorr::correspond::{correspond, CorrespondOptions};
+    use heatcorr::fmnet::model_file::FmNetModel;
+    use heatcorr::fmnet::{FmNet, FmNetConfig};
+
+    let x = bumpy(3);
+    let y = generate::bend(&x, 0.6);
+    let (k_net, k_card) = (20, 40);
+    let config = FmNetConfig {
+        blocks: 2,
+        init_seed: 7,
+        ..FmNetConfig::default()
+    };
+    let model = FmNetModel {
+        net: FmNet::init(&config, &Device::flex()).unwrap(),
+        config,
+        k: k_net,
+        preprocess: Some(params(k_card)),
+        train: None,
+    };
+    let opts = CorrespondOptions::default();
+    let full = correspond(&model, &shape(&x, k_card), &shape(&y, k_card), &opts).unwrap();
+    let (sx, sy) = (shape(&x, k_net), shape(&y, k_net));
+    assert!(sx
+        .params
+        .network_compatible(model.preprocess.as_ref().unwrap()));
+    let lean = correspond(&model, &sx, &sy, &opts).unwrap();
+    let same = full
+        .map
+        .iter()
+        .zip(&lean.map)
+        .filter(|(a, b)| a == b)
+        .count();
+    println!("{same} of {} matches identical", full.map.len());
+    assert_eq!(same, full.map.len());
+    let dc = full
+        .confidence
+        .iter()
+        .zip(&lean.confidence)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(dc < 1e-4, "confidence differs by {dc}");
+
+    // fewer eigenpairs than the network reads, or another SHOT radius: refused, not guessed
+    let short = shape(&x, k_net - 1);
+    assert!(correspond(&model, &short, &sy, &opts).is_err());
+    let other_radius = PreprocessParams {
+        shot_radius: 0.05,
+        ..params(k_card)
+    };
+    assert!(!other_radius.network_compatible(&params(k_card)));
+    assert!(params(k_net).network_compatible(&params(k_card)));
+}

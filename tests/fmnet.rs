@@ -240,6 +240,81 @@ fn fmap_recovers_exact_map_and_matches_dense_least_squares() {
     ));
 }
 
+/// The orientation-aware solve (conjugate gradients on coupled normal equations) against the same
+/// minimiser built densely: with vec() stacking columns, `vec(C A) = (A^T kron I) vec C`,
+/// `vec(C D) = (D^T kron I) vec C` and `vec(D C) = (I kron D) vec C`, so the k^2 x k^2 normal
+/// equations are `[(S kron I) + (w/d) sum_i M_i^T M_i] vec C = vec(B A^T)`,
+/// `M_i = (D^X_i^T kron I) - (I kron D^Y_i)`, solved by Gaussian elimination.
+#[test]
+fn oriented_fmap_matches_the_dense_minimiser_and_lowers_the_penalty() {
+    use heatcorr::fmnet::fmap_layer::{functional_map_oriented, ridge};
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (k, width, d) = (5, 12, 3);
+    let a = Mat::from_fn(k, width, |_, _| rng.random_range(-1.0..1.0));
+    let b = Mat::from_fn(k, width, |_, _| rng.random_range(-1.0..1.0));
+    let ops = |rng: &mut ChaCha8Rng| -> Vec<Mat<f64>> {
+        (0..d)
+            .map(|_| Mat::from_fn(k, k, |_, _| rng.random_range(-1.0..1.0)))
+            .collect()
+    };
+    let (ox, oy) = (ops(&mut rng), ops(&mut rng));
+    let penalty = |c: &Mat<f64>| -> f64 {
+        ox.iter()
+            .zip(&oy)
+            .map(|(dx, dy)| (c * dx - dy * c).squared_norm_l2())
+            .sum::<f64>()
+    };
+    let plain = functional_map_host(a.as_ref(), b.as_ref(), None).unwrap().c;
+    let (c0, it0) = functional_map_oriented(a.as_ref(), b.as_ref(), &ox, &oy, 0.0).unwrap();
+    assert_eq!(it0, 0);
+    assert!((&c0 - &plain).norm_max() == 0.0);
+    let mut s = &a * a.transpose();
+    let eps = ridge(&s);
+    let trace: f64 = (0..k).map(|i| s[(i, i)]).sum();
+    for i in 0..k {
+        s[(i, i)] += eps;
+    }
+    let rhs = &b * a.transpose();
+    let mut last_penalty = penalty(&plain);
+    for weight in [0.05, 1.0, 20.0] {
+        let (c, iterations) =
+            functional_map_oriented(a.as_ref(), b.as_ref(), &ox, &oy, weight).unwrap();
+        let w = weight * trace / k as f64 / d as f64;
+        let n = k * k;
+        // dense normal equations, index (i, j) of C at i + k j
+        let mut m = vec![vec![0.0; n + 1]; n];
+        let kron = |left: &Mat<f64>, right: &Mat<f64>| {
+            Mat::from_fn(n, n, |r, c| left[(r / k, c / k)] * right[(r % k, c % k)])
+        };
+        let eye = Mat::<f64>::identity(k, k);
+        let mut normal = kron(&s, &eye);
+        for (dx, dy) in ox.iter().zip(&oy) {
+            let mi = kron(&dx.transpose().to_owned(), &eye) - kron(&eye, dy);
+            normal += faer::Scale(w) * (mi.transpose() * &mi);
+        }
+        for r in 0..n {
+            for c in 0..n {
+                m[r][c] = normal[(r, c)];
+            }
+            m[r][n] = rhs[(r % k, r / k)];
+        }
+        let x = gauss(m);
+        let dense = Mat::from_fn(k, k, |i, j| x[i + k * j]);
+        let err = (&c - &dense).norm_max() / dense.norm_max();
+        println!("weight {weight}: {iterations} iterations, relative error {err:.1e}");
+        assert!(err < 1e-7, "weight {weight}: {err}");
+        // a larger weight trades descriptor preservation for commutativity
+        let p = penalty(&c);
+        assert!(
+            p < last_penalty,
+            "weight {weight}: penalty {p} >= {last_penalty}"
+        );
+        last_penalty = p;
+    }
+    assert!(functional_map_oriented(a.as_ref(), b.as_ref(), &ox, &oy, -1.0).is_err());
+    assert!(functional_map_oriented(a.as_ref(), b.as_ref(), &ox[..2], &oy, 1.0).is_err());
+}
+
 fn gauss(mut m: Vec<Vec<f64>>) -> Vec<f64> {
     let k = m.len();
     for c in 0..k {

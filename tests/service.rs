@@ -46,13 +46,36 @@ impl TestServer {
     }
 }
 
-fn temp_dir(tag: &str) -> PathBuf {
+/// A fresh folder under the system's temporary directory, removed when dropped, so a failing test
+/// (a panic unwinds through it) leaves no uploads or models behind.
+struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn temp_dir(tag: &str) -> TempDir {
     let d = std::env::temp_dir().join(format!(
         "heatcorr-it-{tag}-{}",
         uuid::Uuid::new_v4().simple()
     ));
     std::fs::create_dir_all(&d).unwrap();
-    d
+    TempDir(d)
 }
 
 fn settings(data: &Path, models: &Path) -> Settings {
@@ -1321,7 +1344,7 @@ struct Flow {
     n: usize,
     src: heatcorr::mesh::TriMesh,
     tgt: heatcorr::mesh::TriMesh,
-    dirs: (PathBuf, PathBuf),
+    dirs: (TempDir, TempDir),
     t0: Instant,
 }
 

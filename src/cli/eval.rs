@@ -78,6 +78,10 @@ pub struct EvalArgs {
         default_value = "network,network-zoomout"
     )]
     pub methods: Vec<Method>,
+    /// Weight of the orientation-aware term in the functional-map solve of the network methods
+    /// (`match --fmap-orientation`; 0: the network's plain least squares).
+    #[arg(long, default_value_t = 0.0)]
+    pub fmap_orientation: f64,
     /// Write the curves as an SVG plot.
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -350,6 +354,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                             _ => Refine::ZoomoutSelect,
                         },
                         zoomout: None,
+                        fmap_orientation: args.fmap_orientation,
                     };
                     let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
                     selection = c.selection.clone();

@@ -32,6 +32,11 @@ pub struct MatchArgs {
     pub model: PathBuf,
     #[arg(long, value_enum, default_value_t = RefineArg::None)]
     pub refine: RefineArg,
+    /// Weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve: C then
+    /// also commutes with each shape's orientation operators, which keeps left and right apart.
+    /// 0: the network's plain least squares.
+    #[arg(long, default_value_t = 0.0)]
+    pub fmap_orientation: f64,
     /// Write one 0-based TGT vertex index per SRC vertex, one per line, in SRC's vertex order.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -63,15 +68,25 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
     let t0 = std::time::Instant::now();
     let model_error =
         |e: heatcorr::fmnet::FmNetError| format!("model {}: {e}", args.model.display());
-    let params = heatcorr::fmnet::model_file::model_preprocess_params(&args.model)
+    let mut params = heatcorr::fmnet::model_file::model_preprocess_params(&args.model)
         .map_err(model_error)?
         .unwrap_or_else(PreprocessParams::default);
+    // Without refinement (and for --optimize, which trains on the network's k) only the eigenpairs
+    // the network reads are used: computing the card's larger k for ZoomOut would cost about 80 ms
+    // of eigensolver per 6890-vertex shape for nothing. The first k pairs are the same either way.
+    if matches!(args.refine, RefineArg::None) {
+        let k_net =
+            heatcorr::fmnet::model_file::model_spectral_k(&args.model).map_err(model_error)?;
+        params.k = params.k.min(k_net.max(1));
+    }
     let limits = heatcorr::mesh::io::ReadOptions {
         max_vertices: args.max_vertices,
     };
     let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
-    // The weights load while the shapes are read or preprocessed, and the two shapes at once: parts
-    // of preprocessing (the sparse Cholesky, the eigensolver's solves) leave a core idle.
+    // The weights load while the shapes are read or preprocessed. The shapes go one after the other:
+    // each one's preprocessing already fills both cores (the single-threaded eigensolver beside the
+    // parallel SHOT), and nesting the two shapes in one more join let a core run an eigensolve while
+    // the other was left with both SHOT passes (1.10 s against 0.85 s for the pair, 2 cores).
     let ((model, load_ms), ((src, tgt), preprocess_ms)) = rayon::join(
         || {
             let t = std::time::Instant::now();
@@ -79,11 +94,9 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         },
         || {
             let t = std::time::Instant::now();
-            let shapes = rayon::join(
-                || data::load_shape(&args.source, &params, &limits, None),
-                || data::load_shape(&args.target, &params, &limits, None),
-            );
-            (shapes, ms(t))
+            let src = data::load_shape(&args.source, &params, &limits, None);
+            let tgt = data::load_shape(&args.target, &params, &limits, None);
+            ((src, tgt), ms(t))
         },
     );
     let model = model.map_err(model_error)?;
@@ -95,6 +108,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             RefineArg::ZoomoutSelect => Refine::ZoomoutSelect,
         },
         zoomout: None,
+        fmap_orientation: args.fmap_orientation,
     };
     let mut optimize_json = serde_json::Value::Null;
     let model = if args.optimize > 0 {

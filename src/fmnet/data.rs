@@ -118,23 +118,8 @@ impl TrainingShape {
                 self.name
             ))
         })?;
-        let wks = crate::descriptors::wks::wave_kernel_signature(
-            &self.evals,
-            self.evecs.as_ref(),
-            descriptors,
-        );
-        let mut ops = crate::spectral::orientation_op::orientation_operators(
-            &mesh,
-            self.evecs.as_ref(),
-            wks.as_ref(),
-        )
-        .map_err(|e| FmNetError::InvalidShape(format!("{}: {e}", self.name)))?;
-        for o in &mut ops {
-            let norm = o.norm_l2();
-            if norm > 0.0 && norm.is_finite() {
-                *o = &*o * faer::Scale(1.0 / norm);
-            }
-        }
+        let ops = wks_orientation_operators(&mesh, &self.evals, self.evecs.as_ref(), descriptors)
+            .map_err(|e| FmNetError::InvalidShape(format!("{}: {e}", self.name)))?;
         self.orientation_ops = Some(Arc::new(ops));
         Ok(self)
     }
@@ -158,6 +143,28 @@ impl TrainingShape {
     pub fn k(&self) -> usize {
         self.evals.len()
     }
+}
+
+/// The orientation-aware operators of a shape in its basis (`evals`, `evecs`: k pairs), one per wave
+/// kernel signature at `descriptors` energies, each scaled to unit Frobenius norm: the operators of
+/// [`crate::fmnet::loss::orientation_penalty`] (training) and of
+/// [`crate::fmnet::fmap_layer::functional_map_oriented`] (inference).
+pub fn wks_orientation_operators(
+    mesh: &crate::mesh::TriMesh,
+    evals: &[f64],
+    evecs: faer::MatRef<'_, f64>,
+    descriptors: usize,
+) -> Result<Vec<Mat<f64>>, crate::spectral::SpectralError> {
+    let wks = crate::descriptors::wks::wave_kernel_signature(evals, evecs, descriptors);
+    let mut ops =
+        crate::spectral::orientation_op::orientation_operators(mesh, evecs, wks.as_ref())?;
+    for o in &mut ops {
+        let norm = o.norm_l2();
+        if norm > 0.0 && norm.is_finite() {
+            *o = &*o * faer::Scale(1.0 / norm);
+        }
+    }
+    Ok(ops)
 }
 
 /// One shape restricted to the vertices used in a step, as tensors on a device.

@@ -203,3 +203,123 @@ pub fn functional_map(
     };
     Ok(c_star + corr_c.clone() - corr_c.detach())
 }
+
+/// Functional map with the orientation-aware term in the solve itself (Ren et al. 2018, eq. 9; the
+/// layer of DUO-FMNet, Donati et al. 2022, in real form): the minimiser of
+/// `||C A - B||_F^2 + w sum_i ||C D^X_i - D^Y_i C||_F^2 / d`, `w = weight * tr(A A^T) / k` (so the
+/// weight does not depend on the features' scale), over the d operator pairs of
+/// [`crate::fmnet::loss::orientation_penalty`]. Inference only (no backward pass).
+///
+/// The term couples the rows of C, so there is no closed form: the normal equations
+/// `C S + (w/d) sum_i (E_i D^X_i^T - D^Y_i^T E_i) = B A^T`, `E_i = C D^X_i - D^Y_i C`,
+/// `S = A A^T + eps I` (the ridge of [`functional_map_host`]), are solved by conjugate gradients
+/// from the least-squares C. The preconditioner is the operator without its cross terms,
+/// `X -> X (S + w P) + w Q X` with `P = sum_i D^X_i D^X_i^T / d`, `Q = sum_i D^Y_i^T D^Y_i / d`: a
+/// Sylvester equation solved exactly through the eigenvectors of both sides (`G -> G S^-1` alone
+/// needed about 200 iterations at weight 100 on FAUST, k = 120). Returns C and the iterations.
+pub fn functional_map_oriented(
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    ops_x: &[Mat<f64>],
+    ops_y: &[Mat<f64>],
+    weight: f64,
+) -> Result<(Mat<f64>, usize), FmNetError> {
+    let plain = functional_map_host(a, b, None)?;
+    let k = a.nrows();
+    if !(weight >= 0.0 && weight.is_finite()) {
+        return Err(FmNetError::Config(format!(
+            "orientation weight {weight} must be finite and >= 0"
+        )));
+    }
+    if ops_x.len() != ops_y.len()
+        || ops_x
+            .iter()
+            .chain(ops_y)
+            .any(|o| o.nrows() != k || o.ncols() != k)
+    {
+        return Err(FmNetError::Dimension(format!(
+            "orientation operators must come in pairs of {k} x {k}"
+        )));
+    }
+    if weight == 0.0 || ops_x.is_empty() {
+        return Ok((plain.c, 0));
+    }
+    let mut s = a * a.transpose();
+    let trace: f64 = (0..k).map(|i| s[(i, i)]).sum();
+    for i in 0..k {
+        s[(i, i)] += plain.eps;
+    }
+    let w = weight * trace / k as f64 / ops_x.len() as f64;
+    // preconditioner: right side S + w P = V diag(sv) V^T, left side w Q = U diag(su) U^T
+    let mut right = s.clone();
+    let mut left = Mat::<f64>::zeros(k, k);
+    for (dx, dy) in ops_x.iter().zip(ops_y) {
+        right += faer::Scale(w) * (dx * dx.transpose());
+        left += faer::Scale(w) * (dy.transpose() * dy);
+    }
+    let eig = |m: &Mat<f64>| -> Result<(Mat<f64>, Vec<f64>), FmNetError> {
+        let sym = Mat::from_fn(k, k, |i, j| 0.5 * (m[(i, j)] + m[(j, i)]));
+        let e = sym
+            .self_adjoint_eigen(Side::Lower)
+            .map_err(|_| FmNetError::SingularFmap)?;
+        Ok((e.U().to_owned(), (0..k).map(|i| e.S()[i]).collect()))
+    };
+    let ((v, sv), (u, su)) = (eig(&right)?, eig(&left)?);
+    let precondition = |g: &Mat<f64>| -> Mat<f64> {
+        let mut h = u.transpose() * g * &v;
+        for j in 0..k {
+            for i in 0..k {
+                // both sides are positive (semi-)definite and S > 0: the sum is positive
+                h[(i, j)] /= (su[i].max(0.0) + sv[j]).max(f64::MIN_POSITIVE);
+            }
+        }
+        &u * h * v.transpose()
+    };
+    let apply = |x: &Mat<f64>| -> Mat<f64> {
+        let mut out = x * &s;
+        for (dx, dy) in ops_x.iter().zip(ops_y) {
+            let e = x * dx - dy * x;
+            out += faer::Scale(w) * (&e * dx.transpose() - dy.transpose() * &e);
+        }
+        out
+    };
+    let inner = |u: &Mat<f64>, v: &Mat<f64>| -> f64 {
+        (0..k)
+            .map(|j| (0..k).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
+            .sum()
+    };
+    let rhs = b * a.transpose();
+    let rhs_norm = rhs.norm_l2().max(f64::MIN_POSITIVE);
+    let mut x = plain.c;
+    let mut r = &rhs - apply(&x);
+    let mut z = precondition(&r);
+    let mut p = z.clone();
+    let mut rz = inner(&r, &z);
+    const TOL: f64 = 1e-9;
+    const MAX_ITERATIONS: usize = 1000;
+    for it in 0..MAX_ITERATIONS {
+        if r.norm_l2() <= TOL * rhs_norm {
+            return Ok((x, it));
+        }
+        let q = apply(&p);
+        let pq = inner(&p, &q);
+        if !(pq > 0.0) {
+            break;
+        }
+        let alpha = rz / pq;
+        x += faer::Scale(alpha) * &p;
+        r -= faer::Scale(alpha) * &q;
+        z = precondition(&r);
+        let rz_next = inner(&r, &z);
+        p = &z + faer::Scale(rz_next / rz) * &p;
+        rz = rz_next;
+    }
+    if r.norm_l2() <= 1e-6 * rhs_norm {
+        Ok((x, MAX_ITERATIONS))
+    } else {
+        Err(FmNetError::Config(format!(
+            "the orientation-aware functional map did not converge (relative residual {:.1e})",
+            r.norm_l2() / rhs_norm
+        )))
+    }
+}

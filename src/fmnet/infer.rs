@@ -10,7 +10,7 @@ use faer::{Mat, Par};
 
 fn check(model: &FmNetModel, shape: &Shape) -> Result<(), FmNetError> {
     if let Some(p) = &model.preprocess {
-        if p != &shape.params {
+        if !shape.params.network_compatible(p) {
             return Err(FmNetError::Config(
                 "the shape was preprocessed with other parameters than the model was trained with"
                     .into(),

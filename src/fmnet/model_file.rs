@@ -132,6 +132,12 @@ pub fn model_preprocess_params(dir: &Path) -> Result<Option<PreprocessParams>, F
     Ok(read_card(dir)?.preprocess)
 }
 
+/// The number of eigenpairs the network itself reads (`FmNetModel::k`), from the card alone. A map
+/// without refinement needs no more than these; ZoomOut uses all that preprocessing computed.
+pub fn model_spectral_k(dir: &Path) -> Result<usize, FmNetError> {
+    Ok(read_card(dir)?.k)
+}
+
 /// Loads a model onto `device` (use `Device::flex().autodiff()` to continue training).
 pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetError> {
     let card = read_card(dir)?;

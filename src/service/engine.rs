@@ -213,6 +213,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
             _ => Refine::None,
         },
         zoomout: None,
+        fmap_orientation: 0.0,
     }
 }
 
