@@ -254,13 +254,13 @@ pub fn correspond_with_features(
         evals_x: &source_features.evals,
         evals_y: &target_features.evals,
     });
-    if opts.fmap_orientation > 0.0 && reg.is_some() {
+    if opts.fmap_orientation != 0.0 && reg.is_some() {
         return Err(CorrespondError::Incompatible(
             "the orientation-aware solve does not combine with the model's Laplacian regulariser"
                 .into(),
         ));
     }
-    let c_xy = if opts.fmap_orientation > 0.0 {
+    let c_xy = if opts.fmap_orientation != 0.0 {
         let ops = |s: &Shape| {
             crate::fmnet::data::wks_orientation_operators(
                 &s.mesh,

@@ -271,6 +271,22 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
         .fold(0.0f32, f32::max);
     assert!(dc < 1e-4, "confidence differs by {dc}");
 
+    // the orientation-aware solve: a map of every vertex; a negative or NaN weight is refused
+    let oriented = CorrespondOptions {
+        fmap_orientation: 10.0,
+        ..CorrespondOptions::default()
+    };
+    let m = correspond(&model, &sx, &sy, &oriented).unwrap();
+    assert_eq!(m.map.len(), sx.mesh.n_vertices());
+    assert!(m.map.iter().all(|&v| (v as usize) < sy.mesh.n_vertices()));
+    for bad in [-1.0, f64::NAN] {
+        let o = CorrespondOptions {
+            fmap_orientation: bad,
+            ..CorrespondOptions::default()
+        };
+        assert!(correspond(&model, &sx, &sy, &o).is_err(), "weight {bad}");
+    }
+
     // fewer eigenpairs than the network reads, or another SHOT radius: refused, not guessed
     let short = shape(&x, k_net - 1);
     assert!(correspond(&model, &short, &sy, &opts).is_err());
