@@ -1542,6 +1542,38 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
             "timings_ms.{field}"
         );
     }
+    // the orientation-aware solve: echoed, a map of every vertex from the cached features; a weight
+    // out of range is a 422 problem
+    let oriented = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(
+                &json!({"source": sid, "target": tid, "refine": "none", "fmap_orientation": 10.0}),
+            )
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(oriented["fmap_orientation"], 10.0);
+    assert_eq!(r["fmap_orientation"], 0.0);
+    assert_eq!(oriented["map"].as_array().unwrap().len(), n);
+    assert_eq!(oriented["feature_cache"], "hit");
+    for bad in [json!(-1.0), json!(1e9), json!("ten")] {
+        let p = problem(
+            c.post(srv.url("/v1/correspondences"))
+                .json(&json!({"source": sid, "target": tid, "fmap_orientation": bad}))
+                .send()
+                .unwrap(),
+            422,
+        );
+        assert!(
+            p["detail"]
+                .as_str()
+                .unwrap_or_default()
+                .contains("fmap_orientation"),
+            "{p}"
+        );
+    }
     // the same map as the uncached path (network on both shapes, the model and shapes from disk)
     {
         let shape =
@@ -1553,6 +1585,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
             &engine::MatchOptions {
                 refine: "none".into(),
                 reverse: false,
+                fmap_orientation: 0.0,
             },
         )
         .unwrap();

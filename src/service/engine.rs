@@ -172,6 +172,8 @@ pub fn preprocess(
 pub struct MatchOptions {
     pub refine: String,
     pub reverse: bool,
+    /// Weight of the orientation-aware term in the functional-map solve (0: plain least squares).
+    pub fmap_orientation: f64,
 }
 
 /// A computed correspondence in the vertex order of the uploads.
@@ -213,7 +215,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
             _ => Refine::None,
         },
         zoomout: None,
-        fmap_orientation: 0.0,
+        fmap_orientation: opts.fmap_orientation,
     }
 }
 

@@ -30,6 +30,9 @@ pub struct CorrespondenceRequest {
     pub direction: Option<String>,
     #[serde(default)]
     pub format: Option<String>,
+    /// Weight of the orientation-aware term in the functional-map solve (0: plain least squares).
+    #[serde(default)]
+    pub fmap_orientation: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -37,6 +40,23 @@ pub struct Checked {
     pub refine: String,
     pub reverse: bool,
     pub npy: bool,
+    /// See [`check_fmap_orientation`]; 0 unless the request gives it.
+    pub fmap_orientation: f64,
+}
+
+/// The largest accepted `fmap_orientation`: weights up to 10000 were measured (README "Orientation
+/// in the solve"); far beyond, the solve's conjugate gradients need ever more iterations.
+pub const MAX_FMAP_ORIENTATION: f64 = 1e4;
+
+/// Validate the orientation-aware solve's weight (absent: 0, the network's plain least squares).
+pub fn check_fmap_orientation(w: Option<f64>) -> Result<f64, Problem> {
+    match w {
+        None => Ok(0.0),
+        Some(w) if (0.0..=MAX_FMAP_ORIENTATION).contains(&w) => Ok(w),
+        Some(w) => Err(Problem::validation(format!(
+            "fmap_orientation must be a number from 0 to {MAX_FMAP_ORIENTATION} (got {w})"
+        ))),
+    }
 }
 
 /// Validate the options; `accept` is the Accept header.
@@ -76,6 +96,7 @@ pub fn check_options(
         refine: refine.to_string(),
         reverse,
         npy,
+        fmap_orientation: 0.0,
     })
 }
 
@@ -110,11 +131,22 @@ async fn create_inner(
         let field = |files: &std::collections::HashMap<String, UploadedFile>, n: &str| {
             files.get(n).and_then(text)
         };
-        let checked = check_options(
+        let mut checked = check_options(
             field(&files, "refine").as_deref(),
             field(&files, "direction").as_deref(),
             field(&files, "format").as_deref(),
             accept.as_deref(),
+        )?;
+        checked.fmap_orientation = check_fmap_orientation(
+            field(&files, "fmap_orientation")
+                .map(|t| {
+                    t.parse::<f64>().map_err(|_| {
+                        Problem::validation(format!(
+                            "fmap_orientation must be a number (got '{t}')"
+                        ))
+                    })
+                })
+                .transpose()?,
         )?;
         let model = field(&files, "model");
         let (Some(s), Some(t)) = (files.remove("source"), files.remove("target")) else {
@@ -141,12 +173,13 @@ async fn create_inner(
                     r.body_text(),
                 )
             })?;
-        let checked = check_options(
+        let mut checked = check_options(
             body.refine.as_deref(),
             body.direction.as_deref(),
             body.format.as_deref(),
             accept.as_deref(),
         )?;
+        checked.fmap_orientation = check_fmap_orientation(body.fmap_orientation)?;
         let s = ready_mesh(&app, &body.source)?;
         let t = ready_mesh(&app, &body.target)?;
         (s, t, body.model, checked)
@@ -185,6 +218,7 @@ async fn create_inner(
         let id = uuid::Uuid::new_v4().simple().to_string();
         let spec = json!({"source": source.id, "target": target.id, "model": model.id,
                           "refine": checked.refine, "reverse": checked.reverse,
+                          "fmap_orientation": checked.fmap_orientation,
                           "source_vertices": source.vertices, "target_vertices": target.vertices});
         let row = app
             .store
@@ -237,6 +271,7 @@ async fn create_inner(
     let opts = MatchOptions {
         refine: checked.refine.clone(),
         reverse: checked.reverse,
+        fmap_orientation: checked.fmap_orientation,
     };
     let span = tracing::info_span!("matching", source = %source.id, target = %target.id, model = %model.id);
     let start = Instant::now();
@@ -270,6 +305,7 @@ async fn create_inner(
         "target_vertices": tv,
         "direction": if checked.reverse { "target-to-source" } else { "source-to-target" },
         "refine": checked.refine,
+        "fmap_orientation": checked.fmap_orientation,
         "model": model.id,
         "timings_ms": matched.timings_ms,
         "feature_cache": matched.feature_cache,
@@ -405,7 +441,8 @@ mod tests {
             Checked {
                 refine: "zoomout-select".into(),
                 reverse: false,
-                npy: false
+                npy: false,
+                fmap_orientation: 0.0,
             }
         );
         assert!(
@@ -431,5 +468,14 @@ mod tests {
         );
         assert!(check_options(None, Some("sideways"), None, None).is_err());
         assert!(check_options(None, None, Some("csv"), None).is_err());
+        assert_eq!(check_fmap_orientation(None).unwrap(), 0.0);
+        assert_eq!(check_fmap_orientation(Some(100.0)).unwrap(), 100.0);
+        for bad in [-1.0, f64::NAN, f64::INFINITY, 2e4] {
+            assert_eq!(
+                check_fmap_orientation(Some(bad)).unwrap_err().status,
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "{bad}"
+            );
+        }
     }
 }
