@@ -93,7 +93,7 @@ components:
         refine: {type: string, enum: [none, zoomout, zoomout-select], default: zoomout-select, description: "none: the network's map; zoomout: ZoomOut from it; zoomout-select: ZoomOut from the network's map, from the SHOT nearest-neighbour map and from the nearest-neighbour map in the network's learned features, keeping the one with the highest orientation score (fewer left/right swaps; about four times zoomout's refinement time)"}
         direction: {type: string, enum: [source-to-target, target-to-source], default: source-to-target}
         format: {type: string, enum: [json, npy], description: "npy: the map as a .npy file (like Accept: application/x-npy)"}
-        fmap_orientation: {type: number, minimum: 0, maximum: 10000, default: 0, description: "weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve; 0: the network's plain least squares. On FAUST test pairs 100 halved the network-alone error (refine none) and roughly doubled the matching time (README 'Orientation in the solve'); 422 outside 0..10000"}
+        fmap_orientation: {type: number, minimum: 0, maximum: 10000, description: "weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve; 0: the network's plain least squares; absent: the solve the model was trained with (train --fmap-orientation; the response says which weight was used). On FAUST test pairs 100 halved the network-alone error (refine none) and roughly doubled the matching time (README 'Orientation in the solve'); 422 outside 0..10000"}
     OrientationScore:
       type: object
       properties:

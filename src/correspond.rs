@@ -56,8 +56,9 @@ pub struct CorrespondOptions {
     /// ZoomOut's k range; `None`: from 20 to the shapes' k in steps of 5.
     pub zoomout: Option<ZoomOutParams>,
     /// Weight of the orientation-aware term in the functional-map solve itself
-    /// ([`crate::fmnet::fmap_layer::functional_map_oriented`]); 0: the network's plain least squares.
-    pub fmap_orientation: f64,
+    /// ([`crate::fmnet::fmap_layer::functional_map_oriented`]); 0: the network's plain least squares;
+    /// `None`: the solve the model was trained with ([`FmNetModel::fmap_orientation`]).
+    pub fmap_orientation: Option<f64>,
 }
 
 /// Wall-clock milliseconds per phase.
@@ -88,6 +89,9 @@ pub struct Correspondence {
     /// With [`Refine::ZoomoutSelect`]: both answers' orientation scores and which was kept.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub selection: Option<Selection>,
+    /// The weight of the orientation-aware term the solve used (see
+    /// [`CorrespondOptions::fmap_orientation`]).
+    pub fmap_orientation: f64,
     pub timings_ms: CorrespondTimings,
 }
 
@@ -254,13 +258,16 @@ pub fn correspond_with_features(
         evals_x: &source_features.evals,
         evals_y: &target_features.evals,
     });
-    if opts.fmap_orientation != 0.0 && reg.is_some() {
+    let fmap_orientation = opts
+        .fmap_orientation
+        .unwrap_or_else(|| model.fmap_orientation());
+    if fmap_orientation != 0.0 && reg.is_some() {
         return Err(CorrespondError::Incompatible(
             "the orientation-aware solve does not combine with the model's Laplacian regulariser"
                 .into(),
         ));
     }
-    let c_xy = if opts.fmap_orientation != 0.0 {
+    let c_xy = if fmap_orientation != 0.0 {
         let ops = |s: &Shape| {
             crate::fmnet::data::wks_orientation_operators(
                 &s.mesh,
@@ -276,7 +283,7 @@ pub fn correspond_with_features(
             target_features.coefficients.as_ref(),
             &ox?,
             &oy?,
-            opts.fmap_orientation,
+            fmap_orientation,
         )?
         .0
     } else {
@@ -381,6 +388,7 @@ pub fn correspond_with_features(
         target_vertices: target.upload_vertices,
         processing_map: map,
         selection,
+        fmap_orientation,
         timings_ms: timings,
     })
 }

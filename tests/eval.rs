@@ -273,15 +273,43 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
 
     // the orientation-aware solve: a map of every vertex; a negative or NaN weight is refused
     let oriented = CorrespondOptions {
-        fmap_orientation: 10.0,
+        fmap_orientation: Some(10.0),
         ..CorrespondOptions::default()
     };
     let m = correspond(&model, &sx, &sy, &oriented).unwrap();
+    assert_eq!(m.fmap_orientation, 10.0);
     assert_eq!(m.map.len(), sx.mesh.n_vertices());
+    // a model trained through the oriented solve uses it unless told otherwise
+    let trained_oriented = FmNetModel {
+        // the same seed: the same weights
+        net: FmNet::init(&model.config, &Device::flex()).unwrap(),
+        config: model.config.clone(),
+        k: model.k,
+        preprocess: model.preprocess.clone(),
+        train: Some(heatcorr::fmnet::train::TrainConfig {
+            weights: heatcorr::fmnet::loss::LossWeights {
+                fmap_orientation: 10.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        }),
+    };
+    let by_default =
+        correspond(&trained_oriented, &sx, &sy, &CorrespondOptions::default()).unwrap();
+    assert_eq!(by_default.fmap_orientation, 10.0);
+    assert_eq!(by_default.map, m.map);
+    let plain = correspond(&model, &sx, &sy, &CorrespondOptions::default()).unwrap();
+    assert_eq!(plain.fmap_orientation, 0.0);
+    let told_plain = CorrespondOptions {
+        fmap_orientation: Some(0.0),
+        ..CorrespondOptions::default()
+    };
+    let told = correspond(&trained_oriented, &sx, &sy, &told_plain).unwrap();
+    assert_eq!((told.fmap_orientation, &told.map), (0.0, &plain.map));
     assert!(m.map.iter().all(|&v| (v as usize) < sy.mesh.n_vertices()));
     for bad in [-1.0, f64::NAN] {
         let o = CorrespondOptions {
-            fmap_orientation: bad,
+            fmap_orientation: Some(bad),
             ..CorrespondOptions::default()
         };
         assert!(correspond(&model, &sx, &sy, &o).is_err(), "weight {bad}");

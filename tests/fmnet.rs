@@ -387,6 +387,82 @@ fn fmap_layer_gradient_matches_finite_differences() {
     }
 }
 
+/// The orientation-aware solve's backward pass (adjoint solve, [`OrientedFmap::pullback`]) against
+/// central differences of the host solve (f64), for the nonlinear `L = sum(C o W) + sum(C^2) / 2`
+/// (so that dL/dC depends on C), at three weights; the ridge's and the weight's dependence on
+/// `tr(A A^T)` are part of the function differentiated.
+#[test]
+fn oriented_fmap_gradient_matches_finite_differences() {
+    use heatcorr::fmnet::fmap_layer::{functional_map_oriented, functional_map_oriented_diff};
+    let dev = Device::flex().autodiff();
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let (k, d, pairs) = (5, 9, 3);
+    let a = Mat::from_fn(k, d, |_, _| rng.random_range(-1.0..1.0));
+    let b = Mat::from_fn(k, d, |_, _| rng.random_range(-1.0..1.0));
+    let wts = Mat::from_fn(k, k, |_, _| rng.random_range(-1.0..1.0));
+    let ops = |rng: &mut ChaCha8Rng| -> Vec<Mat<f64>> {
+        (0..pairs)
+            .map(|_| Mat::from_fn(k, k, |_, _| rng.random_range(-1.0..1.0)))
+            .collect()
+    };
+    let (ox, oy) = (ops(&mut rng), ops(&mut rng));
+    let objective = |c: &Mat<f64>| -> f64 {
+        (0..k)
+            .flat_map(|i| (0..k).map(move |j| (i, j)))
+            .map(|(i, j)| c[(i, j)] * wts[(i, j)] + 0.5 * c[(i, j)].powi(2))
+            .sum::<f64>()
+    };
+    for weight in [0.05, 1.0, 20.0] {
+        let at = mat_to_tensor(a.as_ref(), &dev).require_grad();
+        let bt = mat_to_tensor(b.as_ref(), &dev).require_grad();
+        let fmap = functional_map_oriented_diff(&at, &bt, &ox, &oy, weight).unwrap();
+        let (c_ref, _) = functional_map_oriented(a.as_ref(), b.as_ref(), &ox, &oy, weight).unwrap();
+        let value_err = (fmap.c_host() - &c_ref).norm_max() / c_ref.norm_max();
+        assert!(value_err < 1e-5, "weight {weight}: value {value_err}");
+        // dL/dC at C*, from a leaf
+        let c_leaf = fmap.c(&dev).require_grad();
+        let rest = (c_leaf.clone() * mat_to_tensor(wts.as_ref(), &dev)).sum()
+            + c_leaf.clone().square().sum().mul_scalar(0.5);
+        let grad_c = tensor_to_mat(&c_leaf.grad(&rest.backward()).unwrap());
+        let pulled = fmap.pullback(at.clone(), bt.clone(), &grad_c).unwrap();
+        // its value is the solve's residual: about zero
+        assert!(scalar(&pulled).abs() < 1e-3, "{}", scalar(&pulled));
+        let g = pulled.backward();
+        let ga = tensor_to_mat(&at.grad(&g).unwrap());
+        let gb = tensor_to_mat(&bt.grad(&g).unwrap());
+        let f = |a: &Mat<f64>, b: &Mat<f64>| {
+            objective(
+                &functional_map_oriented(a.as_ref(), b.as_ref(), &ox, &oy, weight)
+                    .unwrap()
+                    .0,
+            )
+        };
+        let h = 1e-5;
+        let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
+        for i in 0..k {
+            for j in 0..d {
+                let (mut ap, mut am) = (a.clone(), a.clone());
+                ap[(i, j)] += h;
+                am[(i, j)] -= h;
+                let fd_a = (f(&ap, &b) - f(&am, &b)) / (2.0 * h);
+                let (mut bp, mut bm) = (b.clone(), b.clone());
+                bp[(i, j)] += h;
+                bm[(i, j)] -= h;
+                let fd_b = (f(&a, &bp) - f(&a, &bm)) / (2.0 * h);
+                worst = worst.max((fd_a - ga[(i, j)]).abs() / (1.0 + fd_a.abs()));
+                worst = worst.max((fd_b - gb[(i, j)]).abs() / (1.0 + fd_b.abs()));
+                largest = largest.max(fd_a.abs()).max(fd_b.abs());
+            }
+        }
+        println!("oriented fmap gradient, weight {weight}: worst relative error {worst:.2e} (largest |dL/dx| {largest:.2})");
+        assert!(
+            largest > 1e-2,
+            "weight {weight}: the objective barely depends on A, B"
+        );
+        assert!(worst < 2e-3, "weight {weight}: {worst}");
+    }
+}
+
 // ---------- the whole objective: gradient w.r.t. the network input ----------
 
 /// d loss / d descriptors by backpropagation through the network, the fmap solve, the soft map and the
@@ -426,6 +502,22 @@ fn whole_loss_gradient_wrt_input_matches_finite_differences() {
                 laplacian: 0.05,
                 fmap_lambda: 1e-2,
                 orientation: 0.05,
+                fmap_orientation: 0.0,
+            },
+        ),
+        // the orientation-aware solve, differentiated through its adjoint
+        (
+            FmNetConfig {
+                width,
+                blocks: 2,
+                batch_norm: true,
+                activation: Activation::Elu,
+                init_seed: 6,
+            },
+            LossWeights {
+                orientation: 0.05,
+                fmap_orientation: 0.5,
+                ..Default::default()
             },
         ),
     ];
@@ -524,6 +616,7 @@ fn host_step_gradients_match_burn_autodiff() {
         laplacian: 0.05,
         fmap_lambda: 1e-2,
         orientation: 0.05,
+        fmap_orientation: 0.0,
     };
     for (bn, w) in [(false, LossWeights::default()), (true, penalties)] {
         let cfg = FmNetConfig {
@@ -841,6 +934,7 @@ fn tiny_config(iterations: usize) -> TrainConfig {
             laplacian: 0.0,
             fmap_lambda: 1e-3,
             orientation: 0.0,
+            fmap_orientation: 0.0,
         },
         validation_pairs: 2,
         validate_every: 2,
@@ -889,6 +983,50 @@ fn orientation_term_enters_training_and_needs_a_mesh() {
         })
         .collect();
     let e = run(0.5, &bare).err().expect("no mesh, no orientation term");
+    assert!(e.to_string().contains("mesh"), "{e}");
+}
+
+/// Training through the orientation-aware solve: finite losses, and a first loss that differs from
+/// the plain solve's (the same seed, so the same initialisation and first subsets). It needs the
+/// shapes' meshes and does not combine with the bijectivity term.
+#[test]
+fn training_through_the_oriented_solve_runs_and_needs_its_operators() {
+    let shapes = small_set(10, 24);
+    let (train_set, val_set) = (&shapes[..3], &shapes[2..]);
+    let no = AtomicBool::new(false);
+    let run = |fmap_orientation: f64, bijectivity: f64, set: &[TrainingShape]| {
+        let mut cfg = tiny_config(4);
+        cfg.weights.fmap_orientation = fmap_orientation;
+        cfg.weights.bijectivity = bijectivity;
+        cfg.weights.fmap_lambda = 0.0;
+        train(set, val_set, &cfg, &TrainOptions::default(), |_| {}, &no)
+    };
+    let plain = run(0.0, 0.0, train_set).unwrap();
+    let oriented = run(0.5, 0.0, train_set).unwrap();
+    assert_eq!(oriented.losses.len(), 4);
+    assert!(oriented.losses.iter().all(|l| l.is_finite()));
+    assert!(oriented.validation.iter().all(|(_, v)| v.is_finite()));
+    let rel = (oriented.losses[0] - plain.losses[0]).abs() / plain.losses[0];
+    assert!(
+        rel > 1e-4,
+        "first loss {} vs {}",
+        oriented.losses[0],
+        plain.losses[0]
+    );
+    let e = run(0.5, 0.01, train_set).err().expect("with bijectivity");
+    assert!(e.to_string().contains("bijectivity"), "{e}");
+    let bare: Vec<TrainingShape> = train_set
+        .iter()
+        .map(|s| {
+            let mut b = s.clone();
+            b.mesh = None;
+            b.orientation_ops = None;
+            b
+        })
+        .collect();
+    let e = run(0.5, 0.0, &bare)
+        .err()
+        .expect("no mesh, no oriented solve");
     assert!(e.to_string().contains("mesh"), "{e}");
 }
 

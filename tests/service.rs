@@ -1585,7 +1585,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
             &engine::MatchOptions {
                 refine: "none".into(),
                 reverse: false,
-                fmap_orientation: 0.0,
+                fmap_orientation: None,
             },
         )
         .unwrap();

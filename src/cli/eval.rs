@@ -79,9 +79,10 @@ pub struct EvalArgs {
     )]
     pub methods: Vec<Method>,
     /// Weight of the orientation-aware term in the functional-map solve of the network methods
-    /// (`match --fmap-orientation`; 0: the network's plain least squares).
-    #[arg(long, default_value_t = 0.0)]
-    pub fmap_orientation: f64,
+    /// (`match --fmap-orientation`; 0: the network's plain least squares). Default: the solve the
+    /// model was trained with.
+    #[arg(long)]
+    pub fmap_orientation: Option<f64>,
     /// Write the curves as an SVG plot.
     #[arg(long)]
     pub plot: Option<PathBuf>,

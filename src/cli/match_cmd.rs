@@ -34,9 +34,10 @@ pub struct MatchArgs {
     pub refine: RefineArg,
     /// Weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve: C then
     /// also commutes with each shape's orientation operators, which keeps left and right apart.
-    /// 0: the network's plain least squares.
-    #[arg(long, default_value_t = 0.0)]
-    pub fmap_orientation: f64,
+    /// 0: the network's plain least squares. Default: the solve the model was trained with
+    /// (`train --fmap-orientation`; plain least squares for the shipped model).
+    #[arg(long)]
+    pub fmap_orientation: Option<f64>,
     /// Write one 0-based TGT vertex index per SRC vertex, one per line, in SRC's vertex order.
     #[arg(long)]
     pub out: Option<PathBuf>,

@@ -67,6 +67,11 @@ pub struct TrainArgs {
     /// anticommutes with. 0: the paper's objective.
     #[arg(long, default_value_t = 0.0)]
     pub orientation: f64,
+    /// Weight of the orientation-aware term inside the functional-map solve (the solve of
+    /// `match --fmap-orientation`, differentiated through its adjoint; not in the paper). The model
+    /// records it and `match` uses the same solve by default. 0: plain least squares.
+    #[arg(long, default_value_t = 0.0)]
+    pub fmap_orientation: f64,
     /// Eigenpairs used by the functional map (at most the preprocessing k).
     #[arg(long, default_value_t = 120)]
     pub fmap_k: usize,
@@ -200,6 +205,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         checkpoint_every: args.checkpoint_every,
         weights: heatcorr::fmnet::loss::LossWeights {
             orientation: args.orientation,
+            fmap_orientation: args.fmap_orientation,
             ..Default::default()
         },
         ..TrainConfig::default()

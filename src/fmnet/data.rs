@@ -191,6 +191,8 @@ pub struct SpectralSlice {
     pub phi_host: Mat<f64>,
     /// The shape's orientation-aware operators as constants (empty when not computed).
     pub orientation_ops: Vec<Tensor<2>>,
+    /// The same operators on the host (for the orientation-aware solve).
+    pub orientation_ops_host: Option<Arc<Vec<Mat<f64>>>>,
 }
 
 impl SpectralSlice {
@@ -239,6 +241,7 @@ impl SpectralSlice {
                 .flat_map(|ops| ops.iter())
                 .map(|o| mat_to_tensor(o.as_ref(), device))
                 .collect(),
+            orientation_ops_host: shape.orientation_ops.clone(),
         })
     }
 

@@ -208,15 +208,13 @@ pub fn functional_map(
 /// layer of DUO-FMNet, Donati et al. 2022, in real form): the minimiser of
 /// `||C A - B||_F^2 + w sum_i ||C D^X_i - D^Y_i C||_F^2 / d`, `w = weight * tr(A A^T) / k` (so the
 /// weight does not depend on the features' scale), over the d operator pairs of
-/// [`crate::fmnet::loss::orientation_penalty`]. Inference only (no backward pass).
+/// [`crate::fmnet::loss::orientation_penalty`]. Host form, to [`INFERENCE_TOL`]; the
+/// differentiable form is [`functional_map_oriented_diff`].
 ///
 /// The term couples the rows of C, so there is no closed form: the normal equations
 /// `C S + (w/d) sum_i (E_i D^X_i^T - D^Y_i^T E_i) = B A^T`, `E_i = C D^X_i - D^Y_i C`,
 /// `S = A A^T + eps I` (the ridge of [`functional_map_host`]), are solved by conjugate gradients
-/// from the least-squares C. The preconditioner is the operator without its cross terms,
-/// `X -> X (S + w P) + w Q X` with `P = sum_i D^X_i D^X_i^T / d`, `Q = sum_i D^Y_i^T D^Y_i / d`: a
-/// Sylvester equation solved exactly through the eigenvectors of both sides (`G -> G S^-1` alone
-/// needed about 200 iterations at weight 100 on FAUST, k = 120). Returns C and the iterations.
+/// from the least-squares C (see [`OrientedSystem`]). Returns C and the iterations.
 pub fn functional_map_oriented(
     a: MatRef<'_, f64>,
     b: MatRef<'_, f64>,
@@ -225,101 +223,297 @@ pub fn functional_map_oriented(
     weight: f64,
 ) -> Result<(Mat<f64>, usize), FmNetError> {
     let plain = functional_map_host(a, b, None)?;
-    let k = a.nrows();
-    if !(weight >= 0.0 && weight.is_finite()) {
-        return Err(FmNetError::Config(format!(
-            "orientation weight {weight} must be finite and >= 0"
-        )));
+    match OrientedSystem::new(a, ops_x, ops_y, weight, plain.eps)? {
+        None => Ok((plain.c, 0)),
+        Some(sys) => sys.solve(&(b * a.transpose()), plain.c, INFERENCE_TOL),
     }
-    if ops_x.len() != ops_y.len()
-        || ops_x
-            .iter()
-            .chain(ops_y)
-            .any(|o| o.nrows() != k || o.ncols() != k)
-    {
-        return Err(FmNetError::Dimension(format!(
-            "orientation operators must come in pairs of {k} x {k}"
-        )));
+}
+
+/// Relative residual at which the inference solve stops.
+pub const INFERENCE_TOL: f64 = 1e-9;
+/// Relative residual at which the training solves (forward and adjoint) stop: the gradient is f32,
+/// so a tighter solve buys nothing.
+pub const TRAINING_TOL: f64 = 1e-6;
+
+/// The normal-equation operator of the orientation-aware solve,
+/// `L(X) = X S + w N(X)`, `N(X) = sum_i (E_i D^X_i^T - D^Y_i^T E_i)`, `E_i = X D^X_i - D^Y_i X`
+/// (`w` already divided by d), with its preconditioner. L is self-adjoint and positive definite in
+/// the Frobenius inner product (`N = E^* E`), so one conjugate-gradient solver serves the forward
+/// solve and the adjoint solve of the backward pass.
+///
+/// The preconditioner is L without its cross terms, `X -> X (S + w P) + w Q X` with
+/// `P = sum_i D^X_i D^X_i^T`, `Q = sum_i D^Y_i^T D^Y_i`: a Sylvester equation solved exactly through
+/// the eigenvectors of both sides (`G -> G S^-1` alone needed about 200 iterations at weight 100 on
+/// FAUST, k = 120; this one 122).
+pub struct OrientedSystem<'o> {
+    k: usize,
+    s: Mat<f64>,
+    w: f64,
+    ops_x: &'o [Mat<f64>],
+    ops_y: &'o [Mat<f64>],
+    u: Mat<f64>,
+    su: Vec<f64>,
+    v: Mat<f64>,
+    sv: Vec<f64>,
+}
+
+impl<'o> OrientedSystem<'o> {
+    /// The system of features `a` (k x d) with ridge `eps`; `None` when the term is off (weight 0
+    /// or no operators), where the solve is plain least squares.
+    pub fn new(
+        a: MatRef<'_, f64>,
+        ops_x: &'o [Mat<f64>],
+        ops_y: &'o [Mat<f64>],
+        weight: f64,
+        eps: f64,
+    ) -> Result<Option<Self>, FmNetError> {
+        let k = a.nrows();
+        if !(weight >= 0.0 && weight.is_finite()) {
+            return Err(FmNetError::Config(format!(
+                "orientation weight {weight} must be finite and >= 0"
+            )));
+        }
+        if ops_x.len() != ops_y.len()
+            || ops_x
+                .iter()
+                .chain(ops_y)
+                .any(|o| o.nrows() != k || o.ncols() != k)
+        {
+            return Err(FmNetError::Dimension(format!(
+                "orientation operators must come in pairs of {k} x {k}"
+            )));
+        }
+        if weight == 0.0 || ops_x.is_empty() {
+            return Ok(None);
+        }
+        let mut s = a * a.transpose();
+        let trace: f64 = (0..k).map(|i| s[(i, i)]).sum();
+        for i in 0..k {
+            s[(i, i)] += eps;
+        }
+        let w = weight * trace / k as f64 / ops_x.len() as f64;
+        // preconditioner: right side S + w P = V diag(sv) V^T, left side w Q = U diag(su) U^T
+        let mut right = s.clone();
+        let mut left = Mat::<f64>::zeros(k, k);
+        for (dx, dy) in ops_x.iter().zip(ops_y) {
+            right += faer::Scale(w) * (dx * dx.transpose());
+            left += faer::Scale(w) * (dy.transpose() * dy);
+        }
+        let eig = |m: &Mat<f64>| -> Result<(Mat<f64>, Vec<f64>), FmNetError> {
+            let sym = Mat::from_fn(k, k, |i, j| 0.5 * (m[(i, j)] + m[(j, i)]));
+            let e = sym
+                .self_adjoint_eigen(Side::Lower)
+                .map_err(|_| FmNetError::SingularFmap)?;
+            Ok((e.U().to_owned(), (0..k).map(|i| e.S()[i]).collect()))
+        };
+        let ((v, sv), (u, su)) = (eig(&right)?, eig(&left)?);
+        Ok(Some(Self {
+            k,
+            s,
+            w,
+            ops_x,
+            ops_y,
+            u,
+            su,
+            v,
+            sv,
+        }))
     }
-    if weight == 0.0 || ops_x.is_empty() {
-        return Ok((plain.c, 0));
+
+    /// `N(X)`, the cross terms without their weight.
+    pub fn commutator_normal(&self, x: &Mat<f64>) -> Mat<f64> {
+        let mut out = Mat::<f64>::zeros(self.k, self.k);
+        for (dx, dy) in self.ops_x.iter().zip(self.ops_y) {
+            let e = x * dx - dy * x;
+            out += &e * dx.transpose() - dy.transpose() * &e;
+        }
+        out
     }
-    let mut s = a * a.transpose();
-    let trace: f64 = (0..k).map(|i| s[(i, i)]).sum();
-    for i in 0..k {
-        s[(i, i)] += plain.eps;
+
+    /// `L(X) = X S + w N(X)`.
+    pub fn apply(&self, x: &Mat<f64>) -> Mat<f64> {
+        x * &self.s + faer::Scale(self.w) * self.commutator_normal(x)
     }
-    let w = weight * trace / k as f64 / ops_x.len() as f64;
-    // preconditioner: right side S + w P = V diag(sv) V^T, left side w Q = U diag(su) U^T
-    let mut right = s.clone();
-    let mut left = Mat::<f64>::zeros(k, k);
-    for (dx, dy) in ops_x.iter().zip(ops_y) {
-        right += faer::Scale(w) * (dx * dx.transpose());
-        left += faer::Scale(w) * (dy.transpose() * dy);
-    }
-    let eig = |m: &Mat<f64>| -> Result<(Mat<f64>, Vec<f64>), FmNetError> {
-        let sym = Mat::from_fn(k, k, |i, j| 0.5 * (m[(i, j)] + m[(j, i)]));
-        let e = sym
-            .self_adjoint_eigen(Side::Lower)
-            .map_err(|_| FmNetError::SingularFmap)?;
-        Ok((e.U().to_owned(), (0..k).map(|i| e.S()[i]).collect()))
-    };
-    let ((v, sv), (u, su)) = (eig(&right)?, eig(&left)?);
-    let precondition = |g: &Mat<f64>| -> Mat<f64> {
-        let mut h = u.transpose() * g * &v;
+
+    fn precondition(&self, g: &Mat<f64>) -> Mat<f64> {
+        let k = self.k;
+        let mut h = self.u.transpose() * g * &self.v;
         for j in 0..k {
             for i in 0..k {
                 // both sides are positive (semi-)definite and S > 0: the sum is positive
-                h[(i, j)] /= (su[i].max(0.0) + sv[j]).max(f64::MIN_POSITIVE);
+                h[(i, j)] /= (self.su[i].max(0.0) + self.sv[j]).max(f64::MIN_POSITIVE);
             }
         }
-        &u * h * v.transpose()
-    };
-    let apply = |x: &Mat<f64>| -> Mat<f64> {
-        let mut out = x * &s;
-        for (dx, dy) in ops_x.iter().zip(ops_y) {
-            let e = x * dx - dy * x;
-            out += faer::Scale(w) * (&e * dx.transpose() - dy.transpose() * &e);
-        }
-        out
-    };
-    let inner = |u: &Mat<f64>, v: &Mat<f64>| -> f64 {
-        (0..k)
-            .map(|j| (0..k).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
-            .sum()
-    };
-    let rhs = b * a.transpose();
-    let rhs_norm = rhs.norm_l2().max(f64::MIN_POSITIVE);
-    let mut x = plain.c;
-    let mut r = &rhs - apply(&x);
-    let mut z = precondition(&r);
-    let mut p = z.clone();
-    let mut rz = inner(&r, &z);
-    const TOL: f64 = 1e-9;
-    const MAX_ITERATIONS: usize = 1000;
-    for it in 0..MAX_ITERATIONS {
-        if r.norm_l2() <= TOL * rhs_norm {
-            return Ok((x, it));
-        }
-        let q = apply(&p);
-        let pq = inner(&p, &q);
-        if !(pq > 0.0) {
-            break;
-        }
-        let alpha = rz / pq;
-        x += faer::Scale(alpha) * &p;
-        r -= faer::Scale(alpha) * &q;
-        z = precondition(&r);
-        let rz_next = inner(&r, &z);
-        p = &z + faer::Scale(rz_next / rz) * &p;
-        rz = rz_next;
+        &self.u * h * self.v.transpose()
     }
-    if r.norm_l2() <= 1e-6 * rhs_norm {
-        Ok((x, MAX_ITERATIONS))
-    } else {
-        Err(FmNetError::Config(format!(
-            "the orientation-aware functional map did not converge (relative residual {:.1e})",
-            r.norm_l2() / rhs_norm
-        )))
+
+    /// Solves `L(X) = rhs` by preconditioned conjugate gradients from `x0`, to a relative residual
+    /// `tol`. Returns X and the iterations.
+    pub fn solve(
+        &self,
+        rhs: &Mat<f64>,
+        x0: Mat<f64>,
+        tol: f64,
+    ) -> Result<(Mat<f64>, usize), FmNetError> {
+        let k = self.k;
+        let inner = |u: &Mat<f64>, v: &Mat<f64>| -> f64 {
+            (0..k)
+                .map(|j| (0..k).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
+                .sum()
+        };
+        let rhs_norm = rhs.norm_l2();
+        if rhs_norm == 0.0 {
+            return Ok((Mat::zeros(k, k), 0));
+        }
+        let mut x = x0;
+        let mut r = rhs - self.apply(&x);
+        let mut z = self.precondition(&r);
+        let mut p = z.clone();
+        let mut rz = inner(&r, &z);
+        const MAX_ITERATIONS: usize = 1000;
+        for it in 0..MAX_ITERATIONS {
+            if r.norm_l2() <= tol * rhs_norm {
+                return Ok((x, it));
+            }
+            let q = self.apply(&p);
+            let pq = inner(&p, &q);
+            if !(pq > 0.0) {
+                break;
+            }
+            let alpha = rz / pq;
+            x += faer::Scale(alpha) * &p;
+            r -= faer::Scale(alpha) * &q;
+            z = self.precondition(&r);
+            let rz_next = inner(&r, &z);
+            p = &z + faer::Scale(rz_next / rz) * &p;
+            rz = rz_next;
+        }
+        if r.norm_l2() <= (1e3 * tol).max(1e-6) * rhs_norm {
+            Ok((x, MAX_ITERATIONS))
+        } else {
+            Err(FmNetError::Config(format!(
+                "the orientation-aware functional map did not converge (relative residual {:.1e})",
+                r.norm_l2() / rhs_norm
+            )))
+        }
+    }
+}
+
+/// The orientation-aware functional map of [`functional_map_oriented`] for training, where the
+/// features are tracked tensors: the value C* (a constant tensor, [`OrientedFmap::c`]) and what
+/// its backward pass needs ([`OrientedFmap::pullback`]).
+///
+/// BACKWARD PASS (a decision): the solve is an operator on k x k matrices (k^2 unknowns), so its
+/// inverse cannot enter the graph as a constant matrix like the plain layer's `S^-1`. Instead the
+/// caller differentiates the rest of the objective with C as a leaf, getting `G = dL/dC`, and
+/// [`OrientedFmap::pullback`] solves the adjoint system `L(Lambda) = G` (L is self-adjoint) and
+/// returns the scalar `<Lambda, B A^T - L_A(C*)>`, with Lambda and C* constant: its value is the
+/// solve's residual (about zero) and its derivative in A and B is exactly `<G, dC>` by implicit
+/// differentiation of `L_A(C) = B A^T` — including the ridge eps and the weight w, which depend on
+/// `tr(A A^T)`. Checked against central finite differences (tests/fmnet.rs).
+pub struct OrientedFmap {
+    c: Mat<f64>,
+    a: Mat<f64>,
+    ops_x: Vec<Mat<f64>>,
+    ops_y: Vec<Mat<f64>>,
+    weight: f64,
+    eps: f64,
+    /// Conjugate-gradient iterations of the forward solve.
+    pub iterations: usize,
+}
+
+/// See [`OrientedFmap`]. `ops_x`, `ops_y`: the shapes' operator pairs (k x k); weight > 0.
+pub fn functional_map_oriented_diff(
+    a: &Tensor<2>,
+    b: &Tensor<2>,
+    ops_x: &[Mat<f64>],
+    ops_y: &[Mat<f64>],
+    weight: f64,
+) -> Result<OrientedFmap, FmNetError> {
+    let (ah, bh) = (tensor_to_mat(a), tensor_to_mat(b));
+    let plain = functional_map_host(ah.as_ref(), bh.as_ref(), None)?;
+    let (c, iterations) = match OrientedSystem::new(ah.as_ref(), ops_x, ops_y, weight, plain.eps)? {
+        None => (plain.c, 0),
+        Some(sys) => sys.solve(&(&bh * ah.transpose()), plain.c, TRAINING_TOL)?,
+    };
+    Ok(OrientedFmap {
+        c,
+        a: ah,
+        ops_x: ops_x.to_vec(),
+        ops_y: ops_y.to_vec(),
+        weight,
+        eps: plain.eps,
+        iterations,
+    })
+}
+
+impl OrientedFmap {
+    /// C* as a constant tensor on `device`.
+    pub fn c(&self, device: &burn::tensor::Device) -> Tensor<2> {
+        mat_to_tensor(self.c.as_ref(), device)
+    }
+
+    /// C* on the host.
+    pub fn c_host(&self) -> &Mat<f64> {
+        &self.c
+    }
+
+    /// The scalar whose gradient in `a` and `b` (the tracked features this map was solved from) is
+    /// the gradient of the objective, given `grad_c = dL/dC` at C* (see [`OrientedFmap`]).
+    pub fn pullback(
+        &self,
+        a: Tensor<2>,
+        b: Tensor<2>,
+        grad_c: &Mat<f64>,
+    ) -> Result<Tensor<1>, FmNetError> {
+        let k = self.c.nrows();
+        let device = a.device();
+        let sys = OrientedSystem::new(
+            self.a.as_ref(),
+            &self.ops_x,
+            &self.ops_y,
+            self.weight,
+            self.eps,
+        )?;
+        let inner = |u: &Mat<f64>, v: &Mat<f64>| -> f64 {
+            (0..k)
+                .map(|j| (0..k).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
+                .sum()
+        };
+        // the plain layer when the term is off: L(X) = X S, N = 0
+        let (lambda, n_c) = match &sys {
+            Some(sys) => {
+                let x0 = sys.precondition(grad_c);
+                (
+                    sys.solve(grad_c, x0, TRAINING_TOL)?.0,
+                    sys.commutator_normal(&self.c),
+                )
+            }
+            None => {
+                let mut s = self.a.as_ref() * self.a.transpose();
+                for i in 0..k {
+                    s[(i, i)] += self.eps;
+                }
+                let inv = s
+                    .llt(Side::Lower)
+                    .map_err(|_| FmNetError::SingularFmap)?
+                    .inverse();
+                (grad_c * inv, Mat::zeros(k, k))
+            }
+        };
+        // d eps / d tr(AA^T) = RIDGE / k, d w / d tr(AA^T) = weight / (k d)
+        let d = self.ops_x.len().max(1) as f64;
+        let trace_coef = RIDGE / k as f64 * inner(&lambda, &self.c)
+            + if sys.is_some() {
+                self.weight / (k as f64 * d) * inner(&lambda, &n_c)
+            } else {
+                0.0
+            };
+        let lam = mat_to_tensor(lambda.as_ref(), &device);
+        let c_star = mat_to_tensor(self.c.as_ref(), &device);
+        let rhs = b.matmul(a.clone().transpose());
+        let lhs = c_star.matmul(a.clone()).matmul(a.clone().transpose());
+        let first = ((rhs - lhs) * lam).sum();
+        Ok(first - a.square().sum().mul_scalar(trace_coef))
     }
 }

@@ -139,6 +139,11 @@ pub struct LossWeights {
     /// Orientation-aware commutativity ([`orientation_penalty`]; not in the paper: 0 = off).
     #[serde(default)]
     pub orientation: f64,
+    /// Orientation-aware term inside the functional-map solve
+    /// ([`crate::fmnet::fmap_layer::functional_map_oriented_diff`]; not in the paper: 0 = plain
+    /// least squares). A model trained with it is meant to be used with the same solve.
+    #[serde(default)]
+    pub fmap_orientation: f64,
 }
 
 impl Default for LossWeights {
@@ -150,6 +155,7 @@ impl Default for LossWeights {
             laplacian: 0.0,
             fmap_lambda: 0.0,
             orientation: 0.0,
+            fmap_orientation: 0.0,
         }
     }
 }

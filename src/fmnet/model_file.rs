@@ -32,6 +32,15 @@ impl FmNetModel {
             .map(|t| t.weights.fmap_lambda)
             .unwrap_or(0.0)
     }
+
+    /// Weight of the orientation-aware term in the solve used in training (0: plain least
+    /// squares): the solve inference uses unless told otherwise.
+    pub fn fmap_orientation(&self) -> f64 {
+        self.train
+            .as_ref()
+            .map(|t| t.weights.fmap_orientation)
+            .unwrap_or(0.0)
+    }
 }
 
 #[derive(Serialize, Deserialize)]

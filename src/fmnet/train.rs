@@ -2,8 +2,10 @@
 //! Adam, the heat-decay schedule, a validation loss, checkpoints and resume (Aygün et al. 2020, sec. 4).
 
 use super::backend::ComputeDevice;
-use super::data::{tensor_values, SpectralSlice, TrainingShape};
-use super::fmap_layer::{functional_map, spectral_coefficients, LaplacianReg};
+use super::data::{tensor_to_mat, tensor_values, SpectralSlice, TrainingShape};
+use super::fmap_layer::{
+    functional_map, functional_map_oriented_diff, spectral_coefficients, LaplacianReg,
+};
 use super::host_net::{Batch, HostNet};
 use super::loss::{
     bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted,
@@ -17,6 +19,7 @@ use super::soft_map::soft_correspondence;
 use super::FmNetError;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
+use faer::Mat;
 use rand::seq::index::sample;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -106,6 +109,7 @@ impl TrainConfig {
             w.laplacian,
             w.fmap_lambda,
             w.orientation,
+            w.fmap_orientation,
         ]
         .iter()
         .any(|v| !(v.is_finite() && *v >= 0.0))
@@ -242,12 +246,80 @@ pub fn objective_of_features(
 ) -> Result<(Tensor<1>, LossParts), FmNetError> {
     let a = spectral_coefficients(x.phi_t_mass.clone(), fx);
     let b = spectral_coefficients(y.phi_t_mass.clone(), fy);
+    if w.fmap_orientation > 0.0 {
+        return oriented_objective(a, b, x, y, term, w);
+    }
     let reg_xy = (w.fmap_lambda > 0.0).then_some(LaplacianReg {
         lambda: w.fmap_lambda,
         evals_x: &x.evals,
         evals_y: &y.evals,
     });
     let c_xy = functional_map(a.clone(), b.clone(), reg_xy)?;
+    let c_yx = if w.bijectivity > 0.0 {
+        let reg_yx = (w.fmap_lambda > 0.0).then_some(LaplacianReg {
+            lambda: w.fmap_lambda,
+            evals_x: &y.evals,
+            evals_y: &x.evals,
+        });
+        Some(functional_map(b, a, reg_yx)?)
+    } else {
+        None
+    };
+    objective_of_maps(c_xy, c_yx, x, y, term, w)
+}
+
+/// [`objective_of_features`] with the orientation-aware term in the solve
+/// ([`functional_map_oriented_diff`]): when the features are tracked, the rest of the objective is
+/// differentiated with C as a leaf and the result pulled back through the solve's adjoint.
+fn oriented_objective(
+    a: Tensor<2>,
+    b: Tensor<2>,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: DataTerm,
+    w: &LossWeights,
+) -> Result<(Tensor<1>, LossParts), FmNetError> {
+    if w.bijectivity > 0.0 || w.fmap_lambda > 0.0 {
+        return Err(FmNetError::Config(
+            "the orientation-aware solve does not combine with the bijectivity term or the Laplacian regulariser"
+                .into(),
+        ));
+    }
+    let (Some(ox), Some(oy)) = (&x.orientation_ops_host, &y.orientation_ops_host) else {
+        return Err(FmNetError::Config(
+            "the orientation-aware solve needs orientation operators on both shapes".into(),
+        ));
+    };
+    let fmap = functional_map_oriented_diff(&a, &b, ox, oy, w.fmap_orientation)?;
+    let device = a.device();
+    if !a.is_require_grad() && !b.is_require_grad() && !a.is_tracked() && !b.is_tracked() {
+        return objective_of_maps(fmap.c(&device), None, x, y, term, w);
+    }
+    let c_leaf = fmap.c(&device).require_grad();
+    let (rest, parts) = objective_of_maps(c_leaf.clone(), None, x, y, term, w)?;
+    if !parts.total.is_finite() {
+        return Ok((rest, parts));
+    }
+    let g = rest.backward();
+    let grad_c = c_leaf
+        .grad(&g)
+        .map(|t| tensor_to_mat(&t))
+        .unwrap_or_else(|| Mat::zeros(fmap.c_host().nrows(), fmap.c_host().ncols()));
+    let pulled = fmap.pullback(a, b, &grad_c)?;
+    let value = Tensor::<1>::from_data(TensorData::new(vec![parts.total as f32], [1]), &device);
+    Ok((pulled + value, parts))
+}
+
+/// Everything after the solve: the soft map, the data term and the penalties on `c_xy` (and on
+/// `c_yx` when the bijectivity term is on).
+fn objective_of_maps(
+    c_xy: Tensor<2>,
+    c_yx: Option<Tensor<2>>,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: DataTerm,
+    w: &LossWeights,
+) -> Result<(Tensor<1>, LossParts), FmNetError> {
     let q = soft_correspondence(y.phi.clone(), c_xy.clone(), x.phi.clone());
     let heat = match term {
         DataTerm::Heat { t } => {
@@ -261,17 +333,6 @@ pub fn objective_of_features(
     let scalar = |v: &Tensor<1>| tensor_values(v).first().copied().unwrap_or(f32::NAN) as f64;
     parts.heat = scalar(&heat);
     let mut total = heat.mul_scalar(w.heat);
-    let two_way = w.bijectivity > 0.0;
-    let c_yx = if two_way {
-        let reg_yx = (w.fmap_lambda > 0.0).then_some(LaplacianReg {
-            lambda: w.fmap_lambda,
-            evals_x: &y.evals,
-            evals_y: &x.evals,
-        });
-        Some(functional_map(b, a, reg_yx)?)
-    } else {
-        None
-    };
     if let Some(c_yx) = &c_yx {
         let bij = bijectivity_penalty(c_xy.clone(), c_yx.clone())
             + bijectivity_penalty(c_yx.clone(), c_xy.clone());
@@ -712,7 +773,7 @@ pub fn train(
     // the orientation term's operators, once per shape, in the training basis (k = cfg.k)
     let with_ops = |v: Vec<TrainingShape>| -> Result<Vec<TrainingShape>, FmNetError> {
         use rayon::prelude::*;
-        if cfg.weights.orientation > 0.0 {
+        if cfg.weights.orientation > 0.0 || cfg.weights.fmap_orientation > 0.0 {
             v.into_par_iter()
                 .map(|t| t.with_orientation_operators(ORIENTATION_DESCRIPTORS))
                 .collect()

@@ -172,8 +172,9 @@ pub fn preprocess(
 pub struct MatchOptions {
     pub refine: String,
     pub reverse: bool,
-    /// Weight of the orientation-aware term in the functional-map solve (0: plain least squares).
-    pub fmap_orientation: f64,
+    /// Weight of the orientation-aware term in the functional-map solve (0: plain least squares;
+    /// `None`: the solve the model was trained with).
+    pub fmap_orientation: Option<f64>,
 }
 
 /// A computed correspondence in the vertex order of the uploads.
@@ -186,6 +187,8 @@ pub struct Matched {
     /// `"miss"`: at least one was computed by this request; `"shared"`: none was computed here, but at
     /// least one was being computed by a concurrent request, whose result this one waited for.
     pub feature_cache: &'static str,
+    /// The weight of the orientation-aware term the solve used.
+    pub fmap_orientation: f64,
     /// With refine `zoomout-select`: both starts' orientation scores and the one kept.
     pub selection: Option<crate::correspond::Selection>,
 }
@@ -250,6 +253,7 @@ pub fn correspond(
         confidence: c.confidence,
         timings_ms: timings,
         feature_cache: "miss",
+        fmap_orientation: c.fmap_orientation,
         selection: c.selection,
     })
 }
@@ -345,6 +349,7 @@ pub fn correspond_cached(
         map: c.map,
         confidence: c.confidence,
         timings_ms: timings,
+        fmap_orientation: c.fmap_orientation,
         selection: c.selection,
         feature_cache: if obtained.contains(&Obtained::Computed) {
             "miss"

@@ -371,8 +371,8 @@ impl JobRunner for CorrespondenceRunner {
         let opts = MatchOptions {
             refine: field("refine")?,
             reverse: spec["reverse"].as_bool().unwrap_or(false),
-            // jobs queued before the option existed have none: the plain solve they were asked for
-            fmap_orientation: spec["fmap_orientation"].as_f64().unwrap_or(0.0),
+            // none (also in jobs queued before the option existed): the model's own solve
+            fmap_orientation: spec["fmap_orientation"].as_f64(),
         };
         let model_ref = engine::ModelRef {
             id: model.clone(),
@@ -400,7 +400,7 @@ impl JobRunner for CorrespondenceRunner {
             "id": ctx.job.id, "status": "succeeded", "map": m.map, "confidence": m.confidence,
             "source": source, "target": target, "source_vertices": sv, "target_vertices": tv,
             "direction": if opts.reverse { "target-to-source" } else { "source-to-target" },
-            "refine": opts.refine, "fmap_orientation": opts.fmap_orientation, "model": model, "timings_ms": m.timings_ms,
+            "refine": opts.refine, "fmap_orientation": m.fmap_orientation, "model": model, "timings_ms": m.timings_ms,
             "feature_cache": m.feature_cache,
         });
         if let Some(sel) = &m.selection {

@@ -40,19 +40,19 @@ pub struct Checked {
     pub refine: String,
     pub reverse: bool,
     pub npy: bool,
-    /// See [`check_fmap_orientation`]; 0 unless the request gives it.
-    pub fmap_orientation: f64,
+    /// See [`check_fmap_orientation`]; `None` (the model's own solve) unless the request gives it.
+    pub fmap_orientation: Option<f64>,
 }
 
 /// The largest accepted `fmap_orientation`: weights up to 10000 were measured (README "Orientation
 /// in the solve"); far beyond, the solve's conjugate gradients need ever more iterations.
 pub const MAX_FMAP_ORIENTATION: f64 = 1e4;
 
-/// Validate the orientation-aware solve's weight (absent: 0, the network's plain least squares).
-pub fn check_fmap_orientation(w: Option<f64>) -> Result<f64, Problem> {
+/// Validate the orientation-aware solve's weight (absent: the solve the model was trained with).
+pub fn check_fmap_orientation(w: Option<f64>) -> Result<Option<f64>, Problem> {
     match w {
-        None => Ok(0.0),
-        Some(w) if (0.0..=MAX_FMAP_ORIENTATION).contains(&w) => Ok(w),
+        None => Ok(None),
+        Some(w) if (0.0..=MAX_FMAP_ORIENTATION).contains(&w) => Ok(Some(w)),
         Some(w) => Err(Problem::validation(format!(
             "fmap_orientation must be a number from 0 to {MAX_FMAP_ORIENTATION} (got {w})"
         ))),
@@ -96,7 +96,7 @@ pub fn check_options(
         refine: refine.to_string(),
         reverse,
         npy,
-        fmap_orientation: 0.0,
+        fmap_orientation: None,
     })
 }
 
@@ -305,7 +305,7 @@ async fn create_inner(
         "target_vertices": tv,
         "direction": if checked.reverse { "target-to-source" } else { "source-to-target" },
         "refine": checked.refine,
-        "fmap_orientation": checked.fmap_orientation,
+        "fmap_orientation": matched.fmap_orientation,
         "model": model.id,
         "timings_ms": matched.timings_ms,
         "feature_cache": matched.feature_cache,
@@ -442,7 +442,7 @@ mod tests {
                 refine: "zoomout-select".into(),
                 reverse: false,
                 npy: false,
-                fmap_orientation: 0.0,
+                fmap_orientation: None,
             }
         );
         assert!(
@@ -468,8 +468,8 @@ mod tests {
         );
         assert!(check_options(None, Some("sideways"), None, None).is_err());
         assert!(check_options(None, None, Some("csv"), None).is_err());
-        assert_eq!(check_fmap_orientation(None).unwrap(), 0.0);
-        assert_eq!(check_fmap_orientation(Some(100.0)).unwrap(), 100.0);
+        assert_eq!(check_fmap_orientation(None).unwrap(), None);
+        assert_eq!(check_fmap_orientation(Some(100.0)).unwrap(), Some(100.0));
         for bad in [-1.0, f64::NAN, f64::INFINITY, 2e4] {
             assert_eq!(
                 check_fmap_orientation(Some(bad)).unwrap_err().status,
