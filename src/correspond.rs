@@ -92,6 +92,8 @@ pub struct Correspondence {
     /// The weight of the orientation-aware term the solve used (see
     /// [`CorrespondOptions::fmap_orientation`]).
     pub fmap_orientation: f64,
+    /// Conjugate-gradient iterations of the orientation-aware solve (0 for the plain solve).
+    pub fmap_iterations: usize,
     pub timings_ms: CorrespondTimings,
 }
 
@@ -118,13 +120,34 @@ pub struct SpectralFeatures {
     pub coefficients: Mat<f64>,
     /// The first `model.k` eigenvalues of the shape.
     pub evals: Vec<f64>,
+    /// The shape's orientation-aware operators in the model's basis, when the model's solve uses
+    /// them ([`FmNetModel::fmap_orientation`] > 0): computed with the features, so that a cache of
+    /// features holds them too.
+    pub orientation_ops: Option<Vec<Mat<f64>>>,
 }
 
 impl SpectralFeatures {
     /// Bytes held (for cache accounting).
     pub fn bytes(&self) -> usize {
-        8 * (self.coefficients.nrows() * self.coefficients.ncols() + self.evals.len())
+        let ops: usize = self
+            .orientation_ops
+            .iter()
+            .flatten()
+            .map(|o| o.nrows() * o.ncols())
+            .sum();
+        8 * (self.coefficients.nrows() * self.coefficients.ncols() + self.evals.len() + ops)
     }
+}
+
+/// The orientation-aware operators of `s` in the model's basis (its first `model.k` eigenpairs).
+fn orientation_operators(model: &FmNetModel, s: &Shape) -> Result<Vec<Mat<f64>>, CorrespondError> {
+    crate::fmnet::data::wks_orientation_operators(
+        &s.mesh,
+        &s.eigenvalues[..model.k],
+        s.eigenvectors.as_ref().subcols(0, model.k),
+        crate::fmnet::loss::ORIENTATION_DESCRIPTORS,
+    )
+    .map_err(|e| CorrespondError::Incompatible(format!("orientation operators: {e}")))
 }
 
 /// Whether `shape` was preprocessed compatibly with `model` (enough eigenpairs, the same SHOT radius).
@@ -183,9 +206,15 @@ fn spectral_features_par(
         1.0,
         par,
     );
+    let orientation_ops = if model.fmap_orientation() > 0.0 {
+        Some(orientation_operators(model, shape)?)
+    } else {
+        None
+    };
     Ok(SpectralFeatures {
         coefficients,
         evals: shape.eigenvalues[..k].to_vec(),
+        orientation_ops,
     })
 }
 
@@ -267,25 +296,32 @@ pub fn correspond_with_features(
                 .into(),
         ));
     }
+    let mut fmap_iterations = 0;
     let c_xy = if fmap_orientation != 0.0 {
-        let ops = |s: &Shape| {
-            crate::fmnet::data::wks_orientation_operators(
-                &s.mesh,
-                &s.eigenvalues[..model.k],
-                s.eigenvectors.as_ref().subcols(0, model.k),
-                crate::fmnet::loss::ORIENTATION_DESCRIPTORS,
-            )
-            .map_err(|e| CorrespondError::Incompatible(format!("orientation operators: {e}")))
-        };
-        let (ox, oy) = rayon::join(|| ops(source), || ops(target));
-        crate::fmnet::fmap_layer::functional_map_oriented(
+        // computed with the features when the model's solve uses them, else here
+        fn ops<'f>(
+            model: &FmNetModel,
+            s: &Shape,
+            f: &'f SpectralFeatures,
+        ) -> Result<std::borrow::Cow<'f, Vec<Mat<f64>>>, CorrespondError> {
+            match &f.orientation_ops {
+                Some(o) => Ok(std::borrow::Cow::Borrowed(o)),
+                None => orientation_operators(model, s).map(std::borrow::Cow::Owned),
+            }
+        }
+        let (ox, oy) = rayon::join(
+            || ops(model, source, source_features),
+            || ops(model, target, target_features),
+        );
+        let (c, iterations) = crate::fmnet::fmap_layer::functional_map_oriented(
             source_features.coefficients.as_ref(),
             target_features.coefficients.as_ref(),
             &ox?,
             &oy?,
             fmap_orientation,
-        )?
-        .0
+        )?;
+        fmap_iterations = iterations;
+        c
     } else {
         functional_map_host(
             source_features.coefficients.as_ref(),
@@ -389,6 +425,7 @@ pub fn correspond_with_features(
         processing_map: map,
         selection,
         fmap_orientation,
+        fmap_iterations,
         timings_ms: timings,
     })
 }

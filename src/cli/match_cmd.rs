@@ -191,6 +191,8 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                 },
                 "optimize": optimize_json,
                 "selection": c.selection,
+                "fmap_orientation": c.fmap_orientation,
+                "fmap_iterations": c.fmap_iterations,
                 "mean_confidence": c.confidence.iter().map(|&x| x as f64).sum::<f64>() / c.confidence.len().max(1) as f64,
             })
         );

@@ -229,8 +229,10 @@ pub fn functional_map_oriented(
     }
 }
 
-/// Relative residual at which the inference solve stops.
-pub const INFERENCE_TOL: f64 = 1e-9;
+/// Relative residual at which the inference solve stops: on FAUST 080 -> 090 with the shipped
+/// model, 1e-7 gave the same vertex map as 1e-9 in 115 iterations instead of 162 (1e-6: 89
+/// iterations, one vertex different).
+pub const INFERENCE_TOL: f64 = 1e-7;
 /// Relative residual at which the training solves (forward and adjoint) stop: the gradient is f32,
 /// so a tighter solve buys nothing.
 pub const TRAINING_TOL: f64 = 1e-6;
@@ -251,6 +253,13 @@ pub struct OrientedSystem<'o> {
     w: f64,
     ops_x: &'o [Mat<f64>],
     ops_y: &'o [Mat<f64>],
+    /// The operators side by side or stacked, so that `N` is four products with an inner
+    /// dimension of d k instead of 4 d products of k x k (the same flops, fewer and larger calls):
+    /// `[D^X_1 .. D^X_d]`, `[D^Y_1; ..; D^Y_d]`, `[D^X_1^T; ..; D^X_d^T]`, `[D^Y_1^T .. D^Y_d^T]`.
+    dx_row: Mat<f64>,
+    dy_col: Mat<f64>,
+    dxt_col: Mat<f64>,
+    dyt_row: Mat<f64>,
     u: Mat<f64>,
     su: Vec<f64>,
     v: Mat<f64>,
@@ -307,12 +316,21 @@ impl<'o> OrientedSystem<'o> {
             Ok((e.U().to_owned(), (0..k).map(|i| e.S()[i]).collect()))
         };
         let ((v, sv), (u, su)) = (eig(&right)?, eig(&left)?);
+        let d = ops_x.len();
+        let dx_row = Mat::from_fn(k, d * k, |i, j| ops_x[j / k][(i, j % k)]);
+        let dy_col = Mat::from_fn(d * k, k, |i, j| ops_y[i / k][(i % k, j)]);
+        let dxt_col = Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(j, i % k)]);
+        let dyt_row = Mat::from_fn(k, d * k, |i, j| ops_y[j / k][(j % k, i)]);
         Ok(Some(Self {
             k,
             s,
             w,
             ops_x,
             ops_y,
+            dx_row,
+            dy_col,
+            dxt_col,
+            dyt_row,
             u,
             su,
             v,
@@ -322,6 +340,21 @@ impl<'o> OrientedSystem<'o> {
 
     /// `N(X)`, the cross terms without their weight.
     pub fn commutator_normal(&self, x: &Mat<f64>) -> Mat<f64> {
+        let k = self.k;
+        let xdx = x * &self.dx_row; // block i: X D^X_i
+        let dyx = &self.dy_col * x; // block i: D^Y_i X
+                                    // E_i = X D^X_i - D^Y_i X, side by side and stacked
+        let e_row = Mat::from_fn(k, self.dx_row.ncols(), |i, j| {
+            xdx[(i, j)] - dyx[((j / k) * k + i, j % k)]
+        });
+        let e_col = Mat::from_fn(self.dy_col.nrows(), k, |i, j| {
+            xdx[(i % k, (i / k) * k + j)] - dyx[(i, j)]
+        });
+        &e_row * &self.dxt_col - &self.dyt_row * &e_col
+    }
+
+    /// `N(X)` term by term (the specification of [`Self::commutator_normal`]).
+    pub fn commutator_normal_direct(&self, x: &Mat<f64>) -> Mat<f64> {
         let mut out = Mat::<f64>::zeros(self.k, self.k);
         for (dx, dy) in self.ops_x.iter().zip(self.ops_y) {
             let e = x * dx - dy * x;
@@ -515,5 +548,33 @@ impl OrientedFmap {
         let lhs = c_star.matmul(a.clone()).matmul(a.clone().transpose());
         let first = ((rhs - lhs) * lam).sum();
         Ok(first - a.square().sum().mul_scalar(trace_coef))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The stacked products give the term-by-term `N(X)`, for non-symmetric operators.
+    #[test]
+    fn stacked_commutator_equals_the_term_by_term_sum() {
+        let (k, d, width) = (7, 3, 11);
+        let mut seed = 1u64;
+        let mut next = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        let a = Mat::from_fn(k, width, |_, _| next());
+        let ox: Vec<Mat<f64>> = (0..d).map(|_| Mat::from_fn(k, k, |_, _| next())).collect();
+        let oy: Vec<Mat<f64>> = (0..d).map(|_| Mat::from_fn(k, k, |_, _| next())).collect();
+        let x = Mat::from_fn(k, k, |_, _| next());
+        let sys = OrientedSystem::new(a.as_ref(), &ox, &oy, 2.0, 1e-9)
+            .unwrap()
+            .unwrap();
+        let (fast, direct) = (sys.commutator_normal(&x), sys.commutator_normal_direct(&x));
+        let err = (&fast - &direct).norm_max() / direct.norm_max();
+        assert!(err < 1e-13, "{err}");
     }
 }

@@ -452,6 +452,7 @@ mod tests {
             Arc::new(SpectralFeatures {
                 coefficients: faer::Mat::zeros(2, 3),
                 evals: vec![0.0, 1.0],
+                orientation_ops: None,
             })
         };
         let e = c.epoch();
@@ -477,6 +478,7 @@ mod tests {
         SpectralFeatures {
             coefficients,
             evals: vec![0.0],
+            orientation_ops: None,
         }
     }
 
