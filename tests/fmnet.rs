@@ -334,6 +334,36 @@ fn gauss(mut m: Vec<Vec<f64>>) -> Vec<f64> {
     (0..k).map(|i| m[i][k] / m[i][i]).collect()
 }
 
+/// Central differences (h = 1e-5) of `f(A, B)` in every entry of A and B against the gradients
+/// `ga`, `gb`: the worst error relative to `1 + |fd|`, and the largest |fd| (that the objective
+/// depends on A and B at all).
+fn central_difference_error(
+    a: &Mat<f64>,
+    b: &Mat<f64>,
+    ga: &Mat<f64>,
+    gb: &Mat<f64>,
+    f: impl Fn(&Mat<f64>, &Mat<f64>) -> f64,
+) -> (f64, f64) {
+    let h = 1e-5;
+    let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
+    for i in 0..a.nrows() {
+        for j in 0..a.ncols() {
+            let (mut ap, mut am) = (a.clone(), a.clone());
+            ap[(i, j)] += h;
+            am[(i, j)] -= h;
+            let fd_a = (f(&ap, b) - f(&am, b)) / (2.0 * h);
+            let (mut bp, mut bm) = (b.clone(), b.clone());
+            bp[(i, j)] += h;
+            bm[(i, j)] -= h;
+            let fd_b = (f(a, &bp) - f(a, &bm)) / (2.0 * h);
+            worst = worst.max((fd_a - ga[(i, j)]).abs() / (1.0 + fd_a.abs()));
+            worst = worst.max((fd_b - gb[(i, j)]).abs() / (1.0 + fd_b.abs()));
+            largest = largest.max(fd_a.abs()).max(fd_b.abs());
+        }
+    }
+    (worst, largest)
+}
+
 /// The layer's backward pass against central differences of the host solve (f64), for
 /// L = sum(C o W) with a fixed random W, with and without the Laplacian regulariser.
 #[test]
@@ -366,22 +396,7 @@ fn fmap_layer_gradient_matches_finite_differences() {
                 .map(|(i, j)| c[(i, j)] * wts[(i, j)])
                 .sum::<f64>()
         };
-        let h = 1e-5;
-        let mut worst: f64 = 0.0;
-        for i in 0..k {
-            for j in 0..d {
-                let (mut ap, mut am) = (a.clone(), a.clone());
-                ap[(i, j)] += h;
-                am[(i, j)] -= h;
-                let fd_a = (f(&ap, &b) - f(&am, &b)) / (2.0 * h);
-                let (mut bp, mut bm) = (b.clone(), b.clone());
-                bp[(i, j)] += h;
-                bm[(i, j)] -= h;
-                let fd_b = (f(&a, &bp) - f(&a, &bm)) / (2.0 * h);
-                worst = worst.max((fd_a - ga[(i, j)]).abs() / (1.0 + fd_a.abs()));
-                worst = worst.max((fd_b - gb[(i, j)]).abs() / (1.0 + fd_b.abs()));
-            }
-        }
+        let (worst, _) = central_difference_error(&a, &b, &ga, &gb, f);
         println!("fmap layer gradient, lam {lam}: worst relative error {worst:.2e}");
         assert!(worst < 2e-3, "lam {lam}: {worst}");
     }
@@ -437,23 +452,7 @@ fn oriented_fmap_gradient_matches_finite_differences() {
                     .0,
             )
         };
-        let h = 1e-5;
-        let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
-        for i in 0..k {
-            for j in 0..d {
-                let (mut ap, mut am) = (a.clone(), a.clone());
-                ap[(i, j)] += h;
-                am[(i, j)] -= h;
-                let fd_a = (f(&ap, &b) - f(&am, &b)) / (2.0 * h);
-                let (mut bp, mut bm) = (b.clone(), b.clone());
-                bp[(i, j)] += h;
-                bm[(i, j)] -= h;
-                let fd_b = (f(&a, &bp) - f(&a, &bm)) / (2.0 * h);
-                worst = worst.max((fd_a - ga[(i, j)]).abs() / (1.0 + fd_a.abs()));
-                worst = worst.max((fd_b - gb[(i, j)]).abs() / (1.0 + fd_b.abs()));
-                largest = largest.max(fd_a.abs()).max(fd_b.abs());
-            }
-        }
+        let (worst, largest) = central_difference_error(&a, &b, &ga, &gb, f);
         println!("oriented fmap gradient, weight {weight}: worst relative error {worst:.2e} (largest |dL/dx| {largest:.2})");
         assert!(
             largest > 1e-2,
