@@ -226,6 +226,15 @@ components:
             weight of the orientation-aware term added to the loss (Ren et al. 2018 operators of 8 wave
             kernel signatures; a left/right swap anticommutes with them). 0 is the paper's objective; the
             shipped model used 1000. 422 when negative or not finite
+        fmap_orientation_weight:
+          type: number
+          minimum: 0
+          maximum: 10000
+          description: >-
+            weight of the orientation-aware term inside the functional-map solve during training
+            (heatcorr train --fmap-orientation; the shipped default model used 100). The model records it
+            and correspondences use the same solve. Absent: the base model's when fine-tuning, else 0
+            (plain least squares). 422 outside 0..10000
     TrainingJob:
       type: object
       required: [id, status, iteration, iterations, t, loss_history, iterations_per_second, eta_seconds, model, error]

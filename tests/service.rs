@@ -1942,6 +1942,21 @@ fn training_job_fine_tunes_from_a_base_model() {
         "the base's architecture"
     );
     assert_eq!(m["card"]["k"], base_card["card"]["k"], "the base's k");
+    let solve = |card: &Value| {
+        card["train"]["weights"]["fmap_orientation"]
+            .as_f64()
+            .unwrap_or(0.0)
+    };
+    assert_eq!(
+        solve(&m["card"]),
+        solve(&base_card["card"]),
+        "the base's functional-map solve: {}",
+        m["card"]
+    );
+    eprintln!(
+        "fine-tuned with the base's solve weight {}",
+        solve(&m["card"])
+    );
     let s = ok_json(
         c.get(srv.url("/v1/models/scratch-model")).send().unwrap(),
         200,

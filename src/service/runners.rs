@@ -105,6 +105,10 @@ pub fn train_config(
         ..TrainConfig::default()
     };
     cfg.weights.orientation = req.orientation_weight;
+    // a fine-tuned model keeps its base's solve unless the request says otherwise
+    cfg.weights.fmap_orientation = req
+        .fmap_orientation_weight
+        .unwrap_or_else(|| base.map(|b| b.fmap_orientation()).unwrap_or(0.0));
     match base {
         Some(b) => {
             cfg.model = b.config.clone();
@@ -468,6 +472,58 @@ mod tests {
         for bad in [-1.0, f64::NAN, f64::INFINITY] {
             r.orientation_weight = bad;
             assert!(r.validate().unwrap_err().contains("orientation_weight"));
+        }
+    }
+
+    /// The solve's weight: the request's, else the base model's, else 0; out of range is refused.
+    #[test]
+    fn train_config_carries_the_solve_weight_or_the_base_models() {
+        let mut r = request("heat");
+        assert_eq!(
+            train_config(&r, 150, None)
+                .unwrap()
+                .weights
+                .fmap_orientation,
+            0.0
+        );
+        let mut b = base(30);
+        b.train = Some(TrainConfig {
+            weights: fmnet::loss::LossWeights {
+                fmap_orientation: 100.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        });
+        assert_eq!(
+            train_config(&r, 150, Some(&b))
+                .unwrap()
+                .weights
+                .fmap_orientation,
+            100.0
+        );
+        r.fmap_orientation_weight = Some(0.0);
+        assert!(r.validate().is_ok());
+        assert_eq!(
+            train_config(&r, 150, Some(&b))
+                .unwrap()
+                .weights
+                .fmap_orientation,
+            0.0
+        );
+        r.fmap_orientation_weight = Some(10.0);
+        assert_eq!(
+            train_config(&r, 150, None)
+                .unwrap()
+                .weights
+                .fmap_orientation,
+            10.0
+        );
+        for bad in [-1.0, f64::NAN, 1e5] {
+            r.fmap_orientation_weight = Some(bad);
+            assert!(r
+                .validate()
+                .unwrap_err()
+                .contains("fmap_orientation_weight"));
         }
     }
 

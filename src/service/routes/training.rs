@@ -87,6 +87,10 @@ pub struct TrainingRequest {
     /// Weight of the orientation-aware term (`heatcorr train --orientation`; 0: the paper's objective).
     #[serde(default)]
     pub orientation_weight: f64,
+    /// Weight of the orientation-aware term inside the functional-map solve (`heatcorr train
+    /// --fmap-orientation`); absent: the base model's (0 from scratch).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fmap_orientation_weight: Option<f64>,
 }
 
 pub const MAX_ITERATIONS: u64 = 10_000_000;
@@ -147,6 +151,14 @@ impl TrainingRequest {
         }
         if !(self.orientation_weight.is_finite() && self.orientation_weight >= 0.0) {
             return Err("orientation_weight must be a finite number >= 0".into());
+        }
+        if let Some(w) = self.fmap_orientation_weight {
+            let max = super::correspondences::MAX_FMAP_ORIENTATION;
+            if !(0.0..=max).contains(&w) {
+                return Err(format!(
+                    "fmap_orientation_weight must be a number from 0 to {max} (got {w})"
+                ));
+            }
         }
         if let Some(n) = &self.name {
             if !valid_id(n) {
