@@ -949,6 +949,18 @@ fn tmpdir(name: &str) -> std::path::PathBuf {
     d
 }
 
+/// The shapes without their meshes (and so without orientation operators).
+fn without_meshes(set: &[TrainingShape]) -> Vec<TrainingShape> {
+    set.iter()
+        .map(|s| {
+            let mut b = s.clone();
+            b.mesh = None;
+            b.orientation_ops = None;
+            b
+        })
+        .collect()
+}
+
 /// The orientation term enters training: with the same seed (same initialisation and first subsets)
 /// the first step's loss is the heat-kernel loss plus the weighted, positive orientation penalty,
 /// and training with it stays finite. Shapes without a mesh cannot have the term: a clear error.
@@ -972,15 +984,7 @@ fn orientation_term_enters_training_and_needs_a_mesh() {
         oriented.losses[0],
         plain.losses[0]
     );
-    let bare: Vec<TrainingShape> = train_set
-        .iter()
-        .map(|s| {
-            let mut b = s.clone();
-            b.mesh = None;
-            b.orientation_ops = None;
-            b
-        })
-        .collect();
+    let bare = without_meshes(train_set);
     let e = run(0.5, &bare).err().expect("no mesh, no orientation term");
     assert!(e.to_string().contains("mesh"), "{e}");
 }
@@ -1014,15 +1018,7 @@ fn training_through_the_oriented_solve_runs_and_needs_its_operators() {
     );
     let e = run(0.5, 0.01, train_set).err().expect("with bijectivity");
     assert!(e.to_string().contains("bijectivity"), "{e}");
-    let bare: Vec<TrainingShape> = train_set
-        .iter()
-        .map(|s| {
-            let mut b = s.clone();
-            b.mesh = None;
-            b.orientation_ops = None;
-            b
-        })
-        .collect();
+    let bare = without_meshes(train_set);
     let e = run(0.5, 0.0, &bare)
         .err()
         .expect("no mesh, no oriented solve");

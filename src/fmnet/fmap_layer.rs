@@ -229,6 +229,13 @@ pub fn functional_map_oriented(
     }
 }
 
+/// `<U, V>_F = sum_ij U_ij V_ij`, the inner product in which the solve's operator is self-adjoint.
+fn frobenius_inner(u: &Mat<f64>, v: &Mat<f64>) -> f64 {
+    (0..u.ncols())
+        .map(|j| (0..u.nrows()).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
+        .sum()
+}
+
 /// Relative residual at which the inference solve stops: on FAUST 080 -> 090 with the shipped
 /// model, 1e-7 gave the same vertex map as 1e-9 in 115 iterations instead of 162 (1e-6: 89
 /// iterations, one vertex different).
@@ -389,11 +396,6 @@ impl<'o> OrientedSystem<'o> {
         tol: f64,
     ) -> Result<(Mat<f64>, usize), FmNetError> {
         let k = self.k;
-        let inner = |u: &Mat<f64>, v: &Mat<f64>| -> f64 {
-            (0..k)
-                .map(|j| (0..k).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
-                .sum()
-        };
         let rhs_norm = rhs.norm_l2();
         if rhs_norm == 0.0 {
             return Ok((Mat::zeros(k, k), 0));
@@ -402,14 +404,14 @@ impl<'o> OrientedSystem<'o> {
         let mut r = rhs - self.apply(&x);
         let mut z = self.precondition(&r);
         let mut p = z.clone();
-        let mut rz = inner(&r, &z);
+        let mut rz = frobenius_inner(&r, &z);
         const MAX_ITERATIONS: usize = 1000;
         for it in 0..MAX_ITERATIONS {
             if r.norm_l2() <= tol * rhs_norm {
                 return Ok((x, it));
             }
             let q = self.apply(&p);
-            let pq = inner(&p, &q);
+            let pq = frobenius_inner(&p, &q);
             if !(pq > 0.0) {
                 break;
             }
@@ -417,7 +419,7 @@ impl<'o> OrientedSystem<'o> {
             x += faer::Scale(alpha) * &p;
             r -= faer::Scale(alpha) * &q;
             z = self.precondition(&r);
-            let rz_next = inner(&r, &z);
+            let rz_next = frobenius_inner(&r, &z);
             p = &z + faer::Scale(rz_next / rz) * &p;
             rz = rz_next;
         }
@@ -508,11 +510,6 @@ impl OrientedFmap {
             self.weight,
             self.eps,
         )?;
-        let inner = |u: &Mat<f64>, v: &Mat<f64>| -> f64 {
-            (0..k)
-                .map(|j| (0..k).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
-                .sum()
-        };
         // the plain layer when the term is off: L(X) = X S, N = 0
         let (lambda, n_c) = match &sys {
             Some(sys) => {
@@ -536,9 +533,9 @@ impl OrientedFmap {
         };
         // d eps / d tr(AA^T) = RIDGE / k, d w / d tr(AA^T) = weight / (k d)
         let d = self.ops_x.len().max(1) as f64;
-        let trace_coef = RIDGE / k as f64 * inner(&lambda, &self.c)
+        let trace_coef = RIDGE / k as f64 * frobenius_inner(&lambda, &self.c)
             + if sys.is_some() {
-                self.weight / (k as f64 * d) * inner(&lambda, &n_c)
+                self.weight / (k as f64 * d) * frobenius_inner(&lambda, &n_c)
             } else {
                 0.0
             };

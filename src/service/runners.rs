@@ -478,14 +478,11 @@ mod tests {
     /// The solve's weight: the request's, else the base model's, else 0; out of range is refused.
     #[test]
     fn train_config_carries_the_solve_weight_or_the_base_models() {
+        let solve = |r: &TrainingRequest, b: Option<&FmNetModel>| {
+            train_config(r, 150, b).unwrap().weights.fmap_orientation
+        };
         let mut r = request("heat");
-        assert_eq!(
-            train_config(&r, 150, None)
-                .unwrap()
-                .weights
-                .fmap_orientation,
-            0.0
-        );
+        assert_eq!(solve(&r, None), 0.0);
         let mut b = base(30);
         b.train = Some(TrainConfig {
             weights: fmnet::loss::LossWeights {
@@ -494,30 +491,12 @@ mod tests {
             },
             ..Default::default()
         });
-        assert_eq!(
-            train_config(&r, 150, Some(&b))
-                .unwrap()
-                .weights
-                .fmap_orientation,
-            100.0
-        );
+        assert_eq!(solve(&r, Some(&b)), 100.0);
         r.fmap_orientation_weight = Some(0.0);
         assert!(r.validate().is_ok());
-        assert_eq!(
-            train_config(&r, 150, Some(&b))
-                .unwrap()
-                .weights
-                .fmap_orientation,
-            0.0
-        );
+        assert_eq!(solve(&r, Some(&b)), 0.0);
         r.fmap_orientation_weight = Some(10.0);
-        assert_eq!(
-            train_config(&r, 150, None)
-                .unwrap()
-                .weights
-                .fmap_orientation,
-            10.0
-        );
+        assert_eq!(solve(&r, None), 10.0);
         for bad in [-1.0, f64::NAN, 1e5] {
             r.fmap_orientation_weight = Some(bad);
             assert!(r
