@@ -229,6 +229,15 @@ pub fn functional_map_oriented(
     }
 }
 
+/// `y += alpha x`, in place.
+fn axpy(y: &mut Mat<f64>, alpha: f64, x: &Mat<f64>) {
+    for j in 0..y.ncols() {
+        for (yi, xi) in y.col_as_slice_mut(j).iter_mut().zip(x.col_as_slice(j)) {
+            *yi += alpha * xi;
+        }
+    }
+}
+
 /// `<U, V>_F = sum_ij U_ij V_ij`, the inner product in which the solve's operator is self-adjoint.
 fn frobenius_inner(u: &Mat<f64>, v: &Mat<f64>) -> f64 {
     (0..u.ncols())
@@ -243,6 +252,10 @@ pub const INFERENCE_TOL: f64 = 1e-7;
 /// Relative residual at which the training solves (forward and adjoint) stop: the gradient is f32,
 /// so a tighter solve buys nothing.
 pub const TRAINING_TOL: f64 = 1e-6;
+/// `||D + D^T||_F <= SKEW_TOL ||D||_F` for every operator: the solve takes the skew form of its
+/// operator. On closed meshes the operators are skew to rounding (1.6e-14 on FAUST, k = 120); one hole makes
+/// them far from it.
+pub const SKEW_TOL: f64 = 1e-10;
 
 /// The normal-equation operator of the orientation-aware solve,
 /// `L(X) = X S + w N(X)`, `N(X) = sum_i (E_i D^X_i^T - D^Y_i^T E_i)`, `E_i = X D^X_i - D^Y_i X`
@@ -254,6 +267,12 @@ pub const TRAINING_TOL: f64 = 1e-6;
 /// `P = sum_i D^X_i D^X_i^T`, `Q = sum_i D^Y_i^T D^Y_i`: a Sylvester equation solved exactly through
 /// the eigenvectors of both sides (`G -> G S^-1` alone needed about 200 iterations at weight 100 on
 /// FAUST, k = 120; this one 122).
+///
+/// On a closed surface every operator is skew (`D^T = -D`: the rotated gradient is divergence-free,
+/// [`crate::spectral::orientation_operators`]), and then `N(X) = X P + Q X + 2 sum_i D^Y_i X D^X_i`:
+/// two products with an inner dimension of d k instead of four, about half the cost of an
+/// iteration. The system checks for it and takes that form when every operator is skew to
+/// [`SKEW_TOL`]; otherwise (a surface with boundary) the general one.
 pub struct OrientedSystem<'o> {
     k: usize,
     s: Mat<f64>,
@@ -267,10 +286,47 @@ pub struct OrientedSystem<'o> {
     dy_col: Mat<f64>,
     dxt_col: Mat<f64>,
     dyt_row: Mat<f64>,
+    /// Every operator skew: `N` by the short form, from `dy_col` and `dx_col = [D^X_1; ..; D^X_d]`.
+    skew: bool,
+    dx_col: Mat<f64>,
+    /// `S + w P` and `Q`.
+    right: Mat<f64>,
+    q: Mat<f64>,
     u: Mat<f64>,
-    su: Vec<f64>,
     v: Mat<f64>,
-    sv: Vec<f64>,
+    /// `1 / (su_i + sv_j)`, the preconditioner in the two eigenbases.
+    inv_den: Mat<f64>,
+}
+
+/// The buffers of one solve, so that an iteration allocates nothing (allocations of a megabyte
+/// each call cost a quarter of an iteration in page faults).
+struct Workspace {
+    /// `[D^Y_1 X; ..; D^Y_d X]` and the same blocks side by side.
+    dyx: Mat<f64>,
+    dyx_row: Mat<f64>,
+    /// k x k scratch of the preconditioner.
+    t1: Mat<f64>,
+    t2: Mat<f64>,
+}
+
+/// `out = alpha * a * b (+ out when accumulating)`, on one thread: at these sizes (k = 120,
+/// inner dimension up to d k = 960) faer's two-thread products and an explicit split of the output
+/// over two threads were no faster than one thread on the 2-core machine (a solve of 115
+/// iterations: 180-225 ms and 184-193 ms against 162-180 ms), and one thread leaves the other core
+/// to a concurrent request.
+fn gemm(
+    out: faer::MatMut<'_, f64>,
+    accumulate: bool,
+    a: MatRef<'_, f64>,
+    b: MatRef<'_, f64>,
+    alpha: f64,
+) {
+    let accum = if accumulate {
+        faer::Accum::Add
+    } else {
+        faer::Accum::Replace
+    };
+    faer::linalg::matmul::matmul(out, accum, a, b, alpha, faer::Par::Seq);
 }
 
 impl<'o> OrientedSystem<'o> {
@@ -324,10 +380,20 @@ impl<'o> OrientedSystem<'o> {
         };
         let ((v, sv), (u, su)) = (eig(&right)?, eig(&left)?);
         let d = ops_x.len();
+        let skew = ops_x
+            .iter()
+            .chain(ops_y)
+            .all(|o| (o + o.transpose()).norm_l2() <= SKEW_TOL * o.norm_l2());
         let dx_row = Mat::from_fn(k, d * k, |i, j| ops_x[j / k][(i, j % k)]);
         let dy_col = Mat::from_fn(d * k, k, |i, j| ops_y[i / k][(i % k, j)]);
         let dxt_col = Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(j, i % k)]);
         let dyt_row = Mat::from_fn(k, d * k, |i, j| ops_y[j / k][(j % k, i)]);
+        let dx_col = Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(i % k, j)]);
+        let q = faer::Scale(1.0 / w) * &left;
+        // both sides are positive (semi-)definite and S > 0: the sum is positive
+        let inv_den = Mat::from_fn(k, k, |i, j| {
+            1.0 / (su[i].max(0.0) + sv[j]).max(f64::MIN_POSITIVE)
+        });
         Ok(Some(Self {
             k,
             s,
@@ -338,15 +404,65 @@ impl<'o> OrientedSystem<'o> {
             dy_col,
             dxt_col,
             dyt_row,
+            skew,
+            dx_col,
+            right,
+            q,
             u,
-            su,
             v,
-            sv,
+            inv_den,
         }))
+    }
+
+    /// Whether every operator is skew, so that `N` takes the short form.
+    pub fn is_skew(&self) -> bool {
+        self.skew
+    }
+
+    fn workspace(&self) -> Workspace {
+        let (k, dk) = (self.k, self.dy_col.nrows());
+        Workspace {
+            dyx: Mat::zeros(dk, k),
+            dyx_row: Mat::zeros(k, dk),
+            t1: Mat::zeros(k, k),
+            t2: Mat::zeros(k, k),
+        }
+    }
+
+    /// `out (+)= alpha sum_i D^Y_i X D^X_i` (skew operators only).
+    fn skew_cross_into(
+        &self,
+        x: MatRef<'_, f64>,
+        out: faer::MatMut<'_, f64>,
+        accumulate: bool,
+        alpha: f64,
+        ws: &mut Workspace,
+    ) {
+        let k = self.k;
+        gemm(ws.dyx.as_mut(), false, self.dy_col.as_ref(), x, 1.0); // block i: D^Y_i X
+        for b in 0..self.ops_y.len() {
+            ws.dyx_row
+                .as_mut()
+                .subcols_mut(b * k, k)
+                .copy_from(ws.dyx.as_ref().subrows(b * k, k));
+        }
+        gemm(
+            out,
+            accumulate,
+            ws.dyx_row.as_ref(),
+            self.dx_col.as_ref(),
+            alpha,
+        );
     }
 
     /// `N(X)`, the cross terms without their weight.
     pub fn commutator_normal(&self, x: &Mat<f64>) -> Mat<f64> {
+        if self.skew {
+            let p = &self.right - &self.s; // w P
+            let mut out = faer::Scale(1.0 / self.w) * (x * p) + &self.q * x;
+            self.skew_cross_into(x.as_ref(), out.as_mut(), true, 2.0, &mut self.workspace());
+            return out;
+        }
         let k = self.k;
         let xdx = x * &self.dx_row; // block i: X D^X_i
         let dyx = &self.dy_col * x; // block i: D^Y_i X
@@ -372,19 +488,52 @@ impl<'o> OrientedSystem<'o> {
 
     /// `L(X) = X S + w N(X)`.
     pub fn apply(&self, x: &Mat<f64>) -> Mat<f64> {
-        x * &self.s + faer::Scale(self.w) * self.commutator_normal(x)
+        let mut out = Mat::zeros(self.k, self.k);
+        self.apply_into(x.as_ref(), out.as_mut(), &mut self.workspace());
+        out
+    }
+
+    /// `out = L(X)`; in the skew form `X (S + w P) + w (Q X + 2 sum_i D^Y_i X D^X_i)` without
+    /// allocating.
+    fn apply_into(&self, x: MatRef<'_, f64>, mut out: faer::MatMut<'_, f64>, ws: &mut Workspace) {
+        if self.skew {
+            gemm(out.as_mut(), false, x, self.right.as_ref(), 1.0);
+            gemm(out.as_mut(), true, self.q.as_ref(), x, self.w);
+            self.skew_cross_into(x, out, true, 2.0 * self.w, ws);
+        } else {
+            let x = x.to_owned();
+            out.copy_from(&x * &self.s + faer::Scale(self.w) * self.commutator_normal(&x));
+        }
+    }
+
+    /// The preconditioner `G -> U ((U^T G V) / (su_i + sv_j)) V^T`, into `out`.
+    fn precondition_into(
+        &self,
+        g: MatRef<'_, f64>,
+        out: faer::MatMut<'_, f64>,
+        ws: &mut Workspace,
+    ) {
+        let k = self.k;
+        gemm(ws.t1.as_mut(), false, self.u.transpose(), g, 1.0);
+        gemm(ws.t2.as_mut(), false, ws.t1.as_ref(), self.v.as_ref(), 1.0);
+        for j in 0..k {
+            for (h, d) in ws
+                .t2
+                .col_as_slice_mut(j)
+                .iter_mut()
+                .zip(self.inv_den.col_as_slice(j))
+            {
+                *h *= d;
+            }
+        }
+        gemm(ws.t1.as_mut(), false, self.u.as_ref(), ws.t2.as_ref(), 1.0);
+        gemm(out, false, ws.t1.as_ref(), self.v.transpose(), 1.0);
     }
 
     fn precondition(&self, g: &Mat<f64>) -> Mat<f64> {
-        let k = self.k;
-        let mut h = self.u.transpose() * g * &self.v;
-        for j in 0..k {
-            for i in 0..k {
-                // both sides are positive (semi-)definite and S > 0: the sum is positive
-                h[(i, j)] /= (self.su[i].max(0.0) + self.sv[j]).max(f64::MIN_POSITIVE);
-            }
-        }
-        &self.u * h * self.v.transpose()
+        let mut out = Mat::zeros(self.k, self.k);
+        self.precondition_into(g.as_ref(), out.as_mut(), &mut self.workspace());
+        out
     }
 
     /// Solves `L(X) = rhs` by preconditioned conjugate gradients from `x0`, to a relative residual
@@ -400,9 +549,13 @@ impl<'o> OrientedSystem<'o> {
         if rhs_norm == 0.0 {
             return Ok((Mat::zeros(k, k), 0));
         }
+        let mut ws = self.workspace();
         let mut x = x0;
-        let mut r = rhs - self.apply(&x);
-        let mut z = self.precondition(&r);
+        let mut q = Mat::zeros(k, k);
+        self.apply_into(x.as_ref(), q.as_mut(), &mut ws);
+        let mut r = rhs - &q;
+        let mut z = Mat::zeros(k, k);
+        self.precondition_into(r.as_ref(), z.as_mut(), &mut ws);
         let mut p = z.clone();
         let mut rz = frobenius_inner(&r, &z);
         const MAX_ITERATIONS: usize = 1000;
@@ -410,17 +563,23 @@ impl<'o> OrientedSystem<'o> {
             if r.norm_l2() <= tol * rhs_norm {
                 return Ok((x, it));
             }
-            let q = self.apply(&p);
+            self.apply_into(p.as_ref(), q.as_mut(), &mut ws);
             let pq = frobenius_inner(&p, &q);
             if !(pq > 0.0) {
                 break;
             }
             let alpha = rz / pq;
-            x += faer::Scale(alpha) * &p;
-            r -= faer::Scale(alpha) * &q;
-            z = self.precondition(&r);
+            axpy(&mut x, alpha, &p);
+            axpy(&mut r, -alpha, &q);
+            self.precondition_into(r.as_ref(), z.as_mut(), &mut ws);
             let rz_next = frobenius_inner(&r, &z);
-            p = &z + faer::Scale(rz_next / rz) * &p;
+            // p = z + beta p
+            let beta = rz_next / rz;
+            for j in 0..k {
+                for (pi, zi) in p.col_as_slice_mut(j).iter_mut().zip(z.col_as_slice(j)) {
+                    *pi = zi + beta * *pi;
+                }
+            }
             rz = rz_next;
         }
         if r.norm_l2() <= (1e3 * tol).max(1e-6) * rhs_norm {
@@ -552,9 +711,8 @@ impl OrientedFmap {
 mod tests {
     use super::*;
 
-    /// The stacked products give the term-by-term `N(X)`, for non-symmetric operators.
-    #[test]
-    fn stacked_commutator_equals_the_term_by_term_sum() {
+    /// Operators of `k x k`, skew (`M - M^T`) or not, from a fixed generator.
+    fn random_system_parts(skew: bool) -> (Mat<f64>, Vec<Mat<f64>>, Vec<Mat<f64>>, Mat<f64>) {
         let (k, d, width) = (7, 3, 11);
         let mut seed = 1u64;
         let mut next = move || {
@@ -564,14 +722,36 @@ mod tests {
             ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
         };
         let a = Mat::from_fn(k, width, |_, _| next());
-        let ox: Vec<Mat<f64>> = (0..d).map(|_| Mat::from_fn(k, k, |_, _| next())).collect();
-        let oy: Vec<Mat<f64>> = (0..d).map(|_| Mat::from_fn(k, k, |_, _| next())).collect();
+        let mut op = || {
+            let m = Mat::from_fn(k, k, |_, _| next());
+            if skew {
+                &m - m.transpose()
+            } else {
+                m
+            }
+        };
+        let ox: Vec<Mat<f64>> = (0..d).map(|_| op()).collect();
+        let oy: Vec<Mat<f64>> = (0..d).map(|_| op()).collect();
         let x = Mat::from_fn(k, k, |_, _| next());
-        let sys = OrientedSystem::new(a.as_ref(), &ox, &oy, 2.0, 1e-9)
-            .unwrap()
-            .unwrap();
-        let (fast, direct) = (sys.commutator_normal(&x), sys.commutator_normal_direct(&x));
-        let err = (&fast - &direct).norm_max() / direct.norm_max();
-        assert!(err < 1e-13, "{err}");
+        (a, ox, oy, x)
+    }
+
+    /// The stacked products give the term-by-term `N(X)`, for non-symmetric operators and for
+    /// skew ones (the short form), and `L(X) = X S + w N(X)` in both forms.
+    #[test]
+    fn stacked_commutator_equals_the_term_by_term_sum() {
+        for skew in [false, true] {
+            let (a, ox, oy, x) = random_system_parts(skew);
+            let sys = OrientedSystem::new(a.as_ref(), &ox, &oy, 2.0, 1e-9)
+                .unwrap()
+                .unwrap();
+            assert_eq!(sys.is_skew(), skew);
+            let (fast, direct) = (sys.commutator_normal(&x), sys.commutator_normal_direct(&x));
+            let err = (&fast - &direct).norm_max() / direct.norm_max();
+            assert!(err < 1e-13, "skew {skew}: {err}");
+            let applied = &x * &sys.s + faer::Scale(sys.w) * &direct;
+            let err = (&sys.apply(&x) - &applied).norm_max() / applied.norm_max();
+            assert!(err < 1e-13, "skew {skew}: L(X) {err}");
+        }
     }
 }

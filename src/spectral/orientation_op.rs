@@ -68,23 +68,18 @@ pub fn orientation_operators(
         });
         geo.push(Some((twice_area / 6.0, nu.map(|c| c * outward), g)));
     }
-    // P_t = (A_t / 3) sum_{u in t} Phi_u, shared by every function
-    let mut pw = Mat::<f64>::zeros(nf, k);
-    for (t, (f, g)) in mesh.faces.iter().zip(&geo).enumerate() {
-        if let Some((w, _, _)) = g {
-            for c in 0..k {
-                pw[(t, c)] = w * f.iter().map(|&u| evecs[(u as usize, c)]).sum::<f64>();
-            }
-        }
-    }
+    // The sum over faces gathered per vertex: `D_f = Phi^T K_f Phi` with
+    // `(K_f Phi)_u = sum_{t ni u} (A_t / 3) sum_{v in t} c_tv Phi_v`, so the one dense product has
+    // n (not the 2n faces) as its inner dimension. The basis is transposed once so that a vertex's
+    // k values are contiguous (the face loop reads three of them per face).
+    let phi_t = evecs.transpose().to_owned(); // k x n
+    let mut k_phi_t = Mat::<f64>::zeros(k, n); // (K_f Phi)^T, one column per vertex
+    let mut q = vec![0.0; k];
     let mut out = Vec::with_capacity(functions.ncols());
-    let mut q = Mat::<f64>::zeros(nf, k);
     for j in 0..functions.ncols() {
-        for (t, (f, g)) in mesh.faces.iter().zip(&geo).enumerate() {
-            let Some((_, n_out, grads)) = g else {
-                for c in 0..k {
-                    q[(t, c)] = 0.0;
-                }
+        k_phi_t.fill(0.0);
+        for (f, g) in mesh.faces.iter().zip(&geo) {
+            let Some((w, n_out, grads)) = g else {
                 continue;
             };
             let mut gf = [0.0; 3];
@@ -95,14 +90,18 @@ pub fn orientation_operators(
                 }
             }
             let rot = cross(*n_out, gf);
-            let cv = grads.map(|gv| dot(rot, gv));
+            let cv = grads.map(|gv| w * dot(rot, gv));
+            let [p0, p1, p2] = f.map(|v| phi_t.col_as_slice(v as usize));
             for c in 0..k {
-                q[(t, c)] = (0..3)
-                    .map(|a| cv[a] * evecs[(f[a] as usize, c)])
-                    .sum::<f64>();
+                q[c] = cv[0] * p0[c] + cv[1] * p1[c] + cv[2] * p2[c];
+            }
+            for &u in f {
+                for (acc, qc) in k_phi_t.col_as_slice_mut(u as usize).iter_mut().zip(&q) {
+                    *acc += qc;
+                }
             }
         }
-        out.push(pw.transpose() * &q);
+        out.push(&phi_t * k_phi_t.transpose());
     }
     Ok(out)
 }
@@ -215,12 +214,28 @@ mod tests {
         for a in &d {
             let skew = a + a.transpose();
             assert!(
-                norm(&skew) < 0.05 * norm(a),
+                norm(&skew) < 1e-12 * norm(a),
                 "not skew: {} of {}",
                 norm(&skew),
                 norm(a)
             );
         }
         assert!(orientation_operators(&m, phi.as_ref(), Mat::zeros(3, 1).as_ref()).is_err());
+    }
+
+    /// With a boundary the rotated gradient has a flux through it, and the operator is not skew
+    /// (what makes the solve in `fmnet::fmap_layer` fall back to its general form).
+    #[test]
+    fn a_hole_breaks_the_skew_symmetry() {
+        let mut m = generate::torus(1.0, 0.4, 40, 20);
+        m.faces.drain(0..2); // a hole of two triangles, no vertex left without a face
+        let (phi, _) = basis(&m, 20);
+        let f = Mat::from_fn(m.n_vertices(), 1, |i, _| {
+            let p = m.positions[i];
+            p[0] + 0.3 * p[2] * p[1]
+        });
+        let d = &orientation_operators(&m, phi.as_ref(), f.as_ref()).unwrap()[0];
+        let skew = (d + d.transpose()).norm_l2() / d.norm_l2();
+        assert!(skew > 1e-3, "{skew}");
     }
 }
