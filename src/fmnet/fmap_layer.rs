@@ -229,22 +229,6 @@ pub fn functional_map_oriented(
     }
 }
 
-/// `y += alpha x`, in place.
-fn axpy(y: &mut Mat<f64>, alpha: f64, x: &Mat<f64>) {
-    for j in 0..y.ncols() {
-        for (yi, xi) in y.col_as_slice_mut(j).iter_mut().zip(x.col_as_slice(j)) {
-            *yi += alpha * xi;
-        }
-    }
-}
-
-/// `<U, V>_F = sum_ij U_ij V_ij`, the inner product in which the solve's operator is self-adjoint.
-fn frobenius_inner(u: &Mat<f64>, v: &Mat<f64>) -> f64 {
-    (0..u.ncols())
-        .map(|j| (0..u.nrows()).map(|i| u[(i, j)] * v[(i, j)]).sum::<f64>())
-        .sum()
-}
-
 /// Relative residual at which the inference solve stops: on FAUST 080 -> 090 with the shipped
 /// model, 1e-7 gave the same vertex map as 1e-9 in 115 iterations instead of 162 (1e-6: 89
 /// iterations, one vertex different).
@@ -253,8 +237,8 @@ pub const INFERENCE_TOL: f64 = 1e-7;
 /// so a tighter solve buys nothing.
 pub const TRAINING_TOL: f64 = 1e-6;
 /// `||D + D^T||_F <= SKEW_TOL ||D||_F` for every operator: the solve takes the skew form of its
-/// operator. On closed meshes the operators are skew to rounding (1.6e-14 on FAUST, k = 120); one hole makes
-/// them far from it.
+/// operator. On closed meshes the operators are skew to rounding (1.6e-14 on FAUST, k = 120); one
+/// hole makes them far from it.
 pub const SKEW_TOL: f64 = 1e-10;
 
 /// The normal-equation operator of the orientation-aware solve,
@@ -279,34 +263,71 @@ pub struct OrientedSystem<'o> {
     w: f64,
     ops_x: &'o [Mat<f64>],
     ops_y: &'o [Mat<f64>],
-    /// The operators side by side or stacked, so that `N` is four products with an inner
-    /// dimension of d k instead of 4 d products of k x k (the same flops, fewer and larger calls):
-    /// `[D^X_1 .. D^X_d]`, `[D^Y_1; ..; D^Y_d]`, `[D^X_1^T; ..; D^X_d^T]`, `[D^Y_1^T .. D^Y_d^T]`.
+    /// The operators side by side or stacked, so that the general `N` is four products with an
+    /// inner dimension of d k instead of 4 d products of k x k (the same flops, fewer and larger
+    /// calls): `[D^X_1 .. D^X_d]`, `[D^X_1^T; ..; D^X_d^T]`, `[D^Y_1^T .. D^Y_d^T]` (and
+    /// `[D^Y_1; ..; D^Y_d]` in `parts`).
     dx_row: Mat<f64>,
-    dy_col: Mat<f64>,
     dxt_col: Mat<f64>,
     dyt_row: Mat<f64>,
-    /// Every operator skew: `N` by the short form, from `dy_col` and `dx_col = [D^X_1; ..; D^X_d]`.
+    /// `P = sum_i D^X_i D^X_i^T`.
+    p: Mat<f64>,
+    /// Every operator skew: `N` by the short form.
     skew: bool,
-    dx_col: Mat<f64>,
-    /// `S + w P` and `Q`.
-    right: Mat<f64>,
-    q: Mat<f64>,
-    u: Mat<f64>,
-    v: Mat<f64>,
-    /// `1 / (su_i + sv_j)`, the preconditioner in the two eigenbases.
-    inv_den: Mat<f64>,
+    parts: Parts<f64>,
+    /// The skew form in f32, for the inner solves of [`Self::solve`].
+    low: Option<Parts<f32>>,
 }
 
-/// The buffers of one solve, so that an iteration allocates nothing (allocations of a megabyte
-/// each call cost a quarter of an iteration in page faults).
-struct Workspace {
+/// The two float types the solve runs in (f64 for residuals, f32 for the inner solves).
+trait Real:
+    faer::traits::RealField
+    + Copy
+    + std::ops::Mul<Output = Self>
+    + std::ops::Add<Output = Self>
+    + std::ops::AddAssign
+    + std::ops::MulAssign
+    + Into<f64>
+{
+    fn of(x: f64) -> Self;
+}
+impl Real for f64 {
+    fn of(x: f64) -> Self {
+        x
+    }
+}
+impl Real for f32 {
+    fn of(x: f64) -> Self {
+        x as f32
+    }
+}
+
+/// What the skew form of `L` and the preconditioner need, in one precision: `S + w P`, `Q`,
+/// `[D^Y_1; ..; D^Y_d]`, `[D^X_1; ..; D^X_d]`, the eigenvectors U (of `w Q`) and V (of `S + w P`),
+/// and `1 / (su_i + sv_j)`.
+struct Parts<T> {
+    k: usize,
+    d: usize,
+    w: T,
+    right: Mat<T>,
+    q: Mat<T>,
+    dy_col: Mat<T>,
+    dx_col: Mat<T>,
+    u: Mat<T>,
+    v: Mat<T>,
+    inv_den: Mat<T>,
+}
+
+/// The buffers of the operator and of the preconditioner, so that an iteration allocates nothing
+/// (allocations of a megabyte each call cost a quarter of an iteration in page faults).
+struct ApplyBuffers<T> {
     /// `[D^Y_1 X; ..; D^Y_d X]` and the same blocks side by side.
-    dyx: Mat<f64>,
-    dyx_row: Mat<f64>,
-    /// k x k scratch of the preconditioner.
-    t1: Mat<f64>,
-    t2: Mat<f64>,
+    dyx: Mat<T>,
+    dyx_row: Mat<T>,
+}
+struct PreconditionBuffers<T> {
+    t1: Mat<T>,
+    t2: Mat<T>,
 }
 
 /// `out = alpha * a * b (+ out when accumulating)`, on one thread: at these sizes (k = 120,
@@ -314,12 +335,12 @@ struct Workspace {
 /// over two threads were no faster than one thread on the 2-core machine (a solve of 115
 /// iterations: 180-225 ms and 184-193 ms against 162-180 ms), and one thread leaves the other core
 /// to a concurrent request.
-fn gemm(
-    out: faer::MatMut<'_, f64>,
+fn gemm<T: Real>(
+    out: faer::MatMut<'_, T>,
     accumulate: bool,
-    a: MatRef<'_, f64>,
-    b: MatRef<'_, f64>,
-    alpha: f64,
+    a: MatRef<'_, T>,
+    b: MatRef<'_, T>,
+    alpha: T,
 ) {
     let accum = if accumulate {
         faer::Accum::Add
@@ -328,6 +349,193 @@ fn gemm(
     };
     faer::linalg::matmul::matmul(out, accum, a, b, alpha, faer::Par::Seq);
 }
+
+/// `<U, V>_F = sum_ij U_ij V_ij` (accumulated in f64), the inner product in which the solve's
+/// operator is self-adjoint.
+fn inner<T: Real>(u: &Mat<T>, v: &Mat<T>) -> f64 {
+    (0..u.ncols())
+        .map(|j| {
+            u.col_as_slice(j)
+                .iter()
+                .zip(v.col_as_slice(j))
+                .map(|(&a, &b)| Into::<f64>::into(a) * Into::<f64>::into(b))
+                .sum::<f64>()
+        })
+        .sum()
+}
+
+/// `y = x + beta y` (`xpby`) or `y += alpha x` (`axpy`), in place.
+fn xpby<T: Real>(y: &mut Mat<T>, x: &Mat<T>, beta: T) {
+    for j in 0..y.ncols() {
+        for (yi, &xi) in y.col_as_slice_mut(j).iter_mut().zip(x.col_as_slice(j)) {
+            *yi = xi + beta * *yi;
+        }
+    }
+}
+fn axpy<T: Real>(y: &mut Mat<T>, alpha: T, x: &Mat<T>) {
+    for j in 0..y.ncols() {
+        for (yi, &xi) in y.col_as_slice_mut(j).iter_mut().zip(x.col_as_slice(j)) {
+            *yi += alpha * xi;
+        }
+    }
+}
+
+impl<T: Real> Parts<T> {
+    fn apply_buffers(&self) -> ApplyBuffers<T> {
+        let (k, dk) = (self.k, self.dy_col.nrows());
+        ApplyBuffers {
+            dyx: Mat::zeros(dk, k),
+            dyx_row: Mat::zeros(k, dk),
+        }
+    }
+
+    fn precondition_buffers(&self) -> PreconditionBuffers<T> {
+        PreconditionBuffers {
+            t1: Mat::zeros(self.k, self.k),
+            t2: Mat::zeros(self.k, self.k),
+        }
+    }
+
+    /// `out (+)= alpha sum_i D^Y_i X D^X_i`.
+    fn skew_cross_into(
+        &self,
+        x: MatRef<'_, T>,
+        out: faer::MatMut<'_, T>,
+        accumulate: bool,
+        alpha: T,
+        buf: &mut ApplyBuffers<T>,
+    ) {
+        let k = self.k;
+        gemm(buf.dyx.as_mut(), false, self.dy_col.as_ref(), x, T::of(1.0)); // block i: D^Y_i X
+        for b in 0..self.d {
+            buf.dyx_row
+                .as_mut()
+                .subcols_mut(b * k, k)
+                .copy_from(buf.dyx.as_ref().subrows(b * k, k));
+        }
+        gemm(
+            out,
+            accumulate,
+            buf.dyx_row.as_ref(),
+            self.dx_col.as_ref(),
+            alpha,
+        );
+    }
+
+    /// `out = L(X) = X (S + w P) + w (Q X + 2 sum_i D^Y_i X D^X_i)` (the skew form).
+    fn apply_skew_into(
+        &self,
+        x: MatRef<'_, T>,
+        mut out: faer::MatMut<'_, T>,
+        buf: &mut ApplyBuffers<T>,
+    ) {
+        gemm(out.as_mut(), false, x, self.right.as_ref(), T::of(1.0));
+        gemm(out.as_mut(), true, self.q.as_ref(), x, self.w);
+        self.skew_cross_into(x, out, true, T::of(2.0) * self.w, buf);
+    }
+
+    /// The preconditioner `G -> U ((U^T G V) / (su_i + sv_j)) V^T`, into `out`.
+    fn precondition_into(
+        &self,
+        g: MatRef<'_, T>,
+        out: faer::MatMut<'_, T>,
+        buf: &mut PreconditionBuffers<T>,
+    ) {
+        let one = T::of(1.0);
+        gemm(buf.t1.as_mut(), false, self.u.transpose(), g, one);
+        gemm(
+            buf.t2.as_mut(),
+            false,
+            buf.t1.as_ref(),
+            self.v.as_ref(),
+            one,
+        );
+        for j in 0..self.k {
+            for (h, &d) in buf
+                .t2
+                .col_as_slice_mut(j)
+                .iter_mut()
+                .zip(self.inv_den.col_as_slice(j))
+            {
+                *h *= d;
+            }
+        }
+        gemm(
+            buf.t1.as_mut(),
+            false,
+            self.u.as_ref(),
+            buf.t2.as_ref(),
+            one,
+        );
+        gemm(out, false, buf.t1.as_ref(), self.v.transpose(), one);
+    }
+
+    /// The same parts in another precision.
+    fn to<U: Real>(&self) -> Parts<U> {
+        let c =
+            |m: &Mat<T>| Mat::<U>::from_fn(m.nrows(), m.ncols(), |i, j| U::of(m[(i, j)].into()));
+        Parts {
+            k: self.k,
+            d: self.d,
+            w: U::of(self.w.into()),
+            right: c(&self.right),
+            q: c(&self.q),
+            dy_col: c(&self.dy_col),
+            dx_col: c(&self.dx_col),
+            u: c(&self.u),
+            v: c(&self.v),
+            inv_den: c(&self.inv_den),
+        }
+    }
+}
+
+/// Preconditioned conjugate gradients on `apply(X) = rhs` from `x`, until the (recurrence)
+/// residual is at most `tol ||rhs||` or `max_iterations`. Returns the iterations and the last
+/// relative residual.
+fn pcg<T: Real>(
+    mut apply: impl FnMut(MatRef<'_, T>, faer::MatMut<'_, T>),
+    mut precondition: impl FnMut(MatRef<'_, T>, faer::MatMut<'_, T>),
+    rhs: &Mat<T>,
+    x: &mut Mat<T>,
+    tol: f64,
+    max_iterations: usize,
+) -> (usize, f64) {
+    let k = rhs.nrows();
+    let rhs_norm = inner(rhs, rhs).sqrt();
+    let mut q = Mat::zeros(k, k);
+    apply(x.as_ref(), q.as_mut());
+    let mut r = rhs.clone();
+    axpy(&mut r, T::of(-1.0), &q);
+    let mut z = Mat::zeros(k, k);
+    precondition(r.as_ref(), z.as_mut());
+    let mut p = z.clone();
+    let mut rz = inner(&r, &z);
+    for it in 0..max_iterations {
+        let rel = inner(&r, &r).sqrt() / rhs_norm;
+        if rel <= tol {
+            return (it, rel);
+        }
+        apply(p.as_ref(), q.as_mut());
+        let pq = inner(&p, &q);
+        if !(pq > 0.0) {
+            return (it, rel);
+        }
+        let alpha = rz / pq;
+        axpy(x, T::of(alpha), &p);
+        axpy(&mut r, T::of(-alpha), &q);
+        precondition(r.as_ref(), z.as_mut());
+        let rz_next = inner(&r, &z);
+        xpby(&mut p, &z, T::of(rz_next / rz));
+        rz = rz_next;
+    }
+    (max_iterations, inner(&r, &r).sqrt() / rhs_norm)
+}
+
+/// Relative residual each f32 inner solve of [`OrientedSystem::solve`] aims at. On FAUST 080 -> 090
+/// and 085 -> 095 (k = 120, weight 100), two refinement steps of about 60 inner iterations each
+/// reached the f64 tolerance 1e-7 (C within 2e-6 of a 1e-10 solve, against 8e-6 for the f64 solve
+/// at 1e-7, the same maps); 1e-4 and tighter took more iterations in all.
+const INNER_TOL: f64 = 3e-4;
 
 impl<'o> OrientedSystem<'o> {
     /// The system of features `a` (k x d) with ridge `eps`; `None` when the term is off (weight 0
@@ -366,11 +574,13 @@ impl<'o> OrientedSystem<'o> {
         let w = weight * trace / k as f64 / ops_x.len() as f64;
         // preconditioner: right side S + w P = V diag(sv) V^T, left side w Q = U diag(su) U^T
         let mut right = s.clone();
-        let mut left = Mat::<f64>::zeros(k, k);
+        let (mut p, mut q) = (Mat::<f64>::zeros(k, k), Mat::<f64>::zeros(k, k));
         for (dx, dy) in ops_x.iter().zip(ops_y) {
-            right += faer::Scale(w) * (dx * dx.transpose());
-            left += faer::Scale(w) * (dy.transpose() * dy);
+            p += dx * dx.transpose();
+            q += dy.transpose() * dy;
         }
+        right += faer::Scale(w) * &p;
+        let left = faer::Scale(w) * &q;
         let eig = |m: &Mat<f64>| -> Result<(Mat<f64>, Vec<f64>), FmNetError> {
             let sym = Mat::from_fn(k, k, |i, j| 0.5 * (m[(i, j)] + m[(j, i)]));
             let e = sym
@@ -384,33 +594,35 @@ impl<'o> OrientedSystem<'o> {
             .iter()
             .chain(ops_y)
             .all(|o| (o + o.transpose()).norm_l2() <= SKEW_TOL * o.norm_l2());
-        let dx_row = Mat::from_fn(k, d * k, |i, j| ops_x[j / k][(i, j % k)]);
-        let dy_col = Mat::from_fn(d * k, k, |i, j| ops_y[i / k][(i % k, j)]);
-        let dxt_col = Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(j, i % k)]);
-        let dyt_row = Mat::from_fn(k, d * k, |i, j| ops_y[j / k][(j % k, i)]);
-        let dx_col = Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(i % k, j)]);
-        let q = faer::Scale(1.0 / w) * &left;
         // both sides are positive (semi-)definite and S > 0: the sum is positive
         let inv_den = Mat::from_fn(k, k, |i, j| {
             1.0 / (su[i].max(0.0) + sv[j]).max(f64::MIN_POSITIVE)
         });
+        let parts = Parts {
+            k,
+            d,
+            w,
+            right,
+            q,
+            dy_col: Mat::from_fn(d * k, k, |i, j| ops_y[i / k][(i % k, j)]),
+            dx_col: Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(i % k, j)]),
+            u,
+            v,
+            inv_den,
+        };
         Ok(Some(Self {
             k,
             s,
             w,
             ops_x,
             ops_y,
-            dx_row,
-            dy_col,
-            dxt_col,
-            dyt_row,
+            dx_row: Mat::from_fn(k, d * k, |i, j| ops_x[j / k][(i, j % k)]),
+            dxt_col: Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(j, i % k)]),
+            dyt_row: Mat::from_fn(k, d * k, |i, j| ops_y[j / k][(j % k, i)]),
+            p,
             skew,
-            dx_col,
-            right,
-            q,
-            u,
-            v,
-            inv_den,
+            low: skew.then(|| parts.to::<f32>()),
+            parts,
         }))
     }
 
@@ -419,58 +631,23 @@ impl<'o> OrientedSystem<'o> {
         self.skew
     }
 
-    fn workspace(&self) -> Workspace {
-        let (k, dk) = (self.k, self.dy_col.nrows());
-        Workspace {
-            dyx: Mat::zeros(dk, k),
-            dyx_row: Mat::zeros(k, dk),
-            t1: Mat::zeros(k, k),
-            t2: Mat::zeros(k, k),
-        }
-    }
-
-    /// `out (+)= alpha sum_i D^Y_i X D^X_i` (skew operators only).
-    fn skew_cross_into(
-        &self,
-        x: MatRef<'_, f64>,
-        out: faer::MatMut<'_, f64>,
-        accumulate: bool,
-        alpha: f64,
-        ws: &mut Workspace,
-    ) {
-        let k = self.k;
-        gemm(ws.dyx.as_mut(), false, self.dy_col.as_ref(), x, 1.0); // block i: D^Y_i X
-        for b in 0..self.ops_y.len() {
-            ws.dyx_row
-                .as_mut()
-                .subcols_mut(b * k, k)
-                .copy_from(ws.dyx.as_ref().subrows(b * k, k));
-        }
-        gemm(
-            out,
-            accumulate,
-            ws.dyx_row.as_ref(),
-            self.dx_col.as_ref(),
-            alpha,
-        );
-    }
-
     /// `N(X)`, the cross terms without their weight.
     pub fn commutator_normal(&self, x: &Mat<f64>) -> Mat<f64> {
         if self.skew {
-            let p = &self.right - &self.s; // w P
-            let mut out = faer::Scale(1.0 / self.w) * (x * p) + &self.q * x;
-            self.skew_cross_into(x.as_ref(), out.as_mut(), true, 2.0, &mut self.workspace());
+            let mut out = x * &self.p + &self.parts.q * x;
+            let mut buf = self.parts.apply_buffers();
+            self.parts
+                .skew_cross_into(x.as_ref(), out.as_mut(), true, 2.0, &mut buf);
             return out;
         }
         let k = self.k;
         let xdx = x * &self.dx_row; // block i: X D^X_i
-        let dyx = &self.dy_col * x; // block i: D^Y_i X
-                                    // E_i = X D^X_i - D^Y_i X, side by side and stacked
+        let dyx = &self.parts.dy_col * x; // block i: D^Y_i X
+                                          // E_i = X D^X_i - D^Y_i X, side by side and stacked
         let e_row = Mat::from_fn(k, self.dx_row.ncols(), |i, j| {
             xdx[(i, j)] - dyx[((j / k) * k + i, j % k)]
         });
-        let e_col = Mat::from_fn(self.dy_col.nrows(), k, |i, j| {
+        let e_col = Mat::from_fn(self.parts.dy_col.nrows(), k, |i, j| {
             xdx[(i % k, (i / k) * k + j)] - dyx[(i, j)]
         });
         &e_row * &self.dxt_col - &self.dyt_row * &e_col
@@ -489,55 +666,42 @@ impl<'o> OrientedSystem<'o> {
     /// `L(X) = X S + w N(X)`.
     pub fn apply(&self, x: &Mat<f64>) -> Mat<f64> {
         let mut out = Mat::zeros(self.k, self.k);
-        self.apply_into(x.as_ref(), out.as_mut(), &mut self.workspace());
+        self.apply_into(x.as_ref(), out.as_mut(), &mut self.parts.apply_buffers());
         out
     }
 
-    /// `out = L(X)`; in the skew form `X (S + w P) + w (Q X + 2 sum_i D^Y_i X D^X_i)` without
-    /// allocating.
-    fn apply_into(&self, x: MatRef<'_, f64>, mut out: faer::MatMut<'_, f64>, ws: &mut Workspace) {
+    /// `out = L(X)`, in the skew form without allocating.
+    fn apply_into(
+        &self,
+        x: MatRef<'_, f64>,
+        mut out: faer::MatMut<'_, f64>,
+        buf: &mut ApplyBuffers<f64>,
+    ) {
         if self.skew {
-            gemm(out.as_mut(), false, x, self.right.as_ref(), 1.0);
-            gemm(out.as_mut(), true, self.q.as_ref(), x, self.w);
-            self.skew_cross_into(x, out, true, 2.0 * self.w, ws);
+            self.parts.apply_skew_into(x, out, buf);
         } else {
             let x = x.to_owned();
             out.copy_from(&x * &self.s + faer::Scale(self.w) * self.commutator_normal(&x));
         }
     }
 
-    /// The preconditioner `G -> U ((U^T G V) / (su_i + sv_j)) V^T`, into `out`.
-    fn precondition_into(
-        &self,
-        g: MatRef<'_, f64>,
-        out: faer::MatMut<'_, f64>,
-        ws: &mut Workspace,
-    ) {
-        let k = self.k;
-        gemm(ws.t1.as_mut(), false, self.u.transpose(), g, 1.0);
-        gemm(ws.t2.as_mut(), false, ws.t1.as_ref(), self.v.as_ref(), 1.0);
-        for j in 0..k {
-            for (h, d) in ws
-                .t2
-                .col_as_slice_mut(j)
-                .iter_mut()
-                .zip(self.inv_den.col_as_slice(j))
-            {
-                *h *= d;
-            }
-        }
-        gemm(ws.t1.as_mut(), false, self.u.as_ref(), ws.t2.as_ref(), 1.0);
-        gemm(out, false, ws.t1.as_ref(), self.v.transpose(), 1.0);
-    }
-
     fn precondition(&self, g: &Mat<f64>) -> Mat<f64> {
         let mut out = Mat::zeros(self.k, self.k);
-        self.precondition_into(g.as_ref(), out.as_mut(), &mut self.workspace());
+        let mut buf = self.parts.precondition_buffers();
+        self.parts
+            .precondition_into(g.as_ref(), out.as_mut(), &mut buf);
         out
     }
 
-    /// Solves `L(X) = rhs` by preconditioned conjugate gradients from `x0`, to a relative residual
-    /// `tol`. Returns X and the iterations.
+    /// Solves `L(X) = rhs` from `x0` to a relative residual `tol`. Returns X and the conjugate-
+    /// gradient iterations.
+    ///
+    /// MIXED PRECISION (a decision): in the skew form, iterative refinement — the residual
+    /// `rhs - L(X)` in f64, the correction by preconditioned conjugate gradients in f32 to
+    /// [`INNER_TOL`] (products in f32 run at about twice the rate of f64 ones here), until the f64
+    /// residual meets `tol`. The f32 rounding limits each correction, not the answer, which is
+    /// checked in f64. A refinement step that does not cut the residual tenfold hands over to
+    /// conjugate gradients in f64 from where it is; so does the general form throughout.
     pub fn solve(
         &self,
         rhs: &Mat<f64>,
@@ -549,45 +713,59 @@ impl<'o> OrientedSystem<'o> {
         if rhs_norm == 0.0 {
             return Ok((Mat::zeros(k, k), 0));
         }
-        let mut ws = self.workspace();
-        let mut x = x0;
-        let mut q = Mat::zeros(k, k);
-        self.apply_into(x.as_ref(), q.as_mut(), &mut ws);
-        let mut r = rhs - &q;
-        let mut z = Mat::zeros(k, k);
-        self.precondition_into(r.as_ref(), z.as_mut(), &mut ws);
-        let mut p = z.clone();
-        let mut rz = frobenius_inner(&r, &z);
         const MAX_ITERATIONS: usize = 1000;
-        for it in 0..MAX_ITERATIONS {
-            if r.norm_l2() <= tol * rhs_norm {
-                return Ok((x, it));
-            }
-            self.apply_into(p.as_ref(), q.as_mut(), &mut ws);
-            let pq = frobenius_inner(&p, &q);
-            if !(pq > 0.0) {
-                break;
-            }
-            let alpha = rz / pq;
-            axpy(&mut x, alpha, &p);
-            axpy(&mut r, -alpha, &q);
-            self.precondition_into(r.as_ref(), z.as_mut(), &mut ws);
-            let rz_next = frobenius_inner(&r, &z);
-            // p = z + beta p
-            let beta = rz_next / rz;
-            for j in 0..k {
-                for (pi, zi) in p.col_as_slice_mut(j).iter_mut().zip(z.col_as_slice(j)) {
-                    *pi = zi + beta * *pi;
+        let mut x = x0;
+        let mut iterations = 0;
+        let mut buf = self.parts.apply_buffers();
+        if let Some(low) = &self.low {
+            let (mut buf32, mut pbuf32) = (low.apply_buffers(), low.precondition_buffers());
+            let mut lx = Mat::zeros(k, k);
+            let mut last = f64::INFINITY;
+            while iterations < MAX_ITERATIONS {
+                self.apply_into(x.as_ref(), lx.as_mut(), &mut buf);
+                let r = rhs - &lx;
+                let r_norm = r.norm_l2();
+                if r_norm <= tol * rhs_norm {
+                    return Ok((x, iterations));
+                }
+                if !(r_norm < 0.1 * last) {
+                    break; // not converging in f32: f64 from here
+                }
+                last = r_norm;
+                // the residual scaled to unit norm, so that f32 sees the same range every step
+                let r32 = Mat::<f32>::from_fn(k, k, |i, j| (r[(i, j)] / r_norm) as f32);
+                let mut dx = Mat::<f32>::zeros(k, k);
+                let (its, _) = pcg(
+                    |v, out| low.apply_skew_into(v, out, &mut buf32),
+                    |g, out| low.precondition_into(g, out, &mut pbuf32),
+                    &r32,
+                    &mut dx,
+                    INNER_TOL,
+                    MAX_ITERATIONS - iterations,
+                );
+                iterations += its.max(1);
+                for j in 0..k {
+                    for (xi, &di) in x.col_as_slice_mut(j).iter_mut().zip(dx.col_as_slice(j)) {
+                        *xi += r_norm * di as f64;
+                    }
                 }
             }
-            rz = rz_next;
         }
-        if r.norm_l2() <= (1e3 * tol).max(1e-6) * rhs_norm {
-            Ok((x, MAX_ITERATIONS))
+        let mut pbuf = self.parts.precondition_buffers();
+        let (its, rel) = pcg(
+            |v, out| self.apply_into(v, out, &mut buf),
+            |g, out| self.parts.precondition_into(g, out, &mut pbuf),
+            rhs,
+            &mut x,
+            tol,
+            MAX_ITERATIONS.saturating_sub(iterations),
+        );
+        iterations += its;
+        if rel <= tol || rel <= (1e3 * tol).max(1e-6) {
+            Ok((x, iterations))
         } else {
             Err(FmNetError::Config(format!(
-                "the orientation-aware functional map did not converge (relative residual {:.1e})",
-                r.norm_l2() / rhs_norm
+                "the orientation-aware functional map did not converge (relative residual {rel:.1e})"
             )))
         }
     }
@@ -692,9 +870,9 @@ impl OrientedFmap {
         };
         // d eps / d tr(AA^T) = RIDGE / k, d w / d tr(AA^T) = weight / (k d)
         let d = self.ops_x.len().max(1) as f64;
-        let trace_coef = RIDGE / k as f64 * frobenius_inner(&lambda, &self.c)
+        let trace_coef = RIDGE / k as f64 * inner(&lambda, &self.c)
             + if sys.is_some() {
-                self.weight / (k as f64 * d) * frobenius_inner(&lambda, &n_c)
+                self.weight / (k as f64 * d) * inner(&lambda, &n_c)
             } else {
                 0.0
             };
@@ -734,6 +912,31 @@ mod tests {
         let oy: Vec<Mat<f64>> = (0..d).map(|_| op()).collect();
         let x = Mat::from_fn(k, k, |_, _| next());
         (a, ox, oy, x)
+    }
+
+    /// The solve (mixed precision in the skew form, f64 conjugate gradients in the general one)
+    /// against a dense direct solve of `L` assembled column by column from unit matrices.
+    #[test]
+    fn solve_matches_a_dense_direct_solve() {
+        use faer::linalg::solvers::Solve;
+        for skew in [false, true] {
+            let (a, ox, oy, rhs) = random_system_parts(skew);
+            let k = a.nrows();
+            let sys = OrientedSystem::new(a.as_ref(), &ox, &oy, 3.0, 1e-6)
+                .unwrap()
+                .unwrap();
+            let dense = Mat::<f64>::from_fn(k * k, k * k, |row, col| {
+                let unit = Mat::<f64>::from_fn(k, k, |i, j| (i + j * k == col) as u8 as f64);
+                sys.apply(&unit)[(row % k, row / k)]
+            });
+            let b = Mat::<f64>::from_fn(k * k, 1, |row, _| rhs[(row % k, row / k)]);
+            let want = dense.partial_piv_lu().solve(&b);
+            let (x, iterations) = sys.solve(&rhs, Mat::zeros(k, k), 1e-12).unwrap();
+            assert!(iterations > 0);
+            let got = Mat::<f64>::from_fn(k * k, 1, |row, _| x[(row % k, row / k)]);
+            let err = (&got - &want).norm_l2() / want.norm_l2();
+            assert!(err < 1e-9, "skew {skew}: {err}");
+        }
     }
 
     /// The stacked products give the term-by-term `N(X)`, for non-symmetric operators and for
