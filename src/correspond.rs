@@ -92,7 +92,8 @@ pub struct Correspondence {
     /// The weight of the orientation-aware term the solve used (see
     /// [`CorrespondOptions::fmap_orientation`]).
     pub fmap_orientation: f64,
-    /// Conjugate-gradient iterations of the orientation-aware solve (0 for the plain solve).
+    /// Conjugate-gradient iterations of the orientation-aware solve, its f32 inner ones included
+    /// ([`crate::fmnet::fmap_layer::OrientedSystem::solve`]; 0 for the plain solve).
     pub fmap_iterations: usize,
     pub timings_ms: CorrespondTimings,
 }

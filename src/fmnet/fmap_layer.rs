@@ -231,7 +231,8 @@ pub fn functional_map_oriented(
 
 /// Relative residual at which the inference solve stops: on FAUST 080 -> 090 with the shipped
 /// model, 1e-7 gave the same vertex map as 1e-9 in 115 iterations instead of 162 (1e-6: 89
-/// iterations, one vertex different).
+/// iterations, one vertex different), with f64 conjugate gradients; the mixed-precision solve
+/// meets it in 128 f32 iterations, with the same map.
 pub const INFERENCE_TOL: f64 = 1e-7;
 /// Relative residual at which the training solves (forward and adjoint) stop: the gradient is f32,
 /// so a tighter solve buys nothing.
