@@ -722,6 +722,7 @@ impl<'o> OrientedSystem<'o> {
             let (mut buf32, mut pbuf32) = (low.apply_buffers(), low.precondition_buffers());
             let mut lx = Mat::zeros(k, k);
             let mut last = f64::INFINITY;
+            let mut before: Option<Mat<f64>> = None;
             while iterations < MAX_ITERATIONS {
                 self.apply_into(x.as_ref(), lx.as_mut(), &mut buf);
                 let r = rhs - &lx;
@@ -730,7 +731,13 @@ impl<'o> OrientedSystem<'o> {
                     return Ok((x, iterations));
                 }
                 if !(r_norm < 0.1 * last) {
-                    break; // not converging in f32: f64 from here
+                    // not converging in f32: f64 from here, from the better of the last two
+                    if !(r_norm <= last) {
+                        if let Some(b) = before.take() {
+                            x = b;
+                        }
+                    }
+                    break;
                 }
                 last = r_norm;
                 // the residual scaled to unit norm, so that f32 sees the same range every step
@@ -745,6 +752,7 @@ impl<'o> OrientedSystem<'o> {
                     MAX_ITERATIONS - iterations,
                 );
                 iterations += its.max(1);
+                before = Some(x.clone());
                 for j in 0..k {
                     for (xi, &di) in x.col_as_slice_mut(j).iter_mut().zip(dx.col_as_slice(j)) {
                         *xi += r_norm * di as f64;
