@@ -940,11 +940,16 @@ mod tests {
             });
             let b = Mat::<f64>::from_fn(k * k, 1, |row, _| rhs[(row % k, row / k)]);
             let want = dense.partial_piv_lu().solve(&b);
-            let (x, iterations) = sys.solve(&rhs, Mat::zeros(k, k), 1e-12).unwrap();
-            assert!(iterations > 0);
-            let got = Mat::<f64>::from_fn(k * k, 1, |row, _| x[(row % k, row / k)]);
-            let err = (&got - &want).norm_l2() / want.norm_l2();
-            assert!(err < 1e-9, "skew {skew}: {err}");
+            // 1e-17 is below what rounding lets the residual reach (about 2e-16 here): the
+            // refinement stalls and hands over to f64, which stops at its floor with the answer
+            // still right
+            for tol in [1e-12, 1e-17] {
+                let (x, iterations) = sys.solve(&rhs, Mat::zeros(k, k), tol).unwrap();
+                assert!(iterations > 0);
+                let got = Mat::<f64>::from_fn(k * k, 1, |row, _| x[(row % k, row / k)]);
+                let err = (&got - &want).norm_l2() / want.norm_l2();
+                assert!(err < 1e-9, "skew {skew}, tol {tol}: {err}");
+            }
         }
     }
 
