@@ -247,6 +247,7 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
         k: k_net,
         preprocess: Some(params(k_card)),
         train: None,
+        precision: Default::default(),
     };
     let opts = CorrespondOptions::default();
     let full = correspond(&model, &shape(&x, k_card), &shape(&y, k_card), &opts).unwrap();
@@ -293,6 +294,7 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
             },
             ..Default::default()
         }),
+        precision: Default::default(),
     };
     let by_default =
         correspond(&trained_oriented, &sx, &sy, &CorrespondOptions::default()).unwrap();

@@ -1218,6 +1218,7 @@ fn training_helps_and_model_files_round_trip() {
         preprocess: None,
         net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
         train: Some(cfg.clone()),
+        precision: Default::default(),
     };
     let e0 = gt_error(&untrained);
     let out = train(
@@ -1256,6 +1257,28 @@ fn training_helps_and_model_files_round_trip() {
     assert_eq!((c1.nrows(), c1.ncols()), (k, k));
     let f = heatcorr::fmnet::infer::features(&loaded, &sx).unwrap();
     assert_eq!((f.nrows(), f.ncols()), (shapes[0].n(), 24));
+    // the inference precision: f32 unless the card names another (and an f32 card does not name
+    // it, so that cards written before the field load as they did); bf16 round-trips, and its
+    // features are the f32 ones up to bf16 rounding
+    use heatcorr::fmnet::host_net::Precision;
+    assert_eq!(loaded.precision, Precision::F32);
+    let card = std::fs::read_to_string(dir.join("card.json")).unwrap();
+    assert!(!card.contains("inference_precision"), "{card}");
+    model.precision = Precision::Bf16;
+    save_model(&dir, &model).unwrap();
+    let bf = load_model(&dir).unwrap();
+    assert_eq!(bf.precision, Precision::Bf16);
+    let fb = heatcorr::fmnet::infer::features(&bf, &sx).unwrap();
+    let rel = (&fb - &f).norm_l2() / f.norm_l2();
+    assert!(rel > 1e-5 && rel < 3e-2, "bf16 features {rel} from f32");
+    let mut card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("card.json")).unwrap()).unwrap();
+    assert_eq!(card["inference_precision"], "bf16");
+    card["inference_precision"] = "f16".into();
+    std::fs::write(dir.join("card.json"), card.to_string()).unwrap();
+    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
+    model.precision = Precision::F32;
+    save_model(&dir, &model).unwrap();
     // shapes preprocessed otherwise are refused
     let mut other = sx.clone();
     other.params.shot_radius = 0.05;
@@ -1300,6 +1323,7 @@ fn pooled_run(
         preprocess: None,
         net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
         train: Some(cfg.clone()),
+        precision: Default::default(),
     };
     let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
     let no = AtomicBool::new(false);

@@ -33,6 +33,12 @@ pub fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
 
 /// Load a shape: a `.hcs` file as is, a mesh through the pipeline (cached in `cache` by content hash
 /// and parameters when given).
+/// Whether `path` names a preprocessed shape file (by its extension), which [`load_shape`] reads
+/// without preprocessing.
+pub fn is_shape_file(path: &Path) -> bool {
+    path.extension().and_then(|e| e.to_str()) == Some(SHAPE_EXT)
+}
+
 pub fn load_shape(
     path: &Path,
     params: &PreprocessParams,
@@ -40,7 +46,7 @@ pub fn load_shape(
     cache: Option<&Path>,
 ) -> Result<Shape, String> {
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-    if path.extension().and_then(|e| e.to_str()) == Some(SHAPE_EXT) {
+    if is_shape_file(path) {
         return Shape::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()));
     }
     let key = format!(

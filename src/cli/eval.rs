@@ -83,6 +83,9 @@ pub struct EvalArgs {
     /// model was trained with.
     #[arg(long)]
     pub fmap_orientation: Option<f64>,
+    /// Precision of the network's products (`match --precision`). Default: the model's.
+    #[arg(long)]
+    pub precision: Option<heatcorr::fmnet::host_net::Precision>,
     /// Write the curves as an SVG plot.
     #[arg(long)]
     pub plot: Option<PathBuf>,
@@ -239,8 +242,11 @@ fn mean(v: &[f64]) -> Option<f64> {
 }
 
 pub fn run(args: EvalArgs) -> Result<(), String> {
-    let model =
+    let mut model =
         load_model(&args.model).map_err(|e| format!("model {}: {e}", args.model.display()))?;
+    if let Some(p) = args.precision {
+        model.precision = p;
+    }
     let params = model
         .preprocess
         .clone()
@@ -521,6 +527,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "ground_truth": format!("{:?}", args.gt).to_lowercase(),
             "geodesics": geodesic_method,
             "sample": args.sample,
+            "precision": model.precision.name(),
             "threads": rayon::current_num_threads(),
             "partial": partial_json,
             "results": out,

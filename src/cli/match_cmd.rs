@@ -38,6 +38,11 @@ pub struct MatchArgs {
     /// (`train --fmap-orientation`; plain least squares for the shipped model).
     #[arg(long)]
     pub fmap_orientation: Option<f64>,
+    /// Precision of the network's products: f32, or bf16 inputs with f32 sums (on Intel AMX tiles
+    /// where the CPU has them, else the same rounding in f32 products). Default: the model card's
+    /// `inference_precision`.
+    #[arg(long)]
+    pub precision: Option<heatcorr::fmnet::host_net::Precision>,
     /// Write one 0-based TGT vertex index per SRC vertex, one per line, in SRC's vertex order.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -95,12 +100,20 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         },
         || {
             let t = std::time::Instant::now();
-            let src = data::load_shape(&args.source, &params, &limits, None);
-            let tgt = data::load_shape(&args.target, &params, &limits, None);
-            ((src, tgt), ms(t))
+            let load = |p: &std::path::Path| data::load_shape(p, &params, &limits, None);
+            // two preprocessed files (reading and checking them, no preprocessing) side by side
+            let pair = if data::is_shape_file(&args.source) && data::is_shape_file(&args.target) {
+                rayon::join(|| load(&args.source), || load(&args.target))
+            } else {
+                (load(&args.source), load(&args.target))
+            };
+            (pair, ms(t))
         },
     );
-    let model = model.map_err(model_error)?;
+    let mut model = model.map_err(model_error)?;
+    if let Some(p) = args.precision {
+        model.precision = p;
+    }
     let (src, tgt) = (src?, tgt?);
     let opts = CorrespondOptions {
         refine: match args.refine {
@@ -193,6 +206,9 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                 "selection": c.selection,
                 "fmap_orientation": c.fmap_orientation,
                 "fmap_iterations": c.fmap_iterations,
+                "precision": model.precision.name(),
+                "amx_tiles": model.precision == heatcorr::fmnet::host_net::Precision::Bf16
+                    && heatcorr::fmnet::bf16_product::uses_tiles(),
                 "mean_confidence": c.confidence.iter().map(|&x| x as f64).sum::<f64>() / c.confidence.len().max(1) as f64,
             })
         );

@@ -12,7 +12,9 @@
 //! The block (module docs of `model`): `z1 = x W1 + b1`, `u1 = BN1(z1)` (or `z1`), `a1 = act(u1)`,
 //! `z2 = a1 W2 + b2`, `u2 = BN2(z2)` (or `z2`), `out = act(u2 + x)`.
 
+use super::bf16_product::{product_fallback, PackedWeight, ProductScratch};
 use super::model::{Activation, FmNet, FmNetConfig};
+use super::tile_net::TileBlock;
 use super::FmNetError;
 use burn::module::ParamId;
 use burn::optim::GradientsParams;
@@ -92,6 +94,39 @@ struct HostBlock {
     b2: Vec<f32>,
     bn1: Option<HostBn>,
     bn2: Option<HostBn>,
+}
+
+/// The precision of the products in an inference pass ([`HostNet::forward_with`]); training is
+/// always [`Precision::F32`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// f32 inputs and accumulation (the precision the network was trained in).
+    #[default]
+    F32,
+    /// Inputs rounded to bf16, f32 accumulation: on AMX tiles where the CPU has them
+    /// (`bf16_product`, `tile_net`), else the same rounding through the f32 products.
+    Bf16,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+        }
+    }
+}
+
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Self::F32),
+            "bf16" => Ok(Self::Bf16),
+            _ => Err(format!("unknown precision {s:?} (f32 or bf16)")),
+        }
+    }
 }
 
 /// A copy of an [`FmNet`]'s weights with passes on faer (see the module docs).
@@ -206,6 +241,67 @@ impl HostNet {
             std::mem::swap(&mut h, &mut z2);
         }
         Ok(h)
+    }
+
+    /// The inference pass at `precision` on row-major input (n x width, as shapes store their
+    /// descriptors). [`Precision::Bf16`] runs on AMX tiles when [`Self::uses_tiles`], else rounds
+    /// the same inputs and multiplies in f32.
+    pub fn forward_rows(
+        &self,
+        rows: &[f32],
+        n: usize,
+        par: Par,
+        precision: Precision,
+    ) -> Result<Batch, FmNetError> {
+        let w = self.width;
+        if rows.len() != n * w {
+            return Err(FmNetError::Dimension(format!(
+                "{} input values for {n} vertices of width {w}",
+                rows.len()
+            )));
+        }
+        match precision {
+            Precision::F32 => self.forward_owned(Batch::from_rows(rows, n, w), par),
+            Precision::Bf16 => Ok(self.forward_bf16(rows, n, par, self.uses_tiles())),
+        }
+    }
+
+    /// The bf16 pass on the tiles (`tiles`, which needs [`Self::uses_tiles`]) or by rounding the
+    /// products' inputs and multiplying in f32 (any machine).
+    fn forward_bf16(&self, rows: &[f32], n: usize, par: Par, tiles: bool) -> Batch {
+        let w = self.width;
+        let blocks: Vec<TileBlock<'_>> = self
+            .blocks
+            .iter()
+            .map(|b| TileBlock {
+                w1: PackedWeight::new(&b.w1, w, w),
+                b1: &b.b1,
+                bn1: b.bn1.as_ref().map(|n| (&n.gamma[..], &n.beta[..])),
+                w2: PackedWeight::new(&b.w2, w, w),
+                b2: &b.b2,
+                bn2: b.bn2.as_ref().map(|n| (&n.gamma[..], &n.beta[..])),
+            })
+            .collect();
+        if tiles {
+            return super::tile_net::forward_rows(&blocks, self.activation, rows, n, w, par);
+        }
+        let mut h = Batch::from_rows(rows, n, w);
+        let mut z1 = Batch::zeros(n, w);
+        let mut z2 = Batch::zeros(n, w);
+        let mut scratch = ProductScratch::default();
+        for (b, t) in self.blocks.iter().zip(&blocks) {
+            product_fallback(&mut z1.v, &h.v, n, &t.w1, par, &mut scratch);
+            norm_residual_act(&mut z1, &b.b1, b.bn1.as_ref(), None, self.activation);
+            product_fallback(&mut z2.v, &z1.v, n, &t.w2, par, &mut scratch);
+            norm_residual_act(&mut z2, &b.b2, b.bn2.as_ref(), Some(&h), self.activation);
+            std::mem::swap(&mut h, &mut z2);
+        }
+        h
+    }
+
+    /// Whether a [`Precision::Bf16`] pass runs on AMX tiles on this machine.
+    pub fn uses_tiles(&self) -> bool {
+        super::tile_net::applies(self.width)
     }
 
     /// [`HostNet::forward`], keeping what [`HostNet::backward`] needs.
@@ -783,6 +879,11 @@ mod tests {
 
     /// A network with random weights, biases and batch-norm parameters (none at their defaults).
     fn random_net(cfg: &FmNetConfig, device: &Device, seed: u64) -> FmNet {
+        random_net_scaled(cfg, device, seed, 0.4)
+    }
+
+    /// [`random_net`] with weights uniform in +-`wscale`.
+    fn random_net_scaled(cfg: &FmNetConfig, device: &Device, seed: u64, wscale: f32) -> FmNet {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let w = cfg.width;
         let mut r = |n: usize, c: f32, s: f32| -> Vec<f32> {
@@ -790,7 +891,7 @@ mod tests {
                 .map(|_| c + s * rng.random_range(-1.0f32..1.0))
                 .collect()
         };
-        let weights: Vec<Vec<f32>> = (0..2 * cfg.blocks).map(|_| r(w * w, 0.0, 0.4)).collect();
+        let weights: Vec<Vec<f32>> = (0..2 * cfg.blocks).map(|_| r(w * w, 0.0, wscale)).collect();
         let rest: Vec<[Vec<f32>; 6]> = (0..cfg.blocks)
             .map(|_| {
                 [
@@ -899,6 +1000,113 @@ mod tests {
                 taped,
                 "batch norm {bn}"
             );
+        }
+    }
+
+    /// The network in f64 with the inputs of every product rounded to bf16: an independent
+    /// reference for the bf16 passes (plain loops over the block's definition in `model`).
+    fn bf16_reference(host: &HostNet, x: &[f32], n: usize) -> Vec<f32> {
+        use crate::fmnet::bf16_product::round_to_bf16;
+        let w = host.width;
+        let r = |v: f64| round_to_bf16(v as f32) as f64;
+        let act = |v: f64| match host.activation {
+            Activation::Elu => {
+                if v > 0.0 {
+                    v
+                } else {
+                    v.exp_m1()
+                }
+            }
+            Activation::Relu => v.max(0.0),
+        };
+        // row-major n x w
+        let lin = |x: &[f64], wr: &[f32], b: &[f32], bn: Option<&HostBn>| -> Vec<f64> {
+            let mut z = vec![0.0; n * w];
+            for i in 0..n {
+                for j in 0..w {
+                    z[i * w + j] = (0..w)
+                        .map(|k| r(x[i * w + k]) * r(wr[k * w + j] as f64))
+                        .sum::<f64>()
+                        + b[j] as f64;
+                }
+            }
+            if let Some(bn) = bn {
+                for j in 0..w {
+                    let m = (0..n).map(|i| z[i * w + j]).sum::<f64>() / n as f64;
+                    let var = (0..n).map(|i| (z[i * w + j] - m).powi(2)).sum::<f64>() / n as f64;
+                    for i in 0..n {
+                        z[i * w + j] = (z[i * w + j] - m) / (var + BN_EPS).sqrt()
+                            * bn.gamma[j] as f64
+                            + bn.beta[j] as f64;
+                    }
+                }
+            }
+            z
+        };
+        let mut h: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+        for b in &host.blocks {
+            let a1: Vec<f64> = lin(&h, &b.w1, &b.b1, b.bn1.as_ref())
+                .into_iter()
+                .map(act)
+                .collect();
+            let u2 = lin(&a1, &b.w2, &b.b2, b.bn2.as_ref());
+            h = u2.iter().zip(&h).map(|(u, x)| act(u + x)).collect();
+        }
+        h.iter().map(|&v| v as f32).collect()
+    }
+
+    /// The bf16 passes (the tiles' where this CPU has AMX, and the rounding fallback always)
+    /// compute the network with bf16-rounded product inputs: against an f64 reference of exactly
+    /// that, at a width the tiles take (64) and a vertex count that is no multiple of their blocks;
+    /// and they differ from the f32 pass by about bf16's rounding, no more and no less.
+    #[test]
+    fn bf16_forward_rounds_the_products_inputs_only() {
+        let dev = Device::flex();
+        let n = 517;
+        for (c, base) in configs().iter().enumerate() {
+            let cfg = FmNetConfig {
+                width: 64,
+                ..base.clone()
+            };
+            // weights of about unit gain (uniform, variance 1 / w), as Glorot's initialisation
+            // and trained networks have: rounding differences then neither grow nor shrink
+            let net = random_net_scaled(&cfg, &dev, 10 + c as u64, (3.0 / 64.0f32).sqrt());
+            let mut rng = ChaCha8Rng::seed_from_u64(4);
+            let x: Vec<f32> = (0..n * cfg.width)
+                .map(|_| rng.random_range(-1.0f32..1.0))
+                .collect();
+            let host = HostNet::from_net(&net, &cfg);
+            let want = bf16_reference(&host, &x, n);
+            let f32_pass = host.forward_rows(&x, n, Par::Seq, Precision::F32).unwrap();
+            let fallback = host.forward_bf16(&x, n, Par::Seq, false);
+            let mut paths = vec![false];
+            if host.uses_tiles() {
+                paths.push(true);
+            }
+            for tiles in paths {
+                for par in [Par::Seq, Par::rayon(0)] {
+                    let got = host.forward_bf16(&x, n, par, tiles);
+                    // Where a value lies within its f32 error of a bf16 rounding boundary the
+                    // f32 passes and the f64 reference round it apart (one bf16 step, 0.4 %), and
+                    // batch norm carries such steps on: measured 2e-5 (no batch norm) to 4e-4
+                    // apart, against 4e-3 to 6e-3 between bf16 and f32.
+                    let e = rel_err(&got.to_rows(), &want);
+                    assert!(e < 1e-3, "config {c}, tiles {tiles}: relative error {e}");
+                    let d = rel_err(&got.v, &f32_pass.v);
+                    assert!(
+                        d > 2e-3 && d < 2e-2,
+                        "config {c}, tiles {tiles}: {d} from the f32 pass"
+                    );
+                    // the two bf16 paths: the same rounded products, summed in another order
+                    let t = rel_err(&got.v, &fallback.v);
+                    assert!(t < 1e-4, "config {c}, tiles {tiles}: {t} from the fallback");
+                }
+            }
+            let via = host.forward_rows(&x, n, Par::Seq, Precision::Bf16).unwrap();
+            assert_eq!(via, host.forward_bf16(&x, n, Par::Seq, host.uses_tiles()));
+            assert!(host
+                .forward_rows(&x[1..], n, Par::Seq, Precision::Bf16)
+                .is_err());
         }
     }
 

@@ -2,7 +2,7 @@
 
 use super::data::TrainingShape;
 use super::fmap_layer::{functional_map_host, LaplacianReg};
-use super::host_net::{Batch, HostNet};
+use super::host_net::HostNet;
 use super::model_file::FmNetModel;
 use super::FmNetError;
 use crate::shape::Shape;
@@ -21,7 +21,8 @@ fn check(model: &FmNetModel, shape: &Shape) -> Result<(), FmNetError> {
 }
 
 /// Learned per-vertex features `F = net(SHOT)` (n x width) of a shape, by the network's host passes
-/// (`host_net`). Needs only the descriptors: no eigenbasis copy.
+/// (`host_net`) at the model's [`FmNetModel::precision`]. Needs only the descriptors: no eigenbasis
+/// copy.
 pub fn features(model: &FmNetModel, shape: &Shape) -> Result<Mat<f64>, FmNetError> {
     features_par(model, shape, Par::rayon(0))
 }
@@ -63,9 +64,10 @@ fn descriptor_features(
         }
         .into());
     }
-    // the network's passes on faer (host_net), a copy of the model's weights
+    // the network's passes on faer (host_net), a copy of the model's weights, at the model's
+    // inference precision
     let host = HostNet::from_net(&model.net, &model.config);
-    let f = host.forward_owned(Batch::from_rows(desc, n, w), par)?;
+    let f = host.forward_rows(desc, n, par, model.precision)?;
     Ok(Mat::from_fn(n, w, |i, j| f.v[j * n + i] as f64))
 }
 

@@ -5,6 +5,7 @@
 //! `schedule` (heat-decay curriculum), `train` (trainer, checkpoints), `infer` (C at full resolution).
 
 pub mod backend;
+pub mod bf16_product;
 pub mod data;
 pub mod fmap_layer;
 pub mod host_net;
@@ -12,6 +13,7 @@ pub mod loss;
 pub mod model;
 pub mod optimize;
 pub mod soft_map;
+mod tile_net;
 
 pub use backend::ComputeDevice;
 pub use data::{GeodesicPool, SpectralSlice, TrainingShape};

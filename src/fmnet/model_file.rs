@@ -1,6 +1,7 @@
 //! Model files: a directory with the weights (`model.safetensors`, written by burn-store) and a JSON
 //! card (`card.json`: architecture, k, preprocessing and training parameters, SHA-256 of the weights).
 
+use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};
 use super::train::{write_atomically, TrainConfig};
 use super::FmNetError;
@@ -22,6 +23,9 @@ pub struct FmNetModel {
     pub net: FmNet,
     /// The training run, when known.
     pub train: Option<TrainConfig>,
+    /// The precision of the network's products at inference (the card's `inference_precision`;
+    /// f32 when the card has none). Training is always f32.
+    pub precision: Precision,
 }
 
 impl FmNetModel {
@@ -52,6 +56,12 @@ struct ModelCard {
     train: Option<TrainConfig>,
     weights_file: String,
     weights_sha256: String,
+    #[serde(default, skip_serializing_if = "is_f32")]
+    inference_precision: Precision,
+}
+
+fn is_f32(p: &Precision) -> bool {
+    *p == Precision::F32
 }
 
 const CARD_FORMAT: &str = "heatcorr-fmnet-model-1";
@@ -112,6 +122,7 @@ pub fn save_model(dir: &Path, model: &FmNetModel) -> Result<(), FmNetError> {
         train: model.train.clone(),
         weights_file: WEIGHTS.into(),
         weights_sha256: sha256_hex(&weights),
+        inference_precision: model.precision,
     };
     write_atomically(&dir.join(WEIGHTS), &weights)?;
     let json = serde_json::to_vec_pretty(&card).map_err(|e| FmNetError::Format(e.to_string()))?;
@@ -178,5 +189,6 @@ pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetErr
         preprocess: card.preprocess,
         net,
         train: card.train,
+        precision: card.inference_precision,
     })
 }

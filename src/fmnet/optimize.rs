@@ -81,5 +81,7 @@ pub fn optimize_pair(
     )?;
     let mut tuned = out.model;
     tuned.preprocess = model.preprocess.clone();
+    // inferred as the base model is
+    tuned.precision = model.precision;
     Ok((tuned, out.losses))
 }

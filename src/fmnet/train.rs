@@ -934,6 +934,7 @@ pub fn train(
             preprocess: None,
             net: st.net,
             train: Some(cfg.clone()),
+            precision: Default::default(),
         },
         losses: st.losses,
         validation: st.validation,

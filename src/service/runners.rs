@@ -518,6 +518,7 @@ mod tests {
             preprocess: Some(PreprocessParams::default()),
             net,
             train: None,
+            precision: Default::default(),
         }
     }
 
