@@ -126,6 +126,7 @@ components:
         direction: {type: string, enum: [source-to-target, target-to-source]}
         refine: {type: string, enum: [none, zoomout, zoomout-select]}
         fmap_orientation: {type: number, description: the weight of the orientation-aware solve used (0 when off)}
+        precision: {type: string, enum: [f32, bf16], description: "the precision of the network's products: the model card's inference_precision unless the server sets inference_precision (HEATCORR_INFERENCE_PRECISION); bf16 rounds their inputs (AMX tiles where the CPU has them), README 'Inference in bf16'"}
         selection:
           type: object
           description: |

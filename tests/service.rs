@@ -2152,6 +2152,63 @@ fn concurrent_cache_misses_compute_the_features_once() {
     std::fs::remove_dir_all(data).ok();
 }
 
+/// `inference_precision` (`HEATCORR_INFERENCE_PRECISION`) sets the precision of every model's
+/// network: the response says which ran, and the bf16 map is the f32 one (the shipped card's, by the
+/// uncached path) at nearly every vertex.
+#[test]
+fn the_server_sets_the_inference_precision() {
+    let Some(models) = shipped_models_dir() else {
+        return;
+    };
+    let data = temp_dir("precision-data");
+    let srv = default_model_server(&data, &models, |s| {
+        s.inference_precision = Some(heatcorr::fmnet::host_net::Precision::Bf16);
+    });
+    let c = client();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": ma, "target": mb, "refine": "none"}))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(r["precision"], "bf16");
+    let shape = |id: &str| std::fs::read(data.join("shapes").join(format!("{id}.shape"))).unwrap();
+    let f32_map = engine::correspond(
+        &models.join("default"),
+        &shape(&ma),
+        &shape(&mb),
+        &engine::MatchOptions {
+            refine: "none".into(),
+            reverse: false,
+            fmap_orientation: None,
+        },
+    )
+    .unwrap();
+    assert_eq!(f32_map.precision, "f32");
+    let map = r["map"].as_array().unwrap();
+    assert_eq!(map.len(), f32_map.map.len());
+    let same = map
+        .iter()
+        .zip(&f32_map.map)
+        .filter(|(x, y)| x.as_u64() == Some(**y as u64))
+        .count();
+    eprintln!(
+        "bf16 and f32 maps agree at {same} of {} vertices",
+        map.len()
+    );
+    assert!(same * 100 >= 95 * map.len(), "{same} of {}", map.len());
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+}
+
 /// The request timeout (`request_timeout`, `HEATCORR_REQUEST_TIMEOUT_S`): a correspondence that runs
 /// past it answers 503 problem+json "the request timed out" at the timeout, not when the computation
 /// ends; the computation still finishes in the background, keeping its correspondence slot until then

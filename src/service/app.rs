@@ -403,10 +403,10 @@ fn build_app(
         );
     }
     register_shipped_models(&store, &settings.models_dir, &data_dir)?;
-    let match_cache = Arc::new(super::cache::MatchCache::new(
-        settings.feature_cache,
-        settings.shape_cache,
-    ));
+    let match_cache = Arc::new(
+        super::cache::MatchCache::new(settings.feature_cache, settings.shape_cache)
+            .with_inference_precision(settings.inference_precision),
+    );
     let mut runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners(&store, &match_cache);
     runners.extend(extra_runners);
     let queue = Queue::new(store.clone(), data_dir.clone(), runners);

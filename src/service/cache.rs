@@ -175,6 +175,8 @@ struct Inner {
 /// try again, one of them computing.
 pub struct MatchCache {
     inner: Mutex<Inner>,
+    /// The server's inference precision for every model it loads (`None`: each model card's).
+    precision: Option<crate::fmnet::host_net::Precision>,
 }
 
 /// Entry counts of the caches.
@@ -242,7 +244,22 @@ impl MatchCache {
                 shapes: Table::new(shapes),
                 models: Table::new(MODELS_KEPT),
             }),
+            precision: None,
         }
+    }
+
+    /// The same cache, loading every model at `precision` (when given) instead of its card's.
+    pub fn with_inference_precision(
+        mut self,
+        precision: Option<crate::fmnet::host_net::Precision>,
+    ) -> Self {
+        self.precision = precision;
+        self
+    }
+
+    /// The precision models are loaded at, when the server overrides their cards'.
+    pub fn inference_precision(&self) -> Option<crate::fmnet::host_net::Precision> {
+        self.precision
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {

@@ -79,6 +79,10 @@ pub struct ServeConfig {
     /// [default: 16].
     #[arg(long, env = "HEATCORR_SHAPE_CACHE")]
     pub shape_cache: Option<usize>,
+    /// Precision of the network's products for every model (f32, or bf16 inputs with f32 sums on
+    /// AMX tiles where the CPU has them) [default: each model card's `inference_precision`, f32].
+    #[arg(long, env = "HEATCORR_INFERENCE_PRECISION")]
+    pub inference_precision: Option<crate::fmnet::host_net::Precision>,
 }
 
 /// The same options as read from a config file.
@@ -103,6 +107,7 @@ struct FileConfig {
     shot_radius: Option<f64>,
     feature_cache: Option<usize>,
     shape_cache: Option<usize>,
+    inference_precision: Option<crate::fmnet::host_net::Precision>,
 }
 
 /// Resolved settings: every value present and checked.
@@ -124,6 +129,8 @@ pub struct Settings {
     pub preprocess: PreprocessParams,
     pub feature_cache: usize,
     pub shape_cache: usize,
+    /// Overrides every model's inference precision when set.
+    pub inference_precision: Option<crate::fmnet::host_net::Precision>,
     /// Interval of the keep-alive comments of the training event streams (10 s).
     pub events_keep_alive: Duration,
 }
@@ -170,6 +177,7 @@ impl ServeConfig {
             },
             feature_cache: pick!(feature_cache, 256),
             shape_cache: pick!(shape_cache, 16),
+            inference_precision: self.inference_precision.or(file.inference_precision),
             events_keep_alive: EVENTS_KEEP_ALIVE,
         };
         settings.check()?;

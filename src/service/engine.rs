@@ -189,6 +189,8 @@ pub struct Matched {
     pub feature_cache: &'static str,
     /// The weight of the orientation-aware term the solve used.
     pub fmap_orientation: f64,
+    /// The precision of the network's products (`"f32"` or `"bf16"`).
+    pub precision: &'static str,
     /// With refine `zoomout-select`: both starts' orientation scores and the one kept.
     pub selection: Option<crate::correspond::Selection>,
 }
@@ -254,6 +256,7 @@ pub fn correspond(
         timings_ms: timings,
         feature_cache: "miss",
         fmap_orientation: c.fmap_orientation,
+        precision: model.precision.name(),
         selection: c.selection,
     })
 }
@@ -296,8 +299,12 @@ pub fn correspond_cached(
     // every value through the cache's single flight: concurrent requests needing the same model,
     // shape or features wait for one computation of it instead of repeating it
     let (m, _) = cache.get_or_load_model(epoch, &model.id, || {
-        crate::fmnet::load_model(&model.dir)
-            .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))
+        let mut m = crate::fmnet::load_model(&model.dir)
+            .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?;
+        if let Some(p) = cache.inference_precision() {
+            m.precision = p;
+        }
+        Ok(m)
     })?;
     let load_model_ms = ms(t);
     let t = Instant::now();
@@ -350,6 +357,7 @@ pub fn correspond_cached(
         confidence: c.confidence,
         timings_ms: timings,
         fmap_orientation: c.fmap_orientation,
+        precision: m.precision.name(),
         selection: c.selection,
         feature_cache: if obtained.contains(&Obtained::Computed) {
             "miss"

@@ -405,7 +405,7 @@ impl JobRunner for CorrespondenceRunner {
             "source": source, "target": target, "source_vertices": sv, "target_vertices": tv,
             "direction": if opts.reverse { "target-to-source" } else { "source-to-target" },
             "refine": opts.refine, "fmap_orientation": m.fmap_orientation, "model": model, "timings_ms": m.timings_ms,
-            "feature_cache": m.feature_cache,
+            "feature_cache": m.feature_cache, "precision": m.precision,
         });
         if let Some(sel) = &m.selection {
             body["selection"] = json!(sel);

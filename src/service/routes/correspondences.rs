@@ -309,6 +309,7 @@ async fn create_inner(
         "model": model.id,
         "timings_ms": matched.timings_ms,
         "feature_cache": matched.feature_cache,
+        "precision": matched.precision,
         "status": "succeeded",
     });
     if let Some(sel) = &matched.selection {
