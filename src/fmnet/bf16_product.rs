@@ -135,6 +135,17 @@ pub fn product_fallback(
     matmul(ym, Accum::Replace, xr, wm, 1.0f32, par);
 }
 
+/// One residual block's parameters for a bf16 pass (`tile_net`, and the fallback in `host_net`).
+pub struct TileBlock<'a> {
+    pub w1: PackedWeight,
+    pub b1: &'a [f32],
+    /// Batch norm's (gamma, beta), when the block has it.
+    pub bn1: Option<(&'a [f32], &'a [f32])>,
+    pub w2: PackedWeight,
+    pub b2: &'a [f32],
+    pub bn2: Option<(&'a [f32], &'a [f32])>,
+}
+
 /// Whether [`product`] runs on AMX tiles on this machine.
 pub fn uses_tiles() -> bool {
     #[cfg(target_arch = "x86_64")]

@@ -12,9 +12,8 @@
 //! The block (module docs of `model`): `z1 = x W1 + b1`, `u1 = BN1(z1)` (or `z1`), `a1 = act(u1)`,
 //! `z2 = a1 W2 + b2`, `u2 = BN2(z2)` (or `z2`), `out = act(u2 + x)`.
 
-use super::bf16_product::{product_fallback, PackedWeight, ProductScratch};
+use super::bf16_product::{product_fallback, PackedWeight, ProductScratch, TileBlock};
 use super::model::{Activation, FmNet, FmNetConfig};
-use super::tile_net::TileBlock;
 use super::FmNetError;
 use burn::module::ParamId;
 use burn::optim::GradientsParams;
@@ -282,9 +281,11 @@ impl HostNet {
                 bn2: b.bn2.as_ref().map(|n| (&n.gamma[..], &n.beta[..])),
             })
             .collect();
+        #[cfg(target_arch = "x86_64")]
         if tiles {
             return super::tile_net::forward_rows(&blocks, self.activation, rows, n, w, par);
         }
+        debug_assert!(!tiles, "no tiles on this architecture");
         let mut h = Batch::from_rows(rows, n, w);
         let mut z1 = Batch::zeros(n, w);
         let mut z2 = Batch::zeros(n, w);
@@ -301,7 +302,14 @@ impl HostNet {
 
     /// Whether a [`Precision::Bf16`] pass runs on AMX tiles on this machine.
     pub fn uses_tiles(&self) -> bool {
-        super::tile_net::applies(self.width)
+        #[cfg(target_arch = "x86_64")]
+        {
+            super::tile_net::applies(self.width)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
     }
 
     /// [`HostNet::forward`], keeping what [`HostNet::backward`] needs.

@@ -13,6 +13,7 @@ pub mod loss;
 pub mod model;
 pub mod optimize;
 pub mod soft_map;
+#[cfg(target_arch = "x86_64")]
 mod tile_net;
 
 pub use backend::ComputeDevice;

@@ -13,7 +13,7 @@
 //! over the real vertices only: the padding vertices of the last block are excluded); the only
 //! difference is that the inputs of the products are rounded to bf16.
 
-use super::bf16_product::{bf16_bits, tiles, vertex_blocks, PackedWeight};
+use super::bf16_product::{bf16_bits, tiles, vertex_blocks, TileBlock};
 use super::host_net::{exp_nonpositive, Batch};
 use super::model::Activation;
 use faer::Par;
@@ -23,18 +23,7 @@ use rayon::prelude::*;
 const BN_EPS: f64 = 1e-5;
 const TV: usize = tiles::TV;
 
-/// One residual block's parameters for [`forward`].
-pub(super) struct TileBlock<'a> {
-    pub w1: PackedWeight,
-    pub b1: &'a [f32],
-    /// Batch norm's (gamma, beta), when the block has it.
-    pub bn1: Option<(&'a [f32], &'a [f32])>,
-    pub w2: PackedWeight,
-    pub b2: &'a [f32],
-    pub bn2: Option<(&'a [f32], &'a [f32])>,
-}
-
-/// Whether [`forward`] can run for width `w` on this machine (AMX tiles, and a width that fills
+/// Whether [`forward_rows`] can run for width `w` on this machine (AMX tiles, and a width that fills
 /// whole tiles).
 pub(super) fn applies(w: usize) -> bool {
     w > 0 && w % 32 == 0 && tiles::available()
