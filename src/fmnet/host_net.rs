@@ -95,7 +95,7 @@ struct HostBlock {
     bn2: Option<HostBn>,
 }
 
-/// The precision of the products in an inference pass ([`HostNet::forward_with`]); training is
+/// The precision of the products in an inference pass ([`HostNet::forward_rows`]); training is
 /// always [`Precision::F32`].
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
