@@ -10,8 +10,9 @@
 //! about once.
 //!
 //! The operations and their order per element are those of `host_net`'s fused forward (batch norm
-//! over the real vertices only: the padding vertices of the last block are excluded); the only
-//! difference is that the inputs of the products are rounded to bf16.
+//! over the real vertices only: the padding vertices of the last block are excluded). The
+//! differences: the inputs of the products are rounded to bf16, and batch norm's statistics come
+//! from the sums of z and z^2 in f64 (`host_net` makes two passes, the mean first).
 
 use super::bf16_product::{bf16_bits, tiles, vertex_blocks, TileBlock};
 use super::host_net::{exp_nonpositive, Batch};
