@@ -22,6 +22,7 @@
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
+use std::sync::OnceLock;
 
 /// `x` rounded to the nearest bf16 (ties to even), returned as the f32 it stands for. NaN stays NaN.
 #[inline(always)]
@@ -40,8 +41,9 @@ pub(super) fn bf16_bits(x: f32) -> u16 {
     (b.wrapping_add(round) >> 16) as u16
 }
 
-/// A weight matrix prepared for [`product`]: its bf16-rounded values in both forms the two paths
-/// read (built once per network copy, a few hundred kilobytes).
+/// A weight matrix prepared for [`product`]: its bf16-rounded values in the form the path that
+/// runs reads, built on first use (only one of the two forms is needed on a machine, and the
+/// network builds 14 of these per inference pass).
 #[derive(Clone, Debug)]
 pub struct PackedWeight {
     d_in: usize,
@@ -50,10 +52,12 @@ pub struct PackedWeight {
     kp: usize,
     /// d_out padded to a multiple of 32, zero rows beyond d_out.
     np: usize,
+    /// burn's row-major d_in x d_out weight, as given.
+    source: Vec<f32>,
     /// `W^T` as bf16 bits, row-major np x kp (row j = the weights into output feature j).
-    wt: Vec<u16>,
+    wt: OnceLock<Vec<u16>>,
     /// The rounded weight as f32, row-major d_in x d_out (the fallback's operand).
-    rounded: Vec<f32>,
+    rounded: OnceLock<Vec<f32>>,
 }
 
 impl PackedWeight {
@@ -61,22 +65,35 @@ impl PackedWeight {
     pub fn new(w_rows: &[f32], d_in: usize, d_out: usize) -> Self {
         assert_eq!(w_rows.len(), d_in * d_out, "weight of the wrong length");
         assert!(d_in > 0 && d_out > 0, "an empty weight");
-        let kp = d_in.next_multiple_of(32);
-        let np = d_out.next_multiple_of(32);
-        let mut wt = vec![0u16; np * kp];
-        for k in 0..d_in {
-            for j in 0..d_out {
-                wt[j * kp + k] = bf16_bits(w_rows[k * d_out + j]);
-            }
-        }
         Self {
             d_in,
             d_out,
-            kp,
-            np,
-            wt,
-            rounded: w_rows.iter().map(|&w| round_to_bf16(w)).collect(),
+            kp: d_in.next_multiple_of(32),
+            np: d_out.next_multiple_of(32),
+            source: w_rows.to_vec(),
+            wt: OnceLock::new(),
+            rounded: OnceLock::new(),
         }
+    }
+
+    /// The tiles' form (`wt`).
+    fn transposed_bits(&self) -> &[u16] {
+        self.wt.get_or_init(|| {
+            let (kp, d_out) = (self.kp, self.d_out);
+            let mut wt = vec![0u16; self.np * kp];
+            for (j, row) in wt.chunks_mut(kp).take(d_out).enumerate() {
+                for (k, b) in row.iter_mut().take(self.d_in).enumerate() {
+                    *b = bf16_bits(self.source[k * d_out + j]);
+                }
+            }
+            wt
+        })
+    }
+
+    /// The fallback's form (`rounded`).
+    fn rounded(&self) -> &[f32] {
+        self.rounded
+            .get_or_init(|| self.source.iter().map(|&w| round_to_bf16(w)).collect())
     }
 
     pub fn d_in(&self) -> usize {
@@ -130,7 +147,7 @@ pub fn product_fallback(
     r.clear();
     r.extend(x.iter().map(|&v| round_to_bf16(v)));
     let xr = MatRef::from_column_major_slice(r, n, w.d_in);
-    let wm = MatRef::from_column_major_slice(&w.rounded, w.d_out, w.d_in).transpose();
+    let wm = MatRef::from_column_major_slice(w.rounded(), w.d_out, w.d_in).transpose();
     let ym = MatMut::from_column_major_slice_mut(y, n, w.d_out);
     matmul(ym, Accum::Replace, xr, wm, 1.0f32, par);
 }
@@ -465,8 +482,9 @@ pub(super) mod tiles {
         let b0 = packed.as_ptr().add(2 * p * kp * TV);
         let b1 = b0.add(kp * TV);
         let o = out.as_mut_ptr();
+        let wt = w.transposed_bits();
         for j0 in (0..np).step_by(32) {
-            let a0 = w.wt.as_ptr().add(j0 * kp);
+            let a0 = wt.as_ptr().add(j0 * kp);
             let a1 = a0.add(16 * kp);
             // tile (features j0 + 16 r, block t) at (t np + j0 + 16 r) 16
             let c0 = o.add(j0 * TV);
