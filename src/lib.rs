@@ -25,4 +25,5 @@ pub mod npy;
 pub mod pipeline;
 pub mod service;
 pub mod shape;
+pub mod simd_state;
 pub mod spectral;

@@ -64,6 +64,45 @@ fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// SHOT of `shape` on one thread, alone and right after a faer product on the same thread (medians
+/// of `repeat` runs each): faer's kernels leave the vector registers' upper halves dirty, which made
+/// SHOT about 4.6 times slower until it cleaned them (`heatcorr::simd_state`). The two figures should
+/// agree.
+fn shot_after_a_dense_product(
+    shape: &heatcorr::shape::Shape,
+    repeat: usize,
+) -> Result<Value, String> {
+    use heatcorr::descriptors::shot::{shot, ShotParams};
+    let params = ShotParams::paper(shape.params.shot_radius);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| e.to_string())?;
+    let a = faer::Mat::<f64>::from_fn(200, 200, |i, j| ((i * 7 + j * 3) % 11) as f64);
+    let mut c = faer::Mat::<f64>::zeros(200, 200);
+    let (mut alone, mut after) = (Vec::new(), Vec::new());
+    pool.install(|| {
+        for _ in 0..repeat {
+            let t = std::time::Instant::now();
+            std::hint::black_box(shot(&shape.mesh.positions, &shape.mesh.faces, &params));
+            alone.push(t.elapsed().as_secs_f64() * 1e3);
+            faer::linalg::matmul::matmul(
+                c.as_mut(),
+                faer::Accum::Replace,
+                a.as_ref(),
+                a.as_ref(),
+                1.0,
+                faer::Par::Seq,
+            );
+            let t = std::time::Instant::now();
+            std::hint::black_box(shot(&shape.mesh.positions, &shape.mesh.faces, &params));
+            after.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    });
+    std::hint::black_box(&c);
+    Ok(json!({"alone": median(alone), "after_a_faer_product": median(after)}))
+}
+
 fn time_one(
     name: &str,
     bytes: &[u8],
@@ -79,9 +118,11 @@ fn time_one(
     let limits = ReadOptions::default();
     let mut phases: Vec<[f64; 7]> = Vec::new();
     let mut last = None;
+    let mut shape = None;
     for _ in 0..args.repeat.max(1) {
-        let (_, r) = pipeline::preprocess(bytes, hint, &params, &limits)
+        let (s, r) = pipeline::preprocess(bytes, hint, &params, &limits)
             .map_err(|e| format!("{name}: {e}"))?;
+        shape = Some(s);
         let t = &r.timings_ms;
         phases.push([
             t.load,
@@ -96,6 +137,7 @@ fn time_one(
     }
     let r = last.unwrap();
     let col = |i: usize| median(phases.iter().map(|p| p[i]).collect());
+    let shot_one_thread = shot_after_a_dense_product(&shape.unwrap(), args.repeat.max(1))?;
     Ok(json!({
         "input": name,
         "vertices": r.processing_vertices,
@@ -105,6 +147,7 @@ fn time_one(
             "load": col(0), "repair": col(1), "simplify": col(2), "laplacian": col(3),
             "eigen": col(4), "shot": col(5), "total": col(6),
         },
+        "shot_one_thread_ms": shot_one_thread,
         "eigen_residual_max": r.eigen_residual_max,
         "orthonormality_max": r.orthonormality_max,
         "peak_rss_mb": peak_rss_mb(),

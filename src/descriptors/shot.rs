@@ -154,7 +154,7 @@ pub fn shot_with_normals(
         .par_chunks_mut(SHOT_DIM)
         .zip(invalid.par_iter_mut())
         .enumerate()
-        .for_each_init(Scratch::default, |scratch, (i, (row, bad))| {
+        .for_each_init(Scratch::for_this_worker, |scratch, (i, (row, bad))| {
             let centre = positions[i];
             if !is_finite3(centre) {
                 return;
@@ -237,6 +237,16 @@ struct Neighbour {
 struct Scratch {
     neighbours: Vec<Neighbour>,
     order: Vec<u32>,
+}
+
+impl Scratch {
+    /// Empty buffers for a worker's share of the vertices, with the worker's vector registers
+    /// cleaned first: a rayon worker that last ran a faer product runs this loop about 4.6 times
+    /// slower until then ([`crate::simd_state`]).
+    fn for_this_worker() -> Scratch {
+        crate::simd_state::clear_upper();
+        Scratch::default()
+    }
 }
 
 /// Orthonormal right-handed local reference frame (rows x, y, z).
@@ -981,6 +991,38 @@ mod tests {
                 assert_bitwise_equal(&fast, &spec, &format!("{params:?}"));
             }
         }
+    }
+
+    #[test]
+    fn shot_after_a_dense_product_on_the_same_thread_is_the_same() {
+        // faer's product leaves the vector registers dirty; Scratch::for_this_worker cleans them,
+        // which must change the speed only, never a value
+        let mesh = crate::mesh::generate::torus(1.0, 0.35, 40, 16);
+        let params = ShotParams::paper(0.35);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let (alone, after) = pool.install(|| {
+            let alone = shot(&mesh.positions, &mesh.faces, &params);
+            let a = faer::Mat::<f64>::from_fn(64, 64, |i, j| (i * 3 + j) as f64);
+            let mut c = faer::Mat::<f64>::zeros(64, 64);
+            faer::linalg::matmul::matmul(
+                c.as_mut(),
+                faer::Accum::Replace,
+                a.as_ref(),
+                a.as_ref(),
+                1.0,
+                faer::Par::Seq,
+            );
+            assert_eq!(
+                c[(1, 2)],
+                (0..64).map(|l| ((3 + l) * (l * 3 + 2)) as f64).sum::<f64>()
+            );
+            (alone, shot(&mesh.positions, &mesh.faces, &params))
+        });
+        assert!(alone.invalid.iter().filter(|&&b| !b).count() > mesh.positions.len() / 2);
+        assert_bitwise_equal(&alone, &after, "after a faer product");
     }
 
     #[test]

@@ -1,0 +1,61 @@
+//! The processor's vector-register state between faer's dense kernels and this crate's own code.
+//!
+//! faer 0.24's x86 matrix-product kernels (the `private-gemm-x86` crate: hand-written AVX-512
+//! assembly) return without `vzeroupper`, so the upper halves of the vector registers stay dirty on
+//! the thread that ran them. Until something clears them, legacy-SSE instructions on that thread
+//! (all scalar and SSE2 floating point in a build for the baseline x86_64 target) carry a false
+//! dependency on the full register. SHOT suffers most: on a 6890-vertex FAUST shape, one thread,
+//! 215 ms on a fresh thread, 1000 ms on a thread that had just run one 200 x 200 faer product or
+//! the eigensolver, 210 ms after [`clear_upper`] (2-core Xeon with AVX-512, 2026-12-15).
+//!
+//! Nothing else measured changed: read, repair, simplification, the Laplacian, WKS, the orientation
+//! operators, the orientation score and heat-method geodesics ran as fast after a faer product as
+//! before it, and `clear_upper` after every faer product in the eigensolver, the network, the point
+//! map and the functional-map solve left their times in `match` as they were. So SHOT calls
+//! [`clear_upper`] at the start of each worker's share of its loop: in `preprocess` SHOT shares the
+//! rayon pool with the eigensolver, whose threads then run SHOT's chunks (cold `match` of two FAUST
+//! shapes: preprocessing 1.25 s -> 0.92 s).
+
+/// Zero the upper halves of the vector registers of the calling thread (`vzeroupper`) where the
+/// CPU has AVX; nothing elsewhere. About a cycle.
+#[inline]
+pub fn clear_upper() {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx") {
+        // SAFETY: the CPU has AVX, so the instruction exists. It changes no memory, no stack and
+        // no flags; it zeroes bits 128 and up of the vector registers, which `clobber_abi("C")`
+        // declares (as a call would: the compiler keeps no vector values across it).
+        unsafe {
+            std::arch::asm!(
+                "vzeroupper",
+                clobber_abi("C"),
+                options(nomem, nostack, preserves_flags)
+            );
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::clear_upper;
+
+    #[test]
+    fn clearing_keeps_the_values_of_a_computation_under_way() {
+        let xs: Vec<f64> = (0..4096).map(|i| (i as f64 * 0.37).sin()).collect();
+        let plain: Vec<f64> = xs.iter().map(|x| x * 1.5 + 0.25).collect();
+        let mut cleared = Vec::with_capacity(xs.len());
+        for (i, x) in xs.iter().enumerate() {
+            if i % 7 == 0 {
+                clear_upper();
+            }
+            cleared.push(x * 1.5 + 0.25);
+        }
+        assert!(plain
+            .iter()
+            .zip(&cleared)
+            .all(|(a, b)| a.to_bits() == b.to_bits()));
+        let sum_plain: f64 = plain.iter().sum();
+        clear_upper();
+        assert_eq!(sum_plain.to_bits(), cleared.iter().sum::<f64>().to_bits());
+    }
+}
