@@ -89,10 +89,11 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         max_vertices: args.max_vertices,
     };
     let ms = |t: std::time::Instant| t.elapsed().as_secs_f64() * 1e3;
-    // The weights load while the shapes are read or preprocessed. The shapes go one after the other:
-    // each one's preprocessing already fills both cores (the single-threaded eigensolver beside the
-    // parallel SHOT), and nesting the two shapes in one more join let a core run an eigensolve while
-    // the other was left with both SHOT passes (1.10 s against 0.85 s for the pair, 2 cores).
+    // The weights load while the shapes are read or preprocessed, and the two shapes go side by side:
+    // on 2 cores each core runs one shape's single-threaded eigensolver, then both share the two
+    // SHOT passes (cold match of two FAUST shapes: 1.33 s against 1.41 s one shape after the
+    // other). This lost (1.96 s against 1.60 s) while SHOT ran several times slower on a thread that
+    // had run the eigensolver (`heatcorr::simd_state`).
     let ((model, load_ms), ((src, tgt), preprocess_ms)) = rayon::join(
         || {
             let t = std::time::Instant::now();
@@ -101,12 +102,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         || {
             let t = std::time::Instant::now();
             let load = |p: &std::path::Path| data::load_shape(p, &params, &limits, None);
-            // two preprocessed files (reading and checking them, no preprocessing) side by side
-            let pair = if data::is_shape_file(&args.source) && data::is_shape_file(&args.target) {
-                rayon::join(|| load(&args.source), || load(&args.target))
-            } else {
-                (load(&args.source), load(&args.target))
-            };
+            let pair = rayon::join(|| load(&args.source), || load(&args.target));
             (pair, ms(t))
         },
     );
