@@ -119,10 +119,15 @@ fn time_one(
     let mut phases: Vec<[f64; 7]> = Vec::new();
     let mut last = None;
     let mut shape = None;
-    for _ in 0..args.repeat.max(1) {
+    let runs = args.repeat.max(1);
+    for run in 0..runs {
         let (s, r) = pipeline::preprocess(bytes, hint, &params, &limits)
             .map_err(|e| format!("{name}: {e}"))?;
-        shape = Some(s);
+        // only the last run's shape is kept (for the SHOT figures below), so that no run's peak
+        // memory includes an earlier run's shape
+        if run + 1 == runs {
+            shape = Some(s);
+        }
         let t = &r.timings_ms;
         phases.push([
             t.load,
@@ -137,7 +142,8 @@ fn time_one(
     }
     let r = last.unwrap();
     let col = |i: usize| median(phases.iter().map(|p| p[i]).collect());
-    let shot_one_thread = shot_after_a_dense_product(&shape.unwrap(), args.repeat.max(1))?;
+    let peak_rss_mb = peak_rss_mb();
+    let shot_one_thread = shot_after_a_dense_product(&shape.unwrap(), runs)?;
     Ok(json!({
         "input": name,
         "vertices": r.processing_vertices,
@@ -150,7 +156,7 @@ fn time_one(
         "shot_one_thread_ms": shot_one_thread,
         "eigen_residual_max": r.eigen_residual_max,
         "orthonormality_max": r.orthonormality_max,
-        "peak_rss_mb": peak_rss_mb(),
+        "peak_rss_mb": peak_rss_mb,
     }))
 }
 
