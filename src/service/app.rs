@@ -39,6 +39,9 @@ pub struct App {
     pub store: Arc<Store>,
     pub queue: Arc<Queue>,
     pub preprocess_slots: Arc<Semaphore>,
+    /// Woken whenever a mesh's preprocessing ends (succeeded or failed): one-shot correspondence
+    /// requests wait on it for their uploads instead of polling the store.
+    pub mesh_finished: tokio::sync::Notify,
     pub match_slots: Arc<Semaphore>,
     /// Loaded models, loaded shapes and learned features for correspondences.
     pub match_cache: Arc<super::cache::MatchCache>,
@@ -412,6 +415,7 @@ fn build_app(
     let queue = Queue::new(store.clone(), data_dir.clone(), runners);
     let app = Arc::new(App {
         preprocess_slots: Arc::new(Semaphore::new(settings.preprocess_workers)),
+        mesh_finished: tokio::sync::Notify::new(),
         match_slots: Arc::new(Semaphore::new(settings.max_concurrent_matches)),
         match_cache,
         metrics: metrics_handle(),

@@ -358,13 +358,19 @@ fn ready_mesh(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
 }
 
 /// Wait (bounded by the request timeout) for a just-uploaded mesh to finish preprocessing.
+/// Woken when any preprocessing ends (a 50 ms poll before added 25 ms to such a request on average);
+/// the store is read after the wake-up is registered, so an end in between is not missed.
 async fn wait_ready(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
     loop {
+        let finished = app.mesh_finished.notified();
+        tokio::pin!(finished);
+        finished.as_mut().enable();
         let m = meshes::lookup(app, id)?;
         if m.status != "preprocessing" {
             return ready_mesh(app, id);
         }
-        tokio::time::sleep(Duration::from_millis(50)).await;
+        // the timeout bounds the wait where no end will be announced (a mesh deleted meanwhile)
+        let _ = tokio::time::timeout(Duration::from_secs(1), finished).await;
     }
 }
 

@@ -247,6 +247,7 @@ pub fn spawn_preprocessing(app: AppState, id: String) {
                 }
                 Err(e) => tracing::error!(error = %e, "recording preprocessing failed"),
             }
+            app.mesh_finished.notify_waiters();
         }
         .instrument(span),
     );
