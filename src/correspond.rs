@@ -182,8 +182,8 @@ pub fn spectral_features(
 }
 
 /// [`spectral_features`] with the products' parallelism given (`Par::Seq`: one shape per core, as
-/// [`correspond`] runs the two shapes).
-fn spectral_features_par(
+/// [`correspond`] runs the two shapes). The same values either way.
+pub fn spectral_features_par(
     model: &FmNetModel,
     shape: &Shape,
     par: Par,

@@ -2073,9 +2073,11 @@ fn training_job_fine_tunes_from_a_base_model() {
     std::fs::remove_dir_all(data).ok();
 }
 
-/// Simultaneous cache misses: N concurrent correspondence requests between the same two cold meshes
-/// run the network once per mesh (the cache's computation counter), all get the same map, and each
-/// says `miss` (it computed one of the two) or `shared` (it waited for a concurrent computation).
+/// Simultaneous cache misses: N concurrent correspondence requests between the same two cold meshes,
+/// every other one in the opposite direction (so requests want the two shapes' features in opposite
+/// orders while each computes its two side by side), run the network once per mesh (the cache's
+/// computation counter), all in one direction get the same map, and each says `miss` (it computed
+/// one of the two) or `shared` (it waited for a concurrent computation).
 #[test]
 fn concurrent_cache_misses_compute_the_features_once() {
     let Some(models) = shipped_models_dir() else {
@@ -2097,13 +2099,14 @@ fn concurrent_cache_misses_compute_the_features_once() {
     let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
     assert_eq!(cache.feature_computations(), 0, "a cold cache");
     let req = json!({"source": ma, "target": mb, "refine": "none"});
+    let reversed = json!({"source": mb, "target": ma, "refine": "none"});
     let barrier = std::sync::Barrier::new(N);
     let answers: Vec<Value> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..N)
-            .map(|_| {
+            .map(|i| {
                 let (c, req, barrier, url) = (
                     c.clone(),
-                    req.clone(),
+                    if i % 2 == 0 { &req } else { &reversed }.clone(),
                     &barrier,
                     srv.url("/v1/correspondences"),
                 );
@@ -2135,8 +2138,8 @@ fn concurrent_cache_misses_compute_the_features_once() {
         kinds.iter().all(|k| *k == "miss" || *k == "shared"),
         "{kinds:?}"
     );
-    for a in &answers[1..] {
-        assert_eq!(a["map"], answers[0]["map"]);
+    for (i, a) in answers.iter().enumerate().skip(2) {
+        assert_eq!(a["map"], answers[i % 2]["map"], "request {i}");
     }
     let again = ok_json(
         c.post(srv.url("/v1/correspondences"))

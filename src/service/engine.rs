@@ -317,7 +317,10 @@ pub fn correspond_cached(
         })?;
         Ok(s)
     };
-    let (sx, sy) = (shape(source, "source")?, shape(target, "target")?);
+    // The two shapes, then their features, side by side on two threads. Plain threads, not rayon's:
+    // a value another request is computing is waited for (the cache's single flight), and a rayon
+    // worker blocked that way can hold up the very computation it waits for.
+    let (sx, sy) = both(|| shape(source, "source"), || shape(target, "target"))?;
     let load_shapes_ms = ms(t);
     let ((x, xr), (y, yr)) = if opts.reverse {
         ((sy, target), (sx, source))
@@ -325,16 +328,19 @@ pub fn correspond_cached(
         ((sx, source), (sy, target))
     };
     let t = Instant::now();
-    let mut obtained = Vec::with_capacity(2);
-    let mut features = |s: &Shape, r: &ShapeRef| -> Result<_, EngineError> {
-        let (f, how) = cache.get_or_compute_features(epoch, &r.mesh_id, &model.id, || {
-            crate::correspond::spectral_features(&m, s).map_err(correspond_error)
-        })?;
-        obtained.push(how);
-        Ok(f)
+    // one core per shape when there are two, as `correspond` runs them
+    let par = if rayon::current_num_threads() >= 2 {
+        faer::Par::Seq
+    } else {
+        faer::Par::rayon(0)
     };
-    let fx = features(&x, xr)?;
-    let fy = features(&y, yr)?;
+    let features = |s: &Shape, r: &ShapeRef| {
+        cache.get_or_compute_features(epoch, &r.mesh_id, &model.id, || {
+            crate::correspond::spectral_features_par(&m, s, par).map_err(correspond_error)
+        })
+    };
+    let ((fx, how_x), (fy, how_y)) = both(|| features(&x, xr), || features(&y, yr))?;
+    let obtained = [how_x, how_y];
     let network_ms = ms(t);
     let mut c = crate::correspond::correspond_with_features(
         &m,
@@ -366,6 +372,22 @@ pub fn correspond_cached(
         } else {
             "hit"
         },
+    })
+}
+
+/// `a` on this thread and `b` on a scoped thread beside it; both results or the first error.
+fn both<A: Send, B: Send, E: Send>(
+    a: impl FnOnce() -> Result<A, E>,
+    b: impl FnOnce() -> Result<B, E> + Send,
+) -> Result<(A, B), E> {
+    std::thread::scope(|scope| {
+        let b = scope.spawn(b);
+        let a = a();
+        let b = match b.join() {
+            Ok(b) => b,
+            Err(panic) => std::panic::resume_unwind(panic),
+        };
+        Ok((a?, b?))
     })
 }
 
