@@ -7,6 +7,8 @@
 //! dependency on the full register. SHOT suffers most: on a 6890-vertex FAUST shape, one thread,
 //! 215 ms on a fresh thread, 1000 ms on a thread that had just run one 200 x 200 faer product or
 //! the eigensolver, 210 ms after [`clear_upper`] (2-core Xeon with AVX-512, 2026-12-15).
+//! [`upper_halves_dirty`] reads the processor's own record of that state (XINUSE), so a test checks
+//! the effect without timing anything.
 //!
 //! Nothing else measured changed: read, repair, simplification, the Laplacian, WKS, the orientation
 //! operators, the orientation score and heat-method geodesics ran as fast after a faer product as
@@ -35,9 +37,71 @@ pub fn clear_upper() {
     }
 }
 
+/// Whether the calling thread's vector registers have dirty upper halves (the AVX and ZMM_Hi256
+/// state components in use, XINUSE bits 2 and 6, read by `XGETBV` with ECX = 1); None where the CPU
+/// cannot tell (no OSXSAVE, or no XGETBV with ECX = 1) or on other architectures. For tests and
+/// diagnostics.
+pub fn upper_halves_dirty() -> Option<bool> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{__cpuid, __cpuid_count};
+        // SAFETY: CPUID exists on every x86_64 processor; the leaves asked for are checked first.
+        let (max_leaf, osxsave) = unsafe { (__cpuid(0).eax, __cpuid(1).ecx & (1 << 27) != 0) };
+        if !osxsave || max_leaf < 0xd {
+            return None;
+        }
+        // SAFETY: as above; leaf 0xd exists (max_leaf >= 0xd).
+        if unsafe { __cpuid_count(0xd, 1).eax } & (1 << 2) == 0 {
+            return None;
+        }
+        let (lo, _hi): (u32, u32);
+        // SAFETY: OSXSAVE is set and XGETBV with ECX = 1 is supported (both checked above); the
+        // instruction only reads state into EDX:EAX.
+        unsafe {
+            std::arch::asm!("xgetbv", in("ecx") 1u32, out("eax") lo, out("edx") _hi,
+                options(nomem, nostack, preserves_flags));
+        }
+        Some(lo & ((1 << 2) | (1 << 6)) != 0)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        None
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use super::clear_upper;
+    use super::{clear_upper, upper_halves_dirty};
+
+    /// What the module doc says, observed in the processor's own record instead of in timings: a
+    /// faer product of the size that slowed SHOT leaves the upper halves in use, and `clear_upper`
+    /// returns them to their initial state.
+    #[test]
+    fn a_faer_product_leaves_the_upper_halves_dirty_and_clear_upper_cleans_them() {
+        if upper_halves_dirty().is_none() || !std::arch::is_x86_feature_detected!("avx") {
+            eprintln!("skipped: this CPU does not report the vector state in use");
+            return;
+        }
+        let a = faer::Mat::<f64>::from_fn(200, 200, |i, j| ((i * 7 + j * 3) % 11) as f64);
+        let mut c = faer::Mat::<f64>::zeros(200, 200);
+        faer::linalg::matmul::matmul(
+            c.as_mut(),
+            faer::Accum::Replace,
+            a.as_ref(),
+            a.as_ref(),
+            1.0,
+            faer::Par::Seq,
+        );
+        let after_product = upper_halves_dirty();
+        clear_upper();
+        let after_clear = upper_halves_dirty();
+        std::hint::black_box(&c);
+        // faer 0.24 leaves them dirty where it runs its AVX-512 kernels; a later faer may not
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            assert_eq!(after_product, Some(true), "faer's product left them clean");
+        }
+        assert_eq!(after_clear, Some(false), "clear_upper left them dirty");
+    }
 
     #[test]
     fn clearing_keeps_the_values_of_a_computation_under_way() {

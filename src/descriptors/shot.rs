@@ -1005,8 +1005,9 @@ mod tests {
             .unwrap();
         let (alone, after) = pool.install(|| {
             let alone = shot(&mesh.positions, &mesh.faces, &params);
-            let a = faer::Mat::<f64>::from_fn(64, 64, |i, j| (i * 3 + j) as f64);
-            let mut c = faer::Mat::<f64>::zeros(64, 64);
+            // 200 x 200: large enough for faer's assembly kernels (the size that slowed SHOT)
+            let a = faer::Mat::<f64>::from_fn(200, 200, |i, j| (i * 3 + j) as f64);
+            let mut c = faer::Mat::<f64>::zeros(200, 200);
             faer::linalg::matmul::matmul(
                 c.as_mut(),
                 faer::Accum::Replace,
@@ -1017,7 +1018,9 @@ mod tests {
             );
             assert_eq!(
                 c[(1, 2)],
-                (0..64).map(|l| ((3 + l) * (l * 3 + 2)) as f64).sum::<f64>()
+                (0..200)
+                    .map(|l| ((3 + l) * (l * 3 + 2)) as f64)
+                    .sum::<f64>()
             );
             (alone, shot(&mesh.positions, &mesh.faces, &params))
         });
