@@ -45,13 +45,12 @@ pub fn upper_halves_dirty() -> Option<bool> {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{__cpuid, __cpuid_count};
-        // SAFETY: CPUID exists on every x86_64 processor; the leaves asked for are checked first.
-        let (max_leaf, osxsave) = unsafe { (__cpuid(0).eax, __cpuid(1).ecx & (1 << 27) != 0) };
+        let (max_leaf, osxsave) = (__cpuid(0).eax, __cpuid(1).ecx & (1 << 27) != 0);
         if !osxsave || max_leaf < 0xd {
             return None;
         }
-        // SAFETY: as above; leaf 0xd exists (max_leaf >= 0xd).
-        if unsafe { __cpuid_count(0xd, 1).eax } & (1 << 2) == 0 {
+        // leaf 0xd exists (max_leaf >= 0xd)
+        if __cpuid_count(0xd, 1).eax & (1 << 2) == 0 {
             return None;
         }
         let (lo, _hi): (u32, u32);
