@@ -68,9 +68,33 @@ pub fn upper_halves_dirty() -> Option<bool> {
     }
 }
 
+/// One 200 x 200 f64 faer product on the calling thread (the size that slowed SHOT), for the tests
+/// and benchmarks that need the state faer leaves behind. Returns entry (1, 2) of the product of
+/// `a_ij = i + 2 j` with itself, so that a caller can check the product ran.
+pub fn run_a_faer_product() -> f64 {
+    let a = faer::Mat::<f64>::from_fn(200, 200, |i, j| (i + 2 * j) as f64);
+    let mut c = faer::Mat::<f64>::zeros(200, 200);
+    faer::linalg::matmul::matmul(
+        c.as_mut(),
+        faer::Accum::Replace,
+        a.as_ref(),
+        a.as_ref(),
+        1.0,
+        faer::Par::Seq,
+    );
+    c[(1, 2)]
+}
+
 #[cfg(test)]
 mod tests {
-    use super::{clear_upper, upper_halves_dirty};
+    use super::{clear_upper, run_a_faer_product, upper_halves_dirty};
+
+    #[test]
+    fn the_product_is_the_product() {
+        // sum over l of (1 + 2 l) (l + 4)
+        let expected: f64 = (0..200).map(|l| ((1 + 2 * l) * (l + 4)) as f64).sum();
+        assert_eq!(run_a_faer_product(), expected);
+    }
 
     /// What the module doc says, observed in the processor's own record instead of in timings: a
     /// faer product of the size that slowed SHOT leaves the upper halves in use, and `clear_upper`
@@ -81,20 +105,10 @@ mod tests {
             eprintln!("skipped: this CPU does not report the vector state in use");
             return;
         }
-        let a = faer::Mat::<f64>::from_fn(200, 200, |i, j| ((i * 7 + j * 3) % 11) as f64);
-        let mut c = faer::Mat::<f64>::zeros(200, 200);
-        faer::linalg::matmul::matmul(
-            c.as_mut(),
-            faer::Accum::Replace,
-            a.as_ref(),
-            a.as_ref(),
-            1.0,
-            faer::Par::Seq,
-        );
+        std::hint::black_box(run_a_faer_product());
         let after_product = upper_halves_dirty();
         clear_upper();
         let after_clear = upper_halves_dirty();
-        std::hint::black_box(&c);
         // faer 0.24 leaves them dirty where it runs its AVX-512 kernels; a later faer may not
         if std::arch::is_x86_feature_detected!("avx512f") {
             assert_eq!(after_product, Some(true), "faer's product left them clean");

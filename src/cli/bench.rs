@@ -78,28 +78,18 @@ fn shot_after_a_dense_product(
         .num_threads(1)
         .build()
         .map_err(|e| e.to_string())?;
-    let a = faer::Mat::<f64>::from_fn(200, 200, |i, j| ((i * 7 + j * 3) % 11) as f64);
-    let mut c = faer::Mat::<f64>::zeros(200, 200);
     let (mut alone, mut after) = (Vec::new(), Vec::new());
     pool.install(|| {
         for _ in 0..repeat {
             let t = std::time::Instant::now();
             std::hint::black_box(shot(&shape.mesh.positions, &shape.mesh.faces, &params));
             alone.push(t.elapsed().as_secs_f64() * 1e3);
-            faer::linalg::matmul::matmul(
-                c.as_mut(),
-                faer::Accum::Replace,
-                a.as_ref(),
-                a.as_ref(),
-                1.0,
-                faer::Par::Seq,
-            );
+            std::hint::black_box(heatcorr::simd_state::run_a_faer_product());
             let t = std::time::Instant::now();
             std::hint::black_box(shot(&shape.mesh.positions, &shape.mesh.faces, &params));
             after.push(t.elapsed().as_secs_f64() * 1e3);
         }
     });
-    std::hint::black_box(&c);
     Ok(json!({"alone": median(alone), "after_a_faer_product": median(after)}))
 }
 

@@ -1005,23 +1005,7 @@ mod tests {
             .unwrap();
         let (alone, after) = pool.install(|| {
             let alone = shot(&mesh.positions, &mesh.faces, &params);
-            // 200 x 200: large enough for faer's assembly kernels (the size that slowed SHOT)
-            let a = faer::Mat::<f64>::from_fn(200, 200, |i, j| (i * 3 + j) as f64);
-            let mut c = faer::Mat::<f64>::zeros(200, 200);
-            faer::linalg::matmul::matmul(
-                c.as_mut(),
-                faer::Accum::Replace,
-                a.as_ref(),
-                a.as_ref(),
-                1.0,
-                faer::Par::Seq,
-            );
-            assert_eq!(
-                c[(1, 2)],
-                (0..200)
-                    .map(|l| ((3 + l) * (l * 3 + 2)) as f64)
-                    .sum::<f64>()
-            );
+            std::hint::black_box(crate::simd_state::run_a_faer_product());
             (alone, shot(&mesh.positions, &mesh.faces, &params))
         });
         assert!(alone.invalid.iter().filter(|&&b| !b).count() > mesh.positions.len() / 2);
