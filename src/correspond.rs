@@ -189,24 +189,11 @@ pub fn spectral_features_par(
     par: Par,
 ) -> Result<SpectralFeatures, CorrespondError> {
     check_compatible(model, "shape", shape)?;
-    let f = infer::features_par(model, shape, par)?;
+    let f = infer::features_batch(model, shape, par)?;
     let k = model.k;
-    let n = shape.mass.len();
-    let mut phit_m = Mat::zeros(k, n);
-    for i in 0..n {
-        for c in 0..k {
-            phit_m[(c, i)] = shape.eigenvectors[(i, c)] * shape.mass[i];
-        }
-    }
-    let mut coefficients = Mat::zeros(k, f.ncols());
-    faer::linalg::matmul::matmul(
-        coefficients.as_mut(),
-        faer::Accum::Replace,
-        phit_m.as_ref(),
-        f.as_ref(),
-        1.0,
-        par,
-    );
+    let coefficients =
+        infer::spectral_coefficients(shape.eigenvectors.as_ref(), &shape.mass, k, &f);
+    drop(f);
     let orientation_ops = if model.fmap_orientation() > 0.0 {
         Some(orientation_operators(model, shape)?)
     } else {
@@ -431,17 +418,9 @@ pub fn correspond_with_features(
     })
 }
 
-/// The network's per-vertex features of a shape, row-major f32 (the values the network computes in
-/// f32, so the conversion back from `infer::features` is exact).
+/// The network's per-vertex features of a shape, row-major f32 (as the network computes them).
 fn feature_rows(model: &FmNetModel, shape: &Shape) -> Result<Vec<f32>, CorrespondError> {
-    let f = infer::features_par(model, shape, Par::Seq)?;
-    let mut rows = Vec::with_capacity(f.nrows() * f.ncols());
-    for i in 0..f.nrows() {
-        for j in 0..f.ncols() {
-            rows.push(f[(i, j)] as f32);
-        }
-    }
-    Ok(rows)
+    Ok(infer::features_batch(model, shape, Par::Seq)?.to_rows())
 }
 
 fn ms(t: Instant) -> f64 {

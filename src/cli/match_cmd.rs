@@ -35,7 +35,8 @@ pub struct MatchArgs {
     /// Weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve: C then
     /// also commutes with each shape's orientation operators, which keeps left and right apart.
     /// 0: the network's plain least squares. Default: the solve the model was trained with
-    /// (`train --fmap-orientation`; plain least squares for the shipped model).
+    /// (`train --fmap-orientation`, in the model card: 100 for the shipped `models/default`, 0 for
+    /// `models/plain`).
     #[arg(long)]
     pub fmap_orientation: Option<f64>,
     /// Precision of the network's products: f32, or bf16 inputs with f32 sums (on Intel AMX tiles

@@ -2,11 +2,11 @@
 
 use super::data::TrainingShape;
 use super::fmap_layer::{functional_map_host, LaplacianReg};
-use super::host_net::HostNet;
+use super::host_net::{Batch, HostNet};
 use super::model_file::FmNetModel;
 use super::FmNetError;
 use crate::shape::Shape;
-use faer::{Mat, Par};
+use faer::{Mat, MatRef, Par};
 
 fn check(model: &FmNetModel, shape: &Shape) -> Result<(), FmNetError> {
     if let Some(p) = &model.preprocess {
@@ -29,6 +29,12 @@ pub fn features(model: &FmNetModel, shape: &Shape) -> Result<Mat<f64>, FmNetErro
 
 /// [`features`] with the products' parallelism given (`Par::Seq`: one shape per core).
 pub fn features_par(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Mat<f64>, FmNetError> {
+    Ok(to_f64(&features_batch(model, shape, par)?))
+}
+
+/// [`features_par`] as the network computes them: f32, column-major ([`Batch`]), without the f64
+/// copy (19 MB of fresh memory for a 6890-vertex shape) that only [`features_par`]'s callers need.
+pub fn features_batch(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Batch, FmNetError> {
     check(model, shape)?;
     let n = shape.mass.len();
     if n == 0 || shape.shot.len() % n != 0 {
@@ -45,7 +51,18 @@ pub fn features_par(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Mat<f
 
 /// [`features`] for a [`TrainingShape`].
 pub fn features_of(model: &FmNetModel, s: &TrainingShape) -> Result<Mat<f64>, FmNetError> {
-    descriptor_features(model, &s.desc, s.n(), s.width, Par::rayon(0))
+    Ok(to_f64(&descriptor_features(
+        model,
+        &s.desc,
+        s.n(),
+        s.width,
+        Par::rayon(0),
+    )?))
+}
+
+/// The f64 copy of network features (exact: every f32 is an f64).
+fn to_f64(f: &Batch) -> Mat<f64> {
+    Mat::from_fn(f.n, f.w, |i, j| f.v[j * f.n + i] as f64)
 }
 
 /// The network on row-major descriptors (n x width).
@@ -55,7 +72,7 @@ fn descriptor_features(
     n: usize,
     width: usize,
     par: Par,
-) -> Result<Mat<f64>, FmNetError> {
+) -> Result<Batch, FmNetError> {
     let w = model.config.width;
     if width != w {
         return Err(super::ModelError::InputWidth {
@@ -67,20 +84,57 @@ fn descriptor_features(
     // the network's passes on faer (host_net), a copy of the model's weights, at the model's
     // inference precision
     let host = HostNet::from_net(&model.net, &model.config);
-    let f = host.forward_rows(desc, n, par, model.precision)?;
-    Ok(Mat::from_fn(n, w, |i, j| f.v[j * n + i] as f64))
+    host.forward_rows(desc, n, par, model.precision)
 }
 
-/// Spectral coefficients at full resolution: `A = Phi^T M F` (k x width), in f64.
-fn coefficients(s: &TrainingShape, f: &Mat<f64>) -> Mat<f64> {
-    let k = s.k();
-    let mut phit_m = Mat::zeros(k, s.n());
-    for i in 0..s.n() {
+/// Rows of the features per step of [`spectral_coefficients`]: the step's f64 rows (512 x 352) and
+/// scaled basis rows (512 x 120) stay in the L2 cache.
+const COEFFICIENT_ROWS: usize = 512;
+
+/// Spectral coefficients at full resolution, `A = Phi_k^T M F` (k x width, f64), of network features
+/// `f` (n x width) in the first `k` columns of `evecs` (n x >= k) with lumped masses `mass`.
+///
+/// Summed over blocks of [`COEFFICIENT_ROWS`] rows, each block's features and mass-scaled basis rows
+/// copied to f64 in cache-sized buffers: the same f64 products as one n-long product of full f64
+/// copies, without those copies (27 MB of fresh memory for a 6890-vertex shape, whose page faults
+/// cost as much as the product). Only the order of the sum over vertices differs (by blocks).
+pub fn spectral_coefficients(
+    evecs: MatRef<'_, f64>,
+    mass: &[f64],
+    k: usize,
+    f: &Batch,
+) -> Mat<f64> {
+    let (n, w) = (f.n, f.w);
+    debug_assert!(evecs.nrows() == n && mass.len() == n && evecs.ncols() >= k);
+    let mut a = Mat::<f64>::zeros(k, w);
+    let rows = COEFFICIENT_ROWS.min(n.max(1));
+    let mut pm = Mat::<f64>::zeros(rows, k);
+    let mut fb = Mat::<f64>::zeros(rows, w);
+    for i0 in (0..n).step_by(rows) {
+        let r = rows.min(n - i0);
         for c in 0..k {
-            phit_m[(c, i)] = s.evecs[(i, c)] * s.mass[i];
+            let phi = evecs.col(c).subrows(i0, r);
+            let scaled = pm.col_as_slice_mut(c).iter_mut().zip(phi.iter());
+            for ((p, &v), &m) in scaled.zip(&mass[i0..i0 + r]) {
+                *p = v * m;
+            }
         }
+        for j in 0..w {
+            let src = &f.v[j * n + i0..j * n + i0 + r];
+            for (d, &v) in fb.col_as_slice_mut(j).iter_mut().zip(src) {
+                *d = v as f64;
+            }
+        }
+        faer::linalg::matmul::matmul(
+            a.as_mut(),
+            faer::Accum::Add,
+            pm.as_ref().subrows(0, r).transpose(),
+            fb.as_ref().subrows(0, r),
+            1.0,
+            Par::Seq,
+        );
     }
-    phit_m * f
+    a
 }
 
 /// The functional map `C_XY` (k x k, maps X-coefficients to Y-coefficients) predicted by the model,
@@ -105,8 +159,11 @@ pub fn functional_map_of(
             model.k
         )));
     }
-    let a = coefficients(x, &features_of(model, x)?);
-    let b = coefficients(y, &features_of(model, y)?);
+    let coefficients = |s: &TrainingShape| -> Result<Mat<f64>, FmNetError> {
+        let f = descriptor_features(model, &s.desc, s.n(), s.width, Par::rayon(0))?;
+        Ok(spectral_coefficients(s.evecs.as_ref(), &s.mass, s.k(), &f))
+    };
+    let (a, b) = (coefficients(x)?, coefficients(y)?);
     let lam = model.fmap_lambda();
     let reg = (lam > 0.0).then_some(LaplacianReg {
         lambda: lam,
