@@ -276,8 +276,9 @@ pub struct OrientedSystem<'o> {
     /// Every operator skew: `N` by the short form.
     skew: bool,
     parts: Parts<f64>,
-    /// The skew form in f32, for the inner solves of [`Self::solve`].
-    low: Option<Parts<f32>>,
+    /// The skew form in f32 and in the preconditioner's eigenbases, for the inner solves of
+    /// [`Self::solve`].
+    low: Option<Rotated<f32>>,
 }
 
 /// The two float types the solve runs in (f64 for residuals, f32 for the inner solves).
@@ -289,6 +290,8 @@ trait Real:
     + std::ops::AddAssign
     + std::ops::MulAssign
     + Into<f64>
+    + Send
+    + Sync
 {
     fn of(x: f64) -> Self;
 }
@@ -325,6 +328,8 @@ struct ApplyBuffers<T> {
     /// `[D^Y_1 X; ..; D^Y_d X]` and the same blocks side by side.
     dyx: Mat<T>,
     dyx_row: Mat<T>,
+    /// The second thread's share of the cross terms.
+    out_b: Mat<T>,
 }
 struct PreconditionBuffers<T> {
     t1: Mat<T>,
@@ -332,10 +337,10 @@ struct PreconditionBuffers<T> {
 }
 
 /// `out = alpha * a * b (+ out when accumulating)`, on one thread: at these sizes (k = 120,
-/// inner dimension up to d k = 960) faer's two-thread products and an explicit split of the output
-/// over two threads were no faster than one thread on the 2-core machine (a solve of 115
-/// iterations: 180-225 ms and 184-193 ms against 162-180 ms), and one thread leaves the other core
-/// to a concurrent request.
+/// inner dimension up to d k = 960) faer's two-thread products and an explicit split of each
+/// product's output over two threads were no faster than one thread on the 2-core machine (a solve
+/// of 115 iterations: 180-225 ms and 184-193 ms against 162-180 ms); the operator's terms are split
+/// between two threads instead ([`Parts::apply_skew_into`]).
 fn gemm<T: Real>(
     out: faer::MatMut<'_, T>,
     accumulate: bool,
@@ -349,6 +354,134 @@ fn gemm<T: Real>(
         faer::Accum::Replace
     };
     faer::linalg::matmul::matmul(out, accum, a, b, alpha, faer::Par::Seq);
+}
+
+/// `out (+)= alpha sum_{i in blocks} D^Y_i X D^X_i` for stacked operators
+/// `ops = ([D^Y_1; ..; D^Y_d], [D^X_1; ..; D^X_d])`, with `dyx` (blocks x k rows) and `dyx_row`
+/// (blocks x k columns) as scratch: two products with an inner dimension of (blocks) k.
+#[allow(clippy::too_many_arguments)]
+fn cross_part<T: Real>(
+    (dy_col, dx_col): (MatRef<'_, T>, MatRef<'_, T>),
+    blocks: std::ops::Range<usize>,
+    x: MatRef<'_, T>,
+    mut dyx: faer::MatMut<'_, T>,
+    mut dyx_row: faer::MatMut<'_, T>,
+    out: faer::MatMut<'_, T>,
+    accumulate: bool,
+    alpha: T,
+) {
+    let k = x.nrows();
+    let (b0, nb) = (blocks.start, blocks.len());
+    if nb == 0 {
+        return;
+    }
+    let dy = dy_col.subrows(b0 * k, nb * k);
+    gemm(dyx.as_mut(), false, dy, x, T::of(1.0)); // block i: D^Y_i X
+    for b in 0..nb {
+        dyx_row
+            .as_mut()
+            .subcols_mut(b * k, k)
+            .copy_from(dyx.as_ref().subrows(b * k, k));
+    }
+    let dx = dx_col.subrows(b0 * k, nb * k);
+    gemm(out, accumulate, dyx_row.as_ref(), dx, alpha);
+}
+
+/// `out = first + alpha sum_i D^Y_i X D^X_i`, where `first` writes the operator's other terms into
+/// `out` (every element).
+///
+/// TWO THREADS (a decision): the terms in two shares of about equal cost, `first` with the first
+/// half of the cross terms, and the second half of the cross terms, the shares under `rayon::join`
+/// and added in that order: the same values on one thread or two. Where no second thread is free,
+/// `join` runs both shares on this one. On FAUST (k = 120, 8 operators, f32) this took the
+/// inference solve from 113 ms to 94 ms (medians of 12) before the inner solves were rotated
+/// ([`Rotated`]), less than half the products' share: the second thread is woken for each of the
+/// 128 iterations.
+fn cross_terms_on_two_threads<T: Real>(
+    ops: (MatRef<'_, T>, MatRef<'_, T>),
+    x: MatRef<'_, T>,
+    mut out: faer::MatMut<'_, T>,
+    buf: &mut ApplyBuffers<T>,
+    alpha: T,
+    first: impl FnOnce(faer::MatMut<'_, T>) + Send,
+) {
+    let k = x.nrows();
+    let d = ops.0.nrows() / k.max(1);
+    let h = d / 2;
+    let (dyx_a, dyx_b) = buf.dyx.as_mut().split_at_row_mut(h * k);
+    let (row_a, row_b) = buf.dyx_row.as_mut().split_at_col_mut(h * k);
+    let out_b = buf.out_b.as_mut();
+    rayon::join(
+        || {
+            let mut out = out.as_mut();
+            first(out.as_mut());
+            cross_part(ops, 0..h, x, dyx_a, row_a, out, true, alpha);
+        },
+        || cross_part(ops, h..d, x, dyx_b, row_b, out_b, false, alpha),
+    );
+    for j in 0..k {
+        let share = buf.out_b.col_as_slice(j);
+        for (o, &b) in out.as_mut().col_mut(j).iter_mut().zip(share) {
+            *o += b;
+        }
+    }
+}
+
+/// Buffers for [`cross_terms_on_two_threads`] with `d` operators of size k.
+fn apply_buffers<T: Real>(k: usize, d: usize) -> ApplyBuffers<T> {
+    ApplyBuffers {
+        dyx: Mat::zeros(d * k, k),
+        dyx_row: Mat::zeros(k, d * k),
+        out_b: Mat::zeros(k, k),
+    }
+}
+
+/// The skew form of `L` in the preconditioner's eigenbases, for the f32 inner solves of
+/// [`OrientedSystem::solve`]: with `X = U Y V^T`,
+/// `U^T L(X) V = (su_i + sv_j) Y_ij + 2 w sum_i (U^T D^Y_i U) Y (V^T D^X_i V)`,
+/// and the preconditioner is `G -> G_ij / (su_i + sv_j)`.
+///
+/// ROTATED INNER SOLVES (a decision): U and V are orthogonal, so the change of variables keeps the
+/// Frobenius inner product, and conjugate gradients take the same steps (in exact arithmetic) as on
+/// `L` with its Sylvester preconditioner; but the Sylvester part of `L` and the whole
+/// preconditioner become element-wise, leaving 16 of the 22 k x k products of an iteration (the
+/// cross terms, split over two threads). The rotations cost four products per refinement step; the
+/// residual of every step is still taken in f64 on `L` itself.
+struct Rotated<T> {
+    k: usize,
+    /// `2 w`.
+    alpha: T,
+    /// `su_i + sv_j` (the eigenvalues as computed) and the preconditioner's `1 / (su_i + sv_j)`.
+    den: Mat<T>,
+    inv_den: Mat<T>,
+    /// `[U^T D^Y_1 U; ..]` and `[V^T D^X_1 V; ..]`.
+    dy_col: Mat<T>,
+    dx_col: Mat<T>,
+}
+
+impl<T: Real> Rotated<T> {
+    /// `out = U^T L(U Y V^T) V`.
+    fn apply_into(&self, y: MatRef<'_, T>, out: faer::MatMut<'_, T>, buf: &mut ApplyBuffers<T>) {
+        let ops = (self.dy_col.as_ref(), self.dx_col.as_ref());
+        cross_terms_on_two_threads(ops, y, out, buf, self.alpha, |mut out| {
+            for j in 0..self.k {
+                let (col, den) = (y.col(j), self.den.col_as_slice(j));
+                for ((o, &v), &d) in out.as_mut().col_mut(j).iter_mut().zip(col.iter()).zip(den) {
+                    *o = d * v;
+                }
+            }
+        });
+    }
+
+    /// `out = G / (su_i + sv_j)`, element-wise.
+    fn precondition_into(&self, g: MatRef<'_, T>, mut out: faer::MatMut<'_, T>) {
+        for j in 0..self.k {
+            let (col, inv) = (g.col(j), self.inv_den.col_as_slice(j));
+            for ((o, &v), &d) in out.as_mut().col_mut(j).iter_mut().zip(col.iter()).zip(inv) {
+                *o = d * v;
+            }
+        }
+    }
 }
 
 /// `<U, V>_F = sum_ij U_ij V_ij` (accumulated in f64), the inner product in which the solve's
@@ -383,11 +516,7 @@ fn axpy<T: Real>(y: &mut Mat<T>, alpha: T, x: &Mat<T>) {
 
 impl<T: Real> Parts<T> {
     fn apply_buffers(&self) -> ApplyBuffers<T> {
-        let (k, dk) = (self.k, self.dy_col.nrows());
-        ApplyBuffers {
-            dyx: Mat::zeros(dk, k),
-            dyx_row: Mat::zeros(k, dk),
-        }
+        apply_buffers(self.k, self.d)
     }
 
     fn precondition_buffers(&self) -> PreconditionBuffers<T> {
@@ -406,33 +535,24 @@ impl<T: Real> Parts<T> {
         alpha: T,
         buf: &mut ApplyBuffers<T>,
     ) {
-        let k = self.k;
-        gemm(buf.dyx.as_mut(), false, self.dy_col.as_ref(), x, T::of(1.0)); // block i: D^Y_i X
-        for b in 0..self.d {
-            buf.dyx_row
-                .as_mut()
-                .subcols_mut(b * k, k)
-                .copy_from(buf.dyx.as_ref().subrows(b * k, k));
-        }
-        gemm(
-            out,
-            accumulate,
-            buf.dyx_row.as_ref(),
-            self.dx_col.as_ref(),
-            alpha,
-        );
+        let (dyx, dyx_row) = (buf.dyx.as_mut(), buf.dyx_row.as_mut());
+        let ops = (self.dy_col.as_ref(), self.dx_col.as_ref());
+        cross_part(ops, 0..self.d, x, dyx, dyx_row, out, accumulate, alpha);
     }
 
     /// `out = L(X) = X (S + w P) + w (Q X + 2 sum_i D^Y_i X D^X_i)` (the skew form).
     fn apply_skew_into(
         &self,
         x: MatRef<'_, T>,
-        mut out: faer::MatMut<'_, T>,
+        out: faer::MatMut<'_, T>,
         buf: &mut ApplyBuffers<T>,
     ) {
-        gemm(out.as_mut(), false, x, self.right.as_ref(), T::of(1.0));
-        gemm(out.as_mut(), true, self.q.as_ref(), x, self.w);
-        self.skew_cross_into(x, out, true, T::of(2.0) * self.w, buf);
+        let ops = (self.dy_col.as_ref(), self.dx_col.as_ref());
+        let alpha = T::of(2.0) * self.w;
+        cross_terms_on_two_threads(ops, x, out, buf, alpha, |mut out| {
+            gemm(out.as_mut(), false, x, self.right.as_ref(), T::of(1.0));
+            gemm(out.as_mut(), true, self.q.as_ref(), x, self.w);
+        });
     }
 
     /// The preconditioner `G -> U ((U^T G V) / (su_i + sv_j)) V^T`, into `out`.
@@ -469,24 +589,6 @@ impl<T: Real> Parts<T> {
             one,
         );
         gemm(out, false, buf.t1.as_ref(), self.v.transpose(), one);
-    }
-
-    /// The same parts in another precision.
-    fn to<U: Real>(&self) -> Parts<U> {
-        let c =
-            |m: &Mat<T>| Mat::<U>::from_fn(m.nrows(), m.ncols(), |i, j| U::of(m[(i, j)].into()));
-        Parts {
-            k: self.k,
-            d: self.d,
-            w: U::of(self.w.into()),
-            right: c(&self.right),
-            q: c(&self.q),
-            dy_col: c(&self.dy_col),
-            dx_col: c(&self.dx_col),
-            u: c(&self.u),
-            v: c(&self.v),
-            inv_den: c(&self.inv_den),
-        }
     }
 }
 
@@ -599,6 +701,21 @@ impl<'o> OrientedSystem<'o> {
         let inv_den = Mat::from_fn(k, k, |i, j| {
             1.0 / (su[i].max(0.0) + sv[j]).max(f64::MIN_POSITIVE)
         });
+        // the inner solves' system (skew form only), before `u`, `v` and `inv_den` move into parts
+        let low = skew.then(|| {
+            let stack = |ops: &[Mat<f64>], b: &Mat<f64>| {
+                let r: Vec<Mat<f64>> = ops.iter().map(|o| b.transpose() * o * b).collect();
+                Mat::<f32>::from_fn(d * k, k, |i, j| r[i / k][(i % k, j)] as f32)
+            };
+            Rotated {
+                k,
+                alpha: (2.0 * w) as f32,
+                den: Mat::from_fn(k, k, |i, j| (su[i] + sv[j]) as f32),
+                inv_den: Mat::from_fn(k, k, |i, j| inv_den[(i, j)] as f32),
+                dy_col: stack(ops_y, &u),
+                dx_col: stack(ops_x, &v),
+            }
+        });
         let parts = Parts {
             k,
             d,
@@ -622,7 +739,7 @@ impl<'o> OrientedSystem<'o> {
             dyt_row: Mat::from_fn(k, d * k, |i, j| ops_y[j / k][(j % k, i)]),
             p,
             skew,
-            low: skew.then(|| parts.to::<f32>()),
+            low,
             parts,
         }))
     }
@@ -719,7 +836,8 @@ impl<'o> OrientedSystem<'o> {
         let mut iterations = 0;
         let mut buf = self.parts.apply_buffers();
         if let Some(low) = &self.low {
-            let (mut buf32, mut pbuf32) = (low.apply_buffers(), low.precondition_buffers());
+            let mut buf32 = apply_buffers::<f32>(k, self.parts.d);
+            let (u, v) = (self.parts.u.as_ref(), self.parts.v.as_ref());
             let mut lx = Mat::zeros(k, k);
             let mut last = f64::INFINITY;
             let mut before: Option<Mat<f64>> = None;
@@ -740,24 +858,23 @@ impl<'o> OrientedSystem<'o> {
                     break;
                 }
                 last = r_norm;
-                // the residual scaled to unit norm, so that f32 sees the same range every step
-                let r32 = Mat::<f32>::from_fn(k, k, |i, j| (r[(i, j)] / r_norm) as f32);
-                let mut dx = Mat::<f32>::zeros(k, k);
+                // the residual rotated (U^T r V) and scaled to unit norm, so that f32 sees the
+                // same range every step
+                let rt = u.transpose() * &r * v;
+                let r32 = Mat::<f32>::from_fn(k, k, |i, j| (rt[(i, j)] / r_norm) as f32);
+                let mut dy = Mat::<f32>::zeros(k, k);
                 let (its, _) = pcg(
-                    |v, out| low.apply_skew_into(v, out, &mut buf32),
-                    |g, out| low.precondition_into(g, out, &mut pbuf32),
+                    |y, out| low.apply_into(y, out, &mut buf32),
+                    |g, out| low.precondition_into(g, out),
                     &r32,
-                    &mut dx,
+                    &mut dy,
                     INNER_TOL,
                     MAX_ITERATIONS - iterations,
                 );
                 iterations += its.max(1);
                 before = Some(x.clone());
-                for j in 0..k {
-                    for (xi, &di) in x.col_as_slice_mut(j).iter_mut().zip(dx.col_as_slice(j)) {
-                        *xi += r_norm * di as f64;
-                    }
-                }
+                let dx = u * Mat::<f64>::from_fn(k, k, |i, j| dy[(i, j)] as f64) * v.transpose();
+                x += faer::Scale(r_norm) * &dx;
             }
         }
         let mut pbuf = self.parts.precondition_buffers();
