@@ -140,15 +140,43 @@ impl SpectralFeatures {
     }
 }
 
-/// The orientation-aware operators of `s` in the model's basis (its first `model.k` eigenpairs).
+/// The orientation-aware operators of `s` in the model's basis (its first `model.k` eigenpairs):
+/// the shape's own when it carries them for that basis ([`Shape::orientation`]), else computed.
 fn orientation_operators(model: &FmNetModel, s: &Shape) -> Result<Vec<Mat<f64>>, CorrespondError> {
+    match &s.orientation {
+        Some(o) if o.k == model.k && o.ops.len() == crate::fmnet::loss::ORIENTATION_DESCRIPTORS => {
+            Ok(o.ops.clone())
+        }
+        _ => compute_orientation_operators(s, model.k),
+    }
+}
+
+/// The orientation-aware operators of `s` in its first `k` eigenpairs, computed
+/// ([`crate::fmnet::data::wks_orientation_operators`] with the loss's descriptor count).
+fn compute_orientation_operators(s: &Shape, k: usize) -> Result<Vec<Mat<f64>>, CorrespondError> {
     crate::fmnet::data::wks_orientation_operators(
         &s.mesh,
-        &s.eigenvalues[..model.k],
-        s.eigenvectors.as_ref().subcols(0, model.k),
+        &s.eigenvalues[..k],
+        s.eigenvectors.as_ref().subcols(0, k),
         crate::fmnet::loss::ORIENTATION_DESCRIPTORS,
     )
     .map_err(|e| CorrespondError::Incompatible(format!("orientation operators: {e}")))
+}
+
+/// Computes the shape's orientation-aware operators in its first `k` eigenpairs and keeps them with
+/// it ([`Shape::orientation`]), so that a model with functional maps of size `k` and the
+/// orientation-aware solve reads them instead of computing them for every correspondence: they
+/// depend on the shape alone (about 50 ms for a 6890-vertex shape at k = 120).
+pub fn attach_orientation_operators(s: &mut Shape, k: usize) -> Result<(), CorrespondError> {
+    if k == 0 || k > s.k() {
+        return Err(CorrespondError::Incompatible(format!(
+            "orientation operators in {k} eigenfunctions of a shape with {}",
+            s.k()
+        )));
+    }
+    let ops = compute_orientation_operators(s, k)?;
+    s.orientation = Some(crate::shape::OrientationOperators { k, ops });
+    Ok(())
 }
 
 /// Whether `shape` was preprocessed compatibly with `model` (enough eigenpairs, the same SHOT radius).

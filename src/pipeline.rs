@@ -222,6 +222,7 @@ pub fn preprocess(
         eigenvectors: basis.vectors,
         shot: descriptors.values,
         shot_invalid: descriptors.invalid,
+        orientation: None,
     };
     Ok((shape, report))
 }

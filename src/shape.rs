@@ -92,11 +92,26 @@ pub struct Shape {
     /// n x 352 row-major SHOT descriptors (zeros where invalid).
     pub shot: Vec<f32>,
     pub shot_invalid: Vec<bool>,
+    /// The orientation-aware operators of the shape in its first `k` eigenfunctions, when they
+    /// were computed with it (`heatcorr preprocess`): a model whose functional-map size and
+    /// operator count match reads them instead of computing them ([`crate::correspond`]).
+    pub orientation: Option<OrientationOperators>,
+}
+
+/// A shape's orientation-aware operators `D_i` (k x k each) in its first `k` eigenfunctions, as
+/// `crate::fmnet::data::wks_orientation_operators` computes them: a function of the shape alone (its
+/// mesh and eigenpairs), kept with it like its descriptors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OrientationOperators {
+    pub k: usize,
+    pub ops: Vec<faer::Mat<f64>>,
 }
 
 const MAGIC: &[u8; 8] = b"HCSHAPE\0";
 /// Version of the on-disk shape format; bump it when the layout or the meaning of a field changes.
-pub const SHAPE_FORMAT_VERSION: u32 = 1;
+/// Version 2 added the orientation operators and replaced the trailing SHA-256 of version 1 by a
+/// CRC-32C; version 1 files (the service's stored shapes among them) are still read.
+pub const SHAPE_FORMAT_VERSION: u32 = 2;
 
 /// Why a shape file could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -104,7 +119,7 @@ pub enum ShapeFileError {
     #[error("not a heatcorr shape file")]
     NotAShapeFile,
     #[error(
-        "shape file version {0} is not supported (this build reads version {SHAPE_FORMAT_VERSION})"
+        "shape file version {0} is not supported (this build reads versions 1 to {SHAPE_FORMAT_VERSION})"
     )]
     UnsupportedVersion(u32),
     #[error("shape file is truncated or corrupt: {0}")]
@@ -123,6 +138,18 @@ struct Header {
     normalisation: Normalisation,
     warnings: Vec<Warning>,
     laplacian: LaplacianKind,
+    /// Version 2: `[k, count]` of the orientation operators that follow the other arrays.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    orientation: Option<[usize; 2]>,
+}
+
+/// Bytes of the trailing checksum: SHA-256 in version 1, CRC-32C in version 2.
+fn checksum_len(version: u32) -> usize {
+    if version == 1 {
+        32
+    } else {
+        4
+    }
 }
 
 impl Shape {
@@ -151,6 +178,7 @@ impl Shape {
             normalisation: self.normalisation,
             warnings: self.warnings.clone(),
             laplacian: self.laplacian,
+            orientation: self.orientation.as_ref().map(|o| [o.k, o.ops.len()]),
         };
         let header = serde_json::to_vec(&header).expect("header serialises");
         let mut out = Vec::with_capacity(64 + header.len() + n * (24 + 8 * k + 4 * 352 + 16));
@@ -191,8 +219,15 @@ impl Shape {
             .iter()
             .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
         out.extend(self.shot_invalid.iter().map(|&b| b as u8));
-        let digest = <sha2::Sha256 as sha2::Digest>::digest(&out);
-        out.extend_from_slice(&digest);
+        for op in self.orientation.iter().flat_map(|o| &o.ops) {
+            for j in 0..op.ncols() {
+                op.col(j)
+                    .iter()
+                    .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
+            }
+        }
+        let crc = crc32c::crc32c(&out);
+        out.extend_from_slice(&crc.to_le_bytes());
         out
     }
 
@@ -202,17 +237,20 @@ impl Shape {
             return Err(ShapeFileError::NotAShapeFile);
         }
         let version = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
-        if version != SHAPE_FORMAT_VERSION {
+        if !(1..=SHAPE_FORMAT_VERSION).contains(&version) {
             return Err(ShapeFileError::UnsupportedVersion(version));
         }
-        if bytes.len() < 20 + 32 {
+        if bytes.len() < 20 + checksum_len(version) {
             return Err(ShapeFileError::Corrupt("too short".into()));
         }
-        let (body, digest) = bytes.split_at(bytes.len() - 32);
+        let (body, digest) = bytes.split_at(bytes.len() - checksum_len(version));
         // the checksum and the parse at once (the parse checks every size before it reads, so it
         // is safe on a corrupt file; its result is dropped unless the checksum matches)
         let (checksum_ok, parsed) = rayon::join(
-            || <sha2::Sha256 as sha2::Digest>::digest(body).as_slice() == digest,
+            || match version {
+                1 => <sha2::Sha256 as sha2::Digest>::digest(body).as_slice() == digest,
+                _ => crc32c::crc32c(body).to_le_bytes() == digest,
+            },
             || Self::parse_body(body),
         );
         if !checksum_ok {
@@ -234,19 +272,27 @@ impl Shape {
         let h: Header = serde_json::from_slice(&body[20..hend])
             .map_err(|e| ShapeFileError::Corrupt(format!("header: {e}")))?;
         let (n, nf, k, nu) = (h.n_vertices, h.n_faces, h.k, h.upload_vertices);
-        let expected = [
-            n * 24,
-            nf * 12,
-            nu * 20,
-            n * 4,
-            n * 8,
-            k * 8,
-            n * k * 8,
-            n * 352 * 4,
-            n,
-        ]
-        .iter()
-        .try_fold(0usize, |acc, &x| acc.checked_add(x));
+        let [ko, no] = h.orientation.unwrap_or([0, 0]);
+        if h.orientation.is_some() && !(ko >= 1 && ko <= k && no >= 1) {
+            return Err(ShapeFileError::Corrupt("orientation operators".into()));
+        }
+        // every size checked, so that a corrupt header cannot overflow one
+        let bytes_of = |dims: &[usize]| dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        let sizes = [
+            bytes_of(&[n, 24]),
+            bytes_of(&[nf, 12]),
+            bytes_of(&[nu, 20]),
+            bytes_of(&[n, 4]),
+            bytes_of(&[n, 8]),
+            bytes_of(&[k, 8]),
+            bytes_of(&[n, k, 8]),
+            bytes_of(&[n, 352, 4]),
+            Some(n),
+            bytes_of(&[ko, ko, no, 8]),
+        ];
+        let expected = sizes
+            .iter()
+            .try_fold(0usize, |acc, &x| x.and_then(|x| acc.checked_add(x)));
         if expected != Some(body.len() - hend) {
             return Err(ShapeFileError::Corrupt(
                 "array sizes do not match the header".into(),
@@ -277,8 +323,28 @@ impl Shape {
         }
         let shot = r.f32s(n * 352);
         let shot_invalid = (0..n).map(|_| r.u8() != 0).collect();
+        let orientation = h.orientation.map(|_| OrientationOperators {
+            k: ko,
+            ops: (0..no)
+                .map(|_| {
+                    let mut op = faer::Mat::<f64>::zeros(ko, ko);
+                    for j in 0..ko {
+                        let col = op.col_mut(j).try_as_col_major_mut().unwrap();
+                        r.f64s_into(col.as_slice_mut());
+                    }
+                    op
+                })
+                .collect(),
+        });
         if faces.iter().flatten().any(|&v| v as usize >= n) {
             return Err(ShapeFileError::Corrupt("face index out of range".into()));
+        }
+        let finite =
+            |m: &faer::Mat<f64>| (0..m.ncols()).all(|j| m.col(j).iter().all(|v| v.is_finite()));
+        if orientation.iter().flat_map(|o| &o.ops).any(|m| !finite(m)) {
+            return Err(ShapeFileError::Corrupt(
+                "non-finite orientation operator".into(),
+            ));
         }
         Ok(Shape {
             params: h.params,
@@ -296,6 +362,7 @@ impl Shape {
             eigenvectors,
             shot,
             shot_invalid,
+            orientation,
         })
     }
 }
@@ -373,6 +440,7 @@ mod tests {
             eigenvectors: faer::Mat::from_fn(n, k, |i, j| (i * 7 + j) as f64 / 3.0),
             shot: (0..n * 352).map(|i| (i % 11) as f32 / 7.0).collect(),
             shot_invalid: (0..n).map(|i| i % 5 == 0).collect(),
+            orientation: None,
             mesh,
         }
     }
@@ -407,11 +475,73 @@ mod tests {
             Shape::from_bytes(&flipped),
             Err(ShapeFileError::Corrupt(_))
         ));
-        let mut v2 = b.clone();
-        v2[8] = 2;
+        for version in [0u8, SHAPE_FORMAT_VERSION as u8 + 1] {
+            let mut v = b.clone();
+            v[8] = version;
+            assert!(matches!(
+                Shape::from_bytes(&v),
+                Err(ShapeFileError::UnsupportedVersion(x)) if x == version as u32
+            ));
+        }
+    }
+
+    fn with_orientation(mut s: Shape) -> Shape {
+        let k = 3;
+        s.orientation = Some(OrientationOperators {
+            k,
+            ops: (0..2)
+                .map(|o| faer::Mat::from_fn(k, k, |i, j| (o * 9 + i * 3 + j) as f64 - 0.5))
+                .collect(),
+        });
+        s
+    }
+
+    #[test]
+    fn orientation_operators_round_trip_and_are_checked() {
+        let s = with_orientation(sample_shape());
+        let b = s.to_bytes();
+        let r = Shape::from_bytes(&b).unwrap();
+        assert_eq!(r.orientation, s.orientation);
+        assert_eq!(r.shot, s.shot);
+        for cut in [b.len() - 5, b.len() - 4 - 8] {
+            assert!(Shape::from_bytes(&b[..cut]).is_err(), "cut at {cut}");
+        }
+        let mut flipped = b.clone();
+        flipped[b.len() - 4 - 3] ^= 1; // inside the last operator
         assert!(matches!(
-            Shape::from_bytes(&v2),
-            Err(ShapeFileError::UnsupportedVersion(2))
+            Shape::from_bytes(&flipped),
+            Err(ShapeFileError::Corrupt(_))
+        ));
+        // a header that claims operators larger than the basis is refused, checksum or not
+        let mut bad = with_orientation(sample_shape());
+        bad.orientation.as_mut().unwrap().k = bad.k() + 1;
+        bad.orientation.as_mut().unwrap().ops = vec![faer::Mat::zeros(bad.k() + 1, bad.k() + 1)];
+        assert!(matches!(
+            Shape::from_bytes(&bad.to_bytes()),
+            Err(ShapeFileError::Corrupt(_))
+        ));
+    }
+
+    /// Version 1 files (SHA-256 trailer, no operators: what the service stored before version 2)
+    /// are still read, and a wrong digest is still refused.
+    #[test]
+    fn version_1_files_are_read() {
+        let s = sample_shape();
+        let b = s.to_bytes();
+        let mut v1 = b[..b.len() - 4].to_vec();
+        v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let digest = <sha2::Sha256 as sha2::Digest>::digest(&v1);
+        v1.extend_from_slice(&digest);
+        let r = Shape::from_bytes(&v1).unwrap();
+        assert_eq!(r.eigenvectors, s.eigenvectors);
+        assert_eq!(r.shot, s.shot);
+        assert_eq!(r.upload_lift, s.upload_lift);
+        assert!(r.orientation.is_none());
+        let last = v1.len() - 1;
+        v1[last] ^= 1;
+        assert!(matches!(
+            Shape::from_bytes(&v1),
+            Err(ShapeFileError::Corrupt(_))
         ));
     }
 }

@@ -327,3 +327,68 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
     assert!(!other_radius.network_compatible(&params(k_card)));
     assert!(params(k_net).network_compatible(&params(k_card)));
 }
+
+/// Orientation-aware operators kept with a shape (`preprocess --out`, `Shape::orientation`) are
+/// read instead of computed when the model's functional-map size matches, and give the map the
+/// computed ones give, through a shape file round trip; kept for another size, they are ignored.
+#[test]
+fn stored_orientation_operators_give_the_computed_map() {
+    use burn::tensor::Device;
+    use heatcorr::correspond::{attach_orientation_operators, correspond, CorrespondOptions};
+    use heatcorr::fmnet::model_file::FmNetModel;
+    use heatcorr::fmnet::{FmNet, FmNetConfig};
+
+    let x = bumpy(3);
+    let y = generate::bend(&x, 0.6);
+    let config = FmNetConfig {
+        blocks: 2,
+        init_seed: 7,
+        ..FmNetConfig::default()
+    };
+    let model = FmNetModel {
+        net: FmNet::init(&config, &Device::flex()).unwrap(),
+        config,
+        k: 20,
+        preprocess: Some(params(40)),
+        train: None,
+        precision: Default::default(),
+    };
+    let opts = CorrespondOptions {
+        fmap_orientation: Some(10.0),
+        ..CorrespondOptions::default()
+    };
+    let (sx, sy) = (shape(&x, 40), shape(&y, 40));
+    let computed = correspond(&model, &sx, &sy, &opts).unwrap();
+    let with_ops = |s: &Shape, k: usize| {
+        let mut s = s.clone();
+        attach_orientation_operators(&mut s, k).unwrap();
+        let read = Shape::from_bytes(&s.to_bytes()).unwrap();
+        assert_eq!(read.orientation, s.orientation);
+        read
+    };
+    let (ox, oy) = (with_ops(&sx, 20), with_ops(&sy, 20));
+    let stored = correspond(&model, &ox, &oy, &opts).unwrap();
+    assert_eq!(stored.map, computed.map);
+    assert_eq!(stored.confidence, computed.confidence);
+    assert_eq!(stored.fmap_iterations, computed.fmap_iterations);
+
+    // they are read: the source's operators negated (the target's kept) change the solve
+    let mut flipped = ox.clone();
+    for op in &mut flipped.orientation.as_mut().unwrap().ops {
+        *op = -&*op;
+    }
+    let from_flipped = correspond(&model, &flipped, &oy, &opts).unwrap();
+    assert_ne!(from_flipped.confidence, computed.confidence);
+
+    // kept for another basis size: computed for the model's
+    let (wx, wy) = (with_ops(&sx, 30), with_ops(&sy, 30));
+    let other = correspond(&model, &wx, &wy, &opts).unwrap();
+    assert_eq!(other.map, computed.map);
+    assert_eq!(other.confidence, computed.confidence);
+
+    // more eigenfunctions than the shape has, or none: refused
+    let mut s = sx.clone();
+    assert!(attach_orientation_operators(&mut s, 41).is_err());
+    assert!(attach_orientation_operators(&mut s, 0).is_err());
+    assert!(s.orientation.is_none());
+}

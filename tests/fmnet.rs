@@ -1185,6 +1185,7 @@ fn shape_of(s: &TrainingShape, mesh: &TriMesh) -> heatcorr::shape::Shape {
         eigenvectors: s.evecs.clone(),
         shot: s.desc.clone(),
         shot_invalid: vec![false; s.n()],
+        orientation: None,
     }
 }
 

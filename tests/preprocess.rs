@@ -241,6 +241,27 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
     }
     let shape = Shape::from_bytes(&std::fs::read(&out).unwrap()).unwrap();
     assert_eq!(shape.k(), 40);
+    // fewer eigenpairs than the shipped models read: no orientation operators unless asked for
+    assert!(shape.orientation.is_none());
+    let with_ops = |ok: &str| {
+        bin()
+            .args(["preprocess", mesh.to_str().unwrap(), "--k", "40"])
+            .args(["--orientation-k", ok, "--out", out.to_str().unwrap()])
+            .output()
+            .unwrap()
+    };
+    assert!(with_ops("20").status.success());
+    let shape = Shape::from_bytes(&std::fs::read(&out).unwrap()).unwrap();
+    let ops = shape.orientation.as_ref().unwrap();
+    assert_eq!((ops.k, ops.ops.len()), (20, 8));
+    assert!(ops.ops.iter().all(|o| o.nrows() == 20 && o.ncols() == 20));
+    let o = with_ops("41");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--orientation-k 41"), "{err}");
+    // the refused run left the previous file as it was
+    let kept = Shape::from_bytes(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(kept.orientation.as_ref().map(|o| o.k), Some(20));
 
     // errors: one plain line on stderr, non-zero exit, no backtrace
     let bad = dir.join("bad.off");

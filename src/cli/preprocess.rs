@@ -78,20 +78,46 @@ pub struct PreprocessArgs {
     /// Write the preprocessed shape (versioned binary format) to this file.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// With --out: also compute the shape's orientation-aware operators in its first K
+    /// eigenfunctions and keep them in the file, where a model with functional maps of size K
+    /// that solves with them (the shipped default) reads them instead of computing them at every
+    /// `match` (about 50 ms a 6890-vertex shape). 0: none. Default: the shipped models' K (120)
+    /// when --k is at least that, else none.
+    #[arg(long)]
+    pub orientation_k: Option<usize>,
     /// Write the stiffness (W.mtx) and lumped mass (M.mtx) of the processing mesh in Matrix Market
     /// format into this directory, for external tools.
     #[arg(long)]
     pub export_mm: Option<PathBuf>,
 }
 
+/// The functional-map size of the shipped models (`k` in `models/*/card.json`).
+pub const DEFAULT_ORIENTATION_K: usize = 120;
+
 pub fn run(args: PreprocessArgs) -> Result<(), String> {
     let bytes = std::fs::read(&args.mesh)
         .map_err(|e| format!("cannot read {}: {e}", args.mesh.display()))?;
     let hint = heatcorr::mesh::io::format_from_extension(&args.mesh);
-    let (shape, report) =
+    let (mut shape, report) =
         pipeline::preprocess(&bytes, hint, &args.params.params(), &args.params.limits())
             .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
     if let Some(out) = &args.out {
+        let orientation_k = match args.orientation_k {
+            Some(k) => k,
+            None if shape.k() >= DEFAULT_ORIENTATION_K => DEFAULT_ORIENTATION_K,
+            None => 0,
+        };
+        if orientation_k > 0 {
+            let k = orientation_k;
+            if k > shape.k() {
+                return Err(format!(
+                    "--orientation-k {k} is more than the {} eigenpairs computed (--k)",
+                    shape.k()
+                ));
+            }
+            heatcorr::correspond::attach_orientation_operators(&mut shape, k)
+                .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
+        }
         heatcorr::fsutil::write_atomic(out, &shape.to_bytes())
             .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
     }
