@@ -826,6 +826,22 @@ impl<'o> OrientedSystem<'o> {
         x0: Mat<f64>,
         tol: f64,
     ) -> Result<(Mat<f64>, usize), FmNetError> {
+        // on a thread of rayon's pool, so that each iteration's `join` is a local one (from
+        // outside the pool every `join` is queued for the pool and waited for: a request's solve
+        // on the service's blocking threads then waits behind other requests' work 128 times)
+        if rayon::current_thread_index().is_none() {
+            return rayon::scope(|_| self.solve_in_pool(rhs, x0, tol));
+        }
+        self.solve_in_pool(rhs, x0, tol)
+    }
+
+    /// [`Self::solve`] on the current thread.
+    fn solve_in_pool(
+        &self,
+        rhs: &Mat<f64>,
+        x0: Mat<f64>,
+        tol: f64,
+    ) -> Result<(Mat<f64>, usize), FmNetError> {
         let k = self.k;
         let rhs_norm = rhs.norm_l2();
         if rhs_norm == 0.0 {
