@@ -223,6 +223,25 @@ fn faust_registration_cut_is_valid() {
     eprintln!("plain geodesic balls that overshot by more than 0.02: {overshoot} of 5");
 }
 
+/// An untrained two-block FM-Net (fixed seed) with functional maps of size `k_net`, for shapes
+/// preprocessed with `params(k_card)`.
+fn small_model(k_net: usize, k_card: usize) -> heatcorr::fmnet::model_file::FmNetModel {
+    use heatcorr::fmnet::{FmNet, FmNetConfig};
+    let config = FmNetConfig {
+        blocks: 2,
+        init_seed: 7,
+        ..FmNetConfig::default()
+    };
+    heatcorr::fmnet::model_file::FmNetModel {
+        net: FmNet::init(&config, &burn::tensor::Device::flex()).unwrap(),
+        config,
+        k: k_net,
+        preprocess: Some(params(k_card)),
+        train: None,
+        precision: Default::default(),
+    }
+}
+
 /// `match --refine none` preprocesses only the eigenpairs the network reads (the model's k), not
 /// the card's larger k that ZoomOut uses. The map must not change: the first k eigenpairs do not
 /// depend on how many more were computed (a sign flip of a basis vector is absorbed by C).
@@ -231,24 +250,12 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
     use burn::tensor::Device;
     use heatcorr::correspond::{correspond, CorrespondOptions};
     use heatcorr::fmnet::model_file::FmNetModel;
-    use heatcorr::fmnet::{FmNet, FmNetConfig};
+    use heatcorr::fmnet::FmNet;
 
     let x = bumpy(3);
     let y = generate::bend(&x, 0.6);
     let (k_net, k_card) = (20, 40);
-    let config = FmNetConfig {
-        blocks: 2,
-        init_seed: 7,
-        ..FmNetConfig::default()
-    };
-    let model = FmNetModel {
-        net: FmNet::init(&config, &Device::flex()).unwrap(),
-        config,
-        k: k_net,
-        preprocess: Some(params(k_card)),
-        train: None,
-        precision: Default::default(),
-    };
+    let model = small_model(k_net, k_card);
     let opts = CorrespondOptions::default();
     let full = correspond(&model, &shape(&x, k_card), &shape(&y, k_card), &opts).unwrap();
     let (sx, sy) = (shape(&x, k_net), shape(&y, k_net));
@@ -333,26 +340,11 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
 /// computed ones give, through a shape file round trip; kept for another size, they are ignored.
 #[test]
 fn stored_orientation_operators_give_the_computed_map() {
-    use burn::tensor::Device;
     use heatcorr::correspond::{attach_orientation_operators, correspond, CorrespondOptions};
-    use heatcorr::fmnet::model_file::FmNetModel;
-    use heatcorr::fmnet::{FmNet, FmNetConfig};
 
     let x = bumpy(3);
     let y = generate::bend(&x, 0.6);
-    let config = FmNetConfig {
-        blocks: 2,
-        init_seed: 7,
-        ..FmNetConfig::default()
-    };
-    let model = FmNetModel {
-        net: FmNet::init(&config, &Device::flex()).unwrap(),
-        config,
-        k: 20,
-        preprocess: Some(params(40)),
-        train: None,
-        precision: Default::default(),
-    };
+    let model = small_model(20, 40);
     let opts = CorrespondOptions {
         fmap_orientation: Some(10.0),
         ..CorrespondOptions::default()
