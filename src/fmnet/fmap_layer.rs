@@ -1086,6 +1086,44 @@ mod tests {
         }
     }
 
+    /// The inner solves' system is the operator and the preconditioner seen in the preconditioner's
+    /// eigenbases: `U^T L(U Y V^T) V` and `U^T P(U G V^T) V`, to f32 rounding. (A wrong rotation
+    /// would not fail the solve, which would hand over to f64 and still converge, only slowly.)
+    #[test]
+    fn rotated_inner_system_is_the_operator_in_the_preconditioners_eigenbases() {
+        let (a, ox, oy, _) = random_system_parts(true);
+        let k = a.nrows();
+        let sys = OrientedSystem::new(a.as_ref(), &ox, &oy, 3.0, 1e-6)
+            .unwrap()
+            .unwrap();
+        let low = sys
+            .low
+            .as_ref()
+            .expect("a skew system has the rotated inner system");
+        let (u, v) = (&sys.parts.u, &sys.parts.v);
+        let y = Mat::<f64>::from_fn(k, k, |i, j| ((i * 7 + j * 3) % 5) as f64 - 2.0);
+        let y32 = Mat::<f32>::from_fn(k, k, |i, j| y[(i, j)] as f32);
+        let rel = |got: &Mat<f32>, want: &Mat<f64>| {
+            let got = Mat::<f64>::from_fn(k, k, |i, j| got[(i, j)] as f64);
+            (&got - want).norm_l2() / want.norm_l2()
+        };
+        let want = u.transpose() * sys.apply(&(u * &y * v.transpose())) * v;
+        let mut got = Mat::<f32>::zeros(k, k);
+        low.apply_into(
+            y32.as_ref(),
+            got.as_mut(),
+            &mut apply_buffers(k, sys.parts.d),
+        );
+        assert!(rel(&got, &want) < 1e-5, "operator: {}", rel(&got, &want));
+        let want = u.transpose() * sys.precondition(&(u * &y * v.transpose())) * v;
+        low.precondition_into(y32.as_ref(), got.as_mut());
+        assert!(
+            rel(&got, &want) < 1e-5,
+            "preconditioner: {}",
+            rel(&got, &want)
+        );
+    }
+
     /// The stacked products give the term-by-term `N(X)`, for non-symmetric operators and for
     /// skew ones (the short form), and `L(X) = X S + w N(X)` in both forms.
     #[test]
