@@ -631,6 +631,8 @@ fn batch_norm(z: &mut Batch, bn: &HostBn, keep: bool) -> Option<(Batch, Vec<f32>
 
 /// Batch norm's statistics of one feature (column): `(mean, 1/sqrt(var + eps))`, biased variance,
 /// both sums in f64 (two passes over the column: the mean first, then the squared deviations).
+/// Inlined into its callers so that it takes their target features.
+#[inline(always)]
 fn column_stats(col: &[f32]) -> (f32, f32) {
     let nf = col.len() as f64;
     let mean = lane_sum(col, |v| v as f64) / nf;
@@ -650,48 +652,69 @@ fn norm_residual_act(
 ) {
     let n = z.n;
     z.v.par_chunks_mut(n).enumerate().for_each(|(j, col)| {
-        let bj = bias[j];
-        for v in col.iter_mut() {
-            *v += bj;
-        }
         let res = residual.map(|r| &r.v[j * n..(j + 1) * n]);
-        let aff = bn.map(|bn| {
-            let (m, s) = column_stats(col);
-            [m, s, bn.gamma[j], bn.beta[j]]
-        });
-        column_norm_residual_act(col, aff, res, a);
+        let gb = bn.map(|bn| (bn.gamma[j], bn.beta[j]));
+        column_norm_residual_act(col, bias[j], gb, res, a);
     });
 }
 
+/// One column of [`norm_residual_act`]: the bias, batch norm's statistics (when `gb`, its gamma and
+/// beta, is given) and the fused update. The same code compiled for AVX-512, AVX2 and the portable
+/// baseline, chosen at run time: per element the same operations in the same order, so the same
+/// values whichever runs (no contraction into FMA; the statistics' eight partial sums keep their
+/// order). WHY the wider builds: the baseline build's SSE2 loops run at a quarter of the width,
+/// and on a thread whose vector registers a faer product left dirty (`simd_state`) every legacy-SSE
+/// instruction waits on the full register; VEX and EVEX code does not.
 fn column_norm_residual_act(
     col: &mut [f32],
-    aff: Option<[f32; 4]>,
+    bias: f32,
+    gb: Option<(f32, f32)>,
     res: Option<&[f32]>,
     a: Activation,
 ) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        return unsafe { column_norm_residual_act_avx2(col, aff, res, a) };
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { column_norm_residual_act_avx512(col, bias, gb, res, a) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { column_norm_residual_act_avx2(col, bias, gb, res, a) };
+        }
     }
-    column_norm_residual_act_portable(col, aff, res, a)
+    column_norm_residual_act_portable(col, bias, gb, res, a)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn column_norm_residual_act_avx512(
+    col: &mut [f32],
+    bias: f32,
+    gb: Option<(f32, f32)>,
+    res: Option<&[f32]>,
+    a: Activation,
+) {
+    column_norm_residual_act_portable(col, bias, gb, res, a)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn column_norm_residual_act_avx2(
     col: &mut [f32],
-    aff: Option<[f32; 4]>,
+    bias: f32,
+    gb: Option<(f32, f32)>,
     res: Option<&[f32]>,
     a: Activation,
 ) {
-    column_norm_residual_act_portable(col, aff, res, a)
+    column_norm_residual_act_portable(col, bias, gb, res, a)
 }
 
 #[inline(always)]
 fn column_norm_residual_act_portable(
     col: &mut [f32],
-    aff: Option<[f32; 4]>,
+    bias: f32,
+    gb: Option<(f32, f32)>,
     res: Option<&[f32]>,
     a: Activation,
 ) {
@@ -702,6 +725,13 @@ fn column_norm_residual_act_portable(
             Activation::Relu => x.max(0.0),
         }
     }
+    for v in col.iter_mut() {
+        *v += bias;
+    }
+    let aff = gb.map(|(g, b)| {
+        let (m, s) = column_stats(col);
+        [m, s, g, b]
+    });
     // each case its own loop, so that none branches per element
     match (aff, res) {
         (Some([m, s, g, b]), Some(r)) => {
@@ -791,13 +821,19 @@ fn activate(z: &mut Batch, a: Activation) {
     });
 }
 
-/// ELU over a slice, with AVX2 where the CPU has it (the portable build targets SSE2; the loop is the
-/// same code compiled twice, chosen at run time).
+/// ELU over a slice, with AVX-512 or AVX2 where the CPU has them (the portable build targets SSE2;
+/// the loop is the same code compiled three times, chosen at run time, the same values from each).
 fn elu_in_place(c: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above).
-        return unsafe { elu_avx2(c) };
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above).
+            return unsafe { elu_avx512(c) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { elu_avx2(c) };
+        }
     }
     elu_portable(c)
 }
@@ -808,6 +844,12 @@ fn elu_portable(c: &mut [f32]) {
         let x = *v;
         *v = x.max(0.0) + exp_nonpositive(x.min(0.0)) - 1.0;
     }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn elu_avx512(c: &mut [f32]) {
+    elu_portable(c)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -884,6 +926,64 @@ mod tests {
     use crate::fmnet::data::tensor_values;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+
+    /// The element-wise pass gives the same bits from each of its builds (AVX-512, AVX2, the
+    /// portable baseline), for every case of batch norm, residual and activation, on a column whose
+    /// length is not a multiple of any vector width and whose values reach ELU's clamp: a build that
+    /// contracted into FMA, reordered the statistics' sums or vectorised `exp` differently fails it.
+    #[test]
+    fn element_wise_pass_is_the_same_in_every_build() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let n = 1237;
+        let col: Vec<f32> = (0..n)
+            .map(|i| match i % 97 {
+                0 => -200.0,
+                1 => 0.0,
+                _ => rng.random_range(-6.0f32..6.0),
+            })
+            .collect();
+        let res: Vec<f32> = (0..n).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+        for a in [Activation::Elu, Activation::Relu] {
+            for gb in [None, Some((1.3f32, -0.2f32))] {
+                for r in [None, Some(&res[..])] {
+                    let mut want = col.clone();
+                    column_norm_residual_act_portable(&mut want, 0.37, gb, r, a);
+                    let mut builds = 0;
+                    #[cfg(target_arch = "x86_64")]
+                    {
+                        if std::arch::is_x86_feature_detected!("avx2") {
+                            let mut got = col.clone();
+                            // SAFETY: AVX2 checked just above.
+                            unsafe { column_norm_residual_act_avx2(&mut got, 0.37, gb, r, a) };
+                            assert_eq!(got, want, "avx2 {a:?} {gb:?} {}", r.is_some());
+                            builds += 1;
+                        }
+                        if std::arch::is_x86_feature_detected!("avx512f") {
+                            let mut got = col.clone();
+                            // SAFETY: AVX-512F checked just above.
+                            unsafe { column_norm_residual_act_avx512(&mut got, 0.37, gb, r, a) };
+                            assert_eq!(got, want, "avx512 {a:?} {gb:?} {}", r.is_some());
+                            builds += 1;
+                        }
+                    }
+                    // the dispatcher gives the same bits as well
+                    let mut got = col.clone();
+                    column_norm_residual_act(&mut got, 0.37, gb, r, a);
+                    assert_eq!(got, want);
+                    println!(
+                        "{a:?} bn {} residual {}: {builds} wider builds checked",
+                        gb.is_some(),
+                        r.is_some()
+                    );
+                }
+            }
+        }
+        let mut want = col.clone();
+        elu_portable(&mut want);
+        let mut got = col.clone();
+        elu_in_place(&mut got);
+        assert_eq!(got, want);
+    }
 
     /// A network with random weights, biases and batch-norm parameters (none at their defaults).
     fn random_net(cfg: &FmNetConfig, device: &Device, seed: u64) -> FmNet {
