@@ -1287,12 +1287,32 @@ fn training_helps_and_model_files_round_trip() {
         heatcorr::fmnet::infer::functional_map(&loaded, &other, &sy),
         Err(FmNetError::Config(_))
     ));
-    // tampered weights are refused
+    // tampered weights are refused: by the card's CRC-32C (new cards carry one) ...
     let w = dir.join("model.safetensors");
-    let mut bytes = std::fs::read(&w).unwrap();
+    let good = std::fs::read(&w).unwrap();
+    let card_path = dir.join("card.json");
+    let mut card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&card_path).unwrap()).unwrap();
+    assert_eq!(
+        card["weights_crc32c"].as_u64(),
+        Some(crc32c::crc32c(&good) as u64)
+    );
+    let mut bytes = good.clone();
     let last = bytes.len() - 1;
     bytes[last] ^= 1;
-    std::fs::write(&w, bytes).unwrap();
+    std::fs::write(&w, &bytes).unwrap();
+    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
+    // ... and, in a card written before the CRC, by its SHA-256, which such a load still checks
+    card.as_object_mut().unwrap().remove("weights_crc32c");
+    std::fs::write(&card_path, card.to_string()).unwrap();
+    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
+    std::fs::write(&w, &good).unwrap();
+    let old_card = load_model(&dir).unwrap();
+    let c3 = heatcorr::fmnet::infer::functional_map(&old_card, &sx, &sy).unwrap();
+    assert_eq!((&c1 - &c3).norm_max(), 0.0);
+    // a CRC that names other weights is refused even where the SHA-256 matches
+    card["weights_crc32c"] = (crc32c::crc32c(&good) ^ 1).into();
+    std::fs::write(&card_path, card.to_string()).unwrap();
     assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
     assert!(load_model(&dir.join("missing")).is_err());
     std::fs::remove_dir_all(dir).ok();

@@ -1,5 +1,14 @@
 //! Model files: a directory with the weights (`model.safetensors`, written by burn-store) and a JSON
-//! card (`card.json`: architecture, k, preprocessing and training parameters, SHA-256 of the weights).
+//! card (`card.json`: architecture, k, preprocessing and training parameters, the SHA-256 and the
+//! CRC-32C of the weights).
+//!
+//! Loading checks the weights against the card's CRC-32C when it has one, else against its SHA-256
+//! (cards written before the CRC). WHY: the check is there to refuse a corrupt, truncated or
+//! mismatched weights file, which a 32-bit CRC detects as surely as the SHA-256 does (anyone able to
+//! replace the weights could replace the card too, so the digest guards against accidents, not
+//! adversaries), and the SHA-256 of the 7 MB weights is a real share of `match` on CPUs without SHA
+//! instructions: 100 ms against under 2 ms for the CRC on a 2-core Skylake Xeon (2026-12-19). The
+//! SHA-256 stays in the card as the weights' name.
 
 use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};
@@ -56,6 +65,9 @@ struct ModelCard {
     train: Option<TrainConfig>,
     weights_file: String,
     weights_sha256: String,
+    /// CRC-32C (Castagnoli) of the weights file; what a load checks when present.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    weights_crc32c: Option<u32>,
     #[serde(default, skip_serializing_if = "is_f32")]
     inference_precision: Precision,
 }
@@ -122,6 +134,7 @@ pub fn save_model(dir: &Path, model: &FmNetModel) -> Result<(), FmNetError> {
         train: model.train.clone(),
         weights_file: WEIGHTS.into(),
         weights_sha256: sha256_hex(&weights),
+        weights_crc32c: Some(crc32c::crc32c(&weights)),
         inference_precision: model.precision,
     };
     write_atomically(&dir.join(WEIGHTS), &weights)?;
@@ -177,7 +190,11 @@ pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetErr
         ));
     }
     let weights = std::fs::read(dir.join(&card.weights_file))?;
-    if sha256_hex(&weights) != card.weights_sha256 {
+    let matches = match card.weights_crc32c {
+        Some(crc) => crc32c::crc32c(&weights) == crc,
+        None => sha256_hex(&weights) == card.weights_sha256,
+    };
+    if !matches {
         return Err(FmNetError::Format(
             "weights do not match the hash in the model card".into(),
         ));
