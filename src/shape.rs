@@ -124,6 +124,8 @@ pub enum ShapeFileError {
     UnsupportedVersion(u32),
     #[error("shape file is truncated or corrupt: {0}")]
     Corrupt(String),
+    #[error("cannot read shape file: {0}")]
+    Io(#[from] std::io::Error),
 }
 
 #[derive(Serialize, Deserialize)]
@@ -233,13 +235,7 @@ impl Shape {
 
     /// Read a shape written by [`Shape::to_bytes`], verifying version, sizes and checksum.
     pub fn from_bytes(bytes: &[u8]) -> Result<Shape, ShapeFileError> {
-        if bytes.len() < 20 || &bytes[..8] != MAGIC {
-            return Err(ShapeFileError::NotAShapeFile);
-        }
-        let version = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
-        if !(1..=SHAPE_FORMAT_VERSION).contains(&version) {
-            return Err(ShapeFileError::UnsupportedVersion(version));
-        }
+        let version = check_prefix(bytes)?;
         if bytes.len() < 20 + checksum_len(version) {
             return Err(ShapeFileError::Corrupt("too short".into()));
         }
@@ -251,7 +247,7 @@ impl Shape {
                 1 => <sha2::Sha256 as sha2::Digest>::digest(body).as_slice() == digest,
                 _ => crc32c::crc32c(body).to_le_bytes() == digest,
             },
-            || Self::parse_body(body),
+            || Self::parse_body(&mut MemorySource { b: body }),
         );
         if !checksum_ok {
             return Err(ShapeFileError::Corrupt("checksum mismatch".into()));
@@ -259,17 +255,62 @@ impl Shape {
         parsed
     }
 
-    /// The header and arrays of a shape file without its trailing checksum.
-    fn parse_body(body: &[u8]) -> Result<Shape, ShapeFileError> {
-        if body.len() < 20 {
+    /// Read a shape file from disk: [`Shape::from_bytes`] of its contents, but a version-2 file is
+    /// decoded as it is read, in pieces of at most [`READ_PIECE`] bytes, its CRC-32C taken on the
+    /// way. WHY: the whole file in memory first (18.5 MB for a FAUST shape) is a second copy of
+    /// every array in fresh memory, and fresh pages cost more than the decoding here. Version-1
+    /// files (SHA-256) are read whole and checked beside the parse, as before.
+    pub fn read_file(path: &std::path::Path) -> Result<Shape, ShapeFileError> {
+        use std::io::{Read, Seek, SeekFrom};
+        let mut file = std::fs::File::open(path)?;
+        let total = file.metadata()?.len();
+        let mut prefix = [0u8; 20];
+        let got = read_up_to(&mut file, &mut prefix)?;
+        let version = check_prefix(&prefix[..got])?;
+        let total = usize::try_from(total).map_err(|_| ShapeFileError::Corrupt("size".into()))?;
+        if version == 1 || total < 20 + checksum_len(version) {
+            let mut bytes = prefix[..got].to_vec();
+            file.read_to_end(&mut bytes)?;
+            return Self::from_bytes(&bytes);
+        }
+        file.seek(SeekFrom::Start(0))?;
+        let mut src = FileSource {
+            file,
+            piece: Vec::new(),
+            left: total - 4,
+            crc: 0,
+        };
+        let shape = Self::parse_body(&mut src)?;
+        if src.left != 0 {
+            return Err(ShapeFileError::Corrupt(
+                "array sizes do not match the header".into(),
+            ));
+        }
+        let mut trailer = [0u8; 5];
+        let got = read_up_to(&mut src.file, &mut trailer)?;
+        if got != 4 {
+            // the file changed size while it was read
+            return Err(ShapeFileError::Corrupt("file length".into()));
+        }
+        if trailer[..4] != src.crc.to_le_bytes() {
+            return Err(ShapeFileError::Corrupt("checksum mismatch".into()));
+        }
+        Ok(shape)
+    }
+
+    /// The header and arrays of a shape file without its trailing checksum, from `src`.
+    fn parse_body(src: &mut impl Source) -> Result<Shape, ShapeFileError> {
+        let body_len = src.len();
+        if body_len < 20 {
             return Err(ShapeFileError::Corrupt("too short".into()));
         }
-        let hlen = u64::from_le_bytes(body[12..20].try_into().unwrap()) as usize;
-        let hend = 20usize
-            .checked_add(hlen)
-            .filter(|&e| e <= body.len())
+        let hlen = u64::from_le_bytes(src.take(20)?[12..20].try_into().unwrap());
+        let hlen = usize::try_from(hlen)
+            .ok()
+            .filter(|&l| l <= body_len - 20)
             .ok_or_else(|| ShapeFileError::Corrupt("header length".into()))?;
-        let h: Header = serde_json::from_slice(&body[20..hend])
+        let hend = 20 + hlen;
+        let h: Header = serde_json::from_slice(src.take(hlen)?)
             .map_err(|e| ShapeFileError::Corrupt(format!("header: {e}")))?;
         let (n, nf, k, nu) = (h.n_vertices, h.n_faces, h.k, h.upload_vertices);
         let [ko, no] = h.orientation.unwrap_or([0, 0]);
@@ -293,49 +334,82 @@ impl Shape {
         let expected = sizes
             .iter()
             .try_fold(0usize, |acc, &x| x.and_then(|x| acc.checked_add(x)));
-        if expected != Some(body.len() - hend) {
+        if expected != Some(body_len - hend) {
             return Err(ShapeFileError::Corrupt(
                 "array sizes do not match the header".into(),
             ));
         }
-        let mut r = Reader { b: &body[hend..] };
-        let positions = (0..n).map(|_| [r.f64(), r.f64(), r.f64()]).collect();
-        let faces: Vec<[u32; 3]> = (0..nf).map(|_| [r.u32(), r.u32(), r.u32()]).collect();
-        let upload_lift = (0..nu)
-            .map(|_| LiftPoint {
-                triangle: r.u32(),
-                bary: [r.f32(), r.f32(), r.f32()],
-                nearest: r.u32(),
-            })
-            .collect();
-        let processing_to_upload = (0..n).map(|_| r.u32()).collect();
-        let mass = (0..n).map(|_| r.f64()).collect();
-        let eigenvalues = (0..k).map(|_| r.f64()).collect();
+        // from here on every array fits in what the source holds (its length was checked)
+        let mut positions = Vec::with_capacity(n);
+        records(src, n, 24, |b| {
+            positions.extend(
+                b.chunks_exact(24)
+                    .map(|c| [f64_at(c, 0), f64_at(c, 8), f64_at(c, 16)]),
+            )
+        })?;
+        let mut faces: Vec<[u32; 3]> = Vec::with_capacity(nf);
+        records(src, nf, 12, |b| {
+            faces.extend(
+                b.chunks_exact(12)
+                    .map(|c| [u32_at(c, 0), u32_at(c, 4), u32_at(c, 8)]),
+            )
+        })?;
+        let mut upload_lift = Vec::with_capacity(nu);
+        records(src, nu, 20, |b| {
+            upload_lift.extend(b.chunks_exact(20).map(|c| LiftPoint {
+                triangle: u32_at(c, 0),
+                bary: [f32_at(c, 4), f32_at(c, 8), f32_at(c, 12)],
+                nearest: u32_at(c, 16),
+            }))
+        })?;
+        let mut processing_to_upload = Vec::with_capacity(n);
+        records(src, n, 4, |b| {
+            processing_to_upload.extend(b.chunks_exact(4).map(|c| u32_at(c, 0)))
+        })?;
+        let mut mass = Vec::with_capacity(n);
+        records(src, n, 8, |b| {
+            mass.extend(b.chunks_exact(8).map(|c| f64_at(c, 0)))
+        })?;
+        let mut eigenvalues = Vec::with_capacity(k);
+        records(src, k, 8, |b| {
+            eigenvalues.extend(b.chunks_exact(8).map(|c| f64_at(c, 0)))
+        })?;
         let mut eigenvectors = faer::Mat::<f64>::zeros(n, k);
         for j in 0..k {
-            r.f64s_into(
+            f64s_into(
+                src,
                 eigenvectors
                     .col_mut(j)
                     .try_as_col_major_mut()
                     .unwrap()
                     .as_slice_mut(),
-            );
+            )?;
         }
-        let shot = r.f32s(n * 352);
-        let shot_invalid = (0..n).map(|_| r.u8() != 0).collect();
-        let orientation = h.orientation.map(|_| OrientationOperators {
-            k: ko,
-            ops: (0..no)
-                .map(|_| {
+        let mut shot = Vec::with_capacity(n * 352);
+        records(src, n * 352, 4, |b| {
+            shot.extend(b.chunks_exact(4).map(|c| f32_at(c, 0)))
+        })?;
+        let mut shot_invalid = Vec::with_capacity(n);
+        records(src, n, 1, |b| {
+            shot_invalid.extend(b.iter().map(|&v| v != 0))
+        })?;
+        let orientation = match h.orientation {
+            None => None,
+            Some(_) => {
+                let mut ops = Vec::with_capacity(no);
+                for _ in 0..no {
                     let mut op = faer::Mat::<f64>::zeros(ko, ko);
                     for j in 0..ko {
-                        let col = op.col_mut(j).try_as_col_major_mut().unwrap();
-                        r.f64s_into(col.as_slice_mut());
+                        f64s_into(
+                            src,
+                            op.col_mut(j).try_as_col_major_mut().unwrap().as_slice_mut(),
+                        )?;
                     }
-                    op
-                })
-                .collect(),
-        });
+                    ops.push(op);
+                }
+                Some(OrientationOperators { k: ko, ops })
+            }
+        };
         if faces.iter().flatten().any(|&v| v as usize >= n) {
             return Err(ShapeFileError::Corrupt("face index out of range".into()));
         }
@@ -367,44 +441,134 @@ impl Shape {
     }
 }
 
-/// Sequential little-endian reads over a buffer whose length was checked up front.
-struct Reader<'a> {
+/// The magic and version at the start of a shape file (`bytes` may be the file's first bytes only).
+fn check_prefix(bytes: &[u8]) -> Result<u32, ShapeFileError> {
+    if bytes.len() < 20 || &bytes[..8] != MAGIC {
+        return Err(ShapeFileError::NotAShapeFile);
+    }
+    let version = u32::from_le_bytes(bytes[8..12].try_into().unwrap());
+    if !(1..=SHAPE_FORMAT_VERSION).contains(&version) {
+        return Err(ShapeFileError::UnsupportedVersion(version));
+    }
+    Ok(version)
+}
+
+/// Fills `buf` from `r` as far as the data goes; the number of bytes read.
+fn read_up_to(r: &mut impl std::io::Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut got = 0;
+    while got < buf.len() {
+        match r.read(&mut buf[got..]) {
+            Ok(0) => break,
+            Ok(m) => got += m,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(got)
+}
+
+/// Largest piece a [`FileSource`] reads at once (whole records of every array fit in it).
+pub const READ_PIECE: usize = 1 << 18;
+
+/// The bytes of a shape file's body (everything before the checksum), in order.
+trait Source {
+    /// Bytes of the body not yet taken.
+    fn len(&self) -> usize;
+    /// The next `n` bytes of the body; an error if fewer are left.
+    fn take(&mut self, n: usize) -> Result<&[u8], ShapeFileError>;
+}
+
+/// A body held in memory.
+struct MemorySource<'a> {
     b: &'a [u8],
 }
 
-impl Reader<'_> {
-    fn take<const N: usize>(&mut self) -> [u8; N] {
-        let (h, t) = self.b.split_at(N);
-        self.b = t;
-        h.try_into().unwrap()
+impl Source for MemorySource<'_> {
+    fn len(&self) -> usize {
+        self.b.len()
     }
-    fn f64(&mut self) -> f64 {
-        f64::from_le_bytes(self.take())
-    }
-    fn f32(&mut self) -> f32 {
-        f32::from_le_bytes(self.take())
-    }
-    fn u32(&mut self) -> u32 {
-        u32::from_le_bytes(self.take())
-    }
-    fn u8(&mut self) -> u8 {
-        self.take::<1>()[0]
-    }
-    /// The next `out.len()` f64 values, in bulk (the eigenvectors are most of a file).
-    fn f64s_into(&mut self, out: &mut [f64]) {
-        let (h, t) = self.b.split_at(out.len() * 8);
-        self.b = t;
-        for (o, c) in out.iter_mut().zip(h.chunks_exact(8)) {
-            *o = f64::from_le_bytes(c.try_into().unwrap());
+    fn take(&mut self, n: usize) -> Result<&[u8], ShapeFileError> {
+        if n > self.b.len() {
+            return Err(ShapeFileError::Corrupt("too short".into()));
         }
-    }
-    fn f32s(&mut self, n: usize) -> Vec<f32> {
-        let (h, t) = self.b.split_at(n * 4);
+        let (h, t) = self.b.split_at(n);
         self.b = t;
-        h.chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
-            .collect()
+        Ok(h)
     }
+}
+
+/// A body read from a file piece by piece into one reused buffer, its CRC-32C taken as it passes.
+struct FileSource {
+    file: std::fs::File,
+    piece: Vec<u8>,
+    /// Bytes of the body not yet taken.
+    left: usize,
+    crc: u32,
+}
+
+impl Source for FileSource {
+    fn len(&self) -> usize {
+        self.left
+    }
+    fn take(&mut self, n: usize) -> Result<&[u8], ShapeFileError> {
+        if n > self.left {
+            return Err(ShapeFileError::Corrupt("too short".into()));
+        }
+        if self.piece.len() < n {
+            self.piece.resize(n, 0);
+        }
+        let got = read_up_to(&mut self.file, &mut self.piece[..n])?;
+        if got < n {
+            return Err(ShapeFileError::Corrupt("truncated".into()));
+        }
+        self.left -= n;
+        self.crc = crc32c::crc32c_append(self.crc, &self.piece[..n]);
+        Ok(&self.piece[..n])
+    }
+}
+
+/// Calls `f` with the next `count` records of `size` bytes, whole records a piece, at most
+/// [`READ_PIECE`] bytes a piece.
+fn records(
+    src: &mut impl Source,
+    count: usize,
+    size: usize,
+    mut f: impl FnMut(&[u8]),
+) -> Result<(), ShapeFileError> {
+    let per = (READ_PIECE / size).max(1);
+    let mut left = count;
+    while left > 0 {
+        let m = left.min(per);
+        f(src.take(m * size)?);
+        left -= m;
+    }
+    Ok(())
+}
+
+/// The next `out.len()` f64 values, in bulk (the eigenvectors are most of a file).
+fn f64s_into(src: &mut impl Source, out: &mut [f64]) -> Result<(), ShapeFileError> {
+    let mut at = 0;
+    records(src, out.len(), 8, |b| {
+        for (o, c) in out[at..].iter_mut().zip(b.chunks_exact(8)) {
+            *o = f64_at(c, 0);
+        }
+        at += b.len() / 8;
+    })
+}
+
+#[inline(always)]
+fn f64_at(b: &[u8], i: usize) -> f64 {
+    f64::from_le_bytes(b[i..i + 8].try_into().unwrap())
+}
+
+#[inline(always)]
+fn f32_at(b: &[u8], i: usize) -> f32 {
+    f32::from_le_bytes(b[i..i + 4].try_into().unwrap())
+}
+
+#[inline(always)]
+fn u32_at(b: &[u8], i: usize) -> u32 {
+    u32::from_le_bytes(b[i..i + 4].try_into().unwrap())
 }
 
 #[cfg(test)]
@@ -520,6 +684,69 @@ mod tests {
             Shape::from_bytes(&bad.to_bytes()),
             Err(ShapeFileError::Corrupt(_))
         ));
+    }
+
+    /// A shape file read from disk piece by piece is the shape [`Shape::from_bytes`] reads, with
+    /// pieces smaller than the arrays (a 300-vertex shape's SHOT is 0.4 MB, the piece 0.25 MB); a
+    /// torn, altered, extended or version-1 file gives what `from_bytes` gives.
+    #[test]
+    fn files_read_in_pieces_are_the_shape() {
+        let dir = std::env::temp_dir().join(format!("heatcorr-shape-file-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("s.hcs");
+        let mut s = with_orientation(sample_shape());
+        s.mesh = generate::icosphere(3);
+        let n = s.mesh.positions.len();
+        s.processing_to_upload = (0..n as u32).collect();
+        s.mass = (0..n).map(|i| i as f64 * 0.01).collect();
+        s.eigenvectors = faer::Mat::from_fn(n, s.k(), |i, j| (i * 5 + j) as f64 / 7.0);
+        s.shot = (0..n * 352).map(|i| (i % 13) as f32 / 3.0).collect();
+        s.shot_invalid = (0..n).map(|i| i % 4 == 0).collect();
+        assert!(n * 352 * 4 > READ_PIECE);
+        let b = s.to_bytes();
+        std::fs::write(&path, &b).unwrap();
+        let r = Shape::read_file(&path).unwrap();
+        let m = Shape::from_bytes(&b).unwrap();
+        for x in [&r, &m] {
+            assert_eq!(x.mesh, s.mesh);
+            assert_eq!(x.upload_lift, s.upload_lift);
+            assert_eq!(x.processing_to_upload, s.processing_to_upload);
+            assert_eq!(x.mass, s.mass);
+            assert_eq!(x.eigenvalues, s.eigenvalues);
+            assert_eq!(x.eigenvectors, s.eigenvectors);
+            assert_eq!(x.shot, s.shot);
+            assert_eq!(x.shot_invalid, s.shot_invalid);
+            assert_eq!(x.orientation, s.orientation);
+            assert_eq!(x.warnings, s.warnings);
+        }
+        let refused = |bytes: &[u8]| {
+            std::fs::write(&path, bytes).unwrap();
+            Shape::read_file(&path).is_err() && Shape::from_bytes(bytes).is_err()
+        };
+        for cut in [0, 7, 19, 20, 100, b.len() / 2, b.len() - 5, b.len() - 1] {
+            assert!(refused(&b[..cut]), "cut at {cut}");
+        }
+        for at in [30, b.len() / 3, b.len() - 2] {
+            let mut flipped = b.clone();
+            flipped[at] ^= 1;
+            assert!(refused(&flipped), "flipped at {at}");
+        }
+        let mut longer = b.clone();
+        longer.push(0);
+        assert!(refused(&longer));
+        // version 1: read whole, SHA-256 checked
+        let mut v1 = sample_shape().to_bytes();
+        v1.truncate(v1.len() - 4);
+        v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let digest = <sha2::Sha256 as sha2::Digest>::digest(&v1);
+        v1.extend_from_slice(&digest);
+        std::fs::write(&path, &v1).unwrap();
+        assert_eq!(Shape::read_file(&path).unwrap().shot, sample_shape().shot);
+        assert!(matches!(
+            Shape::read_file(&dir.join("missing.hcs")),
+            Err(ShapeFileError::Io(_))
+        ));
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     /// Version 1 files (SHA-256 trailer, no operators: what the service stored before version 2)

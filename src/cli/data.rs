@@ -45,10 +45,10 @@ pub fn load_shape(
     limits: &ReadOptions,
     cache: Option<&Path>,
 ) -> Result<Shape, String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     if is_shape_file(path) {
-        return Shape::from_bytes(&bytes).map_err(|e| format!("{}: {e}", path.display()));
+        return Shape::read_file(path).map_err(|e| format!("{}: {e}", path.display()));
     }
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let key = format!(
         "{}-{}",
         content_hash(&bytes),
@@ -56,10 +56,8 @@ pub fn load_shape(
     );
     let cached = cache.map(|d| d.join(format!("{key}.{SHAPE_EXT}")));
     if let Some(c) = &cached {
-        if let Ok(b) = std::fs::read(c) {
-            if let Ok(s) = Shape::from_bytes(&b) {
-                return Ok(s);
-            }
+        if let Ok(s) = Shape::read_file(c) {
+            return Ok(s);
         }
     }
     let (shape, _) = pipeline::preprocess(&bytes, io::format_from_extension(path), params, limits)
