@@ -7,8 +7,8 @@
 //! mismatched weights file, which a 32-bit CRC detects as surely as the SHA-256 does (anyone able to
 //! replace the weights could replace the card too, so the digest guards against accidents, not
 //! adversaries), and the SHA-256 of the 7 MB weights is a real share of `match` on CPUs without SHA
-//! instructions: 100 ms against under 2 ms for the CRC on a 2-core Skylake Xeon (2026-12-19). The
-//! SHA-256 stays in the card as the weights' name.
+//! instructions: 100 ms on a 2-core Skylake Xeon (2026-12-19), where `match`'s model load fell from
+//! 116-190 ms to 56 ms with the CRC. The SHA-256 stays in the card as the weights' name.
 
 use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};
