@@ -4,9 +4,9 @@
 //!
 //! Loading checks the weights against the card's CRC-32C when it has one, else against its SHA-256
 //! (cards written before the CRC). WHY: the check is there to refuse a corrupt, truncated or
-//! mismatched weights file, which a 32-bit CRC detects as surely as the SHA-256 does (anyone able to
-//! replace the weights could replace the card too, so the digest guards against accidents, not
-//! adversaries), and the SHA-256 of the 7 MB weights is a real share of `match` on CPUs without SHA
+//! mismatched weights file, which a 32-bit CRC catches too (every burst of up to 32 flipped bits;
+//! other damage but for a chance of 2^-32); anyone able to replace the weights could replace the
+//! card as well, so neither digest guards against an adversary. And the SHA-256 of the 7 MB weights is a real share of `match` on CPUs without SHA
 //! instructions: 100 ms on a 2-core Skylake Xeon (2026-12-19), where `match`'s model load fell from
 //! 116-190 ms to 56 ms with the CRC. The SHA-256 stays in the card as the weights' name.
 
