@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Heat decay or a fixed t, trained through the orientation-aware solve (README "Training through the
+# solve"). The paper's comparison had been run only with the plain solve (README "Training
+# objectives"), where a fixed t = 0.01 beat heat decay alone at 800 iterations; the default model
+# (through the solve) decays from t = 0.01 to 0.001 at iteration 400.
+#
+# Arm (written 2026-12-19 22:21 UTC, before it was trained or evaluated):
+#   fixed01  the default's run (data, network, seed 1, 1500 vertices, 800 iterations, --orientation
+#            1000, --fmap-orientation 100) with a fixed t = 0.01 (no decay).
+# Evaluated with the solve it was trained with (--fmap-orientation 100).
+# Rule: it replaces the default only if, on the validation pairs (remeshed person 7, --gt vts, 500
+# points), it beats the default as it ships (9.57 alone, 2.808 with zoomout-select) both alone and
+# with zoomout-select. The test pairs are run once, and only if it does.
+# Usage: eval/experiments/fmap_orientation_fixed_t.sh OUT_DIR [test]
+#        (release build; CACHE=dir reuses preprocessed shapes)
+set -euo pipefail
+out=${1:?output directory}; split=${2:-validation}
+bin=${BIN:-target/release/heatcorr}
+data=${DATA:-../shared/data/faust}
+cache=()
+[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
+source "$(dirname "$0")/faust_sets.sh"
+mkdir -p "$out"
+arm=fixed01
+model="$out/$arm"
+if [ ! -f "$model/model.safetensors" ]; then
+  "$bin" train --data "${train_set[@]}" --validate "${val_set[@]}" --vertices 1500 --batch-norm \
+    --lr 1e-3 --fmap-k 120 --checkpoint-every 0 --orientation 1000 --fmap-orientation 100 \
+    --iterations 800 --seed 1 --schedule 0:0.01 "${cache[@]}" --out "$model" \
+    > "$out/$arm.train.log" 2>&1
+fi
+methods=network,network-zoomout,network-zoomout-select
+case $split in
+  validation) "$bin" eval --pairs eval/faust_remeshed_person7_pairs.txt --gt vts --sample 500 --model "$model" \
+      --fmap-orientation 100 --method "$methods" "${cache[@]}" > "$out/$arm.validation.json" 2> "$out/$arm.validation.log" ;;
+  test) "$bin" eval --pairs eval/faust_registrations_test_pairs.txt --gt identity --sample 500 --model "$model" \
+      --fmap-orientation 100 --method "$methods" "${cache[@]}" --plot "$out/$arm.test.svg" > "$out/$arm.test.json" 2> "$out/$arm.test.log" ;;
+esac
