@@ -104,6 +104,56 @@ fn descriptor_zoomout_recovers_a_moved_and_relabelled_copy() {
     assert!(inverse_ok as f64 > 0.99 * n as f64);
 }
 
+/// The descriptor nearest-neighbour baseline, on SHOT as it is and heat-diffused: both are invariant
+/// to rigid motions and relabelling (diffusion is intrinsic, and `Phi Phi^T` does not depend on the
+/// eigenvectors' signs), so a moved, relabelled copy maps to itself; on a bent copy the blend gives
+/// another map (the option is not a no-op).
+#[test]
+fn descriptor_nearest_neighbour_maps_a_moved_relabelled_copy_with_and_without_diffusion() {
+    use heatcorr::descriptors::diffusion::DescriptorDiffusion;
+    let x = bumpy(4);
+    let n = x.positions.len();
+    // the moved copy of `descriptor_zoomout_recovers_a_moved_and_relabelled_copy`
+    let perm = random_perm(n, 3);
+    let faces: Vec<usize> = random_perm(x.faces.len(), 4)
+        .into_iter()
+        .map(|f| f as usize)
+        .collect();
+    let y = generate::permuted(
+        &generate::rigid(&x, [0.3, -0.7, 1.1], [2.0, -1.0, 0.5]),
+        &perm,
+        &faces,
+    );
+    let (sx, sy) = (shape(&x, 40), shape(&y, 40));
+    let d = DescriptorDiffusion {
+        t: 0.002,
+        beta: 0.5,
+    };
+    for diffusion in [None, Some((d, 30))] {
+        let (map, pm) = baseline::descriptor_nearest_neighbour_lifted(&sx, &sy, diffusion).unwrap();
+        assert_eq!((map.len(), pm.len()), (n, sx.n_vertices()));
+        let exact = (0..n).filter(|&i| map[i] == perm[i]).count();
+        assert!(
+            exact as f64 > 0.99 * n as f64,
+            "{diffusion:?}: {exact} of {n}"
+        );
+    }
+    // the blend moved the descriptors: a different map on a bent copy
+    let bent = shape(&generate::bend(&x, 0.4), 40);
+    let (plain, _) = baseline::descriptor_nearest_neighbour_lifted(&sx, &bent, None).unwrap();
+    let (diffused, _) =
+        baseline::descriptor_nearest_neighbour_lifted(&sx, &bent, Some((d, 30))).unwrap();
+    let truth: Vec<u32> = (0..n as u32).collect();
+    let (e_plain, e_diffused) = (
+        mean_distance(&bent, &plain, &truth),
+        mean_distance(&bent, &diffused, &truth),
+    );
+    assert!(plain != diffused);
+    eprintln!("bent copy: mean distance {e_plain:.4} (SHOT) vs {e_diffused:.4} (diffused)");
+    // more eigenpairs than the shape has: an error, not a panic
+    assert!(baseline::descriptor_nearest_neighbour_lifted(&sx, &sy, Some((d, 41))).is_err());
+}
+
 #[test]
 fn descriptor_zoomout_improves_on_descriptors_for_a_bent_copy() {
     // a near-isometric deformation: SHOT changes, the nearest neighbour makes errors, ZoomOut

@@ -17,6 +17,9 @@
 #    --input-diffusion at the choice. It replaces the default only if, on the validation pairs
 #    (remeshed person 7, --gt vts, 500 points), it beats the default as it ships (9.57 alone, 2.808
 #    with zoomout-select) both alone and with zoomout-select. The test pairs are run once, only then.
+# Outcome (2026-12-20 01:43 UTC): the gate failed (best tuning variant t = 0.003, beta = 0.5: 14.93
+# against 15.68 for SHOT, 4.8 %), so the arm was not trained and `train --input-diffusion` was not
+# added to the code: the train, validation and test steps below do not run as they stand.
 # Usage: eval/experiments/input_diffusion.sh OUT_DIR probe
 #        eval/experiments/input_diffusion.sh OUT_DIR train T,BETA
 #        eval/experiments/input_diffusion.sh OUT_DIR validation|test

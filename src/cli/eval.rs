@@ -46,6 +46,8 @@ pub enum Method {
     /// No network (pyFM style): SHOT nearest neighbour -> its k = 20 functional map -> ZoomOut
     /// (k 20 -> the shapes' k, step 5).
     DescriptorZoomout,
+    /// No network, no refinement: SHOT nearest neighbour alone (lifted to the uploaded vertices).
+    DescriptorNn,
 }
 
 impl Method {
@@ -55,6 +57,7 @@ impl Method {
             Method::NetworkZoomout => "network-zoomout",
             Method::NetworkZoomoutSelect => "network-zoomout-select",
             Method::DescriptorZoomout => "descriptor-zoomout",
+            Method::DescriptorNn => "descriptor-nn",
         }
     }
 }
@@ -92,6 +95,10 @@ pub struct EvalArgs {
     /// Cache preprocessed shapes here.
     #[arg(long)]
     pub cache: Option<PathBuf>,
+    /// For `descriptor-nn`: SHOT heat-diffused in the model's k eigenpairs and blended, "T,BETA"
+    /// (`train --input-diffusion`), instead of SHOT as it is.
+    #[arg(long)]
+    pub descriptor_diffusion: Option<heatcorr::descriptors::diffusion::DescriptorDiffusion>,
     /// Evaluate at most this many source points per pair (evenly spaced through the ground-truth
     /// list; 0 = all). Each distinct ground-truth point costs one geodesic source.
     #[arg(long, default_value_t = 1000)]
@@ -366,6 +373,18 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                     let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
                     selection = c.selection.clone();
                     (c.map, c.confidence, c.timings_ms.total, c.processing_map)
+                }
+                Method::DescriptorNn => {
+                    let t0 = std::time::Instant::now();
+                    let (map, pm) = baseline::descriptor_nearest_neighbour_lifted(
+                        &s,
+                        &t,
+                        args.descriptor_diffusion.map(|d| (d, model.k)),
+                    )
+                    .map_err(|e| e.to_string())?;
+                    let ms = t0.elapsed().as_secs_f64() * 1e3;
+                    // no confidence: the baseline has no functional map to measure it by
+                    (map, vec![0f32; s.upload_vertices], ms, pm)
                 }
                 Method::DescriptorZoomout => {
                     let zo = ZoomOutParams {

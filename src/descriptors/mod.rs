@@ -1,6 +1,7 @@
 //! Per-vertex shape descriptors: SHOT (the network's input) and the wave kernel signature (for the
 //! orientation-aware training term).
 
+pub mod diffusion;
 pub mod normals;
 pub mod shot;
 pub mod wks;

@@ -7,6 +7,7 @@
 //!
 //! It tells what the network adds over raw descriptors under the same refinement.
 
+use crate::descriptors::diffusion::{diffuse_descriptors, DescriptorDiffusion};
 use crate::matching::{self, MatchingError, ZoomOutInit, ZoomOutParams};
 use crate::shape::Shape;
 use std::time::Instant;
@@ -37,6 +38,47 @@ pub fn descriptor_nearest_neighbour(
     target: &Shape,
 ) -> Result<Vec<u32>, MatchingError> {
     matching::descriptor_point_map(&source.shot, &target.shot, SHOT_DIM)
+}
+
+/// The descriptor nearest-neighbour map alone, lifted to the uploaded vertex orders (one target
+/// vertex per uploaded source vertex) and on the processing meshes. With `diffusion`, both shapes'
+/// SHOT is first heat-diffused and blended in their first `k` eigenpairs
+/// (`descriptors::diffusion`): a probe of how much wider context tells points apart.
+pub fn descriptor_nearest_neighbour_lifted(
+    source: &Shape,
+    target: &Shape,
+    diffusion: Option<(DescriptorDiffusion, usize)>,
+) -> Result<(Vec<u32>, Vec<u32>), MatchingError> {
+    let processing_map = match diffusion {
+        None => descriptor_nearest_neighbour(source, target)?,
+        Some((d, k)) => {
+            let diffused = |s: &Shape| -> Result<Vec<f32>, MatchingError> {
+                if s.eigenvalues.len() < k || s.eigenvectors.ncols() < k {
+                    return Err(MatchingError::DimensionMismatch {
+                        what: format!(
+                            "diffusion in {k} eigenpairs, the shape has {}",
+                            s.eigenvalues.len()
+                        ),
+                    });
+                }
+                Ok(diffuse_descriptors(
+                    s.eigenvectors.as_ref().subcols(0, k),
+                    &s.eigenvalues[..k],
+                    &s.mass,
+                    &s.shot,
+                    SHOT_DIM,
+                    d,
+                ))
+            };
+            matching::descriptor_point_map(&diffused(source)?, &diffused(target)?, SHOT_DIM)?
+        }
+    };
+    let map = source
+        .upload_lift
+        .iter()
+        .map(|l| target.processing_to_upload[processing_map[l.nearest as usize] as usize])
+        .collect();
+    Ok((map, processing_map))
 }
 
 /// Descriptor nearest neighbour, then ZoomOut with `params` (k_start: the size of the first functional
