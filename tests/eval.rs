@@ -52,6 +52,22 @@ fn random_perm(n: usize, seed: u64) -> Vec<u32> {
     p
 }
 
+/// `x` moved rigidly, its vertices and faces relabelled: the copy and the permutation (vertex i of
+/// `x` is vertex `perm[i]` of the copy).
+fn moved_relabelled_copy(x: &TriMesh) -> (TriMesh, Vec<u32>) {
+    let perm = random_perm(x.positions.len(), 3);
+    let faces: Vec<usize> = random_perm(x.faces.len(), 4)
+        .into_iter()
+        .map(|f| f as usize)
+        .collect();
+    let y = generate::permuted(
+        &generate::rigid(x, [0.3, -0.7, 1.1], [2.0, -1.0, 0.5]),
+        &perm,
+        &faces,
+    );
+    (y, perm)
+}
+
 /// Mean Euclidean distance (on the unit-area target) between mapped and true target vertices.
 fn mean_distance(t: &Shape, map: &[u32], truth: &[u32]) -> f64 {
     let lift = |v: u32| t.mesh.positions[t.upload_lift[v as usize].nearest as usize];
@@ -69,16 +85,7 @@ fn mean_distance(t: &Shape, map: &[u32], truth: &[u32]) -> f64 {
 fn descriptor_zoomout_recovers_a_moved_and_relabelled_copy() {
     let x = bumpy(4);
     let n = x.positions.len();
-    let perm = random_perm(n, 3);
-    let faces: Vec<usize> = random_perm(x.faces.len(), 4)
-        .into_iter()
-        .map(|f| f as usize)
-        .collect();
-    let y = generate::permuted(
-        &generate::rigid(&x, [0.3, -0.7, 1.1], [2.0, -1.0, 0.5]),
-        &perm,
-        &faces,
-    );
+    let (y, perm) = moved_relabelled_copy(&x);
     let (sx, sy) = (shape(&x, 40), shape(&y, 40));
     let zo = ZoomOutParams {
         k_start: 10,
@@ -113,17 +120,7 @@ fn descriptor_nearest_neighbour_maps_a_moved_relabelled_copy_with_and_without_di
     use heatcorr::descriptors::diffusion::DescriptorDiffusion;
     let x = bumpy(4);
     let n = x.positions.len();
-    // the moved copy of `descriptor_zoomout_recovers_a_moved_and_relabelled_copy`
-    let perm = random_perm(n, 3);
-    let faces: Vec<usize> = random_perm(x.faces.len(), 4)
-        .into_iter()
-        .map(|f| f as usize)
-        .collect();
-    let y = generate::permuted(
-        &generate::rigid(&x, [0.3, -0.7, 1.1], [2.0, -1.0, 0.5]),
-        &perm,
-        &faces,
-    );
+    let (y, perm) = moved_relabelled_copy(&x);
     let (sx, sy) = (shape(&x, 40), shape(&y, 40));
     let d = DescriptorDiffusion {
         t: 0.002,
