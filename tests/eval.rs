@@ -286,6 +286,7 @@ fn small_model(k_net: usize, k_card: usize) -> heatcorr::fmnet::model_file::FmNe
         preprocess: Some(params(k_card)),
         train: None,
         precision: Default::default(),
+        input_diffusion: None,
     }
 }
 
@@ -349,6 +350,7 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
             ..Default::default()
         }),
         precision: Default::default(),
+        input_diffusion: None,
     };
     let by_default =
         correspond(&trained_oriented, &sx, &sy, &CorrespondOptions::default()).unwrap();

@@ -1220,6 +1220,7 @@ fn training_helps_and_model_files_round_trip() {
         net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
         train: Some(cfg.clone()),
         precision: Default::default(),
+        input_diffusion: None,
     };
     let e0 = gt_error(&untrained);
     let out = train(
@@ -1318,6 +1319,82 @@ fn training_helps_and_model_files_round_trip() {
     std::fs::remove_dir_all(dir).ok();
 }
 
+/// A model whose input is heat-diffused SHOT keeps that through training, save and load, and its
+/// inference feeds the network the diffused descriptors that training saw
+/// (`TrainingShape::diffuse_input`), not the raw ones; a SHOT-input card does not name the field,
+/// so cards written before it load as they did.
+#[test]
+fn a_diffused_input_model_round_trips_and_infers_on_what_it_was_trained_on() {
+    use heatcorr::descriptors::diffusion::DescriptorDiffusion;
+    use heatcorr::fmnet::infer::{features, features_of, functional_map, functional_map_of};
+    let k = 10;
+    let d = DescriptorDiffusion { t: 0.02, beta: 0.5 };
+    let shapes = small_set(k, 24);
+    let diffused_set: Vec<TrainingShape> = shapes
+        .iter()
+        .map(|s| {
+            let mut s = s.clone();
+            s.diffuse_input(d);
+            s
+        })
+        .collect();
+    let mut cfg = tiny_config(2);
+    cfg.input_diffusion = Some(d);
+    let out = train(
+        &diffused_set[..2],
+        &diffused_set[2..],
+        &cfg,
+        &TrainOptions::default(),
+        |_| {},
+        &AtomicBool::new(false),
+    )
+    .unwrap();
+    assert_eq!(out.model.input_diffusion, Some(d));
+
+    let mesh = bend(&torus(1.0, 0.4, 20, 10), 0.0);
+    let (sx, sy) = (shape_of(&shapes[0], &mesh), shape_of(&shapes[3], &mesh));
+    let model = |input_diffusion| FmNetModel {
+        config: cfg.model.clone(),
+        k,
+        preprocess: Some(sx.params.clone()),
+        // one init seed: the same weights in both
+        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
+        train: None,
+        precision: Default::default(),
+        input_diffusion,
+    };
+    let dir = tmpdir("diffused-input");
+    save_model(&dir, &model(Some(d))).unwrap();
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("card.json")).unwrap()).unwrap();
+    assert_eq!(card["input_diffusion"]["t"], 0.02);
+    assert_eq!(card["input_diffusion"]["beta"], 0.5);
+    let loaded = load_model(&dir).unwrap();
+    assert_eq!(loaded.input_diffusion, Some(d));
+    let plain = model(None);
+    save_model(&dir, &plain).unwrap();
+    let card = std::fs::read_to_string(dir.join("card.json")).unwrap();
+    assert!(!card.contains("input_diffusion"), "{card}");
+    assert_eq!(load_model(&dir).unwrap().input_diffusion, None);
+    std::fs::remove_dir_all(dir).ok();
+
+    // inference on a preprocessed shape = the same weights on the diffused training shape
+    let on_shape = features(&loaded, &sx).unwrap();
+    let as_trained = features_of(&plain, &diffused_set[0]).unwrap();
+    let raw = features(&plain, &sx).unwrap();
+    let gap = (&on_shape - &as_trained).norm_max() / as_trained.norm_max();
+    assert!(gap < 1e-6, "inference and training inputs differ: {gap}");
+    let moved = (&on_shape - &raw).norm_l2() / raw.norm_l2();
+    assert!(
+        moved > 1e-2,
+        "the diffusion did not reach the network: {moved}"
+    );
+    let c = functional_map(&loaded, &sx, &sy).unwrap();
+    let c_trained = functional_map_of(&plain, &diffused_set[0], &diffused_set[3]).unwrap();
+    let gap = (&c - &c_trained).norm_max() / c_trained.norm_max();
+    assert!(gap < 1e-6, "functional maps differ: {gap}");
+}
+
 // ---------- geodesic-matrix loss in the trainer, fine-tuning from base weights ----------
 
 fn c_error_to_truth(model: &FmNetModel, x: &TrainingShape, y: &TrainingShape) -> f64 {
@@ -1345,6 +1422,7 @@ fn pooled_run(
         net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
         train: Some(cfg.clone()),
         precision: Default::default(),
+        input_diffusion: None,
     };
     let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
     let no = AtomicBool::new(false);

@@ -125,7 +125,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
     let model = if args.optimize > 0 {
         let t2 = std::time::Instant::now();
         let ts = |name: &str, s: &heatcorr::shape::Shape| {
-            TrainingShape::from_shape(name, s, model.k).map_err(|e| format!("{name}: {e}"))
+            TrainingShape::for_model(name, s, &model).map_err(|e| format!("{name}: {e}"))
         };
         let (x, y) = (ts("source", &src)?, ts("target", &tgt)?);
         let popts = PairOptimization {

@@ -3,6 +3,7 @@
 use super::data;
 use super::preprocess::ParamArgs;
 use clap::{Args, ValueEnum};
+use heatcorr::descriptors::diffusion::DescriptorDiffusion;
 use heatcorr::fmnet::backend::ComputeDevice;
 use heatcorr::fmnet::data::TrainingShape;
 use heatcorr::fmnet::model_file::{load_model, save_model};
@@ -72,6 +73,12 @@ pub struct TrainArgs {
     /// records it and `match` uses the same solve by default. 0: plain least squares.
     #[arg(long, default_value_t = 0.0)]
     pub fmap_orientation: f64,
+    /// The network's input: SHOT heat-diffused in the functional map's eigenpairs and blended,
+    /// "T,BETA": each row normalise((1 - BETA) SHOT + BETA normalise(Phi exp(-T Lambda) Phi^T M SHOT)),
+    /// T on the unit-area shape (`descriptors::diffusion`). Default: SHOT as it is (the paper); with
+    /// --init, the base model's.
+    #[arg(long)]
+    pub input_diffusion: Option<DescriptorDiffusion>,
     /// Eigenpairs used by the functional map (at most the preprocessing k).
     #[arg(long, default_value_t = 120)]
     pub fmap_k: usize,
@@ -115,9 +122,19 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             let m = load_model(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
             let w = heatcorr::fmnet::model_file::net_to_safetensors(&m.net)
                 .map_err(|e| e.to_string())?;
-            Some((m.config, w))
+            if args.input_diffusion.is_some() && args.input_diffusion != m.input_diffusion {
+                return Err(format!(
+                    "--input-diffusion differs from the input of the --init model {}",
+                    dir.display()
+                ));
+            }
+            Some((m.config, w, m.input_diffusion))
         }
         None => None,
+    };
+    let input_diffusion = match &base {
+        Some((_, _, d)) => *d,
+        None => args.input_diffusion,
     };
     let params = args.params.params();
     let limits = args.params.limits();
@@ -146,6 +163,9 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             let s = data::load_shape(f, &params, &limits, args.cache.as_deref())?;
             let mut ts = TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
                 .map_err(|e| format!("{}: {e}", f.display()))?;
+            if let Some(d) = input_diffusion {
+                ts.diffuse_input(d);
+            }
             if pools {
                 let pool = match &body_points {
                     Some(bp) => {
@@ -187,7 +207,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let val = load(&args.validate, false)?;
     let cfg = TrainConfig {
         model: match &base {
-            Some((c, _)) => c.clone(),
+            Some((c, _, _)) => c.clone(),
             None => heatcorr::fmnet::model::FmNetConfig {
                 blocks: args.blocks,
                 batch_norm: args.batch_norm,
@@ -208,6 +228,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             fmap_orientation: args.fmap_orientation,
             ..Default::default()
         },
+        input_diffusion,
         ..TrainConfig::default()
     };
     for &(from, t) in schedule.steps() {
@@ -224,7 +245,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let opts = TrainOptions {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
-        base_weights: base.map(|(_, w)| w),
+        base_weights: base.map(|(_, w, _)| w),
         device: args.device,
     };
     // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise

@@ -50,6 +50,34 @@ impl TrainingShape {
         Ok(t)
     }
 
+    /// [`Self::from_shape`] with `model`'s k and its network input: the descriptors diffused as
+    /// the model's `input_diffusion` says (see [`Self::diffuse_input`]).
+    pub fn for_model(
+        name: &str,
+        shape: &Shape,
+        model: &super::model_file::FmNetModel,
+    ) -> Result<Self, FmNetError> {
+        let mut t = Self::from_shape(name, shape, model.k)?;
+        if let Some(d) = model.input_diffusion {
+            t.diffuse_input(d);
+        }
+        Ok(t)
+    }
+
+    /// Replaces the descriptors by their heat-diffused blend in this shape's k eigenpairs
+    /// (`descriptors::diffusion`), on the whole shape: training subsets then take rows of it,
+    /// as inference sees them.
+    pub fn diffuse_input(&mut self, d: crate::descriptors::diffusion::DescriptorDiffusion) {
+        self.desc = crate::descriptors::diffusion::diffuse_descriptors(
+            self.evecs.as_ref(),
+            &self.evals,
+            &self.mass,
+            &self.desc,
+            self.width,
+            d,
+        );
+    }
+
     /// Validating constructor; keeps the first `k` columns of `evecs`.
     pub fn new(
         name: &str,

@@ -5,6 +5,7 @@ use super::fmap_layer::{functional_map_host, LaplacianReg};
 use super::host_net::{Batch, HostNet};
 use super::model_file::FmNetModel;
 use super::FmNetError;
+use crate::descriptors::diffusion::diffuse_descriptors;
 use crate::shape::Shape;
 use faer::{Mat, MatRef, Par};
 
@@ -46,7 +47,27 @@ pub fn features_batch(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Bat
     if shape.shot.iter().any(|d| !d.is_finite()) {
         return Err(FmNetError::InvalidShape("non-finite descriptor".into()));
     }
-    descriptor_features(model, &shape.shot, n, shape.shot.len() / n, par)
+    let width = shape.shot.len() / n;
+    match model.input_diffusion {
+        None => descriptor_features(model, &shape.shot, n, width, par),
+        Some(d) => {
+            if shape.eigenvalues.len() < model.k || shape.eigenvectors.ncols() < model.k {
+                return Err(FmNetError::InvalidShape(format!(
+                    "the model's input diffusion needs k = {} eigenpairs",
+                    model.k
+                )));
+            }
+            let input = diffuse_descriptors(
+                shape.eigenvectors.as_ref().subcols(0, model.k),
+                &shape.eigenvalues[..model.k],
+                &shape.mass,
+                &shape.shot,
+                width,
+                d,
+            );
+            descriptor_features(model, &input, n, width, par)
+        }
+    }
 }
 
 /// [`features`] for a [`TrainingShape`].
@@ -142,8 +163,8 @@ pub fn spectral_coefficients(
 pub fn functional_map(model: &FmNetModel, x: &Shape, y: &Shape) -> Result<Mat<f64>, FmNetError> {
     check(model, x)?;
     check(model, y)?;
-    let tx = TrainingShape::from_shape("x", x, model.k)?;
-    let ty = TrainingShape::from_shape("y", y, model.k)?;
+    let tx = TrainingShape::for_model("x", x, model)?;
+    let ty = TrainingShape::for_model("y", y, model)?;
     functional_map_of(model, &tx, &ty)
 }
 

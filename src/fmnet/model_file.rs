@@ -14,6 +14,7 @@ use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};
 use super::train::{write_atomically, TrainConfig};
 use super::FmNetError;
+use crate::descriptors::diffusion::DescriptorDiffusion;
 use crate::shape::PreprocessParams;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;
@@ -35,6 +36,9 @@ pub struct FmNetModel {
     /// The precision of the network's products at inference (the card's `inference_precision`;
     /// f32 when the card has none). Training is always f32.
     pub precision: Precision,
+    /// The network's input: SHOT as it is (None) or heat-diffused in the first `k` eigenpairs
+    /// (`descriptors::diffusion`; the card's `input_diffusion`).
+    pub input_diffusion: Option<DescriptorDiffusion>,
 }
 
 impl FmNetModel {
@@ -70,6 +74,8 @@ struct ModelCard {
     weights_crc32c: Option<u32>,
     #[serde(default, skip_serializing_if = "is_f32")]
     inference_precision: Precision,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    input_diffusion: Option<DescriptorDiffusion>,
 }
 
 fn is_f32(p: &Precision) -> bool {
@@ -136,6 +142,7 @@ pub fn save_model(dir: &Path, model: &FmNetModel) -> Result<(), FmNetError> {
         weights_sha256: sha256_hex(&weights),
         weights_crc32c: Some(crc32c::crc32c(&weights)),
         inference_precision: model.precision,
+        input_diffusion: model.input_diffusion,
     };
     write_atomically(&dir.join(WEIGHTS), &weights)?;
     let json = serde_json::to_vec_pretty(&card).map_err(|e| FmNetError::Format(e.to_string()))?;
@@ -207,5 +214,6 @@ pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetErr
         net,
         train: card.train,
         precision: card.inference_precision,
+        input_diffusion: card.input_diffusion,
     })
 }

@@ -66,6 +66,8 @@ pub fn optimize_pair(
         validation_pairs: 0,
         validate_every: 0,
         checkpoint_every: 0,
+        // x and y come from `TrainingShape::for_model`: their descriptors are the model's input
+        input_diffusion: model.input_diffusion,
     };
     let train_opts = TrainOptions {
         base_weights: Some(net_to_safetensors(&model.net)?),

@@ -66,6 +66,11 @@ pub struct TrainConfig {
     pub validate_every: usize,
     /// Write a checkpoint every this many iterations (0: never).
     pub checkpoint_every: usize,
+    /// The network's input, recorded for the model card (None: SHOT as it is). The caller gives
+    /// [`train`] shapes whose descriptors are already diffused so
+    /// ([`super::data::TrainingShape::diffuse_input`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub input_diffusion: Option<crate::descriptors::diffusion::DescriptorDiffusion>,
 }
 
 impl Default for TrainConfig {
@@ -84,6 +89,7 @@ impl Default for TrainConfig {
             validation_pairs: 8,
             validate_every: 500,
             checkpoint_every: 500,
+            input_diffusion: None,
         }
     }
 }
@@ -935,6 +941,7 @@ pub fn train(
             net: st.net,
             train: Some(cfg.clone()),
             precision: Default::default(),
+            input_diffusion: cfg.input_diffusion,
         },
         losses: st.losses,
         validation: st.validation,

@@ -113,6 +113,8 @@ pub fn train_config(
         Some(b) => {
             cfg.model = b.config.clone();
             cfg.k = b.k;
+            // and its input (heat-diffused descriptors or SHOT as it is)
+            cfg.input_diffusion = b.input_diffusion;
         }
         None => {
             cfg.k = cfg
@@ -241,7 +243,10 @@ impl JobRunner for FmNetTrainer {
             .zip(&req.meshes)
             .enumerate()
             .map(|(i, (s, id))| {
-                let t = TrainingShape::from_shape(id, s, cfg.k)?;
+                let mut t = TrainingShape::from_shape(id, s, cfg.k)?;
+                if let Some(d) = cfg.input_diffusion {
+                    t.diffuse_input(d);
+                }
                 let pool = match (cfg.loss, &body_points) {
                     (fmnet::TrainLoss::Heat, _) => return Ok(t),
                     // the order is kept: uploaded vertex v is processing vertex v
@@ -519,6 +524,7 @@ mod tests {
             net,
             train: None,
             precision: Default::default(),
+            input_diffusion: None,
         }
     }
 
@@ -530,6 +536,16 @@ mod tests {
         assert_eq!(cfg.k, 30);
         let scratch = train_config(&request("heat"), 150, None).unwrap();
         assert_ne!(scratch.model, b.config);
+        assert_eq!((cfg.input_diffusion, scratch.input_diffusion), (None, None));
+        // a fine-tune keeps the base model's input (heat-diffused descriptors here)
+        let mut diffused = base(30);
+        let d = crate::descriptors::diffusion::DescriptorDiffusion {
+            t: 0.003,
+            beta: 0.5,
+        };
+        diffused.input_diffusion = Some(d);
+        let cfg = train_config(&request("heat"), 150, Some(&diffused)).unwrap();
+        assert_eq!(cfg.input_diffusion, Some(d));
         let same = PreprocessParams::default();
         assert!(check_base_model("b", &b, &[("m1", &same), ("m2", &same)], 200).is_ok());
         let other = PreprocessParams {
