@@ -28,6 +28,8 @@
 # here as made after seeing it. Ship rule unchanged (step 2: beat 9.57 alone and 2.808 with
 # zoomout-select on the validation pairs). The test pairs are run once after validation whatever
 # its outcome, reported beside the default's 5.77 / 1.027, and not used to choose.
+# Outcome (2026-12-20 05:26 UTC): validation 11.31 alone / 3.418 with zoomout-select (the default
+# 9.57 / 2.808): not shipped. Test, once: 5.45 alone / 2.17 zoomout / 1.194 zoomout-select.
 # Usage: eval/experiments/input_diffusion.sh OUT_DIR probe
 #        eval/experiments/input_diffusion.sh OUT_DIR train T,BETA
 #        eval/experiments/input_diffusion.sh OUT_DIR validation|test
