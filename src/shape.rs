@@ -165,6 +165,33 @@ impl Shape {
         self.eigenvalues.len()
     }
 
+    /// The SHOT descriptors heat-diffused in the first `k` eigenpairs
+    /// ([`crate::descriptors::diffusion::diffuse_descriptors`]); `None` when the shape has fewer
+    /// than `k` eigenpairs or its descriptor rows do not divide into its vertices.
+    pub fn diffused_shot(
+        &self,
+        k: usize,
+        d: crate::descriptors::diffusion::DescriptorDiffusion,
+    ) -> Option<Vec<f32>> {
+        let n = self.mass.len();
+        if self.eigenvalues.len() < k
+            || self.eigenvectors.ncols() < k
+            || self.eigenvectors.nrows() != n
+            || n == 0
+            || self.shot.len() % n != 0
+        {
+            return None;
+        }
+        Some(crate::descriptors::diffusion::diffuse_descriptors(
+            self.eigenvectors.as_ref().subcols(0, k),
+            &self.eigenvalues[..k],
+            &self.mass,
+            &self.shot,
+            self.shot.len() / n,
+            d,
+        ))
+    }
+
     /// Serialise to the versioned binary format.
     pub fn to_bytes(&self) -> Vec<u8> {
         let n = self.n_vertices();

@@ -1393,6 +1393,22 @@ fn a_diffused_input_model_round_trips_and_infers_on_what_it_was_trained_on() {
     let c_trained = functional_map_of(&plain, &diffused_set[0], &diffused_set[3]).unwrap();
     let gap = (&c - &c_trained).norm_max() / c_trained.norm_max();
     assert!(gap < 1e-6, "functional maps differ: {gap}");
+
+    // the loaders' path (a model's or a run's input on a preprocessed shape) gives the same rows
+    for ts in [
+        TrainingShape::for_model("x", &sx, &loaded).unwrap(),
+        TrainingShape::with_input("x", &sx, k, Some(d)).unwrap(),
+    ] {
+        let diff = ts
+            .desc
+            .iter()
+            .zip(&diffused_set[0].desc)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        assert!(diff < 1e-6, "training input from the shape differs: {diff}");
+    }
+    let raw_input = TrainingShape::with_input("x", &sx, k, None).unwrap();
+    assert_eq!(raw_input.desc, sx.shot);
 }
 
 // ---------- geodesic-matrix loss in the trainer, fine-tuning from base weights ----------

@@ -263,6 +263,55 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
     let kept = Shape::from_bytes(&std::fs::read(&out).unwrap()).unwrap();
     assert_eq!(kept.orientation.as_ref().map(|o| o.k), Some(20));
 
+    // the processing mesh, exported: simplified to the budget, unit area, and read back as itself
+    let exported = dir.join("processing.off");
+    let prep = |mesh: &std::path::Path, budget: &str, export: Option<&std::path::Path>| {
+        let mut c = bin();
+        c.args(["preprocess", mesh.to_str().unwrap(), "--k", "20"])
+            .args(["--vertex-budget", budget, "--json"]);
+        if let Some(e) = export {
+            c.args(["--export-mesh", e.to_str().unwrap()]);
+        }
+        c.output().unwrap()
+    };
+    let o = prep(&mesh, "1000", Some(&exported));
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let first: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let m = io::read_mesh(
+        &std::fs::read(&exported).unwrap(),
+        None,
+        &ReadOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(
+        m.positions.len() as u64,
+        first["processing_vertices"].as_u64().unwrap()
+    );
+    assert!(m.positions.len() < 1100, "{}", m.positions.len());
+    let area = heatcorr::mesh::repair::total_area(&m.positions, &m.faces);
+    assert!((area - 1.0).abs() < 1e-9, "area {area}");
+    // (the simplification may stop a few vertices above the budget: read back under the default)
+    let o = prep(&exported, "8000", None);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let again: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(again["processing_vertices"], first["processing_vertices"]);
+    let evals = |v: &serde_json::Value| -> Vec<f64> {
+        v["eigenvalues"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect()
+    };
+    assert!(max_rel_diff(&evals(&again), &evals(&first)) < 1e-6);
+    // an extension that names no format is refused before any work, and nothing is written
+    let unnamed = dir.join("processing.mesh");
+    let o = prep(&mesh, "1000", Some(&unnamed));
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--export-mesh"), "{err}");
+    assert!(!unnamed.exists());
+
     // errors: one plain line on stderr, non-zero exit, no backtrace
     let bad = dir.join("bad.off");
     std::fs::write(&bad, "OFF\n3 1 0\n0 0 0\n1 0 0\n").unwrap();

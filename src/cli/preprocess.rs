@@ -89,12 +89,28 @@ pub struct PreprocessArgs {
     /// format into this directory, for external tools.
     #[arg(long)]
     pub export_mm: Option<PathBuf>,
+    /// Write the processing mesh (repaired, simplified to the vertex budget, centred and scaled to
+    /// unit area: the mesh the eigenbasis and SHOT were computed on) to this file, in the format
+    /// its extension names (obj, ply, off, gltf, glb). Preprocessing the written file again under
+    /// a vertex budget at least its vertex count gives the same mesh.
+    #[arg(long)]
+    pub export_mesh: Option<PathBuf>,
 }
 
 /// The functional-map size of the shipped models (`k` in `models/*/card.json`).
 pub const DEFAULT_ORIENTATION_K: usize = 120;
 
 pub fn run(args: PreprocessArgs) -> Result<(), String> {
+    // refused before the work, not after it
+    let export_format = match &args.export_mesh {
+        Some(p) => Some(heatcorr::mesh::io::format_from_extension(p).ok_or_else(|| {
+            format!(
+                "--export-mesh {}: name the format by the extension (obj, ply, off, gltf, glb)",
+                p.display()
+            )
+        })?),
+        None => None,
+    };
     let bytes = std::fs::read(&args.mesh)
         .map_err(|e| format!("cannot read {}: {e}", args.mesh.display()))?;
     let hint = heatcorr::mesh::io::format_from_extension(&args.mesh);
@@ -123,6 +139,11 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
     }
     if let Some(dir) = &args.export_mm {
         export_matrices(&shape, dir)?;
+    }
+    if let (Some(path), Some(format)) = (&args.export_mesh, export_format) {
+        let bytes = heatcorr::mesh::io::write_mesh(&shape.mesh, format);
+        heatcorr::fsutil::write_atomic(path, &bytes)
+            .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
     }
     if args.json {
         println!(

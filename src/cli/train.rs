@@ -161,11 +161,9 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                 f.display()
             );
             let s = data::load_shape(f, &params, &limits, args.cache.as_deref())?;
-            let mut ts = TrainingShape::from_shape(&data::stem(f), &s, args.fmap_k)
-                .map_err(|e| format!("{}: {e}", f.display()))?;
-            if let Some(d) = input_diffusion {
-                ts.diffuse_input(d);
-            }
+            let mut ts =
+                TrainingShape::with_input(&data::stem(f), &s, args.fmap_k, input_diffusion)
+                    .map_err(|e| format!("{}: {e}", f.display()))?;
             if pools {
                 let pool = match &body_points {
                     Some(bp) => {

@@ -7,7 +7,7 @@
 //!
 //! It tells what the network adds over raw descriptors under the same refinement.
 
-use crate::descriptors::diffusion::{diffuse_descriptors, DescriptorDiffusion};
+use crate::descriptors::diffusion::DescriptorDiffusion;
 use crate::matching::{self, MatchingError, ZoomOutInit, ZoomOutParams};
 use crate::shape::Shape;
 use std::time::Instant;
@@ -53,22 +53,13 @@ pub fn descriptor_nearest_neighbour_lifted(
         None => descriptor_nearest_neighbour(source, target)?,
         Some((d, k)) => {
             let diffused = |s: &Shape| -> Result<Vec<f32>, MatchingError> {
-                if s.eigenvalues.len() < k || s.eigenvectors.ncols() < k {
-                    return Err(MatchingError::DimensionMismatch {
+                s.diffused_shot(k, d)
+                    .ok_or_else(|| MatchingError::DimensionMismatch {
                         what: format!(
                             "diffusion in {k} eigenpairs, the shape has {}",
                             s.eigenvalues.len()
                         ),
-                    });
-                }
-                Ok(diffuse_descriptors(
-                    s.eigenvectors.as_ref().subcols(0, k),
-                    &s.eigenvalues[..k],
-                    &s.mass,
-                    &s.shot,
-                    SHOT_DIM,
-                    d,
-                ))
+                    })
             };
             matching::descriptor_point_map(&diffused(source)?, &diffused(target)?, SHOT_DIM)?
         }

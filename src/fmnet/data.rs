@@ -57,8 +57,19 @@ impl TrainingShape {
         shape: &Shape,
         model: &super::model_file::FmNetModel,
     ) -> Result<Self, FmNetError> {
-        let mut t = Self::from_shape(name, shape, model.k)?;
-        if let Some(d) = model.input_diffusion {
+        Self::with_input(name, shape, model.k, model.input_diffusion)
+    }
+
+    /// [`Self::from_shape`] with the network input a training run or a model names: raw SHOT
+    /// (`None`) or the descriptors diffused as [`Self::diffuse_input`] does.
+    pub fn with_input(
+        name: &str,
+        shape: &Shape,
+        k: usize,
+        input_diffusion: Option<crate::descriptors::diffusion::DescriptorDiffusion>,
+    ) -> Result<Self, FmNetError> {
+        let mut t = Self::from_shape(name, shape, k)?;
+        if let Some(d) = input_diffusion {
             t.diffuse_input(d);
         }
         Ok(t)

@@ -5,7 +5,6 @@ use super::fmap_layer::{functional_map_host, LaplacianReg};
 use super::host_net::{Batch, HostNet};
 use super::model_file::FmNetModel;
 use super::FmNetError;
-use crate::descriptors::diffusion::diffuse_descriptors;
 use crate::shape::Shape;
 use faer::{Mat, MatRef, Par};
 
@@ -51,20 +50,12 @@ pub fn features_batch(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Bat
     match model.input_diffusion {
         None => descriptor_features(model, &shape.shot, n, width, par),
         Some(d) => {
-            if shape.eigenvalues.len() < model.k || shape.eigenvectors.ncols() < model.k {
-                return Err(FmNetError::InvalidShape(format!(
+            let input = shape.diffused_shot(model.k, d).ok_or_else(|| {
+                FmNetError::InvalidShape(format!(
                     "the model's input diffusion needs k = {} eigenpairs",
                     model.k
-                )));
-            }
-            let input = diffuse_descriptors(
-                shape.eigenvectors.as_ref().subcols(0, model.k),
-                &shape.eigenvalues[..model.k],
-                &shape.mass,
-                &shape.shot,
-                width,
-                d,
-            );
+                ))
+            })?;
             descriptor_features(model, &input, n, width, par)
         }
     }

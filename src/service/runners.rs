@@ -243,10 +243,7 @@ impl JobRunner for FmNetTrainer {
             .zip(&req.meshes)
             .enumerate()
             .map(|(i, (s, id))| {
-                let mut t = TrainingShape::from_shape(id, s, cfg.k)?;
-                if let Some(d) = cfg.input_diffusion {
-                    t.diffuse_input(d);
-                }
+                let t = TrainingShape::with_input(id, s, cfg.k, cfg.input_diffusion)?;
                 let pool = match (cfg.loss, &body_points) {
                     (fmnet::TrainLoss::Heat, _) => return Ok(t),
                     // the order is kept: uploaded vertex v is processing vertex v
