@@ -18,6 +18,8 @@
 #    500 points), it beats the default as it ships (9.57 alone, 2.808 with zoomout-select) both
 #    alone and with zoomout-select. The test pairs are run once after validation whatever its
 #    outcome, reported beside the default's 5.77 / 2.52 / 1.027, and not used to choose.
+# Outcome (2026-12-20 09:04 UTC): validation 10.17 alone / 7.30 zoomout / 3.494 zoomout-select (the
+# default 9.57 / 4.27 / 2.808): not shipped. Test, once: 6.23 / 2.66 / 1.436.
 # Usage: eval/experiments/remesh_augmentation.sh OUT_DIR prepare|train|validation|test
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
