@@ -1,0 +1,48 @@
+#!/usr/bin/env bash
+# The twin term (README "The twin term: left from right across connectivity").
+#
+# Written 2026-12-20 10:02 UTC, before any figure of this arm (the code, `train --twin`, was
+# written this session; only its unit tests had run). Every arm since the oriented solve sits at
+# 9.4-11.3 alone on the validation pairs, and the network-alone error is mostly partial left/right
+# swaps of limbs. The heat-kernel loss cannot tell a swap from the truth (both are near-isometries),
+# and the orientation term only weakly. The twin term adds a signal that can: each training shape
+# gets a connectivity twin (its processing mesh simplified again by quadric collapse to 60, 70 or
+# 80 % of its vertices, by index mod 3), and each step adds a pair of one shape and its twin under
+# the soft-error loss, with the correspondence that the simplification knows (the same surface in
+# one frame; Euclidean distances, x 100 so that the term reads as the soft error x 100). No
+# annotation is used: a twin is made from the shape alone. On such a pair a swapped limb costs its
+# full distance, so the features must tell left from right on the same surface whatever its
+# triangles; the question is whether that carries over to pairs of different people and poses.
+#
+# train: the default's run (7 blocks, batch-statistics BN, seed 1, Adam 1e-3, 1500 vertices, 800
+#    iterations, 0:0.01,400:0.001, --orientation 1000, --fmap-orientation 100, SHOT input, the
+#    default's 150 shapes) plus --twin 100 --twin-fractions 0.6,0.7,0.8. The twin pairs come from a
+#    random stream of their own, so the heat-kernel pairs are the default run's, step for step.
+# Ship rule: it replaces the default only if, on the validation pairs (remeshed person 7, --gt vts,
+#    500 points), it beats the default as it ships (9.57 alone, 2.808 with zoomout-select) both
+#    alone and with zoomout-select. The test pairs are run once after validation whatever its
+#    outcome, reported beside the default's 5.77 / 2.52 / 1.027, and not used to choose.
+# Usage: eval/experiments/twin_term.sh OUT_DIR train|validation|test
+#        (release build; CACHE=dir reuses preprocessed shapes and twins)
+set -euo pipefail
+out=${1:?output directory}; step=${2:?train, validation or test}
+bin=${BIN:-target/release/heatcorr}
+data=${DATA:-../shared/data/faust}
+cache=()
+[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
+source "$(dirname "$0")/faust_sets.sh"
+mkdir -p "$out"
+model="$out/twin"
+methods=network,network-zoomout,network-zoomout-select
+case $step in
+  train)
+    "$bin" train --data "${train_set[@]}" --validate "${val_set[@]}" --vertices 1500 \
+      --batch-norm --lr 1e-3 --fmap-k 120 --checkpoint-every 0 --orientation 1000 \
+      --fmap-orientation 100 --iterations 800 --seed 1 --schedule 0:0.01,400:0.001 \
+      --twin 100 --twin-fractions 0.6,0.7,0.8 \
+      "${cache[@]}" --out "$model" > "$out/twin.train.log" 2>&1 ;;
+  validation) "$bin" eval --pairs eval/faust_remeshed_person7_pairs.txt --gt vts --sample 500 --model "$model" \
+      --fmap-orientation 100 --method "$methods" "${cache[@]}" > "$out/twin.validation.json" 2> "$out/twin.validation.log" ;;
+  test) "$bin" eval --pairs eval/faust_registrations_test_pairs.txt --gt identity --sample 500 --model "$model" \
+      --fmap-orientation 100 --method "$methods" "${cache[@]}" --plot "$out/twin.test.svg" > "$out/twin.test.json" 2> "$out/twin.test.log" ;;
+esac
