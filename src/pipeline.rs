@@ -226,3 +226,33 @@ pub fn preprocess(
     };
     Ok((shape, report))
 }
+
+/// A connectivity twin of a preprocessed shape (`fmnet::data::ConnectivityTwin`): its processing
+/// mesh preprocessed again with the same parameters under `vertex_budget` (quadric simplification
+/// to about that many vertices; a budget at least its vertex count keeps the mesh), and the twin's
+/// vertex positions mapped back into `shape`'s frame (the twin is normalised to unit area again,
+/// so its own frame differs from `shape`'s by a similarity close to the identity).
+pub fn connectivity_twin(
+    shape: &Shape,
+    vertex_budget: usize,
+) -> Result<(Shape, Vec<[f64; 3]>), PreprocessError> {
+    let bytes = io::write_mesh(&shape.mesh, Format::Ply);
+    let params = PreprocessParams {
+        vertex_budget,
+        ..shape.params.clone()
+    };
+    let (twin, _) = preprocess(&bytes, Some(Format::Ply), &params, &ReadOptions::default())?;
+    let positions = twin_positions(&twin);
+    Ok((twin, positions))
+}
+
+/// A twin's vertex positions in the frame of the shape it was made from ([`connectivity_twin`]):
+/// its own normalisation undone.
+pub fn twin_positions(twin: &Shape) -> Vec<[f64; 3]> {
+    let repair::Normalisation { centre, scale } = twin.normalisation;
+    twin.mesh
+        .positions
+        .iter()
+        .map(|p| std::array::from_fn(|k| p[k] / scale + centre[k]))
+        .collect()
+}

@@ -37,6 +37,10 @@ fn tiny_dataset(dir: &Path) -> Vec<PathBuf> {
 }
 
 fn train_with_device(name: &str, device: &str) -> (Output, PathBuf) {
+    train_with(name, &["--device", device])
+}
+
+fn train_with(name: &str, extra: &[&str]) -> (Output, PathBuf) {
     let dir = tmpdir(name);
     let data = tiny_dataset(&dir);
     let out = dir.join("model");
@@ -44,9 +48,8 @@ fn train_with_device(name: &str, device: &str) -> (Output, PathBuf) {
         .arg("train")
         .arg("--data")
         .args(&data)
+        .args(extra)
         .args([
-            "--device",
-            device,
             "--iterations",
             "2",
             "--vertices",
@@ -134,5 +137,29 @@ fn train_rejects_an_unknown_device_name() {
     assert_no_panic(&o);
     assert!(err.contains("unknown compute device"), "{err}");
     assert!(!out.exists());
+    std::fs::remove_dir_all(out.parent().unwrap()).ok();
+}
+
+/// `train --twin`: each training mesh gets a connectivity twin (a second, simplified
+/// discretisation), the run trains and its card records the weight; fractions outside (0, 1] are
+/// a plain error before any preprocessing, with nothing written.
+#[test]
+fn train_with_twins_records_the_weight_and_checks_the_fractions() {
+    let (o, out) = train_with("twin", &["--twin", "100", "--twin-fractions", "0.7"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_no_panic(&o);
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("card.json")).unwrap()).unwrap();
+    assert_eq!(card["train"]["weights"]["twin"], 100.0, "{card}");
+    std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    let (o, out) = train_with(
+        "twin-bad",
+        &["--twin", "100", "--twin-fractions", "0.5,1.5"],
+    );
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_no_panic(&o);
+    assert!(err.contains("--twin-fractions"), "{err}");
+    assert!(!err.contains("preprocessing") && !out.exists(), "{err}");
     std::fs::remove_dir_all(out.parent().unwrap()).ok();
 }

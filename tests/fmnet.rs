@@ -502,6 +502,7 @@ fn whole_loss_gradient_wrt_input_matches_finite_differences() {
                 fmap_lambda: 1e-2,
                 orientation: 0.05,
                 fmap_orientation: 0.0,
+                twin: 0.0,
             },
         ),
         // the orientation-aware solve, differentiated through its adjoint
@@ -616,6 +617,7 @@ fn host_step_gradients_match_burn_autodiff() {
         fmap_lambda: 1e-2,
         orientation: 0.05,
         fmap_orientation: 0.0,
+        twin: 0.0,
     };
     for (bn, w) in [(false, LossWeights::default()), (true, penalties)] {
         let cfg = FmNetConfig {
@@ -934,6 +936,7 @@ fn tiny_config(iterations: usize) -> TrainConfig {
             fmap_lambda: 1e-3,
             orientation: 0.0,
             fmap_orientation: 0.0,
+            twin: 0.0,
         },
         validation_pairs: 2,
         validate_every: 2,
@@ -1644,4 +1647,134 @@ fn supervised_loss_training_moves_the_map_towards_the_truth() {
     );
     // a repeated pool vertex is refused
     assert!(GeodesicPool::at(&base, vec![1, 2, 1]).is_err());
+}
+
+// ---------- the twin term: a shape and its connectivity twin ----------
+
+/// The four bent tori of `small_set`, each with a twin: the same bent torus discretised on a
+/// coarser grid (16 x 8 instead of 20 x 10; the descriptors are the same functions of the surface
+/// point), its positions in the shape's frame as they are.
+fn twinned_set(k: usize, width: usize) -> Vec<TrainingShape> {
+    let coarse = torus(1.0, 0.4, 16, 8);
+    small_set(k, width)
+        .into_iter()
+        .zip([0.0, 0.25, 0.5, 0.75])
+        .map(|(s, a)| {
+            let mesh = bend(&coarse, a);
+            let twin = synthetic(&format!("{}~twin", s.name), &coarse, &mesh, k, width);
+            s.with_twin(twin, mesh.positions.clone()).unwrap()
+        })
+        .collect()
+}
+
+/// The twin term's distances are the scaled Euclidean distances, m_Y x m_X.
+#[test]
+fn twin_distances_are_scaled_euclidean_distances() {
+    use heatcorr::fmnet::data::twin_distances;
+    let x = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 0.0]];
+    let y = [[0.0, 0.0, 1.0], [3.0, 4.0, 0.0]];
+    let d = twin_distances(&x, &[2, 0], &y, &[1, 0, 1], 10.0, &Device::flex());
+    assert_eq!(d.dims(), [3, 2]);
+    let v = tensor_values(&d);
+    let want = [
+        10.0 * (9.0f64 + 4.0).sqrt(),
+        50.0,
+        10.0 * 5.0f64.sqrt(),
+        10.0,
+        10.0 * 13.0f64.sqrt(),
+        50.0,
+    ];
+    for (a, b) in v.iter().zip(want) {
+        assert!((*a as f64 - b).abs() < 1e-4 * b, "{a} vs {b}");
+    }
+}
+
+/// The twin term enters training as a second pair per step, drawn from its own random stream: the
+/// heat-kernel pair of each step is the one a run without the term draws, so the first step's loss
+/// is the plain run's plus the reported twin loss. The term alone (heat weight 0) lowers the soft
+/// error between shapes and their twins; a run with the term resumes on the same trajectory; and
+/// without twins the term is refused.
+#[test]
+fn the_twin_term_enters_training_resumes_and_lowers_the_twin_error() {
+    let shapes = twinned_set(10, 24);
+    let (train_set, val_set) = (&shapes[..3], &shapes[2..]);
+    let no = AtomicBool::new(false);
+    let plain = train(
+        train_set,
+        val_set,
+        &tiny_config(4),
+        &TrainOptions::default(),
+        |_| {},
+        &no,
+    )
+    .unwrap();
+    let mut cfg = tiny_config(4);
+    cfg.weights.twin = 100.0;
+    let mut twin_losses = Vec::new();
+    let twinned = train(
+        train_set,
+        val_set,
+        &cfg,
+        &TrainOptions::default(),
+        |p| twin_losses.push(p.twin_loss),
+        &no,
+    )
+    .unwrap();
+    let t0 = twin_losses[0].expect("a twin loss on the first step");
+    assert!(t0 > 0.0 && t0.is_finite());
+    assert!(
+        (twinned.losses[0] - (plain.losses[0] + t0)).abs() <= 1e-6 * twinned.losses[0],
+        "first loss {} with the term, {} + {t0} without",
+        twinned.losses[0],
+        plain.losses[0]
+    );
+    assert!(twin_losses.iter().all(|t| t.is_some()));
+    // resumed from iteration 2: the same losses
+    let dir = tmpdir("twin-resume");
+    let ck = dir.join("run.ckpt");
+    let mut first = cfg.clone();
+    first.iterations = 2;
+    first.checkpoint_every = 2;
+    let opts = TrainOptions {
+        checkpoint: Some(ck.clone()),
+        ..Default::default()
+    };
+    train(train_set, val_set, &first, &opts, |_| {}, &no).unwrap();
+    let opts = TrainOptions {
+        resume: Some(ck),
+        ..Default::default()
+    };
+    let resumed = train(train_set, val_set, &cfg, &opts, |_| {}, &no).unwrap();
+    for (a, b) in twinned.losses.iter().zip(&resumed.losses) {
+        assert!((a - b).abs() <= 1e-6 * a.abs(), "{a} vs {b}");
+    }
+    std::fs::remove_dir_all(dir).ok();
+    // the term alone lowers the twin pairs' soft error
+    let mut alone = tiny_config(60);
+    alone.weights.heat = 0.0;
+    alone.weights.twin = 100.0;
+    alone.subset_size = 120;
+    alone.lr = 3e-3;
+    alone.validation_pairs = 0;
+    alone.checkpoint_every = 0;
+    let mut seen = Vec::new();
+    train(
+        train_set,
+        &[],
+        &alone,
+        &TrainOptions::default(),
+        |p| seen.push(p.twin_loss.unwrap()),
+        &no,
+    )
+    .unwrap();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (l0, l1) = (mean(&seen[..10]), mean(&seen[seen.len() - 10..]));
+    println!("twin soft error x100: {l0:.3} -> {l1:.3}");
+    assert!(l1 < 0.8 * l0, "twin soft error {l0} -> {l1}");
+    // no twins: refused
+    let bare = small_set(10, 24);
+    let e = train(&bare[..3], &[], &cfg, &TrainOptions::default(), |_| {}, &no)
+        .err()
+        .expect("no twins, no twin term");
+    assert!(e.to_string().contains("twin"), "{e}");
 }

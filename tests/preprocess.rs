@@ -4,7 +4,7 @@
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{self, Format, ReadOptions};
 use heatcorr::mesh::TriMesh;
-use heatcorr::pipeline::preprocess;
+use heatcorr::pipeline::{connectivity_twin, preprocess};
 use heatcorr::shape::{PreprocessParams, Shape};
 
 fn params(k: usize) -> PreprocessParams {
@@ -156,6 +156,67 @@ fn shape_file_round_trip_from_pipeline() {
     assert_eq!(r.eigenvectors, s.eigenvectors);
     assert_eq!(r.shot, s.shot);
     assert_eq!(r.upload_lift, s.upload_lift);
+}
+
+fn area(m: &TriMesh) -> f64 {
+    m.faces
+        .iter()
+        .map(|f| {
+            let [a, b, c] = f.map(|i| m.positions[i as usize]);
+            let (u, v) = (
+                [b[0] - a[0], b[1] - a[1], b[2] - a[2]],
+                [c[0] - a[0], c[1] - a[1], c[2] - a[2]],
+            );
+            let n = [
+                u[1] * v[2] - u[2] * v[1],
+                u[2] * v[0] - u[0] * v[2],
+                u[0] * v[1] - u[1] * v[0],
+            ];
+            0.5 * (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt()
+        })
+        .sum()
+}
+
+/// A connectivity twin (the training's twin term): under a budget at least the shape's vertex count
+/// it is the shape itself, its positions back in the shape's frame; under a smaller one it has
+/// about that many vertices and unit area in its own frame, which is another than the shape's
+/// (so the positions must be mapped back), and every twin vertex, mapped back, is a vertex of the
+/// shape at the same place (quadric collapse keeps a subset of the vertices).
+#[test]
+fn connectivity_twins_keep_the_surface_in_the_shapes_frame() {
+    let s = run(&test_shape(), 20);
+    let (same, pos) = connectivity_twin(&s, s.n_vertices()).unwrap();
+    assert_eq!(same.n_vertices(), s.n_vertices());
+    assert_eq!(pos.len(), s.n_vertices());
+    for (a, b) in pos.iter().zip(&s.mesh.positions) {
+        assert!((0..3).all(|d| (a[d] - b[d]).abs() < 1e-9), "{a:?} vs {b:?}");
+    }
+    let (twin, pos) = connectivity_twin(&s, 1200).unwrap();
+    assert!(
+        (1100..=1300).contains(&twin.n_vertices()),
+        "{}",
+        twin.n_vertices()
+    );
+    assert_eq!(pos.len(), twin.n_vertices());
+    assert!((area(&twin.mesh) - 1.0).abs() < 1e-9);
+    let n = twin.normalisation;
+    let moved = (n.scale - 1.0).abs() + n.centre.iter().map(|c| c.abs()).sum::<f64>();
+    assert!(moved > 1e-6, "the twin's frame is the shape's: {n:?}");
+    let worst = pos
+        .iter()
+        .map(|p| {
+            s.mesh
+                .positions
+                .iter()
+                .map(|q| (0..3).map(|d| (p[d] - q[d]).powi(2)).sum::<f64>().sqrt())
+                .fold(f64::INFINITY, f64::min)
+        })
+        .fold(0.0, f64::max);
+    assert!(
+        worst < 1e-9,
+        "a twin vertex lies {worst} from every vertex of the shape"
+    );
+    assert_eq!(twin.params.k, s.params.k);
 }
 
 #[test]

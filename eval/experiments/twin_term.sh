@@ -22,27 +22,41 @@
 #    500 points), it beats the default as it ships (9.57 alone, 2.808 with zoomout-select) both
 #    alone and with zoomout-select. The test pairs are run once after validation whatever its
 #    outcome, reported beside the default's 5.77 / 2.52 / 1.027, and not used to choose.
-# Usage: eval/experiments/twin_term.sh OUT_DIR train|validation|test
+# Outcome (2026-12-20 10:46 UTC; training 1697 s with a test build sharing the machine, validation
+# loss 40.8 -> 14.1 -> 9.59 at iterations 0/500/800 against the default's 40.8 -> 20.0 -> 15.0):
+# validation 8.85 alone / 4.97 zoomout / 2.949 zoomout-select (the default 9.57 / 4.27 / 2.808):
+# better alone, worse with zoomout-select, so not shipped. Test, once: 5.25 / 2.01 / 0.993 (the
+# default 5.77 / 2.52 / 1.027).
+#
+# Second arm, written 2026-12-20 10:49 UTC after the first arm's validation AND test figures (so its
+# test figure is not a clean one), before it was trained: WEIGHT = 1000, all else the same. Why: in
+# the first arm the twin loss fell from 27 to about 18 by iteration 350 and rose to 21-32 after the
+# switch to t = 0.001, where the heat-kernel term (100-170 there) outweighs it; at 1000 the two are
+# of one size at the fine t. The same ship rule (beat the default as it ships on validation, alone
+# and with zoomout-select); the test pairs once, whatever the outcome.
+# Usage: eval/experiments/twin_term.sh OUT_DIR train|validation|test [WEIGHT, default 100]
 #        (release build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
-out=${1:?output directory}; step=${2:?train, validation or test}
+out=${1:?output directory}; step=${2:?train, validation or test}; weight=${3:-100}
 bin=${BIN:-target/release/heatcorr}
 data=${DATA:-../shared/data/faust}
 cache=()
 [ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
 mkdir -p "$out"
-model="$out/twin"
+name=twin
+[ "$weight" = 100 ] || name="twin_w$weight"
+model="$out/$name"
 methods=network,network-zoomout,network-zoomout-select
 case $step in
   train)
     "$bin" train --data "${train_set[@]}" --validate "${val_set[@]}" --vertices 1500 \
       --batch-norm --lr 1e-3 --fmap-k 120 --checkpoint-every 0 --orientation 1000 \
       --fmap-orientation 100 --iterations 800 --seed 1 --schedule 0:0.01,400:0.001 \
-      --twin 100 --twin-fractions 0.6,0.7,0.8 \
-      "${cache[@]}" --out "$model" > "$out/twin.train.log" 2>&1 ;;
+      --twin "$weight" --twin-fractions 0.6,0.7,0.8 \
+      "${cache[@]}" --out "$model" > "$out/$name.train.log" 2>&1 ;;
   validation) "$bin" eval --pairs eval/faust_remeshed_person7_pairs.txt --gt vts --sample 500 --model "$model" \
-      --fmap-orientation 100 --method "$methods" "${cache[@]}" > "$out/twin.validation.json" 2> "$out/twin.validation.log" ;;
+      --fmap-orientation 100 --method "$methods" "${cache[@]}" > "$out/$name.validation.json" 2> "$out/$name.validation.log" ;;
   test) "$bin" eval --pairs eval/faust_registrations_test_pairs.txt --gt identity --sample 500 --model "$model" \
-      --fmap-orientation 100 --method "$methods" "${cache[@]}" --plot "$out/twin.test.svg" > "$out/twin.test.json" 2> "$out/twin.test.log" ;;
+      --fmap-orientation 100 --method "$methods" "${cache[@]}" --plot "$out/$name.test.svg" > "$out/$name.test.json" 2> "$out/$name.test.log" ;;
 esac

@@ -72,6 +72,37 @@ pub fn load_shape(
     Ok(shape)
 }
 
+/// [`heatcorr::pipeline::connectivity_twin`] of `shape` under `budget`, cached in `cache` when given
+/// (keyed by the shape's upload hash, its parameters and the budget).
+pub fn load_twin(
+    shape: &Shape,
+    budget: usize,
+    cache: Option<&Path>,
+) -> Result<(Shape, Vec<[f64; 3]>), String> {
+    let key = format!(
+        "twin-{}-{}-{budget}",
+        shape.content_hash,
+        &content_hash(serde_json::to_string(&shape.params).unwrap().as_bytes())[..16]
+    );
+    let cached = cache.map(|d| d.join(format!("{key}.{SHAPE_EXT}")));
+    if let Some(c) = &cached {
+        if let Ok(t) = Shape::read_file(c) {
+            let positions = pipeline::twin_positions(&t);
+            return Ok((t, positions));
+        }
+    }
+    let (twin, positions) =
+        pipeline::connectivity_twin(shape, budget).map_err(|e| e.to_string())?;
+    if let Some(c) = &cached {
+        if let Some(d) = c.parent() {
+            std::fs::create_dir_all(d).map_err(|e| format!("cache {}: {e}", d.display()))?;
+        }
+        heatcorr::fsutil::write_atomic(c, &twin.to_bytes())
+            .map_err(|e| format!("cache {}: {e}", c.display()))?;
+    }
+    Ok((twin, positions))
+}
+
 /// A short display name for a path (its file stem).
 pub fn stem(path: &Path) -> String {
     path.file_stem()

@@ -79,6 +79,17 @@ pub struct TrainArgs {
     /// --init, the base model's.
     #[arg(long)]
     pub input_diffusion: Option<DescriptorDiffusion>,
+    /// Weight of the twin term (not in the paper; 0: off). Each training shape gets a connectivity
+    /// twin, its processing mesh simplified again by quadric collapse (--twin-fractions), and each
+    /// step adds a pair of a shape and its twin under the soft-error loss, with the correspondence
+    /// the simplification knows (the same surface in one frame: Euclidean distances x WEIGHT). No
+    /// annotation is used. At 100 the term reads as the soft error x 100.
+    #[arg(long, default_value_t = 0.0)]
+    pub twin: f64,
+    /// The twins' vertex counts as fractions of their shapes' (training shape i takes entry
+    /// i mod the list's length).
+    #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.8")]
+    pub twin_fractions: Vec<f64>,
     /// Eigenpairs used by the functional map (at most the preprocessing k).
     #[arg(long, default_value_t = 120)]
     pub fmap_k: usize,
@@ -139,7 +150,19 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let params = args.params.params();
     let limits = args.params.limits();
     let schedule = HeatSchedule::parse(&args.schedule).map_err(|e| e.to_string())?;
-    let load = |paths: &[PathBuf], pools: bool| -> Result<Vec<TrainingShape>, String> {
+    if args.twin > 0.0
+        && (args.twin_fractions.is_empty()
+            || args
+                .twin_fractions
+                .iter()
+                .any(|f| !(f.is_finite() && *f > 0.0 && *f <= 1.0)))
+    {
+        return Err("--twin-fractions must be fractions in (0, 1]".into());
+    }
+    let load = |paths: &[PathBuf],
+                pools: bool,
+                twins: bool|
+     -> Result<Vec<TrainingShape>, String> {
         let files = data::expand(paths)?;
         // supervised: pools at the same body points on every shape (the ground truth)
         let body_points = if pools && loss == TrainLoss::Supervised {
@@ -194,6 +217,20 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                 .map_err(|e| format!("{}: {e}", f.display()))?;
                 ts = ts.with_geodesics(pool).map_err(|e| e.to_string())?;
             }
+            if twins {
+                let fraction = args.twin_fractions[i % args.twin_fractions.len()];
+                let budget = ((fraction * s.n_vertices() as f64).round() as usize).max(100);
+                let (twin, positions) = data::load_twin(&s, budget, args.cache.as_deref())
+                    .map_err(|e| format!("{} (twin): {e}", f.display()))?;
+                let tw = TrainingShape::with_input(
+                    &format!("{}~twin{budget}", data::stem(f)),
+                    &twin,
+                    args.fmap_k,
+                    input_diffusion,
+                )
+                .map_err(|e| format!("{} (twin): {e}", f.display()))?;
+                ts = ts.with_twin(tw, positions).map_err(|e| e.to_string())?;
+            }
             out.push(ts);
         }
         if !files.is_empty() {
@@ -201,8 +238,8 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         }
         Ok(out)
     };
-    let shapes = load(&args.data, loss == TrainLoss::Geodesic)?;
-    let val = load(&args.validate, false)?;
+    let shapes = load(&args.data, loss == TrainLoss::Geodesic, args.twin > 0.0)?;
+    let val = load(&args.validate, false, false)?;
     let cfg = TrainConfig {
         model: match &base {
             Some((c, _, _)) => c.clone(),
@@ -224,6 +261,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         weights: heatcorr::fmnet::loss::LossWeights {
             orientation: args.orientation,
             fmap_orientation: args.fmap_orientation,
+            twin: args.twin,
             ..Default::default()
         },
         input_diffusion,

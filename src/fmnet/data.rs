@@ -30,6 +30,22 @@ pub struct TrainingShape {
     pub mesh: Option<Arc<crate::mesh::TriMesh>>,
     /// Orientation-aware operators (k x k each) for the orientation term (None: not computed).
     pub orientation_ops: Option<Arc<Vec<Mat<f64>>>>,
+    /// The same surface discretised again, for the twin term (None: no twin).
+    pub twin: Option<Arc<ConnectivityTwin>>,
+}
+
+/// A second discretisation of a training shape: the same surface with another connectivity (e.g.
+/// simplified by quadric collapse), so the correspondence between the two is known without any
+/// annotation: a point of one lies where the other's surface is, in one frame. The twin term of
+/// training ([`crate::fmnet::train`]) supervises the map between a shape and its twin by it; what
+/// it asks of the features is that they name the same point of a surface, left or right, whatever
+/// its triangles.
+#[derive(Clone, Debug)]
+pub struct ConnectivityTwin {
+    pub shape: TrainingShape,
+    /// The twin's vertex positions in the frame of the shape it twins (that shape's processing
+    /// mesh), one per twin vertex.
+    pub positions: Vec<[f64; 3]>,
 }
 
 impl TrainingShape {
@@ -143,7 +159,41 @@ impl TrainingShape {
             geodesics: None,
             mesh: None,
             orientation_ops: None,
+            twin: None,
         })
+    }
+
+    /// The same shape with a connectivity twin: `twin` (no twin of its own) and its vertex
+    /// positions in this shape's frame. Both need their meshes (the term measures distances
+    /// between their vertices).
+    pub fn with_twin(
+        mut self,
+        twin: TrainingShape,
+        positions: Vec<[f64; 3]>,
+    ) -> Result<Self, FmNetError> {
+        let bad = |m: &str| Err(FmNetError::InvalidShape(format!("{}: {m}", self.name)));
+        if self.mesh.is_none() || twin.mesh.is_none() {
+            return bad("a connectivity twin needs the meshes of both shapes");
+        }
+        if positions.len() != twin.n() {
+            return bad("the twin's positions do not match its vertex count");
+        }
+        if twin.twin.is_some() {
+            return bad("a twin cannot have a twin of its own");
+        }
+        if twin.width != self.width {
+            return bad("the twin's descriptors have another width");
+        }
+        self.twin = Some(Arc::new(ConnectivityTwin {
+            shape: twin,
+            positions,
+        }));
+        Ok(self)
+    }
+
+    /// Vertex positions of the processing mesh (None without a mesh).
+    pub fn positions(&self) -> Option<&[[f64; 3]]> {
+        self.mesh.as_deref().map(|m| m.positions.as_slice())
     }
 
     /// The same shape with its orientation-aware operators: one per wave kernel signature at
@@ -160,6 +210,14 @@ impl TrainingShape {
         let ops = wks_orientation_operators(&mesh, &self.evals, self.evecs.as_ref(), descriptors)
             .map_err(|e| FmNetError::InvalidShape(format!("{}: {e}", self.name)))?;
         self.orientation_ops = Some(Arc::new(ops));
+        // the twin enters the same objective, so it needs the same operators
+        if let Some(t) = self.twin.take() {
+            let t = Arc::unwrap_or_clone(t);
+            self.twin = Some(Arc::new(ConnectivityTwin {
+                shape: t.shape.with_orientation_operators(descriptors)?,
+                positions: t.positions,
+            }));
+        }
         Ok(self)
     }
 
@@ -293,6 +351,32 @@ impl SpectralSlice {
     pub fn m(&self) -> usize {
         self.phi_host.nrows()
     }
+}
+
+/// The twin term's distance matrix for a pair (X, Y) of a shape and its twin (either order):
+/// entry (b, a), row-major m_Y x m_X, is `scale * |y_b - x_a|` for the positions of Y's subset
+/// vertex b and X's subset vertex a in one frame. It stands for `d_Y(y, gt(x))` of the soft-error
+/// loss (Litany et al. 2017): on two discretisations of one surface in one pose, x's true image is
+/// the point of Y at x's position, and the Euclidean distance to it is the geodesic one up to
+/// second order where it matters (near the truth) and still large across a swapped limb.
+pub fn twin_distances(
+    x: &[[f64; 3]],
+    x_idx: &[usize],
+    y: &[[f64; 3]],
+    y_idx: &[usize],
+    scale: f64,
+    device: &Device,
+) -> Tensor<2> {
+    let mut d = Vec::with_capacity(x_idx.len() * y_idx.len());
+    for &b in y_idx {
+        let q = y[b];
+        for &a in x_idx {
+            let p = x[a];
+            let s = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+            d.push((scale * s.sqrt()) as f32);
+        }
+    }
+    Tensor::from_data(TensorData::new(d, [y_idx.len(), x_idx.len()]), device)
 }
 
 /// A 2-D tensor's values as an f64 matrix (host copy, no gradient).

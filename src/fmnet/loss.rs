@@ -144,6 +144,12 @@ pub struct LossWeights {
     /// least squares). A model trained with it is meant to be used with the same solve.
     #[serde(default)]
     pub fmap_orientation: f64,
+    /// The twin term: a second pair each step, a training shape and its connectivity twin
+    /// ([`crate::fmnet::data::ConnectivityTwin`]), under the soft-error loss with Euclidean
+    /// distances scaled by this weight ([`crate::fmnet::data::twin_distances`]; not in the paper:
+    /// 0 = off). At 100 the term reads as the soft error x 100, the unit of the evaluation.
+    #[serde(default)]
+    pub twin: f64,
 }
 
 impl Default for LossWeights {
@@ -156,6 +162,7 @@ impl Default for LossWeights {
             fmap_lambda: 0.0,
             orientation: 0.0,
             fmap_orientation: 0.0,
+            twin: 0.0,
         }
     }
 }

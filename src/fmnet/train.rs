@@ -2,7 +2,9 @@
 //! Adam, the heat-decay schedule, a validation loss, checkpoints and resume (Aygün et al. 2020, sec. 4).
 
 use super::backend::ComputeDevice;
-use super::data::{tensor_to_mat, tensor_values, SpectralSlice, TrainingShape};
+use super::data::{
+    tensor_to_mat, tensor_values, twin_distances, ConnectivityTwin, SpectralSlice, TrainingShape,
+};
 use super::fmap_layer::{
     functional_map, functional_map_oriented_diff, spectral_coefficients, LaplacianReg,
 };
@@ -116,6 +118,7 @@ impl TrainConfig {
             w.fmap_lambda,
             w.orientation,
             w.fmap_orientation,
+            w.twin,
         ]
         .iter()
         .any(|v| !(v.is_finite() && *v >= 0.0))
@@ -140,6 +143,10 @@ pub struct Progress {
     pub validation_loss: Option<f64>,
     /// Steps skipped so far because their pair's least-squares system was degenerate.
     pub skipped_steps: usize,
+    /// The step's twin-term value (its share of `loss`), when the run has the term and the
+    /// step's twin pair was not degenerate.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub twin_loss: Option<f64>,
 }
 
 /// Where checkpoints go and whether to resume from one.
@@ -393,6 +400,25 @@ pub fn host_step_gradients(
     w: &LossWeights,
     device: &Device,
 ) -> Result<(Option<GradientsParams>, Tensor<1>, LossParts), FmNetError> {
+    let mut grads = host.zero_grads();
+    let (loss, parts) = host_pair_gradients_into(host, x, y, term, w, device, &mut grads)?;
+    if !parts.total.is_finite() {
+        return Ok((None, loss, parts));
+    }
+    Ok((Some(grads.to_params(net, &Device::flex())), loss, parts))
+}
+
+/// [`host_step_gradients`] for one pair, adding its parameter gradients to `grads` (nothing is
+/// added when the objective is not finite): a step over several pairs sums them.
+fn host_pair_gradients_into(
+    host: &HostNet,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: DataTerm,
+    w: &LossWeights,
+    device: &Device,
+    grads: &mut super::host_net::HostGrads,
+) -> Result<(Tensor<1>, LossParts), FmNetError> {
     let width = x.desc.dims()[1];
     let (mx, my) = (x.m(), y.m());
     let (fx_h, tape_x) = host.forward_taped(&Batch::from_rows(&x.desc_rows, mx, width))?;
@@ -403,7 +429,7 @@ pub fn host_step_gradients(
     let (fx, fy) = (leaf(&fx_h, mx), leaf(&fy_h, my));
     let (loss, parts) = objective_of_features(fx.clone(), fy.clone(), x, y, term, w)?;
     if !parts.total.is_finite() {
-        return Ok((None, loss, parts));
+        return Ok((loss, parts));
     }
     let g = loss.clone().backward();
     let grad_of = |f: &Tensor<2>, m: usize| -> Result<Batch, FmNetError> {
@@ -413,10 +439,9 @@ pub fn host_step_gradients(
         Ok(Batch::from_rows(&tensor_values(&gf), m, width))
     };
     let (gx, gy) = (grad_of(&fx, mx)?, grad_of(&fy, my)?);
-    let mut grads = host.zero_grads();
-    host.backward(tape_x, &gx, &mut grads)?;
-    host.backward(tape_y, &gy, &mut grads)?;
-    Ok((Some(grads.to_params(net, &Device::flex())), loss, parts))
+    host.backward(tape_x, &gx, grads)?;
+    host.backward(tape_y, &gy, grads)?;
+    Ok((loss, parts))
 }
 
 /// An independent random subset of `m` vertices (all of them, in random order, if m >= n).
@@ -447,6 +472,54 @@ fn draw_pair(
         sy = draw_subset(rng, shapes[j].n(), m);
     }
     (i, j, sx, sy)
+}
+
+/// A pair for the twin term: a shape among `twinned` (indices of shapes with a twin), which of the
+/// two is X (either order, with equal odds), and an independent vertex subset of each.
+fn draw_twin_pair(
+    rng: &mut ChaCha8Rng,
+    twinned: &[usize],
+    shapes: &[TrainingShape],
+    m: usize,
+) -> (usize, bool, Vec<usize>, Vec<usize>) {
+    let i = twinned[rng.random_range(0..twinned.len())];
+    let shape_first = rng.random_bool(0.5);
+    let (n_own, n_twin) = (
+        shapes[i].n(),
+        shapes[i].twin.as_ref().map_or(0, |t| t.shape.n()),
+    );
+    let (nx, ny) = if shape_first {
+        (n_own, n_twin)
+    } else {
+        (n_twin, n_own)
+    };
+    let sx = draw_subset(rng, nx, m);
+    let sy = draw_subset(rng, ny, m);
+    (i, shape_first, sx, sy)
+}
+
+/// The twin term's pair for `draw_twin_pair`'s draw: the two slices and the soft-error term with
+/// the scaled Euclidean distances between them.
+fn twin_pair(
+    shape: &TrainingShape,
+    shape_first: bool,
+    sx: &[usize],
+    sy: &[usize],
+    scale: f64,
+    device: &Device,
+) -> Result<(SpectralSlice, SpectralSlice, DataTerm), FmNetError> {
+    let missing = || FmNetError::Config(format!("{}: the twin term needs the mesh", shape.name));
+    let twin = shape.twin.as_deref().ok_or_else(missing)?;
+    let own = shape.positions().ok_or_else(missing)?;
+    let (xs, ys, xp, yp) = if shape_first {
+        (shape, &twin.shape, own, twin.positions.as_slice())
+    } else {
+        (&twin.shape, shape, twin.positions.as_slice(), own)
+    };
+    let x = SpectralSlice::subset(xs, sx, device)?;
+    let y = SpectralSlice::subset(ys, sy, device)?;
+    let d_y_to_gt = twin_distances(xp, sx, yp, sy, scale, device);
+    Ok((x, y, DataTerm::Supervised { d_y_to_gt }))
 }
 
 /// A pair for the geodesic loss: subsets drawn from each shape's geodesic pool. Returns the shapes,
@@ -516,8 +589,17 @@ struct CheckpointHeader {
     iteration: usize,
     config: TrainConfig,
     rng: RngState,
+    /// The twin term's pairs come from a stream of their own, so that a run with the term draws
+    /// the same heat-kernel pairs as one without (older checkpoints: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    twin_rng: Option<RngState>,
     losses: Vec<f64>,
     validation: Vec<(usize, f64)>,
+}
+
+/// The seed of the twin term's pair stream, from the run's seed.
+fn twin_rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed ^ 0x5457_494e_5041_4952)
 }
 
 const CKPT_MAGIC: &[u8; 8] = b"HCFMCK01";
@@ -568,6 +650,7 @@ struct State {
     net: FmNet,
     optim: burn::optim::ModuleOptimizer,
     rng: ChaCha8Rng,
+    twin_rng: ChaCha8Rng,
     iteration: usize,
     losses: Vec<f64>,
     validation: Vec<(usize, f64)>,
@@ -579,6 +662,7 @@ fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<(), FmN
         iteration: st.iteration,
         config: cfg.clone(),
         rng: RngState::of(&st.rng),
+        twin_rng: Some(RngState::of(&st.twin_rng)),
         losses: st.losses.clone(),
         validation: st.validation.clone(),
     };
@@ -622,6 +706,10 @@ fn load_checkpoint(path: &Path, cfg: &TrainConfig, device: &Device) -> Result<St
         net,
         optim,
         rng: header.rng.restore()?,
+        twin_rng: match &header.twin_rng {
+            Some(r) => r.restore()?,
+            None => twin_rng(cfg.seed),
+        },
         iteration: header.iteration,
         losses: header.losses,
         validation: header.validation,
@@ -712,7 +800,8 @@ pub fn train(
             "training needs at least two shapes".into(),
         ));
     }
-    let check = |s: &TrainingShape, needs_pool: bool| -> Result<TrainingShape, FmNetError> {
+    // the run's k, the shape's mesh and pool (the orientation operators are recomputed below)
+    let rebuilt = |s: &TrainingShape| -> Result<TrainingShape, FmNetError> {
         if s.k() < cfg.k || s.width != cfg.model.width {
             return Err(FmNetError::InvalidShape(format!(
                 "{}: k = {}, width {} (need k >= {}, width {})",
@@ -734,6 +823,16 @@ pub fn train(
         )?;
         t.geodesics = s.geodesics.clone();
         t.mesh = s.mesh.clone();
+        Ok(t)
+    };
+    let check = |s: &TrainingShape, needs_pool: bool| -> Result<TrainingShape, FmNetError> {
+        let mut t = rebuilt(s)?;
+        if let Some(tw) = &s.twin {
+            t.twin = Some(std::sync::Arc::new(ConnectivityTwin {
+                shape: rebuilt(&tw.shape)?,
+                positions: tw.positions.clone(),
+            }));
+        }
         if needs_pool && cfg.loss != TrainLoss::Heat {
             match &t.geodesics {
                 Some(p) if p.len() >= cfg.subset_size.min(t.n()) => {}
@@ -788,6 +887,22 @@ pub fn train(
         }
     };
     let (shapes, val) = (with_ops(shapes)?, with_ops(val)?);
+    let twinned: Vec<usize> = (0..shapes.len())
+        .filter(|&i| shapes[i].twin.is_some())
+        .collect();
+    if cfg.weights.twin > 0.0 {
+        if twinned.is_empty() {
+            return Err(FmNetError::Config(
+                "the twin term needs training shapes with connectivity twins".into(),
+            ));
+        }
+        if let Some(&i) = twinned.iter().find(|&&i| shapes[i].positions().is_none()) {
+            return Err(FmNetError::Config(format!(
+                "{}: the twin term needs the mesh",
+                shapes[i].name
+            )));
+        }
+    }
     let plain_device = opts.device.device()?;
     let device = plain_device.clone().autodiff();
     // On the CPU the network's passes run on faer products (`host_net`, faster than burn flex's);
@@ -802,6 +917,7 @@ pub fn train(
             },
             optim: AdamConfig::new().init(),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            twin_rng: twin_rng(cfg.seed),
             iteration: 0,
             losses: Vec::new(),
             validation: Vec::new(),
@@ -862,30 +978,89 @@ pub fn train(
                 (i, j, x, y, DataTerm::Supervised { d_y_to_gt })
             }
         };
+        // the twin term's pair, from its own stream (drawn every step, used or not)
+        let twin = if cfg.weights.twin > 0.0 {
+            let (ti, shape_first, tx, ty) =
+                draw_twin_pair(&mut st.twin_rng, &twinned, &shapes, cfg.subset_size);
+            Some(twin_pair(
+                &shapes[ti],
+                shape_first,
+                &tx,
+                &ty,
+                cfg.weights.twin,
+                &device,
+            )?)
+        } else {
+            None
+        };
+        let mut twin_loss = None;
+        // A degenerate twin pair drops the twin part of the step only.
+        let mut twin_outcome = |r: Result<f64, FmNetError>| -> Result<bool, FmNetError> {
+            match r {
+                Ok(v) => {
+                    twin_loss = Some(v);
+                    Ok(v.is_finite())
+                }
+                Err(FmNetError::SingularFmap) => {
+                    tracing::warn!(iteration = it, "degenerate twin pair: twin term skipped");
+                    Ok(true)
+                }
+                Err(e) => Err(e),
+            }
+        };
         let step = if host_passes {
             let host = HostNet::from_net(&st.net, &cfg.model);
-            host_step_gradients(&host, &st.net, &x, &y, term, &cfg.weights, &device)
+            let mut grads = host.zero_grads();
+            match host_pair_gradients_into(&host, &x, &y, term, &cfg.weights, &device, &mut grads) {
+                Ok((_, parts)) => {
+                    let mut finite = parts.total.is_finite();
+                    if let (true, Some((tx, ty, tterm))) = (finite, twin) {
+                        let r = host_pair_gradients_into(
+                            &host,
+                            &tx,
+                            &ty,
+                            tterm,
+                            &cfg.weights,
+                            &device,
+                            &mut grads,
+                        );
+                        finite = twin_outcome(r.map(|(_, p)| p.total))?;
+                    }
+                    let grads = finite.then(|| grads.to_params(&st.net, &Device::flex()));
+                    Ok((grads, parts))
+                }
+                Err(e) => Err(e),
+            }
         } else {
-            pair_objective_with(&st.net, &cfg.model, &x, &y, term, &cfg.weights).map(
-                |(loss, parts)| {
-                    let grads = parts
-                        .total
-                        .is_finite()
+            match pair_objective_with(&st.net, &cfg.model, &x, &y, term, &cfg.weights) {
+                Ok((mut loss, parts)) => {
+                    let mut finite = parts.total.is_finite();
+                    if let (true, Some((tx, ty, tterm))) = (finite, twin) {
+                        let r =
+                            pair_objective_with(&st.net, &cfg.model, &tx, &ty, tterm, &cfg.weights);
+                        let r = r.map(|(tl, p)| {
+                            loss = loss.clone() + tl;
+                            p.total
+                        });
+                        finite = twin_outcome(r)?;
+                    }
+                    let grads = finite
                         .then(|| GradientsParams::from_grads(loss.clone().backward(), &st.net));
-                    (grads, loss, parts)
-                },
-            )
+                    Ok((grads, parts))
+                }
+                Err(e) => Err(e),
+            }
         };
         match step {
-            Ok((grads, _, parts)) => {
-                let Some(grads) = grads.filter(|_| parts.total.is_finite()) else {
+            Ok((grads, parts)) => {
+                let total = parts.total + twin_loss.unwrap_or(0.0);
+                let Some(grads) = grads.filter(|_| total.is_finite()) else {
                     return Err(FmNetError::Config(format!(
-                        "training diverged: loss {} at iteration {it}",
-                        parts.total
+                        "training diverged: loss {total} at iteration {it}"
                     )));
                 };
                 st.net = st.optim.step(cfg.lr, st.net, grads);
-                st.losses.push(parts.total);
+                st.losses.push(total);
             }
             // A pair whose subsets give a degenerate least-squares system carries no gradient
             // information: skip the update (deterministically) instead of ending the run.
@@ -926,6 +1101,7 @@ pub fn train(
             eta_seconds: (cfg.iterations - done) as f64 / ips.max(1e-12),
             validation_loss,
             skipped_steps: skipped,
+            twin_loss,
         });
     }
     if cancelled {
