@@ -13,12 +13,7 @@
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
 out=${1:?output directory}; split=${2:-validation}
-bin=${BIN:-target/release/heatcorr}
-data=${DATA:-../shared/data/faust}
-cache=()
-[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
-mkdir -p "$out"
 arm=long1600
 model="$out/$arm"
 if [ ! -f "$model/model.safetensors" ]; then

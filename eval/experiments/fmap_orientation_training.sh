@@ -16,12 +16,7 @@
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
 out=${1:?output directory}; arm=${2:?arm}; split=${3:-validation}
-bin=${BIN:-target/release/heatcorr}
-data=${DATA:-../shared/data/faust}
-cache=()
-[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
-mkdir -p "$out"
 model="$out/$arm"
 case $arm in
   scratch) args=(--iterations 800 --seed 1 --schedule 0:0.01,400:0.001) ;;

@@ -7,15 +7,10 @@
 set -euo pipefail
 out=${1:?output directory}; shift
 arms=${*:-fixed01 fixed001 geodesic decay}
-bin=${BIN:-target/release/heatcorr}
-data=${DATA:-../shared/data/faust}
 iters=${ITERS:-800}
-cache=()
-[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
 common=(--data "${train_set[@]}" --validate "${val_set[@]}" --iterations "$iters" --vertices 1500
         --batch-norm --seed 1 --lr 1e-3 --fmap-k 120 --checkpoint-every 0 "${cache[@]}")
-mkdir -p "$out"
 for arm in $arms; do
   case $arm in
     fixed01)  args=(--schedule 0:0.01) ;;

@@ -36,12 +36,7 @@
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
 out=${1:?output directory}; step=${2:?probe, train, validation or test}
-bin=${BIN:-target/release/heatcorr}
-data=${DATA:-../shared/data/faust}
-cache=()
-[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
-mkdir -p "$out"
 model="$out/diffused"
 methods=network,network-zoomout,network-zoomout-select
 case $step in

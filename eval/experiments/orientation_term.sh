@@ -5,12 +5,7 @@
 # Usage: eval/experiments/orientation_term.sh OUT_DIR W [test]   (release build; CACHE=dir reuses shapes)
 set -euo pipefail
 out=${1:?output directory}; w=${2:?weight}; split=${3:-validation}
-bin=${BIN:-target/release/heatcorr}
-data=${DATA:-../shared/data/faust}
-cache=()
-[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
-mkdir -p "$out"
 model="$out/w$w"
 if [ ! -f "$model/model.safetensors" ]; then
   "$bin" train --data "${train_set[@]}" --validate "${val_set[@]}" --iterations 800 --vertices 1500 \

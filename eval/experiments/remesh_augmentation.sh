@@ -24,10 +24,6 @@
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
 out=${1:?output directory}; step=${2:?prepare, train, validation or test}
-bin=${BIN:-target/release/heatcorr}
-data=${DATA:-../shared/data/faust}
-cache=()
-[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
 mkdir -p "$out/simplified"
 budgets=(4000 5000 6000)

@@ -38,12 +38,7 @@
 #        (release build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
 out=${1:?output directory}; step=${2:?train, validation or test}; weight=${3:-100}
-bin=${BIN:-target/release/heatcorr}
-data=${DATA:-../shared/data/faust}
-cache=()
-[ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 source "$(dirname "$0")/faust_sets.sh"
-mkdir -p "$out"
 name=twin
 [ "$weight" = 100 ] || name="twin_w$weight"
 model="$out/$name"
