@@ -34,6 +34,17 @@
 # switch to t = 0.001, where the heat-kernel term (100-170 there) outweighs it; at 1000 the two are
 # of one size at the fine t. The same ship rule (beat the default as it ships on validation, alone
 # and with zoomout-select); the test pairs once, whatever the outcome.
+# Outcome (2026-12-20 11:54 UTC, a later session on the 2-core AMD EPYC, alone on the machine;
+# training 987 s, validation loss 40.8 -> 11.75 -> 9.88): validation 8.18 alone / 4.01 zoomout /
+# 2.811 zoomout-select (the default 9.57 / 4.27 / 2.808): better alone and with ZoomOut, worse by
+# 0.003 with zoomout-select, so by the rule not shipped. Test, once: 4.47 / 1.33 / 0.935.
+#
+# Third arm, written 2026-12-20 11:56 UTC after both arms' validation and test figures (its test
+# figure is not a clean one either), before it was trained: WEIGHT = 3000, all else the same. Why:
+# from 100 to 1000 the validation error alone fell 8.85 -> 8.18 and the ZoomOut one 4.97 -> 4.01,
+# with zoomout-select 2.949 -> 2.811; the question is whether the trend goes on when the twin term
+# outweighs the heat-kernel term at both t. The same ship rule; the test pairs once, whatever the
+# outcome.
 # Usage: eval/experiments/twin_term.sh OUT_DIR train|validation|test [WEIGHT, default 100]
 #        (release build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
