@@ -45,6 +45,10 @@
 # with zoomout-select 2.949 -> 2.811; the question is whether the trend goes on when the twin term
 # outweighs the heat-kernel term at both t. The same ship rule; the test pairs once, whatever the
 # outcome.
+# Outcome (2026-12-21 16:36 UTC, a later session on a 2-core AMD EPYC of the Zen 4 generation,
+# alone on the machine; training 1413 s, validation loss 40.8 -> 13.46 -> 12.02): validation 8.00
+# alone / 4.59 zoomout / 3.191 zoomout-select (the default 9.57 / 4.27 / 2.808): better alone,
+# worse with ZoomOut and with zoomout-select, so not shipped. Test, once: 4.08 / 1.42 / 0.952.
 # Usage: eval/experiments/twin_term.sh OUT_DIR train|validation|test [WEIGHT, default 100]
 #        (release build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
