@@ -468,6 +468,12 @@ impl Shape {
     }
 }
 
+/// Whether `prefix` (a file's first bytes, at least 8) starts like a shape file: its magic,
+/// whatever the file is called.
+pub fn is_shape_prefix(prefix: &[u8]) -> bool {
+    prefix.starts_with(MAGIC)
+}
+
 /// The magic and version at the start of a shape file (`bytes` may be the file's first bytes only).
 fn check_prefix(bytes: &[u8]) -> Result<u32, ShapeFileError> {
     if bytes.len() < 20 || &bytes[..8] != MAGIC {

@@ -1,6 +1,7 @@
 //! `heatcorr train --device`: the CPU path trains and records its device; a build without a GPU
 //! backend answers `--device wgpu` / `--device cuda[:N]` with a plain error and a failure status, before
-//! any preprocessing and without a panic.
+//! any preprocessing and without a panic; `match` with the model it writes tells shape files from
+//! meshes by content.
 
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{self, Format};
@@ -162,4 +163,42 @@ fn train_with_twins_records_the_weight_and_checks_the_fractions() {
     assert!(err.contains("--twin-fractions"), "{err}");
     assert!(!err.contains("preprocessing") && !out.exists(), "{err}");
     std::fs::remove_dir_all(out.parent().unwrap()).ok();
+}
+
+/// `match` with the model `train` wrote: its inputs are told by their content, not their names, so
+/// a preprocessed shape file saved under another extension is read as one (the map that of the
+/// meshes it came from), and a mesh named like a shape file is still preprocessed as a mesh.
+#[test]
+fn match_tells_shape_files_from_meshes_by_content() {
+    let (o, model) = train_with("match-content", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = model.parent().unwrap().to_path_buf();
+    let (a, b) = (dir.join("a.obj"), dir.join("b.obj"));
+    let run = |c: &mut Command| {
+        let o = c.output().unwrap();
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    let map_of = |src: &Path, tgt: &Path, name: &str| {
+        let out = dir.join(name);
+        run(bin()
+            .arg("match")
+            .args([src, tgt])
+            .arg("--model")
+            .arg(&model)
+            .arg("--out")
+            .arg(&out));
+        std::fs::read_to_string(&out).unwrap()
+    };
+    let from_meshes = map_of(&a, &b, "meshes.map");
+    assert_eq!(from_meshes.lines().count(), 642);
+    let shape_a = dir.join("a.shape");
+    run(bin()
+        .args(["preprocess", a.to_str().unwrap(), "--k", "24"])
+        .args(["--orientation-k", "0", "--out", shape_a.to_str().unwrap()]));
+    assert_eq!(map_of(&shape_a, &b, "shape.map"), from_meshes);
+    let mesh_named_hcs = dir.join("b.hcs");
+    std::fs::copy(&b, &mesh_named_hcs).unwrap();
+    assert_eq!(map_of(&a, &mesh_named_hcs, "hcs.map"), from_meshes);
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -31,14 +31,19 @@ pub fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
     Ok(out)
 }
 
-/// Load a shape: a `.hcs` file as is, a mesh through the pipeline (cached in `cache` by content hash
-/// and parameters when given).
-/// Whether `path` names a preprocessed shape file (by its extension), which [`load_shape`] reads
-/// without preprocessing.
-pub fn is_shape_file(path: &Path) -> bool {
-    path.extension().and_then(|e| e.to_str()) == Some(SHAPE_EXT)
+/// Whether `path` holds a preprocessed shape file, which [`load_shape`] reads without
+/// preprocessing: told by its content (the shape file's magic), as mesh formats are, so a shape
+/// file saved under another name is still one, and a mesh named `.hcs` is still a mesh.
+fn is_shape_file(path: &Path) -> bool {
+    use std::io::Read;
+    let mut prefix = [0u8; 8];
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_exact(&mut prefix))
+        .is_ok_and(|()| heatcorr::shape::is_shape_prefix(&prefix))
 }
 
+/// Load a shape: a preprocessed shape file as is, a mesh through the pipeline (cached in `cache` by
+/// content hash and parameters when given).
 pub fn load_shape(
     path: &Path,
     params: &PreprocessParams,

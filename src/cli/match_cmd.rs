@@ -23,9 +23,9 @@ pub const DEFAULT_MODEL: &str = "models/default";
 
 #[derive(Args)]
 pub struct MatchArgs {
-    /// Source mesh (or preprocessed .hcs shape).
+    /// Source mesh, or a shape file from `preprocess --out` (told by its content).
     pub source: PathBuf,
-    /// Target mesh (or preprocessed .hcs shape).
+    /// Target mesh, or a shape file from `preprocess --out` (told by its content).
     pub target: PathBuf,
     /// Model directory.
     #[arg(long, env = "HEATCORR_MODEL", default_value = DEFAULT_MODEL)]
