@@ -26,8 +26,10 @@ pub enum Refine {
     /// whose orientation score (`matching::orientation_score`) is highest. The starts fail on
     /// different pairs, by converging to a map with part of the body swapped left for right, which
     /// every intrinsic measure (ZoomOut's included) scores as good as the true map; orientation
-    /// tells them apart. Costs two more ZoomOuts, two descriptor searches and a second network pass
-    /// on both shapes (the per-vertex features are not kept between requests).
+    /// tells them apart. Costs two more ZoomOuts and two descriptor searches; [`correspond`] keeps
+    /// the network's per-vertex features of its one pass for the third start, while
+    /// [`correspond_with_features`] (the service's cached path, which keeps only their spectral
+    /// coefficients) runs the network a second time on both shapes.
     #[serde(rename = "zoomout-select")]
     ZoomoutSelect,
 }
@@ -216,22 +218,38 @@ pub fn spectral_features_par(
     shape: &Shape,
     par: Par,
 ) -> Result<SpectralFeatures, CorrespondError> {
+    spectral_features_and_rows(model, shape, par, false).map(|(f, _)| f)
+}
+
+/// [`spectral_features_par`], also returning the per-vertex features themselves (row-major f32, as
+/// [`feature_rows`] gives them) when `keep_rows`: [`correspond`] starts `zoomout-select`'s third
+/// ZoomOut from them instead of running the network again.
+fn spectral_features_and_rows(
+    model: &FmNetModel,
+    shape: &Shape,
+    par: Par,
+    keep_rows: bool,
+) -> Result<(SpectralFeatures, Option<Vec<f32>>), CorrespondError> {
     check_compatible(model, "shape", shape)?;
     let f = infer::features_batch(model, shape, par)?;
     let k = model.k;
     let coefficients =
         infer::spectral_coefficients(shape.eigenvectors.as_ref(), &shape.mass, k, &f);
+    let rows = keep_rows.then(|| f.to_rows());
     drop(f);
     let orientation_ops = if model.fmap_orientation() > 0.0 {
         Some(orientation_operators(model, shape)?)
     } else {
         None
     };
-    Ok(SpectralFeatures {
-        coefficients,
-        evals: shape.eigenvalues[..k].to_vec(),
-        orientation_ops,
-    })
+    Ok((
+        SpectralFeatures {
+            coefficients,
+            evals: shape.eigenvalues[..k].to_vec(),
+            orientation_ops,
+        },
+        rows,
+    ))
 }
 
 /// Map every uploaded vertex of `source` to an uploaded vertex of `target` with `model`.
@@ -249,22 +267,26 @@ pub fn correspond(
     check_compatible(model, "source", source)?;
     check_compatible(model, "target", target)?;
     let t = Instant::now();
+    let keep_rows = opts.refine == Refine::ZoomoutSelect;
     // the two shapes side by side, one core each: the products then need no synchronisation
     // between cores (the same values as one after the other)
-    let (fx, fy) = if rayon::current_num_threads() >= 2 {
+    let ((fx, rows_x), (fy, rows_y)) = if rayon::current_num_threads() >= 2 {
         let (fx, fy) = rayon::join(
-            || spectral_features_par(model, source, Par::Seq),
-            || spectral_features_par(model, target, Par::Seq),
+            || spectral_features_and_rows(model, source, Par::Seq, keep_rows),
+            || spectral_features_and_rows(model, target, Par::Seq, keep_rows),
         );
         (fx?, fy?)
     } else {
+        let par = Par::rayon(0);
         (
-            spectral_features(model, source)?,
-            spectral_features(model, target)?,
+            spectral_features_and_rows(model, source, par, keep_rows)?,
+            spectral_features_and_rows(model, target, par, keep_rows)?,
         )
     };
     let network = ms(t);
-    let mut c = correspond_with_features(model, source, &fx, target, &fy, opts)?;
+    let rows = rows_x.zip(rows_y);
+    let rows = rows.as_ref().map(|(x, y)| (x.as_slice(), y.as_slice()));
+    let mut c = correspond_from_features(model, source, &fx, target, &fy, opts, rows)?;
     c.timings_ms.network = network;
     c.timings_ms.total = ms(t_total);
     Ok(c)
@@ -280,6 +302,28 @@ pub fn correspond_with_features(
     target: &Shape,
     target_features: &SpectralFeatures,
     opts: &CorrespondOptions,
+) -> Result<Correspondence, CorrespondError> {
+    correspond_from_features(
+        model,
+        source,
+        source_features,
+        target,
+        target_features,
+        opts,
+        None,
+    )
+}
+
+/// [`correspond_with_features`], with the network's per-vertex features of both shapes (row-major,
+/// source then target) when the caller still has them; `None`: `zoomout-select` computes them.
+fn correspond_from_features(
+    model: &FmNetModel,
+    source: &Shape,
+    source_features: &SpectralFeatures,
+    target: &Shape,
+    target_features: &SpectralFeatures,
+    opts: &CorrespondOptions,
+    feature_rows_xy: Option<(&[f32], &[f32])>,
 ) -> Result<Correspondence, CorrespondError> {
     let t_total = Instant::now();
     let mut timings = CorrespondTimings::default();
@@ -381,11 +425,16 @@ pub fn correspond_with_features(
                 crate::descriptors::shot::SHOT_DIM,
             )?;
             let from_shot = zoomout(ZoomOutInit::PointMap(&shot_start))?;
-            let (fx, fy) = rayon::join(
-                || feature_rows(model, source),
-                || feature_rows(model, target),
-            );
-            let feature_start = matching::descriptor_point_map(&fx?, &fy?, model.config.width)?;
+            let feature_start = match feature_rows_xy {
+                Some((fx, fy)) => matching::descriptor_point_map(fx, fy, model.config.width)?,
+                None => {
+                    let (fx, fy) = rayon::join(
+                        || feature_rows(model, source),
+                        || feature_rows(model, target),
+                    );
+                    matching::descriptor_point_map(&fx?, &fy?, model.config.width)?
+                }
+            };
             let from_features = zoomout(ZoomOutInit::PointMap(&feature_start))?;
             let score = |map: &[u32]| {
                 matching::orientation_score(&source.mesh, &target.mesh, map, ORIENTATION_RINGS)

@@ -433,3 +433,40 @@ fn stored_orientation_operators_give_the_computed_map() {
     assert!(attach_orientation_operators(&mut s, 0).is_err());
     assert!(s.orientation.is_none());
 }
+
+/// `zoomout-select` through [`correspond`] reuses the per-vertex features of its one network pass
+/// for the learned-feature start; from cached spectral coefficients
+/// ([`correspond_with_features`], the service's path) it runs the network again. Both must select
+/// from the same three starts: the same scores, the same choice, the same map.
+#[test]
+fn zoomout_select_from_kept_features_equals_the_cached_path() {
+    use heatcorr::correspond::{
+        correspond, correspond_with_features, spectral_features, CorrespondOptions, Refine,
+    };
+
+    let x = bumpy(3);
+    let y = generate::bend(&x, 0.6);
+    let model = small_model(20, 40);
+    let (sx, sy) = (shape(&x, 40), shape(&y, 40));
+    let opts = CorrespondOptions {
+        refine: Refine::ZoomoutSelect,
+        ..CorrespondOptions::default()
+    };
+    let direct = correspond(&model, &sx, &sy, &opts).unwrap();
+    let (fx, fy) = (
+        spectral_features(&model, &sx).unwrap(),
+        spectral_features(&model, &sy).unwrap(),
+    );
+    let cached = correspond_with_features(&model, &sx, &fx, &sy, &fy, &opts).unwrap();
+    let selection = |c: &heatcorr::correspond::Correspondence| {
+        serde_json::to_value(
+            c.selection
+                .as_ref()
+                .expect("zoomout-select reports its selection"),
+        )
+        .unwrap()
+    };
+    assert_eq!(selection(&direct), selection(&cached));
+    assert_eq!(direct.map, cached.map);
+    assert_eq!(direct.confidence, cached.confidence);
+}
