@@ -26,6 +26,13 @@
 # default's figures on the 90 pairs come from step `baseline`, run before the arm is evaluated).
 # The test pairs are run once after validation whatever its outcome and not used to choose.
 #
+# Outcome (2026-12-21 20:29 UTC; training 5885 s on a 2-core AMD EPYC of the Zen 4 generation, a CI
+# run and the baseline evaluation sharing the machine for most of it; validation loss 40.8 -> 6.09
+# -> 9.89 -> 9.70 at iterations 0/500/1000/1600): on the 90 pairs 7.13 alone / 2.44 zoomout /
+# 2.216 zoomout-select against the default's 9.37 / 4.71 / 2.566 (its 10 pairs inside the 90:
+# 9.57 / 4.27 / 2.808 as before; the arm's 7.47 / 2.16 / 2.789): better in both rule columns, so it
+# is the default now (models/default; the default before is models/oriented). Test, once: 3.94 /
+# 1.33 / 0.955 (the default before 5.77 / 2.52 / 1.027).
 # Usage: eval/experiments/twin_long.sh OUT_DIR baseline|train|validation|validation10|test
 #        (release build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
