@@ -206,6 +206,8 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                 "precision": model.precision.name(),
                 "amx_tiles": model.precision == heatcorr::fmnet::host_net::Precision::Bf16
                     && heatcorr::fmnet::bf16_product::uses_tiles(),
+                "bf16_kernel": (model.precision == heatcorr::fmnet::host_net::Precision::Bf16)
+                    .then(|| heatcorr::fmnet::bf16_product::Bf16Kernel::best().name()),
                 "mean_confidence": c.confidence.iter().map(|&x| x as f64).sum::<f64>() / c.confidence.len().max(1) as f64,
             })
         );

@@ -7,6 +7,10 @@
 //! 16 x 16 x 32 multiply-adds at once; measured on this machine (one core, n = 6890) a product into
 //! the blocked layout takes about 3 ms against 12.6 ms for faer's f32 product.
 //!
+//! Where there are no tiles but the CPU has AVX512_BF16 (AMD Zen 4 and later, Intel Cooper Lake),
+//! [`dot`] runs the same product with VDPBF16PS, which adds two bf16 products into each of 16 f32
+//! lanes: twice the multiply-adds of an f32 FMA per instruction.
+//!
 //! Numerics: each input is rounded to bf16 (8 significant bits, round to nearest even); a product of
 //! two bf16 numbers is exact in f32, so the AMX path and the fallback differ only in the order of the
 //! f32 additions (the fallback's results agree with the tiles' to f32 rounding, test
@@ -112,9 +116,75 @@ pub struct ProductScratch {
     rounded: Vec<f32>,
 }
 
+/// How a bf16 product is computed: the same rounded inputs and f32 sums on every path, only the
+/// order of the additions differs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Bf16Kernel {
+    /// Intel AMX tiles (TDPBF16PS).
+    Tiles,
+    /// AVX-512 BF16 dot products (VDPBF16PS), [`dot`].
+    Dot,
+    /// The rounded inputs through faer's f32 product ([`product_fallback`]), on any CPU.
+    Rounded,
+}
+
+impl Bf16Kernel {
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Kernel::Tiles => "amx-tiles",
+            Bf16Kernel::Dot => "avx512-bf16",
+            Bf16Kernel::Rounded => "rounded-f32",
+        }
+    }
+
+    /// Whether this kernel runs on this machine (`Rounded` always does).
+    pub fn available(self) -> bool {
+        match self {
+            Bf16Kernel::Rounded => true,
+            #[cfg(target_arch = "x86_64")]
+            Bf16Kernel::Tiles => tiles::available(),
+            #[cfg(target_arch = "x86_64")]
+            Bf16Kernel::Dot => dot::available(),
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
+    }
+
+    /// The fastest kernel on this machine: tiles, then dot products, then the rounded f32 product.
+    pub fn best() -> Self {
+        [Bf16Kernel::Tiles, Bf16Kernel::Dot]
+            .into_iter()
+            .find(|k| k.available())
+            .unwrap_or(Bf16Kernel::Rounded)
+    }
+
+    /// Every kernel that runs on this machine (for comparisons and tests).
+    pub fn all_available() -> Vec<Self> {
+        [Bf16Kernel::Tiles, Bf16Kernel::Dot, Bf16Kernel::Rounded]
+            .into_iter()
+            .filter(|k| k.available())
+            .collect()
+    }
+}
+
 /// `y = round(x) round(W)` with f32 accumulation: `x` column-major n x d_in, `y` column-major
 /// n x d_out (every element overwritten). `par`: the parallelism (`Par::Seq`: this thread only).
+/// Runs on [`Bf16Kernel::best`].
 pub fn product(
+    y: &mut [f32],
+    x: &[f32],
+    n: usize,
+    w: &PackedWeight,
+    par: Par,
+    scratch: &mut ProductScratch,
+) {
+    product_with(Bf16Kernel::best(), y, x, n, w, par, scratch)
+}
+
+/// [`product`] on a given kernel; one this machine lacks ([`Bf16Kernel::available`]) gives way to
+/// [`Bf16Kernel::Rounded`], which computes the same rounded products.
+pub fn product_with(
+    kernel: Bf16Kernel,
     y: &mut [f32],
     x: &[f32],
     n: usize,
@@ -128,9 +198,12 @@ pub fn product(
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if tiles::available() {
-        return tiles::product(y, x, n, w, par, scratch);
+    match kernel {
+        Bf16Kernel::Tiles if tiles::available() => return tiles::product(y, x, n, w, par, scratch),
+        Bf16Kernel::Dot if dot::available() => return dot::product(y, x, n, w, par, scratch),
+        _ => {}
     }
+    let _ = kernel;
     product_fallback(y, x, n, w, par, scratch)
 }
 
@@ -266,7 +339,7 @@ pub(super) mod tiles {
     /// 16b..16b+16 and depths 32s..32s+32 is 1 KiB of consecutive memory (rows of 16 vertices x
     /// 2 depths, the layout TDPBF16PS reads its second operand in). Padding (vertices beyond n,
     /// depths beyond d_in) is zero.
-    fn pack_column_major(
+    pub(super) fn pack_column_major(
         packed: &mut Vec<u16>,
         x: &[f32],
         n: usize,
@@ -539,6 +612,258 @@ pub(super) mod tiles {
     }
 }
 
+/// The product on AVX-512 BF16 (VDPBF16PS) for CPUs without tiles.
+///
+/// The input is packed as for the tiles ([`tiles::pack_column_major`]: per block of 16 vertices and
+/// per pair of depths, 16 lanes of two bf16), so one 64-byte load is the pair of depths of 16
+/// vertices, and `W^T` as for the tiles, so one 32-bit broadcast is the same pair of depths of one
+/// output feature. A kernel call keeps `VB` vertex blocks x `J` output features of f32 sums in
+/// registers (24 of the 32 zmm registers) over the whole depth and stores them into column-major
+/// `y`, masked at the last vertex block. Vertex blocks are split among threads; the weight (248 KiB
+/// in bf16 at width 352) stays in L2 and a thread's input rows in L1.
+#[cfg(target_arch = "x86_64")]
+pub mod dot {
+    use super::*;
+    use std::arch::x86_64::*;
+
+    /// Vertex blocks (of 16) per kernel call.
+    const VB: usize = 3;
+    /// Output features per kernel call.
+    const J: usize = 8;
+    /// Vertex blocks a thread takes at a time.
+    const CHUNK_BLOCKS: usize = 8 * VB;
+    const TV: usize = tiles::TV;
+
+    /// AVX-512F and AVX512_BF16 present (the OS saves the zmm state when `is_x86_feature_detected`
+    /// says so). Checked once. `HEATCORR_NO_AVX512BF16` set (to anything) turns the kernel off,
+    /// for comparisons.
+    pub fn available() -> bool {
+        static AVAILABLE: OnceLock<bool> = OnceLock::new();
+        *AVAILABLE.get_or_init(|| {
+            std::env::var_os("HEATCORR_NO_AVX512BF16").is_none()
+                && std::arch::is_x86_feature_detected!("avx512f")
+                && std::arch::is_x86_feature_detected!("avx512bf16")
+        })
+    }
+
+    /// A pointer into `y` that threads share: each writes only the rows of its own vertex blocks.
+    #[derive(Clone, Copy)]
+    struct Out(*mut f32);
+    // SAFETY: the threads write disjoint elements (rows of distinct vertex blocks), see `product`.
+    unsafe impl Send for Out {}
+    unsafe impl Sync for Out {}
+
+    /// [`super::product`] on VDPBF16PS. Needs [`available`].
+    pub fn product(
+        y: &mut [f32],
+        x: &[f32],
+        n: usize,
+        w: &PackedWeight,
+        par: Par,
+        scratch: &mut ProductScratch,
+    ) {
+        assert!(available(), "AVX512_BF16 is not available");
+        assert_eq!(x.len(), n * w.d_in, "input of the wrong length");
+        assert_eq!(y.len(), n * w.d_out, "output of the wrong length");
+        pack(&mut scratch.packed, x, n, w.d_in, w.kp, par);
+        let packed = &scratch.packed[..];
+        let wt = w.transposed_bits();
+        let blocks = n.div_ceil(TV);
+        let out = Out(y.as_mut_ptr());
+        let run = |c: usize| {
+            let b0 = c * CHUNK_BLOCKS;
+            let b1 = (b0 + CHUNK_BLOCKS).min(blocks);
+            // SAFETY: the CPU has AVX-512F and AVX512_BF16 (asserted); `packed` holds every block
+            // below `blocks` (vertex_blocks(n) >= blocks of kp 16 values), `wt` np rows of kp with
+            // np >= d_out rounded up to J, `y` n x d_out; chunk c writes only rows of blocks
+            // b0..b1, so no two threads write the same element.
+            unsafe { chunk(out, packed, wt, n, w, b0, b1) }
+        };
+        let chunks = blocks.div_ceil(CHUNK_BLOCKS);
+        match par {
+            Par::Seq => (0..chunks).for_each(run),
+            _ => (0..chunks).into_par_iter().for_each(run),
+        }
+    }
+
+    /// [`tiles::pack_column_major`]'s layout and values (the same bits: [`bf16_bits`] on 16 lanes
+    /// at once), written 16 vertices x 2 depths a store. Per thread a range of vertex blocks, depth
+    /// pair by depth pair, so each thread reads two columns of `x` in order at a time (the scalar
+    /// packing, block by block, read 352 columns at once and cost more than the products).
+    pub(super) fn pack(
+        packed: &mut Vec<u16>,
+        x: &[f32],
+        n: usize,
+        d_in: usize,
+        kp: usize,
+        par: Par,
+    ) {
+        assert!(available(), "AVX512_BF16 is not available");
+        assert_eq!(x.len(), n * d_in, "input of the wrong length");
+        let per_block = kp * TV;
+        packed.clear();
+        packed.resize(vertex_blocks(n) * per_block, 0);
+        let blocks = n.div_ceil(TV);
+        let chunks = match par {
+            Par::Seq => 1,
+            _ => 4 * rayon::current_num_threads(),
+        };
+        let step = blocks.div_ceil(chunks).max(1);
+        let fill = |(c, part): (usize, &mut [u16])| {
+            let b0 = c * step;
+            let b1 = (b0 + step).min(blocks);
+            // SAFETY: the CPU has AVX-512F (asserted); `part` holds blocks b0..b0 + step of
+            // per_block values each (the last chunk fewer, and b1 stays within it), and `x`
+            // n d_in values (asserted).
+            unsafe { pack_blocks(part, x, n, d_in, kp, b0, b1) }
+        };
+        match par {
+            Par::Seq => packed
+                .chunks_mut(step * per_block)
+                .enumerate()
+                .for_each(fill),
+            _ => packed
+                .par_chunks_mut(step * per_block)
+                .enumerate()
+                .for_each(fill),
+        }
+    }
+
+    /// Blocks `b0..b1` of the packed input into `part` (which starts at block b0).
+    ///
+    /// # Safety
+    /// As stated where [`pack`] calls it.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn pack_blocks(
+        part: &mut [u16],
+        x: &[f32],
+        n: usize,
+        d_in: usize,
+        kp: usize,
+        b0: usize,
+        b1: usize,
+    ) {
+        let per_block = kp * TV;
+        let out = part.as_mut_ptr();
+        let zero = _mm512_setzero_si512();
+        for kk in 0..kp / 2 {
+            let (k0, k1) = (2 * kk, 2 * kk + 1);
+            if k0 >= d_in {
+                break; // the rest is padding, zero already
+            }
+            for b in b0..b1 {
+                let v0 = b * TV;
+                let vn = TV.min(n - v0);
+                let mask: __mmask16 = if vn == TV { !0 } else { (1u16 << vn) - 1 };
+                let lo = _mm512_maskz_loadu_epi32(mask, x.as_ptr().add(k0 * n + v0).cast());
+                let hi = if k1 < d_in {
+                    _mm512_maskz_loadu_epi32(mask, x.as_ptr().add(k1 * n + v0).cast())
+                } else {
+                    zero
+                };
+                let pair = _mm512_or_si512(
+                    _mm512_srli_epi32::<16>(bf16_upper(lo)),
+                    _mm512_and_si512(bf16_upper(hi), _mm512_set1_epi32(0xffff_0000u32 as i32)),
+                );
+                _mm512_storeu_si512(out.add((b - b0) * per_block + kk * 2 * TV).cast(), pair);
+            }
+        }
+    }
+
+    /// [`bf16_bits`] of 16 f32 lanes, in the upper 16 bits of each lane (the lower bits are not
+    /// cleared): round to nearest even, NaN to a quiet NaN.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn bf16_upper(b: __m512i) -> __m512i {
+        let odd = _mm512_and_si512(_mm512_srli_epi32::<16>(b), _mm512_set1_epi32(1));
+        let rounded = _mm512_add_epi32(_mm512_add_epi32(b, _mm512_set1_epi32(0x7fff)), odd);
+        let abs = _mm512_and_si512(b, _mm512_set1_epi32(0x7fff_ffff));
+        let nan = _mm512_cmpgt_epi32_mask(abs, _mm512_set1_epi32(0x7f80_0000));
+        let quiet = _mm512_or_si512(b, _mm512_set1_epi32(0x0040_0000));
+        _mm512_mask_blend_epi32(nan, rounded, quiet)
+    }
+
+    /// Vertex blocks `b0..b1`, every output feature.
+    ///
+    /// # Safety
+    /// As stated where [`product`] calls it.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn chunk(
+        out: Out,
+        packed: &[u16],
+        wt: &[u16],
+        n: usize,
+        w: &PackedWeight,
+        b0: usize,
+        b1: usize,
+    ) {
+        let mut b = b0;
+        while b < b1 {
+            let vb = VB.min(b1 - b);
+            for j0 in (0..w.d_out).step_by(J) {
+                match vb {
+                    3 => kernel::<3>(out, packed, wt, n, w, b, j0),
+                    2 => kernel::<2>(out, packed, wt, n, w, b, j0),
+                    _ => kernel::<1>(out, packed, wt, n, w, b, j0),
+                }
+            }
+            b += vb;
+        }
+    }
+
+    /// The sums of vertex blocks `b..b + B` for output features `j0..j0 + J` over the whole depth,
+    /// stored into column-major `y` (features at or beyond d_out and vertices at or beyond n are
+    /// computed on zero padding and not stored).
+    ///
+    /// # Safety
+    /// As for [`chunk`]; `j0 + J <= np` (np is d_out rounded up to 32, and J divides 32).
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    #[inline]
+    unsafe fn kernel<const B: usize>(
+        out: Out,
+        packed: &[u16],
+        wt: &[u16],
+        n: usize,
+        w: &PackedWeight,
+        b: usize,
+        j0: usize,
+    ) {
+        let kp2 = w.kp / 2;
+        // in 32-bit units: a vertex block is kp2 rows of 16 pairs, a row of W^T kp2 pairs
+        let xp = packed.as_ptr().cast::<u32>().add(b * kp2 * TV);
+        let wp = wt.as_ptr().cast::<u32>().add(j0 * kp2);
+        let mut acc = [[_mm512_setzero_ps(); J]; B];
+        for p in 0..kp2 {
+            let mut xv = [_mm512_setzero_si512(); B];
+            for (i, v) in xv.iter_mut().enumerate() {
+                *v = _mm512_loadu_si512(xp.add(i * kp2 * TV + p * TV).cast());
+            }
+            for j in 0..J {
+                let wv: __m512bh = std::mem::transmute(_mm512_set1_epi32(
+                    wp.add(j * kp2 + p).read_unaligned() as i32,
+                ));
+                for i in 0..B {
+                    acc[i][j] = _mm512_dpbf16_ps(
+                        acc[i][j],
+                        std::mem::transmute::<__m512i, __m512bh>(xv[i]),
+                        wv,
+                    );
+                }
+            }
+        }
+        for (i, row) in acc.iter().enumerate() {
+            let v0 = (b + i) * TV;
+            let vn = TV.min(n - v0);
+            let mask: __mmask16 = if vn == TV { !0 } else { (1u16 << vn) - 1 };
+            for (j, a) in row.iter().enumerate() {
+                if j0 + j < w.d_out {
+                    _mm512_mask_storeu_ps(out.0.add((j0 + j) * n + v0), mask, *a);
+                }
+            }
+        }
+    }
+}
+
 /// Blocks of 16 vertices for n vertices in the tiles' layouts: an even number (the product takes
 /// two blocks at a time), the last ones padded.
 pub fn vertex_blocks(n: usize) -> usize {
@@ -584,6 +909,15 @@ mod tests {
     /// The product against an f64 sum of the rounded inputs, at sizes with every kind of
     /// remainder (vertices, depth and outputs not multiples of the tiles), both parallelisms.
     fn check_product(n: usize, d_in: usize, d_out: usize, tiles: bool) {
+        let kernel = if tiles {
+            Bf16Kernel::best()
+        } else {
+            Bf16Kernel::Rounded
+        };
+        check_product_on(kernel, n, d_in, d_out)
+    }
+
+    fn check_product_on(kernel: Bf16Kernel, n: usize, d_in: usize, d_out: usize) {
         let mut s = (n * 131 + d_in * 7 + d_out) as u64;
         let x: Vec<f32> = (0..n * d_in).map(|_| lcg(&mut s)).collect();
         let w: Vec<f32> = (0..d_in * d_out).map(|_| lcg(&mut s) * 0.1).collect();
@@ -591,11 +925,7 @@ mod tests {
         for par in [Par::Seq, Par::rayon(0)] {
             let mut y = vec![f32::NAN; n * d_out];
             let mut scratch = ProductScratch::default();
-            if tiles {
-                product(&mut y, &x, n, &pw, par, &mut scratch);
-            } else {
-                product_fallback(&mut y, &x, n, &pw, par, &mut scratch);
-            }
+            product_with(kernel, &mut y, &x, n, &pw, par, &mut scratch);
             for v in 0..n {
                 for j in 0..d_out {
                     let want: f64 = (0..d_in)
@@ -611,7 +941,7 @@ mod tests {
                     let got = y[j * n + v] as f64;
                     assert!(
                         (got - want).abs() <= d_in as f64 * 2f64.powi(-24) * 1.01 * scale,
-                        "n {n} d {d_in}x{d_out} ({v}, {j}): {got} vs {want}"
+                        "{kernel:?} n {n} d {d_in}x{d_out} ({v}, {j}): {got} vs {want}"
                     );
                 }
             }
@@ -629,6 +959,62 @@ mod tests {
         ] {
             check_product(n, d_in, d_out, true);
             check_product(n, d_in, d_out, false);
+        }
+    }
+
+    /// The dot-product kernel at the network's sizes and at every remainder (vertices not a
+    /// multiple of 16 or of a thread's chunk, depth not a multiple of 32, outputs not a multiple
+    /// of 8), both parallelisms, against an f64 sum of the rounded inputs.
+    #[test]
+    fn dot_products_match_a_direct_sum_of_rounded_inputs() {
+        if !Bf16Kernel::Dot.available() {
+            eprintln!("skipped: this CPU has no AVX512_BF16");
+            return;
+        }
+        for &(n, d_in, d_out) in &[(1, 1, 1), (17, 33, 9), (400, 352, 352), (517, 70, 96)] {
+            check_product_on(Bf16Kernel::Dot, n, d_in, d_out);
+        }
+    }
+
+    /// The vectorised packing writes the scalar packing's bits, for ties, NaN, infinities,
+    /// denormals and every remainder of vertices and depth.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn dot_packing_equals_the_scalar_packing() {
+        if !Bf16Kernel::Dot.available() {
+            eprintln!("skipped: this CPU has no AVX512_BF16");
+            return;
+        }
+        let specials = [
+            1.0 + 2f32.powi(-8),
+            1.0 + 3.0 * 2f32.powi(-8),
+            -(1.0 + 2f32.powi(-8)),
+            f32::NAN,
+            f32::from_bits(0x7f80_0001),
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            1e-40,
+            -0.0,
+            f32::MAX,
+        ];
+        for &(n, d_in) in &[(1, 1), (15, 3), (16, 32), (45, 33), (517, 70)] {
+            let mut s = (n * 31 + d_in) as u64;
+            let x: Vec<f32> = (0..n * d_in)
+                .map(|i| {
+                    if i % 7 == 0 {
+                        specials[i / 7 % specials.len()]
+                    } else {
+                        lcg(&mut s) * 3.0
+                    }
+                })
+                .collect();
+            let kp = d_in.next_multiple_of(32);
+            for par in [Par::Seq, Par::rayon(0)] {
+                let (mut a, mut b) = (vec![7u16; 3], Vec::new());
+                tiles::pack_column_major(&mut a, &x, n, d_in, kp, par);
+                dot::pack(&mut b, &x, n, d_in, kp, par);
+                assert_eq!(a, b, "n {n} d_in {d_in}");
+            }
         }
     }
 

@@ -12,7 +12,7 @@
 //! The block (module docs of `model`): `z1 = x W1 + b1`, `u1 = BN1(z1)` (or `z1`), `a1 = act(u1)`,
 //! `z2 = a1 W2 + b2`, `u2 = BN2(z2)` (or `z2`), `out = act(u2 + x)`.
 
-use super::bf16_product::{product_fallback, PackedWeight, ProductScratch, TileBlock};
+use super::bf16_product::{product_with, Bf16Kernel, PackedWeight, ProductScratch, TileBlock};
 use super::model::{Activation, FmNet, FmNetConfig};
 use super::FmNetError;
 use burn::module::ParamId;
@@ -243,8 +243,9 @@ impl HostNet {
     }
 
     /// The inference pass at `precision` on row-major input (n x width, as shapes store their
-    /// descriptors). [`Precision::Bf16`] runs on AMX tiles when [`Self::uses_tiles`], else rounds
-    /// the same inputs and multiplies in f32.
+    /// descriptors). [`Precision::Bf16`] runs on [`Self::bf16_kernel`]: AMX tiles when
+    /// [`Self::uses_tiles`], else AVX-512 BF16 dot products where the CPU has them, else the same
+    /// rounded inputs multiplied in f32.
     pub fn forward_rows(
         &self,
         rows: &[f32],
@@ -261,13 +262,14 @@ impl HostNet {
         }
         match precision {
             Precision::F32 => self.forward_owned(Batch::from_rows(rows, n, w), par),
-            Precision::Bf16 => Ok(self.forward_bf16(rows, n, par, self.uses_tiles())),
+            Precision::Bf16 => Ok(self.forward_bf16(rows, n, par, self.bf16_kernel())),
         }
     }
 
-    /// The bf16 pass on the tiles (`tiles`, which needs [`Self::uses_tiles`]) or by rounding the
-    /// products' inputs and multiplying in f32 (any machine).
-    fn forward_bf16(&self, rows: &[f32], n: usize, par: Par, tiles: bool) -> Batch {
+    /// The bf16 pass on `kernel`: the whole pass on the tiles (`Tiles`, which needs
+    /// [`Self::uses_tiles`]), or block by block with each product on `kernel` (`Dot`: VDPBF16PS;
+    /// `Rounded`: the rounded inputs through faer's f32 product, any machine).
+    fn forward_bf16(&self, rows: &[f32], n: usize, par: Par, kernel: Bf16Kernel) -> Batch {
         let w = self.width;
         let blocks: Vec<TileBlock<'_>> = self
             .blocks
@@ -282,22 +284,39 @@ impl HostNet {
             })
             .collect();
         #[cfg(target_arch = "x86_64")]
-        if tiles {
+        if kernel == Bf16Kernel::Tiles && self.uses_tiles() {
             return super::tile_net::forward_rows(&blocks, self.activation, rows, n, w, par);
         }
-        debug_assert!(!tiles, "no tiles on this architecture");
+        // block by block: tiles that do not apply at this width give way to the next kernel
+        let kernel = match kernel {
+            Bf16Kernel::Tiles if Bf16Kernel::Dot.available() => Bf16Kernel::Dot,
+            Bf16Kernel::Tiles => Bf16Kernel::Rounded,
+            k => k,
+        };
         let mut h = Batch::from_rows(rows, n, w);
         let mut z1 = Batch::zeros(n, w);
         let mut z2 = Batch::zeros(n, w);
         let mut scratch = ProductScratch::default();
         for (b, t) in self.blocks.iter().zip(&blocks) {
-            product_fallback(&mut z1.v, &h.v, n, &t.w1, par, &mut scratch);
+            product_with(kernel, &mut z1.v, &h.v, n, &t.w1, par, &mut scratch);
             norm_residual_act(&mut z1, &b.b1, b.bn1.as_ref(), None, self.activation);
-            product_fallback(&mut z2.v, &z1.v, n, &t.w2, par, &mut scratch);
+            product_with(kernel, &mut z2.v, &z1.v, n, &t.w2, par, &mut scratch);
             norm_residual_act(&mut z2, &b.b2, b.bn2.as_ref(), Some(&h), self.activation);
             std::mem::swap(&mut h, &mut z2);
         }
         h
+    }
+
+    /// The kernel a [`Precision::Bf16`] pass runs on here: the tiles when [`Self::uses_tiles`],
+    /// else the best of the rest ([`Bf16Kernel::best`] without the tiles).
+    pub fn bf16_kernel(&self) -> Bf16Kernel {
+        if self.uses_tiles() {
+            Bf16Kernel::Tiles
+        } else if Bf16Kernel::Dot.available() {
+            Bf16Kernel::Dot
+        } else {
+            Bf16Kernel::Rounded
+        }
     }
 
     /// Whether a [`Precision::Bf16`] pass runs on AMX tiles on this machine.
@@ -1163,7 +1182,8 @@ mod tests {
         h.iter().map(|&v| v as f32).collect()
     }
 
-    /// The bf16 passes (the tiles' where this CPU has AMX, and the rounding fallback always)
+    /// The bf16 passes (the tiles' where this CPU has AMX, the dot products' where it has
+    /// AVX512_BF16, and the rounding fallback always)
     /// compute the network with bf16-rounded product inputs: against an f64 reference of exactly
     /// that, at a width the tiles take (64) and a vertex count that is no multiple of their blocks;
     /// and they differ from the f32 pass by about bf16's rounding, no more and no less.
@@ -1186,10 +1206,13 @@ mod tests {
             let host = HostNet::from_net(&net, &cfg);
             let want = bf16_reference(&host, &x, n);
             let f32_pass = host.forward_rows(&x, n, Par::Seq, Precision::F32).unwrap();
-            let fallback = host.forward_bf16(&x, n, Par::Seq, false);
-            let mut paths = vec![false];
+            let fallback = host.forward_bf16(&x, n, Par::Seq, Bf16Kernel::Rounded);
+            let mut paths = vec![Bf16Kernel::Rounded];
+            if Bf16Kernel::Dot.available() {
+                paths.push(Bf16Kernel::Dot);
+            }
             if host.uses_tiles() {
-                paths.push(true);
+                paths.push(Bf16Kernel::Tiles);
             }
             for tiles in paths {
                 for par in [Par::Seq, Par::rayon(0)] {
@@ -1199,19 +1222,19 @@ mod tests {
                     // batch norm carries such steps on: measured 2e-5 (no batch norm) to 4e-4
                     // apart, against 4e-3 to 6e-3 between bf16 and f32.
                     let e = rel_err(&got.to_rows(), &want);
-                    assert!(e < 1e-3, "config {c}, tiles {tiles}: relative error {e}");
+                    assert!(e < 1e-3, "config {c}, {tiles:?}: relative error {e}");
                     let d = rel_err(&got.v, &f32_pass.v);
                     assert!(
                         d > 2e-3 && d < 2e-2,
-                        "config {c}, tiles {tiles}: {d} from the f32 pass"
+                        "config {c}, {tiles:?}: {d} from the f32 pass"
                     );
                     // the two bf16 paths: the same rounded products, summed in another order
                     let t = rel_err(&got.v, &fallback.v);
-                    assert!(t < 1e-4, "config {c}, tiles {tiles}: {t} from the fallback");
+                    assert!(t < 1e-4, "config {c}, {tiles:?}: {t} from the fallback");
                 }
             }
             let via = host.forward_rows(&x, n, Par::Seq, Precision::Bf16).unwrap();
-            assert_eq!(via, host.forward_bf16(&x, n, Par::Seq, host.uses_tiles()));
+            assert_eq!(via, host.forward_bf16(&x, n, Par::Seq, host.bf16_kernel()));
             assert!(host
                 .forward_rows(&x[1..], n, Par::Seq, Precision::Bf16)
                 .is_err());
