@@ -20,6 +20,14 @@
 # default as it ships both alone and with zoomout-select (the default's figures on the 90 pairs:
 # twin_long/twin_w1000_long1600.validation90.json, 7.13 alone and 2.216 with zoomout-select).
 # The test pairs are run once after validation whatever its outcome and not used to choose.
+#
+# Outcome (2026-12-21 22:48 UTC; training 3464 s on a 2-core AMD EPYC of the Zen 4 generation,
+# release builds sharing the machine for about a third of it; validation loss 40.8 -> 9.28 ->
+# 10.97 -> 12.19 at iterations 0/500/1000/1600): on the 90 pairs 6.15 alone / 2.45 zoomout /
+# 2.116 zoomout-select against the default's 7.13 / 2.44 / 2.216: better in both rule columns, so
+# it is the default now (models/default; the W = 1000 model's weights stay in the history at
+# 06b3508). Test, once: 3.53 (intra 2.82 / inter 4.25) / 1.32 / 0.988 (the W = 1000 default 3.94 /
+# 1.33 / 0.955).
 # Usage: eval/experiments/twin3000_long.sh OUT_DIR train|validation|test
 #        (release build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
