@@ -157,14 +157,6 @@ impl Bf16Kernel {
             .find(|k| k.available())
             .unwrap_or(Bf16Kernel::Rounded)
     }
-
-    /// Every kernel that runs on this machine (for comparisons and tests).
-    pub fn all_available() -> Vec<Self> {
-        [Bf16Kernel::Tiles, Bf16Kernel::Dot, Bf16Kernel::Rounded]
-            .into_iter()
-            .filter(|k| k.available())
-            .collect()
-    }
 }
 
 /// `y = round(x) round(W)` with f32 accumulation: `x` column-major n x d_in, `y` column-major
@@ -203,6 +195,7 @@ pub fn product_with(
         Bf16Kernel::Dot if dot::available() => return dot::product(y, x, n, w, par, scratch),
         _ => {}
     }
+    #[cfg(not(target_arch = "x86_64"))]
     let _ = kernel;
     product_fallback(y, x, n, w, par, scratch)
 }
