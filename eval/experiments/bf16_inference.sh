@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The network's products in bf16 (inputs rounded to bf16, f32 sums; AMX tiles where the CPU has
-# them) against f32, with the default model as it ships (README "Inference in bf16").
+# them) against f32, with the default model as it ships (docs/RESULTS.md "Inference in bf16").
 #
 # Rule (written before either was evaluated): bf16 becomes the default model's inference precision
 # (card field inference_precision) only if, on the validation pairs (remeshed person 7, --gt vts,

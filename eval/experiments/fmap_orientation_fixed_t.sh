@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Heat decay or a fixed t, trained through the orientation-aware solve (README "Training through the
-# solve"). The paper's comparison had been run only with the plain solve (README "Training
+# Heat decay or a fixed t, trained through the orientation-aware solve (docs/RESULTS.md "Training through the
+# solve"). The paper's comparison had been run only with the plain solve (docs/RESULTS.md "Training
 # objectives"), where a fixed t = 0.01 beat heat decay alone at 800 iterations; the default model
 # (through the solve) decays from t = 0.01 to 0.001 at iteration 400.
 #

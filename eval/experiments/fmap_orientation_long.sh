@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The default model's run through the orientation-aware solve, twice as long (README "Orientation in
+# The default model's run through the orientation-aware solve, twice as long (docs/RESULTS.md "Orientation in
 # the solve"): the solve's skew form made a step about 0.94 s, so 1600 iterations fit a session.
 #
 # Arm (written before it was trained or evaluated):

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Training through the orientation-aware solve (`train --fmap-orientation W`, the solve of
-# `match --fmap-orientation` differentiated through its adjoint), README "Orientation in the solve".
+# `match --fmap-orientation` differentiated through its adjoint), docs/RESULTS.md "Orientation in the solve".
 #
 # Arms (written before any of them was trained or evaluated):
 #   scratch   the shipped model's run (data, network, seed, schedule, 800 iterations, --orientation

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Heat-diffused SHOT as the network's input (README "Heat-diffused input").
+# Heat-diffused SHOT as the network's input (docs/RESULTS.md "Heat-diffused SHOT as the network's input").
 #
 # Written 2026-12-20 01:07 UTC, before any figure. FM-Net's residual blocks act on one vertex at a
 # time: all the spatial context the network sees is SHOT's support. Diffusion is linear and

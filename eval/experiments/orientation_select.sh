@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Left/right swaps and `--refine zoomout-select` (README "Left/right swaps"): the network's map, ZoomOut
+# Left/right swaps and `--refine zoomout-select` (docs/RESULTS.md "Left/right swaps"): the network's map, ZoomOut
 # from it, ZoomOut from the SHOT map, and the selection between the two by orientation score, on the
 # tuning pairs (training people 0-7), the validation pairs (remeshed person 7, with flip rates) and the
 # test pairs (people 8-9), for one model.

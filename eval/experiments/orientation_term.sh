@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The orientation-aware training term (README "Left/right swaps"): the shipped model's run (same data,
+# The orientation-aware training term (docs/RESULTS.md "Left/right swaps"): the shipped model's run (same data,
 # network, seed, schedule and 800 iterations) plus `--orientation W`, evaluated on the validation pairs
 # (remeshed person 7, with flip rates) and, for the weight chosen there, the test pairs.
 # Usage: eval/experiments/orientation_term.sh OUT_DIR W [test]   (release build; CACHE=dir reuses shapes)

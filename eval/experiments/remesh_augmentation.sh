@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Training on more connectivities (README "More connectivities in training").
+# Training on more connectivities (docs/RESULTS.md "More connectivities in training").
 #
 # Written 2026-12-20 07:00 UTC, before any figure of this arm. The diffused-input arm
 # (input_diffusion.sh) was better than the default on the test pairs, whose connectivity half the

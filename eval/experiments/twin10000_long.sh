@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The twin term at W = 10000 for 1600 iterations, judged on all 90 validation pairs (README "The
+# The twin term at W = 10000 for 1600 iterations, judged on all 90 validation pairs (docs/RESULTS.md "The
 # twin term at W = 10000").
 #
 # Written 2026-12-22 00:10 UTC, before this arm was trained. It was chosen after every twin arm's

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The twin term at W = 3000 for 1600 iterations, judged on all 90 validation pairs (README "The
+# The twin term at W = 3000 for 1600 iterations, judged on all 90 validation pairs (docs/RESULTS.md "The
 # twin term for twice as long, judged on 90 validation pairs").
 #
 # Written 2026-12-21 21:10 UTC, before this arm was trained. It was chosen after every twin arm's

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The twin term for twice as long, judged on all 90 validation pairs (README "Left from right across
+# The twin term for twice as long, judged on all 90 validation pairs (docs/RESULTS.md "Left from right across
 # connectivity: the twin term").
 #
 # Written 2026-12-21 18:00 UTC, before this arm was trained and before any model was evaluated on

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The twin term (README "The twin term: left from right across connectivity").
+# The twin term (docs/RESULTS.md "Left from right across connectivity: the twin term").
 #
 # Written 2026-12-20 10:02 UTC, before any figure of this arm (the code, `train --twin`, was
 # written this session; only its unit tests had run). Every arm since the oriented solve sits at

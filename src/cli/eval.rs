@@ -96,7 +96,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub cache: Option<PathBuf>,
     /// For `descriptor-nn`: SHOT heat-diffused in the model's k eigenpairs and blended, "T,BETA"
-    /// (`descriptors::diffusion`; README "Heat-diffused SHOT"), instead of SHOT as it is.
+    /// (`descriptors::diffusion`; docs/RESULTS.md "Heat-diffused SHOT"), instead of SHOT as it is.
     #[arg(long)]
     pub descriptor_diffusion: Option<heatcorr::descriptors::diffusion::DescriptorDiffusion>,
     /// Evaluate at most this many source points per pair (evenly spaced through the ground-truth

@@ -6,7 +6,7 @@
 //! sees is SHOT's support. Diffusion is linear and intrinsic, so it keeps SHOT's handedness (the
 //! descriptor of a mirrored shape is the sector-reversed one, before and after diffusion) while
 //! summing it over a wider region. `eval --method descriptor-nn --descriptor-diffusion T,BETA`
-//! measures how well diffused SHOT tells points apart on its own (README "Heat-diffused SHOT").
+//! measures how well diffused SHOT tells points apart on its own (docs/RESULTS.md "Heat-diffused SHOT").
 
 use faer::{Mat, MatRef};
 

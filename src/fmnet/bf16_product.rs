@@ -14,7 +14,7 @@
 //! Numerics: each input is rounded to bf16 (8 significant bits, round to nearest even); a product of
 //! two bf16 numbers is exact in f32, so the AMX path and the fallback differ only in the order of the
 //! f32 additions (the fallback's results agree with the tiles' to f32 rounding, test
-//! `tiles_match_the_fallback`). What bf16 does to the maps is measured in the README (the network's
+//! `tiles_match_the_fallback`). What bf16 does to the maps is measured in `docs/RESULTS.md` (the network's
 //! inference precision), not assumed.
 //!
 //! Layouts (all without padding unless stated): `x` and `y` are column-major n x d (column j is

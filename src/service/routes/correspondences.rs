@@ -44,7 +44,7 @@ pub struct Checked {
     pub fmap_orientation: Option<f64>,
 }
 
-/// The largest accepted `fmap_orientation`: weights up to 10000 were measured (README "Orientation
+/// The largest accepted `fmap_orientation`: weights up to 10000 were measured (docs/RESULTS.md "Orientation
 /// in the solve"); far beyond, the solve's conjugate gradients need ever more iterations.
 pub const MAX_FMAP_ORIENTATION: f64 = 1e4;
 
@@ -66,7 +66,7 @@ pub fn check_options(
     format: Option<&str>,
     accept: Option<&str>,
 ) -> Result<Checked, Problem> {
-    // the most accurate refinement by default (README "Left/right swaps"); `none` is the fast path
+    // the most accurate refinement by default (docs/RESULTS.md "Left/right swaps"); `none` is the fast path
     let refine = refine.unwrap_or("zoomout-select");
     if !matches!(refine, "none" | "zoomout" | "zoomout-select") {
         return Err(Problem::validation(format!(
