@@ -61,6 +61,14 @@ pub struct CorrespondOptions {
     /// ([`crate::fmnet::fmap_layer::functional_map_oriented`]); 0: the network's plain least squares;
     /// `None`: the solve the model was trained with ([`FmNetModel::fmap_orientation`]).
     pub fmap_orientation: Option<f64>,
+    /// The source is a part of the target (a scan with a region missing): solve the map's pullback
+    /// C_YX from `A ~= C_YX B` instead of C_XY from `C_XY A ~= B`, and use C_YX^T where C_XY
+    /// stands. Functions on the whole target restrict to the part (`f o T` is defined on every
+    /// source vertex), but functions on the part do not extend to the whole, so only the
+    /// pullback's equations hold for a partial source (Rodola et al. 2017, "Partial functional
+    /// correspondence"); for two complete isometric shapes the two solves agree (C orthogonal).
+    /// The orientation-aware term swaps its roles the same way (`C_YX D^Y = D^X C_YX`).
+    pub partial_source: bool,
 }
 
 /// Wall-clock milliseconds per phase.
@@ -356,8 +364,26 @@ fn correspond_from_features(
                 .into(),
         ));
     }
+    // With a partial source the solve runs with the roles swapped and gives C_YX (see
+    // `CorrespondOptions::partial_source`); its transpose then stands where C_XY does.
+    let (sx, fx, sy, fy) = if opts.partial_source {
+        (target, target_features, source, source_features)
+    } else {
+        (source, source_features, target, target_features)
+    };
+    let reg = reg.map(|r| {
+        if opts.partial_source {
+            LaplacianReg {
+                lambda: r.lambda,
+                evals_x: r.evals_y,
+                evals_y: r.evals_x,
+            }
+        } else {
+            r
+        }
+    });
     let mut fmap_iterations = 0;
-    let c_xy = if fmap_orientation != 0.0 {
+    let c_solved = if fmap_orientation != 0.0 {
         // computed with the features when the model's solve uses them, else here
         fn ops<'f>(
             model: &FmNetModel,
@@ -369,13 +395,10 @@ fn correspond_from_features(
                 None => orientation_operators(model, s).map(std::borrow::Cow::Owned),
             }
         }
-        let (ox, oy) = rayon::join(
-            || ops(model, source, source_features),
-            || ops(model, target, target_features),
-        );
+        let (ox, oy) = rayon::join(|| ops(model, sx, fx), || ops(model, sy, fy));
         let (c, iterations) = crate::fmnet::fmap_layer::functional_map_oriented(
-            source_features.coefficients.as_ref(),
-            target_features.coefficients.as_ref(),
+            fx.coefficients.as_ref(),
+            fy.coefficients.as_ref(),
             &ox?,
             &oy?,
             fmap_orientation,
@@ -383,12 +406,12 @@ fn correspond_from_features(
         fmap_iterations = iterations;
         c
     } else {
-        functional_map_host(
-            source_features.coefficients.as_ref(),
-            target_features.coefficients.as_ref(),
-            reg,
-        )?
-        .c
+        functional_map_host(fx.coefficients.as_ref(), fy.coefficients.as_ref(), reg)?.c
+    };
+    let c_xy = if opts.partial_source {
+        c_solved.transpose().to_owned()
+    } else {
+        c_solved
     };
     timings.fmap = ms(t);
 

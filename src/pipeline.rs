@@ -78,6 +78,20 @@ pub fn preprocess(
     params: &PreprocessParams,
     limits: &ReadOptions,
 ) -> Result<(Shape, Report), PreprocessError> {
+    preprocess_at_area(bytes, hint, params, limits, None)
+}
+
+/// [`preprocess`] with the mesh scaled by a reference area instead of its own
+/// ([`repair::normalise_by_area`]): for a part of a shape, scaled as the whole it is matched into
+/// (the whole's area in the same units), so that its SHOT radius and eigenvalues are on the whole's
+/// scale. `None`: unit area, as [`preprocess`].
+pub fn preprocess_at_area(
+    bytes: &[u8],
+    hint: Option<Format>,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+    reference_area: Option<f64>,
+) -> Result<(Shape, Report), PreprocessError> {
     if params.k < 1 || params.k > 500 {
         return Err(PreprocessError::Params(format!(
             "k = {} is outside 1..=500",
@@ -110,7 +124,7 @@ pub fn preprocess(
     let t = Instant::now();
     let simplified = simplify::simplify(&repaired.mesh, params.vertex_budget);
     timings.simplify = ms(t);
-    let (mesh, normalisation) = repair::normalise(&simplified.mesh)?;
+    let (mesh, normalisation) = repair::normalise_by_area(&simplified.mesh, reference_area)?;
     let n = mesh.positions.len();
     if n <= params.k {
         return Err(PreprocessError::Params(format!(

@@ -470,3 +470,169 @@ fn zoomout_select_from_kept_features_equals_the_cached_path() {
     assert_eq!(direct.map, cached.map);
     assert_eq!(direct.confidence, cached.confidence);
 }
+
+/// `partial_source` solves the pullback: C_YX from `A ~= C_YX B` (normal equations
+/// `C_YX^T = (B B^T + eps I)^-1 B A^T`, the same ridge as the forward solve), and maps with C_YX^T
+/// where C_XY stands. Checked against that dense solve on a bent pair, whose C is not symmetric, so
+/// a missing or extra transpose shows; and on a moved, relabelled copy both solves recover the copy.
+#[test]
+fn a_partial_source_solves_the_pullback() {
+    use faer::linalg::solvers::Solve;
+    use heatcorr::correspond::{correspond, spectral_features, CorrespondOptions};
+    use heatcorr::fmnet::fmap_layer::RIDGE;
+
+    let x = bumpy(3);
+    let y = generate::bend(&x, 0.6);
+    let model = small_model(20, 40);
+    let (sx, sy) = (shape(&x, 40), shape(&y, 40));
+    let plain = |partial_source| CorrespondOptions {
+        fmap_orientation: Some(0.0),
+        partial_source,
+        ..CorrespondOptions::default()
+    };
+    let got = correspond(&model, &sx, &sy, &plain(true)).unwrap();
+    let forward = correspond(&model, &sx, &sy, &plain(false)).unwrap();
+    let (fx, fy) = (
+        spectral_features(&model, &sx).unwrap(),
+        spectral_features(&model, &sy).unwrap(),
+    );
+    let (a, b) = (fx.coefficients.as_ref(), fy.coefficients.as_ref());
+    let mut s = b * b.transpose();
+    let k = s.nrows();
+    let eps = RIDGE * (0..k).map(|i| s[(i, i)]).sum::<f64>() / k as f64;
+    for i in 0..k {
+        s[(i, i)] += eps;
+    }
+    let c_yx_t = s.partial_piv_lu().solve(b * a.transpose());
+    let (phi_x, phi_y) = (sx.eigenvectors.subcols(0, k), sy.eigenvectors.subcols(0, k));
+    let want = heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c_yx_t.as_ref()).unwrap();
+    assert_eq!(got.processing_map, want);
+    // the forward solve is another map here (C is not orthogonal between these features)
+    let differ = got
+        .processing_map
+        .iter()
+        .zip(&forward.processing_map)
+        .filter(|(p, q)| p != q)
+        .count();
+    assert!(differ > 0, "the two solves gave the same map");
+    // the untransposed C_YX maps differently: the check above can tell them apart
+    let wrong = heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c_yx_t.transpose()).unwrap();
+    assert_ne!(wrong, want);
+
+    // an exact copy: both solves find it (the untrained network's 20-eigenfunction map misses a
+    // few vertices either way), with the orientation-aware solve as well
+    let (z, perm) = moved_relabelled_copy(&x);
+    let sz = shape(&z, 40);
+    for w in [0.0, 10.0] {
+        let right = |partial_source| {
+            let o = CorrespondOptions {
+                fmap_orientation: Some(w),
+                partial_source,
+                ..CorrespondOptions::default()
+            };
+            let m = correspond(&model, &sx, &sz, &o).unwrap();
+            m.map.iter().zip(&perm).filter(|(a, b)| a == b).count()
+        };
+        let (f, p) = (right(false), right(true));
+        eprintln!(
+            "copy, w {w}: {f} (forward) and {p} (pullback) of {} right",
+            perm.len()
+        );
+        assert!(
+            p * 100 >= 95 * perm.len(),
+            "w {w}: {p} of {} right",
+            perm.len()
+        );
+        assert!(
+            p + perm.len() / 100 >= f,
+            "w {w}: pullback {p}, forward {f}"
+        );
+    }
+}
+
+/// A part preprocessed at the whole's area (`pipeline::preprocess_at_area`) is the whole's piece at
+/// the whole's scale: away from the cut (farther than two SHOT radii along edges) its SHOT
+/// descriptors are the whole's at the same vertices, and its area is the part's share. At its own
+/// unit area the same vertices' descriptors differ (SHOT's radius is a fraction of the unit).
+#[test]
+fn a_part_preprocessed_at_the_wholes_area_keeps_the_wholes_descriptors() {
+    let m = bumpy(4);
+    let seed = partial::seed_vertex("bumpy -> bumpy #0", m.positions.len());
+    let c = cut_geodesic_ball(&m, seed, 0.2).unwrap();
+    let whole_area = total_area(&m.positions, &m.faces);
+    let full = shape(&m, 30);
+    let bytes = io::write_mesh(&c.mesh, Format::Ply);
+    let at_area = |area| {
+        pipeline::preprocess_at_area(
+            &bytes,
+            Some(Format::Ply),
+            &params(30),
+            &ReadOptions::default(),
+            area,
+        )
+        .unwrap()
+        .0
+    };
+    let (scaled, unit) = (at_area(Some(whole_area)), at_area(None));
+    let part_area = total_area(&scaled.mesh.positions, &scaled.mesh.faces);
+    assert!(
+        (part_area - (1.0 - c.removed_area_fraction)).abs() < 1e-9,
+        "{part_area} vs {}",
+        1.0 - c.removed_area_fraction
+    );
+    assert!((total_area(&unit.mesh.positions, &unit.mesh.faces) - 1.0).abs() < 1e-9);
+    // SHOT's support is a Euclidean ball: a vertex is away from the cut when no removed vertex lies
+    // within two radii of it (through space, not only along the surface)
+    let radius = params(30).shot_radius * whole_area.sqrt();
+    let mut kept = vec![false; m.positions.len()];
+    for &o in &c.to_original {
+        kept[o as usize] = true;
+    }
+    let removed: Vec<[f64; 3]> = (0..m.positions.len())
+        .filter(|&i| !kept[i])
+        .map(|i| m.positions[i])
+        .collect();
+    let near: Vec<bool> = c
+        .mesh
+        .positions
+        .iter()
+        .map(|p| {
+            removed.iter().any(|q| {
+                (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)
+                    < (2.0 * radius).powi(2)
+            })
+        })
+        .collect();
+    let w = heatcorr::descriptors::shot::SHOT_DIM;
+    let row = |s: &Shape, v: usize| {
+        let p = s.upload_lift[v].nearest as usize;
+        s.shot[p * w..(p + 1) * w].to_vec()
+    };
+    let dist = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(p, q)| (p - q).powi(2))
+            .sum::<f32>()
+            .sqrt()
+    };
+    // Equal to rounding, except at a few vertices (15 of 1252 here) where rounding-level
+    // differences of the positions (the part is centred at its own centroid) turn the local
+    // reference frame, whose axes and signs are decided by near-ties there.
+    let (mut far, mut same_scaled, mut same_unit) = (0, 0, 0);
+    for v in 0..c.mesh.positions.len() {
+        if near[v] {
+            continue;
+        }
+        far += 1;
+        let whole = row(&full, c.to_original[v] as usize);
+        same_scaled += (dist(&row(&scaled, v), &whole) < 1e-4) as usize;
+        same_unit += (dist(&row(&unit, v), &whole) < 1e-4) as usize;
+    }
+    eprintln!(
+        "{far} vertices away from the cut: SHOT equal to the whole's (to 1e-4) at {same_scaled} at \
+         the whole's scale, at {same_unit} at the part's own unit area"
+    );
+    assert!(far > 100, "{far}");
+    assert!(same_scaled * 100 >= 97 * far, "{same_scaled} of {far}");
+    assert!(same_unit * 100 <= far, "{same_unit} of {far}");
+}

@@ -79,6 +79,34 @@ pub fn load_shape(
 
 /// [`heatcorr::pipeline::connectivity_twin`] of `shape` under `budget`, cached in `cache` when given
 /// (keyed by the shape's upload hash, its parameters and the budget).
+/// A mesh file preprocessed at a reference area instead of its own (`pipeline::preprocess_at_area`):
+/// a partial scan scaled as the whole it is matched into. Not cached: the result depends on the
+/// whole.
+pub fn load_partial_shape(
+    path: &Path,
+    reference_area: f64,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+) -> Result<Shape, String> {
+    if is_shape_file(path) {
+        return Err(format!(
+            "{}: a partial source must be a mesh file, not a preprocessed shape (it is \
+             preprocessed at the target's scale)",
+            path.display()
+        ));
+    }
+    let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    pipeline::preprocess_at_area(
+        &bytes,
+        io::format_from_extension(path),
+        params,
+        limits,
+        Some(reference_area),
+    )
+    .map(|(s, _)| s)
+    .map_err(|e| format!("{}: {e}", path.display()))
+}
+
 pub fn load_twin(
     shape: &Shape,
     budget: usize,

@@ -86,6 +86,11 @@ pub struct EvalArgs {
     /// model was trained with.
     #[arg(long)]
     pub fmap_orientation: Option<f64>,
+    /// Solve the network methods' functional maps as for a partial source (`match
+    /// --partial-source`): the pullback's equations, which hold when the source is a part of the
+    /// target (with `--partial`, or pairs of partial scans).
+    #[arg(long)]
+    pub partial_source: bool,
     /// Precision of the network's products (`match --precision`). Default: the model's.
     #[arg(long)]
     pub precision: Option<heatcorr::fmnet::host_net::Precision>,
@@ -112,6 +117,11 @@ pub struct EvalArgs {
     /// original source's sqrt(area)) count as "near the cut" in the split statistics.
     #[arg(long, default_value_t = 0.1)]
     pub near_cut: f64,
+    /// With --partial: scale each partial source by its own area (`unit`, as every upload) or by the
+    /// target's (`target`: the part keeps its size relative to the whole it is matched into, as for
+    /// a scan and a template in the same units; `match --partial-source` does the same).
+    #[arg(long, value_enum, default_value_t = PartialScale::Unit)]
+    pub partial_scale: PartialScale,
     /// With --partial: mixed into each pair's seed vertex choice (another value cuts other regions).
     #[arg(long, default_value_t = 0)]
     pub partial_seed: u64,
@@ -156,6 +166,13 @@ fn ground_truth(
     }
 }
 
+/// How `--partial` scales the partial source (see [`EvalArgs::partial_scale`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum PartialScale {
+    Unit,
+    Target,
+}
+
 /// A cut may remove this much more area than asked (see `eval::partial::cut_to_fraction`).
 const CUT_TOLERANCE: f64 = 0.02;
 
@@ -189,8 +206,18 @@ fn partial_source(
     let (cut, seed) = partial::cut_to_fraction(&mesh, &name, fraction, CUT_TOLERANCE)
         .map_err(|e| format!("{}: cut: {e}", src.display()))?;
     let ply = io::write_mesh(&cut.mesh, Format::Ply);
-    let shape = match &args.cache {
-        Some(dir) => {
+    let shape = match (&args.cache, args.partial_scale) {
+        (_, PartialScale::Target) => {
+            let tb =
+                std::fs::read(tgt).map_err(|e| format!("cannot read {}: {e}", tgt.display()))?;
+            let tm = io::read_mesh(&tb, io::format_from_extension(tgt), limits)
+                .map_err(|e| format!("{}: {e}", tgt.display()))?;
+            let area = total_area(&tm.positions, &tm.faces);
+            pipeline::preprocess_at_area(&ply, Some(Format::Ply), params, limits, Some(area))
+                .map_err(|e| format!("{} (partial): {e}", src.display()))?
+                .0
+        }
+        (Some(dir), PartialScale::Unit) => {
             // through the shape cache: the partial mesh is written beside it, named by its content
             let d = dir.join("partial");
             std::fs::create_dir_all(&d).map_err(|e| format!("{}: {e}", d.display()))?;
@@ -205,7 +232,7 @@ fn partial_source(
             }
             data::load_shape(&p, params, limits, Some(dir))?
         }
-        None => {
+        (None, PartialScale::Unit) => {
             pipeline::preprocess(&ply, Some(Format::Ply), params, limits)
                 .map_err(|e| format!("{} (partial): {e}", src.display()))?
                 .0
@@ -369,6 +396,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                         },
                         zoomout: None,
                         fmap_orientation: args.fmap_orientation,
+                        partial_source: args.partial_source,
                     };
                     let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
                     selection = c.selection.clone();
@@ -535,6 +563,11 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "fraction": f,
             "cut": "geodesic ball (edge distance) around a per-pair seed vertex, removed area within +0.02 of the fraction (eval::partial::cut_to_fraction)",
             "partial_seed": args.partial_seed,
+            "scale": match args.partial_scale {
+                PartialScale::Unit => "unit area (its own)",
+                PartialScale::Target => "the target's area",
+            },
+            "partial_source_solve": args.partial_source,
             "mean_removed_area_fraction": mean(&removed_fractions),
             "near_cut_radius_sqrt_area": args.near_cut,
         })

@@ -39,6 +39,13 @@ pub struct MatchArgs {
     /// `models/plain`).
     #[arg(long)]
     pub fmap_orientation: Option<f64>,
+    /// SRC is a part of TGT (a scan with a region missing, matched into a complete shape), in the
+    /// same units: SRC is preprocessed at TGT's scale instead of its own unit area (so SHOT's radius
+    /// covers the same piece of body on both), and the functional map's pullback is solved, whose
+    /// equations hold on the part (Rodola et al. 2017). SRC must be a mesh file. For two complete
+    /// shapes leave it off.
+    #[arg(long)]
+    pub partial_source: bool,
     /// Precision of the network's products: f32, or bf16 inputs with f32 sums (on Intel AMX tiles
     /// where the CPU has them, else the same rounding in f32 products). Default: the model card's
     /// `inference_precision`.
@@ -103,7 +110,22 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         || {
             let t = std::time::Instant::now();
             let load = |p: &std::path::Path| data::load_shape(p, &params, &limits, None);
-            let pair = rayon::join(|| load(&args.source), || load(&args.target));
+            let pair = if args.partial_source {
+                // the part is scaled as the whole it goes into: the target first, then the source
+                // at the target's area (`pipeline::preprocess_at_area`)
+                match load(&args.target) {
+                    Ok(tgt) => {
+                        let area = tgt.normalisation.scale.powi(-2);
+                        (
+                            data::load_partial_shape(&args.source, area, &params, &limits),
+                            Ok(tgt),
+                        )
+                    }
+                    Err(e) => (Err(String::new()), Err(e)),
+                }
+            } else {
+                rayon::join(|| load(&args.source), || load(&args.target))
+            };
             (pair, ms(t))
         },
     );
@@ -111,7 +133,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
     if let Some(p) = args.precision {
         model.precision = p;
     }
-    let (src, tgt) = (src?, tgt?);
+    let (tgt, src) = (tgt?, src?);
     let opts = CorrespondOptions {
         refine: match args.refine {
             RefineArg::None => Refine::None,
@@ -120,6 +142,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         },
         zoomout: None,
         fmap_orientation: args.fmap_orientation,
+        partial_source: args.partial_source,
     };
     let mut optimize_json = serde_json::Value::Null;
     let model = if args.optimize > 0 {

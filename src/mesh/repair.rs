@@ -498,6 +498,16 @@ pub fn topology_warnings(mesh: &TriMesh) -> Vec<Warning> {
 /// f) and scale to unit total area, s = 1 / sqrt(A): x_unit = (x - c) * s. Unit area makes spectra
 /// and descriptor radii comparable across shapes of different size (areas scale with s^2).
 pub fn normalise(mesh: &TriMesh) -> Result<(TriMesh, Normalisation), MeshError> {
+    normalise_by_area(mesh, None)
+}
+
+/// [`normalise`], but scaled so that a surface of `reference_area` (in the mesh's units) would have
+/// unit area: a part of a shape keeps its size relative to the whole (SHOT's radius, a fraction of
+/// the unit, then covers the same piece of body on both). `None`: the mesh's own area.
+pub fn normalise_by_area(
+    mesh: &TriMesh,
+    reference_area: Option<f64>,
+) -> Result<(TriMesh, Normalisation), MeshError> {
     validate(mesh)?;
     let mut area = 0.0;
     let mut weighted = [0.0; 3];
@@ -513,7 +523,12 @@ pub fn normalise(mesh: &TriMesh) -> Result<(TriMesh, Normalisation), MeshError> 
         return Err(MeshError::ZeroArea);
     }
     let centre = weighted.map(|w| w / area);
-    let scale = 1.0 / area.sqrt();
+    let reference = match reference_area {
+        Some(r) if r > 0.0 && r.is_finite() => r,
+        Some(_) => return Err(MeshError::ZeroArea),
+        None => area,
+    };
+    let scale = 1.0 / reference.sqrt();
     let mut out = mesh.clone();
     for p in out.positions.iter_mut() {
         *p = std::array::from_fn(|k| (p[k] - centre[k]) * scale);
@@ -753,6 +768,25 @@ mod tests {
         );
         assert!(is_non_manifold(&[Warning::NonManifoldEdges { count: 1 }]));
         assert!(!is_non_manifold(&[Warning::BoundaryEdges { count: 1 }]));
+    }
+
+    #[test]
+    fn normalise_by_area_keeps_a_part_at_the_wholes_scale() {
+        let m = generate::scaled(&generate::icosphere(3), 3.0);
+        let a = total_area(&m.positions, &m.faces);
+        // at its own area it is the unit-area normalisation, to the bit
+        let (own, n_own) = normalise_by_area(&m, Some(a)).unwrap();
+        let (unit, n_unit) = normalise(&m).unwrap();
+        assert_eq!(own.positions, unit.positions);
+        assert_eq!(n_own.scale, n_unit.scale);
+        // at four times its area it has a quarter of the unit, about the same centre
+        let (q, n_q) = normalise_by_area(&m, Some(4.0 * a)).unwrap();
+        assert!((total_area(&q.positions, &q.faces) - 0.25).abs() < 1e-12);
+        assert!((n_q.scale - 0.5 * n_unit.scale).abs() < 1e-15);
+        assert_eq!(n_q.centre, n_unit.centre);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            assert!(normalise_by_area(&m, Some(bad)).is_err(), "{bad}");
+        }
     }
 
     #[test]

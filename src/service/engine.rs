@@ -221,6 +221,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
         },
         zoomout: None,
         fmap_orientation: opts.fmap_orientation,
+        partial_source: false,
     }
 }
 
