@@ -22,6 +22,13 @@
 # twin3000_long/twin_w3000_long1600.validation90.json, 6.15 alone and 2.116 with zoomout-select).
 # The test pairs are run once after validation whatever its outcome and not used to choose.
 #
+# Outcome (2026-12-22 01:52 UTC; training 3590 s on a 2-core AMD EPYC of the Zen 4 generation,
+# builds and tests sharing the machine for part of it; validation loss 40.8 -> 17.1 -> 18.8 ->
+# 20.7 at iterations 0/500/1000/1600): on the 90 pairs 5.84 alone / 2.85 zoomout / 2.100
+# zoomout-select against the default's 6.15 / 2.45 / 2.116: better in both rule columns, so it is
+# the default now (models/default; the W = 3000 model's weights stay in the history at afebcd8).
+# Test, once: 3.55 (intra 2.90 / inter 4.19) / 1.66 / 0.887 (the W = 3000 default 3.53 / 1.32 /
+# 0.988).
 # Usage: eval/experiments/twin10000_long.sh OUT_DIR train|validation|test
 #        (release build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
