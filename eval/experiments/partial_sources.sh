@@ -16,6 +16,10 @@
 # the same cut and seeds as eval/evalbench/faust_test_partial20.json) are run once with each of the
 # two ends, old and new, for the network alone, ZoomOut, zoomout-select and SHOT + ZoomOut, and
 # reported beside the full-shape figures; nothing is chosen on them.
+# Outcome (2026-12-22 02:06 UTC, the default since that day, twin W = 10000; its full-shape test
+# figures 3.55 / 1.66 / 0.887): network / ZoomOut / zoomout-select / SHOT + ZoomOut
+#   old 13.56 / 7.91 / 5.88 / 7.06      new 8.19 / 4.99 / 4.12 / 5.17
+# JSON and curves in eval/experiments/partial_sources/.
 # Usage: eval/experiments/partial_sources.sh OUT_DIR old|new [MODEL]
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
