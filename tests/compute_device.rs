@@ -202,3 +202,68 @@ fn match_tells_shape_files_from_meshes_by_content() {
     assert_eq!(map_of(&a, &mesh_named_hcs, "hcs.map"), from_meshes);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `match --partial-source`: a part of a mesh (a geodesic ball cut away) maps into the whole, one
+/// target vertex per vertex of the part; a preprocessed source is refused with a message (it would
+/// be at its own unit area, not at the target's), without a panic.
+#[test]
+fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
+    use heatcorr::mesh::io::{self, Format, ReadOptions};
+    let (o, model) = train_with("match-partial", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = model.parent().unwrap().to_path_buf();
+    let (a, b) = (dir.join("a.obj"), dir.join("b.obj"));
+    let mesh = io::read_mesh(
+        &std::fs::read(&a).unwrap(),
+        Some(Format::Obj),
+        &ReadOptions::default(),
+    )
+    .unwrap();
+    let cut = heatcorr::mesh::cut::cut_geodesic_ball(&mesh, 17, 0.2).unwrap();
+    let part = dir.join("part.ply");
+    std::fs::write(&part, io::write_mesh(&cut.mesh, Format::Ply)).unwrap();
+    let out = dir.join("part.map");
+    let o = bin()
+        .arg("match")
+        .args([&part, &b])
+        .arg("--partial-source")
+        .arg("--model")
+        .arg(&model)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_no_panic(&o);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let map: Vec<usize> = std::fs::read_to_string(&out)
+        .unwrap()
+        .lines()
+        .map(|l| l.parse().unwrap())
+        .collect();
+    assert_eq!(map.len(), cut.mesh.positions.len());
+    assert!(
+        map.iter().all(|&v| v < 642),
+        "indices of the whole's 642 vertices"
+    );
+
+    let shape = dir.join("part.shape");
+    let o = bin()
+        .args(["preprocess", part.to_str().unwrap(), "--k", "24"])
+        .args(["--orientation-k", "0", "--out", shape.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = bin()
+        .arg("match")
+        .args([&shape, &b])
+        .arg("--partial-source")
+        .arg("--model")
+        .arg(&model)
+        .output()
+        .unwrap();
+    assert_no_panic(&o);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("must be a mesh file"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -77,8 +77,6 @@ pub fn load_shape(
     Ok(shape)
 }
 
-/// [`heatcorr::pipeline::connectivity_twin`] of `shape` under `budget`, cached in `cache` when given
-/// (keyed by the shape's upload hash, its parameters and the budget).
 /// A mesh file preprocessed at a reference area instead of its own (`pipeline::preprocess_at_area`):
 /// a partial scan scaled as the whole it is matched into. Not cached: the result depends on the
 /// whole.
@@ -107,6 +105,8 @@ pub fn load_partial_shape(
     .map_err(|e| format!("{}: {e}", path.display()))
 }
 
+/// [`heatcorr::pipeline::connectivity_twin`] of `shape` under `budget`, cached in `cache` when given
+/// (keyed by the shape's upload hash, its parameters and the budget).
 pub fn load_twin(
     shape: &Shape,
     budget: usize,

@@ -121,6 +121,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                             Ok(tgt),
                         )
                     }
+                    // the target's error is the one reported (it is checked first below)
                     Err(e) => (Err(String::new()), Err(e)),
                 }
             } else {
