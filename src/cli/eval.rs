@@ -186,9 +186,13 @@ struct PartialSource {
     near: Vec<bool>,
 }
 
+/// The partial source of the pair (`src`, `tgt`); `target_area`: the loaded target's area before its
+/// normalisation, the area `--partial-scale target` preprocesses the part at (as `match
+/// --partial-source` does).
 fn partial_source(
     src: &Path,
     tgt: &Path,
+    target_area: f64,
     args: &EvalArgs,
     fraction: f64,
     params: &PreprocessParams,
@@ -208,12 +212,7 @@ fn partial_source(
     let ply = io::write_mesh(&cut.mesh, Format::Ply);
     let shape = match (&args.cache, args.partial_scale) {
         (_, PartialScale::Target) => {
-            let tb =
-                std::fs::read(tgt).map_err(|e| format!("cannot read {}: {e}", tgt.display()))?;
-            let tm = io::read_mesh(&tb, io::format_from_extension(tgt), limits)
-                .map_err(|e| format!("{}: {e}", tgt.display()))?;
-            let area = total_area(&tm.positions, &tm.faces);
-            pipeline::preprocess_at_area(&ply, Some(Format::Ply), params, limits, Some(area))
+            pipeline::preprocess_at_area(&ply, Some(Format::Ply), params, limits, Some(target_area))
                 .map_err(|e| format!("{} (partial): {e}", src.display()))?
                 .0
         }
@@ -351,7 +350,18 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         );
         let t = data::load_shape(tgt, &params, &limits, args.cache.as_deref())?;
         let part = match args.partial {
-            Some(f) => Some(partial_source(src, tgt, &args, f, &params, &limits)?),
+            Some(f) => {
+                let target_area = t.normalisation.scale.powi(-2);
+                Some(partial_source(
+                    src,
+                    tgt,
+                    target_area,
+                    &args,
+                    f,
+                    &params,
+                    &limits,
+                )?)
+            }
             None => None,
         };
         let s = match &part {
