@@ -253,32 +253,26 @@ pub const SKEW_TOL: f64 = 1e-10;
 /// the eigenvectors of both sides (`G -> G S^-1` alone needed about 200 iterations at weight 100 on
 /// FAUST, k = 120; this one 122).
 ///
-/// On a closed surface every operator is skew (`D^T = -D`: the rotated gradient is divergence-free,
-/// [`crate::spectral::orientation_operators`]), and then `N(X) = X P + Q X + 2 sum_i D^Y_i X D^X_i`:
-/// two products with an inner dimension of d k instead of four, about half the cost of an
-/// iteration. The system checks for it and takes that form when every operator is skew to
-/// [`SKEW_TOL`]; otherwise (a surface with boundary) the general one.
+/// Expanded, `N(X) = X P + Q X - sum_i (D^Y_i X D^X_i^T + D^Y_i^T X D^X_i)`: besides the two
+/// Sylvester terms, cross terms `sum_j A_j X B_j` over 2 d stacked blocks, two products with an
+/// inner dimension of 2 d k. On a closed surface every operator is skew (`D^T = -D`: the rotated
+/// gradient is divergence-free, [`crate::spectral::orientation_operators`]), and the two halves
+/// coincide: `N(X) = X P + Q X + 2 sum_i D^Y_i X D^X_i`, d blocks, about half the cost of an
+/// iteration. The system checks for it and takes that short form when every operator is skew to
+/// [`SKEW_TOL`]; otherwise (a surface with boundary: a cut or holey scan) the 2 d blocks. Both
+/// forms run the same solver ([`Parts`], [`Rotated`], [`OrientedSystem::solve`]).
 pub struct OrientedSystem<'o> {
     k: usize,
-    s: Mat<f64>,
-    w: f64,
     ops_x: &'o [Mat<f64>],
     ops_y: &'o [Mat<f64>],
-    /// The operators side by side or stacked, so that the general `N` is four products with an
-    /// inner dimension of d k instead of 4 d products of k x k (the same flops, fewer and larger
-    /// calls): `[D^X_1 .. D^X_d]`, `[D^X_1^T; ..; D^X_d^T]`, `[D^Y_1^T .. D^Y_d^T]` (and
-    /// `[D^Y_1; ..; D^Y_d]` in `parts`).
-    dx_row: Mat<f64>,
-    dxt_col: Mat<f64>,
-    dyt_row: Mat<f64>,
     /// `P = sum_i D^X_i D^X_i^T`.
     p: Mat<f64>,
     /// Every operator skew: `N` by the short form.
     skew: bool,
     parts: Parts<f64>,
-    /// The skew form in f32 and in the preconditioner's eigenbases, for the inner solves of
+    /// The operator in f32 and in the preconditioner's eigenbases, for the inner solves of
     /// [`Self::solve`].
-    low: Option<Rotated<f32>>,
+    low: Rotated<f32>,
 }
 
 /// The two float types the solve runs in (f64 for residuals, f32 for the inner solves).
@@ -306,13 +300,17 @@ impl Real for f32 {
     }
 }
 
-/// What the skew form of `L` and the preconditioner need, in one precision: `S + w P`, `Q`,
-/// `[D^Y_1; ..; D^Y_d]`, `[D^X_1; ..; D^X_d]`, the eigenvectors U (of `w Q`) and V (of `S + w P`),
-/// and `1 / (su_i + sv_j)`.
+/// What `L` and the preconditioner need, in one precision: `S + w P`, `Q`, the cross terms' blocks
+/// stacked (`[A_1; ..; A_d]` and `[B_1; ..; B_d]`, d of them, with their weight: `L(X) = X (S + w P)
+/// + w Q X + cross sum_j A_j X B_j`; see [`cross_blocks`]), the eigenvectors U (of `w Q`) and V (of
+/// `S + w P`), and `1 / (su_i + sv_j)`.
 struct Parts<T> {
     k: usize,
+    /// Cross-term blocks.
     d: usize,
     w: T,
+    /// `2 w` in the short (skew) form, `-w` in the general one.
+    cross: T,
     right: Mat<T>,
     q: Mat<T>,
     dy_col: Mat<T>,
@@ -340,7 +338,7 @@ struct PreconditionBuffers<T> {
 /// inner dimension up to d k = 960) faer's two-thread products and an explicit split of each
 /// product's output over two threads were no faster than one thread on the 2-core machine (a solve
 /// of 115 iterations: 180-225 ms and 184-193 ms against 162-180 ms); the operator's terms are split
-/// between two threads instead ([`Parts::apply_skew_into`]).
+/// between two threads instead ([`Parts::apply_into`]).
 fn gemm<T: Real>(
     out: faer::MatMut<'_, T>,
     accumulate: bool,
@@ -436,9 +434,9 @@ fn apply_buffers<T: Real>(k: usize, d: usize) -> ApplyBuffers<T> {
     }
 }
 
-/// The skew form of `L` in the preconditioner's eigenbases, for the f32 inner solves of
+/// `L` in the preconditioner's eigenbases, for the f32 inner solves of
 /// [`OrientedSystem::solve`]: with `X = U Y V^T`,
-/// `U^T L(X) V = (su_i + sv_j) Y_ij + 2 w sum_i (U^T D^Y_i U) Y (V^T D^X_i V)`,
+/// `U^T L(X) V = (su_i + sv_j) Y_ij + cross sum_j (U^T A_j U) Y (V^T B_j V)`,
 /// and the preconditioner is `G -> G_ij / (su_i + sv_j)`.
 ///
 /// ROTATED INNER SOLVES (a decision): U and V are orthogonal, so the change of variables keeps the
@@ -449,12 +447,12 @@ fn apply_buffers<T: Real>(k: usize, d: usize) -> ApplyBuffers<T> {
 /// residual of every step is still taken in f64 on `L` itself.
 struct Rotated<T> {
     k: usize,
-    /// `2 w`.
+    /// The cross terms' weight ([`Parts::cross`]).
     alpha: T,
     /// `su_i + sv_j` (the eigenvalues as computed) and the preconditioner's `1 / (su_i + sv_j)`.
     den: Mat<T>,
     inv_den: Mat<T>,
-    /// `[U^T D^Y_1 U; ..]` and `[V^T D^X_1 V; ..]`.
+    /// `[U^T A_1 U; ..]` and `[V^T B_1 V; ..]`.
     dy_col: Mat<T>,
     dx_col: Mat<T>,
 }
@@ -526,8 +524,8 @@ impl<T: Real> Parts<T> {
         }
     }
 
-    /// `out (+)= alpha sum_i D^Y_i X D^X_i`.
-    fn skew_cross_into(
+    /// `out (+)= alpha sum_j A_j X B_j`.
+    fn cross_into(
         &self,
         x: MatRef<'_, T>,
         out: faer::MatMut<'_, T>,
@@ -540,16 +538,10 @@ impl<T: Real> Parts<T> {
         cross_part(ops, 0..self.d, x, dyx, dyx_row, out, accumulate, alpha);
     }
 
-    /// `out = L(X) = X (S + w P) + w (Q X + 2 sum_i D^Y_i X D^X_i)` (the skew form).
-    fn apply_skew_into(
-        &self,
-        x: MatRef<'_, T>,
-        out: faer::MatMut<'_, T>,
-        buf: &mut ApplyBuffers<T>,
-    ) {
+    /// `out = L(X) = X (S + w P) + w Q X + cross sum_j A_j X B_j`.
+    fn apply_into(&self, x: MatRef<'_, T>, out: faer::MatMut<'_, T>, buf: &mut ApplyBuffers<T>) {
         let ops = (self.dy_col.as_ref(), self.dx_col.as_ref());
-        let alpha = T::of(2.0) * self.w;
-        cross_terms_on_two_threads(ops, x, out, buf, alpha, |mut out| {
+        cross_terms_on_two_threads(ops, x, out, buf, self.cross, |mut out| {
             gemm(out.as_mut(), false, x, self.right.as_ref(), T::of(1.0));
             gemm(out.as_mut(), true, self.q.as_ref(), x, self.w);
         });
@@ -640,6 +632,28 @@ fn pcg<T: Real>(
 /// at 1e-7, the same maps); 1e-4 and tighter took more iterations in all.
 const INNER_TOL: f64 = 3e-4;
 
+/// The cross terms of `w N(X)` as stacked blocks `(A_j, B_j)` and their weight (see
+/// [`OrientedSystem`]): the short form `2 w sum_i D^Y_i X D^X_i` when every operator is skew, else
+/// `-w sum_i (D^Y_i X D^X_i^T + D^Y_i^T X D^X_i)`.
+fn cross_blocks(
+    ops_x: &[Mat<f64>],
+    ops_y: &[Mat<f64>],
+    skew: bool,
+    w: f64,
+) -> (Vec<Mat<f64>>, Vec<Mat<f64>>, f64) {
+    if skew {
+        return (ops_y.to_vec(), ops_x.to_vec(), 2.0 * w);
+    }
+    let t = |m: &Mat<f64>| m.transpose().to_owned();
+    let ys = ops_y.iter().cloned().chain(ops_y.iter().map(t)).collect();
+    let xs = ops_x.iter().map(t).chain(ops_x.iter().cloned()).collect();
+    (ys, xs, -w)
+}
+
+fn to_f32(m: &Mat<f64>) -> Mat<f32> {
+    Mat::from_fn(m.nrows(), m.ncols(), |i, j| m[(i, j)] as f32)
+}
+
 impl<'o> OrientedSystem<'o> {
     /// The system of features `a` (k x d) with ridge `eps`; `None` when the term is off (weight 0
     /// or no operators), where the solve is plain least squares.
@@ -692,51 +706,49 @@ impl<'o> OrientedSystem<'o> {
             Ok((e.U().to_owned(), (0..k).map(|i| e.S()[i]).collect()))
         };
         let ((v, sv), (u, su)) = (eig(&right)?, eig(&left)?);
-        let d = ops_x.len();
         let skew = ops_x
             .iter()
             .chain(ops_y)
             .all(|o| (o + o.transpose()).norm_l2() <= SKEW_TOL * o.norm_l2());
+        let (blocks_y, blocks_x, cross) = cross_blocks(ops_x, ops_y, skew, w);
+        let d = blocks_x.len();
         // both sides are positive (semi-)definite and S > 0: the sum is positive
         let inv_den = Mat::from_fn(k, k, |i, j| {
             1.0 / (su[i].max(0.0) + sv[j]).max(f64::MIN_POSITIVE)
         });
-        // the inner solves' system (skew form only), before `u`, `v` and `inv_den` move into parts
-        let low = skew.then(|| {
-            let stack = |ops: &[Mat<f64>], b: &Mat<f64>| {
-                let r: Vec<Mat<f64>> = ops.iter().map(|o| b.transpose() * o * b).collect();
-                Mat::<f32>::from_fn(d * k, k, |i, j| r[i / k][(i % k, j)] as f32)
+        // the inner solves' system, before `u`, `v` and `inv_den` move into parts
+        let stack = |blocks: &[Mat<f64>], b: Option<&Mat<f64>>| {
+            let r: Vec<Mat<f64>> = match b {
+                Some(b) => blocks.iter().map(|o| b.transpose() * o * b).collect(),
+                None => blocks.to_vec(),
             };
-            Rotated {
-                k,
-                alpha: (2.0 * w) as f32,
-                den: Mat::from_fn(k, k, |i, j| (su[i] + sv[j]) as f32),
-                inv_den: Mat::from_fn(k, k, |i, j| inv_den[(i, j)] as f32),
-                dy_col: stack(ops_y, &u),
-                dx_col: stack(ops_x, &v),
-            }
-        });
+            Mat::<f64>::from_fn(d * k, k, |i, j| r[i / k][(i % k, j)])
+        };
+        let low = Rotated {
+            k,
+            alpha: cross as f32,
+            den: Mat::from_fn(k, k, |i, j| (su[i] + sv[j]) as f32),
+            inv_den: Mat::from_fn(k, k, |i, j| inv_den[(i, j)] as f32),
+            dy_col: to_f32(&stack(&blocks_y, Some(&u))),
+            dx_col: to_f32(&stack(&blocks_x, Some(&v))),
+        };
         let parts = Parts {
             k,
             d,
             w,
+            cross,
             right,
             q,
-            dy_col: Mat::from_fn(d * k, k, |i, j| ops_y[i / k][(i % k, j)]),
-            dx_col: Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(i % k, j)]),
+            dy_col: stack(&blocks_y, None),
+            dx_col: stack(&blocks_x, None),
             u,
             v,
             inv_den,
         };
         Ok(Some(Self {
             k,
-            s,
-            w,
             ops_x,
             ops_y,
-            dx_row: Mat::from_fn(k, d * k, |i, j| ops_x[j / k][(i, j % k)]),
-            dxt_col: Mat::from_fn(d * k, k, |i, j| ops_x[i / k][(j, i % k)]),
-            dyt_row: Mat::from_fn(k, d * k, |i, j| ops_y[j / k][(j % k, i)]),
             p,
             skew,
             low,
@@ -749,26 +761,14 @@ impl<'o> OrientedSystem<'o> {
         self.skew
     }
 
-    /// `N(X)`, the cross terms without their weight.
+    /// `N(X)`, the cross terms without their weight: `X P + Q X + (cross / w) sum_j A_j X B_j`.
     pub fn commutator_normal(&self, x: &Mat<f64>) -> Mat<f64> {
-        if self.skew {
-            let mut out = x * &self.p + &self.parts.q * x;
-            let mut buf = self.parts.apply_buffers();
-            self.parts
-                .skew_cross_into(x.as_ref(), out.as_mut(), true, 2.0, &mut buf);
-            return out;
-        }
-        let k = self.k;
-        let xdx = x * &self.dx_row; // block i: X D^X_i
-        let dyx = &self.parts.dy_col * x; // block i: D^Y_i X
-                                          // E_i = X D^X_i - D^Y_i X, side by side and stacked
-        let e_row = Mat::from_fn(k, self.dx_row.ncols(), |i, j| {
-            xdx[(i, j)] - dyx[((j / k) * k + i, j % k)]
-        });
-        let e_col = Mat::from_fn(self.parts.dy_col.nrows(), k, |i, j| {
-            xdx[(i % k, (i / k) * k + j)] - dyx[(i, j)]
-        });
-        &e_row * &self.dxt_col - &self.dyt_row * &e_col
+        let mut out = x * &self.p + &self.parts.q * x;
+        let mut buf = self.parts.apply_buffers();
+        let alpha = if self.skew { 2.0 } else { -1.0 };
+        self.parts
+            .cross_into(x.as_ref(), out.as_mut(), true, alpha, &mut buf);
+        out
     }
 
     /// `N(X)` term by term (the specification of [`Self::commutator_normal`]).
@@ -788,19 +788,14 @@ impl<'o> OrientedSystem<'o> {
         out
     }
 
-    /// `out = L(X)`, in the skew form without allocating.
+    /// `out = L(X)`, without allocating.
     fn apply_into(
         &self,
         x: MatRef<'_, f64>,
-        mut out: faer::MatMut<'_, f64>,
+        out: faer::MatMut<'_, f64>,
         buf: &mut ApplyBuffers<f64>,
     ) {
-        if self.skew {
-            self.parts.apply_skew_into(x, out, buf);
-        } else {
-            let x = x.to_owned();
-            out.copy_from(&x * &self.s + faer::Scale(self.w) * self.commutator_normal(&x));
-        }
+        self.parts.apply_into(x, out, buf);
     }
 
     fn precondition(&self, g: &Mat<f64>) -> Mat<f64> {
@@ -814,12 +809,15 @@ impl<'o> OrientedSystem<'o> {
     /// Solves `L(X) = rhs` from `x0` to a relative residual `tol`. Returns X and the conjugate-
     /// gradient iterations.
     ///
-    /// MIXED PRECISION (a decision): in the skew form, iterative refinement — the residual
+    /// MIXED PRECISION (a decision): iterative refinement — the residual
     /// `rhs - L(X)` in f64, the correction by preconditioned conjugate gradients in f32 to
     /// [`INNER_TOL`] (products in f32 run at about twice the rate of f64 ones here), until the f64
     /// residual meets `tol`. The f32 rounding limits each correction, not the answer, which is
     /// checked in f64. A refinement step that does not cut the residual tenfold hands over to
-    /// conjugate gradients in f64 from where it is; so does the general form throughout.
+    /// conjugate gradients in f64 from where it is. The general form (operators of a surface with
+    /// boundary) ran f64 conjugate gradients throughout until 2026-12-22: a 20 %-cut FAUST part
+    /// took 322-386 ms to solve, now 145-160 ms, with the same map (docs/RESULTS.md "Partial sources
+    /// in the service").
     pub fn solve(
         &self,
         rhs: &Mat<f64>,
@@ -851,7 +849,8 @@ impl<'o> OrientedSystem<'o> {
         let mut x = x0;
         let mut iterations = 0;
         let mut buf = self.parts.apply_buffers();
-        if let Some(low) = &self.low {
+        {
+            let low = &self.low;
             let mut buf32 = apply_buffers::<f32>(k, self.parts.d);
             let (u, v) = (self.parts.u.as_ref(), self.parts.v.as_ref());
             let mut lx = Mat::zeros(k, k);
@@ -1056,8 +1055,7 @@ mod tests {
         (a, ox, oy, x)
     }
 
-    /// The solve (mixed precision in the skew form, f64 conjugate gradients in the general one)
-    /// against a dense direct solve of `L` assembled column by column from unit matrices.
+    /// The solve (mixed precision, in the skew form and the general one) against a dense direct solve of `L` assembled column by column from unit matrices.
     #[test]
     fn solve_matches_a_dense_direct_solve() {
         use faer::linalg::solvers::Solve;
@@ -1091,15 +1089,19 @@ mod tests {
     /// would not fail the solve, which would hand over to f64 and still converge, only slowly.)
     #[test]
     fn rotated_inner_system_is_the_operator_in_the_preconditioners_eigenbases() {
-        let (a, ox, oy, _) = random_system_parts(true);
+        for skew in [true, false] {
+            rotated_inner_system_in(skew);
+        }
+    }
+
+    fn rotated_inner_system_in(skew: bool) {
+        let (a, ox, oy, _) = random_system_parts(skew);
         let k = a.nrows();
         let sys = OrientedSystem::new(a.as_ref(), &ox, &oy, 3.0, 1e-6)
             .unwrap()
             .unwrap();
-        let low = sys
-            .low
-            .as_ref()
-            .expect("a skew system has the rotated inner system");
+        assert_eq!(sys.is_skew(), skew);
+        let low = &sys.low;
         let (u, v) = (&sys.parts.u, &sys.parts.v);
         let y = Mat::<f64>::from_fn(k, k, |i, j| ((i * 7 + j * 3) % 5) as f64 - 2.0);
         let y32 = Mat::<f32>::from_fn(k, k, |i, j| y[(i, j)] as f32);
@@ -1114,12 +1116,16 @@ mod tests {
             got.as_mut(),
             &mut apply_buffers(k, sys.parts.d),
         );
-        assert!(rel(&got, &want) < 1e-5, "operator: {}", rel(&got, &want));
+        assert!(
+            rel(&got, &want) < 1e-5,
+            "skew {skew}: operator: {}",
+            rel(&got, &want)
+        );
         let want = u.transpose() * sys.precondition(&(u * &y * v.transpose())) * v;
         low.precondition_into(y32.as_ref(), got.as_mut());
         assert!(
             rel(&got, &want) < 1e-5,
-            "preconditioner: {}",
+            "skew {skew}: preconditioner: {}",
             rel(&got, &want)
         );
     }
@@ -1137,7 +1143,14 @@ mod tests {
             let (fast, direct) = (sys.commutator_normal(&x), sys.commutator_normal_direct(&x));
             let err = (&fast - &direct).norm_max() / direct.norm_max();
             assert!(err < 1e-13, "skew {skew}: {err}");
-            let applied = &x * &sys.s + faer::Scale(sys.w) * &direct;
+            // S = A A^T + eps I and w = weight tr(A A^T) / (k d)
+            let (k, d) = (a.nrows(), ox.len());
+            let mut s = &a * a.transpose();
+            let w = 2.0 * (0..k).map(|i| s[(i, i)]).sum::<f64>() / (k * d) as f64;
+            for i in 0..k {
+                s[(i, i)] += 1e-9;
+            }
+            let applied = &x * &s + faer::Scale(w) * &direct;
             let err = (&sys.apply(&x) - &applied).norm_max() / applied.norm_max();
             assert!(err < 1e-13, "skew {skew}: L(X) {err}");
         }
