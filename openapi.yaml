@@ -93,7 +93,8 @@ components:
         refine: {type: string, enum: [none, zoomout, zoomout-select], default: zoomout-select, description: "none: the network's map; zoomout: ZoomOut from it; zoomout-select: ZoomOut from the network's map, from the SHOT nearest-neighbour map and from the nearest-neighbour map in the network's learned features, keeping the one with the highest orientation score (fewer left/right swaps; about four times zoomout's refinement time)"}
         direction: {type: string, enum: [source-to-target, target-to-source], default: source-to-target}
         format: {type: string, enum: [json, npy], description: "npy: the map as a .npy file (like Accept: application/x-npy)"}
-        fmap_orientation: {type: number, minimum: 0, maximum: 10000, description: "weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve; 0: the network's plain least squares; absent: the solve the model was trained with (train --fmap-orientation; the response says which weight was used). On FAUST test pairs 100 halved the network-alone error (refine none) and roughly doubled the matching time (README 'Orientation in the solve'); 422 outside 0..10000"}
+        fmap_orientation: {type: number, minimum: 0, maximum: 10000, description: "weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve; 0: the network's plain least squares; absent: the solve the model was trained with (train --fmap-orientation; the response says which weight was used). On FAUST test pairs 100 halved the network-alone error (refine none) and roughly doubled the matching time (docs/RESULTS.md 'Orientation in the solve'); 422 outside 0..10000"}
+        partial_source: {type: boolean, default: false, description: "the source is a part of the target (a scan with holes or a cut region): the source's upload is preprocessed again at the target's area (so SHOT's support is the whole's; cached per pair) and the functional map is solved as the pullback from the whole to the part. On FAUST test pairs with 20 % of each source's area cut this lowered the mean error x100 of the network alone from 13.56 to 8.19 and of zoomout-select from 5.88 to 4.12 (docs/RESULTS.md 'Partial sources at the whole's scale, solved as the pullback'). The first request for a pair pays the part's preprocessing (timings_ms.preprocess_partial). 422 with direction target-to-source"}
     OrientationScore:
       type: object
       properties:
@@ -111,6 +112,7 @@ components:
         direction: {type: string, enum: [source-to-target, target-to-source]}
         format: {type: string, enum: [json, npy]}
         fmap_orientation: {type: string, description: "a number from 0 to 10000 (see CorrespondenceRequest)"}
+        partial_source: {type: string, enum: ["true", "false"], description: "see CorrespondenceRequest"}
     Correspondence:
       type: object
       required: [id, map, confidence, source_vertices, target_vertices, model, timings_ms]
@@ -126,7 +128,8 @@ components:
         direction: {type: string, enum: [source-to-target, target-to-source]}
         refine: {type: string, enum: [none, zoomout, zoomout-select]}
         fmap_orientation: {type: number, description: the weight of the orientation-aware solve used (0 when off)}
-        precision: {type: string, enum: [f32, bf16], description: "the precision of the network's products: the model card's inference_precision unless the server sets inference_precision (HEATCORR_INFERENCE_PRECISION); bf16 rounds their inputs (AMX tiles where the CPU has them), README 'Inference in bf16'"}
+        partial_source: {type: boolean, description: "whether the source was matched as a part of the target (see CorrespondenceRequest)"}
+        precision: {type: string, enum: [f32, bf16], description: "the precision of the network's products: the model card's inference_precision unless the server sets inference_precision (HEATCORR_INFERENCE_PRECISION); bf16 rounds their inputs (AMX tiles where the CPU has them), docs/RESULTS.md 'Inference in bf16'"}
         selection:
           type: object
           description: |

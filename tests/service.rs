@@ -1586,6 +1586,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
                 refine: "none".into(),
                 reverse: false,
                 fmap_orientation: None,
+                partial_source: None,
             },
         )
         .unwrap();
@@ -1809,6 +1810,206 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     srv.stop();
     std::fs::remove_dir_all(data).ok();
     std::fs::remove_dir_all(models).ok();
+}
+
+/// What the library computes for a part `part_bytes` of the mesh `whole_id` with the flow's model:
+/// the part preprocessed at the whole's area with the part's own shape's parameters, the pullback's
+/// map (refine none), the reference for the service's partial sources.
+fn library_partial_map(data: &Path, part_id: &str, part_bytes: &[u8], whole_id: &str) -> Vec<u32> {
+    use heatcorr::shape::Shape;
+    let shape = |id: &str| {
+        Shape::from_bytes(&std::fs::read(data.join("shapes").join(format!("{id}.shape"))).unwrap())
+            .unwrap()
+    };
+    let (own, whole) = (shape(part_id), shape(whole_id));
+    let (part, _) = heatcorr::pipeline::preprocess_at_area(
+        part_bytes,
+        Some(Format::Off),
+        &own.params,
+        &heatcorr::mesh::io::ReadOptions::default(),
+        Some(whole.normalisation.scale.powi(-2)),
+    )
+    .unwrap();
+    assert_ne!(
+        part.normalisation.scale, own.normalisation.scale,
+        "the part's own unit area is not the whole's"
+    );
+    let model = heatcorr::fmnet::load_model(&data.join("models").join("flow-model")).unwrap();
+    let opts = heatcorr::correspond::CorrespondOptions {
+        partial_source: true,
+        ..Default::default()
+    };
+    heatcorr::correspond::correspond(&model, &part, &whole, &opts)
+        .unwrap()
+        .map
+}
+
+fn map_of(v: &Value) -> Vec<u32> {
+    v["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| i.as_u64().unwrap() as u32)
+        .collect()
+}
+
+/// `partial_source`: a part cut from the flow's source (20 % of its area removed), uploaded as a
+/// mesh of its own, is matched into the permuted whole. The answer is the library's (the part
+/// preprocessed again at the whole's area, the pullback solved), one target vertex per part vertex;
+/// the part's shape and features are cached per pair and dropped with either mesh; multipart takes
+/// the field; the reverse direction is refused; over the synchronous budget the job gives the
+/// library's answer too.
+#[test]
+fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
+    let Flow {
+        srv,
+        c,
+        tid,
+        src,
+        dirs: (data, models),
+        ..
+    } = train_flow();
+    let upload = |bytes: Vec<u8>| -> String {
+        let m = ok_json(
+            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+            201,
+            "Mesh",
+        );
+        let id = m["id"].as_str().unwrap().to_string();
+        assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
+        id
+    };
+    let cut = heatcorr::mesh::cut::cut_geodesic_ball(&src, 17, 0.2).unwrap();
+    let part_bytes = off_text(&cut.mesh);
+    let pid = upload(part_bytes.clone());
+    let req = json!({"source": pid, "target": tid, "refine": "none", "partial_source": true});
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(r["partial_source"], true);
+    assert_eq!(r["source_vertices"], cut.mesh.n_vertices());
+    let map = map_of(&r);
+    assert_eq!(map.len(), cut.mesh.n_vertices());
+    assert_eq!(map, library_partial_map(&data, &pid, &part_bytes, &tid));
+    assert!(r["timings_ms"]["preprocess_partial"].as_f64().unwrap() > 0.0);
+    // without the flag the part is preprocessed at its own unit area: another shape, another map
+    let plain = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": pid, "target": tid, "refine": "none"}))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(plain["partial_source"], false);
+    assert_eq!(map_of(&plain).len(), map.len());
+    assert_ne!(plain["map"], r["map"]);
+    // the same request again: the part's shape and features from the cache
+    let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
+    let key = heatcorr::service::cache::partial_key(&pid, &tid);
+    assert!(cache.shape(&key).is_some() && cache.features(&key, "flow-model").is_some());
+    let again = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(again["feature_cache"], "hit");
+    assert_eq!(again["map"], r["map"]);
+    // multipart: the field as text, the same map; a bad value is a 422
+    let form = |flag: &str| {
+        reqwest::blocking::multipart::Form::new()
+            .part(
+                "source",
+                reqwest::blocking::multipart::Part::bytes(part_bytes.clone()).file_name("p.off"),
+            )
+            .part(
+                "target",
+                reqwest::blocking::multipart::Part::bytes(
+                    std::fs::read(data.join("uploads").join(&tid)).unwrap(),
+                )
+                .file_name("t.off"),
+            )
+            .text("refine", "none")
+            .text("partial_source", flag.to_string())
+    };
+    let m = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .multipart(form("true"))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(m["map"], r["map"]);
+    let p = problem(
+        c.post(srv.url("/v1/correspondences"))
+            .multipart(form("yes"))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("partial_source"),
+        "{p}"
+    );
+    // the whole has no map into a part of it
+    let p = problem(
+        c.post(srv.url("/v1/correspondences"))
+            .json(
+                &json!({"source": pid, "target": tid, "partial_source": true,
+                          "direction": "target-to-source"}),
+            )
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("direction"), "{p}");
+    // deleting the whole drops the pair's cached part
+    let r = c
+        .delete(srv.url(&format!("/v1/meshes/{tid}")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    assert!(cache.shape(&key).is_none() && cache.features(&key, "flow-model").is_none());
+
+    // over the synchronous budget (2000 vertices): a job, with the library's answer
+    let big = lumpy(4);
+    let big_part = heatcorr::mesh::cut::cut_geodesic_ball(&big, 5, 0.2).unwrap();
+    let big_part_bytes = off_text(&big_part.mesh);
+    let whole = heatcorr::mesh::generate::rigid(&big, [0.1, 0.2, 0.3], [0.0; 3]);
+    let (bp, bw) = (upload(big_part_bytes.clone()), upload(off_text(&whole)));
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&json!({"source": bp, "target": bw, "refine": "none", "partial_source": true}))
+        .send()
+        .unwrap();
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    ok_json(r, 202, "CorrespondenceJob");
+    let start = Instant::now();
+    let done = loop {
+        let v: Value = c.get(srv.url(&loc)).send().unwrap().json().unwrap();
+        if v["status"] == "succeeded" || v["status"] == "failed" {
+            break v;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120));
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    check_schema("Correspondence", &done);
+    assert_eq!(done["partial_source"], true, "{done}");
+    assert_eq!(
+        map_of(&done),
+        library_partial_map(&data, &bp, &big_part_bytes, &bw)
+    );
+    srv.stop();
+    drop((data, models));
 }
 
 // ---- the shipped default model: fine-tuning, single-flight feature cache, request timeout ----
@@ -2192,6 +2393,7 @@ fn the_server_sets_the_inference_precision() {
             refine: "none".into(),
             reverse: false,
             fmap_orientation: None,
+            partial_source: None,
         },
     )
     .unwrap();

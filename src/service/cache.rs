@@ -187,6 +187,18 @@ pub struct CacheSizes {
     pub models: usize,
 }
 
+/// The cache key of mesh `part` preprocessed as a part of mesh `whole` (at the whole's area; see
+/// [`crate::pipeline::preprocess_at_area`]): its shape and features are cached under this key beside
+/// the meshes' own. Mesh ids are hex, so the separator cannot occur in one.
+pub fn partial_key(part: &str, whole: &str) -> String {
+    format!("{part}@{whole}")
+}
+
+/// Whether a shape key is `mesh` or a partial shape with `mesh` as its part or whole.
+fn key_mentions(key: &str, mesh: &str) -> bool {
+    key == mesh || key.split('@').any(|k| k == mesh)
+}
+
 /// Most loaded models kept.
 const MODELS_KEPT: usize = 4;
 
@@ -416,12 +428,13 @@ impl MatchCache {
         }
     }
 
-    /// Forget everything cached about a mesh (it was deleted).
+    /// Forget everything cached about a mesh (it was deleted), its partial shapes
+    /// ([`partial_key`]) as a part and as a whole included.
     pub fn invalidate_mesh(&self, mesh: &str) {
         let mut g = self.lock();
         g.epoch += 1;
-        g.features.retain(|(m, _)| m != mesh);
-        g.shapes.retain(|m| m != mesh);
+        g.features.retain(|(m, _)| !key_mentions(m, mesh));
+        g.shapes.retain(|m| !key_mentions(m, mesh));
     }
 
     /// Forget everything cached about a model (it was deleted).
@@ -487,6 +500,29 @@ mod tests {
         c.put_features(e, "a", "m1", f());
         c.invalidate_model("m1");
         assert_eq!(c.sizes().features, 0);
+    }
+
+    #[test]
+    fn deleting_a_mesh_drops_the_partial_shapes_it_is_the_part_or_whole_of() {
+        let c = MatchCache::new(8, 8);
+        let e = c.epoch();
+        let (ab, ba, cd) = (
+            partial_key("a", "b"),
+            partial_key("b", "a"),
+            partial_key("c", "d"),
+        );
+        for k in [&ab, &ba, &cd] {
+            c.put_features(e, k, "m", Arc::new(marked(1.0)));
+        }
+        c.invalidate_mesh("a");
+        assert!(c.features(&ab, "m").is_none() && c.features(&ba, "m").is_none());
+        assert!(c.features(&cd, "m").is_some(), "other pairs kept");
+        // a mesh id that is a prefix of another's is not the other
+        let e = c.epoch();
+        c.put_features(e, &partial_key("cc", "x"), "m", Arc::new(marked(2.0)));
+        c.invalidate_mesh("c");
+        assert!(c.features(&cd, "m").is_none());
+        assert!(c.features(&partial_key("cc", "x"), "m").is_some());
     }
 
     fn marked(v: f64) -> SpectralFeatures {

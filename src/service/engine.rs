@@ -175,6 +175,17 @@ pub struct MatchOptions {
     /// Weight of the orientation-aware term in the functional-map solve (0: plain least squares;
     /// `None`: the solve the model was trained with).
     pub fmap_orientation: Option<f64>,
+    /// The source is a part of the target (a scan with holes or a cut): preprocess the source's
+    /// upload again at the target's area and solve for the pullback
+    /// ([`crate::correspond::CorrespondOptions::partial_source`]). Not with `reverse`.
+    pub partial_source: Option<PartialUpload>,
+}
+
+/// The stored upload of a partial source, to preprocess at the whole's area.
+#[derive(Debug, Clone)]
+pub struct PartialUpload {
+    pub path: std::path::PathBuf,
+    pub hint: Option<Format>,
 }
 
 /// A computed correspondence in the vertex order of the uploads.
@@ -221,7 +232,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
         },
         zoomout: None,
         fmap_orientation: opts.fmap_orientation,
-        partial_source: false,
+        partial_source: opts.partial_source.is_some(),
     }
 }
 
@@ -235,6 +246,11 @@ pub fn correspond(
     opts: &MatchOptions,
 ) -> Result<Matched, EngineError> {
     use crate::shape::Shape;
+    if opts.partial_source.is_some() {
+        return Err(EngineError::Failed(
+            "partial sources need the cached path (correspond_cached)".into(),
+        ));
+    }
     let t0 = std::time::Instant::now();
     let model = crate::fmnet::load_model(model_dir)
         .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?;
@@ -323,10 +339,34 @@ pub fn correspond_cached(
     // worker blocked that way can hold up the very computation it waits for.
     let (sx, sy) = both(|| shape(source, "source"), || shape(target, "target"))?;
     let load_shapes_ms = ms(t);
-    let ((x, xr), (y, yr)) = if opts.reverse {
-        ((sy, target), (sx, source))
+    // a partial source: its upload preprocessed at the target's area (with the parameters of its own
+    // preprocessing), cached under its own key beside the two meshes'
+    let t = Instant::now();
+    let partial_key = super::cache::partial_key(&source.mesh_id, &target.mesh_id);
+    let sx = match &opts.partial_source {
+        None => sx,
+        // refused by the request's validation; a guard for other callers
+        Some(_) if opts.reverse => {
+            return Err(EngineError::Failed(
+                "a partial source maps the part into the whole: not with reverse".into(),
+            ))
+        }
+        Some(upload) => {
+            let (s, _) =
+                cache.get_or_load_shape(epoch, &partial_key, || partial_shape(upload, &sx, &sy))?;
+            s
+        }
+    };
+    let preprocess_partial_ms = ms(t);
+    let source_key = if opts.partial_source.is_some() {
+        partial_key.as_str()
     } else {
-        ((sx, source), (sy, target))
+        source.mesh_id.as_str()
+    };
+    let ((x, xk), (y, yk)) = if opts.reverse {
+        ((sy, target.mesh_id.as_str()), (sx, source_key))
+    } else {
+        ((sx, source_key), (sy, target.mesh_id.as_str()))
     };
     let t = Instant::now();
     // one core per shape when there are two, as `correspond` runs them
@@ -335,12 +375,12 @@ pub fn correspond_cached(
     } else {
         faer::Par::rayon(0)
     };
-    let features = |s: &Shape, r: &ShapeRef| {
-        cache.get_or_compute_features(epoch, &r.mesh_id, &model.id, || {
+    let features = |s: &Shape, key: &str| {
+        cache.get_or_compute_features(epoch, key, &model.id, || {
             crate::correspond::spectral_features_par(&m, s, par).map_err(correspond_error)
         })
     };
-    let ((fx, how_x), (fy, how_y)) = both(|| features(&x, xr), || features(&y, yr))?;
+    let ((fx, how_x), (fy, how_y)) = both(|| features(&x, xk), || features(&y, yk))?;
     let obtained = [how_x, how_y];
     let network_ms = ms(t);
     let mut c = crate::correspond::correspond_with_features(
@@ -358,6 +398,12 @@ pub fn correspond_cached(
     if let Some(o) = timings.as_object_mut() {
         o.insert("load_model".into(), serde_json::json!(load_model_ms));
         o.insert("load_shapes".into(), serde_json::json!(load_shapes_ms));
+        if opts.partial_source.is_some() {
+            o.insert(
+                "preprocess_partial".into(),
+                serde_json::json!(preprocess_partial_ms),
+            );
+        }
     }
     Ok(Matched {
         map: c.map,
@@ -374,6 +420,32 @@ pub fn correspond_cached(
             "hit"
         },
     })
+}
+
+/// The part's upload preprocessed as its own shape was (`part`'s parameters), but normalised to the
+/// area of `whole` instead of unit area, so SHOT's support and the eigenbasis's scale are the whole's
+/// ([`crate::pipeline::preprocess_at_area`]; docs/RESULTS.md "Partial sources at the whole's scale,
+/// solved as the pullback").
+fn partial_shape(
+    upload: &PartialUpload,
+    part: &crate::shape::Shape,
+    whole: &crate::shape::Shape,
+) -> Result<crate::shape::Shape, EngineError> {
+    use crate::pipeline::PreprocessError;
+    let bytes = std::fs::read(&upload.path)
+        .map_err(|e| EngineError::Failed(format!("the source's upload: {e}")))?;
+    // the whole's area before its normalisation (scaled by `scale` to unit area)
+    let area = whole.normalisation.scale.powi(-2);
+    // the upload was read under the server's vertex limit when it was registered
+    let limits = io::ReadOptions {
+        max_vertices: usize::MAX,
+    };
+    crate::pipeline::preprocess_at_area(&bytes, upload.hint, &part.params, &limits, Some(area))
+        .map(|(s, _)| s)
+        .map_err(|e| match e {
+            PreprocessError::Mesh(m) => mesh_error(m),
+            other => EngineError::Failed(other.to_string()),
+        })
 }
 
 /// `a` on this thread and `b` on a scoped thread beside it; both results or the first error.

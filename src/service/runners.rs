@@ -374,11 +374,26 @@ impl JobRunner for CorrespondenceRunner {
             mesh_id: id.to_string(),
             path: ctx.data_dir.join("shapes").join(format!("{id}.shape")),
         };
+        // absent (jobs queued before the option existed): a whole source
+        let partial_source = if spec["partial_source"].as_bool().unwrap_or(false) {
+            let row = self
+                .store
+                .get_mesh(&source)
+                .map_err(|e| e.to_string())?
+                .ok_or(format!("mesh '{source}' was deleted"))?;
+            Some(engine::PartialUpload {
+                path: ctx.data_dir.join("uploads").join(&source),
+                hint: crate::service::routes::meshes::format_of(&row),
+            })
+        } else {
+            None
+        };
         let opts = MatchOptions {
             refine: field("refine")?,
             reverse: spec["reverse"].as_bool().unwrap_or(false),
             // none (also in jobs queued before the option existed): the model's own solve
             fmap_orientation: spec["fmap_orientation"].as_f64(),
+            partial_source,
         };
         let model_ref = engine::ModelRef {
             id: model.clone(),
@@ -406,7 +421,8 @@ impl JobRunner for CorrespondenceRunner {
             "id": ctx.job.id, "status": "succeeded", "map": m.map, "confidence": m.confidence,
             "source": source, "target": target, "source_vertices": sv, "target_vertices": tv,
             "direction": if opts.reverse { "target-to-source" } else { "source-to-target" },
-            "refine": opts.refine, "fmap_orientation": m.fmap_orientation, "model": model, "timings_ms": m.timings_ms,
+            "refine": opts.refine, "fmap_orientation": m.fmap_orientation,
+            "partial_source": opts.partial_source.is_some(), "model": model, "timings_ms": m.timings_ms,
             "feature_cache": m.feature_cache, "precision": m.precision,
         });
         if let Some(sel) = &m.selection {

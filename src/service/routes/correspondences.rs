@@ -33,6 +33,9 @@ pub struct CorrespondenceRequest {
     /// Weight of the orientation-aware term in the functional-map solve (0: plain least squares).
     #[serde(default)]
     pub fmap_orientation: Option<f64>,
+    /// The source is a part of the target (a scan with holes or a cut); see [`check_partial_source`].
+    #[serde(default)]
+    pub partial_source: bool,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -42,6 +45,8 @@ pub struct Checked {
     pub npy: bool,
     /// See [`check_fmap_orientation`]; `None` (the model's own solve) unless the request gives it.
     pub fmap_orientation: Option<f64>,
+    /// See [`check_partial_source`]; `false` unless the request gives it.
+    pub partial_source: bool,
 }
 
 /// The largest accepted `fmap_orientation`: weights up to 10000 were measured (docs/RESULTS.md "Orientation
@@ -55,6 +60,31 @@ pub fn check_fmap_orientation(w: Option<f64>) -> Result<Option<f64>, Problem> {
         Some(w) if (0.0..=MAX_FMAP_ORIENTATION).contains(&w) => Ok(Some(w)),
         Some(w) => Err(Problem::validation(format!(
             "fmap_orientation must be a number from 0 to {MAX_FMAP_ORIENTATION} (got {w})"
+        ))),
+    }
+}
+
+/// A partial source is mapped into the whole it is a part of: its upload is preprocessed again at the
+/// target's area and the functional map solved as the pullback (docs/RESULTS.md "Partial sources at
+/// the whole's scale, solved as the pullback"). Only in the direction source-to-target: the whole has
+/// no map into a part of it.
+pub fn check_partial_source(partial: bool, reverse: bool) -> Result<bool, Problem> {
+    if partial && reverse {
+        return Err(Problem::validation(
+            "partial_source maps the source (a part) into the target (the whole): direction must \
+             be 'source-to-target'",
+        ));
+    }
+    Ok(partial)
+}
+
+/// A multipart boolean field: `true` or `false`.
+fn parse_bool(name: &str, text: Option<&str>) -> Result<bool, Problem> {
+    match text {
+        None | Some("false") => Ok(false),
+        Some("true") => Ok(true),
+        Some(t) => Err(Problem::validation(format!(
+            "{name} must be 'true' or 'false' (got '{t}')"
         ))),
     }
 }
@@ -97,6 +127,7 @@ pub fn check_options(
         reverse,
         npy,
         fmap_orientation: None,
+        partial_source: false,
     })
 }
 
@@ -148,6 +179,10 @@ async fn create_inner(
                 })
                 .transpose()?,
         )?;
+        checked.partial_source = check_partial_source(
+            parse_bool("partial_source", field(&files, "partial_source").as_deref())?,
+            checked.reverse,
+        )?;
         let model = field(&files, "model");
         let (Some(s), Some(t)) = (files.remove("source"), files.remove("target")) else {
             return Err(Problem::validation(
@@ -180,6 +215,7 @@ async fn create_inner(
             accept.as_deref(),
         )?;
         checked.fmap_orientation = check_fmap_orientation(body.fmap_orientation)?;
+        checked.partial_source = check_partial_source(body.partial_source, checked.reverse)?;
         let s = ready_mesh(&app, &body.source)?;
         let t = ready_mesh(&app, &body.target)?;
         (s, t, body.model, checked)
@@ -219,6 +255,7 @@ async fn create_inner(
         let spec = json!({"source": source.id, "target": target.id, "model": model.id,
                           "refine": checked.refine, "reverse": checked.reverse,
                           "fmap_orientation": checked.fmap_orientation,
+                          "partial_source": checked.partial_source,
                           "source_vertices": source.vertices, "target_vertices": target.vertices});
         let row = app
             .store
@@ -272,6 +309,10 @@ async fn create_inner(
         refine: checked.refine.clone(),
         reverse: checked.reverse,
         fmap_orientation: checked.fmap_orientation,
+        partial_source: checked.partial_source.then(|| engine::PartialUpload {
+            path: app.path_upload(&source.id),
+            hint: meshes::format_of(&source),
+        }),
     };
     let span = tracing::info_span!("matching", source = %source.id, target = %target.id, model = %model.id);
     let start = Instant::now();
@@ -306,6 +347,7 @@ async fn create_inner(
         "direction": if checked.reverse { "target-to-source" } else { "source-to-target" },
         "refine": checked.refine,
         "fmap_orientation": matched.fmap_orientation,
+        "partial_source": checked.partial_source,
         "model": model.id,
         "timings_ms": matched.timings_ms,
         "feature_cache": matched.feature_cache,
@@ -450,6 +492,7 @@ mod tests {
                 reverse: false,
                 npy: false,
                 fmap_orientation: None,
+                partial_source: false,
             }
         );
         assert!(
@@ -484,5 +527,12 @@ mod tests {
                 "{bad}"
             );
         }
+        assert!(check_partial_source(true, false).unwrap());
+        assert!(!check_partial_source(false, true).unwrap());
+        let p = check_partial_source(true, true).unwrap_err();
+        assert_eq!(p.status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(parse_bool("p", None).unwrap(), false);
+        assert_eq!(parse_bool("p", Some("true")).unwrap(), true);
+        assert!(parse_bool("p", Some("yes")).is_err());
     }
 }

@@ -194,6 +194,13 @@ pub async fn register_upload(
     Ok((row, new))
 }
 
+/// The format recorded for a mesh's upload (detected or declared at upload time), as a reading hint.
+pub fn format_of(row: &MeshRow) -> Option<crate::mesh::io::Format> {
+    row.format
+        .as_deref()
+        .and_then(|f| serde_json::from_value(Value::String(f.into())).ok())
+}
+
 /// Preprocess a stored upload on the bounded pool (a semaphore in front of `spawn_blocking`).
 pub fn spawn_preprocessing(app: AppState, id: String) {
     let span = tracing::info_span!("preprocessing", mesh_id = %id);
@@ -205,10 +212,7 @@ pub fn spawn_preprocessing(app: AppState, id: String) {
             let Some(row) = app.store.get_mesh(&id).ok().flatten() else {
                 return;
             };
-            let hint = row
-                .format
-                .as_deref()
-                .and_then(|f| serde_json::from_value(Value::String(f.into())).ok());
+            let hint = format_of(&row);
             let path = app.path_upload(&id);
             let params = app.settings.preprocess.clone();
             let max_vertices = app.settings.max_vertices;
