@@ -204,8 +204,8 @@ fn match_tells_shape_files_from_meshes_by_content() {
 }
 
 /// `match --partial-source`: a part of a mesh (a geodesic ball cut away) maps into the whole, one
-/// target vertex per vertex of the part; a preprocessed source is refused with a message (it would
-/// be at its own unit area, not at the target's), without a panic.
+/// target vertex per vertex of the part; a source preprocessed at its own unit area is refused with
+/// a message, without a panic; one preprocessed with `--part-of` the whole gives the mesh's map.
 #[test]
 fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
     use heatcorr::mesh::io::{self, Format, ReadOptions};
@@ -264,6 +264,38 @@ fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
     assert_no_panic(&o);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("must be a mesh file"), "{err}");
+    assert!(err.contains("at the target's scale"), "{err}");
+
+    // preprocessed as a part of the whole (`preprocess --part-of`, match's parameters): taken as
+    // it is, with the mesh file's map
+    let at_whole = dir.join("part_at_whole.shape");
+    let o = bin()
+        .args([
+            "preprocess",
+            part.to_str().unwrap(),
+            "--part-of",
+            b.to_str().unwrap(),
+        ])
+        .args(["--orientation-k", "0", "--out", at_whole.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let out2 = dir.join("part_shape.map");
+    let o = bin()
+        .arg("match")
+        .args([&at_whole, &b])
+        .arg("--partial-source")
+        .arg("--model")
+        .arg(&model)
+        .arg("--out")
+        .arg(&out2)
+        .output()
+        .unwrap();
+    assert_no_panic(&o);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        std::fs::read_to_string(&out2).unwrap(),
+        std::fs::read_to_string(&out).unwrap()
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -79,7 +79,8 @@ pub fn load_shape(
 
 /// A mesh file preprocessed at a reference area instead of its own (`pipeline::preprocess_at_area`):
 /// a partial scan scaled as the whole it is matched into. Not cached: the result depends on the
-/// whole.
+/// whole. A shape file is taken as it is when it was preprocessed at that area (`preprocess
+/// --part-of`), refused otherwise.
 pub fn load_partial_shape(
     path: &Path,
     reference_area: f64,
@@ -87,11 +88,19 @@ pub fn load_partial_shape(
     limits: &ReadOptions,
 ) -> Result<Shape, String> {
     if is_shape_file(path) {
-        return Err(format!(
-            "{}: a partial source must be a mesh file, not a preprocessed shape (it is \
-             preprocessed at the target's scale)",
-            path.display()
-        ));
+        let shape = Shape::read_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        // the scale normalise_by_area gives at `reference_area`, to rounding
+        let want = 1.0 / reference_area.sqrt();
+        let got = shape.normalisation.scale;
+        if (got - want).abs() > 1e-9 * want {
+            return Err(format!(
+                "{}: a partial source must be preprocessed at the target's scale (preprocess \
+                 --part-of TARGET, or give the mesh file); this shape's scale is {got:.6e}, the \
+                 target's {want:.6e}",
+                path.display()
+            ));
+        }
+        return Ok(shape);
     }
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     pipeline::preprocess_at_area(

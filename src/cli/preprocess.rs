@@ -95,6 +95,12 @@ pub struct PreprocessArgs {
     /// a vertex budget at least its vertex count gives the same mesh.
     #[arg(long)]
     pub export_mesh: Option<PathBuf>,
+    /// MESH is a part of this shape (a mesh, or a shape file preprocessed with the same
+    /// parameters): normalise MESH to its area instead of MESH's own unit area, as `match
+    /// --partial-source` does, so that the shape file written can be matched into it with
+    /// `match --partial-source`.
+    #[arg(long, value_name = "WHOLE")]
+    pub part_of: Option<PathBuf>,
 }
 
 /// The functional-map size of the shipped models (`k` in `models/*/card.json`).
@@ -114,8 +120,16 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
     let bytes = std::fs::read(&args.mesh)
         .map_err(|e| format!("cannot read {}: {e}", args.mesh.display()))?;
     let hint = heatcorr::mesh::io::format_from_extension(&args.mesh);
+    let (params, limits) = (args.params.params(), args.params.limits());
+    let reference_area = match &args.part_of {
+        Some(whole) => {
+            let w = super::data::load_shape(whole, &params, &limits, None)?;
+            Some(w.normalisation.scale.powi(-2))
+        }
+        None => None,
+    };
     let (mut shape, report) =
-        pipeline::preprocess(&bytes, hint, &args.params.params(), &args.params.limits())
+        pipeline::preprocess_at_area(&bytes, hint, &params, &limits, reference_area)
             .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
     if let Some(out) = &args.out {
         let orientation_k = match args.orientation_k {
