@@ -272,6 +272,43 @@ fn shipped_model(models: &Path, id: &str) {
     std::fs::write(d.join("weights.safetensors"), b"not real weights").unwrap();
 }
 
+/// `POST /v1/correspondences` with a JSON body, expecting 200 and a `Correspondence`.
+fn post_correspondence(c: &Client, srv: &TestServer, body: &Value) -> Value {
+    ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(body)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    )
+}
+
+/// Upload a mesh not uploaded before (201, a `Mesh`) and wait until it is preprocessed; its id.
+fn upload_new(c: &Client, srv: &TestServer, bytes: Vec<u8>) -> String {
+    let m = ok_json(
+        c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+        201,
+        "Mesh",
+    );
+    let id = m["id"].as_str().unwrap().to_string();
+    assert_eq!(wait_mesh(c, srv, &id)["status"], "ready");
+    id
+}
+
+/// Poll an asynchronous correspondence at `loc` until it succeeds or fails (at most 120 s).
+fn poll_correspondence(c: &Client, srv: &TestServer, loc: &str) -> Value {
+    let start = Instant::now();
+    loop {
+        let v: Value = c.get(srv.url(loc)).send().unwrap().json().unwrap();
+        if v["status"] == "succeeded" || v["status"] == "failed" {
+            return v;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
 fn wait_mesh(c: &Client, srv: &TestServer, id: &str) -> Value {
     let start = Instant::now();
     loop {
@@ -1374,16 +1411,7 @@ fn train_flow() -> Flow {
     );
     let faces: Vec<usize> = (0..src.n_faces()).rev().collect();
     let tgt = heatcorr::mesh::generate::permuted(&src, &perm, &faces);
-    let upload = |bytes: Vec<u8>| -> String {
-        let m = ok_json(
-            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
-            201,
-            "Mesh",
-        );
-        let id = m["id"].as_str().unwrap().to_string();
-        assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
-        id
-    };
+    let upload = |bytes: Vec<u8>| upload_new(&c, &srv, bytes);
     let t0 = Instant::now();
     let (sid, tid) = (upload(off_text(&src)), upload(off_text(&tgt)));
     eprintln!(
@@ -1477,16 +1505,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
         dirs: (data, models),
         t0,
     } = train_flow();
-    let upload = |bytes: Vec<u8>| -> String {
-        let m = ok_json(
-            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
-            201,
-            "Mesh",
-        );
-        let id = m["id"].as_str().unwrap().to_string();
-        assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
-        id
-    };
+    let upload = |bytes: Vec<u8>| upload_new(&c, &srv, bytes);
     // a correspondence with the trained model, against the ground truth
     let req = json!({"source": sid, "target": tid, "refine": "none"});
     let r = ok_json(
@@ -1770,15 +1789,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     let loc = r.headers()["location"].to_str().unwrap().to_string();
     let j = ok_json(r, 202, "CorrespondenceJob");
     assert_eq!(j["status"], "queued");
-    let start = Instant::now();
-    let done = loop {
-        let v: Value = c.get(srv.url(&loc)).send().unwrap().json().unwrap();
-        if v["status"] == "succeeded" || v["status"] == "failed" {
-            break v;
-        }
-        assert!(start.elapsed() < Duration::from_secs(120));
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let done = poll_correspondence(&c, &srv, &loc);
     check_schema("Correspondence", &done);
     assert_eq!(done["map"].as_array().unwrap().len(), big.n_vertices());
 
@@ -1869,28 +1880,12 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
         dirs: (data, models),
         ..
     } = train_flow();
-    let upload = |bytes: Vec<u8>| -> String {
-        let m = ok_json(
-            c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
-            201,
-            "Mesh",
-        );
-        let id = m["id"].as_str().unwrap().to_string();
-        assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
-        id
-    };
+    let upload = |bytes: Vec<u8>| upload_new(&c, &srv, bytes);
     let cut = heatcorr::mesh::cut::cut_geodesic_ball(&src, 17, 0.2).unwrap();
     let part_bytes = off_text(&cut.mesh);
     let pid = upload(part_bytes.clone());
     let req = json!({"source": pid, "target": tid, "refine": "none", "partial_source": true});
-    let r = ok_json(
-        c.post(srv.url("/v1/correspondences"))
-            .json(&req)
-            .send()
-            .unwrap(),
-        200,
-        "Correspondence",
-    );
+    let r = post_correspondence(&c, &srv, &req);
     assert_eq!(r["partial_source"], true);
     assert_eq!(r["source_vertices"], cut.mesh.n_vertices());
     let map = map_of(&r);
@@ -1898,13 +1893,10 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
     assert_eq!(map, library_partial_map(&data, &pid, &part_bytes, &tid));
     assert!(r["timings_ms"]["preprocess_partial"].as_f64().unwrap() > 0.0);
     // without the flag the part is preprocessed at its own unit area: another shape, another map
-    let plain = ok_json(
-        c.post(srv.url("/v1/correspondences"))
-            .json(&json!({"source": pid, "target": tid, "refine": "none"}))
-            .send()
-            .unwrap(),
-        200,
-        "Correspondence",
+    let plain = post_correspondence(
+        &c,
+        &srv,
+        &json!({"source": pid, "target": tid, "refine": "none"}),
     );
     assert_eq!(plain["partial_source"], false);
     assert_eq!(map_of(&plain).len(), map.len());
@@ -1913,14 +1905,7 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
     let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
     let key = heatcorr::service::cache::partial_key(&pid, &tid);
     assert!(cache.shape(&key).is_some() && cache.features(&key, "flow-model").is_some());
-    let again = ok_json(
-        c.post(srv.url("/v1/correspondences"))
-            .json(&req)
-            .send()
-            .unwrap(),
-        200,
-        "Correspondence",
-    );
+    let again = post_correspondence(&c, &srv, &req);
     assert_eq!(again["feature_cache"], "hit");
     assert_eq!(again["map"], r["map"]);
     // multipart: the field as text, the same map; a bad value is a 422
@@ -1993,15 +1978,7 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
         .unwrap();
     let loc = r.headers()["location"].to_str().unwrap().to_string();
     ok_json(r, 202, "CorrespondenceJob");
-    let start = Instant::now();
-    let done = loop {
-        let v: Value = c.get(srv.url(&loc)).send().unwrap().json().unwrap();
-        if v["status"] == "succeeded" || v["status"] == "failed" {
-            break v;
-        }
-        assert!(start.elapsed() < Duration::from_secs(120));
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let done = poll_correspondence(&c, &srv, &loc);
     check_schema("Correspondence", &done);
     assert_eq!(done["partial_source"], true, "{done}");
     assert_eq!(
