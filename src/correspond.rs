@@ -69,6 +69,17 @@ pub struct CorrespondOptions {
     /// correspondence"); for two complete isometric shapes the two solves agree (C orthogonal).
     /// The orientation-aware term swaps its roles the same way (`C_YX D^Y = D^X C_YX`).
     pub partial_source: bool,
+    /// ZoomOut's slope ([`matching::zoomout_slanted`]): the source's basis size over the target's.
+    /// `None`: with `partial_source` the part's area over the whole's ([`partial_slope`]), else 1
+    /// (square maps).
+    pub zoomout_slope: Option<f64>,
+}
+
+/// ZoomOut's slope for a partial source: its area over the target's (the sums of the lumped
+/// masses; the part is preprocessed at the whole's scale), at most 1.
+pub fn partial_slope(source: &Shape, target: &Shape) -> f64 {
+    let area = |s: &Shape| s.mass.iter().sum::<f64>();
+    (area(source) / area(target)).min(1.0)
 }
 
 /// Wall-clock milliseconds per phase.
@@ -433,8 +444,13 @@ fn correspond_from_features(
             k_end,
             step: 5,
         });
+        let slope = opts.zoomout_slope.unwrap_or(if opts.partial_source {
+            partial_slope(source, target)
+        } else {
+            1.0
+        });
         let zoomout = |init: ZoomOutInit<'_>| -> Result<_, CorrespondError> {
-            let r = matching::zoomout(phi_x, phi_y, &source.mass, init, &params)?;
+            let r = matching::zoomout_slanted(phi_x, phi_y, &source.mass, init, &params, slope)?;
             // ZoomOut's map is the nearest-neighbour map of its final C: its confidence comes from
             // the residuals under that C, without a second nearest-neighbour search.
             let conf = matching::map_confidence(phi_x, phi_y, r.c_xy.as_ref(), &r.map_xy)?;

@@ -1020,3 +1020,106 @@ fn descriptor_point_map_recovers_a_permutation_and_refuses_bad_input() {
     assert!(heatcorr::matching::descriptor_point_map(&bad, &desc_y, dim).is_err());
     assert!(heatcorr::matching::descriptor_point_map(&desc_x, &desc_y, 0).is_err());
 }
+
+/// ZoomOut on a part of a shape: 40 % of a bumpy sphere's area cut away, the part (in the whole's
+/// units) mapped into the whole from a noisy start. Slanted maps (the part's basis round(k s) for
+/// the whole's k, s the part's share of the area) keep their shape and their consistency (the map
+/// is the nearest neighbour of the last C), and land nearer the cut's ground truth than square
+/// ones, whose extra part eigenfunctions have no counterpart in the whole (over 3 seeds x cuts of
+/// 15 / 25 / 40 %, the slanted mean error was lower in 8 of 9, 0.07 against 0.17-0.20 at 40 %;
+/// higher in one 15 % cut, 0.029 against 0.010).
+#[test]
+fn slanted_zoomout_maps_a_part_into_the_whole() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut y = generate::icosphere(4);
+    for p in y.positions.iter_mut() {
+        let r = 1.0 + 0.1 * (5.0 * p[0]).sin() * (4.0 * p[1]).cos() + 0.05 * (7.0 * p[2]).sin();
+        *p = [r * p[0], 0.8 * r * p[1], 0.6 * r * p[2]];
+    }
+    let cut = heatcorr::mesh::cut::cut_geodesic_ball(&y, 17, 0.4).unwrap();
+    let x = &cut.mesh;
+    let truth = &cut.to_original;
+    let kmax = 60;
+    let (phi_x, _, mass_x) = spectral_basis(x, kmax);
+    let (phi_y, _, mass_y) = spectral_basis(&y, kmax);
+    let slope = mass_x.iter().sum::<f64>() / mass_y.iter().sum::<f64>();
+    assert!((slope - 0.6).abs() < 0.03, "area share {slope}");
+    // noisy start: the truth with 20 % of the vertices sent anywhere
+    let n_y = y.positions.len() as u32;
+    let noisy: Vec<u32> = truth
+        .iter()
+        .map(|&t| {
+            if rng.random_bool(0.2) {
+                rng.random_range(0..n_y)
+            } else {
+                t
+            }
+        })
+        .collect();
+    let params = ZoomOutParams {
+        k_start: 10,
+        k_end: kmax,
+        step: 2,
+    };
+    let err = |map: &[u32]| -> (f64, f64) {
+        let mut sum = 0.0;
+        for (&m, &t) in map.iter().zip(truth) {
+            let (p, q) = (y.positions[m as usize], y.positions[t as usize]);
+            sum += ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
+        }
+        let exact = map.iter().zip(truth).filter(|(a, b)| a == b).count();
+        (sum / map.len() as f64, exact as f64 / map.len() as f64)
+    };
+    let run = |s: f64| {
+        zoomout_slanted(
+            phi_x.as_ref(),
+            phi_y.as_ref(),
+            &mass_x,
+            ZoomOutInit::PointMap(&noisy),
+            &params,
+            s,
+        )
+        .unwrap()
+    };
+    let (square, slanted) = (run(1.0), run(slope));
+    let (e0, x0) = err(&noisy);
+    let (es, xs) = err(&square.map_xy);
+    let (et, xt) = err(&slanted.map_xy);
+    println!(
+        "part ({:.2} of the area) into the whole: start {e0:.4} ({x0:.3} exact), square ZoomOut \
+         {es:.4} ({xs:.3}), slanted {et:.4} ({xt:.3})",
+        slope
+    );
+    assert_eq!(
+        (slanted.c_xy.nrows(), slanted.c_xy.ncols()),
+        (kmax, slanted_k(kmax, slope))
+    );
+    assert_eq!(
+        slanted_k(kmax, slope),
+        (kmax as f64 * slope).round() as usize
+    );
+    let again = point_map_from_fmap(phi_x.as_ref(), phi_y.as_ref(), slanted.c_xy.as_ref()).unwrap();
+    assert_eq!(again, slanted.map_xy);
+    assert!(et < 0.6 * es, "slanted {et} against square {es}");
+    // slope 1 is square ZoomOut
+    let one = zoomout(
+        phi_x.as_ref(),
+        phi_y.as_ref(),
+        &mass_x,
+        ZoomOutInit::PointMap(&noisy),
+        &params,
+    )
+    .unwrap();
+    assert_eq!(one.map_xy, square.map_xy);
+    for bad in [0.0, -0.5, 1.5, f64::NAN] {
+        assert!(zoomout_slanted(
+            phi_x.as_ref(),
+            phi_y.as_ref(),
+            &mass_x,
+            ZoomOutInit::PointMap(&noisy),
+            &params,
+            bad
+        )
+        .is_err());
+    }
+}

@@ -21,6 +21,11 @@
 # 080-099, the cuts and seeds of partial_sources.sh) are then run once with the default (whatever
 # it is) for ZoomOut and zoomout-select and reported beside the square figures (4.99 / 4.12);
 # nothing is chosen on them.
+# Outcome on the tuning pairs (2026-12-22 04:13 UTC, the default model, twin W = 10000): network +
+# ZoomOut 4.375 (square) -> 3.131 (slanted), zoomout-select 2.887 -> 2.621; slanted better on 7 of
+# the 10 pairs with ZoomOut, worse on 3 (8.4 -> 1.6 and 6.7 -> 1.5 the largest gains, 1.2 -> 3.6
+# the largest loss). The rule is met: slanted ZoomOut is the default for partial sources
+# (`CorrespondOptions::zoomout_slope` None). JSON in eval/experiments/partial_zoomout/.
 # Usage: eval/experiments/partial_zoomout.sh OUT_DIR tune|test square|slanted [MODEL]
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail

@@ -91,6 +91,10 @@ pub struct EvalArgs {
     /// target (with `--partial`, or pairs of partial scans).
     #[arg(long)]
     pub partial_source: bool,
+    /// ZoomOut's slope (the network methods): the source's basis size over the target's at each
+    /// size, in (0, 1]. Default: with --partial-source the part's area over the whole's, else 1.
+    #[arg(long)]
+    pub zoomout_slope: Option<f64>,
     /// Precision of the network's products (`match --precision`). Default: the model's.
     #[arg(long)]
     pub precision: Option<heatcorr::fmnet::host_net::Precision>,
@@ -407,6 +411,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                         zoomout: None,
                         fmap_orientation: args.fmap_orientation,
                         partial_source: args.partial_source,
+                        zoomout_slope: args.zoomout_slope,
                     };
                     let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
                     selection = c.selection.clone();
@@ -578,6 +583,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                 PartialScale::Target => "the target's area",
             },
             "partial_source_solve": args.partial_source,
+            "zoomout_slope": args.zoomout_slope.map_or(json!("auto"), |s| json!(s)),
             "mean_removed_area_fraction": mean(&removed_fractions),
             "near_cut_radius_sqrt_area": args.near_cut,
         })

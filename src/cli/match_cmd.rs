@@ -144,6 +144,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         zoomout: None,
         fmap_orientation: args.fmap_orientation,
         partial_source: args.partial_source,
+        zoomout_slope: None,
     };
     let mut optimize_json = serde_json::Value::Null;
     let model = if args.optimize > 0 {

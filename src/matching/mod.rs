@@ -26,7 +26,7 @@ pub use point_map::{
     descriptor_point_map, fmap_from_point_map, fmap_from_pullback_map, nearest_rows,
     point_map_from_fmap, point_map_from_fmap_with_residuals, pullback_map_from_fmap,
 };
-pub use zoomout::{zoomout, ZoomOutInit, ZoomOutParams, ZoomOutResult};
+pub use zoomout::{slanted_k, zoomout, zoomout_slanted, ZoomOutInit, ZoomOutParams, ZoomOutResult};
 
 /// Everything that can be wrong with the inputs of the matching functions.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]

@@ -54,10 +54,11 @@ pub enum ZoomOutInit<'a> {
 pub struct ZoomOutResult {
     /// The final map X -> Y (`map_xy[x] = y`).
     pub map_xy: Vec<u32>,
-    /// The final functional map, k_end x k_end, in the C_XY convention (adjoint of the pullback of the
-    /// last map before the final nearest-neighbour step); `map_xy == point_map_from_fmap(.., c_xy)`.
+    /// The final functional map, k_end x k_end (k_end x round(k_end slope) for
+    /// [`zoomout_slanted`]), in the C_XY convention (adjoint of the pullback of the last map before
+    /// the final nearest-neighbour step); `map_xy == point_map_from_fmap(.., c_xy)`.
     pub c_xy: Mat<f64>,
-    /// Basis sizes visited, in order.
+    /// Basis sizes visited (the target's), in order.
     pub ks: Vec<usize>,
 }
 
@@ -69,6 +70,37 @@ pub fn zoomout(
     init: ZoomOutInit<'_>,
     params: &ZoomOutParams,
 ) -> Result<ZoomOutResult, MatchingError> {
+    zoomout_slanted(phi_x, phi_y, mass_x, init, params, 1.0)
+}
+
+/// The source basis size that goes with `k` target functions under `slope`: `round(k slope)`, at
+/// least 1 (`slope = 1`: k).
+pub fn slanted_k(k: usize, slope: f64) -> usize {
+    if slope == 1.0 {
+        return k;
+    }
+    ((k as f64 * slope).round() as usize).clamp(1, k)
+}
+
+/// ZoomOut with a slanted functional map: at each size k the target's basis has k functions and the
+/// source's [`slanted_k`]`(k, slope)`, so the maps are k x round(k slope) (C_XY convention). For a
+/// source that is a part of the target, `slope` = area(X) / area(Y) (at one scale) pairs
+/// eigenfunctions of equal frequency (Weyl's law, lambda_i ~ 4 pi i / area; the slanted diagonal of
+/// partial functional maps, Rodola et al. 2017). `slope` in (0, 1]; 1 is [`zoomout`].
+pub fn zoomout_slanted(
+    phi_x: MatRef<'_, f64>,
+    phi_y: MatRef<'_, f64>,
+    mass_x: &[f64],
+    init: ZoomOutInit<'_>,
+    params: &ZoomOutParams,
+    slope: f64,
+) -> Result<ZoomOutResult, MatchingError> {
+    if !(slope > 0.0 && slope <= 1.0) {
+        return Err(MatchingError::InvalidParameter {
+            what: format!("ZoomOut's slope must lie in (0, 1] (got {slope})"),
+        });
+    }
+    let kx = |k: usize| slanted_k(k, slope);
     let ZoomOutParams {
         k_start,
         k_end,
@@ -104,11 +136,12 @@ pub fn zoomout(
                     ),
                 });
             }
-            let m = point_map_from_fmap(phi_x, phi_y, c.submatrix(0, 0, k_start, k_start))?;
+            let first = c.submatrix(0, 0, k_start, kx(k_start));
+            let m = point_map_from_fmap(phi_x, phi_y, first)?;
             if k_start == k_end {
                 return Ok(ZoomOutResult {
                     map_xy: m,
-                    c_xy: c.submatrix(0, 0, k_start, k_start).to_owned(),
+                    c_xy: first.to_owned(),
                     ks: vec![k_start],
                 });
             }
@@ -119,7 +152,7 @@ pub fn zoomout(
     };
     let mut ks = Vec::new();
     loop {
-        let c = fmap_from_point_map(phi_x, phi_y, mass_x, &map, k, k)?;
+        let c = fmap_from_point_map(phi_x, phi_y, mass_x, &map, kx(k), k)?;
         map = point_map_from_fmap(phi_x, phi_y, c.as_ref())?;
         ks.push(k);
         if k == k_end {

@@ -233,6 +233,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
         zoomout: None,
         fmap_orientation: opts.fmap_orientation,
         partial_source: opts.partial_source.is_some(),
+        zoomout_slope: None,
     }
 }
 
