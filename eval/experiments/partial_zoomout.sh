@@ -2,7 +2,7 @@
 # ZoomOut for a partial source with a slanted (rectangular) functional map (docs/RESULTS.md "Slanted
 # ZoomOut for partial sources").
 #
-# Written 2026-12-22 04:05 UTC, before either arm was run on any pair.
+# Written 2026-12-22 03:56 UTC (committed 2f09774), before either arm was run on any pair.
 #
 # Why: a part X of a whole Y has fewer eigenfunctions below a given frequency than the whole, in
 # proportion to its area (Weyl's law: lambda_i ~ 4 pi i / area), so the functional map between the
@@ -21,11 +21,14 @@
 # 080-099, the cuts and seeds of partial_sources.sh) are then run once with the default (whatever
 # it is) for ZoomOut and zoomout-select and reported beside the square figures (4.99 / 4.12);
 # nothing is chosen on them.
-# Outcome on the tuning pairs (2026-12-22 04:13 UTC, the default model, twin W = 10000): network +
+# Outcome on the tuning pairs (2026-12-22 04:06 UTC, the default model, twin W = 10000): network +
 # ZoomOut 4.375 (square) -> 3.131 (slanted), zoomout-select 2.887 -> 2.621; slanted better on 7 of
 # the 10 pairs with ZoomOut, worse on 3 (8.4 -> 1.6 and 6.7 -> 1.5 the largest gains, 1.2 -> 3.6
 # the largest loss). The rule is met: slanted ZoomOut is the default for partial sources
-# (`CorrespondOptions::zoomout_slope` None). JSON in eval/experiments/partial_zoomout/.
+# (`CorrespondOptions::zoomout_slope` None). Test, run once (04:15 UTC, 40 pairs, the cuts of
+# partial_sources.sh): ZoomOut 4.99 -> 3.96 (intra 2.47 / inter 5.45), zoomout-select 4.12 -> 2.46
+# (intra 1.10 / inter 3.81); near the cut 8.34 -> 4.69 and 7.50 -> 3.68.
+# JSON in eval/experiments/partial_zoomout/.
 # Usage: eval/experiments/partial_zoomout.sh OUT_DIR tune|test square|slanted [MODEL]
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
