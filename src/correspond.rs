@@ -69,9 +69,10 @@ pub struct CorrespondOptions {
     /// correspondence"); for two complete isometric shapes the two solves agree (C orthogonal).
     /// The orientation-aware term swaps its roles the same way (`C_YX D^Y = D^X C_YX`).
     pub partial_source: bool,
-    /// ZoomOut's slope ([`matching::zoomout_slanted`]): the source's basis size over the target's.
-    /// `None`: with `partial_source` the part's area over the whole's ([`partial_slope`]), else 1
-    /// (square maps).
+    /// The slope of the maps: the source's basis size over the target's, in ZoomOut
+    /// ([`matching::zoomout_slanted`]) and in the network's point map (from the first
+    /// round(k slope) columns of its C). `None`: with `partial_source` the part's area over the
+    /// whole's ([`partial_slope`]), else 1 (square maps).
     pub zoomout_slope: Option<f64>,
 }
 
@@ -429,9 +430,26 @@ fn correspond_from_features(
     let k = model.k;
     let phi_x = source.eigenvectors.as_ref();
     let phi_y = target.eigenvectors.as_ref();
+    let slope = opts.zoomout_slope.unwrap_or(if opts.partial_source {
+        partial_slope(source, target)
+    } else {
+        1.0
+    });
+    if !(slope > 0.0 && slope <= 1.0) {
+        return Err(crate::matching::MatchingError::InvalidParameter {
+            what: format!("the maps' slope must lie in (0, 1] (got {slope})"),
+        }
+        .into());
+    }
     let t = Instant::now();
-    let (mut map, residuals) =
-        matching::point_map_from_fmap_with_residuals(phi_x, phi_y, c_xy.as_ref())?;
+    // with a slope below 1, the point map from the source's first round(k s) functions only (the
+    // slanted map's first columns; see `CorrespondOptions::zoomout_slope`)
+    let k_source = matching::slanted_k(c_xy.ncols(), slope);
+    let (mut map, residuals) = matching::point_map_from_fmap_with_residuals(
+        phi_x,
+        phi_y,
+        c_xy.as_ref().subcols(0, k_source),
+    )?;
     timings.point_map = ms(t);
 
     let mut confidence_override = None;
@@ -443,11 +461,6 @@ fn correspond_from_features(
             k_start: 20.min(k),
             k_end,
             step: 5,
-        });
-        let slope = opts.zoomout_slope.unwrap_or(if opts.partial_source {
-            partial_slope(source, target)
-        } else {
-            1.0
         });
         let zoomout = |init: ZoomOutInit<'_>| -> Result<_, CorrespondError> {
             let r = matching::zoomout_slanted(phi_x, phi_y, &source.mass, init, &params, slope)?;

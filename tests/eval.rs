@@ -475,6 +475,8 @@ fn zoomout_select_from_kept_features_equals_the_cached_path() {
 /// `C_YX^T = (B B^T + eps I)^-1 B A^T`, the same ridge as the forward solve), and maps with C_YX^T
 /// where C_XY stands. Checked against that dense solve on a bent pair, whose C is not symmetric, so
 /// a missing or extra transpose shows; and on a moved, relabelled copy both solves recover the copy.
+/// A slope s below 1 maps from the first round(k s) source columns of that C; the default slope of
+/// a partial source is its area over the target's.
 #[test]
 fn a_partial_source_solves_the_pullback() {
     use faer::linalg::solvers::Solve;
@@ -488,6 +490,7 @@ fn a_partial_source_solves_the_pullback() {
     let plain = |partial_source| CorrespondOptions {
         fmap_orientation: Some(0.0),
         partial_source,
+        zoomout_slope: Some(1.0),
         ..CorrespondOptions::default()
     };
     let got = correspond(&model, &sx, &sy, &plain(true)).unwrap();
@@ -518,6 +521,44 @@ fn a_partial_source_solves_the_pullback() {
     // the untransposed C_YX maps differently: the check above can tell them apart
     let wrong = heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c_yx_t.transpose()).unwrap();
     assert_ne!(wrong, want);
+    // slanted: the first 11 of the 20 source columns (round(20 * 0.55)), another map
+    let slanted = CorrespondOptions {
+        zoomout_slope: Some(0.55),
+        ..plain(true)
+    };
+    let got_slanted = correspond(&model, &sx, &sy, &slanted).unwrap();
+    let want_slanted =
+        heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c_yx_t.subcols(0, 11)).unwrap();
+    assert_eq!(got_slanted.processing_map, want_slanted);
+    assert_ne!(want_slanted, want);
+    for bad in [0.0, 1.5, f64::NAN] {
+        let o = CorrespondOptions {
+            zoomout_slope: Some(bad),
+            ..plain(true)
+        };
+        assert!(correspond(&model, &sx, &sy, &o).is_err(), "slope {bad}");
+    }
+    // by default a partial source's slope is its area over the target's
+    let share = heatcorr::correspond::partial_slope(&sx, &sy);
+    let area = |s: &heatcorr::shape::Shape| s.mass.iter().sum::<f64>();
+    assert_eq!(share, (area(&sx) / area(&sy)).min(1.0));
+    let by_default = correspond(
+        &model,
+        &sx,
+        &sy,
+        &CorrespondOptions {
+            zoomout_slope: None,
+            ..plain(true)
+        },
+    )
+    .unwrap();
+    let want_default = heatcorr::matching::point_map_from_fmap(
+        phi_x,
+        phi_y,
+        c_yx_t.subcols(0, heatcorr::matching::slanted_k(k, share)),
+    )
+    .unwrap();
+    assert_eq!(by_default.processing_map, want_default);
 
     // an exact copy: both solves find it (the untrained network's 20-eigenfunction map misses a
     // few vertices either way), with the orientation-aware solve as well

@@ -17,6 +17,11 @@
 # default for partial sources only if it lowers the network-alone mean error x100 by at least 0.1.
 # The test pairs are then run once with the default (whatever it is) for the network alone and
 # reported beside 8.19; nothing is chosen on them.
+# Outcome on the tuning pairs (2026-12-22 04:20 UTC, the default model): network alone 7.444
+# (square) -> 6.967 (slanted), better on 8 of 10 pairs: the rule is met, the slanted point map is
+# the default for partial sources. Test, run once (04:22 UTC, 40 pairs, the cuts of
+# partial_sources.sh): 8.19 -> 7.70 (intra 6.95 / inter 8.45), better on 34 of 40 pairs.
+# JSON in eval/experiments/partial_network_slope/.
 # Usage: eval/experiments/partial_network_slope.sh OUT_DIR tune|test square|slanted [MODEL]
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail

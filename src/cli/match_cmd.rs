@@ -42,8 +42,8 @@ pub struct MatchArgs {
     /// SRC is a part of TGT (a scan with a region missing, matched into a complete shape), in the
     /// same units: SRC is preprocessed at TGT's scale instead of its own unit area (so SHOT's radius
     /// covers the same piece of body on both), and the functional map's pullback is solved, whose
-    /// equations hold on the part (Rodola et al. 2017); ZoomOut grows slanted maps (the part's
-    /// basis in proportion to its share of the whole's area). SRC is a mesh file, or a shape file
+    /// equations hold on the part (Rodola et al. 2017); the maps are slanted (the part's basis in
+    /// proportion to its share of the whole's area, in the network's point map and in ZoomOut). SRC is a mesh file, or a shape file
     /// made by `preprocess --part-of TGT`. For two complete shapes leave it off.
     #[arg(long)]
     pub partial_source: bool,
