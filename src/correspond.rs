@@ -76,8 +76,9 @@ pub struct CorrespondOptions {
     pub zoomout_slope: Option<f64>,
 }
 
-/// ZoomOut's slope for a partial source: its area over the target's (the sums of the lumped
-/// masses; the part is preprocessed at the whole's scale), at most 1.
+/// The maps' slope for a partial source ([`CorrespondOptions::zoomout_slope`]): its area over the
+/// target's (the sums of the lumped masses; the part is preprocessed at the whole's scale), at
+/// most 1.
 pub fn partial_slope(source: &Shape, target: &Shape) -> f64 {
     let area = |s: &Shape| s.mass.iter().sum::<f64>();
     (area(source) / area(target)).min(1.0)
