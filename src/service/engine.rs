@@ -135,6 +135,14 @@ pub fn mesh_error(e: MeshError) -> EngineError {
     }
 }
 
+/// A preprocessing failure: the mesh's own errors are the upload's fault (422), the rest the server's.
+fn preprocess_error(e: crate::pipeline::PreprocessError) -> EngineError {
+    match e {
+        crate::pipeline::PreprocessError::Mesh(m) => mesh_error(m),
+        other => EngineError::Failed(other.to_string()),
+    }
+}
+
 /// A preprocessed upload: the serialised `Shape` and what the mesh record shows of it.
 #[derive(Debug, Clone)]
 pub struct Preprocessed {
@@ -151,13 +159,9 @@ pub fn preprocess(
     params: &PreprocessParams,
     max_vertices: usize,
 ) -> Result<Preprocessed, EngineError> {
-    use crate::pipeline::PreprocessError;
     let (shape, report) =
         crate::pipeline::preprocess(bytes, hint, params, &io::ReadOptions { max_vertices })
-            .map_err(|e| match e {
-                PreprocessError::Mesh(m) => mesh_error(m),
-                other => EngineError::Failed(other.to_string()),
-            })?;
+            .map_err(preprocess_error)?;
     let json =
         |v: Result<Value, serde_json::Error>| v.map_err(|e| EngineError::Failed(e.to_string()));
     Ok(Preprocessed {
@@ -432,7 +436,6 @@ fn partial_shape(
     part: &crate::shape::Shape,
     whole: &crate::shape::Shape,
 ) -> Result<crate::shape::Shape, EngineError> {
-    use crate::pipeline::PreprocessError;
     let bytes = std::fs::read(&upload.path)
         .map_err(|e| EngineError::Failed(format!("the source's upload: {e}")))?;
     // the whole's area before its normalisation (scaled by `scale` to unit area)
@@ -443,10 +446,7 @@ fn partial_shape(
     };
     crate::pipeline::preprocess_at_area(&bytes, upload.hint, &part.params, &limits, Some(area))
         .map(|(s, _)| s)
-        .map_err(|e| match e {
-            PreprocessError::Mesh(m) => mesh_error(m),
-            other => EngineError::Failed(other.to_string()),
-        })
+        .map_err(preprocess_error)
 }
 
 /// `a` on this thread and `b` on a scoped thread beside it; both results or the first error.
