@@ -3,6 +3,10 @@
 //! `model` (feature network) -> `fmap_layer` (differentiable least-squares functional map)
 //! -> `soft_map` (soft correspondence Q) -> `loss` (heat-kernel, geodesic, supervised, SURFMNet penalties);
 //! `schedule` (heat-decay curriculum), `train` (trainer, checkpoints), `infer` (C at full resolution).
+//! `data` holds the training shapes' spectral slices and pools; `host_net` runs the network's forward
+//! and backward passes on faer products (burn keeps the parameters and Adam); `bf16_product` and
+//! `tile_net` are the bf16 inference kernels; `optimize` is the single-pair fine-tune
+//! (`match --optimize`); `backend` picks the compute device.
 
 pub mod backend;
 pub mod bf16_product;
