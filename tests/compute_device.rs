@@ -165,6 +165,37 @@ fn train_with_twins_records_the_weight_and_checks_the_fractions() {
     std::fs::remove_dir_all(out.parent().unwrap()).ok();
 }
 
+/// `train --init`: the card of a run that continued another model records that model (its weights'
+/// SHA-256 and its own training run), so the card tells the whole history of the weights; a run
+/// from scratch records none.
+#[test]
+fn train_from_a_base_model_records_it_in_the_card() {
+    let card = |dir: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.join("card.json")).unwrap()).unwrap()
+    };
+    let (o, base) = train_with("init-base", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let base_card = card(&base);
+    assert!(base_card["train"].get("init").is_none(), "{base_card}");
+    let (o, cont) = train_with(
+        "init-cont",
+        &["--init", base.to_str().unwrap(), "--seed", "5"],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_no_panic(&o);
+    let c = card(&cont);
+    let init = &c["train"]["init"];
+    assert_eq!(init["weights_sha256"], base_card["weights_sha256"], "{c}");
+    assert_eq!(init["train"], base_card["train"], "{c}");
+    assert_eq!(c["train"]["seed"], 5);
+    assert_ne!(c["weights_sha256"], base_card["weights_sha256"]);
+    // the recorded card still loads as a model
+    heatcorr::fmnet::load_model(&cont).unwrap();
+    for d in [base, cont] {
+        std::fs::remove_dir_all(d.parent().unwrap()).ok();
+    }
+}
+
 /// `match` with the model `train` wrote: its inputs are told by their content, not their names, so
 /// a preprocessed shape file saved under another extension is read as one (the map that of the
 /// meshes it came from), and a mesh named like a shape file is still preprocessed as a mesh.

@@ -287,6 +287,7 @@ fn small_model(k_net: usize, k_card: usize) -> heatcorr::fmnet::model_file::FmNe
         train: None,
         precision: Default::default(),
         input_diffusion: None,
+        weights_sha256: None,
     }
 }
 
@@ -351,6 +352,7 @@ fn a_network_map_needs_only_the_networks_eigenpairs() {
         }),
         precision: Default::default(),
         input_diffusion: None,
+        weights_sha256: None,
     };
     let by_default =
         correspond(&trained_oriented, &sx, &sy, &CorrespondOptions::default()).unwrap();

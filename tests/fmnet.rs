@@ -1224,6 +1224,7 @@ fn training_helps_and_model_files_round_trip() {
         train: Some(cfg.clone()),
         precision: Default::default(),
         input_diffusion: None,
+        weights_sha256: None,
     };
     let e0 = gt_error(&untrained);
     let out = train(
@@ -1365,6 +1366,7 @@ fn a_diffused_input_model_round_trips_and_infers_on_what_it_was_trained_on() {
         train: None,
         precision: Default::default(),
         input_diffusion,
+        weights_sha256: None,
     };
     let dir = tmpdir("diffused-input");
     save_model(&dir, &model(Some(d))).unwrap();
@@ -1442,6 +1444,7 @@ fn pooled_run(
         train: Some(cfg.clone()),
         precision: Default::default(),
         input_diffusion: None,
+        weights_sha256: None,
     };
     let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
     let no = AtomicBool::new(false);
@@ -1777,4 +1780,53 @@ fn the_twin_term_enters_training_resumes_and_lowers_the_twin_error() {
         .err()
         .expect("no twins, no twin term");
     assert!(e.to_string().contains("twin"), "{e}");
+}
+
+/// A loaded model knows its weights by the SHA-256 its card names (serialising them again need
+/// not give the same bytes), and a single-pair fine-tune of it (`match --optimize --save-model`)
+/// records it as its start; a model made in memory has no digest and records none.
+#[test]
+fn a_loaded_model_names_its_weights_and_a_pair_fine_tune_records_them() {
+    let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    for name in ["default", "oriented", "plain"] {
+        let dir = models.join(name);
+        let card: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("card.json")).unwrap()).unwrap();
+        let m = load_model(&dir).unwrap();
+        assert_eq!(
+            m.weights_sha256.as_deref(),
+            card["weights_sha256"].as_str(),
+            "{name}"
+        );
+    }
+    let cfg = tiny_config(1);
+    let k = cfg.k;
+    let shapes = small_set(k, cfg.model.width);
+    let model = FmNetModel {
+        config: cfg.model.clone(),
+        k,
+        preprocess: None,
+        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
+        train: Some(cfg.clone()),
+        precision: Default::default(),
+        input_diffusion: None,
+        weights_sha256: None,
+    };
+    let dir = tmpdir("pair-fine-tune-base");
+    save_model(&dir, &model).unwrap();
+    let loaded = load_model(&dir).unwrap();
+    let sha = loaded.weights_sha256.clone().unwrap();
+    let opts = PairOptimization {
+        steps: 1,
+        subset_size: 40,
+        ..Default::default()
+    };
+    let no = AtomicBool::new(false);
+    let (tuned, _) = optimize_pair(&loaded, &shapes[0], &shapes[1], &opts, |_| {}, &no).unwrap();
+    let init = tuned.train.as_ref().unwrap().init.as_ref().unwrap();
+    assert_eq!(init.weights_sha256, sha);
+    assert_eq!(init.train, loaded.train);
+    let (fresh, _) = optimize_pair(&model, &shapes[0], &shapes[1], &opts, |_| {}, &no).unwrap();
+    assert!(fresh.train.unwrap().init.is_none());
+    std::fs::remove_dir_all(&dir).ok();
 }

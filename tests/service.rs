@@ -2120,6 +2120,15 @@ fn training_job_fine_tunes_from_a_base_model() {
         "the base's architecture"
     );
     assert_eq!(m["card"]["k"], base_card["card"]["k"], "the base's k");
+    // and what the run started from: the base's weights and its own run
+    assert_eq!(
+        m["card"]["train"]["init"]["weights_sha256"], base_card["card"]["weights_sha256"],
+        "{m}"
+    );
+    assert_eq!(
+        m["card"]["train"]["init"]["train"],
+        base_card["card"]["train"]
+    );
     let solve = |card: &Value| {
         card["train"]["weights"]["fmap_orientation"]
             .as_f64()
@@ -2141,6 +2150,7 @@ fn training_job_fine_tunes_from_a_base_model() {
         "Model",
     );
     assert_eq!(s["base_model"], Value::Null);
+    assert!(s["card"]["train"].get("init").is_none(), "{s}");
 
     // the weights came from the base: nearly its features; from scratch: other features
     let load = |id: &str| heatcorr::fmnet::load_model(&data.join("models").join(id)).unwrap();

@@ -49,7 +49,8 @@ pub struct TrainArgs {
     /// point on every shape).
     #[arg(long, value_enum, default_value_t = super::eval::GroundTruth::Identity)]
     pub gt: super::eval::GroundTruth,
-    /// Start from this model's weights (same network configuration) instead of a fresh initialisation.
+    /// Start from this model's weights (same network configuration) instead of a fresh initialisation;
+    /// the new card records it (`train.init`: its weights' SHA-256 and its own run).
     #[arg(long)]
     pub init: Option<PathBuf>,
     #[arg(long, default_value_t = 1e-3)]
@@ -139,12 +140,14 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                     dir.display()
                 ));
             }
-            Some((m.config, w, m.input_diffusion))
+            let record = heatcorr::fmnet::model_file::base_model_record(dir)
+                .map_err(|e| format!("{}: {e}", dir.display()))?;
+            Some((m.config, w, m.input_diffusion, record))
         }
         None => None,
     };
     let input_diffusion = match &base {
-        Some((_, _, d)) => *d,
+        Some((_, _, d, _)) => *d,
         None => args.input_diffusion,
     };
     let params = args.params.params();
@@ -242,7 +245,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let val = load(&args.validate, false, false)?;
     let cfg = TrainConfig {
         model: match &base {
-            Some((c, _, _)) => c.clone(),
+            Some((c, _, _, _)) => c.clone(),
             None => heatcorr::fmnet::model::FmNetConfig {
                 blocks: args.blocks,
                 batch_norm: args.batch_norm,
@@ -265,6 +268,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             ..Default::default()
         },
         input_diffusion,
+        init: base.as_ref().map(|(_, _, _, r)| Box::new(r.clone())),
         ..TrainConfig::default()
     };
     for &(from, t) in schedule.steps() {
@@ -281,7 +285,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let opts = TrainOptions {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
-        base_weights: base.map(|(_, w, _)| w),
+        base_weights: base.map(|(_, w, _, _)| w),
         device: args.device,
     };
     // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise

@@ -39,6 +39,10 @@ pub struct FmNetModel {
     /// The network's input: SHOT as it is (None) or heat-diffused in the first `k` eigenpairs
     /// (`descriptors::diffusion`; the card's `input_diffusion`).
     pub input_diffusion: Option<DescriptorDiffusion>,
+    /// The SHA-256 that its card names for the weights file it was loaded from (None: a model made
+    /// in memory, e.g. just trained). Serialising the weights again need not give the same bytes
+    /// (burn-store's metadata order varies), so this is the only way to name a loaded model's weights.
+    pub weights_sha256: Option<String>,
 }
 
 impl FmNetModel {
@@ -178,6 +182,16 @@ pub fn model_spectral_k(dir: &Path) -> Result<usize, FmNetError> {
     Ok(read_card(dir)?.k)
 }
 
+/// What a run that starts from the model in `dir` records of it ([`TrainConfig::init`]): the
+/// digest of its weights and its own training run, from the card alone.
+pub fn base_model_record(dir: &Path) -> Result<super::train::BaseModel, FmNetError> {
+    let card = read_card(dir)?;
+    Ok(super::train::BaseModel {
+        weights_sha256: card.weights_sha256,
+        train: card.train,
+    })
+}
+
 /// Loads a model onto `device` (use `Device::flex().autodiff()` to continue training).
 pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetError> {
     let card = read_card(dir)?;
@@ -215,5 +229,6 @@ pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetErr
         train: card.train,
         precision: card.inference_precision,
         input_diffusion: card.input_diffusion,
+        weights_sha256: Some(card.weights_sha256),
     })
 }

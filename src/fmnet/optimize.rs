@@ -53,6 +53,7 @@ pub fn optimize_pair(
             .and_then(|c| c.schedule.steps().last().map(|s| s.1))
             .unwrap_or(1e-3)
     });
+    let base_weights = net_to_safetensors(&model.net)?;
     let cfg = TrainConfig {
         model: model.config.clone(),
         k: model.k,
@@ -68,9 +69,16 @@ pub fn optimize_pair(
         checkpoint_every: 0,
         // x and y come from `TrainingShape::for_model`: their descriptors are the model's input
         input_diffusion: model.input_diffusion,
+        // the base as its card names it (a model made in memory, in no file, is not recorded)
+        init: model.weights_sha256.clone().map(|sha| {
+            Box::new(super::train::BaseModel {
+                weights_sha256: sha,
+                train: model.train.clone(),
+            })
+        }),
     };
     let train_opts = TrainOptions {
-        base_weights: Some(net_to_safetensors(&model.net)?),
+        base_weights: Some(base_weights),
         ..Default::default()
     };
     let out = train(

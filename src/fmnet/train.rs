@@ -73,6 +73,20 @@ pub struct TrainConfig {
     /// ([`super::data::TrainingShape::diffuse_input`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub input_diffusion: Option<crate::descriptors::diffusion::DescriptorDiffusion>,
+    /// The model the run started from (`train --init`, a service fine-tune), so that a card tells
+    /// the whole history of its weights, not only their last run. None: a fresh Glorot
+    /// initialisation from `model.init_seed`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init: Option<Box<BaseModel>>,
+}
+
+/// The starting point of a run that continued another model's training.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BaseModel {
+    /// SHA-256 of the base model's weights file, as its card names them.
+    pub weights_sha256: String,
+    /// The base model's own training run, as its card records it (None: its card has none).
+    pub train: Option<TrainConfig>,
 }
 
 impl Default for TrainConfig {
@@ -92,6 +106,7 @@ impl Default for TrainConfig {
             validate_every: 500,
             checkpoint_every: 500,
             input_diffusion: None,
+            init: None,
         }
     }
 }
@@ -1118,6 +1133,7 @@ pub fn train(
             train: Some(cfg.clone()),
             precision: Default::default(),
             input_diffusion: cfg.input_diffusion,
+            weights_sha256: None,
         },
         losses: st.losses,
         validation: st.validation,
