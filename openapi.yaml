@@ -94,7 +94,7 @@ components:
         direction: {type: string, enum: [source-to-target, target-to-source], default: source-to-target}
         format: {type: string, enum: [json, npy], description: "npy: the map as a .npy file (like Accept: application/x-npy)"}
         fmap_orientation: {type: number, minimum: 0, maximum: 10000, description: "weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve; 0: the network's plain least squares; absent: the solve the model was trained with (train --fmap-orientation; the response says which weight was used). On FAUST test pairs 100 halved the network-alone error (refine none) and roughly doubled the matching time (docs/RESULTS.md 'Orientation in the solve'); 422 outside 0..10000"}
-        partial_source: {type: boolean, default: false, description: "the source is a part of the target (a scan with holes or a cut region): the source's upload is preprocessed again at the target's area (so SHOT's support is the whole's; cached per pair) and the functional map is solved as the pullback from the whole to the part; the maps are slanted (the part's basis in proportion to its share of the whole's area). On FAUST test pairs with 20 % of each source's area cut this lowered the mean error x100 of the network alone from 13.56 to 7.70 and of zoomout-select from 5.88 to 2.46 (docs/RESULTS.md 'Partial sources at the whole's scale, solved as the pullback', 'Slanted ZoomOut for partial sources'). The first request for a pair pays the part's preprocessing (timings_ms.preprocess_partial). 422 with direction target-to-source"}
+        partial_source: {type: boolean, default: false, description: "the source is a part of the target (a scan with holes or a cut region): the source's upload is preprocessed again at the target's area (so SHOT's support is the whole's; cached per pair) and the functional map is solved as the pullback from the whole to the part; the maps are slanted (the part's basis in proportion to its share of the whole's area). On FAUST test pairs with 20 % of each source's area cut this lowered the mean error x100 of the network alone from 13.56 to 7.70 and of zoomout-select from 5.88 to 2.46 with the default model of that day (docs/RESULTS.md 'Partial sources at the whole's scale, solved as the pullback', 'Slanted ZoomOut for partial sources'; with the default since, 6.15 and 2.85, 'The default trained on'). The first request for a pair pays the part's preprocessing (timings_ms.preprocess_partial). 422 with direction target-to-source"}
     OrientationScore:
       type: object
       properties:
@@ -279,7 +279,7 @@ components:
         base_model:
           type: [string, "null"]
           description: the model it was fine-tuned from (also card.base_model); null when trained from scratch or shipped
-        card: {type: object, description: the model card}
+        card: {type: object, description: "the model card (card.json): architecture, k, preprocessing, the training run (train; train.init, when present, is the model the run started from: its weights' SHA-256 and its own run), the weights' digests"}
     ModelList:
       type: object
       required: [models, default]

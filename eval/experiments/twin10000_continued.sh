@@ -26,6 +26,12 @@
 # the 90 pairs: twin10000_long/twin_w10000_long1600.validation90.json, 5.84 alone and 2.100 with
 # zoomout-select). The test pairs are run once after validation whatever its outcome and not used
 # to choose.
+# Outcome (2026-12-22 07:07 UTC; training 1802 s on a 2-core AMD EPYC of the Zen 4 generation, alone
+# on it; validation loss at t = 0.001 75.9 -> 71.6 -> 74.6 -> 72.5 at iterations 0/500/1000/1600):
+# on the 90 pairs 5.03 alone / 2.21 zoomout / 2.006 zoomout-select against the default's 5.84 /
+# 2.85 / 2.100: better in both rule columns (and in the third), so it is the default now
+# (models/default; the 1600-iteration model's weights stay in the history at 34e0a30). Test, once:
+# 2.95 (intra 2.46 / inter 3.44) / 1.49 / 0.925 (the default before 3.55 / 1.66 / 0.887).
 # Usage: eval/experiments/twin10000_continued.sh OUT_DIR train|validation|test
 #        (release build; CACHE=dir reuses preprocessed shapes and twins; INIT=dir the model to
 #        continue, default models/default)
