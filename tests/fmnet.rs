@@ -945,6 +945,20 @@ fn tiny_config(iterations: usize) -> TrainConfig {
     }
 }
 
+/// A freshly initialised model of `cfg`'s network (from its init seed), made in memory.
+fn untrained_model(cfg: &TrainConfig) -> FmNetModel {
+    FmNetModel {
+        config: cfg.model.clone(),
+        k: cfg.k,
+        preprocess: None,
+        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
+        train: Some(cfg.clone()),
+        precision: Default::default(),
+        input_diffusion: None,
+        weights_sha256: None,
+    }
+}
+
 fn tmpdir(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("heatcorr-fmnet-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
@@ -1216,16 +1230,8 @@ fn training_helps_and_model_files_round_trip() {
         });
         (&c - &cgt).norm_l2() / cgt.norm_l2()
     };
-    let untrained = FmNetModel {
-        config: cfg.model.clone(),
-        k,
-        preprocess: None,
-        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
-        train: Some(cfg.clone()),
-        precision: Default::default(),
-        input_diffusion: None,
-        weights_sha256: None,
-    };
+    assert_eq!(k, cfg.k);
+    let untrained = untrained_model(&cfg);
     let e0 = gt_error(&untrained);
     let out = train(
         &shapes[..3],
@@ -1436,16 +1442,7 @@ fn pooled_run(
     val: &[TrainingShape],
     cfg: &TrainConfig,
 ) -> (f64, f64, f64, f64, TrainOutcome) {
-    let untrained = FmNetModel {
-        config: cfg.model.clone(),
-        k: cfg.k,
-        preprocess: None,
-        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
-        train: Some(cfg.clone()),
-        precision: Default::default(),
-        input_diffusion: None,
-        weights_sha256: None,
-    };
+    let untrained = untrained_model(cfg);
     let e0 = c_error_to_truth(&untrained, &shapes[0], &shapes[3]);
     let no = AtomicBool::new(false);
     let out = train(
@@ -1802,16 +1799,7 @@ fn a_loaded_model_names_its_weights_and_a_pair_fine_tune_records_them() {
     let cfg = tiny_config(1);
     let k = cfg.k;
     let shapes = small_set(k, cfg.model.width);
-    let model = FmNetModel {
-        config: cfg.model.clone(),
-        k,
-        preprocess: None,
-        net: FmNet::init(&cfg.model, &Device::flex()).unwrap(),
-        train: Some(cfg.clone()),
-        precision: Default::default(),
-        input_diffusion: None,
-        weights_sha256: None,
-    };
+    let model = untrained_model(&cfg);
     let dir = tmpdir("pair-fine-tune-base");
     save_model(&dir, &model).unwrap();
     let loaded = load_model(&dir).unwrap();
