@@ -140,8 +140,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                     dir.display()
                 ));
             }
-            let record = heatcorr::fmnet::model_file::base_model_record(dir)
-                .map_err(|e| format!("{}: {e}", dir.display()))?;
+            let record = m.as_base();
             Some((m.config, w, m.input_diffusion, record))
         }
         None => None,
@@ -268,7 +267,9 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             ..Default::default()
         },
         input_diffusion,
-        init: base.as_ref().map(|(_, _, _, r)| Box::new(r.clone())),
+        init: base
+            .as_ref()
+            .and_then(|(_, _, _, r)| r.clone().map(Box::new)),
         ..TrainConfig::default()
     };
     for &(from, t) in schedule.steps() {

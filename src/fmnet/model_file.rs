@@ -54,6 +54,16 @@ impl FmNetModel {
             .unwrap_or(0.0)
     }
 
+    /// What a run that starts from this model records of it ([`TrainConfig::init`]): its weights'
+    /// digest and its own training run. None for a model made in memory, whose weights are in no
+    /// file and so have no name.
+    pub fn as_base(&self) -> Option<super::train::BaseModel> {
+        Some(super::train::BaseModel {
+            weights_sha256: self.weights_sha256.clone()?,
+            train: self.train.clone(),
+        })
+    }
+
     /// Weight of the orientation-aware term in the solve used in training (0: plain least
     /// squares): the solve inference uses unless told otherwise.
     pub fn fmap_orientation(&self) -> f64 {
@@ -180,16 +190,6 @@ pub fn model_preprocess_params(dir: &Path) -> Result<Option<PreprocessParams>, F
 /// without refinement needs no more than these; ZoomOut uses all that preprocessing computed.
 pub fn model_spectral_k(dir: &Path) -> Result<usize, FmNetError> {
     Ok(read_card(dir)?.k)
-}
-
-/// What a run that starts from the model in `dir` records of it ([`TrainConfig::init`]): the
-/// digest of its weights and its own training run, from the card alone.
-pub fn base_model_record(dir: &Path) -> Result<super::train::BaseModel, FmNetError> {
-    let card = read_card(dir)?;
-    Ok(super::train::BaseModel {
-        weights_sha256: card.weights_sha256,
-        train: card.train,
-    })
 }
 
 /// Loads a model onto `device` (use `Device::flex().autodiff()` to continue training).

@@ -70,12 +70,7 @@ pub fn optimize_pair(
         // x and y come from `TrainingShape::for_model`: their descriptors are the model's input
         input_diffusion: model.input_diffusion,
         // the base as its card names it (a model made in memory, in no file, is not recorded)
-        init: model.weights_sha256.clone().map(|sha| {
-            Box::new(super::train::BaseModel {
-                weights_sha256: sha,
-                train: model.train.clone(),
-            })
-        }),
+        init: model.as_base().map(Box::new),
     };
     let train_opts = TrainOptions {
         base_weights: Some(base_weights),

@@ -113,6 +113,8 @@ pub fn train_config(
         Some(b) => {
             cfg.model = b.config.clone();
             cfg.k = b.k;
+            // and the card records where the run started
+            cfg.init = b.as_base().map(Box::new);
             // and its input (heat-diffused descriptors or SHOT as it is)
             cfg.input_diffusion = b.input_diffusion;
         }
@@ -146,22 +148,14 @@ pub fn train_config(
     Ok(cfg)
 }
 
-/// Load a registered model to fine-tune from (`base_model` of a training request), with what the
-/// fine-tune's card records of it.
-pub fn load_base_model(
-    store: &Store,
-    data_dir: &Path,
-    id: &str,
-) -> Result<(FmNetModel, fmnet::train::BaseModel), String> {
+/// Load a registered model to fine-tune from (`base_model` of a training request).
+pub fn load_base_model(store: &Store, data_dir: &Path, id: &str) -> Result<FmNetModel, String> {
     let row = store
         .get_model(id)
         .map_err(|e| e.to_string())?
         .ok_or_else(|| format!("unknown base_model '{id}'"))?;
-    let dir = data_dir.join(&row.dir);
-    let cannot = |e: fmnet::FmNetError| format!("base_model '{id}' cannot be loaded: {e}");
-    let model = fmnet::load_model(&dir).map_err(cannot)?;
-    let record = fmnet::model_file::base_model_record(&dir).map_err(cannot)?;
-    Ok((model, record))
+    fmnet::load_model(&data_dir.join(&row.dir))
+        .map_err(|e| format!("base_model '{id}' cannot be loaded: {e}"))
 }
 
 /// Whether `meshes` (id and preprocessing parameters) can fine-tune the base model `id`: they must be
@@ -222,19 +216,18 @@ impl JobRunner for FmNetTrainer {
         // again here against the shapes themselves)
         let base = match &req.base_model {
             Some(id) => {
-                let (b, record) = load_base_model(&self.store, &ctx.data_dir, id)?;
+                let b = load_base_model(&self.store, &ctx.data_dir, id)?;
                 let meshes: Vec<(&str, &PreprocessParams)> = shapes
                     .iter()
                     .zip(&req.meshes)
                     .map(|(s, id)| (id.as_str(), &s.params))
                     .collect();
                 check_base_model(id, &b, &meshes, req.vertices_per_step)?;
-                Some((b, record))
+                Some(b)
             }
             None => None,
         };
-        let mut cfg = train_config(&req, min_k, base.as_ref().map(|(b, _)| b))?;
-        cfg.init = base.as_ref().map(|(_, record)| Box::new(record.clone()));
+        let cfg = train_config(&req, min_k, base.as_ref())?;
         // geodesics among a pool of vertices per shape, computed once (from the seed, so a resumed
         // job rebuilds the same pools); supervised: the same body points on every shape
         let body_points = match cfg.loss {
@@ -274,7 +267,7 @@ impl JobRunner for FmNetTrainer {
         // model's weights only start a fresh one
         let resume = ckpt.is_file().then(|| ckpt.clone());
         let base_weights = match (&resume, &base) {
-            (None, Some((b, _))) => {
+            (None, Some(b)) => {
                 Some(fmnet::model_file::net_to_safetensors(&b.net).map_err(|e| e.to_string())?)
             }
             _ => None,
