@@ -118,6 +118,11 @@ pub struct Correspondence {
     /// Conjugate-gradient iterations of the orientation-aware solve, its f32 inner ones included
     /// ([`crate::fmnet::fmap_layer::OrientedSystem::solve`]; 0 for the plain solve).
     pub fmap_iterations: usize,
+    /// Whether the source's and the target's network features were read from the shapes
+    /// ([`stored_features`]) rather than computed by [`correspond`]'s network pass (`[false; 2]`
+    /// from [`correspond_with_features`], whose caller brings the features).
+    #[serde(skip)]
+    pub features_stored: [bool; 2],
     pub timings_ms: CorrespondTimings,
 }
 
@@ -252,12 +257,16 @@ fn spectral_features_and_rows(
     keep_rows: bool,
 ) -> Result<(SpectralFeatures, Option<Vec<f32>>), CorrespondError> {
     check_compatible(model, "shape", shape)?;
-    let f = infer::features_batch(model, shape, par)?;
     let k = model.k;
-    let coefficients =
-        infer::spectral_coefficients(shape.eigenvectors.as_ref(), &shape.mass, k, &f);
-    let rows = keep_rows.then(|| f.to_rows());
-    drop(f);
+    let (coefficients, rows) = match stored_features(model, shape) {
+        Some(c) if !keep_rows => (c.clone(), None),
+        _ => {
+            let f = infer::features_batch(model, shape, par)?;
+            let coefficients =
+                infer::spectral_coefficients(shape.eigenvectors.as_ref(), &shape.mass, k, &f);
+            (coefficients, keep_rows.then(|| f.to_rows()))
+        }
+    };
     let orientation_ops = if model.fmap_orientation() > 0.0 {
         Some(orientation_operators(model, shape)?)
     } else {
@@ -273,11 +282,40 @@ fn spectral_features_and_rows(
     ))
 }
 
+/// The shape's network features kept with it ([`Shape::network_features`]) when `model` computed
+/// them: the same key ([`FmNetModel::feature_key`]) and size. None otherwise (other features are
+/// ignored, never used).
+pub fn stored_features<'s>(model: &FmNetModel, shape: &'s Shape) -> Option<&'s Mat<f64>> {
+    let f = shape.network_features.as_ref()?;
+    let fits = f.coefficients.nrows() == model.k && f.coefficients.ncols() == model.config.width;
+    (fits && Some(&f.model_key) == model.feature_key().as_ref()).then_some(&f.coefficients)
+}
+
+/// The shape's network features under `model` computed and kept with it, for
+/// [`Shape::network_features`] (`heatcorr preprocess --model`): a later [`correspond`] with the
+/// same model reads them instead of running the network.
+pub fn attach_network_features(model: &FmNetModel, s: &mut Shape) -> Result<(), CorrespondError> {
+    let model_key = model.feature_key().ok_or_else(|| {
+        CorrespondError::Incompatible(
+            "a model made in memory has no name to keep features under".into(),
+        )
+    })?;
+    s.network_features = None;
+    let f = spectral_features(model, s)?;
+    s.network_features = Some(crate::shape::NetworkFeatures {
+        model_key,
+        coefficients: f.coefficients,
+    });
+    Ok(())
+}
+
 /// Map every uploaded vertex of `source` to an uploaded vertex of `target` with `model`.
 ///
 /// Source vertices removed or merged by repair and simplification answer through their lift point's
 /// nearest processing vertex; every processing vertex of the target is one of its uploaded vertices.
-/// Runs the network on both shapes ([`spectral_features`]), then [`correspond_with_features`].
+/// Runs the network on both shapes ([`spectral_features`]; a shape that carries the model's features,
+/// [`stored_features`], is not run again, but for `zoomout-select`, which needs the per-vertex
+/// features themselves), then [`correspond_with_features`].
 pub fn correspond(
     model: &FmNetModel,
     source: &Shape,
@@ -289,27 +327,32 @@ pub fn correspond(
     check_compatible(model, "target", target)?;
     let t = Instant::now();
     let keep_rows = opts.refine == Refine::ZoomoutSelect;
+    let stored = |s: &Shape| !keep_rows && stored_features(model, s).is_some();
+    let features_stored = [stored(source), stored(target)];
     // the two shapes side by side, one core each: the products then need no synchronisation
-    // between cores (the same values as one after the other)
-    let ((fx, rows_x), (fy, rows_y)) = if rayon::current_num_threads() >= 2 {
-        let (fx, fy) = rayon::join(
-            || spectral_features_and_rows(model, source, Par::Seq, keep_rows),
-            || spectral_features_and_rows(model, target, Par::Seq, keep_rows),
-        );
-        (fx?, fy?)
-    } else {
-        let par = Par::rayon(0);
-        (
-            spectral_features_and_rows(model, source, par, keep_rows)?,
-            spectral_features_and_rows(model, target, par, keep_rows)?,
-        )
-    };
+    // between cores (the same values as one after the other); one network pass (the other
+    // shape's features kept with it) has every core
+    let ((fx, rows_x), (fy, rows_y)) =
+        if rayon::current_num_threads() >= 2 && features_stored == [false, false] {
+            let (fx, fy) = rayon::join(
+                || spectral_features_and_rows(model, source, Par::Seq, keep_rows),
+                || spectral_features_and_rows(model, target, Par::Seq, keep_rows),
+            );
+            (fx?, fy?)
+        } else {
+            let par = Par::rayon(0);
+            (
+                spectral_features_and_rows(model, source, par, keep_rows)?,
+                spectral_features_and_rows(model, target, par, keep_rows)?,
+            )
+        };
     let network = ms(t);
     let rows = rows_x.zip(rows_y);
     let rows = rows.as_ref().map(|(x, y)| (x.as_slice(), y.as_slice()));
     let mut c = correspond_from_features(model, source, &fx, target, &fy, opts, rows)?;
     c.timings_ms.network = network;
     c.timings_ms.total = ms(t_total);
+    c.features_stored = features_stored;
     Ok(c)
 }
 
@@ -544,6 +587,7 @@ fn correspond_from_features(
         selection,
         fmap_orientation,
         fmap_iterations,
+        features_stored: [false; 2],
         timings_ms: timings,
     })
 }

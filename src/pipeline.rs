@@ -237,6 +237,7 @@ pub fn preprocess_at_area(
         shot: descriptors.values,
         shot_invalid: descriptors.invalid,
         orientation: None,
+        network_features: None,
     };
     Ok((shape, report))
 }

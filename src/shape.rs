@@ -6,6 +6,10 @@
 //! processing-to-upload u32, mass f64, eigenvalues f64, eigenvectors f64 column-major, SHOT f32,
 //! SHOT-invalid u8), and a SHA-256 of everything before it. The checksum turns a torn or altered file
 //! into an error instead of a wrong shape.
+//! Version 2: the orientation operators (f64, column-major) after the other arrays, and a CRC-32C
+//! in place of the SHA-256. Version 3: then the network features of one model (f64, column-major;
+//! [`NetworkFeatures`]). A file is written in the lowest version that holds what it carries, so a
+//! shape without network features stays readable by builds that read version 2.
 
 use crate::mesh::repair::{Normalisation, Warning};
 use crate::mesh::TriMesh;
@@ -96,6 +100,10 @@ pub struct Shape {
     /// were computed with it (`heatcorr preprocess`): a model whose functional-map size and
     /// operator count match reads them instead of computing them ([`crate::correspond`]).
     pub orientation: Option<OrientationOperators>,
+    /// The network's spectral features of the shape under one model, when `heatcorr preprocess
+    /// --model` computed them: [`crate::correspond`] reads them instead of running the network
+    /// when they were computed by the same model at the same precision, and ignores them otherwise.
+    pub network_features: Option<NetworkFeatures>,
 }
 
 /// A shape's orientation-aware operators `D_i` (k x k each) in its first `k` eigenfunctions, as
@@ -107,11 +115,24 @@ pub struct OrientationOperators {
     pub ops: Vec<faer::Mat<f64>>,
 }
 
+/// A shape's network features under one model: the spectral coefficients `A = Phi_k^T M F` (k x
+/// width) of the per-vertex features `F = net(SHOT)` that the functional-map solve reads
+/// ([`crate::correspond::SpectralFeatures`]). FM-Net is Siamese, so `F` is a function of the shape
+/// and the model alone and may be kept with the shape like its descriptors.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NetworkFeatures {
+    /// Which model computed them: [`crate::fmnet::FmNetModel::feature_key`], a digest of the
+    /// weights, every card field the network pass reads, and the inference precision.
+    pub model_key: String,
+    pub coefficients: faer::Mat<f64>,
+}
+
 const MAGIC: &[u8; 8] = b"HCSHAPE\0";
 /// Version of the on-disk shape format; bump it when the layout or the meaning of a field changes.
 /// Version 2 added the orientation operators and replaced the trailing SHA-256 of version 1 by a
-/// CRC-32C; version 1 files (the service's stored shapes among them) are still read.
-pub const SHAPE_FORMAT_VERSION: u32 = 2;
+/// CRC-32C; version 1 files (the service's stored shapes among them) are still read. Version 3
+/// added the network features; shapes without them are still written as version 2.
+pub const SHAPE_FORMAT_VERSION: u32 = 3;
 
 /// Why a shape file could not be read.
 #[derive(Debug, thiserror::Error)]
@@ -143,9 +164,20 @@ struct Header {
     /// Version 2: `[k, count]` of the orientation operators that follow the other arrays.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     orientation: Option<[usize; 2]>,
+    /// Version 3: the network features that follow the orientation operators.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    network_features: Option<FeaturesHeader>,
 }
 
-/// Bytes of the trailing checksum: SHA-256 in version 1, CRC-32C in version 2.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FeaturesHeader {
+    model_key: String,
+    k: usize,
+    width: usize,
+}
+
+/// Bytes of the trailing checksum: SHA-256 in version 1, CRC-32C from version 2.
 fn checksum_len(version: u32) -> usize {
     if version == 1 {
         32
@@ -208,11 +240,21 @@ impl Shape {
             warnings: self.warnings.clone(),
             laplacian: self.laplacian,
             orientation: self.orientation.as_ref().map(|o| [o.k, o.ops.len()]),
+            network_features: self.network_features.as_ref().map(|f| FeaturesHeader {
+                model_key: f.model_key.clone(),
+                k: f.coefficients.nrows(),
+                width: f.coefficients.ncols(),
+            }),
+        };
+        let version = if self.network_features.is_some() {
+            3
+        } else {
+            2
         };
         let header = serde_json::to_vec(&header).expect("header serialises");
         let mut out = Vec::with_capacity(64 + header.len() + n * (24 + 8 * k + 4 * 352 + 16));
         out.extend_from_slice(MAGIC);
-        out.extend_from_slice(&SHAPE_FORMAT_VERSION.to_le_bytes());
+        out.extend_from_slice(&u32::to_le_bytes(version));
         out.extend_from_slice(&(header.len() as u64).to_le_bytes());
         out.extend_from_slice(&header);
         for p in &self.mesh.positions {
@@ -248,7 +290,8 @@ impl Shape {
             .iter()
             .for_each(|x| out.extend_from_slice(&x.to_le_bytes()));
         out.extend(self.shot_invalid.iter().map(|&b| b as u8));
-        for op in self.orientation.iter().flat_map(|o| &o.ops) {
+        let features = self.network_features.iter().map(|f| &f.coefficients);
+        for op in self.orientation.iter().flat_map(|o| &o.ops).chain(features) {
             for j in 0..op.ncols() {
                 op.col(j)
                     .iter()
@@ -282,7 +325,7 @@ impl Shape {
         parsed
     }
 
-    /// Read a shape file from disk: [`Shape::from_bytes`] of its contents, but a version-2 file is
+    /// Read a shape file from disk: [`Shape::from_bytes`] of its contents, but a version-2 or -3 file is
     /// decoded as it is read, in pieces of at most [`READ_PIECE`] bytes, its CRC-32C taken on the
     /// way. WHY: the whole file in memory first (18.5 MB for a FAUST shape) is a second copy of
     /// every array in fresh memory, and fresh pages cost more than the decoding here. Version-1
@@ -344,6 +387,13 @@ impl Shape {
         if h.orientation.is_some() && !(ko >= 1 && ko <= k && no >= 1) {
             return Err(ShapeFileError::Corrupt("orientation operators".into()));
         }
+        let (kf, wf) = h
+            .network_features
+            .as_ref()
+            .map_or((0, 0), |f| (f.k, f.width));
+        if h.network_features.is_some() && !(kf >= 1 && kf <= k && wf >= 1) {
+            return Err(ShapeFileError::Corrupt("network features".into()));
+        }
         // every size checked, so that a corrupt header cannot overflow one
         let bytes_of = |dims: &[usize]| dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
         let sizes = [
@@ -357,6 +407,7 @@ impl Shape {
             bytes_of(&[n, 352, 4]),
             Some(n),
             bytes_of(&[ko, ko, no, 8]),
+            bytes_of(&[kf, wf, 8]),
         ];
         let expected = sizes
             .iter()
@@ -437,6 +488,26 @@ impl Shape {
                 Some(OrientationOperators { k: ko, ops })
             }
         };
+        let network_features = match h.network_features {
+            None => None,
+            Some(f) => {
+                let mut coefficients = faer::Mat::<f64>::zeros(kf, wf);
+                for j in 0..wf {
+                    f64s_into(
+                        src,
+                        coefficients
+                            .col_mut(j)
+                            .try_as_col_major_mut()
+                            .unwrap()
+                            .as_slice_mut(),
+                    )?;
+                }
+                Some(NetworkFeatures {
+                    model_key: f.model_key,
+                    coefficients,
+                })
+            }
+        };
         if faces.iter().flatten().any(|&v| v as usize >= n) {
             return Err(ShapeFileError::Corrupt("face index out of range".into()));
         }
@@ -446,6 +517,9 @@ impl Shape {
             return Err(ShapeFileError::Corrupt(
                 "non-finite orientation operator".into(),
             ));
+        }
+        if network_features.iter().any(|f| !finite(&f.coefficients)) {
+            return Err(ShapeFileError::Corrupt("non-finite network feature".into()));
         }
         Ok(Shape {
             params: h.params,
@@ -464,6 +538,7 @@ impl Shape {
             shot,
             shot_invalid,
             orientation,
+            network_features,
         })
     }
 }
@@ -638,6 +713,7 @@ mod tests {
             shot: (0..n * 352).map(|i| (i % 11) as f32 / 7.0).collect(),
             shot_invalid: (0..n).map(|i| i % 5 == 0).collect(),
             orientation: None,
+            network_features: None,
             mesh,
         }
     }
@@ -715,6 +791,57 @@ mod tests {
         bad.orientation.as_mut().unwrap().ops = vec![faer::Mat::zeros(bad.k() + 1, bad.k() + 1)];
         assert!(matches!(
             Shape::from_bytes(&bad.to_bytes()),
+            Err(ShapeFileError::Corrupt(_))
+        ));
+    }
+
+    fn with_features(mut s: Shape, k: usize, width: usize) -> Shape {
+        s.network_features = Some(NetworkFeatures {
+            model_key: "key of a model".into(),
+            coefficients: faer::Mat::from_fn(k, width, |i, j| (i * width + j) as f64 / 7.0 - 1.0),
+        });
+        s
+    }
+
+    /// Network features round trip after the orientation operators, in a version-3 file; a shape
+    /// without them is still written as version 2 (readable by builds before version 3).
+    #[test]
+    fn network_features_round_trip_in_version_3_only_when_present() {
+        let plain = with_orientation(sample_shape());
+        assert_eq!(plain.to_bytes()[8], 2);
+        let s = with_features(with_orientation(sample_shape()), 3, 5);
+        let b = s.to_bytes();
+        assert_eq!(b[8], 3);
+        let r = Shape::from_bytes(&b).unwrap();
+        assert_eq!(r.network_features, s.network_features);
+        assert_eq!(r.orientation, s.orientation);
+        assert_eq!(r.shot, s.shot);
+        let dir = std::env::temp_dir().join(format!("heatcorr-features-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("s.hcs");
+        std::fs::write(&path, &b).unwrap();
+        let f = Shape::read_file(&path).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(f.network_features, s.network_features);
+        // the version-3 file without its last feature value, or with one altered: refused
+        assert!(Shape::from_bytes(&b[..b.len() - 4 - 8]).is_err());
+        let mut flipped = b.clone();
+        flipped[b.len() - 4 - 3] ^= 1; // inside the last coefficient
+        assert!(matches!(
+            Shape::from_bytes(&flipped),
+            Err(ShapeFileError::Corrupt(_))
+        ));
+        // features in more eigenfunctions than the shape has, or non-finite ones: refused
+        let k = sample_shape().k();
+        let bad = with_features(sample_shape(), k + 1, 2);
+        assert!(matches!(
+            Shape::from_bytes(&bad.to_bytes()),
+            Err(ShapeFileError::Corrupt(_))
+        ));
+        let mut nan = with_features(sample_shape(), 2, 2);
+        nan.network_features.as_mut().unwrap().coefficients[(1, 1)] = f64::NAN;
+        assert!(matches!(
+            Shape::from_bytes(&nan.to_bytes()),
             Err(ShapeFileError::Corrupt(_))
         ));
     }

@@ -330,3 +330,72 @@ fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `preprocess --model` keeps the model's network features in the shape file: `match` with that
+/// model reads them (`features_stored` in its JSON) and gives the map it computes from the meshes;
+/// with another model (another seed) it runs its own network and gives that model's map. Without
+/// --out, --model is refused with a message.
+#[test]
+fn match_reads_the_network_features_that_preprocess_kept_for_its_model() {
+    let (o, model_a) = train_with("kept-features-a", &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let (o, model_b) = train_with("kept-features-b", &["--seed", "5"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dir = model_a.parent().unwrap().to_path_buf();
+    let (a, b) = (dir.join("a.obj"), dir.join("b.obj"));
+    let ok = |c: &mut Command| {
+        let o = c.output().unwrap();
+        assert_no_panic(&o);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        o
+    };
+    let map_of = |src: &Path, tgt: &Path, model: &Path, name: &str| {
+        let out = dir.join(name);
+        let o = ok(bin()
+            .arg("match")
+            .args([src, tgt])
+            .arg("--model")
+            .arg(model)
+            .arg("--json")
+            .arg("--out")
+            .arg(&out));
+        let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let stored = &j["features_stored"];
+        let stored = [stored["source"].as_bool(), stored["target"].as_bool()];
+        (std::fs::read_to_string(&out).unwrap(), stored)
+    };
+    let (mesh_a, none) = map_of(&a, &b, &model_a, "meshes-a.map");
+    assert_eq!(none, [Some(false), Some(false)]);
+    let (mesh_b, _) = map_of(&a, &b, &model_b, "meshes-b.map");
+    assert_ne!(mesh_a, mesh_b, "two models that agree test nothing");
+    let kept = |mesh: &Path, name: &str| {
+        let out = dir.join(name);
+        ok(bin()
+            .arg("preprocess")
+            .arg(mesh)
+            .args(["--k", "24", "--out", out.to_str().unwrap(), "--model"])
+            .arg(&model_a));
+        out
+    };
+    let (sa, sb) = (kept(&a, "a.shape"), kept(&b, "b.shape"));
+    assert_eq!(
+        map_of(&sa, &sb, &model_a, "kept-a.map"),
+        (mesh_a, [Some(true), Some(true)])
+    );
+    assert_eq!(
+        map_of(&sa, &sb, &model_b, "kept-b.map"),
+        (mesh_b, [Some(false), Some(false)])
+    );
+    let o = bin()
+        .arg("preprocess")
+        .arg(&a)
+        .arg("--model")
+        .arg(&model_a)
+        .output()
+        .unwrap();
+    assert_no_panic(&o);
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--out"));
+    std::fs::remove_dir_all(&dir).ok();
+    std::fs::remove_dir_all(model_b.parent().unwrap()).ok();
+}

@@ -1203,6 +1203,7 @@ fn shape_of(s: &TrainingShape, mesh: &TriMesh) -> heatcorr::shape::Shape {
         shot: s.desc.clone(),
         shot_invalid: vec![false; s.n()],
         orientation: None,
+        network_features: None,
     }
 }
 
@@ -1816,5 +1817,67 @@ fn a_loaded_model_names_its_weights_and_a_pair_fine_tune_records_them() {
     assert_eq!(init.train, loaded.train);
     let (fresh, _) = optimize_pair(&model, &shapes[0], &shapes[1], &opts, |_| {}, &no).unwrap();
     assert!(fresh.train.unwrap().init.is_none());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// Network features kept with a shape (`correspond::attach_network_features`, what `preprocess
+/// --model` writes) are read by `correspond` under the model that computed them and give its map
+/// vertex for vertex, through a shape file too; under another model (another initialisation, or
+/// the same weights at another precision) they are ignored and that model's own map comes out.
+/// Altered kept features change the map: they are what was read. A model made in memory has no
+/// name to keep features under.
+#[test]
+fn network_features_kept_with_a_shape_give_the_models_map_and_only_its() {
+    use heatcorr::correspond::{attach_network_features, correspond, CorrespondOptions};
+    use heatcorr::fmnet::host_net::Precision;
+    let cfg = tiny_config(1);
+    let shapes = small_set(cfg.k, cfg.model.width);
+    let mesh = bend(&torus(1.0, 0.4, 20, 10), 0.0);
+    let (px, py) = (shape_of(&shapes[0], &mesh), shape_of(&shapes[3], &mesh));
+    let dir = tmpdir("kept-features");
+    let mut other_cfg = cfg.clone();
+    other_cfg.model.init_seed += 1;
+    save_model(&dir.join("a"), &untrained_model(&cfg)).unwrap();
+    save_model(&dir.join("b"), &untrained_model(&other_cfg)).unwrap();
+    let a = load_model(&dir.join("a")).unwrap();
+    let b = load_model(&dir.join("b")).unwrap();
+    let opts = CorrespondOptions::default();
+    let plain_a = correspond(&a, &px, &py, &opts).unwrap();
+    let plain_b = correspond(&b, &px, &py, &opts).unwrap();
+    assert_ne!(
+        plain_a.processing_map, plain_b.processing_map,
+        "two models that agree test nothing"
+    );
+    assert_eq!(plain_a.features_stored, [false, false]);
+
+    let (mut sx, mut sy) = (px.clone(), py.clone());
+    attach_network_features(&a, &mut sx).unwrap();
+    attach_network_features(&a, &mut sy).unwrap();
+    let kept = correspond(&a, &sx, &sy, &opts).unwrap();
+    assert_eq!(kept.features_stored, [true, true]);
+    assert_eq!(kept.processing_map, plain_a.processing_map);
+    let under_b = correspond(&b, &sx, &sy, &opts).unwrap();
+    assert_eq!(under_b.features_stored, [false, false]);
+    assert_eq!(under_b.processing_map, plain_b.processing_map);
+    let mut a_bf16 = load_model(&dir.join("a")).unwrap();
+    a_bf16.precision = Precision::Bf16;
+    assert_ne!(a_bf16.feature_key(), a.feature_key());
+    let bf16 = correspond(&a_bf16, &sx, &sy, &opts).unwrap();
+    assert_eq!(bf16.features_stored, [false, false]);
+    assert_eq!(
+        bf16.processing_map,
+        correspond(&a_bf16, &px, &py, &opts).unwrap().processing_map
+    );
+
+    let mut altered = sx.clone();
+    let c = &mut altered.network_features.as_mut().unwrap().coefficients;
+    *c = c.reverse_cols().to_owned();
+    let changed = correspond(&a, &altered, &sy, &opts).unwrap();
+    assert_eq!(changed.features_stored, [true, true]);
+    assert_ne!(changed.processing_map, plain_a.processing_map);
+
+    let mut in_memory = px.clone();
+    assert!(attach_network_features(&untrained_model(&cfg), &mut in_memory).is_err());
+    assert!(in_memory.network_features.is_none());
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -229,6 +229,9 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                 "selection": c.selection,
                 "fmap_orientation": c.fmap_orientation,
                 "fmap_iterations": c.fmap_iterations,
+                // whether each shape's network features were read from its shape file
+                // (`preprocess --model`) instead of computed
+                "features_stored": {"source": c.features_stored[0], "target": c.features_stored[1]},
                 "precision": model.precision.name(),
                 "amx_tiles": model.precision == heatcorr::fmnet::host_net::Precision::Bf16
                     && heatcorr::fmnet::bf16_product::uses_tiles(),

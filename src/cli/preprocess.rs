@@ -85,6 +85,12 @@ pub struct PreprocessArgs {
     /// when --k is at least that, else none.
     #[arg(long)]
     pub orientation_k: Option<usize>,
+    /// With --out: also run this model's network on the shape and keep its features in the file
+    /// (about 0.3 MB for k = 120), so that `match` with the same model (the same weights, card and
+    /// precision) reads them instead of running the network on this shape: for a shape matched
+    /// many times, such as a template. With another model `match` ignores them and runs its own.
+    #[arg(long, value_name = "MODEL_DIR")]
+    pub model: Option<PathBuf>,
     /// Write the stiffness (W.mtx) and lumped mass (M.mtx) of the processing mesh in Matrix Market
     /// format into this directory, for external tools.
     #[arg(long)]
@@ -107,6 +113,11 @@ pub struct PreprocessArgs {
 pub const DEFAULT_ORIENTATION_K: usize = 120;
 
 pub fn run(args: PreprocessArgs) -> Result<(), String> {
+    if args.model.is_some() && args.out.is_none() {
+        return Err(
+            "--model keeps the network's features in the shape file: it needs --out".into(),
+        );
+    }
     // refused before the work, not after it
     let export_format = match &args.export_mesh {
         Some(p) => Some(heatcorr::mesh::io::format_from_extension(p).ok_or_else(|| {
@@ -147,6 +158,20 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
             }
             heatcorr::correspond::attach_orientation_operators(&mut shape, k)
                 .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
+        }
+        if let Some(dir) = &args.model {
+            let model = heatcorr::fmnet::load_model(dir)
+                .map_err(|e| format!("model {}: {e}", dir.display()))?;
+            // the model's solve reads the orientation operators in its own basis: kept too, so
+            // that `match` computes neither
+            let has_ops = shape.orientation.as_ref().is_some_and(|o| o.k == model.k);
+            if model.fmap_orientation() > 0.0 && !has_ops {
+                heatcorr::correspond::attach_orientation_operators(&mut shape, model.k)
+                    .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
+            }
+            heatcorr::correspond::attach_network_features(&model, &mut shape).map_err(|e| {
+                format!("{} with model {}: {e}", args.mesh.display(), dir.display())
+            })?;
         }
         heatcorr::fsutil::write_atomic(out, &shape.to_bytes())
             .map_err(|e| format!("cannot write {}: {e}", out.display()))?;

@@ -64,6 +64,25 @@ impl FmNetModel {
         })
     }
 
+    /// Names what this model's network pass computes, for features kept with a shape
+    /// ([`crate::shape::NetworkFeatures`]): the SHA-256 of its weights' digest, every card field the
+    /// pass reads (architecture, k, input diffusion) and the inference precision, with the bf16
+    /// kernel this machine runs (the kernels round differently). Features under another key are not
+    /// this model's. None for a model made in memory, whose weights have no name.
+    pub fn feature_key(&self) -> Option<String> {
+        let bf16_kernel = (self.precision == Precision::Bf16)
+            .then(|| super::bf16_product::Bf16Kernel::best().name());
+        let what = serde_json::json!({
+            "weights_sha256": self.weights_sha256.as_ref()?,
+            "config": self.config,
+            "k": self.k,
+            "input_diffusion": self.input_diffusion,
+            "precision": self.precision.name(),
+            "bf16_kernel": bf16_kernel,
+        });
+        Some(sha256_hex(what.to_string().as_bytes()))
+    }
+
     /// Weight of the orientation-aware term in the solve used in training (0: plain least
     /// squares): the solve inference uses unless told otherwise.
     pub fn fmap_orientation(&self) -> f64 {
