@@ -23,6 +23,13 @@
 # default's figures on the 90 pairs: twin10000_continued/twin_w10000_continued3200.validation90.json,
 # 5.03 alone and 2.006 with zoomout-select). The test pairs are run once after validation whatever
 # its outcome and not used to choose.
+# Outcome (2026-12-22 09:38 UTC; training 2340 s on a 2-core AMD EPYC of the Zen 3 generation, shared
+# with a build and tests for its first 400 iterations; validation loss at t = 0.001 67.4 -> 69.7 ->
+# 66.4 -> 64.8 -> 67.3 at iterations 0/500/1000/1500/1600): on the 90 pairs 4.46 alone / 1.80
+# zoomout / 1.769 zoomout-select against the default's 5.03 / 2.21 / 2.006: better in both rule
+# columns (and in the third), so it is the default now (models/default; the 3200-iteration
+# model's weights stay in the history at bfc5a8b). Test, once: 2.52 (intra 2.03 / inter 3.02) /
+# 1.08 / 0.932 (the default before 2.95 / 1.49 / 0.925).
 # Usage: eval/experiments/twin10000_continued2.sh OUT_DIR train|validation|test
 #        (release build; CACHE=dir reuses preprocessed shapes and twins; INIT=dir the model to
 #        continue, default models/default)
