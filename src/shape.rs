@@ -452,17 +452,7 @@ impl Shape {
         records(src, k, 8, |b| {
             eigenvalues.extend(b.chunks_exact(8).map(|c| f64_at(c, 0)))
         })?;
-        let mut eigenvectors = faer::Mat::<f64>::zeros(n, k);
-        for j in 0..k {
-            f64s_into(
-                src,
-                eigenvectors
-                    .col_mut(j)
-                    .try_as_col_major_mut()
-                    .unwrap()
-                    .as_slice_mut(),
-            )?;
-        }
+        let eigenvectors = matrix_from(src, n, k)?;
         let mut shot = Vec::with_capacity(n * 352);
         records(src, n * 352, 4, |b| {
             shot.extend(b.chunks_exact(4).map(|c| f32_at(c, 0)))
@@ -474,39 +464,18 @@ impl Shape {
         let orientation = match h.orientation {
             None => None,
             Some(_) => {
-                let mut ops = Vec::with_capacity(no);
-                for _ in 0..no {
-                    let mut op = faer::Mat::<f64>::zeros(ko, ko);
-                    for j in 0..ko {
-                        f64s_into(
-                            src,
-                            op.col_mut(j).try_as_col_major_mut().unwrap().as_slice_mut(),
-                        )?;
-                    }
-                    ops.push(op);
-                }
+                let ops = (0..no)
+                    .map(|_| matrix_from(src, ko, ko))
+                    .collect::<Result<_, _>>()?;
                 Some(OrientationOperators { k: ko, ops })
             }
         };
         let network_features = match h.network_features {
             None => None,
-            Some(f) => {
-                let mut coefficients = faer::Mat::<f64>::zeros(kf, wf);
-                for j in 0..wf {
-                    f64s_into(
-                        src,
-                        coefficients
-                            .col_mut(j)
-                            .try_as_col_major_mut()
-                            .unwrap()
-                            .as_slice_mut(),
-                    )?;
-                }
-                Some(NetworkFeatures {
-                    model_key: f.model_key,
-                    coefficients,
-                })
-            }
+            Some(f) => Some(NetworkFeatures {
+                model_key: f.model_key,
+                coefficients: matrix_from(src, kf, wf)?,
+            }),
         };
         if faces.iter().flatten().any(|&v| v as usize >= n) {
             return Err(ShapeFileError::Corrupt("face index out of range".into()));
@@ -541,6 +510,22 @@ impl Shape {
             network_features,
         })
     }
+}
+
+/// An `rows` x `cols` f64 matrix stored column by column, from `src`.
+fn matrix_from(
+    src: &mut impl Source,
+    rows: usize,
+    cols: usize,
+) -> Result<faer::Mat<f64>, ShapeFileError> {
+    let mut m = faer::Mat::<f64>::zeros(rows, cols);
+    for j in 0..cols {
+        f64s_into(
+            src,
+            m.col_mut(j).try_as_col_major_mut().unwrap().as_slice_mut(),
+        )?;
+    }
+    Ok(m)
 }
 
 /// Whether `prefix` (a file's first bytes, at least 8) starts like a shape file: its magic,
