@@ -24,6 +24,13 @@
 # the 90 pairs: twin10000_continued2/twin_w10000_continued4800.validation90.json, 4.46 alone and
 # 1.769 with zoomout-select). The test pairs are run once after validation whatever its outcome and
 # not used to choose.
+# Outcome (2026-12-22 11:43 UTC; training 1596 s on a 2-core AMD EPYC of the Zen 3 generation,
+# alone on it; validation loss at t = 0.001 69.0 -> 66.5 -> 68.8 -> 67.8 -> 69.5 at iterations
+# 0/500/1000/1500/1600): on the 90 pairs 3.64 alone / 1.75 zoomout / 1.707 zoomout-select against
+# the default's 4.46 / 1.80 / 1.769: better in both rule columns (and in the third), so it is the
+# default now (models/default; the 4800-iteration model's weights stay in the history at c508414).
+# Test, once: 2.07 (intra 1.62 / inter 2.53) / 0.88 / 0.940 (the default before 2.52 / 1.08 /
+# 0.932).
 # Usage: eval/experiments/twin10000_continued2.sh OUT_DIR train|validation|test
 #        (release build; CACHE=dir reuses preprocessed shapes and twins; INIT=dir the model to
 #        continue, default models/default)
