@@ -135,12 +135,15 @@ components:
           description: |
             Only with refine zoomout-select: the orientation score of the ZoomOut answer
             from each start, in [-1, 1] (+1: the map keeps orientation everywhere, -1: mirrors
-            everywhere; a map with a part swapped left for right scores lower), and the start kept.
+            everywhere; a map with a part swapped left for right scores lower), and the start kept:
+            the better of the descriptors' and features' answers if it scores higher than the
+            network's by more than margin, else the network's.
           properties:
             network: {$ref: "#/components/schemas/OrientationScore"}
             descriptors: {$ref: "#/components/schemas/OrientationScore"}
             features: {$ref: "#/components/schemas/OrientationScore"}
             chosen: {type: string, enum: [network, descriptors, features]}
+            margin: {type: number, description: "how much higher another start's score had to be than the network's to replace it"}
         model: {type: string}
         timings_ms:
           type: object

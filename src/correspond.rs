@@ -38,6 +38,15 @@ pub enum Refine {
 /// sqrt(area) on FAUST).
 pub const ORIENTATION_RINGS: usize = 3;
 
+/// How much higher another start's orientation score must be than the network's for
+/// [`Refine::ZoomoutSelect`] to keep that start's answer instead (see
+/// [`CorrespondOptions::select_margin`]). WHY a margin: the score counts the source vertices whose
+/// map keeps orientation, so two maps that differ by a few dozen vertices' signs (0.01 is about 34
+/// of 6890) are the same answer to it, and a start that wins by such a difference has no claim to
+/// be the better map; a map with a swapped limb loses a few hundred. Chosen on the training pairs
+/// (docs/RESULTS.md "The selection's margin").
+pub const SELECT_MARGIN: f64 = 0.0;
+
 /// What [`Refine::ZoomoutSelect`] compared: the orientation score of each start's ZoomOut answer.
 #[derive(Clone, Debug, Serialize)]
 pub struct Selection {
@@ -49,6 +58,8 @@ pub struct Selection {
     pub features: OrientationScore,
     /// `"network"`, `"descriptors"` or `"features"`.
     pub chosen: &'static str,
+    /// The margin another start had to beat the network's score by ([`SELECT_MARGIN`]).
+    pub margin: f64,
 }
 
 /// Options of [`correspond`].
@@ -74,6 +85,10 @@ pub struct CorrespondOptions {
     /// round(k slope) columns of its C). `None`: with `partial_source` the part's area over the
     /// whole's ([`partial_slope`]), else 1 (square maps).
     pub zoomout_slope: Option<f64>,
+    /// With [`Refine::ZoomoutSelect`]: the descriptors' or features' answer replaces the network's
+    /// only if its orientation score is higher by more than this (in [0, 2]); `None`:
+    /// [`SELECT_MARGIN`].
+    pub select_margin: Option<f64>,
 }
 
 /// The maps' slope for a partial source ([`CorrespondOptions::zoomout_slope`]): its area over the
@@ -496,6 +511,13 @@ fn correspond_from_features(
     )?;
     timings.point_map = ms(t);
 
+    let margin = opts.select_margin.unwrap_or(SELECT_MARGIN);
+    if !(0.0..=2.0).contains(&margin) {
+        return Err(crate::matching::MatchingError::InvalidParameter {
+            what: format!("the selection's margin must lie in [0, 2] (got {margin})"),
+        }
+        .into());
+    }
     let mut confidence_override = None;
     let mut selection = None;
     if opts.refine != Refine::None {
@@ -540,20 +562,23 @@ fn correspond_from_features(
                 score(&from_shot.0)?,
                 score(&from_features.0)?,
             );
-            // the highest score; ties go to the network's answer, then to SHOT's
+            // the better of the two other starts (ties to SHOT's) replaces the network's answer
+            // if it scores higher by more than the margin
             let mut chosen = "network";
-            let mut best = network.score;
-            if descriptors.score > best {
-                (chosen, best, answer) = ("descriptors", descriptors.score, from_shot);
-            }
-            if features.score > best {
-                (chosen, answer) = ("features", from_features);
+            let (other, other_score, other_answer) = if features.score > descriptors.score {
+                ("features", features.score, from_features)
+            } else {
+                ("descriptors", descriptors.score, from_shot)
+            };
+            if other_score > network.score + margin {
+                (chosen, answer) = (other, other_answer);
             }
             selection = Some(Selection {
                 network,
                 descriptors,
                 features,
                 chosen,
+                margin,
             });
         }
         confidence_override = Some(answer.1);

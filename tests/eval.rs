@@ -473,6 +473,65 @@ fn zoomout_select_from_kept_features_equals_the_cached_path() {
     assert_eq!(direct.confidence, cached.confidence);
 }
 
+/// `zoomout-select`'s margin: another start's answer replaces the network's only if it scores higher
+/// by more than the margin. At margin 0 the best-scored start wins; at a margin just above the
+/// winner's lead the network's ZoomOut answer comes back (the same map as `Refine::Zoomout`); a
+/// margin outside [0, 2] is an error.
+#[test]
+fn zoomout_select_keeps_the_network_answer_within_the_margin() {
+    use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
+
+    let x = bumpy(3);
+    let y = generate::bend(&x, 0.6);
+    // an untrained model: its start is a poor one, so another start can win the selection
+    let model = small_model(20, 40);
+    let (sx, sy) = (shape(&x, 40), shape(&y, 40));
+    let select = |margin| CorrespondOptions {
+        refine: Refine::ZoomoutSelect,
+        select_margin: Some(margin),
+        ..CorrespondOptions::default()
+    };
+    let zoomout = correspond(
+        &model,
+        &sx,
+        &sy,
+        &CorrespondOptions {
+            refine: Refine::Zoomout,
+            ..CorrespondOptions::default()
+        },
+    )
+    .unwrap();
+    let free = correspond(&model, &sx, &sy, &select(0.0)).unwrap();
+    let sel = free.selection.as_ref().unwrap();
+    assert_eq!(sel.margin, 0.0);
+    let (other, other_score) = if sel.features.score > sel.descriptors.score {
+        ("features", sel.features.score)
+    } else {
+        ("descriptors", sel.descriptors.score)
+    };
+    let lead = other_score - sel.network.score;
+    assert!(
+        lead > 0.0,
+        "the untrained network's start won ({sel:?}): the test needs a pair where it loses"
+    );
+    assert_eq!(sel.chosen, other);
+    assert_ne!(free.map, zoomout.map, "the other start gave the network's map");
+    // within the margin: the network's ZoomOut answer
+    let held = correspond(&model, &sx, &sy, &select(lead * 1.01)).unwrap();
+    let hsel = held.selection.as_ref().unwrap();
+    assert_eq!(hsel.chosen, "network");
+    assert_eq!(hsel.margin, lead * 1.01);
+    assert_eq!(held.map, zoomout.map);
+    assert_eq!(held.confidence, zoomout.confidence);
+    // just under the lead: still the other start
+    let under = correspond(&model, &sx, &sy, &select(lead * 0.99)).unwrap();
+    assert_eq!(under.selection.as_ref().unwrap().chosen, other);
+    assert_eq!(under.map, free.map);
+    for bad in [-0.01, 2.5, f64::NAN] {
+        assert!(correspond(&model, &sx, &sy, &select(bad)).is_err(), "margin {bad}");
+    }
+}
+
 /// `partial_source` solves the pullback: C_YX from `A ~= C_YX B` (normal equations
 /// `C_YX^T = (B B^T + eps I)^-1 B A^T`, the same ridge as the forward solve), and maps with C_YX^T
 /// where C_XY stands. Checked against that dense solve on a bent pair, whose C is not symmetric, so

@@ -1681,13 +1681,16 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     for (start, score) in starts.iter().zip(&scores) {
         assert!(*score > 0.8, "{start} start: orientation score {score}");
     }
-    // the highest score, the earlier start on ties
-    let mut best = 0;
-    for i in 1..starts.len() {
-        if scores[i] > scores[best] {
-            best = i;
-        }
-    }
+    // the better of the SHOT and feature starts (SHOT's on ties) if it beats the network's score
+    // by more than the margin, else the network's
+    let margin = selection["margin"].as_f64().unwrap();
+    assert_eq!(margin, heatcorr::correspond::SELECT_MARGIN);
+    let other = if scores[2] > scores[1] { 2 } else { 1 };
+    let best = if scores[other] > scores[0] + margin {
+        other
+    } else {
+        0
+    };
     assert_eq!(selection["chosen"], starts[best], "{selection}");
     assert!(zoom["selection"].is_null());
 

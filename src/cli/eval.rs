@@ -95,6 +95,10 @@ pub struct EvalArgs {
     /// size, in (0, 1]. Default: with --partial-source the part's area over the whole's, else 1.
     #[arg(long)]
     pub zoomout_slope: Option<f64>,
+    /// `network-zoomout-select`: how much higher another start's orientation score must be than
+    /// the network's to replace its answer (`match --select-margin`). Default: the service's.
+    #[arg(long)]
+    pub select_margin: Option<f64>,
     /// Precision of the network's products (`match --precision`). Default: the model's.
     #[arg(long)]
     pub precision: Option<heatcorr::fmnet::host_net::Precision>,
@@ -412,6 +416,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                         fmap_orientation: args.fmap_orientation,
                         partial_source: args.partial_source,
                         zoomout_slope: args.zoomout_slope,
+                        select_margin: args.select_margin,
                     };
                     let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
                     selection = c.selection.clone();
@@ -597,6 +602,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "sample": args.sample,
             "precision": model.precision.name(),
             "threads": rayon::current_num_threads(),
+            "select_margin": args.select_margin.unwrap_or(heatcorr::correspond::SELECT_MARGIN),
             "partial": partial_json,
             "results": out,
         }))

@@ -47,6 +47,11 @@ pub struct MatchArgs {
     /// made by `preprocess --part-of TGT`. For two complete shapes leave it off.
     #[arg(long)]
     pub partial_source: bool,
+    /// With `--refine zoomout-select`: how much higher the SHOT or feature start's orientation
+    /// score must be than the network's to replace its answer, in [0, 2]. Default: the service's
+    /// (docs/RESULTS.md "The selection's margin").
+    #[arg(long)]
+    pub select_margin: Option<f64>,
     /// Precision of the network's products: f32, or bf16 inputs with f32 sums (on Intel AMX tiles
     /// where the CPU has them, else the same rounding in f32 products). Default: the model card's
     /// `inference_precision`.
@@ -146,6 +151,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         fmap_orientation: args.fmap_orientation,
         partial_source: args.partial_source,
         zoomout_slope: None,
+        select_margin: args.select_margin,
     };
     let mut optimize_json = serde_json::Value::Null;
     let model = if args.optimize > 0 {
