@@ -515,7 +515,10 @@ fn zoomout_select_keeps_the_network_answer_within_the_margin() {
         "the untrained network's start won ({sel:?}): the test needs a pair where it loses"
     );
     assert_eq!(sel.chosen, other);
-    assert_ne!(free.map, zoomout.map, "the other start gave the network's map");
+    assert_ne!(
+        free.map, zoomout.map,
+        "the other start gave the network's map"
+    );
     // within the margin: the network's ZoomOut answer
     let held = correspond(&model, &sx, &sy, &select(lead * 1.01)).unwrap();
     let hsel = held.selection.as_ref().unwrap();
@@ -528,7 +531,10 @@ fn zoomout_select_keeps_the_network_answer_within_the_margin() {
     assert_eq!(under.selection.as_ref().unwrap().chosen, other);
     assert_eq!(under.map, free.map);
     for bad in [-0.01, 2.5, f64::NAN] {
-        assert!(correspond(&model, &sx, &sy, &select(bad)).is_err(), "margin {bad}");
+        assert!(
+            correspond(&model, &sx, &sy, &select(bad)).is_err(),
+            "margin {bad}"
+        );
     }
 }
 

@@ -392,3 +392,83 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("cannot read"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// With --out, `preprocess` keeps the network features of the model `match` uses by default
+/// (models/default), so that `match` on two such files skips the network (`features_stored`);
+/// `--no-features` keeps none; a shape the default model does not fit (a smaller --k) or a
+/// default model that cannot be loaded is written without them and a note says so, while a model
+/// named with --model that cannot be used is an error that writes nothing.
+#[test]
+fn preprocess_keeps_the_default_models_features_unless_told_not_to() {
+    let dir = std::env::temp_dir().join(format!("heatcorr-features-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mesh = dir.join("shape.obj");
+    std::fs::write(&mesh, io::write_mesh(&test_shape(), Format::Obj)).unwrap();
+    let run = |out: &std::path::Path, extra: &[&str], model_env: Option<&str>| {
+        let mut c = bin();
+        c.args(["preprocess", mesh.to_str().unwrap(), "--json", "--out"])
+            .arg(out)
+            .args(extra)
+            .env_remove("HEATCORR_MODEL");
+        if let Some(m) = model_env {
+            c.env("HEATCORR_MODEL", m);
+        }
+        let o = c.output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(!err.contains("panicked"), "{err}");
+        (o, err)
+    };
+    let stored = |p: &std::path::Path| {
+        Shape::from_bytes(&std::fs::read(p).unwrap())
+            .unwrap()
+            .network_features
+            .is_some()
+    };
+    let (a, b) = (dir.join("a.hcs"), dir.join("b.hcs"));
+    for out in [&a, &b] {
+        let (o, err) = run(out, &[], None);
+        assert!(o.status.success(), "{err}");
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(v["network_features"], "models/default");
+        assert!(stored(out));
+    }
+    let o = bin()
+        .args(["match", a.to_str().unwrap(), b.to_str().unwrap(), "--json"])
+        .env_remove("HEATCORR_MODEL")
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["features_stored"]["source"], true, "{j}");
+    assert_eq!(j["features_stored"]["target"], true, "{j}");
+
+    let none = dir.join("none.hcs");
+    let (o, err) = run(&none, &["--no-features"], None);
+    assert!(o.status.success(), "{err}");
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(v["network_features"].is_null());
+    assert!(!stored(&none));
+    // the default model needs 120 eigenpairs: with 40 the shape is written without, and a note says so
+    let (o, err) = run(&none, &["--k", "40"], None);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("no network features kept"), "{err}");
+    assert!(!stored(&none));
+    let (o, err) = run(&none, &[], Some(dir.join("no-model").to_str().unwrap()));
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("no network features kept"), "{err}");
+    assert!(!stored(&none));
+    // a model named on the command line must be usable: an error, the earlier file left as it was
+    let before = std::fs::read(&a).unwrap();
+    let (o, err) = run(
+        &a,
+        &["--model", dir.join("no-model").to_str().unwrap()],
+        None,
+    );
+    assert!(!o.status.success());
+    assert!(err.contains("no-model"), "{err}");
+    assert_eq!(std::fs::read(&a).unwrap(), before);
+    let (o, err) = run(&a, &["--k", "40", "--model", "models/default"], None);
+    assert!(!o.status.success(), "{err}");
+    assert_eq!(std::fs::read(&a).unwrap(), before);
+    std::fs::remove_dir_all(&dir).unwrap();
+}

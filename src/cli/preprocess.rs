@@ -5,7 +5,7 @@ use heatcorr::mesh::io::ReadOptions;
 use heatcorr::pipeline;
 use heatcorr::shape::PreprocessParams;
 use heatcorr::spectral::{LaplacianKind, MassKind};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum LaplacianArg {
@@ -85,12 +85,18 @@ pub struct PreprocessArgs {
     /// when --k is at least that, else none.
     #[arg(long)]
     pub orientation_k: Option<usize>,
-    /// With --out: also run this model's network on the shape and keep its features in the file
-    /// (about 0.3 MB for k = 120), so that `match` with the same model (the same weights, card and
-    /// precision) reads them instead of running the network on this shape: for a shape matched
-    /// many times, such as a template. With another model `match` ignores them and runs its own.
+    /// With --out: the model whose network features are kept in the file (about 0.3 MB for
+    /// k = 120), so that `match` with the same model (the same weights, card and precision) reads
+    /// them instead of running the network on this shape (the network is per shape: FM-Net is
+    /// Siamese, only the functional map couples the two). With another model `match` ignores them
+    /// and runs its own. Default: the model `match` uses by default ($HEATCORR_MODEL, else
+    /// models/default), skipped with a note when it cannot be loaded or does not fit the shape
+    /// (a smaller --k); a model named here that cannot be used is an error.
     #[arg(long, value_name = "MODEL_DIR")]
     pub model: Option<PathBuf>,
+    /// With --out: keep no network features (`match` then runs the network on this shape).
+    #[arg(long, conflicts_with = "model")]
+    pub no_features: bool,
     /// Write the stiffness (W.mtx) and lumped mass (M.mtx) of the processing mesh in Matrix Market
     /// format into this directory, for external tools.
     #[arg(long)]
@@ -142,6 +148,7 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
     let (mut shape, report) =
         pipeline::preprocess_at_area(&bytes, hint, &params, &limits, reference_area)
             .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
+    let mut features = None;
     if let Some(out) = &args.out {
         let orientation_k = match args.orientation_k {
             Some(k) => k,
@@ -159,19 +166,19 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
             heatcorr::correspond::attach_orientation_operators(&mut shape, k)
                 .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
         }
-        if let Some(dir) = &args.model {
-            let model = heatcorr::fmnet::load_model(dir)
-                .map_err(|e| format!("model {}: {e}", dir.display()))?;
-            // the model's solve reads the orientation operators in its own basis: kept too, so
-            // that `match` computes neither
-            let has_ops = shape.orientation.as_ref().is_some_and(|o| o.k == model.k);
-            if model.fmap_orientation() > 0.0 && !has_ops {
-                heatcorr::correspond::attach_orientation_operators(&mut shape, model.k)
-                    .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
+        if !args.no_features {
+            let (dir, named) = match &args.model {
+                Some(dir) => (dir.clone(), true),
+                None => (default_model(), false),
+            };
+            match with_network_features(&shape, &dir) {
+                Ok(s) => (shape, features) = (s, Some(dir)),
+                Err(e) if named => return Err(format!("{}: {e}", args.mesh.display())),
+                Err(e) => eprintln!(
+                    "note: {}: no network features kept ({e}); `match` will run the network on it",
+                    args.mesh.display()
+                ),
             }
-            heatcorr::correspond::attach_network_features(&model, &mut shape).map_err(|e| {
-                format!("{} with model {}: {e}", args.mesh.display(), dir.display())
-            })?;
         }
         heatcorr::fsutil::write_atomic(out, &shape.to_bytes())
             .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
@@ -185,10 +192,9 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
             .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
     }
     if args.json {
-        println!(
-            "{}",
-            serde_json::to_string(&report).map_err(|e| e.to_string())?
-        );
+        let mut j = serde_json::to_value(&report).map_err(|e| e.to_string())?;
+        j["network_features"] = serde_json::json!(features.map(|d| d.display().to_string()));
+        println!("{j}");
     } else {
         println!(
             "{}: {} vertices, {} faces -> {} processing vertices; {} eigenpairs (lambda_max {:.1}), residual {:.1e}, orthonormality {:.1e}; {} invalid SHOT; {:.0} ms",
@@ -206,8 +212,38 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
         for w in &report.warnings {
             println!("warning: {}", serde_json::to_string(w).unwrap_or_default());
         }
+        if let Some(d) = features {
+            println!("network features of model {} kept", d.display());
+        }
     }
     Ok(())
+}
+
+/// The model `match` uses when none is named.
+fn default_model() -> PathBuf {
+    std::env::var_os("HEATCORR_MODEL")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(super::match_cmd::DEFAULT_MODEL))
+}
+
+/// The shape with the spectral features of the model in `dir` kept, and the orientation operators
+/// that model's solve reads in its own basis (so that `match` computes neither); on an error the
+/// shape is left as it was.
+fn with_network_features(
+    shape: &heatcorr::shape::Shape,
+    dir: &Path,
+) -> Result<heatcorr::shape::Shape, String> {
+    let model =
+        heatcorr::fmnet::load_model(dir).map_err(|e| format!("model {}: {e}", dir.display()))?;
+    let mut s = shape.clone();
+    let has_ops = s.orientation.as_ref().is_some_and(|o| o.k == model.k);
+    if model.fmap_orientation() > 0.0 && !has_ops {
+        heatcorr::correspond::attach_orientation_operators(&mut s, model.k)
+            .map_err(|e| format!("with model {}: {e}", dir.display()))?;
+    }
+    heatcorr::correspond::attach_network_features(&model, &mut s)
+        .map_err(|e| format!("with model {}: {e}", dir.display()))?;
+    Ok(s)
 }
 
 /// W and M of the shape's processing mesh (the operator its eigenbasis solves) as Matrix Market files.
