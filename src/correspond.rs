@@ -40,11 +40,11 @@ pub const ORIENTATION_RINGS: usize = 3;
 
 /// How much higher another start's orientation score must be than the network's for
 /// [`Refine::ZoomoutSelect`] to keep that start's answer instead (see
-/// [`CorrespondOptions::select_margin`]). WHY a margin: the score counts the source vertices whose
-/// map keeps orientation, so two maps that differ by a few dozen vertices' signs (0.01 is about 34
-/// of 6890) are the same answer to it, and a start that wins by such a difference has no claim to
-/// be the better map; a map with a swapped limb loses a few hundred. Chosen on the training pairs
-/// (docs/RESULTS.md "The selection's margin").
+/// [`CorrespondOptions::select_margin`]). The score counts source vertices whose map keeps
+/// orientation (a lead of 0.01 is about 34 of 6890), so a small lead looked like noise; but on the
+/// 40 training pairs the starts chosen by small leads were still the better maps on the whole, and
+/// of the margins 0 to 0.08 the lowest error was at 0 (docs/RESULTS.md "The selection's margin"):
+/// the highest score wins.
 pub const SELECT_MARGIN: f64 = 0.0;
 
 /// What [`Refine::ZoomoutSelect`] compared: the orientation score of each start's ZoomOut answer.

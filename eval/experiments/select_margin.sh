@@ -18,6 +18,9 @@
 # A margin's figure is computed from one run at margin 0: with margin d the answer is the network's
 # ZoomOut (the network-zoomout method's map, which the selection computes the same way) wherever
 # the kept start's lead is at most d, else the selection's. The test run uses --select-margin itself.
+# Outcome (2026-12-22 14:16 UTC, the 6400-iteration default): on the 40 training pairs margin 0 gave
+# the lowest error (1.060; 0.0025-0.08: 1.068-1.076, ZoomOut alone 1.076), so the default stays 0
+# (the highest score wins). Test, once, at 0: 0.940, the same per pair as the default's own test run.
 # Usage: eval/experiments/select_margin.sh OUT_DIR train|validation|test [MARGIN]
 #        (release build; MODEL=dir, default models/default; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail

@@ -24,6 +24,14 @@
 # the 90 pairs: twin10000_continued3/twin_w10000_continued6400.validation90.json, 3.64 alone and
 # 1.707 with zoomout-select). The test pairs are run once after validation whatever its outcome and
 # not used to choose.
+# Outcome (2026-12-22 13:53 UTC; training 2416 s on a 2-core AMD EPYC of the Zen 3 generation,
+# sharing it with a debug build and tests for most of the run; validation loss at t = 0.001
+# 66.3 -> 65.5 -> 63.1 -> 64.5 -> 63.7 at iterations 0/500/1000/1500/1600): on the 90 pairs 3.41
+# alone / 1.97 zoomout / 1.917 zoomout-select against the default's 3.64 / 1.75 / 1.707: better
+# alone, worse with zoomout-select (ZoomOut failed on pairs with remeshed 073, 073 -> 077 1.91 ->
+# 13.96), so the rule is not met and the default stays the 6400-iteration model. Test, once: 1.83
+# (intra 1.42 / inter 2.23) / 0.884 / 0.939 (the default: 2.07 / 0.88 / 0.940). The weights were not
+# committed (the script and seed make them again).
 # Usage: eval/experiments/twin10000_continued4.sh OUT_DIR train|validation|test
 #        (release build; CACHE=dir reuses preprocessed shapes and twins; INIT=dir the model to
 #        continue, default models/default)
