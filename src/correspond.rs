@@ -58,7 +58,8 @@ pub struct Selection {
     pub features: OrientationScore,
     /// `"network"`, `"descriptors"` or `"features"`.
     pub chosen: &'static str,
-    /// The margin another start had to beat the network's score by ([`SELECT_MARGIN`]).
+    /// The margin another start had to beat the network's score by
+    /// ([`CorrespondOptions::select_margin`], by default [`SELECT_MARGIN`]).
     pub margin: f64,
 }
 

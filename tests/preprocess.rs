@@ -264,12 +264,18 @@ fn bin() -> std::process::Command {
     std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
 }
 
-#[test]
-fn preprocess_command_prints_the_report_and_writes_the_shape() {
-    let dir = std::env::temp_dir().join(format!("heatcorr-cli-{}", std::process::id()));
+/// A fresh temporary directory of this test process, with `test_shape()` in it as `shape.obj`.
+fn dir_with_test_mesh(name: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = std::env::temp_dir().join(format!("heatcorr-{name}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let mesh = dir.join("shape.obj");
     std::fs::write(&mesh, io::write_mesh(&test_shape(), Format::Obj)).unwrap();
+    (dir, mesh)
+}
+
+#[test]
+fn preprocess_command_prints_the_report_and_writes_the_shape() {
+    let (dir, mesh) = dir_with_test_mesh("cli");
     let out = dir.join("shape.hcs");
     let o = bin()
         .args([
@@ -400,10 +406,7 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
 /// named with --model that cannot be used is an error that writes nothing.
 #[test]
 fn preprocess_keeps_the_default_models_features_unless_told_not_to() {
-    let dir = std::env::temp_dir().join(format!("heatcorr-features-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let mesh = dir.join("shape.obj");
-    std::fs::write(&mesh, io::write_mesh(&test_shape(), Format::Obj)).unwrap();
+    let (dir, mesh) = dir_with_test_mesh("features");
     let run = |out: &std::path::Path, extra: &[&str], model_env: Option<&str>| {
         let mut c = bin();
         c.args(["preprocess", mesh.to_str().unwrap(), "--json", "--out"])
