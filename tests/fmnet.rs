@@ -10,7 +10,7 @@ use heatcorr::fmnet::fmap_layer::{
     functional_map, functional_map_host, normalised_eigenvalues, LaplacianReg,
 };
 use heatcorr::fmnet::loss::*;
-use heatcorr::fmnet::soft_map::soft_correspondence;
+use heatcorr::fmnet::soft_map::{soft_correspondence, SoftMapHost};
 use heatcorr::fmnet::*;
 use heatcorr::mesh::generate::{bend, icosphere, torus};
 use heatcorr::mesh::TriMesh;
@@ -684,6 +684,7 @@ fn host_step_gradients_match_burn_autodiff() {
 
 // ---------- soft map and losses against dense f64 loops ----------
 
+#[derive(Clone)]
 struct Dense {
     phi_x: Mat<f64>,
     phi_y: Mat<f64>,
@@ -776,6 +777,129 @@ fn soft_map_matches_its_definition() {
         let s: f64 = (0..q.nrows()).map(|y| q[(y, x)]).sum();
         assert!((s - 1.0).abs() < 1e-5);
     }
+}
+
+/// The heat-kernel loss as a function of C by the definitions (f64; faer for the m x m products).
+fn dense_heat_loss_of_map(d: &Dense, c: &Mat<f64>, t: f64) -> f64 {
+    let q = dense_q(&Dense {
+        c: c.clone(),
+        ..d.clone()
+    });
+    let (hx, hy) = (
+        dense_heat(&d.phi_x, &d.ev_x, t),
+        dense_heat(&d.phi_y, &d.ev_y, t),
+    );
+    let pulled = q.transpose() * &hy * &q;
+    let mx = d.phi_x.nrows() as f64;
+    (&hx - &pulled).squared_norm_l2() / (mx * mx)
+}
+
+/// The CPU training step's heat term (host soft map, Gram form of the loss, hand-written backward
+/// pass) against the definitions: Q, the value, and dL/dC against central differences of the
+/// dense f64 loss in every entry of C.
+#[test]
+fn host_heat_term_matches_the_definitions_and_finite_differences() {
+    let d = dense_case();
+    let t = 0.03;
+    let soft = SoftMapHost::new(d.phi_y.as_ref(), d.c.as_ref(), d.phi_x.as_ref());
+    let qd = dense_q(&d);
+    let q = soft.q();
+    let q_err = (0..qd.nrows())
+        .flat_map(|i| (0..qd.ncols()).map(move |j| (i, j)))
+        .map(|(i, j)| (q[(i, j)] as f64 - qd[(i, j)]).abs())
+        .fold(0.0, f64::max);
+    assert!(q_err < 1e-5, "Q off by {q_err}");
+    let (value, dq) = heat_kernel_loss_host(
+        q,
+        d.phi_x.as_ref(),
+        &d.ev_x,
+        d.phi_y.as_ref(),
+        &d.ev_y,
+        t,
+        true,
+    );
+    let dense = dense_heat_loss_of_map(&d, &d.c, t);
+    assert!(
+        dense > 0.0 && (value - dense).abs() < 1e-4 * dense,
+        "{value} vs {dense}"
+    );
+    let (value_only, none) = heat_kernel_loss_host(
+        q,
+        d.phi_x.as_ref(),
+        &d.ev_x,
+        d.phi_y.as_ref(),
+        &d.ev_y,
+        t,
+        false,
+    );
+    assert!(none.is_none() && value_only == value);
+    let grad = soft.pullback(dq.expect("asked for the gradient"), d.phi_y.as_ref());
+    let h = 1e-5;
+    let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
+    for i in 0..d.c.nrows() {
+        for j in 0..d.c.ncols() {
+            let (mut cp, mut cm) = (d.c.clone(), d.c.clone());
+            cp[(i, j)] += h;
+            cm[(i, j)] -= h;
+            let fd = (dense_heat_loss_of_map(&d, &cp, t) - dense_heat_loss_of_map(&d, &cm, t))
+                / (2.0 * h);
+            worst = worst.max((fd - grad[(i, j)]).abs());
+            largest = largest.max(fd.abs());
+        }
+    }
+    assert!(largest > 1e-6, "the loss depends on C");
+    assert!(
+        worst < 1e-3 * largest,
+        "dL/dC off by {worst} (largest entry {largest})"
+    );
+}
+
+/// The twin term's soft error on the host (host soft map, hand-written backward pass) against the
+/// definition, and dL/dC against central differences of the dense f64 loss.
+#[test]
+fn host_supervised_term_matches_the_definitions_and_finite_differences() {
+    let d = dense_case();
+    let (my, mx) = (d.phi_y.nrows(), d.phi_x.nrows());
+    let dgt = Mat::from_fn(my, mx, |y, x| ((y * 7 + x * 3) % 11) as f64 * 0.1);
+    let cols: Vec<f32> = (0..mx)
+        .flat_map(|x| (0..my).map(move |y| (x, y)))
+        .map(|(x, y)| dgt[(y, x)] as f32)
+        .collect();
+    let dense = |c: &Mat<f64>| {
+        let q = dense_q(&Dense {
+            c: c.clone(),
+            ..d.clone()
+        });
+        (0..mx)
+            .map(|x| (0..my).map(|y| q[(y, x)] * dgt[(y, x)]).sum::<f64>())
+            .sum::<f64>()
+            / mx as f64
+    };
+    let soft = SoftMapHost::new(d.phi_y.as_ref(), d.c.as_ref(), d.phi_x.as_ref());
+    let (value, dq) = supervised_soft_error_loss_host(soft.q(), &cols, true);
+    let want = dense(&d.c);
+    assert!(
+        want > 0.0 && (value - want).abs() < 1e-5 * want,
+        "{value} vs {want}"
+    );
+    let grad = soft.pullback(dq.expect("asked for the gradient"), d.phi_y.as_ref());
+    let h = 1e-5;
+    let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
+    for i in 0..d.c.nrows() {
+        for j in 0..d.c.ncols() {
+            let (mut cp, mut cm) = (d.c.clone(), d.c.clone());
+            cp[(i, j)] += h;
+            cm[(i, j)] -= h;
+            let fd = (dense(&cp) - dense(&cm)) / (2.0 * h);
+            worst = worst.max((fd - grad[(i, j)]).abs());
+            largest = largest.max(fd.abs());
+        }
+    }
+    assert!(largest > 1e-6, "the loss depends on C");
+    assert!(
+        worst < 1e-3 * largest,
+        "dL/dC off by {worst} (largest entry {largest})"
+    );
 }
 
 #[test]

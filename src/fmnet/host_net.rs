@@ -360,28 +360,17 @@ impl HostNet {
         if !keep {
             return self.block_forward_fused(b, x, Par::rayon(0));
         }
-        let mut z1 = linear(&x, &b.w1, &b.b1);
-        let n1 = b.bn1.as_ref().map(|bn| batch_norm(&mut z1, bn, keep));
-        activate(&mut z1, self.activation);
+        let par = Par::rayon(0);
+        let mut z1 = Batch::zeros(x.n, x.w);
+        product_into(&mut z1, &x, &b.w1, par);
+        let n1 = norm_residual_act_taped(&mut z1, &b.b1, b.bn1.as_ref(), None, self.activation);
         let a1 = z1;
-        let mut z2 = linear(&a1, &b.w2, &b.b2);
-        let n2 = b.bn2.as_ref().map(|bn| batch_norm(&mut z2, bn, keep));
+        let mut z2 = Batch::zeros(x.n, x.w);
+        product_into(&mut z2, &a1, &b.w2, par);
         // out = act(u2 + x)
-        z2.v.par_chunks_mut(65536)
-            .zip(x.v.par_chunks(65536))
-            .for_each(|(s, xs)| {
-                for (s, xv) in s.iter_mut().zip(xs) {
-                    *s += *xv;
-                }
-            });
-        activate(&mut z2, self.activation);
+        let n2 = norm_residual_act_taped(&mut z2, &b.b2, b.bn2.as_ref(), Some(&x), self.activation);
         if let Some(t) = tape {
-            *t = Some(BlockTape {
-                x,
-                a1,
-                n1: n1.flatten(),
-                n2: n2.flatten(),
-            });
+            *t = Some(BlockTape { x, a1, n1, n2 });
         }
         z2
     }
@@ -420,6 +409,29 @@ impl HostNet {
         g_out: &Batch,
         grads: &mut HostGrads,
     ) -> Result<Batch, FmNetError> {
+        Ok(self
+            .backward_to(tape, g_out, grads, true)?
+            .expect("the input gradient was asked for"))
+    }
+
+    /// [`HostNet::backward`] without the gradient of the input (the training step's: the
+    /// descriptors are not trained), which saves the first block's last product.
+    pub fn backward_params(
+        &self,
+        tape: Tape,
+        g_out: &Batch,
+        grads: &mut HostGrads,
+    ) -> Result<(), FmNetError> {
+        self.backward_to(tape, g_out, grads, false).map(|_| ())
+    }
+
+    fn backward_to(
+        &self,
+        tape: Tape,
+        g_out: &Batch,
+        grads: &mut HostGrads,
+        input_gradient: bool,
+    ) -> Result<Option<Batch>, FmNetError> {
         let out = &tape.out;
         if g_out.n != out.n || g_out.w != out.w {
             return Err(FmNetError::Dimension(format!(
@@ -427,22 +439,28 @@ impl HostNet {
                 g_out.n, g_out.w, out.n, out.w
             )));
         }
-        let mut g = g_out.clone();
+        let mut g = Some(g_out.clone());
         // the activation's output of the block above is the block's `out`
         let mut outs: Vec<&Batch> = tape.blocks.iter().skip(1).map(|t| &t.x).collect();
         outs.push(out);
-        for ((b, t), (gb, out)) in self
+        for (i, ((b, t), (gb, out))) in self
             .blocks
             .iter()
             .zip(&tape.blocks)
             .zip(grads.blocks.iter_mut().zip(outs))
+            .enumerate()
             .rev()
         {
-            g = self.block_backward(b, t, out, g, gb);
+            let g_out = g
+                .take()
+                .expect("each block above returned its input gradient");
+            g = self.block_backward(b, t, out, g_out, gb, i > 0 || input_gradient);
         }
         Ok(g)
     }
 
+    /// One block's backward pass: `g` holds dL/d(out) and becomes dL/dz2; the input gradient
+    /// when `input_gradient`.
     fn block_backward(
         &self,
         b: &HostBlock,
@@ -450,19 +468,25 @@ impl HostNet {
         out: &Batch,
         mut g: Batch,
         gb: &mut HostBlock,
-    ) -> Batch {
+        input_gradient: bool,
+    ) -> Option<Batch> {
         let w = self.width;
-        // g_s = g_out * act'(s), from act's output
-        activation_backward(&mut g, out, self.activation);
-        let g_s = g;
-        let mut g_z2 = g_s.clone();
-        if let (Some(bn), Some((xhat, istd))) = (&b.bn2, &t.n2) {
-            let gbn = gb.bn2.as_mut().expect("gradients have the net's layout");
-            batch_norm_backward(&mut g_z2, xhat, istd, bn, gbn);
-        }
-        // W2, b2; g_a1 = g_z2 W2^T
+        // g_s = g_out * act'(s) (kept for the residual), g_z2 = BN2's backward of it, b2's gradient
+        let mut g_s = input_gradient.then(|| Batch::zeros(g.n, w));
+        let bn2 = b
+            .bn2
+            .as_ref()
+            .zip(t.n2.as_ref())
+            .map(|(bn, (xhat, istd))| BnTape {
+                bn,
+                xhat,
+                istd,
+                grads: gb.bn2.as_mut().expect("gradients have the net's layout"),
+            });
+        act_norm_backward(&mut g, out, self.activation, bn2, &mut gb.b2, g_s.as_mut());
+        let g_z2 = g;
+        // W2; g_a1 = g_z2 W2^T
         weight_grad(&mut gb.w2, &t.a1, &g_z2);
-        add_col_sums(&mut gb.b2, &g_z2);
         let mut g_a1 = Batch::zeros(g_z2.n, w);
         matmul(
             g_a1.as_mut(),
@@ -472,16 +496,21 @@ impl HostNet {
             1.0f32,
             Par::rayon(0),
         );
-        activation_backward(&mut g_a1, &t.a1, self.activation);
-        let mut g_z1 = g_a1;
-        if let (Some(bn), Some((xhat, istd))) = (&b.bn1, &t.n1) {
-            let gbn = gb.bn1.as_mut().expect("gradients have the net's layout");
-            batch_norm_backward(&mut g_z1, xhat, istd, bn, gbn);
-        }
+        let bn1 = b
+            .bn1
+            .as_ref()
+            .zip(t.n1.as_ref())
+            .map(|(bn, (xhat, istd))| BnTape {
+                bn,
+                xhat,
+                istd,
+                grads: gb.bn1.as_mut().expect("gradients have the net's layout"),
+            });
+        act_norm_backward(&mut g_a1, &t.a1, self.activation, bn1, &mut gb.b1, None);
+        let g_z1 = g_a1;
         weight_grad(&mut gb.w1, &t.x, &g_z1);
-        add_col_sums(&mut gb.b1, &g_z1);
         // g_x = g_z1 W1^T + g_s (the residual)
-        let mut g_x = g_s;
+        let mut g_x = g_s?;
         matmul(
             g_x.as_mut(),
             Accum::Add,
@@ -490,7 +519,7 @@ impl HostNet {
             1.0f32,
             Par::rayon(0),
         );
-        g_x
+        Some(g_x)
     }
 
     /// Zero gradients in this network's layout.
@@ -558,21 +587,6 @@ impl HostGrads {
     }
 }
 
-/// `x W + b` (burn's Linear: W is d_in x d_out, row-major, i.e. W^T column-major): the product,
-/// then the bias added to it, the same two roundings as the inference pass
-/// ([`norm_residual_act`] adds the bias in its pass over each column).
-fn linear(x: &Batch, w_rows: &[f32], bias: &[f32]) -> Batch {
-    let mut y = Batch::zeros(x.n, x.w);
-    product_into(&mut y, x, w_rows, Par::rayon(0));
-    let n = y.n;
-    y.v.par_chunks_mut(n).zip(bias).for_each(|(col, &b)| {
-        for v in col.iter_mut() {
-            *v += b;
-        }
-    });
-    y
-}
-
 /// `y = x W` (no bias; x's shape, every element overwritten). Overwriting rather than
 /// accumulating onto a bias-filled `y` saves two trips through memory per product.
 fn product_into(y: &mut Batch, x: &Batch, w_rows: &[f32], par: Par) {
@@ -596,56 +610,6 @@ fn weight_grad(gw_rows: &mut [f32], x: &Batch, g_z: &Batch) {
         1.0f32,
         Par::rayon(0),
     );
-}
-
-fn add_col_sums(gb: &mut [f32], g: &Batch) {
-    let n = g.n;
-    let sums: Vec<f32> =
-        g.v.par_chunks(n.max(1))
-            .map(|col| lane_sum(col, |v| v as f64) as f32)
-            .collect();
-    for (a, s) in gb.iter_mut().zip(sums) {
-        *a += s;
-    }
-}
-
-/// Batch normalisation on the batch's own statistics (biased variance), in place:
-/// `y = gamma (z - mean) / sqrt(var + eps) + beta`. Returns `(z_hat, 1/sqrt(var + eps))` when `keep`.
-fn batch_norm(z: &mut Batch, bn: &HostBn, keep: bool) -> Option<(Batch, Vec<f32>)> {
-    let n = z.n;
-    let w = z.w;
-    let mut xhat = keep.then(|| Batch::zeros(n, w));
-    let stats: Vec<(f32, f32)> = z.v.par_chunks(n).map(column_stats).collect();
-    let affine = |j: usize, col: &mut [f32], xh: Option<&mut [f32]>| {
-        let ((m, s), g, b) = (stats[j], bn.gamma[j], bn.beta[j]);
-        match xh {
-            Some(xh) => {
-                for (v, x) in col.iter_mut().zip(xh) {
-                    *x = (*v - m) * s;
-                    *v = *x * g + b;
-                }
-            }
-            None => {
-                for v in col.iter_mut() {
-                    *v = ((*v - m) * s) * g + b;
-                }
-            }
-        }
-    };
-    match xhat.as_mut() {
-        Some(xh) => {
-            z.v.par_chunks_mut(n)
-                .zip(xh.v.par_chunks_mut(n))
-                .enumerate()
-                .for_each(|(j, (col, x))| affine(j, col, Some(x)))
-        }
-        None => {
-            z.v.par_chunks_mut(n)
-                .enumerate()
-                .for_each(|(j, col)| affine(j, col, None))
-        }
-    }
-    xhat.map(|x| (x, stats.iter().map(|s| s.1).collect()))
 }
 
 /// Batch norm's statistics of one feature (column): `(mean, 1/sqrt(var + eps))`, biased variance,
@@ -673,8 +637,37 @@ fn norm_residual_act(
     z.v.par_chunks_mut(n).enumerate().for_each(|(j, col)| {
         let res = residual.map(|r| &r.v[j * n..(j + 1) * n]);
         let gb = bn.map(|bn| (bn.gamma[j], bn.beta[j]));
-        column_norm_residual_act(col, bias[j], gb, res, a);
+        column_norm_residual_act(col, bias[j], gb, res, a, None);
     });
+}
+
+/// [`norm_residual_act`] for the training step's forward pass: the same values, and with batch
+/// norm its `z_hat` and `1 / sqrt(var + eps)` per feature for the backward pass, written in the
+/// same pass over each column.
+fn norm_residual_act_taped(
+    z: &mut Batch,
+    bias: &[f32],
+    bn: Option<&HostBn>,
+    residual: Option<&Batch>,
+    a: Activation,
+) -> Option<(Batch, Vec<f32>)> {
+    let Some(bn) = bn else {
+        norm_residual_act(z, bias, None, residual, a);
+        return None;
+    };
+    let n = z.n;
+    let mut xhat = Batch::zeros(n, z.w);
+    let istd: Vec<f32> =
+        z.v.par_chunks_mut(n)
+            .zip(xhat.v.par_chunks_mut(n))
+            .enumerate()
+            .map(|(j, (col, xh))| {
+                let res = residual.map(|r| &r.v[j * n..(j + 1) * n]);
+                let gb = Some((bn.gamma[j], bn.beta[j]));
+                column_norm_residual_act(col, bias[j], gb, res, a, Some(xh))
+            })
+            .collect();
+    Some((xhat, istd))
 }
 
 /// One column of [`norm_residual_act`]: the bias, batch norm's statistics (when `gb`, its gamma and
@@ -690,19 +683,20 @@ fn column_norm_residual_act(
     gb: Option<(f32, f32)>,
     res: Option<&[f32]>,
     a: Activation,
-) {
+    xhat: Option<&mut [f32]>,
+) -> f32 {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { column_norm_residual_act_avx512(col, bias, gb, res, a) };
+            return unsafe { column_norm_residual_act_avx512(col, bias, gb, res, a, xhat) };
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { column_norm_residual_act_avx2(col, bias, gb, res, a) };
+            return unsafe { column_norm_residual_act_avx2(col, bias, gb, res, a, xhat) };
         }
     }
-    column_norm_residual_act_portable(col, bias, gb, res, a)
+    column_norm_residual_act_portable(col, bias, gb, res, a, xhat)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -713,8 +707,9 @@ unsafe fn column_norm_residual_act_avx512(
     gb: Option<(f32, f32)>,
     res: Option<&[f32]>,
     a: Activation,
-) {
-    column_norm_residual_act_portable(col, bias, gb, res, a)
+    xhat: Option<&mut [f32]>,
+) -> f32 {
+    column_norm_residual_act_portable(col, bias, gb, res, a, xhat)
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -725,10 +720,13 @@ unsafe fn column_norm_residual_act_avx2(
     gb: Option<(f32, f32)>,
     res: Option<&[f32]>,
     a: Activation,
-) {
-    column_norm_residual_act_portable(col, bias, gb, res, a)
+    xhat: Option<&mut [f32]>,
+) -> f32 {
+    column_norm_residual_act_portable(col, bias, gb, res, a, xhat)
 }
 
+/// Returns batch norm's `1 / sqrt(var + eps)` (1 without it); with `xhat`, also writes the
+/// normalised column `(z - mean) / sqrt(var + eps)` there (the training step's tape).
 #[inline(always)]
 fn column_norm_residual_act_portable(
     col: &mut [f32],
@@ -736,7 +734,8 @@ fn column_norm_residual_act_portable(
     gb: Option<(f32, f32)>,
     res: Option<&[f32]>,
     a: Activation,
-) {
+    xhat: Option<&mut [f32]>,
+) -> f32 {
     #[inline(always)]
     fn act(x: f32, a: Activation) -> f32 {
         match a {
@@ -752,34 +751,47 @@ fn column_norm_residual_act_portable(
         [m, s, g, b]
     });
     // each case its own loop, so that none branches per element
-    match (aff, res) {
-        (Some([m, s, g, b]), Some(r)) => {
+    match (aff, res, xhat) {
+        (Some([m, s, g, b]), Some(r), Some(xh)) => {
+            for ((v, r), x) in col.iter_mut().zip(r).zip(xh.iter_mut()) {
+                *x = (*v - m) * s;
+                *v = act(*x * g + b + *r, a);
+            }
+        }
+        (Some([m, s, g, b]), None, Some(xh)) => {
+            for (v, x) in col.iter_mut().zip(xh.iter_mut()) {
+                *x = (*v - m) * s;
+                *v = act(*x * g + b, a);
+            }
+        }
+        (Some([m, s, g, b]), Some(r), None) => {
             for (v, r) in col.iter_mut().zip(r) {
                 *v = act(((*v - m) * s) * g + b + *r, a);
             }
         }
-        (Some([m, s, g, b]), None) => {
+        (Some([m, s, g, b]), None, None) => {
             for v in col.iter_mut() {
                 *v = act(((*v - m) * s) * g + b, a);
             }
         }
-        (None, Some(r)) => {
+        (None, Some(r), _) => {
             for (v, r) in col.iter_mut().zip(r) {
                 *v = act(*v + *r, a);
             }
         }
-        (None, None) => {
+        (None, None, _) => {
             for v in col.iter_mut() {
                 *v = act(*v, a);
             }
         }
     }
+    aff.map_or(1.0, |[_, s, _, _]| s)
 }
 
 /// `sum f(v)` over a slice in f64 with eight independent accumulators: one running sum is a chain of
 /// dependent additions (4 cycles each), which made batch norm's statistics a tenth of inference.
 #[inline(always)]
-fn lane_sum(col: &[f32], f: impl Fn(f32) -> f64) -> f64 {
+pub(crate) fn lane_sum(col: &[f32], f: impl Fn(f32) -> f64) -> f64 {
     let mut acc = [0f64; 8];
     let chunks = col.chunks_exact(8);
     let rest = chunks.remainder();
@@ -791,109 +803,181 @@ fn lane_sum(col: &[f32], f: impl Fn(f32) -> f64) -> f64 {
     rest.iter().map(|&v| f(v)).sum::<f64>() + acc.iter().sum::<f64>()
 }
 
-/// Backward of [`batch_norm`] in place (`g` holds dL/dy, becomes dL/dz), adding to dgamma, dbeta:
-/// `dz = istd / n (n g_hat - sum g_hat - z_hat sum(g_hat z_hat))` with `g_hat = gamma g`.
-fn batch_norm_backward(g: &mut Batch, xhat: &Batch, istd: &[f32], bn: &HostBn, gbn: &mut HostBn) {
+/// `sum a_i b_i` in f64, with the accumulators of [`lane_sum`].
+#[inline(always)]
+pub(crate) fn lane_dot(a: &[f32], b: &[f32]) -> f64 {
+    debug_assert_eq!(a.len(), b.len());
+    let mut acc = [0f64; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let rest: f64 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(&x, &y)| x as f64 * y as f64)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] as f64 * y[l] as f64;
+        }
+    }
+    rest + acc.iter().sum::<f64>()
+}
+
+/// What the backward pass of one batch normalisation reads (its parameters and tape) and where its
+/// parameter gradients go.
+struct BnTape<'a> {
+    bn: &'a HostBn,
+    xhat: &'a Batch,
+    istd: &'a [f32],
+    grads: &'a mut HostBn,
+}
+
+/// The backward pass of `act(bn(z + bias) [+ residual])` in one pass over each column (the
+/// training step's; the separate passes it replaces cost as much as a third of the network's
+/// backward pass): `g` holds dL/d(act's output) and becomes dL/dz; `y` is act's output. With
+/// `act_grad`, dL/d(act's input) is copied there (the residual's gradient). Adds the bias's and
+/// batch norm's parameter gradients: `g *= act'` (from act's output: ELU' = y + 1 below 0),
+/// then batch norm's backward pass ([`batch_norm_backward_column`]), then the bias's column sums.
+fn act_norm_backward(
+    g: &mut Batch,
+    y: &Batch,
+    a: Activation,
+    bn: Option<BnTape<'_>>,
+    g_bias: &mut [f32],
+    act_grad: Option<&mut Batch>,
+) {
     let n = g.n;
-    let sums: Vec<(f64, f64)> =
-        g.v.par_chunks_mut(n)
-            .zip(xhat.v.par_chunks(n))
-            .enumerate()
-            .map(|(j, (gc, xc))| {
-                let sg = lane_sum(gc, |v| v as f64);
-                let (mut acc, mut rest) = ([0f64; 8], 0f64);
-                let (gch, xch) = (gc.chunks_exact(8), xc.chunks_exact(8));
-                for (a, b) in gch.remainder().iter().zip(xch.remainder()) {
-                    rest += *a as f64 * *b as f64;
-                }
-                for (a, b) in gch.zip(xch) {
-                    for l in 0..8 {
-                        acc[l] += a[l] as f64 * b[l] as f64;
-                    }
-                }
-                let sgx = rest + acc.iter().sum::<f64>();
-                // with g_hat = gamma g: sum g_hat = gamma sg, sum g_hat xhat = gamma sgx
-                let gam = bn.gamma[j] as f64;
-                let (a, c) = (gam * sg / n as f64, gam * sgx / n as f64);
-                let s = istd[j] as f64;
-                for (gv, xv) in gc.iter_mut().zip(xc) {
-                    *gv = (s * (gam * *gv as f64 - a - *xv as f64 * c)) as f32;
-                }
-                (sg, sgx)
-            })
-            .collect();
-    for (j, (sg, sgx)) in sums.into_iter().enumerate() {
-        gbn.beta[j] += sg as f32;
-        gbn.gamma[j] += sgx as f32;
+    let (bn, mut bn_grads) = match bn {
+        Some(t) => (Some((t.bn, t.xhat, t.istd)), Some(t.grads)),
+        None => (None, None),
+    };
+    let mut copies: Vec<Option<&mut [f32]>> = match act_grad {
+        Some(c) => c.v.chunks_mut(n).map(Some).collect(),
+        None => (0..g.w).map(|_| None).collect(),
+    };
+    let sums: Vec<(f64, f64, f64)> = g
+        .v
+        .par_chunks_mut(n)
+        .zip(y.v.par_chunks(n))
+        .zip(copies.par_iter_mut())
+        .enumerate()
+        .map(|(j, ((gc, yc), copy))| {
+            let bn = bn.map(|(bn, xhat, istd)| (&xhat.v[j * n..(j + 1) * n], istd[j], bn.gamma[j]));
+            act_norm_backward_column(gc, yc, a, bn, copy.as_deref_mut())
+        })
+        .collect();
+    for (j, (sg, sgx, sb)) in sums.into_iter().enumerate() {
+        if let Some(gbn) = bn_grads.as_mut() {
+            gbn.beta[j] += sg as f32;
+            gbn.gamma[j] += sgx as f32;
+        }
+        g_bias[j] += sb as f32;
     }
 }
 
-/// The activation in place. ELU: `max(x, 0) + exp(min(x, 0)) - 1` (alpha = 1).
-fn activate(z: &mut Batch, a: Activation) {
-    z.v.par_chunks_mut(65536).for_each(|c| match a {
-        Activation::Elu => elu_in_place(c),
-        Activation::Relu => {
-            for v in c.iter_mut() {
-                *v = v.max(0.0);
-            }
-        }
-    });
-}
-
-/// ELU over a slice, with AVX-512 or AVX2 where the CPU has them (the portable build targets SSE2;
-/// the loop is the same code compiled three times, chosen at run time, the same values from each).
-fn elu_in_place(c: &mut [f32]) {
+/// One column of [`act_norm_backward`]: `bn` is the column's `(z_hat, 1 / sqrt(var + eps), gamma)`;
+/// returns the sums for beta's, gamma's and the bias's gradients. The same code compiled for
+/// AVX-512, AVX2 and the baseline, chosen at run time (see [`column_norm_residual_act`]: legacy
+/// SSE after a faer product waits on the dirty upper halves of the registers, which made these
+/// passes a third of the backward pass).
+fn act_norm_backward_column(
+    gc: &mut [f32],
+    yc: &[f32],
+    a: Activation,
+    bn: Option<(&[f32], f32, f32)>,
+    copy: Option<&mut [f32]>,
+) -> (f64, f64, f64) {
     #[cfg(target_arch = "x86_64")]
     {
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { elu_avx512(c) };
+            return unsafe { act_norm_backward_column_avx512(gc, yc, a, bn, copy) };
         }
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { elu_avx2(c) };
+            return unsafe { act_norm_backward_column_avx2(gc, yc, a, bn, copy) };
         }
     }
-    elu_portable(c)
-}
-
-#[inline(always)]
-fn elu_portable(c: &mut [f32]) {
-    for v in c.iter_mut() {
-        let x = *v;
-        *v = x.max(0.0) + exp_nonpositive(x.min(0.0)) - 1.0;
-    }
+    act_norm_backward_column_portable(gc, yc, a, bn, copy)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn elu_avx512(c: &mut [f32]) {
-    elu_portable(c)
+unsafe fn act_norm_backward_column_avx512(
+    gc: &mut [f32],
+    yc: &[f32],
+    a: Activation,
+    bn: Option<(&[f32], f32, f32)>,
+    copy: Option<&mut [f32]>,
+) -> (f64, f64, f64) {
+    act_norm_backward_column_portable(gc, yc, a, bn, copy)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn elu_avx2(c: &mut [f32]) {
-    elu_portable(c)
+unsafe fn act_norm_backward_column_avx2(
+    gc: &mut [f32],
+    yc: &[f32],
+    a: Activation,
+    bn: Option<(&[f32], f32, f32)>,
+    copy: Option<&mut [f32]>,
+) -> (f64, f64, f64) {
+    act_norm_backward_column_portable(gc, yc, a, bn, copy)
 }
 
-/// `g *= act'(s)` from the activation's output `y = act(s)`: ELU' is 1 for s > 0 and exp(s) = y + 1
-/// otherwise; ReLU' is 1 for y > 0, else 0.
-fn activation_backward(g: &mut Batch, y: &Batch, a: Activation) {
-    g.v.par_chunks_mut(65536)
-        .zip(y.v.par_chunks(65536))
-        .for_each(|(gc, yc)| match a {
-            Activation::Elu => {
-                for (g, &y) in gc.iter_mut().zip(yc) {
-                    *g *= if y > 0.0 { 1.0 } else { y + 1.0 };
-                }
+#[inline(always)]
+fn act_norm_backward_column_portable(
+    gc: &mut [f32],
+    yc: &[f32],
+    a: Activation,
+    bn: Option<(&[f32], f32, f32)>,
+    copy: Option<&mut [f32]>,
+) -> (f64, f64, f64) {
+    activation_backward_column(gc, yc, a);
+    if let Some(c) = copy {
+        c.copy_from_slice(gc);
+    }
+    let (sg, sgx) = match bn {
+        Some((xc, istd, gamma)) => batch_norm_backward_column(gc, xc, istd, gamma),
+        None => (0.0, 0.0),
+    };
+    (sg, sgx, lane_sum(gc, |v| v as f64))
+}
+
+/// Batch norm's backward pass over one column in place (`g` holds dL/dy, becomes dL/dz):
+/// `dz = istd / n (n g_hat - sum g_hat - z_hat sum(g_hat z_hat))` with `g_hat = gamma g`;
+/// returns `(sum g, sum g z_hat)`, the gradients of beta and gamma.
+#[inline(always)]
+fn batch_norm_backward_column(gc: &mut [f32], xc: &[f32], istd: f32, gamma: f32) -> (f64, f64) {
+    let n = gc.len() as f64;
+    let sg = lane_sum(gc, |v| v as f64);
+    let sgx = lane_dot(gc, xc);
+    // with g_hat = gamma g: sum g_hat = gamma sg, sum g_hat xhat = gamma sgx
+    let gam = gamma as f64;
+    let (a, c) = (gam * sg / n, gam * sgx / n);
+    let s = istd as f64;
+    for (gv, xv) in gc.iter_mut().zip(xc) {
+        *gv = (s * (gam * *gv as f64 - a - *xv as f64 * c)) as f32;
+    }
+    (sg, sgx)
+}
+
+/// `g *= act'(s)` from the activation's output `y = act(s)`: ELU' is 1 for s > 0 and
+/// exp(s) = y + 1 otherwise; ReLU' is 1 for y > 0, else 0.
+#[inline(always)]
+fn activation_backward_column(gc: &mut [f32], yc: &[f32], a: Activation) {
+    match a {
+        Activation::Elu => {
+            for (g, &y) in gc.iter_mut().zip(yc) {
+                *g *= if y > 0.0 { 1.0 } else { y + 1.0 };
             }
-            Activation::Relu => {
-                for (g, &y) in gc.iter_mut().zip(yc) {
-                    *g = if y > 0.0 { *g } else { 0.0 };
-                }
+        }
+        Activation::Relu => {
+            for (g, &y) in gc.iter_mut().zip(yc) {
+                *g = if y > 0.0 { *g } else { 0.0 };
             }
-        });
+        }
+    }
 }
 
 /// `exp(x)` for `x <= 0`, branch-free so that loops over it vectorise: `x = n ln2 + r` with
@@ -966,28 +1050,32 @@ mod tests {
             for gb in [None, Some((1.3f32, -0.2f32))] {
                 for r in [None, Some(&res[..])] {
                     let mut want = col.clone();
-                    column_norm_residual_act_portable(&mut want, 0.37, gb, r, a);
+                    column_norm_residual_act_portable(&mut want, 0.37, gb, r, a, None);
                     let mut builds = 0;
                     #[cfg(target_arch = "x86_64")]
                     {
                         if std::arch::is_x86_feature_detected!("avx2") {
                             let mut got = col.clone();
                             // SAFETY: AVX2 checked just above.
-                            unsafe { column_norm_residual_act_avx2(&mut got, 0.37, gb, r, a) };
+                            unsafe {
+                                column_norm_residual_act_avx2(&mut got, 0.37, gb, r, a, None)
+                            };
                             assert_eq!(got, want, "avx2 {a:?} {gb:?} {}", r.is_some());
                             builds += 1;
                         }
                         if std::arch::is_x86_feature_detected!("avx512f") {
                             let mut got = col.clone();
                             // SAFETY: AVX-512F checked just above.
-                            unsafe { column_norm_residual_act_avx512(&mut got, 0.37, gb, r, a) };
+                            unsafe {
+                                column_norm_residual_act_avx512(&mut got, 0.37, gb, r, a, None)
+                            };
                             assert_eq!(got, want, "avx512 {a:?} {gb:?} {}", r.is_some());
                             builds += 1;
                         }
                     }
                     // the dispatcher gives the same bits as well
                     let mut got = col.clone();
-                    column_norm_residual_act(&mut got, 0.37, gb, r, a);
+                    column_norm_residual_act(&mut got, 0.37, gb, r, a, None);
                     assert_eq!(got, want);
                     println!(
                         "{a:?} bn {} residual {}: {builds} wider builds checked",
@@ -997,11 +1085,39 @@ mod tests {
                 }
             }
         }
-        let mut want = col.clone();
-        elu_portable(&mut want);
-        let mut got = col.clone();
-        elu_in_place(&mut got);
-        assert_eq!(got, want);
+    }
+
+    /// The training step's form of the pass, which also writes batch norm's normalised column
+    /// (the tape), gives the same output bits as the inference form, and the tape is
+    /// `(z + bias - mean) / sqrt(var + eps)` with the statistics of `z + bias`.
+    #[test]
+    fn taped_element_wise_pass_gives_the_same_values_and_the_normalised_column() {
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        let n = 1001;
+        let col: Vec<f32> = (0..n).map(|_| rng.random_range(-4.0f32..4.0)).collect();
+        let res: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect();
+        for a in [Activation::Elu, Activation::Relu] {
+            for r in [None, Some(&res[..])] {
+                let gb = Some((0.8f32, 0.1f32));
+                let mut want = col.clone();
+                let s_plain = column_norm_residual_act(&mut want, 0.37, gb, r, a, None);
+                let mut got = col.clone();
+                let mut xhat = vec![f32::NAN; n];
+                let s = column_norm_residual_act(&mut got, 0.37, gb, r, a, Some(&mut xhat));
+                assert_eq!(got, want, "{a:?} residual {}", r.is_some());
+                assert_eq!(s, s_plain);
+                let shifted: Vec<f64> = col.iter().map(|&v| (v + 0.37) as f64).collect();
+                let mean = shifted.iter().sum::<f64>() / n as f64;
+                let var = shifted.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+                assert!((s as f64 - 1.0 / (var + BN_EPS).sqrt()).abs() < 1e-6);
+                for (x, v) in xhat.iter().zip(&shifted) {
+                    assert!(
+                        (*x as f64 - (v - mean) * s as f64).abs() < 1e-5,
+                        "{x} vs {v}"
+                    );
+                }
+            }
+        }
     }
 
     /// A network with random weights, biases and batch-norm parameters (none at their defaults).

@@ -34,6 +34,63 @@ pub fn heat_kernel_loss(q: Tensor<2>, h_x: Tensor<2>, u_y_sqrt_d: Tensor<2>) -> 
     (h_x - pulled).square().sum().div_scalar(m_x * m_x)
 }
 
+/// [`heat_kernel_loss`] on the host, from the soft map Q (m_Y x m_X, [`SoftMapHost`]): the value of
+/// eq. 4 and, with `with_grad`, dL/dQ (m_Y x m_X column-major, for [`SoftMapHost::pullback`]).
+///
+/// With W = Phi_X exp(-Lambda_X t / 2) (so H_X = W W^T), U = Phi_Y exp(-Lambda_Y t / 2) and
+/// V = Q^T U (m_X x k): `||H_X - V V^T||^2 = ||W^T W||^2 - 2 ||W^T V||^2 + ||V^T V||^2`, k x k Gram
+/// matrices in f64, so no m_X x m_X matrix is formed; and `dL/dQ = U dV^T` with
+/// `dV = -(4 / m_X^2) (W (W^T V) - V (V^T V))`.
+///
+/// [`SoftMapHost`]: super::soft_map::SoftMapHost
+/// [`SoftMapHost::pullback`]: super::soft_map::SoftMapHost::pullback
+pub fn heat_kernel_loss_host(
+    q: MatRef<'_, f32>,
+    phi_x: MatRef<'_, f64>,
+    evals_x: &[f64],
+    phi_y: MatRef<'_, f64>,
+    evals_y: &[f64],
+    t: f64,
+    with_grad: bool,
+) -> (f64, Option<Vec<f32>>) {
+    use faer::linalg::matmul::matmul;
+    use faer::{Accum, Mat, MatMut, Par};
+    let (m_y, m_x) = (q.nrows(), q.ncols());
+    let k = phi_y.ncols();
+    let decay = |evals: &[f64], j: usize| (-evals[j] * t * 0.5).exp();
+    let w = Mat::<f64>::from_fn(m_x, phi_x.ncols(), |i, j| phi_x[(i, j)] * decay(evals_x, j));
+    let u = Mat::<f32>::from_fn(m_y, k, |i, j| (phi_y[(i, j)] * decay(evals_y, j)) as f32);
+    let mut v32 = Mat::<f32>::zeros(m_x, k);
+    matmul(
+        v32.as_mut(),
+        Accum::Replace,
+        q.transpose(),
+        u.as_ref(),
+        1.0f32,
+        Par::rayon(0),
+    );
+    let v = Mat::<f64>::from_fn(m_x, k, |i, j| v32[(i, j)] as f64);
+    let (wtw, wtv, vtv) = (w.transpose() * &w, w.transpose() * &v, v.transpose() * &v);
+    let sq = |m: &Mat<f64>| m.squared_norm_l2();
+    let norm2 = (sq(&wtw) - 2.0 * sq(&wtv) + sq(&vtv)).max(0.0);
+    let scale = 1.0 / (m_x as f64 * m_x as f64);
+    if !with_grad {
+        return (norm2 * scale, None);
+    }
+    let dv = (&w * &wtv - &v * &vtv) * faer::Scale(-4.0 * scale);
+    let dv = Mat::<f32>::from_fn(m_x, k, |i, j| dv[(i, j)] as f32);
+    let mut dq = vec![0f32; m_y * m_x];
+    matmul(
+        MatMut::from_column_major_slice_mut(&mut dq, m_y, m_x),
+        Accum::Replace,
+        u.as_ref(),
+        dv.transpose(),
+        1.0f32,
+        Par::rayon(0),
+    );
+    (norm2 * scale, Some(dq))
+}
+
 /// Geodesic-matrix loss (Halimi et al. 2019): `L = || D_X - Q^T D_Y Q ||_F^2 / n_X^2`, with the
 /// geodesic distance matrices of the subsets (m_X x m_X, m_Y x m_Y) given by the caller.
 pub fn geodesic_matrix_loss(q: Tensor<2>, d_x: Tensor<2>, d_y: Tensor<2>) -> Tensor<1> {
@@ -58,6 +115,31 @@ fn identity(k: usize, device: &burn::tensor::Device) -> Tensor<2> {
         v[i * k + i] = 1.0;
     }
     Tensor::from_data(TensorData::new(v, [k, k]), device)
+}
+
+/// [`supervised_soft_error_loss`] on the host, from the soft map Q (m_Y x m_X,
+/// [`SoftMapHost`](super::soft_map::SoftMapHost)) and `d_y_to_gt` as m_Y x m_X column-major
+/// values: the value and, with `with_grad`, dL/dQ = D / m_X (column-major).
+pub fn supervised_soft_error_loss_host(
+    q: MatRef<'_, f32>,
+    d_y_to_gt: &[f32],
+    with_grad: bool,
+) -> (f64, Option<Vec<f32>>) {
+    let (m_y, m_x) = (q.nrows(), q.ncols());
+    assert_eq!(d_y_to_gt.len(), m_y * m_x, "D has the shape of Q");
+    let total: f64 = (0..m_x)
+        .map(|x| {
+            let dc = &d_y_to_gt[x * m_y..(x + 1) * m_y];
+            q.col(x)
+                .iter()
+                .zip(dc)
+                .map(|(&a, &b)| a as f64 * b as f64)
+                .sum::<f64>()
+        })
+        .sum();
+    let inv = 1.0 / m_x as f64;
+    let grad = with_grad.then(|| d_y_to_gt.iter().map(|&v| (v as f64 * inv) as f32).collect());
+    (total * inv, grad)
 }
 
 /// SURFMNet bijectivity penalty (Roufosse et al. 2019): `|| C_XY C_YX - I ||_F^2`.

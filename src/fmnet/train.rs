@@ -3,21 +3,23 @@
 
 use super::backend::ComputeDevice;
 use super::data::{
-    tensor_to_mat, tensor_values, twin_distances, ConnectivityTwin, SpectralSlice, TrainingShape,
+    mat_to_tensor, tensor_to_mat, tensor_values, twin_distances, ConnectivityTwin, SpectralSlice,
+    TrainingShape,
 };
 use super::fmap_layer::{
     functional_map, functional_map_oriented_diff, spectral_coefficients, LaplacianReg,
 };
 use super::host_net::{Batch, HostNet};
 use super::loss::{
-    bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_restricted,
-    heat_weights, laplacian_commutativity_penalty, orientation_penalty, orthogonality_penalty,
-    supervised_soft_error_loss, LossWeights, ORIENTATION_DESCRIPTORS,
+    bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_loss_host,
+    heat_kernel_restricted, heat_weights, laplacian_commutativity_penalty, orientation_penalty,
+    orthogonality_penalty, supervised_soft_error_loss, supervised_soft_error_loss_host,
+    LossWeights, ORIENTATION_DESCRIPTORS,
 };
 use super::model::{FmNet, FmNetConfig};
 use super::model_file::{net_from_safetensors, net_to_safetensors, FmNetModel};
 use super::schedule::{k_eff, HeatSchedule};
-use super::soft_map::soft_correspondence;
+use super::soft_map::{soft_correspondence, SoftMapHost};
 use super::FmNetError;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
@@ -338,6 +340,38 @@ fn oriented_objective(
     Ok((pulled + value, parts))
 }
 
+/// Whether a tensor lives on burn's CPU backend (where the heat term runs on the host).
+fn on_cpu(t: &Tensor<2>) -> bool {
+    t.device().inner() == Device::flex()
+}
+
+/// A data term of the soft map computed on the host ([`SoftMapHost`]; `term(Q, with_grad)` gives
+/// the value and dL/dQ): a scalar tensor with the term's value whose gradient in `c_xy` is dL/dC
+/// (the value plus `<C - C.detach(), dL/dC>`, which is zero). The same terms as the tensor forms
+/// up to f32 rounding (tests `host_heat_term_matches_the_definitions_and_finite_differences`,
+/// `host_supervised_term_matches_the_definitions_and_finite_differences`).
+fn soft_map_term_on_host(
+    c_xy: &Tensor<2>,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: impl FnOnce(faer::MatRef<'_, f32>, bool) -> (f64, Option<Vec<f32>>),
+) -> Tensor<1> {
+    let c = tensor_to_mat(c_xy);
+    let tracked = c_xy.is_require_grad() || c_xy.is_tracked();
+    let phi_y = y.phi_host.as_ref();
+    let soft = SoftMapHost::new(phi_y, c.as_ref(), x.phi_host.as_ref());
+    let (value, dq) = term(soft.q(), tracked);
+    let device = c_xy.device();
+    let value = Tensor::<1>::from_data(TensorData::new(vec![value as f32], [1]), &device);
+    match dq {
+        Some(dq) => {
+            let grad = mat_to_tensor(soft.pullback(dq, phi_y).as_ref(), &device);
+            value + ((c_xy.clone() - c_xy.clone().detach()) * grad).sum()
+        }
+        None => value,
+    }
+}
+
 /// Everything after the solve: the soft map, the data term and the penalties on `c_xy` (and on
 /// `c_yx` when the bijectivity term is on).
 fn objective_of_maps(
@@ -348,14 +382,31 @@ fn objective_of_maps(
     term: DataTerm,
     w: &LossWeights,
 ) -> Result<(Tensor<1>, LossParts), FmNetError> {
-    let q = soft_correspondence(y.phi.clone(), c_xy.clone(), x.phi.clone());
+    let soft = || soft_correspondence(y.phi.clone(), c_xy.clone(), x.phi.clone());
     let heat = match term {
+        DataTerm::Heat { t } if on_cpu(&c_xy) => {
+            soft_map_term_on_host(&c_xy, x, y, |q, with_grad| {
+                let (px, py) = (x.phi_host.as_ref(), y.phi_host.as_ref());
+                heat_kernel_loss_host(q, px, &x.evals, py, &y.evals, t, with_grad)
+            })
+        }
         DataTerm::Heat { t } => {
             let h_x = heat_kernel_restricted(x.phi.clone(), &x.evals, t);
-            heat_kernel_loss(q, h_x, heat_weights(y.phi.clone(), &y.evals, t))
+            heat_kernel_loss(soft(), h_x, heat_weights(y.phi.clone(), &y.evals, t))
         }
-        DataTerm::Geodesic { d_x, d_y } => geodesic_matrix_loss(q, d_x, d_y),
-        DataTerm::Supervised { d_y_to_gt } => supervised_soft_error_loss(q, d_y_to_gt),
+        DataTerm::Geodesic { d_x, d_y } => geodesic_matrix_loss(soft(), d_x, d_y),
+        DataTerm::Supervised { d_y_to_gt } if on_cpu(&c_xy) => {
+            // m_Y x m_X row-major in the tensor; the host term reads it column-major
+            let (m_y, m_x) = (d_y_to_gt.dims()[0], d_y_to_gt.dims()[1]);
+            let rows = tensor_values(&d_y_to_gt);
+            let cols: Vec<f32> = (0..m_x * m_y)
+                .map(|i| rows[(i % m_y) * m_x + i / m_y])
+                .collect();
+            soft_map_term_on_host(&c_xy, x, y, |q, with_grad| {
+                supervised_soft_error_loss_host(q, &cols, with_grad)
+            })
+        }
+        DataTerm::Supervised { d_y_to_gt } => supervised_soft_error_loss(soft(), d_y_to_gt),
     };
     let mut parts = LossParts::default();
     let scalar = |v: &Tensor<1>| tensor_values(v).first().copied().unwrap_or(f32::NAN) as f64;
@@ -454,8 +505,8 @@ fn host_pair_gradients_into(
         Ok(Batch::from_rows(&tensor_values(&gf), m, width))
     };
     let (gx, gy) = (grad_of(&fx, mx)?, grad_of(&fy, my)?);
-    host.backward(tape_x, &gx, grads)?;
-    host.backward(tape_y, &gy, grads)?;
+    host.backward_params(tape_x, &gx, grads)?;
+    host.backward_params(tape_y, &gy, grads)?;
     Ok((loss, parts))
 }
 
