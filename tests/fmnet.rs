@@ -1944,6 +1944,38 @@ fn a_loaded_model_names_its_weights_and_a_pair_fine_tune_records_them() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `match --optimize` on a model trained with the twin term (the shipped default): the pair has no
+/// connectivity twins, so the fine-tune drops that term and keeps the rest of the model's
+/// objective, instead of failing.
+#[test]
+fn a_pair_fine_tune_of_a_twin_trained_model_drops_the_twin_term() {
+    let mut cfg = tiny_config(1);
+    cfg.weights.twin = 10000.0;
+    let shapes = small_set(cfg.k, cfg.model.width);
+    assert!(shapes[0].twin.is_none() && shapes[1].twin.is_none());
+    let model = untrained_model(&cfg);
+    let opts = PairOptimization {
+        steps: 2,
+        subset_size: 40,
+        ..Default::default()
+    };
+    let no = AtomicBool::new(false);
+    let (tuned, losses) = optimize_pair(&model, &shapes[0], &shapes[1], &opts, |_| {}, &no)
+        .expect("the twin term is dropped for a single pair");
+    assert_eq!(losses.len(), 2);
+    assert!(losses.iter().all(|l| l.is_finite()));
+    let w = &tuned.train.as_ref().unwrap().weights;
+    assert_eq!(w.twin, 0.0);
+    assert_eq!(
+        LossWeights {
+            twin: 10000.0,
+            ..w.clone()
+        },
+        cfg.weights,
+        "every other weight as the model was trained"
+    );
+}
+
 /// Network features kept with a shape (`correspond::attach_network_features`, what `preprocess
 /// --model` writes) are read by `correspond` under the model that computed them and give its map
 /// vertex for vertex, through a shape file too; under another model (another initialisation, or

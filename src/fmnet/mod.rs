@@ -1,7 +1,8 @@
 //! FM-Net (Litany et al. 2017) trained without supervision by heat kernels (Aygün, Lähner, Cremers 2020).
 //!
 //! `model` (feature network) -> `fmap_layer` (differentiable least-squares functional map)
-//! -> `soft_map` (soft correspondence Q) -> `loss` (heat-kernel, geodesic, supervised, SURFMNet penalties);
+//! -> `soft_map` (soft correspondence Q; on the CPU's training step also a host form with its backward
+//! pass) -> `loss` (heat-kernel, geodesic, supervised, SURFMNet penalties);
 //! `schedule` (heat-decay curriculum), `train` (trainer, checkpoints), `infer` (C at full resolution).
 //! `data` holds the training shapes' spectral slices and pools; `host_net` runs the network's forward
 //! and backward passes on faer products (burn keeps the parameters and Adam); `bf16_product` and

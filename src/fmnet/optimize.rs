@@ -3,6 +3,7 @@
 //! specialise it to the pair (a test-time fine-tuning that needs no ground truth).
 
 use super::data::TrainingShape;
+use super::loss::LossWeights;
 use super::model_file::{net_to_safetensors, FmNetModel};
 use super::schedule::HeatSchedule;
 use super::train::{train, TrainConfig, TrainOptions};
@@ -63,7 +64,13 @@ pub fn optimize_pair(
         seed: opts.seed,
         schedule: HeatSchedule::constant(t)?,
         loss: super::TrainLoss::Heat,
-        weights: base.weights,
+        // the model's own objective but the twin term, which pairs a training shape with a
+        // connectivity twin made for training: a single pair has none (and needs none: the twin
+        // term taught the network connectivity, which one pair's steps do not change)
+        weights: LossWeights {
+            twin: 0.0,
+            ..base.weights
+        },
         validation_pairs: 0,
         validate_every: 0,
         checkpoint_every: 0,

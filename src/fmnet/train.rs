@@ -453,8 +453,10 @@ fn objective_of_maps(
 
 /// One training step's gradients with the network's passes on the host ([`HostNet`], faer products):
 /// the features of both slices by the host forward pass enter burn's autodiff graph as leaves, burn
-/// differentiates everything after the network ([`objective_of_features`]), and the host backward pass
-/// carries dL/dF_X and dL/dF_Y through the network (Siamese: the two shapes' parameter gradients add).
+/// differentiates everything after the network ([`objective_of_features`]; on the CPU its heat-kernel
+/// and soft-error terms are host ops with their own backward pass, [`SoftMapHost`]), and the host
+/// backward pass carries dL/dF_X and dL/dF_Y through the network (Siamese: the two shapes' parameter
+/// gradients add).
 /// The same gradients as `pair_objective_with(..).backward()` up to f32 rounding (test
 /// `host_step_gradients_match_burn_autodiff`).
 pub fn host_step_gradients(
