@@ -794,6 +794,28 @@ fn dense_heat_loss_of_map(d: &Dense, c: &Mat<f64>, t: f64) -> f64 {
     (&hx - &pulled).squared_norm_l2() / (mx * mx)
 }
 
+/// `grad` against central differences (h = 1e-5) of `f` in every entry of `c`: the worst error
+/// within 1e-3 of the largest entry, which must be nonzero (the loss depends on C).
+fn check_grad_in_c(c: &Mat<f64>, grad: &Mat<f64>, f: impl Fn(&Mat<f64>) -> f64) {
+    let h = 1e-5;
+    let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
+    for i in 0..c.nrows() {
+        for j in 0..c.ncols() {
+            let (mut cp, mut cm) = (c.clone(), c.clone());
+            cp[(i, j)] += h;
+            cm[(i, j)] -= h;
+            let fd = (f(&cp) - f(&cm)) / (2.0 * h);
+            worst = worst.max((fd - grad[(i, j)]).abs());
+            largest = largest.max(fd.abs());
+        }
+    }
+    assert!(largest > 1e-6, "the loss depends on C");
+    assert!(
+        worst < 1e-3 * largest,
+        "dL/dC off by {worst} (largest entry {largest})"
+    );
+}
+
 /// The CPU training step's heat term (host soft map, Gram form of the loss, hand-written backward
 /// pass) against the definitions: Q, the value, and dL/dC against central differences of the
 /// dense f64 loss in every entry of C.
@@ -834,24 +856,7 @@ fn host_heat_term_matches_the_definitions_and_finite_differences() {
     );
     assert!(none.is_none() && value_only == value);
     let grad = soft.pullback(dq.expect("asked for the gradient"), d.phi_y.as_ref());
-    let h = 1e-5;
-    let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
-    for i in 0..d.c.nrows() {
-        for j in 0..d.c.ncols() {
-            let (mut cp, mut cm) = (d.c.clone(), d.c.clone());
-            cp[(i, j)] += h;
-            cm[(i, j)] -= h;
-            let fd = (dense_heat_loss_of_map(&d, &cp, t) - dense_heat_loss_of_map(&d, &cm, t))
-                / (2.0 * h);
-            worst = worst.max((fd - grad[(i, j)]).abs());
-            largest = largest.max(fd.abs());
-        }
-    }
-    assert!(largest > 1e-6, "the loss depends on C");
-    assert!(
-        worst < 1e-3 * largest,
-        "dL/dC off by {worst} (largest entry {largest})"
-    );
+    check_grad_in_c(&d.c, &grad, |c| dense_heat_loss_of_map(&d, c, t));
 }
 
 /// The twin term's soft error on the host (host soft map, hand-written backward pass) against the
@@ -883,23 +888,7 @@ fn host_supervised_term_matches_the_definitions_and_finite_differences() {
         "{value} vs {want}"
     );
     let grad = soft.pullback(dq.expect("asked for the gradient"), d.phi_y.as_ref());
-    let h = 1e-5;
-    let (mut worst, mut largest): (f64, f64) = (0.0, 0.0);
-    for i in 0..d.c.nrows() {
-        for j in 0..d.c.ncols() {
-            let (mut cp, mut cm) = (d.c.clone(), d.c.clone());
-            cp[(i, j)] += h;
-            cm[(i, j)] -= h;
-            let fd = (dense(&cp) - dense(&cm)) / (2.0 * h);
-            worst = worst.max((fd - grad[(i, j)]).abs());
-            largest = largest.max(fd.abs());
-        }
-    }
-    assert!(largest > 1e-6, "the loss depends on C");
-    assert!(
-        worst < 1e-3 * largest,
-        "dL/dC off by {worst} (largest entry {largest})"
-    );
+    check_grad_in_c(&d.c, &grad, dense);
 }
 
 #[test]

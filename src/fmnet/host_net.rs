@@ -22,6 +22,43 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
+/// `fn NAME(args) -> R`, chosen at run time among the `#[inline(always)]` function `PORTABLE`
+/// compiled for AVX-512F (`AVX512`), for AVX2 (`AVX2`) and for the baseline target: the same
+/// code, so per element the same operations in the same order whichever runs (Rust does not
+/// contract into FMA), only wider. The two wider builds are `unsafe` (the caller checks the CPU).
+macro_rules! simd_builds {
+    ($(#[$doc:meta])* fn $name:ident / $avx512:ident / $avx2:ident
+        = $portable:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty) => {
+        $(#[$doc])*
+        fn $name($($arg: $ty),*) -> $ret {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    // SAFETY: the CPU supports AVX-512F (checked just above).
+                    return unsafe { $avx512($($arg),*) };
+                }
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    // SAFETY: the CPU supports AVX2 (checked just above).
+                    return unsafe { $avx2($($arg),*) };
+                }
+            }
+            $portable($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn $avx512($($arg: $ty),*) -> $ret {
+            $portable($($arg),*)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        unsafe fn $avx2($($arg: $ty),*) -> $ret {
+            $portable($($arg),*)
+        }
+    };
+}
+
 /// Batch-norm epsilon, as in [`super::model::BatchStatNorm`].
 const BN_EPS: f64 = 1e-5;
 
@@ -473,16 +510,7 @@ impl HostNet {
         let w = self.width;
         // g_s = g_out * act'(s) (kept for the residual), g_z2 = BN2's backward of it, b2's gradient
         let mut g_s = input_gradient.then(|| Batch::zeros(g.n, w));
-        let bn2 = b
-            .bn2
-            .as_ref()
-            .zip(t.n2.as_ref())
-            .map(|(bn, (xhat, istd))| BnTape {
-                bn,
-                xhat,
-                istd,
-                grads: gb.bn2.as_mut().expect("gradients have the net's layout"),
-            });
+        let bn2 = BnTape::of(&b.bn2, &t.n2, &mut gb.bn2);
         act_norm_backward(&mut g, out, self.activation, bn2, &mut gb.b2, g_s.as_mut());
         let g_z2 = g;
         // W2; g_a1 = g_z2 W2^T
@@ -496,16 +524,7 @@ impl HostNet {
             1.0f32,
             Par::rayon(0),
         );
-        let bn1 = b
-            .bn1
-            .as_ref()
-            .zip(t.n1.as_ref())
-            .map(|(bn, (xhat, istd))| BnTape {
-                bn,
-                xhat,
-                istd,
-                grads: gb.bn1.as_mut().expect("gradients have the net's layout"),
-            });
+        let bn1 = BnTape::of(&b.bn1, &t.n1, &mut gb.bn1);
         act_norm_backward(&mut g_a1, &t.a1, self.activation, bn1, &mut gb.b1, None);
         let g_z1 = g_a1;
         weight_grad(&mut gb.w1, &t.x, &g_z1);
@@ -670,59 +689,23 @@ fn norm_residual_act_taped(
     Some((xhat, istd))
 }
 
-/// One column of [`norm_residual_act`]: the bias, batch norm's statistics (when `gb`, its gamma and
-/// beta, is given) and the fused update. The same code compiled for AVX-512, AVX2 and the portable
-/// baseline, chosen at run time: per element the same operations in the same order, so the same
-/// values whichever runs (no contraction into FMA; the statistics' eight partial sums keep their
-/// order). WHY the wider builds: the baseline build's SSE2 loops run at a quarter of the width,
-/// and on a thread whose vector registers a faer product left dirty (`simd_state`) every legacy-SSE
-/// instruction waits on the full register; VEX and EVEX code does not.
-fn column_norm_residual_act(
-    col: &mut [f32],
-    bias: f32,
-    gb: Option<(f32, f32)>,
-    res: Option<&[f32]>,
-    a: Activation,
-    xhat: Option<&mut [f32]>,
-) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { column_norm_residual_act_avx512(col, bias, gb, res, a, xhat) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { column_norm_residual_act_avx2(col, bias, gb, res, a, xhat) };
-        }
-    }
-    column_norm_residual_act_portable(col, bias, gb, res, a, xhat)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn column_norm_residual_act_avx512(
-    col: &mut [f32],
-    bias: f32,
-    gb: Option<(f32, f32)>,
-    res: Option<&[f32]>,
-    a: Activation,
-    xhat: Option<&mut [f32]>,
-) -> f32 {
-    column_norm_residual_act_portable(col, bias, gb, res, a, xhat)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn column_norm_residual_act_avx2(
-    col: &mut [f32],
-    bias: f32,
-    gb: Option<(f32, f32)>,
-    res: Option<&[f32]>,
-    a: Activation,
-    xhat: Option<&mut [f32]>,
-) -> f32 {
-    column_norm_residual_act_portable(col, bias, gb, res, a, xhat)
+simd_builds! {
+    /// One column of [`norm_residual_act`]: the bias, batch norm's statistics (when `gb`, its gamma
+    /// and beta, is given) and the fused update. The same code compiled for AVX-512, AVX2 and the
+    /// portable baseline, chosen at run time: per element the same operations in the same order, so
+    /// the same values whichever runs (no contraction into FMA; the statistics' eight partial sums
+    /// keep their order). WHY the wider builds: the baseline build's SSE2 loops run at a quarter of
+    /// the width, and on a thread whose vector registers a faer product left dirty (`simd_state`)
+    /// every legacy-SSE instruction waits on the full register; VEX and EVEX code does not.
+    fn column_norm_residual_act / column_norm_residual_act_avx512 / column_norm_residual_act_avx2
+        = column_norm_residual_act_portable(
+            col: &mut [f32],
+            bias: f32,
+            gb: Option<(f32, f32)>,
+            res: Option<&[f32]>,
+            a: Activation,
+            xhat: Option<&mut [f32]>,
+        ) -> f32
 }
 
 /// Returns batch norm's `1 / sqrt(var + eps)` (1 without it); with `xhat`, also writes the
@@ -832,6 +815,23 @@ struct BnTape<'a> {
     grads: &'a mut HostBn,
 }
 
+impl<'a> BnTape<'a> {
+    /// One batch normalisation's parameters, tape and gradients, where the block has one.
+    fn of(
+        bn: &'a Option<HostBn>,
+        tape: &'a Option<(Batch, Vec<f32>)>,
+        grads: &'a mut Option<HostBn>,
+    ) -> Option<Self> {
+        let (bn, (xhat, istd)) = bn.as_ref().zip(tape.as_ref())?;
+        Some(BnTape {
+            bn,
+            xhat,
+            istd,
+            grads: grads.as_mut().expect("gradients have the net's layout"),
+        })
+    }
+}
+
 /// The backward pass of `act(bn(z + bias) [+ residual])` in one pass over each column (the
 /// training step's; the separate passes it replaces cost as much as a third of the network's
 /// backward pass): `g` holds dL/d(act's output) and becomes dL/dz; `y` is act's output. With
@@ -875,54 +875,20 @@ fn act_norm_backward(
     }
 }
 
-/// One column of [`act_norm_backward`]: `bn` is the column's `(z_hat, 1 / sqrt(var + eps), gamma)`;
-/// returns the sums for beta's, gamma's and the bias's gradients. The same code compiled for
-/// AVX-512, AVX2 and the baseline, chosen at run time (see [`column_norm_residual_act`]: legacy
-/// SSE after a faer product waits on the dirty upper halves of the registers, which made these
-/// passes a third of the backward pass).
-fn act_norm_backward_column(
-    gc: &mut [f32],
-    yc: &[f32],
-    a: Activation,
-    bn: Option<(&[f32], f32, f32)>,
-    copy: Option<&mut [f32]>,
-) -> (f64, f64, f64) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above).
-            return unsafe { act_norm_backward_column_avx512(gc, yc, a, bn, copy) };
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above).
-            return unsafe { act_norm_backward_column_avx2(gc, yc, a, bn, copy) };
-        }
-    }
-    act_norm_backward_column_portable(gc, yc, a, bn, copy)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn act_norm_backward_column_avx512(
-    gc: &mut [f32],
-    yc: &[f32],
-    a: Activation,
-    bn: Option<(&[f32], f32, f32)>,
-    copy: Option<&mut [f32]>,
-) -> (f64, f64, f64) {
-    act_norm_backward_column_portable(gc, yc, a, bn, copy)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn act_norm_backward_column_avx2(
-    gc: &mut [f32],
-    yc: &[f32],
-    a: Activation,
-    bn: Option<(&[f32], f32, f32)>,
-    copy: Option<&mut [f32]>,
-) -> (f64, f64, f64) {
-    act_norm_backward_column_portable(gc, yc, a, bn, copy)
+simd_builds! {
+    /// One column of [`act_norm_backward`]: `bn` is the column's `(z_hat, 1 / sqrt(var + eps),
+    /// gamma)`; returns the sums for beta's, gamma's and the bias's gradients. The same code
+    /// compiled for AVX-512, AVX2 and the baseline, chosen at run time (see
+    /// [`column_norm_residual_act`]: legacy SSE after a faer product waits on the dirty upper
+    /// halves of the registers, which made these passes a third of the backward pass).
+    fn act_norm_backward_column / act_norm_backward_column_avx512 / act_norm_backward_column_avx2
+        = act_norm_backward_column_portable(
+            gc: &mut [f32],
+            yc: &[f32],
+            a: Activation,
+            bn: Option<(&[f32], f32, f32)>,
+            copy: Option<&mut [f32]>,
+        ) -> (f64, f64, f64)
 }
 
 #[inline(always)]
@@ -1083,6 +1049,56 @@ mod tests {
                         r.is_some()
                     );
                 }
+            }
+        }
+    }
+
+    /// The backward pass's column kernel gives the same bits (gradient, copy and sums) from each
+    /// of its builds, with and without batch norm, for both activations.
+    #[test]
+    fn backward_column_pass_is_the_same_in_every_build() {
+        let mut rng = ChaCha8Rng::seed_from_u64(13);
+        let n = 1237;
+        let g: Vec<f32> = (0..n).map(|_| rng.random_range(-2.0f32..2.0)).collect();
+        // act's outputs: ELU's reach -1, some exactly 0
+        let y: Vec<f32> = (0..n)
+            .map(|i| {
+                if i % 89 == 0 {
+                    0.0
+                } else {
+                    rng.random_range(-0.99f32..3.0)
+                }
+            })
+            .collect();
+        let xhat: Vec<f32> = (0..n).map(|_| rng.random_range(-3.0f32..3.0)).collect();
+        for a in [Activation::Elu, Activation::Relu] {
+            for bn in [None, Some((&xhat[..], 0.7f32, 1.3f32))] {
+                let run = |f: &dyn Fn(&mut [f32], &mut [f32]) -> (f64, f64, f64)| {
+                    let (mut gc, mut copy) = (g.clone(), vec![0f32; n]);
+                    let sums = f(&mut gc, &mut copy);
+                    (gc, copy, sums)
+                };
+                let want = run(&|gc, c| act_norm_backward_column_portable(gc, &y, a, bn, Some(c)));
+                assert!(want.0.iter().any(|v| *v != 0.0));
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if std::arch::is_x86_feature_detected!("avx2") {
+                        // SAFETY: AVX2 checked just above.
+                        let got = run(&|gc, c| unsafe {
+                            act_norm_backward_column_avx2(gc, &y, a, bn, Some(c))
+                        });
+                        assert_eq!(got, want, "avx2 {a:?} bn {}", bn.is_some());
+                    }
+                    if std::arch::is_x86_feature_detected!("avx512f") {
+                        // SAFETY: AVX-512F checked just above.
+                        let got = run(&|gc, c| unsafe {
+                            act_norm_backward_column_avx512(gc, &y, a, bn, Some(c))
+                        });
+                        assert_eq!(got, want, "avx512 {a:?} bn {}", bn.is_some());
+                    }
+                }
+                let got = run(&|gc, c| act_norm_backward_column(gc, &y, a, bn, Some(c)));
+                assert_eq!(got, want);
             }
         }
     }
