@@ -340,7 +340,8 @@ fn oriented_objective(
     Ok((pulled + value, parts))
 }
 
-/// Whether a tensor lives on burn's CPU backend (where the heat term runs on the host).
+/// Whether a tensor lives on burn's CPU backend (where the heat-kernel and soft-error terms run on
+/// the host).
 fn on_cpu(t: &Tensor<2>) -> bool {
     t.device().inner() == Device::flex()
 }
