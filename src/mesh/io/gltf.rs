@@ -268,6 +268,27 @@ fn det3(m: &Mat4) -> f64 {
         + m[2][0] * (m[0][1] * m[1][2] - m[1][1] * m[0][2])
 }
 
+/// Refuse a node graph that is not a forest: a node listed as a child twice (by one parent or by
+/// two) or as its own child. Linear in the number of child links.
+fn check_node_forest(doc: &gltf::Document) -> Result<(), MeshError> {
+    let mut parent: Vec<Option<usize>> = vec![None; doc.nodes().count()];
+    for n in doc.nodes() {
+        for c in n.children() {
+            let c = c.index();
+            if c == n.index() {
+                return Err(malformed(format!("node {c} is its own child")));
+            }
+            if let Some(p) = parent[c].replace(n.index()) {
+                return Err(malformed(format!(
+                    "node {c} is a child of node {p} and of node {}: the node hierarchy is not a set of trees",
+                    n.index()
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
 fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshError> {
     if let Some(ext) = doc.document.extensions_required().next() {
         return Err(malformed(format!(
@@ -294,7 +315,12 @@ fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshEr
                 .collect()
         }
     };
-    // Depth-first, own mesh before children; a depth limit guards against cyclic node graphs.
+    // glTF 2.0 requires the node hierarchy to be disjoint strict trees (3.5.3): no node is the child
+    // of two parents or of itself. A file that shares children (a DAG) would otherwise make the
+    // traversal below visit 2^depth paths, so it is refused before any node is visited.
+    check_node_forest(&doc.document)?;
+    // Depth-first, own mesh before children; each node is visited at most once (checked again as it
+    // is visited, so a scene that lists one root twice is refused too).
     let identity: Mat4 = [
         [1., 0., 0., 0.],
         [0., 1., 0., 0.],
@@ -307,9 +333,16 @@ fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshEr
     let mut colors: Vec<[f32; 3]> = Vec::new();
     let mut all_coloured = true;
     let mut faces: Vec<[u32; 3]> = Vec::new();
+    let mut visited = vec![false; doc.document.nodes().count()];
     while let Some((node, parent, depth)) = stack.pop() {
         if depth > 64 {
             return Err(malformed("node hierarchy deeper than 64 (or cyclic)"));
+        }
+        if std::mem::replace(&mut visited[node.index()], true) {
+            return Err(malformed(format!(
+                "node {} is reached twice: the node hierarchy is not a set of trees",
+                node.index()
+            )));
         }
         let local = node.transform().matrix();
         let local: Mat4 = std::array::from_fn(|c| std::array::from_fn(|r| local[c][r] as f64));
@@ -667,5 +700,54 @@ mod tests {
                 "cut {cut}"
             );
         }
+    }
+
+    /// A glTF whose nodes form the given child lists, every node holding the one-triangle mesh.
+    fn with_nodes(children: &[Vec<usize>], roots: &[usize]) -> Vec<u8> {
+        let nodes: Vec<serde_json::Value> = children
+            .iter()
+            .map(|c| json!({"mesh": 0, "children": c}))
+            .collect();
+        json!({
+            "asset": {"version": "2.0"},
+            "scene": 0,
+            "scenes": [{"nodes": roots}],
+            "nodes": nodes,
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+            "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+                           "min": [0.0, 0.0, 0.0], "max": [1.0, 1.0, 0.0]}],
+            "bufferViews": [{"buffer": 0, "byteLength": 36}],
+            "buffers": [{"byteLength": 36, "uri": triangle_uri()}],
+        })
+        .to_string()
+        .into_bytes()
+    }
+
+    #[test]
+    fn node_graphs_that_are_not_trees_are_refused_without_traversal() {
+        let o = ReadOptions::default();
+        // 61 nodes, each with the next one as both children: 2^60 paths from the root
+        let chain: Vec<Vec<usize>> = (0..61)
+            .map(|i| if i < 60 { vec![i + 1, i + 1] } else { vec![] })
+            .collect();
+        let err = read_mesh(&with_nodes(&chain, &[0]), None, &o).unwrap_err();
+        assert!(
+            matches!(&err, MeshError::Malformed { detail, .. } if detail.contains("not a set of trees")),
+            "{err:?}"
+        );
+        // a diamond: node 3 under both 1 and 2
+        let diamond = vec![vec![1, 2], vec![3], vec![3], vec![]];
+        assert!(read_mesh(&with_nodes(&diamond, &[0]), None, &o).is_err());
+        // a node that is its own child, and a scene that lists a root twice
+        assert!(read_mesh(&with_nodes(&[vec![0]], &[0]), None, &o).is_err());
+        assert!(read_mesh(&with_nodes(&[vec![]], &[0, 0]), None, &o).is_err());
+        // a real tree still reads, one copy of the triangle per node
+        let tree = vec![vec![1, 2], vec![], vec![3], vec![]];
+        assert_eq!(
+            read_mesh(&with_nodes(&tree, &[0]), None, &o)
+                .unwrap()
+                .n_faces(),
+            4
+        );
     }
 }

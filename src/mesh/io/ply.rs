@@ -127,6 +127,48 @@ fn scalar_size(t: &ScalarType) -> u64 {
     }
 }
 
+/// The work bound of a PLY payload, checked before any record is read: every element's records must
+/// fit in the bytes that follow the header. A record takes at least the sizes of its scalars and list
+/// counts in binary, and at least two characters a property (a digit and a separator) in ASCII, less
+/// the final newline. An element with records but no properties is refused: its records carry nothing
+/// and take no bytes, so no size check could bound a loop over them.
+fn check_payload_size(header: &ply_rs_bw::ply::Header, remaining: u64) -> Result<(), MeshError> {
+    let ascii = matches!(header.encoding, Encoding::Ascii);
+    let mut needed: u64 = 0;
+    for (name, e) in &header.elements {
+        if e.count > 0 && e.properties.is_empty() {
+            return Err(MeshError::Malformed {
+                format: FORMAT,
+                detail: format!("element '{name}' has {} records but no properties", e.count),
+            });
+        }
+        let per: u64 = if ascii {
+            2 * e.properties.len() as u64
+        } else {
+            e.properties
+                .values()
+                .map(|p| match &p.data_type {
+                    PropertyType::Scalar(t) => scalar_size(t),
+                    PropertyType::List(c, _) => scalar_size(c),
+                })
+                .sum()
+        };
+        needed = needed.saturating_add((e.count as u64).saturating_mul(per));
+    }
+    if ascii {
+        needed = needed.saturating_sub(1);
+    }
+    if needed > remaining {
+        return Err(MeshError::Truncated {
+            format: FORMAT,
+            detail: format!(
+                "the header's elements need at least {needed} bytes, but only {remaining} follow"
+            ),
+        });
+    }
+    Ok(())
+}
+
 fn map_err(e: ply_rs_bw::parser::ParseError) -> MeshError {
     if e.kind() == std::io::ErrorKind::UnexpectedEof {
         MeshError::Truncated {
@@ -193,26 +235,7 @@ pub(crate) fn read_ply(bytes: &[u8], opts: &ReadOptions) -> Result<TriMesh, Mesh
     }
     let payload_start = reader.get_ref().position();
     let remaining = bytes.len() as u64 - payload_start.min(bytes.len() as u64);
-    if !matches!(header.encoding, Encoding::Ascii) {
-        let mut needed: u64 = 0;
-        for e in header.elements.values() {
-            let per: u64 = e
-                .properties
-                .values()
-                .map(|p| match &p.data_type {
-                    PropertyType::Scalar(t) => scalar_size(t),
-                    PropertyType::List(c, _) => scalar_size(c),
-                })
-                .sum();
-            needed = needed.saturating_add((e.count as u64).saturating_mul(per));
-        }
-        if needed > remaining {
-            return Err(MeshError::Truncated {
-                format: FORMAT,
-                detail: format!("the header's elements need at least {needed} bytes, but only {remaining} follow"),
-            });
-        }
-    }
+    check_payload_size(&header, remaining)?;
 
     let mut positions = Vec::new();
     let mut colors = Vec::new();
@@ -413,6 +436,21 @@ mod tests {
                     max_vertices: usize::MAX
                 }
             ),
+            Err(MeshError::Truncated { .. })
+        ));
+        // records without properties: 2^64-1 of them took no bytes and the reader looped over them
+        for enc in ["binary_little_endian", "binary_big_endian", "ascii"] {
+            let empty = format!("ply\nformat {enc} 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement nothing 18446744073709551615\nend_header\n");
+            let r = read_ply(empty.as_bytes(), &o);
+            assert!(
+                matches!(&r, Err(MeshError::Malformed { detail, .. }) if detail.contains("no properties")),
+                "{enc}: {r:?}"
+            );
+        }
+        // an ASCII element whose records cannot fit in what follows the header
+        let many = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement extra 4000000000\nproperty uchar a\nend_header\n0 0 0\n1 0 0\n0 1 0\n";
+        assert!(matches!(
+            read_ply(many, &o),
             Err(MeshError::Truncated { .. })
         ));
         let oor = b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n";
