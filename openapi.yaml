@@ -5,7 +5,13 @@ info:
   description: |
     Dense vertex-to-vertex correspondences between triangle meshes with FM-Net trained by heat kernels
     (Aygün, Lähner, Cremers, 3DV 2020). Every error is `application/problem+json` (RFC 9457).
-    When API tokens are configured, every POST and DELETE needs `Authorization: Bearer <token>`.
+    When API tokens are configured, every route but `/healthz` and `/readyz` needs
+    `Authorization: Bearer <token>` (401 without one). A token carries a tenant and a scope: `read`
+    (every GET), `write` (uploads, correspondences, training jobs, deleting the tenant's own resources),
+    `admin` (everything, every tenant, the default switch, shipped models); too small a scope is 403.
+    A mesh, correspondence, training job or trained model belongs to the tenant that made it: another
+    tenant gets 404 for it, and lists show only the caller's own (shipped models are everyone's).
+    `/metrics` takes the metrics token or an admin token.
     Every response carries `x-request-id` (the request's own, or a generated one).
 servers:
   - url: http://127.0.0.1:8080
@@ -294,7 +300,10 @@ components:
       description: malformed request (unreadable JSON or multipart)
       content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
     Unauthorized:
-      description: a POST or DELETE without a valid bearer token (when tokens are configured)
+      description: no valid bearer token (when tokens are configured)
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    Forbidden:
+      description: the token's scope is too small for this request
       content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
     NotFound:
       description: unknown route or id
@@ -379,7 +388,11 @@ paths:
           headers: {Location: {$ref: "#/components/headers/Location"}}
           content: {application/json: {schema: {$ref: "#/components/schemas/Mesh"}}}
         "200":
-          description: the same file with the same preprocessing parameters was uploaded before
+          description: the same file with the same preprocessing parameters was uploaded before (by this tenant), and is preprocessing or ready
+          headers: {Location: {$ref: "#/components/headers/Location"}}
+          content: {application/json: {schema: {$ref: "#/components/schemas/Mesh"}}}
+        "202":
+          description: the same file had failed preprocessing; it is stored and preprocessed again (a failure such as a full disk is not permanent)
           headers: {Location: {$ref: "#/components/headers/Location"}}
           content: {application/json: {schema: {$ref: "#/components/schemas/Mesh"}}}
         "400": {$ref: "#/components/responses/BadRequest"}
@@ -455,6 +468,16 @@ paths:
                   - {$ref: "#/components/schemas/Correspondence"}
                   - {$ref: "#/components/schemas/CorrespondenceJob"}
         "404": {$ref: "#/components/responses/NotFound"}
+    delete:
+      operationId: deleteCorrespondence
+      summary: delete the result (its file and record; a queued job is cancelled)
+      security: [{bearer: []}, {}]
+      responses:
+        "204": {description: deleted}
+        "401": {$ref: "#/components/responses/Unauthorized"}
+        "403": {$ref: "#/components/responses/Forbidden"}
+        "404": {$ref: "#/components/responses/NotFound"}
+        "409": {$ref: "#/components/responses/Conflict"}
   /v1/correspondences/{id}/visualization.glb:
     parameters: [{$ref: "#/components/parameters/Id"}]
     get:
@@ -479,7 +502,9 @@ paths:
           content: {application/json: {schema: {$ref: "#/components/schemas/TrainingJob"}}}
         "400": {$ref: "#/components/responses/BadRequest"}
         "401": {$ref: "#/components/responses/Unauthorized"}
-        "409": {$ref: "#/components/responses/Conflict"}
+        "409":
+          description: a mesh is not ready, or `name` is taken (a registered model, a shipped model's directory, the reserved name `default`, or the name a queued or running job will publish); refused before any work
+          content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
         "422": {$ref: "#/components/responses/Unprocessable"}
         "429": {$ref: "#/components/responses/TooManyRequests"}
@@ -542,19 +567,22 @@ paths:
         "404": {$ref: "#/components/responses/NotFound"}
     delete:
       operationId: deleteModel
-      description: refused (409) for the default model and for the base model of a queued or running training job
+      description: refused (409) for the default model and for the base model of a queued or running training job; shipped models need the admin scope (403)
       security: [{bearer: []}, {}]
       responses:
         "204": {description: deleted}
         "401": {$ref: "#/components/responses/Unauthorized"}
+        "403": {$ref: "#/components/responses/Forbidden"}
         "404": {$ref: "#/components/responses/NotFound"}
         "409": {$ref: "#/components/responses/Conflict"}
   /v1/models/{id}/default:
     parameters: [{$ref: "#/components/parameters/Id"}]
     post:
       operationId: setDefaultModel
+      description: needs the admin scope when tokens are configured
       security: [{bearer: []}, {}]
       responses:
         "200": {description: now the default, content: {application/json: {schema: {$ref: "#/components/schemas/Model"}}}}
         "401": {$ref: "#/components/responses/Unauthorized"}
+        "403": {$ref: "#/components/responses/Forbidden"}
         "404": {$ref: "#/components/responses/NotFound"}

@@ -673,7 +673,7 @@ fn every_error_path_is_problem_json() {
 }
 
 #[test]
-fn bearer_tokens_guard_post_and_delete() {
+fn bearer_tokens_guard_every_route_but_liveness() {
     let (data, models) = (temp_dir("auth-data"), temp_dir("auth-models"));
     let mut s = settings(&data, &models);
     s.api_tokens = vec!["s3cret".into()];
@@ -701,12 +701,17 @@ fn bearer_tokens_guard_post_and_delete() {
             .unwrap(),
         404,
     );
-    // reads need no token
+    // reads need a token too (scans of people are personal data); liveness does not
+    problem(c.get(srv.url("/v1/models")).send().unwrap(), 401);
     ok_json(
-        c.get(srv.url("/v1/models")).send().unwrap(),
+        c.get(srv.url("/v1/models"))
+            .bearer_auth("s3cret")
+            .send()
+            .unwrap(),
         200,
         "ModelList",
     );
+    assert_eq!(c.get(srv.url("/healthz")).send().unwrap().status(), 200);
     srv.stop();
     std::fs::remove_dir_all(data).ok();
     std::fs::remove_dir_all(models).ok();
@@ -952,6 +957,7 @@ fn ready_mesh_row(srv: &TestServer, id: &str) {
         error: None,
         created_at: now.clone(),
         updated_at: now,
+        tenant: String::new(),
     };
     store.insert_mesh_if_absent(&row).unwrap();
     store.finish_mesh(id, Ok((json!([]), json!({})))).unwrap();
@@ -2663,4 +2669,458 @@ fn supervised_training_uses_the_identity_ground_truth() {
         e_sup < 0.8 * e_wrong,
         "supervised {e_sup} vs wrong ground truth {e_wrong}"
     );
+}
+
+// ---- hardening regressions (issue 29): each test failed before its fix ----
+
+/// A ready mesh row owned by `tenant` (no shape file: only the submission checks read it).
+fn ready_mesh_row_of(srv: &TestServer, id: &str, tenant: &str) {
+    ready_mesh_row(srv, id);
+    let store = &srv.server.as_ref().unwrap().app().store;
+    let mut row = store.get_mesh(id).unwrap().unwrap();
+    store.delete_mesh(id).unwrap();
+    row.tenant = tenant.into();
+    store.insert_mesh_if_absent(&row).unwrap();
+    store.finish_mesh(id, Ok((json!([]), json!({})))).unwrap();
+}
+
+#[test]
+fn a_training_job_never_takes_a_published_or_reserved_name() {
+    let (data, models) = (temp_dir("names-data"), temp_dir("names-models"));
+    shipped_model(&models, "plain");
+    let srv = start_with_counting(settings(&data, &models));
+    let c = client();
+    ready_mesh_row(&srv, "mesh-a");
+    ready_mesh_row(&srv, "mesh-b");
+    let body = |name: &str| {
+        json!({"meshes": ["mesh-a", "mesh-b"], "loss": "heat", "iterations": 100000, "name": name,
+               "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 1500,
+               "learning_rate": 0.001, "seed": 1})
+    };
+    let post = |b: Value| {
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&b)
+            .send()
+            .unwrap()
+    };
+    for taken in ["plain", "default"] {
+        let p = problem(post(body(taken)), 409);
+        assert!(p["detail"].as_str().unwrap().contains(taken), "{p}");
+    }
+    // a name a queued or running job will publish is taken too
+    let job = ok_json(post(body("fresh")), 202, "TrainingJob");
+    problem(post(body("fresh")), 409);
+    let jobs: Value = c
+        .get(srv.url("/v1/training-jobs"))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(jobs["jobs"].as_array().unwrap().len(), 1, "{jobs}");
+    // the published model's files are untouched
+    let weights = data.join("models/plain/weights.safetensors");
+    assert_eq!(std::fs::read(weights).unwrap(), b"not real weights");
+    c.post(srv.url(&format!(
+        "/v1/training-jobs/{}/cancel",
+        job["id"].as_str().unwrap()
+    )))
+    .send()
+    .unwrap();
+    srv.stop();
+}
+
+#[test]
+fn a_second_server_on_one_data_directory_is_refused() {
+    let (data, models) = (temp_dir("lock-data"), temp_dir("lock-models"));
+    let first = TestServer::start(settings(&data, &models));
+    let second = first.rt.block_on(Server::start(settings(&data, &models)));
+    let Err(e) = second else {
+        panic!("a second server started on the same data directory");
+    };
+    assert!(
+        e.to_string().contains("in use by another heatcorr server"),
+        "{e}"
+    );
+    first.stop();
+    // once the first has stopped, the directory is free
+    TestServer::start(settings(&data, &models)).stop();
+}
+
+#[test]
+fn a_failed_mesh_is_preprocessed_again_when_uploaded_again() {
+    let (data, models) = (temp_dir("retry-data"), temp_dir("retry-models"));
+    let srv = TestServer::start(settings(&data, &models));
+    let c = client();
+    // a transient fault: the shapes directory cannot be written (a file in its place)
+    let shapes = data.join("shapes");
+    std::fs::remove_dir_all(&shapes).unwrap();
+    std::fs::write(&shapes, b"in the way").unwrap();
+    let bytes = icosphere_off(2).into_bytes();
+    let m = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .body(bytes.clone())
+            .send()
+            .unwrap(),
+        201,
+        "Mesh",
+    );
+    let id = m["id"].as_str().unwrap().to_string();
+    let failed = wait_mesh(&c, &srv, &id);
+    assert_eq!(failed["status"], "failed", "{failed}");
+    assert!(failed["error"]
+        .as_str()
+        .unwrap()
+        .contains("storing the shape"));
+    // fixed; the same upload is preprocessed again (202), not answered with the old failure
+    std::fs::remove_file(&shapes).unwrap();
+    std::fs::create_dir_all(&shapes).unwrap();
+    let again = ok_json(
+        c.post(srv.url("/v1/meshes"))
+            .body(bytes.clone())
+            .send()
+            .unwrap(),
+        202,
+        "Mesh",
+    );
+    assert_eq!(again["id"], id.as_str());
+    assert_eq!(again["status"], "preprocessing");
+    assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
+    // a ready mesh uploaded again is left alone (200)
+    ok_json(
+        c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap(),
+        200,
+        "Mesh",
+    );
+    srv.stop();
+}
+
+/// A server whose tokens are: `root` (admin, unnamed tenant), `acme-r` / `acme-w` (tenant acme, read /
+/// write), `beta-w` (tenant beta, write), and the metrics token `m`.
+fn tenant_settings(s: &mut Settings) {
+    use heatcorr::service::access::{Scope, TokenGrant};
+    let grant = |token: &str, tenant: &str, scope| TokenGrant {
+        token: Some(token.into()),
+        sha256: None,
+        tenant: tenant.into(),
+        scope,
+    };
+    s.api_tokens = vec!["root".into()];
+    s.tokens = vec![
+        grant("acme-r", "acme", Scope::Read),
+        grant("acme-w", "acme", Scope::Write),
+        grant("beta-w", "beta", Scope::Write),
+    ];
+    s.metrics_token = Some("m".into());
+}
+
+#[test]
+fn tokens_carry_a_tenant_and_a_scope() {
+    let (data, models) = (temp_dir("tenant-data"), temp_dir("tenant-models"));
+    shipped_model(&models, "plain");
+    let mut s = settings(&data, &models);
+    tenant_settings(&mut s);
+    let srv = start_with_counting(s);
+    let c = client();
+    let get = |path: &str, token: Option<&str>| {
+        let r = c.get(srv.url(path));
+        match token {
+            Some(t) => r.bearer_auth(t),
+            None => r,
+        }
+        .send()
+        .unwrap()
+    };
+    // liveness and readiness stay open; every other route needs a token, reads included
+    assert_eq!(get("/healthz", None).status(), 200);
+    // (503 here: the stand-in shipped model does not load; the point is that no token is asked)
+    assert_ne!(get("/readyz", None).status(), 401);
+    for path in [
+        "/v1/meshes",
+        "/v1/models",
+        "/v1/training-jobs",
+        "/openapi.yaml",
+        "/metrics",
+    ] {
+        let r = get(path, None);
+        assert_eq!(r.headers()["www-authenticate"], "Bearer", "{path}");
+        problem(r, 401);
+    }
+    // the scheme is case-insensitive (RFC 9110 11.1)
+    let r = c
+        .get(srv.url("/v1/meshes"))
+        .header("authorization", "bearer acme-r")
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    // /metrics: its own token or an admin one
+    assert_eq!(get("/metrics", Some("m")).status(), 200);
+    assert_eq!(get("/metrics", Some("root")).status(), 200);
+    problem(get("/metrics", Some("acme-w")), 403);
+    problem(get("/v1/meshes", Some("m")), 401);
+    // a read token cannot write
+    let p = problem(
+        c.post(srv.url("/v1/meshes"))
+            .bearer_auth("acme-r")
+            .body(icosphere_off(1))
+            .send()
+            .unwrap(),
+        403,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("write"), "{p}");
+    // one file uploaded by two tenants: two records, neither visible to the other
+    let upload = |token: &str| {
+        let r = c
+            .post(srv.url("/v1/meshes"))
+            .bearer_auth(token)
+            .body(icosphere_off(1))
+            .send()
+            .unwrap();
+        ok_json(r, 201, "Mesh")["id"].as_str().unwrap().to_string()
+    };
+    let (a, b) = (upload("acme-w"), upload("beta-w"));
+    assert_ne!(a, b);
+    let ids = |token: &str| -> Vec<String> {
+        let v: Value = get("/v1/meshes", Some(token)).json().unwrap();
+        v["meshes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|m| m["id"].as_str().unwrap().to_string())
+            .collect()
+    };
+    assert_eq!(ids("acme-r"), vec![a.clone()]);
+    assert_eq!(ids("beta-w"), vec![b.clone()]);
+    assert_eq!(ids("root").len(), 2);
+    problem(get(&format!("/v1/meshes/{b}"), Some("acme-r")), 404);
+    problem(
+        c.delete(srv.url(&format!("/v1/meshes/{a}")))
+            .bearer_auth("beta-w")
+            .send()
+            .unwrap(),
+        404,
+    );
+    assert_eq!(
+        get(&format!("/v1/meshes/{a}"), Some("acme-r")).status(),
+        200
+    );
+    // training jobs belong to their tenant; another tenant's meshes are unknown to it
+    ready_mesh_row_of(&srv, "acme-1", "acme");
+    ready_mesh_row_of(&srv, "acme-2", "acme");
+    let body = json!({"meshes": ["acme-1", "acme-2"], "loss": "heat", "iterations": 100000,
+                      "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 1500,
+                      "learning_rate": 0.001, "seed": 1});
+    problem(
+        c.post(srv.url("/v1/training-jobs"))
+            .bearer_auth("beta-w")
+            .json(&body)
+            .send()
+            .unwrap(),
+        422,
+    );
+    let job = ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .bearer_auth("acme-w")
+            .json(&body)
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let jid = job["id"].as_str().unwrap();
+    problem(
+        get(&format!("/v1/training-jobs/{jid}"), Some("beta-w")),
+        404,
+    );
+    problem(
+        get(&format!("/v1/training-jobs/{jid}/events"), Some("beta-w")),
+        404,
+    );
+    problem(
+        c.post(srv.url(&format!("/v1/training-jobs/{jid}/cancel")))
+            .bearer_auth("beta-w")
+            .send()
+            .unwrap(),
+        404,
+    );
+    let listed: Value = get("/v1/training-jobs", Some("beta-w")).json().unwrap();
+    assert!(listed["jobs"].as_array().unwrap().is_empty(), "{listed}");
+    assert_eq!(
+        get(&format!("/v1/training-jobs/{jid}"), Some("acme-r")).status(),
+        200
+    );
+    // shipped models: read by all, changed by admins only
+    assert_eq!(get("/v1/models/plain", Some("beta-w")).status(), 200);
+    problem(
+        c.delete(srv.url("/v1/models/plain"))
+            .bearer_auth("acme-w")
+            .send()
+            .unwrap(),
+        403,
+    );
+    problem(
+        c.post(srv.url("/v1/models/plain/default"))
+            .bearer_auth("acme-w")
+            .send()
+            .unwrap(),
+        403,
+    );
+    assert_eq!(
+        c.post(srv.url("/v1/models/plain/default"))
+            .bearer_auth("root")
+            .send()
+            .unwrap()
+            .status(),
+        200
+    );
+    c.post(srv.url(&format!("/v1/training-jobs/{jid}/cancel")))
+        .bearer_auth("acme-w")
+        .send()
+        .unwrap();
+    srv.stop();
+}
+
+/// Every file under `dir` except the database's, relative to it.
+fn data_files(dir: &Path) -> BTreeSet<String> {
+    fn walk(root: &Path, dir: &Path, out: &mut BTreeSet<String>) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().display().to_string();
+                if !rel.starts_with("heatcorr.sqlite3") {
+                    out.insert(rel);
+                }
+            }
+        }
+    }
+    let mut out = BTreeSet::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+#[test]
+fn deletes_and_retention_remove_every_file_of_a_resource() {
+    let Some(models) = shipped_models_dir() else {
+        return;
+    };
+    let data = temp_dir("retention-data");
+    let srv = default_model_server(&data, &models, |s| {
+        tenant_settings(s);
+        s.retention = Some(Duration::from_secs(3));
+    });
+    let c = client();
+    let before = data_files(&data);
+    let upload = |bytes: Vec<u8>| {
+        let r = c
+            .post(srv.url("/v1/meshes"))
+            .bearer_auth("acme-w")
+            .body(bytes)
+            .send()
+            .unwrap();
+        let id = ok_json(r, 201, "Mesh")["id"].as_str().unwrap().to_string();
+        let start = Instant::now();
+        while c
+            .get(srv.url(&format!("/v1/meshes/{id}")))
+            .bearer_auth("acme-w")
+            .send()
+            .unwrap()
+            .json::<Value>()
+            .unwrap()["status"]
+            == "preprocessing"
+        {
+            assert!(start.elapsed() < Duration::from_secs(60));
+            std::thread::sleep(Duration::from_millis(25));
+        }
+        id
+    };
+    let (s, t) = (
+        upload(off_text(&lumpy(3))),
+        upload(off_text(&heatcorr::mesh::generate::icosphere(3))),
+    );
+    let corr = |token: &str| {
+        c.post(srv.url("/v1/correspondences"))
+            .bearer_auth(token)
+            .json(&json!({"source": s, "target": t, "refine": "none"}))
+            .send()
+            .unwrap()
+    };
+    // another tenant cannot match with acme's meshes, nor read acme's map
+    problem(corr("beta-w"), 422);
+    let m = ok_json(corr("acme-w"), 200, "Correspondence");
+    let id = m["id"].as_str().unwrap();
+    for path in [
+        format!("/v1/correspondences/{id}"),
+        format!("/v1/correspondences/{id}/visualization.glb"),
+    ] {
+        problem(
+            c.get(srv.url(&path)).bearer_auth("beta-w").send().unwrap(),
+            404,
+        );
+        assert_eq!(
+            c.get(srv.url(&path))
+                .bearer_auth("acme-r")
+                .send()
+                .unwrap()
+                .status(),
+            200
+        );
+    }
+    assert!(
+        data_files(&data).len() >= before.len() + 5,
+        "uploads, shapes, the map"
+    );
+    // DELETE takes every file of the resource with it
+    let del = |path: String| {
+        c.delete(srv.url(&path))
+            .bearer_auth("acme-w")
+            .send()
+            .unwrap()
+    };
+    problem(
+        c.delete(srv.url(&format!("/v1/correspondences/{id}")))
+            .bearer_auth("beta-w")
+            .send()
+            .unwrap(),
+        404,
+    );
+    assert_eq!(del(format!("/v1/correspondences/{id}")).status(), 204);
+    problem(
+        c.get(srv.url(&format!("/v1/correspondences/{id}")))
+            .bearer_auth("acme-r")
+            .send()
+            .unwrap(),
+        404,
+    );
+    assert_eq!(del(format!("/v1/meshes/{s}")).status(), 204);
+    assert_eq!(del(format!("/v1/meshes/{t}")).status(), 204);
+    assert_eq!(data_files(&data), before, "what DELETE left behind");
+    // retention: what is older than its time to live goes, files included, without a request
+    let (s, t) = (
+        upload(off_text(&lumpy(3))),
+        upload(off_text(&heatcorr::mesh::generate::icosphere(3))),
+    );
+    let m = ok_json(corr("acme-w"), 200, "Correspondence");
+    let id = m["id"].as_str().unwrap().to_string();
+    assert_ne!(data_files(&data), before);
+    let start = Instant::now();
+    while data_files(&data) != before {
+        assert!(
+            start.elapsed() < Duration::from_secs(20),
+            "retention left {:?}",
+            data_files(&data).difference(&before).collect::<Vec<_>>()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    for path in [
+        format!("/v1/meshes/{s}"),
+        format!("/v1/meshes/{t}"),
+        format!("/v1/correspondences/{id}"),
+    ] {
+        problem(
+            c.get(srv.url(&path)).bearer_auth("root").send().unwrap(),
+            404,
+        );
+    }
+    srv.stop();
 }

@@ -1,6 +1,7 @@
 //! Application state, the router with its layers, start-up (data directory, database, model registry,
 //! recovery) and graceful shutdown.
 
+use super::access::{Principal, Refusal, Tokens};
 use super::config::Settings;
 use super::problem::{kind_for_status, Problem, PROBLEM_JSON};
 use super::queue::{JobRunner, Queue};
@@ -48,7 +49,14 @@ pub struct App {
     pub metrics: PrometheusHandle,
     pub default_model: RwLock<ModelLoad>,
     pub shutting_down: tokio::sync::watch::Sender<bool>,
+    /// The data directory's lock, held from start-up to the end of shutdown (one server a directory).
+    pub data_dir_lock: std::sync::Mutex<Option<crate::fsutil::DirLock>>,
+    /// The configured tokens, by digest.
+    pub tokens: Tokens,
 }
+
+/// The lock file in the data directory that one server holds while it runs.
+pub const DATA_DIR_LOCK: &str = "heatcorr.lock";
 
 /// The request id of the current request (from `x-request-id` or generated).
 #[derive(Clone, Debug)]
@@ -156,39 +164,35 @@ async fn fallback(method: Method, uri: axum::http::Uri) -> Problem {
     )
 }
 
-/// Bearer tokens: when configured, every POST and DELETE needs one of them.
-async fn auth(State(app): State<AppState>, req: Request, next: Next) -> Response {
-    let tokens = &app.settings.api_tokens;
-    let guarded = matches!(
-        *req.method(),
-        Method::POST | Method::DELETE | Method::PUT | Method::PATCH
-    );
-    if guarded && !tokens.is_empty() {
-        let given = req
-            .headers()
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim);
-        let ok = given.is_some_and(|g| {
-            tokens
-                .iter()
-                .any(|t| constant_time_eq(t.as_bytes(), g.as_bytes()))
-        });
-        if !ok {
-            return Problem::new(
-                StatusCode::UNAUTHORIZED,
-                "unauthorized",
-                "this request needs an API token: Authorization: Bearer <token>",
-            )
-            .into_response();
+/// Tokens ([`access`](super::access)): the caller of every request as a [`Principal`] extension
+/// (the open principal when no token is configured), or 401 / 403 problem+json.
+async fn auth(State(app): State<AppState>, mut req: Request, next: Next) -> Response {
+    let authorization = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok());
+    match app
+        .tokens
+        .authorize(req.method().as_str(), req.uri().path(), authorization)
+    {
+        Ok(p) => {
+            req.extensions_mut()
+                .insert(p.unwrap_or_else(Principal::open));
+            next.run(req).await
         }
+        Err(Refusal::Unauthenticated) => Problem::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "this request needs an API token: Authorization: Bearer <token>",
+        )
+        .into_response(),
+        Err(Refusal::Forbidden(needed)) => Problem::new(
+            StatusCode::FORBIDDEN,
+            "forbidden",
+            format!("this request needs a token with the '{needed}' scope"),
+        )
+        .into_response(),
     }
-    next.run(req).await
-}
-
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// The outermost layer: request id (echoed), a tracing span, request metrics, and problem+json for
@@ -334,6 +338,9 @@ impl Server {
             })?;
         let addr = listener.local_addr().map_err(ServiceError::Serve)?;
         routes::meshes::resume_preprocessing(&app);
+        if let Some(ttl) = app.settings.retention {
+            tokio::spawn(retention_sweeper(app.clone(), ttl));
+        }
         let (stop, mut stopped) = tokio::sync::watch::channel(false);
         let router = router(app.clone());
         let serve = tokio::spawn(async move {
@@ -369,12 +376,67 @@ impl Server {
         let _ = tokio::task::spawn_blocking(move || queue.shutdown()).await;
         let n = self.app.settings.preprocess_workers as u32;
         let _ = self.app.preprocess_slots.acquire_many(n).await;
+        // the directory is free for the next server once this one's work has stopped
+        drop(
+            self.app
+                .data_dir_lock
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .take(),
+        );
         match served {
             Ok(Ok(())) => Ok(()),
             Ok(Err(e)) => Err(ServiceError::Serve(e)),
             Err(e) => Err(ServiceError::Serve(std::io::Error::other(e.to_string()))),
         }
     }
+}
+
+/// Retention: every `min(ttl / 2, 60 s)`, delete the uploads (meshes) and correspondence results older
+/// than `ttl`, files included, until shutdown.
+async fn retention_sweeper(app: AppState, ttl: std::time::Duration) {
+    let every = (ttl / 2).clamp(
+        std::time::Duration::from_millis(100),
+        std::time::Duration::from_secs(60),
+    );
+    let mut stopping = app.shutting_down.subscribe();
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(every) => {}
+            _ = stopping.wait_for(|s| *s) => return,
+        }
+        let a = app.clone();
+        let swept = tokio::task::spawn_blocking(move || sweep_expired(&a, ttl)).await;
+        match swept {
+            Ok(Ok((m, c))) if m + c > 0 => {
+                tracing::info!(
+                    meshes = m,
+                    correspondences = c,
+                    "retention: deleted expired data"
+                )
+            }
+            Ok(Err(e)) => tracing::error!(error = %e, "retention sweep failed"),
+            _ => {}
+        }
+    }
+}
+
+/// Delete what is older than `ttl`; how many meshes and correspondences went.
+pub fn sweep_expired(
+    app: &AppState,
+    ttl: std::time::Duration,
+) -> Result<(usize, usize), super::store::StoreError> {
+    let cutoff = std::time::SystemTime::now()
+        .checked_sub(ttl)
+        .unwrap_or(std::time::UNIX_EPOCH);
+    let (meshes, correspondences) = app.store.expired(&super::store::rfc3339(cutoff))?;
+    for id in &meshes {
+        routes::meshes::delete_mesh(app, id)?;
+    }
+    for id in &correspondences {
+        routes::correspondences::delete_correspondence(app, id)?;
+    }
+    Ok((meshes.len(), correspondences.len()))
 }
 
 fn build_app(
@@ -396,6 +458,21 @@ fn build_app(
             source,
         })?;
     }
+    // one server a data directory: a second one would re-queue the first one's running jobs and run
+    // them twice; the lock is taken before the database is opened or any job recovered
+    let lock_path = data_dir.join(DATA_DIR_LOCK);
+    let lock = crate::fsutil::DirLock::try_acquire(&lock_path)
+        .map_err(|source| ServiceError::DataDir {
+            path: lock_path.display().to_string(),
+            source,
+        })?
+        .ok_or_else(|| {
+            ServiceError::Config(format!(
+                "the data directory {} is in use by another heatcorr server (it holds {})",
+                data_dir.display(),
+                lock_path.display()
+            ))
+        })?;
     let store = Arc::new(Store::open(&data_dir.join("heatcorr.sqlite3"))?);
     let recovery = store.recover_jobs()?;
     if recovery.requeued + recovery.cancelled > 0 {
@@ -421,6 +498,12 @@ fn build_app(
         metrics: metrics_handle(),
         default_model: RwLock::new(ModelLoad::NoDefault),
         shutting_down: tokio::sync::watch::channel(false).0,
+        data_dir_lock: std::sync::Mutex::new(Some(lock)),
+        tokens: Tokens::new(
+            &settings.api_tokens,
+            &settings.tokens,
+            settings.metrics_token.as_deref(),
+        ),
         queue: queue.clone(),
         store,
         data_dir,
@@ -497,6 +580,7 @@ fn register_shipped_models(
             job: None,
             is_default: false,
             created_at: now_rfc3339(),
+            tenant: String::new(),
         })?;
         if store.default_model()?.is_none() {
             store.set_default_model(&id)?;

@@ -1,6 +1,7 @@
 //! Service configuration: command-line options, each also an environment variable `HEATCORR_*`, and an
 //! optional YAML/JSON file. Precedence: command line / environment > file > built-in defaults.
 
+use super::access::TokenGrant;
 use super::ServiceError;
 use crate::shape::PreprocessParams;
 use serde::Deserialize;
@@ -58,9 +59,17 @@ pub struct ServeConfig {
     /// its slot, and caches its features [default: 120].
     #[arg(long, env = "HEATCORR_REQUEST_TIMEOUT_S")]
     pub request_timeout_s: Option<u64>,
-    /// API tokens (comma-separated); when set, every POST and DELETE needs `Authorization: Bearer`.
+    /// Admin API tokens (comma-separated); when any token is configured (here or as `tokens` in the
+    /// config file), every route but /healthz and /readyz needs `Authorization: Bearer <token>`.
     #[arg(long, env = "HEATCORR_API_TOKENS", value_delimiter = ',')]
     pub api_tokens: Option<Vec<String>>,
+    /// A token that reads /metrics only (admin tokens read it too).
+    #[arg(long, env = "HEATCORR_METRICS_TOKEN")]
+    pub metrics_token: Option<String>,
+    /// Time to live of uploads and correspondence results, in seconds: older ones are deleted, files
+    /// included, by a sweep every minute [default: kept until deleted].
+    #[arg(long, env = "HEATCORR_RETENTION_S")]
+    pub retention_s: Option<u64>,
     /// Laplace-Beltrami eigenpairs computed per uploaded mesh [default: 150].
     #[arg(long, env = "HEATCORR_K")]
     pub k: Option<usize>,
@@ -102,6 +111,10 @@ struct FileConfig {
     sync_budget_vertices: Option<usize>,
     request_timeout_s: Option<u64>,
     api_tokens: Option<Vec<String>>,
+    /// Tokens with a tenant and a scope (config file only).
+    tokens: Option<Vec<TokenGrant>>,
+    metrics_token: Option<String>,
+    retention_s: Option<u64>,
     k: Option<usize>,
     vertex_budget: Option<usize>,
     shot_radius: Option<f64>,
@@ -125,7 +138,13 @@ pub struct Settings {
     pub max_queued_jobs: usize,
     pub sync_budget_vertices: usize,
     pub request_timeout: Duration,
+    /// Admin tokens of the unnamed tenant.
     pub api_tokens: Vec<String>,
+    /// Tokens with a tenant and a scope.
+    pub tokens: Vec<TokenGrant>,
+    pub metrics_token: Option<String>,
+    /// Time to live of uploads and results (`None`: kept until deleted).
+    pub retention: Option<Duration>,
     pub preprocess: PreprocessParams,
     pub feature_cache: usize,
     pub shape_cache: usize,
@@ -169,6 +188,17 @@ impl ServeConfig {
                 .map(|t| t.trim().to_string())
                 .filter(|t| !t.is_empty())
                 .collect(),
+            tokens: file.tokens.clone().unwrap_or_default(),
+            metrics_token: self
+                .metrics_token
+                .clone()
+                .or(file.metrics_token.clone())
+                .map(|t| t.trim().to_string())
+                .filter(|t| !t.is_empty()),
+            retention: self
+                .retention_s
+                .or(file.retention_s)
+                .map(Duration::from_secs),
             preprocess: PreprocessParams {
                 k: pick!(k, defaults.k),
                 vertex_budget: pick!(vertex_budget, defaults.vertex_budget),
@@ -214,6 +244,12 @@ impl Settings {
                 "shot_radius must be a positive number".into(),
             ));
         }
+        for g in &self.tokens {
+            g.check().map_err(ServiceError::Config)?;
+        }
+        if self.retention.is_some_and(|r| r.is_zero()) {
+            return Err(ServiceError::Config("retention_s must be positive".into()));
+        }
         if self.request_timeout.is_zero() {
             return Err(ServiceError::Config(
                 "request_timeout_s must be positive".into(),
@@ -244,7 +280,8 @@ mod tests {
         let file = dir.join("c.yaml");
         std::fs::write(
             &file,
-            "max_vertices: 1000\njob_workers: 3\napi_tokens: [a, b]\n",
+            "max_vertices: 1000\njob_workers: 3\napi_tokens: [a, b]\nretention_s: 3600\n\
+             tokens:\n  - {token: t1, tenant: acme, scope: read}\n",
         )
         .unwrap();
         let cfg = ServeConfig {
@@ -256,6 +293,14 @@ mod tests {
         assert_eq!(s.max_vertices, 1000);
         assert_eq!(s.job_workers, 5);
         assert_eq!(s.api_tokens, vec!["a", "b"]);
+        assert_eq!(s.tokens[0].tenant, "acme");
+        assert_eq!(s.retention, Some(Duration::from_secs(3600)));
+        std::fs::write(
+            &file,
+            "tokens:\n  - {token: t1, tenant: 'a b', scope: read}\n",
+        )
+        .unwrap();
+        assert!(matches!(cfg.resolve(), Err(ServiceError::Config(_))));
         assert_eq!(s.addr.port(), 8080);
         std::fs::write(&file, "max_vertice: 1000\n").unwrap();
         assert!(matches!(cfg.resolve(), Err(ServiceError::Config(_))));

@@ -8,6 +8,7 @@
 //!                                                              -> queue (job workers on std threads)
 //! ```
 
+pub mod access;
 pub mod app;
 pub mod cache;
 pub mod config;

@@ -116,6 +116,7 @@ pub fn kind_for_status(status: StatusCode) -> &'static str {
     match status.as_u16() {
         400 => "bad-request",
         401 => "unauthorized",
+        403 => "forbidden",
         404 => "not-found",
         405 => "method-not-allowed",
         408 | 503 => "unavailable",

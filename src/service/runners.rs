@@ -309,9 +309,12 @@ impl JobRunner for FmNetTrainer {
             None => format!("trained-{}", ctx.job.id),
         };
         let rel = format!("models/{model_id}");
-        let dir = ctx.data_dir.join(&rel);
-        fmnet::save_model(&dir, &model).map_err(|e| e.to_string())?;
-        let mut card: Value = std::fs::read(dir.join("card.json"))
+        // the job writes into its own directory; the model appears under its name by one rename, and
+        // only if nothing has that name (checked at submission too): published models are never touched
+        let staging = ctx.checkpoint_dir.join("model");
+        let _ = std::fs::remove_dir_all(&staging);
+        fmnet::save_model(&staging, &model).map_err(|e| e.to_string())?;
+        let mut card: Value = std::fs::read(staging.join("card.json"))
             .ok()
             .and_then(|b| serde_json::from_slice(&b).ok())
             .unwrap_or_else(|| json!({}));
@@ -324,13 +327,33 @@ impl JobRunner for FmNetTrainer {
         let row = ModelRow {
             id: model_id.clone(),
             card,
-            dir: rel,
+            dir: rel.clone(),
             source: "trained".into(),
             job: Some(ctx.job.id.clone()),
             is_default: false,
             created_at: now_rfc3339(),
+            tenant: ctx.job.tenant.clone(),
         };
+        if self
+            .store
+            .get_model(&model_id)
+            .map_err(|e| e.to_string())?
+            .is_some()
+        {
+            return Err(format!("a model named '{model_id}' already exists"));
+        }
+        let dir = ctx.data_dir.join(&rel);
+        crate::fsutil::publish_dir(&staging, &dir).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::AlreadyExists {
+                format!("a model named '{model_id}' already exists")
+            } else {
+                format!("publishing the model: {e}")
+            }
+        })?;
         if !self.store.insert_model(&row).map_err(|e| e.to_string())? {
+            // another writer registered the name between the check and the rename: the directory
+            // renamed just now is this job's own, so it goes
+            let _ = std::fs::remove_dir_all(&dir);
             return Err(format!("a model named '{model_id}' already exists"));
         }
         if self
@@ -430,13 +453,20 @@ impl JobRunner for CorrespondenceRunner {
         if let Some(sel) = &m.selection {
             body["selection"] = json!(sel);
         }
-        write_atomic(
-            &ctx.data_dir
-                .join("correspondences")
-                .join(format!("{}.json", ctx.job.id)),
-            body.to_string().as_bytes(),
-        )
-        .map_err(|e| e.to_string())?;
+        // a correspondence deleted while it was computed leaves no result behind
+        let recorded = |store: &Store| store.correspondence_owner(&ctx.job.id).map(|o| o.is_some());
+        if !recorded(&self.store).map_err(|e| e.to_string())? {
+            return Err("the correspondence was deleted".into());
+        }
+        let path = ctx
+            .data_dir
+            .join("correspondences")
+            .join(format!("{}.json", ctx.job.id));
+        write_atomic(&path, body.to_string().as_bytes()).map_err(|e| e.to_string())?;
+        if !recorded(&self.store).map_err(|e| e.to_string())? {
+            let _ = std::fs::remove_file(&path);
+            return Err("the correspondence was deleted".into());
+        }
         Ok(Outcome::Succeeded {
             model: None,
             result: None,

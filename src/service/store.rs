@@ -69,6 +69,20 @@ const MIGRATIONS: &[&str] = &[
     );
     CREATE UNIQUE INDEX models_one_default ON models (is_default) WHERE is_default = 1;
     "#,
+    // 2: owners (the tenant that made a mesh, job, model or correspondence; '' without tenants) and a
+    // record of every stored correspondence, for ownership and retention
+    r#"
+    ALTER TABLE meshes ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+    ALTER TABLE jobs ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+    ALTER TABLE models ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+    CREATE TABLE correspondences (
+        id TEXT PRIMARY KEY,
+        tenant TEXT NOT NULL DEFAULT '',
+        created_at TEXT NOT NULL
+    );
+    CREATE INDEX meshes_created ON meshes (created_at);
+    CREATE INDEX correspondences_created ON correspondences (created_at);
+    "#,
 ];
 
 pub struct Store {
@@ -91,6 +105,8 @@ pub struct MeshRow {
     pub error: Option<String>,
     pub created_at: String,
     pub updated_at: String,
+    /// The tenant that uploaded it ('' without tenants).
+    pub tenant: String,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -114,6 +130,8 @@ pub struct JobRow {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// The tenant that submitted it ('' without tenants).
+    pub tenant: String,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -125,6 +143,8 @@ pub struct ModelRow {
     pub job: Option<String>,
     pub is_default: bool,
     pub created_at: String,
+    /// The tenant that trained it ('' for shipped models and without tenants).
+    pub tenant: String,
 }
 
 /// What a restart did to the jobs that were in flight.
@@ -164,6 +184,7 @@ fn mesh_from_row(r: &Row) -> rusqlite::Result<MeshRow> {
         error: r.get("error")?,
         created_at: r.get("created_at")?,
         updated_at: r.get("updated_at")?,
+        tenant: r.get("tenant")?,
     })
 }
 
@@ -188,6 +209,7 @@ fn job_from_row(r: &Row) -> rusqlite::Result<JobRow> {
         created_at: r.get("created_at")?,
         started_at: r.get("started_at")?,
         finished_at: r.get("finished_at")?,
+        tenant: r.get("tenant")?,
     })
 }
 
@@ -200,6 +222,7 @@ fn model_from_row(r: &Row) -> rusqlite::Result<ModelRow> {
         job: r.get("job")?,
         is_default: r.get::<_, i64>("is_default")? != 0,
         created_at: r.get("created_at")?,
+        tenant: r.get("tenant")?,
     })
 }
 
@@ -262,8 +285,8 @@ impl Store {
     pub fn insert_mesh_if_absent(&self, row: &MeshRow) -> Result<(MeshRow, bool), StoreError> {
         let conn = self.conn();
         let n = conn.execute(
-            "INSERT OR IGNORE INTO meshes (id, content_hash, params, status, format, vertices, faces, bytes, warnings, report, error, created_at, updated_at)
-             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?12)",
+            "INSERT OR IGNORE INTO meshes (id, content_hash, params, status, format, vertices, faces, bytes, warnings, report, error, created_at, updated_at, tenant)
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?12, ?13)",
             params![
                 row.id,
                 row.content_hash,
@@ -276,7 +299,8 @@ impl Store {
                 row.warnings.to_string(),
                 row.report.as_ref().map(|v| v.to_string()),
                 row.error,
-                row.created_at
+                row.created_at,
+                row.tenant
             ],
         )?;
         let current = conn.query_row(
@@ -333,6 +357,15 @@ impl Store {
         Ok(n == 1)
     }
 
+    /// Put a `failed` mesh back to `preprocessing` (its upload is preprocessed again). `false` when the
+    /// mesh is not `failed` (another upload of it got there first, or it was deleted).
+    pub fn retry_mesh(&self, id: &str) -> Result<bool, StoreError> {
+        Ok(self.conn().execute(
+            "UPDATE meshes SET status = 'preprocessing', error = NULL, updated_at = ?2 WHERE id = ?1 AND status = 'failed'",
+            params![id, now_rfc3339()],
+        )? == 1)
+    }
+
     pub fn delete_mesh(&self, id: &str) -> Result<bool, StoreError> {
         Ok(self
             .conn()
@@ -352,23 +385,73 @@ impl Store {
         iterations: i64,
         max_queued: usize,
     ) -> Result<Option<JobRow>, StoreError> {
+        let job = NewJob {
+            id,
+            kind,
+            spec,
+            iterations,
+            tenant: "",
+            model_name: None,
+        };
+        match self.enqueue(&job, max_queued)? {
+            Enqueued::Queued(row) => Ok(Some(row)),
+            _ => Ok(None),
+        }
+    }
+
+    /// Enqueue `job` unless `max_queued` jobs are already waiting ([`Enqueued::QueueFull`]). A job that
+    /// will publish a model named `model_name` is refused ([`Enqueued::NameTaken`]) when a model of
+    /// that name exists or a queued or running job already claims it (its spec's `name`). The checks
+    /// and the insert run in one immediate transaction, so two submissions with one name cannot both
+    /// be accepted.
+    pub fn enqueue(&self, job: &NewJob, max_queued: usize) -> Result<Enqueued, StoreError> {
+        let NewJob {
+            id,
+            kind,
+            spec,
+            iterations,
+            tenant,
+            model_name,
+        } = *job;
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        if let Some(name) = model_name {
+            let model: Option<i64> = tx
+                .query_row("SELECT 1 FROM models WHERE id = ?1", [name], |r| r.get(0))
+                .optional()?;
+            if model.is_some() {
+                return Ok(Enqueued::NameTaken(format!(
+                    "a model named '{name}' already exists"
+                )));
+            }
+            let job: Option<String> = tx
+                .query_row(
+                    "SELECT id FROM jobs WHERE status IN ('queued', 'running') AND json_extract(spec, '$.name') = ?1",
+                    [name],
+                    |r| r.get(0),
+                )
+                .optional()?;
+            if let Some(job) = job {
+                return Ok(Enqueued::NameTaken(format!(
+                    "job '{job}' will already publish a model named '{name}'"
+                )));
+            }
+        }
         let queued: i64 = tx.query_row(
             "SELECT COUNT(*) FROM jobs WHERE status = 'queued'",
             [],
             |r| r.get(0),
         )?;
         if queued as usize >= max_queued {
-            return Ok(None);
+            return Ok(Enqueued::QueueFull);
         }
         tx.execute(
-            "INSERT INTO jobs (id, kind, status, spec, iterations, created_at) VALUES (?1, ?2, 'queued', ?3, ?4, ?5)",
-            params![id, kind, spec.to_string(), iterations, now_rfc3339()],
+            "INSERT INTO jobs (id, kind, status, spec, iterations, created_at, tenant) VALUES (?1, ?2, 'queued', ?3, ?4, ?5, ?6)",
+            params![id, kind, spec.to_string(), iterations, now_rfc3339(), tenant],
         )?;
         let row = tx.query_row("SELECT * FROM jobs WHERE id = ?1", [id], job_from_row)?;
         tx.commit()?;
-        Ok(Some(row))
+        Ok(Enqueued::Queued(row))
     }
 
     /// Claim the oldest queued job of one of `kinds`: one `UPDATE ... RETURNING`, so two workers (or two
@@ -479,6 +562,14 @@ impl Store {
             .optional()?)
     }
 
+    /// Delete a job's record if it has ended (a running one keeps its record until it stops).
+    pub fn delete_finished_job(&self, id: &str) -> Result<bool, StoreError> {
+        Ok(self.conn().execute(
+            "DELETE FROM jobs WHERE id = ?1 AND status NOT IN ('queued', 'running')",
+            [id],
+        )? == 1)
+    }
+
     /// Start-up recovery after a crash or a kill: running jobs whose cancel was requested become
     /// cancelled; the other running jobs go back to the queue and resume from their last checkpoint.
     /// Queued jobs stay queued, terminal jobs stay as they are.
@@ -500,12 +591,64 @@ impl Store {
         })
     }
 
+    // ---- correspondences ----
+
+    /// Record a stored correspondence result and its owner.
+    pub fn insert_correspondence(&self, id: &str, tenant: &str) -> Result<(), StoreError> {
+        self.conn().execute(
+            "INSERT OR REPLACE INTO correspondences (id, tenant, created_at) VALUES (?1, ?2, ?3)",
+            params![id, tenant, now_rfc3339()],
+        )?;
+        Ok(())
+    }
+
+    /// The owner of a stored correspondence (`None`: no record; results stored before owners were
+    /// recorded belong to the unnamed tenant).
+    pub fn correspondence_owner(&self, id: &str) -> Result<Option<String>, StoreError> {
+        Ok(self
+            .conn()
+            .query_row(
+                "SELECT tenant FROM correspondences WHERE id = ?1",
+                [id],
+                |r| r.get(0),
+            )
+            .optional()?)
+    }
+
+    pub fn delete_correspondence(&self, id: &str) -> Result<bool, StoreError> {
+        Ok(self
+            .conn()
+            .execute("DELETE FROM correspondences WHERE id = ?1", [id])?
+            == 1)
+    }
+
+    // ---- retention ----
+
+    /// Meshes (not `preprocessing`) and correspondences created before `cutoff` (RFC 3339, as
+    /// [`now_rfc3339`] writes it): what the retention sweeper removes.
+    pub fn expired(&self, cutoff: &str) -> Result<(Vec<String>, Vec<String>), StoreError> {
+        let conn = self.conn();
+        let ids = |sql: &str| -> Result<Vec<String>, StoreError> {
+            let mut st = conn.prepare(sql)?;
+            let rows = st
+                .query_map([cutoff], |r| r.get(0))?
+                .collect::<Result<Vec<String>, _>>()?;
+            Ok(rows)
+        };
+        let meshes = ids(
+            "SELECT id FROM meshes WHERE created_at < ?1 AND status <> 'preprocessing' ORDER BY created_at",
+        )?;
+        let correspondences =
+            ids("SELECT id FROM correspondences WHERE created_at < ?1 ORDER BY created_at")?;
+        Ok((meshes, correspondences))
+    }
+
     // ---- models ----
 
     pub fn insert_model(&self, row: &ModelRow) -> Result<bool, StoreError> {
         let n = self.conn().execute(
-            "INSERT OR IGNORE INTO models (id, card, dir, source, job, is_default, created_at) VALUES (?1, ?2, ?3, ?4, ?5, 0, ?6)",
-            params![row.id, row.card.to_string(), row.dir, row.source, row.job, row.created_at],
+            "INSERT OR IGNORE INTO models (id, card, dir, source, job, is_default, created_at, tenant) VALUES (?1, ?2, ?3, ?4, ?5, 0, ?6, ?7)",
+            params![row.id, row.card.to_string(), row.dir, row.source, row.job, row.created_at, row.tenant],
         )?;
         Ok(n == 1)
     }
@@ -573,6 +716,29 @@ impl Store {
     }
 }
 
+/// A job to enqueue ([`Store::enqueue`]).
+#[derive(Clone, Copy, Debug)]
+pub struct NewJob<'a> {
+    pub id: &'a str,
+    pub kind: &'a str,
+    pub spec: &'a Value,
+    pub iterations: i64,
+    /// The tenant submitting it.
+    pub tenant: &'a str,
+    /// The model the job will publish under this name, if it names one.
+    pub model_name: Option<&'a str>,
+}
+
+/// What [`Store::enqueue`] did.
+#[derive(Debug, PartialEq)]
+pub enum Enqueued {
+    Queued(JobRow),
+    /// `max_queued` jobs are already waiting.
+    QueueFull,
+    /// The model name is taken (the reason).
+    NameTaken(String),
+}
+
 #[derive(Debug, PartialEq)]
 pub enum DeleteModel {
     NotFound,
@@ -591,9 +757,13 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 
 /// The current UTC time as RFC 3339 with milliseconds (`2026-12-14T18:53:34.123Z`).
 pub fn now_rfc3339() -> String {
-    let d = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap_or_default();
+    rfc3339(std::time::SystemTime::now())
+}
+
+/// `t` as RFC 3339 UTC with milliseconds, the format of every timestamp in the store (so that they
+/// compare as strings).
+pub fn rfc3339(t: std::time::SystemTime) -> String {
+    let d = t.duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
     let secs = d.as_secs() as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
     // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
@@ -760,6 +930,7 @@ mod tests {
                 job: None,
                 is_default: false,
                 created_at: now_rfc3339(),
+                tenant: String::new(),
             };
             assert!(s.insert_model(&row).unwrap());
             assert!(!s.insert_model(&row).unwrap());

@@ -2,14 +2,15 @@
 //! one-shot with `source` and `target` files), `.npy` output, large requests as jobs, GLB visualization.
 
 use super::meshes::{self, read_parts, UploadedFile};
+use crate::service::access::Principal;
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
-use crate::service::store::{write_atomic, MeshRow};
+use crate::service::store::{write_atomic, Enqueued, MeshRow, NewJob};
 use axum::extract::{FromRequest, Path, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
+use axum::{Extension, Json};
 use serde::Deserialize;
 use serde_json::{json, Value};
 use std::time::{Duration, Instant};
@@ -137,8 +138,13 @@ fn text(f: &UploadedFile) -> Option<String> {
         .map(|s| s.trim().to_string())
 }
 
-pub async fn create(State(app): State<AppState>, headers: HeaderMap, req: Request) -> Response {
-    match create_inner(app, headers, req).await {
+pub async fn create(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+    headers: HeaderMap,
+    req: Request,
+) -> Response {
+    match create_inner(app, who, headers, req).await {
         Ok(r) => r,
         Err(p) => p.into_response(),
     }
@@ -146,6 +152,7 @@ pub async fn create(State(app): State<AppState>, headers: HeaderMap, req: Reques
 
 async fn create_inner(
     app: AppState,
+    who: Principal,
     headers: HeaderMap,
     req: Request,
 ) -> Result<Response, Problem> {
@@ -189,11 +196,11 @@ async fn create_inner(
                 "the multipart body needs the parts 'source' and 'target' (mesh files)",
             ));
         };
-        let (s, _) = meshes::register_upload(&app, s).await?;
-        let (t, _) = meshes::register_upload(&app, t).await?;
+        let (s, _) = meshes::register_upload(&app, &who.tenant, s).await?;
+        let (t, _) = meshes::register_upload(&app, &who.tenant, t).await?;
         (
-            wait_ready(&app, &s.id).await?,
-            wait_ready(&app, &t.id).await?,
+            wait_ready(&app, &who, &s.id).await?,
+            wait_ready(&app, &who, &t.id).await?,
             model,
             checked,
         )
@@ -216,8 +223,8 @@ async fn create_inner(
         )?;
         checked.fmap_orientation = check_fmap_orientation(body.fmap_orientation)?;
         checked.partial_source = check_partial_source(body.partial_source, checked.reverse)?;
-        let s = ready_mesh(&app, &body.source)?;
-        let t = ready_mesh(&app, &body.target)?;
+        let s = ready_mesh(&app, &who, &body.source)?;
+        let t = ready_mesh(&app, &who, &body.target)?;
         (s, t, body.model, checked)
     };
     let model = match model {
@@ -228,6 +235,7 @@ async fn create_inner(
             app.store
                 .get_model(&m)
                 .map_err(|e| Problem::internal(e.to_string()))?
+                .filter(|row| who.sees_model(&row.tenant))
                 .ok_or_else(|| Problem::validation(format!("unknown model '{m}'")))?
         }
         None => app
@@ -257,18 +265,29 @@ async fn create_inner(
                           "fmap_orientation": checked.fmap_orientation,
                           "partial_source": checked.partial_source,
                           "source_vertices": source.vertices, "target_vertices": target.vertices});
-        let row = app
+        let job = NewJob {
+            id: &id,
+            kind: KIND,
+            spec: &spec,
+            iterations: 0,
+            tenant: &who.tenant,
+            model_name: None,
+        };
+        let enqueued = app
             .store
-            .enqueue_job(&id, KIND, &spec, 0, app.settings.max_queued_jobs)
-            .map_err(|e| Problem::internal(e.to_string()))?
-            .ok_or_else(|| {
-                Problem::new(
-                    StatusCode::TOO_MANY_REQUESTS,
-                    "too-many-requests",
-                    "the job queue is full",
-                )
-                .retry_after(30)
-            })?;
+            .enqueue(&job, app.settings.max_queued_jobs)
+            .map_err(|e| Problem::internal(e.to_string()))?;
+        let Enqueued::Queued(row) = enqueued else {
+            return Err(Problem::new(
+                StatusCode::TOO_MANY_REQUESTS,
+                "too-many-requests",
+                "the job queue is full",
+            )
+            .retry_after(30));
+        };
+        app.store
+            .insert_correspondence(&id, &who.tenant)
+            .map_err(|e| Problem::internal(e.to_string()))?;
         app.queue.notify_enqueued();
         let loc = format!("/v1/correspondences/{id}");
         return Ok((
@@ -368,6 +387,10 @@ async fn create_inner(
     .await
     .map_err(|_| Problem::internal("storing the result failed unexpectedly"))?
     .map_err(|e| Problem::internal(format!("storing the result: {e}")))?;
+    if let Err(e) = app.store.insert_correspondence(&id, &who.tenant) {
+        let _ = std::fs::remove_file(app.path_correspondence(&id));
+        return Err(Problem::internal(format!("recording the result: {e}")));
+    }
     let loc = format!("/v1/correspondences/{id}");
     let (content_type, bytes) = match npy {
         Some(n) => ("application/x-npy", n),
@@ -384,9 +407,9 @@ async fn create_inner(
         .into_response())
 }
 
-fn ready_mesh(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
-    let m =
-        meshes::lookup(app, id).map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
+fn ready_mesh(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow, Problem> {
+    let m = meshes::lookup(app, who, id)
+        .map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
     match m.status.as_str() {
         "ready" => Ok(m),
         "failed" => Err(Problem::validation(format!(
@@ -402,22 +425,35 @@ fn ready_mesh(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
 /// Wait (bounded by the request timeout) for a just-uploaded mesh to finish preprocessing.
 /// Woken when any preprocessing ends (a 50 ms poll before added 25 ms to such a request on average);
 /// the store is read after the wake-up is registered, so an end in between is not missed.
-async fn wait_ready(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
+async fn wait_ready(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow, Problem> {
     loop {
         let finished = app.mesh_finished.notified();
         tokio::pin!(finished);
         finished.as_mut().enable();
-        let m = meshes::lookup(app, id)?;
+        let m = meshes::lookup(app, who, id)?;
         if m.status != "preprocessing" {
-            return ready_mesh(app, id);
+            return ready_mesh(app, who, id);
         }
         // the timeout bounds the wait where no end will be announced (a mesh deleted meanwhile)
         let _ = tokio::time::timeout(Duration::from_secs(1), finished).await;
     }
 }
 
-fn stored(app: &AppState, id: &str) -> Result<Value, Problem> {
-    if !valid_id(id) {
+/// The owner of correspondence `id`: its record, or for a job its submitter; results stored before
+/// owners were recorded belong to the unnamed tenant. `None`: no such correspondence.
+fn owner(app: &AppState, id: &str) -> Result<Option<String>, Problem> {
+    let internal = |e: crate::service::store::StoreError| Problem::internal(e.to_string());
+    if let Some(t) = app.store.correspondence_owner(id).map_err(internal)? {
+        return Ok(Some(t));
+    }
+    if let Some(j) = app.store.get_job(id).map_err(internal)? {
+        return Ok((j.kind == KIND).then_some(j.tenant));
+    }
+    Ok(app.path_correspondence(id).is_file().then(String::new))
+}
+
+fn stored(app: &AppState, who: &Principal, id: &str) -> Result<Value, Problem> {
+    if !valid_id(id) || !owner(app, id)?.is_some_and(|t| who.sees(&t)) {
         return Err(Problem::not_found("correspondence", id));
     }
     if let Ok(bytes) = std::fs::read(app.path_correspondence(id)) {
@@ -435,16 +471,54 @@ fn stored(app: &AppState, id: &str) -> Result<Value, Problem> {
 
 pub async fn get_one(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
-    Ok(Json(stored(&app, &id)?))
+    Ok(Json(stored(&app, &who, &id)?))
+}
+
+/// `DELETE /v1/correspondences/{id}`: the result file, its record and, for an asynchronous one, its
+/// job (a queued one is cancelled; a running one is refused with 409 until it ends).
+pub async fn remove(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, Problem> {
+    let c = stored(&app, &who, &id)?;
+    if c["status"] == "running" {
+        return Err(Problem::conflict(format!(
+            "correspondence '{id}' is being computed; delete it when it has ended"
+        ))
+        .retry_after(5));
+    }
+    delete_correspondence(&app, &id).map_err(|e| Problem::internal(e.to_string()))?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Delete a correspondence: result file, record, job.
+pub fn delete_correspondence(
+    app: &AppState,
+    id: &str,
+) -> Result<(), crate::service::store::StoreError> {
+    if let Some(j) = app.store.get_job(id)? {
+        if j.kind == KIND {
+            // a queued job is cancelled at once; the runner of one that started meanwhile finds the
+            // record gone and stores nothing
+            app.store.request_cancel(id)?;
+            app.store.delete_finished_job(id)?;
+        }
+    }
+    app.store.delete_correspondence(id)?;
+    let _ = std::fs::remove_file(app.path_correspondence(id));
+    Ok(())
 }
 
 pub async fn visualization(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Response, Problem> {
-    let c = stored(&app, &id)?;
+    let c = stored(&app, &who, &id)?;
     let Some(map) = c["map"].as_array() else {
         return Err(Problem::conflict(format!(
             "correspondence '{id}' has no result yet"

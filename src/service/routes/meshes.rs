@@ -1,6 +1,7 @@
 //! `/v1/meshes`: uploads (raw body or multipart `file`), content-derived ids, a bounded preprocessing
 //! pool, and the cached shapes on disk.
 
+use crate::service::access::Principal;
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, EngineError};
 use crate::service::problem::Problem;
@@ -10,7 +11,7 @@ use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
+use axum::{Extension, Json};
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use std::time::Instant;
@@ -26,12 +27,18 @@ fn hex(b: &[u8]) -> String {
 }
 
 /// The mesh id: the first 128 bits of SHA-256(content hash, the canonical JSON of the preprocessing
-/// parameters). The same file with the same parameters always gets the same id.
-pub fn mesh_id(content_hash: &str, params: &PreprocessParams) -> String {
+/// parameters, the tenant when it has a name). The same file with the same parameters always gets the
+/// same id within a tenant; two tenants uploading one file get two records, so an upload never tells
+/// a tenant what another one uploaded.
+pub fn mesh_id(content_hash: &str, params: &PreprocessParams, tenant: &str) -> String {
     let mut h = Sha256::new();
     h.update(content_hash.as_bytes());
     h.update([0u8]);
     h.update(serde_json::to_vec(params).unwrap_or_default());
+    if !tenant.is_empty() {
+        h.update([0u8]);
+        h.update(tenant.as_bytes());
+    }
     hex(&h.finalize()[..16])
 }
 
@@ -129,12 +136,25 @@ pub fn engine_problem(e: EngineError) -> Problem {
     }
 }
 
-/// Register an upload: the existing record (`false`) or a new one in `preprocessing` (`true`) whose
-/// preprocessing has been scheduled.
+/// What an upload did to the mesh's record.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Registered {
+    /// A new record, preprocessing scheduled (201).
+    New,
+    /// The record existed, `preprocessing` or `ready`: nothing to do (200).
+    Existing,
+    /// The record existed as `failed`: the upload is stored again and preprocessed again (202), so a
+    /// failure that was not the mesh's own (a full disk, say) is not permanent.
+    Retried,
+}
+
+/// Register an upload: a new record in `preprocessing` whose preprocessing has been scheduled, the
+/// existing record, or a failed record preprocessed again ([`Registered`]).
 pub async fn register_upload(
     app: &AppState,
+    tenant: &str,
     file: UploadedFile,
-) -> Result<(MeshRow, bool), Problem> {
+) -> Result<(MeshRow, Registered), Problem> {
     for c in [Capability::ReadMesh, Capability::Preprocess] {
         if !engine::available(c) {
             return Err(Problem::unavailable_in_build(c.describe()));
@@ -145,13 +165,16 @@ pub async fn register_upload(
     }
     let params = app.settings.preprocess.clone();
     let hash = content_hash(&file.bytes);
-    let id = mesh_id(&hash, &params);
+    let id = mesh_id(&hash, &params, tenant);
     if let Some(existing) = app
         .store
         .get_mesh(&id)
         .map_err(|e| Problem::internal(e.to_string()))?
     {
-        return Ok((existing, false));
+        if existing.status != "failed" {
+            return Ok((existing, Registered::Existing));
+        }
+        return retry_failed(app, existing, &file.bytes);
     }
     let hint = engine::format_hint(file.content_type.as_deref(), file.file_name.as_deref());
     let max_vertices = app.settings.max_vertices;
@@ -183,6 +206,7 @@ pub async fn register_upload(
         error: None,
         created_at: now.clone(),
         updated_at: now,
+        tenant: tenant.to_string(),
     };
     let (row, new) = app
         .store
@@ -190,8 +214,38 @@ pub async fn register_upload(
         .map_err(|e| Problem::internal(e.to_string()))?;
     if new {
         spawn_preprocessing(app.clone(), id);
+        Ok((row, Registered::New))
+    } else {
+        Ok((row, Registered::Existing))
     }
-    Ok((row, new))
+}
+
+/// A failed mesh uploaded again: store the upload anew (it may be what failed) and preprocess again.
+fn retry_failed(
+    app: &AppState,
+    existing: MeshRow,
+    bytes: &[u8],
+) -> Result<(MeshRow, Registered), Problem> {
+    write_atomic(&app.path_upload(&existing.id), bytes)
+        .map_err(|e| Problem::internal(format!("storing the upload: {e}")))?;
+    let retried = app
+        .store
+        .retry_mesh(&existing.id)
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    if retried {
+        spawn_preprocessing(app.clone(), existing.id.clone());
+    }
+    let row = app
+        .store
+        .get_mesh(&existing.id)
+        .map_err(|e| Problem::internal(e.to_string()))?
+        .ok_or_else(|| Problem::not_found("mesh", &existing.id))?;
+    let how = if retried {
+        Registered::Retried
+    } else {
+        Registered::Existing
+    };
+    Ok((row, how))
 }
 
 /// The format recorded for a mesh's upload (detected or declared at upload time), as a reading hint.
@@ -273,7 +327,11 @@ pub fn resume_preprocessing(app: &AppState) {
     }
 }
 
-pub async fn create(State(app): State<AppState>, req: Request) -> Response {
+pub async fn create(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+    req: Request,
+) -> Response {
     let multipart = is_multipart(&req);
     let parts = match read_parts(req, &app).await {
         Ok(p) => p,
@@ -286,12 +344,12 @@ pub async fn create(State(app): State<AppState>, req: Request) -> Response {
         )
         .into_response();
     };
-    match register_upload(&app, file).await {
-        Ok((row, new)) => {
-            let status = if new {
-                StatusCode::CREATED
-            } else {
-                StatusCode::OK
+    match register_upload(&app, &who.tenant, file).await {
+        Ok((row, how)) => {
+            let status = match how {
+                Registered::New => StatusCode::CREATED,
+                Registered::Existing => StatusCode::OK,
+                Registered::Retried => StatusCode::ACCEPTED,
             };
             let location = format!("/v1/meshes/{}", row.id);
             (status, [(header::LOCATION, location)], Json(view(&row))).into_response()
@@ -300,46 +358,60 @@ pub async fn create(State(app): State<AppState>, req: Request) -> Response {
     }
 }
 
-pub async fn list(State(app): State<AppState>) -> Result<Json<Value>, Problem> {
+pub async fn list(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+) -> Result<Json<Value>, Problem> {
     let rows = app
         .store
         .list_meshes()
         .map_err(|e| Problem::internal(e.to_string()))?;
-    Ok(Json(
-        json!({"meshes": rows.iter().map(view).collect::<Vec<_>>()}),
-    ))
+    let seen: Vec<Value> = rows
+        .iter()
+        .filter(|m| who.sees(&m.tenant))
+        .map(view)
+        .collect();
+    Ok(Json(json!({ "meshes": seen })))
 }
 
 pub async fn get_one(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
-    let row = lookup(&app, &id)?;
+    let row = lookup(&app, &who, &id)?;
     let mut v = view(&row);
     v["report"] = row.report.clone().unwrap_or(Value::Null);
     Ok(Json(v))
 }
 
-pub fn lookup(app: &AppState, id: &str) -> Result<MeshRow, Problem> {
+/// The mesh `id` as `who` may see it: another tenant's mesh is 404, as if it did not exist.
+pub fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow, Problem> {
     if !valid_id(id) {
         return Err(Problem::not_found("mesh", id));
     }
     app.store
         .get_mesh(id)
         .map_err(|e| Problem::internal(e.to_string()))?
+        .filter(|m| who.sees(&m.tenant))
         .ok_or_else(|| Problem::not_found("mesh", id))
 }
 
 pub async fn remove(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, Problem> {
-    lookup(&app, &id)?;
-    app.store
-        .delete_mesh(&id)
-        .map_err(|e| Problem::internal(e.to_string()))?;
-    let _ = std::fs::remove_file(app.path_upload(&id));
-    let _ = std::fs::remove_file(app.path_shape(&id));
-    app.match_cache.invalidate_mesh(&id);
+    lookup(&app, &who, &id)?;
+    delete_mesh(&app, &id).map_err(|e| Problem::internal(e.to_string()))?;
     Ok(StatusCode::NO_CONTENT)
+}
+
+/// Delete a mesh: its record, its upload, its preprocessed shape and what the caches hold of it.
+pub fn delete_mesh(app: &AppState, id: &str) -> Result<(), crate::service::store::StoreError> {
+    app.store.delete_mesh(id)?;
+    let _ = std::fs::remove_file(app.path_upload(id));
+    let _ = std::fs::remove_file(app.path_shape(id));
+    app.match_cache.invalidate_mesh(id);
+    Ok(())
 }

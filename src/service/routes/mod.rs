@@ -44,6 +44,11 @@ pub fn table() -> Vec<Route> {
             get(correspondences::get_one),
         ),
         r(
+            "delete",
+            "/v1/correspondences/{id}",
+            delete(correspondences::remove),
+        ),
+        r(
             "get",
             "/v1/correspondences/{id}/visualization.glb",
             get(correspondences::visualization),

@@ -1,11 +1,12 @@
 //! `/v1/models`: the registry of shipped and trained models, the default switch.
 
+use crate::service::access::Principal;
 use crate::service::app::{valid_id, AppState};
 use crate::service::problem::Problem;
 use crate::service::store::{DeleteModel, ModelRow};
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
-use axum::Json;
+use axum::{Extension, Json};
 use serde_json::{json, Value};
 
 pub fn view(m: &ModelRow) -> Value {
@@ -21,39 +22,50 @@ pub fn view(m: &ModelRow) -> Value {
     })
 }
 
-fn lookup(app: &AppState, id: &str) -> Result<ModelRow, Problem> {
+/// The model `id` as `who` may see it ([`Principal::sees_model`]); otherwise 404.
+fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<ModelRow, Problem> {
     if !valid_id(id) {
         return Err(Problem::not_found("model", id));
     }
     app.store
         .get_model(id)
         .map_err(|e| Problem::internal(e.to_string()))?
+        .filter(|m| who.sees_model(&m.tenant))
         .ok_or_else(|| Problem::not_found("model", id))
 }
 
-pub async fn list(State(app): State<AppState>) -> Result<Json<Value>, Problem> {
+pub async fn list(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+) -> Result<Json<Value>, Problem> {
     let rows = app
         .store
         .list_models()
         .map_err(|e| Problem::internal(e.to_string()))?;
     let default = rows.iter().find(|m| m.is_default).map(|m| m.id.clone());
-    Ok(Json(
-        json!({"models": rows.iter().map(view).collect::<Vec<_>>(), "default": default}),
-    ))
+    let seen: Vec<Value> = rows
+        .iter()
+        .filter(|m| m.is_default || who.sees_model(&m.tenant))
+        .map(view)
+        .collect();
+    Ok(Json(json!({"models": seen, "default": default})))
 }
 
 pub async fn get_one(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
-    Ok(Json(view(&lookup(&app, &id)?)))
+    Ok(Json(view(&lookup(&app, &who, &id)?)))
 }
 
+/// Switching the default needs the admin scope (checked by the auth layer).
 pub async fn make_default(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
-    lookup(&app, &id)?;
+    lookup(&app, &who, &id)?;
     if !app
         .store
         .set_default_model(&id)
@@ -63,15 +75,23 @@ pub async fn make_default(
     }
     let a = app.clone();
     let _ = tokio::task::spawn_blocking(move || a.reload_default_model()).await;
-    Ok(Json(view(&lookup(&app, &id)?)))
+    Ok(Json(view(&lookup(&app, &who, &id)?)))
 }
 
+/// Delete a model: its tenant's own trained models, or any with the admin scope (shipped ones
+/// included).
 pub async fn remove(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<StatusCode, Problem> {
-    if !valid_id(&id) {
-        return Err(Problem::not_found("model", &id));
+    let m = lookup(&app, &who, &id)?;
+    if !who.changes_model(&m.tenant) {
+        return Err(Problem::new(
+            StatusCode::FORBIDDEN,
+            "forbidden",
+            format!("model '{id}' is shared by every tenant; deleting it needs the 'admin' scope"),
+        ));
     }
     // a queued or running job fine-tuning from it still needs it (a resumed job reads its
     // architecture and k)

@@ -1,17 +1,18 @@
 //! `/v1/training-jobs`: FM-Net training through the job queue, with heat-decay schedules, progress
 //! (rows and server-sent events) and cancel.
 
+use crate::service::access::Principal;
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::Capability;
 use crate::service::problem::Problem;
 use crate::service::runners;
-use crate::service::store::JobRow;
+use crate::service::store::{Enqueued, JobRow, NewJob};
 use crate::shape::PreprocessParams;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
+use axum::{Extension, Json};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::time::Duration;
@@ -201,7 +202,8 @@ pub fn view(j: &JobRow) -> Value {
     })
 }
 
-fn lookup(app: &AppState, id: &str) -> Result<JobRow, Problem> {
+/// The training job `id` as `who` may see it: another tenant's job is 404.
+fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<JobRow, Problem> {
     let not_found = || Problem::not_found("training job", id);
     if !valid_id(id) {
         return Err(not_found());
@@ -211,7 +213,7 @@ fn lookup(app: &AppState, id: &str) -> Result<JobRow, Problem> {
         .get_job(id)
         .map_err(|e| Problem::internal(e.to_string()))?
     {
-        Some(j) if j.kind == KIND => Ok(j),
+        Some(j) if j.kind == KIND && who.sees(&j.tenant) => Ok(j),
         _ => Err(not_found()),
     }
 }
@@ -220,6 +222,7 @@ fn lookup(app: &AppState, id: &str) -> Result<JobRow, Problem> {
 /// (preprocessing, k; [`runners::check_base_model`]); otherwise 422.
 async fn check_base_model(
     app: &AppState,
+    who: &Principal,
     id: &str,
     req: &TrainingRequest,
     mesh_params: Vec<Value>,
@@ -232,6 +235,7 @@ async fn check_base_model(
         .store
         .get_model(id)
         .map_err(|e| Problem::internal(e.to_string()))?
+        .filter(|m| who.sees_model(&m.tenant))
         .ok_or_else(unknown)?;
     let dir = app.path_model_dir(&row.dir);
     let base = tokio::task::spawn_blocking(move || crate::fmnet::load_model(&dir))
@@ -295,15 +299,19 @@ async fn check_identity_ground_truth(
     .map_err(Problem::validation)
 }
 
+/// A model name no job may publish under.
+pub const RESERVED_MODEL_NAME: &str = "default";
+
 pub async fn create(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Json(req): Json<TrainingRequest>,
 ) -> Result<Response, Problem> {
     req.validate().map_err(Problem::validation)?;
     let mut mesh_params = Vec::with_capacity(req.meshes.len());
     let mut upload_vertices = Vec::with_capacity(req.meshes.len());
     for id in &req.meshes {
-        let m = super::meshes::lookup(&app, id)
+        let m = super::meshes::lookup(&app, &who, id)
             .map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
         if m.status != "ready" {
             return Err(Problem::conflict(format!(
@@ -318,25 +326,40 @@ pub async fn create(
         check_identity_ground_truth(&app, &req, &upload_vertices).await?;
     }
     if let Some(b) = &req.base_model {
-        check_base_model(&app, b, &req, mesh_params).await?;
+        check_base_model(&app, &who, b, &req, mesh_params).await?;
     }
     if !app.queue.has_runner(KIND) {
         return Err(Problem::unavailable_in_build(Capability::Train.describe()));
     }
     let id = uuid::Uuid::new_v4().simple().to_string();
     let spec = serde_json::to_value(&req).map_err(|e| Problem::internal(e.to_string()))?;
-    let row = app
+    if let Some(name) = &req.name {
+        // "default" names the shipped default wherever a model is named, with or without its files
+        if name == RESERVED_MODEL_NAME || app.settings.models_dir.join(name).exists() {
+            return Err(Problem::conflict(format!(
+                "'{name}' is the name of a shipped model; choose another name"
+            )));
+        }
+    }
+    let enqueued = app
         .store
-        .enqueue_job(
-            &id,
-            KIND,
-            &spec,
-            req.iterations as i64,
+        .enqueue(
+            &NewJob {
+                id: &id,
+                kind: KIND,
+                spec: &spec,
+                iterations: req.iterations as i64,
+                tenant: &who.tenant,
+                model_name: req.name.as_deref(),
+            },
             app.settings.max_queued_jobs,
         )
-        .map_err(|e| Problem::internal(e.to_string()))?
-        .ok_or_else(|| {
-            Problem::new(
+        .map_err(|e| Problem::internal(e.to_string()))?;
+    let row = match enqueued {
+        Enqueued::Queued(row) => row,
+        Enqueued::NameTaken(reason) => return Err(Problem::conflict(reason)),
+        Enqueued::QueueFull => {
+            return Err(Problem::new(
                 StatusCode::TOO_MANY_REQUESTS,
                 "too-many-requests",
                 format!(
@@ -344,8 +367,9 @@ pub async fn create(
                     app.settings.max_queued_jobs
                 ),
             )
-            .retry_after(30)
-        })?;
+            .retry_after(30))
+        }
+    };
     app.queue.notify_enqueued();
     let location = format!("/v1/training-jobs/{id}");
     Ok((
@@ -356,28 +380,36 @@ pub async fn create(
         .into_response())
 }
 
-pub async fn list(State(app): State<AppState>) -> Result<Json<Value>, Problem> {
+pub async fn list(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+) -> Result<Json<Value>, Problem> {
     let rows = app
         .store
         .list_jobs(KIND)
         .map_err(|e| Problem::internal(e.to_string()))?;
-    Ok(Json(
-        json!({"jobs": rows.iter().map(view).collect::<Vec<_>>()}),
-    ))
+    let seen: Vec<Value> = rows
+        .iter()
+        .filter(|j| who.sees(&j.tenant))
+        .map(view)
+        .collect();
+    Ok(Json(json!({ "jobs": seen })))
 }
 
 pub async fn get_one(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
-    Ok(Json(view(&lookup(&app, &id)?)))
+    Ok(Json(view(&lookup(&app, &who, &id)?)))
 }
 
 pub async fn cancel(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
-    let job = lookup(&app, &id)?;
+    let job = lookup(&app, &who, &id)?;
     if job.status == "succeeded" || job.status == "failed" {
         return Err(Problem::conflict(format!(
             "job '{id}' already {}",
@@ -427,7 +459,8 @@ impl EventStream {
             if *self.shutting_down.borrow() {
                 return None;
             }
-            let job = lookup(&self.app, &self.id).ok()?;
+            // the caller's right to see it was checked when the stream opened
+            let job = lookup(&self.app, &Principal::open(), &self.id).ok()?;
             let eid = event_id(&job);
             if self.last.as_deref() != Some(eid.as_str()) {
                 self.done = terminal(&job.status);
@@ -476,6 +509,7 @@ impl EventStream {
 /// that already saw the terminal state gets 204 (which tells EventSource to stop).
 pub async fn events(
     State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
     Path(id): Path<String>,
     headers: HeaderMap,
 ) -> Result<Response, Problem> {
@@ -483,7 +517,7 @@ pub async fn events(
         .get("last-event-id")
         .and_then(|v| v.to_str().ok())
         .map(str::to_string);
-    let job = lookup(&app, &id)?;
+    let job = lookup(&app, &who, &id)?;
     if terminal(&job.status) && last.as_deref() == Some(event_id(&job).as_str()) {
         return Ok(StatusCode::NO_CONTENT.into_response());
     }
