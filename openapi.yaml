@@ -71,11 +71,11 @@ components:
         vertices: {type: integer, description: vertices of the file as uploaded}
         faces: {type: integer}
         warnings: {type: array, items: {$ref: "#/components/schemas/Warning"}}
-        format: {type: [string, "null"], enum: [obj, gltf, glb, ply, off, null]}
+        format: {type: [string, "null"], enum: ["obj", "gltf", "glb", "ply", "off", null]}
         bytes: {type: integer}
         content_hash: {type: string, description: hex SHA-256 of the uploaded bytes}
         error: {type: [string, "null"], description: why preprocessing failed}
-        report: {type: [object, "null"], description: preprocessing report (residuals, timings)}
+        report: {type: [object, "null"], description: "preprocessing report (residuals, timings)"}
         created_at: {type: string}
         updated_at: {type: string}
     MeshList:
