@@ -20,6 +20,23 @@ components:
       in: path
       required: true
       schema: {type: string, pattern: "^[A-Za-z0-9_-][A-Za-z0-9_.-]{0,127}$"}
+    MapAccept:
+      name: Accept
+      in: header
+      required: false
+      description: >-
+        how the map is answered: application/json (the whole record; the default, and the choice on a tie)
+        or application/x-npy (the map alone, a 1-D uint32 .npy). Weights (q) and wildcards (*/*,
+        application/*) count as in RFC 9110; the most specific range that names a type decides, so
+        `application/json;q=0, */*` takes only .npy. 406 when neither is acceptable. An explicit format
+        (the query's, or the request body's) wins over Accept
+      schema: {type: string, example: "application/x-npy, application/json;q=0.5"}
+    MapFormat:
+      name: format
+      in: query
+      required: false
+      description: "the map's form, instead of Accept: json or npy (for clients that cannot set headers)"
+      schema: {type: string, enum: [json, npy]}
     RequestId:
       name: x-request-id
       in: header
@@ -296,6 +313,9 @@ components:
     Unauthorized:
       description: a POST or DELETE without a valid bearer token (when tokens are configured)
       content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+    NotAcceptable:
+      description: the Accept header allows neither application/json nor application/x-npy; `acceptable` lists them
+      content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
     NotFound:
       description: unknown route or id
       content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
@@ -412,10 +432,8 @@ paths:
       summary: dense map from source to target (JSON naming meshes, or multipart one-shot)
       security: [{bearer: []}, {}]
       parameters:
-        - name: Accept
-          in: header
-          required: false
-          schema: {type: string, enum: [application/json, application/x-npy]}
+        - {$ref: "#/components/parameters/MapAccept"}
+        - {$ref: "#/components/parameters/MapFormat"}
       requestBody:
         required: true
         content:
@@ -429,11 +447,14 @@ paths:
             application/json: {schema: {$ref: "#/components/schemas/Correspondence"}}
             application/x-npy: {schema: {type: string, format: binary, description: 1-D uint32 array}}
         "202":
-          description: over the synchronous budget; poll the job at Location
+          description: >-
+            over the synchronous budget: the job's status, always JSON; poll it at Location (Accept
+            `application/x-npy, application/json;q=0.5` there gives the status while the job runs, then the map as .npy)
           headers: {Location: {$ref: "#/components/headers/Location"}}
           content: {application/json: {schema: {$ref: "#/components/schemas/CorrespondenceJob"}}}
         "400": {$ref: "#/components/responses/BadRequest"}
         "401": {$ref: "#/components/responses/Unauthorized"}
+        "406": {$ref: "#/components/responses/NotAcceptable"}
         "409": {$ref: "#/components/responses/Conflict"}
         "413": {$ref: "#/components/responses/PayloadTooLarge"}
         "415": {$ref: "#/components/responses/UnsupportedMediaType"}
@@ -445,16 +466,29 @@ paths:
     parameters: [{$ref: "#/components/parameters/Id"}]
     get:
       operationId: getCorrespondence
+      parameters:
+        - {$ref: "#/components/parameters/MapAccept"}
+        - {$ref: "#/components/parameters/MapFormat"}
       responses:
         "200":
-          description: the result, or the job's status while it runs
+          description: the result (JSON or .npy, see Accept and format), or the job's JSON status while it has no map
+          headers: {Vary: {schema: {type: string, enum: ["accept"]}}}
           content:
             application/json:
               schema:
                 oneOf:
                   - {$ref: "#/components/schemas/Correspondence"}
                   - {$ref: "#/components/schemas/CorrespondenceJob"}
+            application/x-npy: {schema: {type: string, format: binary, description: 1-D uint32 array}}
         "404": {$ref: "#/components/responses/NotFound"}
+        "406": {$ref: "#/components/responses/NotAcceptable"}
+        "409":
+          description: >-
+            only .npy is acceptable (format=npy, or an Accept without JSON) but the job has no map: queued or
+            running (with Retry-After), failed or cancelled; `job_status` is the job's status
+          headers: {Retry-After: {$ref: "#/components/headers/RetryAfter"}}
+          content: {application/problem+json: {schema: {$ref: "#/components/schemas/Problem"}}}
+        "422": {$ref: "#/components/responses/Unprocessable"}
   /v1/correspondences/{id}/visualization.glb:
     parameters: [{$ref: "#/components/parameters/Id"}]
     get:

@@ -1,6 +1,7 @@
 //! A small reader and writer for NumPy's `.npy` format (format versions 1.0, 2.0 and 3.0), enough for the
-//! arrays this crate exchanges: little-endian `f32` in (reference descriptors), and `f32`, `i64` and `u32`
-//! out (the service answers maps and descriptors as `.npy`).
+//! arrays this crate exchanges: little-endian `f32` in (reference descriptors) and `u32` in (vertex maps,
+//! as `match --out m.npy` and the service write them), and `f32`, `i64` and `u32` out (the service
+//! answers maps and descriptors as `.npy`).
 //!
 //! Layout (NumPy's `numpy.lib.format` documentation): the magic `\x93NUMPY`, a major and a minor version
 //! byte, the header length (little-endian u16 for version 1, u32 for versions 2 and 3), then an ASCII
@@ -21,8 +22,12 @@ pub enum NpyError {
     Truncated { detail: String },
     #[error("malformed .npy header: {detail}")]
     MalformedHeader { detail: String },
-    #[error("unsupported .npy dtype '{descr}': only little-endian float32 ('<f4') is read")]
-    UnsupportedDtype { descr: String },
+    #[error("unsupported .npy dtype '{descr}': expected {expected}")]
+    UnsupportedDtype {
+        descr: String,
+        /// What the reader takes, e.g. `'<f4' (little-endian float32)`.
+        expected: &'static str,
+    },
     #[error("the .npy array is stored in Fortran (column-major) order; only C order is read")]
     FortranOrder,
     #[error("the .npy data has {found} bytes, but shape {shape:?} of {item_size}-byte items needs {expected}")]
@@ -45,10 +50,36 @@ struct Header {
 /// Read a C-order little-endian float32 `.npy` array: returns its shape and its data in row-major order.
 /// A 0-dimensional array has shape `[]` and one element.
 pub fn read_npy_f32(bytes: &[u8]) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
+    read_npy::<4, f32>(
+        bytes,
+        ("<f4", "'<f4' (little-endian float32)"),
+        f32::from_le_bytes,
+    )
+}
+
+/// Read a C-order little-endian uint32 `.npy` array (`'<u4'`, a vertex map as `heatcorr match --out
+/// m.npy` and `GET /v1/correspondences/{id}` with `Accept: application/x-npy` write it): its shape and
+/// its data in row-major order.
+pub fn read_npy_u32(bytes: &[u8]) -> Result<(Vec<usize>, Vec<u32>), NpyError> {
+    read_npy::<4, u32>(
+        bytes,
+        ("<u4", "'<u4' (little-endian uint32)"),
+        u32::from_le_bytes,
+    )
+}
+
+/// Read a C-order array of `N`-byte items of dtype `descr` (its descriptor and how errors name it),
+/// each decoded by `decode`.
+fn read_npy<const N: usize, T>(
+    bytes: &[u8],
+    (descr, named): (&'static str, &'static str),
+    decode: impl Fn([u8; N]) -> T,
+) -> Result<(Vec<usize>, Vec<T>), NpyError> {
     let (header, data) = split_header(bytes)?;
-    if header.descr != "<f4" {
+    if header.descr != descr {
         return Err(NpyError::UnsupportedDtype {
             descr: header.descr,
+            expected: named,
         });
     }
     if header.fortran_order {
@@ -56,21 +87,21 @@ pub fn read_npy_f32(bytes: &[u8]) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
     }
     let count = element_count(&header.shape)?;
     let expected = count
-        .checked_mul(4)
+        .checked_mul(N)
         .ok_or_else(|| NpyError::MalformedHeader {
             detail: format!("shape {:?} is too large", header.shape),
         })?;
     if data.len() != expected {
         return Err(NpyError::DataLength {
             shape: header.shape,
-            item_size: 4,
+            item_size: N,
             expected,
             found: data.len(),
         });
     }
     let values = data
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .chunks_exact(N)
+        .map(|c| decode(c.try_into().expect("chunks of N bytes")))
         .collect();
     Ok((header.shape, values))
 }
@@ -255,6 +286,7 @@ fn parse_header_dict(text: &str) -> Result<Header, NpyError> {
                     let end = rest.find(['}', ',']).unwrap_or(rest.len());
                     return Err(NpyError::UnsupportedDtype {
                         descr: rest[..end].trim().to_string(),
+                        expected: "a plain (not structured) dtype",
                     });
                 }
                 let close = rest[1..].find(q).ok_or_else(|| bad("unterminated descr"))? + 1;
@@ -355,6 +387,30 @@ mod tests {
         assert_eq!(&long[s + 8..], &7i64.to_le_bytes());
     }
 
+    #[test]
+    fn u32_round_trip_and_dtype_checked() {
+        let map = vec![0u32, 7, u32::MAX, 41];
+        let bytes = write_npy_u32(&[4], &map);
+        assert_eq!(read_npy_u32(&bytes).unwrap(), (vec![4], map));
+        let (shape, empty) = read_npy_u32(&write_npy_u32(&[0], &[])).unwrap();
+        assert_eq!((shape, empty.len()), (vec![0], 0));
+        // a float32 file is not read as a map, nor a map as float32
+        let e = read_npy_u32(&write_npy_f32(&[1], &[1.0])).unwrap_err();
+        assert!(
+            matches!(&e, NpyError::UnsupportedDtype { descr, .. } if descr == "<f4"),
+            "{e}"
+        );
+        assert!(e.to_string().contains("'<u4'"), "{e}");
+        assert!(matches!(
+            read_npy_f32(&write_npy_u32(&[1], &[1])),
+            Err(NpyError::UnsupportedDtype { .. })
+        ));
+        assert!(matches!(
+            read_npy_u32(&write_npy_i64(&[1], &[1])),
+            Err(NpyError::UnsupportedDtype { .. })
+        ));
+    }
+
     fn with_header(major: u8, dict: &str, data: &[u8]) -> Vec<u8> {
         let mut out = MAGIC.to_vec();
         out.push(major);
@@ -396,7 +452,7 @@ mod tests {
         assert_eq!(read_npy_f32(b""), Err(NpyError::BadMagic));
         assert!(matches!(
             read_npy_f32(&with_header(1, "{'descr': '>f4', 'fortran_order': False, 'shape': (1,), }", &four)),
-            Err(NpyError::UnsupportedDtype { descr }) if descr == ">f4"
+            Err(NpyError::UnsupportedDtype { descr, .. }) if descr == ">f4"
         ));
         assert!(matches!(
             read_npy_f32(&with_header(

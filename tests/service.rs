@@ -2664,3 +2664,166 @@ fn supervised_training_uses_the_identity_ground_truth() {
         "supervised {e_sup} vs wrong ground truth {e_wrong}"
     );
 }
+
+// ---- content negotiation of a map: JSON, .npy, 406 ----
+
+/// The map of a `.npy` answer (read by the crate's own reader: dtype, shape and length checked).
+fn npy_map(r: Response) -> Vec<u32> {
+    assert_eq!(r.status(), 200, "{}", r.url());
+    assert_eq!(r.headers()["content-type"], "application/x-npy");
+    let (shape, map) = heatcorr::npy::read_npy_u32(&r.bytes().unwrap()).expect("a uint32 .npy");
+    assert_eq!(shape, vec![map.len()]);
+    map
+}
+
+/// `POST /v1/correspondences` and `GET /v1/correspondences/{id}` answer the map as JSON or `.npy` by
+/// `Accept` (weights, wildcards) or `?format=`, 406 problem+json when Accept allows neither, and a
+/// job's JSON status (or 409 to a request that takes only `.npy`) until its map exists.
+#[test]
+fn correspondences_negotiate_json_npy_and_406() {
+    let Some(models) = shipped_models_dir() else {
+        return;
+    };
+    let data = temp_dir("negotiate-data");
+    let srv = default_model_server(&data, &models, |s| s.sync_budget_vertices = 2000);
+    let c = client();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let req = json!({"source": ma, "target": mb, "refine": "none"});
+    let post = |accept: Option<&str>, query: &str, body: &Value| {
+        let mut r = c
+            .post(srv.url(&format!("/v1/correspondences{query}")))
+            .json(body);
+        if let Some(a) = accept {
+            r = r.header("accept", a);
+        }
+        r.send().unwrap()
+    };
+    let r = post(None, "", &req);
+    assert!(r.headers()["vary"]
+        .to_str()
+        .unwrap()
+        .to_ascii_lowercase()
+        .contains("accept"));
+    let record = ok_json(r, 200, "Correspondence");
+    let map = map_of(&record);
+    assert_eq!(map.len(), a.positions.len());
+    let id = record["id"].as_str().unwrap().to_string();
+
+    // POST: JSON for no preference and wildcards, .npy where it weighs more, 406 where neither
+    for accept in ["*/*", "application/*", "application/json", "text/html, */*;q=0.1"] {
+        let v = ok_json(post(Some(accept), "", &req), 200, "Correspondence");
+        assert_eq!(map_of(&v), map, "{accept}");
+    }
+    for accept in [
+        "application/x-npy",
+        "application/json;q=0.5, application/x-npy",
+        "application/json;q=0, */*",
+    ] {
+        assert_eq!(npy_map(post(Some(accept), "", &req)), map, "{accept}");
+    }
+    assert_eq!(npy_map(post(None, "?format=npy", &req)), map);
+    let mut with_format = req.clone();
+    with_format["format"] = json!("npy");
+    assert_eq!(npy_map(post(Some("application/json"), "", &with_format)), map);
+    for accept in ["text/html", "application/json;q=0, application/x-npy;q=0", "image/*"] {
+        let p = problem(post(Some(accept), "", &req), 406);
+        assert_eq!(p["type"], "urn:heatcorr:problem:not-acceptable", "{accept}");
+        assert_eq!(p["acceptable"], json!(["application/json", "application/x-npy"]));
+    }
+    problem(post(None, "?format=csv", &req), 422);
+    // the body's format and the query's disagree
+    problem(post(None, "?format=json", &with_format), 422);
+
+    // GET by id: the same choices
+    let get = |accept: Option<&str>, query: &str| {
+        let mut r = c.get(srv.url(&format!("/v1/correspondences/{id}{query}")));
+        if let Some(a) = accept {
+            r = r.header("accept", a);
+        }
+        r.send().unwrap()
+    };
+    for accept in [None, Some("*/*"), Some("application/*;q=0.8")] {
+        let v = ok_json(get(accept, ""), 200, "Correspondence");
+        assert_eq!(v["map"], record["map"], "{accept:?}");
+    }
+    assert_eq!(npy_map(get(Some("application/x-npy"), "")), map);
+    assert_eq!(npy_map(get(Some("application/json;q=0.1, application/x-npy;q=0.9"), "")), map);
+    assert_eq!(npy_map(get(None, "?format=npy")), map);
+    // an explicit format wins over Accept
+    assert_eq!(npy_map(get(Some("text/html"), "?format=npy")), map);
+    let v = ok_json(get(Some("application/x-npy"), "?format=json"), 200, "Correspondence");
+    assert_eq!(v["map"], record["map"]);
+    let r = get(Some("text/html"), "");
+    assert!(r.headers()["vary"].to_str().unwrap().contains("accept"));
+    let p = problem(r, 406);
+    assert!(p["detail"].as_str().unwrap().contains("text/html"), "{p}");
+    problem(get(None, "?format=xml"), 422);
+    let r = c
+        .get(srv.url("/v1/correspondences/0123456789abcdef"))
+        .header("accept", "application/x-npy")
+        .send()
+        .unwrap();
+    problem(r, 404);
+
+    // over the synchronous budget: a job; while it has no map, .npy alone is a 409 with Retry-After,
+    // a request that also takes JSON gets the job's status; then the map in either form
+    let big = upload_ready(&c, &srv, off_text(&lumpy(4)));
+    let r = post(
+        Some("application/x-npy"),
+        "",
+        &json!({"source": ma, "target": big, "refine": "none"}),
+    );
+    assert_eq!(r.status(), 202);
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let job = ok_json(r, 202, "CorrespondenceJob");
+    let r = c
+        .get(srv.url(&loc))
+        .header("accept", "application/x-npy")
+        .send()
+        .unwrap();
+    if r.status() == 409 {
+        eprintln!("the job had no map yet: 409");
+        assert!(r.headers().contains_key("retry-after"));
+        let p = problem(r, 409);
+        assert!(
+            matches!(p["job_status"].as_str(), Some("queued" | "running")),
+            "{p}"
+        );
+    } else {
+        eprintln!("the job had already ended");
+        assert_eq!(npy_map(r).len(), a.positions.len());
+    }
+    let start = Instant::now();
+    let map_async = loop {
+        let r = c
+            .get(srv.url(&loc))
+            .header("accept", "application/x-npy, application/json;q=0.5")
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        if r.headers()["content-type"] == "application/x-npy" {
+            break npy_map(r);
+        }
+        let v = ok_json(r, 200, "CorrespondenceJob");
+        assert!(
+            matches!(v["status"].as_str(), Some("queued" | "running")),
+            "{v}"
+        );
+        assert!(start.elapsed() < Duration::from_secs(120), "{v}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(map_async.len(), a.positions.len());
+    let done = ok_json(
+        c.get(srv.url(&loc)).send().unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(done["id"], job["id"]);
+    assert_eq!(map_of(&done), map_async);
+    srv.stop();
+}

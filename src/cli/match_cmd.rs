@@ -18,6 +18,60 @@ pub enum RefineArg {
     ZoomoutSelect,
 }
 
+/// How `match` writes the map.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum MapFormat {
+    /// One 0-based target vertex index a line.
+    Txt,
+    /// `{"map": [...], "confidence": [...], "source_vertices": n, "target_vertices": m}`.
+    Json,
+    /// NumPy `.npy`, a 1-D little-endian uint32 array.
+    Npy,
+}
+
+impl MapFormat {
+    /// The format `--format` names, else the one `--out`'s extension names (`.npy`, `.json`, any
+    /// other: text).
+    pub fn resolve(explicit: Option<MapFormat>, out: Option<&std::path::Path>) -> MapFormat {
+        explicit.unwrap_or_else(|| {
+            let ext = out
+                .and_then(|p| p.extension())
+                .and_then(|e| e.to_str())
+                .map(str::to_ascii_lowercase);
+            match ext.as_deref() {
+                Some("npy") => MapFormat::Npy,
+                Some("json") => MapFormat::Json,
+                _ => MapFormat::Txt,
+            }
+        })
+    }
+
+    /// The map (and each source vertex's confidence, for JSON) in this format.
+    pub fn encode(self, c: &heatcorr::correspond::Correspondence) -> Vec<u8> {
+        match self {
+            MapFormat::Txt => {
+                let mut text = Vec::with_capacity(c.map.len() * 6);
+                for j in &c.map {
+                    writeln!(text, "{j}").expect("writing to memory");
+                }
+                text
+            }
+            MapFormat::Json => {
+                let mut v = serde_json::to_vec(&serde_json::json!({
+                    "map": c.map,
+                    "confidence": c.confidence,
+                    "source_vertices": c.source_vertices,
+                    "target_vertices": c.target_vertices,
+                }))
+                .expect("a JSON value serialises");
+                v.push(b'\n');
+                v
+            }
+            MapFormat::Npy => heatcorr::npy::write_npy_u32(&[c.map.len()], &c.map),
+        }
+    }
+}
+
 /// The default model shipped in the repository.
 pub const DEFAULT_MODEL: &str = "models/default";
 
@@ -57,9 +111,16 @@ pub struct MatchArgs {
     /// `inference_precision`.
     #[arg(long)]
     pub precision: Option<heatcorr::fmnet::host_net::Precision>,
-    /// Write one 0-based TGT vertex index per SRC vertex, one per line, in SRC's vertex order.
+    /// Write the map here: for each SRC vertex, in SRC's vertex order, the 0-based TGT vertex matched
+    /// to it. The format follows the extension unless --format names one: `.npy` a NumPy 1-D uint32
+    /// array (`numpy.load`), `.json` an object with `map`, `confidence`, `source_vertices` and
+    /// `target_vertices`, anything else text (one index a line).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// The map's format, for --out or (without --out) standard output: txt, json or npy. Default:
+    /// by --out's extension, else txt.
+    #[arg(long, value_enum)]
+    pub format: Option<MapFormat>,
     /// Print timings per phase and the model used as JSON.
     #[arg(long)]
     pub json: bool,
@@ -86,6 +147,23 @@ pub struct MatchArgs {
 
 pub fn run(args: MatchArgs) -> Result<(), String> {
     let t0 = std::time::Instant::now();
+    // checked before any work: where the map goes and in which format
+    let format = MapFormat::resolve(args.format, args.out.as_deref());
+    if args.out.is_none() && args.json && args.format.is_some() {
+        return Err(
+            "--format without --out writes the map to standard output, where --json writes its \
+             report: give --out FILE"
+                .into(),
+        );
+    }
+    if args.out.is_none()
+        && format == MapFormat::Npy
+        && std::io::IsTerminal::is_terminal(&std::io::stdout())
+    {
+        return Err(
+            "--format npy writes binary data: give --out FILE.npy or redirect standard output".into(),
+        );
+    }
     let model_error =
         |e: heatcorr::fmnet::FmNetError| format!("model {}: {e}", args.model.display());
     let mut params = heatcorr::fmnet::model_file::model_preprocess_params(&args.model)
@@ -211,11 +289,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
     };
     let c = correspond(&model, &src, &tgt, &opts).map_err(|e| e.to_string())?;
     if let Some(out) = &args.out {
-        let mut text = Vec::with_capacity(c.map.len() * 6);
-        for j in &c.map {
-            writeln!(text, "{j}").unwrap();
-        }
-        heatcorr::fsutil::write_atomic(out, &text)
+        heatcorr::fsutil::write_atomic(out, &format.encode(&c))
             .map_err(|e| format!("{}: {e}", out.display()))?;
     }
     if args.json {
@@ -248,9 +322,10 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         );
     } else if args.out.is_none() {
         let mut stdout = std::io::stdout().lock();
-        for j in &c.map {
-            writeln!(stdout, "{j}").map_err(|e| e.to_string())?;
-        }
+        stdout
+            .write_all(&format.encode(&c))
+            .and_then(|_| stdout.flush())
+            .map_err(|e| e.to_string())?;
     }
     Ok(())
 }

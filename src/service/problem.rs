@@ -102,6 +102,11 @@ impl IntoResponse for Problem {
             res.headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from(s));
         }
+        if self.status == StatusCode::NOT_ACCEPTABLE {
+            // the answer depended on Accept (a cache must not serve it to another Accept)
+            res.headers_mut()
+                .insert(header::VARY, HeaderValue::from_static("accept"));
+        }
         if self.status == StatusCode::UNAUTHORIZED {
             res.headers_mut()
                 .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
@@ -118,6 +123,7 @@ pub fn kind_for_status(status: StatusCode) -> &'static str {
         401 => "unauthorized",
         404 => "not-found",
         405 => "method-not-allowed",
+        406 => "not-acceptable",
         408 | 503 => "unavailable",
         409 => "conflict",
         413 => "payload-too-large",

@@ -6,7 +6,7 @@ use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
 use crate::service::store::{write_atomic, MeshRow};
-use axum::extract::{FromRequest, Path, Request, State};
+use axum::extract::{FromRequest, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
@@ -89,7 +89,196 @@ fn parse_bool(name: &str, text: Option<&str>) -> Result<bool, Problem> {
     }
 }
 
-/// Validate the options; `accept` is the Accept header.
+/// The representations of a map: JSON (the whole record) or NumPy's `.npy` (the map alone, 1-D uint32).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MapFormat {
+    Json,
+    Npy,
+}
+
+pub const NPY: &str = "application/x-npy";
+pub const JSON: &str = "application/json";
+
+impl MapFormat {
+    pub fn media_type(self) -> &'static str {
+        match self {
+            MapFormat::Json => JSON,
+            MapFormat::Npy => NPY,
+        }
+    }
+}
+
+/// An explicit `format` (the request's field or `?format=`): `json` or `npy`.
+pub fn parse_format(format: &str) -> Result<MapFormat, Problem> {
+    match format {
+        "json" => Ok(MapFormat::Json),
+        "npy" => Ok(MapFormat::Npy),
+        f => Err(Problem::validation(format!(
+            "format must be 'json' or 'npy' (got '{f}')"
+        ))),
+    }
+}
+
+/// What an `Accept` header (RFC 9110 section 12.5.1) allows of the map's two media types: for each, the
+/// weight and the specificity (3 `type/subtype`, 2 `type/*`, 1 `*/*`) of the most specific media range
+/// that matches it. A type no range matches has weight 0 (not acceptable); so has one whose most
+/// specific range says `q=0`, whatever less specific ranges say (`application/json;q=0, */*` allows
+/// only .npy). Media-type parameters other than `q` are ignored; elements that are not a media range
+/// (`garbage`, `text`) or carry a malformed weight are skipped. No header, or an empty one, allows
+/// everything.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Acceptable {
+    json: (f32, u8),
+    npy: (f32, u8),
+}
+
+impl Acceptable {
+    pub fn parse(accept: Option<&str>) -> Acceptable {
+        let Some(text) = accept.filter(|a| !a.trim().is_empty()) else {
+            return Acceptable {
+                json: (1.0, 0),
+                npy: (1.0, 0),
+            };
+        };
+        let mut json = (0.0f32, 0u8);
+        let mut npy = (0.0f32, 0u8);
+        for element in text.split(',') {
+            let mut params = element.split(';');
+            let range = params.next().unwrap_or("").trim().to_ascii_lowercase();
+            let Some((ty, sub)) = range.split_once('/') else {
+                continue;
+            };
+            let (ty, sub) = (ty.trim(), sub.trim());
+            if ty.is_empty() || sub.is_empty() || (ty == "*" && sub != "*") {
+                continue;
+            }
+            let mut q = Some(1.0f32);
+            for p in params {
+                if let Some((k, v)) = p.split_once('=') {
+                    if k.trim().eq_ignore_ascii_case("q") {
+                        q = parse_qvalue(v.trim());
+                        // the weight ends the media type's parameters (accept-ext follows)
+                        break;
+                    }
+                }
+            }
+            let Some(q) = q else { continue };
+            for (media, slot) in [(JSON, &mut json), (NPY, &mut npy)] {
+                let (mt, ms) = media.split_once('/').expect("a media type");
+                let specificity = if ty == "*" {
+                    1
+                } else if ty == mt && sub == "*" {
+                    2
+                } else if ty == mt && sub == ms {
+                    3
+                } else {
+                    continue;
+                };
+                // the most specific range decides; among equally specific ones, the highest weight
+                if specificity > slot.1 || (specificity == slot.1 && q > slot.0) {
+                    *slot = (q, specificity);
+                }
+            }
+        }
+        Acceptable { json, npy }
+    }
+
+    fn of(&self, f: MapFormat) -> (f32, u8) {
+        match f {
+            MapFormat::Json => self.json,
+            MapFormat::Npy => self.npy,
+        }
+    }
+
+    pub fn allows(&self, f: MapFormat) -> bool {
+        self.of(f).0 > 0.0
+    }
+
+    /// The acceptable format among `offered` with the highest weight; on a tie the one named more
+    /// specifically, then the first offered.
+    pub fn choose(&self, offered: &[MapFormat]) -> Option<MapFormat> {
+        let mut best: Option<(MapFormat, (f32, u8))> = None;
+        for &f in offered {
+            let w = self.of(f);
+            if w.0 <= 0.0 {
+                continue;
+            }
+            if best.is_none_or(|(_, b)| w.0 > b.0 || (w.0 == b.0 && w.1 > b.1)) {
+                best = Some((f, w));
+            }
+        }
+        best.map(|(f, _)| f)
+    }
+}
+
+/// A qvalue: `0` to `1` with at most three decimals (RFC 9110 section 12.4.2); `None` if malformed.
+fn parse_qvalue(v: &str) -> Option<f32> {
+    let (int, frac) = v.split_once('.').unwrap_or((v, ""));
+    let ok = matches!(int, "0" | "1")
+        && frac.len() <= 3
+        && frac.bytes().all(|b| b.is_ascii_digit())
+        && (int == "0" || frac.bytes().all(|b| b == b'0'));
+    ok.then(|| v.parse::<f32>().ok()).flatten()
+}
+
+/// 406 for an Accept header that allows neither of the map's media types.
+pub fn not_acceptable(accept: Option<&str>) -> Problem {
+    Problem::new(
+        StatusCode::NOT_ACCEPTABLE,
+        "not-acceptable",
+        format!(
+            "Accept '{}' allows neither {JSON} nor {NPY}: a correspondence is answered as one of \
+             these (or name one with format=json or format=npy)",
+            accept.unwrap_or("")
+        ),
+    )
+    .with("acceptable", json!([JSON, NPY]))
+}
+
+/// The format of a map's answer: an explicit `format` wins; else the one Accept weighs highest (JSON on
+/// a tie); 406 when Accept allows neither.
+pub fn map_format(format: Option<&str>, accept: Option<&str>) -> Result<MapFormat, Problem> {
+    if let Some(f) = format {
+        return parse_format(f);
+    }
+    Acceptable::parse(accept)
+        .choose(&[MapFormat::Json, MapFormat::Npy])
+        .ok_or_else(|| not_acceptable(accept))
+}
+
+/// The request's Accept header, all its lines joined (a list may be split over several); not UTF-8 is
+/// read lossily (what is left names no media type of ours, so it ends in a 406).
+pub fn accept_header(headers: &HeaderMap) -> Option<String> {
+    let lines: Vec<String> = headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned())
+        .collect();
+    (!lines.is_empty()).then(|| lines.join(", "))
+}
+
+/// `?format=` of a request's query (the last one given); 400 for a query that cannot be read.
+pub fn query_format(uri: &axum::http::Uri) -> Result<Option<String>, Problem> {
+    let Query(pairs) = Query::<Vec<(String, String)>>::try_from_uri(uri)
+        .map_err(|e| Problem::bad_request(format!("unreadable query string: {}", e.body_text())))?;
+    Ok(pairs
+        .into_iter()
+        .filter(|(k, _)| k == "format")
+        .map(|(_, v)| v)
+        .next_back())
+}
+
+/// The body's `format` field and the query's `?format=`: either, or both when they agree.
+fn explicit_format(body: Option<&str>, query: Option<&str>) -> Result<Option<String>, Problem> {
+    match (body, query) {
+        (Some(b), Some(q)) if b != q => Err(Problem::validation(format!(
+            "the body's format '{b}' and the query's format '{q}' disagree"
+        ))),
+        (b, q) => Ok(b.or(q).map(str::to_string)),
+    }
+}
+
+/// Validate the options; `format` is the explicit one (body field or query), `accept` the Accept header.
 pub fn check_options(
     refine: Option<&str>,
     direction: Option<&str>,
@@ -112,16 +301,7 @@ pub fn check_options(
             )))
         }
     };
-    let npy = match format {
-        Some("npy") => true,
-        Some("json") => false,
-        Some(f) => {
-            return Err(Problem::validation(format!(
-                "format must be 'json' or 'npy' (got '{f}')"
-            )))
-        }
-        None => accept.is_some_and(|a| a.contains("application/x-npy")),
-    };
+    let npy = map_format(format, accept)? == MapFormat::Npy;
     Ok(Checked {
         refine: refine.to_string(),
         reverse,
@@ -149,10 +329,8 @@ async fn create_inner(
     headers: HeaderMap,
     req: Request,
 ) -> Result<Response, Problem> {
-    let accept = headers
-        .get(header::ACCEPT)
-        .and_then(|v| v.to_str().ok())
-        .map(str::to_string);
+    let accept = accept_header(&headers);
+    let query = query_format(req.uri())?;
     let (source, target, model, checked) = if meshes::is_multipart(&req) {
         let parts = read_parts(req, &app).await.map_err(|r| {
             Problem::bad_request(format!("unreadable multipart body ({})", r.status()))
@@ -165,7 +343,7 @@ async fn create_inner(
         let mut checked = check_options(
             field(&files, "refine").as_deref(),
             field(&files, "direction").as_deref(),
-            field(&files, "format").as_deref(),
+            explicit_format(field(&files, "format").as_deref(), query.as_deref())?.as_deref(),
             accept.as_deref(),
         )?;
         checked.fmap_orientation = check_fmap_orientation(
@@ -211,7 +389,7 @@ async fn create_inner(
         let mut checked = check_options(
             body.refine.as_deref(),
             body.direction.as_deref(),
-            body.format.as_deref(),
+            explicit_format(body.format.as_deref(), query.as_deref())?.as_deref(),
             accept.as_deref(),
         )?;
         checked.fmap_orientation = check_fmap_orientation(body.fmap_orientation)?;
@@ -370,14 +548,15 @@ async fn create_inner(
     .map_err(|e| Problem::internal(format!("storing the result: {e}")))?;
     let loc = format!("/v1/correspondences/{id}");
     let (content_type, bytes) = match npy {
-        Some(n) => ("application/x-npy", n),
-        None => ("application/json", json_bytes),
+        Some(n) => (NPY, n),
+        None => (JSON, json_bytes),
     };
     Ok((
         StatusCode::OK,
         [
             (header::CONTENT_TYPE, content_type.to_string()),
             (header::LOCATION, loc),
+            (header::VARY, "accept".to_string()),
         ],
         bytes,
     )
@@ -433,11 +612,75 @@ fn stored(app: &AppState, id: &str) -> Result<Value, Problem> {
     }
 }
 
+/// `GET /v1/correspondences/{id}`: the stored result as JSON or `.npy` (by `?format=`, else by
+/// Accept), or, while it is a job, the job's JSON status. A request that allows only `.npy` of a job
+/// without a map yet gets 409 (with Retry-After while it is queued or running); one whose Accept
+/// allows neither JSON nor `.npy` gets 406.
 pub async fn get_one(
     State(app): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, Problem> {
-    Ok(Json(stored(&app, &id)?))
+    headers: HeaderMap,
+    uri: axum::http::Uri,
+) -> Result<Response, Problem> {
+    let accept = accept_header(&headers);
+    let explicit = query_format(&uri)?
+        .as_deref()
+        .map(parse_format)
+        .transpose()?;
+    let acceptable = Acceptable::parse(accept.as_deref());
+    let record = stored(&app, &id)?;
+    let Some(map) = record["map"].as_array() else {
+        // a job: only its JSON status exists yet
+        let npy_only = match explicit {
+            Some(f) => f == MapFormat::Npy,
+            None => !acceptable.allows(MapFormat::Json),
+        };
+        if !npy_only {
+            return Ok(([(header::VARY, "accept")], Json(record)).into_response());
+        }
+        if explicit.is_none() && !acceptable.allows(MapFormat::Npy) {
+            return Err(not_acceptable(accept.as_deref()));
+        }
+        let status = record["status"].as_str().unwrap_or("").to_string();
+        let p = if matches!(status.as_str(), "queued" | "running") {
+            Problem::conflict(format!(
+                "correspondence '{id}' is {status}: its map is not ready yet (retry, or accept \
+                 {JSON} for the job's status)"
+            ))
+            .retry_after(1)
+        } else {
+            let why = record["error"].as_str().unwrap_or("no map was stored");
+            Problem::conflict(format!(
+                "correspondence '{id}' is {status} and has no map: {why}"
+            ))
+        };
+        // `status` is the problem's own (the HTTP status, RFC 9457): the job's is an extension
+        return Err(p.with("job_status", json!(status)));
+    };
+    let format = match explicit {
+        Some(f) => f,
+        None => acceptable
+            .choose(&[MapFormat::Json, MapFormat::Npy])
+            .ok_or_else(|| not_acceptable(accept.as_deref()))?,
+    };
+    match format {
+        MapFormat::Json => Ok(([(header::VARY, "accept")], Json(record)).into_response()),
+        MapFormat::Npy => {
+            let map = map
+                .iter()
+                .map(|v| {
+                    v.as_u64()
+                        .and_then(|v| u32::try_from(v).ok())
+                        .ok_or_else(|| Problem::internal("corrupt correspondence record"))
+                })
+                .collect::<Result<Vec<u32>, Problem>>()?;
+            Ok((
+                [(header::CONTENT_TYPE, NPY), (header::VARY, "accept")],
+                engine::npy_u32(&map),
+            )
+                .into_response())
+        }
+    }
 }
 
 pub async fn visualization(
@@ -534,5 +777,91 @@ mod tests {
         assert_eq!(parse_bool("p", None).unwrap(), false);
         assert_eq!(parse_bool("p", Some("true")).unwrap(), true);
         assert!(parse_bool("p", Some("yes")).is_err());
+    }
+
+    #[test]
+    fn accept_is_negotiated_with_weights_and_wildcards() {
+        use MapFormat::{Json, Npy};
+        let pick = |a: Option<&str>| map_format(None, a).map_err(|p| p.status.as_u16());
+        // no header, an empty one, wildcards: JSON, the default
+        for a in [
+            None,
+            Some(""),
+            Some("*/*"),
+            Some("application/*"),
+            Some("application/json"),
+        ] {
+            assert_eq!(pick(a), Ok(Json), "{a:?}");
+        }
+        for a in [
+            "application/x-npy",
+            "APPLICATION/X-NPY",
+            "application/x-npy;q=0.9",
+            "application/x-npy, */*;q=0.1",
+            "application/x-npy, application/*",
+            "application/json;q=0.5, application/x-npy",
+            "application/json; charset=utf-8; q=0.2, application/x-npy; q=0.3",
+            // the most specific range decides: json excluded, npy allowed by */*
+            "application/json;q=0, */*",
+            "text/html, application/x-npy;q=0.001",
+        ] {
+            assert_eq!(pick(Some(a)), Ok(Npy), "{a}");
+        }
+        // equal weights, equally specific: JSON; ranges over several header lines are joined
+        assert_eq!(pick(Some("application/x-npy, application/json")), Ok(Json));
+        assert_eq!(pick(Some("application/x-npy;q=0.5, application/*;q=0.5")), Ok(Npy));
+        // nothing acceptable: 406
+        for a in [
+            "text/html",
+            "application/problem+json",
+            "image/*",
+            "application/json;q=0, application/x-npy;q=0",
+            "*/*;q=0",
+            "application/*;q=0, */*",
+            "garbage",
+            "application/json;q=2",
+            "application/json;q=0.5000",
+            "*/json",
+        ] {
+            assert_eq!(pick(Some(a)), Err(406), "{a}");
+        }
+        let p = not_acceptable(Some("text/html"));
+        assert_eq!(p.kind, "not-acceptable");
+        assert!(p.detail.contains("text/html"), "{}", p.detail);
+        // an explicit format wins over Accept, and is checked
+        assert_eq!(map_format(Some("npy"), Some("text/html")).unwrap(), Npy);
+        assert_eq!(map_format(Some("json"), Some("application/x-npy")).unwrap(), Json);
+        assert_eq!(
+            map_format(Some("csv"), None).unwrap_err().status,
+            StatusCode::UNPROCESSABLE_ENTITY
+        );
+        assert!(check_options(None, None, None, Some("text/html")).is_err());
+        assert!(explicit_format(Some("npy"), Some("json")).is_err());
+        assert_eq!(
+            explicit_format(Some("npy"), Some("npy")).unwrap().as_deref(),
+            Some("npy")
+        );
+        assert_eq!(
+            explicit_format(None, Some("npy")).unwrap().as_deref(),
+            Some("npy")
+        );
+        // qvalues
+        for (v, q) in [("1", Some(1.0)), ("1.000", Some(1.0)), ("0.125", Some(0.125)), ("0", Some(0.0))] {
+            assert_eq!(parse_qvalue(v), q, "{v}");
+        }
+        for v in ["1.5", "-0.1", "0.1234", "", ".5", "0.x", "2"] {
+            assert_eq!(parse_qvalue(v), None, "{v}");
+        }
+        // the query's format
+        let uri = |s: &str| s.parse::<axum::http::Uri>().unwrap();
+        assert_eq!(query_format(&uri("/v1/correspondences/x")).unwrap(), None);
+        assert_eq!(
+            query_format(&uri("/x?a=1&format=npy")).unwrap().as_deref(),
+            Some("npy")
+        );
+        assert_eq!(
+            query_format(&uri("/x?format=json&format=npy")).unwrap().as_deref(),
+            Some("npy")
+        );
     }
 }
