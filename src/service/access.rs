@@ -54,10 +54,12 @@ impl TokenGrant {
         match (&self.token, &self.sha256) {
             (Some(t), None) if !t.trim().is_empty() => {}
             (None, Some(h)) if h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()) => {}
-            _ => return Err(format!(
+            _ => {
+                return Err(format!(
                 "token of tenant '{}': give exactly one of 'token' and 'sha256' (64 hex digits)",
                 self.tenant
-            )),
+            ))
+            }
         }
         if !valid_tenant(&self.tenant) {
             return Err(format!(
