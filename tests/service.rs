@@ -3308,3 +3308,158 @@ fn correspondences_negotiate_json_npy_and_406() {
     assert_eq!(map_of(&done), map_async);
     srv.stop();
 }
+
+// ---- connections and memory (issue 29 #8) ----
+
+#[test]
+fn slow_and_idle_connections_are_closed_and_counted() {
+    use std::io::{Read, Write};
+    let (data, models) = (temp_dir("conn-data"), temp_dir("conn-models"));
+    let mut s = settings(&data, &models);
+    s.header_read_timeout = Duration::from_secs(1);
+    s.max_connections = 8;
+    let srv = TestServer::start(s);
+    let addr = srv.base.trim_start_matches("http://").to_string();
+    // eight connections take every slot: four silent, four sending half a request head
+    let mut held: Vec<std::net::TcpStream> = (0..8)
+        .map(|i| {
+            let mut t = std::net::TcpStream::connect(&addr).unwrap();
+            if i % 2 == 1 {
+                t.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+                    .unwrap();
+            }
+            t
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(200));
+    // a ninth client waits in the backlog until the server has closed the held ones
+    let start = Instant::now();
+    let r = client().get(srv.url("/healthz")).send().unwrap();
+    let waited = start.elapsed();
+    assert_eq!(r.status(), 200);
+    assert!(
+        waited >= Duration::from_millis(500),
+        "the ninth connection was served at once ({waited:?}): no connection limit"
+    );
+    assert!(waited < Duration::from_secs(5), "{waited:?}");
+    for t in &mut held {
+        t.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+        let mut buf = [0u8; 512];
+        // closed by the server: end of stream (or a 408 answer, then the end)
+        let n = t.read(&mut buf).unwrap_or(0);
+        let text = String::from_utf8_lossy(&buf[..n]);
+        assert!(n == 0 || text.starts_with("HTTP/1.1 408"), "{text}");
+    }
+    srv.stop();
+}
+
+#[test]
+fn request_bodies_in_flight_are_bounded() {
+    use std::io::Write;
+    let (data, models) = (temp_dir("inflight-data"), temp_dir("inflight-models"));
+    let mut s = settings(&data, &models);
+    s.max_body_bytes = 64 * 1024;
+    s.max_body_bytes_in_flight = 128 * 1024;
+    let srv = TestServer::start(s);
+    let addr = srv.base.trim_start_matches("http://").to_string();
+    // two uploads that declare the largest body and send a little of it hold the whole budget
+    let open_upload = || {
+        let mut t = std::net::TcpStream::connect(&addr).unwrap();
+        t.write_all(
+            format!(
+                "POST /v1/meshes HTTP/1.1\r\nHost: x\r\nContent-Length: {}\r\n\r\nOFF\n",
+                64 * 1024
+            )
+            .as_bytes(),
+        )
+        .unwrap();
+        t
+    };
+    let held = vec![open_upload(), open_upload()];
+    std::thread::sleep(Duration::from_millis(300));
+    let c = client();
+    let r = c
+        .post(srv.url("/v1/meshes"))
+        .body(icosphere_off(1))
+        .send()
+        .unwrap();
+    assert!(r.headers().contains_key("retry-after"));
+    let p = problem(r, 503);
+    assert!(
+        p["detail"].as_str().unwrap().contains("request bodies"),
+        "{p}"
+    );
+    // reads are not bounded by it
+    assert_eq!(c.get(srv.url("/v1/meshes")).send().unwrap().status(), 200);
+    drop(held);
+    let start = Instant::now();
+    loop {
+        let r = c
+            .post(srv.url("/v1/meshes"))
+            .body(icosphere_off(1))
+            .send()
+            .unwrap();
+        if r.status() == 201 {
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(10), "{}", r.status());
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    srv.stop();
+}
+
+#[test]
+fn oversized_multipart_is_413_and_echoed_input_is_cut() {
+    let (data, models) = (temp_dir("big-data"), temp_dir("big-models"));
+    let mut s = settings(&data, &models);
+    s.max_body_bytes = 2 << 20;
+    let srv = TestServer::start(s);
+    let c = client();
+    // a chunked multipart body (no Content-Length, so the limit is met while the handler reads it)
+    let mut body = Vec::new();
+    body.extend_from_slice(
+        b"--b\r\nContent-Disposition: form-data; name=\"source\"; filename=\"a.off\"\r\n\r\n",
+    );
+    body.extend(std::iter::repeat_n(b' ', 3 << 20));
+    body.extend_from_slice(b"\r\n--b--\r\n");
+    let mut request = b"POST /v1/correspondences HTTP/1.1\r\nHost: x\r\n\
+        Content-Type: multipart/form-data; boundary=b\r\nTransfer-Encoding: chunked\r\n\r\n"
+        .to_vec();
+    for chunk in body.chunks(64 * 1024) {
+        request.extend_from_slice(format!("{:x}\r\n", chunk.len()).as_bytes());
+        request.extend_from_slice(chunk);
+        request.extend_from_slice(b"\r\n");
+    }
+    request.extend_from_slice(b"0\r\n\r\n");
+    let text = {
+        use std::io::{Read, Write};
+        let mut t = std::net::TcpStream::connect(srv.base.trim_start_matches("http://")).unwrap();
+        t.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        // the server may answer and stop reading before the body has all been sent
+        let _ = t.write_all(&request);
+        let mut buf = Vec::new();
+        let _ = t.read_to_end(&mut buf);
+        String::from_utf8_lossy(&buf).to_string()
+    };
+    assert!(
+        text.starts_with("HTTP/1.1 413"),
+        "{}",
+        &text[..text.len().min(400)]
+    );
+    assert!(text.contains("application/problem+json"), "{text}");
+    // a one-megabyte id is echoed cut, and the answer keeps its problem fields
+    let long = "x".repeat(1 << 20);
+    let p = problem(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": long, "target": "y"}))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(p["detail"].as_str().unwrap().len() < 4096, "detail not cut");
+    assert!(
+        p["instance"].is_string() && p["request_id"].is_string(),
+        "{p}"
+    );
+    srv.stop();
+}

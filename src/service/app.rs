@@ -53,6 +53,8 @@ pub struct App {
     pub data_dir_lock: std::sync::Mutex<Option<crate::fsutil::DirLock>>,
     /// The configured tokens, by digest.
     pub tokens: Tokens,
+    /// Request-body bytes in flight, in KiB permits ([`Settings::max_body_bytes_in_flight`]).
+    pub body_bytes: Arc<Semaphore>,
 }
 
 /// The lock file in the data directory that one server holds while it runs.
@@ -145,6 +147,7 @@ pub fn router(app: AppState) -> Router {
     let timeout = app.settings.request_timeout;
     let max_body = app.settings.max_body_bytes;
     r.fallback(fallback)
+        .layer(middleware::from_fn_with_state(app.clone(), body_budget))
         .layer(middleware::from_fn_with_state(app.clone(), auth))
         .layer(DefaultBodyLimit::disable())
         .layer(RequestBodyLimitLayer::new(max_body))
@@ -193,6 +196,34 @@ async fn auth(State(app): State<AppState>, mut req: Request, next: Next) -> Resp
         )
         .into_response(),
     }
+}
+
+/// A bound on request-body bytes in flight: a request with a body reserves its `Content-Length` (or,
+/// without one, the largest body allowed) until it is answered; past the bound, 503 with Retry-After,
+/// so that concurrent uploads cannot take memory without limit.
+async fn body_budget(State(app): State<AppState>, req: Request, next: Next) -> Response {
+    let has_body = matches!(*req.method(), Method::POST | Method::PUT | Method::PATCH);
+    if !has_body {
+        return next.run(req).await;
+    }
+    let max = app.settings.max_body_bytes;
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok());
+    let bytes = declared.unwrap_or(max).min(max);
+    let kib = u32::try_from(bytes.div_ceil(1024)).unwrap_or(u32::MAX);
+    let Ok(_reserved) = app.body_bytes.clone().try_acquire_many_owned(kib) else {
+        return Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "busy",
+            "too many request bodies are being received at once; retry shortly",
+        )
+        .retry_after(1)
+        .into_response();
+    };
+    next.run(req).await
 }
 
 /// The outermost layer: request id (echoed), a tracing span, request metrics, and problem+json for
@@ -341,15 +372,13 @@ impl Server {
         if let Some(ttl) = app.settings.retention {
             tokio::spawn(retention_sweeper(app.clone(), ttl));
         }
-        let (stop, mut stopped) = tokio::sync::watch::channel(false);
+        let (stop, stopped) = tokio::sync::watch::channel(false);
         let router = router(app.clone());
-        let serve = tokio::spawn(async move {
-            axum::serve(listener, router)
-                .with_graceful_shutdown(async move {
-                    let _ = stopped.wait_for(|s| *s).await;
-                })
-                .await
-        });
+        let limits = super::listener::ConnectionLimits {
+            max_connections: app.settings.max_connections,
+            header_read_timeout: app.settings.header_read_timeout,
+        };
+        let serve = tokio::spawn(super::listener::serve(listener, router, limits, stopped));
         Ok(Server {
             app,
             addr,
@@ -499,6 +528,9 @@ fn build_app(
         default_model: RwLock::new(ModelLoad::NoDefault),
         shutting_down: tokio::sync::watch::channel(false).0,
         data_dir_lock: std::sync::Mutex::new(Some(lock)),
+        body_bytes: Arc::new(Semaphore::new(
+            (settings.max_body_bytes_in_flight / 1024).max(1),
+        )),
         tokens: Tokens::new(
             &settings.api_tokens,
             &settings.tokens,

@@ -59,6 +59,17 @@ pub struct ServeConfig {
     /// its slot, and caches its features [default: 120].
     #[arg(long, env = "HEATCORR_REQUEST_TIMEOUT_S")]
     pub request_timeout_s: Option<u64>,
+    /// Most open connections; past it new connections wait in the listen backlog [default: 1024].
+    #[arg(long, env = "HEATCORR_MAX_CONNECTIONS")]
+    pub max_connections: Option<usize>,
+    /// Longest wait for a request's headers, in seconds; slow senders and idle keep-alive
+    /// connections are closed after it [default: 15].
+    #[arg(long, env = "HEATCORR_HEADER_READ_TIMEOUT_S")]
+    pub header_read_timeout_s: Option<u64>,
+    /// Most request-body bytes being received and read at once (uploads in flight); a request that
+    /// would go past it gets 503 with Retry-After [default: 3 x max_body_bytes].
+    #[arg(long, env = "HEATCORR_MAX_BODY_BYTES_IN_FLIGHT")]
+    pub max_body_bytes_in_flight: Option<usize>,
     /// Admin API tokens (comma-separated); when any token is configured (here or as `tokens` in the
     /// config file), every route but /healthz and /readyz needs `Authorization: Bearer <token>`.
     #[arg(long, env = "HEATCORR_API_TOKENS", value_delimiter = ',')]
@@ -110,6 +121,9 @@ struct FileConfig {
     max_queued_jobs: Option<usize>,
     sync_budget_vertices: Option<usize>,
     request_timeout_s: Option<u64>,
+    max_connections: Option<usize>,
+    header_read_timeout_s: Option<u64>,
+    max_body_bytes_in_flight: Option<usize>,
     api_tokens: Option<Vec<String>>,
     /// Tokens with a tenant and a scope (config file only).
     tokens: Option<Vec<TokenGrant>>,
@@ -138,6 +152,9 @@ pub struct Settings {
     pub max_queued_jobs: usize,
     pub sync_budget_vertices: usize,
     pub request_timeout: Duration,
+    pub max_connections: usize,
+    pub header_read_timeout: Duration,
+    pub max_body_bytes_in_flight: usize,
     /// Admin tokens of the unnamed tenant.
     pub api_tokens: Vec<String>,
     /// Tokens with a tenant and a scope.
@@ -183,6 +200,12 @@ impl ServeConfig {
             max_queued_jobs: pick!(max_queued_jobs, 16),
             sync_budget_vertices: pick!(sync_budget_vertices, 60_000),
             request_timeout: Duration::from_secs(pick!(request_timeout_s, 120)),
+            max_connections: pick!(max_connections, 1024),
+            header_read_timeout: Duration::from_secs(pick!(header_read_timeout_s, 15)),
+            max_body_bytes_in_flight: pick!(
+                max_body_bytes_in_flight,
+                3 * pick!(max_body_bytes, 64 << 20)
+            ),
             api_tokens: pick!(api_tokens, Vec::new())
                 .into_iter()
                 .map(|t| t.trim().to_string())
@@ -231,6 +254,7 @@ impl Settings {
             ("preprocess_workers", self.preprocess_workers),
             ("job_workers", self.job_workers),
             ("max_concurrent_matches", self.max_concurrent_matches),
+            ("max_connections", self.max_connections),
             ("k", self.preprocess.k),
             ("vertex_budget", self.preprocess.vertex_budget),
         ];
@@ -249,6 +273,16 @@ impl Settings {
         }
         if self.retention.is_some_and(|r| r.is_zero()) {
             return Err(ServiceError::Config("retention_s must be positive".into()));
+        }
+        if self.max_body_bytes_in_flight < self.max_body_bytes {
+            return Err(ServiceError::Config(
+                "max_body_bytes_in_flight must be at least max_body_bytes".into(),
+            ));
+        }
+        if self.header_read_timeout.is_zero() {
+            return Err(ServiceError::Config(
+                "header_read_timeout_s must be positive".into(),
+            ));
         }
         if self.request_timeout.is_zero() {
             return Err(ServiceError::Config(

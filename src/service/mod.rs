@@ -13,6 +13,7 @@ pub mod app;
 pub mod cache;
 pub mod config;
 pub mod engine;
+pub mod listener;
 pub mod problem;
 pub mod queue;
 pub mod routes;

@@ -24,7 +24,7 @@ impl Problem {
             status,
             kind: kind.to_string(),
             title: status.canonical_reason().unwrap_or("Error").to_string(),
-            detail: detail.into(),
+            detail: bounded(detail.into()),
             retry_after_s: None,
             extensions: Map::new(),
         }
@@ -113,6 +113,22 @@ impl IntoResponse for Problem {
         }
         res
     }
+}
+
+/// The longest `detail`: a detail that echoes a client's input (a megabyte-long id, say) is cut, so
+/// that the answer stays small and keeps its problem fields.
+pub const MAX_DETAIL_BYTES: usize = 2048;
+
+fn bounded(mut detail: String) -> String {
+    if detail.len() > MAX_DETAIL_BYTES {
+        let mut cut = MAX_DETAIL_BYTES;
+        while !detail.is_char_boundary(cut) {
+            cut -= 1;
+        }
+        detail.truncate(cut);
+        detail.push_str("... (cut)");
+    }
+    detail
 }
 
 /// The problem `kind` for an error status produced outside our handlers (router fallbacks, axum

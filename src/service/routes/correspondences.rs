@@ -340,7 +340,15 @@ async fn create_inner(
     let query = query_format(req.uri())?;
     let (source, target, model, checked) = if meshes::is_multipart(&req) {
         let parts = read_parts(req, &app).await.map_err(|r| {
-            Problem::bad_request(format!("unreadable multipart body ({})", r.status()))
+            if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                Problem::new(
+                    StatusCode::PAYLOAD_TOO_LARGE,
+                    "payload-too-large",
+                    "the request body is larger than the configured limit",
+                )
+            } else {
+                Problem::bad_request(format!("unreadable multipart body ({})", r.status()))
+            }
         })?;
         let mut files: std::collections::HashMap<String, UploadedFile> =
             parts.into_iter().collect();
