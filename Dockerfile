@@ -14,6 +14,9 @@ COPY src ./src
 COPY tests ./tests
 COPY models ./models
 COPY openapi.yaml ./openapi.yaml
+# tests/readme.rs runs the README's recipes; .ci/run pip-installs the Python client
+COPY README.md ./README.md
+COPY clients ./clients
 RUN if [ "$RUN_TESTS" = "true" ]; then ./.ci/run; fi
 RUN cargo build --release --locked --bin heatcorr
 
