@@ -77,7 +77,11 @@ fn runnable_blocks(md: &str) -> Vec<Block> {
             code.push('\n');
             j += 1;
         }
-        assert!(j < lines.len(), "README.md line {}: unclosed block", start + 1);
+        assert!(
+            j < lines.len(),
+            "README.md line {}: unclosed block",
+            start + 1
+        );
         blocks.push(Block {
             lang,
             line: start + 1,
@@ -148,7 +152,9 @@ fn run_until(mut cmd: Command, deadline: Instant, what: &str) -> (bool, String, 
 
 fn tail(s: &str, n: usize) -> &str {
     let start = s.len().saturating_sub(n);
-    let start = (start..s.len()).find(|&i| s.is_char_boundary(i)).unwrap_or(s.len());
+    let start = (start..s.len())
+        .find(|&i| s.is_char_boundary(i))
+        .unwrap_or(s.len());
     &s[start..]
 }
 
@@ -158,8 +164,14 @@ fn the_marker_selects_the_blocks_it_precedes() {
               <!-- runnable: python -->\n```python\nprint(1)\n```\n";
     let b = runnable_blocks(md);
     assert_eq!(b.len(), 2);
-    assert_eq!((&b[0].lang, b[0].line, b[0].code.as_str()), (&Lang::Sh, 4, "echo a\n"));
-    assert_eq!((&b[1].lang, b[1].code.as_str()), (&Lang::Python, "print(1)\n"));
+    assert_eq!(
+        (&b[0].lang, b[0].line, b[0].code.as_str()),
+        (&Lang::Sh, 4, "echo a\n")
+    );
+    assert_eq!(
+        (&b[1].lang, b[1].code.as_str()),
+        (&Lang::Python, "print(1)\n")
+    );
 }
 
 #[test]
@@ -170,7 +182,11 @@ fn readme_recipes_run_as_written() {
     let sh: Vec<&Block> = blocks.iter().filter(|b| b.lang == Lang::Sh).collect();
     let py: Vec<&Block> = blocks.iter().filter(|b| b.lang == Lang::Python).collect();
     // a lost marker would silently test less: the README has this many recipes
-    assert!(sh.len() >= 5, "only {} runnable sh blocks in README.md", sh.len());
+    assert!(
+        sh.len() >= 5,
+        "only {} runnable sh blocks in README.md",
+        sh.len()
+    );
     assert!(!py.is_empty(), "no runnable python block in README.md");
 
     for tool in ["bash", "curl", "awk", "sed"] {
@@ -227,7 +243,11 @@ fn readme_recipes_run_as_written() {
         if ready {
             break;
         }
-        assert!(Instant::now() < ready_by, "the server was not ready in 60 s:\n{}", server_log());
+        assert!(
+            Instant::now() < ready_by,
+            "the server was not ready in 60 s:\n{}",
+            server_log()
+        );
         std::thread::sleep(Duration::from_millis(100));
     }
 
@@ -297,7 +317,12 @@ fn readme_recipes_run_as_written() {
                 .env("PYTHONDONTWRITEBYTECODE", "1");
             env(&mut cmd);
             let (ok, out, err) = run_until(cmd, deadline, "a python block");
-            eprintln!("README python block (line {}):\n{}{}", b.line, tail(&out, 2000), tail(&err, 2000));
+            eprintln!(
+                "README python block (line {}):\n{}{}",
+                b.line,
+                tail(&out, 2000),
+                tail(&err, 2000)
+            );
             assert!(
                 ok,
                 "the python block at README.md line {} failed:\n{}\n{}\nserver log:\n{}",
@@ -309,9 +334,15 @@ fn readme_recipes_run_as_written() {
         }
     }
     if let Some(s) = server.0.try_wait().unwrap() {
-        panic!("heatcorr serve exited during the recipes ({s}):\n{}", server_log());
+        panic!(
+            "heatcorr serve exited during the recipes ({s}):\n{}",
+            server_log()
+        );
     }
     let log = server_log();
     assert!(!log.contains("panicked"), "the server panicked:\n{log}");
-    eprintln!("README recipes: {:.1} s in all", start.elapsed().as_secs_f64());
+    eprintln!(
+        "README recipes: {:.1} s in all",
+        start.elapsed().as_secs_f64()
+    );
 }
