@@ -34,6 +34,30 @@ pub enum Refine {
     ZoomoutSelect,
 }
 
+/// The refinement `match` and the service use unless told otherwise: the lowest mean error on the
+/// 90 FAUST validation pairs, at about 2.6 times ZoomOut's matching time (docs/RESULTS.md "One
+/// refinement default").
+pub const DEFAULT_REFINE: Refine = Refine::ZoomoutSelect;
+
+impl Refine {
+    /// Every refinement, in the order the command line and the API list them.
+    pub const ALL: [Refine; 3] = [Refine::None, Refine::Zoomout, Refine::ZoomoutSelect];
+
+    /// The name the command line and the API use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Refine::None => "none",
+            Refine::Zoomout => "zoomout",
+            Refine::ZoomoutSelect => "zoomout-select",
+        }
+    }
+
+    /// The refinement named `name` ([`Refine::name`]).
+    pub fn from_name(name: &str) -> Option<Refine> {
+        Refine::ALL.into_iter().find(|r| r.name() == name)
+    }
+}
+
 /// Ring neighbourhood of the orientation score (3 rings: about 35 vertices, a patch of about 0.07
 /// sqrt(area) on FAUST).
 pub const ORIENTATION_RINGS: usize = 3;

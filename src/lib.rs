@@ -29,6 +29,7 @@ pub mod geodesic;
 pub mod hugepages;
 pub mod matching;
 pub mod mesh;
+pub mod models;
 pub mod npy;
 pub mod pipeline;
 pub mod service;

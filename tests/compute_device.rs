@@ -214,6 +214,7 @@ fn match_tells_shape_files_from_meshes_by_content() {
         let out = dir.join(name);
         run(bin()
             .arg("match")
+            .args(["--refine", "none"])
             .args([src, tgt])
             .arg("--model")
             .arg(&model)
@@ -226,7 +227,13 @@ fn match_tells_shape_files_from_meshes_by_content() {
     let shape_a = dir.join("a.shape");
     run(bin()
         .args(["preprocess", a.to_str().unwrap(), "--k", "24"])
-        .args(["--orientation-k", "0", "--out", shape_a.to_str().unwrap()]));
+        .args([
+            "--orientation-k",
+            "0",
+            "--no-features",
+            "--out",
+            shape_a.to_str().unwrap(),
+        ]));
     assert_eq!(map_of(&shape_a, &b, "shape.map"), from_meshes);
     let mesh_named_hcs = dir.join("b.hcs");
     std::fs::copy(&b, &mesh_named_hcs).unwrap();
@@ -256,6 +263,7 @@ fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
     let out = dir.join("part.map");
     let o = bin()
         .arg("match")
+        .args(["--refine", "none"])
         .args([&part, &b])
         .arg("--partial-source")
         .arg("--model")
@@ -280,12 +288,19 @@ fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
     let shape = dir.join("part.shape");
     let o = bin()
         .args(["preprocess", part.to_str().unwrap(), "--k", "24"])
-        .args(["--orientation-k", "0", "--out", shape.to_str().unwrap()])
+        .args([
+            "--orientation-k",
+            "0",
+            "--no-features",
+            "--out",
+            shape.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let o = bin()
         .arg("match")
+        .args(["--refine", "none"])
         .args([&shape, &b])
         .arg("--partial-source")
         .arg("--model")
@@ -307,13 +322,20 @@ fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
             "--part-of",
             b.to_str().unwrap(),
         ])
-        .args(["--orientation-k", "0", "--out", at_whole.to_str().unwrap()])
+        .args([
+            "--orientation-k",
+            "0",
+            "--no-features",
+            "--out",
+            at_whole.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let out2 = dir.join("part_shape.map");
     let o = bin()
         .arg("match")
+        .args(["--refine", "none"])
         .args([&at_whole, &b])
         .arg("--partial-source")
         .arg("--model")
@@ -353,6 +375,7 @@ fn match_reads_the_network_features_that_preprocess_kept_for_its_model() {
         let out = dir.join(name);
         let o = ok(bin()
             .arg("match")
+            .args(["--refine", "none"])
             .args([src, tgt])
             .arg("--model")
             .arg(model)

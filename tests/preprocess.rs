@@ -286,6 +286,8 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
             "--json",
             "--out",
             out.to_str().unwrap(),
+            // 40 eigenpairs are too few for the default model's features
+            "--no-features",
         ])
         .output()
         .unwrap();
@@ -313,7 +315,13 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
     let with_ops = |ok: &str| {
         bin()
             .args(["preprocess", mesh.to_str().unwrap(), "--k", "40"])
-            .args(["--orientation-k", ok, "--out", out.to_str().unwrap()])
+            .args([
+                "--orientation-k",
+                ok,
+                "--no-features",
+                "--out",
+                out.to_str().unwrap(),
+            ])
             .output()
             .unwrap()
     };
@@ -401,9 +409,8 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
 
 /// With --out, `preprocess` keeps the network features of the model `match` uses by default
 /// (models/default), so that `match` on two such files skips the network (`features_stored`);
-/// `--no-features` keeps none; a shape the default model does not fit (a smaller --k) or a
-/// default model that cannot be loaded is written without them and a note says so, while a model
-/// named with --model that cannot be used is an error that writes nothing.
+/// `--no-features` keeps none; a shape the model does not fit (a smaller --k) or a model that
+/// cannot be used, named or by default, is an error that writes nothing.
 #[test]
 fn preprocess_keeps_the_default_models_features_unless_told_not_to() {
     let (dir, mesh) = dir_with_test_mesh("features");
@@ -436,7 +443,10 @@ fn preprocess_keeps_the_default_models_features_unless_told_not_to() {
         assert!(stored(out));
     }
     let o = bin()
+        // zoomout-select runs the network for its per-vertex features, so stored ones are read
+        // without it (and with zoomout)
         .args(["match", a.to_str().unwrap(), b.to_str().unwrap(), "--json"])
+        .args(["--refine", "none"])
         .env_remove("HEATCORR_MODEL")
         .output()
         .unwrap();
@@ -451,15 +461,17 @@ fn preprocess_keeps_the_default_models_features_unless_told_not_to() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(v["network_features"].is_null());
     assert!(!stored(&none));
-    // the default model needs 120 eigenpairs: with 40 the shape is written without, and a note says so
+    // the default model needs 120 eigenpairs: with 40 it is an error that names --no-features,
+    // and the file is left as it was
+    let before_none = std::fs::read(&none).unwrap();
     let (o, err) = run(&none, &["--k", "40"], None);
-    assert!(o.status.success(), "{err}");
-    assert!(err.contains("no network features kept"), "{err}");
-    assert!(!stored(&none));
+    assert!(!o.status.success());
+    assert!(err.contains("--no-features"), "{err}");
+    assert_eq!(std::fs::read(&none).unwrap(), before_none);
     let (o, err) = run(&none, &[], Some(dir.join("no-model").to_str().unwrap()));
-    assert!(o.status.success(), "{err}");
-    assert!(err.contains("no network features kept"), "{err}");
-    assert!(!stored(&none));
+    assert!(!o.status.success());
+    assert!(err.contains("not a model directory"), "{err}");
+    assert_eq!(std::fs::read(&none).unwrap(), before_none);
     // a model named on the command line must be usable: an error, the earlier file left as it was
     let before = std::fs::read(&a).unwrap();
     let (o, err) = run(

@@ -11,7 +11,6 @@ use clap::{Args, ValueEnum};
 use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
 use heatcorr::eval::plot::{curves_svg, CurveSeries};
 use heatcorr::eval::{self, baseline, partial, EvalReport};
-use heatcorr::fmnet::model_file::load_model;
 use heatcorr::geodesic::GeodesicSolver;
 use heatcorr::matching::ZoomOutParams;
 use heatcorr::mesh::cut::Cut;
@@ -69,8 +68,8 @@ pub struct EvalArgs {
     pub pairs: PathBuf,
     #[arg(long, value_enum, default_value_t = GroundTruth::Identity)]
     pub gt: GroundTruth,
-    #[arg(long, env = "HEATCORR_MODEL", default_value = super::match_cmd::DEFAULT_MODEL)]
-    pub model: PathBuf,
+    #[command(flatten)]
+    pub model: super::match_cmd::ModelArgs,
     /// Methods to evaluate, each as its own curve (`--refine none,zoomout` is the old spelling of
     /// `--method network,network-zoomout`).
     #[arg(
@@ -283,8 +282,10 @@ fn mean(v: &[f64]) -> Option<f64> {
 }
 
 pub fn run(args: EvalArgs) -> Result<(), String> {
-    let mut model =
-        load_model(&args.model).map_err(|e| format!("model {}: {e}", args.model.display()))?;
+    let source = args.model.resolve()?;
+    let mut model = source
+        .load()
+        .map_err(|e| format!("model {}: {e}", source.label()))?;
     if let Some(p) = args.precision {
         model.precision = p;
     }
@@ -596,7 +597,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     println!(
         "{}",
         serde_json::to_string_pretty(&json!({
-            "model": args.model.display().to_string(),
+            "model": source.label(),
             "ground_truth": format!("{:?}", args.gt).to_lowercase(),
             "geodesics": geodesic_method,
             "sample": args.sample,

@@ -4,18 +4,60 @@ use super::data;
 use clap::{Args, ValueEnum};
 use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
 use heatcorr::fmnet::data::TrainingShape;
-use heatcorr::fmnet::model_file::{load_model, save_model};
+use heatcorr::fmnet::model_file::save_model;
 use heatcorr::fmnet::{optimize_pair, PairOptimization};
 use heatcorr::shape::PreprocessParams;
 use std::io::Write;
 use std::path::PathBuf;
 
-#[derive(Clone, Copy, Debug, ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum RefineArg {
+    /// The network's map alone (fastest).
     None,
+    /// ZoomOut from the network's map.
     Zoomout,
     /// ZoomOut from the network's map, the SHOT map and the learned-feature map; keep the best-oriented.
     ZoomoutSelect,
+}
+
+impl RefineArg {
+    /// The library's refinement.
+    pub fn refine(self) -> Refine {
+        match self {
+            RefineArg::None => Refine::None,
+            RefineArg::Zoomout => Refine::Zoomout,
+            RefineArg::ZoomoutSelect => Refine::ZoomoutSelect,
+        }
+    }
+
+    /// The argument naming `r`.
+    pub fn of(r: Refine) -> RefineArg {
+        match r {
+            Refine::None => RefineArg::None,
+            Refine::Zoomout => RefineArg::Zoomout,
+            Refine::ZoomoutSelect => RefineArg::ZoomoutSelect,
+        }
+    }
+}
+
+/// Which model a subcommand uses (`heatcorr::models::resolve`).
+#[derive(Args, Clone)]
+pub struct ModelArgs {
+    /// The model: a name looked up in the models directory (`default` falls back to the model
+    /// built into this binary when the directory has none), or a model directory (a path with a
+    /// slash, or an existing directory).
+    #[arg(long, env = "HEATCORR_MODEL", default_value = heatcorr::models::DEFAULT_MODEL, value_name = "NAME|DIR")]
+    pub model: String,
+    /// Where model names are looked up, as for `serve`.
+    #[arg(long, env = "HEATCORR_MODELS_DIR", default_value = heatcorr::models::DEFAULT_MODELS_DIR)]
+    pub models_dir: PathBuf,
+}
+
+impl ModelArgs {
+    /// The model these arguments name; a one-line error.
+    pub fn resolve(&self) -> Result<heatcorr::models::ModelSource, String> {
+        heatcorr::models::resolve(&self.model, &self.models_dir)
+    }
 }
 
 /// How `match` writes the map.
@@ -72,19 +114,16 @@ impl MapFormat {
     }
 }
 
-/// The default model shipped in the repository.
-pub const DEFAULT_MODEL: &str = "models/default";
-
 #[derive(Args)]
 pub struct MatchArgs {
     /// Source mesh, or a shape file from `preprocess --out` (told by its content).
     pub source: PathBuf,
     /// Target mesh, or a shape file from `preprocess --out` (told by its content).
     pub target: PathBuf,
-    /// Model directory.
-    #[arg(long, env = "HEATCORR_MODEL", default_value = DEFAULT_MODEL)]
-    pub model: PathBuf,
-    #[arg(long, value_enum, default_value_t = RefineArg::None)]
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// How the network's functional map becomes the vertex map (the service's default too).
+    #[arg(long, value_enum, default_value_t = RefineArg::of(heatcorr::correspond::DEFAULT_REFINE))]
     pub refine: RefineArg,
     /// Weight of the orientation-aware term (Ren et al. 2018) in the functional-map solve: C then
     /// also commutes with each shape's orientation operators, which keeps left and right apart.
@@ -165,17 +204,14 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
                 .into(),
         );
     }
-    let model_error =
-        |e: heatcorr::fmnet::FmNetError| format!("model {}: {e}", args.model.display());
-    let mut params = heatcorr::fmnet::model_file::model_preprocess_params(&args.model)
-        .map_err(model_error)?
-        .unwrap_or_else(PreprocessParams::default);
+    let source = args.model.resolve()?;
+    let model_error = |e: heatcorr::fmnet::FmNetError| format!("model {}: {e}", source.label());
+    let (card_params, k_net) = source.card_preprocess_and_k().map_err(model_error)?;
+    let mut params = card_params.unwrap_or_else(PreprocessParams::default);
     // Without refinement (and for --optimize, which trains on the network's k) only the eigenpairs
     // the network reads are used: computing the card's larger k for ZoomOut would cost about 80 ms
     // of eigensolver per 6890-vertex shape for nothing. The first k pairs are the same either way.
     if matches!(args.refine, RefineArg::None) {
-        let k_net =
-            heatcorr::fmnet::model_file::model_spectral_k(&args.model).map_err(model_error)?;
         params.k = params.k.min(k_net.max(1));
     }
     let limits = heatcorr::mesh::io::ReadOptions {
@@ -190,7 +226,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
     let ((model, load_ms), ((src, tgt), preprocess_ms)) = rayon::join(
         || {
             let t = std::time::Instant::now();
-            (load_model(&args.model), ms(t))
+            (source.load(), ms(t))
         },
         || {
             let t = std::time::Instant::now();
@@ -221,11 +257,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
     }
     let (tgt, src) = (tgt?, src?);
     let opts = CorrespondOptions {
-        refine: match args.refine {
-            RefineArg::None => Refine::None,
-            RefineArg::Zoomout => Refine::Zoomout,
-            RefineArg::ZoomoutSelect => Refine::ZoomoutSelect,
-        },
+        refine: args.refine.refine(),
         zoomout: None,
         fmap_orientation: args.fmap_orientation,
         partial_source: args.partial_source,
@@ -297,7 +329,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         println!(
             "{}",
             serde_json::json!({
-                "model": args.model.display().to_string(),
+                "model": source.label(),
                 "source_vertices": c.source_vertices,
                 "target_vertices": c.target_vertices,
                 "timings_ms": {

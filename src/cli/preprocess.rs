@@ -5,7 +5,7 @@ use heatcorr::mesh::io::ReadOptions;
 use heatcorr::pipeline;
 use heatcorr::shape::PreprocessParams;
 use heatcorr::spectral::{LaplacianKind, MassKind};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum LaplacianArg {
@@ -87,13 +87,16 @@ pub struct PreprocessArgs {
     pub orientation_k: Option<usize>,
     /// With --out: the model whose network features are kept in the file (about 0.3 MB for
     /// k = 120), so that `match` with the same model (the same weights, card and precision) reads
-    /// them instead of running the network on this shape (the network is per shape: FM-Net is
-    /// Siamese, only the functional map couples the two). With another model `match` ignores them
-    /// and runs its own. Default: the model `match` uses by default ($HEATCORR_MODEL, else
-    /// models/default), skipped with a note when it cannot be loaded or does not fit the shape
-    /// (a smaller --k); a model named here that cannot be used is an error.
-    #[arg(long, value_name = "MODEL_DIR")]
-    pub model: Option<PathBuf>,
+    /// them instead of running the network on this shape (FM-Net is Siamese: the network is per
+    /// shape). With another model `match` ignores them and runs its own. A name in the models
+    /// directory or a model directory, as for `match`; default: the model `match` uses by default
+    /// ($HEATCORR_MODEL, else `default`). A model that cannot be used, or does not fit the shape
+    /// (a smaller --k), is an error: --no-features writes the shape without.
+    #[arg(long, value_name = "NAME|DIR")]
+    pub model: Option<String>,
+    /// Where model names are looked up, as for `match` and `serve`.
+    #[arg(long, env = "HEATCORR_MODELS_DIR", default_value = heatcorr::models::DEFAULT_MODELS_DIR)]
+    pub models_dir: PathBuf,
     /// With --out: keep no network features (`match` then runs the network on this shape).
     #[arg(long, conflicts_with = "model")]
     pub no_features: bool,
@@ -124,7 +127,24 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
             "--model keeps the network's features in the shape file: it needs --out".into(),
         );
     }
-    // refused before the work, not after it
+    // refused before the work, not after it: the model whose features --out keeps (the one `match`
+    // uses by default unless named), and the exported mesh's format
+    let feature_model = if args.out.is_some() && !args.no_features {
+        let value = match &args.model {
+            Some(m) => m.clone(),
+            None => std::env::var("HEATCORR_MODEL")
+                .ok()
+                .filter(|m| !m.is_empty())
+                .unwrap_or_else(|| heatcorr::models::DEFAULT_MODEL.to_string()),
+        };
+        Some(
+            heatcorr::models::resolve(&value, &args.models_dir).map_err(|e| {
+                format!("{e} (--no-features writes the shape without the network's features)")
+            })?,
+        )
+    } else {
+        None
+    };
     let export_format = match &args.export_mesh {
         Some(p) => Some(heatcorr::mesh::io::format_from_extension(p).ok_or_else(|| {
             format!(
@@ -166,19 +186,14 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
             heatcorr::correspond::attach_orientation_operators(&mut shape, k)
                 .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
         }
-        if !args.no_features {
-            let (dir, named) = match &args.model {
-                Some(dir) => (dir.clone(), true),
-                None => (default_model(), false),
-            };
-            match with_network_features(&shape, &dir) {
-                Ok(s) => (shape, features) = (s, Some(dir)),
-                Err(e) if named => return Err(format!("{}: {e}", args.mesh.display())),
-                Err(e) => eprintln!(
-                    "note: {}: no network features kept ({e}); `match` will run the network on it",
+        if let Some(source) = &feature_model {
+            shape = with_network_features(&shape, source).map_err(|e| {
+                format!(
+                    "{}: {e} (--no-features writes the shape without the network's features)",
                     args.mesh.display()
-                ),
-            }
+                )
+            })?;
+            features = Some(source.label());
         }
         heatcorr::fsutil::write_atomic(out, &shape.to_bytes())
             .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
@@ -193,7 +208,7 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
     }
     if args.json {
         let mut j = serde_json::to_value(&report).map_err(|e| e.to_string())?;
-        j["network_features"] = serde_json::json!(features.map(|d| d.display().to_string()));
+        j["network_features"] = serde_json::json!(features);
         println!("{j}");
     } else {
         println!(
@@ -213,36 +228,28 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
             println!("warning: {}", serde_json::to_string(w).unwrap_or_default());
         }
         if let Some(d) = features {
-            println!("network features of model {} kept", d.display());
+            println!("network features of model {d} kept");
         }
     }
     Ok(())
 }
 
-/// The model `match` uses when none is named.
-fn default_model() -> PathBuf {
-    std::env::var_os("HEATCORR_MODEL")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(super::match_cmd::DEFAULT_MODEL))
-}
-
-/// The shape with the spectral features of the model in `dir` kept, and the orientation operators
-/// that model's solve reads in its own basis (so that `match` computes neither); on an error the
-/// shape is left as it was.
+/// The shape with the spectral features of the model `source` kept, and the orientation operators
+/// that model's solve reads in its own basis (so that `match` computes neither).
 fn with_network_features(
     shape: &heatcorr::shape::Shape,
-    dir: &Path,
+    source: &heatcorr::models::ModelSource,
 ) -> Result<heatcorr::shape::Shape, String> {
-    let model =
-        heatcorr::fmnet::load_model(dir).map_err(|e| format!("model {}: {e}", dir.display()))?;
+    let dir = source.label();
+    let model = source.load().map_err(|e| format!("model {dir}: {e}"))?;
     let mut s = shape.clone();
     let has_ops = s.orientation.as_ref().is_some_and(|o| o.k == model.k);
     if model.fmap_orientation() > 0.0 && !has_ops {
         heatcorr::correspond::attach_orientation_operators(&mut s, model.k)
-            .map_err(|e| format!("with model {}: {e}", dir.display()))?;
+            .map_err(|e| format!("with model {dir}: {e}"))?;
     }
     heatcorr::correspond::attach_network_features(&model, &mut s)
-        .map_err(|e| format!("with model {}: {e}", dir.display()))?;
+        .map_err(|e| format!("with model {dir}: {e}"))?;
     Ok(s)
 }
 

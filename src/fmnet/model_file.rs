@@ -188,7 +188,11 @@ pub fn load_model(dir: &Path) -> Result<FmNetModel, FmNetError> {
 }
 
 fn read_card(dir: &Path) -> Result<ModelCard, FmNetError> {
-    let card: ModelCard = serde_json::from_slice(&std::fs::read(dir.join(CARD))?)
+    parse_card(&std::fs::read(dir.join(CARD))?)
+}
+
+fn parse_card(bytes: &[u8]) -> Result<ModelCard, FmNetError> {
+    let card: ModelCard = serde_json::from_slice(bytes)
         .map_err(|e| FmNetError::Format(format!("model card: {e}")))?;
     if card.format != CARD_FORMAT {
         return Err(FmNetError::Format(format!(
@@ -211,16 +215,38 @@ pub fn model_spectral_k(dir: &Path) -> Result<usize, FmNetError> {
     Ok(read_card(dir)?.k)
 }
 
+/// [`model_preprocess_params`] and [`model_spectral_k`] of a card given as bytes.
+pub fn card_preprocess_and_k(card: &[u8]) -> Result<(Option<PreprocessParams>, usize), FmNetError> {
+    let c = parse_card(card)?;
+    Ok((c.preprocess, c.k))
+}
+
+/// The weights file a card names (a plain name inside the model folder).
+pub fn card_weights_file(card: &[u8]) -> Result<String, FmNetError> {
+    Ok(parse_card(card)?.weights_file)
+}
+
 /// Loads a model onto `device` (use `Device::flex().autodiff()` to continue training).
 pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetError> {
     let card = read_card(dir)?;
-    if card.format != CARD_FORMAT {
-        return Err(FmNetError::Format(format!(
-            "unknown model format '{}'",
-            card.format
-        )));
-    }
-    card.config.validate()?;
+    check_weights_name(&card)?;
+    let weights = std::fs::read(dir.join(&card.weights_file))?;
+    model_from_card(card, &weights, device)
+}
+
+/// A model from its card's and weights file's bytes (a model built into the binary), checked as
+/// [`load_model_on`] checks files.
+pub fn load_model_from_bytes(
+    card: &[u8],
+    weights: &[u8],
+    device: &Device,
+) -> Result<FmNetModel, FmNetError> {
+    let card = parse_card(card)?;
+    check_weights_name(&card)?;
+    model_from_card(card, weights, device)
+}
+
+fn check_weights_name(card: &ModelCard) -> Result<(), FmNetError> {
     if card.weights_file.contains('/')
         || card.weights_file.contains('\\')
         || card.weights_file.contains("..")
@@ -229,17 +255,25 @@ pub fn load_model_on(dir: &Path, device: &Device) -> Result<FmNetModel, FmNetErr
             "weights file must be a plain name inside the model folder".into(),
         ));
     }
-    let weights = std::fs::read(dir.join(&card.weights_file))?;
+    Ok(())
+}
+
+fn model_from_card(
+    card: ModelCard,
+    weights: &[u8],
+    device: &Device,
+) -> Result<FmNetModel, FmNetError> {
+    card.config.validate()?;
     let matches = match card.weights_crc32c {
-        Some(crc) => crc32c::crc32c(&weights) == crc,
-        None => sha256_hex(&weights) == card.weights_sha256,
+        Some(crc) => crc32c::crc32c(weights) == crc,
+        None => sha256_hex(weights) == card.weights_sha256,
     };
     if !matches {
         return Err(FmNetError::Format(
             "weights do not match the hash in the model card".into(),
         ));
     }
-    let net = net_from_safetensors(&card.config, &weights, device)?;
+    let net = net_from_safetensors(&card.config, weights, device)?;
     Ok(FmNetModel {
         config: card.config,
         k: card.k,

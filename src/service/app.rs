@@ -5,7 +5,7 @@ use super::access::{Principal, Refusal, Tokens};
 use super::config::Settings;
 use super::problem::{kind_for_status, Problem, PROBLEM_JSON};
 use super::queue::{JobRunner, Queue};
-use super::store::{now_rfc3339, write_atomic, ModelRow, Store};
+use super::store::{now_rfc3339, ModelRow, Store};
 use super::{engine, routes, ServiceError};
 use axum::body::Body;
 use axum::extract::{DefaultBodyLimit, MatchedPath, Request, State};
@@ -515,58 +515,43 @@ fn build_app(
 }
 
 /// The model card file every model directory holds.
-pub const MODEL_CARD: &str = "card.json";
+pub const MODEL_CARD: &str = crate::models::MODEL_CARD;
 
-/// Register each `models_dir/<id>/` holding a `card.json` (copied into the data directory, so the
-/// service reads nothing outside it afterwards). The first one registered becomes the default when
-/// there is none. Already registered ids are left alone.
+/// Register each shipped model (`crate::models::shipped`: each `models_dir/<id>/` holding a
+/// `card.json`, or the built-in default when there is no `models_dir`), copied into the data
+/// directory, so the service reads nothing outside it afterwards. The first one registered becomes
+/// the default when there is none. Already registered ids are left alone.
 fn register_shipped_models(
     store: &Store,
     models_dir: &Path,
     data_dir: &Path,
 ) -> Result<(), ServiceError> {
-    let Ok(entries) = std::fs::read_dir(models_dir) else {
-        tracing::warn!(dir = %models_dir.display(), "no shipped models directory");
-        return Ok(());
-    };
-    let mut dirs: Vec<PathBuf> = entries
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    dirs.sort();
-    for dir in dirs {
-        let id = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let card_path = dir.join(MODEL_CARD);
-        if !valid_id(&id) || !card_path.is_file() {
+    if !models_dir.is_dir() {
+        tracing::warn!(dir = %models_dir.display(), "no shipped models directory; the built-in default model is registered");
+    }
+    for (id, source) in crate::models::shipped(models_dir) {
+        if !valid_id(&id) {
             continue;
         }
         if store.get_model(&id)?.is_some() {
             continue;
         }
-        let card: serde_json::Value =
-            match std::fs::read(&card_path).map(|b| serde_json::from_slice(&b)) {
-                Ok(Ok(v)) => v,
-                _ => {
-                    tracing::warn!(model = %id, "unreadable model card; skipped");
-                    continue;
-                }
-            };
+        let card_bytes = match &source {
+            crate::models::ModelSource::Dir(dir) => std::fs::read(dir.join(MODEL_CARD)),
+            crate::models::ModelSource::Embedded => {
+                Ok(crate::models::EMBEDDED_DEFAULT[0].1.to_vec())
+            }
+        };
+        let card: serde_json::Value = match card_bytes.map(|b| serde_json::from_slice(&b)) {
+            Ok(Ok(v)) => v,
+            _ => {
+                tracing::warn!(model = %id, "unreadable model card; skipped");
+                continue;
+            }
+        };
         let rel = format!("models/{id}");
         let target = data_dir.join(&rel);
-        let copy = (|| -> std::io::Result<()> {
-            for e in std::fs::read_dir(&dir)? {
-                let e = e?;
-                if e.file_type()?.is_file() {
-                    write_atomic(&target.join(e.file_name()), &std::fs::read(e.path())?)?;
-                }
-            }
-            Ok(())
-        })();
-        if let Err(source) = copy {
+        if let Err(source) = source.write_to(&target) {
             return Err(ServiceError::DataDir {
                 path: target.display().to_string(),
                 source,

@@ -26,7 +26,7 @@ pub struct ServeConfig {
     #[arg(long, env = "HEATCORR_CONFIG")]
     pub config: Option<PathBuf>,
     /// Directory of shipped models; each subdirectory holding a model card is registered on start
-    /// [default: ./models].
+    /// (none there: the default model built into the binary) [default: models].
     #[arg(long, env = "HEATCORR_MODELS_DIR")]
     pub models_dir: Option<PathBuf>,
     /// Largest request body in bytes (413 beyond) [default: 67108864].
@@ -173,7 +173,7 @@ impl ServeConfig {
         let settings = Settings {
             addr: pick!(addr, SocketAddr::from(([127, 0, 0, 1], 8080))),
             data_dir: pick!(data_dir, PathBuf::from("./heatcorr-data")),
-            models_dir: pick!(models_dir, PathBuf::from("./models")),
+            models_dir: pick!(models_dir, PathBuf::from(crate::models::DEFAULT_MODELS_DIR)),
             max_body_bytes: pick!(max_body_bytes, 64 << 20),
             max_vertices: pick!(max_vertices, 250_000),
             preprocess_workers: pick!(preprocess_workers, 2),

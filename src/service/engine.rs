@@ -229,11 +229,7 @@ fn correspond_error(e: crate::correspond::CorrespondError) -> EngineError {
 fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptions {
     use crate::correspond::Refine;
     crate::correspond::CorrespondOptions {
-        refine: match opts.refine.as_str() {
-            "zoomout" => Refine::Zoomout,
-            "zoomout-select" => Refine::ZoomoutSelect,
-            _ => Refine::None,
-        },
+        refine: Refine::from_name(&opts.refine).unwrap_or(Refine::None),
         zoomout: None,
         fmap_orientation: opts.fmap_orientation,
         partial_source: opts.partial_source.is_some(),

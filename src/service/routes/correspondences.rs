@@ -286,9 +286,9 @@ pub fn check_options(
     format: Option<&str>,
     accept: Option<&str>,
 ) -> Result<Checked, Problem> {
-    // the most accurate refinement by default (docs/RESULTS.md "Left/right swaps"); `none` is the fast path
-    let refine = refine.unwrap_or("zoomout-select");
-    if !matches!(refine, "none" | "zoomout" | "zoomout-select") {
+    // the same default as `match` (docs/RESULTS.md "One refinement default")
+    let refine = refine.unwrap_or(crate::correspond::DEFAULT_REFINE.name());
+    if crate::correspond::Refine::from_name(refine).is_none() {
         return Err(Problem::validation(format!(
             "refine must be 'none', 'zoomout' or 'zoomout-select' (got '{refine}')"
         )));
@@ -805,7 +805,7 @@ mod tests {
         assert_eq!(
             c,
             Checked {
-                refine: "zoomout-select".into(),
+                refine: crate::correspond::DEFAULT_REFINE.name().into(),
                 reverse: false,
                 npy: false,
                 fmap_orientation: None,
