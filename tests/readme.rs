@@ -17,8 +17,8 @@
 //! starts `heatcorr serve` itself on a free loopback port with a data directory of its own
 //! (`HEATCORR_ADDR`, `HEATCORR_DATA_DIR`) and the repository's `models/` (`HEATCORR_MODELS_DIR`),
 //! gives the recipes its address as `HEATCORR_URL` (recipes write `${HEATCORR_URL:-http://127.0.0.1:8080}`),
-//! sets `HEATCORR_MODEL` to the repository's `models/default` for `heatcorr match` and `preprocess`,
-//! and stops the server at the end.
+//! runs the recipes' CLI without `HEATCORR_MODEL` or `HEATCORR_MODELS_DIR` (the model built into the
+//! binary), and stops the server at the end.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
@@ -262,9 +262,9 @@ fn readme_recipes_run_as_written() {
         cmd.current_dir(&work)
             .env("PATH", &path)
             .env("HEATCORR_URL", &url)
-            .env("HEATCORR_MODELS_DIR", &models)
-            // today `heatcorr match` and `preprocess` read their default model from here
-            .env("HEATCORR_MODEL", models.join("default"))
+            // the recipes' CLI uses the model built into the binary, as a copied binary would
+            .env_remove("HEATCORR_MODELS_DIR")
+            .env_remove("HEATCORR_MODEL")
             .env_remove("HEATCORR_ADDR")
             .env_remove("HEATCORR_DATA_DIR");
     };
