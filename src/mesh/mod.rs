@@ -75,6 +75,9 @@ pub enum MeshError {
     TooManyVertices { count: usize, limit: usize },
     #[error("the mesh has zero total surface area")]
     ZeroArea,
+    /// The total surface area is not a finite f64 (coordinates of magnitude ~1e154 and more).
+    #[error("the mesh's total surface area overflows (largest coordinate magnitude {max_abs:e}); scale the mesh down")]
+    AreaOverflow { max_abs: f64 },
     #[error("the {format} file is truncated: {detail}")]
     Truncated {
         format: &'static str,
@@ -85,7 +88,7 @@ pub enum MeshError {
         format: &'static str,
         detail: String,
     },
-    #[error("the glTF file refers to an external resource '{uri}'; only embedded buffers (GLB binary chunk or data: URIs) are accepted")]
+    #[error("the glTF file refers to an external resource '{}'; only embedded buffers (GLB binary chunk or data: URIs) are accepted", .uri.escape_debug())]
     ExternalUri { uri: String },
     #[error(
         "the glTF primitive mode {mode} is not supported; only TRIANGLES primitives are accepted"
@@ -103,6 +106,7 @@ impl MeshError {
             MeshError::IndexOutOfRange { .. } => "index-out-of-range",
             MeshError::TooManyVertices { .. } => "too-many-vertices",
             MeshError::ZeroArea => "zero-area",
+            MeshError::AreaOverflow { .. } => "area-overflow",
             MeshError::Truncated { .. } => "truncated",
             MeshError::Malformed { .. } => "malformed",
             MeshError::ExternalUri { .. } => "external-uri",

@@ -118,7 +118,13 @@ fn is_degenerate(positions: &[[f64; 3]], f: &[u32; 3]) -> bool {
     let [a, b, c] = f.map(|i| positions[i as usize]);
     let twice_area = norm(cross(sub(b, a), sub(c, a)));
     let longest = norm(sub(b, a)).max(norm(sub(c, b))).max(norm(sub(a, c)));
-    twice_area <= f64::EPSILON * longest * longest
+    if longest == 0.0 {
+        return true;
+    }
+    // divided rather than squared: with coordinates near 1e200 the area and the squared side
+    // overflow to inf together, and inf <= inf made every such triangle "degenerate" (the mesh was
+    // then refused as having zero area instead of an area that overflows)
+    twice_area / longest <= f64::EPSILON * longest
 }
 
 /// Options of [`repair_with`].
@@ -269,6 +275,9 @@ pub fn repair_with(mesh: &TriMesh, opts: &RepairOptions) -> Result<Repaired, Mes
             .collect::<Vec<_>>()
     });
     let area = total_area(&positions, &faces);
+    if area.is_infinite() {
+        return Err(area_overflow(&positions));
+    }
     if area <= 0.0 || !area.is_finite() {
         return Err(MeshError::ZeroArea);
     }
@@ -501,6 +510,15 @@ pub fn normalise(mesh: &TriMesh) -> Result<(TriMesh, Normalisation), MeshError> 
     normalise_by_area(mesh, None)
 }
 
+/// The error for an area that overflowed: it names the largest coordinate magnitude.
+fn area_overflow(positions: &[[f64; 3]]) -> MeshError {
+    let max_abs = positions
+        .iter()
+        .flat_map(|p| p.iter())
+        .fold(0.0f64, |m, c| m.max(c.abs()));
+    MeshError::AreaOverflow { max_abs }
+}
+
 /// [`normalise`], but scaled so that a surface of `reference_area` (in the mesh's units) would have
 /// unit area: a part of a shape keeps its size relative to the whole (SHOT's radius, a fraction of
 /// the unit, then covers the same piece of body on both). `None`: the mesh's own area.
@@ -518,6 +536,9 @@ pub fn normalise_by_area(
             weighted[k] += a * (p[k] + q[k] + r[k]) / 3.0;
         }
         area += a;
+    }
+    if area.is_infinite() {
+        return Err(area_overflow(&mesh.positions));
     }
     if area <= 0.0 || !area.is_finite() {
         return Err(MeshError::ZeroArea);
@@ -564,6 +585,28 @@ mod tests {
             }
         }
         m
+    }
+
+    #[test]
+    fn an_area_that_overflows_is_named() {
+        let big = 1e200;
+        let m = TriMesh::new(
+            vec![
+                [0.0, 0.0, 0.0],
+                [big, 0.0, 0.0],
+                [0.0, big, 0.0],
+                [0.0, 0.0, big],
+            ],
+            vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+        );
+        let e = repair(&m).unwrap_err();
+        assert_eq!(e, MeshError::AreaOverflow { max_abs: big });
+        assert!(e.to_string().contains("overflows"), "{e}");
+        let tiny = TriMesh::new(
+            vec![[0.0; 3], [1e-200, 0.0, 0.0], [0.0, 1e-200, 0.0]],
+            vec![[0, 1, 2]],
+        );
+        assert_eq!(repair(&tiny).unwrap_err(), MeshError::ZeroArea);
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //! required extensions (e.g. Draco compression). A node whose transform mirrors (negative
 //! determinant) has its triangles' winding reversed, as glTF prescribes.
 
-use super::{check_vertex_count, ReadOptions};
+use super::{check_vertex_count, one_line, ReadOptions};
 use crate::mesh::{MeshError, TriMesh};
 use base64::Engine as _;
 use gltf::accessor::{DataType, Dimensions};
@@ -24,14 +24,14 @@ const FORMAT: &str = "glTF";
 fn malformed(detail: impl Into<String>) -> MeshError {
     MeshError::Malformed {
         format: FORMAT,
-        detail: detail.into(),
+        detail: one_line(&detail.into()),
     }
 }
 
 fn truncated(detail: impl Into<String>) -> MeshError {
     MeshError::Truncated {
         format: FORMAT,
-        detail: detail.into(),
+        detail: one_line(&detail.into()),
     }
 }
 
@@ -47,6 +47,12 @@ pub(crate) fn read_gltf(bytes: &[u8], opts: &ReadOptions) -> Result<TriMesh, Mes
                 bytes.len()
             )));
         }
+        if declared < bytes.len() {
+            return Err(malformed(format!(
+                "GLB header declares {declared} bytes, but {} follow",
+                bytes.len()
+            )));
+        }
     }
     // The gltf crate's accessors unwrap fields its validation has checked, and its validation of
     // primitives (gltf-json 1.4.1) indexes the POSITION accessor before checking that it exists; we
@@ -56,6 +62,13 @@ pub(crate) fn read_gltf(bytes: &[u8], opts: &ReadOptions) -> Result<TriMesh, Mes
         let raw = gltf::Gltf::from_slice_without_validation(bytes)
             .map_err(|e| malformed(e.to_string()))?;
         check_attribute_indices(raw.document.as_json())?;
+        let version = &raw.document.as_json().asset.version;
+        if version.split('.').next() != Some("2") {
+            return Err(malformed(format!(
+                "asset version '{}': only glTF 2.x is read",
+                version.escape_debug()
+            )));
+        }
         let doc = gltf::Gltf::from_slice(bytes).map_err(|e| malformed(e.to_string()))?;
         read_document(&doc, opts)
     })) {

@@ -144,11 +144,15 @@ pub fn read_mesh(
     let format = detect_format(bytes)
         .or(hint)
         .ok_or(MeshError::UnknownFormat)?;
+    // A UTF-8 byte order mark before a text format is not part of its first line (an OBJ lost its
+    // first vertex to it, an OFF its header keyword, a glTF its JSON).
+    let text = strip_bom(bytes);
     let mesh = match format {
-        Format::Obj => obj::read_obj(bytes, opts)?,
-        Format::Gltf | Format::Glb => self::gltf::read_gltf(bytes, opts)?,
+        Format::Obj => obj::read_obj(text, opts)?,
+        Format::Gltf => self::gltf::read_gltf(text, opts)?,
+        Format::Glb => self::gltf::read_gltf(bytes, opts)?,
         Format::Ply => ply::read_ply(bytes, opts)?,
-        Format::Off => off::read_off(bytes, opts)?,
+        Format::Off => off::read_off(text, opts)?,
     };
     validate(&mesh)?;
     Ok(mesh)
@@ -221,6 +225,32 @@ pub(crate) fn fan_triangulate(poly: &[u32], out: &mut Vec<[u32; 3]>) {
     }
 }
 
+/// An error detail as one short line: line breaks, tabs and other control characters (from a
+/// parser's multi-line message or from the file itself) become single spaces, and the text is cut
+/// at 300 characters, so that a message is one line on a terminal and in a log.
+pub(crate) fn one_line(detail: &str) -> String {
+    const MAX: usize = 300;
+    let mut out = String::with_capacity(detail.len().min(MAX + 4));
+    let mut space = false;
+    for (n, c) in detail.chars().enumerate() {
+        if n >= MAX {
+            out.push_str(" ...");
+            break;
+        }
+        if c.is_control() || c.is_whitespace() {
+            if !space && !out.is_empty() {
+                out.push(' ');
+            }
+            space = true;
+        } else {
+            out.push(c);
+            space = false;
+        }
+    }
+    out.truncate(out.trim_end().len());
+    out
+}
+
 fn strip_bom(bytes: &[u8]) -> &[u8] {
     bytes
         .strip_prefix(b"\xEF\xBB\xBF".as_slice())
@@ -289,6 +319,26 @@ mod tests {
             read_mesh(weird, None, &ReadOptions::default()),
             Err(MeshError::UnknownFormat)
         );
+    }
+
+    #[test]
+    fn one_line_details() {
+        assert_eq!(one_line("a\n\tb  c\r\n"), "a b c");
+        let long = "x".repeat(1000);
+        assert_eq!(one_line(&long).chars().count(), 304);
+    }
+
+    #[test]
+    fn bom_and_long_comments_before_text_formats() {
+        let o = ReadOptions::default();
+        let obj = b"\xEF\xBB\xBFv 0 0 0\r\nv 1 0 0\r\nv 0 1 0\r\nf 1 2 3\r\n";
+        assert_eq!(read_mesh(obj, None, &o).unwrap().n_vertices(), 3);
+        let off = b"\xEF\xBB\xBFOFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n";
+        assert_eq!(read_mesh(off, None, &o).unwrap().n_faces(), 1);
+        let mut long = format!("#{}\n", "c".repeat(100_000)).into_bytes();
+        long.extend_from_slice(b"# \xff\xfe\nv 0 0 \\\n0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n");
+        assert_eq!(detect_format(&long), Some(Format::Obj));
+        assert_eq!(read_mesh(&long, None, &o).unwrap().n_vertices(), 3);
     }
 
     #[test]

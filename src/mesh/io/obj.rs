@@ -62,37 +62,36 @@ const KEYWORDS: &[&str] = &[
 /// True when the first 64 KiB consist of OBJ statements (or comments and blank lines) and contain at
 /// least one `v` line.
 pub(crate) fn looks_like_obj(bytes: &[u8]) -> bool {
-    let window = &bytes[..bytes.len().min(1 << 16)];
-    // drop a possibly cut last line of the window
-    let window = if window.len() < bytes.len() {
-        match window.iter().rposition(|&b| b == b'\n') {
-            Some(k) => &window[..k],
-            None => return false,
-        }
-    } else {
-        window
-    };
+    // Every statement line must start with an OBJ keyword, and one must be a `v` line. Comment
+    // lines are skipped as bytes (any encoding), as are the continuations of a line ending in `\`.
+    // The scan stops at the first line that is not OBJ, or at the first statement line past 64 KiB
+    // once a `v` line has been seen (a long comment before the vertices does not hide them).
     let mut has_vertex = false;
-    for line in lines(window) {
-        let Ok(text) = std::str::from_utf8(line) else {
-            return false;
-        };
-        let t = text.trim();
-        if t.is_empty() || t.starts_with('#') {
+    let mut continued = false;
+    let mut offset = 0usize;
+    for line in lines(bytes) {
+        let start = offset;
+        offset += line.len() + 1;
+        let was_continued = continued;
+        continued = line.trim_ascii_end().ends_with(b"\\");
+        let t = line.trim_ascii_start();
+        if t.is_empty() || t[0] == b'#' || was_continued {
             continue;
         }
-        let first = t.split_ascii_whitespace().next().unwrap_or("");
-        if !KEYWORDS.contains(&first) {
+        if has_vertex && start >= 1 << 16 {
+            return true;
+        }
+        let first = t.split(|b| b.is_ascii_whitespace()).next().unwrap_or(&[]);
+        if !KEYWORDS.iter().any(|k| k.as_bytes() == first) {
             return false;
         }
-        if first == "v" {
+        if first == b"v" {
             has_vertex = true;
         }
     }
     has_vertex
 }
 
-/// Logical lines: physical lines joined where a line ends with a backslash.
 fn logical_lines(bytes: &[u8]) -> Vec<(usize, String)> {
     let mut out = Vec::new();
     let mut acc = String::new();
@@ -212,7 +211,7 @@ fn parse_f64(s: &str, line_no: usize) -> Result<f64, MeshError> {
 fn malformed(line_no: usize, what: &str) -> MeshError {
     MeshError::Malformed {
         format: FORMAT,
-        detail: format!("line {line_no}: {what}"),
+        detail: super::one_line(&format!("line {line_no}: {what}")),
     }
 }
 

@@ -190,14 +190,14 @@ pub(crate) fn read_off(bytes: &[u8], opts: &ReadOptions) -> Result<TriMesh, Mesh
 fn malformed(line_no: usize, what: &str) -> MeshError {
     MeshError::Malformed {
         format: FORMAT,
-        detail: format!("line {line_no}: {what}"),
+        detail: super::one_line(&format!("line {line_no}: {what}")),
     }
 }
 
 fn truncated(what: &str) -> MeshError {
     MeshError::Truncated {
         format: FORMAT,
-        detail: what.to_string(),
+        detail: super::one_line(what),
     }
 }
 

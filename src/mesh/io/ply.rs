@@ -7,7 +7,7 @@
 //! header is checked against `max_vertices`, and for binary files the payload's minimum size against
 //! the length of the file, before the payload is read.
 
-use super::{check_vertex_count, colour_to_u8, fan_triangulate, ReadOptions};
+use super::{check_vertex_count, colour_to_u8, fan_triangulate, one_line, ReadOptions};
 use crate::mesh::{MeshError, TriMesh};
 use ply_rs_bw::parser::{Parser, Reader};
 use ply_rs_bw::ply::{
@@ -173,12 +173,12 @@ fn map_err(e: ply_rs_bw::parser::ParseError) -> MeshError {
     if e.kind() == std::io::ErrorKind::UnexpectedEof {
         MeshError::Truncated {
             format: FORMAT,
-            detail: e.to_string(),
+            detail: one_line(&e.to_string()),
         }
     } else {
         MeshError::Malformed {
             format: FORMAT,
-            detail: e.to_string(),
+            detail: one_line(&e.to_string()),
         }
     }
 }
@@ -194,12 +194,12 @@ pub(crate) fn read_ply(bytes: &[u8], opts: &ReadOptions) -> Result<TriMesh, Mesh
             {
                 MeshError::Truncated {
                     format: FORMAT,
-                    detail: format!("header: {e}"),
+                    detail: one_line(&format!("header: {e}")),
                 }
             } else {
                 MeshError::Malformed {
                     format: FORMAT,
-                    detail: format!("header: {e}"),
+                    detail: one_line(&format!("header: {e}")),
                 }
             }
         })?;
