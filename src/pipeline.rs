@@ -2,15 +2,20 @@
 //!
 //! read (format by content) -> repair (weld, clean) -> simplify above the vertex budget (lift map)
 //! -> normalise to unit area -> Laplacian (cotangent, or robust for non-manifold input) -> eigenbasis
-//! -> SHOT. Each phase is timed; the report carries the figures that prove the eigenbasis right.
+//! (by default falling back to the robust Laplacian when the cotangent one's is refused) -> SHOT.
+//! Each phase is timed; the report carries the figures that prove the eigenbasis right and the
+//! solver runs that led to it.
 
 use crate::descriptors::shot::{self, ShotParams};
 use crate::mesh::io::{self, Format, ReadOptions};
 use crate::mesh::repair::{self, Warning};
 use crate::mesh::{simplify, MeshError};
 use crate::shape::{LiftPoint, PreprocessParams, Shape};
-use crate::spectral::eigen::{self, EigenOptions};
-use crate::spectral::{laplacian, robust, LaplacianKind};
+use crate::spectral::eigen::{self, EigenAttempt, EigenOptions, Eigenbasis};
+use crate::spectral::{
+    laplacian, robust, triangle_quality, LaplacianKind, MassKind, TriangleQuality,
+};
+use faer::sparse::SparseColMat;
 use serde::Serialize;
 use std::time::Instant;
 
@@ -51,7 +56,14 @@ pub struct Report {
     pub warnings: Vec<Warning>,
     /// Factor applied to the (repaired, simplified) input to reach unit area.
     pub scale: f64,
+    /// The Laplacian the eigenbasis was computed with.
     pub laplacian: LaplacianKind,
+    /// Why `laplacian` is not the one tried first (the robust fallback of the default), if it is not.
+    pub laplacian_fallback: Option<String>,
+    /// Every eigensolver run, in order; the last one gave the eigenbasis.
+    pub eigen_attempts: Vec<SolveAttempt>,
+    /// Shape figures of the processing mesh's triangles.
+    pub triangle_quality: TriangleQuality,
     pub eigenvalues: Vec<f64>,
     /// max over pairs of ||W phi - lambda M phi|| / ||M phi||, relative to max(1, lambda).
     pub eigen_residual_max: f64,
@@ -59,6 +71,146 @@ pub struct Report {
     pub orthonormality_max: f64,
     pub shot_invalid: usize,
     pub timings_ms: Timings,
+}
+
+/// One eigensolver run and the Laplacian it solved.
+#[derive(Clone, Debug, Serialize)]
+pub struct SolveAttempt {
+    pub laplacian: LaplacianKind,
+    #[serde(flatten)]
+    pub run: EigenAttempt,
+}
+
+/// Triangles this poorly shaped make the default skip the cotangent retries after a refused
+/// first run and go to the robust Laplacian (docs/RESULTS.md, "Badly shaped meshes").
+pub const POOR_MAX_ANGLE_DEG: f64 = 170.0;
+/// See [`POOR_MAX_ANGLE_DEG`]: the same for the ratio of largest to smallest triangle area.
+pub const POOR_FACE_AREA_RATIO: f64 = 1e6;
+
+/// Whether triangles are shaped poorly enough for [`POOR_MAX_ANGLE_DEG`] / [`POOR_FACE_AREA_RATIO`].
+pub fn poorly_shaped(q: &TriangleQuality) -> bool {
+    q.max_angle_deg > POOR_MAX_ANGLE_DEG || q.face_area_ratio > POOR_FACE_AREA_RATIO
+}
+
+type Operator = (SparseColMat<usize, f64>, Vec<f64>);
+
+fn build_operator(
+    kind: LaplacianKind,
+    mesh: &crate::mesh::TriMesh,
+    mass: MassKind,
+) -> Result<Operator, PreprocessError> {
+    let num = |e: crate::spectral::SpectralError| PreprocessError::Numerical(e.to_string());
+    match kind {
+        LaplacianKind::Cotan => Ok((
+            laplacian::cotan_stiffness(&mesh.positions, &mesh.faces).map_err(num)?,
+            laplacian::lumped_mass(&mesh.positions, &mesh.faces, mass).map_err(num)?,
+        )),
+        LaplacianKind::Robust => {
+            robust::robust_laplacian(&mesh.positions, &mesh.faces, 1e-5).map_err(num)
+        }
+    }
+}
+
+/// What the escalation ended with: the Laplacian used, its operator and eigenbasis, why it is not the
+/// first one tried (if it is not), and every run.
+struct Solved {
+    kind: LaplacianKind,
+    operator: Operator,
+    basis: Eigenbasis,
+    fallback: Option<String>,
+    attempts: Vec<SolveAttempt>,
+}
+
+/// The eigenbasis with escalation: the first Laplacian through the solver's retry schedule (a
+/// bigger subspace, more restarts, other shifts). When `auto` (no Laplacian asked for) and the first
+/// is the cotangent one, a refused run falls back to the robust Laplacian: at once for poorly
+/// shaped triangles ([`poorly_shaped`]), after the retries otherwise. An explicitly asked-for
+/// Laplacian gets the retries only, then an error that names the other way.
+fn solve_escalating(
+    first: (LaplacianKind, Operator),
+    auto: bool,
+    mesh: &crate::mesh::TriMesh,
+    quality: &TriangleQuality,
+    opts: &EigenOptions,
+) -> Result<Solved, PreprocessError> {
+    let (kind, operator) = first;
+    let mut attempts = Vec::new();
+    let escalate = auto && kind == LaplacianKind::Cotan;
+    let poor = poorly_shaped(quality);
+    let budget = if escalate && poor {
+        1
+    } else {
+        eigen::MAX_ATTEMPTS
+    };
+    let (r, runs) = eigen::eigenbasis_attempts(&operator.0, &operator.1, opts, budget);
+    attempts.extend(runs.into_iter().map(|run| SolveAttempt {
+        laplacian: kind,
+        run,
+    }));
+    let err = match r {
+        Ok(basis) => {
+            return Ok(Solved {
+                kind,
+                operator,
+                basis,
+                fallback: None,
+                attempts,
+            })
+        }
+        Err(e) => e,
+    };
+    let shape_note = format!(
+        "largest triangle angle {:.1} degrees, triangle areas {:.1e} apart",
+        quality.max_angle_deg, quality.face_area_ratio
+    );
+    if !escalate {
+        let hint = match kind {
+            LaplacianKind::Cotan => {
+                "; --laplacian robust (or the default, auto, which falls back to it) preprocesses such meshes"
+            }
+            LaplacianKind::Robust => "",
+        };
+        return Err(PreprocessError::Numerical(format!(
+            "{err} ({} runs of the {} Laplacian; {shape_note}){hint}",
+            attempts.len(),
+            kind_name(kind)
+        )));
+    }
+    let why = if poor {
+        format!("cotangent eigensolve refused ({err}) on poorly shaped triangles ({shape_note})")
+    } else {
+        format!(
+            "cotangent eigensolve refused after {} runs ({err}; {shape_note})",
+            attempts.len()
+        )
+    };
+    let robust_op = build_operator(LaplacianKind::Robust, mesh, MassKind::Barycentric)?;
+    let (r, runs) =
+        eigen::eigenbasis_attempts(&robust_op.0, &robust_op.1, opts, eigen::MAX_ATTEMPTS);
+    attempts.extend(runs.into_iter().map(|run| SolveAttempt {
+        laplacian: LaplacianKind::Robust,
+        run,
+    }));
+    match r {
+        Ok(basis) => Ok(Solved {
+            kind: LaplacianKind::Robust,
+            operator: robust_op,
+            basis,
+            fallback: Some(why),
+            attempts,
+        }),
+        Err(e) => Err(PreprocessError::Numerical(format!(
+            "{why}; the robust Laplacian's too: {e} ({} runs in all)",
+            attempts.len()
+        ))),
+    }
+}
+
+fn kind_name(k: LaplacianKind) -> &'static str {
+    match k {
+        LaplacianKind::Cotan => "cotangent",
+        LaplacianKind::Robust => "robust",
+    }
 }
 
 fn ms(t: Instant) -> f64 {
@@ -141,16 +293,8 @@ pub fn preprocess_at_area(
         } else {
             LaplacianKind::Cotan
         });
-    let (stiffness, mass) = match kind {
-        LaplacianKind::Cotan => (
-            laplacian::cotan_stiffness(&mesh.positions, &mesh.faces)
-                .map_err(|e| PreprocessError::Numerical(e.to_string()))?,
-            laplacian::lumped_mass(&mesh.positions, &mesh.faces, params.mass)
-                .map_err(|e| PreprocessError::Numerical(e.to_string()))?,
-        ),
-        LaplacianKind::Robust => robust::robust_laplacian(&mesh.positions, &mesh.faces, 1e-5)
-            .map_err(|e| PreprocessError::Numerical(e.to_string()))?,
-    };
+    let operator = build_operator(kind, &mesh, params.mass)?;
+    let quality = triangle_quality(&mesh.positions, &mesh.faces);
     timings.laplacian = ms(t);
 
     // The eigenbasis and SHOT are independent. The eigensolver's sparse solves run on one thread,
@@ -161,10 +305,14 @@ pub fn preprocess_at_area(
     };
     // the shape has unit area: a fraction of sqrt(area) is the radius itself
     let shot_params = ShotParams::paper(params.shot_radius);
-    let ((basis, eigen_ms), (descriptors, shot_ms)) = rayon::join(
+    let auto = params.laplacian.is_none();
+    let ((solved, eigen_ms), (descriptors, shot_ms)) = rayon::join(
         || {
             let t = Instant::now();
-            (eigen::eigenbasis(&stiffness, &mass, &opts), ms(t))
+            (
+                solve_escalating((kind, operator), auto, &mesh, &quality, &opts),
+                ms(t),
+            )
         },
         || {
             let t = Instant::now();
@@ -174,7 +322,13 @@ pub fn preprocess_at_area(
             )
         },
     );
-    let basis = basis.map_err(|e| PreprocessError::Numerical(e.to_string()))?;
+    let Solved {
+        kind,
+        operator: (stiffness, mass),
+        basis,
+        fallback,
+        attempts,
+    } = solved?;
     (timings.eigen, timings.shot) = (eigen_ms, shot_ms);
     let eigen_residual_max = eigen::residual_max(&stiffness, &mass, &basis);
     let orthonormality_max = eigen::orthonormality_max(&mass, &basis);
@@ -214,6 +368,9 @@ pub fn preprocess_at_area(
         warnings: repaired.warnings.clone(),
         scale: normalisation.scale,
         laplacian: kind,
+        laplacian_fallback: fallback,
+        eigen_attempts: attempts,
+        triangle_quality: quality,
         eigenvalues: basis.values.clone(),
         eigen_residual_max,
         orthonormality_max,

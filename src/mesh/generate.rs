@@ -198,6 +198,306 @@ pub fn permuted(mesh: &TriMesh, perm: &[u32], face_order: &[usize]) -> TriMesh {
     TriMesh::new(positions, faces)
 }
 
+/// Non-uniform resampling by unguarded edge splits and collapses towards a target edge length
+/// field `target(midpoint)`: each pass splits every edge longer than 4/3 of its target at its
+/// midpoint, then collapses every edge shorter than 4/5 of its target into its first endpoint. There
+/// are no flips, no smoothing and no shape checks, so strongly varying targets leave caps, needles
+/// and triangle areas many decades apart, as a careless remesher does; collapses keep the surface
+/// a manifold (link condition) and consistently oriented (no face turns over), and make no corner
+/// wider than `max_angle_deg`.
+pub fn resample_nonuniform(
+    mesh: &TriMesh,
+    target: &dyn Fn([f64; 3]) -> f64,
+    passes: usize,
+    max_angle_deg: f64,
+) -> TriMesh {
+    let cos_max = max_angle_deg.to_radians().cos();
+    let mut pos = mesh.positions.clone();
+    let mut faces: Vec<[u32; 3]> = mesh.faces.clone();
+    let len = |pos: &[[f64; 3]], a: u32, b: u32| dist(pos[a as usize], pos[b as usize]);
+    let mid = |pos: &[[f64; 3]], a: u32, b: u32| {
+        let (p, q) = (pos[a as usize], pos[b as usize]);
+        [
+            0.5 * (p[0] + q[0]),
+            0.5 * (p[1] + q[1]),
+            0.5 * (p[2] + q[2]),
+        ]
+    };
+    for _ in 0..passes {
+        // splits: longest first, each face at most once a pass
+        let edges = edge_faces(&faces);
+        let mut long: Vec<((u32, u32), f64)> = edges
+            .keys()
+            .map(|&(a, b)| ((a, b), len(&pos, a, b)))
+            .filter(|&((a, b), l)| l > 4.0 / 3.0 * target(mid(&pos, a, b)))
+            .collect();
+        long.sort_by(|x, y| y.1.total_cmp(&x.1).then(x.0.cmp(&y.0)));
+        let mut touched = vec![false; faces.len()];
+        for ((a, b), _) in long {
+            let fs = &edges[&(a, b)];
+            if fs.iter().any(|&f| touched[f]) {
+                continue;
+            }
+            let m = pos.len() as u32;
+            pos.push(mid(&pos, a, b));
+            for &f in fs {
+                touched[f] = true;
+                let t = faces[f];
+                // the corner opposite the edge, and the face's own direction along it
+                let c = (0..3).find(|&i| t[i] != a && t[i] != b).unwrap();
+                let (u, v) = (t[(c + 1) % 3], t[(c + 2) % 3]);
+                faces[f] = [t[c], u, m];
+                faces.push([t[c], m, v]);
+                touched.push(true);
+            }
+        }
+        // collapses: shortest first; a collapse locks both ends and their neighbours for the pass
+        let edges = edge_faces(&faces);
+        let mut short: Vec<((u32, u32), f64)> = edges
+            .keys()
+            .map(|&(a, b)| ((a, b), len(&pos, a, b)))
+            .filter(|&((a, b), l)| l < 0.8 * target(mid(&pos, a, b)))
+            .collect();
+        short.sort_by(|x, y| x.1.total_cmp(&y.1).then(x.0.cmp(&y.0)));
+        let mut vf: Vec<Vec<usize>> = vec![Vec::new(); pos.len()];
+        for (f, t) in faces.iter().enumerate() {
+            for &i in t {
+                vf[i as usize].push(f);
+            }
+        }
+        let mut alive = vec![true; faces.len()];
+        let mut locked = vec![false; pos.len()];
+        for ((a, b), _) in short {
+            if locked[a as usize] || locked[b as usize] || edges[&(a, b)].len() != 2 {
+                continue;
+            }
+            let ring = |v: u32| -> Vec<u32> {
+                let mut r: Vec<u32> = vf[v as usize]
+                    .iter()
+                    .flat_map(|&f| faces[f])
+                    .filter(|&u| u != v)
+                    .collect();
+                r.sort_unstable();
+                r.dedup();
+                r
+            };
+            let (ra, rb) = (ring(a), ring(b));
+            let common = ra.iter().filter(|u| rb.binary_search(u).is_ok()).count();
+            if common != 2 || ra.len() < 4 || rb.len() < 4 {
+                continue; // the link condition, and no vertex left with two neighbours
+            }
+            let flips = vf[b as usize].iter().any(|&f| {
+                let t = faces[f];
+                if t.contains(&a) {
+                    return false;
+                }
+                let moved = t.map(|i| if i == b { a } else { i });
+                dot3(face_normal(&pos, t), face_normal(&pos, moved)) <= 0.0
+                    || min_corner_cos(&pos, moved) < cos_max
+            });
+            if flips {
+                continue;
+            }
+            for &f in &vf[b as usize].clone() {
+                if faces[f].contains(&a) {
+                    alive[f] = false;
+                } else {
+                    faces[f] = faces[f].map(|i| if i == b { a } else { i });
+                    vf[a as usize].push(f);
+                }
+            }
+            vf[a as usize].retain(|&f| alive[f]);
+            for v in ra.iter().chain(&rb).chain([&a, &b]) {
+                locked[*v as usize] = true;
+            }
+        }
+        faces = faces
+            .into_iter()
+            .zip(alive)
+            .filter_map(|(f, keep)| keep.then_some(f))
+            .collect();
+    }
+    // drop the vertices collapses left unreferenced
+    let mut new_id = vec![u32::MAX; pos.len()];
+    let mut positions = Vec::new();
+    for f in faces.iter_mut() {
+        for i in f.iter_mut() {
+            if new_id[*i as usize] == u32::MAX {
+                new_id[*i as usize] = positions.len() as u32;
+                positions.push(pos[*i as usize]);
+            }
+            *i = new_id[*i as usize];
+        }
+    }
+    TriMesh::new(positions, faces)
+}
+
+/// Settings of [`badly_shaped`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BadShape {
+    /// Points (random vertices) where the target edge length is finest.
+    pub foci: usize,
+    /// Target edge length at a focus.
+    pub fine: f64,
+    /// Largest target edge length.
+    pub coarse: f64,
+    /// Growth of the target length per unit of distance from the nearest focus.
+    pub grade: f64,
+    /// Split-and-collapse passes.
+    pub passes: usize,
+    /// Widest corner a collapse may make.
+    pub max_angle_deg: f64,
+    /// Caps made afterwards: a vertex moved towards the opposite edge of one of its triangles until
+    /// that corner is `cap_angle_deg` wide, the vertices chosen among those with the least area.
+    pub caps: usize,
+    pub cap_angle_deg: f64,
+}
+
+/// A badly shaped copy of `mesh`, deterministic in `seed`: [`resample_nonuniform`] under a target
+/// edge length `fine + grade * d` (d the distance to the nearest of `foci` random vertices), capped
+/// at `coarse`. With `fine` / `coarse` about 1e-4, triangle areas span about 8 decades.
+pub fn badly_shaped(mesh: &TriMesh, seed: u64, s: &BadShape) -> TriMesh {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let centres: Vec<[f64; 3]> = (0..s.foci)
+        .map(|_| mesh.positions[rng.random_range(0..mesh.positions.len())])
+        .collect();
+    let (fine, coarse, grade) = (s.fine, s.coarse, s.grade);
+    let target = move |x: [f64; 3]| {
+        let d = centres
+            .iter()
+            .map(|&c| dist(x, c))
+            .fold(f64::INFINITY, f64::min);
+        (fine + grade * d).min(coarse)
+    };
+    let mut out = resample_nonuniform(mesh, &target, s.passes, s.max_angle_deg);
+    make_caps(&mut out, s.caps, s.cap_angle_deg, &mut rng);
+    out
+}
+
+/// Move up to `count` vertices, from the smallest vertex area up (each one's neighbours left
+/// alone), towards the opposite edge of one of their triangles (chosen at random) until the corner
+/// there is `angle_deg` wide; a move that would turn a triangle over is not made.
+fn make_caps(m: &mut TriMesh, count: usize, angle_deg: f64, rng: &mut impl rand::Rng) {
+    let n = m.positions.len();
+    let mut vf: Vec<Vec<usize>> = vec![Vec::new(); n];
+    let mut area = vec![0.0; n];
+    for (f, t) in m.faces.iter().enumerate() {
+        let a = 0.5 * dot3(face_normal(&m.positions, *t), face_normal(&m.positions, *t)).sqrt();
+        for &i in t {
+            vf[i as usize].push(f);
+            area[i as usize] += a;
+        }
+    }
+    let mut order: Vec<usize> = (0..n).collect();
+    order.sort_by(|&a, &b| area[a].total_cmp(&area[b]).then(a.cmp(&b)));
+    let mut locked = vec![false; n];
+    let mut made = 0;
+    for v in order {
+        if made == count {
+            break;
+        }
+        if locked[v] || vf[v].is_empty() {
+            continue;
+        }
+        let t = m.faces[vf[v][rng.random_range(0..vf[v].len())]];
+        let c = (0..3).find(|&i| t[i] as usize == v).unwrap();
+        let (a, b) = (
+            m.positions[t[(c + 1) % 3] as usize],
+            m.positions[t[(c + 2) % 3] as usize],
+        );
+        let p = m.positions[v];
+        let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+        let s = dot3([p[0] - a[0], p[1] - a[1], p[2] - a[2]], ab) / dot3(ab, ab);
+        if !(0.05..=0.95).contains(&s) {
+            continue;
+        }
+        let foot = [a[0] + s * ab[0], a[1] + s * ab[1], a[2] + s * ab[2]];
+        let la = s * dot3(ab, ab).sqrt();
+        let lb = (1.0 - s) * dot3(ab, ab).sqrt();
+        // the height at which atan(la/h) + atan(lb/h) is the angle asked for, by bisection
+        let (mut lo, mut hi) = (0.0f64, dist(p, foot));
+        for _ in 0..100 {
+            let h = 0.5 * (lo + hi);
+            if ((la / h).atan() + (lb / h).atan()).to_degrees() > angle_deg {
+                lo = h;
+            } else {
+                hi = h;
+            }
+        }
+        let r = hi / dist(p, foot);
+        let q = [0, 1, 2].map(|k| foot[k] + r * (p[k] - foot[k]));
+        let old = m.positions[v];
+        let before: Vec<[f64; 3]> = vf[v]
+            .iter()
+            .map(|&f| face_normal(&m.positions, m.faces[f]))
+            .collect();
+        m.positions[v] = q;
+        let flips = vf[v]
+            .iter()
+            .zip(&before)
+            .any(|(&f, nb)| dot3(face_normal(&m.positions, m.faces[f]), *nb) <= 0.0);
+        if flips {
+            m.positions[v] = old;
+            continue;
+        }
+        made += 1;
+        for &f in &vf[v] {
+            for &i in &m.faces[f] {
+                locked[i as usize] = true;
+            }
+        }
+    }
+}
+
+/// Cheap edge -> incident faces map, keys with the lower index first.
+fn edge_faces(faces: &[[u32; 3]]) -> HashMap<(u32, u32), Vec<usize>> {
+    let mut m: HashMap<(u32, u32), Vec<usize>> = HashMap::with_capacity(faces.len() * 3 / 2);
+    for (f, t) in faces.iter().enumerate() {
+        for c in 0..3 {
+            let (a, b) = (t[c], t[(c + 1) % 3]);
+            m.entry((a.min(b), a.max(b))).or_default().push(f);
+        }
+    }
+    m
+}
+
+fn dist(p: [f64; 3], q: [f64; 3]) -> f64 {
+    ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+}
+
+fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// The smallest cosine of the corners of face t (its widest corner's).
+fn min_corner_cos(pos: &[[f64; 3]], t: [u32; 3]) -> f64 {
+    (0..3)
+        .map(|c| {
+            let [a, b, d] = [t[c], t[(c + 1) % 3], t[(c + 2) % 3]].map(|i| pos[i as usize]);
+            let (u, v) = (
+                [b[0] - a[0], b[1] - a[1], b[2] - a[2]],
+                [d[0] - a[0], d[1] - a[1], d[2] - a[2]],
+            );
+            dot3(u, v) / (dot3(u, u) * dot3(v, v)).sqrt()
+        })
+        .fold(1.0, f64::min)
+}
+
+/// (b - a) x (c - a) of the face (a, b, c): the normal times twice the area.
+fn face_normal(pos: &[[f64; 3]], t: [u32; 3]) -> [f64; 3] {
+    let [a, b, c] = t.map(|i| pos[i as usize]);
+    let (u, v) = (
+        [b[0] - a[0], b[1] - a[1], b[2] - a[2]],
+        [c[0] - a[0], c[1] - a[1], c[2] - a[2]],
+    );
+    [
+        u[1] * v[2] - u[2] * v[1],
+        u[2] * v[0] - u[0] * v[2],
+        u[0] * v[1] - u[1] * v[0],
+    ]
+}
+
 /// Rotation matrix R = Rz * Ry * Rx.
 pub fn rotation(angles: [f64; 3]) -> [[f64; 3]; 3] {
     let (sx, cx) = angles[0].sin_cos();
@@ -243,5 +543,56 @@ mod tests {
         // V - E + F = 0 with E = 3F/2 for a closed triangle mesh
         let (v, f) = (m.positions.len() as i64, m.faces.len() as i64);
         assert_eq!(v - 3 * f / 2 + f, 0);
+    }
+
+    /// Every directed edge once and its reverse once: closed, manifold, consistently oriented.
+    fn closed_and_oriented(m: &TriMesh) -> bool {
+        let mut directed = std::collections::HashSet::new();
+        for f in &m.faces {
+            for c in 0..3 {
+                if !directed.insert((f[c], f[(c + 1) % 3])) {
+                    return false;
+                }
+            }
+        }
+        directed.iter().all(|&(a, b)| directed.contains(&(b, a)))
+    }
+
+    #[test]
+    fn nonuniform_resampling_keeps_a_closed_oriented_surface_and_spoils_its_triangles() {
+        let sphere = icosphere(3);
+        let mut s = BadShape {
+            foci: 3,
+            fine: 1e-8,
+            coarse: 0.3,
+            grade: 0.4,
+            passes: 28,
+            max_angle_deg: 175.0,
+            caps: 0,
+            cap_angle_deg: 0.0,
+        };
+        let q0 = crate::spectral::triangle_quality(&sphere.positions, &sphere.faces);
+        assert!(q0.max_angle_deg < 90.0 && q0.face_area_ratio < 3.0);
+        for caps in [0, 100] {
+            s.caps = caps;
+            s.cap_angle_deg = 179.0;
+            let bad = badly_shaped(&sphere, 7, &s);
+            assert!(closed_and_oriented(&bad));
+            // a sphere stays a sphere: V - E + F = 2, every vertex on or inside it
+            let (v, f) = (bad.positions.len() as i64, bad.faces.len() as i64);
+            assert_eq!(v - 3 * f / 2 + f, 2);
+            assert!(bad
+                .positions
+                .iter()
+                .all(|p| p.iter().map(|x| x * x).sum::<f64>() <= 1.0 + 1e-12));
+            let q = crate::spectral::triangle_quality(&bad.positions, &bad.faces);
+            assert!(q.face_area_ratio > 1e7, "{q:?}");
+            if caps == 0 {
+                assert!(q.max_angle_deg <= 175.0 + 1e-9, "{q:?}");
+            } else {
+                assert!(q.max_angle_deg >= 179.0 - 1e-6, "{q:?}");
+            }
+            assert_eq!(bad, badly_shaped(&sphere, 7, &s));
+        }
     }
 }

@@ -14,7 +14,8 @@
 //! - with the default subspace (2 x nev) it can return a duplicated eigenpair and drop one: the
 //!   subspace is `max_dim_factor` x nev (default 2.0), extra pairs are requested, and every result is
 //!   checked for duplicates (M-inner products), M-orthonormality and residuals; on failure it retries
-//!   with a bigger subspace, another start vector and another shift.
+//!   with a bigger subspace, more restarts, another start vector and another shift
+//!   ([`eigenbasis_attempts`] records each run).
 //! - a shift very close to zero (scipy's -1e-8) leaves residuals ~1e-3: the default shift is -0.01,
 //!   given for a unit-area shape and scaled by 1/area, so results do not depend on the shape's scale.
 //!
@@ -35,6 +36,7 @@ use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::{SparseColMat, Triplet};
 use faer::{Col, Conj, Mat, MatMut, MatRef, Par, Side};
 use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
 
 /// Options of the shift-invert eigensolver.
 #[derive(Clone, Debug, PartialEq)]
@@ -265,12 +267,68 @@ impl LinOp<f64> for ShiftInvert<'_> {
 /// problem) the eigenproblem is solved densely.
 const DENSE_LIMIT: usize = 400;
 
+/// Largest accepted relative residual ([`residual_max`]) of a returned eigenbasis.
+pub const RESIDUAL_TOL: f64 = 1e-8;
+
+/// One run of the eigensolver: its settings and how it ended.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EigenAttempt {
+    /// Krylov subspace size (vectors); for the dense solver, the problem's dimension.
+    pub subspace: usize,
+    /// The shift on a unit-area shape (0 for the dense solver).
+    pub shift: f64,
+    /// Seed of the start vector.
+    pub seed: u64,
+    /// Thick restarts allowed.
+    pub max_restarts: usize,
+    /// Largest relative residual of the result, when the run returned one.
+    pub residual: Option<f64>,
+    /// Why the run was refused, when it was.
+    pub error: Option<String>,
+    pub ms: f64,
+}
+
+/// How many solver runs [`eigenbasis_attempts`] makes at most, in the order of [`RETRIES`].
+pub const MAX_ATTEMPTS: usize = RETRIES.len();
+
+/// The retry schedule after a refused run: (subspace factor multiplier, shift multiplier, restart
+/// multiplier, seed). The first entry is the plain run.
+const RETRIES: [(f64, f64, usize, u64); 4] = [
+    (1.0, 1.0, 1, 0),
+    (1.4, 2.0, 2, 1),
+    (2.0, 0.5, 2, 2),
+    (2.5, 4.0, 4, 3),
+];
+
 /// The k smallest eigenpairs of W phi = lambda M phi (see the module documentation for the method).
 /// Deterministic: the Krylov start vector comes from a fixed seed.
 pub fn eigenbasis(
     stiffness: &SparseColMat<usize, f64>,
     mass: &[f64],
     opts: &EigenOptions,
+) -> Result<Eigenbasis, SpectralError> {
+    eigenbasis_attempts(stiffness, mass, opts, MAX_ATTEMPTS).0
+}
+
+/// [`eigenbasis`] with at most `max_attempts` runs of the retry schedule (a bigger subspace, more
+/// restarts, another shift and start vector after each refused run), and the record of each run.
+pub fn eigenbasis_attempts(
+    stiffness: &SparseColMat<usize, f64>,
+    mass: &[f64],
+    opts: &EigenOptions,
+    max_attempts: usize,
+) -> (Result<Eigenbasis, SpectralError>, Vec<EigenAttempt>) {
+    let mut record = Vec::new();
+    let r = eigenbasis_recorded(stiffness, mass, opts, max_attempts.max(1), &mut record);
+    (r, record)
+}
+
+fn eigenbasis_recorded(
+    stiffness: &SparseColMat<usize, f64>,
+    mass: &[f64],
+    opts: &EigenOptions,
+    max_attempts: usize,
+    record: &mut Vec<EigenAttempt>,
 ) -> Result<Eigenbasis, SpectralError> {
     let n = stiffness.nrows();
     if stiffness.ncols() != n || mass.len() != n {
@@ -309,21 +367,49 @@ pub fn eigenbasis(
     let nev = (opts.k + opts.extra).min(n) - n_comp.min(opts.k);
     let max_dim = (opts.max_dim_factor * nev as f64).ceil() as usize;
     if n <= DENSE_LIMIT || max_dim + n_comp + 2 >= n {
-        return dense_eigenbasis(stiffness, mass, opts.k);
+        let t = std::time::Instant::now();
+        let r = dense_eigenbasis(stiffness, mass, opts.k);
+        record.push(EigenAttempt {
+            subspace: n,
+            shift: 0.0,
+            seed: 0,
+            max_restarts: 0,
+            residual: r.as_ref().ok().map(|b| residual_max(stiffness, mass, b)),
+            error: r.as_ref().err().map(|e| e.to_string()),
+            ms: t.elapsed().as_secs_f64() * 1e3,
+        });
+        return r;
     }
     let area: f64 = mass.iter().sum();
     let mut last_err = String::new();
-    // attempts: (subspace factor multiplier, shift multiplier, seed)
-    let attempts = [(1.0, 1.0, 0u64), (1.4, 2.0, 1), (2.0, 0.5, 2)];
-    for &(dim_mul, sigma_mul, seed) in &attempts {
+    for &(dim_mul, sigma_mul, restart_mul, seed) in RETRIES.iter().take(max_attempts) {
+        let t = std::time::Instant::now();
         let sigma = opts.sigma * sigma_mul / area;
         let max_dim =
             ((opts.max_dim_factor * dim_mul * nev as f64).ceil() as usize).min(n - n_comp - 1);
-        match shift_invert_attempt(
-            stiffness, mass, &comp, n_comp, opts, nev, max_dim, sigma, seed,
-        ) {
-            Ok(b) => return Ok(b),
-            Err(e) => last_err = e,
+        let run_opts = EigenOptions {
+            max_restarts: opts.max_restarts * restart_mul,
+            ..opts.clone()
+        };
+        let r = shift_invert_attempt(
+            stiffness, mass, &comp, n_comp, &run_opts, nev, max_dim, sigma, seed,
+        );
+        let (residual, error) = match &r {
+            Ok((_, res)) => (Some(*res), None),
+            Err((e, res)) => (*res, Some(e.clone())),
+        };
+        record.push(EigenAttempt {
+            subspace: max_dim,
+            shift: opts.sigma * sigma_mul,
+            seed,
+            max_restarts: run_opts.max_restarts,
+            residual,
+            error,
+            ms: t.elapsed().as_secs_f64() * 1e3,
+        });
+        match r {
+            Ok((b, _)) => return Ok(b),
+            Err((e, _)) => last_err = e,
         }
     }
     Err(SpectralError::NoConvergence(last_err))
@@ -340,7 +426,7 @@ fn shift_invert_attempt(
     max_dim: usize,
     sigma: f64,
     seed: u64,
-) -> Result<Eigenbasis, String> {
+) -> Result<(Eigenbasis, f64), (String, Option<f64>)> {
     let n = mass.len();
     let par = if opts.parallel {
         Par::rayon(0)
@@ -363,7 +449,7 @@ fn shift_invert_attempt(
         }
     }
     let a = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trip)
-        .map_err(|e| format!("{e:?}"))?;
+        .map_err(|e| (format!("{e:?}"), None))?;
     let symbolic = factorize_symbolic_cholesky(
         a.symbolic(),
         Side::Lower,
@@ -373,11 +459,11 @@ fn shift_invert_attempt(
             ..Default::default()
         },
     )
-    .map_err(|e| format!("symbolic Cholesky: {e:?}"))?;
+    .map_err(|e| (format!("symbolic Cholesky: {e:?}"), None))?;
     let mut l_values = vec![0.0f64; symbolic.len_val()];
     {
         let req = symbolic.factorize_numeric_llt_scratch::<f64>(par, Default::default());
-        let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory".to_string())?;
+        let mut mem = MemBuffer::try_new(req).map_err(|_| ("out of memory".to_string(), None))?;
         symbolic
             .factorize_numeric_llt(
                 &mut l_values,
@@ -389,8 +475,11 @@ fn shift_invert_attempt(
                 Default::default(),
             )
             .map_err(|e| {
-                format!(
-                    "W - sigma M is not positive definite (is W positive semi-definite?): {e:?}"
+                (
+                    format!(
+                        "W - sigma M is not positive definite (is W positive semi-definite?): {e:?}"
+                    ),
+                    None,
                 )
             })?;
     }
@@ -428,8 +517,9 @@ fn shift_invert_attempt(
         seed,
     );
     if got < opts.k.saturating_sub(n_comp) {
-        return Err(format!(
-            "{got} of {nev} Ritz pairs converged (subspace {max_dim}, shift {sigma:e})"
+        return Err((
+            format!("{got} of {nev} Ritz pairs converged (subspace {max_dim}, shift {sigma:e})"),
+            None,
         ));
     }
     // assemble: exact null pairs, then lambda = sigma + 1/nu, phi = M^{-1/2} y
@@ -440,8 +530,9 @@ fn shift_invert_attempt(
     for j in 0..got {
         let nu = nus[j];
         if !(nu > 0.0) {
-            return Err(format!(
-                "non-positive Ritz value {nu:e}: W is not positive semi-definite"
+            return Err((
+                format!("non-positive Ritz value {nu:e}: W is not positive semi-definite"),
+                None,
             ));
         }
         pairs.push((
@@ -457,16 +548,22 @@ fn shift_invert_attempt(
     let basis = Eigenbasis { values, vectors };
     // checks: duplicates / orthonormality, then residuals
     let ortho = orthonormality_max(mass, &basis);
+    let res = residual_max(stiffness, mass, &basis);
     if ortho > 1e-8 {
-        return Err(format!(
-            "eigenvectors are not M-orthonormal (max |Phi^T M Phi - I| = {ortho:e}): duplicated eigenpair"
+        return Err((
+            format!(
+                "eigenvectors are not M-orthonormal (max |Phi^T M Phi - I| = {ortho:e}): duplicated eigenpair"
+            ),
+            Some(res),
         ));
     }
-    let res = residual_max(stiffness, mass, &basis);
-    if res > 1e-8 {
-        return Err(format!("relative residual {res:e} above 1e-8"));
+    if res > RESIDUAL_TOL {
+        return Err((
+            format!("relative residual {res:e} above {RESIDUAL_TOL:e}"),
+            Some(res),
+        ));
     }
-    Ok(basis)
+    Ok((basis, res))
 }
 
 /// Dense fallback for small problems: the symmetric matrix M^{-1/2} W M^{-1/2}, fully diagonalised.

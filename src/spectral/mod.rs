@@ -27,6 +27,7 @@ pub mod export;
 pub mod heat;
 pub mod laplacian;
 pub mod orientation_op;
+pub mod quality;
 pub mod robust;
 
 pub use eigen::{eigenbasis, orthonormality_max, residual_max, EigenOptions, Eigenbasis};
@@ -35,6 +36,7 @@ pub use heat::{
     LowRankHeatKernel,
 };
 pub use laplacian::{cotan_stiffness, lumped_mass};
+pub use quality::{triangle_quality, TriangleQuality};
 pub use robust::robust_laplacian;
 
 /// Everything that can go wrong while building a Laplacian or solving its eigenproblem.
