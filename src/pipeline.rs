@@ -64,6 +64,8 @@ pub struct Report {
     pub eigen_attempts: Vec<SolveAttempt>,
     /// Shape figures of the processing mesh's triangles.
     pub triangle_quality: TriangleQuality,
+    /// [`residual_floor_estimate`] of the first Laplacian tried.
+    pub residual_floor_estimate: f64,
     pub eigenvalues: Vec<f64>,
     /// max over pairs of ||W phi - lambda M phi|| / ||M phi||, relative to max(1, lambda).
     pub eigen_residual_max: f64,
@@ -81,15 +83,19 @@ pub struct SolveAttempt {
     pub run: EigenAttempt,
 }
 
-/// Triangles this poorly shaped make the default skip the cotangent retries after a refused
-/// first run and go to the robust Laplacian (docs/RESULTS.md, "Badly shaped meshes").
-pub const POOR_MAX_ANGLE_DEG: f64 = 170.0;
-/// See [`POOR_MAX_ANGLE_DEG`]: the same for the ratio of largest to smallest triangle area.
-pub const POOR_FACE_AREA_RATIO: f64 = 1e6;
+/// The relative residual the cotangent eigenbasis cannot get below, estimated from the operator's
+/// scales: FLOOR_CONSTANT x max |W_ij| x sqrt(max M_ii / min M_ii). The constant is the median of
+/// the measured ratio on badly resampled FAUST scans (docs/RESULTS.md, "Badly shaped meshes":
+/// 0.3e-15 .. 2.2e-15).
+pub const FLOOR_CONSTANT: f64 = 1.1e-15;
 
-/// Whether triangles are shaped poorly enough for [`POOR_MAX_ANGLE_DEG`] / [`POOR_FACE_AREA_RATIO`].
-pub fn poorly_shaped(q: &TriangleQuality) -> bool {
-    q.max_angle_deg > POOR_MAX_ANGLE_DEG || q.face_area_ratio > POOR_FACE_AREA_RATIO
+/// [`FLOOR_CONSTANT`]'s estimate for a stiffness matrix and lumped mass.
+pub fn residual_floor_estimate(stiffness: &SparseColMat<usize, f64>, mass: &[f64]) -> f64 {
+    let w = stiffness.val().iter().fold(0.0f64, |a, x| a.max(x.abs()));
+    let (lo, hi) = mass.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &m| {
+        (lo.min(m), hi.max(m))
+    });
+    FLOOR_CONSTANT * w * (hi / lo).sqrt()
 }
 
 type Operator = (SparseColMat<usize, f64>, Vec<f64>);
@@ -123,8 +129,8 @@ struct Solved {
 
 /// The eigenbasis with escalation: the first Laplacian through the solver's retry schedule (a
 /// bigger subspace, more restarts, other shifts). When `auto` (no Laplacian asked for) and the first
-/// is the cotangent one, a refused run falls back to the robust Laplacian: at once for poorly
-/// shaped triangles ([`poorly_shaped`]), after the retries otherwise. An explicitly asked-for
+/// is the cotangent one, a refused run falls back to the robust Laplacian: at once when the
+/// [`residual_floor_estimate`] is above the tolerance, after the retries otherwise. An explicitly asked-for
 /// Laplacian gets the retries only, then an error that names the other way.
 fn solve_escalating(
     first: (LaplacianKind, Operator),
@@ -136,7 +142,9 @@ fn solve_escalating(
     let (kind, operator) = first;
     let mut attempts = Vec::new();
     let escalate = auto && kind == LaplacianKind::Cotan;
-    let poor = poorly_shaped(quality);
+    let floor = residual_floor_estimate(&operator.0, &operator.1);
+    // retries cannot beat a floor above the tolerance: go to the robust Laplacian at once
+    let poor = floor > eigen::RESIDUAL_TOL;
     let budget = if escalate && poor {
         1
     } else {
@@ -160,7 +168,7 @@ fn solve_escalating(
         Err(e) => e,
     };
     let shape_note = format!(
-        "largest triangle angle {:.1} degrees, triangle areas {:.1e} apart",
+        "largest triangle angle {:.1} degrees, triangle areas {:.1e} apart, residual floor estimated at {floor:.1e}",
         quality.max_angle_deg, quality.face_area_ratio
     );
     if !escalate {
@@ -177,7 +185,7 @@ fn solve_escalating(
         )));
     }
     let why = if poor {
-        format!("cotangent eigensolve refused ({err}) on poorly shaped triangles ({shape_note})")
+        format!("cotangent eigensolve refused ({err}) on poorly shaped triangles, retries skipped ({shape_note})")
     } else {
         format!(
             "cotangent eigensolve refused after {} runs ({err}; {shape_note})",
@@ -295,6 +303,7 @@ pub fn preprocess_at_area(
         });
     let operator = build_operator(kind, &mesh, params.mass)?;
     let quality = triangle_quality(&mesh.positions, &mesh.faces);
+    let floor = residual_floor_estimate(&operator.0, &operator.1);
     timings.laplacian = ms(t);
 
     // The eigenbasis and SHOT are independent. The eigensolver's sparse solves run on one thread,
@@ -371,6 +380,7 @@ pub fn preprocess_at_area(
         laplacian_fallback: fallback,
         eigen_attempts: attempts,
         triangle_quality: quality,
+        residual_floor_estimate: floor,
         eigenvalues: basis.values.clone(),
         eigen_residual_max,
         orthonormality_max,

@@ -28,7 +28,8 @@ pub struct PreprocessParams {
     pub vertex_budget: usize,
     /// SHOT support radius as a fraction of sqrt(area) (on the unit-area shape: the radius itself).
     pub shot_radius: f64,
-    /// `None`: cotangent, or robust when validation finds non-manifold elements.
+    /// `None`: cotangent, or robust when validation finds non-manifold elements or the cotangent
+    /// eigenbasis is refused ([`crate::pipeline`]); the one used is [`Shape::laplacian`].
     pub laplacian: Option<LaplacianKind>,
     pub mass: MassKind,
 }

@@ -86,7 +86,8 @@ fn badly_shaped_sphere_is_refused_by_cotan_and_preprocessed_by_default() {
         .as_deref()
         .unwrap()
         .contains("poorly shaped"));
-    // poorly shaped: one cotangent run, then the robust Laplacian
+    // a floor estimate above the tolerance: one cotangent run, then the robust Laplacian
+    assert!(report.residual_floor_estimate > 1e-8);
     let a = &report.eigen_attempts;
     assert_eq!(a[0].laplacian, LaplacianKind::Cotan);
     assert!(a[0].run.error.is_some() && a.len() >= 2);
@@ -139,6 +140,7 @@ fn well_shaped_meshes_are_solved_at_the_first_run_as_before() {
     assert_eq!(report.laplacian, LaplacianKind::Cotan);
     assert!(report.laplacian_fallback.is_none());
     assert_eq!(report.eigen_attempts.len(), 1);
+    assert!(report.residual_floor_estimate < 1e-11);
     let run = &report.eigen_attempts[0].run;
     assert_eq!((run.seed, run.error.as_ref()), (0, None));
     assert!(run.residual.unwrap() < 1e-8);
@@ -176,6 +178,7 @@ fn preprocess_command_reports_the_fallback_and_refuses_explicit_cotan() {
     assert_eq!(a.last().unwrap()["laplacian"], "robust");
     assert!(a.last().unwrap()["residual"].as_f64().unwrap() < 1e-8);
     assert!(v["triangle_quality"]["max_angle_deg"].as_f64().unwrap() > 170.0);
+    assert!(v["residual_floor_estimate"].as_f64().unwrap() > 1e-8);
     let o = bin()
         .args([
             "preprocess",

@@ -9,8 +9,10 @@ use std::path::{Path, PathBuf};
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum LaplacianArg {
-    /// Cotangent, or robust when validation finds non-manifold elements.
+    /// Cotangent, or robust when validation finds non-manifold elements or the cotangent
+    /// eigenbasis is refused (badly shaped triangles).
     Auto,
+    /// Cotangent only: retries the eigensolver, then fails.
     Cotan,
     Robust,
 }
