@@ -84,9 +84,8 @@ pub struct SolveAttempt {
 }
 
 /// The relative residual the cotangent eigenbasis cannot get below, estimated from the operator's
-/// scales: FLOOR_CONSTANT x max |W_ij| x sqrt(max M_ii / min M_ii). The constant is the median of
-/// the measured ratio on badly resampled FAUST scans (docs/RESULTS.md, "Badly shaped meshes":
-/// 0.3e-15 .. 2.2e-15).
+/// scales: FLOOR_CONSTANT x max |W_ij| x sqrt(max M_ii / min M_ii). The constant is the median
+/// ratio measured on badly resampled FAUST scans (docs/RESULTS.md, "Badly shaped meshes").
 pub const FLOOR_CONSTANT: f64 = 1.1e-15;
 
 /// [`FLOOR_CONSTANT`]'s estimate for a stiffness matrix and lumped mass.
