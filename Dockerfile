@@ -3,8 +3,9 @@
 #   docker build -t heatcorr .
 #   docker run --rm -p 8080:8080 -v heatcorr-data:/var/lib/heatcorr heatcorr
 #
-# Build stage: the CI script (.ci/run: cargo test) unless RUN_TESTS=false, then the release binary.
-# Tests that need ../shared/data skip cleanly inside the image.
+# Build stage: `cargo test --locked` unless RUN_TESTS=false, then the release binary (stripped).
+# Tests that need ../shared/data, python3 with numpy or chromium skip with a visible line inside the
+# image (CI=true is not set there; .ci/run, which installs them, is the CI of record).
 FROM rust:1.95-bookworm AS build
 ARG RUN_TESTS=true
 WORKDIR /src
@@ -17,11 +18,13 @@ COPY openapi.yaml ./openapi.yaml
 # tests/readme.rs runs the README's recipes; .ci/run pip-installs the Python client
 COPY README.md ./README.md
 COPY clients ./clients
-RUN if [ "$RUN_TESTS" = "true" ]; then ./.ci/run; fi
+RUN if [ "$RUN_TESTS" = "true" ]; then cargo test --locked; fi
 RUN cargo build --release --locked --bin heatcorr
 
 # Runtime stage: Debian slim, a non-root user, the shipped model inside, the data directory a volume.
 FROM debian:bookworm-slim
+LABEL org.opencontainers.image.title="heatcorr" \
+      org.opencontainers.image.description="Dense vertex-to-vertex correspondences between 3D meshes (FM-Net trained with heat kernels)"
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/heatcorr --shell /usr/sbin/nologin heatcorr \
     && mkdir -p /var/lib/heatcorr /opt/heatcorr \
     && chown heatcorr:heatcorr /var/lib/heatcorr
@@ -36,6 +39,7 @@ WORKDIR /var/lib/heatcorr
 VOLUME ["/var/lib/heatcorr"]
 EXPOSE 8080
 STOPSIGNAL SIGTERM
+# readiness at HEATCORR_ADDR's port (0.0.0.0 probed on loopback), so changing the address keeps it right
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 CMD ["heatcorr", "healthcheck"]
 ENTRYPOINT ["heatcorr"]
 CMD ["serve"]

@@ -25,14 +25,12 @@ struct Cli {
 enum Command {
     /// Run the HTTP service (embedded SQLite, the shipped model).
     Serve(heatcorr::service::ServeConfig),
-    /// Exit 0 when the service answers /healthz (the container's HEALTHCHECK).
+    /// Exit 0 when the service is ready (the container's HEALTHCHECK): 2xx from /readyz at the
+    /// address the server listens on (`HEATCORR_ADDR`, an unspecified host probed on loopback).
     Healthcheck {
-        #[arg(
-            long,
-            env = "HEATCORR_HEALTHCHECK_URL",
-            default_value = "http://127.0.0.1:8080/healthz"
-        )]
-        url: String,
+        /// The URL to probe instead [default: http://<HEATCORR_ADDR>/readyz].
+        #[arg(long, env = "HEATCORR_HEALTHCHECK_URL")]
+        url: Option<String>,
     },
     /// Repair, normalise, simplify and preprocess a mesh (eigenbasis, SHOT).
     Preprocess(cli::preprocess::PreprocessArgs),
@@ -73,7 +71,11 @@ fn main() -> ExitCode {
                 rt.block_on(heatcorr::service::run(cfg))
                     .map_err(|e| e.to_string())
             }),
-        Command::Healthcheck { url } => heatcorr::service::healthcheck(&url),
+        Command::Healthcheck { url } => {
+            let addr = std::env::var("HEATCORR_ADDR").ok();
+            let url = url.unwrap_or_else(|| heatcorr::service::readiness_url(addr.as_deref()));
+            heatcorr::service::healthcheck(&url)
+        }
         Command::Preprocess(args) => cli::preprocess::run(args),
         Command::Train(args) => cli::train::run(args),
         Command::Match(args) => cli::match_cmd::run(args),

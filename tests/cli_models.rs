@@ -253,8 +253,29 @@ fn serve_from_an_empty_directory_lists_the_built_in_default() {
         }
         std::thread::sleep(Duration::from_millis(100));
     }
+    // the container's HEALTHCHECK: readiness at the address the server was given (an unspecified
+    // host probed on loopback), and a clear failure where nothing listens
+    let health = |addr: &str| {
+        bin_in(&tmp.0)
+            .arg("healthcheck")
+            .env("HEATCORR_ADDR", addr)
+            .env_remove("HEATCORR_HEALTHCHECK_URL")
+            .output()
+            .unwrap()
+    };
+    let start = Instant::now();
+    while !health(&format!("0.0.0.0:{port}")).status.success() {
+        assert!(start.elapsed() < Duration::from_secs(30), "never ready");
+        std::thread::sleep(Duration::from_millis(100));
+    }
     let _ = child.kill();
     let _ = child.wait();
+    let down = health(&format!("127.0.0.1:{port}"));
+    assert!(!down.status.success());
+    assert_eq!(
+        String::from_utf8_lossy(&down.stderr).trim().lines().count(),
+        1
+    );
     let models = models.expect("the server answers GET /v1/models");
     let list = models["models"].as_array().expect("a model list");
     let ids: Vec<&str> = list.iter().filter_map(|m| m["id"].as_str()).collect();

@@ -91,6 +91,21 @@ async fn shutdown_signal() {
 
 /// `heatcorr healthcheck`: GET `url` (default `http://127.0.0.1:8080/healthz`) with a plain TCP
 /// HTTP/1.1 client and succeed on a 2xx status. Needs no tools in the container.
+/// The readiness URL of a server listening on `addr` (`host:port`, default 127.0.0.1:8080); an
+/// unspecified host (0.0.0.0, [::]) is probed on the loopback address of its family.
+pub fn readiness_url(addr: Option<&str>) -> String {
+    let addr = addr
+        .map(str::trim)
+        .filter(|a| !a.is_empty())
+        .unwrap_or("127.0.0.1:8080");
+    let hostport = match addr.rsplit_once(':') {
+        Some(("0.0.0.0", port)) => format!("127.0.0.1:{port}"),
+        Some(("[::]", port)) => format!("[::1]:{port}"),
+        _ => addr.to_string(),
+    };
+    format!("http://{hostport}/readyz")
+}
+
 pub fn healthcheck(url: &str) -> Result<(), String> {
     use std::io::{Read, Write};
     let rest = url
@@ -134,4 +149,22 @@ pub fn healthcheck(url: &str) -> Result<(), String> {
         }
     }
     Err(last)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_readiness_url_follows_the_listen_address() {
+        use super::readiness_url;
+        assert_eq!(readiness_url(None), "http://127.0.0.1:8080/readyz");
+        assert_eq!(
+            readiness_url(Some("0.0.0.0:9000")),
+            "http://127.0.0.1:9000/readyz"
+        );
+        assert_eq!(readiness_url(Some("[::]:9000")), "http://[::1]:9000/readyz");
+        assert_eq!(
+            readiness_url(Some("10.1.2.3:81")),
+            "http://10.1.2.3:81/readyz"
+        );
+    }
 }
