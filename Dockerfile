@@ -1,3 +1,4 @@
+# syntax=docker/dockerfile:1
 # heatcorr service image (not built in the development environment: no container engine there).
 #
 #   docker build -t heatcorr .
@@ -18,8 +19,13 @@ COPY openapi.yaml ./openapi.yaml
 # tests/readme.rs runs the README's recipes; .ci/run pip-installs the Python client
 COPY README.md ./README.md
 COPY clients ./clients
-RUN if [ "$RUN_TESTS" = "true" ]; then cargo test --locked; fi
-RUN cargo build --release --locked --bin heatcorr
+# the registry and the target directory are cache mounts: a source change rebuilds the crate, not
+# every dependency
+RUN --mount=type=cache,target=/usr/local/cargo/registry \
+    --mount=type=cache,target=/src/target \
+    if [ "$RUN_TESTS" = "true" ]; then cargo test --locked; fi \
+    && cargo build --release --locked --bin heatcorr \
+    && cp target/release/heatcorr /usr/local/bin/heatcorr
 
 # Runtime stage: Debian slim, a non-root user, the shipped model inside, the data directory a volume.
 FROM debian:bookworm-slim
@@ -28,7 +34,7 @@ LABEL org.opencontainers.image.title="heatcorr" \
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/heatcorr --shell /usr/sbin/nologin heatcorr \
     && mkdir -p /var/lib/heatcorr /opt/heatcorr \
     && chown heatcorr:heatcorr /var/lib/heatcorr
-COPY --from=build /src/target/release/heatcorr /usr/local/bin/heatcorr
+COPY --from=build /usr/local/bin/heatcorr /usr/local/bin/heatcorr
 COPY --from=build /src/models /opt/heatcorr/models
 ENV HEATCORR_ADDR=0.0.0.0:8080 \
     HEATCORR_DATA_DIR=/var/lib/heatcorr \
