@@ -43,6 +43,20 @@ components:
       required: false
       description: "the map's form, instead of Accept: json or npy (for clients that cannot set headers)"
       schema: {type: string, enum: [json, npy]}
+    Limit:
+      name: limit
+      in: query
+      required: false
+      description: "the page's size: 1 to 1000 (default 100); 422 outside it"
+      schema: {type: integer, minimum: 1, maximum: 1000, default: 100}
+    Cursor:
+      name: cursor
+      in: query
+      required: false
+      description: >-
+        opaque: the `next_cursor` of the page before (none: the first page). Pages follow the list's
+        stable order (creation order) over what the caller may see; 422 for a cursor this list did not make
+      schema: {type: string}
     RequestId:
       name: x-request-id
       in: header
@@ -103,9 +117,10 @@ components:
         updated_at: {type: string}
     MeshList:
       type: object
-      required: [meshes]
+      required: [meshes, next_cursor]
       properties:
         meshes: {type: array, items: {$ref: "#/components/schemas/Mesh"}}
+        next_cursor: {type: [string, "null"], description: "the cursor of the next page; null on the last page"}
     CorrespondenceRequest:
       type: object
       required: [source, target]
@@ -267,7 +282,7 @@ components:
             (plain least squares). 422 outside 0..10000
     TrainingJob:
       type: object
-      required: [id, status, iteration, iterations, t, loss_history, iterations_per_second, eta_seconds, model, error]
+      required: [id, status, iteration, iterations, t, loss_summary, iterations_per_second, eta_seconds, model, error]
       properties:
         id: {type: string}
         status: {type: string, enum: [queued, running, succeeded, failed, cancelled]}
@@ -277,7 +292,11 @@ components:
         loss_history:
           type: array
           items: {type: array, items: {type: number}}
-          description: "[[iteration, loss], ...]"
+          description: >-
+            the whole history, [[iteration, loss], ...]: in one job's GET, the answer to a submission or
+            a cancel, and events asked for with `?history=full`; lists and progress events carry
+            `loss_summary` only (the history grows with the run: 250 kB at 10k iterations)
+        loss_summary: {$ref: "#/components/schemas/LossSummary"}
         iterations_per_second: {type: [number, "null"]}
         eta_seconds: {type: [number, "null"]}
         model: {type: [string, "null"]}
@@ -288,11 +307,20 @@ components:
         started_at: {type: [string, "null"]}
         finished_at: {type: [string, "null"]}
         spec: {$ref: "#/components/schemas/TrainingRequest"}
+    LossSummary:
+      type: object
+      description: a bounded summary of the loss history, its size independent of the run's length
+      required: [points, recent, downsampled]
+      properties:
+        points: {type: integer, description: how many entries the whole history has}
+        recent: {type: array, items: {type: array, items: {type: number}}, description: "the last 100 [iteration, loss] entries"}
+        downsampled: {type: array, items: {type: array, items: {type: number}}, description: "at most 200 entries evenly spaced over the whole history, its first and last included"}
     TrainingJobList:
       type: object
-      required: [jobs]
+      required: [jobs, next_cursor]
       properties:
         jobs: {type: array, items: {$ref: "#/components/schemas/TrainingJob"}}
+        next_cursor: {type: [string, "null"], description: "the cursor of the next page; null on the last page"}
     Model:
       type: object
       required: [id, default, source, card]
@@ -308,10 +336,11 @@ components:
         card: {type: object, description: "the model card (card.json): architecture, k, preprocessing, the training run (train; train.init, when present, is the model the run started from: its weights' SHA-256 and its own run), the weights' digests"}
     ModelList:
       type: object
-      required: [models, default]
+      required: [models, default, next_cursor]
       properties:
         models: {type: array, items: {$ref: "#/components/schemas/Model"}}
         default: {type: [string, "null"]}
+        next_cursor: {type: [string, "null"], description: "the cursor of the next page; null on the last page"}
   responses:
     BadRequest:
       description: malformed request (unreadable JSON or multipart)
@@ -423,8 +452,10 @@ paths:
         "501": {$ref: "#/components/responses/NotImplemented"}
     get:
       operationId: listMeshes
+      parameters: [{$ref: "#/components/parameters/Limit"}, {$ref: "#/components/parameters/Cursor"}]
       responses:
-        "200": {description: all meshes, content: {application/json: {schema: {$ref: "#/components/schemas/MeshList"}}}}
+        "200": {description: a page of the meshes, content: {application/json: {schema: {$ref: "#/components/schemas/MeshList"}}}}
+        "422": {$ref: "#/components/responses/Unprocessable"}
   /v1/meshes/{id}:
     parameters: [{$ref: "#/components/parameters/Id"}]
     get:
@@ -545,8 +576,10 @@ paths:
         "501": {$ref: "#/components/responses/NotImplemented"}
     get:
       operationId: listTrainingJobs
+      parameters: [{$ref: "#/components/parameters/Limit"}, {$ref: "#/components/parameters/Cursor"}]
       responses:
-        "200": {description: all training jobs, content: {application/json: {schema: {$ref: "#/components/schemas/TrainingJobList"}}}}
+        "200": {description: a page of the training jobs, content: {application/json: {schema: {$ref: "#/components/schemas/TrainingJobList"}}}}
+        "422": {$ref: "#/components/responses/Unprocessable"}
   /v1/training-jobs/{id}:
     parameters: [{$ref: "#/components/parameters/Id"}]
     get:
@@ -561,6 +594,11 @@ paths:
         in: header
         required: false
         schema: {type: string}
+      - name: history
+        in: query
+        required: false
+        description: "summary (the default): events carry loss_summary only; full: also the whole loss_history"
+        schema: {type: string, enum: [summary, full], default: summary}
     get:
       operationId: trainingJobEvents
       summary: a continuous stream of server-sent events (progress, end) carrying the TrainingJob view
@@ -576,6 +614,7 @@ paths:
         "200": {description: the event stream, content: {text/event-stream: {schema: {type: string}}}}
         "204": {description: the client has seen the terminal state}
         "404": {$ref: "#/components/responses/NotFound"}
+        "422": {$ref: "#/components/responses/Unprocessable"}
   /v1/training-jobs/{id}/cancel:
     parameters: [{$ref: "#/components/parameters/Id"}]
     post:
@@ -589,8 +628,10 @@ paths:
   /v1/models:
     get:
       operationId: listModels
+      parameters: [{$ref: "#/components/parameters/Limit"}, {$ref: "#/components/parameters/Cursor"}]
       responses:
-        "200": {description: the registry, content: {application/json: {schema: {$ref: "#/components/schemas/ModelList"}}}}
+        "200": {description: a page of the registry, content: {application/json: {schema: {$ref: "#/components/schemas/ModelList"}}}}
+        "422": {$ref: "#/components/responses/Unprocessable"}
   /v1/models/{id}:
     parameters: [{$ref: "#/components/parameters/Id"}]
     get:

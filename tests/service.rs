@@ -3463,3 +3463,301 @@ fn oversized_multipart_is_413_and_echoed_input_is_cut() {
     );
     srv.stop();
 }
+
+/// Every page of a list route for `token`, `limit` rows a page, following `next_cursor` to its end:
+/// the ids in order, each page checked against `schema`.
+fn all_pages(
+    c: &Client,
+    srv: &TestServer,
+    path: &str,
+    field: &str,
+    schema: &str,
+    token: &str,
+    limit: usize,
+) -> Vec<String> {
+    let (mut ids, mut cursor) = (Vec::new(), None::<String>);
+    for _ in 0..100 {
+        let mut url = format!("{path}?limit={limit}");
+        if let Some(cur) = &cursor {
+            url.push_str(&format!("&cursor={cur}"));
+        }
+        let v = ok_json(
+            c.get(srv.url(&url)).bearer_auth(token).send().unwrap(),
+            200,
+            schema,
+        );
+        let rows = v[field].as_array().unwrap();
+        assert!(rows.len() <= limit, "{url}: {v}");
+        ids.extend(rows.iter().map(|r| r["id"].as_str().unwrap().to_string()));
+        match v["next_cursor"].as_str() {
+            Some(next) => {
+                assert_eq!(rows.len(), limit, "a page before the last is full: {v}");
+                // opaque, and naming no other tenant's rows
+                assert!(!next.contains("beta") && !next.contains("acme"), "{next}");
+                cursor = Some(next.to_string());
+            }
+            None => {
+                assert!(v["next_cursor"].is_null(), "{v}");
+                return ids;
+            }
+        }
+    }
+    panic!("{path}: more than 100 pages");
+}
+
+#[test]
+fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
+    let (data, models) = (temp_dir("page-data"), temp_dir("page-models"));
+    shipped_model(&models, "plain");
+    let mut s = settings(&data, &models);
+    tenant_settings(&mut s);
+    let srv = start_with_counting(s);
+    let c = client();
+    let store = &srv.server.as_ref().unwrap().app().store;
+    // interleaved rows of two tenants, some within one millisecond (the order breaks ties by id)
+    let (mut acme_meshes, mut acme_jobs, mut acme_models) = (vec![], vec![], vec![]);
+    for i in 0..7 {
+        let (a, b) = (format!("acme-m{i}"), format!("beta-m{i}"));
+        ready_mesh_row_of(&srv, &a, "acme");
+        ready_mesh_row_of(&srv, &b, "beta");
+        acme_meshes.push(a);
+        for tenant in ["acme", "beta"] {
+            let id = format!("{tenant}-j{i}");
+            let spec = json!({"meshes": ["acme-m0", "acme-m0"], "loss": "heat", "iterations": 100,
+                              "schedule": [{"from_iteration": 0, "t": 0.1}],
+                              "vertices_per_step": 1500, "learning_rate": 0.001, "seed": 1});
+            let job = heatcorr::service::store::NewJob {
+                id: &id,
+                kind: "training",
+                spec: &spec,
+                iterations: 100,
+                tenant,
+                model_name: None,
+            };
+            store.enqueue(&job, 1000).unwrap();
+            let model = heatcorr::service::store::ModelRow {
+                id: format!("{tenant}-model{i}"),
+                card: json!({"name": format!("{tenant}-model{i}")}),
+                dir: format!("models/{tenant}-model{i}"),
+                source: "trained".into(),
+                job: Some(id.clone()),
+                is_default: false,
+                created_at: heatcorr::service::store::now_rfc3339(),
+                tenant: tenant.into(),
+            };
+            assert!(store.insert_model(&model).unwrap());
+            if tenant == "acme" {
+                acme_jobs.push(id);
+                acme_models.push(model.id);
+            }
+        }
+    }
+    // one page: every row of the tenant in creation order, next_cursor null
+    let one = ok_json(
+        c.get(srv.url("/v1/meshes")).bearer_auth("acme-r").send().unwrap(),
+        200,
+        "MeshList",
+    );
+    let ids: Vec<&str> = one["meshes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, acme_meshes, "{one}");
+    assert!(one["next_cursor"].is_null());
+    for limit in [1, 2, 3, 7, 1000] {
+        assert_eq!(
+            all_pages(&c, &srv, "/v1/meshes", "meshes", "MeshList", "acme-r", limit),
+            acme_meshes,
+            "limit {limit}"
+        );
+        assert_eq!(
+            all_pages(&c, &srv, "/v1/training-jobs", "jobs", "TrainingJobList", "acme-r", limit),
+            acme_jobs,
+            "limit {limit}"
+        );
+        // the shipped models are everyone's: first (created before), then acme's
+        let m = all_pages(&c, &srv, "/v1/models", "models", "ModelList", "acme-r", limit);
+        assert_eq!(m[0], "plain", "{m:?}");
+        assert_eq!(m[1..], acme_models[..], "limit {limit}");
+    }
+    // the admin sees both tenants, paged the same way
+    assert_eq!(
+        all_pages(&c, &srv, "/v1/meshes", "meshes", "MeshList", "root", 4).len(),
+        14
+    );
+    // a row deleted between two pages neither repeats nor skips the others
+    let first = ok_json(
+        c.get(srv.url("/v1/meshes?limit=3")).bearer_auth("acme-r").send().unwrap(),
+        200,
+        "MeshList",
+    );
+    let cur = first["next_cursor"].as_str().unwrap().to_string();
+    store.delete_mesh("acme-m2").unwrap();
+    store.delete_mesh("acme-m3").unwrap();
+    let second = ok_json(
+        c.get(srv.url(&format!("/v1/meshes?limit=3&cursor={cur}")))
+            .bearer_auth("acme-r")
+            .send()
+            .unwrap(),
+        200,
+        "MeshList",
+    );
+    let ids: Vec<&str> = second["meshes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["id"].as_str().unwrap())
+        .collect();
+    assert_eq!(ids, ["acme-m4", "acme-m5", "acme-m6"], "{second}");
+    assert!(second["next_cursor"].is_null());
+    // bad limits and cursors: 422 problem+json naming the parameter
+    for q in ["limit=0", "limit=1001", "limit=ten", "limit=-3", "limit="] {
+        for path in ["/v1/meshes", "/v1/training-jobs", "/v1/models"] {
+            let p = problem(
+                c.get(srv.url(&format!("{path}?{q}"))).bearer_auth("acme-r").send().unwrap(),
+                422,
+            );
+            assert_eq!(p["parameter"], "limit", "{path}?{q}: {p}");
+        }
+    }
+    // a cursor of another list, or no cursor at all, is refused rather than read as a position
+    for bad in [cur.as_str(), "garbage", "eyJ4Ijp9"] {
+        let p = problem(
+            c.get(srv.url(&format!("/v1/training-jobs?cursor={bad}")))
+                .bearer_auth("acme-r")
+                .send()
+                .unwrap(),
+            422,
+        );
+        assert_eq!(p["parameter"], "cursor", "{p}");
+    }
+    srv.stop();
+}
+
+/// A runner that reports `spec.iterations` iterations at once (a loss each, a checkpoint every 1000),
+/// then holds the job running until it is cancelled (at most 60 s).
+struct BurstRunner;
+
+impl JobRunner for BurstRunner {
+    fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
+        let n = ctx.job.spec["iterations"].as_u64().unwrap();
+        for i in 1..=n {
+            (ctx.progress)(Progress {
+                iteration: i,
+                t: Some(0.1),
+                loss: Some(1.0 / (i as f64 + 0.37)),
+                iterations_per_second: Some(1000.0),
+                eta_seconds: Some((n - i) as f64 / 1000.0),
+                checkpoint: (i % 1000 == 0).then(|| format!("checkpoints/{}/c{i}", ctx.job.id)),
+            });
+        }
+        let start = Instant::now();
+        while !ctx.cancel.load(Ordering::SeqCst) && start.elapsed() < Duration::from_secs(60) {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        Ok(Outcome::Stopped)
+    }
+}
+
+#[test]
+fn progress_events_carry_a_bounded_loss_summary_and_the_job_the_whole_history() {
+    let (data, models) = (temp_dir("summary-data"), temp_dir("summary-models"));
+    let s = settings(&data, &models);
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap();
+    let mut runners: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
+    runners.insert("training".into(), Arc::new(BurstRunner));
+    let server = rt
+        .block_on(Server::start_with_runners(s, runners))
+        .expect("server starts");
+    let base = format!("http://{}", server.addr());
+    let srv = TestServer {
+        rt,
+        server: Some(server),
+        base,
+    };
+    let c = client();
+    ready_mesh_row(&srv, "mesh-a");
+    ready_mesh_row(&srv, "mesh-b");
+    let n = 10_000u64;
+    let body = json!({"meshes": ["mesh-a", "mesh-b"], "loss": "heat", "iterations": n,
+                      "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 1500,
+                      "learning_rate": 0.001, "seed": 1});
+    let job = ok_json(
+        c.post(srv.url("/v1/training-jobs")).json(&body).send().unwrap(),
+        202,
+        "TrainingJob",
+    );
+    let id = job["id"].as_str().unwrap().to_string();
+    // the job's GET: the whole history (written with the checkpoint at the last iteration)
+    let j = wait_job(&c, &srv, &id, "every iteration", |j| {
+        j["status"] == "running" && j["loss_history"].as_array().unwrap().len() as u64 == n
+    });
+    let whole = j["loss_history"].as_array().unwrap().clone();
+    assert_eq!(j["loss_summary"]["points"], n);
+
+    // a progress event: the summary only, its size bounded whatever the run's length
+    let mut sse = sse_open(&c, &srv, &id, None).expect("a stream");
+    let e = sse.next_event().unwrap();
+    assert_eq!(e.event, "progress");
+    let size = e.data.to_string().len();
+    let whole_size = Value::Array(whole.clone()).to_string().len();
+    assert!(whole_size > 200_000, "the whole history is {whole_size} bytes");
+    assert!(size < 16_000, "a progress event of {size} bytes");
+    assert!(e.data.get("loss_history").is_none(), "{}", e.data);
+    let summary = &e.data["loss_summary"];
+    assert_eq!(summary["points"], n);
+    let recent = summary["recent"].as_array().unwrap();
+    assert_eq!(recent.len(), 100);
+    assert_eq!(recent[..], whole[whole.len() - 100..]);
+    let down = summary["downsampled"].as_array().unwrap();
+    assert!(down.len() <= 200 && down.len() >= 100, "{}", down.len());
+    assert_eq!(down.first(), whole.first());
+    assert_eq!(down.last(), whole.last());
+    let its: Vec<u64> = down.iter().map(|p| p[0].as_u64().unwrap()).collect();
+    assert!(its.windows(2).all(|w| w[0] < w[1]), "{its:?}");
+    drop(sse);
+
+    // ?history=full: the events carry the whole history too; anything else is 422
+    let r = c
+        .get(srv.url(&format!("/v1/training-jobs/{id}/events?history=full")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    use std::io::BufRead as _;
+    let mut full = SseReader {
+        lines: std::io::BufReader::new(r).lines(),
+        comments: 0,
+    };
+    let e = full.next_event().unwrap();
+    assert_eq!(e.data["loss_history"].as_array().unwrap().len() as u64, n);
+    drop(full);
+    problem(
+        c.get(srv.url(&format!("/v1/training-jobs/{id}/events?history=all")))
+            .send()
+            .unwrap(),
+        422,
+    );
+    // a list carries summaries only
+    let list = ok_json(
+        c.get(srv.url("/v1/training-jobs")).send().unwrap(),
+        200,
+        "TrainingJobList",
+    );
+    assert!(list["jobs"][0].get("loss_history").is_none());
+    assert_eq!(list["jobs"][0]["loss_summary"]["points"], n);
+    ok_json(
+        c.post(srv.url(&format!("/v1/training-jobs/{id}/cancel")))
+            .send()
+            .unwrap(),
+        200,
+        "TrainingJob",
+    );
+    wait_job(&c, &srv, &id, "cancelled", |j| j["status"] == "cancelled");
+    srv.stop();
+}

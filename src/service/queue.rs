@@ -204,12 +204,17 @@ impl Queue {
             Value::Array(a) => a.clone(),
             _ => Vec::new(),
         });
-        let record_progress = |p: &Progress, h: &[Value]| {
+        // the whole history is written at most every FULL_HISTORY_EVERY (and at checkpoints and the
+        // end); every progress row carries the bounded summary
+        let last_full = Mutex::new(Instant::now());
+        let record_progress = |p: &Progress, h: &[Value], full: bool| {
+            let whole = full.then(|| Value::Array(h.to_vec()));
             if let Err(e) = self.store.update_progress(
                 &job.id,
                 p.iteration as i64,
                 p.t,
-                &Value::Array(h.to_vec()),
+                whole.as_ref(),
+                &loss_summary(h),
                 p.iterations_per_second,
                 p.eta_seconds,
                 p.checkpoint.as_deref(),
@@ -240,7 +245,12 @@ impl Queue {
             // Throttle row writes to 5 per second, except checkpoints (always recorded).
             if p.checkpoint.is_some() || lw.elapsed() >= Duration::from_millis(200) {
                 *lw = Instant::now();
-                record_progress(&p, &h);
+                let mut lf = last_full.lock().unwrap_or_else(|e| e.into_inner());
+                let full = p.checkpoint.is_some() || lf.elapsed() >= FULL_HISTORY_EVERY;
+                if full {
+                    *lf = Instant::now();
+                }
+                record_progress(&p, &h, full);
                 self.notify_change();
             }
         };
@@ -279,7 +289,11 @@ impl Queue {
             .unwrap_or_else(|e| e.into_inner())
             .take()
         {
-            record_progress(&p, &history.lock().unwrap_or_else(|e| e.into_inner()));
+            record_progress(
+                &p,
+                &history.lock().unwrap_or_else(|e| e.into_inner()),
+                true,
+            );
         }
         let write = match result {
             Ok(Outcome::Succeeded { model, result }) => {
@@ -312,6 +326,33 @@ impl Queue {
         }
         self.notify_change();
     }
+}
+
+/// How often a running job's whole loss history is written to its row (besides checkpoints and the end).
+const FULL_HISTORY_EVERY: Duration = Duration::from_secs(5);
+/// The last values a [`loss_summary`] keeps.
+pub const SUMMARY_RECENT: usize = 100;
+/// The most points of a [`loss_summary`]'s downsampled curve.
+pub const SUMMARY_POINTS: usize = 200;
+
+/// A bounded summary of a loss history (`[[iteration, loss], ...]`): `points` (its length), `recent`
+/// (the last [`SUMMARY_RECENT`] entries) and `downsampled` (at most [`SUMMARY_POINTS`] entries evenly
+/// spaced over the whole run, the first and the last included). Its size does not grow with the run.
+pub fn loss_summary(h: &[Value]) -> Value {
+    let n = h.len();
+    let downsampled: Vec<Value> = if n <= SUMMARY_POINTS {
+        h.to_vec()
+    } else {
+        // index i * (n - 1) / (SUMMARY_POINTS - 1): strictly increasing, 0 first and n - 1 last
+        (0..SUMMARY_POINTS)
+            .map(|i| h[i * (n - 1) / (SUMMARY_POINTS - 1)].clone())
+            .collect()
+    };
+    json!({
+        "points": n,
+        "recent": h[n.saturating_sub(SUMMARY_RECENT)..],
+        "downsampled": downsampled,
+    })
 }
 
 #[cfg(test)]

@@ -83,6 +83,12 @@ const MIGRATIONS: &[&str] = &[
     CREATE INDEX meshes_created ON meshes (created_at);
     CREATE INDEX correspondences_created ON correspondences (created_at);
     "#,
+    // 3: a bounded summary of a job's loss history (the last values and a downsampled curve), written
+    // with every progress row; the whole history is written less often (checkpoints, every few seconds,
+    // the end)
+    r#"
+    ALTER TABLE jobs ADD COLUMN loss_summary TEXT NOT NULL DEFAULT 'null';
+    "#,
 ];
 
 pub struct Store {
@@ -111,6 +117,8 @@ pub struct MeshRow {
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobRow {
+    /// The order of submission (the queue's and the list's order).
+    pub seq: i64,
     pub id: String,
     pub kind: String,
     pub status: String,
@@ -119,6 +127,9 @@ pub struct JobRow {
     pub iterations: i64,
     pub t: Option<f64>,
     pub loss_history: Value,
+    /// A bounded summary of `loss_history` ([`crate::service::queue::loss_summary`]); null before the
+    /// first progress row.
+    pub loss_summary: Value,
     pub iterations_per_second: Option<f64>,
     pub eta_seconds: Option<f64>,
     pub model: Option<String>,
@@ -190,6 +201,7 @@ fn mesh_from_row(r: &Row) -> rusqlite::Result<MeshRow> {
 
 fn job_from_row(r: &Row) -> rusqlite::Result<JobRow> {
     Ok(JobRow {
+        seq: r.get("seq")?,
         id: r.get("id")?,
         kind: r.get("kind")?,
         status: r.get("status")?,
@@ -198,6 +210,7 @@ fn job_from_row(r: &Row) -> rusqlite::Result<JobRow> {
         iterations: r.get("iterations")?,
         t: r.get("t")?,
         loss_history: json_col(r, "loss_history")?,
+        loss_summary: json_col(r, "loss_summary")?,
         iterations_per_second: r.get("iterations_per_second")?,
         eta_seconds: r.get("eta_seconds")?,
         model: r.get("model")?,
@@ -500,21 +513,26 @@ impl Store {
 
     /// Record progress of a running job.
     #[allow(clippy::too_many_arguments)]
+    /// Record a running job's progress: `loss_summary` always, the whole `loss_history` only when given
+    /// (it grows with the run; the queue writes it at checkpoints, every few seconds and at the end).
+    #[allow(clippy::too_many_arguments)]
     pub fn update_progress(
         &self,
         id: &str,
         iteration: i64,
         t: Option<f64>,
-        loss_history: &Value,
+        loss_history: Option<&Value>,
+        loss_summary: &Value,
         iterations_per_second: Option<f64>,
         eta_seconds: Option<f64>,
         checkpoint: Option<&str>,
     ) -> Result<(), StoreError> {
         self.conn().execute(
-            "UPDATE jobs SET iteration = ?2, t = ?3, loss_history = ?4, iterations_per_second = ?5, eta_seconds = ?6,
-                 checkpoint = COALESCE(?7, checkpoint)
+            "UPDATE jobs SET iteration = ?2, t = ?3, loss_history = COALESCE(?4, loss_history), loss_summary = ?5,
+                 iterations_per_second = ?6, eta_seconds = ?7, checkpoint = COALESCE(?8, checkpoint)
              WHERE id = ?1 AND status = 'running'",
-            params![id, iteration, t, loss_history.to_string(), iterations_per_second, eta_seconds, checkpoint],
+            params![id, iteration, t, loss_history.map(|h| h.to_string()), loss_summary.to_string(),
+                    iterations_per_second, eta_seconds, checkpoint],
         )?;
         Ok(())
     }
@@ -878,7 +896,8 @@ mod tests {
             "a",
             5,
             Some(0.1),
-            &json!([[5, 1.5]]),
+            Some(&json!([[5, 1.5]])),
+            &json!({"points": 1}),
             Some(10.0),
             Some(0.5),
             Some("ckpt/a"),

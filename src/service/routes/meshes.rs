@@ -361,17 +361,22 @@ pub async fn create(
 pub async fn list(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
+    uri: axum::http::Uri,
 ) -> Result<Json<Value>, Problem> {
     let rows = app
         .store
         .list_meshes()
         .map_err(|e| Problem::internal(e.to_string()))?;
-    let seen: Vec<Value> = rows
-        .iter()
-        .filter(|m| who.sees(&m.tenant))
-        .map(view)
-        .collect();
-    Ok(Json(json!({ "meshes": seen })))
+    let page = super::page::paginate(
+        "meshes",
+        rows.into_iter().filter(|m| who.sees(&m.tenant)),
+        |m| (m.created_at.clone(), m.id.clone()),
+        &uri,
+    )?;
+    let seen: Vec<Value> = page.rows.iter().map(view).collect();
+    Ok(Json(
+        json!({ "meshes": seen, "next_cursor": page.next_cursor }),
+    ))
 }
 
 pub async fn get_one(

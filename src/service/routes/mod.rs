@@ -4,6 +4,7 @@ pub mod correspondences;
 pub mod meshes;
 pub mod models;
 pub mod ops;
+pub mod page;
 pub mod training;
 
 use super::app::AppState;

@@ -37,18 +37,24 @@ fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<ModelRow, Problem
 pub async fn list(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
+    uri: axum::http::Uri,
 ) -> Result<Json<Value>, Problem> {
     let rows = app
         .store
         .list_models()
         .map_err(|e| Problem::internal(e.to_string()))?;
     let default = rows.iter().find(|m| m.is_default).map(|m| m.id.clone());
-    let seen: Vec<Value> = rows
-        .iter()
-        .filter(|m| m.is_default || who.sees_model(&m.tenant))
-        .map(view)
-        .collect();
-    Ok(Json(json!({"models": seen, "default": default})))
+    let page = super::page::paginate(
+        "models",
+        rows.into_iter()
+            .filter(|m| m.is_default || who.sees_model(&m.tenant)),
+        |m| (m.created_at.clone(), m.id.clone()),
+        &uri,
+    )?;
+    let seen: Vec<Value> = page.rows.iter().map(view).collect();
+    Ok(Json(
+        json!({"models": seen, "default": default, "next_cursor": page.next_cursor}),
+    ))
 }
 
 pub async fn get_one(

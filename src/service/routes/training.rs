@@ -181,14 +181,25 @@ pub fn schedule_t(schedule: &[ScheduleStep], iteration: u64) -> Option<f64> {
         .map(|s| s.t)
 }
 
+/// A job as lists and progress events show it: the loss as a bounded summary (`loss_summary`: the
+/// last values and a downsampled curve), never the whole history, which grows with the run.
 pub fn view(j: &JobRow) -> Value {
+    let summary = if j.loss_summary.is_null() {
+        // before the first progress row (and rows written before the summary existed)
+        match &j.loss_history {
+            Value::Array(h) => crate::service::queue::loss_summary(h),
+            _ => crate::service::queue::loss_summary(&[]),
+        }
+    } else {
+        j.loss_summary.clone()
+    };
     json!({
         "id": j.id,
         "status": j.status,
         "iteration": j.iteration,
         "iterations": j.iterations,
         "t": j.t,
-        "loss_history": j.loss_history,
+        "loss_summary": summary,
         "iterations_per_second": j.iterations_per_second,
         "eta_seconds": j.eta_seconds,
         "model": j.model,
@@ -200,6 +211,14 @@ pub fn view(j: &JobRow) -> Value {
         "finished_at": j.finished_at,
         "spec": j.spec,
     })
+}
+
+/// A job with its whole loss history (`loss_history`) besides the summary: one job's GET, the answer to
+/// a cancel, and events asked for with `?history=full`.
+pub fn view_full(j: &JobRow) -> Value {
+    let mut v = view(j);
+    v["loss_history"] = j.loss_history.clone();
+    v
 }
 
 /// The training job `id` as `who` may see it: another tenant's job is 404.
@@ -375,7 +394,7 @@ pub async fn create(
     Ok((
         StatusCode::ACCEPTED,
         [(header::LOCATION, location)],
-        Json(view(&row)),
+        Json(view_full(&row)),
     )
         .into_response())
 }
@@ -383,17 +402,20 @@ pub async fn create(
 pub async fn list(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
+    uri: axum::http::Uri,
 ) -> Result<Json<Value>, Problem> {
     let rows = app
         .store
         .list_jobs(KIND)
         .map_err(|e| Problem::internal(e.to_string()))?;
-    let seen: Vec<Value> = rows
-        .iter()
-        .filter(|j| who.sees(&j.tenant))
-        .map(view)
-        .collect();
-    Ok(Json(json!({ "jobs": seen })))
+    let page = super::page::paginate(
+        "training-jobs",
+        rows.into_iter().filter(|j| who.sees(&j.tenant)),
+        |j| j.seq,
+        &uri,
+    )?;
+    let seen: Vec<Value> = page.rows.iter().map(view).collect();
+    Ok(Json(json!({ "jobs": seen, "next_cursor": page.next_cursor })))
 }
 
 pub async fn get_one(
@@ -401,7 +423,7 @@ pub async fn get_one(
     Extension(who): Extension<Principal>,
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
-    Ok(Json(view(&lookup(&app, &who, &id)?)))
+    Ok(Json(view_full(&lookup(&app, &who, &id)?)))
 }
 
 pub async fn cancel(
@@ -422,7 +444,7 @@ pub async fn cancel(
         .map_err(|e| Problem::internal(e.to_string()))?
         .ok_or_else(|| Problem::not_found("training job", &id))?;
     app.queue.signal_cancel(&id);
-    Ok(Json(view(&job)))
+    Ok(Json(view_full(&job)))
 }
 
 fn terminal(status: &str) -> bool {
@@ -445,6 +467,8 @@ struct EventStream {
     shutting_down: tokio::sync::watch::Receiver<bool>,
     first: bool,
     done: bool,
+    /// `?history=full`: each event carries the whole loss history, not only the summary
+    full: bool,
 }
 
 impl EventStream {
@@ -468,7 +492,7 @@ impl EventStream {
                 let mut ev = Event::default()
                     .id(eid)
                     .event(if self.done { "end" } else { "progress" })
-                    .data(view(&job).to_string());
+                    .data(if self.full { view_full(&job) } else { view(&job) }.to_string());
                 if std::mem::take(&mut self.first) {
                     ev = ev.retry(Duration::from_millis(1000));
                 }
@@ -499,6 +523,31 @@ impl EventStream {
     }
 }
 
+/// `?history=` of an events request: `summary` (the default) or `full`; 422 for anything else.
+fn history_param(uri: &axum::http::Uri) -> Result<bool, Problem> {
+    let axum::extract::Query(pairs) =
+        axum::extract::Query::<Vec<(String, String)>>::try_from_uri(uri).map_err(|e| {
+            Problem::bad_request(format!("unreadable query string: {}", e.body_text()))
+        })?;
+    match pairs
+        .iter()
+        .filter(|(k, _)| k == "history")
+        .map(|(_, v)| v.as_str())
+        .next_back()
+    {
+        None | Some("summary") => Ok(false),
+        Some("full") => Ok(true),
+        Some(other) => {
+            let mut shown = other.to_string();
+            shown.truncate(64);
+            Err(Problem::validation(format!(
+                "history must be 'summary' or 'full' (got '{shown}')"
+            ))
+            .with("parameter", "history".into()))
+        }
+    }
+}
+
 /// `GET /v1/training-jobs/{id}/events`: a continuous stream of server-sent events carrying the job view.
 ///
 /// The first event is the job's current state; then one `progress` event whenever its iteration or
@@ -512,7 +561,9 @@ pub async fn events(
     Extension(who): Extension<Principal>,
     Path(id): Path<String>,
     headers: HeaderMap,
+    uri: axum::http::Uri,
 ) -> Result<Response, Problem> {
+    let full = history_param(&uri)?;
     let last = headers
         .get("last-event-id")
         .and_then(|v| v.to_str().ok())
@@ -530,6 +581,7 @@ pub async fn events(
         last,
         first: true,
         done: false,
+        full,
     };
     let stream = futures_util::stream::unfold(state, |mut st| async move {
         let ev = st.next().await?;
