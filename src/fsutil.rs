@@ -3,6 +3,46 @@
 use std::io::Write;
 use std::path::Path;
 
+/// Whether [`write_atomic`] could write `path`, checked before long work starts: it names a file (not
+/// a directory) whose directory exists and takes new files (tried by creating and removing one, which
+/// also holds where permission bits do not tell, e.g. for root or a read-only mount). One line on error.
+pub fn check_writable(path: &Path) -> Result<(), String> {
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if path.file_name().is_none() || path.is_dir() {
+        return Err(format!("{}: is a directory, not a file", path.display()));
+    }
+    match std::fs::metadata(dir) {
+        Err(e) => return Err(format!("{}: directory {}: {e}", path.display(), dir.display())),
+        Ok(m) if !m.is_dir() => {
+            return Err(format!(
+                "{}: {} is not a directory",
+                path.display(),
+                dir.display()
+            ))
+        }
+        Ok(_) => {}
+    }
+    let probe = dir.join(format!(".heatcorr-write-check.{}.tmp", std::process::id()));
+    match std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(&probe)
+    {
+        Ok(_) => {
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+        Err(e) => Err(format!(
+            "{}: cannot write in {}: {e}",
+            path.display(),
+            dir.display()
+        )),
+    }
+}
+
 /// Write `bytes` to `path` atomically: a temporary file in the same directory, fsynced, renamed over
 /// `path`, and the directory fsynced so the rename itself is durable.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {

@@ -700,7 +700,7 @@ mod correspond {
                     uuid::Uuid::new_v4().simple()
                 ));
                 let settings = ServeConfig {
-                    addr: Some(SocketAddr::from(([127, 0, 0, 1], 0))),
+                    addr: Some("127.0.0.1:0".into()),
                     data_dir: Some(data.clone()),
                     models_dir: Some(args.models_dir.clone()),
                     ..Default::default()

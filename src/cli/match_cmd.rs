@@ -187,6 +187,9 @@ pub struct MatchArgs {
 pub fn run(args: MatchArgs) -> Result<(), String> {
     let t0 = std::time::Instant::now();
     // checked before any work: where the map goes and in which format
+    if let Some(out) = &args.out {
+        heatcorr::fsutil::check_writable(out)?;
+    }
     let format = MapFormat::resolve(args.format, args.out.as_deref());
     if args.out.is_none() && args.json && args.format.is_some() {
         return Err(

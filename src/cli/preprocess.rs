@@ -123,7 +123,38 @@ pub struct PreprocessArgs {
 /// The functional-map size of the shipped models (`k` in `models/*/card.json`).
 pub const DEFAULT_ORIENTATION_K: usize = 120;
 
+/// A spinner naming the phase on standard error when it is a terminal (nothing otherwise), cleared
+/// when dropped, so that an error or the report starts on a clean line.
+struct Phases(indicatif::ProgressBar);
+
+impl Phases {
+    fn start() -> Phases {
+        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+            return Phases(indicatif::ProgressBar::hidden());
+        }
+        let bar = indicatif::ProgressBar::new_spinner();
+        bar.set_style(
+            indicatif::ProgressStyle::with_template("{spinner} {wide_msg} {elapsed}")
+                .expect("a valid template"),
+        );
+        bar.enable_steady_tick(std::time::Duration::from_millis(120));
+        Phases(bar)
+    }
+    fn phase(&self, what: &str) {
+        self.0.set_message(what.to_string());
+    }
+}
+
+impl Drop for Phases {
+    fn drop(&mut self) {
+        self.0.finish_and_clear();
+    }
+}
+
 pub fn run(args: PreprocessArgs) -> Result<(), String> {
+    if let Some(out) = &args.out {
+        heatcorr::fsutil::check_writable(out)?;
+    }
     if args.model.is_some() && args.out.is_none() {
         return Err(
             "--model keeps the network's features in the shape file: it needs --out".into(),
@@ -156,17 +187,21 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
         })?),
         None => None,
     };
+    let spin = Phases::start();
+    spin.phase("reading the mesh");
     let bytes = std::fs::read(&args.mesh)
         .map_err(|e| format!("cannot read {}: {e}", args.mesh.display()))?;
     let hint = heatcorr::mesh::io::format_from_extension(&args.mesh);
     let (params, limits) = (args.params.params(), args.params.limits());
     let reference_area = match &args.part_of {
         Some(whole) => {
+            spin.phase("preprocessing the whole (--part-of)");
             let w = super::data::load_shape(whole, &params, &limits, None)?;
             Some(w.normalisation.scale.powi(-2))
         }
         None => None,
     };
+    spin.phase("preprocessing: Laplacian, eigenbasis, descriptors");
     let (mut shape, report) =
         pipeline::preprocess_at_area(&bytes, hint, &params, &limits, reference_area)
             .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
@@ -185,10 +220,12 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
                     shape.k()
                 ));
             }
+            spin.phase("orientation operators");
             heatcorr::correspond::attach_orientation_operators(&mut shape, k)
                 .map_err(|e| format!("{}: {e}", args.mesh.display()))?;
         }
         if let Some(source) = &feature_model {
+            spin.phase("network features");
             shape = with_network_features(&shape, source).map_err(|e| {
                 format!(
                     "{}: {e} (--no-features writes the shape without the network's features)",
@@ -197,9 +234,11 @@ pub fn run(args: PreprocessArgs) -> Result<(), String> {
             })?;
             features = Some(source.label());
         }
+        spin.phase("writing the shape file");
         heatcorr::fsutil::write_atomic(out, &shape.to_bytes())
             .map_err(|e| format!("cannot write {}: {e}", out.display()))?;
     }
+    drop(spin);
     if let Some(dir) = &args.export_mm {
         export_matrices(&shape, dir)?;
     }

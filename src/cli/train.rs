@@ -294,7 +294,9 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     let bar = indicatif::ProgressBar::new(args.iterations as u64);
     bar.set_style(
         indicatif::ProgressStyle::with_template(
-            "{bar:40} {pos}/{len} {msg} [{elapsed_precise} < {eta_precise}]",
+            // 80 columns: bar 20, 11 for the count, 17 for the times; the message takes what is left
+            // of the terminal's width (wide_msg truncates it rather than wrapping the line)
+            "{bar:20} {pos}/{len} {elapsed}<{eta} {wide_msg}",
         )
         .unwrap(),
     );
@@ -309,7 +311,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         |p| {
             bar.set_position(p.iteration as u64);
             bar.set_message(format!(
-                "loss {:.3e} t {} {:.2} it/s{}",
+                "loss {:.3e} t {} {:.1}it/s{}",
                 p.loss,
                 p.t,
                 p.iters_per_second,
@@ -324,8 +326,17 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         },
         &cancel,
     )
-    .map_err(|e| e.to_string())?;
-    bar.finish();
+    .map_err(|e| e.to_string());
+    // the bar goes, so the summary (standard output, often the same terminal) starts on its own line
+    bar.finish_and_clear();
+    let outcome = outcome?;
+    if tty {
+        eprintln!(
+            "trained {} iterations in {:.1} s",
+            outcome.iteration,
+            started.elapsed().as_secs_f64()
+        );
+    }
     let mut model = outcome.model;
     model.preprocess = Some(params);
     save_model(&args.out, &model).map_err(|e| e.to_string())?;

@@ -16,9 +16,10 @@ pub const EVENTS_KEEP_ALIVE: Duration = Duration::from_secs(10);
 /// environment, so that a config file can supply it; [`ServeConfig::resolve`] fills in the defaults.
 #[derive(clap::Args, Debug, Clone, Default)]
 pub struct ServeConfig {
-    /// Address to listen on [default: 127.0.0.1:8080].
+    /// Address to listen on, HOST:PORT; a host name is resolved to its first address
+    /// (`localhost:8080`) [default: 127.0.0.1:8080].
     #[arg(long, env = "HEATCORR_ADDR")]
-    pub addr: Option<SocketAddr>,
+    pub addr: Option<String>,
     /// Data directory (database, cached shapes, uploads, checkpoints, models) [default: ./heatcorr-data].
     #[arg(long, env = "HEATCORR_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
@@ -109,7 +110,7 @@ pub struct ServeConfig {
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct FileConfig {
-    addr: Option<SocketAddr>,
+    addr: Option<String>,
     data_dir: Option<PathBuf>,
     models_dir: Option<PathBuf>,
     max_body_bytes: Option<usize>,
@@ -171,6 +172,22 @@ pub struct Settings {
     pub events_keep_alive: Duration,
 }
 
+/// `HOST:PORT` (an IP address or a host name, `[v6]:port` too) as the first address it resolves to.
+pub fn resolve_addr(addr: &str) -> Result<SocketAddr, ServiceError> {
+    use std::net::ToSocketAddrs as _;
+    if let Ok(a) = addr.parse::<SocketAddr>() {
+        return Ok(a);
+    }
+    let bad = |why: String| ServiceError::Config(format!("addr '{addr}': {why}"));
+    if addr.rsplit_once(':').is_none_or(|(h, p)| h.is_empty() || p.parse::<u16>().is_err()) {
+        return Err(bad("expected HOST:PORT, e.g. localhost:8080 or 0.0.0.0:8080".into()));
+    }
+    addr.to_socket_addrs()
+        .map_err(|e| bad(format!("cannot resolve the host: {e}")))?
+        .next()
+        .ok_or_else(|| bad("the host resolves to no address".into()))
+}
+
 impl ServeConfig {
     /// Merge command line / environment, the config file (if any) and the defaults.
     pub fn resolve(&self) -> Result<Settings, ServiceError> {
@@ -188,7 +205,7 @@ impl ServeConfig {
             };
         }
         let settings = Settings {
-            addr: pick!(addr, SocketAddr::from(([127, 0, 0, 1], 8080))),
+            addr: resolve_addr(&pick!(addr, "127.0.0.1:8080".to_string()))?,
             data_dir: pick!(data_dir, PathBuf::from("./heatcorr-data")),
             models_dir: pick!(models_dir, PathBuf::from(crate::models::DEFAULT_MODELS_DIR)),
             max_body_bytes: pick!(max_body_bytes, 64 << 20),
@@ -295,7 +312,7 @@ impl Settings {
     /// Settings for tests: a data directory, a free loopback port, small limits.
     pub fn for_data_dir(data_dir: impl Into<PathBuf>) -> Settings {
         let cfg = ServeConfig {
-            addr: Some(SocketAddr::from(([127, 0, 0, 1], 0))),
+            addr: Some("127.0.0.1:0".into()),
             data_dir: Some(data_dir.into()),
             ..Default::default()
         };
@@ -345,5 +362,27 @@ mod tests {
         };
         assert!(matches!(cfg.resolve(), Err(ServiceError::Config(_))));
         std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn addr_takes_host_names_and_says_why_not() {
+        assert_eq!(resolve_addr("127.0.0.1:9").unwrap().port(), 9);
+        assert_eq!(resolve_addr("[::1]:9").unwrap().port(), 9);
+        let a = resolve_addr("localhost:8080").unwrap();
+        assert!(a.ip().is_loopback() && a.port() == 8080, "{a}");
+        for bad in ["localhost", "localhost:http", ":80", "no-such-host.invalid:80"] {
+            let e = resolve_addr(bad).unwrap_err().to_string();
+            assert!(e.contains(bad) && !e.contains('\n'), "{e}");
+        }
+        let dir = std::env::temp_dir().join(format!("heatcorr-addr-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("c.yaml");
+        std::fs::write(&file, "addr: localhost:7001\n").unwrap();
+        let cfg = ServeConfig {
+            config: Some(file),
+            ..Default::default()
+        };
+        assert_eq!(cfg.resolve().unwrap().addr.port(), 7001);
+        std::fs::remove_dir_all(&dir).ok();
     }
 }
