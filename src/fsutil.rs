@@ -15,7 +15,13 @@ pub fn check_writable(path: &Path) -> Result<(), String> {
         return Err(format!("{}: is a directory, not a file", path.display()));
     }
     match std::fs::metadata(dir) {
-        Err(e) => return Err(format!("{}: directory {}: {e}", path.display(), dir.display())),
+        Err(e) => {
+            return Err(format!(
+                "{}: directory {}: {e}",
+                path.display(),
+                dir.display()
+            ))
+        }
         Ok(m) if !m.is_dir() => {
             return Err(format!(
                 "{}: {} is not a directory",

@@ -55,7 +55,11 @@ fn out_in_a_missing_directory_fails_before_any_work() {
         &["no-such-dir"],
     );
     fails_with_one_line(
-        bin().args(["match"]).arg(&mesh).arg(&mesh).args(["--out", m]),
+        bin()
+            .args(["match"])
+            .arg(&mesh)
+            .arg(&mesh)
+            .args(["--out", m]),
         &["no-such-dir"],
     );
     fails_with_one_line(
@@ -65,7 +69,11 @@ fn out_in_a_missing_directory_fails_before_any_work() {
     // a file where the directory should be, and a directory as the output
     let file_dir = mesh.join("x.npy");
     fails_with_one_line(
-        bin().args(["preprocess"]).arg(&mesh).arg("--out").arg(&file_dir),
+        bin()
+            .args(["preprocess"])
+            .arg(&mesh)
+            .arg("--out")
+            .arg(&file_dir),
         &["not a directory"],
     );
     fails_with_one_line(
@@ -79,7 +87,10 @@ fn out_in_a_missing_directory_fails_before_any_work() {
 fn serve_addr_takes_a_host_name() {
     let d = temp("addr");
     fails_with_one_line(
-        bin().args(["serve", "--addr", "localhost"]).arg("--data-dir").arg(d.0.join("data")),
+        bin()
+            .args(["serve", "--addr", "localhost"])
+            .arg("--data-dir")
+            .arg(d.0.join("data")),
         &["localhost", "HOST:PORT"],
     );
     let port = std::net::TcpListener::bind("127.0.0.1:0")

@@ -3554,7 +3554,10 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
     }
     // one page: every row of the tenant in creation order, next_cursor null
     let one = ok_json(
-        c.get(srv.url("/v1/meshes")).bearer_auth("acme-r").send().unwrap(),
+        c.get(srv.url("/v1/meshes"))
+            .bearer_auth("acme-r")
+            .send()
+            .unwrap(),
         200,
         "MeshList",
     );
@@ -3568,17 +3571,41 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
     assert!(one["next_cursor"].is_null());
     for limit in [1, 2, 3, 7, 1000] {
         assert_eq!(
-            all_pages(&c, &srv, "/v1/meshes", "meshes", "MeshList", "acme-r", limit),
+            all_pages(
+                &c,
+                &srv,
+                "/v1/meshes",
+                "meshes",
+                "MeshList",
+                "acme-r",
+                limit
+            ),
             acme_meshes,
             "limit {limit}"
         );
         assert_eq!(
-            all_pages(&c, &srv, "/v1/training-jobs", "jobs", "TrainingJobList", "acme-r", limit),
+            all_pages(
+                &c,
+                &srv,
+                "/v1/training-jobs",
+                "jobs",
+                "TrainingJobList",
+                "acme-r",
+                limit
+            ),
             acme_jobs,
             "limit {limit}"
         );
         // the shipped models are everyone's: first (created before), then acme's
-        let m = all_pages(&c, &srv, "/v1/models", "models", "ModelList", "acme-r", limit);
+        let m = all_pages(
+            &c,
+            &srv,
+            "/v1/models",
+            "models",
+            "ModelList",
+            "acme-r",
+            limit,
+        );
         assert_eq!(m[0], "plain", "{m:?}");
         assert_eq!(m[1..], acme_models[..], "limit {limit}");
     }
@@ -3589,7 +3616,10 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
     );
     // a row deleted between two pages neither repeats nor skips the others
     let first = ok_json(
-        c.get(srv.url("/v1/meshes?limit=3")).bearer_auth("acme-r").send().unwrap(),
+        c.get(srv.url("/v1/meshes?limit=3"))
+            .bearer_auth("acme-r")
+            .send()
+            .unwrap(),
         200,
         "MeshList",
     );
@@ -3616,7 +3646,10 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
     for q in ["limit=0", "limit=1001", "limit=ten", "limit=-3", "limit="] {
         for path in ["/v1/meshes", "/v1/training-jobs", "/v1/models"] {
             let p = problem(
-                c.get(srv.url(&format!("{path}?{q}"))).bearer_auth("acme-r").send().unwrap(),
+                c.get(srv.url(&format!("{path}?{q}")))
+                    .bearer_auth("acme-r")
+                    .send()
+                    .unwrap(),
                 422,
             );
             assert_eq!(p["parameter"], "limit", "{path}?{q}: {p}");
@@ -3689,7 +3722,10 @@ fn progress_events_carry_a_bounded_loss_summary_and_the_job_the_whole_history() 
                       "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 1500,
                       "learning_rate": 0.001, "seed": 1});
     let job = ok_json(
-        c.post(srv.url("/v1/training-jobs")).json(&body).send().unwrap(),
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&body)
+            .send()
+            .unwrap(),
         202,
         "TrainingJob",
     );
@@ -3707,7 +3743,10 @@ fn progress_events_carry_a_bounded_loss_summary_and_the_job_the_whole_history() 
     assert_eq!(e.event, "progress");
     let size = e.data.to_string().len();
     let whole_size = Value::Array(whole.clone()).to_string().len();
-    assert!(whole_size > 200_000, "the whole history is {whole_size} bytes");
+    assert!(
+        whole_size > 200_000,
+        "the whole history is {whole_size} bytes"
+    );
     assert!(size < 16_000, "a progress event of {size} bytes");
     assert!(e.data.get("loss_history").is_none(), "{}", e.data);
     let summary = &e.data["loss_summary"];

@@ -179,8 +179,13 @@ pub fn resolve_addr(addr: &str) -> Result<SocketAddr, ServiceError> {
         return Ok(a);
     }
     let bad = |why: String| ServiceError::Config(format!("addr '{addr}': {why}"));
-    if addr.rsplit_once(':').is_none_or(|(h, p)| h.is_empty() || p.parse::<u16>().is_err()) {
-        return Err(bad("expected HOST:PORT, e.g. localhost:8080 or 0.0.0.0:8080".into()));
+    if addr
+        .rsplit_once(':')
+        .is_none_or(|(h, p)| h.is_empty() || p.parse::<u16>().is_err())
+    {
+        return Err(bad(
+            "expected HOST:PORT, e.g. localhost:8080 or 0.0.0.0:8080".into(),
+        ));
     }
     addr.to_socket_addrs()
         .map_err(|e| bad(format!("cannot resolve the host: {e}")))?
@@ -370,7 +375,12 @@ mod tests {
         assert_eq!(resolve_addr("[::1]:9").unwrap().port(), 9);
         let a = resolve_addr("localhost:8080").unwrap();
         assert!(a.ip().is_loopback() && a.port() == 8080, "{a}");
-        for bad in ["localhost", "localhost:http", ":80", "no-such-host.invalid:80"] {
+        for bad in [
+            "localhost",
+            "localhost:http",
+            ":80",
+            "no-such-host.invalid:80",
+        ] {
             let e = resolve_addr(bad).unwrap_err().to_string();
             assert!(e.contains(bad) && !e.contains('\n'), "{e}");
         }

@@ -289,11 +289,7 @@ impl Queue {
             .unwrap_or_else(|e| e.into_inner())
             .take()
         {
-            record_progress(
-                &p,
-                &history.lock().unwrap_or_else(|e| e.into_inner()),
-                true,
-            );
+            record_progress(&p, &history.lock().unwrap_or_else(|e| e.into_inner()), true);
         }
         let write = match result {
             Ok(Outcome::Succeeded { model, result }) => {

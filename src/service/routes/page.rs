@@ -60,7 +60,9 @@ fn decode<K: DeserializeOwned>(list: &str, cursor: &str) -> Result<K, Problem> {
         ))
         .with("parameter", "cursor".into())
     };
-    let bytes = URL_SAFE_NO_PAD.decode(cursor.as_bytes()).map_err(|_| bad())?;
+    let bytes = URL_SAFE_NO_PAD
+        .decode(cursor.as_bytes())
+        .map_err(|_| bad())?;
     let (kind, key): (String, K) = serde_json::from_slice(&bytes).map_err(|_| bad())?;
     if kind != list {
         return Err(bad());

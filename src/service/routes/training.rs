@@ -415,7 +415,9 @@ pub async fn list(
         &uri,
     )?;
     let seen: Vec<Value> = page.rows.iter().map(view).collect();
-    Ok(Json(json!({ "jobs": seen, "next_cursor": page.next_cursor })))
+    Ok(Json(
+        json!({ "jobs": seen, "next_cursor": page.next_cursor }),
+    ))
 }
 
 pub async fn get_one(
@@ -492,7 +494,14 @@ impl EventStream {
                 let mut ev = Event::default()
                     .id(eid)
                     .event(if self.done { "end" } else { "progress" })
-                    .data(if self.full { view_full(&job) } else { view(&job) }.to_string());
+                    .data(
+                        if self.full {
+                            view_full(&job)
+                        } else {
+                            view(&job)
+                        }
+                        .to_string(),
+                    );
                 if std::mem::take(&mut self.first) {
                     ev = ev.retry(Duration::from_millis(1000));
                 }
