@@ -522,7 +522,17 @@ paths:
         "404": {$ref: "#/components/responses/NotFound"}
         "409": {$ref: "#/components/responses/Conflict"}
         "501": {$ref: "#/components/responses/NotImplemented"}
-  /v1/training-jobs:
+  /v1/correspondences/{id}/view:
+    parameters: [{$ref: "#/components/parameters/Id"}]
+    get:
+      operationId: getCorrespondenceView
+      summary: "an HTML viewer: source and target side by side, coloured by the map, with orbit controls"
+      description: "One self-contained page (three.js, the geometry and the script inlined; it fetches nothing, so it works offline and where bearer tokens are required). Each target vertex is coloured by its position in the target's bounding box; each source vertex takes the colour of the target vertex it is matched to."
+      responses:
+        "200": {description: the viewer page, content: {text/html: {schema: {type: string}}}}
+        "404": {$ref: "#/components/responses/NotFound"}
+        "409": {$ref: "#/components/responses/Conflict"}
+        "501": {$ref: "#/components/responses/NotImplemented"}
     post:
       operationId: createTrainingJob
       security: [{bearer: []}, {}]

@@ -3463,3 +3463,102 @@ fn oversized_multipart_is_413_and_echoed_input_is_cut() {
     );
     srv.stop();
 }
+
+/// The `{"meshes": [...]}` block of a viewer page, and one base64 f32 array of it decoded.
+fn viewer_data(html: &str) -> Value {
+    let tag = r#"<script type="application/json" id="heatcorr-data">"#;
+    let start = html.find(tag).expect("a data block") + tag.len();
+    let end = start + html[start..].find("</script>").unwrap();
+    serde_json::from_str(&html[start..end]).unwrap()
+}
+
+fn viewer_f32s(v: &Value) -> Vec<f32> {
+    use base64::Engine as _;
+    base64::engine::general_purpose::STANDARD
+        .decode(v.as_str().unwrap())
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect()
+}
+
+#[test]
+fn the_viewer_page_carries_the_scene_for_its_tenant_only() {
+    let Some(models) = shipped_models_dir() else {
+        return;
+    };
+    let data = temp_dir("viewer-data");
+    let srv = default_model_server(&data, &models, tenant_settings);
+    let c = client();
+    let upload = |bytes: Vec<u8>| {
+        let r = c
+            .post(srv.url("/v1/meshes"))
+            .bearer_auth("acme-w")
+            .body(bytes)
+            .send()
+            .unwrap();
+        ok_json(r, 201, "Mesh")["id"].as_str().unwrap().to_string()
+    };
+    let (src, tgt) = (lumpy(2), heatcorr::mesh::generate::icosphere(3));
+    let (s, t) = (upload(off_text(&src)), upload(off_text(&tgt)));
+    let start = Instant::now();
+    let m = loop {
+        let r = c
+            .post(srv.url("/v1/correspondences"))
+            .bearer_auth("acme-w")
+            .json(&json!({"source": s, "target": t, "refine": "none"}))
+            .send()
+            .unwrap();
+        if r.status() == 409 {
+            // a mesh is still preprocessing
+            assert!(start.elapsed() < Duration::from_secs(60));
+            std::thread::sleep(Duration::from_millis(50));
+            continue;
+        }
+        break ok_json(r, 200, "Correspondence");
+    };
+    let id = m["id"].as_str().unwrap();
+    let map: Vec<usize> = m["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as usize)
+        .collect();
+    let path = format!("/v1/correspondences/{id}/view");
+    let r = c.get(srv.url(&path)).bearer_auth("acme-r").send().unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "text/html; charset=utf-8");
+    assert!(r.headers()["content-security-policy"]
+        .to_str()
+        .unwrap()
+        .contains("connect-src 'none'"));
+    let html = r.text().unwrap();
+    assert!(html.starts_with("<!DOCTYPE html>"));
+    assert!(html.contains(r#"<script type="importmap">"#));
+    let scene = viewer_data(&html);
+    let (sm, tm) = (&scene["meshes"][0], &scene["meshes"][1]);
+    assert_eq!(sm["vertices"], src.n_vertices());
+    assert_eq!(tm["vertices"], tgt.n_vertices());
+    assert_eq!(tm["faces"], tgt.faces.len());
+    // the source's first vertex where it was uploaded (the target is shifted beside it)
+    let sp = viewer_f32s(&sm["positions"]);
+    assert_eq!(sp.len(), 3 * src.n_vertices());
+    assert!((sp[0] as f64 - src.positions[0][0]).abs() < 1e-6);
+    // source vertex i wears the colour of target vertex map[i]
+    let (sc, tc) = (viewer_f32s(&sm["colors"]), viewer_f32s(&tm["colors"]));
+    for (i, &j) in map.iter().enumerate() {
+        assert_eq!(sc[3 * i..3 * i + 3], tc[3 * j..3 * j + 3], "vertex {i}");
+    }
+    // the colours vary over the target (a smooth function of position, not one flat colour)
+    assert!(tc.chunks(3).any(|c| c != &tc[..3]));
+    // another tenant: not found, as problem+json; no token: 401
+    problem(c.get(srv.url(&path)).bearer_auth("beta-w").send().unwrap(), 404);
+    problem(c.get(srv.url(&path)).send().unwrap(), 401);
+    problem(
+        c.get(srv.url("/v1/correspondences/nope/view"))
+            .bearer_auth("acme-r")
+            .send()
+            .unwrap(),
+        404,
+    );
+}

@@ -34,7 +34,7 @@ pub fn expand(paths: &[PathBuf]) -> Result<Vec<PathBuf>, String> {
 /// Whether `path` holds a preprocessed shape file, which [`load_shape`] reads without
 /// preprocessing: told by its content (the shape file's magic), as mesh formats are, so a shape
 /// file saved under another name is still one, and a mesh named `.hcs` is still a mesh.
-fn is_shape_file(path: &Path) -> bool {
+pub fn is_shape_file(path: &Path) -> bool {
     use std::io::Read;
     let mut prefix = [0u8; 8];
     std::fs::File::open(path)

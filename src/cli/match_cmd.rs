@@ -160,6 +160,12 @@ pub struct MatchArgs {
     /// by --out's extension, else txt.
     #[arg(long, value_enum)]
     pub format: Option<MapFormat>,
+    /// Also write a viewer page here: one self-contained HTML file (three.js inlined, works offline)
+    /// showing SRC and TGT side by side with orbit controls, each TGT vertex coloured by its position
+    /// and each SRC vertex like the TGT vertex matched to it (the service's
+    /// `/v1/correspondences/{id}/view`). SRC and TGT must be mesh files, not shape files.
+    #[arg(long, value_name = "FILE.html")]
+    pub view: Option<PathBuf>,
     /// Print timings per phase and the model used as JSON.
     #[arg(long)]
     pub json: bool,
@@ -203,6 +209,16 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             "--format npy writes binary data: give --out FILE.npy or redirect standard output"
                 .into(),
         );
+    }
+    if args.view.is_some() {
+        for p in [&args.source, &args.target] {
+            if data::is_shape_file(p) {
+                return Err(format!(
+                    "--view draws the meshes: {} is a shape file, give the mesh it was made from",
+                    p.display()
+                ));
+            }
+        }
     }
     let source = args.model.resolve()?;
     let model_error = |e: heatcorr::fmnet::FmNetError| format!("model {}: {e}", source.label());
@@ -324,6 +340,22 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
     if let Some(out) = &args.out {
         heatcorr::fsutil::write_atomic(out, &format.encode(&c))
             .map_err(|e| format!("{}: {e}", out.display()))?;
+    }
+    if let Some(view) = &args.view {
+        let read = |p: &PathBuf| {
+            std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display()))
+        };
+        let name = |p: &PathBuf| p.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+        let title = format!("{} \u{2192} {}", name(&args.source), name(&args.target));
+        let html = heatcorr::service::engine::viewer_html(
+            &read(&args.source)?,
+            &read(&args.target)?,
+            &c.map,
+            &title,
+        )
+        .map_err(|e| format!("--view: {e}"))?;
+        heatcorr::fsutil::write_atomic(view, html.as_bytes())
+            .map_err(|e| format!("{}: {e}", view.display()))?;
     }
     if args.json {
         println!(

@@ -462,16 +462,19 @@ fn both<A: Send, B: Send, E: Send>(
     })
 }
 
-/// Source and target uploads as one GLB scene with matching vertex colours.
+/// Source and target uploads as one scene with matching vertex colours, as the GLB and the viewer
+/// show it.
 ///
-/// Each target vertex is coloured by its position in the target's bounding box (x, y, z -> r, g, b);
-/// source vertex i takes the colour of its match `map[i]`, so corresponding regions share colours. The
-/// target is placed beside the source (shifted along x by 1.25 times the source's width).
-pub fn visualization_glb(
+/// The map sends source vertex i to target vertex `map[i]`, so the colours live on the target and are
+/// pulled back: each target vertex is coloured by its position in the target's bounding box (x, y, z ->
+/// r, g, b) and source vertex i takes the colour of its match `map[i]`, so corresponding regions share
+/// colours (every source vertex has one match; a target vertex may have several or none). The target
+/// is placed beside the source (shifted along x by 1.25 times the source's width).
+pub fn visualization_scene(
     source_upload: &[u8],
     target_upload: &[u8],
     map: &[u32],
-) -> Result<Vec<u8>, EngineError> {
+) -> Result<(TriMesh, TriMesh), EngineError> {
     let no_limit = usize::MAX;
     let mut source = read_upload(source_upload, None, no_limit)?;
     let mut target = read_upload(target_upload, None, no_limit)?;
@@ -511,7 +514,28 @@ pub fn visualization_glb(
     for p in target.positions.iter_mut() {
         p[0] += shift;
     }
+    Ok((source, target))
+}
+
+/// [`visualization_scene`] as one GLB (`GET /v1/correspondences/{id}/visualization.glb`).
+pub fn visualization_glb(
+    source_upload: &[u8],
+    target_upload: &[u8],
+    map: &[u32],
+) -> Result<Vec<u8>, EngineError> {
+    let (source, target) = visualization_scene(source_upload, target_upload, map)?;
     Ok(io::write_glb_scene(&[&source, &target]))
+}
+
+/// [`visualization_scene`] as the self-contained viewer page ([`crate::service::viewer`]).
+pub fn viewer_html(
+    source_upload: &[u8],
+    target_upload: &[u8],
+    map: &[u32],
+    title: &str,
+) -> Result<String, EngineError> {
+    let (source, target) = visualization_scene(source_upload, target_upload, map)?;
+    Ok(crate::service::viewer::page(&source, &target, title))
 }
 
 fn bounds(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {

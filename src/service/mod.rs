@@ -19,6 +19,7 @@ pub mod queue;
 pub mod routes;
 pub mod runners;
 pub mod store;
+pub mod viewer;
 
 pub use app::Server;
 pub use config::{ServeConfig, Settings};

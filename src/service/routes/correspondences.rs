@@ -764,12 +764,14 @@ pub fn delete_correspondence(
     Ok(())
 }
 
-pub async fn visualization(
-    State(app): State<AppState>,
-    Extension(who): Extension<Principal>,
-    Path(id): Path<String>,
-) -> Result<Response, Problem> {
-    let c = stored(&app, &who, &id)?;
+/// What the visualization and the viewer draw: source and target uploads (in the map's direction)
+/// and the map, after the same tenancy check as every correspondence route.
+fn scene_inputs(
+    app: &AppState,
+    who: &Principal,
+    id: &str,
+) -> Result<(Vec<u8>, Vec<u8>, Vec<u32>, String), Problem> {
+    let c = stored(app, who, id)?;
     let Some(map) = c["map"].as_array() else {
         return Err(Problem::conflict(format!(
             "correspondence '{id}' has no result yet"
@@ -796,11 +798,48 @@ pub async fn visualization(
         .map_err(|_| Problem::conflict("the source mesh was deleted"))?;
     let tu = std::fs::read(app.path_upload(t))
         .map_err(|_| Problem::conflict("the target mesh was deleted"))?;
+    let title = format!("correspondence {id}: mesh {s} \u{2192} mesh {t}");
+    Ok((su, tu, map, title))
+}
+
+pub async fn visualization(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let (su, tu, map, _) = scene_inputs(&app, &who, &id)?;
     let glb = tokio::task::spawn_blocking(move || engine::visualization_glb(&su, &tu, &map))
         .await
         .map_err(|_| Problem::internal("visualization failed unexpectedly"))?
         .map_err(meshes::engine_problem)?;
     Ok(([(header::CONTENT_TYPE, "model/gltf-binary")], glb).into_response())
+}
+
+/// `GET /v1/correspondences/{id}/view`: the viewer page (`crate::service::viewer`), source and target
+/// side by side coloured by the map, everything inlined: the page makes no further request, so it
+/// works where bearer tokens are required (a browser would not send the header for sub-requests).
+pub async fn view(
+    State(app): State<AppState>,
+    Extension(who): Extension<Principal>,
+    Path(id): Path<String>,
+) -> Result<Response, Problem> {
+    let (su, tu, map, title) = scene_inputs(&app, &who, &id)?;
+    let html = tokio::task::spawn_blocking(move || engine::viewer_html(&su, &tu, &map, &title))
+        .await
+        .map_err(|_| Problem::internal("the viewer failed unexpectedly"))?
+        .map_err(meshes::engine_problem)?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+            (
+                header::CONTENT_SECURITY_POLICY,
+                crate::service::viewer::CONTENT_SECURITY_POLICY,
+            ),
+            (header::X_CONTENT_TYPE_OPTIONS, "nosniff"),
+        ],
+        html,
+    )
+        .into_response())
 }
 
 #[cfg(test)]

@@ -53,6 +53,11 @@ pub fn table() -> Vec<Route> {
             "/v1/correspondences/{id}/visualization.glb",
             get(correspondences::visualization),
         ),
+        r(
+            "get",
+            "/v1/correspondences/{id}/view",
+            get(correspondences::view),
+        ),
         r("post", "/v1/training-jobs", post(training::create)),
         r("get", "/v1/training-jobs", get(training::list)),
         r("get", "/v1/training-jobs/{id}", get(training::get_one)),
