@@ -31,6 +31,10 @@ fn chromium() -> Option<PathBuf> {
 /// Run Chromium headless on `url` with `extra` flags; its standard output, or a panic with its
 /// standard error after 90 s or on failure.
 fn run_chromium(exe: &Path, profile: &Path, url: &str, extra: &[String]) -> String {
+    // standard output to a file: the dumped DOM (over a megabyte) would fill a pipe nobody reads
+    // while we wait
+    std::fs::create_dir_all(profile).unwrap();
+    let stdout_path = profile.join("stdout");
     let mut child = Command::new(exe)
         .args([
             "--headless",
@@ -52,8 +56,8 @@ fn run_chromium(exe: &Path, profile: &Path, url: &str, extra: &[String]) -> Stri
         .args(extra)
         .arg(url)
         .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
+        .stdout(std::fs::File::create(&stdout_path).unwrap())
+        .stderr(std::fs::File::create(profile.join("stderr")).unwrap())
         .spawn()
         .expect("start chromium");
     let start = Instant::now();
@@ -63,22 +67,21 @@ fn run_chromium(exe: &Path, profile: &Path, url: &str, extra: &[String]) -> Stri
         }
         if start.elapsed() > Duration::from_secs(90) {
             let _ = child.kill();
-            let out = child.wait_with_output().unwrap();
+            let _ = child.wait();
             panic!(
                 "chromium ran past 90 s: {}",
-                String::from_utf8_lossy(&out.stderr)
+                std::fs::read_to_string(profile.join("stderr")).unwrap_or_default()
             );
         }
         std::thread::sleep(Duration::from_millis(100));
     }
-    let out = child.wait_with_output().unwrap();
+    let status = child.wait().unwrap();
     assert!(
-        out.status.success(),
-        "chromium failed ({}): {}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
+        status.success(),
+        "chromium failed ({status}): {}",
+        std::fs::read_to_string(profile.join("stderr")).unwrap_or_default()
     );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    String::from_utf8_lossy(&std::fs::read(&stdout_path).unwrap()).into_owned()
 }
 
 /// Per half of the image: pixels of a clearly saturated colour (the meshes; the text overlay is
@@ -96,7 +99,7 @@ fn coloured_pixels(png_bytes: &[u8]) -> [(usize, usize, usize); 2] {
     };
     let (w, h) = (info.width as usize, info.height as usize);
     assert!(w >= 400 && h >= 200, "screenshot {w}x{h}");
-    let mut halves = [(0usize, std::collections::HashSet::new(), 0usize); 2];
+    let mut halves: [(usize, std::collections::HashSet<[u8; 3]>, usize); 2] = Default::default();
     for y in 0..h {
         for x in 0..w {
             let o = y * info.line_size + x * channels;
