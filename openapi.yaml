@@ -533,6 +533,7 @@ paths:
         "404": {$ref: "#/components/responses/NotFound"}
         "409": {$ref: "#/components/responses/Conflict"}
         "501": {$ref: "#/components/responses/NotImplemented"}
+  /v1/training-jobs:
     post:
       operationId: createTrainingJob
       security: [{bearer: []}, {}]
