@@ -70,8 +70,11 @@ fn main() -> ExitCode {
             .build()
             .map_err(|e| e.to_string())
             .and_then(|rt| {
-                rt.block_on(heatcorr::service::run(cfg))
-                    .map_err(|e| e.to_string())
+                let r = rt.block_on(heatcorr::service::run(cfg));
+                // past the grace period: a computation still running on a blocking thread is not
+                // waited for (its request was dropped with its connection)
+                rt.shutdown_timeout(std::time::Duration::from_secs(1));
+                r.map_err(|e| e.to_string())
             }),
         Command::Healthcheck { url } => heatcorr::service::healthcheck(&url),
         Command::Preprocess(args) => cli::preprocess::run(args),

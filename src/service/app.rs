@@ -400,7 +400,21 @@ impl Server {
     pub async fn shutdown(self) -> Result<(), ServiceError> {
         let _ = self.app.shutting_down.send(true);
         let _ = self.stop.send(true);
-        let served = self.serve.await;
+        // requests in flight get the grace period; past it their connections are dropped (a slow
+        // upload or a long computation must not hold the process past what an orchestrator allows)
+        let mut serve = self.serve;
+        let grace = self.app.settings.shutdown_grace;
+        let served = match tokio::time::timeout(grace, &mut serve).await {
+            Ok(r) => r,
+            Err(_) => {
+                tracing::warn!(
+                    grace_s = grace.as_secs_f64(),
+                    "requests still in flight after the shutdown grace period: closing their connections"
+                );
+                serve.abort();
+                Ok(Ok(()))
+            }
+        };
         let queue = self.app.queue.clone();
         let _ = tokio::task::spawn_blocking(move || queue.shutdown()).await;
         let n = self.app.settings.preprocess_workers as u32;

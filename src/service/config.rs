@@ -66,6 +66,10 @@ pub struct ServeConfig {
     /// connections are closed after it [default: 15].
     #[arg(long, env = "HEATCORR_HEADER_READ_TIMEOUT_S")]
     pub header_read_timeout_s: Option<u64>,
+    /// Shutdown grace period in seconds: on SIGTERM/SIGINT requests in flight get this long to
+    /// finish, then their connections are closed and the server exits [default: 30].
+    #[arg(long, env = "HEATCORR_SHUTDOWN_GRACE_S")]
+    pub shutdown_grace_s: Option<u64>,
     /// Most request-body bytes being received and read at once (uploads in flight); a request that
     /// would go past it gets 503 with Retry-After [default: 3 x max_body_bytes].
     #[arg(long, env = "HEATCORR_MAX_BODY_BYTES_IN_FLIGHT")]
@@ -123,6 +127,7 @@ struct FileConfig {
     request_timeout_s: Option<u64>,
     max_connections: Option<usize>,
     header_read_timeout_s: Option<u64>,
+    shutdown_grace_s: Option<u64>,
     max_body_bytes_in_flight: Option<usize>,
     api_tokens: Option<Vec<String>>,
     /// Tokens with a tenant and a scope (config file only).
@@ -154,6 +159,8 @@ pub struct Settings {
     pub request_timeout: Duration,
     pub max_connections: usize,
     pub header_read_timeout: Duration,
+    /// How long requests in flight get to finish after a shutdown signal.
+    pub shutdown_grace: Duration,
     pub max_body_bytes_in_flight: usize,
     /// Admin tokens of the unnamed tenant.
     pub api_tokens: Vec<String>,
@@ -202,6 +209,7 @@ impl ServeConfig {
             request_timeout: Duration::from_secs(pick!(request_timeout_s, 120)),
             max_connections: pick!(max_connections, 1024),
             header_read_timeout: Duration::from_secs(pick!(header_read_timeout_s, 15)),
+            shutdown_grace: Duration::from_secs(pick!(shutdown_grace_s, 30)),
             max_body_bytes_in_flight: pick!(
                 max_body_bytes_in_flight,
                 3 * pick!(max_body_bytes, 64 << 20)

@@ -61,6 +61,44 @@ impl Problem {
     pub fn internal(detail: impl Into<String>) -> Problem {
         Problem::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", detail)
     }
+    /// The data directory is full (ENOSPC, EDQUOT, SQLite's "database or disk is full"): nothing was
+    /// stored, what was stored before is intact, and the same request succeeds once space is freed.
+    pub fn insufficient_storage(detail: impl Into<String>) -> Problem {
+        Problem::new(
+            StatusCode::INSUFFICIENT_STORAGE,
+            "insufficient-storage",
+            format!(
+                "{}; nothing was stored, retry once space is freed on the data directory",
+                detail.into()
+            ),
+        )
+        .title("Insufficient storage")
+    }
+    /// An io error while `doing` something: 507 when the file system is full, 500 otherwise.
+    pub fn from_io(doing: &str, e: &std::io::Error) -> Problem {
+        if is_storage_full_io(e) {
+            Problem::insufficient_storage(format!("{doing}: {e}"))
+        } else {
+            Problem::internal(format!("{doing}: {e}"))
+        }
+    }
+    /// Any error (a store error, an io error, a SQLite error, or one wrapping them): 507 when its cause
+    /// is a full file system or database, 500 otherwise.
+    pub fn from_error<E: std::error::Error + 'static>(e: E) -> Problem {
+        if is_storage_full(&e) {
+            Problem::insufficient_storage(e.to_string())
+        } else {
+            Problem::internal(e.to_string())
+        }
+    }
+    /// An error known only by its message (a worker's `String`): 507 when it names a full disk.
+    pub fn from_message(doing: &str, msg: &str) -> Problem {
+        if is_storage_full_message(msg) {
+            Problem::insufficient_storage(format!("{doing}: {msg}"))
+        } else {
+            Problem::internal(format!("{doing}: {msg}"))
+        }
+    }
     /// A capability whose module is not part of this build yet.
     pub fn unavailable_in_build(what: &str) -> Problem {
         Problem::new(
@@ -115,6 +153,46 @@ impl IntoResponse for Problem {
     }
 }
 
+const ENOSPC: i32 = 28;
+const EDQUOT: i32 = 122;
+
+/// An io error meaning "no space": ENOSPC (`StorageFull`) or EDQUOT (`QuotaExceeded`).
+pub fn is_storage_full_io(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::StorageFull | std::io::ErrorKind::QuotaExceeded
+    ) || matches!(e.raw_os_error(), Some(ENOSPC) | Some(EDQUOT))
+}
+
+/// The messages of a full disk, for errors that reach us as text (`io::Error`'s and SQLite's).
+pub fn is_storage_full_message(msg: &str) -> bool {
+    let m = msg.to_ascii_lowercase();
+    m.contains("no space left on device")
+        || m.contains("disk quota exceeded")
+        || m.contains("database or disk is full")
+        || m.contains("storage full")
+}
+
+/// Whether `e` or one of its sources is a full file system (io) or a full database (SQLite
+/// `SQLITE_FULL`).
+pub fn is_storage_full(e: &(dyn std::error::Error + 'static)) -> bool {
+    let mut cur: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(x) = cur {
+        if let Some(io) = x.downcast_ref::<std::io::Error>() {
+            if is_storage_full_io(io) {
+                return true;
+            }
+        }
+        if let Some(rusqlite::Error::SqliteFailure(f, _)) = x.downcast_ref::<rusqlite::Error>() {
+            if f.code == rusqlite::ErrorCode::DiskFull {
+                return true;
+            }
+        }
+        cur = x.source();
+    }
+    is_storage_full_message(&e.to_string())
+}
+
 /// The longest `detail`: a detail that echoes a client's input (a megabyte-long id, say) is cut, so
 /// that the answer stays small and keeps its problem fields.
 pub const MAX_DETAIL_BYTES: usize = 2048;
@@ -147,6 +225,47 @@ pub fn kind_for_status(status: StatusCode) -> &'static str {
         415 => "unsupported-media-type",
         422 => "validation",
         429 => "too-many-requests",
+        507 => "insufficient-storage",
         _ => "error",
+    }
+}
+
+#[cfg(test)]
+mod storage_tests {
+    use super::*;
+
+    #[test]
+    fn a_full_disk_is_507_and_other_io_errors_are_500() {
+        let full = std::io::Error::from_raw_os_error(ENOSPC);
+        let p = Problem::from_io("storing the upload", &full);
+        assert_eq!(p.status.as_u16(), 507);
+        assert_eq!(p.kind, "insufficient-storage");
+        assert!(p.detail.contains("retry once space is freed"), "{}", p.detail);
+        let quota = std::io::Error::from_raw_os_error(EDQUOT);
+        assert_eq!(Problem::from_io("x", &quota).status.as_u16(), 507);
+        let denied = std::io::Error::from_raw_os_error(13);
+        assert_eq!(Problem::from_io("x", &denied).status.as_u16(), 500);
+    }
+
+    #[test]
+    fn a_full_database_is_507_through_the_store_error() {
+        let sq = rusqlite::Error::SqliteFailure(
+            rusqlite::ffi::Error::new(rusqlite::ffi::SQLITE_FULL),
+            Some("database or disk is full".into()),
+        );
+        let e = crate::service::store::StoreError::Sqlite(sq);
+        assert_eq!(Problem::from_error(e).status.as_u16(), 507);
+        let busy = rusqlite::Error::SqliteFailure(
+            rusqlite::ffi::Error::new(rusqlite::ffi::SQLITE_BUSY),
+            None,
+        );
+        let e = crate::service::store::StoreError::Sqlite(busy);
+        assert_eq!(Problem::from_error(e).status.as_u16(), 500);
+        assert_eq!(
+            Problem::from_message("storing the result", "No space left on device (os error 28)")
+                .status
+                .as_u16(),
+            507
+        );
     }
 }

@@ -420,14 +420,14 @@ async fn create_inner(
             }
             app.store
                 .get_model(&m)
-                .map_err(|e| Problem::internal(e.to_string()))?
+                .map_err(Problem::from_error)?
                 .filter(|row| who.sees_model(&row.tenant))
                 .ok_or_else(|| Problem::validation(format!("unknown model '{m}'")))?
         }
         None => app
             .store
             .default_model()
-            .map_err(|e| Problem::internal(e.to_string()))?
+            .map_err(Problem::from_error)?
             .ok_or_else(|| {
                 Problem::new(
                     StatusCode::SERVICE_UNAVAILABLE,
@@ -462,7 +462,7 @@ async fn create_inner(
         let enqueued = app
             .store
             .enqueue(&job, app.settings.max_queued_jobs)
-            .map_err(|e| Problem::internal(e.to_string()))?;
+            .map_err(Problem::from_error)?;
         let Enqueued::Queued(row) = enqueued else {
             return Err(Problem::new(
                 StatusCode::TOO_MANY_REQUESTS,
@@ -473,7 +473,7 @@ async fn create_inner(
         };
         app.store
             .insert_correspondence(&id, &who.tenant)
-            .map_err(|e| Problem::internal(e.to_string()))?;
+            .map_err(Problem::from_error)?;
         app.queue.notify_enqueued();
         let loc = format!("/v1/correspondences/{id}");
         return Ok((
@@ -572,10 +572,10 @@ async fn create_inner(
     })
     .await
     .map_err(|_| Problem::internal("storing the result failed unexpectedly"))?
-    .map_err(|e| Problem::internal(format!("storing the result: {e}")))?;
+    .map_err(|e| Problem::from_message("storing the result", &e))?;
     if let Err(e) = app.store.insert_correspondence(&id, &who.tenant) {
         let _ = std::fs::remove_file(app.path_correspondence(&id));
-        return Err(Problem::internal(format!("recording the result: {e}")));
+        return Err(Problem::from_error(e));
     }
     let loc = format!("/v1/correspondences/{id}");
     let (content_type, bytes) = match npy {
@@ -629,7 +629,7 @@ async fn wait_ready(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow
 /// The owner of correspondence `id`: its record, or for a job its submitter; results stored before
 /// owners were recorded belong to the unnamed tenant. `None`: no such correspondence.
 fn owner(app: &AppState, id: &str) -> Result<Option<String>, Problem> {
-    let internal = |e: crate::service::store::StoreError| Problem::internal(e.to_string());
+    let internal = Problem::from_error::<crate::service::store::StoreError>;
     if let Some(t) = app.store.correspondence_owner(id).map_err(internal)? {
         return Ok(Some(t));
     }
@@ -644,12 +644,12 @@ fn stored(app: &AppState, who: &Principal, id: &str) -> Result<Value, Problem> {
         return Err(Problem::not_found("correspondence", id));
     }
     if let Ok(bytes) = std::fs::read(app.path_correspondence(id)) {
-        return serde_json::from_slice(&bytes).map_err(|e| Problem::internal(e.to_string()));
+        return serde_json::from_slice(&bytes).map_err(Problem::from_error);
     }
     match app
         .store
         .get_job(id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
     {
         Some(j) if j.kind == KIND => Ok(json!({"id": j.id, "status": j.status, "error": j.error})),
         _ => Err(Problem::not_found("correspondence", id)),
@@ -742,7 +742,7 @@ pub async fn remove(
         ))
         .retry_after(5));
     }
-    delete_correspondence(&app, &id).map_err(|e| Problem::internal(e.to_string()))?;
+    delete_correspondence(&app, &id).map_err(Problem::from_error)?;
     Ok(StatusCode::NO_CONTENT)
 }
 

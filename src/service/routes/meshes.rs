@@ -169,7 +169,7 @@ pub async fn register_upload(
     if let Some(existing) = app
         .store
         .get_mesh(&id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
     {
         if existing.status != "failed" {
             return Ok((existing, Registered::Existing));
@@ -185,7 +185,7 @@ pub async fn register_upload(
             .map_err(|_| Problem::internal("reading the mesh failed unexpectedly"))?
             .map_err(engine_problem)?;
     write_atomic(&app.path_upload(&id), &file.bytes)
-        .map_err(|e| Problem::internal(format!("storing the upload: {e}")))?;
+        .map_err(|e| Problem::from_io("storing the upload", &e))?;
     let now = now_rfc3339();
     let format = inspected
         .format
@@ -211,7 +211,7 @@ pub async fn register_upload(
     let (row, new) = app
         .store
         .insert_mesh_if_absent(&row)
-        .map_err(|e| Problem::internal(e.to_string()))?;
+        .map_err(Problem::from_error)?;
     if new {
         spawn_preprocessing(app.clone(), id);
         Ok((row, Registered::New))
@@ -227,18 +227,18 @@ fn retry_failed(
     bytes: &[u8],
 ) -> Result<(MeshRow, Registered), Problem> {
     write_atomic(&app.path_upload(&existing.id), bytes)
-        .map_err(|e| Problem::internal(format!("storing the upload: {e}")))?;
+        .map_err(|e| Problem::from_io("storing the upload", &e))?;
     let retried = app
         .store
         .retry_mesh(&existing.id)
-        .map_err(|e| Problem::internal(e.to_string()))?;
+        .map_err(Problem::from_error)?;
     if retried {
         spawn_preprocessing(app.clone(), existing.id.clone());
     }
     let row = app
         .store
         .get_mesh(&existing.id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
         .ok_or_else(|| Problem::not_found("mesh", &existing.id))?;
     let how = if retried {
         Registered::Retried
@@ -365,7 +365,7 @@ pub async fn list(
     let rows = app
         .store
         .list_meshes()
-        .map_err(|e| Problem::internal(e.to_string()))?;
+        .map_err(Problem::from_error)?;
     let seen: Vec<Value> = rows
         .iter()
         .filter(|m| who.sees(&m.tenant))
@@ -392,7 +392,7 @@ pub fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow, Prob
     }
     app.store
         .get_mesh(id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
         .filter(|m| who.sees(&m.tenant))
         .ok_or_else(|| Problem::not_found("mesh", id))
 }
@@ -403,7 +403,7 @@ pub async fn remove(
     Path(id): Path<String>,
 ) -> Result<StatusCode, Problem> {
     lookup(&app, &who, &id)?;
-    delete_mesh(&app, &id).map_err(|e| Problem::internal(e.to_string()))?;
+    delete_mesh(&app, &id).map_err(Problem::from_error)?;
     Ok(StatusCode::NO_CONTENT)
 }
 

@@ -29,7 +29,7 @@ fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<ModelRow, Problem
     }
     app.store
         .get_model(id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
         .filter(|m| who.sees_model(&m.tenant))
         .ok_or_else(|| Problem::not_found("model", id))
 }
@@ -41,7 +41,7 @@ pub async fn list(
     let rows = app
         .store
         .list_models()
-        .map_err(|e| Problem::internal(e.to_string()))?;
+        .map_err(Problem::from_error)?;
     let default = rows.iter().find(|m| m.is_default).map(|m| m.id.clone());
     let seen: Vec<Value> = rows
         .iter()
@@ -69,7 +69,7 @@ pub async fn make_default(
     if !app
         .store
         .set_default_model(&id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
     {
         return Err(Problem::not_found("model", &id));
     }
@@ -98,7 +98,7 @@ pub async fn remove(
     let jobs = app
         .store
         .list_jobs(super::training::KIND)
-        .map_err(|e| Problem::internal(e.to_string()))?;
+        .map_err(Problem::from_error)?;
     if let Some(j) = jobs.iter().find(|j| {
         matches!(j.status.as_str(), "queued" | "running")
             && j.spec.get("base_model").and_then(Value::as_str) == Some(id.as_str())
@@ -111,7 +111,7 @@ pub async fn remove(
     match app
         .store
         .delete_model(&id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
     {
         DeleteModel::NotFound => Err(Problem::not_found("model", &id)),
         DeleteModel::IsDefault => Err(Problem::conflict(format!(

@@ -211,7 +211,7 @@ fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<JobRow, Problem> 
     match app
         .store
         .get_job(id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
     {
         Some(j) if j.kind == KIND && who.sees(&j.tenant) => Ok(j),
         _ => Err(not_found()),
@@ -234,7 +234,7 @@ async fn check_base_model(
     let row = app
         .store
         .get_model(id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
         .filter(|m| who.sees_model(&m.tenant))
         .ok_or_else(unknown)?;
     let dir = app.path_model_dir(&row.dir);
@@ -332,7 +332,7 @@ pub async fn create(
         return Err(Problem::unavailable_in_build(Capability::Train.describe()));
     }
     let id = uuid::Uuid::new_v4().simple().to_string();
-    let spec = serde_json::to_value(&req).map_err(|e| Problem::internal(e.to_string()))?;
+    let spec = serde_json::to_value(&req).map_err(Problem::from_error)?;
     if let Some(name) = &req.name {
         // "default" names the shipped default wherever a model is named, with or without its files
         if name == RESERVED_MODEL_NAME || app.settings.models_dir.join(name).exists() {
@@ -354,7 +354,7 @@ pub async fn create(
             },
             app.settings.max_queued_jobs,
         )
-        .map_err(|e| Problem::internal(e.to_string()))?;
+        .map_err(Problem::from_error)?;
     let row = match enqueued {
         Enqueued::Queued(row) => row,
         Enqueued::NameTaken(reason) => return Err(Problem::conflict(reason)),
@@ -387,7 +387,7 @@ pub async fn list(
     let rows = app
         .store
         .list_jobs(KIND)
-        .map_err(|e| Problem::internal(e.to_string()))?;
+        .map_err(Problem::from_error)?;
     let seen: Vec<Value> = rows
         .iter()
         .filter(|j| who.sees(&j.tenant))
@@ -419,7 +419,7 @@ pub async fn cancel(
     let job = app
         .store
         .request_cancel(&id)
-        .map_err(|e| Problem::internal(e.to_string()))?
+        .map_err(Problem::from_error)?
         .ok_or_else(|| Problem::not_found("training job", &id))?;
     app.queue.signal_cancel(&id);
     Ok(Json(view(&job)))
