@@ -1,5 +1,6 @@
 //! The real `heatcorr serve` process: killed (SIGKILL) during a training job and started again on the
-//! same data directory, the job resumes from its last checkpoint and succeeds.
+//! same data directory, the job resumes from its last checkpoint and succeeds; killed at several
+//! seeded random points of one job, it must end with the uninterrupted run's model, bit for bit.
 
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
@@ -180,5 +181,173 @@ fn killed_during_training_resumes_from_checkpoint_and_succeeds() {
         "history not increasing: {its:?}"
     );
     assert_eq!(its.last().copied(), Some(iterations));
+    std::fs::remove_dir_all(&root).ok();
+}
+
+/// A small deterministic generator for the kill points (splitmix64): the seed is printed, and
+/// `HEATCORR_KILL_SEED` replays a failure.
+fn splitmix(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+fn upload_ready(c: &reqwest::blocking::Client, base: &str, m: &heatcorr::mesh::TriMesh) -> String {
+    let r = c
+        .post(format!("{base}/v1/meshes"))
+        .body(write_mesh(m, Format::Ply))
+        .send()
+        .unwrap();
+    assert!(r.status() == 201 || r.status() == 200, "{}", r.status());
+    let id = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let t = Instant::now();
+    loop {
+        let v: Value = c
+            .get(format!("{base}/v1/meshes/{id}"))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        if v["status"] == "ready" {
+            return id;
+        }
+        assert_ne!(v["status"], "failed", "{v}");
+        assert!(t.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn submit(c: &reqwest::blocking::Client, base: &str, spec: &Value) -> String {
+    let r = c
+        .post(format!("{base}/v1/training-jobs"))
+        .json(spec)
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 202);
+    r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
+/// Waits for the job's end (succeeded, failed or cancelled).
+fn wait_job(c: &reqwest::blocking::Client, base: &str, jid: &str) -> Value {
+    let t = Instant::now();
+    loop {
+        let v = job(c, base, jid).expect("job readable");
+        if v["status"] == "succeeded" || v["status"] == "failed" || v["status"] == "cancelled" {
+            return v;
+        }
+        assert!(t.elapsed() < Duration::from_secs(240), "did not finish: {v}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn weights_of(data: &std::path::Path, model: &str) -> Vec<u8> {
+    std::fs::read(data.join("models").join(model).join("model.safetensors"))
+        .expect("the published model's weights")
+}
+
+#[test]
+#[ignore = "fails: a resumed job's final weights differ from the uninterrupted run's (issue 29). \
+            Suspected cause: the Adam state in the checkpoint is keyed by ParamId, and \
+            net_from_safetensors builds the resumed net with fresh ParamIds, so the moments are \
+            silently dropped on resume; run with --ignored to reproduce"]
+fn killed_at_many_random_points_ends_with_the_uninterrupted_model_bit_for_bit() {
+    let seed: u64 = std::env::var("HEATCORR_KILL_SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or_else(|| {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .unwrap()
+                .as_nanos() as u64
+        });
+    println!("kill points from HEATCORR_KILL_SEED={seed}");
+    let root = std::env::temp_dir().join(format!("heatcorr-kills-{}", std::process::id()));
+    let (data, models) = (root.join("data"), root.join("models"));
+    std::fs::create_dir_all(&models).unwrap();
+    let port = free_port();
+    let base = format!("http://127.0.0.1:{port}");
+    let c = reqwest::blocking::Client::builder()
+        .timeout(Duration::from_secs(30))
+        .build()
+        .unwrap();
+
+    let mut server = spawn(port, &data, &models);
+    wait_healthy(&c, &base);
+    let src = lumpy();
+    let tgt = generate::bend(&src, 0.2);
+    let ids = vec![upload_ready(&c, &base, &src), upload_ready(&c, &base, &tgt)];
+    let iterations: u64 = 130;
+    let spec = json!({"meshes": ids, "loss": "heat", "iterations": iterations,
+        "schedule": [{"from_iteration": 0, "t": 0.1}],
+        "vertices_per_step": 120, "learning_rate": 0.001, "seed": 11});
+
+    // the reference: the same job, uninterrupted, on the same data directory (same stored shapes)
+    let reference = wait_job(&c, &base, &submit(&c, &base, &spec));
+    assert_eq!(reference["status"], "succeeded", "{reference}");
+    let reference_model = reference["model"].as_str().unwrap().to_string();
+
+    // five or more kill points, random but seeded, sorted, within the run
+    let mut rng = seed;
+    let n_kills = 5 + (splitmix(&mut rng) % 3) as usize;
+    let mut points: Vec<u64> = (0..n_kills)
+        .map(|_| 1 + splitmix(&mut rng) % (iterations - 5))
+        .collect();
+    points.sort_unstable();
+    println!("kill points (iterations): {points:?}");
+
+    let jid = submit(&c, &base, &spec);
+    let t = Instant::now();
+    let mut kills = Vec::new();
+    for &p in &points {
+        loop {
+            let v = job(&c, &base, &jid).expect("the job survived the kills");
+            assert_ne!(
+                v["status"], "failed",
+                "failed after kills at {kills:?} (seed {seed}): {v}"
+            );
+            let it = v["iteration"].as_u64().unwrap_or(0);
+            if v["status"] == "succeeded" {
+                panic!("the job ended before the kill at {p} (seed {seed}): make it longer");
+            }
+            if v["status"] == "running" && it >= p {
+                server.kill().unwrap();
+                server.wait().unwrap();
+                kills.push(it);
+                break;
+            }
+            assert!(
+                t.elapsed() < Duration::from_secs(240),
+                "no progress: {v}"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        server = spawn(port, &data, &models);
+        wait_healthy(&c, &base);
+    }
+    println!("killed at iterations {kills:?}");
+    let end = wait_job(&c, &base, &jid);
+    server.kill().ok();
+    server.wait().ok();
+    assert_eq!(end["status"], "succeeded", "seed {seed}: {end}");
+    assert_eq!(end["iteration"].as_u64().unwrap(), iterations);
+    let model = end["model"].as_str().unwrap();
+    let (a, b) = (weights_of(&data, &reference_model), weights_of(&data, model));
+    assert!(
+        a == b,
+        "seed {seed}, killed at {kills:?}: the resumed model's weights differ from the \
+         uninterrupted run's ({} vs {} bytes)",
+        a.len(),
+        b.len()
+    );
+    // the loss history is the reference's too
+    assert_eq!(end["loss_history"], reference["loss_history"], "seed {seed}");
     std::fs::remove_dir_all(&root).ok();
 }
