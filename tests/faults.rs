@@ -63,9 +63,8 @@ fn client() -> reqwest::blocking::Client {
 fn lumpy(level: u32, phase: f64) -> heatcorr::mesh::TriMesh {
     let mut m = generate::icosphere(level);
     for p in m.positions.iter_mut() {
-        let r = 1.0
-            + 0.15 * (4.0 * p[0] + phase).sin() * (3.0 * p[1]).cos()
-            + 0.1 * (5.0 * p[2]).sin();
+        let r =
+            1.0 + 0.15 * (4.0 * p[0] + phase).sin() * (3.0 * p[1]).cos() + 0.1 * (5.0 * p[2]).sin();
         *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
     }
     m
@@ -104,7 +103,11 @@ impl Tmpfs {
             .arg(&self.0)
             .output()
             .unwrap();
-        assert!(o.status.success(), "remount: {}", String::from_utf8_lossy(&o.stderr));
+        assert!(
+            o.status.success(),
+            "remount: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
     }
 }
 
@@ -114,7 +117,11 @@ impl Drop for Tmpfs {
     }
 }
 
-fn upload(c: &reqwest::blocking::Client, base: &str, m: &heatcorr::mesh::TriMesh) -> reqwest::blocking::Response {
+fn upload(
+    c: &reqwest::blocking::Client,
+    base: &str,
+    m: &heatcorr::mesh::TriMesh,
+) -> reqwest::blocking::Response {
     c.post(format!("{base}/v1/meshes"))
         .body(write_mesh(m, Format::Ply))
         .send()
@@ -212,13 +219,21 @@ fn a_full_data_directory_answers_507_keeps_what_is_stored_and_recovers() {
     for m in [&a, &b] {
         let r = upload(&c, &base, m);
         assert_eq!(r.status(), 201);
-        let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+        let id = r.json::<Value>().unwrap()["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
         let v = mesh_status(&c, &base, &id, true);
         assert_eq!(v["status"], "ready", "{v}");
         ids.push(id);
     }
     let r = map(&c, &base, &ids[0], &ids[1]);
-    assert!(r.status().is_success(), "{}: {}", r.status(), r.text().unwrap_or_default());
+    assert!(
+        r.status().is_success(),
+        "{}: {}",
+        r.status(),
+        r.text().unwrap_or_default()
+    );
     let shape_bytes = std::fs::read_dir(data.join("shapes"))
         .unwrap()
         .filter_map(|e| e.ok()?.metadata().ok())
@@ -253,7 +268,10 @@ fn a_full_data_directory_answers_507_keeps_what_is_stored_and_recovers() {
     let r = upload(&c, &base, &c_mesh);
     let st = r.status().as_u16();
     let c_id = if st == 201 {
-        let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+        let id = r.json::<Value>().unwrap()["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
         let v = mesh_status(&c, &base, &id, true);
         assert_eq!(v["status"], "failed", "the shape cannot fit: {v}");
         Some(id)
@@ -267,7 +285,10 @@ fn a_full_data_directory_answers_507_keeps_what_is_stored_and_recovers() {
     let r = upload(&c, &base, &c_mesh);
     let want = if c_id.is_some() { 202 } else { 201 };
     assert_eq!(r.status().as_u16(), want);
-    let id = r.json::<Value>().unwrap()["id"].as_str().unwrap().to_string();
+    let id = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
     if let Some(c_id) = &c_id {
         assert_eq!(&id, c_id);
     }
@@ -321,12 +342,18 @@ fn a_read_only_data_directory_ends_serve_with_one_clear_line() {
     assert!(!status.success(), "exit {status}, stderr {err:?}");
     let lines: Vec<&str> = err.lines().filter(|l| !l.trim().is_empty()).collect();
     assert_eq!(lines.len(), 1, "one line on stderr: {err:?}");
-    assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
+    assert!(
+        !err.contains("panicked") && !err.contains("backtrace"),
+        "{err}"
+    );
     assert!(
         err.to_lowercase().contains("read-only") || err.to_lowercase().contains("writ"),
         "the line says the directory cannot be written: {err}"
     );
-    assert!(err.contains(&*data.to_string_lossy()), "the line names the directory: {err}");
+    assert!(
+        err.contains(&*data.to_string_lossy()),
+        "the line names the directory: {err}"
+    );
     drop(fs);
     std::fs::remove_dir_all(&root).ok();
 }

@@ -3889,7 +3889,10 @@ fn the_viewer_page_carries_the_scene_for_its_tenant_only() {
     // the colours vary over the target (a smooth function of position, not one flat colour)
     assert!(tc.chunks(3).any(|c| c != &tc[..3]));
     // another tenant: not found, as problem+json; no token: 401
-    problem(c.get(srv.url(&path)).bearer_auth("beta-w").send().unwrap(), 404);
+    problem(
+        c.get(srv.url(&path)).bearer_auth("beta-w").send().unwrap(),
+        404,
+    );
     problem(c.get(srv.url(&path)).send().unwrap(), 401);
     problem(
         c.get(srv.url("/v1/correspondences/nope/view"))

@@ -243,7 +243,10 @@ fn wait_job(c: &reqwest::blocking::Client, base: &str, jid: &str) -> Value {
         if v["status"] == "succeeded" || v["status"] == "failed" || v["status"] == "cancelled" {
             return v;
         }
-        assert!(t.elapsed() < Duration::from_secs(240), "did not finish: {v}");
+        assert!(
+            t.elapsed() < Duration::from_secs(240),
+            "did not finish: {v}"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
 }
@@ -322,10 +325,7 @@ fn killed_at_many_random_points_ends_with_the_uninterrupted_model_bit_for_bit() 
                 kills.push(it);
                 break;
             }
-            assert!(
-                t.elapsed() < Duration::from_secs(240),
-                "no progress: {v}"
-            );
+            assert!(t.elapsed() < Duration::from_secs(240), "no progress: {v}");
             std::thread::sleep(Duration::from_millis(10));
         }
         server = spawn(port, &data, &models);
@@ -338,7 +338,10 @@ fn killed_at_many_random_points_ends_with_the_uninterrupted_model_bit_for_bit() 
     assert_eq!(end["status"], "succeeded", "seed {seed}: {end}");
     assert_eq!(end["iteration"].as_u64().unwrap(), iterations);
     let model = end["model"].as_str().unwrap();
-    let (a, b) = (weights_of(&data, &reference_model), weights_of(&data, model));
+    let (a, b) = (
+        weights_of(&data, &reference_model),
+        weights_of(&data, model),
+    );
     assert!(
         a == b,
         "seed {seed}, killed at {kills:?}: the resumed model's weights differ from the \
@@ -347,6 +350,9 @@ fn killed_at_many_random_points_ends_with_the_uninterrupted_model_bit_for_bit() 
         b.len()
     );
     // the loss history is the reference's too
-    assert_eq!(end["loss_history"], reference["loss_history"], "seed {seed}");
+    assert_eq!(
+        end["loss_history"], reference["loss_history"],
+        "seed {seed}"
+    );
     std::fs::remove_dir_all(&root).ok();
 }

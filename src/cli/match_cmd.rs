@@ -345,10 +345,12 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             .map_err(|e| format!("{}: {e}", out.display()))?;
     }
     if let Some(view) = &args.view {
-        let read = |p: &PathBuf| {
-            std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display()))
+        let read =
+            |p: &PathBuf| std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display()));
+        let name = |p: &PathBuf| {
+            p.file_name()
+                .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
         };
-        let name = |p: &PathBuf| p.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
         let title = format!("{} \u{2192} {}", name(&args.source), name(&args.target));
         let html = heatcorr::service::engine::viewer_html(
             &read(&args.source)?,

@@ -240,7 +240,11 @@ mod storage_tests {
         let p = Problem::from_io("storing the upload", &full);
         assert_eq!(p.status.as_u16(), 507);
         assert_eq!(p.kind, "insufficient-storage");
-        assert!(p.detail.contains("retry once space is freed"), "{}", p.detail);
+        assert!(
+            p.detail.contains("retry once space is freed"),
+            "{}",
+            p.detail
+        );
         let quota = std::io::Error::from_raw_os_error(EDQUOT);
         assert_eq!(Problem::from_io("x", &quota).status.as_u16(), 507);
         let denied = std::io::Error::from_raw_os_error(13);
@@ -262,9 +266,12 @@ mod storage_tests {
         let e = crate::service::store::StoreError::Sqlite(busy);
         assert_eq!(Problem::from_error(e).status.as_u16(), 500);
         assert_eq!(
-            Problem::from_message("storing the result", "No space left on device (os error 28)")
-                .status
-                .as_u16(),
+            Problem::from_message(
+                "storing the result",
+                "No space left on device (os error 28)"
+            )
+            .status
+            .as_u16(),
             507
         );
     }

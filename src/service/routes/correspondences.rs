@@ -646,11 +646,7 @@ fn stored(app: &AppState, who: &Principal, id: &str) -> Result<Value, Problem> {
     if let Ok(bytes) = std::fs::read(app.path_correspondence(id)) {
         return serde_json::from_slice(&bytes).map_err(Problem::from_error);
     }
-    match app
-        .store
-        .get_job(id)
-        .map_err(Problem::from_error)?
-    {
+    match app.store.get_job(id).map_err(Problem::from_error)? {
         Some(j) if j.kind == KIND => Ok(json!({"id": j.id, "status": j.status, "error": j.error})),
         _ => Err(Problem::not_found("correspondence", id)),
     }

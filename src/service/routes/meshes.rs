@@ -166,11 +166,7 @@ pub async fn register_upload(
     let params = app.settings.preprocess.clone();
     let hash = content_hash(&file.bytes);
     let id = mesh_id(&hash, &params, tenant);
-    if let Some(existing) = app
-        .store
-        .get_mesh(&id)
-        .map_err(Problem::from_error)?
-    {
+    if let Some(existing) = app.store.get_mesh(&id).map_err(Problem::from_error)? {
         if existing.status != "failed" {
             return Ok((existing, Registered::Existing));
         }
@@ -363,10 +359,7 @@ pub async fn list(
     Extension(who): Extension<Principal>,
     uri: axum::http::Uri,
 ) -> Result<Json<Value>, Problem> {
-    let rows = app
-        .store
-        .list_meshes()
-        .map_err(Problem::from_error)?;
+    let rows = app.store.list_meshes().map_err(Problem::from_error)?;
     let page = super::page::paginate(
         "meshes",
         rows.into_iter().filter(|m| who.sees(&m.tenant)),

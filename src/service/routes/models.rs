@@ -39,10 +39,7 @@ pub async fn list(
     Extension(who): Extension<Principal>,
     uri: axum::http::Uri,
 ) -> Result<Json<Value>, Problem> {
-    let rows = app
-        .store
-        .list_models()
-        .map_err(Problem::from_error)?;
+    let rows = app.store.list_models().map_err(Problem::from_error)?;
     let default = rows.iter().find(|m| m.is_default).map(|m| m.id.clone());
     let page = super::page::paginate(
         "models",
@@ -114,11 +111,7 @@ pub async fn remove(
             j.id, j.status
         )));
     }
-    match app
-        .store
-        .delete_model(&id)
-        .map_err(Problem::from_error)?
-    {
+    match app.store.delete_model(&id).map_err(Problem::from_error)? {
         DeleteModel::NotFound => Err(Problem::not_found("model", &id)),
         DeleteModel::IsDefault => Err(Problem::conflict(format!(
             "model '{id}' is the default; make another model the default before deleting it"

@@ -227,11 +227,7 @@ fn lookup(app: &AppState, who: &Principal, id: &str) -> Result<JobRow, Problem> 
     if !valid_id(id) {
         return Err(not_found());
     }
-    match app
-        .store
-        .get_job(id)
-        .map_err(Problem::from_error)?
-    {
+    match app.store.get_job(id).map_err(Problem::from_error)? {
         Some(j) if j.kind == KIND && who.sees(&j.tenant) => Ok(j),
         _ => Err(not_found()),
     }
@@ -404,10 +400,7 @@ pub async fn list(
     Extension(who): Extension<Principal>,
     uri: axum::http::Uri,
 ) -> Result<Json<Value>, Problem> {
-    let rows = app
-        .store
-        .list_jobs(KIND)
-        .map_err(Problem::from_error)?;
+    let rows = app.store.list_jobs(KIND).map_err(Problem::from_error)?;
     let page = super::page::paginate(
         "training-jobs",
         rows.into_iter().filter(|j| who.sees(&j.tenant)),

@@ -156,7 +156,12 @@ fn mesh_json(name: &str, m: &TriMesh) -> serde_json::Value {
         Some(c) => base64_f32(c.iter().flatten().copied()),
         None => base64_f32(std::iter::repeat(0.8).take(3 * m.n_vertices())),
     };
-    let indices: Vec<u8> = m.faces.iter().flatten().flat_map(|i| i.to_le_bytes()).collect();
+    let indices: Vec<u8> = m
+        .faces
+        .iter()
+        .flatten()
+        .flat_map(|i| i.to_le_bytes())
+        .collect();
     serde_json::json!({
         "name": name,
         "vertices": m.n_vertices(),
