@@ -1,13 +1,11 @@
 //! The network's product `y = x W` with bf16 inputs and f32 accumulation, on Intel AMX tiles where
-//! the CPU has them (Sapphire Rapids and later), else the same rounded inputs through faer's f32
-//! product.
+//! the CPU has them, else the same rounded inputs through faer's f32 product.
 //!
-//! WHY: inference is 14 products of an n x 352 batch by a 352 x 352 weight (about 24 GFLOP a shape),
-//! and f32 products run at about 135 GFLOP/s a core here. An AMX tile multiply (TDPBF16PS) does
-//! 16 x 16 x 32 multiply-adds at once; measured on this machine (one core, n = 6890) a product into
-//! the blocked layout takes about 3 ms against 12.6 ms for faer's f32 product.
+//! WHY: inference is 14 products of an n x 352 batch by a 352 x 352 weight (about 24 GFLOP a shape).
+//! An AMX tile multiply (TDPBF16PS) does 16 x 16 x 32 multiply-adds at once, several times faster
+//! than faer's f32 product on the same core (figures in docs/RESULTS.md).
 //!
-//! Where there are no tiles but the CPU has AVX512_BF16 (AMD Zen 4 and later, Intel Cooper Lake),
+//! Where there are no tiles but the CPU has AVX512_BF16,
 //! [`dot`] runs the same product with VDPBF16PS, which adds two bf16 products into each of 16 f32
 //! lanes: twice the multiply-adds of an f32 FMA per instruction.
 //!

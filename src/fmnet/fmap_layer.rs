@@ -815,9 +815,8 @@ impl<'o> OrientedSystem<'o> {
     /// residual meets `tol`. The f32 rounding limits each correction, not the answer, which is
     /// checked in f64. A refinement step that does not cut the residual tenfold hands over to
     /// conjugate gradients in f64 from where it is. The general form (operators of a surface with
-    /// boundary) ran f64 conjugate gradients throughout until 2026-12-22: a 20 %-cut FAUST part
-    /// took 322-386 ms to solve, now 145-160 ms, with the same map (docs/RESULTS.md "Partial sources
-    /// in the service").
+    /// boundary) once ran f64 conjugate gradients throughout; this is faster with the same map
+    /// (docs/RESULTS.md "Partial sources in the service").
     pub fn solve(
         &self,
         rhs: &Mat<f64>,

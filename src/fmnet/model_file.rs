@@ -7,8 +7,7 @@
 //! mismatched weights file, which a 32-bit CRC catches too (every burst of up to 32 flipped bits;
 //! other damage but for a chance of 2^-32); anyone able to replace the weights could replace the
 //! card as well, so neither digest guards against an adversary. And the SHA-256 of the 7 MB weights is a real share of `match` on CPUs without SHA
-//! instructions: 100 ms on a 2-core Skylake Xeon (2026-12-19), where `match`'s model load fell from
-//! 116-190 ms to 56 ms with the CRC. The SHA-256 stays in the card as the weights' name.
+//! instructions (measured in docs/RESULTS.md). The SHA-256 stays in the card as the weights' name.
 
 use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};

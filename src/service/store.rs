@@ -773,7 +773,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     crate::fsutil::write_atomic(path, bytes)
 }
 
-/// The current UTC time as RFC 3339 with milliseconds (`2026-12-14T18:53:34.123Z`).
+/// The current UTC time as RFC 3339 with milliseconds (`YYYY-MM-DDThh:mm:ss.sssZ`).
 pub fn now_rfc3339() -> String {
     rfc3339(std::time::SystemTime::now())
 }
