@@ -1,0 +1,24 @@
+//! The integration tests: one binary, one module per area. `cargo test --test integration service::`
+//! runs one module's tests.
+
+mod bad_meshes;
+mod cli_match;
+mod cli_models;
+mod cli_paths;
+mod compute_device;
+mod corpus;
+mod eval;
+mod faults;
+mod fmnet;
+mod geodesic;
+mod matching;
+mod mesh_io;
+mod openapi_yaml;
+mod preprocess;
+mod python_client;
+mod readme;
+mod service;
+mod service_process;
+mod shot;
+mod spectral;
+mod viewer;
