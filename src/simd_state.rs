@@ -4,19 +4,16 @@
 //! assembly) return without `vzeroupper`, so the upper halves of the vector registers stay dirty on
 //! the thread that ran them. Until something clears them, legacy-SSE instructions on that thread
 //! (all scalar and SSE2 floating point in a build for the baseline x86_64 target) carry a false
-//! dependency on the full register. SHOT suffers most: on a 6890-vertex FAUST shape, one thread,
-//! 215 ms on a fresh thread, 1000 ms on a thread that had just run one 200 x 200 faer product or
-//! the eigensolver, 210 ms after [`clear_upper`] (2-core Xeon with AVX-512, 2026-12-15).
-//! [`upper_halves_dirty`] reads the processor's own record of that state (XINUSE), so a test checks
-//! the effect without timing anything.
+//! dependency on the full register, which slows SHOT several times over on a thread that has just
+//! run a faer product or the eigensolver (docs/RESULTS.md, "Numerical checks and speed"). [`upper_halves_dirty`]
+//! reads the processor's own record of that state (XINUSE), so a test checks the effect without
+//! timing anything.
 //!
-//! Nothing else measured changed: read, repair, simplification, the Laplacian, WKS, the orientation
-//! operators, the orientation score and heat-method geodesics ran as fast after a faer product as
-//! before it, and `clear_upper` after every faer product in the eigensolver, the network, the point
-//! map and the functional-map solve left their times in `match` as they were. So SHOT calls
-//! [`clear_upper`] at the start of each worker's share of its loop: in `preprocess` SHOT shares the
-//! rayon pool with the eigensolver, whose threads then run SHOT's chunks (cold `match` of two FAUST
-//! shapes: preprocessing 1.25 s -> 0.92 s).
+//! Nothing else measured was slowed (read, repair, simplification, the Laplacian, WKS, the
+//! orientation operators and score, heat-method geodesics, and `match` with [`clear_upper`] after
+//! every faer product). So SHOT calls [`clear_upper`] at the start of each worker's share of its
+//! loop: in `preprocess` SHOT shares the rayon pool with the eigensolver, whose threads then run
+//! SHOT's chunks.
 
 /// Zero the upper halves of the vector registers of the calling thread (`vzeroupper`) where the
 /// CPU has AVX; nothing elsewhere. About a cycle.
