@@ -114,6 +114,9 @@ pub struct CorrespondOptions {
     /// only if its orientation score is higher by more than this (in [0, 2]); `None`:
     /// [`SELECT_MARGIN`].
     pub select_margin: Option<f64>,
+    /// Stops the computation between its steps once set ([`CorrespondError::Cancelled`]); the
+    /// default is never set.
+    pub cancel: crate::cancel::Cancel,
 }
 
 /// The maps' slope for a partial source ([`CorrespondOptions::zoomout_slope`]): its area over the
@@ -174,7 +177,19 @@ pub enum CorrespondError {
     #[error("network: {0}")]
     Network(#[from] crate::fmnet::FmNetError),
     #[error("matching: {0}")]
-    Matching(#[from] crate::matching::MatchingError),
+    Matching(crate::matching::MatchingError),
+    #[error(transparent)]
+    Cancelled(#[from] crate::cancel::Cancelled),
+}
+
+impl From<crate::matching::MatchingError> for CorrespondError {
+    /// A cancelled ZoomOut is a cancelled correspondence, not a matching failure.
+    fn from(e: crate::matching::MatchingError) -> Self {
+        match e {
+            crate::matching::MatchingError::Cancelled(c) => CorrespondError::Cancelled(c),
+            e => CorrespondError::Matching(e),
+        }
+    }
 }
 
 /// The network's learned features of one shape, in the only form the functional map needs them:
@@ -431,6 +446,7 @@ fn correspond_from_features(
 ) -> Result<Correspondence, CorrespondError> {
     let t_total = Instant::now();
     let mut timings = CorrespondTimings::default();
+    opts.cancel.check()?;
     check_compatible(model, "source", source)?;
     check_compatible(model, "target", target)?;
     let width = model.config.width;
@@ -525,6 +541,7 @@ fn correspond_from_features(
         }
         .into());
     }
+    opts.cancel.check()?;
     let t = Instant::now();
     // with a slope below 1, the point map from the source's first round(k s) functions only (the
     // slanted map's first columns; see `CorrespondOptions::zoomout_slope`)
@@ -546,6 +563,7 @@ fn correspond_from_features(
     let mut confidence_override = None;
     let mut selection = None;
     if opts.refine != Refine::None {
+        opts.cancel.check()?;
         let t = Instant::now();
         let k_end = source.k().min(target.k());
         let params = opts.zoomout.unwrap_or(ZoomOutParams {
@@ -554,7 +572,15 @@ fn correspond_from_features(
             step: 5,
         });
         let zoomout = |init: ZoomOutInit<'_>| -> Result<_, CorrespondError> {
-            let r = matching::zoomout_slanted(phi_x, phi_y, &source.mass, init, &params, slope)?;
+            let r = matching::zoomout_slanted_cancellable(
+                phi_x,
+                phi_y,
+                &source.mass,
+                init,
+                &params,
+                slope,
+                &opts.cancel,
+            )?;
             // ZoomOut's map is the nearest-neighbour map of its final C: its confidence comes from
             // the residuals under that C, without a second nearest-neighbour search.
             let conf = matching::map_confidence(phi_x, phi_y, r.c_xy.as_ref(), &r.map_xy)?;

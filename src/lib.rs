@@ -20,6 +20,7 @@
 //!
 //! Numerical modules are pure functions over plain data; the command line and the service own I/O.
 
+pub mod cancel;
 pub mod correspond;
 pub mod descriptors;
 pub mod eval;

@@ -1122,4 +1122,24 @@ fn slanted_zoomout_maps_a_part_into_the_whole() {
         )
         .is_err());
     }
+    // a set cancel flag stops it before its next round
+    let stop = heatcorr::cancel::Cancel::new();
+    stop.cancel();
+    let cancelled = heatcorr::matching::zoomout_slanted_cancellable(
+        phi_x.as_ref(),
+        phi_y.as_ref(),
+        &mass_x,
+        ZoomOutInit::PointMap(&noisy),
+        &params,
+        slope,
+        &stop,
+    );
+    assert!(
+        matches!(
+            cancelled,
+            Err(heatcorr::matching::MatchingError::Cancelled(_))
+        ),
+        "{:?}",
+        cancelled.map(|r| r.ks)
+    );
 }

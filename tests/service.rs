@@ -1612,6 +1612,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
                 reverse: false,
                 fmap_orientation: None,
                 partial_source: None,
+                cancel: Default::default(),
             },
         )
         .unwrap();
@@ -2390,6 +2391,7 @@ fn the_server_sets_the_inference_precision() {
             reverse: false,
             fmap_orientation: None,
             partial_source: None,
+            cancel: Default::default(),
         },
     )
     .unwrap();
@@ -2440,6 +2442,13 @@ fn a_request_past_the_timeout_answers_503_problem_json() {
             && app.match_cache.features(&mb, "default").is_some()
     };
     assert!(!done(), "a cold cache");
+    let cancelled = || {
+        let m = c.get(srv.url("/metrics")).send().unwrap().text().unwrap();
+        m.lines()
+            .find_map(|l| l.strip_prefix("heatcorr_correspondences_cancelled_total "))
+            .map_or(0.0, |v| v.trim().parse::<f64>().unwrap())
+    };
+    let cancelled_before = cancelled();
     let sent = Instant::now();
     let r = c
         .post(srv.url("/v1/correspondences"))
@@ -2464,7 +2473,8 @@ fn a_request_past_the_timeout_answers_503_problem_json() {
         finished || free_slots < 2,
         "the timed-out computation still runs but gave its slot back"
     );
-    // it finishes in the background and caches its features; then every slot is free again
+    // the features (shared through the cache) are finished in the background and cached; the
+    // request's own part (the functional map, ZoomOut) is cancelled, and every slot is free again
     let start = Instant::now();
     while !(done() && app.match_slots.available_permits() == 2) {
         assert!(
@@ -2473,6 +2483,11 @@ fn a_request_past_the_timeout_answers_503_problem_json() {
         );
         std::thread::sleep(Duration::from_millis(20));
     }
+    assert_eq!(
+        cancelled() - cancelled_before,
+        1.0,
+        "the timed-out request's computation was not cancelled"
+    );
     eprintln!(
         "answered 503 after {answered:?}; the computation ended by {:?} after the request (still running when answered: {})",
         sent.elapsed(),

@@ -418,6 +418,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
                         partial_source: args.partial_source,
                         zoomout_slope: args.zoomout_slope,
                         select_margin: args.select_margin,
+                        cancel: Default::default(),
                     };
                     let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
                     selection = c.selection.clone();

@@ -282,6 +282,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         partial_source: args.partial_source,
         zoomout_slope: None,
         select_margin: args.select_margin,
+        cancel: Default::default(),
     };
     let mut optimize_json = serde_json::Value::Null;
     let model = if args.optimize > 0 {

@@ -26,7 +26,10 @@ pub use point_map::{
     descriptor_point_map, fmap_from_point_map, fmap_from_pullback_map, nearest_rows,
     point_map_from_fmap, point_map_from_fmap_with_residuals, pullback_map_from_fmap,
 };
-pub use zoomout::{slanted_k, zoomout, zoomout_slanted, ZoomOutInit, ZoomOutParams, ZoomOutResult};
+pub use zoomout::{
+    slanted_k, zoomout, zoomout_slanted, zoomout_slanted_cancellable, ZoomOutInit, ZoomOutParams,
+    ZoomOutResult,
+};
 
 /// Everything that can be wrong with the inputs of the matching functions.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
@@ -47,6 +50,8 @@ pub enum MatchingError {
     InvalidParameter { what: String },
     #[error("{what} has {len} rows, more than the u32 index range")]
     TooLarge { what: &'static str, len: usize },
+    #[error(transparent)]
+    Cancelled(#[from] crate::cancel::Cancelled),
 }
 
 pub(crate) fn check_finite(

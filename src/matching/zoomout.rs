@@ -13,6 +13,7 @@
 
 use super::point_map::{fmap_from_point_map, point_map_from_fmap};
 use super::MatchingError;
+use crate::cancel::Cancel;
 use faer::{Mat, MatRef};
 use serde::{Deserialize, Serialize};
 
@@ -95,6 +96,20 @@ pub fn zoomout_slanted(
     params: &ZoomOutParams,
     slope: f64,
 ) -> Result<ZoomOutResult, MatchingError> {
+    zoomout_slanted_cancellable(phi_x, phi_y, mass_x, init, params, slope, &Cancel::never())
+}
+
+/// [`zoomout_slanted`] that stops before each round once `cancel` is set
+/// ([`MatchingError::Cancelled`]).
+pub fn zoomout_slanted_cancellable(
+    phi_x: MatRef<'_, f64>,
+    phi_y: MatRef<'_, f64>,
+    mass_x: &[f64],
+    init: ZoomOutInit<'_>,
+    params: &ZoomOutParams,
+    slope: f64,
+    cancel: &Cancel,
+) -> Result<ZoomOutResult, MatchingError> {
     if !(slope > 0.0 && slope <= 1.0) {
         return Err(MatchingError::InvalidParameter {
             what: format!("ZoomOut's slope must lie in (0, 1] (got {slope})"),
@@ -152,6 +167,7 @@ pub fn zoomout_slanted(
     };
     let mut ks = Vec::new();
     loop {
+        cancel.check()?;
         let c = fmap_from_point_map(phi_x, phi_y, mass_x, &map, kx(k), k)?;
         map = point_map_from_fmap(phi_x, phi_y, c.as_ref())?;
         ks.push(k);

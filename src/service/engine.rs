@@ -22,6 +22,9 @@ pub enum EngineError {
     /// The computation failed on valid input.
     #[error("{0}")]
     Failed(String),
+    /// The caller stopped waiting ([`MatchOptions::cancel`]).
+    #[error("cancelled: the request stopped waiting for the result")]
+    Cancelled,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -183,6 +186,8 @@ pub struct MatchOptions {
     /// upload again at the target's area and solve for the pullback
     /// ([`crate::correspond::CorrespondOptions::partial_source`]). Not with `reverse`.
     pub partial_source: Option<PartialUpload>,
+    /// Set when the request stopped waiting (its timeout): the computation stops between steps.
+    pub cancel: crate::cancel::Cancel,
 }
 
 /// The stored upload of a partial source, to preprocess at the whole's area.
@@ -222,6 +227,7 @@ fn correspond_error(e: crate::correspond::CorrespondError) -> EngineError {
             kind: "degenerate-features",
             message: crate::fmnet::FmNetError::SingularFmap.to_string(),
         },
+        CorrespondError::Cancelled(_) => EngineError::Cancelled,
         e => EngineError::Failed(e.to_string()),
     }
 }
@@ -235,6 +241,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
         partial_source: opts.partial_source.is_some(),
         zoomout_slope: None,
         select_margin: None,
+        cancel: opts.cancel.clone(),
     }
 }
 

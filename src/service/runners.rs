@@ -419,6 +419,7 @@ impl JobRunner for CorrespondenceRunner {
             // none (also in jobs queued before the option existed): the model's own solve
             fmap_orientation: spec["fmap_orientation"].as_f64(),
             partial_source,
+            cancel: Default::default(),
         };
         let model_ref = engine::ModelRef {
             id: model.clone(),

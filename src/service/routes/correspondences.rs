@@ -2,6 +2,7 @@
 //! one-shot with `source` and `target` files), `.npy` output, large requests as jobs, GLB visualization.
 
 use super::meshes::{self, read_parts, UploadedFile};
+use crate::cancel::Cancel;
 use crate::service::access::Principal;
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, MatchOptions};
@@ -518,21 +519,28 @@ async fn create_inner(
             path: app.path_upload(&source.id),
             hint: meshes::format_of(&source),
         }),
+        cancel: Cancel::new(),
     };
     let span = tracing::info_span!("matching", source = %source.id, target = %target.id, model = %model.id);
     let start = Instant::now();
-    // The slot goes with the computation, not with this request: when the request times out (the
-    // timeout layer drops this future), the computation still runs to its end on its blocking thread
-    // (and caches what it computed), and the slot stays taken until then, so the concurrency limit
-    // holds for work actually running.
+    // The slot goes with the computation, not with this request, so the concurrency limit holds for
+    // work actually running. When the request times out (the timeout layer drops this future) or
+    // its client goes away, `stop` is dropped and the computation stops at its next step; what it
+    // finished for the cache (shapes, features: shared with other requests) stays there.
+    let stop = opts.cancel.on_drop();
     let matched = tokio::task::spawn_blocking(move || {
         let _slot = permit;
         let _e = span.enter();
-        engine::correspond_cached(&cache, &model_ref, &source_ref, &target_ref, &opts)
+        let r = engine::correspond_cached(&cache, &model_ref, &source_ref, &target_ref, &opts);
+        if matches!(r, Err(engine::EngineError::Cancelled)) {
+            metrics::counter!("heatcorr_correspondences_cancelled_total").increment(1);
+        }
+        r
     })
     .await
     .map_err(|_| Problem::internal("matching failed unexpectedly"))?
     .map_err(meshes::engine_problem)?;
+    stop.disarm();
     metrics::histogram!("heatcorr_match_duration_seconds").record(start.elapsed().as_secs_f64());
     let id = uuid::Uuid::new_v4().simple().to_string();
     let (sv, tv) = if checked.reverse {

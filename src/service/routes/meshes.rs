@@ -133,6 +133,13 @@ pub fn engine_problem(e: EngineError) -> Problem {
         )
         .title("Invalid mesh"),
         EngineError::Failed(m) => Problem::internal(m),
+        // only a caller that stopped waiting sees this (a request past its timeout gets the
+        // timeout layer's 503)
+        EngineError::Cancelled => Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "timeout",
+            "the request timed out and its computation was stopped",
+        ),
     }
 }
 
