@@ -3917,3 +3917,53 @@ fn the_viewer_page_carries_the_scene_for_its_tenant_only() {
         404,
     );
 }
+
+#[test]
+fn oversized_request_heads_answer_414_and_431_problem_json() {
+    let (data, models) = (temp_dir("head-data"), temp_dir("head-models"));
+    let srv = TestServer::start(settings(&data, &models));
+    let body_of = |text: &str| -> Value {
+        let (head, body) = text.split_once("\r\n\r\n").expect("a head and a body");
+        assert!(
+            head.to_ascii_lowercase()
+                .contains("content-type: application/problem+json"),
+            "{head}"
+        );
+        serde_json::from_str(body).unwrap_or_else(|e| panic!("{e}: {body}"))
+    };
+    // a request target over the limit
+    let long = format!(
+        "GET /v1/meshes/{} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        "a".repeat(heatcorr::service::app::MAX_URI_BYTES)
+    );
+    let (status, text) = raw_http(&srv, long.as_bytes());
+    assert_eq!(status, 414, "{text}");
+    let p = body_of(&text);
+    assert_eq!(p["status"], 414, "{p}");
+    assert!(p["detail"].as_str().unwrap().contains("request target"), "{p}");
+    // too many header fields
+    let mut many = String::from("GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n");
+    for i in 0..=heatcorr::service::app::MAX_HEADER_FIELDS {
+        many.push_str(&format!("x-h{i}: v\r\n"));
+    }
+    many.push_str("\r\n");
+    let (status, text) = raw_http(&srv, many.as_bytes());
+    assert_eq!(status, 431, "{text}");
+    assert_eq!(body_of(&text)["status"], 431);
+    // few fields, too many bytes
+    let big = format!(
+        "GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\nx-a: {}\r\nx-b: {}\r\n\r\n",
+        "v".repeat(heatcorr::service::app::MAX_HEADER_BYTES / 2),
+        "v".repeat(heatcorr::service::app::MAX_HEADER_BYTES / 2),
+    );
+    let (status, text) = raw_http(&srv, big.as_bytes());
+    assert_eq!(status, 431, "{text}");
+    assert!(body_of(&text)["detail"].as_str().unwrap().contains("bytes"));
+    // just under every limit: served
+    let fine = format!(
+        "GET /healthz?{} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n",
+        "q".repeat(heatcorr::service::app::MAX_URI_BYTES - 20)
+    );
+    assert_eq!(raw_http(&srv, fine.as_bytes()).0, 200);
+    srv.stop();
+}

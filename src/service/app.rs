@@ -248,7 +248,10 @@ async fn edge(mut req: Request, next: Next) -> Response {
             .extensions()
             .get::<MatchedPath>()
             .map(|m| m.as_str().to_string());
-        let mut res = next.run(req).await;
+        let mut res = match head_too_large(&req) {
+            Some(p) => p.into_response(),
+            None => next.run(req).await,
+        };
         let route = route
             .or_else(|| {
                 res.extensions()
@@ -282,6 +285,50 @@ async fn edge(mut req: Request, next: Next) -> Response {
         res.headers_mut().insert(REQUEST_ID, v);
     }
     res
+}
+
+/// The longest request target (path and query) served; longer ones answer 414.
+pub const MAX_URI_BYTES: usize = 8 * 1024;
+/// The most header fields in a request; more answer 431.
+pub const MAX_HEADER_FIELDS: usize = 100;
+/// The most bytes of header names and values in a request; more answer 431.
+pub const MAX_HEADER_BYTES: usize = 32 * 1024;
+/// What the HTTP/1 parser itself accepts (header fields), above [`MAX_HEADER_FIELDS`], so that a
+/// request between the two is answered here with problem+json rather than by the parser with an
+/// empty body. (The parser's own limits still apply beyond: its fixed 64 KiB URI limit and its
+/// read buffer answer 414 / 431 with no body.)
+pub const PARSER_MAX_HEADER_FIELDS: usize = 1024;
+
+/// 414 or 431 problem+json for a request head over the limits above.
+fn head_too_large(req: &Request) -> Option<Problem> {
+    let uri = req
+        .uri()
+        .path_and_query()
+        .map_or(req.uri().path().len(), |pq| pq.as_str().len());
+    if uri > MAX_URI_BYTES {
+        return Some(Problem::new(
+            StatusCode::URI_TOO_LONG,
+            "uri-too-long",
+            format!("the request target is {uri} bytes, more than {MAX_URI_BYTES}"),
+        ));
+    }
+    let fields = req.headers().len();
+    let bytes: usize = req
+        .headers()
+        .iter()
+        .map(|(n, v)| n.as_str().len() + v.len())
+        .sum();
+    if fields > MAX_HEADER_FIELDS || bytes > MAX_HEADER_BYTES {
+        return Some(Problem::new(
+            StatusCode::REQUEST_HEADER_FIELDS_TOO_LARGE,
+            "header-fields-too-large",
+            format!(
+                "the request has {fields} header fields of {bytes} bytes; at most \
+                 {MAX_HEADER_FIELDS} fields and {MAX_HEADER_BYTES} bytes are accepted"
+            ),
+        ));
+    }
+    None
 }
 
 async fn ensure_problem(res: Response, method: &Method, path: &str, request_id: &str) -> Response {

@@ -67,7 +67,8 @@ pub async fn serve(
             builder
                 .http1()
                 .timer(TokioTimer::new())
-                .header_read_timeout(limits.header_read_timeout);
+                .header_read_timeout(limits.header_read_timeout)
+                .max_headers(super::app::PARSER_MAX_HEADER_FIELDS);
             builder
                 .http2()
                 .timer(TokioTimer::new())
