@@ -13,7 +13,6 @@ use heatcorr::spectral::{
     cotan_stiffness, eigenbasis, lumped_mass, residual_max, robust_laplacian, EigenOptions,
     LaplacianKind, MassKind,
 };
-use std::path::Path;
 
 /// The always-run bad mesh: an icosphere (2562 vertices) resampled about three points down to
 /// edges of 1e-11, with 400 caps of 179 degrees at the smallest vertices (about 3000 vertices,
@@ -199,12 +198,10 @@ fn preprocess_command_reports_the_fallback_and_refuses_explicit_cotan() {
 /// degrees): the cotangent eigenproblem is refused at k = 150, the default preprocesses it.
 #[test]
 fn faust_resampled_badly_preprocesses_by_default() {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/data/faust/registrations/tr_reg_000.off");
-    let Ok(bytes) = std::fs::read(&path) else {
-        eprintln!("skipped: {} not present", path.display());
+    let Some(path) = crate::common::shared_data("faust/registrations/tr_reg_000.off") else {
         return;
     };
+    let bytes = std::fs::read(&path).unwrap();
     let scan = io::read_mesh(&bytes, None, &ReadOptions::default()).unwrap();
     let (unit, _) = repair::normalise(&scan).unwrap();
     let bad = badly_shaped(

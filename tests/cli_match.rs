@@ -42,13 +42,7 @@ fn ok(o: Output) -> Output {
 
 #[test]
 fn match_writes_npy_json_or_text_by_extension_or_format() {
-    if !Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("models/default/card.json")
-        .is_file()
-    {
-        eprintln!("skipped: no shipped default model");
-        return;
-    }
+    crate::common::shipped_models();
     let dir = Dir(std::env::temp_dir().join(format!("heatcorr-cli-match-{}", std::process::id())));
     std::fs::create_dir_all(&dir.0).unwrap();
     let (a, b) = pair(&dir.0);

@@ -68,12 +68,8 @@ fn one_line_error(o: Output) -> String {
 }
 
 fn shipped() -> bool {
-    let ok = repo().join("models/default/card.json").is_file()
-        && repo().join("models/plain/card.json").is_file();
-    if !ok {
-        eprintln!("skipped: no shipped models");
-    }
-    ok
+    crate::common::shipped_models();
+    true
 }
 
 /// `heatcorr match a.off b.off --out map.txt` in `dir` with `extra` arguments and environment.

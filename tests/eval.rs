@@ -12,7 +12,6 @@ use heatcorr::shape::{PreprocessParams, Shape};
 use heatcorr::spectral::LaplacianKind;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::path::Path;
 
 /// A smooth closed shape without symmetries (a radially modulated icosphere).
 fn bumpy(levels: u32) -> TriMesh {
@@ -232,15 +231,13 @@ fn a_cut_source_preprocesses_as_a_manifold_shape_with_composed_truth() {
 
 #[test]
 fn faust_registration_cut_is_valid() {
-    let path = Path::new("../shared/data/faust/registrations/tr_reg_080.off");
-    if !path.exists() {
-        eprintln!("skipped: {} not present", path.display());
+    let Some(path) = crate::common::shared_data("faust/registrations/tr_reg_080.off") else {
         return;
-    }
-    let bytes = std::fs::read(path).unwrap();
+    };
+    let bytes = std::fs::read(&path).unwrap();
     let m = io::read_mesh(
         &bytes,
-        io::format_from_extension(path),
+        io::format_from_extension(&path),
         &ReadOptions::default(),
     )
     .unwrap();

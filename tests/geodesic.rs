@@ -11,7 +11,6 @@ use heatcorr::mesh::generate::icosphere;
 use heatcorr::mesh::io::{self, ReadOptions};
 use heatcorr::mesh::{repair, simplify, TriMesh};
 use heatcorr::spectral::{cotan_stiffness, LaplacianKind};
-use std::path::Path;
 
 /// The unit square as an nx x nx grid (one diagonal per cell), area 1.
 fn square_grid(nx: usize) -> TriMesh {
@@ -173,8 +172,9 @@ fn disconnected_components_get_infinite_distance() {
 }
 
 fn faust() -> Option<TriMesh> {
-    let p = Path::new("../shared/data/faust/registrations/tr_reg_000.off");
-    let bytes = std::fs::read(p).ok()?;
+    let p = crate::common::shared_data("faust/registrations/tr_reg_000.off")?;
+    let p = p.as_path();
+    let bytes = std::fs::read(p).unwrap();
     let raw = io::read_mesh(
         &bytes,
         io::format_from_extension(p),
@@ -187,7 +187,6 @@ fn faust() -> Option<TriMesh> {
 #[test]
 fn faust_simplified_and_subdivided_distances_agree_with_the_original() {
     let Some(base) = faust() else {
-        println!("skipped: ../shared/data/faust/registrations/tr_reg_000.off is absent");
         return;
     };
     let (base, _) = repair::normalise(&base).unwrap();

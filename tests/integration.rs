@@ -5,6 +5,7 @@ mod bad_meshes;
 mod cli_match;
 mod cli_models;
 mod cli_paths;
+mod common;
 mod compute_device;
 mod corpus;
 mod eval;

@@ -816,11 +816,10 @@ fn faust_orientation_operators_tell_the_true_map_from_its_mirror() {
     use heatcorr::descriptors::wks::wave_kernel_signature;
     use heatcorr::spectral::orientation_op::orientation_operators;
     use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
-    let dir = std::path::Path::new("../shared/data/faust/remeshed_5k");
-    if !dir.exists() {
-        println!("skipping: {} not found", dir.display());
+    let Some(dir) = crate::common::shared_data("faust/remeshed_5k") else {
         return;
-    }
+    };
+    let dir = dir.as_path();
     let k = 30;
     let load = |name: &str| {
         let bytes = std::fs::read(dir.join(format!("{name}.off"))).unwrap();
@@ -892,11 +891,10 @@ fn faust_orientation_operators_tell_the_true_map_from_its_mirror() {
 #[test]
 fn faust_remeshed_pair_wks_then_zoomout() {
     use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
-    let dir = std::path::Path::new("../shared/data/faust/remeshed_5k");
-    if !dir.exists() {
-        println!("skipping: {} not found", dir.display());
+    let Some(dir) = crate::common::shared_data("faust/remeshed_5k") else {
         return;
-    }
+    };
+    let dir = dir.as_path();
     let (sx, sy) = ("tr_reg_000", "tr_reg_001");
     let load = |name: &str| {
         let bytes = std::fs::read(dir.join(format!("{name}.off"))).unwrap();

@@ -290,13 +290,7 @@ fn fuzzed_inputs_never_panic() {
 }
 
 fn data_dir() -> Option<PathBuf> {
-    let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
-    if d.is_dir() {
-        Some(d)
-    } else {
-        eprintln!("skipping: ../shared/data is absent");
-        None
-    }
+    crate::common::shared_data("")
 }
 
 fn load(path: &Path) -> TriMesh {

@@ -2003,13 +2003,7 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
 
 /// The repository's shipped models (`models/`), or `None` (with a note) when the default is absent.
 fn shipped_models_dir() -> Option<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
-    if dir.join("default").join("card.json").is_file() {
-        Some(dir)
-    } else {
-        eprintln!("skipped: no shipped model at {}", dir.display());
-        None
-    }
+    Some(crate::common::shipped_models())
 }
 
 /// A server with the shipped models and the default preprocessing (the shipped default model's).
@@ -3940,7 +3934,10 @@ fn oversized_request_heads_answer_414_and_431_problem_json() {
     assert_eq!(status, 414, "{text}");
     let p = body_of(&text);
     assert_eq!(p["status"], 414, "{p}");
-    assert!(p["detail"].as_str().unwrap().contains("request target"), "{p}");
+    assert!(
+        p["detail"].as_str().unwrap().contains("request target"),
+        "{p}"
+    );
     // too many header fields
     let mut many = String::from("GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n");
     for i in 0..=heatcorr::service::app::MAX_HEADER_FIELDS {

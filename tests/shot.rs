@@ -14,13 +14,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 fn data_dir() -> Option<PathBuf> {
-    let d = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
-    if d.is_dir() {
-        Some(d)
-    } else {
-        eprintln!("skipping: ../shared/data is absent");
-        None
-    }
+    crate::common::shared_data("")
 }
 
 fn read_off_private(text: &str) -> TriMesh {

@@ -12,7 +12,6 @@ use heatcorr::spectral::{
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use std::f64::consts::PI;
-use std::path::Path;
 
 fn area(m: &TriMesh) -> f64 {
     lumped_mass(&m.positions, &m.faces, MassKind::Barycentric)
@@ -281,13 +280,8 @@ fn read_off(text: &str) -> Option<TriMesh> {
 }
 
 fn faust_000() -> Option<(TriMesh, serde_json::Value)> {
-    let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data");
-    let off = data.join("faust/registrations/tr_reg_000.off");
-    let json = data.join("reference/tr_reg_000.lbo.json");
-    if !off.exists() || !json.exists() {
-        println!("skipping: ../shared/data (tr_reg_000) not present");
-        return None;
-    }
+    let off = crate::common::shared_data("faust/registrations/tr_reg_000.off")?;
+    let json = crate::common::shared_data("reference/tr_reg_000.lbo.json")?;
     let mesh = read_off(&std::fs::read_to_string(off).unwrap()).expect("tr_reg_000.off parses");
     let reference: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
