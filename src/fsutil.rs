@@ -49,13 +49,16 @@ pub fn check_writable(path: &Path) -> Result<(), String> {
     }
 }
 
-/// Write `bytes` to `path` atomically: a temporary file in the same directory, fsynced, renamed over
-/// `path`, and the directory fsynced so the rename itself is durable.
+/// Write `bytes` to `path` atomically: a temporary file in the same directory (created first if
+/// missing), fsynced, renamed over `path`, and the directory fsynced so the rename itself is
+/// durable. A crash leaves the old file or the new one, never a torn one. The crate's one atomic
+/// write.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
     let name = path
         .file_name()
         .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::InvalidInput, "no file name"))?;

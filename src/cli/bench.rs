@@ -534,9 +534,7 @@ mod correspond {
         if std::fs::create_dir_all(&dir).is_ok() {
             for i in 0..5 {
                 let t = Instant::now();
-                if heatcorr::service::store::write_atomic(&dir.join(format!("{i}.json")), &bytes)
-                    .is_ok()
-                {
+                if heatcorr::fsutil::write_atomic(&dir.join(format!("{i}.json")), &bytes).is_ok() {
                     writes.push(t.elapsed().as_secs_f64() * 1e3);
                 }
             }

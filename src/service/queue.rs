@@ -374,7 +374,7 @@ mod tests {
                 .unwrap_or(0);
             while i < n {
                 if ctx.cancel.load(Ordering::SeqCst) {
-                    super::super::store::write_atomic(&ck, i.to_string().as_bytes())
+                    crate::fsutil::write_atomic(&ck, i.to_string().as_bytes())
                         .map_err(|e| e.to_string())?;
                     return Ok(Outcome::Stopped);
                 }
@@ -382,7 +382,7 @@ mod tests {
                 i += 1;
                 self.executed.fetch_add(1, Ordering::SeqCst);
                 let checkpoint = if i % 10 == 0 {
-                    super::super::store::write_atomic(&ck, i.to_string().as_bytes())
+                    crate::fsutil::write_atomic(&ck, i.to_string().as_bytes())
                         .map_err(|e| e.to_string())?;
                     Some(format!("checkpoints/{}/ckpt", ctx.job.id))
                 } else {

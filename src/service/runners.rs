@@ -4,8 +4,9 @@
 use super::engine::{self, MatchOptions};
 use super::queue::{JobContext, JobRunner, Outcome, Progress};
 use super::routes::training::TrainingRequest;
-use super::store::{now_rfc3339, write_atomic, ModelRow, Store};
+use super::store::{now_rfc3339, ModelRow, Store};
 use crate::fmnet::{self, FmNetModel, HeatSchedule, TrainConfig, TrainOptions, TrainingShape};
+use crate::fsutil::write_atomic;
 use crate::shape::{PreprocessParams, Shape};
 use serde_json::{json, Value};
 use std::path::Path;

@@ -764,15 +764,6 @@ pub enum DeleteModel {
     Deleted(ModelRow),
 }
 
-/// Write a file atomically ([`crate::fsutil::write_atomic`]: temporary file, fsync, rename, fsync of
-/// the directory), creating its directory first.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
-    }
-    crate::fsutil::write_atomic(path, bytes)
-}
-
 /// The current UTC time as RFC 3339 with milliseconds (`YYYY-MM-DDThh:mm:ss.sssZ`).
 pub fn now_rfc3339() -> String {
     rfc3339(std::time::SystemTime::now())
@@ -972,8 +963,8 @@ mod tests {
     fn atomic_write_replaces_and_leaves_no_temporaries() {
         let (dir, _) = temp_db();
         let p = dir.join("sub").join("f.bin");
-        write_atomic(&p, b"one").unwrap();
-        write_atomic(&p, b"two").unwrap();
+        crate::fsutil::write_atomic(&p, b"one").unwrap();
+        crate::fsutil::write_atomic(&p, b"two").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"two");
         let names: Vec<_> = std::fs::read_dir(dir.join("sub"))
             .unwrap()

@@ -3,11 +3,12 @@
 
 use super::meshes::{self, read_parts, UploadedFile};
 use crate::cancel::Cancel;
+use crate::fsutil::write_atomic;
 use crate::service::access::Principal;
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
-use crate::service::store::{write_atomic, Enqueued, MeshRow, NewJob};
+use crate::service::store::{Enqueued, MeshRow, NewJob};
 use axum::extract::{FromRequest, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};

@@ -1,11 +1,12 @@
 //! `/v1/meshes`: uploads (raw body or multipart `file`), content-derived ids, a bounded preprocessing
 //! pool, and the cached shapes on disk.
 
+use crate::fsutil::write_atomic;
 use crate::service::access::Principal;
 use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, EngineError};
 use crate::service::problem::Problem;
-use crate::service::store::{now_rfc3339, write_atomic, MeshRow};
+use crate::service::store::{now_rfc3339, MeshRow};
 use crate::shape::PreprocessParams;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
