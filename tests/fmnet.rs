@@ -1390,6 +1390,10 @@ fn training_helps_and_model_files_round_trip() {
     assert_eq!(loaded.precision, Precision::F32);
     let card = std::fs::read_to_string(dir.join("card.json")).unwrap();
     assert!(!card.contains("inference_precision"), "{card}");
+    // the card states the run's whole objective
+    let (stated, implied) = heatcorr::fmnet::model_file::card_objectives(card.as_bytes()).unwrap();
+    assert!(!stated.is_empty(), "{card}");
+    assert_eq!(stated, implied);
     model.precision = Precision::Bf16;
     save_model(&dir, &model).unwrap();
     let bf = load_model(&dir).unwrap();

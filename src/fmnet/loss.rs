@@ -234,6 +234,50 @@ pub struct LossWeights {
     pub twin: f64,
 }
 
+/// One term of a training run's objective, as a model card states it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ObjectiveTerm {
+    /// The term's name, as in [`LossWeights`].
+    pub term: String,
+    pub weight: f64,
+    /// What it is and where it is computed.
+    pub what: String,
+}
+
+impl LossWeights {
+    /// Every term the run's objective sums with a nonzero weight, with `data` its data term (the
+    /// `heat` weight multiplies whichever data term the run uses), and the functional-map solve's
+    /// own terms (`fmap_lambda`, `fmap_orientation`), which change the map the loss sees. A card
+    /// lists these so that the whole objective is stated, not only the data term's name.
+    pub fn objective(&self, data: &str) -> Vec<ObjectiveTerm> {
+        let data_what = match data {
+            "heat" => "heat-kernel loss at the schedule's t (Aygün et al. 2020; heat_kernel_loss)",
+            "geodesic" => "geodesic-matrix soft-error loss (Halimi et al. 2019; soft_map)",
+            "supervised" => "supervised soft-error loss on ground-truth pools (Litany et al. 2017)",
+            _ => "the data term",
+        };
+        let terms: [(&str, f64, &str); 8] = [
+            ("heat", self.heat, data_what),
+            ("bijectivity", self.bijectivity, "SURFMNet bijectivity ||C_XY C_YX - I||^2, both orders (bijectivity_penalty)"),
+            ("orthogonality", self.orthogonality, "SURFMNet orthogonality ||C^T C - I||^2 (orthogonality_penalty)"),
+            ("laplacian", self.laplacian, "SURFMNet Laplacian commutativity (laplacian_commutativity_penalty)"),
+            ("orientation", self.orientation, "orientation-aware commutativity with WKS operators (orientation_penalty; not in the paper)"),
+            ("twin", self.twin, "soft error on a shape and its connectivity twin, Euclidean distances scaled by the weight (data::twin_distances; not in the paper)"),
+            ("fmap_lambda", self.fmap_lambda, "in the solve: Laplacian regulariser of the least-squares functional map"),
+            ("fmap_orientation", self.fmap_orientation, "in the solve: orientation-aware term of the functional map (fmap_layer::functional_map_oriented_diff; not in the paper)"),
+        ];
+        terms
+            .into_iter()
+            .filter(|(_, w, _)| *w != 0.0)
+            .map(|(term, weight, what)| ObjectiveTerm {
+                term: term.into(),
+                weight,
+                what: what.into(),
+            })
+            .collect()
+    }
+}
+
 impl Default for LossWeights {
     fn default() -> Self {
         Self {

@@ -108,6 +108,36 @@ struct ModelCard {
     inference_precision: Precision,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     input_diffusion: Option<DescriptorDiffusion>,
+    /// Every term of the training objective with its weight ([`card_objective`]); informational,
+    /// derived from `train`.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    objective: Vec<super::loss::ObjectiveTerm>,
+}
+
+/// The objective a card states for a training run: [`super::loss::LossWeights::objective`] with the
+/// run's data term.
+pub fn card_objective(train: &TrainConfig) -> Vec<super::loss::ObjectiveTerm> {
+    let data = serde_json::to_value(train.loss)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_string))
+        .unwrap_or_default();
+    train.weights.objective(&data)
+}
+
+/// The `objective` a card file states, and the one its `train` section implies (to check that
+/// they agree).
+pub fn card_objectives(
+    card: &[u8],
+) -> Result<
+    (
+        Vec<super::loss::ObjectiveTerm>,
+        Vec<super::loss::ObjectiveTerm>,
+    ),
+    FmNetError,
+> {
+    let c = parse_card(card)?;
+    let implied = c.train.as_ref().map(card_objective).unwrap_or_default();
+    Ok((c.objective, implied))
 }
 
 fn is_f32(p: &Precision) -> bool {
@@ -175,6 +205,7 @@ pub fn save_model(dir: &Path, model: &FmNetModel) -> Result<(), FmNetError> {
         weights_crc32c: Some(crc32c::crc32c(&weights)),
         inference_precision: model.precision,
         input_diffusion: model.input_diffusion,
+        objective: model.train.as_ref().map(card_objective).unwrap_or_default(),
     };
     write_atomically(&dir.join(WEIGHTS), &weights)?;
     let json = serde_json::to_vec_pretty(&card).map_err(|e| FmNetError::Format(e.to_string()))?;
@@ -283,4 +314,33 @@ fn model_from_card(
         input_diffusion: card.input_diffusion,
         weights_sha256: Some(card.weights_sha256),
     })
+}
+
+#[cfg(test)]
+mod card_objective_tests {
+    /// Every shipped card states the whole objective its training run used, as
+    /// [`super::card_objective`] derives it from the card's `train`: the data term and every
+    /// other term with a nonzero weight (the default model's twin and orientation terms among them).
+    #[test]
+    fn shipped_cards_state_the_objective_their_training_used() {
+        let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+        for m in ["default", "plain", "oriented"] {
+            let card = std::fs::read(models.join(m).join(super::CARD)).unwrap();
+            let (stated, implied) = super::card_objectives(&card).unwrap();
+            assert!(!implied.is_empty(), "{m}: no training run in the card");
+            assert_eq!(
+                stated, implied,
+                "{m}: the card's objective is not its training's"
+            );
+            assert_eq!(stated[0].term, "heat", "{m}");
+        }
+        let card = std::fs::read(models.join("default").join(super::CARD)).unwrap();
+        let terms: Vec<String> = super::card_objectives(&card)
+            .unwrap()
+            .0
+            .into_iter()
+            .map(|t| t.term)
+            .collect();
+        assert_eq!(terms, ["heat", "orientation", "twin", "fmap_orientation"]);
+    }
 }
