@@ -1226,6 +1226,102 @@ fn resumed_training_reproduces_the_uninterrupted_trajectory() {
     std::fs::remove_dir_all(dir).ok();
 }
 
+/// The network's weights as the bytes of its safetensors file.
+fn weight_bytes(m: &FmNetModel) -> Vec<u8> {
+    heatcorr::fmnet::model_file::net_to_safetensors(&m.net).unwrap()
+}
+
+/// The bits of every loss (NaN for a skipped step compares equal to itself).
+fn loss_bits(l: &[f64]) -> Vec<u64> {
+    l.iter().map(|v| v.to_bits()).collect()
+}
+
+/// A run stopped at any iteration (a checkpoint written there, the process gone) and resumed from
+/// its checkpoint in a fresh call ends with exactly the weights and losses of an uninterrupted run
+/// of the same seed, bit for bit, also when stopped several times; two uninterrupted runs agree bit
+/// for bit to begin with (issue 29: a service job killed and resumed ended with other weights).
+#[test]
+fn training_stopped_and_resumed_anywhere_ends_with_the_uninterrupted_weights_bit_for_bit() {
+    let shapes = small_set(10, 24);
+    let (train_set, val_set) = (&shapes[..3], &shapes[2..]);
+    let n = 9;
+    let mut cfg = tiny_config(n);
+    cfg.checkpoint_every = 4;
+    let run = |opts: &TrainOptions, stop_at: Option<usize>| {
+        let stop = AtomicBool::new(false);
+        let out = train(
+            train_set,
+            val_set,
+            &cfg,
+            opts,
+            |p| {
+                if Some(p.iteration) == stop_at {
+                    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+            },
+            &stop,
+        )
+        .unwrap();
+        assert_eq!(out.cancelled, stop_at.is_some());
+        out
+    };
+    let full = run(&TrainOptions::default(), None);
+    let again = run(&TrainOptions::default(), None);
+    assert!(
+        weight_bytes(&full.model) == weight_bytes(&full.model),
+        "one model, two files"
+    );
+    assert_eq!(loss_bits(&full.losses), loss_bits(&again.losses));
+    assert!(
+        weight_bytes(&full.model) == weight_bytes(&again.model),
+        "two uninterrupted runs of one seed end with different weights"
+    );
+    let dir = tmpdir("resume-bits");
+    // stopped once, at each iteration
+    for k in 1..n {
+        let ck = dir.join(format!("once-{k}.ckpt"));
+        let first = TrainOptions {
+            checkpoint: Some(ck.clone()),
+            ..Default::default()
+        };
+        assert_eq!(run(&first, Some(k)).iteration, k);
+        let second = TrainOptions {
+            checkpoint: Some(ck.clone()),
+            resume: Some(ck.clone()),
+            ..Default::default()
+        };
+        let resumed = run(&second, None);
+        assert_eq!(
+            loss_bits(&resumed.losses),
+            loss_bits(&full.losses),
+            "stopped at {k}: losses {:?} vs {:?}",
+            resumed.losses,
+            full.losses
+        );
+        assert!(
+            weight_bytes(&resumed.model) == weight_bytes(&full.model),
+            "stopped at {k} and resumed: the weights differ from the uninterrupted run's"
+        );
+    }
+    // stopped at several points in a row, each resume from the last stop's checkpoint
+    let ck = dir.join("many.ckpt");
+    let mut opts = TrainOptions {
+        checkpoint: Some(ck.clone()),
+        ..Default::default()
+    };
+    for k in [2, 3, 6, 7] {
+        assert_eq!(run(&opts, Some(k)).iteration, k);
+        opts.resume = Some(ck.clone());
+    }
+    let resumed = run(&opts, None);
+    assert_eq!(loss_bits(&resumed.losses), loss_bits(&full.losses));
+    assert!(
+        weight_bytes(&resumed.model) == weight_bytes(&full.model),
+        "stopped four times and resumed: the weights differ from the uninterrupted run's"
+    );
+    std::fs::remove_dir_all(dir).ok();
+}
+
 #[test]
 fn cancellation_stops_and_checkpoints() {
     let shapes = small_set(10, 24);

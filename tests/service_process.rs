@@ -257,9 +257,6 @@ fn weights_of(data: &std::path::Path, model: &str) -> Vec<u8> {
 }
 
 #[test]
-#[ignore = "fails: a resumed job's final weights differ from the uninterrupted run's (issue 29); \
-            RNG and iteration are checkpointed, and restoring the parameter ids Adam's state is \
-            keyed by was tried and did not make it pass; cause not found yet; run with --ignored"]
 fn killed_at_many_random_points_ends_with_the_uninterrupted_model_bit_for_bit() {
     let seed: u64 = std::env::var("HEATCORR_KILL_SEED")
         .ok()

@@ -119,14 +119,60 @@ const WEIGHTS: &str = "model.safetensors";
 const CARD: &str = "card.json";
 
 /// The network's parameters as safetensors bytes (parameter ids are kept, so optimiser state keyed by
-/// them stays valid).
+/// them stays valid). The same weights give the same bytes: the header's JSON is written with its
+/// keys sorted ([`canonical_safetensors`]).
 pub fn net_to_safetensors(net: &FmNet) -> Result<Vec<u8>, FmNetError> {
     let mut store = SafetensorsStore::from_bytes(None);
     net.save_into(&mut store)
         .map_err(|e| FmNetError::Format(format!("saving weights: {e}")))?;
-    store
+    let bytes = store
         .get_bytes()
-        .map_err(|e| FmNetError::Format(format!("saving weights: {e}")))
+        .map_err(|e| FmNetError::Format(format!("saving weights: {e}")))?;
+    canonical_safetensors(bytes)
+}
+
+/// Safetensors bytes with the header's JSON objects in key order (the tensor data untouched; its
+/// offsets are relative to the end of the header). burn's store writes the `__metadata__` map
+/// (format, producer, version) from a hash map, in an order that changes from one save to the
+/// next, so two saves of the same weights gave different files, and a model file's bytes and hash
+/// said nothing about whether two runs had ended with the same weights (issue 29).
+pub fn canonical_safetensors(bytes: Vec<u8>) -> Result<Vec<u8>, FmNetError> {
+    let bad = |m: &str| FmNetError::Format(format!("safetensors header: {m}"));
+    let len_bytes: [u8; 8] = bytes
+        .get(..8)
+        .and_then(|b| b.try_into().ok())
+        .ok_or_else(|| bad("truncated"))?;
+    let n = usize::try_from(u64::from_le_bytes(len_bytes)).map_err(|_| bad("too long"))?;
+    let header = bytes
+        .get(8..8usize.checked_add(n).ok_or_else(|| bad("too long"))?)
+        .ok_or_else(|| bad("truncated"))?;
+    let value: serde_json::Value =
+        serde_json::from_slice(header).map_err(|e| bad(&e.to_string()))?;
+    fn sorted(v: serde_json::Value) -> serde_json::Value {
+        match v {
+            serde_json::Value::Object(m) => {
+                let mut entries: Vec<(String, serde_json::Value)> = m.into_iter().collect();
+                entries.sort_by(|a, b| a.0.cmp(&b.0));
+                serde_json::Value::Object(
+                    entries.into_iter().map(|(k, v)| (k, sorted(v))).collect(),
+                )
+            }
+            serde_json::Value::Array(a) => {
+                serde_json::Value::Array(a.into_iter().map(sorted).collect())
+            }
+            other => other,
+        }
+    }
+    let mut json = serde_json::to_vec(&sorted(value)).map_err(|e| bad(&e.to_string()))?;
+    // the data starts 8-byte aligned, as the safetensors writer pads it (with spaces)
+    while json.len() % 8 != 0 {
+        json.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + json.len() + bytes.len() - 8 - n);
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&bytes[8 + n..]);
+    Ok(out)
 }
 
 /// A network of architecture `config` with the parameters in `bytes`; every parameter must be present

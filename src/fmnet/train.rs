@@ -662,8 +662,15 @@ struct CheckpointHeader {
     /// the same heat-kernel pairs as one without (older checkpoints: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     twin_rng: Option<RngState>,
-    losses: Vec<f64>,
-    validation: Vec<(usize, f64)>,
+    /// The losses as numbers for a reader (a skipped step's NaN as null); a resume reads
+    /// `loss_bits` where present, since JSON numbers do not keep every f64 bit through serde_json.
+    losses: Vec<Option<f64>>,
+    validation: Vec<(usize, Option<f64>)>,
+    /// The exact bits of `losses` and `validation` (older checkpoints: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    loss_bits: Option<Vec<u64>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    validation_bits: Option<Vec<(usize, u64)>>,
 }
 
 /// The seed of the twin term's pair stream, from the run's seed.
@@ -732,8 +739,23 @@ fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<(), FmN
         config: cfg.clone(),
         rng: RngState::of(&st.rng),
         twin_rng: Some(RngState::of(&st.twin_rng)),
-        losses: st.losses.clone(),
-        validation: st.validation.clone(),
+        losses: st
+            .losses
+            .iter()
+            .map(|l| l.is_finite().then_some(*l))
+            .collect(),
+        validation: st
+            .validation
+            .iter()
+            .map(|(i, v)| (*i, v.is_finite().then_some(*v)))
+            .collect(),
+        loss_bits: Some(st.losses.iter().map(|l| l.to_bits()).collect()),
+        validation_bits: Some(
+            st.validation
+                .iter()
+                .map(|(i, v)| (*i, v.to_bits()))
+                .collect(),
+        ),
     };
     let json = serde_json::to_vec(&header).map_err(|e| FmNetError::Format(e.to_string()))?;
     let weights = net_to_safetensors(&st.net)?;
@@ -780,8 +802,25 @@ fn load_checkpoint(path: &Path, cfg: &TrainConfig, device: &Device) -> Result<St
             None => twin_rng(cfg.seed),
         },
         iteration: header.iteration,
-        losses: header.losses,
-        validation: header.validation,
+        losses: match header.loss_bits {
+            Some(bits) => bits.into_iter().map(f64::from_bits).collect(),
+            None => header
+                .losses
+                .into_iter()
+                .map(|l| l.unwrap_or(f64::NAN))
+                .collect(),
+        },
+        validation: match header.validation_bits {
+            Some(bits) => bits
+                .into_iter()
+                .map(|(i, v)| (i, f64::from_bits(v)))
+                .collect(),
+            None => header
+                .validation
+                .into_iter()
+                .map(|(i, v)| (i, v.unwrap_or(f64::NAN)))
+                .collect(),
+        },
     })
 }
 
