@@ -11,7 +11,8 @@
 
 use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};
-use super::train::{write_atomically, TrainConfig};
+use super::train::TrainConfig;
+use crate::fsutil::write_atomic;
 use super::FmNetError;
 use crate::descriptors::diffusion::DescriptorDiffusion;
 use crate::shape::PreprocessParams;
@@ -253,9 +254,9 @@ pub fn save_model(dir: &Path, model: &FmNetModel) -> Result<(), FmNetError> {
         input_diffusion: model.input_diffusion,
         objective: model.train.as_ref().map(card_objective).unwrap_or_default(),
     };
-    write_atomically(&dir.join(WEIGHTS), &weights)?;
+    write_atomic(&dir.join(WEIGHTS), &weights)?;
     let json = serde_json::to_vec_pretty(&card).map_err(|e| FmNetError::Format(e.to_string()))?;
-    write_atomically(&dir.join(CARD), &json)
+    Ok(write_atomic(&dir.join(CARD), &json)?)
 }
 
 /// Loads a model saved by [`save_model`] onto the plain (inference) flex device.

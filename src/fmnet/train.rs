@@ -680,15 +680,6 @@ fn twin_rng(seed: u64) -> ChaCha8Rng {
 
 const CKPT_MAGIC: &[u8; 8] = b"HCFMCK01";
 
-/// Writes `bytes` to `path` atomically: a temporary file in the same folder, fsync, rename, fsync of
-/// the folder. A crash leaves either the old file or the new one, never a torn one.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), FmNetError> {
-    if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)?;
-    }
-    Ok(crate::fsutil::write_atomic(path, bytes)?)
-}
-
 fn push_section(out: &mut Vec<u8>, bytes: &[u8]) {
     out.extend_from_slice(&(bytes.len() as u64).to_le_bytes());
     out.extend_from_slice(bytes);
@@ -768,7 +759,7 @@ fn save_checkpoint(path: &Path, cfg: &TrainConfig, st: &State) -> Result<(), FmN
     push_section(&mut out, &json);
     push_section(&mut out, &weights);
     push_section(&mut out, &optim);
-    write_atomically(path, &out)
+    Ok(crate::fsutil::write_atomic(path, &out)?)
 }
 
 fn load_checkpoint(path: &Path, cfg: &TrainConfig, device: &Device) -> Result<State, FmNetError> {
