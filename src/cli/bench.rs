@@ -19,6 +19,11 @@ pub enum BenchCommand {
     TrainStep(super::bench_train::TrainStepBench),
     /// Time the heat kernel matrix against the all-pairs geodesic matrix (heat method) per mesh size.
     HeatVsGeodesic(super::bench_heat::HeatVsGeodesicBench),
+    /// A bounded load test of `heatcorr serve` (a child process): concurrent correspondence clients
+    /// on cached meshes, a burst of distinct uploads, idle connections; throughput, latency
+    /// percentiles, status counts and the server's peak memory (JSON; non-zero exit on a 5xx other
+    /// than 503 with Retry-After).
+    Load(super::bench_load::LoadBench),
 }
 
 #[derive(Args)]
@@ -172,6 +177,7 @@ pub fn run(cmd: BenchCommand) -> Result<(), String> {
         BenchCommand::Correspond(args) => return correspond::run(&args),
         BenchCommand::TrainStep(args) => return super::bench_train::run(args),
         BenchCommand::HeatVsGeodesic(args) => return super::bench_heat::run(args),
+        BenchCommand::Load(args) => return super::bench_load::run(args),
     };
     if let Some(spec) = &args.single {
         let (name, bytes, hint) = input_bytes(spec)?;

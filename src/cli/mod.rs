@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_heat;
+pub mod bench_load;
 pub mod bench_train;
 pub mod data;
 pub mod eval;
