@@ -2,6 +2,7 @@
 //! runs one module's tests.
 
 mod bad_meshes;
+mod bench_load;
 mod cli_match;
 mod cli_models;
 mod cli_paths;

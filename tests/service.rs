@@ -3964,3 +3964,40 @@ fn oversized_request_heads_answer_414_and_431_problem_json() {
     assert_eq!(raw_http(&srv, fine.as_bytes()).0, 200);
     srv.stop();
 }
+
+/// The listen backlog is `max_connections` (the kernel's default 128 drops SYNs in a burst of new
+/// connections, whose clients then wait a second to retry), read back with `ss` (iproute2).
+#[test]
+fn the_listen_backlog_holds_max_connections() {
+    let (data, models) = (temp_dir("backlog-data"), temp_dir("backlog-models"));
+    let mut s = settings(&data, &models);
+    s.max_connections = 1000;
+    let srv = TestServer::start(s);
+    let port = srv.base.rsplit(':').next().unwrap().to_string();
+    let out = match std::process::Command::new("ss")
+        .args(["-ltnH", &format!("sport = :{port}")])
+        .output()
+    {
+        Ok(o) => String::from_utf8_lossy(&o.stdout).to_string(),
+        Err(e) => {
+            assert!(
+                std::env::var("CI").as_deref() != Ok("true"),
+                "ss (iproute2) is needed under CI: {e}"
+            );
+            crate::common::skip(&format!("ss (iproute2) is not installed: {e}"));
+            return;
+        }
+    };
+    // State Recv-Q Send-Q ...: a listening socket's Send-Q is its backlog
+    let backlog: u32 = out
+        .split_whitespace()
+        .nth(2)
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no listening socket on {port}: {out:?}"));
+    let somaxconn: u32 = std::fs::read_to_string("/proc/sys/net/core/somaxconn")
+        .ok()
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(4096);
+    assert_eq!(backlog, 1000.min(somaxconn), "{out}");
+    srv.stop();
+}

@@ -12,9 +12,9 @@
 use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};
 use super::train::TrainConfig;
-use crate::fsutil::write_atomic;
 use super::FmNetError;
 use crate::descriptors::diffusion::DescriptorDiffusion;
+use crate::fsutil::write_atomic;
 use crate::shape::PreprocessParams;
 use burn::store::{ModuleSnapshot, SafetensorsStore};
 use burn::tensor::Device;

@@ -287,6 +287,20 @@ async fn edge(mut req: Request, next: Next) -> Response {
     res
 }
 
+/// A listening socket on `addr` whose listen backlog holds `backlog` pending connections (the
+/// kernel caps it at its `somaxconn`): with the default 128, a burst of new connections beyond it
+/// loses SYNs, and those clients retry after a second.
+fn bind(addr: SocketAddr, backlog: usize) -> std::io::Result<tokio::net::TcpListener> {
+    let socket = if addr.is_ipv4() {
+        tokio::net::TcpSocket::new_v4()?
+    } else {
+        tokio::net::TcpSocket::new_v6()?
+    };
+    socket.set_reuseaddr(true)?;
+    socket.bind(addr)?;
+    socket.listen(backlog.clamp(128, u32::MAX as usize) as u32)
+}
+
 /// The longest request target (path and query) served; longer ones answer 414.
 pub const MAX_URI_BYTES: usize = 8 * 1024;
 /// The most header fields in a request; more answer 431.
@@ -408,12 +422,12 @@ impl Server {
         let app = tokio::task::spawn_blocking(move || build_app(settings, extra_runners))
             .await
             .map_err(|e| ServiceError::Config(format!("start-up panicked: {e}")))??;
-        let listener = tokio::net::TcpListener::bind(app.settings.addr)
-            .await
-            .map_err(|source| ServiceError::Bind {
+        let listener = bind(app.settings.addr, app.settings.max_connections).map_err(|source| {
+            ServiceError::Bind {
                 addr: app.settings.addr,
                 source,
-            })?;
+            }
+        })?;
         let addr = listener.local_addr().map_err(ServiceError::Serve)?;
         routes::meshes::resume_preprocessing(&app);
         if let Some(ttl) = app.settings.retention {
