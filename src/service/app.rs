@@ -303,15 +303,11 @@ fn bind(addr: SocketAddr, backlog: usize) -> std::io::Result<tokio::net::TcpList
 
 /// The longest request target (path and query) served; longer ones answer 414.
 pub const MAX_URI_BYTES: usize = 8 * 1024;
-/// The most header fields in a request; more answer 431.
+/// The most header fields in a request; more answer 431 (the HTTP parser accepts more,
+/// [`super::listener::PARSER_MAX_HEADER_FIELDS`], so that these are answered with problem+json).
 pub const MAX_HEADER_FIELDS: usize = 100;
 /// The most bytes of header names and values in a request; more answer 431.
 pub const MAX_HEADER_BYTES: usize = 32 * 1024;
-/// What the HTTP/1 parser itself accepts (header fields), above [`MAX_HEADER_FIELDS`], so that a
-/// request between the two is answered here with problem+json rather than by the parser with an
-/// empty body. (The parser's own limits still apply beyond: its fixed 64 KiB URI limit and its
-/// read buffer answer 414 / 431 with no body.)
-pub const PARSER_MAX_HEADER_FIELDS: usize = 1024;
 
 /// 414 or 431 problem+json for a request head over the limits above.
 fn head_too_large(req: &Request) -> Option<Problem> {

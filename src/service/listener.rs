@@ -17,6 +17,12 @@ use tokio::net::TcpListener;
 use tokio::sync::{watch, Semaphore};
 use tower::ServiceExt;
 
+/// What the HTTP/1 parser accepts (header fields), above the edge's limit
+/// (`app::MAX_HEADER_FIELDS`), so that a request between the two is answered with problem+json
+/// rather than by the parser with an empty body. The parser's own limits still apply beyond: its
+/// fixed 64 KiB URI limit and its read buffer answer 414 / 431 with no body.
+pub const PARSER_MAX_HEADER_FIELDS: usize = 1024;
+
 /// Bounds on connections.
 #[derive(Clone, Copy, Debug)]
 pub struct ConnectionLimits {
@@ -68,7 +74,7 @@ pub async fn serve(
                 .http1()
                 .timer(TokioTimer::new())
                 .header_read_timeout(limits.header_read_timeout)
-                .max_headers(super::app::PARSER_MAX_HEADER_FIELDS);
+                .max_headers(PARSER_MAX_HEADER_FIELDS);
             builder
                 .http2()
                 .timer(TokioTimer::new())
