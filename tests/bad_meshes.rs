@@ -239,3 +239,106 @@ fn faust_resampled_badly_preprocesses_by_default() {
     assert_eq!(report.eigenvalues.len(), 150);
     assert!(report.eigen_residual_max < 1e-8 && report.orthonormality_max < 1e-8);
 }
+
+/// scipy's `eigsh` (shift-invert ARPACK) on the very matrices the solver used, written as triplets
+/// and the lumped mass; `None` (with a visible skip line) when scipy is not installed, which under
+/// `CI=true` is a failure (`.ci/run` installs it).
+fn scipy_eigenvalues(
+    w: &faer::sparse::SparseColMat<usize, f64>,
+    mass: &[f64],
+    k: usize,
+) -> Option<Result<Vec<f64>, String>> {
+    use std::fmt::Write;
+    let dir = std::env::temp_dir().join(format!(
+        "heatcorr-scipy-{}-{:?}",
+        std::process::id(),
+        std::thread::current().id()
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (cp, ri, val) = (w.symbolic().col_ptr(), w.symbolic().row_idx(), w.val());
+    let mut text = String::new();
+    for j in 0..w.ncols() {
+        for p in cp[j]..cp[j + 1] {
+            writeln!(text, "{} {j} {:.17e}", ri[p], val[p]).unwrap();
+        }
+    }
+    std::fs::write(dir.join("w.txt"), text).unwrap();
+    let m: String = mass.iter().map(|x| format!("{x:.17e}\n")).collect();
+    std::fs::write(dir.join("m.txt"), m).unwrap();
+    let script = format!(
+        "import sys, numpy as np\n\
+         try:\n    import scipy.sparse as sp, scipy.sparse.linalg as sl\n\
+         except ImportError:\n    print('NO-SCIPY'); sys.exit(0)\n\
+         t = np.loadtxt(sys.argv[1] + '/w.txt'); m = np.loadtxt(sys.argv[1] + '/m.txt')\n\
+         n = len(m)\n\
+         W = sp.csc_matrix((t[:, 2], (t[:, 0].astype(int), t[:, 1].astype(int))), shape=(n, n))\n\
+         try:\n    v = sl.eigsh(W, k={k}, M=sp.diags(m).tocsc(), sigma=-1e-8, which='LM', tol=1e-12, return_eigenvectors=False)\n\
+         except Exception as e:\n    print('FAILED', str(e).replace(chr(10), ' ')); sys.exit(0)\n\
+         print(' '.join('%.17e' % x for x in np.sort(v)))\n"
+    );
+    let out = std::process::Command::new("python3")
+        .arg("-c")
+        .arg(&script)
+        .arg(&dir)
+        .output();
+    std::fs::remove_dir_all(&dir).ok();
+    let out = match out {
+        Ok(o) => String::from_utf8_lossy(&o.stdout).trim().to_string(),
+        Err(e) => format!("NO-SCIPY {e}"),
+    };
+    if out.starts_with("NO-SCIPY") {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "scipy is needed under CI ({out})"
+        );
+        crate::common::skip("python3 with numpy and scipy is not installed");
+        return None;
+    }
+    if let Some(why) = out.strip_prefix("FAILED") {
+        return Some(Err(why.trim().to_string()));
+    }
+    Some(Ok(out
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect()))
+}
+
+/// Where scipy converges on the same matrices, the eigenvalues the escalation ends with equal its
+/// own (the robust Laplacian of the bad sphere, and the cotangent Laplacian of a well-shaped mesh).
+#[test]
+fn eigenvalues_equal_scipys_for_the_same_laplacian() {
+    let k = 30;
+    let opts = EigenOptions {
+        k,
+        ..EigenOptions::default()
+    };
+    let bad = processing_mesh(&bad_sphere());
+    let (wr, mr) = robust_laplacian(&bad.positions, &bad.faces, 1e-5).unwrap();
+    // well shaped and without the sphere's symmetries (whose multiplets a cut at k may split
+    // differently in two solvers)
+    let mut lumpy = icosphere(4);
+    for p in lumpy.positions.iter_mut() {
+        let r = 1.0 + 0.25 * (3.0 * p[0]).sin() * (2.0 * p[1]).cos() + 0.1 * (5.0 * p[2]).sin();
+        *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
+    }
+    let good = processing_mesh(&lumpy);
+    let wc = cotan_stiffness(&good.positions, &good.faces).unwrap();
+    let mc = lumped_mass(&good.positions, &good.faces, MassKind::Barycentric).unwrap();
+    for (what, w, m) in [
+        ("robust, bad sphere", &wr, &mr),
+        ("cotan, lumpy sphere", &wc, &mc),
+    ] {
+        let ours = eigenbasis(w, m, &opts).unwrap().values;
+        match scipy_eigenvalues(w, m, k) {
+            None => return,
+            Some(Err(why)) => {
+                crate::common::skip(&format!("{what}: scipy did not converge: {why}"))
+            }
+            Some(Ok(theirs)) => {
+                let d = max_rel_diff(&ours, &theirs);
+                eprintln!("{what}: max relative difference to scipy {d:.2e}");
+                assert!(d < 1e-6, "{what}: {d}\nours {ours:?}\nscipy {theirs:?}");
+            }
+        }
+    }
+}
