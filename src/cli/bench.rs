@@ -238,8 +238,7 @@ mod correspond {
     use clap::Args;
     use heatcorr::service::{ServeConfig, Server};
     use serde_json::{json, Value};
-    use std::io::{Read, Write};
-    use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+    use std::net::{SocketAddr, ToSocketAddrs};
     use std::path::{Path, PathBuf};
     use std::time::{Duration, Instant};
 
@@ -283,67 +282,15 @@ mod correspond {
         token: Option<&str>,
         body: &[u8],
     ) -> Result<(u16, Vec<u8>), String> {
-        let timeout = Duration::from_secs(300);
-        let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(10))
-            .map_err(|e| format!("{addr}: {e}"))?;
-        s.set_read_timeout(Some(timeout)).ok();
-        s.set_write_timeout(Some(timeout)).ok();
-        s.set_nodelay(true).ok();
-        let mut head = format!(
-            "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nAccept: application/json\r\nContent-Length: {}\r\n",
-            body.len()
-        );
-        if let Some(ct) = content_type {
-            head.push_str(&format!("Content-Type: {ct}\r\n"));
-        }
-        if let Some(t) = token {
-            head.push_str(&format!("Authorization: Bearer {t}\r\n"));
-        }
-        head.push_str("\r\n");
-        let mut req = head.into_bytes();
-        req.extend_from_slice(body);
-        s.write_all(&req).map_err(|e| e.to_string())?;
-        let mut buf = Vec::new();
-        s.read_to_end(&mut buf).map_err(|e| e.to_string())?;
-        parse_response(&buf)
-    }
-
-    fn parse_response(buf: &[u8]) -> Result<(u16, Vec<u8>), String> {
-        let end = buf
-            .windows(4)
-            .position(|w| w == b"\r\n\r\n")
-            .ok_or("no HTTP header in the answer")?;
-        let head = String::from_utf8_lossy(&buf[..end]);
-        let status = head
-            .split_whitespace()
-            .nth(1)
-            .and_then(|c| c.parse::<u16>().ok())
-            .ok_or("no HTTP status in the answer")?;
-        let chunked = head.lines().any(|l| {
-            let l = l.to_ascii_lowercase();
-            l.starts_with("transfer-encoding:") && l.contains("chunked")
-        });
-        let raw = &buf[end + 4..];
-        if !chunked {
-            return Ok((status, raw.to_vec()));
-        }
-        let (mut body, mut at) = (Vec::new(), 0);
-        loop {
-            let line_end = raw[at..]
-                .windows(2)
-                .position(|w| w == b"\r\n")
-                .ok_or("truncated chunk")?;
-            let size_text = String::from_utf8_lossy(&raw[at..at + line_end]);
-            let size = usize::from_str_radix(size_text.split(';').next().unwrap_or("").trim(), 16)
-                .map_err(|_| format!("bad chunk size '{size_text}'"))?;
-            at += line_end + 2;
-            if size == 0 {
-                return Ok((status, body));
-            }
-            let chunk = raw.get(at..at + size).ok_or("truncated chunk")?;
-            body.extend_from_slice(chunk);
-            at += size + 2;
-        }
+        let req = crate::cli::http1::Request {
+            method,
+            path,
+            content_type,
+            token,
+            body,
+        };
+        let a = crate::cli::http1::exchange(addr, &req, Duration::from_secs(300))?;
+        Ok((a.status, a.body))
     }
 
     fn json_of(
@@ -796,20 +743,6 @@ mod correspond {
     #[cfg(test)]
     mod tests {
         use super::*;
-
-        #[test]
-        fn responses_parse_plain_and_chunked() {
-            let plain = b"HTTP/1.1 200 OK\r\ncontent-length: 2\r\n\r\n{}";
-            assert_eq!(parse_response(plain).unwrap(), (200, b"{}".to_vec()));
-            let chunked =
-                b"HTTP/1.1 201 Created\r\nTransfer-Encoding: chunked\r\n\r\n3\r\nabc\r\n2\r\nde\r\n0\r\n\r\n";
-            assert_eq!(parse_response(chunked).unwrap(), (201, b"abcde".to_vec()));
-            assert!(parse_response(b"garbage").is_err());
-            assert!(
-                parse_response(b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\nzz\r\n")
-                    .is_err()
-            );
-        }
 
         #[test]
         fn percentiles_by_nearest_rank() {

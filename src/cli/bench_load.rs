@@ -12,7 +12,7 @@ use heatcorr::mesh::io::{self, Format, ReadOptions};
 use heatcorr::mesh::{generate, simplify, TriMesh};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
-use std::io::{ErrorKind, Read, Write};
+use std::io::ErrorKind;
 use std::net::{SocketAddr, TcpStream};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -465,13 +465,9 @@ fn machine() -> Value {
 
 // ---- HTTP/1.1 over one connection per request ----
 
-/// An answer: status, whether it carried a Retry-After, body.
-struct Answer {
-    status: u16,
-    retry_after: bool,
-    body: Vec<u8>,
-}
+use super::http1::Answer;
 
+/// One exchange with the server ([`super::http1::exchange`]), without a token.
 fn exchange(
     addr: SocketAddr,
     method: &str,
@@ -480,77 +476,14 @@ fn exchange(
     body: &[u8],
     timeout: Duration,
 ) -> Result<Answer, String> {
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(10))
-        .map_err(|e| format!("connect: {e}"))?;
-    s.set_read_timeout(Some(timeout)).ok();
-    s.set_write_timeout(Some(timeout)).ok();
-    s.set_nodelay(true).ok();
-    let mut req = format!(
-        "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nAccept: application/json\r\nContent-Length: {}\r\n",
-        body.len()
-    );
-    if let Some(ct) = content_type {
-        req.push_str(&format!("Content-Type: {ct}\r\n"));
-    }
-    req.push_str("\r\n");
-    let mut bytes = req.into_bytes();
-    bytes.extend_from_slice(body);
-    s.write_all(&bytes).map_err(|e| format!("send: {e}"))?;
-    let mut buf = Vec::new();
-    s.read_to_end(&mut buf)
-        .map_err(|e| format!("receive: {e}"))?;
-    parse_answer(&buf)
-}
-
-fn parse_answer(buf: &[u8]) -> Result<Answer, String> {
-    let end = buf
-        .windows(4)
-        .position(|w| w == b"\r\n\r\n")
-        .ok_or("no HTTP header in the answer")?;
-    let head = String::from_utf8_lossy(&buf[..end]);
-    let mut lines = head.lines();
-    let status = lines
-        .next()
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|c| c.parse::<u16>().ok())
-        .ok_or("no HTTP status in the answer")?;
-    let headers: Vec<(String, String)> = lines
-        .filter_map(|l| l.split_once(':'))
-        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_ascii_lowercase()))
-        .collect();
-    let has =
-        |name: &str, pred: &dyn Fn(&str) -> bool| headers.iter().any(|(k, v)| k == name && pred(v));
-    let retry_after = has("retry-after", &|v| !v.is_empty());
-    let raw = &buf[end + 4..];
-    let body = if has("transfer-encoding", &|v| v.contains("chunked")) {
-        dechunk(raw)?
-    } else {
-        raw.to_vec()
-    };
-    Ok(Answer {
-        status,
-        retry_after,
+    let req = super::http1::Request {
+        method,
+        path,
+        content_type,
+        token: None,
         body,
-    })
-}
-
-fn dechunk(raw: &[u8]) -> Result<Vec<u8>, String> {
-    let (mut body, mut at) = (Vec::new(), 0);
-    loop {
-        let line_end = raw[at..]
-            .windows(2)
-            .position(|w| w == b"\r\n")
-            .ok_or("truncated chunk")?;
-        let size_text = String::from_utf8_lossy(&raw[at..at + line_end]);
-        let size = usize::from_str_radix(size_text.split(';').next().unwrap_or("").trim(), 16)
-            .map_err(|_| format!("bad chunk size '{size_text}'"))?;
-        at += line_end + 2;
-        if size == 0 {
-            return Ok(body);
-        }
-        body.extend_from_slice(raw.get(at..at + size).ok_or("truncated chunk")?);
-        at += size + 2;
-    }
+    };
+    super::http1::exchange(addr, &req, timeout)
 }
 
 fn json_body(a: &Answer, what: &str) -> Result<Value, String> {
@@ -957,27 +890,6 @@ fn is_closed(s: &TcpStream) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn answers_parse_with_retry_after_and_chunks() {
-        let a = parse_answer(
-            b"HTTP/1.1 503 Service Unavailable\r\nRetry-After: 2\r\ncontent-length: 2\r\n\r\n{}",
-        )
-        .unwrap();
-        assert_eq!(
-            (a.status, a.retry_after, a.body.as_slice()),
-            (503, true, &b"{}"[..])
-        );
-        let a = parse_answer(
-            b"HTTP/1.1 200 OK\r\nTransfer-Encoding: chunked\r\n\r\n3\r\nabc\r\n2\r\nde\r\n0\r\n\r\n",
-        )
-        .unwrap();
-        assert_eq!(
-            (a.status, a.retry_after, a.body.as_slice()),
-            (200, false, &b"abcde"[..])
-        );
-        assert!(parse_answer(b"garbage").is_err());
-    }
 
     #[test]
     fn a_503_without_retry_after_and_a_500_are_failures() {

@@ -6,6 +6,7 @@ pub mod bench_load;
 pub mod bench_train;
 pub mod data;
 pub mod eval;
+pub mod http1;
 pub mod match_cmd;
 pub mod preprocess;
 pub mod train;
