@@ -174,6 +174,10 @@ pub fn preprocess(
     })
 }
 
+/// The largest accepted `fmap_orientation`: weights up to 10000 were measured (docs/RESULTS.md "Orientation
+/// in the solve"); far beyond, the solve's conjugate gradients need ever more iterations.
+pub const MAX_FMAP_ORIENTATION: f64 = 1e4;
+
 /// Options of one correspondence computation.
 #[derive(Debug, Clone)]
 pub struct MatchOptions {

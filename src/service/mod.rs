@@ -18,7 +18,9 @@ pub mod problem;
 pub mod queue;
 pub mod routes;
 pub mod runners;
+pub mod state;
 pub mod store;
+pub mod training_request;
 pub mod viewer;
 
 pub use app::Server;

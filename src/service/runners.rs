@@ -3,8 +3,8 @@
 
 use super::engine::{self, MatchOptions};
 use super::queue::{JobContext, JobRunner, Outcome, Progress};
-use super::routes::training::TrainingRequest;
 use super::store::{now_rfc3339, ModelRow, Store};
+use super::training_request::TrainingRequest;
 use crate::fmnet::{self, FmNetModel, HeatSchedule, TrainConfig, TrainOptions, TrainingShape};
 use crate::fsutil::write_atomic;
 use crate::shape::{PreprocessParams, Shape};
@@ -135,10 +135,10 @@ pub fn train_config(
     )
     .map_err(|e| e.to_string())?;
     cfg.loss = match req.loss {
-        super::routes::training::Loss::Heat => fmnet::TrainLoss::Heat,
-        super::routes::training::Loss::Geodesic => fmnet::TrainLoss::Geodesic,
-        super::routes::training::Loss::Supervised => match req.ground_truth {
-            Some(super::routes::training::GroundTruth::Identity) => fmnet::TrainLoss::Supervised,
+        super::training_request::Loss::Heat => fmnet::TrainLoss::Heat,
+        super::training_request::Loss::Geodesic => fmnet::TrainLoss::Geodesic,
+        super::training_request::Loss::Supervised => match req.ground_truth {
+            Some(super::training_request::GroundTruth::Identity) => fmnet::TrainLoss::Supervised,
             None => return Err("the supervised loss needs a ground_truth".into()),
         },
     };
@@ -409,7 +409,7 @@ impl JobRunner for CorrespondenceRunner {
                 .ok_or(format!("mesh '{source}' was deleted"))?;
             Some(engine::PartialUpload {
                 path: ctx.data_dir.join("uploads").join(&source),
-                hint: crate::service::routes::meshes::format_of(&row),
+                hint: crate::service::store::format_of(&row),
             })
         } else {
             None
@@ -500,7 +500,7 @@ mod tests {
         );
         assert!(train_config(&request("supervised"), 150, None).is_err());
         let mut sup = request("supervised");
-        sup.ground_truth = Some(super::super::routes::training::GroundTruth::Identity);
+        sup.ground_truth = Some(super::super::training_request::GroundTruth::Identity);
         assert_eq!(
             train_config(&sup, 150, None).unwrap().loss,
             fmnet::TrainLoss::Supervised

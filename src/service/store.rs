@@ -764,6 +764,13 @@ pub enum DeleteModel {
     Deleted(ModelRow),
 }
 
+/// The format recorded for a mesh's upload (detected or declared at upload time), as a reading hint.
+pub fn format_of(row: &MeshRow) -> Option<crate::mesh::io::Format> {
+    row.format
+        .as_deref()
+        .and_then(|f| serde_json::from_value(Value::String(f.into())).ok())
+}
+
 /// The current UTC time as RFC 3339 with milliseconds (`YYYY-MM-DDThh:mm:ss.sssZ`).
 pub fn now_rfc3339() -> String {
     rfc3339(std::time::SystemTime::now())

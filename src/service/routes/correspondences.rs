@@ -5,9 +5,9 @@ use super::meshes::{self, read_parts, UploadedFile};
 use crate::cancel::Cancel;
 use crate::fsutil::write_atomic;
 use crate::service::access::Principal;
-use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
+use crate::service::state::{valid_id, AppState};
 use crate::service::store::{Enqueued, MeshRow, NewJob};
 use axum::extract::{FromRequest, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -52,9 +52,7 @@ pub struct Checked {
     pub partial_source: bool,
 }
 
-/// The largest accepted `fmap_orientation`: weights up to 10000 were measured (docs/RESULTS.md "Orientation
-/// in the solve"); far beyond, the solve's conjugate gradients need ever more iterations.
-pub const MAX_FMAP_ORIENTATION: f64 = 1e4;
+pub use crate::service::engine::MAX_FMAP_ORIENTATION;
 
 /// Validate the orientation-aware solve's weight (absent: the solve the model was trained with).
 pub fn check_fmap_orientation(w: Option<f64>) -> Result<Option<f64>, Problem> {

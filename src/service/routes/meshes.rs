@@ -3,9 +3,9 @@
 
 use crate::fsutil::write_atomic;
 use crate::service::access::Principal;
-use crate::service::app::{valid_id, AppState};
 use crate::service::engine::{self, Capability, EngineError};
 use crate::service::problem::Problem;
+use crate::service::state::{valid_id, AppState};
 use crate::service::store::{now_rfc3339, MeshRow};
 use crate::shape::PreprocessParams;
 use axum::body::Bytes;
@@ -252,12 +252,7 @@ fn retry_failed(
     Ok((row, how))
 }
 
-/// The format recorded for a mesh's upload (detected or declared at upload time), as a reading hint.
-pub fn format_of(row: &MeshRow) -> Option<crate::mesh::io::Format> {
-    row.format
-        .as_deref()
-        .and_then(|f| serde_json::from_value(Value::String(f.into())).ok())
-}
+pub use crate::service::store::format_of;
 
 /// Preprocess a stored upload on the bounded pool (a semaphore in front of `spawn_blocking`).
 pub fn spawn_preprocessing(app: AppState, id: String) {

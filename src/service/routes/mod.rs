@@ -7,8 +7,8 @@ pub mod ops;
 pub mod page;
 pub mod training;
 
-use super::app::AppState;
 use super::queue::JobRunner;
+use super::state::AppState;
 use axum::routing::{delete, get, post, MethodRouter};
 use std::collections::HashMap;
 use std::sync::Arc;

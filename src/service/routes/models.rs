@@ -1,8 +1,8 @@
 //! `/v1/models`: the registry of shipped and trained models, the default switch.
 
 use crate::service::access::Principal;
-use crate::service::app::{valid_id, AppState};
 use crate::service::problem::Problem;
+use crate::service::state::{valid_id, AppState};
 use crate::service::store::{DeleteModel, ModelRow};
 use axum::extract::{Path, State};
 use axum::http::StatusCode;

@@ -1,7 +1,7 @@
 //! Operational endpoints: liveness, readiness, metrics, the OpenAPI document.
 
-use crate::service::app::{AppState, ModelLoad};
 use crate::service::problem::Problem;
+use crate::service::state::{AppState, ModelLoad};
 use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
