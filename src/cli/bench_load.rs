@@ -83,13 +83,22 @@ pub fn run(args: LoadBench) -> Result<(), String> {
     }
     let report = json!({
         "benchmark": "load",
-        "command": std::env::args().collect::<Vec<_>>().join(" "),
+        // the command as a reader types it: no path of this machine's binary
+        "command": std::iter::once("heatcorr".to_string())
+            .chain(std::env::args().skip(1))
+            .collect::<Vec<_>>()
+            .join(" "),
         "machine": machine(),
         // the 1-minute load average before the run (other work on the machine) and after it (this
         // run included)
         "load_average": {"before": load_before, "after": load_average()},
         "server": {
-            "args": server.args,
+            // the temporary data directory is this run's own: not a path to publish
+            "args": server.args.iter().map(|a| if a.starts_with("--data-dir=") {
+                "--data-dir=<temporary directory>".to_string()
+            } else {
+                a.clone()
+            }).collect::<Vec<_>>(),
             "peak_rss_mb": hwm_mb,
             "peak_rss_under_1gb": hwm_mb.map(|m| m < 1024.0),
         },
