@@ -5,26 +5,15 @@
 //! and tests can plug in analytic distances.
 
 pub mod dijkstra;
+mod error;
 pub mod heat_method;
 mod intrinsic;
 pub use heat_method::{Boundary, GeodesicSolver, HeatMethodOptions};
 
 pub use dijkstra::{dijkstra_edge_distances, dijkstra_edge_distances_from};
+pub use error::GeodesicError;
 
 use faer::Mat;
-
-/// Everything that can go wrong when computing geodesic distances.
-#[derive(Debug, thiserror::Error, Clone, PartialEq)]
-pub enum GeodesicError {
-    #[error("source vertex {index} is out of range (the mesh has {len} vertices)")]
-    SourceOutOfRange { index: usize, len: usize },
-    #[error("invalid mesh: {what}")]
-    InvalidMesh { what: String },
-    #[error("invalid parameter: {what}")]
-    InvalidParameter { what: String },
-    #[error("sparse factorisation failed: {what}")]
-    Factorisation { what: String },
-}
 
 /// Something that gives the distances from a set of source vertices to every vertex.
 pub trait SourceDistances {
