@@ -118,11 +118,13 @@ struct ModelCard {
 /// The objective a card states for a training run: [`super::loss::LossWeights::objective`] with the
 /// run's data term.
 pub fn card_objective(train: &TrainConfig) -> Vec<super::loss::ObjectiveTerm> {
-    let data = serde_json::to_value(train.loss)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_string))
-        .unwrap_or_default();
-    train.weights.objective(&data)
+    use super::train::TrainLoss;
+    let data = match train.loss {
+        TrainLoss::Heat => "heat",
+        TrainLoss::Geodesic => "geodesic",
+        TrainLoss::Supervised => "supervised",
+    };
+    train.weights.objective(data)
 }
 
 /// The `objective` a card file states, and the one its `train` section implies (to check that
@@ -179,6 +181,8 @@ pub fn canonical_safetensors(bytes: Vec<u8>) -> Result<Vec<u8>, FmNetError> {
         .ok_or_else(|| bad("truncated"))?;
     let value: serde_json::Value =
         serde_json::from_slice(header).map_err(|e| bad(&e.to_string()))?;
+    // sorted here, not left to serde_json's map: its order changes when any crate in the build
+    // turns on its `preserve_order` feature
     fn sorted(v: serde_json::Value) -> serde_json::Value {
         match v {
             serde_json::Value::Object(m) => {
