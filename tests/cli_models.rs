@@ -67,11 +67,6 @@ fn one_line_error(o: Output) -> String {
     err
 }
 
-fn shipped() -> bool {
-    crate::common::shipped_models();
-    true
-}
-
 /// `heatcorr match a.off b.off --out map.txt` in `dir` with `extra` arguments and environment.
 fn match_map(dir: &Path, extra: &[&str], env: &[(&str, &Path)]) -> String {
     let mut c = bin_in(dir);
@@ -86,9 +81,7 @@ fn match_map(dir: &Path, extra: &[&str], env: &[(&str, &Path)]) -> String {
 
 #[test]
 fn match_from_an_empty_directory_uses_the_built_in_default() {
-    if !shipped() {
-        return;
-    }
+    crate::common::shipped_models();
     let tmp = empty_dir("match");
     pair(&tmp.0);
     // the command, with no models directory anywhere near
@@ -131,9 +124,7 @@ fn match_from_an_empty_directory_uses_the_built_in_default() {
 
 #[test]
 fn named_models_come_from_the_models_directory_and_unknown_ones_are_one_line_errors() {
-    if !shipped() {
-        return;
-    }
+    crate::common::shipped_models();
     let tmp = empty_dir("names");
     pair(&tmp.0);
     let models = repo().join("models");
@@ -183,9 +174,7 @@ fn named_models_come_from_the_models_directory_and_unknown_ones_are_one_line_err
 
 #[test]
 fn preprocess_out_keeps_the_built_in_models_features_or_fails() {
-    if !shipped() {
-        return;
-    }
+    crate::common::shipped_models();
     let tmp = empty_dir("preprocess");
     pair(&tmp.0);
     let o = ok(bin_in(&tmp.0)

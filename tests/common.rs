@@ -47,3 +47,84 @@ pub fn shipped_models() -> PathBuf {
     }
     dir
 }
+
+/// A free loopback port (bound and released: a test server takes it next).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// `heatcorr serve` on `port` with `data` and `models` and one job worker, not started.
+pub fn serve(port: u16, data: &Path, models: &Path) -> std::process::Command {
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"));
+    c.args(["serve", "--addr", &format!("127.0.0.1:{port}")])
+        .arg("--data-dir")
+        .arg(data)
+        .arg("--models-dir")
+        .arg(models)
+        .args(["--job-workers", "1"]);
+    c
+}
+
+/// `cmd` started with its output discarded.
+pub fn spawn_quiet(mut cmd: std::process::Command) -> std::process::Child {
+    cmd.stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("the heatcorr binary starts")
+}
+
+/// Waits up to 30 s for `GET {base}/healthz` to answer 2xx.
+pub fn wait_healthy(c: &reqwest::blocking::Client, base: &str) {
+    let t = std::time::Instant::now();
+    while t.elapsed() < std::time::Duration::from_secs(30) {
+        if c.get(format!("{base}/healthz"))
+            .send()
+            .is_ok_and(|r| r.status().is_success())
+        {
+            return;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    panic!("the server did not become healthy");
+}
+
+/// Runs `cmd` to its end or to `deadline` (then kills it): its exit status (`None` when killed),
+/// standard output and standard error, both drained on threads so a chatty run cannot block.
+pub fn run_until(
+    mut cmd: std::process::Command,
+    deadline: std::time::Instant,
+    what: &str,
+) -> (Option<std::process::ExitStatus>, String, String) {
+    use std::io::Read;
+    use std::process::Stdio;
+    let mut child = cmd
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap_or_else(|e| panic!("{what} does not start: {e}"));
+    let drain = |mut r: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut s = String::new();
+            let _ = r.read_to_string(&mut s);
+            s
+        })
+    };
+    let out = drain(Box::new(child.stdout.take().unwrap()));
+    let err = drain(Box::new(child.stderr.take().unwrap()));
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break Some(s);
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    (status, out.join().unwrap(), err.join().unwrap())
+}

@@ -11,45 +11,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn serve(port: u16, data: &Path, models: &Path) -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_heatcorr"));
-    c.args(["serve", "--addr", &format!("127.0.0.1:{port}")])
-        .arg("--data-dir")
-        .arg(data)
-        .arg("--models-dir")
-        .arg(models)
-        .args(["--job-workers", "1"]);
-    c
-}
+use crate::common::{free_port, serve, wait_healthy};
 
 fn spawn(port: u16, data: &Path, models: &Path) -> Child {
-    serve(port, data, models)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("the heatcorr binary starts")
-}
-
-fn wait_healthy(c: &reqwest::blocking::Client, base: &str) {
-    let t = Instant::now();
-    while t.elapsed() < Duration::from_secs(30) {
-        if c.get(format!("{base}/healthz"))
-            .send()
-            .is_ok_and(|r| r.status().is_success())
-        {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    panic!("the server did not become healthy");
+    crate::common::spawn_quiet(serve(port, data, models))
 }
 
 fn client() -> reqwest::blocking::Client {

@@ -3,7 +3,6 @@
 //! client imported from the source tree. Without python3, numpy or pytest the test prints a SKIP line;
 //! under CI (`CI=true`) it fails instead (.ci/run installs them).
 
-use std::io::Read;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -50,45 +49,19 @@ fn python_client_tests_pass_against_the_real_server() {
         _ => client.clone().into_os_string(),
     };
     let start = Instant::now();
-    let mut child = Command::new("python3")
-        .args(["-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider"])
+    let mut cmd = Command::new("python3");
+    cmd.args(["-m", "pytest", "-q", "-rs", "-p", "no:cacheprovider"])
         .arg(client.join("tests"))
         .current_dir(root)
         .env("HEATCORR_BIN", env!("CARGO_BIN_EXE_heatcorr"))
         .env("HEATCORR_MODELS_DIR", root.join("models"))
         // the client under test is the source tree's, not one installed earlier
         .env("PYTHONPATH", python_path)
-        .env("PYTHONDONTWRITEBYTECODE", "1")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("python3 starts");
-    // drain both pipes on threads so a chatty run cannot block on a full pipe
-    let drain = |mut r: Box<dyn Read + Send>| {
-        std::thread::spawn(move || {
-            let mut s = String::new();
-            let _ = r.read_to_string(&mut s);
-            s
-        })
+        .env("PYTHONDONTWRITEBYTECODE", "1");
+    let (status, out, err) = crate::common::run_until(cmd, start + LIMIT, "python3");
+    let Some(status) = status else {
+        panic!("the Python client's tests ran past {LIMIT:?}:\n{out}\n{err}");
     };
-    let out = drain(Box::new(child.stdout.take().unwrap()));
-    let err = drain(Box::new(child.stderr.take().unwrap()));
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break s;
-        }
-        if start.elapsed() > LIMIT {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!(
-                "the Python client's tests ran past {LIMIT:?}:\n{}\n{}",
-                out.join().unwrap(),
-                err.join().unwrap()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    let (out, err) = (out.join().unwrap(), err.join().unwrap());
     eprintln!(
         "python client tests: {:.1} s\n{out}{err}",
         start.elapsed().as_secs_f64()

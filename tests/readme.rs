@@ -20,7 +20,6 @@
 //! runs the recipes' CLI without `HEATCORR_MODEL` or `HEATCORR_MODELS_DIR` (the model built into the
 //! binary), and stops the server at the end.
 
-use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -108,42 +107,11 @@ impl Drop for Dir {
     }
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use crate::common::free_port;
 
 /// Runs `cmd` to its end or to the deadline; (success, stdout, stderr).
-fn run_until(mut cmd: Command, deadline: Instant, what: &str) -> (bool, String, String) {
-    let mut child = cmd
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap_or_else(|e| panic!("{what} does not start: {e}"));
-    let drain = |mut r: Box<dyn Read + Send>| {
-        std::thread::spawn(move || {
-            let mut s = String::new();
-            let _ = r.read_to_string(&mut s);
-            s
-        })
-    };
-    let out = drain(Box::new(child.stdout.take().unwrap()));
-    let err = drain(Box::new(child.stderr.take().unwrap()));
-    let status = loop {
-        if let Some(s) = child.try_wait().unwrap() {
-            break Some(s);
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            break None;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    let (out, mut err) = (out.join().unwrap(), err.join().unwrap());
+fn run_until(cmd: Command, deadline: Instant, what: &str) -> (bool, String, String) {
+    let (status, out, mut err) = crate::common::run_until(cmd, deadline, what);
     if status.is_none() {
         err.push_str(&format!("\n{what} ran past the test's limit of {LIMIT:?}"));
     }

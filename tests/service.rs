@@ -24,12 +24,21 @@ struct TestServer {
 
 impl TestServer {
     fn start(settings: Settings) -> TestServer {
+        TestServer::start_with_runners(settings, HashMap::new())
+    }
+    /// With stand-in job runners by kind (beside the real ones for the other kinds).
+    fn start_with_runners(
+        settings: Settings,
+        runners: HashMap<String, Arc<dyn JobRunner>>,
+    ) -> TestServer {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
             .build()
             .unwrap();
-        let server = rt.block_on(Server::start(settings)).expect("server starts");
+        let server = rt
+            .block_on(Server::start_with_runners(settings, runners))
+            .expect("server starts");
         let base = format!("http://{}", server.addr());
         TestServer {
             rt,
@@ -258,6 +267,18 @@ fn ok_json(r: Response, status: u16, schema: &str) -> Value {
     let v: Value = serde_json::from_str(&text).unwrap();
     check_schema(schema, &v);
     v
+}
+
+/// `POST /v1/training-jobs` with `body`: 202 and a TrainingJob, returned.
+fn submit_training(c: &Client, srv: &TestServer, body: &Value) -> Value {
+    ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(body)
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    )
 }
 
 /// A shipped model directory: a model card and a weights file.
@@ -921,22 +942,9 @@ impl JobRunner for CountingRunner {
 }
 
 fn start_with_counting(s: Settings) -> TestServer {
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
     let mut runners: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
     runners.insert("training".into(), Arc::new(CountingRunner));
-    let server = rt
-        .block_on(Server::start_with_runners(s, runners))
-        .expect("server starts");
-    let base = format!("http://{}", server.addr());
-    TestServer {
-        rt,
-        server: Some(server),
-        base,
-    }
+    TestServer::start_with_runners(s, runners)
 }
 
 /// Put a ready mesh row in the database (preprocessing is not needed by the stand-in runner).
@@ -1439,14 +1447,7 @@ fn train_flow() -> Flow {
     let body = json!({"meshes": [sid, tid], "loss": "heat", "iterations": 30,
         "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": 15, "t": 0.05}],
         "vertices_per_step": 120, "learning_rate": 0.001, "seed": 1, "name": "flow-model"});
-    let job = ok_json(
-        c.post(srv.url("/v1/training-jobs"))
-            .json(&body)
-            .send()
-            .unwrap(),
-        202,
-        "TrainingJob",
-    );
+    let job = submit_training(&c, &srv, &body);
     let jid = job["id"].as_str().unwrap().to_string();
     let followed = sse_follow(&c, &srv, &jid);
     let events = followed.len();
@@ -2002,9 +2003,6 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
 // ---- the shipped default model: fine-tuning, single-flight feature cache, request timeout ----
 
 /// The repository's shipped models (`models/`), or `None` (with a note) when the default is absent.
-fn shipped_models_dir() -> Option<PathBuf> {
-    Some(crate::common::shipped_models())
-}
 
 /// A server with the shipped models and the default preprocessing (the shipped default model's).
 fn default_model_server(
@@ -2066,9 +2064,7 @@ fn feature_distance(
 /// base the meshes do not fit is 422; a base model still needed by a queued job cannot be deleted.
 #[test]
 fn training_job_fine_tunes_from_a_base_model() {
-    let Some(models) = shipped_models_dir() else {
-        return;
-    };
+    let models = crate::common::shipped_models();
     let data = temp_dir("finetune-data");
     let srv = default_model_server(&data, &models, |_| {});
     let c = client();
@@ -2086,14 +2082,7 @@ fn training_job_fine_tunes_from_a_base_model() {
                "learning_rate": 1e-7, "seed": 3, "name": name, "base_model": base})
     };
     let run = |body: Value| -> Value {
-        let job = ok_json(
-            c.post(srv.url("/v1/training-jobs"))
-                .json(&body)
-                .send()
-                .unwrap(),
-            202,
-            "TrainingJob",
-        );
+        let job = submit_training(&c, &srv, &body);
         let id = job["id"].as_str().unwrap().to_string();
         wait_for_job_end(&c, &srv, &id, Duration::from_secs(300))
     };
@@ -2223,14 +2212,7 @@ fn training_job_fine_tunes_from_a_base_model() {
     // a model that a queued job fine-tunes from cannot be deleted until the job is done
     let mut long = body("long", None);
     long["iterations"] = json!(100000);
-    let long = ok_json(
-        c.post(srv.url("/v1/training-jobs"))
-            .json(&long)
-            .send()
-            .unwrap(),
-        202,
-        "TrainingJob",
-    );
+    let long = submit_training(&c, &srv, &long);
     let queued = ok_json(
         c.post(srv.url("/v1/training-jobs"))
             .json(&body("ft2", Some("ft-model")))
@@ -2272,9 +2254,7 @@ fn training_job_fine_tunes_from_a_base_model() {
 /// one of the two) or `shared` (it waited for a concurrent computation).
 #[test]
 fn concurrent_cache_misses_compute_the_features_once() {
-    let Some(models) = shipped_models_dir() else {
-        return;
-    };
+    let models = crate::common::shipped_models();
     const N: usize = 4;
     let data = temp_dir("singleflight-data");
     let srv = default_model_server(&data, &models, |s| {
@@ -2352,9 +2332,7 @@ fn concurrent_cache_misses_compute_the_features_once() {
 /// uncached path) at nearly every vertex.
 #[test]
 fn the_server_sets_the_inference_precision() {
-    let Some(models) = shipped_models_dir() else {
-        return;
-    };
+    let models = crate::common::shipped_models();
     let data = temp_dir("precision-data");
     let srv = default_model_server(&data, &models, |s| {
         s.inference_precision = Some(heatcorr::fmnet::host_net::Precision::Bf16);
@@ -2412,9 +2390,7 @@ fn the_server_sets_the_inference_precision() {
 /// (all slots free only once its features are cached), and the server serves on.
 #[test]
 fn a_request_past_the_timeout_answers_503_problem_json() {
-    let Some(models) = shipped_models_dir() else {
-        return;
-    };
+    let models = crate::common::shipped_models();
     const TIMEOUT: Duration = Duration::from_millis(200);
     let data = temp_dir("timeout-data");
     let srv = default_model_server(&data, &models, |s| {
@@ -3010,9 +2986,7 @@ fn data_files(dir: &Path) -> BTreeSet<String> {
 
 #[test]
 fn deletes_and_retention_remove_every_file_of_a_resource() {
-    let Some(models) = shipped_models_dir() else {
-        return;
-    };
+    let models = crate::common::shipped_models();
     let data = temp_dir("retention-data");
     let srv = default_model_server(&data, &models, |s| {
         tenant_settings(s);
@@ -3150,9 +3124,7 @@ fn npy_map(r: Response) -> Vec<u32> {
 /// job's JSON status (or 409 to a request that takes only `.npy`) until its map exists.
 #[test]
 fn correspondences_negotiate_json_npy_and_406() {
-    let Some(models) = shipped_models_dir() else {
-        return;
-    };
+    let models = crate::common::shipped_models();
     let data = temp_dir("negotiate-data");
     let srv = default_model_server(&data, &models, |s| s.sync_budget_vertices = 2000);
     let c = client();
@@ -3706,23 +3678,9 @@ impl JobRunner for BurstRunner {
 #[test]
 fn progress_events_carry_a_bounded_loss_summary_and_the_job_the_whole_history() {
     let (data, models) = (temp_dir("summary-data"), temp_dir("summary-models"));
-    let s = settings(&data, &models);
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-        .unwrap();
     let mut runners: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
     runners.insert("training".into(), Arc::new(BurstRunner));
-    let server = rt
-        .block_on(Server::start_with_runners(s, runners))
-        .expect("server starts");
-    let base = format!("http://{}", server.addr());
-    let srv = TestServer {
-        rt,
-        server: Some(server),
-        base,
-    };
+    let srv = TestServer::start_with_runners(settings(&data, &models), runners);
     let c = client();
     ready_mesh_row(&srv, "mesh-a");
     ready_mesh_row(&srv, "mesh-b");
@@ -3730,14 +3688,7 @@ fn progress_events_carry_a_bounded_loss_summary_and_the_job_the_whole_history() 
     let body = json!({"meshes": ["mesh-a", "mesh-b"], "loss": "heat", "iterations": n,
                       "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 1500,
                       "learning_rate": 0.001, "seed": 1});
-    let job = ok_json(
-        c.post(srv.url("/v1/training-jobs"))
-            .json(&body)
-            .send()
-            .unwrap(),
-        202,
-        "TrainingJob",
-    );
+    let job = submit_training(&c, &srv, &body);
     let id = job["id"].as_str().unwrap().to_string();
     // the job's GET: the whole history (written with the checkpoint at the last iteration)
     let j = wait_job(&c, &srv, &id, "every iteration", |j| {
@@ -3830,9 +3781,7 @@ fn viewer_f32s(v: &Value) -> Vec<f32> {
 
 #[test]
 fn the_viewer_page_carries_the_scene_for_its_tenant_only() {
-    let Some(models) = shipped_models_dir() else {
-        return;
-    };
+    let models = crate::common::shipped_models();
     let data = temp_dir("viewer-data");
     let srv = default_model_server(&data, &models, tenant_settings);
     let c = client();

@@ -5,43 +5,15 @@
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
 use serde_json::{json, Value};
-use std::process::{Child, Command, Stdio};
+use std::process::Child;
 use std::time::{Duration, Instant};
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
+use crate::common::{free_port, wait_healthy};
 
 fn spawn(port: u16, data: &std::path::Path, models: &std::path::Path) -> Child {
-    Command::new(env!("CARGO_BIN_EXE_heatcorr"))
-        .args(["serve", "--addr", &format!("127.0.0.1:{port}")])
-        .arg("--data-dir")
-        .arg(data)
-        .arg("--models-dir")
-        .arg(models)
-        .args(["--k", "10", "--shot-radius", "0.25", "--job-workers", "1"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect("the heatcorr binary starts")
-}
-
-fn wait_healthy(c: &reqwest::blocking::Client, base: &str) {
-    let t = Instant::now();
-    while t.elapsed() < Duration::from_secs(30) {
-        if c.get(format!("{base}/healthz"))
-            .send()
-            .is_ok_and(|r| r.status().is_success())
-        {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    panic!("the server did not become healthy");
+    let mut cmd = crate::common::serve(port, data, models);
+    cmd.args(["--k", "10", "--shot-radius", "0.25"]);
+    crate::common::spawn_quiet(cmd)
 }
 
 /// A shape with local detail (smooth spheres give features of too low rank).
