@@ -1,13 +1,25 @@
 # syntax=docker/dockerfile:1
-# heatcorr service image (not built in the development environment: no container engine there).
+# heatcorr service image.
 #
 #   docker build -t heatcorr .
 #   docker run --rm -p 8080:8080 -v heatcorr-data:/var/lib/heatcorr heatcorr
 #
+# Build arguments:
+#   RUST_IMAGE     the build stage's base (a Debian image with cargo >= the crate's rust-version)
+#   RUNTIME_IMAGE  the runtime stage's base (Debian bookworm or newer: the binary links glibc 2.36)
+#   BINARY_FROM    `build` (default) compiles in the build stage; `prebuilt` takes the binary at
+#                  prebuilt/heatcorr in the build context instead (built outside, on bookworm's glibc),
+#                  which is how tests/container.rs builds the image without a network or a second
+#                  compilation
+#   RUN_TESTS      `true` (default) runs `cargo test --locked` in the build stage first
+ARG RUST_IMAGE=rust:1.95-bookworm
+ARG RUNTIME_IMAGE=debian:bookworm-slim
+ARG BINARY_FROM=build
+
 # Build stage: `cargo test --locked` unless RUN_TESTS=false, then the release binary (stripped).
 # Tests that need ../shared/data, python3 with numpy or chromium skip with a visible line inside the
 # image (CI=true is not set there; .ci/run, which installs them, is the CI of record).
-FROM rust:1.95-bookworm AS build
+FROM ${RUST_IMAGE} AS build
 ARG RUN_TESTS=true
 WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
@@ -27,15 +39,26 @@ RUN --mount=type=cache,target=/usr/local/cargo/registry \
     && cargo build --release --locked --bin heatcorr \
     && cp target/release/heatcorr /usr/local/bin/heatcorr
 
-# Runtime stage: Debian slim, a non-root user, the shipped model inside, the data directory a volume.
-FROM debian:bookworm-slim
+# A binary built outside (BINARY_FROM=prebuilt); only built when selected.
+FROM ${RUNTIME_IMAGE} AS prebuilt
+COPY prebuilt/heatcorr /usr/local/bin/heatcorr
+
+FROM ${BINARY_FROM} AS binary
+# one instruction, so that this stage is an image of its own (podman 4 fails removing a stage that is
+# only another stage's name)
+ARG BINARY_FROM
+LABEL org.heatcorr.binary-from=${BINARY_FROM}
+
+# Runtime stage: Debian slim, a non-root user, the shipped models inside, the data directory a volume.
+FROM ${RUNTIME_IMAGE}
 LABEL org.opencontainers.image.title="heatcorr" \
-      org.opencontainers.image.description="Dense vertex-to-vertex correspondences between 3D meshes (FM-Net trained with heat kernels)"
+      org.opencontainers.image.description="Dense vertex-to-vertex correspondences between 3D meshes (FM-Net trained with heat kernels)" \
+      org.opencontainers.image.licenses="MIT OR Apache-2.0"
 RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/heatcorr --shell /usr/sbin/nologin heatcorr \
     && mkdir -p /var/lib/heatcorr /opt/heatcorr \
     && chown heatcorr:heatcorr /var/lib/heatcorr
-COPY --from=build /usr/local/bin/heatcorr /usr/local/bin/heatcorr
-COPY --from=build /src/models /opt/heatcorr/models
+COPY --from=binary /usr/local/bin/heatcorr /usr/local/bin/heatcorr
+COPY models /opt/heatcorr/models
 ENV HEATCORR_ADDR=0.0.0.0:8080 \
     HEATCORR_DATA_DIR=/var/lib/heatcorr \
     HEATCORR_MODELS_DIR=/opt/heatcorr/models \

@@ -128,3 +128,54 @@ pub fn run_until(
     };
     (status, out.join().unwrap(), err.join().unwrap())
 }
+
+/// A shape with local detail (SHOT needs it; smooth spheres give features of too low rank):
+/// `level` subdivisions of the icosahedron, bumped and stretched; `phase` shifts the bumps.
+pub fn lumpy(level: u32, phase: f64) -> heatcorr::mesh::TriMesh {
+    let mut m = heatcorr::mesh::generate::icosphere(level);
+    for p in m.positions.iter_mut() {
+        let r =
+            1.0 + 0.15 * (4.0 * p[0] + phase).sin() * (3.0 * p[1]).cos() + 0.1 * (5.0 * p[2]).sin();
+        *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
+    }
+    m
+}
+
+/// `POST {base}/v1/meshes` with `m` as PLY (201, or 200 when it was stored before), then waits up to
+/// 60 s for its preprocessing to end; its id. A failed preprocessing fails the test.
+pub fn upload_ready(
+    c: &reqwest::blocking::Client,
+    base: &str,
+    m: &heatcorr::mesh::TriMesh,
+) -> String {
+    use heatcorr::mesh::io::{write_mesh, Format};
+    let r = c
+        .post(format!("{base}/v1/meshes"))
+        .body(write_mesh(m, Format::Ply))
+        .send()
+        .unwrap();
+    assert!(r.status() == 201 || r.status() == 200, "{}", r.status());
+    let v: serde_json::Value = r.json().unwrap();
+    let id = v["id"].as_str().unwrap().to_string();
+    let t = std::time::Instant::now();
+    loop {
+        let v: serde_json::Value = c
+            .get(format!("{base}/v1/meshes/{id}"))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        if v["status"] == "ready" {
+            return id;
+        }
+        assert_ne!(v["status"], "failed", "{v}");
+        assert!(t.elapsed() < std::time::Duration::from_secs(60));
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+}
+
+/// A figure or fact a test reports, on the process's standard error itself (see [`skip`]).
+pub fn note(what: &str) {
+    let name = std::thread::current().name().unwrap_or("?").to_string();
+    let _ = writeln!(std::io::stderr(), "note: {name}: {what}");
+}

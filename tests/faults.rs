@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use crate::common::{free_port, serve, wait_healthy};
+use crate::common::{free_port, lumpy, serve, wait_healthy};
 
 fn spawn(port: u16, data: &Path, models: &Path) -> Child {
     crate::common::spawn_quiet(serve(port, data, models))
@@ -22,17 +22,6 @@ fn client() -> reqwest::blocking::Client {
         .timeout(Duration::from_secs(60))
         .build()
         .unwrap()
-}
-
-/// A shape with local detail, `level` subdivisions of the icosahedron.
-fn lumpy(level: u32, phase: f64) -> heatcorr::mesh::TriMesh {
-    let mut m = generate::icosphere(level);
-    for p in m.positions.iter_mut() {
-        let r =
-            1.0 + 0.15 * (4.0 * p[0] + phase).sin() * (3.0 * p[1]).cos() + 0.1 * (5.0 * p[2]).sin();
-        *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
-    }
-    m
 }
 
 /// A tmpfs of `size` at `dir`, unmounted on drop; `None` (with a SKIP line) where mounting is not

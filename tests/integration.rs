@@ -8,6 +8,7 @@ mod cli_models;
 mod cli_paths;
 mod common;
 mod compute_device;
+mod container;
 mod corpus;
 mod eval;
 mod faults;

@@ -3,27 +3,16 @@
 //! seeded random points of one job, it must end with the uninterrupted run's model, bit for bit.
 
 use heatcorr::mesh::generate;
-use heatcorr::mesh::io::{write_mesh, Format};
 use serde_json::{json, Value};
 use std::process::Child;
 use std::time::{Duration, Instant};
 
-use crate::common::{free_port, wait_healthy};
+use crate::common::{free_port, lumpy, upload_ready, wait_healthy};
 
 fn spawn(port: u16, data: &std::path::Path, models: &std::path::Path) -> Child {
     let mut cmd = crate::common::serve(port, data, models);
     cmd.args(["--k", "10", "--shot-radius", "0.25"]);
     crate::common::spawn_quiet(cmd)
-}
-
-/// A shape with local detail (smooth spheres give features of too low rank).
-fn lumpy() -> heatcorr::mesh::TriMesh {
-    let mut m = generate::icosphere(3);
-    for p in m.positions.iter_mut() {
-        let r = 1.0 + 0.15 * (4.0 * p[0]).sin() * (3.0 * p[1]).cos() + 0.1 * (5.0 * p[2]).sin();
-        *p = [p[0] * r * 1.3, p[1] * r, p[2] * r * 0.8];
-    }
-    m
 }
 
 fn job(c: &reqwest::blocking::Client, base: &str, id: &str) -> Option<Value> {
@@ -48,35 +37,12 @@ fn killed_during_training_resumes_from_checkpoint_and_succeeds() {
 
     let mut server = spawn(port, &data, &models);
     wait_healthy(&c, &base);
-    let src = lumpy();
+    let src = lumpy(3, 0.0);
     let tgt = generate::bend(&src, 0.2);
-    let mut ids = Vec::new();
-    for m in [&src, &tgt] {
-        let r = c
-            .post(format!("{base}/v1/meshes"))
-            .body(write_mesh(m, Format::Ply))
-            .send()
-            .unwrap();
-        assert_eq!(r.status(), 201);
-        let v: Value = r.json().unwrap();
-        let id = v["id"].as_str().unwrap().to_string();
-        let t = Instant::now();
-        loop {
-            let v: Value = c
-                .get(format!("{base}/v1/meshes/{id}"))
-                .send()
-                .unwrap()
-                .json()
-                .unwrap();
-            if v["status"] == "ready" {
-                break;
-            }
-            assert_ne!(v["status"], "failed", "{v}");
-            assert!(t.elapsed() < Duration::from_secs(60));
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        ids.push(id);
-    }
+    let ids: Vec<String> = [&src, &tgt]
+        .iter()
+        .map(|m| upload_ready(&c, &base, m))
+        .collect();
     let iterations = 160;
     let r = c
         .post(format!("{base}/v1/training-jobs"))
@@ -166,34 +132,6 @@ fn splitmix(state: &mut u64) -> u64 {
     z ^ (z >> 31)
 }
 
-fn upload_ready(c: &reqwest::blocking::Client, base: &str, m: &heatcorr::mesh::TriMesh) -> String {
-    let r = c
-        .post(format!("{base}/v1/meshes"))
-        .body(write_mesh(m, Format::Ply))
-        .send()
-        .unwrap();
-    assert!(r.status() == 201 || r.status() == 200, "{}", r.status());
-    let id = r.json::<Value>().unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    let t = Instant::now();
-    loop {
-        let v: Value = c
-            .get(format!("{base}/v1/meshes/{id}"))
-            .send()
-            .unwrap()
-            .json()
-            .unwrap();
-        if v["status"] == "ready" {
-            return id;
-        }
-        assert_ne!(v["status"], "failed", "{v}");
-        assert!(t.elapsed() < Duration::from_secs(60));
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 fn submit(c: &reqwest::blocking::Client, base: &str, spec: &Value) -> String {
     let r = c
         .post(format!("{base}/v1/training-jobs"))
@@ -252,7 +190,7 @@ fn killed_at_many_random_points_ends_with_the_uninterrupted_model_bit_for_bit() 
 
     let mut server = spawn(port, &data, &models);
     wait_healthy(&c, &base);
-    let src = lumpy();
+    let src = lumpy(3, 0.0);
     let tgt = generate::bend(&src, 0.2);
     let ids = vec![upload_ready(&c, &base, &src), upload_ready(&c, &base, &tgt)];
     let iterations: u64 = 130;
