@@ -24,4 +24,5 @@ mod service;
 mod service_process;
 mod shot;
 mod spectral;
+mod terminal;
 mod viewer;

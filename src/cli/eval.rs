@@ -281,7 +281,386 @@ fn mean(v: &[f64]) -> Option<f64> {
     (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
 }
 
+impl Variant {
+    fn new(method: Method) -> Variant {
+        Variant {
+            method,
+            errors: Vec::new(),
+            per_pair: Vec::new(),
+            flipped: 0,
+            eligible: 0,
+            conf_near: (0.0, 0),
+            conf_far: (0.0, 0),
+            err_near: Vec::new(),
+            err_far: Vec::new(),
+        }
+    }
+}
+
+/// The pairs file: one "SOURCE TARGET" per line, `#` comments; relative paths that do not exist from
+/// the working directory are taken from the file's own directory.
+fn read_pairs(path: &Path) -> Result<Vec<(PathBuf, PathBuf)>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let base = path.parent().unwrap_or(Path::new("."));
+    let resolve = |p: &str| {
+        let p = PathBuf::from(p);
+        if p.is_absolute() || p.exists() {
+            p
+        } else {
+            base.join(p)
+        }
+    };
+    let mut pairs = Vec::new();
+    for (ln, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap().trim();
+        if line.is_empty() {
+            continue;
+        }
+        match line.split_whitespace().collect::<Vec<_>>()[..] {
+            [a, b] => pairs.push((resolve(a), resolve(b))),
+            _ => {
+                return Err(format!(
+                    "{}:{}: expected 'SOURCE TARGET'",
+                    path.display(),
+                    ln + 1
+                ))
+            }
+        }
+    }
+    if pairs.is_empty() {
+        return Err("no pairs".into());
+    }
+    Ok(pairs)
+}
+
+/// One pair, loaded and ready to score: the shapes, the partial source (with `--partial`), the
+/// evaluated source vertices (uploaded indices), their ground truth and mirrored ground truth on the
+/// target's processing mesh, and the geodesic solver on it (unit area).
+struct Pair {
+    s: Shape,
+    t: Shape,
+    part: Option<PartialSource>,
+    xs: Vec<u32>,
+    gt_p: Vec<u32>,
+    sym_p: Option<Vec<u32>>,
+    solver: GeodesicSolver,
+}
+
+fn load_pair(
+    src: &Path,
+    tgt: &Path,
+    args: &EvalArgs,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+) -> Result<Pair, String> {
+    let t = data::load_shape(tgt, params, limits, args.cache.as_deref())?;
+    let part = match args.partial {
+        Some(f) => {
+            let target_area = t.normalisation.scale.powi(-2);
+            Some(partial_source(
+                src,
+                tgt,
+                target_area,
+                args,
+                f,
+                params,
+                limits,
+            )?)
+        }
+        None => None,
+    };
+    let s = match &part {
+        Some(p) => p.shape.clone(),
+        None => data::load_shape(src, params, limits, args.cache.as_deref())?,
+    };
+    let n_src = part.as_ref().map_or(s.upload_vertices, |p| p.n_original);
+    let (mut xs, mut gt, mut sym) = ground_truth(args.gt, src, tgt, n_src, t.upload_vertices)?;
+    if let Some(p) = &part {
+        // original source vertices -> partial vertices; cut-away ones are dropped
+        let (px, pg, kept) = partial::compose_truth(&p.cut.to_original, p.n_original, &xs, &gt);
+        sym = sym.map(|v| kept.iter().map(|&j| v[j]).collect());
+        xs = px;
+        gt = pg;
+    }
+    if args.sample > 0 && xs.len() > args.sample {
+        let step = xs.len() as f64 / args.sample as f64;
+        let pick: Vec<usize> = (0..args.sample)
+            .map(|i| (i as f64 * step) as usize)
+            .collect();
+        xs = pick.iter().map(|&i| xs[i]).collect();
+        gt = pick.iter().map(|&i| gt[i]).collect();
+        sym = sym.map(|v| pick.iter().map(|&i| v[i]).collect());
+    }
+    // geodesics on the target's processing mesh (unit area); uploaded indices through the lift
+    let solver =
+        GeodesicSolver::new(&t.mesh.positions, &t.mesh.faces, 1.0).map_err(|e| e.to_string())?;
+    let to_proc = |v: u32| t.upload_lift[v as usize].nearest;
+    let gt_p = gt.iter().map(|&v| to_proc(v)).collect();
+    let sym_p = sym.map(|s| s.iter().map(|&v| to_proc(v)).collect());
+    Ok(Pair {
+        s,
+        t,
+        part,
+        xs,
+        gt_p,
+        sym_p,
+        solver,
+    })
+}
+
+/// A method's answer on one pair.
+struct Answer {
+    map: Vec<u32>,
+    confidence: Vec<f32>,
+    match_ms: f64,
+    processing_map: Vec<u32>,
+    selection: Option<heatcorr::correspond::Selection>,
+}
+
+fn answer(
+    method: Method,
+    model: &heatcorr::fmnet::model_file::FmNetModel,
+    args: &EvalArgs,
+    s: &Shape,
+    t: &Shape,
+) -> Result<Answer, String> {
+    match method {
+        Method::Network | Method::NetworkZoomout | Method::NetworkZoomoutSelect => {
+            let opts = CorrespondOptions {
+                refine: match method {
+                    Method::Network => Refine::None,
+                    Method::NetworkZoomout => Refine::Zoomout,
+                    _ => Refine::ZoomoutSelect,
+                },
+                zoomout: None,
+                fmap_orientation: args.fmap_orientation,
+                partial_source: args.partial_source,
+                zoomout_slope: args.zoomout_slope,
+                select_margin: args.select_margin,
+                cancel: Default::default(),
+            };
+            let c = correspond(model, s, t, &opts).map_err(|e| e.to_string())?;
+            Ok(Answer {
+                map: c.map,
+                confidence: c.confidence,
+                match_ms: c.timings_ms.total,
+                processing_map: c.processing_map,
+                selection: c.selection,
+            })
+        }
+        Method::DescriptorNn => {
+            let t0 = std::time::Instant::now();
+            let (map, processing_map) = baseline::descriptor_nearest_neighbour_lifted(
+                s,
+                t,
+                args.descriptor_diffusion.map(|d| (d, model.k)),
+            )
+            .map_err(|e| e.to_string())?;
+            Ok(Answer {
+                // no confidence: the baseline has no functional map to measure it by
+                confidence: vec![0f32; s.upload_vertices],
+                map,
+                match_ms: t0.elapsed().as_secs_f64() * 1e3,
+                processing_map,
+                selection: None,
+            })
+        }
+        Method::DescriptorZoomout => {
+            let zo = ZoomOutParams {
+                k_start: 20.min(model.k),
+                k_end: s.k().min(t.k()),
+                step: 5,
+            };
+            let b = baseline::descriptor_zoomout(s, t, &zo).map_err(|e| e.to_string())?;
+            Ok(Answer {
+                map: b.map,
+                confidence: b.confidence,
+                match_ms: b.nearest_neighbour_ms + b.zoomout_ms,
+                processing_map: b.processing_map,
+                selection: None,
+            })
+        }
+    }
+}
+
+/// Scores `variant`'s method on one pair and adds the pair's row and errors to it.
+fn score_pair(
+    variant: &mut Variant,
+    model: &heatcorr::fmnet::model_file::FmNetModel,
+    args: &EvalArgs,
+    (src, tgt): (&Path, &Path),
+    pair: &Pair,
+    geodesic_method: &str,
+) -> Result<(), String> {
+    let a = answer(variant.method, model, args, &pair.s, &pair.t)?;
+    let to_proc = |v: u32| pair.t.upload_lift[v as usize].nearest;
+    let mapped: Vec<u32> = pair
+        .xs
+        .iter()
+        .map(|&x| to_proc(a.map[x as usize]))
+        .collect();
+    let errors =
+        eval::geodesic_errors(&pair.solver, &mapped, &pair.gt_p, 1.0).map_err(|e| e.to_string())?;
+    let flip = match &pair.sym_p {
+        Some(sp) => Some(
+            eval::flip_stats(&pair.solver, &mapped, &pair.gt_p, sp, 1.0, 0.05)
+                .map_err(|e| e.to_string())?,
+        ),
+        None => None,
+    };
+    let rep = EvalReport::from_errors(
+        &format!("{} -> {}", src.display(), tgt.display()),
+        geodesic_method,
+        &errors,
+        &eval::default_thresholds(101),
+        flip,
+    );
+    if let Some(f) = &rep.flip {
+        variant.flipped += f.flipped;
+        variant.eligible += f.eligible;
+    }
+    let mut row = json!({
+        "source": src.display().to_string(),
+        "target": tgt.display().to_string(),
+        "mean_error_x100": rep.mean_error_x100,
+        "flip_rate": rep.flip.as_ref().map(|f| f.rate),
+        "match_ms": a.match_ms,
+    });
+    // the unsupervised orientation score of the answer (`matching::orientation`): a map with part
+    // of the body swapped left for right scores low
+    let score = heatcorr::matching::orientation_score(
+        &pair.s.mesh,
+        &pair.t.mesh,
+        &a.processing_map,
+        heatcorr::correspond::ORIENTATION_RINGS,
+    )
+    .map_err(|e| e.to_string())?;
+    row["orientation_score"] = json!(score.score);
+    if let Some(sel) = &a.selection {
+        row["selection"] = json!(sel);
+    }
+    if let Some(p) = &pair.part {
+        row["partial"] = score_near_cut(variant, p, &pair.xs, &a.confidence, &errors);
+    }
+    variant.errors.extend(errors);
+    variant.per_pair.push(row);
+    Ok(())
+}
+
+/// With `--partial`: adds the pair's confidences and errors near the cut and far from it to
+/// `variant`'s sums; the pair's own split, as JSON.
+fn score_near_cut(
+    variant: &mut Variant,
+    p: &PartialSource,
+    xs: &[u32],
+    confidence: &[f32],
+    errors: &[f64],
+) -> serde_json::Value {
+    let conf: Vec<f64> = confidence.iter().map(|&c| c as f64).collect();
+    let (cn, cf) = partial::split_means(&conf, &p.near);
+    for (&c, &near) in conf.iter().zip(&p.near) {
+        let acc = if near {
+            &mut variant.conf_near
+        } else {
+            &mut variant.conf_far
+        };
+        acc.0 += c;
+        acc.1 += 1;
+    }
+    let near_x: Vec<bool> = xs.iter().map(|&x| p.near[x as usize]).collect();
+    let (en, ef) = partial::split_means(errors, &near_x);
+    for (&e, &near) in errors.iter().zip(&near_x) {
+        if near {
+            variant.err_near.push(e)
+        } else {
+            variant.err_far.push(e)
+        }
+    }
+    json!({
+        "removed_area_fraction": p.cut.removed_area_fraction,
+        "seed_vertex": p.seed,
+        "source_vertices": p.cut.mesh.n_vertices(),
+        "evaluated": xs.len(),
+        "mean_confidence_near_cut": cn,
+        "mean_confidence_far": cf,
+        "mean_error_x100_near_cut": en.map(|e| 100.0 * e),
+        "mean_error_x100_far": ef.map(|e| 100.0 * e),
+    })
+}
+
+/// A method's summary over all pairs (its curve, means and per-pair rows).
+fn summary(v: &Variant, geodesic_method: &str, partial: bool) -> (CurveSeries, serde_json::Value) {
+    let name = v.method.name();
+    let rep = EvalReport::from_errors(
+        name,
+        geodesic_method,
+        &v.errors,
+        &eval::default_thresholds(101),
+        None,
+    );
+    let mut row = json!({
+        "method": name,
+        "pairs": v.per_pair.len(),
+        "mean_error_x100": rep.mean_error_x100,
+        "median_error": rep.median_error,
+        "flip_rate": if v.eligible > 0 { Some(v.flipped as f64 / v.eligible as f64) } else { None },
+        "thresholds": rep.thresholds,
+        "curve_percent": rep.curve_percent,
+        "per_pair": v.per_pair,
+    });
+    if partial {
+        let m = |(s, c): (f64, usize)| (c > 0).then(|| s / c as f64);
+        row["partial"] = json!({
+            "mean_confidence_near_cut": m(v.conf_near),
+            "mean_confidence_far": m(v.conf_far),
+            "vertices_near_cut": v.conf_near.1,
+            "vertices_far": v.conf_far.1,
+            "mean_error_x100_near_cut": mean(&v.err_near).map(|e| 100.0 * e),
+            "mean_error_x100_far": mean(&v.err_far).map(|e| 100.0 * e),
+            "evaluated_near_cut": v.err_near.len(),
+            "evaluated_far": v.err_far.len(),
+        });
+    }
+    (CurveSeries::from_report(name, &rep), row)
+}
+
+/// The report's `partial` section (null without `--partial`).
+fn partial_settings(args: &EvalArgs, removed_fractions: &[f64]) -> serde_json::Value {
+    let Some(f) = args.partial else {
+        return serde_json::Value::Null;
+    };
+    json!({
+        "fraction": f,
+        "cut": "geodesic ball (edge distance) around a per-pair seed vertex, removed area within +0.02 of the fraction (eval::partial::cut_to_fraction)",
+        "partial_seed": args.partial_seed,
+        "scale": match args.partial_scale {
+            PartialScale::Unit => "unit area (its own)",
+            PartialScale::Target => "the target's area",
+        },
+        "partial_source_solve": args.partial_source,
+        "zoomout_slope": args.zoomout_slope.map_or(json!("auto"), |s| json!(s)),
+        "mean_removed_area_fraction": mean(removed_fractions),
+        "near_cut_radius_sqrt_area": args.near_cut,
+    })
+}
+
+fn check_args(args: &EvalArgs) -> Result<(), String> {
+    if let Some(f) = args.partial {
+        if !(f > 0.0 && f < 1.0) {
+            return Err(format!("--partial {f}: the fraction must lie in (0, 1)"));
+        }
+    }
+    if !(args.near_cut > 0.0 && args.near_cut.is_finite()) {
+        return Err(format!("--near-cut {} must be positive", args.near_cut));
+    }
+    if let Some(p) = &args.plot {
+        heatcorr::fsutil::check_writable(p)?;
+    }
+    Ok(())
+}
+
 pub fn run(args: EvalArgs) -> Result<(), String> {
+    check_args(&args)?;
     let source = args.model.resolve()?;
     let mut model = source
         .load()
@@ -293,279 +672,36 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         .preprocess
         .clone()
         .unwrap_or_else(PreprocessParams::default);
-    if let Some(f) = args.partial {
-        if !(f > 0.0 && f < 1.0) {
-            return Err(format!("--partial {f}: the fraction must lie in (0, 1)"));
-        }
-    }
-    if !(args.near_cut > 0.0 && args.near_cut.is_finite()) {
-        return Err(format!("--near-cut {} must be positive", args.near_cut));
-    }
     let limits = ReadOptions::default();
-    let text = std::fs::read_to_string(&args.pairs)
-        .map_err(|e| format!("{}: {e}", args.pairs.display()))?;
-    let base = args.pairs.parent().unwrap_or(Path::new("."));
-    let mut pairs = Vec::new();
-    for (ln, line) in text.lines().enumerate() {
-        let line = line.split('#').next().unwrap().trim();
-        if line.is_empty() {
-            continue;
-        }
-        let parts: Vec<&str> = line.split_whitespace().collect();
-        if parts.len() != 2 {
-            return Err(format!(
-                "{}:{}: expected 'SOURCE TARGET'",
-                args.pairs.display(),
-                ln + 1
-            ));
-        }
-        let resolve = |p: &str| {
-            let p = PathBuf::from(p);
-            if p.is_absolute() || p.exists() {
-                p
-            } else {
-                base.join(p)
-            }
-        };
-        pairs.push((resolve(parts[0]), resolve(parts[1])));
-    }
-    if pairs.is_empty() {
-        return Err("no pairs".into());
-    }
-    let mut variants: Vec<Variant> = args
-        .methods
-        .iter()
-        .map(|&method| Variant {
-            method,
-            errors: Vec::new(),
-            per_pair: Vec::new(),
-            flipped: 0,
-            eligible: 0,
-            conf_near: (0.0, 0),
-            conf_far: (0.0, 0),
-            err_near: Vec::new(),
-            err_far: Vec::new(),
-        })
-        .collect();
+    let pairs = read_pairs(&args.pairs)?;
+    let mut variants: Vec<Variant> = args.methods.iter().map(|&m| Variant::new(m)).collect();
     let mut removed_fractions = Vec::new();
     let mut geodesic_method = String::new();
+    // a bar on a terminal, a line a pair otherwise
+    let bar = super::progress::bar(pairs.len() as u64);
     for (i, (src, tgt)) in pairs.iter().enumerate() {
-        eprint!(
-            "\rpair {}/{}: {} -> {}        ",
-            i + 1,
-            pairs.len(),
-            data::stem(src),
-            data::stem(tgt)
-        );
-        let t = data::load_shape(tgt, &params, &limits, args.cache.as_deref())?;
-        let part = match args.partial {
-            Some(f) => {
-                let target_area = t.normalisation.scale.powi(-2);
-                Some(partial_source(
-                    src,
-                    tgt,
-                    target_area,
-                    &args,
-                    f,
-                    &params,
-                    &limits,
-                )?)
-            }
-            None => None,
-        };
-        let s = match &part {
-            Some(p) => p.shape.clone(),
-            None => data::load_shape(src, &params, &limits, args.cache.as_deref())?,
-        };
-        let n_src = part.as_ref().map_or(s.upload_vertices, |p| p.n_original);
-        let (mut xs, mut gt, mut sym) = ground_truth(args.gt, src, tgt, n_src, t.upload_vertices)?;
-        if let Some(p) = &part {
-            // original source vertices -> partial vertices; cut-away ones are dropped
-            let (px, pg, kept) = partial::compose_truth(&p.cut.to_original, p.n_original, &xs, &gt);
-            sym = sym.map(|v| kept.iter().map(|&j| v[j]).collect());
-            xs = px;
-            gt = pg;
+        let what = format!("{} -> {}", data::stem(src), data::stem(tgt));
+        if super::progress::on_terminal() {
+            bar.set_message(what);
+        } else {
+            eprintln!("pair {}/{}: {what}", i + 1, pairs.len());
+        }
+        let pair = load_pair(src, tgt, &args, &params, &limits)?;
+        geodesic_method = heatcorr::geodesic::SourceDistances::method(&pair.solver);
+        if let Some(p) = &pair.part {
             removed_fractions.push(p.cut.removed_area_fraction);
         }
-        if args.sample > 0 && xs.len() > args.sample {
-            let step = xs.len() as f64 / args.sample as f64;
-            let pick: Vec<usize> = (0..args.sample)
-                .map(|i| (i as f64 * step) as usize)
-                .collect();
-            xs = pick.iter().map(|&i| xs[i]).collect();
-            gt = pick.iter().map(|&i| gt[i]).collect();
-            sym = sym.map(|v| pick.iter().map(|&i| v[i]).collect());
-        }
-        // geodesics on the target's processing mesh (unit area); uploaded indices through the lift
-        let solver = GeodesicSolver::new(&t.mesh.positions, &t.mesh.faces, 1.0)
-            .map_err(|e| e.to_string())?;
-        geodesic_method = heatcorr::geodesic::SourceDistances::method(&solver);
-        let to_proc = |v: u32| t.upload_lift[v as usize].nearest;
-        let gt_p: Vec<u32> = gt.iter().map(|&v| to_proc(v)).collect();
-        let sym_p: Option<Vec<u32>> = sym.map(|s| s.iter().map(|&v| to_proc(v)).collect());
         for variant in variants.iter_mut() {
-            let mut selection = None;
-            let (map, confidence, match_ms, processing_map) = match variant.method {
-                Method::Network | Method::NetworkZoomout | Method::NetworkZoomoutSelect => {
-                    let opts = CorrespondOptions {
-                        refine: match variant.method {
-                            Method::Network => Refine::None,
-                            Method::NetworkZoomout => Refine::Zoomout,
-                            _ => Refine::ZoomoutSelect,
-                        },
-                        zoomout: None,
-                        fmap_orientation: args.fmap_orientation,
-                        partial_source: args.partial_source,
-                        zoomout_slope: args.zoomout_slope,
-                        select_margin: args.select_margin,
-                        cancel: Default::default(),
-                    };
-                    let c = correspond(&model, &s, &t, &opts).map_err(|e| e.to_string())?;
-                    selection = c.selection.clone();
-                    (c.map, c.confidence, c.timings_ms.total, c.processing_map)
-                }
-                Method::DescriptorNn => {
-                    let t0 = std::time::Instant::now();
-                    let (map, pm) = baseline::descriptor_nearest_neighbour_lifted(
-                        &s,
-                        &t,
-                        args.descriptor_diffusion.map(|d| (d, model.k)),
-                    )
-                    .map_err(|e| e.to_string())?;
-                    let ms = t0.elapsed().as_secs_f64() * 1e3;
-                    // no confidence: the baseline has no functional map to measure it by
-                    (map, vec![0f32; s.upload_vertices], ms, pm)
-                }
-                Method::DescriptorZoomout => {
-                    let zo = ZoomOutParams {
-                        k_start: 20.min(model.k),
-                        k_end: s.k().min(t.k()),
-                        step: 5,
-                    };
-                    let b = baseline::descriptor_zoomout(&s, &t, &zo).map_err(|e| e.to_string())?;
-                    (
-                        b.map,
-                        b.confidence,
-                        b.nearest_neighbour_ms + b.zoomout_ms,
-                        b.processing_map,
-                    )
-                }
-            };
-            let mapped: Vec<u32> = xs.iter().map(|&x| to_proc(map[x as usize])).collect();
-            let errors =
-                eval::geodesic_errors(&solver, &mapped, &gt_p, 1.0).map_err(|e| e.to_string())?;
-            let flip = match &sym_p {
-                Some(sp) => Some(
-                    eval::flip_stats(&solver, &mapped, &gt_p, sp, 1.0, 0.05)
-                        .map_err(|e| e.to_string())?,
-                ),
-                None => None,
-            };
-            let rep = EvalReport::from_errors(
-                &format!("{} -> {}", src.display(), tgt.display()),
-                &geodesic_method,
-                &errors,
-                &eval::default_thresholds(101),
-                flip,
-            );
-            if let Some(f) = &rep.flip {
-                variant.flipped += f.flipped;
-                variant.eligible += f.eligible;
-            }
-            let mut row = json!({
-                "source": src.display().to_string(),
-                "target": tgt.display().to_string(),
-                "mean_error_x100": rep.mean_error_x100,
-                "flip_rate": rep.flip.as_ref().map(|f| f.rate),
-                "match_ms": match_ms,
-            });
-            // the unsupervised orientation score of the answer (`matching::orientation`): a map
-            // with part of the body swapped left for right scores low
-            let score = heatcorr::matching::orientation_score(
-                &s.mesh,
-                &t.mesh,
-                &processing_map,
-                heatcorr::correspond::ORIENTATION_RINGS,
-            )
-            .map_err(|e| e.to_string())?;
-            row["orientation_score"] = json!(score.score);
-            if let Some(sel) = &selection {
-                row["selection"] = json!(sel);
-            }
-            if let Some(p) = &part {
-                let conf: Vec<f64> = confidence.iter().map(|&c| c as f64).collect();
-                let (cn, cf) = partial::split_means(&conf, &p.near);
-                for (&c, &near) in conf.iter().zip(&p.near) {
-                    let acc = if near {
-                        &mut variant.conf_near
-                    } else {
-                        &mut variant.conf_far
-                    };
-                    acc.0 += c;
-                    acc.1 += 1;
-                }
-                let near_x: Vec<bool> = xs.iter().map(|&x| p.near[x as usize]).collect();
-                let (en, ef) = partial::split_means(&errors, &near_x);
-                for (&e, &near) in errors.iter().zip(&near_x) {
-                    if near {
-                        variant.err_near.push(e)
-                    } else {
-                        variant.err_far.push(e)
-                    }
-                }
-                row["partial"] = json!({
-                    "removed_area_fraction": p.cut.removed_area_fraction,
-                    "seed_vertex": p.seed,
-                    "source_vertices": p.cut.mesh.n_vertices(),
-                    "evaluated": xs.len(),
-                    "mean_confidence_near_cut": cn,
-                    "mean_confidence_far": cf,
-                    "mean_error_x100_near_cut": en.map(|e| 100.0 * e),
-                    "mean_error_x100_far": ef.map(|e| 100.0 * e),
-                });
-            }
-            variant.errors.extend(errors);
-            variant.per_pair.push(row);
+            score_pair(variant, &model, &args, (src, tgt), &pair, &geodesic_method)?;
         }
+        bar.inc(1);
     }
-    eprintln!();
-    let mut series = Vec::new();
-    let mut out = Vec::new();
-    for v in &variants {
-        let name = v.method.name();
-        let rep = EvalReport::from_errors(
-            name,
-            &geodesic_method,
-            &v.errors,
-            &eval::default_thresholds(101),
-            None,
-        );
-        series.push(CurveSeries::from_report(name, &rep));
-        let mut row = json!({
-            "method": name,
-            "pairs": v.per_pair.len(),
-            "mean_error_x100": rep.mean_error_x100,
-            "median_error": rep.median_error,
-            "flip_rate": if v.eligible > 0 { Some(v.flipped as f64 / v.eligible as f64) } else { None },
-            "thresholds": rep.thresholds,
-            "curve_percent": rep.curve_percent,
-            "per_pair": v.per_pair,
-        });
-        if args.partial.is_some() {
-            let m = |(s, c): (f64, usize)| (c > 0).then(|| s / c as f64);
-            row["partial"] = json!({
-                "mean_confidence_near_cut": m(v.conf_near),
-                "mean_confidence_far": m(v.conf_far),
-                "vertices_near_cut": v.conf_near.1,
-                "vertices_far": v.conf_far.1,
-                "mean_error_x100_near_cut": mean(&v.err_near).map(|e| 100.0 * e),
-                "mean_error_x100_far": mean(&v.err_far).map(|e| 100.0 * e),
-                "evaluated_near_cut": v.err_near.len(),
-                "evaluated_far": v.err_far.len(),
-            });
-        }
-        out.push(row);
-    }
+    // the bar goes, so that the report (standard output, often the same terminal) starts on its own line
+    bar.finish_and_clear();
+    let (series, out): (Vec<_>, Vec<_>) = variants
+        .iter()
+        .map(|v| summary(v, &geodesic_method, args.partial.is_some()))
+        .unzip();
     if let Some(p) = &args.plot {
         let title = match args.partial {
             Some(f) => format!(
@@ -580,21 +716,6 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         heatcorr::fsutil::write_atomic(p, svg.as_bytes())
             .map_err(|e| format!("{}: {e}", p.display()))?;
     }
-    let partial_json = args.partial.map(|f| {
-        json!({
-            "fraction": f,
-            "cut": "geodesic ball (edge distance) around a per-pair seed vertex, removed area within +0.02 of the fraction (eval::partial::cut_to_fraction)",
-            "partial_seed": args.partial_seed,
-            "scale": match args.partial_scale {
-                PartialScale::Unit => "unit area (its own)",
-                PartialScale::Target => "the target's area",
-            },
-            "partial_source_solve": args.partial_source,
-            "zoomout_slope": args.zoomout_slope.map_or(json!("auto"), |s| json!(s)),
-            "mean_removed_area_fraction": mean(&removed_fractions),
-            "near_cut_radius_sqrt_area": args.near_cut,
-        })
-    });
     println!(
         "{}",
         serde_json::to_string_pretty(&json!({
@@ -605,7 +726,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "precision": model.precision.name(),
             "threads": rayon::current_num_threads(),
             "select_margin": args.select_margin.unwrap_or(heatcorr::correspond::SELECT_MARGIN),
-            "partial": partial_json,
+            "partial": partial_settings(&args, &removed_fractions),
             "results": out,
         }))
         .unwrap()

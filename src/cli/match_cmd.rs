@@ -298,7 +298,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             seed: args.seed,
             ..Default::default()
         };
-        let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let bar = super::progress::bar(popts.steps as u64);
         let cancel = std::sync::atomic::AtomicBool::new(false);
         let (tuned, losses) = optimize_pair(
             &model,
@@ -306,19 +306,13 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             &y,
             &popts,
             |p| {
-                if tty {
-                    eprint!(
-                        "\roptimize {}/{}: loss {:.3e} t {} {:.2} it/s   ",
-                        p.iteration, p.iterations, p.loss, p.t, p.iters_per_second
-                    );
-                }
+                bar.set_position(p.iteration as u64);
+                bar.set_message(format!("optimize: loss {:.3e} t {}", p.loss, p.t));
             },
             &cancel,
         )
         .map_err(|e| e.to_string())?;
-        if tty {
-            eprintln!();
-        }
+        bar.finish_and_clear();
         let finite: Vec<f64> = losses.iter().copied().filter(|l| l.is_finite()).collect();
         let head = finite.iter().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;
         let tail = finite.iter().rev().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;

@@ -9,4 +9,5 @@ pub mod eval;
 pub mod http1;
 pub mod match_cmd;
 pub mod preprocess;
+pub mod progress;
 pub mod train;

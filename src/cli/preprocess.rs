@@ -129,16 +129,7 @@ struct Phases(indicatif::ProgressBar);
 
 impl Phases {
     fn start() -> Phases {
-        if !std::io::IsTerminal::is_terminal(&std::io::stderr()) {
-            return Phases(indicatif::ProgressBar::hidden());
-        }
-        let bar = indicatif::ProgressBar::new_spinner();
-        bar.set_style(
-            indicatif::ProgressStyle::with_template("{spinner} {wide_msg} {elapsed}")
-                .expect("a valid template"),
-        );
-        bar.enable_steady_tick(std::time::Duration::from_millis(120));
-        Phases(bar)
+        Phases(super::progress::spinner())
     }
     fn phase(&self, what: &str) {
         self.0.set_message(what.to_string());

@@ -178,13 +178,14 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             None
         };
         let mut out = Vec::with_capacity(files.len());
+        // a bar on a terminal, a line a shape otherwise
+        let bar = super::progress::bar(files.len() as u64);
         for (i, f) in files.iter().enumerate() {
-            eprint!(
-                "\rpreprocessing {}/{}: {}        ",
-                i + 1,
-                files.len(),
-                f.display()
-            );
+            if super::progress::on_terminal() {
+                bar.set_message(format!("preprocessing {}", f.display()));
+            } else {
+                eprintln!("preprocessing {}/{}: {}", i + 1, files.len(), f.display());
+            }
             let s = data::load_shape(f, &params, &limits, args.cache.as_deref())?;
             let mut ts =
                 TrainingShape::with_input(&data::stem(f), &s, args.fmap_k, input_diffusion)
@@ -234,10 +235,9 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
                 ts = ts.with_twin(tw, positions).map_err(|e| e.to_string())?;
             }
             out.push(ts);
+            bar.inc(1);
         }
-        if !files.is_empty() {
-            eprintln!();
-        }
+        bar.finish_and_clear();
         Ok(out)
     };
     let shapes = load(&args.data, loss == TrainLoss::Geodesic, args.twin > 0.0)?;
@@ -290,16 +290,8 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         device: args.device,
     };
     // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let bar = indicatif::ProgressBar::new(args.iterations as u64);
-    bar.set_style(
-        indicatif::ProgressStyle::with_template(
-            // 80 columns: bar 20, 11 for the count, 17 for the times; the message takes what is left
-            // of the terminal's width (wide_msg truncates it rather than wrapping the line)
-            "{bar:20} {pos}/{len} {elapsed}<{eta} {wide_msg}",
-        )
-        .unwrap(),
-    );
+    let tty = super::progress::on_terminal();
+    let bar = super::progress::bar(args.iterations as u64);
     let cancel = AtomicBool::new(false);
     let started = std::time::Instant::now();
     let mut log = Vec::new();
