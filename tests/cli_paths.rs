@@ -1,5 +1,6 @@
-//! CLI arguments checked before the work: `--out` in a directory that is missing or not writable fails
-//! at once with one line (before the inputs are even read), and `serve --addr` takes host names.
+//! CLI arguments checked before the work: `--out` (and `--view`, `--plot`, `--save-model`) in a
+//! directory that is missing or not writable fails at once with one line (before the inputs are even
+//! read), and `serve --addr` takes host names.
 
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
@@ -79,6 +80,27 @@ fn out_in_a_missing_directory_fails_before_any_work() {
     fails_with_one_line(
         bin().args(["preprocess"]).arg(&mesh).arg("--out").arg(&d.0),
         &["is a directory"],
+    );
+    // the other outputs: the viewer page, the plot, a trained or fine-tuned model's directory
+    fails_with_one_line(
+        bin().args(["match", "nowhere-a.off", "nowhere-b.off", "--view", m]),
+        &["no-such-dir"],
+    );
+    fails_with_one_line(
+        bin().args(["eval", "--pairs", "nowhere.txt", "--plot", m]),
+        &["no-such-dir"],
+    );
+    let under_file = mesh.join("model");
+    let u = under_file.to_str().unwrap();
+    fails_with_one_line(
+        bin().args(["train", "--data", "nowhere.off", "--out", u]),
+        &[u],
+    );
+    fails_with_one_line(
+        bin()
+            .args(["match", "nowhere-a.off", "nowhere-b.off", "--optimize", "5"])
+            .args(["--save-model", u]),
+        &[u],
     );
     assert!(!missing.parent().unwrap().exists());
 }

@@ -193,8 +193,11 @@ pub struct MatchArgs {
 pub fn run(args: MatchArgs) -> Result<(), String> {
     let t0 = std::time::Instant::now();
     // checked before any work: where the map goes and in which format
-    if let Some(out) = &args.out {
+    for out in [&args.out, &args.view].into_iter().flatten() {
         heatcorr::fsutil::check_writable(out)?;
+    }
+    if let Some(dir) = &args.save_model {
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     }
     let format = MapFormat::resolve(args.format, args.out.as_deref());
     if args.out.is_none() && args.json && args.format.is_some() {

@@ -240,6 +240,8 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         bar.finish_and_clear();
         Ok(out)
     };
+    // the arguments are good: an output directory that cannot be made fails before the preprocessing
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let shapes = load(&args.data, loss == TrainLoss::Geodesic, args.twin > 0.0)?;
     let val = load(&args.validate, false, false)?;
     let cfg = TrainConfig {
@@ -282,7 +284,6 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             shapes.first().map(|s| s.name.as_str()).unwrap_or("-")
         );
     }
-    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
     let opts = TrainOptions {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
