@@ -179,3 +179,167 @@ pub fn note(what: &str) {
     let name = std::thread::current().name().unwrap_or("?").to_string();
     let _ = writeln!(std::io::stderr(), "note: {name}: {what}");
 }
+
+/// A PostgreSQL server of the tests' own: Debian's `postgresql` binaries, a cluster made by `initdb`
+/// in a temporary directory (trust authentication, user `heatcorr`, loopback only) and started once
+/// per test process, stopped when the process ends. [`postgres`] hands it out.
+pub struct Postgres {
+    pub port: u16,
+    next: std::sync::atomic::AtomicU32,
+}
+
+impl Postgres {
+    /// A new, empty database; its URL.
+    pub fn database(&self, tag: &str) -> String {
+        let n = self.next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name = format!("{tag}_{n}");
+        let mut admin =
+            ::postgres::Client::connect(&self.url("postgres"), ::postgres::NoTls).unwrap();
+        admin
+            .batch_execute(&format!("CREATE DATABASE \"{name}\""))
+            .unwrap();
+        self.url(&name)
+    }
+
+    /// The URL of database `name`.
+    pub fn url(&self, name: &str) -> String {
+        format!("postgres://heatcorr@127.0.0.1:{}/{name}", self.port)
+    }
+}
+
+/// The directory of Debian's PostgreSQL binaries (the newest version installed).
+fn postgres_bin() -> Option<PathBuf> {
+    let mut versions: Vec<PathBuf> = std::fs::read_dir("/usr/lib/postgresql")
+        .ok()?
+        .filter_map(|e| Some(e.ok()?.path().join("bin")))
+        .filter(|b| b.join("initdb").is_file())
+        .collect();
+    versions.sort();
+    versions.pop()
+}
+
+/// `cmd` run as the `postgres` user when this process is root (PostgreSQL refuses root), through
+/// util-linux's setpriv; `death_signal` is sent to it when the thread that starts it ends.
+fn as_postgres_user(cmd: &Path, death_signal: Option<&str>) -> std::process::Command {
+    let root = running_as_root();
+    let mut c = std::process::Command::new("setpriv");
+    if root {
+        c.args(["--reuid=postgres", "--regid=postgres", "--init-groups"]);
+    }
+    if let Some(sig) = death_signal {
+        c.arg(format!("--pdeathsig={sig}"));
+    }
+    c.arg("--").arg(cmd);
+    c
+}
+
+fn running_as_root() -> bool {
+    std::process::Command::new("id")
+        .arg("-u")
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
+}
+
+/// The tests' PostgreSQL server, started on first use. `None` where PostgreSQL is not installed
+/// (with a visible skip line); under `CI=true` that fails the test instead (`.ci/run` installs
+/// Debian's `postgresql`).
+pub fn postgres() -> Option<&'static Postgres> {
+    static PG: std::sync::OnceLock<Option<Postgres>> = std::sync::OnceLock::new();
+    let pg = PG.get_or_init(|| {
+        let bin = postgres_bin()?;
+        Some(start_postgres(&bin))
+    });
+    if pg.is_none() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "PostgreSQL (Debian's postgresql) is not installed under CI=true"
+        );
+        skip("PostgreSQL is not installed (/usr/lib/postgresql/*/bin/initdb)");
+    }
+    pg.as_ref()
+}
+
+fn start_postgres(bin: &Path) -> Postgres {
+    // the clusters of earlier test processes that have ended (the server stops with its process; its
+    // files stay behind)
+    for e in std::fs::read_dir(std::env::temp_dir()).unwrap().flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        if let Some(pid) = name.strip_prefix("heatcorr-pg-") {
+            if !Path::new("/proc").join(pid).exists() {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    let dir = std::env::temp_dir().join(format!("heatcorr-pg-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    if running_as_root() {
+        let id = |flag: &str| -> u32 {
+            let o = std::process::Command::new("id")
+                .args([flag, "postgres"])
+                .output()
+                .unwrap();
+            String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
+        };
+        std::os::unix::fs::chown(&dir, Some(id("-u")), Some(id("-g"))).unwrap();
+    }
+    let data = dir.join("data");
+    let o = as_postgres_user(&bin.join("initdb"), None)
+        .arg("-D")
+        .arg(&data)
+        .args(["-U", "heatcorr", "-A", "trust", "-E", "UTF8", "--no-sync"])
+        .arg("--wal-segsize=1")
+        .output()
+        .expect("initdb starts");
+    assert!(
+        o.status.success(),
+        "initdb: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let port = free_port();
+    let mut server = as_postgres_user(&bin.join("postgres"), Some("INT"));
+    server
+        .arg("-D")
+        .arg(&data)
+        .args(["-p", &port.to_string(), "-k"])
+        .arg(&dir)
+        .args(["-c", "listen_addresses=127.0.0.1", "-c", "fsync=off"])
+        .args([
+            "-c",
+            "max_connections=300",
+            "-c",
+            "min_wal_size=4MB",
+            "-c",
+            "max_wal_size=32MB",
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(dir.join("server.log")).unwrap());
+    // the server's parent-death signal follows the thread that starts it: one that never ends
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let child = server.spawn();
+        let failed = child.is_err();
+        tx.send(child.map(|c| c.id()).map_err(|e| e.to_string()))
+            .unwrap();
+        if !failed {
+            loop {
+                std::thread::park();
+            }
+        }
+    });
+    rx.recv().unwrap().expect("postgres starts");
+    let url = format!("postgres://heatcorr@127.0.0.1:{port}/postgres");
+    let t = std::time::Instant::now();
+    while ::postgres::Client::connect(&url, ::postgres::NoTls).is_err() {
+        assert!(
+            t.elapsed() < std::time::Duration::from_secs(30),
+            "PostgreSQL did not accept connections: {}",
+            std::fs::read_to_string(dir.join("server.log")).unwrap_or_default()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    Postgres {
+        port,
+        next: std::sync::atomic::AtomicU32::new(0),
+    }
+}

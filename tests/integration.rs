@@ -24,5 +24,6 @@ mod service;
 mod service_process;
 mod shot;
 mod spectral;
+mod store;
 mod terminal;
 mod viewer;

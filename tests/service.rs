@@ -1307,7 +1307,9 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     // restart: the running job resumes from its checkpoint, the queued one stays queued until run,
     // cancelled jobs stay cancelled
     let parked_at = {
-        let store = heatcorr::service::store::Store::open(&data.join("heatcorr.sqlite3")).unwrap();
+        use heatcorr::service::store::MetaStore as _;
+        let store =
+            heatcorr::service::store::SqliteStore::open(&data.join("heatcorr.sqlite3")).unwrap();
         let j = store.get_job(&running_id).unwrap().unwrap();
         assert_eq!(
             j.status, "queued",

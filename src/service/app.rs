@@ -482,7 +482,7 @@ fn build_app(
                 lock_path.display()
             ))
         })?;
-    let store = Arc::new(Store::open(&data_dir.join("heatcorr.sqlite3"))?);
+    let store = super::store::open(settings.database_url.as_deref(), &data_dir)?;
     let recovery = store.recover_jobs()?;
     if recovery.requeued + recovery.cancelled > 0 {
         tracing::info!(
@@ -491,7 +491,7 @@ fn build_app(
             "recovered jobs"
         );
     }
-    register_shipped_models(&store, &settings.models_dir, &data_dir)?;
+    register_shipped_models(&*store, &settings.models_dir, &data_dir)?;
     let match_cache = Arc::new(
         super::cache::MatchCache::new(settings.feature_cache, settings.shape_cache)
             .with_inference_precision(settings.inference_precision),

@@ -23,6 +23,10 @@ pub struct ServeConfig {
     /// Data directory (database, cached shapes, uploads, checkpoints, models) [default: ./heatcorr-data].
     #[arg(long, env = "HEATCORR_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
+    /// PostgreSQL for the metadata and the job queue, `postgres://USER:PASSWORD@HOST:PORT/DB`
+    /// [default: embedded SQLite in the data directory].
+    #[arg(long, env = "HEATCORR_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<String>,
     /// YAML or JSON file with any of these options (snake_case keys).
     #[arg(long, env = "HEATCORR_CONFIG")]
     pub config: Option<PathBuf>,
@@ -116,6 +120,7 @@ pub struct ServeConfig {
 struct FileConfig {
     addr: Option<String>,
     data_dir: Option<PathBuf>,
+    database_url: Option<String>,
     models_dir: Option<PathBuf>,
     max_body_bytes: Option<usize>,
     max_vertices: Option<usize>,
@@ -148,6 +153,8 @@ struct FileConfig {
 pub struct Settings {
     pub addr: SocketAddr,
     pub data_dir: PathBuf,
+    /// PostgreSQL instead of the embedded SQLite (`None`: SQLite in `data_dir`).
+    pub database_url: Option<String>,
     pub models_dir: PathBuf,
     pub max_body_bytes: usize,
     pub max_vertices: usize,
@@ -219,6 +226,11 @@ impl ServeConfig {
         let settings = Settings {
             addr: resolve_addr(&pick!(addr, "127.0.0.1:8080".to_string()))?,
             data_dir: pick!(data_dir, PathBuf::from("./heatcorr-data")),
+            database_url: self
+                .database_url
+                .clone()
+                .or(file.database_url.clone())
+                .filter(|u| !u.is_empty()),
             models_dir: pick!(models_dir, PathBuf::from(crate::models::DEFAULT_MODELS_DIR)),
             max_body_bytes: pick!(max_body_bytes, 64 << 20),
             max_vertices: pick!(max_vertices, 250_000),

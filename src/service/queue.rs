@@ -421,7 +421,8 @@ mod tests {
         dir: &std::path::Path,
         executed: &Arc<std::sync::atomic::AtomicU64>,
     ) -> (Arc<Store>, Arc<Queue>) {
-        let store = Arc::new(Store::open(&dir.join("db.sqlite3")).unwrap());
+        let store: Arc<Store> =
+            Arc::new(crate::service::store::SqliteStore::open(&dir.join("db.sqlite3")).unwrap());
         store.recover_jobs().unwrap();
         let mut runners: HashMap<String, Arc<dyn JobRunner>> = HashMap::new();
         runners.insert(
@@ -457,11 +458,11 @@ mod tests {
             .unwrap()
             .unwrap();
         q.notify_enqueued();
-        let ok = wait_for(&store, "ok", |j| j.status == "succeeded");
+        let ok = wait_for(&*store, "ok", |j| j.status == "succeeded");
         assert_eq!(ok.model.as_deref(), Some("model-of-ok"));
         assert_eq!(ok.iteration, 20);
         assert!(ok.loss_history.as_array().unwrap().len() >= 1);
-        let bad = wait_for(&store, "bad", |j| j.status == "failed");
+        let bad = wait_for(&*store, "bad", |j| j.status == "failed");
         assert_eq!(bad.error.as_deref(), Some("asked to fail"));
 
         // cancel a running job
@@ -470,10 +471,10 @@ mod tests {
             .unwrap()
             .unwrap();
         q.notify_enqueued();
-        wait_for(&store, "c", |j| j.status == "running" && j.iteration > 0);
+        wait_for(&*store, "c", |j| j.status == "running" && j.iteration > 0);
         store.request_cancel("c").unwrap();
         q.signal_cancel("c");
-        let c = wait_for(&store, "c", |j| j.status == "cancelled");
+        let c = wait_for(&*store, "c", |j| j.status == "cancelled");
         assert!(c.iteration < 100000);
 
         // shutdown mid-run: the job goes back to the queue with its checkpoint, then resumes
@@ -482,7 +483,7 @@ mod tests {
             .unwrap()
             .unwrap();
         q.notify_enqueued();
-        wait_for(&store, "long", |j| {
+        wait_for(&*store, "long", |j| {
             j.checkpoint.is_some() && j.iteration >= 30
         });
         q.shutdown();
@@ -492,7 +493,7 @@ mod tests {
         drop(store);
         let before = executed.load(Ordering::SeqCst);
         let (store, q) = queue(&dir, &executed);
-        let done = wait_for(&store, "long", |j| j.status == "succeeded");
+        let done = wait_for(&*store, "long", |j| j.status == "succeeded");
         assert_eq!(done.attempts, 2);
         let second_run = executed.load(Ordering::SeqCst) - before;
         assert!(

@@ -217,7 +217,7 @@ impl JobRunner for FmNetTrainer {
         // again here against the shapes themselves)
         let base = match &req.base_model {
             Some(id) => {
-                let b = load_base_model(&self.store, &ctx.data_dir, id)?;
+                let b = load_base_model(&*self.store, &ctx.data_dir, id)?;
                 let meshes: Vec<(&str, &PreprocessParams)> = shapes
                     .iter()
                     .zip(&req.meshes)
@@ -457,7 +457,7 @@ impl JobRunner for CorrespondenceRunner {
         }
         // a correspondence deleted while it was computed leaves no result behind
         let recorded = |store: &Store| store.correspondence_owner(&ctx.job.id).map(|o| o.is_some());
-        if !recorded(&self.store).map_err(|e| e.to_string())? {
+        if !recorded(&*self.store).map_err(|e| e.to_string())? {
             return Err("the correspondence was deleted".into());
         }
         let path = ctx
@@ -465,7 +465,7 @@ impl JobRunner for CorrespondenceRunner {
             .join("correspondences")
             .join(format!("{}.json", ctx.job.id));
         write_atomic(&path, body.to_string().as_bytes()).map_err(|e| e.to_string())?;
-        if !recorded(&self.store).map_err(|e| e.to_string())? {
+        if !recorded(&*self.store).map_err(|e| e.to_string())? {
             let _ = std::fs::remove_file(&path);
             return Err("the correspondence was deleted".into());
         }

@@ -1,20 +1,15 @@
-//! Embedded persistence: one SQLite database (WAL) in the data directory, with versioned migrations,
-//! and atomic file writes (temporary file, fsync, rename, fsync of the directory) for everything else.
+//! The SQLite store (the default): one database (WAL) in the data directory, with versioned
+//! migrations; writers are serialised by one connection's lock, and SQLite's own locking keeps several
+//! processes on one file apart.
 
+use super::{
+    now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
+    StoreError,
+};
 use rusqlite::{params, Connection, OptionalExtension, Row};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
-
-#[derive(Debug, thiserror::Error)]
-pub enum StoreError {
-    #[error("database error: {0}")]
-    Sqlite(#[from] rusqlite::Error),
-    #[error("file error: {0}")]
-    Io(#[from] std::io::Error),
-    #[error("corrupt row: {0}")]
-    Corrupt(String),
-}
 
 /// Schema migrations, applied in order; `PRAGMA user_version` holds how many have run.
 const MIGRATIONS: &[&str] = &[
@@ -91,78 +86,10 @@ const MIGRATIONS: &[&str] = &[
     "#,
 ];
 
-pub struct Store {
+/// The SQLite implementation of [`MetaStore`].
+pub struct SqliteStore {
     conn: Mutex<Connection>,
     path: PathBuf,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct MeshRow {
-    pub id: String,
-    pub content_hash: String,
-    pub params: Value,
-    pub status: String,
-    pub format: Option<String>,
-    pub vertices: i64,
-    pub faces: i64,
-    pub bytes: i64,
-    pub warnings: Value,
-    pub report: Option<Value>,
-    pub error: Option<String>,
-    pub created_at: String,
-    pub updated_at: String,
-    /// The tenant that uploaded it ('' without tenants).
-    pub tenant: String,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct JobRow {
-    /// The order of submission (the queue's and the list's order).
-    pub seq: i64,
-    pub id: String,
-    pub kind: String,
-    pub status: String,
-    pub spec: Value,
-    pub iteration: i64,
-    pub iterations: i64,
-    pub t: Option<f64>,
-    pub loss_history: Value,
-    /// A bounded summary of `loss_history` ([`crate::service::queue::loss_summary`]); null before the
-    /// first progress row.
-    pub loss_summary: Value,
-    pub iterations_per_second: Option<f64>,
-    pub eta_seconds: Option<f64>,
-    pub model: Option<String>,
-    pub result: Option<Value>,
-    pub error: Option<String>,
-    pub checkpoint: Option<String>,
-    pub cancel_requested: bool,
-    pub attempts: i64,
-    pub created_at: String,
-    pub started_at: Option<String>,
-    pub finished_at: Option<String>,
-    /// The tenant that submitted it ('' without tenants).
-    pub tenant: String,
-}
-
-#[derive(Debug, Clone, PartialEq)]
-pub struct ModelRow {
-    pub id: String,
-    pub card: Value,
-    pub dir: String,
-    pub source: String,
-    pub job: Option<String>,
-    pub is_default: bool,
-    pub created_at: String,
-    /// The tenant that trained it ('' for shipped models and without tenants).
-    pub tenant: String,
-}
-
-/// What a restart did to the jobs that were in flight.
-#[derive(Debug, Default, PartialEq, Eq)]
-pub struct Recovery {
-    pub requeued: usize,
-    pub cancelled: usize,
 }
 
 fn json_col(row: &Row, idx: &str) -> rusqlite::Result<Value> {
@@ -239,9 +166,9 @@ fn model_from_row(r: &Row) -> rusqlite::Result<ModelRow> {
     })
 }
 
-impl Store {
+impl SqliteStore {
     /// Open (creating if needed) the database at `path`, switch to WAL and run pending migrations.
-    pub fn open(path: &Path) -> Result<Store, StoreError> {
+    pub fn open(path: &Path) -> Result<SqliteStore, StoreError> {
         let mut conn = Connection::open(path)?;
         conn.busy_timeout(std::time::Duration::from_secs(10))?;
         let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))?;
@@ -251,7 +178,10 @@ impl Store {
             )));
         }
         conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")?;
-        let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+        // the version is read and the pending migrations run in one write transaction, so that
+        // several processes opening a new database at once migrate it once
+        let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
+        let version: i64 = tx.query_row("PRAGMA user_version", [], |r| r.get(0))?;
         if version as usize > MIGRATIONS.len() {
             return Err(StoreError::Corrupt(format!(
                 "database schema version {version} is newer than this build ({})",
@@ -259,12 +189,11 @@ impl Store {
             )));
         }
         for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
-            let tx = conn.transaction()?;
             tx.execute_batch(sql)?;
             tx.execute_batch(&format!("PRAGMA user_version = {}", i + 1))?;
-            tx.commit()?;
         }
-        Ok(Store {
+        tx.commit()?;
+        Ok(SqliteStore {
             conn: Mutex::new(conn),
             path: path.to_path_buf(),
         })
@@ -278,15 +207,17 @@ impl Store {
         // A panic while holding the lock cannot leave SQLite inconsistent (transactions roll back).
         self.conn.lock().unwrap_or_else(|p| p.into_inner())
     }
+}
 
-    pub fn schema_version(&self) -> Result<i64, StoreError> {
+impl MetaStore for SqliteStore {
+    fn schema_version(&self) -> Result<i64, StoreError> {
         Ok(self
             .conn()
             .query_row("PRAGMA user_version", [], |r| r.get(0))?)
     }
 
     /// Cheap liveness check of the database.
-    pub fn ping(&self) -> Result<(), StoreError> {
+    fn ping(&self) -> Result<(), StoreError> {
         self.conn()
             .query_row("SELECT 1", [], |r| r.get::<_, i64>(0))?;
         Ok(())
@@ -295,7 +226,7 @@ impl Store {
     // ---- meshes ----
 
     /// Insert a new mesh row unless one with the same id exists. Returns the row and whether it was new.
-    pub fn insert_mesh_if_absent(&self, row: &MeshRow) -> Result<(MeshRow, bool), StoreError> {
+    fn insert_mesh_if_absent(&self, row: &MeshRow) -> Result<(MeshRow, bool), StoreError> {
         let conn = self.conn();
         let n = conn.execute(
             "INSERT OR IGNORE INTO meshes (id, content_hash, params, status, format, vertices, faces, bytes, warnings, report, error, created_at, updated_at, tenant)
@@ -324,14 +255,14 @@ impl Store {
         Ok((current, n == 1))
     }
 
-    pub fn get_mesh(&self, id: &str) -> Result<Option<MeshRow>, StoreError> {
+    fn get_mesh(&self, id: &str) -> Result<Option<MeshRow>, StoreError> {
         Ok(self
             .conn()
             .query_row("SELECT * FROM meshes WHERE id = ?1", [id], mesh_from_row)
             .optional()?)
     }
 
-    pub fn list_meshes(&self) -> Result<Vec<MeshRow>, StoreError> {
+    fn list_meshes(&self) -> Result<Vec<MeshRow>, StoreError> {
         let conn = self.conn();
         let mut st = conn.prepare("SELECT * FROM meshes ORDER BY created_at, id")?;
         let rows = st
@@ -340,7 +271,7 @@ impl Store {
         Ok(rows)
     }
 
-    pub fn meshes_with_status(&self, status: &str) -> Result<Vec<MeshRow>, StoreError> {
+    fn meshes_with_status(&self, status: &str) -> Result<Vec<MeshRow>, StoreError> {
         let conn = self.conn();
         let mut st =
             conn.prepare("SELECT * FROM meshes WHERE status = ?1 ORDER BY created_at, id")?;
@@ -351,7 +282,7 @@ impl Store {
     }
 
     /// Finish preprocessing: `ready` with warnings and report, or `failed` with the reason.
-    pub fn finish_mesh(
+    fn finish_mesh(
         &self,
         id: &str,
         result: Result<(Value, Value), String>,
@@ -372,14 +303,14 @@ impl Store {
 
     /// Put a `failed` mesh back to `preprocessing` (its upload is preprocessed again). `false` when the
     /// mesh is not `failed` (another upload of it got there first, or it was deleted).
-    pub fn retry_mesh(&self, id: &str) -> Result<bool, StoreError> {
+    fn retry_mesh(&self, id: &str) -> Result<bool, StoreError> {
         Ok(self.conn().execute(
             "UPDATE meshes SET status = 'preprocessing', error = NULL, updated_at = ?2 WHERE id = ?1 AND status = 'failed'",
             params![id, now_rfc3339()],
         )? == 1)
     }
 
-    pub fn delete_mesh(&self, id: &str) -> Result<bool, StoreError> {
+    fn delete_mesh(&self, id: &str) -> Result<bool, StoreError> {
         Ok(self
             .conn()
             .execute("DELETE FROM meshes WHERE id = ?1", [id])?
@@ -388,36 +319,12 @@ impl Store {
 
     // ---- jobs ----
 
-    /// Enqueue a job unless `max_queued` jobs are already waiting (then `Ok(None)`). Atomic: the count
-    /// and the insert run in one immediate transaction.
-    pub fn enqueue_job(
-        &self,
-        id: &str,
-        kind: &str,
-        spec: &Value,
-        iterations: i64,
-        max_queued: usize,
-    ) -> Result<Option<JobRow>, StoreError> {
-        let job = NewJob {
-            id,
-            kind,
-            spec,
-            iterations,
-            tenant: "",
-            model_name: None,
-        };
-        match self.enqueue(&job, max_queued)? {
-            Enqueued::Queued(row) => Ok(Some(row)),
-            _ => Ok(None),
-        }
-    }
-
     /// Enqueue `job` unless `max_queued` jobs are already waiting ([`Enqueued::QueueFull`]). A job that
     /// will publish a model named `model_name` is refused ([`Enqueued::NameTaken`]) when a model of
     /// that name exists or a queued or running job already claims it (its spec's `name`). The checks
     /// and the insert run in one immediate transaction, so two submissions with one name cannot both
     /// be accepted.
-    pub fn enqueue(&self, job: &NewJob, max_queued: usize) -> Result<Enqueued, StoreError> {
+    fn enqueue(&self, job: &NewJob, max_queued: usize) -> Result<Enqueued, StoreError> {
         let NewJob {
             id,
             kind,
@@ -469,7 +376,7 @@ impl Store {
 
     /// Claim the oldest queued job of one of `kinds`: one `UPDATE ... RETURNING`, so two workers (or two
     /// processes on the same database) never claim the same job.
-    pub fn claim_job(&self, kinds: &[&str]) -> Result<Option<JobRow>, StoreError> {
+    fn claim_job(&self, kinds: &[&str]) -> Result<Option<JobRow>, StoreError> {
         let list = kinds
             .iter()
             .map(|k| format!("'{}'", k.replace('\'', "")))
@@ -487,14 +394,14 @@ impl Store {
             .optional()?)
     }
 
-    pub fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+    fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
         Ok(self
             .conn()
             .query_row("SELECT * FROM jobs WHERE id = ?1", [id], job_from_row)
             .optional()?)
     }
 
-    pub fn list_jobs(&self, kind: &str) -> Result<Vec<JobRow>, StoreError> {
+    fn list_jobs(&self, kind: &str) -> Result<Vec<JobRow>, StoreError> {
         let conn = self.conn();
         let mut st = conn.prepare("SELECT * FROM jobs WHERE kind = ?1 ORDER BY seq")?;
         let rows = st
@@ -503,7 +410,7 @@ impl Store {
         Ok(rows)
     }
 
-    pub fn count_jobs(&self, status: &str) -> Result<i64, StoreError> {
+    fn count_jobs(&self, status: &str) -> Result<i64, StoreError> {
         Ok(self.conn().query_row(
             "SELECT COUNT(*) FROM jobs WHERE status = ?1",
             [status],
@@ -511,12 +418,10 @@ impl Store {
         )?)
     }
 
-    /// Record progress of a running job.
-    #[allow(clippy::too_many_arguments)]
     /// Record a running job's progress: `loss_summary` always, the whole `loss_history` only when given
     /// (it grows with the run; the queue writes it at checkpoints, every few seconds and at the end).
     #[allow(clippy::too_many_arguments)]
-    pub fn update_progress(
+    fn update_progress(
         &self,
         id: &str,
         iteration: i64,
@@ -538,7 +443,7 @@ impl Store {
     }
 
     /// Move a running job to a terminal state.
-    pub fn finish_job(
+    fn finish_job(
         &self,
         id: &str,
         status: &str,
@@ -556,7 +461,7 @@ impl Store {
     }
 
     /// A running job interrupted by shutdown goes back to the queue (it resumes from its checkpoint).
-    pub fn requeue_job(&self, id: &str) -> Result<bool, StoreError> {
+    fn requeue_job(&self, id: &str) -> Result<bool, StoreError> {
         Ok(self.conn().execute(
             "UPDATE jobs SET status = 'queued' WHERE id = ?1 AND status = 'running'",
             [id],
@@ -565,7 +470,7 @@ impl Store {
 
     /// Cancel: a queued job is cancelled at once; a running one gets `cancel_requested` (its worker stops
     /// it). Returns the row after the change, or `None` for an unknown id.
-    pub fn request_cancel(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+    fn request_cancel(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
         let conn = self.conn();
         conn.execute(
             "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = ?2 WHERE id = ?1 AND status = 'queued'",
@@ -581,7 +486,7 @@ impl Store {
     }
 
     /// Delete a job's record if it has ended (a running one keeps its record until it stops).
-    pub fn delete_finished_job(&self, id: &str) -> Result<bool, StoreError> {
+    fn delete_finished_job(&self, id: &str) -> Result<bool, StoreError> {
         Ok(self.conn().execute(
             "DELETE FROM jobs WHERE id = ?1 AND status NOT IN ('queued', 'running')",
             [id],
@@ -591,7 +496,7 @@ impl Store {
     /// Start-up recovery after a crash or a kill: running jobs whose cancel was requested become
     /// cancelled; the other running jobs go back to the queue and resume from their last checkpoint.
     /// Queued jobs stay queued, terminal jobs stay as they are.
-    pub fn recover_jobs(&self) -> Result<Recovery, StoreError> {
+    fn recover_jobs(&self) -> Result<Recovery, StoreError> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
         let cancelled = tx.execute(
@@ -612,7 +517,7 @@ impl Store {
     // ---- correspondences ----
 
     /// Record a stored correspondence result and its owner.
-    pub fn insert_correspondence(&self, id: &str, tenant: &str) -> Result<(), StoreError> {
+    fn insert_correspondence(&self, id: &str, tenant: &str) -> Result<(), StoreError> {
         self.conn().execute(
             "INSERT OR REPLACE INTO correspondences (id, tenant, created_at) VALUES (?1, ?2, ?3)",
             params![id, tenant, now_rfc3339()],
@@ -622,7 +527,7 @@ impl Store {
 
     /// The owner of a stored correspondence (`None`: no record; results stored before owners were
     /// recorded belong to the unnamed tenant).
-    pub fn correspondence_owner(&self, id: &str) -> Result<Option<String>, StoreError> {
+    fn correspondence_owner(&self, id: &str) -> Result<Option<String>, StoreError> {
         Ok(self
             .conn()
             .query_row(
@@ -633,7 +538,7 @@ impl Store {
             .optional()?)
     }
 
-    pub fn delete_correspondence(&self, id: &str) -> Result<bool, StoreError> {
+    fn delete_correspondence(&self, id: &str) -> Result<bool, StoreError> {
         Ok(self
             .conn()
             .execute("DELETE FROM correspondences WHERE id = ?1", [id])?
@@ -644,7 +549,7 @@ impl Store {
 
     /// Meshes (not `preprocessing`) and correspondences created before `cutoff` (RFC 3339, as
     /// [`now_rfc3339`] writes it): what the retention sweeper removes.
-    pub fn expired(&self, cutoff: &str) -> Result<(Vec<String>, Vec<String>), StoreError> {
+    fn expired(&self, cutoff: &str) -> Result<(Vec<String>, Vec<String>), StoreError> {
         let conn = self.conn();
         let ids = |sql: &str| -> Result<Vec<String>, StoreError> {
             let mut st = conn.prepare(sql)?;
@@ -663,7 +568,7 @@ impl Store {
 
     // ---- models ----
 
-    pub fn insert_model(&self, row: &ModelRow) -> Result<bool, StoreError> {
+    fn insert_model(&self, row: &ModelRow) -> Result<bool, StoreError> {
         let n = self.conn().execute(
             "INSERT OR IGNORE INTO models (id, card, dir, source, job, is_default, created_at, tenant) VALUES (?1, ?2, ?3, ?4, ?5, 0, ?6, ?7)",
             params![row.id, row.card.to_string(), row.dir, row.source, row.job, row.created_at, row.tenant],
@@ -671,14 +576,14 @@ impl Store {
         Ok(n == 1)
     }
 
-    pub fn get_model(&self, id: &str) -> Result<Option<ModelRow>, StoreError> {
+    fn get_model(&self, id: &str) -> Result<Option<ModelRow>, StoreError> {
         Ok(self
             .conn()
             .query_row("SELECT * FROM models WHERE id = ?1", [id], model_from_row)
             .optional()?)
     }
 
-    pub fn default_model(&self) -> Result<Option<ModelRow>, StoreError> {
+    fn default_model(&self) -> Result<Option<ModelRow>, StoreError> {
         Ok(self
             .conn()
             .query_row(
@@ -689,7 +594,7 @@ impl Store {
             .optional()?)
     }
 
-    pub fn list_models(&self) -> Result<Vec<ModelRow>, StoreError> {
+    fn list_models(&self) -> Result<Vec<ModelRow>, StoreError> {
         let conn = self.conn();
         let mut st = conn.prepare("SELECT * FROM models ORDER BY created_at, id")?;
         let rows = st
@@ -699,7 +604,7 @@ impl Store {
     }
 
     /// Make `id` the default model (one transaction). `false` when the id is unknown.
-    pub fn set_default_model(&self, id: &str) -> Result<bool, StoreError> {
+    fn set_default_model(&self, id: &str) -> Result<bool, StoreError> {
         let mut conn = self.conn();
         let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
         let exists: Option<i64> = tx
@@ -718,7 +623,7 @@ impl Store {
     }
 
     /// Delete a model that is not the default. `Err` never; `Ok(DeleteModel::...)` says what happened.
-    pub fn delete_model(&self, id: &str) -> Result<DeleteModel, StoreError> {
+    fn delete_model(&self, id: &str) -> Result<DeleteModel, StoreError> {
         let conn = self.conn();
         let row = conn
             .query_row("SELECT * FROM models WHERE id = ?1", [id], model_from_row)
@@ -734,78 +639,9 @@ impl Store {
     }
 }
 
-/// A job to enqueue ([`Store::enqueue`]).
-#[derive(Clone, Copy, Debug)]
-pub struct NewJob<'a> {
-    pub id: &'a str,
-    pub kind: &'a str,
-    pub spec: &'a Value,
-    pub iterations: i64,
-    /// The tenant submitting it.
-    pub tenant: &'a str,
-    /// The model the job will publish under this name, if it names one.
-    pub model_name: Option<&'a str>,
-}
-
-/// What [`Store::enqueue`] did.
-#[derive(Debug, PartialEq)]
-pub enum Enqueued {
-    Queued(JobRow),
-    /// `max_queued` jobs are already waiting.
-    QueueFull,
-    /// The model name is taken (the reason).
-    NameTaken(String),
-}
-
-#[derive(Debug, PartialEq)]
-pub enum DeleteModel {
-    NotFound,
-    IsDefault,
-    Deleted(ModelRow),
-}
-
-/// The format recorded for a mesh's upload (detected or declared at upload time), as a reading hint.
-pub fn format_of(row: &MeshRow) -> Option<crate::mesh::io::Format> {
-    row.format
-        .as_deref()
-        .and_then(|f| serde_json::from_value(Value::String(f.into())).ok())
-}
-
-/// The current UTC time as RFC 3339 with milliseconds (`YYYY-MM-DDThh:mm:ss.sssZ`).
-pub fn now_rfc3339() -> String {
-    rfc3339(std::time::SystemTime::now())
-}
-
-/// `t` as RFC 3339 UTC with milliseconds, the format of every timestamp in the store (so that they
-/// compare as strings).
-pub fn rfc3339(t: std::time::SystemTime) -> String {
-    let d = t.duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    let secs = d.as_secs() as i64;
-    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
-    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let day = doy - (153 * mp + 2) / 5 + 1;
-    let month = if mp < 10 { mp + 3 } else { mp - 9 };
-    let year = yoe + era * 400 + if month <= 2 { 1 } else { 0 };
-    format!(
-        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{:03}Z",
-        rem / 3600,
-        (rem % 3600) / 60,
-        rem % 60,
-        d.subsec_millis()
-    )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use serde_json::json;
-    use std::sync::Arc;
 
     fn temp_db() -> (PathBuf, PathBuf) {
         let dir = std::env::temp_dir().join(format!("heatcorr-store-{}", uuid::Uuid::new_v4()));
@@ -817,152 +653,16 @@ mod tests {
     #[test]
     fn migrations_run_once_and_wal_is_on() {
         let (dir, db) = temp_db();
-        let s = Store::open(&db).unwrap();
+        let s = SqliteStore::open(&db).unwrap();
         assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len() as i64);
         drop(s);
-        let s = Store::open(&db).unwrap();
+        let s = SqliteStore::open(&db).unwrap();
         assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len() as i64);
         let mode: String = s
             .conn()
             .query_row("PRAGMA journal_mode", [], |r| r.get(0))
             .unwrap();
         assert_eq!(mode, "wal");
-        std::fs::remove_dir_all(dir).ok();
-    }
-
-    #[test]
-    fn claim_is_exclusive_across_connections() {
-        let (dir, db) = temp_db();
-        let s = Store::open(&db).unwrap();
-        for i in 0..40 {
-            s.enqueue_job(&format!("job-{i:02}"), "training", &json!({}), 1, 1000)
-                .unwrap()
-                .unwrap();
-        }
-        let claimed: Vec<String> = std::thread::scope(|sc| {
-            let hs: Vec<_> = (0..4)
-                .map(|_| {
-                    let db = db.clone();
-                    sc.spawn(move || {
-                        let s = Store::open(&db).unwrap();
-                        let mut mine = Vec::new();
-                        while let Some(j) = s.claim_job(&["training"]).unwrap() {
-                            mine.push(j.id);
-                        }
-                        mine
-                    })
-                })
-                .collect();
-            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
-        });
-        let mut sorted = claimed.clone();
-        sorted.sort();
-        sorted.dedup();
-        assert_eq!(sorted.len(), 40, "every job claimed exactly once");
-        assert_eq!(claimed.len(), 40);
-        assert_eq!(s.count_jobs("running").unwrap(), 40);
-        std::fs::remove_dir_all(dir).ok();
-    }
-
-    #[test]
-    fn queue_limit_cancel_and_recovery() {
-        let (dir, db) = temp_db();
-        let s = Arc::new(Store::open(&db).unwrap());
-        assert!(s
-            .enqueue_job("a", "training", &json!({}), 10, 2)
-            .unwrap()
-            .is_some());
-        assert!(s
-            .enqueue_job("b", "training", &json!({}), 10, 2)
-            .unwrap()
-            .is_some());
-        assert!(
-            s.enqueue_job("c", "training", &json!({}), 10, 2)
-                .unwrap()
-                .is_none(),
-            "429 beyond the limit"
-        );
-        assert!(s
-            .enqueue_job("c", "training", &json!({}), 10, 3)
-            .unwrap()
-            .is_some());
-        let a = s.claim_job(&["training"]).unwrap().unwrap();
-        assert_eq!(a.id, "a");
-        let b = s.claim_job(&["training"]).unwrap().unwrap();
-        assert_eq!(b.id, "b");
-        s.update_progress(
-            "a",
-            5,
-            Some(0.1),
-            Some(&json!([[5, 1.5]])),
-            &json!({"points": 1}),
-            Some(10.0),
-            Some(0.5),
-            Some("ckpt/a"),
-        )
-        .unwrap();
-        // b: cancel requested while running; c: cancelled while queued.
-        assert_eq!(s.request_cancel("b").unwrap().unwrap().status, "running");
-        assert_eq!(s.request_cancel("c").unwrap().unwrap().status, "cancelled");
-        assert!(s.request_cancel("zzz").unwrap().is_none());
-        // crash: reopen
-        drop(s);
-        let s = Store::open(&db).unwrap();
-        assert_eq!(
-            s.recover_jobs().unwrap(),
-            Recovery {
-                requeued: 1,
-                cancelled: 1
-            }
-        );
-        let a = s.get_job("a").unwrap().unwrap();
-        assert_eq!(
-            (a.status.as_str(), a.iteration, a.checkpoint.as_deref()),
-            ("queued", 5, Some("ckpt/a"))
-        );
-        assert_eq!(s.get_job("b").unwrap().unwrap().status, "cancelled");
-        assert_eq!(s.get_job("c").unwrap().unwrap().status, "cancelled");
-        let a = s.claim_job(&["training"]).unwrap().unwrap();
-        assert_eq!(a.attempts, 2);
-        assert!(s
-            .finish_job("a", "succeeded", Some("m1"), None, None)
-            .unwrap());
-        assert!(
-            !s.finish_job("a", "failed", None, None, Some("x")).unwrap(),
-            "terminal stays terminal"
-        );
-        std::fs::remove_dir_all(dir).ok();
-    }
-
-    #[test]
-    fn models_default_switch_and_delete_guard() {
-        let (dir, db) = temp_db();
-        let s = Store::open(&db).unwrap();
-        for id in ["m1", "m2"] {
-            let row = ModelRow {
-                id: id.into(),
-                card: json!({"name": id}),
-                dir: format!("models/{id}"),
-                source: "trained".into(),
-                job: None,
-                is_default: false,
-                created_at: now_rfc3339(),
-                tenant: String::new(),
-            };
-            assert!(s.insert_model(&row).unwrap());
-            assert!(!s.insert_model(&row).unwrap());
-        }
-        assert!(s.default_model().unwrap().is_none());
-        assert!(s.set_default_model("m1").unwrap());
-        assert!(!s.set_default_model("nope").unwrap());
-        assert_eq!(s.delete_model("m1").unwrap(), DeleteModel::IsDefault);
-        assert!(s.set_default_model("m2").unwrap());
-        assert_eq!(s.default_model().unwrap().unwrap().id, "m2");
-        assert!(matches!(
-            s.delete_model("m1").unwrap(),
-            DeleteModel::Deleted(_)
-        ));
-        assert_eq!(s.delete_model("m1").unwrap(), DeleteModel::NotFound);
         std::fs::remove_dir_all(dir).ok();
     }
 

@@ -1,0 +1,703 @@
+//! The PostgreSQL store (`HEATCORR_DATABASE_URL=postgres://...`): the same schema as SQLite's, in the
+//! same numbered migrations, run once however many processes start together (under an advisory
+//! lock). Jobs are claimed with `FOR UPDATE SKIP LOCKED`; the enqueue checks (the global queue limit,
+//! a model name in use) and the default-model switch run under transaction-scoped advisory locks, so
+//! that they hold across every process on the database.
+//!
+//! One connection, used by one call at a time (as SQLite's), made again after it breaks. The
+//! `postgres` client drives its own runtime, which may not run inside the service's: each call runs
+//! on a short-lived scoped thread.
+
+use super::{
+    now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
+    StoreError,
+};
+use postgres::{Client, NoTls, Row, Transaction};
+use serde_json::Value;
+use std::sync::Mutex;
+use std::time::Duration;
+
+/// Schema migrations, applied in order; `heatcorr_schema.version` holds how many have run. Version n
+/// here makes the same tables as version n of the SQLite migrations.
+const MIGRATIONS: &[&str] = &[
+    // 1: meshes, jobs, models
+    r#"
+    CREATE TABLE meshes (
+        id TEXT PRIMARY KEY,
+        content_hash TEXT NOT NULL,
+        params TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('preprocessing', 'ready', 'failed')),
+        format TEXT,
+        vertices BIGINT NOT NULL,
+        faces BIGINT NOT NULL,
+        bytes BIGINT NOT NULL,
+        warnings TEXT NOT NULL DEFAULT '[]',
+        report TEXT,
+        error TEXT,
+        created_at TEXT NOT NULL,
+        updated_at TEXT NOT NULL
+    );
+    CREATE TABLE jobs (
+        seq BIGSERIAL PRIMARY KEY,
+        id TEXT NOT NULL UNIQUE,
+        kind TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
+        spec TEXT NOT NULL,
+        iteration BIGINT NOT NULL DEFAULT 0,
+        iterations BIGINT NOT NULL DEFAULT 0,
+        t DOUBLE PRECISION,
+        loss_history TEXT NOT NULL DEFAULT '[]',
+        iterations_per_second DOUBLE PRECISION,
+        eta_seconds DOUBLE PRECISION,
+        model TEXT,
+        result TEXT,
+        error TEXT,
+        checkpoint TEXT,
+        cancel_requested BIGINT NOT NULL DEFAULT 0,
+        attempts BIGINT NOT NULL DEFAULT 0,
+        created_at TEXT NOT NULL,
+        started_at TEXT,
+        finished_at TEXT
+    );
+    CREATE INDEX jobs_status ON jobs (status, seq);
+    CREATE TABLE models (
+        id TEXT PRIMARY KEY,
+        card TEXT NOT NULL,
+        dir TEXT NOT NULL,
+        source TEXT NOT NULL,
+        job TEXT,
+        is_default BIGINT NOT NULL DEFAULT 0,
+        created_at TEXT NOT NULL
+    );
+    CREATE UNIQUE INDEX models_one_default ON models (is_default) WHERE is_default = 1;
+    "#,
+    // 2: owners, and a record of every stored correspondence
+    r#"
+    ALTER TABLE meshes ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+    ALTER TABLE jobs ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+    ALTER TABLE models ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
+    CREATE TABLE correspondences (
+        id TEXT PRIMARY KEY,
+        tenant TEXT NOT NULL DEFAULT '',
+        created_at TEXT NOT NULL
+    );
+    CREATE INDEX meshes_created ON meshes (created_at);
+    CREATE INDEX correspondences_created ON correspondences (created_at);
+    "#,
+    // 3: a bounded summary of a job's loss history
+    r#"
+    ALTER TABLE jobs ADD COLUMN loss_summary TEXT NOT NULL DEFAULT 'null';
+    "#,
+];
+
+/// Advisory lock keys (one 64-bit space per database): the migrations, the queue's enqueue checks,
+/// the default model.
+const LOCK_MIGRATE: i64 = 0x6865_6174_0001;
+const LOCK_ENQUEUE: i64 = 0x6865_6174_0002;
+const LOCK_DEFAULT_MODEL: i64 = 0x6865_6174_0003;
+
+/// The PostgreSQL implementation of [`MetaStore`].
+pub struct PgStore {
+    config: postgres::Config,
+    client: Mutex<Option<Client>>,
+}
+
+fn connect(config: &postgres::Config) -> Result<Client, StoreError> {
+    Ok(config.connect(NoTls)?)
+}
+
+fn json_col(r: &Row, name: &str) -> Result<Value, StoreError> {
+    let s: String = r.try_get(name)?;
+    serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(format!("{name}: {e}")))
+}
+
+fn opt_json_col(r: &Row, name: &str) -> Result<Option<Value>, StoreError> {
+    let s: Option<String> = r.try_get(name)?;
+    s.map(|s| serde_json::from_str(&s))
+        .transpose()
+        .map_err(|e| StoreError::Corrupt(format!("{name}: {e}")))
+}
+
+fn mesh_from_row(r: &Row) -> Result<MeshRow, StoreError> {
+    Ok(MeshRow {
+        id: r.try_get("id")?,
+        content_hash: r.try_get("content_hash")?,
+        params: json_col(r, "params")?,
+        status: r.try_get("status")?,
+        format: r.try_get("format")?,
+        vertices: r.try_get("vertices")?,
+        faces: r.try_get("faces")?,
+        bytes: r.try_get("bytes")?,
+        warnings: json_col(r, "warnings")?,
+        report: opt_json_col(r, "report")?,
+        error: r.try_get("error")?,
+        created_at: r.try_get("created_at")?,
+        updated_at: r.try_get("updated_at")?,
+        tenant: r.try_get("tenant")?,
+    })
+}
+
+fn job_from_row(r: &Row) -> Result<JobRow, StoreError> {
+    Ok(JobRow {
+        seq: r.try_get("seq")?,
+        id: r.try_get("id")?,
+        kind: r.try_get("kind")?,
+        status: r.try_get("status")?,
+        spec: json_col(r, "spec")?,
+        iteration: r.try_get("iteration")?,
+        iterations: r.try_get("iterations")?,
+        t: r.try_get("t")?,
+        loss_history: json_col(r, "loss_history")?,
+        loss_summary: json_col(r, "loss_summary")?,
+        iterations_per_second: r.try_get("iterations_per_second")?,
+        eta_seconds: r.try_get("eta_seconds")?,
+        model: r.try_get("model")?,
+        result: opt_json_col(r, "result")?,
+        error: r.try_get("error")?,
+        checkpoint: r.try_get("checkpoint")?,
+        cancel_requested: r.try_get::<_, i64>("cancel_requested")? != 0,
+        attempts: r.try_get("attempts")?,
+        created_at: r.try_get("created_at")?,
+        started_at: r.try_get("started_at")?,
+        finished_at: r.try_get("finished_at")?,
+        tenant: r.try_get("tenant")?,
+    })
+}
+
+fn model_from_row(r: &Row) -> Result<ModelRow, StoreError> {
+    Ok(ModelRow {
+        id: r.try_get("id")?,
+        card: json_col(r, "card")?,
+        dir: r.try_get("dir")?,
+        source: r.try_get("source")?,
+        job: r.try_get("job")?,
+        is_default: r.try_get::<_, i64>("is_default")? != 0,
+        created_at: r.try_get("created_at")?,
+        tenant: r.try_get("tenant")?,
+    })
+}
+
+/// The rows of `query`, each mapped by `f`.
+fn rows<T>(
+    c: &mut impl postgres::GenericClient,
+    query: &str,
+    params: &[&(dyn postgres::types::ToSql + Sync)],
+    f: fn(&Row) -> Result<T, StoreError>,
+) -> Result<Vec<T>, StoreError> {
+    c.query(query, params)?.iter().map(f).collect()
+}
+
+/// The row of `query`, if any, mapped by `f`.
+fn row<T>(
+    c: &mut impl postgres::GenericClient,
+    query: &str,
+    params: &[&(dyn postgres::types::ToSql + Sync)],
+    f: fn(&Row) -> Result<T, StoreError>,
+) -> Result<Option<T>, StoreError> {
+    c.query_opt(query, params)?.as_ref().map(f).transpose()
+}
+
+impl PgStore {
+    /// Connects to `url` (`postgres://user:password@host:port/database`; a connect timeout of 10 s
+    /// unless the URL sets one) and runs the pending migrations under an advisory lock.
+    pub fn open(url: &str) -> Result<PgStore, StoreError> {
+        let mut config: postgres::Config = url
+            .parse()
+            .map_err(|e| StoreError::Unavailable(format!("database URL: {e}")))?;
+        if config.get_connect_timeout().is_none() {
+            config.connect_timeout(Duration::from_secs(10));
+        }
+        config.application_name("heatcorr");
+        let store = PgStore {
+            config,
+            client: Mutex::new(None),
+        };
+        store.with(|c| {
+            c.batch_execute(&format!("SELECT pg_advisory_lock({LOCK_MIGRATE})"))?;
+            let migrated = migrate(c);
+            c.batch_execute(&format!("SELECT pg_advisory_unlock({LOCK_MIGRATE})"))?;
+            migrated
+        })?;
+        Ok(store)
+    }
+
+    /// Runs `f` with the connection (made first if there is none or it broke) on a scoped thread.
+    fn with<T: Send>(
+        &self,
+        f: impl FnOnce(&mut Client) -> Result<T, StoreError> + Send,
+    ) -> Result<T, StoreError> {
+        let mut guard = self.client.lock().unwrap_or_else(|p| p.into_inner());
+        let slot: &mut Option<Client> = &mut guard;
+        let config = &self.config;
+        std::thread::scope(|s| {
+            s.spawn(move || {
+                if slot.as_ref().is_none_or(|c| c.is_closed()) {
+                    *slot = None;
+                    *slot = Some(connect(config)?);
+                }
+                let client = slot.as_mut().expect("connected above");
+                let out = f(client);
+                if client.is_closed() {
+                    *slot = None;
+                }
+                out
+            })
+            .join()
+            .unwrap_or_else(|_| Err(StoreError::Unavailable("a database call panicked".into())))
+        })
+    }
+
+    /// Runs `f` in one transaction (committed when `f` returns `Ok`, rolled back otherwise).
+    fn transaction<T: Send>(
+        &self,
+        f: impl FnOnce(&mut Transaction) -> Result<T, StoreError> + Send,
+    ) -> Result<T, StoreError> {
+        self.with(|c| {
+            let mut tx = c.transaction()?;
+            let out = f(&mut tx)?;
+            tx.commit()?;
+            Ok(out)
+        })
+    }
+}
+
+/// Applies the migrations not yet run (the caller holds the migration lock).
+fn migrate(c: &mut Client) -> Result<(), StoreError> {
+    c.batch_execute(
+        "CREATE TABLE IF NOT EXISTS heatcorr_schema (version BIGINT NOT NULL);
+         INSERT INTO heatcorr_schema (version) SELECT 0 WHERE NOT EXISTS (SELECT 1 FROM heatcorr_schema);",
+    )?;
+    let version: i64 = c
+        .query_one("SELECT version FROM heatcorr_schema", &[])?
+        .try_get(0)?;
+    if version as usize > MIGRATIONS.len() {
+        return Err(StoreError::Corrupt(format!(
+            "database schema version {version} is newer than this build ({})",
+            MIGRATIONS.len()
+        )));
+    }
+    for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
+        let mut tx = c.transaction()?;
+        tx.batch_execute(sql)?;
+        tx.execute(
+            "UPDATE heatcorr_schema SET version = $1",
+            &[&(i as i64 + 1)],
+        )?;
+        tx.commit()?;
+    }
+    Ok(())
+}
+
+impl MetaStore for PgStore {
+    fn schema_version(&self) -> Result<i64, StoreError> {
+        self.with(|c| {
+            Ok(c.query_one("SELECT version FROM heatcorr_schema", &[])?
+                .try_get(0)?)
+        })
+    }
+
+    fn ping(&self) -> Result<(), StoreError> {
+        self.with(|c| {
+            c.batch_execute("SELECT 1")?;
+            Ok(())
+        })
+    }
+
+    fn insert_mesh_if_absent(&self, m: &MeshRow) -> Result<(MeshRow, bool), StoreError> {
+        let (params, warnings) = (m.params.to_string(), m.warnings.to_string());
+        let report = m.report.as_ref().map(|v| v.to_string());
+        self.with(|c| {
+            let n = c.execute(
+                "INSERT INTO meshes (id, content_hash, params, status, format, vertices, faces, bytes, warnings, report, error, created_at, updated_at, tenant)
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $12, $13) ON CONFLICT (id) DO NOTHING",
+                &[&m.id, &m.content_hash, &params, &m.status, &m.format, &m.vertices, &m.faces,
+                  &m.bytes, &warnings, &report, &m.error, &m.created_at, &m.tenant],
+            )?;
+            let current = row(c, "SELECT * FROM meshes WHERE id = $1", &[&m.id], mesh_from_row)?
+                .ok_or_else(|| StoreError::Corrupt(format!("mesh {} vanished", m.id)))?;
+            Ok((current, n == 1))
+        })
+    }
+
+    fn get_mesh(&self, id: &str) -> Result<Option<MeshRow>, StoreError> {
+        self.with(|c| {
+            row(
+                c,
+                "SELECT * FROM meshes WHERE id = $1",
+                &[&id],
+                mesh_from_row,
+            )
+        })
+    }
+
+    fn list_meshes(&self) -> Result<Vec<MeshRow>, StoreError> {
+        self.with(|c| {
+            rows(
+                c,
+                "SELECT * FROM meshes ORDER BY created_at, id",
+                &[],
+                mesh_from_row,
+            )
+        })
+    }
+
+    fn meshes_with_status(&self, status: &str) -> Result<Vec<MeshRow>, StoreError> {
+        self.with(|c| {
+            rows(
+                c,
+                "SELECT * FROM meshes WHERE status = $1 ORDER BY created_at, id",
+                &[&status],
+                mesh_from_row,
+            )
+        })
+    }
+
+    fn finish_mesh(
+        &self,
+        id: &str,
+        result: Result<(Value, Value), String>,
+    ) -> Result<bool, StoreError> {
+        let now = now_rfc3339();
+        self.with(|c| {
+            let n = match &result {
+                Ok((warnings, report)) => c.execute(
+                    "UPDATE meshes SET status = 'ready', warnings = $2, report = $3, error = NULL, updated_at = $4 WHERE id = $1 AND status = 'preprocessing'",
+                    &[&id, &warnings.to_string(), &report.to_string(), &now],
+                )?,
+                Err(reason) => c.execute(
+                    "UPDATE meshes SET status = 'failed', error = $2, updated_at = $3 WHERE id = $1 AND status = 'preprocessing'",
+                    &[&id, reason, &now],
+                )?,
+            };
+            Ok(n == 1)
+        })
+    }
+
+    fn retry_mesh(&self, id: &str) -> Result<bool, StoreError> {
+        let now = now_rfc3339();
+        self.with(|c| {
+            Ok(c.execute(
+                "UPDATE meshes SET status = 'preprocessing', error = NULL, updated_at = $2 WHERE id = $1 AND status = 'failed'",
+                &[&id, &now],
+            )? == 1)
+        })
+    }
+
+    fn delete_mesh(&self, id: &str) -> Result<bool, StoreError> {
+        self.with(|c| Ok(c.execute("DELETE FROM meshes WHERE id = $1", &[&id])? == 1))
+    }
+
+    fn enqueue(&self, job: &NewJob, max_queued: usize) -> Result<Enqueued, StoreError> {
+        let NewJob {
+            id,
+            kind,
+            spec,
+            iterations,
+            tenant,
+            model_name,
+        } = *job;
+        let spec = spec.to_string();
+        let now = now_rfc3339();
+        self.transaction(|tx| {
+            // every enqueue on the database, one at a time: the limit and the names are global
+            tx.batch_execute(&format!("SELECT pg_advisory_xact_lock({LOCK_ENQUEUE})"))?;
+            if let Some(name) = model_name {
+                if tx
+                    .query_opt("SELECT 1 FROM models WHERE id = $1", &[&name])?
+                    .is_some()
+                {
+                    return Ok(Enqueued::NameTaken(format!(
+                        "a model named '{name}' already exists"
+                    )));
+                }
+                let holder = tx.query_opt(
+                    "SELECT id FROM jobs WHERE status IN ('queued', 'running') AND (spec::jsonb ->> 'name') = $1",
+                    &[&name],
+                )?;
+                if let Some(r) = holder {
+                    let job: String = r.try_get(0)?;
+                    return Ok(Enqueued::NameTaken(format!(
+                        "job '{job}' will already publish a model named '{name}'"
+                    )));
+                }
+            }
+            let queued: i64 = tx
+                .query_one("SELECT COUNT(*) FROM jobs WHERE status = 'queued'", &[])?
+                .try_get(0)?;
+            if queued as usize >= max_queued {
+                return Ok(Enqueued::QueueFull);
+            }
+            let r = tx.query_one(
+                "INSERT INTO jobs (id, kind, status, spec, iterations, created_at, tenant) VALUES ($1, $2, 'queued', $3, $4, $5, $6) RETURNING *",
+                &[&id, &kind, &spec, &iterations, &now, &tenant],
+            )?;
+            Ok(Enqueued::Queued(job_from_row(&r)?))
+        })
+    }
+
+    fn claim_job(&self, kinds: &[&str]) -> Result<Option<JobRow>, StoreError> {
+        let now = now_rfc3339();
+        self.with(|c| {
+            row(
+                c,
+                "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, $1)
+                 WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' AND kind = ANY($2)
+                              ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED)
+                 RETURNING *",
+                &[&now, &kinds],
+                job_from_row,
+            )
+        })
+    }
+
+    fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        self.with(|c| row(c, "SELECT * FROM jobs WHERE id = $1", &[&id], job_from_row))
+    }
+
+    fn list_jobs(&self, kind: &str) -> Result<Vec<JobRow>, StoreError> {
+        self.with(|c| {
+            rows(
+                c,
+                "SELECT * FROM jobs WHERE kind = $1 ORDER BY seq",
+                &[&kind],
+                job_from_row,
+            )
+        })
+    }
+
+    fn count_jobs(&self, status: &str) -> Result<i64, StoreError> {
+        self.with(|c| {
+            Ok(
+                c.query_one("SELECT COUNT(*) FROM jobs WHERE status = $1", &[&status])?
+                    .try_get(0)?,
+            )
+        })
+    }
+
+    fn update_progress(
+        &self,
+        id: &str,
+        iteration: i64,
+        t: Option<f64>,
+        loss_history: Option<&Value>,
+        loss_summary: &Value,
+        iterations_per_second: Option<f64>,
+        eta_seconds: Option<f64>,
+        checkpoint: Option<&str>,
+    ) -> Result<(), StoreError> {
+        let history = loss_history.map(|h| h.to_string());
+        let summary = loss_summary.to_string();
+        self.with(|c| {
+            c.execute(
+                "UPDATE jobs SET iteration = $2, t = $3, loss_history = COALESCE($4, loss_history), loss_summary = $5,
+                     iterations_per_second = $6, eta_seconds = $7, checkpoint = COALESCE($8, checkpoint)
+                 WHERE id = $1 AND status = 'running'",
+                &[&id, &iteration, &t, &history, &summary, &iterations_per_second, &eta_seconds, &checkpoint],
+            )?;
+            Ok(())
+        })
+    }
+
+    fn finish_job(
+        &self,
+        id: &str,
+        status: &str,
+        model: Option<&str>,
+        result: Option<&Value>,
+        error: Option<&str>,
+    ) -> Result<bool, StoreError> {
+        let result = result.map(|v| v.to_string());
+        let now = now_rfc3339();
+        self.with(|c| {
+            let n = c.execute(
+                "UPDATE jobs SET status = $2, model = COALESCE($3, model), result = COALESCE($4, result), error = $5,
+                     eta_seconds = CASE WHEN $2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = $6
+                 WHERE id = $1 AND status = 'running'",
+                &[&id, &status, &model, &result, &error, &now],
+            )?;
+            Ok(n == 1)
+        })
+    }
+
+    fn requeue_job(&self, id: &str) -> Result<bool, StoreError> {
+        self.with(|c| {
+            Ok(c.execute(
+                "UPDATE jobs SET status = 'queued' WHERE id = $1 AND status = 'running'",
+                &[&id],
+            )? == 1)
+        })
+    }
+
+    fn request_cancel(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
+        let now = now_rfc3339();
+        self.transaction(|tx| {
+            tx.execute(
+                "UPDATE jobs SET status = 'cancelled', cancel_requested = 1, finished_at = $2 WHERE id = $1 AND status = 'queued'",
+                &[&id, &now],
+            )?;
+            tx.execute(
+                "UPDATE jobs SET cancel_requested = 1 WHERE id = $1 AND status = 'running'",
+                &[&id],
+            )?;
+            row(tx, "SELECT * FROM jobs WHERE id = $1", &[&id], job_from_row)
+        })
+    }
+
+    fn delete_finished_job(&self, id: &str) -> Result<bool, StoreError> {
+        self.with(|c| {
+            Ok(c.execute(
+                "DELETE FROM jobs WHERE id = $1 AND status NOT IN ('queued', 'running')",
+                &[&id],
+            )? == 1)
+        })
+    }
+
+    fn recover_jobs(&self) -> Result<Recovery, StoreError> {
+        let now = now_rfc3339();
+        self.transaction(|tx| {
+            let cancelled = tx.execute(
+                "UPDATE jobs SET status = 'cancelled', finished_at = $1 WHERE status = 'running' AND cancel_requested = 1",
+                &[&now],
+            )?;
+            let requeued = tx.execute(
+                "UPDATE jobs SET status = 'queued' WHERE status = 'running'",
+                &[],
+            )?;
+            Ok(Recovery {
+                requeued: requeued as usize,
+                cancelled: cancelled as usize,
+            })
+        })
+    }
+
+    fn insert_correspondence(&self, id: &str, tenant: &str) -> Result<(), StoreError> {
+        let now = now_rfc3339();
+        self.with(|c| {
+            c.execute(
+                "INSERT INTO correspondences (id, tenant, created_at) VALUES ($1, $2, $3)
+                 ON CONFLICT (id) DO UPDATE SET tenant = EXCLUDED.tenant, created_at = EXCLUDED.created_at",
+                &[&id, &tenant, &now],
+            )?;
+            Ok(())
+        })
+    }
+
+    fn correspondence_owner(&self, id: &str) -> Result<Option<String>, StoreError> {
+        self.with(|c| {
+            Ok(
+                c.query_opt("SELECT tenant FROM correspondences WHERE id = $1", &[&id])?
+                    .map(|r| r.try_get(0))
+                    .transpose()?,
+            )
+        })
+    }
+
+    fn delete_correspondence(&self, id: &str) -> Result<bool, StoreError> {
+        self.with(|c| Ok(c.execute("DELETE FROM correspondences WHERE id = $1", &[&id])? == 1))
+    }
+
+    fn expired(&self, cutoff: &str) -> Result<(Vec<String>, Vec<String>), StoreError> {
+        self.with(|c| {
+            let ids = |c: &mut Client, sql: &str| -> Result<Vec<String>, StoreError> {
+                c.query(sql, &[&cutoff])?
+                    .iter()
+                    .map(|r| Ok(r.try_get(0)?))
+                    .collect()
+            };
+            let meshes = ids(
+                c,
+                "SELECT id FROM meshes WHERE created_at < $1 AND status <> 'preprocessing' ORDER BY created_at",
+            )?;
+            let correspondences = ids(
+                c,
+                "SELECT id FROM correspondences WHERE created_at < $1 ORDER BY created_at",
+            )?;
+            Ok((meshes, correspondences))
+        })
+    }
+
+    fn insert_model(&self, m: &ModelRow) -> Result<bool, StoreError> {
+        let card = m.card.to_string();
+        self.with(|c| {
+            Ok(c.execute(
+                "INSERT INTO models (id, card, dir, source, job, is_default, created_at, tenant) VALUES ($1, $2, $3, $4, $5, 0, $6, $7)
+                 ON CONFLICT (id) DO NOTHING",
+                &[&m.id, &card, &m.dir, &m.source, &m.job, &m.created_at, &m.tenant],
+            )? == 1)
+        })
+    }
+
+    fn get_model(&self, id: &str) -> Result<Option<ModelRow>, StoreError> {
+        self.with(|c| {
+            row(
+                c,
+                "SELECT * FROM models WHERE id = $1",
+                &[&id],
+                model_from_row,
+            )
+        })
+    }
+
+    fn default_model(&self) -> Result<Option<ModelRow>, StoreError> {
+        self.with(|c| {
+            row(
+                c,
+                "SELECT * FROM models WHERE is_default = 1",
+                &[],
+                model_from_row,
+            )
+        })
+    }
+
+    fn list_models(&self) -> Result<Vec<ModelRow>, StoreError> {
+        self.with(|c| {
+            rows(
+                c,
+                "SELECT * FROM models ORDER BY created_at, id",
+                &[],
+                model_from_row,
+            )
+        })
+    }
+
+    fn set_default_model(&self, id: &str) -> Result<bool, StoreError> {
+        self.transaction(|tx| {
+            tx.batch_execute(&format!(
+                "SELECT pg_advisory_xact_lock({LOCK_DEFAULT_MODEL})"
+            ))?;
+            if tx
+                .query_opt("SELECT 1 FROM models WHERE id = $1", &[&id])?
+                .is_none()
+            {
+                return Ok(false);
+            }
+            tx.execute(
+                "UPDATE models SET is_default = 0 WHERE is_default = 1 AND id <> $1",
+                &[&id],
+            )?;
+            tx.execute("UPDATE models SET is_default = 1 WHERE id = $1", &[&id])?;
+            Ok(true)
+        })
+    }
+
+    fn delete_model(&self, id: &str) -> Result<DeleteModel, StoreError> {
+        self.transaction(|tx| {
+            match row(
+                tx,
+                "SELECT * FROM models WHERE id = $1 FOR UPDATE",
+                &[&id],
+                model_from_row,
+            )? {
+                None => Ok(DeleteModel::NotFound),
+                Some(r) if r.is_default => Ok(DeleteModel::IsDefault),
+                Some(r) => {
+                    tx.execute(
+                        "DELETE FROM models WHERE id = $1 AND is_default = 0",
+                        &[&id],
+                    )?;
+                    Ok(DeleteModel::Deleted(r))
+                }
+            }
+        })
+    }
+}

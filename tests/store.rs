@@ -1,0 +1,549 @@
+//! The metadata store's contract, held by both implementations: embedded SQLite and PostgreSQL (a
+//! real server, `common::postgres`). Every test runs on each backend; what must hold across
+//! processes (one claim per job, the global queue limit, a model name used once, migrations run once)
+//! is tested with several connections at once.
+
+use heatcorr::service::store::{
+    self, now_rfc3339, DeleteModel, Enqueued, MeshRow, ModelRow, NewJob, Recovery, SqliteStore,
+    Store,
+};
+use serde_json::json;
+use std::sync::Arc;
+
+use crate::common::postgres;
+
+/// A fresh database of one backend, and how to open another connection to it.
+struct Backend {
+    name: &'static str,
+    open: Box<dyn Fn() -> Arc<Store> + Send + Sync>,
+    _dir: Option<Dir>,
+}
+
+struct Dir(std::path::PathBuf);
+impl Drop for Dir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A fresh SQLite database and a fresh PostgreSQL database (when PostgreSQL is installed; a
+/// visible skip of that backend otherwise, a failure under CI=true).
+fn backends(tag: &str) -> Vec<Backend> {
+    let dir = std::env::temp_dir().join(format!(
+        "heatcorr-store-{tag}-{}-{}",
+        std::process::id(),
+        uuid::Uuid::new_v4()
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    let db = dir.join("heatcorr.sqlite3");
+    let mut out = vec![Backend {
+        name: "sqlite",
+        open: Box::new(move || Arc::new(SqliteStore::open(&db).unwrap()) as Arc<Store>),
+        _dir: Some(Dir(dir)),
+    }];
+    if let Some(pg) = postgres() {
+        let url = pg.database(tag);
+        out.push(Backend {
+            name: "postgres",
+            open: Box::new(move || {
+                store::open(Some(&url), std::path::Path::new("unused")).unwrap()
+            }),
+            _dir: None,
+        });
+    }
+    out
+}
+
+fn mesh(id: &str, created_at: &str) -> MeshRow {
+    MeshRow {
+        id: id.into(),
+        content_hash: format!("hash-{id}"),
+        params: json!({"k": 30}),
+        status: "preprocessing".into(),
+        format: Some("off".into()),
+        vertices: 642,
+        faces: 1280,
+        bytes: 1000,
+        warnings: json!([]),
+        report: None,
+        error: None,
+        created_at: created_at.into(),
+        updated_at: created_at.into(),
+        tenant: "t1".into(),
+    }
+}
+
+#[test]
+fn both_backends_run_the_same_migrations_once() {
+    for b in backends("migrations") {
+        let first = (b.open)();
+        let v = first.schema_version().unwrap();
+        assert_eq!(v, 3, "{}", b.name);
+        // several processes starting at once migrate once and all come up
+        let versions: Vec<i64> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..4)
+                .map(|_| s.spawn(|| (b.open)().schema_version().unwrap()))
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert_eq!(versions, vec![3; 4], "{}", b.name);
+        first.ping().unwrap();
+    }
+}
+
+#[test]
+fn migrations_run_once_when_many_open_a_new_database_together() {
+    for b in backends("concurrent_migrate") {
+        let versions: Vec<i64> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..6)
+                .map(|_| s.spawn(|| (b.open)().schema_version().unwrap()))
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert_eq!(versions, vec![3; 6], "{}", b.name);
+    }
+}
+
+#[test]
+fn meshes_and_correspondences_behave_alike() {
+    for b in backends("meshes") {
+        let s = (b.open)();
+        let a = mesh("a", "2026-01-01T00:00:00.000Z");
+        let (row, new) = s.insert_mesh_if_absent(&a).unwrap();
+        assert!(new, "{}", b.name);
+        assert_eq!(row, a, "{}", b.name);
+        let (_, again) = s.insert_mesh_if_absent(&a).unwrap();
+        assert!(!again, "{}", b.name);
+        s.insert_mesh_if_absent(&mesh("b", "2026-01-02T00:00:00.000Z"))
+            .unwrap();
+        let ids: Vec<String> = s.list_meshes().unwrap().into_iter().map(|m| m.id).collect();
+        assert_eq!(ids, ["a", "b"], "{}", b.name);
+        assert!(s
+            .finish_mesh("a", Ok((json!(["w"]), json!({"ms": 1}))))
+            .unwrap());
+        assert!(
+            !s.finish_mesh("a", Err("late".into())).unwrap(),
+            "{}",
+            b.name
+        );
+        let got = s.get_mesh("a").unwrap().unwrap();
+        assert_eq!(
+            (got.status.as_str(), got.report, got.warnings),
+            ("ready", Some(json!({"ms": 1})), json!(["w"])),
+            "{}",
+            b.name
+        );
+        assert!(s.finish_mesh("b", Err("bad mesh".into())).unwrap());
+        assert!(s.retry_mesh("b").unwrap());
+        assert!(!s.retry_mesh("b").unwrap(), "{}", b.name);
+        assert_eq!(s.meshes_with_status("preprocessing").unwrap().len(), 1);
+        s.insert_correspondence("c1", "t1").unwrap();
+        s.insert_correspondence("c1", "t2").unwrap();
+        assert_eq!(s.correspondence_owner("c1").unwrap().as_deref(), Some("t2"));
+        assert_eq!(s.correspondence_owner("zz").unwrap(), None);
+        // retention: `b` is preprocessing again (kept), `a` is old, c1 is new
+        let (meshes, corrs) = s.expired("2026-06-01T00:00:00.000Z").unwrap();
+        assert_eq!(
+            (meshes, corrs),
+            (vec!["a".to_string()], vec![]),
+            "{}",
+            b.name
+        );
+        assert!(s.delete_correspondence("c1").unwrap());
+        assert!(s.delete_mesh("a").unwrap());
+        assert!(!s.delete_mesh("a").unwrap());
+        assert!(s.get_mesh("a").unwrap().is_none(), "{}", b.name);
+    }
+}
+
+#[test]
+fn claim_is_exclusive_across_connections() {
+    for b in backends("claim") {
+        let s = (b.open)();
+        for i in 0..40 {
+            s.enqueue_job(&format!("job-{i:02}"), "training", &json!({}), 1, 1000)
+                .unwrap()
+                .unwrap();
+        }
+        let claimed: Vec<String> = std::thread::scope(|sc| {
+            let hs: Vec<_> = (0..4)
+                .map(|_| {
+                    sc.spawn(|| {
+                        let s = (b.open)();
+                        let mut mine = Vec::new();
+                        while let Some(j) = s.claim_job(&["training"]).unwrap() {
+                            mine.push(j.id);
+                        }
+                        mine
+                    })
+                })
+                .collect();
+            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
+        });
+        let mut sorted = claimed.clone();
+        sorted.sort();
+        sorted.dedup();
+        assert_eq!(
+            sorted.len(),
+            40,
+            "{}: every job claimed exactly once",
+            b.name
+        );
+        assert_eq!(claimed.len(), 40, "{}", b.name);
+        assert_eq!(s.count_jobs("running").unwrap(), 40);
+        assert!(s.claim_job(&["other"]).unwrap().is_none());
+    }
+}
+
+#[test]
+fn the_queue_limit_and_model_names_hold_across_connections() {
+    for b in backends("limit") {
+        // 12 submissions at once through 4 connections, room for 5
+        let results: Vec<Enqueued> = std::thread::scope(|sc| {
+            let hs: Vec<_> = (0..4)
+                .map(|t| {
+                    let b = &b;
+                    sc.spawn(move || {
+                        let s = (b.open)();
+                        (0..3)
+                            .map(|i| {
+                                let id = format!("j{t}-{i}");
+                                let spec = json!({});
+                                let job = NewJob {
+                                    id: &id,
+                                    kind: "training",
+                                    spec: &spec,
+                                    iterations: 1,
+                                    tenant: "",
+                                    model_name: None,
+                                };
+                                s.enqueue(&job, 5).unwrap()
+                            })
+                            .collect::<Vec<_>>()
+                    })
+                })
+                .collect();
+            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
+        });
+        let queued = results
+            .iter()
+            .filter(|r| matches!(r, Enqueued::Queued(_)))
+            .count();
+        assert_eq!(queued, 5, "{}: {results:?}", b.name);
+        assert_eq!((b.open)().count_jobs("queued").unwrap(), 5);
+
+        // one model name, claimed by 6 submissions at once: one is accepted
+        let names: Vec<Enqueued> = std::thread::scope(|sc| {
+            let hs: Vec<_> = (0..6)
+                .map(|t| {
+                    let b = &b;
+                    sc.spawn(move || {
+                        let s = (b.open)();
+                        let id = format!("named-{t}");
+                        let spec = json!({"name": "body-v2"});
+                        let job = NewJob {
+                            id: &id,
+                            kind: "training",
+                            spec: &spec,
+                            iterations: 1,
+                            tenant: "",
+                            model_name: Some("body-v2"),
+                        };
+                        s.enqueue(&job, 100).unwrap()
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let accepted = names
+            .iter()
+            .filter(|r| matches!(r, Enqueued::Queued(_)))
+            .count();
+        let taken = names
+            .iter()
+            .filter(|r| matches!(r, Enqueued::NameTaken(_)))
+            .count();
+        assert_eq!((accepted, taken), (1, 5), "{}: {names:?}", b.name);
+    }
+}
+
+#[test]
+fn queue_limit_cancel_and_recovery() {
+    for b in backends("recovery") {
+        let s = (b.open)();
+        assert!(s
+            .enqueue_job("a", "training", &json!({}), 10, 2)
+            .unwrap()
+            .is_some());
+        assert!(s
+            .enqueue_job("b", "training", &json!({}), 10, 2)
+            .unwrap()
+            .is_some());
+        assert!(
+            s.enqueue_job("c", "training", &json!({}), 10, 2)
+                .unwrap()
+                .is_none(),
+            "{}: 429 beyond the limit",
+            b.name
+        );
+        assert!(s
+            .enqueue_job("c", "training", &json!({}), 10, 3)
+            .unwrap()
+            .is_some());
+        let a = s.claim_job(&["training"]).unwrap().unwrap();
+        assert_eq!(a.id, "a");
+        let bj = s.claim_job(&["training"]).unwrap().unwrap();
+        assert_eq!(bj.id, "b");
+        s.update_progress(
+            "a",
+            5,
+            Some(0.1),
+            Some(&json!([[5, 1.5]])),
+            &json!({"points": 1}),
+            Some(10.0),
+            Some(0.5),
+            Some("ckpt/a"),
+        )
+        .unwrap();
+        // b: cancel requested while running; c: cancelled while queued.
+        assert_eq!(s.request_cancel("b").unwrap().unwrap().status, "running");
+        assert_eq!(s.request_cancel("c").unwrap().unwrap().status, "cancelled");
+        assert!(s.request_cancel("zzz").unwrap().is_none());
+        // crash: reopen
+        drop(s);
+        let s = (b.open)();
+        assert_eq!(
+            s.recover_jobs().unwrap(),
+            Recovery {
+                requeued: 1,
+                cancelled: 1
+            },
+            "{}",
+            b.name
+        );
+        let a = s.get_job("a").unwrap().unwrap();
+        assert_eq!(
+            (a.status.as_str(), a.iteration, a.checkpoint.as_deref()),
+            ("queued", 5, Some("ckpt/a")),
+            "{}",
+            b.name
+        );
+        assert_eq!(a.loss_history, json!([[5, 1.5]]));
+        assert_eq!(a.t, Some(0.1));
+        assert_eq!(s.get_job("b").unwrap().unwrap().status, "cancelled");
+        assert_eq!(s.get_job("c").unwrap().unwrap().status, "cancelled");
+        let a = s.claim_job(&["training"]).unwrap().unwrap();
+        assert_eq!(a.attempts, 2, "{}", b.name);
+        assert!(s
+            .finish_job("a", "succeeded", Some("m1"), Some(&json!({"ok": 1})), None)
+            .unwrap());
+        assert!(
+            !s.finish_job("a", "failed", None, None, Some("x")).unwrap(),
+            "{}: terminal stays terminal",
+            b.name
+        );
+        let a = s.get_job("a").unwrap().unwrap();
+        assert_eq!(
+            (a.model.as_deref(), a.result, a.eta_seconds),
+            (Some("m1"), Some(json!({"ok": 1})), Some(0.0)),
+            "{}",
+            b.name
+        );
+        let ids: Vec<String> = s
+            .list_jobs("training")
+            .unwrap()
+            .into_iter()
+            .map(|j| j.id)
+            .collect();
+        assert_eq!(ids, ["a", "b", "c"], "{}", b.name);
+        assert!(s.delete_finished_job("a").unwrap());
+        assert!(s.get_job("a").unwrap().is_none());
+    }
+}
+
+#[test]
+fn models_default_switch_and_delete_guard() {
+    for b in backends("models") {
+        let s = (b.open)();
+        for id in ["m1", "m2"] {
+            let row = ModelRow {
+                id: id.into(),
+                card: json!({"name": id}),
+                dir: format!("models/{id}"),
+                source: "trained".into(),
+                job: None,
+                is_default: false,
+                created_at: now_rfc3339(),
+                tenant: String::new(),
+            };
+            assert!(s.insert_model(&row).unwrap());
+            assert!(!s.insert_model(&row).unwrap(), "{}", b.name);
+        }
+        assert!(s.default_model().unwrap().is_none());
+        assert!(s.set_default_model("m1").unwrap());
+        assert!(!s.set_default_model("nope").unwrap());
+        assert_eq!(s.delete_model("m1").unwrap(), DeleteModel::IsDefault);
+        // switched from several connections at once, there is still exactly one default
+        std::thread::scope(|sc| {
+            for i in 0..8 {
+                let b = &b;
+                sc.spawn(move || {
+                    let s = (b.open)();
+                    assert!(s
+                        .set_default_model(if i % 2 == 0 { "m1" } else { "m2" })
+                        .unwrap());
+                });
+            }
+        });
+        let defaults = s
+            .list_models()
+            .unwrap()
+            .iter()
+            .filter(|m| m.is_default)
+            .count();
+        assert_eq!(defaults, 1, "{}", b.name);
+        assert!(s.set_default_model("m2").unwrap());
+        assert_eq!(s.default_model().unwrap().unwrap().id, "m2");
+        assert!(matches!(
+            s.delete_model("m1").unwrap(),
+            DeleteModel::Deleted(_)
+        ));
+        assert_eq!(s.delete_model("m1").unwrap(), DeleteModel::NotFound);
+        assert_eq!(
+            s.get_model("m2").unwrap().unwrap().card,
+            json!({"name": "m2"})
+        );
+    }
+}
+
+/// `heatcorr serve` on PostgreSQL (`HEATCORR_DATABASE_URL`): meshes and maps go through it and are
+/// there after a restart, `/readyz` names the database, and once the database is gone `/readyz`
+/// answers 503 problem+json.
+#[test]
+fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
+    use crate::common::{free_port, lumpy, serve, spawn_quiet, upload_ready, wait_healthy};
+    let Some(pg) = postgres() else {
+        return;
+    };
+    let url = pg.database("service");
+    let root = std::env::temp_dir().join(format!("heatcorr-pg-serve-{}", std::process::id()));
+    let _dir = Dir(root.clone());
+    let (data, models) = (root.join("data"), crate::common::shipped_models());
+    let port = free_port();
+    let base = format!("http://127.0.0.1:{port}");
+    let c = reqwest::blocking::Client::builder()
+        .timeout(std::time::Duration::from_secs(60))
+        .build()
+        .unwrap();
+    let start = || {
+        let mut cmd = serve(port, &data, &models);
+        cmd.env("HEATCORR_DATABASE_URL", &url);
+        spawn_quiet(cmd)
+    };
+    let mut server = start();
+    wait_healthy(&c, &base);
+    let ready: serde_json::Value = c
+        .get(format!("{base}/readyz"))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(ready["database"], "ok", "{ready}");
+    assert!(
+        !data.join("heatcorr.sqlite3").exists(),
+        "with a database URL there is no SQLite database"
+    );
+    let src = lumpy(3, 0.0);
+    let tgt = heatcorr::mesh::generate::bend(&src, 0.2);
+    let ids = [upload_ready(&c, &base, &src), upload_ready(&c, &base, &tgt)];
+    let r = c
+        .post(format!("{base}/v1/correspondences"))
+        .json(&json!({"source": ids[0], "target": ids[1], "refine": "none"}))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let corr: serde_json::Value = r.json().unwrap();
+    // a training job: queued, claimed and finished through PostgreSQL, its model registered there
+    let r = c
+        .post(format!("{base}/v1/training-jobs"))
+        .json(
+            &json!({"meshes": ids, "loss": "heat", "iterations": 6, "name": "pg-model",
+            "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 120, "seed": 1}),
+        )
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 202, "{}", r.text().unwrap_or_default());
+    let job: serde_json::Value = r.json().unwrap();
+    let t = std::time::Instant::now();
+    let done = loop {
+        let v: serde_json::Value = c
+            .get(format!(
+                "{base}/v1/training-jobs/{}",
+                job["id"].as_str().unwrap()
+            ))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        if v["status"] != "queued" && v["status"] != "running" {
+            break v;
+        }
+        assert!(t.elapsed() < std::time::Duration::from_secs(120), "{v}");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    };
+    assert_eq!(done["status"], "succeeded", "{done}");
+    // the rows are in PostgreSQL
+    let mut admin = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+    let n: i64 = admin
+        .query_one("SELECT COUNT(*) FROM meshes WHERE status = 'ready'", &[])
+        .unwrap()
+        .get(0);
+    assert_eq!(n, 2);
+    let m: i64 = admin
+        .query_one("SELECT COUNT(*) FROM models WHERE id = 'pg-model'", &[])
+        .unwrap()
+        .get(0);
+    assert_eq!(m, 1);
+
+    server.kill().unwrap();
+    server.wait().unwrap();
+    let mut server = start();
+    wait_healthy(&c, &base);
+    for id in &ids {
+        let v: serde_json::Value = c
+            .get(format!("{base}/v1/meshes/{id}"))
+            .send()
+            .unwrap()
+            .json()
+            .unwrap();
+        assert_eq!(v["status"], "ready", "{v}");
+    }
+    let again: serde_json::Value = c
+        .get(format!(
+            "{base}/v1/correspondences/{}",
+            corr["id"].as_str().unwrap()
+        ))
+        .send()
+        .unwrap()
+        .json()
+        .unwrap();
+    assert_eq!(again["map"], corr["map"]);
+
+    // the database goes away: not ready, with a problem document
+    drop(admin);
+    let name = url.rsplit('/').next().unwrap();
+    let mut admin = ::postgres::Client::connect(&pg.url("postgres"), ::postgres::NoTls).unwrap();
+    admin
+        .batch_execute(&format!("DROP DATABASE \"{name}\" WITH (FORCE)"))
+        .unwrap();
+    let r = c.get(format!("{base}/readyz")).send().unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(
+        r.headers()["content-type"].to_str().unwrap(),
+        "application/problem+json"
+    );
+    let p: serde_json::Value = r.json().unwrap();
+    assert!(p["detail"].as_str().unwrap().starts_with("database"), "{p}");
+    server.kill().unwrap();
+    server.wait().unwrap();
+}
