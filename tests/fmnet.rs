@@ -5,12 +5,12 @@
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use faer::{Mat, Side};
-use heatcorr::fmnet::data::{mat_to_tensor, tensor_to_mat, tensor_values};
 use heatcorr::fmnet::fmap_layer::{
     functional_map, functional_map_host, normalised_eigenvalues, LaplacianReg,
 };
 use heatcorr::fmnet::loss::*;
 use heatcorr::fmnet::soft_map::{soft_correspondence, SoftMapHost};
+use heatcorr::fmnet::tensor::{mat_to_tensor, tensor_to_mat, tensor_values};
 use heatcorr::fmnet::*;
 use heatcorr::mesh::generate::{bend, icosphere, torus};
 use heatcorr::mesh::TriMesh;

@@ -9,7 +9,7 @@
 //! burn backend; the gradient is checked against central finite differences in the tests.
 
 use super::FmNetError;
-use crate::fmnet::data::{mat_to_tensor, tensor_to_mat};
+use crate::fmnet::tensor::{mat_to_tensor, tensor_to_mat};
 use burn::tensor::{Tensor, TensorData};
 use faer::linalg::solvers::DenseSolveCore;
 use faer::{Mat, MatRef, Side};

@@ -1,8 +1,9 @@
 //! Inference: learned features and the functional map C_XY at full resolution (no subset).
 
+use super::columns::Batch;
 use super::data::TrainingShape;
 use super::fmap_layer::{functional_map_host, LaplacianReg};
-use super::host_net::{Batch, HostNet};
+use super::host_net::HostNet;
 use super::model_file::FmNetModel;
 use super::FmNetError;
 use crate::shape::Shape;

@@ -295,5 +295,5 @@ impl Default for LossWeights {
 
 /// A host matrix as an f32 constant tensor (for distance matrices given as faer matrices).
 pub fn constant(m: MatRef<'_, f64>, device: &burn::tensor::Device) -> Tensor<2> {
-    crate::fmnet::data::mat_to_tensor(m, device)
+    crate::fmnet::tensor::mat_to_tensor(m, device)
 }

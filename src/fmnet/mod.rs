@@ -11,6 +11,7 @@
 
 pub mod backend;
 pub mod bf16_product;
+pub mod columns;
 pub mod data;
 pub mod fmap_layer;
 pub mod host_net;
@@ -18,6 +19,7 @@ pub mod loss;
 pub mod model;
 pub mod optimize;
 pub mod soft_map;
+pub mod tensor;
 #[cfg(target_arch = "x86_64")]
 mod tile_net;
 
@@ -57,6 +59,7 @@ pub mod infer;
 pub mod model_file;
 pub mod schedule;
 pub mod train;
+pub mod train_config;
 
 pub use model_file::{load_model, load_model_on, save_model, FmNetModel};
 pub use optimize::{optimize_pair, PairOptimization};

@@ -11,7 +11,7 @@
 
 use super::host_net::Precision;
 use super::model::{FmNet, FmNetConfig};
-use super::train::TrainConfig;
+use super::train_config::TrainConfig;
 use super::FmNetError;
 use crate::descriptors::diffusion::DescriptorDiffusion;
 use crate::fsutil::write_atomic;
@@ -57,8 +57,8 @@ impl FmNetModel {
     /// What a run that starts from this model records of it ([`TrainConfig::init`]): its weights'
     /// digest and its own training run. None for a model made in memory, whose weights are in no
     /// file and so have no name.
-    pub fn as_base(&self) -> Option<super::train::BaseModel> {
-        Some(super::train::BaseModel {
+    pub fn as_base(&self) -> Option<super::train_config::BaseModel> {
+        Some(super::train_config::BaseModel {
             weights_sha256: self.weights_sha256.clone()?,
             train: self.train.clone(),
         })
@@ -118,7 +118,7 @@ struct ModelCard {
 /// The objective a card states for a training run: [`super::loss::LossWeights::objective`] with the
 /// run's data term.
 pub fn card_objective(train: &TrainConfig) -> Vec<super::loss::ObjectiveTerm> {
-    use super::train::TrainLoss;
+    use super::train_config::TrainLoss;
     let data = match train.loss {
         TrainLoss::Heat => "heat",
         TrainLoss::Geodesic => "geodesic",

@@ -1,6 +1,6 @@
 //! Soft correspondence from a functional map (Litany et al. 2017; Aygün et al. 2020, sec. 3).
 
-use super::host_net::{lane_dot, lane_sum};
+use super::columns::{lane_dot, lane_sum};
 use burn::tensor::Tensor;
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatMut, MatRef, Par};

@@ -15,7 +15,7 @@
 //! from the sums of z and z^2 in f64 (`host_net` makes two passes, the mean first).
 
 use super::bf16_product::{bf16_bits, tiles, vertex_blocks, TileBlock};
-use super::host_net::{exp_nonpositive, Batch};
+use super::columns::{exp_nonpositive, Batch};
 use super::model::Activation;
 use faer::Par;
 use rayon::prelude::*;

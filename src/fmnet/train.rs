@@ -2,14 +2,12 @@
 //! Adam, the heat-decay schedule, a validation loss, checkpoints and resume (Aygün et al. 2020, sec. 4).
 
 use super::backend::ComputeDevice;
-use super::data::{
-    mat_to_tensor, tensor_to_mat, tensor_values, twin_distances, ConnectivityTwin, SpectralSlice,
-    TrainingShape,
-};
+use super::columns::Batch;
+use super::data::{twin_distances, ConnectivityTwin, SpectralSlice, TrainingShape};
 use super::fmap_layer::{
     functional_map, functional_map_oriented_diff, spectral_coefficients, LaplacianReg,
 };
-use super::host_net::{Batch, HostNet};
+use super::host_net::HostNet;
 use super::loss::{
     bijectivity_penalty, geodesic_matrix_loss, heat_kernel_loss, heat_kernel_loss_host,
     heat_kernel_restricted, heat_weights, laplacian_commutativity_penalty, orientation_penalty,
@@ -18,8 +16,9 @@ use super::loss::{
 };
 use super::model::{FmNet, FmNetConfig};
 use super::model_file::{net_from_safetensors, net_to_safetensors, FmNetModel};
-use super::schedule::{k_eff, HeatSchedule};
+use super::schedule::k_eff;
 use super::soft_map::{soft_correspondence, SoftMapHost};
+use super::tensor::{mat_to_tensor, tensor_to_mat, tensor_values};
 use super::FmNetError;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Bytes, Device, Tensor, TensorData};
@@ -32,119 +31,7 @@ use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-/// The unsupervised objective a run minimises.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum TrainLoss {
-    /// Heat-kernel loss at the schedule's t (Aygün et al. 2020).
-    #[default]
-    Heat,
-    /// Geodesic-matrix loss (Halimi et al. 2019) on each shape's [`GeodesicPool`]
-    /// (subsets drawn from the pool).
-    Geodesic,
-    /// Supervised soft-error loss (Litany et al. 2017) on pools built at corresponding vertices
-    /// (pool member i is the same point on every shape: the ground truth).
-    Supervised,
-}
-
-/// Everything that decides a training run's result.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TrainConfig {
-    pub model: FmNetConfig,
-    /// Number of eigenpairs used (k of the functional map).
-    pub k: usize,
-    pub iterations: usize,
-    /// Vertices drawn per shape and step (the paper: 1500-3000).
-    pub subset_size: usize,
-    /// Adam learning rate (the paper: 1e-3).
-    pub lr: f64,
-    pub seed: u64,
-    pub schedule: HeatSchedule,
-    /// The data term (older configs without the field are heat-kernel runs).
-    #[serde(default)]
-    pub loss: TrainLoss,
-    pub weights: LossWeights,
-    /// Validation pairs drawn (once, from the seed) among the held-out shapes.
-    pub validation_pairs: usize,
-    /// Validate every this many iterations (0: only at the end).
-    pub validate_every: usize,
-    /// Write a checkpoint every this many iterations (0: never).
-    pub checkpoint_every: usize,
-    /// The network's input, recorded for the model card (None: SHOT as it is). The caller gives
-    /// [`train`] shapes whose descriptors are already diffused so
-    /// ([`super::data::TrainingShape::diffuse_input`]).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub input_diffusion: Option<crate::descriptors::diffusion::DescriptorDiffusion>,
-    /// The model the run started from (`train --init`, a service fine-tune), so that a card tells
-    /// the whole history of its weights, not only their last run. None: a fresh Glorot
-    /// initialisation from `model.init_seed`.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub init: Option<Box<BaseModel>>,
-}
-
-/// The starting point of a run that continued another model's training.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct BaseModel {
-    /// SHA-256 of the base model's weights file, as its card names them.
-    pub weights_sha256: String,
-    /// The base model's own training run, as its card records it (None: its card has none).
-    pub train: Option<TrainConfig>,
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        Self {
-            model: FmNetConfig::default(),
-            k: 120,
-            iterations: 10_000,
-            subset_size: 1500,
-            lr: 1e-3,
-            seed: 0,
-            schedule: HeatSchedule::new(vec![(0, 0.1), (5000, 0.01)])
-                .expect("valid default schedule"),
-            loss: TrainLoss::Heat,
-            weights: LossWeights::default(),
-            validation_pairs: 8,
-            validate_every: 500,
-            checkpoint_every: 500,
-            input_diffusion: None,
-            init: None,
-        }
-    }
-}
-
-impl TrainConfig {
-    pub fn validate(&self) -> Result<(), FmNetError> {
-        self.model.validate()?;
-        let bad = |m: &str| Err(FmNetError::Config(m.to_string()));
-        if self.k == 0 || self.k > self.model.width {
-            return bad("k must be in 1..=width (A A^T is singular for k > feature width)");
-        }
-        if self.subset_size < self.k {
-            return bad("subset_size must be at least k");
-        }
-        if !(self.lr.is_finite() && self.lr > 0.0) {
-            return bad("lr must be positive");
-        }
-        let w = &self.weights;
-        if [
-            w.heat,
-            w.bijectivity,
-            w.orthogonality,
-            w.laplacian,
-            w.fmap_lambda,
-            w.orientation,
-            w.fmap_orientation,
-            w.twin,
-        ]
-        .iter()
-        .any(|v| !(v.is_finite() && *v >= 0.0))
-        {
-            return bad("loss weights must be finite and non-negative");
-        }
-        Ok(())
-    }
-}
+pub use super::train_config::{BaseModel, TrainConfig, TrainLoss};
 
 /// Progress of a run, reported after every step.
 #[derive(Clone, Debug, Serialize)]
