@@ -190,9 +190,8 @@ pub struct MatchArgs {
     pub max_vertices: usize,
 }
 
-pub fn run(args: MatchArgs) -> Result<(), String> {
-    let t0 = std::time::Instant::now();
-    // checked before any work: where the map goes and in which format
+/// The checks that need no input file: where the map goes and in which format, and what `--view` draws.
+fn check_args(args: &MatchArgs) -> Result<MapFormat, String> {
     for out in [&args.out, &args.view].into_iter().flatten() {
         heatcorr::fsutil::check_writable(out)?;
     }
@@ -226,6 +225,83 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             }
         }
     }
+    Ok(format)
+}
+
+/// `--optimize N`: the model fine-tuned on the pair (saved with `--save-model`) and its report.
+fn optimize(
+    args: &MatchArgs,
+    model: &heatcorr::fmnet::FmNetModel,
+    src: &heatcorr::shape::Shape,
+    tgt: &heatcorr::shape::Shape,
+) -> Result<(heatcorr::fmnet::FmNetModel, serde_json::Value), String> {
+    let t2 = std::time::Instant::now();
+    let ts = |name: &str, s: &heatcorr::shape::Shape| {
+        TrainingShape::for_model(name, s, model).map_err(|e| format!("{name}: {e}"))
+    };
+    let (x, y) = (ts("source", src)?, ts("target", tgt)?);
+    let popts = PairOptimization {
+        steps: args.optimize,
+        lr: args.optimize_lr,
+        t: args.optimize_t,
+        seed: args.seed,
+        ..Default::default()
+    };
+    let bar = super::progress::bar(popts.steps as u64);
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let (tuned, losses) = optimize_pair(
+        model,
+        &x,
+        &y,
+        &popts,
+        |p| {
+            bar.set_position(p.iteration as u64);
+            bar.set_message(format!("optimize: loss {:.3e} t {}", p.loss, p.t));
+        },
+        &cancel,
+    )
+    .map_err(|e| e.to_string())?;
+    bar.finish_and_clear();
+    let finite: Vec<f64> = losses.iter().copied().filter(|l| l.is_finite()).collect();
+    let head = finite.iter().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;
+    let tail = finite.iter().rev().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;
+    let report = serde_json::json!({
+        "steps": args.optimize,
+        "lr": args.optimize_lr,
+        "t": tuned.train.as_ref().map(|c| c.schedule.first_t()),
+        "loss_first5_mean": head,
+        "loss_last5_mean": tail,
+        "ms": t2.elapsed().as_secs_f64() * 1e3,
+    });
+    if let Some(dir) = &args.save_model {
+        save_model(dir, &tuned).map_err(|e| format!("{}: {e}", dir.display()))?;
+    }
+    Ok((tuned, report))
+}
+
+/// `--view FILE`: the viewer page of the map between the two meshes.
+fn write_view(args: &MatchArgs, view: &std::path::Path, map: &[u32]) -> Result<(), String> {
+    let read =
+        |p: &PathBuf| std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display()));
+    let name = |p: &PathBuf| {
+        p.file_name()
+            .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
+    };
+    let title = format!("{} \u{2192} {}", name(&args.source), name(&args.target));
+    let html = heatcorr::service::engine::viewer_html(
+        &read(&args.source)?,
+        &read(&args.target)?,
+        map,
+        &title,
+    )
+    .map_err(|e| format!("--view: {e}"))?;
+    heatcorr::fsutil::write_atomic(view, html.as_bytes())
+        .map_err(|e| format!("{}: {e}", view.display()))
+}
+
+pub fn run(args: MatchArgs) -> Result<(), String> {
+    let t0 = std::time::Instant::now();
+    let format = check_args(&args)?;
     let source = args.model.resolve()?;
     let model_error = |e: heatcorr::fmnet::FmNetError| format!("model {}: {e}", source.label());
     let (card_params, k_net) = source.card_preprocess_and_k().map_err(model_error)?;
@@ -287,55 +363,13 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         select_margin: args.select_margin,
         cancel: Default::default(),
     };
-    let mut optimize_json = serde_json::Value::Null;
-    let model = if args.optimize > 0 {
-        let t2 = std::time::Instant::now();
-        let ts = |name: &str, s: &heatcorr::shape::Shape| {
-            TrainingShape::for_model(name, s, &model).map_err(|e| format!("{name}: {e}"))
-        };
-        let (x, y) = (ts("source", &src)?, ts("target", &tgt)?);
-        let popts = PairOptimization {
-            steps: args.optimize,
-            lr: args.optimize_lr,
-            t: args.optimize_t,
-            seed: args.seed,
-            ..Default::default()
-        };
-        let bar = super::progress::bar(popts.steps as u64);
-        let cancel = std::sync::atomic::AtomicBool::new(false);
-        let (tuned, losses) = optimize_pair(
-            &model,
-            &x,
-            &y,
-            &popts,
-            |p| {
-                bar.set_position(p.iteration as u64);
-                bar.set_message(format!("optimize: loss {:.3e} t {}", p.loss, p.t));
-            },
-            &cancel,
-        )
-        .map_err(|e| e.to_string())?;
-        bar.finish_and_clear();
-        let finite: Vec<f64> = losses.iter().copied().filter(|l| l.is_finite()).collect();
-        let head = finite.iter().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;
-        let tail = finite.iter().rev().take(5).sum::<f64>() / finite.len().clamp(1, 5) as f64;
-        optimize_json = serde_json::json!({
-            "steps": args.optimize,
-            "lr": args.optimize_lr,
-            "t": tuned.train.as_ref().map(|c| c.schedule.first_t()),
-            "loss_first5_mean": head,
-            "loss_last5_mean": tail,
-            "ms": t2.elapsed().as_secs_f64() * 1e3,
-        });
-        if let Some(dir) = &args.save_model {
-            save_model(dir, &tuned).map_err(|e| format!("{}: {e}", dir.display()))?;
-        }
-        tuned
+    let (model, optimize_json) = if args.optimize > 0 {
+        optimize(&args, &model, &src, &tgt)?
     } else {
         if args.save_model.is_some() {
             return Err("--save-model needs --optimize N".into());
         }
-        model
+        (model, serde_json::Value::Null)
     };
     let c = correspond(&model, &src, &tgt, &opts).map_err(|e| e.to_string())?;
     if let Some(out) = &args.out {
@@ -343,22 +377,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             .map_err(|e| format!("{}: {e}", out.display()))?;
     }
     if let Some(view) = &args.view {
-        let read =
-            |p: &PathBuf| std::fs::read(p).map_err(|e| format!("cannot read {}: {e}", p.display()));
-        let name = |p: &PathBuf| {
-            p.file_name()
-                .map_or_else(String::new, |n| n.to_string_lossy().into_owned())
-        };
-        let title = format!("{} \u{2192} {}", name(&args.source), name(&args.target));
-        let html = heatcorr::service::engine::viewer_html(
-            &read(&args.source)?,
-            &read(&args.target)?,
-            &c.map,
-            &title,
-        )
-        .map_err(|e| format!("--view: {e}"))?;
-        heatcorr::fsutil::write_atomic(view, html.as_bytes())
-            .map_err(|e| format!("{}: {e}", view.display()))?;
+        write_view(&args, view, &c.map)?;
     }
     if args.json {
         println!(

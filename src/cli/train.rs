@@ -114,44 +114,44 @@ pub struct TrainArgs {
     pub params: ParamArgs,
 }
 
-pub fn run(args: TrainArgs) -> Result<(), String> {
-    // before any preprocessing: a build without the requested backend fails at once
-    args.device.device().map_err(|e| e.to_string())?;
-    let loss = match args.loss {
-        LossArg::Heat => TrainLoss::Heat,
-        LossArg::Geodesic => TrainLoss::Geodesic,
-        LossArg::Supervised => TrainLoss::Supervised,
+/// The model a run continues (`--init`): its network configuration, weights, input and the record
+/// its card keeps of it.
+struct Base {
+    config: heatcorr::fmnet::model::FmNetConfig,
+    weights: Vec<u8>,
+    input_diffusion: Option<DescriptorDiffusion>,
+    record: Option<heatcorr::fmnet::train_config::BaseModel>,
+}
+
+fn load_base(args: &TrainArgs) -> Result<Option<Base>, String> {
+    let Some(dir) = &args.init else {
+        return Ok(None);
     };
+    let m = load_model(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let weights =
+        heatcorr::fmnet::model_file::net_to_safetensors(&m.net).map_err(|e| e.to_string())?;
+    if args.input_diffusion.is_some() && args.input_diffusion != m.input_diffusion {
+        return Err(format!(
+            "--input-diffusion differs from the input of the --init model {}",
+            dir.display()
+        ));
+    }
+    Ok(Some(Base {
+        record: m.as_base(),
+        config: m.config,
+        weights,
+        input_diffusion: m.input_diffusion,
+    }))
+}
+
+/// The argument checks that need no file.
+fn check_args(args: &TrainArgs, loss: TrainLoss) -> Result<(), String> {
     if loss != TrainLoss::Heat && args.geodesic_pool < args.vertices {
         return Err(format!(
             "--geodesic-pool ({}) must be at least --vertices ({})",
             args.geodesic_pool, args.vertices
         ));
     }
-    // a base model fixes the network configuration; its weights replace the initialisation
-    let base = match &args.init {
-        Some(dir) => {
-            let m = load_model(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-            let w = heatcorr::fmnet::model_file::net_to_safetensors(&m.net)
-                .map_err(|e| e.to_string())?;
-            if args.input_diffusion.is_some() && args.input_diffusion != m.input_diffusion {
-                return Err(format!(
-                    "--input-diffusion differs from the input of the --init model {}",
-                    dir.display()
-                ));
-            }
-            let record = m.as_base();
-            Some((m.config, w, m.input_diffusion, record))
-        }
-        None => None,
-    };
-    let input_diffusion = match &base {
-        Some((_, _, d, _)) => *d,
-        None => args.input_diffusion,
-    };
-    let params = args.params.params();
-    let limits = args.params.limits();
-    let schedule = HeatSchedule::parse(&args.schedule).map_err(|e| e.to_string())?;
     if args.twin > 0.0
         && (args.twin_fractions.is_empty()
             || args
@@ -161,13 +161,30 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     {
         return Err("--twin-fractions must be fractions in (0, 1]".into());
     }
-    let load = |paths: &[PathBuf],
-                pools: bool,
-                twins: bool|
-     -> Result<Vec<TrainingShape>, String> {
+    Ok(())
+}
+
+/// How the training shapes are made from the files.
+struct ShapeLoader<'a> {
+    args: &'a TrainArgs,
+    loss: TrainLoss,
+    params: heatcorr::shape::PreprocessParams,
+    limits: heatcorr::mesh::io::ReadOptions,
+    input_diffusion: Option<DescriptorDiffusion>,
+}
+
+impl ShapeLoader<'_> {
+    /// The shapes of `paths`, with geodesic pools (`pools`) and connectivity twins (`twins`).
+    fn load(
+        &self,
+        paths: &[PathBuf],
+        pools: bool,
+        twins: bool,
+    ) -> Result<Vec<TrainingShape>, String> {
+        let args = self.args;
         let files = data::expand(paths)?;
         // supervised: pools at the same body points on every shape (the ground truth)
-        let body_points = if pools && loss == TrainLoss::Supervised {
+        let body_points = if pools && self.loss == TrainLoss::Supervised {
             Some(supervised_body_points(
                 &files,
                 args.gt,
@@ -186,67 +203,95 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             } else {
                 eprintln!("preprocessing {}/{}: {}", i + 1, files.len(), f.display());
             }
-            let s = data::load_shape(f, &params, &limits, args.cache.as_deref())?;
+            let s = data::load_shape(f, &self.params, &self.limits, args.cache.as_deref())?;
             let mut ts =
-                TrainingShape::with_input(&data::stem(f), &s, args.fmap_k, input_diffusion)
+                TrainingShape::with_input(&data::stem(f), &s, args.fmap_k, self.input_diffusion)
                     .map_err(|e| format!("{}: {e}", f.display()))?;
             if pools {
-                let pool = match &body_points {
-                    Some(bp) => {
-                        if args.gt == super::eval::GroundTruth::Identity
-                            && s.upload_vertices != bp.0
-                        {
-                            return Err(format!(
-                                "--gt identity needs one vertex count on every training mesh ({} differs)",
-                                f.display()
-                            ));
-                        }
-                        // uploaded vertex -> processing vertex
-                        let verts: Vec<usize> = bp.1[i]
-                            .iter()
-                            .map(|&u| {
-                                s.upload_lift
-                                    .get(u as usize)
-                                    .map(|l| l.nearest as usize)
-                                    .ok_or_else(|| {
-                                        format!("{}: ground-truth vertex {u} out of range", f.display())
-                                    })
-                            })
-                            .collect::<Result<_, _>>()?;
-                        GeodesicPool::at(&s.mesh, verts)
-                    }
-                    None => GeodesicPool::compute(&s.mesh, args.geodesic_pool, args.seed ^ i as u64),
-                }
-                .map_err(|e| format!("{}: {e}", f.display()))?;
+                let pool = self.geodesic_pool(f, &s, i, body_points.as_ref())?;
                 ts = ts.with_geodesics(pool).map_err(|e| e.to_string())?;
             }
             if twins {
-                let fraction = args.twin_fractions[i % args.twin_fractions.len()];
-                let budget = ((fraction * s.n_vertices() as f64).round() as usize).max(100);
-                let (twin, positions) = data::load_twin(&s, budget, args.cache.as_deref())
-                    .map_err(|e| format!("{} (twin): {e}", f.display()))?;
-                let tw = TrainingShape::with_input(
-                    &format!("{}~twin{budget}", data::stem(f)),
-                    &twin,
-                    args.fmap_k,
-                    input_diffusion,
-                )
-                .map_err(|e| format!("{} (twin): {e}", f.display()))?;
-                ts = ts.with_twin(tw, positions).map_err(|e| e.to_string())?;
+                ts = self.with_twin(ts, f, &s, i)?;
             }
             out.push(ts);
             bar.inc(1);
         }
         bar.finish_and_clear();
         Ok(out)
-    };
-    // the arguments are good: an output directory that cannot be made fails before the preprocessing
-    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
-    let shapes = load(&args.data, loss == TrainLoss::Geodesic, args.twin > 0.0)?;
-    let val = load(&args.validate, false, false)?;
-    let cfg = TrainConfig {
-        model: match &base {
-            Some((c, _, _, _)) => c.clone(),
+    }
+
+    /// Shape `i`'s geodesic pool: at its body points (supervised) or drawn from the seed.
+    fn geodesic_pool(
+        &self,
+        f: &std::path::Path,
+        s: &heatcorr::shape::Shape,
+        i: usize,
+        body_points: Option<&(usize, Vec<Vec<u32>>)>,
+    ) -> Result<GeodesicPool, String> {
+        let args = self.args;
+        match body_points {
+            Some(bp) => {
+                if args.gt == super::eval::GroundTruth::Identity && s.upload_vertices != bp.0 {
+                    return Err(format!(
+                        "--gt identity needs one vertex count on every training mesh ({} differs)",
+                        f.display()
+                    ));
+                }
+                // uploaded vertex -> processing vertex
+                let verts: Vec<usize> = bp.1[i]
+                    .iter()
+                    .map(|&u| {
+                        s.upload_lift
+                            .get(u as usize)
+                            .map(|l| l.nearest as usize)
+                            .ok_or_else(|| {
+                                format!("{}: ground-truth vertex {u} out of range", f.display())
+                            })
+                    })
+                    .collect::<Result<_, _>>()?;
+                GeodesicPool::at(&s.mesh, verts)
+            }
+            None => GeodesicPool::compute(&s.mesh, args.geodesic_pool, args.seed ^ i as u64),
+        }
+        .map_err(|e| format!("{}: {e}", f.display()))
+    }
+
+    /// `ts` with its connectivity twin (shape `i` remeshed to its `--twin-fractions` share).
+    fn with_twin(
+        &self,
+        ts: TrainingShape,
+        f: &std::path::Path,
+        s: &heatcorr::shape::Shape,
+        i: usize,
+    ) -> Result<TrainingShape, String> {
+        let args = self.args;
+        let fraction = args.twin_fractions[i % args.twin_fractions.len()];
+        let budget = ((fraction * s.n_vertices() as f64).round() as usize).max(100);
+        let (twin, positions) = data::load_twin(s, budget, args.cache.as_deref())
+            .map_err(|e| format!("{} (twin): {e}", f.display()))?;
+        let tw = TrainingShape::with_input(
+            &format!("{}~twin{budget}", data::stem(f)),
+            &twin,
+            args.fmap_k,
+            self.input_diffusion,
+        )
+        .map_err(|e| format!("{} (twin): {e}", f.display()))?;
+        ts.with_twin(tw, positions).map_err(|e| e.to_string())
+    }
+}
+
+/// The run's configuration from the arguments (and the base model's network, when there is one).
+fn train_config(
+    args: &TrainArgs,
+    base: Option<&Base>,
+    loss: TrainLoss,
+    schedule: HeatSchedule,
+    input_diffusion: Option<DescriptorDiffusion>,
+) -> TrainConfig {
+    TrainConfig {
+        model: match base {
+            Some(b) => b.config.clone(),
             None => heatcorr::fmnet::model::FmNetConfig {
                 blocks: args.blocks,
                 batch_norm: args.batch_norm,
@@ -259,7 +304,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         subset_size: args.vertices,
         lr: args.lr,
         seed: args.seed,
-        schedule: schedule.clone(),
+        schedule,
         loss,
         checkpoint_every: args.checkpoint_every,
         weights: heatcorr::fmnet::loss::LossWeights {
@@ -269,11 +314,13 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             ..Default::default()
         },
         input_diffusion,
-        init: base
-            .as_ref()
-            .and_then(|(_, _, _, r)| r.clone().map(Box::new)),
+        init: base.and_then(|b| b.record.clone().map(Box::new)),
         ..TrainConfig::default()
-    };
+    }
+}
+
+/// Each schedule step's t and how many modes it leaves (`k_eff`) on the first shape, on stderr.
+fn print_schedule(schedule: &HeatSchedule, shapes: &[TrainingShape]) {
     for &(from, t) in schedule.steps() {
         let k = shapes
             .first()
@@ -284,10 +331,48 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
             shapes.first().map(|s| s.name.as_str()).unwrap_or("-")
         );
     }
+}
+
+pub fn run(args: TrainArgs) -> Result<(), String> {
+    // before any preprocessing: a build without the requested backend fails at once
+    args.device.device().map_err(|e| e.to_string())?;
+    let loss = match args.loss {
+        LossArg::Heat => TrainLoss::Heat,
+        LossArg::Geodesic => TrainLoss::Geodesic,
+        LossArg::Supervised => TrainLoss::Supervised,
+    };
+    check_args(&args, loss)?;
+    // a base model fixes the network configuration; its weights replace the initialisation
+    let base = load_base(&args)?;
+    let input_diffusion = match &base {
+        Some(b) => b.input_diffusion,
+        None => args.input_diffusion,
+    };
+    let params = args.params.params();
+    let schedule = HeatSchedule::parse(&args.schedule).map_err(|e| e.to_string())?;
+    let loader = ShapeLoader {
+        args: &args,
+        loss,
+        params: params.clone(),
+        limits: args.params.limits(),
+        input_diffusion,
+    };
+    // the arguments are good: an output directory that cannot be made fails before the preprocessing
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
+    let shapes = loader.load(&args.data, loss == TrainLoss::Geodesic, args.twin > 0.0)?;
+    let val = loader.load(&args.validate, false, false)?;
+    let cfg = train_config(
+        &args,
+        base.as_ref(),
+        loss,
+        schedule.clone(),
+        input_diffusion,
+    );
+    print_schedule(&schedule, &shapes);
     let opts = TrainOptions {
         checkpoint: Some(args.out.join("checkpoint.bin")),
         resume: args.resume.clone(),
-        base_weights: base.map(|(_, w, _, _)| w),
+        base_weights: base.map(|b| b.weights),
         device: args.device,
     };
     // a progress bar on a terminal, a JSON line every 50 iterations (and at validations) otherwise
