@@ -8,7 +8,7 @@ use crate::service::access::Principal;
 use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
 use crate::service::state::{valid_id, AppState};
-use crate::service::store::{Enqueued, MeshRow, NewJob};
+use crate::service::store::{Enqueued, MeshRow, ModelRow, NewJob};
 use axum::extract::{FromRequest, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -330,90 +330,108 @@ pub async fn create(
     }
 }
 
-async fn create_inner(
-    app: AppState,
-    who: Principal,
-    headers: HeaderMap,
+/// A correspondence request's two ready meshes, the model it names and its checked options: from a
+/// multipart body (two mesh files, uploaded and preprocessed first) or a JSON body (two mesh ids).
+struct Asked {
+    source: MeshRow,
+    target: MeshRow,
+    model: Option<String>,
+    checked: Checked,
+}
+
+async fn read_multipart(
+    app: &AppState,
+    who: &Principal,
     req: Request,
-) -> Result<Response, Problem> {
-    let accept = accept_header(&headers);
-    let query = query_format(req.uri())?;
-    let (source, target, model, checked) = if meshes::is_multipart(&req) {
-        let parts = read_parts(req, &app).await.map_err(|r| {
-            if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-                Problem::new(
-                    StatusCode::PAYLOAD_TOO_LARGE,
-                    "payload-too-large",
-                    "the request body is larger than the configured limit",
-                )
-            } else {
-                Problem::bad_request(format!("unreadable multipart body ({})", r.status()))
-            }
-        })?;
-        let mut files: std::collections::HashMap<String, UploadedFile> =
-            parts.into_iter().collect();
-        let field = |files: &std::collections::HashMap<String, UploadedFile>, n: &str| {
-            files.get(n).and_then(text)
-        };
-        let mut checked = check_options(
-            field(&files, "refine").as_deref(),
-            field(&files, "direction").as_deref(),
-            explicit_format(field(&files, "format").as_deref(), query.as_deref())?.as_deref(),
-            accept.as_deref(),
-        )?;
-        checked.fmap_orientation = check_fmap_orientation(
-            field(&files, "fmap_orientation")
-                .map(|t| {
-                    t.parse::<f64>().map_err(|_| {
-                        Problem::validation(format!(
-                            "fmap_orientation must be a number (got '{t}')"
-                        ))
-                    })
-                })
-                .transpose()?,
-        )?;
-        checked.partial_source = check_partial_source(
-            parse_bool("partial_source", field(&files, "partial_source").as_deref())?,
-            checked.reverse,
-        )?;
-        let model = field(&files, "model");
-        let (Some(s), Some(t)) = (files.remove("source"), files.remove("target")) else {
-            return Err(Problem::validation(
-                "the multipart body needs the parts 'source' and 'target' (mesh files)",
-            ));
-        };
-        let (s, _) = meshes::register_upload(&app, &who.tenant, s).await?;
-        let (t, _) = meshes::register_upload(&app, &who.tenant, t).await?;
-        (
-            wait_ready(&app, &who, &s.id).await?,
-            wait_ready(&app, &who, &t.id).await?,
-            model,
-            checked,
-        )
-    } else {
-        let Json(body) = Json::<CorrespondenceRequest>::from_request(req, &app)
-            .await
-            .map_err(|r| {
-                let status = r.status();
-                Problem::new(
-                    status,
-                    crate::service::problem::kind_for_status(status),
-                    r.body_text(),
-                )
-            })?;
-        let mut checked = check_options(
-            body.refine.as_deref(),
-            body.direction.as_deref(),
-            explicit_format(body.format.as_deref(), query.as_deref())?.as_deref(),
-            accept.as_deref(),
-        )?;
-        checked.fmap_orientation = check_fmap_orientation(body.fmap_orientation)?;
-        checked.partial_source = check_partial_source(body.partial_source, checked.reverse)?;
-        let s = ready_mesh(&app, &who, &body.source)?;
-        let t = ready_mesh(&app, &who, &body.target)?;
-        (s, t, body.model, checked)
+    accept: Option<&str>,
+    query: Option<&str>,
+) -> Result<Asked, Problem> {
+    let parts = read_parts(req, app).await.map_err(|r| {
+        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            Problem::new(
+                StatusCode::PAYLOAD_TOO_LARGE,
+                "payload-too-large",
+                "the request body is larger than the configured limit",
+            )
+        } else {
+            Problem::bad_request(format!("unreadable multipart body ({})", r.status()))
+        }
+    })?;
+    let mut files: std::collections::HashMap<String, UploadedFile> = parts.into_iter().collect();
+    let field = |files: &std::collections::HashMap<String, UploadedFile>, n: &str| {
+        files.get(n).and_then(text)
     };
-    let model = match model {
+    let mut checked = check_options(
+        field(&files, "refine").as_deref(),
+        field(&files, "direction").as_deref(),
+        explicit_format(field(&files, "format").as_deref(), query)?.as_deref(),
+        accept,
+    )?;
+    checked.fmap_orientation = check_fmap_orientation(
+        field(&files, "fmap_orientation")
+            .map(|t| {
+                t.parse::<f64>().map_err(|_| {
+                    Problem::validation(format!("fmap_orientation must be a number (got '{t}')"))
+                })
+            })
+            .transpose()?,
+    )?;
+    checked.partial_source = check_partial_source(
+        parse_bool("partial_source", field(&files, "partial_source").as_deref())?,
+        checked.reverse,
+    )?;
+    let model = field(&files, "model");
+    let (Some(s), Some(t)) = (files.remove("source"), files.remove("target")) else {
+        return Err(Problem::validation(
+            "the multipart body needs the parts 'source' and 'target' (mesh files)",
+        ));
+    };
+    let (s, _) = meshes::register_upload(app, &who.tenant, s).await?;
+    let (t, _) = meshes::register_upload(app, &who.tenant, t).await?;
+    Ok(Asked {
+        source: wait_ready(app, who, &s.id).await?,
+        target: wait_ready(app, who, &t.id).await?,
+        model,
+        checked,
+    })
+}
+
+async fn read_json(
+    app: &AppState,
+    who: &Principal,
+    req: Request,
+    accept: Option<&str>,
+    query: Option<&str>,
+) -> Result<Asked, Problem> {
+    let Json(body) = Json::<CorrespondenceRequest>::from_request(req, app)
+        .await
+        .map_err(|r| {
+            let status = r.status();
+            Problem::new(
+                status,
+                crate::service::problem::kind_for_status(status),
+                r.body_text(),
+            )
+        })?;
+    let mut checked = check_options(
+        body.refine.as_deref(),
+        body.direction.as_deref(),
+        explicit_format(body.format.as_deref(), query)?.as_deref(),
+        accept,
+    )?;
+    checked.fmap_orientation = check_fmap_orientation(body.fmap_orientation)?;
+    checked.partial_source = check_partial_source(body.partial_source, checked.reverse)?;
+    Ok(Asked {
+        source: ready_mesh(app, who, &body.source)?,
+        target: ready_mesh(app, who, &body.target)?,
+        model: body.model,
+        checked,
+    })
+}
+
+/// The model a request names (one its tenant may use), or the default.
+fn pick_model(app: &AppState, who: &Principal, model: Option<String>) -> Result<ModelRow, Problem> {
+    match model {
         Some(m) => {
             if !valid_id(&m) {
                 return Err(Problem::validation(format!("unknown model '{m}'")));
@@ -422,7 +440,7 @@ async fn create_inner(
                 .get_model(&m)
                 .map_err(Problem::from_error)?
                 .filter(|row| who.sees_model(&row.tenant))
-                .ok_or_else(|| Problem::validation(format!("unknown model '{m}'")))?
+                .ok_or_else(|| Problem::validation(format!("unknown model '{m}'")))
         }
         None => app
             .store
@@ -434,55 +452,69 @@ async fn create_inner(
                     "no-default-model",
                     "no default model is registered",
                 )
-            })?,
-    };
-    if !engine::available(Capability::Match) {
-        return Err(Problem::unavailable_in_build(Capability::Match.describe()));
+            }),
     }
-    let total = (source.vertices + target.vertices) as usize;
-    if total > app.settings.sync_budget_vertices {
-        // Over the synchronous budget: a job to poll at /v1/correspondences/{id}.
-        if !app.queue.has_runner(KIND) {
-            return Err(Problem::unavailable_in_build("asynchronous correspondence"));
-        }
-        let id = uuid::Uuid::new_v4().simple().to_string();
-        let spec = json!({"source": source.id, "target": target.id, "model": model.id,
+}
+
+/// Over the synchronous budget: the correspondence as a job to poll at `/v1/correspondences/{id}`
+/// (202 with its location).
+fn enqueue_correspondence(
+    app: &AppState,
+    who: &Principal,
+    asked: &Asked,
+    model: &ModelRow,
+) -> Result<Response, Problem> {
+    let (source, target, checked) = (&asked.source, &asked.target, &asked.checked);
+    if !app.queue.has_runner(KIND) {
+        return Err(Problem::unavailable_in_build("asynchronous correspondence"));
+    }
+    let id = uuid::Uuid::new_v4().simple().to_string();
+    let spec = json!({"source": source.id, "target": target.id, "model": model.id,
                           "refine": checked.refine, "reverse": checked.reverse,
                           "fmap_orientation": checked.fmap_orientation,
                           "partial_source": checked.partial_source,
                           "source_vertices": source.vertices, "target_vertices": target.vertices});
-        let job = NewJob {
-            id: &id,
-            kind: KIND,
-            spec: &spec,
-            iterations: 0,
-            tenant: &who.tenant,
-            model_name: None,
-        };
-        let enqueued = app
-            .store
-            .enqueue(&job, app.settings.max_queued_jobs)
-            .map_err(Problem::from_error)?;
-        let Enqueued::Queued(row) = enqueued else {
-            return Err(Problem::new(
-                StatusCode::TOO_MANY_REQUESTS,
-                "too-many-requests",
-                "the job queue is full",
-            )
-            .retry_after(30));
-        };
-        app.store
-            .insert_correspondence(&id, &who.tenant)
-            .map_err(Problem::from_error)?;
-        app.queue.notify_enqueued();
-        let loc = format!("/v1/correspondences/{id}");
-        return Ok((
-            StatusCode::ACCEPTED,
-            [(header::LOCATION, loc)],
-            Json(json!({"id": row.id, "status": row.status})),
+    let job = NewJob {
+        id: &id,
+        kind: KIND,
+        spec: &spec,
+        iterations: 0,
+        tenant: &who.tenant,
+        model_name: None,
+    };
+    let enqueued = app
+        .store
+        .enqueue(&job, app.settings.max_queued_jobs)
+        .map_err(Problem::from_error)?;
+    let Enqueued::Queued(row) = enqueued else {
+        return Err(Problem::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "too-many-requests",
+            "the job queue is full",
         )
-            .into_response());
-    }
+        .retry_after(30));
+    };
+    app.store
+        .insert_correspondence(&id, &who.tenant)
+        .map_err(Problem::from_error)?;
+    app.queue.notify_enqueued();
+    let loc = format!("/v1/correspondences/{id}");
+    Ok((
+        StatusCode::ACCEPTED,
+        [(header::LOCATION, loc)],
+        Json(json!({"id": row.id, "status": row.status})),
+    )
+        .into_response())
+}
+
+/// The map, computed on a correspondence slot off the async workers (503 when none frees up in
+/// time); stopped at its next step when the request is dropped.
+async fn compute(
+    app: &AppState,
+    asked: &Asked,
+    model: &ModelRow,
+) -> Result<engine::Matched, Problem> {
+    let (source, target, checked) = (&asked.source, &asked.target, &asked.checked);
     let permit = tokio::time::timeout(
         app.settings.match_wait,
         app.match_slots.clone().acquire_owned(),
@@ -541,6 +573,19 @@ async fn create_inner(
     .map_err(meshes::engine_problem)?;
     stop.disarm();
     metrics::histogram!("heatcorr_match_duration_seconds").record(start.elapsed().as_secs_f64());
+    Ok(matched)
+}
+
+/// The answer to a computed correspondence: stored (the JSON result and its record), then sent as
+/// JSON or `.npy`.
+async fn store_and_answer(
+    app: &AppState,
+    who: &Principal,
+    asked: &Asked,
+    model: &ModelRow,
+    matched: engine::Matched,
+) -> Result<Response, Problem> {
+    let (source, target, checked) = (&asked.source, &asked.target, &asked.checked);
     let id = uuid::Uuid::new_v4().simple().to_string();
     let (sv, tv) = if checked.reverse {
         (target.vertices, source.vertices)
@@ -599,6 +644,31 @@ async fn create_inner(
         bytes,
     )
         .into_response())
+}
+
+async fn create_inner(
+    app: AppState,
+    who: Principal,
+    headers: HeaderMap,
+    req: Request,
+) -> Result<Response, Problem> {
+    let accept = accept_header(&headers);
+    let query = query_format(req.uri())?;
+    let asked = if meshes::is_multipart(&req) {
+        read_multipart(&app, &who, req, accept.as_deref(), query.as_deref()).await?
+    } else {
+        read_json(&app, &who, req, accept.as_deref(), query.as_deref()).await?
+    };
+    let model = pick_model(&app, &who, asked.model.clone())?;
+    if !engine::available(Capability::Match) {
+        return Err(Problem::unavailable_in_build(Capability::Match.describe()));
+    }
+    let total = (asked.source.vertices + asked.target.vertices) as usize;
+    if total > app.settings.sync_budget_vertices {
+        return enqueue_correspondence(&app, &who, &asked, &model);
+    }
+    let matched = compute(&app, &asked, &model).await?;
+    store_and_answer(&app, &who, &asked, &model, matched).await
 }
 
 fn ready_mesh(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow, Problem> {
