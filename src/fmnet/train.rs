@@ -767,83 +767,81 @@ fn validation_loss(
     Ok(Some(sum / pairs.len() as f64))
 }
 
-/// Trains FM-Net on `shapes` (at least two), validating on pairs of `val` (may be empty).
-/// Deterministic for a seed: the initialisation, the pairs and the subsets come from ChaCha RNGs, and
-/// a run resumed from a checkpoint continues the same trajectory (weights, Adam moments and the RNG
-/// position are all restored). `on_progress` is called after every step; `cancel` is checked before
-/// every step (a cancelled run writes a checkpoint when one is configured and returns what it has).
-pub fn train(
+/// `s` at the run's k, its mesh and geodesic pool kept (the orientation operators are made again
+/// later, in the run's basis).
+fn at_run_k(s: &TrainingShape, cfg: &TrainConfig) -> Result<TrainingShape, FmNetError> {
+    if s.k() < cfg.k || s.width != cfg.model.width {
+        return Err(FmNetError::InvalidShape(format!(
+            "{}: k = {}, width {} (need k >= {}, width {})",
+            s.name,
+            s.k(),
+            s.width,
+            cfg.k,
+            cfg.model.width
+        )));
+    }
+    let mut t = TrainingShape::new(
+        &s.name,
+        s.evecs.as_ref(),
+        &s.evals,
+        s.mass.clone(),
+        s.desc.clone(),
+        s.width,
+        cfg.k,
+    )?;
+    t.geodesics = s.geodesics.clone();
+    t.mesh = s.mesh.clone();
+    Ok(t)
+}
+
+/// `s` (and its twin) at the run's k; a training shape (`needs_pool`) of the geodesic or supervised
+/// loss needs a geodesic pool at least as large as the subsets.
+fn checked_shape(
+    s: &TrainingShape,
+    cfg: &TrainConfig,
+    needs_pool: bool,
+) -> Result<TrainingShape, FmNetError> {
+    let mut t = at_run_k(s, cfg)?;
+    if let Some(tw) = &s.twin {
+        t.twin = Some(std::sync::Arc::new(ConnectivityTwin {
+            shape: at_run_k(&tw.shape, cfg)?,
+            positions: tw.positions.clone(),
+        }));
+    }
+    if needs_pool && cfg.loss != TrainLoss::Heat {
+        match &t.geodesics {
+            Some(p) if p.len() >= cfg.subset_size.min(t.n()) => {}
+            Some(p) => {
+                return Err(FmNetError::Config(format!(
+                    "{}: geodesic pool of {} vertices is smaller than the subset size {}",
+                    s.name,
+                    p.len(),
+                    cfg.subset_size
+                )))
+            }
+            None => {
+                return Err(FmNetError::Config(format!(
+                    "{}: the geodesic loss needs a geodesic pool for every training shape",
+                    s.name
+                )))
+            }
+        }
+    }
+    Ok(t)
+}
+
+/// The training and validation shapes as the run uses them (checked, at the run's k, with the
+/// orientation operators when a term needs them), and which training shapes have twins.
+#[allow(clippy::type_complexity)]
+fn prepare_shapes(
     shapes: &[TrainingShape],
     val: &[TrainingShape],
     cfg: &TrainConfig,
-    opts: &TrainOptions,
-    mut on_progress: impl FnMut(&Progress),
-    cancel: &AtomicBool,
-) -> Result<TrainOutcome, FmNetError> {
-    cfg.validate()?;
-    if shapes.len() < 2 {
-        return Err(FmNetError::Config(
-            "training needs at least two shapes".into(),
-        ));
-    }
-    // the run's k, the shape's mesh and pool (the orientation operators are recomputed below)
-    let rebuilt = |s: &TrainingShape| -> Result<TrainingShape, FmNetError> {
-        if s.k() < cfg.k || s.width != cfg.model.width {
-            return Err(FmNetError::InvalidShape(format!(
-                "{}: k = {}, width {} (need k >= {}, width {})",
-                s.name,
-                s.k(),
-                s.width,
-                cfg.k,
-                cfg.model.width
-            )));
-        }
-        let mut t = TrainingShape::new(
-            &s.name,
-            s.evecs.as_ref(),
-            &s.evals,
-            s.mass.clone(),
-            s.desc.clone(),
-            s.width,
-            cfg.k,
-        )?;
-        t.geodesics = s.geodesics.clone();
-        t.mesh = s.mesh.clone();
-        Ok(t)
-    };
-    let check = |s: &TrainingShape, needs_pool: bool| -> Result<TrainingShape, FmNetError> {
-        let mut t = rebuilt(s)?;
-        if let Some(tw) = &s.twin {
-            t.twin = Some(std::sync::Arc::new(ConnectivityTwin {
-                shape: rebuilt(&tw.shape)?,
-                positions: tw.positions.clone(),
-            }));
-        }
-        if needs_pool && cfg.loss != TrainLoss::Heat {
-            match &t.geodesics {
-                Some(p) if p.len() >= cfg.subset_size.min(t.n()) => {}
-                Some(p) => {
-                    return Err(FmNetError::Config(format!(
-                        "{}: geodesic pool of {} vertices is smaller than the subset size {}",
-                        s.name,
-                        p.len(),
-                        cfg.subset_size
-                    )))
-                }
-                None => {
-                    return Err(FmNetError::Config(format!(
-                        "{}: the geodesic loss needs a geodesic pool for every training shape",
-                        s.name
-                    )))
-                }
-            }
-        }
-        Ok(t)
-    };
+) -> Result<(Vec<TrainingShape>, Vec<TrainingShape>, Vec<usize>), FmNetError> {
     // validation is always the heat-kernel loss: held-out shapes need no pools
     let shapes: Vec<TrainingShape> = shapes
         .iter()
-        .map(|s| check(s, true))
+        .map(|s| checked_shape(s, cfg, true))
         .collect::<Result<_, _>>()?;
     if cfg.loss == TrainLoss::Supervised {
         let lens: Vec<usize> = shapes
@@ -859,7 +857,7 @@ pub fn train(
     }
     let val: Vec<TrainingShape> = val
         .iter()
-        .map(|s| check(s, false))
+        .map(|s| checked_shape(s, cfg, false))
         .collect::<Result<_, _>>()?;
     // the orientation term's operators, once per shape, in the training basis (k = cfg.k)
     let with_ops = |v: Vec<TrainingShape>| -> Result<Vec<TrainingShape>, FmNetError> {
@@ -889,17 +887,22 @@ pub fn train(
             )));
         }
     }
-    let plain_device = opts.device.device()?;
-    let device = plain_device.clone().autodiff();
-    // On the CPU the network's passes run on faer products (`host_net`, faster than burn flex's);
-    // on a GPU, burn's own forward and autodiff.
-    let host_passes = opts.device.is_cpu();
-    let mut st = match &opts.resume {
-        Some(p) => load_checkpoint(p, cfg, &device)?,
+    Ok((shapes, val, twinned))
+}
+
+/// The run's starting state: a checkpoint's (`opts.resume`), or a new network (seeded, or the base
+/// weights) with fresh Adam moments and the seeded streams.
+fn initial_state(
+    cfg: &TrainConfig,
+    opts: &TrainOptions,
+    device: &Device,
+) -> Result<State, FmNetError> {
+    Ok(match &opts.resume {
+        Some(p) => load_checkpoint(p, cfg, device)?,
         None => State {
             net: match &opts.base_weights {
-                Some(w) => net_from_safetensors(&cfg.model, w, &device)?,
-                None => FmNet::init(&cfg.model, &device)?,
+                Some(w) => net_from_safetensors(&cfg.model, w, device)?,
+                None => FmNet::init(&cfg.model, device)?,
             },
             optim: AdamConfig::new().init(),
             rng: ChaCha8Rng::seed_from_u64(cfg.seed),
@@ -908,7 +911,148 @@ pub fn train(
             losses: Vec::new(),
             validation: Vec::new(),
         },
+    })
+}
+
+/// The step's two shapes, their vertex subsets as slices and the data term, drawn from the run's
+/// stream.
+fn draw_step(
+    cfg: &TrainConfig,
+    rng: &mut ChaCha8Rng,
+    shapes: &[TrainingShape],
+    device: &Device,
+    t: f64,
+) -> Result<(usize, usize, SpectralSlice, SpectralSlice, DataTerm), FmNetError> {
+    Ok(match cfg.loss {
+        TrainLoss::Heat => {
+            let (i, j, sx, sy) = draw_pair(rng, shapes, cfg.subset_size);
+            let x = SpectralSlice::subset(&shapes[i], &sx, device)?;
+            let y = SpectralSlice::subset(&shapes[j], &sy, device)?;
+            (i, j, x, y, DataTerm::Heat { t })
+        }
+        TrainLoss::Geodesic => {
+            let (i, j, sx, sy, ix, iy) = draw_pool_pair(rng, shapes, cfg.subset_size)?;
+            let x = SpectralSlice::subset(&shapes[i], &sx, device)?;
+            let y = SpectralSlice::subset(&shapes[j], &sy, device)?;
+            let pool = |s: &TrainingShape| s.geodesics.clone().expect("checked above");
+            let d_x = pool(&shapes[i]).submatrix(&ix, device);
+            let d_y = pool(&shapes[j]).submatrix(&iy, device);
+            (i, j, x, y, DataTerm::Geodesic { d_x, d_y })
+        }
+        TrainLoss::Supervised => {
+            let (i, j, sx, sy, ix, iy) = draw_pool_pair(rng, shapes, cfg.subset_size)?;
+            let x = SpectralSlice::subset(&shapes[i], &sx, device)?;
+            let y = SpectralSlice::subset(&shapes[j], &sy, device)?;
+            // pool member a of X corresponds to pool member a of Y
+            let pool_y = shapes[j].geodesics.clone().expect("checked above");
+            let d_y_to_gt = pool_y.block(&iy, &ix, device);
+            (i, j, x, y, DataTerm::Supervised { d_y_to_gt })
+        }
+    })
+}
+
+/// One step's gradients (`None` when the objective is not finite), the pair's loss parts and the
+/// twin pair's loss. A degenerate twin pair drops the twin part of the step only; a degenerate pair
+/// is `Err(SingularFmap)`.
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn step_gradients(
+    net: &FmNet,
+    cfg: &TrainConfig,
+    host_passes: bool,
+    x: &SpectralSlice,
+    y: &SpectralSlice,
+    term: DataTerm,
+    twin: Option<(SpectralSlice, SpectralSlice, DataTerm)>,
+    device: &Device,
+    it: usize,
+) -> Result<(Option<GradientsParams>, LossParts, Option<f64>), FmNetError> {
+    let mut twin_loss = None;
+    // A degenerate twin pair drops the twin part of the step only.
+    let mut twin_outcome = |r: Result<f64, FmNetError>| -> Result<bool, FmNetError> {
+        match r {
+            Ok(v) => {
+                twin_loss = Some(v);
+                Ok(v.is_finite())
+            }
+            Err(FmNetError::SingularFmap) => {
+                tracing::warn!(iteration = it, "degenerate twin pair: twin term skipped");
+                Ok(true)
+            }
+            Err(e) => Err(e),
+        }
     };
+    let step = if host_passes {
+        let host = HostNet::from_net(net, &cfg.model);
+        let mut grads = host.zero_grads();
+        match host_pair_gradients_into(&host, x, y, term, &cfg.weights, device, &mut grads) {
+            Ok((_, parts)) => {
+                let mut finite = parts.total.is_finite();
+                if let (true, Some((tx, ty, tterm))) = (finite, twin) {
+                    let r = host_pair_gradients_into(
+                        &host,
+                        &tx,
+                        &ty,
+                        tterm,
+                        &cfg.weights,
+                        device,
+                        &mut grads,
+                    );
+                    finite = twin_outcome(r.map(|(_, p)| p.total))?;
+                }
+                let grads = finite.then(|| grads.to_params(net, &Device::flex()));
+                Ok((grads, parts))
+            }
+            Err(e) => Err(e),
+        }
+    } else {
+        match pair_objective_with(net, &cfg.model, x, y, term, &cfg.weights) {
+            Ok((mut loss, parts)) => {
+                let mut finite = parts.total.is_finite();
+                if let (true, Some((tx, ty, tterm))) = (finite, twin) {
+                    let r = pair_objective_with(net, &cfg.model, &tx, &ty, tterm, &cfg.weights);
+                    let r = r.map(|(tl, p)| {
+                        loss = loss.clone() + tl;
+                        p.total
+                    });
+                    finite = twin_outcome(r)?;
+                }
+                let grads =
+                    finite.then(|| GradientsParams::from_grads(loss.clone().backward(), net));
+                Ok((grads, parts))
+            }
+            Err(e) => Err(e),
+        }
+    };
+    let (grads, parts) = step?;
+    Ok((grads, parts, twin_loss))
+}
+
+/// Trains FM-Net on `shapes` (at least two), validating on pairs of `val` (may be empty).
+/// Deterministic for a seed: the initialisation, the pairs and the subsets come from ChaCha RNGs, and
+/// a run resumed from a checkpoint continues the same trajectory (weights, Adam moments and the RNG
+/// position are all restored). `on_progress` is called after every step; `cancel` is checked before
+/// every step (a cancelled run writes a checkpoint when one is configured and returns what it has).
+pub fn train(
+    shapes: &[TrainingShape],
+    val: &[TrainingShape],
+    cfg: &TrainConfig,
+    opts: &TrainOptions,
+    mut on_progress: impl FnMut(&Progress),
+    cancel: &AtomicBool,
+) -> Result<TrainOutcome, FmNetError> {
+    cfg.validate()?;
+    if shapes.len() < 2 {
+        return Err(FmNetError::Config(
+            "training needs at least two shapes".into(),
+        ));
+    }
+    let (shapes, val, twinned) = prepare_shapes(shapes, val, cfg)?;
+    let plain_device = opts.device.device()?;
+    let device = plain_device.clone().autodiff();
+    // On the CPU the network's passes run on faer products (`host_net`, faster than burn flex's);
+    // on a GPU, burn's own forward and autodiff.
+    let host_passes = opts.device.is_cpu();
+    let mut st = initial_state(cfg, opts, &device)?;
     let val_pairs = validation_set(&val, cfg, &plain_device)?;
     if st.iteration == 0 && st.validation.is_empty() {
         // the untrained network's validation loss, the reference for what training gained
@@ -938,32 +1082,7 @@ pub fn train(
                 "heat schedule: t in force (k_eff = #eigenvalues with lambda t < 1)"
             );
         }
-        let (i, j, x, y, term) = match cfg.loss {
-            TrainLoss::Heat => {
-                let (i, j, sx, sy) = draw_pair(&mut st.rng, &shapes, cfg.subset_size);
-                let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
-                let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
-                (i, j, x, y, DataTerm::Heat { t })
-            }
-            TrainLoss::Geodesic => {
-                let (i, j, sx, sy, ix, iy) = draw_pool_pair(&mut st.rng, &shapes, cfg.subset_size)?;
-                let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
-                let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
-                let pool = |s: &TrainingShape| s.geodesics.clone().expect("checked above");
-                let d_x = pool(&shapes[i]).submatrix(&ix, &device);
-                let d_y = pool(&shapes[j]).submatrix(&iy, &device);
-                (i, j, x, y, DataTerm::Geodesic { d_x, d_y })
-            }
-            TrainLoss::Supervised => {
-                let (i, j, sx, sy, ix, iy) = draw_pool_pair(&mut st.rng, &shapes, cfg.subset_size)?;
-                let x = SpectralSlice::subset(&shapes[i], &sx, &device)?;
-                let y = SpectralSlice::subset(&shapes[j], &sy, &device)?;
-                // pool member a of X corresponds to pool member a of Y
-                let pool_y = shapes[j].geodesics.clone().expect("checked above");
-                let d_y_to_gt = pool_y.block(&iy, &ix, &device);
-                (i, j, x, y, DataTerm::Supervised { d_y_to_gt })
-            }
-        };
+        let (i, j, x, y, term) = draw_step(cfg, &mut st.rng, &shapes, &device, t)?;
         // the twin term's pair, from its own stream (drawn every step, used or not)
         let twin = if cfg.weights.twin > 0.0 {
             let (ti, shape_first, tx, ty) =
@@ -980,65 +1099,10 @@ pub fn train(
             None
         };
         let mut twin_loss = None;
-        // A degenerate twin pair drops the twin part of the step only.
-        let mut twin_outcome = |r: Result<f64, FmNetError>| -> Result<bool, FmNetError> {
-            match r {
-                Ok(v) => {
-                    twin_loss = Some(v);
-                    Ok(v.is_finite())
-                }
-                Err(FmNetError::SingularFmap) => {
-                    tracing::warn!(iteration = it, "degenerate twin pair: twin term skipped");
-                    Ok(true)
-                }
-                Err(e) => Err(e),
-            }
-        };
-        let step = if host_passes {
-            let host = HostNet::from_net(&st.net, &cfg.model);
-            let mut grads = host.zero_grads();
-            match host_pair_gradients_into(&host, &x, &y, term, &cfg.weights, &device, &mut grads) {
-                Ok((_, parts)) => {
-                    let mut finite = parts.total.is_finite();
-                    if let (true, Some((tx, ty, tterm))) = (finite, twin) {
-                        let r = host_pair_gradients_into(
-                            &host,
-                            &tx,
-                            &ty,
-                            tterm,
-                            &cfg.weights,
-                            &device,
-                            &mut grads,
-                        );
-                        finite = twin_outcome(r.map(|(_, p)| p.total))?;
-                    }
-                    let grads = finite.then(|| grads.to_params(&st.net, &Device::flex()));
-                    Ok((grads, parts))
-                }
-                Err(e) => Err(e),
-            }
-        } else {
-            match pair_objective_with(&st.net, &cfg.model, &x, &y, term, &cfg.weights) {
-                Ok((mut loss, parts)) => {
-                    let mut finite = parts.total.is_finite();
-                    if let (true, Some((tx, ty, tterm))) = (finite, twin) {
-                        let r =
-                            pair_objective_with(&st.net, &cfg.model, &tx, &ty, tterm, &cfg.weights);
-                        let r = r.map(|(tl, p)| {
-                            loss = loss.clone() + tl;
-                            p.total
-                        });
-                        finite = twin_outcome(r)?;
-                    }
-                    let grads = finite
-                        .then(|| GradientsParams::from_grads(loss.clone().backward(), &st.net));
-                    Ok((grads, parts))
-                }
-                Err(e) => Err(e),
-            }
-        };
+        let step = step_gradients(&st.net, cfg, host_passes, &x, &y, term, twin, &device, it);
         match step {
-            Ok((grads, parts)) => {
+            Ok((grads, parts, twin)) => {
+                twin_loss = twin;
                 let total = parts.total + twin_loss.unwrap_or(0.0);
                 let Some(grads) = grads.filter(|_| total.is_finite()) else {
                     return Err(FmNetError::Config(format!(
