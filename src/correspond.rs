@@ -433,22 +433,12 @@ pub fn correspond_with_features(
     )
 }
 
-/// [`correspond_with_features`], with the network's per-vertex features of both shapes (row-major,
-/// source then target) when the caller still has them; `None`: `zoomout-select` computes them.
-fn correspond_from_features(
+/// The features must be the model's k x width spectral coefficients, with k eigenvalues.
+fn check_features(
     model: &FmNetModel,
-    source: &Shape,
     source_features: &SpectralFeatures,
-    target: &Shape,
     target_features: &SpectralFeatures,
-    opts: &CorrespondOptions,
-    feature_rows_xy: Option<(&[f32], &[f32])>,
-) -> Result<Correspondence, CorrespondError> {
-    let t_total = Instant::now();
-    let mut timings = CorrespondTimings::default();
-    opts.cancel.check()?;
-    check_compatible(model, "source", source)?;
-    check_compatible(model, "target", target)?;
+) -> Result<(), CorrespondError> {
     let width = model.config.width;
     for (name, f) in [("source", source_features), ("target", target_features)] {
         let (r, c) = (f.coefficients.nrows(), f.coefficients.ncols());
@@ -460,7 +450,19 @@ fn correspond_from_features(
             )));
         }
     }
-    let t = Instant::now();
+    Ok(())
+}
+
+/// The functional map C_XY from the two shapes' spectral features (METHOD.md 5): the network's
+/// least squares (with the model's Laplacian regulariser), or the orientation-aware solve; solved
+/// as C_YX and transposed for a partial source. With the orientation weight used and the solve's
+/// iteration count.
+fn solve_fmap(
+    model: &FmNetModel,
+    (source, source_features): (&Shape, &SpectralFeatures),
+    (target, target_features): (&Shape, &SpectralFeatures),
+    opts: &CorrespondOptions,
+) -> Result<(Mat<f64>, f64, usize), CorrespondError> {
     let lam = model.fmap_lambda();
     let reg = (lam > 0.0).then_some(LaplacianReg {
         lambda: lam,
@@ -525,11 +527,15 @@ fn correspond_from_features(
     } else {
         c_solved
     };
-    timings.fmap = ms(t);
+    Ok((c_xy, fmap_orientation, fmap_iterations))
+}
 
-    let k = model.k;
-    let phi_x = source.eigenvectors.as_ref();
-    let phi_y = target.eigenvectors.as_ref();
+/// The maps' slope (`CorrespondOptions::zoomout_slope`; for a partial source its area share).
+fn map_slope(
+    opts: &CorrespondOptions,
+    source: &Shape,
+    target: &Shape,
+) -> Result<f64, CorrespondError> {
     let slope = opts.zoomout_slope.unwrap_or(if opts.partial_source {
         partial_slope(source, target)
     } else {
@@ -541,6 +547,112 @@ fn correspond_from_features(
         }
         .into());
     }
+    Ok(slope)
+}
+
+/// `zoomout-select`: ZoomOut also from the SHOT map and from the learned-feature map, each answer
+/// scored by its orientation; the better of the two other starts (ties to SHOT's) replaces the
+/// network's answer if it scores higher by more than `margin`.
+#[allow(clippy::type_complexity)]
+fn zoomout_select(
+    model: &FmNetModel,
+    source: &Shape,
+    target: &Shape,
+    feature_rows_xy: Option<(&[f32], &[f32])>,
+    answer: (Vec<u32>, Vec<f64>),
+    zoomout: &dyn Fn(ZoomOutInit<'_>) -> Result<(Vec<u32>, Vec<f64>), CorrespondError>,
+    margin: f64,
+) -> Result<((Vec<u32>, Vec<f64>), Selection), CorrespondError> {
+    let mut answer = answer;
+    let shot_start = matching::descriptor_point_map(
+        &source.shot,
+        &target.shot,
+        crate::descriptors::shot::SHOT_DIM,
+    )?;
+    let from_shot = zoomout(ZoomOutInit::PointMap(&shot_start))?;
+    let feature_start = match feature_rows_xy {
+        Some((fx, fy)) => matching::descriptor_point_map(fx, fy, model.config.width)?,
+        None => {
+            let (fx, fy) = rayon::join(
+                || feature_rows(model, source),
+                || feature_rows(model, target),
+            );
+            matching::descriptor_point_map(&fx?, &fy?, model.config.width)?
+        }
+    };
+    let from_features = zoomout(ZoomOutInit::PointMap(&feature_start))?;
+    let score = |map: &[u32]| {
+        matching::orientation_score(&source.mesh, &target.mesh, map, ORIENTATION_RINGS)
+    };
+    let (network, descriptors, features) = (
+        score(&answer.0)?,
+        score(&from_shot.0)?,
+        score(&from_features.0)?,
+    );
+    let mut chosen = "network";
+    let (other, other_score, other_answer) = if features.score > descriptors.score {
+        ("features", features.score, from_features)
+    } else {
+        ("descriptors", descriptors.score, from_shot)
+    };
+    if other_score > network.score + margin {
+        (chosen, answer) = (other, other_answer);
+    }
+    let selection = Selection {
+        network,
+        descriptors,
+        features,
+        chosen,
+        margin,
+    };
+    Ok((answer, selection))
+}
+
+/// The processing map and confidences lifted to the uploaded vertices.
+fn lift(source: &Shape, target: &Shape, map: &[u32], conf: &[f64]) -> (Vec<u32>, Vec<f32>) {
+    let upload_map: Vec<u32> = source
+        .upload_lift
+        .iter()
+        .map(|l| target.processing_to_upload[map[l.nearest as usize] as usize])
+        .collect();
+    let confidence = source
+        .upload_lift
+        .iter()
+        .map(|l| conf[l.nearest as usize] as f32)
+        .collect();
+    (upload_map, confidence)
+}
+
+/// [`correspond_with_features`], with the network's per-vertex features of both shapes (row-major,
+/// source then target) when the caller still has them; `None`: `zoomout-select` computes them.
+fn correspond_from_features(
+    model: &FmNetModel,
+    source: &Shape,
+    source_features: &SpectralFeatures,
+    target: &Shape,
+    target_features: &SpectralFeatures,
+    opts: &CorrespondOptions,
+    feature_rows_xy: Option<(&[f32], &[f32])>,
+) -> Result<Correspondence, CorrespondError> {
+    let t_total = Instant::now();
+    let mut timings = CorrespondTimings::default();
+    opts.cancel.check()?;
+    check_compatible(model, "source", source)?;
+    check_compatible(model, "target", target)?;
+    check_features(model, source_features, target_features)?;
+    let t = Instant::now();
+    let (c_xy, fmap_orientation, fmap_iterations) = solve_fmap(
+        model,
+        (source, source_features),
+        (target, target_features),
+        opts,
+    )?;
+    timings.fmap = ms(t);
+
+    let k = model.k;
+    let phi_x = source.eigenvectors.as_ref();
+    let phi_y = target.eigenvectors.as_ref();
+    let slope = map_slope(opts, source, target)?;
     opts.cancel.check()?;
     let t = Instant::now();
     // with a slope below 1, the point map from the source's first round(k s) functions only (the
@@ -588,49 +700,17 @@ fn correspond_from_features(
         };
         let mut answer = zoomout(ZoomOutInit::Fmap(c_xy.as_ref()))?;
         if opts.refine == Refine::ZoomoutSelect {
-            let shot_start = matching::descriptor_point_map(
-                &source.shot,
-                &target.shot,
-                crate::descriptors::shot::SHOT_DIM,
-            )?;
-            let from_shot = zoomout(ZoomOutInit::PointMap(&shot_start))?;
-            let feature_start = match feature_rows_xy {
-                Some((fx, fy)) => matching::descriptor_point_map(fx, fy, model.config.width)?,
-                None => {
-                    let (fx, fy) = rayon::join(
-                        || feature_rows(model, source),
-                        || feature_rows(model, target),
-                    );
-                    matching::descriptor_point_map(&fx?, &fy?, model.config.width)?
-                }
-            };
-            let from_features = zoomout(ZoomOutInit::PointMap(&feature_start))?;
-            let score = |map: &[u32]| {
-                matching::orientation_score(&source.mesh, &target.mesh, map, ORIENTATION_RINGS)
-            };
-            let (network, descriptors, features) = (
-                score(&answer.0)?,
-                score(&from_shot.0)?,
-                score(&from_features.0)?,
-            );
-            // the better of the two other starts (ties to SHOT's) replaces the network's answer
-            // if it scores higher by more than the margin
-            let mut chosen = "network";
-            let (other, other_score, other_answer) = if features.score > descriptors.score {
-                ("features", features.score, from_features)
-            } else {
-                ("descriptors", descriptors.score, from_shot)
-            };
-            if other_score > network.score + margin {
-                (chosen, answer) = (other, other_answer);
-            }
-            selection = Some(Selection {
-                network,
-                descriptors,
-                features,
-                chosen,
+            let (chosen, sel) = zoomout_select(
+                model,
+                source,
+                target,
+                feature_rows_xy,
+                answer,
+                &zoomout,
                 margin,
-            });
+            )?;
+            answer = chosen;
+            selection = Some(sel);
         }
         confidence_override = Some(answer.1);
         map = answer.0;
@@ -642,16 +722,7 @@ fn correspond_from_features(
         Some(c) => c,
         None => matching::confidence_from_residuals(&residuals)?,
     };
-    let upload_map: Vec<u32> = source
-        .upload_lift
-        .iter()
-        .map(|l| target.processing_to_upload[map[l.nearest as usize] as usize])
-        .collect();
-    let confidence = source
-        .upload_lift
-        .iter()
-        .map(|l| conf[l.nearest as usize] as f32)
-        .collect();
+    let (upload_map, confidence) = lift(source, target, &map, &conf);
     timings.lift = ms(t);
     timings.total = ms(t_total);
     Ok(Correspondence {
