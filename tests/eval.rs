@@ -741,3 +741,49 @@ fn a_part_preprocessed_at_the_wholes_area_keeps_the_wholes_descriptors() {
     assert!(same_scaled * 100 >= 97 * far, "{same_scaled} of {far}");
     assert!(same_unit * 100 <= far, "{same_unit} of {far}");
 }
+
+/// `eval` and `match --json` name the weights behind their figures: the SHA-256 that the model's
+/// card gives for its weights file.
+#[test]
+fn eval_and_match_reports_name_the_weights_they_ran() {
+    let dir = std::env::temp_dir().join(format!("heatcorr-eval-digest-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let a = crate::common::lumpy(3, 0.0);
+    std::fs::write(dir.join("a.off"), io::write_mesh(&a, Format::Off)).unwrap();
+    std::fs::write(
+        dir.join("b.off"),
+        io::write_mesh(&generate::bend(&a, 0.2), Format::Off),
+    )
+    .unwrap();
+    std::fs::write(dir.join("pairs.txt"), "a.off b.off\n").unwrap();
+    let models = crate::common::shipped_models();
+    let card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(models.join("default/card.json")).unwrap()).unwrap();
+    let want = card["weights_sha256"].as_str().unwrap().to_string();
+    assert_eq!(want.len(), 64);
+    let run = |args: &[&str]| -> serde_json::Value {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
+            .args(args)
+            .arg("--models-dir")
+            .arg(&models)
+            .current_dir(&dir)
+            .env_remove("HEATCORR_MODEL")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let e = run(&[
+        "eval",
+        "--pairs",
+        "pairs.txt",
+        "--method",
+        "network",
+        "--sample",
+        "50",
+    ]);
+    assert_eq!(e["weights_sha256"], want.as_str(), "{e}");
+    let m = run(&["match", "a.off", "b.off", "--refine", "none", "--json"]);
+    assert_eq!(m["weights_sha256"], want.as_str(), "{m}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

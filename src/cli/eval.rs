@@ -720,6 +720,8 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         "{}",
         serde_json::to_string_pretty(&json!({
             "model": source.label(),
+            // which weights gave these figures (the model card's digest of its weights file)
+            "weights_sha256": model.weights_sha256,
             "ground_truth": format!("{:?}", args.gt).to_lowercase(),
             "geodesics": geodesic_method,
             "sample": args.sample,

@@ -384,6 +384,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
             "{}",
             serde_json::json!({
                 "model": source.label(),
+                "weights_sha256": model.weights_sha256,
                 "source_vertices": c.source_vertices,
                 "target_vertices": c.target_vertices,
                 "timings_ms": {
