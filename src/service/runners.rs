@@ -196,26 +196,74 @@ pub fn check_base_model(
     Ok(())
 }
 
-impl JobRunner for FmNetTrainer {
-    fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
-        let req: TrainingRequest =
-            serde_json::from_value(ctx.job.spec.clone()).map_err(|e| e.to_string())?;
-        let shapes: Vec<Shape> = req
-            .meshes
-            .iter()
-            .map(|id| load_shape(&ctx.data_dir, id))
-            .collect::<Result<_, _>>()?;
-        let params = shapes[0].params.clone();
-        if let Some((i, _)) = shapes.iter().enumerate().find(|(_, s)| s.params != params) {
-            return Err(format!(
-                "mesh '{}' was preprocessed with other parameters than '{}'",
-                req.meshes[i], req.meshes[0]
-            ));
+/// The job's preprocessed shapes, which must all have been preprocessed with one set of parameters.
+fn job_shapes(data_dir: &Path, req: &TrainingRequest) -> Result<Vec<Shape>, String> {
+    let shapes: Vec<Shape> = req
+        .meshes
+        .iter()
+        .map(|id| load_shape(data_dir, id))
+        .collect::<Result<_, _>>()?;
+    let params = shapes[0].params.clone();
+    if let Some((i, _)) = shapes.iter().enumerate().find(|(_, s)| s.params != params) {
+        return Err(format!(
+            "mesh '{}' was preprocessed with other parameters than '{}'",
+            req.meshes[i], req.meshes[0]
+        ));
+    }
+    Ok(shapes)
+}
+
+/// The training shapes of the run: at its k, with geodesic pools for the geodesic and supervised
+/// losses (from the seed, so that a resumed job rebuilds the same pools; supervised: the same body
+/// points on every shape).
+fn training_shapes(
+    req: &TrainingRequest,
+    shapes: &[Shape],
+    cfg: &fmnet::TrainConfig,
+) -> Result<Vec<TrainingShape>, String> {
+    let body_points = match cfg.loss {
+        fmnet::TrainLoss::Supervised => {
+            let named: Vec<(&str, &Shape)> =
+                req.meshes.iter().map(String::as_str).zip(shapes).collect();
+            let n = check_identity_ground_truth(&named)?;
+            let size = GEODESIC_POOL.max(cfg.subset_size).min(n);
+            Some(supervised_body_points(n, size, cfg.seed))
         }
-        let min_k = shapes.iter().map(|s| s.k()).min().unwrap_or(0);
-        // fine-tuning: the base model fixes the architecture and k (checked at submission; checked
-        // again here against the shapes themselves)
-        let base = match &req.base_model {
+        _ => None,
+    };
+    shapes
+        .iter()
+        .zip(&req.meshes)
+        .enumerate()
+        .map(|(i, (s, id))| {
+            let t = TrainingShape::with_input(id, s, cfg.k, cfg.input_diffusion)?;
+            let pool = match (cfg.loss, &body_points) {
+                (fmnet::TrainLoss::Heat, _) => return Ok(t),
+                // the order is kept: uploaded vertex v is processing vertex v
+                (fmnet::TrainLoss::Supervised, Some(points)) => {
+                    fmnet::GeodesicPool::at(&s.mesh, points.clone())?
+                }
+                _ => {
+                    let size = GEODESIC_POOL.max(cfg.subset_size).min(s.n_vertices());
+                    fmnet::GeodesicPool::compute(&s.mesh, size, cfg.seed ^ i as u64)?
+                }
+            };
+            t.with_geodesics(pool)
+        })
+        .collect::<Result<_, fmnet::FmNetError>>()
+        .map_err(|e| e.to_string())
+}
+
+impl FmNetTrainer {
+    /// The base model of a fine-tuning job (it fixes the architecture and k: checked at submission,
+    /// and again here against the shapes themselves).
+    fn base_model(
+        &self,
+        ctx: &JobContext,
+        req: &TrainingRequest,
+        shapes: &[Shape],
+    ) -> Result<Option<FmNetModel>, String> {
+        Ok(match &req.base_model {
             Some(id) => {
                 let b = load_base_model(&*self.store, &ctx.data_dir, id)?;
                 let meshes: Vec<(&str, &PreprocessParams)> = shapes
@@ -227,84 +275,20 @@ impl JobRunner for FmNetTrainer {
                 Some(b)
             }
             None => None,
-        };
-        let cfg = train_config(&req, min_k, base.as_ref())?;
-        // geodesics among a pool of vertices per shape, computed once (from the seed, so a resumed
-        // job rebuilds the same pools); supervised: the same body points on every shape
-        let body_points = match cfg.loss {
-            fmnet::TrainLoss::Supervised => {
-                let named: Vec<(&str, &Shape)> =
-                    req.meshes.iter().map(String::as_str).zip(&shapes).collect();
-                let n = check_identity_ground_truth(&named)?;
-                let size = GEODESIC_POOL.max(cfg.subset_size).min(n);
-                Some(supervised_body_points(n, size, cfg.seed))
-            }
-            _ => None,
-        };
-        let training: Vec<TrainingShape> = shapes
-            .iter()
-            .zip(&req.meshes)
-            .enumerate()
-            .map(|(i, (s, id))| {
-                let t = TrainingShape::with_input(id, s, cfg.k, cfg.input_diffusion)?;
-                let pool = match (cfg.loss, &body_points) {
-                    (fmnet::TrainLoss::Heat, _) => return Ok(t),
-                    // the order is kept: uploaded vertex v is processing vertex v
-                    (fmnet::TrainLoss::Supervised, Some(points)) => {
-                        fmnet::GeodesicPool::at(&s.mesh, points.clone())?
-                    }
-                    _ => {
-                        let size = GEODESIC_POOL.max(cfg.subset_size).min(s.n_vertices());
-                        fmnet::GeodesicPool::compute(&s.mesh, size, cfg.seed ^ i as u64)?
-                    }
-                };
-                t.with_geodesics(pool)
-            })
-            .collect::<Result<_, fmnet::FmNetError>>()
-            .map_err(|e| e.to_string())?;
-        drop(shapes);
-        let ckpt = ctx.checkpoint_dir.join("trainer.ckpt");
-        // a resumed job continues from its checkpoint (weights, optimiser state, RNG); the base
-        // model's weights only start a fresh one
-        let resume = ckpt.is_file().then(|| ckpt.clone());
-        let base_weights = match (&resume, &base) {
-            (None, Some(b)) => {
-                Some(fmnet::model_file::net_to_safetensors(&b.net).map_err(|e| e.to_string())?)
-            }
-            _ => None,
-        };
-        drop(base);
-        #[allow(clippy::needless_update)] // fields the trainer may add keep their defaults
-        let opts = TrainOptions {
-            checkpoint: Some(ckpt.clone()),
-            resume,
-            base_weights,
-            ..Default::default()
-        };
-        let rel_ckpt = format!("checkpoints/{}/trainer.ckpt", ctx.job.id);
-        let outcome = fmnet::train(
-            &training,
-            &[],
-            &cfg,
-            &opts,
-            |p: &fmnet::Progress| {
-                (ctx.progress)(Progress {
-                    iteration: p.iteration as u64,
-                    t: Some(p.t),
-                    loss: Some(p.loss),
-                    iterations_per_second: Some(p.iters_per_second),
-                    eta_seconds: Some(p.eta_seconds),
-                    checkpoint: (p.iteration % CHECKPOINT_EVERY == 0).then(|| rel_ckpt.clone()),
-                })
-            },
-            ctx.cancel,
-        )
-        .map_err(|e| e.to_string())?;
-        if outcome.cancelled {
-            return Ok(Outcome::Stopped);
-        }
-        let mut model = outcome.model;
-        model.preprocess = Some(params);
+        })
+    }
+
+    /// The trained model published under its name (`name`, else `trained-<job>`): written in the
+    /// job's own directory, renamed into place only if nothing has that name, registered, and made
+    /// the default when there is none.
+    fn publish(
+        &self,
+        ctx: &JobContext,
+        req: &TrainingRequest,
+        model: &FmNetModel,
+        outcome_iteration: usize,
+        final_loss: Option<f64>,
+    ) -> Result<String, String> {
         let model_id = match &req.name {
             Some(n) => n.clone(),
             None => format!("trained-{}", ctx.job.id),
@@ -314,14 +298,14 @@ impl JobRunner for FmNetTrainer {
         // only if nothing has that name (checked at submission too): published models are never touched
         let staging = ctx.checkpoint_dir.join("model");
         let _ = std::fs::remove_dir_all(&staging);
-        fmnet::save_model(&staging, &model).map_err(|e| e.to_string())?;
+        fmnet::save_model(&staging, model).map_err(|e| e.to_string())?;
         let mut card: Value = std::fs::read(staging.join("card.json"))
             .ok()
             .and_then(|b| serde_json::from_slice(&b).ok())
             .unwrap_or_else(|| json!({}));
         card["name"] = json!(model_id);
         card["training"] = json!({"job": ctx.job.id, "meshes": req.meshes, "loss": req.loss,
-            "iterations": outcome.iteration, "final_loss": outcome.losses.last(),
+            "iterations": outcome_iteration, "final_loss": final_loss,
             "base_model": req.base_model, "ground_truth": req.ground_truth});
         // the model it was fine-tuned from (null: trained from scratch)
         card["base_model"] = json!(req.base_model);
@@ -367,6 +351,70 @@ impl JobRunner for FmNetTrainer {
                 .set_default_model(&model_id)
                 .map_err(|e| e.to_string())?;
         }
+        Ok(model_id)
+    }
+}
+
+impl JobRunner for FmNetTrainer {
+    fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
+        let req: TrainingRequest =
+            serde_json::from_value(ctx.job.spec.clone()).map_err(|e| e.to_string())?;
+        let shapes = job_shapes(&ctx.data_dir, &req)?;
+        let params = shapes[0].params.clone();
+        let min_k = shapes.iter().map(|s| s.k()).min().unwrap_or(0);
+        let base = self.base_model(ctx, &req, &shapes)?;
+        let cfg = train_config(&req, min_k, base.as_ref())?;
+        let training = training_shapes(&req, &shapes, &cfg)?;
+        drop(shapes);
+        let ckpt = ctx.checkpoint_dir.join("trainer.ckpt");
+        // a resumed job continues from its checkpoint (weights, optimiser state, RNG); the base
+        // model's weights only start a fresh one
+        let resume = ckpt.is_file().then(|| ckpt.clone());
+        let base_weights = match (&resume, &base) {
+            (None, Some(b)) => {
+                Some(fmnet::model_file::net_to_safetensors(&b.net).map_err(|e| e.to_string())?)
+            }
+            _ => None,
+        };
+        drop(base);
+        #[allow(clippy::needless_update)] // fields the trainer may add keep their defaults
+        let opts = TrainOptions {
+            checkpoint: Some(ckpt.clone()),
+            resume,
+            base_weights,
+            ..Default::default()
+        };
+        let rel_ckpt = format!("checkpoints/{}/trainer.ckpt", ctx.job.id);
+        let outcome = fmnet::train(
+            &training,
+            &[],
+            &cfg,
+            &opts,
+            |p: &fmnet::Progress| {
+                (ctx.progress)(Progress {
+                    iteration: p.iteration as u64,
+                    t: Some(p.t),
+                    loss: Some(p.loss),
+                    iterations_per_second: Some(p.iters_per_second),
+                    eta_seconds: Some(p.eta_seconds),
+                    checkpoint: (p.iteration % CHECKPOINT_EVERY == 0).then(|| rel_ckpt.clone()),
+                })
+            },
+            ctx.cancel,
+        )
+        .map_err(|e| e.to_string())?;
+        if outcome.cancelled {
+            return Ok(Outcome::Stopped);
+        }
+        let mut model = outcome.model;
+        model.preprocess = Some(params);
+        let model_id = self.publish(
+            ctx,
+            &req,
+            &model,
+            outcome.iteration,
+            outcome.losses.last().copied(),
+        )?;
         Ok(Outcome::Succeeded {
             model: Some(model_id),
             result: None,
