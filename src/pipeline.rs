@@ -244,13 +244,8 @@ pub fn preprocess(
 /// ([`repair::normalise_by_area`]): for a part of a shape, scaled as the whole it is matched into
 /// (the whole's area in the same units), so that its SHOT radius and eigenvalues are on the whole's
 /// scale. `None`: unit area, as [`preprocess`].
-pub fn preprocess_at_area(
-    bytes: &[u8],
-    hint: Option<Format>,
-    params: &PreprocessParams,
-    limits: &ReadOptions,
-    reference_area: Option<f64>,
-) -> Result<(Shape, Report), PreprocessError> {
+/// The parameters a preprocessing can run with.
+fn check_params(params: &PreprocessParams) -> Result<(), PreprocessError> {
     if params.k < 1 || params.k > 500 {
         return Err(PreprocessError::Params(format!(
             "k = {} is outside 1..=500",
@@ -269,6 +264,50 @@ pub fn preprocess_at_area(
             params.vertex_budget
         )));
     }
+    Ok(())
+}
+
+/// The index maps between the uploaded mesh and the processing mesh: each uploaded vertex's point
+/// on the processing mesh (through the repair and the simplification), and each processing vertex's
+/// uploaded vertex (the first uploaded vertex repair merged into it).
+fn upload_maps(
+    repaired: &repair::Repaired,
+    simplified: &simplify::Simplified,
+) -> (Vec<LiftPoint>, Vec<u32>) {
+    let upload_lift: Vec<LiftPoint> = repaired
+        .input_to_repaired
+        .iter()
+        .map(|&r| {
+            let l = simplified.lift[r as usize];
+            LiftPoint {
+                triangle: l.triangle,
+                bary: [l.bary[0] as f32, l.bary[1] as f32, l.bary[2] as f32],
+                nearest: l.nearest,
+            }
+        })
+        .collect();
+    let mut repaired_to_upload = vec![u32::MAX; repaired.mesh.positions.len()];
+    for (i, &r) in repaired.input_to_repaired.iter().enumerate() {
+        if repaired_to_upload[r as usize] == u32::MAX {
+            repaired_to_upload[r as usize] = i as u32;
+        }
+    }
+    let processing_to_upload: Vec<u32> = simplified
+        .kept
+        .iter()
+        .map(|&r| repaired_to_upload[r as usize])
+        .collect();
+    (upload_lift, processing_to_upload)
+}
+
+pub fn preprocess_at_area(
+    bytes: &[u8],
+    hint: Option<Format>,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+    reference_area: Option<f64>,
+) -> Result<(Shape, Report), PreprocessError> {
+    check_params(params)?;
     let t_total = Instant::now();
     let mut timings = Timings::default();
 
@@ -341,30 +380,7 @@ pub fn preprocess_at_area(
     let eigen_residual_max = eigen::residual_max(&stiffness, &mass, &basis);
     let orthonormality_max = eigen::orthonormality_max(&mass, &basis);
 
-    // Compose upload -> repaired -> processing.
-    let upload_lift: Vec<LiftPoint> = repaired
-        .input_to_repaired
-        .iter()
-        .map(|&r| {
-            let l = simplified.lift[r as usize];
-            LiftPoint {
-                triangle: l.triangle,
-                bary: [l.bary[0] as f32, l.bary[1] as f32, l.bary[2] as f32],
-                nearest: l.nearest,
-            }
-        })
-        .collect();
-    let mut repaired_to_upload = vec![u32::MAX; repaired.mesh.positions.len()];
-    for (i, &r) in repaired.input_to_repaired.iter().enumerate() {
-        if repaired_to_upload[r as usize] == u32::MAX {
-            repaired_to_upload[r as usize] = i as u32;
-        }
-    }
-    let processing_to_upload: Vec<u32> = simplified
-        .kept
-        .iter()
-        .map(|&r| repaired_to_upload[r as usize])
-        .collect();
+    let (upload_lift, processing_to_upload) = upload_maps(&repaired, &simplified);
     timings.total = ms(t_total);
 
     let shot_invalid = descriptors.invalid.iter().filter(|&&b| b).count();

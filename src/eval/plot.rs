@@ -205,6 +205,45 @@ pub struct XySeries {
 
 /// A log-log line plot (timings against mesh size), with decade grid lines, markers at the points and
 /// a legend in the upper left.
+/// The log-log plot's legend, in the plot's upper left corner (`left`, `top`; `pw` wide).
+fn loglog_legend(s: &mut String, series: &[XySeries], left: f64, top: f64, pw: f64) {
+    let longest = series
+        .iter()
+        .map(|c| c.label.chars().count())
+        .max()
+        .unwrap_or(0) as f64;
+    let (lw, lh) = (
+        (48.0 + 6.7 * longest).min(pw - 20.0),
+        10.0 + 20.0 * series.len() as f64,
+    );
+    let (lx, ly) = (left + 10.0, top + 10.0);
+    if !series.is_empty() {
+        let _ = writeln!(
+            s,
+            r#"<rect x="{lx:.2}" y="{ly:.2}" width="{lw}" height="{lh}" fill="white" stroke="gray"/>"#
+        );
+        for (i, c) in series.iter().enumerate() {
+            let y = ly + 18.0 + 20.0 * i as f64;
+            let color = PALETTE[i % PALETTE.len()];
+            let dash = if c.dashed { "8 4" } else { "none" };
+            let _ = writeln!(
+                s,
+                r#"<line x1="{:.2}" y1="{:.2}" x2="{:.2}" y2="{:.2}" stroke="{color}" stroke-width="3" stroke-dasharray="{dash}"/>"#,
+                lx + 8.0,
+                y - 4.0,
+                lx + 32.0,
+                y - 4.0
+            );
+            let _ = writeln!(
+                s,
+                r#"<text x="{:.2}" y="{y:.2}" font-size="12">{}</text>"#,
+                lx + 40.0,
+                xml_escape(&c.label)
+            );
+        }
+    }
+}
+
 pub fn loglog_svg(series: &[XySeries], title: &str, x_label: &str, y_label: &str) -> String {
     let (w, h) = (640.0, 440.0);
     let (left, right, top, bottom) = (70.0, 20.0, 40.0, 60.0);
@@ -318,41 +357,7 @@ pub fn loglog_svg(series: &[XySeries], title: &str, x_label: &str, y_label: &str
             );
         }
     }
-    let longest = series
-        .iter()
-        .map(|c| c.label.chars().count())
-        .max()
-        .unwrap_or(0) as f64;
-    let (lw, lh) = (
-        (48.0 + 6.7 * longest).min(pw - 20.0),
-        10.0 + 20.0 * series.len() as f64,
-    );
-    let (lx, ly) = (left + 10.0, top + 10.0);
-    if !series.is_empty() {
-        let _ = writeln!(
-            s,
-            r#"<rect x="{lx:.2}" y="{ly:.2}" width="{lw}" height="{lh}" fill="white" stroke="gray"/>"#
-        );
-        for (i, c) in series.iter().enumerate() {
-            let y = ly + 18.0 + 20.0 * i as f64;
-            let color = PALETTE[i % PALETTE.len()];
-            let dash = if c.dashed { "8 4" } else { "none" };
-            let _ = writeln!(
-                s,
-                r#"<line x1="{:.2}" y1="{:.2}" x2="{:.2}" y2="{:.2}" stroke="{color}" stroke-width="3" stroke-dasharray="{dash}"/>"#,
-                lx + 8.0,
-                y - 4.0,
-                lx + 32.0,
-                y - 4.0
-            );
-            let _ = writeln!(
-                s,
-                r#"<text x="{:.2}" y="{y:.2}" font-size="12">{}</text>"#,
-                lx + 40.0,
-                xml_escape(&c.label)
-            );
-        }
-    }
+    loglog_legend(&mut s, series, left, top, pw);
     s.push_str("</svg>\n");
     s
 }

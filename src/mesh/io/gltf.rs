@@ -302,14 +302,10 @@ fn check_node_forest(doc: &gltf::Document) -> Result<(), MeshError> {
     Ok(())
 }
 
-fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshError> {
-    if let Some(ext) = doc.document.extensions_required().next() {
-        return Err(malformed(format!(
-            "the file requires the extension '{ext}', which is not supported"
-        )));
-    }
-    let buffers = buffers(doc)?;
-    let roots: Vec<gltf::Node> = match doc
+/// The nodes a scene starts from: the default scene's (else the first scene's), or with no scene
+/// every node that is no other node's child.
+fn scene_roots(doc: &gltf::Gltf) -> Vec<gltf::Node<'_>> {
+    match doc
         .document
         .default_scene()
         .or_else(|| doc.document.scenes().next())
@@ -327,7 +323,130 @@ fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshEr
                 .filter(|n| !is_child[n.index()])
                 .collect()
         }
+    }
+}
+
+/// What the traversal has gathered: positions in world coordinates, per-vertex colours while every
+/// primitive has them, and triangles.
+struct Gathered {
+    positions: Vec<[f64; 3]>,
+    colors: Vec<[f32; 3]>,
+    all_coloured: bool,
+    faces: Vec<[u32; 3]>,
+}
+
+/// Adds one triangle primitive of a node with world transform `world` (`flip`: it mirrors, so the
+/// triangles turn over to keep their orientation).
+fn read_primitive(
+    prim: &gltf::Primitive,
+    world: &Mat4,
+    flip: bool,
+    buffers: &[Vec<u8>],
+    opts: &ReadOptions,
+    out: &mut Gathered,
+) -> Result<(), MeshError> {
+    if prim.mode() != Mode::Triangles {
+        return Err(MeshError::UnsupportedPrimitive {
+            mode: format!("{:?}", prim.mode()).to_uppercase(),
+        });
+    }
+    let pacc = prim
+        .get(&Semantic::Positions)
+        .ok_or_else(|| malformed("a primitive without POSITION"))?;
+    if pacc.data_type() != DataType::F32 || pacc.dimensions() != Dimensions::Vec3 {
+        return Err(malformed("POSITION must be f32 VEC3"));
+    }
+    let pos = elements(&pacc, buffers, "POSITION")?;
+    let base = out.positions.len();
+    check_vertex_count((base + pos.count) as u64, opts)?;
+    out.positions.reserve(pos.count);
+    let mut p = [0f32; 4];
+    for k in 0..pos.count {
+        pos.f32s(k, &mut p);
+        let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
+        out.positions.push(std::array::from_fn(|r| {
+            world[0][r] * x + world[1][r] * y + world[2][r] * z + world[3][r]
+        }));
+    }
+    match prim.get(&Semantic::Colors(0)) {
+        Some(cacc) if out.all_coloured => {
+            let ok_type = matches!(cacc.data_type(), DataType::F32)
+                || (matches!(cacc.data_type(), DataType::U8 | DataType::U16) && cacc.normalized());
+            if !ok_type || !matches!(cacc.dimensions(), Dimensions::Vec3 | Dimensions::Vec4) {
+                return Err(malformed(
+                    "COLOR_0 must be f32 or normalised u8/u16, VEC3 or VEC4",
+                ));
+            }
+            let col = elements(&cacc, buffers, "COLOR_0")?;
+            if col.count != pos.count {
+                return Err(malformed("COLOR_0 and POSITION counts differ"));
+            }
+            for k in 0..col.count {
+                col.f32s(k, &mut p);
+                out.colors.push([p[0], p[1], p[2]]);
+            }
+        }
+        _ => out.all_coloured = false,
+    }
+    let n_prim = pos.count;
+    let tri = |t: [usize; 3], faces: &mut Vec<[u32; 3]>| -> Result<(), MeshError> {
+        for &i in &t {
+            if i >= n_prim {
+                return Err(MeshError::IndexOutOfRange {
+                    face: faces.len(),
+                    index: (base + i) as i64,
+                    vertices: base + n_prim,
+                });
+            }
+        }
+        let g = t.map(|i| (base + i) as u32);
+        faces.push(if flip { [g[0], g[2], g[1]] } else { g });
+        Ok(())
     };
+    match prim.indices() {
+        Some(iacc) => {
+            if !matches!(
+                iacc.data_type(),
+                DataType::U8 | DataType::U16 | DataType::U32
+            ) || iacc.dimensions() != Dimensions::Scalar
+            {
+                return Err(malformed("indices must be u8, u16 or u32 scalars"));
+            }
+            let idx = elements(&iacc, buffers, "indices")?;
+            if idx.count % 3 != 0 {
+                return Err(malformed(format!(
+                    "{} triangle indices is not a multiple of 3",
+                    idx.count
+                )));
+            }
+            out.faces.reserve(idx.count / 3);
+            for t in 0..idx.count / 3 {
+                let i = [idx.index(3 * t), idx.index(3 * t + 1), idx.index(3 * t + 2)];
+                tri(i.map(|v| v as usize), &mut out.faces)?;
+            }
+        }
+        None => {
+            if n_prim % 3 != 0 {
+                return Err(malformed(format!(
+                    "{n_prim} non-indexed vertices is not a multiple of 3"
+                )));
+            }
+            for t in 0..n_prim / 3 {
+                tri([3 * t, 3 * t + 1, 3 * t + 2], &mut out.faces)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshError> {
+    if let Some(ext) = doc.document.extensions_required().next() {
+        return Err(malformed(format!(
+            "the file requires the extension '{ext}', which is not supported"
+        )));
+    }
+    let buffers = buffers(doc)?;
+    let roots = scene_roots(doc);
     // glTF 2.0 requires the node hierarchy to be disjoint strict trees (3.5.3): no node is the child
     // of two parents or of itself. A file that shares children (a DAG) would otherwise make the
     // traversal below visit 2^depth paths, so it is refused before any node is visited.
@@ -342,10 +461,12 @@ fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshEr
     ];
     let mut stack: Vec<(gltf::Node, Mat4, usize)> =
         roots.into_iter().rev().map(|n| (n, identity, 0)).collect();
-    let mut positions: Vec<[f64; 3]> = Vec::new();
-    let mut colors: Vec<[f32; 3]> = Vec::new();
-    let mut all_coloured = true;
-    let mut faces: Vec<[u32; 3]> = Vec::new();
+    let mut out = Gathered {
+        positions: Vec::new(),
+        colors: Vec::new(),
+        all_coloured: true,
+        faces: Vec::new(),
+    };
     let mut visited = vec![false; doc.document.nodes().count()];
     while let Some((node, parent, depth)) = stack.pop() {
         if depth > 64 {
@@ -363,100 +484,7 @@ fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshEr
         if let Some(mesh) = node.mesh() {
             let flip = det3(&world) < 0.0;
             for prim in mesh.primitives() {
-                if prim.mode() != Mode::Triangles {
-                    return Err(MeshError::UnsupportedPrimitive {
-                        mode: format!("{:?}", prim.mode()).to_uppercase(),
-                    });
-                }
-                let pacc = prim
-                    .get(&Semantic::Positions)
-                    .ok_or_else(|| malformed("a primitive without POSITION"))?;
-                if pacc.data_type() != DataType::F32 || pacc.dimensions() != Dimensions::Vec3 {
-                    return Err(malformed("POSITION must be f32 VEC3"));
-                }
-                let pos = elements(&pacc, &buffers, "POSITION")?;
-                let base = positions.len();
-                check_vertex_count((base + pos.count) as u64, opts)?;
-                positions.reserve(pos.count);
-                let mut p = [0f32; 4];
-                for k in 0..pos.count {
-                    pos.f32s(k, &mut p);
-                    let (x, y, z) = (p[0] as f64, p[1] as f64, p[2] as f64);
-                    positions.push(std::array::from_fn(|r| {
-                        world[0][r] * x + world[1][r] * y + world[2][r] * z + world[3][r]
-                    }));
-                }
-                match prim.get(&Semantic::Colors(0)) {
-                    Some(cacc) if all_coloured => {
-                        let ok_type = matches!(cacc.data_type(), DataType::F32)
-                            || (matches!(cacc.data_type(), DataType::U8 | DataType::U16)
-                                && cacc.normalized());
-                        if !ok_type
-                            || !matches!(cacc.dimensions(), Dimensions::Vec3 | Dimensions::Vec4)
-                        {
-                            return Err(malformed(
-                                "COLOR_0 must be f32 or normalised u8/u16, VEC3 or VEC4",
-                            ));
-                        }
-                        let col = elements(&cacc, &buffers, "COLOR_0")?;
-                        if col.count != pos.count {
-                            return Err(malformed("COLOR_0 and POSITION counts differ"));
-                        }
-                        for k in 0..col.count {
-                            col.f32s(k, &mut p);
-                            colors.push([p[0], p[1], p[2]]);
-                        }
-                    }
-                    _ => all_coloured = false,
-                }
-                let n_prim = pos.count;
-                let tri = |t: [usize; 3], faces: &mut Vec<[u32; 3]>| -> Result<(), MeshError> {
-                    for &i in &t {
-                        if i >= n_prim {
-                            return Err(MeshError::IndexOutOfRange {
-                                face: faces.len(),
-                                index: (base + i) as i64,
-                                vertices: base + n_prim,
-                            });
-                        }
-                    }
-                    let g = t.map(|i| (base + i) as u32);
-                    faces.push(if flip { [g[0], g[2], g[1]] } else { g });
-                    Ok(())
-                };
-                match prim.indices() {
-                    Some(iacc) => {
-                        if !matches!(
-                            iacc.data_type(),
-                            DataType::U8 | DataType::U16 | DataType::U32
-                        ) || iacc.dimensions() != Dimensions::Scalar
-                        {
-                            return Err(malformed("indices must be u8, u16 or u32 scalars"));
-                        }
-                        let idx = elements(&iacc, &buffers, "indices")?;
-                        if idx.count % 3 != 0 {
-                            return Err(malformed(format!(
-                                "{} triangle indices is not a multiple of 3",
-                                idx.count
-                            )));
-                        }
-                        faces.reserve(idx.count / 3);
-                        for t in 0..idx.count / 3 {
-                            let i = [idx.index(3 * t), idx.index(3 * t + 1), idx.index(3 * t + 2)];
-                            tri(i.map(|v| v as usize), &mut faces)?;
-                        }
-                    }
-                    None => {
-                        if n_prim % 3 != 0 {
-                            return Err(malformed(format!(
-                                "{n_prim} non-indexed vertices is not a multiple of 3"
-                            )));
-                        }
-                        for t in 0..n_prim / 3 {
-                            tri([3 * t, 3 * t + 1, 3 * t + 2], &mut faces)?;
-                        }
-                    }
-                }
+                read_primitive(&prim, &world, flip, &buffers, opts, &mut out)?;
             }
         }
         let children: Vec<gltf::Node> = node.children().collect();
@@ -464,14 +492,10 @@ fn read_document(doc: &gltf::Gltf, opts: &ReadOptions) -> Result<TriMesh, MeshEr
             stack.push((c, world, depth + 1));
         }
     }
-    let colors = if all_coloured && !positions.is_empty() {
-        Some(colors)
-    } else {
-        None
-    };
+    let colors = (out.all_coloured && !out.positions.is_empty()).then_some(out.colors);
     Ok(TriMesh {
-        positions,
-        faces,
+        positions: out.positions,
+        faces: out.faces,
         colors,
     })
 }
