@@ -5,6 +5,7 @@
 //! atomically (`fsutil::write_atomic`).
 
 pub mod postgres;
+pub mod schema;
 pub mod sqlite;
 
 use serde_json::Value;

@@ -8,6 +8,7 @@
 //! `postgres` client drives its own runtime, which may not run inside the service's: each call runs
 //! on a short-lived scoped thread.
 
+use super::schema::{self, Dialect};
 use super::{
     now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
     StoreError,
@@ -16,79 +17,6 @@ use postgres::{Client, NoTls, Row, Transaction};
 use serde_json::Value;
 use std::sync::Mutex;
 use std::time::Duration;
-
-/// Schema migrations, applied in order; `heatcorr_schema.version` holds how many have run. Version n
-/// here makes the same tables as version n of the SQLite migrations.
-const MIGRATIONS: &[&str] = &[
-    // 1: meshes, jobs, models
-    r#"
-    CREATE TABLE meshes (
-        id TEXT PRIMARY KEY,
-        content_hash TEXT NOT NULL,
-        params TEXT NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('preprocessing', 'ready', 'failed')),
-        format TEXT,
-        vertices BIGINT NOT NULL,
-        faces BIGINT NOT NULL,
-        bytes BIGINT NOT NULL,
-        warnings TEXT NOT NULL DEFAULT '[]',
-        report TEXT,
-        error TEXT,
-        created_at TEXT NOT NULL,
-        updated_at TEXT NOT NULL
-    );
-    CREATE TABLE jobs (
-        seq BIGSERIAL PRIMARY KEY,
-        id TEXT NOT NULL UNIQUE,
-        kind TEXT NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
-        spec TEXT NOT NULL,
-        iteration BIGINT NOT NULL DEFAULT 0,
-        iterations BIGINT NOT NULL DEFAULT 0,
-        t DOUBLE PRECISION,
-        loss_history TEXT NOT NULL DEFAULT '[]',
-        iterations_per_second DOUBLE PRECISION,
-        eta_seconds DOUBLE PRECISION,
-        model TEXT,
-        result TEXT,
-        error TEXT,
-        checkpoint TEXT,
-        cancel_requested BIGINT NOT NULL DEFAULT 0,
-        attempts BIGINT NOT NULL DEFAULT 0,
-        created_at TEXT NOT NULL,
-        started_at TEXT,
-        finished_at TEXT
-    );
-    CREATE INDEX jobs_status ON jobs (status, seq);
-    CREATE TABLE models (
-        id TEXT PRIMARY KEY,
-        card TEXT NOT NULL,
-        dir TEXT NOT NULL,
-        source TEXT NOT NULL,
-        job TEXT,
-        is_default BIGINT NOT NULL DEFAULT 0,
-        created_at TEXT NOT NULL
-    );
-    CREATE UNIQUE INDEX models_one_default ON models (is_default) WHERE is_default = 1;
-    "#,
-    // 2: owners, and a record of every stored correspondence
-    r#"
-    ALTER TABLE meshes ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
-    ALTER TABLE jobs ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
-    ALTER TABLE models ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
-    CREATE TABLE correspondences (
-        id TEXT PRIMARY KEY,
-        tenant TEXT NOT NULL DEFAULT '',
-        created_at TEXT NOT NULL
-    );
-    CREATE INDEX meshes_created ON meshes (created_at);
-    CREATE INDEX correspondences_created ON correspondences (created_at);
-    "#,
-    // 3: a bounded summary of a job's loss history
-    r#"
-    ALTER TABLE jobs ADD COLUMN loss_summary TEXT NOT NULL DEFAULT 'null';
-    "#,
-];
 
 /// Advisory lock keys (one 64-bit space per database): the migrations, the queue's enqueue checks,
 /// the default model.
@@ -261,7 +189,8 @@ impl PgStore {
     }
 }
 
-/// Applies the migrations not yet run (the caller holds the migration lock).
+/// Applies the migrations not yet run (the caller holds the migration lock); `heatcorr_schema.version`
+/// holds how many have run.
 fn migrate(c: &mut Client) -> Result<(), StoreError> {
     c.batch_execute(
         "CREATE TABLE IF NOT EXISTS heatcorr_schema (version BIGINT NOT NULL);
@@ -270,15 +199,15 @@ fn migrate(c: &mut Client) -> Result<(), StoreError> {
     let version: i64 = c
         .query_one("SELECT version FROM heatcorr_schema", &[])?
         .try_get(0)?;
-    if version as usize > MIGRATIONS.len() {
+    if version as usize > schema::VERSION {
         return Err(StoreError::Corrupt(format!(
             "database schema version {version} is newer than this build ({})",
-            MIGRATIONS.len()
+            schema::VERSION
         )));
     }
-    for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
+    for i in version as usize..schema::VERSION {
         let mut tx = c.transaction()?;
-        tx.batch_execute(sql)?;
+        tx.batch_execute(&schema::migration(i, Dialect::Postgres))?;
         tx.execute(
             "UPDATE heatcorr_schema SET version = $1",
             &[&(i as i64 + 1)],

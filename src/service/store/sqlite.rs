@@ -2,6 +2,7 @@
 //! migrations; writers are serialised by one connection's lock, and SQLite's own locking keeps several
 //! processes on one file apart.
 
+use super::schema::{self, Dialect};
 use super::{
     now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
     StoreError,
@@ -10,81 +11,6 @@ use rusqlite::{params, Connection, OptionalExtension, Row};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, MutexGuard};
-
-/// Schema migrations, applied in order; `PRAGMA user_version` holds how many have run.
-const MIGRATIONS: &[&str] = &[
-    // 1: meshes, jobs, models, correspondences
-    r#"
-    CREATE TABLE meshes (
-        id TEXT PRIMARY KEY,
-        content_hash TEXT NOT NULL,
-        params TEXT NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('preprocessing', 'ready', 'failed')),
-        format TEXT,
-        vertices INTEGER NOT NULL,
-        faces INTEGER NOT NULL,
-        bytes INTEGER NOT NULL,
-        warnings TEXT NOT NULL DEFAULT '[]',
-        report TEXT,
-        error TEXT,
-        created_at TEXT NOT NULL,
-        updated_at TEXT NOT NULL
-    );
-    CREATE TABLE jobs (
-        seq INTEGER PRIMARY KEY AUTOINCREMENT,
-        id TEXT NOT NULL UNIQUE,
-        kind TEXT NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
-        spec TEXT NOT NULL,
-        iteration INTEGER NOT NULL DEFAULT 0,
-        iterations INTEGER NOT NULL DEFAULT 0,
-        t REAL,
-        loss_history TEXT NOT NULL DEFAULT '[]',
-        iterations_per_second REAL,
-        eta_seconds REAL,
-        model TEXT,
-        result TEXT,
-        error TEXT,
-        checkpoint TEXT,
-        cancel_requested INTEGER NOT NULL DEFAULT 0,
-        attempts INTEGER NOT NULL DEFAULT 0,
-        created_at TEXT NOT NULL,
-        started_at TEXT,
-        finished_at TEXT
-    );
-    CREATE INDEX jobs_status ON jobs (status, seq);
-    CREATE TABLE models (
-        id TEXT PRIMARY KEY,
-        card TEXT NOT NULL,
-        dir TEXT NOT NULL,
-        source TEXT NOT NULL,
-        job TEXT,
-        is_default INTEGER NOT NULL DEFAULT 0,
-        created_at TEXT NOT NULL
-    );
-    CREATE UNIQUE INDEX models_one_default ON models (is_default) WHERE is_default = 1;
-    "#,
-    // 2: owners (the tenant that made a mesh, job, model or correspondence; '' without tenants) and a
-    // record of every stored correspondence, for ownership and retention
-    r#"
-    ALTER TABLE meshes ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
-    ALTER TABLE jobs ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
-    ALTER TABLE models ADD COLUMN tenant TEXT NOT NULL DEFAULT '';
-    CREATE TABLE correspondences (
-        id TEXT PRIMARY KEY,
-        tenant TEXT NOT NULL DEFAULT '',
-        created_at TEXT NOT NULL
-    );
-    CREATE INDEX meshes_created ON meshes (created_at);
-    CREATE INDEX correspondences_created ON correspondences (created_at);
-    "#,
-    // 3: a bounded summary of a job's loss history (the last values and a downsampled curve), written
-    // with every progress row; the whole history is written less often (checkpoints, every few seconds,
-    // the end)
-    r#"
-    ALTER TABLE jobs ADD COLUMN loss_summary TEXT NOT NULL DEFAULT 'null';
-    "#,
-];
 
 /// The SQLite implementation of [`MetaStore`].
 pub struct SqliteStore {
@@ -182,14 +108,14 @@ impl SqliteStore {
         // several processes opening a new database at once migrate it once
         let tx = conn.transaction_with_behavior(rusqlite::TransactionBehavior::Immediate)?;
         let version: i64 = tx.query_row("PRAGMA user_version", [], |r| r.get(0))?;
-        if version as usize > MIGRATIONS.len() {
+        if version as usize > schema::VERSION {
             return Err(StoreError::Corrupt(format!(
                 "database schema version {version} is newer than this build ({})",
-                MIGRATIONS.len()
+                schema::VERSION
             )));
         }
-        for (i, sql) in MIGRATIONS.iter().enumerate().skip(version as usize) {
-            tx.execute_batch(sql)?;
+        for i in version as usize..schema::VERSION {
+            tx.execute_batch(&schema::migration(i, Dialect::Sqlite))?;
             tx.execute_batch(&format!("PRAGMA user_version = {}", i + 1))?;
         }
         tx.commit()?;
@@ -654,10 +580,10 @@ mod tests {
     fn migrations_run_once_and_wal_is_on() {
         let (dir, db) = temp_db();
         let s = SqliteStore::open(&db).unwrap();
-        assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len() as i64);
+        assert_eq!(s.schema_version().unwrap(), schema::VERSION as i64);
         drop(s);
         let s = SqliteStore::open(&db).unwrap();
-        assert_eq!(s.schema_version().unwrap(), MIGRATIONS.len() as i64);
+        assert_eq!(s.schema_version().unwrap(), schema::VERSION as i64);
         let mode: String = s
             .conn()
             .query_row("PRAGMA journal_mode", [], |r| r.get(0))
