@@ -503,9 +503,9 @@ fn solve_fmap(
             model: &FmNetModel,
             s: &Shape,
             f: &'f SpectralFeatures,
-        ) -> Result<std::borrow::Cow<'f, Vec<Mat<f64>>>, CorrespondError> {
+        ) -> Result<std::borrow::Cow<'f, [Mat<f64>]>, CorrespondError> {
             match &f.orientation_ops {
-                Some(o) => Ok(std::borrow::Cow::Borrowed(o)),
+                Some(o) => Ok(std::borrow::Cow::Borrowed(o.as_slice())),
                 None => orientation_operators(model, s).map(std::borrow::Cow::Owned),
             }
         }

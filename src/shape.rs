@@ -211,7 +211,7 @@ impl Shape {
             || self.eigenvectors.ncols() < k
             || self.eigenvectors.nrows() != n
             || n == 0
-            || self.shot.len() % n != 0
+            || !self.shot.len().is_multiple_of(n)
         {
             return None;
         }

@@ -771,6 +771,7 @@ fn wks(b: &heatcorr::spectral::Eigenbasis, q: usize) -> Mat<f64> {
 
 /// C_XY (k x k) from descriptors: least squares C A = B with A = Phi_X^T M_X F_X, B = Phi_Y^T M_Y F_Y
 /// and the Laplacian-commutativity penalty mu (lambda_Y,i - lambda_X,j)^2 per entry (METHOD.md 5).
+#[allow(clippy::too_many_arguments)]
 fn fmap_from_descriptors(
     bx: &heatcorr::spectral::Eigenbasis,
     mx: &[f64],

@@ -920,7 +920,7 @@ impl JobRunner for CountingRunner {
                 .iter()
                 .rfind(|s| s["from_iteration"].as_u64().unwrap() <= i)
                 .map(|s| s["t"].as_f64().unwrap());
-            let checkpoint = (i % 10 == 0).then(|| {
+            let checkpoint = i.is_multiple_of(10).then(|| {
                 std::fs::write(&ck, i.to_string()).unwrap();
                 format!("checkpoints/{}/count", ctx.job.id)
             });
@@ -2003,8 +2003,6 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
 }
 
 // ---- the shipped default model: fine-tuning, single-flight feature cache, request timeout ----
-
-/// The repository's shipped models (`models/`), or `None` (with a note) when the default is absent.
 
 /// A server with the shipped models and the default preprocessing (the shipped default model's).
 fn default_model_server(

@@ -971,7 +971,7 @@ mod tests {
     fn optimised_shot_equals_the_per_vertex_specification() {
         // a jittered icosphere and a jittered torus at a radius that gives ~100-300 neighbours
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
-        let mut meshes = vec![
+        let mut meshes = [
             crate::mesh::generate::icosphere(4),
             crate::mesh::generate::torus(1.0, 0.35, 60, 24),
         ];

@@ -480,7 +480,7 @@ pub(super) mod tiles {
         par: Par,
         n: Option<usize>,
     ) -> Option<ColumnSums> {
-        assert!(blocks % 2 == 0, "an even number of vertex blocks");
+        assert!(blocks.is_multiple_of(2), "an even number of vertex blocks");
         assert_eq!(
             packed.len(),
             blocks * w.kp * TV,

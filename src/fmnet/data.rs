@@ -53,7 +53,7 @@ impl TrainingShape {
     /// Keeps the first `k` eigenpairs of a preprocessed shape.
     pub fn from_shape(name: &str, shape: &Shape, k: usize) -> Result<Self, FmNetError> {
         let n = shape.mass.len();
-        let width = if n == 0 { 0 } else { shape.shot.len() / n };
+        let width = shape.shot.len().checked_div(n).unwrap_or(0);
         let mut t = Self::new(
             name,
             shape.eigenvectors.as_ref(),

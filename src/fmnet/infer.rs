@@ -38,7 +38,7 @@ pub fn features_par(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Mat<f
 pub fn features_batch(model: &FmNetModel, shape: &Shape, par: Par) -> Result<Batch, FmNetError> {
     check(model, shape)?;
     let n = shape.mass.len();
-    if n == 0 || shape.shot.len() % n != 0 {
+    if n == 0 || !shape.shot.len().is_multiple_of(n) {
         return Err(FmNetError::InvalidShape(format!(
             "descriptor length {} for {n} vertices",
             shape.shot.len()

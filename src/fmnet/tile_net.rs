@@ -27,7 +27,7 @@ const TV: usize = tiles::TV;
 /// Whether [`forward_rows`] can run for width `w` on this machine (AMX tiles, and a width that fills
 /// whole tiles).
 pub(super) fn applies(w: usize) -> bool {
-    w > 0 && w % 32 == 0 && tiles::available()
+    w > 0 && w.is_multiple_of(32) && tiles::available()
 }
 
 /// Per feature: `((z + bias) - mean) istd gamma + beta` with batch norm, `z + bias` without.

@@ -115,6 +115,8 @@ pub fn siamese_features(
 
 /// What supervises one pair: heat kernels at a diffusion time, or geodesic distance matrices of the
 /// two subsets.
+// one value a step, moved into the objective: boxing the tensors would buy nothing
+#[allow(clippy::large_enum_variant)]
 pub enum DataTerm {
     /// Heat-kernel loss `||H_X - Q^T H_Y Q||^2 / n_X^2` at diffusion time t (unit-area shapes).
     Heat { t: f64 },

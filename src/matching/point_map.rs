@@ -238,7 +238,7 @@ pub fn descriptor_point_map(
     dim: usize,
 ) -> Result<Vec<u32>, MatchingError> {
     let matrix = |d: &[f32], what: &'static str| {
-        if dim == 0 || d.is_empty() || d.len() % dim != 0 {
+        if dim == 0 || d.is_empty() || !d.len().is_multiple_of(dim) {
             return Err(MatchingError::DimensionMismatch {
                 what: format!(
                     "{what}: {} descriptor values are not whole rows of {dim}",

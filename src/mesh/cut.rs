@@ -323,7 +323,7 @@ pub fn cut_geodesic_ball(mesh: &TriMesh, seed: usize, fraction: f64) -> Result<C
     if seed >= n {
         return Err(CutError::SeedOutOfRange { seed, len: n });
     }
-    if !(fraction >= 0.0 && fraction < 1.0) {
+    if !(0.0..1.0).contains(&fraction) {
         return Err(CutError::BadFraction(fraction));
     }
     if !mesh.faces.iter().any(|f| f.contains(&(seed as u32))) {
@@ -472,7 +472,7 @@ mod tests {
         }
         let c0 = cut_geodesic_ball(&m, 3, 0.0).unwrap();
         assert_eq!(c0.mesh.faces.len(), m.faces.len());
-        assert_eq!(c0.removed_area_fraction.abs() < 1e-12, true);
+        assert!(c0.removed_area_fraction.abs() < 1e-12);
         assert!(c0.cut_boundary.is_empty());
     }
 

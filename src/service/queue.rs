@@ -381,7 +381,7 @@ mod tests {
                 std::thread::sleep(Duration::from_millis(3));
                 i += 1;
                 self.executed.fetch_add(1, Ordering::SeqCst);
-                let checkpoint = if i % 10 == 0 {
+                let checkpoint = if i.is_multiple_of(10) {
                     crate::fsutil::write_atomic(&ck, i.to_string().as_bytes())
                         .map_err(|e| e.to_string())?;
                     Some(format!("checkpoints/{}/ckpt", ctx.job.id))
@@ -461,7 +461,7 @@ mod tests {
         let ok = wait_for(&*store, "ok", |j| j.status == "succeeded");
         assert_eq!(ok.model.as_deref(), Some("model-of-ok"));
         assert_eq!(ok.iteration, 20);
-        assert!(ok.loss_history.as_array().unwrap().len() >= 1);
+        assert!(!ok.loss_history.as_array().unwrap().is_empty());
         let bad = wait_for(&*store, "bad", |j| j.status == "failed");
         assert_eq!(bad.error.as_deref(), Some("asked to fail"));
 

@@ -397,7 +397,10 @@ impl JobRunner for FmNetTrainer {
                     loss: Some(p.loss),
                     iterations_per_second: Some(p.iters_per_second),
                     eta_seconds: Some(p.eta_seconds),
-                    checkpoint: (p.iteration % CHECKPOINT_EVERY == 0).then(|| rel_ckpt.clone()),
+                    checkpoint: p
+                        .iteration
+                        .is_multiple_of(CHECKPOINT_EVERY)
+                        .then(|| rel_ckpt.clone()),
                 })
             },
             ctx.cancel,

@@ -51,7 +51,8 @@ pub fn orientation_operators(
         1.0
     };
     // per face: A_t / 3, the unit winding normal, and the gradients of its three hat functions
-    let mut geo: Vec<Option<(f64, [f64; 3], [[f64; 3]; 3])>> = Vec::with_capacity(nf);
+    type FaceGeometry = (f64, [f64; 3], [[f64; 3]; 3]);
+    let mut geo: Vec<Option<FaceGeometry>> = Vec::with_capacity(nf);
     for f in &mesh.faces {
         let p = f.map(|i| mesh.positions[i as usize]);
         let nrm2 = cross(sub(p[1], p[0]), sub(p[2], p[0]));

@@ -508,7 +508,7 @@ fn build_scene(meshes: &[&TriMesh]) -> (serde_json::Value, Vec<u8>) {
     let mut gmeshes = Vec::new();
     let mut nodes = Vec::new();
     let mut push_view = |bin: &mut Vec<u8>, bytes: Vec<u8>, target: u32| -> usize {
-        while bin.len() % 4 != 0 {
+        while !bin.len().is_multiple_of(4) {
             bin.push(0);
         }
         views.push(json!({"buffer": 0, "byteOffset": bin.len(), "byteLength": bytes.len(), "target": target}));
@@ -562,7 +562,7 @@ fn build_scene(meshes: &[&TriMesh]) -> (serde_json::Value, Vec<u8>) {
         gmeshes.push(json!({"name": format!("mesh{m_i}"), "primitives": [{"attributes": attributes, "indices": ia, "mode": 4}]}));
         nodes.push(json!({"name": format!("mesh{m_i}"), "mesh": gmeshes.len() - 1}));
     }
-    while bin.len() % 4 != 0 {
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
     let mut root = json!({

@@ -548,7 +548,7 @@ async fn compute(
         fmap_orientation: checked.fmap_orientation,
         partial_source: checked.partial_source.then(|| engine::PartialUpload {
             path: app.path_upload(&source.id),
-            hint: meshes::format_of(&source),
+            hint: meshes::format_of(source),
         }),
         cancel: Cancel::new(),
     };
@@ -837,13 +837,12 @@ pub fn delete_correspondence(
     Ok(())
 }
 
+/// The source and target uploads (in the map's direction), the map, and the page's title.
+type SceneInputs = (Vec<u8>, Vec<u8>, Vec<u32>, String);
+
 /// What the visualization and the viewer draw: source and target uploads (in the map's direction)
 /// and the map, after the same tenancy check as every correspondence route.
-fn scene_inputs(
-    app: &AppState,
-    who: &Principal,
-    id: &str,
-) -> Result<(Vec<u8>, Vec<u8>, Vec<u32>, String), Problem> {
+fn scene_inputs(app: &AppState, who: &Principal, id: &str) -> Result<SceneInputs, Problem> {
     let c = stored(app, who, id)?;
     let Some(map) = c["map"].as_array() else {
         return Err(Problem::conflict(format!(
@@ -968,8 +967,8 @@ mod tests {
         assert!(!check_partial_source(false, true).unwrap());
         let p = check_partial_source(true, true).unwrap_err();
         assert_eq!(p.status, StatusCode::UNPROCESSABLE_ENTITY);
-        assert_eq!(parse_bool("p", None).unwrap(), false);
-        assert_eq!(parse_bool("p", Some("true")).unwrap(), true);
+        assert!(!parse_bool("p", None).unwrap());
+        assert!(parse_bool("p", Some("true")).unwrap());
         assert!(parse_bool("p", Some("yes")).is_err());
     }
 

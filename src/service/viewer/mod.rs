@@ -154,7 +154,7 @@ fn mesh_json(name: &str, m: &TriMesh) -> serde_json::Value {
     let positions = base64_f32(m.positions.iter().flatten().map(|&c| c as f32));
     let colours = match &m.colors {
         Some(c) => base64_f32(c.iter().flatten().copied()),
-        None => base64_f32(std::iter::repeat(0.8).take(3 * m.n_vertices())),
+        None => base64_f32(std::iter::repeat_n(0.8, 3 * m.n_vertices())),
     };
     let indices: Vec<u8> = m
         .faces
