@@ -27,6 +27,7 @@ pub mod eval;
 pub mod fmnet;
 pub mod fsutil;
 pub mod geodesic;
+pub mod geometry;
 pub mod hugepages;
 pub mod matching;
 pub mod mesh;

@@ -1,6 +1,7 @@
 //! Per-vertex normals of a triangle mesh, oriented by the face winding (counter-clockwise seen from
 //! outside gives an outward normal).
 
+use crate::geometry::{cross, sub};
 /// How the normals of the faces around a vertex are combined.
 #[derive(
     Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
@@ -58,18 +59,6 @@ pub fn vertex_normals(
                 .unwrap_or([0.0; 3])
         })
         .collect()
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 /// The unit vector along `v`, or None when `v` is (numerically) zero or not finite.

@@ -15,6 +15,7 @@
 //! and a scale-dependent "zero distance" test of that code). Everything else is shared by both modes.
 
 use super::normals::{vertex_normals, NormalWeighting};
+use crate::geometry::{cross, dot};
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -656,20 +657,6 @@ fn givens(p: f64, q: f64) -> (f64, f64) {
         let s = -1.0 / u;
         (-t * s, s)
     }
-}
-
-#[inline(always)]
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-#[inline(always)]
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
 }
 
 #[inline(always)]

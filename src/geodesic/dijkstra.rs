@@ -1,14 +1,8 @@
 //! Shortest paths along mesh edges (Dijkstra), for comparison with the heat method only.
 
 use super::GeodesicError;
+use crate::geometry::{norm, sub};
 use std::collections::BinaryHeap;
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn norm(a: [f64; 3]) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
-}
 
 #[derive(PartialEq)]
 struct HeapItem(f64, usize);

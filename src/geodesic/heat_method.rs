@@ -54,8 +54,9 @@
 //! interior block), which the paper recommends. The Poisson step always uses Neumann.
 //! Vertices on a different connected component from the source get distance +infinity.
 
-use super::intrinsic::{heron, intrinsic_delaunay, IntrinsicTriangulation};
+use super::intrinsic::{intrinsic_delaunay, IntrinsicTriangulation};
 use super::{GeodesicError, SourceDistances};
+use crate::geometry::{cross, heron, norm, sub};
 use crate::spectral::{cotan_stiffness, lumped_mass, robust_laplacian, LaplacianKind, MassKind};
 use faer::linalg::solvers::Solve;
 use faer::sparse::linalg::matmul::sparse_dense_matmul;
@@ -122,23 +123,6 @@ pub struct GeodesicSolver {
     t: f64,
     time_factor: f64,
     mean_edge: f64,
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-fn norm(a: [f64; 3]) -> f64 {
-    dot(a, a).sqrt()
 }
 
 fn validate(positions: &[[f64; 3]], faces: &[[u32; 3]]) -> Result<(), GeodesicError> {

@@ -7,11 +7,9 @@
 //! orientation; where such an edge keeps a negative weight the caller uses the tufted-cover
 //! Laplacian of `spectral::robust_laplacian` for the heat step.
 
+use crate::geometry::{heron, DELAUNAY_EPS};
 use std::collections::{HashMap, VecDeque};
 
-/// An edge is flipped while (cot a + cot b) / 2 < -DELAUNAY_EPS (the tolerance of geometry-central
-/// and of `spectral::robust`).
-const DELAUNAY_EPS: f64 = 1e-6;
 const NONE: usize = usize::MAX;
 
 /// The result: triangles on the original vertex indices (an edge may now join two vertices that
@@ -28,15 +26,6 @@ struct Halfedges {
     twin: Vec<usize>,
     edge: Vec<usize>,
     length: Vec<f64>, // per edge
-}
-
-/// Area from side lengths (Heron's formula, in its stable ordering), never negative.
-pub(crate) fn heron(a: f64, b: f64, c: f64) -> f64 {
-    let mut s = [a, b, c];
-    s.sort_by(|x, y| y.total_cmp(x));
-    let [a, b, c] = s;
-    let p = (a + (b + c)) * (c - (a - b)) * (c + (a - b)) * (a + (b - c));
-    0.25 * p.max(0.0).sqrt()
 }
 
 impl Halfedges {

@@ -13,6 +13,7 @@
 //! dropped.
 
 use super::TriMesh;
+use crate::geometry::{norm, sub};
 use std::collections::HashMap;
 
 /// Why a cut could not be made.
@@ -47,12 +48,6 @@ pub struct Cut {
     pub cut_boundary: Vec<u32>,
 }
 
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-fn norm(a: [f64; 3]) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
-}
 fn face_area(p: &[[f64; 3]], f: &[u32; 3]) -> f64 {
     let (a, b, c) = (p[f[0] as usize], p[f[1] as usize], p[f[2] as usize]);
     let (u, v) = (sub(b, a), sub(c, a));

@@ -11,6 +11,7 @@
 //! input vertex list, faces keep the input order (the first of duplicate faces is kept).
 
 use super::{MeshError, TriMesh};
+use crate::geometry::{cross, norm, sub};
 use serde::{Deserialize, Serialize};
 use std::collections::{HashMap, HashSet};
 
@@ -50,22 +51,6 @@ pub struct Repaired {
 /// Total surface area: the sum over triangles of |(b - a) x (c - a)| / 2.
 pub fn total_area(positions: &[[f64; 3]], faces: &[[u32; 3]]) -> f64 {
     faces.iter().map(|f| triangle_area(positions, f)).sum()
-}
-
-fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-fn norm(a: [f64; 3]) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
 }
 
 fn triangle_area(positions: &[[f64; 3]], f: &[u32; 3]) -> f64 {

@@ -2,32 +2,12 @@
 //! so that the discrete eigenproblem is W phi = lambda M phi (METHOD.md section 2).
 
 use super::{validate_mesh, MassKind, SpectralError};
+pub(crate) use crate::geometry::{cross, dot, norm, sub};
 use faer::sparse::{SparseColMat, Triplet};
 
 /// Smallest admissible |e1 x e2| relative to |e1| |e2| (i.e. |sin angle|) in a cotangent: keeps the
 /// weight of a needle or zero-area triangle finite (|cot| <= 1e10) without touching healthy triangles.
 pub(crate) const MIN_SIN: f64 = 1e-10;
-
-#[inline]
-pub(crate) fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-#[inline]
-pub(crate) fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-#[inline]
-pub(crate) fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-#[inline]
-pub(crate) fn norm(a: [f64; 3]) -> f64 {
-    dot(a, a).sqrt()
-}
 
 /// Cotangent of the angle between edge vectors `e1` and `e2` leaving the same corner:
 /// cot = (e1 . e2) / |e1 x e2|, with the denominator clamped from below at MIN_SIN |e1| |e2|

@@ -17,13 +17,11 @@
 //! 4. cotangent stiffness and barycentric lumped mass of the cover, both halved: the cover counts
 //!    every face twice.
 
-use super::laplacian::{assemble_from_edge_weights, dot, norm, sub, MIN_SIN};
+use super::laplacian::{assemble_from_edge_weights, MIN_SIN};
 use super::{validate_mesh, SpectralError};
+use crate::geometry::{dot, heron, norm, sub, DELAUNAY_EPS};
 use faer::sparse::SparseColMat;
 use std::collections::{HashMap, VecDeque};
-
-/// An edge is flipped while its cotangent weight is below -DELAUNAY_EPS (geometry-central's default).
-const DELAUNAY_EPS: f64 = 1e-6;
 
 /// Oriented halfedge mesh of the tufted cover, lengths only (an intrinsic triangulation).
 struct Cover {
@@ -34,12 +32,6 @@ struct Cover {
     face: Vec<usize>,
     length: Vec<f64>,    // per edge
     edge_he: Vec<usize>, // one halfedge per edge
-}
-
-/// Area of a triangle from its side lengths (Heron), never negative.
-fn heron(a: f64, b: f64, c: f64) -> f64 {
-    let s = 0.5 * (a + b + c);
-    (s * (s - a) * (s - b) * (s - c)).max(0.0).sqrt()
 }
 
 impl Cover {
@@ -280,7 +272,7 @@ fn perpendicular_basis(e: [f64; 3]) -> ([f64; 3], [f64; 3]) {
     let u = sub(a, [d * e[0], d * e[1], d * e[2]]);
     let un = norm(u);
     let u = [u[0] / un, u[1] / un, u[2] / un];
-    let v = super::laplacian::cross(e, u);
+    let v = crate::geometry::cross(e, u);
     (u, v)
 }
 
