@@ -5,6 +5,7 @@
 //! atomically (`fsutil::write_atomic`).
 
 pub mod postgres;
+mod rows;
 pub mod schema;
 pub mod sqlite;
 

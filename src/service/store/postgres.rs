@@ -8,6 +8,7 @@
 //! `postgres` client drives its own runtime, which may not run inside the service's: each call runs
 //! on a short-lived scoped thread.
 
+use super::rows::{job as job_from_row, mesh as mesh_from_row, model as model_from_row};
 use super::schema::{self, Dialect};
 use super::{
     now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
@@ -32,77 +33,6 @@ pub struct PgStore {
 
 fn connect(config: &postgres::Config) -> Result<Client, StoreError> {
     Ok(config.connect(NoTls)?)
-}
-
-fn json_col(r: &Row, name: &str) -> Result<Value, StoreError> {
-    let s: String = r.try_get(name)?;
-    serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(format!("{name}: {e}")))
-}
-
-fn opt_json_col(r: &Row, name: &str) -> Result<Option<Value>, StoreError> {
-    let s: Option<String> = r.try_get(name)?;
-    s.map(|s| serde_json::from_str(&s))
-        .transpose()
-        .map_err(|e| StoreError::Corrupt(format!("{name}: {e}")))
-}
-
-fn mesh_from_row(r: &Row) -> Result<MeshRow, StoreError> {
-    Ok(MeshRow {
-        id: r.try_get("id")?,
-        content_hash: r.try_get("content_hash")?,
-        params: json_col(r, "params")?,
-        status: r.try_get("status")?,
-        format: r.try_get("format")?,
-        vertices: r.try_get("vertices")?,
-        faces: r.try_get("faces")?,
-        bytes: r.try_get("bytes")?,
-        warnings: json_col(r, "warnings")?,
-        report: opt_json_col(r, "report")?,
-        error: r.try_get("error")?,
-        created_at: r.try_get("created_at")?,
-        updated_at: r.try_get("updated_at")?,
-        tenant: r.try_get("tenant")?,
-    })
-}
-
-fn job_from_row(r: &Row) -> Result<JobRow, StoreError> {
-    Ok(JobRow {
-        seq: r.try_get("seq")?,
-        id: r.try_get("id")?,
-        kind: r.try_get("kind")?,
-        status: r.try_get("status")?,
-        spec: json_col(r, "spec")?,
-        iteration: r.try_get("iteration")?,
-        iterations: r.try_get("iterations")?,
-        t: r.try_get("t")?,
-        loss_history: json_col(r, "loss_history")?,
-        loss_summary: json_col(r, "loss_summary")?,
-        iterations_per_second: r.try_get("iterations_per_second")?,
-        eta_seconds: r.try_get("eta_seconds")?,
-        model: r.try_get("model")?,
-        result: opt_json_col(r, "result")?,
-        error: r.try_get("error")?,
-        checkpoint: r.try_get("checkpoint")?,
-        cancel_requested: r.try_get::<_, i64>("cancel_requested")? != 0,
-        attempts: r.try_get("attempts")?,
-        created_at: r.try_get("created_at")?,
-        started_at: r.try_get("started_at")?,
-        finished_at: r.try_get("finished_at")?,
-        tenant: r.try_get("tenant")?,
-    })
-}
-
-fn model_from_row(r: &Row) -> Result<ModelRow, StoreError> {
-    Ok(ModelRow {
-        id: r.try_get("id")?,
-        card: json_col(r, "card")?,
-        dir: r.try_get("dir")?,
-        source: r.try_get("source")?,
-        job: r.try_get("job")?,
-        is_default: r.try_get::<_, i64>("is_default")? != 0,
-        created_at: r.try_get("created_at")?,
-        tenant: r.try_get("tenant")?,
-    })
 }
 
 /// The rows of `query`, each mapped by `f`.

@@ -2,6 +2,7 @@
 //! migrations; writers are serialised by one connection's lock, and SQLite's own locking keeps several
 //! processes on one file apart.
 
+use super::rows;
 use super::schema::{self, Dialect};
 use super::{
     now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
@@ -18,78 +19,26 @@ pub struct SqliteStore {
     path: PathBuf,
 }
 
-fn json_col(row: &Row, idx: &str) -> rusqlite::Result<Value> {
-    let s: String = row.get(idx)?;
-    serde_json::from_str(&s).map_err(|e| {
-        rusqlite::Error::FromSqlConversionFailure(0, rusqlite::types::Type::Text, Box::new(e))
+/// The row mappings for rusqlite's `query_row` and `query_map`, which take a `rusqlite::Result`
+/// (a corrupt JSON column comes back as a conversion failure).
+fn sqlite_result<T>(r: Result<T, StoreError>) -> rusqlite::Result<T> {
+    r.map_err(|e| match e {
+        StoreError::Sqlite(e) => e,
+        other => rusqlite::Error::FromSqlConversionFailure(
+            0,
+            rusqlite::types::Type::Text,
+            Box::new(other),
+        ),
     })
 }
-fn opt_json_col(row: &Row, idx: &str) -> rusqlite::Result<Option<Value>> {
-    let s: Option<String> = row.get(idx)?;
-    s.map(|s| serde_json::from_str(&s))
-        .transpose()
-        .map_err(|e| {
-            rusqlite::Error::FromSqlConversionFailure(0, rusqlite::types::Type::Text, Box::new(e))
-        })
-}
-
 fn mesh_from_row(r: &Row) -> rusqlite::Result<MeshRow> {
-    Ok(MeshRow {
-        id: r.get("id")?,
-        content_hash: r.get("content_hash")?,
-        params: json_col(r, "params")?,
-        status: r.get("status")?,
-        format: r.get("format")?,
-        vertices: r.get("vertices")?,
-        faces: r.get("faces")?,
-        bytes: r.get("bytes")?,
-        warnings: json_col(r, "warnings")?,
-        report: opt_json_col(r, "report")?,
-        error: r.get("error")?,
-        created_at: r.get("created_at")?,
-        updated_at: r.get("updated_at")?,
-        tenant: r.get("tenant")?,
-    })
+    sqlite_result(rows::mesh(r))
 }
-
 fn job_from_row(r: &Row) -> rusqlite::Result<JobRow> {
-    Ok(JobRow {
-        seq: r.get("seq")?,
-        id: r.get("id")?,
-        kind: r.get("kind")?,
-        status: r.get("status")?,
-        spec: json_col(r, "spec")?,
-        iteration: r.get("iteration")?,
-        iterations: r.get("iterations")?,
-        t: r.get("t")?,
-        loss_history: json_col(r, "loss_history")?,
-        loss_summary: json_col(r, "loss_summary")?,
-        iterations_per_second: r.get("iterations_per_second")?,
-        eta_seconds: r.get("eta_seconds")?,
-        model: r.get("model")?,
-        result: opt_json_col(r, "result")?,
-        error: r.get("error")?,
-        checkpoint: r.get("checkpoint")?,
-        cancel_requested: r.get::<_, i64>("cancel_requested")? != 0,
-        attempts: r.get("attempts")?,
-        created_at: r.get("created_at")?,
-        started_at: r.get("started_at")?,
-        finished_at: r.get("finished_at")?,
-        tenant: r.get("tenant")?,
-    })
+    sqlite_result(rows::job(r))
 }
-
 fn model_from_row(r: &Row) -> rusqlite::Result<ModelRow> {
-    Ok(ModelRow {
-        id: r.get("id")?,
-        card: json_col(r, "card")?,
-        dir: r.get("dir")?,
-        source: r.get("source")?,
-        job: r.get("job")?,
-        is_default: r.get::<_, i64>("is_default")? != 0,
-        created_at: r.get("created_at")?,
-        tenant: r.get("tenant")?,
-    })
+    sqlite_result(rows::model(r))
 }
 
 impl SqliteStore {
