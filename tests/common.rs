@@ -48,6 +48,29 @@ pub fn shipped_models() -> PathBuf {
     dir
 }
 
+/// A new empty directory under the system's temporary directory (named by `tag` and this process),
+/// removed with everything in it when dropped.
+pub struct TempDir(pub PathBuf);
+
+impl TempDir {
+    pub fn new(tag: &str) -> TempDir {
+        let d = std::env::temp_dir().join(format!("heatcorr-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        TempDir(d)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 /// A free loopback port (bound and released: a test server takes it next).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")
@@ -233,7 +256,8 @@ fn as_postgres_user(cmd: &Path, death_signal: Option<&str>) -> std::process::Com
     c
 }
 
-fn running_as_root() -> bool {
+/// Whether this process runs as root.
+pub fn running_as_root() -> bool {
     std::process::Command::new("id")
         .arg("-u")
         .output()

@@ -20,7 +20,9 @@ use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
 use serde_json::{json, Value};
 
-use crate::common::{free_port, lumpy, repo, skip, upload_ready, wait_healthy};
+use crate::common::{
+    free_port, lumpy, repo, running_as_root, skip, upload_ready, wait_healthy, TempDir,
+};
 
 /// The base image the test builds on (made here by debootstrap when podman has none by this name).
 const BASE: &str = "localhost/heatcorr-base:bookworm-minbase";
@@ -49,6 +51,13 @@ fn run(mut c: Command, what: &str) -> Output {
     o
 }
 
+/// `podman ARGS`, which must succeed; its standard output, trimmed.
+fn podman_ok(args: &[&str], what: &str) -> String {
+    let mut c = podman();
+    c.args(args);
+    stdout(&run(c, what))
+}
+
 fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).trim().to_string()
 }
@@ -59,8 +68,7 @@ fn unavailable() -> Option<String> {
     if !v.is_ok_and(|o| o.status.success()) {
         return Some("podman is not installed".into());
     }
-    let uid = Command::new("id").arg("-u").output().map(|o| stdout(&o));
-    if uid.as_deref().ok() != Some("0") {
+    if !running_as_root() {
         return Some("not root (the test runs podman with runc as root)".into());
     }
     None
@@ -192,19 +200,18 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     }
     let t0 = Instant::now();
     let tag = format!("heatcorr-test-{}", std::process::id());
-    let work = std::env::temp_dir().join(&tag);
-    let _ = std::fs::remove_dir_all(&work);
-    std::fs::create_dir_all(&work).unwrap();
+    let dir = TempDir::new("container");
+    let work = dir.path();
     let image = format!("localhost/{tag}:latest");
     let volume = format!("{tag}-data");
     let (first, second) = (format!("{tag}-1"), format!("{tag}-2"));
-    ensure_base(&work);
+    ensure_base(work);
     let _cleanup = Cleanup {
         names: vec![first.clone(), second.clone()],
         volume: volume.clone(),
         images_before: image_ids(),
     };
-    let ctx = context(&work);
+    let ctx = context(work);
     let mut b = podman();
     // --format docker: the OCI format has no HEALTHCHECK
     b.args([
@@ -225,14 +232,10 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     .args(["--build-arg", "BINARY_FROM=prebuilt", "-t", &image])
     .arg(&ctx);
     run(b, "podman build");
-    let size: f64 = stdout(&run(
-        {
-            let mut c = podman();
-            c.args(["image", "inspect", "--format", "{{.Size}}", &image]);
-            c
-        },
+    let size: f64 = podman_ok(
+        &["image", "inspect", "--format", "{{.Size}}", &image],
         "podman image inspect",
-    ))
+    )
     .parse()
     .unwrap();
     crate::common::note(&format!(
@@ -251,14 +254,7 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
         .unwrap();
     wait_healthy(&c, &base);
     wait_container_healthy(&first);
-    let uid = stdout(&run(
-        {
-            let mut c = podman();
-            c.args(["exec", &first, "id", "-u"]);
-            c
-        },
-        "podman exec id",
-    ));
+    let uid = podman_ok(&["exec", &first, "id", "-u"], "podman exec id");
     assert_eq!(uid, IMAGE_UID.to_string(), "the service runs as root");
 
     let src = lumpy(3, 0.0);
@@ -275,14 +271,7 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     let corr_id = corr["id"].as_str().unwrap().to_string();
 
     // replaced by a new container on the same volume: what was stored is still there
-    run(
-        {
-            let mut c = podman();
-            c.args(["stop", "-t", "10", &first]);
-            c
-        },
-        "podman stop",
-    );
+    podman_ok(&["stop", "-t", "10", &first], "podman stop");
     start(&image, &second, &volume, port);
     wait_healthy(&c, &base);
     for id in &ids {
@@ -316,13 +305,13 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
             "--ulimit",
             "nproc=1024:1024",
         ])
-        .args(["-v", &format!("{}:/work", files.display()), &image])
+        .args(["-v", &format!("{}:/meshes", files.display()), &image])
         .args([
             "match",
-            "/work/a.off",
-            "/work/b.off",
+            "/meshes/a.off",
+            "/meshes/b.off",
             "--out",
-            "/work/map.txt",
+            "/meshes/map.txt",
         ]);
     run(m, "heatcorr match inside the container");
     let map = std::fs::read_to_string(files.join("map.txt")).unwrap();
@@ -331,5 +320,4 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
         "container test: {:.1} s in all",
         t0.elapsed().as_secs_f64()
     ));
-    let _ = std::fs::remove_dir_all(&work);
 }

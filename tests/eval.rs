@@ -746,8 +746,8 @@ fn a_part_preprocessed_at_the_wholes_area_keeps_the_wholes_descriptors() {
 /// card gives for its weights file.
 #[test]
 fn eval_and_match_reports_name_the_weights_they_ran() {
-    let dir = std::env::temp_dir().join(format!("heatcorr-eval-digest-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let tmp = crate::common::TempDir::new("eval-digest");
+    let dir = tmp.path();
     let a = crate::common::lumpy(3, 0.0);
     std::fs::write(dir.join("a.off"), io::write_mesh(&a, Format::Off)).unwrap();
     std::fs::write(
@@ -766,7 +766,7 @@ fn eval_and_match_reports_name_the_weights_they_ran() {
             .args(args)
             .arg("--models-dir")
             .arg(&models)
-            .current_dir(&dir)
+            .current_dir(dir)
             .env_remove("HEATCORR_MODEL")
             .output()
             .unwrap();
@@ -785,5 +785,4 @@ fn eval_and_match_reports_name_the_weights_they_ran() {
     assert_eq!(e["weights_sha256"], want.as_str(), "{e}");
     let m = run(&["match", "a.off", "b.off", "--refine", "none", "--json"]);
     assert_eq!(m["weights_sha256"], want.as_str(), "{m}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -10,36 +10,24 @@ use heatcorr::service::store::{
 use serde_json::json;
 use std::sync::Arc;
 
-use crate::common::postgres;
+use crate::common::{postgres, TempDir};
 
 /// A fresh database of one backend, and how to open another connection to it.
 struct Backend {
     name: &'static str,
     open: Box<dyn Fn() -> Arc<Store> + Send + Sync>,
-    _dir: Option<Dir>,
-}
-
-struct Dir(std::path::PathBuf);
-impl Drop for Dir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
+    _dir: Option<TempDir>,
 }
 
 /// A fresh SQLite database and a fresh PostgreSQL database (when PostgreSQL is installed; a
 /// visible skip of that backend otherwise, a failure under CI=true).
 fn backends(tag: &str) -> Vec<Backend> {
-    let dir = std::env::temp_dir().join(format!(
-        "heatcorr-store-{tag}-{}-{}",
-        std::process::id(),
-        uuid::Uuid::new_v4()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    let db = dir.join("heatcorr.sqlite3");
+    let dir = TempDir::new(&format!("store-{tag}-{}", uuid::Uuid::new_v4()));
+    let db = dir.path().join("heatcorr.sqlite3");
     let mut out = vec![Backend {
         name: "sqlite",
         open: Box::new(move || Arc::new(SqliteStore::open(&db).unwrap()) as Arc<Store>),
-        _dir: Some(Dir(dir)),
+        _dir: Some(dir),
     }];
     if let Some(pg) = postgres() {
         let url = pg.database(tag);
@@ -426,9 +414,8 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
         return;
     };
     let url = pg.database("service");
-    let root = std::env::temp_dir().join(format!("heatcorr-pg-serve-{}", std::process::id()));
-    let _dir = Dir(root.clone());
-    let (data, models) = (root.join("data"), crate::common::shipped_models());
+    let root = TempDir::new("pg-serve");
+    let (data, models) = (root.path().join("data"), crate::common::shipped_models());
     let port = free_port();
     let base = format!("http://127.0.0.1:{port}");
     let c = reqwest::blocking::Client::builder()

@@ -7,10 +7,10 @@
 
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
-use crate::common::{lumpy, skip};
+use crate::common::{lumpy, skip, TempDir};
 
 const COLUMNS: usize = 80;
 
@@ -132,13 +132,6 @@ fn on_terminal(dir: &Path, args: &[&str]) -> Option<(bool, String)> {
     ))
 }
 
-fn tmpdir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("heatcorr-tty-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 /// Checks a command's terminal output: it succeeded, `drawn` shows that progress was drawn, nothing
 /// of the progress is left on the screen (a bar wider than the terminal would leave its wrapped first
 /// part), and the line where `last` begins holds nothing before it.
@@ -166,7 +159,8 @@ fn assert_fits(what: &str, result: (bool, String), drawn: &str, last: &str) {
 
 #[test]
 fn train_shows_a_bar_that_fits_and_ends_on_a_clean_line() {
-    let dir = tmpdir("train");
+    let tmp = TempDir::new("tty-train");
+    let dir = tmp.path();
     let a = lumpy(3, 0.0);
     let b = generate::bend(&a, 0.3);
     std::fs::write(dir.join("a.off"), write_mesh(&a, Format::Off)).unwrap();
@@ -191,7 +185,7 @@ fn train_shows_a_bar_that_fits_and_ends_on_a_clean_line() {
         "--out",
         "model",
     ];
-    let Some(r) = on_terminal(&dir, &args) else {
+    let Some(r) = on_terminal(dir, &args) else {
         return;
     };
     let lines = screen(&r.1);
@@ -206,17 +200,17 @@ fn train_shows_a_bar_that_fits_and_ends_on_a_clean_line() {
         "the preprocessing bar is still on the screen: {lines:#?}"
     );
     assert_fits("train", r, "/40 ", "trained 40 iterations");
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn preprocess_and_eval_show_progress_that_fits_and_end_on_a_clean_line() {
-    let dir = tmpdir("eval");
+    let tmp = TempDir::new("tty-eval");
+    let dir = tmp.path();
     let a = lumpy(4, 0.0);
     let b = generate::bend(&a, 0.2);
     std::fs::write(dir.join("a.off"), write_mesh(&a, Format::Off)).unwrap();
     std::fs::write(dir.join("b.off"), write_mesh(&b, Format::Off)).unwrap();
-    let Some(r) = on_terminal(&dir, &["preprocess", "a.off", "--out", "a.shape"]) else {
+    let Some(r) = on_terminal(dir, &["preprocess", "a.off", "--out", "a.shape"]) else {
         return;
     };
     assert_fits(
@@ -228,7 +222,7 @@ fn preprocess_and_eval_show_progress_that_fits_and_end_on_a_clean_line() {
 
     std::fs::write(dir.join("pairs.txt"), "a.off b.off\nb.off a.off\n").unwrap();
     let r = on_terminal(
-        &dir,
+        dir,
         &[
             "eval",
             "--pairs",
@@ -241,5 +235,4 @@ fn preprocess_and_eval_show_progress_that_fits_and_end_on_a_clean_line() {
     )
     .unwrap();
     assert_fits("eval", r, "/2 ", "{");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -5,8 +5,8 @@
 //! that they hold across every process on the database.
 //!
 //! One connection, used by one call at a time (as SQLite's), made again after it breaks. The
-//! `postgres` client drives its own runtime, which may not run inside the service's: each call runs
-//! on a short-lived scoped thread.
+//! `postgres` client drives its own runtime, which may not run inside the service's: a call made
+//! from within a tokio runtime runs on a short-lived scoped thread.
 
 use super::rows::{job as job_from_row, mesh as mesh_from_row, model as model_from_row};
 use super::schema::{self, Dialect};
@@ -79,7 +79,9 @@ impl PgStore {
         Ok(store)
     }
 
-    /// Runs `f` with the connection (made first if there is none or it broke) on a scoped thread.
+    /// Runs `f` with the connection (made first if there is none or it broke). Inside a tokio
+    /// runtime (the service's handlers) it runs on a scoped thread, since the client's own
+    /// `block_on` may not run there; elsewhere (job workers' threads, the CLI, tests) directly.
     fn with<T: Send>(
         &self,
         f: impl FnOnce(&mut Client) -> Result<T, StoreError> + Send,
@@ -87,21 +89,25 @@ impl PgStore {
         let mut guard = self.client.lock().unwrap_or_else(|p| p.into_inner());
         let slot: &mut Option<Client> = &mut guard;
         let config = &self.config;
+        let call = move || {
+            if slot.as_ref().is_none_or(|c| c.is_closed()) {
+                *slot = None;
+                *slot = Some(connect(config)?);
+            }
+            let client = slot.as_mut().expect("connected above");
+            let out = f(client);
+            if client.is_closed() {
+                *slot = None;
+            }
+            out
+        };
+        if tokio::runtime::Handle::try_current().is_err() {
+            return call();
+        }
         std::thread::scope(|s| {
-            s.spawn(move || {
-                if slot.as_ref().is_none_or(|c| c.is_closed()) {
-                    *slot = None;
-                    *slot = Some(connect(config)?);
-                }
-                let client = slot.as_mut().expect("connected above");
-                let out = f(client);
-                if client.is_closed() {
-                    *slot = None;
-                }
-                out
-            })
-            .join()
-            .unwrap_or_else(|_| Err(StoreError::Unavailable("a database call panicked".into())))
+            s.spawn(call)
+                .join()
+                .unwrap_or_else(|_| Err(StoreError::Unavailable("a database call panicked".into())))
         })
     }
 

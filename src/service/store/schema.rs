@@ -104,8 +104,7 @@ pub const VERSION: usize = MIGRATIONS.len();
 mod tests {
     use super::*;
 
-    /// The SQLite migrations are the text earlier builds ran (a database they made is not migrated
-    /// again differently), and no placeholder is left in either dialect.
+    /// No placeholder is left in either dialect, and each spells the types its own way.
     #[test]
     fn each_dialect_gets_every_placeholder_filled() {
         for i in 0..VERSION {
