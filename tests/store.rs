@@ -4,8 +4,8 @@
 //! is tested with several connections at once.
 
 use heatcorr::service::store::{
-    self, now_rfc3339, DeleteModel, Enqueued, MeshRow, ModelRow, NewJob, Recovery, SqliteStore,
-    Store,
+    self, now_rfc3339, DeleteModel, Enqueued, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
+    SqliteStore, Store,
 };
 use serde_json::json;
 use std::sync::Arc;
@@ -89,6 +89,25 @@ fn migrations_run_once_when_many_open_a_new_database_together() {
             hs.into_iter().map(|h| h.join().unwrap()).collect()
         });
         assert_eq!(versions, vec![3; 6], "{}", b.name);
+    }
+}
+
+/// SQLite answers "database is locked" at once, past the busy timeout, to two connections that
+/// both want a new file exclusively to switch it to WAL; opening must wait that out, every time.
+#[test]
+fn many_sqlite_openers_of_a_new_file_all_come_up() {
+    let dir = TempDir::new(&format!("store-sqlite-race-{}", uuid::Uuid::new_v4()));
+    for round in 0..60 {
+        let db = dir.path().join(format!("heatcorr-{round}.sqlite3"));
+        std::thread::scope(|s| {
+            let hs: Vec<_> = (0..6)
+                .map(|_| s.spawn(|| SqliteStore::open(&db).map(|st| st.schema_version())))
+                .collect();
+            for h in hs {
+                let v = h.join().unwrap();
+                assert!(matches!(v, Ok(Ok(3))), "round {round}: {v:?}");
+            }
+        });
     }
 }
 
