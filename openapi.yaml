@@ -303,6 +303,7 @@ components:
         base_model: {type: [string, "null"], description: the model this job fine-tunes from (null from scratch)}
         error: {type: [string, "null"]}
         cancel_requested: {type: boolean}
+        attempts: {type: integer, description: "how many times a server started it (more than 1: resumed from its checkpoint after a restart, or by another server after its own died)"}
         created_at: {type: string}
         started_at: {type: [string, "null"]}
         finished_at: {type: [string, "null"]}

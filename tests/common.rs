@@ -367,3 +367,142 @@ fn start_postgres(bin: &Path) -> Postgres {
         next: std::sync::atomic::AtomicU32::new(0),
     }
 }
+
+/// An S3-compatible server of the tests' own: moto's server (PyPI's `moto[s3]` with flask and
+/// flask-cors), on a loopback port, started once per test process and stopped when it ends.
+/// [`s3`] hands it out.
+pub struct S3Server {
+    pub endpoint: String,
+    /// The server's process.
+    pub pid: u32,
+    next: std::sync::atomic::AtomicU32,
+}
+
+impl S3Server {
+    /// A new, empty bucket; its name.
+    pub fn bucket(&self, tag: &str) -> String {
+        let n = self.next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name = format!("{}-{n}", tag.replace('_', "-"));
+        let r = reqwest::blocking::Client::new()
+            .put(format!("{}/{name}", self.endpoint))
+            .send()
+            .unwrap();
+        assert!(
+            r.status().is_success(),
+            "creating bucket {name}: {}",
+            r.status()
+        );
+        name
+    }
+
+    /// The environment a `heatcorr serve` needs to keep its files in `bucket`.
+    pub fn env(&self, bucket: &str) -> Vec<(&'static str, String)> {
+        vec![
+            ("HEATCORR_OBJECT_STORE", format!("s3://{bucket}/heatcorr")),
+            ("AWS_ENDPOINT_URL", self.endpoint.clone()),
+            ("AWS_ACCESS_KEY_ID", "testing".into()),
+            ("AWS_SECRET_ACCESS_KEY", "testing".into()),
+            ("AWS_REGION", "us-east-1".into()),
+        ]
+    }
+
+    /// The service's files in `bucket` (under the prefix [`S3Server::env`] gives), read as the
+    /// service reads them.
+    pub fn blobs(&self, bucket: &str) -> heatcorr::service::blobs::ObjectBlobs {
+        let store = object_store::aws::AmazonS3Builder::new()
+            .with_endpoint(&self.endpoint)
+            .with_allow_http(true)
+            .with_bucket_name(bucket)
+            .with_region("us-east-1")
+            .with_access_key_id("testing")
+            .with_secret_access_key("testing")
+            .build()
+            .unwrap();
+        let cache =
+            std::env::temp_dir().join(format!("heatcorr-s3-cache-{}", uuid::Uuid::new_v4()));
+        heatcorr::service::blobs::ObjectBlobs::new(
+            std::sync::Arc::new(store),
+            "heatcorr",
+            bucket,
+            &cache,
+        )
+        .unwrap()
+    }
+
+    /// The keys in `bucket` (one listing of up to 1000).
+    pub fn keys(&self, bucket: &str) -> Vec<String> {
+        let body = reqwest::blocking::get(format!("{}/{bucket}?list-type=2", self.endpoint))
+            .unwrap()
+            .text()
+            .unwrap();
+        body.split("<Key>")
+            .skip(1)
+            .filter_map(|s| s.split("</Key>").next())
+            .map(str::to_string)
+            .collect()
+    }
+}
+
+/// The tests' S3-compatible server, started on first use. `None` where moto is not installed (with
+/// a visible skip line); under `CI=true` that fails the test instead (`.ci/run` installs it).
+pub fn s3() -> Option<&'static S3Server> {
+    static S3: std::sync::OnceLock<Option<S3Server>> = std::sync::OnceLock::new();
+    let s = S3.get_or_init(|| {
+        let have = std::process::Command::new("python3")
+            .args(["-c", "import moto.server, flask, flask_cors"])
+            .output()
+            .is_ok_and(|o| o.status.success());
+        have.then(S3Server::start)
+    });
+    if s.is_none() {
+        assert!(
+            std::env::var("CI").as_deref() != Ok("true"),
+            "moto's S3 server (PyPI: moto[s3] flask flask-cors) is not installed under CI=true"
+        );
+        skip("moto's S3 server is not installed (python3 -m pip install 'moto[s3]' flask flask-cors)");
+    }
+    s.as_ref()
+}
+
+impl S3Server {
+    /// A server of the caller's own (to stop: kill `pid`); [`s3`] first, to know it is installed.
+    pub fn start() -> S3Server {
+        let port = free_port();
+        let log = std::env::temp_dir().join(format!("heatcorr-s3-{}.log", std::process::id()));
+        let mut server = std::process::Command::new("setpriv");
+        server
+            .args(["--pdeathsig=KILL", "--", "python3", "-m", "moto.server"])
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap());
+        // the parent-death signal follows the thread that starts it: one that never ends
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let child = server.spawn();
+            let failed = child.is_err();
+            tx.send(child.as_ref().map(|c| c.id()).map_err(|e| e.to_string()))
+                .unwrap();
+            if !failed {
+                loop {
+                    std::thread::park();
+                }
+            }
+        });
+        let pid = rx.recv().unwrap().expect("moto's server starts");
+        let endpoint = format!("http://127.0.0.1:{port}");
+        let t = std::time::Instant::now();
+        while reqwest::blocking::get(format!("{endpoint}/")).is_err() {
+            assert!(
+                t.elapsed() < std::time::Duration::from_secs(30),
+                "moto's server did not answer: {}",
+                std::fs::read_to_string(&log).unwrap_or_default()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        S3Server {
+            endpoint,
+            pid,
+            next: std::sync::atomic::AtomicU32::new(0),
+        }
+    }
+}

@@ -24,7 +24,10 @@ fn in_ci() -> bool {
 
 /// Skips with a visible line, or fails under CI=true.
 fn unavailable(why: &str) {
-    assert!(!in_ci(), "the deploy files cannot be validated under CI=true: {why}");
+    assert!(
+        !in_ci(),
+        "the deploy files cannot be validated under CI=true: {why}"
+    );
     skip(why);
 }
 

@@ -4,13 +4,16 @@
 //! is tested with several connections at once.
 
 use heatcorr::service::store::{
-    self, now_rfc3339, DeleteModel, Enqueued, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
-    SqliteStore, Store,
+    self, now_rfc3339, DeleteModel, Enqueued, Lease, MeshRow, MetaStore, ModelRow, NewJob,
+    Recovery, SqliteStore, Store,
 };
 use serde_json::json;
 use std::sync::Arc;
 
 use crate::common::{postgres, TempDir};
+
+/// A lease long enough for any test step.
+const LEASE: i64 = 30_000;
 
 /// A fresh database of one backend, and how to open another connection to it.
 struct Backend {
@@ -66,7 +69,7 @@ fn both_backends_run_the_same_migrations_once() {
     for b in backends("migrations") {
         let first = (b.open)();
         let v = first.schema_version().unwrap();
-        assert_eq!(v, 3, "{}", b.name);
+        assert_eq!(v, 4, "{}", b.name);
         // several processes starting at once migrate once and all come up
         let versions: Vec<i64> = std::thread::scope(|s| {
             let hs: Vec<_> = (0..4)
@@ -74,7 +77,7 @@ fn both_backends_run_the_same_migrations_once() {
                 .collect();
             hs.into_iter().map(|h| h.join().unwrap()).collect()
         });
-        assert_eq!(versions, vec![3; 4], "{}", b.name);
+        assert_eq!(versions, vec![4; 4], "{}", b.name);
         first.ping().unwrap();
     }
 }
@@ -88,7 +91,7 @@ fn migrations_run_once_when_many_open_a_new_database_together() {
                 .collect();
             hs.into_iter().map(|h| h.join().unwrap()).collect()
         });
-        assert_eq!(versions, vec![3; 6], "{}", b.name);
+        assert_eq!(versions, vec![4; 6], "{}", b.name);
     }
 }
 
@@ -105,7 +108,7 @@ fn many_sqlite_openers_of_a_new_file_all_come_up() {
                 .collect();
             for h in hs {
                 let v = h.join().unwrap();
-                assert!(matches!(v, Ok(Ok(3))), "round {round}: {v:?}");
+                assert!(matches!(v, Ok(Ok(4))), "round {round}: {v:?}");
             }
         });
     }
@@ -178,7 +181,7 @@ fn claim_is_exclusive_across_connections() {
                     sc.spawn(|| {
                         let s = (b.open)();
                         let mut mine = Vec::new();
-                        while let Some(j) = s.claim_job(&["training"]).unwrap() {
+                        while let Some(j) = s.claim_job(&["training"], "test", LEASE).unwrap() {
                             mine.push(j.id);
                         }
                         mine
@@ -198,7 +201,7 @@ fn claim_is_exclusive_across_connections() {
         );
         assert_eq!(claimed.len(), 40, "{}", b.name);
         assert_eq!(s.count_jobs("running").unwrap(), 40);
-        assert!(s.claim_job(&["other"]).unwrap().is_none());
+        assert!(s.claim_job(&["other"], "test", LEASE).unwrap().is_none());
     }
 }
 
@@ -297,12 +300,14 @@ fn queue_limit_cancel_and_recovery() {
             .enqueue_job("c", "training", &json!({}), 10, 3)
             .unwrap()
             .is_some());
-        let a = s.claim_job(&["training"]).unwrap().unwrap();
+        // a short lease: the crash below leaves jobs that no live server holds
+        let a = s.claim_job(&["training"], "test", 2000).unwrap().unwrap();
         assert_eq!(a.id, "a");
-        let bj = s.claim_job(&["training"]).unwrap().unwrap();
+        let bj = s.claim_job(&["training"], "test", 2000).unwrap().unwrap();
         assert_eq!(bj.id, "b");
         s.update_progress(
             "a",
+            a.fence,
             5,
             Some(0.1),
             Some(&json!([[5, 1.5]])),
@@ -316,8 +321,9 @@ fn queue_limit_cancel_and_recovery() {
         assert_eq!(s.request_cancel("b").unwrap().unwrap().status, "running");
         assert_eq!(s.request_cancel("c").unwrap().unwrap().status, "cancelled");
         assert!(s.request_cancel("zzz").unwrap().is_none());
-        // crash: reopen
+        // crash: reopen, after the leases ran out
         drop(s);
+        std::thread::sleep(std::time::Duration::from_millis(2100));
         let s = (b.open)();
         assert_eq!(
             s.recover_jobs().unwrap(),
@@ -339,13 +345,21 @@ fn queue_limit_cancel_and_recovery() {
         assert_eq!(a.t, Some(0.1));
         assert_eq!(s.get_job("b").unwrap().unwrap().status, "cancelled");
         assert_eq!(s.get_job("c").unwrap().unwrap().status, "cancelled");
-        let a = s.claim_job(&["training"]).unwrap().unwrap();
+        let a = s.claim_job(&["training"], "test", LEASE).unwrap().unwrap();
         assert_eq!(a.attempts, 2, "{}", b.name);
         assert!(s
-            .finish_job("a", "succeeded", Some("m1"), Some(&json!({"ok": 1})), None)
+            .finish_job(
+                "a",
+                a.fence,
+                "succeeded",
+                Some("m1"),
+                Some(&json!({"ok": 1})),
+                None
+            )
             .unwrap());
         assert!(
-            !s.finish_job("a", "failed", None, None, Some("x")).unwrap(),
+            !s.finish_job("a", a.fence, "failed", None, None, Some("x"))
+                .unwrap(),
             "{}: terminal stays terminal",
             b.name
         );
@@ -365,6 +379,74 @@ fn queue_limit_cancel_and_recovery() {
         assert_eq!(ids, ["a", "b", "c"], "{}", b.name);
         assert!(s.delete_finished_job("a").unwrap());
         assert!(s.get_job("a").unwrap().is_none());
+    }
+}
+
+/// A server that lost its job (its lease ran out: it died or stalled) is fenced out: another claims
+/// the job with the next token, and the old token's writes change nothing; a cancel through any
+/// server reaches the one that runs the job through its lease.
+#[test]
+fn leases_hand_a_lost_job_over_and_fence_out_its_old_server() {
+    for b in backends("leases") {
+        let s = (b.open)();
+        s.enqueue_job("x", "training", &json!({}), 10, 10)
+            .unwrap()
+            .unwrap();
+        let one = s.claim_job(&["training"], "s1", 400).unwrap().unwrap();
+        assert_eq!((one.fence, one.lease_owner.as_deref()), (1, Some("s1")));
+        assert_eq!(
+            s.renew_lease("x", 1, 400).unwrap(),
+            Lease::Held {
+                cancel_requested: false
+            }
+        );
+        assert!(
+            s.claim_job(&["training"], "s2", 400).unwrap().is_none(),
+            "{}: a held job is not claimed",
+            b.name
+        );
+        std::thread::sleep(std::time::Duration::from_millis(600));
+        let two = s.claim_job(&["training"], "s2", LEASE).unwrap().unwrap();
+        assert_eq!(
+            (
+                two.id.as_str(),
+                two.fence,
+                two.attempts,
+                two.lease_owner.as_deref()
+            ),
+            ("x", 2, 2, Some("s2")),
+            "{}",
+            b.name
+        );
+        // the old server's writes are refused
+        assert_eq!(s.renew_lease("x", 1, LEASE).unwrap(), Lease::Lost);
+        s.update_progress("x", 1, 99, None, None, &json!(null), None, None, None)
+            .unwrap();
+        assert_eq!(s.get_job("x").unwrap().unwrap().iteration, 0, "{}", b.name);
+        assert!(!s.finish_job("x", 1, "succeeded", None, None, None).unwrap());
+        assert!(!s.requeue_job("x", 1).unwrap());
+        s.update_progress("x", 2, 7, None, None, &json!(null), None, None, None)
+            .unwrap();
+        assert_eq!(s.get_job("x").unwrap().unwrap().iteration, 7);
+        // a cancel through any server reaches the holder at its next renewal
+        s.request_cancel("x").unwrap();
+        assert_eq!(
+            s.renew_lease("x", 2, LEASE).unwrap(),
+            Lease::Held {
+                cancel_requested: true
+            }
+        );
+        assert!(s.finish_job("x", 2, "cancelled", None, None, None).unwrap());
+        assert_eq!(s.renew_lease("x", 2, LEASE).unwrap(), Lease::Lost);
+        // start-up recovery: SQLite (one server a data directory) takes back every running job;
+        // PostgreSQL leaves the jobs that live servers hold
+        s.enqueue_job("y", "training", &json!({}), 10, 10)
+            .unwrap()
+            .unwrap();
+        s.claim_job(&["training"], "s3", LEASE).unwrap().unwrap();
+        let requeued = s.recover_jobs().unwrap().requeued;
+        let expected = if b.name == "sqlite" { 1 } else { 0 };
+        assert_eq!(requeued, expected, "{}", b.name);
     }
 }
 

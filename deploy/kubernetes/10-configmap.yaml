@@ -24,6 +24,9 @@ data:
   HEATCORR_JOB_WORKERS: "1"
   # Queued jobs over all replicas (the limit is checked in PostgreSQL); 429 beyond.
   HEATCORR_MAX_QUEUED_JOBS: "16"
+  # A replica that dies hands its running training job to another after this long (the job resumes
+  # from its last checkpoint in the bucket); the replica renews it three times in that time.
+  HEATCORR_JOB_LEASE_S: "30"
   # Requests in flight get this long after SIGTERM; the Deployment's terminationGracePeriodSeconds
   # must cover it plus the preStop pause.
   HEATCORR_SHUTDOWN_GRACE_S: "30"

@@ -2,6 +2,7 @@
 //! recovery) and graceful shutdown.
 
 use super::access::{Principal, Refusal, Tokens};
+use super::blobs::{keys, Blobs};
 use super::config::Settings;
 use super::problem::{kind_for_status, Problem, PROBLEM_JSON};
 use super::queue::{JobRunner, Queue};
@@ -483,6 +484,9 @@ fn build_app(
             ))
         })?;
     let store = super::store::open(settings.database_url.as_deref(), &data_dir)?;
+    let blobs = super::blobs::open(settings.object_store.as_deref(), &data_dir)
+        .map_err(|e| ServiceError::Config(e.to_string()))?;
+    tracing::info!(blobs = %blobs.describe(), "stored files");
     let recovery = store.recover_jobs()?;
     if recovery.requeued + recovery.cancelled > 0 {
         tracing::info!(
@@ -491,14 +495,20 @@ fn build_app(
             "recovered jobs"
         );
     }
-    register_shipped_models(&*store, &settings.models_dir, &data_dir)?;
+    register_shipped_models(&*store, &*blobs, &settings.models_dir, &data_dir)?;
     let match_cache = Arc::new(
         super::cache::MatchCache::new(settings.feature_cache, settings.shape_cache)
             .with_inference_precision(settings.inference_precision),
     );
     let mut runners: HashMap<String, Arc<dyn JobRunner>> = routes::runners(&store, &match_cache);
     runners.extend(extra_runners);
-    let queue = Queue::new(store.clone(), data_dir.clone(), runners);
+    let queue = Queue::new(
+        store.clone(),
+        blobs.clone(),
+        data_dir.clone(),
+        runners,
+        settings.job_lease,
+    );
     let app = Arc::new(App {
         preprocess_slots: Arc::new(Semaphore::new(settings.preprocess_workers)),
         mesh_finished: tokio::sync::Notify::new(),
@@ -518,6 +528,7 @@ fn build_app(
         ),
         queue: queue.clone(),
         store,
+        blobs,
         data_dir,
         settings,
     });
@@ -531,10 +542,12 @@ pub const MODEL_CARD: &str = crate::models::MODEL_CARD;
 
 /// Register each shipped model (`crate::models::shipped`: each `models_dir/<id>/` holding a
 /// `card.json`, or the built-in default when there is no `models_dir`), copied into the data
-/// directory, so the service reads nothing outside it afterwards. The first one registered becomes
-/// the default when there is none. Already registered ids are left alone.
+/// directory or the object store, so the service reads nothing outside it afterwards. The first one
+/// registered becomes the default when there is none. Already registered ids are left alone; of
+/// several replicas registering one at once, one record is inserted and the others' files removed.
 fn register_shipped_models(
     store: &Store,
+    blobs: &Blobs,
     models_dir: &Path,
     data_dir: &Path,
 ) -> Result<(), ServiceError> {
@@ -561,24 +574,53 @@ fn register_shipped_models(
                 continue;
             }
         };
-        let rel = format!("models/{id}");
-        let target = data_dir.join(&rel);
-        if let Err(source) = source.write_to(&target) {
-            return Err(ServiceError::DataDir {
-                path: target.display().to_string(),
-                source,
-            });
-        }
-        store.insert_model(&ModelRow {
+        let rel = match blobs.local_path(&keys::model(&id)) {
+            // the data directory: written in place, as a half-written copy left by a crash is
+            // written again
+            Some(target) => {
+                source
+                    .write_to(&target)
+                    .map_err(|source| ServiceError::DataDir {
+                        path: target.display().to_string(),
+                        source,
+                    })?;
+                keys::model(&id)
+            }
+            None => {
+                let unique = uuid::Uuid::new_v4().simple().to_string();
+                let staging = data_dir
+                    .join("checkpoints")
+                    .join(format!("shipped-{unique}"));
+                let rel = blobs.fresh_prefix(&keys::model(&id), &unique);
+                source
+                    .write_to(&staging)
+                    .map_err(|source| ServiceError::DataDir {
+                        path: staging.display().to_string(),
+                        source,
+                    })?;
+                blobs
+                    .publish_dir(&staging, &rel)
+                    .map_err(|e| ServiceError::Config(format!("storing model '{id}': {e}")))?;
+                rel
+            }
+        };
+        let inserted = store.insert_model(&ModelRow {
             id: id.clone(),
             card,
-            dir: rel,
+            dir: rel.clone(),
             source: "shipped".into(),
             job: None,
             is_default: false,
             created_at: now_rfc3339(),
             tenant: String::new(),
         })?;
+        if !inserted {
+            // another replica registered it meanwhile: its record stands, and these files go
+            if rel != keys::model(&id) {
+                let _ = blobs.delete_prefix(&rel);
+            }
+            continue;
+        }
         if store.default_model()?.is_none() {
             store.set_default_model(&id)?;
         }

@@ -163,6 +163,8 @@ struct Inner {
     features: Table<(String, String), SpectralFeatures>,
     shapes: Table<String, Shape>,
     models: Table<String, FmNetModel>,
+    /// The generation (creation time) of each model whose values are cached.
+    generations: HashMap<String, String>,
 }
 
 /// The caches of one server.
@@ -255,6 +257,7 @@ impl MatchCache {
                 features: Table::new(features),
                 shapes: Table::new(shapes),
                 models: Table::new(MODELS_KEPT),
+                generations: HashMap::new(),
             }),
             precision: None,
         }
@@ -276,6 +279,27 @@ impl MatchCache {
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
         self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Note the generation of `model` about to be used: where it differs from the one whose values
+    /// are cached (the model was deleted and registered again under its name, possibly through
+    /// another server), those are forgotten first.
+    pub fn see_model_generation(&self, model: &str, generation: &str) {
+        let mut g = self.lock();
+        match g.generations.get(model) {
+            Some(seen) if seen == generation => {}
+            Some(_) => {
+                drop(g);
+                self.invalidate_model(model);
+                self.lock()
+                    .generations
+                    .insert(model.to_string(), generation.to_string());
+            }
+            None => {
+                g.generations
+                    .insert(model.to_string(), generation.to_string());
+            }
+        }
     }
 
     /// The current epoch, to pass back to the `put_*` of a value computed from now on.

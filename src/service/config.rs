@@ -27,6 +27,11 @@ pub struct ServeConfig {
     /// [default: embedded SQLite in the data directory].
     #[arg(long, env = "HEATCORR_DATABASE_URL", hide_env_values = true)]
     pub database_url: Option<String>,
+    /// S3-compatible object store for uploads, shapes, results, models and checkpoints,
+    /// `s3://BUCKET/PREFIX`; endpoint and credentials from `AWS_ENDPOINT_URL`, `AWS_ACCESS_KEY_ID`,
+    /// `AWS_SECRET_ACCESS_KEY`, `AWS_REGION` [default: files in the data directory].
+    #[arg(long, env = "HEATCORR_OBJECT_STORE")]
+    pub object_store: Option<String>,
     /// YAML or JSON file with any of these options (snake_case keys).
     #[arg(long, env = "HEATCORR_CONFIG")]
     pub config: Option<PathBuf>,
@@ -75,6 +80,10 @@ pub struct ServeConfig {
     /// finish, then their connections are closed and the server exits [default: 30].
     #[arg(long, env = "HEATCORR_SHUTDOWN_GRACE_S")]
     pub shutdown_grace_s: Option<u64>,
+    /// Seconds a server holds a running job without renewing its lease (it renews three times in
+    /// that time); a job whose server died is taken up by another server after this long [default: 30].
+    #[arg(long, env = "HEATCORR_JOB_LEASE_S")]
+    pub job_lease_s: Option<u64>,
     /// Most request-body bytes being received and read at once (uploads in flight); a request that
     /// would go past it gets 503 with Retry-After [default: 3 x max_body_bytes].
     #[arg(long, env = "HEATCORR_MAX_BODY_BYTES_IN_FLIGHT")]
@@ -121,6 +130,7 @@ struct FileConfig {
     addr: Option<String>,
     data_dir: Option<PathBuf>,
     database_url: Option<String>,
+    object_store: Option<String>,
     models_dir: Option<PathBuf>,
     max_body_bytes: Option<usize>,
     max_vertices: Option<usize>,
@@ -134,6 +144,7 @@ struct FileConfig {
     max_connections: Option<usize>,
     header_read_timeout_s: Option<u64>,
     shutdown_grace_s: Option<u64>,
+    job_lease_s: Option<u64>,
     max_body_bytes_in_flight: Option<usize>,
     api_tokens: Option<Vec<String>>,
     /// Tokens with a tenant and a scope (config file only).
@@ -155,6 +166,8 @@ pub struct Settings {
     pub data_dir: PathBuf,
     /// PostgreSQL instead of the embedded SQLite (`None`: SQLite in `data_dir`).
     pub database_url: Option<String>,
+    /// An object store instead of the data directory's files (`None`: the data directory).
+    pub object_store: Option<String>,
     pub models_dir: PathBuf,
     pub max_body_bytes: usize,
     pub max_vertices: usize,
@@ -169,6 +182,8 @@ pub struct Settings {
     pub header_read_timeout: Duration,
     /// How long requests in flight get to finish after a shutdown signal.
     pub shutdown_grace: Duration,
+    /// How long a running job's lease lasts unrenewed.
+    pub job_lease: Duration,
     pub max_body_bytes_in_flight: usize,
     /// Admin tokens of the unnamed tenant.
     pub api_tokens: Vec<String>,
@@ -231,6 +246,11 @@ impl ServeConfig {
                 .clone()
                 .or(file.database_url.clone())
                 .filter(|u| !u.is_empty()),
+            object_store: self
+                .object_store
+                .clone()
+                .or(file.object_store.clone())
+                .filter(|u| !u.is_empty()),
             models_dir: pick!(models_dir, PathBuf::from(crate::models::DEFAULT_MODELS_DIR)),
             max_body_bytes: pick!(max_body_bytes, 64 << 20),
             max_vertices: pick!(max_vertices, 250_000),
@@ -244,6 +264,7 @@ impl ServeConfig {
             max_connections: pick!(max_connections, 1024),
             header_read_timeout: Duration::from_secs(pick!(header_read_timeout_s, 15)),
             shutdown_grace: Duration::from_secs(pick!(shutdown_grace_s, 30)),
+            job_lease: Duration::from_secs(pick!(job_lease_s, 30)),
             max_body_bytes_in_flight: pick!(
                 max_body_bytes_in_flight,
                 3 * pick!(max_body_bytes, 64 << 20)
@@ -312,6 +333,9 @@ impl Settings {
         }
         for g in &self.tokens {
             g.check().map_err(ServiceError::Config)?;
+        }
+        if self.job_lease.is_zero() {
+            return Err(ServiceError::Config("job_lease_s must be positive".into()));
         }
         if self.retention.is_some_and(|r| r.is_zero()) {
             return Err(ServiceError::Config("retention_s must be positive".into()));

@@ -5,6 +5,7 @@
 //! A capability whose module is not in this build reports itself unavailable ([`available`]); its routes
 //! answer problem+json 501 "not available in this build" instead of a result.
 
+use super::blobs::Blobs;
 use super::cache::{MatchCache, Obtained};
 use crate::mesh::io::{self, Format};
 use crate::mesh::{MeshError, TriMesh};
@@ -197,7 +198,8 @@ pub struct MatchOptions {
 /// The stored upload of a partial source, to preprocess at the whole's area.
 #[derive(Debug, Clone)]
 pub struct PartialUpload {
-    pub path: std::path::PathBuf,
+    /// The upload's key in the service's [`Blobs`].
+    pub key: String,
     pub hint: Option<Format>,
 }
 
@@ -291,18 +293,31 @@ pub fn correspond(
     })
 }
 
-/// A cached mesh's shape: its id (the cache key) and its `.shape` file.
+/// A cached mesh's shape: its id (the cache key; mesh ids are content digests) and the key of its
+/// `.shape` file in the service's [`Blobs`].
 #[derive(Debug, Clone)]
 pub struct ShapeRef {
     pub mesh_id: String,
-    pub path: std::path::PathBuf,
+    pub key: String,
 }
 
-/// A model: its id (the cache key) and its directory.
+/// A model: its id (the cache key), its generation (so that a model deleted and registered again
+/// under one name, through any server, is never answered from the cache of the one before) and its
+/// directory in the service's [`Blobs`].
 #[derive(Debug, Clone)]
 pub struct ModelRef {
     pub id: String,
-    pub dir: std::path::PathBuf,
+    pub prefix: String,
+    pub generation: String,
+}
+
+impl ModelRef {
+    /// The model's directory as a local directory (fetched once per generation from an object store).
+    pub fn local_dir(&self, blobs: &Blobs) -> Result<std::path::PathBuf, EngineError> {
+        blobs
+            .local_dir(&self.prefix, &self.generation)
+            .map_err(|e| EngineError::Failed(format!("the model's files: {e}")))
+    }
 }
 
 /// [`correspond`] through the server's [`MatchCache`]: the model, both shapes and both shapes'
@@ -314,6 +329,7 @@ pub struct ModelRef {
 /// (~0 on a feature-cache hit), `fmap`, `point_map`, `refine`, `lift`, and `total` over all of them.
 pub fn correspond_cached(
     cache: &MatchCache,
+    blobs: &Blobs,
     model: &ModelRef,
     source: &ShapeRef,
     target: &ShapeRef,
@@ -324,12 +340,13 @@ pub fn correspond_cached(
     use std::time::Instant;
     let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
     let t_total = Instant::now();
+    cache.see_model_generation(&model.id, &model.generation);
     let epoch = cache.epoch();
     let t = Instant::now();
     // every value through the cache's single flight: concurrent requests needing the same model,
     // shape or features wait for one computation of it instead of repeating it
     let (m, _) = cache.get_or_load_model(epoch, &model.id, || {
-        let mut m = crate::fmnet::load_model(&model.dir)
+        let mut m = crate::fmnet::load_model(&model.local_dir(blobs)?)
             .map_err(|e| EngineError::Failed(format!("loading the model: {e}")))?;
         if let Some(p) = cache.inference_precision() {
             m.precision = p;
@@ -340,8 +357,12 @@ pub fn correspond_cached(
     let t = Instant::now();
     let shape = |r: &ShapeRef, what: &str| -> Result<Arc<Shape>, EngineError> {
         let (s, _) = cache.get_or_load_shape(epoch, &r.mesh_id, || {
-            let bytes = std::fs::read(&r.path)
-                .map_err(|e| EngineError::Failed(format!("{what} shape: {e}")))?;
+            let bytes = blobs
+                .get(&r.key)
+                .map_err(|e| EngineError::Failed(format!("{what} shape: {e}")))?
+                .ok_or_else(|| {
+                    EngineError::Failed(format!("the {what} shape is gone (deleted?)"))
+                })?;
             Shape::from_bytes(&bytes)
                 .map_err(|e| EngineError::Failed(format!("the cached {what} shape: {e}")))
         })?;
@@ -365,8 +386,9 @@ pub fn correspond_cached(
             ))
         }
         Some(upload) => {
-            let (s, _) =
-                cache.get_or_load_shape(epoch, &partial_key, || partial_shape(upload, &sx, &sy))?;
+            let (s, _) = cache.get_or_load_shape(epoch, &partial_key, || {
+                partial_shape(blobs, upload, &sx, &sy)
+            })?;
             s
         }
     };
@@ -440,12 +462,15 @@ pub fn correspond_cached(
 /// ([`crate::pipeline::preprocess_at_area`]; docs/RESULTS.md "Partial sources at the whole's scale,
 /// solved as the pullback").
 fn partial_shape(
+    blobs: &Blobs,
     upload: &PartialUpload,
     part: &crate::shape::Shape,
     whole: &crate::shape::Shape,
 ) -> Result<crate::shape::Shape, EngineError> {
-    let bytes = std::fs::read(&upload.path)
-        .map_err(|e| EngineError::Failed(format!("the source's upload: {e}")))?;
+    let bytes = blobs
+        .get(&upload.key)
+        .map_err(|e| EngineError::Failed(format!("the source's upload: {e}")))?
+        .ok_or_else(|| EngineError::Failed("the source's upload is gone (deleted?)".into()))?;
     // the whole's area before its normalisation (scaled by `scale` to unit area)
     let area = whole.normalisation.scale.powi(-2);
     // the upload was read under the server's vertex limit when it was registered
@@ -561,9 +586,9 @@ fn bounds(points: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
     (lo, hi)
 }
 
-/// Load a model directory (weights and card), checking it can serve.
-pub fn load_model(model_dir: &std::path::Path) -> Result<(), EngineError> {
-    crate::fmnet::load_model(model_dir)
+/// Load a model (weights and card), checking it can serve.
+pub fn load_model(blobs: &Blobs, model: &ModelRef) -> Result<(), EngineError> {
+    crate::fmnet::load_model(&model.local_dir(blobs)?)
         .map(|_| ())
         .map_err(|e| EngineError::Failed(e.to_string()))
 }

@@ -10,6 +10,7 @@
 
 pub mod access;
 pub mod app;
+pub mod blobs;
 pub mod cache;
 pub mod config;
 pub mod engine;

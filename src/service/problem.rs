@@ -91,6 +91,21 @@ impl Problem {
             Problem::internal(e.to_string())
         }
     }
+    /// A failure of the blob store ([`crate::service::blobs`]): 503 with Retry-After when the object
+    /// store cannot be reached or answers with an error, 507 for a full disk, 500 otherwise.
+    pub fn from_blob(doing: &str, e: &crate::service::blobs::BlobError) -> Problem {
+        use crate::service::blobs::BlobError;
+        match e {
+            BlobError::Object(m) => Problem::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "object-store-unavailable",
+                format!("{doing}: {m}"),
+            )
+            .retry_after(2),
+            BlobError::Io { source, .. } => Problem::from_io(doing, source),
+            other => Problem::internal(format!("{doing}: {other}")),
+        }
+    }
     /// An error known only by its message (a worker's `String`): 507 when it names a full disk.
     pub fn from_message(doing: &str, msg: &str) -> Problem {
         if is_storage_full_message(msg) {

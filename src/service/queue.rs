@@ -3,7 +3,8 @@
 //! the event streams. Cancel flips the job's flag; shutdown flips every flag and puts the interrupted jobs
 //! back in the queue, to resume from their last checkpoint on the next start.
 
-use super::store::{JobRow, Store};
+use super::blobs::Blobs;
+use super::store::{JobRow, Lease, Store};
 use serde_json::{json, Value};
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -28,9 +29,12 @@ pub struct JobContext<'a> {
     pub job: &'a JobRow,
     /// Set when the job must stop (user cancel or shutdown): checkpoint and return `Outcome::Stopped`.
     pub cancel: &'a AtomicBool,
-    /// Directory for this job's checkpoints (created), and the data directory it lies in.
+    /// Local directory for this job's checkpoints (created) and its scratch files.
     pub checkpoint_dir: PathBuf,
-    pub data_dir: PathBuf,
+    /// Uploads, shapes, results, models and the checkpoints kept beyond this replica.
+    pub blobs: Arc<Blobs>,
+    /// How long this server's claim holds the job unrenewed.
+    pub lease: Duration,
     pub progress: &'a dyn Fn(Progress),
 }
 
@@ -50,11 +54,18 @@ pub trait JobRunner: Send + Sync + 'static {
 struct RunningJob {
     stop: Arc<AtomicBool>,
     user_cancel: Arc<AtomicBool>,
+    /// The fencing token of this run's claim.
+    fence: i64,
 }
 
 pub struct Queue {
     store: Arc<Store>,
+    blobs: Arc<Blobs>,
     data_dir: PathBuf,
+    /// This server's name on the jobs it holds (unique per start).
+    owner: String,
+    /// How long a claim holds a job unrenewed.
+    lease: Duration,
     runners: HashMap<String, Arc<dyn JobRunner>>,
     running: Mutex<HashMap<String, RunningJob>>,
     shutdown: AtomicBool,
@@ -66,11 +77,16 @@ pub struct Queue {
 impl Queue {
     pub fn new(
         store: Arc<Store>,
+        blobs: Arc<Blobs>,
         data_dir: PathBuf,
         runners: HashMap<String, Arc<dyn JobRunner>>,
+        lease: Duration,
     ) -> Arc<Queue> {
         Arc::new(Queue {
             store,
+            blobs,
+            owner: format!("{}-{}", std::process::id(), uuid::Uuid::new_v4().simple()),
+            lease,
             data_dir,
             runners,
             running: Mutex::new(HashMap::new()),
@@ -89,9 +105,17 @@ impl Queue {
         self.runners.keys().cloned().collect()
     }
 
-    /// Start `n` worker threads.
+    /// Start `n` worker threads, and the thread that renews the leases of the jobs they run.
     pub fn start(self: &Arc<Self>, n: usize) {
         let mut threads = self.threads.lock().unwrap_or_else(|p| p.into_inner());
+        if n > 0 {
+            let q = Arc::clone(self);
+            let h = std::thread::Builder::new()
+                .name("heatcorr-job-leases".into())
+                .spawn(move || q.lease_loop())
+                .expect("spawn the lease thread");
+            threads.push(h);
+        }
         for i in 0..n {
             let q = Arc::clone(self);
             let h = std::thread::Builder::new()
@@ -153,12 +177,71 @@ impl Queue {
         self.notify_change();
     }
 
+    fn lease_ms(&self) -> i64 {
+        self.lease.as_millis().min(i64::MAX as u128) as i64
+    }
+
+    /// Renew the lease of every job this server runs, three times a lease: a job whose lease was
+    /// lost (another server took it after this one stalled) is stopped, and one cancelled through
+    /// another server is cancelled here.
+    fn lease_loop(&self) {
+        let every = self.lease / 3;
+        let mut last = Instant::now();
+        while !self.shutdown.load(Ordering::SeqCst) {
+            std::thread::sleep(Duration::from_millis(50).min(every));
+            if last.elapsed() < every {
+                continue;
+            }
+            last = Instant::now();
+            let held: Vec<(String, i64)> = self
+                .running
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .iter()
+                .map(|(id, r)| (id.clone(), r.fence))
+                .collect();
+            for (id, fence) in held {
+                let lease = self.store.renew_lease(&id, fence, self.lease_ms());
+                let running = self.running.lock().unwrap_or_else(|p| p.into_inner());
+                let Some(r) = running.get(&id).filter(|r| r.fence == fence) else {
+                    continue;
+                };
+                match lease {
+                    Ok(Lease::Held {
+                        cancel_requested: true,
+                    }) => {
+                        r.user_cancel.store(true, Ordering::SeqCst);
+                        r.stop.store(true, Ordering::SeqCst);
+                    }
+                    Ok(Lease::Held { .. }) => {}
+                    Ok(Lease::Lost) => {
+                        tracing::warn!(job_id = %id, "the job's lease was lost (another server runs it now); stopping it here");
+                        r.stop.store(true, Ordering::SeqCst);
+                    }
+                    Err(e) => {
+                        tracing::warn!(job_id = %id, error = %e, "renewing the job's lease failed")
+                    }
+                }
+            }
+        }
+    }
+
     fn worker_loop(&self) {
         let kinds: Vec<String> = self.kinds();
         let kinds: Vec<&str> = kinds.iter().map(|s| s.as_str()).collect();
         while !self.shutdown.load(Ordering::SeqCst) {
             let seen = *self.wake.0.lock().unwrap_or_else(|p| p.into_inner());
-            match self.store.claim_job(&kinds) {
+            match self.store.claim_job(&kinds, &self.owner, self.lease_ms()) {
+                // a job cancelled while its server was gone ends here, unrun
+                Ok(Some(job)) if job.cancel_requested => {
+                    if let Err(e) =
+                        self.store
+                            .finish_job(&job.id, job.fence, "cancelled", None, None, None)
+                    {
+                        tracing::error!(error = %e, "recording the cancel failed");
+                    }
+                    self.notify_change();
+                }
                 Ok(Some(job)) => self.run_one(job),
                 Ok(None) => {
                     let (m, c) = &self.wake;
@@ -195,6 +278,7 @@ impl Queue {
                 RunningJob {
                     stop: stop.clone(),
                     user_cancel: user_cancel.clone(),
+                    fence: job.fence,
                 },
             );
         self.notify_change();
@@ -211,6 +295,7 @@ impl Queue {
             let whole = full.then(|| Value::Array(h.to_vec()));
             if let Err(e) = self.store.update_progress(
                 &job.id,
+                job.fence,
                 p.iteration as i64,
                 p.t,
                 whole.as_ref(),
@@ -267,7 +352,8 @@ impl Queue {
                         job: &job,
                         cancel: &stop,
                         checkpoint_dir: checkpoint_dir.clone(),
-                        data_dir: self.data_dir.clone(),
+                        blobs: self.blobs.clone(),
+                        lease: self.lease,
                         progress: &progress,
                     };
                     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -296,6 +382,7 @@ impl Queue {
                 tracing::info!(model = ?model, "job succeeded");
                 self.store.finish_job(
                     &job.id,
+                    job.fence,
                     "succeeded",
                     model.as_deref(),
                     result.as_ref(),
@@ -305,16 +392,16 @@ impl Queue {
             Ok(Outcome::Stopped) if user_cancel.load(Ordering::SeqCst) => {
                 tracing::info!("job cancelled");
                 self.store
-                    .finish_job(&job.id, "cancelled", None, None, None)
+                    .finish_job(&job.id, job.fence, "cancelled", None, None, None)
             }
             Ok(Outcome::Stopped) => {
                 tracing::info!("job interrupted by shutdown; requeued");
-                self.store.requeue_job(&job.id)
+                self.store.requeue_job(&job.id, job.fence)
             }
             Err(e) => {
                 tracing::warn!(error = %e, "job failed");
                 self.store
-                    .finish_job(&job.id, "failed", None, None, Some(&e))
+                    .finish_job(&job.id, job.fence, "failed", None, None, Some(&e))
             }
         };
         if let Err(e) = write {
@@ -431,7 +518,14 @@ mod tests {
                 executed: executed.clone(),
             }),
         );
-        let q = Queue::new(store.clone(), dir.to_path_buf(), runners);
+        let blobs = Arc::new(crate::service::blobs::DataDirBlobs::new(dir));
+        let q = Queue::new(
+            store.clone(),
+            blobs,
+            dir.to_path_buf(),
+            runners,
+            Duration::from_secs(30),
+        );
         q.start(2);
         (store, q)
     }

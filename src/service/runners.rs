@@ -1,16 +1,81 @@
 //! The job runners backed by FM-Net: training (`fmnet::train` with checkpoints, resume and cancel; the
 //! result saved and registered as a model) and asynchronous correspondences.
 
+use super::blobs::{keys, BlobError, Blobs};
 use super::engine::{self, MatchOptions};
 use super::queue::{JobContext, JobRunner, Outcome, Progress};
-use super::store::{now_rfc3339, ModelRow, Store};
+use super::state::model_ref;
+use super::store::{now_rfc3339, Lease, ModelRow, Store};
 use super::training_request::TrainingRequest;
 use crate::fmnet::{self, FmNetModel, HeatSchedule, TrainConfig, TrainOptions, TrainingShape};
 use crate::fsutil::write_atomic;
 use crate::shape::{PreprocessParams, Shape};
 use serde_json::{json, Value};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+/// A training job's checkpoint kept where any server finds it: where this server has none (another
+/// one ran the job before), the latest run's is fetched from the shared store; each one written is
+/// pushed there under this run's fencing token. Nothing to do where the store is this data
+/// directory, which holds the file itself.
+struct SharedCheckpoint<'a> {
+    blobs: &'a Blobs,
+    key: String,
+    local: PathBuf,
+    remote: bool,
+}
+
+impl<'a> SharedCheckpoint<'a> {
+    fn new(ctx: &'a JobContext, local: &Path) -> Result<SharedCheckpoint<'a>, String> {
+        let (job, fence) = (&ctx.job.id, ctx.job.fence);
+        let remote = ctx.blobs.local_path(&keys::checkpoint(job)).as_deref() != Some(local);
+        if remote && !local.is_file() {
+            let runs = ctx
+                .blobs
+                .list(&keys::checkpoints(job))
+                .map_err(|e| format!("listing the job's checkpoints: {e}"))?;
+            let latest = runs
+                .iter()
+                .filter_map(|k| {
+                    k.strip_prefix("trainer.")?
+                        .strip_suffix(".ckpt")?
+                        .parse::<i64>()
+                        .ok()
+                })
+                .filter(|&f| f < fence)
+                .max();
+            if let Some(f) = latest {
+                let bytes = ctx
+                    .blobs
+                    .get(&keys::fenced_checkpoint(job, f))
+                    .map_err(|e| format!("reading the job's checkpoint: {e}"))?
+                    .ok_or("the job's checkpoint vanished while it was read")?;
+                write_atomic(local, &bytes).map_err(|e| format!("the job's checkpoint: {e}"))?;
+                tracing::info!(from_run = f, "resuming from another server's checkpoint");
+            }
+        }
+        Ok(SharedCheckpoint {
+            blobs: &*ctx.blobs,
+            key: keys::fenced_checkpoint(job, fence),
+            local: local.to_path_buf(),
+            remote,
+        })
+    }
+
+    /// Push the checkpoint file; a failure is logged and the next checkpoint tries again (the job
+    /// goes on: at worst a resumption starts from an older checkpoint).
+    fn push(&self) {
+        if !self.remote {
+            return;
+        }
+        let r = std::fs::read(&self.local)
+            .map_err(|e| e.to_string())
+            .and_then(|b| self.blobs.put(&self.key, &b).map_err(|e| e.to_string()));
+        if let Err(e) = r {
+            tracing::warn!(error = %e, "pushing the checkpoint to the shared store failed");
+        }
+    }
+}
 
 /// Iterations between checkpoints of a service training job.
 pub const CHECKPOINT_EVERY: usize = 25;
@@ -19,9 +84,11 @@ pub struct FmNetTrainer {
     pub store: Arc<Store>,
 }
 
-pub(crate) fn load_shape(data_dir: &Path, mesh_id: &str) -> Result<Shape, String> {
-    let bytes = std::fs::read(data_dir.join("shapes").join(format!("{mesh_id}.shape")))
-        .map_err(|e| format!("mesh '{mesh_id}' has no cached shape (deleted?): {e}"))?;
+pub(crate) fn load_shape(blobs: &Blobs, mesh_id: &str) -> Result<Shape, String> {
+    let bytes = blobs
+        .get(&keys::shape(mesh_id))
+        .map_err(|e| format!("mesh '{mesh_id}': reading its shape: {e}"))?
+        .ok_or_else(|| format!("mesh '{mesh_id}' has no cached shape (deleted?)"))?;
     Shape::from_bytes(&bytes).map_err(|e| format!("mesh '{mesh_id}': {e}"))
 }
 
@@ -150,13 +217,15 @@ pub fn train_config(
 }
 
 /// Load a registered model to fine-tune from (`base_model` of a training request).
-pub fn load_base_model(store: &Store, data_dir: &Path, id: &str) -> Result<FmNetModel, String> {
+pub fn load_base_model(store: &Store, blobs: &Blobs, id: &str) -> Result<FmNetModel, String> {
     let row = store
         .get_model(id)
         .map_err(|e| e.to_string())?
         .ok_or_else(|| format!("unknown base_model '{id}'"))?;
-    fmnet::load_model(&data_dir.join(&row.dir))
-        .map_err(|e| format!("base_model '{id}' cannot be loaded: {e}"))
+    let dir = model_ref(&row)
+        .local_dir(blobs)
+        .map_err(|e| format!("base_model '{id}': {e}"))?;
+    fmnet::load_model(&dir).map_err(|e| format!("base_model '{id}' cannot be loaded: {e}"))
 }
 
 /// Whether `meshes` (id and preprocessing parameters) can fine-tune the base model `id`: they must be
@@ -197,11 +266,11 @@ pub fn check_base_model(
 }
 
 /// The job's preprocessed shapes, which must all have been preprocessed with one set of parameters.
-fn job_shapes(data_dir: &Path, req: &TrainingRequest) -> Result<Vec<Shape>, String> {
+fn job_shapes(blobs: &Blobs, req: &TrainingRequest) -> Result<Vec<Shape>, String> {
     let shapes: Vec<Shape> = req
         .meshes
         .iter()
-        .map(|id| load_shape(data_dir, id))
+        .map(|id| load_shape(blobs, id))
         .collect::<Result<_, _>>()?;
     let params = shapes[0].params.clone();
     if let Some((i, _)) = shapes.iter().enumerate().find(|(_, s)| s.params != params) {
@@ -265,7 +334,7 @@ impl FmNetTrainer {
     ) -> Result<Option<FmNetModel>, String> {
         Ok(match &req.base_model {
             Some(id) => {
-                let b = load_base_model(&*self.store, &ctx.data_dir, id)?;
+                let b = load_base_model(&*self.store, &*ctx.blobs, id)?;
                 let meshes: Vec<(&str, &PreprocessParams)> = shapes
                     .iter()
                     .zip(&req.meshes)
@@ -293,9 +362,14 @@ impl FmNetTrainer {
             Some(n) => n.clone(),
             None => format!("trained-{}", ctx.job.id),
         };
-        let rel = format!("models/{model_id}");
-        // the job writes into its own directory; the model appears under its name by one rename, and
-        // only if nothing has that name (checked at submission too): published models are never touched
+        // the job writes into its own directory, published under the model's name (in the data
+        // directory by one rename, refused when the name is taken; in an object store under a
+        // name of the job's own), and only if nothing has that name (checked at submission too):
+        // published models are never touched
+        let rel = ctx.blobs.fresh_prefix(
+            &keys::model(&model_id),
+            &format!("{}-{}", ctx.job.id, ctx.job.fence),
+        );
         let staging = ctx.checkpoint_dir.join("model");
         let _ = std::fs::remove_dir_all(&staging);
         fmnet::save_model(&staging, model).map_err(|e| e.to_string())?;
@@ -327,18 +401,24 @@ impl FmNetTrainer {
         {
             return Err(format!("a model named '{model_id}' already exists"));
         }
-        let dir = ctx.data_dir.join(&rel);
-        crate::fsutil::publish_dir(&staging, &dir).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::AlreadyExists {
-                format!("a model named '{model_id}' already exists")
-            } else {
-                format!("publishing the model: {e}")
-            }
+        ctx.blobs.publish_dir(&staging, &rel).map_err(|e| match e {
+            BlobError::Exists(_) => format!("a model named '{model_id}' already exists"),
+            e => format!("publishing the model: {e}"),
         })?;
+        // a server that lost the job (stalled past its lease) registers nothing: the run that took
+        // the job over does
+        let lease = self
+            .store
+            .renew_lease(&ctx.job.id, ctx.job.fence, ctx.lease.as_millis() as i64)
+            .map_err(|e| e.to_string())?;
+        if lease == Lease::Lost {
+            let _ = ctx.blobs.delete_prefix(&rel);
+            return Err("the job's lease was lost to another server".into());
+        }
         if !self.store.insert_model(&row).map_err(|e| e.to_string())? {
-            // another writer registered the name between the check and the rename: the directory
-            // renamed just now is this job's own, so it goes
-            let _ = std::fs::remove_dir_all(&dir);
+            // another writer registered the name between the check and the publishing: the files
+            // published just now are this job's own, so they go
+            let _ = ctx.blobs.delete_prefix(&rel);
             return Err(format!("a model named '{model_id}' already exists"));
         }
         if self
@@ -359,7 +439,7 @@ impl JobRunner for FmNetTrainer {
     fn run(&self, ctx: &JobContext) -> Result<Outcome, String> {
         let req: TrainingRequest =
             serde_json::from_value(ctx.job.spec.clone()).map_err(|e| e.to_string())?;
-        let shapes = job_shapes(&ctx.data_dir, &req)?;
+        let shapes = job_shapes(&*ctx.blobs, &req)?;
         let params = shapes[0].params.clone();
         let min_k = shapes.iter().map(|s| s.k()).min().unwrap_or(0);
         let base = self.base_model(ctx, &req, &shapes)?;
@@ -367,8 +447,9 @@ impl JobRunner for FmNetTrainer {
         let training = training_shapes(&req, &shapes, &cfg)?;
         drop(shapes);
         let ckpt = ctx.checkpoint_dir.join("trainer.ckpt");
-        // a resumed job continues from its checkpoint (weights, optimiser state, RNG); the base
-        // model's weights only start a fresh one
+        let shared = SharedCheckpoint::new(ctx, &ckpt)?;
+        // a resumed job continues from its checkpoint (weights, optimiser state, RNG), from another
+        // replica's included; the base model's weights only start a fresh one
         let resume = ckpt.is_file().then(|| ckpt.clone());
         let base_weights = match (&resume, &base) {
             (None, Some(b)) => {
@@ -384,29 +465,33 @@ impl JobRunner for FmNetTrainer {
             base_weights,
             ..Default::default()
         };
-        let rel_ckpt = format!("checkpoints/{}/trainer.ckpt", ctx.job.id);
+        let rel_ckpt = keys::checkpoint(&ctx.job.id);
         let outcome = fmnet::train(
             &training,
             &[],
             &cfg,
             &opts,
             |p: &fmnet::Progress| {
+                let at_checkpoint = p.iteration.is_multiple_of(CHECKPOINT_EVERY);
+                if at_checkpoint {
+                    shared.push();
+                }
                 (ctx.progress)(Progress {
                     iteration: p.iteration as u64,
                     t: Some(p.t),
                     loss: Some(p.loss),
                     iterations_per_second: Some(p.iters_per_second),
                     eta_seconds: Some(p.eta_seconds),
-                    checkpoint: p
-                        .iteration
-                        .is_multiple_of(CHECKPOINT_EVERY)
-                        .then(|| rel_ckpt.clone()),
+                    checkpoint: at_checkpoint.then(|| rel_ckpt.clone()),
                 })
             },
             ctx.cancel,
         )
         .map_err(|e| e.to_string())?;
         if outcome.cancelled {
+            // stopped (cancel or shutdown) with a checkpoint written: the replica that resumes it
+            // finds it in the shared store
+            shared.push();
             return Ok(Outcome::Stopped);
         }
         let mut model = outcome.model;
@@ -449,7 +534,7 @@ impl JobRunner for CorrespondenceRunner {
             .ok_or(format!("model '{model}' was deleted"))?;
         let shape = |id: &str| engine::ShapeRef {
             mesh_id: id.to_string(),
-            path: ctx.data_dir.join("shapes").join(format!("{id}.shape")),
+            key: keys::shape(id),
         };
         // absent (jobs queued before the option existed): a whole source
         let partial_source = if spec["partial_source"].as_bool().unwrap_or(false) {
@@ -459,7 +544,7 @@ impl JobRunner for CorrespondenceRunner {
                 .map_err(|e| e.to_string())?
                 .ok_or(format!("mesh '{source}' was deleted"))?;
             Some(engine::PartialUpload {
-                path: ctx.data_dir.join("uploads").join(&source),
+                key: keys::upload(&source),
                 hint: crate::service::store::format_of(&row),
             })
         } else {
@@ -473,13 +558,10 @@ impl JobRunner for CorrespondenceRunner {
             partial_source,
             cancel: Default::default(),
         };
-        let model_ref = engine::ModelRef {
-            id: model.clone(),
-            dir: ctx.data_dir.join(&model_row.dir),
-        };
         let m = engine::correspond_cached(
             &self.cache,
-            &model_ref,
+            &*ctx.blobs,
+            &model_ref(&model_row),
             &shape(&source),
             &shape(&target),
             &opts,
@@ -511,13 +593,12 @@ impl JobRunner for CorrespondenceRunner {
         if !recorded(&*self.store).map_err(|e| e.to_string())? {
             return Err("the correspondence was deleted".into());
         }
-        let path = ctx
-            .data_dir
-            .join("correspondences")
-            .join(format!("{}.json", ctx.job.id));
-        write_atomic(&path, body.to_string().as_bytes()).map_err(|e| e.to_string())?;
+        let key = keys::correspondence(&ctx.job.id);
+        ctx.blobs
+            .put(&key, body.to_string().as_bytes())
+            .map_err(|e| format!("storing the result: {e}"))?;
         if !recorded(&*self.store).map_err(|e| e.to_string())? {
-            let _ = std::fs::remove_file(&path);
+            let _ = ctx.blobs.delete(&key);
             return Err("the correspondence was deleted".into());
         }
         Ok(Outcome::Succeeded {

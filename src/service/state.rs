@@ -3,10 +3,11 @@
 //! server's start-up (`app`) build it.
 
 use super::access::Tokens;
+use super::blobs::Blobs;
 use super::config::Settings;
 use super::engine;
 use super::queue::Queue;
-use super::store::Store;
+use super::store::{ModelRow, Store};
 use metrics_exporter_prometheus::PrometheusHandle;
 use std::path::PathBuf;
 use std::sync::{Arc, RwLock};
@@ -26,6 +27,8 @@ pub struct App {
     pub settings: Settings,
     pub data_dir: PathBuf,
     pub store: Arc<Store>,
+    /// Uploads, shapes, results, models and checkpoints (the data directory or an object store).
+    pub blobs: Arc<Blobs>,
     pub queue: Arc<Queue>,
     pub preprocess_slots: Arc<Semaphore>,
     /// Woken whenever a mesh's preprocessing ends (succeeded or failed): one-shot correspondence
@@ -55,28 +58,11 @@ pub struct RequestId(pub String);
 pub(crate) const REQUEST_ID: &str = "x-request-id";
 
 impl App {
-    pub fn path_upload(&self, mesh_id: &str) -> PathBuf {
-        self.data_dir.join("uploads").join(mesh_id)
-    }
-    pub fn path_shape(&self, mesh_id: &str) -> PathBuf {
-        self.data_dir
-            .join("shapes")
-            .join(format!("{mesh_id}.shape"))
-    }
-    pub fn path_model_dir(&self, model_dir: &str) -> PathBuf {
-        self.data_dir.join(model_dir)
-    }
-    pub fn path_correspondence(&self, id: &str) -> PathBuf {
-        self.data_dir
-            .join("correspondences")
-            .join(format!("{id}.json"))
-    }
-
     /// Try to load the current default model for serving and record the result.
     pub fn reload_default_model(&self) {
         let state = match self.store.default_model() {
             Ok(None) => ModelLoad::NoDefault,
-            Ok(Some(m)) => match engine::load_model(&self.path_model_dir(&m.dir)) {
+            Ok(Some(m)) => match engine::load_model(&*self.blobs, &model_ref(&m)) {
                 Ok(()) => ModelLoad::Loaded(m.id),
                 Err(e) => ModelLoad::Failed {
                     id: m.id,
@@ -92,6 +78,15 @@ impl App {
             .default_model
             .write()
             .unwrap_or_else(|p| p.into_inner()) = state;
+    }
+}
+
+/// The engine's reference to a registered model: its id, and its creation time as its generation.
+pub fn model_ref(row: &ModelRow) -> engine::ModelRef {
+    engine::ModelRef {
+        id: row.id.clone(),
+        prefix: row.dir.clone(),
+        generation: row.created_at.clone(),
     }
 }
 

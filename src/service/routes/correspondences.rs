@@ -3,10 +3,11 @@
 
 use super::meshes::{self, read_parts, UploadedFile};
 use crate::cancel::Cancel;
-use crate::fsutil::write_atomic;
 use crate::service::access::Principal;
+use crate::service::blobs::keys;
 use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
+use crate::service::state::model_ref;
 use crate::service::state::{valid_id, AppState};
 use crate::service::store::{Enqueued, MeshRow, ModelRow, NewJob};
 use axum::extract::{FromRequest, Path, Query, Request, State};
@@ -531,23 +532,21 @@ async fn compute(
     .map_err(|_| Problem::internal("shutting down"))?;
     let source_ref = engine::ShapeRef {
         mesh_id: source.id.clone(),
-        path: app.path_shape(&source.id),
+        key: keys::shape(&source.id),
     };
     let target_ref = engine::ShapeRef {
         mesh_id: target.id.clone(),
-        path: app.path_shape(&target.id),
+        key: keys::shape(&target.id),
     };
-    let model_ref = engine::ModelRef {
-        id: model.id.clone(),
-        dir: app.path_model_dir(&model.dir),
-    };
+    let model_ref = model_ref(model);
     let cache = app.match_cache.clone();
+    let blobs = app.blobs.clone();
     let opts = MatchOptions {
         refine: checked.refine.clone(),
         reverse: checked.reverse,
         fmap_orientation: checked.fmap_orientation,
         partial_source: checked.partial_source.then(|| engine::PartialUpload {
-            path: app.path_upload(&source.id),
+            key: keys::upload(&source.id),
             hint: meshes::format_of(source),
         }),
         cancel: Cancel::new(),
@@ -562,7 +561,8 @@ async fn compute(
     let matched = tokio::task::spawn_blocking(move || {
         let _slot = permit;
         let _e = span.enter();
-        let r = engine::correspond_cached(&cache, &model_ref, &source_ref, &target_ref, &opts);
+        let r =
+            engine::correspond_cached(&cache, &*blobs, &model_ref, &source_ref, &target_ref, &opts);
         if matches!(r, Err(engine::EngineError::Cancelled)) {
             metrics::counter!("heatcorr_correspondences_cancelled_total").increment(1);
         }
@@ -616,17 +616,19 @@ async fn store_and_answer(
     }
     // One serialisation for the stored result and the answer; the durable write (fsync) off the
     // async workers.
-    let path = app.path_correspondence(&id);
+    let key = keys::correspondence(&id);
+    let blobs = app.blobs.clone();
     let json_bytes = tokio::task::spawn_blocking(move || {
-        let bytes = serde_json::to_vec(&body).map_err(|e| e.to_string())?;
-        write_atomic(&path, &bytes).map_err(|e| e.to_string())?;
-        Ok::<_, String>(bytes)
+        let bytes = serde_json::to_vec(&body).map_err(Problem::from_error)?;
+        blobs
+            .put(&key, &bytes)
+            .map_err(|e| Problem::from_blob("storing the result", &e))?;
+        Ok::<_, Problem>(bytes)
     })
     .await
-    .map_err(|_| Problem::internal("storing the result failed unexpectedly"))?
-    .map_err(|e| Problem::from_message("storing the result", &e))?;
+    .map_err(|_| Problem::internal("storing the result failed unexpectedly"))??;
     if let Err(e) = app.store.insert_correspondence(&id, &who.tenant) {
-        let _ = std::fs::remove_file(app.path_correspondence(&id));
+        let _ = app.blobs.delete(&keys::correspondence(&id));
         return Err(Problem::from_error(e));
     }
     let loc = format!("/v1/correspondences/{id}");
@@ -713,14 +715,22 @@ fn owner(app: &AppState, id: &str) -> Result<Option<String>, Problem> {
     if let Some(j) = app.store.get_job(id).map_err(internal)? {
         return Ok((j.kind == KIND).then_some(j.tenant));
     }
-    Ok(app.path_correspondence(id).is_file().then(String::new))
+    let stored = app
+        .blobs
+        .get(&keys::correspondence(id))
+        .map_err(|e| Problem::from_blob("reading the result", &e))?;
+    Ok(stored.map(|_| String::new()))
 }
 
 fn stored(app: &AppState, who: &Principal, id: &str) -> Result<Value, Problem> {
     if !valid_id(id) || !owner(app, id)?.is_some_and(|t| who.sees(&t)) {
         return Err(Problem::not_found("correspondence", id));
     }
-    if let Ok(bytes) = std::fs::read(app.path_correspondence(id)) {
+    let stored = app
+        .blobs
+        .get(&keys::correspondence(id))
+        .map_err(|e| Problem::from_blob("reading the result", &e))?;
+    if let Some(bytes) = stored {
         return serde_json::from_slice(&bytes).map_err(Problem::from_error);
     }
     match app.store.get_job(id).map_err(Problem::from_error)? {
@@ -833,7 +843,7 @@ pub fn delete_correspondence(
         }
     }
     app.store.delete_correspondence(id)?;
-    let _ = std::fs::remove_file(app.path_correspondence(id));
+    let _ = app.blobs.delete(&keys::correspondence(id));
     Ok(())
 }
 
@@ -866,10 +876,13 @@ fn scene_inputs(app: &AppState, who: &Principal, id: &str) -> Result<SceneInputs
     if !valid_id(s) || !valid_id(t) {
         return Err(Problem::internal("corrupt correspondence record"));
     }
-    let su = std::fs::read(app.path_upload(s))
-        .map_err(|_| Problem::conflict("the source mesh was deleted"))?;
-    let tu = std::fs::read(app.path_upload(t))
-        .map_err(|_| Problem::conflict("the target mesh was deleted"))?;
+    let upload = |m: &str, what: &str| {
+        app.blobs
+            .get(&keys::upload(m))
+            .map_err(|e| Problem::from_blob("reading the upload", &e))?
+            .ok_or_else(|| Problem::conflict(format!("the {what} mesh was deleted")))
+    };
+    let (su, tu) = (upload(s, "source")?, upload(t, "target")?);
     let title = format!("correspondence {id}: mesh {s} \u{2192} mesh {t}");
     Ok((su, tu, map, title))
 }

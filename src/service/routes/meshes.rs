@@ -1,8 +1,8 @@
 //! `/v1/meshes`: uploads (raw body or multipart `file`), content-derived ids, a bounded preprocessing
 //! pool, and the cached shapes on disk.
 
-use crate::fsutil::write_atomic;
 use crate::service::access::Principal;
+use crate::service::blobs::keys;
 use crate::service::engine::{self, Capability, EngineError};
 use crate::service::problem::Problem;
 use crate::service::state::{valid_id, AppState};
@@ -178,7 +178,7 @@ pub async fn register_upload(
         if existing.status != "failed" {
             return Ok((existing, Registered::Existing));
         }
-        return retry_failed(app, existing, &file.bytes);
+        return retry_failed(app, existing, &file.bytes).await;
     }
     let hint = engine::format_hint(file.content_type.as_deref(), file.file_name.as_deref());
     let max_vertices = app.settings.max_vertices;
@@ -188,8 +188,7 @@ pub async fn register_upload(
             .await
             .map_err(|_| Problem::internal("reading the mesh failed unexpectedly"))?
             .map_err(engine_problem)?;
-    write_atomic(&app.path_upload(&id), &file.bytes)
-        .map_err(|e| Problem::from_io("storing the upload", &e))?;
+    put_upload(app, &id, &file.bytes).await?;
     let now = now_rfc3339();
     let format = inspected
         .format
@@ -225,13 +224,12 @@ pub async fn register_upload(
 }
 
 /// A failed mesh uploaded again: store the upload anew (it may be what failed) and preprocess again.
-fn retry_failed(
+async fn retry_failed(
     app: &AppState,
     existing: MeshRow,
     bytes: &[u8],
 ) -> Result<(MeshRow, Registered), Problem> {
-    write_atomic(&app.path_upload(&existing.id), bytes)
-        .map_err(|e| Problem::from_io("storing the upload", &e))?;
+    put_upload(app, &existing.id, bytes).await?;
     let retried = app
         .store
         .retry_mesh(&existing.id)
@@ -254,6 +252,24 @@ fn retry_failed(
 
 pub use crate::service::store::format_of;
 
+/// Store an upload (off the async workers: the write is durable, or a request to the object store).
+async fn put_upload(app: &AppState, id: &str, bytes: &[u8]) -> Result<(), Problem> {
+    let (blobs, key, bytes) = (app.blobs.clone(), keys::upload(id), bytes.to_vec());
+    tokio::task::spawn_blocking(move || blobs.put(&key, &bytes))
+        .await
+        .map_err(|_| Problem::internal("storing the upload failed unexpectedly"))?
+        .map_err(|e| Problem::from_blob("storing the upload", &e))
+}
+
+/// Store a preprocessed shape (off the async workers).
+async fn store_shape(app: &AppState, id: &str, bytes: Vec<u8>) -> Result<(), String> {
+    let (blobs, key) = (app.blobs.clone(), keys::shape(id));
+    match tokio::task::spawn_blocking(move || blobs.put(&key, &bytes)).await {
+        Ok(r) => r.map_err(|e| e.to_string()),
+        Err(_) => Err("internal error: storing the shape panicked".into()),
+    }
+}
+
 /// Preprocess a stored upload on the bounded pool (a semaphore in front of `spawn_blocking`).
 pub fn spawn_preprocessing(app: AppState, id: String) {
     let span = tracing::info_span!("preprocessing", mesh_id = %id);
@@ -266,22 +282,25 @@ pub fn spawn_preprocessing(app: AppState, id: String) {
                 return;
             };
             let hint = format_of(&row);
-            let path = app.path_upload(&id);
+            let blobs = app.blobs.clone();
             let params = app.settings.preprocess.clone();
             let max_vertices = app.settings.max_vertices;
             let start = Instant::now();
             let span = tracing::Span::current();
+            let id_for_read = id.clone();
             let result = tokio::task::spawn_blocking(move || {
                 let _e = span.enter();
-                let bytes = std::fs::read(&path)
-                    .map_err(|e| EngineError::Failed(format!("upload missing: {e}")))?;
+                let bytes = blobs
+                    .get(&keys::upload(&id_for_read))
+                    .map_err(|e| EngineError::Failed(format!("reading the upload: {e}")))?
+                    .ok_or_else(|| EngineError::Failed("the upload is missing".into()))?;
                 engine::preprocess(&bytes, hint, &params, max_vertices)
             })
             .await;
             let elapsed = start.elapsed().as_secs_f64();
             metrics::histogram!("heatcorr_preprocess_duration_seconds").record(elapsed);
             let outcome = match result {
-                Ok(Ok(p)) => match write_atomic(&app.path_shape(&id), &p.shape_bytes) {
+                Ok(Ok(p)) => match store_shape(&app, &id, p.shape_bytes).await {
                     Ok(()) => Ok((p.warnings, p.report)),
                     Err(e) => Err(format!("storing the shape failed: {e}")),
                 },
@@ -299,7 +318,7 @@ pub fn spawn_preprocessing(app: AppState, id: String) {
                 Ok(false) => {
                     // deleted meanwhile: do not leave its shape behind
                     if ok {
-                        let _ = std::fs::remove_file(app.path_shape(&id));
+                        let _ = app.blobs.delete(&keys::shape(&id));
                     }
                 }
                 Err(e) => tracing::error!(error = %e, "recording preprocessing failed"),
@@ -411,8 +430,8 @@ pub async fn remove(
 /// Delete a mesh: its record, its upload, its preprocessed shape and what the caches hold of it.
 pub fn delete_mesh(app: &AppState, id: &str) -> Result<(), crate::service::store::StoreError> {
     app.store.delete_mesh(id)?;
-    let _ = std::fs::remove_file(app.path_upload(id));
-    let _ = std::fs::remove_file(app.path_shape(id));
+    let _ = app.blobs.delete(&keys::upload(id));
+    let _ = app.blobs.delete(&keys::shape(id));
     app.match_cache.invalidate_mesh(id);
     Ok(())
 }

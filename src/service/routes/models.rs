@@ -119,7 +119,9 @@ pub async fn remove(
         DeleteModel::Deleted(row) => {
             app.match_cache.invalidate_model(&id);
             if row.dir.starts_with("models/") && valid_id(&row.dir["models/".len()..]) {
-                let _ = std::fs::remove_dir_all(app.path_model_dir(&row.dir));
+                if let Err(e) = app.blobs.delete_prefix(&row.dir) {
+                    tracing::warn!(model = %id, error = %e, "the deleted model's files stay behind");
+                }
             }
             Ok(StatusCode::NO_CONTENT)
         }

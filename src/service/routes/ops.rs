@@ -1,5 +1,6 @@
 //! Operational endpoints: liveness, readiness, metrics, the OpenAPI document.
 
+use crate::service::blobs::BlobError;
 use crate::service::problem::Problem;
 use crate::service::state::{AppState, ModelLoad};
 use axum::extract::State;
@@ -14,8 +15,21 @@ pub async fn healthz() -> Json<serde_json::Value> {
     Json(json!({"status": "ok"}))
 }
 
-/// Ready when the database answers and the default model is loaded.
+/// Ready when the database and the file store answer and the default model is loaded.
 pub async fn readyz(State(app): State<AppState>) -> Response {
+    let a = app.clone();
+    let files = tokio::task::spawn_blocking(move || a.blobs.ping())
+        .await
+        .unwrap_or_else(|_| Err(BlobError::Object("the check panicked".into())));
+    if let Err(e) = files {
+        return Problem::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "not-ready",
+            format!("files: {e}"),
+        )
+        .title("Not ready")
+        .into_response();
+    }
     let db = app.store.ping();
     // The default may have changed (switch, or a training job registering the first model).
     let current = app.store.default_model().ok().flatten().map(|m| m.id);

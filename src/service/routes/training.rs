@@ -5,7 +5,7 @@ use crate::service::access::Principal;
 use crate::service::engine::Capability;
 use crate::service::problem::Problem;
 use crate::service::runners;
-use crate::service::state::{valid_id, AppState};
+use crate::service::state::{model_ref, valid_id, AppState};
 use crate::service::store::{Enqueued, JobRow, NewJob};
 use crate::shape::PreprocessParams;
 use axum::extract::{Path, State};
@@ -47,6 +47,7 @@ pub fn view(j: &JobRow) -> Value {
         "base_model": j.spec.get("base_model").cloned().unwrap_or(Value::Null),
         "error": j.error,
         "cancel_requested": j.cancel_requested,
+        "attempts": j.attempts,
         "created_at": j.created_at,
         "started_at": j.started_at,
         "finished_at": j.finished_at,
@@ -93,11 +94,14 @@ async fn check_base_model(
         .map_err(Problem::from_error)?
         .filter(|m| who.sees_model(&m.tenant))
         .ok_or_else(unknown)?;
-    let dir = app.path_model_dir(&row.dir);
-    let base = tokio::task::spawn_blocking(move || crate::fmnet::load_model(&dir))
-        .await
-        .map_err(|_| Problem::internal("loading the base model failed unexpectedly"))?
-        .map_err(|e| Problem::validation(format!("base_model '{id}' cannot be loaded: {e}")))?;
+    let (blobs, model) = (app.blobs.clone(), model_ref(&row));
+    let base = tokio::task::spawn_blocking(move || {
+        crate::fmnet::load_model(&model.local_dir(&*blobs).map_err(|e| e.to_string())?)
+            .map_err(|e| e.to_string())
+    })
+    .await
+    .map_err(|_| Problem::internal("loading the base model failed unexpectedly"))?
+    .map_err(|e| Problem::validation(format!("base_model '{id}' cannot be loaded: {e}")))?;
     let params: Vec<PreprocessParams> = mesh_params
         .into_iter()
         .zip(&req.meshes)
@@ -136,12 +140,12 @@ async fn check_identity_ground_truth(
             req.meshes[i], upload_vertices[i], req.meshes[0], upload_vertices[0]
         )));
     }
-    let data_dir = app.data_dir.clone();
+    let blobs = app.blobs.clone();
     let meshes = req.meshes.clone();
     tokio::task::spawn_blocking(move || -> Result<(), String> {
         let shapes: Vec<_> = meshes
             .iter()
-            .map(|id| runners::load_shape(&data_dir, id))
+            .map(|id| runners::load_shape(&*blobs, id))
             .collect::<Result<_, _>>()?;
         let named: Vec<(&str, &crate::shape::Shape)> = meshes
             .iter()

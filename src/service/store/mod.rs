@@ -88,6 +88,20 @@ pub struct JobRow {
     pub finished_at: Option<String>,
     /// The tenant that submitted it ('' without tenants).
     pub tenant: String,
+    /// The fencing token of its latest claim: each claim takes the next, and the writes of a run
+    /// carry the token of their claim, so a server that lost the job cannot write over the new run.
+    pub fence: i64,
+    /// The server whose lease it runs under (while running).
+    pub lease_owner: Option<String>,
+}
+
+/// A running job's lease as its server renews it ([`MetaStore::renew_lease`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lease {
+    /// Still this server's, until the new expiry; `cancel_requested`: a cancel came through any server.
+    Held { cancel_requested: bool },
+    /// Claimed by another server (this one's lease ran out), or ended.
+    Lost,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -167,9 +181,18 @@ pub trait MetaStore: Send + Sync {
     /// that name exists or a queued or running job already claims it (its spec's `name`). The checks
     /// and the insert are one transaction that excludes every other enqueue on the database.
     fn enqueue(&self, job: &NewJob, max_queued: usize) -> Result<Enqueued, StoreError>;
-    /// Claim the oldest queued job of one of `kinds`; two workers (or two processes on the same
+    /// Claim the oldest job of one of `kinds` that is queued, or running under a lease that ran out
+    /// (its server died or stalled): it runs under `owner`'s lease for `lease_ms` from now (the
+    /// database's clock), with the next fencing token. Two workers (or two servers on the same
     /// database) never claim the same job.
-    fn claim_job(&self, kinds: &[&str]) -> Result<Option<JobRow>, StoreError>;
+    fn claim_job(
+        &self,
+        kinds: &[&str],
+        owner: &str,
+        lease_ms: i64,
+    ) -> Result<Option<JobRow>, StoreError>;
+    /// Extend the lease of the run `fence` of job `id` by `lease_ms` from now.
+    fn renew_lease(&self, id: &str, fence: i64, lease_ms: i64) -> Result<Lease, StoreError>;
     fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError>;
     /// The jobs of `kind` in submission order.
     fn list_jobs(&self, kind: &str) -> Result<Vec<JobRow>, StoreError>;
@@ -180,6 +203,7 @@ pub trait MetaStore: Send + Sync {
     fn update_progress(
         &self,
         id: &str,
+        fence: i64,
         iteration: i64,
         t: Option<f64>,
         loss_history: Option<&Value>,
@@ -188,17 +212,18 @@ pub trait MetaStore: Send + Sync {
         eta_seconds: Option<f64>,
         checkpoint: Option<&str>,
     ) -> Result<(), StoreError>;
-    /// Move a running job to a terminal state (`false`: it was not running).
+    /// Move a running job to a terminal state (`false`: it was not running, or not as run `fence`).
     fn finish_job(
         &self,
         id: &str,
+        fence: i64,
         status: &str,
         model: Option<&str>,
         result: Option<&Value>,
         error: Option<&str>,
     ) -> Result<bool, StoreError>;
     /// A running job interrupted by shutdown goes back to the queue (it resumes from its checkpoint).
-    fn requeue_job(&self, id: &str) -> Result<bool, StoreError>;
+    fn requeue_job(&self, id: &str, fence: i64) -> Result<bool, StoreError>;
     /// Cancel: a queued job is cancelled at once; a running one gets `cancel_requested` (its worker stops
     /// it). Returns the row after the change, or `None` for an unknown id.
     fn request_cancel(&self, id: &str) -> Result<Option<JobRow>, StoreError>;
@@ -206,7 +231,9 @@ pub trait MetaStore: Send + Sync {
     fn delete_finished_job(&self, id: &str) -> Result<bool, StoreError>;
     /// Start-up recovery after a crash or a kill: running jobs whose cancel was requested become
     /// cancelled; the other running jobs go back to the queue and resume from their last checkpoint.
-    /// Queued jobs stay queued, terminal jobs stay as they are.
+    /// Queued jobs stay queued, terminal jobs stay as they are. SQLite (one server a data directory)
+    /// recovers every running job; PostgreSQL, which other live servers share, only those whose lease
+    /// ran out.
     fn recover_jobs(&self) -> Result<Recovery, StoreError>;
 
     // ---- correspondences ----

@@ -11,10 +11,30 @@
 use super::rows::{job as job_from_row, mesh as mesh_from_row, model as model_from_row};
 use super::schema::{self, Dialect};
 use super::{
-    now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
-    StoreError,
+    now_rfc3339, DeleteModel, Enqueued, JobRow, Lease, MeshRow, MetaStore, ModelRow, NewJob,
+    Recovery, StoreError,
 };
 use postgres::{Client, NoTls, Row, Transaction};
+
+/// Now in milliseconds since 1970, by the database's clock (the same for every server).
+macro_rules! now_ms {
+    () => {
+        "(EXTRACT(EPOCH FROM clock_timestamp()) * 1000)::BIGINT"
+    };
+}
+const NOW_MS: &str = now_ms!();
+/// A job that a worker may claim: queued, or running under a lease that ran out.
+const CLAIMABLE: &str = concat!(
+    "(status = 'queued' OR (status = 'running' AND lease_expires < ",
+    now_ms!(),
+    "))"
+);
+/// A running job that no live server holds (its lease ran out, or it never had one).
+const ORPHANED: &str = concat!(
+    "status = 'running' AND (lease_expires IS NULL OR lease_expires < ",
+    now_ms!(),
+    ")"
+);
 use serde_json::Value;
 use std::sync::Mutex;
 use std::time::Duration;
@@ -300,18 +320,35 @@ impl MetaStore for PgStore {
         })
     }
 
-    fn claim_job(&self, kinds: &[&str]) -> Result<Option<JobRow>, StoreError> {
+    fn claim_job(
+        &self,
+        kinds: &[&str],
+        owner: &str,
+        lease_ms: i64,
+    ) -> Result<Option<JobRow>, StoreError> {
         let now = now_rfc3339();
+        let sql = format!(
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, $1),
+                 fence = fence + 1, lease_owner = $3, lease_expires = {NOW_MS} + $4
+             WHERE seq = (SELECT seq FROM jobs WHERE {CLAIMABLE} AND kind = ANY($2)
+                          ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED)
+             RETURNING *"
+        );
+        self.with(|c| row(c, &sql, &[&now, &kinds, &owner, &lease_ms], job_from_row))
+    }
+
+    fn renew_lease(&self, id: &str, fence: i64, lease_ms: i64) -> Result<Lease, StoreError> {
+        let sql = format!(
+            "UPDATE jobs SET lease_expires = {NOW_MS} + $3
+             WHERE id = $1 AND fence = $2 AND status = 'running' RETURNING cancel_requested"
+        );
         self.with(|c| {
-            row(
-                c,
-                "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, $1)
-                 WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' AND kind = ANY($2)
-                              ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED)
-                 RETURNING *",
-                &[&now, &kinds],
-                job_from_row,
-            )
+            Ok(match c.query_opt(&sql, &[&id, &fence, &lease_ms])? {
+                Some(r) => Lease::Held {
+                    cancel_requested: r.try_get::<_, i64>(0)? != 0,
+                },
+                None => Lease::Lost,
+            })
         })
     }
 
@@ -342,6 +379,7 @@ impl MetaStore for PgStore {
     fn update_progress(
         &self,
         id: &str,
+        fence: i64,
         iteration: i64,
         t: Option<f64>,
         loss_history: Option<&Value>,
@@ -356,8 +394,8 @@ impl MetaStore for PgStore {
             c.execute(
                 "UPDATE jobs SET iteration = $2, t = $3, loss_history = COALESCE($4, loss_history), loss_summary = $5,
                      iterations_per_second = $6, eta_seconds = $7, checkpoint = COALESCE($8, checkpoint)
-                 WHERE id = $1 AND status = 'running'",
-                &[&id, &iteration, &t, &history, &summary, &iterations_per_second, &eta_seconds, &checkpoint],
+                 WHERE id = $1 AND status = 'running' AND fence = $9",
+                &[&id, &iteration, &t, &history, &summary, &iterations_per_second, &eta_seconds, &checkpoint, &fence],
             )?;
             Ok(())
         })
@@ -366,6 +404,7 @@ impl MetaStore for PgStore {
     fn finish_job(
         &self,
         id: &str,
+        fence: i64,
         status: &str,
         model: Option<&str>,
         result: Option<&Value>,
@@ -376,19 +415,21 @@ impl MetaStore for PgStore {
         self.with(|c| {
             let n = c.execute(
                 "UPDATE jobs SET status = $2, model = COALESCE($3, model), result = COALESCE($4, result), error = $5,
-                     eta_seconds = CASE WHEN $2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = $6
-                 WHERE id = $1 AND status = 'running'",
-                &[&id, &status, &model, &result, &error, &now],
+                     eta_seconds = CASE WHEN $2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = $6,
+                     lease_owner = NULL, lease_expires = NULL
+                 WHERE id = $1 AND status = 'running' AND fence = $7",
+                &[&id, &status, &model, &result, &error, &now, &fence],
             )?;
             Ok(n == 1)
         })
     }
 
-    fn requeue_job(&self, id: &str) -> Result<bool, StoreError> {
+    fn requeue_job(&self, id: &str, fence: i64) -> Result<bool, StoreError> {
         self.with(|c| {
             Ok(c.execute(
-                "UPDATE jobs SET status = 'queued' WHERE id = $1 AND status = 'running'",
-                &[&id],
+                "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires = NULL
+                 WHERE id = $1 AND status = 'running' AND fence = $2",
+                &[&id, &fence],
             )? == 1)
         })
     }
@@ -420,12 +461,19 @@ impl MetaStore for PgStore {
     fn recover_jobs(&self) -> Result<Recovery, StoreError> {
         let now = now_rfc3339();
         self.transaction(|tx| {
+            // only jobs no live server holds: other servers share this database
             let cancelled = tx.execute(
-                "UPDATE jobs SET status = 'cancelled', finished_at = $1 WHERE status = 'running' AND cancel_requested = 1",
+                &format!(
+                    "UPDATE jobs SET status = 'cancelled', finished_at = $1, lease_owner = NULL
+                          WHERE {ORPHANED} AND cancel_requested = 1"
+                ),
                 &[&now],
             )?;
             let requeued = tx.execute(
-                "UPDATE jobs SET status = 'queued' WHERE status = 'running'",
+                &format!(
+                    "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires = NULL
+                          WHERE {ORPHANED}"
+                ),
                 &[],
             )?;
             Ok(Recovery {

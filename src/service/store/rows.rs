@@ -96,6 +96,8 @@ pub(super) fn job(r: &impl Columns) -> Result<JobRow, StoreError> {
         started_at: r.opt_text("started_at")?,
         finished_at: r.opt_text("finished_at")?,
         tenant: r.text("tenant")?,
+        fence: r.int("fence")?,
+        lease_owner: r.opt_text("lease_owner")?,
     })
 }
 

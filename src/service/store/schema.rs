@@ -76,6 +76,15 @@ const MIGRATIONS: &[&str] = &[
     r#"
     ALTER TABLE jobs ADD COLUMN loss_summary TEXT NOT NULL DEFAULT 'null';
     "#,
+    // 4: job leases, for several servers on one database: the server running a job holds it until
+    // `lease_expires` (milliseconds since 1970 by the database's clock) and renews it; a job whose lease
+    // ran out is claimed again, with the next fencing token (`fence`), which every write of its
+    // progress and end must carry
+    r#"
+    ALTER TABLE jobs ADD COLUMN fence {int} NOT NULL DEFAULT 0;
+    ALTER TABLE jobs ADD COLUMN lease_owner TEXT;
+    ALTER TABLE jobs ADD COLUMN lease_expires {int};
+    "#,
 ];
 
 /// The SQL dialect a migration is written out for.

@@ -5,8 +5,8 @@
 use super::rows;
 use super::schema::{self, Dialect};
 use super::{
-    now_rfc3339, DeleteModel, Enqueued, JobRow, MeshRow, MetaStore, ModelRow, NewJob, Recovery,
-    StoreError,
+    now_rfc3339, DeleteModel, Enqueued, JobRow, Lease, MeshRow, MetaStore, ModelRow, NewJob,
+    Recovery, StoreError,
 };
 use rusqlite::{params, Connection, OptionalExtension, Row};
 use serde_json::Value;
@@ -41,6 +41,20 @@ fn job_from_row(r: &Row) -> rusqlite::Result<JobRow> {
 fn model_from_row(r: &Row) -> rusqlite::Result<ModelRow> {
     sqlite_result(rows::model(r))
 }
+
+/// Now in milliseconds since 1970, by the database's clock.
+macro_rules! now_ms {
+    () => {
+        "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)"
+    };
+}
+const NOW_MS: &str = now_ms!();
+/// A job that a worker may claim: queued, or running under a lease that ran out.
+const CLAIMABLE: &str = concat!(
+    "(status = 'queued' OR (status = 'running' AND lease_expires < ",
+    now_ms!(),
+    "))"
+);
 
 /// How long a statement waits on another connection's lock before it fails.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
@@ -273,24 +287,50 @@ impl MetaStore for SqliteStore {
         Ok(Enqueued::Queued(row))
     }
 
-    /// Claim the oldest queued job of one of `kinds`: one `UPDATE ... RETURNING`, so two workers (or two
-    /// processes on the same database) never claim the same job.
-    fn claim_job(&self, kinds: &[&str]) -> Result<Option<JobRow>, StoreError> {
+    /// Claim the oldest claimable job of one of `kinds`: one `UPDATE ... RETURNING`, so two workers
+    /// (or two processes on the same database) never claim the same job.
+    fn claim_job(
+        &self,
+        kinds: &[&str],
+        owner: &str,
+        lease_ms: i64,
+    ) -> Result<Option<JobRow>, StoreError> {
         let list = kinds
             .iter()
             .map(|k| format!("'{}'", k.replace('\'', "")))
             .collect::<Vec<_>>()
             .join(",");
         let sql = format!(
-            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, ?1)
-             WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' AND kind IN ({list}) ORDER BY seq LIMIT 1)
-               AND status = 'queued'
+            "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, ?1),
+                 fence = fence + 1, lease_owner = ?2, lease_expires = {NOW_MS} + ?3
+             WHERE seq = (SELECT seq FROM jobs WHERE {CLAIMABLE} AND kind IN ({list}) ORDER BY seq LIMIT 1)
+               AND {CLAIMABLE}
              RETURNING *"
         );
         Ok(self
             .conn()
-            .query_row(&sql, [now_rfc3339()], job_from_row)
+            .query_row(&sql, params![now_rfc3339(), owner, lease_ms], job_from_row)
             .optional()?)
+    }
+
+    fn renew_lease(&self, id: &str, fence: i64, lease_ms: i64) -> Result<Lease, StoreError> {
+        let cancel: Option<i64> = self
+            .conn()
+            .query_row(
+                &format!(
+                    "UPDATE jobs SET lease_expires = {NOW_MS} + ?3
+                     WHERE id = ?1 AND fence = ?2 AND status = 'running' RETURNING cancel_requested"
+                ),
+                params![id, fence, lease_ms],
+                |r| r.get(0),
+            )
+            .optional()?;
+        Ok(match cancel {
+            Some(c) => Lease::Held {
+                cancel_requested: c != 0,
+            },
+            None => Lease::Lost,
+        })
     }
 
     fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError> {
@@ -323,6 +363,7 @@ impl MetaStore for SqliteStore {
     fn update_progress(
         &self,
         id: &str,
+        fence: i64,
         iteration: i64,
         t: Option<f64>,
         loss_history: Option<&Value>,
@@ -334,9 +375,9 @@ impl MetaStore for SqliteStore {
         self.conn().execute(
             "UPDATE jobs SET iteration = ?2, t = ?3, loss_history = COALESCE(?4, loss_history), loss_summary = ?5,
                  iterations_per_second = ?6, eta_seconds = ?7, checkpoint = COALESCE(?8, checkpoint)
-             WHERE id = ?1 AND status = 'running'",
+             WHERE id = ?1 AND status = 'running' AND fence = ?9",
             params![id, iteration, t, loss_history.map(|h| h.to_string()), loss_summary.to_string(),
-                    iterations_per_second, eta_seconds, checkpoint],
+                    iterations_per_second, eta_seconds, checkpoint, fence],
         )?;
         Ok(())
     }
@@ -345,6 +386,7 @@ impl MetaStore for SqliteStore {
     fn finish_job(
         &self,
         id: &str,
+        fence: i64,
         status: &str,
         model: Option<&str>,
         result: Option<&Value>,
@@ -352,18 +394,20 @@ impl MetaStore for SqliteStore {
     ) -> Result<bool, StoreError> {
         let n = self.conn().execute(
             "UPDATE jobs SET status = ?2, model = COALESCE(?3, model), result = COALESCE(?4, result), error = ?5,
-                 eta_seconds = CASE WHEN ?2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = ?6
-             WHERE id = ?1 AND status = 'running'",
-            params![id, status, model, result.map(|v| v.to_string()), error, now_rfc3339()],
+                 eta_seconds = CASE WHEN ?2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = ?6,
+                 lease_owner = NULL, lease_expires = NULL
+             WHERE id = ?1 AND status = 'running' AND fence = ?7",
+            params![id, status, model, result.map(|v| v.to_string()), error, now_rfc3339(), fence],
         )?;
         Ok(n == 1)
     }
 
     /// A running job interrupted by shutdown goes back to the queue (it resumes from its checkpoint).
-    fn requeue_job(&self, id: &str) -> Result<bool, StoreError> {
+    fn requeue_job(&self, id: &str, fence: i64) -> Result<bool, StoreError> {
         Ok(self.conn().execute(
-            "UPDATE jobs SET status = 'queued' WHERE id = ?1 AND status = 'running'",
-            [id],
+            "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires = NULL
+             WHERE id = ?1 AND status = 'running' AND fence = ?2",
+            params![id, fence],
         )? == 1)
     }
 
@@ -403,7 +447,7 @@ impl MetaStore for SqliteStore {
             [now_rfc3339()],
         )?;
         let requeued = tx.execute(
-            "UPDATE jobs SET status = 'queued' WHERE status = 'running'",
+            "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires = NULL WHERE status = 'running'",
             [],
         )?;
         tx.commit()?;
