@@ -1,6 +1,7 @@
 //! `heatcorr match --out`: the map's format by the file's extension or `--format` (a NumPy `.npy`, JSON
 //! or text), the same map in each, and `--format` on standard output.
 
+use crate::common::TempDir;
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
 use std::path::{Path, PathBuf};
@@ -11,13 +12,6 @@ fn bin() -> Command {
     c.current_dir(env!("CARGO_MANIFEST_DIR"))
         .env_remove("HEATCORR_MODEL");
     c
-}
-
-struct Dir(PathBuf);
-impl Drop for Dir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
 }
 
 /// Two meshes of 642 vertices with local detail (a bumpy ellipsoid and its bent pose).
@@ -43,8 +37,7 @@ fn ok(o: Output) -> Output {
 #[test]
 fn match_writes_npy_json_or_text_by_extension_or_format() {
     crate::common::shipped_models();
-    let dir = Dir(std::env::temp_dir().join(format!("heatcorr-cli-match-{}", std::process::id())));
-    std::fs::create_dir_all(&dir.0).unwrap();
+    let dir = TempDir::new("cli-match");
     let (a, b) = pair(&dir.0);
     let run = |out: &Path, extra: &[&str]| {
         ok(bin()

@@ -3,9 +3,10 @@
 //! `HEATCORR_MODELS_DIR` pick models on disk; an unknown model is a one-line error. And the one
 //! refinement default of `match --help` and openapi.yaml.
 
+use crate::common::TempDir;
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
@@ -22,21 +23,8 @@ fn bin_in(dir: &Path) -> Command {
     c
 }
 
-struct Dir(PathBuf);
-impl Drop for Dir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-fn empty_dir(tag: &str) -> Dir {
-    let d = std::env::temp_dir().join(format!(
-        "heatcorr-models-{tag}-{}-{}",
-        std::process::id(),
-        uuid::Uuid::new_v4().simple()
-    ));
-    std::fs::create_dir_all(&d).unwrap();
-    Dir(d)
+fn empty_dir(tag: &str) -> TempDir {
+    TempDir::new(&format!("models-{tag}-{}", uuid::Uuid::new_v4().simple()))
 }
 
 /// Two meshes of 642 vertices with local detail, written into `dir` as a.off and b.off.

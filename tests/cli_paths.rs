@@ -2,9 +2,9 @@
 //! directory that is missing or not writable fails at once with one line (before the inputs are even
 //! read), and `serve --addr` takes host names.
 
+use crate::common::TempDir;
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
-use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -16,16 +16,8 @@ fn bin() -> Command {
     c
 }
 
-struct Dir(PathBuf);
-impl Drop for Dir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-fn temp(tag: &str) -> Dir {
-    let d = std::env::temp_dir().join(format!("heatcorr-cli-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    Dir(d)
+fn temp(tag: &str) -> TempDir {
+    TempDir::new(&format!("cli-{tag}"))
 }
 
 /// The command fails with exactly one line on standard error that contains each of `wanted`.

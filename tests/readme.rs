@@ -20,7 +20,8 @@
 //! runs the recipes' CLI without `HEATCORR_MODEL` or `HEATCORR_MODELS_DIR` (the model built into the
 //! binary), and stops the server at the end.
 
-use std::path::{Path, PathBuf};
+use crate::common::TempDir;
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -100,13 +101,6 @@ impl Drop for Server {
     }
 }
 
-struct Dir(PathBuf);
-impl Drop for Dir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
 use crate::common::free_port;
 
 /// Runs `cmd` to its end or to the deadline; (success, stdout, stderr).
@@ -170,8 +164,7 @@ fn readme_recipes_run_as_written() {
     let bin = Path::new(env!("CARGO_BIN_EXE_heatcorr"));
     let bin_dir = bin.parent().unwrap();
     let models = root.join("models");
-    let tmp = Dir(std::env::temp_dir().join(format!("heatcorr-readme-{}", std::process::id())));
-    let _ = std::fs::remove_dir_all(&tmp.0);
+    let tmp = TempDir::new("readme");
     let work = tmp.0.join("work");
     let server_dir = tmp.0.join("server");
     std::fs::create_dir_all(&work).unwrap();

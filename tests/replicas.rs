@@ -415,3 +415,94 @@ fn a_job_whose_replica_dies_is_resumed_by_another_from_the_shared_checkpoint() {
         "the resumed run's weights differ from the uninterrupted run's"
     );
 }
+
+/// A TCP forwarder from `from` (bound now) to `to` on loopback, for the life of the test process.
+fn forward(from: u16, to: u16) {
+    let listener = std::net::TcpListener::bind(("127.0.0.1", from)).unwrap();
+    std::thread::spawn(move || {
+        for inbound in listener.incoming().flatten() {
+            let Ok(outbound) = std::net::TcpStream::connect(("127.0.0.1", to)) else {
+                continue;
+            };
+            let pipe = |mut a: std::net::TcpStream, mut b: std::net::TcpStream| {
+                std::thread::spawn(move || {
+                    let _ = std::io::copy(&mut a, &mut b);
+                    let _ = b.shutdown(std::net::Shutdown::Write);
+                });
+            };
+            pipe(inbound.try_clone().unwrap(), outbound.try_clone().unwrap());
+            pipe(outbound, inbound);
+        }
+    });
+}
+
+/// A deployment starts its parts in any order: a server whose PostgreSQL is not up yet waits for it
+/// (alive, not serving) and comes up ready once the database answers.
+#[test]
+fn a_replica_started_before_its_database_becomes_ready_when_it_comes_up() {
+    let Some(pg) = postgres() else {
+        return;
+    };
+    let real = pg.database("late");
+    let port = free_port();
+    let url = real.replace(&format!(":{}/", pg.port), &format!(":{port}/"));
+    assert_ne!(url, real);
+    let root = TempDir::new("late-db");
+    let c = client();
+    let mut r = replica(root.path(), "r", &[("HEATCORR_DATABASE_URL", url)]);
+    std::thread::sleep(Duration::from_secs(2));
+    assert!(
+        r.child.try_wait().unwrap().is_none(),
+        "the server gave up instead of waiting for its database"
+    );
+    assert!(c.get(format!("{}/readyz", r.base)).send().is_err());
+    // the database comes up on the port the URL names
+    forward(port, pg.port);
+    wait_healthy(&c, &r.base);
+    let ready = wait_ready(&c, &r.base);
+    assert_eq!(ready["database"], "ok", "{ready}");
+}
+
+/// 16 clients spread over three replicas on one database and one bucket for 60 s
+/// (`heatcorr bench load --replicas 3`), then a burst of uploads spread over them: every answer is
+/// a success or a 503 with Retry-After, and meshes uploaded through any replica are preprocessed.
+#[test]
+fn sixteen_clients_over_three_replicas_get_no_error_but_503_with_retry_after() {
+    let (Some(pg), Some(s3)) = (postgres(), s3()) else {
+        return;
+    };
+    let bucket = s3.bucket("load");
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"));
+    cmd.args(["bench", "load", "--replicas", "3", "--clients", "16"])
+        .args(["--seconds", "60", "--vertices", "1500", "--uploads", "6"])
+        .args(["--idle", "30", "--idle-seconds", "3"])
+        .arg("--models-dir")
+        .arg(shipped_models())
+        .env("HEATCORR_DATABASE_URL", pg.database("load"));
+    for (k, v) in s3.env(&bucket) {
+        cmd.env(k, v);
+    }
+    let out = cmd.output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    let v: Value =
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {stderr}"));
+    assert!(out.status.success(), "bench load failed: {stderr}\n{v}");
+    assert_eq!(v["ok"], true, "{v}");
+    assert_eq!(v["server"]["replicas"], 3);
+    let corr = &v["phases"]["correspondences"];
+    for (status, n) in corr["statuses"].as_object().unwrap() {
+        assert!(
+            status == "200" || status == "503",
+            "{n} answers {status}: {corr}"
+        );
+    }
+    assert!(corr["statuses"]["200"].as_u64().unwrap_or(0) > 0, "{corr}");
+    assert_eq!(v["phases"]["uploads"]["preprocessing"]["ready"], 6, "{v}");
+    crate::common::note(&format!(
+        "three replicas, 16 clients, 60 s: {:.1} answers/s, {:.1} maps/s, latency ms {}, statuses {}",
+        corr["throughput_per_s"].as_f64().unwrap_or(f64::NAN),
+        corr["ok_per_s"].as_f64().unwrap_or(f64::NAN),
+        corr["latency_ms"],
+        corr["statuses"]
+    ));
+}

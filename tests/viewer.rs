@@ -5,18 +5,12 @@
 //! Chromium: `HEATCORR_CHROMIUM`, else `/usr/bin/chromium` (Debian's `chromium`, which `.ci/run`
 //! installs). Without it the test prints a SKIP line, and fails under `CI=true`.
 
+use crate::common::TempDir;
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-struct Dir(PathBuf);
-impl Drop for Dir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
 
 /// The page's background, `scene.background` in `src/service/viewer/mod.rs`.
 const BACKGROUND: [u8; 3] = [0x20, 0x24, 0x28];
@@ -123,8 +117,7 @@ fn coloured_pixels(png_bytes: &[u8]) -> [(usize, usize, usize); 2] {
 
 #[test]
 fn the_viewer_page_draws_both_meshes_in_a_headless_browser() {
-    let dir = Dir(std::env::temp_dir().join(format!("heatcorr-viewer-{}", std::process::id())));
-    std::fs::create_dir_all(&dir.0).unwrap();
+    let dir = TempDir::new("viewer");
     // a bumpy ellipsoid and its bent pose (642 vertices each)
     let mut m = generate::icosphere(3);
     for p in m.positions.iter_mut() {

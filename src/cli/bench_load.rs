@@ -64,23 +64,51 @@ pub struct LoadBench {
     /// One more argument for `heatcorr serve` (repeat it: `--serve-arg=--max-concurrent-matches=4`).
     #[arg(long, allow_hyphen_values = true)]
     pub serve_arg: Vec<String>,
+    /// Servers to start, each on a data directory of its own and all with the same arguments: give
+    /// them one database and one object store (`--serve-arg=--database-url=...`,
+    /// `--serve-arg=--object-store=...`, the `AWS_*` variables in the environment). The clients,
+    /// the uploads and the idle connections are spread over them in turn; the meshes are uploaded
+    /// through the first and polled through the first.
+    #[arg(long, default_value_t = 1)]
+    pub replicas: usize,
+}
+
+/// The servers' memory, sampled on each; peaks are the largest of any one server.
+struct Rss(Vec<RssSampler>);
+
+impl Rss {
+    fn take_peak_mb(&self) -> f64 {
+        self.0
+            .iter()
+            .map(RssSampler::take_peak_mb)
+            .fold(0.0, f64::max)
+    }
 }
 
 pub fn run(args: LoadBench) -> Result<(), String> {
-    if args.clients == 0 || args.seconds == 0 {
-        return Err("--clients and --seconds must be positive".into());
+    if args.clients == 0 || args.seconds == 0 || args.replicas == 0 {
+        return Err("--clients, --seconds and --replicas must be positive".into());
     }
     let load_before = load_average();
     let meshes = meshes(&args)?;
     let burst = burst_bodies(&meshes.base, args.uploads);
-    let mut server = Server::start(&args)?;
-    let rss = RssSampler::start(server.pid);
-    let outcome = run_phases(&args, &meshes, burst, &server, &rss);
-    let hwm_mb = proc_status_kb(server.pid, "VmHWM").map(mb);
-    let (phases, mut failures) = outcome.map_err(|e| format!("{e}{}", server.log_tail()))?;
-    if let Some(code) = server.exited() {
-        failures.push(format!("the server exited during the test ({code})"));
+    let mut servers = (0..args.replicas)
+        .map(|_| Server::start(&args))
+        .collect::<Result<Vec<Server>, String>>()?;
+    let rss = Rss(servers.iter().map(|s| RssSampler::start(s.pid)).collect());
+    let addrs: Vec<SocketAddr> = servers.iter().map(|s| s.addr).collect();
+    let outcome = run_phases(&args, &meshes, burst, &addrs, &rss);
+    let hwm_mb = servers
+        .iter()
+        .filter_map(|s| proc_status_kb(s.pid, "VmHWM").map(mb))
+        .reduce(f64::max);
+    let (phases, mut failures) = outcome.map_err(|e| format!("{e}{}", servers[0].log_tail()))?;
+    for (i, server) in servers.iter_mut().enumerate() {
+        if let Some(code) = server.exited() {
+            failures.push(format!("server {i} exited during the test ({code})"));
+        }
     }
+    let server = &servers[0];
     let report = json!({
         "benchmark": "load",
         // the command as a reader types it: no path of this machine's binary
@@ -99,6 +127,7 @@ pub fn run(args: LoadBench) -> Result<(), String> {
             } else {
                 a.clone()
             }).collect::<Vec<_>>(),
+            "replicas": args.replicas,
             "peak_rss_mb": hwm_mb,
             "peak_rss_under_1gb": hwm_mb.map(|m| m < 1024.0),
         },
@@ -123,34 +152,36 @@ pub fn run(args: LoadBench) -> Result<(), String> {
     }
 }
 
-/// Upload the pair, warm the caches with one request, then the three phases in order.
+/// Upload the pair, warm each server's caches with one request, then the three phases in order.
 fn run_phases(
     args: &LoadBench,
     meshes: &Meshes,
     burst: Vec<Vec<u8>>,
-    server: &Server,
-    rss: &RssSampler,
+    addrs: &[SocketAddr],
+    rss: &Rss,
 ) -> Result<(Value, Vec<String>), String> {
-    let addr = server.addr;
+    let addr = addrs[0];
     let (sid, sv) = upload_and_wait(addr, &meshes.source)?;
     let (tid, tv) = upload_and_wait(addr, &meshes.target)?;
     let body = json!({"source": sid, "target": tid, "refine": args.refine, "format": "json"})
         .to_string()
         .into_bytes();
-    let first = correspondence(addr, &body)?;
-    if first.status != 200 {
-        return Err(format!(
-            "the first correspondence request: HTTP {}: {}",
-            first.status,
-            String::from_utf8_lossy(&first.body)
-        ));
+    for &a in addrs {
+        let first = correspondence(a, &body)?;
+        if first.status != 200 {
+            return Err(format!(
+                "the first correspondence request to {a}: HTTP {}: {}",
+                first.status,
+                String::from_utf8_lossy(&first.body)
+            ));
+        }
     }
     eprintln!("meshes ready ({sv} and {tv} vertices); phase 1: correspondences");
-    let p1 = correspondence_phase(addr, &body, args.clients, args.seconds, rss);
+    let p1 = correspondence_phase(addrs, &body, args.clients, args.seconds, rss);
     eprintln!("phase 2: {} uploads", burst.len());
-    let p2 = upload_phase(addr, burst, rss);
+    let p2 = upload_phase(addrs, burst, rss);
     eprintln!("phase 3: {} idle connections", args.idle);
-    let p3 = idle_phase(addr, &body, args.idle, args.idle_seconds, rss);
+    let p3 = idle_phase(addrs, &body, args.idle, args.idle_seconds, rss);
     let failures = [&p1, &p2, &p3]
         .iter()
         .flat_map(|p| p.failures.clone())
@@ -703,18 +734,21 @@ fn closed_loop(addr: SocketAddr, body: &[u8], deadline: Instant) -> Tally {
 }
 
 fn correspondence_phase(
-    addr: SocketAddr,
+    addrs: &[SocketAddr],
     body: &[u8],
     clients: usize,
     seconds: u64,
-    rss: &RssSampler,
+    rss: &Rss,
 ) -> Phase {
     rss.take_peak_mb();
     let start = Instant::now();
     let deadline = start + Duration::from_secs(seconds);
     let tallies: Vec<Tally> = std::thread::scope(|sc| {
         let hs: Vec<_> = (0..clients)
-            .map(|_| sc.spawn(move || closed_loop(addr, body, deadline)))
+            .map(|i| {
+                let addr = addrs[i % addrs.len()];
+                sc.spawn(move || closed_loop(addr, body, deadline))
+            })
             .collect();
         hs.into_iter()
             .map(|h| h.join().unwrap_or_default())
@@ -734,15 +768,17 @@ fn correspondence_phase(
 
 // ---- phase 2: a burst of uploads ----
 
-fn upload_phase(addr: SocketAddr, bodies: Vec<Vec<u8>>, rss: &RssSampler) -> Phase {
+fn upload_phase(addrs: &[SocketAddr], bodies: Vec<Vec<u8>>, rss: &Rss) -> Phase {
     rss.take_peak_mb();
     let start = Instant::now();
     let barrier = Barrier::new(bodies.len());
     let answers: Vec<(f64, Result<Answer, String>)> = std::thread::scope(|sc| {
         let hs: Vec<_> = bodies
             .iter()
-            .map(|b| {
+            .enumerate()
+            .map(|(i, b)| {
                 let barrier = &barrier;
+                let addr = addrs[i % addrs.len()];
                 sc.spawn(move || {
                     barrier.wait();
                     let t = Instant::now();
@@ -763,7 +799,7 @@ fn upload_phase(addr: SocketAddr, bodies: Vec<Vec<u8>>, rss: &RssSampler) -> Pha
         ids.extend(r.as_ref().ok().and_then(upload_id));
     }
     let distinct = ids.iter().collect::<std::collections::BTreeSet<_>>().len();
-    let (ready, failed, unfinished) = wait_all(addr, &ids, Duration::from_secs(1800));
+    let (ready, failed, unfinished) = wait_all(addrs[0], &ids, Duration::from_secs(1800));
     let all_done_s = start.elapsed().as_secs_f64();
     let mut failures = tally.failures("uploads");
     if failed + unfinished > 0 {
@@ -808,10 +844,10 @@ fn wait_all(addr: SocketAddr, ids: &[String], limit: Duration) -> (usize, usize,
 
 // ---- phase 3: idle connections ----
 
-fn idle_phase(addr: SocketAddr, body: &[u8], count: usize, hold_s: u64, rss: &RssSampler) -> Phase {
+fn idle_phase(addrs: &[SocketAddr], body: &[u8], count: usize, hold_s: u64, rss: &Rss) -> Phase {
     rss.take_peak_mb();
     let start = Instant::now();
-    let (streams, open_errors) = open_idle(addr, count);
+    let (streams, open_errors) = open_idle(addrs, count);
     let opened_ms = start.elapsed().as_secs_f64() * 1e3;
     let opened = streams.len();
     let connect_ms: Vec<f64> = streams
@@ -820,7 +856,7 @@ fn idle_phase(addr: SocketAddr, body: &[u8], count: usize, hold_s: u64, rss: &Rs
         .collect();
     let hold = Duration::from_secs(hold_s);
     let (closed, probe) = std::thread::scope(|sc| {
-        let probe = sc.spawn(|| closed_loop(addr, body, Instant::now() + hold));
+        let probe = sc.spawn(|| closed_loop(addrs[0], body, Instant::now() + hold));
         let closed = watch_closes(streams, hold);
         (closed, probe.join().unwrap_or_default())
     });
@@ -854,11 +890,11 @@ type Opened = (TcpStream, Instant, Instant);
 
 /// Open `count` connections and send nothing on them: each with when its connect began and ended,
 /// and the errors.
-fn open_idle(addr: SocketAddr, count: usize) -> (Vec<Opened>, Vec<String>) {
+fn open_idle(addrs: &[SocketAddr], count: usize) -> (Vec<Opened>, Vec<String>) {
     let (mut streams, mut errors) = (Vec::new(), Vec::new());
-    for _ in 0..count {
+    for i in 0..count {
         let t = Instant::now();
-        match TcpStream::connect_timeout(&addr, Duration::from_secs(10)) {
+        match TcpStream::connect_timeout(&addrs[i % addrs.len()], Duration::from_secs(10)) {
             Ok(s) => streams.push((s, t, Instant::now())),
             Err(e) => errors.push(e.to_string()),
         }

@@ -483,9 +483,23 @@ fn build_app(
                 lock_path.display()
             ))
         })?;
-    let store = super::store::open(settings.database_url.as_deref(), &data_dir)?;
+    // a server started before its database or object store waits for them (a deployment starts
+    // them in any order); what cannot pass by waiting (a bad URL, a refused login) fails at once
+    let store = wait_for(
+        "the database",
+        settings.startup_wait,
+        store_may_come_up,
+        || super::store::open(settings.database_url.as_deref(), &data_dir),
+    )?;
     let blobs = super::blobs::open(settings.object_store.as_deref(), &data_dir)
         .map_err(|e| ServiceError::Config(e.to_string()))?;
+    wait_for(
+        "the object store",
+        settings.startup_wait,
+        |e| matches!(e, super::blobs::BlobError::Object(_)),
+        || blobs.ping(),
+    )
+    .map_err(|e| ServiceError::Config(format!("{}: {e}", blobs.describe())))?;
     tracing::info!(blobs = %blobs.describe(), "stored files");
     let recovery = store.recover_jobs()?;
     if recovery.requeued + recovery.cancelled > 0 {
@@ -535,6 +549,33 @@ fn build_app(
     app.reload_default_model();
     queue.start(app.settings.job_workers);
     Ok(app)
+}
+
+/// Whether opening the database failed in a way that can pass: PostgreSQL not reachable yet (an
+/// error of the connection, not one the server answered with).
+fn store_may_come_up(e: &super::store::StoreError) -> bool {
+    matches!(e, super::store::StoreError::Postgres(pe) if pe.as_db_error().is_none())
+}
+
+/// `open()`, tried again while it fails with an error that `may_pass`, for up to `wait`.
+fn wait_for<T, E: std::fmt::Display>(
+    what: &str,
+    wait: std::time::Duration,
+    may_pass: impl Fn(&E) -> bool,
+    mut open: impl FnMut() -> Result<T, E>,
+) -> Result<T, E> {
+    let start = Instant::now();
+    let mut pause = std::time::Duration::from_millis(250);
+    loop {
+        match open() {
+            Err(e) if may_pass(&e) && start.elapsed() < wait => {
+                tracing::warn!(error = %e, "waiting for {what}");
+                std::thread::sleep(pause);
+                pause = (pause * 2).min(std::time::Duration::from_secs(5));
+            }
+            other => return other,
+        }
+    }
 }
 
 /// The model card file every model directory holds.

@@ -84,6 +84,10 @@ pub struct ServeConfig {
     /// that time); a job whose server died is taken up by another server after this long [default: 30].
     #[arg(long, env = "HEATCORR_JOB_LEASE_S")]
     pub job_lease_s: Option<u64>,
+    /// Seconds a starting server waits for its PostgreSQL database and object store to answer
+    /// before it gives up [default: 120].
+    #[arg(long, env = "HEATCORR_STARTUP_WAIT_S")]
+    pub startup_wait_s: Option<u64>,
     /// Most request-body bytes being received and read at once (uploads in flight); a request that
     /// would go past it gets 503 with Retry-After [default: 3 x max_body_bytes].
     #[arg(long, env = "HEATCORR_MAX_BODY_BYTES_IN_FLIGHT")]
@@ -145,6 +149,7 @@ struct FileConfig {
     header_read_timeout_s: Option<u64>,
     shutdown_grace_s: Option<u64>,
     job_lease_s: Option<u64>,
+    startup_wait_s: Option<u64>,
     max_body_bytes_in_flight: Option<usize>,
     api_tokens: Option<Vec<String>>,
     /// Tokens with a tenant and a scope (config file only).
@@ -184,6 +189,8 @@ pub struct Settings {
     pub shutdown_grace: Duration,
     /// How long a running job's lease lasts unrenewed.
     pub job_lease: Duration,
+    /// How long a starting server waits for its database and object store.
+    pub startup_wait: Duration,
     pub max_body_bytes_in_flight: usize,
     /// Admin tokens of the unnamed tenant.
     pub api_tokens: Vec<String>,
@@ -265,6 +272,7 @@ impl ServeConfig {
             header_read_timeout: Duration::from_secs(pick!(header_read_timeout_s, 15)),
             shutdown_grace: Duration::from_secs(pick!(shutdown_grace_s, 30)),
             job_lease: Duration::from_secs(pick!(job_lease_s, 30)),
+            startup_wait: Duration::from_secs(pick!(startup_wait_s, 120)),
             max_body_bytes_in_flight: pick!(
                 max_body_bytes_in_flight,
                 3 * pick!(max_body_bytes, 64 << 20)

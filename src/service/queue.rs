@@ -377,6 +377,13 @@ impl Queue {
         {
             record_progress(&p, &history.lock().unwrap_or_else(|e| e.into_inner()), true);
         }
+        self.record_outcome(&job, result, user_cancel.load(Ordering::SeqCst));
+        self.notify_change();
+    }
+
+    /// The job's end state from its runner's result, written under the run's fencing token: a
+    /// server that lost the job writes nothing.
+    fn record_outcome(&self, job: &JobRow, result: Result<Outcome, String>, user_cancelled: bool) {
         let write = match result {
             Ok(Outcome::Succeeded { model, result }) => {
                 tracing::info!(model = ?model, "job succeeded");
@@ -389,7 +396,7 @@ impl Queue {
                     None,
                 )
             }
-            Ok(Outcome::Stopped) if user_cancel.load(Ordering::SeqCst) => {
+            Ok(Outcome::Stopped) if user_cancelled => {
                 tracing::info!("job cancelled");
                 self.store
                     .finish_job(&job.id, job.fence, "cancelled", None, None, None)
@@ -407,7 +414,6 @@ impl Queue {
         if let Err(e) = write {
             tracing::error!(error = %e, "recording the job result failed");
         }
-        self.notify_change();
     }
 }
 
