@@ -398,7 +398,7 @@ paths:
   /readyz:
     get:
       operationId: readyz
-      summary: readiness (database open, default model loaded)
+      summary: readiness (the database and the file store answer, the default model is loaded)
       responses:
         "200": {description: ready, content: {application/json: {schema: {$ref: "#/components/schemas/Ready"}}}}
         "503": {$ref: "#/components/responses/Unavailable"}

@@ -3,6 +3,7 @@
 
 mod bad_meshes;
 mod bench_load;
+mod cli_docs;
 mod cli_match;
 mod cli_models;
 mod cli_paths;
