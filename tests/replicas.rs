@@ -152,26 +152,7 @@ fn replicas_on_postgres_and_s3_answer_for_each_other() {
         .unwrap();
     assert_eq!(r.status(), 202, "{}", r.text().unwrap_or_default());
     let job: Value = r.json().unwrap();
-    let job_url = format!(
-        "{}/v1/training-jobs/{}",
-        a.base,
-        job["id"].as_str().unwrap()
-    );
-    let t = Instant::now();
-    let done = loop {
-        let v: Value = c.get(&job_url).send().unwrap().json().unwrap();
-        if matches!(
-            v["status"].as_str(),
-            Some("succeeded" | "failed" | "cancelled")
-        ) {
-            break v;
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(240),
-            "training never ended: {v}"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    };
+    let done = wait_job(&c, &a.base, job["id"].as_str().unwrap(), 240, |_| {});
     assert_eq!(done["status"], "succeeded", "{done}");
     let mut with_model = ask.clone();
     with_model["model"] = json!("shared-model");
@@ -251,6 +232,33 @@ fn a_bad_object_store_url_is_refused_at_start_with_a_clear_message() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("s3://bucket/prefix"), "{err}");
+}
+
+/// Polls job `id` through `base` (every 20 ms, `on_poll` seeing each answer) until it ends, for up
+/// to `limit_s`; its last record.
+fn wait_job(
+    c: &reqwest::blocking::Client,
+    base: &str,
+    id: &str,
+    limit_s: u64,
+    mut on_poll: impl FnMut(&Value),
+) -> Value {
+    let t = Instant::now();
+    loop {
+        let v = job(c, base, id);
+        on_poll(&v);
+        if matches!(
+            v["status"].as_str(),
+            Some("succeeded" | "failed" | "cancelled")
+        ) {
+            return v;
+        }
+        assert!(
+            t.elapsed() < Duration::from_secs(limit_s),
+            "job {id} did not end: {v}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
 }
 
 /// The job's record through `base`.
@@ -353,27 +361,14 @@ fn a_job_whose_replica_dies_is_resumed_by_another_from_the_shared_checkpoint() {
         std::thread::sleep(Duration::from_millis(20));
     };
     let survivor = replicas[1 - killed].as_ref().unwrap().base.clone();
-    let t = Instant::now();
     let mut min_seen = u64::MAX;
     let mut taken_over = None;
-    let end = loop {
-        let v = job(&c, &survivor, &jid);
+    let end = wait_job(&c, &survivor, &jid, 300, |v| {
         if v["status"] == "running" && v["attempts"].as_u64() == Some(2) {
             min_seen = min_seen.min(v["iteration"].as_u64().unwrap_or(0));
             taken_over.get_or_insert_with(|| killed_when.elapsed());
         }
-        if matches!(
-            v["status"].as_str(),
-            Some("succeeded" | "failed" | "cancelled")
-        ) {
-            break v;
-        }
-        assert!(
-            t.elapsed() < Duration::from_secs(300),
-            "did not finish: {v}"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    });
     assert_eq!(end["status"], "succeeded", "{end}");
     assert_eq!(end["iteration"].as_u64(), Some(iterations));
     crate::common::note(&format!(
@@ -391,19 +386,8 @@ fn a_job_whose_replica_dies_is_resumed_by_another_from_the_shared_checkpoint() {
     ];
     assert_eq!(solo, ids);
     let sid = submit(&single.base, spec("failover-model"));
-    let t = Instant::now();
-    loop {
-        let v = job(&c, &single.base, &sid);
-        if v["status"] == "succeeded" {
-            break;
-        }
-        assert!(v["status"] != "failed", "{v}");
-        assert!(
-            t.elapsed() < Duration::from_secs(300),
-            "did not finish: {v}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let solo_end = wait_job(&c, &single.base, &sid, 300, |_| {});
+    assert_eq!(solo_end["status"], "succeeded", "{solo_end}");
     let uninterrupted = std::fs::read(
         root.path()
             .join("single/models/failover-model/model.safetensors"),

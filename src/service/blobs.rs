@@ -132,6 +132,32 @@ impl DataDirBlobs {
     }
 }
 
+/// The files under `dir`, each as its path relative to `dir` (`/`-separated) and its own path,
+/// sorted.
+fn files_under(dir: &Path) -> std::io::Result<Vec<(String, PathBuf)>> {
+    fn walk(dir: &Path, rel: &str, out: &mut Vec<(String, PathBuf)>) -> std::io::Result<()> {
+        for e in std::fs::read_dir(dir)? {
+            let e = e?;
+            let name = e.file_name().to_string_lossy().into_owned();
+            let r = if rel.is_empty() {
+                name
+            } else {
+                format!("{rel}/{name}")
+            };
+            if e.file_type()?.is_dir() {
+                walk(&e.path(), &r, out)?;
+            } else {
+                out.push((r, e.path()));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(dir, "", &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
 fn absent_ok(r: std::io::Result<()>) -> std::io::Result<()> {
     match r {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
@@ -161,31 +187,10 @@ impl BlobStore for DataDirBlobs {
         absent_ok(std::fs::remove_dir_all(self.path(prefix)?)).map_err(|e| BlobError::io(prefix, e))
     }
     fn list(&self, prefix: &str) -> Result<Vec<String>, BlobError> {
-        fn walk(dir: &Path, rel: &str, out: &mut Vec<String>) -> std::io::Result<()> {
-            for e in std::fs::read_dir(dir)? {
-                let e = e?;
-                let name = e.file_name().to_string_lossy().into_owned();
-                let r = if rel.is_empty() {
-                    name
-                } else {
-                    format!("{rel}/{name}")
-                };
-                if e.file_type()?.is_dir() {
-                    walk(&e.path(), &r, out)?;
-                } else {
-                    out.push(r);
-                }
-            }
-            Ok(())
-        }
-        let mut out = Vec::new();
-        match walk(&self.path(prefix)?, "", &mut out) {
+        match files_under(&self.path(prefix)?) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
             Err(e) => Err(BlobError::io(prefix, e)),
-            Ok(()) => {
-                out.sort();
-                Ok(out)
-            }
+            Ok(files) => Ok(files.into_iter().map(|(rel, _)| rel).collect()),
         }
     }
     fn fresh_prefix(&self, base: &str, _unique: &str) -> String {
@@ -435,25 +440,7 @@ impl BlobStore for ObjectBlobs {
     }
     fn publish_dir(&self, staging: &Path, prefix: &str) -> Result<(), BlobError> {
         check_key(prefix)?;
-        fn files(dir: &Path, rel: &str, out: &mut Vec<(String, PathBuf)>) -> std::io::Result<()> {
-            for e in std::fs::read_dir(dir)? {
-                let e = e?;
-                let name = e.file_name().to_string_lossy().into_owned();
-                let r = if rel.is_empty() {
-                    name
-                } else {
-                    format!("{rel}/{name}")
-                };
-                if e.file_type()?.is_dir() {
-                    files(&e.path(), &r, out)?;
-                } else {
-                    out.push((r, e.path()));
-                }
-            }
-            Ok(())
-        }
-        let mut all = Vec::new();
-        files(staging, "", &mut all).map_err(|e| BlobError::io(prefix, e))?;
+        let all = files_under(staging).map_err(|e| BlobError::io(prefix, e))?;
         for (rel, path) in all {
             let bytes = std::fs::read(&path).map_err(|e| BlobError::io(&rel, e))?;
             self.put(&format!("{prefix}/{rel}"), &bytes)?;

@@ -15,26 +15,6 @@ use super::{
     Recovery, StoreError,
 };
 use postgres::{Client, NoTls, Row, Transaction};
-
-/// Now in milliseconds since 1970, by the database's clock (the same for every server).
-macro_rules! now_ms {
-    () => {
-        "(EXTRACT(EPOCH FROM clock_timestamp()) * 1000)::BIGINT"
-    };
-}
-const NOW_MS: &str = now_ms!();
-/// A job that a worker may claim: queued, or running under a lease that ran out.
-const CLAIMABLE: &str = concat!(
-    "(status = 'queued' OR (status = 'running' AND lease_expires < ",
-    now_ms!(),
-    "))"
-);
-/// A running job that no live server holds (its lease ran out, or it never had one).
-const ORPHANED: &str = concat!(
-    "status = 'running' AND (lease_expires IS NULL OR lease_expires < ",
-    now_ms!(),
-    ")"
-);
 use serde_json::Value;
 use std::sync::Mutex;
 use std::time::Duration;
@@ -326,11 +306,13 @@ impl MetaStore for PgStore {
         owner: &str,
         lease_ms: i64,
     ) -> Result<Option<JobRow>, StoreError> {
+        let db_now = schema::now_ms(Dialect::Postgres);
+        let claimable = schema::claimable(Dialect::Postgres);
         let now = now_rfc3339();
         let sql = format!(
             "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, $1),
-                 fence = fence + 1, lease_owner = $3, lease_expires = {NOW_MS} + $4
-             WHERE seq = (SELECT seq FROM jobs WHERE {CLAIMABLE} AND kind = ANY($2)
+                 fence = fence + 1, lease_owner = $3, lease_expires = {db_now} + $4
+             WHERE seq = (SELECT seq FROM jobs WHERE {claimable} AND kind = ANY($2)
                           ORDER BY seq LIMIT 1 FOR UPDATE SKIP LOCKED)
              RETURNING *"
         );
@@ -338,8 +320,9 @@ impl MetaStore for PgStore {
     }
 
     fn renew_lease(&self, id: &str, fence: i64, lease_ms: i64) -> Result<Lease, StoreError> {
+        let db_now = schema::now_ms(Dialect::Postgres);
         let sql = format!(
-            "UPDATE jobs SET lease_expires = {NOW_MS} + $3
+            "UPDATE jobs SET lease_expires = {db_now} + $3
              WHERE id = $1 AND fence = $2 AND status = 'running' RETURNING cancel_requested"
         );
         self.with(|c| {
@@ -459,20 +442,21 @@ impl MetaStore for PgStore {
     }
 
     fn recover_jobs(&self) -> Result<Recovery, StoreError> {
+        let orphaned = schema::orphaned(Dialect::Postgres);
         let now = now_rfc3339();
         self.transaction(|tx| {
             // only jobs no live server holds: other servers share this database
             let cancelled = tx.execute(
                 &format!(
                     "UPDATE jobs SET status = 'cancelled', finished_at = $1, lease_owner = NULL
-                          WHERE {ORPHANED} AND cancel_requested = 1"
+                          WHERE {orphaned} AND cancel_requested = 1"
                 ),
                 &[&now],
             )?;
             let requeued = tx.execute(
                 &format!(
                     "UPDATE jobs SET status = 'queued', lease_owner = NULL, lease_expires = NULL
-                          WHERE {ORPHANED}"
+                          WHERE {orphaned}"
                 ),
                 &[],
             )?;

@@ -94,6 +94,30 @@ pub enum Dialect {
     Postgres,
 }
 
+/// Now in milliseconds since 1970, by the database's clock (one clock for every server on it).
+pub fn now_ms(dialect: Dialect) -> &'static str {
+    match dialect {
+        Dialect::Sqlite => "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)",
+        Dialect::Postgres => "(EXTRACT(EPOCH FROM clock_timestamp()) * 1000)::BIGINT",
+    }
+}
+
+/// A job that a worker may claim: queued, or running under a lease that ran out.
+pub fn claimable(dialect: Dialect) -> String {
+    format!(
+        "(status = 'queued' OR (status = 'running' AND lease_expires < {}))",
+        now_ms(dialect)
+    )
+}
+
+/// A running job that no live server holds (its lease ran out, or it never had one).
+pub fn orphaned(dialect: Dialect) -> String {
+    format!(
+        "status = 'running' AND (lease_expires IS NULL OR lease_expires < {})",
+        now_ms(dialect)
+    )
+}
+
 /// Migration `i` (0-based) in `dialect`.
 pub fn migration(i: usize, dialect: Dialect) -> String {
     let (int, real, serial) = match dialect {

@@ -42,20 +42,6 @@ fn model_from_row(r: &Row) -> rusqlite::Result<ModelRow> {
     sqlite_result(rows::model(r))
 }
 
-/// Now in milliseconds since 1970, by the database's clock.
-macro_rules! now_ms {
-    () => {
-        "CAST((julianday('now') - 2440587.5) * 86400000.0 AS INTEGER)"
-    };
-}
-const NOW_MS: &str = now_ms!();
-/// A job that a worker may claim: queued, or running under a lease that ran out.
-const CLAIMABLE: &str = concat!(
-    "(status = 'queued' OR (status = 'running' AND lease_expires < ",
-    now_ms!(),
-    "))"
-);
-
 /// How long a statement waits on another connection's lock before it fails.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -295,6 +281,8 @@ impl MetaStore for SqliteStore {
         owner: &str,
         lease_ms: i64,
     ) -> Result<Option<JobRow>, StoreError> {
+        let db_now = schema::now_ms(Dialect::Sqlite);
+        let claimable = schema::claimable(Dialect::Sqlite);
         let list = kinds
             .iter()
             .map(|k| format!("'{}'", k.replace('\'', "")))
@@ -302,9 +290,9 @@ impl MetaStore for SqliteStore {
             .join(",");
         let sql = format!(
             "UPDATE jobs SET status = 'running', attempts = attempts + 1, started_at = COALESCE(started_at, ?1),
-                 fence = fence + 1, lease_owner = ?2, lease_expires = {NOW_MS} + ?3
-             WHERE seq = (SELECT seq FROM jobs WHERE {CLAIMABLE} AND kind IN ({list}) ORDER BY seq LIMIT 1)
-               AND {CLAIMABLE}
+                 fence = fence + 1, lease_owner = ?2, lease_expires = {db_now} + ?3
+             WHERE seq = (SELECT seq FROM jobs WHERE {claimable} AND kind IN ({list}) ORDER BY seq LIMIT 1)
+               AND {claimable}
              RETURNING *"
         );
         Ok(self
@@ -314,11 +302,12 @@ impl MetaStore for SqliteStore {
     }
 
     fn renew_lease(&self, id: &str, fence: i64, lease_ms: i64) -> Result<Lease, StoreError> {
+        let db_now = schema::now_ms(Dialect::Sqlite);
         let cancel: Option<i64> = self
             .conn()
             .query_row(
                 &format!(
-                    "UPDATE jobs SET lease_expires = {NOW_MS} + ?3
+                    "UPDATE jobs SET lease_expires = {db_now} + ?3
                      WHERE id = ?1 AND fence = ?2 AND status = 'running' RETURNING cancel_requested"
                 ),
                 params![id, fence, lease_ms],
