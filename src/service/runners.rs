@@ -14,10 +14,10 @@ use serde_json::{json, Value};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-/// A training job's checkpoint kept where any server finds it: where this server has none (another
-/// one ran the job before), the latest run's is fetched from the shared store; each one written is
-/// pushed there under this run's fencing token. Nothing to do where the store is this data
-/// directory, which holds the file itself.
+/// A training job's checkpoint kept where any server finds it: the latest earlier run's (this
+/// server's or another's) is fetched from the shared store over any local copy, which may be older;
+/// each one written is pushed there under this run's fencing token. Nothing to do where the store is
+/// this data directory, which holds the file itself.
 struct SharedCheckpoint<'a> {
     blobs: &'a Blobs,
     key: String,
@@ -29,7 +29,7 @@ impl<'a> SharedCheckpoint<'a> {
     fn new(ctx: &'a JobContext, local: &Path) -> Result<SharedCheckpoint<'a>, String> {
         let (job, fence) = (&ctx.job.id, ctx.job.fence);
         let remote = ctx.blobs.local_path(&keys::checkpoint(job)).as_deref() != Some(local);
-        if remote && !local.is_file() {
+        if remote {
             let runs = ctx
                 .blobs
                 .list(&keys::checkpoints(job))
