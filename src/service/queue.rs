@@ -402,8 +402,13 @@ impl Queue {
                     .finish_job(&job.id, job.fence, "cancelled", None, None, None)
             }
             Ok(Outcome::Stopped) => {
-                tracing::info!("job interrupted by shutdown; requeued");
-                self.store.requeue_job(&job.id, job.fence)
+                let requeued = self.store.requeue_job(&job.id, job.fence);
+                match &requeued {
+                    Ok(true) => tracing::info!("job interrupted by shutdown; requeued"),
+                    Ok(false) => tracing::info!("job stopped: its lease went to another server"),
+                    Err(_) => {}
+                }
+                requeued
             }
             Err(e) => {
                 tracing::warn!(error = %e, "job failed");
