@@ -632,6 +632,18 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
     );
     let p: serde_json::Value = r.json().unwrap();
     assert!(p["detail"].as_str().unwrap().starts_with("database"), "{p}");
+    // and a request that needs it: 503 with Retry-After, not a 500
+    let r = c.get(format!("{base}/v1/meshes")).send().unwrap();
+    assert_eq!(r.status(), 503);
+    assert!(r.headers().contains_key("retry-after"));
+    let p: serde_json::Value = r.json().unwrap();
+    assert!(
+        p["type"]
+            .as_str()
+            .unwrap_or("")
+            .ends_with("database-unavailable"),
+        "{p}"
+    );
     server.kill().unwrap();
     server.wait().unwrap();
 }

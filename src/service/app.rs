@@ -552,9 +552,10 @@ fn build_app(
 }
 
 /// Whether opening the database failed in a way that can pass: PostgreSQL not reachable yet (an
-/// error of the connection, not one the server answered with).
+/// error of the connection, not one the server answered with, such as a refused login).
 fn store_may_come_up(e: &super::store::StoreError) -> bool {
-    matches!(e, super::store::StoreError::Postgres(pe) if pe.as_db_error().is_none())
+    use super::store::StoreError;
+    matches!(e, StoreError::Postgres(pe) | StoreError::Connect(pe) if pe.as_db_error().is_none())
 }
 
 /// `open()`, tried again while it fails with an error that `may_pass`, for up to `wait`.

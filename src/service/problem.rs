@@ -82,10 +82,18 @@ impl Problem {
             Problem::internal(format!("{doing}: {e}"))
         }
     }
-    /// Any error (a store error, an io error, a SQLite error, or one wrapping them): 507 when its cause
-    /// is a full file system or database, 500 otherwise.
+    /// Any error (a store error, an io error, a SQLite error, or one wrapping them): 503 with
+    /// Retry-After when the database cannot be reached, 507 when its cause is a full file system or
+    /// database, 500 otherwise.
     pub fn from_error<E: std::error::Error + 'static>(e: E) -> Problem {
-        if is_storage_full(&e) {
+        if database_unreachable(&e) {
+            Problem::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "database-unavailable",
+                e.to_string(),
+            )
+            .retry_after(2)
+        } else if is_storage_full(&e) {
             Problem::insufficient_storage(e.to_string())
         } else {
             Problem::internal(e.to_string())
@@ -190,6 +198,19 @@ pub fn is_storage_full_message(msg: &str) -> bool {
 
 /// Whether `e` or one of its sources is a full file system (io) or a full database (SQLite
 /// `SQLITE_FULL`).
+/// Whether `e` (or an error it wraps) is the database being out of reach
+/// ([`crate::service::store::StoreError::is_unreachable`]).
+fn database_unreachable(e: &(dyn std::error::Error + 'static)) -> bool {
+    let mut cur: Option<&(dyn std::error::Error + 'static)> = Some(e);
+    while let Some(x) = cur {
+        if let Some(s) = x.downcast_ref::<crate::service::store::StoreError>() {
+            return s.is_unreachable();
+        }
+        cur = x.source();
+    }
+    false
+}
+
 pub fn is_storage_full(e: &(dyn std::error::Error + 'static)) -> bool {
     let mut cur: Option<&(dyn std::error::Error + 'static)> = Some(e);
     while let Some(x) = cur {

@@ -21,12 +21,30 @@ pub enum StoreError {
     Sqlite(#[from] rusqlite::Error),
     #[error("database error: {0}")]
     Postgres(#[from] ::postgres::Error),
+    /// PostgreSQL could not be connected to (down, unreachable, refusing, or the login failed).
+    #[error("cannot connect to the database: {0}")]
+    Connect(#[source] ::postgres::Error),
     #[error("database unavailable: {0}")]
     Unavailable(String),
     #[error("file error: {0}")]
     Io(#[from] std::io::Error),
     #[error("corrupt row: {0}")]
     Corrupt(String),
+}
+
+impl StoreError {
+    /// Whether the database could not be reached (not connected, or the connection broke): a
+    /// request may succeed when retried, so the service answers 503 with Retry-After.
+    pub fn is_unreachable(&self) -> bool {
+        match self {
+            StoreError::Connect(_) | StoreError::Unavailable(_) => true,
+            StoreError::Postgres(e) => {
+                e.is_closed()
+                    || std::error::Error::source(e).is_some_and(|s| s.is::<std::io::Error>())
+            }
+            _ => false,
+        }
+    }
 }
 
 /// The store the service holds (`Arc<Store>`), whichever database is behind it.

@@ -32,7 +32,7 @@ pub struct PgStore {
 }
 
 fn connect(config: &postgres::Config) -> Result<Client, StoreError> {
-    Ok(config.connect(NoTls)?)
+    config.connect(NoTls).map_err(StoreError::Connect)
 }
 
 /// The rows of `query`, each mapped by `f`.
