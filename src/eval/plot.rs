@@ -154,40 +154,21 @@ pub fn curves_svg(series: &[CurveSeries], title: &str) -> String {
         }
     }
     // legend, lower right (the curves rise to the upper left)
-    let n = series.len() as f64;
-    // legend width from the longest label (about 6.7 px per character at font size 12)
-    let longest = series
+    let labels: Vec<&str> = series.iter().map(|c| c.label.as_str()).collect();
+    let (lw, lh) = legend_size(&labels, pw);
+    let entries: Vec<(&str, &str)> = series
         .iter()
-        .map(|c| c.label.chars().count())
-        .max()
-        .unwrap_or(0) as f64;
-    let (lw, lh) = ((48.0 + 6.7 * longest).min(pw - 20.0), 10.0 + 20.0 * n);
-    let (lx, ly) = (left + pw - lw - 10.0, top + ph - lh - 10.0);
-    if !series.is_empty() {
-        let _ = writeln!(
-            s,
-            r#"<rect x="{lx:.2}" y="{ly:.2}" width="{lw}" height="{lh}" fill="white" stroke="gray"/>"#
-        );
-        for (i, c) in series.iter().enumerate() {
-            let y = ly + 18.0 + 20.0 * i as f64;
-            let color = PALETTE[i % PALETTE.len()];
-            let _ = writeln!(
-                s,
-                r#"<line x1="{:.2}" y1="{:.2}" x2="{:.2}" y2="{:.2}" stroke="{color}" stroke-width="3" stroke-dasharray="{}"/>"#,
-                lx + 8.0,
-                y - 4.0,
-                lx + 32.0,
-                y - 4.0,
-                DASHES[(i / 2) % DASHES.len()]
-            );
-            let _ = writeln!(
-                s,
-                r#"<text x="{:.2}" y="{y:.2}" font-size="12">{}</text>"#,
-                lx + 40.0,
-                xml_escape(&c.label)
-            );
-        }
-    }
+        .enumerate()
+        .map(|(i, c)| (c.label.as_str(), DASHES[(i / 2) % DASHES.len()]))
+        .collect();
+    legend(
+        &mut s,
+        &entries,
+        left + pw - lw - 10.0,
+        top + ph - lh - 10.0,
+        lw,
+        lh,
+    );
     s.push_str("</svg>\n");
     s
 }
@@ -203,47 +184,48 @@ pub struct XySeries {
     pub dashed: bool,
 }
 
-/// A log-log line plot (timings against mesh size), with decade grid lines, markers at the points and
-/// a legend in the upper left.
-/// The log-log plot's legend, in the plot's upper left corner (`left`, `top`; `pw` wide).
-fn loglog_legend(s: &mut String, series: &[XySeries], left: f64, top: f64, pw: f64) {
-    let longest = series
-        .iter()
-        .map(|c| c.label.chars().count())
-        .max()
-        .unwrap_or(0) as f64;
-    let (lw, lh) = (
+/// The legend box's width and height for `labels` (about 6.7 px per character at font size 12), at
+/// most `pw - 20` wide.
+fn legend_size(labels: &[&str], pw: f64) -> (f64, f64) {
+    let longest = labels.iter().map(|l| l.chars().count()).max().unwrap_or(0) as f64;
+    (
         (48.0 + 6.7 * longest).min(pw - 20.0),
-        10.0 + 20.0 * series.len() as f64,
+        10.0 + 20.0 * labels.len() as f64,
+    )
+}
+
+/// A legend box at (`lx`, `ly`), `lw` x `lh`: each entry's label beside a line in its palette colour
+/// and dash pattern. Nothing for no entries.
+fn legend(s: &mut String, entries: &[(&str, &str)], lx: f64, ly: f64, lw: f64, lh: f64) {
+    if entries.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        s,
+        r#"<rect x="{lx:.2}" y="{ly:.2}" width="{lw}" height="{lh}" fill="white" stroke="gray"/>"#
     );
-    let (lx, ly) = (left + 10.0, top + 10.0);
-    if !series.is_empty() {
+    for (i, (label, dash)) in entries.iter().enumerate() {
+        let y = ly + 18.0 + 20.0 * i as f64;
+        let color = PALETTE[i % PALETTE.len()];
         let _ = writeln!(
             s,
-            r#"<rect x="{lx:.2}" y="{ly:.2}" width="{lw}" height="{lh}" fill="white" stroke="gray"/>"#
+            r#"<line x1="{:.2}" y1="{:.2}" x2="{:.2}" y2="{:.2}" stroke="{color}" stroke-width="3" stroke-dasharray="{dash}"/>"#,
+            lx + 8.0,
+            y - 4.0,
+            lx + 32.0,
+            y - 4.0
         );
-        for (i, c) in series.iter().enumerate() {
-            let y = ly + 18.0 + 20.0 * i as f64;
-            let color = PALETTE[i % PALETTE.len()];
-            let dash = if c.dashed { "8 4" } else { "none" };
-            let _ = writeln!(
-                s,
-                r#"<line x1="{:.2}" y1="{:.2}" x2="{:.2}" y2="{:.2}" stroke="{color}" stroke-width="3" stroke-dasharray="{dash}"/>"#,
-                lx + 8.0,
-                y - 4.0,
-                lx + 32.0,
-                y - 4.0
-            );
-            let _ = writeln!(
-                s,
-                r#"<text x="{:.2}" y="{y:.2}" font-size="12">{}</text>"#,
-                lx + 40.0,
-                xml_escape(&c.label)
-            );
-        }
+        let _ = writeln!(
+            s,
+            r#"<text x="{:.2}" y="{y:.2}" font-size="12">{}</text>"#,
+            lx + 40.0,
+            xml_escape(label)
+        );
     }
 }
 
+/// A log-log line plot (timings against mesh size), with decade grid lines, markers at the points and
+/// a legend in the upper left.
 pub fn loglog_svg(series: &[XySeries], title: &str, x_label: &str, y_label: &str) -> String {
     let (w, h) = (640.0, 440.0);
     let (left, right, top, bottom) = (70.0, 20.0, 40.0, 60.0);
@@ -357,7 +339,14 @@ pub fn loglog_svg(series: &[XySeries], title: &str, x_label: &str, y_label: &str
             );
         }
     }
-    loglog_legend(&mut s, series, left, top, pw);
+    // legend, upper left
+    let labels: Vec<&str> = series.iter().map(|c| c.label.as_str()).collect();
+    let (lw, lh) = legend_size(&labels, pw);
+    let entries: Vec<(&str, &str)> = series
+        .iter()
+        .map(|c| (c.label.as_str(), if c.dashed { "8 4" } else { "none" }))
+        .collect();
+    legend(&mut s, &entries, left + 10.0, top + 10.0, lw, lh);
     s.push_str("</svg>\n");
     s
 }

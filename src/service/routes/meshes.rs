@@ -261,15 +261,6 @@ async fn put_upload(app: &AppState, id: &str, bytes: &[u8]) -> Result<(), Proble
         .map_err(|e| Problem::from_blob("storing the upload", &e))
 }
 
-/// Store a preprocessed shape (off the async workers).
-async fn store_shape(app: &AppState, id: &str, bytes: Vec<u8>) -> Result<(), String> {
-    let (blobs, key) = (app.blobs.clone(), keys::shape(id));
-    match tokio::task::spawn_blocking(move || blobs.put(&key, &bytes)).await {
-        Ok(r) => r.map_err(|e| e.to_string()),
-        Err(_) => Err("internal error: storing the shape panicked".into()),
-    }
-}
-
 /// Preprocess a stored upload on the bounded pool (a semaphore in front of `spawn_blocking`).
 pub fn spawn_preprocessing(app: AppState, id: String) {
     let span = tracing::info_span!("preprocessing", mesh_id = %id);
@@ -288,25 +279,34 @@ pub fn spawn_preprocessing(app: AppState, id: String) {
             let start = Instant::now();
             let span = tracing::Span::current();
             let id_for_read = id.clone();
+            // preprocessed and stored in one blocking task; the duration is the preprocessing's
             let result = tokio::task::spawn_blocking(move || {
                 let _e = span.enter();
-                let bytes = blobs
+                let preprocessed = blobs
                     .get(&keys::upload(&id_for_read))
-                    .map_err(|e| EngineError::Failed(format!("reading the upload: {e}")))?
-                    .ok_or_else(|| EngineError::Failed("the upload is missing".into()))?;
-                engine::preprocess(&bytes, hint, &params, max_vertices)
+                    .map_err(|e| EngineError::Failed(format!("reading the upload: {e}")))
+                    .and_then(|b| {
+                        b.ok_or_else(|| EngineError::Failed("the upload is missing".into()))
+                    })
+                    .and_then(|bytes| engine::preprocess(&bytes, hint, &params, max_vertices));
+                let seconds = start.elapsed().as_secs_f64();
+                let outcome = match preprocessed {
+                    Ok(p) => blobs
+                        .put(&keys::shape(&id_for_read), &p.shape_bytes)
+                        .map(|()| (p.warnings, p.report))
+                        .map_err(|e| format!("storing the shape failed: {e}")),
+                    Err(e) => Err(e.to_string()),
+                };
+                (outcome, seconds)
             })
             .await;
-            let elapsed = start.elapsed().as_secs_f64();
+            let (outcome, elapsed) = result.unwrap_or_else(|_| {
+                (
+                    Err("internal error: preprocessing panicked".to_string()),
+                    start.elapsed().as_secs_f64(),
+                )
+            });
             metrics::histogram!("heatcorr_preprocess_duration_seconds").record(elapsed);
-            let outcome = match result {
-                Ok(Ok(p)) => match store_shape(&app, &id, p.shape_bytes).await {
-                    Ok(()) => Ok((p.warnings, p.report)),
-                    Err(e) => Err(format!("storing the shape failed: {e}")),
-                },
-                Ok(Err(e)) => Err(e.to_string()),
-                Err(_) => Err("internal error: preprocessing panicked".to_string()),
-            };
             let ok = outcome.is_ok();
             if let Err(reason) = &outcome {
                 tracing::warn!(reason = %reason, "preprocessing failed");
