@@ -64,6 +64,22 @@ fn mesh(id: &str, created_at: &str) -> MeshRow {
     }
 }
 
+/// A store whose last handle goes on a thread that drives a runtime (as at a server's shutdown)
+/// closes quietly: PostgreSQL's synchronous client cannot start its own runtime there.
+#[test]
+fn a_store_dropped_inside_a_runtime_closes_quietly() {
+    for b in backends("drop_in_runtime") {
+        let store = (b.open)();
+        store.list_models().unwrap();
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async move { drop(store) });
+    }
+}
+
 #[test]
 fn both_backends_run_the_same_migrations_once() {
     for b in backends("migrations") {

@@ -31,6 +31,22 @@ pub struct PgStore {
     client: Mutex<Option<Client>>,
 }
 
+/// The synchronous client closes its connection on a runtime of its own, which cannot start on a
+/// thread that drives a tokio runtime, where the last handle on the store may well be dropped (a
+/// server's shutdown): a connection left open is closed on a thread of its own.
+impl Drop for PgStore {
+    fn drop(&mut self) {
+        let client = self.client.get_mut().ok().and_then(Option::take);
+        if let Some(client) = client {
+            if tokio::runtime::Handle::try_current().is_ok() {
+                let _ = std::thread::Builder::new()
+                    .name("pg-close".into())
+                    .spawn(move || drop(client));
+            }
+        }
+    }
+}
+
 fn connect(config: &postgres::Config) -> Result<Client, StoreError> {
     config.connect(NoTls).map_err(StoreError::Connect)
 }
