@@ -215,7 +215,8 @@ impl Postgres {
     /// A new, empty database; its URL.
     pub fn database(&self, tag: &str) -> String {
         let n = self.next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let name = format!("{tag}_{n}");
+        // the process id too: a child test process may make databases on its parent's server
+        let name = format!("{tag}_{}_{n}", std::process::id());
         let mut admin =
             ::postgres::Client::connect(&self.url("postgres"), ::postgres::NoTls).unwrap();
         admin
@@ -264,12 +265,27 @@ pub fn running_as_root() -> bool {
         .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).trim() == "0")
 }
 
+/// The port of a PostgreSQL server of a parent test process, for a child test process to use instead
+/// of starting its own ([`child_suite`]).
+const PARENT_POSTGRES: &str = "HEATCORR_TEST_POSTGRES_PORT";
+/// The endpoint of the parent test process's S3 server, likewise.
+const PARENT_S3: &str = "HEATCORR_TEST_S3_ENDPOINT";
+
 /// The tests' PostgreSQL server, started on first use. `None` where PostgreSQL is not installed
 /// (with a visible skip line); under `CI=true` that fails the test instead (`.ci/run` installs
 /// Debian's `postgresql`).
 pub fn postgres() -> Option<&'static Postgres> {
     static PG: std::sync::OnceLock<Option<Postgres>> = std::sync::OnceLock::new();
     let pg = PG.get_or_init(|| {
+        if let Some(port) = std::env::var(PARENT_POSTGRES)
+            .ok()
+            .and_then(|p| p.parse().ok())
+        {
+            return Some(Postgres {
+                port,
+                next: std::sync::atomic::AtomicU32::new(0),
+            });
+        }
         let bin = postgres_bin()?;
         Some(start_postgres(&bin))
     });
@@ -382,7 +398,7 @@ impl S3Server {
     /// A new, empty bucket; its name.
     pub fn bucket(&self, tag: &str) -> String {
         let n = self.next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let name = format!("{}-{n}", tag.replace('_', "-"));
+        let name = format!("{}-{}-{n}", tag.replace('_', "-"), std::process::id());
         let r = reqwest::blocking::Client::new()
             .put(format!("{}/{name}", self.endpoint))
             .send()
@@ -397,8 +413,19 @@ impl S3Server {
 
     /// The environment a `heatcorr serve` needs to keep its files in `bucket`.
     pub fn env(&self, bucket: &str) -> Vec<(&'static str, String)> {
+        let mut env = vec![("HEATCORR_OBJECT_STORE", self.url(bucket))];
+        env.extend(self.credentials());
+        env
+    }
+
+    /// The object-store URL of `bucket`, under the prefix the tests use.
+    pub fn url(&self, bucket: &str) -> String {
+        format!("s3://{bucket}/heatcorr")
+    }
+
+    /// The `AWS_*` environment that reaches this server.
+    pub fn credentials(&self) -> Vec<(&'static str, String)> {
         vec![
-            ("HEATCORR_OBJECT_STORE", format!("s3://{bucket}/heatcorr")),
             ("AWS_ENDPOINT_URL", self.endpoint.clone()),
             ("AWS_ACCESS_KEY_ID", "testing".into()),
             ("AWS_SECRET_ACCESS_KEY", "testing".into()),
@@ -448,6 +475,13 @@ impl S3Server {
 pub fn s3() -> Option<&'static S3Server> {
     static S3: std::sync::OnceLock<Option<S3Server>> = std::sync::OnceLock::new();
     let s = S3.get_or_init(|| {
+        if let Ok(endpoint) = std::env::var(PARENT_S3) {
+            return Some(S3Server {
+                endpoint,
+                pid: 0,
+                next: std::sync::atomic::AtomicU32::new(0),
+            });
+        }
         let have = std::process::Command::new("python3")
             .args(["-c", "import moto.server, flask, flask_cors"])
             .output()
@@ -504,5 +538,40 @@ impl S3Server {
             pid,
             next: std::sync::atomic::AtomicU32::new(0),
         }
+    }
+}
+
+/// This test binary's tests matching `filter` (all but `skip`) run again in a child process, one at
+/// a time, with `env` added and this process's PostgreSQL and S3 servers handed on (so the child
+/// starts none of its own). Its summary line when every test passed; its output's tail otherwise.
+pub fn child_suite(
+    filter: &str,
+    skip: &str,
+    env: &[(&str, String)],
+    pg: &Postgres,
+    s3: &S3Server,
+) -> Result<String, String> {
+    let out = std::process::Command::new(std::env::current_exe().unwrap())
+        .args([filter, "--skip", skip, "--test-threads=1"])
+        .envs(env.iter().map(|(k, v)| (*k, v.as_str())))
+        .env(PARENT_POSTGRES, pg.port.to_string())
+        .env(PARENT_S3, &s3.endpoint)
+        .output()
+        .expect("the test binary runs");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary = text
+        .lines()
+        .find(|l| l.starts_with("test result:"))
+        .unwrap_or("no summary")
+        .to_string();
+    if out.status.success() && summary.starts_with("test result: ok") {
+        Ok(summary)
+    } else {
+        let tail: Vec<&str> = text.lines().rev().take(200).collect();
+        Err(tail.into_iter().rev().collect::<Vec<_>>().join("\n"))
     }
 }

@@ -1,6 +1,7 @@
 //! The HTTP service against a real server on a loopback port with a real HTTP client: error paths and
 //! problem+json, the OpenAPI document against the router and the response bodies, uploads, the model
-//! registry, restart on the same data directory.
+//! registry, restart on the same data directory. The suite runs on SQLite and the data directory, and
+//! once more on PostgreSQL and an S3 bucket ([`the_suite_passes_on_postgresql_and_an_object_store`]).
 
 use heatcorr::mesh::io::Format;
 use heatcorr::service::engine::{self, Capability};
@@ -88,12 +89,102 @@ fn temp_dir(tag: &str) -> TempDir {
 }
 
 fn settings(data: &Path, models: &Path) -> Settings {
-    let mut s = Settings::for_data_dir(data);
+    let mut s = settings_on(data);
     s.models_dir = models.to_path_buf();
     s.max_body_bytes = 64 * 1024;
     s.job_workers = 1;
     s.preprocess.k = 20;
     s
+}
+
+// ---- the stores under the suite: SQLite and the data directory, or PostgreSQL and an S3 bucket ----
+
+/// Set to `shared` in the child process that runs this suite again on PostgreSQL and an S3 bucket
+/// ([`the_suite_passes_on_postgresql_and_an_object_store`]); absent, SQLite and the data directory.
+const STORES: &str = "HEATCORR_TEST_STORES";
+
+fn shared_stores() -> bool {
+    std::env::var(STORES).as_deref() == Ok("shared")
+}
+
+/// Under shared stores, the database URL and the object-store URL of the servers on data directory
+/// `data`: one pair a directory, made on first use, so that a server restarted on it finds what the
+/// first one left.
+fn stores_of(data: &Path) -> Option<(String, String)> {
+    if !shared_stores() {
+        return None;
+    }
+    static BY_DIR: std::sync::Mutex<std::collections::BTreeMap<PathBuf, (String, String)>> =
+        std::sync::Mutex::new(std::collections::BTreeMap::new());
+    let mut by_dir = BY_DIR.lock().unwrap();
+    let pair = by_dir.entry(data.to_path_buf()).or_insert_with(|| {
+        let pg = crate::common::postgres().expect("PostgreSQL under shared stores");
+        let s3 = crate::common::s3().expect("an S3 server under shared stores");
+        (pg.database("svc"), s3.url(&s3.bucket("svc")))
+    });
+    Some(pair.clone())
+}
+
+/// The defaults on data directory `data`, with the suite's stores.
+fn settings_on(data: &Path) -> Settings {
+    let mut s = Settings::for_data_dir(data);
+    if let Some((database, objects)) = stores_of(data) {
+        s.database_url = Some(database);
+        s.object_store = Some(objects);
+    }
+    s
+}
+
+/// The files of the servers on `data`, opened as they open them.
+fn blobs_of(data: &Path) -> Arc<heatcorr::service::blobs::Blobs> {
+    heatcorr::service::blobs::open(stores_of(data).map(|s| s.1).as_deref(), data).unwrap()
+}
+
+/// The records of the servers on `data`, opened as they open them.
+fn records_of(data: &Path) -> Arc<heatcorr::service::store::Store> {
+    heatcorr::service::store::open(stores_of(data).map(|s| s.0).as_deref(), data).unwrap()
+}
+
+/// The bytes the servers on `data` keep under `key` (see `heatcorr::service::blobs::keys`).
+fn stored(data: &Path, key: &str) -> Vec<u8> {
+    blobs_of(data)
+        .get(key)
+        .unwrap()
+        .unwrap_or_else(|| panic!("nothing stored under {key}"))
+}
+
+/// Whether the servers on `data` keep anything under `key`.
+fn is_stored(data: &Path, key: &str) -> bool {
+    blobs_of(data).get(key).unwrap().is_some()
+}
+
+/// Where the servers on `data` keep model `id`'s files (its record says: an object store publishes
+/// each model under a name of its writer's own).
+fn model_key(data: &Path, id: &str) -> String {
+    records_of(data)
+        .get_model(id)
+        .unwrap()
+        .unwrap_or_else(|| panic!("no model {id}"))
+        .dir
+}
+
+/// The model `id` the servers on `data` keep, as a local directory.
+fn stored_model(data: &Path, id: &str) -> PathBuf {
+    blobs_of(data)
+        .local_dir(
+            &model_key(data, id),
+            &uuid::Uuid::new_v4().simple().to_string(),
+        )
+        .unwrap()
+}
+
+/// Whether any of model `id`'s files are left in the servers' store on `data`.
+fn model_files_left(data: &Path, id: &str) -> bool {
+    blobs_of(data)
+        .list("models")
+        .unwrap()
+        .iter()
+        .any(|k| k.starts_with(&format!("{id}/")) || k.starts_with(&format!("{id}.")))
 }
 
 fn client() -> Client {
@@ -746,11 +837,14 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
     let c = client();
     let srv = TestServer::start(settings(&data, &models));
     assert!(
-        data.join("heatcorr.sqlite3").is_file(),
+        shared_stores() || data.join("heatcorr.sqlite3").is_file(),
         "first start creates the database"
     );
     assert!(
-        data.join("models/a-model/weights.safetensors").is_file(),
+        is_stored(
+            &data,
+            &format!("{}/weights.safetensors", model_key(&data, "a-model"))
+        ),
         "shipped model copied into the data dir"
     );
     let list = ok_json(
@@ -775,7 +869,7 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
             .status(),
         204
     );
-    assert!(!data.join("models/a-model").exists());
+    assert!(!model_files_left(&data, "a-model"));
 
     // meshes: upload, the same upload again (raw and multipart), every format, a broken file
     let off = icosphere_off(2);
@@ -823,7 +917,7 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
         "{m}"
     );
     assert!(
-        data.join(format!("shapes/{id}.shape")).is_file(),
+        is_stored(&data, &format!("shapes/{id}.shape")),
         "the shape is cached on disk"
     );
     let sphere = heatcorr::mesh::generate::icosphere(1);
@@ -1307,9 +1401,7 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
     // restart: the running job resumes from its checkpoint, the queued one stays queued until run,
     // cancelled jobs stay cancelled
     let parked_at = {
-        use heatcorr::service::store::MetaStore as _;
-        let store =
-            heatcorr::service::store::SqliteStore::open(&data.join("heatcorr.sqlite3")).unwrap();
+        let store = records_of(&data);
         let j = store.get_job(&running_id).unwrap().unwrap();
         assert_eq!(
             j.status, "queued",
@@ -1604,10 +1696,9 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     }
     // the same map as the uncached path (network on both shapes, the model and shapes from disk)
     {
-        let shape =
-            |id: &str| std::fs::read(data.join("shapes").join(format!("{id}.shape"))).unwrap();
+        let shape = |id: &str| stored(&data, &format!("shapes/{id}.shape"));
         let direct = engine::correspond(
-            &data.join("models").join("flow-model"),
+            &stored_model(&data, "flow-model"),
             &shape(&sid),
             &shape(&tid),
             &engine::MatchOptions {
@@ -1630,7 +1721,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
         assert_eq!(direct.confidence, conf);
         // and the functional map from cached features is bit for bit the network's C as
         // `fmnet::infer::functional_map` computes it
-        let model = heatcorr::fmnet::load_model(&data.join("models").join("flow-model")).unwrap();
+        let model = heatcorr::fmnet::load_model(&stored_model(&data, "flow-model")).unwrap();
         let (x, y) = (
             heatcorr::shape::Shape::from_bytes(&shape(&sid)).unwrap(),
             heatcorr::shape::Shape::from_bytes(&shape(&tid)).unwrap(),
@@ -1841,10 +1932,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
 /// map (refine none), the reference for the service's partial sources.
 fn library_partial_map(data: &Path, part_id: &str, part_bytes: &[u8], whole_id: &str) -> Vec<u32> {
     use heatcorr::shape::Shape;
-    let shape = |id: &str| {
-        Shape::from_bytes(&std::fs::read(data.join("shapes").join(format!("{id}.shape"))).unwrap())
-            .unwrap()
-    };
+    let shape = |id: &str| Shape::from_bytes(&stored(data, &format!("shapes/{id}.shape"))).unwrap();
     let (own, whole) = (shape(part_id), shape(whole_id));
     let (part, _) = heatcorr::pipeline::preprocess_at_area(
         part_bytes,
@@ -1858,7 +1946,7 @@ fn library_partial_map(data: &Path, part_id: &str, part_bytes: &[u8], whole_id: 
         part.normalisation.scale, own.normalisation.scale,
         "the part's own unit area is not the whole's"
     );
-    let model = heatcorr::fmnet::load_model(&data.join("models").join("flow-model")).unwrap();
+    let model = heatcorr::fmnet::load_model(&stored_model(data, "flow-model")).unwrap();
     let opts = heatcorr::correspond::CorrespondOptions {
         partial_source: true,
         ..Default::default()
@@ -1930,10 +2018,8 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
             )
             .part(
                 "target",
-                reqwest::blocking::multipart::Part::bytes(
-                    std::fs::read(data.join("uploads").join(&tid)).unwrap(),
-                )
-                .file_name("t.off"),
+                reqwest::blocking::multipart::Part::bytes(stored(&data, &format!("uploads/{tid}")))
+                    .file_name("t.off"),
             )
             .text("refine", "none")
             .text("partial_source", flag.to_string())
@@ -2010,7 +2096,7 @@ fn default_model_server(
     models: &Path,
     edit: impl FnOnce(&mut Settings),
 ) -> TestServer {
-    let mut s = Settings::for_data_dir(data);
+    let mut s = settings_on(data);
     s.models_dir = models.to_path_buf();
     s.max_body_bytes = 4 << 20;
     s.job_workers = 1;
@@ -2146,11 +2232,9 @@ fn training_job_fine_tunes_from_a_base_model() {
     assert!(s["card"]["train"].get("init").is_none(), "{s}");
 
     // the weights came from the base: nearly its features; from scratch: other features
-    let load = |id: &str| heatcorr::fmnet::load_model(&data.join("models").join(id)).unwrap();
-    let shape = heatcorr::shape::Shape::from_bytes(
-        &std::fs::read(data.join("shapes").join(format!("{ma}.shape"))).unwrap(),
-    )
-    .unwrap();
+    let load = |id: &str| heatcorr::fmnet::load_model(&stored_model(&data, id)).unwrap();
+    let shape =
+        heatcorr::shape::Shape::from_bytes(&stored(&data, &format!("shapes/{ma}.shape"))).unwrap();
     let feats = |id: &str| heatcorr::correspond::spectral_features(&load(id), &shape).unwrap();
     let (f_base, f_ft, f_scratch) = (feats("default"), feats("ft-model"), feats("scratch-model"));
     let (d_ft, d_scratch) = (
@@ -2353,7 +2437,7 @@ fn the_server_sets_the_inference_precision() {
         "Correspondence",
     );
     assert_eq!(r["precision"], "bf16");
-    let shape = |id: &str| std::fs::read(data.join("shapes").join(format!("{id}.shape"))).unwrap();
+    let shape = |id: &str| stored(&data, &format!("shapes/{id}.shape"));
     let f32_map = engine::correspond(
         &models.join("default"),
         &shape(&ma),
@@ -2703,8 +2787,13 @@ fn a_training_job_never_takes_a_published_or_reserved_name() {
         .unwrap();
     assert_eq!(jobs["jobs"].as_array().unwrap().len(), 1, "{jobs}");
     // the published model's files are untouched
-    let weights = data.join("models/plain/weights.safetensors");
-    assert_eq!(std::fs::read(weights).unwrap(), b"not real weights");
+    assert_eq!(
+        stored(
+            &data,
+            &format!("{}/weights.safetensors", model_key(&data, "plain"))
+        ),
+        b"not real weights"
+    );
     c.post(srv.url(&format!(
         "/v1/training-jobs/{}/cancel",
         job["id"].as_str().unwrap()
@@ -2733,6 +2822,13 @@ fn a_second_server_on_one_data_directory_is_refused() {
 
 #[test]
 fn a_failed_mesh_is_preprocessed_again_when_uploaded_again() {
+    if shared_stores() {
+        // an object store has no directory to put a file in the place of
+        crate::common::note(
+            "runs on the data directory only: its fault is a file where the shapes directory was",
+        );
+        return;
+    }
     let (data, models) = (temp_dir("retry-data"), temp_dir("retry-models"));
     let srv = TestServer::start(settings(&data, &models));
     let c = client();
@@ -2964,8 +3060,31 @@ fn tokens_carry_a_tenant_and_a_scope() {
     srv.stop();
 }
 
-/// Every file under `dir` except the database's, relative to it.
+/// Every file of the servers on `dir` but the database's: under the data directory, relative to
+/// it, and under shared stores also each object in the bucket (`s3:` and its key) but the local
+/// copies of models fetched from it.
 fn data_files(dir: &Path) -> BTreeSet<String> {
+    let mut out = data_dir_files(dir);
+    if shared_stores() {
+        out.retain(|f| !f.starts_with("cache/"));
+        let blobs = blobs_of(dir);
+        for top in [
+            "uploads",
+            "shapes",
+            "correspondences",
+            "models",
+            "checkpoints",
+        ] {
+            for key in blobs.list(top).unwrap() {
+                out.insert(format!("s3:{top}/{key}"));
+            }
+        }
+    }
+    out
+}
+
+/// Every file under `dir` except the database's, relative to it.
+fn data_dir_files(dir: &Path) -> BTreeSet<String> {
     fn walk(root: &Path, dir: &Path, out: &mut BTreeSet<String>) {
         for e in std::fs::read_dir(dir).unwrap().flatten() {
             let p = e.path();
@@ -3949,4 +4068,33 @@ fn the_listen_backlog_holds_max_connections() {
         .unwrap_or(4096);
     assert_eq!(backlog, 1000.min(somaxconn), "{out}");
     srv.stop();
+}
+
+/// The whole suite again, on PostgreSQL and an S3 bucket (each data directory's servers on a database
+/// and a bucket of their own) instead of SQLite and files: this binary run once more in a child with
+/// [`STORES`] set, on this process's PostgreSQL and moto servers.
+#[test]
+fn the_suite_passes_on_postgresql_and_an_object_store() {
+    if shared_stores() {
+        return;
+    }
+    let (Some(pg), Some(s3)) = (crate::common::postgres(), crate::common::s3()) else {
+        return;
+    };
+    let mut env = vec![(STORES, "shared".to_string())];
+    env.extend(s3.credentials());
+    let me = "service::the_suite_passes_on_postgresql_and_an_object_store";
+    match crate::common::child_suite("service::", me, &env, pg, s3) {
+        Ok(summary) => {
+            let passed: usize = summary
+                .split_whitespace()
+                .skip_while(|w| *w != "ok.")
+                .nth(1)
+                .and_then(|n| n.parse().ok())
+                .unwrap_or(0);
+            assert!(passed >= 27, "the suite ran only {passed} tests: {summary}");
+            crate::common::note(&format!("on PostgreSQL and S3: {summary}"));
+        }
+        Err(output) => panic!("the suite on PostgreSQL and S3 failed:\n{output}"),
+    }
 }
