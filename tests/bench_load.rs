@@ -1,4 +1,4 @@
-//! `heatcorr bench load` with tiny settings: the command starts its own server, runs the three phases
+//! `heatcorr bench load` with tiny settings: the command starts its own server, runs the four phases
 //! and prints one JSON object of the documented shape, with no 5xx other than 503 with Retry-After.
 //! No timing is asserted (docs/RESULTS.md has the full-size run).
 
@@ -33,12 +33,12 @@ fn assert_phase_counts(name: &str, p: &Value) {
 }
 
 #[test]
-fn bench_load_runs_its_three_phases_and_reports_them() {
+fn bench_load_runs_its_four_phases_and_reports_them() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     let out = Command::new(env!("CARGO_BIN_EXE_heatcorr"))
         .args(["bench", "load", "--vertices", "600", "--clients", "2"])
         .args(["--seconds", "2", "--uploads", "3", "--idle", "20"])
-        .args(["--idle-seconds", "2"])
+        .args(["--idle-seconds", "2", "--jobs", "2"])
         .arg("--models-dir")
         .arg(&models)
         .output()
@@ -68,6 +68,16 @@ fn bench_load_runs_its_three_phases_and_reports_them() {
     assert_eq!(idle["opened"], 20, "{idle}");
     assert_eq!(idle["open_errors"], 0, "{idle}");
     assert_phase_counts("idle client", &idle["concurrent_client"]);
+    let claims = &phases["claims"];
+    assert_eq!(claims["jobs"], 2, "{claims}");
+    assert!(
+        claims["idle_servers"]["claim_wait_ms"]["p50"]
+            .as_f64()
+            .unwrap()
+            >= 0.0,
+        "{claims}"
+    );
+    assert!(claims["submitting_server_busy"].is_string(), "{claims}");
     for p in ["correspondences", "uploads", "idle"] {
         assert!(
             phases[p]["server_peak_rss_mb"].as_f64().unwrap() > 0.0,

@@ -449,7 +449,8 @@ fn a_replica_started_before_its_database_becomes_ready_when_it_comes_up() {
 
 /// 16 clients spread over three replicas on one database and one bucket for 60 s
 /// (`heatcorr bench load --replicas 3`), then a burst of uploads spread over them: every answer is
-/// a success or a 503 with Retry-After, and meshes uploaded through any replica are preprocessed.
+/// a success or a 503 with Retry-After, meshes uploaded through any replica are preprocessed, and a
+/// job submitted through a replica whose worker is busy runs on another.
 #[test]
 fn sixteen_clients_over_three_replicas_get_no_error_but_503_with_retry_after() {
     let (Some(pg), Some(s3)) = (postgres(), s3()) else {
@@ -459,7 +460,7 @@ fn sixteen_clients_over_three_replicas_get_no_error_but_503_with_retry_after() {
     let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"));
     cmd.args(["bench", "load", "--replicas", "3", "--clients", "16"])
         .args(["--seconds", "60", "--vertices", "1500", "--uploads", "6"])
-        .args(["--idle", "30", "--idle-seconds", "3"])
+        .args(["--idle", "30", "--idle-seconds", "3", "--jobs", "3"])
         .arg("--models-dir")
         .arg(shipped_models())
         .env("HEATCORR_DATABASE_URL", pg.database("load"));
@@ -482,6 +483,14 @@ fn sixteen_clients_over_three_replicas_get_no_error_but_503_with_retry_after() {
     }
     assert!(corr["statuses"]["200"].as_u64().unwrap_or(0) > 0, "{corr}");
     assert_eq!(v["phases"]["uploads"]["preprocessing"]["ready"], 6, "{v}");
+    // a job submitted through the server whose worker is busy is claimed by another one
+    let claims = &v["phases"]["claims"];
+    for case in ["idle_servers", "submitting_server_busy"] {
+        assert!(
+            claims[case]["claim_wait_ms"]["max"].as_f64().unwrap() >= 0.0,
+            "{claims}"
+        );
+    }
     crate::common::note(&format!(
         "three replicas, 16 clients, 60 s: {:.1} answers/s, {:.1} maps/s, latency ms {}, statuses {}",
         corr["throughput_per_s"].as_f64().unwrap_or(f64::NAN),

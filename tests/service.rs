@@ -779,6 +779,10 @@ fn every_error_path_is_problem_json() {
     assert!(metrics.contains("status=\"405\""));
     assert!(metrics.contains("heatcorr_http_request_duration_seconds_bucket"));
     assert!(metrics.contains("heatcorr_queue_depth"));
+    assert!(
+        metrics.contains("heatcorr_jobs_running_here 0"),
+        "{metrics}"
+    );
     srv.stop();
     std::fs::remove_dir_all(data).ok();
     std::fs::remove_dir_all(models).ok();

@@ -1,11 +1,14 @@
 //! `heatcorr bench load`: a bounded load test of `heatcorr serve`, run as a child process so that its
-//! memory is its own. Three phases: concurrent correspondence clients between two cached meshes, a
-//! burst of distinct uploads, and idle connections held open while one client keeps working. One JSON
+//! memory is its own. Four phases: concurrent correspondence clients between two cached meshes, a
+//! burst of distinct uploads, idle connections held open while one client keeps working, and the
+//! queue's claim wait for training jobs ([`claims`]). One JSON
 //! object: per phase the requests, throughput, latency percentiles, status counts and the server's
 //! peak resident memory; the server's VmHWM at the end; the machine and the command line.
 //!
 //! A 503 must carry Retry-After; any other 5xx, a 503 without it, a dropped request or a failed
 //! preprocessing is a failure: the report is printed and the command exits non-zero.
+
+mod claims;
 
 use clap::Args;
 use heatcorr::mesh::io::{self, Format, ReadOptions};
@@ -71,6 +74,9 @@ pub struct LoadBench {
     /// through the first and polled through the first.
     #[arg(long, default_value_t = 1)]
     pub replicas: usize,
+    /// One-step training jobs of the claims phase, per case (0: no claims phase).
+    #[arg(long, default_value_t = 10)]
+    pub jobs: usize,
 }
 
 /// The servers' memory, sampled on each; peaks are the largest of any one server.
@@ -182,11 +188,17 @@ fn run_phases(
     let p2 = upload_phase(addrs, burst, rss);
     eprintln!("phase 3: {} idle connections", args.idle);
     let p3 = idle_phase(addrs, &body, args.idle, args.idle_seconds, rss);
-    let failures = [&p1, &p2, &p3]
-        .iter()
+    let p4 = (args.jobs > 0).then(|| {
+        eprintln!("phase 4: claims of {} training jobs per case", args.jobs);
+        claims::claims_phase(addrs, &[sid.clone(), tid.clone()], args.jobs)
+    });
+    let failures = [Some(&p1), Some(&p2), Some(&p3), p4.as_ref()]
+        .into_iter()
+        .flatten()
         .flat_map(|p| p.failures.clone())
         .collect();
-    let phases = json!({"correspondences": p1.report, "uploads": p2.report, "idle": p3.report});
+    let phases = json!({"correspondences": p1.report, "uploads": p2.report, "idle": p3.report,
+                        "claims": p4.map(|p| p.report)});
     Ok((phases, failures))
 }
 

@@ -143,6 +143,11 @@ impl Queue {
         self.notify_change();
     }
 
+    /// How many jobs this server runs now (the store counts those of every server).
+    pub fn running_here(&self) -> usize {
+        self.running.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
     /// Stop a running job at the user's request (the store already has `cancel_requested`).
     pub fn signal_cancel(&self, id: &str) {
         if let Some(r) = self

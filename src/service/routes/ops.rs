@@ -82,6 +82,7 @@ pub async fn metrics(State(app): State<AppState>) -> Response {
             metrics::gauge!("heatcorr_queue_depth", "status" => status).set(n as f64);
         }
     }
+    metrics::gauge!("heatcorr_jobs_running_here").set(app.queue.running_here() as f64);
     (
         [(
             header::CONTENT_TYPE,
