@@ -209,6 +209,8 @@ pub fn note(what: &str) {
 pub struct Postgres {
     pub port: u16,
     next: std::sync::atomic::AtomicU32,
+    /// Of a server that takes TLS only ([`postgres_tls`]): the CA that signed its certificate.
+    pub root_cert: Option<PathBuf>,
 }
 
 impl Postgres {
@@ -284,10 +286,11 @@ pub fn postgres() -> Option<&'static Postgres> {
             return Some(Postgres {
                 port,
                 next: std::sync::atomic::AtomicU32::new(0),
+                root_cert: None,
             });
         }
         let bin = postgres_bin()?;
-        Some(start_postgres(&bin))
+        Some(start_postgres(&bin, false))
     });
     if pg.is_none() {
         assert!(
@@ -299,30 +302,121 @@ pub fn postgres() -> Option<&'static Postgres> {
     pg.as_ref()
 }
 
-fn start_postgres(bin: &Path) -> Postgres {
+/// A second PostgreSQL server of the tests' own that takes its databases over TLS only (a
+/// certificate for `localhost` from a CA of the test's own, [`Postgres::root_cert`]; plain connections only to the
+/// `postgres` database, where [`Postgres::database`] makes them). `None` as for [`postgres`].
+pub fn postgres_tls() -> Option<&'static Postgres> {
+    static PG: std::sync::OnceLock<Option<Postgres>> = std::sync::OnceLock::new();
+    postgres()?;
+    PG.get_or_init(|| Some(start_postgres(&postgres_bin()?, true)))
+        .as_ref()
+}
+
+/// A CA (`ca.crt`) and a certificate for `localhost` it signed, with its key, in `dir` (by the
+/// openssl command): the server's certificate and key.
+fn certificate_for_localhost(dir: &Path) -> (PathBuf, PathBuf) {
+    let openssl = |args: &[&str]| {
+        let o = std::process::Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .output()
+            .expect("openssl runs");
+        assert!(
+            o.status.success(),
+            "openssl {args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    };
+    openssl(
+        &[
+            "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "2",
+        ]
+        .iter()
+        .chain(&[
+            "-subj",
+            "/CN=heatcorr test CA",
+            "-keyout",
+            "ca.key",
+            "-out",
+            "ca.crt",
+        ])
+        .copied()
+        .collect::<Vec<_>>(),
+    );
+    openssl(
+        &[
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-subj",
+            "/CN=localhost",
+        ]
+        .iter()
+        .chain(&["-keyout", "server.key", "-out", "server.csr"])
+        .copied()
+        .collect::<Vec<_>>(),
+    );
+    std::fs::write(dir.join("san.ext"), "subjectAltName=DNS:localhost\n").unwrap();
+    openssl(
+        &[
+            "x509",
+            "-req",
+            "-in",
+            "server.csr",
+            "-CA",
+            "ca.crt",
+            "-CAkey",
+            "ca.key",
+        ]
+        .iter()
+        .chain(&[
+            "-CAcreateserial",
+            "-days",
+            "2",
+            "-extfile",
+            "san.ext",
+            "-out",
+            "server.crt",
+        ])
+        .copied()
+        .collect::<Vec<_>>(),
+    );
+    (dir.join("server.crt"), dir.join("server.key"))
+}
+
+fn start_postgres(bin: &Path, tls: bool) -> Postgres {
     // the clusters of earlier test processes that have ended (the server stops with its process; its
     // files stay behind)
     for e in std::fs::read_dir(std::env::temp_dir()).unwrap().flatten() {
         let name = e.file_name().to_string_lossy().to_string();
-        if let Some(pid) = name.strip_prefix("heatcorr-pg-") {
+        if let Some(rest) = name.strip_prefix("heatcorr-pg-") {
+            let pid = rest.split('-').next().unwrap_or(rest);
             if !Path::new("/proc").join(pid).exists() {
                 let _ = std::fs::remove_dir_all(e.path());
             }
         }
     }
-    let dir = std::env::temp_dir().join(format!("heatcorr-pg-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "heatcorr-pg-{}{}",
+        std::process::id(),
+        if tls { "-tls" } else { "" }
+    ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    if running_as_root() {
-        let id = |flag: &str| -> u32 {
-            let o = std::process::Command::new("id")
-                .args([flag, "postgres"])
-                .output()
-                .unwrap();
-            String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
-        };
-        std::os::unix::fs::chown(&dir, Some(id("-u")), Some(id("-g"))).unwrap();
-    }
+    let to_postgres_user = |p: &Path| {
+        if running_as_root() {
+            let id = |flag: &str| -> u32 {
+                let o = std::process::Command::new("id")
+                    .args([flag, "postgres"])
+                    .output()
+                    .unwrap();
+                String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
+            };
+            std::os::unix::fs::chown(p, Some(id("-u")), Some(id("-g"))).unwrap();
+        }
+    };
+    to_postgres_user(&dir);
     let data = dir.join("data");
     let o = as_postgres_user(&bin.join("initdb"), None)
         .arg("-D")
@@ -336,8 +430,32 @@ fn start_postgres(bin: &Path) -> Postgres {
         "initdb: {}",
         String::from_utf8_lossy(&o.stderr)
     );
+    let mut tls_args = Vec::new();
+    if tls {
+        use std::os::unix::fs::PermissionsExt;
+        let (cert, key) = certificate_for_localhost(&dir);
+        for f in [&cert, &key] {
+            to_postgres_user(f);
+        }
+        std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+        // plain connections to the `postgres` database only (where databases are made), TLS else
+        std::fs::write(
+            data.join("pg_hba.conf"),
+            "local all all trust\nhost postgres all 127.0.0.1/32 trust\nhostssl all all 127.0.0.1/32 trust\n",
+        )
+        .unwrap();
+        tls_args = vec![
+            "-c".to_string(),
+            "ssl=on".to_string(),
+            "-c".to_string(),
+            format!("ssl_cert_file={}", cert.display()),
+            "-c".to_string(),
+            format!("ssl_key_file={}", key.display()),
+        ];
+    }
     let port = free_port();
     let mut server = as_postgres_user(&bin.join("postgres"), Some("INT"));
+    server.args(&tls_args);
     server
         .arg("-D")
         .arg(&data)
@@ -381,6 +499,7 @@ fn start_postgres(bin: &Path) -> Postgres {
     Postgres {
         port,
         next: std::sync::atomic::AtomicU32::new(0),
+        root_cert: tls.then(|| dir.join("ca.crt")),
     }
 }
 

@@ -663,3 +663,80 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
     server.kill().unwrap();
     server.wait().unwrap();
 }
+
+/// TLS to PostgreSQL by the URL's `sslmode`, against a server that takes its databases over TLS
+/// only: a verified connection works; without TLS the server refuses; a certificate that the
+/// client cannot trust (no `sslrootcert`) or whose name is not the host's is refused by the client,
+/// as an error of its own (not "unreachable": waiting does not mend it), and a server on such a URL
+/// fails at once instead of waiting for the database.
+#[test]
+fn postgres_over_tls_verifies_the_servers_certificate() {
+    let Some(pg) = crate::common::postgres_tls() else {
+        return;
+    };
+    let ca = pg.root_cert.as_ref().unwrap().display().to_string();
+    let name = pg.database("tls").rsplit('/').next().unwrap().to_string();
+    let url =
+        |host: &str, query: &str| format!("postgres://heatcorr@{host}:{}/{name}?{query}", pg.port);
+    let open = |u: String| store::open(Some(&u), std::path::Path::new("unused"));
+
+    let store = open(url(
+        "localhost",
+        &format!("sslmode=verify-full&sslrootcert={ca}"),
+    ))
+    .expect("a verified TLS connection");
+    store.list_models().unwrap();
+    let store = open(url(
+        "localhost",
+        &format!("sslmode=require&sslrootcert={ca}"),
+    ))
+    .unwrap();
+    store.list_models().unwrap();
+
+    let plain = open(url("localhost", "sslmode=disable"))
+        .err()
+        .expect("plain text is refused");
+    assert!(plain.to_string().contains("no encryption"), "{plain}");
+
+    for (what, u) in [
+        (
+            "an untrusted certificate",
+            url("localhost", "sslmode=require"),
+        ),
+        (
+            "a certificate for another name",
+            url(
+                "127.0.0.1",
+                &format!("sslmode=verify-full&sslrootcert={ca}"),
+            ),
+        ),
+    ] {
+        let e = open(u).err().unwrap_or_else(|| panic!("{what} was taken"));
+        assert!(matches!(e, store::StoreError::Tls(_)), "{what}: {e:?}");
+        assert!(!e.is_unreachable(), "{what}: {e}");
+        assert!(e.to_string().contains("certificate"), "{what}: {e}");
+    }
+    let e = open(url(
+        "localhost",
+        "sslmode=verify-full&sslrootcert=/nonexistent/ca.pem",
+    ))
+    .err()
+    .unwrap();
+    assert!(e.to_string().contains("/nonexistent/ca.pem"), "{e}");
+
+    // the service does not wait out its startup wait on a certificate it will never trust
+    let dir = TempDir::new(&format!("store-tls-{}", uuid::Uuid::new_v4()));
+    let mut s = heatcorr::service::Settings::for_data_dir(dir.path());
+    s.database_url = Some(url("localhost", "sslmode=require"));
+    s.startup_wait = std::time::Duration::from_secs(300);
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let t = std::time::Instant::now();
+    let started = rt.block_on(heatcorr::service::Server::start(s));
+    let e = started.err().expect("the server refuses to start");
+    assert!(e.to_string().contains("TLS"), "{e}");
+    assert!(
+        t.elapsed() < std::time::Duration::from_secs(60),
+        "it waited {:?}",
+        t.elapsed()
+    );
+}

@@ -9,7 +9,9 @@ metadata:
     app.kubernetes.io/name: heatcorr
 type: Opaque
 stringData:
-  # The shared PostgreSQL database (metadata and the job queue); one connection per replica.
+  # The shared PostgreSQL database (metadata and the job queue); one connection per replica. Over
+  # TLS, verified: append ?sslmode=verify-full (and &sslrootcert=PATH for a CA outside the image's
+  # roots, mounted into the pod).
   HEATCORR_DATABASE_URL: "postgres://heatcorr:REPLACE_ME@postgres.example.internal:5432/heatcorr"
   # Object store credentials, allowed to read, write, list and delete under HEATCORR_OBJECT_STORE.
   AWS_ACCESS_KEY_ID: "REPLACE_ME"

@@ -4,6 +4,7 @@
 //! versioned schema; every byte else (uploads, shapes, maps, checkpoints, models) is in files, written
 //! atomically (`fsutil::write_atomic`).
 
+mod pg_tls;
 pub mod postgres;
 mod rows;
 pub mod schema;
@@ -22,14 +23,29 @@ pub enum StoreError {
     #[error("database error: {0}")]
     Postgres(#[from] ::postgres::Error),
     /// PostgreSQL could not be connected to (down, unreachable, refusing, or the login failed).
-    #[error("cannot connect to the database: {0}")]
+    #[error("cannot connect to the database: {}", with_causes(.0))]
     Connect(#[source] ::postgres::Error),
     #[error("database unavailable: {0}")]
     Unavailable(String),
+    /// TLS to PostgreSQL failed: a certificate that does not verify, a server without TLS, a bad
+    /// `sslmode` or `sslrootcert`; waiting does not mend it.
+    #[error("TLS to the database: {0}")]
+    Tls(String),
     #[error("file error: {0}")]
     Io(#[from] std::io::Error),
     #[error("corrupt row: {0}")]
     Corrupt(String),
+}
+
+/// `e` and its causes, for a message (the client's own says "db error" and no more).
+pub fn with_causes(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        out = format!("{out}: {c}");
+        cause = c.source();
+    }
+    out
 }
 
 impl StoreError {

@@ -8,6 +8,7 @@
 //! `postgres` client drives its own runtime, which may not run inside the service's: a call made
 //! from within a tokio runtime runs on a short-lived scoped thread.
 
+use super::pg_tls::{self, Tls};
 use super::rows::{job as job_from_row, mesh as mesh_from_row, model as model_from_row};
 use super::schema::{self, Dialect};
 use super::{
@@ -28,6 +29,7 @@ const LOCK_DEFAULT_MODEL: i64 = 0x6865_6174_0003;
 /// The PostgreSQL implementation of [`MetaStore`].
 pub struct PgStore {
     config: postgres::Config,
+    tls: Tls,
     client: Mutex<Option<Client>>,
 }
 
@@ -47,8 +49,19 @@ impl Drop for PgStore {
     }
 }
 
-fn connect(config: &postgres::Config) -> Result<Client, StoreError> {
-    config.connect(NoTls).map_err(StoreError::Connect)
+fn connect(config: &postgres::Config, tls: &Tls) -> Result<Client, StoreError> {
+    let connected = match tls {
+        Tls::Plain => config.connect(NoTls),
+        Tls::Verified(make) => config.connect(make.clone()),
+    };
+    connected.map_err(|e| {
+        // a certificate that does not verify, or a server without TLS, does not pass by waiting
+        if e.to_string().starts_with("error performing TLS handshake") {
+            StoreError::Tls(super::with_causes(&e))
+        } else {
+            StoreError::Connect(e)
+        }
+    })
 }
 
 /// The rows of `query`, each mapped by `f`.
@@ -73,17 +86,28 @@ fn row<T>(
 
 impl PgStore {
     /// Connects to `url` (`postgres://user:password@host:port/database`; a connect timeout of 10 s
-    /// unless the URL sets one) and runs the pending migrations under an advisory lock.
+    /// unless the URL sets one; TLS by its `sslmode`, [`pg_tls`]) and runs the pending migrations
+    /// under an advisory lock.
     pub fn open(url: &str) -> Result<PgStore, StoreError> {
-        let mut config: postgres::Config = url
+        let request =
+            pg_tls::split(url).map_err(|e| StoreError::Tls(format!("database URL: {e}")))?;
+        let mut config: postgres::Config = request
+            .url
             .parse()
             .map_err(|e| StoreError::Unavailable(format!("database URL: {e}")))?;
+        let tls = if request.tls {
+            config.ssl_mode(postgres::config::SslMode::Require);
+            pg_tls::verified(request.root_cert.as_deref()).map_err(StoreError::Tls)?
+        } else {
+            Tls::Plain
+        };
         if config.get_connect_timeout().is_none() {
             config.connect_timeout(Duration::from_secs(10));
         }
         config.application_name("heatcorr");
         let store = PgStore {
             config,
+            tls,
             client: Mutex::new(None),
         };
         store.with(|c| {
@@ -104,11 +128,11 @@ impl PgStore {
     ) -> Result<T, StoreError> {
         let mut guard = self.client.lock().unwrap_or_else(|p| p.into_inner());
         let slot: &mut Option<Client> = &mut guard;
-        let config = &self.config;
+        let (config, tls) = (&self.config, &self.tls);
         let call = move || {
             if slot.as_ref().is_none_or(|c| c.is_closed()) {
                 *slot = None;
-                *slot = Some(connect(config)?);
+                *slot = Some(connect(config, tls)?);
             }
             let client = slot.as_mut().expect("connected above");
             let out = f(client);
