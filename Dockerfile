@@ -49,6 +49,11 @@ FROM ${BINARY_FROM} AS binary
 ARG BINARY_FROM
 LABEL org.heatcorr.binary-from=${BINARY_FROM}
 
+# The CA certificates of the build image (Debian's ca-certificates bundle), for TLS to the object
+# store and to PostgreSQL: the slim runtime base has none, and installing them there would need the
+# network at build time.
+FROM ${RUST_IMAGE} AS certs
+
 # Runtime stage: Debian slim, a non-root user, the shipped models inside, the data directory a volume.
 FROM ${RUNTIME_IMAGE}
 LABEL org.opencontainers.image.title="heatcorr" \
@@ -58,6 +63,7 @@ RUN useradd --system --uid 10001 --user-group --home-dir /var/lib/heatcorr --she
     && mkdir -p /var/lib/heatcorr /opt/heatcorr \
     && chown heatcorr:heatcorr /var/lib/heatcorr
 COPY --from=binary /usr/local/bin/heatcorr /usr/local/bin/heatcorr
+COPY --from=certs /etc/ssl/certs/ca-certificates.crt /etc/ssl/certs/ca-certificates.crt
 COPY models /opt/heatcorr/models
 ENV HEATCORR_ADDR=0.0.0.0:8080 \
     HEATCORR_DATA_DIR=/var/lib/heatcorr \

@@ -2,11 +2,12 @@
 //! commands a Docker user types take the same arguments). The image is built with
 //! `BINARY_FROM=prebuilt` from this test build's own `heatcorr` binary (stripped): compiling inside
 //! the image would need the network for crates and a second full build. The base is Debian bookworm
-//! made by `debootstrap --variant=minbase` and imported once per machine (podman keeps it).
+//! made by `debootstrap --variant=minbase` (with Debian's CA certificates) and imported once per
+//! machine (podman keeps it).
 //!
-//! Checked: the service comes up as the image's non-root user; the image's HEALTHCHECK passes inside
-//! when `HEATCORR_ADDR` is not the default; an upload and a correspondence go through the container's
-//! port; the data survives the container being replaced on the same volume; the CLI inside (`match`)
+//! Checked: the service comes up as the image's non-root user with a CA bundle for TLS; the image's
+//! HEALTHCHECK passes inside when `HEATCORR_ADDR` is not the default; an upload and a correspondence
+//! go through the container's port; the data survives the container being replaced on the same volume; the CLI inside (`match`)
 //! works with the shipped model on a bind mount owned by uid 10001. The image size is printed.
 //!
 //! Without podman (or not as root) the test skips with a visible line; under `CI=true` it fails
@@ -25,7 +26,7 @@ use crate::common::{
 };
 
 /// The base image the test builds on (made here by debootstrap when podman has none by this name).
-const BASE: &str = "localhost/heatcorr-base:bookworm-minbase";
+const BASE: &str = "localhost/heatcorr-base:bookworm-minbase-ca";
 /// The image's user (the Dockerfile's `useradd --uid`).
 const IMAGE_UID: u32 = 10001;
 
@@ -82,7 +83,8 @@ fn ensure_base(work: &Path) {
     }
     let root = work.join("rootfs");
     let mut d = Command::new("debootstrap");
-    d.args(["--variant=minbase", "bookworm"])
+    // ca-certificates: the base stands in for the build image too, whose CA bundle the image takes
+    d.args(["--variant=minbase", "--include=ca-certificates", "bookworm"])
         .arg(&root)
         .arg("http://deb.debian.org/debian");
     run(d, "debootstrap of Debian bookworm");
@@ -256,6 +258,22 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     wait_container_healthy(&first);
     let uid = podman_ok(&["exec", &first, "id", "-u"], "podman exec id");
     assert_eq!(uid, IMAGE_UID.to_string(), "the service runs as root");
+    // the CA bundle that TLS to an object store or to PostgreSQL verifies against
+    let cas = podman_ok(
+        &[
+            "exec",
+            &first,
+            "grep",
+            "-c",
+            "BEGIN CERTIFICATE",
+            "/etc/ssl/certs/ca-certificates.crt",
+        ],
+        "podman exec grep",
+    );
+    assert!(
+        cas.parse::<usize>().unwrap() > 50,
+        "CA certificates in the image: {cas}"
+    );
 
     let src = lumpy(3, 0.0);
     let tgt = generate::bend(&src, 0.2);
