@@ -1556,6 +1556,25 @@ fn train_flow() -> Flow {
     assert_eq!(end["status"], "succeeded", "{end}");
     assert_eq!(end["model"], "flow-model");
     assert!(events >= 2);
+    // an ended job is not resumed: the checkpoint it wrote (at iteration 25) goes, here and in a
+    // shared store
+    let row = records_of(&data).get_job(&jid).unwrap().unwrap();
+    assert!(row.checkpoint.is_some(), "the job wrote a checkpoint");
+    let kept = || {
+        data.join("checkpoints").join(&jid).exists()
+            || !blobs_of(&data)
+                .list(&format!("checkpoints/{jid}"))
+                .unwrap()
+                .is_empty()
+    };
+    let since = Instant::now();
+    while kept() {
+        assert!(
+            since.elapsed() < Duration::from_secs(10),
+            "the ended job's checkpoints are kept"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let m = ok_json(
         c.get(srv.url("/v1/models/flow-model")).send().unwrap(),
         200,

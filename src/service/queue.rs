@@ -389,6 +389,7 @@ impl Queue {
     /// The job's end state from its runner's result, written under the run's fencing token: a
     /// server that lost the job writes nothing.
     fn record_outcome(&self, job: &JobRow, result: Result<Outcome, String>, user_cancelled: bool) {
+        let ends = !matches!(result, Ok(Outcome::Stopped)) || user_cancelled;
         let write = match result {
             Ok(Outcome::Succeeded { model, result }) => {
                 tracing::info!(model = ?model, "job succeeded");
@@ -421,8 +422,27 @@ impl Queue {
                     .finish_job(&job.id, job.fence, "failed", None, None, Some(&e))
             }
         };
-        if let Err(e) = write {
-            tracing::error!(error = %e, "recording the job result failed");
+        match write {
+            // an ended job is never resumed: its checkpoints (here and in a shared store) go
+            Ok(true) if ends => self.remove_checkpoints(&job.id),
+            Ok(_) => {}
+            Err(e) => tracing::error!(error = %e, "recording the job result failed"),
+        }
+    }
+
+    /// Remove an ended job's checkpoints: this server's local copy and the shared store's.
+    fn remove_checkpoints(&self, id: &str) {
+        let local = self.data_dir.join("checkpoints").join(id);
+        if let Err(e) = std::fs::remove_dir_all(&local) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!(error = %e, "removing the job's local checkpoints failed");
+            }
+        }
+        if let Err(e) = self
+            .blobs
+            .delete_prefix(&super::blobs::keys::checkpoints(id))
+        {
+            tracing::warn!(error = %e, "removing the job's checkpoints from the store failed");
         }
     }
 }
