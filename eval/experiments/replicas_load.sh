@@ -58,4 +58,9 @@ for name in ["single", "shared1", "shared3"]:
     print(f'{name}: {c["ok_per_s"]:.1f} maps/s, p50 {c["latency_ms"]["p50"]:.0f} ms, p99 {c["latency_ms"]["p99"]:.0f} ms, '
           f'statuses {c["statuses"]}; uploads preprocessed in {u["preprocessing"]["all_done_s"]:.1f} s; '
           f'peak RSS {v["server"]["peak_rss_mb"]:.0f} MB; ok {v["ok"]}')
+    k = v["phases"].get("claims") or {}
+    for case in ["idle_servers", "submitting_server_busy"]:
+        w = k.get(case)
+        if isinstance(w, dict):
+            print(f'  claim wait, {case}: ms {w["claim_wait_ms"]}')
 EOF
