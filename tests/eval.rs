@@ -786,3 +786,96 @@ fn eval_and_match_reports_name_the_weights_they_ran() {
     let m = run(&["match", "a.off", "b.off", "--refine", "none", "--json"]);
     assert_eq!(m["weights_sha256"], want.as_str(), "{m}");
 }
+
+/// `eval --degrade`: each kind runs through the whole evaluation and reports what it did (holes:
+/// about the asked area gone); a pose change leaves the network's map near-perfect on a bent copy
+/// (the pipeline normalises position, scale and rotation away; rounding moves a few near-ties),
+/// and on a FAUST pair, when the shared data is there, the same to within 1 %.
+#[test]
+fn eval_degrades_sources_and_scores_them_on_the_clean_target() {
+    let tmp = crate::common::TempDir::new("eval-degrade");
+    let dir = tmp.path();
+    let a = crate::common::lumpy(3, 0.0);
+    std::fs::write(dir.join("a.off"), io::write_mesh(&a, Format::Off)).unwrap();
+    std::fs::write(
+        dir.join("b.off"),
+        io::write_mesh(&generate::bend(&a, 0.2), Format::Off),
+    )
+    .unwrap();
+    std::fs::write(dir.join("pairs.txt"), "a.off b.off\n").unwrap();
+    let models = crate::common::shipped_models();
+    let run_on = |pairs: &str, extra: &[&str]| -> serde_json::Value {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
+            .args(["eval", "--pairs", pairs, "--method", "network"])
+            .args(["--sample", "200"])
+            .args(extra)
+            .arg("--models-dir")
+            .arg(&models)
+            .current_dir(dir)
+            .env_remove("HEATCORR_MODEL")
+            .output()
+            .unwrap();
+        assert!(
+            o.status.success(),
+            "{extra:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let run = |extra: &[&str]| run_on("pairs.txt", extra);
+    let error = |v: &serde_json::Value| v["results"][0]["mean_error_x100"].as_f64().unwrap();
+    let clean = run(&[]);
+    assert!(clean["degradation"].is_null());
+    let posed = run(&["--degrade", "pose"]);
+    assert_eq!(posed["degradation"]["degradation"], "pose", "{posed}");
+    assert!(
+        error(&clean) < 1.0 && error(&posed) < 1.0,
+        "pose spoiled the map: {} against {}",
+        error(&posed),
+        error(&clean)
+    );
+    let holes = run(&["--degrade", "holes:10"]);
+    let removed = holes["degradation"]["mean_removed_area_fraction"]
+        .as_f64()
+        .unwrap();
+    assert!((0.09..0.2).contains(&removed), "{removed}");
+    let pair = &holes["results"][0]["per_pair"][0]["partial"];
+    assert!(
+        pair["source_vertices"].as_u64().unwrap() < a.n_vertices() as u64,
+        "{pair}"
+    );
+    let noisy = run(&["--degrade", "noise:1"]);
+    assert!(error(&noisy).is_finite());
+    if let (Some(a), Some(b)) = (
+        crate::common::shared_data("faust/registrations/tr_reg_080.off"),
+        crate::common::shared_data("faust/registrations/tr_reg_090.off"),
+    ) {
+        std::fs::write(
+            dir.join("faust.txt"),
+            format!("{} {}\n", a.display(), b.display()),
+        )
+        .unwrap();
+        let (clean, posed) = (
+            run_on("faust.txt", &[]),
+            run_on("faust.txt", &["--degrade", "pose"]),
+        );
+        assert!(
+            (error(&posed) / error(&clean) - 1.0).abs() < 0.01,
+            "pose changed the FAUST error: {} against {}",
+            error(&posed),
+            error(&clean)
+        );
+    }
+    // a bad level is a plain error
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
+        .args(["eval", "--pairs", "pairs.txt", "--degrade", "noise"])
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("noise needs a level"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}

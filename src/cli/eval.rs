@@ -4,13 +4,14 @@
 //! `--method` picks the maps compared on the same pairs and points: the network alone, the network
 //! with ZoomOut, and the descriptor-only ZoomOut baseline (`eval::baseline`). `--partial F` cuts F of
 //! each source's area away first (`mesh::cut`) and scores the kept vertices through the cut's index
-//! map, with the mean confidence and error near the cut and far from it.
+//! map, with the mean confidence and error near the cut and far from it. `--degrade KIND[:LEVEL]`
+//! degrades each source instead (`eval::degrade`: noise, holes, pose) and scores it the same way.
 
 use super::data;
 use clap::{Args, ValueEnum};
 use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
 use heatcorr::eval::plot::{curves_svg, CurveSeries};
-use heatcorr::eval::{self, baseline, partial, EvalReport};
+use heatcorr::eval::{self, baseline, degrade, partial, EvalReport};
 use heatcorr::geodesic::GeodesicSolver;
 use heatcorr::matching::ZoomOutParams;
 use heatcorr::mesh::cut::Cut;
@@ -132,6 +133,12 @@ pub struct EvalArgs {
     /// With --partial: mixed into each pair's seed vertex choice (another value cuts other regions).
     #[arg(long, default_value_t = 0)]
     pub partial_seed: u64,
+    /// Degrade each source as a scanner would, KIND[:LEVEL] (`eval::degrade`): `noise:P` (normal
+    /// displacement, standard deviation P % of sqrt(area)), `holes:P` (three geodesic disks, P % of
+    /// the area), `pose` (random rotation, scale and translation). Errors are measured on the clean
+    /// target through the degraded source's vertex map.
+    #[arg(long, conflicts_with = "partial")]
+    pub degrade: Option<heatcorr::eval::degrade::Degradation>,
 }
 
 use super::data::{read_vts, vts_path};
@@ -183,11 +190,12 @@ pub enum PartialScale {
 /// A cut may remove this much more area than asked (see `eval::partial::cut_to_fraction`).
 const CUT_TOLERANCE: f64 = 0.02;
 
-/// A source cut for `--partial`: the preprocessed partial shape, the cut, and which partial vertices
-/// lie near the cut.
+/// A source cut for `--partial` or degraded for `--degrade`: the preprocessed shape, the cut (the
+/// degraded mesh and its vertex map onto the original), and which of its vertices lie near the cut.
 struct PartialSource {
     shape: Shape,
-    seed: usize,
+    /// The seed vertex of a `--partial` cut.
+    seed: Option<usize>,
     cut: Cut,
     n_original: usize,
     near: Vec<bool>,
@@ -201,21 +209,23 @@ fn partial_source(
     tgt: &Path,
     target_area: f64,
     args: &EvalArgs,
-    fraction: f64,
+    how: SourceChange,
     params: &PreprocessParams,
     limits: &ReadOptions,
 ) -> Result<PartialSource, String> {
     let bytes = std::fs::read(src).map_err(|e| format!("cannot read {}: {e}", src.display()))?;
     let mesh = io::read_mesh(&bytes, io::format_from_extension(src), limits)
         .map_err(|e| format!("{}: {e}", src.display()))?;
-    let name = format!(
-        "{} -> {} #{}",
-        data::stem(src),
-        data::stem(tgt),
-        args.partial_seed
-    );
-    let (cut, seed) = partial::cut_to_fraction(&mesh, &name, fraction, CUT_TOLERANCE)
-        .map_err(|e| format!("{}: cut: {e}", src.display()))?;
+    let pair = format!("{} -> {}", data::stem(src), data::stem(tgt));
+    let (cut, seed) = match how {
+        SourceChange::Partial(fraction) => {
+            let name = format!("{pair} #{}", args.partial_seed);
+            partial::cut_to_fraction(&mesh, &name, fraction, CUT_TOLERANCE)
+                .map(|(c, s)| (c, Some(s)))
+        }
+        SourceChange::Degrade(d) => degrade::degrade(&mesh, d, &pair).map(|c| (c, None)),
+    }
+    .map_err(|e| format!("{}: cut: {e}", src.display()))?;
     let ply = io::write_mesh(&cut.mesh, Format::Ply);
     let shape = match (&args.cache, args.partial_scale) {
         (_, PartialScale::Target) => {
@@ -261,6 +271,25 @@ fn partial_source(
         n_original: mesh.n_vertices(),
         near,
     })
+}
+
+/// What is done to each source before it is matched.
+#[derive(Clone, Copy)]
+enum SourceChange {
+    /// `--partial F`
+    Partial(f64),
+    /// `--degrade KIND[:LEVEL]`
+    Degrade(heatcorr::eval::degrade::Degradation),
+}
+
+impl SourceChange {
+    fn of(args: &EvalArgs) -> Option<SourceChange> {
+        match (args.partial, args.degrade) {
+            (Some(f), _) => Some(SourceChange::Partial(f)),
+            (None, Some(d)) => Some(SourceChange::Degrade(d)),
+            (None, None) => None,
+        }
+    }
 }
 
 /// Everything gathered for one method over all pairs.
@@ -354,15 +383,15 @@ fn load_pair(
     limits: &ReadOptions,
 ) -> Result<Pair, String> {
     let t = data::load_shape(tgt, params, limits, args.cache.as_deref())?;
-    let part = match args.partial {
-        Some(f) => {
+    let part = match SourceChange::of(args) {
+        Some(how) => {
             let target_area = t.normalisation.scale.powi(-2);
             Some(partial_source(
                 src,
                 tgt,
                 target_area,
                 args,
-                f,
+                how,
                 params,
                 limits,
             )?)
@@ -624,6 +653,20 @@ fn summary(v: &Variant, geodesic_method: &str, partial: bool) -> (CurveSeries, s
     (CurveSeries::from_report(name, &rep), row)
 }
 
+/// The report's `degradation` section (null without `--degrade`).
+fn degradation_settings(args: &EvalArgs, removed_fractions: &[f64]) -> serde_json::Value {
+    let Some(d) = args.degrade else {
+        return serde_json::Value::Null;
+    };
+    json!({
+        "degradation": d.to_string(),
+        "applied_to": "each source; errors on the clean target through the source's vertex map",
+        "seeded_by": "the pair's name (eval::degrade)",
+        "mean_removed_area_fraction": mean(removed_fractions),
+        "near_cut_radius_sqrt_area": args.near_cut,
+    })
+}
+
 /// The report's `partial` section (null without `--partial`).
 fn partial_settings(args: &EvalArgs, removed_fractions: &[f64]) -> serde_json::Value {
     let Some(f) = args.partial else {
@@ -700,15 +743,20 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     bar.finish_and_clear();
     let (series, out): (Vec<_>, Vec<_>) = variants
         .iter()
-        .map(|v| summary(v, &geodesic_method, args.partial.is_some()))
+        .map(|v| summary(v, &geodesic_method, SourceChange::of(&args).is_some()))
         .unzip();
     if let Some(p) = &args.plot {
-        let title = match args.partial {
-            Some(f) => format!(
+        let title = match SourceChange::of(&args) {
+            Some(SourceChange::Partial(f)) => format!(
                 "{} ({} pairs, partial sources: {:.0}% of the area removed)",
                 args.pairs.display(),
                 pairs.len(),
                 100.0 * f
+            ),
+            Some(SourceChange::Degrade(d)) => format!(
+                "{} ({} pairs, sources degraded: {d})",
+                args.pairs.display(),
+                pairs.len()
             ),
             None => format!("{} ({} pairs)", args.pairs.display(), pairs.len()),
         };
@@ -729,6 +777,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "threads": rayon::current_num_threads(),
             "select_margin": args.select_margin.unwrap_or(heatcorr::correspond::SELECT_MARGIN),
             "partial": partial_settings(&args, &removed_fractions),
+            "degradation": degradation_settings(&args, &removed_fractions),
             "results": out,
         }))
         .unwrap()

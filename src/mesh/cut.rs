@@ -3,12 +3,13 @@
 //!
 //! - `cut_geodesic_ball`: remove the faces nearest (along edges, Dijkstra) to a seed vertex until a given
 //!   fraction of the area is gone: a missing limb or a hole, the usual model of partiality.
+//! - `cut_disks`: several such balls, each a share of the area: holes.
 //! - `cut_plane`: keep the faces whose centroid lies on the positive side of a plane.
 //!
-//! Both end with the same clean-up, so that the result is a valid mesh for the pipeline: only the
+//! All end with the same clean-up, so that the result is a valid mesh for the pipeline: only the
 //! largest edge-connected piece is kept, and a vertex where the kept faces meet in more than one fan
 //! (a "bow-tie", which would make the pipeline choose the robust Laplacian) keeps only its largest fan.
-//! Both can only remove more area; `Cut::removed_area_fraction` is the fraction actually removed.
+//! It can only remove more area; `Cut::removed_area_fraction` is the fraction actually removed.
 //! Every vertex of the result is an original vertex at the same position; unreferenced vertices are
 //! dropped.
 
@@ -349,6 +350,54 @@ pub fn cut_geodesic_ball(mesh: &TriMesh, seed: usize, fraction: f64) -> Result<C
         }
         keep[f] = false;
         removed += area[f];
+    }
+    finish(mesh, &area, keep)
+}
+
+/// Remove a disk around each of `seeds` (edge distance, Dijkstra from that seed alone), each covering
+/// `fraction / seeds.len()` of the area in faces not already removed by an earlier disk: holes, when
+/// the seeds lie apart and inside the surface. Then the clean-up of the module docs (a disk that
+/// severs a piece takes it along, so the removed area can exceed `fraction`).
+pub fn cut_disks(mesh: &TriMesh, seeds: &[usize], fraction: f64) -> Result<Cut, CutError> {
+    validate(mesh)?;
+    let n = mesh.positions.len();
+    if let Some(&seed) = seeds.iter().find(|&&s| s >= n) {
+        return Err(CutError::SeedOutOfRange { seed, len: n });
+    }
+    if !(0.0..1.0).contains(&fraction) {
+        return Err(CutError::BadFraction(fraction));
+    }
+    let area: Vec<f64> = mesh
+        .faces
+        .iter()
+        .map(|f| face_area(&mesh.positions, f))
+        .collect();
+    let total: f64 = area.iter().sum();
+    if !(total > 0.0) {
+        return Err(CutError::InvalidMesh("zero total area".into()));
+    }
+    let mut keep = vec![true; mesh.faces.len()];
+    let per_disk = fraction * total / seeds.len().max(1) as f64;
+    for &seed in seeds {
+        if !mesh.faces.iter().any(|f| f.contains(&(seed as u32))) {
+            return Err(CutError::IsolatedSeed(seed));
+        }
+        let d = edge_distances_from(mesh, &[seed as u32])?;
+        let key: Vec<f64> = mesh
+            .faces
+            .iter()
+            .map(|f| f.iter().map(|&v| d[v as usize]).sum::<f64>() / 3.0)
+            .collect();
+        let mut order: Vec<usize> = (0..mesh.faces.len()).filter(|&f| keep[f]).collect();
+        order.sort_by(|&a, &b| key[a].total_cmp(&key[b]).then(a.cmp(&b)));
+        let mut removed = 0.0;
+        for f in order {
+            if removed >= per_disk || !key[f].is_finite() {
+                break;
+            }
+            keep[f] = false;
+            removed += area[f];
+        }
     }
     finish(mesh, &area, keep)
 }
