@@ -742,12 +742,8 @@ fn a_part_preprocessed_at_the_wholes_area_keeps_the_wholes_descriptors() {
     assert!(same_unit * 100 <= far, "{same_unit} of {far}");
 }
 
-/// `eval` and `match --json` name the weights behind their figures: the SHA-256 that the model's
-/// card gives for its weights file.
-#[test]
-fn eval_and_match_reports_name_the_weights_they_ran() {
-    let tmp = crate::common::TempDir::new("eval-digest");
-    let dir = tmp.path();
+/// A lumpy sphere `a.off`, a bent copy `b.off` and `pairs.txt` naming them, in `dir`; the sphere.
+fn lumpy_pair_in(dir: &std::path::Path) -> TriMesh {
     let a = crate::common::lumpy(3, 0.0);
     std::fs::write(dir.join("a.off"), io::write_mesh(&a, Format::Off)).unwrap();
     std::fs::write(
@@ -756,6 +752,16 @@ fn eval_and_match_reports_name_the_weights_they_ran() {
     )
     .unwrap();
     std::fs::write(dir.join("pairs.txt"), "a.off b.off\n").unwrap();
+    a
+}
+
+/// `eval` and `match --json` name the weights behind their figures: the SHA-256 that the model's
+/// card gives for its weights file.
+#[test]
+fn eval_and_match_reports_name_the_weights_they_ran() {
+    let tmp = crate::common::TempDir::new("eval-digest");
+    let dir = tmp.path();
+    let a = lumpy_pair_in(dir);
     let models = crate::common::shipped_models();
     let card: serde_json::Value =
         serde_json::from_slice(&std::fs::read(models.join("default/card.json")).unwrap()).unwrap();
@@ -795,14 +801,7 @@ fn eval_and_match_reports_name_the_weights_they_ran() {
 fn eval_degrades_sources_and_scores_them_on_the_clean_target() {
     let tmp = crate::common::TempDir::new("eval-degrade");
     let dir = tmp.path();
-    let a = crate::common::lumpy(3, 0.0);
-    std::fs::write(dir.join("a.off"), io::write_mesh(&a, Format::Off)).unwrap();
-    std::fs::write(
-        dir.join("b.off"),
-        io::write_mesh(&generate::bend(&a, 0.2), Format::Off),
-    )
-    .unwrap();
-    std::fs::write(dir.join("pairs.txt"), "a.off b.off\n").unwrap();
+    let a = lumpy_pair_in(dir);
     let models = crate::common::shipped_models();
     let run_on = |pairs: &str, extra: &[&str]| -> serde_json::Value {
         let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))

@@ -314,44 +314,7 @@ fn finish(mesh: &TriMesh, area: &[f64], mut keep: Vec<bool>) -> Result<Cut, CutE
 /// removed area reaches `fraction` of the total, then the clean-up of the module docs runs.
 /// `fraction = 0` removes nothing (the result is the mesh without unreferenced vertices).
 pub fn cut_geodesic_ball(mesh: &TriMesh, seed: usize, fraction: f64) -> Result<Cut, CutError> {
-    validate(mesh)?;
-    let n = mesh.positions.len();
-    if seed >= n {
-        return Err(CutError::SeedOutOfRange { seed, len: n });
-    }
-    if !(0.0..1.0).contains(&fraction) {
-        return Err(CutError::BadFraction(fraction));
-    }
-    if !mesh.faces.iter().any(|f| f.contains(&(seed as u32))) {
-        return Err(CutError::IsolatedSeed(seed));
-    }
-    let d = edge_distances_from(mesh, &[seed as u32])?;
-    let area: Vec<f64> = mesh
-        .faces
-        .iter()
-        .map(|f| face_area(&mesh.positions, f))
-        .collect();
-    let total: f64 = area.iter().sum();
-    if !(total > 0.0) {
-        return Err(CutError::InvalidMesh("zero total area".into()));
-    }
-    let key: Vec<f64> = mesh
-        .faces
-        .iter()
-        .map(|f| f.iter().map(|&v| d[v as usize]).sum::<f64>() / 3.0)
-        .collect();
-    let mut order: Vec<usize> = (0..mesh.faces.len()).collect();
-    order.sort_by(|&a, &b| key[a].total_cmp(&key[b]).then(a.cmp(&b)));
-    let mut keep = vec![true; mesh.faces.len()];
-    let mut removed = 0.0;
-    for &f in &order {
-        if removed >= fraction * total || !key[f].is_finite() {
-            break;
-        }
-        keep[f] = false;
-        removed += area[f];
-    }
-    finish(mesh, &area, keep)
+    cut_disks(mesh, &[seed], fraction)
 }
 
 /// Remove a disk around each of `seeds` (edge distance, Dijkstra from that seed alone), each covering
