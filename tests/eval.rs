@@ -761,7 +761,7 @@ fn lumpy_pair_in(dir: &std::path::Path) -> TriMesh {
 fn eval_and_match_reports_name_the_weights_they_ran() {
     let tmp = crate::common::TempDir::new("eval-digest");
     let dir = tmp.path();
-    let a = lumpy_pair_in(dir);
+    lumpy_pair_in(dir);
     let models = crate::common::shipped_models();
     let card: serde_json::Value =
         serde_json::from_slice(&std::fs::read(models.join("default/card.json")).unwrap()).unwrap();
