@@ -726,15 +726,24 @@ fn stored(app: &AppState, who: &Principal, id: &str) -> Result<Value, Problem> {
     if !valid_id(id) || !owner(app, id)?.is_some_and(|t| who.sees(&t)) {
         return Err(Problem::not_found("correspondence", id));
     }
-    let stored = app
-        .blobs
-        .get(&keys::correspondence(id))
-        .map_err(|e| Problem::from_blob("reading the result", &e))?;
-    if let Some(bytes) = stored {
+    let read = || {
+        app.blobs
+            .get(&keys::correspondence(id))
+            .map_err(|e| Problem::from_blob("reading the result", &e))
+    };
+    if let Some(bytes) = read()? {
         return serde_json::from_slice(&bytes).map_err(Problem::from_error);
     }
     match app.store.get_job(id).map_err(Problem::from_error)? {
-        Some(j) if j.kind == KIND => Ok(json!({"id": j.id, "status": j.status, "error": j.error})),
+        Some(j) if j.kind == KIND => {
+            // a job that ended between the two reads stored its result before it ended
+            if j.status == "succeeded" {
+                if let Some(bytes) = read()? {
+                    return serde_json::from_slice(&bytes).map_err(Problem::from_error);
+                }
+            }
+            Ok(json!({"id": j.id, "status": j.status, "error": j.error}))
+        }
         _ => Err(Problem::not_found("correspondence", id)),
     }
 }
