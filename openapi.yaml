@@ -97,8 +97,13 @@ components:
       properties:
         kind:
           type: string
-          enum: [boundary-edges, non-manifold-edges, non-manifold-vertices, connected-components, inconsistent-orientation]
+          enum: [boundary-edges, boundary-loops, genus, non-manifold-edges, non-manifold-vertices, connected-components, inconsistent-orientation]
+          description: >-
+            boundary-loops: closed chains of boundary edges, each a hole (or a scan's open border); genus: the
+            handles of a connected, edge-manifold surface (a body is 0; surfaces glued where they touched add one
+            each)
         count: {type: integer}
+        genus: {type: integer}
     Mesh:
       type: object
       required: [id, status, vertices, faces, warnings]

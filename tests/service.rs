@@ -4121,3 +4121,37 @@ fn the_suite_passes_on_postgresql_and_an_object_store() {
         Err(output) => panic!("the suite on PostgreSQL and S3 failed:\n{output}"),
     }
 }
+
+/// A mesh record reports holes and handles in its warnings: a sphere with three holes has three
+/// boundary loops, a torus genus 1, a closed sphere neither.
+#[test]
+fn mesh_records_report_boundary_loops_and_genus() {
+    let (data, models) = (temp_dir("topology-data"), temp_dir("topology-models"));
+    let srv = TestServer::start(settings(&data, &models));
+    let c = client();
+    let sphere = heatcorr::mesh::generate::icosphere(3);
+    let holed = heatcorr::eval::degrade::degrade(
+        &sphere,
+        heatcorr::eval::degrade::Degradation::Holes(6.0),
+        "topology",
+    )
+    .unwrap()
+    .mesh;
+    let torus = heatcorr::mesh::generate::torus(1.0, 0.35, 32, 16);
+    let warnings = |m: &heatcorr::mesh::TriMesh| {
+        let id = upload_new(&c, &srv, off_text(m));
+        let m = wait_mesh(&c, &srv, &id);
+        check_schema("Mesh", &m);
+        m["warnings"].clone()
+    };
+    let w = warnings(&holed);
+    assert!(
+        w.as_array()
+            .unwrap()
+            .contains(&json!({"kind": "boundary-loops", "count": 3})),
+        "{w}"
+    );
+    assert_eq!(warnings(&torus), json!([{"kind": "genus", "genus": 1}]));
+    assert_eq!(warnings(&sphere), json!([]));
+    srv.stop();
+}

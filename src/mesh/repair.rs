@@ -19,11 +19,30 @@ use std::collections::{HashMap, HashSet};
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "kebab-case")]
 pub enum Warning {
-    BoundaryEdges { count: usize },
-    NonManifoldEdges { count: usize },
-    NonManifoldVertices { count: usize },
-    ConnectedComponents { count: usize },
-    InconsistentOrientation { count: usize },
+    BoundaryEdges {
+        count: usize,
+    },
+    /// Closed chains of boundary edges: each a hole (or an open border, as at a scan's edge).
+    BoundaryLoops {
+        count: usize,
+    },
+    /// Handles of a connected, edge-manifold surface, from its Euler characteristic (2 - 2g - b):
+    /// a body is 0; surfaces glued where they touched (an arm to a hip) add one each.
+    Genus {
+        genus: usize,
+    },
+    NonManifoldEdges {
+        count: usize,
+    },
+    NonManifoldVertices {
+        count: usize,
+    },
+    ConnectedComponents {
+        count: usize,
+    },
+    InconsistentOrientation {
+        count: usize,
+    },
 }
 
 /// The similarity that maps the repaired mesh onto its unit-area normalised copy:
@@ -371,7 +390,9 @@ impl UnionFind {
 /// - inconsistent orientation: edges with two faces that traverse them in the same direction;
 /// - non-manifold vertices: the link (the opposite edges of the faces around the vertex) is not a
 ///   single cycle (disk) or a single path (half-disk);
-/// - more than one connected component (faces connected through shared vertices).
+/// - more than one connected component (faces connected through shared vertices);
+/// - with boundary edges, the number of boundary loops (holes);
+/// - a genus above 0 of a connected, edge-manifold, consistently oriented surface.
 pub fn topology_warnings(mesh: &TriMesh) -> Vec<Warning> {
     let n = mesh.positions.len();
     // edges as (min, max, forward) sorted, then counted in runs
@@ -465,9 +486,22 @@ pub fn topology_warnings(mesh: &TriMesh) -> Vec<Warning> {
         .collect();
     roots.sort_unstable();
     roots.dedup();
+    let loops = boundary_loops(&edges, n);
     let mut w = Vec::new();
     if boundary > 0 {
         w.push(Warning::BoundaryEdges { count: boundary });
+        w.push(Warning::BoundaryLoops { count: loops });
+    }
+    if nonmanifold == 0 && inconsistent == 0 && roots.len() == 1 {
+        // chi = V - E + F over the vertices in use; chi = 2 - 2g - b for a connected surface
+        let used = (0..n).filter(|&v| start[v + 1] > start[v]).count();
+        let chi = used as i64 - distinct_edges(&edges) as i64 + mesh.faces.len() as i64;
+        let twice_genus = 2 - loops as i64 - chi;
+        if twice_genus >= 2 {
+            w.push(Warning::Genus {
+                genus: (twice_genus / 2) as usize,
+            });
+        }
     }
     if nonmanifold > 0 {
         w.push(Warning::NonManifoldEdges { count: nonmanifold });
@@ -486,6 +520,43 @@ pub fn topology_warnings(mesh: &TriMesh) -> Vec<Warning> {
         });
     }
     w
+}
+
+/// The number of distinct edges in `edges` (sorted `(min, max, forward)` triples).
+fn distinct_edges(edges: &[(u32, u32, bool)]) -> usize {
+    edges
+        .iter()
+        .enumerate()
+        .filter(|&(i, e)| i == 0 || (edges[i - 1].0, edges[i - 1].1) != (e.0, e.1))
+        .count()
+}
+
+/// The connected chains of boundary edges (edges of one face) among the sorted `edges` of a mesh of
+/// `n` vertices.
+fn boundary_loops(edges: &[(u32, u32, bool)], n: usize) -> usize {
+    let mut uf = UnionFind::new(n);
+    let mut on_boundary = vec![false; n];
+    let mut s = 0;
+    while s < edges.len() {
+        let mut e = s;
+        while e < edges.len() && (edges[e].0, edges[e].1) == (edges[s].0, edges[s].1) {
+            e += 1;
+        }
+        if e - s == 1 {
+            let (a, b) = (edges[s].0, edges[s].1);
+            uf.union(a, b);
+            on_boundary[a as usize] = true;
+            on_boundary[b as usize] = true;
+        }
+        s = e;
+    }
+    let mut roots: Vec<u32> = (0..n as u32)
+        .filter(|&v| on_boundary[v as usize])
+        .map(|v| uf.find(v))
+        .collect();
+    roots.sort_unstable();
+    roots.dedup();
+    roots.len()
 }
 
 /// Centre at the area-weighted centroid c = sum_f A_f g_f / sum_f A_f (g_f the centroid of triangle
@@ -544,6 +615,40 @@ pub fn normalise_by_area(
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn holes_are_counted_as_boundary_loops_and_handles_as_genus() {
+        use crate::mesh::generate;
+        let kinds = |m: &TriMesh| topology_warnings(m);
+        assert!(kinds(&generate::icosphere(3)).is_empty());
+        assert_eq!(
+            kinds(&generate::torus(1.0, 0.3, 24, 12)),
+            vec![Warning::Genus { genus: 1 }]
+        );
+        let w = kinds(&generate::unit_square_grid(6));
+        assert!(w.contains(&Warning::BoundaryLoops { count: 1 }), "{w:?}");
+        assert!(
+            !w.iter().any(|x| matches!(x, Warning::Genus { .. })),
+            "{w:?}"
+        );
+        // three disks around the points nearest the three axes (90 degrees apart)
+        let sphere = generate::icosphere(3);
+        let towards = |axis: usize| {
+            (0..sphere.n_vertices())
+                .max_by(|&a, &b| sphere.positions[a][axis].total_cmp(&sphere.positions[b][axis]))
+                .unwrap()
+        };
+        let seeds = [towards(0), towards(1), towards(2)];
+        let holed = crate::mesh::cut::cut_disks(&sphere, &seeds, 0.06)
+            .unwrap()
+            .mesh;
+        let w = kinds(&holed);
+        assert!(w.contains(&Warning::BoundaryLoops { count: 3 }), "{w:?}");
+        assert!(
+            !w.iter().any(|x| matches!(x, Warning::Genus { .. })),
+            "{w:?}"
+        );
+    }
+
     use super::*;
     use crate::mesh::generate;
 
@@ -703,7 +808,13 @@ mod tests {
         assert_eq!(r.removed_degenerate_faces, 1);
         assert_eq!(r.mesh.n_vertices(), 3);
         assert_eq!(r.input_to_repaired, vec![0, 1, 1, 2]);
-        assert_eq!(r.warnings, vec![Warning::BoundaryEdges { count: 3 }]);
+        assert_eq!(
+            r.warnings,
+            vec![
+                Warning::BoundaryEdges { count: 3 },
+                Warning::BoundaryLoops { count: 1 }
+            ]
+        );
     }
 
     #[test]
@@ -773,6 +884,7 @@ mod tests {
             w,
             vec![
                 Warning::BoundaryEdges { count: 6 },
+                Warning::BoundaryLoops { count: 1 },
                 Warning::NonManifoldVertices { count: 1 }
             ]
         );
