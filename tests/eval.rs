@@ -755,6 +755,24 @@ fn lumpy_pair_in(dir: &std::path::Path) -> TriMesh {
     a
 }
 
+/// `heatcorr ARGS --models-dir <the shipped models>` run in `dir`, which must succeed: its JSON.
+fn heatcorr_json(dir: &std::path::Path, args: &[&str]) -> serde_json::Value {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
+        .args(args)
+        .arg("--models-dir")
+        .arg(crate::common::shipped_models())
+        .current_dir(dir)
+        .env_remove("HEATCORR_MODEL")
+        .output()
+        .unwrap();
+    assert!(
+        o.status.success(),
+        "{args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    serde_json::from_slice(&o.stdout).unwrap()
+}
+
 /// `eval` and `match --json` name the weights behind their figures: the SHA-256 that the model's
 /// card gives for its weights file.
 #[test]
@@ -767,18 +785,7 @@ fn eval_and_match_reports_name_the_weights_they_ran() {
         serde_json::from_slice(&std::fs::read(models.join("default/card.json")).unwrap()).unwrap();
     let want = card["weights_sha256"].as_str().unwrap().to_string();
     assert_eq!(want.len(), 64);
-    let run = |args: &[&str]| -> serde_json::Value {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
-            .args(args)
-            .arg("--models-dir")
-            .arg(&models)
-            .current_dir(dir)
-            .env_remove("HEATCORR_MODEL")
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        serde_json::from_slice(&o.stdout).unwrap()
-    };
+    let run = |args: &[&str]| heatcorr_json(dir, args);
     let e = run(&[
         "eval",
         "--pairs",
@@ -802,24 +809,12 @@ fn eval_degrades_sources_and_scores_them_on_the_clean_target() {
     let tmp = crate::common::TempDir::new("eval-degrade");
     let dir = tmp.path();
     let a = lumpy_pair_in(dir);
-    let models = crate::common::shipped_models();
-    let run_on = |pairs: &str, extra: &[&str]| -> serde_json::Value {
-        let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
-            .args(["eval", "--pairs", pairs, "--method", "network"])
-            .args(["--sample", "200"])
-            .args(extra)
-            .arg("--models-dir")
-            .arg(&models)
-            .current_dir(dir)
-            .env_remove("HEATCORR_MODEL")
-            .output()
-            .unwrap();
-        assert!(
-            o.status.success(),
-            "{extra:?}: {}",
-            String::from_utf8_lossy(&o.stderr)
-        );
-        serde_json::from_slice(&o.stdout).unwrap()
+    let run_on = |pairs: &str, extra: &[&str]| {
+        let mut args = vec![
+            "eval", "--pairs", pairs, "--method", "network", "--sample", "200",
+        ];
+        args.extend_from_slice(extra);
+        heatcorr_json(dir, &args)
     };
     let run = |extra: &[&str]| run_on("pairs.txt", extra);
     let error = |v: &serde_json::Value| v["results"][0]["mean_error_x100"].as_f64().unwrap();
