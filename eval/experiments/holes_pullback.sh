@@ -13,6 +13,8 @@
 # Rule: the pullback is the better path for holed sources if its ZoomOut mean error is at least 5 %
 # below forward's on these 10 pairs; then, and only then, the 40 test pairs (registrations
 # 080-099) are run once with both arms, to report. Nothing else is chosen here.
+# Outcome (2026-12-25 07:36 UTC): validation ZoomOut 3.63 -> 3.13 (13.8 % lower: the rule holds);
+# test (run once) network / ZoomOut: forward 7.20 / 2.64, pullback 4.67 / 2.19 (clean 2.09 / 0.87).
 # Usage: eval/experiments/holes_pullback.sh OUT_DIR validation|test   (release build)
 set -euo pipefail
 out=${1:?output directory}; split=${2:?validation or test}
