@@ -205,8 +205,8 @@ mod tests {
     fn store_timestamps_read_as_epoch_milliseconds() {
         assert_eq!(super::epoch_ms("1970-01-01T00:00:00.000Z"), Some(0));
         assert_eq!(
-            super::epoch_ms("2026-12-25T06:30:01.250Z"),
-            Some(1_798_180_201_250)
+            super::epoch_ms("2001-09-09T01:46:40.250Z"),
+            Some(1_000_000_000_250)
         );
         assert_eq!(
             super::epoch_ms("2000-03-01T00:00:00.001Z"),
