@@ -196,37 +196,32 @@ pub fn is_storage_full_message(msg: &str) -> bool {
         || m.contains("storage full")
 }
 
-/// Whether `e` or one of its sources is a full file system (io) or a full database (SQLite
-/// `SQLITE_FULL`).
+/// `e` and the errors it wraps, outermost first.
+fn causes<'a>(
+    e: &'a (dyn std::error::Error + 'static),
+) -> impl Iterator<Item = &'a (dyn std::error::Error + 'static)> {
+    std::iter::successors(Some(e), |x| x.source())
+}
+
 /// Whether `e` (or an error it wraps) is the database being out of reach
 /// ([`crate::service::store::StoreError::is_unreachable`]).
 fn database_unreachable(e: &(dyn std::error::Error + 'static)) -> bool {
-    let mut cur: Option<&(dyn std::error::Error + 'static)> = Some(e);
-    while let Some(x) = cur {
-        if let Some(s) = x.downcast_ref::<crate::service::store::StoreError>() {
-            return s.is_unreachable();
-        }
-        cur = x.source();
-    }
-    false
+    causes(e)
+        .find_map(|x| x.downcast_ref::<crate::service::store::StoreError>())
+        .is_some_and(|s| s.is_unreachable())
 }
 
+/// Whether `e` or one of its sources is a full file system (io) or a full database (SQLite
+/// `SQLITE_FULL`).
 pub fn is_storage_full(e: &(dyn std::error::Error + 'static)) -> bool {
-    let mut cur: Option<&(dyn std::error::Error + 'static)> = Some(e);
-    while let Some(x) = cur {
-        if let Some(io) = x.downcast_ref::<std::io::Error>() {
-            if is_storage_full_io(io) {
-                return true;
-            }
-        }
-        if let Some(rusqlite::Error::SqliteFailure(f, _)) = x.downcast_ref::<rusqlite::Error>() {
-            if f.code == rusqlite::ErrorCode::DiskFull {
-                return true;
-            }
-        }
-        cur = x.source();
-    }
-    is_storage_full_message(&e.to_string())
+    causes(e).any(|x| {
+        x.downcast_ref::<std::io::Error>()
+            .is_some_and(is_storage_full_io)
+            || matches!(
+                x.downcast_ref::<rusqlite::Error>(),
+                Some(rusqlite::Error::SqliteFailure(f, _)) if f.code == rusqlite::ErrorCode::DiskFull
+            )
+    }) || is_storage_full_message(&e.to_string())
 }
 
 /// The longest `detail`: a detail that echoes a client's input (a megabyte-long id, say) is cut, so

@@ -39,13 +39,10 @@ pub enum StoreError {
 
 /// `e` and its causes, for a message (the client's own says "db error" and no more).
 pub fn with_causes(e: &dyn std::error::Error) -> String {
-    let mut out = e.to_string();
-    let mut cause = e.source();
-    while let Some(c) = cause {
-        out = format!("{out}: {c}");
-        cause = c.source();
-    }
-    out
+    std::iter::successors(Some(e), |x| x.source())
+        .map(|x| x.to_string())
+        .collect::<Vec<_>>()
+        .join(": ")
 }
 
 impl StoreError {

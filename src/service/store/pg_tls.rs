@@ -97,7 +97,7 @@ pub fn verified(root_cert: Option<&Path>) -> Result<Tls, String> {
         }
     }
     if roots.is_empty() {
-        return Err("TLS to the database: no trusted roots (give sslrootcert=PATH)".into());
+        return Err("no trusted roots (give sslrootcert=PATH)".into());
     }
     let provider = Arc::new(rustls::crypto::aws_lc_rs::default_provider());
     let config = rustls::ClientConfig::builder_with_provider(provider)
