@@ -1560,9 +1560,10 @@ fn train_flow() -> Flow {
     // shared store
     let row = records_of(&data).get_job(&jid).unwrap().unwrap();
     assert!(row.checkpoint.is_some(), "the job wrote a checkpoint");
+    let blobs = blobs_of(&data);
     let kept = || {
         data.join("checkpoints").join(&jid).exists()
-            || !blobs_of(&data)
+            || !blobs
                 .list(&format!("checkpoints/{jid}"))
                 .unwrap()
                 .is_empty()

@@ -404,15 +404,17 @@ pub fn topology_warnings(mesh: &TriMesh) -> Vec<Warning> {
         }
     }
     edges.sort_unstable();
-    let (mut boundary, mut nonmanifold, mut inconsistent) = (0, 0, 0);
+    let (mut nonmanifold, mut inconsistent, mut distinct) = (0, 0, 0);
+    let mut boundary_edges: Vec<(u32, u32)> = Vec::new();
     let mut s = 0;
     while s < edges.len() {
         let mut e = s;
         while e < edges.len() && edges[e].0 == edges[s].0 && edges[e].1 == edges[s].1 {
             e += 1;
         }
+        distinct += 1;
         match e - s {
-            1 => boundary += 1,
+            1 => boundary_edges.push((edges[s].0, edges[s].1)),
             2 => {
                 if edges[s].2 == edges[s + 1].2 {
                     inconsistent += 1
@@ -486,16 +488,18 @@ pub fn topology_warnings(mesh: &TriMesh) -> Vec<Warning> {
         .collect();
     roots.sort_unstable();
     roots.dedup();
-    let loops = boundary_loops(&edges, n);
+    let loops = boundary_loops(&boundary_edges, n);
     let mut w = Vec::new();
-    if boundary > 0 {
-        w.push(Warning::BoundaryEdges { count: boundary });
+    if !boundary_edges.is_empty() {
+        w.push(Warning::BoundaryEdges {
+            count: boundary_edges.len(),
+        });
         w.push(Warning::BoundaryLoops { count: loops });
     }
     if nonmanifold == 0 && inconsistent == 0 && roots.len() == 1 {
         // chi = V - E + F over the vertices in use; chi = 2 - 2g - b for a connected surface
         let used = (0..n).filter(|&v| start[v + 1] > start[v]).count();
-        let chi = used as i64 - distinct_edges(&edges) as i64 + mesh.faces.len() as i64;
+        let chi = used as i64 - distinct as i64 + mesh.faces.len() as i64;
         let twice_genus = 2 - loops as i64 - chi;
         if twice_genus >= 2 {
             w.push(Warning::Genus {
@@ -522,38 +526,13 @@ pub fn topology_warnings(mesh: &TriMesh) -> Vec<Warning> {
     w
 }
 
-/// The number of distinct edges in `edges` (sorted `(min, max, forward)` triples).
-fn distinct_edges(edges: &[(u32, u32, bool)]) -> usize {
-    edges
-        .iter()
-        .enumerate()
-        .filter(|&(i, e)| i == 0 || (edges[i - 1].0, edges[i - 1].1) != (e.0, e.1))
-        .count()
-}
-
-/// The connected chains of boundary edges (edges of one face) among the sorted `edges` of a mesh of
-/// `n` vertices.
-fn boundary_loops(edges: &[(u32, u32, bool)], n: usize) -> usize {
+/// The connected chains among `boundary` edges (edges of one face) of a mesh of `n` vertices.
+fn boundary_loops(boundary: &[(u32, u32)], n: usize) -> usize {
     let mut uf = UnionFind::new(n);
-    let mut on_boundary = vec![false; n];
-    let mut s = 0;
-    while s < edges.len() {
-        let mut e = s;
-        while e < edges.len() && (edges[e].0, edges[e].1) == (edges[s].0, edges[s].1) {
-            e += 1;
-        }
-        if e - s == 1 {
-            let (a, b) = (edges[s].0, edges[s].1);
-            uf.union(a, b);
-            on_boundary[a as usize] = true;
-            on_boundary[b as usize] = true;
-        }
-        s = e;
+    for &(a, b) in boundary {
+        uf.union(a, b);
     }
-    let mut roots: Vec<u32> = (0..n as u32)
-        .filter(|&v| on_boundary[v as usize])
-        .map(|v| uf.find(v))
-        .collect();
+    let mut roots: Vec<u32> = boundary.iter().map(|&(a, _)| uf.find(a)).collect();
     roots.sort_unstable();
     roots.dedup();
     roots.len()
