@@ -16,6 +16,7 @@ mod eval;
 mod faults;
 mod fmnet;
 mod geodesic;
+mod golden;
 mod matching;
 mod mesh_io;
 mod openapi_yaml;
