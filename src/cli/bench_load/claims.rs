@@ -201,17 +201,18 @@ fn busy_claims(
 
 #[cfg(test)]
 mod tests {
+    use std::time::{Duration, UNIX_EPOCH};
+
+    /// The inverse of the store's own timestamps, over instants from the epoch to past 2100 (leap
+    /// years and centuries included), each to the millisecond.
     #[test]
     fn store_timestamps_read_as_epoch_milliseconds() {
-        assert_eq!(super::epoch_ms("1970-01-01T00:00:00.000Z"), Some(0));
-        assert_eq!(
-            super::epoch_ms("2001-09-09T01:46:40.250Z"),
-            Some(1_000_000_000_250)
-        );
-        assert_eq!(
-            super::epoch_ms("2000-03-01T00:00:00.001Z"),
-            Some(951_868_800_001)
-        );
+        let mut ms: i64 = 0;
+        while ms < 4_200_000_000_000 {
+            let t = heatcorr::service::store::rfc3339(UNIX_EPOCH + Duration::from_millis(ms as u64));
+            assert_eq!(super::epoch_ms(&t), Some(ms), "{t}");
+            ms += ms / 10 + 3_600_001;
+        }
         assert_eq!(super::epoch_ms("not a time"), None);
     }
 }
