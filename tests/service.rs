@@ -6,7 +6,7 @@
 use heatcorr::mesh::io::Format;
 use heatcorr::service::engine::{self, Capability};
 use heatcorr::service::queue::{JobContext, JobRunner, Outcome, Progress};
-use heatcorr::service::store::MeshRow;
+use heatcorr::service::store::{JobStatus, MeshRow, MeshStatus};
 use heatcorr::service::{Server, Settings};
 use reqwest::blocking::{Client, Response};
 use serde_json::{json, Value};
@@ -1053,7 +1053,7 @@ fn ready_mesh_row(srv: &TestServer, id: &str) {
         id: id.into(),
         content_hash: "0".repeat(64),
         params: json!({}),
-        status: "preprocessing".into(),
+        status: MeshStatus::Preprocessing,
         format: Some("off".into()),
         vertices: 42,
         faces: 80,
@@ -1408,7 +1408,8 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
         let store = records_of(&data);
         let j = store.get_job(&running_id).unwrap().unwrap();
         assert_eq!(
-            j.status, "queued",
+            j.status,
+            JobStatus::Queued,
             "shutdown checkpoints a running job back into the queue"
         );
         assert!(j.checkpoint.is_some());
@@ -1418,7 +1419,7 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
                 .unwrap()
                 .unwrap()
                 .status,
-            "queued"
+            JobStatus::Queued
         );
         j.iteration
     };
@@ -2155,7 +2156,7 @@ fn ready_mesh_row_with(srv: &TestServer, id: &str, params: Value) {
     row.params = params;
     // rewrite the row through the store's own API: delete and insert it again as ready
     assert!(store.delete_mesh(id).unwrap());
-    row.status = "preprocessing".into();
+    row.status = MeshStatus::Preprocessing;
     store.insert_mesh_if_absent(&row).unwrap();
     store.finish_mesh(id, Ok((json!([]), json!({})))).unwrap();
 }

@@ -4,8 +4,8 @@
 //! is tested with several connections at once.
 
 use heatcorr::service::store::{
-    self, now_rfc3339, DeleteModel, Enqueued, Lease, MeshRow, MetaStore, ModelRow, NewJob,
-    Recovery, SqliteStore, Store,
+    self, now_rfc3339, DeleteModel, Enqueued, JobStatus, Lease, MeshRow, MeshStatus, MetaStore,
+    ModelRow, NewJob, ProgressUpdate, Recovery, SqliteStore, Store,
 };
 use serde_json::json;
 use std::sync::Arc;
@@ -50,7 +50,7 @@ fn mesh(id: &str, created_at: &str) -> MeshRow {
         id: id.into(),
         content_hash: format!("hash-{id}"),
         params: json!({"k": 30}),
-        status: "preprocessing".into(),
+        status: MeshStatus::Preprocessing,
         format: Some("off".into()),
         vertices: 642,
         faces: 1280,
@@ -162,7 +162,12 @@ fn meshes_and_correspondences_behave_alike() {
         assert!(s.finish_mesh("b", Err("bad mesh".into())).unwrap());
         assert!(s.retry_mesh("b").unwrap());
         assert!(!s.retry_mesh("b").unwrap(), "{}", b.name);
-        assert_eq!(s.meshes_with_status("preprocessing").unwrap().len(), 1);
+        assert_eq!(
+            s.meshes_with_status(MeshStatus::Preprocessing)
+                .unwrap()
+                .len(),
+            1
+        );
         s.insert_correspondence("c1", "t1").unwrap();
         s.insert_correspondence("c1", "t2").unwrap();
         assert_eq!(s.correspondence_owner("c1").unwrap().as_deref(), Some("t2"));
@@ -216,7 +221,7 @@ fn claim_is_exclusive_across_connections() {
             b.name
         );
         assert_eq!(claimed.len(), 40, "{}", b.name);
-        assert_eq!(s.count_jobs("running").unwrap(), 40);
+        assert_eq!(s.count_jobs(JobStatus::Running).unwrap(), 40);
         assert!(s.claim_job(&["other"], "test", LEASE).unwrap().is_none());
     }
 }
@@ -256,7 +261,7 @@ fn the_queue_limit_and_model_names_hold_across_connections() {
             .filter(|r| matches!(r, Enqueued::Queued(_)))
             .count();
         assert_eq!(queued, 5, "{}: {results:?}", b.name);
-        assert_eq!((b.open)().count_jobs("queued").unwrap(), 5);
+        assert_eq!((b.open)().count_jobs(JobStatus::Queued).unwrap(), 5);
 
         // one model name, claimed by 6 submissions at once: one is accepted
         let names: Vec<Enqueued> = std::thread::scope(|sc| {
@@ -324,18 +329,26 @@ fn queue_limit_cancel_and_recovery() {
         s.update_progress(
             "a",
             a.fence,
-            5,
-            Some(0.1),
-            Some(&json!([[5, 1.5]])),
-            &json!({"points": 1}),
-            Some(10.0),
-            Some(0.5),
-            Some("ckpt/a"),
+            &ProgressUpdate {
+                iteration: 5,
+                t: Some(0.1),
+                loss_history: Some(&json!([[5, 1.5]])),
+                loss_summary: &json!({"points": 1}),
+                iterations_per_second: Some(10.0),
+                eta_seconds: Some(0.5),
+                checkpoint: Some("ckpt/a"),
+            },
         )
         .unwrap();
         // b: cancel requested while running; c: cancelled while queued.
-        assert_eq!(s.request_cancel("b").unwrap().unwrap().status, "running");
-        assert_eq!(s.request_cancel("c").unwrap().unwrap().status, "cancelled");
+        assert_eq!(
+            s.request_cancel("b").unwrap().unwrap().status,
+            JobStatus::Running
+        );
+        assert_eq!(
+            s.request_cancel("c").unwrap().unwrap().status,
+            JobStatus::Cancelled
+        );
         assert!(s.request_cancel("zzz").unwrap().is_none());
         // crash: reopen, after the leases ran out
         drop(s);
@@ -359,22 +372,28 @@ fn queue_limit_cancel_and_recovery() {
         );
         assert_eq!(a.loss_history, json!([[5, 1.5]]));
         assert_eq!(a.t, Some(0.1));
-        assert_eq!(s.get_job("b").unwrap().unwrap().status, "cancelled");
-        assert_eq!(s.get_job("c").unwrap().unwrap().status, "cancelled");
+        assert_eq!(
+            s.get_job("b").unwrap().unwrap().status,
+            JobStatus::Cancelled
+        );
+        assert_eq!(
+            s.get_job("c").unwrap().unwrap().status,
+            JobStatus::Cancelled
+        );
         let a = s.claim_job(&["training"], "test", LEASE).unwrap().unwrap();
         assert_eq!(a.attempts, 2, "{}", b.name);
         assert!(s
             .finish_job(
                 "a",
                 a.fence,
-                "succeeded",
+                JobStatus::Succeeded,
                 Some("m1"),
                 Some(&json!({"ok": 1})),
                 None
             )
             .unwrap());
         assert!(
-            !s.finish_job("a", a.fence, "failed", None, None, Some("x"))
+            !s.finish_job("a", a.fence, JobStatus::Failed, None, None, Some("x"))
                 .unwrap(),
             "{}: terminal stays terminal",
             b.name
@@ -436,13 +455,13 @@ fn leases_hand_a_lost_job_over_and_fence_out_its_old_server() {
         );
         // the old server's writes are refused
         assert_eq!(s.renew_lease("x", 1, LEASE).unwrap(), Lease::Lost);
-        s.update_progress("x", 1, 99, None, None, &json!(null), None, None, None)
-            .unwrap();
+        s.update_progress("x", 1, &progress_at(99)).unwrap();
         assert_eq!(s.get_job("x").unwrap().unwrap().iteration, 0, "{}", b.name);
-        assert!(!s.finish_job("x", 1, "succeeded", None, None, None).unwrap());
+        assert!(!s
+            .finish_job("x", 1, JobStatus::Succeeded, None, None, None)
+            .unwrap());
         assert!(!s.requeue_job("x", 1).unwrap());
-        s.update_progress("x", 2, 7, None, None, &json!(null), None, None, None)
-            .unwrap();
+        s.update_progress("x", 2, &progress_at(7)).unwrap();
         assert_eq!(s.get_job("x").unwrap().unwrap().iteration, 7);
         // a cancel through any server reaches the holder at its next renewal
         s.request_cancel("x").unwrap();
@@ -452,7 +471,9 @@ fn leases_hand_a_lost_job_over_and_fence_out_its_old_server() {
                 cancel_requested: true
             }
         );
-        assert!(s.finish_job("x", 2, "cancelled", None, None, None).unwrap());
+        assert!(s
+            .finish_job("x", 2, JobStatus::Cancelled, None, None, None)
+            .unwrap());
         assert_eq!(s.renew_lease("x", 2, LEASE).unwrap(), Lease::Lost);
         // start-up recovery: SQLite (one server a data directory) takes back every running job;
         // PostgreSQL leaves the jobs that live servers hold
@@ -739,4 +760,17 @@ fn postgres_over_tls_verifies_the_servers_certificate() {
         "it waited {:?}",
         t.elapsed()
     );
+}
+
+/// Progress at `iteration` with nothing else recorded.
+fn progress_at(iteration: i64) -> ProgressUpdate<'static> {
+    ProgressUpdate {
+        iteration,
+        t: None,
+        loss_history: None,
+        loss_summary: &serde_json::Value::Null,
+        iterations_per_second: None,
+        eta_seconds: None,
+        checkpoint: None,
+    }
 }

@@ -5,54 +5,24 @@
 //!   I.   heat flow for time t:      (M + t W) u = delta_s                 (`heat_step`)
 //!   II.  normalised field:          X = -grad u / |grad u| per face        (`normalised_gradient_field`)
 //!   III. Poisson problem:           W phi = G^T A X   (= -div X)           (`poisson_step`)
-//! then phi is shifted so that phi(s) = 0. t = m h^2 with h the mean edge length of the mesh (the
-//! paper's choice m = 1 is the default `time_factor`). M is the barycentric lumped mass, W the
-//! cotangent stiffness, G the per-face gradient.
+//! then phi is shifted so that phi(s) = 0. t = m h^2 with h the mean edge length (m = 1, the
+//! paper's choice, is the default `time_factor`). M is the barycentric lumped mass, W the cotangent
+//! stiffness, G the per-face gradient (so W = G^T diag(A) G and step III is the least-squares fit of
+//! grad phi to X); on intrinsic triangles each face is laid out in the plane from its edge lengths.
 //!
-//! Triangulation: by default all three steps run on the intrinsic Delaunay triangulation of the mesh
-//! (`intrinsic.rs`: the same vertices and the same surface metric, edges flipped on lengths until
-//! every interior edge has cot a + cot b >= 0; Sharp, Soliman & Crane 2019 show the heat method on
-//! it). Why (the defect this fixes): step I has a maximum principle (u > 0, decreasing away from the
-//! source) only when W has non-negative edge weights, i.e. M + t W is an M-matrix. The cotangent
-//! weight of an edge is negative when its opposite angles sum to more than pi, and quadric
-//! simplification leaves many such edges (FAUST tr_reg_000 simplified to 2001 vertices: 972 of
-//! 5997 edges, 36 below -2, the worst -18; the original mesh has fewer, milder ones and is not
-//! affected). With the mesh's cotangent operators u turns negative (down to -6% of its peak on a
-//! simplified square; at ~16% of the vertices on that FAUST mesh), step II normalises those
-//! wrong-signed gradients to unit length, and step III integrates a field reversed over whole
-//! regions: distances collapse (median per source 0.04-0.65 sqrt(area) below Dijkstra, many clamped
-//! to 0) and max |d(a, b) - d(b, a)| reached 1.15 sqrt(area), against 0.04 on the original mesh.
-//! Running only step I on a Delaunay Laplacian removes the collapse (asymmetry 0.03-0.08) but leaves
-//! steps II-III on the slivers, with a bias (median 7% below the original mesh's distances at 2001
-//! vertices); on the intrinsic Delaunay triangulation all three steps give median 0.5-1.8% and
-//! asymmetry 0.016-0.034 at 1001-13998 vertices (tests/geodesic.rs, measured figures there).
-//! A boundary edge cannot be flipped; if one keeps an obtuse opposite angle (negative weight), step
-//! I uses the tufted cover's Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020), where
-//! boundary edges are interior and flipped too; likewise where a non-manifold edge or one between
-//! faces of opposite orientation (not flippable) keeps a negative weight.
-//! `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's plain
-//! operators, for comparison.
+//! Triangulation: by default all three steps run on the intrinsic Delaunay triangulation
+//! (`intrinsic.rs`; Sharp, Soliman & Crane 2019), where every interior cotangent weight is
+//! non-negative, so step I keeps its maximum principle; on the mesh's own operators simplified meshes
+//! give negative weights and collapsed distances (docs/RESULTS.md, "The heat method's
+//! triangulation"). Where a boundary, non-manifold or mis-oriented edge keeps a negative weight,
+//! step I uses the tufted cover's Laplacian (`spectral::robust_laplacian`, Sharp & Crane 2020).
+//! `GeodesicSolver::with_heat_laplacian(.., LaplacianKind::Cotan)` keeps the paper's plain operators.
 //!
-//! Discretisation: the per-face gradient is grad u = sum_i u_i J e_i / (2 A) with e_i the edge
-//! opposite vertex i (counter-clockwise) and J the rotation by 90 degrees in the face (N x . on the
-//! mesh's triangles in R^3; on intrinsic triangles each face is laid out in the plane from its edge
-//! lengths), i.e. a matrix G (dim F x n); the cotangent stiffness is exactly W = G^T diag(A) G, so
-//! the integrated divergence of a face field X is -G^T diag(A) X and step III is the least-squares
-//! fit of grad phi to X (the paper's cotangent divergence formula, in matrix form).
-//!
-//! Regularisation: W is PSD with the constants of each connected component in its kernel. The right-
-//! hand side G^T A X sums to zero over each component (G annihilates constants), so we solve
-//! (W + eps M) phi = G^T A X with eps = 1e-9 * tr(W) / tr(M): SPD, and the added term changes phi by a
-//! relative O(eps / lambda_1) (about 1e-6 on the tests' meshes), removed anyway by the shift.
-//! Both matrices are factorised once (sparse Cholesky, one symbolic analysis for both unless step I is
-//! on the tufted cover) and reused for
-//! all sources; sources are solved as a block of right-hand sides.
-//!
-//! Boundaries (section 3.4 of the paper): the heat step with the natural (Neumann) condition of W bends
-//! the level sets to meet the boundary at right angles; `Boundary::Average` takes the mean of the
-//! Neumann solution and the Dirichlet solution (u = 0 on the boundary, one more factorisation of the
-//! interior block), which the paper recommends. The Poisson step always uses Neumann.
-//! Vertices on a different connected component from the source get distance +infinity.
+//! Solves: (W + eps M) phi = G^T A X with eps = 1e-9 tr(W) / tr(M) makes step III SPD (the shift
+//! removes the change). Both matrices are factorised once and reused for every source, in blocks of
+//! right-hand sides. Boundaries (section 3.4 of the paper): `Boundary::Average` averages the Neumann
+//! and Dirichlet heat steps, as the paper recommends; the Poisson step always uses Neumann. Vertices
+//! on another connected component than the source get +infinity.
 
 use super::intrinsic::{intrinsic_delaunay, IntrinsicTriangulation};
 use super::{GeodesicError, SourceDistances};

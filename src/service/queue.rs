@@ -4,7 +4,7 @@
 //! back in the queue, to resume from their last checkpoint on the next start.
 
 use super::blobs::Blobs;
-use super::store::{JobRow, Lease, Store};
+use super::store::{JobRow, JobStatus, Lease, ProgressUpdate, Store};
 use serde_json::{json, Value};
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -239,10 +239,14 @@ impl Queue {
             match self.store.claim_job(&kinds, &self.owner, self.lease_ms()) {
                 // a job cancelled while its server was gone ends here, unrun
                 Ok(Some(job)) if job.cancel_requested => {
-                    if let Err(e) =
-                        self.store
-                            .finish_job(&job.id, job.fence, "cancelled", None, None, None)
-                    {
+                    if let Err(e) = self.store.finish_job(
+                        &job.id,
+                        job.fence,
+                        JobStatus::Cancelled,
+                        None,
+                        None,
+                        None,
+                    ) {
                         tracing::error!(error = %e, "recording the cancel failed");
                     }
                     self.notify_change();
@@ -298,17 +302,16 @@ impl Queue {
         let last_full = Mutex::new(Instant::now());
         let record_progress = |p: &Progress, h: &[Value], full: bool| {
             let whole = full.then(|| Value::Array(h.to_vec()));
-            if let Err(e) = self.store.update_progress(
-                &job.id,
-                job.fence,
-                p.iteration as i64,
-                p.t,
-                whole.as_ref(),
-                &loss_summary(h),
-                p.iterations_per_second,
-                p.eta_seconds,
-                p.checkpoint.as_deref(),
-            ) {
+            let update = ProgressUpdate {
+                iteration: p.iteration as i64,
+                t: p.t,
+                loss_history: whole.as_ref(),
+                loss_summary: &loss_summary(h),
+                iterations_per_second: p.iterations_per_second,
+                eta_seconds: p.eta_seconds,
+                checkpoint: p.checkpoint.as_deref(),
+            };
+            if let Err(e) = self.store.update_progress(&job.id, job.fence, &update) {
                 tracing::error!(error = %e, "recording progress failed");
             }
         };
@@ -396,7 +399,7 @@ impl Queue {
                 self.store.finish_job(
                     &job.id,
                     job.fence,
-                    "succeeded",
+                    JobStatus::Succeeded,
                     model.as_deref(),
                     result.as_ref(),
                     None,
@@ -405,7 +408,7 @@ impl Queue {
             Ok(Outcome::Stopped) if user_cancelled => {
                 tracing::info!("job cancelled");
                 self.store
-                    .finish_job(&job.id, job.fence, "cancelled", None, None, None)
+                    .finish_job(&job.id, job.fence, JobStatus::Cancelled, None, None, None)
             }
             Ok(Outcome::Stopped) => {
                 let requeued = self.store.requeue_job(&job.id, job.fence);
@@ -419,7 +422,7 @@ impl Queue {
             Err(e) => {
                 tracing::warn!(error = %e, "job failed");
                 self.store
-                    .finish_job(&job.id, job.fence, "failed", None, None, Some(&e))
+                    .finish_job(&job.id, job.fence, JobStatus::Failed, None, None, Some(&e))
             }
         };
         match write {
@@ -588,11 +591,11 @@ mod tests {
             .unwrap()
             .unwrap();
         q.notify_enqueued();
-        let ok = wait_for(&*store, "ok", |j| j.status == "succeeded");
+        let ok = wait_for(&*store, "ok", |j| j.status == JobStatus::Succeeded);
         assert_eq!(ok.model.as_deref(), Some("model-of-ok"));
         assert_eq!(ok.iteration, 20);
         assert!(!ok.loss_history.as_array().unwrap().is_empty());
-        let bad = wait_for(&*store, "bad", |j| j.status == "failed");
+        let bad = wait_for(&*store, "bad", |j| j.status == JobStatus::Failed);
         assert_eq!(bad.error.as_deref(), Some("asked to fail"));
 
         // cancel a running job
@@ -601,10 +604,12 @@ mod tests {
             .unwrap()
             .unwrap();
         q.notify_enqueued();
-        wait_for(&*store, "c", |j| j.status == "running" && j.iteration > 0);
+        wait_for(&*store, "c", |j| {
+            j.status == JobStatus::Running && j.iteration > 0
+        });
         store.request_cancel("c").unwrap();
         q.signal_cancel("c");
-        let c = wait_for(&*store, "c", |j| j.status == "cancelled");
+        let c = wait_for(&*store, "c", |j| j.status == JobStatus::Cancelled);
         assert!(c.iteration < 100000);
 
         // shutdown mid-run: the job goes back to the queue with its checkpoint, then resumes
@@ -618,12 +623,12 @@ mod tests {
         });
         q.shutdown();
         let parked = store.get_job("long").unwrap().unwrap();
-        assert_eq!(parked.status, "queued");
+        assert_eq!(parked.status, JobStatus::Queued);
         drop(q);
         drop(store);
         let before = executed.load(Ordering::SeqCst);
         let (store, q) = queue(&dir, &executed);
-        let done = wait_for(&*store, "long", |j| j.status == "succeeded");
+        let done = wait_for(&*store, "long", |j| j.status == JobStatus::Succeeded);
         assert_eq!(done.attempts, 2);
         let second_run = executed.load(Ordering::SeqCst) - before;
         assert!(
@@ -632,7 +637,7 @@ mod tests {
         );
         assert_eq!(
             store.get_job("c").unwrap().unwrap().status,
-            "cancelled",
+            JobStatus::Cancelled,
             "cancelled stays cancelled"
         );
         q.shutdown();

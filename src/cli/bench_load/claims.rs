@@ -209,7 +209,8 @@ mod tests {
     fn store_timestamps_read_as_epoch_milliseconds() {
         let mut ms: i64 = 0;
         while ms < 4_200_000_000_000 {
-            let t = heatcorr::service::store::rfc3339(UNIX_EPOCH + Duration::from_millis(ms as u64));
+            let t =
+                heatcorr::service::store::rfc3339(UNIX_EPOCH + Duration::from_millis(ms as u64));
             assert_eq!(super::epoch_ms(&t), Some(ms), "{t}");
             ms += ms / 10 + 3_600_001;
         }

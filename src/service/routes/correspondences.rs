@@ -9,7 +9,7 @@ use crate::service::engine::{self, Capability, MatchOptions};
 use crate::service::problem::Problem;
 use crate::service::state::model_ref;
 use crate::service::state::{valid_id, AppState};
-use crate::service::store::{Enqueued, MeshRow, ModelRow, NewJob};
+use crate::service::store::{Enqueued, JobStatus, MeshRow, MeshStatus, ModelRow, NewJob};
 use axum::extract::{FromRequest, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -676,15 +676,16 @@ async fn create_inner(
 fn ready_mesh(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow, Problem> {
     let m = meshes::lookup(app, who, id)
         .map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
-    match m.status.as_str() {
-        "ready" => Ok(m),
-        "failed" => Err(Problem::validation(format!(
+    match m.status {
+        MeshStatus::Ready => Ok(m),
+        MeshStatus::Failed => Err(Problem::validation(format!(
             "mesh '{id}' failed preprocessing: {}",
             m.error.unwrap_or_default()
         ))),
-        s => Err(
-            Problem::conflict(format!("mesh '{id}' is {s}; retry when it is ready")).retry_after(1),
-        ),
+        MeshStatus::Preprocessing => Err(Problem::conflict(format!(
+            "mesh '{id}' is preprocessing; retry when it is ready"
+        ))
+        .retry_after(1)),
     }
 }
 
@@ -697,7 +698,7 @@ async fn wait_ready(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow
         tokio::pin!(finished);
         finished.as_mut().enable();
         let m = meshes::lookup(app, who, id)?;
-        if m.status != "preprocessing" {
+        if m.status != MeshStatus::Preprocessing {
             return ready_mesh(app, who, id);
         }
         // the timeout bounds the wait where no end will be announced (a mesh deleted meanwhile)
@@ -737,7 +738,7 @@ fn stored(app: &AppState, who: &Principal, id: &str) -> Result<Value, Problem> {
     match app.store.get_job(id).map_err(Problem::from_error)? {
         Some(j) if j.kind == KIND => {
             // a job that ended between the two reads stored its result before it ended
-            if j.status == "succeeded" {
+            if j.status == JobStatus::Succeeded {
                 if let Some(bytes) = read()? {
                     return serde_json::from_slice(&bytes).map_err(Problem::from_error);
                 }

@@ -6,7 +6,7 @@ use crate::service::blobs::keys;
 use crate::service::engine::{self, Capability, EngineError};
 use crate::service::problem::Problem;
 use crate::service::state::{valid_id, AppState};
-use crate::service::store::{now_rfc3339, MeshRow};
+use crate::service::store::{now_rfc3339, MeshRow, MeshStatus};
 use crate::shape::PreprocessParams;
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Multipart, Path, Request, State};
@@ -175,7 +175,7 @@ pub async fn register_upload(
     let hash = content_hash(&file.bytes);
     let id = mesh_id(&hash, &params, tenant);
     if let Some(existing) = app.store.get_mesh(&id).map_err(Problem::from_error)? {
-        if existing.status != "failed" {
+        if existing.status != MeshStatus::Failed {
             return Ok((existing, Registered::Existing));
         }
         return retry_failed(app, existing, &file.bytes).await;
@@ -199,7 +199,7 @@ pub async fn register_upload(
         id: id.clone(),
         content_hash: hash,
         params: serde_json::to_value(&params).unwrap_or(Value::Null),
-        status: "preprocessing".into(),
+        status: MeshStatus::Preprocessing,
         format,
         vertices: inspected.vertices as i64,
         faces: inspected.faces as i64,
@@ -331,7 +331,7 @@ pub fn spawn_preprocessing(app: AppState, id: String) {
 
 /// After a restart: meshes still `preprocessing` are scheduled again.
 pub fn resume_preprocessing(app: &AppState) {
-    if let Ok(rows) = app.store.meshes_with_status("preprocessing") {
+    if let Ok(rows) = app.store.meshes_with_status(MeshStatus::Preprocessing) {
         for r in rows {
             if engine::available(Capability::Preprocess) {
                 spawn_preprocessing(app.clone(), r.id);

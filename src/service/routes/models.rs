@@ -103,7 +103,7 @@ pub async fn remove(
         .list_jobs(super::training::KIND)
         .map_err(Problem::from_error)?;
     if let Some(j) = jobs.iter().find(|j| {
-        matches!(j.status.as_str(), "queued" | "running")
+        j.status.is_active()
             && j.spec.get("base_model").and_then(Value::as_str) == Some(id.as_str())
     }) {
         return Err(Problem::conflict(format!(

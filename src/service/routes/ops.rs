@@ -3,6 +3,7 @@
 use crate::service::blobs::BlobError;
 use crate::service::problem::Problem;
 use crate::service::state::{AppState, ModelLoad};
+use crate::service::store::JobStatus;
 use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -77,9 +78,9 @@ pub async fn readyz(State(app): State<AppState>) -> Response {
 }
 
 pub async fn metrics(State(app): State<AppState>) -> Response {
-    for status in ["queued", "running"] {
+    for status in [JobStatus::Queued, JobStatus::Running] {
         if let Ok(n) = app.store.count_jobs(status) {
-            metrics::gauge!("heatcorr_queue_depth", "status" => status).set(n as f64);
+            metrics::gauge!("heatcorr_queue_depth", "status" => status.as_str()).set(n as f64);
         }
     }
     metrics::gauge!("heatcorr_jobs_running_here").set(app.queue.running_here() as f64);

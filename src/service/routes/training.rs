@@ -6,7 +6,7 @@ use crate::service::engine::Capability;
 use crate::service::problem::Problem;
 use crate::service::runners;
 use crate::service::state::{model_ref, valid_id, AppState};
-use crate::service::store::{Enqueued, JobRow, NewJob};
+use crate::service::store::{Enqueued, JobRow, JobStatus, MeshStatus, NewJob};
 use crate::shape::PreprocessParams;
 use axum::extract::{Path, State};
 use axum::http::{header, HeaderMap, StatusCode};
@@ -173,7 +173,7 @@ pub async fn create(
     for id in &req.meshes {
         let m = super::meshes::lookup(&app, &who, id)
             .map_err(|_| Problem::validation(format!("unknown mesh '{id}'")))?;
-        if m.status != "ready" {
+        if m.status != MeshStatus::Ready {
             return Err(Problem::conflict(format!(
                 "mesh '{id}' is {}, not ready",
                 m.status
@@ -272,7 +272,7 @@ pub async fn cancel(
     Path(id): Path<String>,
 ) -> Result<Json<Value>, Problem> {
     let job = lookup(&app, &who, &id)?;
-    if job.status == "succeeded" || job.status == "failed" {
+    if matches!(job.status, JobStatus::Succeeded | JobStatus::Failed) {
         return Err(Problem::conflict(format!(
             "job '{id}' already {}",
             job.status
@@ -285,10 +285,6 @@ pub async fn cancel(
         .ok_or_else(|| Problem::not_found("training job", &id))?;
     app.queue.signal_cancel(&id);
     Ok(Json(view_full(&job)))
-}
-
-fn terminal(status: &str) -> bool {
-    matches!(status, "succeeded" | "failed" | "cancelled")
 }
 
 /// The SSE event id of a job state: changes whenever the progress or the status does.
@@ -327,7 +323,7 @@ impl EventStream {
             let job = lookup(&self.app, &Principal::open(), &self.id).ok()?;
             let eid = event_id(&job);
             if self.last.as_deref() != Some(eid.as_str()) {
-                self.done = terminal(&job.status);
+                self.done = job.status.has_ended();
                 self.last = Some(eid.clone());
                 let mut ev = Event::default()
                     .id(eid)
@@ -416,7 +412,7 @@ pub async fn events(
         .and_then(|v| v.to_str().ok())
         .map(str::to_string);
     let job = lookup(&app, &who, &id)?;
-    if terminal(&job.status) && last.as_deref() == Some(event_id(&job).as_str()) {
+    if job.status.has_ended() && last.as_deref() == Some(event_id(&job).as_str()) {
         return Ok(StatusCode::NO_CONTENT.into_response());
     }
     let keep_alive = app.settings.events_keep_alive;

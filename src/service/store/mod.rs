@@ -9,12 +9,14 @@ pub mod postgres;
 mod rows;
 pub mod schema;
 pub mod sqlite;
+mod status;
 
 use serde_json::Value;
 use std::path::Path;
 use std::sync::Arc;
 
 pub use sqlite::SqliteStore;
+pub use status::{JobStatus, MeshStatus};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -77,7 +79,7 @@ pub struct MeshRow {
     pub id: String,
     pub content_hash: String,
     pub params: Value,
-    pub status: String,
+    pub status: MeshStatus,
     pub format: Option<String>,
     pub vertices: i64,
     pub faces: i64,
@@ -97,7 +99,7 @@ pub struct JobRow {
     pub seq: i64,
     pub id: String,
     pub kind: String,
-    pub status: String,
+    pub status: JobStatus,
     pub spec: Value,
     pub iteration: i64,
     pub iterations: i64,
@@ -124,6 +126,21 @@ pub struct JobRow {
     pub fence: i64,
     /// The server whose lease it runs under (while running).
     pub lease_owner: Option<String>,
+}
+
+/// A running job's progress, as its run records it ([`MetaStore::update_progress`]) under its fence.
+#[derive(Debug, Clone, Copy)]
+pub struct ProgressUpdate<'a> {
+    pub iteration: i64,
+    /// The diffusion time of the heat-decay schedule at `iteration`.
+    pub t: Option<f64>,
+    /// The whole loss history, only when it is to be written (it grows with the run).
+    pub loss_history: Option<&'a Value>,
+    pub loss_summary: &'a Value,
+    pub iterations_per_second: Option<f64>,
+    pub eta_seconds: Option<f64>,
+    /// The latest checkpoint's key, when one was written.
+    pub checkpoint: Option<&'a str>,
 }
 
 /// A running job's lease as its server renews it ([`MetaStore::renew_lease`]).
@@ -170,7 +187,7 @@ pub trait MetaStore: Send + Sync {
     fn get_mesh(&self, id: &str) -> Result<Option<MeshRow>, StoreError>;
     /// Every mesh, oldest first (by `created_at`, then id).
     fn list_meshes(&self) -> Result<Vec<MeshRow>, StoreError>;
-    fn meshes_with_status(&self, status: &str) -> Result<Vec<MeshRow>, StoreError>;
+    fn meshes_with_status(&self, status: MeshStatus) -> Result<Vec<MeshRow>, StoreError>;
     /// Finish preprocessing: `ready` with warnings and report, or `failed` with the reason; `false`
     /// when the mesh is not `preprocessing` (any more).
     fn finish_mesh(
@@ -227,28 +244,16 @@ pub trait MetaStore: Send + Sync {
     fn get_job(&self, id: &str) -> Result<Option<JobRow>, StoreError>;
     /// The jobs of `kind` in submission order.
     fn list_jobs(&self, kind: &str) -> Result<Vec<JobRow>, StoreError>;
-    fn count_jobs(&self, status: &str) -> Result<i64, StoreError>;
+    fn count_jobs(&self, status: JobStatus) -> Result<i64, StoreError>;
     /// Record a running job's progress: `loss_summary` always, the whole `loss_history` only when given
     /// (it grows with the run; the queue writes it at checkpoints, every few seconds and at the end).
-    #[allow(clippy::too_many_arguments)]
-    fn update_progress(
-        &self,
-        id: &str,
-        fence: i64,
-        iteration: i64,
-        t: Option<f64>,
-        loss_history: Option<&Value>,
-        loss_summary: &Value,
-        iterations_per_second: Option<f64>,
-        eta_seconds: Option<f64>,
-        checkpoint: Option<&str>,
-    ) -> Result<(), StoreError>;
+    fn update_progress(&self, id: &str, fence: i64, p: &ProgressUpdate) -> Result<(), StoreError>;
     /// Move a running job to a terminal state (`false`: it was not running, or not as run `fence`).
     fn finish_job(
         &self,
         id: &str,
         fence: i64,
-        status: &str,
+        status: JobStatus,
         model: Option<&str>,
         result: Option<&Value>,
         error: Option<&str>,

@@ -12,8 +12,8 @@ use super::pg_tls::{self, Tls};
 use super::rows::{job as job_from_row, mesh as mesh_from_row, model as model_from_row};
 use super::schema::{self, Dialect};
 use super::{
-    now_rfc3339, DeleteModel, Enqueued, JobRow, Lease, MeshRow, MetaStore, ModelRow, NewJob,
-    Recovery, StoreError,
+    now_rfc3339, DeleteModel, Enqueued, JobRow, JobStatus, Lease, MeshRow, MeshStatus, MetaStore,
+    ModelRow, NewJob, ProgressUpdate, Recovery, StoreError,
 };
 use postgres::{Client, NoTls, Row, Transaction};
 use serde_json::Value;
@@ -215,7 +215,7 @@ impl MetaStore for PgStore {
             let n = c.execute(
                 "INSERT INTO meshes (id, content_hash, params, status, format, vertices, faces, bytes, warnings, report, error, created_at, updated_at, tenant)
                  VALUES ($1, $2, $3, $4, $5, $6, $7, $8, $9, $10, $11, $12, $12, $13) ON CONFLICT (id) DO NOTHING",
-                &[&m.id, &m.content_hash, &params, &m.status, &m.format, &m.vertices, &m.faces,
+                &[&m.id, &m.content_hash, &params, &m.status.as_str(), &m.format, &m.vertices, &m.faces,
                   &m.bytes, &warnings, &report, &m.error, &m.created_at, &m.tenant],
             )?;
             let current = row(c, "SELECT * FROM meshes WHERE id = $1", &[&m.id], mesh_from_row)?
@@ -246,12 +246,12 @@ impl MetaStore for PgStore {
         })
     }
 
-    fn meshes_with_status(&self, status: &str) -> Result<Vec<MeshRow>, StoreError> {
+    fn meshes_with_status(&self, status: MeshStatus) -> Result<Vec<MeshRow>, StoreError> {
         self.with(|c| {
             rows(
                 c,
                 "SELECT * FROM meshes WHERE status = $1 ORDER BY created_at, id",
-                &[&status],
+                &[&status.as_str()],
                 mesh_from_row,
             )
         })
@@ -390,35 +390,25 @@ impl MetaStore for PgStore {
         })
     }
 
-    fn count_jobs(&self, status: &str) -> Result<i64, StoreError> {
+    fn count_jobs(&self, status: JobStatus) -> Result<i64, StoreError> {
         self.with(|c| {
-            Ok(
-                c.query_one("SELECT COUNT(*) FROM jobs WHERE status = $1", &[&status])?
-                    .try_get(0)?,
-            )
+            Ok(c.query_one(
+                "SELECT COUNT(*) FROM jobs WHERE status = $1",
+                &[&status.as_str()],
+            )?
+            .try_get(0)?)
         })
     }
 
-    fn update_progress(
-        &self,
-        id: &str,
-        fence: i64,
-        iteration: i64,
-        t: Option<f64>,
-        loss_history: Option<&Value>,
-        loss_summary: &Value,
-        iterations_per_second: Option<f64>,
-        eta_seconds: Option<f64>,
-        checkpoint: Option<&str>,
-    ) -> Result<(), StoreError> {
-        let history = loss_history.map(|h| h.to_string());
-        let summary = loss_summary.to_string();
+    fn update_progress(&self, id: &str, fence: i64, p: &ProgressUpdate) -> Result<(), StoreError> {
+        let history = p.loss_history.map(|h| h.to_string());
+        let summary = p.loss_summary.to_string();
         self.with(|c| {
             c.execute(
                 "UPDATE jobs SET iteration = $2, t = $3, loss_history = COALESCE($4, loss_history), loss_summary = $5,
                      iterations_per_second = $6, eta_seconds = $7, checkpoint = COALESCE($8, checkpoint)
                  WHERE id = $1 AND status = 'running' AND fence = $9",
-                &[&id, &iteration, &t, &history, &summary, &iterations_per_second, &eta_seconds, &checkpoint, &fence],
+                &[&id, &p.iteration, &p.t, &history, &summary, &p.iterations_per_second, &p.eta_seconds, &p.checkpoint, &fence],
             )?;
             Ok(())
         })
@@ -428,7 +418,7 @@ impl MetaStore for PgStore {
         &self,
         id: &str,
         fence: i64,
-        status: &str,
+        status: JobStatus,
         model: Option<&str>,
         result: Option<&Value>,
         error: Option<&str>,
@@ -441,7 +431,7 @@ impl MetaStore for PgStore {
                      eta_seconds = CASE WHEN $2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = $6,
                      lease_owner = NULL, lease_expires = NULL
                  WHERE id = $1 AND status = 'running' AND fence = $7",
-                &[&id, &status, &model, &result, &error, &now, &fence],
+                &[&id, &status.as_str(), &model, &result, &error, &now, &fence],
             )?;
             Ok(n == 1)
         })

@@ -1,7 +1,7 @@
 //! The store's rows read from a database row by column name, once for both databases: each
 //! implementation only says how to read a text, integer or real column ([`Columns`]).
 
-use super::{JobRow, MeshRow, ModelRow, StoreError};
+use super::{JobRow, JobStatus, MeshRow, MeshStatus, ModelRow, StoreError};
 use serde_json::Value;
 
 /// A database row's columns by name (JSON columns are text).
@@ -14,6 +14,10 @@ pub(super) trait Columns {
     fn json(&self, name: &str) -> Result<Value, StoreError> {
         serde_json::from_str(&self.text(name)?)
             .map_err(|e| StoreError::Corrupt(format!("{name}: {e}")))
+    }
+    fn status<S>(&self, name: &str, parse: fn(&str) -> Option<S>) -> Result<S, StoreError> {
+        let text = self.text(name)?;
+        parse(&text).ok_or_else(|| StoreError::Corrupt(format!("{name}: unknown status {text:?}")))
     }
     fn opt_json(&self, name: &str) -> Result<Option<Value>, StoreError> {
         self.opt_text(name)?
@@ -58,7 +62,7 @@ pub(super) fn mesh(r: &impl Columns) -> Result<MeshRow, StoreError> {
         id: r.text("id")?,
         content_hash: r.text("content_hash")?,
         params: r.json("params")?,
-        status: r.text("status")?,
+        status: r.status("status", MeshStatus::parse)?,
         format: r.opt_text("format")?,
         vertices: r.int("vertices")?,
         faces: r.int("faces")?,
@@ -77,7 +81,7 @@ pub(super) fn job(r: &impl Columns) -> Result<JobRow, StoreError> {
         seq: r.int("seq")?,
         id: r.text("id")?,
         kind: r.text("kind")?,
-        status: r.text("status")?,
+        status: r.status("status", JobStatus::parse)?,
         spec: r.json("spec")?,
         iteration: r.int("iteration")?,
         iterations: r.int("iterations")?,

@@ -5,8 +5,8 @@
 use super::rows;
 use super::schema::{self, Dialect};
 use super::{
-    now_rfc3339, DeleteModel, Enqueued, JobRow, Lease, MeshRow, MetaStore, ModelRow, NewJob,
-    Recovery, StoreError,
+    now_rfc3339, DeleteModel, Enqueued, JobRow, JobStatus, Lease, MeshRow, MeshStatus, MetaStore,
+    ModelRow, NewJob, ProgressUpdate, Recovery, StoreError,
 };
 use rusqlite::{params, Connection, OptionalExtension, Row};
 use serde_json::Value;
@@ -134,7 +134,7 @@ impl MetaStore for SqliteStore {
                 row.id,
                 row.content_hash,
                 row.params.to_string(),
-                row.status,
+                row.status.as_str(),
                 row.format,
                 row.vertices,
                 row.faces,
@@ -170,12 +170,12 @@ impl MetaStore for SqliteStore {
         Ok(rows)
     }
 
-    fn meshes_with_status(&self, status: &str) -> Result<Vec<MeshRow>, StoreError> {
+    fn meshes_with_status(&self, status: MeshStatus) -> Result<Vec<MeshRow>, StoreError> {
         let conn = self.conn();
         let mut st =
             conn.prepare("SELECT * FROM meshes WHERE status = ?1 ORDER BY created_at, id")?;
         let rows = st
-            .query_map([status], mesh_from_row)?
+            .query_map([status.as_str()], mesh_from_row)?
             .collect::<Result<Vec<_>, _>>()?;
         Ok(rows)
     }
@@ -338,35 +338,23 @@ impl MetaStore for SqliteStore {
         Ok(rows)
     }
 
-    fn count_jobs(&self, status: &str) -> Result<i64, StoreError> {
+    fn count_jobs(&self, status: JobStatus) -> Result<i64, StoreError> {
         Ok(self.conn().query_row(
             "SELECT COUNT(*) FROM jobs WHERE status = ?1",
-            [status],
+            [status.as_str()],
             |r| r.get(0),
         )?)
     }
 
     /// Record a running job's progress: `loss_summary` always, the whole `loss_history` only when given
     /// (it grows with the run; the queue writes it at checkpoints, every few seconds and at the end).
-    #[allow(clippy::too_many_arguments)]
-    fn update_progress(
-        &self,
-        id: &str,
-        fence: i64,
-        iteration: i64,
-        t: Option<f64>,
-        loss_history: Option<&Value>,
-        loss_summary: &Value,
-        iterations_per_second: Option<f64>,
-        eta_seconds: Option<f64>,
-        checkpoint: Option<&str>,
-    ) -> Result<(), StoreError> {
+    fn update_progress(&self, id: &str, fence: i64, p: &ProgressUpdate) -> Result<(), StoreError> {
         self.conn().execute(
             "UPDATE jobs SET iteration = ?2, t = ?3, loss_history = COALESCE(?4, loss_history), loss_summary = ?5,
                  iterations_per_second = ?6, eta_seconds = ?7, checkpoint = COALESCE(?8, checkpoint)
              WHERE id = ?1 AND status = 'running' AND fence = ?9",
-            params![id, iteration, t, loss_history.map(|h| h.to_string()), loss_summary.to_string(),
-                    iterations_per_second, eta_seconds, checkpoint, fence],
+            params![id, p.iteration, p.t, p.loss_history.map(|h| h.to_string()), p.loss_summary.to_string(),
+                    p.iterations_per_second, p.eta_seconds, p.checkpoint, fence],
         )?;
         Ok(())
     }
@@ -376,7 +364,7 @@ impl MetaStore for SqliteStore {
         &self,
         id: &str,
         fence: i64,
-        status: &str,
+        status: JobStatus,
         model: Option<&str>,
         result: Option<&Value>,
         error: Option<&str>,
@@ -386,7 +374,7 @@ impl MetaStore for SqliteStore {
                  eta_seconds = CASE WHEN ?2 = 'succeeded' THEN 0 ELSE eta_seconds END, finished_at = ?6,
                  lease_owner = NULL, lease_expires = NULL
              WHERE id = ?1 AND status = 'running' AND fence = ?7",
-            params![id, status, model, result.map(|v| v.to_string()), error, now_rfc3339(), fence],
+            params![id, status.as_str(), model, result.map(|v| v.to_string()), error, now_rfc3339(), fence],
         )?;
         Ok(n == 1)
     }
