@@ -402,9 +402,21 @@ pub fn correspond(
             )
         };
     let network = ms(t);
-    let rows = rows_x.zip(rows_y);
-    let rows = rows.as_ref().map(|(x, y)| (x.as_slice(), y.as_slice()));
-    let mut c = correspond_from_features(model, source, &fx, target, &fy, opts, rows)?;
+    let (rows_x, rows_y) = match (&rows_x, &rows_y) {
+        (Some(x), Some(y)) => (Some(x.as_slice()), Some(y.as_slice())),
+        _ => (None, None),
+    };
+    let source = Featured {
+        shape: source,
+        features: &fx,
+        rows: rows_x,
+    };
+    let target = Featured {
+        shape: target,
+        features: &fy,
+        rows: rows_y,
+    };
+    let mut c = correspond_from_features(model, &source, &target, opts)?;
     c.timings_ms.network = network;
     c.timings_ms.total = ms(t_total);
     c.features_stored = features_stored;
@@ -422,15 +434,25 @@ pub fn correspond_with_features(
     target_features: &SpectralFeatures,
     opts: &CorrespondOptions,
 ) -> Result<Correspondence, CorrespondError> {
+    let side = |shape, features| Featured {
+        shape,
+        features,
+        rows: None,
+    };
     correspond_from_features(
         model,
-        source,
-        source_features,
-        target,
-        target_features,
+        &side(source, source_features),
+        &side(target, target_features),
         opts,
-        None,
     )
+}
+
+/// A shape with the network's features of it, and their per-vertex rows (row-major f32, as the
+/// network computes them) when the caller still has them for `zoomout-select`.
+struct Featured<'a> {
+    shape: &'a Shape,
+    features: &'a SpectralFeatures,
+    rows: Option<&'a [f32]>,
 }
 
 /// The features must be the model's k x width spectral coefficients, with k eigenvalues.
@@ -556,13 +578,13 @@ fn map_slope(
 #[allow(clippy::type_complexity)]
 fn zoomout_select(
     model: &FmNetModel,
-    source: &Shape,
-    target: &Shape,
-    feature_rows_xy: Option<(&[f32], &[f32])>,
+    (source, target): (&Featured, &Featured),
     answer: (Vec<u32>, Vec<f64>),
     zoomout: &dyn Fn(ZoomOutInit<'_>) -> Result<(Vec<u32>, Vec<f64>), CorrespondError>,
     margin: f64,
 ) -> Result<((Vec<u32>, Vec<f64>), Selection), CorrespondError> {
+    let (rows_x, rows_y) = (source.rows, target.rows);
+    let (source, target) = (source.shape, target.shape);
     let mut answer = answer;
     let shot_start = matching::descriptor_point_map(
         &source.shot,
@@ -570,9 +592,9 @@ fn zoomout_select(
         crate::descriptors::shot::SHOT_DIM,
     )?;
     let from_shot = zoomout(ZoomOutInit::PointMap(&shot_start))?;
-    let feature_start = match feature_rows_xy {
-        Some((fx, fy)) => matching::descriptor_point_map(fx, fy, model.config.width)?,
-        None => {
+    let feature_start = match (rows_x, rows_y) {
+        (Some(fx), Some(fy)) => matching::descriptor_point_map(fx, fy, model.config.width)?,
+        _ => {
             let (fx, fy) = rayon::join(
                 || feature_rows(model, source),
                 || feature_rows(model, target),
@@ -623,17 +645,16 @@ fn lift(source: &Shape, target: &Shape, map: &[u32], conf: &[f64]) -> (Vec<u32>,
     (upload_map, confidence)
 }
 
-/// [`correspond_with_features`], with the network's per-vertex features of both shapes (row-major,
-/// source then target) when the caller still has them; `None`: `zoomout-select` computes them.
+/// [`correspond_with_features`], with the network's per-vertex feature rows of both shapes when the
+/// caller still has them (else `zoomout-select` computes them).
 fn correspond_from_features(
     model: &FmNetModel,
-    source: &Shape,
-    source_features: &SpectralFeatures,
-    target: &Shape,
-    target_features: &SpectralFeatures,
+    featured_source: &Featured,
+    featured_target: &Featured,
     opts: &CorrespondOptions,
-    feature_rows_xy: Option<(&[f32], &[f32])>,
 ) -> Result<Correspondence, CorrespondError> {
+    let (source, source_features) = (featured_source.shape, featured_source.features);
+    let (target, target_features) = (featured_target.shape, featured_target.features);
     let t_total = Instant::now();
     let mut timings = CorrespondTimings::default();
     opts.cancel.check()?;
@@ -702,9 +723,7 @@ fn correspond_from_features(
         if opts.refine == Refine::ZoomoutSelect {
             let (chosen, sel) = zoomout_select(
                 model,
-                source,
-                target,
-                feature_rows_xy,
+                (featured_source, featured_target),
                 answer,
                 &zoomout,
                 margin,

@@ -604,7 +604,7 @@ fn whole_loss_gradient_wrt_input_matches_finite_differences() {
 fn host_step_gradients_match_burn_autodiff() {
     use burn::optim::GradientsParams;
     use heatcorr::fmnet::host_net::HostNet;
-    use heatcorr::fmnet::train::host_step_gradients;
+    use heatcorr::fmnet::train::{host_step_gradients, SlicePair};
     let dev = Device::flex().autodiff();
     let (k, width) = (10, 24);
     let shapes = small_set(k, width);
@@ -636,8 +636,18 @@ fn host_step_gradients_match_burn_autodiff() {
         let (loss, parts) = pair_objective(&net, &cfg, &x, &y, t, &w).unwrap();
         let want = GradientsParams::from_grads(loss.backward(), &net);
         let host = HostNet::from_net(&net, &cfg);
-        let (got, _, host_parts) =
-            host_step_gradients(&host, &net, &x, &y, DataTerm::Heat { t }, &w, &dev).unwrap();
+        let (got, _, host_parts) = host_step_gradients(
+            &host,
+            &net,
+            SlicePair {
+                x,
+                y,
+                term: DataTerm::Heat { t },
+            },
+            &w,
+            &dev,
+        )
+        .unwrap();
         let got = got.expect("a finite loss gives gradients");
         assert!(
             (host_parts.total - parts.total).abs() <= 1e-4 * parts.total.abs(),

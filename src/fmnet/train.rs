@@ -341,6 +341,14 @@ fn objective_of_maps(
     Ok((total, parts))
 }
 
+/// Two shapes' vertex subsets as slices and the data term that supervises their map: what one
+/// training step, or its twin term, is computed on.
+pub struct SlicePair {
+    pub x: SpectralSlice,
+    pub y: SpectralSlice,
+    pub term: DataTerm,
+}
+
 /// One training step's gradients with the network's passes on the host ([`HostNet`], faer products):
 /// the features of both slices by the host forward pass enter burn's autodiff graph as leaves, burn
 /// differentiates everything after the network ([`objective_of_features`]; on the CPU its heat-kernel
@@ -352,14 +360,12 @@ fn objective_of_maps(
 pub fn host_step_gradients(
     host: &HostNet,
     net: &FmNet,
-    x: &SpectralSlice,
-    y: &SpectralSlice,
-    term: DataTerm,
+    pair: SlicePair,
     w: &LossWeights,
     device: &Device,
 ) -> Result<(Option<GradientsParams>, Tensor<1>, LossParts), FmNetError> {
     let mut grads = host.zero_grads();
-    let (loss, parts) = host_pair_gradients_into(host, x, y, term, w, device, &mut grads)?;
+    let (loss, parts) = host_pair_gradients_into(host, pair, w, device, &mut grads)?;
     if !parts.total.is_finite() {
         return Ok((None, loss, parts));
     }
@@ -370,13 +376,12 @@ pub fn host_step_gradients(
 /// added when the objective is not finite): a step over several pairs sums them.
 fn host_pair_gradients_into(
     host: &HostNet,
-    x: &SpectralSlice,
-    y: &SpectralSlice,
-    term: DataTerm,
+    SlicePair { x, y, term }: SlicePair,
     w: &LossWeights,
     device: &Device,
     grads: &mut super::host_net::HostGrads,
 ) -> Result<(Tensor<1>, LossParts), FmNetError> {
+    let (x, y) = (&x, &y);
     let width = x.desc.dims()[1];
     let (mx, my) = (x.m(), y.m());
     let (fx_h, tape_x) = host.forward_taped(&Batch::from_rows(&x.desc_rows, mx, width))?;
@@ -465,7 +470,7 @@ fn twin_pair(
     sy: &[usize],
     scale: f64,
     device: &Device,
-) -> Result<(SpectralSlice, SpectralSlice, DataTerm), FmNetError> {
+) -> Result<SlicePair, FmNetError> {
     let missing = || FmNetError::Config(format!("{}: the twin term needs the mesh", shape.name));
     let twin = shape.twin.as_deref().ok_or_else(missing)?;
     let own = shape.positions().ok_or_else(missing)?;
@@ -477,7 +482,8 @@ fn twin_pair(
     let x = SpectralSlice::subset(xs, sx, device)?;
     let y = SpectralSlice::subset(ys, sy, device)?;
     let d_y_to_gt = twin_distances(xp, sx, yp, sy, scale, device);
-    Ok((x, y, DataTerm::Supervised { d_y_to_gt }))
+    let term = DataTerm::Supervised { d_y_to_gt };
+    Ok(SlicePair { x, y, term })
 }
 
 /// A pair for the geodesic loss: subsets drawn from each shape's geodesic pool. Returns the shapes,
@@ -924,13 +930,21 @@ fn draw_step(
     shapes: &[TrainingShape],
     device: &Device,
     t: f64,
-) -> Result<(usize, usize, SpectralSlice, SpectralSlice, DataTerm), FmNetError> {
+) -> Result<(usize, usize, SlicePair), FmNetError> {
     Ok(match cfg.loss {
         TrainLoss::Heat => {
             let (i, j, sx, sy) = draw_pair(rng, shapes, cfg.subset_size);
             let x = SpectralSlice::subset(&shapes[i], &sx, device)?;
             let y = SpectralSlice::subset(&shapes[j], &sy, device)?;
-            (i, j, x, y, DataTerm::Heat { t })
+            (
+                i,
+                j,
+                SlicePair {
+                    x,
+                    y,
+                    term: DataTerm::Heat { t },
+                },
+            )
         }
         TrainLoss::Geodesic => {
             let (i, j, sx, sy, ix, iy) = draw_pool_pair(rng, shapes, cfg.subset_size)?;
@@ -939,7 +953,15 @@ fn draw_step(
             let pool = |s: &TrainingShape| s.geodesics.clone().expect("checked above");
             let d_x = pool(&shapes[i]).submatrix(&ix, device);
             let d_y = pool(&shapes[j]).submatrix(&iy, device);
-            (i, j, x, y, DataTerm::Geodesic { d_x, d_y })
+            (
+                i,
+                j,
+                SlicePair {
+                    x,
+                    y,
+                    term: DataTerm::Geodesic { d_x, d_y },
+                },
+            )
         }
         TrainLoss::Supervised => {
             let (i, j, sx, sy, ix, iy) = draw_pool_pair(rng, shapes, cfg.subset_size)?;
@@ -948,26 +970,45 @@ fn draw_step(
             // pool member a of X corresponds to pool member a of Y
             let pool_y = shapes[j].geodesics.clone().expect("checked above");
             let d_y_to_gt = pool_y.block(&iy, &ix, device);
-            (i, j, x, y, DataTerm::Supervised { d_y_to_gt })
+            (
+                i,
+                j,
+                SlicePair {
+                    x,
+                    y,
+                    term: DataTerm::Supervised { d_y_to_gt },
+                },
+            )
         }
     })
+}
+
+/// What a step's gradients are computed with: the network as it stands, the run's configuration,
+/// where the network's passes run (the host's faer products on the CPU, else burn's autodiff) and
+/// the autodiff device.
+struct StepContext<'a> {
+    net: &'a FmNet,
+    cfg: &'a TrainConfig,
+    host_passes: bool,
+    device: &'a Device,
 }
 
 /// One step's gradients (`None` when the objective is not finite), the pair's loss parts and the
 /// twin pair's loss. A degenerate twin pair drops the twin part of the step only; a degenerate pair
 /// is `Err(SingularFmap)`.
-#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+#[allow(clippy::type_complexity)]
 fn step_gradients(
-    net: &FmNet,
-    cfg: &TrainConfig,
-    host_passes: bool,
-    x: &SpectralSlice,
-    y: &SpectralSlice,
-    term: DataTerm,
-    twin: Option<(SpectralSlice, SpectralSlice, DataTerm)>,
-    device: &Device,
+    StepContext {
+        net,
+        cfg,
+        host_passes,
+        device,
+    }: &StepContext,
+    pair: SlicePair,
+    twin: Option<SlicePair>,
     it: usize,
 ) -> Result<(Option<GradientsParams>, LossParts, Option<f64>), FmNetError> {
+    let (net, cfg, device) = (*net, *cfg, *device);
     let mut twin_loss = None;
     // A degenerate twin pair drops the twin part of the step only.
     let mut twin_outcome = |r: Result<f64, FmNetError>| -> Result<bool, FmNetError> {
@@ -983,22 +1024,14 @@ fn step_gradients(
             Err(e) => Err(e),
         }
     };
-    let step = if host_passes {
+    let step = if *host_passes {
         let host = HostNet::from_net(net, &cfg.model);
         let mut grads = host.zero_grads();
-        match host_pair_gradients_into(&host, x, y, term, &cfg.weights, device, &mut grads) {
+        match host_pair_gradients_into(&host, pair, &cfg.weights, device, &mut grads) {
             Ok((_, parts)) => {
                 let mut finite = parts.total.is_finite();
-                if let (true, Some((tx, ty, tterm))) = (finite, twin) {
-                    let r = host_pair_gradients_into(
-                        &host,
-                        &tx,
-                        &ty,
-                        tterm,
-                        &cfg.weights,
-                        device,
-                        &mut grads,
-                    );
+                if let (true, Some(twin)) = (finite, twin) {
+                    let r = host_pair_gradients_into(&host, twin, &cfg.weights, device, &mut grads);
                     finite = twin_outcome(r.map(|(_, p)| p.total))?;
                 }
                 let grads = finite.then(|| grads.to_params(net, &Device::flex()));
@@ -1007,10 +1040,19 @@ fn step_gradients(
             Err(e) => Err(e),
         }
     } else {
-        match pair_objective_with(net, &cfg.model, x, y, term, &cfg.weights) {
+        let SlicePair { x, y, term } = pair;
+        match pair_objective_with(net, &cfg.model, &x, &y, term, &cfg.weights) {
             Ok((mut loss, parts)) => {
                 let mut finite = parts.total.is_finite();
-                if let (true, Some((tx, ty, tterm))) = (finite, twin) {
+                if let (
+                    true,
+                    Some(SlicePair {
+                        x: tx,
+                        y: ty,
+                        term: tterm,
+                    }),
+                ) = (finite, twin)
+                {
                     let r = pair_objective_with(net, &cfg.model, &tx, &ty, tterm, &cfg.weights);
                     let r = r.map(|(tl, p)| {
                         loss = loss.clone() + tl;
@@ -1084,7 +1126,7 @@ pub fn train(
                 "heat schedule: t in force (k_eff = #eigenvalues with lambda t < 1)"
             );
         }
-        let (i, j, x, y, term) = draw_step(cfg, &mut st.rng, &shapes, &device, t)?;
+        let (i, j, pair) = draw_step(cfg, &mut st.rng, &shapes, &device, t)?;
         // the twin term's pair, from its own stream (drawn every step, used or not)
         let twin = if cfg.weights.twin > 0.0 {
             let (ti, shape_first, tx, ty) =
@@ -1101,7 +1143,13 @@ pub fn train(
             None
         };
         let mut twin_loss = None;
-        let step = step_gradients(&st.net, cfg, host_passes, &x, &y, term, twin, &device, it);
+        let context = StepContext {
+            net: &st.net,
+            cfg,
+            host_passes,
+            device: &device,
+        };
+        let step = step_gradients(&context, pair, twin, it);
         match step {
             Ok((grads, parts, twin)) => {
                 twin_loss = twin;

@@ -387,13 +387,14 @@ fn eigenbasis_recorded(
         let sigma = opts.sigma * sigma_mul / area;
         let max_dim =
             ((opts.max_dim_factor * dim_mul * nev as f64).ceil() as usize).min(n - n_comp - 1);
-        let run_opts = EigenOptions {
+        let attempt = Attempt {
+            nev,
+            max_dim,
+            sigma,
             max_restarts: opts.max_restarts * restart_mul,
-            ..opts.clone()
+            seed,
         };
-        let r = shift_invert_attempt(
-            stiffness, mass, &comp, n_comp, &run_opts, nev, max_dim, sigma, seed,
-        );
+        let r = shift_invert_attempt(stiffness, mass, (&comp, n_comp), opts, &attempt);
         let (residual, error) = match &r {
             Ok((_, res)) => (Some(*res), None),
             Err((e, res)) => (*res, Some(e.clone())),
@@ -402,7 +403,7 @@ fn eigenbasis_recorded(
             subspace: max_dim,
             shift: opts.sigma * sigma_mul,
             seed,
-            max_restarts: run_opts.max_restarts,
+            max_restarts: attempt.max_restarts,
             residual,
             error,
             ms: t.elapsed().as_secs_f64() * 1e3,
@@ -415,18 +416,37 @@ fn eigenbasis_recorded(
     Err(SpectralError::NoConvergence(last_err))
 }
 
-#[allow(clippy::too_many_arguments)]
+/// One try of the shift-invert solve: what the escalation ([`RETRIES`]) varies between tries.
+#[derive(Debug, Clone, Copy)]
+struct Attempt {
+    /// Ritz pairs wanted (the non-null eigenpairs asked for, and a few extra).
+    nev: usize,
+    /// Lanczos subspace size.
+    max_dim: usize,
+    /// The shift (negative, in the mesh's units: already divided by the area).
+    sigma: f64,
+    max_restarts: usize,
+    /// Seeds the start vector and any restart direction.
+    seed: u64,
+}
+
+/// The eigenpairs of `W phi = lambda M phi` by Lanczos on the shift-inverted operator, once with
+/// `attempt`'s plan. `components`: each vertex's connected component and their count (each
+/// component's constant is an exact null pair). Errors carry the residual when one was measured.
 fn shift_invert_attempt(
     stiffness: &SparseColMat<usize, f64>,
     mass: &[f64],
-    comp: &[usize],
-    n_comp: usize,
+    (comp, n_comp): (&[usize], usize),
     opts: &EigenOptions,
-    nev: usize,
-    max_dim: usize,
-    sigma: f64,
-    seed: u64,
+    attempt: &Attempt,
 ) -> Result<(Eigenbasis, f64), (String, Option<f64>)> {
+    let Attempt {
+        nev,
+        max_dim,
+        sigma,
+        seed,
+        ..
+    } = *attempt;
     let n = mass.len();
     let par = if opts.parallel {
         Par::rayon(0)
@@ -506,16 +526,7 @@ fn shift_invert_attempt(
     let mut v0 = Mat::<f64>::from_fn(n, 1, |_, _| rng.random::<f64>() - 0.5);
     op.project(v0.as_mut());
     let v0: Col<f64> = v0.col(0).to_owned();
-    let (ys, nus, got) = thick_restart_lanczos(
-        &op,
-        v0,
-        nev,
-        max_dim,
-        opts.tol / sigma.abs(),
-        opts.max_restarts,
-        par,
-        seed,
-    );
+    let (ys, nus, got) = thick_restart_lanczos(&op, v0, attempt, opts.tol / sigma.abs(), par);
     if got < opts.k.saturating_sub(n_comp) {
         return Err((
             format!("{got} of {nev} Ritz pairs converged (subspace {max_dim}, shift {sigma:e})"),
@@ -605,18 +616,22 @@ fn local_project(w: &mut Mat<f64>, v: faer::ColRef<'_, f64>) -> f64 {
 /// `max_dim` vectors and restarts that keep the best (nev + max_dim)/2 Ritz vectors. It replaces
 /// faer's `partial_self_adjoint_eigen`, whose reorthogonalisation loop ("repeat until every
 /// correction is below max(j, 8) eps") never ended on some meshes (a rigidly moved torus).
+/// `nev`, `max_dim`, `max_restarts` and `seed` come from `attempt`.
 /// Returns (Ritz vectors, Ritz values descending, number converged to `tol`, counted from the top).
-#[allow(clippy::too_many_arguments)]
 fn thick_restart_lanczos(
     op: &ShiftInvert<'_>,
     v0: Col<f64>,
-    nev: usize,
-    max_dim: usize,
+    attempt: &Attempt,
     tol: f64,
-    max_restarts: usize,
     par: Par,
-    seed: u64,
 ) -> (Mat<f64>, Vec<f64>, usize) {
+    let Attempt {
+        nev,
+        max_dim,
+        max_restarts,
+        seed,
+        ..
+    } = *attempt;
     let n = op.nrows();
     let m = max_dim;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xb1ea_0000 + seed);
