@@ -1,0 +1,847 @@
+//! Correspondences from a trained model: the map's formats and content negotiation, synchronous and
+//! asynchronous requests, partial sources, the feature cache and the inference precision.
+
+use super::*;
+
+/// `POST /v1/correspondences` with a JSON body, expecting 200 and a `Correspondence`.
+fn post_correspondence(c: &Client, srv: &TestServer, body: &Value) -> Value {
+    ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(body)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    )
+}
+
+/// Poll an asynchronous correspondence at `loc` until it succeeds or fails (at most 120 s).
+fn poll_correspondence(c: &Client, srv: &TestServer, loc: &str) -> Value {
+    let start = Instant::now();
+    loop {
+        let v: Value = c.get(srv.url(loc)).send().unwrap().json().unwrap();
+        if v["status"] == "succeeded" || v["status"] == "failed" {
+            return v;
+        }
+        assert!(start.elapsed() < Duration::from_secs(120));
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+/// The trained model serves: the permuted copy is matched against its ground truth (smooth shapes
+/// without local detail give a singular A A^T at full resolution: 422 mesh-degenerate-features), the
+/// .npy answer, the GLB, the multipart one-shot, 503 when all slots are busy, 202 over the budget.
+#[test]
+fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
+    let Flow {
+        srv,
+        c,
+        sid,
+        tid,
+        perm,
+        n,
+        src,
+        tgt,
+        dirs: (data, models),
+        t0,
+    } = train_flow();
+    let upload = |bytes: Vec<u8>| upload_new(&c, &srv, bytes);
+    // a correspondence with the trained model, against the ground truth
+    let req = json!({"source": sid, "target": tid, "refine": "none"});
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    let map: Vec<u32> = r["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_u64().unwrap() as u32)
+        .collect();
+    assert_eq!(map.len(), n);
+    assert_eq!(r["source_vertices"], n);
+    assert_eq!(r["model"], "flow-model");
+    let exact = map.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    assert!(exact > 0.9, "fraction of exactly matched vertices {exact}");
+    // the learned-feature cache: the first request ran the network, the same request again does not,
+    // and gives the same answer
+    assert_eq!(r["feature_cache"], "miss", "{}", r["timings_ms"]);
+    let again = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(again["feature_cache"], "hit");
+    assert_eq!(again["map"], r["map"], "a cache hit gives the same map");
+    assert_eq!(again["confidence"], r["confidence"]);
+    let network = |v: &Value| v["timings_ms"]["network"].as_f64().unwrap();
+    assert!(
+        network(&again) < 0.25 * network(&r).max(0.4),
+        "no network on a hit: {} ms vs {} ms",
+        network(&again),
+        network(&r)
+    );
+    for field in [
+        "load_model",
+        "load_shapes",
+        "fmap",
+        "point_map",
+        "lift",
+        "total",
+    ] {
+        assert!(
+            again["timings_ms"][field].as_f64().is_some(),
+            "timings_ms.{field}"
+        );
+    }
+    // the orientation-aware solve: echoed, a map of every vertex from the cached features; a weight
+    // out of range is a 422 problem
+    let oriented = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(
+                &json!({"source": sid, "target": tid, "refine": "none", "fmap_orientation": 10.0}),
+            )
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(oriented["fmap_orientation"], 10.0);
+    assert_eq!(r["fmap_orientation"], 0.0);
+    assert_eq!(oriented["map"].as_array().unwrap().len(), n);
+    assert_eq!(oriented["feature_cache"], "hit");
+    for bad in [json!(-1.0), json!(1e9), json!("ten")] {
+        let p = problem(
+            c.post(srv.url("/v1/correspondences"))
+                .json(&json!({"source": sid, "target": tid, "fmap_orientation": bad}))
+                .send()
+                .unwrap(),
+            422,
+        );
+        assert!(
+            p["detail"]
+                .as_str()
+                .unwrap_or_default()
+                .contains("fmap_orientation"),
+            "{p}"
+        );
+    }
+    // the same map as the uncached path (network on both shapes, the model and shapes from disk)
+    {
+        let shape = |id: &str| stored(&data, &format!("shapes/{id}.shape"));
+        let direct = engine::correspond(
+            &stored_model(&data, "flow-model"),
+            &shape(&sid),
+            &shape(&tid),
+            &engine::MatchOptions {
+                refine: "none".into(),
+                reverse: false,
+                fmap_orientation: None,
+                partial_source: None,
+                cancel: Default::default(),
+            },
+        )
+        .unwrap();
+        assert_eq!(json!(direct.map), r["map"], "cached == uncached");
+        // f32 values through JSON text: serde_json's parser may be 1 ulp off in f64, never in f32
+        let conf: Vec<f32> = r["confidence"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(direct.confidence, conf);
+        // and the functional map from cached features is bit for bit the network's C as
+        // `fmnet::infer::functional_map` computes it
+        let model = heatcorr::fmnet::load_model(&stored_model(&data, "flow-model")).unwrap();
+        let (x, y) = (
+            heatcorr::shape::Shape::from_bytes(&shape(&sid)).unwrap(),
+            heatcorr::shape::Shape::from_bytes(&shape(&tid)).unwrap(),
+        );
+        let c_direct = heatcorr::fmnet::infer::functional_map(&model, &x, &y).unwrap();
+        let (fx, fy) = (
+            heatcorr::correspond::spectral_features(&model, &x).unwrap(),
+            heatcorr::correspond::spectral_features(&model, &y).unwrap(),
+        );
+        assert_eq!(fx.coefficients.nrows(), model.k);
+        let lambda = model.fmap_lambda();
+        let reg = (lambda > 0.0).then_some(heatcorr::fmnet::fmap_layer::LaplacianReg {
+            lambda,
+            evals_x: &fx.evals,
+            evals_y: &fy.evals,
+        });
+        let c_cached = heatcorr::fmnet::fmap_layer::functional_map_host(
+            fx.coefficients.as_ref(),
+            fy.coefficients.as_ref(),
+            reg,
+        )
+        .unwrap()
+        .c;
+        assert_eq!((&c_direct - &c_cached).norm_max(), 0.0);
+    }
+    // a refined correspondence and its fraction of exactly matched vertices
+    let refined = |refine: &str| -> (Value, f64) {
+        let r = ok_json(
+            c.post(srv.url("/v1/correspondences"))
+                .json(&json!({"source": sid, "target": tid, "refine": refine}))
+                .send()
+                .unwrap(),
+            200,
+            "Correspondence",
+        );
+        let map = r["map"].as_array().unwrap();
+        let exact = map
+            .iter()
+            .zip(&perm)
+            .filter(|(a, &b)| a.as_u64() == Some(b as u64))
+            .count() as f64
+            / n as f64;
+        (r, exact)
+    };
+    let (zoom, zexact) = refined("zoomout");
+    assert!(zexact > 0.9, "zoomout: fraction exact {zexact}");
+    // ZoomOut from the network's map, the SHOT map and the learned-feature map, the best-oriented
+    // answer: on a permuted copy every start finds the permutation, so every answer keeps orientation
+    let (sel, sexact) = refined("zoomout-select");
+    assert!(sexact > 0.9, "zoomout-select: fraction exact {sexact}");
+    assert_eq!(sel["refine"], "zoomout-select");
+    let selection = &sel["selection"];
+    let starts = ["network", "descriptors", "features"];
+    let scores: Vec<f64> = starts
+        .iter()
+        .map(|start| selection[start]["score"].as_f64().unwrap())
+        .collect();
+    for (start, score) in starts.iter().zip(&scores) {
+        assert!(*score > 0.8, "{start} start: orientation score {score}");
+    }
+    // the better of the SHOT and feature starts (SHOT's on ties) if it beats the network's score
+    // by more than the margin, else the network's
+    let margin = selection["margin"].as_f64().unwrap();
+    assert_eq!(margin, heatcorr::correspond::SELECT_MARGIN);
+    let other = if scores[2] > scores[1] { 2 } else { 1 };
+    let best = if scores[other] > scores[0] + margin {
+        other
+    } else {
+        0
+    };
+    assert_eq!(selection["chosen"], starts[best], "{selection}");
+    assert!(zoom["selection"].is_null());
+
+    eprintln!(
+        "[{:.1}s] correspondences: exact {exact:.3} (none), {zexact:.3} (zoomout)",
+        t0.elapsed().as_secs_f64()
+    );
+    // .npy by Accept: the same map
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .header("accept", "application/x-npy")
+        .json(&req)
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "application/x-npy");
+    let npy = r.bytes().unwrap();
+    assert_eq!(&npy[..6], b"\x93NUMPY");
+    let hl = u16::from_le_bytes([npy[8], npy[9]]) as usize;
+    let values: Vec<u32> = npy[10 + hl..]
+        .chunks_exact(4)
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    assert_eq!(values, map);
+
+    // the visualization parses as glTF with two meshes
+    let cid = zoom["id"].as_str().unwrap();
+    let r = c
+        .get(srv.url(&format!("/v1/correspondences/{cid}/visualization.glb")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let glb = r.bytes().unwrap();
+    let g = gltf::Gltf::from_slice(&glb).expect("a valid GLB");
+    assert_eq!(g.meshes().count(), 2);
+
+    // multipart one-shot with the files themselves
+    let form = reqwest::blocking::multipart::Form::new()
+        .part(
+            "source",
+            reqwest::blocking::multipart::Part::bytes(off_text(&src)).file_name("s.off"),
+        )
+        .part(
+            "target",
+            reqwest::blocking::multipart::Part::bytes(off_text(&tgt)).file_name("t.off"),
+        )
+        .text("refine", "none");
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .multipart(form)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(r["map"], json!(map));
+
+    // all correspondence slots busy: 503 with Retry-After after the bounded wait
+    let permit = srv
+        .rt
+        .block_on(
+            srv.server
+                .as_ref()
+                .unwrap()
+                .app()
+                .match_slots
+                .clone()
+                .acquire_owned(),
+        )
+        .unwrap();
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&req)
+        .send()
+        .unwrap();
+    assert!(r.headers().contains_key("retry-after"));
+    problem(r, 503);
+    drop(permit);
+
+    eprintln!(
+        "[{:.1}s] npy, glb, multipart, busy done",
+        t0.elapsed().as_secs_f64()
+    );
+    // over the synchronous budget: 202 and a job to poll
+    let big = lumpy(4);
+    let (bs, bt) = (
+        upload(off_text(&big)),
+        upload(off_text(&heatcorr::mesh::generate::rigid(
+            &big,
+            [0.1, 0.2, 0.3],
+            [0.0; 3],
+        ))),
+    );
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&json!({"source": bs, "target": bt}))
+        .send()
+        .unwrap();
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let j = ok_json(r, 202, "CorrespondenceJob");
+    assert_eq!(j["status"], "queued");
+    let done = poll_correspondence(&c, &srv, &loc);
+    check_schema("Correspondence", &done);
+    assert_eq!(done["map"].as_array().unwrap().len(), big.n_vertices());
+
+    // deleting a mesh drops its cached features; the same file uploaded again has the same id, and its
+    // features are computed afresh (a miss) into the same map
+    let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
+    assert!(cache.features(&sid, "flow-model").is_some());
+    assert!(cache.shape(&sid).is_some());
+    let r = c
+        .delete(srv.url(&format!("/v1/meshes/{sid}")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    assert!(cache.features(&sid, "flow-model").is_none(), "invalidated");
+    assert!(cache.shape(&sid).is_none(), "invalidated");
+    assert!(cache.features(&tid, "flow-model").is_some(), "others kept");
+    let sid2 = upload(off_text(&src));
+    assert_eq!(sid2, sid, "content-addressed ids");
+    let fresh = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(fresh["feature_cache"], "miss");
+    assert_eq!(fresh["map"], json!(map));
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+    std::fs::remove_dir_all(models).ok();
+}
+
+/// What the library computes for a part `part_bytes` of the mesh `whole_id` with the flow's model:
+/// the part preprocessed at the whole's area with the part's own shape's parameters, the pullback's
+/// map (refine none), the reference for the service's partial sources.
+fn library_partial_map(data: &Path, part_id: &str, part_bytes: &[u8], whole_id: &str) -> Vec<u32> {
+    use heatcorr::shape::Shape;
+    let shape = |id: &str| Shape::from_bytes(&stored(data, &format!("shapes/{id}.shape"))).unwrap();
+    let (own, whole) = (shape(part_id), shape(whole_id));
+    let (part, _) = heatcorr::pipeline::preprocess_at_area(
+        part_bytes,
+        Some(Format::Off),
+        &own.params,
+        &heatcorr::mesh::io::ReadOptions::default(),
+        Some(whole.normalisation.scale.powi(-2)),
+    )
+    .unwrap();
+    assert_ne!(
+        part.normalisation.scale, own.normalisation.scale,
+        "the part's own unit area is not the whole's"
+    );
+    let model = heatcorr::fmnet::load_model(&stored_model(data, "flow-model")).unwrap();
+    let opts = heatcorr::correspond::CorrespondOptions {
+        partial_source: true,
+        ..Default::default()
+    };
+    heatcorr::correspond::correspond(&model, &part, &whole, &opts)
+        .unwrap()
+        .map
+}
+
+fn map_of(v: &Value) -> Vec<u32> {
+    v["map"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| i.as_u64().unwrap() as u32)
+        .collect()
+}
+
+/// `partial_source`: a part cut from the flow's source (20 % of its area removed), uploaded as a
+/// mesh of its own, is matched into the permuted whole. The answer is the library's (the part
+/// preprocessed again at the whole's area, the pullback solved), one target vertex per part vertex;
+/// the part's shape and features are cached per pair and dropped with either mesh; multipart takes
+/// the field; the reverse direction is refused; over the synchronous budget the job gives the
+/// library's answer too.
+#[test]
+fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
+    let Flow {
+        srv,
+        c,
+        tid,
+        src,
+        dirs: (data, models),
+        ..
+    } = train_flow();
+    let upload = |bytes: Vec<u8>| upload_new(&c, &srv, bytes);
+    let cut = heatcorr::mesh::cut::cut_geodesic_ball(&src, 17, 0.2).unwrap();
+    let part_bytes = off_text(&cut.mesh);
+    let pid = upload(part_bytes.clone());
+    let req = json!({"source": pid, "target": tid, "refine": "none", "partial_source": true});
+    let r = post_correspondence(&c, &srv, &req);
+    assert_eq!(r["partial_source"], true);
+    assert_eq!(r["source_vertices"], cut.mesh.n_vertices());
+    let map = map_of(&r);
+    assert_eq!(map.len(), cut.mesh.n_vertices());
+    assert_eq!(map, library_partial_map(&data, &pid, &part_bytes, &tid));
+    assert!(r["timings_ms"]["preprocess_partial"].as_f64().unwrap() > 0.0);
+    // without the flag the part is preprocessed at its own unit area: another shape, another map
+    let plain = post_correspondence(
+        &c,
+        &srv,
+        &json!({"source": pid, "target": tid, "refine": "none"}),
+    );
+    assert_eq!(plain["partial_source"], false);
+    assert_eq!(map_of(&plain).len(), map.len());
+    assert_ne!(plain["map"], r["map"]);
+    // the same request again: the part's shape and features from the cache
+    let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
+    let key = heatcorr::service::cache::partial_key(&pid, &tid);
+    assert!(cache.shape(&key).is_some() && cache.features(&key, "flow-model").is_some());
+    let again = post_correspondence(&c, &srv, &req);
+    assert_eq!(again["feature_cache"], "hit");
+    assert_eq!(again["map"], r["map"]);
+    // multipart: the field as text, the same map; a bad value is a 422
+    let form = |flag: &str| {
+        reqwest::blocking::multipart::Form::new()
+            .part(
+                "source",
+                reqwest::blocking::multipart::Part::bytes(part_bytes.clone()).file_name("p.off"),
+            )
+            .part(
+                "target",
+                reqwest::blocking::multipart::Part::bytes(stored(&data, &format!("uploads/{tid}")))
+                    .file_name("t.off"),
+            )
+            .text("refine", "none")
+            .text("partial_source", flag.to_string())
+    };
+    let m = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .multipart(form("true"))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(m["map"], r["map"]);
+    let p = problem(
+        c.post(srv.url("/v1/correspondences"))
+            .multipart(form("yes"))
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(
+        p["detail"].as_str().unwrap().contains("partial_source"),
+        "{p}"
+    );
+    // the whole has no map into a part of it
+    let p = problem(
+        c.post(srv.url("/v1/correspondences"))
+            .json(
+                &json!({"source": pid, "target": tid, "partial_source": true,
+                          "direction": "target-to-source"}),
+            )
+            .send()
+            .unwrap(),
+        422,
+    );
+    assert!(p["detail"].as_str().unwrap().contains("direction"), "{p}");
+    // deleting the whole drops the pair's cached part
+    let r = c
+        .delete(srv.url(&format!("/v1/meshes/{tid}")))
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 204);
+    assert!(cache.shape(&key).is_none() && cache.features(&key, "flow-model").is_none());
+
+    // over the synchronous budget (2000 vertices): a job, with the library's answer
+    let big = lumpy(4);
+    let big_part = heatcorr::mesh::cut::cut_geodesic_ball(&big, 5, 0.2).unwrap();
+    let big_part_bytes = off_text(&big_part.mesh);
+    let whole = heatcorr::mesh::generate::rigid(&big, [0.1, 0.2, 0.3], [0.0; 3]);
+    let (bp, bw) = (upload(big_part_bytes.clone()), upload(off_text(&whole)));
+    let r = c
+        .post(srv.url("/v1/correspondences"))
+        .json(&json!({"source": bp, "target": bw, "refine": "none", "partial_source": true}))
+        .send()
+        .unwrap();
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    ok_json(r, 202, "CorrespondenceJob");
+    let done = poll_correspondence(&c, &srv, &loc);
+    check_schema("Correspondence", &done);
+    assert_eq!(done["partial_source"], true, "{done}");
+    assert_eq!(
+        map_of(&done),
+        library_partial_map(&data, &bp, &big_part_bytes, &bw)
+    );
+    srv.stop();
+    drop((data, models));
+}
+
+/// Simultaneous cache misses: N concurrent correspondence requests between the same two cold meshes,
+/// every other one in the opposite direction (so requests want the two shapes' features in opposite
+/// orders while each computes its two side by side), run the network once per mesh (the cache's
+/// computation counter), all in one direction get the same map, and each says `miss` (it computed
+/// one of the two) or `shared` (it waited for a concurrent computation).
+#[test]
+fn concurrent_cache_misses_compute_the_features_once() {
+    let models = crate::common::shipped_models();
+    const N: usize = 4;
+    let data = temp_dir("singleflight-data");
+    let srv = default_model_server(&data, &models, |s| {
+        s.max_concurrent_matches = N;
+        s.match_wait = Duration::from_secs(60);
+    });
+    let c = client();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
+    assert_eq!(cache.feature_computations(), 0, "a cold cache");
+    let req = json!({"source": ma, "target": mb, "refine": "none"});
+    let reversed = json!({"source": mb, "target": ma, "refine": "none"});
+    let barrier = std::sync::Barrier::new(N);
+    let answers: Vec<Value> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..N)
+            .map(|i| {
+                let (c, req, barrier, url) = (
+                    c.clone(),
+                    if i % 2 == 0 { &req } else { &reversed }.clone(),
+                    &barrier,
+                    srv.url("/v1/correspondences"),
+                );
+                scope.spawn(move || {
+                    barrier.wait();
+                    ok_json(
+                        c.post(url).json(&req).send().unwrap(),
+                        200,
+                        "Correspondence",
+                    )
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let kinds: Vec<&str> = answers
+        .iter()
+        .map(|a| a["feature_cache"].as_str().unwrap())
+        .collect();
+    eprintln!("feature_cache of {N} concurrent requests: {kinds:?}");
+    assert_eq!(
+        cache.feature_computations(),
+        2,
+        "the network ran once per mesh, not once per request: {kinds:?}"
+    );
+    let misses = kinds.iter().filter(|k| **k == "miss").count();
+    assert!((1..=2).contains(&misses), "{kinds:?}");
+    assert!(
+        kinds.iter().all(|k| *k == "miss" || *k == "shared"),
+        "{kinds:?}"
+    );
+    for (i, a) in answers.iter().enumerate().skip(2) {
+        assert_eq!(a["map"], answers[i % 2]["map"], "request {i}");
+    }
+    let again = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&req)
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(again["feature_cache"], "hit");
+    assert_eq!(cache.feature_computations(), 2);
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+}
+
+/// `inference_precision` (`HEATCORR_INFERENCE_PRECISION`) sets the precision of every model's
+/// network: the response says which ran, and the bf16 map is the f32 one (the shipped card's, by the
+/// uncached path) at nearly every vertex.
+#[test]
+fn the_server_sets_the_inference_precision() {
+    let models = crate::common::shipped_models();
+    let data = temp_dir("precision-data");
+    let srv = default_model_server(&data, &models, |s| {
+        s.inference_precision = Some(heatcorr::fmnet::host_net::Precision::Bf16);
+    });
+    let c = client();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            .json(&json!({"source": ma, "target": mb, "refine": "none"}))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(r["precision"], "bf16");
+    let shape = |id: &str| stored(&data, &format!("shapes/{id}.shape"));
+    let f32_map = engine::correspond(
+        &models.join("default"),
+        &shape(&ma),
+        &shape(&mb),
+        &engine::MatchOptions {
+            refine: "none".into(),
+            reverse: false,
+            fmap_orientation: None,
+            partial_source: None,
+            cancel: Default::default(),
+        },
+    )
+    .unwrap();
+    assert_eq!(f32_map.precision, "f32");
+    let map = r["map"].as_array().unwrap();
+    assert_eq!(map.len(), f32_map.map.len());
+    let same = map
+        .iter()
+        .zip(&f32_map.map)
+        .filter(|(x, y)| x.as_u64() == Some(**y as u64))
+        .count();
+    eprintln!(
+        "bf16 and f32 maps agree at {same} of {} vertices",
+        map.len()
+    );
+    assert!(same * 100 >= 95 * map.len(), "{same} of {}", map.len());
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+}
+
+// ---- content negotiation of a map: JSON, .npy, 406 ----
+
+/// The map of a `.npy` answer (read by the crate's own reader: dtype, shape and length checked).
+fn npy_map(r: Response) -> Vec<u32> {
+    assert_eq!(r.status(), 200, "{}", r.url());
+    assert_eq!(r.headers()["content-type"], "application/x-npy");
+    let (shape, map) = heatcorr::npy::read_npy_u32(&r.bytes().unwrap()).expect("a uint32 .npy");
+    assert_eq!(shape, vec![map.len()]);
+    map
+}
+
+/// `POST /v1/correspondences` and `GET /v1/correspondences/{id}` answer the map as JSON or `.npy` by
+/// `Accept` (weights, wildcards) or `?format=`, 406 problem+json when Accept allows neither, and a
+/// job's JSON status (or 409 to a request that takes only `.npy`) until its map exists.
+#[test]
+fn correspondences_negotiate_json_npy_and_406() {
+    let models = crate::common::shipped_models();
+    let data = temp_dir("negotiate-data");
+    let srv = default_model_server(&data, &models, |s| s.sync_budget_vertices = 2000);
+    let c = client();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let req = json!({"source": ma, "target": mb, "refine": "none"});
+    let post = |accept: Option<&str>, query: &str, body: &Value| {
+        let mut r = c
+            .post(srv.url(&format!("/v1/correspondences{query}")))
+            .json(body);
+        if let Some(a) = accept {
+            r = r.header("accept", a);
+        }
+        r.send().unwrap()
+    };
+    let r = post(None, "", &req);
+    assert!(r.headers()["vary"]
+        .to_str()
+        .unwrap()
+        .to_ascii_lowercase()
+        .contains("accept"));
+    let record = ok_json(r, 200, "Correspondence");
+    let map = map_of(&record);
+    assert_eq!(map.len(), a.positions.len());
+    let id = record["id"].as_str().unwrap().to_string();
+
+    // POST: JSON for no preference and wildcards, .npy where it weighs more, 406 where neither
+    for accept in [
+        "*/*",
+        "application/*",
+        "application/json",
+        "text/html, */*;q=0.1",
+    ] {
+        let v = ok_json(post(Some(accept), "", &req), 200, "Correspondence");
+        assert_eq!(map_of(&v), map, "{accept}");
+    }
+    for accept in [
+        "application/x-npy",
+        "application/json;q=0.5, application/x-npy",
+        "application/json;q=0, */*",
+    ] {
+        assert_eq!(npy_map(post(Some(accept), "", &req)), map, "{accept}");
+    }
+    assert_eq!(npy_map(post(None, "?format=npy", &req)), map);
+    let mut with_format = req.clone();
+    with_format["format"] = json!("npy");
+    assert_eq!(
+        npy_map(post(Some("application/json"), "", &with_format)),
+        map
+    );
+    for accept in [
+        "text/html",
+        "application/json;q=0, application/x-npy;q=0",
+        "image/*",
+    ] {
+        let p = problem(post(Some(accept), "", &req), 406);
+        assert_eq!(p["type"], "urn:heatcorr:problem:not-acceptable", "{accept}");
+        assert_eq!(
+            p["acceptable"],
+            json!(["application/json", "application/x-npy"])
+        );
+    }
+    problem(post(None, "?format=csv", &req), 422);
+    // the body's format and the query's disagree
+    problem(post(None, "?format=json", &with_format), 422);
+
+    // GET by id: the same choices
+    let get = |accept: Option<&str>, query: &str| {
+        let mut r = c.get(srv.url(&format!("/v1/correspondences/{id}{query}")));
+        if let Some(a) = accept {
+            r = r.header("accept", a);
+        }
+        r.send().unwrap()
+    };
+    for accept in [None, Some("*/*"), Some("application/*;q=0.8")] {
+        let v = ok_json(get(accept, ""), 200, "Correspondence");
+        assert_eq!(v["map"], record["map"], "{accept:?}");
+    }
+    assert_eq!(npy_map(get(Some("application/x-npy"), "")), map);
+    assert_eq!(
+        npy_map(get(
+            Some("application/json;q=0.1, application/x-npy;q=0.9"),
+            ""
+        )),
+        map
+    );
+    assert_eq!(npy_map(get(None, "?format=npy")), map);
+    // an explicit format wins over Accept
+    assert_eq!(npy_map(get(Some("text/html"), "?format=npy")), map);
+    let v = ok_json(
+        get(Some("application/x-npy"), "?format=json"),
+        200,
+        "Correspondence",
+    );
+    assert_eq!(v["map"], record["map"]);
+    let r = get(Some("text/html"), "");
+    assert!(r.headers()["vary"].to_str().unwrap().contains("accept"));
+    let p = problem(r, 406);
+    assert!(p["detail"].as_str().unwrap().contains("text/html"), "{p}");
+    problem(get(None, "?format=xml"), 422);
+    let r = c
+        .get(srv.url("/v1/correspondences/0123456789abcdef"))
+        .header("accept", "application/x-npy")
+        .send()
+        .unwrap();
+    problem(r, 404);
+
+    // over the synchronous budget: a job; while it has no map, .npy alone is a 409 with Retry-After,
+    // a request that also takes JSON gets the job's status; then the map in either form
+    let big = upload_ready(&c, &srv, off_text(&lumpy(4)));
+    let r = post(
+        Some("application/x-npy"),
+        "",
+        &json!({"source": ma, "target": big, "refine": "none"}),
+    );
+    assert_eq!(r.status(), 202);
+    let loc = r.headers()["location"].to_str().unwrap().to_string();
+    let job = ok_json(r, 202, "CorrespondenceJob");
+    let r = c
+        .get(srv.url(&loc))
+        .header("accept", "application/x-npy")
+        .send()
+        .unwrap();
+    if r.status() == 409 {
+        eprintln!("the job had no map yet: 409");
+        assert!(r.headers().contains_key("retry-after"));
+        let p = problem(r, 409);
+        assert!(
+            matches!(p["job_status"].as_str(), Some("queued" | "running")),
+            "{p}"
+        );
+    } else {
+        eprintln!("the job had already ended");
+        assert_eq!(npy_map(r).len(), a.positions.len());
+    }
+    let start = Instant::now();
+    let map_async = loop {
+        let r = c
+            .get(srv.url(&loc))
+            .header("accept", "application/x-npy, application/json;q=0.5")
+            .send()
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        if r.headers()["content-type"] == "application/x-npy" {
+            break npy_map(r);
+        }
+        let v = ok_json(r, 200, "CorrespondenceJob");
+        assert!(
+            matches!(v["status"].as_str(), Some("queued" | "running")),
+            "{v}"
+        );
+        assert!(start.elapsed() < Duration::from_secs(120), "{v}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(map_async.len(), a.positions.len());
+    let done = ok_json(c.get(srv.url(&loc)).send().unwrap(), 200, "Correspondence");
+    assert_eq!(done["id"], job["id"]);
+    assert_eq!(map_of(&done), map_async);
+    srv.stop();
+}
