@@ -61,23 +61,34 @@ fn ready_mesh_row_of(srv: &TestServer, id: &str, tenant: &str) {
     store.finish_mesh(id, Ok((json!([]), json!({})))).unwrap();
 }
 
-#[test]
-fn tokens_carry_a_tenant_and_a_scope() {
+/// A server with tenants (`tenant_settings`), the counting job runner and the shipped model `plain`;
+/// its directories go when the pair is dropped.
+fn tenant_server() -> (TestServer, (TempDir, TempDir)) {
     let (data, models) = (temp_dir("tenant-data"), temp_dir("tenant-models"));
     shipped_model(&models, "plain");
     let mut s = settings(&data, &models);
     tenant_settings(&mut s);
-    let srv = start_with_counting(s);
+    (start_with_counting(s), (data, models))
+}
+
+/// `GET path` with `token` as the bearer token, if any.
+fn get_as(c: &Client, srv: &TestServer, path: &str, token: Option<&str>) -> Response {
+    let r = c.get(srv.url(path));
+    match token {
+        Some(t) => r.bearer_auth(t),
+        None => r,
+    }
+    .send()
+    .unwrap()
+}
+
+/// Liveness and readiness are open; every other route needs a token (the scheme case-insensitive),
+/// `/metrics` its own or an admin one, and a read token cannot write.
+#[test]
+fn every_route_but_liveness_needs_a_token_of_the_right_scope() {
+    let (srv, _dirs) = tenant_server();
     let c = client();
-    let get = |path: &str, token: Option<&str>| {
-        let r = c.get(srv.url(path));
-        match token {
-            Some(t) => r.bearer_auth(t),
-            None => r,
-        }
-        .send()
-        .unwrap()
-    };
+    let get = |path: &str, token: Option<&str>| get_as(&c, &srv, path, token);
     // liveness and readiness stay open; every other route needs a token, reads included
     assert_eq!(get("/healthz", None).status(), 200);
     // (503 here: the stand-in shipped model does not load; the point is that no token is asked)
@@ -115,6 +126,16 @@ fn tokens_carry_a_tenant_and_a_scope() {
         403,
     );
     assert!(p["detail"].as_str().unwrap().contains("write"), "{p}");
+    srv.stop();
+}
+
+/// One file uploaded by two tenants gives two records, neither visible to the other tenant; an admin
+/// sees both.
+#[test]
+fn a_tenants_meshes_are_invisible_to_other_tenants() {
+    let (srv, _dirs) = tenant_server();
+    let c = client();
+    let get = |path: &str, token: Option<&str>| get_as(&c, &srv, path, token);
     // one file uploaded by two tenants: two records, neither visible to the other
     let upload = |token: &str| {
         let r = c
@@ -151,6 +172,15 @@ fn tokens_carry_a_tenant_and_a_scope() {
         get(&format!("/v1/meshes/{a}"), Some("acme-r")).status(),
         200
     );
+    srv.stop();
+}
+
+/// Training jobs belong to their tenant, and another tenant's meshes are unknown to a job.
+#[test]
+fn a_tenants_training_jobs_are_invisible_to_other_tenants() {
+    let (srv, _dirs) = tenant_server();
+    let c = client();
+    let get = |path: &str, token: Option<&str>| get_as(&c, &srv, path, token);
     // training jobs belong to their tenant; another tenant's meshes are unknown to it
     ready_mesh_row_of(&srv, "acme-1", "acme");
     ready_mesh_row_of(&srv, "acme-2", "acme");
@@ -196,6 +226,19 @@ fn tokens_carry_a_tenant_and_a_scope() {
         get(&format!("/v1/training-jobs/{jid}"), Some("acme-r")).status(),
         200
     );
+    c.post(srv.url(&format!("/v1/training-jobs/{jid}/cancel")))
+        .bearer_auth("acme-w")
+        .send()
+        .unwrap();
+    srv.stop();
+}
+
+/// Shipped models are read by every tenant and changed by admins only.
+#[test]
+fn shipped_models_are_read_by_all_and_changed_by_admins_only() {
+    let (srv, _dirs) = tenant_server();
+    let c = client();
+    let get = |path: &str, token: Option<&str>| get_as(&c, &srv, path, token);
     // shipped models: read by all, changed by admins only
     assert_eq!(get("/v1/models/plain", Some("beta-w")).status(), 200);
     problem(
@@ -220,10 +263,6 @@ fn tokens_carry_a_tenant_and_a_scope() {
             .status(),
         200
     );
-    c.post(srv.url(&format!("/v1/training-jobs/{jid}/cancel")))
-        .bearer_auth("acme-w")
-        .send()
-        .unwrap();
     srv.stop();
 }
 
@@ -268,16 +307,22 @@ fn all_pages(
     panic!("{path}: more than 100 pages");
 }
 
-#[test]
-fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
+/// The acme tenant's rows of a paged server, each list in creation order.
+struct AcmeRows {
+    meshes: Vec<String>,
+    jobs: Vec<String>,
+    models: Vec<String>,
+}
+
+/// A tenant server with seven meshes, jobs and models of each of two tenants, interleaved, some
+/// within one millisecond (the order breaks ties by id).
+fn paged_server() -> (TestServer, (TempDir, TempDir), AcmeRows) {
     let (data, models) = (temp_dir("page-data"), temp_dir("page-models"));
     shipped_model(&models, "plain");
     let mut s = settings(&data, &models);
     tenant_settings(&mut s);
     let srv = start_with_counting(s);
-    let c = client();
     let store = &srv.server.as_ref().unwrap().app().store;
-    // interleaved rows of two tenants, some within one millisecond (the order breaks ties by id)
     let (mut acme_meshes, mut acme_jobs, mut acme_models) = (vec![], vec![], vec![]);
     for i in 0..7 {
         let (a, b) = (format!("acme-m{i}"), format!("beta-m{i}"));
@@ -315,6 +360,20 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
             }
         }
     }
+    let rows = AcmeRows {
+        meshes: acme_meshes,
+        jobs: acme_jobs,
+        models: acme_models,
+    };
+    (srv, (data, models), rows)
+}
+
+/// Every list pages by limit and cursor through the tenant's rows in creation order, the shipped
+/// models first; an admin pages through both tenants the same way.
+#[test]
+fn lists_page_through_the_tenants_rows_in_creation_order() {
+    let (srv, _dirs, acme) = paged_server();
+    let c = client();
     // one page: every row of the tenant in creation order, next_cursor null
     let one = ok_json(
         c.get(srv.url("/v1/meshes"))
@@ -330,7 +389,7 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
         .iter()
         .map(|m| m["id"].as_str().unwrap())
         .collect();
-    assert_eq!(ids, acme_meshes, "{one}");
+    assert_eq!(ids, acme.meshes, "{one}");
     assert!(one["next_cursor"].is_null());
     for limit in [1, 2, 3, 7, 1000] {
         assert_eq!(
@@ -343,7 +402,7 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
                 "acme-r",
                 limit
             ),
-            acme_meshes,
+            acme.meshes,
             "limit {limit}"
         );
         assert_eq!(
@@ -356,7 +415,7 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
                 "acme-r",
                 limit
             ),
-            acme_jobs,
+            acme.jobs,
             "limit {limit}"
         );
         // the shipped models are everyone's: first (created before), then acme's
@@ -370,14 +429,22 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
             limit,
         );
         assert_eq!(m[0], "plain", "{m:?}");
-        assert_eq!(m[1..], acme_models[..], "limit {limit}");
+        assert_eq!(m[1..], acme.models[..], "limit {limit}");
     }
     // the admin sees both tenants, paged the same way
     assert_eq!(
         all_pages(&c, &srv, "/v1/meshes", "meshes", "MeshList", "root", 4).len(),
         14
     );
-    // a row deleted between two pages neither repeats nor skips the others
+    srv.stop();
+}
+
+/// A row deleted between two pages neither repeats nor skips the others.
+#[test]
+fn a_row_deleted_between_two_pages_neither_repeats_nor_skips_others() {
+    let (srv, _dirs, _) = paged_server();
+    let c = client();
+    let store = &srv.server.as_ref().unwrap().app().store;
     let first = ok_json(
         c.get(srv.url("/v1/meshes?limit=3"))
             .bearer_auth("acme-r")
@@ -405,7 +472,24 @@ fn list_routes_page_by_limit_and_cursor_within_the_tenant() {
         .collect();
     assert_eq!(ids, ["acme-m4", "acme-m5", "acme-m6"], "{second}");
     assert!(second["next_cursor"].is_null());
-    // bad limits and cursors: 422 problem+json naming the parameter
+    srv.stop();
+}
+
+/// A bad limit is a 422 naming the parameter; so is a cursor of another list, or no cursor at all,
+/// rather than being read as a position.
+#[test]
+fn bad_limits_and_cursors_are_422_naming_the_parameter() {
+    let (srv, _dirs, _) = paged_server();
+    let c = client();
+    let first = ok_json(
+        c.get(srv.url("/v1/meshes?limit=3"))
+            .bearer_auth("acme-r")
+            .send()
+            .unwrap(),
+        200,
+        "MeshList",
+    );
+    let cur = first["next_cursor"].as_str().unwrap().to_string();
     for q in ["limit=0", "limit=1001", "limit=ten", "limit=-3", "limit="] {
         for path in ["/v1/meshes", "/v1/training-jobs", "/v1/models"] {
             let p = problem(

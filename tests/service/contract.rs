@@ -31,15 +31,21 @@ fn openapi_describes_exactly_the_router() {
     assert!(extra.is_empty(), "spec paths the router lacks: {extra:?}");
 }
 
-#[test]
-fn every_error_path_is_problem_json() {
+/// A server for the error paths: the shipped model (fake weights) as the default and an upload
+/// limit of 100 vertices; its data and models directories go when the pair is dropped.
+fn error_server() -> (TestServer, (TempDir, TempDir)) {
     let (data, models) = (temp_dir("err-data"), temp_dir("err-models"));
     shipped_model(&models, "shipped-v1");
     let mut s = settings(&data, &models);
     s.max_vertices = 100;
-    let srv = TestServer::start(s);
-    let c = client();
+    (TestServer::start(s), (data, models))
+}
 
+/// `/healthz` echoes a request id or makes one; `/openapi.yaml` is the spec.
+#[test]
+fn liveness_answers_with_a_request_id_and_the_spec_is_served() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // liveness, request ids, metrics, the spec
     let r = c
         .get(srv.url("/healthz"))
@@ -57,7 +63,15 @@ fn every_error_path_is_problem_json() {
         .text()
         .unwrap();
     assert!(spec_text.starts_with("openapi: 3.1.0"));
+    srv.stop();
+}
 
+/// 404 problem+json for an unknown route, unknown ids of every resource, and ids that try to leave
+/// the data directory.
+#[test]
+fn unknown_routes_and_ids_are_404_problem_json() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // 404: unknown route, unknown ids, ids that try to leave the data directory
     let p = problem(c.get(srv.url("/v2/nothing")).send().unwrap(), 404);
     assert_eq!(p["instance"], "/v2/nothing");
@@ -107,14 +121,28 @@ fn every_error_path_is_problem_json() {
         404,
     );
     problem(c.delete(srv.url("/v1/models/nope")).send().unwrap(), 404);
+    srv.stop();
+}
 
+/// 405 problem+json with the route's methods in Allow.
+#[test]
+fn a_wrong_method_is_405_with_allow() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // 405 with Allow
     let r = c.delete(srv.url("/healthz")).send().unwrap();
     assert!(r.headers()["allow"].to_str().unwrap().contains("GET"));
     let p = problem(r, 405);
     assert!(p["detail"].as_str().unwrap().contains("DELETE"));
     problem(c.put(srv.url("/v1/meshes")).send().unwrap(), 405);
+    srv.stop();
+}
 
+/// A body that is not JSON is 415 or 400; a request that does not validate is 422 with the reason.
+#[test]
+fn bad_json_bodies_are_415_400_or_422() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // 415 / 400 / 422 on JSON bodies
     let tj = srv.url("/v1/training-jobs");
     problem(
@@ -202,7 +230,14 @@ fn every_error_path_is_problem_json() {
         c.post(&cr).json(&json!({"source": "a"})).send().unwrap(),
         422,
     );
+    srv.stop();
+}
 
+/// 413 problem+json for a declared length over the limit (raw and multipart), and for a chunked body
+/// that only turns out too long while it is read.
+#[test]
+fn bodies_over_the_limit_are_413() {
+    let (srv, _dirs) = error_server();
     // 413: over the body limit: a declared length (raw and multipart), and a chunked body that only
     // turns out too long while it is read
     for ct in [
@@ -227,7 +262,15 @@ fn every_error_path_is_problem_json() {
     let (status, body) = raw_http(&srv, &chunked);
     assert_eq!(status, 413, "{body}");
     assert!(body.contains("application/problem+json"), "{body}");
+    srv.stop();
+}
 
+/// An upload that is not a mesh, is empty, has no file part, or has more vertices than the limit
+/// (100 here) is 422 with a problem type of its own.
+#[test]
+fn uploads_that_are_not_meshes_are_422() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // uploads: 422 for what is not a mesh, and for more vertices than the limit (100 here)
     let p = problem(
         c.post(srv.url("/v1/meshes"))
@@ -261,7 +304,14 @@ fn every_error_path_is_problem_json() {
             .unwrap(),
         422,
     );
+    srv.stop();
+}
 
+/// The shipped model is the registry's default and cannot be deleted (409).
+#[test]
+fn the_shipped_default_model_is_listed_and_cannot_be_deleted() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // the model registry: shipped model is the default, cannot be deleted
     let list = ok_json(
         c.get(srv.url("/v1/models")).send().unwrap(),
@@ -281,7 +331,14 @@ fn every_error_path_is_problem_json() {
         409,
     );
     assert!(p["detail"].as_str().unwrap().contains("default"));
+    srv.stop();
+}
 
+/// `/readyz` is 503 while the default model cannot load (here: fake weights).
+#[test]
+fn readiness_needs_the_default_model_to_load() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // readiness: the default model must load, which needs the FM-Net module
     let r = c.get(srv.url("/readyz")).send().unwrap();
     if engine::available(Capability::LoadModel) {
@@ -290,7 +347,14 @@ fn every_error_path_is_problem_json() {
         let p = problem(r, 503);
         assert!(p["detail"].as_str().unwrap().contains("shipped-v1"), "{p}");
     }
+    srv.stop();
+}
 
+/// The lists of an empty server are valid against the spec.
+#[test]
+fn empty_lists_match_the_spec() {
+    let (srv, _dirs) = error_server();
+    let c = client();
     // lists are valid against the spec
     ok_json(
         c.get(srv.url("/v1/meshes")).send().unwrap(),
@@ -302,7 +366,17 @@ fn every_error_path_is_problem_json() {
         200,
         "TrainingJobList",
     );
+    srv.stop();
+}
 
+/// `/metrics` counts requests by route and status, and has the latency histogram and the queue's
+/// gauges.
+#[test]
+fn metrics_count_requests_by_route_and_status() {
+    let (srv, _dirs) = error_server();
+    let c = client();
+    problem(c.get(srv.url("/v1/models/nope")).send().unwrap(), 404);
+    problem(c.delete(srv.url("/healthz")).send().unwrap(), 405);
     // metrics count requests by route and status
     let metrics = c.get(srv.url("/metrics")).send().unwrap().text().unwrap();
     assert!(
@@ -318,6 +392,4 @@ fn every_error_path_is_problem_json() {
         "{metrics}"
     );
     srv.stop();
-    std::fs::remove_dir_all(data).ok();
-    std::fs::remove_dir_all(models).ok();
 }

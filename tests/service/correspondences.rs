@@ -675,42 +675,84 @@ fn npy_map(r: Response) -> Vec<u32> {
     map
 }
 
-/// `POST /v1/correspondences` and `GET /v1/correspondences/{id}` answer the map as JSON or `.npy` by
-/// `Accept` (weights, wildcards) or `?format=`, 406 problem+json when Accept allows neither, and a
-/// job's JSON status (or 409 to a request that takes only `.npy`) until its map exists.
-#[test]
-fn correspondences_negotiate_json_npy_and_406() {
-    let models = crate::common::shipped_models();
-    let data = temp_dir("negotiate-data");
-    let srv = default_model_server(&data, &models, |s| s.sync_budget_vertices = 2000);
-    let c = client();
-    let a = lumpy(3);
-    let b = heatcorr::mesh::generate::bend(&a, -0.8);
-    let (ma, mb) = (
-        upload_ready(&c, &srv, off_text(&a)),
-        upload_ready(&c, &srv, off_text(&b)),
-    );
-    let req = json!({"source": ma, "target": mb, "refine": "none"});
-    let post = |accept: Option<&str>, query: &str, body: &Value| {
-        let mut r = c
-            .post(srv.url(&format!("/v1/correspondences{query}")))
+/// A default-model server with two ready meshes and one synchronous correspondence between them,
+/// for the content negotiation of the map.
+struct Negotiation {
+    srv: TestServer,
+    _data: TempDir,
+    c: Client,
+    req: Value,
+    record: Value,
+    map: Vec<u32>,
+    n_vertices: usize,
+}
+
+impl Negotiation {
+    fn start() -> Negotiation {
+        let models = crate::common::shipped_models();
+        let data = temp_dir("negotiate-data");
+        let srv = default_model_server(&data, &models, |s| s.sync_budget_vertices = 2000);
+        let c = client();
+        let a = lumpy(3);
+        let b = heatcorr::mesh::generate::bend(&a, -0.8);
+        let (ma, mb) = (
+            upload_ready(&c, &srv, off_text(&a)),
+            upload_ready(&c, &srv, off_text(&b)),
+        );
+        let req = json!({"source": ma, "target": mb, "refine": "none"});
+        let mut n = Negotiation {
+            srv,
+            _data: data,
+            c,
+            req,
+            record: Value::Null,
+            map: vec![],
+            n_vertices: a.positions.len(),
+        };
+        let r = n.post(None, "", &n.req);
+        assert!(r.headers()["vary"]
+            .to_str()
+            .unwrap()
+            .to_ascii_lowercase()
+            .contains("accept"));
+        n.record = ok_json(r, 200, "Correspondence");
+        n.map = map_of(&n.record);
+        assert_eq!(n.map.len(), n.n_vertices);
+        n
+    }
+
+    /// `POST /v1/correspondences{query}` with `body` and an Accept header, if any.
+    fn post(&self, accept: Option<&str>, query: &str, body: &Value) -> Response {
+        let mut r = self
+            .c
+            .post(self.srv.url(&format!("/v1/correspondences{query}")))
             .json(body);
         if let Some(a) = accept {
             r = r.header("accept", a);
         }
         r.send().unwrap()
-    };
-    let r = post(None, "", &req);
-    assert!(r.headers()["vary"]
-        .to_str()
-        .unwrap()
-        .to_ascii_lowercase()
-        .contains("accept"));
-    let record = ok_json(r, 200, "Correspondence");
-    let map = map_of(&record);
-    assert_eq!(map.len(), a.positions.len());
-    let id = record["id"].as_str().unwrap().to_string();
+    }
 
+    /// `GET` the first correspondence (`{query}` appended) with an Accept header, if any.
+    fn get(&self, accept: Option<&str>, query: &str) -> Response {
+        let id = self.record["id"].as_str().unwrap();
+        let mut r = self
+            .c
+            .get(self.srv.url(&format!("/v1/correspondences/{id}{query}")));
+        if let Some(a) = accept {
+            r = r.header("accept", a);
+        }
+        r.send().unwrap()
+    }
+}
+
+/// `POST /v1/correspondences` answers JSON for no preference and wildcards, `.npy` where it weighs
+/// more, 406 where neither; a format in the body or the query wins, and the two must agree.
+#[test]
+fn posted_correspondences_negotiate_json_npy_and_406() {
+    let n = Negotiation::start();
+    let (req, map) = (n.req.clone(), n.map.clone());
+    let post = |accept: Option<&str>, query: &str, body: &Value| n.post(accept, query, body);
     // POST: JSON for no preference and wildcards, .npy where it weighs more, 406 where neither
     for accept in [
         "*/*",
@@ -750,15 +792,18 @@ fn correspondences_negotiate_json_npy_and_406() {
     problem(post(None, "?format=csv", &req), 422);
     // the body's format and the query's disagree
     problem(post(None, "?format=json", &with_format), 422);
+    n.srv.stop();
+}
 
+/// `GET /v1/correspondences/{id}` makes the same choices as the POST, an explicit format winning
+/// over Accept.
+#[test]
+fn a_stored_correspondence_negotiates_json_npy_and_406() {
+    let n = Negotiation::start();
+    let (c, srv) = (&n.c, &n.srv);
+    let (record, map) = (n.record.clone(), n.map.clone());
+    let get = |accept: Option<&str>, query: &str| n.get(accept, query);
     // GET by id: the same choices
-    let get = |accept: Option<&str>, query: &str| {
-        let mut r = c.get(srv.url(&format!("/v1/correspondences/{id}{query}")));
-        if let Some(a) = accept {
-            r = r.header("accept", a);
-        }
-        r.send().unwrap()
-    };
     for accept in [None, Some("*/*"), Some("application/*;q=0.8")] {
         let v = ok_json(get(accept, ""), 200, "Correspondence");
         assert_eq!(v["map"], record["map"], "{accept:?}");
@@ -791,7 +836,17 @@ fn correspondences_negotiate_json_npy_and_406() {
         .send()
         .unwrap();
     problem(r, 404);
+    n.srv.stop();
+}
 
+/// Over the synchronous budget: a job; while it has no map, `.npy` alone is a 409 with Retry-After,
+/// a request that also takes JSON gets the job's status; then the map in either form.
+#[test]
+fn an_asynchronous_correspondence_negotiates_while_it_runs_and_after() {
+    let n = Negotiation::start();
+    let (c, srv) = (&n.c, &n.srv);
+    let ma = n.req["source"].clone();
+    let post = |accept: Option<&str>, query: &str, body: &Value| n.post(accept, query, body);
     // over the synchronous budget: a job; while it has no map, .npy alone is a 409 with Retry-After,
     // a request that also takes JSON gets the job's status; then the map in either form
     let big = upload_ready(&c, &srv, off_text(&lumpy(4)));
@@ -818,7 +873,7 @@ fn correspondences_negotiate_json_npy_and_406() {
         );
     } else {
         eprintln!("the job had already ended");
-        assert_eq!(npy_map(r).len(), a.positions.len());
+        assert_eq!(npy_map(r).len(), n.n_vertices);
     }
     let start = Instant::now();
     let map_async = loop {
@@ -839,9 +894,9 @@ fn correspondences_negotiate_json_npy_and_406() {
         assert!(start.elapsed() < Duration::from_secs(120), "{v}");
         std::thread::sleep(Duration::from_millis(50));
     };
-    assert_eq!(map_async.len(), a.positions.len());
+    assert_eq!(map_async.len(), n.n_vertices);
     let done = ok_json(c.get(srv.url(&loc)).send().unwrap(), 200, "Correspondence");
     assert_eq!(done["id"], job["id"]);
     assert_eq!(map_of(&done), map_async);
-    srv.stop();
+    n.srv.stop();
 }
