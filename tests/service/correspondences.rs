@@ -33,21 +33,35 @@ fn poll_correspondence(c: &Client, srv: &TestServer, loc: &str) -> Value {
 /// .npy answer, the GLB, the multipart one-shot, 503 when all slots are busy, 202 over the budget.
 #[test]
 fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
-    let Flow {
-        srv,
-        c,
-        sid,
-        tid,
-        perm,
-        n,
-        src,
-        tgt,
-        dirs: (data, models),
-        t0,
-    } = train_flow();
-    let upload = |bytes: Vec<u8>| upload_new(&c, &srv, bytes);
+    let f = train_flow();
+    let (first, exact) = the_trained_model_maps_a_permuted_copy(&f);
+    the_feature_cache_serves_the_same_map_without_the_network(&f, &first);
+    the_orientation_aware_solve_is_echoed_and_its_weight_checked(&f, &first);
+    the_cached_path_gives_the_uncached_map_bit_for_bit(&f, &first);
+    let (zoom, zexact) = refinements_recover_the_permutation(&f);
+    eprintln!(
+        "[{:.1}s] correspondences: exact {exact:.3} (none), {zexact:.3} (zoomout)",
+        f.t0.elapsed().as_secs_f64()
+    );
+    let map = map_of(&first);
+    npy_glb_and_multipart_carry_the_same_map(&f, &map, &zoom);
+    busy_slots_answer_503_with_retry_after(&f);
+    eprintln!(
+        "[{:.1}s] npy, glb, multipart, busy done",
+        f.t0.elapsed().as_secs_f64()
+    );
+    a_pair_over_the_synchronous_budget_runs_as_a_job(&f);
+    deleting_a_mesh_drops_its_cached_features(&f, &map);
+    f.srv.stop();
+}
+
+/// The trained model maps the source onto its permuted copy (the ground truth): the answer, and its
+/// fraction of exactly matched vertices.
+fn the_trained_model_maps_a_permuted_copy(f: &Flow) -> (Value, f64) {
+    let (srv, c) = (&f.srv, &f.c);
+    let (n, perm) = (f.n, &f.perm);
     // a correspondence with the trained model, against the ground truth
-    let req = json!({"source": sid, "target": tid, "refine": "none"});
+    let req = json!({"source": f.sid, "target": f.tid, "refine": "none"});
     let r = ok_json(
         c.post(srv.url("/v1/correspondences"))
             .json(&req)
@@ -65,8 +79,16 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     assert_eq!(map.len(), n);
     assert_eq!(r["source_vertices"], n);
     assert_eq!(r["model"], "flow-model");
-    let exact = map.iter().zip(&perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
+    let exact = map.iter().zip(perm).filter(|(a, b)| a == b).count() as f64 / n as f64;
     assert!(exact > 0.9, "fraction of exactly matched vertices {exact}");
+    (r, exact)
+}
+
+/// The first request ran the network, the same request again does not (a feature-cache hit) and
+/// gives the same answer.
+fn the_feature_cache_serves_the_same_map_without_the_network(f: &Flow, r: &Value) {
+    let (srv, c) = (&f.srv, &f.c);
+    let req = json!({"source": f.sid, "target": f.tid, "refine": "none"});
     // the learned-feature cache: the first request ran the network, the same request again does not,
     // and gives the same answer
     assert_eq!(r["feature_cache"], "miss", "{}", r["timings_ms"]);
@@ -83,10 +105,10 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     assert_eq!(again["confidence"], r["confidence"]);
     let network = |v: &Value| v["timings_ms"]["network"].as_f64().unwrap();
     assert!(
-        network(&again) < 0.25 * network(&r).max(0.4),
+        network(&again) < 0.25 * network(r).max(0.4),
         "no network on a hit: {} ms vs {} ms",
         network(&again),
-        network(&r)
+        network(r)
     );
     for field in [
         "load_model",
@@ -101,6 +123,13 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
             "timings_ms.{field}"
         );
     }
+}
+
+/// The orientation-aware solve: its weight echoed, a map of every vertex from the cached features;
+/// a weight out of range is a 422 problem.
+fn the_orientation_aware_solve_is_echoed_and_its_weight_checked(f: &Flow, r: &Value) {
+    let (srv, c) = (&f.srv, &f.c);
+    let (sid, tid, n) = (&f.sid, &f.tid, f.n);
     // the orientation-aware solve: echoed, a map of every vertex from the cached features; a weight
     // out of range is a 422 problem
     let oriented = ok_json(
@@ -133,59 +162,69 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
             "{p}"
         );
     }
-    // the same map as the uncached path (network on both shapes, the model and shapes from disk)
-    {
-        let shape = |id: &str| stored(&data, &format!("shapes/{id}.shape"));
-        let direct = engine::correspond(
-            &stored_model(&data, "flow-model"),
-            &shape(&sid),
-            &shape(&tid),
-            &engine::MatchOptions {
-                refine: "none".into(),
-                reverse: false,
-                fmap_orientation: None,
-                partial_source: None,
-                cancel: Default::default(),
-            },
-        )
-        .unwrap();
-        assert_eq!(json!(direct.map), r["map"], "cached == uncached");
-        // f32 values through JSON text: serde_json's parser may be 1 ulp off in f64, never in f32
-        let conf: Vec<f32> = r["confidence"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap() as f32)
-            .collect();
-        assert_eq!(direct.confidence, conf);
-        // and the functional map from cached features is bit for bit the network's C as
-        // `fmnet::infer::functional_map` computes it
-        let model = heatcorr::fmnet::load_model(&stored_model(&data, "flow-model")).unwrap();
-        let (x, y) = (
-            heatcorr::shape::Shape::from_bytes(&shape(&sid)).unwrap(),
-            heatcorr::shape::Shape::from_bytes(&shape(&tid)).unwrap(),
-        );
-        let c_direct = heatcorr::fmnet::infer::functional_map(&model, &x, &y).unwrap();
-        let (fx, fy) = (
-            heatcorr::correspond::spectral_features(&model, &x).unwrap(),
-            heatcorr::correspond::spectral_features(&model, &y).unwrap(),
-        );
-        assert_eq!(fx.coefficients.nrows(), model.k);
-        let lambda = model.fmap_lambda();
-        let reg = (lambda > 0.0).then_some(heatcorr::fmnet::fmap_layer::LaplacianReg {
-            lambda,
-            evals_x: &fx.evals,
-            evals_y: &fy.evals,
-        });
-        let c_cached = heatcorr::fmnet::fmap_layer::functional_map_host(
-            fx.coefficients.as_ref(),
-            fy.coefficients.as_ref(),
-            reg,
-        )
+}
+
+/// The same map as the uncached path (the network on both shapes, the model and shapes from disk),
+/// and the functional map from cached features bit for bit the network's.
+fn the_cached_path_gives_the_uncached_map_bit_for_bit(f: &Flow, r: &Value) {
+    let (data, sid, tid) = (&f.dirs.0, &f.sid, &f.tid);
+    let shape = |id: &str| stored(data, &format!("shapes/{id}.shape"));
+    let direct = engine::correspond(
+        &stored_model(data, "flow-model"),
+        &shape(sid),
+        &shape(tid),
+        &engine::MatchOptions {
+            refine: "none".into(),
+            reverse: false,
+            fmap_orientation: None,
+            partial_source: None,
+            cancel: Default::default(),
+        },
+    )
+    .unwrap();
+    assert_eq!(json!(direct.map), r["map"], "cached == uncached");
+    // f32 values through JSON text: serde_json's parser may be 1 ulp off in f64, never in f32
+    let conf: Vec<f32> = r["confidence"]
+        .as_array()
         .unwrap()
-        .c;
-        assert_eq!((&c_direct - &c_cached).norm_max(), 0.0);
-    }
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect();
+    assert_eq!(direct.confidence, conf);
+    // and the functional map from cached features is bit for bit the network's C as
+    // `fmnet::infer::functional_map` computes it
+    let model = heatcorr::fmnet::load_model(&stored_model(data, "flow-model")).unwrap();
+    let (x, y) = (
+        heatcorr::shape::Shape::from_bytes(&shape(sid)).unwrap(),
+        heatcorr::shape::Shape::from_bytes(&shape(tid)).unwrap(),
+    );
+    let c_direct = heatcorr::fmnet::infer::functional_map(&model, &x, &y).unwrap();
+    let (fx, fy) = (
+        heatcorr::correspond::spectral_features(&model, &x).unwrap(),
+        heatcorr::correspond::spectral_features(&model, &y).unwrap(),
+    );
+    assert_eq!(fx.coefficients.nrows(), model.k);
+    let lambda = model.fmap_lambda();
+    let reg = (lambda > 0.0).then_some(heatcorr::fmnet::fmap_layer::LaplacianReg {
+        lambda,
+        evals_x: &fx.evals,
+        evals_y: &fy.evals,
+    });
+    let c_cached = heatcorr::fmnet::fmap_layer::functional_map_host(
+        fx.coefficients.as_ref(),
+        fy.coefficients.as_ref(),
+        reg,
+    )
+    .unwrap()
+    .c;
+    assert_eq!((&c_direct - &c_cached).norm_max(), 0.0);
+}
+
+/// ZoomOut and `zoomout-select` recover the permutation; the selection keeps the best-oriented
+/// start. The ZoomOut answer, and its fraction exact.
+fn refinements_recover_the_permutation(f: &Flow) -> (Value, f64) {
+    let (srv, c) = (&f.srv, &f.c);
+    let (sid, tid, n, perm) = (&f.sid, &f.tid, f.n, &f.perm);
     // a refined correspondence and its fraction of exactly matched vertices
     let refined = |refine: &str| -> (Value, f64) {
         let r = ok_json(
@@ -199,7 +238,7 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
         let map = r["map"].as_array().unwrap();
         let exact = map
             .iter()
-            .zip(&perm)
+            .zip(perm)
             .filter(|(a, &b)| a.as_u64() == Some(b as u64))
             .count() as f64
             / n as f64;
@@ -233,11 +272,14 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     };
     assert_eq!(selection["chosen"], starts[best], "{selection}");
     assert!(zoom["selection"].is_null());
+    (zoom, zexact)
+}
 
-    eprintln!(
-        "[{:.1}s] correspondences: exact {exact:.3} (none), {zexact:.3} (zoomout)",
-        t0.elapsed().as_secs_f64()
-    );
+/// `.npy` by Accept and a multipart one-shot with the files give the same map; the visualization is
+/// a glTF with two meshes.
+fn npy_glb_and_multipart_carry_the_same_map(f: &Flow, map: &[u32], zoom: &Value) {
+    let (srv, c) = (&f.srv, &f.c);
+    let req = json!({"source": f.sid, "target": f.tid, "refine": "none"});
     // .npy by Accept: the same map
     let r = c
         .post(srv.url("/v1/correspondences"))
@@ -271,11 +313,11 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     let form = reqwest::blocking::multipart::Form::new()
         .part(
             "source",
-            reqwest::blocking::multipart::Part::bytes(off_text(&src)).file_name("s.off"),
+            reqwest::blocking::multipart::Part::bytes(off_text(&f.src)).file_name("s.off"),
         )
         .part(
             "target",
-            reqwest::blocking::multipart::Part::bytes(off_text(&tgt)).file_name("t.off"),
+            reqwest::blocking::multipart::Part::bytes(off_text(&f.tgt)).file_name("t.off"),
         )
         .text("refine", "none");
     let r = ok_json(
@@ -287,7 +329,12 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
         "Correspondence",
     );
     assert_eq!(r["map"], json!(map));
+}
 
+/// With every correspondence slot busy, a request is 503 with Retry-After after the bounded wait.
+fn busy_slots_answer_503_with_retry_after(f: &Flow) {
+    let (srv, c) = (&f.srv, &f.c);
+    let req = json!({"source": f.sid, "target": f.tid, "refine": "none"});
     // all correspondence slots busy: 503 with Retry-After after the bounded wait
     let permit = srv
         .rt
@@ -309,11 +356,12 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     assert!(r.headers().contains_key("retry-after"));
     problem(r, 503);
     drop(permit);
+}
 
-    eprintln!(
-        "[{:.1}s] npy, glb, multipart, busy done",
-        t0.elapsed().as_secs_f64()
-    );
+/// A pair over the synchronous budget is 202 and a job to poll, which ends with the map.
+fn a_pair_over_the_synchronous_budget_runs_as_a_job(f: &Flow) {
+    let (srv, c) = (&f.srv, &f.c);
+    let upload = |bytes: Vec<u8>| upload_new(c, srv, bytes);
     // over the synchronous budget: 202 and a job to poll
     let big = lumpy(4);
     let (bs, bt) = (
@@ -332,25 +380,33 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     let loc = r.headers()["location"].to_str().unwrap().to_string();
     let j = ok_json(r, 202, "CorrespondenceJob");
     assert_eq!(j["status"], "queued");
-    let done = poll_correspondence(&c, &srv, &loc);
+    let done = poll_correspondence(c, srv, &loc);
     check_schema("Correspondence", &done);
     assert_eq!(done["map"].as_array().unwrap().len(), big.n_vertices());
+}
 
+/// Deleting a mesh drops its cached features; the same file uploaded again has the same id, and its
+/// features are computed afresh (a miss) into the same map.
+fn deleting_a_mesh_drops_its_cached_features(f: &Flow, map: &[u32]) {
+    let (srv, c) = (&f.srv, &f.c);
+    let req = json!({"source": f.sid, "target": f.tid, "refine": "none"});
+    let (sid, tid) = (&f.sid, &f.tid);
+    let upload = |bytes: Vec<u8>| upload_new(c, srv, bytes);
     // deleting a mesh drops its cached features; the same file uploaded again has the same id, and its
     // features are computed afresh (a miss) into the same map
     let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
-    assert!(cache.features(&sid, "flow-model").is_some());
-    assert!(cache.shape(&sid).is_some());
+    assert!(cache.features(sid, "flow-model").is_some());
+    assert!(cache.shape(sid).is_some());
     let r = c
         .delete(srv.url(&format!("/v1/meshes/{sid}")))
         .send()
         .unwrap();
     assert_eq!(r.status(), 204);
-    assert!(cache.features(&sid, "flow-model").is_none(), "invalidated");
-    assert!(cache.shape(&sid).is_none(), "invalidated");
-    assert!(cache.features(&tid, "flow-model").is_some(), "others kept");
-    let sid2 = upload(off_text(&src));
-    assert_eq!(sid2, sid, "content-addressed ids");
+    assert!(cache.features(sid, "flow-model").is_none(), "invalidated");
+    assert!(cache.shape(sid).is_none(), "invalidated");
+    assert!(cache.features(tid, "flow-model").is_some(), "others kept");
+    let sid2 = upload(off_text(&f.src));
+    assert_eq!(&sid2, sid, "content-addressed ids");
     let fresh = ok_json(
         c.post(srv.url("/v1/correspondences"))
             .json(&req)
@@ -361,9 +417,6 @@ fn trained_model_serves_correspondences_npy_glb_multipart_busy_and_async() {
     );
     assert_eq!(fresh["feature_cache"], "miss");
     assert_eq!(fresh["map"], json!(map));
-    srv.stop();
-    std::fs::remove_dir_all(data).ok();
-    std::fs::remove_dir_all(models).ok();
 }
 
 /// What the library computes for a part `part_bytes` of the mesh `whole_id` with the flow's model:
@@ -849,7 +902,7 @@ fn an_asynchronous_correspondence_negotiates_while_it_runs_and_after() {
     let post = |accept: Option<&str>, query: &str, body: &Value| n.post(accept, query, body);
     // over the synchronous budget: a job; while it has no map, .npy alone is a 409 with Retry-After,
     // a request that also takes JSON gets the job's status; then the map in either form
-    let big = upload_ready(&c, &srv, off_text(&lumpy(4)));
+    let big = upload_ready(c, srv, off_text(&lumpy(4)));
     let r = post(
         Some("application/x-npy"),
         "",
