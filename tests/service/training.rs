@@ -46,23 +46,47 @@ fn wait_job(
     poll_job(c, srv, id, what, Duration::from_secs(30), pred)
 }
 
-#[test]
-fn training_jobs_queue_events_cancel_limits_and_restart() {
+/// A server with the counting job runner, two ready mesh rows, a queue of at most two waiting jobs,
+/// a 2 s request timeout and keep-alive comments every 300 ms; its settings (for a restart) and
+/// directories.
+fn jobs_server() -> (TestServer, Settings, (TempDir, TempDir)) {
     let (data, models) = (temp_dir("jobs-data"), temp_dir("jobs-models"));
     let mut s = settings(&data, &models);
     s.max_queued_jobs = 2;
     s.request_timeout = Duration::from_secs(2);
     s.events_keep_alive = Duration::from_millis(300);
     let srv = start_with_counting(s.clone());
-    let c = client();
     ready_mesh_row(&srv, "mesh-a");
     ready_mesh_row(&srv, "mesh-b");
-    let body = |iterations: u64| {
-        json!({"meshes": ["mesh-a", "mesh-b"], "loss": "heat", "iterations": iterations,
-               "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": iterations / 2, "t": 0.01}],
-               "vertices_per_step": 1500, "learning_rate": 0.001, "seed": 1})
-    };
+    (srv, s, (data, models))
+}
 
+/// A heat-loss training request of `iterations` on the two mesh rows, t decaying halfway.
+fn job_body(iterations: u64) -> Value {
+    json!({"meshes": ["mesh-a", "mesh-b"], "loss": "heat", "iterations": iterations,
+           "schedule": [{"from_iteration": 0, "t": 0.1}, {"from_iteration": iterations / 2, "t": 0.01}],
+           "vertices_per_step": 1500, "learning_rate": 0.001, "seed": 1})
+}
+
+/// Submit `job_body(iterations)` (202); the job.
+fn submit_job(c: &Client, srv: &TestServer, iterations: u64) -> Value {
+    ok_json(
+        c.post(srv.url("/v1/training-jobs"))
+            .json(&job_body(iterations))
+            .send()
+            .unwrap(),
+        202,
+        "TrainingJob",
+    )
+}
+
+/// What the trainer does not do is refused, not ignored: supervised training without ground truth,
+/// an unknown base model.
+#[test]
+fn unsupported_training_requests_are_refused() {
+    let (srv, _s, _dirs) = jobs_server();
+    let c = client();
+    let body = job_body;
     // what the trainer does not do is refused, not ignored
     let mut sup = body(100);
     sup["loss"] = json!("supervised");
@@ -86,6 +110,17 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
             .unwrap(),
         422,
     );
+    srv.stop();
+}
+
+/// A short job runs to `succeeded`, followed on one connection of server-sent events (its states in
+/// order, then the end); a client that saw the end is told to stop, one reconnecting from an earlier
+/// state gets the newer ones only; an ended job cannot be cancelled.
+#[test]
+fn a_short_job_succeeds_followed_through_server_sent_events() {
+    let (srv, _s, _dirs) = jobs_server();
+    let c = client();
+    let body = job_body;
     // a short job to succeeded, followed through server-sent events
     let r = c
         .post(srv.url("/v1/training-jobs"))
@@ -158,7 +193,15 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
             .unwrap(),
         409,
     );
+    srv.stop();
+}
 
+/// A running job cancelled stops where it is.
+#[test]
+fn a_running_job_is_cancelled_and_stops() {
+    let (srv, _s, _dirs) = jobs_server();
+    let c = client();
+    let body = job_body;
     // cancel a running job
     let long = ok_json(
         c.post(srv.url("/v1/training-jobs"))
@@ -191,7 +234,17 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
         stopped_at,
         "a cancelled job stops"
     );
+    srv.stop();
+}
 
+/// With one job running and two queued the next is 429 with Retry-After; an event stream on a queued
+/// job that does not change sends its state at once, then keep-alive comments, outliving the request
+/// timeout until shutdown; a queued job is cancelled at once.
+#[test]
+fn the_queue_limit_quiet_streams_and_cancelling_a_queued_job() {
+    let (srv, _s, _dirs) = jobs_server();
+    let c = client();
+    let body = job_body;
     // the queue limit: one running, two queued, the next one 429
     let running = ok_json(
         c.post(srv.url("/v1/training-jobs"))
@@ -269,7 +322,23 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
         comments >= 3,
         "keep-alive comments on a quiet stream: {comments}"
     );
+}
 
+/// After a restart the running job resumes from its checkpoint and the queued one runs; the list
+/// shows each job's end.
+#[test]
+fn a_restart_resumes_the_running_job_from_its_checkpoint_and_runs_the_queued_one() {
+    let (srv, s, (data, _models)) = jobs_server();
+    let c = client();
+    let running_id = submit_job(&c, &srv, 1_000_000)["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    wait_job(&c, &srv, &running_id, "running", |j| {
+        j["status"] == "running" && j["iteration"].as_i64().unwrap() >= 20
+    });
+    let q1 = submit_job(&c, &srv, 100);
+    srv.stop();
     // restart: the running job resumes from its checkpoint, the queued one stays queued until run,
     // cancelled jobs stay cancelled
     let parked_at = {
@@ -320,20 +389,8 @@ fn training_jobs_queue_events_cancel_limits_and_restart() {
         .iter()
         .map(|j| j["status"].as_str().unwrap().to_string())
         .collect();
-    assert_eq!(
-        statuses,
-        [
-            "succeeded",
-            "cancelled",
-            "cancelled",
-            "succeeded",
-            "cancelled"
-        ],
-        "{list}"
-    );
+    assert_eq!(statuses, ["cancelled", "succeeded"], "{list}");
     srv.stop();
-    std::fs::remove_dir_all(data).ok();
-    std::fs::remove_dir_all(models).ok();
 }
 
 #[test]
