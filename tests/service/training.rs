@@ -429,42 +429,73 @@ fn feature_distance(
     (&a.coefficients - &b.coefficients).norm_l2() / b.coefficients.norm_l2()
 }
 
+/// A default-model server with two ready meshes, for fine-tuning.
+struct FineTune {
+    srv: TestServer,
+    data: TempDir,
+    c: Client,
+    ma: String,
+    mb: String,
+}
+
+impl FineTune {
+    fn start() -> FineTune {
+        let models = crate::common::shipped_models();
+        let data = temp_dir("finetune-data");
+        let srv = default_model_server(&data, &models, |_| {});
+        let c = client();
+        let a = lumpy(3);
+        let b = heatcorr::mesh::generate::bend(&a, -0.8);
+        let (ma, mb) = (
+            upload_ready(&c, &srv, off_text(&a)),
+            upload_ready(&c, &srv, off_text(&b)),
+        );
+        FineTune {
+            srv,
+            data,
+            c,
+            ma,
+            mb,
+        }
+    }
+
+    /// A two-step training request publishing `name`, fine-tuned from `base` if given.
+    fn body(&self, name: &str, base: Option<&str>) -> Value {
+        json!({"meshes": [self.ma, self.mb], "loss": "heat", "iterations": 2,
+               "schedule": [{"from_iteration": 0, "t": 0.01}], "vertices_per_step": 200,
+               "learning_rate": 1e-7, "seed": 3, "name": name, "base_model": base})
+    }
+
+    /// Run the training `body` to its end; the job.
+    fn run(&self, body: Value) -> Value {
+        let job = submit_training(&self.c, &self.srv, &body);
+        let id = job["id"].as_str().unwrap().to_string();
+        wait_for_job_end(&self.c, &self.srv, &id, Duration::from_secs(300))
+    }
+}
+
 /// `base_model`: a job fine-tunes from the shipped default model. With two steps at a tiny learning
 /// rate its network is nearly the base's (features within 1e-3, relative), while the same job from
 /// scratch gives features that are nothing like the base's; the card and the job name the base; a
 /// base the meshes do not fit is 422; a base model still needed by a queued job cannot be deleted.
 #[test]
 fn training_job_fine_tunes_from_a_base_model() {
-    let models = crate::common::shipped_models();
-    let data = temp_dir("finetune-data");
-    let srv = default_model_server(&data, &models, |_| {});
-    let c = client();
-    let t0 = Instant::now();
-    let a = lumpy(3);
-    let b = heatcorr::mesh::generate::bend(&a, -0.8);
-    let (ma, mb) = (
-        upload_ready(&c, &srv, off_text(&a)),
-        upload_ready(&c, &srv, off_text(&b)),
-    );
-    eprintln!("[{:.1}s] uploaded", t0.elapsed().as_secs_f64());
-    let body = |name: &str, base: Option<&str>| {
-        json!({"meshes": [ma, mb], "loss": "heat", "iterations": 2,
-               "schedule": [{"from_iteration": 0, "t": 0.01}], "vertices_per_step": 200,
-               "learning_rate": 1e-7, "seed": 3, "name": name, "base_model": base})
-    };
-    let run = |body: Value| -> Value {
-        let job = submit_training(&c, &srv, &body);
-        let id = job["id"].as_str().unwrap().to_string();
-        wait_for_job_end(&c, &srv, &id, Duration::from_secs(300))
-    };
-    let ft = run(body("ft-model", Some("default")));
+    let f = FineTune::start();
+    let ft = f.run(f.body("ft-model", Some("default")));
     assert_eq!(ft["status"], "succeeded", "{ft}");
     assert_eq!(ft["base_model"], "default");
-    let scratch = run(body("scratch-model", None));
+    let scratch = f.run(f.body("scratch-model", None));
     assert_eq!(scratch["status"], "succeeded", "{scratch}");
     assert_eq!(scratch["base_model"], Value::Null);
-    eprintln!("[{:.1}s] trained", t0.elapsed().as_secs_f64());
+    the_registry_names_the_base_and_what_the_run_started_from(&f);
+    the_fine_tuned_weights_came_from_the_base(&f);
+    f.srv.stop();
+}
 
+/// The registry names the base model, in the entry and in the card, with the base's architecture,
+/// k, weights digest, run and functional-map solve; a model trained from scratch has none.
+fn the_registry_names_the_base_and_what_the_run_started_from(f: &FineTune) {
+    let (c, srv) = (&f.c, &f.srv);
     // the registry names the base model, in the entry and in the card
     let m = ok_json(
         c.get(srv.url("/v1/models/ft-model")).send().unwrap(),
@@ -515,11 +546,15 @@ fn training_job_fine_tunes_from_a_base_model() {
     );
     assert_eq!(s["base_model"], Value::Null);
     assert!(s["card"]["train"].get("init").is_none(), "{s}");
+}
 
+/// The fine-tuned weights came from the base (nearly its features); from scratch, other features.
+fn the_fine_tuned_weights_came_from_the_base(f: &FineTune) {
+    let (data, ma) = (&f.data, &f.ma);
     // the weights came from the base: nearly its features; from scratch: other features
-    let load = |id: &str| heatcorr::fmnet::load_model(&stored_model(&data, id)).unwrap();
+    let load = |id: &str| heatcorr::fmnet::load_model(&stored_model(data, id)).unwrap();
     let shape =
-        heatcorr::shape::Shape::from_bytes(&stored(&data, &format!("shapes/{ma}.shape"))).unwrap();
+        heatcorr::shape::Shape::from_bytes(&stored(data, &format!("shapes/{ma}.shape"))).unwrap();
     let feats = |id: &str| heatcorr::correspond::spectral_features(&load(id), &shape).unwrap();
     let (f_base, f_ft, f_scratch) = (feats("default"), feats("ft-model"), feats("scratch-model"));
     let (d_ft, d_scratch) = (
@@ -532,7 +567,15 @@ fn training_job_fine_tunes_from_a_base_model() {
         d_scratch > 0.1,
         "from-scratch features {d_scratch} from the base's"
     );
+}
 
+/// A base the meshes do not fit (too few vertices a step, other preprocessing) or an unknown base is
+/// a 422 with the reason.
+#[test]
+fn bases_the_meshes_do_not_fit_are_422() {
+    let f = FineTune::start();
+    let (c, srv) = (&f.c, &f.srv);
+    let body = |name: &str, base: Option<&str>| f.body(name, base);
     // bases the meshes do not fit: 422 with the reason
     let mut small = body("x", Some("default"));
     small["vertices_per_step"] = json!(50);
@@ -549,8 +592,8 @@ fn training_job_fine_tunes_from_a_base_model() {
     );
     let mut other = serde_json::to_value(heatcorr::shape::PreprocessParams::default()).unwrap();
     other["shot_radius"] = json!(0.2);
-    ready_mesh_row_with(&srv, "other-a", other.clone());
-    ready_mesh_row_with(&srv, "other-b", other);
+    ready_mesh_row_with(srv, "other-a", other.clone());
+    ready_mesh_row_with(srv, "other-b", other);
     let mut mismatch = body("x", Some("default"));
     mismatch["meshes"] = json!(["other-a", "other-b"]);
     let p = problem(
@@ -577,11 +620,21 @@ fn training_job_fine_tunes_from_a_base_model() {
         p["detail"].as_str().unwrap().contains("unknown base_model"),
         "{p}"
     );
+    f.srv.stop();
+}
 
+/// A model that a queued job fine-tunes from cannot be deleted until the job is done.
+#[test]
+fn a_base_model_of_a_queued_job_cannot_be_deleted() {
+    let f = FineTune::start();
+    let ft = f.run(f.body("ft-model", Some("default")));
+    assert_eq!(ft["status"], "succeeded", "{ft}");
+    let (c, srv) = (&f.c, &f.srv);
+    let body = |name: &str, base: Option<&str>| f.body(name, base);
     // a model that a queued job fine-tunes from cannot be deleted until the job is done
     let mut long = body("long", None);
     long["iterations"] = json!(100000);
-    let long = submit_training(&c, &srv, &long);
+    let long = submit_training(c, srv, &long);
     let queued = ok_json(
         c.post(srv.url("/v1/training-jobs"))
             .json(&body("ft2", Some("ft-model")))
@@ -604,7 +657,7 @@ fn training_job_fine_tunes_from_a_base_model() {
         assert_eq!(r.status(), 200);
     }
     let qid = queued["id"].as_str().unwrap();
-    wait_job(&c, &srv, qid, "cancelled", |j| j["status"] == "cancelled");
+    wait_job(c, srv, qid, "cancelled", |j| j["status"] == "cancelled");
     assert_eq!(
         c.delete(srv.url("/v1/models/ft-model"))
             .send()
@@ -612,8 +665,7 @@ fn training_job_fine_tunes_from_a_base_model() {
             .status(),
         204
     );
-    srv.stop();
-    std::fs::remove_dir_all(data).ok();
+    f.srv.stop();
 }
 
 /// Mean distance from the matched target vertex to the true one (the identity: the meshes are bends
