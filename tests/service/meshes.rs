@@ -17,11 +17,19 @@ fn model_files_left(data: &Path, id: &str) -> bool {
         .any(|k| k.starts_with(&format!("{id}/")) || k.starts_with(&format!("{id}.")))
 }
 
-#[test]
-fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
+/// A data and a models directory with two shipped models, `a-model` and `b-model`.
+fn two_model_dirs() -> (TempDir, TempDir) {
     let (data, models) = (temp_dir("restart-data"), temp_dir("restart-models"));
     shipped_model(&models, "a-model");
     shipped_model(&models, "b-model");
+    (data, models)
+}
+
+/// The first start creates the database and copies the shipped models in; the default can be
+/// switched and a model deleted (its files with it), and the switch survives a restart.
+#[test]
+fn shipped_models_are_registered_and_the_default_switch_survives_a_restart() {
+    let (data, models) = two_model_dirs();
     let c = client();
     let srv = TestServer::start(settings(&data, &models));
     assert!(
@@ -58,8 +66,27 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
         204
     );
     assert!(!model_files_left(&data, "a-model"));
+    srv.stop();
+    let srv = TestServer::start(settings(&data, &models));
+    let list = ok_json(
+        c.get(srv.url("/v1/models")).send().unwrap(),
+        200,
+        "ModelList",
+    );
+    assert_eq!(
+        list["default"], "b-model",
+        "the default switch survives a restart"
+    );
+    srv.stop();
+}
 
-    // meshes: upload, the same upload again (raw and multipart), every format, a broken file
+/// The same bytes uploaded again, raw or multipart, are the same mesh; it is preprocessed and its
+/// shape stored.
+#[test]
+fn uploads_are_content_addressed_whatever_the_transport() {
+    let (data, models) = two_model_dirs();
+    let c = client();
+    let srv = TestServer::start(settings(&data, &models));
     let off = icosphere_off(2);
     let first = ok_json(
         c.post(srv.url("/v1/meshes"))
@@ -108,6 +135,15 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
         is_stored(&data, &format!("shapes/{id}.shape")),
         "the shape is cached on disk"
     );
+    srv.stop();
+}
+
+/// Every mesh format uploads (its format recorded); a broken file is a 422 of its own type.
+#[test]
+fn every_mesh_format_uploads_and_a_broken_file_is_422() {
+    let (data, models) = two_model_dirs();
+    let c = client();
+    let srv = TestServer::start(settings(&data, &models));
     let sphere = heatcorr::mesh::generate::icosphere(1);
     for f in [Format::Obj, Format::Ply, Format::Glb, Format::Gltf] {
         let bytes = heatcorr::mesh::io::write_mesh(&sphere, f);
@@ -135,43 +171,47 @@ fn restart_on_the_same_data_dir_keeps_registry_and_meshes() {
         200,
         "MeshList",
     );
-    assert_eq!(list["meshes"].as_array().unwrap().len(), 5);
-    let mesh_id = Some(id);
+    assert_eq!(list["meshes"].as_array().unwrap().len(), 4);
     srv.stop();
+}
 
-    // restart: same registry (deleted model not re-registered from models/ ... it is, as shipped)
+/// A mesh is still there, ready, after a restart on the same data directory, and can then be
+/// deleted.
+#[test]
+fn a_mesh_survives_a_restart_and_can_then_be_deleted() {
+    let (data, models) = two_model_dirs();
+    let c = client();
     let srv = TestServer::start(settings(&data, &models));
-    let list = ok_json(
-        c.get(srv.url("/v1/models")).send().unwrap(),
-        200,
-        "ModelList",
-    );
-    assert_eq!(
-        list["default"], "b-model",
-        "the default switch survives a restart"
-    );
-    if let Some(id) = mesh_id {
-        let m = ok_json(
-            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
-            200,
-            "Mesh",
-        );
-        assert_eq!(m["status"], "ready");
-        assert_eq!(
-            c.delete(srv.url(&format!("/v1/meshes/{id}")))
-                .send()
-                .unwrap()
-                .status(),
-            204
-        );
-        problem(
-            c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
-            404,
-        );
-    }
+    let off = icosphere_off(2);
+    let id = ok_json(
+        c.post(srv.url("/v1/meshes")).body(off).send().unwrap(),
+        201,
+        "Mesh",
+    )["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(wait_mesh(&c, &srv, &id)["status"], "ready");
     srv.stop();
-    std::fs::remove_dir_all(data).ok();
-    std::fs::remove_dir_all(models).ok();
+    let srv = TestServer::start(settings(&data, &models));
+    let m = ok_json(
+        c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+        200,
+        "Mesh",
+    );
+    assert_eq!(m["status"], "ready");
+    assert_eq!(
+        c.delete(srv.url(&format!("/v1/meshes/{id}")))
+            .send()
+            .unwrap()
+            .status(),
+        204
+    );
+    problem(
+        c.get(srv.url(&format!("/v1/meshes/{id}"))).send().unwrap(),
+        404,
+    );
+    srv.stop();
 }
 
 #[test]
