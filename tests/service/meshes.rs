@@ -329,43 +329,57 @@ fn data_dir_files(dir: &Path) -> BTreeSet<String> {
     out
 }
 
-#[test]
-fn deletes_and_retention_remove_every_file_of_a_resource() {
+/// A tenant server with the default model and `retention`; the files it holds at the start.
+fn retention_server(retention: Option<Duration>) -> (TestServer, TempDir, BTreeSet<String>) {
     let models = crate::common::shipped_models();
     let data = temp_dir("retention-data");
     let srv = default_model_server(&data, &models, |s| {
         tenant_settings(s);
-        s.retention = Some(Duration::from_secs(3));
+        s.retention = retention;
     });
-    let c = client();
     let before = data_files(&data);
-    let upload = |bytes: Vec<u8>| {
-        let r = c
-            .post(srv.url("/v1/meshes"))
-            .bearer_auth("acme-w")
-            .body(bytes)
-            .send()
-            .unwrap();
-        let id = ok_json(r, 201, "Mesh")["id"].as_str().unwrap().to_string();
-        let start = Instant::now();
-        while c
-            .get(srv.url(&format!("/v1/meshes/{id}")))
-            .bearer_auth("acme-w")
-            .send()
-            .unwrap()
-            .json::<Value>()
-            .unwrap()["status"]
-            == "preprocessing"
-        {
-            assert!(start.elapsed() < Duration::from_secs(60));
-            std::thread::sleep(Duration::from_millis(25));
-        }
-        id
-    };
-    let (s, t) = (
-        upload(off_text(&lumpy(3))),
-        upload(off_text(&heatcorr::mesh::generate::icosphere(3))),
-    );
+    (srv, data, before)
+}
+
+/// Upload `bytes` as the acme tenant and wait for its preprocessing to end; its id.
+fn upload_as_acme(c: &Client, srv: &TestServer, bytes: Vec<u8>) -> String {
+    let r = c
+        .post(srv.url("/v1/meshes"))
+        .bearer_auth("acme-w")
+        .body(bytes)
+        .send()
+        .unwrap();
+    let id = ok_json(r, 201, "Mesh")["id"].as_str().unwrap().to_string();
+    let start = Instant::now();
+    while c
+        .get(srv.url(&format!("/v1/meshes/{id}")))
+        .bearer_auth("acme-w")
+        .send()
+        .unwrap()
+        .json::<Value>()
+        .unwrap()["status"]
+        == "preprocessing"
+    {
+        assert!(start.elapsed() < Duration::from_secs(60));
+        std::thread::sleep(Duration::from_millis(25));
+    }
+    id
+}
+
+/// Two acme meshes (a lumpy sphere and a sphere), uploaded and preprocessed.
+fn acme_pair(c: &Client, srv: &TestServer) -> (String, String) {
+    (
+        upload_as_acme(c, srv, off_text(&lumpy(3))),
+        upload_as_acme(c, srv, off_text(&heatcorr::mesh::generate::icosphere(3))),
+    )
+}
+
+/// Another tenant cannot match with a tenant's meshes, nor read its map or visualization.
+#[test]
+fn a_tenants_correspondence_is_invisible_to_other_tenants() {
+    let (srv, _data, _) = retention_server(None);
+    let c = client();
+    let (s, t) = acme_pair(&c, &srv);
     let corr = |token: &str| {
         c.post(srv.url("/v1/correspondences"))
             .bearer_auth(token)
@@ -394,6 +408,25 @@ fn deletes_and_retention_remove_every_file_of_a_resource() {
             200
         );
     }
+    srv.stop();
+}
+
+/// DELETE of a correspondence and of its meshes takes every file of each with it; another tenant
+/// cannot delete them.
+#[test]
+fn delete_takes_every_file_of_a_resource() {
+    let (srv, data, before) = retention_server(None);
+    let c = client();
+    let (s, t) = acme_pair(&c, &srv);
+    let corr = |token: &str| {
+        c.post(srv.url("/v1/correspondences"))
+            .bearer_auth(token)
+            .json(&json!({"source": s, "target": t, "refine": "none"}))
+            .send()
+            .unwrap()
+    };
+    let m = ok_json(corr("acme-w"), 200, "Correspondence");
+    let id = m["id"].as_str().unwrap();
     assert!(
         data_files(&data).len() >= before.len() + 5,
         "uploads, shapes, the map"
@@ -423,11 +456,23 @@ fn deletes_and_retention_remove_every_file_of_a_resource() {
     assert_eq!(del(format!("/v1/meshes/{s}")).status(), 204);
     assert_eq!(del(format!("/v1/meshes/{t}")).status(), 204);
     assert_eq!(data_files(&data), before, "what DELETE left behind");
+    srv.stop();
+}
+
+/// With a retention time, what is older goes, files included, without a request.
+#[test]
+fn retention_removes_old_resources_with_their_files() {
+    let (srv, data, before) = retention_server(Some(Duration::from_secs(3)));
+    let c = client();
+    let (s, t) = acme_pair(&c, &srv);
+    let corr = |token: &str| {
+        c.post(srv.url("/v1/correspondences"))
+            .bearer_auth(token)
+            .json(&json!({"source": s, "target": t, "refine": "none"}))
+            .send()
+            .unwrap()
+    };
     // retention: what is older than its time to live goes, files included, without a request
-    let (s, t) = (
-        upload(off_text(&lumpy(3))),
-        upload(off_text(&heatcorr::mesh::generate::icosphere(3))),
-    );
     let m = ok_json(corr("acme-w"), 200, "Correspondence");
     let id = m["id"].as_str().unwrap().to_string();
     assert_ne!(data_files(&data), before);

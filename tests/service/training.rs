@@ -689,6 +689,89 @@ fn identity_map_error(map: &[Value], target: &heatcorr::mesh::TriMesh) -> f64 {
         / (p.len() as f64 * diag)
 }
 
+/// The mean error of `model`'s refined map between two held-out meshes (the identity is the truth),
+/// over the target's bounding-box diagonal.
+fn held_out_error(
+    c: &Client,
+    srv: &TestServer,
+    model: &str,
+    (hx_id, hy_id): (&str, &str),
+    hy: &heatcorr::mesh::TriMesh,
+) -> f64 {
+    let r = ok_json(
+        c.post(srv.url("/v1/correspondences"))
+            // the network's own map refined (the default, zoomout-select, may answer from the
+            // SHOT start, which does not depend on the model)
+            .json(&json!({"source": hx_id, "target": hy_id, "model": model, "refine": "zoomout"}))
+            .send()
+            .unwrap(),
+        200,
+        "Correspondence",
+    );
+    identity_map_error(r["map"].as_array().unwrap(), hy)
+}
+
+/// A server for supervised training on coarse meshes (SHOT radius 0.25, k = 30).
+fn supervised_server() -> (TestServer, (TempDir, TempDir)) {
+    let (data, models) = (temp_dir("sup-data"), temp_dir("sup-models"));
+    let mut s = settings(&data, &models);
+    s.max_body_bytes = 4 << 20;
+    s.sync_budget_vertices = 2000;
+    s.preprocess.shot_radius = 0.25;
+    s.preprocess.k = 30;
+    (TestServer::start(s), (data, models))
+}
+
+/// A supervised training request on `meshes` with the identity ground truth.
+fn supervised_body(meshes: &[String], name: &str, iterations: u64, lr: f64) -> Value {
+    json!({"meshes": meshes, "loss": "supervised", "ground_truth": "identity",
+           "iterations": iterations, "schedule": [{"from_iteration": 0, "t": 0.05}],
+           "vertices_per_step": 640, "learning_rate": lr, "seed": 5, "name": name})
+}
+
+/// Supervised training is refused, before any job runs, without a ground truth, on meshes of two
+/// vertex counts, and on meshes whose repair changed the vertex order (an unreferenced vertex).
+#[test]
+fn supervised_requests_need_a_ground_truth_and_one_vertex_order() {
+    let (srv, _dirs) = supervised_server();
+    let c = client();
+    let base = lumpy(3);
+    let upload = |m: &heatcorr::mesh::TriMesh| upload_ready(&c, &srv, off_text(m));
+    let ids = vec![
+        upload(&base),
+        upload(&heatcorr::mesh::generate::bend(&base, 0.3)),
+    ];
+    let body = supervised_body;
+    let post = |b: &Value| c.post(srv.url("/v1/training-jobs")).json(b).send().unwrap();
+    let mut none = body(&ids, "x", 10, 1e-3);
+    none.as_object_mut().unwrap().remove("ground_truth");
+    let p = problem(post(&none), 422);
+    assert!(
+        p["detail"].as_str().unwrap().contains("ground_truth"),
+        "{p}"
+    );
+    let coarse = upload(&lumpy(2));
+    let p = problem(
+        post(&body(&[ids[0].clone(), coarse.clone()], "x", 10, 1e-3)),
+        422,
+    );
+    let d = p["detail"].as_str().unwrap();
+    assert!(d.contains("one vertex count") && d.contains(&coarse), "{p}");
+    // an unreferenced vertex: same count on both, but repair removes it, so the order map is not
+    // the identity
+    let mut loose = base.clone();
+    loose.positions.push([3.0, 3.0, 3.0]);
+    let (la, lb) = (
+        upload(&loose),
+        upload(&heatcorr::mesh::generate::bend(&loose, 0.4)),
+    );
+    let p = problem(post(&body(&[la.clone(), lb], "x", 10, 1e-3)), 422);
+    let d = p["detail"].as_str().unwrap();
+    assert!(d.contains("in their order") && d.contains(&la), "{p}");
+
+    srv.stop();
+}
+
 /// Loss `supervised` with `"ground_truth": "identity"`: bends of one mesh (vertex i the same point on
 /// each, uploaded as OFF so repair keeps the order) train through the queue to `succeeded` and
 /// register a model. The ground truth is used: the soft-error loss falls (to below 0.85 of its start
@@ -703,13 +786,7 @@ fn identity_map_error(map: &[Value], target: &heatcorr::mesh::TriMesh) -> f64 {
 /// vertex order: 422 naming the reason.
 #[test]
 fn supervised_training_uses_the_identity_ground_truth() {
-    let (data, models) = (temp_dir("sup-data"), temp_dir("sup-models"));
-    let mut s = settings(&data, &models);
-    s.max_body_bytes = 4 << 20;
-    s.sync_budget_vertices = 2000;
-    s.preprocess.shot_radius = 0.25;
-    s.preprocess.k = 30;
-    let srv = TestServer::start(s);
+    let (srv, (data, models)) = supervised_server();
     let c = client();
     let t0 = Instant::now();
     let base = lumpy(3);
@@ -746,44 +823,13 @@ fn supervised_training_uses_the_identity_ground_truth() {
         t0.elapsed().as_secs_f64()
     );
 
-    let body = |meshes: &[String], name: &str, iterations: u64, lr: f64| {
-        json!({"meshes": meshes, "loss": "supervised", "ground_truth": "identity",
-               "iterations": iterations, "schedule": [{"from_iteration": 0, "t": 0.05}],
-               "vertices_per_step": 640, "learning_rate": lr, "seed": 5, "name": name})
-    };
+    let body = supervised_body;
     let post = |b: &Value| c.post(srv.url("/v1/training-jobs")).json(b).send().unwrap();
     let run = |b: Value| -> Value {
         let job = ok_json(post(&b), 202, "TrainingJob");
         let id = job["id"].as_str().unwrap().to_string();
         wait_for_job_end(&c, &srv, &id, Duration::from_secs(600))
     };
-
-    // the refusals first: no job runs for them
-    let mut none = body(&ids, "x", 10, 1e-3);
-    none.as_object_mut().unwrap().remove("ground_truth");
-    let p = problem(post(&none), 422);
-    assert!(
-        p["detail"].as_str().unwrap().contains("ground_truth"),
-        "{p}"
-    );
-    let coarse = upload(&lumpy(2));
-    let p = problem(
-        post(&body(&[ids[0].clone(), coarse.clone()], "x", 10, 1e-3)),
-        422,
-    );
-    let d = p["detail"].as_str().unwrap();
-    assert!(d.contains("one vertex count") && d.contains(&coarse), "{p}");
-    // an unreferenced vertex: same count on both, but repair removes it, so the order map is not
-    // the identity
-    let mut loose = base.clone();
-    loose.positions.push([3.0, 3.0, 3.0]);
-    let (la, lb) = (
-        upload(&loose),
-        upload(&heatcorr::mesh::generate::bend(&loose, 0.4)),
-    );
-    let p = problem(post(&body(&[la.clone(), lb], "x", 10, 1e-3)), 422);
-    let d = p["detail"].as_str().unwrap();
-    assert!(d.contains("in their order") && d.contains(&la), "{p}");
 
     let iterations: u64 = 100;
     let lr = 1e-3;
@@ -804,21 +850,7 @@ fn supervised_training_uses_the_identity_ground_truth() {
     assert_eq!(bad["status"], "succeeded", "{bad}");
     eprintln!("[{:.1}s] trained", t0.elapsed().as_secs_f64());
 
-    let error = |model: &str| {
-        let r = ok_json(
-            c.post(srv.url("/v1/correspondences"))
-                // the network's own map refined (the default, zoomout-select, may answer from the
-                // SHOT start, which does not depend on the model)
-                .json(
-                    &json!({"source": hx_id, "target": hy_id, "model": model, "refine": "zoomout"}),
-                )
-                .send()
-                .unwrap(),
-            200,
-            "Correspondence",
-        );
-        identity_map_error(r["map"].as_array().unwrap(), &hy)
-    };
+    let error = |model: &str| held_out_error(&c, &srv, model, (&hx_id, &hy_id), &hy);
     let (e_sup, e_start, e_wrong) = (
         error("sup-model"),
         error("start-model"),
