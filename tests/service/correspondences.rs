@@ -556,12 +556,22 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
     assert_eq!(r.status(), 204);
     assert!(cache.shape(&key).is_none() && cache.features(&key, "flow-model").is_none());
 
-    // over the synchronous budget (2000 vertices): a job, with the library's answer
+    a_large_partial_pair_runs_as_a_job(&c, &srv, &data);
+    srv.stop();
+    drop((data, models));
+}
+
+/// A partial pair over the synchronous budget (2000 vertices) runs as a job, with the library's
+/// answer.
+fn a_large_partial_pair_runs_as_a_job(c: &Client, srv: &TestServer, data: &Path) {
     let big = lumpy(4);
     let big_part = heatcorr::mesh::cut::cut_geodesic_ball(&big, 5, 0.2).unwrap();
     let big_part_bytes = off_text(&big_part.mesh);
     let whole = heatcorr::mesh::generate::rigid(&big, [0.1, 0.2, 0.3], [0.0; 3]);
-    let (bp, bw) = (upload(big_part_bytes.clone()), upload(off_text(&whole)));
+    let (bp, bw) = (
+        upload_new(c, srv, big_part_bytes.clone()),
+        upload_new(c, srv, off_text(&whole)),
+    );
     let r = c
         .post(srv.url("/v1/correspondences"))
         .json(&json!({"source": bp, "target": bw, "refine": "none", "partial_source": true}))
@@ -569,15 +579,13 @@ fn a_partial_source_is_matched_into_the_whole_at_the_wholes_scale() {
         .unwrap();
     let loc = r.headers()["location"].to_str().unwrap().to_string();
     ok_json(r, 202, "CorrespondenceJob");
-    let done = poll_correspondence(&c, &srv, &loc);
+    let done = poll_correspondence(c, srv, &loc);
     check_schema("Correspondence", &done);
     assert_eq!(done["partial_source"], true, "{done}");
     assert_eq!(
         map_of(&done),
-        library_partial_map(&data, &bp, &big_part_bytes, &bw)
+        library_partial_map(data, &bp, &big_part_bytes, &bw)
     );
-    srv.stop();
-    drop((data, models));
 }
 
 /// Simultaneous cache misses: N concurrent correspondence requests between the same two cold meshes,

@@ -797,7 +797,7 @@ fn the_suite_passes_on_postgresql_and_an_object_store() {
                 .nth(1)
                 .and_then(|n| n.parse().ok())
                 .unwrap_or(0);
-            assert!(passed >= 27, "the suite ran only {passed} tests: {summary}");
+            assert!(passed >= 56, "the suite ran only {passed} tests: {summary}");
             crate::common::note(&format!("on PostgreSQL and S3: {summary}"));
         }
         Err(output) => panic!("the suite on PostgreSQL and S3 failed:\n{output}"),
