@@ -13,6 +13,7 @@ use axum::extract::{FromRequest, Multipart, Path, Request, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::{Extension, Json};
+use serde::Serialize;
 use serde_json::{json, Value};
 use sha2::{Digest, Sha256};
 use std::time::Instant;
@@ -43,20 +44,47 @@ pub fn mesh_id(content_hash: &str, params: &PreprocessParams, tenant: &str) -> S
     hex(&h.finalize()[..16])
 }
 
-pub fn view(m: &MeshRow) -> Value {
-    json!({
-        "id": m.id,
-        "status": m.status,
-        "vertices": m.vertices,
-        "faces": m.faces,
-        "warnings": m.warnings,
-        "format": m.format,
-        "bytes": m.bytes,
-        "content_hash": m.content_hash,
-        "error": m.error,
-        "created_at": m.created_at,
-        "updated_at": m.updated_at,
-    })
+/// A mesh as the API shows it (OpenAPI `Mesh`).
+#[derive(Debug, Serialize)]
+pub struct MeshView {
+    pub id: String,
+    pub status: MeshStatus,
+    pub vertices: i64,
+    pub faces: i64,
+    pub warnings: Value,
+    pub format: Option<String>,
+    pub bytes: i64,
+    pub content_hash: String,
+    pub error: Option<String>,
+    pub created_at: String,
+    pub updated_at: String,
+    /// The preprocessing report (null before it ends), on one mesh's GET only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub report: Option<Option<Value>>,
+}
+
+/// A page of meshes (OpenAPI `MeshList`).
+#[derive(Debug, Serialize)]
+pub struct MeshList {
+    pub meshes: Vec<MeshView>,
+    pub next_cursor: Option<String>,
+}
+
+pub fn view(m: &MeshRow) -> MeshView {
+    MeshView {
+        id: m.id.clone(),
+        status: m.status,
+        vertices: m.vertices,
+        faces: m.faces,
+        warnings: m.warnings.clone(),
+        format: m.format.clone(),
+        bytes: m.bytes,
+        content_hash: m.content_hash.clone(),
+        error: m.error.clone(),
+        created_at: m.created_at.clone(),
+        updated_at: m.updated_at.clone(),
+        report: None,
+    }
 }
 
 /// One uploaded file: bytes, the name it came with and its declared content type.
@@ -380,7 +408,7 @@ pub async fn list(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     uri: axum::http::Uri,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<MeshList>, Problem> {
     let rows = app.store.list_meshes().map_err(Problem::from_error)?;
     let page = super::page::paginate(
         "meshes",
@@ -388,20 +416,20 @@ pub async fn list(
         |m| (m.created_at.clone(), m.id.clone()),
         &uri,
     )?;
-    let seen: Vec<Value> = page.rows.iter().map(view).collect();
-    Ok(Json(
-        json!({ "meshes": seen, "next_cursor": page.next_cursor }),
-    ))
+    Ok(Json(MeshList {
+        meshes: page.rows.iter().map(view).collect(),
+        next_cursor: page.next_cursor,
+    }))
 }
 
 pub async fn get_one(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<MeshView>, Problem> {
     let row = lookup(&app, &who, &id)?;
     let mut v = view(&row);
-    v["report"] = row.report.clone().unwrap_or(Value::Null);
+    v.report = Some(row.report.clone());
     Ok(Json(v))
 }
 

@@ -7,19 +7,40 @@ use crate::service::store::{DeleteModel, ModelRow};
 use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::{Extension, Json};
-use serde_json::{json, Value};
+use serde::Serialize;
+use serde_json::Value;
 
-pub fn view(m: &ModelRow) -> Value {
-    json!({
-        "id": m.id,
-        "default": m.is_default,
-        "source": m.source,
-        "job": m.job,
-        "created_at": m.created_at,
-        // the model it was fine-tuned from (null: trained from scratch, or shipped)
-        "base_model": m.card.get("base_model").cloned().unwrap_or(Value::Null),
-        "card": m.card,
-    })
+/// A registered model as the API shows it (OpenAPI `Model`).
+#[derive(Debug, Serialize)]
+pub struct ModelView {
+    pub id: String,
+    pub default: bool,
+    pub source: String,
+    pub job: Option<String>,
+    pub created_at: String,
+    /// The model it was fine-tuned from (null: trained from scratch, or shipped).
+    pub base_model: Value,
+    pub card: Value,
+}
+
+/// A page of models and the default's id (OpenAPI `ModelList`).
+#[derive(Debug, Serialize)]
+pub struct ModelList {
+    pub models: Vec<ModelView>,
+    pub default: Option<String>,
+    pub next_cursor: Option<String>,
+}
+
+pub fn view(m: &ModelRow) -> ModelView {
+    ModelView {
+        id: m.id.clone(),
+        default: m.is_default,
+        source: m.source.clone(),
+        job: m.job.clone(),
+        created_at: m.created_at.clone(),
+        base_model: m.card.get("base_model").cloned().unwrap_or(Value::Null),
+        card: m.card.clone(),
+    }
 }
 
 /// The model `id` as `who` may see it ([`Principal::sees_model`]); otherwise 404.
@@ -38,7 +59,7 @@ pub async fn list(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     uri: axum::http::Uri,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<ModelList>, Problem> {
     let rows = app.store.list_models().map_err(Problem::from_error)?;
     let default = rows.iter().find(|m| m.is_default).map(|m| m.id.clone());
     let page = super::page::paginate(
@@ -48,17 +69,18 @@ pub async fn list(
         |m| (m.created_at.clone(), m.id.clone()),
         &uri,
     )?;
-    let seen: Vec<Value> = page.rows.iter().map(view).collect();
-    Ok(Json(
-        json!({"models": seen, "default": default, "next_cursor": page.next_cursor}),
-    ))
+    Ok(Json(ModelList {
+        models: page.rows.iter().map(view).collect(),
+        default,
+        next_cursor: page.next_cursor,
+    }))
 }
 
 pub async fn get_one(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<ModelView>, Problem> {
     Ok(Json(view(&lookup(&app, &who, &id)?)))
 }
 
@@ -67,7 +89,7 @@ pub async fn make_default(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<ModelView>, Problem> {
     lookup(&app, &who, &id)?;
     if !app
         .store

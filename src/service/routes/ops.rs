@@ -12,8 +12,14 @@ use serde_json::json;
 
 pub const OPENAPI_YAML: &str = include_str!("../../../openapi.yaml");
 
-pub async fn healthz() -> Json<serde_json::Value> {
-    Json(json!({"status": "ok"}))
+/// Liveness (OpenAPI `Health`): the process answers.
+#[derive(Debug, serde::Serialize)]
+pub struct Health {
+    pub status: &'static str,
+}
+
+pub async fn healthz() -> Json<Health> {
+    Json(Health { status: "ok" })
 }
 
 /// Ready when the database and the file store answer and the default model is loaded.

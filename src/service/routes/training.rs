@@ -13,7 +13,8 @@ use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::{Extension, Json};
-use serde_json::{json, Value};
+use serde::Serialize;
+use serde_json::Value;
 use std::time::Duration;
 
 pub const KIND: &str = "training";
@@ -24,7 +25,39 @@ pub use crate::service::training_request::{
 
 /// A job as lists and progress events show it: the loss as a bounded summary (`loss_summary`: the
 /// last values and a downsampled curve), never the whole history, which grows with the run.
-pub fn view(j: &JobRow) -> Value {
+/// A training job as the API shows it (OpenAPI `TrainingJob`).
+#[derive(Debug, Serialize)]
+pub struct JobView {
+    pub id: String,
+    pub status: JobStatus,
+    pub iteration: i64,
+    pub iterations: i64,
+    pub t: Option<f64>,
+    pub loss_summary: Value,
+    pub iterations_per_second: Option<f64>,
+    pub eta_seconds: Option<f64>,
+    pub model: Option<String>,
+    pub base_model: Value,
+    pub error: Option<String>,
+    pub cancel_requested: bool,
+    pub attempts: i64,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+    pub spec: Value,
+    /// The whole loss history, in [`view_full`] only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loss_history: Option<Value>,
+}
+
+/// A page of training jobs (OpenAPI `TrainingJobList`).
+#[derive(Debug, Serialize)]
+pub struct JobList {
+    pub jobs: Vec<JobView>,
+    pub next_cursor: Option<String>,
+}
+
+pub fn view(j: &JobRow) -> JobView {
     let summary = if j.loss_summary.is_null() {
         // before the first progress row (and rows written before the summary existed)
         match &j.loss_history {
@@ -34,33 +67,35 @@ pub fn view(j: &JobRow) -> Value {
     } else {
         j.loss_summary.clone()
     };
-    json!({
-        "id": j.id,
-        "status": j.status,
-        "iteration": j.iteration,
-        "iterations": j.iterations,
-        "t": j.t,
-        "loss_summary": summary,
-        "iterations_per_second": j.iterations_per_second,
-        "eta_seconds": j.eta_seconds,
-        "model": j.model,
-        "base_model": j.spec.get("base_model").cloned().unwrap_or(Value::Null),
-        "error": j.error,
-        "cancel_requested": j.cancel_requested,
-        "attempts": j.attempts,
-        "created_at": j.created_at,
-        "started_at": j.started_at,
-        "finished_at": j.finished_at,
-        "spec": j.spec,
-    })
+    JobView {
+        id: j.id.clone(),
+        status: j.status,
+        iteration: j.iteration,
+        iterations: j.iterations,
+        t: j.t,
+        loss_summary: summary,
+        iterations_per_second: j.iterations_per_second,
+        eta_seconds: j.eta_seconds,
+        model: j.model.clone(),
+        base_model: j.spec.get("base_model").cloned().unwrap_or(Value::Null),
+        error: j.error.clone(),
+        cancel_requested: j.cancel_requested,
+        attempts: j.attempts,
+        created_at: j.created_at.clone(),
+        started_at: j.started_at.clone(),
+        finished_at: j.finished_at.clone(),
+        spec: j.spec.clone(),
+        loss_history: None,
+    }
 }
 
 /// A job with its whole loss history (`loss_history`) besides the summary: one job's GET, the answer to
 /// a cancel, and events asked for with `?history=full`.
-pub fn view_full(j: &JobRow) -> Value {
-    let mut v = view(j);
-    v["loss_history"] = j.loss_history.clone();
-    v
+pub fn view_full(j: &JobRow) -> JobView {
+    JobView {
+        loss_history: Some(j.loss_history.clone()),
+        ..view(j)
+    }
 }
 
 /// The training job `id` as `who` may see it: another tenant's job is 404.
@@ -244,7 +279,7 @@ pub async fn list(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     uri: axum::http::Uri,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<JobList>, Problem> {
     let rows = app.store.list_jobs(KIND).map_err(Problem::from_error)?;
     let page = super::page::paginate(
         "training-jobs",
@@ -252,17 +287,17 @@ pub async fn list(
         |j| j.seq,
         &uri,
     )?;
-    let seen: Vec<Value> = page.rows.iter().map(view).collect();
-    Ok(Json(
-        json!({ "jobs": seen, "next_cursor": page.next_cursor }),
-    ))
+    Ok(Json(JobList {
+        jobs: page.rows.iter().map(view).collect(),
+        next_cursor: page.next_cursor,
+    }))
 }
 
 pub async fn get_one(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<JobView>, Problem> {
     Ok(Json(view_full(&lookup(&app, &who, &id)?)))
 }
 
@@ -270,7 +305,7 @@ pub async fn cancel(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     Path(id): Path<String>,
-) -> Result<Json<Value>, Problem> {
+) -> Result<Json<JobView>, Problem> {
     let job = lookup(&app, &who, &id)?;
     if matches!(job.status, JobStatus::Succeeded | JobStatus::Failed) {
         return Err(Problem::conflict(format!(
@@ -329,12 +364,12 @@ impl EventStream {
                     .id(eid)
                     .event(if self.done { "end" } else { "progress" })
                     .data(
-                        if self.full {
+                        serde_json::to_string(&if self.full {
                             view_full(&job)
                         } else {
                             view(&job)
-                        }
-                        .to_string(),
+                        })
+                        .unwrap_or_default(),
                     );
                 if std::mem::take(&mut self.first) {
                     ev = ev.retry(Duration::from_millis(1000));
@@ -437,6 +472,7 @@ pub async fn events(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
 
     fn req(body: Value) -> Result<TrainingRequest, String> {
         let r: TrainingRequest = serde_json::from_value(body).map_err(|e| e.to_string())?;
