@@ -36,7 +36,8 @@ def timed(args, runs):
         r = subprocess.run(args, check=True, capture_output=True)
         walls.append(time.perf_counter() - t)
         maps.add(hashlib.sha256(r.stdout).hexdigest())
-    return {"command": " ".join(os.path.basename(a) if a.startswith(tmp) else a for a in args),
+    shown = ["heatcorr" if a == bin else os.path.basename(a) if a.startswith(tmp) else a for a in args]
+    return {"command": " ".join(shown),
             "runs": runs, "median_s": statistics.median(walls), "min_s": min(walls),
             "max_s": max(walls), "map_sha256": sorted(maps)}
 
@@ -53,7 +54,8 @@ mem_kb = next(int(l.split()[1]) for l in open("/proc/meminfo") if l.startswith("
 commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
 match = lambda a, b: [bin, "match", a, b, "--refine", "none"]
 result = {
-    "machine": {"cpu": cpu.get("Model name"), "cores": os.cpu_count(),
+    "machine": {"cpu": cpu.get("Model name"), "cpu_family": cpu.get("CPU family"),
+                "cpu_model": cpu.get("Model"), "cores": os.cpu_count(),
                 "memory_gib": round(mem_kb / 2**20, 1), "arch": platform.machine(),
                 "avx512f": "avx512f" in flags, "amx_tile": "amx_tile" in flags},
     "commit": commit,
@@ -66,5 +68,8 @@ result = {
 kinds = ("match_shapes", "match_shapes_no_features", "match_cold")
 result["one_map_every_run_and_way"] = len({d for k in kinds for d in result[k]["map_sha256"]}) == 1
 json.dump(result, open(out, "w"), indent=1)
-print(json.dumps({k: result[k] for k in ("machine", "one_map_every_run_and_way") + kinds}, indent=1))
+summary = {k: result[k] for k in ("machine", "one_map_every_run_and_way") + kinds}
+summary["train_step_median_s"] = result["train_step"]["step_s_median"]
+summary["matmul_gflops_faer"] = result["train_step"]["matmul_gflops_faer"]
+print(json.dumps(summary, indent=1))
 EOF
