@@ -92,6 +92,30 @@ fn train_on_the_cpu_device_writes_a_model_and_records_the_device() {
         .as_f64()
         .unwrap()
         .is_finite());
+    // the record states the whole objective and the files trained on, by digest
+    let terms: Vec<&str> = summary["summary"]["objective"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["term"].as_str().unwrap())
+        .collect();
+    assert!(terms.contains(&"heat"), "{terms:?}");
+    let dir = out.parent().unwrap();
+    let files = summary["summary"]["training_files"].as_array().unwrap();
+    assert_eq!(files.len(), 2);
+    for (f, name) in files.iter().zip(["a.obj", "b.obj"]) {
+        let folder = dir.file_name().unwrap().to_string_lossy();
+        assert_eq!(f["file"], format!("{folder}/{name}"));
+        let bytes = std::fs::read(dir.join(name)).unwrap();
+        assert_eq!(
+            f["sha256"],
+            heatcorr::service::routes::meshes::content_hash(&bytes)
+        );
+    }
+    assert_eq!(
+        summary["summary"]["validation_files"],
+        serde_json::json!([])
+    );
     std::fs::remove_dir_all(out.parent().unwrap()).ok();
 }
 

@@ -146,6 +146,33 @@ pub fn load_twin(
 }
 
 /// A short display name for a path (its file stem).
+/// Each input file of `paths` (expanded as [`expand`] does) with the SHA-256 of its bytes, named by
+/// its folder and file name (`registrations/tr_reg_000.off`): what a run was trained or validated
+/// on, for its record.
+pub fn digests(paths: &[PathBuf]) -> Result<Vec<serde_json::Value>, String> {
+    use sha2::{Digest, Sha256};
+    expand(paths)?
+        .iter()
+        .map(|f| {
+            let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
+            let hex: String = Sha256::digest(&bytes)
+                .iter()
+                .map(|b| format!("{b:02x}"))
+                .collect();
+            let folder = f
+                .parent()
+                .and_then(|p| p.file_name())
+                .map(|n| format!("{}/", n.to_string_lossy()))
+                .unwrap_or_default();
+            let name = f
+                .file_name()
+                .map(|n| n.to_string_lossy())
+                .unwrap_or_default();
+            Ok(serde_json::json!({"file": format!("{folder}{name}"), "sha256": hex}))
+        })
+        .collect()
+}
+
 pub fn stem(path: &Path) -> String {
     path.file_stem()
         .map(|s| s.to_string_lossy().into_owned())

@@ -428,6 +428,10 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         "threads": rayon::current_num_threads(),
         "device": args.device.to_string(),
         "loss": format!("{loss:?}").to_lowercase(),
+        // the whole objective (the data term is one of its terms) and what the run saw
+        "objective": heatcorr::fmnet::model_file::card_objective(&cfg),
+        "training_files": data::digests(&args.data)?,
+        "validation_files": data::digests(&args.validate)?,
     });
     heatcorr::fsutil::write_atomic(
         &args.out.join("training.json"),
