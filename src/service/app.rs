@@ -138,6 +138,8 @@ async fn body_budget(State(app): State<AppState>, req: Request, next: Next) -> R
 
 /// The outermost layer: request id (echoed), a tracing span, request metrics, and problem+json for
 /// every error answer not produced by our handlers (fallbacks, 405, extractor rejections, 413, timeouts).
+/// The request id is this layer's, not tower-http's `SetRequestId`, which keeps whatever a client sent:
+/// here a client's id is echoed only when it is 1-200 printable ASCII bytes, else a UUID replaces it.
 async fn edge(mut req: Request, next: Next) -> Response {
     let start = Instant::now();
     let id = req
