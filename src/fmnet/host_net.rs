@@ -24,43 +24,6 @@ use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
 use rayon::prelude::*;
 
-/// `fn NAME(args) -> R`, chosen at run time among the `#[inline(always)]` function `PORTABLE`
-/// compiled for AVX-512F (`AVX512`), for AVX2 (`AVX2`) and for the baseline target: the same
-/// code, so per element the same operations in the same order whichever runs (Rust does not
-/// contract into FMA), only wider. The two wider builds are `unsafe` (the caller checks the CPU).
-macro_rules! simd_builds {
-    ($(#[$doc:meta])* fn $name:ident / $avx512:ident / $avx2:ident
-        = $portable:ident($($arg:ident: $ty:ty),* $(,)?) -> $ret:ty) => {
-        $(#[$doc])*
-        fn $name($($arg: $ty),*) -> $ret {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if std::arch::is_x86_feature_detected!("avx512f") {
-                    // SAFETY: the CPU supports AVX-512F (checked just above).
-                    return unsafe { $avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2") {
-                    // SAFETY: the CPU supports AVX2 (checked just above).
-                    return unsafe { $avx2($($arg),*) };
-                }
-            }
-            $portable($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx512f")]
-        unsafe fn $avx512($($arg: $ty),*) -> $ret {
-            $portable($($arg),*)
-        }
-
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2")]
-        unsafe fn $avx2($($arg: $ty),*) -> $ret {
-            $portable($($arg),*)
-        }
-    };
-}
-
 /// Batch-norm epsilon, as in [`super::model::BatchStatNorm`].
 const BN_EPS: f64 = 1e-5;
 
@@ -639,23 +602,23 @@ fn norm_residual_act_taped(
     Some((xhat, istd))
 }
 
-simd_builds! {
-    /// One column of [`norm_residual_act`]: the bias, batch norm's statistics (when `gb`, its gamma
-    /// and beta, is given) and the fused update. The same code compiled for AVX-512, AVX2 and the
-    /// portable baseline, chosen at run time: per element the same operations in the same order, so
-    /// the same values whichever runs (no contraction into FMA; the statistics' eight partial sums
-    /// keep their order). WHY the wider builds: the baseline build's SSE2 loops run at a quarter of
-    /// the width, and on a thread whose vector registers a faer product left dirty (`simd_state`)
-    /// every legacy-SSE instruction waits on the full register; VEX and EVEX code does not.
-    fn column_norm_residual_act / column_norm_residual_act_avx512 / column_norm_residual_act_avx2
-        = column_norm_residual_act_portable(
-            col: &mut [f32],
-            bias: f32,
-            gb: Option<(f32, f32)>,
-            res: Option<&[f32]>,
-            a: Activation,
-            xhat: Option<&mut [f32]>,
-        ) -> f32
+/// One column of [`norm_residual_act`]: the bias, batch norm's statistics (when `gb`, its gamma
+/// and beta, is given) and the fused update. The same code compiled for AVX-512, AVX2 and the
+/// portable baseline, chosen at run time: per element the same operations in the same order, so
+/// the same values whichever runs (no contraction into FMA; the statistics' eight partial sums
+/// keep their order). WHY the wider builds: the baseline build's SSE2 loops run at a quarter of
+/// the width, and on a thread whose vector registers a faer product left dirty (`simd_state`)
+/// every legacy-SSE instruction waits on the full register; VEX and EVEX code does not.
+#[multiversion::multiversion(targets("x86_64+avx512f", "x86_64+avx2"))]
+fn column_norm_residual_act(
+    col: &mut [f32],
+    bias: f32,
+    gb: Option<(f32, f32)>,
+    res: Option<&[f32]>,
+    a: Activation,
+    xhat: Option<&mut [f32]>,
+) -> f32 {
+    column_norm_residual_act_portable(col, bias, gb, res, a, xhat)
 }
 
 /// Returns batch norm's `1 / sqrt(var + eps)` (1 without it); with `xhat`, also writes the
@@ -790,20 +753,20 @@ fn act_norm_backward(
     }
 }
 
-simd_builds! {
-    /// One column of [`act_norm_backward`]: `bn` is the column's `(z_hat, 1 / sqrt(var + eps),
-    /// gamma)`; returns the sums for beta's, gamma's and the bias's gradients. The same code
-    /// compiled for AVX-512, AVX2 and the baseline, chosen at run time (see
-    /// [`column_norm_residual_act`]: legacy SSE after a faer product waits on the dirty upper
-    /// halves of the registers, which made these passes a third of the backward pass).
-    fn act_norm_backward_column / act_norm_backward_column_avx512 / act_norm_backward_column_avx2
-        = act_norm_backward_column_portable(
-            gc: &mut [f32],
-            yc: &[f32],
-            a: Activation,
-            bn: Option<(&[f32], f32, f32)>,
-            copy: Option<&mut [f32]>,
-        ) -> (f64, f64, f64)
+/// One column of [`act_norm_backward`]: `bn` is the column's `(z_hat, 1 / sqrt(var + eps),
+/// gamma)`; returns the sums for beta's, gamma's and the bias's gradients. The same code
+/// compiled for AVX-512, AVX2 and the baseline, chosen at run time (see
+/// [`column_norm_residual_act`]: legacy SSE after a faer product waits on the dirty upper
+/// halves of the registers, which made these passes a third of the backward pass).
+#[multiversion::multiversion(targets("x86_64+avx512f", "x86_64+avx2"))]
+fn act_norm_backward_column(
+    gc: &mut [f32],
+    yc: &[f32],
+    a: Activation,
+    bn: Option<(&[f32], f32, f32)>,
+    copy: Option<&mut [f32]>,
+) -> (f64, f64, f64) {
+    act_norm_backward_column_portable(gc, yc, a, bn, copy)
 }
 
 #[inline(always)]
@@ -873,6 +836,38 @@ mod tests {
     /// portable baseline), for every case of batch norm, residual and activation, on a column whose
     /// length is not a multiple of any vector width and whose values reach ELU's clamp: a build that
     /// contracted into FMA, reordered the statistics' sums or vectorised `exp` differently fails it.
+    /// The portable column kernels compiled with each wider target's features, as `multiversion`
+    /// compiles them for the dispatcher, to compare their bits with the baseline build's.
+    #[cfg(target_arch = "x86_64")]
+    mod builds {
+        use super::super::{
+            act_norm_backward_column_portable, column_norm_residual_act_portable, Activation,
+        };
+
+        macro_rules! build {
+            ($feature:literal, $name:ident = $portable:ident($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+                #[target_feature(enable = $feature)]
+                pub unsafe fn $name($($arg: $ty),*) -> $ret {
+                    $portable($($arg),*)
+                }
+            };
+        }
+        build!("avx2", column_norm_residual_act_avx2 = column_norm_residual_act_portable(
+            col: &mut [f32], bias: f32, gb: Option<(f32, f32)>, res: Option<&[f32]>, a: Activation,
+            xhat: Option<&mut [f32]>) -> f32);
+        build!("avx512f", column_norm_residual_act_avx512 = column_norm_residual_act_portable(
+            col: &mut [f32], bias: f32, gb: Option<(f32, f32)>, res: Option<&[f32]>, a: Activation,
+            xhat: Option<&mut [f32]>) -> f32);
+        build!("avx2", act_norm_backward_column_avx2 = act_norm_backward_column_portable(
+            gc: &mut [f32], yc: &[f32], a: Activation, bn: Option<(&[f32], f32, f32)>,
+            copy: Option<&mut [f32]>) -> (f64, f64, f64));
+        build!("avx512f", act_norm_backward_column_avx512 = act_norm_backward_column_portable(
+            gc: &mut [f32], yc: &[f32], a: Activation, bn: Option<(&[f32], f32, f32)>,
+            copy: Option<&mut [f32]>) -> (f64, f64, f64));
+    }
+    #[cfg(target_arch = "x86_64")]
+    use builds::*;
+
     #[test]
     fn element_wise_pass_is_the_same_in_every_build() {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
