@@ -706,8 +706,7 @@ fn correspond_from_features(
         });
         let zoomout = |init: ZoomOutInit<'_>| -> Result<_, CorrespondError> {
             let r = matching::zoomout_slanted_cancellable(
-                phi_x,
-                phi_y,
+                (phi_x, phi_y),
                 &source.mass,
                 init,
                 &params,

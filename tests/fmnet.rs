@@ -117,7 +117,7 @@ fn synthetic(
     let (w, mass) = cotan_dense(mesh);
     let (evals, phi) = eigen_dense(&w, &mass, k.max(24));
     let desc = template_descriptors(template, width);
-    let mut t = TrainingShape::new(name, phi.as_ref(), &evals, mass, desc, width, k).unwrap();
+    let mut t = TrainingShape::new(name, (phi.as_ref(), &evals), mass, (desc, width), k).unwrap();
     t.mesh = Some(std::sync::Arc::new(mesh.clone()));
     // the orientation term's operators (used only where its weight is > 0)
     t.with_orientation_operators(4).unwrap()
@@ -843,10 +843,8 @@ fn host_heat_term_matches_the_definitions_and_finite_differences() {
     assert!(q_err < 1e-5, "Q off by {q_err}");
     let (value, dq) = heat_kernel_loss_host(
         q,
-        d.phi_x.as_ref(),
-        &d.ev_x,
-        d.phi_y.as_ref(),
-        &d.ev_y,
+        (d.phi_x.as_ref(), &d.ev_x),
+        (d.phi_y.as_ref(), &d.ev_y),
         t,
         true,
     );
@@ -857,10 +855,8 @@ fn host_heat_term_matches_the_definitions_and_finite_differences() {
     );
     let (value_only, none) = heat_kernel_loss_host(
         q,
-        d.phi_x.as_ref(),
-        &d.ev_x,
-        d.phi_y.as_ref(),
-        &d.ev_y,
+        (d.phi_x.as_ref(), &d.ev_x),
+        (d.phi_y.as_ref(), &d.ev_y),
         t,
         false,
     );

@@ -1125,8 +1125,7 @@ fn slanted_zoomout_maps_a_part_into_the_whole() {
     let stop = heatcorr::cancel::Cancel::new();
     stop.cancel();
     let cancelled = heatcorr::matching::zoomout_slanted_cancellable(
-        phi_x.as_ref(),
-        phi_y.as_ref(),
+        (phi_x.as_ref(), phi_y.as_ref()),
         &mass_x,
         ZoomOutInit::PointMap(&noisy),
         &params,

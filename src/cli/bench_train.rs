@@ -52,11 +52,9 @@ fn random_shape(rng: &mut ChaCha8Rng, name: &str, n: usize, k: usize) -> Trainin
         .collect();
     TrainingShape::new(
         name,
-        phi.as_ref(),
-        &evals,
+        (phi.as_ref(), &evals),
         vec![1.0 / n as f64; n],
-        desc,
-        width,
+        (desc, width),
         k,
     )
     .expect("valid random shape")

@@ -205,8 +205,7 @@ struct PartialSource {
 /// normalisation, the area `--partial-scale target` preprocesses the part at (as `match
 /// --partial-source` does).
 fn partial_source(
-    src: &Path,
-    tgt: &Path,
+    (src, tgt): (&Path, &Path),
     target_area: f64,
     args: &EvalArgs,
     how: SourceChange,
@@ -387,8 +386,7 @@ fn load_pair(
         Some(how) => {
             let target_area = t.normalisation.scale.powi(-2);
             Some(partial_source(
-                src,
-                tgt,
+                (src, tgt),
                 target_area,
                 args,
                 how,

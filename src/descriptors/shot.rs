@@ -198,20 +198,17 @@ pub fn shot_with_normals(
                 HistogramBinning::Corrected => 1e-30,
                 HistogramBinning::ReferenceCode => 1e-6,
             };
+            let at = VoteFrame {
+                frame: &frame,
+                radius,
+                binning: params.binning,
+            };
             for nb in neighbours.iter() {
                 if nb.d2 < skip_d2 {
                     continue;
                 }
                 let normal = normals.get(nb.vertex as usize).unwrap_or(&zero);
-                vote_neighbour(
-                    &mut hist,
-                    nb.q,
-                    nb.distance,
-                    *normal,
-                    &frame,
-                    radius,
-                    params.binning,
-                );
+                vote_neighbour(&mut hist, nb.q, nb.distance, *normal, &at);
             }
             if normalise_descriptor(&mut hist) {
                 for (o, h) in row.iter_mut().zip(hist.iter()) {
@@ -367,6 +364,14 @@ fn majority_sign(
     }
 }
 
+/// Where a vote lands: the centre's local reference frame, the support radius and the binning.
+#[derive(Clone, Copy)]
+struct VoteFrame<'a> {
+    frame: &'a Frame,
+    radius: f64,
+    binning: HistogramBinning,
+}
+
 /// Add one neighbour's vote to the histograms (Tombari et al. 2010, section 4: "quadrilinear
 /// interpolation" of the vote over the cosine entries and the radial, elevation and azimuth volumes).
 /// As in both reference implementations the four interpolations are not a tensor product: the vote's
@@ -382,10 +387,13 @@ fn vote_neighbour(
     q: [f64; 3],
     distance: f64,
     normal: [f64; 3],
-    frame: &Frame,
-    radius: f64,
-    binning: HistogramBinning,
+    at: &VoteFrame,
 ) {
+    let VoteFrame {
+        frame,
+        radius,
+        binning,
+    } = *at;
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
     // Written without data-dependent branches where the reference implementations have them (about
     // half of them mispredict): in each dimension the own entry gets 1 - |t| and the adjacent one
@@ -681,10 +689,13 @@ mod tests {
         q: [f64; 3],
         distance: f64,
         normal: [f64; 3],
-        frame: &Frame,
-        radius: f64,
-        binning: HistogramBinning,
+        at: &VoteFrame,
     ) {
+        let VoteFrame {
+            frame,
+            radius,
+            binning,
+        } = *at;
         use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
         let cosine = dot(normal, frame.z).clamp(-1.0, 1.0);
         let tiny = |v: f64| if v.abs() < 1e-30 { 0.0 } else { v };
@@ -829,9 +840,11 @@ mod tests {
                         nb.q,
                         nb.d2.sqrt(),
                         normal,
-                        &frame,
-                        radius,
-                        params.binning,
+                        &VoteFrame {
+                            frame: &frame,
+                            radius,
+                            binning: params.binning,
+                        },
                     );
                 }
             }
@@ -936,8 +949,28 @@ mod tests {
                     let s = (1.0 - c * c).max(0.0).sqrt();
                     let normal = [0, 1, 2].map(|r| s * frame.x[r] + c * frame.z[r]);
                     let dist = dot(q, q).sqrt();
-                    vote_neighbour(&mut a, q, dist, normal, &frame, radius, binning);
-                    vote_neighbour_per_branch(&mut b, q, dist, normal, &frame, radius, binning);
+                    vote_neighbour(
+                        &mut a,
+                        q,
+                        dist,
+                        normal,
+                        &VoteFrame {
+                            frame: &frame,
+                            radius,
+                            binning,
+                        },
+                    );
+                    vote_neighbour_per_branch(
+                        &mut b,
+                        q,
+                        dist,
+                        normal,
+                        &VoteFrame {
+                            frame: &frame,
+                            radius,
+                            binning,
+                        },
+                    );
                     votes += 1;
                     if k % 1000 == 999 {
                         for (e, (u, w)) in a.iter().zip(&b).enumerate() {
@@ -1140,9 +1173,11 @@ mod tests {
             q,
             0.5,
             normal,
-            &frame,
-            r,
-            HistogramBinning::Corrected,
+            &VoteFrame {
+                frame: &frame,
+                radius: r,
+                binning: HistogramBinning::Corrected,
+            },
         );
         assert!((h.iter().sum::<f64>() - 4.0).abs() < 1e-12);
         // own volume: sector 4 (0..45 deg), shell boundary d = R/2 belongs to the inner shell, upper half
@@ -1183,18 +1218,22 @@ mod tests {
             q,
             d,
             normal,
-            &frame,
-            1.0,
-            HistogramBinning::Corrected,
+            &VoteFrame {
+                frame: &frame,
+                radius: 1.0,
+                binning: HistogramBinning::Corrected,
+            },
         );
         vote_neighbour(
             &mut quirk,
             q,
             d,
             normal,
-            &frame,
-            1.0,
-            HistogramBinning::ReferenceCode,
+            &VoteFrame {
+                frame: &frame,
+                radius: 1.0,
+                binning: HistogramBinning::ReferenceCode,
+            },
         );
         let own = 7 * 4 + 1; // sector 7, inner shell, upper
         assert!(fixed[own * HIST_LEN + 10] > 0.2 && quirk[own * HIST_LEN + 10] == 0.0);

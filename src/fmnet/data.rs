@@ -56,11 +56,9 @@ impl TrainingShape {
         let width = shape.shot.len().checked_div(n).unwrap_or(0);
         let mut t = Self::new(
             name,
-            shape.eigenvectors.as_ref(),
-            &shape.eigenvalues,
+            (shape.eigenvectors.as_ref(), &shape.eigenvalues),
             shape.mass.clone(),
-            shape.shot.clone(),
-            width,
+            (shape.shot.clone(), width),
             k,
         )?;
         t.mesh = Some(Arc::new(shape.mesh.clone()));
@@ -106,14 +104,13 @@ impl TrainingShape {
         );
     }
 
-    /// Validating constructor; keeps the first `k` columns of `evecs`.
+    /// Validating constructor; keeps the first `k` eigenpairs of `(evecs, evals)`. `(desc, width)`:
+    /// the per-vertex descriptors, row-major, `width` a vertex.
     pub fn new(
         name: &str,
-        evecs: MatRef<'_, f64>,
-        evals: &[f64],
+        (evecs, evals): (MatRef<'_, f64>, &[f64]),
         mass: Vec<f64>,
-        desc: Vec<f32>,
-        width: usize,
+        (desc, width): (Vec<f32>, usize),
         k: usize,
     ) -> Result<Self, FmNetError> {
         let n = mass.len();

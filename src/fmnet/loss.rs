@@ -46,10 +46,8 @@ pub fn heat_kernel_loss(q: Tensor<2>, h_x: Tensor<2>, u_y_sqrt_d: Tensor<2>) -> 
 /// [`SoftMapHost::pullback`]: super::soft_map::SoftMapHost::pullback
 pub fn heat_kernel_loss_host(
     q: MatRef<'_, f32>,
-    phi_x: MatRef<'_, f64>,
-    evals_x: &[f64],
-    phi_y: MatRef<'_, f64>,
-    evals_y: &[f64],
+    (phi_x, evals_x): (MatRef<'_, f64>, &[f64]),
+    (phi_y, evals_y): (MatRef<'_, f64>, &[f64]),
     t: f64,
     with_grad: bool,
 ) -> (f64, Option<Vec<f32>>) {

@@ -277,7 +277,7 @@ fn objective_of_maps(
         DataTerm::Heat { t } if on_cpu(&c_xy) => {
             soft_map_term_on_host(&c_xy, x, y, |q, with_grad| {
                 let (px, py) = (x.phi_host.as_ref(), y.phi_host.as_ref());
-                heat_kernel_loss_host(q, px, &x.evals, py, &y.evals, t, with_grad)
+                heat_kernel_loss_host(q, (px, &x.evals), (py, &y.evals), t, with_grad)
             })
         }
         DataTerm::Heat { t } => {
@@ -790,11 +790,9 @@ fn at_run_k(s: &TrainingShape, cfg: &TrainConfig) -> Result<TrainingShape, FmNet
     }
     let mut t = TrainingShape::new(
         &s.name,
-        s.evecs.as_ref(),
-        &s.evals,
+        (s.evecs.as_ref(), &s.evals),
         s.mass.clone(),
-        s.desc.clone(),
-        s.width,
+        (s.desc.clone(), s.width),
         cfg.k,
     )?;
     t.geodesics = s.geodesics.clone();

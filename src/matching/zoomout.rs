@@ -96,14 +96,20 @@ pub fn zoomout_slanted(
     params: &ZoomOutParams,
     slope: f64,
 ) -> Result<ZoomOutResult, MatchingError> {
-    zoomout_slanted_cancellable(phi_x, phi_y, mass_x, init, params, slope, &Cancel::never())
+    zoomout_slanted_cancellable(
+        (phi_x, phi_y),
+        mass_x,
+        init,
+        params,
+        slope,
+        &Cancel::never(),
+    )
 }
 
 /// [`zoomout_slanted`] that stops before each round once `cancel` is set
-/// ([`MatchingError::Cancelled`]).
+/// ([`MatchingError::Cancelled`]); `(phi_x, phi_y)` are the two shapes' bases.
 pub fn zoomout_slanted_cancellable(
-    phi_x: MatRef<'_, f64>,
-    phi_y: MatRef<'_, f64>,
+    (phi_x, phi_y): (MatRef<'_, f64>, MatRef<'_, f64>),
     mass_x: &[f64],
     init: ZoomOutInit<'_>,
     params: &ZoomOutParams,
