@@ -136,6 +136,120 @@ fn the_marker_selects_the_blocks_it_precedes() {
     );
 }
 
+/// `heatcorr serve` for the recipes, on a free loopback port, its output in a log file; started and
+/// ready (or the test fails with the log).
+struct RecipeServer {
+    server: std::cell::RefCell<Server>,
+    url: String,
+    log_path: std::path::PathBuf,
+}
+
+impl RecipeServer {
+    fn start(bin: &Path, models: &Path, server_dir: &Path, log_path: &Path) -> RecipeServer {
+        let addr = format!("127.0.0.1:{}", free_port());
+        let url = format!("http://{addr}");
+        let log = std::fs::File::create(log_path).unwrap();
+        let mut server = Server(
+            Command::new(bin)
+                .arg("serve")
+                .current_dir(server_dir)
+                .env("HEATCORR_ADDR", &addr)
+                .env("HEATCORR_DATA_DIR", server_dir.join("data"))
+                .env("HEATCORR_MODELS_DIR", models)
+                .env_remove("HEATCORR_CONFIG")
+                .env_remove("HEATCORR_API_TOKENS")
+                .env("RUST_LOG", "warn")
+                .stdout(log.try_clone().unwrap())
+                .stderr(log)
+                .spawn()
+                .expect("heatcorr serve starts"),
+        );
+        let client = reqwest::blocking::Client::new();
+        let ready_by = Instant::now() + Duration::from_secs(60);
+        loop {
+            if let Some(s) = server.0.try_wait().unwrap() {
+                panic!(
+                    "heatcorr serve exited ({s}):\n{}",
+                    std::fs::read_to_string(log_path).unwrap_or_default()
+                );
+            }
+            let ready = client
+                .get(format!("{url}/readyz"))
+                .timeout(Duration::from_secs(2))
+                .send()
+                .is_ok_and(|r| r.status().is_success());
+            if ready {
+                break;
+            }
+            assert!(
+                Instant::now() < ready_by,
+                "the server was not ready in 60 s:\n{}",
+                std::fs::read_to_string(log_path).unwrap_or_default()
+            );
+            std::thread::sleep(Duration::from_millis(100));
+        }
+
+        RecipeServer {
+            server: std::cell::RefCell::new(server),
+            url,
+            log_path: log_path.to_path_buf(),
+        }
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.log_path).unwrap_or_default()
+    }
+}
+
+/// The README's python blocks against the server at `url` (its address in them replaced), each with
+/// `env` applied; skipped with a visible line where python3 has no numpy, never in CI.
+fn run_python_blocks(
+    py: &[&Block],
+    env: &dyn Fn(&mut Command),
+    url: &str,
+    deadline: Instant,
+    server_log: &dyn Fn() -> String,
+) {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let probe = Command::new("python3")
+        .args(["-c", "import numpy"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status();
+    if !probe.is_ok_and(|s| s.success()) {
+        let why = "python3 with numpy is missing";
+        if in_ci() {
+            panic!("{why}; CI must install it (python3 -m pip install numpy ./clients/python)");
+        }
+        eprintln!("SKIP README python blocks: {why} (python3 -m pip install numpy)");
+    } else {
+        for b in py {
+            let code = b.code.replace("http://127.0.0.1:8080", url);
+            let mut cmd = Command::new("python3");
+            cmd.arg("-c")
+                .arg(&code)
+                .env("PYTHONPATH", root.join("clients").join("python"))
+                .env("PYTHONDONTWRITEBYTECODE", "1");
+            env(&mut cmd);
+            let (ok, out, err) = run_until(cmd, deadline, "a python block");
+            eprintln!(
+                "README python block (line {}):\n{}{}",
+                b.line,
+                tail(&out, 2000),
+                tail(&err, 2000)
+            );
+            assert!(
+                ok,
+                "the python block at README.md line {} failed:\n{}\n{}\nserver log:\n{}",
+                b.line,
+                tail(&out, 4000),
+                tail(&err, 6000),
+                tail(&server_log(), 4000)
+            );
+        }
+    }
+}
+
 #[test]
 fn readme_recipes_run_as_written() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
@@ -170,48 +284,8 @@ fn readme_recipes_run_as_written() {
     std::fs::create_dir_all(&work).unwrap();
     std::fs::create_dir_all(&server_dir).unwrap();
 
-    let addr = format!("127.0.0.1:{}", free_port());
-    let url = format!("http://{addr}");
-    let log_path = tmp.0.join("server.log");
-    let log = std::fs::File::create(&log_path).unwrap();
-    let mut server = Server(
-        Command::new(bin)
-            .arg("serve")
-            .current_dir(&server_dir)
-            .env("HEATCORR_ADDR", &addr)
-            .env("HEATCORR_DATA_DIR", server_dir.join("data"))
-            .env("HEATCORR_MODELS_DIR", &models)
-            .env_remove("HEATCORR_CONFIG")
-            .env_remove("HEATCORR_API_TOKENS")
-            .env("RUST_LOG", "warn")
-            .stdout(log.try_clone().unwrap())
-            .stderr(log)
-            .spawn()
-            .expect("heatcorr serve starts"),
-    );
-    let server_log = || std::fs::read_to_string(&log_path).unwrap_or_default();
-    let client = reqwest::blocking::Client::new();
-    let ready_by = Instant::now() + Duration::from_secs(60);
-    loop {
-        if let Some(s) = server.0.try_wait().unwrap() {
-            panic!("heatcorr serve exited ({s}):\n{}", server_log());
-        }
-        let ready = client
-            .get(format!("{url}/readyz"))
-            .timeout(Duration::from_secs(2))
-            .send()
-            .is_ok_and(|r| r.status().is_success());
-        if ready {
-            break;
-        }
-        assert!(
-            Instant::now() < ready_by,
-            "the server was not ready in 60 s:\n{}",
-            server_log()
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-
+    let srv = RecipeServer::start(bin, &models, &server_dir, &tmp.0.join("server.log"));
+    let (url, server_log) = (srv.url.clone(), || srv.log());
     let path = {
         let mut p = vec![bin_dir.to_path_buf()];
         if let Some(old) = std::env::var_os("PATH") {
@@ -257,44 +331,8 @@ fn readme_recipes_run_as_written() {
         tail(&server_log(), 4000)
     );
 
-    let probe = Command::new("python3")
-        .args(["-c", "import numpy"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .status();
-    if !probe.is_ok_and(|s| s.success()) {
-        let why = "python3 with numpy is missing";
-        if in_ci() {
-            panic!("{why}; CI must install it (python3 -m pip install numpy ./clients/python)");
-        }
-        eprintln!("SKIP README python blocks: {why} (python3 -m pip install numpy)");
-    } else {
-        for b in &py {
-            let code = b.code.replace("http://127.0.0.1:8080", &url);
-            let mut cmd = Command::new("python3");
-            cmd.arg("-c")
-                .arg(&code)
-                .env("PYTHONPATH", root.join("clients").join("python"))
-                .env("PYTHONDONTWRITEBYTECODE", "1");
-            env(&mut cmd);
-            let (ok, out, err) = run_until(cmd, deadline, "a python block");
-            eprintln!(
-                "README python block (line {}):\n{}{}",
-                b.line,
-                tail(&out, 2000),
-                tail(&err, 2000)
-            );
-            assert!(
-                ok,
-                "the python block at README.md line {} failed:\n{}\n{}\nserver log:\n{}",
-                b.line,
-                tail(&out, 4000),
-                tail(&err, 6000),
-                tail(&server_log(), 4000)
-            );
-        }
-    }
-    if let Some(s) = server.0.try_wait().unwrap() {
+    run_python_blocks(&py, &|cmd| env(cmd), &url, deadline, &server_log);
+    if let Some(s) = srv.server.borrow_mut().0.try_wait().unwrap() {
         panic!(
             "heatcorr serve exited during the recipes ({s}):\n{}",
             server_log()
