@@ -160,27 +160,7 @@ fn zoomout_recovers_a_correct_map_from_a_noisy_one() {
     let (phi_y, _, _) = spectral_basis(&y, kmax);
     // noisy initial map: every vertex sent to a random vertex of its 2-ring (local noise, which a
     // functional map of the same size cannot remove), and 10% to a random vertex anywhere
-    let mut nbr = vec![std::collections::BTreeSet::new(); n];
-    for f in &x.faces {
-        for e in 0..3 {
-            nbr[f[e] as usize].insert(f[(e + 1) % 3] as usize);
-            nbr[f[(e + 1) % 3] as usize].insert(f[e] as usize);
-        }
-    }
-    let noisy: Vec<u32> = (0..n)
-        .map(|i| {
-            if rng.random_bool(0.1) {
-                return rng.random_range(0..n as u32);
-            }
-            let mut ring2: Vec<usize> = nbr[i]
-                .iter()
-                .flat_map(|&j| nbr[j].iter().copied())
-                .collect();
-            ring2.sort();
-            ring2.dedup();
-            perm[ring2[rng.random_range(0..ring2.len())]]
-        })
-        .collect();
+    let noisy = two_ring_noise(&x, &perm, &mut rng);
     let (e0, x0) = map_error(&x, &noisy, &inv);
     let params = ZoomOutParams {
         k_start: 10,
@@ -580,11 +560,10 @@ fn cotan_basis(m: &TriMesh, k: usize) -> (Mat<f64>, Vec<f64>) {
     (b.vectors, mass)
 }
 
-#[test]
-fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
-    let mut rng = ChaCha8Rng::seed_from_u64(21);
-    // X: a flat 1.6 x 1 sheet, 65 x 41 vertices, irregular diagonals (no exact symmetry);
-    // Y: the same sheet rolled onto a cylinder of radius 0.5 (an isometry), vertices relabelled.
+/// X: a flat 1.6 x 1 sheet, 65 x 41 vertices, irregular diagonals (no exact symmetry); Y: the same
+/// sheet rolled onto a cylinder of radius 0.5 (an isometry), vertices relabelled by `perm` (the
+/// ground truth).
+fn rolled_sheet(rng: &mut ChaCha8Rng) -> (TriMesh, TriMesh, Vec<u32>) {
     let (nu, nv) = (65usize, 41usize);
     let mut faces_x = Vec::new();
     for j in 0..nv - 1 {
@@ -617,19 +596,16 @@ fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
         x.faces.clone(),
     );
     let n = x.positions.len();
-    let perm = random_perm(n, &mut rng);
+    let perm = random_perm(n, rng);
     let faces: Vec<usize> = (0..x.faces.len()).collect();
     let y = generate::permuted(&rolled, &perm, &faces);
-    let kmax = 60;
-    let t0 = Instant::now();
-    let (phi_x, mass_x) = cotan_basis(&x, kmax);
-    let (phi_y, mass_y) = cotan_basis(&y, kmax);
-    println!(
-        "two cotan eigenbases (k = {kmax}, n = {n}): {:.2} s",
-        t0.elapsed().as_secs_f64()
-    );
-    let area_y: f64 = mass_y.iter().sum();
-    // noisy initial map: 2-ring noise everywhere and 10% random (as in the graph-Laplacian test)
+    (x, y, perm)
+}
+
+/// A noisy initial map of X onto its relabelled copy: each vertex's image drawn from the true
+/// image's 2-ring, and 10 % of them at random (as in the graph-Laplacian test).
+fn two_ring_noise(x: &TriMesh, perm: &[u32], rng: &mut ChaCha8Rng) -> Vec<u32> {
+    let n = x.positions.len();
     let mut nbr = vec![std::collections::BTreeSet::new(); n];
     for f in &x.faces {
         for e in 0..3 {
@@ -637,7 +613,7 @@ fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
             nbr[f[(e + 1) % 3] as usize].insert(f[e] as usize);
         }
     }
-    let noisy: Vec<u32> = (0..n)
+    (0..n)
         .map(|i| {
             if rng.random_bool(0.1) {
                 return rng.random_range(0..n as u32);
@@ -650,7 +626,24 @@ fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
             r2.dedup();
             perm[r2[rng.random_range(0..r2.len())]]
         })
-        .collect();
+        .collect()
+}
+
+#[test]
+fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let (x, y, perm) = rolled_sheet(&mut rng);
+    let n = x.positions.len();
+    let kmax = 60;
+    let t0 = Instant::now();
+    let (phi_x, mass_x) = cotan_basis(&x, kmax);
+    let (phi_y, mass_y) = cotan_basis(&y, kmax);
+    println!(
+        "two cotan eigenbases (k = {kmax}, n = {n}): {:.2} s",
+        t0.elapsed().as_secs_f64()
+    );
+    let area_y: f64 = mass_y.iter().sum();
+    let noisy = two_ring_noise(&x, &perm, &mut rng);
     let solver = GeodesicSolver::new(&y.positions, &y.faces, 1.0).unwrap();
     let c0 =
         fmap_from_point_map(phi_x.as_ref(), phi_y.as_ref(), &mass_x, &noisy, kmax, kmax).unwrap();
