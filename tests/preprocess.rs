@@ -337,7 +337,14 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
     // the refused run left the previous file as it was
     let kept = Shape::from_bytes(&std::fs::read(&out).unwrap()).unwrap();
     assert_eq!(kept.orientation.as_ref().map(|o| o.k), Some(20));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
 
+/// `preprocess --export-mesh` writes the processing mesh: simplified to the budget, at unit area, and
+/// preprocessed again it is itself; an extension that names no format is refused before any work.
+#[test]
+fn the_processing_mesh_is_exported_and_reads_back_as_itself() {
+    let (dir, mesh) = dir_with_test_mesh("cli-export");
     // the processing mesh, exported: simplified to the budget, unit area, and read back as itself
     let exported = dir.join("processing.off");
     let prep = |mesh: &std::path::Path, budget: &str, export: Option<&std::path::Path>| {
@@ -386,7 +393,13 @@ fn preprocess_command_prints_the_report_and_writes_the_shape() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("--export-mesh"), "{err}");
     assert!(!unnamed.exists());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
 
+/// A bad mesh or a missing file: one plain line on stderr, a non-zero exit, no backtrace.
+#[test]
+fn preprocess_errors_are_one_plain_line() {
+    let (dir, _mesh) = dir_with_test_mesh("cli-errors");
     // errors: one plain line on stderr, non-zero exit, no backtrace
     let bad = dir.join("bad.off");
     std::fs::write(&bad, "OFF\n3 1 0\n0 0 0\n1 0 0\n").unwrap();
