@@ -464,20 +464,10 @@ fn oriented_fmap_gradient_matches_finite_differences() {
 
 // ---------- the whole objective: gradient w.r.t. the network input ----------
 
-/// d loss / d descriptors by backpropagation through the network, the fmap solve, the soft map and the
-/// losses, against finite differences of the f32 forward pass along unit directions: the gradient's own
-/// direction (where the derivative must equal |g|), the three most sensitive single entries and two
-/// random directions. f32: a fourth-order central stencil with h = 1e-2 (descriptors ~0.5) keeps
-/// truncation O(h^4); the remaining f32 rounding of the loss gives a noise floor of about 1e-4 absolute
-/// (~4e-4 |g|), so errors are bounded by 1.5e-3 |g|. A backward pass that missed the solve (C constant)
-/// would give zero, a wrong sign or factor an O(1) |g| error.
-#[test]
-fn whole_loss_gradient_wrt_input_matches_finite_differences() {
-    let dev = Device::flex().autodiff();
-    let (k, width) = (10, 24);
-    let shapes = small_set(k, width);
-    let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let cases = [
+/// The finite-difference check's networks and objectives: plain, batch norm with every penalty, and
+/// the orientation-aware solve (differentiated through its adjoint).
+fn gradient_cases(width: usize) -> [(FmNetConfig, LossWeights); 3] {
+    [
         (
             FmNetConfig {
                 width,
@@ -520,7 +510,45 @@ fn whole_loss_gradient_wrt_input_matches_finite_differences() {
                 ..Default::default()
             },
         ),
-    ];
+    ]
+}
+
+/// Unit directions for a directional-derivative check of gradient `gv`: the normalised gradient
+/// itself (derivative |g| if and only if the backward pass agrees with the forward one; the signal
+/// is largest there), the three single entries of largest gradient, then two random directions.
+fn probe_directions(gv: &[f32], gnorm: f64, rng: &mut ChaCha8Rng) -> Vec<Vec<f32>> {
+    let mut directions: Vec<Vec<f32>> =
+        vec![gv.iter().map(|g| (*g as f64 / gnorm) as f32).collect()];
+    // the three single entries of largest gradient
+    let mut order: Vec<usize> = (0..gv.len()).collect();
+    order.sort_by(|&a, &b| gv[b].abs().total_cmp(&gv[a].abs()));
+    for &e in &order[..3] {
+        let mut v = vec![0f32; gv.len()];
+        v[e] = 1.0;
+        directions.push(v);
+    }
+    for _ in 0..2 {
+        let v: Vec<f32> = (0..gv.len()).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        directions.push(v.iter().map(|x| x / n).collect());
+    }
+    directions
+}
+
+/// d loss / d descriptors by backpropagation through the network, the fmap solve, the soft map and the
+/// losses, against finite differences of the f32 forward pass along unit directions: the gradient's own
+/// direction (where the derivative must equal |g|), the three most sensitive single entries and two
+/// random directions. f32: a fourth-order central stencil with h = 1e-2 (descriptors ~0.5) keeps
+/// truncation O(h^4); the remaining f32 rounding of the loss gives a noise floor of about 1e-4 absolute
+/// (~4e-4 |g|), so errors are bounded by 1.5e-3 |g|. A backward pass that missed the solve (C constant)
+/// would give zero, a wrong sign or factor an O(1) |g| error.
+#[test]
+fn whole_loss_gradient_wrt_input_matches_finite_differences() {
+    let dev = Device::flex().autodiff();
+    let (k, width) = (10, 24);
+    let shapes = small_set(k, width);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let cases = gradient_cases(width);
     for (cfg, w) in cases {
         let net = FmNet::init(&cfg, &dev).unwrap();
         let sx = random_idx(&mut rng, shapes[0].n(), 90);
@@ -547,25 +575,7 @@ fn whole_loss_gradient_wrt_input_matches_finite_differences() {
         let h = 1e-2f32;
         let gnorm = gv.iter().map(|g| (*g as f64).powi(2)).sum::<f64>().sqrt();
         assert!(gnorm > 1e-4, "gradient vanished: |g| = {gnorm}");
-        // Directions: the normalised gradient itself (derivative |g| if and only if the backward pass
-        // agrees with the forward one; the signal is largest there), then random directions.
-        let mut directions: Vec<Vec<f32>> =
-            vec![gv.iter().map(|g| (*g as f64 / gnorm) as f32).collect()];
-        // the three single entries of largest gradient
-        let mut order: Vec<usize> = (0..gv.len()).collect();
-        order.sort_by(|&a, &b| gv[b].abs().total_cmp(&gv[a].abs()));
-        for &e in &order[..3] {
-            let mut v = vec![0f32; base.len()];
-            v[e] = 1.0;
-            directions.push(v);
-        }
-        for _ in 0..2 {
-            let v: Vec<f32> = (0..base.len())
-                .map(|_| rng.random_range(-1.0..1.0))
-                .collect();
-            let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
-            directions.push(v.iter().map(|x| x / n).collect());
-        }
+        let directions = probe_directions(&gv, gnorm, &mut rng);
         let mut worst: f64 = 0.0;
         for v in &directions {
             let at = |s: f32| -> f64 {
