@@ -1432,6 +1432,77 @@ fn shape_of(s: &TrainingShape, mesh: &TriMesh) -> heatcorr::shape::Shape {
     }
 }
 
+/// The inference precision: f32 unless the card names another (and an f32 card does not name it, so
+/// that cards written before the field load as they did); bf16 round-trips, and its features are the
+/// f32 ones `f` up to bf16 rounding; an unknown precision is refused. Leaves `model` saved in f32.
+fn check_the_inference_precision_round_trips(
+    dir: &std::path::Path,
+    model: &mut FmNetModel,
+    sx: &heatcorr::shape::Shape,
+    f: &Mat<f64>,
+) {
+    use heatcorr::fmnet::host_net::Precision;
+    let loaded = load_model(dir).unwrap();
+    assert_eq!(loaded.precision, Precision::F32);
+    let card = std::fs::read_to_string(dir.join("card.json")).unwrap();
+    assert!(!card.contains("inference_precision"), "{card}");
+    // the card states the run's whole objective
+    let (stated, implied) = heatcorr::fmnet::model_file::card_objectives(card.as_bytes()).unwrap();
+    assert!(!stated.is_empty(), "{card}");
+    assert_eq!(stated, implied);
+    model.precision = Precision::Bf16;
+    save_model(dir, model).unwrap();
+    let bf = load_model(dir).unwrap();
+    assert_eq!(bf.precision, Precision::Bf16);
+    let fb = heatcorr::fmnet::infer::features(&bf, sx).unwrap();
+    let rel = (&fb - f).norm_l2() / f.norm_l2();
+    assert!(rel > 1e-5 && rel < 3e-2, "bf16 features {rel} from f32");
+    let mut card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("card.json")).unwrap()).unwrap();
+    assert_eq!(card["inference_precision"], "bf16");
+    card["inference_precision"] = "f16".into();
+    std::fs::write(dir.join("card.json"), card.to_string()).unwrap();
+    assert!(matches!(load_model(dir), Err(FmNetError::Format(_))));
+    model.precision = Precision::F32;
+    save_model(dir, model).unwrap();
+}
+
+/// Tampered weights are refused: by the card's CRC-32C (new cards carry one), and in a card written
+/// before the CRC by its SHA-256; a CRC that names other weights is refused even where the SHA-256
+/// matches. `c1`: the functional map of `(sx, sy)` with the good weights.
+fn check_tampered_weights_are_refused(
+    dir: &std::path::Path,
+    (sx, sy): (&heatcorr::shape::Shape, &heatcorr::shape::Shape),
+    c1: &Mat<f64>,
+) {
+    let w = dir.join("model.safetensors");
+    let good = std::fs::read(&w).unwrap();
+    let card_path = dir.join("card.json");
+    let mut card: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&card_path).unwrap()).unwrap();
+    assert_eq!(
+        card["weights_crc32c"].as_u64(),
+        Some(crc32c::crc32c(&good) as u64)
+    );
+    let mut bytes = good.clone();
+    let last = bytes.len() - 1;
+    bytes[last] ^= 1;
+    std::fs::write(&w, &bytes).unwrap();
+    assert!(matches!(load_model(dir), Err(FmNetError::Format(_))));
+    // ... and, in a card written before the CRC, by its SHA-256, which such a load still checks
+    card.as_object_mut().unwrap().remove("weights_crc32c");
+    std::fs::write(&card_path, card.to_string()).unwrap();
+    assert!(matches!(load_model(dir), Err(FmNetError::Format(_))));
+    std::fs::write(&w, &good).unwrap();
+    let old_card = load_model(dir).unwrap();
+    let c3 = heatcorr::fmnet::infer::functional_map(&old_card, sx, sy).unwrap();
+    assert_eq!((c1 - &c3).norm_max(), 0.0);
+    // a CRC that names other weights is refused even where the SHA-256 matches
+    card["weights_crc32c"] = (crc32c::crc32c(&good) ^ 1).into();
+    std::fs::write(&card_path, card.to_string()).unwrap();
+    assert!(matches!(load_model(dir), Err(FmNetError::Format(_))));
+}
+
 /// Training lowers the validation loss, and the trained model's functional map between two deformed
 /// copies moves towards the ground-truth map (identity correspondence): C_gt = Phi_Y^T M_Y Phi_X.
 /// The model survives a save / load round trip bit for bit, and a tampered file is refused.
@@ -1495,32 +1566,7 @@ fn training_helps_and_model_files_round_trip() {
     assert_eq!((c1.nrows(), c1.ncols()), (k, k));
     let f = heatcorr::fmnet::infer::features(&loaded, &sx).unwrap();
     assert_eq!((f.nrows(), f.ncols()), (shapes[0].n(), 24));
-    // the inference precision: f32 unless the card names another (and an f32 card does not name
-    // it, so that cards written before the field load as they did); bf16 round-trips, and its
-    // features are the f32 ones up to bf16 rounding
-    use heatcorr::fmnet::host_net::Precision;
-    assert_eq!(loaded.precision, Precision::F32);
-    let card = std::fs::read_to_string(dir.join("card.json")).unwrap();
-    assert!(!card.contains("inference_precision"), "{card}");
-    // the card states the run's whole objective
-    let (stated, implied) = heatcorr::fmnet::model_file::card_objectives(card.as_bytes()).unwrap();
-    assert!(!stated.is_empty(), "{card}");
-    assert_eq!(stated, implied);
-    model.precision = Precision::Bf16;
-    save_model(&dir, &model).unwrap();
-    let bf = load_model(&dir).unwrap();
-    assert_eq!(bf.precision, Precision::Bf16);
-    let fb = heatcorr::fmnet::infer::features(&bf, &sx).unwrap();
-    let rel = (&fb - &f).norm_l2() / f.norm_l2();
-    assert!(rel > 1e-5 && rel < 3e-2, "bf16 features {rel} from f32");
-    let mut card: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("card.json")).unwrap()).unwrap();
-    assert_eq!(card["inference_precision"], "bf16");
-    card["inference_precision"] = "f16".into();
-    std::fs::write(dir.join("card.json"), card.to_string()).unwrap();
-    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
-    model.precision = Precision::F32;
-    save_model(&dir, &model).unwrap();
+    check_the_inference_precision_round_trips(&dir, &mut model, &sx, &f);
     // shapes preprocessed otherwise are refused
     let mut other = sx.clone();
     other.params.shot_radius = 0.05;
@@ -1528,33 +1574,7 @@ fn training_helps_and_model_files_round_trip() {
         heatcorr::fmnet::infer::functional_map(&loaded, &other, &sy),
         Err(FmNetError::Config(_))
     ));
-    // tampered weights are refused: by the card's CRC-32C (new cards carry one) ...
-    let w = dir.join("model.safetensors");
-    let good = std::fs::read(&w).unwrap();
-    let card_path = dir.join("card.json");
-    let mut card: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&card_path).unwrap()).unwrap();
-    assert_eq!(
-        card["weights_crc32c"].as_u64(),
-        Some(crc32c::crc32c(&good) as u64)
-    );
-    let mut bytes = good.clone();
-    let last = bytes.len() - 1;
-    bytes[last] ^= 1;
-    std::fs::write(&w, &bytes).unwrap();
-    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
-    // ... and, in a card written before the CRC, by its SHA-256, which such a load still checks
-    card.as_object_mut().unwrap().remove("weights_crc32c");
-    std::fs::write(&card_path, card.to_string()).unwrap();
-    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
-    std::fs::write(&w, &good).unwrap();
-    let old_card = load_model(&dir).unwrap();
-    let c3 = heatcorr::fmnet::infer::functional_map(&old_card, &sx, &sy).unwrap();
-    assert_eq!((&c1 - &c3).norm_max(), 0.0);
-    // a CRC that names other weights is refused even where the SHA-256 matches
-    card["weights_crc32c"] = (crc32c::crc32c(&good) ^ 1).into();
-    std::fs::write(&card_path, card.to_string()).unwrap();
-    assert!(matches!(load_model(&dir), Err(FmNetError::Format(_))));
+    check_tampered_weights_are_refused(&dir, (&sx, &sy), &c1);
     assert!(load_model(&dir.join("missing")).is_err());
     std::fs::remove_dir_all(dir).ok();
 }
