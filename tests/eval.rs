@@ -267,6 +267,44 @@ fn faust_registration_cut_is_valid() {
     eprintln!("plain geodesic balls that overshot by more than 0.02: {overshoot} of 5");
 }
 
+/// Topological noise on FAUST: tr_reg_096 stands with its arms along its body; `topology:P` welds
+/// more vertices as P grows (arm to torso), keeps every kept vertex where it was, and leaves the
+/// surface non-manifold where it glued; tr_reg_080 is untouched at 1 %.
+#[test]
+fn faust_surfaces_that_touch_are_glued() {
+    use heatcorr::eval::degrade::{degrade, Degradation};
+    let (Some(arms), Some(apart)) = (
+        crate::common::shared_data("faust/registrations/tr_reg_096.off"),
+        crate::common::shared_data("faust/registrations/tr_reg_080.off"),
+    ) else {
+        return;
+    };
+    let read = |p: &std::path::Path| {
+        io::read_mesh(&std::fs::read(p).unwrap(), None, &ReadOptions::default()).unwrap()
+    };
+    let (m, other) = (read(&arms), read(&apart));
+    let mut welded = Vec::new();
+    for level in [1.0, 2.0, 4.0] {
+        let g = degrade(&m, Degradation::Topology(level), "tr_reg_096").unwrap();
+        for (i, &o) in g.to_original.iter().enumerate() {
+            assert_eq!(g.mesh.positions[i], m.positions[o as usize]);
+        }
+        welded.push(m.n_vertices() - g.mesh.n_vertices());
+        assert!(
+            is_non_manifold(&topology_warnings(&g.mesh)),
+            "topology:{level}"
+        );
+    }
+    eprintln!("tr_reg_096: vertices welded at 1 / 2 / 4 %: {welded:?}");
+    assert!(
+        welded[0] > 10 && welded[0] < welded[1] && welded[1] < welded[2],
+        "{welded:?}"
+    );
+    assert!(welded[2] < m.n_vertices() / 3, "{welded:?}");
+    let g = degrade(&other, Degradation::Topology(1.0), "tr_reg_080").unwrap();
+    assert_eq!(g.mesh.faces, other.faces);
+}
+
 /// An untrained two-block FM-Net (fixed seed) with functional maps of size `k_net`, for shapes
 /// preprocessed with `params(k_card)`.
 fn small_model(k_net: usize, k_card: usize) -> heatcorr::fmnet::model_file::FmNetModel {

@@ -5,7 +5,8 @@
 //! with ZoomOut, and the descriptor-only ZoomOut baseline (`eval::baseline`). `--partial F` cuts F of
 //! each source's area away first (`mesh::cut`) and scores the kept vertices through the cut's index
 //! map, with the mean confidence and error near the cut and far from it. `--degrade KIND[:LEVEL]`
-//! degrades each source instead (`eval::degrade`: noise, holes, pose) and scores it the same way.
+//! degrades each source instead (`eval::degrade`: noise, holes, topology, pose) and scores it the
+//! same way.
 
 use super::data;
 use clap::{Args, ValueEnum};
@@ -135,8 +136,9 @@ pub struct EvalArgs {
     pub partial_seed: u64,
     /// Degrade each source as a scanner would, KIND[:LEVEL] (`eval::degrade`): `noise:P` (normal
     /// displacement, standard deviation P % of sqrt(area)), `holes:P` (three geodesic disks, P % of
-    /// the area), `pose` (random rotation, scale and translation). Errors are measured on the clean
-    /// target through the degraded source's vertex map.
+    /// the area), `topology:P` (surfaces within P % of sqrt(area) in space and more than 0.15
+    /// sqrt(area) apart along the surface glued), `pose` (random rotation, scale and translation). Errors are
+    /// measured on the clean target through the degraded source's vertex map.
     #[arg(long, conflicts_with = "partial")]
     pub degrade: Option<heatcorr::eval::degrade::Degradation>,
 }
@@ -652,7 +654,13 @@ fn summary(v: &Variant, geodesic_method: &str, partial: bool) -> (CurveSeries, s
 }
 
 /// The report's `degradation` section (null without `--degrade`).
-fn degradation_settings(args: &EvalArgs, removed_fractions: &[f64]) -> serde_json::Value {
+/// `vertex_losses`: each source's fraction of vertices not in its degraded mesh (removed by holes,
+/// welded by gluing).
+fn degradation_settings(
+    args: &EvalArgs,
+    removed_fractions: &[f64],
+    vertex_losses: &[f64],
+) -> serde_json::Value {
     let Some(d) = args.degrade else {
         return serde_json::Value::Null;
     };
@@ -661,6 +669,7 @@ fn degradation_settings(args: &EvalArgs, removed_fractions: &[f64]) -> serde_jso
         "applied_to": "each source; errors on the clean target through the source's vertex map",
         "seeded_by": "the pair's name (eval::degrade)",
         "mean_removed_area_fraction": mean(removed_fractions),
+        "mean_vertex_loss_fraction": mean(vertex_losses),
         "near_cut_radius_sqrt_area": args.near_cut,
     })
 }
@@ -716,7 +725,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     let limits = ReadOptions::default();
     let pairs = read_pairs(&args.pairs)?;
     let mut variants: Vec<Variant> = args.methods.iter().map(|&m| Variant::new(m)).collect();
-    let mut removed_fractions = Vec::new();
+    let (mut removed_fractions, mut vertex_losses) = (Vec::new(), Vec::new());
     let mut geodesic_method = String::new();
     // a bar on a terminal, a line a pair otherwise
     let bar = super::progress::bar(pairs.len() as u64);
@@ -731,6 +740,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         geodesic_method = heatcorr::geodesic::SourceDistances::method(&pair.solver);
         if let Some(p) = &pair.part {
             removed_fractions.push(p.cut.removed_area_fraction);
+            vertex_losses.push(1.0 - p.cut.mesh.n_vertices() as f64 / p.n_original as f64);
         }
         for variant in variants.iter_mut() {
             score_pair(variant, &model, &args, (src, tgt), &pair, &geodesic_method)?;
@@ -775,7 +785,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "threads": rayon::current_num_threads(),
             "select_margin": args.select_margin.unwrap_or(heatcorr::correspond::SELECT_MARGIN),
             "partial": partial_settings(&args, &removed_fractions),
-            "degradation": degradation_settings(&args, &removed_fractions),
+            "degradation": degradation_settings(&args, &removed_fractions, &vertex_losses),
             "results": out,
         }))
         .unwrap()

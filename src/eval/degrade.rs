@@ -7,10 +7,13 @@
 //! - `holes:P`: three geodesic disks removed at vertices drawn apart from each other, P % of the
 //!   area in all (`mesh::cut::cut_disks`; levels 5, 10, 20);
 //! - `pose`: a uniformly random rotation, a scale drawn log-uniformly in [1/4, 4] and a translation
-//!   of up to 10 sqrt(area) along each axis: every pipeline step must be blind to it.
+//!   of up to 10 sqrt(area) along each axis: every pipeline step must be blind to it;
+//! - `topology:P`: topological noise, surfaces within P % of sqrt(area) of each other in space but
+//!   more than 0.15 sqrt(area) apart along the surface (other body parts) welded together
+//!   (`mesh::glue`; levels 1, 2, 4).
 //!
-//! Topological noise (surfaces glued where they touch) and remeshing are not built yet. Every draw
-//! comes from a ChaCha8 stream seeded by the pair's name, so a run is reproducible and pairs differ.
+//! Remeshing is not built yet. Every draw comes from a ChaCha8 stream seeded by the pair's name, so
+//! a run is reproducible and pairs differ (gluing draws nothing).
 
 use crate::descriptors::normals::{vertex_normals, NormalWeighting};
 use crate::mesh::cut::{self, Cut, CutError};
@@ -28,7 +31,14 @@ pub enum Degradation {
     Holes(f64),
     /// A random rigid motion and scale.
     Pose,
+    /// Surfaces closer than this percent of sqrt(area) glued (when [`GLUE_APART`] apart along the
+    /// surface).
+    Topology(f64),
 }
+
+/// How far apart along the surface, in sqrt(area), two vertices must be for gluing: on a human body,
+/// about 20 cm, so a hand on a hip or two thighs, never two points of one limb.
+pub const GLUE_APART: f64 = 0.15;
 
 /// How many disks `Holes` removes.
 pub const HOLES: usize = 3;
@@ -54,10 +64,11 @@ impl std::str::FromStr for Degradation {
         match kind {
             "noise" => Ok(Degradation::Noise(level(0.0..10.0)?)),
             "holes" => Ok(Degradation::Holes(level(0.0..60.0)?)),
+            "topology" => Ok(Degradation::Topology(level(0.0..10.0)?)),
             "pose" if !has_level => Ok(Degradation::Pose),
             "pose" => Err("pose takes no level".into()),
             other => Err(format!(
-                "unknown degradation '{other}': noise:PERCENT, holes:PERCENT or pose"
+                "unknown degradation '{other}': noise:PERCENT, holes:PERCENT, topology:PERCENT or pose"
             )),
         }
     }
@@ -69,6 +80,7 @@ impl std::fmt::Display for Degradation {
             Degradation::Noise(p) => write!(f, "noise:{p}"),
             Degradation::Holes(p) => write!(f, "holes:{p}"),
             Degradation::Pose => write!(f, "pose"),
+            Degradation::Topology(p) => write!(f, "topology:{p}"),
         }
     }
 }
@@ -138,6 +150,11 @@ pub fn degrade(mesh: &TriMesh, d: Degradation, name: &str) -> Result<Cut, CutErr
                 .collect();
             Ok(moved(positions))
         }
+        Degradation::Topology(percent) if percent > 0.0 => {
+            let contact = percent / 100.0 * unit;
+            crate::mesh::glue::glue_close_surfaces(mesh, contact, GLUE_APART * unit)
+        }
+        Degradation::Topology(_) => Ok(moved(mesh.positions.clone())),
         Degradation::Holes(percent) => {
             let fraction = percent / 100.0;
             let seeds = hole_centres(mesh, fraction * area, &mut rng)?;
@@ -223,10 +240,18 @@ mod tests {
 
     #[test]
     fn degradations_parse_and_print_back() {
-        for s in ["noise:0.5", "holes:10", "pose"] {
+        for s in ["noise:0.5", "holes:10", "pose", "topology:2"] {
             assert_eq!(s.parse::<Degradation>().unwrap().to_string(), s);
         }
-        for bad in ["noise", "noise:-1", "holes:x", "pose:1", "glue:1"] {
+        for bad in [
+            "noise",
+            "noise:-1",
+            "holes:x",
+            "pose:1",
+            "glue:1",
+            "topology",
+            "topology:12",
+        ] {
             assert!(bad.parse::<Degradation>().is_err(), "{bad}");
         }
     }

@@ -3,6 +3,7 @@
 
 pub mod cut;
 pub mod generate;
+pub mod glue;
 pub mod io;
 pub mod repair;
 pub mod simplify;
