@@ -13,7 +13,7 @@ use crate::mesh::{simplify, MeshError};
 use crate::shape::{LiftPoint, PreprocessParams, Shape};
 use crate::spectral::eigen::{self, EigenAttempt, EigenOptions, Eigenbasis};
 use crate::spectral::{
-    laplacian, robust, triangle_quality, LaplacianKind, MassKind, TriangleQuality,
+    laplacian, triangle_quality, tufted, LaplacianKind, MassKind, TriangleQuality,
 };
 use faer::sparse::SparseColMat;
 use serde::Serialize;
@@ -111,7 +111,7 @@ fn build_operator(
             laplacian::lumped_mass(&mesh.positions, &mesh.faces, mass).map_err(num)?,
         )),
         LaplacianKind::Robust => {
-            robust::robust_laplacian(&mesh.positions, &mesh.faces, 1e-5).map_err(num)
+            tufted::robust_laplacian(&mesh.positions, &mesh.faces, 1e-5).map_err(num)
         }
     }
 }

@@ -287,12 +287,12 @@ fn with_network_features(
 
 /// W and M of the shape's processing mesh (the operator its eigenbasis solves) as Matrix Market files.
 fn export_matrices(shape: &heatcorr::shape::Shape, dir: &std::path::Path) -> Result<(), String> {
-    use heatcorr::spectral::{export, laplacian, robust, LaplacianKind};
+    use heatcorr::spectral::{export, laplacian, tufted, LaplacianKind};
     let m = &shape.mesh;
     let w = match shape.laplacian {
         LaplacianKind::Cotan => laplacian::cotan_stiffness(&m.positions, &m.faces),
         LaplacianKind::Robust => {
-            robust::robust_laplacian(&m.positions, &m.faces, 1e-5).map(|(w, _)| w)
+            tufted::robust_laplacian(&m.positions, &m.faces, 1e-5).map(|(w, _)| w)
         }
     }
     .map_err(|e| e.to_string())?;

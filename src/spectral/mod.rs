@@ -28,7 +28,7 @@ pub mod heat;
 pub mod laplacian;
 pub mod orientation_op;
 pub mod quality;
-pub mod robust;
+pub mod tufted;
 
 pub use eigen::{eigenbasis, orthonormality_max, residual_max, EigenOptions, Eigenbasis};
 pub use heat::{
@@ -37,7 +37,7 @@ pub use heat::{
 };
 pub use laplacian::{cotan_stiffness, lumped_mass};
 pub use quality::{triangle_quality, TriangleQuality};
-pub use robust::robust_laplacian;
+pub use tufted::robust_laplacian;
 
 /// Everything that can go wrong while building a Laplacian or solving its eigenproblem.
 #[derive(Debug, thiserror::Error, Clone, PartialEq)]
