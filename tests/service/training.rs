@@ -201,16 +201,8 @@ fn a_short_job_succeeds_followed_through_server_sent_events() {
 fn a_running_job_is_cancelled_and_stops() {
     let (srv, _s, _dirs) = jobs_server();
     let c = client();
-    let body = job_body;
     // cancel a running job
-    let long = ok_json(
-        c.post(srv.url("/v1/training-jobs"))
-            .json(&body(1_000_000))
-            .send()
-            .unwrap(),
-        202,
-        "TrainingJob",
-    );
+    let long = submit_job(&c, &srv, 1_000_000);
     let long_id = long["id"].as_str().unwrap().to_string();
     wait_job(&c, &srv, &long_id, "running", |j| {
         j["status"] == "running" && j["iteration"].as_i64().unwrap() > 0
@@ -246,34 +238,13 @@ fn the_queue_limit_quiet_streams_and_cancelling_a_queued_job() {
     let c = client();
     let body = job_body;
     // the queue limit: one running, two queued, the next one 429
-    let running = ok_json(
-        c.post(srv.url("/v1/training-jobs"))
-            .json(&body(1_000_000))
-            .send()
-            .unwrap(),
-        202,
-        "TrainingJob",
-    );
+    let running = submit_job(&c, &srv, 1_000_000);
     let running_id = running["id"].as_str().unwrap().to_string();
     wait_job(&c, &srv, &running_id, "running", |j| {
         j["status"] == "running" && j["iteration"].as_i64().unwrap() >= 20
     });
-    let q1 = ok_json(
-        c.post(srv.url("/v1/training-jobs"))
-            .json(&body(100))
-            .send()
-            .unwrap(),
-        202,
-        "TrainingJob",
-    );
-    let q2 = ok_json(
-        c.post(srv.url("/v1/training-jobs"))
-            .json(&body(100))
-            .send()
-            .unwrap(),
-        202,
-        "TrainingJob",
-    );
+    let q1 = submit_job(&c, &srv, 100);
+    let q2 = submit_job(&c, &srv, 100);
     let r = c
         .post(srv.url("/v1/training-jobs"))
         .json(&body(100))
