@@ -3,7 +3,7 @@
 # 33)"): `heatcorr eval --degrade topology:P` on the 40 FAUST registration test pairs, each source's
 # surfaces within P % of sqrt(area) in space and more than 0.15 sqrt(area) apart along the surface
 # welded together (`mesh::glue`: a hand on a hip, arms along the body), the target clean; the
-# network alone, ZoomOut from it, `zoomout-select`, and SHOT + ZoomOut without the network, at
+# network alone, ZoomOut from it and SHOT + ZoomOut without the network (METHODS=... for others), at
 # P = 1, 2, 4. Nothing is chosen on these figures: they are the measurement the issue asks for.
 # Usage: eval/experiments/topology.sh OUT_DIR   (release build; CACHE=dir reuses the clean targets'
 #        preprocessing)
@@ -14,7 +14,7 @@ pairs=eval/faust_registrations_test_pairs.txt
 cache=()
 [ -n "${CACHE:-}" ] && cache=(--cache "$CACHE")
 mkdir -p "$out"
-methods=network,network-zoomout,network-zoomout-select,descriptor-zoomout
+methods=${METHODS:-network,network-zoomout,descriptor-zoomout}
 for level in 1 2 4; do
   name=topology_$level
   "$bin" eval --pairs "$pairs" --method "$methods" --degrade "topology:$level" "${cache[@]}" \
