@@ -8,6 +8,10 @@
 //! (version 3: UTF-8) Python dict literal `{'descr': '<f4', 'fortran_order': False, 'shape': (r, c), }`
 //! padded with spaces and ended by `\n` so that the data starts on a 64-byte boundary, then the raw data.
 //! Only C order is read; anything else is refused with a typed error rather than misread.
+//!
+//! Why not npyz or ndarray-npy: the three dtypes exchanged fit in these few hundred lines, with a
+//! typed error for each way a file (reference descriptors, a map read back) can be wrong and the
+//! shape checked against the bytes present before anything is allocated, and no ndarray dependency.
 
 const MAGIC: &[u8; 6] = b"\x93NUMPY";
 
