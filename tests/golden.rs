@@ -3,8 +3,8 @@
 //! "Architecture") is checked bit for bit.
 //!
 //! Recorded: the shape file (eigenbasis, SHOT, orientation operators, the network's features) of two
-//! generated meshes and two FAUST registrations, and the maps of five FAUST test pairs with each
-//! refinement. The commands run with two threads. Floating point is bit-reproducible for one
+//! generated meshes, two FAUST registrations and `meshes/cow.obj` (non-manifold: the robust
+//! Laplacian on the tufted cover), and the maps of five FAUST test pairs with each refinement. The commands run with two threads. Floating point is bit-reproducible for one
 //! instruction set only (faer's kernels and this crate's pick AVX-512 or AVX2 at run time), so the
 //! record is kept per instruction set: where the running CPU's has one, every digest must be equal;
 //! where it has none, the test says so in a visible line and checks the eigenvalues and the maps'
@@ -98,8 +98,8 @@ fn map_of(source: &Path, target: &Path, refine: &str) -> Vec<u32> {
         .collect()
 }
 
-/// Everything recorded, computed now.
-fn outputs(dir: &Path, faust: Option<&Path>) -> Map<String, Value> {
+/// Everything recorded, computed now (`cow`: `meshes/cow.obj`, when present).
+fn outputs(dir: &Path, faust: Option<&Path>, cow: Option<&Path>) -> Map<String, Value> {
     let mut out = Map::new();
     let meshes = [
         ("lumpy", crate::common::lumpy(4, 0.3)),
@@ -112,6 +112,9 @@ fn outputs(dir: &Path, faust: Option<&Path>) -> Map<String, Value> {
             format!("shape/{name}"),
             shape(&file, &dir.join(format!("{name}.shape"))),
         );
+    }
+    if let Some(cow) = cow {
+        out.insert("shape/cow".into(), shape(cow, &dir.join("cow.shape")));
     }
     let Some(faust) = faust else { return out };
     let off = |i: u32| faust.join(format!("tr_reg_{i:03}.off"));
@@ -169,14 +172,18 @@ fn close(key: &str, now: &Value, recorded: &Value) -> Result<(), String> {
 fn preprocessing_and_maps_are_the_recorded_goldens() {
     let dir = TempDir::new("golden");
     let faust = shared_data("faust/registrations");
-    let now = outputs(dir.path(), faust.as_deref());
+    let cow = shared_data("meshes/cow.obj");
+    let now = outputs(dir.path(), faust.as_deref(), cow.as_deref());
     let isa = instruction_set();
     let mut record: Map<String, Value> = std::fs::read(golden_file())
         .ok()
         .map(|b| serde_json::from_slice(&b).unwrap())
         .unwrap_or_default();
     if std::env::var("HEATCORR_BLESS_GOLDEN").as_deref() == Ok("1") {
-        assert!(faust.is_some(), "recording needs ../shared/data");
+        assert!(
+            faust.is_some() && cow.is_some(),
+            "recording needs ../shared/data"
+        );
         record.insert(isa.clone(), json!({"threads": 2, "outputs": now}));
         let text = serde_json::to_string_pretty(&record).unwrap() + "\n";
         std::fs::create_dir_all(golden_file().parent().unwrap()).unwrap();
