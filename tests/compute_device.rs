@@ -107,10 +107,7 @@ fn train_on_the_cpu_device_writes_a_model_and_records_the_device() {
         let folder = dir.file_name().unwrap().to_string_lossy();
         assert_eq!(f["file"], format!("{folder}/{name}"));
         let bytes = std::fs::read(dir.join(name)).unwrap();
-        assert_eq!(
-            f["sha256"],
-            heatcorr::service::routes::meshes::content_hash(&bytes)
-        );
+        assert_eq!(f["sha256"], heatcorr::pipeline::content_hash(&bytes));
     }
     assert_eq!(
         summary["summary"]["validation_files"],

@@ -57,7 +57,7 @@ fn heatcorr(args: &[&str]) -> Vec<u8> {
 }
 
 fn digest(bytes: &[u8]) -> String {
-    heatcorr::service::routes::meshes::content_hash(bytes)
+    heatcorr::pipeline::content_hash(bytes)
 }
 
 /// Preprocess `mesh` into a shape file (with the default model's features); its digest and eigenvalues.

@@ -150,15 +150,11 @@ pub fn load_twin(
 /// its folder and file name (`registrations/tr_reg_000.off`): what a run was trained or validated
 /// on, for its record.
 pub fn digests(paths: &[PathBuf]) -> Result<Vec<serde_json::Value>, String> {
-    use sha2::{Digest, Sha256};
     expand(paths)?
         .iter()
         .map(|f| {
             let bytes = std::fs::read(f).map_err(|e| format!("{}: {e}", f.display()))?;
-            let hex: String = Sha256::digest(&bytes)
-                .iter()
-                .map(|b| format!("{b:02x}"))
-                .collect();
+            let hex = heatcorr::pipeline::content_hash(&bytes);
             let folder = f
                 .parent()
                 .and_then(|p| p.file_name())

@@ -102,12 +102,13 @@ pub fn edge_distances_from(mesh: &TriMesh, sources: &[u32]) -> Result<Vec<f64>, 
         .map_err(|e| CutError::InvalidMesh(e.to_string()))
 }
 
-struct UnionFind(Vec<u32>);
+/// Disjoint sets of vertices; a set's root is its smallest member.
+pub(super) struct UnionFind(Vec<u32>);
 impl UnionFind {
-    fn new(n: usize) -> Self {
+    pub(super) fn new(n: usize) -> Self {
         UnionFind((0..n as u32).collect())
     }
-    fn find(&mut self, mut x: u32) -> u32 {
+    pub(super) fn find(&mut self, mut x: u32) -> u32 {
         while self.0[x as usize] != x {
             let p = self.0[self.0[x as usize] as usize];
             self.0[x as usize] = p;
@@ -115,7 +116,7 @@ impl UnionFind {
         }
         x
     }
-    fn union(&mut self, a: u32, b: u32) {
+    pub(super) fn union(&mut self, a: u32, b: u32) {
         let (ra, rb) = (self.find(a), self.find(b));
         if ra != rb {
             self.0[ra.max(rb) as usize] = ra.min(rb);

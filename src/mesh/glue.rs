@@ -9,7 +9,7 @@
 //! surface is joined there (its genus or component count changes, and the welded vertices are
 //! non-manifold), which is what the spectrum and the descriptors of a glued scan see.
 
-use super::cut::{Cut, CutError};
+use super::cut::{Cut, CutError, UnionFind};
 use super::repair::total_area;
 use super::TriMesh;
 use crate::geometry::{norm, sub};
@@ -135,24 +135,15 @@ impl Ord for Ordered {
 }
 
 /// Each vertex's cluster representative (its smallest vertex) when every vertex is joined to its
-/// partner (union-find).
+/// partner.
 fn clusters(n: usize, partners: &[Option<u32>]) -> Vec<u32> {
-    let mut parent: Vec<u32> = (0..n as u32).collect();
-    fn root(parent: &mut [u32], mut v: u32) -> u32 {
-        while parent[v as usize] != v {
-            parent[v as usize] = parent[parent[v as usize] as usize];
-            v = parent[v as usize];
-        }
-        v
-    }
+    let mut sets = UnionFind::new(n);
     for (v, p) in partners.iter().enumerate() {
         if let Some(u) = *p {
-            let (a, b) = (root(&mut parent, v as u32), root(&mut parent, u));
-            let (lo, hi) = (a.min(b), a.max(b));
-            parent[hi as usize] = lo;
+            sets.union(v as u32, u);
         }
     }
-    (0..n as u32).map(|v| root(&mut parent, v)).collect()
+    (0..n as u32).map(|v| sets.find(v)).collect()
 }
 
 /// The mesh with every vertex replaced by its representative; collapsed and repeated faces dropped.

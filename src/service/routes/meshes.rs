@@ -19,10 +19,8 @@ use sha2::{Digest, Sha256};
 use std::time::Instant;
 use tracing::Instrument;
 
-/// Hex SHA-256 of the uploaded bytes.
-pub fn content_hash(bytes: &[u8]) -> String {
-    hex(&Sha256::digest(bytes))
-}
+/// Hex SHA-256 of the uploaded bytes (the library's, which keys the preprocessing cache too).
+pub use crate::pipeline::content_hash;
 
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
