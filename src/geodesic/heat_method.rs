@@ -11,7 +11,7 @@
 //! grad phi to X); on intrinsic triangles each face is laid out in the plane from its edge lengths.
 //!
 //! Triangulation: by default all three steps run on the intrinsic Delaunay triangulation
-//! (`intrinsic.rs`; Sharp, Soliman & Crane 2019), where every interior cotangent weight is
+//! (`geometry::intrinsic`; Sharp, Soliman & Crane 2019), where every interior cotangent weight is
 //! non-negative, so step I keeps its maximum principle; on the mesh's own operators simplified meshes
 //! give negative weights and collapsed distances (docs/RESULTS.md, "The heat method's
 //! triangulation"). Where a boundary, non-manifold or mis-oriented edge keeps a negative weight,
@@ -24,8 +24,8 @@
 //! and Dirichlet heat steps, as the paper recommends; the Poisson step always uses Neumann. Vertices
 //! on another connected component than the source get +infinity.
 
-use super::intrinsic::{intrinsic_delaunay, IntrinsicTriangulation};
 use super::{GeodesicError, SourceDistances};
+use crate::geometry::intrinsic::{intrinsic_delaunay, IntrinsicTriangulation};
 use crate::geometry::{cross, heron, norm, sub};
 use crate::spectral::{cotan_stiffness, lumped_mass, robust_laplacian, LaplacianKind, MassKind};
 use faer::linalg::solvers::Solve;

@@ -7,7 +7,6 @@
 pub mod dijkstra;
 mod error;
 pub mod heat_method;
-mod intrinsic;
 pub use heat_method::{Boundary, GeodesicSolver, HeatMethodOptions};
 
 pub use dijkstra::{dijkstra_edge_distances, dijkstra_edge_distances_from};

@@ -2,12 +2,8 @@
 //! so that the discrete eigenproblem is W phi = lambda M phi (METHOD.md section 2).
 
 use super::{validate_mesh, MassKind, SpectralError};
-pub(crate) use crate::geometry::{cross, dot, norm, sub};
+pub(crate) use crate::geometry::{cross, dot, norm, sub, MIN_SIN};
 use faer::sparse::{SparseColMat, Triplet};
-
-/// Smallest admissible |e1 x e2| relative to |e1| |e2| (i.e. |sin angle|) in a cotangent: keeps the
-/// weight of a needle or zero-area triangle finite (|cot| <= 1e10) without touching healthy triangles.
-pub(crate) const MIN_SIN: f64 = 1e-10;
 
 /// Cotangent of the angle between edge vectors `e1` and `e2` leaving the same corner:
 /// cot = (e1 . e2) / |e1 x e2|, with the denominator clamped from below at MIN_SIN |e1| |e2|

@@ -1,6 +1,10 @@
 //! The small geometry the other modules share: 3-vector arithmetic, a triangle's area from its side
-//! lengths, and the tolerance of the intrinsic Delaunay edge flips (the tufted Laplacian's and the
-//! heat method's).
+//! lengths, the cotangent's floor, and one intrinsic triangulation with Delaunay edge flips
+//! ([`intrinsic`]), which the tufted Laplacian (on the tufted cover, [`tufted`]) and the heat method
+//! (on the mesh itself) both flip.
+
+pub(crate) mod intrinsic;
+pub(crate) mod tufted;
 
 /// `a - b`.
 #[inline(always)]
@@ -41,6 +45,11 @@ pub fn heron(a: f64, b: f64, c: f64) -> f64 {
     let p = (a + (b + c)) * (c - (a - b)) * (c + (a - b)) * (a + (b - c));
     0.25 * p.max(0.0).sqrt()
 }
+
+/// Smallest admissible |e1 x e2| relative to |e1| |e2| (i.e. |sin angle|) in a cotangent, extrinsic
+/// or from lengths: keeps the weight of a needle or zero-area triangle finite (|cot| <= 1e10)
+/// without touching healthy triangles.
+pub const MIN_SIN: f64 = 1e-10;
 
 /// An edge of an intrinsic triangulation is flipped while its cotangent weight
 /// `(cot a + cot b) / 2` is below `-DELAUNAY_EPS` (geometry-central's default tolerance).
