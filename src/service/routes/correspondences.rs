@@ -1,7 +1,8 @@
 //! `/v1/correspondences`: dense maps between uploaded meshes (JSON naming mesh ids, or a multipart
 //! one-shot with `source` and `target` files), `.npy` output, large requests as jobs, GLB visualization.
 
-use super::meshes::{self, read_parts, UploadedFile};
+use super::body::{JsonOrMultipart, Parts};
+use super::meshes;
 use crate::cancel::Cancel;
 use crate::service::access::Principal;
 use crate::service::blobs::keys;
@@ -10,7 +11,7 @@ use crate::service::problem::Problem;
 use crate::service::state::model_ref;
 use crate::service::state::{valid_id, AppState};
 use crate::service::store::{Enqueued, JobStatus, MeshRow, MeshStatus, ModelRow, NewJob};
-use axum::extract::{FromRequest, Path, Query, Request, State};
+use axum::extract::{FromRequestParts, Path, Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::{Extension, Json};
@@ -259,6 +260,20 @@ pub fn accept_header(headers: &HeaderMap) -> Option<String> {
     (!lines.is_empty()).then(|| lines.join(", "))
 }
 
+/// `?format=` of a request's query as an extractor (see [`query_format`]).
+pub struct FormatQuery(pub Option<String>);
+
+impl<S: Send + Sync> FromRequestParts<S> for FormatQuery {
+    type Rejection = Problem;
+
+    async fn from_request_parts(
+        parts: &mut axum::http::request::Parts,
+        _: &S,
+    ) -> Result<Self, Problem> {
+        query_format(&parts.uri).map(FormatQuery)
+    }
+}
+
 /// `?format=` of a request's query (the last one given); 400 for a query that cannot be read.
 pub fn query_format(uri: &axum::http::Uri) -> Result<Option<String>, Problem> {
     let Query(pairs) = Query::<Vec<(String, String)>>::try_from_uri(uri)
@@ -313,22 +328,33 @@ pub fn check_options(
     })
 }
 
-fn text(f: &UploadedFile) -> Option<String> {
-    std::str::from_utf8(&f.bytes)
-        .ok()
-        .map(|s| s.trim().to_string())
-}
-
+/// `POST /v1/correspondences`: a JSON body naming two ready meshes, or a multipart one-shot with the
+/// two mesh files (the query's `?format=` is read, and refused, before the body).
 pub async fn create(
     State(app): State<AppState>,
     Extension(who): Extension<Principal>,
     headers: HeaderMap,
-    req: Request,
-) -> Response {
-    match create_inner(app, who, headers, req).await {
-        Ok(r) => r,
-        Err(p) => p.into_response(),
+    FormatQuery(query): FormatQuery,
+    body: JsonOrMultipart<CorrespondenceRequest>,
+) -> Result<Response, Problem> {
+    let accept = accept_header(&headers);
+    let (accept, query) = (accept.as_deref(), query.as_deref());
+    let asked = match body {
+        JsonOrMultipart::Multipart(parts) => {
+            read_multipart(&app, &who, parts, accept, query).await?
+        }
+        JsonOrMultipart::Json(body) => read_json(&app, &who, body, accept, query)?,
+    };
+    let model = pick_model(&app, &who, asked.model.clone())?;
+    if !engine::available(Capability::Match) {
+        return Err(Problem::unavailable_in_build(Capability::Match.describe()));
     }
+    let total = (asked.source.vertices + asked.target.vertices) as usize;
+    if total > app.settings.sync_budget_vertices {
+        return enqueue_correspondence(&app, &who, &asked, &model);
+    }
+    let matched = compute(&app, &asked, &model).await?;
+    store_and_answer(&app, &who, &asked, &model, matched).await
 }
 
 /// A correspondence request's two ready meshes, the model it names and its checked options: from a
@@ -343,33 +369,19 @@ struct Asked {
 async fn read_multipart(
     app: &AppState,
     who: &Principal,
-    req: Request,
+    mut parts: Parts,
     accept: Option<&str>,
     query: Option<&str>,
 ) -> Result<Asked, Problem> {
-    let parts = read_parts(req, app).await.map_err(|r| {
-        if r.status() == StatusCode::PAYLOAD_TOO_LARGE {
-            Problem::new(
-                StatusCode::PAYLOAD_TOO_LARGE,
-                "payload-too-large",
-                "the request body is larger than the configured limit",
-            )
-        } else {
-            Problem::bad_request(format!("unreadable multipart body ({})", r.status()))
-        }
-    })?;
-    let mut files: std::collections::HashMap<String, UploadedFile> = parts.into_iter().collect();
-    let field = |files: &std::collections::HashMap<String, UploadedFile>, n: &str| {
-        files.get(n).and_then(text)
-    };
     let mut checked = check_options(
-        field(&files, "refine").as_deref(),
-        field(&files, "direction").as_deref(),
-        explicit_format(field(&files, "format").as_deref(), query)?.as_deref(),
+        parts.text("refine").as_deref(),
+        parts.text("direction").as_deref(),
+        explicit_format(parts.text("format").as_deref(), query)?.as_deref(),
         accept,
     )?;
     checked.fmap_orientation = check_fmap_orientation(
-        field(&files, "fmap_orientation")
+        parts
+            .text("fmap_orientation")
             .map(|t| {
                 t.parse::<f64>().map_err(|_| {
                     Problem::validation(format!("fmap_orientation must be a number (got '{t}')"))
@@ -378,11 +390,11 @@ async fn read_multipart(
             .transpose()?,
     )?;
     checked.partial_source = check_partial_source(
-        parse_bool("partial_source", field(&files, "partial_source").as_deref())?,
+        parse_bool("partial_source", parts.text("partial_source").as_deref())?,
         checked.reverse,
     )?;
-    let model = field(&files, "model");
-    let (Some(s), Some(t)) = (files.remove("source"), files.remove("target")) else {
+    let model = parts.text("model");
+    let (Some(s), Some(t)) = (parts.take("source"), parts.take("target")) else {
         return Err(Problem::validation(
             "the multipart body needs the parts 'source' and 'target' (mesh files)",
         ));
@@ -397,23 +409,13 @@ async fn read_multipart(
     })
 }
 
-async fn read_json(
+fn read_json(
     app: &AppState,
     who: &Principal,
-    req: Request,
+    body: CorrespondenceRequest,
     accept: Option<&str>,
     query: Option<&str>,
 ) -> Result<Asked, Problem> {
-    let Json(body) = Json::<CorrespondenceRequest>::from_request(req, app)
-        .await
-        .map_err(|r| {
-            let status = r.status();
-            Problem::new(
-                status,
-                crate::service::problem::kind_for_status(status),
-                r.body_text(),
-            )
-        })?;
     let mut checked = check_options(
         body.refine.as_deref(),
         body.direction.as_deref(),
@@ -646,31 +648,6 @@ async fn store_and_answer(
         bytes,
     )
         .into_response())
-}
-
-async fn create_inner(
-    app: AppState,
-    who: Principal,
-    headers: HeaderMap,
-    req: Request,
-) -> Result<Response, Problem> {
-    let accept = accept_header(&headers);
-    let query = query_format(req.uri())?;
-    let asked = if meshes::is_multipart(&req) {
-        read_multipart(&app, &who, req, accept.as_deref(), query.as_deref()).await?
-    } else {
-        read_json(&app, &who, req, accept.as_deref(), query.as_deref()).await?
-    };
-    let model = pick_model(&app, &who, asked.model.clone())?;
-    if !engine::available(Capability::Match) {
-        return Err(Problem::unavailable_in_build(Capability::Match.describe()));
-    }
-    let total = (asked.source.vertices + asked.target.vertices) as usize;
-    if total > app.settings.sync_budget_vertices {
-        return enqueue_correspondence(&app, &who, &asked, &model);
-    }
-    let matched = compute(&app, &asked, &model).await?;
-    store_and_answer(&app, &who, &asked, &model, matched).await
 }
 
 fn ready_mesh(app: &AppState, who: &Principal, id: &str) -> Result<MeshRow, Problem> {

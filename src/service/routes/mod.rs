@@ -1,5 +1,6 @@
 //! The route table: the router is built from it and the OpenAPI test compares it with `openapi.yaml`.
 
+pub mod body;
 pub mod correspondences;
 pub mod meshes;
 pub mod models;
