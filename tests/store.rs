@@ -299,8 +299,8 @@ fn the_queue_limit_and_model_names_hold_across_connections() {
 }
 
 #[test]
-fn queue_limit_cancel_and_recovery() {
-    for b in backends("recovery") {
+fn the_queue_limit_refuses_a_job_beyond_it() {
+    for b in backends("queue_limit") {
         let s = (b.open)();
         assert!(s
             .enqueue_job("a", "training", &json!({}), 10, 2)
@@ -321,26 +321,44 @@ fn queue_limit_cancel_and_recovery() {
             .enqueue_job("c", "training", &json!({}), 10, 3)
             .unwrap()
             .is_some());
-        // a short lease: the crash below leaves jobs that no live server holds
-        let a = s.claim_job(&["training"], "test", 2000).unwrap().unwrap();
-        assert_eq!(a.id, "a");
-        let bj = s.claim_job(&["training"], "test", 2000).unwrap().unwrap();
-        assert_eq!(bj.id, "b");
-        s.update_progress(
-            "a",
-            a.fence,
-            &ProgressUpdate {
-                iteration: 5,
-                t: Some(0.1),
-                loss_history: Some(&json!([[5, 1.5]])),
-                loss_summary: &json!({"points": 1}),
-                iterations_per_second: Some(10.0),
-                eta_seconds: Some(0.5),
-                checkpoint: Some("ckpt/a"),
-            },
-        )
-        .unwrap();
-        // b: cancel requested while running; c: cancelled while queued.
+    }
+}
+
+/// Jobs a, b and c queued; a and b claimed on a short lease (a crash then leaves jobs that no live
+/// server holds), a with progress at iteration 5 and a checkpoint.
+fn three_queued_two_claimed(s: &Arc<Store>) {
+    for id in ["a", "b", "c"] {
+        s.enqueue_job(id, "training", &json!({}), 10, 10)
+            .unwrap()
+            .unwrap();
+    }
+    let a = s.claim_job(&["training"], "test", 2000).unwrap().unwrap();
+    assert_eq!(a.id, "a");
+    let bj = s.claim_job(&["training"], "test", 2000).unwrap().unwrap();
+    assert_eq!(bj.id, "b");
+    s.update_progress(
+        "a",
+        a.fence,
+        &ProgressUpdate {
+            iteration: 5,
+            t: Some(0.1),
+            loss_history: Some(&json!([[5, 1.5]])),
+            loss_summary: &json!({"points": 1}),
+            iterations_per_second: Some(10.0),
+            eta_seconds: Some(0.5),
+            checkpoint: Some("ckpt/a"),
+        },
+    )
+    .unwrap();
+}
+
+/// A cancel of a running job (b) is a request the runner sees; of a queued one (c) it is final; of
+/// no job, nothing.
+#[test]
+fn a_cancel_is_requested_of_a_running_job_and_final_for_a_queued_one() {
+    for b in backends("cancel") {
+        let s = (b.open)();
+        three_queued_two_claimed(&s);
         assert_eq!(
             s.request_cancel("b").unwrap().unwrap().status,
             JobStatus::Running
@@ -350,10 +368,27 @@ fn queue_limit_cancel_and_recovery() {
             JobStatus::Cancelled
         );
         assert!(s.request_cancel("zzz").unwrap().is_none());
-        // crash: reopen, after the leases ran out
-        drop(s);
-        std::thread::sleep(std::time::Duration::from_millis(2100));
-        let s = (b.open)();
+    }
+}
+
+/// [`three_queued_two_claimed`], b's and c's cancel asked, then a crash: the store opened again
+/// after the leases ran out.
+fn after_a_crash(b: &Backend) -> Arc<Store> {
+    let s = (b.open)();
+    three_queued_two_claimed(&s);
+    s.request_cancel("b").unwrap().unwrap();
+    s.request_cancel("c").unwrap().unwrap();
+    drop(s);
+    std::thread::sleep(std::time::Duration::from_millis(2100));
+    (b.open)()
+}
+
+/// Recovery after a crash requeues the lost job with its progress, and cancels the one whose cancel
+/// was asked while it ran.
+#[test]
+fn recovery_requeues_a_lost_job_with_its_progress_and_cancels_the_cancelled() {
+    for b in backends("recovery") {
+        let s = after_a_crash(&b);
         assert_eq!(
             s.recover_jobs().unwrap(),
             Recovery {
@@ -380,6 +415,16 @@ fn queue_limit_cancel_and_recovery() {
             s.get_job("c").unwrap().unwrap().status,
             JobStatus::Cancelled
         );
+    }
+}
+
+/// A recovered job is claimed again (its second attempt); once finished it stays terminal with its
+/// model and result, is listed with the others, and can be deleted.
+#[test]
+fn a_recovered_job_runs_again_and_once_finished_stays_terminal() {
+    for b in backends("rerun") {
+        let s = after_a_crash(&b);
+        s.recover_jobs().unwrap();
         let a = s.claim_job(&["training"], "test", LEASE).unwrap().unwrap();
         assert_eq!(a.attempts, 2, "{}", b.name);
         assert!(s
@@ -542,45 +587,87 @@ fn models_default_switch_and_delete_guard() {
     }
 }
 
+/// `heatcorr serve` on a PostgreSQL database: what starting it again needs, and a client.
+struct PgService {
+    url: String,
+    port: u16,
+    base: String,
+    data: std::path::PathBuf,
+    models: std::path::PathBuf,
+    c: reqwest::blocking::Client,
+}
+
+impl PgService {
+    /// The server started on the database (`HEATCORR_DATABASE_URL`), once healthy.
+    fn start(&self) -> std::process::Child {
+        use crate::common::{serve, spawn_quiet, wait_healthy};
+        let mut cmd = serve(self.port, &self.data, &self.models);
+        cmd.env("HEATCORR_DATABASE_URL", &self.url);
+        let server = spawn_quiet(cmd);
+        wait_healthy(&self.c, &self.base);
+        server
+    }
+
+    fn get(&self, path: &str) -> reqwest::blocking::Response {
+        self.c.get(format!("{}{path}", self.base)).send().unwrap()
+    }
+}
+
+fn stop(mut server: std::process::Child) {
+    server.kill().unwrap();
+    server.wait().unwrap();
+}
+
 /// `heatcorr serve` on PostgreSQL (`HEATCORR_DATABASE_URL`): meshes and maps go through it and are
 /// there after a restart, `/readyz` names the database, and once the database is gone `/readyz`
 /// answers 503 problem+json.
 #[test]
 fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
-    use crate::common::{free_port, lumpy, serve, spawn_quiet, upload_ready, wait_healthy};
     let Some(pg) = postgres() else {
         return;
     };
-    let url = pg.database("service");
     let root = TempDir::new("pg-serve");
-    let (data, models) = (root.path().join("data"), crate::common::shipped_models());
-    let port = free_port();
-    let base = format!("http://127.0.0.1:{port}");
-    let c = reqwest::blocking::Client::builder()
-        .timeout(std::time::Duration::from_secs(60))
-        .build()
-        .unwrap();
-    let start = || {
-        let mut cmd = serve(port, &data, &models);
-        cmd.env("HEATCORR_DATABASE_URL", &url);
-        spawn_quiet(cmd)
+    let port = crate::common::free_port();
+    let svc = PgService {
+        url: pg.database("service"),
+        port,
+        base: format!("http://127.0.0.1:{port}"),
+        data: root.path().join("data"),
+        models: crate::common::shipped_models(),
+        c: reqwest::blocking::Client::builder()
+            .timeout(std::time::Duration::from_secs(60))
+            .build()
+            .unwrap(),
     };
-    let mut server = start();
-    wait_healthy(&c, &base);
-    let ready: serde_json::Value = c
-        .get(format!("{base}/readyz"))
-        .send()
-        .unwrap()
-        .json()
-        .unwrap();
+    let server = svc.start();
+    ready_on_the_database_without_a_sqlite_file(&svc);
+    let (ids, corr) = a_map_and_a_training_job_go_through_postgres(&svc);
+    stop(server);
+    let server = svc.start();
+    meshes_and_the_map_are_there_after_a_restart(&svc, &ids, &corr);
+    not_ready_once_the_database_is_gone(&svc, pg);
+    stop(server);
+}
+
+fn ready_on_the_database_without_a_sqlite_file(svc: &PgService) {
+    let ready: serde_json::Value = svc.get("/readyz").json().unwrap();
     assert_eq!(ready["database"], "ok", "{ready}");
     assert!(
-        !data.join("heatcorr.sqlite3").exists(),
+        !svc.data.join("heatcorr.sqlite3").exists(),
         "with a database URL there is no SQLite database"
     );
+}
+
+/// Two meshes, a map between them, and a training job (queued, claimed and finished through
+/// PostgreSQL, its model registered there); the rows are in PostgreSQL. The mesh ids and the map.
+fn a_map_and_a_training_job_go_through_postgres(
+    svc: &PgService,
+) -> ([String; 2], serde_json::Value) {
+    use crate::common::{lumpy, upload_ready};
+    let (c, base) = (&svc.c, &svc.base);
     let src = lumpy(3, 0.0);
     let tgt = heatcorr::mesh::generate::bend(&src, 0.2);
-    let ids = [upload_ready(&c, &base, &src), upload_ready(&c, &base, &tgt)];
+    let ids = [upload_ready(c, base, &src), upload_ready(c, base, &tgt)];
     let r = c
         .post(format!("{base}/v1/correspondences"))
         .json(&json!({"source": ids[0], "target": ids[1], "refine": "none"}))
@@ -588,7 +675,6 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
         .unwrap();
     assert_eq!(r.status(), 200);
     let corr: serde_json::Value = r.json().unwrap();
-    // a training job: queued, claimed and finished through PostgreSQL, its model registered there
     let r = c
         .post(format!("{base}/v1/training-jobs"))
         .json(
@@ -599,26 +685,9 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
         .unwrap();
     assert_eq!(r.status(), 202, "{}", r.text().unwrap_or_default());
     let job: serde_json::Value = r.json().unwrap();
-    let t = std::time::Instant::now();
-    let done = loop {
-        let v: serde_json::Value = c
-            .get(format!(
-                "{base}/v1/training-jobs/{}",
-                job["id"].as_str().unwrap()
-            ))
-            .send()
-            .unwrap()
-            .json()
-            .unwrap();
-        if v["status"] != "queued" && v["status"] != "running" {
-            break v;
-        }
-        assert!(t.elapsed() < std::time::Duration::from_secs(120), "{v}");
-        std::thread::sleep(std::time::Duration::from_millis(100));
-    };
+    let done = wait_for_the_job(svc, job["id"].as_str().unwrap());
     assert_eq!(done["status"], "succeeded", "{done}");
-    // the rows are in PostgreSQL
-    let mut admin = ::postgres::Client::connect(&url, ::postgres::NoTls).unwrap();
+    let mut admin = ::postgres::Client::connect(&svc.url, ::postgres::NoTls).unwrap();
     let n: i64 = admin
         .query_one("SELECT COUNT(*) FROM meshes WHERE status = 'ready'", &[])
         .unwrap()
@@ -629,39 +698,50 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
         .unwrap()
         .get(0);
     assert_eq!(m, 1);
+    (ids, corr)
+}
 
-    server.kill().unwrap();
-    server.wait().unwrap();
-    let mut server = start();
-    wait_healthy(&c, &base);
-    for id in &ids {
-        let v: serde_json::Value = c
-            .get(format!("{base}/v1/meshes/{id}"))
-            .send()
-            .unwrap()
-            .json()
-            .unwrap();
+/// Polls training job `id` until it leaves queued/running (at most 120 s); its last view.
+fn wait_for_the_job(svc: &PgService, id: &str) -> serde_json::Value {
+    let t = std::time::Instant::now();
+    loop {
+        let v: serde_json::Value = svc.get(&format!("/v1/training-jobs/{id}")).json().unwrap();
+        if v["status"] != "queued" && v["status"] != "running" {
+            return v;
+        }
+        assert!(t.elapsed() < std::time::Duration::from_secs(120), "{v}");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+}
+
+fn meshes_and_the_map_are_there_after_a_restart(
+    svc: &PgService,
+    ids: &[String],
+    corr: &serde_json::Value,
+) {
+    for id in ids {
+        let v: serde_json::Value = svc.get(&format!("/v1/meshes/{id}")).json().unwrap();
         assert_eq!(v["status"], "ready", "{v}");
     }
-    let again: serde_json::Value = c
-        .get(format!(
-            "{base}/v1/correspondences/{}",
+    let again: serde_json::Value = svc
+        .get(&format!(
+            "/v1/correspondences/{}",
             corr["id"].as_str().unwrap()
         ))
-        .send()
-        .unwrap()
         .json()
         .unwrap();
     assert_eq!(again["map"], corr["map"]);
+}
 
-    // the database goes away: not ready, with a problem document
-    drop(admin);
-    let name = url.rsplit('/').next().unwrap();
+/// The database goes away: `/readyz` answers 503 with a problem document, and a request that needs
+/// the database 503 with Retry-After, not a 500.
+fn not_ready_once_the_database_is_gone(svc: &PgService, pg: &crate::common::Postgres) {
+    let name = svc.url.rsplit('/').next().unwrap();
     let mut admin = ::postgres::Client::connect(&pg.url("postgres"), ::postgres::NoTls).unwrap();
     admin
         .batch_execute(&format!("DROP DATABASE \"{name}\" WITH (FORCE)"))
         .unwrap();
-    let r = c.get(format!("{base}/readyz")).send().unwrap();
+    let r = svc.get("/readyz");
     assert_eq!(r.status(), 503);
     assert_eq!(
         r.headers()["content-type"].to_str().unwrap(),
@@ -669,8 +749,7 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
     );
     let p: serde_json::Value = r.json().unwrap();
     assert!(p["detail"].as_str().unwrap().starts_with("database"), "{p}");
-    // and a request that needs it: 503 with Retry-After, not a 500
-    let r = c.get(format!("{base}/v1/meshes")).send().unwrap();
+    let r = svc.get("/v1/meshes");
     assert_eq!(r.status(), 503);
     assert!(r.headers().contains_key("retry-after"));
     let p: serde_json::Value = r.json().unwrap();
@@ -681,8 +760,6 @@ fn the_service_runs_on_postgres_and_is_not_ready_without_it() {
             .ends_with("database-unavailable"),
         "{p}"
     );
-    server.kill().unwrap();
-    server.wait().unwrap();
 }
 
 /// TLS to PostgreSQL by the URL's `sslmode`, against a server that takes its databases over TLS
