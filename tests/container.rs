@@ -19,6 +19,7 @@ use std::time::{Duration, Instant};
 
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{write_mesh, Format};
+use heatcorr::mesh::TriMesh;
 use serde_json::{json, Value};
 
 use crate::common::{
@@ -29,6 +30,14 @@ use crate::common::{
 const BASE: &str = "localhost/heatcorr-base:bookworm-minbase-ca";
 /// The image's user (the Dockerfile's `useradd --uid`).
 const IMAGE_UID: u32 = 10001;
+
+/// The limits every container of the test runs under (`podman run` and `podman build` alike).
+const ULIMITS: [&str; 4] = [
+    "--ulimit",
+    "nofile=1024:1024",
+    "--ulimit",
+    "nproc=1024:1024",
+];
 
 /// podman with the runtime and cgroup manager that work on these machines (crun fails on hybrid
 /// cgroups and on raising rlimits; runc does not).
@@ -159,12 +168,7 @@ impl Drop for Cleanup {
 fn start(image: &str, name: &str, volume: &str, port: u16) {
     let mut c = podman();
     c.args(["run", "-d", "--name", name, "--network=host"])
-        .args([
-            "--ulimit",
-            "nofile=1024:1024",
-            "--ulimit",
-            "nproc=1024:1024",
-        ])
+        .args(ULIMITS)
         .args(["-e", &format!("HEATCORR_ADDR=127.0.0.1:{port}")])
         .args(["-v", &format!("{volume}:/var/lib/heatcorr"), image]);
     run(c, "podman run of the service");
@@ -190,6 +194,17 @@ fn wait_container_healthy(name: &str) {
     }
 }
 
+/// What one run of the test made: the image, the data volume, the two containers' names, the port.
+struct Scenario {
+    image: String,
+    volume: String,
+    first: String,
+    second: String,
+    port: u16,
+    base: String,
+    c: reqwest::blocking::Client,
+}
+
 #[test]
 fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     if let Some(why) = unavailable() {
@@ -204,16 +219,41 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     let tag = format!("heatcorr-test-{}", std::process::id());
     let dir = TempDir::new("container");
     let work = dir.path();
-    let image = format!("localhost/{tag}:latest");
-    let volume = format!("{tag}-data");
-    let (first, second) = (format!("{tag}-1"), format!("{tag}-2"));
+    let port = free_port();
+    let s = Scenario {
+        image: format!("localhost/{tag}:latest"),
+        volume: format!("{tag}-data"),
+        first: format!("{tag}-1"),
+        second: format!("{tag}-2"),
+        port,
+        base: format!("http://127.0.0.1:{port}"),
+        c: reqwest::blocking::Client::builder()
+            .timeout(Duration::from_secs(60))
+            .build()
+            .unwrap(),
+    };
     ensure_base(work);
     let _cleanup = Cleanup {
-        names: vec![first.clone(), second.clone()],
-        volume: volume.clone(),
+        names: vec![s.first.clone(), s.second.clone()],
+        volume: s.volume.clone(),
         images_before: image_ids(),
     };
-    let ctx = context(work);
+    build_image(&context(work), &s.image);
+    note_the_image_size(&s.image, t0);
+    serves_as_its_user_with_a_ca_bundle(&s);
+    let src = lumpy(3, 0.0);
+    let tgt = generate::bend(&src, 0.2);
+    let (ids, corr) = a_correspondence_goes_through_the_port(&s, &src, &tgt);
+    keeps_its_data_when_replaced_on_the_same_volume(&s, &ids, &corr);
+    the_cli_matches_on_a_bind_mount_of_its_user(&s, work, &src, &tgt);
+    crate::common::note(&format!(
+        "container test: {:.1} s in all",
+        t0.elapsed().as_secs_f64()
+    ));
+}
+
+/// `podman build` of the image from the context, on the base, with the prebuilt binary.
+fn build_image(ctx: &Path, image: &str) {
     let mut b = podman();
     // --format docker: the OCI format has no HEALTHCHECK
     b.args([
@@ -223,19 +263,17 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
         "--layers=false",
         "--network=none",
     ])
-    .args([
-        "--ulimit",
-        "nofile=1024:1024",
-        "--ulimit",
-        "nproc=1024:1024",
-    ])
+    .args(ULIMITS)
     .args(["--build-arg", &format!("RUNTIME_IMAGE={BASE}")])
     .args(["--build-arg", &format!("RUST_IMAGE={BASE}")])
-    .args(["--build-arg", "BINARY_FROM=prebuilt", "-t", &image])
-    .arg(&ctx);
+    .args(["--build-arg", "BINARY_FROM=prebuilt", "-t", image])
+    .arg(ctx);
     run(b, "podman build");
+}
+
+fn note_the_image_size(image: &str, t0: Instant) {
     let size: f64 = podman_ok(
-        &["image", "inspect", "--format", "{{.Size}}", &image],
+        &["image", "inspect", "--format", "{{.Size}}", image],
         "podman image inspect",
     )
     .parse()
@@ -245,24 +283,21 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
         size / 1e6,
         t0.elapsed().as_secs_f64()
     ));
+}
 
-    // the service, on an address that is not the image's default
-    let port = free_port();
-    let base = format!("http://127.0.0.1:{port}");
-    start(&image, &first, &volume, port);
-    let c = reqwest::blocking::Client::builder()
-        .timeout(Duration::from_secs(60))
-        .build()
-        .unwrap();
-    wait_healthy(&c, &base);
-    wait_container_healthy(&first);
-    let uid = podman_ok(&["exec", &first, "id", "-u"], "podman exec id");
+/// The service, on an address that is not the image's default, comes up healthy (the image's
+/// HEALTHCHECK too) as the image's user, with the CA bundle that TLS to an object store or to
+/// PostgreSQL verifies against.
+fn serves_as_its_user_with_a_ca_bundle(s: &Scenario) {
+    start(&s.image, &s.first, &s.volume, s.port);
+    wait_healthy(&s.c, &s.base);
+    wait_container_healthy(&s.first);
+    let uid = podman_ok(&["exec", &s.first, "id", "-u"], "podman exec id");
     assert_eq!(uid, IMAGE_UID.to_string(), "the service runs as root");
-    // the CA bundle that TLS to an object store or to PostgreSQL verifies against
     let cas = podman_ok(
         &[
             "exec",
-            &first,
+            &s.first,
             "grep",
             "-c",
             "BEGIN CERTIFICATE",
@@ -274,10 +309,16 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
         cas.parse::<usize>().unwrap() > 50,
         "CA certificates in the image: {cas}"
     );
+}
 
-    let src = lumpy(3, 0.0);
-    let tgt = generate::bend(&src, 0.2);
-    let ids = [upload_ready(&c, &base, &src), upload_ready(&c, &base, &tgt)];
+/// Two uploads and a correspondence through the container's port: the mesh ids and the map.
+fn a_correspondence_goes_through_the_port(
+    s: &Scenario,
+    src: &TriMesh,
+    tgt: &TriMesh,
+) -> ([String; 2], Value) {
+    let (c, base) = (&s.c, &s.base);
+    let ids = [upload_ready(c, base, src), upload_ready(c, base, tgt)];
     let r = c
         .post(format!("{base}/v1/correspondences"))
         .json(&json!({"source": ids[0], "target": ids[1], "refine": "none"}))
@@ -286,13 +327,17 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     assert_eq!(r.status(), 200);
     let corr: Value = r.json().unwrap();
     assert_eq!(corr["map"].as_array().unwrap().len(), src.positions.len());
-    let corr_id = corr["id"].as_str().unwrap().to_string();
+    (ids, corr)
+}
 
-    // replaced by a new container on the same volume: what was stored is still there
-    podman_ok(&["stop", "-t", "10", &first], "podman stop");
-    start(&image, &second, &volume, port);
-    wait_healthy(&c, &base);
-    for id in &ids {
+/// The first container replaced by a new one on the same volume: what was stored is still there.
+fn keeps_its_data_when_replaced_on_the_same_volume(s: &Scenario, ids: &[String], corr: &Value) {
+    let (c, base) = (&s.c, &s.base);
+    let corr_id = corr["id"].as_str().unwrap().to_string();
+    podman_ok(&["stop", "-t", "10", &s.first], "podman stop");
+    start(&s.image, &s.second, &s.volume, s.port);
+    wait_healthy(c, base);
+    for id in ids {
         let v: Value = c
             .get(format!("{base}/v1/meshes/{id}"))
             .send()
@@ -308,22 +353,25 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
         .json()
         .unwrap();
     assert_eq!(again["map"], corr["map"], "the stored map changed");
+}
 
-    // the CLI inside, on a bind mount owned by the image's user (as the README says it must be)
+/// The CLI inside (`match`), on a bind mount owned by the image's user (as the README says it must
+/// be), writes a map of the source's length.
+fn the_cli_matches_on_a_bind_mount_of_its_user(
+    s: &Scenario,
+    work: &Path,
+    src: &TriMesh,
+    tgt: &TriMesh,
+) {
     let files = work.join("files");
     std::fs::create_dir_all(&files).unwrap();
-    std::fs::write(files.join("a.off"), write_mesh(&src, Format::Off)).unwrap();
-    std::fs::write(files.join("b.off"), write_mesh(&tgt, Format::Off)).unwrap();
+    std::fs::write(files.join("a.off"), write_mesh(src, Format::Off)).unwrap();
+    std::fs::write(files.join("b.off"), write_mesh(tgt, Format::Off)).unwrap();
     std::os::unix::fs::chown(&files, Some(IMAGE_UID), Some(IMAGE_UID)).unwrap();
     let mut m = podman();
     m.args(["run", "--rm", "--network=none"])
-        .args([
-            "--ulimit",
-            "nofile=1024:1024",
-            "--ulimit",
-            "nproc=1024:1024",
-        ])
-        .args(["-v", &format!("{}:/meshes", files.display()), &image])
+        .args(ULIMITS)
+        .args(["-v", &format!("{}:/meshes", files.display()), &s.image])
         .args([
             "match",
             "/meshes/a.off",
@@ -334,8 +382,4 @@ fn the_image_builds_serves_as_non_root_keeps_its_data_and_runs_the_cli() {
     run(m, "heatcorr match inside the container");
     let map = std::fs::read_to_string(files.join("map.txt")).unwrap();
     assert_eq!(map.lines().count(), src.positions.len(), "{map}");
-    crate::common::note(&format!(
-        "container test: {:.1} s in all",
-        t0.elapsed().as_secs_f64()
-    ));
 }
