@@ -385,9 +385,37 @@ fn certificate_for_localhost(dir: &Path) -> (PathBuf, PathBuf) {
     (dir.join("server.crt"), dir.join("server.key"))
 }
 
+/// A PostgreSQL server of the tests' own (TLS only when `tls`), started and accepting connections.
 fn start_postgres(bin: &Path, tls: bool) -> Postgres {
-    // the clusters of earlier test processes that have ended (the server stops with its process; its
-    // files stay behind)
+    remove_ended_clusters();
+    let dir = std::env::temp_dir().join(format!(
+        "heatcorr-pg-{}{}",
+        std::process::id(),
+        if tls { "-tls" } else { "" }
+    ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    to_postgres_user(&dir);
+    let data = dir.join("data");
+    initdb(bin, &data);
+    let tls_args = if tls {
+        tls_only(&dir, &data)
+    } else {
+        Vec::new()
+    };
+    let port = free_port();
+    spawn_postgres(bin, &data, &dir, port, &tls_args);
+    wait_accepting(port, &dir);
+    Postgres {
+        port,
+        next: std::sync::atomic::AtomicU32::new(0),
+        root_cert: tls.then(|| dir.join("ca.crt")),
+    }
+}
+
+/// Removes the clusters of earlier test processes that have ended (the server stops with its
+/// process; its files stay behind).
+fn remove_ended_clusters() {
     for e in std::fs::read_dir(std::env::temp_dir()).unwrap().flatten() {
         let name = e.file_name().to_string_lossy().to_string();
         if let Some(rest) = name.strip_prefix("heatcorr-pg-") {
@@ -397,30 +425,27 @@ fn start_postgres(bin: &Path, tls: bool) -> Postgres {
             }
         }
     }
-    let dir = std::env::temp_dir().join(format!(
-        "heatcorr-pg-{}{}",
-        std::process::id(),
-        if tls { "-tls" } else { "" }
-    ));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    let to_postgres_user = |p: &Path| {
-        if running_as_root() {
-            let id = |flag: &str| -> u32 {
-                let o = std::process::Command::new("id")
-                    .args([flag, "postgres"])
-                    .output()
-                    .unwrap();
-                String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
-            };
-            std::os::unix::fs::chown(p, Some(id("-u")), Some(id("-g"))).unwrap();
-        }
-    };
-    to_postgres_user(&dir);
-    let data = dir.join("data");
+}
+
+/// `p` handed to the `postgres` user when this process is root (the server must own its files).
+fn to_postgres_user(p: &Path) {
+    if running_as_root() {
+        let id = |flag: &str| -> u32 {
+            let o = std::process::Command::new("id")
+                .args([flag, "postgres"])
+                .output()
+                .unwrap();
+            String::from_utf8_lossy(&o.stdout).trim().parse().unwrap()
+        };
+        std::os::unix::fs::chown(p, Some(id("-u")), Some(id("-g"))).unwrap();
+    }
+}
+
+/// A new cluster in `data`: user `heatcorr`, trust authentication.
+fn initdb(bin: &Path, data: &Path) {
     let o = as_postgres_user(&bin.join("initdb"), None)
         .arg("-D")
-        .arg(&data)
+        .arg(data)
         .args(["-U", "heatcorr", "-A", "trust", "-E", "UTF8", "--no-sync"])
         .arg("--wal-segsize=1")
         .output()
@@ -430,37 +455,43 @@ fn start_postgres(bin: &Path, tls: bool) -> Postgres {
         "initdb: {}",
         String::from_utf8_lossy(&o.stderr)
     );
-    let mut tls_args = Vec::new();
-    if tls {
-        use std::os::unix::fs::PermissionsExt;
-        let (cert, key) = certificate_for_localhost(&dir);
-        for f in [&cert, &key] {
-            to_postgres_user(f);
-        }
-        std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
-        // plain connections to the `postgres` database only (where databases are made), TLS else
-        std::fs::write(
-            data.join("pg_hba.conf"),
-            "local all all trust\nhost postgres all 127.0.0.1/32 trust\nhostssl all all 127.0.0.1/32 trust\n",
-        )
-        .unwrap();
-        tls_args = vec![
-            "-c".to_string(),
-            "ssl=on".to_string(),
-            "-c".to_string(),
-            format!("ssl_cert_file={}", cert.display()),
-            "-c".to_string(),
-            format!("ssl_key_file={}", key.display()),
-        ];
+}
+
+/// The cluster in `data` set to take TLS only (plain connections to the `postgres` database only,
+/// where databases are made), with a certificate for `localhost` made in `dir`; the server's
+/// arguments for it.
+fn tls_only(dir: &Path, data: &Path) -> Vec<String> {
+    use std::os::unix::fs::PermissionsExt;
+    let (cert, key) = certificate_for_localhost(dir);
+    for f in [&cert, &key] {
+        to_postgres_user(f);
     }
-    let port = free_port();
+    std::fs::set_permissions(&key, std::fs::Permissions::from_mode(0o600)).unwrap();
+    std::fs::write(
+        data.join("pg_hba.conf"),
+        "local all all trust\nhost postgres all 127.0.0.1/32 trust\nhostssl all all 127.0.0.1/32 trust\n",
+    )
+    .unwrap();
+    vec![
+        "-c".to_string(),
+        "ssl=on".to_string(),
+        "-c".to_string(),
+        format!("ssl_cert_file={}", cert.display()),
+        "-c".to_string(),
+        format!("ssl_key_file={}", key.display()),
+    ]
+}
+
+/// The server of the cluster in `data` started on `port` (loopback only, its socket and log in
+/// `dir`), for the life of the test process.
+fn spawn_postgres(bin: &Path, data: &Path, dir: &Path, port: u16, extra: &[String]) {
     let mut server = as_postgres_user(&bin.join("postgres"), Some("INT"));
-    server.args(&tls_args);
+    server.args(extra);
     server
         .arg("-D")
-        .arg(&data)
+        .arg(data)
         .args(["-p", &port.to_string(), "-k"])
-        .arg(&dir)
+        .arg(dir)
         .args(["-c", "listen_addresses=127.0.0.1", "-c", "fsync=off"])
         .args([
             "-c",
@@ -486,6 +517,10 @@ fn start_postgres(bin: &Path, tls: bool) -> Postgres {
         }
     });
     rx.recv().unwrap().expect("postgres starts");
+}
+
+/// Waits up to 30 s for the server on `port` to accept connections (its log in `dir` if not).
+fn wait_accepting(port: u16, dir: &Path) {
     let url = format!("postgres://heatcorr@127.0.0.1:{port}/postgres");
     let t = std::time::Instant::now();
     while ::postgres::Client::connect(&url, ::postgres::NoTls).is_err() {
@@ -495,11 +530,6 @@ fn start_postgres(bin: &Path, tls: bool) -> Postgres {
             std::fs::read_to_string(dir.join("server.log")).unwrap_or_default()
         );
         std::thread::sleep(std::time::Duration::from_millis(100));
-    }
-    Postgres {
-        port,
-        next: std::sync::atomic::AtomicU32::new(0),
-        root_cert: tls.then(|| dir.join("ca.crt")),
     }
 }
 
