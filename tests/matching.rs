@@ -629,6 +629,76 @@ fn two_ring_noise(x: &TriMesh, perm: &[u32], rng: &mut ChaCha8Rng) -> Vec<u32> {
         .collect()
 }
 
+/// ZoomOut from `init` at k = 10 up to `k_end` in steps of 1.
+fn zoomout_from_10(
+    (phi_x, phi_y): (MatRef<'_, f64>, MatRef<'_, f64>),
+    mass_x: &[f64],
+    init: ZoomOutInit<'_>,
+    k_end: usize,
+) -> ZoomOutResult {
+    zoomout(
+        phi_x,
+        phi_y,
+        mass_x,
+        init,
+        &ZoomOutParams {
+            k_start: 10,
+            k_end,
+            step: 1,
+        },
+    )
+    .unwrap()
+}
+
+/// Each named map X -> Y evaluated at the `sample` source vertices against the truth `perm`, with
+/// `solver`'s geodesics on Y (one source per distinct image); printed.
+fn evaluate_at_sample(
+    solver: &GeodesicSolver,
+    sample: &[usize],
+    perm: &[u32],
+    maps: &[(&str, &Vec<u32>)],
+    area_y: f64,
+) -> Vec<EvalReport> {
+    let gt_s: Vec<u32> = sample.iter().map(|&v| perm[v]).collect();
+    let reports: Vec<EvalReport> = maps
+        .iter()
+        .map(|(name, map)| {
+            let m: Vec<u32> = sample.iter().map(|&v| map[v]).collect();
+            eval::evaluate(name, solver, &m, &gt_s, None, area_y).unwrap()
+        })
+        .collect();
+    for r in &reports {
+        println!(
+            "{}: mean x100 {:.3}, median {:.4}, max {:.4}, at 0: {:.1}%, at 0.05: {:.1}%",
+            r.name,
+            r.mean_error_x100,
+            r.median_error,
+            r.max_error,
+            r.curve_percent[0],
+            r.curve_percent[20]
+        );
+    }
+    reports
+}
+
+/// The reports' error curves (`{stem}-curves.svg`, titled `title`) and the reports themselves
+/// (`{stem}-reports.json`) in the temporary directory; the figure's path.
+fn write_curves(reports: &[EvalReport], title: &str, stem: &str) -> std::path::PathBuf {
+    let series: Vec<CurveSeries> = reports
+        .iter()
+        .map(|r| CurveSeries::from_report(&r.name, r))
+        .collect();
+    let svg = eval::plot::curves_svg(&series, title);
+    let path = std::env::temp_dir().join(format!("{stem}-curves.svg"));
+    std::fs::write(&path, svg).unwrap();
+    std::fs::write(
+        std::env::temp_dir().join(format!("{stem}-reports.json")),
+        serde_json::to_string_pretty(reports).unwrap(),
+    )
+    .unwrap();
+    path
+}
+
 #[test]
 fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
     let mut rng = ChaCha8Rng::seed_from_u64(21);
@@ -645,96 +715,47 @@ fn zoomout_on_a_rolled_sheet_with_cotan_bases_and_geodesic_evaluation() {
     let area_y: f64 = mass_y.iter().sum();
     let noisy = two_ring_noise(&x, &perm, &mut rng);
     let solver = GeodesicSolver::new(&y.positions, &y.faces, 1.0).unwrap();
-    let c0 =
-        fmap_from_point_map(phi_x.as_ref(), phi_y.as_ref(), &mass_x, &noisy, kmax, kmax).unwrap();
-    let direct = point_map_from_fmap(phi_x.as_ref(), phi_y.as_ref(), c0.as_ref()).unwrap();
+    let bases = (phi_x.as_ref(), phi_y.as_ref());
+    let c0 = fmap_from_point_map(bases.0, bases.1, &mass_x, &noisy, kmax, kmax).unwrap();
+    let direct = point_map_from_fmap(bases.0, bases.1, c0.as_ref()).unwrap();
     let t1 = Instant::now();
-    let zo = zoomout(
-        phi_x.as_ref(),
-        phi_y.as_ref(),
-        &mass_x,
-        ZoomOutInit::PointMap(&noisy),
-        &ZoomOutParams {
-            k_start: 10,
-            k_end: kmax,
-            step: 1,
-        },
-    )
-    .unwrap();
+    let zo = zoomout_from_10(bases, &mass_x, ZoomOutInit::PointMap(&noisy), kmax);
     println!(
         "ZoomOut 10 -> {kmax} step 1: {:.2} s",
         t1.elapsed().as_secs_f64()
     );
     let t2 = Instant::now();
-    let cgt = fmap_from_point_map(phi_x.as_ref(), phi_y.as_ref(), &mass_x, &perm, 10, 10).unwrap();
+    let cgt = fmap_from_point_map(bases.0, bases.1, &mass_x, &perm, 10, 10).unwrap();
     let cn = Mat::<f64>::from_fn(10, 10, |i, j| {
         cgt[(i, j)] + 0.1 * rng.random_range(-1.0..1.0)
     });
-    let nn10 = point_map_from_fmap(phi_x.as_ref(), phi_y.as_ref(), cn.as_ref()).unwrap();
-    let zo_c = zoomout(
-        phi_x.as_ref(),
-        phi_y.as_ref(),
-        &mass_x,
-        ZoomOutInit::Fmap(cn.as_ref()),
-        &ZoomOutParams {
-            k_start: 10,
-            k_end: kmax,
-            step: 1,
-        },
-    )
-    .unwrap();
+    let nn10 = point_map_from_fmap(bases.0, bases.1, cn.as_ref()).unwrap();
+    let zo_c = zoomout_from_10(bases, &mass_x, ZoomOutInit::Fmap(cn.as_ref()), kmax);
     // evaluate on 600 random source vertices (the geodesic cost is one source per distinct g(x))
     let sample: Vec<usize> = random_perm(n, &mut rng)[..600]
         .iter()
         .map(|&v| v as usize)
         .collect();
-    let gt_s: Vec<u32> = sample.iter().map(|&v| perm[v]).collect();
-    let reports: Vec<EvalReport> = [
+    let maps = [
         ("noisy point map", &noisy),
         ("its C at k = 60, nearest neighbour", &direct),
         ("ZoomOut 10 -> 60 from it", &zo.map_xy),
         ("noisy 10 x 10 C, nearest neighbour", &nn10),
         ("ZoomOut 10 -> 60 from that C", &zo_c.map_xy),
-    ]
-    .iter()
-    .map(|(name, map)| {
-        let m: Vec<u32> = sample.iter().map(|&v| map[v]).collect();
-        eval::evaluate(name, &solver, &m, &gt_s, None, area_y).unwrap()
-    })
-    .collect();
+    ];
+    let reports = evaluate_at_sample(&solver, &sample, &perm, &maps, area_y);
     println!("three evaluations: {:.2} s", t2.elapsed().as_secs_f64());
-    for r in &reports {
-        println!(
-            "{}: mean x100 {:.3}, median {:.4}, max {:.4}, at 0: {:.1}%, at 0.05: {:.1}%",
-            r.name,
-            r.mean_error_x100,
-            r.median_error,
-            r.max_error,
-            r.curve_percent[0],
-            r.curve_percent[20]
-        );
-    }
     // the last map is the best by a wide margin and mostly exact
     // ZoomOut recovers the exact map from both starts; the nearest neighbour of the noisy 10 x 10 C
     // alone does not
     assert!(reports[2].curve_percent[0] >= 99.0 && reports[4].curve_percent[0] >= 99.0);
     assert!(reports[3].curve_percent[0] < 50.0 && reports[3].mean_error_x100 > 0.5);
     assert!(reports[0].mean_error_x100 > 5.0);
-    let series: Vec<CurveSeries> = reports
-        .iter()
-        .map(|r| CurveSeries::from_report(&r.name, r))
-        .collect();
-    let svg = eval::plot::curves_svg(
-        &series,
+    let path = write_curves(
+        &reports,
         "Sheet (2665 vertices) rolled onto a cylinder; heat-method geodesics on Y",
+        "heatcorr-zoomout",
     );
-    let path = std::env::temp_dir().join("heatcorr-zoomout-curves.svg");
-    std::fs::write(&path, svg).unwrap();
-    std::fs::write(
-        std::env::temp_dir().join("heatcorr-zoomout-reports.json"),
-        serde_json::to_string_pretty(&reports).unwrap(),
-    )
-    .unwrap();
     println!("wrote {}", path.display());
 }
 
@@ -879,42 +900,71 @@ fn faust_orientation_operators_tell_the_true_map_from_its_mirror() {
     );
 }
 
+/// FAUST mesh `name` (OFF, in `dir`) read and normalised.
+fn faust_mesh(dir: &std::path::Path, name: &str) -> TriMesh {
+    let bytes = std::fs::read(dir.join(format!("{name}.off"))).unwrap();
+    let m = heatcorr::mesh::io::read_mesh(&bytes, None, &Default::default()).unwrap();
+    heatcorr::mesh::repair::normalise(&m).unwrap().0
+}
+
+/// The cotangent eigenbasis of `m` (`k` pairs) and its barycentric lumped mass.
+fn eigenbasis_and_mass(m: &TriMesh, k: usize) -> (heatcorr::spectral::Eigenbasis, Vec<f64>) {
+    use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
+    let w = cotan_stiffness(&m.positions, &m.faces).unwrap();
+    let mass = lumped_mass(&m.positions, &m.faces, MassKind::Barycentric).unwrap();
+    let opts = EigenOptions {
+        k,
+        ..Default::default()
+    };
+    (eigenbasis(&w, &mass, &opts).unwrap(), mass)
+}
+
+/// The ground-truth points of a FAUST pair (`corres/{name}.vts`, 1-based) and the target's mirror.
+struct FaustTruth {
+    vx: Vec<u32>,
+    vy: Vec<u32>,
+    sym_y: Vec<u32>,
+}
+
+/// Each named map X -> Y evaluated at the ground-truth points `pick` (indices into the truth), with
+/// `solver`'s geodesics on Y and the flip rate against the mirror; printed.
+fn evaluate_with_flips(
+    solver: &GeodesicSolver,
+    truth: &FaustTruth,
+    pick: &[usize],
+    maps: &[(&str, &Vec<u32>)],
+    area_y: f64,
+) -> Vec<EvalReport> {
+    let gt: Vec<u32> = pick.iter().map(|&k| truth.vy[k]).collect();
+    let gs: Vec<u32> = pick.iter().map(|&k| truth.sym_y[k]).collect();
+    let mut reports = Vec::new();
+    for (name, map) in maps {
+        let m: Vec<u32> = pick.iter().map(|&k| map[truth.vx[k] as usize]).collect();
+        let r = eval::evaluate(name, solver, &m, &gt, Some(&gs), area_y).unwrap();
+        let f = r.flip.clone().unwrap();
+        println!(
+            "{name}: mean x100 {:.2}, median {:.4}, at 0.05: {:.1}%, flip rate {:.3} ({} of {})",
+            r.mean_error_x100, r.median_error, r.curve_percent[20], f.rate, f.flipped, f.eligible
+        );
+        reports.push(r);
+    }
+    reports
+}
+
 /// Real data (skipped when ../shared/data is absent): remeshed FAUST pair, WKS functional map, nearest
 /// neighbour and ZoomOut, evaluated with heat-method geodesics and the flip rate on the 5000 ground-truth
 /// points (a random 1000 of them, to bound the number of geodesic sources).
 #[test]
 fn faust_remeshed_pair_wks_then_zoomout() {
-    use heatcorr::spectral::{cotan_stiffness, eigenbasis, lumped_mass, EigenOptions, MassKind};
     let Some(dir) = crate::common::shared_data("faust/remeshed_5k") else {
         return;
     };
     let dir = dir.as_path();
     let (sx, sy) = ("tr_reg_000", "tr_reg_001");
-    let load = |name: &str| {
-        let bytes = std::fs::read(dir.join(format!("{name}.off"))).unwrap();
-        let m = heatcorr::mesh::io::read_mesh(&bytes, None, &Default::default()).unwrap();
-        heatcorr::mesh::repair::normalise(&m).unwrap().0
-    };
-    let (x, y) = (load(sx), load(sy));
+    let (x, y) = (faust_mesh(dir, sx), faust_mesh(dir, sy));
     let kmax = 100;
     let t0 = Instant::now();
-    let basis = |m: &TriMesh| {
-        let w = cotan_stiffness(&m.positions, &m.faces).unwrap();
-        let mass = lumped_mass(&m.positions, &m.faces, MassKind::Barycentric).unwrap();
-        (
-            eigenbasis(
-                &w,
-                &mass,
-                &EigenOptions {
-                    k: kmax,
-                    ..Default::default()
-                },
-            )
-            .unwrap(),
-            mass,
-        )
-    };
-    let ((bx, mx), (by, my)) = (basis(&x), basis(&y));
+    let ((bx, mx), (by, my)) = (eigenbasis_and_mass(&x, kmax), eigenbasis_and_mass(&y, kmax));
     println!(
         "FAUST remeshed {sx} ({} v) -> {sy} ({} v): eigenbases k = {kmax} in {:.2} s",
         x.positions.len(),
@@ -941,53 +991,33 @@ fn faust_remeshed_pair_wks_then_zoomout() {
         "ZoomOut {k0} -> {kmax} step 5: {:.2} s",
         t1.elapsed().as_secs_f64()
     );
-    let (vx, vy, sym_y) = (
-        read_vts(&dir.join(format!("corres/{sx}.vts"))),
-        read_vts(&dir.join(format!("corres/{sy}.vts"))),
-        read_vts(&dir.join(format!("corres/{sy}.sym.vts"))),
-    );
+    let truth = FaustTruth {
+        vx: read_vts(&dir.join(format!("corres/{sx}.vts"))),
+        vy: read_vts(&dir.join(format!("corres/{sy}.vts"))),
+        sym_y: read_vts(&dir.join(format!("corres/{sy}.sym.vts"))),
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let pick: Vec<usize> = random_perm(vx.len(), &mut rng)[..1000]
+    let pick: Vec<usize> = random_perm(truth.vx.len(), &mut rng)[..1000]
         .iter()
         .map(|&v| v as usize)
         .collect();
-    let gt: Vec<u32> = pick.iter().map(|&k| vy[k]).collect();
-    let gs: Vec<u32> = pick.iter().map(|&k| sym_y[k]).collect();
     let area_y: f64 = my.iter().sum();
     let solver = GeodesicSolver::new(&y.positions, &y.faces, 1.0).unwrap();
     let t2 = Instant::now();
-    let mut reports = Vec::new();
-    for (name, map) in [
+    let maps = [
         ("WKS C 30 x 30, nearest neighbour", &nn),
         ("ZoomOut 30 -> 100", &zo.map_xy),
-    ] {
-        let m: Vec<u32> = pick.iter().map(|&k| map[vx[k] as usize]).collect();
-        let r = eval::evaluate(name, &solver, &m, &gt, Some(&gs), area_y).unwrap();
-        let f = r.flip.clone().unwrap();
-        println!(
-            "{name}: mean x100 {:.2}, median {:.4}, at 0.05: {:.1}%, flip rate {:.3} ({} of {})",
-            r.mean_error_x100, r.median_error, r.curve_percent[20], f.rate, f.flipped, f.eligible
-        );
-        reports.push(r);
-    }
+    ];
+    let reports = evaluate_with_flips(&solver, &truth, &pick, &maps, area_y);
     println!("evaluations: {:.2} s", t2.elapsed().as_secs_f64());
     assert!(reports.iter().all(|r| r.mean_error.is_finite()));
     // ZoomOut sharpens the coarse WKS map (measured: median 0.27 -> 0.11, flips 43% -> 27%)
     assert!(reports[1].median_error < reports[0].median_error);
-    let series: Vec<CurveSeries> = reports
-        .iter()
-        .map(|r| CurveSeries::from_report(&r.name, r))
-        .collect();
-    let svg = eval::plot::curves_svg(
-        &series,
+    write_curves(
+        &reports,
         &format!("FAUST remeshed {sx} -> {sy}, 1000 points, heat-method geodesics"),
+        "heatcorr-faust",
     );
-    std::fs::write(std::env::temp_dir().join("heatcorr-faust-curves.svg"), svg).unwrap();
-    std::fs::write(
-        std::env::temp_dir().join("heatcorr-faust-reports.json"),
-        serde_json::to_string_pretty(&reports).unwrap(),
-    )
-    .unwrap();
 }
 
 #[test]
@@ -1013,15 +1043,23 @@ fn descriptor_point_map_recovers_a_permutation_and_refuses_bad_input() {
     assert!(heatcorr::matching::descriptor_point_map(&desc_x, &desc_y, 0).is_err());
 }
 
-/// ZoomOut on a part of a shape: 40 % of a bumpy sphere's area cut away, the part (in the whole's
-/// units) mapped into the whole from a noisy start. Slanted maps (the part's basis round(k s) for
-/// the whole's k, s the part's share of the area) keep their shape and their consistency (the map
-/// is the nearest neighbour of the last C), and land nearer the cut's ground truth than square
-/// ones, whose extra part eigenfunctions have no counterpart in the whole (over 3 seeds x cuts of
-/// 15 / 25 / 40 %, the slanted mean error was lower in 8 of 9, 0.07 against 0.17-0.20 at 40 %;
-/// higher in one 15 % cut, 0.029 against 0.010).
-#[test]
-fn slanted_zoomout_maps_a_part_into_the_whole() {
+/// A part of a shape and the whole, for ZoomOut: the whole Y a bumpy sphere, the part X with 40 % of
+/// its area cut away (in the whole's units), their cotangent bases (k = 60), the part's share of
+/// the area, and a noisy start: the truth with 20 % of the vertices sent anywhere.
+struct PartInWhole {
+    y: TriMesh,
+    truth: Vec<u32>,
+    phi_x: Mat<f64>,
+    phi_y: Mat<f64>,
+    mass_x: Vec<f64>,
+    slope: f64,
+    noisy: Vec<u32>,
+}
+
+/// The cut's largest basis size.
+const PART_KMAX: usize = 60;
+
+fn part_in_whole() -> PartInWhole {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mut y = generate::icosphere(4);
     for p in y.positions.iter_mut() {
@@ -1029,14 +1067,11 @@ fn slanted_zoomout_maps_a_part_into_the_whole() {
         *p = [r * p[0], 0.8 * r * p[1], 0.6 * r * p[2]];
     }
     let cut = heatcorr::mesh::cut::cut_geodesic_ball(&y, 17, 0.4).unwrap();
-    let x = &cut.mesh;
-    let truth = &cut.to_original;
-    let kmax = 60;
-    let (phi_x, _, mass_x) = spectral_basis(x, kmax);
-    let (phi_y, _, mass_y) = spectral_basis(&y, kmax);
+    let truth = cut.to_original.clone();
+    let (phi_x, _, mass_x) = spectral_basis(&cut.mesh, PART_KMAX);
+    let (phi_y, _, mass_y) = spectral_basis(&y, PART_KMAX);
     let slope = mass_x.iter().sum::<f64>() / mass_y.iter().sum::<f64>();
     assert!((slope - 0.6).abs() < 0.03, "area share {slope}");
-    // noisy start: the truth with 20 % of the vertices sent anywhere
     let n_y = y.positions.len() as u32;
     let noisy: Vec<u32> = truth
         .iter()
@@ -1048,12 +1083,41 @@ fn slanted_zoomout_maps_a_part_into_the_whole() {
             }
         })
         .collect();
-    let params = ZoomOutParams {
-        k_start: 10,
-        k_end: kmax,
-        step: 2,
-    };
-    let err = |map: &[u32]| -> (f64, f64) {
+    PartInWhole {
+        y,
+        truth,
+        phi_x,
+        phi_y,
+        mass_x,
+        slope,
+        noisy,
+    }
+}
+
+impl PartInWhole {
+    fn params() -> ZoomOutParams {
+        ZoomOutParams {
+            k_start: 10,
+            k_end: PART_KMAX,
+            step: 2,
+        }
+    }
+
+    /// Slanted ZoomOut from the noisy start at slope `s`.
+    fn slanted(&self, s: f64) -> Result<ZoomOutResult, MatchingError> {
+        zoomout_slanted(
+            self.phi_x.as_ref(),
+            self.phi_y.as_ref(),
+            &self.mass_x,
+            ZoomOutInit::PointMap(&self.noisy),
+            &Self::params(),
+            s,
+        )
+    }
+
+    /// The mean distance in the whole from the truth, and the share of exact vertices, of `map`.
+    fn error(&self, map: &[u32]) -> (f64, f64) {
+        let (y, truth) = (&self.y, &self.truth);
         let mut sum = 0.0;
         for (&m, &t) in map.iter().zip(truth) {
             let (p, q) = (y.positions[m as usize], y.positions[t as usize]);
@@ -1061,22 +1125,23 @@ fn slanted_zoomout_maps_a_part_into_the_whole() {
         }
         let exact = map.iter().zip(truth).filter(|(a, b)| a == b).count();
         (sum / map.len() as f64, exact as f64 / map.len() as f64)
-    };
-    let run = |s: f64| {
-        zoomout_slanted(
-            phi_x.as_ref(),
-            phi_y.as_ref(),
-            &mass_x,
-            ZoomOutInit::PointMap(&noisy),
-            &params,
-            s,
-        )
-        .unwrap()
-    };
-    let (square, slanted) = (run(1.0), run(slope));
-    let (e0, x0) = err(&noisy);
-    let (es, xs) = err(&square.map_xy);
-    let (et, xt) = err(&slanted.map_xy);
+    }
+}
+
+/// ZoomOut on a part of a shape, mapped into the whole from a noisy start. Slanted maps (the part's
+/// basis round(k s) for the whole's k, s the part's share of the area) keep their shape and their
+/// consistency (the map is the nearest neighbour of the last C), and land nearer the cut's ground
+/// truth than square ones, whose extra part eigenfunctions have no counterpart in the whole (over 3
+/// seeds x cuts of 15 / 25 / 40 %, the slanted mean error was lower in 8 of 9, 0.07 against
+/// 0.17-0.20 at 40 %; higher in one 15 % cut, 0.029 against 0.010).
+#[test]
+fn slanted_zoomout_maps_a_part_into_the_whole_nearer_the_truth_than_square() {
+    let f = part_in_whole();
+    let (kmax, slope) = (PART_KMAX, f.slope);
+    let (square, slanted) = (f.slanted(1.0).unwrap(), f.slanted(slope).unwrap());
+    let (e0, x0) = f.error(&f.noisy);
+    let (es, xs) = f.error(&square.map_xy);
+    let (et, xt) = f.error(&slanted.map_xy);
     println!(
         "part ({:.2} of the area) into the whole: start {e0:.4} ({x0:.3} exact), square ZoomOut \
          {es:.4} ({xs:.3}), slanted {et:.4} ({xt:.3})",
@@ -1090,39 +1155,46 @@ fn slanted_zoomout_maps_a_part_into_the_whole() {
         slanted_k(kmax, slope),
         (kmax as f64 * slope).round() as usize
     );
-    let again = point_map_from_fmap(phi_x.as_ref(), phi_y.as_ref(), slanted.c_xy.as_ref()).unwrap();
+    let again =
+        point_map_from_fmap(f.phi_x.as_ref(), f.phi_y.as_ref(), slanted.c_xy.as_ref()).unwrap();
     assert_eq!(again, slanted.map_xy);
     assert!(et < 0.6 * es, "slanted {et} against square {es}");
-    // slope 1 is square ZoomOut
+}
+
+#[test]
+fn slanted_zoomout_at_slope_one_is_square_zoomout() {
+    let f = part_in_whole();
     let one = zoomout(
-        phi_x.as_ref(),
-        phi_y.as_ref(),
-        &mass_x,
-        ZoomOutInit::PointMap(&noisy),
-        &params,
+        f.phi_x.as_ref(),
+        f.phi_y.as_ref(),
+        &f.mass_x,
+        ZoomOutInit::PointMap(&f.noisy),
+        &PartInWhole::params(),
     )
     .unwrap();
-    assert_eq!(one.map_xy, square.map_xy);
+    assert_eq!(one.map_xy, f.slanted(1.0).unwrap().map_xy);
+}
+
+#[test]
+fn slanted_zoomout_refuses_a_slope_outside_zero_to_one() {
+    let f = part_in_whole();
     for bad in [0.0, -0.5, 1.5, f64::NAN] {
-        assert!(zoomout_slanted(
-            phi_x.as_ref(),
-            phi_y.as_ref(),
-            &mass_x,
-            ZoomOutInit::PointMap(&noisy),
-            &params,
-            bad
-        )
-        .is_err());
+        assert!(f.slanted(bad).is_err());
     }
-    // a set cancel flag stops it before its next round
+}
+
+/// A set cancel flag stops slanted ZoomOut before its next round.
+#[test]
+fn slanted_zoomout_stops_on_a_set_cancel_flag() {
+    let f = part_in_whole();
     let stop = heatcorr::cancel::Cancel::new();
     stop.cancel();
     let cancelled = heatcorr::matching::zoomout_slanted_cancellable(
-        (phi_x.as_ref(), phi_y.as_ref()),
-        &mass_x,
-        ZoomOutInit::PointMap(&noisy),
-        &params,
-        slope,
+        (f.phi_x.as_ref(), f.phi_y.as_ref()),
+        &f.mass_x,
+        ZoomOutInit::PointMap(&f.noisy),
+        &PartInWhole::params(),
+        f.slope,
         &stop,
     );
     assert!(
