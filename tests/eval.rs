@@ -573,30 +573,26 @@ fn zoomout_select_keeps_the_network_answer_within_the_margin() {
     }
 }
 
-/// `partial_source` solves the pullback: C_YX from `A ~= C_YX B` (normal equations
-/// `C_YX^T = (B B^T + eps I)^-1 B A^T`, the same ridge as the forward solve), and maps with C_YX^T
-/// where C_XY stands. Checked against that dense solve on a bent pair, whose C is not symmetric, so
-/// a missing or extra transpose shows; and on a moved, relabelled copy both solves recover the copy.
-/// A slope s below 1 maps from the first round(k s) source columns of that C; the default slope of
-/// a partial source is its area over the target's.
-#[test]
-fn a_partial_source_solves_the_pullback() {
-    use faer::linalg::solvers::Solve;
-    use heatcorr::correspond::{correspond, spectral_features, CorrespondOptions};
-    use heatcorr::fmnet::fmap_layer::RIDGE;
+/// A bent pair for the pullback: the source mesh, the untrained network (20 eigenfunctions), both
+/// shapes (k = 40), and the dense pullback solve C_YX^T = (B B^T + eps I)^-1 B A^T (the forward
+/// solve's ridge) of the network's coefficients, k x k.
+struct PullbackPair {
+    x: TriMesh,
+    model: heatcorr::fmnet::model_file::FmNetModel,
+    sx: Shape,
+    sy: Shape,
+    c_yx_t: faer::Mat<f64>,
+    k: usize,
+}
 
+fn pullback_pair() -> PullbackPair {
+    use faer::linalg::solvers::Solve;
+    use heatcorr::correspond::spectral_features;
+    use heatcorr::fmnet::fmap_layer::RIDGE;
     let x = bumpy(3);
     let y = generate::bend(&x, 0.6);
     let model = small_model(20, 40);
     let (sx, sy) = (shape(&x, 40), shape(&y, 40));
-    let plain = |partial_source| CorrespondOptions {
-        fmap_orientation: Some(0.0),
-        partial_source,
-        zoomout_slope: Some(1.0),
-        ..CorrespondOptions::default()
-    };
-    let got = correspond(&model, &sx, &sy, &plain(true)).unwrap();
-    let forward = correspond(&model, &sx, &sy, &plain(false)).unwrap();
     let (fx, fy) = (
         spectral_features(&model, &sx).unwrap(),
         spectral_features(&model, &sy).unwrap(),
@@ -609,62 +605,112 @@ fn a_partial_source_solves_the_pullback() {
         s[(i, i)] += eps;
     }
     let c_yx_t = s.partial_piv_lu().solve(b * a.transpose());
-    let (phi_x, phi_y) = (sx.eigenvectors.subcols(0, k), sy.eigenvectors.subcols(0, k));
-    let want = heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c_yx_t.as_ref()).unwrap();
-    assert_eq!(got.processing_map, want);
+    PullbackPair {
+        x,
+        model,
+        sx,
+        sy,
+        c_yx_t,
+        k,
+    }
+}
+
+/// The solve without the orientation-aware term and with a square ZoomOut slope: the pullback
+/// (`partial_source`) or the forward one.
+fn plain(partial_source: bool) -> heatcorr::correspond::CorrespondOptions {
+    heatcorr::correspond::CorrespondOptions {
+        fmap_orientation: Some(0.0),
+        partial_source,
+        zoomout_slope: Some(1.0),
+        ..Default::default()
+    }
+}
+
+impl PullbackPair {
+    /// The processing map that `correspond` gives with `o`.
+    fn map(&self, o: &heatcorr::correspond::CorrespondOptions) -> Vec<u32> {
+        heatcorr::correspond::correspond(&self.model, &self.sx, &self.sy, o)
+            .unwrap()
+            .processing_map
+    }
+
+    /// The nearest-neighbour map of `c` (source columns of C_YX^T, or its transpose).
+    fn map_of(&self, c: faer::MatRef<'_, f64>) -> Vec<u32> {
+        let phi_x = self.sx.eigenvectors.subcols(0, self.k);
+        let phi_y = self.sy.eigenvectors.subcols(0, self.k);
+        heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c).unwrap()
+    }
+}
+
+/// `partial_source` solves the pullback: C_YX from `A ~= C_YX B` (normal equations
+/// `C_YX^T = (B B^T + eps I)^-1 B A^T`, the same ridge as the forward solve), and maps with C_YX^T
+/// where C_XY stands. Checked against that dense solve on a bent pair, whose C is not symmetric, so
+/// a missing or extra transpose shows.
+#[test]
+fn a_partial_source_solves_the_pullback() {
+    let p = pullback_pair();
+    let got = p.map(&plain(true));
+    let forward = p.map(&plain(false));
+    let want = p.map_of(p.c_yx_t.as_ref());
+    assert_eq!(got, want);
     // the forward solve is another map here (C is not orthogonal between these features)
-    let differ = got
-        .processing_map
-        .iter()
-        .zip(&forward.processing_map)
-        .filter(|(p, q)| p != q)
-        .count();
+    let differ = got.iter().zip(&forward).filter(|(a, b)| a != b).count();
     assert!(differ > 0, "the two solves gave the same map");
     // the untransposed C_YX maps differently: the check above can tell them apart
-    let wrong = heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c_yx_t.transpose()).unwrap();
+    let wrong = p.map_of(p.c_yx_t.transpose());
     assert_ne!(wrong, want);
+}
+
+/// A slope s below 1 maps from the first round(k s) source columns of the pullback's C; a slope
+/// outside (0, 1] is refused.
+#[test]
+fn a_slanted_partial_source_maps_from_the_first_source_columns() {
+    use heatcorr::correspond::{correspond, CorrespondOptions};
+    let p = pullback_pair();
+    let want = p.map_of(p.c_yx_t.as_ref());
     // slanted: the first 11 of the 20 source columns (round(20 * 0.55)), another map
     let slanted = CorrespondOptions {
         zoomout_slope: Some(0.55),
         ..plain(true)
     };
-    let got_slanted = correspond(&model, &sx, &sy, &slanted).unwrap();
-    let want_slanted =
-        heatcorr::matching::point_map_from_fmap(phi_x, phi_y, c_yx_t.subcols(0, 11)).unwrap();
-    assert_eq!(got_slanted.processing_map, want_slanted);
+    let want_slanted = p.map_of(p.c_yx_t.subcols(0, 11));
+    assert_eq!(p.map(&slanted), want_slanted);
     assert_ne!(want_slanted, want);
     for bad in [0.0, 1.5, f64::NAN] {
         let o = CorrespondOptions {
             zoomout_slope: Some(bad),
             ..plain(true)
         };
-        assert!(correspond(&model, &sx, &sy, &o).is_err(), "slope {bad}");
+        assert!(
+            correspond(&p.model, &p.sx, &p.sy, &o).is_err(),
+            "slope {bad}"
+        );
     }
-    // by default a partial source's slope is its area over the target's
-    let share = heatcorr::correspond::partial_slope(&sx, &sy);
-    let area = |s: &heatcorr::shape::Shape| s.mass.iter().sum::<f64>();
-    assert_eq!(share, (area(&sx) / area(&sy)).min(1.0));
-    let by_default = correspond(
-        &model,
-        &sx,
-        &sy,
-        &CorrespondOptions {
-            zoomout_slope: None,
-            ..plain(true)
-        },
-    )
-    .unwrap();
-    let want_default = heatcorr::matching::point_map_from_fmap(
-        phi_x,
-        phi_y,
-        c_yx_t.subcols(0, heatcorr::matching::slanted_k(k, share)),
-    )
-    .unwrap();
-    assert_eq!(by_default.processing_map, want_default);
+}
 
-    // an exact copy: both solves find it (the untrained network's 20-eigenfunction map misses a
-    // few vertices either way), with the orientation-aware solve as well
-    let (z, perm) = moved_relabelled_copy(&x);
+/// By default a partial source's slope is its area over the target's.
+#[test]
+fn a_partial_sources_default_slope_is_its_area_over_the_targets() {
+    use heatcorr::correspond::CorrespondOptions;
+    let p = pullback_pair();
+    let share = heatcorr::correspond::partial_slope(&p.sx, &p.sy);
+    let area = |s: &heatcorr::shape::Shape| s.mass.iter().sum::<f64>();
+    assert_eq!(share, (area(&p.sx) / area(&p.sy)).min(1.0));
+    let by_default = p.map(&CorrespondOptions {
+        zoomout_slope: None,
+        ..plain(true)
+    });
+    let cols = heatcorr::matching::slanted_k(p.k, share);
+    assert_eq!(by_default, p.map_of(p.c_yx_t.subcols(0, cols)));
+}
+
+/// On a moved, relabelled copy both solves find it (the untrained network's 20-eigenfunction map
+/// misses a few vertices either way), with the orientation-aware solve as well.
+#[test]
+fn both_solves_recover_a_moved_relabelled_copy() {
+    use heatcorr::correspond::{correspond, CorrespondOptions};
+    let p = pullback_pair();
+    let (z, perm) = moved_relabelled_copy(&p.x);
     let sz = shape(&z, 40);
     for w in [0.0, 10.0] {
         let right = |partial_source| {
@@ -673,22 +719,22 @@ fn a_partial_source_solves_the_pullback() {
                 partial_source,
                 ..CorrespondOptions::default()
             };
-            let m = correspond(&model, &sx, &sz, &o).unwrap();
+            let m = correspond(&p.model, &p.sx, &sz, &o).unwrap();
             m.map.iter().zip(&perm).filter(|(a, b)| a == b).count()
         };
-        let (f, p) = (right(false), right(true));
+        let (f, q) = (right(false), right(true));
         eprintln!(
-            "copy, w {w}: {f} (forward) and {p} (pullback) of {} right",
+            "copy, w {w}: {f} (forward) and {q} (pullback) of {} right",
             perm.len()
         );
         assert!(
-            p * 100 >= 95 * perm.len(),
-            "w {w}: {p} of {} right",
+            q * 100 >= 95 * perm.len(),
+            "w {w}: {q} of {} right",
             perm.len()
         );
         assert!(
-            p + perm.len() / 100 >= f,
-            "w {w}: pullback {p}, forward {f}"
+            q + perm.len() / 100 >= f,
+            "w {w}: pullback {q}, forward {f}"
         );
     }
 }
