@@ -907,19 +907,35 @@ fn host_supervised_term_matches_the_definitions_and_finite_differences() {
     check_grad_in_c(&d.c, &grad, dense);
 }
 
+/// The dense case's soft map Q by the definition, as a tensor on `dev`, and on the host.
+fn dense_q_tensor(d: &Dense, dev: &Device) -> (Tensor<2>, Mat<f64>) {
+    let qd = dense_q(d);
+    (mat_to_tensor(qd.as_ref(), dev), qd)
+}
+
+/// ||M - I||_F^2 of a `k` x `k` matrix.
+fn frob_minus_i(m: &Mat<f64>, k: usize) -> f64 {
+    (0..k)
+        .flat_map(|i| (0..k).map(move |j| (i, j)))
+        .map(|(i, j)| (m[(i, j)] - if i == j { 1.0 } else { 0.0 }).powi(2))
+        .sum::<f64>()
+}
+
+/// The size of the dense case's C, on which the penalties are checked.
+const PENALTY_K: usize = 8;
+
+/// Heat-kernel loss in low-rank form against the dense m_Y x m_Y kernel.
 #[test]
-fn losses_match_dense_computations() {
+fn heat_kernel_loss_matches_the_dense_kernel() {
     let d = dense_case();
     let dev = Device::flex();
-    let qd = dense_q(&d);
-    let q = mat_to_tensor(qd.as_ref(), &dev);
+    let (q, qd) = dense_q_tensor(&d, &dev);
     let t = 0.03;
-    // heat-kernel loss in low-rank form vs the dense m_Y x m_Y kernel
     let hx = heat_kernel_restricted(mat_to_tensor(d.phi_x.as_ref(), &dev), &d.ev_x, t);
     let hx_d = dense_heat(&d.phi_x, &d.ev_x, t);
     assert!((&tensor_to_mat(&hx) - &hx_d).norm_max() < 1e-4 * hx_d.norm_max());
     let heat = scalar(&heat_kernel_loss(
-        q.clone(),
+        q,
         hx,
         heat_weights(mat_to_tensor(d.phi_y.as_ref(), &dev), &d.ev_y, t),
     ));
@@ -928,53 +944,82 @@ fn losses_match_dense_computations() {
         (heat - heat_d).abs() < 1e-4 * heat_d,
         "heat {heat} vs {heat_d}"
     );
-    // geodesic-matrix loss with arbitrary symmetric "distance" matrices
+}
+
+/// Geodesic-matrix loss with arbitrary symmetric "distance" matrices against the dense sum.
+#[test]
+fn geodesic_matrix_loss_matches_the_dense_sum() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let (q, qd) = dense_q_tensor(&d, &dev);
     let dist =
         |m: usize, s: f64| Mat::from_fn(m, m, |i, j| ((i as f64 - j as f64) * s).abs().sqrt());
     let (dx, dy) = (dist(40, 0.3), dist(50, 0.2));
     let geo = scalar(&geodesic_matrix_loss(
-        q.clone(),
+        q,
         constant(dx.as_ref(), &dev),
         constant(dy.as_ref(), &dev),
     ));
     let geo_d = dense_pullback_loss(&qd, &dx, &dy);
     assert!((geo - geo_d).abs() < 1e-4 * geo_d, "geo {geo} vs {geo_d}");
-    // supervised soft error
+}
+
+#[test]
+fn supervised_soft_error_loss_matches_the_dense_sum() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let (q, qd) = dense_q_tensor(&d, &dev);
     let dgt = Mat::from_fn(50, 40, |y, x| ((y * 7 + x * 3) % 11) as f64 * 0.1);
-    let sup = scalar(&supervised_soft_error_loss(
-        q.clone(),
-        constant(dgt.as_ref(), &dev),
-    ));
+    let sup = scalar(&supervised_soft_error_loss(q, constant(dgt.as_ref(), &dev)));
     let sup_d: f64 = (0..40)
         .map(|x| (0..50).map(|y| qd[(y, x)] * dgt[(y, x)]).sum::<f64>())
         .sum::<f64>()
         / 40.0;
     assert!((sup - sup_d).abs() < 1e-5 * sup_d.max(1.0));
-    // SURFMNet penalties
-    let k = 8;
+}
+
+/// SURFMNet's bijectivity penalty ||C C2 - I||_F^2 by the matrix products.
+#[test]
+fn bijectivity_penalty_matches_the_matrix_products() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let k = PENALTY_K;
     let c = &d.c;
     let c2 = Mat::from_fn(k, k, |i, j| {
         c[(j, i)] * 0.9 + if i == j { 0.05 } else { 0.0 }
     });
     let ct = mat_to_tensor(c.as_ref(), &dev);
     let c2t = mat_to_tensor(c2.as_ref(), &dev);
-    let frob_minus_i = |m: &Mat<f64>| {
-        (0..k)
-            .flat_map(|i| (0..k).map(move |j| (i, j)))
-            .map(|(i, j)| (m[(i, j)] - if i == j { 1.0 } else { 0.0 }).powi(2))
-            .sum::<f64>()
-    };
-    let bij = scalar(&bijectivity_penalty(ct.clone(), c2t.clone()));
-    let bij_d = frob_minus_i(&Mat::from_fn(k, k, |i, j| {
-        (0..k).map(|s| c[(i, s)] * c2[(s, j)]).sum()
-    }));
+    let bij = scalar(&bijectivity_penalty(ct, c2t));
+    let bij_d = frob_minus_i(
+        &Mat::from_fn(k, k, |i, j| (0..k).map(|s| c[(i, s)] * c2[(s, j)]).sum()),
+        k,
+    );
     assert!((bij - bij_d).abs() < 1e-4 * bij_d.max(1.0));
-    let orth = scalar(&orthogonality_penalty(ct.clone()));
-    let orth_d = frob_minus_i(&Mat::from_fn(k, k, |i, j| {
-        (0..k).map(|s| c[(s, i)] * c[(s, j)]).sum()
-    }));
+}
+
+/// SURFMNet's orthogonality penalty ||C^T C - I||_F^2 by the matrix products.
+#[test]
+fn orthogonality_penalty_matches_the_matrix_products() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let k = PENALTY_K;
+    let c = &d.c;
+    let orth = scalar(&orthogonality_penalty(mat_to_tensor(c.as_ref(), &dev)));
+    let orth_d = frob_minus_i(
+        &Mat::from_fn(k, k, |i, j| (0..k).map(|s| c[(s, i)] * c[(s, j)]).sum()),
+        k,
+    );
     assert!((orth - orth_d).abs() < 1e-4 * orth_d.max(1.0));
-    // orientation term: sum_s ||C Dx_s - Dy_s C||_F^2 / d by the matrix products
+}
+
+/// The orientation term sum_s ||C Dx_s - Dy_s C||_F^2 / d by the matrix products.
+#[test]
+fn orientation_penalty_matches_the_matrix_products() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let k = PENALTY_K;
+    let c = &d.c;
     let op = |s: usize, a: usize| {
         Mat::from_fn(k, k, move |i, j| {
             ((i * a + j * 5 + s) % 7) as f64 * 0.1 - 0.3
@@ -985,7 +1030,7 @@ fn losses_match_dense_computations() {
         v.iter().map(|m| mat_to_tensor(m.as_ref(), &dev)).collect()
     };
     let orient = scalar(&orientation_penalty(
-        ct.clone(),
+        mat_to_tensor(c.as_ref(), &dev),
         &tensors(&ox),
         &tensors(&oy),
     ));
@@ -1002,13 +1047,22 @@ fn losses_match_dense_computations() {
         (orient - orient_d).abs() < 1e-4 * orient_d,
         "orientation {orient} vs {orient_d}"
     );
+}
+
+/// The Laplacian-commutativity penalty || C Lambda_X - Lambda_Y C ||_F^2 (normalised eigenvalues)
+/// by the matrix products.
+#[test]
+fn laplacian_commutativity_penalty_matches_the_matrix_products() {
+    let d = dense_case();
+    let dev = Device::flex();
+    let k = PENALTY_K;
+    let c = &d.c;
     let lap = scalar(&laplacian_commutativity_penalty(
-        ct,
+        mat_to_tensor(c.as_ref(), &dev),
         &d.ev_x[..k],
         &d.ev_y[..k],
     ));
     let (mx, my) = normalised_eigenvalues(&d.ev_x[..k], &d.ev_y[..k]);
-    // || C Lambda_X - Lambda_Y C ||_F^2 by the matrix products
     let lap_d: f64 = (0..k)
         .flat_map(|i| (0..k).map(move |j| (i, j)))
         .map(|(i, j)| (c[(i, j)] * mx[j] - my[i] * c[(i, j)]).powi(2))
