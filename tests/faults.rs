@@ -167,89 +167,18 @@ fn a_full_data_directory_answers_507_keeps_what_is_stored_and_recovers() {
     let c = client();
     let mut server = spawn(port, &data, &models);
     wait_healthy(&c, &base);
-
-    let (a, b) = (lumpy(3, 0.0), generate::bend(&lumpy(3, 0.0), 0.2));
-    let mut ids = Vec::new();
-    for m in [&a, &b] {
-        let r = upload(&c, &base, m);
-        assert_eq!(r.status(), 201);
-        let id = r.json::<Value>().unwrap()["id"]
-            .as_str()
-            .unwrap()
-            .to_string();
-        let v = mesh_status(&c, &base, &id, true);
-        assert_eq!(v["status"], "ready", "{v}");
-        ids.push(id);
-    }
-    let r = map(&c, &base, &ids[0], &ids[1]);
-    assert!(
-        r.status().is_success(),
-        "{}: {}",
-        r.status(),
-        r.text().unwrap_or_default()
-    );
-    let shape_bytes = std::fs::read_dir(data.join("shapes"))
-        .unwrap()
-        .filter_map(|e| e.ok()?.metadata().ok())
-        .map(|m| m.len())
-        .max()
-        .unwrap();
+    let ids = two_ready_meshes_and_a_map(&c, &base);
+    let shape_bytes = largest_stored_shape(&data);
     println!("a stored shape takes {shape_bytes} bytes");
-
-    // full: an upload is refused with a clear problem, a map answers (or is refused the same way)
     let filler = data.join("filler");
     fill(&filler);
     let c_mesh = lumpy(3, 1.0);
-    assert_storage_problem(upload(&c, &base, &c_mesh), "upload on a full disk");
-    let r = map(&c, &base, &ids[1], &ids[0]);
-    if !r.status().is_success() {
-        assert_storage_problem(r, "a map on a full disk");
-    }
-    // what was stored is intact
-    for id in &ids {
-        assert_eq!(mesh_status(&c, &base, id, false)["status"], "ready");
-    }
-
-    // room for the upload but not for its shape: the mesh fails (cleanly)
-    let room = (shape_bytes / 4).max(64 * 1024);
-    let len = std::fs::metadata(&filler).unwrap().len();
-    std::fs::OpenOptions::new()
-        .write(true)
-        .open(&filler)
-        .unwrap()
-        .set_len(len.saturating_sub(room))
-        .unwrap();
-    let r = upload(&c, &base, &c_mesh);
-    let st = r.status().as_u16();
-    let c_id = if st == 201 {
-        let id = r.json::<Value>().unwrap()["id"]
-            .as_str()
-            .unwrap()
-            .to_string();
-        let v = mesh_status(&c, &base, &id, true);
-        assert_eq!(v["status"], "failed", "the shape cannot fit: {v}");
-        Some(id)
-    } else {
-        assert_storage_problem(r, "upload with little room");
-        None
-    };
-
-    // space freed: the same upload succeeds (a failed mesh is preprocessed again: 202)
+    full_it_refuses_an_upload_and_keeps_what_is_stored(&c, &base, &ids, &c_mesh);
+    let c_id =
+        with_room_for_the_upload_only_the_mesh_fails(&c, &base, &filler, shape_bytes, &c_mesh);
+    // space freed: the same upload succeeds
     std::fs::remove_file(&filler).unwrap();
-    let r = upload(&c, &base, &c_mesh);
-    let want = if c_id.is_some() { 202 } else { 201 };
-    assert_eq!(r.status().as_u16(), want);
-    let id = r.json::<Value>().unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
-    if let Some(c_id) = &c_id {
-        assert_eq!(&id, c_id);
-    }
-    assert_eq!(mesh_status(&c, &base, &id, true)["status"], "ready");
-    let r = map(&c, &base, &ids[0], &id);
-    assert!(r.status().is_success(), "{}", r.status());
-
+    let id = freed_the_upload_succeeds(&c, &base, &ids, &c_mesh, c_id.as_deref());
     // and the database opens again after a restart, with every mesh ready
     server.kill().ok();
     server.wait().ok();
@@ -264,6 +193,116 @@ fn a_full_data_directory_answers_507_keeps_what_is_stored_and_recovers() {
     server.wait().ok();
     drop(_fs);
     std::fs::remove_dir_all(&root).ok();
+}
+
+/// Two meshes uploaded (201) and preprocessed (ready), and a map between them; their ids.
+fn two_ready_meshes_and_a_map(c: &reqwest::blocking::Client, base: &str) -> Vec<String> {
+    let (a, b) = (lumpy(3, 0.0), generate::bend(&lumpy(3, 0.0), 0.2));
+    let mut ids = Vec::new();
+    for m in [&a, &b] {
+        let r = upload(c, base, m);
+        assert_eq!(r.status(), 201);
+        let id = r.json::<Value>().unwrap()["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let v = mesh_status(c, base, &id, true);
+        assert_eq!(v["status"], "ready", "{v}");
+        ids.push(id);
+    }
+    let r = map(c, base, &ids[0], &ids[1]);
+    assert!(
+        r.status().is_success(),
+        "{}: {}",
+        r.status(),
+        r.text().unwrap_or_default()
+    );
+    ids
+}
+
+/// The size of the largest shape file stored in `data`.
+fn largest_stored_shape(data: &Path) -> u64 {
+    std::fs::read_dir(data.join("shapes"))
+        .unwrap()
+        .filter_map(|e| e.ok()?.metadata().ok())
+        .map(|m| m.len())
+        .max()
+        .unwrap()
+}
+
+/// On a full disk an upload is refused with a clear problem, a map answers (or is refused the same
+/// way), and what was stored is intact.
+fn full_it_refuses_an_upload_and_keeps_what_is_stored(
+    c: &reqwest::blocking::Client,
+    base: &str,
+    ids: &[String],
+    c_mesh: &heatcorr::mesh::TriMesh,
+) {
+    assert_storage_problem(upload(c, base, c_mesh), "upload on a full disk");
+    let r = map(c, base, &ids[1], &ids[0]);
+    if !r.status().is_success() {
+        assert_storage_problem(r, "a map on a full disk");
+    }
+    for id in ids {
+        assert_eq!(mesh_status(c, base, id, false)["status"], "ready");
+    }
+}
+
+/// With room for the upload but not for its shape the mesh fails (cleanly), or the upload is
+/// refused with a clear problem; the failed mesh's id.
+fn with_room_for_the_upload_only_the_mesh_fails(
+    c: &reqwest::blocking::Client,
+    base: &str,
+    filler: &Path,
+    shape_bytes: u64,
+    c_mesh: &heatcorr::mesh::TriMesh,
+) -> Option<String> {
+    let room = (shape_bytes / 4).max(64 * 1024);
+    let len = std::fs::metadata(filler).unwrap().len();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(filler)
+        .unwrap()
+        .set_len(len.saturating_sub(room))
+        .unwrap();
+    let r = upload(c, base, c_mesh);
+    if r.status().as_u16() == 201 {
+        let id = r.json::<Value>().unwrap()["id"]
+            .as_str()
+            .unwrap()
+            .to_string();
+        let v = mesh_status(c, base, &id, true);
+        assert_eq!(v["status"], "failed", "the shape cannot fit: {v}");
+        Some(id)
+    } else {
+        assert_storage_problem(r, "upload with little room");
+        None
+    }
+}
+
+/// Space freed: the same upload succeeds (a failed mesh is preprocessed again: 202, with the failed
+/// mesh's id), is ready, and maps; its id.
+fn freed_the_upload_succeeds(
+    c: &reqwest::blocking::Client,
+    base: &str,
+    ids: &[String],
+    c_mesh: &heatcorr::mesh::TriMesh,
+    c_id: Option<&str>,
+) -> String {
+    let r = upload(c, base, c_mesh);
+    let want = if c_id.is_some() { 202 } else { 201 };
+    assert_eq!(r.status().as_u16(), want);
+    let id = r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    if let Some(c_id) = c_id {
+        assert_eq!(id, c_id);
+    }
+    assert_eq!(mesh_status(c, base, &id, true)["status"], "ready");
+    let r = map(c, base, &ids[0], &id);
+    assert!(r.status().is_success(), "{}", r.status());
+    id
 }
 
 #[test]
