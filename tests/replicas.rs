@@ -96,41 +96,19 @@ fn replicas_on_postgres_and_s3_answer_for_each_other() {
         .filter(|k| k.starts_with("heatcorr/models/default.") && k.ends_with("/card.json"))
         .collect();
     assert_eq!(cards.len(), 1, "one copy of the shipped default: {keys:?}");
-
-    // uploaded through A, matched through B: a single node's map
     let src = lumpy(3, 0.0);
     let tgt = heatcorr::mesh::generate::bend(&src, 0.25);
-    let ids = [
-        upload_ready(&c, &a.base, &src),
-        upload_ready(&c, &a.base, &tgt),
-    ];
-    assert!(keys_now(s3, &bucket).contains(&format!("heatcorr/uploads/{}", ids[0])));
-    let own_files =
-        |sub: &str| std::fs::read_dir(root.path().join("a").join(sub)).map_or(0, |d| d.count());
-    assert_eq!(
-        (own_files("uploads"), own_files("shapes")),
-        (0, 0),
-        "a replica keeps no uploads or shapes of its own"
+    let ids = uploads_through_a_replica_are_kept_in_the_bucket_only(
+        &c,
+        &a,
+        root.path(),
+        s3,
+        &bucket,
+        [&src, &tgt],
     );
-    assert!(!root.path().join("a/heatcorr.sqlite3").exists());
     let ask = json!({"source": ids[0], "target": ids[1], "refine": "none"});
-    let on_b = correspond(&c, &b.base, ask.clone());
-    let solo = [
-        upload_ready(&c, &single.base, &src),
-        upload_ready(&c, &single.base, &tgt),
-    ];
-    assert_eq!(solo, ids, "mesh ids are content digests on every store");
-    let on_single = correspond(&c, &single.base, ask.clone());
-    assert_eq!(on_b["map"], on_single["map"], "B's map is a single node's");
-    // what reading from the object store costs, as the servers time it (uncached, then cached)
-    let again = correspond(&c, &b.base, ask.clone());
-    let ms = |v: &Value, k: &str| v["timings_ms"][k].as_f64().unwrap_or(f64::NAN);
-    crate::common::note(&format!(
-        "load_model + load_shapes ms, first and cached: object store {:.1} + {:.1}, {:.1} + {:.1}; data directory {:.1} + {:.1}; total ms {:.1} / {:.1} / {:.1}",
-        ms(&on_b, "load_model"), ms(&on_b, "load_shapes"), ms(&again, "load_model"), ms(&again, "load_shapes"),
-        ms(&on_single, "load_model"), ms(&on_single, "load_shapes"),
-        ms(&on_b, "total"), ms(&again, "total"), ms(&on_single, "total")
-    ));
+    let on_b =
+        a_map_through_another_replica_is_a_single_nodes(&c, &b, &single, &ask, &ids, [&src, &tgt]);
     // B's stored result is read through A
     let id = on_b["id"].as_str().unwrap();
     let through_a: Value = c
@@ -140,8 +118,70 @@ fn replicas_on_postgres_and_s3_answer_for_each_other() {
         .json()
         .unwrap();
     assert_eq!(through_a["map"], on_b["map"]);
+    a_model_trained_through_one_replica_serves_on_both(&c, (&a, &b), &ids, &ask);
+    a_delete_through_one_replica_is_seen_everywhere(&c, (&a, &b), s3, &bucket, &ids, &ask);
+}
 
-    // a model trained through B (run by whichever replica claims it) serves on both
+/// Uploaded through replica `a`: the meshes' ids; their uploads are in the bucket, and the replica
+/// keeps no uploads, shapes or SQLite database of its own.
+fn uploads_through_a_replica_are_kept_in_the_bucket_only(
+    c: &reqwest::blocking::Client,
+    a: &Replica,
+    root: &std::path::Path,
+    s3: &S3Server,
+    bucket: &str,
+    [src, tgt]: [&heatcorr::mesh::TriMesh; 2],
+) -> [String; 2] {
+    let ids = [upload_ready(c, &a.base, src), upload_ready(c, &a.base, tgt)];
+    assert!(keys_now(s3, bucket).contains(&format!("heatcorr/uploads/{}", ids[0])));
+    let own_files =
+        |sub: &str| std::fs::read_dir(root.join("a").join(sub)).map_or(0, |d| d.count());
+    assert_eq!(
+        (own_files("uploads"), own_files("shapes")),
+        (0, 0),
+        "a replica keeps no uploads or shapes of its own"
+    );
+    assert!(!root.join("a/heatcorr.sqlite3").exists());
+    ids
+}
+
+/// Matched through replica `b`: the same map as a single node's on the same meshes (whose ids are
+/// the same: content digests); what reading from the object store costs is noted. B's answer.
+fn a_map_through_another_replica_is_a_single_nodes(
+    c: &reqwest::blocking::Client,
+    b: &Replica,
+    single: &Replica,
+    ask: &Value,
+    ids: &[String; 2],
+    [src, tgt]: [&heatcorr::mesh::TriMesh; 2],
+) -> Value {
+    let on_b = correspond(c, &b.base, ask.clone());
+    let solo = [
+        upload_ready(c, &single.base, src),
+        upload_ready(c, &single.base, tgt),
+    ];
+    assert_eq!(&solo, ids, "mesh ids are content digests on every store");
+    let on_single = correspond(c, &single.base, ask.clone());
+    assert_eq!(on_b["map"], on_single["map"], "B's map is a single node's");
+    // what reading from the object store costs, as the servers time it (uncached, then cached)
+    let again = correspond(c, &b.base, ask.clone());
+    let ms = |v: &Value, k: &str| v["timings_ms"][k].as_f64().unwrap_or(f64::NAN);
+    crate::common::note(&format!(
+        "load_model + load_shapes ms, first and cached: object store {:.1} + {:.1}, {:.1} + {:.1}; data directory {:.1} + {:.1}; total ms {:.1} / {:.1} / {:.1}",
+        ms(&on_b, "load_model"), ms(&on_b, "load_shapes"), ms(&again, "load_model"), ms(&again, "load_shapes"),
+        ms(&on_single, "load_model"), ms(&on_single, "load_shapes"),
+        ms(&on_b, "total"), ms(&again, "total"), ms(&on_single, "total")
+    ));
+    on_b
+}
+
+/// A model trained through B (run by whichever replica claims it) serves on both, alike.
+fn a_model_trained_through_one_replica_serves_on_both(
+    c: &reqwest::blocking::Client,
+    (a, b): (&Replica, &Replica),
+    ids: &[String; 2],
+    ask: &Value,
+) {
     let r = c
         .post(format!("{}/v1/training-jobs", b.base))
         .json(
@@ -152,29 +192,38 @@ fn replicas_on_postgres_and_s3_answer_for_each_other() {
         .unwrap();
     assert_eq!(r.status(), 202, "{}", r.text().unwrap_or_default());
     let job: Value = r.json().unwrap();
-    let done = wait_job(&c, &a.base, job["id"].as_str().unwrap(), 240, |_| {});
+    let done = wait_job(c, &a.base, job["id"].as_str().unwrap(), 240, |_| {});
     assert_eq!(done["status"], "succeeded", "{done}");
     let mut with_model = ask.clone();
     with_model["model"] = json!("shared-model");
-    let m_a = correspond(&c, &a.base, with_model.clone());
-    let m_b = correspond(&c, &b.base, with_model);
+    let m_a = correspond(c, &a.base, with_model.clone());
+    let m_b = correspond(c, &b.base, with_model);
     assert_eq!(m_a["model"], "shared-model");
     assert_eq!(m_a["map"], m_b["map"]);
+}
 
-    // deleted through B: gone through A, and from the bucket
+/// Deleted through B: gone through A (its maps refused), and from the bucket.
+fn a_delete_through_one_replica_is_seen_everywhere(
+    c: &reqwest::blocking::Client,
+    (a, b): (&Replica, &Replica),
+    s3: &S3Server,
+    bucket: &str,
+    ids: &[String; 2],
+    ask: &Value,
+) {
     let r = c
         .delete(format!("{}/v1/meshes/{}", b.base, ids[0]))
         .send()
         .unwrap();
     assert_eq!(r.status(), 204);
-    assert_eq!(status(&c, format!("{}/v1/meshes/{}", a.base, ids[0])), 404);
+    assert_eq!(status(c, format!("{}/v1/meshes/{}", a.base, ids[0])), 404);
     let r = c
         .post(format!("{}/v1/correspondences", a.base))
-        .json(&ask)
+        .json(ask)
         .send()
         .unwrap();
     assert!(r.status().is_client_error(), "{}", r.status());
-    let left = keys_now(s3, &bucket);
+    let left = keys_now(s3, bucket);
     crate::common::note(&format!("objects left in the bucket: {left:?}"));
     assert!(
         !left.iter().any(|k| k.contains(&ids[0])),
@@ -284,6 +333,30 @@ fn stored_weights(s3: &S3Server, bucket: &str, name: &str) -> Vec<u8> {
     s3.blobs(bucket).get(key).unwrap().expect("the weights")
 }
 
+/// The failover job's iterations (a checkpoint every 25).
+const FAILOVER_ITERATIONS: u64 = 120;
+
+/// The failover training request on meshes `ids`, naming its model `name`.
+fn failover_spec(ids: &[String; 2], name: &str) -> Value {
+    json!({"meshes": ids, "loss": "heat", "iterations": FAILOVER_ITERATIONS, "name": name,
+        "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 120,
+        "learning_rate": 0.001, "seed": 3})
+}
+
+/// Submits a training job through `base` (202); its id.
+fn submit(c: &reqwest::blocking::Client, base: &str, body: Value) -> String {
+    let r = c
+        .post(format!("{base}/v1/training-jobs"))
+        .json(&body)
+        .send()
+        .unwrap();
+    assert_eq!(r.status(), 202, "{}", r.text().unwrap_or_default());
+    r.json::<Value>().unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
 /// SIGKILL the replica that runs a training job in the middle: after its lease runs out another
 /// replica claims the job, resumes it from the checkpoint in the object store (not from the start),
 /// and ends with the weights of an uninterrupted run of the same request, bit for bit.
@@ -314,78 +387,18 @@ fn a_job_whose_replica_dies_is_resumed_by_another_from_the_shared_checkpoint() {
         upload_ready(&c, &base_a, &src),
         upload_ready(&c, &base_a, &tgt),
     ];
-    let iterations = 120;
-    let spec = |name: &str| {
-        json!({"meshes": ids, "loss": "heat", "iterations": iterations, "name": name,
-            "schedule": [{"from_iteration": 0, "t": 0.1}], "vertices_per_step": 120,
-            "learning_rate": 0.001, "seed": 3})
-    };
-    let submit = |base: &str, body: Value| -> String {
-        let r = c
-            .post(format!("{base}/v1/training-jobs"))
-            .json(&body)
-            .send()
-            .unwrap();
-        assert_eq!(r.status(), 202, "{}", r.text().unwrap_or_default());
-        r.json::<Value>().unwrap()["id"]
-            .as_str()
-            .unwrap()
-            .to_string()
-    };
-    let jid = submit(&base_a, spec("failover-model"));
-    // kill -9 the replica that runs it once it is past a checkpoint (every 25 iterations)
-    let t = Instant::now();
-    let (killed, killed_at, killed_when) = loop {
-        let v = job(&c, &base_a, &jid);
-        assert_ne!(
-            v["status"], "succeeded",
-            "the job ended before the kill: make it longer"
-        );
-        let it = v["iteration"].as_u64().unwrap_or(0);
-        if it >= 40 {
-            let runner = ["a", "b"]
-                .iter()
-                .position(|n| {
-                    root.path()
-                        .join(n)
-                        .join("checkpoints")
-                        .join(&jid)
-                        .join("trainer.ckpt")
-                        .is_file()
-                })
-                .expect("one replica holds the job's local checkpoint");
-            drop(replicas[runner].take());
-            break (runner, it, Instant::now());
-        }
-        assert!(t.elapsed() < Duration::from_secs(240), "no progress: {v}");
-        std::thread::sleep(Duration::from_millis(20));
-    };
+    let jid = submit(&c, &base_a, failover_spec(&ids, "failover-model"));
+    let (killed, killed_at, killed_when) =
+        kill_the_runner_past_a_checkpoint(&c, &base_a, &jid, root.path(), &mut replicas);
     let survivor = replicas[1 - killed].as_ref().unwrap().base.clone();
-    let mut min_seen = u64::MAX;
-    let mut taken_over = None;
-    let end = wait_job(&c, &survivor, &jid, 300, |v| {
-        if v["status"] == "running" && v["attempts"].as_u64() == Some(2) {
-            min_seen = min_seen.min(v["iteration"].as_u64().unwrap_or(0));
-            taken_over.get_or_insert_with(|| killed_when.elapsed());
-        }
-    });
-    assert_eq!(end["status"], "succeeded", "{end}");
-    assert_eq!(end["iteration"].as_u64(), Some(iterations));
-    crate::common::note(&format!(
-        "killed at iteration {killed_at}; another replica ran it again {:.2} s later (lease 2 s), first seen at iteration {min_seen}",
-        taken_over.unwrap_or_default().as_secs_f64()
-    ));
-    assert!(
-        (25..=killed_at + 1).contains(&min_seen),
-        "the second run was first seen at iteration {min_seen} (killed at {killed_at}): not resumed from the shared checkpoint"
-    );
+    another_replica_resumes_from_the_checkpoint(&c, &survivor, &jid, killed_at, killed_when);
     // the same request uninterrupted on a single node
     let solo = [
         upload_ready(&c, &single.base, &src),
         upload_ready(&c, &single.base, &tgt),
     ];
     assert_eq!(solo, ids);
-    let sid = submit(&single.base, spec("failover-model"));
+    let sid = submit(&c, &single.base, failover_spec(&ids, "failover-model"));
     let solo_end = wait_job(&c, &single.base, &sid, 300, |_| {});
     assert_eq!(solo_end["status"], "succeeded", "{solo_end}");
     let uninterrupted = std::fs::read(
@@ -397,6 +410,71 @@ fn a_job_whose_replica_dies_is_resumed_by_another_from_the_shared_checkpoint() {
     assert!(
         resumed == uninterrupted,
         "the resumed run's weights differ from the uninterrupted run's"
+    );
+}
+
+/// kill -9 the replica that runs job `jid` (the one with its local checkpoint) once it is past a
+/// checkpoint (iteration 40; one every 25): which replica, at what iteration, and when.
+fn kill_the_runner_past_a_checkpoint(
+    c: &reqwest::blocking::Client,
+    base: &str,
+    jid: &str,
+    root: &std::path::Path,
+    replicas: &mut [Option<Replica>; 2],
+) -> (usize, u64, Instant) {
+    let t = Instant::now();
+    loop {
+        let v = job(c, base, jid);
+        assert_ne!(
+            v["status"], "succeeded",
+            "the job ended before the kill: make it longer"
+        );
+        let it = v["iteration"].as_u64().unwrap_or(0);
+        if it >= 40 {
+            let runner = ["a", "b"]
+                .iter()
+                .position(|n| {
+                    root.join(n)
+                        .join("checkpoints")
+                        .join(jid)
+                        .join("trainer.ckpt")
+                        .is_file()
+                })
+                .expect("one replica holds the job's local checkpoint");
+            drop(replicas[runner].take());
+            return (runner, it, Instant::now());
+        }
+        assert!(t.elapsed() < Duration::from_secs(240), "no progress: {v}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The survivor runs the job to its end; its second attempt is first seen at an iteration past the
+/// first checkpoint and no later than the kill: resumed from the shared checkpoint.
+fn another_replica_resumes_from_the_checkpoint(
+    c: &reqwest::blocking::Client,
+    survivor: &str,
+    jid: &str,
+    killed_at: u64,
+    killed_when: Instant,
+) {
+    let mut min_seen = u64::MAX;
+    let mut taken_over = None;
+    let end = wait_job(c, survivor, jid, 300, |v| {
+        if v["status"] == "running" && v["attempts"].as_u64() == Some(2) {
+            min_seen = min_seen.min(v["iteration"].as_u64().unwrap_or(0));
+            taken_over.get_or_insert_with(|| killed_when.elapsed());
+        }
+    });
+    assert_eq!(end["status"], "succeeded", "{end}");
+    assert_eq!(end["iteration"].as_u64(), Some(FAILOVER_ITERATIONS));
+    crate::common::note(&format!(
+        "killed at iteration {killed_at}; another replica ran it again {:.2} s later (lease 2 s), first seen at iteration {min_seen}",
+        taken_over.unwrap_or_default().as_secs_f64()
+    ));
+    assert!(
+        (25..=killed_at + 1).contains(&min_seen),
+        "the second run was first seen at iteration {min_seen} (killed at {killed_at}): not resumed from the shared checkpoint"
     );
 }
 
