@@ -262,110 +262,89 @@ fn match_tells_shape_files_from_meshes_by_content() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// `match --refine none SRC TGT --partial-source --model MODEL` (and `--out OUT` when given), which
+/// must not panic.
+fn match_partial(src: &Path, tgt: &Path, model: &Path, out: Option<&Path>) -> Output {
+    let mut c = bin();
+    c.arg("match")
+        .args(["--refine", "none"])
+        .args([src, tgt])
+        .arg("--partial-source")
+        .arg("--model")
+        .arg(model);
+    if let Some(out) = out {
+        c.arg("--out").arg(out);
+    }
+    let o = c.output().unwrap();
+    assert_no_panic(&o);
+    o
+}
+
+/// `preprocess MESH ARGS --orientation-k 0 --no-features --out OUT`, which must succeed.
+fn preprocess_without_features(mesh: &Path, args: &[&str], out: &Path) {
+    let o = bin()
+        .arg("preprocess")
+        .arg(mesh)
+        .args(args)
+        .args(["--orientation-k", "0", "--no-features", "--out"])
+        .arg(out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// A part of the mesh file `mesh` (a geodesic ball cut away) written as `part.ply` in `dir`; its
+/// path and vertex count.
+fn a_part_of(mesh: &Path, dir: &Path) -> (PathBuf, usize) {
+    use heatcorr::mesh::io::ReadOptions;
+    let m = io::read_mesh(
+        &std::fs::read(mesh).unwrap(),
+        Some(Format::Obj),
+        &ReadOptions::default(),
+    )
+    .unwrap();
+    let cut = heatcorr::mesh::cut::cut_geodesic_ball(&m, 17, 0.2).unwrap();
+    let part = dir.join("part.ply");
+    std::fs::write(&part, io::write_mesh(&cut.mesh, Format::Ply)).unwrap();
+    (part, cut.mesh.positions.len())
+}
+
 /// `match --partial-source`: a part of a mesh (a geodesic ball cut away) maps into the whole, one
 /// target vertex per vertex of the part; a source preprocessed at its own unit area is refused with
 /// a message, without a panic; one preprocessed with `--part-of` the whole gives the mesh's map.
 #[test]
 fn match_maps_a_partial_source_into_the_whole_and_needs_its_mesh() {
-    use heatcorr::mesh::io::{self, Format, ReadOptions};
     let (o, model) = train_with("match-partial", &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let dir = model.parent().unwrap().to_path_buf();
     let (a, b) = (dir.join("a.obj"), dir.join("b.obj"));
-    let mesh = io::read_mesh(
-        &std::fs::read(&a).unwrap(),
-        Some(Format::Obj),
-        &ReadOptions::default(),
-    )
-    .unwrap();
-    let cut = heatcorr::mesh::cut::cut_geodesic_ball(&mesh, 17, 0.2).unwrap();
-    let part = dir.join("part.ply");
-    std::fs::write(&part, io::write_mesh(&cut.mesh, Format::Ply)).unwrap();
+    let (part, part_vertices) = a_part_of(&a, &dir);
     let out = dir.join("part.map");
-    let o = bin()
-        .arg("match")
-        .args(["--refine", "none"])
-        .args([&part, &b])
-        .arg("--partial-source")
-        .arg("--model")
-        .arg(&model)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert_no_panic(&o);
+    let o = match_partial(&part, &b, &model, Some(&out));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let map: Vec<usize> = std::fs::read_to_string(&out)
         .unwrap()
         .lines()
         .map(|l| l.parse().unwrap())
         .collect();
-    assert_eq!(map.len(), cut.mesh.positions.len());
+    assert_eq!(map.len(), part_vertices);
     assert!(
         map.iter().all(|&v| v < 642),
         "indices of the whole's 642 vertices"
     );
-
+    // preprocessed at its own unit area: refused
     let shape = dir.join("part.shape");
-    let o = bin()
-        .args(["preprocess", part.to_str().unwrap(), "--k", "24"])
-        .args([
-            "--orientation-k",
-            "0",
-            "--no-features",
-            "--out",
-            shape.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let o = bin()
-        .arg("match")
-        .args(["--refine", "none"])
-        .args([&shape, &b])
-        .arg("--partial-source")
-        .arg("--model")
-        .arg(&model)
-        .output()
-        .unwrap();
-    assert_no_panic(&o);
+    preprocess_without_features(&part, &["--k", "24"], &shape);
+    let o = match_partial(&shape, &b, &model, None);
     assert!(!o.status.success());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("at the target's scale"), "{err}");
-
     // preprocessed as a part of the whole (`preprocess --part-of`, match's parameters): taken as
     // it is, with the mesh file's map
     let at_whole = dir.join("part_at_whole.shape");
-    let o = bin()
-        .args([
-            "preprocess",
-            part.to_str().unwrap(),
-            "--part-of",
-            b.to_str().unwrap(),
-        ])
-        .args([
-            "--orientation-k",
-            "0",
-            "--no-features",
-            "--out",
-            at_whole.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    preprocess_without_features(&part, &["--part-of", b.to_str().unwrap()], &at_whole);
     let out2 = dir.join("part_shape.map");
-    let o = bin()
-        .arg("match")
-        .args(["--refine", "none"])
-        .args([&at_whole, &b])
-        .arg("--partial-source")
-        .arg("--model")
-        .arg(&model)
-        .arg("--out")
-        .arg(&out2)
-        .output()
-        .unwrap();
-    assert_no_panic(&o);
+    let o = match_partial(&at_whole, &b, &model, Some(&out2));
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_eq!(
         std::fs::read_to_string(&out2).unwrap(),
