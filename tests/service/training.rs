@@ -760,9 +760,57 @@ fn supervised_training_uses_the_identity_ground_truth() {
     let (srv, (data, models)) = supervised_server();
     let c = client();
     let t0 = Instant::now();
+    let m = upload_supervised_meshes(&c, &srv, t0);
+    let (sup, bad) = train_on_the_truth_from_the_start_and_on_a_wrong_truth(&c, &srv, &m);
+    eprintln!("[{:.1}s] trained", t0.elapsed().as_secs_f64());
+    let error = |model: &str| held_out_error(&c, &srv, model, (&m.hx_id, &m.hy_id), &m.hy);
+    let (e_sup, e_start, e_wrong) = (
+        error("sup-model"),
+        error("start-model"),
+        error("wrong-model"),
+    );
+    let (s0, s1) = first_and_last_20_losses(&sup);
+    let (w0, w1) = first_and_last_20_losses(&bad);
+    eprintln!(
+        "soft-error loss, mean of the first and last 20 steps: supervised {s0:.4} -> {s1:.4}, wrong ground truth {w0:.4} -> {w1:.4}"
+    );
+    eprintln!(
+        "held-out mean error / bbox diagonal: supervised {e_sup:.4}, untrained {e_start:.4}, wrong ground truth {e_wrong:.4}"
+    );
+    srv.stop();
+    std::fs::remove_dir_all(&data).ok();
+    std::fs::remove_dir_all(&models).ok();
+    // consistent labels can be fitted, inconsistent ones cannot
+    assert!(s1 < 0.85 * s0, "supervised loss {s0} -> {s1}");
+    assert!(
+        s1 < 0.85 * w1,
+        "supervised loss {s1} vs wrong ground truth {w1}"
+    );
+    assert!(
+        e_sup < 0.8 * e_start,
+        "supervised {e_sup} vs untrained {e_start}"
+    );
+    assert!(
+        e_sup < 0.8 * e_wrong,
+        "supervised {e_sup} vs wrong ground truth {e_wrong}"
+    );
+}
+
+/// The supervised test's uploads: bends of one mesh (vertex i the same point on each, as OFF so
+/// repair keeps the order), the same bends each relabelled by its own permutation (a wrong ground
+/// truth), and two other bends held out.
+struct SupervisedMeshes {
+    ids: Vec<String>,
+    wrong: Vec<String>,
+    hx_id: String,
+    hy_id: String,
+    hy: heatcorr::mesh::TriMesh,
+}
+
+fn upload_supervised_meshes(c: &Client, srv: &TestServer, t0: Instant) -> SupervisedMeshes {
     let base = lumpy(3);
     let n = base.n_vertices();
-    let upload = |m: &heatcorr::mesh::TriMesh| upload_ready(&c, &srv, off_text(m));
+    let upload = |m: &heatcorr::mesh::TriMesh| upload_ready(c, srv, off_text(m));
     let angles = [-0.6, -0.2, 0.3, 0.7];
     let train: Vec<heatcorr::mesh::TriMesh> = angles
         .iter()
@@ -793,70 +841,56 @@ fn supervised_training_uses_the_identity_ground_truth() {
         "[{:.1}s] uploaded {n}-vertex meshes",
         t0.elapsed().as_secs_f64()
     );
+    SupervisedMeshes {
+        ids,
+        wrong,
+        hx_id,
+        hy_id,
+        hy,
+    }
+}
 
+/// Three runs to `succeeded`: `sup-model` on the identity truth (100 steps; its job and its model's
+/// card record the supervised loss and the ground truth), `start-model` (the same seed's initial
+/// network: one step at a vanishing learning rate), and `wrong-model` on the wrong truth. The
+/// supervised and the wrong-truth jobs' final views.
+fn train_on_the_truth_from_the_start_and_on_a_wrong_truth(
+    c: &Client,
+    srv: &TestServer,
+    m: &SupervisedMeshes,
+) -> (Value, Value) {
     let body = supervised_body;
     let post = |b: &Value| c.post(srv.url("/v1/training-jobs")).json(b).send().unwrap();
     let run = |b: Value| -> Value {
         let job = ok_json(post(&b), 202, "TrainingJob");
         let id = job["id"].as_str().unwrap().to_string();
-        wait_for_job_end(&c, &srv, &id, Duration::from_secs(600))
+        wait_for_job_end(c, srv, &id, Duration::from_secs(600))
     };
-
     let iterations: u64 = 100;
     let lr = 1e-3;
-    let sup = run(body(&ids, "sup-model", iterations, lr));
+    let sup = run(body(&m.ids, "sup-model", iterations, lr));
     assert_eq!(sup["status"], "succeeded", "{sup}");
     assert_eq!(sup["model"], "sup-model");
     assert_eq!(sup["spec"]["ground_truth"], "identity");
-    let m = ok_json(
+    let card = ok_json(
         c.get(srv.url("/v1/models/sup-model")).send().unwrap(),
         200,
         "Model",
     );
-    assert_eq!(m["card"]["training"]["loss"], "supervised");
-    assert_eq!(m["card"]["training"]["ground_truth"], "identity");
-    let start = run(body(&ids, "start-model", 1, 1e-9));
+    assert_eq!(card["card"]["training"]["loss"], "supervised");
+    assert_eq!(card["card"]["training"]["ground_truth"], "identity");
+    let start = run(body(&m.ids, "start-model", 1, 1e-9));
     assert_eq!(start["status"], "succeeded", "{start}");
-    let bad = run(body(&wrong, "wrong-model", iterations, lr));
+    let bad = run(body(&m.wrong, "wrong-model", iterations, lr));
     assert_eq!(bad["status"], "succeeded", "{bad}");
-    eprintln!("[{:.1}s] trained", t0.elapsed().as_secs_f64());
+    (sup, bad)
+}
 
-    let error = |model: &str| held_out_error(&c, &srv, model, (&hx_id, &hy_id), &hy);
-    let (e_sup, e_start, e_wrong) = (
-        error("sup-model"),
-        error("start-model"),
-        error("wrong-model"),
-    );
+/// The mean loss of a job's first 20 and of its last 20 recorded steps.
+fn first_and_last_20_losses(job: &Value) -> (f64, f64) {
     let mean = |h: &[Value]| h.iter().map(|p| p[1].as_f64().unwrap()).sum::<f64>() / h.len() as f64;
-    let (hs, hw) = (
-        sup["loss_history"].as_array().unwrap(),
-        bad["loss_history"].as_array().unwrap(),
-    );
-    let (s0, s1) = (mean(&hs[..20]), mean(&hs[hs.len() - 20..]));
-    let (w0, w1) = (mean(&hw[..20]), mean(&hw[hw.len() - 20..]));
-    eprintln!(
-        "soft-error loss, mean of the first and last 20 steps: supervised {s0:.4} -> {s1:.4}, wrong ground truth {w0:.4} -> {w1:.4}"
-    );
-    eprintln!(
-        "held-out mean error / bbox diagonal: supervised {e_sup:.4}, untrained {e_start:.4}, wrong ground truth {e_wrong:.4}"
-    );
-    srv.stop();
-    std::fs::remove_dir_all(&data).ok();
-    std::fs::remove_dir_all(&models).ok();
-    // consistent labels can be fitted, inconsistent ones cannot
-    assert!(s1 < 0.85 * s0, "supervised loss {s0} -> {s1}");
-    assert!(
-        s1 < 0.85 * w1,
-        "supervised loss {s1} vs wrong ground truth {w1}"
-    );
-    assert!(
-        e_sup < 0.8 * e_start,
-        "supervised {e_sup} vs untrained {e_start}"
-    );
-    assert!(
-        e_sup < 0.8 * e_wrong,
-        "supervised {e_sup} vs wrong ground truth {e_wrong}"
-    );
+    let h = job["loss_history"].as_array().unwrap();
+    (mean(&h[..20]), mean(&h[h.len() - 20..]))
 }
 
 #[test]
