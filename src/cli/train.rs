@@ -252,7 +252,7 @@ impl ShapeLoader<'_> {
                     .collect::<Result<_, _>>()?;
                 GeodesicPool::at(&s.mesh, verts)
             }
-            None => GeodesicPool::compute(&s.mesh, args.geodesic_pool, args.seed ^ i as u64),
+            None => GeodesicPool::drawn(&s.mesh, args.geodesic_pool, args.seed, i),
         }
         .map_err(|e| format!("{}: {e}", f.display()))
     }
@@ -452,7 +452,6 @@ fn supervised_body_points(
     size: usize,
     seed: u64,
 ) -> Result<(usize, Vec<Vec<u32>>), String> {
-    use rand::SeedableRng;
     let per_file: Vec<Option<Vec<u32>>> = match gt {
         super::eval::GroundTruth::Identity => vec![None; files.len()],
         super::eval::GroundTruth::Vts => files
@@ -486,8 +485,7 @@ fn supervised_body_points(
     if count == 0 {
         return Err("no ground-truth points".into());
     }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5045_5256);
-    let points = rand::seq::index::sample(&mut rng, count, size.min(count)).into_vec();
+    let points = GeodesicPool::supervised_body_points(count, size, seed);
     let per_shape = per_file
         .iter()
         .map(|v| match v {

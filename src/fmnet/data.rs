@@ -408,6 +408,27 @@ impl GeodesicPool {
         Self::at(mesh, vertices)
     }
 
+    /// Training shape `index`'s drawn pool (the heat and geodesic losses): each shape of a run draws
+    /// from the run's `seed` mixed with its index, so the pools differ and a resumed run draws the
+    /// same ones. The CLI and the service both draw here.
+    pub fn drawn(
+        mesh: &crate::mesh::TriMesh,
+        size: usize,
+        seed: u64,
+        index: usize,
+    ) -> Result<Self, FmNetError> {
+        Self::compute(mesh, size, seed ^ index as u64)
+    }
+
+    /// The supervised loss's ground truth: `size` of `count` body points (all if fewer), drawn once
+    /// from a run's `seed`; body point k is vertex k of every mesh (identity ground truth) or line
+    /// k of every correspondence file. Each shape's pool is then built [`at`](Self::at) its vertices
+    /// of these points. The CLI and the service both draw here, so one seed picks the same points.
+    pub fn supervised_body_points(count: usize, size: usize, seed: u64) -> Vec<usize> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5045_5256);
+        sample(&mut rng, count, size.min(count)).into_vec()
+    }
+
     /// The pool of the given vertices (distinct, in range). With pools built at corresponding
     /// vertices of several shapes (pool member i the same body point on each), the pools carry the
     /// ground truth the supervised loss needs.
@@ -480,5 +501,29 @@ impl GeodesicPool {
             }
         }
         Tensor::from_data(TensorData::new(v, [rows.len(), cols.len()]), device)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn supervised_body_points_are_distinct_in_range_and_fixed_by_the_seed() {
+        let p = GeodesicPool::supervised_body_points(500, 200, 7);
+        assert_eq!(p.len(), 200);
+        assert!(p.iter().all(|&v| v < 500));
+        assert_eq!(
+            p.iter().collect::<std::collections::BTreeSet<_>>().len(),
+            200
+        );
+        assert_eq!(
+            p,
+            GeodesicPool::supervised_body_points(500, 200, 7),
+            "a resumed job draws the same"
+        );
+        assert_ne!(p, GeodesicPool::supervised_body_points(500, 200, 8));
+        let all = GeodesicPool::supervised_body_points(50, 2000, 7);
+        assert_eq!(all.len(), 50, "the pool is capped at n");
     }
 }

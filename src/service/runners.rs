@@ -144,18 +144,6 @@ pub fn check_identity_ground_truth(meshes: &[(&str, &Shape)]) -> Result<usize, S
     Ok(n)
 }
 
-/// The body points of a supervised job with the identity ground truth: `size` of the `n` vertex
-/// indices (all if fewer), drawn once from the job's seed, used as the geodesic pool of every shape
-/// (pool member a the same body point on each, which is what the supervised loss reads as ground
-/// truth). Deterministic, so a resumed job rebuilds the same pools. Re-implements the identity case
-/// of `heatcorr train --loss supervised` (src/cli/train.rs, `supervised_body_points`), with the same
-/// seed derivation, so the CLI and the service pick the same points from the same seed.
-pub fn supervised_body_points(n: usize, size: usize, seed: u64) -> Vec<usize> {
-    use rand::SeedableRng;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5355_5045_5256);
-    rand::seq::index::sample(&mut rng, n, size.min(n)).into_vec()
-}
-
 /// The trainer configuration of a job: the request's values over the trainer's defaults. From scratch,
 /// k is the largest the shapes and the network allow; fine-tuning from `base`, the network
 /// configuration and k are the base model's (its weights only fit its architecture, and its
@@ -296,7 +284,10 @@ fn training_shapes(
                 req.meshes.iter().map(String::as_str).zip(shapes).collect();
             let n = check_identity_ground_truth(&named)?;
             let size = GEODESIC_POOL.max(cfg.subset_size).min(n);
-            Some(supervised_body_points(n, size, cfg.seed))
+            // body point k is uploaded vertex k, which is processing vertex k (the order is kept)
+            Some(fmnet::GeodesicPool::supervised_body_points(
+                n, size, cfg.seed,
+            ))
         }
         _ => None,
     };
@@ -314,7 +305,7 @@ fn training_shapes(
                 }
                 _ => {
                     let size = GEODESIC_POOL.max(cfg.subset_size).min(s.n_vertices());
-                    fmnet::GeodesicPool::compute(&s.mesh, size, cfg.seed ^ i as u64)?
+                    fmnet::GeodesicPool::drawn(&s.mesh, size, cfg.seed, i)?
                 }
             };
             t.with_geodesics(pool)
@@ -797,24 +788,5 @@ mod tests {
         lifted.upload_lift[4].nearest = 5;
         let e = check_identity_ground_truth(&[("a", &sa), ("l", &lifted)]).unwrap_err();
         assert!(e.contains("mesh 'l'") && e.contains("vertex 4"), "{e}");
-    }
-
-    #[test]
-    fn supervised_body_points_are_distinct_in_range_and_fixed_by_the_seed() {
-        let p = supervised_body_points(500, 200, 7);
-        assert_eq!(p.len(), 200);
-        assert!(p.iter().all(|&v| v < 500));
-        assert_eq!(
-            p.iter().collect::<std::collections::BTreeSet<_>>().len(),
-            200
-        );
-        assert_eq!(
-            p,
-            supervised_body_points(500, 200, 7),
-            "a resumed job draws the same"
-        );
-        assert_ne!(p, supervised_body_points(500, 200, 8));
-        let all = supervised_body_points(50, 2000, 7);
-        assert_eq!(all.len(), 50, "the pool is capped at n");
     }
 }
