@@ -1082,145 +1082,225 @@ pub fn train(
     mut on_progress: impl FnMut(&Progress),
     cancel: &AtomicBool,
 ) -> Result<TrainOutcome, FmNetError> {
-    cfg.validate()?;
-    if shapes.len() < 2 {
-        return Err(FmNetError::Config(
-            "training needs at least two shapes".into(),
-        ));
-    }
-    let (shapes, val, twinned) = prepare_shapes(shapes, val, cfg)?;
-    let plain_device = opts.device.device()?;
-    let device = plain_device.clone().autodiff();
-    // On the CPU the network's passes run on faer products (`host_net`, faster than burn flex's);
-    // on a GPU, burn's own forward and autodiff.
-    let host_passes = opts.device.is_cpu();
-    let mut st = initial_state(cfg, opts, &device)?;
-    let val_pairs = validation_set(&val, cfg, &plain_device)?;
-    if st.iteration == 0 && st.validation.is_empty() {
-        // the untrained network's validation loss, the reference for what training gained
-        if let Some(v) = validation_loss(&st.net, cfg, &val_pairs, host_passes)? {
-            st.validation.push((0, v));
-        }
-    }
-    let start = Instant::now();
-    let start_iter = st.iteration;
+    let mut run = Run::start(shapes, val, cfg, opts)?;
     let mut cancelled = false;
-    let mut skipped = 0usize;
-    while st.iteration < cfg.iterations {
+    while run.st.iteration < cfg.iterations {
         if cancel.load(Ordering::Relaxed) {
             cancelled = true;
             break;
         }
-        let it = st.iteration;
+        let it = run.st.iteration;
         let t = cfg.schedule.t_at(it);
-        if cfg.schedule.is_switch(it) || it == start_iter {
-            let ks: Vec<usize> = shapes.iter().map(|s| k_eff(&s.evals, t)).collect();
-            tracing::info!(
-                iteration = it,
-                t,
-                k_eff_min = ks.iter().min().copied().unwrap_or(0),
-                k_eff_max = ks.iter().max().copied().unwrap_or(0),
-                k = cfg.k,
-                "heat schedule: t in force (k_eff = #eigenvalues with lambda t < 1)"
-            );
+        run.announce_schedule(it, t);
+        let twin_loss;
+        (run, twin_loss) = run.step(it, t)?;
+        run.st.iteration += 1;
+        let validation_loss = run.validate_and_checkpoint()?;
+        on_progress(&run.progress(t, validation_loss, twin_loss));
+    }
+    run.finish(cancelled)
+}
+
+/// A training run in progress: the prepared shapes and validation pairs, the state a checkpoint
+/// saves, and the run's bookkeeping. `train` drives it one step at a time.
+struct Run<'a> {
+    cfg: &'a TrainConfig,
+    opts: &'a TrainOptions,
+    shapes: Vec<TrainingShape>,
+    /// The shapes with a connectivity twin (indices into `shapes`).
+    twinned: Vec<usize>,
+    val_pairs: Vec<(SpectralSlice, SpectralSlice)>,
+    /// The autodiff device the steps run on.
+    device: Device,
+    /// On the CPU the network's passes run on faer products (`host_net`, faster than burn flex's);
+    /// on a GPU, burn's own forward and autodiff.
+    host_passes: bool,
+    st: State,
+    start: Instant,
+    start_iter: usize,
+    skipped: usize,
+}
+
+impl<'a> Run<'a> {
+    /// Checks the configuration, prepares the shapes at the run's k, starts from scratch, a base
+    /// model or a checkpoint, and records the untrained network's validation loss (the reference
+    /// for what training gained).
+    fn start(
+        shapes: &[TrainingShape],
+        val: &[TrainingShape],
+        cfg: &'a TrainConfig,
+        opts: &'a TrainOptions,
+    ) -> Result<Self, FmNetError> {
+        cfg.validate()?;
+        if shapes.len() < 2 {
+            return Err(FmNetError::Config(
+                "training needs at least two shapes".into(),
+            ));
         }
-        let (i, j, pair) = draw_step(cfg, &mut st.rng, &shapes, &device, t)?;
-        // the twin term's pair, from its own stream (drawn every step, used or not)
-        let twin = if cfg.weights.twin > 0.0 {
-            let (ti, shape_first, tx, ty) =
-                draw_twin_pair(&mut st.twin_rng, &twinned, &shapes, cfg.subset_size);
-            Some(twin_pair(
-                &shapes[ti],
-                shape_first,
-                &tx,
-                &ty,
-                cfg.weights.twin,
-                &device,
-            )?)
-        } else {
-            None
-        };
-        let mut twin_loss = None;
-        let context = StepContext {
-            net: &st.net,
+        let (shapes, val, twinned) = prepare_shapes(shapes, val, cfg)?;
+        let plain_device = opts.device.device()?;
+        let device = plain_device.clone().autodiff();
+        let host_passes = opts.device.is_cpu();
+        let mut st = initial_state(cfg, opts, &device)?;
+        let val_pairs = validation_set(&val, cfg, &plain_device)?;
+        if st.iteration == 0 && st.validation.is_empty() {
+            if let Some(v) = validation_loss(&st.net, cfg, &val_pairs, host_passes)? {
+                st.validation.push((0, v));
+            }
+        }
+        let start_iter = st.iteration;
+        Ok(Run {
             cfg,
+            opts,
+            shapes,
+            twinned,
+            val_pairs,
+            device,
             host_passes,
-            device: &device,
+            st,
+            start: Instant::now(),
+            start_iter,
+            skipped: 0,
+        })
+    }
+
+    /// Logs the t in force where the schedule switches (and where the run starts or resumes).
+    fn announce_schedule(&self, it: usize, t: f64) {
+        if !(self.cfg.schedule.is_switch(it) || it == self.start_iter) {
+            return;
+        }
+        let ks: Vec<usize> = self.shapes.iter().map(|s| k_eff(&s.evals, t)).collect();
+        tracing::info!(
+            iteration = it,
+            t,
+            k_eff_min = ks.iter().min().copied().unwrap_or(0),
+            k_eff_max = ks.iter().max().copied().unwrap_or(0),
+            k = self.cfg.k,
+            "heat schedule: t in force (k_eff = #eigenvalues with lambda t < 1)"
+        );
+    }
+
+    /// The twin term's pair, from its own stream (drawn every step, used or not).
+    fn draw_twin(&mut self) -> Result<Option<SlicePair>, FmNetError> {
+        if self.cfg.weights.twin <= 0.0 {
+            return Ok(None);
+        }
+        let (ti, shape_first, tx, ty) = draw_twin_pair(
+            &mut self.st.twin_rng,
+            &self.twinned,
+            &self.shapes,
+            self.cfg.subset_size,
+        );
+        let pair = twin_pair(
+            &self.shapes[ti],
+            shape_first,
+            &tx,
+            &ty,
+            self.cfg.weights.twin,
+            &self.device,
+        )?;
+        Ok(Some(pair))
+    }
+
+    /// One optimiser step at iteration `it` and diffusion time `t`; its loss is appended to the
+    /// run's losses (NaN for a skipped step). Returns the run and the twin term's loss (the run is
+    /// moved through, so that the optimiser updates the network it owns in place).
+    fn step(mut self, it: usize, t: f64) -> Result<(Self, Option<f64>), FmNetError> {
+        let (i, j, pair) = draw_step(self.cfg, &mut self.st.rng, &self.shapes, &self.device, t)?;
+        let twin = self.draw_twin()?;
+        let context = StepContext {
+            net: &self.st.net,
+            cfg: self.cfg,
+            host_passes: self.host_passes,
+            device: &self.device,
         };
-        let step = step_gradients(&context, pair, twin, it);
-        match step {
-            Ok((grads, parts, twin)) => {
-                twin_loss = twin;
+        match step_gradients(&context, pair, twin, it) {
+            Ok((grads, parts, twin_loss)) => {
                 let total = parts.total + twin_loss.unwrap_or(0.0);
                 let Some(grads) = grads.filter(|_| total.is_finite()) else {
                     return Err(FmNetError::Config(format!(
                         "training diverged: loss {total} at iteration {it}"
                     )));
                 };
-                st.net = st.optim.step(cfg.lr, st.net, grads);
-                st.losses.push(total);
+                self.st.net = self.st.optim.step(self.cfg.lr, self.st.net, grads);
+                self.st.losses.push(total);
+                Ok((self, twin_loss))
             }
             // A pair whose subsets give a degenerate least-squares system carries no gradient
             // information: skip the update (deterministically) instead of ending the run.
             Err(FmNetError::SingularFmap) => {
-                skipped += 1;
+                self.skipped += 1;
                 tracing::warn!(iteration = it, shapes = ?(i, j), "degenerate functional-map system: step skipped");
-                st.losses.push(f64::NAN);
+                self.st.losses.push(f64::NAN);
+                Ok((self, None))
             }
-            Err(e) => return Err(e),
+            Err(e) => Err(e),
         }
-        let parts_total = *st.losses.last().unwrap();
-        st.iteration += 1;
-        let done = st.iteration;
-        let validation_loss = if (cfg.validate_every > 0 && done % cfg.validate_every == 0)
-            || done == cfg.iterations
-        {
-            let v = validation_loss(&st.net, cfg, &val_pairs, host_passes)?;
+    }
+
+    /// After a step: the validation loss where it is due (every `validate_every` steps and at the
+    /// end), and a checkpoint where one is due.
+    fn validate_and_checkpoint(&mut self) -> Result<Option<f64>, FmNetError> {
+        let (cfg, done) = (self.cfg, self.st.iteration);
+        let due =
+            (cfg.validate_every > 0 && done % cfg.validate_every == 0) || done == cfg.iterations;
+        let mut v = None;
+        if due {
+            v = validation_loss(&self.st.net, cfg, &self.val_pairs, self.host_passes)?;
             if let Some(v) = v {
-                st.validation.push((done, v));
-            }
-            v
-        } else {
-            None
-        };
-        if let Some(p) = &opts.checkpoint {
-            if cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0 {
-                save_checkpoint(p, cfg, &st)?;
+                self.st.validation.push((done, v));
             }
         }
-        let secs = start.elapsed().as_secs_f64().max(1e-9);
-        let ips = (done - start_iter) as f64 / secs;
-        on_progress(&Progress {
+        if let Some(p) = &self.opts.checkpoint {
+            if cfg.checkpoint_every > 0 && done % cfg.checkpoint_every == 0 {
+                save_checkpoint(p, cfg, &self.st)?;
+            }
+        }
+        Ok(v)
+    }
+
+    /// What `on_progress` is told after a step.
+    fn progress(&self, t: f64, validation_loss: Option<f64>, twin_loss: Option<f64>) -> Progress {
+        let (done, iterations) = (self.st.iteration, self.cfg.iterations);
+        let secs = self.start.elapsed().as_secs_f64().max(1e-9);
+        let ips = (done - self.start_iter) as f64 / secs;
+        Progress {
             iteration: done,
-            iterations: cfg.iterations,
-            loss: parts_total,
+            iterations,
+            loss: *self.st.losses.last().unwrap_or(&f64::NAN),
             t,
             iters_per_second: ips,
-            eta_seconds: (cfg.iterations - done) as f64 / ips.max(1e-12),
+            eta_seconds: (iterations - done) as f64 / ips.max(1e-12),
             validation_loss,
-            skipped_steps: skipped,
+            skipped_steps: self.skipped,
             twin_loss,
-        });
-    }
-    if cancelled {
-        if let Some(p) = &opts.checkpoint {
-            save_checkpoint(p, cfg, &st)?;
         }
     }
-    Ok(TrainOutcome {
-        model: FmNetModel {
-            config: cfg.model.clone(),
-            k: cfg.k,
-            preprocess: None,
-            net: st.net,
-            train: Some(cfg.clone()),
-            precision: Default::default(),
-            input_diffusion: cfg.input_diffusion,
-            weights_sha256: None,
-        },
-        losses: st.losses,
-        validation: st.validation,
-        iteration: st.iteration,
-        cancelled,
-    })
+
+    /// The trained model and the run's record; a cancelled run first writes its checkpoint.
+    fn finish(self, cancelled: bool) -> Result<TrainOutcome, FmNetError> {
+        let cfg = self.cfg;
+        if cancelled {
+            if let Some(p) = &self.opts.checkpoint {
+                save_checkpoint(p, cfg, &self.st)?;
+            }
+        }
+        let st = self.st;
+        Ok(TrainOutcome {
+            model: FmNetModel {
+                config: cfg.model.clone(),
+                k: cfg.k,
+                preprocess: None,
+                net: st.net,
+                train: Some(cfg.clone()),
+                precision: Default::default(),
+                input_diffusion: cfg.input_diffusion,
+                weights_sha256: None,
+            },
+            losses: st.losses,
+            validation: st.validation,
+            iteration: st.iteration,
+            cancelled,
+        })
+    }
 }
