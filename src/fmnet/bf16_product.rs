@@ -168,15 +168,14 @@ pub fn product(
     par: Par,
     scratch: &mut ProductScratch,
 ) {
-    product_with(Bf16Kernel::best(), y, x, n, w, par, scratch)
+    product_with(Bf16Kernel::best(), (y, x), n, w, par, scratch)
 }
 
 /// [`product`] on a given kernel; one this machine lacks ([`Bf16Kernel::available`]) gives way to
 /// [`Bf16Kernel::Rounded`], which computes the same rounded products.
 pub fn product_with(
     kernel: Bf16Kernel,
-    y: &mut [f32],
-    x: &[f32],
+    (y, x): (&mut [f32], &[f32]),
     n: usize,
     w: &PackedWeight,
     par: Par,
@@ -668,7 +667,7 @@ pub mod dot {
             // below `blocks` (vertex_blocks(n) >= blocks of kp 16 values), `wt` np rows of kp with
             // np >= d_out rounded up to J, `y` n x d_out; chunk c writes only rows of blocks
             // b0..b1, so no two threads write the same element.
-            unsafe { chunk(out, packed, wt, n, w, b0, b1) }
+            unsafe { chunk(out, packed, wt, n, w, b0..b1) }
         };
         let chunks = blocks.div_ceil(CHUNK_BLOCKS);
         match par {
@@ -706,7 +705,7 @@ pub mod dot {
             // SAFETY: the CPU has AVX-512F (asserted); `part` holds blocks b0..b0 + step of
             // per_block values each (the last chunk fewer, and b1 stays within it), and `x`
             // n d_in values (asserted).
-            unsafe { pack_blocks(part, x, n, d_in, kp, b0, b1) }
+            unsafe { pack_blocks(part, x, n, d_in, kp, b0..b1) }
         };
         match par {
             Par::Seq => packed
@@ -731,9 +730,9 @@ pub mod dot {
         n: usize,
         d_in: usize,
         kp: usize,
-        b0: usize,
-        b1: usize,
+        blocks: std::ops::Range<usize>,
     ) {
+        let (b0, b1) = (blocks.start, blocks.end);
         let per_block = kp * TV;
         let out = part.as_mut_ptr();
         let zero = _mm512_setzero_si512();
@@ -785,17 +784,16 @@ pub mod dot {
         wt: &[u16],
         n: usize,
         w: &PackedWeight,
-        b0: usize,
-        b1: usize,
+        blocks: std::ops::Range<usize>,
     ) {
-        let mut b = b0;
+        let (mut b, b1) = (blocks.start, blocks.end);
         while b < b1 {
             let vb = VB.min(b1 - b);
             for j0 in (0..w.d_out).step_by(J) {
                 match vb {
-                    3 => kernel::<3>(out, packed, wt, n, w, b, j0),
-                    2 => kernel::<2>(out, packed, wt, n, w, b, j0),
-                    _ => kernel::<1>(out, packed, wt, n, w, b, j0),
+                    3 => kernel::<3>(out, packed, wt, n, w, (b, j0)),
+                    2 => kernel::<2>(out, packed, wt, n, w, (b, j0)),
+                    _ => kernel::<1>(out, packed, wt, n, w, (b, j0)),
                 }
             }
             b += vb;
@@ -816,8 +814,7 @@ pub mod dot {
         wt: &[u16],
         n: usize,
         w: &PackedWeight,
-        b: usize,
-        j0: usize,
+        (b, j0): (usize, usize),
     ) {
         let kp2 = w.kp / 2;
         // in 32-bit units: a vertex block is kp2 rows of 16 pairs, a row of W^T kp2 pairs
@@ -916,7 +913,7 @@ mod tests {
         for par in [Par::Seq, Par::rayon(0)] {
             let mut y = vec![f32::NAN; n * d_out];
             let mut scratch = ProductScratch::default();
-            product_with(kernel, &mut y, &x, n, &pw, par, &mut scratch);
+            product_with(kernel, (&mut y, &x), n, &pw, par, &mut scratch);
             for v in 0..n {
                 for j in 0..d_out {
                     let want: f64 = (0..d_in)

@@ -356,16 +356,14 @@ fn gemm<T: Real>(
 
 /// `out (+)= alpha sum_{i in blocks} D^Y_i X D^X_i` for stacked operators
 /// `ops = ([D^Y_1; ..; D^Y_d], [D^X_1; ..; D^X_d])`, with `dyx` (blocks x k rows) and `dyx_row`
-/// (blocks x k columns) as scratch: two products with an inner dimension of (blocks) k.
-#[allow(clippy::too_many_arguments)]
+/// (blocks x k columns) as scratch: two products with an inner dimension of (blocks) k. `out` is
+/// added to when `accumulate`, replaced otherwise.
 fn cross_part<T: Real>(
     (dy_col, dx_col): (MatRef<'_, T>, MatRef<'_, T>),
     blocks: std::ops::Range<usize>,
     x: MatRef<'_, T>,
-    mut dyx: faer::MatMut<'_, T>,
-    mut dyx_row: faer::MatMut<'_, T>,
-    out: faer::MatMut<'_, T>,
-    accumulate: bool,
+    (mut dyx, mut dyx_row): (faer::MatMut<'_, T>, faer::MatMut<'_, T>),
+    (out, accumulate): (faer::MatMut<'_, T>, bool),
     alpha: T,
 ) {
     let k = x.nrows();
@@ -413,9 +411,9 @@ fn cross_terms_on_two_threads<T: Real>(
         || {
             let mut out = out.as_mut();
             first(out.as_mut());
-            cross_part(ops, 0..h, x, dyx_a, row_a, out, true, alpha);
+            cross_part(ops, 0..h, x, (dyx_a, row_a), (out, true), alpha);
         },
-        || cross_part(ops, h..d, x, dyx_b, row_b, out_b, false, alpha),
+        || cross_part(ops, h..d, x, (dyx_b, row_b), (out_b, false), alpha),
     );
     for j in 0..k {
         let share = buf.out_b.col_as_slice(j);
@@ -533,9 +531,9 @@ impl<T: Real> Parts<T> {
         alpha: T,
         buf: &mut ApplyBuffers<T>,
     ) {
-        let (dyx, dyx_row) = (buf.dyx.as_mut(), buf.dyx_row.as_mut());
+        let scratch = (buf.dyx.as_mut(), buf.dyx_row.as_mut());
         let ops = (self.dy_col.as_ref(), self.dx_col.as_ref());
-        cross_part(ops, 0..self.d, x, dyx, dyx_row, out, accumulate, alpha);
+        cross_part(ops, 0..self.d, x, scratch, (out, accumulate), alpha);
     }
 
     /// `out = L(X) = X (S + w P) + w Q X + cross sum_j A_j X B_j`.

@@ -248,9 +248,9 @@ impl HostNet {
         let mut z2 = Batch::zeros(n, w);
         let mut scratch = ProductScratch::default();
         for (b, t) in self.blocks.iter().zip(&blocks) {
-            product_with(kernel, &mut z1.v, &h.v, n, &t.w1, par, &mut scratch);
+            product_with(kernel, (&mut z1.v, &h.v), n, &t.w1, par, &mut scratch);
             norm_residual_act(&mut z1, &b.b1, b.bn1.as_ref(), None, self.activation);
-            product_with(kernel, &mut z2.v, &z1.v, n, &t.w2, par, &mut scratch);
+            product_with(kernel, (&mut z2.v, &z1.v), n, &t.w2, par, &mut scratch);
             norm_residual_act(&mut z2, &b.b2, b.bn2.as_ref(), Some(&h), self.activation);
             std::mem::swap(&mut h, &mut z2);
         }

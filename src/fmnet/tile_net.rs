@@ -106,8 +106,7 @@ pub(super) fn forward_rows(
             &mut h,
             if last { &mut none } else { &mut packed },
             w,
-            &aff,
-            act,
+            (&aff, act),
         );
     }
     let mut out = Batch::zeros(n, w);
@@ -285,8 +284,7 @@ fn residual_pass(
     h: &mut [f32],
     packed: &mut [u16],
     w: usize,
-    aff: &[Affine],
-    act: Activation,
+    (aff, act): (&[Affine], Activation),
 ) {
     let per = CHUNK_BLOCKS * w * TV;
     if packed.is_empty() {
