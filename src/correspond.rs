@@ -575,7 +575,10 @@ fn map_slope(
 /// `zoomout-select`: ZoomOut also from the SHOT map and from the learned-feature map, each answer
 /// scored by its orientation; the better of the two other starts (ties to SHOT's) replaces the
 /// network's answer if it scores higher by more than `margin`.
-#[allow(clippy::type_complexity)]
+#[allow(
+    clippy::type_complexity,
+    reason = "the refinement is passed as a closure over ZoomOut's own types"
+)]
 fn zoomout_select(
     model: &FmNetModel,
     (source, target): (&Featured, &Featured),

@@ -785,14 +785,10 @@ fn wks(b: &heatcorr::spectral::Eigenbasis, q: usize) -> Mat<f64> {
 
 /// C_XY (k x k) from descriptors: least squares C A = B with A = Phi_X^T M_X F_X, B = Phi_Y^T M_Y F_Y
 /// and the Laplacian-commutativity penalty mu (lambda_Y,i - lambda_X,j)^2 per entry (METHOD.md 5).
-#[allow(clippy::too_many_arguments)]
+/// Each shape comes as (eigenbasis, lumped mass, descriptors).
 fn fmap_from_descriptors(
-    bx: &heatcorr::spectral::Eigenbasis,
-    mx: &[f64],
-    fx: &Mat<f64>,
-    by: &heatcorr::spectral::Eigenbasis,
-    my: &[f64],
-    fy: &Mat<f64>,
+    (bx, mx, fx): (&heatcorr::spectral::Eigenbasis, &[f64], &Mat<f64>),
+    (by, my, fy): (&heatcorr::spectral::Eigenbasis, &[f64], &Mat<f64>),
     k: usize,
     mu: f64,
 ) -> Mat<f64> {
@@ -972,7 +968,12 @@ fn faust_remeshed_pair_wks_then_zoomout() {
         t0.elapsed().as_secs_f64()
     );
     let k0 = 30;
-    let c = fmap_from_descriptors(&bx, &mx, &wks(&bx, 100), &by, &my, &wks(&by, 100), k0, 1e-3);
+    let c = fmap_from_descriptors(
+        (&bx, &mx, &wks(&bx, 100)),
+        (&by, &my, &wks(&by, 100)),
+        k0,
+        1e-3,
+    );
     let nn = point_map_from_fmap(bx.vectors.as_ref(), by.vectors.as_ref(), c.as_ref()).unwrap();
     let t1 = Instant::now();
     let zo = zoomout(

@@ -286,7 +286,6 @@ fn local_reference_frame(
     if !(sum_w > 0.0 && sum_w.is_finite()) {
         return None;
     }
-    #[allow(clippy::needless_range_loop)]
     for r in 0..3 {
         for c in r..3 {
             m[r][c] /= sum_w;

@@ -96,9 +96,11 @@ pub(crate) fn lane_dot(a: &[f32], b: &[f32]) -> f64 {
 /// a degree-6 polynomial for `exp(r)` (Cephes' expf coefficients), and `2^n` by the exponent bits.
 /// Below -87.3 the result would be subnormal; it is clamped there (ELU's `exp - 1` is then -1 in f32).
 /// Relative error below 2e-7 (test `exp_nonpositive_is_accurate`).
-// the constants as published (Cephes) and the ln2 split as an exact binary fraction, though f32
-// rounds two of them
-#[allow(clippy::excessive_precision)]
+#[allow(
+    clippy::excessive_precision,
+    reason = "the constants as published (Cephes) and the ln2 split as an exact binary fraction, \
+              though f32 rounds two of them"
+)]
 #[inline(always)]
 pub fn exp_nonpositive(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;

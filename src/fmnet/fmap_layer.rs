@@ -1028,7 +1028,7 @@ mod tests {
     use super::*;
 
     /// Operators of `k x k`, skew (`M - M^T`) or not, from a fixed generator.
-    #[allow(clippy::type_complexity)]
+    #[allow(clippy::type_complexity, reason = "a test fixture's four parts")]
     fn random_system_parts(skew: bool) -> (Mat<f64>, Vec<Mat<f64>>, Vec<Mat<f64>>, Mat<f64>) {
         let (k, d, width) = (7, 3, 11);
         let mut seed = 1u64;

@@ -924,7 +924,10 @@ mod tests {
     /// The backward pass's column kernel gives the same bits (gradient, copy and sums) from each
     /// of its builds, with and without batch norm, for both activations.
     #[test]
-    #[allow(clippy::type_complexity)]
+    #[allow(
+        clippy::type_complexity,
+        reason = "a table of kernels by build, in a test"
+    )]
     fn backward_column_pass_is_the_same_in_every_build() {
         let mut rng = ChaCha8Rng::seed_from_u64(13);
         let n = 1237;

@@ -115,8 +115,10 @@ pub fn siamese_features(
 
 /// What supervises one pair: heat kernels at a diffusion time, or geodesic distance matrices of the
 /// two subsets.
-// one value a step, moved into the objective: boxing the tensors would buy nothing
-#[allow(clippy::large_enum_variant)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "one value a step, moved into the objective: boxing the tensors would buy nothing"
+)]
 pub enum DataTerm {
     /// Heat-kernel loss `||H_X - Q^T H_Y Q||^2 / n_X^2` at diffusion time t (unit-area shapes).
     Heat { t: f64 },
@@ -488,7 +490,10 @@ fn twin_pair(
 
 /// A pair for the geodesic loss: subsets drawn from each shape's geodesic pool. Returns the shapes,
 /// the vertex subsets and the pool-index subsets.
-#[allow(clippy::type_complexity)]
+#[allow(
+    clippy::type_complexity,
+    reason = "the six index lists are named where the one caller destructures them"
+)]
 fn draw_pool_pair(
     rng: &mut ChaCha8Rng,
     shapes: &[TrainingShape],
@@ -838,7 +843,10 @@ fn checked_shape(
 
 /// The training and validation shapes as the run uses them (checked, at the run's k, with the
 /// orientation operators when a term needs them), and which training shapes have twins.
-#[allow(clippy::type_complexity)]
+#[allow(
+    clippy::type_complexity,
+    reason = "three values the one caller destructures at once"
+)]
 fn prepare_shapes(
     shapes: &[TrainingShape],
     val: &[TrainingShape],
@@ -994,7 +1002,10 @@ struct StepContext<'a> {
 /// One step's gradients (`None` when the objective is not finite), the pair's loss parts and the
 /// twin pair's loss. A degenerate twin pair drops the twin part of the step only; a degenerate pair
 /// is `Err(SingularFmap)`.
-#[allow(clippy::type_complexity)]
+#[allow(
+    clippy::type_complexity,
+    reason = "the step's three results, destructured by its one caller"
+)]
 fn step_gradients(
     StepContext {
         net,

@@ -449,7 +449,10 @@ impl JobRunner for FmNetTrainer {
             _ => None,
         };
         drop(base);
-        #[allow(clippy::needless_update)] // fields the trainer may add keep their defaults
+        #[allow(
+            clippy::needless_update,
+            reason = "fields the trainer may add keep their defaults"
+        )]
         let opts = TrainOptions {
             checkpoint: Some(ckpt.clone()),
             resume,

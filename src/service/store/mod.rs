@@ -315,8 +315,10 @@ pub struct NewJob<'a> {
 
 /// What [`MetaStore::enqueue`] did.
 #[derive(Debug, PartialEq)]
-// one value an enqueue, returned at once: boxing the row would buy nothing
-#[allow(clippy::large_enum_variant)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "one value an enqueue, returned at once: boxing the row would buy nothing"
+)]
 pub enum Enqueued {
     Queued(JobRow),
     /// `max_queued` jobs are already waiting.
