@@ -13,7 +13,7 @@
 # closed target of about its area on its own if, at each of holes:5, 10 and 20, the pullback's
 # ZoomOut mean error on these pairs is not above forward's (holes:10: 3.13 against 3.63, from
 # holes_pullback.sh). The test pairs are not run here.
-# Outcome (2026-12-25 13:13 UTC): holes:5 ZoomOut 2.02 plain, 2.89 pullback (the rule fails); holes:20
+# Outcome (2026-12-25 13:00 UTC): holes:5 ZoomOut 2.02 plain, 2.89 pullback (the rule fails); holes:20
 # 9.87 plain, 4.22 pullback. The service keeps partial_source as the request says.
 # Usage: eval/experiments/holes_pullback_levels.sh OUT_DIR   (release build)
 set -euo pipefail
