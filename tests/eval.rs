@@ -272,7 +272,12 @@ fn faust_registration_cut_is_valid() {
 /// surface non-manifold where it glued; tr_reg_080 is untouched at 1 %.
 #[test]
 fn faust_surfaces_that_touch_are_glued() {
-    use heatcorr::eval::degrade::{degrade, Degradation};
+    use heatcorr::eval::degrade::{degrade, Degradation, Degraded};
+    let degrade =
+        |m: &heatcorr::mesh::TriMesh, d: Degradation, name: &str| match degrade(m, d, name) {
+            Ok(Degraded::Cut(c)) => c,
+            other => panic!("{d}: {other:?}"),
+        };
     let (Some(arms), Some(apart)) = (
         crate::common::shared_data("faust/registrations/tr_reg_096.off"),
         crate::common::shared_data("faust/registrations/tr_reg_080.off"),
@@ -285,7 +290,7 @@ fn faust_surfaces_that_touch_are_glued() {
     let (m, other) = (read(&arms), read(&apart));
     let mut welded = Vec::new();
     for level in [1.0, 2.0, 4.0] {
-        let g = degrade(&m, Degradation::Topology(level), "tr_reg_096").unwrap();
+        let g = degrade(&m, Degradation::Topology(level), "tr_reg_096");
         for (i, &o) in g.to_original.iter().enumerate() {
             assert_eq!(g.mesh.positions[i], m.positions[o as usize]);
         }
@@ -301,7 +306,7 @@ fn faust_surfaces_that_touch_are_glued() {
         "{welded:?}"
     );
     assert!(welded[2] < m.n_vertices() / 3, "{welded:?}");
-    let g = degrade(&other, Degradation::Topology(1.0), "tr_reg_080").unwrap();
+    let g = degrade(&other, Degradation::Topology(1.0), "tr_reg_080");
     assert_eq!(g.mesh.faces, other.faces);
 }
 
@@ -878,6 +883,25 @@ fn eval_degrades_sources_and_scores_them_on_the_clean_target() {
     );
     let noisy = run(&["--degrade", "noise:1"]);
     assert!(error(&noisy).is_finite());
+    // a remesh: no area removed and no vertex lost (not applicable), the count reached, and the
+    // snap: the distance to the original vertex whose truth a vertex takes, and the error the
+    // truth's own map (each vertex to the target vertex nearest its true counterpart) is charged
+    let remeshed = run(&["--degrade", "resolution:1000"]);
+    let d = &remeshed["degradation"];
+    assert!(
+        d["mean_removed_area_fraction"].is_null() && d["mean_vertex_loss_fraction"].is_null(),
+        "{d}"
+    );
+    let n = d["mean_source_vertices"].as_f64().unwrap();
+    assert!((n / 1000.0 - 1.0).abs() <= 0.02, "{d}");
+    let (snap, truth) = (
+        d["mean_snap_distance_x100"].as_f64().unwrap(),
+        d["mean_truth_map_error_x100"].as_f64().unwrap(),
+    );
+    assert!(snap > 0.0 && truth < snap, "{d}");
+    let row = &remeshed["results"][0]["per_pair"][0]["partial"];
+    assert!(row["removed_area_fraction"].is_null(), "{row}");
+    assert!(error(&remeshed).is_finite());
     if let (Some(a), Some(b)) = (
         crate::common::shared_data("faust/registrations/tr_reg_080.off"),
         crate::common::shared_data("faust/registrations/tr_reg_090.off"),
@@ -910,4 +934,358 @@ fn eval_degrades_sources_and_scores_them_on_the_clean_target() {
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_heatcorr"))
+        .args(["eval", "--pairs", "pairs.txt", "--degrade", "resolution:10"])
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("must be a vertex count"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+}
+
+/// Barycentric vertex areas: a third of each incident triangle's.
+fn vertex_areas(m: &TriMesh) -> Vec<f64> {
+    let mut a = vec![0.0; m.n_vertices()];
+    for f in &m.faces {
+        let t = total_area(&m.positions, &[*f]) / 3.0;
+        for &v in f {
+            a[v as usize] += t;
+        }
+    }
+    a
+}
+
+/// How many times denser one end of `m` is than the other: log(1 / vertex area) fitted linearly in
+/// the position (least squares), its range between the 5 % and 95 % (area) quantiles along the
+/// fitted gradient.
+fn fitted_density_ratio(m: &TriMesh) -> f64 {
+    let areas = vertex_areas(m);
+    let (mut ata, mut atb) = ([[0.0f64; 4]; 4], [0.0f64; 4]);
+    for (p, &a) in m.positions.iter().zip(&areas) {
+        let row = [1.0, p[0], p[1], p[2]];
+        for i in 0..4 {
+            for j in 0..4 {
+                ata[i][j] += row[i] * row[j];
+            }
+            atb[i] += row[i] * -a.ln();
+        }
+    }
+    // Gaussian elimination with partial pivoting
+    for c in 0..4 {
+        let piv = (c..4)
+            .max_by(|&x, &y| ata[x][c].abs().total_cmp(&ata[y][c].abs()))
+            .unwrap();
+        ata.swap(c, piv);
+        atb.swap(c, piv);
+        for r in c + 1..4 {
+            let f = ata[r][c] / ata[c][c];
+            for k in c..4 {
+                ata[r][k] -= f * ata[c][k];
+            }
+            atb[r] -= f * atb[c];
+        }
+    }
+    let mut x = [0.0; 4];
+    for c in (0..4).rev() {
+        x[c] = (atb[c] - (c + 1..4).map(|k| ata[c][k] * x[k]).sum::<f64>()) / ata[c][c];
+    }
+    let g = [x[1], x[2], x[3]];
+    let gn = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+    let mut along: Vec<(f64, f64)> = m
+        .positions
+        .iter()
+        .zip(&areas)
+        .map(|(p, &a)| ((p[0] * g[0] + p[1] * g[1] + p[2] * g[2]) / gn, a))
+        .collect();
+    along.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = areas.iter().sum();
+    let quantile = |q: f64| {
+        let mut acc = 0.0;
+        along
+            .iter()
+            .find(|x| {
+                acc += x.1;
+                acc >= q * total
+            })
+            .unwrap()
+            .0
+    };
+    (gn * (quantile(0.95) - quantile(0.05))).exp()
+}
+
+fn closed_manifold(m: &TriMesh) -> bool {
+    use heatcorr::mesh::repair::Warning;
+    !topology_warnings(m).iter().any(|w| {
+        matches!(
+            w,
+            Warning::BoundaryEdges { .. }
+                | Warning::NonManifoldEdges { .. }
+                | Warning::NonManifoldVertices { .. }
+                | Warning::InconsistentOrientation { .. }
+        )
+    })
+}
+
+fn remeshed(m: &TriMesh, d: &str, name: &str) -> heatcorr::mesh::remesh::Remeshed {
+    use heatcorr::eval::degrade::{degrade, Degraded};
+    match degrade(m, d.parse().unwrap(), name).unwrap() {
+        Degraded::Remeshed(r) => r,
+        Degraded::Cut(_) => panic!("{d} kept the original vertices"),
+    }
+}
+
+fn mean_edge(m: &TriMesh) -> f64 {
+    let d = |a: [f64; 3], b: [f64; 3]| {
+        ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+    };
+    let s: f64 = m
+        .faces
+        .iter()
+        .flat_map(|f| (0..3).map(move |c| (f[c], f[(c + 1) % 3])))
+        .map(|(a, b)| d(m.positions[a as usize], m.positions[b as usize]))
+        .sum();
+    s / (3 * m.n_faces()) as f64
+}
+
+/// `resolution:N` remeshes isotropically: the vertex count within 2 %, the same mesh on every run
+/// (and for every pair: it draws nothing), a closed manifold whose vertices lie on the original
+/// surface, vertex areas within a few times of each other, and a map onto the original that is
+/// a corner of the original triangle each vertex lies on, within an original edge of it.
+#[test]
+fn resolution_remeshes_isotropically_onto_the_surface_with_a_corner_of_its_triangle_as_truth() {
+    let m = bumpy(3);
+    let h = mean_edge(&m);
+    for n in [500usize, 2000] {
+        let level = format!("resolution:{n}");
+        let r = remeshed(&m, &level, "a -> b");
+        let got = r.mesh.n_vertices();
+        assert!(
+            (got as f64 / n as f64 - 1.0).abs() <= 0.02,
+            "{level}: {got}"
+        );
+        assert_eq!(r.mesh, remeshed(&m, &level, "a -> b").mesh);
+        assert_eq!(r.mesh, remeshed(&m, &level, "c -> d").mesh);
+        assert!(closed_manifold(&r.mesh), "{level}");
+        // on the surface: the closest point of the original is the vertex itself
+        let lifts = heatcorr::mesh::simplify::lift_to_surface(&r.mesh.positions, &m);
+        let projector = heatcorr::mesh::simplify::Projector::new(&m);
+        let off = r
+            .mesh
+            .positions
+            .iter()
+            .zip(&lifts)
+            .map(|(&p, l)| {
+                let q = projector.point(l);
+                ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+            })
+            .fold(0.0, f64::max);
+        assert!(off < 1e-3 * h, "{level}: a vertex {off} off the surface");
+        // the map: the nearest corner of the original triangle the vertex lies on, within an
+        // original edge of it, and nearly always the nearest original vertex too (brute force)
+        let snap = r.snap_distances(&m);
+        let mut nearest = 0;
+        for (i, &o) in r.to_original().iter().enumerate() {
+            let p = r.mesh.positions[i];
+            let corners = m.faces[r.on_original[i].triangle as usize];
+            assert!(corners.contains(&o), "{level}: vertex {i} -> {o}");
+            let d = |q: [f64; 3]| {
+                ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+            };
+            let best = m
+                .positions
+                .iter()
+                .map(|&q| d(q))
+                .fold(f64::INFINITY, f64::min);
+            assert!((snap[i] - d(m.positions[o as usize])).abs() < 1e-12);
+            assert!(
+                snap[i] < h,
+                "{level}: vertex {i} {} from its original",
+                snap[i]
+            );
+            nearest += (snap[i] - best < 1e-12) as usize;
+        }
+        assert!(
+            nearest * 100 >= 95 * got,
+            "{level}: {nearest} of {got} nearest"
+        );
+        let areas = vertex_areas(&r.mesh);
+        let mut sorted = areas.clone();
+        sorted.sort_by(f64::total_cmp);
+        let spread = sorted[sorted.len() * 95 / 100] / sorted[sorted.len() * 5 / 100];
+        let fitted = fitted_density_ratio(&r.mesh);
+        eprintln!(
+            "{level}: {got} vertices, area p95/p5 {spread:.2}, fitted density ratio {fitted:.2}"
+        );
+        assert!(spread < 3.0 && fitted < 1.6, "{level}: {spread} {fitted}");
+        // the scored map is injective and picks, per original vertex, its closest remeshed vertex
+        let reps = r.representatives(&m);
+        let mut seen = std::collections::HashSet::new();
+        for (i, &o) in reps.iter().enumerate() {
+            if o != u32::MAX {
+                assert!(seen.insert(o));
+                assert_eq!(o, r.on_original[i].nearest);
+            }
+        }
+        assert!(
+            seen.len() >= n.min(m.n_vertices()) * 3 / 4,
+            "{level}: {}",
+            seen.len()
+        );
+    }
+}
+
+/// `uneven:N`: the vertex count within 2 %, reproducible per pair and different between pairs, and
+/// the density 10 times higher at one end than at the other (fitted; the isotropic remesh's ratio
+/// is near 1).
+#[test]
+fn uneven_remeshes_vary_the_density_tenfold() {
+    let m = bumpy(3);
+    let r = remeshed(&m, "uneven:2000", "a -> b");
+    let got = r.mesh.n_vertices();
+    assert!((got as f64 / 2000.0 - 1.0).abs() <= 0.02, "{got}");
+    assert!(closed_manifold(&r.mesh));
+    assert_eq!(r.mesh, remeshed(&m, "uneven:2000", "a -> b").mesh);
+    assert_ne!(r.mesh, remeshed(&m, "uneven:2000", "c -> d").mesh);
+    let ratio = fitted_density_ratio(&r.mesh);
+    eprintln!("uneven:2000: {got} vertices, fitted density ratio {ratio:.2}");
+    assert!((6.0..16.0).contains(&ratio), "{ratio}");
+    let h = mean_edge(&m);
+    assert!(r.snap_distances(&m).iter().all(|&d| d < h));
+}
+
+/// `caps:P`: the isotropic 5000-vertex remesh with P % of its vertices moved, half making a
+/// 179-degree corner, half an edge of 1 % of its length (two needles on it); reproducible per pair.
+#[test]
+fn caps_make_caps_and_needles() {
+    use heatcorr::eval::degrade::CAPS_VERTICES;
+    let m = bumpy(3);
+    let r = remeshed(&m, "caps:10", "a -> b");
+    let n = r.mesh.n_vertices();
+    assert!((n as f64 / CAPS_VERTICES as f64 - 1.0).abs() <= 0.02, "{n}");
+    assert!(closed_manifold(&r.mesh));
+    assert_eq!(r.mesh, remeshed(&m, "caps:10", "a -> b").mesh);
+    let (mut caps, mut needles) = (0, 0);
+    for f in &r.mesh.faces {
+        let [a, b, c] = f.map(|i| r.mesh.positions[i as usize]);
+        let len = |p: [f64; 3], q: [f64; 3]| {
+            ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()
+        };
+        let e = [len(b, c), len(c, a), len(a, b)];
+        let (lo, hi) = (
+            e.iter().cloned().fold(f64::INFINITY, f64::min),
+            e.iter().cloned().fold(0.0, f64::max),
+        );
+        // the widest corner, opposite the longest edge, by the law of cosines
+        let [x, y] = {
+            let mut o: Vec<f64> = e.iter().cloned().filter(|&l| l != hi).collect();
+            o.resize(2, hi);
+            [o[0], o[1]]
+        };
+        let widest = ((x * x + y * y - hi * hi) / (2.0 * x * y))
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
+        if widest >= 178.9 {
+            caps += 1;
+        }
+        if lo <= 0.02 * hi {
+            needles += 1;
+        }
+    }
+    let moved = n / 10;
+    eprintln!(
+        "caps:10 on {n} vertices: {caps} caps, {needles} needle triangles ({moved} moves asked)"
+    );
+    assert!(caps >= moved / 2 * 9 / 10 && caps <= moved, "{caps}");
+    assert!(needles >= moved * 9 / 10, "{needles}");
+    let q = heatcorr::spectral::triangle_quality(&r.mesh.positions, &r.mesh.faces);
+    assert!(q.max_angle_deg >= 178.9, "{q:?}");
+    // the truth follows the moved vertices: each still within an original edge of its original
+    let h = mean_edge(&m);
+    assert!(r.snap_distances(&m).iter().all(|&d| d < h));
+}
+
+/// Remeshing refuses what it cannot do with a clear error: an open surface, too few vertices.
+#[test]
+fn remeshing_refuses_open_surfaces_and_bad_levels() {
+    use heatcorr::eval::degrade::{degrade, Degradation};
+    let open = generate::unit_square_grid(20);
+    let e = degrade(&open, Degradation::Resolution(1000), "x").unwrap_err();
+    assert!(e.to_string().contains("boundary edges"), "{e}");
+    for bad in [
+        "resolution:10",
+        "uneven:1.5k",
+        "caps:15",
+        "caps:0",
+        "resolution",
+    ] {
+        let e = bad.parse::<Degradation>().unwrap_err();
+        assert!(e.contains(bad.split(':').next().unwrap()), "{bad}: {e}");
+    }
+    let e = heatcorr::mesh::remesh::remesh(&bumpy(2), 50, &|_| 1.0).unwrap_err();
+    assert!(e.to_string().contains("too few"), "{e}");
+}
+
+/// The remeshes on a FAUST registration, when ../shared/data is there: each level's vertex count,
+/// the density ratio, and the snap distance of the scored vertices (each original vertex's closest
+/// remeshed vertex), which falls towards 0 as the resolution grows.
+#[test]
+fn faust_remeshes_hit_their_counts_and_snap_less_as_they_refine() {
+    let Some(path) = crate::common::shared_data("faust/registrations/tr_reg_080.off") else {
+        return;
+    };
+    let m = io::read_mesh(&std::fs::read(path).unwrap(), None, &ReadOptions::default()).unwrap();
+    let unit = total_area(&m.positions, &m.faces).sqrt();
+    let mut snaps = Vec::new();
+    for level in [
+        "resolution:2000",
+        "resolution:5000",
+        "resolution:15000",
+        "uneven:5000",
+        "caps:5",
+    ] {
+        let t = std::time::Instant::now();
+        let r = remeshed(&m, level, "tr_reg_080 -> tr_reg_081");
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let n: usize = if level.starts_with("caps") {
+            heatcorr::eval::degrade::CAPS_VERTICES
+        } else {
+            level.split(':').nth(1).unwrap().parse().unwrap()
+        };
+        let got = r.mesh.n_vertices();
+        let snap = r.snap_distances(&m);
+        let reps = r.representatives(&m);
+        let scored: Vec<f64> = (0..got)
+            .filter(|&i| reps[i] != u32::MAX)
+            .map(|i| snap[i] / unit)
+            .collect();
+        let mean_snap = 100.0 * scored.iter().sum::<f64>() / scored.len() as f64;
+        let ratio = fitted_density_ratio(&r.mesh);
+        let q = heatcorr::spectral::triangle_quality(&r.mesh.positions, &r.mesh.faces);
+        eprintln!(
+            "tr_reg_080 {level}: {got} vertices in {ms:.0} ms, {} scored, snap x100 {mean_snap:.3}, \
+             fitted density ratio {ratio:.2}, widest corner {:.1}",
+            scored.len(),
+            q.max_angle_deg
+        );
+        assert!(
+            (got as f64 / n as f64 - 1.0).abs() <= 0.02,
+            "{level}: {got}"
+        );
+        assert!(closed_manifold(&r.mesh), "{level}");
+        if level.starts_with("resolution") {
+            snaps.push(mean_snap);
+            assert!(ratio < 1.6, "{level}: {ratio}");
+        }
+        if level.starts_with("uneven") {
+            // along the body's axes the first and last tenths came 6.7-9.4 times apart (7.9 asked):
+            // thin limbs keep their vertices where the field asks for few
+            assert!((5.0..16.0).contains(&ratio), "{level}: {ratio}");
+        }
+    }
+    assert!(snaps.windows(2).all(|w| w[1] < w[0]), "{snaps:?}");
 }

@@ -5,17 +5,19 @@
 //! with ZoomOut, and the descriptor-only ZoomOut baseline (`eval::baseline`). `--partial F` cuts F of
 //! each source's area away first (`mesh::cut`) and scores the kept vertices through the cut's index
 //! map, with the mean confidence and error near the cut and far from it. `--degrade KIND[:LEVEL]`
-//! degrades each source instead (`eval::degrade`: noise, holes, topology, pose) and scores it the
-//! same way.
+//! degrades each source instead (`eval::degrade`: noise, holes, topology, pose, and the remeshes
+//! resolution, uneven, caps) and scores it the same way; a remeshed vertex takes the ground truth of
+//! an original vertex near it (the nearest corner of its closest point's triangle), and the report
+//! says how far that snap reaches.
 
 use super::data;
 use clap::{Args, ValueEnum};
 use heatcorr::correspond::{correspond, CorrespondOptions, Refine};
+use heatcorr::eval::degrade::Degraded;
 use heatcorr::eval::plot::{curves_svg, CurveSeries};
 use heatcorr::eval::{self, baseline, degrade, partial, EvalReport};
 use heatcorr::geodesic::GeodesicSolver;
 use heatcorr::matching::ZoomOutParams;
-use heatcorr::mesh::cut::Cut;
 use heatcorr::mesh::io::{self, Format, ReadOptions};
 use heatcorr::mesh::repair::total_area;
 use heatcorr::pipeline::{self, content_hash};
@@ -137,8 +139,12 @@ pub struct EvalArgs {
     /// Degrade each source as a scanner would, KIND[:LEVEL] (`eval::degrade`): `noise:P` (normal
     /// displacement, standard deviation P % of sqrt(area)), `holes:P` (three geodesic disks, P % of
     /// the area), `topology:P` (surfaces within P % of sqrt(area) in space and more than 0.15
-    /// sqrt(area) apart along the surface glued), `pose` (random rotation, scale and translation). Errors are
-    /// measured on the clean target through the degraded source's vertex map.
+    /// sqrt(area) apart along the surface glued), `pose` (random rotation, scale and translation),
+    /// `resolution:N` (remeshed isotropically to N vertices, e.g. 5000 or 5k), `uneven:N` (N
+    /// vertices, density 10 times higher at one end of the body than the other), `caps:P`
+    /// (resolution:5000, then P % of the vertices moved to make 179-degree caps and needles). Errors
+    /// are measured on the clean target through the degraded source's vertex map (a remeshed vertex:
+    /// the ground truth of the nearest corner of the original triangle it lies on).
     #[arg(long, conflicts_with = "partial")]
     pub degrade: Option<heatcorr::eval::degrade::Degradation>,
 }
@@ -192,15 +198,26 @@ pub enum PartialScale {
 /// A cut may remove this much more area than asked (see `eval::partial::cut_to_fraction`).
 const CUT_TOLERANCE: f64 = 0.02;
 
-/// A source cut for `--partial` or degraded for `--degrade`: the preprocessed shape, the cut (the
-/// degraded mesh and its vertex map onto the original), and which of its vertices lie near the cut.
+/// A source cut for `--partial` or degraded for `--degrade`: the preprocessed shape, the degraded
+/// mesh and its ground truth, and which of its vertices lie near the cut.
 struct PartialSource {
     shape: Shape,
     /// The seed vertex of a `--partial` cut.
     seed: Option<usize>,
-    cut: Cut,
+    degraded: Degraded,
+    /// The injective vertex map onto the original that the ground truth is composed through
+    /// (`Degraded::scored_to_original`).
+    scored: Vec<u32>,
     n_original: usize,
     near: Vec<bool>,
+    /// Remeshes: each vertex's distance to its original vertex, in units of the original's
+    /// sqrt(area), and its closest point on the original (the original triangle's corners and the
+    /// barycentric weights).
+    snap: Option<Vec<f64>>,
+    counterparts: Option<Vec<([u32; 3], [f64; 3])>>,
+    /// Milliseconds to degrade the source and to preprocess it.
+    degrade_ms: f64,
+    preprocess_ms: f64,
 }
 
 /// The partial source of the pair (`src`, `tgt`); `target_area`: the loaded target's area before its
@@ -218,19 +235,77 @@ fn partial_source(
     let mesh = io::read_mesh(&bytes, io::format_from_extension(src), limits)
         .map_err(|e| format!("{}: {e}", src.display()))?;
     let pair = format!("{} -> {}", data::stem(src), data::stem(tgt));
-    let (cut, seed) = match how {
+    let t0 = std::time::Instant::now();
+    let (degraded, seed) = match how {
         SourceChange::Partial(fraction) => {
             let name = format!("{pair} #{}", args.partial_seed);
             partial::cut_to_fraction(&mesh, &name, fraction, CUT_TOLERANCE)
-                .map(|(c, s)| (c, Some(s)))
+                .map(|(c, s)| (Degraded::Cut(c), Some(s)))
+                .map_err(|e| format!("{}: cut: {e}", src.display()))?
         }
-        SourceChange::Degrade(d) => degrade::degrade(&mesh, d, &pair).map(|c| (c, None)),
+        SourceChange::Degrade(d) => degrade::degrade(&mesh, d, &pair)
+            .map(|c| (c, None))
+            .map_err(|e| format!("{}: {d}: {e}", src.display()))?,
+    };
+    let degrade_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t0 = std::time::Instant::now();
+    let ply = io::write_mesh(degraded.mesh(), Format::Ply);
+    let shape = preprocess_part(&ply, src, target_area, args, params, limits)?;
+    let preprocess_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let n = degraded.mesh().n_vertices();
+    if shape.upload_vertices != n {
+        return Err(format!(
+            "{}: the partial shape has {} uploaded vertices, the cut {n}",
+            src.display(),
+            shape.upload_vertices,
+        ));
     }
-    .map_err(|e| format!("{}: cut: {e}", src.display()))?;
-    let ply = io::write_mesh(&cut.mesh, Format::Ply);
-    let shape = match (&args.cache, args.partial_scale) {
+    let unit = total_area(&mesh.positions, &mesh.faces).sqrt();
+    let (near, snap, counterparts) = match &degraded {
+        Degraded::Cut(c) => (
+            partial::near_cut(c, args.near_cut * unit).map_err(|e| e.to_string())?,
+            None,
+            None,
+        ),
+        // a remesh has no cut; its vertices are new points, each some way from its original vertex
+        Degraded::Remeshed(r) => (
+            vec![false; n],
+            Some(r.snap_distances(&mesh).iter().map(|d| d / unit).collect()),
+            Some(
+                r.on_original
+                    .iter()
+                    .map(|l| (mesh.faces[l.triangle as usize], l.bary))
+                    .collect(),
+            ),
+        ),
+    };
+    Ok(PartialSource {
+        shape,
+        seed,
+        scored: degraded.scored_to_original(&mesh),
+        degraded,
+        n_original: mesh.n_vertices(),
+        near,
+        snap,
+        counterparts,
+        degrade_ms,
+        preprocess_ms,
+    })
+}
+
+/// The cut or degraded mesh `ply` of the source `src`, preprocessed at its own area or the
+/// target's (`--partial-scale`), through the shape cache where there is one.
+fn preprocess_part(
+    ply: &[u8],
+    src: &Path,
+    target_area: f64,
+    args: &EvalArgs,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+) -> Result<Shape, String> {
+    Ok(match (&args.cache, args.partial_scale) {
         (_, PartialScale::Target) => {
-            pipeline::preprocess_at_area(&ply, Some(Format::Ply), params, limits, Some(target_area))
+            pipeline::preprocess_at_area(ply, Some(Format::Ply), params, limits, Some(target_area))
                 .map_err(|e| format!("{} (partial): {e}", src.display()))?
                 .0
         }
@@ -241,36 +316,19 @@ fn partial_source(
             let p = d.join(format!(
                 "{}-{}.ply",
                 data::stem(src),
-                &content_hash(&ply)[..16]
+                &content_hash(ply)[..16]
             ));
             if !p.exists() {
-                heatcorr::fsutil::write_atomic(&p, &ply)
+                heatcorr::fsutil::write_atomic(&p, ply)
                     .map_err(|e| format!("{}: {e}", p.display()))?;
             }
             data::load_shape(&p, params, limits, Some(dir))?
         }
         (None, PartialScale::Unit) => {
-            pipeline::preprocess(&ply, Some(Format::Ply), params, limits)
+            pipeline::preprocess(ply, Some(Format::Ply), params, limits)
                 .map_err(|e| format!("{} (partial): {e}", src.display()))?
                 .0
         }
-    };
-    if shape.upload_vertices != cut.mesh.n_vertices() {
-        return Err(format!(
-            "{}: the partial shape has {} uploaded vertices, the cut {}",
-            src.display(),
-            shape.upload_vertices,
-            cut.mesh.n_vertices()
-        ));
-    }
-    let radius = args.near_cut * total_area(&mesh.positions, &mesh.faces).sqrt();
-    let near = partial::near_cut(&cut, radius).map_err(|e| e.to_string())?;
-    Ok(PartialSource {
-        shape,
-        seed,
-        cut,
-        n_original: mesh.n_vertices(),
-        near,
     })
 }
 
@@ -374,6 +432,9 @@ struct Pair {
     gt_p: Vec<u32>,
     sym_p: Option<Vec<u32>>,
     solver: GeodesicSolver,
+    /// Remeshes with `--gt identity`: the mean error (x100) of the ground truth's own map
+    /// ([`truth_map_error`]).
+    truth_map_x100: Option<f64>,
 }
 
 fn load_pair(
@@ -406,7 +467,7 @@ fn load_pair(
     let (mut xs, mut gt, mut sym) = ground_truth(args.gt, src, tgt, n_src, t.upload_vertices)?;
     if let Some(p) = &part {
         // original source vertices -> partial vertices; cut-away ones are dropped
-        let (px, pg, kept) = partial::compose_truth(&p.cut.to_original, p.n_original, &xs, &gt);
+        let (px, pg, kept) = partial::compose_truth(&p.scored, p.n_original, &xs, &gt);
         sym = sym.map(|v| kept.iter().map(|&j| v[j]).collect());
         xs = px;
         gt = pg;
@@ -424,8 +485,12 @@ fn load_pair(
     let solver =
         GeodesicSolver::new(&t.mesh.positions, &t.mesh.faces, 1.0).map_err(|e| e.to_string())?;
     let to_proc = |v: u32| t.upload_lift[v as usize].nearest;
-    let gt_p = gt.iter().map(|&v| to_proc(v)).collect();
+    let gt_p: Vec<u32> = gt.iter().map(|&v| to_proc(v)).collect();
     let sym_p = sym.map(|s| s.iter().map(|&v| to_proc(v)).collect());
+    let truth_map_x100 = match (&part, args.gt) {
+        (Some(p), GroundTruth::Identity) => truth_map_error(p, &xs, &t, &solver, &gt_p)?,
+        _ => None,
+    };
     Ok(Pair {
         s,
         t,
@@ -434,7 +499,39 @@ fn load_pair(
         gt_p,
         sym_p,
         solver,
+        truth_map_x100,
     })
+}
+
+/// A remesh's snap seen on the target, with ground truth vertex i -> vertex i: the mean error (x100)
+/// of the map that sends each scored vertex `xs` to the target vertex nearest its true counterpart
+/// (its closest point on the original, at the same weights in the target's same three vertices),
+/// against the ground truth it is scored by (its original vertex's). None for a cut.
+fn truth_map_error(
+    p: &PartialSource,
+    xs: &[u32],
+    t: &Shape,
+    solver: &GeodesicSolver,
+    gt_p: &[u32],
+) -> Result<Option<f64>, String> {
+    let Some(counterparts) = &p.counterparts else {
+        return Ok(None);
+    };
+    let to_proc = |v: u32| t.upload_lift[v as usize].nearest;
+    let mapped: Vec<u32> = xs
+        .iter()
+        .map(|&x| {
+            let (corners, bary) = counterparts[x as usize];
+            let c = corners.map(|v| t.mesh.positions[to_proc(v) as usize]);
+            let q: [f64; 3] =
+                std::array::from_fn(|k| bary[0] * c[0][k] + bary[1] * c[1][k] + bary[2] * c[2][k]);
+            let d = |i: usize| heatcorr::geometry::norm(heatcorr::geometry::sub(c[i], q));
+            let nearest = (0..3).min_by(|&i, &j| d(i).total_cmp(&d(j))).unwrap();
+            to_proc(corners[nearest])
+        })
+        .collect();
+    let errors = eval::geodesic_errors(solver, &mapped, gt_p, 1.0).map_err(|e| e.to_string())?;
+    Ok(mean(&errors).map(|e| 100.0 * e))
 }
 
 /// A method's answer on one pair.
@@ -569,7 +666,7 @@ fn score_pair(
         row["selection"] = json!(sel);
     }
     if let Some(p) = &pair.part {
-        row["partial"] = score_near_cut(variant, p, &pair.xs, &a.confidence, &errors);
+        row["partial"] = score_near_cut(variant, pair, p, &a.confidence, &errors);
     }
     variant.errors.extend(errors);
     variant.per_pair.push(row);
@@ -580,11 +677,12 @@ fn score_pair(
 /// `variant`'s sums; the pair's own split, as JSON.
 fn score_near_cut(
     variant: &mut Variant,
+    pair: &Pair,
     p: &PartialSource,
-    xs: &[u32],
     confidence: &[f32],
     errors: &[f64],
 ) -> serde_json::Value {
+    let xs = &pair.xs;
     let conf: Vec<f64> = confidence.iter().map(|&c| c as f64).collect();
     let (cn, cf) = partial::split_means(&conf, &p.near);
     for (&c, &near) in conf.iter().zip(&p.near) {
@@ -606,9 +704,17 @@ fn score_near_cut(
         }
     }
     json!({
-        "removed_area_fraction": p.cut.removed_area_fraction,
+        "removed_area_fraction": match &p.degraded {
+            Degraded::Cut(c) => Some(c.removed_area_fraction),
+            Degraded::Remeshed(_) => None,
+        },
         "seed_vertex": p.seed,
-        "source_vertices": p.cut.mesh.n_vertices(),
+        "source_vertices": p.degraded.mesh().n_vertices(),
+        "snap_distance_x100": snap_x100(p, xs),
+        "truth_map_error_x100": pair.truth_map_x100,
+        "laplacian": p.shape.laplacian,
+        "degrade_ms": p.degrade_ms,
+        "source_preprocess_ms": p.preprocess_ms,
         "evaluated": xs.len(),
         "mean_confidence_near_cut": cn,
         "mean_confidence_far": cf,
@@ -653,25 +759,79 @@ fn summary(v: &Variant, geodesic_method: &str, partial: bool) -> (CurveSeries, s
     (CurveSeries::from_report(name, &rep), row)
 }
 
+/// What the cut or degraded sources were, pair by pair, for the report's sections.
+#[derive(Default)]
+struct SourceStats {
+    /// Cuts (every vertex an original one): the fraction of the area removed, and of the vertices
+    /// not in the degraded mesh (removed by holes, welded by gluing).
+    removed_fractions: Vec<f64>,
+    vertex_losses: Vec<f64>,
+    /// Remeshes: the vertex count, and the mean snap distance (x100) of the scored vertices.
+    vertices: Vec<f64>,
+    snap_x100: Vec<f64>,
+    /// Remeshes with `--gt identity`: the ground truth's own map's mean error (x100).
+    truth_map_x100: Vec<f64>,
+    /// Sources preprocessed on the robust Laplacian.
+    robust: usize,
+    degrade_ms: Vec<f64>,
+    preprocess_ms: Vec<f64>,
+}
+
+impl SourceStats {
+    fn add(&mut self, p: &PartialSource, pair: &Pair) {
+        let n = p.degraded.mesh().n_vertices() as f64;
+        match &p.degraded {
+            Degraded::Cut(c) => {
+                self.removed_fractions.push(c.removed_area_fraction);
+                self.vertex_losses.push(1.0 - n / p.n_original as f64);
+            }
+            Degraded::Remeshed(_) => self.vertices.push(n),
+        }
+        self.snap_x100.extend(snap_x100(p, &pair.xs));
+        self.truth_map_x100.extend(pair.truth_map_x100);
+        self.robust += (p.shape.laplacian == heatcorr::spectral::LaplacianKind::Robust) as usize;
+        self.degrade_ms.push(p.degrade_ms);
+        self.preprocess_ms.push(p.preprocess_ms);
+    }
+}
+
+/// A remesh's mean snap distance over the scored vertices `xs`, x100 (None for a cut).
+fn snap_x100(p: &PartialSource, xs: &[u32]) -> Option<f64> {
+    let d = p.snap.as_ref()?;
+    let d: Vec<f64> = xs.iter().map(|&x| d[x as usize]).collect();
+    mean(&d).map(|m| 100.0 * m)
+}
+
 /// The report's `degradation` section (null without `--degrade`).
-/// `vertex_losses`: each source's fraction of vertices not in its degraded mesh (removed by holes,
-/// welded by gluing).
-fn degradation_settings(
-    args: &EvalArgs,
-    removed_fractions: &[f64],
-    vertex_losses: &[f64],
-) -> serde_json::Value {
+fn degradation_settings(args: &EvalArgs, stats: &SourceStats) -> serde_json::Value {
     let Some(d) = args.degrade else {
         return serde_json::Value::Null;
     };
-    json!({
+    let mut v = json!({
         "degradation": d.to_string(),
         "applied_to": "each source; errors on the clean target through the source's vertex map",
         "seeded_by": "the pair's name (eval::degrade)",
-        "mean_removed_area_fraction": mean(removed_fractions),
-        "mean_vertex_loss_fraction": mean(vertex_losses),
+        "mean_removed_area_fraction": mean(&stats.removed_fractions),
+        "mean_vertex_loss_fraction": mean(&stats.vertex_losses),
         "near_cut_radius_sqrt_area": args.near_cut,
-    })
+        "sources_on_robust_laplacian": stats.robust,
+        "mean_degrade_ms": mean(&stats.degrade_ms),
+        "mean_source_preprocess_ms": mean(&stats.preprocess_ms),
+    });
+    if !stats.vertices.is_empty() {
+        v["mean_source_vertices"] = json!(mean(&stats.vertices));
+        v["mean_snap_distance_x100"] = json!(mean(&stats.snap_x100));
+        v["mean_truth_map_error_x100"] = json!(mean(&stats.truth_map_x100));
+        v["snap"] = json!(
+            "remeshed vertices are new points: each scored one takes the ground truth of its \
+             original vertex, the corner of its closest point's triangle nearest it (of those \
+             sharing one, the closest stands for it); the snap distance (Euclidean, x100 \
+             sqrt(area)) bounds what that moves any map's error by on near-isometric pairs; the \
+             truth map (--gt identity) sends each to the target vertex nearest its true \
+             counterpart, and its error is what the snap charges a perfect map"
+        );
+    }
+    v
 }
 
 /// The report's `partial` section (null without `--partial`).
@@ -725,7 +885,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
     let limits = ReadOptions::default();
     let pairs = read_pairs(&args.pairs)?;
     let mut variants: Vec<Variant> = args.methods.iter().map(|&m| Variant::new(m)).collect();
-    let (mut removed_fractions, mut vertex_losses) = (Vec::new(), Vec::new());
+    let mut stats = SourceStats::default();
     let mut geodesic_method = String::new();
     // a bar on a terminal, a line a pair otherwise
     let bar = super::progress::bar(pairs.len() as u64);
@@ -739,8 +899,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
         let pair = load_pair(src, tgt, &args, &params, &limits)?;
         geodesic_method = heatcorr::geodesic::SourceDistances::method(&pair.solver);
         if let Some(p) = &pair.part {
-            removed_fractions.push(p.cut.removed_area_fraction);
-            vertex_losses.push(1.0 - p.cut.mesh.n_vertices() as f64 / p.n_original as f64);
+            stats.add(p, &pair);
         }
         for variant in variants.iter_mut() {
             score_pair(variant, &model, &args, (src, tgt), &pair, &geodesic_method)?;
@@ -784,8 +943,8 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "precision": model.precision.name(),
             "threads": rayon::current_num_threads(),
             "select_margin": args.select_margin.unwrap_or(heatcorr::correspond::SELECT_MARGIN),
-            "partial": partial_settings(&args, &removed_fractions),
-            "degradation": degradation_settings(&args, &removed_fractions, &vertex_losses),
+            "partial": partial_settings(&args, &stats.removed_fractions),
+            "degradation": degradation_settings(&args, &stats),
             "results": out,
         }))
         .unwrap()

@@ -6,8 +6,8 @@
 //! - The symmetric-flip rate (`flip_stats`), see its docs for the definition.
 //! - `EvalReport`: the figures in one serialisable value; `plot`: the curves as SVG.
 //! - `baseline`: the descriptor-only ZoomOut baseline; `partial`: ground truth and statistics for
-//!   partial sources (`mesh::cut`); `degrade`: what scanners do to a clean mesh (noise, holes, pose),
-//!   with the ground truth carried through.
+//!   partial sources (`mesh::cut`); `degrade`: what scanners and remeshers do to a clean mesh
+//!   (noise, holes, pose, topological noise, remeshing), with the ground truth carried through.
 
 pub mod baseline;
 pub mod degrade;

@@ -406,27 +406,9 @@ fn make_caps(m: &mut TriMesh, count: usize, angle_deg: f64, rng: &mut impl rand:
             m.positions[t[(c + 1) % 3] as usize],
             m.positions[t[(c + 2) % 3] as usize],
         );
-        let p = m.positions[v];
-        let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
-        let s = dot3([p[0] - a[0], p[1] - a[1], p[2] - a[2]], ab) / dot3(ab, ab);
-        if !(0.05..=0.95).contains(&s) {
+        let Some(q) = cap_position(m.positions[v], a, b, angle_deg) else {
             continue;
-        }
-        let foot = [a[0] + s * ab[0], a[1] + s * ab[1], a[2] + s * ab[2]];
-        let la = s * dot3(ab, ab).sqrt();
-        let lb = (1.0 - s) * dot3(ab, ab).sqrt();
-        // the height at which atan(la/h) + atan(lb/h) is the angle asked for, by bisection
-        let (mut lo, mut hi) = (0.0f64, dist(p, foot));
-        for _ in 0..100 {
-            let h = 0.5 * (lo + hi);
-            if ((la / h).atan() + (lb / h).atan()).to_degrees() > angle_deg {
-                lo = h;
-            } else {
-                hi = h;
-            }
-        }
-        let r = hi / dist(p, foot);
-        let q = [0, 1, 2].map(|k| foot[k] + r * (p[k] - foot[k]));
+        };
         let old = m.positions[v];
         let before: Vec<[f64; 3]> = vf[v]
             .iter()
@@ -450,8 +432,39 @@ fn make_caps(m: &mut TriMesh, count: usize, angle_deg: f64, rng: &mut impl rand:
     }
 }
 
+/// Where the corner `p` of the triangle (p, a, b) goes to be `angle_deg` wide: towards the foot of
+/// its height on the edge ab, in the triangle's plane; None when the foot lies outside the middle
+/// 90 % of the edge.
+pub(crate) fn cap_position(
+    p: [f64; 3],
+    a: [f64; 3],
+    b: [f64; 3],
+    angle_deg: f64,
+) -> Option<[f64; 3]> {
+    let ab = [b[0] - a[0], b[1] - a[1], b[2] - a[2]];
+    let s = dot3([p[0] - a[0], p[1] - a[1], p[2] - a[2]], ab) / dot3(ab, ab);
+    if !(0.05..=0.95).contains(&s) {
+        return None;
+    }
+    let foot = [a[0] + s * ab[0], a[1] + s * ab[1], a[2] + s * ab[2]];
+    let la = s * dot3(ab, ab).sqrt();
+    let lb = (1.0 - s) * dot3(ab, ab).sqrt();
+    // the height at which atan(la/h) + atan(lb/h) is the angle asked for, by bisection
+    let (mut lo, mut hi) = (0.0f64, dist(p, foot));
+    for _ in 0..100 {
+        let h = 0.5 * (lo + hi);
+        if ((la / h).atan() + (lb / h).atan()).to_degrees() > angle_deg {
+            lo = h;
+        } else {
+            hi = h;
+        }
+    }
+    let r = hi / dist(p, foot);
+    Some([0, 1, 2].map(|k| foot[k] + r * (p[k] - foot[k])))
+}
+
 /// Cheap edge -> incident faces map, keys with the lower index first.
-fn edge_faces(faces: &[[u32; 3]]) -> HashMap<(u32, u32), Vec<usize>> {
+pub(crate) fn edge_faces(faces: &[[u32; 3]]) -> HashMap<(u32, u32), Vec<usize>> {
     let mut m: HashMap<(u32, u32), Vec<usize>> = HashMap::with_capacity(faces.len() * 3 / 2);
     for (f, t) in faces.iter().enumerate() {
         for c in 0..3 {
@@ -471,7 +484,7 @@ fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 /// The smallest cosine of the corners of face t (its widest corner's).
-fn min_corner_cos(pos: &[[f64; 3]], t: [u32; 3]) -> f64 {
+pub(crate) fn min_corner_cos(pos: &[[f64; 3]], t: [u32; 3]) -> f64 {
     (0..3)
         .map(|c| {
             let [a, b, d] = [t[c], t[(c + 1) % 3], t[(c + 2) % 3]].map(|i| pos[i as usize]);
@@ -485,7 +498,7 @@ fn min_corner_cos(pos: &[[f64; 3]], t: [u32; 3]) -> f64 {
 }
 
 /// (b - a) x (c - a) of the face (a, b, c): the normal times twice the area.
-fn face_normal(pos: &[[f64; 3]], t: [u32; 3]) -> [f64; 3] {
+pub(crate) fn face_normal(pos: &[[f64; 3]], t: [u32; 3]) -> [f64; 3] {
     let [a, b, c] = t.map(|i| pos[i as usize]);
     let (u, v) = (
         [b[0] - a[0], b[1] - a[1], b[2] - a[2]],

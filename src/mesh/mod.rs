@@ -1,10 +1,11 @@
 //! Triangle meshes: the plain type, reading and writing (`io`), repair and normalisation (`repair`),
-//! and quadric simplification with a lift map (`simplify`).
+//! quadric simplification with a lift map (`simplify`), and remeshing onto a surface (`remesh`).
 
 pub mod cut;
 pub mod generate;
 pub mod glue;
 pub mod io;
+pub mod remesh;
 pub mod repair;
 pub mod simplify;
 

@@ -152,46 +152,84 @@ pub fn identity(mesh: &TriMesh) -> Simplified {
 /// Place every point on the surface of `target`: the closest point among the faces incident to its
 /// few nearest target vertices (exact for points on or near a surface that `target` approximates).
 pub fn lift_to_surface(points: &[[f64; 3]], target: &TriMesh) -> Vec<Lift> {
-    const CANDIDATE_VERTICES: usize = 6;
-    let tree: ImmutableKdTree<f64, 3> =
-        ImmutableKdTree::new_from_slice(&target.positions).expect("k-d tree over finite positions");
-    let mut incident: Vec<Vec<u32>> = vec![Vec::new(); target.positions.len()];
-    for (f, face) in target.faces.iter().enumerate() {
-        for &v in face {
-            incident[v as usize].push(f as u32);
+    let projector = Projector::new(target);
+    points.par_iter().map(|p| projector.lift(*p)).collect()
+}
+
+/// Closest points on one mesh's surface, for many queries: a k-d tree over its vertices and the
+/// faces around each ([`lift_to_surface`]'s search, one point at a time).
+pub struct Projector<'a> {
+    mesh: &'a TriMesh,
+    tree: ImmutableKdTree<f64, 3>,
+    incident: Vec<Vec<u32>>,
+}
+
+impl<'a> Projector<'a> {
+    /// The search structure over `mesh` (finite positions, at least one face).
+    pub fn new(mesh: &'a TriMesh) -> Projector<'a> {
+        let tree: ImmutableKdTree<f64, 3> = ImmutableKdTree::new_from_slice(&mesh.positions)
+            .expect("k-d tree over finite positions");
+        let mut incident: Vec<Vec<u32>> = vec![Vec::new(); mesh.positions.len()];
+        for (f, face) in mesh.faces.iter().enumerate() {
+            for &v in face {
+                incident[v as usize].push(f as u32);
+            }
+        }
+        Projector {
+            mesh,
+            tree,
+            incident,
         }
     }
-    let k = NonZero::new(CANDIDATE_VERTICES.min(target.positions.len()).max(1)).unwrap();
-    points
-        .par_iter()
-        .map(|p| {
-            let near = tree
-                .query(p)
-                .nearest_n::<SquaredEuclidean<f64>>(k)
-                .execute();
-            let nearest = near[0].item as u32;
-            let mut best = (f64::INFINITY, 0u32, [1.0, 0.0, 0.0]);
-            for cand in &near {
-                for &f in &incident[cand.item as usize] {
-                    let [a, b, c] = target.faces[f as usize];
-                    let (d2, bary) = closest_point_on_triangle(
-                        *p,
-                        target.positions[a as usize],
-                        target.positions[b as usize],
-                        target.positions[c as usize],
-                    );
-                    if d2 < best.0 {
-                        best = (d2, f, bary);
-                    }
+
+    /// The closest point to `p` among the faces incident to its few nearest vertices, and the
+    /// nearest vertex.
+    pub fn lift(&self, p: [f64; 3]) -> Lift {
+        const CANDIDATE_VERTICES: usize = 6;
+        let target = self.mesh;
+        let k = NonZero::new(CANDIDATE_VERTICES.min(target.positions.len()).max(1)).unwrap();
+        let near = self
+            .tree
+            .query(&p)
+            .nearest_n::<SquaredEuclidean<f64>>(k)
+            .execute();
+        let nearest = near[0].item;
+        let mut best = (f64::INFINITY, 0u32, [1.0, 0.0, 0.0]);
+        for cand in &near {
+            for &f in &self.incident[cand.item as usize] {
+                let [a, b, c] = target.faces[f as usize];
+                let (d2, bary) = closest_point_on_triangle(
+                    p,
+                    target.positions[a as usize],
+                    target.positions[b as usize],
+                    target.positions[c as usize],
+                );
+                if d2 < best.0 {
+                    best = (d2, f, bary);
                 }
             }
-            Lift {
-                triangle: best.1,
-                bary: best.2,
-                nearest,
-            }
+        }
+        Lift {
+            triangle: best.1,
+            bary: best.2,
+            nearest,
+        }
+    }
+
+    /// The mesh searched.
+    pub fn mesh(&self) -> &'a TriMesh {
+        self.mesh
+    }
+
+    /// The point a lift stands for.
+    pub fn point(&self, l: &Lift) -> [f64; 3] {
+        let f = self.mesh.faces[l.triangle as usize];
+        std::array::from_fn(|k| {
+            (0..3)
+                .map(|c| l.bary[c] * self.mesh.positions[f[c] as usize][k])
+                .sum()
         })
-        .collect()
+    }
 }
 
 /// Closest point to `p` on triangle (a, b, c): squared distance and barycentric weights

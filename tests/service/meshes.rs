@@ -512,7 +512,8 @@ fn mesh_records_report_boundary_loops_and_genus() {
         "topology",
     )
     .unwrap()
-    .mesh;
+    .mesh()
+    .clone();
     let torus = heatcorr::mesh::generate::torus(1.0, 0.35, 32, 16);
     let warnings = |m: &heatcorr::mesh::TriMesh| {
         let id = upload_new(&c, &srv, off_text(m));
