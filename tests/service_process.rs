@@ -35,10 +35,8 @@ fn killed_during_training_resumes_from_checkpoint_and_succeeds() {
         .build()
         .unwrap();
 
-    #[allow(
-        clippy::zombie_processes,
-        reason = "killed and waited for below on every path that does not fail the test"
-    )]
+    // killed and waited for below on every path that does not fail the test
+    #[allow(clippy::zombie_processes, reason = "killed and waited for below")]
     let mut server = spawn(port, &data, &models);
     wait_healthy(&c, &base);
     let src = lumpy(3, 0.0);
