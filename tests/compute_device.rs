@@ -1,7 +1,7 @@
 //! `heatcorr train --device`: the CPU path trains and records its device; a build without a GPU
 //! backend answers `--device wgpu` / `--device cuda[:N]` with a plain error and a failure status, before
 //! any preprocessing and without a panic; `match` with the model it writes tells shape files from
-//! meshes by content.
+//! meshes by content; `--augment` adds a seeded, degraded copy of each training mesh.
 
 use heatcorr::mesh::generate;
 use heatcorr::mesh::io::{self, Format};
@@ -114,6 +114,58 @@ fn train_on_the_cpu_device_writes_a_model_and_records_the_device() {
         serde_json::json!([])
     );
     std::fs::remove_dir_all(out.parent().unwrap()).ok();
+}
+
+/// `--augment noise:0.5,holes:10`: each of the two meshes joins the training set once more per
+/// degradation (six shapes), the record lists the augmentations, and the copies are drawn from the
+/// files' names: a second run finds every degraded copy in the cache under the same content.
+#[test]
+fn train_with_augmentations_adds_a_seeded_degraded_copy_of_each_mesh() {
+    let cache = tmpdir("augment-cache");
+    let cache_arg = cache.to_str().unwrap();
+    let args = ["--augment", "noise:0.5,holes:10", "--cache", cache_arg];
+    let cached = || std::fs::read_dir(&cache).unwrap().count();
+    let (o, out) = train_with("augment", &args);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("(noise:0.5)") && err.contains("(holes:10)"),
+        "{err}"
+    );
+    let record: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("training.json")).unwrap()).unwrap();
+    assert_eq!(record["summary"]["training_shapes"], 6);
+    assert_eq!(
+        record["summary"]["augmentations"],
+        serde_json::json!(["noise:0.5", "holes:10"])
+    );
+    assert_eq!(cached(), 6, "two meshes and four degraded copies");
+    let (again, _) = train_with("augment", &args);
+    assert!(again.status.success());
+    assert_eq!(cached(), 6, "the same copies, so the same cache entries");
+    std::fs::remove_dir_all(out.parent().unwrap()).ok();
+    std::fs::remove_dir_all(&cache).ok();
+}
+
+/// `--augment` with a loss that needs each shape's own ground truth or pool is a one-line error
+/// before any preprocessing; an unknown degradation is refused by the argument parser.
+#[test]
+fn augmentations_take_the_heat_loss_only_and_known_kinds() {
+    let (o, out) = train_with(
+        "augment-geodesic",
+        &["--augment", "noise:0.5", "--loss", "geodesic"],
+    );
+    assert_eq!(o.status.code(), Some(1));
+    assert_no_panic(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--augment takes the heat loss only"), "{err}");
+    assert!(!out.exists());
+    let (o, _) = train_with("augment-kind", &["--augment", "sideways"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown degradation"));
+    for d in ["augment-geodesic", "augment-kind"] {
+        std::fs::remove_dir_all(tmpdir(d)).ok();
+    }
 }
 
 /// A GPU device this build lacks: exit status 1 with the rebuild hint, nothing written.

@@ -1,5 +1,6 @@
 //! Loading meshes or preprocessed shape files for the commands, with an on-disk shape cache.
 
+use heatcorr::eval::degrade::{self, Degradation};
 use heatcorr::mesh::io::{self, ReadOptions};
 use heatcorr::pipeline::{self, content_hash};
 use heatcorr::shape::{PreprocessParams, Shape};
@@ -54,9 +55,46 @@ pub fn load_shape(
         return Shape::read_file(path).map_err(|e| format!("{}: {e}", path.display()));
     }
     let bytes = std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let format = io::format_from_extension(path);
+    preprocess_cached(&bytes, format, params, limits, cache)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// A training augmentation: the mesh of `path` degraded by `d` (`eval::degrade`, drawn from the
+/// stream of the file's name, so a run is reproducible), preprocessed and cached as [`load_shape`]
+/// does, under the degraded mesh's content. Mesh files only.
+pub fn load_degraded(
+    path: &Path,
+    d: Degradation,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+    cache: Option<&Path>,
+) -> Result<Shape, String> {
+    let at = |e: String| format!("{} ({d}): {e}", path.display());
+    if is_shape_file(path) {
+        return Err(at(
+            "--augment needs mesh files, not preprocessed shapes".into()
+        ));
+    }
+    let bytes = std::fs::read(path).map_err(|e| at(format!("cannot read: {e}")))?;
+    let mesh = io::read_mesh(&bytes, io::format_from_extension(path), limits)
+        .map_err(|e| at(e.to_string()))?;
+    let degraded = degrade::degrade(&mesh, d, &stem(path)).map_err(|e| at(e.to_string()))?;
+    let off = io::write_mesh(degraded.mesh(), io::Format::Off);
+    preprocess_cached(&off, Some(io::Format::Off), params, limits, cache).map_err(at)
+}
+
+/// Preprocess mesh `bytes`, through `cache` (by content hash and parameters) when given.
+fn preprocess_cached(
+    bytes: &[u8],
+    format: Option<io::Format>,
+    params: &PreprocessParams,
+    limits: &ReadOptions,
+    cache: Option<&Path>,
+) -> Result<Shape, String> {
     let key = format!(
         "{}-{}",
-        content_hash(&bytes),
+        content_hash(bytes),
         &content_hash(serde_json::to_string(params).unwrap().as_bytes())[..16]
     );
     let cached = cache.map(|d| d.join(format!("{key}.{SHAPE_EXT}")));
@@ -65,8 +103,8 @@ pub fn load_shape(
             return Ok(s);
         }
     }
-    let (shape, _) = pipeline::preprocess(&bytes, io::format_from_extension(path), params, limits)
-        .map_err(|e| format!("{}: {e}", path.display()))?;
+    let (shape, _) =
+        pipeline::preprocess(bytes, format, params, limits).map_err(|e| e.to_string())?;
     if let Some(c) = &cached {
         if let Some(d) = c.parent() {
             std::fs::create_dir_all(d).map_err(|e| format!("cache {}: {e}", d.display()))?;

@@ -4,6 +4,7 @@ use super::data;
 use super::preprocess::ParamArgs;
 use clap::{Args, ValueEnum};
 use heatcorr::descriptors::diffusion::DescriptorDiffusion;
+use heatcorr::eval::degrade::Degradation;
 use heatcorr::fmnet::backend::ComputeDevice;
 use heatcorr::fmnet::data::TrainingShape;
 use heatcorr::fmnet::model_file::{load_model, save_model};
@@ -91,6 +92,12 @@ pub struct TrainArgs {
     /// i mod the list's length).
     #[arg(long, value_delimiter = ',', default_value = "0.6,0.7,0.8")]
     pub twin_fractions: Vec<f64>,
+    /// Augmentations: for each KIND[:LEVEL] (as `eval --degrade`: noise:P, holes:P, topology:P,
+    /// pose, resolution:N, uneven:N, caps:P), a degraded copy of every training mesh joins the
+    /// training set, drawn from the stream of the file's name. Heat loss only (a copy has vertices of
+    /// its own, so it has no ground truth or geodesic pool of its original's); mesh files only.
+    #[arg(long, value_delimiter = ',')]
+    pub augment: Vec<Degradation>,
     /// Eigenpairs used by the functional map (at most the preprocessing k).
     #[arg(long, default_value_t = 120)]
     pub fmap_k: usize,
@@ -161,6 +168,13 @@ fn check_args(args: &TrainArgs, loss: TrainLoss) -> Result<(), String> {
     {
         return Err("--twin-fractions must be fractions in (0, 1]".into());
     }
+    if !args.augment.is_empty() && loss != TrainLoss::Heat {
+        return Err(
+            "--augment takes the heat loss only: a degraded copy has vertices of its own, \
+                    with no ground truth or geodesic pool of its original's"
+                .into(),
+        );
+    }
     Ok(())
 }
 
@@ -180,6 +194,7 @@ impl ShapeLoader<'_> {
         paths: &[PathBuf],
         pools: bool,
         twins: bool,
+        augment: &[Degradation],
     ) -> Result<Vec<TrainingShape>, String> {
         let args = self.args;
         let files = data::expand(paths)?;
@@ -194,19 +209,34 @@ impl ShapeLoader<'_> {
         } else {
             None
         };
-        let mut out = Vec::with_capacity(files.len());
+        // every file as it is, then every file degraded by each augmentation in turn
+        let entries: Vec<(&PathBuf, Option<Degradation>)> = std::iter::once(None)
+            .chain(augment.iter().copied().map(Some))
+            .flat_map(|d| files.iter().map(move |f| (f, d)))
+            .collect();
+        let mut out = Vec::with_capacity(entries.len());
         // a bar on a terminal, a line a shape otherwise
-        let bar = super::progress::bar(files.len() as u64);
-        for (i, f) in files.iter().enumerate() {
+        let bar = super::progress::bar(entries.len() as u64);
+        for (i, &(f, d)) in entries.iter().enumerate() {
+            let what = match d {
+                None => f.display().to_string(),
+                Some(d) => format!("{} ({d})", f.display()),
+            };
             if super::progress::on_terminal() {
-                bar.set_message(format!("preprocessing {}", f.display()));
+                bar.set_message(format!("preprocessing {what}"));
             } else {
-                eprintln!("preprocessing {}/{}: {}", i + 1, files.len(), f.display());
+                eprintln!("preprocessing {}/{}: {what}", i + 1, entries.len());
             }
-            let s = data::load_shape(f, &self.params, &self.limits, args.cache.as_deref())?;
-            let mut ts =
-                TrainingShape::with_input(&data::stem(f), &s, args.fmap_k, self.input_diffusion)
-                    .map_err(|e| format!("{}: {e}", f.display()))?;
+            let (cache, params, limits) = (args.cache.as_deref(), &self.params, &self.limits);
+            let (s, name) = match d {
+                None => (data::load_shape(f, params, limits, cache)?, data::stem(f)),
+                Some(d) => (
+                    data::load_degraded(f, d, params, limits, cache)?,
+                    format!("{}+{d}", data::stem(f)),
+                ),
+            };
+            let mut ts = TrainingShape::with_input(&name, &s, args.fmap_k, self.input_diffusion)
+                .map_err(|e| format!("{what}: {e}"))?;
             if pools {
                 let pool = self.geodesic_pool(f, &s, i, body_points.as_ref())?;
                 ts = ts.with_geodesics(pool).map_err(|e| e.to_string())?;
@@ -359,8 +389,13 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
     };
     // the arguments are good: an output directory that cannot be made fails before the preprocessing
     std::fs::create_dir_all(&args.out).map_err(|e| format!("{}: {e}", args.out.display()))?;
-    let shapes = loader.load(&args.data, loss == TrainLoss::Geodesic, args.twin > 0.0)?;
-    let val = loader.load(&args.validate, false, false)?;
+    let shapes = loader.load(
+        &args.data,
+        loss == TrainLoss::Geodesic,
+        args.twin > 0.0,
+        &args.augment,
+    )?;
+    let val = loader.load(&args.validate, false, false, &[])?;
     let cfg = train_config(
         &args,
         base.as_ref(),
@@ -424,6 +459,7 @@ pub fn run(args: TrainArgs) -> Result<(), String> {
         "final_loss": outcome.losses.last(),
         "validation": outcome.validation,
         "training_shapes": shapes.len(),
+        "augmentations": args.augment.iter().map(|d| d.to_string()).collect::<Vec<_>>(),
         "validation_shapes": val.len(),
         "threads": rayon::current_num_threads(),
         "device": args.device.to_string(),
