@@ -1282,8 +1282,9 @@ fn faust_remeshes_hit_their_counts_and_snap_less_as_they_refine() {
             assert!(ratio < 1.6, "{level}: {ratio}");
         }
         if level.starts_with("uneven") {
-            // along the body's axes the first and last tenths came 6.7-9.4 times apart (7.9 asked):
-            // thin limbs keep their vertices where the field asks for few
+            // along the body's axes the first and last tenths came 8.1 (up), 9.5 (front to back)
+            // and 4.9 (across, both ends hands) times apart, 7.9 asked: fingers keep more vertices
+            // than the field asks for where it asks for few
             assert!((5.0..16.0).contains(&ratio), "{level}: {ratio}");
         }
     }

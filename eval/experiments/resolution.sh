@@ -30,7 +30,7 @@ run() {
 import json, sys
 v = json.load(open(sys.argv[1]))
 d = v["degradation"]
-wall = [l.split(": ", 1)[1] for l in open(sys.argv[2]) if "Elapsed (wall clock)" in l][0]
+wall = [l.split(": ", 1)[1].strip() for l in open(sys.argv[2]) if "Elapsed (wall clock)" in l][0]
 pairs = v["results"][0]["pairs"]
 row = " / ".join(f'{r["method"]} {r["mean_error_x100"]:.2f}' for r in v["results"])
 print(f'{sys.argv[3]} ({pairs} pairs): {row}; source vertices {d["mean_source_vertices"]:.0f}, '
