@@ -189,10 +189,14 @@ fn train_shows_a_bar_that_fits_and_ends_on_a_clean_line() {
         return;
     };
     let lines = screen(&r.1);
+    // the summary is one JSON line, wrapped by the terminal's width: read from its first row on
+    let summary: String = lines
+        .iter()
+        .skip_while(|l| !l.starts_with('{'))
+        .map(String::as_str)
+        .collect();
     assert!(
-        lines
-            .iter()
-            .any(|l| l.starts_with('{') && l.contains("\"iterations\":40")),
+        summary.contains("\"iterations\":40,"),
         "the summary is missing: {lines:#?}"
     );
     assert!(
