@@ -15,6 +15,9 @@
 # order of merit stays the same; from then on, choices are made on these models' validation. The test
 # pairs are not run by this script.
 # Cost: each stage took 1596-3590 s of training on a 2-core machine (the default's records).
+# Outcome, stage 1 (2026-12-25 14:30 UTC; training 962 s): on the 90 pairs 5.95 alone / 1.96
+# zoomout / 2.003 zoomout-select against the held-in stage 1's 5.84 / 2.85 / 2.100. Stages 2-4: not
+# run yet (each from the stage before: held_out_7_stage1/ is committed for that).
 # Usage: eval/experiments/person_held_out.sh OUT_DIR train|validation STAGE   (STAGE 1-4; release
 #        build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
