@@ -17,7 +17,9 @@
 # Cost: each stage took 1596-3590 s of training on a 2-core machine (the default's records).
 # Outcome, stage 1 (2026-12-25 14:30 UTC; training 962 s): on the 90 pairs 5.95 alone / 1.96
 # zoomout / 2.003 zoomout-select against the held-in stage 1's 5.84 / 2.85 / 2.100. Stages 2-4: not
-# run yet (each from the stage before: held_out_7_stage1/ is committed for that).
+# run yet. Each starts from the stage before; the weights are not kept in the repository (its
+# card.json and training.json are), so stage 1 is trained again first: training is deterministic for
+# its seed, and its weights must come out with the card's weights_sha256 (00b1652b...).
 # Usage: eval/experiments/person_held_out.sh OUT_DIR train|validation STAGE   (STAGE 1-4; release
 #        build; CACHE=dir reuses preprocessed shapes and twins)
 set -euo pipefail
