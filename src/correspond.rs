@@ -71,6 +71,11 @@ pub const ORIENTATION_RINGS: usize = 3;
 /// the highest score wins.
 pub const SELECT_MARGIN: f64 = 0.0;
 
+/// How many vertices of each shape ZoomOut's rounds run on ([`matching::zoomout_sampled`]) unless
+/// [`CorrespondOptions::zoomout_samples`] says otherwise; shapes with no more vertices run on all
+/// of theirs (docs/RESULTS.md "ZoomOut on a sample").
+pub const ZOOMOUT_SAMPLES: usize = 3000;
+
 /// What [`Refine::ZoomoutSelect`] compared: the orientation score of each start's ZoomOut answer.
 #[derive(Clone, Debug, Serialize)]
 pub struct Selection {
@@ -93,6 +98,10 @@ pub struct CorrespondOptions {
     pub refine: Refine,
     /// ZoomOut's k range; `None`: from 20 to the shapes' k in steps of 5.
     pub zoomout: Option<ZoomOutParams>,
+    /// How many farthest-point samples of each shape ZoomOut's rounds run on (its last rounds and
+    /// the final map run on every vertex, [`matching::zoomout_sampled`]); 0: every round on every
+    /// vertex; `None`: [`ZOOMOUT_SAMPLES`].
+    pub zoomout_samples: Option<usize>,
     /// Weight of the orientation-aware term in the functional-map solve itself
     /// ([`crate::fmnet::fmap_layer::functional_map_oriented`]); 0: the network's plain least squares;
     /// `None`: the solve the model was trained with ([`FmNetModel::fmap_orientation`]).
@@ -707,15 +716,38 @@ fn correspond_from_features(
             k_end,
             step: 5,
         });
-        let zoomout = |init: ZoomOutInit<'_>| -> Result<_, CorrespondError> {
-            let r = matching::zoomout_slanted_cancellable(
+        let samples = opts.zoomout_samples.unwrap_or(ZOOMOUT_SAMPLES);
+        let sample = if samples == 0
+            || samples >= source.mesh.positions.len().max(target.mesh.positions.len())
+        {
+            None
+        } else {
+            Some(matching::ZoomOutSample::new(
                 (phi_x, phi_y),
                 &source.mass,
-                init,
-                &params,
-                slope,
-                &opts.cancel,
-            )?;
+                (&source.mesh.positions, &target.mesh.positions),
+                samples,
+            )?)
+        };
+        let zoomout = |init: ZoomOutInit<'_>| -> Result<_, CorrespondError> {
+            let r = match &sample {
+                Some(sample) => matching::zoomout_sampled(
+                    sample,
+                    (phi_x, phi_y),
+                    init,
+                    &params,
+                    slope,
+                    &opts.cancel,
+                )?,
+                None => matching::zoomout_slanted_cancellable(
+                    (phi_x, phi_y),
+                    &source.mass,
+                    init,
+                    &params,
+                    slope,
+                    &opts.cancel,
+                )?,
+            };
             // ZoomOut's map is the nearest-neighbour map of its final C: its confidence comes from
             // the residuals under that C, without a second nearest-neighbour search.
             let conf = matching::map_confidence(phi_x, phi_y, r.c_xy.as_ref(), &r.map_xy)?;

@@ -243,6 +243,68 @@ fn zoomout_recovers_a_correct_map_from_a_noisy_one() {
     .is_err());
 }
 
+/// ZoomOut on a sample of each shape (`zoomout_sampled`): from the same noisy start as above, on a
+/// quarter of a 2562-vertex sphere's vertices, it still recovers the permutation; with a sample of
+/// every vertex it is plain ZoomOut; a sample drawn for other bases is refused.
+#[test]
+fn sampled_zoomout_recovers_a_correct_map_from_a_noisy_one() {
+    let mut rng = ChaCha8Rng::seed_from_u64(12);
+    let x = generate::icosphere(4);
+    let n = x.positions.len();
+    let perm = random_perm(n, &mut rng);
+    let faces: Vec<usize> = (0..x.faces.len()).collect();
+    let y = generate::permuted(&x, &perm, &faces);
+    let mut inv = vec![0u32; n];
+    for (i, &p) in perm.iter().enumerate() {
+        inv[p as usize] = i as u32;
+    }
+    let kmax = 60;
+    let (phi_x, _, mass_x) = spectral_basis(&x, kmax);
+    let (phi_y, _, _) = spectral_basis(&y, kmax);
+    let noisy = two_ring_noise(&x, &perm, &mut rng);
+    let params = ZoomOutParams {
+        k_start: 10,
+        k_end: kmax,
+        step: 5,
+    };
+    let bases = (phi_x.as_ref(), phi_y.as_ref());
+    let positions = (x.positions.as_slice(), y.positions.as_slice());
+    let quarter = ZoomOutSample::new(bases, &mass_x, positions, n / 4).unwrap();
+    assert_eq!(quarter.sizes(), (n / 4, n / 4));
+    let never = heatcorr::cancel::Cancel::never();
+    let init = ZoomOutInit::PointMap(&noisy);
+    let r = zoomout_sampled(&quarter, bases, init, &params, 1.0, &never).unwrap();
+    let (e0, x0) = map_error(&x, &noisy, &inv);
+    let (e1, x1) = map_error(&x, &r.map_xy, &inv);
+    println!(
+        "sampled ZoomOut on {} of {n}: mean error {e0:.4} -> {e1:.4}, exact {x0:.3} -> {x1:.3}",
+        n / 4
+    );
+    assert!(x1 > 0.99, "exact fraction after sampled ZoomOut {x1}");
+    assert_eq!(r.ks, (10..=kmax).step_by(5).collect::<Vec<_>>());
+    let again = point_map_from_fmap(phi_x.as_ref(), phi_y.as_ref(), r.c_xy.as_ref()).unwrap();
+    assert_eq!(again, r.map_xy);
+    // every vertex as a sample: the same map as ZoomOut on the whole shapes
+    let all = ZoomOutSample::new(bases, &mass_x, positions, n).unwrap();
+    let full = zoomout(phi_x.as_ref(), phi_y.as_ref(), &mass_x, init, &params).unwrap();
+    let sampled_all = zoomout_sampled(&all, bases, init, &params, 1.0, &never).unwrap();
+    assert_eq!(sampled_all.map_xy, full.map_xy);
+    // drawn for other bases (a smaller target)
+    let small = generate::icosphere(3);
+    let (phi_s, _, _) = spectral_basis(&small, kmax);
+    let other = ZoomOutSample::new(
+        (phi_x.as_ref(), phi_s.as_ref()),
+        &mass_x,
+        (x.positions.as_slice(), small.positions.as_slice()),
+        100,
+    )
+    .unwrap();
+    assert!(matches!(
+        zoomout_sampled(&other, bases, init, &params, 1.0, &never),
+        Err(MatchingError::DimensionMismatch { .. })
+    ));
+}
+
 #[test]
 fn confidence_is_low_where_the_target_lacks_a_counterpart() {
     // Y = X with a cap of vertices removed from the embedding: source vertices of the cap have no match.

@@ -15,6 +15,8 @@ pub enum BenchCommand {
     /// Latency of POST /v1/correspondences between two cached meshes, over HTTP, for one client and
     /// for several concurrent clients (an in-process server on a loopback port, or `--url`).
     Correspond(CorrespondBench),
+    /// Time the shift-invert eigensolve alone on matrices from `preprocess --export-mm` (JSON).
+    Eigen(super::bench_eigen::EigenBench),
     /// Time a training step and the network's share of it (JSON).
     TrainStep(super::bench_train::TrainStepBench),
     /// Time the heat kernel matrix against the all-pairs geodesic matrix (heat method) per mesh size.
@@ -175,6 +177,7 @@ pub fn run(cmd: BenchCommand) -> Result<(), String> {
     let args = match cmd {
         BenchCommand::Preprocess(args) => args,
         BenchCommand::Correspond(args) => return correspond::run(&args),
+        BenchCommand::Eigen(args) => return super::bench_eigen::run(&args),
         BenchCommand::TrainStep(args) => return super::bench_train::run(args),
         BenchCommand::HeatVsGeodesic(args) => return super::bench_heat::run(args),
         BenchCommand::Load(args) => return super::bench_load::run(args),

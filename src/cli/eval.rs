@@ -98,6 +98,11 @@ pub struct EvalArgs {
     /// size, in (0, 1]. Default: with --partial-source the part's area over the whole's, else 1.
     #[arg(long)]
     pub zoomout_slope: Option<f64>,
+    /// ZoomOut's rounds (the network methods) on this many farthest-point samples of each shape,
+    /// its last three rounds and the final map on every vertex; 0: every round on every vertex.
+    /// Default: the service's.
+    #[arg(long)]
+    pub zoomout_samples: Option<usize>,
     /// `network-zoomout-select`: how much higher another start's orientation score must be than
     /// the network's to replace its answer (`match --select-margin`). Default: the service's.
     #[arg(long)]
@@ -562,6 +567,7 @@ fn answer(
                 fmap_orientation: args.fmap_orientation,
                 partial_source: args.partial_source,
                 zoomout_slope: args.zoomout_slope,
+                zoomout_samples: args.zoomout_samples,
                 select_margin: args.select_margin,
                 cancel: Default::default(),
             };
@@ -943,6 +949,7 @@ pub fn run(args: EvalArgs) -> Result<(), String> {
             "precision": model.precision.name(),
             "threads": rayon::current_num_threads(),
             "select_margin": args.select_margin.unwrap_or(heatcorr::correspond::SELECT_MARGIN),
+            "zoomout_samples": args.zoomout_samples.unwrap_or(heatcorr::correspond::ZOOMOUT_SAMPLES),
             "partial": partial_settings(&args, &stats.removed_fractions),
             "degradation": degradation_settings(&args, &stats),
             "results": out,

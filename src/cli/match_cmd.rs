@@ -360,6 +360,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         fmap_orientation: args.fmap_orientation,
         partial_source: args.partial_source,
         zoomout_slope: None,
+        zoomout_samples: None,
         select_margin: args.select_margin,
         cancel: Default::default(),
     };

@@ -1,6 +1,7 @@
 //! Subcommands of the `heatcorr` binary.
 
 pub mod bench;
+pub mod bench_eigen;
 pub mod bench_heat;
 pub mod bench_load;
 pub mod bench_train;

@@ -27,8 +27,8 @@ pub use point_map::{
     point_map_from_fmap, point_map_from_fmap_with_residuals, pullback_map_from_fmap,
 };
 pub use zoomout::{
-    slanted_k, zoomout, zoomout_slanted, zoomout_slanted_cancellable, ZoomOutInit, ZoomOutParams,
-    ZoomOutResult,
+    farthest_point_sample, slanted_k, zoomout, zoomout_sampled, zoomout_slanted,
+    zoomout_slanted_cancellable, ZoomOutInit, ZoomOutParams, ZoomOutResult, ZoomOutSample,
 };
 
 /// Everything that can be wrong with the inputs of the matching functions.

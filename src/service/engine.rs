@@ -246,6 +246,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
         fmap_orientation: opts.fmap_orientation,
         partial_source: opts.partial_source.is_some(),
         zoomout_slope: None,
+        zoomout_samples: None,
         select_margin: None,
         cancel: opts.cancel.clone(),
     }

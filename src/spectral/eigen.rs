@@ -3,11 +3,12 @@
 //!
 //! With A = W - sigma M (sigma < 0, so A is positive definite) and B = M^{1/2} A^{-1} M^{1/2}, the
 //! problem becomes the standard symmetric one B y = nu y with nu = 1 / (lambda - sigma) and
-//! phi = M^{-1/2} y. The largest nu are the smallest lambda, found here by a thick-restart Lanczos
-//! iteration (`thick_restart_lanczos`, mathematically equivalent to Krylov-Schur for symmetric
-//! problems). Each application of B is one pair of triangular solves with a simplicial sparse
-//! Cholesky factor of A. faer's own `partial_self_adjoint_eigen` was used first and replaced: its
-//! reorthogonalisation loop never terminated on a rigidly moved torus.
+//! phi = M^{-1/2} y. The largest nu are the smallest lambda, found here by a block thick-restart
+//! Lanczos iteration (`block_thick_restart_lanczos`, mathematically equivalent to block
+//! Krylov-Schur for symmetric problems), [`EigenOptions::block`] vectors a step. Each application of B
+//! is one pair of triangular solves with a simplicial sparse Cholesky factor of A. faer's own
+//! `partial_self_adjoint_eigen` was used first and replaced: its reorthogonalisation loop never
+//! terminated on a rigidly moved torus.
 //!
 //! Known traps of shift-invert Krylov solvers (ECOSYSTEM.md, measured on faer's) and how they are
 //! handled here:
@@ -26,15 +27,16 @@
 use super::SpectralError;
 use faer::dyn_stack::{MemBuffer, MemStack, StackReq};
 use faer::linalg::cholesky::llt::factor::LltRegularization;
+use faer::linalg::matmul::matmul;
 use faer::matrix_free::LinOp;
-use faer::reborrow::ReborrowMut;
+use faer::reborrow::{Reborrow, ReborrowMut};
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, LltRef, SymbolicCholesky,
     SymmetricOrdering,
 };
 use faer::sparse::linalg::SupernodalThreshold;
 use faer::sparse::{SparseColMat, Triplet};
-use faer::{Col, Conj, Mat, MatMut, MatRef, Par, Side};
+use faer::{Accum, Conj, Mat, MatMut, MatRef, Par, Side};
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 
@@ -59,6 +61,8 @@ pub struct EigenOptions {
     pub max_restarts: usize,
     /// Run the solves and products with rayon (`Par::rayon(0)`, all cores) instead of sequentially.
     pub parallel: bool,
+    /// Vectors per Lanczos step (`block_thick_restart_lanczos`), at least 1.
+    pub block: usize,
 }
 
 impl Default for EigenOptions {
@@ -71,6 +75,7 @@ impl Default for EigenOptions {
             tol: 1e-15,
             max_restarts: 60,
             parallel: false,
+            block: LANCZOS_BLOCK,
         }
     }
 }
@@ -266,6 +271,9 @@ impl LinOp<f64> for ShiftInvert<'_> {
 /// Below this many degrees of freedom (or when the Krylov subspace would not be smaller than the
 /// problem) the eigenproblem is solved densely.
 const DENSE_LIMIT: usize = 400;
+
+/// [`EigenOptions::block`]'s default (docs/RESULTS.md "The eigensolver in blocks").
+pub const LANCZOS_BLOCK: usize = 4;
 
 /// Largest accepted relative residual ([`residual_max`]) of a returned eigenbasis.
 pub const RESIDUAL_TOL: f64 = 1e-8;
@@ -523,10 +531,13 @@ fn shift_invert_attempt(
     };
     // deterministic start vector, projected off the null space
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x5eed_0000 + seed);
-    let mut v0 = Mat::<f64>::from_fn(n, 1, |_, _| rng.random::<f64>() - 0.5);
+    // whole blocks must fit after the nev kept Ritz vectors
+    let block = opts
+        .block
+        .clamp(1, (max_dim.saturating_sub(nev) / 2).max(1));
+    let mut v0 = Mat::<f64>::from_fn(n, block, |_, _| rng.random::<f64>() - 0.5);
     op.project(v0.as_mut());
-    let v0: Col<f64> = v0.col(0).to_owned();
-    let (ys, nus, got) = thick_restart_lanczos(&op, v0, attempt, opts.tol / sigma.abs(), par);
+    let (ys, nus, got) = block_thick_restart_lanczos(&op, v0, attempt, opts.tol / sigma.abs(), par);
     if got < opts.k.saturating_sub(n_comp) {
         return Err((
             format!("{got} of {nev} Ritz pairs converged (subspace {max_dim}, shift {sigma:e})"),
@@ -599,28 +610,83 @@ fn dense_eigenbasis(
     Ok(Eigenbasis { values, vectors })
 }
 
-/// w -= (v . w) v for a unit vector v; returns v . w (one modified Gram-Schmidt step).
-fn local_project(w: &mut Mat<f64>, v: faer::ColRef<'_, f64>) -> f64 {
-    let n = v.nrows();
-    let d: f64 = v.transpose() * w.col(0);
-    for i in 0..n {
-        w[(i, 0)] -= d * v[i];
+/// The columns of `w` (n x b) made orthonormal, each against `basis` (n x j, orthonormal) and the
+/// columns before it (modified Gram-Schmidt within the block, classical against `basis`, each
+/// twice), and the b x b upper-triangular R with w = Q R + (its part in `basis`). A column that
+/// vanishes (below 1e-12 of its norm before) is replaced by a random direction orthogonal to both,
+/// with a zero on R's diagonal: the Krylov space was invariant there.
+fn orthonormal_block(
+    op: &ShiftInvert<'_>,
+    mut w: MatMut<'_, f64>,
+    basis: MatRef<'_, f64>,
+    rng: &mut rand_chacha::ChaCha8Rng,
+) -> Mat<f64> {
+    let (n, b) = (w.nrows(), w.ncols());
+    let mut r = Mat::<f64>::zeros(b, b);
+    for c in 0..b {
+        let before = w.rb().col(c).norm_l2();
+        for _pass in 0..2 {
+            for p in 0..c {
+                let d: f64 = w.rb().col(p).transpose() * w.rb().col(c);
+                r[(p, c)] += d;
+                for i in 0..n {
+                    let q = w[(i, p)];
+                    w[(i, c)] -= d * q;
+                }
+            }
+        }
+        let mut nrm = w.rb().col(c).norm_l2();
+        if !(nrm > 1e-12 * before) || before == 0.0 {
+            nrm = 0.0;
+            for i in 0..n {
+                w[(i, c)] = rng.random::<f64>() - 0.5;
+            }
+            op.project(w.rb_mut().subcols_mut(c, 1));
+            for _pass in 0..2 {
+                let coeff: Mat<f64> = basis.transpose() * w.rb().subcols(c, 1);
+                let corr: Mat<f64> = basis * &coeff;
+                for i in 0..n {
+                    w[(i, c)] -= corr[(i, 0)];
+                }
+                for p in 0..c {
+                    let d: f64 = w.rb().col(p).transpose() * w.rb().col(c);
+                    for i in 0..n {
+                        let q = w[(i, p)];
+                        w[(i, c)] -= d * q;
+                    }
+                }
+            }
+            let fresh = w.rb().col(c).norm_l2();
+            for i in 0..n {
+                w[(i, c)] /= fresh;
+            }
+        } else {
+            for i in 0..n {
+                w[(i, c)] /= nrm;
+            }
+        }
+        r[(c, c)] = nrm;
     }
-    d
+    r
 }
 
-/// Thick-restart Lanczos (Wu and Simon 2000, "Thick-restart Lanczos method for large symmetric
-/// eigenvalue problems") for the `nev` largest eigenpairs of the symmetric operator `op`, with full
-/// reorthogonalisation (the three-term step, then classical Gram-Schmidt against all of V, repeated
-/// when it cancelled much, at most three passes), a subspace of
-/// `max_dim` vectors and restarts that keep the best (nev + max_dim)/2 Ritz vectors. It replaces
-/// faer's `partial_self_adjoint_eigen`, whose reorthogonalisation loop ("repeat until every
-/// correction is below max(j, 8) eps") never ended on some meshes (a rigidly moved torus).
-/// `nev`, `max_dim`, `max_restarts` and `seed` come from `attempt`.
+/// Block thick-restart Lanczos (Golub and Underwood 1977; thick restarts as in Wu and Simon 2000,
+/// "Thick-restart Lanczos method for large symmetric eigenvalue problems", and their block form in
+/// Zhou and Saad 2008, "Block Krylov-Schur method for large symmetric eigenvalue problems") for
+/// the `nev` largest eigenpairs of the symmetric operator `op`, starting from the b columns of
+/// `v0`. Each step applies `op` to a block of b vectors, removes the three-term couplings, then
+/// orthogonalises against all of V by classical Gram-Schmidt, repeated when it cancelled much (at
+/// most three passes). That reorthogonalisation is most of the solver's time on large meshes, and
+/// a block reads V once per b vectors; the triangular solves too read the Cholesky factor once per
+/// block. The projected matrix is the sum of every projection coefficient (T = V^T B V); a Ritz
+/// pair's residual is |R q|, with R the last block's coupling and q the Ritz vector's last b
+/// coordinates. Restarts keep the best (nev + max_dim)/2 Ritz vectors, and each sweep fills whole
+/// blocks after them up to at most max_dim vectors. `nev`, `max_dim`, `max_restarts` and `seed`
+/// come from `attempt`; max_dim >= nev + 2 b.
 /// Returns (Ritz vectors, Ritz values descending, number converged to `tol`, counted from the top).
-fn thick_restart_lanczos(
+fn block_thick_restart_lanczos(
     op: &ShiftInvert<'_>,
-    v0: Col<f64>,
+    mut v0: Mat<f64>,
     attempt: &Attempt,
     tol: f64,
     par: Par,
@@ -632,137 +698,123 @@ fn thick_restart_lanczos(
         seed,
         ..
     } = *attempt;
-    let n = op.nrows();
+    let (n, b) = (op.nrows(), v0.ncols());
+    // the caller keeps max_dim >= nev + 2 b, so whole blocks after the kept Ritz vectors fit
     let m = max_dim;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xb1ea_0000 + seed);
-    let mut mem = MemBuffer::new(op.apply_scratch(1, par));
-    let mut v = Mat::<f64>::zeros(n, m + 1);
+    let mut mem = MemBuffer::new(op.apply_scratch(b, par));
+    let mut v = Mat::<f64>::zeros(n, m + b);
     let mut t = Mat::<f64>::zeros(m, m);
-    let nrm = v0.norm_l2();
-    for i in 0..n {
-        v[(i, 0)] = v0[i] / nrm;
-    }
+    orthonormal_block(op, v0.as_mut(), Mat::<f64>::zeros(n, 0).as_ref(), &mut rng);
+    v.as_mut().subcols_mut(0, b).copy_from(&v0);
+    let mut w = Mat::<f64>::zeros(n, b);
     let mut start = 0usize;
-    let mut w = Mat::<f64>::zeros(n, 1);
-    let mut best: (Mat<f64>, Vec<f64>, usize) = (Mat::zeros(n, 0), Vec::new(), 0);
     let mut passes = 0usize;
+    let gs_par = faer::get_global_parallelism();
     for restart in 0..=max_restarts {
-        let mut beta_m = 0.0;
-        for j in start..m {
+        let mut r_last = Mat::<f64>::zeros(b, b);
+        // this sweep's subspace: whole blocks after the kept vectors, at most m
+        let end = start + (m - start) / b * b;
+        let mut j = start;
+        while j < end {
             op.apply(
                 w.as_mut(),
-                v.as_ref().subcols(j, 1),
+                v.as_ref().subcols(j, b),
                 par,
                 MemStack::new(&mut mem),
             );
-            let before = w.col(0).norm_l2();
-            let mut h = Col::<f64>::zeros(j + 1);
-            // The Lanczos three-term step first: B v_j lies (in exact arithmetic) in the span of
-            // v_{j-1}, v_j, v_{j+1}, so projecting out v_{j-1} and v_j (O(n)) does the large
-            // cancellation. Not at the first step after a thick restart, where v_j couples to every
-            // kept Ritz vector.
+            let mut h = Mat::<f64>::zeros(j + b, b);
+            // the three-term step on the block before and this one (not right after a restart,
+            // where the block couples to every kept Ritz vector)
             if !(restart > 0 && j == start) {
-                for i in j.saturating_sub(1)..=j {
-                    let d = local_project(&mut w, v.as_ref().col(i));
-                    h[i] += d;
-                }
+                let from = j.saturating_sub(b);
+                let near = v.as_ref().subcols(from, j + b - from);
+                let d: Mat<f64> = near.transpose() * &w;
+                matmul(w.as_mut(), Accum::Add, near, d.as_ref(), -1.0, gs_par);
+                h.as_mut().subrows_mut(from, j + b - from).copy_from(&d);
             }
-            // then full classical Gram-Schmidt against all of V, repeated when it cancelled much
-            // (Daniel, Gragg, Kaufman and Stewart 1976: another pass is needed only if the norm fell
-            // below 1/sqrt(2)). After the three-term step one pass usually suffices: each pass reads
-            // V twice, which is most of the solver's time on large meshes.
-            let mut norm_prev = w.col(0).norm_l2();
+            // full classical Gram-Schmidt against all of V, repeated when it cancelled much
+            let mut norm_prev = w.norm_l2();
             for _pass in 0..3 {
-                let vj = v.as_ref().subcols(0, j + 1);
-                let c: Col<f64> = vj.transpose() * w.col(0);
-                faer::linalg::matmul::matmul(
-                    w.as_mut(),
-                    faer::Accum::Add,
-                    vj,
-                    c.as_mat(),
-                    -1.0,
-                    faer::get_global_parallelism(),
-                );
+                let vj = v.as_ref().subcols(0, j + b);
+                // C = V^T W as (W^T V)^T: the product then reads V in place (V^T would be packed)
+                let mut ct = Mat::<f64>::zeros(b, j + b);
+                matmul(ct.as_mut(), Accum::Replace, w.transpose(), vj, 1.0, gs_par);
+                let c = ct.transpose().to_owned();
+                matmul(w.as_mut(), Accum::Add, vj, c.as_ref(), -1.0, gs_par);
                 h += &c;
                 passes += 1;
-                let norm_now = w.col(0).norm_l2();
+                let norm_now = w.norm_l2();
                 if norm_now > std::f64::consts::FRAC_1_SQRT_2 * norm_prev {
                     break;
                 }
                 norm_prev = norm_now;
             }
-            for i in 0..=j {
-                t[(i, j)] = h[i];
-                t[(j, i)] = h[i];
-            }
-            let mut beta = w.col(0).norm_l2();
-            if !(beta > 1e-12 * before) {
-                // invariant subspace found: continue with a random direction orthogonal to V
-                beta = 0.0;
-                for i in 0..n {
-                    w[(i, 0)] = rng.random::<f64>() - 0.5;
+            for c in 0..b {
+                for i in 0..j {
+                    t[(i, j + c)] = h[(i, c)];
+                    t[(j + c, i)] = h[(i, c)];
                 }
-                op.project(w.as_mut());
-                for _pass in 0..2 {
-                    let vj = v.as_ref().subcols(0, j + 1);
-                    let c: Col<f64> = vj.transpose() * w.col(0);
-                    let corr: Col<f64> = vj * &c;
-                    for i in 0..n {
-                        w[(i, 0)] -= corr[i];
-                    }
+                for a in 0..b {
+                    // the diagonal block, symmetrised
+                    t[(j + a, j + c)] = 0.5 * (h[(j + a, c)] + h[(j + c, a)]);
                 }
             }
-            let wn = w.col(0).norm_l2();
-            for i in 0..n {
-                v[(i, j + 1)] = w[(i, 0)] / wn;
+            let r = orthonormal_block(op, w.as_mut(), v.as_ref().subcols(0, j + b), &mut rng);
+            v.as_mut().subcols_mut(j + b, b).copy_from(&w);
+            if j + b == end {
+                r_last = r;
             }
-            if j + 1 == m {
-                beta_m = beta;
-            } else {
-                t[(j + 1, j)] = 0.0; // filled by the next step's projections
-            }
+            j += b;
         }
         // Rayleigh-Ritz on the projected matrix
-        let evd = match t.self_adjoint_eigen(Side::Lower) {
+        let evd = match t
+            .as_ref()
+            .submatrix(0, 0, end, end)
+            .self_adjoint_eigen(Side::Lower)
+        {
             Ok(e) => e,
-            Err(_) => return best,
+            Err(_) => return (Mat::zeros(n, 0), Vec::new(), 0),
         };
         let s = evd.S();
         let q = evd.U();
-        let mut order: Vec<usize> = (0..m).collect();
+        let mut order: Vec<usize> = (0..end).collect();
         order.sort_by(|&a, &b| s[b].total_cmp(&s[a]));
         let resid: Vec<f64> = order
             .iter()
-            .map(|&c| (beta_m * q[(m - 1, c)]).abs())
+            .map(|&c| {
+                let last = Mat::<f64>::from_fn(b, 1, |i, _| q[(end - b + i, c)]);
+                (&r_last * &last).norm_l2()
+            })
             .collect();
         let converged = resid.iter().take(nev).take_while(|&&r| r <= tol).count();
-        let keep = if converged >= nev || restart == max_restarts {
+        let done = converged >= nev || restart == max_restarts;
+        let keep = if done {
             nev
         } else {
-            ((nev + m) / 2).clamp(nev, m - 1)
+            ((nev + m) / 2).clamp(nev, m - b)
         };
-        let qk = Mat::<f64>::from_fn(m, keep, |i, c| q[(i, order[c])]);
-        let y: Mat<f64> = v.as_ref().subcols(0, m) * &qk;
+        let qk = Mat::<f64>::from_fn(end, keep, |i, c| q[(i, order[c])]);
+        let y: Mat<f64> = v.as_ref().subcols(0, end) * &qk;
         let theta: Vec<f64> = order[..keep].iter().map(|&c| s[c]).collect();
-        if converged >= nev || restart == max_restarts {
-            best = (y, theta, converged);
+        if done {
             if std::env::var_os("HEATCORR_EIGEN_TRACE").is_some() {
                 eprintln!(
-                    "thick-restart Lanczos: n = {n}, nev = {nev}, subspace {m}, restarts {restart}, \
-                     full Gram-Schmidt passes {passes}"
+                    "block thick-restart Lanczos: n = {n}, nev = {nev}, block {b}, subspace {m}, \
+                     restarts {restart}, full Gram-Schmidt passes {passes}"
                 );
             }
-            break;
+            return (y, theta, converged);
         }
-        // thick restart: V = [Y, v_m], T = diag(theta); couplings come from the next projections
-        let vm: Col<f64> = v.col(m).to_owned();
+        // thick restart: V = [Y, V_m], T = diag(theta); couplings come from the next projections
+        let vm: Mat<f64> = v.as_ref().subcols(end, b).to_owned();
         v.as_mut().subcols_mut(0, keep).copy_from(&y);
-        v.col_mut(keep).copy_from(&vm);
+        v.as_mut().subcols_mut(keep, b).copy_from(&vm);
         t.fill(0.0);
         for (c, &th) in theta.iter().enumerate() {
             t[(c, c)] = th;
         }
         start = keep;
     }
-    best
+    (Mat::zeros(n, 0), Vec::new(), 0)
 }
