@@ -126,6 +126,9 @@ pub struct CorrespondOptions {
     /// Stops the computation between its steps once set ([`CorrespondError::Cancelled`]); the
     /// default is never set.
     pub cancel: crate::cancel::Cancel,
+    /// The functional map, solved before for the same model, features and options
+    /// ([`solve_functional_map`]; the service's cache); `None`: solved here.
+    pub solved: Option<std::sync::Arc<SolvedFmap>>,
 }
 
 /// The maps' slope for a partial source ([`CorrespondOptions::zoomout_slope`]): its area over the
@@ -484,6 +487,35 @@ fn check_features(
     Ok(())
 }
 
+/// A functional map C_XY solved from two shapes' features ([`solve_functional_map`]), with the
+/// orientation weight it was solved with and the solve's iterations.
+#[derive(Clone, Debug)]
+pub struct SolvedFmap {
+    pub c_xy: Mat<f64>,
+    pub fmap_orientation: f64,
+    pub iterations: usize,
+}
+
+/// The functional map of [`correspond_with_features`], alone. It depends only on the model, the two
+/// shapes' features and `opts`'s `fmap_orientation` and `partial_source`, so a caller may keep it
+/// (the service caches it per pair and model) and give it back in [`CorrespondOptions::solved`].
+pub fn solve_functional_map(
+    model: &FmNetModel,
+    source: (&Shape, &SpectralFeatures),
+    target: (&Shape, &SpectralFeatures),
+    opts: &CorrespondOptions,
+) -> Result<SolvedFmap, CorrespondError> {
+    check_compatible(model, "source", source.0)?;
+    check_compatible(model, "target", target.0)?;
+    check_features(model, source.1, target.1)?;
+    let (c_xy, fmap_orientation, iterations) = solve_fmap(model, source, target, opts)?;
+    Ok(SolvedFmap {
+        c_xy,
+        fmap_orientation,
+        iterations,
+    })
+}
+
 /// The functional map C_XY from the two shapes' spectral features (METHOD.md 5): the network's
 /// least squares (with the model's Laplacian regulariser), or the orientation-aware solve; solved
 /// as C_YX and transposed for a partial source. With the orientation weight used and the solve's
@@ -674,12 +706,29 @@ fn correspond_from_features(
     check_compatible(model, "target", target)?;
     check_features(model, source_features, target_features)?;
     let t = Instant::now();
-    let (c_xy, fmap_orientation, fmap_iterations) = solve_fmap(
-        model,
-        (source, source_features),
-        (target, target_features),
-        opts,
-    )?;
+    let solved_here;
+    let solved: &SolvedFmap = match &opts.solved {
+        Some(s) if s.c_xy.nrows() == model.k && s.c_xy.ncols() == model.k => s,
+        Some(s) => {
+            return Err(CorrespondError::Incompatible(format!(
+                "the functional map given is {} x {}, the model's is {k} x {k}",
+                s.c_xy.nrows(),
+                s.c_xy.ncols(),
+                k = model.k
+            )))
+        }
+        None => {
+            solved_here = solve_functional_map(
+                model,
+                (source, source_features),
+                (target, target_features),
+                opts,
+            )?;
+            &solved_here
+        }
+    };
+    let (c_xy, fmap_orientation, fmap_iterations) =
+        (&solved.c_xy, solved.fmap_orientation, solved.iterations);
     timings.fmap = ms(t);
 
     let k = model.k;

@@ -570,6 +570,7 @@ fn answer(
                 zoomout_samples: args.zoomout_samples,
                 select_margin: args.select_margin,
                 cancel: Default::default(),
+                solved: None,
             };
             let c = correspond(model, s, t, &opts).map_err(|e| e.to_string())?;
             Ok(Answer {

@@ -363,6 +363,7 @@ pub fn run(args: MatchArgs) -> Result<(), String> {
         zoomout_samples: None,
         select_margin: args.select_margin,
         cancel: Default::default(),
+        solved: None,
     };
     let (model, optimize_json) = if args.optimize > 0 {
         optimize(&args, &model, &src, &tgt)?

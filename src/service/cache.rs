@@ -1,12 +1,15 @@
-//! In-memory caches of the correspondence path: loaded models, loaded shapes, and each shape's learned
-//! network features under each model ([`crate::correspond::SpectralFeatures`]).
+//! In-memory caches of the correspondence path: loaded models, loaded shapes, each shape's learned
+//! network features under each model ([`crate::correspond::SpectralFeatures`]), and each pair's
+//! functional map under each model ([`crate::correspond::SolvedFmap`]).
 //!
 //! FM-Net is Siamese: a shape's features depend on (shape, model) only, so a pair whose two shapes were
-//! seen before needs no network pass. Entries are bounded (least recently used out) and dropped when
+//! seen before needs no network pass; and the functional map of a pair depends on the two shapes'
+//! features, the model and the solve's orientation weight only, so a pair asked for again (with
+//! another refinement, say) needs no solve. Entries are bounded (least recently used out) and dropped when
 //! their mesh or model is deleted. An entry computed while a deletion happened is not stored (the
 //! cache's epoch changed), so a deleted and re-created id never sees a stale value.
 
-use crate::correspond::SpectralFeatures;
+use crate::correspond::{SolvedFmap, SpectralFeatures};
 use crate::fmnet::FmNetModel;
 use crate::shape::Shape;
 use std::collections::HashMap;
@@ -161,6 +164,7 @@ struct Inner {
     /// Bumped by every invalidation; a value computed across a bump is not stored.
     epoch: u64,
     features: Table<(String, String), SpectralFeatures>,
+    solves: Table<SolveKey, SolvedFmap>,
     shapes: Table<String, Shape>,
     models: Table<String, FmNetModel>,
     /// The generation (creation time) of each model whose values are cached.
@@ -200,6 +204,10 @@ pub fn partial_key(part: &str, whole: &str) -> String {
 fn key_mentions(key: &str, mesh: &str) -> bool {
     key == mesh || key.split('@').any(|k| k == mesh)
 }
+
+/// The key of a pair's functional map: the source's and the target's shape keys (a mesh id, or a
+/// [`partial_key`]), the model, and the orientation weight of the solve (its bits).
+pub type SolveKey = (String, String, String, u64);
 
 /// Most loaded models kept.
 const MODELS_KEPT: usize = 4;
@@ -255,6 +263,7 @@ impl MatchCache {
             inner: Mutex::new(Inner {
                 epoch: 0,
                 features: Table::new(features),
+                solves: Table::new(features),
                 shapes: Table::new(shapes),
                 models: Table::new(MODELS_KEPT),
                 generations: HashMap::new(),
@@ -388,6 +397,21 @@ impl MatchCache {
         )
     }
 
+    /// The functional map of the pair `key` (single flight).
+    pub fn get_or_compute_solve<E>(
+        &self,
+        epoch: u64,
+        key: SolveKey,
+        compute: impl FnOnce() -> Result<SolvedFmap, E>,
+    ) -> Result<(Arc<SolvedFmap>, Obtained), E> {
+        self.get_or_compute(|i| &mut i.solves, epoch, key, compute)
+    }
+
+    /// How many functional maps were solved through [`MatchCache::get_or_compute_solve`].
+    pub fn solve_computations(&self) -> u64 {
+        self.lock().solves.computations
+    }
+
     /// The loaded shape of `mesh` (single flight).
     pub fn get_or_load_shape<E>(
         &self,
@@ -458,6 +482,8 @@ impl MatchCache {
         let mut g = self.lock();
         g.epoch += 1;
         g.features.retain(|(m, _)| !key_mentions(m, mesh));
+        g.solves
+            .retain(|(x, y, _, _)| !key_mentions(x, mesh) && !key_mentions(y, mesh));
         g.shapes.retain(|m| !key_mentions(m, mesh));
     }
 
@@ -466,6 +492,7 @@ impl MatchCache {
         let mut g = self.lock();
         g.epoch += 1;
         g.features.retain(|(_, m)| m != model);
+        g.solves.retain(|(_, _, m, _)| m != model);
         g.models.retain(|m| m != model);
     }
 

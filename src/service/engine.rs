@@ -249,6 +249,7 @@ fn correspond_options(opts: &MatchOptions) -> crate::correspond::CorrespondOptio
         zoomout_samples: None,
         select_margin: None,
         cancel: opts.cancel.clone(),
+        solved: None,
     }
 }
 
@@ -321,9 +322,9 @@ impl ModelRef {
     }
 }
 
-/// [`correspond`] through the server's [`MatchCache`]: the model, both shapes and both shapes'
-/// network features are taken from the cache when present, computed (and stored) otherwise; the
-/// functional map, point map, refinement and lift run on every call
+/// [`correspond`] through the server's [`MatchCache`]: the model, both shapes, both shapes'
+/// network features and the pair's functional map are taken from the cache when present, computed
+/// (and stored) otherwise; the point map, refinement and lift run on every call
 /// ([`crate::correspond::correspond_with_features`]). The map is the same as [`correspond`]'s.
 ///
 /// `timings_ms`: `load_model` and `load_shapes` (reading from disk; ~0 when cached), `network`
@@ -419,16 +420,27 @@ pub fn correspond_cached(
     let ((fx, how_x), (fy, how_y)) = both(|| features(&x, xk), || features(&y, yk))?;
     let obtained = [how_x, how_y];
     let network_ms = ms(t);
-    let mut c = crate::correspond::correspond_with_features(
-        &m,
-        &x,
-        &fx,
-        &y,
-        &fy,
-        &correspond_options(opts),
-    )
-    .map_err(correspond_error)?;
+    let t = Instant::now();
+    let mut copts = correspond_options(opts);
+    let weight = copts
+        .fmap_orientation
+        .unwrap_or_else(|| m.fmap_orientation());
+    let key = (
+        xk.to_string(),
+        yk.to_string(),
+        model.id.clone(),
+        weight.to_bits(),
+    );
+    let (solved, _) = cache.get_or_compute_solve(epoch, key, || {
+        crate::correspond::solve_functional_map(&m, (&x, &fx), (&y, &fy), &copts)
+            .map_err(correspond_error)
+    })?;
+    let fmap_ms = ms(t);
+    copts.solved = Some(solved);
+    let mut c = crate::correspond::correspond_with_features(&m, &x, &fx, &y, &fy, &copts)
+        .map_err(correspond_error)?;
     c.timings_ms.network = network_ms;
+    c.timings_ms.fmap += fmap_ms;
     c.timings_ms.total = ms(t_total);
     let mut timings = serde_json::to_value(&c.timings_ms).unwrap_or(Value::Null);
     if let Some(o) = timings.as_object_mut() {

@@ -961,3 +961,64 @@ fn an_asynchronous_correspondence_negotiates_while_it_runs_and_after() {
     assert_eq!(map_of(&done), map_async);
     n.srv.stop();
 }
+
+/// A pair's functional map is solved once per model and direction: asked for again, with another
+/// refinement too, it comes from the cache and the map is the one the first request gave; the
+/// opposite direction is its own solve; deleting a mesh forgets the solves it is in.
+#[test]
+fn a_pairs_functional_map_is_solved_once() {
+    let models = crate::common::shipped_models();
+    let data = temp_dir("solve-cache-data");
+    let srv = default_model_server(&data, &models, |_| {});
+    let c = client();
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(&c, &srv, off_text(&a)),
+        upload_ready(&c, &srv, off_text(&b)),
+    );
+    let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
+    let post = |req: Value| {
+        ok_json(
+            c.post(srv.url("/v1/correspondences"))
+                .json(&req)
+                .send()
+                .unwrap(),
+            200,
+            "Correspondence",
+        )
+    };
+    let first = post(json!({"source": ma, "target": mb, "refine": "none"}));
+    assert_eq!(cache.solve_computations(), 1);
+    let refined = post(json!({"source": ma, "target": mb, "refine": "zoomout"}));
+    assert_eq!(
+        cache.solve_computations(),
+        1,
+        "the second refinement solved again"
+    );
+    assert_eq!(refined["fmap_orientation"], first["fmap_orientation"]);
+    let again = post(json!({"source": ma, "target": mb, "refine": "none"}));
+    assert_eq!(again["map"], first["map"]);
+    assert_eq!(cache.solve_computations(), 1);
+    post(json!({"source": mb, "target": ma, "refine": "none"}));
+    assert_eq!(
+        cache.solve_computations(),
+        2,
+        "the opposite direction is its own solve"
+    );
+    // a deleted mesh takes its solves with it
+    let deleted = c
+        .delete(srv.url(&format!("/v1/meshes/{mb}")))
+        .send()
+        .unwrap();
+    assert!(deleted.status().is_success(), "{}", deleted.status());
+    let mb2 = upload_ready(&c, &srv, off_text(&b));
+    let anew = post(json!({"source": ma, "target": mb2, "refine": "none"}));
+    assert_eq!(cache.solve_computations(), 3);
+    assert_eq!(
+        anew["map"], first["map"],
+        "the same meshes give the same map"
+    );
+    srv.stop();
+    std::fs::remove_dir_all(data).ok();
+}
