@@ -23,9 +23,11 @@ export HEATCORR_MODELS_DIR=${HEATCORR_MODELS_DIR:-models}
 "$bin" preprocess "$faust/tr_reg_090.off" --out "$tmp/b0.shape" --no-features > /dev/null
 "$bin" bench train-step --batch-norm > "$tmp/train_step.json"
 "$bin" bench preprocess > "$tmp/preprocess.json"
-python3 - "$bin" "$tmp" "$faust" "$out" <<'EOF'
-import hashlib, json, os, platform, statistics, subprocess, sys, time
-bin, tmp, faust, out = sys.argv[1:5]
+python3 - "$bin" "$tmp" "$faust" "$out" "$(dirname "$0")" <<'EOF'
+import hashlib, json, os, statistics, subprocess, sys, time
+bin, tmp, faust, out, here = sys.argv[1:6]
+sys.path.insert(0, here)
+from machine import machine, commit
 
 def timed(args, runs):
     """Whole-process wall seconds of `runs` runs (after one warm-up) and the map's digest."""
@@ -41,24 +43,10 @@ def timed(args, runs):
             "runs": runs, "median_s": statistics.median(walls), "min_s": min(walls),
             "max_s": max(walls), "map_sha256": sorted(maps)}
 
-def lscpu():
-    info = {}
-    for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-        k, _, v = line.partition(":")
-        info[k.strip()] = v.strip()
-    return info
-
-cpu = lscpu()
-flags = cpu.get("Flags", "").split()
-mem_kb = next(int(l.split()[1]) for l in open("/proc/meminfo") if l.startswith("MemTotal"))
-commit = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
 match = lambda a, b: [bin, "match", a, b, "--refine", "none"]
 result = {
-    "machine": {"cpu": cpu.get("Model name"), "cpu_family": cpu.get("CPU family"),
-                "cpu_model": cpu.get("Model"), "cores": os.cpu_count(),
-                "memory_gib": round(mem_kb / 2**20, 1), "arch": platform.machine(),
-                "avx512f": "avx512f" in flags, "amx_tile": "amx_tile" in flags},
-    "commit": commit,
+    "machine": machine(),
+    "commit": commit(),
     "match_shapes": timed(match(f"{tmp}/a.shape", f"{tmp}/b.shape"), 11),
     "match_shapes_no_features": timed(match(f"{tmp}/a0.shape", f"{tmp}/b0.shape"), 11),
     "match_cold": timed(match(f"{faust}/tr_reg_080.off", f"{faust}/tr_reg_090.off"), 7),

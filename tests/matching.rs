@@ -143,18 +143,32 @@ fn map_error(x: &TriMesh, map: &[u32], inv: &[u32]) -> (f64, f64) {
     (sum / n as f64, exact as f64 / n as f64)
 }
 
-#[test]
-fn zoomout_recovers_a_correct_map_from_a_noisy_one() {
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let x = generate::icosphere(3);
+/// An icosphere X and a copy Y with its vertices relabelled at random: `perm` takes an X vertex to
+/// its Y label (the true map X -> Y), `inv` back.
+struct Relabelled {
+    x: TriMesh,
+    y: TriMesh,
+    perm: Vec<u32>,
+    inv: Vec<u32>,
+}
+
+fn relabelled_icosphere(level: u32, rng: &mut ChaCha8Rng) -> Relabelled {
+    let x = generate::icosphere(level);
     let n = x.positions.len();
-    let perm = random_perm(n, &mut rng);
+    let perm = random_perm(n, rng);
     let faces: Vec<usize> = (0..x.faces.len()).collect();
     let y = generate::permuted(&x, &perm, &faces);
     let mut inv = vec![0u32; n];
     for (i, &p) in perm.iter().enumerate() {
         inv[p as usize] = i as u32;
     }
+    Relabelled { x, y, perm, inv }
+}
+
+#[test]
+fn zoomout_recovers_a_correct_map_from_a_noisy_one() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let Relabelled { x, y, perm, inv } = relabelled_icosphere(3, &mut rng);
     let kmax = 80;
     let (phi_x, _, mass_x) = spectral_basis(&x, kmax);
     let (phi_y, _, _) = spectral_basis(&y, kmax);
@@ -249,15 +263,8 @@ fn zoomout_recovers_a_correct_map_from_a_noisy_one() {
 #[test]
 fn sampled_zoomout_recovers_a_correct_map_from_a_noisy_one() {
     let mut rng = ChaCha8Rng::seed_from_u64(12);
-    let x = generate::icosphere(4);
+    let Relabelled { x, y, perm, inv } = relabelled_icosphere(4, &mut rng);
     let n = x.positions.len();
-    let perm = random_perm(n, &mut rng);
-    let faces: Vec<usize> = (0..x.faces.len()).collect();
-    let y = generate::permuted(&x, &perm, &faces);
-    let mut inv = vec![0u32; n];
-    for (i, &p) in perm.iter().enumerate() {
-        inv[p as usize] = i as u32;
-    }
     let kmax = 60;
     let (phi_x, _, mass_x) = spectral_basis(&x, kmax);
     let (phi_y, _, _) = spectral_basis(&y, kmax);

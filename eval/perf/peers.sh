@@ -37,9 +37,11 @@ baseline=${BASELINE:+$(realpath "$BASELINE")}
 if [ -n "$baseline" ]; then
   "$baseline" bench preprocess --sizes 50000 --repeat 3 --mesh "$faust/tr_reg_000.off" > "$tmp/baseline_preprocess.json"
 fi
-"$python" - "$bin" "$tmp" "$faust" "$out" "$pyfm_python" "$here/pyfm_pair.py" "$baseline" <<'PY'
-import json, os, platform, statistics, subprocess, sys, time
-bin, tmp, faust, out, pyfm_python, pyfm_pair, baseline = sys.argv[1:8]
+"$python" - "$bin" "$tmp" "$faust" "$out" "$pyfm_python" "$here/pyfm_pair.py" "$baseline" "$here/.." <<'PY'
+import json, os, statistics, subprocess, sys, time
+bin, tmp, faust, out, pyfm_python, pyfm_pair, baseline, evaldir = sys.argv[1:9]
+sys.path.insert(0, evaldir)
+from machine import machine, commit
 
 def timed(args, runs):
     """Whole-process wall seconds of `runs` runs after one warm-up."""
@@ -54,27 +56,14 @@ def timed(args, runs):
     return {"command": " ".join(shown), "runs": runs, "median_s": statistics.median(walls),
             "min_s": min(walls), "max_s": max(walls)}
 
-def lscpu():
-    info = {}
-    for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-        k, _, v = line.partition(":")
-        info[k.strip()] = v.strip()
-    return info
-
-cpu = lscpu()
-flags = cpu.get("Flags", "").split()
-mem_kb = next(int(l.split()[1]) for l in open("/proc/meminfo") if l.startswith("MemTotal"))
 load = lambda name: json.load(open(f"{tmp}/{name}.json"))
 a, b = f"{faust}/tr_reg_080.off", f"{faust}/tr_reg_090.off"
 ours = timed([bin, "match", a, b, "--refine", "zoomout", "--out", f"{tmp}/ours.txt"], 5)
 peer = timed([pyfm_python, pyfm_pair, a, b, f"{tmp}/pyfm.txt"], 3)
 truth_hits = lambda f: sum(int(l) == i for i, l in enumerate(open(f))) / 6890
 result = {
-    "machine": {"cpu": cpu.get("Model name"), "cpu_family": cpu.get("CPU family"),
-                "cpu_model": cpu.get("Model"), "cores": os.cpu_count(),
-                "memory_gib": round(mem_kb / 2**20, 1), "arch": platform.machine(),
-                "avx512f": "avx512f" in flags},
-    "commit": subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip(),
+    "machine": machine(),
+    "commit": commit(),
     "eigen": {"heatcorr_1_thread": load("eigen1"), "heatcorr_2_threads": load("eigen2"),
               "scipy_1_thread": load("scipy1"), "scipy_default_threads": load("scipy2")},
     "pair_zoomout": {"heatcorr": ours, "pyfm": peer,

@@ -125,9 +125,10 @@ pub fn zoomout_slanted_cancellable(
 /// ZoomOut whose rounds run on [`ZoomOutSample`]'s vertices (the acceleration Melzi et al. 2019
 /// describe: iterate on a few thousand samples of each shape, then map every vertex), each round's
 /// search costing (samples / n)^2 of the full one. The samples' functional maps are estimated with
-/// their Voronoi cells' mass as quadrature weights. The last round runs on every vertex: the map
-/// of the last sampled C gives the k_end functional map, whose nearest-neighbour map is returned,
-/// as in [`zoomout_slanted_cancellable`] (`map_xy == point_map_from_fmap(phi_x, phi_y, c_xy)`).
+/// their Voronoi cells' mass as quadrature weights. The last [`FULL_ROUNDS`] rounds run on every
+/// vertex, from the map of the last sampled C on, and the k_end functional map's nearest-neighbour
+/// map is returned, as in [`zoomout_slanted_cancellable`]
+/// (`map_xy == point_map_from_fmap(phi_x, phi_y, c_xy)`).
 pub fn zoomout_sampled(
     sample: &ZoomOutSample,
     (phi_x, phi_y): (MatRef<'_, f64>, MatRef<'_, f64>),
