@@ -603,12 +603,7 @@ fn concurrent_cache_misses_compute_the_features_once() {
         s.match_wait = Duration::from_secs(60);
     });
     let c = client();
-    let a = lumpy(3);
-    let b = heatcorr::mesh::generate::bend(&a, -0.8);
-    let (ma, mb) = (
-        upload_ready(&c, &srv, off_text(&a)),
-        upload_ready(&c, &srv, off_text(&b)),
-    );
+    let (ma, mb, _) = upload_lumpy_and_bent(&c, &srv);
     let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
     assert_eq!(cache.feature_computations(), 0, "a cold cache");
     let req = json!({"source": ma, "target": mb, "refine": "none"});
@@ -679,12 +674,7 @@ fn the_server_sets_the_inference_precision() {
         s.inference_precision = Some(heatcorr::fmnet::host_net::Precision::Bf16);
     });
     let c = client();
-    let a = lumpy(3);
-    let b = heatcorr::mesh::generate::bend(&a, -0.8);
-    let (ma, mb) = (
-        upload_ready(&c, &srv, off_text(&a)),
-        upload_ready(&c, &srv, off_text(&b)),
-    );
+    let (ma, mb, _) = upload_lumpy_and_bent(&c, &srv);
     let r = ok_json(
         c.post(srv.url("/v1/correspondences"))
             .json(&json!({"source": ma, "target": mb, "refine": "none"}))
@@ -971,12 +961,7 @@ fn a_pairs_functional_map_is_solved_once() {
     let data = temp_dir("solve-cache-data");
     let srv = default_model_server(&data, &models, |_| {});
     let c = client();
-    let a = lumpy(3);
-    let b = heatcorr::mesh::generate::bend(&a, -0.8);
-    let (ma, mb) = (
-        upload_ready(&c, &srv, off_text(&a)),
-        upload_ready(&c, &srv, off_text(&b)),
-    );
+    let (ma, mb, b) = upload_lumpy_and_bent(&c, &srv);
     let cache = srv.server.as_ref().unwrap().app().match_cache.clone();
     let post = |req: Value| {
         ok_json(

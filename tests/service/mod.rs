@@ -746,6 +746,21 @@ fn default_model_server(
     TestServer::start(s)
 }
 
+/// A lumpy sphere and a bent copy of it (the same vertices in the same order) uploaded and ready:
+/// their ids, and the copy (to upload again).
+fn upload_lumpy_and_bent(
+    c: &Client,
+    srv: &TestServer,
+) -> (String, String, heatcorr::mesh::TriMesh) {
+    let a = lumpy(3);
+    let b = heatcorr::mesh::generate::bend(&a, -0.8);
+    let (ma, mb) = (
+        upload_ready(c, srv, off_text(&a)),
+        upload_ready(c, srv, off_text(&b)),
+    );
+    (ma, mb, b)
+}
+
 fn upload_ready(c: &Client, srv: &TestServer, bytes: Vec<u8>) -> String {
     let m = c.post(srv.url("/v1/meshes")).body(bytes).send().unwrap();
     let status = m.status().as_u16();

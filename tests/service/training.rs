@@ -415,12 +415,7 @@ impl FineTune {
         let data = temp_dir("finetune-data");
         let srv = default_model_server(&data, &models, |_| {});
         let c = client();
-        let a = lumpy(3);
-        let b = heatcorr::mesh::generate::bend(&a, -0.8);
-        let (ma, mb) = (
-            upload_ready(&c, &srv, off_text(&a)),
-            upload_ready(&c, &srv, off_text(&b)),
-        );
+        let (ma, mb, _) = upload_lumpy_and_bent(&c, &srv);
         FineTune {
             srv,
             data,
