@@ -20,7 +20,10 @@
 #    at 1000, 1.735 / 1.774 at 2000, 1.731 / 1.714 at 3000: S = 3000 (summary.json). Test, once
 #    (16:30): 0.881 / 0.940 at S = 0 (the committed models/default/eval/faust_test.json, pair for
 #    pair), 0.897 / 0.848 at S = 3000; the network alone 2.074 both.
-# Usage: eval/experiments/zoomout_samples.sh OUT_DIR validation|summary|test [S]
+# partial: the README's partial-source row (20 % of each test source's area cut, --partial-source)
+#    again with the default S, once, beside the every-vertex figures it had
+#    (eval/experiments/twin10000_continued3/partial20_default6400.test.json); added 17:00 UTC.
+# Usage: eval/experiments/zoomout_samples.sh OUT_DIR validation|summary|test [S]|partial
 #        (release build; CACHE=dir reuses preprocessed shapes)
 set -euo pipefail
 out=${1:?output directory}; step=${2:?validation, summary or test}
@@ -54,6 +57,10 @@ json.dump(summary, open(f"{out}/summary.json", "w"), indent=1)
 print(json.dumps(summary, indent=1))
 PY
     ;;
+  partial)
+    "$bin" eval --pairs eval/faust_registrations_test_pairs.txt --gt identity --sample 500 --model default \
+      --partial 0.2 --partial-scale target --partial-source --method network,$methods "${cache[@]}" \
+      > "$out/partial20.test.json" 2> "$out/partial20.test.log" ;;
   test)
     s=${3:?the chosen S}
     for t in 0 "$s"; do
