@@ -718,12 +718,18 @@ fn correspond_from_features(
             )))
         }
         None => {
-            solved_here = solve_functional_map(
+            // the checks above are solve_functional_map's
+            let (c_xy, fmap_orientation, iterations) = solve_fmap(
                 model,
                 (source, source_features),
                 (target, target_features),
                 opts,
             )?;
+            solved_here = SolvedFmap {
+                c_xy,
+                fmap_orientation,
+                iterations,
+            };
             &solved_here
         }
     };

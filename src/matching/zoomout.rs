@@ -189,18 +189,22 @@ pub fn zoomout_sampled(
         slope,
         cancel,
     )?;
-    for &k in &sizes[split..] {
-        cancel.check()?;
-        let map = point_map_from_fmap(phi_x, phi_y, c_xy.as_ref())?;
-        c_xy = fmap_from_point_map(
-            phi_x,
-            phi_y,
+    if split < sizes.len() {
+        // the same rounds on every vertex, from the last sampled C
+        let full_params = ZoomOutParams {
+            k_start: sizes[split - 1],
+            ..*params
+        };
+        let (c_full, ks_full) = rounds(
+            (phi_x, phi_y),
             &sample.full_mass_x,
-            &map,
-            slanted_k(k, slope),
-            k,
+            ZoomOutInit::Fmap(c_xy.as_ref()),
+            &full_params,
+            slope,
+            cancel,
         )?;
-        ks.push(k);
+        c_xy = c_full;
+        ks.extend(ks_full);
     }
     let map_xy = point_map_from_fmap(phi_x, phi_y, c_xy.as_ref())?;
     Ok(ZoomOutResult { map_xy, c_xy, ks })

@@ -623,17 +623,15 @@ fn orthonormal_block(
 ) -> Mat<f64> {
     let (n, b) = (w.nrows(), w.ncols());
     let mut r = Mat::<f64>::zeros(b, b);
+    let mut coeff = vec![0.0; b];
     for c in 0..b {
         let before = w.rb().col(c).norm_l2();
+        coeff.fill(0.0);
         for _pass in 0..2 {
-            for p in 0..c {
-                let d: f64 = w.rb().col(p).transpose() * w.rb().col(c);
-                r[(p, c)] += d;
-                for i in 0..n {
-                    let q = w[(i, p)];
-                    w[(i, c)] -= d * q;
-                }
-            }
+            previous_out(w.rb_mut(), c, &mut coeff);
+        }
+        for p in 0..c {
+            r[(p, c)] = coeff[p];
         }
         let mut nrm = w.rb().col(c).norm_l2();
         if !(nrm > 1e-12 * before) || before == 0.0 {
@@ -648,26 +646,36 @@ fn orthonormal_block(
                 for i in 0..n {
                     w[(i, c)] -= corr[(i, 0)];
                 }
-                for p in 0..c {
-                    let d: f64 = w.rb().col(p).transpose() * w.rb().col(c);
-                    for i in 0..n {
-                        let q = w[(i, p)];
-                        w[(i, c)] -= d * q;
-                    }
-                }
+                previous_out(w.rb_mut(), c, &mut vec![0.0; b]);
             }
             let fresh = w.rb().col(c).norm_l2();
-            for i in 0..n {
-                w[(i, c)] /= fresh;
-            }
+            divide_column(w.rb_mut(), c, fresh);
         } else {
-            for i in 0..n {
-                w[(i, c)] /= nrm;
-            }
+            divide_column(w.rb_mut(), c, nrm);
         }
         r[(c, c)] = nrm;
     }
     r
+}
+
+/// Column `c` of `w` divided by `norm`.
+fn divide_column(mut w: MatMut<'_, f64>, c: usize, norm: f64) {
+    for i in 0..w.nrows() {
+        w[(i, c)] /= norm;
+    }
+}
+
+/// Column c of `w` minus its projections on the columns before it, one after the other (a modified
+/// Gram-Schmidt sweep), each coefficient added to `r[p]`.
+fn previous_out(mut w: MatMut<'_, f64>, c: usize, r: &mut [f64]) {
+    for (p, rp) in r.iter_mut().enumerate().take(c) {
+        let d: f64 = w.rb().col(p).transpose() * w.rb().col(c);
+        *rp += d;
+        for i in 0..w.nrows() {
+            let q = w[(i, p)];
+            w[(i, c)] -= d * q;
+        }
+    }
 }
 
 /// Block thick-restart Lanczos (Golub and Underwood 1977; thick restarts as in Wu and Simon 2000,
